@@ -1,0 +1,83 @@
+"""Small shared helpers for the benchmark scripts: timing, tables, and docs/benchmarks.md.
+
+Benchmarks report ratios measured side by side in one run (the machine is shared and noisy):
+every timing here is a median over repeats, taken after warm-up, interleaved with its baseline.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import platform
+import re
+import statistics
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH_DOC = ROOT / "docs" / "benchmarks.md"
+
+
+def sync(device: torch.device | str | None = None) -> None:
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
+def timeit(fn: Callable[[], object], *, repeats: int = 5, warmup: int = 1, min_time: float = 0.0) -> tuple[float, float]:
+    """Median and interquartile spread (seconds) of ``fn()`` over ``repeats`` runs."""
+    for _ in range(warmup):
+        fn()
+    sync()
+    times = []
+    t_total = 0.0
+    while len(times) < repeats or t_total < min_time:
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        dt = time.perf_counter() - t0
+        times.append(dt)
+        t_total += dt
+        if len(times) >= 10 * repeats:
+            break
+    times.sort()
+    q1 = times[len(times) // 4]
+    q3 = times[(3 * len(times)) // 4]
+    return statistics.median(times), q3 - q1
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    def fmt(v: object) -> str:
+        if isinstance(v, float):
+            if v == 0 or 1e-3 <= abs(v) < 1e5:
+                return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
+            return f"{v:.2e}"
+        return str(v)
+
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    out += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def env_line() -> str:
+    return (
+        f"{_dt.date.today().isoformat()}, torch {torch.__version__}, {platform.machine()}, "
+        f"{torch.get_num_threads()} threads, device "
+        + (torch.cuda.get_device_name() if torch.cuda.is_available() else "CPU")
+    )
+
+
+def write_section(name: str, markdown: str, path: Path = BENCH_DOC) -> Path:
+    """Replace (or append) the section ``name`` of docs/benchmarks.md, between markers.
+
+    Each benchmark script owns one section, so several scripts can update the file
+    independently.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = path.read_text() if path.exists() else "# svblur benchmarks\n\nEach section is written by the script it names; ratios are measured side by side in one run.\n"
+    begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
+    block = f"{begin}\n{markdown.strip()}\n{end}"
+    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
+    text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
+    path.write_text(text)
+    return path

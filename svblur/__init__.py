@@ -1,0 +1,65 @@
+"""svblur: lens optics to spatially varying blur in PyTorch.
+
+The public names are loaded lazily (PEP 562), so ``import svblur`` is cheap and each module
+can be used on its own. See ``docs/architecture.md`` for the module map.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it
+_EXPORTS: dict[str, str] = {
+    # optics model
+    "Lens": "optics",
+    "presets": "presets",
+    "PSFMoments": "moments",
+    "SeidelConstants": "moments",
+    "seidel_constants": "moments",
+    "psf_moments": "moments",
+    "RaySpots": "trace",
+    "trace_spots": "trace",
+    "spot_moments": "trace",
+    "gaussian_kernel": "psf",
+    "skew_normal_kernel": "psf",
+    "fit_skew_normal": "psf",
+    "SkewNormalFit": "psf",
+    "rasterize_spots": "psf",
+    "psf_kernel": "psf",
+    "PSFInfo": "psf",
+    # field and operator
+    "PSFField": "field",
+    "FieldSettings": "field",
+    "suggest_field_settings": "field",
+    "SpatiallyVaryingBlur": "operator",
+    "spatially_varying_blur": "operator",
+    "spatially_varying_blur_adjoint": "operator",
+    "adjoint_test": "operator",
+    "operator_norm": "operator",
+    # restoration and augmentation
+    "deconvolve": "deconvolution",
+    "DeconvolutionResult": "deconvolution",
+    "richardson_lucy": "deconvolution",
+    "conjugate_gradient": "deconvolution",
+    "total_variation": "deconvolution",
+    "RandomLensBlur": "augmentation",
+    "LensBlur": "augmentation",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'svblur' has no attribute {name!r}")
+    mod = importlib.import_module(f"svblur.{module}")
+    value = mod if name == module else getattr(mod, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -1,0 +1,135 @@
+"""Input validation shared by every public function.
+
+Errors name the parameter, the value received and what is allowed, so that bad input fails
+at the API boundary with a ``ValueError``/``TypeError`` and never as a NaN deep inside.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+Number = float | int
+
+
+def as_float64(name: str, value: Number | Tensor, device: torch.device | None = None) -> Tensor:
+    """Return ``value`` as a float64 tensor (keeps autograd), checking it is finite or +-inf-free.
+
+    Raises ``TypeError`` for non-numeric input and ``ValueError`` for NaN.
+    """
+    if isinstance(value, Tensor):
+        if value.dtype == torch.bool or not (value.is_floating_point() or value.dtype in _INT_DTYPES):
+            raise TypeError(f"{name} must be a real number or a real tensor, got dtype {value.dtype}")
+        t = value.to(dtype=torch.float64, device=device if device is not None else value.device)
+    elif isinstance(value, (bool,)) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name} must be a real number or a tensor, got {type(value).__name__}")
+    else:
+        t = torch.tensor(float(value), dtype=torch.float64, device=device)
+    if torch.isnan(t).any():
+        raise ValueError(f"{name} must not be NaN, got {_show(t)}")
+    return t
+
+
+_INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+
+def _show(t: Tensor) -> str:
+    if t.numel() == 1:
+        return repr(float(t.detach().reshape(())))
+    flat = t.detach().reshape(-1)
+    bad = flat[~torch.isfinite(flat)]
+    sample = (bad if bad.numel() else flat)[:3].tolist()
+    return f"tensor of shape {tuple(t.shape)} containing {sample}"
+
+
+def check_finite(name: str, t: Tensor) -> Tensor:
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} must be finite, got {_show(t)}")
+    return t
+
+
+def check_range(
+    name: str,
+    t: Tensor,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_inclusive: bool = True,
+    high_inclusive: bool = True,
+    allow_inf: bool = False,
+) -> Tensor:
+    """Check ``low <= t <= high`` elementwise (strict where asked) and finiteness unless allowed."""
+    if not allow_inf:
+        check_finite(name, t)
+    lo_ok = True if low is None else bool(((t >= low) if low_inclusive else (t > low)).all())
+    hi_ok = True if high is None else bool(((t <= high) if high_inclusive else (t < high)).all())
+    if not (lo_ok and hi_ok):
+        lb = "-inf" if low is None else f"{low:g}"
+        hb = "inf" if high is None else f"{high:g}"
+        lbr = "[" if low_inclusive and low is not None else "("
+        hbr = "]" if high_inclusive and high is not None else ")"
+        raise ValueError(f"{name} must lie in {lbr}{lb}, {hb}{hbr}, got {_show(t)}")
+    return t
+
+
+def check_nonzero(name: str, t: Tensor) -> Tensor:
+    if (t == 0).any():
+        raise ValueError(f"{name} must be non-zero, got {_show(t)}")
+    return t
+
+
+def check_positive_int(name: str, value: object, *, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int,)) and not (
+        isinstance(value, Tensor) and value.numel() == 1 and not value.is_floating_point()
+    ):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+    v = int(value)
+    if v < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {v}")
+    return v
+
+
+def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
+    return value
+
+
+def check_pair(name: str, value: object, *, minimum: int = 1) -> tuple[int, int]:
+    """An int or a pair of ints (rows, cols), each >= ``minimum``."""
+    if isinstance(value, (int,)) and not isinstance(value, bool):
+        value = (value, value)
+    if not isinstance(value, (tuple, list)) or len(value) != 2:
+        raise TypeError(f"{name} must be an int or a pair of ints (rows, cols), got {value!r}")
+    a, b = (check_positive_int(f"{name}[{i}]", v, minimum=minimum) for i, v in enumerate(value))
+    return a, b
+
+
+def to_bchw(x: object, name: str = "x") -> tuple[Tensor, Callable[[Tensor], Tensor]]:
+    """View an HW, CHW or BCHW float tensor as BCHW; return it and a function restoring the rank."""
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+    if x.ndim == 4:
+        return x, lambda y: y
+    if x.ndim == 3:
+        return x.unsqueeze(0), lambda y: y.squeeze(0)
+    if x.ndim == 2:
+        return x[None, None], lambda y: y[0, 0]
+    raise ValueError(f"{name} must have shape (H, W), (C, H, W) or (B, C, H, W), got {tuple(x.shape)}")
+
+
+def require_finite_float(name: str, value: object, *, positive: bool = False) -> float:
+    """A plain Python float parameter (a weight, a tolerance): finite, and > 0 if asked."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, Tensor) and value.numel() == 1:
+            value = float(value)
+        else:
+            raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v) or (positive and v <= 0):
+        raise ValueError(f"{name} must be a finite number{' > 0' if positive else ''}, got {v}")
+    return v
