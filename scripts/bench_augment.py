@@ -1,0 +1,148 @@
+#!/usr/bin/env python
+"""Benchmark: lens-blur augmentation throughput, side by side in one run.
+
+Images per second for batches of 32 RGB images at 256² and 512² (``--quick``: 8 images at
+128², for iterating), interleaving:
+
+* ``svblur RandomLensBlur``: per-sample lenses (the layer's default ranges: defocus, coma,
+  astigmatism, field curvature), p = 1, one batched call (kernels + operator);
+* the same, its two parts timed alone: building the per-sample PSF fields, and the operator;
+* ``svblur, invariant field``: per-sample defocus + spherical only (one FFT convolution each);
+* kornia ``RandomGaussianBlur`` (kernel 13, σ ∈ [0.1, 2]) and ``RandomMotionBlur``
+  (kernel 13, random angle and direction), p = 1;
+* the physical floor: one invariant FFT convolution per image with a per-image kernel of the
+  same size K as svblur's (rfft2 / product / irfft2 at size H + K − 1).
+
+Every timing is a median over repeats after warm-up, measured round-robin so that the machine's
+load affects all rows alike. The ratio column is time per image relative to the floor. The
+table is printed and written to ``docs/benchmarks.md`` (section ``augmentation``).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E402
+
+import kornia.augmentation as KA  # noqa: E402
+
+from svblur.augmentation import RandomLensBlur, _fast_settings, _per_sample  # noqa: E402
+from svblur.field import PSFField  # noqa: E402
+from svblur.operator import SpatiallyVaryingBlur  # noqa: E402
+
+
+def fft_floor(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """One invariant linear convolution per image by FFT (kernel ``k`` [B, 1, K, K])."""
+    h, w = x.shape[-2:]
+    kk = k.shape[-1]
+    ny, nx = h + kk - 1, w + kk - 1
+    spec = torch.fft.rfft2(x, s=(ny, nx)) * torch.fft.rfft2(k, s=(ny, nx))
+    y = torch.fft.irfft2(spec, s=(ny, nx))
+    c = kk // 2
+    return y[..., c : c + h, c : c + w]
+
+
+def round_robin(fns: dict[str, callable], repeats: int) -> dict[str, float]:
+    """Median seconds of each function, calling them in turn ``repeats`` times (after a warm-up)."""
+    for fn in fns.values():
+        fn()
+    sync()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            times[name].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def bench_size(b: int, size: int, repeats: int, device: torch.device) -> tuple[list[list[object]], str]:
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(b, 3, size, size, generator=gen).to(device)
+    aug = RandomLensBlur(p=1.0, generator=torch.Generator().manual_seed(0))
+    inv = RandomLensBlur(defocus=(-2.0, 2.0), spherical=(0.0, 1.5), coma=0.0, astigmatism=0.0, field_curvature=0.0,
+                         p=1.0, generator=torch.Generator().manual_seed(1))
+    aug(x)
+    plan = aug.last_plan
+    k = plan.kernel_size
+    kern = torch.rand(b, 1, k, k, generator=gen).to(device)
+    kern = kern / kern.sum((-1, -2), keepdim=True)
+
+    # the two parts of one svblur call, for a fixed draw
+    params = aug.forward_parameters((b, 3, size, size))
+    lens = aug.lens_from_params(params, (size, size))
+    lens_ps, per = _per_sample(lens, b)
+
+    def build_field():
+        st = _fast_settings(lens_ps, per, (size, size), aug.pixel_pitch, aug.options, plan.model)
+        return PSFField(lens_ps, (size, size), aug.pixel_pitch, st.grid, st.kernel_size, plan.model,
+                        distortion="warp", dtype=x.dtype, device=device)
+
+    fld = build_field()
+    op = SpatiallyVaryingBlur(fld.kernels, boundary=aug.options.boundary)
+    gauss = KA.RandomGaussianBlur((13, 13), (0.1, 2.0), p=1.0)
+    motion = KA.RandomMotionBlur(13, (-90.0, 90.0), (-1.0, 1.0), p=1.0)
+    fns = {
+        "floor: invariant FFT blur per image": lambda: fft_floor(x, kern),
+        "svblur RandomLensBlur (per-sample lenses)": lambda: aug(x),
+        "  part: per-sample PSF fields (settings + kernels)": build_field,
+        "  part: operator (overlap-add)": lambda: op(x),
+        "svblur, invariant field (defocus + spherical)": lambda: inv(x),
+        "kornia RandomGaussianBlur (K=13)": lambda: gauss(x),
+        "kornia RandomMotionBlur (K=13)": lambda: motion(x),
+    }
+    with torch.no_grad():
+        med = round_robin(fns, repeats)
+    floor = med["floor: invariant FFT blur per image"]
+    rows = []
+    for name, t in med.items():
+        rows.append([f"{size}²", name, b / t, t / b * 1e3, t / floor])
+    note = (f"{size}²: svblur chose grid {plan.grid[0]}x{plan.grid[1]}, K={k}, model {plan.model}, operator "
+            f"{plan.path}/{plan.method}; invariant layer: {inv.last_plan.path if inv.last_plan else '?'}")
+    return rows, note
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="8 images at 128² only (for iterating)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--no-write", action="store_true", help="print only; do not update docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    device = torch.device(args.device)
+    configs = [(8, 128)] if args.quick else [(32, 256), (32, 512)]
+    rows, notes = [], []
+    for b, size in configs:
+        r, n = bench_size(b, size, args.repeats, device)
+        rows += r
+        notes.append(n)
+    table = markdown_table(["size", "what (batch of %d RGB)" % configs[0][0], "images/s", "ms/image",
+                            "× floor"], rows)
+    text = "\n".join([
+        "## Augmentation throughput (scripts/bench_augment.py)",
+        "",
+        env_line() + f"; medians of {args.repeats} round-robin repeats; '× floor' = time per image relative to one "
+        "invariant FFT blur per image with the same kernel size. Target: svblur per-sample lenses ≤ 4× the floor "
+        "at 256², batch 32.",
+        "",
+        table,
+        "",
+        *[f"- {n}" for n in notes],
+    ])
+    print(text)
+    if not args.no_write and not args.quick:
+        write_section("augmentation", text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,464 @@
+"""Private engine of :mod:`svblur.operator`: tiling plans and the overlap-add kernels.
+
+The operator (see ``docs/operator.md``) is
+
+    y = crop( Σ_n  k_n ⊛ (w_n ⊙ pad(x)) )
+
+where ``pad`` extends the scene by the boundary mode, ``w_n`` is the (separable) window of
+node ``n`` evaluated on the padded domain, ``⊛`` is full linear convolution ("scatter") and
+``crop`` keeps the image. Everything here is written so that each step is a linear map whose
+exact transpose is also written out, which gives the adjoint to rounding error.
+
+A 1-D *plan* describes one axis: the padded domain is covered by *segments* (contiguous runs
+of pixels); each node ``n`` has ``m`` *pairs* (segment, window restricted to the segment).
+Two tilings are used:
+
+* ``"interval"``: segments are the runs between consecutive nodes, each node has ``m = 2``
+  pairs (its left and right interval). Short FFTs (length ``L + K - 1`` with ``L = H/g``),
+  the pair spectra are summed per segment before one inverse FFT per segment.
+* ``"node"``: one segment per node, its whole window support (``m = 1``). Longer FFTs, no
+  summation. Best when ``K`` is large compared with the node spacing, and for narrow
+  windows (``"cosine"`` with small overlap, ``"none"``).
+
+The padding is folded into the gather indices (a padded pixel is read from the image pixel
+the boundary mode maps it to), so ``pad`` costs nothing and its transpose is the same
+``index_add`` that undoes the gather.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+BOUNDARIES = ("zero", "reflect", "replicate", "circular")
+WINDOWS = ("bilinear", "cosine", "none")
+TILINGS = ("interval", "node")
+
+
+# ----------------------------------------------------------------------------- 1-D geometry
+def node_positions(n_pixels: int, n_nodes: int) -> list[float]:
+    """Pixel coordinate of node ``i``: ``(i + 0.5)·n_pixels/n_nodes − 0.5``."""
+    return [(i + 0.5) * n_pixels / n_nodes - 0.5 for i in range(n_nodes)]
+
+
+def window_weights(u: Tensor, nodes: list[float], window: str, overlap: float) -> Tensor:
+    """Window of every node at pixel coordinates ``u`` (float64), shape ``[g, len(u)]``.
+
+    The windows form a partition of unity. ``"bilinear"``: hat functions between neighbouring
+    nodes, constant beyond the outermost nodes (this is the linear interpolation of the node
+    kernels that defines the model). ``"cosine"``: each node owns the pixels nearer to it than
+    to any other node; around each midpoint a raised-cosine transition of width
+    ``overlap × spacing`` blends the two neighbours. ``"none"``: nearest node (``overlap=0``).
+    """
+    g = len(nodes)
+    w = torch.zeros(g, u.numel(), dtype=torch.float64)
+    if g == 1:
+        w[0] = 1.0
+        return w
+    r = torch.tensor(nodes, dtype=torch.float64)
+    if window == "bilinear":
+        # position of u between nodes, clamped: t in [0, g-1]
+        t = (u - r[0]) / (r[1] - r[0])
+        t = t.clamp(0.0, g - 1.0)
+        lo = t.floor().clamp(max=g - 2).long()
+        frac = t - lo
+        idx = torch.arange(u.numel())
+        w[lo, idx] = 1.0 - frac
+        w[lo + 1, idx] += frac
+        return w
+    width = overlap if window == "cosine" else 0.0
+    spacing = float(r[1] - r[0])
+    half = 0.5 * width * spacing
+    # weight of node i+1 relative to node i across the midpoint m_i (a step when half = 0)
+    for i in range(g - 1):
+        mid = 0.5 * (nodes[i] + nodes[i + 1])
+        if half > 0:
+            s = ((u - (mid - half)) / (2 * half)).clamp(0.0, 1.0)
+            right = 0.5 - 0.5 * torch.cos(math.pi * s)
+        else:
+            right = (u >= mid).to(torch.float64)
+        # nodes 0..i lose `right`, nodes i+1.. gain it: the cumulative form of a partition of unity
+        if i == 0:
+            w[0] = 1.0 - right
+            prev_right = right
+        else:
+            w[i] = prev_right - right
+            prev_right = right
+    w[g - 1] = prev_right
+    return w.clamp_min(0.0)
+
+
+def pad_index(n: int, before: int, after: int, boundary: str) -> Tensor:
+    """Image index read by each pixel of the padded domain ``[-before, n + after)`` (int64).
+
+    ``reflect`` mirrors about the edge pixels without repeating them (torch/numpy "reflect"),
+    periodically, so any pad width works; ``replicate`` clamps; ``circular`` wraps. ``zero``
+    is never padded (callers use ``before = after = 0``).
+    """
+    u = torch.arange(-before, n + after)
+    if boundary == "replicate":
+        return u.clamp(0, n - 1)
+    if boundary == "circular":
+        return u.remainder(n)
+    if boundary == "reflect":
+        if n == 1:
+            return torch.zeros_like(u)
+        period = 2 * (n - 1)
+        v = u.remainder(period)
+        return torch.where(v >= n, period - v, v)
+    if before or after:
+        raise ValueError("the zero boundary is handled without padding")
+    return u
+
+
+def _good_size(n: int) -> int:
+    """Smallest 2^a·3^b·5^c ≥ n (sizes pocketFFT and cuFFT handle fastest)."""
+    best = 1 << max(0, (n - 1).bit_length())
+    p5 = 1
+    while p5 < 2 * n:
+        p35 = p5
+        while p35 < 2 * n:
+            v = p35
+            while v < n:
+                v *= 2
+            best = min(best, v)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
+@dataclass(frozen=True)
+class AxisPlan:
+    """How one axis is tiled. All tensors are CPU; :func:`device_plan` moves them.
+
+    The padded domain has ``n_dom`` pixels; domain pixel ``d`` reads image pixel ``src[d]``
+    (``src`` runs on for ``length`` slack pixels that only ever meet zero weights). Pairs are
+    node-major: pair ``p`` belongs to node ``p // m`` and to segment ``pair_segment[p]``, reads
+    the domain run ``[pair_start[p], pair_start[p] + length)`` and weighs it by ``weight[p]``
+    (zero beyond its segment). A segment's (full) convolution output sample ``j`` lands on full
+    output index ``seg_start + j``; image row ``t`` is full output index ``t + shift``.
+    """
+
+    n_image: int
+    n_nodes: int
+    m: int
+    length: int  # L: longest segment
+    n_out: int  # samples of a segment's output (FFT length, or L + K - 1 for direct)
+    n_segments: int
+    n_dom: int
+    shift: int
+    src: Tensor  # [n_dom + length]
+    weight: Tensor  # [P, L]
+    pair_start: Tensor  # [P]
+    pair_segment: Tensor  # [P]
+    seg_start: Tensor  # [T]
+
+    @property
+    def n_pairs(self) -> int:
+        return self.weight.shape[0]
+
+    @property
+    def out_size(self) -> int:
+        """Length of the full-output buffer that every segment output fits in."""
+        return int(self.seg_start.max()) + self.n_out if self.seg_start.numel() else self.n_out
+
+
+@lru_cache(maxsize=256)
+def axis_plan(
+    n_image: int, n_nodes: int, ksize: int, boundary: str, window: str, overlap: float, tiling: str, use_fft: bool
+) -> AxisPlan:
+    """Build the 1-D plan (see module docstring). Cached: it depends only on sizes."""
+    if boundary == "zero":
+        before = after = 0
+    else:
+        # a target pixel t receives from sources t - (K-1-K//2) ... t + K//2
+        before, after = ksize - 1 - ksize // 2, ksize // 2
+    n_dom = n_image + before + after
+    u = torch.arange(n_dom, dtype=torch.float64) - before  # image coordinate of domain pixels
+    nodes = node_positions(n_image, n_nodes)
+    w_all = window_weights(u, nodes, window, overlap)  # [g, n_dom]
+
+    segs: list[tuple[int, int]] = []
+    pairs: list[tuple[int, int]] = []  # (node, segment)
+    if tiling == "interval" and n_nodes > 1:
+        # segment t holds the domain pixels with nodes[t-1] < u <= nodes[t]
+        bounds = [0]
+        for r in nodes:
+            bounds.append(int(torch.searchsorted(u, torch.tensor(r, dtype=torch.float64), right=True)))
+        bounds.append(n_dom)
+        segs = [(bounds[t], bounds[t + 1]) for t in range(n_nodes + 1)]
+        for n in range(n_nodes):
+            pairs += [(n, n), (n, n + 1)]
+        m = 2
+    else:
+        for n in range(n_nodes):
+            nz = torch.nonzero(w_all[n] > 0).flatten()
+            lo, hi = (int(nz[0]), int(nz[-1]) + 1) if nz.numel() else (0, 0)
+            segs.append((lo, hi))
+            pairs.append((n, n))
+        m = 1
+    length = max(1, max(hi - lo for lo, hi in segs))
+    n_full = length + ksize - 1
+    n_out = _good_size(n_full) if use_fft else n_full
+
+    src = pad_index(n_image, before, after, boundary)
+    src = torch.cat([src, torch.zeros(length, dtype=torch.long)])
+    weight = torch.zeros(len(pairs), length, dtype=torch.float64)
+    for p, (n, s) in enumerate(pairs):
+        lo, hi = segs[s]
+        weight[p, : hi - lo] = w_all[n, lo:hi]
+    seg_start = torch.tensor([lo for lo, _ in segs], dtype=torch.long)
+    pair_segment = torch.tensor([s for _, s in pairs], dtype=torch.long)
+    return AxisPlan(
+        n_image, n_nodes, m, length, n_out, len(segs), n_dom, before + ksize // 2,
+        src, weight, seg_start[pair_segment], pair_segment, seg_start,
+    )
+
+
+# ----------------------------------------------------------------------------- plan on device
+def _runs(starts: Tensor, length: int) -> Tensor:
+    return (starts[:, None] + torch.arange(length)).reshape(-1)
+
+
+def _crop_rows(starts: Tensor, n_out: int, shift: int, n_image: int) -> Tensor:
+    """Image row of every output sample (flat ``[len(starts) * n_out]``), ``n_image`` = dropped."""
+    rows = _runs(starts, n_out) - shift
+    return torch.where((rows >= 0) & (rows < n_image), rows, torch.full_like(rows, n_image))
+
+
+@dataclass
+class DevicePlan:
+    """An axis-plan pair with its index and weight tensors on one device and dtype.
+
+    Rows are gathered/scattered with ``index_select``/``index_add_`` over flat row indices
+    (contiguous row copies); columns as runs, by slicing in a short Python loop over the
+    pairs (``index_select`` along the last dimension is several times slower on CPU).
+    """
+
+    ay: AxisPlan
+    ax: AxisPlan
+    gather_y: Tensor  # [Py * Ly] image row read by each pair row (boundary padding folded in)
+    weight_y: Tensor  # [Py, Ly, 1]
+    src_x: Tensor | None  # [n_dom_x + Lx] image column of each domain column (None: identity)
+    start_x: tuple[int, ...]  # domain column of each x pair's first column
+    weight_x: Tensor  # [Px, Lx]
+    out_y: Tensor  # [Ty * n_out_y] image row of each segment output row (n_image = dropped)
+    out_start_x: tuple[int, ...]  # full-output column of each x segment's first output column
+    pair_out_y: Tensor  # the same for pairs (direct path: every pair is overlap-added alone)
+
+
+_DEVICE_PLANS: dict = {}
+
+
+def device_plan(ay: AxisPlan, ax: AxisPlan, dtype: torch.dtype, device: torch.device) -> DevicePlan:
+    key = (id(ay), id(ax), dtype, str(device))
+    hit = _DEVICE_PLANS.get(key)
+    if hit is not None and hit.ay is ay and hit.ax is ax:
+        return hit
+    if len(_DEVICE_PLANS) > 64:
+        _DEVICE_PLANS.clear()
+    zero_x = ax.n_dom == ax.n_image  # zero boundary: the domain is the image
+    plan = DevicePlan(
+        ay,
+        ax,
+        ay.src[_runs(ay.pair_start, ay.length)].to(device),
+        ay.weight.to(device=device, dtype=dtype)[:, :, None],
+        None if zero_x else ax.src.to(device),
+        tuple(int(v) for v in ax.pair_start),
+        ax.weight.to(device=device, dtype=dtype),
+        _crop_rows(ay.seg_start, ay.n_out, ay.shift, ay.n_image).to(device),
+        tuple(int(v) for v in ax.seg_start),
+        _crop_rows(ay.pair_start, ay.n_out, ay.shift, ay.n_image).to(device),
+    )
+    _DEVICE_PLANS[key] = plan
+    return plan
+
+
+# ----------------------------------------------------------------------------- gather / scatter
+def _pad_columns(x: Tensor, p: DevicePlan) -> Tensor:
+    if p.src_x is None:
+        return F.pad(x, (0, p.ax.length))  # slack for the last run
+    return x[..., p.src_x]  # the boundary mode's padding, plus slack
+
+
+def _unpad_columns(xd: Tensor, p: DevicePlan) -> Tensor:
+    if p.src_x is None:
+        return xd[..., : p.ax.n_image].contiguous()
+    out = xd.new_zeros(*xd.shape[:-1], p.ax.n_image)
+    return out.index_add_(-1, p.src_x, xd)
+
+
+def gather_pairs(x: Tensor, p: DevicePlan, pad_to: tuple[int, int] | None = None) -> Tensor:
+    """``[N, H, W]`` image -> ``[N, Py, Px, Ly, Lx]`` windowed pair patches.
+
+    With ``pad_to = (My, Mx)`` the patches are written into a zero buffer
+    ``[N, Py, Px, My, Mx]`` (the FFT's zero padding, without a second copy).
+    """
+    n = x.shape[0]
+    py, ly = p.ay.weight.shape
+    px, lx = p.ax.weight.shape
+    rows = _pad_columns(x, p).index_select(-2, p.gather_y).view(n, py, ly, -1) * p.weight_y
+    my, mx = pad_to if pad_to is not None else (ly, lx)
+    buf = rows.new_zeros(n, py, px, my, mx) if pad_to is not None else rows.new_empty(n, py, px, ly, lx)
+    for j, s in enumerate(p.start_x):
+        buf[:, :, j, :ly, :lx] = rows[..., s : s + lx] * p.weight_x[j]
+    return buf
+
+
+def gather_pairs_adjoint(z: Tensor, p: DevicePlan) -> Tensor:
+    """Transpose of :func:`gather_pairs`: ``[N, Py, Px, >=Ly, >=Lx]`` -> ``[N, H, W]``."""
+    n = z.shape[0]
+    py, ly = p.ay.weight.shape
+    px, lx = p.ax.weight.shape
+    cols = z.new_zeros(n, py, ly, p.ax.n_dom + lx)
+    for j, s in enumerate(p.start_x):
+        cols[..., s : s + lx] += z[:, :, j, :ly, :lx] * p.weight_x[j]
+    cols = (cols * p.weight_y).view(n, py * ly, -1)
+    xd = cols.new_zeros(n, p.ay.n_image, cols.shape[-1]).index_add_(-2, p.gather_y, cols)
+    return _unpad_columns(xd, p)
+
+
+def overlap_add(z: Tensor, out_y: Tensor, starts_x: tuple[int, ...], ax: AxisPlan, h: int) -> Tensor:
+    """``[N, Ty, Tx, My, Mx]`` segment outputs -> ``[N, h, w]`` summed at their positions."""
+    n, ty, tx, my, mx = z.shape
+    size = max(max(starts_x) + mx, ax.shift + ax.n_image)
+    cols = z.new_zeros(n, ty, my, size)
+    for j, s in enumerate(starts_x):
+        cols[..., s : s + mx] += z[:, :, j]
+    cols = cols[..., ax.shift : ax.shift + ax.n_image].reshape(n, ty * my, ax.n_image)  # crop columns
+    out = cols.new_zeros(n, h + 1, ax.n_image).index_add_(-2, out_y, cols)
+    return out[:, :h]
+
+
+def overlap_add_adjoint(y: Tensor, out_y: Tensor, starts_x: tuple[int, ...], ax: AxisPlan, ty: int, mx: int) -> Tensor:
+    """Transpose of :func:`overlap_add`: ``[N, h, w]`` -> ``[N, Ty, Tx, My, Mx]`` (contiguous)."""
+    n = y.shape[0]
+    size = max(max(starts_x) + mx, ax.shift + ax.n_image)
+    # transpose of the row crop (dummy row n_image reads zero) and of the column crop
+    yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))
+    rows = yp.index_select(-2, out_y).view(n, ty, -1, size)
+    z = rows.new_empty(n, ty, len(starts_x), rows.shape[2], mx)
+    for j, s in enumerate(starts_x):
+        z[:, :, j] = rows[..., s : s + mx]
+    return z
+
+
+# ----------------------------------------------------------------------------- FFT path
+def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int) -> Tensor:
+    """``[kb, kc, gy, gx, K1, K2]`` -> rfft2 zero-padded to ``(n_out_y, n_out_x)``."""
+    return torch.fft.rfft2(kernels, s=(n_out_y, n_out_x))
+
+
+def _spectrum_product(f: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+    """Pair spectra ``[N, Py, Px, Fy, Fx]`` times their node spectra, summed per segment.
+
+    Pairs are node-major and pair ``(n, δ)`` belongs to segment ``n + δ`` (interval tiling,
+    ``m = 2``) or ``n`` (node tiling, ``m = 1``): the sum is ``m_y · m_x`` shifted slice adds.
+    """
+    gy, my = p.ay.n_nodes, p.ay.m
+    gx, mx = p.ax.n_nodes, p.ax.m
+    fv = f.view(b, c, gy, my, gx, mx, *f.shape[-2:])
+    if my == 1 and mx == 1:
+        return (fv[:, :, :, 0, :, 0] * spec).view(b * c, gy, gx, *f.shape[-2:])
+    out = f.new_zeros(b, c, gy + my - 1, gx + mx - 1, *f.shape[-2:])
+    for dy in range(my):
+        for dx in range(mx):
+            out[:, :, dy : dy + gy, dx : dx + gx].addcmul_(fv[:, :, :, dy, :, dx], spec)
+    return out.view(b * c, *out.shape[2:])
+
+
+def _spectrum_product_adjoint(seg: Tensor, cs: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+    """Transpose of :func:`_spectrum_product`: segment spectra -> pair spectra.
+
+    ``cs`` is the *conjugate* of the node spectra (materialised: a lazily conjugated view
+    makes the product several times slower).
+    """
+    gy, my = p.ay.n_nodes, p.ay.m
+    gx, mx = p.ax.n_nodes, p.ax.m
+    sv = seg.view(b, c, *seg.shape[1:])
+    if my == 1 and mx == 1:
+        return (sv * cs).view(b * c, gy, gx, *seg.shape[-2:])
+    out = seg.new_empty(b, c, gy, my, gx, mx, *seg.shape[-2:])
+    for dy in range(my):
+        for dx in range(mx):
+            out[:, :, :, dy, :, dx] = sv[:, :, dy : dy + gy, dx : dx + gx] * cs
+    return out.view(b * c, gy * my, gx * mx, *seg.shape[-2:])
+
+
+def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+    """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec`` from :func:`kernel_spectra`.
+
+    Each windowed pair patch is zero-padded to the FFT size ``>= L + K - 1`` (so the circular
+    convolution is the linear one), multiplied by its node's spectrum, summed per segment in
+    the Fourier domain (one inverse FFT per segment) and overlap-added.
+    """
+    ny, nx = p.ay.n_out, p.ax.n_out
+    buf = gather_pairs(x, p, pad_to=(ny, nx))
+    f = torch.fft.rfft2(buf)
+    del buf
+    seg = _spectrum_product(f, spec, p, b, c)
+    del f
+    z = torch.fft.irfft2(seg, s=(ny, nx))
+    return overlap_add(z, p.out_y, p.out_start_x, p.ax, p.ay.n_image)
+
+
+def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+    """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of the node spectra
+    (circular correlation), and every gather is replaced by its scatter, in reverse order."""
+    ny, nx = p.ay.n_out, p.ax.n_out
+    z = overlap_add_adjoint(y, p.out_y, p.out_start_x, p.ax, p.ay.n_segments, nx)
+    f = torch.fft.rfft2(z)
+    del z
+    f = _spectrum_product_adjoint(f, cspec, p, b, c)
+    pairs = torch.fft.irfft2(f, s=(ny, nx))
+    del f
+    return gather_pairs_adjoint(pairs, p)
+
+
+# ----------------------------------------------------------------------------- direct path
+def _pair_kernels(kernels: Tensor, p: DevicePlan) -> Tensor:
+    """``[kb, kc, gy, gx, K, K]`` -> ``[kb, kc, Py, Px, K, K]`` (node kernel of every pair)."""
+    kb, kc, gy, gx, k1, k2 = kernels.shape
+    kk = kernels.view(kb, kc, gy, 1, gx, 1, k1, k2)
+    kk = kk.expand(kb, kc, gy, p.ay.m, gx, p.ax.m, k1, k2)
+    return kk.reshape(kb, kc, gy * p.ay.m, gx * p.ax.m, k1, k2)
+
+
+def _grouped(pairs: Tensor, kernels: Tensor, b: int, c: int, p: DevicePlan) -> tuple[Tensor, Tensor, int]:
+    """Lay out pair patches and kernels for one grouped (depthwise) convolution."""
+    kb = kernels.shape[0]
+    pk = _pair_kernels(kernels, p)
+    npair = pk.shape[2] * pk.shape[3]
+    k1, k2 = pk.shape[-2:]
+    if kb == 1:
+        # kernels shared over the batch: batch stays the conv batch, (C, pairs) are the groups
+        weight = pk.expand(1, c, *pk.shape[2:]).reshape(c * npair, 1, k1, k2)
+        inp = pairs.reshape(b, c * npair, *pairs.shape[-2:])
+    else:
+        weight = pk.expand(b, c, *pk.shape[2:]).reshape(b * c * npair, 1, k1, k2)
+        inp = pairs.reshape(1, b * c * npair, *pairs.shape[-2:])
+    return inp, weight, inp.shape[1]
+
+
+def direct_forward(x: Tensor, kernels: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+    nb = x.shape[0]
+    pairs = gather_pairs(x, p)  # [N, Py, Px, Ly, Lx]
+    inp, weight, groups = _grouped(pairs, kernels, b, c, p)
+    # conv_transpose2d is the scatter: out[i + k] += in[i] · w[k] (a true convolution)
+    z = F.conv_transpose2d(inp, weight, groups=groups)
+    z = z.view(nb, *pairs.shape[1:3], *z.shape[-2:])
+    return overlap_add(z, p.pair_out_y, p.start_x, p.ax, p.ay.n_image)
+
+
+def direct_adjoint(y: Tensor, kernels: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+    nb = y.shape[0]
+    py, px = p.ay.n_pairs, p.ax.n_pairs
+    z = overlap_add_adjoint(y, p.pair_out_y, p.start_x, p.ax, py, p.ax.n_out)  # [N, Py, Px, My, Mx]
+    inp, weight, groups = _grouped(z, kernels, b, c, p)
+    # conv2d is the correlation, the transpose of the scatter above
+    pairs = F.conv2d(inp, weight, groups=groups)
+    return gather_pairs_adjoint(pairs.view(nb, py, px, *pairs.shape[-2:]), p)

@@ -1,0 +1,619 @@
+"""The spatially varying blur operator: overlap-add forward, its exact adjoint, fast paths.
+
+The model (fixed, independent of any lens):
+
+* a field of node kernels ``k[i, j]`` (``[..., gy, gx, K, K]``); node ``(i, j)`` sits at pixel
+  row ``(i + 0.5)·H/gy − 0.5`` and column ``(j + 0.5)·W/gx − 0.5``;
+* every source pixel ``s`` has the PSF ``h_s`` = bilinear interpolation of the node kernels
+  at ``s`` (constant beyond the outermost nodes);
+* every source pixel spreads into the output with its own PSF ("scatter", what a lens does,
+  because the PSF is indexed by the ideal image point)::
+
+      y[t] = Σ_s h_s[t − s] · x[s]
+
+  Kernel index ``(K//2, K//2)`` is offset zero: a kernel whose mass sits one column right of
+  centre moves the image one pixel right.
+
+Since ``h_s = Σ_n w_n(s) k_n`` with ``w_n`` the bilinear (hat) windows, the sum splits into
+``y = Σ_n k_n ⊛ (w_n ⊙ x)``: overlap-add with bilinear windows on the *input* patches computes
+the model **exactly**, not approximately (``tests/test_operator.py`` checks it against a
+pixel-by-pixel implementation of the formula to 1e-12). The other order, windows on the
+output ("gather", ``y[t] = Σ_s h_t[t − s] x[s]``), is a different operator and is not what
+svblur computes. See ``docs/operator.md``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from svblur import _overlap_add as _oa
+from svblur._checks import check_choice, check_positive_int, require_finite_float, to_bchw
+
+__all__ = [
+    "SpatiallyVaryingBlur",
+    "BlurPlan",
+    "spatially_varying_blur",
+    "spatially_varying_blur_adjoint",
+    "adjoint_test",
+    "operator_norm",
+]
+
+BOUNDARIES = _oa.BOUNDARIES
+WINDOWS = _oa.WINDOWS
+METHODS = ("auto", "fft", "direct")
+
+# Cost model constants, seconds per unit, measured on a 2-core x86 CPU with torch 2.13
+# (scripts/bench_operator.py --calibrate re-measures them). Only their ratio matters for
+# the choice; the absolute values make explain()'s estimates readable.
+_SEC_PER_FFT_FLOP = 1.0e-9  # per n·log2(n) of a real 2-D FFT of n points
+_SEC_PER_MAC_DIRECT = 0.25e-9  # per multiply-add of the depthwise convolution
+_SEC_PER_ELEMENT = 1.5e-9  # per element touched by gather, spectrum product, overlap-add
+# Samples are processed in chunks whose pair buffers take about this many bytes.
+_CHUNK_BYTES = 16 * 2**20
+
+
+# ----------------------------------------------------------------------------- validation
+def _as_kernels6(kernels: object) -> Tensor:
+    """Validate ``kernels`` and view it as ``[kb, kc, gy, gx, K1, K2]``."""
+    if not isinstance(kernels, Tensor):
+        raise TypeError(f"kernels must be a torch.Tensor, got {type(kernels).__name__}")
+    if not kernels.is_floating_point():
+        raise TypeError(f"kernels must be a floating-point tensor, got dtype {kernels.dtype}")
+    if kernels.ndim not in (4, 5, 6):
+        raise ValueError(
+            "kernels must have shape [gy, gx, K, K], [C, gy, gx, K, K] or [B, C, gy, gx, K, K], "
+            f"got {tuple(kernels.shape)} ({kernels.ndim} dims)"
+        )
+    if any(s == 0 for s in kernels.shape):
+        raise ValueError(f"kernels must not have an empty dimension, got shape {tuple(kernels.shape)}")
+    if not torch.isfinite(kernels.detach()).all():
+        raise ValueError("kernels must be finite, got NaN or inf entries")
+    while kernels.ndim < 6:
+        kernels = kernels.unsqueeze(0)
+    return kernels
+
+
+def _check_batch(k6: Tensor, b: int, c: int) -> None:
+    kb, kc = k6.shape[:2]
+    if kc not in (1, c):
+        raise ValueError(
+            f"kernels have {kc} channels (shape {tuple(k6.shape)} as [B, C, gy, gx, K, K]) but x has "
+            f"C={c}; expected kernels with 1 or {c} channels"
+        )
+    if kb not in (1, b):
+        raise ValueError(
+            f"kernels have batch size {kb} (shape {tuple(k6.shape)} as [B, C, gy, gx, K, K]) but x has "
+            f"B={b}; expected kernels with batch size 1 or {b}"
+        )
+
+
+def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    # FFTs and convolutions in half precision are unsupported or inaccurate on CPU
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+
+
+# ----------------------------------------------------------------------------- field analysis
+@dataclass(frozen=True)
+class FieldInfo:
+    """What the kernels allow: identity, or which grid axes actually vary."""
+
+    identity: bool
+    vary_y: bool
+    vary_x: bool
+
+
+def analyse_kernels(k6: Tensor) -> FieldInfo:
+    """Exact (bitwise) tests for the fast paths; cheap, O(size of the kernels)."""
+    k = k6.detach()
+    k1, k2 = k.shape[-2:]
+    delta = torch.zeros(k1, k2, dtype=k.dtype, device=k.device)
+    delta[k1 // 2, k2 // 2] = 1
+    identity = bool((k == delta).all())
+    vary_y = bool((k != k[:, :, :1]).any())
+    vary_x = bool((k != k[:, :, :, :1]).any())
+    return FieldInfo(identity, vary_y, vary_x)
+
+
+def _reduce(k6: Tensor, info: FieldInfo) -> Tensor:
+    """Drop grid axes along which the field is constant (the windows sum to one)."""
+    if not info.vary_y:
+        k6 = k6[:, :, :1]
+    if not info.vary_x:
+        k6 = k6[:, :, :, :1]
+    return k6
+
+
+# ----------------------------------------------------------------------------- cost model
+@dataclass(frozen=True)
+class BlurPlan:
+    """The path, method and tiling chosen for one input shape, with the estimated cost."""
+
+    shape: tuple[int, int, int, int]
+    path: str  # "identity" | "invariant" | "overlap-add"
+    method: str  # "none" | "fft" | "direct"
+    reason: str
+    tiling: str = ""
+    grid: tuple[int, int] = (1, 1)
+    kernel_size: tuple[int, int] = (1, 1)
+    segments: tuple[int, int] = (0, 0)
+    pairs: tuple[int, int] = (0, 0)
+    patch: tuple[int, int] = (0, 0)
+    transform: tuple[int, int] = (0, 0)
+    est_seconds: float = 0.0
+    est_alternatives: dict = field(default_factory=dict)
+    est_peak_bytes: int = 0
+
+
+def _fft_nlogn(ny: int, nx: int) -> float:
+    n = ny * nx
+    return n * math.log2(max(n, 2))
+
+
+def _estimate(ay: _oa.AxisPlan, ax: _oa.AxisPlan, method: str, nimg: int, nspec: int, ksize: tuple[int, int]) -> tuple[float, int]:
+    """Estimated seconds and peak bytes (per element size 1) of one forward call."""
+    py, ly = ay.weight.shape
+    px, lx = ax.weight.shape
+    ty, tx = ay.n_segments, ax.n_segments
+    gathered = py * px * ly * lx
+    if method == "fft":
+        ny, nx = ay.n_out, ax.n_out
+        ffts = nimg * (py * px + ty * tx) + nspec * ay.n_nodes * ax.n_nodes
+        spec_elems = nimg * py * px * ny * (nx // 2 + 1) * 2
+        sec = _SEC_PER_FFT_FLOP * ffts * _fft_nlogn(ny, nx) + _SEC_PER_ELEMENT * (nimg * gathered + 2 * spec_elems)
+        peak = nimg * py * px * ny * nx + 2 * spec_elems
+    else:
+        my, mx = ay.n_out, ax.n_out
+        sec = _SEC_PER_MAC_DIRECT * nimg * gathered * ksize[0] * ksize[1]
+        sec += _SEC_PER_ELEMENT * nimg * (gathered + py * px * my * mx)
+        peak = nimg * (gathered + py * px * my * mx)
+    return sec, peak
+
+
+def make_plan(
+    k6: Tensor,
+    shape: tuple[int, int, int, int],
+    boundary: str,
+    window: str,
+    overlap: float,
+    method: str,
+    info: FieldInfo | None = None,
+    spectra_cached: bool = False,
+    tiling: str = "auto",
+) -> tuple[BlurPlan, Tensor, _oa.AxisPlan | None, _oa.AxisPlan | None]:
+    """Choose path, method and tiling for input ``shape``; returns the plan, the (possibly
+    reduced) kernels and the two axis plans."""
+    b, c, h, w = shape
+    grad_k = k6.requires_grad and torch.is_grad_enabled()
+    if info is None:
+        info = analyse_kernels(k6)
+    kb, kc, gy, gx, k1, k2 = k6.shape
+    if info.identity and not grad_k:
+        plan = BlurPlan(shape, "identity", "none", "every node kernel is a delta at offset 0: y = x, no work",
+                        grid=(gy, gx), kernel_size=(k1, k2))
+        return plan, k6, None, None
+    kr = k6 if grad_k else _reduce(k6, info)
+    ry, rx = kr.shape[2:4]
+    if ry == 1 and rx == 1:
+        path = "invariant"
+        reason = ("the kernels do not vary across the field: one convolution" if (gy, gx) != (1, 1)
+                  else "a single node kernel: one convolution")
+    else:
+        path = "overlap-add"
+        reason = f"the field varies along {'rows and columns' if ry > 1 and rx > 1 else ('rows' if ry > 1 else 'columns')}"
+        if (ry, rx) != (gy, gx):
+            reason += f" only; grid reduced from {gy}x{gx} to {ry}x{rx}"
+    if grad_k and (gy, gx) != (1, 1):
+        reason += " (kernels require grad: no data-dependent shortcut)"
+    nimg = b * c
+    nspec = 0 if spectra_cached else kb * kc
+    candidates = {}
+    methods = ("fft", "direct") if method == "auto" else (method,)
+    for m in methods:
+        for til in _oa.TILINGS if tiling == "auto" else (tiling,):
+            if ry == 1 and rx == 1 and til == "node" and tiling == "auto":
+                continue  # identical plans for a single node
+            ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, til, m == "fft")
+            ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, til, m == "fft")
+            sec, peak = _estimate(ay, ax, m, nimg, nspec, (k1, k2))
+            candidates[(m, til)] = (sec, peak, ay, ax)
+    (m, chosen_tiling), (sec, peak, ay, ax) = min(candidates.items(), key=lambda kv: kv[1][0])
+    alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
+    why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
+    plan = BlurPlan(
+        shape, path, m, f"{reason}; {m} ({why})", chosen_tiling, (ry, rx), (k1, k2),
+        (ay.n_segments, ax.n_segments), (ay.weight.shape[0], ax.weight.shape[0]),
+        (ay.length, ax.length), (ay.n_out, ax.n_out), sec, alternatives, peak,
+    )
+    return plan, kr, ay, ax
+
+
+def format_plan(plan: BlurPlan, k6_shape: tuple[int, ...], boundary: str, window: str, elem: int = 4) -> str:
+    b, c, h, w = plan.shape
+    lines = [
+        f"SpatiallyVaryingBlur on x of shape (B, C, H, W) = {plan.shape}, kernels {list(k6_shape)} "
+        f"[B, C, gy, gx, K, K], boundary={boundary!r}, window={window!r}",
+        f"  path: {plan.path}: {plan.reason}",
+    ]
+    if plan.path == "identity":
+        lines.append("  estimated cost: 0 (returns x)")
+        return "\n".join(lines)
+    kind = "FFT size" if plan.method == "fft" else "conv output"
+    lines.append(
+        f"  method: {plan.method}, tiling {plan.tiling!r}: grid {plan.grid[0]}x{plan.grid[1]}, "
+        f"{plan.segments[0]}x{plan.segments[1]} segments, {plan.pairs[0]}x{plan.pairs[1]} windowed patches "
+        f"of at most {plan.patch[0]}x{plan.patch[1]} px, {kind} {plan.transform[0]}x{plan.transform[1]}"
+    )
+    alts = ", ".join(f"{k} {v * 1e3:.3g} ms" for k, v in sorted(plan.est_alternatives.items(), key=lambda kv: kv[1]))
+    lines.append(f"  estimated cost (this CPU's constants): {plan.est_seconds * 1e3:.3g} ms; candidates: {alts}")
+    image_bytes = b * c * h * w * elem
+    lines.append(
+        f"  estimated peak working memory: {plan.est_peak_bytes * elem / 2**20:.3g} MiB "
+        f"({plan.est_peak_bytes * elem / max(image_bytes, 1):.2g}x the image)"
+    )
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- core
+def _apply(
+    x: Tensor,
+    k6: Tensor,
+    boundary: str,
+    window: str,
+    overlap: float,
+    method: str,
+    adjoint: bool,
+    info: FieldInfo | None = None,
+    spectra: dict | None = None,
+    tiling: str = "auto",
+) -> tuple[Tensor, BlurPlan]:
+    xb, restore = to_bchw(x, "y" if adjoint else "x")
+    b, c, h, w = xb.shape
+    _check_batch(k6, b, c)
+    out_dtype = xb.dtype
+    cdtype = _compute_dtype(out_dtype)
+    key_cached = spectra is not None
+    plan, kr, ay, ax = make_plan(k6, (b, c, h, w), boundary, window, overlap, method, info, key_cached, tiling)
+    if plan.path == "identity":
+        return x, plan
+    xf = xb.to(cdtype)
+    kr = kr.to(device=xb.device, dtype=cdtype)
+    p = _oa.device_plan(ay, ax, cdtype, xb.device)
+    per_sample = kr.shape[0] > 1
+    use_fft = plan.method == "fft"
+    spec = None
+    if use_fft and not per_sample:
+        spec = _spectra(kr, ay, ax, adjoint, spectra)
+    # Work on chunks of samples whose pair buffers fit in cache: the FFT path is memory-bound
+    # and this keeps its working set (and the peak memory) a small multiple of one chunk.
+    elem = torch.finfo(cdtype).bits // 8
+    per_bytes = c * ay.n_pairs * ax.n_pairs * ay.n_out * ax.n_out * elem
+    step = max(1, int(_CHUNK_BYTES // max(per_bytes, 1)))
+    outs = []
+    for b0 in range(0, b, step):
+        b1 = min(b, b0 + step)
+        xs = xf[b0:b1].reshape((b1 - b0) * c, h, w)
+        ks = kr[b0:b1] if per_sample else kr
+        if use_fft:
+            sp = _spectra(ks, ay, ax, adjoint, None) if per_sample else spec
+            fn = _oa.fft_adjoint if adjoint else _oa.fft_forward
+            outs.append(fn(xs, sp, p, b1 - b0, c))
+        else:
+            fn = _oa.direct_adjoint if adjoint else _oa.direct_forward
+            outs.append(fn(xs, ks, p, b1 - b0, c))
+    out = outs[0] if len(outs) == 1 else torch.cat(outs)
+    out = out.reshape(b, c, h, w).to(out_dtype)
+    return restore(out), plan
+
+
+def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cache: dict | None) -> Tensor:
+    """Node kernel spectra at the plan's FFT size (conjugated for the adjoint), cached when
+    ``cache`` is given and the kernels need no gradient."""
+    key = (ay.n_out, ax.n_out, kr.dtype, str(kr.device), tuple(kr.shape), adjoint)
+    use_cache = cache is not None and not kr.requires_grad
+    spec = cache.get(key) if use_cache else None
+    if spec is None:
+        spec = _oa.kernel_spectra(kr, ay.n_out, ax.n_out)
+        if adjoint:
+            spec = spec.conj().resolve_conj()
+        if use_cache:
+            cache[key] = spec
+    return spec
+
+
+def _check_options(boundary: str, window: str, method: str, overlap: float, tiling: str = "auto") -> float:
+    check_choice("tiling", tiling, ("auto",) + _oa.TILINGS)
+    check_choice("boundary", boundary, BOUNDARIES)
+    check_choice("window", window, WINDOWS)
+    check_choice("method", method, METHODS)
+    overlap = require_finite_float("overlap", overlap)
+    if not 0.0 < overlap <= 1.0:
+        raise ValueError(f"overlap must lie in (0, 1] (fraction of the node spacing), got {overlap}")
+    return overlap
+
+
+def spatially_varying_blur(
+    x: Tensor,
+    kernels: Tensor,
+    boundary: str = "zero",
+    window: str = "bilinear",
+    method: str = "auto",
+    *,
+    overlap: float = 0.25,
+    tiling: str = "auto",
+) -> Tensor:
+    """Apply the spatially varying blur ``y[t] = Σ_s h_s[t − s] x[s]`` (scatter).
+
+    Parameters
+    ----------
+    x : Tensor
+        ``(B, C, H, W)``, ``(C, H, W)`` or ``(H, W)`` float image; the output has the same shape
+        and dtype, on the same device.
+    kernels : Tensor
+        Node kernels ``[gy, gx, K, K]``, per channel ``[C, gy, gx, K, K]`` or per sample
+        ``[B, C, gy, gx, K, K]`` (size-1 B and C broadcast). Any K (odd or even, rows and
+        columns may differ); index ``(K//2, K//2)`` is offset zero. Differentiable.
+    boundary : {"zero", "reflect", "replicate", "circular"}
+        How the scene continues beyond the image (torch's ``F.pad`` names; ``reflect``
+        mirrors about the edge pixel and is applied periodically when K exceeds the image).
+    window : {"bilinear", "cosine", "none"}
+        ``"bilinear"`` computes the model exactly. ``"cosine"`` (raised-cosine transitions of
+        width ``overlap`` × node spacing) and ``"none"`` (nearest node, piecewise-constant
+        tiles) interpolate the kernels differently: a cheaper approximation.
+    method : {"auto", "fft", "direct"}
+        Convolution engine; ``"auto"`` takes the cheaper in the cost model
+        (:meth:`SpatiallyVaryingBlur.explain` shows it).
+    overlap : float
+        Transition width of the ``"cosine"`` window, in (0, 1].
+    tiling : {"auto", "interval", "node"}
+        How patches are cut (see ``docs/operator.md``); ``"auto"`` follows the cost model.
+        Any choice gives the same result to rounding.
+
+    Returns
+    -------
+    Tensor
+        The blurred image, same shape, dtype and device as ``x``.
+
+    Raises
+    ------
+    TypeError
+        ``x`` or ``kernels`` is not a floating-point tensor.
+    ValueError
+        Bad kernel shape, kernel channels or batch not 1 or equal to ``x``'s, non-finite
+        kernels, unknown ``boundary``/``window``/``method``, ``overlap`` out of range.
+
+    Notes
+    -----
+    With ``h_s = Σ_n w_n(s) k_n`` (bilinear node weights), ``y = crop(Σ_n k_n ⊛ (w_n ⊙
+    pad(x)))`` exactly: the operator pads by the boundary mode (so that every pixel that can
+    reach the image contributes), scatters every padded pixel with its interpolated PSF
+    (windows continue constant beyond the outermost nodes) and crops.
+    """
+    overlap = _check_options(boundary, window, method, overlap, tiling)
+    k6 = _as_kernels6(kernels)
+    return _apply(x, k6, boundary, window, overlap, method, adjoint=False, tiling=tiling)[0]
+
+
+def spatially_varying_blur_adjoint(
+    y: Tensor,
+    kernels: Tensor,
+    boundary: str = "zero",
+    window: str = "bilinear",
+    method: str = "auto",
+    *,
+    overlap: float = 0.25,
+    tiling: str = "auto",
+) -> Tensor:
+    """Exact transpose of :func:`spatially_varying_blur` (same arguments):
+    ``x̂[s] = Σ_t h_s[t − s] y[t]`` for the zero boundary, and in general
+    ``padᵀ ∘ scatterᵀ ∘ cropᵀ``: every image pixel collects, with its own PSF, the output
+    values it spread into, and values landing on padded pixels are folded back onto the
+    image pixels the boundary mode copied them from."""
+    overlap = _check_options(boundary, window, method, overlap, tiling)
+    k6 = _as_kernels6(kernels)
+    return _apply(y, k6, boundary, window, overlap, method, adjoint=True, tiling=tiling)[0]
+
+
+class SpatiallyVaryingBlur(nn.Module):
+    """Spatially varying blur by overlap-add of windowed patches, with its exact adjoint.
+
+    ``y[t] = Σ_s h_s[t − s] · x[s]`` where ``h_s`` is the bilinear interpolation of the node
+    kernels at source pixel ``s`` (node ``(i, j)`` at row ``(i + 0.5)·H/gy − 0.5``, column
+    ``(j + 0.5)·W/gx − 0.5``, constant beyond the outermost nodes). Every source pixel spreads
+    with its own PSF ("scatter", what a lens does); with bilinear windows on the input patches
+    the overlap-add ``y = Σ_n k_n ⊛ (w_n ⊙ x)`` is this model **exactly**.
+
+    Parameters
+    ----------
+    kernels : Tensor
+        ``[gy, gx, K, K]``, ``[C, gy, gx, K, K]`` or ``[B, C, gy, gx, K, K]``; registered as the
+        buffer ``kernels`` (``.to()`` moves it). Each call casts it to the input's dtype and
+        device (cached per dtype/device together with its FFT).
+    boundary, window, method, overlap
+        As in :func:`spatially_varying_blur`.
+
+    Notes
+    -----
+    Fast paths (taken automatically, reported by :meth:`explain` and ``last_plan``): all node
+    kernels deltas at offset 0 → identity (returns ``x`` itself, no work); kernels equal across
+    the grid → one convolution (FFT or direct); equal along one grid axis → that axis drops
+    out. The engine (``"fft"`` or ``"direct"``) and tiling come from a cost model. When the
+    kernels require grad, only the identity/invariant shortcuts are skipped (their gradient
+    w.r.t. individual node kernels would differ).
+
+    Examples
+    --------
+    >>> k = torch.zeros(2, 2, 3, 3); k[..., 1, 1] = 1.0
+    >>> op = SpatiallyVaryingBlur(k, boundary="reflect")
+    >>> x = torch.rand(1, 3, 16, 20)
+    >>> torch.equal(op(x), x)
+    True
+    """
+
+    def __init__(
+        self,
+        kernels: Tensor,
+        boundary: str = "zero",
+        window: str = "bilinear",
+        method: str = "auto",
+        *,
+        overlap: float = 0.25,
+        tiling: str = "auto",
+    ) -> None:
+        super().__init__()
+        self.overlap = _check_options(boundary, window, method, overlap, tiling)
+        self.tiling = tiling
+        self.boundary = boundary
+        self.window = window
+        self.method = method
+        k6 = _as_kernels6(kernels)
+        self._kernel_ndim = kernels.ndim
+        self.register_buffer("kernels", kernels)
+        self._info = analyse_kernels(k6)
+        self._spectra: dict = {}
+        self._spectra_key: tuple | None = None
+        self.last_plan: BlurPlan | None = None
+
+    def _k6(self) -> Tensor:
+        k = self.kernels
+        while k.ndim < 6:
+            k = k.unsqueeze(0)
+        return k
+
+    def _cache(self) -> dict:
+        k = self.kernels
+        key = (k.data_ptr(), k._version, k.dtype, str(k.device))
+        if key != self._spectra_key:
+            self._spectra = {}
+            self._spectra_key = key
+            self._info = analyse_kernels(self._k6())
+        return self._spectra
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Blur ``x`` (``(B, C, H, W)``, ``(C, H, W)`` or ``(H, W)``); same shape and dtype."""
+        cache = self._cache()
+        out, self.last_plan = _apply(x, self._k6(), self.boundary, self.window, self.overlap, self.method,
+                                     adjoint=False, info=self._info, spectra=cache, tiling=self.tiling)
+        return out
+
+    def adjoint(self, y: Tensor) -> Tensor:
+        """Exact transpose of :meth:`forward` for the same boundary, window and method."""
+        cache = self._cache()
+        out, self.last_plan = _apply(y, self._k6(), self.boundary, self.window, self.overlap, self.method,
+                                     adjoint=True, info=self._info, spectra=cache, tiling=self.tiling)
+        return out
+
+    # deepinv-style aliases
+    def A(self, x: Tensor) -> Tensor:  # noqa: N802 - deepinv's name
+        return self.forward(x)
+
+    def A_adjoint(self, y: Tensor) -> Tensor:  # noqa: N802 - deepinv's name
+        return self.adjoint(y)
+
+    def plan(self, shape: tuple[int, ...] | torch.Size) -> BlurPlan:
+        """The :class:`BlurPlan` (path, method, tiling, estimated cost) for an input shape."""
+        b, c, h, w = _shape4(shape)
+        k6 = self._k6()
+        _check_batch(k6, b, c)
+        self._cache()
+        return make_plan(k6, (b, c, h, w), self.boundary, self.window, self.overlap, self.method,
+                         self._info, spectra_cached=True, tiling=self.tiling)[0]
+
+    def chosen_method(self, shape: tuple[int, ...] | torch.Size) -> str:
+        """``"identity"``, ``"invariant-fft"``, ``"overlap-add-direct"``, ... for an input shape."""
+        p = self.plan(shape)
+        return p.path if p.path == "identity" else f"{p.path}-{p.method}"
+
+    def explain(self, shape: tuple[int, ...] | torch.Size) -> str:
+        """Which path and method run for an input ``shape``, why, and the estimated cost."""
+        elem = torch.finfo(self.kernels.dtype).bits // 8
+        return format_plan(self.plan(shape), tuple(self._k6().shape), self.boundary, self.window, elem)
+
+    def extra_repr(self) -> str:
+        return (f"kernels={list(self.kernels.shape)}, boundary={self.boundary!r}, window={self.window!r}, "
+                f"method={self.method!r}")
+
+
+def _shape4(shape: tuple[int, ...] | torch.Size) -> tuple[int, int, int, int]:
+    shape = tuple(int(s) for s in shape)
+    if len(shape) == 2:
+        shape = (1, 1) + shape
+    elif len(shape) == 3:
+        shape = (1,) + shape
+    if len(shape) != 4 or any(s < 1 for s in shape):
+        raise ValueError(f"shape must be (H, W), (C, H, W) or (B, C, H, W) with positive sizes, got {shape}")
+    return shape  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------- utilities
+def _op_device(op: object) -> torch.device:
+    k = getattr(op, "kernels", None)
+    return k.device if isinstance(k, Tensor) else torch.device("cpu")
+
+
+def adjoint_test(
+    op: object,
+    shape: tuple[int, ...] | torch.Size,
+    *,
+    dtype: torch.dtype = torch.float64,
+    generator: torch.Generator | None = None,
+) -> float:
+    """Relative mismatch of the adjoint identity ``<A x, y> = <x, Aᵀ y>``.
+
+    ``op`` is any object with ``op(x)`` and ``op.adjoint(y)`` whose input and output have
+    ``shape``. Draws standard normal ``x`` and ``y`` (from ``generator``, on CPU, then moved to
+    the operator's device) and returns ``|<Ax, y> − <x, Aᵀy>| / (‖Ax‖·‖y‖)``, which is ~1e-16
+    in float64 for an exact adjoint (pylops' ``dottest``, deepinv's ``adjointness_test``).
+    """
+    shape = tuple(int(s) for s in shape)
+    device = _op_device(op)
+    x = torch.randn(shape, generator=generator, dtype=dtype).to(device)
+    y = torch.randn(shape, generator=generator, dtype=dtype).to(device)
+    with torch.no_grad():
+        ax = op(x)
+        aty = op.adjoint(y)
+        lhs = torch.sum(ax * y)
+        rhs = torch.sum(x * aty)
+        scale = torch.linalg.vector_norm(ax) * torch.linalg.vector_norm(y)
+        scale = torch.maximum(scale, torch.linalg.vector_norm(x) * torch.linalg.vector_norm(aty))
+    if float(scale) == 0.0:
+        return 0.0 if float(lhs - rhs) == 0.0 else math.inf
+    return float((lhs - rhs).abs() / scale)
+
+
+def operator_norm(
+    op: object,
+    shape: tuple[int, ...] | torch.Size,
+    *,
+    n_iter: int = 50,
+    tol: float = 1e-6,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> float:
+    """Spectral norm ``‖A‖₂`` by power iteration on ``AᵀA`` (deepinv's ``compute_norm``).
+
+    Stops after ``n_iter`` iterations or when the estimate changes by less than ``tol``
+    (relative). Returns 0 for the zero operator. A lower bound that converges from below.
+    """
+    n_iter = check_positive_int("n_iter", n_iter)
+    tol = require_finite_float("tol", tol, positive=True)
+    shape = tuple(int(s) for s in shape)
+    device = _op_device(op)
+    v = torch.randn(shape, generator=generator, dtype=dtype).to(device)
+    v = v / torch.linalg.vector_norm(v)
+    est = 0.0
+    with torch.no_grad():
+        for _ in range(n_iter):
+            u = op.adjoint(op(v))
+            nrm = float(torch.linalg.vector_norm(u))
+            if nrm == 0.0:
+                return 0.0
+            new = math.sqrt(nrm)
+            v = u / nrm
+            if abs(new - est) <= tol * new:
+                est = new
+                break
+            est = new
+    return est

@@ -1,0 +1,425 @@
+"""The lens: five Seidel coefficients plus the pupil and defocus geometry.
+
+A :class:`Lens` holds the parameters of the Simpkins & Stevenson ray model as used by
+Wang et al. (2015), in the *seed convention* of ``docs/model.md`` §2:
+
+* ``B`` (mm⁻³) spherical aberration, ``F`` (mm⁻²) coma, ``C`` and ``D`` (mm⁻¹) astigmatism and
+  field curvature (``2C + D`` tangential, ``D`` sagittal), ``E`` (dimensionless) distortion;
+* ``aperture_radius`` R: entrance-pupil radius (mm);
+* ``pupil_magnification`` M: entrance-to-exit pupil magnification (only M² enters the moments);
+* ``z1``: exit pupil to the focused-image plane (mm; may be ``±inf`` when the object sits at the
+  front focal point, negative for a virtual image, never 0);
+* ``z2``: exit pupil to the sensor (mm, > 0).
+
+The ray map is ``sensor = (Z2/Z1) x* + (1 − Z2/Z1) M ρ + (Z2/M) Δ(ρ, θ)`` with
+``θ = M x*/Z1`` and Δ the Born & Wolf primary ray aberration (``docs/model.md`` §2.1–2.2).
+
+Every field is a float64 tensor; fields broadcast against each other (``batch_shape``), so one
+``Lens`` can describe a batch of lenses, and gradients flow to any field given as a tensor
+with ``requires_grad``.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+from ._checks import Number, _show, as_float64, check_finite, check_range
+
+__all__ = ["Lens", "LENS_FIELDS"]
+
+#: Field names in positional order.
+LENS_FIELDS: tuple[str, ...] = (
+    "B", "C", "D", "E", "F", "aperture_radius", "pupil_magnification", "z1", "z2",
+)
+
+_REQUIRED = object()
+
+
+def _validate_field(name: str, value: Tensor) -> Tensor:
+    """Range checks for one field (errors name the parameter, the value and what is allowed)."""
+    if name in ("B", "C", "D", "E", "F"):
+        return check_finite(name, value)
+    if name == "aperture_radius":
+        return check_range(name, value, low=0.0, low_inclusive=False)
+    if name == "pupil_magnification":
+        check_finite(name, value)
+        if (value == 0).any():
+            raise ValueError(
+                f"pupil_magnification must be finite and non-zero (any sign), got {_show(value)}"
+            )
+        return value
+    if name == "z1":
+        if (value == 0).any():
+            raise ValueError(
+                "z1 (exit pupil to focused-image plane) must be non-zero: finite (negative for a "
+                f"virtual image) or +-inf (object at the front focal point), got {_show(value)}"
+            )
+        return value
+    if name == "z2":
+        return check_range(name, value, low=0.0, low_inclusive=False)
+    raise KeyError(name)
+
+
+class Lens:
+    """Seidel coefficients and pupil/defocus geometry of one lens, or a batch of lenses.
+
+    Parameters
+    ----------
+    B, C, D, E, F : float or Tensor
+        Seidel ray-aberration coefficients in the seed convention (``docs/model.md`` §2.2):
+        B mm⁻³ (spherical), C and D mm⁻¹ (astigmatism, field curvature), E dimensionless
+        (distortion), F mm⁻² (coma). Default 0 (aberration-free).
+    aperture_radius : float or Tensor
+        Entrance-pupil radius R in mm, > 0 (the paper's R_Ap read as a radius).
+    pupil_magnification : float or Tensor
+        Pupil magnification M, finite and non-zero. Only M² enters the PSF.
+    z1 : float or Tensor
+        Exit pupil to focused-image plane (paper Eq. 2), mm. Non-zero; may be ``±inf``.
+    z2 : float or Tensor
+        Exit pupil to sensor (paper Eq. 3), mm, > 0.
+
+    Raises
+    ------
+    TypeError
+        A field is not a real number or real tensor, or a required field is missing.
+    ValueError
+        A field is NaN or out of range (see above), or the fields do not broadcast.
+
+    Notes
+    -----
+    All fields are stored as float64 tensors on one device (the first tensor argument's).
+    ``ratio`` is r = Z2/Z1, which is 0 at Z1 = ±inf; the paraxial sensor point is r·x*.
+    """
+
+    __slots__ = LENS_FIELDS + ("batch_shape",)
+
+    def __init__(
+        self,
+        B: Number | Tensor = 0.0,
+        C: Number | Tensor = 0.0,
+        D: Number | Tensor = 0.0,
+        E: Number | Tensor = 0.0,
+        F: Number | Tensor = 0.0,
+        aperture_radius: Number | Tensor = _REQUIRED,  # type: ignore[assignment]
+        pupil_magnification: Number | Tensor = 1.0,
+        z1: Number | Tensor = _REQUIRED,  # type: ignore[assignment]
+        z2: Number | Tensor = _REQUIRED,  # type: ignore[assignment]
+    ) -> None:
+        values = dict(
+            B=B, C=C, D=D, E=E, F=F, aperture_radius=aperture_radius,
+            pupil_magnification=pupil_magnification, z1=z1, z2=z2,
+        )
+        missing = [k for k, v in values.items() if v is _REQUIRED]
+        if missing:
+            raise TypeError(f"Lens() missing required argument(s): {', '.join(missing)}")
+        device = next((v.device for v in values.values() if isinstance(v, Tensor)), None)
+        for name in LENS_FIELDS:
+            t = _validate_field(name, as_float64(name, values[name], device=device))
+            object.__setattr__(self, name, t)
+        try:
+            shape = torch.broadcast_shapes(*(getattr(self, n).shape for n in LENS_FIELDS))
+        except RuntimeError as err:
+            shapes = {n: tuple(getattr(self, n).shape) for n in LENS_FIELDS}
+            raise ValueError(f"Lens fields must broadcast to one batch shape, got shapes {shapes}") from err
+        object.__setattr__(self, "batch_shape", torch.Size(shape))
+
+    # Immutable: derived objects are built with replace().
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("Lens is immutable; use lens.replace(field=value)")
+
+    # ------------------------------------------------------------------ derived quantities
+    @property
+    def device(self) -> torch.device:
+        return self.z2.device
+
+    @property
+    def ratio(self) -> Tensor:
+        """r = Z2/Z1 (0 at Z1 = ±inf): the paraxial magnification from focused plane to sensor."""
+        return self.z2 / self.z1
+
+    @property
+    def inv_z1(self) -> Tensor:
+        """w = 1/Z1 (0 at Z1 = ±inf)."""
+        return 1.0 / self.z1
+
+    @property
+    def defocus_factor(self) -> Tensor:
+        """t = 1 − Z2/Z1: the fraction of the exit-pupil disk that survives to the sensor."""
+        return 1.0 - self.ratio
+
+    @property
+    def f_number(self) -> Tensor:
+        """Working f-number at the sensor, N = Z2 / (2 |M| R) (exit-pupil cone seen from the sensor).
+
+        Used for the diffraction core of the variance floor, (0.42 λ N)².
+        """
+        return self.z2 / (2.0 * self.pupil_magnification.abs() * self.aperture_radius)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.batch_shape)
+
+    # ------------------------------------------------------------------ container protocol
+    def fields(self) -> dict[str, Tensor]:
+        """The nine fields by name (the stored tensors, not broadcast)."""
+        return {n: getattr(self, n) for n in LENS_FIELDS}
+
+    def broadcast(self) -> "Lens":
+        """A lens whose fields all have shape ``batch_shape``."""
+        return Lens(**{n: t.expand(self.batch_shape) for n, t in self.fields().items()})
+
+    def to(self, device: torch.device | str | None = None) -> "Lens":
+        """The same lens on ``device`` (fields stay float64)."""
+        if device is None:
+            return self
+        return Lens(**{n: t.to(device=device) for n, t in self.fields().items()})
+
+    def replace(self, **fields: Number | Tensor) -> "Lens":
+        """A copy with some fields replaced (validated like the constructor)."""
+        unknown = set(fields) - set(LENS_FIELDS)
+        if unknown:
+            raise TypeError(f"Lens.replace got unknown field(s) {sorted(unknown)}; fields are {list(LENS_FIELDS)}")
+        return Lens(**{**self.fields(), **fields})
+
+    def detach(self) -> "Lens":
+        return Lens(**{n: t.detach() for n, t in self.fields().items()})
+
+    def __getitem__(self, index: Any) -> "Lens":
+        if self.ndim == 0:
+            raise IndexError("a scalar Lens (batch_shape ()) cannot be indexed")
+        return Lens(**{n: t.expand(self.batch_shape)[index] for n, t in self.fields().items()})
+
+    def __len__(self) -> int:
+        if self.ndim == 0:
+            raise TypeError("len() of a scalar Lens")
+        return self.batch_shape[0]
+
+    @staticmethod
+    def stack(lenses: Sequence["Lens"], dim: int = 0) -> "Lens":
+        """Stack lenses of equal batch shape along a new batch dimension ``dim``."""
+        lenses = list(lenses)
+        if not lenses or not all(isinstance(l, Lens) for l in lenses):
+            raise TypeError("Lens.stack needs a non-empty sequence of Lens objects")
+        shapes = {tuple(l.batch_shape) for l in lenses}
+        if len(shapes) != 1:
+            raise ValueError(f"Lens.stack needs equal batch shapes, got {sorted(shapes)}")
+        return Lens(**{
+            n: torch.stack([getattr(l, n).expand(l.batch_shape) for l in lenses], dim=dim)
+            for n in LENS_FIELDS
+        })
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict: floats (or nested lists), ``inf`` kept as a float.
+
+        ``json.dumps`` writes ``inf`` as ``Infinity`` (its default ``allow_nan=True``);
+        :meth:`from_dict` also accepts the strings ``"inf"``/``"-inf"``.
+        """
+        return {n: t.detach().cpu().tolist() for n, t in self.fields().items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Lens":
+        if not isinstance(d, Mapping):
+            raise TypeError(f"Lens.from_dict needs a mapping, got {type(d).__name__}")
+        unknown = set(d) - set(LENS_FIELDS)
+        if unknown:
+            raise ValueError(f"Lens.from_dict got unknown key(s) {sorted(unknown)}; keys are {list(LENS_FIELDS)}")
+
+        def conv(v: Any) -> Any:
+            if isinstance(v, str):
+                try:
+                    return float(v)
+                except ValueError:
+                    raise ValueError(f"Lens.from_dict: cannot read {v!r} as a number") from None
+            if isinstance(v, (list, tuple)):
+                return [conv(e) for e in v]
+            return v
+
+        def tensor(v: Any) -> Any:
+            v = conv(v)
+            return torch.tensor(v, dtype=torch.float64) if isinstance(v, list) else v
+
+        return cls(**{k: tensor(v) for k, v in d.items()})
+
+    def __repr__(self) -> str:
+        if self.ndim == 0:
+            body = ", ".join(f"{n}={float(getattr(self, n).detach()):.6g}" for n in LENS_FIELDS)
+        else:
+            body = f"batch_shape={tuple(self.batch_shape)}"
+        return f"Lens({body})"
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_thick_lens(
+        cls,
+        t_lens: Number | Tensor,
+        z_enter: Number | Tensor,
+        z_exit: Number | Tensor,
+        z_obj: Number | Tensor,
+        z_img: Number | Tensor,
+        aperture_radius: Number | Tensor,
+        focal_length: Number | Tensor | None = None,
+        *,
+        B: Number | Tensor = 0.0,
+        C: Number | Tensor = 0.0,
+        D: Number | Tensor = 0.0,
+        E: Number | Tensor = 0.0,
+        F: Number | Tensor = 0.0,
+        pupil_reading: str = "as_printed",
+        defocus: Number | Tensor = 0.0,
+    ) -> "Lens":
+        """A lens from the paper's table quantities (Eq. 1–3), read as in ``docs/model.md`` §3.
+
+        Parameters
+        ----------
+        t_lens, z_enter, z_exit : float or Tensor
+            T_Lens, Z_Enter, Z_Exit of the paper's tables (mm).
+        z_obj : float or Tensor
+            Object distance from the front principal plane (mm; ``inf`` allowed). The paper's
+            tables give it in metres: multiply by 1000.
+        z_img : float or Tensor
+            Sensor distance from the rear principal plane (mm).
+        aperture_radius : float or Tensor
+            R_Ap read as the entrance-pupil radius (mm).
+        focal_length : float or Tensor, optional
+            f (mm, > 0). The paper gives none; by default it is derived from the pupil imaging
+            law 1/f = 1/s + 1/s′ (below).
+        B, C, D, E, F : float or Tensor
+            Seidel coefficients (seed convention).
+        pupil_reading : {"as_printed", "flipped"}
+            How the pupil distances are signed. ``"as_printed"`` (Table 1): the entrance pupil
+            is at object distance s = T_Lens − Z_Enter from the front principal plane and the
+            exit pupil at image distance s′ = Z_Exit from the rear one. ``"flipped"`` (Table 2,
+            whose printed values give a negative f): s = Z_Enter − T_Lens and s′ = −Z_Exit
+            (the exit pupil virtual, in front of the rear principal plane).
+        defocus : float or Tensor
+            Added to Z2: the sensor moved this far away from the lens (mm).
+
+        Returns
+        -------
+        Lens
+            M = s′/s (Eq. 1; its sign is irrelevant, only M² enters), Z1 = Z_Foc,Img − s′ with
+            1/Z_Obj + 1/Z_Foc,Img = 1/f (Eq. 2), Z2 = Z_img − s′ + defocus (Eq. 3).
+
+        Raises
+        ------
+        ValueError
+            Z_Enter = T_Lens (M infinite), Z_Exit = 0 (M = 0), a derived or given focal length
+            that is not positive (try the other ``pupil_reading``), Z1 = 0, or Z2 <= 0.
+        """
+        from ._checks import check_choice
+
+        check_choice("pupil_reading", pupil_reading, ("as_printed", "flipped"))
+        t_lens = check_finite("t_lens", as_float64("t_lens", t_lens))
+        z_enter = check_finite("z_enter", as_float64("z_enter", z_enter))
+        z_exit = check_finite("z_exit", as_float64("z_exit", z_exit))
+        z_img = check_finite("z_img", as_float64("z_img", z_img))
+        defocus = check_finite("defocus", as_float64("defocus", defocus))
+        z_obj = as_float64("z_obj", z_obj)
+        if (z_obj == 0).any() or (z_obj < 0).any():
+            raise ValueError(f"z_obj (object distance, mm) must be > 0 or inf, got {_show(z_obj)}")
+        if pupil_reading == "as_printed":
+            s, s_prime = t_lens - z_enter, z_exit
+        else:
+            s, s_prime = z_enter - t_lens, -z_exit
+        if (s == 0).any():
+            raise ValueError(
+                f"z_enter must differ from t_lens (Eq. 1 divides by T_Lens - Z_Enter), got "
+                f"t_lens={_show(t_lens)}, z_enter={_show(z_enter)}"
+            )
+        if (s_prime == 0).any():
+            raise ValueError(f"z_exit must be non-zero (it gives M = 0), got {_show(z_exit)}")
+        if focal_length is None:
+            f = 1.0 / (1.0 / s + 1.0 / s_prime)
+            if not torch.isfinite(f).all() or (f <= 0).any():
+                raise ValueError(
+                    f"the pupil imaging law 1/f = 1/s + 1/s' with pupil_reading={pupil_reading!r} gives "
+                    f"focal length f={_show(f)} mm; a focal length must be finite and > 0 "
+                    "(try pupil_reading='flipped' or give focal_length)"
+                )
+        else:
+            f = check_range("focal_length", as_float64("focal_length", focal_length), low=0.0, low_inclusive=False)
+        m = s_prime / s
+        z_foc = 1.0 / (1.0 / f - 1.0 / z_obj)  # inf when z_obj == f
+        z1 = z_foc - s_prime
+        z2 = z_img - s_prime + defocus
+        if (z2 <= 0).any():
+            raise ValueError(f"z2 = z_img - s' + defocus must be > 0, got {_show(z2)}")
+        return cls(B, C, D, E, F, aperture_radius, m, z1, z2)
+
+    @classmethod
+    def from_wavefront(
+        cls,
+        W040: Number | Tensor = 0.0,
+        W131: Number | Tensor = 0.0,
+        W222: Number | Tensor = 0.0,
+        W220: Number | Tensor = 0.0,
+        W311: Number | Tensor = 0.0,
+        field_height: Number | Tensor | None = None,
+        *,
+        aperture_radius: Number | Tensor,
+        z1: Number | Tensor,
+        z2: Number | Tensor,
+        pupil_magnification: Number | Tensor = 1.0,
+        wavelength: Number | Tensor | None = None,
+        field_slope: Number | Tensor | None = None,
+    ) -> "Lens":
+        """A lens from lens-design Seidel wavefront coefficients (``docs/model.md`` §2.4).
+
+        The wavefront is ``W = W040|u|⁴ + W131|u|²(u·H) + W222(u·H)² + W220|H|²|u|² + W311|H|²(u·H)``
+        with u the normalised exit-pupil point and H = x*/h_max the normalised field; its
+        transverse aberration ε = −(Z1/(|M|R)) ∇_u W equals the model's (Z1/M) Δ(ρ, θ) when
+
+            B = −4 W040/R⁴,  F = W131/(R³ θ_max),  C = −W222/(R² θ_max²),
+            D = −2 W220/(R² θ_max²),  E = W311/(R θ_max³),
+
+        with θ_max = |M| h_max / Z1 the object-space field slope at H = 1 (any sign of M).
+
+        Parameters
+        ----------
+        W040, W131, W222, W220, W311 : float or Tensor
+            Wavefront coefficients in mm, or in waves when ``wavelength`` (mm) is given.
+            W220 is the full sagittal term, (S_III + S_IV)/4 in Welford's notation.
+        field_height : float or Tensor, optional
+            h_max, the ideal image height on the focused-image plane at H = 1 (mm, > 0).
+        aperture_radius, z1, z2, pupil_magnification : float or Tensor
+            As in :class:`Lens`.
+        wavelength : float or Tensor, optional
+            λ in mm; when given, the W are in waves.
+        field_slope : float or Tensor, optional
+            θ_max directly (> 0); use it instead of ``field_height`` when Z1 = ±inf.
+
+        Raises
+        ------
+        ValueError
+            Neither or both of ``field_height``/``field_slope`` given, a non-positive field
+            height/slope/wavelength, θ_max = 0 (Z1 infinite with ``field_height``), or any
+            :class:`Lens` range error.
+        """
+        if (field_height is None) == (field_slope is None):
+            raise ValueError("give exactly one of field_height (mm) and field_slope (rad)")
+        R = check_range("aperture_radius", as_float64("aperture_radius", aperture_radius), low=0.0, low_inclusive=False)
+        m = _validate_field("pupil_magnification", as_float64("pupil_magnification", pupil_magnification))
+        z1_t = _validate_field("z1", as_float64("z1", z1))
+        if field_slope is not None:
+            theta = check_range("field_slope", as_float64("field_slope", field_slope), low=0.0, low_inclusive=False)
+        else:
+            h = check_range("field_height", as_float64("field_height", field_height), low=0.0, low_inclusive=False)
+            theta = m.abs() * h / z1_t.abs()
+            if (theta == 0).any():
+                raise ValueError(
+                    f"field_height gives field slope |M| h / |Z1| = 0 (z1={_show(z1_t)}); give field_slope instead"
+                )
+        scale = 1.0
+        if wavelength is not None:
+            scale = check_range("wavelength", as_float64("wavelength", wavelength), low=0.0, low_inclusive=False)
+        w = {k: check_finite(k, as_float64(k, v)) * scale
+             for k, v in dict(W040=W040, W131=W131, W222=W222, W220=W220, W311=W311).items()}
+        B = -4.0 * w["W040"] / R**4
+        F = w["W131"] / (R**3 * theta)
+        C = -w["W222"] / (R**2 * theta**2)
+        D = -2.0 * w["W220"] / (R**2 * theta**2)
+        E = w["W311"] / (R * theta**3)
+        return cls(B, C, D, E, F, R, m, z1_t, z2)
+

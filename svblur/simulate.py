@@ -1,0 +1,804 @@
+"""``svblur-simulate``: turn a file or a folder of sharp images into a lens-blurred dataset.
+
+For every input image it writes the blurred image and a sidecar JSON (``<output>.json``)
+holding everything needed to rebuild it: the lens (Seidel coefficients and geometry), the pixel
+pitch, the render options, and for random lenses the person-friendly parameters and the seed.
+
+* Lens: a preset (``--preset ir_telescope``), fixed blur sizes (``--blur defocus=2 coma=1``),
+  random per-image lenses (``--random`` with the default ranges, or a ``[random]`` table), or
+  a lens file (TOML or JSON, see :func:`load_lens_spec`).
+* Random lenses are derived from ``--seed`` and the image's relative path only, so sharding,
+  resuming and the number of workers never change which lens an image gets.
+* Resumable: an image whose output and sidecar exist (with the same configuration hash) is
+  skipped. Writes go to a temporary name and are renamed into place, so an interrupted run
+  leaves no half-written file; rerun the same command to continue.
+* ``--workers N`` processes in parallel; ``--rank/--world-size`` (default: torchrun's
+  ``RANK``/``WORLD_SIZE``) split the sorted file list so the same command scales out.
+* Unreadable images are reported and skipped (exit status 1 at the end if any failed).
+
+Example::
+
+    svblur-simulate sharp/ blurred/ --random --seed 0 --workers 2
+    torchrun --nproc-per-node 4 -m svblur.simulate sharp/ blurred/ --lens lens.toml
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+import warnings
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ._lens_params import EFFECTS, LensParameterSampler, VirtualCamera, blur_sizes_to_lens, lens_blur_sizes
+from .optics import LENS_FIELDS, Lens
+
+__all__ = [
+    "LensSpec",
+    "LensSpecError",
+    "load_lens_spec",
+    "parse_lens_spec",
+    "list_images",
+    "shard",
+    "image_seed",
+    "process_image",
+    "rebuild_from_sidecar",
+    "main",
+]
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+LOSSLESS_EXTENSIONS = (".png", ".tif", ".tiff", ".bmp")
+SIDECAR_SUFFIX = ".json"
+SIDECAR_FORMAT = "svblur-simulate/1"
+RENDER_KEYS = ("model", "boundary", "grid", "kernel_size", "tolerance", "max_grid", "max_kernel_size",
+               "identity_radius", "window")
+DEFAULT_RANDOM = {"defocus": (-2.0, 2.0), "coma": (0.0, 1.0), "astigmatism": (0.0, 1.5),
+                  "field_curvature": (0.0, 1.5)}
+
+
+class LensSpecError(ValueError):
+    """A lens file or lens option is invalid (the message names the file, key and value)."""
+
+
+# ----------------------------------------------------------------------------------------
+# the lens specification
+# ----------------------------------------------------------------------------------------
+@dataclass
+class LensSpec:
+    """What lens each image gets, and how it is rendered.
+
+    ``kind`` is one of ``"preset"`` (``preset``, ``preset_defocus`` mm), ``"lens"`` (a raw
+    :class:`Lens` as ``lens`` dict + ``pixel_pitch``), ``"blur"`` (fixed blur sizes
+    ``blur``), ``"random"`` (specs ``random`` for :class:`LensParameterSampler`, and
+    ``seed``). ``camera`` holds the :class:`VirtualCamera` fields (blur and random kinds),
+    ``render`` the options of :func:`svblur.augmentation.lens_blur`.
+    """
+
+    kind: str
+    preset: str | None = None
+    preset_defocus: float = 0.0
+    lens: dict[str, Any] | None = None
+    pixel_pitch: float | None = None
+    blur: dict[str, float] = field(default_factory=dict)
+    random: dict[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    camera: dict[str, Any] = field(default_factory=dict)
+    render: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"kind": self.kind}
+        if self.kind == "preset":
+            d.update(preset=self.preset, preset_defocus=self.preset_defocus)
+            if self.pixel_pitch is not None:
+                d["pixel_pitch"] = self.pixel_pitch
+        elif self.kind == "lens":
+            d.update(lens=self.lens, pixel_pitch=self.pixel_pitch)
+        elif self.kind == "blur":
+            d.update(blur=self.blur, camera=self.camera)
+        else:
+            d.update(random=_jsonable(self.random), seed=self.seed, camera=self.camera)
+        d["render"] = self.render
+        return d
+
+    def config_hash(self, output_format: str) -> str:
+        text = json.dumps({"spec": self.to_dict(), "format": output_format}, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def camera_obj(self) -> VirtualCamera:
+        return VirtualCamera(**self.camera)
+
+    def sampler(self) -> LensParameterSampler:
+        return LensParameterSampler(**self.random)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, Mapping):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+def _fail(where: str, msg: str) -> LensSpecError:
+    return LensSpecError(f"{where}: {msg}")
+
+
+def _number(where: str, key: str, v: Any, *, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise _fail(where, f"{key} must be a finite number, got {v!r}")
+    if positive and float(v) <= 0:
+        raise _fail(where, f"{key} must be > 0, got {v!r}")
+    return float(v)
+
+
+def _table(where: str, key: str, v: Any) -> dict[str, Any]:
+    if not isinstance(v, Mapping):
+        raise _fail(where, f"[{key}] must be a table/object, got {type(v).__name__}")
+    return dict(v)
+
+
+def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec") -> LensSpec:
+    """Validate a lens specification (the parsed TOML/JSON) and return a :class:`LensSpec`.
+
+    Top-level keys: exactly one of ``preset`` (a name, or a table ``{name, defocus}``),
+    ``lens`` (a table of :class:`Lens` fields, mm), ``blur`` (a table of fixed blur sizes),
+    ``random`` (a table of parameter specs, see :class:`~svblur.augmentation.RandomLensBlur`);
+    optional ``seed`` (int, random only), ``pixel_pitch`` (mm), ``camera`` (a table of
+    :class:`VirtualCamera` fields) and ``render`` (a table of render options: model, boundary,
+    grid, kernel_size, tolerance, max_grid, max_kernel_size, identity_radius, window).
+
+    Raises
+    ------
+    LensSpecError
+        With the location, the key and the offending value.
+    """
+    if not isinstance(data, Mapping):
+        raise _fail(where, f"the top level must be a table/object, got {type(data).__name__}")
+    allowed = {"preset", "lens", "blur", "random", "seed", "pixel_pitch", "camera", "render"}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise _fail(where, f"unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    kinds = [k for k in ("preset", "lens", "blur", "random") if k in data]
+    if len(kinds) != 1:
+        raise _fail(where, f"give exactly one of preset / lens / blur / random, got {kinds or 'none'}")
+    kind = kinds[0]
+    spec = LensSpec(kind=kind)
+    if "pixel_pitch" in data:
+        spec.pixel_pitch = _number(where, "pixel_pitch", data["pixel_pitch"], positive=True)
+    if "seed" in data:
+        if kind != "random":
+            raise _fail(where, "seed is only used with [random]")
+        s = data["seed"]
+        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
+            raise _fail(where, f"seed must be an int >= 0, got {s!r}")
+        spec.seed = s
+    camera = _table(where, "camera", data.get("camera", {}))
+    cam_fields = {"pixel_pitch", "half_field_angle_deg", "pupil_magnification", "wavelength"}
+    bad = sorted(set(camera) - cam_fields)
+    if bad:
+        raise _fail(where, f"[camera] unknown key(s) {bad}; allowed: {sorted(cam_fields)}")
+    if camera and kind not in ("blur", "random"):
+        raise _fail(where, "[camera] is only used with blur or random lenses")
+    if spec.pixel_pitch is not None and kind in ("blur", "random"):
+        camera.setdefault("pixel_pitch", spec.pixel_pitch)
+    try:
+        VirtualCamera(**camera)
+    except (TypeError, ValueError) as err:
+        raise _fail(where, f"[camera] {err}") from None
+    spec.camera = camera
+
+    if kind == "preset":
+        from .presets import PRESETS
+
+        v = data["preset"]
+        if isinstance(v, str):
+            name, defocus = v, 0.0
+        else:
+            t = _table(where, "preset", v)
+            bad = sorted(set(t) - {"name", "defocus"})
+            if bad:
+                raise _fail(where, f"[preset] unknown key(s) {bad}; allowed: ['defocus', 'name']")
+            if "name" not in t:
+                raise _fail(where, "[preset] needs a name")
+            name, defocus = t["name"], _number(where, "preset.defocus", t.get("defocus", 0.0))
+        if name not in PRESETS:
+            raise _fail(where, f"unknown preset {name!r}; available: {sorted(PRESETS)}")
+        spec.preset, spec.preset_defocus = name, defocus
+    elif kind == "lens":
+        t = _table(where, "lens", data["lens"])
+        bad = sorted(set(t) - set(LENS_FIELDS))
+        if bad:
+            raise _fail(where, f"[lens] unknown key(s) {bad}; allowed: {list(LENS_FIELDS)}")
+        for k, v in t.items():
+            if isinstance(v, str) and v.strip().lstrip("+-").lower() in ("inf", "infinity"):
+                continue
+            _number(where, f"lens.{k}", v)
+        try:
+            Lens.from_dict(t)
+        except (TypeError, ValueError) as err:
+            raise _fail(where, f"[lens] {err}") from None
+        if spec.pixel_pitch is None:
+            raise _fail(where, "a raw [lens] needs pixel_pitch (mm)")
+        spec.lens = t
+    elif kind == "blur":
+        t = _table(where, "blur", data["blur"])
+        allowed_b = set(EFFECTS) | {"f_number", "reference_f_number"}
+        bad = sorted(set(t) - allowed_b)
+        if bad:
+            raise _fail(where, f"[blur] unknown key(s) {bad}; allowed: {sorted(allowed_b)}")
+        spec.blur = {k: _number(where, f"blur.{k}", v) for k, v in t.items()}
+        try:
+            blur_sizes_to_lens((64, 64), camera=spec.camera_obj(), **spec.blur)
+        except (TypeError, ValueError) as err:
+            raise _fail(where, f"[blur] {err}") from None
+    else:
+        t = _table(where, "random", data["random"])
+        allowed_r = set(LensParameterSampler.names)
+        bad = sorted(set(t) - allowed_r)
+        if bad:
+            raise _fail(where, f"[random] unknown key(s) {bad}; allowed: {sorted(allowed_r)}")
+        spec.random = {k: (tuple(v) if isinstance(v, list) else v) for k, v in t.items()}
+        try:
+            spec.sampler()
+        except (TypeError, ValueError) as err:
+            raise _fail(where, f"[random] {err}") from None
+
+    render = _table(where, "render", data.get("render", {}))
+    bad = sorted(set(render) - set(RENDER_KEYS))
+    if bad:
+        raise _fail(where, f"[render] unknown key(s) {bad}; allowed: {list(RENDER_KEYS)}")
+    if "grid" in render and isinstance(render["grid"], list):
+        render["grid"] = tuple(render["grid"])
+    try:
+        from .augmentation import _RenderOptions
+
+        _RenderOptions.build(**render)
+    except (TypeError, ValueError) as err:
+        raise _fail(where, f"[render] {err}") from None
+    spec.render = {k: (list(v) if isinstance(v, tuple) else v) for k, v in render.items()}
+    return spec
+
+
+def load_lens_spec(path: str | os.PathLike) -> LensSpec:
+    """Read and validate a lens file: ``.toml`` (tomllib) or ``.json``.
+
+    Example (TOML)::
+
+        [random]
+        defocus = [-2.0, 2.0]               # px, uniform
+        coma = { uniform = [0.0, 1.0], p = 0.5 }
+        distortion = { normal = [0.0, 1.0] }  # percent
+        seed = 0                            # (top level also accepted)
+
+        [render]
+        boundary = "reflect"
+    """
+    p = Path(path)
+    where = str(p)
+    if not p.is_file():
+        raise LensSpecError(f"{where}: lens file not found")
+    raw = p.read_bytes()
+    try:
+        import tomllib  # Python >= 3.11
+    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+    try:
+        if p.suffix.lower() == ".toml":
+            data = tomllib.loads(raw.decode("utf-8"))
+        elif p.suffix.lower() == ".json":
+            data = json.loads(raw.decode("utf-8"))
+        else:
+            raise LensSpecError(f"{where}: lens file must end in .toml or .json, got {p.suffix!r}")
+    except tomllib.TOMLDecodeError as err:
+        raise LensSpecError(f"{where}: invalid TOML: {err}") from None
+    except json.JSONDecodeError as err:
+        raise LensSpecError(f"{where}: invalid JSON: {err}") from None
+    except UnicodeDecodeError as err:
+        raise LensSpecError(f"{where}: not UTF-8 text: {err}") from None
+    if isinstance(data, Mapping) and isinstance(data.get("random"), Mapping) and "seed" in data["random"]:
+        data = dict(data)
+        data["random"] = dict(data["random"])
+        data.setdefault("seed", data["random"].pop("seed"))
+    return parse_lens_spec(data, where)
+
+
+# ----------------------------------------------------------------------------------------
+# files, shards, seeds
+# ----------------------------------------------------------------------------------------
+def list_images(root: str | os.PathLike, exclude: str | os.PathLike | None = None) -> list[tuple[Path, str]]:
+    """Images under ``root`` (a file or a folder, recursively), as ``(path, relative id)``.
+
+    Sorted by the relative POSIX path, which is also each image's identity for seeding; hidden
+    files (temporary files of an interrupted run) and anything under ``exclude`` are left out.
+    """
+    r = Path(root)
+    if r.is_file():
+        return [(r, r.name)]
+    if not r.is_dir():
+        raise FileNotFoundError(f"input {str(r)!r} is neither a file nor a folder")
+    ex = Path(exclude).resolve() if exclude is not None else None
+    out = []
+    for dirpath, dirnames, filenames in os.walk(r):
+        d = Path(dirpath)
+        if ex is not None and (d.resolve() == ex or ex in d.resolve().parents):
+            dirnames[:] = []
+            continue
+        dirnames[:] = sorted(n for n in dirnames if not n.startswith("."))
+        for name in filenames:
+            if name.startswith(".") or Path(name).suffix.lower() not in IMAGE_EXTENSIONS:
+                continue
+            path = d / name
+            out.append((path, path.relative_to(r).as_posix()))
+    out.sort(key=lambda t: t[1])
+    return out
+
+
+def shard(items: Sequence[Any], rank: int, world_size: int) -> list[Any]:
+    """Items ``rank, rank + world_size, ...``: the shards of all ranks partition ``items``."""
+    if world_size < 1 or not 0 <= rank < world_size:
+        raise ValueError(f"need 0 <= rank < world_size, got rank={rank}, world_size={world_size}")
+    return list(items[rank::world_size])
+
+
+def image_seed(seed: int, image_id: str) -> int:
+    """A 63-bit seed from the run seed and the image's identity (its relative path)."""
+    digest = hashlib.sha256(f"{int(seed)}\0{image_id}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & (2**63 - 1)
+
+
+def output_paths(out_root: Path, image_id: str, output_format: str, single_file: bool) -> tuple[Path, Path]:
+    """Output image path and sidecar path of an image."""
+    rel = Path(image_id)
+    ext = rel.suffix.lower()
+    if output_format == "auto":
+        new_ext = ext if ext in LOSSLESS_EXTENSIONS else ".png"
+    else:
+        new_ext = "." + output_format.lstrip(".").lower()
+    out = (out_root / rel).with_suffix(new_ext)
+    return out, out.with_name(out.name + SIDECAR_SUFFIX)
+
+
+# ----------------------------------------------------------------------------------------
+# image I/O
+# ----------------------------------------------------------------------------------------
+def read_image(path: Path) -> np.ndarray:
+    """Read an image as an array ``(H, W)`` or ``(H, W, C)``; raises ``OSError`` if unreadable."""
+    import imageio.v3 as iio
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # plugin probing of a bad file warns about unrelated plugins
+            arr = np.asarray(iio.imread(path))
+    except Exception as err:  # any decoder failure means "unreadable"
+        raise OSError(f"cannot read image {str(path)!r}: {type(err).__name__}: {err}") from None
+    if arr.ndim == 3 and arr.shape[0] in (1, 3, 4) and arr.shape[-1] not in (1, 3, 4):
+        arr = np.moveaxis(arr, 0, -1)  # some TIFFs are channel-first
+    if arr.ndim not in (2, 3) or arr.size == 0:
+        raise OSError(f"cannot read image {str(path)!r}: unsupported array shape {arr.shape}")
+    if arr.dtype.kind not in "uifb":
+        raise OSError(f"cannot read image {str(path)!r}: unsupported dtype {arr.dtype}")
+    return arr
+
+
+def to_tensor(arr: np.ndarray) -> tuple[torch.Tensor, Any]:
+    """``(H, W[, C])`` array -> ``(1, C, H, W)`` float tensor in [0, 1] for integers; and its dtype."""
+    dtype = arr.dtype
+    a = arr.astype(np.float64 if dtype == np.float64 else np.float32)
+    if dtype.kind == "u" or dtype.kind == "i":
+        a = a / float(np.iinfo(dtype).max)
+    elif dtype.kind == "b":
+        dtype = np.dtype(np.uint8)
+    if a.ndim == 2:
+        a = a[..., None]
+    return torch.from_numpy(np.ascontiguousarray(np.moveaxis(a, -1, 0)))[None], dtype
+
+
+def from_tensor(t: torch.Tensor, dtype: np.dtype, ndim: int) -> np.ndarray:
+    """Inverse of :func:`to_tensor`: integer types are rounded and saturated to their range."""
+    a = t[0].detach().cpu().numpy()
+    a = np.moveaxis(a, 0, -1)
+    if ndim == 2:
+        a = a[..., 0]
+    if dtype.kind in "ui":
+        info = np.iinfo(dtype)
+        return np.clip(np.rint(a * info.max), info.min, info.max).astype(dtype)
+    return a.astype(dtype)
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Write via a hidden temporary file in the same folder, then rename into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_image(path: Path, arr: np.ndarray) -> None:
+    import imageio.v3 as iio
+
+    _atomic_write(path, lambda tmp: iio.imwrite(tmp, arr))
+
+
+def write_json(path: Path, obj: Mapping[str, Any]) -> None:
+    def w(tmp: Path) -> None:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(obj, f, indent=2, sort_keys=True)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    _atomic_write(path, w)
+
+
+# ----------------------------------------------------------------------------------------
+# one image
+# ----------------------------------------------------------------------------------------
+def lens_for_image(spec: LensSpec, image_id: str, image_size: tuple[int, int]) -> tuple[Lens, float, dict[str, Any]]:
+    """The lens, pixel pitch and sidecar extras for one image (deterministic in its id)."""
+    extras: dict[str, Any] = {}
+    if spec.kind == "preset":
+        from .presets import PRESETS, SENSORS
+
+        lens = PRESETS[spec.preset](defocus=spec.preset_defocus)
+        pitch = spec.pixel_pitch if spec.pixel_pitch is not None else SENSORS[spec.preset].pixel_pitch
+        extras["preset"] = {"name": spec.preset, "defocus_mm": spec.preset_defocus}
+    elif spec.kind == "lens":
+        lens = Lens.from_dict(spec.lens)
+        pitch = float(spec.pixel_pitch)
+    elif spec.kind == "blur":
+        cam = spec.camera_obj()
+        lens = blur_sizes_to_lens(image_size, camera=cam, **spec.blur)
+        pitch = cam.pixel_pitch
+        extras["blur_sizes"] = dict(spec.blur)
+        extras["camera"] = cam.to_dict()
+    else:
+        cam = spec.camera_obj()
+        s = image_seed(spec.seed, image_id)
+        g = torch.Generator().manual_seed(s)
+        params = spec.sampler()(1, generator=g)
+        values = {k: float(v[0]) for k, v in params.items()}
+        lens = blur_sizes_to_lens(image_size, camera=cam, **values)
+        pitch = cam.pixel_pitch
+        extras.update(blur_sizes=values, camera=cam.to_dict(), seed=spec.seed, image_seed=s)
+    return lens, float(pitch), extras
+
+
+def _render_options(spec: LensSpec) -> dict[str, Any]:
+    r = dict(spec.render)
+    if "grid" in r and isinstance(r["grid"], list):
+        r["grid"] = tuple(r["grid"])
+    return r
+
+
+def blur_array(arr: np.ndarray, lens: Lens, pixel_pitch: float, render: Mapping[str, Any],
+               device: str = "cpu", psf_kwargs: Mapping[str, Any] | None = None) -> tuple[np.ndarray, Any]:
+    """Blur one image array with ``lens``; returns the array (input dtype) and the plan."""
+    from .augmentation import _RenderOptions, _render
+
+    x, dtype = to_tensor(arr)
+    x = x.to(device)
+    opts = _RenderOptions.build(**render, psf_kwargs=psf_kwargs)
+    with torch.no_grad():
+        y, plan = _render(x, lens, pixel_pitch, opts)
+    return from_tensor(y, dtype, arr.ndim), plan
+
+
+def _psf_kwargs(spec: LensSpec) -> dict[str, Any] | None:
+    if spec.kind in ("blur", "random") and spec.camera.get("wavelength") is not None:
+        return {"wavelength": spec.camera["wavelength"]}
+    return None
+
+
+def process_image(path: Path, image_id: str, out_root: Path, spec: LensSpec, *, output_format: str = "auto",
+                  overwrite: bool = False, device: str = "cpu", single_file: bool = False) -> dict[str, Any]:
+    """Blur one image and write its output and sidecar. Returns a status record.
+
+    ``status`` is ``"done"``, ``"skipped"`` (finished before, same configuration) or
+    ``"failed"`` (with ``error``); never raises for a bad image.
+    """
+    out_path, side_path = output_paths(out_root, image_id, output_format, single_file)
+    chash = spec.config_hash(output_format)
+    if not overwrite and out_path.exists() and side_path.exists():
+        try:
+            old = json.loads(side_path.read_text())
+            if old.get("config_hash") == chash:
+                return {"id": image_id, "status": "skipped"}
+        except (OSError, ValueError):
+            pass  # a damaged sidecar: redo the image
+    t0 = time.perf_counter()
+    try:
+        arr = read_image(path)
+    except OSError as err:
+        return {"id": image_id, "status": "failed", "error": str(err)}
+    h, w = arr.shape[:2]
+    try:
+        lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
+        render = _render_options(spec)
+        out, plan = blur_array(arr, lens, pitch, render, device=device, psf_kwargs=_psf_kwargs(spec))
+    except (ValueError, TypeError) as err:
+        return {"id": image_id, "status": "failed", "error": f"{image_id}: {err}"}
+    try:
+        write_image(out_path, out)
+    except Exception as err:  # the encoder could not write this array (format/dtype)
+        return {"id": image_id, "status": "failed", "error": f"{image_id}: cannot write {out_path}: {err}"}
+    from . import __version__
+
+    sidecar = {
+        "format": SIDECAR_FORMAT,
+        "svblur_version": __version__,
+        "source": image_id,
+        "source_shape": list(arr.shape),
+        "source_dtype": str(arr.dtype),
+        "output": out_path.name,
+        "lens": lens.to_dict(),
+        "pixel_pitch": pitch,
+        "render": {k: (list(v) if isinstance(v, tuple) else v) for k, v in render.items()},
+        "psf_kwargs": _psf_kwargs(spec),
+        "blur_sizes_at_corner": {k: float(v) for k, v in lens_blur_sizes(lens, (h, w), pitch).items()},
+        "plan": {"effects": list(plan.effects), "model": plan.model, "grid": list(plan.grid),
+                 "kernel_size": plan.kernel_size, "path": plan.path, "blurred": bool(plan.n_blurred),
+                 "warped": bool(plan.n_warped)},
+        "spec": spec.to_dict(),
+        "config_hash": chash,
+        **extras,
+    }
+    write_json(side_path, sidecar)  # last: its presence marks the image as finished
+    return {"id": image_id, "status": "done", "seconds": time.perf_counter() - t0}
+
+
+def rebuild_from_sidecar(sidecar: str | os.PathLike | Mapping[str, Any], image: np.ndarray | str | os.PathLike,
+                         device: str = "cpu") -> np.ndarray:
+    """Recompute a blurred image from its sidecar and the source image (bit-identical on the same setup)."""
+    side = json.loads(Path(sidecar).read_text()) if not isinstance(sidecar, Mapping) else sidecar
+    if side.get("format") != SIDECAR_FORMAT:
+        raise ValueError(f"not an svblur-simulate sidecar (format {side.get('format')!r})")
+    arr = read_image(Path(image)) if not isinstance(image, np.ndarray) else image
+    lens = Lens.from_dict(side["lens"])
+    render = dict(side.get("render", {}))
+    if isinstance(render.get("grid"), list):
+        render["grid"] = tuple(render["grid"])
+    out, _ = blur_array(arr, lens, float(side["pixel_pitch"]), render, device=device, psf_kwargs=side.get("psf_kwargs"))
+    return out
+
+
+# ----------------------------------------------------------------------------------------
+# workers
+# ----------------------------------------------------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(out_root: str, spec: LensSpec, output_format: str, overwrite: bool, device: str, threads: int,
+                 single_file: bool) -> None:
+    torch.set_num_threads(max(1, threads))
+    _WORKER.update(out_root=Path(out_root), spec=spec, output_format=output_format, overwrite=overwrite,
+                   device=device, single_file=single_file)
+
+
+def _worker_run(path: str, image_id: str) -> dict[str, Any]:
+    w = _WORKER
+    return process_image(Path(path), image_id, w["out_root"], w["spec"], output_format=w["output_format"],
+                         overwrite=w["overwrite"], device=w["device"], single_file=w["single_file"])
+
+
+# ----------------------------------------------------------------------------------------
+# command line
+# ----------------------------------------------------------------------------------------
+def _parse_blur(items: Sequence[str]) -> dict[str, float]:
+    out = {}
+    for item in items:
+        for part in item.split(","):
+            if not part.strip():
+                continue
+            if "=" not in part:
+                raise LensSpecError(f"--blur: expected KEY=VALUE, got {part!r}")
+            k, v = part.split("=", 1)
+            try:
+                out[k.strip()] = float(v)
+            except ValueError:
+                raise LensSpecError(f"--blur: {k.strip()} must be a number, got {v!r}") from None
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="svblur-simulate",
+        description="Blur a file or folder of images with a lens (preset, lens file, fixed blur sizes or random "
+                    "per-image lenses); writes the blurred images and a sidecar JSON per image.",
+    )
+    ap.add_argument("input", help="an image file or a folder of images (searched recursively)")
+    ap.add_argument("output", help="output folder (mirrors the input tree)")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--preset", help="a preset lens name (svblur.presets.PRESETS)")
+    src.add_argument("--lens", metavar="FILE", help="a lens file (.toml or .json); see docs/augmentation.md")
+    src.add_argument("--blur", nargs="+", metavar="KEY=VALUE",
+                     help="fixed blur sizes: defocus, spherical, coma, astigmatism, field_curvature (px at the "
+                          "corner), distortion (%%), f_number")
+    src.add_argument("--random", action="store_true",
+                     help="a random lens per image with the default ranges (a lens file's [random] sets others)")
+    ap.add_argument("--preset-defocus", type=float, default=0.0, help="sensor shift for --preset, mm (default 0)")
+    ap.add_argument("--seed", type=int, default=None, help="seed for random lenses (default 0)")
+    ap.add_argument("--pixel-pitch", type=float, default=None, help="pixel pitch in mm (overrides the preset's)")
+    ap.add_argument("--format", default="auto",
+                    help="output format: auto (keep png/tif/bmp, write png for lossy inputs), png, tif, ...")
+    ap.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    ap.add_argument("--rank", type=int, default=None, help="this shard (default: $RANK or 0)")
+    ap.add_argument("--world-size", type=int, default=None, help="number of shards (default: $WORLD_SIZE or 1)")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (cuda:$LOCAL_RANK when available)")
+    ap.add_argument("--overwrite", action="store_true", help="redo finished images")
+    ap.add_argument("--explain", action="store_true", help="say what would be computed for the first image; exit")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    return ap
+
+
+def spec_from_args(args: argparse.Namespace) -> LensSpec:
+    if args.lens is not None:
+        spec = load_lens_spec(args.lens)
+        if args.seed is not None:
+            if spec.kind != "random":
+                raise LensSpecError("--seed is only used with random lenses")
+            spec.seed = args.seed
+        if args.pixel_pitch is not None:
+            spec.pixel_pitch = args.pixel_pitch
+            if spec.kind in ("blur", "random"):
+                spec.camera["pixel_pitch"] = args.pixel_pitch
+        return spec
+    data: dict[str, Any] = {}
+    if args.preset is not None:
+        data["preset"] = {"name": args.preset, "defocus": args.preset_defocus}
+    elif args.blur is not None:
+        data["blur"] = _parse_blur(args.blur)
+    else:
+        data["random"] = {k: list(v) for k, v in DEFAULT_RANDOM.items()}
+        data["seed"] = 0 if args.seed is None else args.seed
+    if args.seed is not None and "random" not in data:
+        raise LensSpecError("--seed is only used with random lenses")
+    if args.pixel_pitch is not None:
+        data["pixel_pitch"] = args.pixel_pitch
+    return parse_lens_spec(data, "command line")
+
+
+def _env_int(name: str, default: int) -> int:
+    v = os.environ.get(name)
+    if v is None or v == "":
+        return default
+    try:
+        return int(v)
+    except ValueError:
+        raise SystemExit(f"svblur-simulate: environment variable {name}={v!r} is not an integer") from None
+
+
+def _resolve_device(device: str) -> str:
+    if device == "auto":
+        if torch.cuda.is_available():
+            return f"cuda:{_env_int('LOCAL_RANK', 0) % torch.cuda.device_count()}"
+        return "cpu"
+    try:
+        torch.device(device)
+    except (RuntimeError, TypeError):
+        raise LensSpecError(f"--device: unknown device {device!r}") from None
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise LensSpecError(f"--device {device}: CUDA is not available")
+    return device
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``svblur-simulate``; returns the exit status (0 ok, 1 some images failed,
+    2 bad arguments or lens file, 130 interrupted)."""
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        spec = spec_from_args(args)
+        device = _resolve_device(args.device)
+    except LensSpecError as err:
+        print(f"svblur-simulate: error: {err}", file=sys.stderr)
+        return 2
+    rank = args.rank if args.rank is not None else _env_int("RANK", 0)
+    world = args.world_size if args.world_size is not None else _env_int("WORLD_SIZE", 1)
+    if world < 1 or not 0 <= rank < world:
+        print(f"svblur-simulate: error: need 0 <= rank < world_size, got rank={rank}, world_size={world}",
+              file=sys.stderr)
+        return 2
+    if args.workers < 1:
+        print(f"svblur-simulate: error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
+    in_root, out_root = Path(args.input), Path(args.output)
+    try:
+        files = list_images(in_root, exclude=out_root)
+    except FileNotFoundError as err:
+        print(f"svblur-simulate: error: {err}", file=sys.stderr)
+        return 2
+    single_file = in_root.is_file()
+    mine = shard(files, rank, world)
+    if args.explain:
+        return _explain(mine, spec, device)
+    out_root.mkdir(parents=True, exist_ok=True)
+    from tqdm import tqdm
+
+    counts = {"done": 0, "skipped": 0, "failed": 0}
+    failures: list[str] = []
+    bar = tqdm(total=len(mine), desc=f"svblur-simulate [{rank}/{world}]", unit="img", disable=args.quiet,
+               file=sys.stderr)
+
+    def record(res: dict[str, Any]) -> None:
+        counts[res["status"]] += 1
+        if res["status"] == "failed":
+            failures.append(res["error"])
+            bar.write(f"skipped (failed): {res['error']}", file=sys.stderr)
+        bar.set_postfix(done=counts["done"], skipped=counts["skipped"], failed=counts["failed"], refresh=False)
+        bar.update(1)
+
+    interrupted = False
+    try:
+        if args.workers == 1:
+            for path, image_id in mine:
+                record(process_image(path, image_id, out_root, spec, output_format=args.format,
+                                     overwrite=args.overwrite, device=device, single_file=single_file))
+        else:
+            import multiprocessing as mp
+
+            threads = max(1, (os.cpu_count() or 1) // args.workers)
+            with ProcessPoolExecutor(
+                max_workers=args.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                initargs=(str(out_root), spec, args.format, args.overwrite, device, threads, single_file),
+            ) as pool:
+                futures = [pool.submit(_worker_run, str(path), image_id) for path, image_id in mine]
+                try:
+                    for fut in as_completed(futures):
+                        record(fut.result())
+                except KeyboardInterrupt:
+                    for f in futures:
+                        f.cancel()
+                    raise
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    summary = (f"svblur-simulate [{rank}/{world}]: {counts['done']} done, {counts['skipped']} already finished, "
+               f"{counts['failed']} failed, of {len(mine)} in this shard ({len(files)} in all)")
+    print(summary, file=sys.stderr)
+    if interrupted:
+        print("svblur-simulate: interrupted; finished images are kept, rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    return 1 if failures else 0
+
+
+def _explain(mine: Sequence[tuple[Path, str]], spec: LensSpec, device: str) -> int:
+    from .augmentation import _RenderOptions, _render, _MetaShape
+
+    print(f"lens spec: {json.dumps(spec.to_dict(), sort_keys=True, default=str)}")
+    for path, image_id in mine:
+        try:
+            arr = read_image(path)
+        except OSError as err:
+            print(f"skipped (unreadable): {err}")
+            continue
+        h, w = arr.shape[:2]
+        c = 1 if arr.ndim == 2 else arr.shape[2]
+        lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
+        opts = _RenderOptions.build(**_render_options(spec), psf_kwargs=_psf_kwargs(spec))
+        _, plan = _render(_MetaShape(torch.empty((1, c, h, w), device="meta")), lens, pitch, opts, plan_only=True)
+        print(f"first image {image_id} ({h}x{w}x{c}):")
+        if "blur_sizes" in extras:
+            print("  blur sizes: " + ", ".join(f"{k}={v:.3g}" for k, v in extras["blur_sizes"].items()))
+        print(plan.explain())
+        return 0
+    print("no readable image in this shard")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

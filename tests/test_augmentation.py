@@ -1,0 +1,415 @@
+"""Tests of svblur.augmentation: conversion formulas vs the model, sampler, kornia integration,
+reproducibility and replay, dtype/device, pickling and DataLoader workers, gradients, and the
+"simulate only what is needed" rules."""
+from __future__ import annotations
+
+import math
+import pickle
+
+import pytest
+import torch
+
+import kornia.augmentation as KA
+from kornia.geometry.boxes import Boxes
+
+from svblur import field as field_mod
+from svblur.augmentation import (
+    EffectDistribution,
+    LensBlur,
+    LensParameterSampler,
+    RandomLensBlur,
+    VirtualCamera,
+    blur_sizes_to_lens,
+    lens_blur,
+    lens_blur_sizes,
+    plan_lens_blur,
+    seed_worker,
+)
+from svblur._lens_params import corner_radius_px
+from svblur.moments import psf_moments
+from svblur.optics import Lens
+
+SIZE = (40, 56)  # H, W (not square: the corner is not on a diagonal of symmetry)
+PITCH = VirtualCamera().pixel_pitch
+
+
+def corner_point(image_size, pitch):
+    """Sensor point (mm) of the top-left corner pixel, axis at the image centre."""
+    h, w = image_size
+    return -(w - 1) / 2 * pitch, -(h - 1) / 2 * pitch
+
+
+def blur_size_px(lens, image_size, pitch):
+    """2 sqrt(lambda_max) of the model's PSF covariance at the corner, in px."""
+    x, y = corner_point(image_size, pitch)
+    m = psf_moments(lens, x, y, plane="sensor")
+    lam = torch.linalg.eigvalsh(m.cov).amax(-1)
+    return 2 * torch.sqrt(lam) / pitch, m
+
+
+# ----------------------------------------------------------------------------- conversion
+@pytest.mark.parametrize("effect", ["defocus", "spherical", "coma", "astigmatism", "field_curvature"])
+@pytest.mark.parametrize("value", [-2.5, 0.7, 3.0])
+def test_blur_size_is_what_the_model_gives(effect, value):
+    lens = blur_sizes_to_lens(SIZE, **{effect: value})
+    size, _ = blur_size_px(lens, SIZE, PITCH)
+    # closed-form identity: exact to rounding
+    assert float(size) == pytest.approx(abs(value), rel=1e-9)
+    back = lens_blur_sizes(lens, SIZE, PITCH)[effect]
+    assert float(back) == pytest.approx(value, rel=1e-12)
+
+
+def test_blur_size_matches_ray_tracer():
+    """The ray tracer (an independent reference) agrees with the requested sizes to 0.5 %."""
+    from svblur.trace import spot_moments, trace_spots
+
+    x, y = corner_point(SIZE, PITCH)
+    for effect in ("defocus", "spherical", "coma", "astigmatism", "field_curvature"):
+        lens = blur_sizes_to_lens(SIZE, **{effect: 2.0})
+        m = spot_moments(trace_spots(lens, torch.tensor(x), torch.tensor(y), plane="sensor", n_radial=24, n_angular=48))
+        lam = torch.linalg.eigvalsh(m.cov).amax(-1)
+        assert float(2 * torch.sqrt(lam) / PITCH) == pytest.approx(2.0, rel=5e-3), effect
+
+
+def test_distortion_percent_and_signs():
+    x, y = corner_point(SIZE, PITCH)
+    r = math.hypot(x, y)
+    for d in (-3.0, 1.5):
+        lens = blur_sizes_to_lens(SIZE, distortion=d)
+        m = psf_moments(lens, x, y, plane="sensor")
+        radial = (m.mean_x * x + m.mean_y * y) / r
+        assert float(100 * (radial - r) / r) == pytest.approx(d, rel=1e-9)
+    # positive coma: the comet tail points away from the axis (positive radial skewness)
+    lens = blur_sizes_to_lens(SIZE, coma=2.0)
+    m = psf_moments(lens, x, y, plane="sensor")
+    ux, uy = x / r, y / r
+    radial_third = m.mu30 * ux**3 + 3 * m.mu21 * ux**2 * uy + 3 * m.mu12 * ux * uy**2 + m.mu03 * uy**3
+    assert float(radial_third) > 0
+    # physical signs: positive sizes are the usual positive-lens signs (model.md §7)
+    lens = blur_sizes_to_lens(SIZE, spherical=1.0, astigmatism=1.0, field_curvature=1.0, defocus=1.0)
+    assert float(lens.B) < 0 and float(lens.C) < 0 and float(lens.D) < 0 and float(lens.z2) > float(lens.z1)
+
+
+def test_combined_effects_round_trip_and_batch():
+    g = torch.Generator().manual_seed(3)
+    vals = {k: (torch.rand(5, generator=g, dtype=torch.float64) - 0.5) * 6 for k in
+            ("defocus", "spherical", "coma", "astigmatism", "field_curvature", "distortion")}
+    lens = blur_sizes_to_lens(SIZE, f_number=torch.tensor([2.0, 2.8, 4.0, 5.6, 8.0], dtype=torch.float64), **vals)
+    assert tuple(lens.batch_shape) == (5,)
+    back = lens_blur_sizes(lens, SIZE, PITCH)
+    for k, v in vals.items():
+        torch.testing.assert_close(back[k], v, rtol=1e-10, atol=1e-12)
+
+
+def test_reference_f_number_scales_like_a_stopped_down_lens():
+    base = dict(defocus=2.0, spherical=2.0, coma=2.0, astigmatism=2.0, field_curvature=2.0)
+    lens = blur_sizes_to_lens(SIZE, f_number=5.6, reference_f_number=2.8, **base)
+    back = lens_blur_sizes(lens, SIZE, PITCH)
+    # R halves: defocus, astigmatism, field curvature as R; coma R^2; spherical R^3
+    expected = dict(defocus=1.0, astigmatism=1.0, field_curvature=1.0, coma=0.5, spherical=0.25)
+    for k, v in expected.items():
+        # lens_blur_sizes reports each term at the lens's own (defocused) z2: defocus changes z2 a little
+        assert float(back[k]) == pytest.approx(v, rel=0.02), k
+    assert float(back["f_number"]) == pytest.approx(5.6, rel=1e-12)
+
+
+def test_conversion_errors_name_the_parameter():
+    with pytest.raises(ValueError, match="coma"):
+        blur_sizes_to_lens(SIZE, coma=1000.0)
+    with pytest.raises(ValueError, match="f_number"):
+        blur_sizes_to_lens(SIZE, f_number=0.0)
+    with pytest.raises(ValueError, match="image_size"):
+        blur_sizes_to_lens((0, 5))
+    with pytest.raises(ValueError, match="half_field_angle_deg"):
+        VirtualCamera(half_field_angle_deg=95.0)
+
+
+# ----------------------------------------------------------------------------- sampler
+def test_sampler_reproducible_and_in_range():
+    s = LensParameterSampler(defocus=(-2, 2), coma={"uniform": (0.5, 1.0), "p": 0.5}, distortion={"normal": (0, 1)},
+                             astigmatism={"choice": [0.0, 1.0]}, f_number={"loguniform": (2.0, 8.0)})
+    a = s(200, generator=torch.Generator().manual_seed(1))
+    b = s(200, generator=torch.Generator().manual_seed(1))
+    for k in a:
+        assert torch.equal(a[k], b[k])
+        assert a[k].shape == (200,) and a[k].dtype == torch.float64
+    assert bool(((a["defocus"] >= -2) & (a["defocus"] <= 2)).all())
+    coma = a["coma"]
+    assert bool(((coma == 0) | ((coma >= 0.5) & (coma <= 1.0))).all())
+    frac = float((coma == 0).double().mean())
+    assert 0.35 < frac < 0.65  # p = 0.5 presence
+    assert set(a["astigmatism"].tolist()) <= {0.0, 1.0}
+    assert bool(((a["f_number"] >= 2) & (a["f_number"] <= 8)).all())
+    assert s.active_effects == ("defocus", "coma", "astigmatism", "distortion")
+    # torch.manual_seed reproducibility with generator=None
+    torch.manual_seed(5)
+    c = s(10)
+    torch.manual_seed(5)
+    d = s(10)
+    assert all(torch.equal(c[k], d[k]) for k in c)
+    same = s(6, generator=torch.Generator().manual_seed(0), same_on_batch=True)
+    assert all(bool((v == v[0]).all()) for v in same.values())
+
+
+def test_sampler_signs_callable_and_errors():
+    s = LensParameterSampler(defocus={"uniform": (1.0, 2.0), "random_sign": True},
+                             coma=lambda n, g: torch.full((n,), 0.25))
+    v = s(400, generator=torch.Generator().manual_seed(0))
+    assert bool((v["defocus"].abs() >= 1.0).all()) and 0.35 < float((v["defocus"] < 0).double().mean()) < 0.65
+    assert bool((v["coma"] == 0.25).all())
+    with pytest.raises(ValueError, match="defocus"):
+        LensParameterSampler(defocus=(3.0, 1.0))
+    with pytest.raises(ValueError, match="distortion"):
+        LensParameterSampler(distortion=(0.0, 50.0))
+    with pytest.raises(ValueError, match="coma"):
+        EffectDistribution.parse("coma", {"gamma": (1, 2)})
+    with pytest.raises(TypeError, match="spherical"):
+        LensParameterSampler(spherical="big")
+    assert EffectDistribution.parse("coma", {"uniform": (0, 1), "p": 0.0}).always_zero
+
+
+# ----------------------------------------------------------------------------- kornia integration
+def _aug(seed=0, **kw):
+    kw.setdefault("p", 1.0)
+    return RandomLensBlur(generator=torch.Generator().manual_seed(seed), **kw)
+
+
+def test_inside_augmentation_sequential_masks_and_boxes_untouched():
+    x = torch.rand(2, 3, 32, 40)
+    mask = (torch.rand(2, 1, 32, 40) > 0.5).float()
+    boxes = torch.tensor([[[1.0, 2.0, 10.0, 12.0]], [[3.0, 3.0, 20.0, 25.0]]])
+    seq = KA.AugmentationSequential(_aug(defocus=(1.5, 2.5)), data_keys=["input", "mask", "bbox_xyxy"])
+    y, m2, b2 = seq(x, mask, boxes)
+    assert torch.equal(m2, mask)
+    b2 = b2.data if isinstance(b2, Boxes) else b2
+    torch.testing.assert_close(b2, boxes)
+    assert float((y - x).abs().mean()) > 1e-3
+    assert y.shape == x.shape and y.dtype == x.dtype
+
+
+def test_generator_and_manual_seed_reproducibility():
+    x = torch.rand(4, 3, 24, 24)
+    y1 = _aug(7, p=0.5)(x)
+    y2 = _aug(7, p=0.5)(x)
+    assert torch.equal(y1, y2)
+    torch.manual_seed(11)
+    z1 = RandomLensBlur(p=0.5)(x)
+    torch.manual_seed(11)
+    z2 = RandomLensBlur(p=0.5)(x)
+    assert torch.equal(z1, z2)
+    y3 = _aug(8, p=1.0)(x)
+    assert not torch.equal(y1, y3)
+
+
+def test_replay_from_params_is_bit_identical():
+    aug = _aug(2, p=0.5, distortion=(-2.0, 2.0))
+    x = torch.rand(6, 3, 24, 32)
+    y = aug(x)
+    params = {k: v.clone() for k, v in aug._params.items()}
+    assert set(params) >= {"defocus", "coma", "astigmatism", "field_curvature", "distortion", "f_number", "batch_prob"}
+    aug(torch.rand(6, 3, 24, 32))  # another draw in between
+    assert torch.equal(aug(x, params=params), y)
+    # a fresh layer with the same configuration replays too
+    assert torch.equal(_aug(99, p=0.5, distortion=(-2.0, 2.0))(x, params=params), y)
+
+
+def test_p_gate_and_same_on_batch():
+    x = torch.rand(8, 2, 24, 24)
+    assert torch.equal(_aug(p=0.0)(x), x)
+    aug = _aug(3, p=0.5, defocus=(1.5, 2.0))
+    y = aug(x)
+    gate = aug._params["batch_prob"] > 0.5
+    assert 0 < int(gate.sum()) < 8  # this seed mixes applied and skipped samples
+    for i in range(8):
+        changed = not torch.equal(y[i], x[i])
+        assert changed == bool(gate[i])
+    same = _aug(4, same_on_batch=True)
+    xs = x[:1].expand(4, -1, -1, -1).contiguous()
+    ys = same(xs)
+    for k, v in same._params.items():
+        if k != "forward_input_shape":
+            assert bool((v == v[0]).all()), k
+    for i in range(1, 4):
+        torch.testing.assert_close(ys[i], ys[0], rtol=0, atol=1e-6)
+
+
+def test_keepdim_and_input_ranks():
+    chw = torch.rand(3, 20, 20)
+    assert _aug(keepdim=True)(chw).shape == (3, 20, 20)
+    assert _aug(keepdim=False)(chw).shape == (1, 3, 20, 20)
+    assert _aug(keepdim=True)(torch.rand(20, 20)).shape == (20, 20)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_dtype_preserved(dtype):
+    x = torch.rand(2, 3, 24, 24)
+    ref = _aug(1)(x)
+    y = _aug(1)(x.to(dtype))
+    assert y.dtype == dtype
+    tol = {torch.float16: 2e-3, torch.bfloat16: 1e-2, torch.float32: 1e-6, torch.float64: 1e-5}[dtype]
+    torch.testing.assert_close(y.float(), ref, rtol=0, atol=tol)
+
+
+class _Images(torch.utils.data.Dataset):
+    def __init__(self, aug):
+        self.aug = aug
+        self.x = torch.rand(4, 1, 16, 16, generator=torch.Generator().manual_seed(0))
+
+    def __len__(self):
+        return 4
+
+    def __getitem__(self, i):
+        self.aug(self.x[i : i + 1])
+        return self.aug._params["defocus"].clone()
+
+
+def test_pickle_and_dataloader_workers():
+    aug = _aug(5, defocus=(0.5, 2.0))
+    clone = pickle.loads(pickle.dumps(aug))
+    x = torch.rand(2, 3, 16, 16)
+    assert torch.equal(clone(x), aug(x))  # the generator state travels with the pickle
+
+    def run():
+        ds = _Images(_aug(5, defocus=(0.5, 2.0)))
+        g = torch.Generator().manual_seed(123)
+        dl = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=2, worker_init_fn=seed_worker, generator=g)
+        return torch.cat([b.reshape(-1) for b in dl])
+
+    a, b = run(), run()
+    assert torch.equal(a, b)  # reproducible across runs
+    # worker 0 serves items 0, 2 and worker 1 items 1, 3: their first draws must differ
+    assert a[0] != a[1]
+
+
+def test_gradcheck_image_and_lens_parameter():
+    x = torch.rand(1, 1, 10, 12, dtype=torch.float64, requires_grad=True)
+    layer = LensBlur({"defocus": 1.5, "astigmatism": 1.0}, grid=2)
+    assert torch.autograd.gradcheck(layer, (x,), fast_mode=True)
+    x0 = x.detach()
+
+    def from_sizes(d):
+        lens = blur_sizes_to_lens((10, 12), defocus=d, coma=0.8)
+        return lens_blur(x0, lens, PITCH, grid=2, kernel_size=7)
+
+    assert torch.autograd.gradcheck(from_sizes, (torch.tensor(1.5, dtype=torch.float64, requires_grad=True),),
+                                    fast_mode=True)
+    base = blur_sizes_to_lens((10, 12), defocus=1.5, field_curvature=1.0)
+
+    def from_lens_field(dcoef):
+        return lens_blur(x0, base.replace(D=dcoef), PITCH, grid=2, kernel_size=7)
+
+    assert torch.autograd.gradcheck(from_lens_field, (base.D.clone().requires_grad_(True),), fast_mode=True)
+
+
+# ----------------------------------------------------------------------------- only what is needed
+def test_disabling_an_effect_removes_its_work(monkeypatch):
+    calls = {"grid_sample": 0, "field": 0}
+    real_gs = field_mod.F_nn.grid_sample
+    real_init = field_mod.PSFField.__init__
+
+    def gs(*a, **k):
+        calls["grid_sample"] += 1
+        return real_gs(*a, **k)
+
+    def init(self, *a, **k):
+        calls["field"] += 1
+        real_init(self, *a, **k)
+
+    monkeypatch.setattr(field_mod.F_nn, "grid_sample", gs)
+    monkeypatch.setattr(field_mod.PSFField, "__init__", init)
+    x = torch.rand(3, 3, 32, 32)
+
+    def run(**kw):
+        calls.update(grid_sample=0, field=0)
+        aug = _aug(0, **kw)
+        y = aug(x)
+        return aug.last_plan, y, dict(calls)
+
+    base = dict(defocus=(1.0, 2.0), coma=0.0, astigmatism=0.0, field_curvature=0.0)
+    # distortion on -> one warp; off -> no warp at all
+    plan, _, c = run(**base, distortion=(1.0, 2.0))
+    assert plan.n_warped == 3 and c["grid_sample"] == 1
+    plan, _, c = run(**base)
+    assert plan.n_warped == 0 and c["grid_sample"] == 0
+    # defocus only: the field does not vary -> grid 1x1, one (invariant) convolution
+    assert plan.grid == (1, 1) and plan.path == "invariant" and plan.model == "gaussian"
+    assert plan.effects == ("defocus",)
+    # coma on -> skew-normal kernels on a varying grid; off -> Gaussian
+    plan, _, _ = run(defocus=(1.0, 2.0), coma=(1.0, 2.0), astigmatism=0.0, field_curvature=0.0)
+    assert plan.model == "skew_normal" and plan.path == "overlap-add" and "coma" in plan.effects
+    # everything below a pixel -> identity: no field, no convolution, output is the input
+    plan, y, c = run(defocus=0.1, coma=0.0, astigmatism=0.1, field_curvature=0.0)
+    assert plan.n_blurred == 0 and c["field"] == 0 and torch.equal(y, x)
+    # explain says the same before any work
+    text = _aug(0, **base).explain(x)
+    assert "invariant" in text and "distortion warp: none" in text
+
+
+def test_per_sample_batch_equals_individual_calls():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(3, 2, 28, 36, generator=g)
+    sizes = dict(defocus=torch.tensor([1.0, -2.0, 1.5], dtype=torch.float64),
+                 astigmatism=torch.tensor([1.0, 0.5, 2.0], dtype=torch.float64),
+                 coma=torch.tensor([0.0, 0.6, 1.0], dtype=torch.float64))
+    lens = blur_sizes_to_lens((28, 36), **sizes)
+    y = lens_blur(x, lens, PITCH, grid=3, kernel_size=11)
+    for i in range(3):
+        yi = lens_blur(x[i : i + 1], lens[i], PITCH, grid=3, kernel_size=11, model="skew_normal")
+        torch.testing.assert_close(y[i : i + 1], yi, rtol=0, atol=1e-6)
+
+
+def test_fast_settings_agree_with_field_suggestion():
+    from svblur.augmentation import _RenderOptions, _fast_settings, _per_sample
+
+    lens = blur_sizes_to_lens(SIZE, defocus=torch.tensor([1.0, -1.5], dtype=torch.float64),
+                              astigmatism=torch.tensor([2.0, 1.0], dtype=torch.float64), coma=0.5)
+    lens_ps, per = _per_sample(lens, 2)
+    opts = _RenderOptions.build(tolerance=0.2, max_grid=6, n_sigma=4.0)
+    mine = _fast_settings(lens_ps, per, SIZE, PITCH, opts, "gaussian")
+    ref = field_mod.suggest_field_settings(lens_ps, SIZE, PITCH, tolerance=0.2, max_grid=6, n_sigma=4.0)
+    assert mine.grid == ref.grid
+    assert abs(mine.kernel_size - ref.kernel_size) <= 2  # the suggestion probes a finer lattice
+
+
+def test_lenses_and_presets_accepted():
+    from svblur import presets
+
+    x = torch.rand(2, 1, 32, 40)
+    aug = RandomLensBlur(lenses=["single_lens_camera", "ir_telescope"], defocus=(0.0, 1.0), p=1.0,
+                         generator=torch.Generator().manual_seed(0))
+    y = aug(x)
+    assert "lens_index" in aug._params and y.shape == x.shape
+    assert torch.equal(aug(x, params=aug._params), y)
+    lens = presets.PRESETS["single_lens_camera"]()
+    pitch = presets.SENSORS["single_lens_camera"].pixel_pitch
+    y1 = LensBlur(lens, pixel_pitch=pitch)(x)
+    y2 = LensBlur("single_lens_camera")(x)
+    assert torch.equal(y1, y2)
+    with pytest.raises(ValueError, match="pixel_pitch"):
+        LensBlur(lens)
+    with pytest.raises(ValueError, match="coma"):
+        RandomLensBlur(lenses=["ir_telescope"], coma=(0.0, 1.0))
+    with pytest.raises(ValueError, match="lens"):
+        RandomLensBlur(lenses=["no_such_preset"])
+
+
+def test_explain_and_plan_report_the_work():
+    layer = LensBlur({"defocus": 2.0, "coma": 1.0, "distortion": 1.0})
+    text = layer.explain((2, 3, 48, 64))
+    assert "coma" in text and "skew_normal" in text and "grid" in text and "kernel" in text and "warp: 2 of 2" in text
+    plan = plan_lens_blur((2, 3, 48, 64), layer.lens_for((48, 64)), layer.pixel_pitch)
+    assert plan.kernel_size >= 3 and plan.grid[0] >= 2 and plan.n_blurred == 2
+    assert plan.est_seconds > 0
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_gpu_matches_cpu():
+    x = torch.rand(4, 3, 64, 64)
+    aug = _aug(0, distortion=(-1.0, 1.0))
+    y_cpu = aug(x)
+    params = aug._params
+    y_gpu = aug(x.cuda(), params=params)
+    assert y_gpu.device.type == "cuda"
+    torch.testing.assert_close(y_gpu.cpu(), y_cpu, rtol=0, atol=1e-4)
+    assert _aug(0)(x.cuda().half()).dtype == torch.float16

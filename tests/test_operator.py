@@ -1,0 +1,413 @@
+"""Tests of svblur.operator against an independent pixel-by-pixel scatter implementation."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from svblur.operator import (
+    SpatiallyVaryingBlur,
+    adjoint_test,
+    operator_norm,
+    spatially_varying_blur,
+    spatially_varying_blur_adjoint,
+)
+
+MODES = ("zero", "reflect", "replicate", "circular")
+
+
+# ----------------------------------------------------------------------------- reference
+def _hat_weights(u: float, nodes: list[float]) -> np.ndarray:
+    """Bilinear interpolation weights of the nodes at coordinate u (constant beyond the ends)."""
+    g = len(nodes)
+    w = np.zeros(g)
+    if g == 1 or u <= nodes[0]:
+        w[0] = 1.0
+    elif u >= nodes[-1]:
+        w[-1] = 1.0
+    else:
+        i = int(np.searchsorted(nodes, u, side="right")) - 1
+        f = (u - nodes[i]) / (nodes[i + 1] - nodes[i])
+        w[i], w[i + 1] = 1.0 - f, f
+    return w
+
+
+def _nearest_weights(u: float, nodes: list[float]) -> np.ndarray:
+    w = np.zeros(len(nodes))
+    # nearest node; a tie (exactly at a midpoint) goes to the right-hand node
+    i = sum(1 for a, b in zip(nodes[:-1], nodes[1:]) if u >= 0.5 * (a + b))
+    w[i] = 1.0
+    return w
+
+
+def _source(u: int, n: int, mode: str) -> int | None:
+    """Image index a scene pixel u reads under each boundary mode (None: zero)."""
+    if 0 <= u < n:
+        return u
+    if mode == "zero":
+        return None
+    if mode == "replicate":
+        return min(max(u, 0), n - 1)
+    if mode == "circular":
+        return u % n
+    if n == 1:
+        return 0
+    period = 2 * (n - 1)  # reflect about the edge pixels, periodically
+    v = u % period
+    return period - v if v >= n else v
+
+
+def scatter_reference(x: np.ndarray, k: np.ndarray, mode: str, weights=_hat_weights) -> np.ndarray:
+    """y[t] = Σ_s h_s[t − s] x[s], h_s = interpolated node kernels; x [H, W], k [gy, gx, K1, K2]."""
+    h, w = x.shape
+    gy, gx, k1, k2 = k.shape
+    ny = [(i + 0.5) * h / gy - 0.5 for i in range(gy)]
+    nx = [(j + 0.5) * w / gx - 0.5 for j in range(gx)]
+    c1, c2 = k1 // 2, k2 // 2
+    big = np.zeros((h + 4 * k1, w + 4 * k2))  # output with margins, cropped at the end
+    for sr in range(-k1, h + k1):
+        ir = _source(sr, h, mode)
+        if ir is None:
+            continue
+        wy = weights(sr, ny)
+        for sc in range(-k2, w + k2):
+            ic = _source(sc, w, mode)
+            if ic is None:
+                continue
+            psf = np.einsum("i,j,ijab->ab", wy, weights(sc, nx), k)
+            # kernel index (a, b) sends s to t = s + (a - c1, b - c2)
+            r0, q0 = sr - c1 + 2 * k1, sc - c2 + 2 * k2
+            big[r0 : r0 + k1, q0 : q0 + k2] += psf * x[ir, ic]
+    return big[2 * k1 : 2 * k1 + h, 2 * k2 : 2 * k2 + w]
+
+
+def _rand(shape, gen, dtype=torch.float64):
+    return torch.rand(shape, generator=gen, dtype=dtype)
+
+
+def _relerr(a: torch.Tensor, b: np.ndarray) -> float:
+    b = torch.as_tensor(b, dtype=torch.float64)
+    return float((a.double() - b).abs().max() / b.abs().max())
+
+
+# ----------------------------------------------------------------------------- exactness
+CASES = [
+    # (H, W, gy, gx, K): odd/even sizes, sizes not divisible by the grid, K > a patch, even K
+    (7, 9, 2, 3, 3),
+    (12, 10, 3, 2, 5),
+    (9, 8, 4, 4, 7),
+    (5, 6, 2, 2, 9),
+    (10, 7, 3, 3, 4),
+    (8, 8, 1, 1, 3),
+]
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("case", CASES)
+def test_matches_scatter_reference_float64(case, mode):
+    hh, ww, gy, gx, ks = case
+    gen = torch.Generator().manual_seed(hash((case, mode)) % 2**31)
+    x = torch.randn(hh, ww, generator=gen, dtype=torch.float64)
+    k = _rand((gy, gx, ks, ks), gen)
+    ref = scatter_reference(x.numpy(), k.numpy(), mode)
+    for method, tiling in itertools.product(("fft", "direct"), ("interval", "node")):
+        y = spatially_varying_blur(x, k, mode, method=method, tiling=tiling)
+        assert y.dtype == torch.float64 and y.shape == x.shape
+        assert _relerr(y, ref) <= 1e-12, (method, tiling)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_matches_scatter_reference_float32(mode):
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(11, 13, generator=gen, dtype=torch.float64)
+    k = _rand((3, 4, 5, 5), gen)
+    ref = scatter_reference(x.numpy(), k.numpy(), mode)
+    for method in ("fft", "direct"):
+        y = spatially_varying_blur(x.float(), k.float(), mode, method=method)
+        assert y.dtype == torch.float32
+        assert _relerr(y, ref) <= 1e-5
+
+
+def test_rectangular_kernel_and_grid_larger_than_image():
+    gen = torch.Generator().manual_seed(4)
+    x = torch.randn(5, 4, generator=gen, dtype=torch.float64)
+    k = _rand((6, 3, 3, 5), gen)  # 6 node rows for 5 image rows; 3x5 kernels
+    for mode in ("zero", "reflect"):
+        ref = scatter_reference(x.numpy(), k.numpy(), mode)
+        for method in ("fft", "direct"):
+            assert _relerr(spatially_varying_blur(x, k, mode, method=method), ref) <= 1e-12
+
+
+def test_window_none_is_nearest_node_tiles():
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(10, 9, generator=gen, dtype=torch.float64)
+    k = _rand((3, 2, 3, 3), gen)
+    ref = scatter_reference(x.numpy(), k.numpy(), "reflect", weights=_nearest_weights)
+    for method in ("fft", "direct"):
+        y = spatially_varying_blur(x, k, "reflect", window="none", method=method)
+        assert _relerr(y, ref) <= 1e-12
+
+
+def test_cosine_window_approximates_bilinear():
+    gen = torch.Generator().manual_seed(6)
+    x = torch.rand(32, 32, generator=gen, dtype=torch.float64)
+    base = _rand((1, 1, 5, 5), gen)
+    # a smoothly varying field: the cosine window interpolates it differently but closely
+    k = base + 0.1 * torch.linspace(0, 1, 4, dtype=torch.float64)[:, None, None, None] * _rand((4, 4, 5, 5), gen)
+    exact = spatially_varying_blur(x, k, "reflect")
+    errs = [float((spatially_varying_blur(x, k, "reflect", window="cosine", overlap=o) - exact).norm() / exact.norm())
+            for o in (0.25, 1.0)]
+    none = float((spatially_varying_blur(x, k, "reflect", window="none") - exact).norm() / exact.norm())
+    assert 0 < errs[1] < errs[0] < none < 0.05
+
+
+# ----------------------------------------------------------------------------- adjoint
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("window", ("bilinear", "cosine", "none"))
+def test_adjoint_identity(mode, window):
+    gen = torch.Generator().manual_seed(7)
+    for (hh, ww, gy, gx, ks), method, tiling in itertools.product(
+        [(9, 11, 3, 2, 5), (6, 5, 2, 2, 8)], ("fft", "direct"), ("interval", "node")
+    ):
+        k = _rand((gy, gx, ks, ks), gen)
+        op = SpatiallyVaryingBlur(k, mode, window, method, tiling=tiling)
+        assert adjoint_test(op, (2, 1, hh, ww), generator=gen) <= 1e-12, (method, tiling)
+
+
+def test_functional_adjoint_matches_module():
+    gen = torch.Generator().manual_seed(8)
+    k = _rand((3, 2, 3, 5, 5), gen)
+    y = torch.randn(2, 3, 10, 12, generator=gen, dtype=torch.float64)
+    op = SpatiallyVaryingBlur(k, "replicate")
+    assert torch.allclose(op.adjoint(y), spatially_varying_blur_adjoint(y, k, "replicate"), rtol=0, atol=1e-13)
+
+
+def test_adjoint_is_transpose_of_explicit_matrix():
+    # build the forward matrix column by column; the adjoint must be its transpose
+    gen = torch.Generator().manual_seed(9)
+    k = _rand((2, 2, 3, 3), gen)
+    hh, ww = 5, 4
+    eye = torch.eye(hh * ww, dtype=torch.float64).view(-1, 1, hh, ww)
+    for mode in MODES:
+        a = spatially_varying_blur(eye, k, mode).view(hh * ww, -1).T
+        at = spatially_varying_blur_adjoint(eye, k, mode).view(hh * ww, -1).T
+        assert torch.allclose(at, a.T, rtol=0, atol=1e-14)
+
+
+# ----------------------------------------------------------------------------- autograd
+@pytest.mark.parametrize("method", ("fft", "direct"))
+def test_gradcheck_forward_and_adjoint(method):
+    gen = torch.Generator().manual_seed(10)
+    x = torch.randn(1, 2, 6, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    k = _rand((2, 2, 3, 3), gen).requires_grad_(True)
+    for mode in ("zero", "reflect"):
+        assert torch.autograd.gradcheck(lambda a, b: spatially_varying_blur(a, b, mode, method=method), (x, k))
+        assert torch.autograd.gradcheck(lambda a, b: spatially_varying_blur_adjoint(a, b, mode, method=method), (x, k))
+
+
+def test_kernel_gradient_through_fast_path_shapes():
+    # kernels that happen to be constant / deltas still get the full gradient of the model
+    gen = torch.Generator().manual_seed(11)
+    x = torch.randn(1, 1, 6, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    k = torch.zeros(2, 2, 3, 3, dtype=torch.float64)
+    k[..., 1, 1] = 1.0
+    k.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: spatially_varying_blur(a, b, "circular"), (x, k))
+
+
+# ----------------------------------------------------------------------------- special fields
+def _conv_reference(x: torch.Tensor, k: torch.Tensor, mode: str) -> torch.Tensor:
+    """Plain spatially invariant convolution via F.pad + conv2d (flipped kernel)."""
+    k1, k2 = k.shape[-2:]
+    # y[t] = Σ_o k[o] x[t − o], o = index − K//2: sources reach K−1−K//2 before t and K//2 after
+    pads = (k2 - 1 - k2 // 2, k2 // 2, k1 - 1 - k1 // 2, k1 // 2)
+    xp = F.pad(x, pads, mode="constant" if mode == "zero" else mode)
+    return F.conv2d(xp, k.flip(-1, -2)[None, None])
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_constant_field_is_plain_convolution(mode):
+    gen = torch.Generator().manual_seed(12)
+    x = torch.randn(2, 1, 17, 14, generator=gen, dtype=torch.float64)
+    k0 = _rand((7, 6), gen)
+    field = k0.expand(3, 4, 7, 6).clone()
+    op = SpatiallyVaryingBlur(field, mode)
+    assert op.plan(x.shape).path == "invariant"
+    ref = _conv_reference(x, k0, mode)
+    assert torch.allclose(op(x), ref, rtol=0, atol=1e-12)
+    # the general overlap-add path (kernels requiring grad skip the shortcut) agrees too
+    general = spatially_varying_blur(x, field.clone().requires_grad_(True), mode)
+    assert torch.allclose(general, ref, rtol=0, atol=1e-12)
+
+
+def test_delta_field_is_identity_and_offset_moves_right():
+    x = torch.rand(2, 3, 9, 10, dtype=torch.float32)
+    k = torch.zeros(3, 3, 5, 5)
+    k[..., 2, 2] = 1.0
+    op = SpatiallyVaryingBlur(k, "reflect")
+    assert op.plan(x.shape).path == "identity" and op.chosen_method(x.shape) == "identity"
+    assert torch.equal(op(x), x) and torch.equal(op.adjoint(x), x)
+    # mass one column right of centre moves the image one pixel right
+    k_right = torch.zeros(3, 3, 5, 5)
+    k_right[..., 2, 3] = 1.0
+    y = spatially_varying_blur(x, k_right, "zero")
+    assert torch.allclose(y[..., 1:], x[..., :-1], atol=1e-6) and torch.all(y[..., 0].abs() < 1e-6)
+
+
+def test_field_varying_along_one_axis_drops_the_other():
+    gen = torch.Generator().manual_seed(13)
+    row_kernels = _rand((1, 3, 5, 5), gen)
+    k = row_kernels.expand(4, 3, 5, 5).clone()  # varies along columns only
+    op = SpatiallyVaryingBlur(k, "reflect")
+    plan = op.plan((1, 1, 12, 12))
+    assert plan.path == "overlap-add" and plan.grid == (1, 3)
+    x = torch.randn(1, 1, 12, 12, generator=gen, dtype=torch.float64)
+    ref = scatter_reference(x[0, 0].numpy(), k.numpy(), "reflect")
+    assert _relerr(op(x)[0, 0], ref) <= 1e-12
+
+
+def test_per_channel_and_per_sample_kernels_route():
+    gen = torch.Generator().manual_seed(14)
+    x = torch.randn(3, 2, 10, 9, generator=gen, dtype=torch.float64)
+    kc = _rand((2, 2, 3, 5, 5), gen)  # per channel
+    ks = _rand((3, 2, 2, 3, 5, 5), gen)  # per sample
+    kb = _rand((3, 1, 2, 3, 5, 5), gen)  # per sample, shared over channels
+    for method in ("fft", "direct"):
+        yc = spatially_varying_blur(x, kc, "reflect", method=method)
+        ys = spatially_varying_blur(x, ks, "reflect", method=method)
+        yb = spatially_varying_blur(x, kb, "reflect", method=method)
+        for b, c in itertools.product(range(3), range(2)):
+            one = lambda kk: spatially_varying_blur(x[b, c], kk, "reflect", method=method)  # noqa: E731
+            assert torch.allclose(yc[b, c], one(kc[c]), atol=1e-13)
+            assert torch.allclose(ys[b, c], one(ks[b, c]), atol=1e-13)
+            assert torch.allclose(yb[b, c], one(kb[b, 0]), atol=1e-13)
+
+
+# ----------------------------------------------------------------------------- dtype, shape, device
+def test_dtype_and_rank_follow_input():
+    k = torch.rand(2, 2, 5, 5, dtype=torch.float64)
+    op = SpatiallyVaryingBlur(k)
+    for shape in ((8, 9), (3, 8, 9), (2, 3, 8, 9)):
+        for dtype in (torch.float32, torch.float64, torch.float16, torch.bfloat16):
+            x = torch.rand(shape).to(dtype)
+            y = op(x)
+            assert y.shape == x.shape and y.dtype == dtype
+            assert op.adjoint(x).shape == x.shape
+    ref = op(torch.ones(8, 9, dtype=torch.float64))
+    assert torch.allclose(op(torch.ones(8, 9, dtype=torch.float16)).double(), ref, rtol=1e-2)
+
+
+def test_module_to_and_buffer():
+    k = torch.rand(2, 2, 3, 3)
+    op = SpatiallyVaryingBlur(k)
+    assert "kernels" in dict(op.named_buffers())
+    x = torch.rand(1, 1, 6, 7, dtype=torch.float64)
+    y32 = op(x)
+    op = op.to(torch.float64)
+    assert op.kernels.dtype == torch.float64
+    assert torch.allclose(op(x), y32, atol=1e-6)
+    # editing the kernels in place invalidates the cached spectra
+    with torch.no_grad():
+        op.kernels.mul_(2.0)
+    assert torch.allclose(op(x), 2 * y32, atol=1e-6)
+
+
+def test_non_contiguous_input():
+    gen = torch.Generator().manual_seed(15)
+    x = torch.randn(1, 1, 12, 10, generator=gen, dtype=torch.float64)
+    k = _rand((2, 2, 3, 3), gen)
+    xt = x.transpose(-1, -2).contiguous().transpose(-1, -2)[..., ::1, :]
+    xs = torch.randn(1, 1, 24, 10, generator=gen, dtype=torch.float64)[:, :, ::2]
+    assert torch.allclose(spatially_varying_blur(xt, k), spatially_varying_blur(x, k), atol=1e-14)
+    assert torch.allclose(spatially_varying_blur(xs, k), spatially_varying_blur(xs.contiguous(), k), atol=1e-14)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    gen = torch.Generator().manual_seed(16)
+    x = torch.randn(2, 3, 40, 36, generator=gen)
+    k = _rand((2, 3, 4, 4, 7, 7), gen, torch.float32)
+    op = SpatiallyVaryingBlur(k, "reflect")
+    y = op(x)
+    opc = op.to("cuda")
+    assert torch.allclose(opc(x.cuda()).cpu(), y, atol=1e-5)
+    assert adjoint_test(opc, (2, 3, 40, 36)) <= 1e-12
+
+
+# ----------------------------------------------------------------------------- fast-path choice
+def test_cost_model_choice_is_readable():
+    gen = torch.Generator().manual_seed(17)
+    small = SpatiallyVaryingBlur(_rand((4, 4, 3, 3), gen, torch.float32))
+    large = SpatiallyVaryingBlur(_rand((4, 4, 63, 63), gen, torch.float32))
+    shape = (1, 1, 256, 256)
+    assert small.plan(shape).method == "direct" and small.chosen_method(shape) == "overlap-add-direct"
+    assert large.plan(shape).method == "fft"
+    text = large.explain(shape)
+    assert "overlap-add" in text and "fft" in text and "ms" in text and "FFT size" in text
+    forced = SpatiallyVaryingBlur(_rand((4, 4, 3, 3), gen, torch.float32), method="fft")
+    assert forced.plan(shape).method == "fft" and "forced" in forced.explain(shape)
+
+
+# ----------------------------------------------------------------------------- utilities
+def test_adjoint_test_detects_wrong_adjoint():
+    class Wrong:
+        def __call__(self, x):
+            return spatially_varying_blur(x, k, "reflect")
+
+        def adjoint(self, y):
+            return spatially_varying_blur(y, k, "reflect")  # forward, not transpose
+
+    k = torch.rand(2, 2, 5, 5, dtype=torch.float64)
+    assert adjoint_test(Wrong(), (1, 1, 8, 8), generator=torch.Generator().manual_seed(0)) > 1e-3
+
+
+def test_operator_norm_of_normalised_nonnegative_circular_blur_is_one():
+    gen = torch.Generator().manual_seed(18)
+    k = _rand((1, 1, 5, 5), gen)
+    k = k / k.sum()
+    op = SpatiallyVaryingBlur(k.expand(2, 2, 5, 5).clone(), "circular")
+    # circular convolution with a nonnegative kernel of unit sum has ||A|| = |K̂(0)| = 1
+    est = operator_norm(op, (1, 1, 16, 16), n_iter=200, tol=1e-10, generator=gen, dtype=torch.float64)
+    assert abs(est - 1.0) < 1e-3
+    # and a general field: the estimate matches the largest singular value of the matrix
+    k2 = _rand((2, 2, 3, 3), gen)
+    op2 = SpatiallyVaryingBlur(k2, "reflect")
+    eye = torch.eye(36, dtype=torch.float64).view(-1, 1, 6, 6)
+    smax = torch.linalg.matrix_norm(op2(eye).view(36, 36), ord=2)
+    est2 = operator_norm(op2, (1, 1, 6, 6), n_iter=500, tol=1e-12, generator=gen, dtype=torch.float64)
+    assert abs(est2 - float(smax)) / float(smax) < 1e-4
+
+
+# ----------------------------------------------------------------------------- validation
+def test_validation_errors_name_parameter_and_shapes():
+    x = torch.rand(2, 3, 8, 8)
+    with pytest.raises(ValueError, match=r"kernels must have shape .*got \(3, 3\)"):
+        SpatiallyVaryingBlur(torch.rand(3, 3))
+    with pytest.raises(TypeError, match="kernels must be a torch.Tensor"):
+        SpatiallyVaryingBlur([[1.0]])
+    with pytest.raises(TypeError, match="kernels must be a floating-point"):
+        SpatiallyVaryingBlur(torch.ones(1, 1, 3, 3, dtype=torch.long))
+    with pytest.raises(ValueError, match="kernels must be finite"):
+        SpatiallyVaryingBlur(torch.full((1, 1, 3, 3), float("nan")))
+    with pytest.raises(ValueError, match=r"boundary must be one of .*'symmetric'"):
+        SpatiallyVaryingBlur(torch.rand(1, 1, 3, 3), boundary="symmetric")
+    with pytest.raises(ValueError, match="window must be one of"):
+        SpatiallyVaryingBlur(torch.rand(1, 1, 3, 3), window="gauss")
+    with pytest.raises(ValueError, match="method must be one of"):
+        SpatiallyVaryingBlur(torch.rand(1, 1, 3, 3), method="fast")
+    with pytest.raises(ValueError, match="overlap must lie in"):
+        SpatiallyVaryingBlur(torch.rand(1, 1, 3, 3), window="cosine", overlap=1.5)
+    with pytest.raises(ValueError, match=r"kernels have 2 channels .* x has C=3; expected kernels with 1 or 3"):
+        spatially_varying_blur(x, torch.rand(2, 1, 1, 3, 3))
+    with pytest.raises(ValueError, match=r"kernels have batch size 4 .* x has B=2; expected kernels with batch size 1 or 2"):
+        spatially_varying_blur(x, torch.rand(4, 3, 1, 1, 3, 3))
+    with pytest.raises(ValueError, match=r"x must have shape \(H, W\), \(C, H, W\) or \(B, C, H, W\)"):
+        spatially_varying_blur(torch.rand(8), torch.rand(1, 1, 3, 3))
+    with pytest.raises(TypeError, match="x must be a floating-point tensor"):
+        spatially_varying_blur(torch.ones(8, 8, dtype=torch.long), torch.rand(1, 1, 3, 3))
+    with pytest.raises(ValueError, match="shape must be"):
+        SpatiallyVaryingBlur(torch.rand(1, 1, 3, 3)).explain((0, 5))
