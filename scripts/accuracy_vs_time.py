@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import textwrap
 import sys
 import threading
 import time
@@ -230,13 +231,18 @@ def pareto(rows: list[dict], tkey: str = "t_total", ekey: str = "err") -> list[d
     return front
 
 
-def recommend(rows: list[dict]) -> tuple[dict, dict]:
-    """Accurate: the cheapest setting within 10 % of the best error; fast: within 2x of it."""
+def recommend(rows: list[dict]) -> tuple[dict, dict, dict]:
+    """Accurate: the cheapest setting within 10 % of the best error; fast: within 2x of it;
+    gaussian: the cheapest Gaussian-model setting within 10 % of the best Gaussian error (the
+    model to rebuild per sample, e.g. in augmentation)."""
     best = min(r["err"] for r in rows)
     front = pareto(rows)
     acc = next(r for r in front if r["err"] <= 1.1 * best)
     fast = next(r for r in front if r["err"] <= 2.0 * best)
-    return acc, fast
+    gauss = [r for r in rows if r["model"] == "gaussian"]
+    gbest = min(r["err"] for r in gauss)
+    cheap = min((r for r in gauss if r["err"] <= 1.1 * gbest), key=lambda r: r["t_total"])
+    return acc, fast, cheap
 
 
 def label(r: dict) -> str:
@@ -270,13 +276,13 @@ def plot(results: list[tuple[list[dict], dict]], path: Path) -> None:
                 label="Pareto front")
         for m, v in info["model_err"].items():
             ax.axhline(v, color="gray", lw=0.8, ls=":")
-            ax.text(min(r["t_total"] for r in rows), v, f" {m} model error",
-                    fontsize=6, va="bottom", color="gray")
+            ax.text(max(r["t_total"] for r in rows), v, f"{m} model error ",
+                    fontsize=6, va="bottom" if m == "gaussian" else "top", ha="right", color="gray")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("time: field build + one forward (ms)")
         ax.set_ylabel("relative L2 error vs per-pixel ray-traced reference")
-        ax.set_title(info["scene"].note, fontsize=7)
+        ax.set_title(textwrap.fill(info["scene"].note, 70), fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
     handles = [plt.Line2D([], [], marker=mk, ls="", color="k", label=m, markerfacecolor="none")
                for m, mk in markers.items()]
@@ -313,14 +319,16 @@ def main(argv: list[str] | None = None) -> int:
             table_rows.append([info["scene"].name, label(r), f"{r['grid'][0]}x{r['grid'][1]}", r["K"], r["window"],
                                r["dtype"], r["distortion"], r["t_build"], r["t_fwd"], r["t_total"], r["mem"],
                                r["err"], r["err_model"], r["err_full"], "*" if id(r) in front else ""])
-        acc, fast = recommend(rows)
+        acc, fast, cheap = recommend(rows)
         sc = info["scene"]
         rec_lines.append(
             f"- **{sc.name}** ({sc.note}): suggested grid {info['suggested'].grid[0]}x{info['suggested'].grid[1]}, "
             f"K={info['suggested'].kernel_size}. Accurate: {describe(acc)} — error {acc['err']:.3g}, "
             f"{acc['t_total']:.0f} ms. Fast: {describe(fast)} — error {fast['err']:.3g}, {fast['t_total']:.0f} ms. "
+            f"Gaussian: {describe(cheap)} — error {cheap['err']:.3g}, {cheap['t_total']:.0f} ms. "
             f"PSF-model error alone (per-pixel): gaussian {info['model_err']['gaussian']:.3g}, skew_normal "
-            f"{info['model_err']['skew_normal']:.3g}; reference's own quadrature error {info['truth_floor']:.1e}."
+            f"{info['model_err']['skew_normal']:.3g}; the reference at half its quadrature density differs by "
+            f"{info['truth_floor']:.1e}."
         )
     table = markdown_table(headers, table_rows)
     elapsed = time.perf_counter() - t_start

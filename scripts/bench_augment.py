@@ -7,6 +7,7 @@ Images per second for batches of 32 RGB images at 256² and 512² (``--quick``: 
 * ``svblur RandomLensBlur``: per-sample lenses (the layer's default ranges: defocus, coma,
   astigmatism, field curvature), p = 1, one batched call (kernels + operator);
 * the same, its two parts timed alone: building the per-sample PSF fields, and the operator;
+* the same with ``window="cosine"`` (the operator's cheaper, approximate interpolation);
 * ``svblur, invariant field``: per-sample defocus + spherical only (one FFT convolution each);
 * kornia ``RandomGaussianBlur`` (kernel 13, σ ∈ [0.1, 2]) and ``RandomMotionBlur``
   (kernel 13, random angle and direction), p = 1;
@@ -39,11 +40,27 @@ from svblur.field import PSFField  # noqa: E402
 from svblur.operator import SpatiallyVaryingBlur  # noqa: E402
 
 
+def good_fft_size(n: int) -> int:
+    """The smallest 2^a 3^b 5^c >= n (a fast FFT length), so the floor is not handicapped."""
+    best = 1 << (n - 1).bit_length()
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            m = p35
+            while m < n:
+                m *= 2
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
 def fft_floor(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     """One invariant linear convolution per image by FFT (kernel ``k`` [B, 1, K, K])."""
     h, w = x.shape[-2:]
     kk = k.shape[-1]
-    ny, nx = h + kk - 1, w + kk - 1
+    ny, nx = good_fft_size(h + kk - 1), good_fft_size(w + kk - 1)
     spec = torch.fft.rfft2(x, s=(ny, nx)) * torch.fft.rfft2(k, s=(ny, nx))
     y = torch.fft.irfft2(spec, s=(ny, nx))
     c = kk // 2
@@ -89,6 +106,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device) -> tuple[l
 
     fld = build_field()
     op = SpatiallyVaryingBlur(fld.kernels, boundary=aug.options.boundary)
+    cosine = RandomLensBlur(p=1.0, window="cosine", generator=torch.Generator().manual_seed(0))
     gauss = KA.RandomGaussianBlur((13, 13), (0.1, 2.0), p=1.0)
     motion = KA.RandomMotionBlur(13, (-90.0, 90.0), (-1.0, 1.0), p=1.0)
     fns = {
@@ -96,6 +114,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device) -> tuple[l
         "svblur RandomLensBlur (per-sample lenses)": lambda: aug(x),
         "  part: per-sample PSF fields (settings + kernels)": build_field,
         "  part: operator (overlap-add)": lambda: op(x),
+        "svblur RandomLensBlur, window='cosine' (cheaper approximation)": lambda: cosine(x),
         "svblur, invariant field (defocus + spherical)": lambda: inv(x),
         "kornia RandomGaussianBlur (K=13)": lambda: gauss(x),
         "kornia RandomMotionBlur (K=13)": lambda: motion(x),
@@ -106,8 +125,15 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device) -> tuple[l
     rows = []
     for name, t in med.items():
         rows.append([f"{size}²", name, b / t, t / b * 1e3, t / floor])
+    total = med["svblur RandomLensBlur (per-sample lenses)"] / floor
+    part_f = med["  part: per-sample PSF fields (settings + kernels)"] / floor
+    part_o = med["  part: operator (overlap-add)"] / floor
+    verdict = "meets" if total <= 4.0 else "misses"
     note = (f"{size}²: svblur chose grid {plan.grid[0]}x{plan.grid[1]}, K={k}, model {plan.model}, operator "
-            f"{plan.path}/{plan.method}; invariant layer: {inv.last_plan.path if inv.last_plan else '?'}")
+            f"{plan.path}/{plan.method} (tiling {op.plan(x.shape).tiling!r}); the invariant layer ran "
+            f"{inv.last_plan.path if inv.last_plan else '?'}. Per-sample lenses cost {total:.2g}× the floor "
+            f"({verdict} the 4× target): the operator alone {part_o:.2g}×, building the {b} per-sample PSF fields "
+            f"{part_f:.2g}×.")
     return rows, note
 
 

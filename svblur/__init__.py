@@ -33,19 +33,28 @@ _EXPORTS: dict[str, str] = {
     "PSFField": "field",
     "FieldSettings": "field",
     "suggest_field_settings": "field",
+    "per_pixel_blur": "field",
+    "traced_blur": "field",
     "SpatiallyVaryingBlur": "operator",
     "spatially_varying_blur": "operator",
     "spatially_varying_blur_adjoint": "operator",
     "adjoint_test": "operator",
     "operator_norm": "operator",
+    "BlurPlan": "operator",
     # restoration and augmentation
     "deconvolve": "deconvolution",
     "DeconvolutionResult": "deconvolution",
     "richardson_lucy": "deconvolution",
     "conjugate_gradient": "deconvolution",
     "total_variation": "deconvolution",
+    "estimate_noise_sigma": "deconvolution",
     "RandomLensBlur": "augmentation",
     "LensBlur": "augmentation",
+    "lens_blur": "augmentation",
+    "blur_sizes_to_lens": "augmentation",
+    "lens_blur_sizes": "augmentation",
+    "LensParameterSampler": "augmentation",
+    "VirtualCamera": "augmentation",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

@@ -39,14 +39,14 @@ UNITS: dict[str, str] = {
     "f_number": "",
 }
 #: Hard validity bounds on magnitudes: beyond them the kernels get huge (blur sizes) or the
-#: radial distortion map stops being monotonic (barrel distortion below -33 %).
+#: distortion warp leaves its validity range (PSFField allows |E θ²| <= 0.1, i.e. 10 % at the corner).
 LIMITS: dict[str, tuple[float, float]] = {
     "defocus": (-64.0, 64.0),
     "spherical": (-64.0, 64.0),
     "coma": (-64.0, 64.0),
     "astigmatism": (-64.0, 64.0),
     "field_curvature": (-64.0, 64.0),
-    "distortion": (-30.0, 30.0),
+    "distortion": (-10.0, 10.0),
     "f_number": (0.5, 64.0),
 }
 

@@ -292,21 +292,29 @@ def _unpad_columns(xd: Tensor, p: DevicePlan) -> Tensor:
     return out.index_add_(-1, p.src_x, xd)
 
 
+def _gather_rows(xd: Tensor, rows: Tensor, weight_y: Tensor, p: DevicePlan, pad_to: tuple[int, int] | None) -> Tensor:
+    """Windowed pair patches of the pair rows ``rows`` (flat image rows, ``Pc * Ly``) from the
+    column-padded image ``xd`` -> ``[N, Pc, Px, Ly, Lx]`` (or zero-padded to ``pad_to``)."""
+    n = xd.shape[0]
+    pc, ly = weight_y.shape[:2]
+    px, lx = p.ax.weight.shape
+    r = xd.index_select(-2, rows).view(n, pc, ly, -1) * weight_y
+    if pad_to is None:
+        buf = r.new_empty(n, pc, px, ly, lx)
+    else:
+        buf = r.new_zeros(n, pc, px, *pad_to)
+    for j, s in enumerate(p.start_x):
+        buf[:, :, j, :ly, :lx] = r[..., s : s + lx] * p.weight_x[j]
+    return buf
+
+
 def gather_pairs(x: Tensor, p: DevicePlan, pad_to: tuple[int, int] | None = None) -> Tensor:
     """``[N, H, W]`` image -> ``[N, Py, Px, Ly, Lx]`` windowed pair patches.
 
     With ``pad_to = (My, Mx)`` the patches are written into a zero buffer
     ``[N, Py, Px, My, Mx]`` (the FFT's zero padding, without a second copy).
     """
-    n = x.shape[0]
-    py, ly = p.ay.weight.shape
-    px, lx = p.ax.weight.shape
-    rows = _pad_columns(x, p).index_select(-2, p.gather_y).view(n, py, ly, -1) * p.weight_y
-    my, mx = pad_to if pad_to is not None else (ly, lx)
-    buf = rows.new_zeros(n, py, px, my, mx) if pad_to is not None else rows.new_empty(n, py, px, ly, lx)
-    for j, s in enumerate(p.start_x):
-        buf[:, :, j, :ly, :lx] = rows[..., s : s + lx] * p.weight_x[j]
-    return buf
+    return _gather_rows(_pad_columns(x, p), p.gather_y, p.weight_y, p, pad_to)
 
 
 def gather_pairs_adjoint(z: Tensor, p: DevicePlan) -> Tensor:
@@ -353,14 +361,14 @@ def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int) -> Tensor:
     return torch.fft.rfft2(kernels, s=(n_out_y, n_out_x))
 
 
-def _spectrum_product(f: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
-    """Pair spectra ``[N, Py, Px, Fy, Fx]`` times their node spectra, summed per segment.
+def _spectrum_product(f: Tensor, spec: Tensor, my: int, mx: int, b: int, c: int) -> Tensor:
+    """Pair spectra ``[N, gy·my, gx·mx, Fy, Fx]`` times their node spectra ``[kb, kc, gy, gx,
+    Fy, Fx]``, summed per segment -> ``[N, gy + my − 1, gx + mx − 1, Fy, Fx]``.
 
     Pairs are node-major and pair ``(n, δ)`` belongs to segment ``n + δ`` (interval tiling,
     ``m = 2``) or ``n`` (node tiling, ``m = 1``): the sum is ``m_y · m_x`` shifted slice adds.
     """
-    gy, my = p.ay.n_nodes, p.ay.m
-    gx, mx = p.ax.n_nodes, p.ax.m
+    gy, gx = spec.shape[2:4]
     fv = f.view(b, c, gy, my, gx, mx, *f.shape[-2:])
     if my == 1 and mx == 1:
         return (fv[:, :, :, 0, :, 0] * spec).view(b * c, gy, gx, *f.shape[-2:])
@@ -371,14 +379,13 @@ def _spectrum_product(f: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int) ->
     return out.view(b * c, *out.shape[2:])
 
 
-def _spectrum_product_adjoint(seg: Tensor, cs: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+def _spectrum_product_adjoint(seg: Tensor, cs: Tensor, my: int, mx: int, b: int, c: int) -> Tensor:
     """Transpose of :func:`_spectrum_product`: segment spectra -> pair spectra.
 
     ``cs`` is the *conjugate* of the node spectra (materialised: a lazily conjugated view
     makes the product several times slower).
     """
-    gy, my = p.ay.n_nodes, p.ay.m
-    gx, mx = p.ax.n_nodes, p.ax.m
+    gy, gx = cs.shape[2:4]
     sv = seg.view(b, c, *seg.shape[1:])
     if my == 1 and mx == 1:
         return (sv * cs).view(b * c, gy, gx, *seg.shape[-2:])
@@ -389,34 +396,77 @@ def _spectrum_product_adjoint(seg: Tensor, cs: Tensor, p: DevicePlan, b: int, c:
     return out.view(b * c, gy * my, gx * mx, *seg.shape[-2:])
 
 
-def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+def _row_chunks(n_nodes: int, rows_per_chunk: int | None) -> list[tuple[int, int]]:
+    step = n_nodes if not rows_per_chunk else max(1, min(n_nodes, rows_per_chunk))
+    return [(n0, min(n_nodes, n0 + step)) for n0 in range(0, n_nodes, step)]
+
+
+def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
     """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec`` from :func:`kernel_spectra`.
 
     Each windowed pair patch is zero-padded to the FFT size ``>= L + K - 1`` (so the circular
     convolution is the linear one), multiplied by its node's spectrum, summed per segment in
-    the Fourier domain (one inverse FFT per segment) and overlap-added.
+    the Fourier domain (one inverse FFT per segment) and overlap-added. ``rows_per_chunk``
+    node rows are processed at a time (bounded memory); a segment shared by two chunks gets
+    two partial inverse FFTs, which add up by linearity.
     """
-    ny, nx = p.ay.n_out, p.ax.n_out
-    buf = gather_pairs(x, p, pad_to=(ny, nx))
-    f = torch.fft.rfft2(buf)
-    del buf
-    seg = _spectrum_product(f, spec, p, b, c)
-    del f
-    z = torch.fft.irfft2(seg, s=(ny, nx))
-    return overlap_add(z, p.out_y, p.out_start_x, p.ax, p.ay.n_image)
+    n, h, _ = x.shape
+    ay, ax = p.ay, p.ax
+    my, ly, ny, nx = ay.m, ay.length, ay.n_out, ax.n_out
+    xd = _pad_columns(x, p)
+    size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
+    out = x.new_zeros(n, h + 1, ax.n_image)
+    for n0, n1 in _row_chunks(ay.n_nodes, rows_per_chunk):
+        rows = p.gather_y[n0 * my * ly : n1 * my * ly]
+        buf = _gather_rows(xd, rows, p.weight_y[n0 * my : n1 * my], p, (ny, nx))
+        f = torch.fft.rfft2(buf)
+        del buf
+        seg = _spectrum_product(f, spec[:, :, n0:n1], my, ax.m, b, c)
+        del f
+        z = torch.fft.irfft2(seg, s=(ny, nx))  # [N, Ts, Tx, ny, nx]
+        del seg
+        ts = z.shape[1]
+        cols = z.new_zeros(n, ts, ny, size)
+        for j, s0 in enumerate(p.out_start_x):
+            cols[..., s0 : s0 + nx] += z[:, :, j]
+        del z
+        cols = cols[..., ax.shift : ax.shift + ax.n_image].reshape(n, ts * ny, ax.n_image)
+        out.index_add_(-2, p.out_y[n0 * ny : (n0 + ts) * ny], cols)
+    return out[:, :h]
 
 
-def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int) -> Tensor:
+def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
     """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of the node spectra
     (circular correlation), and every gather is replaced by its scatter, in reverse order."""
-    ny, nx = p.ay.n_out, p.ax.n_out
-    z = overlap_add_adjoint(y, p.out_y, p.out_start_x, p.ax, p.ay.n_segments, nx)
-    f = torch.fft.rfft2(z)
-    del z
-    f = _spectrum_product_adjoint(f, cspec, p, b, c)
-    pairs = torch.fft.irfft2(f, s=(ny, nx))
-    del f
-    return gather_pairs_adjoint(pairs, p)
+    n = y.shape[0]
+    ay, ax = p.ay, p.ax
+    my, ly, ny, nx = ay.m, ay.length, ay.n_out, ax.n_out
+    px, lx = ax.n_pairs, ax.length
+    size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
+    yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))  # crop transposes; dummy row
+    xd = y.new_zeros(n, ay.n_image, ax.n_dom + lx)
+    for n0, n1 in _row_chunks(ay.n_nodes, rows_per_chunk):
+        ts = (n1 - n0) + my - 1
+        rows = yp.index_select(-2, p.out_y[n0 * ny : (n0 + ts) * ny]).view(n, ts, ny, size)
+        z = rows.new_empty(n, ts, len(p.out_start_x), ny, nx)
+        for j, s0 in enumerate(p.out_start_x):
+            z[:, :, j] = rows[..., s0 : s0 + nx]
+        del rows
+        f = torch.fft.rfft2(z)
+        del z
+        f = _spectrum_product_adjoint(f, cspec[:, :, n0:n1], my, ax.m, b, c)
+        # inverse FFT by axes, dropping the rows beyond Ly before the (slow) real inverse
+        pairs = torch.fft.ifft(f, dim=-2)[..., :ly, :]
+        del f
+        pairs = torch.fft.irfft(pairs, n=nx, dim=-1)  # [N, Pc, Px, Ly, nx]
+        pc = pairs.shape[1]
+        cols = pairs.new_zeros(n, pc, ly, ax.n_dom + lx)
+        for j, s0 in enumerate(p.start_x):
+            cols[..., s0 : s0 + lx] += pairs[:, :, j, :, :lx] * p.weight_x[j]
+        del pairs
+        cols = (cols * p.weight_y[n0 * my : n1 * my]).view(n, pc * ly, -1)
+        xd.index_add_(-2, p.gather_y[n0 * my * ly : n1 * my * ly], cols)
+    return _unpad_columns(xd, p)
 
 
 # ----------------------------------------------------------------------------- direct path

@@ -32,15 +32,12 @@ from torch import Tensor, nn
 from kornia.augmentation import IntensityAugmentationBase2D
 
 from ._checks import check_choice, check_positive_int, require_finite_float, to_bchw
-from ._lens_params import (
+from ._lens_params import (  # noqa: F401 - lens_blur_sizes is re-exported
     EFFECTS,
-    LIMITS,
-    UNITS,
     EffectDistribution,
     LensParameterSampler,
     VirtualCamera,
     blur_sizes_to_lens,
-    corner_radius_px,
     lens_blur_sizes,
 )
 from .optics import LENS_FIELDS, Lens
@@ -282,10 +279,27 @@ def _fast_settings(lens_ps: Lens, per_sample: bool, image_size: tuple[int, int],
     def per_row(t: Tensor) -> Tensor:
         return t.reshape(n_rows, -1).amax(-1) if per_sample else t.reshape(1, -1).amax(-1)
 
-    base = eval_at(lattice(9, H), lattice(9, W))
-    reach, ext = reach_and_extent(base)
+    # every grid candidate's nodes, cell midpoints and the borders, plus a 9x9 lattice: one
+    # closed-form evaluation of the moments on the union, then index per candidate
+    cands = []
+    for gy in range(1, min(opts.max_grid, H) + 1) if opts.grid is None else []:
+        gx = min(W, max(1, round(gy * W / H)))
+        nr = (torch.arange(gy, dtype=torch.float64) + 0.5) * (H / gy) - 0.5
+        nc = (torch.arange(gx, dtype=torch.float64) + 0.5) * (W / gx) - 0.5
+        pr = torch.unique(torch.cat([nr, (nr[1:] + nr[:-1]) / 2, torch.tensor([0.0, H - 1.0])]))
+        pc = torch.unique(torch.cat([nc, (nc[1:] + nc[:-1]) / 2, torch.tensor([0.0, W - 1.0])]))
+        cands.append(((gy, gx), nr, nc, pr, pc))
+    all_r = torch.unique(torch.cat([lattice(9, H)] + [t for c in cands for t in (c[1], c[3])]))
+    all_c = torch.unique(torch.cat([lattice(9, W)] + [t for c in cands for t in (c[2], c[4])]))
+    mom = eval_at(all_r, all_c)
+    reach, ext = reach_and_extent(mom)
     reach_row, ext_all = per_row(reach), float(ext.max())
     identity = (reach_row < opts.identity_radius) if opts.identity_radius > 0 else torch.zeros_like(reach_row, dtype=torch.bool)
+
+    def pick(rows: Tensor, cols: Tensor) -> tuple[Tensor, ...]:
+        ir = torch.searchsorted(all_r, rows).to(mom[0].device)
+        ic = torch.searchsorted(all_c, cols).to(mom[0].device)
+        return tuple(t.index_select(-2, ir).index_select(-1, ic) for t in mom)
 
     reasons = []
     err = 0.0
@@ -296,16 +310,9 @@ def _fast_settings(lens_ps: Lens, per_sample: bool, image_size: tuple[int, int],
         grid, met = (1, 1), False
         # rows that are blurred decide the grid; identity rows are not blurred at all
         keep = ~identity
-        for gy in range(1, min(opts.max_grid, H) + 1):
-            gx = min(W, max(1, round(gy * W / H)))
-            nr = (torch.arange(gy, dtype=torch.float64) + 0.5) * (H / gy) - 0.5
-            nc = (torch.arange(gx, dtype=torch.float64) + 0.5) * (W / gx) - 0.5
-            pr = torch.unique(torch.cat([nr, (nr[1:] + nr[:-1]) / 2, torch.tensor([0.0, H - 1.0])]))
-            pc = torch.unique(torch.cat([nc, (nc[1:] + nc[:-1]) / 2, torch.tensor([0.0, W - 1.0])]))
-            node = eval_at(nr, nc)
-            true = eval_at(pr, pc)
-            _, e_p = reach_and_extent(true)
-            ext_all = max(ext_all, float(e_p.max()))
+        for grid, nr, nc, pr, pc in cands:
+            node = pick(nr, nc)
+            true = pick(pr, pc)
             ox, oy, s20, s11, s02 = node
             mx, my = _bilinear(ox, pr, pc, nr, nc), _bilinear(oy, pr, pc, nr, nc)
             e20 = _bilinear(s20 + ox * ox, pr, pc, nr, nc) - mx * mx
@@ -317,7 +324,6 @@ def _fast_settings(lens_ps: Lens, per_sample: bool, image_size: tuple[int, int],
             e_cov = torch.sqrt((e20 - t20) ** 2 + 2 * (e11 - t11) ** 2 + (e02 - t02) ** 2) / ref
             e_all = per_row(torch.maximum(e_mean, e_cov))
             err = float(e_all[keep.to(e_all.device)].max()) if bool(keep.any()) else 0.0
-            grid = (gy, gx)
             if err <= opts.tolerance:
                 met = True
                 break
@@ -551,11 +557,6 @@ class _MetaShape:
         self.shape = t.shape
         self.device = torch.device("cpu")
         self.dtype = torch.float32
-
-    def index_select(self, dim: int, idx: Tensor) -> "_MetaShape":
-        s = list(self.shape)
-        s[dim] = idx.numel()
-        return _MetaShape(torch.empty(s, device="meta"))
 
 
 def _shape4(shape: Sequence[int]) -> tuple[int, int, int, int]:
@@ -865,7 +866,9 @@ class RandomLensBlur(IntensityAugmentationBase2D):
     camera : VirtualCamera, optional
         Geometry for the sizes (pixel pitch, field angle, wavelength).
     model, boundary, grid, kernel_size, tolerance, max_grid, max_kernel_size, identity_radius, window, psf_kwargs
-        As for :func:`lens_blur`.
+        As for :func:`lens_blur`, except the defaults ``tolerance=0.25``, ``max_grid=4`` and
+        ``psf_kwargs={"supersample": 4}`` (this layer runs every training step: speed first;
+        see ``docs/augmentation.md`` for what ``max_grid`` does at the corners).
     generator : torch.Generator, optional
         Source of every random draw (the ``p`` gate and the parameters). ``None``: torch's
         default CPU generator (reproducible under ``torch.manual_seed``).
@@ -933,6 +936,10 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         same_on_batch: bool = False,
         keepdim: bool = False,
     ) -> None:
+        if psf_kwargs is None:
+            # a fixed 4x4 sub-pixel integration: within 0.3 % of the 8x8 rendering at the peak for
+            # the default ranges, and cheaper than the per-kernel automatic choice (up to 8x8)
+            psf_kwargs = {"supersample": 4}
         p = require_finite_float("p", p)
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"p must lie in [0, 1], got {p}")

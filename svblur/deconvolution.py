@@ -70,7 +70,7 @@ Callback = Callable[[int, Tensor, dict], "bool | None"]
 # Empirical default weights, calibrated by scripts/bench_deconv.py (docs/deconvolution.md):
 # total_variation uses lambda = _TV_WEIGHT_PER_SIGMA * sigma (sigma given or estimated), and
 # richardson_lucy's optional TV term is dimensionless.
-_TV_WEIGHT_PER_SIGMA = 0.25
+_TV_WEIGHT_PER_SIGMA = 0.1
 _TV_WEIGHT_FLOOR = 1e-4
 
 
@@ -131,6 +131,9 @@ class _CountingOperator:
             )
         self.raw = op
         self.calls = 0
+        kernels = getattr(op, "kernels", None)
+        if isinstance(kernels, Tensor):  # lets svblur.operator_norm find the device
+            self.kernels = kernels
 
     def __call__(self, x: Tensor) -> Tensor:
         self.calls += 1
@@ -326,17 +329,20 @@ def _power_norm(A: Any, x_like: Tensor, *, n_iter: int = 30, tol: float = 1e-4, 
 
 
 def _operator_norm(A: _CountingOperator, x_like: Tensor) -> float:
-    """||A||_2, preferring svblur.operator_norm when it exists and accepts the operator."""
-    try:  # the operator module is a sibling owned by another part of the library
-        from .operator import operator_norm  # type: ignore[attr-defined]
-    except ImportError:
-        operator_norm = None
-    if operator_norm is not None:
-        try:
-            value = float(operator_norm(A, tuple(x_like.shape), n_iter=30, tol=1e-4))
+    """||A||_2 by power iteration from a fixed seed (so repeated solves agree).
+
+    Uses ``svblur.operator_norm`` for operators that carry their ``kernels`` (it places its
+    start vector on their device); any other operator gets the generic private estimate.
+    """
+    if isinstance(getattr(A.raw, "kernels", None), Tensor):
+        try:  # sibling module, torch only
+            from .operator import operator_norm
+
+            gen = torch.Generator(device="cpu").manual_seed(0)
+            value = float(operator_norm(A, tuple(x_like.shape), n_iter=30, tol=1e-4, generator=gen, dtype=x_like.dtype))
             if math.isfinite(value) and value > 0:
                 return value
-        except Exception:  # noqa: BLE001 - any failure falls back to the generic estimate
+        except (ImportError, TypeError, ValueError, RuntimeError):
             pass
     return _power_norm(A, x_like)
 
@@ -839,11 +845,13 @@ def total_variation(
     ``algorithm="pdhg"``: Chambolle--Pock on :math:`K = [A; \nabla]` with
     :math:`F(Ax, \nabla x) = \tfrac12\|Ax - y\|^2 + \lambda\|\nabla x\|_{2,1}`,
     :math:`G = \iota_C`, steps :math:`\tau\sigma = 0.99^2/(L + 8)` with the ratio
-    :math:`\tau/\sigma = 0.4\,\overline{|y|}/\lambda` (clipped to [1, 300]²), over-relaxation 1. Also two operator applications per iteration, but only :math:`O(1/k)`; kept as a
-    reference and for callers who want an exactly known algorithm without inner solves.
+    :math:`\tau/\sigma = 0.4\,\overline{|y|}/\lambda` (clipped to [1, 300]²),
+    over-relaxation 1. Also two operator applications per iteration, but only :math:`O(1/k)`:
+    on the test problems it needs about 4-10x more iterations than FISTA for the same
+    objective. Kept as a reference and for callers who want a method without inner solves.
     See docs/deconvolution.md for the measured comparison.
 
-    Weight rule (``weight=None``): :math:`\lambda = 0.25\,\sigma` (floored at 1e-4), with
+    Weight rule (``weight=None``): :math:`\lambda = 0.1\,\sigma` (floored at 1e-4), with
     :math:`\sigma` = ``noise_sigma`` or the MAD estimate (:func:`estimate_noise_sigma`),
     calibrated on the benchmark images (docs/deconvolution.md); ``weight="discrepancy"``
     instead searches :math:`\lambda` with :math:`\|Ax_\lambda - y\| = \sigma\sqrt N` (8 solves

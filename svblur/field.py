@@ -1,5 +1,9 @@
 """The PSF field: lens PSF kernels sampled at a grid of nodes across the image.
 
+Also the grid-free references of the blur model: :func:`per_pixel_blur` (every source pixel
+with its own ``psf_kernel``) and :func:`traced_blur` (every source pixel's rays traced and
+splatted where they land).
+
 A :class:`PSFField` turns a :class:`~svblur.optics.Lens` and a sensor description (image size,
 pixel pitch, optical axis) into the node kernels that
 :class:`~svblur.operator.SpatiallyVaryingBlur` interpolates. It chooses nothing silently: the
@@ -23,8 +27,11 @@ distortion part is ``d(s) = −E M² |s|²/Z2² · s``, a radial remap of the wh
 reach many pixels at the field edge. Spreading it through the kernels would need large kernels
 for a pure displacement, so by default (``distortion="warp"``) the kernels exclude it and
 :meth:`PSFField.warp` applies it as a geometric remap (``grid_sample``): the output pixel
-``q`` takes the scene at ``s = D⁻¹(q)``, and the node kernel at ``q`` is the PSF of ``s``
-rendered about ``q``. With ``E = 0`` the warp is the identity and does no work.
+``q`` takes the scene at ``s = D⁻¹(q)`` times the area ratio ``1/det ∂D/∂s`` (flux is kept, as
+in the per-pixel model), and the node kernel at ``q`` is the PSF of ``s`` rendered about ``q``.
+With ``E = 0`` the warp is the identity and does no work. The bilinear remap adds up to
+0.25 px² of variance and, with the zero boundary, does not blur back light that the distortion
+moves out of the frame (``docs/field.md``).
 ``distortion="kernel"`` keeps the shift inside the kernels (exact in the blur model, but the
 kernels must be large enough to hold it).
 
@@ -44,8 +51,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field as dataclass_field
-from typing import Any, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F_nn
@@ -325,16 +332,20 @@ def _moments_px(lens: Lens, sx: Tensor, sy: Tensor, pixel_pitch: float, k: Tenso
     return ox, oy, m.mu20 / p**2, m.mu11 / p**2, m.mu02 / p**2
 
 
-def _bilinear_weights(pos: Tensor, nodes: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Lower node index, upper node index and upper weight of each position (clamped beyond the ends)."""
+def _bilinear_matrix(pos: Tensor, nodes: Tensor) -> Tensor:
+    """``[P, n]`` weights of the operator's bilinear (hat) interpolation at ``pos``, constant beyond the ends."""
     n = nodes.numel()
     if n == 1:
-        z = torch.zeros_like(pos, dtype=torch.long)
-        return z, z, torch.zeros_like(pos)
+        return torch.ones(pos.numel(), 1, dtype=pos.dtype)
     step = nodes[1] - nodes[0]
     t = ((pos - nodes[0]) / step).clamp(0, n - 1)
     lo = t.floor().long().clamp(max=n - 2)
-    return lo, lo + 1, t - lo.to(t.dtype)
+    w = t - lo.to(t.dtype)
+    m = torch.zeros(pos.numel(), n, dtype=pos.dtype)
+    rows = torch.arange(pos.numel())
+    m[rows, lo] = 1 - w
+    m[rows, lo + 1] += w
+    return m
 
 
 def _interpolation_error(lens_e: Lens, image_size, grid, axis, pixel_pitch, k_e, distortion) -> tuple[float, tuple[float, float]]:
@@ -363,14 +374,10 @@ def _interpolation_error(lens_e: Lens, image_size, grid, axis, pixel_pitch, k_e,
     # probe moments [..., Py, Px]
     py_, px_ = torch.meshgrid(pr - ar, pc - ac, indexing="ij")
     true = _moments_px(lens_e, *_source_points(k_e, px_, py_, distortion), pixel_pitch, k_e, distortion)
-    r0, r1, wr = _bilinear_weights(pr, rows)
-    c0, c1, wc = _bilinear_weights(pc, cols)
+    wr, wc = _bilinear_matrix(pr, rows), _bilinear_matrix(pc, cols)
 
-    def interp(v: Tensor) -> Tensor:
-        v = torch.broadcast_to(v, node[0].shape)
-        top = v[..., r0, :][..., c0] * (1 - wc) + v[..., r0, :][..., c1] * wc
-        bot = v[..., r1, :][..., c0] * (1 - wc) + v[..., r1, :][..., c1] * wc
-        return top * (1 - wr[:, None]) + bot * wr[:, None]
+    def interp(v: Tensor) -> Tensor:  # separable: [Py, gy] @ v[..., gy, gx] @ [gx, Px]
+        return wr @ torch.broadcast_to(v, node[0].shape) @ wc.T
 
     ox, oy, s20, s11, s02 = node
     mx, my = interp(ox), interp(oy)
@@ -418,7 +425,8 @@ def suggest_field_settings(
     (odd, ≥ 3, ≤ ``max_kernel_size``; capping is stated in the reason).
 
     Grid: the smallest grid (gy from 1 to ``max_grid``, gx the nearest count giving square
-    cells) whose bilinear interpolation of the node PSFs keeps the first and second moments at
+    cells; found by a galloping search and bisection, which assumes the error falls with the
+    grid, as it does in practice) whose bilinear interpolation of the node PSFs keeps the first and second moments at
     every probe (nodes, cell midpoints, image borders) within ``tolerance`` of the model's:
     centroid error ≤ tolerance·σ and covariance error ≤ tolerance·σ² (see
     ``_interpolation_error``; exact for the interpolated kernels' moments). A field that does
@@ -461,6 +469,7 @@ def suggest_field_settings(
     given_grid = None if grid is None else _check_grid(grid, image_size)
     given_k = None if kernel_size is None else check_positive_int("kernel_size", kernel_size)
     H, W = image_size
+    lens = lens.detach().to("cpu")  # a few thousand probe points: CPU, no graph (settings are ints)
     lens_e = _lens_with_trailing_dims(lens, 2)
     k_e = distortion_coefficient(lens, pixel_pitch).reshape(tuple(lens.batch_shape) + (1, 1))
     _check_warp_range(k_e, image_size, axis_rc, distortion)
@@ -516,14 +525,41 @@ def suggest_field_settings(
         err, where = _interpolation_error(lens_e, image_size, g, axis_rc, pixel_pitch, k_e, distortion)
         g_reason = f"grid {g[0]}x{g[1]} given by the caller (interpolated-moment error {err:.3g})"
     else:
-        g, err, where, met = (1, 1), float("inf"), (0.0, 0.0), False
-        for gy in range(1, min(max_grid, H) + 1):
-            gx = min(W, max(1, round(gy * W / H)))
-            err, where = _interpolation_error(lens_e, image_size, (gy, gx), axis_rc, pixel_pitch, k_e, distortion)
-            g = (gy, gx)
-            if err <= tolerance:
-                met = True
+        cache: dict[int, tuple[float, tuple[float, float]]] = {}
+
+        def grid_of(gy: int) -> tuple[int, int]:
+            return gy, min(W, max(1, round(gy * W / H)))
+
+        def error_of(gy: int) -> float:
+            if gy not in cache:
+                cache[gy] = _interpolation_error(lens_e, image_size, grid_of(gy), axis_rc, pixel_pitch, k_e, distortion)
+            return cache[gy][0]
+
+        # Galloping search, then bisection: the border (clamped) zone makes the error about first
+        # order in the node spacing, so gy·err/tolerance predicts the next candidate.
+        g_max = min(max_grid, H)
+        lo, hi = 0, None  # lo: largest gy known to fail (0: none), hi: smallest known to pass
+        gy = 1
+        while True:
+            e = error_of(gy)
+            if e <= tolerance:
+                hi = gy
                 break
+            lo = gy
+            if gy >= g_max:
+                break
+            gy = min(g_max, max(gy + 1, math.ceil(gy * e / tolerance)))
+        met = hi is not None
+        if met:
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if error_of(mid) <= tolerance:
+                    hi = mid
+                else:
+                    lo = mid
+            gy = hi
+        g = grid_of(gy)
+        err, where = cache[gy]
         if g == (1, 1) and met:
             g_reason = f"grid 1x1: the PSF does not vary across the image (moment error {err:.3g} ≤ {tolerance:g})"
         elif met:

@@ -45,14 +45,29 @@ BOUNDARIES = _oa.BOUNDARIES
 WINDOWS = _oa.WINDOWS
 METHODS = ("auto", "fft", "direct")
 
-# Cost model constants, seconds per unit, measured on a 2-core x86 CPU with torch 2.13
-# (scripts/bench_operator.py --calibrate re-measures them). Only their ratio matters for
-# the choice; the absolute values make explain()'s estimates readable.
-_SEC_PER_FFT_FLOP = 1.0e-9  # per n·log2(n) of a real 2-D FFT of n points
-_SEC_PER_MAC_DIRECT = 0.25e-9  # per multiply-add of the depthwise convolution
-_SEC_PER_ELEMENT = 1.5e-9  # per element touched by gather, spectrum product, overlap-add
-# Samples are processed in chunks whose pair buffers take about this many bytes.
-_CHUNK_BYTES = 16 * 2**20
+# Cost model constants, seconds per unit, fitted to single-thread CPU times on a 2-core x86
+# (AVX-512, MKL FFT) with torch 2.13. Only their ratios matter for the choice; the absolute
+# values make explain()'s estimates readable. MKL's complex-to-real transform is ~2.5x slower
+# than the real-to-complex one, which is why the adjoint (4·g² inverse transforms) costs more
+# than the forward (4·g² forward transforms).
+_SEC_PER_R2C = 0.15e-9  # per n·log2(n) of a real-to-complex 2-D FFT of n points
+_SEC_PER_C2R = 0.40e-9  # per n·log2(n) of a complex-to-real 2-D FFT
+_SEC_PER_MAC_DIRECT = 0.06e-9  # per multiply-add of the depthwise (transposed) convolution
+_SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, overlap-add
+_SEC_PER_ELEMENT_DIRECT = 2.0e-9  # the same on the direct path (patch layouts for conv)
+# Samples (or node rows of one sample) are processed in chunks whose pair buffers take about
+# this many bytes: the working set stays in cache (measured: 4 MiB chunks run ~25% faster than
+# 16 MiB ones on the development CPU) and the peak memory is a small multiple of the image.
+_CHUNK_BYTES = 4 * 2**20
+# With the interval tiling a segment row shared by two row chunks is inverse-transformed twice;
+# a floor on the node rows per chunk bounds that overhead (1: measured, cache locality wins).
+_MIN_ROWS_INTERVAL = 1
+
+
+def _chunk_budget(sample_bytes: int) -> int:
+    """Bytes of pair buffers per chunk (``sample_bytes``: one sample's image, for policies
+    that scale with it; the current one does not)."""
+    return _CHUNK_BYTES
 
 
 # ----------------------------------------------------------------------------- validation
@@ -152,22 +167,33 @@ def _fft_nlogn(ny: int, nx: int) -> float:
     return n * math.log2(max(n, 2))
 
 
-def _estimate(ay: _oa.AxisPlan, ax: _oa.AxisPlan, method: str, nimg: int, nspec: int, ksize: tuple[int, int]) -> tuple[float, int]:
-    """Estimated seconds and peak bytes (per element size 1) of one forward call."""
+def _estimate(
+    ay: _oa.AxisPlan, ax: _oa.AxisPlan, method: str, nimg: int, nspec: int, ksize: tuple[int, int], adjoint: bool = False
+) -> tuple[float, int]:
+    """Estimated seconds and peak working elements of one call (forward, or adjoint).
+
+    FFT: ``P = Py·Px`` pair transforms and ``T = Ty·Tx`` segment transforms of size
+    ``Fy × Fx`` (forward: P real-to-complex, T complex-to-real; adjoint: the reverse), plus
+    ``nspec`` node-spectrum transforms when they are not cached, plus the memory passes.
+    Direct: ``P·Ly·Lx·K²`` multiply-adds plus the patch layouts.
+    """
     py, ly = ay.weight.shape
     px, lx = ax.weight.shape
     ty, tx = ay.n_segments, ax.n_segments
     gathered = py * px * ly * lx
     if method == "fft":
         ny, nx = ay.n_out, ax.n_out
-        ffts = nimg * (py * px + ty * tx) + nspec * ay.n_nodes * ax.n_nodes
-        spec_elems = nimg * py * px * ny * (nx // 2 + 1) * 2
-        sec = _SEC_PER_FFT_FLOP * ffts * _fft_nlogn(ny, nx) + _SEC_PER_ELEMENT * (nimg * gathered + 2 * spec_elems)
-        peak = nimg * py * px * ny * nx + 2 * spec_elems
+        work = _fft_nlogn(ny, nx)
+        n_r2c, n_c2r = (ty * tx, py * px) if adjoint else (py * px, ty * tx)
+        spec_elems = py * px * ny * (nx // 2 + 1) * 2
+        sec = nimg * work * (_SEC_PER_R2C * n_r2c + _SEC_PER_C2R * n_c2r)
+        sec += nspec * ay.n_nodes * ax.n_nodes * work * _SEC_PER_R2C
+        sec += _SEC_PER_ELEMENT * nimg * (gathered + 2 * spec_elems)
+        peak = nimg * (py * px * ny * nx + 2 * spec_elems)
     else:
         my, mx = ay.n_out, ax.n_out
         sec = _SEC_PER_MAC_DIRECT * nimg * gathered * ksize[0] * ksize[1]
-        sec += _SEC_PER_ELEMENT * nimg * (gathered + py * px * my * mx)
+        sec += _SEC_PER_ELEMENT_DIRECT * nimg * (gathered + py * px * my * mx)
         peak = nimg * (gathered + py * px * my * mx)
     return sec, peak
 
@@ -182,6 +208,7 @@ def make_plan(
     info: FieldInfo | None = None,
     spectra_cached: bool = False,
     tiling: str = "auto",
+    adjoint: bool = False,
 ) -> tuple[BlurPlan, Tensor, _oa.AxisPlan | None, _oa.AxisPlan | None]:
     """Choose path, method and tiling for input ``shape``; returns the plan, the (possibly
     reduced) kernels and the two axis plans."""
@@ -217,9 +244,17 @@ def make_plan(
                 continue  # identical plans for a single node
             ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, til, m == "fft")
             ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, til, m == "fft")
-            sec, peak = _estimate(ay, ax, m, nimg, nspec, (k1, k2))
+            sec, peak = _estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint)
             candidates[(m, til)] = (sec, peak, ay, ax)
     (m, chosen_tiling), (sec, peak, ay, ax) = min(candidates.items(), key=lambda kv: kv[1][0])
+    # peak bytes: input and output, plus the chunked working buffers (see _apply)
+    elem = 4 if k6.dtype != torch.float64 else 8
+    work = peak * elem
+    if m == "fft":
+        per_row = work / max(nimg, 1) / max(ay.n_nodes, 1)
+        min_rows = _MIN_ROWS_INTERVAL if ay.m > 1 else 1
+        work = min(work, 3 * max(_chunk_budget(c * h * w * elem), min_rows * per_row))
+    peak = int(2 * nimg * h * w + work / elem)
     alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
     plan = BlurPlan(
@@ -247,11 +282,11 @@ def format_plan(plan: BlurPlan, k6_shape: tuple[int, ...], boundary: str, window
         f"of at most {plan.patch[0]}x{plan.patch[1]} px, {kind} {plan.transform[0]}x{plan.transform[1]}"
     )
     alts = ", ".join(f"{k} {v * 1e3:.3g} ms" for k, v in sorted(plan.est_alternatives.items(), key=lambda kv: kv[1]))
-    lines.append(f"  estimated cost (this CPU's constants): {plan.est_seconds * 1e3:.3g} ms; candidates: {alts}")
+    lines.append(f"  estimated cost (single-thread constants fitted on a 2-core x86 CPU): {plan.est_seconds * 1e3:.3g} ms; candidates: {alts}")
     image_bytes = b * c * h * w * elem
     lines.append(
-        f"  estimated peak working memory: {plan.est_peak_bytes * elem / 2**20:.3g} MiB "
-        f"({plan.est_peak_bytes * elem / max(image_bytes, 1):.2g}x the image)"
+        f"  estimated peak memory (input, output and chunked work buffers): "
+        f"{plan.est_peak_bytes * elem / 2**20:.3g} MiB ({plan.est_peak_bytes * elem / max(image_bytes, 1):.2g}x the image)"
     )
     return "\n".join(lines)
 
@@ -275,7 +310,8 @@ def _apply(
     out_dtype = xb.dtype
     cdtype = _compute_dtype(out_dtype)
     key_cached = spectra is not None
-    plan, kr, ay, ax = make_plan(k6, (b, c, h, w), boundary, window, overlap, method, info, key_cached, tiling)
+    plan, kr, ay, ax = make_plan(k6, (b, c, h, w), boundary, window, overlap, method, info, key_cached, tiling,
+                                 adjoint)
     if plan.path == "identity":
         return x, plan
     xf = xb.to(cdtype)
@@ -290,7 +326,12 @@ def _apply(
     # and this keeps its working set (and the peak memory) a small multiple of one chunk.
     elem = torch.finfo(cdtype).bits // 8
     per_bytes = c * ay.n_pairs * ax.n_pairs * ay.n_out * ax.n_out * elem
-    step = max(1, int(_CHUNK_BYTES // max(per_bytes, 1)))
+    budget = _chunk_budget(c * h * w * elem)
+    step = max(1, int(budget // max(per_bytes, 1)))
+    # one sample over budget: process its node rows in chunks instead
+    row_bytes = per_bytes // max(ay.n_nodes, 1)
+    min_rows = _MIN_ROWS_INTERVAL if ay.m > 1 else 1
+    rows_per_chunk = None if per_bytes <= budget else max(min_rows, int(budget // max(row_bytes, 1)))
     outs = []
     for b0 in range(0, b, step):
         b1 = min(b, b0 + step)
@@ -299,7 +340,7 @@ def _apply(
         if use_fft:
             sp = _spectra(ks, ay, ax, adjoint, None) if per_sample else spec
             fn = _oa.fft_adjoint if adjoint else _oa.fft_forward
-            outs.append(fn(xs, sp, p, b1 - b0, c))
+            outs.append(fn(xs, sp, p, b1 - b0, c, rows_per_chunk))
         else:
             fn = _oa.direct_adjoint if adjoint else _oa.direct_forward
             outs.append(fn(xs, ks, p, b1 - b0, c))
@@ -512,14 +553,15 @@ class SpatiallyVaryingBlur(nn.Module):
     def A_adjoint(self, y: Tensor) -> Tensor:  # noqa: N802 - deepinv's name
         return self.adjoint(y)
 
-    def plan(self, shape: tuple[int, ...] | torch.Size) -> BlurPlan:
-        """The :class:`BlurPlan` (path, method, tiling, estimated cost) for an input shape."""
+    def plan(self, shape: tuple[int, ...] | torch.Size, adjoint: bool = False) -> BlurPlan:
+        """The :class:`BlurPlan` (path, method, tiling, estimated cost) of the forward (or the
+        adjoint) for an input shape."""
         b, c, h, w = _shape4(shape)
         k6 = self._k6()
         _check_batch(k6, b, c)
         self._cache()
         return make_plan(k6, (b, c, h, w), self.boundary, self.window, self.overlap, self.method,
-                         self._info, spectra_cached=True, tiling=self.tiling)[0]
+                         self._info, spectra_cached=True, tiling=self.tiling, adjoint=adjoint)[0]
 
     def chosen_method(self, shape: tuple[int, ...] | torch.Size) -> str:
         """``"identity"``, ``"invariant-fft"``, ``"overlap-add-direct"``, ... for an input shape."""
@@ -529,7 +571,14 @@ class SpatiallyVaryingBlur(nn.Module):
     def explain(self, shape: tuple[int, ...] | torch.Size) -> str:
         """Which path and method run for an input ``shape``, why, and the estimated cost."""
         elem = torch.finfo(self.kernels.dtype).bits // 8
-        return format_plan(self.plan(shape), tuple(self._k6().shape), self.boundary, self.window, elem)
+        text = format_plan(self.plan(shape), tuple(self._k6().shape), self.boundary, self.window, elem)
+        adj = self.plan(shape, adjoint=True)
+        if adj.path != "identity":
+            why = ("; its complex-to-real FFTs are the pair transforms, so it costs more than the forward"
+                   if adj.method == "fft" else "")
+            text += (f"\n  adjoint (exact transpose): {adj.method}, tiling {adj.tiling!r}, "
+                     f"estimated {adj.est_seconds * 1e3:.3g} ms{why}")
+        return text
 
     def extra_repr(self) -> str:
         return (f"kernels={list(self.kernels.shape)}, boundary={self.boundary!r}, window={self.window!r}, "

@@ -129,6 +129,15 @@ class Lens:
     def __setattr__(self, name: str, value: Any) -> None:
         raise AttributeError("Lens is immutable; use lens.replace(field=value)")
 
+    # Pickle / copy (DataLoader workers, deepcopy of modules) rebuild through the constructor.
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return (Lens, tuple(getattr(self, n) for n in LENS_FIELDS))
+
+    def __deepcopy__(self, memo: dict) -> "Lens":
+        import copy
+
+        return Lens(*(copy.deepcopy(getattr(self, n), memo) for n in LENS_FIELDS))
+
     # ------------------------------------------------------------------ derived quantities
     @property
     def device(self) -> torch.device:

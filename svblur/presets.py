@@ -97,9 +97,10 @@ def ir_telescope(defocus: Number | Tensor = 0.0, *, aperture_reading: str = "rad
     ==== ============= ==================================================
 
     With :data:`SENSORS` ``["ir_telescope"]`` (640×512 × 15 µm, θ up to 0.105): in focus the
-    PSF is about 3 µm on axis (below a pixel and the 4.6 µm Airy radius); at ``defocus=0.2`` it
-    is a uniform disk of radius ≈ 107 µm (σ ≈ 3.4 px), symmetric and without visible coma, as
-    the paper describes.
+    geometric PSF has σ ≈ 5 µm (0.35 px) on axis and ≈ 3 µm at the corner, below a pixel and
+    the 4.6 µm Airy radius; at ``defocus=0.2`` it is nearly a uniform disk of radius ≈ 92 µm,
+    σ ≈ 3.2 px on axis to 3.5 px at the corner, symmetric and without visible coma, as the
+    paper describes. Distortion and coma move the corner centroid by ≈ 1.9 px.
     """
     T = _TABLE1
     return Lens.from_thick_lens(

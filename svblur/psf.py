@@ -7,14 +7,14 @@ pixel still lands in the right pixels with the right mass:
   pixel, with the sub-pixel box (variance h²/12, h = 1/s) added to the covariance first. For
   the skew normal this is exact in distribution: an SN plus an independent Gaussian is an SN
   with the same η and Ω + Ψ (``docs/model.md`` §5). ``supersample=None`` picks s per kernel
-  from its narrowest width (s = 1 once σ ≥ 1 px, up to 8), so broad kernels cost one
-  evaluation per pixel.
+  from its narrowest width (s = 1 once σ ≥ 0.75 px, up to 8), so broad kernels cost one
+  evaluation per pixel, and narrow ones are rendered on a small window around their centre.
 * Ray kernels splat each traced ray bilinearly onto an s×s sub-pixel grid and sum per pixel.
 
 Kernels are ``[..., K, K]``; pixel (i, j) sits at offset ``(j − K//2, i − K//2)`` pixels from
 the kernel centre (columns follow x, rows follow y). Each kernel is normalised over its
-support, so it sums to 1. Densities are accumulated in the log domain with a running maximum
-(as in a streaming softmax), so a PSF far off the support never underflows to 0/0.
+support, so it sums to 1. Log-densities are shifted by their per-kernel maximum before
+exponentiation, so a PSF far off the support never underflows to 0/0.
 """
 from __future__ import annotations
 
@@ -47,6 +47,7 @@ __all__ = [
     "PHI_SN",
     "DEFAULT_WAVELENGTH",
     "MAX_SUPERSAMPLE",
+    "PIXEL_INTEGRATION_FLOOR",
 ]
 
 #: Third cumulant of |Z|, Z ~ N(0, 1): κ₃ = √(2/π)(4/π − 1) = 0.2180136 (Eq. 28's φ).
@@ -59,6 +60,8 @@ MAX_SUPERSAMPLE = 8
 #: (h/2)² with h = 1/MAX_SUPERSAMPLE. Always added by :func:`psf_kernel`.
 PIXEL_INTEGRATION_FLOOR = (0.5 / MAX_SUPERSAMPLE) ** 2
 _TWO_OVER_PI = 2.0 / math.pi
+_SQRT_HALF = math.sqrt(0.5)
+_LOG_FLOOR = -80.0
 
 
 # ----------------------------------------------------------------------------- 2x2 helpers
@@ -152,12 +155,15 @@ def _render(
     # -1/2 (a dx² + 2b dx dy + c dy²) as a broadcast sum plus a batched outer product.
     base = (-0.5 * inv_a[:, None] * dx * dx)[:, None, :] + (-0.5 * inv_c[:, None] * dy * dy)[:, :, None]
     logd = torch.baddbmm(base, dy[:, :, None], (-inv_b[:, None] * dx)[:, None, :])  # [N, Ks(y), Ks(x)]
-    logd = logd - logd.detach().amax(dim=(1, 2), keepdim=True)
+    # Shift by the maximum (no underflow to 0/0) and stop at e^-80 of the peak: exp's slow
+    # underflow path costs 10x, and what lies below is negligible in a unit-sum kernel.
+    logd = (logd - logd.detach().amax(dim=(1, 2), keepdim=True)).clamp_min(_LOG_FLOOR)
     if slant is None:
         vals = torch.exp(logd)
     else:
         arg = (slant[:, 0:1] * dx)[:, None, :] + (slant[:, 1:2] * dy)[:, :, None]
-        vals = torch.exp(logd) * torch.special.ndtr(arg)
+        # Φ(z) = erfc(−z/√2)/2: accurate in the lower tail and ~3x faster than ndtr on CPU.
+        vals = torch.exp(logd) * (0.5 * torch.erfc(arg * (-_SQRT_HALF)))
         tot = vals.detach().sum(dim=(1, 2))
         bad = ~(tot > 1e-30)
         if bool(bad.any()):  # the skewed factor underflowed where the Gaussian peaks: log domain
@@ -167,6 +173,9 @@ def _render(
     if s > 1:
         vals = vals.reshape(n, size, s, size, s).sum(dim=(2, 4))
     return vals / vals.sum(dim=(1, 2), keepdim=True)
+
+
+_HALF_WIDTH_CLASSES = (1, 2, 3, 4, 6, 8, 11, 16, 23, 32, 45, 64, 91, 128, 181, 256)
 
 
 def _render_bucketed(
@@ -179,57 +188,64 @@ def _render_bucketed(
     supersample: int | None,
     sharp_var: Tensor,
 ) -> Tensor:
-    """Render N kernels, grouping them by sub-pixel factor (a loop over ≤ 4 factors, not kernels).
+    """Render N kernels in groups of equal sub-pixel factor and window (a loop over groups).
 
-    Within a group, kernels much narrower than the support are rendered on a small window
-    around their location (half-width 5σ_max + 5|η| + 1 px; the mass beyond is < 1e-6) and
-    placed into the K×K support; this keeps sub-pixel (in-focus) PSFs cheap at s = 8.
+    Kernels narrower than the support are rendered on a window around their location
+    (half-width 5σ_max + 5|η|, rounded up to one of ``_HALF_WIDTH_CLASSES``; the mass beyond
+    is < 1e-6) and placed into the K×K support, which keeps sub-pixel PSFs cheap at s = 8.
+    The groups are at most 4 factors × a few width classes, never one per kernel.
     """
     n = mean.shape[0]
+    dev = mean.device
+    out = torch.zeros(n, size, size, dtype=mean.dtype, device=dev)
+    if n == 0:
+        return out
     if supersample is None:
         s_all = _auto_supersample(sharp_var)
-        factors = sorted({int(v) for v in s_all.unique().tolist()}) if n else []
     else:
-        s_all = None
-        factors = [check_positive_int("supersample", supersample)]
-    out = torch.zeros(n, size, size, dtype=mean.dtype, device=mean.device)
+        s_all = torch.full((n,), check_positive_int("supersample", supersample), dtype=torch.int64, device=dev)
     half = size // 2
-    for s in factors:
-        idx = None if s_all is None or len(factors) == 1 else (s_all == s).nonzero(as_tuple=True)[0]
+    box = 1.0 / (12.0 * s_all.to(mean.dtype) ** 2)
+    a, b, c = cov_a + box, cov_b, cov_c + box
+    ia, ib, ic = _inv2(a, b, c)
+    slant = None
+    reach = torch.zeros(n, dtype=torch.float64, device=dev)
+    if eta is not None:
+        # a = Ω⁻¹η / sqrt(1 − ηᵀΩ⁻¹η): the Azzalini slant in unscaled coordinates.
+        wx = ia * eta[:, 0] + ib * eta[:, 1]
+        wy = ib * eta[:, 0] + ic * eta[:, 1]
+        quad = (eta[:, 0] * wx + eta[:, 1] * wy).clamp(max=1.0 - 1e-12)
+        root = torch.sqrt(1.0 - quad)
+        slant = torch.stack((wx / root, wy / root), dim=-1)
+        reach = 5.0 * eta.detach().double().norm(dim=-1)
+    # Window half-width per kernel: pixels within 5σ (+ the SN tail) of the rounded location.
+    _, hi = _sym_eig_min(a.detach().double(), b.detach().double(), c.detach().double())
+    hw_need = torch.ceil(5.0 * torch.sqrt(hi.clamp_min(0.0)) + reach).clamp_min(1.0)
+    classes = torch.tensor(_HALF_WIDTH_CLASSES, dtype=torch.float64, device=dev)
+    hw = classes[torch.searchsorted(classes, hw_need.clamp(max=classes[-1]))].to(torch.int64)
+    centre = torch.round(mean.detach())
+    windowed = (2 * hw + 1 < size) & (centre.abs().amax(-1) <= (half - hw).to(centre.dtype))
+    hw = torch.where(windowed, hw, torch.zeros_like(hw))  # 0 marks "whole support"
+    key = s_all * 1024 + hw
+    keys = key.unique().tolist()
+    for kv in keys:
+        sv, hv = divmod(int(kv), 1024)
+        idx = None if len(keys) == 1 else (key == kv).nonzero(as_tuple=True)[0]
         sel = (lambda t: t) if idx is None else (lambda t: t[idx])
-        box = 1.0 / (12.0 * s * s)
-        a, b, c = sel(cov_a) + box, sel(cov_b), sel(cov_c) + box
-        loc = sel(mean)
-        ia, ib, ic = _inv2(a, b, c)
-        slant = None
-        reach = torch.zeros((), dtype=torch.float64, device=mean.device)
-        if eta is not None:
-            e = sel(eta)
-            # a = Ω⁻¹η / sqrt(1 − ηᵀΩ⁻¹η): the Azzalini slant in unscaled coordinates.
-            wx = ia * e[:, 0] + ib * e[:, 1]
-            wy = ib * e[:, 0] + ic * e[:, 1]
-            quad = (e[:, 0] * wx + e[:, 1] * wy).clamp(max=1.0 - 1e-12)
-            root = torch.sqrt(1.0 - quad)
-            slant = torch.stack((wx / root, wy / root), dim=-1)
-            reach = 5.0 * e.detach().double().norm(dim=-1).max() if e.numel() else reach
-        # Window: the whole support unless the group is narrow and well inside it.
-        k = None
-        if loc.shape[0]:
-            _, hi = _sym_eig_min(a.detach().double(), b.detach().double(), c.detach().double())
-            # Pixels within 5σ (+ the SN tail reach) of a location rounded to the nearest pixel.
-            hw = max(1, int(math.ceil(float(5.0 * torch.sqrt(hi.max()) + reach))))
-            centre = torch.round(loc.detach())
-            if 2 * hw + 1 < size and bool((centre.abs() <= half - hw).all()):
-                w = 2 * hw + 1
-                local = _render(loc - centre, ia, ib, ic, slant, w, s)
-                ci = centre.to(torch.int64)
-                rows = ci[:, 1:2] + half - hw + torch.arange(w, device=mean.device)[None, :]
-                cols = ci[:, 0:1] + half - hw + torch.arange(w, device=mean.device)[None, :]
-                flat = (rows[:, :, None] * size + cols[:, None, :]).reshape(-1, w * w)
-                k = torch.zeros(loc.shape[0], size * size, dtype=mean.dtype, device=mean.device)
-                k = k.scatter(1, flat, local.reshape(-1, w * w)).reshape(-1, size, size)
-        if k is None:
-            k = _render(loc, ia, ib, ic, slant, size, s)
+        sl = None if slant is None else sel(slant)
+        if hv == 0:
+            k = _render(sel(mean), sel(ia), sel(ib), sel(ic), sl, size, sv)
+        else:
+            w = 2 * hv + 1
+            ctr = sel(centre)
+            local = _render(sel(mean) - ctr, sel(ia), sel(ib), sel(ic), sl, w, sv)
+            ci = ctr.to(torch.int64)
+            ar = torch.arange(w, device=dev)[None, :]
+            rows = ci[:, 1:2] + half - hv + ar
+            cols = ci[:, 0:1] + half - hv + ar
+            flat = (rows[:, :, None] * size + cols[:, None, :]).reshape(-1, w * w)
+            k = torch.zeros(flat.shape[0], size * size, dtype=mean.dtype, device=dev)
+            k = k.scatter(1, flat, local.reshape(-1, w * w)).reshape(-1, size, size)
         out = k if idx is None else out.index_put((idx,), k)
     return out
 

@@ -32,9 +32,10 @@ import sys
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -528,8 +529,8 @@ def process_image(path: Path, image_id: str, out_root: Path, spec: LensSpec, *, 
         lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
         render = _render_options(spec)
         out, plan = blur_array(arr, lens, pitch, render, device=device, psf_kwargs=_psf_kwargs(spec))
-    except (ValueError, TypeError) as err:
-        return {"id": image_id, "status": "failed", "error": f"{image_id}: {err}"}
+    except Exception as err:  # e.g. a lens out of range for this image size, or out of memory
+        return {"id": image_id, "status": "failed", "error": f"{image_id}: {type(err).__name__}: {err}"}
     try:
         write_image(out_path, out)
     except Exception as err:  # the encoder could not write this array (format/dtype)
@@ -759,10 +760,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     for fut in as_completed(futures):
                         record(fut.result())
                 except KeyboardInterrupt:
-                    for f in futures:
-                        f.cancel()
+                    pool.shutdown(wait=False, cancel_futures=True)
                     raise
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, BrokenProcessPool):
         interrupted = True
     finally:
         bar.close()

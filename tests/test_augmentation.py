@@ -25,9 +25,7 @@ from svblur.augmentation import (
     plan_lens_blur,
     seed_worker,
 )
-from svblur._lens_params import corner_radius_px
 from svblur.moments import psf_moments
-from svblur.optics import Lens
 
 SIZE = (40, 56)  # H, W (not square: the corner is not on a diagonal of symmetry)
 PITCH = VirtualCamera().pixel_pitch
@@ -185,6 +183,15 @@ def test_inside_augmentation_sequential_masks_and_boxes_untouched():
     torch.testing.assert_close(b2, boxes)
     assert float((y - x).abs().mean()) > 1e-3
     assert y.shape == x.shape and y.dtype == x.dtype
+
+
+def test_sequential_replay_and_low_precision():
+    aug = _aug(0, p=0.7, distortion=(-2.0, 2.0))
+    seq = KA.AugmentationSequential(KA.RandomHorizontalFlip(p=0.5), aug, data_keys=["input"])
+    x = torch.rand(5, 3, 32, 32)
+    y = seq(x)
+    assert torch.equal(seq(x, params=seq._params), y)
+    assert KA.AugmentationSequential(aug, data_keys=["input"])(x.half()).dtype == torch.float16
 
 
 def test_generator_and_manual_seed_reproducibility():

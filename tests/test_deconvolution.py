@@ -479,3 +479,89 @@ def test_method_specific_validation(problem):
         deconvolve(y, op, "rl", weight=1.0)
     with pytest.raises(ValueError, match="non-finite values"):
         total_variation(y, (lambda v: v * torch.inf, lambda v: v * torch.inf))
+
+
+# ----------------------------------------------------------------------------------------
+# with svblur.SpatiallyVaryingBlur: a known field of Gaussian kernels, built here
+# ----------------------------------------------------------------------------------------
+
+
+def gaussian_field(grid: int, size: int, sigma_centre: float, sigma_corner: float) -> torch.Tensor:
+    """[grid, grid, size, size] Gaussian kernels whose width grows with the distance from the
+    centre, elongated radially (like an off-axis lens PSF)."""
+    r = torch.arange(size, dtype=torch.float64) - size // 2
+    u = (torch.arange(grid, dtype=torch.float64) + 0.5) / grid * 2 - 1  # node positions in [-1, 1]
+    kernels = torch.empty(grid, grid, size, size, dtype=torch.float64)
+    for i in range(grid):
+        for j in range(grid):
+            rho = math.hypot(u[i], u[j]) / math.sqrt(2)
+            s_rad = sigma_centre + (sigma_corner - sigma_centre) * rho**2
+            theta = math.atan2(float(u[i]), float(u[j]))
+            c, s = math.cos(theta), math.sin(theta)
+            along = r[None, :] * c + r[:, None] * s  # x = column, y = row
+            across = -r[None, :] * s + r[:, None] * c
+            g = torch.exp(-0.5 * (along**2 / s_rad**2 + across**2 / sigma_centre**2))
+            kernels[i, j] = g / g.sum()
+    return kernels
+
+
+@pytest.fixture(scope="module")
+def sv_problem():
+    from svblur.operator import SpatiallyVaryingBlur
+
+    x = make_image(48)
+    kernels = gaussian_field(4, 11, 0.8, 2.4)
+    op = SpatiallyVaryingBlur(kernels)
+    gen = torch.Generator().manual_seed(7)
+    y = (op(x) + 0.003 * torch.randn(x.shape, generator=gen, dtype=x.dtype)).clamp_min(0)
+    centre = SpatiallyVaryingBlur(kernels[1:3, 1:3].mean(dim=(0, 1))[None, None])  # 1x1 grid: the centre PSF
+    return x, op, centre, y
+
+
+# Stated gains over the blurred data on `sv_problem` (48², 4x4 Gaussian field, noise 0.003).
+SV_GAINS = {"richardson_lucy": 2.5, "conjugate_gradient": 2.5, "total_variation": 3.0}
+SV_KW = {
+    "richardson_lucy": {"n_iter": 40, "tol": 0.0},
+    "conjugate_gradient": {"weight": 1e-3, "penalty": "gradient"},
+    "total_variation": {"weight": 3e-4, "n_iter": 60},
+}
+
+
+@pytest.mark.parametrize("name", list(SOLVERS))
+def test_spatially_varying_operator_restores_and_beats_the_centre_psf(sv_problem, name):
+    x, op, centre, y = sv_problem
+    res, errors = error_trace(SOLVERS[name], y, op, x, **SV_KW[name])
+    first = errors[:5]
+    assert all(b < a for a, b in zip(first, first[1:])), first
+    gain = psnr(res.image, x) - psnr(y, x)
+    assert gain >= SV_GAINS[name], (name, gain)
+    # restoring with the centre PSF only (the shift-invariant model) is clearly worse
+    res_centre = SOLVERS[name](y, centre, **SV_KW[name])
+    assert psnr(res.image, x) > psnr(res_centre.image, x) + 0.5
+
+
+def test_spatially_varying_rl_conserves_flux_and_uses_operator_norm(sv_problem):
+    x, op, _, y = sv_problem
+    res = richardson_lucy(y, op, n_iter=10, tol=0.0)
+    assert float(op(res.image).sum()) == pytest.approx(float(y.sum()), rel=1e-10)
+    tv = total_variation(y, op, weight=3e-4, n_iter=3)
+    from svblur.operator import operator_norm
+
+    ref = operator_norm(op, tuple(y.shape), n_iter=200, tol=1e-10, dtype=torch.float64)
+    assert tv.params["op_norm"] == pytest.approx(1.02 * ref, rel=1e-2)
+
+
+def test_spatially_varying_per_sample_kernels():
+    from svblur.operator import SpatiallyVaryingBlur
+
+    k_a, k_b = gaussian_field(2, 7, 0.7, 1.5), gaussian_field(2, 7, 1.2, 0.8)
+    op = SpatiallyVaryingBlur(torch.stack([k_a, k_b])[:, None])  # [B=2, C=1, gy, gx, K, K]
+    x = torch.stack([make_image(24)[0], make_image(24)[0].flip(-2)])
+    y = op(x)
+    for name in SOLVERS:
+        kw = {"n_iter": 8, "tol": 0.0} | ({} if name == "richardson_lucy" else {"weight": 1e-3})
+        batch = SOLVERS[name](y, op, **kw)
+        single = SOLVERS[name](y[1:], SpatiallyVaryingBlur(k_b), **kw | ({"op_norm": batch.params["op_norm"]} if name == "total_variation" else {}))
+        torch.testing.assert_close(batch.image[1:], single.image, rtol=1e-7, atol=1e-9)
+    with pytest.raises(ValueError, match="does not match the operator"):
+        conjugate_gradient(y[:1], op, weight=1e-3)

@@ -303,6 +303,32 @@ def test_warp_moves_a_point_by_the_models_distortion(E):
     assert moved > 1.0  # the test would see a missing warp
     got = _centroid(y)
     assert got[0] == pytest.approx(expect[0], abs=0.05) and got[1] == pytest.approx(expect[1], abs=0.05)
+    # the remap keeps the point's light (the per-pixel model's kernels each sum to one), where
+    # the area ratio alone would change it by 14 %; 1 % is the bilinear resampling of a 2-px blob
+    wide = _blob(H, W, *src, s=2.0)
+    assert float(field.warp(wide).sum()) == pytest.approx(float(wide.sum()), rel=1e-2)
+    det = float(field._warp_grid(wide.device, wide.dtype)[1][int(src[0]), int(src[1])])
+    assert abs(det - 1) > 0.1
+
+
+def test_warp_then_blur_matches_the_per_pixel_model_with_distortion():
+    """With strong distortion, warp + a fine field reproduces the per-pixel model in the interior."""
+    H = W = 48
+    lens = aberrated(E=3.0)
+    # a smooth scene (the bilinear remap attenuates detail finer than a pixel, see docs/field.md)
+    noise = torch.rand(1, 1, H + 12, W + 12, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    g = torch.exp(-torch.arange(-6, 7, dtype=torch.float64) ** 2 / 8)
+    x = torch.nn.functional.conv2d(noise, (g[:, None] * g[None, :] / g.sum() ** 2)[None, None])
+    ref = per_pixel_blur(lens, x, PITCH, 15, model="gaussian")
+    inner = (slice(None), slice(None), slice(8, -8), slice(8, -8))
+    warped = PSFField(lens, (H, W), PITCH, grid=8, kernel_size=15, dtype=torch.float64).apply(x)
+    err_warp = float((warped - ref)[inner].norm() / ref[inner].norm())
+    no_flux = PSFField(lens, (H, W), PITCH, grid=8, kernel_size=15, dtype=torch.float64)
+    no_flux._warp_grid(x.device, x.dtype)
+    grid, flux = no_flux._warp_grid_cache[1]
+    no_flux._warp_grid_cache = (no_flux._warp_grid_cache[0], (grid, torch.ones_like(flux)))
+    err_no_flux = float((no_flux.apply(x) - ref)[inner].norm() / ref[inner].norm())
+    assert err_warp < 5e-3 and err_warp < 0.5 * err_no_flux
 
 
 def test_warp_per_channel_lenses():
@@ -416,3 +442,17 @@ def test_apply_checks_the_image_size():
         field.apply(torch.rand(1, 1, 20, 21))
     with pytest.raises(TypeError, match="x"):
         field.apply(torch.ones(20, 20, dtype=torch.int64))
+
+
+# --------------------------------------------------------------------------- device
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_field_on_cuda_matches_cpu():
+    lens = aberrated(E=3.0)
+    kw = dict(grid=(3, 4), kernel_size=9, dtype=torch.float64)
+    cpu = PSFField(lens, (24, 32), PITCH, **kw)
+    gpu = PSFField(lens, (24, 32), PITCH, device="cuda", **kw)
+    assert gpu.kernels.device.type == "cuda"
+    assert torch.allclose(gpu.kernels.cpu(), cpu.kernels, atol=1e-12)
+    x = torch.rand(2, 3, 24, 32, dtype=torch.float64)
+    assert torch.allclose(gpu.apply(x.cuda()).cpu(), cpu.apply(x), atol=1e-10)

@@ -201,7 +201,7 @@ def test_adjoint_is_transpose_of_explicit_matrix():
 @pytest.mark.parametrize("method", ("fft", "direct"))
 def test_gradcheck_forward_and_adjoint(method):
     gen = torch.Generator().manual_seed(10)
-    x = torch.randn(1, 2, 6, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(1, 1, 6, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     k = _rand((2, 2, 3, 3), gen).requires_grad_(True)
     for mode in ("zero", "reflect"):
         assert torch.autograd.gradcheck(lambda a, b: spatially_varying_blur(a, b, mode, method=method), (x, k))
@@ -411,3 +411,26 @@ def test_validation_errors_name_parameter_and_shapes():
         spatially_varying_blur(torch.ones(8, 8, dtype=torch.long), torch.rand(1, 1, 3, 3))
     with pytest.raises(ValueError, match="shape must be"):
         SpatiallyVaryingBlur(torch.rand(1, 1, 3, 3)).explain((0, 5))
+
+
+def test_chunked_evaluation_matches_one_shot(monkeypatch):
+    # tiny chunk budget: samples one at a time and node rows in chunks (bounded memory)
+    import svblur.operator as svop
+
+    gen = torch.Generator().manual_seed(19)
+    x = torch.randn(3, 2, 23, 19, generator=gen, dtype=torch.float64)
+    ks = _rand((3, 2, 5, 3, 7, 7), gen)
+    kshared = _rand((5, 3, 7, 7), gen)
+    ref = {}
+    for mode, tiling, kk in itertools.product(("zero", "reflect"), ("interval", "node"), ("ps", "shared")):
+        k = ks if kk == "ps" else kshared
+        ref[(mode, tiling, kk)] = (spatially_varying_blur(x, k, mode, method="fft", tiling=tiling),
+                                   spatially_varying_blur_adjoint(x, k, mode, method="fft", tiling=tiling))
+    monkeypatch.setattr(svop, "_CHUNK_BYTES", 2000)
+    monkeypatch.setattr(svop, "_MIN_ROWS_INTERVAL", 1)
+    for (mode, tiling, kk), (yf, ya) in ref.items():
+        k = ks if kk == "ps" else kshared
+        assert torch.allclose(spatially_varying_blur(x, k, mode, method="fft", tiling=tiling), yf, atol=1e-13)
+        assert torch.allclose(spatially_varying_blur_adjoint(x, k, mode, method="fft", tiling=tiling), ya, atol=1e-13)
+        op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
+        assert adjoint_test(op, x.shape, generator=gen) <= 1e-12

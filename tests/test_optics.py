@@ -218,3 +218,14 @@ def test_presets_give_visible_spatially_varying_blur():
         sigma_px = torch.sqrt(torch.maximum(m.mu20, m.mu02)) / s.pixel_pitch
         assert 1.5 < float(sigma_px[0]) < 6.0
         assert float(sigma_px[-1]) > 1.05 * float(sigma_px[0])
+
+
+def test_pickle_and_copy():
+    import copy
+    import pickle
+
+    lens = Lens(**{**BASE, "B": torch.tensor([-0.04, 0.01])})
+    for other in (pickle.loads(pickle.dumps(lens)), copy.deepcopy(lens), copy.copy(lens)):
+        assert other.batch_shape == (2,)
+        for n in LENS_FIELDS:
+            assert torch.equal(getattr(other, n), getattr(lens, n))

@@ -136,6 +136,29 @@ def test_fit_round_trip_on_exact_skew_normal_moments():
         assert torch.allclose(Ob @ a / torch.sqrt(1 + a @ Ob @ a), fit.delta, atol=1e-12)
 
 
+def test_direction_search_finds_the_cubic_root_maximum():
+    """v maximises |T_w(v,v,v)|: compare with the real roots of the stationarity cubic
+    −μ12 τ³ + (μ03 − 2μ21) τ² + (2μ12 − μ30) τ + μ21 = 0 (τ = tan t) plus t = π/2."""
+    import numpy as np
+
+    from svblur.psf import _best_direction, _trilinear
+
+    g = torch.Generator().manual_seed(5)
+    T = torch.randn(200, 4, generator=g, dtype=F64)
+    T[:5, 1:3] = 0.0  # degenerate cases: no mixed terms
+    T[5:10, 2] = 0.0  # leading coefficient 0: a root at τ = ∞
+    t = _best_direction(T)
+    v = torch.stack((torch.cos(t), torch.sin(t)), -1)
+    got = _trilinear(T, v, v, v).abs()
+    for i in range(T.shape[0]):
+        a, b, c, d = T[i].tolist()
+        roots = np.roots([-c, d - 2 * b, 2 * c - a, b]) if any([c, d - 2 * b, 2 * c - a, b]) else np.array([])
+        angles = [math.atan(r.real) for r in np.atleast_1d(roots) if abs(r.imag) < 1e-9] + [math.pi / 2, 0.0]
+        best = max(abs(a * math.cos(u) ** 3 + 3 * b * math.cos(u) ** 2 * math.sin(u)
+                       + 3 * c * math.cos(u) * math.sin(u) ** 2 + d * math.sin(u) ** 3) for u in angles)
+        assert float(got[i]) == pytest.approx(best, rel=1e-12, abs=1e-14)
+
+
 def test_fit_matches_mean_and_covariance_exactly_even_when_clipped():
     mean = torch.tensor([0.2, -0.1], dtype=F64)
     cov = torch.tensor([[2.0, 0.4], [0.4, 1.0]], dtype=F64)
@@ -190,7 +213,10 @@ def test_fit_is_affine_invariant_and_refine_raw_runs():
     third_r = torch.stack((Tr[0, 0, 0], Tr[0, 0, 1], Tr[0, 1, 1], Tr[1, 1, 1]))
     fit_r = fit_skew_normal(rot @ mean, rot @ cov @ rot.T, third_r)
     assert torch.allclose(fit_r.eta, rot @ fit.eta, atol=1e-10)
+    # The paper's raw unweighted SSE (refine_raw) is not rotation invariant.
+    raw_r = fit_skew_normal(rot @ mean, rot @ cov @ rot.T, third_r, refine_raw=True)
     raw = fit_skew_normal(mean, cov, third, refine_raw=True)
+    assert float((raw_r.eta - rot @ raw.eta).norm()) > 1e-3 * float(raw.eta.norm())
     assert torch.allclose(raw.mean, mean, atol=1e-12) and torch.allclose(raw.cov, cov, atol=1e-12)
     e = raw.eta
     sse = lambda e: float(((third - PHI_SN * torch.stack((e[0]**3, e[0]**2*e[1], e[0]*e[1]**2, e[1]**3)))**2).sum())  # noqa: E731
@@ -256,13 +282,18 @@ def test_psf_kernel_skew_normal_matches_mean_covariance_and_flags():
     x = torch.tensor([0.0, 0.25, -0.2], dtype=F64); y = torch.tensor([0.0, 0.1, 0.3], dtype=F64)
     # σ ≈ 2.5-4 px: clipped fits have a sharp edge, which needs a few pixels for Sheppard's rule.
     k, info = psf_kernel(CAM, x, y, 0.7e-3, 101, model="skew_normal", return_info=True)
-    (mx, my), (c20, c11, c02), _ = kernel_moments(k)
+    (mx, my), (c20, c11, c02), t = kernel_moments(k)
     assert torch.allclose(mx, info.mean_px[..., 0], atol=2e-3) and torch.allclose(my, info.mean_px[..., 1], atol=2e-3)
     assert torch.allclose(c20, info.cov_px[..., 0, 0] + 1 / 12, rtol=3e-3)
     assert torch.allclose(c02, info.cov_px[..., 1, 1] + 1 / 12, rtol=3e-3)
     assert torch.allclose(c11, info.cov_px[..., 0, 1], atol=3e-3 * float(c20.max()))
     assert info.clipped.dtype == torch.bool and info.clipped.shape == (3,)
     assert isinstance(info.fit, SkewNormalFit)
+    # Third moments: those of the fitted SN, φ η⊗³ (the pixel box adds no third cumulant).
+    e = info.fit.eta
+    fitted = PHI_SN * torch.stack((e[..., 0] ** 3, e[..., 0] ** 2 * e[..., 1], e[..., 0] * e[..., 1] ** 2, e[..., 1] ** 3))
+    got = torch.stack(t)
+    assert torch.allclose(got, fitted, atol=0.01 * float(fitted.abs().max()))
 
 
 def test_no_coma_skew_normal_equals_gaussian():

@@ -1,0 +1,387 @@
+"""Benchmark of svblur's spatially varying blur operator (issue 3).
+
+Forward and adjoint at 512², 1024², 2048², grids 4/8/16, K = 15/31/63, against
+
+* the physical floor: one spatially invariant FFT convolution of the same image with one K×K
+  kernel (zero boundary, FFT size rounded up to a fast 2^a·3^b·5^c size, kernel spectrum
+  precomputed, exactly as svblur caches its node spectra);
+* deepinv ``SpaceVaryingBlur`` (product convolution, windows on the input = the scatter
+  model; given svblur's exact bilinear windows it computes the same operator) and
+  ``TiledSpaceVaryingBlur`` (tiles blended with bump windows, "valid" output), when
+  deepinv imports;
+* pylops ``NonStationaryConvolve2D`` (per-pixel bilinear interpolation of the filters,
+  scatter; it needs integer node positions, so the nodes are rounded), when pylops imports;
+* a per-pixel gather with ``F.unfold`` (the PSF of the *output* pixel: the other product-
+  convolution order), where its ``H·W·K²`` buffers fit in memory.
+
+Times are medians of interleaved repeats, reported as ratios to the floor measured in the same
+run. Peak memory is the increase of the process's peak resident set (``VmHWM`` in
+``/proc/self/status``, reset through ``/proc/self/clear_refs`` after ``malloc_trim``) during one
+call, relative to the resident set before it. Errors are relative L2 errors against svblur's
+float64 overlap-add, which the script first cross-checks against a direct pixel-by-pixel
+scatter on a small image.
+
+Run from the repository root::
+
+    .venv/bin/python scripts/bench_operator.py --quick
+    PYTHONPATH=. /work/bench-venv/bin/python scripts/bench_operator.py     # with deepinv
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import gc
+import math
+import re
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _benchtools import env_line, markdown_table, write_section  # noqa: E402
+
+from svblur import _overlap_add as _oa  # noqa: E402
+from svblur.operator import SpatiallyVaryingBlur  # noqa: E402
+
+try:  # optional comparison libraries (the `bench` extra)
+    import deepinv  # noqa: F401
+    from deepinv.physics import SpaceVaryingBlur, TiledSpaceVaryingBlur
+except Exception:  # noqa: BLE001 - any import failure means "not available"
+    SpaceVaryingBlur = TiledSpaceVaryingBlur = None
+try:
+    import pylops
+except Exception:  # noqa: BLE001
+    pylops = None
+
+
+# ----------------------------------------------------------------------------- memory
+_LIBC = ctypes.CDLL("libc.so.6") if sys.platform.startswith("linux") else None
+
+
+def _status_kb(field: str) -> int:
+    text = Path("/proc/self/status").read_text()
+    return int(re.search(field + r":\s+(\d+)", text).group(1))
+
+
+def peak_memory_mib(fn) -> float:
+    """Increase of the peak resident set during ``fn()`` (MiB); NaN where /proc is missing."""
+    if _LIBC is None or not Path("/proc/self/clear_refs").exists():
+        return float("nan")
+    gc.collect()
+    _LIBC.malloc_trim(0)
+    try:
+        Path("/proc/self/clear_refs").write_text("5")  # reset VmHWM to the current RSS
+    except OSError:
+        return float("nan")
+    base = _status_kb("VmRSS")
+    out = fn()
+    peak = _status_kb("VmHWM")
+    del out
+    return max(0, peak - base) / 1024
+
+
+# ----------------------------------------------------------------------------- timing
+def interleaved(fns: dict, repeats: int) -> dict:
+    """Median seconds of each callable, timed round-robin after one warm-up each."""
+    for f in fns.values():
+        f()
+    times = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def once(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------- test field
+def gaussian_field(g: int, k: int, gen: torch.Generator) -> torch.Tensor:
+    """A smooth, lens-like field ``[g, g, K, K]``: anisotropic Gaussians that widen and stretch
+    radially towards the corners, slightly off-centre, normalised to unit sum."""
+    c = (torch.arange(g, dtype=torch.float64) + 0.5) / g * 2 - 1  # node centres in [-1, 1]
+    yy, xx = torch.meshgrid(c, c, indexing="ij")
+    r = torch.sqrt(xx**2 + yy**2) / math.sqrt(2)
+    phi = torch.atan2(yy, xx)
+    s_max = k / 6.0
+    s_rad = s_max * (0.35 + 0.65 * r)
+    s_tan = s_max * (0.35 + 0.25 * r)
+    jitter = 1 + 0.05 * torch.rand(g, g, generator=gen, dtype=torch.float64)
+    off = torch.arange(k, dtype=torch.float64) - k // 2
+    oy, ox = torch.meshgrid(off, off, indexing="ij")
+    cx = 0.1 * s_max * r * torch.cos(phi)
+    cy = 0.1 * s_max * r * torch.sin(phi)
+    dx = ox - cx[..., None, None]
+    dy = oy - cy[..., None, None]
+    cp, sp = torch.cos(phi)[..., None, None], torch.sin(phi)[..., None, None]
+    u = dx * cp + dy * sp
+    v = -dx * sp + dy * cp
+    ker = torch.exp(-0.5 * ((u / (s_rad * jitter)[..., None, None]) ** 2 + (v / s_tan[..., None, None]) ** 2))
+    return (ker / ker.sum((-1, -2), keepdim=True)).float()
+
+
+def bilinear_windows(n: int, g: int) -> torch.Tensor:
+    u = torch.arange(n, dtype=torch.float64)
+    return _oa.window_weights(u, _oa.node_positions(n, g), "bilinear", 0.25)  # [g, n]
+
+
+def interpolate_field(k: torch.Tensor, rows: list[float], cols: list[float], h: int, w: int) -> torch.Tensor:
+    """Bilinear interpolation of node kernels ``[gy, gx, K, K]`` at pixel positions."""
+    gy, gx = k.shape[:2]
+    wy = _oa.window_weights(torch.tensor(rows, dtype=torch.float64), _oa.node_positions(h, gy), "bilinear", 0.25)
+    wx = _oa.window_weights(torch.tensor(cols, dtype=torch.float64), _oa.node_positions(w, gx), "bilinear", 0.25)
+    return torch.einsum("ai,bj,abkl->ijkl", wy, wx, k.double()).to(k.dtype)  # windows are [node, position]
+
+
+# ----------------------------------------------------------------------------- references
+def direct_scatter(x: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Zero-boundary y[t] = Σ_s h_s[t − s] x[s], vectorised over pixels (small images only)."""
+    h, w = x.shape
+    gy, gx, kk, _ = k.shape
+    wy = bilinear_windows(h, gy).numpy()
+    wx = bilinear_windows(w, gx).numpy()
+    psf = np.einsum("ar,bc,abij->rcij", wy, wx, k)  # per-source-pixel PSF [H, W, K, K]
+    big = np.zeros((h + kk - 1, w + kk - 1))
+    for i in range(kk):
+        for j in range(kk):
+            big[i : i + h, j : j + w] += psf[:, :, i, j] * x
+    c = kk // 2
+    return big[c : c + h, c : c + w]
+
+
+def unfold_gather(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """Per-pixel gather y[t] = Σ_o h_t[o] x[t − o] with F.unfold (H·W·K² buffers)."""
+    _, _, h, w = x.shape
+    gy, gx, kk, _ = k.shape
+    wy = bilinear_windows(h, gy).to(x.dtype)
+    wx = bilinear_windows(w, gx).to(x.dtype)
+    # h_t for every output pixel, as [K², H·W]
+    field = torch.einsum("ar,bc,abij->ijrc", wy, wx, k.to(x.dtype)).reshape(kk * kk, h * w)
+    c = kk // 2
+    # a correlation with the flipped kernel is the convolution; pad so offset 0 is index K//2
+    patches = F.unfold(F.pad(x, (kk - 1 - c, c, kk - 1 - c, c)), kk)[0]  # [K², H·W]
+    return (patches.flip(0) * field).sum(0).view(1, 1, h, w)
+
+
+def floor_fn(x: torch.Tensor, k0: torch.Tensor):
+    h, w = x.shape[-2:]
+    kk = k0.shape[-1]
+    ny, nx = _oa._good_size(h + kk - 1), _oa._good_size(w + kk - 1)
+    spec = torch.fft.rfft2(k0, s=(ny, nx))
+    c = kk // 2
+
+    def run():
+        return torch.fft.irfft2(torch.fft.rfft2(x, s=(ny, nx)) * spec, s=(ny, nx))[..., c : c + h, c : c + w]
+
+    return run
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.double() - b.double()).norm() / b.double().norm())
+
+
+# ----------------------------------------------------------------------------- comparisons
+def deepinv_svb(x, k, windows_y, windows_x):
+    g = k.shape[0] * k.shape[1]
+    mult = (windows_y[:, None, :, None] * windows_x[None, :, None, :]).reshape(1, 1, g, *x.shape[-2:]).float()
+    op = SpaceVaryingBlur(filters=k.reshape(1, 1, g, *k.shape[-2:]), multipliers=mult, padding="constant", use_fft=True)
+    return op
+
+
+def deepinv_tiled(x, k):
+    h, w = x.shape[-2:]
+    g = k.shape[0]
+    # g tiles that cover the image exactly (deepinv pads otherwise), overlapping by ~a stride
+    stride = h // (g + 1)
+    patch = h - (g - 1) * stride
+    op = TiledSpaceVaryingBlur(patch_size=(patch, patch), stride=(stride, stride), use_fft=True)
+    ny, nx = op.get_num_patches((h, w))
+    centres = [i * stride + (patch - 1) / 2 for i in range(ny)]
+    ccols = [j * stride + (patch - 1) / 2 for j in range(nx)]
+    filt = interpolate_field(k, centres, ccols, h, w).reshape(1, 1, ny * nx, *k.shape[-2:])
+    return op, filt
+
+
+def pylops_op(h, w, k):
+    gy, gx = k.shape[:2]
+    rows = [int(round(v)) for v in _oa.node_positions(h, gy)]
+    cols = [int(round(v)) for v in _oa.node_positions(w, gx)]
+    return pylops.signalprocessing.NonStationaryConvolve2D(
+        dims=(h, w), hs=k.numpy().astype(np.float32), ihx=rows, ihz=cols, engine="numpy", dtype="float32"
+    )
+
+
+# ----------------------------------------------------------------------------- main
+def cross_check() -> float:
+    gen = torch.Generator().manual_seed(1)
+    x = torch.rand(70, 83, generator=gen, dtype=torch.float64)
+    k = torch.rand(3, 4, 9, 9, generator=gen, dtype=torch.float64)
+    ref = direct_scatter(x.numpy(), k.numpy())
+    y = SpatiallyVaryingBlur(k)(x)
+    return float(np.abs(y.numpy() - ref).max() / np.abs(ref).max())
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small subset: 512² and 1024², grid 8, K 15/31")
+    ap.add_argument("--sizes", type=int, nargs="*", default=None)
+    ap.add_argument("--grids", type=int, nargs="*", default=None)
+    ap.add_argument("--ksizes", type=int, nargs="*", default=None)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--max-mem-gb", type=float, default=3.0, help="skip comparisons that need more")
+    ap.add_argument("--pylops-max-pixels", type=int, default=512 * 512, help="pylops' numpy engine is per pixel")
+    ap.add_argument("--no-compare", action="store_true")
+    ap.add_argument("--no-write", action="store_true", help="do not update docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    sizes = args.sizes or ([512, 1024] if args.quick else [512, 1024, 2048])
+    grids = args.grids or ([8] if args.quick else [4, 8, 16])
+    ksizes = args.ksizes or ([15, 31] if args.quick else [15, 31, 63])
+    repeats = 3 if args.quick and args.repeats == 5 else args.repeats
+    max_bytes = args.max_mem_gb * 2**30
+
+    check = cross_check()
+    print(f"cross-check: float64 overlap-add vs direct pixel-by-pixel scatter (70x83, grid 3x4, K=9): "
+          f"max rel. error {check:.1e}")
+    print(env_line())
+    have = []
+    if SpaceVaryingBlur is not None:
+        have.append(f"deepinv {deepinv.__version__}")
+    if pylops is not None:
+        have.append(f"pylops {pylops.__version__}")
+
+    main_rows, cmp_rows = [], []
+    headline = {}
+    gen = torch.Generator().manual_seed(0)
+    for n in sizes:
+        x = torch.rand(1, 1, n, n, generator=gen)
+        img_mib = x.numel() * 4 / 2**20
+        for g in grids:
+            for kk in ksizes:
+                k = gaussian_field(g, kk, gen)
+                op = SpatiallyVaryingBlur(k)
+                plan = op.plan(x.shape)
+                floor = floor_fn(x, k[g // 2, g // 2])
+                t = interleaved({"floor": floor, "fwd": lambda: op(x), "adj": lambda: op.adjoint(x)}, repeats)
+                x64 = x.double()
+                op64 = SpatiallyVaryingBlur(k.double())
+                ref = op64(x64)
+                ref_adj = op64.adjoint(x64)
+                err = rel(op(x), ref)
+                err_adj = rel(op.adjoint(x), ref_adj)
+                mem_fwd = peak_memory_mib(lambda: op(x))
+                mem_adj = peak_memory_mib(lambda: op.adjoint(x))
+                mem_floor = peak_memory_mib(floor)
+                r_fwd, r_adj = t["fwd"] / t["floor"], t["adj"] / t["fwd"]
+                row = [f"{n}²", g, kk, f"{plan.method}/{plan.tiling}", t["floor"] * 1e3, t["fwd"] * 1e3, r_fwd,
+                       t["adj"] * 1e3, r_adj, f"{mem_fwd:.0f} ({mem_fwd / img_mib:.1f}x)",
+                       f"{mem_adj:.0f} ({mem_adj / img_mib:.1f}x)", f"{mem_floor:.0f}", f"{err:.1e}", f"{err_adj:.1e}"]
+                main_rows.append(row)
+                print(" | ".join(str(v) if not isinstance(v, float) else f"{v:.3g}" for v in row), flush=True)
+                if (n, g, kk) == (1024, 8, 31):
+                    headline = {"fwd": r_fwd, "adj": r_adj, "t_fwd": t["fwd"], "t_floor": t["floor"], "err": err}
+
+                if args.no_compare:
+                    continue
+                # ---- comparisons (on the same image and field)
+                wy, wx = bilinear_windows(n, g), bilinear_windows(n, g)
+                if SpaceVaryingBlur is not None and g * g * n * n * 4 * 4 < max_bytes and g <= 8:
+                    dop = deepinv_svb(x, k, wy, wx)
+                    tf = once(lambda: dop.A(x))
+                    ta = once(lambda: dop.A_adjoint(x))
+                    mem = peak_memory_mib(lambda: dop.A(x))
+                    cmp_rows.append([f"{n}²", g, kk, "deepinv SpaceVaryingBlur (fft)", "scatter, our windows",
+                                     tf * 1e3, tf / t["floor"], tf / t["fwd"], ta * 1e3, f"{mem:.0f}",
+                                     f"{rel(dop.A(x), ref):.1e}"])
+                    print("   ", cmp_rows[-1], flush=True)
+                    del dop
+                if TiledSpaceVaryingBlur is not None and g <= 8:
+                    try:
+                        top, filt = deepinv_tiled(x, k)
+                        tf = once(lambda: top.A(x, filters=filt))
+                        yv = top.A(x, filters=filt)
+                        ta = once(lambda: top.A_adjoint(yv, filters=filt))
+                        mem = peak_memory_mib(lambda: top.A(x, filters=filt))
+                        c = kk // 2
+                        refv = ref[..., c : c + yv.shape[-2], c : c + yv.shape[-1]]
+                        cmp_rows.append([f"{n}²", g, kk, "deepinv TiledSpaceVaryingBlur (fft, bump)",
+                                         f"tiles at {filt.shape[2]} centres, valid output", tf * 1e3, tf / t["floor"],
+                                         tf / t["fwd"], ta * 1e3, f"{mem:.0f}", f"{rel(yv, refv):.1e}"])
+                        print("   ", cmp_rows[-1], flush=True)
+                    except Exception as exc:  # noqa: BLE001 - report, keep benchmarking
+                        print(f"    deepinv Tiled failed: {exc}")
+                if pylops is not None and n * n <= args.pylops_max_pixels and g == 8 and kk <= 31:
+                    pop = pylops_op(n, n, k)
+                    xv = x[0, 0].numpy().ravel()
+                    tf = once(lambda: pop @ xv)
+                    yp = torch.from_numpy((pop @ xv).reshape(n, n))
+                    ta = once(lambda: pop.H @ xv)
+                    cmp_rows.append([f"{n}²", g, kk, "pylops NonStationaryConvolve2D (numpy)",
+                                     "scatter, nodes rounded to pixels", tf * 1e3, tf / t["floor"], tf / t["fwd"],
+                                     ta * 1e3, "-", f"{rel(yp, ref[0, 0]):.1e}"])
+                    print("   ", cmp_rows[-1], flush=True)
+                if 2 * kk * kk * n * n * 4 < max_bytes:
+                    tf = once(lambda: unfold_gather(x, k))
+                    mem = peak_memory_mib(lambda: unfold_gather(x, k))
+                    cmp_rows.append([f"{n}²", g, kk, "per-pixel F.unfold", "gather (PSF of the output pixel)",
+                                     tf * 1e3, tf / t["floor"], tf / t["fwd"], "-", f"{mem:.0f}",
+                                     f"{rel(unfold_gather(x, k), ref):.1e}"])
+                    print("   ", cmp_rows[-1], flush=True)
+
+    head = ["size", "grid", "K", "method/tiling", "floor ms", "fwd ms", "fwd/floor", "adj ms", "adj/fwd",
+            "fwd peak MiB (x image)", "adj peak MiB", "floor peak MiB", "fwd rel. err", "adj rel. err"]
+    md = [
+        "## Spatially varying blur operator (`scripts/bench_operator.py`)",
+        "",
+        f"{env_line()}. Comparison libraries: {', '.join(have) if have else 'none importable (columns skipped)'}.",
+        f"Cross-check of the float64 reference: overlap-add vs a direct pixel-by-pixel scatter, max rel. error {check:.1e}.",
+        "",
+        "Float32, zero boundary, bilinear windows (the exact model), a smooth lens-like Gaussian field. "
+        "*floor* = one spatially invariant FFT convolution of the same image with one K×K kernel "
+        "(fast FFT size, kernel spectrum precomputed). Times: medians of "
+        f"{repeats} interleaved repeats. Peak memory: increase of the peak RSS during one call "
+        "(VmHWM reset via /proc/self/clear_refs after malloc_trim). Errors: relative L2 against "
+        "svblur's float64 overlap-add.",
+        "",
+        markdown_table(head, main_rows),
+    ]
+    if headline:
+        ok_f = "met" if headline["fwd"] <= 5 else f"missed by {headline['fwd'] / 5:.2f}x"
+        ok_a = "met" if headline["adj"] <= 1.2 else f"missed by {headline['adj'] / 1.2:.2f}x"
+        md += ["", f"**Target** (1024², grid 8, K = 31): forward ≤ 5× floor: {headline['fwd']:.2f}× ({ok_f}); "
+               f"adjoint ≤ 1.2× forward: {headline['adj']:.2f}× ({ok_a})."]
+    if cmp_rows:
+        chead = ["size", "grid", "K", "implementation", "what it computes", "fwd ms", "fwd/floor", "fwd / svblur fwd",
+                 "adj ms", "fwd peak MiB", "rel. err vs exact scatter"]
+        md += ["", "### Comparison libraries (one run each; same image and field)", "",
+               "deepinv `SpaceVaryingBlur` gets svblur's exact bilinear windows as multipliers (`g²` full-size "
+               "images, built before the call and not counted in its peak) and zero padding; `TiledSpaceVaryingBlur` "
+               "gets `g × g` tiles covering the image (stride `H // (g + 1)`), each with the field's PSF at its centre, "
+               "and is compared on its 'valid' output; pylops' nodes are rounded to integer pixels (its numpy engine, "
+               "numba is not installed); the unfold gather uses the PSF of the output pixel. Each runs once "
+               "(svblur's times are medians), so their ratios are rougher.", "",
+               markdown_table(chead, cmp_rows)]
+    text = "\n".join(md)
+    print()
+    print(text)
+    if not args.no_write:
+        path = write_section("operator", text)
+        print(f"\nwrote section 'operator' of {path}")
+
+
+if __name__ == "__main__":
+    main()
