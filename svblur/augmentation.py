@@ -368,6 +368,7 @@ class _RenderOptions:
     identity_radius: float = 0.5
     window: str = "bilinear"
     psf_kwargs: tuple = ()
+    exact_corners: bool = False
 
     @staticmethod
     def build(
@@ -382,6 +383,7 @@ class _RenderOptions:
         identity_radius: float = 0.5,
         window: str = "bilinear",
         psf_kwargs: Mapping[str, Any] | None = None,
+        exact_corners: bool = False,
     ) -> "_RenderOptions":
         from ._checks import check_pair
 
@@ -398,7 +400,9 @@ class _RenderOptions:
         if ir < 0:
             raise ValueError(f"identity_radius must be >= 0 px, got {ir}")
         kw = tuple(sorted((psf_kwargs or {}).items()))
-        return _RenderOptions(model, boundary, g, k, tol, mg, mk, ns, ir, window, kw)
+        if not isinstance(exact_corners, bool):
+            raise TypeError(f"exact_corners must be a bool, got {type(exact_corners).__name__}")
+        return _RenderOptions(model, boundary, g, k, tol, mg, mk, ns, ir, window, kw, exact_corners)
 
 
 def _choose_model(option: str, lens: Lens) -> str:
@@ -409,6 +413,42 @@ def _choose_model(option: str, lens: Lens) -> str:
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def _corner_padding(image_size: tuple[int, int], grid: tuple[int, int]) -> tuple[int, int]:
+    """Padding (rows, cols) that puts the outermost nodes of ``grid`` on the image border.
+
+    On a padded axis of ``n + 2P`` pixels with ``g`` nodes, node 0 sits at ``(n + 2P)/(2g) − 0.5``;
+    it equals ``P`` (the original pixel 0) for ``P = (n − g) / (2(g − 1))`` (rounded up).
+    """
+    out = []
+    for n, g in zip(image_size, grid):
+        out.append(0 if g < 2 else max(0, min(n - 1, math.ceil((n - g) / (2 * (g - 1))))))
+    return out[0], out[1]
+
+
+class _PaddedField:
+    """A PSF field built on the padded image, with the warp done on the original image."""
+
+    def __init__(self, blur_field: Any, warp_field: Any, pad: tuple[int, int]) -> None:
+        self.kernels = blur_field.kernels
+        self.n_kernels_computed = blur_field.n_kernels_computed
+        self._warp = warp_field
+        self.pad_rc = pad
+
+    def warp(self, t: Tensor, boundary: str) -> Tensor:
+        return t if self._warp is None else self._warp.warp(t, boundary=boundary)
+
+    def pad(self, t: Tensor, boundary: str) -> Tensor:
+        import torch.nn.functional as F
+
+        py, px = self.pad_rc
+        mode = {"zero": "constant", "reflect": "reflect", "replicate": "replicate", "circular": "circular"}[boundary]
+        return F.pad(t, (px, px, py, py), mode=mode)
+
+    def crop(self, t: Tensor) -> Tensor:
+        py, px = self.pad_rc
+        return t[..., py : t.shape[-2] - py, px : t.shape[-1] - px]
 
 
 def _render(
@@ -489,10 +529,19 @@ def _render(
         bidx = torch.nonzero(blurred).reshape(-1)
         n_b = bidx.numel()
         lens_b = _lens_rows(lens_ps, bidx.to(lens_ps.device)) if per_sample and n_b != b else lens_ps
-        fld = PSFField(lens_b, image_size, pixel_pitch, settings.grid, settings.kernel_size, model,
+        pad = _corner_padding(image_size, settings.grid) if opts.exact_corners else (0, 0)
+        size_b = (h + 2 * pad[0], w + 2 * pad[1])
+        fld = PSFField(lens_b, size_b, pixel_pitch, settings.grid, settings.kernel_size, model,
                        distortion="warp", dtype=cdtype, device=x.device, **psf_kwargs)
+        if pad != (0, 0):
+            reasons.append(f"exact_corners: padded by {pad[0]}x{pad[1]} px so the outermost nodes sit on the border")
+            if bool(warped[bidx].any()):
+                fld = _PaddedField(fld, PSFField(lens_b, image_size, pixel_pitch, (1, 1), 1, "gaussian",
+                                                 distortion="warp", dtype=cdtype, device=x.device), pad)
+            else:
+                fld = _PaddedField(fld, None, pad)
         op = SpatiallyVaryingBlur(fld.kernels, boundary=opts.boundary, window=opts.window)
-        oplan = op.plan((n_b, c, h, w))
+        oplan = op.plan((n_b, c) + size_b)
         plan.grid, plan.kernel_size = settings.grid, settings.kernel_size
         plan.path, plan.method, plan.est_seconds = oplan.path, oplan.method, oplan.est_seconds
         plan.n_kernels = fld.n_kernels_computed * max(1, math.prod(tuple(lens_b.batch_shape)))
@@ -516,7 +565,11 @@ def _render(
         for rows, fld_, op_ in stages:
             def stage(t: Tensor) -> Tensor:
                 t = fld_.warp(t, boundary=boundary)
-                return op_(t) if op_ is not None else t
+                if op_ is None:
+                    return t
+                if isinstance(fld_, _PaddedField):
+                    return fld_.crop(op_(fld_.pad(t, boundary)))
+                return op_(t)
 
             if rows is None:
                 out = stage(out)
@@ -585,6 +638,7 @@ def lens_blur(
     identity_radius: float = 0.5,
     window: str = "bilinear",
     psf_kwargs: Mapping[str, Any] | None = None,
+    exact_corners: bool = False,
 ) -> Tensor:
     """Blur ``x`` (HW, CHW or BCHW, returned in kind) as ``lens`` images it: warp, then blur.
 
@@ -616,13 +670,19 @@ def lens_blur(
         approximations, see :func:`~svblur.operator.spatially_varying_blur`).
     psf_kwargs : mapping, optional
         Passed to :func:`~svblur.psf.psf_kernel` (e.g. ``wavelength``, ``variance_floor``).
+    exact_corners : bool
+        The operator's nodes sit at cell centres and its field is constant beyond the outermost
+        ones, so a field-dependent blur falls short at the corners with few nodes (at 4x4: ~57 %
+        of the corner size). ``True`` pads the image by the boundary mode so that the outermost
+        nodes sit on the border, blurs, and crops: the field is interpolated up to the corners,
+        for ``(1 + 1/(g − 1))²`` times the pixels.
     """
     xb, restore = to_bchw(x)
     if not isinstance(lens, Lens):
         raise TypeError(f"lens must be a svblur.Lens, got {type(lens).__name__}")
     p = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
     opts = _RenderOptions.build(model, boundary, grid, kernel_size, tolerance, max_grid, max_kernel_size,
-                                3.0, identity_radius, window, psf_kwargs)
+                                3.0, identity_radius, window, psf_kwargs, exact_corners)
     out, _ = _render(xb, lens, p, opts)
     return restore(out)
 
@@ -753,10 +813,12 @@ class LensBlur(nn.Module):
         identity_radius: float = 0.5,
         window: str = "bilinear",
         psf_kwargs: Mapping[str, Any] | None = None,
+        exact_corners: bool = False,
     ) -> None:
         super().__init__()
         self.options = _RenderOptions.build(model, boundary, grid, kernel_size, tolerance, max_grid,
-                                            max_kernel_size, 3.0, identity_radius, window, psf_kwargs)
+                                            max_kernel_size, 3.0, identity_radius, window, psf_kwargs,
+                                            exact_corners)
         self.camera = camera if camera is not None else VirtualCamera()
         self._cache: dict = {}
         self.blur_sizes: dict[str, Any] | None = None
@@ -931,6 +993,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         identity_radius: float = 0.5,
         window: str = "bilinear",
         psf_kwargs: Mapping[str, Any] | None = None,
+        exact_corners: bool = False,
         generator: torch.Generator | None = None,
         p: float = 0.5,
         same_on_batch: bool = False,
@@ -948,7 +1011,8 @@ class RandomLensBlur(IntensityAugmentationBase2D):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         self.generator = generator
         self.options = _RenderOptions.build(model, boundary, grid, kernel_size, tolerance, max_grid,
-                                            max_kernel_size, 3.0, identity_radius, window, psf_kwargs)
+                                            max_kernel_size, 3.0, identity_radius, window, psf_kwargs,
+                                            exact_corners)
         self.camera = camera if camera is not None else VirtualCamera()
         if lenses is not None:
             for name, v in (("coma", coma), ("astigmatism", astigmatism), ("field_curvature", field_curvature)):

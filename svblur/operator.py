@@ -64,9 +64,15 @@ _CHUNK_BYTES = 4 * 2**20
 _MIN_ROWS_INTERVAL = 1
 
 
-def _chunk_budget(sample_bytes: int) -> int:
+# On a GPU big batches win and there is no small cache to fit: chunks only bound the memory.
+_CHUNK_BYTES_GPU = 1 * 2**30
+
+
+def _chunk_budget(sample_bytes: int, device: torch.device | None = None) -> int:
     """Bytes of pair buffers per chunk (``sample_bytes``: one sample's image, for policies
     that scale with it; the current one does not)."""
+    if device is not None and device.type != "cpu":
+        return _CHUNK_BYTES_GPU
     return _CHUNK_BYTES
 
 
@@ -253,7 +259,7 @@ def make_plan(
     if m == "fft":
         per_row = work / max(nimg, 1) / max(ay.n_nodes, 1)
         min_rows = _MIN_ROWS_INTERVAL if ay.m > 1 else 1
-        work = min(work, 3 * max(_chunk_budget(c * h * w * elem), min_rows * per_row))
+        work = min(work, 3 * max(_chunk_budget(c * h * w * elem, k6.device), min_rows * per_row))
     peak = int(2 * nimg * h * w + work / elem)
     alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
@@ -326,7 +332,7 @@ def _apply(
     # and this keeps its working set (and the peak memory) a small multiple of one chunk.
     elem = torch.finfo(cdtype).bits // 8
     per_bytes = c * ay.n_pairs * ax.n_pairs * ay.n_out * ax.n_out * elem
-    budget = _chunk_budget(c * h * w * elem)
+    budget = _chunk_budget(c * h * w * elem, xb.device)
     step = max(1, int(budget // max(per_bytes, 1)))
     # one sample over budget: process its node rows in chunks instead
     row_bytes = per_bytes // max(ay.n_nodes, 1)

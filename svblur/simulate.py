@@ -61,7 +61,7 @@ LOSSLESS_EXTENSIONS = (".png", ".tif", ".tiff", ".bmp")
 SIDECAR_SUFFIX = ".json"
 SIDECAR_FORMAT = "svblur-simulate/1"
 RENDER_KEYS = ("model", "boundary", "grid", "kernel_size", "tolerance", "max_grid", "max_kernel_size",
-               "identity_radius", "window")
+               "identity_radius", "window", "exact_corners")
 DEFAULT_RANDOM = {"defocus": (-2.0, 2.0), "coma": (0.0, 1.0), "astigmatism": (0.0, 1.5),
                   "field_curvature": (0.0, 1.5)}
 

@@ -365,6 +365,32 @@ def test_per_sample_batch_equals_individual_calls():
         torch.testing.assert_close(y[i : i + 1], yi, rtol=0, atol=1e-6)
 
 
+def _impulse_blur_size(y: torch.Tensor) -> float:
+    h, w = y.shape[-2:]
+    r, c = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    yy = y.reshape(h, w).double()
+    m = yy.sum()
+    my, mx = (yy * r).sum() / m, (yy * c).sum() / m
+    cov = torch.stack([torch.stack([(yy * (r - my) ** 2).sum(), (yy * (r - my) * (c - mx)).sum()]),
+                       torch.stack([(yy * (r - my) * (c - mx)).sum(), (yy * (c - mx) ** 2).sum()])]) / m
+    return float(2 * torch.sqrt(torch.linalg.eigvalsh(cov).max()))
+
+
+def test_exact_corners_brings_the_corner_blur_to_the_model():
+    h = w = 64
+    lens = blur_sizes_to_lens((h, w), astigmatism=3.0)
+    x = torch.zeros(1, 1, h, w, dtype=torch.float64)
+    x[0, 0, 3, 3] = 1.0  # a point near the top-left corner
+    qx = qy = (3 - (h - 1) / 2) * PITCH
+    m = psf_moments(lens, qx, qy, plane="sensor")
+    cov = m.cov / PITCH**2 + torch.eye(2, dtype=torch.float64) / 12  # + the pixel box of the rendering
+    model = float(2 * torch.sqrt(torch.linalg.eigvalsh(cov).max()))
+    clamp = _impulse_blur_size(lens_blur(x, lens, PITCH, grid=4, kernel_size=15, boundary="zero"))
+    exact = _impulse_blur_size(lens_blur(x, lens, PITCH, grid=4, kernel_size=15, boundary="zero", exact_corners=True))
+    assert clamp < 0.85 * model  # the outermost node's PSF, held constant to the corner
+    assert abs(exact - model) < 0.1 * model  # interpolated up to the corner
+
+
 def test_fast_settings_agree_with_field_suggestion():
     from svblur.augmentation import _RenderOptions, _fast_settings, _per_sample
 
