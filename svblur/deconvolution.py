@@ -47,9 +47,8 @@ References
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
 
 import torch
 from torch import Tensor
@@ -960,7 +959,6 @@ def _tv_fista(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, res
     mu = lam / L
     Ax = A(x)
     F_x = _tv_objective(Ax, Y, x, lam)
-    x_prev, Ax_prev = x, Ax
     z_pt, Az_pt = x, Ax  # extrapolated point and its image
     dual = (torch.zeros_like(x), torch.zeros_like(x))
     t = 1.0
@@ -979,7 +977,6 @@ def _tv_fista(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, res
         # y_{k+1} = x_k + (t_k/t_{k+1})(z_k - x_k) + ((t_k - 1)/t_{k+1})(x_k - x_{k-1}); A y by linearity
         z_pt = x_new + a * (u - x_new) + b * (x_new - x)
         Az_pt = Ax_new + a * (Au - Ax_new) + b * (Ax_new - Ax)
-        x_prev, Ax_prev = x, Ax
         x, Ax, F_x, t = x_new, Ax_new, F_new, t_next
         info = {"residual": _bmax(_bnorm(Ax - Y) / y_norm), "objective": float(F_x.sum()), "change": _bmax(change)}
         if not (torch.isfinite(x).all() and torch.isfinite(Az_pt).all()):
@@ -988,7 +985,6 @@ def _tv_fista(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, res
             return x, k + 1, True, "callback"
         if tol > 0 and info["change"] < tol:
             return x, k + 1, True, "tol"
-    del x_prev, Ax_prev
     return x, n_iter, False, "n_iter"
 
 
