@@ -356,7 +356,7 @@ def image_seed(seed: int, image_id: str) -> int:
     return int.from_bytes(digest[:8], "little") & (2**63 - 1)
 
 
-def output_paths(out_root: Path, image_id: str, output_format: str, single_file: bool) -> tuple[Path, Path]:
+def output_paths(out_root: Path, image_id: str, output_format: str) -> tuple[Path, Path]:
     """Output image path and sidecar path of an image."""
     rel = Path(image_id)
     ext = rel.suffix.lower()
@@ -504,13 +504,13 @@ def _psf_kwargs(spec: LensSpec) -> dict[str, Any] | None:
 
 
 def process_image(path: Path, image_id: str, out_root: Path, spec: LensSpec, *, output_format: str = "auto",
-                  overwrite: bool = False, device: str = "cpu", single_file: bool = False) -> dict[str, Any]:
+                  overwrite: bool = False, device: str = "cpu") -> dict[str, Any]:
     """Blur one image and write its output and sidecar. Returns a status record.
 
     ``status`` is ``"done"``, ``"skipped"`` (finished before, same configuration) or
     ``"failed"`` (with ``error``); never raises for a bad image.
     """
-    out_path, side_path = output_paths(out_root, image_id, output_format, single_file)
+    out_path, side_path = output_paths(out_root, image_id, output_format)
     chash = spec.config_hash(output_format)
     if not overwrite and out_path.exists() and side_path.exists():
         try:
@@ -581,17 +581,16 @@ def rebuild_from_sidecar(sidecar: str | os.PathLike | Mapping[str, Any], image: 
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(out_root: str, spec: LensSpec, output_format: str, overwrite: bool, device: str, threads: int,
-                 single_file: bool) -> None:
+def _worker_init(out_root: str, spec: LensSpec, output_format: str, overwrite: bool, device: str, threads: int) -> None:
     torch.set_num_threads(max(1, threads))
     _WORKER.update(out_root=Path(out_root), spec=spec, output_format=output_format, overwrite=overwrite,
-                   device=device, single_file=single_file)
+                   device=device)
 
 
 def _worker_run(path: str, image_id: str) -> dict[str, Any]:
     w = _WORKER
     return process_image(Path(path), image_id, w["out_root"], w["spec"], output_format=w["output_format"],
-                         overwrite=w["overwrite"], device=w["device"], single_file=w["single_file"])
+                         overwrite=w["overwrite"], device=w["device"])
 
 
 # ----------------------------------------------------------------------------------------
@@ -721,7 +720,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FileNotFoundError as err:
         print(f"svblur-simulate: error: {err}", file=sys.stderr)
         return 2
-    single_file = in_root.is_file()
     mine = shard(files, rank, world)
     if args.explain:
         return _explain(mine, spec, device)
@@ -746,14 +744,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.workers == 1:
             for path, image_id in mine:
                 record(process_image(path, image_id, out_root, spec, output_format=args.format,
-                                     overwrite=args.overwrite, device=device, single_file=single_file))
+                                     overwrite=args.overwrite, device=device))
         else:
             import multiprocessing as mp
 
             threads = max(1, (os.cpu_count() or 1) // args.workers)
             with ProcessPoolExecutor(
                 max_workers=args.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                initargs=(str(out_root), spec, args.format, args.overwrite, device, threads, single_file),
+                initargs=(str(out_root), spec, args.format, args.overwrite, device, threads),
             ) as pool:
                 futures = [pool.submit(_worker_run, str(path), image_id) for path, image_id in mine]
                 try:

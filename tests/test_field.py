@@ -239,7 +239,7 @@ def test_suggested_kernel_holds_the_psf():
     big = psf_kernel(lens, corner, corner, PITCH, K2, plane="sensor", dtype=torch.float64)
     c, h = K2 // 2, K // 2
     inside = big[c - h : c + h + 1, c - h : c + h + 1].sum()
-    assert 1 - float(inside) < 1e-3
+    assert float(inside) > 1 - 1e-3
 
 
 def test_suggestion_says_what_is_given():

@@ -216,7 +216,7 @@ def test_presets_give_visible_spatially_varying_blur():
         r = torch.linspace(0, s.half_diagonal, 5)
         m = psf_moments(lens, r, torch.zeros(5), plane="sensor")
         sigma_px = torch.sqrt(torch.maximum(m.mu20, m.mu02)) / s.pixel_pitch
-        assert 1.5 < float(sigma_px[0]) < 6.0
+        assert float(sigma_px[0]) > 1.5 and float(sigma_px[0]) < 6.0
         assert float(sigma_px[-1]) > 1.05 * float(sigma_px[0])
 
 
