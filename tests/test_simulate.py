@@ -118,7 +118,7 @@ def test_worker_functions_in_process(image_dir: Path, tmp_path: Path):
     assert main([str(image_dir), str(one), "--random", "--seed", "2", "--quiet"]) == 0
     spec = simulate.spec_from_args(simulate.build_parser().parse_args([str(image_dir), str(two), "--random",
                                                                        "--seed", "2"]))
-    simulate._worker_init(str(two), spec, "auto", False, "cpu", 1, False)
+    simulate._worker_init(str(two), spec, "auto", False, "cpu", 1)
     for path, image_id in list_images(image_dir):
         assert simulate._worker_run(str(path), image_id)["status"] == "done"
     for name in ("a.png", "sub/c.png"):
