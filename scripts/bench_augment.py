@@ -38,22 +38,7 @@ import kornia.augmentation as KA  # noqa: E402
 from svblur.augmentation import RandomLensBlur, _fast_settings, _per_sample  # noqa: E402
 from svblur.field import PSFField  # noqa: E402
 from svblur.operator import SpatiallyVaryingBlur  # noqa: E402
-
-
-def good_fft_size(n: int) -> int:
-    """The smallest 2^a 3^b 5^c >= n (a fast FFT length), so the floor is not handicapped."""
-    best = 1 << (n - 1).bit_length()
-    p5 = 1
-    while p5 < best:
-        p35 = p5
-        while p35 < best:
-            m = p35
-            while m < n:
-                m *= 2
-            best = min(best, m)
-            p35 *= 3
-        p5 *= 5
-    return best
+from svblur._overlap_add import _good_size as good_fft_size  # noqa: E402  (the operator's FFT sizes)
 
 
 def fft_floor(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
