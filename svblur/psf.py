@@ -716,7 +716,8 @@ def psf_kernel(
     q_max : float
         Skew-normal admissibility cap (see :func:`fit_skew_normal`).
     n_radial, n_angular : int, optional
-        Pupil quadrature for ``"rays"``; default from the spot size (≈ 0.5 px between rays).
+        Pupil quadrature for ``"rays"``; default from the spot size (≈ 0.5 px between rays,
+        ``n_angular`` a multiple of 4 so mirrored field points give mirrored kernels exactly).
 
     Returns
     -------
@@ -804,6 +805,7 @@ def _rays_kernel(
     spread = torch.sqrt((mom.mu20 + mom.mu02) / (p * p)).detach().max()
     if n_angular is None:
         na = int(min(max(math.ceil(2 * math.pi * 2.5 * float(spread) / 0.5), 32), 256))
+        na = 4 * math.ceil(na / 4)  # a multiple of 4 keeps the pupil nodes mirror/transpose symmetric
     else:
         na = check_positive_int("n_angular", n_angular)
     nr = max(na // 2, 8) if n_radial is None else check_positive_int("n_radial", n_radial)

@@ -48,8 +48,11 @@ def pupil_quadrature(
     Gauss–Legendre nodes on [0, 1] for ∫ f(r) r dr (the factor r in the weights), scaled by R,
     times ``n_angular`` equally spaced angles offset by half a step. Exact for polynomials in
     (ρx, ρy) of total degree ≤ min(2·n_radial − 2, n_angular − 1). ``stagger=True`` rotates
-    ring i by a further i·0.618 angular steps (still exact: each ring stays equally spaced),
-    which avoids radial spokes when the rays are rasterised.
+    every other ring by a further half step (still exact: each ring stays equally spaced),
+    which avoids radial spokes when the rays are rasterised. Both offsets keep the node set
+    symmetric under x → −x and y → −y for even ``n_angular``, and under x ↔ y when
+    ``n_angular`` is a multiple of 4, so traced kernels at mirrored field points are exact
+    mirror images (which :class:`svblur.PSFField` relies on to compute one octant).
     """
     xi, wi = np.polynomial.legendre.leggauss(n_radial)
     r01 = torch.as_tensor((xi + 1.0) / 2.0, dtype=torch.float64, device=aperture_radius.device)
@@ -58,7 +61,7 @@ def pupil_quadrature(
     dev = aperture_radius.device
     k = torch.arange(n_angular, dtype=torch.float64, device=dev)[None, :] + 0.5
     if stagger:
-        k = k + (torch.arange(n_radial, dtype=torch.float64, device=dev)[:, None] * 0.6180339887498949) % 1.0
+        k = k + 0.5 * (torch.arange(n_radial, device=dev)[:, None] % 2).to(torch.float64)
     phi = k * (2.0 * math.pi / n_angular)  # [1 or n_radial, n_angular]
     ux = (r01[:, None] * torch.cos(phi)).reshape(-1)
     uy = (r01[:, None] * torch.sin(phi)).reshape(-1)

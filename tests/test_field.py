@@ -161,19 +161,10 @@ def test_symmetry_changes_nothing(model, size, grid, kind):
     qy, qx = gy - gy // 2, gx - gx // 2
     expect = qy * (qy + 1) // 2 if kind == "mirror+transpose" else qy * qx
     assert sym.n_kernels_computed == expect and full.n_kernels_computed == gy * gx
-    if model != "rays":
-        # exact up to float64 rounding of the kernels' own arithmetic
-        assert torch.allclose(sym.kernels, full.kernels, rtol=0, atol=1e-13)
-    else:
-        # psf_kernel's ray quadrature staggers its rings by golden-ratio angles, so a traced
-        # kernel at (-x, y) is not the exact mirror image of the one at (x, y): both are
-        # equally good quadratures of the same PSF. The mirrored field must be no further
-        # from a much denser quadrature than the directly computed one is.
-        fine = PSFField(lens, size, PITCH, symmetry="none", n_radial=32, n_angular=256, **kw)
-        err_sym = (sym.kernels - fine.kernels).abs().max()
-        err_direct = (full.kernels - fine.kernels).abs().max()
-        assert err_sym <= 1.5 * err_direct + 1e-6
-        assert torch.allclose(sym.kernels, full.kernels, atol=5e-3 * float(full.kernels.max()))
+    # exact up to float64 rounding of the kernels' own arithmetic, for every model: the ray
+    # quadrature's node set is itself mirror (and, with n_angular a multiple of 4, transpose)
+    # symmetric, so traced kernels at mirrored field points are exact mirror images too
+    assert torch.allclose(sym.kernels, full.kernels, rtol=0, atol=1e-13)
 
 
 def test_symmetry_off_for_even_kernels_and_off_axis():
