@@ -441,7 +441,7 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     n = y.shape[0]
     ay, ax = p.ay, p.ax
     my, ly, ny, nx = ay.m, ay.length, ay.n_out, ax.n_out
-    px, lx = ax.n_pairs, ax.length
+    lx = ax.length
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
     yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))  # crop transposes; dummy row
     xd = y.new_zeros(n, ay.n_image, ax.n_dom + lx)
