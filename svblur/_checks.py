@@ -133,3 +133,24 @@ def require_finite_float(name: str, value: object, *, positive: bool = False) ->
     if not math.isfinite(v) or (positive and v <= 0):
         raise ValueError(f"{name} must be a finite number{' > 0' if positive else ''}, got {v}")
     return v
+
+
+def compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype the numerics run in for an input of ``dtype``: float16/bfloat16 -> float32.
+
+    FFTs, convolutions and iterative solvers in half precision are unsupported on CPU or
+    inaccurate, so they run in float32 and results are cast back to the input's dtype.
+    """
+    return dtype if dtype in (torch.float32, torch.float64) else torch.float32
+
+
+def shape4(shape: Sequence[int] | torch.Size) -> tuple[int, int, int, int]:
+    """An HW, CHW or BCHW shape as ``(B, C, H, W)``; every size must be >= 1."""
+    s = tuple(int(v) for v in shape)
+    if len(s) == 2:
+        s = (1, 1) + s
+    elif len(s) == 3:
+        s = (1,) + s
+    if len(s) != 4 or any(v < 1 for v in s):
+        raise ValueError(f"shape must be (H, W), (C, H, W) or (B, C, H, W) with positive sizes, got {tuple(shape)}")
+    return s  # type: ignore[return-value]

@@ -18,7 +18,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import Tensor
 
-from ._checks import check_choice, check_positive_int, require_finite_float, to_bchw
+from ._checks import check_choice, check_positive_int, compute_dtype, require_finite_float, shape4, to_bchw
 from ._lens_params import EFFECTS
 from .optics import LENS_FIELDS, Lens
 
@@ -378,10 +378,6 @@ def _choose_model(option: str, lens: Lens) -> str:
     return "skew_normal" if bool((lens.F.detach() != 0).any()) else "gaussian"
 
 
-def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    return torch.float64 if dtype == torch.float64 else torch.float32
-
-
 def _corner_padding(image_size: tuple[int, int], grid: tuple[int, int]) -> tuple[int, int]:
     """Padding (rows, cols) that puts the outermost nodes of ``grid`` on the image border.
 
@@ -453,7 +449,7 @@ def _render(
     grad_lens = _requires_grad(lens) and torch.is_grad_enabled()
     key = None
     if cache is not None and not grad_lens and apply is None:
-        key = (tuple(x.shape), _compute_dtype(x.dtype), str(x.device))
+        key = (tuple(x.shape), compute_dtype(x.dtype), str(x.device))
         hit = cache.get(key)
         if hit is not None:
             plan, run = hit
@@ -488,7 +484,7 @@ def _render(
             cache[key] = (plan, lambda t: t)
         return (None if plan_only else x), plan
 
-    cdtype = _compute_dtype(x.dtype)
+    cdtype = compute_dtype(x.dtype)
     psf_kwargs = dict(opts.psf_kwargs)
     reasons = [settings.reason]
     stages = []  # (sample indices or None for all, field or None, operator or None)
@@ -562,9 +558,8 @@ def plan_lens_blur(
 
     ``options`` are those of :func:`lens_blur`. See :class:`LensBlurPlan`.
     """
-    shape4 = _shape4(shape)
     opts = _RenderOptions.build(**options)
-    dummy = torch.empty((shape4[0], shape4[1], shape4[2], shape4[3]), device="meta")
+    dummy = torch.empty(shape4(shape), device="meta")
     _, plan = _render(_MetaShape(dummy), lens, require_finite_float("pixel_pitch", pixel_pitch, positive=True), opts,
                       plan_only=True)
     return plan
@@ -577,17 +572,6 @@ class _MetaShape:
         self.shape = t.shape
         self.device = torch.device("cpu")
         self.dtype = torch.float32
-
-
-def _shape4(shape: Sequence[int]) -> tuple[int, int, int, int]:
-    s = tuple(int(v) for v in shape)
-    if len(s) == 2:
-        return (1, 1) + s  # type: ignore[return-value]
-    if len(s) == 3:
-        return (1,) + s  # type: ignore[return-value]
-    if len(s) == 4:
-        return s  # type: ignore[return-value]
-    raise ValueError(f"shape must be (H, W), (C, H, W) or (B, C, H, W), got {shape!r}")
 
 
 def lens_blur(

@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from kornia.augmentation import IntensityAugmentationBase2D
 
-from ._checks import check_choice, require_finite_float, to_bchw
+from ._checks import check_choice, require_finite_float, shape4, to_bchw
 from ._lens_params import (  # noqa: F401 - lens_blur_sizes is re-exported
     EFFECTS,
     EffectDistribution,
@@ -47,7 +47,6 @@ from ._lens_blur import (  # noqa: F401 - the renderer; its public names are re-
     _fast_settings,
     _per_sample,
     _render,
-    _shape4,
     active_effects,
     lens_blur,
     plan_lens_blur,
@@ -254,7 +253,7 @@ class LensBlur(nn.Module):
         return state
 
     def plan(self, x_or_shape: Tensor | Sequence[int]) -> LensBlurPlan:
-        shape = _shape4(x_or_shape.shape if isinstance(x_or_shape, Tensor) else x_or_shape)
+        shape = shape4(x_or_shape.shape if isinstance(x_or_shape, Tensor) else x_or_shape)
         dummy = _MetaShape(torch.empty(shape, device="meta"))
         return _render(dummy, self.lens_for(shape[2:]), self.pixel_pitch, self.options, plan_only=True)[1]
 
@@ -516,7 +515,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         The worst case puts every effect at the largest magnitude its spec allows, on every
         sample (so it bounds the grid and kernel size of any draw).
         """
-        shape = _shape4(x_or_shape.shape if isinstance(x_or_shape, Tensor) else x_or_shape)
+        shape = shape4(x_or_shape.shape if isinstance(x_or_shape, Tensor) else x_or_shape)
         b = shape[0]
         if params is None:
             if self.lens_pool is not None:

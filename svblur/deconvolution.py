@@ -53,7 +53,7 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
-from ._checks import check_choice, check_positive_int, require_finite_float, to_bchw
+from ._checks import check_choice, check_positive_int, compute_dtype, require_finite_float, to_bchw
 
 __all__ = [
     "DeconvolutionResult",
@@ -143,11 +143,6 @@ class _CountingOperator:
         return self._adjoint(y)
 
 
-def _work_dtype(dtype: torch.dtype) -> torch.dtype:
-    # Iterative solvers accumulate: half precision is iterated in float32 and cast back.
-    return dtype if dtype in (torch.float32, torch.float64) else torch.float32
-
-
 def _prepare_data(y: object, op: Any, *, allow_negative: bool, clip_negative: bool = False):
     """Validate ``y`` and ``op``; return (Y [BCHW work dtype], restore, op wrapper, Aᵀy)."""
     Y, restore = to_bchw(y, "y")
@@ -157,7 +152,7 @@ def _prepare_data(y: object, op: Any, *, allow_negative: bool, clip_negative: bo
         bad = int((~torch.isfinite(Y)).sum())
         raise ValueError(f"y must be finite, got {bad} NaN/Inf value(s) in a tensor of shape {tuple(y.shape)}")
     in_dtype = Y.dtype
-    Y = Y.to(_work_dtype(in_dtype))
+    Y = Y.to(compute_dtype(in_dtype))
     if not allow_negative and bool((Y < 0).any()):
         if clip_negative:
             Y = Y.clamp_min(0)
@@ -301,7 +296,7 @@ def estimate_noise_sigma(y: Tensor) -> Tensor:
     if Y.shape[-1] < 2 or Y.shape[-2] < 2:
         raise ValueError(f"y must be at least 2x2 pixels to estimate its noise, got {tuple(Y.shape[-2:])}")
     h, w = (Y.shape[-2] // 2) * 2, (Y.shape[-1] // 2) * 2
-    Z = Y[..., :h, :w].to(_work_dtype(Y.dtype))
+    Z = Y[..., :h, :w].to(compute_dtype(Y.dtype))
     d = (Z[..., 0::2, 0::2] - Z[..., 0::2, 1::2] - Z[..., 1::2, 0::2] + Z[..., 1::2, 1::2]) / 2
     sigma = d.flatten(1).abs().median(dim=1).values / 0.6745
     sigma = sigma.to(Y.dtype)

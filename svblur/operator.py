@@ -30,7 +30,14 @@ import torch
 from torch import Tensor, nn
 
 from svblur import _overlap_add as _oa
-from svblur._checks import check_choice, check_positive_int, require_finite_float, to_bchw
+from svblur._checks import (
+    check_choice,
+    check_positive_int,
+    compute_dtype,
+    require_finite_float,
+    shape4,
+    to_bchw,
+)
 
 __all__ = [
     "SpatiallyVaryingBlur",
@@ -109,11 +116,6 @@ def _check_batch(k6: Tensor, b: int, c: int) -> None:
             f"kernels have batch size {kb} (shape {tuple(k6.shape)} as [B, C, gy, gx, K, K]) but x has "
             f"B={b}; expected kernels with batch size 1 or {b}"
         )
-
-
-def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    # FFTs and convolutions in half precision are unsupported or inaccurate on CPU
-    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
 # ----------------------------------------------------------------------------- field analysis
@@ -314,7 +316,7 @@ def _apply(
     b, c, h, w = xb.shape
     _check_batch(k6, b, c)
     out_dtype = xb.dtype
-    cdtype = _compute_dtype(out_dtype)
+    cdtype = compute_dtype(out_dtype)
     key_cached = spectra is not None
     plan, kr, ay, ax = make_plan(k6, (b, c, h, w), boundary, window, overlap, method, info, key_cached, tiling,
                                  adjoint)
@@ -562,7 +564,7 @@ class SpatiallyVaryingBlur(nn.Module):
     def plan(self, shape: tuple[int, ...] | torch.Size, adjoint: bool = False) -> BlurPlan:
         """The :class:`BlurPlan` (path, method, tiling, estimated cost) of the forward (or the
         adjoint) for an input shape."""
-        b, c, h, w = _shape4(shape)
+        b, c, h, w = shape4(shape)
         k6 = self._k6()
         _check_batch(k6, b, c)
         self._cache()
@@ -589,17 +591,6 @@ class SpatiallyVaryingBlur(nn.Module):
     def extra_repr(self) -> str:
         return (f"kernels={list(self.kernels.shape)}, boundary={self.boundary!r}, window={self.window!r}, "
                 f"method={self.method!r}")
-
-
-def _shape4(shape: tuple[int, ...] | torch.Size) -> tuple[int, int, int, int]:
-    shape = tuple(int(s) for s in shape)
-    if len(shape) == 2:
-        shape = (1, 1) + shape
-    elif len(shape) == 3:
-        shape = (1,) + shape
-    if len(shape) != 4 or any(s < 1 for s in shape):
-        raise ValueError(f"shape must be (H, W), (C, H, W) or (B, C, H, W) with positive sizes, got {shape}")
-    return shape  # type: ignore[return-value]
 
 
 # ----------------------------------------------------------------------------- utilities
