@@ -35,10 +35,10 @@ from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E
 
 import kornia.augmentation as KA  # noqa: E402
 
-from svblur.augmentation import RandomLensBlur, _fast_settings, _per_sample  # noqa: E402
-from svblur.field import PSFField  # noqa: E402
-from svblur.operator import SpatiallyVaryingBlur  # noqa: E402
-from svblur._overlap_add import _good_size as good_fft_size  # noqa: E402  (the operator's FFT sizes)
+from svblur.augmentation.layers import RandomLensBlur, _fast_settings, _per_sample  # noqa: E402
+from svblur.field.field import PSFField  # noqa: E402
+from svblur.operator.blur import SpatiallyVaryingBlur  # noqa: E402
+from svblur.operator._overlap_add import _good_size as good_fft_size  # noqa: E402  (the operator's FFT sizes)
 
 
 def fft_floor(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:

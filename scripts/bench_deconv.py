@@ -47,7 +47,7 @@ from _benchtools import env_line, markdown_table, write_section  # noqa: E402
 import svblur  # noqa: E402
 from svblur import presets  # noqa: E402
 from svblur.deconvolution import conjugate_gradient, richardson_lucy, total_variation  # noqa: E402
-from svblur.operator import operator_norm  # noqa: E402
+from svblur.operator.blur import operator_norm  # noqa: E402
 
 try:
     import deepinv  # noqa: F401

@@ -51,8 +51,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _benchtools import env_line, markdown_table, write_section  # noqa: E402
 
-from svblur import _overlap_add as _oa  # noqa: E402
-from svblur.operator import SpatiallyVaryingBlur  # noqa: E402
+from svblur.operator import _overlap_add as _oa  # noqa: E402
+from svblur.operator.blur import SpatiallyVaryingBlur  # noqa: E402
 
 try:  # optional comparison libraries (the `bench` extra)
     import deepinv  # noqa: F401

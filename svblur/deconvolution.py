@@ -330,7 +330,7 @@ def _operator_norm(A: _CountingOperator, x_like: Tensor) -> float:
     """
     if isinstance(getattr(A.raw, "kernels", None), Tensor):
         try:  # sibling module, torch only
-            from .operator import operator_norm
+            from .operator.blur import operator_norm
 
             gen = torch.Generator(device="cpu").manual_seed(0)
             value = float(operator_norm(A, tuple(x_like.shape), n_iter=30, tol=1e-4, generator=gen, dtype=x_like.dtype))

@@ -156,8 +156,8 @@ def run_demo(
     verbose: bool = True,
 ) -> DemoResult:
     """Blur a picture with a preset lens and write the PNGs; see the module docstring."""
-    from svblur import presets
-    from svblur.field import PSFField
+    from . import presets
+    from .field import PSFField
 
     t0 = time.perf_counter()
     if preset not in presets.PRESETS:
@@ -213,7 +213,7 @@ def _grid_arg(text: str) -> tuple[int, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from svblur import presets
+    from . import presets
 
     p = argparse.ArgumentParser(
         prog="svblur-demo",

@@ -14,7 +14,7 @@ from typing import Callable
 from torch import Tensor
 
 from ._checks import Number, check_choice
-from .optics import Lens
+from .optics.lens import Lens
 
 __all__ = ["Sensor", "SENSORS", "PRESETS", "ir_telescope", "single_lens_camera"]
 

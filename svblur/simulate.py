@@ -40,8 +40,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
-from ._lens_params import EFFECTS, LensParameterSampler, VirtualCamera, blur_sizes_to_lens, lens_blur_sizes
-from .optics import LENS_FIELDS, Lens
+from .augmentation.blur_sizes import EFFECTS, LensParameterSampler, VirtualCamera, blur_sizes_to_lens, lens_blur_sizes
+from .optics.lens import LENS_FIELDS, Lens
 
 __all__ = [
     "LensSpec",
@@ -260,7 +260,7 @@ def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec") -> LensSp
     if "grid" in render and isinstance(render["grid"], list):
         render["grid"] = tuple(render["grid"])
     try:
-        from ._lens_blur import _RenderOptions
+        from .augmentation._render import _RenderOptions
 
         _RenderOptions.build(**render)
     except (TypeError, ValueError) as err:
@@ -487,7 +487,7 @@ def _render_options(spec: LensSpec) -> dict[str, Any]:
 def blur_array(arr: np.ndarray, lens: Lens, pixel_pitch: float, render: Mapping[str, Any],
                device: str = "cpu", psf_kwargs: Mapping[str, Any] | None = None) -> tuple[np.ndarray, Any]:
     """Blur one image array with ``lens``; returns the array (input dtype) and the plan."""
-    from ._lens_blur import _RenderOptions, _render
+    from .augmentation._render import _RenderOptions, _render
 
     x, dtype = to_tensor(arr)
     x = x.to(device)
@@ -775,7 +775,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _explain(mine: Sequence[tuple[Path, str]], spec: LensSpec, device: str) -> int:
-    from ._lens_blur import _MetaShape, _RenderOptions, _render
+    from .augmentation._render import _MetaShape, _RenderOptions, _render
 
     print(f"lens spec: {json.dumps(spec.to_dict(), sort_keys=True, default=str)}")
     for path, image_id in mine:

@@ -5,7 +5,7 @@ import math
 
 import torch
 
-from svblur.moments import PSFMoments
+from svblur.optics.moments import PSFMoments
 from svblur.optics import Lens
 
 # A Table-2-like geometry (mm): R, M, Z1 and coefficients of the order of docs/model.md §7.
@@ -62,7 +62,7 @@ def relative_errors(a: PSFMoments, ref: PSFMoments) -> dict[str, float]:
 def traced_moments(lens: Lens, x, y, plane: str = "focused", **kw) -> PSFMoments:
     """Tracer moments with the centroid made absolute again (rays traced relative to the
     paraxial point, so the central moments keep full precision far off axis)."""
-    from svblur.trace import spot_moments, trace_spots
+    from svblur.optics.trace import spot_moments, trace_spots
 
     m = spot_moments(trace_spots(lens, x, y, plane=plane, relative=True, **kw))
     xt = torch.as_tensor(x, dtype=torch.float64)

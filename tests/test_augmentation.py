@@ -12,8 +12,8 @@ import torch
 import kornia.augmentation as KA
 from kornia.geometry.boxes import Boxes
 
-from svblur import field as field_mod
-from svblur.augmentation import (
+from svblur.field import field as field_mod
+from svblur.augmentation.layers import (
     EffectDistribution,
     LensBlur,
     LensParameterSampler,
@@ -25,7 +25,7 @@ from svblur.augmentation import (
     plan_lens_blur,
     seed_worker,
 )
-from svblur.moments import psf_moments
+from svblur.optics.moments import psf_moments
 
 SIZE = (40, 56)  # H, W (not square: the corner is not on a diagonal of symmetry)
 PITCH = VirtualCamera().pixel_pitch
@@ -59,7 +59,7 @@ def test_blur_size_is_what_the_model_gives(effect, value):
 
 def test_blur_size_matches_ray_tracer():
     """The ray tracer (an independent reference) agrees with the requested sizes to 0.5 %."""
-    from svblur.trace import spot_moments, trace_spots
+    from svblur.optics.trace import spot_moments, trace_spots
 
     x, y = corner_point(SIZE, PITCH)
     for effect in ("defocus", "spherical", "coma", "astigmatism", "field_curvature"):
@@ -392,7 +392,7 @@ def test_exact_corners_brings_the_corner_blur_to_the_model():
 
 
 def test_fast_settings_agree_with_field_suggestion():
-    from svblur.augmentation import _RenderOptions, _fast_settings, _per_sample
+    from svblur.augmentation.layers import _RenderOptions, _fast_settings, _per_sample
 
     lens = blur_sizes_to_lens(SIZE, defocus=torch.tensor([1.0, -1.5], dtype=torch.float64),
                               astigmatism=torch.tensor([2.0, 1.0], dtype=torch.float64), coma=0.5)

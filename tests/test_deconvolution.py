@@ -507,7 +507,7 @@ def gaussian_field(grid: int, size: int, sigma_centre: float, sigma_corner: floa
 
 @pytest.fixture(scope="module")
 def sv_problem():
-    from svblur.operator import SpatiallyVaryingBlur
+    from svblur.operator.blur import SpatiallyVaryingBlur
 
     x = make_image(48)
     kernels = gaussian_field(4, 11, 0.8, 2.4)
@@ -545,14 +545,14 @@ def test_spatially_varying_rl_conserves_flux_and_uses_operator_norm(sv_problem):
     res = richardson_lucy(y, op, n_iter=10, tol=0.0)
     assert float(op(res.image).sum()) == pytest.approx(float(y.sum()), rel=1e-10)
     tv = total_variation(y, op, weight=3e-4, n_iter=3)
-    from svblur.operator import operator_norm
+    from svblur.operator.blur import operator_norm
 
     ref = operator_norm(op, tuple(y.shape), n_iter=200, tol=1e-10, dtype=torch.float64)
     assert tv.params["op_norm"] == pytest.approx(1.02 * ref, rel=1e-2)
 
 
 def test_spatially_varying_per_sample_kernels():
-    from svblur.operator import SpatiallyVaryingBlur
+    from svblur.operator.blur import SpatiallyVaryingBlur
 
     k_a, k_b = gaussian_field(2, 7, 0.7, 1.5), gaussian_field(2, 7, 1.2, 0.8)
     op = SpatiallyVaryingBlur(torch.stack([k_a, k_b])[:, None])  # [B=2, C=1, gy, gx, K, K]

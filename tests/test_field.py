@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from svblur import presets
-from svblur.field import (
+from svblur.field.field import (
     FieldSettings,
     PSFField,
     _interpolation_error,
@@ -17,9 +17,9 @@ from svblur.field import (
     per_pixel_blur,
     suggest_field_settings,
 )
-from svblur.moments import psf_moments
+from svblur.optics.moments import psf_moments
 from svblur.optics import Lens
-from svblur.psf import psf_kernel
+from svblur.psf.kernel import psf_kernel
 
 # A small aberrated lens whose PSF spans a few pixels on a 1.4 µm sensor region: the camera
 # preset's geometry with its coefficients (so PSFs vary visibly across a small image).

@@ -8,9 +8,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from svblur.moments import PSFMoments, _moment_polynomials, psf_moments, seidel_constants, SeidelConstants
+from svblur.optics.moments import PSFMoments, _moment_polynomials, psf_moments, seidel_constants, SeidelConstants
 from svblur.optics import Lens
-from svblur.trace import spot_moments, trace_spots
+from svblur.optics.trace import spot_moments, trace_spots
 
 from _optics_cases import FIELD_X, FIELD_Y, GEOM, COEFS, relative_errors, sweep_lenses, traced_moments
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from svblur.operator import (
+from svblur.operator.blur import (
     SpatiallyVaryingBlur,
     adjoint_test,
     operator_norm,
@@ -415,7 +415,7 @@ def test_validation_errors_name_parameter_and_shapes():
 
 def test_chunked_evaluation_matches_one_shot(monkeypatch):
     # tiny chunk budget: samples one at a time and node rows in chunks (bounded memory)
-    import svblur.operator as svop
+    import svblur.operator.blur as svop
 
     gen = torch.Generator().manual_seed(19)
     x = torch.randn(3, 2, 23, 19, generator=gen, dtype=torch.float64)

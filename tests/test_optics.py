@@ -9,7 +9,7 @@ import torch
 
 from svblur import presets
 from svblur.optics import LENS_FIELDS, Lens
-from svblur.trace import pupil_quadrature, ray_map
+from svblur.optics.trace import pupil_quadrature, ray_map
 
 BASE = dict(B=-0.04, C=-0.17, D=-0.28, E=0.3, F=0.02, aperture_radius=0.9, pupil_magnification=1.36,
             z1=4.08, z2=3.9)
@@ -209,7 +209,7 @@ def test_presets_geometry_and_sensors():
 
 
 def test_presets_give_visible_spatially_varying_blur():
-    from svblur.moments import psf_moments
+    from svblur.optics.moments import psf_moments
 
     for name, dz in (("ir_telescope", 0.2), ("single_lens_camera", -0.084)):
         lens, s = presets.PRESETS[name](defocus=dz), presets.SENSORS[name]

@@ -10,9 +10,9 @@ from hypothesis import strategies as st
 from torch.special import ndtr
 
 from svblur import presets
-from svblur.moments import psf_moments
+from svblur.optics.moments import psf_moments
 from svblur.optics import Lens
-from svblur.psf import (
+from svblur.psf.kernel import (
     PHI_SN,
     PIXEL_INTEGRATION_FLOOR,
     PSFInfo,
@@ -141,7 +141,7 @@ def test_direction_search_finds_the_cubic_root_maximum():
     −μ12 τ³ + (μ03 − 2μ21) τ² + (2μ12 − μ30) τ + μ21 = 0 (τ = tan t) plus t = π/2."""
     import numpy as np
 
-    from svblur.psf import _best_direction, _trilinear
+    from svblur.psf.kernel import _best_direction, _trilinear
 
     g = torch.Generator().manual_seed(5)
     T = torch.randn(200, 4, generator=g, dtype=F64)

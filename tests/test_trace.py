@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from svblur.optics import Lens
-from svblur.trace import RaySpots, pupil_quadrature, ray_map, spot_moments, trace_spots
+from svblur.optics.trace import RaySpots, pupil_quadrature, ray_map, spot_moments, trace_spots
 
 from _optics_cases import COEFS, FIELD_X, FIELD_Y, GEOM, relative_errors
 

@@ -26,8 +26,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._checks import as_float64, check_choice, check_finite
-from .optics import Lens
+from .._checks import as_float64, check_choice, check_finite
+from .lens import Lens
 
 __all__ = ["PSFMoments", "SeidelConstants", "seidel_constants", "psf_moments", "field_slope"]
 

@@ -25,9 +25,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import check_choice, check_positive_int
+from .._checks import check_choice, check_positive_int
 from .moments import PSFMoments, _coords
-from .optics import Lens
+from .lens import Lens
 
 __all__ = ["RaySpots", "trace_spots", "spot_moments", "pupil_quadrature", "ray_map"]
 

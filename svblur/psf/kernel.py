@@ -24,7 +24,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._checks import (
+from .._checks import (
     _show,
     as_float64,
     check_choice,
@@ -32,9 +32,9 @@ from ._checks import (
     check_positive_int,
     check_range,
 )
-from .moments import PSFMoments, psf_moments
-from .optics import Lens
-from .trace import pupil_quadrature, ray_map
+from ..optics.moments import PSFMoments, psf_moments
+from ..optics.lens import Lens
+from ..optics.trace import pupil_quadrature, ray_map
 
 __all__ = [
     "gaussian_kernel",

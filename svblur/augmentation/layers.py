@@ -29,8 +29,8 @@ from torch import Tensor, nn
 
 from kornia.augmentation import IntensityAugmentationBase2D
 
-from ._checks import check_choice, require_finite_float, shape4, to_bchw
-from ._lens_params import (  # noqa: F401 - lens_blur_sizes is re-exported
+from .._checks import check_choice, require_finite_float, shape4, to_bchw
+from .blur_sizes import (  # noqa: F401 - lens_blur_sizes is re-exported
     EFFECTS,
     EffectDistribution,
     LensParameterSampler,
@@ -38,7 +38,7 @@ from ._lens_params import (  # noqa: F401 - lens_blur_sizes is re-exported
     blur_sizes_to_lens,
     lens_blur_sizes,
 )
-from ._lens_blur import (  # noqa: F401 - the renderer; its public names are re-exported
+from ._render import (  # noqa: F401 - the renderer; its public names are re-exported
     BOUNDARIES,
     MODELS,
     LensBlurPlan,
@@ -51,7 +51,7 @@ from ._lens_blur import (  # noqa: F401 - the renderer; its public names are re-
     lens_blur,
     plan_lens_blur,
 )
-from .optics import Lens
+from ..optics.lens import Lens
 
 __all__ = [
     "RandomLensBlur",
@@ -73,7 +73,7 @@ __all__ = [
 # lens sources: Lens objects, presets, blur sizes
 # ----------------------------------------------------------------------------------------
 def _preset_lens(name: str) -> tuple[Lens, float]:
-    from . import presets
+    from .. import presets
 
     check_choice("lens", name, sorted(presets.PRESETS))
     lens = presets.PRESETS[name]()

@@ -18,9 +18,9 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import Tensor
 
-from ._checks import check_choice, check_positive_int, compute_dtype, require_finite_float, shape4, to_bchw
-from ._lens_params import EFFECTS
-from .optics import LENS_FIELDS, Lens
+from .._checks import check_choice, check_positive_int, compute_dtype, require_finite_float, shape4, to_bchw
+from .blur_sizes import EFFECTS
+from ..optics.lens import LENS_FIELDS, Lens
 
 __all__ = ["LensBlurPlan", "lens_blur", "plan_lens_blur", "active_effects"]
 
@@ -162,7 +162,7 @@ def _lens_points(lens_ps: Lens) -> Lens:
 
 def _moments_px(lens_pts: Lens, qy: Tensor, qx: Tensor, pixel_pitch: float) -> tuple[Tensor, ...]:
     """Centroid offset (px) from the paraxial point and covariance (px²) at pixel offsets q."""
-    from .moments import psf_moments
+    from ..optics.moments import psf_moments
 
     dev = lens_pts.device
     qx, qy = qx.reshape(-1).to(dev), qy.reshape(-1).to(dev)
@@ -352,7 +352,7 @@ class _RenderOptions:
         psf_kwargs: Mapping[str, Any] | None = None,
         exact_corners: bool = False,
     ) -> "_RenderOptions":
-        from ._checks import check_pair
+        from .._checks import check_pair
 
         check_choice("model", model, MODELS)
         check_choice("boundary", boundary, BOUNDARIES)
@@ -441,8 +441,8 @@ def _render(
        non-varying field one convolution;
     4. the distortion warp runs only for samples with E != 0.
     """
-    from .field import PSFField
-    from .operator import SpatiallyVaryingBlur
+    from ..field.field import PSFField
+    from ..operator.blur import SpatiallyVaryingBlur
 
     b, c, h, w = x.shape
     image_size = (h, w)

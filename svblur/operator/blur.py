@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from svblur import _overlap_add as _oa
-from svblur._checks import (
+from . import _overlap_add as _oa
+from .._checks import (
     check_choice,
     check_positive_int,
     compute_dtype,

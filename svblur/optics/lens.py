@@ -25,7 +25,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch import Tensor
 
-from ._checks import Number, _show, as_float64, check_finite, check_range
+from .._checks import Number, _show, as_float64, check_finite, check_range
 
 __all__ = ["Lens", "LENS_FIELDS"]
 
@@ -317,7 +317,7 @@ class Lens:
             Z_Enter = T_Lens (M infinite), Z_Exit = 0 (M = 0), a derived or given focal length
             that is not positive (try the other ``pupil_reading``), Z1 = 0, or Z2 <= 0.
         """
-        from ._checks import check_choice
+        from .._checks import check_choice
 
         check_choice("pupil_reading", pupil_reading, ("as_printed", "flipped"))
         t_lens = check_finite("t_lens", as_float64("t_lens", t_lens))

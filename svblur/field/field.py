@@ -58,16 +58,16 @@ import torch
 import torch.nn.functional as F_nn
 from torch import Tensor
 
-from svblur._checks import (
+from .._checks import (
     check_choice,
     check_pair,
     check_positive_int,
     require_finite_float,
     to_bchw,
 )
-from svblur.moments import psf_moments
-from svblur.optics import Lens
-from svblur.psf import psf_kernel
+from ..optics.moments import psf_moments
+from ..optics.lens import Lens
+from ..psf.kernel import psf_kernel
 
 MODELS = ("gaussian", "skew_normal", "rays")
 DISTORTIONS = ("warp", "kernel")
@@ -491,7 +491,7 @@ def suggest_field_settings(
     offset_max = float(torch.maximum(ox.abs(), oy.abs()).max())
     ray_note = ""
     if model == "rays":
-        from svblur.trace import trace_spots
+        from ..optics.trace import trace_spots
 
         spots = trace_spots(lens_e, sx * pixel_pitch, sy * pixel_pitch, plane="sensor")
         cx, cy = _distort(k_e, sx, sy) if distortion == "warp" else (sx, sy)
@@ -802,7 +802,7 @@ class PSFField:
     # -- operator ------------------------------------------------------------------------------
     def operator(self, boundary: str = "zero", **kw: Any):
         """The blur as a :class:`~svblur.operator.SpatiallyVaryingBlur` over these kernels."""
-        from svblur.operator import SpatiallyVaryingBlur
+        from ..operator.blur import SpatiallyVaryingBlur
 
         return SpatiallyVaryingBlur(self.kernels, boundary=boundary, **kw)
 
@@ -972,7 +972,7 @@ def traced_blur(
     chunk_elements : int
         Approximate number of rays alive at once.
     """
-    from svblur.trace import trace_spots
+    from ..optics.trace import trace_spots
 
     lens = _check_lens(lens)
     xb, restore = to_bchw(x)

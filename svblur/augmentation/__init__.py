@@ -1,0 +1,23 @@
+"""Lens blur as a data-augmentation layer: random lenses per sample, reproducible and replayable."""
+from __future__ import annotations
+
+from .layers import (
+    EFFECTS,
+    EffectDistribution,
+    LensBlur,
+    LensBlurPlan,
+    LensParameterSampler,
+    RandomLensBlur,
+    VirtualCamera,
+    blur_sizes_to_lens,
+    lens_blur,
+    lens_blur_sizes,
+    plan_lens_blur,
+    seed_worker,
+)
+
+__all__ = [
+    "RandomLensBlur", "LensBlur", "LensBlurPlan", "LensParameterSampler", "EffectDistribution",
+    "VirtualCamera", "blur_sizes_to_lens", "lens_blur_sizes", "lens_blur", "plan_lens_blur",
+    "seed_worker", "EFFECTS",
+]
