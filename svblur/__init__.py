@@ -55,6 +55,16 @@ _EXPORTS: dict[str, str] = {
     "lens_blur_sizes": "augmentation",
     "LensParameterSampler": "augmentation",
     "VirtualCamera": "augmentation",
+    # real lenses (svblur/lenses/): prescriptions, glass, lens files, first/third-order optics, real rays
+    "Surface": "lenses",
+    "Prescription": "lenses",
+    "refractive_index": "lenses",
+    "trace_rays": "lenses",
+    # calibration and depth
+    "fit_lens": "calibration",
+    "fit_lens_from_pair": "calibration",
+    "DepthBlur": "depth",
+    "depth_blur": "depth",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
