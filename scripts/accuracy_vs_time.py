@@ -46,7 +46,7 @@ import torch  # noqa: E402
 
 from _benchtools import ROOT, env_line, markdown_table, timeit, write_section  # noqa: E402
 from svblur import presets  # noqa: E402
-from svblur.field.field import PSFField, per_pixel_blur, suggest_field_settings, traced_blur  # noqa: E402
+from svblur.field import PSFField, per_pixel_blur, suggest_field_settings, traced_blur  # noqa: E402
 
 FIGURE = ROOT / "docs" / "figures" / "accuracy_vs_time.png"
 

@@ -31,14 +31,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E402
-
 import kornia.augmentation as KA  # noqa: E402
 
-from svblur.augmentation.layers import RandomLensBlur, _fast_settings, _per_sample  # noqa: E402
-from svblur.field.field import PSFField  # noqa: E402
-from svblur.operator.blur import SpatiallyVaryingBlur  # noqa: E402
+from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E402
+from svblur.augmentation import RandomLensBlur  # noqa: E402
+from svblur.field import PSFField  # noqa: E402
 from svblur.operator._overlap_add import _good_size as good_fft_size  # noqa: E402  (the operator's FFT sizes)
+from svblur.operator.blur import SpatiallyVaryingBlur  # noqa: E402
+from svblur.optics.lens import LENS_FIELDS  # noqa: E402
 
 
 def fft_floor(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -82,14 +82,17 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device) -> tuple[l
     # the two parts of one svblur call, for a fixed draw
     params = aug.forward_parameters((b, 3, size, size))
     lens = aug.lens_from_params(params, (size, size))
-    lens_ps, per = _per_sample(lens, b)
+    # per-sample lenses [B, 1] (one lens per sample, shared over channels), as the layer builds them
+    lens_ps = lens.replace(**{n: torch.broadcast_to(getattr(lens, n), (b,)).reshape(b, 1) for n in LENS_FIELDS})
 
     def build_field():
-        st = _fast_settings(lens_ps, per, (size, size), aug.pixel_pitch, aug.options, plan.model)
-        return PSFField(lens_ps, (size, size), aug.pixel_pitch, st.grid, st.kernel_size, plan.model,
-                        distortion="warp", dtype=x.dtype, device=device)
+        # the layer's planning step: the field settings and the per-sample PSF field (kernels)
+        return aug.plan(x.shape, params)
 
-    fld = build_field()
+    fplan = build_field()
+    fld = PSFField(lens_ps, (size, size), aug.pixel_pitch, fplan.grid, fplan.kernel_size, fplan.model,
+                   distortion="warp", dtype=x.dtype, device=device,
+                   **dict(aug.options.psf_kwargs))
     op = SpatiallyVaryingBlur(fld.kernels, boundary=aug.options.boundary)
     cosine = RandomLensBlur(p=1.0, window="cosine", generator=torch.Generator().manual_seed(0))
     gauss = KA.RandomGaussianBlur((13, 13), (0.1, 2.0), p=1.0)
@@ -136,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         r, n = bench_size(b, size, args.repeats, device)
         rows += r
         notes.append(n)
-    table = markdown_table(["size", "what (batch of %d RGB)" % configs[0][0], "images/s", "ms/image",
+    table = markdown_table(["size", f"what (batch of {configs[0][0]} RGB)", "images/s", "ms/image",
                             "× floor"], rows)
     text = "\n".join([
         "## Augmentation throughput (scripts/bench_augment.py)",

@@ -42,12 +42,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _benchtools import env_line, markdown_table, write_section  # noqa: E402
-
 import svblur  # noqa: E402
+from _benchtools import env_line, markdown_table, write_section  # noqa: E402
 from svblur import presets  # noqa: E402
 from svblur.deconvolution import conjugate_gradient, richardson_lucy, total_variation  # noqa: E402
-from svblur.operator.blur import operator_norm  # noqa: E402
+from svblur.operator import operator_norm  # noqa: E402
 
 try:
     import deepinv  # noqa: F401
@@ -122,7 +121,8 @@ def main() -> None:
     print(f"{size}², kernel {K}, data field 16x16, deepinv {'yes' if HAVE_DEEPINV else 'NOT installed'}")
 
     # ---- data --------------------------------------------------------------------------
-    cases: list[tuple[str, str]] = [("gauss 0.01", n) for n in images] + [("gauss 0.03", "camera"), ("poisson 1000", "camera")]
+    cases: list[tuple[str, str]] = [("gauss 0.01", n) for n in images] + [("gauss 0.03", "camera"), ("poisson 1000",
+                                                                                                     "camera")]
     data_y: dict[tuple[str, str], torch.Tensor] = {}
     for noise, name in cases:
         x = torch.from_numpy(images[name])[None, None]
@@ -219,13 +219,15 @@ def main() -> None:
                 if name == "camera":
                     tuned[(rname, noise)] = best[3]
                 results[(noise, name, rname)] = best
-                print(f"{noise:13s} {name:9s} {rname:36s} {pname}={best[3]!s:.8} PSNR {best[0]:.2f} SSIM {best[1]:.3f} {best[2]:.2f}s  [{time.perf_counter() - t_start:.0f}s]", flush=True)
+                print(f"{noise:13s} {name:9s} {rname:36s} {pname}={best[3]!s:.8} PSNR {best[0]:.2f} "
+                      f"SSIM {best[1]:.3f} {best[2]:.2f}s  [{time.perf_counter() - t_start:.0f}s]", flush=True)
 
     # ---- side-by-side timing (the per-solve times above are single runs on a shared machine) --
     timing: dict[str, list[float]] = {}
     y = data_y[("gauss 0.01", "camera")]
     lam_tv = tuned[("svblur TV (FISTA)", "gauss 0.01")]
-    contenders = {f"svblur TV, {k} it": (lambda k=k: total_variation(y, op, weight=lam_tv, n_iter=k, tol=0.0, op_norm=L).image)
+    contenders = {f"svblur TV, {k} it": (lambda k=k: total_variation(y, op, weight=lam_tv, n_iter=k, tol=0.0,
+                                                                     op_norm=L).image)
                   for k in TIMING_ITERS}
     if HAVE_DEEPINV:
         lam_d = tuned[("deepinv PGD-TV", "gauss 0.01")]
@@ -266,18 +268,21 @@ def main() -> None:
     ours = max((r for r in restorers if r.startswith("svblur")), key=lambda r: mean(r, 0))
     fast = "svblur TV (FISTA, fast)"
     lines = [f"Target at σ = 0.01 (mean over the 3 images): best svblur = {ours} {mean(ours, 0):.2f} dB; "
-             f"best centre-PSF = {centre} {mean(centre, 0):.2f} dB; gain **{mean(ours, 0) - mean(centre, 0):+.2f} dB** (target +1.5)."]
+             f"best centre-PSF = {centre} {mean(centre, 0):.2f} dB; "
+             f"gain **{mean(ours, 0) - mean(centre, 0):+.2f} dB** (target +1.5)."]
     if HAVE_DEEPINV:
         d = "deepinv PGD-TV"
         dname = f"deepinv PGD-TV, {N_ITER} it"
         t_d = float(np.median(timing[dname]))
         trows = [[c, f"{psnr_of[c]:.2f}", float(np.median(v)), float(np.median(v)) / t_d] for c, v in timing.items()]
-        lines += ["", f"Side by side (camera, σ = 0.01, tuned weights, {TIMING_REPEATS} interleaved repeats, median):", "",
+        lines += ["", f"Side by side (camera, σ = 0.01, tuned weights, {TIMING_REPEATS} interleaved repeats, median):",
+                  "",
                   markdown_table(["solver", "PSNR (dB)", "time (s)", "time / deepinv"], trows), ""]
         ok = [c for c in timing if c != dname and psnr_of[c] >= psnr_of[dname] and np.median(timing[c]) <= t_d / 3]
         lines.append("Target (PSNR ≥ deepinv PGD-TV's at ≤ 1/3 of its time): "
                      + (f"**met** by {', '.join(ok)}." if ok else "**missed** (see the table)."))
-        lines.append(f"Mean over the 3 images at σ = 0.01: svblur TV {N_ITER} it {mean('svblur TV (FISTA)', 0):.2f} dB, "
+        lines.append(f"Mean over the 3 images at σ = 0.01: svblur TV {N_ITER} it "
+                     f"{mean('svblur TV (FISTA)', 0):.2f} dB, "
                      f"{FAST_ITER} it {mean(fast, 0):.2f} dB, deepinv PGD-TV {N_ITER} it {mean(d, 0):.2f} dB.")
     out += lines + [""]
 
@@ -291,7 +296,8 @@ def main() -> None:
         _, t_op = timed(lambda: (o(x1), o.adjoint(x1)))
         img, dt = timed(lambda: tv_run(y, lam, 0.01, o=o, norm=op_norm[g]))
         p, q = metrics(t2n(img), images["camera"])
-        rows.append([f"{g}×{g}" + (" (data model)" if g == 16 else ""), o.chosen_method(shape), 1000 * t_op, dt, f"{p:.2f}", f"{q:.3f}"])
+        rows.append([f"{g}×{g}" + (" (data model)" if g == 16 else ""), o.chosen_method(shape), 1000 * t_op, dt,
+                     f"{p:.2f}", f"{q:.3f}"])
         print("fig12", rows[-1], flush=True)
     out += ["**Paper Fig. 12: restoring with fields of 1, 4, 16, 64 regions and the fine (per-pixel stand-in) "
             "16×16 field** (camera, σ = 0.01, svblur TV at the tuned weight)", "",

@@ -50,7 +50,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _benchtools import env_line, markdown_table, write_section  # noqa: E402
-
 from svblur.operator import _overlap_add as _oa  # noqa: E402
 from svblur.operator.blur import SpatiallyVaryingBlur  # noqa: E402
 
@@ -280,15 +279,17 @@ def main(argv=None) -> None:
                 op = SpatiallyVaryingBlur(k)
                 plan = op.plan(x.shape)
                 floor = floor_fn(x, k[g // 2, g // 2])
-                t = interleaved({"floor": floor, "fwd": lambda: op(x), "adj": lambda: op.adjoint(x)}, repeats)
+                t = interleaved({"floor": floor, "fwd": lambda op=op, x=x: op(x), "adj": lambda op=op,
+                                 x=x: op.adjoint(x)},
+                                repeats)
                 x64 = x.double()
                 op64 = SpatiallyVaryingBlur(k.double())
                 ref = op64(x64)
                 ref_adj = op64.adjoint(x64)
                 err = rel(op(x), ref)
                 err_adj = rel(op.adjoint(x), ref_adj)
-                mem_fwd = peak_memory_mib(lambda: op(x))
-                mem_adj = peak_memory_mib(lambda: op.adjoint(x))
+                mem_fwd = peak_memory_mib(lambda op=op, x=x: op(x))
+                mem_adj = peak_memory_mib(lambda op=op, x=x: op.adjoint(x))
                 mem_floor = peak_memory_mib(floor)
                 r_fwd, r_adj = t["fwd"] / t["floor"], t["adj"] / t["fwd"]
                 row = [f"{n}²", g, kk, f"{plan.method}/{plan.tiling}", t["floor"] * 1e3, t["fwd"] * 1e3, r_fwd,
@@ -305,9 +306,9 @@ def main(argv=None) -> None:
                 wy, wx = bilinear_windows(n, g), bilinear_windows(n, g)
                 if SpaceVaryingBlur is not None and g * g * n * n * 4 * 4 < max_bytes and g <= 8:
                     dop = deepinv_svb(x, k, wy, wx)
-                    tf = once(lambda: dop.A(x))
-                    ta = once(lambda: dop.A_adjoint(x))
-                    mem = peak_memory_mib(lambda: dop.A(x))
+                    tf = once(lambda dop=dop, x=x: dop.A(x))
+                    ta = once(lambda dop=dop, x=x: dop.A_adjoint(x))
+                    mem = peak_memory_mib(lambda dop=dop, x=x: dop.A(x))
                     cmp_rows.append([f"{n}²", g, kk, "deepinv SpaceVaryingBlur (fft)", "scatter, our windows",
                                      tf * 1e3, tf / t["floor"], tf / t["fwd"], ta * 1e3, f"{mem:.0f}",
                                      f"{rel(dop.A(x), ref):.1e}"])
@@ -316,10 +317,10 @@ def main(argv=None) -> None:
                 if TiledSpaceVaryingBlur is not None and g <= 8:
                     try:
                         top, filt = deepinv_tiled(x, k)
-                        tf = once(lambda: top.A(x, filters=filt))
+                        tf = once(lambda top=top, x=x, filt=filt: top.A(x, filters=filt))
                         yv = top.A(x, filters=filt)
-                        ta = once(lambda: top.A_adjoint(yv, filters=filt))
-                        mem = peak_memory_mib(lambda: top.A(x, filters=filt))
+                        ta = once(lambda top=top, yv=yv, filt=filt: top.A_adjoint(yv, filters=filt))
+                        mem = peak_memory_mib(lambda top=top, x=x, filt=filt: top.A(x, filters=filt))
                         c = kk // 2
                         refv = ref[..., c : c + yv.shape[-2], c : c + yv.shape[-1]]
                         cmp_rows.append([f"{n}²", g, kk, "deepinv TiledSpaceVaryingBlur (fft, bump)",
@@ -331,16 +332,16 @@ def main(argv=None) -> None:
                 if pylops is not None and n * n <= args.pylops_max_pixels and g == 8 and kk <= 31:
                     pop = pylops_op(n, n, k)
                     xv = x[0, 0].numpy().ravel()
-                    tf = once(lambda: pop @ xv)
+                    tf = once(lambda pop=pop, xv=xv: pop @ xv)
                     yp = torch.from_numpy((pop @ xv).reshape(n, n))
-                    ta = once(lambda: pop.H @ xv)
+                    ta = once(lambda pop=pop, xv=xv: pop.H @ xv)
                     cmp_rows.append([f"{n}²", g, kk, "pylops NonStationaryConvolve2D (numpy)",
                                      "scatter, nodes rounded to pixels", tf * 1e3, tf / t["floor"], tf / t["fwd"],
                                      ta * 1e3, "-", f"{rel(yp, ref[0, 0]):.1e}"])
                     print("   ", cmp_rows[-1], flush=True)
                 if 2 * kk * kk * n * n * 4 < max_bytes:
-                    tf = once(lambda: unfold_gather(x, k))
-                    mem = peak_memory_mib(lambda: unfold_gather(x, k))
+                    tf = once(lambda x=x, k=k: unfold_gather(x, k))
+                    mem = peak_memory_mib(lambda x=x, k=k: unfold_gather(x, k))
                     cmp_rows.append([f"{n}²", g, kk, "per-pixel F.unfold", "gather (PSF of the output pixel)",
                                      tf * 1e3, tf / t["floor"], tf / t["fwd"], "-", f"{mem:.0f}",
                                      f"{rel(unfold_gather(x, k), ref):.1e}"])
@@ -352,7 +353,8 @@ def main(argv=None) -> None:
         "## Spatially varying blur operator (`scripts/bench_operator.py`)",
         "",
         f"{env_line()}. Comparison libraries: {', '.join(have) if have else 'none importable (columns skipped)'}.",
-        f"Cross-check of the float64 reference: overlap-add vs a direct pixel-by-pixel scatter, max rel. error {check:.1e}.",
+        "Cross-check of the float64 reference: overlap-add vs a direct pixel-by-pixel scatter, "
+        f"max rel. error {check:.1e}.",
         "",
         "Float32, zero boundary, bilinear windows (the exact model), a smooth lens-like Gaussian field. "
         "*floor* = one spatially invariant FFT convolution of the same image with one K×K kernel "
@@ -374,7 +376,8 @@ def main(argv=None) -> None:
         md += ["", "### Comparison libraries (one run each; same image and field)", "",
                "deepinv `SpaceVaryingBlur` gets svblur's exact bilinear windows as multipliers (`g²` full-size "
                "images, built before the call and not counted in its peak) and zero padding; `TiledSpaceVaryingBlur` "
-               "gets `g × g` tiles covering the image (stride `H // (g + 1)`), each with the field's PSF at its centre, "
+               "gets `g × g` tiles covering the image (stride `H // (g + 1)`), "
+               "each with the field's PSF at its centre, "
                "and is compared on its 'valid' output; pylops' nodes are rounded to integer pixels (its numpy engine, "
                "numba is not installed); the unfold gather uses the PSF of the output pixel. Each runs once "
                "(svblur's times are medians), so their ratios are rougher.", "",

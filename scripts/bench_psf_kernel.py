@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E402
 
 from svblur import presets  # noqa: E402
-from svblur.psf.kernel import _inv2, _render, psf_kernel  # noqa: E402
+from svblur.psf import psf_kernel  # noqa: E402
+from svblur.psf._pixel import _inv2, _render  # noqa: E402
 
 
 def _point_sampled(lens, x, y, p, size, wavelength):

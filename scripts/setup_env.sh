@@ -18,3 +18,4 @@ if ! "$py" -c "import torch" >/dev/null 2>&1; then
 fi
 "$py" -m pip install -q -e ".[test]"
 "$py" -c "import torch, svblur; print('svblur', svblur.__version__, '| torch', torch.__version__)"
+echo "activate it to get svblur-simulate and svblur-demo on PATH: source $venv/bin/activate"

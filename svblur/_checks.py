@@ -6,7 +6,7 @@ at the API boundary with a ``ValueError``/``TypeError`` and never as a NaN deep 
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -14,7 +14,7 @@ from torch import Tensor
 Number = float | int
 
 
-def as_float64(name: str, value: Number | Tensor, device: torch.device | None = None) -> Tensor:
+def as_float64(name: str, value: object, device: torch.device | None = None) -> Tensor:
     """Return ``value`` as a float64 tensor (keeps autograd), checking it is finite or +-inf-free.
 
     Raises ``TypeError`` for non-numeric input and ``ValueError`` for NaN.
@@ -153,4 +153,5 @@ def shape4(shape: Sequence[int] | torch.Size) -> tuple[int, int, int, int]:
         s = (1,) + s
     if len(s) != 4 or any(v < 1 for v in s):
         raise ValueError(f"shape must be (H, W), (C, H, W) or (B, C, H, W) with positive sizes, got {tuple(shape)}")
-    return s  # type: ignore[return-value]
+    b, c, h, w = s
+    return b, c, h, w

@@ -47,13 +47,15 @@ References
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, NamedTuple, TypeAlias
 
 import torch
 from torch import Tensor
 
 from ._checks import check_choice, check_positive_int, compute_dtype, require_finite_float, to_bchw
+from .operator.linear import LinearOperator, operator_norm
 
 __all__ = [
     "DeconvolutionResult",
@@ -64,7 +66,12 @@ __all__ = [
     "estimate_noise_sigma",
 ]
 
-Callback = Callable[[int, Tensor, dict], "bool | None"]
+#: ``callback(k, x_k, info)`` after iteration k; returning True stops the solver.
+Callback: TypeAlias = "Callable[[int, Tensor, dict[str, float]], bool | None]"
+#: What the solvers accept as an operator: a :class:`~svblur.operator.LinearOperator`, a
+#: ``(forward, adjoint)`` pair of callables, or an object with ``A``/``A_adjoint`` (a deepinv
+#: ``LinearPhysics``).
+Operator: TypeAlias = "LinearOperator | tuple[Callable[[Tensor], Tensor], Callable[[Tensor], Tensor]] | Any"
 
 # Empirical default weights, calibrated by scripts/bench_deconv.py (docs/deconvolution.md):
 # total_variation uses lambda = _TV_WEIGHT_PER_SIGMA * sigma (sigma given or estimated), and
@@ -115,24 +122,31 @@ class DeconvolutionResult:
 
 
 class _CountingOperator:
-    """Wrap ``op`` (an object with ``__call__`` and ``adjoint``, or a (forward, adjoint) pair)
-    and count applications, so results can report their cost in operator calls."""
+    """Wrap ``op`` and count applications, so results can report their cost in operator calls.
 
-    def __init__(self, op: Any) -> None:
+    ``op`` is a :class:`~svblur.operator.LinearOperator` (``op(x)``, ``op.adjoint(y)``), a
+    ``(forward, adjoint)`` pair, or an object with ``A(x)`` and ``A_adjoint(y)`` (deepinv's
+    ``LinearPhysics``, used directly).
+    """
+
+    def __init__(self, op: Operator) -> None:
+        self._forward: Callable[[Tensor], Tensor]
+        self._adjoint: Callable[[Tensor], Tensor]
         if isinstance(op, (tuple, list)) and len(op) == 2 and all(callable(f) for f in op):
             self._forward, self._adjoint = op
         elif callable(op) and callable(getattr(op, "adjoint", None)):
             self._forward, self._adjoint = op, op.adjoint
+        elif callable(getattr(op, "A", None)) and callable(getattr(op, "A_adjoint", None)):
+            # deepinv's LinearPhysics: A and A_adjoint (its __call__ would add the noise model)
+            physics: Any = op
+            self._forward, self._adjoint = physics.A, physics.A_adjoint
         else:
             raise TypeError(
-                "op must be a linear operator with op(x) and op.adjoint(y) (e.g. "
-                f"svblur.SpatiallyVaryingBlur) or a (forward, adjoint) pair, got {type(op).__name__}"
+                "op must be a linear operator with op(x) and op.adjoint(y) (e.g. svblur.SpatiallyVaryingBlur), "
+                f"a (forward, adjoint) pair, or a deepinv LinearPhysics (A, A_adjoint), got {type(op).__name__}"
             )
         self.raw = op
         self.calls = 0
-        kernels = getattr(op, "kernels", None)
-        if isinstance(kernels, Tensor):  # lets svblur.operator_norm find the device
-            self.kernels = kernels
 
     def __call__(self, x: Tensor) -> Tensor:
         self.calls += 1
@@ -143,22 +157,81 @@ class _CountingOperator:
         return self._adjoint(y)
 
 
-def _prepare_data(y: object, op: Any, *, allow_negative: bool, clip_negative: bool = False):
-    """Validate ``y`` and ``op``; return (Y [BCHW work dtype], restore, op wrapper, Aᵀy)."""
+class _Data(NamedTuple):
+    """The validated problem: data ``Y`` (BCHW, work dtype), the counting operator and ``Aᵀy``."""
+
+    Y: Tensor
+    restore: Callable[[Tensor], Tensor]
+    in_dtype: torch.dtype
+    A: _CountingOperator
+    aty: Tensor
+
+    def finish(self, x: Tensor) -> Tensor:
+        """An iterate in the caller's rank and dtype."""
+        return self.restore(x.to(self.in_dtype))
+
+
+class _Monitor:
+    """The per-iteration bookkeeping of every solver: history, callback, ``tol`` and the stop reason.
+
+    ``update(k, x, change, info)`` after iteration ``k`` records ``info()`` (computed only when
+    a history or callback wants it), calls the callback, and applies the ``tol`` rule on
+    ``change``; it returns True when the solver should stop, with ``reason`` set.
+    """
+
+    def __init__(self, data: _Data, n_iter: int, tol: float, callback: Callback | None = None,
+                 record: bool = True) -> None:
+        self.data, self.n_iter, self.tol, self.callback = data, n_iter, tol, callback
+        self.history: dict[str, list[float]] | None = (
+            {"residual": [], "objective": [], "change": []} if record else None)
+        self.iterations = 0
+        self.converged = False
+        self.reason = "n_iter"
+
+    def update(self, k: int, x: Tensor, change: float, info: Callable[[], dict[str, float]]) -> bool:
+        self.iterations = k + 1
+        if self.history is not None or self.callback is not None:
+            values = info()
+            if self.history is not None:
+                for key, hist in self.history.items():
+                    hist.append(values[key])
+            if self.callback is not None and self.callback(k, self.data.finish(x), values):
+                return self.stop("callback")
+        if self.tol > 0 and change < self.tol:
+            return self.stop("tol")
+        return False
+
+    def stop(self, reason: str) -> bool:
+        self.converged, self.reason = True, reason
+        return True
+
+    def result(self, x: Tensor, method: str, params: dict[str, Any]) -> DeconvolutionResult:
+        params.update(stop=self.reason, operator_calls=self.data.A.calls)
+        return DeconvolutionResult(self.data.finish(x), self.iterations, self.converged, self.history or {},
+                                   method, params)
+
+
+def _scalar(t: Tensor) -> float:
+    """A Python float of a 0-d tensor, without autograd's scalar-conversion warning."""
+    return float(t.detach())
+
+
+def _prepare_data(y: object, op: Operator, *, allow_negative: bool, clip_negative: bool = False) -> _Data:
+    """Validate ``y`` and ``op``; the problem with ``Y`` in the work dtype and ``Aᵀy``."""
     Y, restore = to_bchw(y, "y")
     if Y.numel() == 0:
-        raise ValueError(f"y must not be empty, got shape {tuple(y.shape)}")
+        raise ValueError(f"y must not be empty, got shape {tuple(Y.shape)}")
     if not torch.isfinite(Y).all():
         bad = int((~torch.isfinite(Y)).sum())
-        raise ValueError(f"y must be finite, got {bad} NaN/Inf value(s) in a tensor of shape {tuple(y.shape)}")
+        raise ValueError(f"y must be finite, got {bad} NaN/Inf value(s) in a tensor of shape {tuple(Y.shape)}")
     in_dtype = Y.dtype
-    Y = Y.to(compute_dtype(in_dtype))
+    Y = Y.detach().to(compute_dtype(in_dtype))
     if not allow_negative and bool((Y < 0).any()):
         if clip_negative:
             Y = Y.clamp_min(0)
         else:
             raise ValueError(
-                f"y must be >= 0 for this method (Poisson-like data), got minimum {float(Y.min()):.4g}; "
+                f"y must be >= 0 for this method (Poisson-like data), got minimum {_scalar(Y.min()):.4g}; "
                 "pass clip_negative=True to clip negative values to 0, or use "
                 "method='total_variation' / 'conjugate_gradient' for Gaussian noise"
             )
@@ -166,10 +239,12 @@ def _prepare_data(y: object, op: Any, *, allow_negative: bool, clip_negative: bo
     try:
         aty = A.adjoint(Y)
     except (RuntimeError, ValueError, TypeError, IndexError) as err:
-        raise ValueError(f"y of shape {tuple(Y.shape)} does not match the operator: op.adjoint(y) failed ({err})") from err
+        raise ValueError(
+            f"y of shape {tuple(Y.shape)} does not match the operator: op.adjoint(y) failed ({err})") from err
     if not isinstance(aty, Tensor) or aty.ndim != 4 or aty.shape[0] != Y.shape[0]:
         shape = tuple(aty.shape) if isinstance(aty, Tensor) else type(aty).__name__
-        raise ValueError(f"op.adjoint(y) must return a BCHW tensor with batch {Y.shape[0]} for y of shape {tuple(Y.shape)}, got {shape}")
+        raise ValueError(f"op.adjoint(y) must return a BCHW tensor with batch {Y.shape[0]} for y of shape "
+                         f"{tuple(Y.shape)}, got {shape}")
     if aty.dtype != Y.dtype or aty.device != Y.device:
         raise ValueError(f"op.adjoint(y) changed dtype/device ({Y.dtype}, {Y.device} -> {aty.dtype}, {aty.device})")
     try:
@@ -177,10 +252,11 @@ def _prepare_data(y: object, op: Any, *, allow_negative: bool, clip_negative: bo
     except (RuntimeError, ValueError, TypeError, IndexError) as err:
         raise ValueError(f"the operator cannot be applied to images of shape {tuple(aty.shape)} ({err})") from err
     if tuple(back.shape) != tuple(Y.shape):
-        raise ValueError(f"the operator maps images of shape {tuple(aty.shape)} to {tuple(back.shape)}, but y has shape {tuple(Y.shape)}")
+        raise ValueError(f"the operator maps images of shape {tuple(aty.shape)} to {tuple(back.shape)}, "
+                         f"but y has shape {tuple(Y.shape)}")
     if not (torch.isfinite(aty).all() and torch.isfinite(back).all()):
         raise ValueError("the operator returned non-finite values (NaN/Inf) for finite input")
-    return Y, restore, in_dtype, A, aty
+    return _Data(Y, restore, in_dtype, A, aty)
 
 
 def _check_x0(x0: object, shape: torch.Size, like: Tensor, *, nonnegative: bool) -> Tensor | None:
@@ -192,7 +268,7 @@ def _check_x0(x0: object, shape: torch.Size, like: Tensor, *, nonnegative: bool)
     if not torch.isfinite(X).all():
         raise ValueError("x0 must be finite")
     if nonnegative and bool((X < 0).any()):
-        raise ValueError(f"x0 must be >= 0 for this method, got minimum {float(X.min()):.4g}")
+        raise ValueError(f"x0 must be >= 0 for this method, got minimum {_scalar(X.min()):.4g}")
     return X.to(dtype=like.dtype, device=like.device).clone()
 
 
@@ -291,10 +367,20 @@ def estimate_noise_sigma(y: Tensor) -> Tensor:
     -------
     Tensor
         Shape (B,) (a 0-d tensor for HW/CHW input), dtype of ``y``.
+
+    Raises
+    ------
+    ValueError
+        ``y`` smaller than 2x2, empty, or holding NaN/inf.
     """
     Y, _ = to_bchw(y, "y")
     if Y.shape[-1] < 2 or Y.shape[-2] < 2:
         raise ValueError(f"y must be at least 2x2 pixels to estimate its noise, got {tuple(Y.shape[-2:])}")
+    if Y.shape[0] == 0 or Y.shape[1] == 0:
+        raise ValueError(f"y must have at least one sample and one channel, got shape {tuple(y.shape)}")
+    if not bool(torch.isfinite(Y).all()):  # a NaN would silently become the median (or not)
+        raise ValueError(f"y must be finite to estimate its noise: it has {int((~torch.isfinite(Y)).sum())} "
+                         "NaN/inf value(s)")
     h, w = (Y.shape[-2] // 2) * 2, (Y.shape[-1] // 2) * 2
     Z = Y[..., :h, :w].to(compute_dtype(Y.dtype))
     d = (Z[..., 0::2, 0::2] - Z[..., 0::2, 1::2] - Z[..., 1::2, 0::2] + Z[..., 1::2, 1::2]) / 2
@@ -303,42 +389,11 @@ def estimate_noise_sigma(y: Tensor) -> Tensor:
     return sigma if y.ndim == 4 else sigma[0]
 
 
-def _power_norm(A: Any, x_like: Tensor, *, n_iter: int = 30, tol: float = 1e-4, seed: int = 0) -> float:
-    """||A||_2 by power iteration on AᵀA (works on any operator); deterministic start."""
-    gen = torch.Generator(device="cpu").manual_seed(seed)
-    v = torch.rand(x_like.shape, generator=gen, dtype=torch.float64).to(dtype=x_like.dtype, device=x_like.device)
-    v = v / v.norm().clamp_min(torch.finfo(v.dtype).tiny)
-    est = 0.0
-    for _ in range(n_iter):
-        w = A.adjoint(A(v))
-        new = float(w.norm())
-        if not math.isfinite(new) or new <= 0:
-            return est if est > 0 else 0.0
-        v = w / new
-        if est > 0 and abs(new - est) <= tol * new:
-            est = new
-            break
-        est = new
-    return math.sqrt(est)
-
-
 def _operator_norm(A: _CountingOperator, x_like: Tensor) -> float:
-    """||A||_2 by power iteration from a fixed seed (so repeated solves agree).
-
-    Uses ``svblur.operator_norm`` for operators that carry their ``kernels`` (it places its
-    start vector on their device); any other operator gets the generic private estimate.
-    """
-    if isinstance(getattr(A.raw, "kernels", None), Tensor):
-        try:  # sibling module, torch only
-            from .operator.blur import operator_norm
-
-            gen = torch.Generator(device="cpu").manual_seed(0)
-            value = float(operator_norm(A, tuple(x_like.shape), n_iter=30, tol=1e-4, generator=gen, dtype=x_like.dtype))
-            if math.isfinite(value) and value > 0:
-                return value
-        except (ImportError, TypeError, ValueError, RuntimeError):
-            pass
-    return _power_norm(A, x_like)
+    """||A||_2 by power iteration (:func:`svblur.operator_norm`) from a fixed seed, so repeated solves agree."""
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    return operator_norm(A, tuple(x_like.shape), n_iter=30, tol=1e-4, generator=gen, dtype=x_like.dtype,
+                         device=x_like.device)
 
 
 def _resolve_op_norm(op_norm: object, A: _CountingOperator, x_like: Tensor) -> float:
@@ -358,12 +413,8 @@ def _sigma_per_sample(noise_sigma: float | None, Y: Tensor) -> tuple[Tensor, str
     return estimate_noise_sigma(Y), "estimated (MAD of diagonal Haar coefficients)"
 
 
-def _finish(x: Tensor, restore: Callable[[Tensor], Tensor], in_dtype: torch.dtype) -> Tensor:
-    return restore(x.to(in_dtype))
-
-
 def _bmax(v: Tensor) -> float:
-    return float(v.max()) if v.numel() else 0.0
+    return _scalar(v.max()) if v.numel() else 0.0
 
 
 # ----------------------------------------------------------------------------------------
@@ -373,7 +424,7 @@ def _bmax(v: Tensor) -> float:
 
 def richardson_lucy(
     y: Tensor,
-    op: Any,
+    op: Operator,
     *,
     n_iter: int = 50,
     tol: float = 1e-4,
@@ -464,9 +515,10 @@ def richardson_lucy(
     if tau < 0.5:
         raise ValueError(f"discrepancy_tau must be >= 0.5, got {tau}")
     _check_callback(callback)
-    Y, restore, in_dtype, A, _ = _prepare_data(y, op, allow_negative=False, clip_negative=clip_negative)
+    data = _prepare_data(y, op, allow_negative=False, clip_negative=clip_negative)
+    Y, A = data.Y, data.A
     sens = A.adjoint(torch.ones_like(Y))
-    if bool((sens < 0).any()) and float(sens.min()) < -1e-6 * float(sens.abs().max()):
+    if bool((sens < 0).any()) and _scalar(sens.min()) < -1e-6 * _scalar(sens.abs().max()):
         raise ValueError("richardson_lucy needs a non-negative operator (A^T 1 >= 0); this one has negative A^T 1")
     sens = sens.clamp_min(0)
     seen = sens > 1e-6 * sens.amax(dim=(1, 2, 3), keepdim=True).clamp_min(torch.finfo(sens.dtype).tiny)
@@ -476,18 +528,18 @@ def richardson_lucy(
             floor = 1e-3 * Y.mean(dim=(1, 2, 3), keepdim=True)
             x = torch.maximum(Y, floor)
         else:  # operator changes the shape: a flat start with the flux of the data
-            x = (Y.flatten(1).sum(1) / sens.flatten(1).sum(1).clamp_min(1e-30)).reshape(-1, 1, 1, 1).expand_as(sens).clone()
+            x = (Y.flatten(1).sum(1) / sens.flatten(1).sum(1).clamp_min(1e-30)).reshape(-1, 1, 1,
+                                                                                        1).expand_as(sens).clone()
     tiny = torch.finfo(Y.dtype).tiny
     n_pix = Y[0].numel()
     y_norm = _bnorm(Y).clamp_min(tiny)
-    history: dict[str, list[float]] = {"residual": [], "objective": [], "change": []}
-    converged, reason, k_done = False, "n_iter", 0
+    mon = _Monitor(data, n_iter, tol, callback)
     target = None if sigma is None else tau * sigma * math.sqrt(n_pix)
     Ax = A(x)
     for k in range(n_iter):
         resid = _bnorm(Ax - Y)
         if target is not None and bool((resid <= target).all()):
-            converged, reason = True, "discrepancy"
+            mon.stop("discrepancy")
             break
         ratio = torch.where(Ax > tiny, Y / Ax.clamp_min(tiny), torch.zeros_like(Y))
         correction = A.adjoint(ratio)
@@ -500,29 +552,27 @@ def richardson_lucy(
         change = _safe_div(_bnorm(x_new - x), _bnorm(x))
         x = x_new
         Ax = A(x)
-        # KL(y || Ax) = sum y log(y/Ax) - y + Ax, with 0 log 0 = 0
-        ylog = torch.where(Y > 0, Y * (torch.log(Y.clamp_min(tiny)) - torch.log(Ax.clamp_min(tiny))), torch.zeros_like(Y))
-        obj = (ylog - Y + Ax).flatten(1).sum(1)
-        if tv_weight > 0:
-            obj = obj + tv_weight * _tv_per_sample(x)
-        res_rel = _bnorm(Ax - Y) / y_norm
-        info = {"residual": _bmax(res_rel), "objective": float(obj.sum()), "change": _bmax(change)}
-        for key in history:
-            history[key].append(info[key])
-        k_done = k + 1
         if not torch.isfinite(x).all():  # cannot happen with finite data; belt and braces
-            raise FloatingPointError("richardson_lucy produced a non-finite iterate; the operator returned non-finite values")
-        if callback is not None and callback(k, _finish(x, restore, in_dtype), info):
-            converged, reason = True, "callback"
+            raise FloatingPointError(
+                "richardson_lucy produced a non-finite iterate; the operator returned non-finite values")
+
+        def info(x: Tensor = x, Ax: Tensor = Ax, change: Tensor = change) -> dict[str, float]:
+            # KL(y || Ax) = sum y log(y/Ax) - y + Ax, with 0 log 0 = 0
+            ylog = torch.where(Y > 0, Y * (torch.log(Y.clamp_min(tiny)) - torch.log(Ax.clamp_min(tiny))),
+                               torch.zeros_like(Y))
+            obj = (ylog - Y + Ax).flatten(1).sum(1)
+            if tv_weight > 0:
+                obj = obj + tv_weight * _tv_per_sample(x)
+            return {"residual": _bmax(_bnorm(Ax - Y) / y_norm), "objective": _scalar(obj.sum()),
+                    "change": _bmax(change)}
+
+        if mon.update(k, x, _bmax(change), info):
             break
-        if tol > 0 and info["change"] < tol:
-            converged, reason = True, "tol"
-            break
-    params = {
+    params: dict[str, Any] = {
         "n_iter": n_iter, "tol": tol, "tv_weight": tv_weight, "tv_epsilon": tv_epsilon, "noise_sigma": sigma,
-        "discrepancy_tau": tau, "stop": reason, "operator_calls": A.calls,
+        "discrepancy_tau": tau,
     }
-    return DeconvolutionResult(_finish(x, restore, in_dtype), k_done, converged, history, "richardson_lucy", params)
+    return mon.result(x, "richardson_lucy", params)
 
 
 # ----------------------------------------------------------------------------------------
@@ -530,21 +580,9 @@ def richardson_lucy(
 # ----------------------------------------------------------------------------------------
 
 
-def _cg_solve(
-    A: _CountingOperator,
-    Y: Tensor,
-    aty: Tensor,
-    lam: Tensor,
-    penalty: str,
-    x0: Tensor | None,
-    n_iter: int,
-    tol: float,
-    callback: Callback | None,
-    restore: Callable[[Tensor], Tensor],
-    in_dtype: torch.dtype,
-    history: dict[str, list[float]] | None,
-):
-    """Batched CG (per-sample step lengths) on (AᵀA + λ LᵀL) x = Aᵀy; returns (x, k, converged, reason)."""
+def _cg_solve(data: _Data, lam: Tensor, penalty: str, x0: Tensor | None, mon: _Monitor) -> Tensor:
+    """Batched CG (per-sample step lengths) on (AᵀA + λ LᵀL) x = Aᵀy, for at most ``mon.n_iter`` steps."""
+    A, Y, aty = data.A, data.Y, data.aty
 
     def reg(v: Tensor) -> Tensor:  # LᵀL v
         if penalty == "identity":
@@ -566,10 +604,10 @@ def _cg_solve(
         r = aty - A.adjoint(Ax) - lam4 * reg(x)
     p = r.clone()
     rs = _bdot(r, r)
-    converged, reason, k_done = False, "n_iter", 0
-    if bool((rs.sqrt() <= tol * b_norm).all()):
-        return x, 0, True, "tol"
-    for k in range(n_iter):
+    if bool((rs.sqrt() <= mon.tol * b_norm).all()):
+        mon.stop("tol")
+        return x
+    for k in range(mon.n_iter):
         Ap_data = A(p)
         Mp = A.adjoint(Ap_data) + lam4 * reg(p)
         pMp = _bdot(p, Mp)
@@ -579,30 +617,22 @@ def _cg_solve(
         r = r - _col(alpha) * Mp
         rs_new = _bdot(r, r)
         rel = _safe_div(rs_new.sqrt(), b_norm)
-        k_done = k + 1
-        if history is not None or callback is not None:
+
+        def info(x: Tensor = x, Ax: Tensor = Ax, rel: Tensor = rel) -> dict[str, float]:
             if penalty == "identity":
                 reg_val = _bdot(x, x)
             else:
                 gx, gy = _grad(x)
                 reg_val = _bdot(gx, gx) + _bdot(gy, gy)
             obj = 0.5 * _bdot(Ax - Y, Ax - Y) + 0.5 * lam * reg_val
-            info = {
-                "residual": _bmax(_bnorm(Ax - Y) / y_norm),
-                "objective": float(obj.sum()),
-                "change": _bmax(rel),
-            }
-            if history is not None:
-                for key in history:
-                    history[key].append(info[key])
-            if callback is not None and callback(k, _finish(x, restore, in_dtype), info):
-                return x, k_done, True, "callback"
-        if bool((rel <= tol).all()):
-            return x, k_done, True, "tol"
+            return {"residual": _bmax(_bnorm(Ax - Y) / y_norm), "objective": _scalar(obj.sum()), "change": _bmax(rel)}
+
+        if mon.update(k, x, _bmax(rel), info):
+            return x
         beta = _safe_div(rs_new, rs)
         p = r + _col(beta) * p
         rs = rs_new
-    return x, k_done, converged, reason
+    return x
 
 
 def _residual_norm(A: _CountingOperator, x: Tensor, Y: Tensor) -> Tensor:
@@ -640,7 +670,7 @@ def _discrepancy_search(
 
 def conjugate_gradient(
     y: Tensor,
-    op: Any,
+    op: Operator,
     *,
     weight: float | None = None,
     penalty: str = "identity",
@@ -719,26 +749,27 @@ def conjugate_gradient(
     if weight is not None:
         weight = _check_weight("weight", weight)
     _check_callback(callback)
-    Y, restore, in_dtype, A, aty = _prepare_data(y, op, allow_negative=True)
-    x_start = _check_x0(x0, aty.shape, Y, nonnegative=False)
+    data = _prepare_data(y, op, allow_negative=True)
+    Y = data.Y
+    x_start = _check_x0(x0, data.aty.shape, Y, nonnegative=False)
     params: dict[str, Any] = {"penalty": penalty, "n_iter": n_iter, "tol": tol, "discrepancy_tau": tau}
     if weight is None:
         sig, source = _sigma_per_sample(sigma, Y)
         target = tau * sig * math.sqrt(Y[0].numel())
 
         def solve(lam: Tensor, start: Tensor | None) -> Tensor:
-            return _cg_solve(A, Y, aty, lam, penalty, start if start is not None else x_start,
-                             n_iter, tol, None, restore, in_dtype, None)[0]
+            inner = _Monitor(data, n_iter, tol, record=False)
+            return _cg_solve(data, lam, penalty, start if start is not None else x_start, inner)
 
-        lam, _ = _discrepancy_search(solve, A, Y, target, 1e-7, 10.0, 8)
+        lam, _ = _discrepancy_search(solve, data.A, Y, target, 1e-7, 10.0, 8)
         params.update(weight_rule="discrepancy", noise_sigma=sig.tolist(), noise_sigma_source=source)
     else:
         lam = torch.full((Y.shape[0],), weight, dtype=Y.dtype, device=Y.device)
         params.update(weight_rule="given", noise_sigma=sigma)
-    history: dict[str, list[float]] = {"residual": [], "objective": [], "change": []}
-    x, k_done, converged, reason = _cg_solve(A, Y, aty, lam, penalty, x_start, n_iter, tol, callback, restore, in_dtype, history)
-    params.update(weight=lam.tolist(), stop=reason, operator_calls=A.calls)
-    return DeconvolutionResult(_finish(x, restore, in_dtype), k_done, converged, history, "conjugate_gradient", params)
+    mon = _Monitor(data, n_iter, tol, callback)
+    x = _cg_solve(data, lam, penalty, x_start, mon)
+    params.update(weight=lam.tolist())
+    return mon.result(x, "conjugate_gradient", params)
 
 
 # ----------------------------------------------------------------------------------------
@@ -804,7 +835,7 @@ def _check_bounds(bounds: object) -> tuple[float | None, float | None]:
 
 def total_variation(
     y: Tensor,
-    op: Any,
+    op: Operator,
     *,
     weight: float | None = None,
     n_iter: int = 100,
@@ -902,7 +933,8 @@ def total_variation(
     elif weight is not None:
         weight = _check_weight("weight", weight)
     _check_callback(callback)
-    Y, restore, in_dtype, A, aty = _prepare_data(y, op, allow_negative=True)
+    data = _prepare_data(y, op, allow_negative=True)
+    Y, A, aty = data.Y, data.A, data.aty
     x_start = _check_x0(x0, aty.shape, Y, nonnegative=False)
     L = _resolve_op_norm(op_norm, A, aty) ** 2
     params: dict[str, Any] = {"algorithm": algorithm, "n_iter": n_iter, "tol": tol, "bounds": (lower, upper),
@@ -918,7 +950,8 @@ def total_variation(
 
             def solve(lam: Tensor, start: Tensor | None) -> Tensor:
                 s = start if start is not None else x_start
-                return run(A, Y, lam, L, lower, upper, s, max(1, n_iter // 2), tol, n_inner, None, restore, in_dtype, None)[0]
+                inner = _Monitor(data, max(1, n_iter // 2), tol, record=False)
+                return run(_TVProblem(data, lam, L, lower, upper, n_inner), s, inner)
 
             lam, _ = _discrepancy_search(solve, A, Y, target, 1e-5, 1.0, 8)
             params.update(weight_rule="discrepancy")
@@ -929,17 +962,21 @@ def total_variation(
     else:
         lam = torch.full((Y.shape[0],), weight, dtype=Y.dtype, device=Y.device)
         params.update(weight_rule="given", noise_sigma=sigma)
-    history: dict[str, list[float]] = {"residual": [], "objective": [], "change": []}
-    x, k_done, converged, reason = run(A, Y, lam, L, lower, upper, x_start, n_iter, tol, n_inner, callback, restore, in_dtype, history)
-    params.update(weight=lam.tolist(), stop=reason, operator_calls=A.calls)
-    return DeconvolutionResult(_finish(x, restore, in_dtype), k_done, converged, history, "total_variation", params)
+    mon = _Monitor(data, n_iter, tol, callback)
+    x = run(_TVProblem(data, lam, L, lower, upper, n_inner), x_start, mon)
+    params.update(weight=lam.tolist())
+    return mon.result(x, "total_variation", params)
 
 
-def _record(history, callback, k, x, info, restore, in_dtype) -> bool:
-    if history is not None:
-        for key in history:
-            history[key].append(info[key])
-    return bool(callback is not None and callback(k, _finish(x, restore, in_dtype), info))
+class _TVProblem(NamedTuple):
+    """min_{l ≤ x ≤ u} ½‖Ax − y‖² + λ TV(x), with L = ‖A‖² and the inner FGP steps of FISTA."""
+
+    data: _Data
+    lam: Tensor
+    L: float
+    lower: float | None
+    upper: float | None
+    n_inner: int
 
 
 def _tv_objective(Ax: Tensor, Y: Tensor, x: Tensor, lam: Tensor) -> Tensor:
@@ -947,8 +984,10 @@ def _tv_objective(Ax: Tensor, Y: Tensor, x: Tensor, lam: Tensor) -> Tensor:
     return 0.5 * _bdot(d, d) + lam * _tv_per_sample(x)
 
 
-def _tv_fista(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, restore, in_dtype, history):
+def _tv_fista(prob: _TVProblem, x: Tensor, mon: _Monitor) -> Tensor:
     """MFISTA (Beck & Teboulle 2009, monotone) with warm-started FGP prox steps."""
+    A, Y = prob.data.A, prob.data.Y
+    lam, L, lower, upper, n_inner = prob.lam, prob.L, prob.lower, prob.upper, prob.n_inner
     tiny = torch.finfo(Y.dtype).tiny
     y_norm = _bnorm(Y).clamp_min(tiny)
     mu = lam / L
@@ -957,7 +996,7 @@ def _tv_fista(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, res
     z_pt, Az_pt = x, Ax  # extrapolated point and its image
     dual = (torch.zeros_like(x), torch.zeros_like(x))
     t = 1.0
-    for k in range(n_iter):
+    for k in range(mon.n_iter):
         grad = A.adjoint(Az_pt - Y)
         u, dual = _tv_prox(z_pt - grad / L, mu, lower, upper, dual, n_inner)
         Au = A(u)
@@ -973,24 +1012,30 @@ def _tv_fista(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, res
         z_pt = x_new + a * (u - x_new) + b * (x_new - x)
         Az_pt = Ax_new + a * (Au - Ax_new) + b * (Ax_new - Ax)
         x, Ax, F_x, t = x_new, Ax_new, F_new, t_next
-        info = {"residual": _bmax(_bnorm(Ax - Y) / y_norm), "objective": float(F_x.sum()), "change": _bmax(change)}
         if not (torch.isfinite(x).all() and torch.isfinite(Az_pt).all()):
-            raise FloatingPointError("total_variation produced a non-finite iterate; the operator returned non-finite values")
-        if _record(history, callback, k, x, info, restore, in_dtype):
-            return x, k + 1, True, "callback"
-        if tol > 0 and info["change"] < tol:
-            return x, k + 1, True, "tol"
-    return x, n_iter, False, "n_iter"
+            raise FloatingPointError(
+                "total_variation produced a non-finite iterate; the operator returned non-finite values")
+        if mon.update(k, x, _bmax(change), _tv_info(Ax, Y, y_norm, F_x, change)):
+            break
+    return x
 
 
-def _tv_pdhg(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, restore, in_dtype, history):
+def _tv_info(Ax: Tensor, Y: Tensor, y_norm: Tensor, objective: Tensor, change: Tensor) -> Callable[[], dict[str,
+                                                                                                            float]]:
+    return lambda: {"residual": _bmax(_bnorm(Ax - Y) / y_norm), "objective": _scalar(objective.sum()),
+                    "change": _bmax(change)}
+
+
+def _tv_pdhg(prob: _TVProblem, x: Tensor, mon: _Monitor) -> Tensor:
     """Chambolle-Pock (2011) on K = [A; grad], G = indicator of the box."""
+    A, Y = prob.data.A, prob.data.Y
+    lam, L, lower, upper = prob.lam, prob.L, prob.lower, prob.upper
     tiny = torch.finfo(Y.dtype).tiny
     y_norm = _bnorm(Y).clamp_min(tiny)
     # tau * sig * ||K||^2 < 1 with ||K||^2 <= L + 8. Their ratio balances the primal scale
     # (~ the intensity) against the dual scale (~ lam): measured best ratio ~ sqrt(0.4 mean|y| / lam)
     # over lam = 2e-5 .. 2e-2 (docs/deconvolution.md); it changes the speed, not the limit.
-    scale = 0.4 * float(Y.abs().mean()) / max(float(lam.min()), 1e-12)
+    scale = 0.4 * _scalar(Y.abs().mean()) / max(_scalar(lam.min()), 1e-12)
     ratio = min(max(math.sqrt(scale), 1.0), 300.0)
     tau = ratio * 0.99 / math.sqrt(L + 8.0)  # primal step
     sig = 0.99 / (ratio * math.sqrt(L + 8.0))  # dual step
@@ -999,7 +1044,7 @@ def _tv_pdhg(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, rest
     q = torch.zeros_like(Y)  # dual of the data term
     px, py = torch.zeros_like(x), torch.zeros_like(x)
     x_bar, Ax_bar = x, Ax
-    for k in range(n_iter):
+    for k in range(mon.n_iter):
         # dual: prox of sigma F1*(v) = (v - sigma y)/(1 + sigma); F2* = indicator of |p| <= lam
         q = (q + sig * (Ax_bar - Y)) / (1.0 + sig)
         gx, gy = _grad(x_bar)
@@ -1009,15 +1054,12 @@ def _tv_pdhg(A, Y, lam, L, lower, upper, x, n_iter, tol, n_inner, callback, rest
         change = _safe_div(_bnorm(x_new - x), _bnorm(x_new))
         x_bar, Ax_bar = 2 * x_new - x, 2 * Ax_new - Ax
         x, Ax = x_new, Ax_new
-        obj = _tv_objective(Ax, Y, x, lam)
-        info = {"residual": _bmax(_bnorm(Ax - Y) / y_norm), "objective": float(obj.sum()), "change": _bmax(change)}
         if not torch.isfinite(x).all():
-            raise FloatingPointError("total_variation produced a non-finite iterate; the operator returned non-finite values")
-        if _record(history, callback, k, x, info, restore, in_dtype):
-            return x, k + 1, True, "callback"
-        if tol > 0 and info["change"] < tol:
-            return x, k + 1, True, "tol"
-    return x, n_iter, False, "n_iter"
+            raise FloatingPointError(
+                "total_variation produced a non-finite iterate; the operator returned non-finite values")
+        if mon.update(k, x, _bmax(change), _tv_info(Ax, Y, y_norm, _tv_objective(Ax, Y, x, lam), change)):
+            break
+    return x
 
 
 # ----------------------------------------------------------------------------------------
@@ -1031,15 +1073,17 @@ _METHODS = {
 }
 
 
-def deconvolve(y: Tensor, op: Any, method: str = "auto", *, noise: str = "gaussian", **kwargs: Any) -> DeconvolutionResult:
-    """Restore ``y`` blurred by ``op`` (any object with ``op(x)`` and ``op.adjoint(y)``).
+def deconvolve(y: Tensor, op: Operator, method: str = "auto", *, noise: str = "gaussian",
+               **kwargs: Any) -> DeconvolutionResult:
+    """Restore ``y`` blurred by ``op`` (any object with ``op(x)`` and ``op.adjoint(y)``, or a deepinv physics).
 
     Parameters
     ----------
     y : Tensor
         Blurred data, HW/CHW/BCHW.
     op : operator
-        For example ``svblur.PSFField(...).operator()`` or a ``SpatiallyVaryingBlur``.
+        For example ``svblur.PSFField(...).operator()`` or a ``SpatiallyVaryingBlur``; also a
+        ``(forward, adjoint)`` pair, or a deepinv ``LinearPhysics`` (its ``A``/``A_adjoint``).
     method : str
         ``"auto"`` (default): :func:`total_variation` for ``noise="gaussian"`` (the best
         restorer of the benchmark at its default weight rule), :func:`richardson_lucy` for
@@ -1058,6 +1102,17 @@ def deconvolve(y: Tensor, op: Any, method: str = "auto", *, noise: str = "gaussi
     ------
     ValueError
         Unknown ``method`` or ``noise``; anything the solver rejects.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from svblur import SpatiallyVaryingBlur
+    >>> k = torch.full((1, 1, 5, 5), 1 / 25)  # one 5x5 box PSF everywhere
+    >>> op = SpatiallyVaryingBlur(k, boundary="reflect")
+    >>> x = torch.rand(1, 1, 32, 32, generator=torch.Generator().manual_seed(0))
+    >>> res = deconvolve(op(x), op, noise_sigma=0.01, n_iter=20)
+    >>> res.method, res.image.shape
+    ('total_variation', torch.Size([1, 1, 32, 32]))
     """
     check_choice("noise", noise, ("gaussian", "poisson"))
     if method == "auto":
@@ -1066,7 +1121,9 @@ def deconvolve(y: Tensor, op: Any, method: str = "auto", *, noise: str = "gaussi
         if not isinstance(method, str) or method not in _METHODS:
             raise ValueError(f"method must be one of {['auto'] + sorted(_METHODS)}, got {method!r}")
         name = _METHODS[method]
-    solver = {"richardson_lucy": richardson_lucy, "conjugate_gradient": conjugate_gradient, "total_variation": total_variation}[name]
+    solvers: dict[str, Callable[..., DeconvolutionResult]] = {
+        "richardson_lucy": richardson_lucy, "conjugate_gradient": conjugate_gradient, "total_variation": total_variation}
+    solver = solvers[name]
     try:
         return solver(y, op, **kwargs)
     except TypeError as err:

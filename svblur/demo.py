@@ -10,18 +10,20 @@ why), applies distortion and the spatially varying blur, and writes
 then prints what it did (``field.explain()`` and the operator's plan).
 
 Sensor mapping: the picture is resized to ``--size`` pixels on its longer side and spread over
-the preset sensor's height (``SENSORS[preset]``), so the picture sees the lens's full field of
-view; the demo pixel pitch is therefore ``sensor pitch × sensor height / picture height`` and
-the blur, in demo pixels, shrinks by the same factor. ``--pixel-pitch`` overrides it.
+the preset sensor's height (``SENSORS[preset]``; its diagonal for a picture wider than the
+sensor: :meth:`svblur.presets.Sensor.pixel_pitch_for`, the rule ``svblur-simulate`` uses for
+photos too), so the picture sees the lens's field of view; the demo pixel pitch is therefore
+``sensor pitch × sensor height / picture height`` and the blur, in demo pixels, shrinks by the
+same factor. ``--pixel-pitch`` overrides it.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -97,11 +99,11 @@ def kernel_mosaic(kernels: torch.Tensor, gap: int = 2) -> np.ndarray:
     k = kernels.detach().to(torch.float64).cpu()
     gy, gx, K, _ = k.shape
     peak = k.amax(dim=(-1, -2), keepdim=True).clamp_min(1e-300)
-    k = (k / peak).numpy()
+    scaled = (k / peak).numpy()
     out = np.full((gy * (K + gap) - gap, gx * (K + gap) - gap), np.nan)
     for i in range(gy):  # display only: a handful of tiles
         for j in range(gx):
-            out[i * (K + gap) : i * (K + gap) + K, j * (K + gap) : j * (K + gap) + K] = k[i, j]
+            out[i * (K + gap) : i * (K + gap) + K, j * (K + gap) : j * (K + gap) + K] = scaled[i, j]
     return out
 
 
@@ -171,7 +173,7 @@ def run_demo(
     x = load_picture(image, size)
     H, W = x.shape[-2:]
     if pixel_pitch is None:
-        pixel_pitch = sensor.pixel_pitch * sensor.image_size[0] / H
+        pixel_pitch = sensor.pixel_pitch_for((H, W))
     field = PSFField(lens, (H, W), pixel_pitch, grid=grid, kernel_size=kernel_size, model=model,
                      wavelength=sensor.wavelength)
     with torch.no_grad():
@@ -185,8 +187,8 @@ def run_demo(
     op = field.operator(boundary=boundary)
     explanation = "\n".join([
         f"svblur demo: skimage.data.{image}() {H}x{W}, preset {preset!r}, defocus {defocus:g} mm",
-        f"  sensor mapping: the picture spans the sensor height ({sensor.image_size[0]} px x "
-        f"{sensor.pixel_pitch * 1000:.4g} µm): demo pixel pitch {pixel_pitch * 1000:.4g} µm",
+        f"  sensor mapping: the picture spans the {sensor.image_size[0]}x{sensor.image_size[1]} px x "
+        f"{sensor.pixel_pitch * 1000:.4g} µm sensor: demo pixel pitch {pixel_pitch * 1000:.4g} µm",
         field.explain(),
         op.explain(tuple(x.shape)),
     ])

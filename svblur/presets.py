@@ -8,15 +8,21 @@ Each function's docstring lists every assumption.
 """
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
+from importlib import resources
 
 from torch import Tensor
 
 from ._checks import Number, check_choice
+from .lenses import Prescription, Surface
 from .optics.lens import Lens
 
-__all__ = ["Sensor", "SENSORS", "PRESETS", "ir_telescope", "single_lens_camera"]
+__all__ = [
+    "Sensor", "SENSORS", "PRESETS", "ir_telescope", "single_lens_camera",
+    "PRESCRIPTIONS", "cooke_triplet", "double_gauss", "achromat", "plano_convex", "table2_singlet",
+]
 
 
 @dataclass(frozen=True)
@@ -52,6 +58,22 @@ class Sensor:
         """Distance (mm) from the image centre to a corner."""
         h, w = self.image_size
         return 0.5 * self.pixel_pitch * (h * h + w * w) ** 0.5
+
+    def pixel_pitch_for(self, image_size: tuple[int, int]) -> float:
+        """Pixel pitch (mm) that maps a picture of ``image_size`` onto this sensor.
+
+        The picture spans the sensor height, ``p' = p·H_sensor/H``, unless its corners would
+        then lie beyond the sensor's corners (a wider aspect ratio): then it spans the sensor
+        diagonal, ``p' = p·D_sensor/D``. Either way the picture sees at most the field of view
+        the lens was designed for.
+        """
+        h, w = (int(v) for v in image_size)
+        if h < 1 or w < 1:
+            raise ValueError(f"image_size must be (H, W) positive ints, got {image_size!r}")
+        hs, ws = self.image_size
+        by_height = hs / h
+        by_diagonal = ((hs * hs + ws * ws) / (h * h + w * w)) ** 0.5
+        return self.pixel_pitch * min(by_height, by_diagonal)
 
 
 # Table 1 (IR telescope) and Table 2 (single-lens camera), lengths in mm (Z_Obj converted).
@@ -172,4 +194,77 @@ SENSORS: dict[str, Sensor] = {
 PRESETS: dict[str, Callable[..., Lens]] = {
     "ir_telescope": ir_telescope,
     "single_lens_camera": single_lens_camera,
+}
+
+
+# ----------------------------------------------------------------------------- real lenses
+# Prescriptions (svblur.lenses) read from the lens files shipped in svblur/lenses/files/.
+def _lens_file(name: str) -> Prescription:
+    with resources.as_file(resources.files("svblur.lenses").joinpath("files").joinpath(name)) as path:
+        return Prescription.from_zemax(path)
+
+
+def cooke_triplet() -> Prescription:
+    """Cooke triplet f/5, efl 50.02 mm, 40° full field, SK16/F2/SK16 (the Zemax sample lens;
+    ``svblur/lenses/files/cooke_triplet.zmx``, UTF-16). The sensor sits where the file puts it,
+    0.23 mm inside the paraxial focus."""
+    return _lens_file("cooke_triplet.zmx")
+
+
+def double_gauss() -> Prescription:
+    """Double Gauss f/3, efl 99.50 mm, 28° full field, SK2/SK16/F5 (the Zemax sample lens;
+    ``svblur/lenses/files/double_gauss.zmx``, UTF-8)."""
+    return _lens_file("double_gauss.zmx")
+
+
+def achromat() -> Prescription:
+    """Cemented achromatic doublet, efl 100.07 mm, N-BK7/SF5, Ø25.4 mm, EPD 12.7 mm, ±3° field
+    (Thorlabs AC254-100-A catalog prescription; ``svblur/lenses/files/achromat_AC254-100.zmx``)."""
+    return _lens_file("achromat_AC254-100.zmx")
+
+
+def plano_convex() -> Prescription:
+    """Plano-convex N-BK7 singlet, efl 49.83 mm, EPD 10 mm, ±5° field (Thorlabs LA1131;
+    ``svblur/lenses/files/plano_convex_LA1131.zmx``)."""
+    return _lens_file("plano_convex_LA1131.zmx")
+
+
+# Table 2 singlet: plano-convex N-BK7 lens behind a front stop, solved (Newton on the three
+# table numbers) so that its thick-lens data (svblur.lenses.seidel.thick_lens_data) are the table's.
+_TABLE2_R1 = 1.5494223432677725
+_TABLE2_T = 2.1005683286014483
+_TABLE2_STOP_GAP = 0.7922
+
+
+def table2_singlet(aperture_reading: str = "diameter") -> Prescription:
+    """A real singlet whose thick-lens data reproduce the paper's Table 2.
+
+    A flat aperture stop 0.7922 mm in front of a plano-convex N-BK7 lens (R1 = 1.54942 mm,
+    centre thickness 2.10057 mm, flat back), object 10 m in front of the front principal
+    plane, sensor 3.0834 mm behind the rear principal plane, 10° field. Its
+    :func:`svblur.lenses.seidel.thick_lens_data` give T_Lens = 0.7157, Z_Enter = 1.5079,
+    Z_Exit = 1.0767, Z_Img = 3.0834 mm and Z_Obj = 10 m to 1e-9 mm (all measured from the rear
+    principal plane toward the object: the paper's "flipped" reading, ``docs/model.md`` §3),
+    so f = 2.998 mm. ``aperture_reading`` as in :func:`single_lens_camera`: the stop's
+    semi-diameter is R_Ap/2 = 0.47 mm (``"diameter"``, F/3.2) or 0.94 mm (``"radius"``).
+    """
+    sd = 0.47 if check_choice("aperture_reading", aperture_reading, ("radius", "diameter")) == "diameter" else 0.94
+    surfaces = [
+        Surface(math.inf, _TABLE2_STOP_GAP, stop=True, semi_diameter=sd),
+        Surface(_TABLE2_R1, _TABLE2_T, "N-BK7"),
+        Surface(math.inf, None),
+    ]
+    probe = Prescription(surfaces, object_distance=10.0e3 - _TABLE2_STOP_GAP, field_angle=10.0)
+    px = probe.paraxial()
+    last = float(px.rear_principal_z) + _TABLE2["z_img"] - float(px.surface_z[-1])
+    return probe.replace(surfaces=surfaces[:-1] + [Surface(math.inf, last)])
+
+
+#: Real-lens preset constructors by name (each returns a svblur.Prescription).
+PRESCRIPTIONS: dict[str, Callable[..., Prescription]] = {
+    "cooke_triplet": cooke_triplet,
+    "double_gauss": double_gauss,
+    "achromat": achromat,
+    "plano_convex": plano_convex,
+    "table2_singlet": table2_singlet,
 }

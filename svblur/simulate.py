@@ -30,17 +30,19 @@ import math
 import os
 import sys
 import time
-import warnings
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 from .augmentation.blur_sizes import EFFECTS, LensParameterSampler, VirtualCamera, blur_sizes_to_lens, lens_blur_sizes
+from .augmentation.layers import LensBlur
+from .augmentation.options import RenderOptions
 from .optics.lens import LENS_FIELDS, Lens
 
 __all__ = [
@@ -60,8 +62,11 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
 LOSSLESS_EXTENSIONS = (".png", ".tif", ".tiff", ".bmp")
 SIDECAR_SUFFIX = ".json"
 SIDECAR_FORMAT = "svblur-simulate/1"
-RENDER_KEYS = ("model", "boundary", "grid", "kernel_size", "tolerance", "max_grid", "max_kernel_size",
-               "identity_radius", "window", "exact_corners")
+#: The ``[render]`` keys of a lens file: every :class:`~svblur.augmentation.RenderOptions` field
+#: except ``psf_kwargs`` (the wavelength comes from ``[camera]``).
+RENDER_KEYS = tuple(n for n in RenderOptions.names() if n != "psf_kwargs")
+#: Values of ``--format``: ``auto`` keeps lossless input formats and writes PNG for lossy ones.
+OUTPUT_FORMATS = ("auto", "png", "tif", "tiff", "bmp", "jpg", "jpeg", "webp")
 DEFAULT_RANDOM = {"defocus": (-2.0, 2.0), "coma": (0.0, 1.0), "astigmatism": (0.0, 1.5),
                   "field_curvature": (0.0, 1.5)}
 
@@ -154,8 +159,8 @@ def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec") -> LensSp
     ``lens`` (a table of :class:`Lens` fields, mm), ``blur`` (a table of fixed blur sizes),
     ``random`` (a table of parameter specs, see :class:`~svblur.augmentation.RandomLensBlur`);
     optional ``seed`` (int, random only), ``pixel_pitch`` (mm), ``camera`` (a table of
-    :class:`VirtualCamera` fields) and ``render`` (a table of render options: model, boundary,
-    grid, kernel_size, tolerance, max_grid, max_kernel_size, identity_radius, window).
+    :class:`VirtualCamera` fields) and ``render`` (a table of render options: the fields of
+    :class:`~svblur.augmentation.RenderOptions` but ``psf_kwargs``, :data:`RENDER_KEYS`).
 
     Raises
     ------
@@ -182,6 +187,14 @@ def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec") -> LensSp
         if isinstance(s, bool) or not isinstance(s, int) or s < 0:
             raise _fail(where, f"seed must be an int >= 0, got {s!r}")
         spec.seed = s
+    spec.camera = _parse_camera(where, data, kind, spec.pixel_pitch)
+    {"preset": _parse_preset, "lens": _parse_lens, "blur": _parse_blur_table, "random": _parse_random}[kind](
+        where, data[kind], spec)
+    spec.render = _parse_render(where, data.get("render", {}))
+    return spec
+
+
+def _parse_camera(where: str, data: Mapping[str, Any], kind: str, pixel_pitch: float | None) -> dict[str, Any]:
     camera = _table(where, "camera", data.get("camera", {}))
     cam_fields = {"pixel_pitch", "half_field_angle_deg", "pupil_magnification", "wavelength"}
     bad = sorted(set(camera) - cam_fields)
@@ -189,84 +202,89 @@ def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec") -> LensSp
         raise _fail(where, f"[camera] unknown key(s) {bad}; allowed: {sorted(cam_fields)}")
     if camera and kind not in ("blur", "random"):
         raise _fail(where, "[camera] is only used with blur or random lenses")
-    if spec.pixel_pitch is not None and kind in ("blur", "random"):
-        camera.setdefault("pixel_pitch", spec.pixel_pitch)
+    if pixel_pitch is not None and kind in ("blur", "random"):
+        camera.setdefault("pixel_pitch", pixel_pitch)
     try:
         VirtualCamera(**camera)
     except (TypeError, ValueError) as err:
         raise _fail(where, f"[camera] {err}") from None
-    spec.camera = camera
+    return camera
 
-    if kind == "preset":
-        from .presets import PRESETS
 
-        v = data["preset"]
-        if isinstance(v, str):
-            name, defocus = v, 0.0
-        else:
-            t = _table(where, "preset", v)
-            bad = sorted(set(t) - {"name", "defocus"})
-            if bad:
-                raise _fail(where, f"[preset] unknown key(s) {bad}; allowed: ['defocus', 'name']")
-            if "name" not in t:
-                raise _fail(where, "[preset] needs a name")
-            name, defocus = t["name"], _number(where, "preset.defocus", t.get("defocus", 0.0))
-        if name not in PRESETS:
-            raise _fail(where, f"unknown preset {name!r}; available: {sorted(PRESETS)}")
-        spec.preset, spec.preset_defocus = name, defocus
-    elif kind == "lens":
-        t = _table(where, "lens", data["lens"])
-        bad = sorted(set(t) - set(LENS_FIELDS))
-        if bad:
-            raise _fail(where, f"[lens] unknown key(s) {bad}; allowed: {list(LENS_FIELDS)}")
-        for k, v in t.items():
-            if isinstance(v, str) and v.strip().lstrip("+-").lower() in ("inf", "infinity"):
-                continue
-            _number(where, f"lens.{k}", v)
-        try:
-            Lens.from_dict(t)
-        except (TypeError, ValueError) as err:
-            raise _fail(where, f"[lens] {err}") from None
-        if spec.pixel_pitch is None:
-            raise _fail(where, "a raw [lens] needs pixel_pitch (mm)")
-        spec.lens = t
-    elif kind == "blur":
-        t = _table(where, "blur", data["blur"])
-        allowed_b = set(EFFECTS) | {"f_number", "reference_f_number"}
-        bad = sorted(set(t) - allowed_b)
-        if bad:
-            raise _fail(where, f"[blur] unknown key(s) {bad}; allowed: {sorted(allowed_b)}")
-        spec.blur = {k: _number(where, f"blur.{k}", v) for k, v in t.items()}
-        try:
-            blur_sizes_to_lens((64, 64), camera=spec.camera_obj(), **spec.blur)
-        except (TypeError, ValueError) as err:
-            raise _fail(where, f"[blur] {err}") from None
+def _parse_preset(where: str, v: Any, spec: LensSpec) -> None:
+    from .presets import PRESETS
+
+    if isinstance(v, str):
+        name, defocus = v, 0.0
     else:
-        t = _table(where, "random", data["random"])
-        allowed_r = set(LensParameterSampler.names)
-        bad = sorted(set(t) - allowed_r)
+        t = _table(where, "preset", v)
+        bad = sorted(set(t) - {"name", "defocus"})
         if bad:
-            raise _fail(where, f"[random] unknown key(s) {bad}; allowed: {sorted(allowed_r)}")
-        spec.random = {k: (tuple(v) if isinstance(v, list) else v) for k, v in t.items()}
-        try:
-            spec.sampler()
-        except (TypeError, ValueError) as err:
-            raise _fail(where, f"[random] {err}") from None
+            raise _fail(where, f"[preset] unknown key(s) {bad}; allowed: ['defocus', 'name']")
+        if "name" not in t:
+            raise _fail(where, "[preset] needs a name")
+        name, defocus = t["name"], _number(where, "preset.defocus", t.get("defocus", 0.0))
+    if name not in PRESETS:
+        raise _fail(where, f"unknown preset {name!r}; available: {sorted(PRESETS)}")
+    spec.preset, spec.preset_defocus = name, defocus
 
-    render = _table(where, "render", data.get("render", {}))
+
+def _parse_lens(where: str, v: Any, spec: LensSpec) -> None:
+    t = _table(where, "lens", v)
+    bad = sorted(set(t) - set(LENS_FIELDS))
+    if bad:
+        raise _fail(where, f"[lens] unknown key(s) {bad}; allowed: {list(LENS_FIELDS)}")
+    for k, value in t.items():
+        if isinstance(value, str) and value.strip().lstrip("+-").lower() in ("inf", "infinity"):
+            continue
+        _number(where, f"lens.{k}", value)
+    try:
+        Lens.from_dict(t)
+    except (TypeError, ValueError) as err:
+        raise _fail(where, f"[lens] {err}") from None
+    if spec.pixel_pitch is None:
+        raise _fail(where, "a raw [lens] needs pixel_pitch (mm)")
+    spec.lens = t
+
+
+def _parse_blur_table(where: str, v: Any, spec: LensSpec) -> None:
+    t = _table(where, "blur", v)
+    allowed_b = set(EFFECTS) | {"f_number", "reference_f_number"}
+    bad = sorted(set(t) - allowed_b)
+    if bad:
+        raise _fail(where, f"[blur] unknown key(s) {bad}; allowed: {sorted(allowed_b)}")
+    spec.blur = {k: _number(where, f"blur.{k}", x) for k, x in t.items()}
+    try:
+        blur_sizes_to_lens((64, 64), camera=spec.camera_obj(), **spec.blur)
+    except (TypeError, ValueError) as err:
+        raise _fail(where, f"[blur] {err}") from None
+
+
+def _parse_random(where: str, v: Any, spec: LensSpec) -> None:
+    t = _table(where, "random", v)
+    allowed_r = set(LensParameterSampler.names)
+    bad = sorted(set(t) - allowed_r)
+    if bad:
+        raise _fail(where, f"[random] unknown key(s) {bad}; allowed: {sorted(allowed_r)}")
+    spec.random = {k: (tuple(x) if isinstance(x, list) else x) for k, x in t.items()}
+    try:
+        spec.sampler()
+    except (TypeError, ValueError) as err:
+        raise _fail(where, f"[random] {err}") from None
+
+
+def _parse_render(where: str, v: Any) -> dict[str, Any]:
+    render = _table(where, "render", v)
     bad = sorted(set(render) - set(RENDER_KEYS))
     if bad:
         raise _fail(where, f"[render] unknown key(s) {bad}; allowed: {list(RENDER_KEYS)}")
     if "grid" in render and isinstance(render["grid"], list):
         render["grid"] = tuple(render["grid"])
     try:
-        from .augmentation._render import _RenderOptions
-
-        _RenderOptions.build(**render)
+        RenderOptions(**render)
     except (TypeError, ValueError) as err:
         raise _fail(where, f"[render] {err}") from None
-    spec.render = {k: (list(v) if isinstance(v, tuple) else v) for k, v in render.items()}
-    return spec
+    return {k: (list(x) if isinstance(x, tuple) else x) for k, x in render.items()}
 
 
 def load_lens_spec(path: str | os.PathLike) -> LensSpec:
@@ -291,7 +309,7 @@ def load_lens_spec(path: str | os.PathLike) -> LensSpec:
     try:
         import tomllib  # Python >= 3.11
     except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
+        import tomli as tomllib
     try:
         if p.suffix.lower() == ".toml":
             data = tomllib.loads(raw.decode("utf-8"))
@@ -357,37 +375,147 @@ def image_seed(seed: int, image_id: str) -> int:
 
 
 def output_paths(out_root: Path, image_id: str, output_format: str) -> tuple[Path, Path]:
-    """Output image path and sidecar path of an image."""
+    """Output image path and sidecar path of an image.
+
+    The output keeps the source's name when the format is kept (``a.png`` -> ``a.png``) and
+    appends the new extension otherwise (``a.jpg`` -> ``a.jpg.png``), so ``a.jpg`` and ``a.png``
+    in one folder never map to one output (:func:`output_clashes` checks the whole list).
+    """
     rel = Path(image_id)
     ext = rel.suffix.lower()
     if output_format == "auto":
         new_ext = ext if ext in LOSSLESS_EXTENSIONS else ".png"
     else:
-        new_ext = "." + output_format.lstrip(".").lower()
-    out = (out_root / rel).with_suffix(new_ext)
+        new_ext = "." + check_output_format(output_format)
+    out = out_root / rel if ext == new_ext else (out_root / rel).with_name(rel.name + new_ext)
     return out, out.with_name(out.name + SIDECAR_SUFFIX)
+
+
+def check_output_format(output_format: str) -> str:
+    """``--format`` normalised (lower case, no dot); ``LensSpecError`` listing the choices."""
+    f = str(output_format).lstrip(".").lower()
+    if f not in OUTPUT_FORMATS:
+        raise LensSpecError(f"--format must be one of {list(OUTPUT_FORMATS)}, got {output_format!r}")
+    return f
+
+
+def output_clashes(files: Sequence[tuple[Path, str]], out_root: Path, output_format: str) -> list[list[str]]:
+    """Groups of input ids that would write the same output file (case-insensitively: the
+    output may live on a case-insensitive file system)."""
+    seen: dict[str, list[str]] = {}
+    for _, image_id in files:
+        out, _ = output_paths(out_root, image_id, output_format)
+        seen.setdefault(out.as_posix().lower(), []).append(image_id)
+    return [ids for ids in seen.values() if len(ids) > 1]
 
 
 # ----------------------------------------------------------------------------------------
 # image I/O
 # ----------------------------------------------------------------------------------------
 def read_image(path: Path) -> np.ndarray:
-    """Read an image as an array ``(H, W)`` or ``(H, W, C)``; raises ``OSError`` if unreadable."""
-    import imageio.v3 as iio
+    """Read an image as an array ``(H, W)`` or ``(H, W, C)``; raises ``OSError`` if unreadable.
+
+    See :func:`read_image_info` (this is its array).
+    """
+    return read_image_info(path)[0]
+
+
+def read_image_info(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """Read an image as ``(H, W)`` or ``(H, W, C)`` (C = 1..4, channels last) and notes on how.
+
+    * TIFF (tifffile): the first image of a multi-page file (noted: ``pages``), planar
+      (channel-first) storage moved to channels last from the file's own axes, never guessed;
+      integer and float types kept.
+    * Other formats (Pillow): the EXIF orientation is applied (noted: ``exif_orientation``);
+      CMYK, YCbCr, LAB, HSV and palette images are converted to RGB (RGBA when the palette has
+      transparency; noted: ``converted``); 1-bit images become 8-bit grey; LA and RGBA keep
+      their alpha channel (blurred premultiplied, see :func:`blur_array`).
+
+    Raises
+    ------
+    OSError
+        ``cannot decode image '<path>': ...`` for a corrupt or unsupported file.
+    """
+    p = Path(path)
+    notes: dict[str, Any] = {}
+    try:
+        if p.suffix.lower() in (".tif", ".tiff"):
+            arr = _read_tiff(p, notes)
+        else:
+            arr = _read_pillow(p, notes)
+    except OSError:
+        raise
+    except Exception as err:  # any decoder failure means "cannot decode"
+        raise OSError(f"cannot decode image {str(p)!r}: {type(err).__name__}: {err}") from None
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim not in (2, 3) or arr.size == 0 or (arr.ndim == 3 and arr.shape[2] > 4):
+        raise OSError(f"cannot decode image {str(p)!r}: unsupported array shape {arr.shape} (expected H x W, or "
+                      "H x W x C with 1 to 4 channels)")
+    if arr.dtype.kind not in "uifb":
+        raise OSError(f"cannot decode image {str(p)!r}: unsupported dtype {arr.dtype}")
+    return arr, notes
+
+
+def _read_tiff(p: Path, notes: dict[str, Any]) -> np.ndarray:
+    import tifffile
 
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # plugin probing of a bad file warns about unrelated plugins
-            arr = np.asarray(iio.imread(path))
-    except Exception as err:  # any decoder failure means "unreadable"
-        raise OSError(f"cannot read image {str(path)!r}: {type(err).__name__}: {err}") from None
-    if arr.ndim == 3 and arr.shape[0] in (1, 3, 4) and arr.shape[-1] not in (1, 3, 4):
-        arr = np.moveaxis(arr, 0, -1)  # some TIFFs are channel-first
-    if arr.ndim not in (2, 3) or arr.size == 0:
-        raise OSError(f"cannot read image {str(path)!r}: unsupported array shape {arr.shape}")
-    if arr.dtype.kind not in "uifb":
-        raise OSError(f"cannot read image {str(path)!r}: unsupported dtype {arr.dtype}")
+        with tifffile.TiffFile(p) as tif:
+            if not tif.series:
+                raise OSError(f"cannot decode image {str(p)!r}: no image in the file")
+            series = tif.series[0]
+            arr = np.asarray(series.asarray())
+            axes = series.axes
+            n_pages = len(tif.pages)
+    except OSError:
+        raise
+    except Exception as err:
+        raise OSError(f"cannot decode image {str(p)!r}: not a readable TIFF ({type(err).__name__}: {err})") from None
+    # leading axes other than the image's own (pages, planes, time, depth): the first image
+    n_images = 1
+    while arr.ndim > 2 and axes[0] not in "YXS":
+        n_images *= arr.shape[0]
+        arr, axes = arr[0], axes[1:]
+    if max(n_pages, n_images) > 1:
+        notes["pages"] = f"first of {max(n_pages, n_images)} pages read"
+    if "S" in axes and axes.index("S") == 0 and arr.ndim == 3:
+        arr = np.moveaxis(arr, 0, -1)  # planar (channel-first) storage
     return arr
+
+
+def _read_pillow(p: Path, notes: dict[str, Any]) -> np.ndarray:
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    try:
+        with Image.open(p) as im:
+            n_frames = int(getattr(im, "n_frames", 1))
+            if n_frames > 1:
+                im.seek(0)
+                notes["pages"] = f"first of {n_frames} frames read"
+            orientation = int(im.getexif().get(0x0112, 1) or 1)
+            im.load()
+            img = ImageOps.exif_transpose(im) if orientation != 1 else im
+            if orientation != 1:
+                notes["exif_orientation"] = f"EXIF orientation {orientation} applied"
+            mode = img.mode
+            if mode in ("CMYK", "YCbCr", "LAB", "HSV"):
+                img = img.convert("RGB")
+                notes["converted"] = f"{mode} -> RGB"
+            elif mode in ("P", "PA"):
+                target = "RGBA" if (mode == "PA" or "transparency" in img.info) else "RGB"
+                img = img.convert(target)
+                notes["converted"] = f"palette -> {target}"
+            elif mode == "1":
+                img = img.convert("L")
+            arr = np.asarray(img)
+            if mode.startswith("I;16"):
+                arr = arr.astype(np.uint16)
+            return np.array(arr, copy=True)
+    except UnidentifiedImageError:
+        raise OSError(f"cannot decode image {str(p)!r}: not a recognised image file (corrupt or truncated?)") from None
+    except (OSError, SyntaxError, ValueError) as err:
+        raise OSError(f"cannot decode image {str(p)!r}: {err}") from None
 
 
 def to_tensor(arr: np.ndarray) -> tuple[torch.Tensor, Any]:
@@ -453,10 +581,22 @@ def lens_for_image(spec: LensSpec, image_id: str, image_size: tuple[int, int]) -
     if spec.kind == "preset":
         from .presets import PRESETS, SENSORS
 
+        assert spec.preset is not None  # parse_lens_spec set it
         lens = PRESETS[spec.preset](defocus=spec.preset_defocus)
-        pitch = spec.pixel_pitch if spec.pixel_pitch is not None else SENSORS[spec.preset].pixel_pitch
+        sensor = SENSORS[spec.preset]
         extras["preset"] = {"name": spec.preset, "defocus_mm": spec.preset_defocus}
+        if spec.pixel_pitch is not None:
+            pitch = spec.pixel_pitch
+        else:
+            # the picture spans the preset's sensor (as svblur-demo does), whatever its size
+            pitch = sensor.pixel_pitch_for(image_size)
+            extras["sensor_mapping"] = (
+                f"the {image_size[0]}x{image_size[1]} picture spans the preset's {sensor.image_size[0]}x"
+                f"{sensor.image_size[1]} px x {sensor.pixel_pitch * 1000:.4g} µm sensor: pixel pitch "
+                f"{pitch * 1000:.4g} µm (--pixel-pitch overrides)"
+            )
     elif spec.kind == "lens":
+        assert spec.lens is not None and spec.pixel_pitch is not None  # parse_lens_spec checked them
         lens = Lens.from_dict(spec.lens)
         pitch = float(spec.pixel_pitch)
     elif spec.kind == "blur":
@@ -477,24 +617,40 @@ def lens_for_image(spec: LensSpec, image_id: str, image_size: tuple[int, int]) -
     return lens, float(pitch), extras
 
 
-def _render_options(spec: LensSpec) -> dict[str, Any]:
-    r = dict(spec.render)
-    if "grid" in r and isinstance(r["grid"], list):
-        r["grid"] = tuple(r["grid"])
-    return r
+def _render_options(spec: LensSpec) -> RenderOptions:
+    """The render options of a spec (its ``[render]`` table, the camera's wavelength)."""
+    opts = RenderOptions.from_dict(spec.render)
+    kw = _psf_kwargs(spec)
+    return opts.with_psf_kwargs(**kw) if kw else opts
 
 
-def blur_array(arr: np.ndarray, lens: Lens, pixel_pitch: float, render: Mapping[str, Any],
+def blur_array(arr: np.ndarray, lens: Lens, pixel_pitch: float, render: RenderOptions | Mapping[str, Any],
                device: str = "cpu", psf_kwargs: Mapping[str, Any] | None = None) -> tuple[np.ndarray, Any]:
-    """Blur one image array with ``lens``; returns the array (input dtype) and the plan."""
-    from .augmentation._render import _RenderOptions, _render
+    """Blur one image array with ``lens``; returns the array (input dtype) and the plan.
 
+    An alpha channel (LA, RGBA: the last of 2 or 4 channels) is treated as coverage: the colour
+    is blurred premultiplied, ``c' = blur(α·c) / blur(α)`` (0 where ``blur(α) = 0``), and the
+    alpha is blurred as the coverage it is, ``α' = blur(α)``, so that transparent pixels lend
+    no colour to their neighbours.
+    """
+    opts = render if isinstance(render, RenderOptions) else RenderOptions.from_dict(render)
+    if psf_kwargs:
+        opts = opts.with_psf_kwargs(**psf_kwargs)
     x, dtype = to_tensor(arr)
     x = x.to(device)
-    opts = _RenderOptions.build(**render, psf_kwargs=psf_kwargs)
+    layer = LensBlur(lens, pixel_pitch, options=opts)
+    c = x.shape[1]
     with torch.no_grad():
-        y, plan = _render(x, lens, pixel_pitch, opts)
-    return from_tensor(y, dtype, arr.ndim), plan
+        if c in (2, 4):
+            alpha = x[:, -1:]
+            y = layer(torch.cat([x[:, :-1] * alpha, alpha], dim=1))
+            a_out = y[:, -1:]
+            eps = torch.finfo(y.dtype).eps
+            colour = torch.where(a_out > eps, y[:, :-1] / a_out.clamp_min(eps), torch.zeros_like(y[:, :-1]))
+            y = torch.cat([colour, a_out], dim=1)
+        else:
+            y = layer(x)
+    return from_tensor(y, dtype, arr.ndim), layer.last_plan
 
 
 def _psf_kwargs(spec: LensSpec) -> dict[str, Any] | None:
@@ -503,34 +659,52 @@ def _psf_kwargs(spec: LensSpec) -> dict[str, Any] | None:
     return None
 
 
+def source_stamp(path: Path) -> dict[str, int]:
+    """Size and modification time of a source image: a changed source is redone on resume."""
+    st = Path(path).stat()
+    return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+
+
+def _plan_record(plan: Any) -> dict[str, Any]:
+    return {"effects": list(plan.effects), "model": plan.model, "grid": list(plan.grid),
+            "kernel_size": plan.kernel_size, "kernel_size_needed": plan.kernel_size_needed,
+            "kernel_capped": bool(plan.kernel_capped), "path": plan.path, "blurred": bool(plan.n_blurred),
+            "warped": bool(plan.n_warped)}
+
+
 def process_image(path: Path, image_id: str, out_root: Path, spec: LensSpec, *, output_format: str = "auto",
                   overwrite: bool = False, device: str = "cpu") -> dict[str, Any]:
     """Blur one image and write its output and sidecar. Returns a status record.
 
-    ``status`` is ``"done"``, ``"skipped"`` (finished before, same configuration) or
-    ``"failed"`` (with ``error``); never raises for a bad image.
+    ``status`` is ``"done"``, ``"skipped"`` (finished before with the same configuration and
+    the same source: size and modification time) or ``"failed"`` (with ``error``); never raises
+    for a bad image. ``warning`` is set when the result is not the model's (a capped kernel).
     """
     out_path, side_path = output_paths(out_root, image_id, output_format)
     chash = spec.config_hash(output_format)
+    try:
+        stamp = source_stamp(path)
+    except OSError as err:
+        return {"id": image_id, "status": "failed", "error": f"{image_id}: cannot read the source: {err}"}
     if not overwrite and out_path.exists() and side_path.exists():
         try:
             old = json.loads(side_path.read_text())
-            if old.get("config_hash") == chash:
+            if old.get("config_hash") == chash and old.get("source_stamp") == stamp:
                 return {"id": image_id, "status": "skipped"}
         except (OSError, ValueError):
             pass  # a damaged sidecar: redo the image
     t0 = time.perf_counter()
     try:
-        arr = read_image(path)
+        arr, notes = read_image_info(path)
     except OSError as err:
         return {"id": image_id, "status": "failed", "error": str(err)}
     h, w = arr.shape[:2]
     try:
         lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
         render = _render_options(spec)
-        out, plan = blur_array(arr, lens, pitch, render, device=device, psf_kwargs=_psf_kwargs(spec))
+        out, plan = blur_array(arr, lens, pitch, render, device=device)
     except Exception as err:  # e.g. a lens out of range for this image size, or out of memory
-        return {"id": image_id, "status": "failed", "error": f"{image_id}: {type(err).__name__}: {err}"}
+        return {"id": image_id, "status": "failed", "error": f"{image_id}: {_one_line(err)}"}
     try:
         write_image(out_path, out)
     except Exception as err:  # the encoder could not write this array (format/dtype)
@@ -543,21 +717,32 @@ def process_image(path: Path, image_id: str, out_root: Path, spec: LensSpec, *, 
         "source": image_id,
         "source_shape": list(arr.shape),
         "source_dtype": str(arr.dtype),
+        "source_stamp": stamp,
         "output": out_path.name,
         "lens": lens.to_dict(),
         "pixel_pitch": pitch,
-        "render": {k: (list(v) if isinstance(v, tuple) else v) for k, v in render.items()},
-        "psf_kwargs": _psf_kwargs(spec),
+        "render": {k: v for k, v in render.to_dict().items() if k != "psf_kwargs"},
+        "psf_kwargs": dict(render.psf_kwargs) or None,
         "blur_sizes_at_corner": {k: float(v) for k, v in lens_blur_sizes(lens, (h, w), pitch).items()},
-        "plan": {"effects": list(plan.effects), "model": plan.model, "grid": list(plan.grid),
-                 "kernel_size": plan.kernel_size, "path": plan.path, "blurred": bool(plan.n_blurred),
-                 "warped": bool(plan.n_warped)},
+        "plan": _plan_record(plan),
         "spec": spec.to_dict(),
         "config_hash": chash,
+        **({"read": notes} if notes else {}),
         **extras,
     }
+    if plan.warning:
+        sidecar["warning"] = plan.warning
     write_json(side_path, sidecar)  # last: its presence marks the image as finished
-    return {"id": image_id, "status": "done", "seconds": time.perf_counter() - t0}
+    res: dict[str, Any] = {"id": image_id, "status": "done", "seconds": time.perf_counter() - t0}
+    if plan.warning:
+        res["warning"] = f"{image_id}: {plan.warning}"
+    return res
+
+
+def _one_line(err: BaseException) -> str:
+    """An exception as one line: ``Type: message`` (the first line of the message)."""
+    msg = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {msg[0] if msg else ''}"
 
 
 def rebuild_from_sidecar(sidecar: str | os.PathLike | Mapping[str, Any], image: np.ndarray | str | os.PathLike,
@@ -581,7 +766,44 @@ def rebuild_from_sidecar(sidecar: str | os.PathLike | Mapping[str, Any], image: 
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(out_root: str, spec: LensSpec, output_format: str, overwrite: bool, device: str, threads: int) -> None:
+def _exit_with_parent(parent_pid: int) -> None:
+    """Make this worker exit when its parent dies (a SIGKILLed run leaves no orphans).
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; everywhere: a daemon thread that polls the
+    parent's pid once a second (an orphan is re-parented, so ``getppid()`` changes).
+    """
+    import signal
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):  # pragma: no cover - no prctl: the thread below does it
+            pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="svblur-parent-watch", daemon=True).start()
+
+
+def _worker_init(out_root: str, spec: LensSpec, output_format: str, overwrite: bool, device: str, threads: int,
+                 parent_pid: int | None = None) -> None:
+    import signal
+
+    # Ctrl-C goes to the whole process group: the parent decides (it cancels pending images and
+    # waits for the ones in progress, whose writes are atomic), so workers ignore SIGINT
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent_pid is not None:
+        _exit_with_parent(parent_pid)
     torch.set_num_threads(max(1, threads))
     _WORKER.update(out_root=Path(out_root), spec=spec, output_format=output_format, overwrite=overwrite,
                    device=device)
@@ -631,8 +853,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--preset-defocus", type=float, default=0.0, help="sensor shift for --preset, mm (default 0)")
     ap.add_argument("--seed", type=int, default=None, help="seed for random lenses (default 0)")
     ap.add_argument("--pixel-pitch", type=float, default=None, help="pixel pitch in mm (overrides the preset's)")
-    ap.add_argument("--format", default="auto",
-                    help="output format: auto (keep png/tif/bmp, write png for lossy inputs), png, tif, ...")
+    ap.add_argument("--format", default="auto", type=str.lower, choices=OUTPUT_FORMATS, metavar="FORMAT",
+                    help="output format: auto (keep png/tif/bmp, write png for lossy inputs; the output keeps the "
+                         "source name, with the new extension appended when it changes: a.jpg -> a.jpg.png), "
+                         + ", ".join(OUTPUT_FORMATS[1:]))
     ap.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     ap.add_argument("--rank", type=int, default=None, help="this shard (default: $RANK or 0)")
     ap.add_argument("--world-size", type=int, default=None, help="number of shards (default: $WORLD_SIZE or 1)")
@@ -694,40 +918,86 @@ def _resolve_device(device: str) -> str:
     return device
 
 
+def _error(msg: str) -> int:
+    print(f"svblur-simulate: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def check_folders(in_root: Path, out_root: Path) -> str | None:
+    """Why INPUT/OUTPUT cannot be used together (``None`` if they can)."""
+    try:
+        src, dst = in_root.resolve(), out_root.resolve()
+    except OSError as err:
+        return f"cannot resolve the folders: {err}"
+    if src == dst:
+        return f"the output folder is the input folder ({str(in_root)!r}): the outputs would overwrite the sources"
+    if in_root.is_dir() and src in dst.parents:
+        return (f"the output folder {str(out_root)!r} is inside the input folder {str(in_root)!r}: choose an output "
+                "folder outside it (reruns would otherwise mix outputs and sources)")
+    return None
+
+
+def _make_output_folder(out_root: Path) -> str | None:
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+        probe = out_root / f".svblur-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        return f"cannot create or write the output folder {str(out_root)!r}: {err.strerror or err}"
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``svblur-simulate``; returns the exit status (0 ok, 1 some images failed,
-    2 bad arguments or lens file, 130 interrupted)."""
+    2 bad arguments, lens file or folders, 130 interrupted)."""
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
         spec = spec_from_args(args)
         device = _resolve_device(args.device)
+        output_format = check_output_format(args.format)
     except LensSpecError as err:
-        print(f"svblur-simulate: error: {err}", file=sys.stderr)
-        return 2
+        return _error(str(err))
     rank = args.rank if args.rank is not None else _env_int("RANK", 0)
     world = args.world_size if args.world_size is not None else _env_int("WORLD_SIZE", 1)
     if world < 1 or not 0 <= rank < world:
-        print(f"svblur-simulate: error: need 0 <= rank < world_size, got rank={rank}, world_size={world}",
-              file=sys.stderr)
-        return 2
+        return _error(f"need 0 <= rank < world_size, got rank={rank}, world_size={world}")
     if args.workers < 1:
-        print(f"svblur-simulate: error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
-        return 2
+        return _error(f"--workers must be >= 1, got {args.workers}")
     in_root, out_root = Path(args.input), Path(args.output)
+    why = check_folders(in_root, out_root)
+    if why:
+        return _error(why)
     try:
         files = list_images(in_root, exclude=out_root)
     except FileNotFoundError as err:
-        print(f"svblur-simulate: error: {err}", file=sys.stderr)
-        return 2
+        return _error(str(err))
+    clashes = output_clashes(files, out_root, output_format)
+    if clashes:
+        shown = "; ".join(" and ".join(ids) for ids in clashes[:3])
+        return _error(f"{len(clashes)} group(s) of inputs would write the same output file ({shown}"
+                      f"{'; ...' if len(clashes) > 3 else ''}): rename them")
+    if not files:
+        print(f"svblur-simulate: no images under {str(in_root)!r} (extensions {', '.join(IMAGE_EXTENSIONS)}); "
+              "nothing to do", file=sys.stderr)
+        return 0
     mine = shard(files, rank, world)
     if args.explain:
         return _explain(mine, spec, device)
-    out_root.mkdir(parents=True, exist_ok=True)
+    why = _make_output_folder(out_root)
+    if why:
+        return _error(why)
+    return _run(args, spec, device, output_format, out_root, mine, files, rank, world)
+
+
+def _run(args: argparse.Namespace, spec: LensSpec, device: str, output_format: str, out_root: Path,
+         mine: Sequence[tuple[Path, str]], files: Sequence[tuple[Path, str]], rank: int, world: int) -> int:
     from tqdm import tqdm
 
     counts = {"done": 0, "skipped": 0, "failed": 0}
     failures: list[str] = []
+    warned: list[str] = []
     bar = tqdm(total=len(mine), desc=f"svblur-simulate [{rank}/{world}]", unit="img", disable=args.quiet,
                file=sys.stderr)
 
@@ -736,6 +1006,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if res["status"] == "failed":
             failures.append(res["error"])
             bar.write(f"skipped (failed): {res['error']}", file=sys.stderr)
+        if res.get("warning"):
+            warned.append(res["warning"])
+            bar.write(f"warning: {res['warning']}", file=sys.stderr)
         bar.set_postfix(done=counts["done"], skipped=counts["skipped"], failed=counts["failed"], refresh=False)
         bar.update(1)
 
@@ -743,29 +1016,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.workers == 1:
             for path, image_id in mine:
-                record(process_image(path, image_id, out_root, spec, output_format=args.format,
+                record(process_image(path, image_id, out_root, spec, output_format=output_format,
                                      overwrite=args.overwrite, device=device))
         else:
-            import multiprocessing as mp
-
-            threads = max(1, (os.cpu_count() or 1) // args.workers)
-            with ProcessPoolExecutor(
-                max_workers=args.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                initargs=(str(out_root), spec, args.format, args.overwrite, device, threads),
-            ) as pool:
-                futures = [pool.submit(_worker_run, str(path), image_id) for path, image_id in mine]
-                try:
-                    for fut in as_completed(futures):
-                        record(fut.result())
-                except KeyboardInterrupt:
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    raise
-    except (KeyboardInterrupt, BrokenProcessPool):
+            interrupted = _run_pool(args, spec, device, output_format, out_root, mine, record, bar)
+    except KeyboardInterrupt:
         interrupted = True
     finally:
         bar.close()
     summary = (f"svblur-simulate [{rank}/{world}]: {counts['done']} done, {counts['skipped']} already finished, "
                f"{counts['failed']} failed, of {len(mine)} in this shard ({len(files)} in all)")
+    if warned:
+        summary += f"; {len(warned)} with a warning (see above and the sidecars' 'warning')"
     print(summary, file=sys.stderr)
     if interrupted:
         print("svblur-simulate: interrupted; finished images are kept, rerun the same command to resume",
@@ -774,9 +1036,53 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 1 if failures else 0
 
 
-def _explain(mine: Sequence[tuple[Path, str]], spec: LensSpec, device: str) -> int:
-    from .augmentation._render import _MetaShape, _RenderOptions, _render
+def _run_pool(args: argparse.Namespace, spec: LensSpec, device: str, output_format: str, out_root: Path,
+              mine: Sequence[tuple[Path, str]], record: Any, bar: Any) -> bool:
+    """Process ``mine`` with ``args.workers`` spawned workers; returns True when interrupted.
 
+    Ctrl-C: pending images are cancelled at once and the images in progress (at most one per
+    worker, written atomically) are awaited and counted, so the summary matches the disk; a
+    second Ctrl-C kills the workers (their images in progress are then not written).
+    """
+    import multiprocessing as mp
+    from concurrent.futures import wait
+
+    threads = max(1, (os.cpu_count() or 1) // args.workers)
+    pool = ProcessPoolExecutor(
+        max_workers=args.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+        initargs=(str(out_root), spec, output_format, args.overwrite, device, threads, os.getpid()),
+    )
+    futures = [pool.submit(_worker_run, str(path), image_id) for path, image_id in mine]
+    recorded: set[int] = set()
+    try:
+        for fut in as_completed(futures):
+            recorded.add(id(fut))
+            record(fut.result())
+        pool.shutdown(wait=True)
+        return False
+    except KeyboardInterrupt:
+        pass
+    except BrokenProcessPool:
+        pool.shutdown(wait=False, cancel_futures=True)
+        return True
+    for fut in futures:
+        fut.cancel()
+    running = [f for f in futures if not f.cancelled() and not f.done()]
+    bar.write(f"svblur-simulate: stopping; waiting for {len(running)} image(s) in progress (Ctrl-C again to abort "
+              "them)", file=sys.stderr)
+    try:
+        wait(running)
+    except KeyboardInterrupt:
+        for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            proc.kill()
+    for fut in futures:  # every finished image is counted once: the summary matches the disk
+        if id(fut) not in recorded and fut.done() and not fut.cancelled() and fut.exception() is None:
+            record(fut.result())
+    pool.shutdown(wait=False, cancel_futures=True)
+    return True
+
+
+def _explain(mine: Sequence[tuple[Path, str]], spec: LensSpec, device: str) -> int:
     print(f"lens spec: {json.dumps(spec.to_dict(), sort_keys=True, default=str)}")
     for path, image_id in mine:
         try:
@@ -786,10 +1092,15 @@ def _explain(mine: Sequence[tuple[Path, str]], spec: LensSpec, device: str) -> i
             continue
         h, w = arr.shape[:2]
         c = 1 if arr.ndim == 2 else arr.shape[2]
-        lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
-        opts = _RenderOptions.build(**_render_options(spec), psf_kwargs=_psf_kwargs(spec))
-        _, plan = _render(_MetaShape(torch.empty((1, c, h, w), device="meta")), lens, pitch, opts, plan_only=True)
         print(f"first image {image_id} ({h}x{w}x{c}):")
+        try:
+            lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
+            plan = LensBlur(lens, pitch, options=_render_options(spec)).plan((1, c, h, w))
+        except Exception as err:  # what the run would report for this image, as one line
+            print(f"  the run would fail on this image: {_one_line(err)}")
+            return 1
+        if "sensor_mapping" in extras:
+            print("  sensor mapping: " + extras["sensor_mapping"])
         if "blur_sizes" in extras:
             print("  blur sizes: " + ", ".join(f"{k}={v:.3g}" for k, v in extras["blur_sizes"].items()))
         print(plan.explain())

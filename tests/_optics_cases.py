@@ -5,8 +5,8 @@ import math
 
 import torch
 
-from svblur.optics.moments import PSFMoments
 from svblur.optics import Lens
+from svblur.optics.moments import PSFMoments
 
 # A Table-2-like geometry (mm): R, M, Z1 and coefficients of the order of docs/model.md §7.
 GEOM = dict(aperture_radius=0.9, pupil_magnification=1.36, z1=4.08)
@@ -53,9 +53,10 @@ def relative_errors(a: PSFMoments, ref: PSFMoments) -> dict[str, float]:
     third_ref = torch.stack((ref.mu30, ref.mu21, ref.mu12, ref.mu03)).abs().max()
     s3 = torch.maximum(torch.maximum(third_ref, 1e-4 * tr.max() ** 1.5), eps**3)
     tiny = 1e-300
-    e1 = max(float((a.mean_x - ref.mean_x).abs().max()), float((a.mean_y - ref.mean_y).abs().max())) / max(float(s1), tiny)
-    e2 = max(float((u - v).abs().max()) for u, v in zip(a[2:5], ref[2:5])) / max(float(second), tiny)
-    e3 = max(float((u - v).abs().max()) for u, v in zip(a[5:], ref[5:])) / max(float(s3), tiny)
+    e1 = max(float((a.mean_x - ref.mean_x).abs().max()), float((a.mean_y - ref.mean_y).abs().max())) / max(float(s1),
+                                                                                                           tiny)
+    e2 = max(float((u - v).abs().max()) for u, v in zip(a[2:5], ref[2:5], strict=True)) / max(float(second), tiny)
+    e3 = max(float((u - v).abs().max()) for u, v in zip(a[5:], ref[5:], strict=True)) / max(float(s3), tiny)
     return {"mean": e1, "second": e2, "third": e3}
 
 

@@ -6,13 +6,11 @@ from __future__ import annotations
 import math
 import pickle
 
+import kornia.augmentation as KA
 import pytest
 import torch
-
-import kornia.augmentation as KA
 from kornia.geometry.boxes import Boxes
 
-from svblur.field import field as field_mod
 from svblur.augmentation.layers import (
     EffectDistribution,
     LensBlur,
@@ -25,6 +23,7 @@ from svblur.augmentation.layers import (
     plan_lens_blur,
     seed_worker,
 )
+from svblur.field import field as field_mod
 from svblur.optics.moments import psf_moments
 
 SIZE = (40, 56)  # H, W (not square: the corner is not on a diagonal of symmetry)
@@ -391,17 +390,16 @@ def test_exact_corners_brings_the_corner_blur_to_the_model():
     assert abs(exact - model) < 0.1 * model  # interpolated up to the corner
 
 
-def test_fast_settings_agree_with_field_suggestion():
-    from svblur.augmentation.layers import _RenderOptions, _fast_settings, _per_sample
+def test_renderer_settings_are_the_field_suggestion():
+    from svblur.augmentation import plan_lens_blur
+    from svblur.field import suggest_field_settings
 
     lens = blur_sizes_to_lens(SIZE, defocus=torch.tensor([1.0, -1.5], dtype=torch.float64),
                               astigmatism=torch.tensor([2.0, 1.0], dtype=torch.float64), coma=0.5)
-    lens_ps, per = _per_sample(lens, 2)
-    opts = _RenderOptions.build(tolerance=0.2, max_grid=6, n_sigma=4.0)
-    mine = _fast_settings(lens_ps, per, SIZE, PITCH, opts, "gaussian")
-    ref = field_mod.suggest_field_settings(lens_ps, SIZE, PITCH, tolerance=0.2, max_grid=6, n_sigma=4.0)
-    assert mine.grid == ref.grid
-    assert abs(mine.kernel_size - ref.kernel_size) <= 2  # the suggestion probes a finer lattice
+    plan = plan_lens_blur((2, 1) + SIZE, lens, PITCH, model="gaussian", tolerance=0.2, max_grid=6, n_sigma=4.0)
+    ref = suggest_field_settings(lens.reshape(2, 1), SIZE, PITCH, tolerance=0.2, max_grid=6, n_sigma=4.0,
+                                 identity_radius=0.5)
+    assert (plan.grid, plan.kernel_size) == (ref.grid, ref.kernel_size)  # one criterion: exactly equal
 
 
 def test_lenses_and_presets_accepted():
@@ -436,13 +434,12 @@ def test_explain_and_plan_report_the_work():
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_gpu_matches_cpu():
-    x = torch.rand(4, 3, 64, 64)
+def test_device_matches_cpu(accelerator):
+    x = torch.rand(4, 3, 64, 64, generator=torch.Generator().manual_seed(0))
     aug = _aug(0, distortion=(-1.0, 1.0))
     y_cpu = aug(x)
     params = aug._params
-    y_gpu = aug(x.cuda(), params=params)
-    assert y_gpu.device.type == "cuda"
-    torch.testing.assert_close(y_gpu.cpu(), y_cpu, rtol=0, atol=1e-4)
-    assert _aug(0)(x.cuda().half()).dtype == torch.float16
+    y_dev = aug(x.to(accelerator), params=params)
+    assert y_dev.device.type == accelerator.type
+    torch.testing.assert_close(y_dev.cpu(), y_cpu, rtol=0, atol=1e-4)
+    assert _aug(0)(x.to(accelerator).half()).dtype == torch.float16

@@ -147,7 +147,7 @@ def test_error_decreases_monotonically_then_psnr_gain(problem, name):
     assert isinstance(res, DeconvolutionResult) and res.method == name
     first = errors[:6]
     assert len(first) == 6
-    assert all(b < a for a, b in zip(first, first[1:])), first
+    assert all(b < a for a, b in zip(first, first[1:], strict=False)), first
     gain = psnr(res.image, x) - psnr(y, x)
     assert gain >= GAINS[name], (name, gain)
     assert len(res.history["residual"]) == res.iterations
@@ -236,15 +236,24 @@ def test_cg_objective_decreases(problem):
     x, op, y, _ = problem
     res = conjugate_gradient(y, op, weight=1e-3, penalty="gradient", n_iter=40, tol=0.0)
     obj = res.history["objective"]
-    assert all(b <= a * (1 + 1e-12) for a, b in zip(obj, obj[1:]))
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(obj, obj[1:], strict=False))
 
 
-def test_tv_fista_is_monotone_and_agrees_with_pdhg(problem):
+def test_tv_fista_is_monotone(problem):
+    x, op, y, _ = problem
+    fista = total_variation(y, op, weight=2e-4, n_iter=60, tol=0.0)
+    obj = fista.history["objective"]
+    assert len(obj) == 60 and all(b <= a for a, b in zip(obj, obj[1:], strict=False))
+    assert float(fista.image.min()) >= 0  # the constraint x >= 0 holds exactly
+
+
+@pytest.mark.slow
+def test_tv_fista_agrees_with_pdhg(problem):
     x, op, y, _ = problem
     lam = 2e-4
     fista = total_variation(y, op, weight=lam, n_iter=150, tol=0.0)
     obj = fista.history["objective"]
-    assert all(b <= a for a, b in zip(obj, obj[1:]))
+    assert all(b <= a for a, b in zip(obj, obj[1:], strict=False))
     pdhg = total_variation(y, op, weight=lam, n_iter=1000, tol=0.0, algorithm="pdhg")
     # same problem, two algorithms: objectives agree to 1% and the images are close (away from
     # the poorly determined zero-boundary margin, where both still move)
@@ -255,6 +264,7 @@ def test_tv_fista_is_monotone_and_agrees_with_pdhg(problem):
     assert float(fista.image.min()) >= 0 and float(pdhg.image.min()) >= 0
 
 
+@pytest.mark.slow
 def test_tv_fista_beats_pdhg_per_iteration(problem):
     x, op, y, _ = problem
     lam = 2e-4
@@ -267,12 +277,12 @@ def test_tv_fista_beats_pdhg_per_iteration(problem):
 def test_tv_without_weight_and_bounds_is_least_squares():
     gen = torch.Generator().manual_seed(2)
     shape = (1, 5, 5)
-    op = ConvOp(gaussian_kernel(0.8, 3))
+    op = ConvOp(gaussian_kernel(0.6, 3))  # condition number 6.4: FISTA reaches 1e-7 in 500 steps
     A = dense_matrix(op, shape)
     y = torch.rand((1, *shape), generator=gen, dtype=torch.float64)
     ls = torch.linalg.lstsq(A, y.flatten()).solution
-    res = total_variation(y, op, weight=0.0, bounds=None, n_iter=3000, tol=0.0, n_inner=1)
-    torch.testing.assert_close(res.image.flatten(), ls, rtol=0, atol=2e-3)
+    res = total_variation(y, op, weight=0.0, bounds=None, n_iter=500, tol=0.0, n_inner=1)
+    torch.testing.assert_close(res.image.flatten(), ls, rtol=0, atol=1e-5)
 
 
 def test_discrepancy_weight_search_for_tv(problem):
@@ -309,7 +319,8 @@ def test_rank_and_dtype_follow_the_input(name):
     op = ConvOp(gaussian_kernel(1.0, 5))
     x = make_image(16, torch.float32)
     for shaped in (x[0, 0], x[0], x.expand(2, 3, -1, -1).contiguous()):
-        res = SOLVERS[name](op(shaped if shaped.ndim == 4 else shaped.reshape(1, -1, 16, 16)).reshape(shaped.shape), op, n_iter=5)
+        res = SOLVERS[name](op(shaped if shaped.ndim == 4 else shaped.reshape(1, -1, 16, 16)).reshape(shaped.shape),
+                            op, n_iter=5)
         assert res.image.shape == shaped.shape and res.image.dtype == torch.float32
     y16 = op(x).to(torch.bfloat16)
     res = SOLVERS[name](y16, op, n_iter=5)
@@ -357,14 +368,14 @@ def test_identity_operator_is_solved_exactly_by_cg():
     assert res.iterations == 1
 
 
-@pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("name", list(SOLVERS))
-def test_runs_on_cuda(name):
-    op = ConvOp(gaussian_kernel(1.0, 5).cuda())
-    y = op(make_image(32).cuda())
+def test_runs_on_the_device(name, device):
+    op = ConvOp(gaussian_kernel(1.0, 5).to(device))
+    x = make_image(32).to(device)
+    y = op(x)
     res = SOLVERS[name](y, op, n_iter=10)
-    assert res.image.is_cuda and torch.isfinite(res.image).all()
+    assert res.image.device.type == device.type and torch.isfinite(res.image).all()
+    assert psnr(res.image.cpu(), x.cpu()) > psnr(y.cpu(), x.cpu())  # it restores, on any device
 
 
 # ----------------------------------------------------------------------------------------
@@ -532,7 +543,7 @@ def test_spatially_varying_operator_restores_and_beats_the_centre_psf(sv_problem
     x, op, centre, y = sv_problem
     res, errors = error_trace(SOLVERS[name], y, op, x, **SV_KW[name])
     first = errors[:5]
-    assert all(b < a for a, b in zip(first, first[1:])), first
+    assert all(b < a for a, b in zip(first, first[1:], strict=False)), first
     gain = psnr(res.image, x) - psnr(y, x)
     assert gain >= SV_GAINS[name], (name, gain)
     # restoring with the centre PSF only (the shift-invariant model) is clearly worse
@@ -545,9 +556,9 @@ def test_spatially_varying_rl_conserves_flux_and_uses_operator_norm(sv_problem):
     res = richardson_lucy(y, op, n_iter=10, tol=0.0)
     assert float(op(res.image).sum()) == pytest.approx(float(y.sum()), rel=1e-10)
     tv = total_variation(y, op, weight=3e-4, n_iter=3)
-    from svblur.operator.blur import operator_norm
+    from svblur.operator import operator_norm
 
-    ref = operator_norm(op, tuple(y.shape), n_iter=200, tol=1e-10, dtype=torch.float64)
+    ref = operator_norm(op, tuple(y.shape), n_iter=60, tol=1e-8, dtype=torch.float64)
     assert tv.params["op_norm"] == pytest.approx(1.02 * ref, rel=1e-2)
 
 
@@ -561,7 +572,33 @@ def test_spatially_varying_per_sample_kernels():
     for name in SOLVERS:
         kw = {"n_iter": 8, "tol": 0.0} | ({} if name == "richardson_lucy" else {"weight": 1e-3})
         batch = SOLVERS[name](y, op, **kw)
-        single = SOLVERS[name](y[1:], SpatiallyVaryingBlur(k_b), **kw | ({"op_norm": batch.params["op_norm"]} if name == "total_variation" else {}))
+        single = SOLVERS[name](y[1:], SpatiallyVaryingBlur(k_b),
+                               **kw | ({"op_norm": batch.params["op_norm"]} if name == "total_variation" else {}))
         torch.testing.assert_close(batch.image[1:], single.image, rtol=1e-7, atol=1e-9)
     with pytest.raises(ValueError, match="does not match the operator"):
         conjugate_gradient(y[:1], op, weight=1e-3)
+
+
+class PhysicsLike:
+    """deepinv's LinearPhysics interface: A, A_adjoint, and a __call__ that adds noise (must not be used)."""
+
+    def __init__(self, op: ConvOp) -> None:
+        self.A, self.A_adjoint = op, op.adjoint
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        raise AssertionError("the solvers must use A, not the noisy forward model")
+
+
+def test_deconvolve_accepts_a_deepinv_style_physics(problem):
+    x, op, y, sigma = problem
+    direct = deconvolve(y, op, noise_sigma=sigma, n_iter=15)
+    via = deconvolve(y, PhysicsLike(op), noise_sigma=sigma, n_iter=15)
+    torch.testing.assert_close(via.image, direct.image, rtol=0, atol=0)
+
+
+def test_no_scalar_conversion_warning_with_grad_requiring_data(problem, recwarn):
+    x, op, y, sigma = problem
+    yg = y.clone().requires_grad_(True)
+    for name in SOLVERS:
+        SOLVERS[name](yg, op, n_iter=3)
+    assert not [w for w in recwarn.list if "requires_grad" in str(w.message)], [str(w.message) for w in recwarn.list]

@@ -7,19 +7,17 @@ import pytest
 import torch
 
 from svblur import presets
-from svblur.field.field import (
+from svblur.field import (
     FieldSettings,
     PSFField,
-    _interpolation_error,
-    _lens_with_trailing_dims,
     distortion_coefficient,
+    interpolation_error,
     node_pixel_coordinates,
     per_pixel_blur,
     suggest_field_settings,
 )
-from svblur.optics.moments import psf_moments
-from svblur.optics import Lens
-from svblur.psf.kernel import psf_kernel
+from svblur.optics import Lens, psf_moments
+from svblur.psf import psf_kernel
 
 # A small aberrated lens whose PSF spans a few pixels on a 1.4 µm sensor region: the camera
 # preset's geometry with its coefficients (so PSFs vary visibly across a small image).
@@ -206,15 +204,13 @@ def test_suggestion_grid_is_the_smallest_meeting_the_tolerance():
         gy, gx = s.grid
         assert gx == max(1, round(gy * 64 / 48))
         assert s.interpolation_error <= tol
-        lens_e = _lens_with_trailing_dims(lens, 2)
-        k_e = distortion_coefficient(lens, PITCH).reshape(1, 1)
         axis = ((48 - 1) / 2, (64 - 1) / 2)
-        err, _ = _interpolation_error(lens_e, size, (gy, gx), axis, PITCH, k_e, "warp")
-        assert err == pytest.approx(s.interpolation_error)
+        err, _ = interpolation_error(lens, size, (gy, gx), axis, PITCH, "warp")
+        assert float(err) == pytest.approx(s.interpolation_error)
         if gy > 1:  # one node fewer misses the tolerance
             g1 = (gy - 1, max(1, round((gy - 1) * 64 / 48)))
-            err1, _ = _interpolation_error(lens_e, size, g1, axis, PITCH, k_e, "warp")
-            assert err1 > tol
+            err1, _ = interpolation_error(lens, size, g1, axis, PITCH, "warp")
+            assert float(err1) > tol
     assert suggest_field_settings(lens, size, PITCH, tolerance=0.05).grid[0] >= \
         suggest_field_settings(lens, size, PITCH, tolerance=0.3).grid[0]
 
@@ -437,13 +433,40 @@ def test_apply_checks_the_image_size():
 
 # --------------------------------------------------------------------------- device
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_field_on_cuda_matches_cpu():
+def test_field_on_device_matches_cpu(accelerator):
     lens = aberrated(E=3.0)
     kw = dict(grid=(3, 4), kernel_size=9, dtype=torch.float64)
     cpu = PSFField(lens, (24, 32), PITCH, **kw)
-    gpu = PSFField(lens, (24, 32), PITCH, device="cuda", **kw)
-    assert gpu.kernels.device.type == "cuda"
-    assert torch.allclose(gpu.kernels.cpu(), cpu.kernels, atol=1e-12)
-    x = torch.rand(2, 3, 24, 32, dtype=torch.float64)
-    assert torch.allclose(gpu.apply(x.cuda()).cpu(), cpu.apply(x), atol=1e-10)
+    dev = PSFField(lens, (24, 32), PITCH, device=accelerator, **kw)
+    assert dev.kernels.device.type == accelerator.type
+    assert torch.allclose(dev.kernels.cpu(), cpu.kernels, atol=1e-12)
+    x = torch.rand(2, 3, 24, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(dev.apply(x.to(accelerator)).cpu(), cpu.apply(x), atol=1e-10)
+
+
+# --------------------------------------------------------------------------- one criterion, batched
+def test_batched_settings_are_the_worst_case_of_the_single_lenses():
+    lenses = [aberrated(E=0.0), defocus_only(), aberrated(E=0.3).replace(z2=CAMERA.z2 * 1.01)]
+    batch = Lens.stack([lens.broadcast() for lens in lenses])
+    size = (36, 48)
+    single = [suggest_field_settings(lens, size, PITCH) for lens in lenses]
+    both = suggest_field_settings(batch, size, PITCH)
+    assert both.grid[0] == max(s.grid[0] for s in single)
+    assert both.kernel_size == max(s.kernel_size for s in single)
+    per = both.per_lens
+    assert per is not None and per.kernel_size.tolist() == [s.kernel_size for s in single]
+    for i, s in enumerate(single):
+        err, _ = interpolation_error(lenses[i], size, both.grid, ((size[0] - 1) / 2, (size[1] - 1) / 2), PITCH)
+        assert float(per.interpolation_error[i]) == pytest.approx(float(err), rel=1e-12)
+        assert float(per.kernel_extent_px[i]) == pytest.approx(s.kernel_extent_px, rel=1e-12)
+
+
+def test_identity_lenses_leave_the_batch_settings():
+    sharp = defocus_only().replace(z2=CAMERA.z1)  # in focus, no aberration: a point (reach 0 px)
+    blurred = aberrated()
+    batch = Lens.stack([sharp.broadcast(), blurred.broadcast()])
+    s = suggest_field_settings(batch, (36, 48), PITCH, identity_radius=1.0)
+    assert s.per_lens is not None and s.per_lens.identity.tolist() == [True, False]
+    alone = suggest_field_settings(blurred, (36, 48), PITCH)
+    assert (s.grid, s.kernel_size) == (alone.grid, alone.kernel_size)
+    assert "identity radius" in s.reason

@@ -6,10 +6,10 @@ import math
 import pytest
 import torch
 
-from svblur.optics.moments import psf_moments
 from svblur.optics import Lens
-from svblur.psf.kernel import fit_skew_normal, psf_kernel
+from svblur.optics.moments import psf_moments
 from svblur.optics.trace import spot_moments, trace_spots
+from svblur.psf import fit_skew_normal, psf_kernel
 
 F64 = torch.float64
 GEOM = dict(aperture_radius=0.5, pupil_magnification=1.3, z1=4.0)

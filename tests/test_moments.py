@@ -8,11 +8,11 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from svblur.optics.moments import PSFMoments, _moment_polynomials, psf_moments, seidel_constants, SeidelConstants
+from _optics_cases import COEFS, FIELD_X, FIELD_Y, GEOM, relative_errors, sweep_lenses, traced_moments
+from conftest import lens_fields
 from svblur.optics import Lens
+from svblur.optics.moments import PSFMoments, SeidelConstants, _moment_polynomials, psf_moments, seidel_constants
 from svblur.optics.trace import spot_moments, trace_spots
-
-from _optics_cases import FIELD_X, FIELD_Y, GEOM, COEFS, relative_errors, sweep_lenses, traced_moments
 
 TOL = 1e-9
 
@@ -40,15 +40,18 @@ def test_sensor_plane_equals_focused_plane_for_finite_z1():
     r = lens.ratio
     a = psf_moments(lens, FIELD_X, FIELD_Y, plane="focused")
     b = psf_moments(lens, r * FIELD_X, r * FIELD_Y, plane="sensor")
-    for u, v in zip(a, b):
+    for u, v in zip(a, b, strict=True):
         assert torch.allclose(u, v, rtol=1e-12, atol=1e-18)
 
 
 def test_sensor_plane_is_continuous_at_z1_infinity():
-    u = torch.tensor([0.0, 0.3]); v = torch.tensor([0.2, -0.1])
-    inf = psf_moments(Lens(**COEFS, aperture_radius=0.9, pupil_magnification=1.3, z1=math.inf, z2=4.0), u, v, plane="sensor")
-    far = psf_moments(Lens(**COEFS, aperture_radius=0.9, pupil_magnification=1.3, z1=1e12, z2=4.0), u, v, plane="sensor")
-    for a, b in zip(inf, far):
+    u = torch.tensor([0.0, 0.3])
+    v = torch.tensor([0.2, -0.1])
+    inf = psf_moments(Lens(**COEFS, aperture_radius=0.9, pupil_magnification=1.3, z1=math.inf, z2=4.0), u, v,
+                      plane="sensor")
+    far = psf_moments(Lens(**COEFS, aperture_radius=0.9, pupil_magnification=1.3, z1=1e12, z2=4.0), u, v,
+                      plane="sensor")
+    for a, b in zip(inf, far, strict=True):
         assert torch.isfinite(a).all()
         assert torch.allclose(a, b, rtol=1e-9, atol=1e-20)
 
@@ -78,7 +81,7 @@ def test_no_coma_means_no_third_moments():
 def test_sign_of_pupil_magnification_does_not_matter():
     a = psf_moments(Lens(**COEFS, aperture_radius=0.9, pupil_magnification=1.36, z1=4.08, z2=3.9), FIELD_X, FIELD_Y)
     b = psf_moments(Lens(**COEFS, aperture_radius=0.9, pupil_magnification=-1.36, z1=4.08, z2=3.9), FIELD_X, FIELD_Y)
-    for u, v in zip(a, b):
+    for u, v in zip(a, b, strict=True):
         assert torch.allclose(u, v, rtol=1e-13, atol=1e-20)
 
 
@@ -121,25 +124,21 @@ def test_each_printed_misprint_disagrees_with_the_tracer(which):
     # Strong field curvature and coma, far off axis and defocused, so every term is visible.
     lens = Lens(B=-0.3, C=-0.8, D=-0.5, E=0.0, F=0.3, aperture_radius=1.0, pupil_magnification=1.2,
                 z1=2.0, z2=2.6)
-    x = torch.tensor([1.1, -0.7], dtype=torch.float64); y = torch.tensor([0.9, 1.2], dtype=torch.float64)
+    x = torch.tensor([1.1, -0.7], dtype=torch.float64)
+    y = torch.tensor([0.9, 1.2], dtype=torch.float64)
     traced = spot_moments(trace_spots(lens, x, y))
     S = seidel_constants(lens)
     good = _moment_polynomials(S, x, y)
     bad = _printed_basis_mu30(S, x, y) if which == "basis_mu30" else _moment_polynomials(_printed(lens, which), x, y)
     ref3 = torch.stack(traced[5:]).abs().max()
-    err_good = max(float((g - t).abs().max()) for g, t in zip(good[3:], traced[5:])) / float(ref3)
-    err_bad = max(float((b - t).abs().max()) for b, t in zip(bad[3:], traced[5:])) / float(ref3)
+    err_good = max(float((g - t).abs().max()) for g, t in zip(good[3:], traced[5:], strict=True)) / float(ref3)
+    err_bad = max(float((b - t).abs().max()) for b, t in zip(bad[3:], traced[5:], strict=True)) / float(ref3)
     assert err_good <= TOL
     assert err_bad > 1e-3, f"printed {which} is indistinguishable here ({err_bad:.2e})"
 
 
 # --------------------------------------------------------------------------- properties
-lens_strategy = st.fixed_dictionaries(dict(
-    B=st.floats(-0.1, 0.1), C=st.floats(-0.5, 0.5), D=st.floats(-0.5, 0.5), E=st.floats(-1, 1),
-    F=st.floats(-0.1, 0.1), aperture_radius=st.floats(0.05, 2.0),
-    pupil_magnification=st.floats(0.2, 3.0) | st.floats(-3.0, -0.2),
-    z1=st.floats(1.0, 50.0) | st.floats(-50.0, -1.0) | st.just(math.inf), z2=st.floats(0.5, 50.0),
-))
+lens_strategy = lens_fields()
 
 
 @settings(max_examples=60, deadline=None)
@@ -156,10 +155,11 @@ def test_gradcheck_wrt_lens_fields():
     names = ["B", "C", "D", "E", "F", "aperture_radius", "pupil_magnification", "z1", "z2"]
     base = dict(B=-0.04, C=-0.17, D=-0.28, E=0.3, F=0.02, aperture_radius=0.9, pupil_magnification=1.36,
                 z1=4.08, z2=3.9)
-    x = torch.tensor([0.3, -0.2], dtype=torch.float64); y = torch.tensor([0.1, 0.4], dtype=torch.float64)
+    x = torch.tensor([0.3, -0.2], dtype=torch.float64)
+    y = torch.tensor([0.1, 0.4], dtype=torch.float64)
     for plane in ("focused", "sensor"):
-        def f(*vals):
-            m = psf_moments(Lens(**dict(zip(names, vals))), x, y, plane=plane)
+        def f(*vals, plane=plane):
+            m = psf_moments(Lens(**dict(zip(names, vals, strict=True))), x, y, plane=plane)
             return torch.stack(tuple(m))
         inputs = tuple(torch.tensor(base[n], dtype=torch.float64, requires_grad=True) for n in names)
         assert torch.autograd.gradcheck(f, inputs)

@@ -2,13 +2,14 @@
 from __future__ import annotations
 
 import itertools
+import zlib
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
-from svblur.operator.blur import (
+from svblur.operator import (
     SpatiallyVaryingBlur,
     adjoint_test,
     operator_norm,
@@ -38,7 +39,7 @@ def _hat_weights(u: float, nodes: list[float]) -> np.ndarray:
 def _nearest_weights(u: float, nodes: list[float]) -> np.ndarray:
     w = np.zeros(len(nodes))
     # nearest node; a tie (exactly at a midpoint) goes to the right-hand node
-    i = sum(1 for a, b in zip(nodes[:-1], nodes[1:]) if u >= 0.5 * (a + b))
+    i = sum(1 for a, b in zip(nodes[:-1], nodes[1:], strict=True) if u >= 0.5 * (a + b))
     w[i] = 1.0
     return w
 
@@ -109,7 +110,7 @@ CASES = [
 @pytest.mark.parametrize("case", CASES)
 def test_matches_scatter_reference_float64(case, mode):
     hh, ww, gy, gx, ks = case
-    gen = torch.Generator().manual_seed(hash((case, mode)) % 2**31)
+    gen = torch.Generator().manual_seed(zlib.crc32(repr((case, mode)).encode()))  # fixed per case, every process
     x = torch.randn(hh, ww, generator=gen, dtype=torch.float64)
     k = _rand((gy, gx, ks, ks), gen)
     ref = scatter_reference(x.numpy(), k.numpy(), mode)
@@ -204,8 +205,10 @@ def test_gradcheck_forward_and_adjoint(method):
     x = torch.randn(1, 1, 6, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     k = _rand((2, 2, 3, 3), gen).requires_grad_(True)
     for mode in ("zero", "reflect"):
-        assert torch.autograd.gradcheck(lambda a, b: spatially_varying_blur(a, b, mode, method=method), (x, k))
-        assert torch.autograd.gradcheck(lambda a, b: spatially_varying_blur_adjoint(a, b, mode, method=method), (x, k))
+        assert torch.autograd.gradcheck(lambda a, b, mode=mode: spatially_varying_blur(a, b, mode, method=method), (x,
+                                                                                                                    k))
+        assert torch.autograd.gradcheck(
+            lambda a, b, mode=mode: spatially_varying_blur_adjoint(a, b, mode, method=method), (x, k))
 
 
 def test_kernel_gradient_through_fast_path_shapes():
@@ -280,7 +283,9 @@ def test_per_channel_and_per_sample_kernels_route():
         ys = spatially_varying_blur(x, ks, "reflect", method=method)
         yb = spatially_varying_blur(x, kb, "reflect", method=method)
         for b, c in itertools.product(range(3), range(2)):
-            one = lambda kk: spatially_varying_blur(x[b, c], kk, "reflect", method=method)  # noqa: E731
+            def one(kk, b=b, c=c, method=method):
+                return spatially_varying_blur(x[b, c], kk, "reflect", method=method)
+
             assert torch.allclose(yc[b, c], one(kc[c]), atol=1e-13)
             assert torch.allclose(ys[b, c], one(ks[b, c]), atol=1e-13)
             assert torch.allclose(yb[b, c], one(kb[b, 0]), atol=1e-13)
@@ -326,16 +331,24 @@ def test_non_contiguous_input():
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_matches_cpu():
+def test_device_matches_cpu(accelerator):
     gen = torch.Generator().manual_seed(16)
     x = torch.randn(2, 3, 40, 36, generator=gen)
     k = _rand((2, 3, 4, 4, 7, 7), gen, torch.float32)
     op = SpatiallyVaryingBlur(k, "reflect")
     y = op(x)
-    opc = op.to("cuda")
-    assert torch.allclose(opc(x.cuda()).cpu(), y, atol=1e-5)
+    opc = op.to(accelerator)
+    assert torch.allclose(opc(x.to(accelerator)).cpu(), y, atol=1e-5)
     assert adjoint_test(opc, (2, 3, 40, 36)) <= 1e-12
+
+
+def test_adjoint_identity_on_device(device):
+    gen = torch.Generator().manual_seed(17)
+    k = _rand((3, 4, 9, 9), gen).to(device)
+    for method in ("fft", "direct"):
+        op = SpatiallyVaryingBlur(k, "reflect", method=method)
+        assert adjoint_test(op, (2, 1, 30, 41), generator=gen) <= 1e-12
+        assert op(torch.zeros(1, 1, 30, 41, dtype=torch.float64, device=device)).device.type == device.type
 
 
 # ----------------------------------------------------------------------------- fast-path choice
@@ -403,7 +416,8 @@ def test_validation_errors_name_parameter_and_shapes():
         SpatiallyVaryingBlur(torch.rand(1, 1, 3, 3), window="cosine", overlap=1.5)
     with pytest.raises(ValueError, match=r"kernels have 2 channels .* x has C=3; expected kernels with 1 or 3"):
         spatially_varying_blur(x, torch.rand(2, 1, 1, 3, 3))
-    with pytest.raises(ValueError, match=r"kernels have batch size 4 .* x has B=2; expected kernels with batch size 1 or 2"):
+    with pytest.raises(ValueError,
+                       match=r"kernels have batch size 4 .* x has B=2; expected kernels with batch size 1 or 2"):
         spatially_varying_blur(x, torch.rand(4, 3, 1, 1, 3, 3))
     with pytest.raises(ValueError, match=r"x must have shape \(H, W\), \(C, H, W\) or \(B, C, H, W\)"):
         spatially_varying_blur(torch.rand(8), torch.rand(1, 1, 3, 3))
@@ -434,3 +448,34 @@ def test_chunked_evaluation_matches_one_shot(monkeypatch):
         assert torch.allclose(spatially_varying_blur_adjoint(x, k, mode, method="fft", tiling=tiling), ya, atol=1e-13)
         op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
         assert adjoint_test(op, x.shape, generator=gen) <= 1e-12
+
+
+# ----------------------------------------------------------------------------- the operator contract
+def test_blur_satisfies_the_linear_operator_protocol():
+    from svblur.operator import LinearOperator
+
+    op = SpatiallyVaryingBlur(_rand((2, 2, 3, 3), torch.Generator().manual_seed(3)))
+    assert isinstance(op, LinearOperator)
+    assert not isinstance(torch.nn.Identity(), LinearOperator)  # no adjoint
+
+
+def test_deepinv_names_are_deprecated_aliases():
+    op = SpatiallyVaryingBlur(_rand((2, 2, 3, 3), torch.Generator().manual_seed(4)))
+    x = torch.randn(1, 1, 10, 12, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    with pytest.warns(DeprecationWarning, match="to_deepinv"):
+        assert torch.equal(op.A(x), op(x))
+    with pytest.warns(DeprecationWarning, match="to_deepinv"):
+        assert torch.equal(op.A_adjoint(x), op.adjoint(x))
+
+
+def test_to_deepinv_gives_a_linear_physics():
+    dinv = pytest.importorskip("deepinv")
+    gen = torch.Generator().manual_seed(6)
+    op = SpatiallyVaryingBlur(_rand((2, 2, 5, 5), gen), boundary="reflect")
+    physics = op.to_deepinv()
+    assert isinstance(physics, dinv.physics.LinearPhysics)
+    x = torch.randn(1, 1, 16, 16, dtype=torch.float64, generator=gen)
+    assert torch.equal(physics.A(x), op(x)) and torch.equal(physics.A_adjoint(x), op.adjoint(x))
+    assert abs(float(physics.adjointness_test(x))) < 1e-10
+    norm = float(physics.compute_norm(x, max_iter=200, tol=1e-10, verbose=False))  # deepinv: ||A||² estimate
+    assert norm == pytest.approx(operator_norm(op, x.shape, n_iter=200, tol=1e-10, dtype=torch.float64) ** 2, rel=1e-3)

@@ -169,7 +169,9 @@ def test_from_wavefront_reproduces_wavefront_transverse_aberration(m):
     u = torch.stack((px, py), -1) * (m / (abs(m) * R))  # normalised exit-pupil point
     u = u.expand(3, -1, -1).clone().requires_grad_(True)
     H = torch.stack((xs, ys), -1)[:, None, :] / h_max
-    uu = (u * u).sum(-1); uH = (u * H).sum(-1); HH = (H * H).sum(-1)
+    uu = (u * u).sum(-1)
+    uH = (u * H).sum(-1)
+    HH = (H * H).sum(-1)
     Wf = W["W040"] * uu**2 + W["W131"] * uu * uH + W["W222"] * uH**2 + W["W220"] * HH * uu + W["W311"] * HH * uH
     (grad,) = torch.autograd.grad(Wf.sum(), u)
     eps = -(Z1 / (abs(m) * R)) * grad
@@ -229,3 +231,53 @@ def test_pickle_and_copy():
         assert other.batch_shape == (2,)
         for n in LENS_FIELDS:
             assert torch.equal(getattr(other, n), getattr(lens, n))
+
+
+# --------------------------------------------------------------------------- dataclass and batch methods
+def test_lens_is_a_frozen_dataclass_with_tensor_fields():
+    import dataclasses
+
+    lens = Lens(**BASE)
+    assert dataclasses.is_dataclass(lens)
+    names = [f.name for f in dataclasses.fields(lens) if f.init]
+    assert names == list(LENS_FIELDS)
+    moved = dataclasses.replace(lens, z2=4.2)
+    assert float(moved.z2) == 4.2 and float(moved.B) == float(lens.B)
+    with pytest.raises(ValueError, match="z2"):
+        dataclasses.replace(lens, z2=-1.0)  # validated like the constructor
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        lens.z2 = torch.tensor(1.0)
+
+
+def test_lens_batch_methods_act_like_tensor_methods():
+    lens = Lens(**BASE)
+    two = Lens.stack([lens, lens.replace(B=0.01)])
+    e = lens.expand(3)
+    assert e.batch_shape == (3,) and torch.equal(e.B, lens.B.expand(3))
+    r = two.reshape(2, 1)
+    assert r.batch_shape == (2, 1) and float(r[1, 0].B) == 0.01
+    assert two.reshape(-1, 1).batch_shape == (2, 1) and two.expand(4, 2).batch_shape == (4, 2)
+    assert two.expand(3, -1).batch_shape == (3, 2)
+    with pytest.raises(ValueError, match="reshape"):
+        two.reshape(3)
+    with pytest.raises(ValueError, match="expand"):
+        two.expand(3)
+    assert not two.requires_grad
+    assert Lens(**{**BASE, "B": torch.tensor(0.1, dtype=torch.float64, requires_grad=True)}).requires_grad
+
+
+def test_scaled_lens_gives_the_same_blur_in_pixels():
+    from svblur.optics.moments import psf_moments
+
+    lens = Lens(**{**BASE, "F": 0.02, "C": -0.1})
+    k, p = 2.5, 0.01
+    big = lens.scaled(k)
+    assert float(big.z2) == pytest.approx(k * float(lens.z2)) and float(big.E) == float(lens.E)
+    m1 = psf_moments(lens, 0.3, -0.2, plane="sensor")
+    m2 = psf_moments(big, 0.3 * k, -0.2 * k, plane="sensor")
+    # lengths x k, pitch x k: first moments x k, second x k², third x k³ -> equal in pixels
+    for order, (a, b) in zip((1, 1, 2, 2, 2, 3, 3, 3, 3), zip(m1, m2, strict=True), strict=True):
+        assert float(b) / (k * p) ** order == pytest.approx(float(a) / p**order, rel=1e-12, abs=1e-15)
+    assert lens.scaled(1.0) is lens
+    with pytest.raises(ValueError, match="k"):
+        lens.scaled(0.0)

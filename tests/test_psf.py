@@ -9,10 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.special import ndtr
 
+from conftest import lens_fields
 from svblur import presets
-from svblur.optics.moments import psf_moments
-from svblur.optics import Lens
-from svblur.psf.kernel import (
+from svblur.optics import Lens, psf_moments
+from svblur.psf import (
     PHI_SN,
     PIXEL_INTEGRATION_FLOOR,
     PSFInfo,
@@ -32,8 +32,10 @@ def kernel_moments(k: torch.Tensor):
     K = k.shape[-1]
     c = torch.arange(K, dtype=k.dtype) - K // 2
     X, Y = c[None, :], c[:, None]
-    mx = (k * X).sum((-2, -1)); my = (k * Y).sum((-2, -1))
-    dx = X - mx[..., None, None]; dy = Y - my[..., None, None]
+    mx = (k * X).sum((-2, -1))
+    my = (k * Y).sum((-2, -1))
+    dx = X - mx[..., None, None]
+    dy = Y - my[..., None, None]
     m = lambda a: (k * a).sum((-2, -1))  # noqa: E731
     return (mx, my), (m(dx * dx), m(dx * dy), m(dy * dy)), (m(dx**3), m(dx * dx * dy), m(dx * dy * dy), m(dy**3))
 
@@ -41,7 +43,8 @@ def kernel_moments(k: torch.Tensor):
 def exact_separable(mx, my, sx, sy, K):
     """Exact pixel integrals of an axis-aligned Gaussian (CDF differences)."""
     e = torch.arange(K + 1, dtype=F64) - K // 2 - 0.5
-    px = ndtr((e - mx) / sx).diff(); py = ndtr((e - my) / sy).diff()
+    px = ndtr((e - mx) / sx).diff()
+    py = ndtr((e - my) / sy).diff()
     k = py[:, None] * px[None, :]
     return k / k.sum()
 
@@ -141,7 +144,7 @@ def test_direction_search_finds_the_cubic_root_maximum():
     −μ12 τ³ + (μ03 − 2μ21) τ² + (2μ12 − μ30) τ + μ21 = 0 (τ = tan t) plus t = π/2."""
     import numpy as np
 
-    from svblur.psf.kernel import _best_direction, _trilinear
+    from svblur.psf.skew_normal import _best_direction, _trilinear
 
     g = torch.Generator().manual_seed(5)
     T = torch.randn(200, 4, generator=g, dtype=F64)
@@ -191,8 +194,9 @@ def test_skew_normal_kernel_moments():
     assert float(c20) == pytest.approx(5.0 + 1 / 12, abs=5e-3)
     assert float(c11) == pytest.approx(1.2, abs=5e-3)
     assert float(c02) == pytest.approx(3.0 + 1 / 12, abs=5e-3)
-    fitted = PHI_SN * torch.stack((fit.eta[0] ** 3, fit.eta[0] ** 2 * fit.eta[1], fit.eta[0] * fit.eta[1] ** 2, fit.eta[1] ** 3))
-    for got, want in zip(t, fitted):
+    fitted = PHI_SN * torch.stack((fit.eta[0] ** 3, fit.eta[0] ** 2 * fit.eta[1], fit.eta[0] * fit.eta[1] ** 2,
+                                   fit.eta[1] ** 3))
+    for got, want in zip(t, fitted, strict=True):
         assert float(got) == pytest.approx(float(want), abs=0.02 * float(fitted.abs().max()))
 
 
@@ -207,8 +211,8 @@ def test_fit_is_affine_invariant_and_refine_raw_runs():
     idx = {(0, 0, 0): 0, (0, 0, 1): 1, (0, 1, 1): 2, (1, 1, 1): 3}
     for i in range(2):
         for j in range(2):
-            for l in range(2):
-                T[i, j, l] = third[idx[tuple(sorted((i, j, l)))]]
+            for m in range(2):
+                T[i, j, m] = third[idx[tuple(sorted((i, j, m)))]]
     Tr = torch.einsum("ai,bj,ck,ijk->abc", rot, rot, rot, T)
     third_r = torch.stack((Tr[0, 0, 0], Tr[0, 0, 1], Tr[0, 1, 1], Tr[1, 1, 1]))
     fit_r = fit_skew_normal(rot @ mean, rot @ cov @ rot.T, third_r)
@@ -240,7 +244,8 @@ PITCH = 2e-3
 
 
 def test_psf_kernel_gaussian_measured_moments_match_model():
-    x = torch.tensor([0.0, 0.25, -0.2], dtype=F64); y = torch.tensor([0.0, 0.1, 0.3], dtype=F64)
+    x = torch.tensor([0.0, 0.25, -0.2], dtype=F64)
+    y = torch.tensor([0.0, 0.1, 0.3], dtype=F64)
     k, info = psf_kernel(CAM, x, y, PITCH, 63, return_info=True, variance_floor=0.0)
     m = psf_moments(CAM, x, y)
     (mx, my), (c20, c11, c02), _ = kernel_moments(k)
@@ -256,7 +261,8 @@ def test_psf_kernel_gaussian_measured_moments_match_model():
 
 
 def test_psf_kernel_rays_measured_moments_match_model():
-    x = torch.tensor([0.0, 0.25, -0.2], dtype=F64); y = torch.tensor([0.0, 0.1, 0.3], dtype=F64)
+    x = torch.tensor([0.0, 0.25, -0.2], dtype=F64)
+    y = torch.tensor([0.0, 0.1, 0.3], dtype=F64)
     # The PSF must span a few pixels (σ ≈ 3-5 px here) for Sheppard's box correction to hold
     # for a sharp-edged spot diagram.
     pitch = 0.5e-3
@@ -279,7 +285,8 @@ def test_psf_kernel_rays_measured_moments_match_model():
 
 
 def test_psf_kernel_skew_normal_matches_mean_covariance_and_flags():
-    x = torch.tensor([0.0, 0.25, -0.2], dtype=F64); y = torch.tensor([0.0, 0.1, 0.3], dtype=F64)
+    x = torch.tensor([0.0, 0.25, -0.2], dtype=F64)
+    y = torch.tensor([0.0, 0.1, 0.3], dtype=F64)
     # σ ≈ 2.5-4 px: clipped fits have a sharp edge, which needs a few pixels for Sheppard's rule.
     k, info = psf_kernel(CAM, x, y, 0.7e-3, 101, model="skew_normal", return_info=True)
     (mx, my), (c20, c11, c02), t = kernel_moments(k)
@@ -291,14 +298,16 @@ def test_psf_kernel_skew_normal_matches_mean_covariance_and_flags():
     assert isinstance(info.fit, SkewNormalFit)
     # Third moments: those of the fitted SN, φ η⊗³ (the pixel box adds no third cumulant).
     e = info.fit.eta
-    fitted = PHI_SN * torch.stack((e[..., 0] ** 3, e[..., 0] ** 2 * e[..., 1], e[..., 0] * e[..., 1] ** 2, e[..., 1] ** 3))
+    fitted = PHI_SN * torch.stack((e[..., 0] ** 3, e[..., 0] ** 2 * e[..., 1], e[..., 0] * e[..., 1] ** 2, e[...,
+                                                                                                             1] ** 3))
     got = torch.stack(t)
     assert torch.allclose(got, fitted, atol=0.01 * float(fitted.abs().max()))
 
 
 def test_no_coma_skew_normal_equals_gaussian():
     lens = CAM.replace(F=0.0)
-    x = torch.tensor([0.0, 0.2]); y = torch.tensor([0.1, -0.3])
+    x = torch.tensor([0.0, 0.2])
+    y = torch.tensor([0.1, -0.3])
     kg = psf_kernel(lens, x, y, PITCH, 31)
     ks, info = psf_kernel(lens, x, y, PITCH, 31, model="skew_normal", return_info=True)
     assert torch.equal(kg, ks) and info.fit is None and not bool(info.clipped.any())
@@ -354,12 +363,8 @@ def test_psf_kernel_validation(kw, err):
 
 
 # --------------------------------------------------------------------------- properties
-lens_strategy = st.fixed_dictionaries(dict(
-    B=st.floats(-0.1, 0.1), C=st.floats(-0.5, 0.5), D=st.floats(-0.5, 0.5), E=st.floats(-1, 1),
-    F=st.floats(-0.05, 0.05), aperture_radius=st.floats(0.05, 1.0),
-    pupil_magnification=st.floats(0.3, 3.0) | st.floats(-3.0, -0.3),
-    z1=st.floats(2.0, 20.0) | st.floats(-20.0, -2.0) | st.just(math.inf), z2=st.floats(1.0, 20.0),
-))
+lens_strategy = lens_fields(F=0.05, aperture_radius=(0.05, 1.0), magnification=(0.3, 3.0), z1=(2.0, 20.0),
+                            z2=(1.0, 20.0))
 
 
 @settings(max_examples=40, deadline=None)
@@ -386,7 +391,8 @@ def test_rasterize_spots_conserves_mass_and_centroid():
     wn = w / w.sum(-1, keepdim=True)
     assert torch.allclose(k.sum((-2, -1)), torch.ones(3, dtype=F64))
     assert torch.allclose(mx, (wn * x).sum(-1), atol=0.01) and torch.allclose(my, (wn * y).sum(-1), atol=0.01)
-    far = rasterize_spots(torch.full((1, 4), 50.0, dtype=F64), torch.zeros(1, 4, dtype=F64), torch.ones(1, 4, dtype=F64), 5)
+    far = rasterize_spots(torch.full((1, 4), 50.0, dtype=F64), torch.zeros(1, 4, dtype=F64), torch.ones(1, 4,
+                                                                                                        dtype=F64), 5)
     assert float(far[0, 2, 4]) == 1.0
     with pytest.raises(ValueError, match="non-negative"):
         rasterize_spots(x, y, -w, 21)
@@ -402,15 +408,18 @@ def _grad_inputs():
 @pytest.mark.parametrize("model", ["gaussian", "skew_normal"])
 def test_gradcheck_kernels_wrt_lens_coefficients(model):
     names, inputs = _grad_inputs()
-    x = torch.tensor([0.25, -0.1], dtype=F64); y = torch.tensor([0.1, 0.2], dtype=F64)
+    x = torch.tensor([0.25, -0.1], dtype=F64)
+    y = torch.tensor([0.1, 0.2], dtype=F64)
 
     def f(*coefs):
-        lens = Lens(**dict(zip(names, coefs)), aperture_radius=0.3, pupil_magnification=1.36, z1=4.08, z2=4.0)
+        lens = Lens(**dict(zip(names, coefs, strict=True)), aperture_radius=0.3, pupil_magnification=1.36, z1=4.08,
+                    z2=4.0)
         return psf_kernel(lens, x, y, 4e-3, 11, model=model, supersample=2)
 
     # Full Jacobian on a small kernel, then a random-projection check on the batch above.
     def g(*coefs):
-        lens = Lens(**dict(zip(names, coefs)), aperture_radius=0.3, pupil_magnification=1.36, z1=4.08, z2=4.0)
+        lens = Lens(**dict(zip(names, coefs, strict=True)), aperture_radius=0.3, pupil_magnification=1.36, z1=4.08,
+                    z2=4.0)
         return psf_kernel(lens, x[1:], y[1:], 6e-3, 5, model=model)
 
     assert torch.autograd.gradcheck(g, inputs, eps=1e-7, atol=1e-6, rtol=1e-4)
@@ -418,18 +427,19 @@ def test_gradcheck_kernels_wrt_lens_coefficients(model):
 
     # A sub-pixel PSF in a larger support: the windowed, supersampled (s = 4-8) path.
     def h(*coefs):
-        lens = Lens(**dict(zip(names, coefs)), aperture_radius=0.3, pupil_magnification=1.36, z1=4.08, z2=4.07)
+        lens = Lens(**dict(zip(names, coefs, strict=True)), aperture_radius=0.3, pupil_magnification=1.36, z1=4.08,
+                    z2=4.07)
         return psf_kernel(lens, x, y, 0.03, 13, model=model, variance_floor=1e-5)
 
     assert torch.autograd.gradcheck(h, inputs, eps=1e-7, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("model", ["gaussian", "skew_normal", "rays"])
-def test_cuda_matches_cpu(model):
-    x = torch.linspace(-0.3, 0.3, 7, dtype=F64); y = 0.5 * x
+def test_device_matches_cpu(model, accelerator):
+    x = torch.linspace(-0.3, 0.3, 7, dtype=F64)
+    y = 0.5 * x
     cpu = psf_kernel(CAM, x, y, PITCH, 21, model=model)
-    gpu = psf_kernel(CAM.to("cuda"), x.cuda(), y.cuda(), PITCH, 21, model=model)
-    assert gpu.device.type == "cuda"
-    assert torch.allclose(gpu.cpu(), cpu, atol=1e-10)
+    dev = psf_kernel(CAM.to(accelerator), x.to(accelerator), y.to(accelerator), PITCH, 21, model=model)
+    assert dev.device.type == accelerator.type
+    assert torch.allclose(dev.cpu(), cpu, atol=1e-10)

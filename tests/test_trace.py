@@ -6,10 +6,9 @@ import math
 import pytest
 import torch
 
+from _optics_cases import COEFS, FIELD_X, FIELD_Y, GEOM, relative_errors
 from svblur.optics import Lens
 from svblur.optics.trace import RaySpots, pupil_quadrature, ray_map, spot_moments, trace_spots
-
-from _optics_cases import COEFS, FIELD_X, FIELD_Y, GEOM, relative_errors
 
 LENS = Lens(**COEFS, **GEOM, z2=0.93 * GEOM["z1"])
 
@@ -25,7 +24,8 @@ def test_quadrature_integrates_degree_9_disk_monomials_exactly():
     for i in range(10):
         for j in range(10 - i):
             got = float((w * px**i * py**j).sum())
-            want = 0.0 if (i % 2 or j % 2) else 2 * 0.7 ** (i + j) / (i + j + 2) * dfact(i - 1) * dfact(j - 1) / dfact(i + j)
+            even = 2 * 0.7 ** (i + j) / (i + j + 2) * dfact(i - 1) * dfact(j - 1) / dfact(i + j)
+            want = 0.0 if (i % 2 or j % 2) else even
             assert got == pytest.approx(want, abs=1e-15), (i, j)
     pxs, pys, ws = pupil_quadrature(R, 6, 10, stagger=True)
     assert float((ws * pxs**4 * pys**2).sum()) == pytest.approx(float((w * px**4 * py**2).sum()), abs=1e-16)
@@ -62,7 +62,8 @@ def test_monte_carlo_generator_reproducible():
 def test_ray_map_is_the_model_map():
     # Spot of an aberration-free, defocused lens = the exit-pupil disk scaled by (1 - r) M.
     lens = Lens(aperture_radius=0.5, pupil_magnification=1.5, z1=4.0, z2=3.0)
-    px = torch.tensor([0.5, 0.0, -0.3], dtype=torch.float64); py = torch.tensor([0.0, 0.5, 0.2], dtype=torch.float64)
+    px = torch.tensor([0.5, 0.0, -0.3], dtype=torch.float64)
+    py = torch.tensor([0.0, 0.5, 0.2], dtype=torch.float64)
     sx, sy = ray_map(lens, torch.tensor(0.4, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64), px, py)
     assert torch.allclose(sx, 0.75 * 0.4 + 0.25 * 1.5 * px) and torch.allclose(sy, 0.25 * 1.5 * py)
     # Pure distortion in focus: every ray lands on x*(1 - E θ²).

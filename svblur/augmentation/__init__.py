@@ -15,9 +15,10 @@ from .layers import (
     plan_lens_blur,
     seed_worker,
 )
+from .options import DEFAULT_RENDER_OPTIONS, FAST_RENDER_OPTIONS, RenderOptions
 
 __all__ = [
     "RandomLensBlur", "LensBlur", "LensBlurPlan", "LensParameterSampler", "EffectDistribution",
     "VirtualCamera", "blur_sizes_to_lens", "lens_blur_sizes", "lens_blur", "plan_lens_blur",
-    "seed_worker", "EFFECTS",
+    "seed_worker", "EFFECTS", "RenderOptions", "DEFAULT_RENDER_OPTIONS", "FAST_RENDER_OPTIONS",
 ]

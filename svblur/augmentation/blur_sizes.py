@@ -18,8 +18,9 @@ pixels, for that effect alone, evaluated at the corner pixel of the image. For a
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -336,7 +337,7 @@ class EffectDistribution:
     fn: Callable[[int, torch.Generator | None], Tensor] | None = field(default=None, compare=False)
 
     @classmethod
-    def parse(cls, name: str, spec: SpecLike) -> "EffectDistribution":
+    def parse(cls, name: str, spec: SpecLike) -> EffectDistribution:
         lo_lim, hi_lim = LIMITS[name]
         if isinstance(spec, EffectDistribution):
             return spec
@@ -396,7 +397,7 @@ class EffectDistribution:
         )
 
     @classmethod
-    def _range(cls, name: str, kind: str, lo: float, hi: float) -> "EffectDistribution":
+    def _range(cls, name: str, kind: str, lo: float, hi: float) -> EffectDistribution:
         if lo > hi:
             raise ValueError(f"{name}: range low must be <= high, got ({lo}, {hi})")
         if kind == "loguniform" and lo <= 0:
@@ -428,19 +429,22 @@ class EffectDistribution:
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """Draw ``n`` values (float64, CPU unless the generator lives elsewhere)."""
         device = generator.device if generator is not None else torch.device("cpu")
-        kw = dict(generator=generator, device=device, dtype=torch.float64)
+
+        def uniform01(m: int) -> Tensor:
+            return torch.rand(m, generator=generator, device=device, dtype=torch.float64)
+
         if self.kind == "constant":
             out = torch.full((n,), self.args[0], device=device, dtype=torch.float64)
         elif self.kind == "uniform":
             lo, hi = self.args
-            out = lo + (hi - lo) * torch.rand(n, **kw)
+            out = lo + (hi - lo) * uniform01(n)
         elif self.kind == "loguniform":
             lo, hi = self.args
-            out = torch.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * torch.rand(n, **kw))
+            out = torch.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * uniform01(n))
         elif self.kind == "normal":
             mean, std = self.args
             lo, hi = LIMITS[self.name]
-            out = (mean + std * torch.randn(n, **kw)).clamp(lo, hi)
+            out = (mean + std * torch.randn(n, generator=generator, device=device, dtype=torch.float64)).clamp(lo, hi)
         elif self.kind == "choice":
             idx = torch.randint(len(self.args), (n,), generator=generator, device=device)
             out = torch.tensor(self.args, dtype=torch.float64, device=device)[idx]
@@ -454,10 +458,10 @@ class EffectDistribution:
                 )
             out = check_range(self.name, out.to(torch.float64), low=LIMITS[self.name][0], high=LIMITS[self.name][1])
         if self.random_sign:
-            flip = torch.rand(n, **kw) < 0.5
+            flip = uniform01(n) < 0.5
             out = torch.where(flip, -out, out)
         if self.p < 1.0:
-            present = torch.rand(n, **kw) < self.p
+            present = uniform01(n) < self.p
             out = torch.where(present, out, torch.zeros_like(out))
         return out
 
@@ -527,7 +531,9 @@ class LensParameterSampler:
             distortion=distortion,
             f_number=f_number,
         )
-        self.distributions: dict[str, EffectDistribution] = {k: EffectDistribution.parse(k, v) for k, v in specs.items()}
+        self.distributions: dict[str, EffectDistribution] = {
+            k: EffectDistribution.parse(k, v) for k, v in specs.items()
+        }
         fn = self.distributions["f_number"]
         if fn.always_zero or (fn.kind != "callable" and fn.p < 1.0):
             raise ValueError("f_number must always be drawn (> 0); it cannot be off or have p < 1")

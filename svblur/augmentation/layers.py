@@ -1,8 +1,11 @@
 """Lens-aberration blur for training pipelines: ``RandomLensBlur`` and ``LensBlur``.
 
 * :class:`RandomLensBlur` is a kornia intensity augmentation (it works inside
-  :class:`kornia.augmentation.AugmentationSequential`; masks, boxes and keypoints pass
-  untouched). Each sample gets its own lens, drawn from person-friendly parameters (blur sizes
+  :class:`kornia.augmentation.AugmentationSequential`). The blur leaves masks, boxes and
+  keypoints untouched; the distortion (a geometric effect) moves them the way it moves the
+  image: masks are remapped with nearest-neighbour sampling, keypoints and boxes go through the
+  same distortion map (a box becomes the box enclosing its distorted outline). Each sample
+  gets its own lens, drawn from person-friendly parameters (blur sizes
   in pixels at the image corner, distortion in percent, the f-number), converted to Seidel
   coefficients by :func:`blur_sizes_to_lens` (formulas in its docstring and in
   ``docs/augmentation.md``). Raw :class:`~svblur.optics.Lens` objects and preset names are
@@ -22,14 +25,29 @@ The whole batch is blurred by one batched operator call with per-sample PSF fiel
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+import os
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
+import torch.nn.functional as F_nn
+from kornia.augmentation import IntensityAugmentationBase2D
+from kornia.geometry.boxes import Boxes
+from kornia.geometry.keypoints import Keypoints
 from torch import Tensor, nn
 
-from kornia.augmentation import IntensityAugmentationBase2D
-
 from .._checks import check_choice, require_finite_float, shape4, to_bchw
+from ..field import distort, distortion_coefficient, undistort  # the distortion map D and D⁻¹ (px)
+from ..optics.lens import Lens
+from ._render import (  # noqa: F401 - the renderer; its public names are re-exported
+    LensBlurPlan,
+    _MetaShape,
+    _render,
+    active_effects,
+    lens_blur,
+    plan_lens_blur,
+)
 from .blur_sizes import (  # noqa: F401 - lens_blur_sizes is re-exported
     EFFECTS,
     EffectDistribution,
@@ -38,20 +56,7 @@ from .blur_sizes import (  # noqa: F401 - lens_blur_sizes is re-exported
     blur_sizes_to_lens,
     lens_blur_sizes,
 )
-from ._render import (  # noqa: F401 - the renderer; its public names are re-exported
-    BOUNDARIES,
-    MODELS,
-    LensBlurPlan,
-    _MetaShape,
-    _RenderOptions,
-    _fast_settings,
-    _per_sample,
-    _render,
-    active_effects,
-    lens_blur,
-    plan_lens_blur,
-)
-from ..optics.lens import Lens
+from .options import BOUNDARIES, DEFAULT_RENDER_OPTIONS, FAST_RENDER_OPTIONS, MODELS, RenderOptions  # noqa: F401
 
 __all__ = [
     "RandomLensBlur",
@@ -66,6 +71,9 @@ __all__ = [
     "plan_lens_blur",
     "seed_worker",
     "EFFECTS",
+    "RenderOptions",
+    "DEFAULT_RENDER_OPTIONS",
+    "FAST_RENDER_OPTIONS",
 ]
 
 
@@ -78,21 +86,6 @@ def _preset_lens(name: str) -> tuple[Lens, float]:
     check_choice("lens", name, sorted(presets.PRESETS))
     lens = presets.PRESETS[name]()
     return lens, float(presets.SENSORS[name].pixel_pitch)
-
-
-def _rescale_lens(lens: Lens, k: float) -> Lens:
-    """The same optical system with every length multiplied by ``k``.
-
-    Pixel blur is unchanged when the pixel pitch is scaled by ``k`` too: B (mm⁻³) scales as
-    k⁻³, F as k⁻², C and D as k⁻¹, E is dimensionless (model.md §2.2 units). Used to put lenses
-    specified for different pixel pitches on one common pitch.
-    """
-    if k == 1.0:
-        return lens
-    return lens.replace(
-        B=lens.B / k**3, F=lens.F / k**2, C=lens.C / k, D=lens.D / k,
-        aperture_radius=lens.aperture_radius * k, z1=lens.z1 * k, z2=lens.z2 * k,
-    )
 
 
 def _resolve_lens_pool(lenses: Any, pixel_pitch: float | None) -> tuple[Lens, float]:
@@ -115,19 +108,19 @@ def _resolve_lens_pool(lenses: Any, pixel_pitch: float | None) -> tuple[Lens, fl
         pitches = [p for _, p in resolved if p is not None]
         if len(pitches) != len(resolved):
             raise ValueError("pixel_pitch (mm) is required for raw Lens objects (presets carry their own)")
-        common = pitches[0]
+        common = float(pitches[0])
     else:
         common = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
     flat = []
-    for lens, pitch in resolved:
+    for lens, own_pitch in resolved:
         lens = lens.detach()
-        if pitch is not None:
-            lens = _rescale_lens(lens, common / pitch)
+        if own_pitch is not None:
+            lens = lens.scaled(common / own_pitch)  # every length x k: the same blur in px at the common pitch
         if lens.ndim == 0:
             flat.append(lens.broadcast())
         else:
             flat.extend(lens[j] for j in range(lens.batch_shape[0]))
-    return Lens.stack([l.broadcast() for l in flat]), common
+    return Lens.stack([item.broadcast() for item in flat]), common
 
 
 def _apply_defocus_px(lens: Lens, defocus_px: Tensor, pixel_pitch: float) -> Lens:
@@ -168,15 +161,26 @@ class LensBlur(nn.Module):
         mm. For blur sizes it defaults to ``camera.pixel_pitch``.
     camera : VirtualCamera, optional
         Geometry for blur sizes.
-    model, boundary, grid, kernel_size, tolerance, max_grid, max_kernel_size, identity_radius,
-    window, psf_kwargs
-        As for :func:`lens_blur`.
+    options : RenderOptions or mapping, optional
+        Render options (default :data:`DEFAULT_RENDER_OPTIONS`: accuracy first).
+    **overrides
+        Any :class:`RenderOptions` field (``model``, ``boundary``, ``grid``, ``kernel_size``,
+        ``tolerance``, ``max_grid``, ``max_kernel_size``, ``n_sigma``, ``identity_radius``,
+        ``window``, ``psf_kwargs``, ``exact_corners``, ``check_finite``), as for :func:`lens_blur`.
+
+    Attributes
+    ----------
+    options : RenderOptions
+    last_plan : LensBlurPlan or None
+        What the last call computed (grid, kernel size, a capped kernel, the operator path).
 
     Notes
     -----
     The PSF field and operator are cached per input size, dtype and device when the lens does
     not require grad. Lens tensors that require grad are differentiated through
-    (``torch.autograd.gradcheck`` holds in float64).
+    (``torch.autograd.gradcheck`` holds in float64). The forward is excluded from
+    ``torch.compile`` graphs (``torch.compiler.disable``): a compiled training step runs it
+    eagerly, at eager speed.
     """
 
     def __init__(
@@ -185,26 +189,16 @@ class LensBlur(nn.Module):
         pixel_pitch: float | None = None,
         *,
         camera: VirtualCamera | None = None,
-        model: str = "auto",
-        boundary: str = "reflect",
-        grid: Any = None,
-        kernel_size: int | None = None,
-        tolerance: float = 0.1,
-        max_grid: int = 16,
-        max_kernel_size: int = 129,
-        identity_radius: float = 0.5,
-        window: str = "bilinear",
-        psf_kwargs: Mapping[str, Any] | None = None,
-        exact_corners: bool = False,
+        options: RenderOptions | Mapping[str, Any] | None = None,
+        **overrides: Any,
     ) -> None:
         super().__init__()
-        self.options = _RenderOptions.build(model, boundary, grid, kernel_size, tolerance, max_grid,
-                                            max_kernel_size, 3.0, identity_radius, window, psf_kwargs,
-                                            exact_corners)
+        self.options = RenderOptions.resolve(options, DEFAULT_RENDER_OPTIONS, **overrides)
         self.camera = camera if camera is not None else VirtualCamera()
         self._cache: dict = {}
         self.blur_sizes: dict[str, Any] | None = None
         self.lens: Lens | None = None
+        self.last_plan: LensBlurPlan | None = None
         if isinstance(lens, str):
             lens_, pitch = _preset_lens(lens)
             self.lens = lens_
@@ -229,21 +223,24 @@ class LensBlur(nn.Module):
             self.pixel_pitch = self.camera.pixel_pitch
         else:
             raise TypeError(f"lens must be a Lens, a preset name or a mapping of blur sizes, got {type(lens).__name__}")
-        if self.camera.wavelength is not None and "wavelength" not in dict(self.options.psf_kwargs):
-            kw = dict(self.options.psf_kwargs)
-            kw["wavelength"] = self.camera.wavelength
-            self.options = _RenderOptions(**{**self.options.__dict__, "psf_kwargs": tuple(sorted(kw.items()))})
+        if self.camera.wavelength is not None:
+            self.options = self.options.with_psf_kwargs(wavelength=self.camera.wavelength)
 
-    def lens_for(self, image_size: tuple[int, int]) -> Lens:
+    def lens_for(self, image_size: Sequence[int]) -> Lens:
         """The lens used for an input of spatial size ``image_size``."""
         if self.blur_sizes is not None:
-            return blur_sizes_to_lens(tuple(image_size), camera=self.camera, **self.blur_sizes)
+            return blur_sizes_to_lens((int(image_size[0]), int(image_size[1])), camera=self.camera, **self.blur_sizes)
         assert self.lens is not None
         return self.lens
 
+    @torch.compiler.disable
     def forward(self, x: Tensor) -> Tensor:
         xb, restore = to_bchw(x)
-        out, _ = _render(xb, self.lens_for(tuple(xb.shape[-2:])), self.pixel_pitch, self.options, cache=self._cache)
+        if xb.numel() == 0:
+            return x  # an empty batch, channel or axis: an empty output, as kornia does
+        out, self.last_plan = _render(xb, self.lens_for(xb.shape[-2:]), self.pixel_pitch, self.options,
+                                      cache=self._cache)
+        assert out is not None  # not planning: an image comes back
         return restore(out)
 
     def __getstate__(self) -> dict:
@@ -253,6 +250,7 @@ class LensBlur(nn.Module):
         return state
 
     def plan(self, x_or_shape: Tensor | Sequence[int]) -> LensBlurPlan:
+        """What a call on this input (a tensor or a shape) computes; no image work is done."""
         shape = shape4(x_or_shape.shape if isinstance(x_or_shape, Tensor) else x_or_shape)
         dummy = _MetaShape(torch.empty(shape, device="meta"))
         return _render(dummy, self.lens_for(shape[2:]), self.pixel_pitch, self.options, plan_only=True)[1]
@@ -263,7 +261,8 @@ class LensBlur(nn.Module):
 
     def extra_repr(self) -> str:
         src = f"blur_sizes={self.blur_sizes}" if self.blur_sizes is not None else f"lens={self.lens!r}"
-        return f"{src}, pixel_pitch={self.pixel_pitch:g}, model={self.options.model!r}, boundary={self.options.boundary!r}"
+        return (f"{src}, pixel_pitch={self.pixel_pitch:g}, model={self.options.model!r}, "
+                f"boundary={self.options.boundary!r}")
 
 
 # ----------------------------------------------------------------------------------------
@@ -277,7 +276,14 @@ class RandomLensBlur(IntensityAugmentationBase2D):
 
     Each sample draws its own lens from person-friendly parameters, converted to Seidel
     coefficients by :func:`blur_sizes_to_lens`; the whole batch is blurred by one batched
-    operator call. Masks, boxes and keypoints pass untouched (intensity augmentation).
+    operator call.
+
+    Targets in :class:`kornia.augmentation.AugmentationSequential` (``data_keys``): the blur
+    leaves masks, boxes and keypoints untouched. The distortion (E ≠ 0) is geometric and moves
+    them with the image, through the same map ``D(s) = s(1 − k|s|²)`` (px from the image
+    centre, :func:`svblur.field.distortion_coefficient`): masks are remapped with
+    nearest-neighbour sampling (labels stay labels; zeros outside), keypoints are mapped
+    pointwise, a box becomes the axis-aligned box enclosing its distorted outline.
 
     Parameters
     ----------
@@ -309,10 +315,14 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         mm; with ``lenses``, the common pitch; with sizes, overrides ``camera.pixel_pitch``.
     camera : VirtualCamera, optional
         Geometry for the sizes (pixel pitch, field angle, wavelength).
-    model, boundary, grid, kernel_size, tolerance, max_grid, max_kernel_size, identity_radius, window, psf_kwargs
-        As for :func:`lens_blur`, except the defaults ``tolerance=0.25``, ``max_grid=4`` and
-        ``psf_kwargs={"supersample": 4}`` (this layer runs every training step: speed first;
-        see ``docs/augmentation.md`` for what ``max_grid`` does at the corners).
+    options : RenderOptions or mapping, optional
+        Render options; default :data:`FAST_RENDER_OPTIONS` (``tolerance=0.25``,
+        ``max_grid=4``, ``psf_kwargs={"supersample": 4}``: this layer runs every training step,
+        speed first; see ``docs/augmentation.md`` for what ``max_grid`` does at the corners).
+    **overrides
+        Any :class:`RenderOptions` field (``model``, ``boundary``, ``grid``, ``kernel_size``,
+        ``tolerance``, ``max_grid``, ``max_kernel_size``, ``n_sigma``, ``identity_radius``,
+        ``window``, ``psf_kwargs``, ``exact_corners``, ``check_finite``), as for :func:`lens_blur`.
     generator : torch.Generator, optional
         Source of every random draw (the ``p`` gate and the parameters). ``None``: torch's
         default CPU generator (reproducible under ``torch.manual_seed``).
@@ -340,7 +350,13 @@ class RandomLensBlur(IntensityAugmentationBase2D):
     from a copy of the same generator state; reseed it per worker, e.g.
     ``DataLoader(..., worker_init_fn=svblur.augmentation.seed_worker)`` (which reseeds every
     RandomLensBlur reachable from the worker's dataset with the worker's seed) or
-    ``aug.reseed(torch.utils.data.get_worker_info().seed)``.
+    ``aug.reseed(torch.utils.data.get_worker_info().seed)``. A layer with a ``generator`` that
+    runs in a worker without having been reseeded there warns once (every worker would
+    otherwise draw the same lenses).
+
+    ``torch.compile``: the forward is excluded from the graph (``torch.compiler.disable``), so
+    a compiled training step runs this layer eagerly at eager speed, with no graph breaks
+    inside it.
 
     Examples
     --------
@@ -349,6 +365,17 @@ class RandomLensBlur(IntensityAugmentationBase2D):
     >>> y = aug(x)
     >>> torch.equal(aug(x, params=aug._params), y)
     True
+    >>> aug.last_plan.n_blurred
+    4
+
+    Distortion moves the targets with the image:
+
+    >>> import kornia.augmentation as K
+    >>> warp = RandomLensBlur(defocus=0.0, coma=0.0, astigmatism=0.0, field_curvature=0.0, distortion=-5.0, p=1.0)
+    >>> pipe = K.AugmentationSequential(warp, data_keys=["input", "keypoints"])
+    >>> _, kp = pipe(x[:1], torch.tensor([[[0.0, 0.0], [31.5, 31.5]]]))
+    >>> [round(v, 2) for v in kp[0, 0].tolist()], [round(v, 2) for v in kp[0, 1].tolist()]
+    ([1.58, 1.58], [31.5, 31.5])
     """
 
     def __init__(
@@ -365,26 +392,14 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         lenses: Any = None,
         pixel_pitch: float | None = None,
         camera: VirtualCamera | None = None,
-        model: str = "auto",
-        boundary: str = "reflect",
-        grid: Any = None,
-        kernel_size: int | None = None,
-        tolerance: float = 0.25,
-        max_grid: int = 4,
-        max_kernel_size: int = 129,
-        identity_radius: float = 0.5,
-        window: str = "bilinear",
-        psf_kwargs: Mapping[str, Any] | None = None,
-        exact_corners: bool = False,
+        options: RenderOptions | Mapping[str, Any] | None = None,
         generator: torch.Generator | None = None,
         p: float = 0.5,
         same_on_batch: bool = False,
         keepdim: bool = False,
+        **overrides: Any,
     ) -> None:
-        if psf_kwargs is None:
-            # a fixed 4x4 sub-pixel integration: within 0.3 % of the 8x8 rendering at the peak for
-            # the default ranges, and cheaper than the per-kernel automatic choice (up to 8x8)
-            psf_kwargs = {"supersample": 4}
+        opts = RenderOptions.resolve(options, FAST_RENDER_OPTIONS, **overrides)
         p = require_finite_float("p", p)
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"p must lie in [0, 1], got {p}")
@@ -392,10 +407,11 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         self.generator = generator
-        self.options = _RenderOptions.build(model, boundary, grid, kernel_size, tolerance, max_grid,
-                                            max_kernel_size, 3.0, identity_radius, window, psf_kwargs,
-                                            exact_corners)
+        self._reseeded_in: int | None = None  # the process that last reseeded the generator
+        self._warned_unseeded = False
+        self.options = opts
         self.camera = camera if camera is not None else VirtualCamera()
+        self.lens_pool: Lens | None
         if lenses is not None:
             for name, v in (("coma", coma), ("astigmatism", astigmatism), ("field_curvature", field_curvature)):
                 if v is not _DEFAULT and not EffectDistribution.parse(name, v).always_zero:
@@ -425,10 +441,8 @@ class RandomLensBlur(IntensityAugmentationBase2D):
             None if reference_f_number is None else require_finite_float("reference_f_number", reference_f_number,
                                                                          positive=True)
         )
-        if self.camera.wavelength is not None and "wavelength" not in dict(self.options.psf_kwargs):
-            kw = dict(self.options.psf_kwargs)
-            kw["wavelength"] = self.camera.wavelength
-            self.options = _RenderOptions(**{**self.options.__dict__, "psf_kwargs": tuple(sorted(kw.items()))})
+        if self.camera.wavelength is not None:
+            self.options = self.options.with_psf_kwargs(wavelength=self.camera.wavelength)
         self.last_plan: LensBlurPlan | None = None
 
     # -- randomness --------------------------------------------------------------------------
@@ -436,8 +450,24 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         """Reseed this layer's generator (or torch's default one when ``generator=None``)."""
         if self.generator is not None:
             self.generator.manual_seed(int(seed))
+            self._reseeded_in = os.getpid()
         else:
             torch.manual_seed(int(seed))
+
+    def _warn_if_unseeded_worker(self) -> None:
+        """Warn once when a ``generator=`` layer draws in a DataLoader worker it was not reseeded in."""
+        if self.generator is None or self._warned_unseeded or self._reseeded_in == os.getpid():
+            return
+        if torch.utils.data.get_worker_info() is None:
+            return
+        self._warned_unseeded = True
+        warnings.warn(
+            "RandomLensBlur with generator= runs in a DataLoader worker that did not reseed it: every worker starts "
+            "from the same generator state and draws the same lenses. Pass worker_init_fn=svblur.augmentation."
+            "seed_worker to the DataLoader (it finds layers held by the dataset, not inside lambdas or closures), "
+            "or call aug.reseed(torch.utils.data.get_worker_info().seed) in your worker_init_fn.",
+            RuntimeWarning, stacklevel=3,
+        )
 
     def _draw_gate(self, b: int) -> Tensor:
         g = self.generator
@@ -469,6 +499,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         return params
 
     def forward_parameters(self, batch_shape: tuple[int, ...]) -> dict[str, Tensor]:
+        self._warn_if_unseeded_worker()
         gate = self._draw_gate(int(batch_shape[0]))
         params = self.generate_parameters(batch_shape)
         params["batch_prob"] = gate
@@ -490,14 +521,31 @@ class RandomLensBlur(IntensityAugmentationBase2D):
             raise ValueError(f"params is missing {missing}; expected keys {list(LensParameterSampler.names)}")
         kw = {k: params[k].to(torch.float64) for k in EFFECTS}
         return blur_sizes_to_lens(
-            tuple(image_size), f_number=params["f_number"].to(torch.float64),
+            (int(image_size[0]), int(image_size[1])), f_number=params["f_number"].to(torch.float64),
             reference_f_number=self.reference_f_number, camera=self.camera, **kw,
         )
+
+    def _check_params_batch(self, params: Mapping[str, Tensor], b: int) -> None:
+        names = ("lens_index",) if self.lens_pool is not None else LensParameterSampler.names
+        for name in names:
+            v = params.get(name)
+            if isinstance(v, Tensor) and v.ndim >= 1 and v.shape[0] != b:
+                raise ValueError(f"params were drawn for a batch of {v.shape[0]} ({name!r} has shape "
+                                 f"{tuple(v.shape)}) but the input has batch size {b}: draw new parameters "
+                                 "(call without params=) or pass the params of a batch of the same size")
+
+    @torch.compiler.disable
+    def forward(self, input: Tensor, params: dict[str, Tensor] | None = None, **kwargs: Any) -> Tensor:
+        """Blur ``input`` (kornia semantics: BCHW out unless ``keepdim``); replay with ``params``."""
+        if isinstance(input, Tensor) and input.numel() == 0:
+            return input  # an empty batch, channel or axis: an empty output, as kornia does
+        return super().forward(input, params=params, **kwargs)
 
     def apply_transform(
         self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any], transform: Tensor | None = None
     ) -> Tensor:
         b = input.shape[0]
+        self._check_params_batch(params, b)
         image_size = (int(input.shape[-2]), int(input.shape[-1]))
         lens = self.lens_from_params(params, image_size)
         gate = params.get("batch_prob")
@@ -506,6 +554,87 @@ class RandomLensBlur(IntensityAugmentationBase2D):
             lens = lens[0]  # one shared field, broadcast by the operator
         out, plan = _render(input, lens, self.pixel_pitch, self.options, apply=apply)
         self.last_plan = plan
+        assert out is not None  # not planning: an image comes back
+        return out
+
+    # -- targets: the distortion moves them, the blur does not -------------------------------
+    def _distortion_k(self, params: Mapping[str, Tensor], image_size: tuple[int, int], b: int) -> Tensor | None:
+        """Per-sample distortion coefficient ``k`` [B] (px⁻², float64), or None when no sample is distorted."""
+        if self.lens_pool is None and "distortion" in params and not bool((params["distortion"] != 0).any()):
+            return None
+        self._check_params_batch(params, b)
+        lens = self.lens_from_params(params, image_size)
+        if not bool((lens.E.detach() != 0).any()):
+            return None
+        k = distortion_coefficient(lens.detach(), self.pixel_pitch).reshape(-1)
+        return torch.broadcast_to(k, (b,)) if k.numel() == 1 else k
+
+    def _image_size(self, params: Mapping[str, Tensor]) -> tuple[int, int]:
+        shape = params.get("forward_input_shape")
+        if shape is None:
+            raise ValueError("params must contain 'forward_input_shape' (the image shape the lenses were drawn for)")
+        return int(shape[-2]), int(shape[-1])
+
+    def _map_points(self, pts: Tensor, k: Tensor, image_size: tuple[int, int]) -> Tensor:
+        """Points ``[B, ..., 2]`` (x = column, y = row, px) through ``D``: where the distortion moves them."""
+        h, w = image_size
+        ar, ac = (h - 1) / 2.0, (w - 1) / 2.0
+        p64 = pts.to(torch.float64)
+        kk = k.to(p64.device).reshape((-1,) + (1,) * (pts.ndim - 2))
+        qx, qy = distort(kk, p64[..., 0] - ac, p64[..., 1] - ar)
+        return torch.stack([qx + ac, qy + ar], dim=-1).to(pts.dtype)
+
+    def apply_transform_mask(
+        self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any], transform: Tensor | None = None
+    ) -> Tensor:
+        """Masks follow the distortion (nearest-neighbour remap, zeros outside); the blur leaves them."""
+        b, c, h, w = input.shape
+        k = self._distortion_k(params, (h, w), b)
+        if k is None:
+            return input
+        rows = torch.arange(h, dtype=torch.float64, device=input.device) - (h - 1) / 2.0
+        cols = torch.arange(w, dtype=torch.float64, device=input.device) - (w - 1) / 2.0
+        qy, qx = torch.meshgrid(rows, cols, indexing="ij")
+        sx, sy = undistort(k.to(input.device).reshape(b, 1, 1), qx, qy)  # output pixel q takes the mask at D⁻¹(q)
+        gx = 2 * (sx + (w - 1) / 2.0) / (w - 1) - 1 if w > 1 else torch.zeros_like(sx)
+        gy = 2 * (sy + (h - 1) / 2.0) / (h - 1) - 1 if h > 1 else torch.zeros_like(sy)
+        src = input if input.is_floating_point() else input.to(torch.float32)
+        grid = torch.stack([gx, gy], dim=-1).to(src.dtype)
+        out = F_nn.grid_sample(src, grid, mode="nearest", padding_mode="zeros", align_corners=True)
+        return out.to(input.dtype)
+
+    def apply_transform_keypoint(
+        self, input: Keypoints, params: dict[str, Tensor], flags: dict[str, Any], transform: Tensor | None = None
+    ) -> Keypoints:
+        """Keypoints ``(x, y)`` go where the distortion moves them: ``D(s)``; the blur leaves them."""
+        data = input.data
+        k = self._distortion_k(params, self._image_size(params), data.shape[0])
+        if k is None:
+            return input
+        out = input.clone()
+        out._data = self._map_points(data, k, self._image_size(params))
+        return out
+
+    def apply_transform_box(
+        self, input: Boxes, params: dict[str, Tensor], flags: dict[str, Any], transform: Tensor | None = None
+    ) -> Boxes:
+        """A box becomes the axis-aligned box enclosing its distorted outline (16 points per edge)."""
+        data = input.data  # [B, N, 4, 2] corner points (x, y)
+        size = self._image_size(params)
+        k = self._distortion_k(params, size, data.shape[0])
+        if k is None:
+            return input
+        t = torch.linspace(0.0, 1.0, 17, dtype=data.dtype, device=data.device)[:-1].reshape(-1, 1)
+        corners = data.unsqueeze(-2)  # [..., 4, 1, 2]
+        nxt = torch.roll(data, -1, dims=-2).unsqueeze(-2)
+        outline = (corners + (nxt - corners) * t).flatten(-3, -2)  # [..., 64, 2]
+        moved = self._map_points(outline, k, size)
+        lo, hi = moved.amin(-2), moved.amax(-2)
+        x0, y0, x1, y1 = lo[..., 0], lo[..., 1], hi[..., 0], hi[..., 1]
+        box = torch.stack([torch.stack([x0, y0], -1), torch.stack([x1, y0], -1), torch.stack([x1, y1], -1),
+                           torch.stack([x0, y1], -1)], dim=-2)
+        out = input.clone()
+        out._data = box.to(data.dtype)
         return out
 
     # -- reporting ---------------------------------------------------------------------------
@@ -519,10 +648,10 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         b = shape[0]
         if params is None:
             if self.lens_pool is not None:
-                worst = self.sampler.worst_case()["defocus"]
+                worst_defocus = self.sampler.worst_case()["defocus"]
                 n = self.lens_pool.batch_shape[0]
                 idx = torch.arange(b) % n
-                params = {"lens_index": idx, "defocus": torch.full((b,), worst, dtype=torch.float64)}
+                params = {"lens_index": idx, "defocus": torch.full((b,), worst_defocus, dtype=torch.float64)}
             else:
                 worst = self.sampler.worst_case()
                 params = {k: torch.full((b,), float(v), dtype=torch.float64) for k, v in worst.items()}
@@ -588,4 +717,4 @@ def seed_worker(worker_id: int) -> None:
     visit(info.dataset, 0)
     for i, aug in enumerate(found):
         if aug.generator is not None:
-            aug.generator.manual_seed((info.seed + 7919 * i) % 2**63)
+            aug.reseed((info.seed + 7919 * i) % 2**63)

@@ -1,18 +1,19 @@
 """The PSF field: kernels at a grid of nodes across the image, how to choose that grid, and
-grid-free per-pixel references."""
+grid-free per-pixel references.
+
+``field`` (:class:`PSFField`), ``settings`` (the one settings criterion:
+:func:`suggest_field_settings`), ``reference`` (:func:`per_pixel_blur`, :func:`traced_blur`)
+and ``_geometry`` (node layout, axis, distortion map).
+"""
 from __future__ import annotations
 
-from .field import (
-    FieldSettings,
-    PSFField,
-    distortion_coefficient,
-    node_pixel_coordinates,
-    per_pixel_blur,
-    suggest_field_settings,
-    traced_blur,
-)
+from ._geometry import MAX_WARP_DISTORTION, distort, distortion_coefficient, node_pixel_coordinates, undistort
+from .field import PSFField
+from .reference import per_pixel_blur, traced_blur
+from .settings import FieldSettings, LensSettings, interpolation_error, suggest_field_settings
 
 __all__ = [
-    "PSFField", "FieldSettings", "suggest_field_settings", "node_pixel_coordinates",
-    "distortion_coefficient", "per_pixel_blur", "traced_blur",
+    "PSFField", "FieldSettings", "LensSettings", "suggest_field_settings", "interpolation_error",
+    "node_pixel_coordinates", "distortion_coefficient", "distort", "undistort", "MAX_WARP_DISTORTION",
+    "per_pixel_blur", "traced_blur",
 ]

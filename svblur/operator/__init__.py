@@ -1,16 +1,17 @@
-"""The spatially varying blur operator (overlap-add forward, exact adjoint) and operator tools."""
+"""The spatially varying blur operator (overlap-add forward, exact adjoint) and the operator contract.
+
+``blur`` (:class:`SpatiallyVaryingBlur`), ``linear`` (the :class:`LinearOperator` protocol,
+:func:`adjoint_test`, :func:`operator_norm`), ``nodes`` (node positions, bilinear weights,
+boundary names) and ``_overlap_add`` (the engine).
+"""
 from __future__ import annotations
 
-from .blur import (
-    BlurPlan,
-    SpatiallyVaryingBlur,
-    adjoint_test,
-    operator_norm,
-    spatially_varying_blur,
-    spatially_varying_blur_adjoint,
-)
+from .blur import BlurPlan, SpatiallyVaryingBlur, spatially_varying_blur, spatially_varying_blur_adjoint
+from .linear import LinearOperator, adjoint_test, operator_norm
+from .nodes import BOUNDARIES, WINDOWS, bilinear_weights, node_positions
 
 __all__ = [
     "SpatiallyVaryingBlur", "BlurPlan", "spatially_varying_blur", "spatially_varying_blur_adjoint",
-    "adjoint_test", "operator_norm",
+    "LinearOperator", "adjoint_test", "operator_norm", "BOUNDARIES", "WINDOWS", "node_positions",
+    "bilinear_weights",
 ]

@@ -34,18 +34,19 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-BOUNDARIES = ("zero", "reflect", "replicate", "circular")
-WINDOWS = ("bilinear", "cosine", "none")
+from .nodes import BOUNDARIES, WINDOWS, bilinear_weights, node_positions
+
+__all__ = [
+    "BOUNDARIES", "WINDOWS", "TILINGS", "AxisPlan", "DevicePlan", "axis_plan", "device_plan", "window_weights",
+    "pad_index", "gather_pairs", "gather_pairs_adjoint", "overlap_add", "overlap_add_adjoint", "kernel_spectra",
+    "fft_forward", "fft_adjoint", "direct_forward", "direct_adjoint",
+]
+
 TILINGS = ("interval", "node")
 
 
 # ----------------------------------------------------------------------------- 1-D geometry
-def node_positions(n_pixels: int, n_nodes: int) -> list[float]:
-    """Pixel coordinate of node ``i``: ``(i + 0.5)·n_pixels/n_nodes − 0.5``."""
-    return [(i + 0.5) * n_pixels / n_nodes - 0.5 for i in range(n_nodes)]
-
-
-def window_weights(u: Tensor, nodes: list[float], window: str, overlap: float) -> Tensor:
+def window_weights(u: Tensor, nodes: Tensor, window: str, overlap: float) -> Tensor:
     """Window of every node at pixel coordinates ``u`` (float64), shape ``[g, len(u)]``.
 
     The windows form a partition of unity. ``"bilinear"``: hat functions between neighbouring
@@ -54,28 +55,17 @@ def window_weights(u: Tensor, nodes: list[float], window: str, overlap: float) -
     to any other node; around each midpoint a raised-cosine transition of width
     ``overlap × spacing`` blends the two neighbours. ``"none"``: nearest node (``overlap=0``).
     """
-    g = len(nodes)
+    g = nodes.numel()
+    if window == "bilinear" or g == 1:
+        return bilinear_weights(u, nodes)
     w = torch.zeros(g, u.numel(), dtype=torch.float64)
-    if g == 1:
-        w[0] = 1.0
-        return w
-    r = torch.tensor(nodes, dtype=torch.float64)
-    if window == "bilinear":
-        # position of u between nodes, clamped: t in [0, g-1]
-        t = (u - r[0]) / (r[1] - r[0])
-        t = t.clamp(0.0, g - 1.0)
-        lo = t.floor().clamp(max=g - 2).long()
-        frac = t - lo
-        idx = torch.arange(u.numel())
-        w[lo, idx] = 1.0 - frac
-        w[lo + 1, idx] += frac
-        return w
+    r = nodes.to(torch.float64)
     width = overlap if window == "cosine" else 0.0
     spacing = float(r[1] - r[0])
     half = 0.5 * width * spacing
     # weight of node i+1 relative to node i across the midpoint m_i (a step when half = 0)
     for i in range(g - 1):
-        mid = 0.5 * (nodes[i] + nodes[i + 1])
+        mid = 0.5 * float(r[i] + r[i + 1])
         if half > 0:
             s = ((u - (mid - half)) / (2 * half)).clamp(0.0, 1.0)
             right = 0.5 - 0.5 * torch.cos(math.pi * s)
@@ -187,7 +177,7 @@ def axis_plan(
     if tiling == "interval" and n_nodes > 1:
         # segment t holds the domain pixels with nodes[t-1] < u <= nodes[t]
         bounds = [0]
-        for r in nodes:
+        for r in nodes.tolist():
             bounds.append(int(torch.searchsorted(u, torch.tensor(r, dtype=torch.float64), right=True)))
         bounds.append(n_dom)
         segs = [(bounds[t], bounds[t + 1]) for t in range(n_nodes + 1)]

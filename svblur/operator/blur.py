@@ -23,29 +23,32 @@ svblur computes. See ``docs/operator.md``.
 """
 from __future__ import annotations
 
+import functools
 import math
+import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from . import _overlap_add as _oa
 from .._checks import (
     check_choice,
-    check_positive_int,
     compute_dtype,
     require_finite_float,
     shape4,
     to_bchw,
 )
+from . import _overlap_add as _oa
 
 __all__ = [
     "SpatiallyVaryingBlur",
     "BlurPlan",
     "spatially_varying_blur",
     "spatially_varying_blur_adjoint",
-    "adjoint_test",
-    "operator_norm",
+    "FieldInfo",
+    "analyse_kernels",
+    "METHODS",
 ]
 
 BOUNDARIES = _oa.BOUNDARIES
@@ -107,9 +110,10 @@ def _as_kernels6(kernels: object) -> Tensor:
 def _check_batch(k6: Tensor, b: int, c: int) -> None:
     kb, kc = k6.shape[:2]
     if kc not in (1, c):
+        allowed = "1 channel" if c == 1 else f"1 or {c} channels"
         raise ValueError(
             f"kernels have {kc} channels (shape {tuple(k6.shape)} as [B, C, gy, gx, K, K]) but x has "
-            f"C={c}; expected kernels with 1 or {c} channels"
+            f"C={c}; expected kernels with {allowed}"
         )
     if kb not in (1, b):
         raise ValueError(
@@ -176,7 +180,8 @@ def _fft_nlogn(ny: int, nx: int) -> float:
 
 
 def _estimate(
-    ay: _oa.AxisPlan, ax: _oa.AxisPlan, method: str, nimg: int, nspec: int, ksize: tuple[int, int], adjoint: bool = False
+    ay: _oa.AxisPlan, ax: _oa.AxisPlan, method: str, nimg: int, nspec: int, ksize: tuple[int,
+                                                                                         int], adjoint: bool = False
 ) -> tuple[float, int]:
     """Estimated seconds and peak working elements of one call (forward, or adjoint).
 
@@ -237,7 +242,8 @@ def make_plan(
                   else "a single node kernel: one convolution")
     else:
         path = "overlap-add"
-        reason = f"the field varies along {'rows and columns' if ry > 1 and rx > 1 else ('rows' if ry > 1 else 'columns')}"
+        along = "rows and columns" if ry > 1 and rx > 1 else ("rows" if ry > 1 else "columns")
+        reason = f"the field varies along {along}"
         if (ry, rx) != (gy, gx):
             reason += f" only; grid reduced from {gy}x{gx} to {ry}x{rx}"
     if grad_k and (gy, gx) != (1, 1):
@@ -255,14 +261,16 @@ def make_plan(
             sec, peak = _estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint)
             candidates[(m, til)] = (sec, peak, ay, ax)
     (m, chosen_tiling), (sec, peak, ay, ax) = min(candidates.items(), key=lambda kv: kv[1][0])
-    # peak bytes: input and output, plus the chunked working buffers (see _apply)
+    # peak bytes: the image-sized buffers plus the chunked working buffers (see _apply)
     elem = 4 if k6.dtype != torch.float64 else 8
-    work = peak * elem
+    work: float = peak * elem
     if m == "fft":
         per_row = work / max(nimg, 1) / max(ay.n_nodes, 1)
         min_rows = _MIN_ROWS_INTERVAL if ay.m > 1 else 1
         work = min(work, 3 * max(_chunk_budget(c * h * w * elem, k6.device), min_rows * per_row))
-    peak = int(2 * nimg * h * w + work / elem)
+    # bytes: ~5 image-sized buffers (the input, its padded copy, the output accumulator, its cropped
+    # copy and a transient; measured peak RSS within 10 % at 3 x 2000² and 3 x 4000²) + the chunks
+    peak = int(5 * nimg * h * w * elem + work)
     alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
     plan = BlurPlan(
@@ -290,16 +298,40 @@ def format_plan(plan: BlurPlan, k6_shape: tuple[int, ...], boundary: str, window
         f"of at most {plan.patch[0]}x{plan.patch[1]} px, {kind} {plan.transform[0]}x{plan.transform[1]}"
     )
     alts = ", ".join(f"{k} {v * 1e3:.3g} ms" for k, v in sorted(plan.est_alternatives.items(), key=lambda kv: kv[1]))
-    lines.append(f"  estimated cost (single-thread constants fitted on a 2-core x86 CPU): {plan.est_seconds * 1e3:.3g} ms; candidates: {alts}")
+    lines.append(f"  estimated cost (single-thread constants fitted on a 2-core x86 CPU): "
+                 f"{plan.est_seconds * 1e3:.3g} ms; candidates: {alts}")
     image_bytes = b * c * h * w * elem
     lines.append(
         f"  estimated peak memory (input, output and chunked work buffers): "
-        f"{plan.est_peak_bytes * elem / 2**20:.3g} MiB ({plan.est_peak_bytes * elem / max(image_bytes, 1):.2g}x the image)"
+        f"{plan.est_peak_bytes / 2**20:.3g} MiB ({plan.est_peak_bytes / max(image_bytes, 1):.2g}x the image)"
     )
     return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- core
+def _check_finite_input(xb: Tensor, name: str) -> None:
+    """NaN/inf pixels -> ValueError (one NaN spreads over a whole kernel support, silently)."""
+    finite = torch.isfinite(xb)
+    if not bool(finite.all()):
+        raise ValueError(f"{name} must be finite: it has {int((~finite).sum())} NaN/inf value(s) of {xb.numel()}; "
+                         "clean the input, or pass check_finite=False to skip this check")
+
+
+def _full_precision(fn: Any) -> Any:
+    """Run ``fn`` with autocast disabled: the operator computes in ``compute_dtype`` (float32 or
+    float64) also under ``torch.autocast`` (bf16 autocast would otherwise run the FFTs' and
+    convolutions' inputs in bf16)."""
+
+    @functools.wraps(fn)
+    def wrapper(x: Any, *args: Any, **kwargs: Any) -> Any:
+        dev = x.device.type if isinstance(x, Tensor) else "cpu"
+        with torch.autocast(device_type=dev, enabled=False):
+            return fn(x, *args, **kwargs)
+
+    return wrapper
+
+
+@_full_precision
 def _apply(
     x: Tensor,
     k6: Tensor,
@@ -311,16 +343,21 @@ def _apply(
     info: FieldInfo | None = None,
     spectra: dict | None = None,
     tiling: str = "auto",
+    check_finite: bool = True,
 ) -> tuple[Tensor, BlurPlan]:
     xb, restore = to_bchw(x, "y" if adjoint else "x")
     b, c, h, w = xb.shape
+    if xb.numel() == 0:  # an empty batch, channel or axis: an empty output (as kornia does)
+        return x, BlurPlan((b, c, h, w), "identity", "none", "empty input: nothing to blur")
     _check_batch(k6, b, c)
+    if check_finite:
+        _check_finite_input(xb, "y" if adjoint else "x")
     out_dtype = xb.dtype
     cdtype = compute_dtype(out_dtype)
     key_cached = spectra is not None
     plan, kr, ay, ax = make_plan(k6, (b, c, h, w), boundary, window, overlap, method, info, key_cached, tiling,
                                  adjoint)
-    if plan.path == "identity":
+    if plan.path == "identity" or ay is None or ax is None:
         return x, plan
     xf = xb.to(cdtype)
     kr = kr.to(device=xb.device, dtype=cdtype)
@@ -346,14 +383,16 @@ def _apply(
         xs = xf[b0:b1].reshape((b1 - b0) * c, h, w)
         ks = kr[b0:b1] if per_sample else kr
         if use_fft:
-            sp = _spectra(ks, ay, ax, adjoint, None) if per_sample else spec
-            fn = _oa.fft_adjoint if adjoint else _oa.fft_forward
-            outs.append(fn(xs, sp, p, b1 - b0, c, rows_per_chunk))
+            sp = spec if spec is not None else _spectra(ks, ay, ax, adjoint, None)
+            fft = _oa.fft_adjoint if adjoint else _oa.fft_forward
+            outs.append(fft(xs, sp, p, b1 - b0, c, rows_per_chunk))
         else:
-            fn = _oa.direct_adjoint if adjoint else _oa.direct_forward
-            outs.append(fn(xs, ks, p, b1 - b0, c))
+            direct = _oa.direct_adjoint if adjoint else _oa.direct_forward
+            outs.append(direct(xs, ks, p, b1 - b0, c))
     out = outs[0] if len(outs) == 1 else torch.cat(outs)
     out = out.reshape(b, c, h, w).to(out_dtype)
+    if not xb.is_contiguous() and xb.is_contiguous(memory_format=torch.channels_last):
+        out = out.contiguous(memory_format=torch.channels_last)  # keep the caller's memory format
     return restore(out), plan
 
 
@@ -361,14 +400,14 @@ def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cach
     """Node kernel spectra at the plan's FFT size (conjugated for the adjoint), cached when
     ``cache`` is given and the kernels need no gradient."""
     key = (ay.n_out, ax.n_out, kr.dtype, str(kr.device), tuple(kr.shape), adjoint)
-    use_cache = cache is not None and not kr.requires_grad
-    spec = cache.get(key) if use_cache else None
+    store = cache if cache is not None and not kr.requires_grad else None
+    spec = None if store is None else store.get(key)
     if spec is None:
         spec = _oa.kernel_spectra(kr, ay.n_out, ax.n_out)
         if adjoint:
             spec = spec.conj().resolve_conj()
-        if use_cache:
-            cache[key] = spec
+        if store is not None:
+            store[key] = spec
     return spec
 
 
@@ -482,6 +521,11 @@ class SpatiallyVaryingBlur(nn.Module):
         device (cached per dtype/device together with its FFT).
     boundary, window, method, overlap
         As in :func:`spatially_varying_blur`.
+    check_finite : bool, keyword-only
+        Refuse inputs with NaN/inf (``ValueError``, default); ``False`` skips the check.
+    image_size : (H, W), optional, keyword-only
+        The image size the kernels' field was built for (:meth:`PSFField.operator` passes it):
+        inputs of another size are refused instead of having the grid stretched over them.
 
     Notes
     -----
@@ -510,15 +554,22 @@ class SpatiallyVaryingBlur(nn.Module):
         *,
         overlap: float = 0.25,
         tiling: str = "auto",
+        check_finite: bool = True,
+        image_size: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
         self.overlap = _check_options(boundary, window, method, overlap, tiling)
+        if not isinstance(check_finite, bool):
+            raise TypeError(f"check_finite must be a bool, got {type(check_finite).__name__}")
+        self.check_finite = check_finite
+        self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
         self.tiling = tiling
         self.boundary = boundary
         self.window = window
         self.method = method
         k6 = _as_kernels6(kernels)
         self._kernel_ndim = kernels.ndim
+        self.kernels: Tensor
         self.register_buffer("kernels", kernels)
         self._info = analyse_kernels(k6)
         self._spectra: dict = {}
@@ -540,25 +591,60 @@ class SpatiallyVaryingBlur(nn.Module):
             self._info = analyse_kernels(self._k6())
         return self._spectra
 
+    def _check_size(self, t: Tensor) -> None:
+        if self.image_size is not None and tuple(t.shape[-2:]) != self.image_size:
+            raise ValueError(f"x must have spatial size image_size {self.image_size} (the field these kernels were "
+                             f"built for), got {tuple(t.shape[-2:])}")
+
+    @torch.compiler.disable
     def forward(self, x: Tensor) -> Tensor:
         """Blur ``x`` (``(B, C, H, W)``, ``(C, H, W)`` or ``(H, W)``); same shape and dtype."""
+        if isinstance(x, Tensor):
+            self._check_size(x)
         cache = self._cache()
         out, self.last_plan = _apply(x, self._k6(), self.boundary, self.window, self.overlap, self.method,
-                                     adjoint=False, info=self._info, spectra=cache, tiling=self.tiling)
+                                     adjoint=False, info=self._info, spectra=cache, tiling=self.tiling,
+                                     check_finite=self.check_finite)
         return out
 
+    @torch.compiler.disable
     def adjoint(self, y: Tensor) -> Tensor:
         """Exact transpose of :meth:`forward` for the same boundary, window and method."""
+        if isinstance(y, Tensor):
+            self._check_size(y)
         cache = self._cache()
         out, self.last_plan = _apply(y, self._k6(), self.boundary, self.window, self.overlap, self.method,
-                                     adjoint=True, info=self._info, spectra=cache, tiling=self.tiling)
+                                     adjoint=True, info=self._info, spectra=cache, tiling=self.tiling,
+                                     check_finite=self.check_finite)
         return out
 
-    # deepinv-style aliases
+    def to_deepinv(self) -> Any:
+        """This operator as a ``deepinv.physics.LinearPhysics`` (A = forward, A_adjoint = adjoint).
+
+        deepinv's solvers, ``adjointness_test`` and ``compute_norm`` then run on it.
+
+        Raises
+        ------
+        ImportError
+            deepinv is not installed (it is the optional ``bench`` extra).
+        """
+        try:
+            from deepinv.physics import LinearPhysics  # optional dependency: imported only when asked for
+        except ImportError as err:
+            raise ImportError("to_deepinv() needs deepinv (pip install deepinv, or the 'bench' extra)") from err
+        return LinearPhysics(A=self.forward, A_adjoint=self.adjoint)
+
+    # deepinv-style names, kept for callers of earlier versions
     def A(self, x: Tensor) -> Tensor:  # noqa: N802 - deepinv's name
+        """Deprecated: ``op(x)``, or ``op.to_deepinv().A(x)`` for deepinv."""
+        warnings.warn("SpatiallyVaryingBlur.A is deprecated: call op(x), or use op.to_deepinv() with deepinv",
+                      DeprecationWarning, stacklevel=2)
         return self.forward(x)
 
     def A_adjoint(self, y: Tensor) -> Tensor:  # noqa: N802 - deepinv's name
+        """Deprecated: ``op.adjoint(y)``, or ``op.to_deepinv().A_adjoint(y)`` for deepinv."""
+        warnings.warn("SpatiallyVaryingBlur.A_adjoint is deprecated: call op.adjoint(y), or use op.to_deepinv()",
+                      DeprecationWarning, stacklevel=2)
         return self.adjoint(y)
 
     def plan(self, shape: tuple[int, ...] | torch.Size, adjoint: bool = False) -> BlurPlan:
@@ -591,75 +677,3 @@ class SpatiallyVaryingBlur(nn.Module):
     def extra_repr(self) -> str:
         return (f"kernels={list(self.kernels.shape)}, boundary={self.boundary!r}, window={self.window!r}, "
                 f"method={self.method!r}")
-
-
-# ----------------------------------------------------------------------------- utilities
-def _op_device(op: object) -> torch.device:
-    k = getattr(op, "kernels", None)
-    return k.device if isinstance(k, Tensor) else torch.device("cpu")
-
-
-def adjoint_test(
-    op: object,
-    shape: tuple[int, ...] | torch.Size,
-    *,
-    dtype: torch.dtype = torch.float64,
-    generator: torch.Generator | None = None,
-) -> float:
-    """Relative mismatch of the adjoint identity ``<A x, y> = <x, Aᵀ y>``.
-
-    ``op`` is any object with ``op(x)`` and ``op.adjoint(y)`` whose input and output have
-    ``shape``. Draws standard normal ``x`` and ``y`` (from ``generator``, on CPU, then moved to
-    the operator's device) and returns ``|<Ax, y> − <x, Aᵀy>| / (‖Ax‖·‖y‖)``, which is ~1e-16
-    in float64 for an exact adjoint (pylops' ``dottest``, deepinv's ``adjointness_test``).
-    """
-    shape = tuple(int(s) for s in shape)
-    device = _op_device(op)
-    x = torch.randn(shape, generator=generator, dtype=dtype).to(device)
-    y = torch.randn(shape, generator=generator, dtype=dtype).to(device)
-    with torch.no_grad():
-        ax = op(x)
-        aty = op.adjoint(y)
-        lhs = torch.sum(ax * y)
-        rhs = torch.sum(x * aty)
-        scale = torch.linalg.vector_norm(ax) * torch.linalg.vector_norm(y)
-        scale = torch.maximum(scale, torch.linalg.vector_norm(x) * torch.linalg.vector_norm(aty))
-    if float(scale) == 0.0:
-        return 0.0 if float(lhs - rhs) == 0.0 else math.inf
-    return float((lhs - rhs).abs() / scale)
-
-
-def operator_norm(
-    op: object,
-    shape: tuple[int, ...] | torch.Size,
-    *,
-    n_iter: int = 50,
-    tol: float = 1e-6,
-    generator: torch.Generator | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> float:
-    """Spectral norm ``‖A‖₂`` by power iteration on ``AᵀA`` (deepinv's ``compute_norm``).
-
-    Stops after ``n_iter`` iterations or when the estimate changes by less than ``tol``
-    (relative). Returns 0 for the zero operator. A lower bound that converges from below.
-    """
-    n_iter = check_positive_int("n_iter", n_iter)
-    tol = require_finite_float("tol", tol, positive=True)
-    shape = tuple(int(s) for s in shape)
-    device = _op_device(op)
-    v = torch.randn(shape, generator=generator, dtype=dtype).to(device)
-    v = v / torch.linalg.vector_norm(v)
-    est = 0.0
-    with torch.no_grad():
-        for _ in range(n_iter):
-            u = op.adjoint(op(v))
-            nrm = float(torch.linalg.vector_norm(u))
-            if nrm == 0.0:
-                return 0.0
-            new = math.sqrt(nrm)
-            v = u / nrm
-            if abs(new - est) <= tol * new:
-                est = new
-                break
-            est = new
-    return est

@@ -20,12 +20,15 @@ with ``requires_grad``.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+import copy
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from .._checks import Number, _show, as_float64, check_finite, check_range
+from .._checks import Number, _show, as_float64, check_choice, check_finite, check_range, require_finite_float
 
 __all__ = ["Lens", "LENS_FIELDS"]
 
@@ -34,7 +37,18 @@ LENS_FIELDS: tuple[str, ...] = (
     "B", "C", "D", "E", "F", "aperture_radius", "pupil_magnification", "z1", "z2",
 )
 
-_REQUIRED = object()
+
+
+def _shape_arg(shape: tuple[int | Sequence[int], ...]) -> tuple[int, ...]:
+    """``reshape(2, 3)`` and ``reshape((2, 3))`` alike."""
+    first = shape[0] if len(shape) == 1 else None
+    items = first if first is not None and not isinstance(first, int) else shape
+    out = []
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise TypeError(f"a batch shape holds ints, got {v!r}")
+        out.append(v)
+    return tuple(out)
 
 
 def _validate_field(name: str, value: Tensor) -> Tensor:
@@ -62,6 +76,7 @@ def _validate_field(name: str, value: Tensor) -> Tensor:
     raise KeyError(name)
 
 
+@dataclass(frozen=True, eq=False, init=False, repr=False)
 class Lens:
     """Seidel coefficients and pupil/defocus geometry of one lens, or a batch of lenses.
 
@@ -89,11 +104,33 @@ class Lens:
 
     Notes
     -----
-    All fields are stored as float64 tensors on one device (the first tensor argument's).
-    ``ratio`` is r = Z2/Z1, which is 0 at Z1 = ±inf; the paraxial sensor point is r·x*.
+    A frozen dataclass: the nine fields are float64 tensors on one device (the first tensor
+    argument's) that broadcast to ``batch_shape``; ``dataclasses.replace(lens, z2=...)`` and
+    :meth:`replace` build validated copies. Batch methods work like a tensor's on the batch
+    dimensions: ``lens[i]``, :meth:`reshape`, :meth:`expand`, :meth:`stack`, :meth:`to`,
+    plus :meth:`scaled` (every length times k). ``ratio`` is r = Z2/Z1, which is 0 at
+    Z1 = ±inf; the paraxial sensor point is r·x*.
+
+    Examples
+    --------
+    >>> lens = Lens(B=-0.04, aperture_radius=0.9, z1=4.08, z2=4.0)
+    >>> lens.batch_shape
+    torch.Size([])
+    >>> batch = Lens.stack([lens, lens.replace(z2=4.1)])
+    >>> batch.batch_shape, batch.reshape(2, 1).batch_shape
+    (torch.Size([2]), torch.Size([2, 1]))
     """
 
-    __slots__ = LENS_FIELDS + ("batch_shape",)
+    B: Tensor
+    C: Tensor
+    D: Tensor
+    E: Tensor
+    F: Tensor
+    aperture_radius: Tensor
+    pupil_magnification: Tensor
+    z1: Tensor
+    z2: Tensor
+    batch_shape: torch.Size = field(init=False, compare=False)
 
     def __init__(
         self,
@@ -102,40 +139,51 @@ class Lens:
         D: Number | Tensor = 0.0,
         E: Number | Tensor = 0.0,
         F: Number | Tensor = 0.0,
-        aperture_radius: Number | Tensor = _REQUIRED,  # type: ignore[assignment]
+        aperture_radius: Number | Tensor | None = None,
         pupil_magnification: Number | Tensor = 1.0,
-        z1: Number | Tensor = _REQUIRED,  # type: ignore[assignment]
-        z2: Number | Tensor = _REQUIRED,  # type: ignore[assignment]
+        z1: Number | Tensor | None = None,
+        z2: Number | Tensor | None = None,
     ) -> None:
         values = dict(
             B=B, C=C, D=D, E=E, F=F, aperture_radius=aperture_radius,
             pupil_magnification=pupil_magnification, z1=z1, z2=z2,
         )
-        missing = [k for k, v in values.items() if v is _REQUIRED]
+        missing = [k for k, v in values.items() if v is None]
         if missing:
             raise TypeError(f"Lens() missing required argument(s): {', '.join(missing)}")
         device = next((v.device for v in values.values() if isinstance(v, Tensor)), None)
+        checked: dict[str, Tensor] = {}
         for name in LENS_FIELDS:
-            t = _validate_field(name, as_float64(name, values[name], device=device))
-            object.__setattr__(self, name, t)
+            value = values[name]
+            assert value is not None  # checked above
+            checked[name] = _validate_field(name, as_float64(name, value, device=device))
+        self._set_fields(checked)
+
+    def _set_fields(self, fields: Mapping[str, Tensor]) -> None:
+        for name in LENS_FIELDS:
+            object.__setattr__(self, name, fields[name])
         try:
-            shape = torch.broadcast_shapes(*(getattr(self, n).shape for n in LENS_FIELDS))
+            shape = torch.broadcast_shapes(*(fields[n].shape for n in LENS_FIELDS))
         except RuntimeError as err:
-            shapes = {n: tuple(getattr(self, n).shape) for n in LENS_FIELDS}
+            shapes = {n: tuple(fields[n].shape) for n in LENS_FIELDS}
             raise ValueError(f"Lens fields must broadcast to one batch shape, got shapes {shapes}") from err
         object.__setattr__(self, "batch_shape", torch.Size(shape))
 
-    # Immutable: derived objects are built with replace().
-    def __setattr__(self, name: str, value: Any) -> None:
-        raise AttributeError("Lens is immutable; use lens.replace(field=value)")
+    @classmethod
+    def _of_valid(cls, fields: Mapping[str, Tensor]) -> Lens:
+        """A lens from fields that are already valid float64 tensors (reshaped, indexed, moved)."""
+        lens = cls.__new__(cls)
+        lens._set_fields(fields)
+        return lens
+
+    def _map(self, fn: Callable[[Tensor], Tensor]) -> Lens:
+        return Lens._of_valid({n: fn(t) for n, t in self.fields().items()})
 
     # Pickle / copy (DataLoader workers, deepcopy of modules) rebuild through the constructor.
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
         return (Lens, tuple(getattr(self, n) for n in LENS_FIELDS))
 
-    def __deepcopy__(self, memo: dict) -> "Lens":
-        import copy
-
+    def __deepcopy__(self, memo: dict[int, Any]) -> Lens:
         return Lens(*(copy.deepcopy(getattr(self, n), memo) for n in LENS_FIELDS))
 
     # ------------------------------------------------------------------ derived quantities
@@ -170,35 +218,89 @@ class Lens:
     def ndim(self) -> int:
         return len(self.batch_shape)
 
+    @property
+    def requires_grad(self) -> bool:
+        """Whether any field requires grad."""
+        return any(t.requires_grad for t in self.fields().values())
+
     # ------------------------------------------------------------------ container protocol
     def fields(self) -> dict[str, Tensor]:
         """The nine fields by name (the stored tensors, not broadcast)."""
         return {n: getattr(self, n) for n in LENS_FIELDS}
 
-    def broadcast(self) -> "Lens":
+    def broadcast(self) -> Lens:
         """A lens whose fields all have shape ``batch_shape``."""
-        return Lens(**{n: t.expand(self.batch_shape) for n, t in self.fields().items()})
+        return self.expand(self.batch_shape)
 
-    def to(self, device: torch.device | str | None = None) -> "Lens":
+    def expand(self, *shape: int | Sequence[int]) -> Lens:
+        """The lens broadcast to batch shape ``shape`` (views, as ``Tensor.expand``; -1 keeps a size).
+
+        Raises
+        ------
+        ValueError
+            ``batch_shape`` does not broadcast to ``shape``.
+        """
+        size = _shape_arg(shape)
+        if len(size) < self.ndim:
+            raise ValueError(f"Lens.expand: cannot expand batch shape {tuple(self.batch_shape)} to {size}")
+        lead = len(size) - self.ndim
+        target = tuple(self.batch_shape[i - lead] if v == -1 and i >= lead else v for i, v in enumerate(size))
+        try:
+            return self._map(lambda t: torch.broadcast_to(t, target))
+        except RuntimeError as err:
+            raise ValueError(
+                f"Lens.expand: batch shape {tuple(self.batch_shape)} does not broadcast to {size}") from err
+
+    def reshape(self, *shape: int | Sequence[int]) -> Lens:
+        """The lens with its batch reshaped (as ``Tensor.reshape``; one -1 allowed).
+
+        Raises
+        ------
+        ValueError
+            ``shape`` does not hold ``batch_shape.numel()`` lenses.
+        """
+        size = _shape_arg(shape)
+        try:
+            return self._map(lambda t: torch.broadcast_to(t, self.batch_shape).reshape(size))
+        except RuntimeError as err:
+            raise ValueError(f"Lens.reshape: cannot reshape batch shape {tuple(self.batch_shape)} to {size}") from err
+
+    def scaled(self, k: float) -> Lens:
+        """The same optical system with every length multiplied by ``k`` (> 0).
+
+        Pixel blur is unchanged when the pixel pitch is scaled by ``k`` too: R, Z1, Z2 scale as
+        k, B (mm⁻³) as k⁻³, F (mm⁻²) as k⁻², C and D (mm⁻¹) as k⁻¹, E is dimensionless
+        (``docs/model.md`` §2.2 units).
+        """
+        k = require_finite_float("k", k, positive=True)
+        if k == 1.0:
+            return self
+        return self._of_valid({
+            "B": self.B / k**3, "C": self.C / k, "D": self.D / k, "E": self.E, "F": self.F / k**2,
+            "aperture_radius": self.aperture_radius * k, "pupil_magnification": self.pupil_magnification,
+            "z1": self.z1 * k, "z2": self.z2 * k,
+        })
+
+    def to(self, device: torch.device | str | None = None) -> Lens:
         """The same lens on ``device`` (fields stay float64)."""
         if device is None:
             return self
-        return Lens(**{n: t.to(device=device) for n, t in self.fields().items()})
+        return self._map(lambda t: t.to(device=device))
 
-    def replace(self, **fields: Number | Tensor) -> "Lens":
-        """A copy with some fields replaced (validated like the constructor)."""
+    def replace(self, **fields: Number | Tensor) -> Lens:
+        """A copy with some fields replaced (validated like the constructor; = ``dataclasses.replace``)."""
         unknown = set(fields) - set(LENS_FIELDS)
         if unknown:
             raise TypeError(f"Lens.replace got unknown field(s) {sorted(unknown)}; fields are {list(LENS_FIELDS)}")
         return Lens(**{**self.fields(), **fields})
 
-    def detach(self) -> "Lens":
-        return Lens(**{n: t.detach() for n, t in self.fields().items()})
+    def detach(self) -> Lens:
+        return self._map(lambda t: t.detach())
 
-    def __getitem__(self, index: Any) -> "Lens":
+    def __getitem__(self, index: Any) -> Lens:
         if self.ndim == 0:
             raise IndexError("a scalar Lens (batch_shape ()) cannot be indexed")
-        return Lens(**{n: t.expand(self.batch_shape)[index] for n, t in self.fields().items()})
+        return self._map(lambda t: t.expand(self.batch_shape)[index])
 
     def __len__(self) -> int:
         if self.ndim == 0:
@@ -206,16 +308,19 @@ class Lens:
         return self.batch_shape[0]
 
     @staticmethod
-    def stack(lenses: Sequence["Lens"], dim: int = 0) -> "Lens":
+    def stack(lenses: Sequence[Lens], dim: int = 0) -> Lens:
         """Stack lenses of equal batch shape along a new batch dimension ``dim``."""
-        lenses = list(lenses)
-        if not lenses or not all(isinstance(l, Lens) for l in lenses):
+        items = list(lenses)
+        if not items or not all(isinstance(item, Lens) for item in items):
             raise TypeError("Lens.stack needs a non-empty sequence of Lens objects")
-        shapes = {tuple(l.batch_shape) for l in lenses}
+        shapes = {tuple(item.batch_shape) for item in items}
         if len(shapes) != 1:
             raise ValueError(f"Lens.stack needs equal batch shapes, got {sorted(shapes)}")
-        return Lens(**{
-            n: torch.stack([getattr(l, n).expand(l.batch_shape) for l in lenses], dim=dim)
+        devices = {item.device for item in items}
+        if len(devices) != 1:
+            raise ValueError(f"Lens.stack needs lenses on one device, got {sorted(map(str, devices))}")
+        return Lens._of_valid({
+            n: torch.stack([getattr(item, n).expand(item.batch_shape) for item in items], dim=dim)
             for n in LENS_FIELDS
         })
 
@@ -228,7 +333,14 @@ class Lens:
         return {n: t.detach().cpu().tolist() for n, t in self.fields().items()}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "Lens":
+    def from_dict(cls, d: Mapping[str, Any]) -> Lens:
+        """The lens of :meth:`to_dict` (lists become float64 tensors; ``"inf"`` strings are read).
+
+        Raises
+        ------
+        TypeError, ValueError
+            Not a mapping, an unknown key, a value that is not a number, or a field out of range.
+        """
         if not isinstance(d, Mapping):
             raise TypeError(f"Lens.from_dict needs a mapping, got {type(d).__name__}")
         unknown = set(d) - set(LENS_FIELDS)
@@ -277,7 +389,7 @@ class Lens:
         F: Number | Tensor = 0.0,
         pupil_reading: str = "as_printed",
         defocus: Number | Tensor = 0.0,
-    ) -> "Lens":
+    ) -> Lens:
         """A lens from the paper's table quantities (Eq. 1–3), read as in ``docs/model.md`` §3.
 
         Parameters
@@ -317,8 +429,6 @@ class Lens:
             Z_Enter = T_Lens (M infinite), Z_Exit = 0 (M = 0), a derived or given focal length
             that is not positive (try the other ``pupil_reading``), Z1 = 0, or Z2 <= 0.
         """
-        from .._checks import check_choice
-
         check_choice("pupil_reading", pupil_reading, ("as_printed", "flipped"))
         t_lens = check_finite("t_lens", as_float64("t_lens", t_lens))
         z_enter = check_finite("z_enter", as_float64("z_enter", z_enter))
@@ -373,7 +483,7 @@ class Lens:
         pupil_magnification: Number | Tensor = 1.0,
         wavelength: Number | Tensor | None = None,
         field_slope: Number | Tensor | None = None,
-    ) -> "Lens":
+    ) -> Lens:
         """A lens from lens-design Seidel wavefront coefficients (``docs/model.md`` §2.4).
 
         The wavefront is ``W = W040|u|⁴ + W131|u|²(u·H) + W222(u·H)² + W220|H|²|u|² + W311|H|²(u·H)``
@@ -420,7 +530,7 @@ class Lens:
                 raise ValueError(
                     f"field_height gives field slope |M| h / |Z1| = 0 (z1={_show(z1_t)}); give field_slope instead"
                 )
-        scale = 1.0
+        scale: float | Tensor = 1.0
         if wavelength is not None:
             scale = check_range("wavelength", as_float64("wavelength", wavelength), low=0.0, low_inclusive=False)
         w = {k: check_finite(k, as_float64(k, v)) * scale

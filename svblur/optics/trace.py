@@ -26,8 +26,8 @@ import torch
 from torch import Tensor
 
 from .._checks import check_choice, check_positive_int
-from .moments import PSFMoments, _coords
 from .lens import Lens
+from .moments import PSFMoments, _coords
 
 __all__ = ["RaySpots", "trace_spots", "spot_moments", "pupil_quadrature", "ray_map"]
 

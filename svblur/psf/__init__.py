@@ -1,21 +1,18 @@
-"""PSF kernel shapes on the pixel grid, and ``psf_kernel``, the one entry point to all of them."""
+"""PSF kernel shapes on the pixel grid, and ``psf_kernel``, the one entry point to all of them.
+
+``kernel`` (``psf_kernel``, ``PSFInfo``), ``gaussian`` (Eq. 21), ``skew_normal`` (Eq. 22–28),
+``rays`` (traced spot diagrams splatted), and ``_pixel`` (the shared pixel integration).
+"""
 from __future__ import annotations
 
-from .kernel import (
-    DEFAULT_WAVELENGTH,
-    MAX_SUPERSAMPLE,
-    PHI_SN,
-    PIXEL_INTEGRATION_FLOOR,
-    PSFInfo,
-    SkewNormalFit,
-    fit_skew_normal,
-    gaussian_kernel,
-    psf_kernel,
-    rasterize_spots,
-    skew_normal_kernel,
-)
+from ._pixel import MAX_SUPERSAMPLE, PIXEL_BOX_VARIANCE, PIXEL_INTEGRATION_FLOOR
+from .gaussian import gaussian_kernel
+from .kernel import DEFAULT_WAVELENGTH, MODELS, PSFInfo, psf_kernel
+from .rays import rasterize_spots
+from .skew_normal import PHI_SN, SkewNormalFit, fit_skew_normal, skew_normal_kernel
 
 __all__ = [
     "gaussian_kernel", "fit_skew_normal", "SkewNormalFit", "skew_normal_kernel", "rasterize_spots",
-    "psf_kernel", "PSFInfo", "PHI_SN", "DEFAULT_WAVELENGTH", "MAX_SUPERSAMPLE", "PIXEL_INTEGRATION_FLOOR",
+    "psf_kernel", "PSFInfo", "MODELS", "PHI_SN", "DEFAULT_WAVELENGTH", "MAX_SUPERSAMPLE", "PIXEL_INTEGRATION_FLOOR",
+    "PIXEL_BOX_VARIANCE",
 ]

@@ -1,0 +1,86 @@
+"""The fitted parameters of a calibration: names, the vector ↔ Lens map, pixel ↔ sensor geometry.
+
+A calibration fits a subset of the lens fields (``FITTABLE``) and keeps the rest at the values
+of a base :class:`~svblur.Lens`. The vector of fitted values is float64, in the lens's own
+units (mm⁻³ for B, …, mm for z2 and aperture_radius). Pixel (row, col) maps to the paraxial
+sensor point ``u = ((col − axis_col)·p, (row − axis_row)·p)`` (``docs/architecture.md``), the
+point that :func:`~svblur.psf_moments` and :func:`~svblur.psf_kernel` take with
+``plane="sensor"``.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.autograd.forward_ad as fwAD
+from torch import Tensor
+
+from ..optics import Lens
+
+__all__ = ["FITTABLE", "COEFFICIENTS", "check_fit_names", "lens_from_vector", "vector_from_lens",
+           "pixel_to_sensor", "sensor_to_pixel", "forward_jacobian"]
+
+#: Lens fields a calibration may fit.
+FITTABLE: tuple[str, ...] = ("B", "C", "D", "E", "F", "z2", "aperture_radius")
+#: The five Seidel coefficients.
+COEFFICIENTS: tuple[str, ...] = ("B", "C", "D", "E", "F")
+
+
+def check_fit_names(fit: object) -> tuple[str, ...]:
+    """Validate ``fit=``: a non-empty sequence of distinct names from ``FITTABLE``.
+
+    Raises
+    ------
+    TypeError, ValueError
+    """
+    if isinstance(fit, str):
+        fit = (fit,)
+    if not isinstance(fit, Sequence) or not all(isinstance(n, str) for n in fit):
+        raise TypeError(f"fit must be a sequence of parameter names from {FITTABLE}, got {fit!r}")
+    names = tuple(fit)
+    bad = [n for n in names if n not in FITTABLE]
+    if bad:
+        raise ValueError(f"fit names {bad} are not fittable; choose from {FITTABLE}")
+    if not names:
+        raise ValueError(f"fit must name at least one parameter from {FITTABLE}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"fit lists a parameter twice: {names}")
+    return tuple(n for n in FITTABLE if n in names)  # canonical order
+
+
+def lens_from_vector(base: Lens, names: Sequence[str], values: Tensor) -> Lens:
+    """``base`` with the fields ``names`` set to ``values`` (differentiable)."""
+    return base.replace(**{n: values[i] for i, n in enumerate(names)})
+
+
+def vector_from_lens(lens: Lens, names: Sequence[str]) -> Tensor:
+    """The fields ``names`` of a scalar lens as a float64 vector."""
+    return torch.stack([getattr(lens, n).detach().reshape(()) for n in names]).double()
+
+
+def pixel_to_sensor(rows: Tensor, cols: Tensor, axis: tuple[float, float], pitch: float) -> tuple[Tensor, Tensor]:
+    """Pixel (row, col) → paraxial sensor point (x, y) in mm."""
+    return (cols - axis[1]) * pitch, (rows - axis[0]) * pitch
+
+
+def sensor_to_pixel(x: Tensor, y: Tensor, axis: tuple[float, float], pitch: float) -> tuple[Tensor, Tensor]:
+    """Sensor point (x, y) in mm → pixel (row, col)."""
+    return y / pitch + axis[0], x / pitch + axis[1]
+
+
+def forward_jacobian(fn: Callable[[Tensor], Tensor], v: Tensor, tangents: Tensor | None = None) -> Tensor:
+    """Columns ∂fn/∂v · e_k by forward-mode AD, one pass per column: ``[n_out, n_cols]``.
+
+    ``tangents`` ``[n_cols, n]`` (default the identity) are the directions; a tangent that moves
+    several independent parameters at once (one per spot) gives all their columns in one pass
+    when each output depends on one of them only.
+    """
+    n = v.numel()
+    tan = torch.eye(n, dtype=v.dtype) if tangents is None else tangents
+    cols = []
+    for k in range(tan.shape[0]):
+        with fwAD.dual_level():
+            out = fn(fwAD.make_dual(v, tan[k].reshape(v.shape)))
+            t = fwAD.unpack_dual(out).tangent
+        cols.append(torch.zeros(out.numel(), dtype=torch.float64) if t is None else t.reshape(-1).double())
+    return torch.stack(cols, dim=1)

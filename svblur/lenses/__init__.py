@@ -1,0 +1,41 @@
+"""Real lenses: prescriptions, glass, lens files, first- and third-order optics, real rays.
+
+See ``docs/lenses.md``. Conventions are stated at the top of :mod:`svblur.lenses.prescription`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from .glass import GlassRangeWarning, find_glass, glass_names, model_glass_index, refractive_index
+from .paraxial import Paraxial, ParaxialRay, Pupil
+from .prescription import MaterialStack, Prescription, Surface, SurfaceTensors
+
+__all__ = [
+    "Surface",
+    "Prescription",
+    "SurfaceTensors",
+    "MaterialStack",
+    "Paraxial",
+    "ParaxialRay",
+    "Pupil",
+    "refractive_index",
+    "find_glass",
+    "glass_names",
+    "model_glass_index",
+    "GlassRangeWarning",
+    "trace_rays",
+]
+
+# Names of modules written later in the tree (the real-ray tracer), loaded on first use.
+_LAZY: dict[str, str] = {"trace_rays": "raytrace"}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'svblur.lenses' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value

@@ -1,0 +1,203 @@
+"""Exact real-ray geometry of one rotationally symmetric surface: sag, normal, intersection, refraction.
+
+All functions work on broadcastable float64 tensors and never produce NaN: where a quantity does
+not exist (a ray that misses the surface, a point beyond a conic's rim, total internal
+reflection) they return a finite placeholder together with a boolean ``ok`` mask that the caller
+uses to drop the ray. Square roots are taken of ``where(ok, arg, 1)`` so gradients stay finite
+too.
+
+The surface, in its local frame (vertex at the origin, axis +z toward the image)::
+
+    z = s(u) = c u / (1 + √(1 − (1+k) c² u)) + Σ_j A_{2j+4} u^{j+2},        u = x² + y²
+
+(the even asphere of Zemax ``EVENASPH`` and of Welford, *Aberrations of Optical Systems*, §2.3).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "sag",
+    "sag_slope",
+    "surface_normal",
+    "intersect",
+    "refract",
+    "Intersection",
+    "NEWTON_TOL",
+    "NEWTON_ITERS",
+]
+
+#: Residual |z − s(u)| (mm) below which an aspheric intersection counts as converged.
+NEWTON_TOL = 1e-11
+#: Newton iterations allowed for an aspheric intersection (quadratic convergence from the
+#: base-conic root needs 3–6 in practice).
+NEWTON_ITERS = 30
+
+
+def _safe_sqrt(arg: Tensor, ok: Tensor) -> Tensor:
+    return torch.sqrt(torch.where(ok, arg, torch.ones_like(arg)))
+
+
+def _poly(u: Tensor, aspheric: Tensor) -> tuple[Tensor, Tensor]:
+    """Σ A_{2j+4} u^{j+2} and its derivative d/du, by Horner; ``aspheric [..., A]``."""
+    n = aspheric.shape[-1]
+    if n == 0:
+        z = torch.zeros_like(u)
+        return z, z
+    val = torch.zeros_like(u)
+    der = torch.zeros_like(u)
+    for j in range(n - 1, -1, -1):  # Σ a_j u^j with a_j = A_{2j+4}, then times u²
+        a = aspheric[..., j]
+        der = der * u + val
+        val = val * u + a
+    # p(u) = u² q(u):  p' = 2u q + u² q'
+    return u * u * val, 2.0 * u * val + u * u * der
+
+
+def sag(u: Tensor, curvature: Tensor, conic: Tensor, aspheric: Tensor) -> tuple[Tensor, Tensor]:
+    """Sag z = s(u) at u = x² + y² and the mask where the conic part exists.
+
+    Returns
+    -------
+    (z, ok)
+        ``ok`` is False beyond the conic's rim (1 − (1+k)c²u < 0); z is 0 there.
+    """
+    arg = 1.0 - (1.0 + conic) * curvature * curvature * u
+    ok = arg >= 0.0
+    root = _safe_sqrt(arg, ok)
+    z = curvature * u / (1.0 + root)
+    p, _ = _poly(u, aspheric)
+    return torch.where(ok, z + p, torch.zeros_like(z)), ok
+
+
+def sag_slope(u: Tensor, curvature: Tensor, conic: Tensor, aspheric: Tensor) -> tuple[Tensor, Tensor]:
+    """ds/du (so that ∂z/∂x = 2x·ds/du): c / (2√(1 − (1+k)c²u)) + Σ (j+2) A_{2j+4} u^{j+1}."""
+    arg = 1.0 - (1.0 + conic) * curvature * curvature * u
+    ok = arg > 0.0
+    root = _safe_sqrt(arg, ok)
+    _, dp = _poly(u, aspheric)
+    return torch.where(ok, curvature / (2.0 * root) + dp, torch.zeros_like(u)), ok
+
+
+def surface_normal(x: Tensor, y: Tensor, slope: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Unit normal ∇(z − s)/|∇(z − s)| = (−2x s', −2y s', 1)/norm, pointing along +z."""
+    nx, ny = -2.0 * x * slope, -2.0 * y * slope
+    inv = torch.rsqrt(1.0 + nx * nx + ny * ny)
+    return nx * inv, ny * inv, inv
+
+
+class Intersection(NamedTuple):
+    """Where a ray meets a surface (local frame) and whether it does."""
+
+    x: Tensor
+    y: Tensor
+    z: Tensor
+    t: Tensor  # geometric path length from the start point (direction is unit)
+    ok: Tensor
+
+
+def _conic_root(
+    x: Tensor, y: Tensor, z: Tensor, L: Tensor, M: Tensor, N: Tensor, c: Tensor, k: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Root t of the conic c(x²+y²+(1+k)z²) − 2z = 0 along the ray, on the vertex sheet.
+
+    With a t² + 2h t + q = 0, a = c(L²+M²+(1+k)N²), h = c(xL+yM+(1+k)zN) − N,
+    q = c(x²+y²+(1+k)z²) − 2z, the root continuous with the plane (c → 0) is
+    t = q / (−h + σ√(h² − a q)) = (−h − σ√(h² − a q)) / a, σ = sgn(N), evaluated in whichever
+    form has the larger denominator (no cancellation; Spencer & Murty 1962).
+    """
+    kk = 1.0 + k
+    a = c * (L * L + M * M + kk * N * N)
+    h = c * (x * L + y * M + kk * z * N) - N
+    q = c * (x * x + y * y + kk * z * z) - 2.0 * z
+    disc = h * h - a * q
+    ok = disc >= 0.0
+    sgn = torch.where(N >= 0.0, torch.ones_like(N), -torch.ones_like(N))
+    root = sgn * _safe_sqrt(disc, ok)
+    den = -h + root  # t = q/den ...
+    num2 = -h - root  # ... = num2/a: use whichever denominator is larger (no 0/0 when q → 0)
+    first = den.abs() >= num2.abs()
+    d = torch.where(first, den, a)
+    ok = ok & (d.abs() > 1e-300)
+    d = torch.where(ok, d, torch.ones_like(d))
+    t = torch.where(first, q / d, num2 / d)
+    return torch.where(ok, t, torch.zeros_like(t)), ok
+
+
+def intersect(
+    x: Tensor, y: Tensor, z: Tensor, L: Tensor, M: Tensor, N: Tensor,
+    curvature: Tensor, conic: Tensor, aspheric: Tensor, *,
+    newton_iters: int = NEWTON_ITERS, tol: float = NEWTON_TOL,
+) -> Intersection:
+    """Intersect rays (point (x, y, z) in the surface's local frame, unit direction (L, M, N)).
+
+    Spheres and conics: the closed-form root of :func:`_conic_root`. Even aspheres: Newton's
+    method on f(t) = z(t) − s(u(t)) from the base-conic root, f'(t) = N − 2 s'(u)(xL + yM),
+    run without autograd until |f| < ``tol``; one last Newton step is taken with autograd so
+    the gradient is that of the implicit root, dt/dθ = −(∂f/∂θ)/(∂f/∂t) (the implicit
+    function theorem). A ray that does not converge, meets the surface beyond its conic rim,
+    or misses it, comes back with ``ok = False``.
+
+    ``aspheric`` is ``[..., A]`` broadcasting with the ray tensors plus a last dim (A may be 0).
+    """
+    t, ok = _conic_root(x, y, z, L, M, N, curvature, conic)
+    has_asph = aspheric.shape[-1] > 0 and bool((aspheric != 0).any())
+
+    def residual(tt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        px, py, pz = x + tt * L, y + tt * M, z + tt * N
+        u = px * px + py * py
+        s, ok_s = sag(u, curvature, conic, aspheric)
+        ds, _ = sag_slope(u, curvature, conic, aspheric)
+        f = pz - s
+        fp = N - 2.0 * ds * (px * L + py * M)
+        return f, fp, ok_s
+
+    if has_asph:
+        with torch.no_grad():
+            tt = t.detach().clone()
+            for _ in range(newton_iters):
+                f, fp, _ = residual(tt)
+                safe = fp.abs() > 1e-12
+                step = torch.where(safe, f / torch.where(safe, fp, torch.ones_like(fp)), torch.zeros_like(f))
+                tt = tt - step
+                if bool((step.abs() < tol).all()):
+                    break
+            f, fp, ok_s = residual(tt)
+            conv = (f.abs() < 10 * tol) & (fp.abs() > 1e-12) & ok_s & torch.isfinite(tt)
+        tt = torch.where(conv, tt, torch.zeros_like(tt))
+        f, fp, _ = residual(tt)  # with autograd: one implicit-function step
+        fp_safe = torch.where(conv, fp, torch.ones_like(fp)).detach()
+        t = tt - torch.where(conv, f, torch.zeros_like(f)) / fp_safe
+        ok = conv  # Newton may rescue a ray whose base-conic root does not exist
+    px, py, pz = x + t * L, y + t * M, z + t * N
+    _, ok_rim = sag(px * px + py * py, curvature, conic, aspheric)
+    ok = ok & ok_rim & torch.isfinite(t)
+    if not has_asph:
+        # On the vertex sheet 1 − (1+k)c z = √(1 − (1+k)c²u) ≥ 0; the far sheet has the opposite sign.
+        ok = ok & (1.0 - (1.0 + conic) * curvature * pz >= -1e-12)
+    zero = torch.zeros_like(t)
+    return Intersection(
+        torch.where(ok, px, zero), torch.where(ok, py, zero), torch.where(ok, pz, zero), torch.where(ok, t, zero), ok
+    )
+
+
+def refract(
+    L: Tensor, M: Tensor, N: Tensor, nx: Tensor, ny: Tensor, nz: Tensor, n1: Tensor, n2: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Vector Snell's law (Born & Wolf §3.2; Welford eq. 4.34): n₂ D′ = n₁ D + (n₂ cos I′ − n₁ cos I) N̂.
+
+    With μ = n₁/n₂ and cos I = D·N̂ (N̂ oriented along D): D′ = μ D + (sgn(cos I)√(1 − μ²(1 − cos² I))
+    − μ cos I) N̂. Returns (L′, M′, N′, ok); ``ok`` is False on total internal reflection, where the
+    direction is returned unchanged.
+    """
+    mu = n1 / n2
+    cos_i = L * nx + M * ny + N * nz
+    k = 1.0 - mu * mu * (1.0 - cos_i * cos_i)
+    ok = k >= 0.0
+    sgn = torch.where(cos_i >= 0.0, torch.ones_like(cos_i), -torch.ones_like(cos_i))
+    g = sgn * _safe_sqrt(k, ok) - mu * cos_i
+    L2, M2, N2 = mu * L + g * nx, mu * M + g * ny, mu * N + g * nz
+    return torch.where(ok, L2, L), torch.where(ok, M2, M), torch.where(ok, N2, N), ok

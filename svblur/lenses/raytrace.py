@@ -1,0 +1,832 @@
+"""Exact sequential real-ray tracing of a rotationally symmetric lens (``svblur.trace_rays``).
+
+The tracer works on plain float64 tensors (a :class:`RaySystem`): surface curvatures, conics,
+even-asphere coefficients, vertex spacings, clear semi-diameters and the refractive index of
+every medium at every wavelength. :func:`ray_system` builds one from a
+:class:`svblur.Prescription` (or takes one as is), :func:`trace_rays` traces a pupil full of
+rays from field points and returns spots, the real chief ray, the optical path difference on
+the exit-pupil reference sphere, and what was lost.
+
+Conventions
+-----------
+* Lengths in mm, the first surface's vertex at z = 0, +z toward the image. Surface i's vertex at
+  ``z_i = Σ_{j<i} thickness_j``; the image plane (the sensor) at ``Σ_j thickness_j``.
+* A field point ``(x, y)`` is named by its *ideal image point* (mm): the paraxial image of the
+  object point on the Gaussian image plane at the primary wavelength (``plane="focused"``), or the
+  paraxial chief ray's point on the sensor (``plane="sensor"``; the same when the sensor is at
+  focus). For an object at infinity the object-space direction has slopes ``(x, y)/g`` with
+  ``g = h′/ū`` the paraxial image height per unit chief-ray slope (``g = efl`` in air, so the
+  ideal image height is efl·tan θ); for a finite object the object point is ``(x, y)/m``.
+* Pupil coordinates ``(px, py)`` are normalised to the unit disc. ``ray_aiming="paraxial"``:
+  the object-space ray passes through ``R_ep·(px, py)`` on the paraxial entrance-pupil plane.
+  ``ray_aiming="real"``: it is aimed (Newton's method on its entrance-pupil crossing) to meet the
+  stop surface at ``r_stop·(px, py)``, with ``r_stop`` the paraxial marginal-ray height at the
+  stop; the ray weights then carry the Jacobian of the entrance-pupil area per stop area, so
+  each ray still stands for the light of its patch of a uniformly filled entrance pupil. Up to
+  ``FAST_AIM_MIN_RAYS`` pupil rays each ray is aimed by its own Newton iteration; for denser
+  pupils (PSF kernels) a control set is aimed that way and the rest through the fitted
+  stop → entrance-pupil map, refined by Newton steps to 1e-9·r_stop.
+* Rays that miss a surface, meet it beyond a conic's rim, are clipped by a semi-diameter
+  (vignetting), are totally internally reflected, or cannot be aimed are dropped: ``valid`` is
+  False, their weight is 0, their coordinates are finite placeholders, and ``reason`` says why.
+
+References: Welford, *Aberrations of Optical Systems* (1986) ch. 4 (real-ray tracing, the
+exit-pupil reference sphere) and ch. 5; Spencer & Murty, JOSA 52, 672 (1962).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .._checks import as_float64, check_choice, check_positive_int
+from ._surfaces import intersect, refract, sag_slope, surface_normal
+
+__all__ = [
+    "RaySystem",
+    "ParaxialData",
+    "RayTrace",
+    "RayFan",
+    "REASONS",
+    "ray_system",
+    "system_paraxial",
+    "trace_rays",
+    "trace_through",
+    "chief_ray",
+    "ray_fan",
+    "real_distortion",
+    "field_from_angle",
+    "field_from_object_height",
+    "pupil_grid",
+]
+
+#: Codes in :attr:`RayTrace.reason`: why a ray was dropped (0 = it arrived).
+REASONS = {0: "arrived", 1: "missed a surface", 2: "vignetted", 3: "total internal reflection", 4: "not aimed"}
+RAY_AIMINGS = ("real", "paraxial")
+
+
+class RaySystem(NamedTuple):
+    """A lens as the tracer sees it (float64 tensors; ``*b`` a lens batch, W wavelengths, N surfaces).
+
+    curvature, conic, thickness, semi_diameter : ``[*b, N]`` (semi_diameter ``inf``: no clip)
+    aspheric : ``[*b, N, A]`` (A4, A6, ...; A may be 0)
+    index : ``[*b, W, N+1]``: index[..., 0] object space, index[..., i+1] after surface i
+    primary_index : ``[*b, N+1]`` at the primary wavelength (pupils, field naming)
+    stop : int, the stop surface
+    object_distance : ``[*b]`` from the first vertex (> 0 for a real object; ``inf`` allowed)
+    entrance_pupil_radius : ``[*b]`` (mm)
+    wavelengths, wavelength_weights : ``[W]`` (mm; weights sum to 1)
+    """
+
+    curvature: Tensor
+    conic: Tensor
+    aspheric: Tensor
+    thickness: Tensor
+    semi_diameter: Tensor
+    index: Tensor
+    primary_index: Tensor
+    stop: int
+    object_distance: Tensor
+    entrance_pupil_radius: Tensor
+    wavelengths: Tensor
+    wavelength_weights: Tensor
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.curvature.shape[:-1]
+
+    @property
+    def n_surfaces(self) -> int:
+        return int(self.curvature.shape[-1])
+
+    @property
+    def vertex_z(self) -> Tensor:
+        """``[*b, N]`` axial position of each vertex."""
+        t = self.thickness
+        return torch.cumsum(torch.cat((torch.zeros_like(t[..., :1]), t[..., :-1]), -1), -1)
+
+    @property
+    def image_z(self) -> Tensor:
+        """``[*b]`` axial position of the image plane (the sensor)."""
+        return self.thickness.sum(-1)
+
+    @classmethod
+    def from_arrays(
+        cls, radius: Sequence[float] | Tensor, thickness: Sequence[float] | Tensor,
+        index: Sequence[float] | Tensor, *, conic: Sequence[float] | Tensor | None = None,
+        aspheric: Tensor | None = None, semi_diameter: Sequence[float] | Tensor | None = None,
+        stop: int = 0, object_distance: float | Tensor = math.inf, entrance_pupil_radius: float | Tensor = 1.0,
+        wavelengths: Sequence[float] | Tensor | None = None, wavelength_weights: Sequence[float] | Tensor | None = None,
+    ) -> RaySystem:
+        """A system from radii (``inf`` = flat), thicknesses and indices ``[..., (W,) N+1]``.
+
+        ``index`` of shape ``[*b, N+1]`` is one wavelength; ``[*b, W, N+1]`` several (the first
+        is the primary). Raises ValueError on inconsistent lengths or a stop out of range.
+        """
+        r = torch.as_tensor(radius, dtype=torch.float64)
+        c = torch.where(torch.isinf(r), torch.zeros_like(r), 1.0 / torch.where(torch.isinf(r), torch.ones_like(r), r))
+        t = torch.as_tensor(thickness, dtype=torch.float64)
+        n = torch.as_tensor(index, dtype=torch.float64)
+        ns = c.shape[-1]
+        if t.shape[-1] != ns or n.shape[-1] != ns + 1:
+            raise ValueError(
+                f"radius ({ns}), thickness ({t.shape[-1]}) and index ({n.shape[-1]}, must be N+1) lengths disagree"
+            )
+        if not 0 <= stop < ns:
+            raise ValueError(f"stop must be a surface number in [0, {ns - 1}], got {stop}")
+        if n.dim() == c.dim():
+            n = n.unsqueeze(-2)
+        w = n.shape[-2]
+        k = torch.zeros_like(c) if conic is None else torch.as_tensor(conic, dtype=torch.float64)
+        a = torch.zeros(c.shape + (0,), dtype=torch.float64) if aspheric is None else torch.as_tensor(
+            aspheric, dtype=torch.float64)
+        sd = torch.full_like(c, math.inf) if semi_diameter is None else torch.as_tensor(semi_diameter, dtype=torch.float64)
+        lam = torch.full((w,), 0.5875618e-3, dtype=torch.float64) if wavelengths is None else torch.as_tensor(
+            wavelengths, dtype=torch.float64)
+        ww = torch.full((w,), 1.0 / w, dtype=torch.float64) if wavelength_weights is None else torch.as_tensor(
+            wavelength_weights, dtype=torch.float64)
+        b = torch.broadcast_shapes(c.shape[:-1], t.shape[:-1], n.shape[:-2], k.shape[:-1], sd.shape[:-1])
+        return cls(
+            c.expand(b + (ns,)), k.expand(b + (ns,)), a.expand(b + a.shape[-2:]), t.expand(b + (ns,)),
+            sd.expand(b + (ns,)), n.expand(b + n.shape[-2:]), n[..., 0, :].expand(b + (ns + 1,)), stop,
+            torch.as_tensor(object_distance, dtype=torch.float64).expand(b),
+            torch.as_tensor(entrance_pupil_radius, dtype=torch.float64).expand(b), lam, ww / ww.sum(),
+        )
+
+
+# ----------------------------------------------------------------------------- paraxial (y–nu)
+class ParaxialData(NamedTuple):
+    """First-order data the tracer needs (``[*b]`` float64, primary wavelength; positions from vertex 1).
+
+    entrance_pupil_z, entrance_pupil_radius, exit_pupil_z, stop_radius (paraxial marginal height
+    at the stop), gaussian_image_z (paraxial focus), image_height_factor g (ideal image height per
+    unit object-space chief slope at infinity, or the magnification m for a finite object),
+    infinite (bool: object at infinity).
+    """
+
+    entrance_pupil_z: Tensor
+    entrance_pupil_radius: Tensor
+    exit_pupil_z: Tensor
+    stop_radius: Tensor
+    gaussian_image_z: Tensor
+    image_height_factor: Tensor
+    infinite: Tensor
+
+
+def _ynu(y: Tensor, nu: Tensor, c: Tensor, t: Tensor, n: Tensor, upto: int | None = None) -> tuple[Tensor, Tensor]:
+    """Paraxial y–nu trace from the first vertex plane: refraction nu′ = nu − y c (n′ − n), transfer
+    y ← y + t nu′/n′ (Welford eq. 2.11). Returns (y, nu) at surface ``upto`` (before refracting) or,
+    with ``upto=None``, after the last surface at its vertex plane."""
+    ns = c.shape[-1]
+    last = ns if upto is None else upto
+    for i in range(last):
+        nu = nu - y * c[..., i] * (n[..., i + 1] - n[..., i])
+        if i < last - 1 or upto is not None:
+            y = y + t[..., i] * nu / n[..., i + 1]
+    return y, nu
+
+
+def system_paraxial(system: RaySystem) -> ParaxialData:
+    """Entrance/exit pupils, stop radius, paraxial focus and the field scale, by y–nu traces.
+
+    Two rays from the first vertex plane, A = (y 1, nu 0) and B = (y 0, nu 1), reach the stop at
+    heights y_A, y_B; the chief ray (through the stop centre) then crosses the axis in object
+    space at z_ep = n₀ y_B / y_A (Welford §2.4). The exit pupil is where that chief ray crosses the
+    axis in image space.
+    """
+    c, t, n = system.curvature, system.thickness, system.primary_index
+    one, zero = torch.ones_like(c[..., 0]), torch.zeros_like(c[..., 0])
+    s = system.stop
+    ya, _ = _ynu(one, zero, c, t, n, upto=s)
+    yb, _ = _ynu(zero, one, c, t, n, upto=s)
+    n0 = n[..., 0]
+    z_ep = n0 * yb / ya
+    d = system.object_distance
+    infinite = torch.isinf(d)
+    d_f = torch.where(infinite, torch.ones_like(d), d)
+    R = system.entrance_pupil_radius
+    z_last = system.vertex_z[..., -1]
+    # chief ray with unit object-space slope (infinite object) or from unit object height (finite)
+    u_c = torch.where(infinite, one, -1.0 / (z_ep + d_f))
+    y0_c = -u_c * z_ep  # crosses z_ep at height 0
+    # marginal ray: parallel at height R (infinite) or from the axial object point through the EP rim
+    u_m = torch.where(infinite, zero, R / (z_ep + d_f))
+    y0_m = torch.where(infinite, R, u_m * d_f)
+    r_stop = y0_m * ya + n0 * u_m * yb
+    ym, num = _ynu(y0_m, n0 * u_m, c, t, n)
+    yc, nuc = _ynu(y0_c, n0 * u_c, c, t, n)
+    n_img = n[..., -1]
+    um, uc = num / n_img, nuc / n_img
+    tiny = torch.full_like(um, 1e-300)
+    z_gauss = z_last - ym / torch.where(um.abs() > 1e-300, um, tiny)
+    z_xp = z_last - yc / torch.where(uc.abs() > 1e-300, uc, tiny)
+    g = yc + uc * (z_gauss - z_last)  # chief height at the paraxial focus (per unit slope / height)
+    return ParaxialData(z_ep, R, z_xp, r_stop, z_gauss, g, infinite)
+
+
+# ----------------------------------------------------------------------------- the sequential trace
+class _Rays(NamedTuple):
+    x: Tensor
+    y: Tensor
+    z: Tensor
+    L: Tensor
+    M: Tensor
+    N: Tensor
+    opl: Tensor
+    reason: Tensor  # int8
+
+
+def _s(t: Tensor, i: int, nd: int) -> Tensor:
+    """Surface parameter i of ``[*b, N]`` viewed as ``[*b] + (1,)*nd`` to broadcast with rays."""
+    v = t[..., i]
+    return v.reshape(v.shape + (1,) * nd)
+
+
+def trace_through(
+    rays: _Rays, system: RaySystem, index: Tensor, first: int, last: int, *, clip: bool = True, nd: int = 2
+) -> _Rays:
+    """Trace rays (global frame) through surfaces ``first .. last-1``.
+
+    ``index [*b, W, N+1]`` is viewed to broadcast as ``[*b, W] + (1,)*(nd-1)`` with the ray tensors,
+    whose trailing ``nd`` dims are (W, rays...). A ray that fails keeps its first failure code and
+    is parked on the axis travelling along +z, so later surfaces see finite numbers.
+    """
+    x, y, z, L, M, N, opl, reason = rays
+    vz = system.vertex_z
+    asph = system.aspheric
+    pad = (1,) * (nd - 1)
+    for i in range(first, last):
+        c, k = _s(system.curvature, i, nd), _s(system.conic, i, nd)
+        a = asph[..., i, :].reshape(asph.shape[:-2] + (1,) * nd + asph.shape[-1:])
+        z0 = _s(vz, i, nd)
+        n1 = index[..., i].reshape(index.shape[:-1] + pad)
+        n2 = index[..., i + 1].reshape(index.shape[:-1] + pad)
+        hit = intersect(x, y, z - z0, L, M, N, c, k, a)
+        ok = hit.ok
+        # a ray must travel forward in its medium (t ≥ 0 except at the start plane)
+        u = hit.x * hit.x + hit.y * hit.y
+        code = torch.where(ok, torch.zeros_like(reason), torch.ones_like(reason))
+        if clip:
+            sd = _s(system.semi_diameter, i, nd)
+            inside = u <= sd * sd
+            code = torch.where(ok & ~inside, torch.full_like(reason, 2), code)
+            ok = ok & inside
+        slope, ok_s = sag_slope(u, c, k, a)
+        nx, ny, nz = surface_normal(hit.x, hit.y, slope)
+        L2, M2, N2, ok_r = refract(L, M, N, nx, ny, nz, n1, n2)
+        code = torch.where(ok & ~ok_r, torch.full_like(reason, 3), code)
+        ok = ok & ok_r
+        code = torch.where(ok & ~ok_s & (u > 0), torch.ones_like(reason), code)
+        reason = torch.where((reason == 0) & ~ok, code, reason)
+        alive = reason == 0
+        zero, one = torch.zeros_like(x), torch.ones_like(x)
+        opl = torch.where(alive, opl + n1 * hit.t, zero)
+        x, y = torch.where(alive, hit.x, zero), torch.where(alive, hit.y, zero)
+        z = torch.where(alive, hit.z + z0, z0 + zero)
+        L, M, N = torch.where(alive, L2, zero), torch.where(alive, M2, zero), torch.where(alive, N2, one)
+    return _Rays(x, y, z, L, M, N, opl, reason)
+
+
+def _to_plane(rays: _Rays, z_plane: Tensor, n: Tensor) -> _Rays:
+    """Transfer to the plane z = z_plane in a medium of index n; rays travelling backward fail."""
+    x, y, z, L, M, N, opl, reason = rays
+    fwd = N > 1e-12
+    t = (z_plane - z) / torch.where(fwd, N, torch.ones_like(N))
+    reason = torch.where((reason == 0) & ~fwd, torch.ones_like(reason), reason)
+    alive = reason == 0
+    zero = torch.zeros_like(x)
+    return _Rays(
+        torch.where(alive, x + t * L, zero), torch.where(alive, y + t * M, zero), z_plane + zero, L, M, N,
+        torch.where(alive, opl + n * t, zero), reason,
+    )
+
+
+# ----------------------------------------------------------------------------- ray aiming
+def _launch(
+    ax: Tensor, ay: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, nd: int
+) -> _Rays:
+    """Object-space rays crossing the entrance-pupil plane at (ax, ay).
+
+    Infinite object: direction ∝ (ox, oy, 1) (ox, oy the chief slopes), starting on the plane through
+    the axial entrance-pupil point normal to the beam (a plane wavefront, OPL 0). Finite object:
+    from the object point (ox, oy, −d) (OPL 0 there).
+    """
+    def v(t: Tensor) -> Tensor:
+        return t.reshape(t.shape + (1,) * nd)
+
+    inf = v(par.infinite)
+    zep = v(par.entrance_pupil_z)
+    d = v(torch.where(par.infinite, torch.ones_like(system.object_distance), system.object_distance))
+    # infinite: direction from slopes; finite: from the object point to the aim point
+    dx = torch.where(inf, ox, ax - ox)
+    dy = torch.where(inf, oy, ay - oy)
+    dz = torch.where(inf, torch.ones_like(zep), zep + d)
+    norm = torch.rsqrt(dx * dx + dy * dy + dz * dz)
+    L, M, N = dx * norm, dy * norm, dz * norm
+    # infinite: back-project (ax, ay, zep) onto the plane through (0, 0, zep) normal to the beam
+    s = -(ax * L + ay * M)
+    x = torch.where(inf, ax + s * L, ox)
+    y = torch.where(inf, ay + s * M, oy)
+    z = torch.where(inf, zep + s * N, -d + torch.zeros_like(ax))
+    shape = torch.broadcast_shapes(x.shape, L.shape)
+    zero = torch.zeros(shape, dtype=x.dtype, device=x.device)
+    return _Rays(x + zero, y + zero, z + zero, L + zero, M + zero, N + zero, zero,
+                 torch.zeros(shape, dtype=torch.int8, device=x.device))
+
+
+def _aim_real(
+    tx: Tensor, ty: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor,
+    nd: int, iters: int = 12,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Entrance-pupil crossings (ax, ay) whose rays meet the stop surface at the targets (tx, ty).
+
+    Newton's method with a forward-difference Jacobian (no autograd), from the paraxial aim; then
+    one Newton step with autograd and the Jacobian held fixed, which gives the implicit-function
+    gradient of the converged aim. Returns (ax, ay, ok, |det ∂a/∂t|).
+    """
+    s = system.stop
+    R = par.entrance_pupil_radius.reshape(par.entrance_pupil_radius.shape + (1,) * nd)
+    h = 1e-7 * R.detach().clamp_min(1e-6)
+
+    def stop_hit(ax: Tensor, ay: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        r = trace_through(_launch(ax, ay, ox, oy, par, system, nd), system, index, 0, s + 1, clip=False, nd=nd)
+        return r.x, r.y, r.reason == 0
+
+    with torch.no_grad():
+        rs = par.stop_radius.reshape(par.stop_radius.shape + (1,) * nd).detach().abs()
+        ax = tx.detach() * (R / rs).detach() + 0 * ox.detach()
+        ay = ty.detach() * (R / rs).detach() + 0 * oy.detach()
+        for _ in range(iters):
+            sx, sy, ok0 = stop_hit(ax, ay)
+            sx1, sy1, ok1 = stop_hit(ax + h, ay)
+            sx2, sy2, ok2 = stop_hit(ax, ay + h)
+            j11, j21 = (sx1 - sx) / h, (sy1 - sy) / h
+            j12, j22 = (sx2 - sx) / h, (sy2 - sy) / h
+            det = j11 * j22 - j12 * j21
+            good = ok0 & ok1 & ok2 & (det.abs() > 1e-12)
+            det_s = torch.where(good, det, torch.ones_like(det))
+            rx, ry = sx - tx.detach(), sy - ty.detach()
+            dax = torch.where(good, (j22 * rx - j12 * ry) / det_s, torch.zeros_like(rx))
+            day = torch.where(good, (-j21 * rx + j11 * ry) / det_s, torch.zeros_like(ry))
+            ax, ay = ax - dax, ay - day
+            if bool((torch.maximum(dax.abs(), day.abs()) < 1e-14 * R).all()):
+                break
+        sx, sy, ok0 = stop_hit(ax, ay)
+        err = torch.maximum((sx - tx).abs(), (sy - ty).abs())
+        # the Jacobian at the solution by central differences (its determinant weights the ray)
+        hc = 1e-4 * h / 1e-7
+        xp, yp, okp = stop_hit(ax + hc, ay)
+        xm, ym, okm = stop_hit(ax - hc, ay)
+        xq, yq, okq = stop_hit(ax, ay + hc)
+        xr, yr, okr = stop_hit(ax, ay - hc)
+        j11, j21 = (xp - xm) / (2 * hc), (yp - ym) / (2 * hc)
+        j12, j22 = (xq - xr) / (2 * hc), (yq - yr) / (2 * hc)
+        det = j11 * j22 - j12 * j21
+        conv = ok0 & okp & okm & okq & okr & (det.abs() > 1e-12) & (err < 1e-8 * rs.clamp_min(1e-6))
+        det_s = torch.where(conv, det, torch.ones_like(det))
+        J = (j11, j12, j21, j22, det_s)
+    if torch.is_grad_enabled():
+        sx, sy, _ = stop_hit(ax, ay)
+        j11, j12, j21, j22, det_s = J
+        rx, ry = sx - tx, sy - ty
+        ax = ax - torch.where(conv, (j22 * rx - j12 * ry) / det_s, torch.zeros_like(rx))
+        ay = ay - torch.where(conv, (-j21 * rx + j11 * ry) / det_s, torch.zeros_like(ry))
+    jac = torch.where(conv, 1.0 / det_s.abs(), torch.zeros_like(det_s))
+    return ax, ay, conv, jac
+
+
+#: Above this many pupil rays per field point, real aiming Newton-aims a control set and maps the rest.
+FAST_AIM_MIN_RAYS = 256
+_MAP_DEGREE = 5
+
+
+def _monomials(u: Tensor, v: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor]:
+    """u^i v^j (i + j ≤ degree) ``[..., T]`` and their u- and v-derivatives."""
+    cols, du, dv = [], [], []
+    zero = torch.zeros_like(u)
+    for d in range(degree + 1):
+        for j in range(d + 1):
+            i = d - j
+            cols.append(u**i * v**j)
+            du.append(i * u ** max(i - 1, 0) * v**j if i > 0 else zero)
+            dv.append(j * u**i * v ** max(j - 1, 0) if j > 0 else zero)
+    return torch.stack(cols, -1), torch.stack(du, -1), torch.stack(dv, -1)
+
+
+def _aim_real_mapped(
+    PX: Tensor, PY: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor, nd: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+    """Real aiming for a dense pupil: Newton-aim a control set (chief + 4 rings × 12), fit the map
+    stop → entrance pupil by a degree-5 polynomial per field point and wavelength, evaluate it at all
+    pupil points and refine with Newton steps that use the fitted map's Jacobian (one partial trace
+    each) until the stop residual is below 1e-9·r_stop. Weights |det ∂a/∂t| from the fitted map
+    (relative accuracy ~ the fit's, 1e-6 on smooth pupils). Returns None if a control ray fails
+    (the caller then aims every ray exactly)."""
+    s = system.stop
+    rs = par.stop_radius.abs().reshape(par.stop_radius.shape + (1,) * nd)
+    rings = torch.tensor([0.35, 0.65, 0.88, 1.0], dtype=torch.float64)
+    ang = torch.arange(12, dtype=torch.float64) * (2 * math.pi / 12)
+    cu = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.cos(ang)).reshape(-1)))
+    cv = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.sin(ang)).reshape(-1)))
+    with torch.no_grad():
+        cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd)
+        if not bool(cok.all()):
+            return None
+        V, _, _ = _monomials(cu, cv, _MAP_DEGREE)
+        pinv = torch.linalg.pinv(V)  # [T, n_control]
+        coef_x, coef_y = cax @ pinv.T, cay @ pinv.T  # [..., T]
+        Va, Vu, Vv = _monomials(PX, PY, _MAP_DEGREE)
+        ax, ay = coef_x @ Va.T, coef_y @ Va.T
+        axu, axv, ayu, ayv = coef_x @ Vu.T, coef_x @ Vv.T, coef_y @ Vu.T, coef_y @ Vv.T
+        det = axu * ayv - axv * ayu
+        good = det.abs() > 1e-12
+        det_s = torch.where(good, det, torch.ones_like(det))
+    tx, ty = rs * PX, rs * PY
+
+    def stop_hit(ax: Tensor, ay: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        r = trace_through(_launch(ax, ay, ox, oy, par, system, nd), system, index, 0, s + 1, clip=False, nd=nd)
+        return r.x, r.y, r.reason == 0
+
+    def step(ax: Tensor, ay: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        sx, sy, ok = stop_hit(ax, ay)
+        rx, ry = (sx - tx) / rs, (sy - ty) / rs  # residual in normalised stop units
+        dax = torch.where(ok & good, axu * rx + axv * ry, torch.zeros_like(rx))
+        day = torch.where(ok & good, ayu * rx + ayv * ry, torch.zeros_like(ry))
+        return ax - dax, ay - day, ok, torch.maximum(rx.abs(), ry.abs())
+
+    with torch.no_grad():
+        for _ in range(6):
+            ax, ay, ok, err = step(ax, ay)
+            if bool((err[ok] < 1e-10).all()):
+                break
+        _, _, ok, err = step(ax, ay)
+        conv = ok & good & (err < 1e-9)
+    if torch.is_grad_enabled():
+        # one step with autograd (Jacobian from the fit, held fixed): the implicit-function gradient
+        # to the fit's accuracy; exact gradients need the per-ray path (fewer rays, or the plain trace)
+        ax, ay, _, _ = step(ax.detach(), ay.detach())
+    jac = torch.where(conv, det_s.abs(), torch.zeros_like(det_s))
+    return ax, ay, conv, jac
+
+
+# ----------------------------------------------------------------------------- public trace
+class RayTrace(NamedTuple):
+    """Result of :func:`trace_rays`; shapes ``[*batch, W, R]`` unless stated (batch = lens ⊗ field).
+
+    x, y : sensor-plane arrival points (mm; 0 for dropped rays).
+    valid : bool, the ray arrived.
+    weight : pupil weight × aiming Jacobian × validity, normalised to sum 1 over the arrived rays
+        of each (batch, wavelength) (all 0 when none arrived).
+    L, M, N : image-space direction cosines.
+    opd : optical path difference (mm) on the exit-pupil reference sphere,
+        W = OPL(chief → sphere) − OPL(ray → sphere): positive where the wavefront is ahead of the
+        sphere (Welford's sign), so the transverse aberration is ε = −(R_ref/n′) ∂W/∂ξ.
+        The sphere is centred on the real chief ray's sensor point (per wavelength) and passes
+        through the real chief ray's crossing of the paraxial exit-pupil plane.
+    sphere_x, sphere_y, sphere_z : where each ray meets the reference sphere (mm).
+    pupil_l, pupil_m : direction cosines of the unit vector from the sphere point to the sphere's
+        centre (the reference direction of each pupil sample; the coordinates a Debye
+        diffraction integral uses, relative to the chief ray's: subtract ``chief_l, chief_m``).
+    pupil_x, pupil_y : ``[R]`` normalised pupil coordinates of the rays.
+    chief_x, chief_y : ``[*batch, W]`` real chief ray on the sensor; chief_valid ``[*batch, W]``;
+    chief_l, chief_m : ``[*batch, W]`` its image-space direction cosines.
+    reference_radius : ``[*batch, W]`` signed radius (negative: sphere centre after the pupil, the
+        usual case).
+    paraxial_x, paraxial_y : ``[*batch]`` the paraxial chief ray's point on the sensor.
+    lost : ``[*batch, W]`` fraction of the pupil weight dropped.
+    reason : int8 ``[*batch, W, R]`` (see :data:`REASONS`).
+    image_index : ``[*batch, W]`` index of image space; wavelengths, wavelength_weights ``[W]``.
+    """
+
+    x: Tensor
+    y: Tensor
+    valid: Tensor
+    weight: Tensor
+    L: Tensor
+    M: Tensor
+    N: Tensor
+    opd: Tensor
+    sphere_x: Tensor
+    sphere_y: Tensor
+    sphere_z: Tensor
+    pupil_l: Tensor
+    pupil_m: Tensor
+    pupil_x: Tensor
+    pupil_y: Tensor
+    chief_x: Tensor
+    chief_y: Tensor
+    chief_valid: Tensor
+    chief_l: Tensor
+    chief_m: Tensor
+    reference_radius: Tensor
+    paraxial_x: Tensor
+    paraxial_y: Tensor
+    lost: Tensor
+    reason: Tensor
+    image_index: Tensor
+    wavelengths: Tensor
+    wavelength_weights: Tensor
+
+    def lost_counts(self) -> dict[str, int]:
+        """How many rays were dropped, by reason (all batch entries together)."""
+        return {REASONS[k]: int((self.reason == k).sum()) for k in (1, 2, 3, 4)}
+
+
+def pupil_grid(n_radial: int, n_angular: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Normalised pupil nodes ``(px, py, weight)`` ``[n_radial·n_angular]``: Gauss–Legendre rings in r
+    (weight r dr), equally spaced angles offset by half a step, odd rings staggered by half a step
+    (the quadrature of :func:`svblur.optics.trace.pupil_quadrature`, mirror- and transpose-symmetric
+    when ``n_angular`` is a multiple of 4)."""
+    nr = check_positive_int("n_radial", n_radial)
+    na = check_positive_int("n_angular", n_angular)
+    xi, wi = np.polynomial.legendre.leggauss(nr)
+    r = torch.as_tensor((xi + 1.0) / 2.0, dtype=torch.float64)
+    w = torch.as_tensor(wi, dtype=torch.float64) * r
+    w = w / w.sum()
+    k = torch.arange(na, dtype=torch.float64)[None, :] + 0.5 + 0.5 * (torch.arange(nr)[:, None] % 2).to(torch.float64)
+    phi = k * (2.0 * math.pi / na)
+    return ((r[:, None] * torch.cos(phi)).reshape(-1), (r[:, None] * torch.sin(phi)).reshape(-1),
+            (w[:, None] / na).expand(nr, na).reshape(-1))
+
+
+def ray_system(lens: object, wavelengths: object | None = None) -> RaySystem:
+    """A :class:`RaySystem` from a :class:`svblur.Prescription` (or return a RaySystem as is).
+
+    ``wavelengths`` (mm) overrides the prescription's spectrum (equal weights unless a RaySystem
+    is given). The primary wavelength of a prescription is its ``wavelength``.
+
+    Raises
+    ------
+    TypeError
+        ``lens`` is neither.
+    """
+    if isinstance(lens, RaySystem):
+        if wavelengths is None:
+            return lens
+        raise ValueError("wavelengths= cannot re-evaluate the indices of a RaySystem; build it with them")
+    if not hasattr(lens, "tensors") or not hasattr(lens, "paraxial"):
+        raise TypeError(f"lens must be a svblur.Prescription or a RaySystem, got {type(lens).__name__}")
+    p: Any = lens
+    if wavelengths is None:
+        lam = getattr(p, "wavelengths", None)
+        ww = getattr(p, "wavelength_weights", None)
+        if lam is None:
+            lam, ww = (p.wavelength,), None
+    else:
+        lam = as_float64("wavelengths", wavelengths).reshape(-1).tolist()
+        ww = None
+    lam_t = torch.as_tensor(tuple(float(v) for v in lam), dtype=torch.float64)
+    ww_t = torch.full_like(lam_t, 1.0) if ww is None else torch.as_tensor(tuple(float(v) for v in ww), dtype=torch.float64)
+    st = p.tensors(lam_t)
+    prim = p.tensors(torch.as_tensor((float(p.wavelength),), dtype=torch.float64))
+    epr = _entrance_pupil_radius(p, prim)
+    return RaySystem(
+        st.curvature, st.conic, st.aspheric, st.thickness, st.semi_diameter, st.index, prim.index[..., 0, :],
+        int(st.stop), torch.as_tensor(st.object_distance, dtype=torch.float64), epr, lam_t, ww_t / ww_t.sum(),
+    )
+
+
+def _entrance_pupil_radius(p: Any, prim: Any) -> Tensor:
+    """R_ep of a prescription at its primary wavelength, from its own paraxial data (which reads
+    the entrance-pupil diameter, F-number or stop semi-diameter it was given)."""
+    r = p.paraxial().entrance_pupil.radius
+    return torch.as_tensor(r, dtype=torch.float64).expand(prim.curvature.shape[:-1])
+
+
+def field_from_angle(lens: object, angle_deg: object, azimuth_deg: object = 90.0) -> tuple[Tensor, Tensor]:
+    """Ideal image point ``(x, y)`` (mm) of an object at infinity at field angle θ (degrees):
+    ``g·tan θ·(cos φ, sin φ)`` with g the paraxial image height per unit slope (efl in air) and φ the
+    azimuth (default 90°: along +y).
+
+    Raises ValueError for a finite object distance or |θ| ≥ 90°."""
+    sysm = ray_system(lens)
+    par = system_paraxial(sysm)
+    if not bool(par.infinite.all()):
+        raise ValueError("field_from_angle needs an object at infinity; use field_from_object_height")
+    th = as_float64("angle_deg", angle_deg)
+    if bool((th.abs() >= 90).any()):
+        raise ValueError(f"angle_deg must lie in (-90, 90), got {th}")
+    ph = torch.deg2rad(as_float64("azimuth_deg", azimuth_deg))
+    h = par.image_height_factor * torch.tan(torch.deg2rad(th))
+    return h * torch.cos(ph), h * torch.sin(ph)
+
+
+def field_from_object_height(lens: object, x_obj: object, y_obj: object) -> tuple[Tensor, Tensor]:
+    """Ideal image point ``m·(x_obj, y_obj)`` of an object point at the object distance (m the
+    paraxial magnification). Raises ValueError for an object at infinity."""
+    par = system_paraxial(ray_system(lens))
+    if bool(par.infinite.any()):
+        raise ValueError("field_from_object_height needs a finite object distance; use field_from_angle")
+    m = par.image_height_factor
+    return m * as_float64("x_obj", x_obj), m * as_float64("y_obj", y_obj)
+
+
+def _field_to_object(
+    x: Tensor, y: Tensor, par: ParaxialData, system: RaySystem, plane: str
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Object coordinates (chief slopes or object point) of ideal image points, and the paraxial sensor point."""
+    ratio = (system.image_z - par.exit_pupil_z) / (par.gaussian_image_z - par.exit_pupil_z)
+    if plane == "sensor":
+        x, y = x / ratio, y / ratio
+    g = par.image_height_factor
+    return x / g, y / g, ratio * x, ratio * y
+
+
+def trace_rays(
+    lens: object,
+    x: object = 0.0,
+    y: object = 0.0,
+    *,
+    ray_aiming: str = "real",
+    plane: str = "focused",
+    pupil: tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor] | None = None,
+    n_radial: int = 12,
+    n_angular: int = 24,
+    wavelengths: object | None = None,
+    clip: bool = True,
+) -> RayTrace:
+    """Trace a pupil full of exact real rays from field points to the sensor.
+
+    Parameters
+    ----------
+    lens : Prescription or RaySystem
+    x, y : float or Tensor
+        Field points named by their ideal image point (mm; see the module notes); broadcast with
+        the lens batch.
+    ray_aiming : {"real", "paraxial"}
+        ``"real"`` (default): rays aimed through the real stop (Newton-iterated); ``"paraxial"``:
+        through the paraxial entrance pupil (Zemax with ray aiming off).
+    plane : {"focused", "sensor"}
+        ``(x, y)`` on the Gaussian image plane, or the paraxial chief ray's sensor point.
+    pupil : (px, py) or (px, py, weight), optional
+        Normalised pupil coordinates ``[R]`` (unit disc); default :func:`pupil_grid`
+        (n_radial × n_angular, Gauss–Legendre in r).
+    wavelengths : optional
+        Wavelengths (mm) overriding the prescription's spectrum.
+    clip : bool
+        Apply the semi-diameters (vignetting). False traces the unclipped beam.
+
+    Returns
+    -------
+    RayTrace
+        Spots, validity, weights, image-space directions, OPD on the exit-pupil reference sphere
+        (Welford's sign; see :class:`RayTrace`), the real chief ray, lost fraction and reasons.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Bad lens, a field point that does not broadcast, an unknown ``ray_aiming`` or ``plane``,
+        pupil points outside the unit disc.
+
+    Notes
+    -----
+    OPD: with the image-space ray P + tD, the reference sphere |Q − I| = |E − I| (I the real chief
+    ray's sensor point, E its crossing of the paraxial exit-pupil plane) is met at
+    t = −b + σ√(b² − q), b = (P − I)·D, q = |P − I|² − R², σ the side of the pupil (Welford §5.3);
+    W = OPL_chief(E) − (OPL(P) + n′t).
+    """
+    check_choice("ray_aiming", ray_aiming, RAY_AIMINGS)
+    check_choice("plane", plane, ("focused", "sensor"))
+    system = ray_system(lens, wavelengths)
+    par = system_paraxial(system)
+    xt, yt = as_float64("x", x), as_float64("y", y)
+    try:
+        batch = torch.broadcast_shapes(system.batch_shape, xt.shape, yt.shape)
+    except RuntimeError as err:
+        raise ValueError(f"x {tuple(xt.shape)}, y {tuple(yt.shape)} and the lens batch "
+                         f"{tuple(system.batch_shape)} must broadcast") from err
+    if pupil is None:
+        px, py, pw = pupil_grid(n_radial, n_angular)
+    else:
+        px, py = as_float64("pupil[0]", pupil[0]).reshape(-1), as_float64("pupil[1]", pupil[1]).reshape(-1)
+        pw = (torch.full_like(px, 1.0 / px.numel()) if len(pupil) == 2
+              else as_float64("pupil[2]", pupil[2]).reshape(-1))
+        if px.shape != py.shape or pw.shape != px.shape:
+            raise ValueError("pupil coordinates and weights must have the same length")
+        if bool((px * px + py * py > 1 + 1e-12).any()):
+            raise ValueError("pupil coordinates must lie in the unit disc")
+    # chief ray first, then the pupil
+    PX = torch.cat((torch.zeros(1, dtype=torch.float64), px))
+    PY = torch.cat((torch.zeros(1, dtype=torch.float64), py))
+    ox, oy, parx, pary = _field_to_object(xt, yt, par, system, plane)
+
+    def v(t: Tensor) -> Tensor:  # [*b or batch] -> [..., 1(W), 1(R)]
+        return t.reshape(t.shape + (1, 1))
+
+    index = system.index
+    nd = 2
+    OX, OY = v(ox), v(oy)
+    if ray_aiming == "paraxial":
+        ax, ay = v(par.entrance_pupil_radius) * PX, v(par.entrance_pupil_radius) * PY
+        aim_ok = torch.ones((), dtype=torch.bool)
+        jac = torch.ones((), dtype=torch.float64)
+    else:
+        rs = v(par.stop_radius.abs())
+        mapped = None
+        if PX.numel() > FAST_AIM_MIN_RAYS:
+            mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd)
+        if mapped is None:
+            mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd)
+        ax, ay, aim_ok, jac = mapped
+    rays = _launch(ax, ay, OX, OY, par, system, nd)
+    shape = batch + (system.wavelengths.numel(), PX.numel())
+    rays = _Rays(*(t.expand(shape) for t in rays))
+    rays = rays._replace(reason=torch.where(aim_ok.expand(shape), rays.reason, torch.full_like(rays.reason, 4)))
+    rays = trace_through(rays, system, index, 0, system.n_surfaces, clip=clip, nd=nd)
+    n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
+    rays = _to_plane(rays, v(system.image_z), n_img)
+    return _assemble(rays, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+
+
+def _assemble(
+    rays: _Rays, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor, jac: Tensor,
+    n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+) -> RayTrace:
+    """Split off the chief ray, build the reference sphere and the OPD, normalise the weights."""
+    valid_all = rays.reason == 0
+    cx, cy, cz = rays.x[..., :1], rays.y[..., :1], rays.z[..., :1]
+    cL, cM, cN = rays.L[..., :1], rays.M[..., :1], rays.N[..., :1]
+    chief_ok = valid_all[..., :1]
+    zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
+    # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
+    tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, torch.ones_like(cN))
+    ex, ey, ez = cx + tE * cL, cy + tE * cM, cz + tE * cN
+    R2 = (ex - cx) ** 2 + (ey - cy) ** 2 + (ez - cz) ** 2
+    sigma = torch.where(tE < 0, -torch.ones_like(tE), torch.ones_like(tE))
+    opl_E = rays.opl[..., :1] + n_img * tE
+    sl = slice(1, None)
+    X, Y, Z = rays.x[..., sl], rays.y[..., sl], rays.z[..., sl]
+    L, M, N = rays.L[..., sl], rays.M[..., sl], rays.N[..., sl]
+    dx, dy, dz = X - cx, Y - cy, Z - cz
+    b = dx * L + dy * M + dz * N
+    q = dx * dx + dy * dy + dz * dz - R2
+    disc = b * b - q
+    valid = valid_all[..., sl] & chief_ok
+    ok_s = valid & (disc >= 0)
+    t = -b + sigma * torch.sqrt(torch.where(ok_s, disc, torch.ones_like(disc)))
+    t = torch.where(ok_s, t, torch.zeros_like(t))
+    sx, sy, sz = X + t * L, Y + t * M, Z + t * N
+    opd = torch.where(ok_s, opl_E - (rays.opl[..., sl] + n_img * t), torch.zeros_like(t))
+    rr = torch.sqrt(torch.where(ok_s, R2, torch.ones_like(R2)))
+    pl = torch.where(ok_s, (cx - sx) / rr * (-sigma), torch.zeros_like(t))
+    pm = torch.where(ok_s, (cy - sy) / rr * (-sigma), torch.zeros_like(t))
+    reason = rays.reason[..., sl]
+    reason = torch.where((reason == 0) & ~valid, torch.full_like(reason, 4), reason)
+    w0 = (pw * jac[..., sl] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
+    w = torch.where(valid, w0, torch.zeros_like(w0))
+    total0 = w0.sum(-1)
+    total = w.sum(-1, keepdim=True)
+    weight = w / torch.where(total > 0, total, torch.ones_like(total))
+    lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, torch.ones_like(total0))
+    z = torch.zeros_like(X)
+    return RayTrace(
+        torch.where(valid, X, z), torch.where(valid, Y, z), valid, weight, L, M, N, opd, sx, sy, sz, pl, pm,
+        PX[1:], PY[1:], cx[..., 0], cy[..., 0], chief_ok[..., 0], cL[..., 0], cM[..., 0],
+        (sigma * torch.sqrt(R2))[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
+    )
+
+
+class RayFan(NamedTuple):
+    """Transverse ray aberrations along a pupil section: pupil coordinate ``[R]`` and ε (mm) relative
+    to the real chief ray ``[*batch, W, R]`` (tangential: ε_y vs py; sagittal: ε_x vs px); valid mask."""
+
+    pupil: Tensor
+    ex: Tensor
+    ey: Tensor
+    valid: Tensor
+
+
+def ray_fan(lens: object, x: object = 0.0, y: object = 0.0, *, n: int = 21, section: str = "tangential",
+            **trace_kwargs: Any) -> RayFan:
+    """Ray fan: rays along the tangential (py) or sagittal (px) pupil diameter, ε relative to the chief ray."""
+    check_choice("section", section, ("tangential", "sagittal"))
+    n = check_positive_int("n", n, minimum=2)
+    s = torch.linspace(-1.0, 1.0, n, dtype=torch.float64)
+    zero = torch.zeros_like(s)
+    pupil = (zero, s) if section == "tangential" else (s, zero)
+    tr = trace_rays(lens, x, y, pupil=pupil, **trace_kwargs)
+    ex = torch.where(tr.valid, tr.x - tr.chief_x[..., None], torch.zeros_like(tr.x))
+    ey = torch.where(tr.valid, tr.y - tr.chief_y[..., None], torch.zeros_like(tr.y))
+    return RayFan(s, ex, ey, tr.valid)
+
+
+def chief_ray(lens: object, x: object = 0.0, y: object = 0.0, **trace_kwargs: Any) -> tuple[Tensor, Tensor, Tensor]:
+    """Real chief ray's sensor point ``(cx, cy)`` ``[*batch, W]`` and its validity."""
+    zero = torch.zeros(1, dtype=torch.float64)
+    tr = trace_rays(lens, x, y, pupil=(zero, zero), **trace_kwargs)
+    return tr.chief_x, tr.chief_y, tr.chief_valid
+
+
+def real_distortion(lens: object, x: object = 0.0, y: object = 0.0, **trace_kwargs: Any) -> Tensor:
+    """Relative real distortion (|real chief point| − |paraxial point|)/|paraxial point| ``[*batch, W]``
+    (0 on axis), the paraxial point on the sensor."""
+    zero = torch.zeros(1, dtype=torch.float64)
+    tr = trace_rays(lens, x, y, pupil=(zero, zero), **trace_kwargs)
+    hp = torch.sqrt(tr.paraxial_x**2 + tr.paraxial_y**2)[..., None]
+    hr = torch.sqrt(tr.chief_x**2 + tr.chief_y**2 + 1e-300)
+    return torch.where(hp > 0, (hr - hp) / torch.where(hp > 0, hp, torch.ones_like(hp)), torch.zeros_like(hr))

@@ -1,0 +1,65 @@
+"""Matrix DFT from a pupil grid straight onto pixel sub-samples (the chirp-z idea, as two products).
+
+For a pupil sampled at normalised coordinates ``u_i`` (a uniform grid on [−1, 1]) and output
+points ``o_a`` (sensor offsets in pixels), the far field
+
+    U(o_x, o_y) = Σ_{j,i} P[j, i] · exp(−2πi g (u_i o_x + u_j o_y))
+
+is separable in x and y, so with ``A[a, i] = exp(−2πi g u_i o_a)`` it is ``U = A P Aᵀ``: two
+matrix products of sizes ``m×n·n×n`` and ``m×n·n×m``, at any output spacing and offset, with no
+zero padding and no interpolation (Soummer et al., "Fast computation of Lyot-style coronagraph
+propagation", Opt. Express 15, 2007; the matrix Fourier transform). ``g`` is the dimensionless
+frequency scale ``f·p``: pupil frequency per unit u (cycles/mm) times the pixel pitch (mm).
+
+The result is periodic in o with period ``1/(|g| δu)`` pixels, ``δu`` the pupil step: the
+periodic copies of a PSF lie that far apart (Poisson summation), which is what the sampling
+plan of :mod:`svblur.psf.diffraction` sizes.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["dft_matrix", "matrix_dft", "pupil_coordinates", "subpixel_offsets"]
+
+
+def pupil_coordinates(n: int, *, dtype: torch.dtype = torch.float64, device: torch.device | None = None) -> Tensor:
+    """Cell centres ``u_i = −1 + (i + ½)·δu`` of an n-cell grid on [−1, 1], δu = 2/n."""
+    return (torch.arange(n, dtype=dtype, device=device) + 0.5) * (2.0 / n) - 1.0
+
+
+def subpixel_offsets(size: int, supersample: int, *, dtype: torch.dtype = torch.float64,
+                     device: torch.device | None = None) -> tuple[Tensor, Tensor]:
+    """Gauss–Legendre sub-samples of every pixel: offsets (px from the kernel centre) and weights.
+
+    Pixel ``j`` (offset ``j − size//2``) holds the s Gauss–Legendre nodes of [−½, ½] shifted to
+    it, pixel-major (``size·s`` values); the weights (s values, summing to 1) give the pixel
+    mean ``Σ_ab w_a w_b I(x_a, y_b)``, exact for polynomials of degree 2s − 1 in each axis, so a
+    band-limited intensity converges exponentially in s (the midpoint rule only as 1/s²).
+    """
+    xi, wi = np.polynomial.legendre.leggauss(supersample)
+    pix = torch.arange(size, dtype=dtype, device=device) - size // 2
+    sub = torch.as_tensor(xi / 2.0, dtype=dtype, device=device)
+    return (pix[:, None] + sub[None, :]).reshape(-1), torch.as_tensor(wi / 2.0, dtype=dtype, device=device)
+
+
+def dft_matrix(u: Tensor, offsets: Tensor, g: Tensor, dtype: torch.dtype) -> Tensor:
+    """``A[..., a, i] = exp(−2πi g u_i o_a)`` of shape ``g.shape + (m, n)`` in complex ``dtype``.
+
+    ``g`` (float64, any shape) is the frequency scale per batch element; the phase is formed in
+    float64 (it reaches hundreds of radians) and only then cast.
+    """
+    phase = (-2.0 * math.pi) * g[..., None, None] * offsets[:, None] * u[None, :]
+    real = torch.float32 if dtype == torch.complex64 else torch.float64
+    return torch.polar(torch.ones((), dtype=real, device=u.device).expand(phase.shape), phase.to(real))
+
+
+def matrix_dft(pupil: Tensor, a: Tensor) -> Tensor:
+    """``U = A P Aᵀ`` batched: pupil ``[..., n, n]`` (rows y, columns x), ``A`` ``[..., m, n]``.
+
+    One batched product for the whole batch (broadcasting ``A`` over kernels that share it).
+    """
+    return torch.matmul(torch.matmul(a, pupil), a.transpose(-1, -2))

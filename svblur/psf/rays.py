@@ -1,0 +1,176 @@
+"""Ray kernels: traced rays splatted onto the pixel grid (full geometric fidelity of the model).
+
+``splat_points`` is the one splatting rule of svblur: each point deposits its weight
+bilinearly on an s-times finer grid (a tent of width h = 1/s), and the fine grid is summed per
+pixel (the pixel box). :func:`rasterize_spots` (one kernel per spot diagram) and
+:func:`svblur.field.traced_blur` (rays of every source pixel landing in the image) both use it.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .._checks import _show, check_finite, check_positive_int
+from ..optics.lens import Lens
+from ..optics.trace import pupil_quadrature, ray_map
+from ._pixel import check_size
+
+__all__ = ["rasterize_spots", "ray_kernels", "splat_points", "fine_to_pixels"]
+
+#: Sub-pixel factor of the splatting grid when none is given.
+DEFAULT_RAY_SUPERSAMPLE = 4
+#: Rays alive at once when tracing kernels (chunked over kernels beyond this).
+_RAYS_PER_CHUNK = 4 << 20
+
+
+def splat_points(fine: Tensor, col: Tensor, row: Tensor, weight: Tensor, supersample: int, width: int) -> Tensor:
+    """Add weighted points bilinearly to ``fine`` ``[M, (height·s)·(width·s)]`` (flat, in place).
+
+    ``col``, ``row`` are pixel coordinates (pixel k has its centre at k), broadcast with
+    ``weight`` to ``[M, ...]``. On the fine grid, fine pixel k has its centre at
+    ``(k + 0.5)/s − 0.5`` px, so a point at pixel coordinate u has the continuous fine index
+    ``(u + 0.5)·s − 0.5``; its weight goes to the four nearest fine pixels (bilinear), and
+    corners outside the grid are dropped. Returns ``fine``.
+    """
+    s = supersample
+    m = fine.shape[0]
+    wf = width * s
+    hf = fine.shape[1] // wf
+    shape = torch.broadcast_shapes(col.shape, row.shape, weight.shape)
+    fx = ((col + 0.5) * s - 0.5).expand(shape).reshape(m, -1)
+    fy = ((row + 0.5) * s - 0.5).expand(shape).reshape(m, -1)
+    wt = weight.expand(shape).reshape(m, -1)
+    x0, y0 = torch.floor(fx), torch.floor(fy)
+    tx, ty = fx - x0, fy - y0
+    ix0, iy0 = x0.to(torch.int64), y0.to(torch.int64)
+    zero = torch.zeros((), dtype=fine.dtype, device=fine.device)
+    for ox, oy, share in ((0, 0, (1 - tx) * (1 - ty)), (1, 0, tx * (1 - ty)), (0, 1, (1 - tx) * ty), (1, 1, tx * ty)):
+        ix, iy = ix0 + ox, iy0 + oy
+        inside = (ix >= 0) & (ix < wf) & (iy >= 0) & (iy < hf)
+        flat = iy.clamp(0, hf - 1) * wf + ix.clamp(0, wf - 1)
+        fine.scatter_add_(1, flat, torch.where(inside, share * wt, zero))
+    return fine
+
+
+def fine_to_pixels(fine: Tensor, height: int, width: int, supersample: int) -> Tensor:
+    """Sum the flat fine grid ``[M, (height·s)·(width·s)]`` per pixel: ``[M, height, width]``."""
+    s = supersample
+    return fine.reshape(fine.shape[0], height, s, width, s).sum(dim=(2, 4))
+
+
+def rasterize_spots(
+    x: Tensor, y: Tensor, weight: Tensor, size: int, *, supersample: int | None = None
+) -> Tensor:
+    """Splat weighted rays onto a K×K pixel grid (bilinear on an s×s sub-grid, then pixel sums).
+
+    Parameters
+    ----------
+    x, y : ``[..., N]``
+        Ray positions in pixels, as offsets from the kernel's centre pixel.
+    weight : ``[..., N]``
+        Non-negative ray weights.
+    size : int
+    supersample : int, optional
+        Sub-pixel factor s (default 4). The kernel is the spot density convolved with a
+        tent of width h = 1/s and the pixel box: its covariance is Σ + (h²/6 + 1/12) I.
+
+    Returns
+    -------
+    Tensor ``[..., K, K]`` summing to 1. Rays outside the support are dropped; a kernel whose
+    rays all miss becomes a delta at the support pixel nearest the weighted centroid.
+
+    Raises
+    ------
+    TypeError
+        Non-floating ``x``, ``y`` or ``weight``, or a non-integer ``size``/``supersample``.
+    ValueError
+        Non-finite values, negative weights, or shapes that do not broadcast.
+    """
+    size = check_size(size)
+    s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_positive_int("supersample", supersample)
+    for name, t in (("x", x), ("y", y), ("weight", weight)):
+        if not isinstance(t, Tensor) or not t.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor")
+        check_finite(name, t)
+    if bool((weight < 0).any()):
+        raise ValueError(f"weight must be non-negative, got {_show(weight.min())}")
+    try:
+        shape = torch.broadcast_shapes(x.shape, y.shape, weight.shape)
+    except RuntimeError as err:
+        raise ValueError(
+            f"x {tuple(x.shape)}, y {tuple(y.shape)} and weight {tuple(weight.shape)} must broadcast") from err
+    batch, n = shape[:-1], shape[-1]
+    dtype = torch.promote_types(torch.promote_types(x.dtype, y.dtype), weight.dtype)
+    X = x.to(dtype).expand(shape).reshape(-1, n)
+    Y = y.to(dtype).expand(shape).reshape(-1, n)
+    Wt = weight.to(dtype).expand(shape).reshape(-1, n)
+    nb = X.shape[0]
+    half = size // 2
+    fine = torch.zeros(nb, size * s * size * s, dtype=dtype, device=X.device)
+    k = fine_to_pixels(splat_points(fine, X + half, Y + half, Wt, s, size), size, size, s)
+    total = k.sum(dim=(1, 2), keepdim=True)
+    empty = total[:, 0, 0] <= 0
+    if bool(empty.any()):
+        wsum = Wt.sum(-1).clamp_min(1e-300)
+        cx = ((Wt * X).sum(-1) / wsum).round().clamp(-half, size - 1 - half).to(torch.int64) + half
+        cy = ((Wt * Y).sum(-1) / wsum).round().clamp(-half, size - 1 - half).to(torch.int64) + half
+        delta = torch.zeros(nb, size, size, dtype=dtype, device=X.device)
+        delta[torch.arange(nb, device=X.device), cy, cx] = 1.0
+        k = torch.where(empty[:, None, None], delta, k)
+        total = torch.where(empty[:, None, None], torch.ones_like(total), total)
+    return (k / total).reshape(batch + (size, size))
+
+
+def ray_quadrature_size(spread_px: float, n_radial: int | None, n_angular: int | None) -> tuple[int, int]:
+    """Pupil quadrature ``(n_radial, n_angular)`` for a spot of RMS radius ``spread_px`` (px).
+
+    Default: about 0.5 px between rays on the 2.5σ ring, ``n_angular`` in [32, 256] and a
+    multiple of 4 (so mirrored field points give mirrored kernels exactly), ``n_radial`` =
+    max(n_angular/2, 8). Given values are validated and kept.
+    """
+    if n_angular is None:
+        na = int(min(max(math.ceil(2 * math.pi * 2.5 * spread_px / 0.5), 32), 256))
+        na = 4 * math.ceil(na / 4)
+    else:
+        na = check_positive_int("n_angular", n_angular)
+    nr = max(na // 2, 8) if n_radial is None else check_positive_int("n_radial", n_radial)
+    return nr, na
+
+
+def ray_kernels(
+    lens: Lens,
+    x: Tensor,
+    y: Tensor,
+    center_x: Tensor,
+    center_y: Tensor,
+    pixel_pitch: Tensor,
+    batch: torch.Size,
+    size: int,
+    *,
+    plane: str,
+    spread_px: float,
+    supersample: int | None,
+    n_radial: int | None,
+    n_angular: int | None,
+) -> Tensor:
+    """Traced kernels ``batch + (K, K)``: the pupil quadrature traced through the ray map and splatted.
+
+    ``x``, ``y`` (mm, on ``plane``), the kernel centres and the pitch broadcast with
+    ``lens.batch_shape`` to ``batch``. Chunked over kernels so at most ~4M rays are alive.
+    """
+    nr, na = ray_quadrature_size(spread_px, n_radial, n_angular)
+    flat_lens = lens.expand(batch).reshape(-1)
+    X, Y, CX, CY, P = (t.expand(batch).reshape(-1) for t in (x, y, center_x, center_y, pixel_pitch))
+    chunk = max(1, _RAYS_PER_CHUNK // (nr * na))
+    out = []
+    for i in range(0, X.shape[0], chunk):
+        sl = slice(i, i + chunk)
+        sub = flat_lens[sl]
+        px, py, w = pupil_quadrature(sub.aperture_radius, nr, na, stagger=True)
+        sx, sy = ray_map(sub, X[sl], Y[sl], px, py, plane=plane)
+        pc = P[sl][:, None]
+        out.append(rasterize_spots((sx - CX[sl][:, None]) / pc, (sy - CY[sl][:, None]) / pc, w, size,
+                                   supersample=supersample))
+    return torch.cat(out, 0).reshape(batch + (size, size))

@@ -1,0 +1,288 @@
+"""Wave-optics PSFs of a prescription: the real exit pupil from exact rays, on a grid of directions.
+
+The pupil function of a real lens is sampled where the diffraction integral is uniform: in the
+image-space direction cosines (l, m) of the rays converging on the reference sphere, the Debye
+integral (Born & Wolf §8.8.1; Goodman §6.1)
+
+    U(o) ∝ ∬ A(l, m) exp(i k W(l, m)) exp(i k n′ (l o_x + m o_y)) dl dm
+
+is a plain Fourier transform, while on the entrance-pupil grid it is not (off axis the map from
+entrance-pupil coordinates to (l, m) is nonlinear: 19 % on the Table 2 singlet at 10°). So:
+
+1. a coarse exact trace (:func:`svblur.lenses.raytrace.trace_rays`, either ray aiming) gives the
+   real pupil's extent in (l, m) around the real chief ray and a least-squares polynomial
+   (degree 5) of the inverse map (l, m) → entrance-pupil point p;
+2. the uniform n×n grid of directions ``(l, m) = c + a·u`` (c the extent's centre, a its
+   half-width; the centre offset only multiplies U by a phase, so the chief-ray tilt is gone
+   before the transform) is mapped back to p and traced exactly there;
+3. each sample gets the traced OPD ``W`` (RAYS' sign; its ray error is ε = (1/n′) ∂W/∂(l, m) with
+   (l, m) relative to the chief ray, verified in the tests), corrected to the exact grid
+   direction with its own ray error (first order: ``W += n′ ε·δ(l, m)``), the
+   amplitude ``√(I_p |∂p/∂(l, m)|)`` (energy conservation; I_p the aiming Jacobian, 0 where the
+   ray is vignetted or lost) and a grey edge where the grid cell straddles the entrance-pupil rim;
+4. :func:`svblur.psf.diffraction.pupil_kernel` transforms it onto the pixels, wavelength by
+   wavelength, about the reference sphere's centre (the real chief ray's sensor point) shifted to
+   the kernel centre; the spectrum is integrated in intensity, each wavelength weighted by its
+   weight times the light the lens passes at it.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .._checks import Number, as_float64, check_choice, check_finite, check_positive_int, check_range
+from ..lenses.raytrace import RaySystem, ray_system, trace_rays
+from ._czt import pupil_coordinates
+from .diffraction import DiffractionInfo, Pupil, pupil_kernel
+
+__all__ = ["prescription_diffraction_kernel", "prescription_pupils", "FIT_DEGREE"]
+
+#: Degree of the least-squares polynomial of the inverse direction map (l, m) → p.
+FIT_DEGREE = 5
+
+
+def _spectral_system(lens: object, wavelength: Number | Tensor | None, spectrum: Any) -> RaySystem:
+    if wavelength is not None and spectrum is not None:
+        raise ValueError("give wavelength= or spectrum=, not both")
+    if isinstance(lens, RaySystem):
+        if wavelength is None and spectrum is None:
+            return lens
+        raise ValueError("wavelength/spectrum need a Prescription (a RaySystem has fixed indices)")
+    if wavelength is not None:
+        lam = check_range("wavelength", as_float64("wavelength", wavelength).reshape(-1), low=0.0, low_inclusive=False)
+        return ray_system(lens, lam)
+    if spectrum is not None:
+        wl, ww = spectrum
+        lam = check_range("spectrum", as_float64("spectrum", wl).reshape(-1), low=0.0, low_inclusive=False)
+        w = check_range("spectrum", as_float64("spectrum", ww).reshape(-1), low=0.0)
+        if w.shape != lam.shape or not float(w.sum()) > 0:
+            raise ValueError("spectrum weights must match the wavelengths and have a positive sum")
+        return ray_system(lens, lam)._replace(wavelength_weights=w / w.sum())
+    return ray_system(lens)
+
+
+def _monomials(ux: Tensor, uy: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Monomials ux^i uy^j (i + j ≤ degree) ``[..., T]`` and their x and y derivatives."""
+    terms, dx, dy = [], [], []
+    zero = torch.zeros_like(ux)
+    for total in range(degree + 1):
+        for j in range(total + 1):
+            i = total - j
+            terms.append(ux**i * uy**j)
+            dx.append(i * ux ** (i - 1) * uy**j if i > 0 else zero)
+            dy.append(j * ux**i * uy ** (j - 1) if j > 0 else zero)
+    return torch.stack(terms, -1), torch.stack(dx, -1), torch.stack(dy, -1)
+
+
+def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
+    return system._replace(index=system.index[..., w:w + 1, :], wavelengths=system.wavelengths[w:w + 1],
+                           wavelength_weights=torch.ones(1, dtype=torch.float64))
+
+
+def prescription_pupils(
+    lens: object,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    *,
+    center: tuple[Number | Tensor, Number | Tensor] | None = None,
+    plane: str = "focused",
+    ray_aiming: str = "real",
+    wavelength: Number | Tensor | None = None,
+    spectrum: Any = None,
+) -> tuple[Callable[[int], Pupil], Pupil, Tensor, Tensor]:
+    """The sampled real exit pupils of a prescription at field points (module docstring, steps 1–3).
+
+    Returns ``(build, probe, wavelengths, weights)``: ``build(n)`` gives the :class:`Pupil` of
+    batch ``[*batch, W]`` on an n×n direction grid; ``probe`` the same at n = 2 (scale and reach
+    for the sampling plan); the wavelengths ``[W]`` (mm); the effective spectral weights
+    ``[*batch, W]`` (weight × transmitted fraction, normalised).
+    """
+    check_choice("plane", plane, ("focused", "sensor"))
+    check_choice("ray_aiming", ray_aiming, ("real", "paraxial"))
+    system = _spectral_system(lens, wavelength, spectrum)
+    if len(system.batch_shape) != 0:
+        raise ValueError(f"the diffraction model takes one prescription at a time, got a lens batch "
+                         f"{tuple(system.batch_shape)} (loop over the lenses)")
+    xt = check_finite("x", as_float64("x", x))
+    yt = check_finite("y", as_float64("y", y))
+    coarse = trace_rays(system, xt, yt, plane=plane, ray_aiming=ray_aiming, n_radial=8, n_angular=32)
+    batch = coarse.x.shape[:-2]
+    nw = system.wavelengths.numel()
+    if center is None:
+        cx, cy = coarse.paraxial_x.expand(batch), coarse.paraxial_y.expand(batch)
+    else:
+        if not isinstance(center, (tuple, list)) or len(center) != 2:
+            raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
+        cx = check_finite("center[0]", as_float64("center[0]", center[0])).expand(batch)
+        cy = check_finite("center[1]", as_float64("center[1]", center[1])).expand(batch)
+    valid = coarse.valid
+    if not bool(valid.any(-1).all()):
+        raise ValueError("no ray of the coarse trace reaches the sensor at some field point and wavelength")
+    big = torch.tensor(math.inf, dtype=torch.float64)
+    dl = coarse.pupil_l - coarse.chief_l[..., None]
+    dm = coarse.pupil_m - coarse.chief_m[..., None]
+    lo_l, hi_l = torch.where(valid, dl, big).amin(-1), torch.where(valid, dl, -big).amax(-1)
+    lo_m, hi_m = torch.where(valid, dm, big).amin(-1), torch.where(valid, dm, -big).amax(-1)
+    c_l, c_m = (lo_l + hi_l) / 2, (lo_m + hi_m) / 2
+    half = 1.02 * torch.maximum(hi_l - lo_l, hi_m - lo_m) / 2  # [*batch, W]
+    n_img = coarse.image_index  # [*batch, W]
+    scale = -n_img * half
+    # inverse map u -> p by least squares on the valid coarse rays
+    ux = ((dl - c_l[..., None]) / half[..., None]).detach()
+    uy = ((dm - c_m[..., None]) / half[..., None]).detach()
+    basis, _, _ = _monomials(ux, uy, FIT_DEGREE)  # [*batch, W, R, T]
+    v = valid.to(torch.float64)[..., None]
+    gram = (basis * v).transpose(-1, -2) @ basis
+    gram = gram + 1e-10 * torch.eye(gram.shape[-1], dtype=torch.float64) * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[
+        ..., None, None]
+    rhs = (basis * v).transpose(-1, -2) @ torch.stack((coarse.pupil_x, coarse.pupil_y), -1).expand(
+        basis.shape[:-1] + (2,))
+    coef = torch.linalg.solve(gram, rhs)  # [*batch, W, T, 2]
+    # reach of the geometric rays from the kernel centre, for the sampling plan
+    ex, ey = coarse.x - cx[..., None, None], coarse.y - cy[..., None, None]
+    reach = torch.where(valid, torch.sqrt(ex * ex + ey * ey), torch.zeros_like(ex)).amax(-1).detach()
+    # the spectrum's weights times the light each wavelength passes
+    ww = system.wavelength_weights * (1.0 - coarse.lost)
+    ww = ww / ww.sum(-1, keepdim=True).clamp_min(1e-300)
+    flat_x, flat_y = xt.expand(batch).reshape(-1), yt.expand(batch).reshape(-1)
+    singles = [_single_wavelength(system, w) for w in range(nw)]
+
+    def build(n: int) -> Pupil:
+        u = pupil_coordinates(n)
+        du = 2.0 / n
+        gx, gy = u[None, :].expand(n, n), u[:, None].expand(n, n)
+        mono, mdx, mdy = _monomials(gx, gy, FIT_DEGREE)  # [n, n, T]
+        px = torch.einsum("ijt,...t->...ij", mono, coef[..., 0])
+        py = torch.einsum("ijt,...t->...ij", mono, coef[..., 1])
+        jxx = torch.einsum("ijt,...t->...ij", mdx, coef[..., 0])
+        jxy = torch.einsum("ijt,...t->...ij", mdy, coef[..., 0])
+        jyx = torch.einsum("ijt,...t->...ij", mdx, coef[..., 1])
+        jyy = torch.einsum("ijt,...t->...ij", mdy, coef[..., 1])
+        det = (jxx * jyy - jxy * jyx).abs()  # |∂p/∂u|, [*batch, W, n, n]
+        rad = torch.sqrt(px * px + py * py)
+        cover = ((1.0 - rad) / (torch.sqrt(det) * du).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
+        shape = batch + (nw, n, n)
+        opd = torch.zeros(shape, dtype=torch.float64)
+        amp = torch.zeros(shape, dtype=torch.float64)
+        fc = cover.reshape((-1, nw, n * n))
+        fpx, fpy = px.reshape(fc.shape), py.reshape(fc.shape)
+        o_flat, a_flat = opd.reshape(fc.shape), amp.reshape(fc.shape)
+        fcx, fcy = cx.reshape(-1), cy.reshape(-1)
+        fs = scale.reshape(-1, nw)
+        fh = half.reshape(-1, nw)
+        fcl, fcm = c_l.reshape(-1, nw), c_m.reshape(-1, nw)
+        fdet = det.reshape(fc.shape)
+        for b in range(fc.shape[0]):
+            for w in range(nw):
+                sel = fc[b, w] > 0
+                if not bool(sel.any()):
+                    continue
+                qx, qy = fpx[b, w][sel], fpy[b, w][sel]
+                r = torch.sqrt(qx * qx + qy * qy).clamp_min(1e-300)
+                shrink = torch.where(r > 1 - 1e-12, (1 - 1e-12) / r, torch.ones_like(r))
+                tr = trace_rays(singles[w], flat_x[b], flat_y[b], plane=plane, ray_aiming=ray_aiming,
+                                pupil=(qx * shrink, qy * shrink))
+                ok = tr.valid[..., 0, :].reshape(-1)
+                n1 = tr.image_index.reshape(-1)[0]
+                # exact direction of the traced ray in grid units, and its ray error on the sensor
+                ur_x = (tr.pupil_l.reshape(-1) - tr.chief_l.reshape(-1) - fcl[b, w]) / fh[b, w]
+                ur_y = (tr.pupil_m.reshape(-1) - tr.chief_m.reshape(-1) - fcm[b, w]) / fh[b, w]
+                ix, iy = tr.chief_x.reshape(-1), tr.chief_y.reshape(-1)
+                eps_x, eps_y = tr.x.reshape(-1) - ix, tr.y.reshape(-1) - iy
+                tx, ty = gx.reshape(-1)[sel], gy.reshape(-1)[sel]
+                # W at the exact grid direction: first order with ∂W/∂(l, m) = n′ε (checked in the tests)
+                w_rays = tr.opd.reshape(-1) + n1 * fh[b, w] * (eps_x * (tx - ur_x) + eps_y * (ty - ur_y))
+                # plus the tilt from the sphere centre to the kernel centre (engine: ray error −∇_u W / s)
+                w_eng = w_rays + fs[b, w] * (tx * (fcx[b] - ix) + ty * (fcy[b] - iy))
+                jac = tr.weight.reshape(-1)
+                jac = jac / jac[ok].mean().clamp_min(1e-300) if bool(ok.any()) else jac
+                a = torch.sqrt((jac * fdet[b, w][sel]).clamp_min(0.0))
+                o_flat[b, w, sel] = torch.where(ok, w_eng, torch.zeros_like(w_eng))
+                a_flat[b, w, sel] = torch.where(ok, a, torch.zeros_like(a))
+        cover = torch.where(amp > 0, cover, torch.zeros_like(cover))
+        return Pupil(cover, amp, opd, u, scale, reach)
+
+    dummy = torch.zeros(batch + (nw, 2, 2), dtype=torch.float64)
+    probe = Pupil(dummy + 1.0, dummy + 1.0, dummy, pupil_coordinates(2), scale.detach(), reach)
+    return build, probe, system.wavelengths, ww
+
+
+def prescription_diffraction_kernel(
+    lens: object,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    pixel_pitch: Number | Tensor,
+    size: int,
+    center: tuple[Number | Tensor, Number | Tensor] | None = None,
+    *,
+    plane: str = "focused",
+    ray_aiming: str = "real",
+    wavelength: Number | Tensor | None = None,
+    spectrum: Any = None,
+    pupil_samples: int | None = None,
+    supersample: int | None = None,
+    dtype: torch.dtype | None = None,
+    return_info: bool = False,
+) -> Tensor | tuple[Tensor, DiffractionInfo]:
+    """Wave-optics PSF kernels of a prescription from its real exit pupil (module docstring).
+
+    Parameters
+    ----------
+    lens : Prescription or RaySystem (one lens, no lens batch)
+    x, y : float or Tensor
+        Field points named by their ideal image point (``plane="focused"``) or the paraxial chief
+        ray's sensor point (``plane="sensor"``), as for ``real_ray_kernel``.
+    pixel_pitch : float (mm)
+    size : int
+        Kernel side K; pixel (i, j) covers ``center + ((j − K//2)p, (i − K//2)p)``.
+    center : (cx, cy), optional
+        Kernel centre (mm); default the paraxial chief ray's sensor point (the kernel then shows
+        real distortion and coma as offsets, like ``real_rays``).
+    ray_aiming : {"real", "paraxial"}
+    wavelength : float, optional
+        One wavelength (mm) instead of the prescription's spectrum.
+    spectrum : (wavelengths, weights), optional
+        A spectrum, e.g. one channel of :func:`svblur.psf.spectrum.rgb_response`.
+    pupil_samples, supersample : int, optional
+        Force the direction grid n or the sub-pixel factor (default: the sampling rules of
+        :func:`svblur.psf.diffraction.pupil_kernel`).
+    dtype : torch.dtype, optional
+    return_info : bool
+
+    Returns
+    -------
+    Tensor ``batch + (K, K)`` summing to 1 (and the :class:`DiffractionInfo` of the
+    per-wavelength transforms, batch ``[*batch, W]``, with ``energy_outside`` of the polychromatic
+    kernel in ``notes``).
+
+    Raises
+    ------
+    TypeError, ValueError
+        Bad lens (or a lens batch), pitch, size, plane, ray aiming, wavelength or spectrum.
+    """
+    size = check_positive_int("size", size)
+    if dtype is None:
+        dtype = x.dtype if isinstance(x, Tensor) and x.is_floating_point() else torch.get_default_dtype()
+    p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch), low=0.0, low_inclusive=False)
+    if p.ndim:
+        raise ValueError("pixel_pitch must be a scalar for a prescription's diffraction kernels")
+    build, probe, lam, ww = prescription_pupils(lens, x, y, center=center, plane=plane, ray_aiming=ray_aiming,
+                                                wavelength=wavelength, spectrum=spectrum)
+    batch = ww.shape[:-1]
+    nw = lam.numel()
+    lam_e = lam.expand(batch + (nw,))[..., None]
+    kern, info = pupil_kernel(probe, lam_e, torch.ones_like(lam_e), p, size, dtype=dtype,
+                              pupil_samples=pupil_samples, supersample=supersample, resample=build,
+                              model="diffraction (prescription)")
+    raw = kern * (1.0 - info.energy_outside).to(kern.dtype)[..., None, None]
+    poly = (raw * ww.to(kern.dtype)[..., None, None]).sum(-3)
+    energy = poly.sum((-2, -1), keepdim=True)
+    out = poly / energy.clamp_min(1e-300)
+    info.notes.append(f"polychromatic energy outside the kernel {float((1 - energy.detach()).max()):.3g} "
+                      f"({nw} wavelengths, ray aiming {ray_aiming})")
+    out = out.to(dtype)
+    return (out, info) if return_info else out

@@ -1,0 +1,418 @@
+"""Real-ray PSF kernels of a prescription: exact rays traced, splatted onto the pixel grid.
+
+``real_ray_kernel`` is what ``psf_kernel(prescription, ..., model="real_rays")`` computes:
+the pupil quadrature of :func:`svblur.lenses.raytrace.pupil_grid` traced exactly through the
+lens (:func:`svblur.lenses.raytrace.trace_rays`), each ray weighted by its pupil weight (and
+its aiming Jacobian), its wavelength's weight, and splatted bilinearly on an s×s sub-pixel grid
+summed per pixel (:func:`svblur.psf.rays.rasterize_spots`, the ``model="rays"`` rule). Rays the
+lens drops (vignetting, TIR, misses) carry no light; the kernel is renormalised to unit sum
+and ``RealRayInfo.lost`` says how much was lost.
+
+Polychromatic light: the kernel is ``Σ_λ w_λ h_λ`` with the prescription's
+``wavelength_weights`` (or a given ``spectrum``), each wavelength's pupil normalised to its
+weight, so a wavelength whose rays are all lost gives no light.
+
+Ray count: the same rule as ``model="rays"`` (about 0.5 px between rays on the 2.5σ ring of
+the spot, measured on a coarse probe trace; ``n_angular`` ∈ [32, 256], a multiple of 4). On
+the benchmark lenses it keeps the kernel's L1 change under doubling the rays below 1 %
+(``scripts/bench_psf_kernel.py``, ``docs/real_rays.md``).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+from .._checks import as_float64, check_choice, check_finite, check_positive_int, check_range
+from ..lenses.prescription import Prescription
+from ..lenses.raytrace import RayTrace, RaySystem, ray_system, trace_rays
+from ._pixel import check_size
+from .rays import rasterize_spots
+
+__all__ = [
+    "RealRayInfo", "real_ray_kernel", "real_ray_spots", "kernel_noise", "correlation", "prescription_kernel",
+    "is_prescription", "polar_pupil", "fine_map_size",
+]
+
+_RAYS_PER_CHUNK = 1 << 20
+
+
+class RealRayInfo(NamedTuple):
+    """What :func:`real_ray_kernel` computed besides the kernels (``batch`` shapes, float64).
+
+    model : "real_rays"; mean_px : ``[*batch, 2]`` spot centroid offset from the kernel centre (px);
+    cov_px : ``[*batch, 2, 2]`` spot covariance (px², before pixel integration); lost : ``[*batch]``
+    fraction of the (spectrally weighted) light dropped; chief_x, chief_y : ``[*batch]`` the real
+    chief ray at the primary wavelength (mm); center_x, center_y : the kernel centres (mm);
+    n_radial, n_angular : the pupil quadrature; ray_aiming : str.
+    """
+
+    model: str
+    mean_px: Tensor
+    cov_px: Tensor
+    lost: Tensor
+    chief_x: Tensor
+    chief_y: Tensor
+    center_x: Tensor
+    center_y: Tensor
+    n_radial: int
+    n_angular: int
+    ray_aiming: str
+
+
+def _spectral_system(lens: object, wavelength: object | None, spectrum: Any) -> RaySystem:
+    """The RaySystem at one wavelength, a given (wavelengths, weights) spectrum, or the lens's own."""
+    if wavelength is not None and spectrum is not None:
+        raise ValueError("give wavelength= or spectrum=, not both")
+    if isinstance(lens, RaySystem):
+        if wavelength is None and spectrum is None:
+            return lens
+        raise ValueError("wavelength/spectrum need a Prescription (a RaySystem has fixed indices)")
+    if wavelength is not None:
+        lam = check_range("wavelength", as_float64("wavelength", wavelength).reshape(-1), low=0.0, low_inclusive=False)
+        return ray_system(lens, lam)
+    if spectrum is not None:
+        wl, ww = spectrum
+        lam = check_range("spectrum wavelengths", as_float64("spectrum", wl).reshape(-1), low=0.0, low_inclusive=False)
+        w = check_range("spectrum weights", as_float64("spectrum", ww).reshape(-1), low=0.0)
+        if w.shape != lam.shape or not float(w.sum()) > 0:
+            raise ValueError("spectrum weights must match the wavelengths and have a positive sum")
+        return ray_system(lens, lam)._replace(wavelength_weights=w / w.sum())
+    return ray_system(lens)
+
+
+def _spot_moments(tr: RayTrace, cx: Tensor, cy: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Spectrally weighted centroid offset (px) ``[*batch, 2]``, covariance ``[*batch, 2, 2]`` and lost light."""
+    ww = tr.wavelength_weights
+    w = tr.weight * ww[:, None]  # [*batch, W, R]; each wavelength's rays sum to its weight (or 0)
+    tot = w.sum((-1, -2))
+    ts = torch.where(tot > 0, tot, torch.ones_like(tot))
+    X = (tr.x - cx[..., None, None]) / p[..., None, None]
+    Y = (tr.y - cy[..., None, None]) / p[..., None, None]
+    mx, my = (w * X).sum((-1, -2)) / ts, (w * Y).sum((-1, -2)) / ts
+    dx, dy = X - mx[..., None, None], Y - my[..., None, None]
+    sxx, sxy, syy = ((w * dx * dx).sum((-1, -2)) / ts, (w * dx * dy).sum((-1, -2)) / ts, (w * dy * dy).sum((-1, -2)) / ts)
+    cov = torch.stack((torch.stack((sxx, sxy), -1), torch.stack((sxy, syy), -1)), -2)
+    lost = 1.0 - ((1.0 - tr.lost) * ww).sum(-1)
+    return torch.stack((mx, my), -1), cov, lost
+
+
+def real_ray_spots(
+    lens: object, x: object, y: object, *, plane: str = "focused", ray_aiming: str = "real",
+    wavelength: object | None = None, spectrum: Any = None, n_radial: int = 12, n_angular: int = 24,
+) -> RayTrace:
+    """The traced rays behind a real-ray kernel (a thin wrapper of :func:`trace_rays` with the
+    spectrum resolved as :func:`real_ray_kernel` does)."""
+    sysm = _spectral_system(lens, wavelength, spectrum)
+    return trace_rays(sysm, x, y, plane=plane, ray_aiming=ray_aiming, n_radial=n_radial, n_angular=n_angular)
+
+
+def real_ray_kernel(
+    lens: object,
+    x: object,
+    y: object,
+    pixel_pitch: object,
+    size: int,
+    center: tuple[object, object] | None = None,
+    *,
+    plane: str = "focused",
+    ray_aiming: str = "real",
+    wavelength: object | None = None,
+    spectrum: Any = None,
+    dtype: torch.dtype | None = None,
+    supersample: int | None = None,
+    n_radial: int | None = None,
+    n_angular: int | None = None,
+    return_info: bool = False,
+) -> Tensor | tuple[Tensor, RealRayInfo]:
+    """Pixel-integrated real-ray PSF kernels of a prescription at field points.
+
+    Parameters
+    ----------
+    lens : Prescription or RaySystem
+    x, y : float or Tensor
+        Field points (mm): the ideal image point on the Gaussian image plane (``plane="focused"``)
+        or the paraxial chief ray's sensor point (``plane="sensor"``); broadcast with the lens batch.
+    pixel_pitch : float or Tensor (mm, > 0)
+    size : int
+        Kernel side K; pixel (i, j) covers the sensor point ``center + ((j − K//2)p, (i − K//2)p)``.
+    center : (cx, cy), optional
+        Sensor point (mm) of the centre pixel; default the paraxial chief ray's sensor point, as
+        for a :class:`svblur.Lens` (so the kernel's offset shows real distortion and coma).
+    ray_aiming : {"real", "paraxial"}
+    wavelength : float, optional
+        Monochromatic kernel at this wavelength (mm) instead of the prescription's spectrum.
+    spectrum : (wavelengths, weights), optional
+        A spectrum (mm, non-negative weights), e.g. one channel of
+        :func:`svblur.psf.spectrum.rgb_response`.
+    dtype : torch.dtype, optional
+        Of the kernels (default that of ``x`` if a floating tensor, else the default dtype).
+    supersample, n_radial, n_angular : optional
+        Sub-pixel factor (default 4) and pupil quadrature (default from the spot size).
+    return_info : bool
+        Also return a :class:`RealRayInfo`.
+
+    Returns
+    -------
+    Tensor ``batch + (K, K)`` (non-negative, each summing to 1), and the info with ``return_info``.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Bad lens, pitch, size, centre, ``plane``, ``ray_aiming``, wavelength or spectrum.
+    """
+    size = check_size(size)
+    check_choice("ray_aiming", ray_aiming, ("real", "paraxial"))
+    check_choice("plane", plane, ("focused", "sensor"))
+    if dtype is None:
+        dtype = x.dtype if isinstance(x, Tensor) and x.is_floating_point() else torch.get_default_dtype()
+    sysm = _spectral_system(lens, wavelength, spectrum)
+    p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch), low=0.0, low_inclusive=False)
+    xt, yt = check_finite("x", as_float64("x", x)), check_finite("y", as_float64("y", y))
+    # coarse probe: the spot size that sets the ray count, the paraxial centres, the batch shape
+    probe = trace_rays(sysm, xt.detach(), yt.detach(), plane=plane, ray_aiming=ray_aiming, n_radial=6, n_angular=12)
+    if center is None:
+        cx, cy = probe.paraxial_x, probe.paraxial_y
+        if xt.requires_grad or yt.requires_grad or any(t.requires_grad for t in sysm[:6]):
+            zero = torch.zeros(1, dtype=torch.float64)
+            ch = trace_rays(sysm, xt, yt, plane=plane, ray_aiming=ray_aiming, pupil=(zero, zero))
+            cx, cy = ch.paraxial_x, ch.paraxial_y
+    else:
+        if not isinstance(center, (tuple, list)) or len(center) != 2:
+            raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
+        cx = check_finite("center[0]", as_float64("center[0]", center[0]))
+        cy = check_finite("center[1]", as_float64("center[1]", center[1]))
+    try:
+        batch = torch.broadcast_shapes(probe.x.shape[:-2], p.shape, cx.shape, cy.shape)
+    except RuntimeError as err:
+        raise ValueError(f"pixel_pitch {tuple(p.shape)} and center must broadcast with the field batch "
+                         f"{tuple(probe.x.shape[:-2])}") from err
+    cxb, cyb, pb = cx.expand(batch), cy.expand(batch), p.expand(batch)
+    _, cov0, _ = _spot_moments(probe, cxb.detach(), cyb.detach(), pb)
+    spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max()) if cov0.numel() else 0.0
+    nr = 25 if n_radial is None else check_positive_int("n_radial", n_radial, minimum=3)
+    na = 48 if n_angular is None else check_positive_int("n_angular", n_angular, minimum=4)
+    kern, info = _traced_kernels(sysm, xt, yt, cxb, cyb, pb, batch, size, plane, ray_aiming, nr, na, supersample,
+                                 spread)
+    kern = kern.to(dtype)
+    return (kern, info) if return_info else kern
+
+
+def polar_pupil(n_radial: int, n_angular: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Coarse polar pupil nodes for the interpolated ray map: radii k/(n_radial−1) (0 and the rim
+    included), angles (j + ½)·2π/n_angular; trapezoid weights r·Δr·Δφ. Flattened ``[n_radial·n_angular]``
+    in (radius, angle) order."""
+    r = torch.linspace(0.0, 1.0, n_radial, dtype=torch.float64)
+    phi = (torch.arange(n_angular, dtype=torch.float64) + 0.5) * (2 * math.pi / n_angular)
+    wr = r.clone()
+    wr[-1] = 0.5 * r[-1]
+    wr[0] = 1.0 / (8 * (n_radial - 1))  # the centre disc of radius Δr/2 (area ∝ Δr²/8 in r·Δr units)
+    w = (wr[:, None] / n_angular).expand(n_radial, n_angular)
+    px, py = r[:, None] * torch.cos(phi), r[:, None] * torch.sin(phi)
+    return px.reshape(-1), py.reshape(-1), (w / w.sum()).reshape(-1)
+
+
+def _upsample_ray_map(tr: RayTrace, nr: int, na: int, fr: int, fa: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Interpolate the traced ray map (sensor x, y over the polar pupil) onto a fr × fa midpoint grid.
+
+    Bicubic where all 16 neighbours arrived, else bilinear over the arrived neighbours only; a fine
+    point arrives if its bilinear arrival mask is ≥ ½. Weights r·(aim Jacobian) per fine point,
+    rescaled per wavelength so each wavelength carries the light that arrived in the coarse trace.
+    Returns x, y, weight ``[n, W, fr·fa]``.
+    """
+    lead = tr.x.shape[:-1]  # [n, W]
+    m = tr.valid.to(tr.x.dtype)
+    jac = tr.weight  # ∝ r·Δr·jac on arrived rays
+    pw = polar_pupil(nr, na)[2]
+    jac_only = torch.where(tr.valid, jac / pw.clamp_min(1e-300), torch.zeros_like(jac))
+
+    def grid_img(t: Tensor, mask: bool = False) -> Tensor:
+        # radius: one row before the centre (row 1 half a turn round: the map is smooth through the
+        # axis) and one after the rim (linear extrapolation; for masks the smaller of the last two);
+        # angle: two columns of circular padding each side.
+        g = t.reshape(-1, 1, nr, na)
+        before = torch.roll(g[..., 1:2, :], na // 2, dims=-1)
+        after = torch.minimum(g[..., -1:, :], g[..., -2:-1, :]) if mask else 2 * g[..., -1:, :] - g[..., -2:-1, :]
+        g = torch.cat((before, g, after), -2)
+        return torch.cat((g[..., -2:], g, g[..., :2]), -1)
+
+    rf = (torch.arange(fr, dtype=tr.x.dtype) + 0.5) / fr
+    pf = (torch.arange(fa, dtype=tr.x.dtype) + 0.5) / fa
+    gi_r = 2 * (rf * (nr - 1) + 1) / (nr + 1) - 1  # align_corners=True over the nr + 2 padded rows
+    idx_p = pf * na - 0.5 + 2
+    gi_p = 2 * idx_p / (na + 4 - 1) - 1
+    gy, gx = torch.meshgrid(gi_r, gi_p, indexing="ij")
+    grid = torch.stack((gx, gy), -1)[None].expand(m.reshape(-1, nr * na).shape[0], fr, fa, 2)
+    mi = grid_img(m, mask=True)
+    stack = torch.cat([grid_img(t) for t in (tr.x * m, tr.y * m)] + [mi, grid_img(jac_only * m)], 1)
+    lin = torch.nn.functional.grid_sample(stack, grid, mode="bilinear", align_corners=True)
+    cub = torch.nn.functional.grid_sample(torch.cat([grid_img(t) for t in (tr.x, tr.y)], 1), grid, mode="bicubic",
+                                          align_corners=True, padding_mode="border")
+    # bicubic only where the 4x4 neighbourhood arrived: the 4x4 min-pool of the mask (bicubic of the
+    # mask, which is 1 exactly there and < 1 elsewhere near a loss)
+    cm = torch.nn.functional.grid_sample(mi, grid, mode="bicubic", align_corners=True, padding_mode="border")
+    lost_near = -torch.nn.functional.max_pool2d(-mi, 4, stride=1, padding=2)  # 1 - (any lost in 4x4)
+    full_f = (torch.nn.functional.grid_sample(lost_near[..., 1:, 1:], grid, mode="nearest", align_corners=True)[:, 0]
+              > 0.5) & (cm[:, 0] > 1 - 1e-9)
+    mm = lin[:, 2]
+    ok = mm >= 0.5
+    ms = torch.where(mm > 0, mm, torch.ones_like(mm))
+    x = torch.where(full_f, cub[:, 0], lin[:, 0] / ms)
+    y = torch.where(full_f, cub[:, 1], lin[:, 1] / ms)
+    w = torch.where(ok, lin[:, 3] / ms * rf[:, None], torch.zeros_like(mm))
+    x, y, w = (t.reshape(lead + (fr * fa,)) for t in (torch.where(ok, x, torch.zeros_like(x)),
+                                                      torch.where(ok, y, torch.zeros_like(y)), w))
+    arrived = (1.0 - tr.lost)[..., None]
+    tot = w.sum(-1, keepdim=True)
+    return x, y, w / torch.where(tot > 0, tot, torch.ones_like(tot)) * arrived
+
+
+def fine_map_size(spread_px: float) -> tuple[int, int]:
+    """Fine ray-map grid (radii, angles): about 0.25 px between points on the 3σ ring, angles a multiple
+    of 4 in [64, 1024], radii half the angles (at least 32)."""
+    fa = int(min(max(math.ceil(2 * math.pi * 3.0 * spread_px / 0.25), 64), 1024))
+    fa = 4 * math.ceil(fa / 4)
+    return max(fa // 2, 32), fa
+
+
+def _traced_kernels(
+    sysm: RaySystem, xt: Tensor, yt: Tensor, cx: Tensor, cy: Tensor, p: Tensor, batch: torch.Size, size: int,
+    plane: str, ray_aiming: str, nr: int, na: int, supersample: int | None, spread: float,
+) -> tuple[Tensor, RealRayInfo]:
+    """Trace the coarse polar pupil, interpolate the ray map, splat; chunked over kernels."""
+    px, py, pw = polar_pupil(nr, na)
+    fr, fa = fine_map_size(spread)
+    nw = sysm.wavelengths.numel()
+    lens_b = sysm.batch_shape
+    full = batch
+    X, Y = xt.expand(full).reshape(-1), yt.expand(full).reshape(-1)
+    CX, CY, P = cx.reshape(-1), cy.reshape(-1), p.reshape(-1)
+    n = X.shape[0]
+    per_node_lens = len(lens_b) > 0 and math.prod(lens_b) > 1
+    sysm_full = _expand_system(sysm, full) if per_node_lens else _squeeze_system(sysm)
+    chunk = max(1, _RAYS_PER_CHUNK // (fr * fa * nw))
+    ks, means, covs, losts, chx, chy = [], [], [], [], [], []
+    for i in range(0, n, chunk):
+        sl = slice(i, i + chunk)
+        sub = _index_system(sysm_full, sl) if per_node_lens else sysm_full
+        tr = trace_rays(sub, X[sl], Y[sl], plane=plane, ray_aiming=ray_aiming, pupil=(px, py, pw))
+        fx, fy, fw = _upsample_ray_map(tr, nr, na, fr, fa)
+        Pc = P[sl][:, None]
+        w = (fw * tr.wavelength_weights[:, None]).reshape(fw.shape[0], -1)
+        xs = (fx.reshape(w.shape) - CX[sl][:, None]) / Pc
+        ys = (fy.reshape(w.shape) - CY[sl][:, None]) / Pc
+        ks.append(rasterize_spots(xs, ys, w, size, supersample=supersample))
+        m, c, lost = _spot_moments(tr, CX[sl], CY[sl], P[sl])
+        means.append(m)
+        covs.append(c)
+        losts.append(lost)
+        chx.append(tr.chief_x[..., 0])
+        chy.append(tr.chief_y[..., 0])
+    kern = torch.cat(ks, 0).reshape(full + (size, size))
+    info = RealRayInfo(
+        "real_rays", torch.cat(means, 0).reshape(full + (2,)), torch.cat(covs, 0).reshape(full + (2, 2)),
+        torch.cat(losts, 0).reshape(full), torch.cat(chx, 0).reshape(full), torch.cat(chy, 0).reshape(full),
+        cx, cy, nr, na, ray_aiming,
+    )
+    return kern, info
+
+
+def _squeeze_system(s: RaySystem) -> RaySystem:
+    """A scalar-batch system viewed with batch ``()`` so it broadcasts against any field chunk."""
+    if len(s.batch_shape) == 0:
+        return s
+    return _index_system(s, (0,) * len(s.batch_shape))
+
+
+def _expand_system(s: RaySystem, batch: torch.Size) -> RaySystem:
+    """Lens tensors broadcast to the field batch and flattened to ``[n]``."""
+    nb = len(s.batch_shape)
+    pad = len(batch) - nb
+
+    def ex(t: Tensor, tail: int) -> Tensor:
+        t = t.reshape(t.shape[: t.dim() - tail - nb] + (1,) * pad + t.shape[t.dim() - tail - nb:])
+        return t.expand(batch + t.shape[t.dim() - tail:]).reshape((-1,) + t.shape[t.dim() - tail:])
+
+    return s._replace(
+        curvature=ex(s.curvature, 1), conic=ex(s.conic, 1), aspheric=ex(s.aspheric, 2), thickness=ex(s.thickness, 1),
+        semi_diameter=ex(s.semi_diameter, 1), index=ex(s.index, 2), primary_index=ex(s.primary_index, 1),
+        object_distance=ex(s.object_distance, 0), entrance_pupil_radius=ex(s.entrance_pupil_radius, 0),
+    )
+
+
+def _index_system(s: RaySystem, idx: Any) -> RaySystem:
+    return s._replace(
+        curvature=s.curvature[idx], conic=s.conic[idx], aspheric=s.aspheric[idx], thickness=s.thickness[idx],
+        semi_diameter=s.semi_diameter[idx], index=s.index[idx], primary_index=s.primary_index[idx],
+        object_distance=s.object_distance[idx], entrance_pupil_radius=s.entrance_pupil_radius[idx],
+    )
+
+
+def correlation(a: Tensor, b: Tensor) -> Tensor:
+    """The paper's Eq. 29: Σ(A − Ā)(B − B̄) / √(Σ(A − Ā)² Σ(B − B̄)²) over the last two dims."""
+    da = a - a.mean((-1, -2), keepdim=True)
+    db = b - b.mean((-1, -2), keepdim=True)
+    den = torch.sqrt((da * da).sum((-1, -2)) * (db * db).sum((-1, -2)))
+    return (da * db).sum((-1, -2)) / torch.where(den > 0, den, torch.ones_like(den))
+
+
+def kernel_noise(kernel: Tensor, reference: Tensor) -> Tensor:
+    """Relative L1 difference ``Σ|k − k_ref| / Σ|k_ref|`` over the last two dims (the noise measure
+    of ``docs/real_rays.md``: a kernel against one traced with more rays)."""
+    return (kernel - reference).abs().sum((-1, -2)) / reference.abs().sum((-1, -2)).clamp_min(1e-300)
+
+
+def is_prescription(lens: object) -> bool:
+    """A :class:`svblur.Prescription` or a :class:`RaySystem` (what the real-ray models accept)."""
+    return isinstance(lens, (Prescription, RaySystem))
+
+
+def prescription_kernel(
+    lens: Any,
+    x: object,
+    y: object,
+    pixel_pitch: object,
+    size: int,
+    model: str = "real_rays",
+    center: tuple[object, object] | None = None,
+    *,
+    ray_aiming: str = "real",
+    plane: str = "focused",
+    wavelength: object | None = None,
+    dtype: torch.dtype | None = None,
+    return_info: bool = False,
+    supersample: int | None = None,
+    n_radial: int | None = None,
+    n_angular: int | None = None,
+    **lens_model_kwargs: Any,
+) -> Any:
+    """``psf_kernel`` on a prescription: ``model="real_rays"`` traces it (:func:`real_ray_kernel`);
+    every other model runs on ``lens.to_lens(wavelength)``, the paper's third-order model of it
+    (``docs/lenses.md``), with the remaining keywords passed on.
+
+    Raises
+    ------
+    TypeError, ValueError
+        As :func:`real_ray_kernel` or :func:`svblur.psf_kernel`; a RaySystem with a model other than
+        ``"real_rays"`` (it has no third-order model).
+    """
+    if model == "real_rays":
+        if lens_model_kwargs:
+            raise TypeError(f"psf_kernel(model='real_rays') got unexpected keywords {sorted(lens_model_kwargs)}")
+        return real_ray_kernel(
+            lens, x, y, pixel_pitch, size, center, plane=plane, ray_aiming=ray_aiming, wavelength=wavelength,
+            dtype=dtype, supersample=supersample, n_radial=n_radial, n_angular=n_angular, return_info=return_info,
+        )
+    if not isinstance(lens, Prescription):
+        raise TypeError(f"model {model!r} needs a svblur.Prescription (to_lens()), got {type(lens).__name__}")
+    # import cycle: kernel.py imports this module for its Prescription branch
+    from .kernel import psf_kernel
+
+    return psf_kernel(
+        lens.to_lens(wavelength=None if wavelength is None else float(as_float64("wavelength", wavelength))),
+        x, y, pixel_pitch, size, model, center, plane=plane, wavelength=wavelength, dtype=dtype,
+        return_info=return_info, supersample=supersample, n_radial=n_radial, n_angular=n_angular,
+        **lens_model_kwargs,
+    )

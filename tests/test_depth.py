@@ -1,0 +1,427 @@
+"""Depth-aware blur: layers, occlusion compositing, adjoint, skip-work rules, bad input."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F_nn
+
+import svblur
+from svblur.depth import DepthBlur, ThickLens, depth_blur
+from svblur.depth.composite import CompositeLayer, composite_forward, smooth, smooth_adjoint
+from svblur.depth.layers import layer_coverage, layer_position
+from svblur.optics import Lens, psf_moments
+
+F_MM = 5.0  # focal length of the pure-defocus test lens
+PITCH = 0.004
+
+
+def defocus_lens(aperture_radius: float = 0.5, ref_distance: float = 1000.0) -> ThickLens:
+    """An aberration-free thin lens (s' = 0, M = 1): its PSF is pure defocus and field-invariant."""
+    z = F_MM * ref_distance / (ref_distance - F_MM)
+    return ThickLens(Lens(aperture_radius=aperture_radius, z1=z, z2=z), F_MM, ref_distance)
+
+
+def defocus_rms_px(optics: ThickLens, focus: float, d: float) -> float:
+    """RMS radius of the pure-defocus PSF: |1 − Z2/Z1(d)|·|M|R/√2 (uniform disk of radius |t||M|R), px."""
+    z2 = float(optics.z1_at(focus))
+    t = 1.0 - z2 / float(optics.z1_at(d))
+    return abs(t) * float(optics.lens.aperture_radius) / math.sqrt(2.0) / PITCH
+
+
+def two_plane_depth(H: int, W: int, d_bg: float, d_fg: float, box: tuple[int, int, int, int]) -> torch.Tensor:
+    depth = torch.full((1, 1, H, W), d_bg, dtype=torch.float64)
+    r0, r1, c0, c1 = box
+    depth[..., r0:r1, c0:c1] = d_fg
+    return depth
+
+
+def on_grid(module: DepthBlur, probe_depth: torch.Tensor, k: int) -> float:
+    """The object distance of grid layer ``k`` of the plan the module makes for ``probe_depth``."""
+    plan = module.operator(probe_depth).plans[0]
+    assert plan.step is not None
+    u = plan.focus_disparity + k * plan.step
+    assert u > 0
+    return 1.0 / u
+
+
+# ------------------------------------------------------------------------------------ focus
+def test_thick_lens_focus_follows_the_lens_law():
+    cam = ThickLens.preset("single_lens_camera")
+    preset = svblur.presets.single_lens_camera()
+    assert float(cam.lens.z1) == pytest.approx(float(preset.z1), rel=1e-12)  # built at the table's 10 m
+    # 1/d + 1/Z_foc = 1/f, Z1 = Z_foc − s'
+    d = 500.0
+    z_foc = 1.0 / (1.0 / cam.focal_length - 1.0 / d)
+    assert float(cam.z1_at(d)) == pytest.approx(z_foc - cam.exit_pupil_offset, rel=1e-12)
+    focused = cam.focus(d)
+    assert float(focused.lens.z2) == pytest.approx(float(cam.z1_at(d)), rel=1e-12)
+    lens = focused.lens_at(d)
+    assert float(lens.z1) == pytest.approx(float(lens.z2), rel=1e-12)  # in focus: t = 0
+    assert float(cam.z1_at(math.inf)) == pytest.approx(cam.focal_length - cam.exit_pupil_offset, rel=1e-12)
+
+
+def test_prescription_moves_its_object_plane_and_keeps_the_sensor():
+    pres = svblur.presets.cooke_triplet()
+    H, W, pitch, focus = 24, 32, 0.03, 3000.0
+    m = DepthBlur(pres, (H, W), pitch, focus, dtype=torch.float64)
+    depth = torch.full((1, 1, H, W), 800.0, dtype=torch.float64)
+    scene = m.operator(depth).parts[0][1]
+    focused = pres.replace(object_distance=focus).refocus(0.0)
+    assert float(focused.paraxial().image_z) == pytest.approx(float(focused.paraxial().sensor_z), abs=1e-9)
+    lens = scene.fields[0].lens
+    expected = focused.replace(object_distance=800.0).to_lens()
+    for name in ("z1", "z2", "B", "F", "aperture_radius"):
+        assert float(getattr(lens, name)) == pytest.approx(float(getattr(expected, name)), rel=1e-12), name
+    assert float(lens.z2) == pytest.approx(float(focused.to_lens().z2), rel=1e-12)  # the sensor stays
+    assert float(lens.z1) > float(lens.z2)  # a nearer object focuses behind the sensor
+    with pytest.raises(ValueError, match="focus_distance"):
+        DepthBlur(pres, (H, W), pitch, 0.5 * float(pres.paraxial().ffd))
+
+
+# ------------------------------------------------------------------------------------ layers
+def test_uniform_depth_equals_the_single_layer_field():
+    cam = ThickLens.preset("single_lens_camera")
+    H, W, p = 40, 56, 6 * 1.4e-3
+    x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    d = 350.0
+    m = DepthBlur(cam, (H, W), p, 1000.0, dtype=torch.float64)
+    op = m.operator(torch.full((1, 1, H, W), d, dtype=torch.float64))
+    assert op.n_layers == 1 and op.n_operators == 1 and m.fields_built == 1
+    field = svblur.PSFField(cam.focus(1000.0).lens_at(d), (H, W), p, dtype=torch.float64)
+    ref = field.apply(x)  # warp (distortion) then blur
+    assert torch.allclose(op(x), ref, rtol=0, atol=1e-12)
+
+
+def test_focal_plane_gets_the_in_focus_psf():
+    cam = ThickLens.preset("single_lens_camera")
+    H, W, p, focus = 32, 48, 6 * 1.4e-3, 800.0
+    m = DepthBlur(cam, (H, W), p, focus, dtype=torch.float64)
+    op = m.operator(torch.full((H, W), focus, dtype=torch.float64))
+    scene = op.parts[0][1]
+    assert scene.plan.disparities == (1.0 / focus,)
+    lens = scene.fields[0].lens
+    assert float(lens.z1) == pytest.approx(float(lens.z2), rel=1e-12)
+    in_focus = svblur.PSFField(cam.lens.replace(z1=lens.z2, z2=lens.z2), (H, W), p, dtype=torch.float64)
+    assert torch.allclose(scene.fields[0].kernels, in_focus.kernels, rtol=0, atol=1e-12)
+    # pure defocus at the focal plane: a point PSF, below a pixel -> no work at all
+    dl = defocus_lens()
+    m0 = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, dtype=torch.float64)
+    x = torch.rand(1, 1, H, W, dtype=torch.float64)
+    op0 = m0.operator(torch.full((H, W), focus, dtype=torch.float64))
+    assert op0.n_operators == 0 and m0.fields_built == 0
+    assert torch.equal(op0(x), x)
+
+
+def test_layer_count_grows_with_aperture_and_depth_range():
+    H, W, focus, tol = 24, 24, 1000.0, 0.25
+
+    def count(radius: float, near: float) -> tuple[int, float]:
+        dl = defocus_lens(radius)
+        ramp = 1.0 / torch.linspace(1.0 / focus, 1.0 / near, W, dtype=torch.float64).expand(1, 1, H, W)
+        m = DepthBlur(dl, (H, W), PITCH, focus, tolerance=tol, variance_floor=0.0)
+        plan = m.operator(ramp).plans[0]
+        # adjacent occupied layers differ by less than the tolerance (RMS radius, closed form)
+        rho = [defocus_rms_px(dl, focus, d) for d in plan.depths()]
+        assert all(abs(a - b) < tol for a, b in zip(rho, rho[1:], strict=False))
+        assert plan.indices == tuple(range(plan.indices[0], plan.indices[-1] + 1))
+        return plan.n_layers, defocus_rms_px(dl, focus, near)
+
+    n1, span1 = count(0.5, 500.0)
+    n2, span2 = count(1.0, 500.0)
+    n3, span3 = count(0.5, 250.0)
+    for n, span in ((n1, span1), (n2, span2), (n3, span3)):
+        # the span needs at least span/tol steps, and the step is within 2 % + the slope variation of it
+        assert math.ceil(span / tol) + 1 <= n <= math.ceil(1.25 * span / tol) + 2
+    assert n2 > n1 and n3 > n1
+
+
+def test_flat_scene_is_one_layer_one_operator():
+    dl = defocus_lens()
+    H, W = 24, 32
+    m = DepthBlur(dl, (H, W), PITCH, 1000.0, variance_floor=0.0, dtype=torch.float64)
+    op = m.operator(torch.full((H, W), 600.0, dtype=torch.float64))
+    x = torch.rand(1, 1, H, W, dtype=torch.float64)
+    op(x)
+    assert op.n_layers == 1 and op.n_operators == 1 and op.operator_calls == 1 and m.fields_built == 1
+
+
+def test_scene_within_depth_of_field_costs_the_in_focus_field():
+    dl = defocus_lens()
+    H, W, focus = 24, 32, 1000.0
+    # depths whose defocus stays below the tolerance around the focal plane
+    u = torch.linspace(1 / focus - 2e-6, 1 / focus + 2e-6, W, dtype=torch.float64).expand(1, 1, H, W)
+    assert defocus_rms_px(dl, focus, float(1 / u.min())) < 0.1
+    m = DepthBlur(dl, (H, W), PITCH, focus, dtype=torch.float64)  # default diffraction floor: a real blur
+    op = m.operator(1.0 / u)
+    assert op.plans[0].disparities == (1 / focus,) and op.n_operators == 1
+    m0 = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, dtype=torch.float64)  # point PSF: no work
+    assert m0.operator(1.0 / u).n_operators == 0
+
+
+def test_unoccupied_layers_cost_nothing():
+    dl = defocus_lens()
+    H, W, focus = 24, 32, 1000.0
+    m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, hidden="none", dtype=torch.float64)
+    probe = two_plane_depth(H, W, 2000.0, 400.0, (6, 18, 8, 24))
+    d_bg, d_fg = on_grid(m, probe, -1), on_grid(m, probe, 4)
+    built = m.fields_built
+    op = m.operator(two_plane_depth(H, W, d_bg, d_fg, (6, 18, 8, 24)))
+    plan = op.plans[0]
+    assert plan.indices == (-1, 4)  # layers 0..3 lie between the planes and are never built
+    assert m.fields_built - built == 2 - len({-1, 4} & set(m.operator(probe).plans[0].indices))
+
+
+def test_soft_coverage_partitions_each_pixel():
+    tau = torch.linspace(-2.0, 3.0, 101, dtype=torch.float64)
+    shares = sum(layer_coverage(tau, k, torch.float64)[1] for k in range(-3, 5))
+    assert torch.allclose(shares, torch.ones_like(tau), atol=1e-15)
+    # with identity blurs the layered model returns the image exactly (no steps, no loss)
+    x = torch.rand(1, 2, 1, 101, dtype=torch.float64)
+    t4 = tau.view(1, 1, 1, -1)
+
+    def layer(i: int) -> CompositeLayer:
+        a, s, h = layer_coverage(t4, i - 2, torch.float64)
+        return CompositeLayer(None, a, s, h)
+
+    y = composite_forward(x, 6, layer, [0] * 6, "none")
+    assert torch.allclose(y, x, atol=1e-14)
+
+
+def test_more_layers_converge_to_the_per_pixel_depth_reference():
+    """On a smooth ramp the layered model converges to the per-pixel scatter: every pixel spreads
+    with its own depth's PSF (soft coverage ramps linearly inside a layer, and a symmetric blur
+    keeps a linear ramp, so a slanted surface does not occlude itself)."""
+    dl = defocus_lens(0.6)
+    H, W, focus = 24, 48, 1000.0
+    u = torch.linspace(1 / 2000.0, 1 / 300.0, W, dtype=torch.float64).expand(1, 1, H, W).contiguous()
+    depth = 1.0 / u
+    x = torch.rand(1, 1, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    zf = dl.focus(focus)
+    ref = torch.zeros_like(x)
+    for c in range(W):  # each column is one depth: its pixels spread with that depth's PSF
+        f = svblur.PSFField(zf.lens_at(float(depth[0, 0, 0, c])), (H, W), PITCH, variance_floor=0.0,
+                            dtype=torch.float64)
+        mask = torch.zeros_like(x)
+        mask[..., c] = 1.0
+        ref += f.operator()(mask * x)
+    errors = []
+    for tol in (1.0, 0.5, 0.25):
+        m = DepthBlur(dl, (H, W), PITCH, focus, tolerance=tol, variance_floor=0.0, hidden="none",
+                      dtype=torch.float64)
+        y = m(x, depth)
+        errors.append(float((y - ref).pow(2).mean().sqrt() / ref.pow(2).mean().sqrt()))
+    assert all(b < 0.6 * a for a, b in zip(errors, errors[1:], strict=False)), errors
+    assert errors[-1] < 0.05, errors
+
+
+# ------------------------------------------------------------------------------------ occlusion
+def _plain_conv(v: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """Scatter with one kernel, zero boundary: y[t] = Σ_s k[t − s] v[s] (conv2d is a correlation)."""
+    K = kernel.shape[-1]
+    return F_nn.conv2d(v, kernel.flip(-1, -2)[None, None], padding=K // 2)
+
+
+def _two_plane_setup(hidden: str):
+    dl = defocus_lens(0.8)
+    H, W, focus = 40, 48, 1000.0
+    m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, hidden=hidden, dtype=torch.float64)
+    box = (10, 30, 12, 36)
+    probe = two_plane_depth(H, W, 1500.0, 500.0, box)
+    d_bg, d_fg = on_grid(m, probe, -2), on_grid(m, probe, 5)
+    depth = two_plane_depth(H, W, d_bg, d_fg, box)
+    op = m.operator(depth)
+    assert op.plans[0].indices == (-2, 5)
+    scene = op.parts[0][1]
+    k_bg, k_fg = (f.kernels.reshape(-1, f.kernel_size, f.kernel_size)[0] for f in scene.fields)
+    fg = (depth == d_fg).to(torch.float64)
+    return m, op, depth, fg, k_bg, k_fg, box
+
+
+def test_two_planes_equal_the_layered_formula_with_plain_convolutions():
+    m, op, depth, fg, k_bg, k_fg, _ = _two_plane_setup("none")
+    H, W = depth.shape[-2:]
+    x = torch.rand(1, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    a_bg, a_fg = 1.0 - fg, fg
+    kb, kf = k_bg.expand(1, 1, -1, -1)[0, 0], k_fg
+    ref = torch.cat([_plain_conv(a_bg * x[:, c : c + 1], kb) for c in range(3)], 1) * (1 - _plain_conv(a_fg, kf)) \
+        + torch.cat([_plain_conv(a_fg * x[:, c : c + 1], kf) for c in range(3)], 1)
+    assert float((op(x) - ref).abs().max()) < 1e-5
+
+
+def test_no_background_leaks_through_an_opaque_foreground():
+    for hidden in ("none", "inpaint"):
+        m, op, depth, fg, k_bg, k_fg, (r0, r1, c0, c1) = _two_plane_setup(hidden)
+        x = 1.0 - fg  # bright background, black foreground
+        y = op(x)
+        reach = k_fg.shape[-1] // 2  # the foreground's blurred coverage is 1 this far inside its edge
+        interior = y[..., r0 + reach : r1 - reach, c0 + reach : c1 - reach]
+        assert interior.numel() > 0
+        assert float(interior.abs().max()) < 1e-12, hidden
+
+
+def test_foreground_blur_spreads_over_the_background_at_its_edge():
+    m, op, depth, fg, k_bg, k_fg, (r0, r1, c0, c1) = _two_plane_setup("inpaint")
+    y = op(fg)  # bright foreground on a black background
+    reach = k_fg.shape[-1] // 2
+    outside = y[..., (r0 + r1) // 2, c0 - reach : c0]  # background pixels left of the edge, one row
+    assert float(outside.max()) > 0.05
+    # exactly the foreground's own blurred light there (the background is black)
+    expected = _plain_conv(fg, k_fg)[..., (r0 + r1) // 2, c0 - reach : c0]
+    assert torch.allclose(outside, expected, atol=1e-12)
+
+
+def test_inpainting_removes_the_dark_halo():
+    """A sharp uniform background behind a blurred foreground stays uniform at the edge with inpainting."""
+    dl = defocus_lens(0.8)
+    H, W, focus = 40, 48, 1500.0
+    box = (10, 30, 12, 36)
+    out = {}
+    for hidden in ("none", "inpaint"):
+        m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, hidden=hidden, dtype=torch.float64)
+        depth = two_plane_depth(H, W, focus, on_grid(m, two_plane_depth(H, W, focus, 500.0, box), 5), box)
+        fg = (depth < focus).to(torch.float64)
+        x = 0.5 * fg + (1 - fg)  # foreground 0.5, background 1
+        out[hidden] = m(x, depth)
+    r = (box[0] + box[1]) // 2
+    # just inside the foreground's edge the transmission is ~1/2: without hidden content the
+    # background behind is black and the edge dips below both plane values
+    assert float(out["none"][0, 0, r, box[2] : box[2] + 3].min()) < 0.5 - 0.05
+    assert float(out["inpaint"][0, 0, r, box[2] - 2 : box[2] + 3].min()) > 0.5 - 1e-9
+
+
+def test_inpainting_keeps_a_blurred_background_uniform_next_to_a_sharp_foreground():
+    """Pixels just outside a sharp occluder see, across the aperture, background behind it."""
+    dl = defocus_lens(0.8)
+    H, W, focus = 40, 56, 500.0
+    box = (10, 30, 20, 40)
+    out = {}
+    for hidden in ("none", "inpaint"):
+        m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, hidden=hidden, dtype=torch.float64)
+        d_bg = on_grid(m, two_plane_depth(H, W, 1500.0, focus, box), -4)
+        depth = two_plane_depth(H, W, d_bg, focus, box)
+        fg = (depth == focus).to(torch.float64)
+        op = m.operator(depth)
+        assert op.parts[0][1].blurs[-1] is None  # the in-focus foreground costs nothing
+        out[hidden] = op(0.5 * fg + (1 - fg))
+    r = (box[0] + box[1]) // 2
+    left = slice(box[2] - 4, box[2])  # background pixels next to the foreground's left edge
+    assert float(out["none"][0, 0, r, left].min()) < 0.9
+    assert torch.allclose(out["inpaint"][0, 0, r, left], torch.ones(4, dtype=torch.float64), atol=1e-9)
+
+
+# ------------------------------------------------------------------------------------ linear algebra
+def test_adjoint_identity_float64():
+    cam = ThickLens.preset("single_lens_camera")  # distortion, coma: the warp and varying fields
+    H, W, p = 28, 36, 6 * 1.4e-3
+    depth = 1.0 / torch.linspace(1 / 2000.0, 1 / 200.0, W, dtype=torch.float64).expand(1, 1, H, W).clone()
+    depth[..., 8:20, 10:22] = 150.0
+    m = DepthBlur(cam, (H, W), p, 800.0, dtype=torch.float64, tolerance=0.5)
+    op = m.operator(depth)
+    assert op.n_layers >= 3
+    assert op.parts[0][1].warp_field is not None
+    err = svblur.adjoint_test(op, (1, 2, H, W), generator=torch.Generator().manual_seed(0))
+    assert err < 1e-12
+
+
+def test_smooth_adjoint_is_its_transpose():
+    g = torch.Generator().manual_seed(2)
+    for sigma in (1.3, 6.0, 11.0):
+        a = torch.randn(1, 1, 19, 23, dtype=torch.float64, generator=g)
+        b = torch.randn(1, 1, 19, 23, dtype=torch.float64, generator=g)
+        lhs = (smooth(a, sigma) * b).sum()
+        rhs = (a * smooth_adjoint(b, sigma)).sum()
+        assert abs(float(lhs - rhs)) < 1e-12 * float(a.norm() * b.norm())
+
+
+def test_gradcheck_with_respect_to_the_image():
+    dl = defocus_lens(0.5)
+    H, W = 8, 10
+    m = DepthBlur(dl, (H, W), PITCH, 1000.0, variance_floor=0.0, dtype=torch.float64)
+    depth = torch.full((1, 1, H, W), 1000.0, dtype=torch.float64)
+    depth[..., :, 5:] = 400.0
+    depth[..., 2:6, 1:4] = 700.0
+    op = m.operator(depth)
+    assert op.n_operators >= 2
+    x = torch.rand(1, 1, H, W, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(op, (x,), eps=1e-6, atol=1e-8)
+
+
+def test_functional_equals_module_and_shapes_come_back_in_kind():
+    dl = defocus_lens()
+    H, W = 16, 20
+    depth = torch.full((H, W), 500.0)
+    depth[:, 10:] = 2000.0
+    x = torch.rand(3, H, W)
+    y = depth_blur(x, depth, dl, PITCH, 1000.0)
+    assert y.shape == x.shape and y.dtype == x.dtype
+    assert torch.equal(y, DepthBlur(dl, (H, W), PITCH, 1000.0)(x, depth))
+
+
+def test_auto_focus_uses_the_centre_median():
+    dl = defocus_lens()
+    H, W = 20, 20
+    depth = torch.full((1, 1, H, W), 3000.0, dtype=torch.float64)
+    depth[..., 5:15, 5:15] = 700.0
+    m = DepthBlur(dl, (H, W), PITCH, "auto", variance_floor=0.0, dtype=torch.float64)
+    op = m.operator(depth)
+    assert op.parts[0][1].focus_distance == 700.0
+
+
+def test_deconvolve_with_a_known_depth_map():
+    dl = defocus_lens(0.8)
+    H, W = 32, 32
+    depth = torch.full((1, 1, H, W), 1000.0, dtype=torch.float64)
+    depth[..., :, 16:] = 400.0
+    m = DepthBlur(dl, (H, W), PITCH, 700.0, variance_floor=0.0, dtype=torch.float64)
+    op = m.operator(depth)
+    x = torch.zeros(1, 1, H, W, dtype=torch.float64)
+    x[..., 8:24:4, 4:28:4] = 1.0
+    y = op(x)
+    res = svblur.deconvolve(y, op, method="cg", n_iter=25)
+    assert float((op(res.image) - y).norm()) < 0.05 * float(y.norm())
+    assert float((res.image - x).norm()) < float((y - x).norm())
+
+
+# ------------------------------------------------------------------------------------ bad input
+def test_bad_input_is_rejected_with_clear_errors():
+    dl = defocus_lens()
+    H, W = 12, 16
+    m = DepthBlur(dl, (H, W), PITCH, 1000.0)
+    x = torch.rand(1, 1, H, W)
+    with pytest.raises(ValueError, match="shape"):
+        m(x, torch.full((1, 1, H, W + 1), 500.0))
+    with pytest.raises(ValueError, match="shape"):
+        m(x, torch.full((1, 2, H, W), 500.0))
+    bad = torch.full((1, 1, H, W), 500.0)
+    bad[0, 0, 3, 3] = -1.0
+    with pytest.raises(ValueError, match="depth must be >"):
+        m(x, bad)
+    bad[0, 0, 3, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        m(x, bad)
+    with pytest.raises(ValueError, match="focus_distance"):
+        DepthBlur(dl, (H, W), PITCH, 0.5 * F_MM)  # inside the focal length: no real image
+    with pytest.raises(ValueError, match="focus_distance"):
+        DepthBlur(dl, (H, W), PITCH, -10.0)
+    with pytest.raises(TypeError, match="ThickLens"):
+        DepthBlur(dl.lens, (H, W), PITCH, 1000.0)  # a bare Lens has no focal length
+    with pytest.raises(ValueError, match="image_size"):
+        m(torch.rand(1, 1, H + 1, W), torch.full((1, 1, H + 1, W), 500.0))
+    with pytest.raises(TypeError, match="depth"):
+        m(x, [[500.0]])
+
+
+def test_layer_position_and_psf_moments_agree_with_the_defocus_closed_form():
+    dl = defocus_lens(0.5)
+    focus, d = 1000.0, 420.0
+    lens = dl.focus(focus).lens_at(d)
+    m = psf_moments(lens, 0.0, 0.0, plane="sensor")
+    rho = math.sqrt(float(m.mu20 + m.mu02)) / PITCH
+    assert rho == pytest.approx(defocus_rms_px(dl, focus, d), rel=1e-12)
+    depth = torch.full((8, 8), d, dtype=torch.float64)
+    depth[:, 4:] = 2 * d
+    plan = DepthBlur(dl, (8, 8), PITCH, focus).operator(depth).plans[0]
+    tau = layer_position(torch.tensor([1 / d], dtype=torch.float64), plan)
+    assert plan.step is not None and float(tau) == pytest.approx((1 / d - 1 / focus) / plan.step, rel=1e-12)

@@ -1,0 +1,444 @@
+"""Wave-optics PSFs (svblur.psf.diffraction) against closed forms, the ray model and their own rules.
+
+Closed forms: the Airy pattern (Born & Wolf §8.5.2: I ∝ [2J1(v)/v]², v = πr/(λN), first zero
+v = 3.8317, encircled energy 1 − J0² − J1²), the on-axis intensity through focus of a W020
+pupil (Born & Wolf §8.8: sinc²(πW020/λ)), the small-aberration Strehl ratio (Maréchal,
+1 − (2πσ/λ)² up to O((2πσ/λ)⁴)). The ray model: the wavefront's gradient is the model's ray map,
+and the kernel tends to the ``rays`` kernel as λ → 0.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from svblur import Lens, psf_kernel
+from svblur.optics.moments import psf_moments
+from svblur.optics.trace import ray_map
+from svblur.psf.diffraction import (
+    DiffractionSamplingWarning,
+    Pupil,
+    airy_kernel,
+    diffraction_criterion,
+    diffraction_kernel,
+    lens_pupil,
+    lens_wavefront,
+    pupil_intensity,
+    pupil_kernel,
+    rays_airy_kernel,
+)
+
+LAM = 550e-6
+#: An aberration-free lens at F/10 (λN = 5.5 µm).
+PERFECT = Lens(aperture_radius=1.0, z1=20.0, z2=20.0)
+#: A lens with every Seidel term, a negative pupil magnification and defocus.
+COMATIC = Lens(B=-0.03, C=-0.1, D=-0.2, E=0.3, F=0.05, aperture_radius=0.5, pupil_magnification=-1.3, z1=4.0, z2=4.1)
+
+
+def _corr(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a - a.mean(), b - b.mean()
+    return float((a * b).sum() / (a.norm() * b.norm()))
+
+
+def _airy_pixels(lam_n: float, p: float, size: int, n_gl: int = 24) -> torch.Tensor:
+    """Exact pixel integrals of the unit-energy Airy pattern (Gauss–Legendre, n_gl² nodes per pixel).
+
+    The intensity is band-limited to 1/(λN); with p ≤ 2λN, 24 nodes per pixel side integrate it to
+    ~1e-12 (the nodes' exactness degree 47 far exceeds the ω = πp/(λN) ≤ 2π of one pixel).
+    """
+    xg, wg = np.polynomial.legendre.leggauss(n_gl)
+    pix = np.arange(size) - size // 2
+    sub = torch.as_tensor((pix[:, None] + xg[None, :] / 2).reshape(-1) * p)
+    w = torch.as_tensor(np.tile(wg / 2, size))
+    r = torch.sqrt(sub[None, :] ** 2 + sub[:, None] ** 2)
+    v = (math.pi * r / lam_n).clamp_min(1e-12)
+    inten = (2 * torch.special.bessel_j1(v) / v) ** 2 * math.pi / (4 * lam_n**2)
+    inten = inten * w[None, :] * w[:, None]
+    return inten.reshape(size, n_gl, size, n_gl).sum((1, 3)) * p * p
+
+
+# ----------------------------------------------------------------------------- the wavefront
+@pytest.mark.parametrize("plane", ["focused", "sensor"])
+def test_wavefront_gradient_is_the_ray_map(plane: str) -> None:
+    """−∇_u W / (MR/Z2) + c equals ray_map at the same pupil point (all five Seidel terms, W020, tilt)."""
+    x, y = torch.tensor(0.3, dtype=torch.float64), torch.tensor(-0.2, dtype=torch.float64)
+    c = (torch.tensor(0.31, dtype=torch.float64), torch.tensor(-0.19, dtype=torch.float64))
+    g = torch.Generator().manual_seed(3)
+    ux = (torch.rand(50, generator=g, dtype=torch.float64) - 0.5).requires_grad_()
+    uy = (torch.rand(50, generator=g, dtype=torch.float64) - 0.5).requires_grad_()
+    w = lens_wavefront(COMATIC, x, y, ux, uy, center=c, plane=plane)
+    gx, gy = torch.autograd.grad(w.sum(), (ux, uy))
+    s = COMATIC.pupil_magnification * COMATIC.aperture_radius / COMATIC.z2
+    R = COMATIC.aperture_radius
+    sx, sy = ray_map(COMATIC, x, y, R * ux.detach(), R * uy.detach(), plane=plane)
+    torch.testing.assert_close(-gx / s + c[0], sx, rtol=0, atol=1e-13)
+    torch.testing.assert_close(-gy / s + c[1], sy, rtol=0, atol=1e-13)
+
+
+def test_defocus_term_sign_and_size() -> None:
+    """Only Z1 ≠ Z2: W(u) = W020 |u|², W020 = (MR)²(1/Z1 − 1/Z2)/2 > 0 for a sensor beyond focus."""
+    lens = Lens(aperture_radius=0.5, pupil_magnification=1.2, z1=10.0, z2=10.2)
+    u = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    w = lens_wavefront(lens, 0.0, 0.0, u, torch.zeros_like(u))
+    w020 = (1.2 * 0.5) ** 2 * (1 / 10.0 - 1 / 10.2) / 2
+    torch.testing.assert_close(w, w020 * u**2, rtol=1e-14, atol=0)
+    assert w020 > 0
+    # the ray it implies lands at (1 - Z2/Z1) M R u: outside the axis on the far side of focus
+    sx, _ = ray_map(lens, torch.tensor(0.0), torch.tensor(0.0), 0.5 * u, torch.zeros_like(u))
+    torch.testing.assert_close(sx, (1 - 10.2 / 10.0) * 1.2 * 0.5 * u, rtol=1e-14, atol=1e-16)
+
+
+# ----------------------------------------------------------------------------- Airy
+@pytest.mark.parametrize("q", [0.5, 1.0, 2.0])
+def test_airy_pattern_pixel_integrated(q: float) -> None:
+    """An aberration-free lens gives the pixel-integrated Airy pattern, energies and all.
+
+    Measured error of the default plan ≤ 2e-4 of the peak pixel (Gauss–Legendre sub-samples,
+    s = ⌈2/Q⌉ + 2); the tolerance 2e-3 of the peak leaves a decade of margin. The energy outside
+    the kernel (Parseval) must equal the closed form's to 1.5e-3 (pupil grid of ≥ 64 cells).
+    """
+    lam_n = LAM * float(PERFECT.f_number)
+    p = lam_n / q
+    k, info = diffraction_kernel(PERFECT, 0.0, 0.0, p, 31, wavelength=LAM, return_info=True, dtype=torch.float64)
+    ref = _airy_pixels(lam_n, p, 31)
+    raw = k * (1 - info.energy_outside)
+    if info.window == 31:
+        assert abs(float(info.energy_outside) - (1 - float(ref.sum()))) < 1.5e-3
+        assert float((raw - ref).abs().max()) < 2e-3 * float(ref.max())
+    else:  # the window holds the PSF to 20 λN: compare inside it
+        h = info.window // 2
+        sl = slice(15 - h, 16 + h)
+        assert float((raw[sl, sl] - ref[sl, sl]).abs().max()) < 2e-3 * float(ref.max())
+    assert float(k.sum()) == pytest.approx(1.0, abs=1e-12)
+    assert not bool(info.aliased.any())
+
+
+def test_airy_first_zero_and_encircled_energy() -> None:
+    """First zero at 1.2197 λN (point values) and 83.8 % of the energy within it (pixel-integrated)."""
+    lam_n = LAM * float(PERFECT.f_number)
+    pu = lens_pupil(PERFECT, 0.0, 0.0, 256)
+    r = torch.linspace(1.1, 1.35, 251, dtype=torch.float64) * lam_n
+    inten = pupil_intensity(pu, LAM, r, torch.zeros_like(r))
+    r0 = float(r[int(inten.argmin())]) / lam_n
+    assert r0 == pytest.approx(3.831706 / math.pi, abs=2e-3)  # grid step 1e-3 λN
+    assert float(inten.min()) < 1e-5
+    # encircled energy: Q = 8 (8 px per λN), pixels weighted by their area inside r0
+    q = 8.0
+    p = lam_n / q
+    k, info = diffraction_kernel(PERFECT, 0.0, 0.0, p, 31, wavelength=LAM, return_info=True, dtype=torch.float64)
+    raw = k * (1 - info.energy_outside)
+    sub = (torch.arange(16, dtype=torch.float64) + 0.5) / 16 - 0.5
+    c = (torch.arange(31, dtype=torch.float64) - 15)[:, None] + sub[None, :]
+    c = c.reshape(-1)
+    inside = (c[None, :] ** 2 + c[:, None] ** 2 <= (3.831706 / math.pi * q) ** 2).double()
+    frac = inside.reshape(31, 16, 31, 16).mean((1, 3))
+    ee = float((raw * frac).sum())
+    j0 = float(torch.special.bessel_j0(torch.tensor(3.831706, dtype=torch.float64)))
+    assert ee == pytest.approx(1 - j0**2, abs=2e-3)  # 0.8378; coverage by 16² sub-samples, I(r0) = 0
+
+
+# ----------------------------------------------------------------------------- Strehl and focus
+def _rms_cases() -> list[tuple[str, Lens, float, float]]:
+    """(name, lens, x, σ_W in mm) with σ from the pupil averages of each Seidel term alone."""
+    R, z = 1.0, 20.0
+    w = 0.05 * LAM  # coefficient size: (2πσ/λ)² ≈ 0.01-0.03
+    out = []
+    # W040 u⁴: σ² = W²(1/5 − 1/9) = 4W²/45;  B = −4 W040/R⁴
+    out.append(("spherical", Lens(B=-4 * 3 * w / R**4, aperture_radius=R, z1=z, z2=z), 0.0, 3 * w * math.sqrt(4 / 45)))
+    # W131 r³cosφ: σ² = W²/8; F = W131/(R³θ), θ = M x/Z1 with M = 1
+    x = 2.0
+    th = x / z
+    out.append(("coma", Lens(F=2 * w / (R**3 * th), aperture_radius=R, z1=z, z2=z), x, 2 * w / math.sqrt(8)))
+    # W222 r²cos²φ: σ² = W²(1/8 − 1/16) = W²/16; C = −W222/(R²θ²)
+    out.append(("astigmatism", Lens(C=-4 * w / (R**2 * th**2), aperture_radius=R, z1=z, z2=z), x, 4 * w / 4))
+    # W020 r²: σ² = W²/12; 1/Z1 − 1/Z2 = 2 W020/(MR)²
+    w020 = 3 * w
+    z2 = 1 / (1 / z - 2 * w020 / R**2)
+    out.append(("defocus", Lens(aperture_radius=R, z1=z, z2=z2), 0.0, w020 / math.sqrt(12)))
+    return out
+
+
+@pytest.mark.parametrize("case", _rms_cases(), ids=lambda c: c[0])
+def test_marechal_strehl(case: tuple[str, Lens, float, float]) -> None:
+    """Intensity at the reference point of a weakly aberrated pupil = 1 − (2πσ_W/λ)² + O((2πσ/λ)⁴)."""
+    _, lens, x, sigma = case
+    pu = lens_pupil(lens, x, 0.0, 256)
+    par = float(lens.ratio) * x
+    strehl = float(pupil_intensity(pu, LAM, torch.tensor([0.0], dtype=torch.float64),
+                                   torch.tensor([0.0], dtype=torch.float64))[0]) if par == 0 else None
+    if strehl is None:  # off axis the reference point is the paraxial image: offset 0 from the kernel centre
+        strehl = float(pupil_intensity(pu, LAM, torch.zeros(1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))[0])
+    phase_var = (2 * math.pi * sigma / LAM) ** 2
+    assert strehl == pytest.approx(1 - phase_var, abs=phase_var**2 + 2e-4)  # 2e-4: grey-edge pupil quadrature
+
+
+@pytest.mark.parametrize("w020_waves", [0.0, 0.25, 0.5, 0.75, 1.0, 1.5])
+def test_on_axis_intensity_through_focus(w020_waves: float) -> None:
+    """Born & Wolf §8.8: I(0)/I_focus(0) = [sin(πW020/λ)/(πW020/λ)]² for a defocused clear pupil."""
+    R, z = 1.0, 20.0
+    w020 = w020_waves * LAM
+    z2 = 1 / (1 / z - 2 * w020 / R**2)
+    pu = lens_pupil(Lens(aperture_radius=R, z1=z, z2=z2), 0.0, 0.0, 256)
+    val = float(pupil_intensity(pu, LAM, torch.zeros(1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))[0])
+    a = math.pi * w020_waves
+    expect = 1.0 if a == 0 else (math.sin(a) / a) ** 2
+    assert val == pytest.approx(expect, abs=1e-3)  # grey-edge quadrature of the pupil at 256 cells: ~2e-4
+
+
+# ----------------------------------------------------------------------------- rays: limit and orientation
+def test_tends_to_the_ray_kernel_as_wavelength_shrinks() -> None:
+    """L1 distance to a finely traced rays kernel falls with λ (caustics converge as ~λ^(2/3))."""
+    lens = COMATIC
+    x, y = torch.tensor(0.3, dtype=torch.float64), torch.tensor(-0.2, dtype=torch.float64)
+    p = 0.004
+    rays = psf_kernel(lens, x, y, p, 21, model="rays", dtype=torch.float64, n_radial=160, n_angular=320)
+    errs = []
+    for lam in (1e-3, 2.5e-4):
+        k = diffraction_kernel(lens, x, y, p, 21, wavelength=lam, dtype=torch.float64)
+        errs.append(float((k - rays).abs().sum()))
+    assert errs[1] < 0.6 * errs[0]
+    assert errs[1] < 0.25
+    assert _corr(k, rays) > 0.97
+
+
+def test_orientation_matches_rays_not_rotated() -> None:
+    """The comatic flare lies on the same side as the traced one; the 180°-rotated kernel fits worse."""
+    x, y = torch.tensor(0.3, dtype=torch.float64), torch.tensor(-0.2, dtype=torch.float64)
+    p = 0.004
+    rays = psf_kernel(COMATIC, x, y, p, 21, model="rays", dtype=torch.float64)
+    k = diffraction_kernel(COMATIC, x, y, p, 21, wavelength=2.5e-4, dtype=torch.float64)
+    assert _corr(k, rays) > _corr(k, rays.flip(-1, -2)) + 0.2
+    assert _corr(k, rays) > _corr(k, rays.transpose(-1, -2)) + 0.1
+
+
+def test_centroid_is_the_geometric_centroid() -> None:
+    """The intensity centroid of a uniform pupil's PSF is the mean ray (the phase's mean gradient).
+
+    The kernel holds all but ``energy_outside`` of the PSF; the tolerance 0.05 px covers the
+    truncated tails times their lever arm.
+    """
+    x, y = torch.tensor(0.3, dtype=torch.float64), torch.tensor(-0.2, dtype=torch.float64)
+    p = 0.004
+    k, info = diffraction_kernel(COMATIC, x, y, p, 31, wavelength=2.5e-4, dtype=torch.float64, return_info=True)
+    mom = psf_moments(COMATIC, x, y)
+    c = torch.arange(31, dtype=torch.float64) - 15
+    mx, my = float((k.sum(0) * c).sum()), float((k.sum(1) * c).sum())
+    ex = float(mom.mean_x - COMATIC.ratio * x) / p
+    ey = float(mom.mean_y - COMATIC.ratio * y) / p
+    assert float(info.energy_outside) < 0.02
+    assert mx == pytest.approx(ex, abs=0.05) and my == pytest.approx(ey, abs=0.05)
+
+
+# ----------------------------------------------------------------------------- energy, batching, dtypes
+@pytest.mark.filterwarnings("ignore::svblur.psf.diffraction.DiffractionSamplingWarning")  # forced n, s
+def test_batched_over_nodes_and_wavelengths_equals_single_calls() -> None:
+    xs = torch.tensor([0.0, 0.2, -0.3], dtype=torch.float64)
+    lam = torch.tensor([[450e-6], [550e-6], [650e-6]], dtype=torch.float64)  # [3, 1] against x [3]
+    kw = dict(pupil_samples=96, supersample=4, dtype=torch.float64)
+    kb = diffraction_kernel(COMATIC, xs, 0.1, 0.003, 15, wavelength=lam, **kw)
+    assert kb.shape == (3, 3, 15, 15)
+    for i in range(3):
+        for j in range(3):
+            kij = diffraction_kernel(COMATIC, xs[j], 0.1, 0.003, 15, wavelength=lam[i, 0], **kw)
+            torch.testing.assert_close(kb[i, j], kij, rtol=0, atol=1e-13)
+
+
+@pytest.mark.filterwarnings("ignore::svblur.psf.diffraction.DiffractionSamplingWarning")  # forced n, s
+def test_spectrum_is_the_weighted_sum_of_monochromatic_energies() -> None:
+    lam = torch.tensor([450e-6, 550e-6, 650e-6], dtype=torch.float64)
+    wts = torch.tensor([1.0, 2.0, 1.0], dtype=torch.float64)
+    kw = dict(pupil_samples=96, supersample=4, dtype=torch.float64, return_info=True)
+    kp, ip = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 15, wavelength=lam, wavelength_weights=wts, **kw)
+    mono = []
+    for lv in lam:
+        k, i = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 15, wavelength=lv, **kw)
+        mono.append(k * (1 - i.energy_outside))
+    expect = sum(w * m for w, m in zip(wts / wts.sum(), mono))
+    torch.testing.assert_close(kp * (1 - ip.energy_outside), expect, rtol=0, atol=1e-13)
+
+
+def test_float32_matches_float64() -> None:
+    k64 = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 21, dtype=torch.float64)
+    k32 = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 21, dtype=torch.float32)
+    assert k32.dtype == torch.float32
+    assert float((k32.double() - k64).abs().max()) < 1e-5 * float(k64.max()) * 10
+
+
+@pytest.mark.filterwarnings("ignore::svblur.psf.diffraction.DiffractionSamplingWarning")  # forced n, s
+def test_gradcheck_through_the_wavefront() -> None:
+    B = torch.tensor(-0.03, dtype=torch.float64, requires_grad=True)
+    F = torch.tensor(0.05, dtype=torch.float64, requires_grad=True)
+    z2 = torch.tensor(4.05, dtype=torch.float64, requires_grad=True)
+    x = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
+
+    def f(B, F, z2, x):
+        lens = Lens(B=B, F=F, aperture_radius=0.3, z1=4.0, z2=z2)
+        return diffraction_kernel(lens, x, 0.05, 0.004, 5, wavelength=1e-3, pupil_samples=24, supersample=2,
+                                  dtype=torch.float64)
+
+    assert torch.autograd.gradcheck(f, (B, F, z2, x), eps=1e-6, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- hard cases and info
+def test_hundreds_of_waves_stays_finite_and_warns() -> None:
+    lens = Lens(B=-4 * 300 * LAM / 1.0, aperture_radius=1.0, z1=20.0, z2=20.0)  # W040 = 300 waves
+    with pytest.warns(DiffractionSamplingWarning, match="aliased"):
+        k, info = diffraction_kernel(lens, 0.0, 0.0, 0.01, 31, max_pupil_samples=256, return_info=True)
+    assert bool(torch.isfinite(k).all()) and float(k.sum()) == pytest.approx(1.0, abs=1e-5)
+    assert bool(info.aliased.all())
+    assert "ALIASED" in info.explain() and "capped" in info.explain()
+
+
+def test_pixel_larger_than_the_psf() -> None:
+    lam_n = LAM * float(PERFECT.f_number)
+    with pytest.warns(DiffractionSamplingWarning):
+        k, info = diffraction_kernel(PERFECT, 0.0, 0.0, 40 * lam_n, 9, return_info=True, max_supersample=16)
+    assert bool(torch.isfinite(k).all())
+    # ~99 % of the Airy energy lies within 20 λN; the capped sub-sampling integrates the core coarsely
+    assert float(k[4, 4]) > 0.95
+    assert info.window < 9  # evaluated on a small window only
+
+
+def test_sliver_pupil_stays_finite() -> None:
+    """A pupil clipped by vignetting to a sliver (2 of 64 rows): finite, unit sum, broad along y."""
+    pu = lens_pupil(PERFECT, 0.0, 0.0, 64)
+    amp = torch.zeros_like(pu.amplitude)
+    amp[31:33, :] = 1.0
+    sliver = Pupil(pu.weight, amp, pu.opd, pu.u, pu.scale, pu.reach)
+    lam = torch.tensor([LAM], dtype=torch.float64)
+    p = torch.tensor(LAM * float(PERFECT.f_number), dtype=torch.float64)
+    k, info = pupil_kernel(sliver, lam, torch.ones(1, dtype=torch.float64), p, 15)
+    assert bool(torch.isfinite(k).all()) and float(k.sum()) == pytest.approx(1.0, abs=1e-12)
+    assert float(k.sum(1).max()) < float(k.sum(0).max())  # spread along y (rows), narrow along x
+    assert float(info.energy_outside) > 0.1  # most of a slit's far field leaves a 15 px kernel
+
+
+def test_explain_reports_the_sampling() -> None:
+    _, info = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 21, return_info=True)
+    text = info.explain()
+    for word in ("Q = lambda N / p", "samples across", "largest OPD step", "energy outside"):
+        assert word in text
+    assert float(info.opd_step_waves.max()) < 0.25
+
+
+def test_bad_input_names_the_parameter() -> None:
+    with pytest.raises(ValueError, match="wavelength"):
+        diffraction_kernel(PERFECT, 0.0, 0.0, 0.003, 11, wavelength=-1.0)
+    with pytest.raises(ValueError, match="wavelength_weights"):
+        diffraction_kernel(PERFECT, 0.0, 0.0, 0.003, 11, wavelength=torch.tensor([5e-4, 6e-4]),
+                           wavelength_weights=torch.tensor([0.0, 0.0]))
+    with pytest.raises(ValueError, match="pixel_pitch"):
+        diffraction_kernel(PERFECT, 0.0, 0.0, 0.0, 11)
+    with pytest.raises(TypeError, match="lens"):
+        diffraction_kernel("lens", 0.0, 0.0, 0.003, 11)  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- the cheap alternatives
+def test_airy_kernel_is_the_diffraction_kernel_of_a_perfect_lens() -> None:
+    kd = diffraction_kernel(PERFECT, 0.0, 0.0, 0.003, 15, dtype=torch.float64)
+    ka = airy_kernel(PERFECT, 0.0, 0.0, 0.003, 15, dtype=torch.float64)
+    torch.testing.assert_close(ka, kd, rtol=0, atol=1e-12)
+
+
+def test_rays_airy_kernel_limits() -> None:
+    """Large aberration: rays ⊛ Airy ≈ rays (the Airy is small against the spot); unit sum always."""
+    x, y = torch.tensor(0.3, dtype=torch.float64), torch.tensor(-0.2, dtype=torch.float64)
+    rays = psf_kernel(COMATIC, x, y, 0.004, 21, model="rays", dtype=torch.float64)
+    kra = rays_airy_kernel(COMATIC, x, y, 0.004, 21, wavelength=1e-5, dtype=torch.float64)
+    assert float(kra.sum()) == pytest.approx(1.0, abs=1e-12)
+    assert float((kra - rays).abs().sum()) < 0.05
+    kd = diffraction_kernel(COMATIC, x, y, 0.004, 21, wavelength=5e-4, dtype=torch.float64)
+    kra = rays_airy_kernel(COMATIC, x, y, 0.004, 21, wavelength=5e-4, dtype=torch.float64)
+    assert _corr(kra, kd) > _corr(rays, kd)  # the Airy blur brings rays closer to the wave PSF
+
+
+def test_criterion_rule() -> None:
+    """A perfect lens on small pixels needs diffraction; a strongly defocused one on big pixels does not."""
+    lam_n = LAM * float(PERFECT.f_number)
+    c = diffraction_criterion(PERFECT, 0.0, 0.0, lam_n / 2)
+    assert bool(c.use_diffraction) and "diffraction" in c.reason()
+    blurred = PERFECT.replace(z2=20.5)  # geometric blur radius 0.5/20.5 mm ≈ 4.4 Airy radii... ×R
+    c2 = diffraction_criterion(blurred, 0.0, 0.0, 0.01)
+    assert not bool(c2.use_diffraction) and "geometric" in c2.reason()
+    assert float(c2.airy_to_spot) < 0.5
+
+
+def test_no_warning_for_a_well_sampled_request() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DiffractionSamplingWarning)
+        diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 21)
+
+
+# ----------------------------------------------------------------------------- prescriptions (real rays)
+def _triplet():
+    from svblur import presets
+
+    return presets.cooke_triplet()
+
+
+def test_real_opd_gradient_is_the_ray_error() -> None:
+    """The sign the real pupil relies on: ε = (1/n′) ∂W/∂(l, m), (l, m) relative to the real chief ray.
+
+    A degree-8 polynomial fit of the traced OPD over the valid rays has residual < 1e-4 waves; its
+    gradient must reproduce the traced ray errors to 1e-3 of their largest value.
+    """
+    from svblur.lenses.raytrace import trace_rays
+    from svblur.psf.real_pupil import _monomials
+
+    tr = trace_rays(_triplet(), 0.0, 8.0, n_radial=16, n_angular=64, ray_aiming="paraxial",
+                    wavelengths=torch.tensor([LAM], dtype=torch.float64))
+    v = tr.valid.reshape(-1)
+    dl = (tr.pupil_l - tr.chief_l[..., None]).reshape(-1)[v]
+    dm = (tr.pupil_m - tr.chief_m[..., None]).reshape(-1)[v]
+    sc = float(torch.maximum(dl.abs().max(), dm.abs().max()))
+    basis, bx, by = _monomials(dl / sc, dm / sc, 8)
+    coef = torch.linalg.lstsq(basis, tr.opd.reshape(-1)[v][:, None]).solution
+    n1 = float(tr.image_index.reshape(-1)[0])
+    ex = (tr.x - tr.chief_x[..., None]).reshape(-1)[v]
+    ey = (tr.y - tr.chief_y[..., None]).reshape(-1)[v]
+    scale = float(torch.maximum(ex.abs().max(), ey.abs().max()))
+    assert float(((bx @ coef)[:, 0] / sc / n1 - ex).abs().max()) < 1e-3 * scale
+    assert float(((by @ coef)[:, 0] / sc / n1 - ey).abs().max()) < 1e-3 * scale
+
+
+@pytest.mark.parametrize("aiming", ["paraxial", "real"])
+def test_prescription_orientation_and_centroid(aiming: str) -> None:
+    """Off axis (8 mm on a Cooke triplet): the wave PSF has the real-ray PSF's centroid and orientation.
+
+    The centroid of a PSF is the mean ray (up to the energy outside the kernel, 1-2 % here): within
+    0.1 px; the 180°-rotated real-ray kernel must correlate worse by 0.2 (measured 0.95 against 0.66).
+    """
+    from svblur.psf.real_rays import real_ray_kernel
+
+    pr = _triplet()
+    k, info = psf_kernel(pr, 0.0, 8.0, 0.003, 31, model="diffraction", wavelength=LAM, ray_aiming=aiming,
+                         dtype=torch.float64, return_info=True)
+    kr = real_ray_kernel(pr, 0.0, 8.0, 0.003, 31, wavelength=LAM, ray_aiming=aiming, dtype=torch.float64)
+    assert float(k.sum()) == pytest.approx(1.0, abs=1e-12)
+    assert _corr(k, kr) > _corr(k, kr.flip(-1, -2)) + 0.2
+    c = torch.arange(31, dtype=torch.float64) - 15
+    for axis in (0, 1):
+        assert float((k.sum(axis) * c).sum()) == pytest.approx(float((kr.sum(axis) * c).sum()), abs=0.1)
+    assert "prescription" in info.explain()
+
+
+def test_prescription_vignetting_stays_finite() -> None:
+    """A front aperture clipping 57 % of the light at 15 mm: the real pupil's shape, finite, unit sum."""
+    import dataclasses
+
+    pr = _triplet()
+    surfaces = list(pr.surfaces)
+    surfaces[0] = dataclasses.replace(surfaces[0], semi_diameter=4.0)
+    clipped = pr.replace(surfaces=tuple(surfaces))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DiffractionSamplingWarning)
+        k = psf_kernel(clipped, 0.0, 15.0, 0.003, 31, model="diffraction", wavelength=LAM, ray_aiming="paraxial",
+                       pupil_samples=64, dtype=torch.float64)
+        k_open = psf_kernel(pr, 0.0, 15.0, 0.003, 31, model="diffraction", wavelength=LAM, ray_aiming="paraxial",
+                            pupil_samples=64, dtype=torch.float64)
+    assert bool(torch.isfinite(k).all()) and float(k.sum()) == pytest.approx(1.0, abs=1e-12)
+    # a smaller pupil diffracts more: the vignetted kernel's peak is lower
+    assert float(k.max()) < float(k_open.max())

@@ -1,0 +1,96 @@
+"""Glass catalogs and refractive_index: makers' published values, model glasses, errors."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+
+from svblur.lenses import GlassRangeWarning, Prescription, Surface, find_glass, glass_names, refractive_index
+from svblur.lenses.glass import LINE_C, LINE_D, LINE_F
+
+# SCHOTT N-BK7 data sheet: n_d 1.51680, n_F 1.52238, n_C 1.51432 (5 decimals -> tolerance 5e-6).
+SCHOTT_NBK7 = {LINE_D: 1.51680, LINE_F: 1.52238, LINE_C: 1.51432}
+
+
+def test_nbk7_matches_data_sheet():
+    for wl, n in SCHOTT_NBK7.items():
+        assert float(refractive_index("N-BK7", wl)) == pytest.approx(n, abs=5e-6)
+    assert float(refractive_index("schott:n-bk7", LINE_D)) == float(refractive_index("N-BK7", LINE_D))
+
+
+@pytest.mark.parametrize(
+    "name, wl_um, n, tol",
+    [
+        ("F_SILICA", 0.5875618, 1.45846, 1e-5),  # Malitson 1965, n_d
+        ("CAF2", 0.5875618, 1.43385, 2e-5),  # Malitson 1963, n_d
+        ("SAPPHIRE", 0.5875618, 1.76820, 1e-4),  # ordinary ray n_d
+        ("SILICON", 4.0, 3.4255, 1e-3),
+        ("GERMANIUM", 10.0, 4.0032, 1e-3),
+        ("ZNSE", 10.6, 2.4028, 1e-3),
+        ("ZNS", 10.0, 2.2005, 1e-3),
+    ],
+)
+def test_crystals_and_infrared(name, wl_um, n, tol):
+    assert float(refractive_index(name, wl_um * 1e-3)) == pytest.approx(n, abs=tol)
+
+
+def test_every_maker_is_present_and_consistent():
+    cats = {q.split(":")[0] for q in glass_names()}
+    assert {"SCHOTT", "OHARA", "HOYA", "HIKARI", "SUMITA", "CDGM", "CRYSTAL", "INFRARED", "SCHOTT_LEGACY"} <= cats
+    assert len(glass_names()) > 1000
+    for q in glass_names("OHARA")[:40] + glass_names("HIKARI")[:40] + glass_names("CDGM")[:40]:
+        g = find_glass(q)
+        n = g.index(torch.tensor([LINE_D, LINE_F, LINE_C], dtype=torch.float64))
+        assert float(n[0]) == pytest.approx(g.nd, abs=1e-6)
+        assert float((n[0] - 1) / (n[1] - n[2])) == pytest.approx(g.vd, rel=1e-3)
+
+
+def test_legacy_names_and_spaces():
+    assert find_glass("BK7").nd == pytest.approx(1.5168, abs=1e-4)
+    assert find_glass("SF11").nd == pytest.approx(1.78472, abs=1e-5)
+    assert find_glass("SF5").nd == pytest.approx(1.67270, abs=1e-5)
+    assert find_glass("s-bsl 7").qualified_name == "OHARA:S-BSL7"
+
+
+def test_model_glass_reproduces_nd_vd():
+    n = refractive_index((1.6, 40.0), torch.tensor([LINE_D, LINE_F, LINE_C], dtype=torch.float64))
+    assert float(n[0]) == pytest.approx(1.6, abs=1e-14)
+    assert float((n[0] - 1) / (n[1] - n[2])) == pytest.approx(40.0, rel=1e-12)
+    nd = torch.tensor([1.5, 1.7], dtype=torch.float64)
+    assert refractive_index((nd, 50.0), torch.tensor([LINE_D, LINE_F])).shape == (2, 2)
+
+
+def test_numbers_air_tensors():
+    assert float(refractive_index("air", LINE_D)) == 1.0
+    assert float(refractive_index(1.7, LINE_D)) == 1.7
+    t = torch.tensor([1.5, 1.6], dtype=torch.float64)
+    assert refractive_index(t, torch.tensor([LINE_D, LINE_F, LINE_C])).shape == (2, 3)
+
+
+def test_unknown_glass_names_surface_and_suggests():
+    with pytest.raises(ValueError, match=r"surface 2: unknown glass 'N-BK8'.*N-BK7"):
+        Prescription([Surface(math.inf, 1.0, stop=True, semi_diameter=1.0), Surface(10.0, 2.0, "N-BK8")])
+    with pytest.raises(ValueError, match="unknown glass catalog"):
+        find_glass("NOBODY:N-BK7")
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="wavelength"):
+        refractive_index("N-BK7", -1.0)
+    with pytest.raises(ValueError, match="finite and > 0"):
+        refractive_index(-1.5, LINE_D)
+    with pytest.raises(ValueError, match="V_d"):
+        refractive_index((1.5, 0.0), LINE_D)
+    with pytest.raises(TypeError):
+        refractive_index([1.5], LINE_D)  # type: ignore[arg-type]
+
+
+def test_range_warning():
+    with pytest.warns(GlassRangeWarning, match="N-BK7 is valid for 313-2325 nm"):
+        refractive_index("N-BK7", 4.0e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        refractive_index("N-BK7", LINE_D)

@@ -1,0 +1,110 @@
+"""Zemax .zmx files: the shipped lens files, both encodings, round trips, refused features."""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+
+import pytest
+
+from svblur import presets
+from svblur.lenses import Prescription, Surface
+from svblur.lenses.zemax import decode_zemax, read_zemax_text, write_zemax, zemax_text
+
+FILES = [
+    "cooke_triplet.zmx",
+    "double_gauss.zmx",
+    "achromat_AC254-100.zmx",
+    "plano_convex_LA1131.zmx",
+    "even_asphere_singlet.zmx",
+]
+
+
+def shipped(name: str) -> Path:
+    return Path(str(resources.files("svblur.lenses").joinpath("files").joinpath(name)))
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_shipped_files_in_both_encodings(name, tmp_path):
+    p = Prescription.from_zemax(shipped(name))
+    text = decode_zemax(shipped(name).read_bytes())
+    for enc, data in [
+        ("utf-8", text.encode("utf-8")),
+        ("utf-16", text.encode("utf-16")),
+        ("utf-8-sig", text.encode("utf-8-sig")),
+        ("lf", text.replace("\r\n", "\n").encode()),
+    ]:
+        f = tmp_path / f"{enc}.zmx"
+        f.write_bytes(data)
+        assert Prescription.from_zemax(f) == p, enc
+    out = tmp_path / "rt.zmx"
+    p.to_zemax(out)
+    assert Prescription.from_zemax(out) == p
+
+
+def test_presets_are_the_files():
+    assert presets.cooke_triplet().name.startswith("Cooke")
+    assert float(presets.cooke_triplet().paraxial().efl) == pytest.approx(50.0, abs=0.05)
+    assert float(presets.double_gauss().paraxial().efl) == pytest.approx(99.5, abs=0.05)
+    assert float(presets.achromat().paraxial().efl) == pytest.approx(100.0, abs=0.1)
+    assert shipped("cooke_triplet.zmx").read_bytes()[:2] == b"\xff\xfe"
+
+
+def test_round_trip_of_everything(tmp_path):
+    p = Prescription(
+        [
+            Surface(math.inf, 2.0, stop=True, semi_diameter=2.0),
+            Surface(20.0, 3.0, "N-BK7", conic=-0.5, aspheric=(1e-5, -2e-7), drawn_semi_diameter=3.0, comment="front"),
+            Surface(-64.0, 25.0, (1.6, 40.0)),
+            Surface(math.inf, 20.0, 1.5),
+        ],
+        field_height=4.0,
+        object_distance=5000.0,
+        wavelengths=[0.4861327e-3, 0.5875618e-3],
+        ray_aiming="real",
+        name="t",
+    )
+    for enc in ("utf-8", "utf-16"):
+        f = tmp_path / f"{enc}.zmx"
+        write_zemax(p, f, encoding=enc)
+        assert Prescription.from_zemax(f) == p
+
+
+BASE = (
+    "MODE SEQ\nUNIT MM\nENPD 10\nSURF 0\n DISZ INFINITY\nSURF 1\n STOP\n CURV 0.02\n DISZ 5\n GLAS N-BK7\n"
+    "{extra}SURF 2\n CURV -0.02\n DISZ 40\nSURF 3\n"
+)
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (" TYPE COORDBRK\n", "surface 1: a coordinate break"),
+        (" TYPE TOROIDAL\n", "surface 1: a toroid"),
+        (" GLAS MIRROR\n", "surface 1: a mirror"),
+        (" TYPE EVENASPH\n PARM 1 0.001\n", "surface 1: an EVENASPH r\\^2 term"),
+        (" CLAP 1 5 0\n", "surface 1: an annular aperture"),
+        (" DECX 1\n", "surface 1: a decentre"),
+    ],
+)
+def test_refused_features(extra, match):
+    with pytest.raises(ValueError, match=match):
+        read_zemax_text(BASE.format(extra=extra))
+
+
+def test_non_sequential_and_unknown_glass():
+    with pytest.raises(ValueError, match="non-sequential"):
+        read_zemax_text(BASE.format(extra="").replace("MODE SEQ", "MODE NSC"))
+    with pytest.raises(ValueError, match="surface 1: unknown glass 'XYZ'"):
+        read_zemax_text(BASE.format(extra="").replace("GLAS N-BK7", "GLAS XYZ"))
+    with pytest.warns(UserWarning, match="model glass"):
+        p = read_zemax_text(BASE.format(extra="").replace("GLAS N-BK7", "GLAS XYZ 0 0 1.6 40"))
+    assert p.surfaces[0].material == (1.6, 40.0)
+
+
+def test_units_and_cosmetic_keys():
+    mm = read_zemax_text(BASE.format(extra=" MAZH 0 0\n COAT AR\n"))
+    inch = read_zemax_text(BASE.format(extra="").replace("UNIT MM", "UNIT IN"))
+    assert float(inch.paraxial().efl) == pytest.approx(25.4 * float(mm.paraxial().efl), rel=1e-12)
+    assert "SURF 3" in zemax_text(mm)
