@@ -10,8 +10,8 @@ import platform
 import re
 import statistics
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import torch
 
@@ -24,7 +24,8 @@ def sync(device: torch.device | str | None = None) -> None:
         torch.cuda.synchronize()
 
 
-def timeit(fn: Callable[[], object], *, repeats: int = 5, warmup: int = 1, min_time: float = 0.0) -> tuple[float, float]:
+def timeit(fn: Callable[[], object], *, repeats: int = 5, warmup: int = 1,
+           min_time: float = 0.0) -> tuple[float, float]:
     """Median and interquartile spread (seconds) of ``fn()`` over ``repeats`` runs."""
     for _ in range(warmup):
         fn()
@@ -74,7 +75,9 @@ def write_section(name: str, markdown: str, path: Path = BENCH_DOC) -> Path:
     independently.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = path.read_text() if path.exists() else "# svblur benchmarks\n\nEach section is written by the script it names; ratios are measured side by side in one run.\n"
+    header = ("# svblur benchmarks\n\nEach section is written by the script it names; ratios are measured side by "
+              "side in one run.\n")
+    text = path.read_text() if path.exists() else header
     begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
     block = f"{begin}\n{markdown.strip()}\n{end}"
     pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)

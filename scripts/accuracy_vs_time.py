@@ -18,15 +18,23 @@ Writes the table to docs/benchmarks.md (section "accuracy"), the plot of error a
 with each scene's Pareto front to docs/figures/accuracy_vs_time.png, and prints the
 recommended settings.
 
+Wave optics (section "accuracy_diffraction", docs/figures/accuracy_vs_time_diffraction.png):
+kernel by kernel where diffraction matters (the paper's two systems at focus), the
+``diffraction`` model at its rules' sampling and at a coarse pupil, and its cheap alternatives
+``rays_airy`` (geometric ⊛ diffraction-limited) and ``diffraction_limited`` (Airy only), beside
+the geometric models, against a refined diffraction kernel; plus the measurement behind
+``PSFField(model="auto")``'s rule (geometric against wave kernels over Q and defocus).
+
     python scripts/accuracy_vs_time.py            # full run (~5-8 min on 2 cores)
     python scripts/accuracy_vs_time.py --quick    # small sizes, a smoke run (~1 min)
+    python scripts/accuracy_vs_time.py --diffraction-only [--quick]   # the wave-optics part only
 """
 from __future__ import annotations
 
 import argparse
 import os
-import textwrap
 import sys
+import textwrap
 import threading
 import time
 from dataclasses import dataclass
@@ -264,7 +272,7 @@ def plot(results: list[tuple[list[dict], dict]], path: Path) -> None:
     markers = {"gaussian": "o", "skew_normal": "s", "rays": "^"}
     colors = {"bilinear": "tab:blue", "cosine": "tab:orange", "none": "tab:red"}
     fig, axes = plt.subplots(1, len(results), figsize=(6.2 * len(results), 4.6), squeeze=False)
-    for ax, (rows, info) in zip(axes[0], results):
+    for ax, (rows, info) in zip(axes[0], results, strict=True):
         for r in rows:
             face = colors[r["window"]] if r["dtype"] == "float32" else "none"
             ax.scatter(r["t_total"], r["err"], marker=markers[r["model"]], s=42,
@@ -297,6 +305,191 @@ def plot(results: list[tuple[list[dict], dict]], path: Path) -> None:
     plt.close(fig)
 
 
+# ---------------------------------------------------------------------------------------------
+# wave optics: the diffraction model and its cheap alternatives, kernel by kernel
+# ---------------------------------------------------------------------------------------------
+WAVE_FIGURE = ROOT / "docs" / "figures" / "accuracy_vs_time_diffraction.png"
+
+
+def _corr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Eq. 29 of the paper per kernel: the correlation coefficient over the K×K support."""
+    a = a - a.mean((-2, -1), keepdim=True)
+    b = b - b.mean((-2, -1), keepdim=True)
+    return (a * b).sum((-2, -1)) / (a.norm(dim=(-2, -1)) * b.norm(dim=(-2, -1)))
+
+
+def wave_scenes(quick: bool) -> list[dict]:
+    """Kernel-level scenes where diffraction matters: the paper's two systems at focus, on their pixels."""
+    cam, tel = presets.SENSORS["single_lens_camera"], presets.SENSORS["ir_telescope"]
+    n_pts = 3 if quick else 6
+
+    def diag(sensor, pitch):
+        h, w = sensor.image_size
+        t = torch.linspace(0, 1, n_pts, dtype=torch.float64)
+        return t * (w - 1) / 2 * pitch, t * (h - 1) / 2 * pitch
+
+    out = []
+    for name, lens, sensor, pitch, lam, note in (
+        ("camera", presets.single_lens_camera(defocus=-0.084), cam, cam.pixel_pitch, 550e-6,
+         "Table 2 singlet at paraxial focus, 1.4 µm pixels, 550 nm"),
+        ("telescope", presets.ir_telescope(), tel, tel.pixel_pitch, tel.wavelength,
+         "Table 1 MWIR telescope as printed (in focus), 15 µm pixels, 4 µm"),
+    ):
+        x, y = diag(sensor, pitch)
+        out.append(dict(name=name, lens=lens, x=x, y=y, pitch=pitch, lam=lam, note=note))
+    return out
+
+
+def run_wave_scene(sc: dict, quick: bool, repeats: int) -> list[dict]:
+    import warnings
+
+    from svblur import psf_kernel
+    from svblur.psf.diffraction import diffraction_kernel
+
+    lens, x, y, p, lam = sc["lens"], sc["x"], sc["y"], sc["pitch"], sc["lam"]
+    _, info = diffraction_kernel(lens, x, y, p, 3, wavelength=lam, return_info=True, plane="sensor")
+    k_size = 31
+    _, info = diffraction_kernel(lens, x, y, p, k_size, wavelength=lam, return_info=True, plane="sensor")
+    n0, s0 = info.pupil_samples, info.supersample
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = diffraction_kernel(lens, x, y, p, k_size, wavelength=lam, plane="sensor", dtype=torch.float64,
+                                 pupil_samples=2 * n0, supersample=s0 + 2)
+    cands = {
+        f"diffraction (rules: n={n0}, s={s0})": dict(model="diffraction"),
+        "diffraction n=48": dict(model="diffraction", pupil_samples=48),
+        "rays_airy": dict(model="rays_airy"),
+        "diffraction_limited": dict(model="diffraction_limited"),
+        "rays": dict(model="rays"),
+        "skew_normal": dict(model="skew_normal"),
+        "gaussian": dict(model="gaussian"),
+    }
+    rows = []
+    for label_, kw in cands.items():
+        def fn(kw=kw):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return psf_kernel(lens, x, y, p, k_size, plane="sensor", wavelength=lam, dtype=torch.float32, **kw)
+
+        t = timeit(fn, repeats=repeats, warmup=1)[0] / x.numel()
+        k = fn().double()
+        err = ((k - ref).norm(dim=(-2, -1)) / ref.norm(dim=(-2, -1)))
+        rows.append(dict(scene=sc["name"], label=label_, model=kw["model"], t_ms=t * 1e3, err_max=float(err.max()),
+                         err_mean=float(err.mean()), corr_min=float(_corr(k, ref).min())))
+        print(f"   {sc['name']:<10} {label_:<36} {t * 1e3:8.2f} ms/kernel  rel L2 mean {float(err.mean()):.3g} max "
+              f"{float(err.max()):.3g}  Eq.29 min {rows[-1]['corr_min']:.4f}")
+    return rows
+
+
+def rule_sweep(quick: bool) -> list[list[object]]:
+    """The auto rule's measurement: geometric kernels against the wave kernel over Q and defocus."""
+    import warnings
+
+    from svblur import Lens, psf_kernel
+    from svblur.psf.diffraction import diffraction_criterion
+    from svblur.psf.spectrum import rgb_response
+
+    lam = 550e-6
+    green = rgb_response(5)
+    wl, ww = green.wavelengths[1], green.weights[1]
+    rows = []
+    qs = (0.5, 2.0) if quick else (0.25, 0.5, 1.0, 2.0)
+    ws = (0.0, 2.0, 16.0) if quick else (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+    for q in qs:
+        p = lam * 5.0 / q
+        for w in ws:
+            # F/5, W040 = 0.25 wave, W020 = w waves (1/Z1 − 1/Z2 = 2 W020/R²)
+            lens = Lens(B=-4 * 0.25 * lam, aperture_radius=1.0, z1=10.0, z2=1 / (1 / 10.0 - 2 * w * lam))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                kd = psf_kernel(lens, 0.0, 0.0, p, 41, model="diffraction", wavelength=lam, dtype=torch.float64)
+                kdg = psf_kernel(lens, 0.0, 0.0, p, 41, model="diffraction", wavelength=wl, wavelength_weights=ww,
+                                 dtype=torch.float64)
+                kr = psf_kernel(lens, 0.0, 0.0, p, 41, model="rays", dtype=torch.float64)
+                ka = psf_kernel(lens, 0.0, 0.0, p, 41, model="rays_airy", wavelength=lam, dtype=torch.float64)
+            c = diffraction_criterion(lens, 0.0, 0.0, p, lam)
+
+            def e(a: torch.Tensor, b: torch.Tensor) -> float:
+                return float((a - b).norm() / b.norm())
+
+            rows.append([q, w, float(c.airy_to_spot), float(c.airy_to_pixel),
+                         "diffraction" if bool(c.use_diffraction) else "geometric",
+                         e(kr, kd), e(ka, kd), e(kr, kdg)])
+    return rows
+
+
+def plot_wave(rows: list[dict], scenes_: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(scenes_), figsize=(6.0 * len(scenes_), 4.4), squeeze=False)
+    markers = {"diffraction": "*", "rays_airy": "D", "diffraction_limited": "P", "rays": "^", "skew_normal": "s",
+               "gaussian": "o"}
+    for ax, sc in zip(axes[0], scenes_, strict=True):
+        rs = [r for r in rows if r["scene"] == sc["name"]]
+        for r in rs:
+            ax.scatter(r["t_ms"], r["err_mean"], marker=markers[r["model"]], s=60, zorder=3)
+            ax.annotate(r["label"], (r["t_ms"], r["err_mean"]), fontsize=6, xytext=(3, 2), textcoords="offset points")
+        front = pareto(rs, tkey="t_ms", ekey="err_mean")
+        ax.plot([r["t_ms"] for r in front], [r["err_mean"] for r in front], "k--", lw=1, label="Pareto front")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("time per 31×31 kernel (ms, float32, batched over the field points)")
+        ax.set_ylabel("relative L2 error vs refined diffraction kernel")
+        ax.set_title(sc["note"], fontsize=8)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("svblur: wave-optics accuracy against time", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def run_wave(quick: bool, repeats: int, write: bool) -> str:
+    t0 = time.perf_counter()
+    scs = wave_scenes(quick)
+    rows: list[dict] = []
+    for sc in scs:
+        print(f"\n== wave optics, {sc['name']}: {sc['note']}")
+        rows += run_wave_scene(sc, quick, max(1, repeats // 2))
+    rule = rule_sweep(quick)
+    table = markdown_table(["scene", "kernel", "ms per kernel", "rel L2 mean", "rel L2 max", "Eq. 29 min", "Pareto"],
+                           [[r["scene"], r["label"], r["t_ms"], r["err_mean"], r["err_max"], r["corr_min"],
+                             "*" if any(r is f for f in pareto([q for q in rows if q["scene"] == r["scene"]],
+                                                                 tkey="t_ms", ekey="err_mean")) else ""]
+                            for r in rows])
+    rtable = markdown_table(["Q = λN/p", "W020 (waves)", "Airy / RMS spot", "Airy / pixel", "auto chooses",
+                             "rays vs wave (mono)", "rays_airy vs wave (mono)", "rays vs wave (green channel)"], rule)
+    md = "\n".join([
+        "## Wave optics: accuracy against time (`scripts/accuracy_vs_time.py`)",
+        "",
+        f"{env_line()}; run time {time.perf_counter() - t0:.0f} s.",
+        "",
+        "Kernels (31×31, float32) at field points from the axis to the sensor corner; reference: the "
+        "`diffraction` kernel with twice the rules' pupil samples and two more sub-samples per pixel (float64). "
+        "Time per kernel, one batched call over the field points, median of repeats. 'rel L2' is ‖k − k_ref‖/‖k_ref‖.",
+        "",
+        table,
+        "",
+        "![wave-optics accuracy vs time](figures/accuracy_vs_time_diffraction.png)",
+        "",
+        "The auto rule (`PSFField(model=\"auto\")`, `diffraction_criterion`), measured on an F/5 lens with "
+        "W040 = 0.25 wave and W020 defocus, on axis: relative L2 distance of the geometric kernels to the wave kernel, "
+        "monochromatic (550 nm) and for the green channel of `rgb_response(5)`.",
+        "",
+        rtable,
+    ])
+    print("\n" + table + "\n\n" + rtable)
+    if write:
+        write_section("accuracy_diffraction", md)
+        plot_wave(rows, scs, WAVE_FIGURE)
+        print(f"wrote docs/benchmarks.md (section 'accuracy_diffraction') and {WAVE_FIGURE.relative_to(ROOT)}")
+    return md
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke run); writes nothing unless --write")
@@ -304,9 +497,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--write", action="store_true", help="write docs even with --quick")
     ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument("--diffraction-only", action="store_true", help="only the wave-optics part")
     args = ap.parse_args(argv)
     size = args.size or (48 if args.quick else 128)
     write = (not args.quick or args.write) and not args.no_write
+    if args.diffraction_only:
+        run_wave(args.quick, args.repeats, write)
+        return 0
     t_start = time.perf_counter()
     results = [run_scene(sc, args.quick, args.repeats) for sc in scenes(size)]
 
@@ -364,7 +561,8 @@ def main(argv: list[str] | None = None) -> int:
         write_section("accuracy", md)
         plot(results, FIGURE)
         print(f"\nwrote docs/benchmarks.md (section 'accuracy') and {FIGURE.relative_to(ROOT)}")
-    print(f"total {elapsed:.0f} s")
+    run_wave(args.quick, args.repeats, write)
+    print(f"total {time.perf_counter() - t_start:.0f} s")
     return 0
 
 

@@ -2,11 +2,13 @@
 """Benchmark: depth-aware blur (svblur.DepthBlur), cost, memory and accuracy against layer count.
 
 1. **Cost.** A 1024² scene (``--quick``: 256²) whose depth is a horizontal ramp spanning
-   exactly 4 layers (layers 8 to 11 in front of the focal plane: 2–3 px RMS blur), imaged by
+   exactly 4 layers (the first grid layer nearer than 1.1 m and the three after it), imaged by
    the Cooke triplet preset (50 mm F/5, a 7.68 mm square sensor, 14.6° to the corner) focused
    at 3 m. The depth blur's forward (and adjoint) is timed against the floor the
    issue sets: the same 4 layer operators each applied once to the image. RGB and grey. Fields
-   are built before timing (they are cached per layer); medians over round-robin repeats.
+   are built before timing (they are cached per layer); medians over round-robin repeats of
+   this process's CPU time (one thread: the compute itself, robust to the shared machine's
+   other load; on a GPU, wall time after synchronisation would be the measure).
 2. **Memory.** Peak resident memory added by one call, in a fresh subprocess per case, as a
    multiple of the image's bytes: one layer operator, the depth blur with 4 layers, and with
    8 layers (the streaming claim: the peak does not grow with the layer count).
@@ -22,10 +24,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
@@ -41,11 +45,12 @@ from svblur.optics import Lens  # noqa: E402
 
 SENSOR_MM = 7.68
 FOCUS = 3000.0
-FIRST_LAYER = 8
+RAMP_FROM_MM = 1100.0
 
 
 def ramp_depth(module: DepthBlur, size: int, n_layers: int) -> torch.Tensor:
-    """A left-to-right disparity ramp over exactly ``n_layers`` grid layers from layer ``FIRST_LAYER``.
+    """A left-to-right disparity ramp over exactly ``n_layers`` grid layers, from the first one nearer than
+    ``RAMP_FROM_MM``.
 
     The step depends (through its power-of-two range) on the scene, so the ramp is rebuilt
     from its own plan until the step no longer changes.
@@ -59,7 +64,7 @@ def ramp_depth(module: DepthBlur, size: int, n_layers: int) -> torch.Tensor:
         if plan.step == step:
             return depth
         step = plan.step
-        u0 = 1 / FOCUS + FIRST_LAYER * step
+        u0 = 1 / FOCUS + math.ceil((1 / RAMP_FROM_MM - 1 / FOCUS) / step) * step
         u = torch.linspace(u0, u0 + (n_layers - 1) * step, size, dtype=torch.float64)
         depth = (1.0 / u).expand(1, 1, size, size).contiguous()
     raise RuntimeError("the layer step did not settle")
@@ -69,17 +74,17 @@ def camera_module(size: int) -> DepthBlur:
     return DepthBlur(svblur.presets.cooke_triplet(), (size, size), SENSOR_MM / size, FOCUS)
 
 
-def round_robin(fns: dict[str, object], repeats: int) -> dict[str, float]:
+def round_robin(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[str, float]:
     for fn in fns.values():
-        fn()  # type: ignore[operator]
+        fn()
     times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():
             sync()
-            t0 = time.perf_counter()
-            fn()  # type: ignore[operator]
+            t0 = time.process_time()
+            fn()
             sync()
-            times[k].append(time.perf_counter() - t0)
+            times[k].append(time.process_time() - t0)
     return {k: statistics.median(v) for k, v in times.items()}
 
 
@@ -100,7 +105,8 @@ def cost_table(size: int, repeats: int) -> tuple[str, list[list[object]]]:
             "floor_adj": lambda x=x: [o.adjoint(x) for o in layer_ops],
         }
         t = round_robin(fns, repeats)
-        rows.append([f"{size}² {'RGB' if channels == 3 else 'grey'}", len(layer_ops), t["floor"] * 1e3, t["depth"] * 1e3,
+        name = f"{size}² {'RGB' if channels == 3 else 'grey'}"
+        rows.append([name, len(layer_ops), t["floor"] * 1e3, t["depth"] * 1e3,
                      t["depth"] / t["floor"], t["depth_adj"] / t["floor_adj"]])
     return op.explain(), rows
 
@@ -183,7 +189,8 @@ def accuracy_rows(quick: bool) -> list[list[object]]:
     rows: list[list[object]] = []
     tols = (1.0, 0.5, 0.25) if quick else (1.0, 0.5, 0.25, 0.125, 0.0625)
     for tol in tols:
-        m = DepthBlur(optics, (H, W), pitch, FOCUS, tolerance=tol, variance_floor=0.0, hidden="none", dtype=torch.float64)
+        m = DepthBlur(optics, (H, W), pitch, FOCUS, tolerance=tol, variance_floor=0.0, hidden="none",
+                      dtype=torch.float64)
         op = m.operator(depth)
         y = op(x)
         rows.append([tol, op.n_layers, rel(y, ref_layered), rel(y, ref_scatter)])
@@ -206,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
         f"### Depth-aware blur (`scripts/bench_depth.py{' --quick' if args.quick else ''}`)\n\n{env_line()}",
         "Cost of a scene whose depth ramp spans 4 layers, against the floor of the same 4 layer operators "
         "each applied once to the image (times in ms, medians, side by side):\n\n"
-        + markdown_table(["scene", "layer ops", "4 ops (ms)", "depth blur (ms)", "forward ratio", "adjoint ratio"], cost),
+        + markdown_table(["scene", "layer ops", "4 ops (ms)", "depth blur (ms)", "forward ratio", "adjoint ratio"],
+                         cost),
         "Peak memory added by one call (fresh process each, RGB float32), in multiples of the image:\n\n"
         + markdown_table(["case", "layers", "peak / image"], mem),
         "Accuracy against layer count on a smooth ramp (pure defocus, relative RMS error): (a) the "

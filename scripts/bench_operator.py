@@ -24,7 +24,7 @@ scatter on a small image.
 Run from the repository root::
 
     .venv/bin/python scripts/bench_operator.py --quick
-    PYTHONPATH=. /work/bench-venv/bin/python scripts/bench_operator.py --threads 1   # with deepinv
+    PYTHONPATH=. ../bench-venv/bin/python scripts/bench_operator.py --threads 1   # with deepinv
 
 The table in docs/benchmarks.md comes from the last command (full grid, ~10 minutes on the
 2-core development machine; one thread, because the machine is shared and two-thread timings

@@ -20,13 +20,14 @@ import argparse
 import statistics
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E402
-
+from real_rays_bench import real_rays_section  # noqa: E402  (RAYS' section, scripts/real_rays_bench.py)
 from svblur import presets  # noqa: E402
 from svblur.psf import psf_kernel  # noqa: E402
 from svblur.psf._pixel import _inv2, _render  # noqa: E402
@@ -71,12 +72,123 @@ def interleaved(fns: dict, repeats: int) -> dict:
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+# --------------------------------------------------------------------------- diffraction (DIFFRACTION helper)
+def diffraction_section(small: bool, repeats: int) -> str:
+    """Wave-optics kernels: one 31×31 kernel on one core, batching, and an 8×8 field against the operator.
+
+    * a 31×31 ``model="diffraction"`` kernel of the Table 2 camera at 128 pupil samples (the issue's
+      budget: ≤ 20 ms on one core), and at the sampling rules' own choice, for Q = λN/p of 0.5, 1, 2;
+      the rays and gaussian kernels of the same point beside it;
+    * 64 nodes × 3 wavelengths in one batched call against a Python loop over them;
+    * an 8×8 ``PSFField(model="diffraction")`` (symmetry on) at 1024² against two operator forwards
+      of the same image (the issue's budget: ≤ 2 forwards).
+    """
+    from svblur import PSFField
+    from svblur.psf.diffraction import diffraction_kernel
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        lens = presets.single_lens_camera(defocus=-0.084)
+        lam = 550e-6
+        lam_n = lam * float(lens.f_number)
+        rows = []
+        for q in (0.5, 1.0, 2.0):
+            p = lam_n / q
+            _, info = diffraction_kernel(lens, 0.3, 0.2, p, 31, wavelength=lam, return_info=True)
+            fns = {
+                "n=128": lambda p=p: diffraction_kernel(lens, 0.3, 0.2, p, 31, wavelength=lam, pupil_samples=128,
+                                                        dtype=torch.float32),
+                "auto": lambda p=p: diffraction_kernel(lens, 0.3, 0.2, p, 31, wavelength=lam, dtype=torch.float32),
+                "rays": lambda p=p: psf_kernel(lens, 0.3, 0.2, p, 31, model="rays", dtype=torch.float32),
+                "gaussian": lambda p=p: psf_kernel(lens, 0.3, 0.2, p, 31, dtype=torch.float32),
+            }
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                t = interleaved(fns, max(repeats, 5))
+            rows.append([f"Q = {q:g}", 1e3 * t["n=128"], f"{1e3 * t['auto']:.3g} (n={info.pupil_samples}, "
+                         f"s={info.supersample})", 1e3 * t["rays"], 1e3 * t["gaussian"]])
+        t1 = markdown_table(["31×31 kernel, 1 core, float32", "diffraction n=128 (ms)", "diffraction, rules' n (ms)",
+                             "rays (ms)", "gaussian (ms)"], rows)
+        # batched over nodes and wavelengths against a loop
+        nodes = 16 if small else 64
+        xs = torch.linspace(-0.3, 0.3, nodes, dtype=torch.float64)
+        lams = torch.tensor([450e-6, 550e-6, 650e-6], dtype=torch.float64)[:, None]
+        p = lam_n
+        kw = dict(pupil_samples=96, supersample=4, dtype=torch.float32)
+
+        def loop() -> list:
+            return [diffraction_kernel(lens, float(xv), 0.1, p, 31, wavelength=float(lv), **kw)
+                    for lv in lams[:, 0] for xv in xs]
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            tb = interleaved({"batched": lambda: diffraction_kernel(lens, xs, 0.1, p, 31, wavelength=lams, **kw),
+                              "loop": loop}, max(1, repeats // 2))
+        # 8×8 field at 1024² against the operator forward
+        size = 256 if small else 1024
+        pitch = 640 * 1.4e-3 / size
+        img = torch.rand(1, 1, size, size, generator=torch.Generator().manual_seed(0))
+        build = []
+        for _ in range(max(1, repeats // 2)):
+            t0 = time.perf_counter()
+            field = PSFField(lens, (size, size), pitch, grid=(8, 8), kernel_size=31, model="diffraction",
+                             wavelength=lam)
+            build.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        full = PSFField(lens, (size, size), pitch, grid=(8, 8), kernel_size=31, model="diffraction", wavelength=lam,
+                        symmetry="none")
+        t_full = time.perf_counter() - t0
+        op = field.operator()
+        op(img)
+        fwd = interleaved({"forward": lambda: op(img)}, max(3, repeats))["forward"]
+        tb_build = statistics.median(build)
+    finally:
+        torch.set_num_threads(threads)
+    text = (
+        f"### Diffraction kernels (model=\"diffraction\"), one core\n\n{env_line()} (set to 1 thread). Interleaved "
+        "medians; Table 2 camera lens (`single_lens_camera(defocus=-0.084)`) at field (0.3, 0.2) mm, λ = 550 nm, "
+        "pixel pitch λN/Q.\n\n" + t1 + "\n\n"
+        f"Batched: {nodes} nodes × 3 wavelengths in one call {tb['batched']:.3g} s, a Python loop over the same "
+        f"{3 * nodes} kernels {tb['loop']:.3g} s ({tb['loop'] / tb['batched']:.2f}× slower; n = 96, s = 4 forced).\n\n"
+        f"8×8 field at {size}², K = 31, Q = {lam_n / pitch:.2f}: built in {tb_build:.3g} s "
+        f"({field.n_kernels_computed} kernels computed, symmetry {field.symmetry_used}); one operator forward "
+        f"{fwd:.3g} s; build = {tb_build / fwd:.2f} forwards (budget ≤ 2). Without the symmetry (all "
+        f"{full.n_kernels_computed} node kernels): {t_full:.3g} s = {t_full / fwd:.2f} forwards."
+    )
+    return text
+
+
+def _contenders(lens, xx, yy, pitch, K, wavelength, kw) -> dict:
+    """The kernel builders timed side by side, bound to one lens and grid of field points."""
+    return {
+        "adaptive": lambda: psf_kernel(lens, xx, yy, pitch, K, **kw),
+        "s=8 full": lambda: _full_s8(lens, xx, yy, pitch, K, wavelength, torch.float32),
+        "point": lambda: _point_sampled(lens, xx, yy, pitch, K, wavelength),
+        "skew_normal": lambda: psf_kernel(lens, xx, yy, pitch, K, model="skew_normal", **kw),
+    }
+
+
 def main(argv=None) -> str:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", action="store_true", help="4×32 grid instead of 32×256")
+    ap.add_argument("--diffraction-only", action="store_true", help="only the diffraction section")
+    ap.add_argument("--real-rays-only", action="store_true", help="only the real-ray field section")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
     args = ap.parse_args(argv)
+    if args.real_rays_only:
+        text = real_rays_section(args.small, args.repeats)
+        print(text)
+        if not args.no_write and not args.small:
+            write_section("bench_psf_kernel_real_rays", text)
+        return text
+    if args.diffraction_only:
+        text = diffraction_section(args.small, args.repeats)
+        print(text)
+        if not args.no_write and not args.small:
+            write_section("bench_psf_kernel_diffraction", text)
+        return text
     gy, gx = (4, 32) if args.small else (32, 256)
     K = 31
     cases = [("ir_telescope", 0.0, "in focus (σ 0.1-0.35 px)"), ("ir_telescope", 0.2, "defocused (σ 3.2-3.5 px)"),
@@ -91,12 +203,7 @@ def main(argv=None) -> str:
         xx, yy = xx.float(), yy.float()
         kw = dict(plane="sensor", wavelength=s.wavelength)
         ref = _full_s8(lens, xx, yy, s.pixel_pitch, K, s.wavelength, torch.float64)
-        fns = {
-            "adaptive": lambda: psf_kernel(lens, xx, yy, s.pixel_pitch, K, **kw),
-            "s=8 full": lambda: _full_s8(lens, xx, yy, s.pixel_pitch, K, s.wavelength, torch.float32),
-            "point": lambda: _point_sampled(lens, xx, yy, s.pixel_pitch, K, s.wavelength),
-            "skew_normal": lambda: psf_kernel(lens, xx, yy, s.pixel_pitch, K, model="skew_normal", **kw),
-        }
+        fns = _contenders(lens, xx, yy, s.pixel_pitch, K, s.wavelength, kw)
         t = interleaved(fns, args.repeats)
         err = {k: float((fns[k]().double() - ref).abs().max()) for k in ("adaptive", "s=8 full", "point")}
         rows.append([f"{name} {label}", t["adaptive"], t["s=8 full"], t["s=8 full"] / t["adaptive"], t["point"],
@@ -114,7 +221,15 @@ def main(argv=None) -> str:
     print(text)
     if not args.no_write and not args.small:
         write_section("bench_psf_kernel", text)
-    return text
+    dtext = diffraction_section(args.small, args.repeats)
+    print(dtext)
+    if not args.no_write and not args.small:
+        write_section("bench_psf_kernel_diffraction", dtext)
+    rtext = real_rays_section(args.small, args.repeats)
+    print(rtext)
+    if not args.no_write and not args.small:
+        write_section("bench_psf_kernel_real_rays", rtext)
+    return text + "\n\n" + dtext + "\n\n" + rtext
 
 
 if __name__ == "__main__":

@@ -3,8 +3,11 @@
 Source: the vendor catalog spreadsheets bundled in the ``opticalglass`` package, version 2.0.2
 (https://github.com/mjhoptics/opticalglass, BSD-3-Clause, (c) Michael J. Hayford), which
 redistributes the makers' own downloadable data sheets: SCHOTT (2025-11-13), OHARA
-(2025-03-12, 6 decimals), HOYA (2026-04-01), HIKARI (general catalog), SUMITA (ver. 14.01.03),
-CDGM (2024-09), and two older SCHOTT overviews for glasses since withdrawn (``SCHOTT_LEGACY``).
+(2025-03-12, 6 decimals; its low-Tg glasses from the 5-decimal file), HOYA (2026-04-01),
+HIKARI (general catalog), SUMITA (ver. 14.01.03), CDGM (2024-09), and the older catalogs in
+the same package for glasses since withdrawn: ``SCHOTT_LEGACY`` (two older SCHOTT overviews),
+``OHARA_LEGACY``, ``HOYA_LEGACY`` (2017-12-26), ``CDGM_LEGACY`` (2018-09); a legacy entry is
+kept only when the maker's current catalog lacks the name.
 Crystals and infrared materials (``CRYSTAL``, ``INFRARED``) are the dispersion formulas of the
 cited measurements, typed in below. The makers' data are facts (formula coefficients); this
 script only re-encodes them.
@@ -274,6 +277,14 @@ SPECS: list[dict[str, Any]] = [
         decoder=schott_decoder,
         labels=("B1", "B2", "B3", "C1", "C2", "C3"),
     ),
+    dict(catalog="OHARA", file="OHARA.xlsx", sheets=(1,), header=2, name_col=1,  # the low-Tg (moulding) glasses
+         decoder=ohara_decoder, labels=("A1", "A2", "A3", "B1", "B2", "B3")),
+    dict(catalog="OHARA_LEGACY", file="OHARA_prev.xlsx", sheets=(0, 1), header=2, name_col=1,
+         decoder=ohara_decoder, labels=("A1", "A2", "A3", "B1", "B2", "B3")),
+    dict(catalog="HOYA_LEGACY", file="HOYA_prev.xlsx", sheets=(0,), header=2, name_col=2,
+         decoder=schott_formula_decoder, labels=tuple(f"A{i}" for i in range(6)) + tuple(f"A{i}pow" for i in range(6))),
+    dict(catalog="CDGM_LEGACY", file="CDGM.xls", sheets=(0,), header=1, name_col=0,
+         decoder=schott_formula_decoder, labels=tuple(f"A{i}" for i in range(6))),
 ]
 
 NAME_RE = re.compile(r"^[A-Z][A-Z0-9\-\s\.\*]{1,20}$", re.IGNORECASE)
@@ -455,11 +466,12 @@ def main(argv: list[str] | None = None) -> int:
     seen: set[tuple[str, str]] = set()
     for spec in SPECS[:1] if args.quick else SPECS:
         got = read_catalog(spec, load(spec["file"]), stats)
-        current = {g["name"].upper() for g in glasses if g["catalog"] == "SCHOTT"}
+        maker = spec["catalog"].removesuffix("_LEGACY")
+        current = {g["name"].upper() for g in glasses if g["catalog"] == maker}
         n_before = len(glasses)
         for g in got:
             key = (g["catalog"], g["name"].upper())
-            if key in seen or (g["catalog"] == "SCHOTT_LEGACY" and g["name"].upper() in current):
+            if key in seen or (g["catalog"].endswith("_LEGACY") and g["name"].upper() in current):
                 continue
             seen.add(key)
             glasses.append(g)

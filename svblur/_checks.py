@@ -155,3 +155,77 @@ def shape4(shape: Sequence[int] | torch.Size) -> tuple[int, int, int, int]:
         raise ValueError(f"shape must be (H, W), (C, H, W) or (B, C, H, W) with positive sizes, got {tuple(shape)}")
     b, c, h, w = s
     return b, c, h, w
+
+
+def check_float_dtype(name: str, dtype: object) -> torch.dtype:
+    """A floating-point ``torch.dtype`` (``TypeError`` naming ``name`` otherwise)."""
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise TypeError(f"{name} must be a floating-point torch.dtype, got {dtype!r}")
+    return dtype
+
+
+def output_dtype(x: object, dtype: torch.dtype | None) -> torch.dtype:
+    """The dtype of a result computed for input ``x``: ``dtype`` when given (floating), else that of
+    ``x`` if it is a floating tensor, else ``torch.get_default_dtype()``."""
+    if dtype is not None:
+        return check_float_dtype("dtype", dtype)
+    if isinstance(x, Tensor) and x.is_floating_point():
+        return x.dtype
+    return torch.get_default_dtype()
+
+
+# ----------------------------------------------------------------------------------------
+# size bounds: the one home of the limits that keep a call within memory (issue 9)
+# ----------------------------------------------------------------------------------------
+#: Largest kernel side K (px) of any PSF model: 1025² float32 = 4 MiB per kernel.
+MAX_KERNEL_SIZE = 1025
+#: Largest node grid per axis of the lens-blur layers and ``svblur-simulate``.
+MAX_GRID = 64
+#: Largest sub-pixel integration factor per axis a caller may ask for (the automatic choice
+#: of :mod:`svblur.psf` stops at 8).
+MAX_SUPERSAMPLE = 32
+#: Largest sub-pixel grid side K·s of one kernel: 8200² float64 = 0.5 GiB for one kernel.
+MAX_SUBPIXEL_SIDE = 8 * MAX_KERNEL_SIZE
+#: Largest ``n_radial`` / ``n_angular`` of a ray quadrature (4096² ≈ 16.8 M rays per kernel).
+MAX_RAYS = 4096
+#: Largest node-kernel tensor (bytes) one call builds (a PSF field, the lens-blur layers).
+MAX_KERNEL_BYTES = 2 * 2**30
+
+
+def check_kernel_size(name: str, value: object) -> int:
+    """A kernel side in ``[1, MAX_KERNEL_SIZE]`` (``ValueError``/``TypeError`` naming ``name``)."""
+    k = check_positive_int(name, value)
+    if k > MAX_KERNEL_SIZE:
+        raise ValueError(f"{name} must be an integer in [1, {MAX_KERNEL_SIZE}], got {k}")
+    return k
+
+
+def check_supersample(name: str, value: object, kernel_size: int) -> int:
+    """A sub-pixel factor s in ``[1, min(MAX_SUPERSAMPLE, MAX_SUBPIXEL_SIDE // K)]``: one kernel's
+    sub-pixel grid (K·s)² must fit in memory."""
+    s = check_positive_int(name, value)
+    top = max(1, min(MAX_SUPERSAMPLE, MAX_SUBPIXEL_SIDE // max(int(kernel_size), 1)))
+    if s > top:
+        raise ValueError(f"{name} must be an integer in [1, {top}] for kernel size {kernel_size} (the sub-pixel grid "
+                         f"side K·s at most {MAX_SUBPIXEL_SIDE}, s at most {MAX_SUPERSAMPLE}), got {s}")
+    return s
+
+
+def check_ray_count(name: str, value: object, *, minimum: int = 1) -> int:
+    """A ray-quadrature size (``n_radial``, ``n_angular``) in ``[minimum, MAX_RAYS]``."""
+    n = check_positive_int(name, value, minimum=minimum)
+    if n > MAX_RAYS:
+        raise ValueError(f"{name} must be an integer in [{minimum}, {MAX_RAYS}], got {n}")
+    return n
+
+
+def check_kernel_bytes(n_kernels: int, kernel_size: int, dtype: torch.dtype, what: str) -> int:
+    """Refuse, before allocating, ``n_kernels`` kernels of side K in ``dtype`` above :data:`MAX_KERNEL_BYTES`.
+
+    ``what`` names the sizes the caller can lower (e.g. ``"grid / kernel_size"``). Returns the bytes.
+    """
+    nbytes = int(n_kernels) * int(kernel_size) ** 2 * (torch.finfo(dtype).bits // 8)
+    if nbytes > MAX_KERNEL_BYTES:
+        raise ValueError(f"the kernels would take {nbytes / 2**30:.3g} GiB ({n_kernels} kernels of {kernel_size}²); at "
+                         f"most {MAX_KERNEL_BYTES / 2**30:g} GiB per call: lower {what}")
+    return nbytes

@@ -26,7 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import skimage.data
 import torch
+from skimage.transform import resize
+
+from . import presets
+from .field import PSFField
 
 PICTURES = ("astronaut", "camera", "chelsea", "coffee", "rocket")
 
@@ -53,9 +58,6 @@ class DemoResult:
 
 def load_picture(name: str, size: int) -> torch.Tensor:
     """A ``skimage.data`` picture as a float32 ``[1, C, H, W]`` tensor in [0, 1], longer side ``size``."""
-    import skimage.data
-    from skimage.transform import resize
-
     if name not in PICTURES:
         raise ValueError(f"image must be one of {list(PICTURES)}, got {name!r}")
     img = getattr(skimage.data, name)()
@@ -77,6 +79,8 @@ def _to_uint8(x: torch.Tensor) -> np.ndarray:
 
 def save_image(x: torch.Tensor, path: Path) -> Path:
     """Write a ``[1, C, H, W]`` image in [0, 1] as PNG (grey for one channel)."""
+    # not a cycle: Agg must be chosen before pyplot is imported, at call time, so that importing
+    # svblur.demo leaves the caller's matplotlib backend alone
     import matplotlib
 
     matplotlib.use("Agg")
@@ -112,6 +116,8 @@ def save_psf_field(field, path: Path, title: str, max_shown: int = 9) -> Path:
 
     At most ``max_shown`` nodes per axis are drawn (evenly spaced, corners included).
     """
+    # not a cycle: Agg must be chosen before pyplot is imported, at call time, so that importing
+    # svblur.demo leaves the caller's matplotlib backend alone
     import matplotlib
 
     matplotlib.use("Agg")
@@ -158,9 +164,6 @@ def run_demo(
     verbose: bool = True,
 ) -> DemoResult:
     """Blur a picture with a preset lens and write the PNGs; see the module docstring."""
-    from . import presets
-    from .field import PSFField
-
     t0 = time.perf_counter()
     if preset not in presets.PRESETS:
         raise ValueError(f"preset must be one of {sorted(presets.PRESETS)}, got {preset!r}")
@@ -215,8 +218,6 @@ def _grid_arg(text: str) -> tuple[int, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import presets
-
     p = argparse.ArgumentParser(
         prog="svblur-demo",
         description="Blur a scikit-image picture with a preset lens; write the result and a PSF-field picture.",

@@ -5,8 +5,10 @@ holding everything needed to rebuild it: the lens (Seidel coefficients and geome
 pitch, the render options, and for random lenses the person-friendly parameters and the seed.
 
 * Lens: a preset (``--preset ir_telescope``), fixed blur sizes (``--blur defocus=2 coma=1``),
-  random per-image lenses (``--random`` with the default ranges, or a ``[random]`` table), or
-  a lens file (TOML or JSON, see :func:`load_lens_spec`).
+  random per-image lenses (``--random`` with the default ranges, or a ``[random]`` table), a
+  lens file (TOML or JSON, see :func:`load_lens_spec`), or a real lens: a ``[prescription]``
+  table or a Zemax file (``--lens lens.zmx``), rendered through ``Prescription.to_lens()`` or,
+  with ``[render] model = "real_rays"``, with exact real-ray kernels.
 * Random lenses are derived from ``--seed`` and the image's relative path only, so sharding,
   resuming and the number of workers never change which lens an image gets.
 * Resumable: an image whose output and sidecar exist (with the same configuration hash) is
@@ -24,26 +26,45 @@ Example::
 from __future__ import annotations
 
 import argparse
+import ctypes
 import hashlib
 import json
 import math
+import multiprocessing as mp
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, as_completed, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import imageio.v3 as iio
 import numpy as np
+import tifffile
 import torch
+from PIL import Image, ImageOps, UnidentifiedImageError
+from tqdm import tqdm
 
-from .augmentation.blur_sizes import EFFECTS, LensParameterSampler, VirtualCamera, blur_sizes_to_lens, lens_blur_sizes
-from .augmentation.layers import LensBlur
-from .augmentation.options import RenderOptions
+from . import __version__
+from .augmentation import (
+    DEFAULT_RENDER_OPTIONS,
+    EFFECTS,
+    LensBlur,
+    LensParameterSampler,
+    RenderOptions,
+    VirtualCamera,
+    blur_sizes_to_lens,
+    lens_blur_sizes,
+)
+from .field._real_rays import RealRayField  # PSFField(prescription) builds one; named here for its attributes
+from .lenses import Prescription, Surface
 from .optics.lens import LENS_FIELDS, Lens
+from .presets import PRESETS, SENSORS
 
 __all__ = [
     "LensSpec",
@@ -69,6 +90,13 @@ RENDER_KEYS = tuple(n for n in RenderOptions.names() if n != "psf_kwargs")
 OUTPUT_FORMATS = ("auto", "png", "tif", "tiff", "bmp", "jpg", "jpeg", "webp")
 DEFAULT_RANDOM = {"defocus": (-2.0, 2.0), "coma": (0.0, 1.0), "astigmatism": (0.0, 1.5),
                   "field_curvature": (0.0, 1.5)}
+#: ``[render] model`` of a prescription rendered with exact real rays (``PSFField(prescription, model=...)``).
+REAL_RAYS = "real_rays"
+#: The ``[render]`` keys that ``model = "real_rays"`` uses (the others tune the third-order renderer).
+REAL_RAYS_RENDER_KEYS = ("model", "boundary", "grid", "kernel_size", "window", "check_finite")
+#: Keys of a ``[prescription]`` table besides those of ``Prescription.to_dict()``.
+PRESCRIPTION_EXTRA_KEYS = ("file", "defocus")
+ZEMAX_SUFFIX = ".zmx"
 
 
 class LensSpecError(ValueError):
@@ -85,8 +113,12 @@ class LensSpec:
     ``kind`` is one of ``"preset"`` (``preset``, ``preset_defocus`` mm), ``"lens"`` (a raw
     :class:`Lens` as ``lens`` dict + ``pixel_pitch``), ``"blur"`` (fixed blur sizes
     ``blur``), ``"random"`` (specs ``random`` for :class:`LensParameterSampler`, and
-    ``seed``). ``camera`` holds the :class:`VirtualCamera` fields (blur and random kinds),
-    ``render`` the options of :func:`svblur.augmentation.lens_blur`.
+    ``seed``), ``"prescription"`` (a real lens: ``prescription`` in ``Prescription.to_dict()``
+    form, read from the table or the Zemax file ``prescription_source``, the sensor shift
+    ``prescription_defocus`` mm, and ``pixel_pitch`` or none: the picture's corner is then the
+    lens's maximum field). ``camera`` holds the :class:`VirtualCamera` fields (blur and random
+    kinds), ``render`` the options of :func:`svblur.augmentation.lens_blur` (or, with
+    ``model = "real_rays"``, those of :data:`REAL_RAYS_RENDER_KEYS`).
     """
 
     kind: str
@@ -99,6 +131,19 @@ class LensSpec:
     seed: int = 0
     camera: dict[str, Any] = field(default_factory=dict)
     render: dict[str, Any] = field(default_factory=dict)
+    prescription: dict[str, Any] | None = None
+    prescription_defocus: float = 0.0
+    prescription_source: str | None = None
+
+    @property
+    def real_rays(self) -> bool:
+        """Whether the images are rendered with exact real-ray kernels (``[render] model = "real_rays"``)."""
+        return self.render.get("model") == REAL_RAYS
+
+    def prescription_obj(self) -> Prescription:
+        """The :class:`~svblur.lenses.Prescription` of a ``"prescription"`` spec."""
+        assert self.prescription is not None  # parse_lens_spec set it
+        return Prescription.from_dict(self.prescription)
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"kind": self.kind}
@@ -110,6 +155,11 @@ class LensSpec:
             d.update(lens=self.lens, pixel_pitch=self.pixel_pitch)
         elif self.kind == "blur":
             d.update(blur=self.blur, camera=self.camera)
+        elif self.kind == "prescription":
+            # the prescription itself (not the file name): an edited lens file changes the hash
+            d.update(prescription=self.prescription, prescription_defocus=self.prescription_defocus)
+            if self.pixel_pitch is not None:
+                d["pixel_pitch"] = self.pixel_pitch
         else:
             d.update(random=_jsonable(self.random), seed=self.seed, camera=self.camera)
         d["render"] = self.render
@@ -152,30 +202,36 @@ def _table(where: str, key: str, v: Any) -> dict[str, Any]:
     return dict(v)
 
 
-def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec") -> LensSpec:
+def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec",
+                    base_dir: str | os.PathLike | None = None) -> LensSpec:
     """Validate a lens specification (the parsed TOML/JSON) and return a :class:`LensSpec`.
 
     Top-level keys: exactly one of ``preset`` (a name, or a table ``{name, defocus}``),
     ``lens`` (a table of :class:`Lens` fields, mm), ``blur`` (a table of fixed blur sizes),
-    ``random`` (a table of parameter specs, see :class:`~svblur.augmentation.RandomLensBlur`);
-    optional ``seed`` (int, random only), ``pixel_pitch`` (mm), ``camera`` (a table of
-    :class:`VirtualCamera` fields) and ``render`` (a table of render options: the fields of
-    :class:`~svblur.augmentation.RenderOptions` but ``psf_kwargs``, :data:`RENDER_KEYS`).
+    ``random`` (a table of parameter specs, see :class:`~svblur.augmentation.RandomLensBlur`),
+    ``prescription`` (a real lens: a table in ``Prescription.to_dict()`` form, or the path of a
+    Zemax ``.zmx`` file relative to ``base_dir`` (the lens file's folder), or a table
+    ``{file = ...}``; either table may add ``defocus``, the sensor shift in mm passed to
+    ``Prescription.to_lens``); optional ``seed`` (int, random only), ``pixel_pitch`` (mm),
+    ``camera`` (a table of :class:`VirtualCamera` fields) and ``render`` (a table of render
+    options: the fields of :class:`~svblur.augmentation.RenderOptions` but ``psf_kwargs``,
+    :data:`RENDER_KEYS`; with a prescription also ``model = "real_rays"``, which takes only
+    :data:`REAL_RAYS_RENDER_KEYS`).
 
     Raises
     ------
     LensSpecError
-        With the location, the key and the offending value.
+        With the location, the key (for a prescription, the surface) and the offending value.
     """
     if not isinstance(data, Mapping):
         raise _fail(where, f"the top level must be a table/object, got {type(data).__name__}")
-    allowed = {"preset", "lens", "blur", "random", "seed", "pixel_pitch", "camera", "render"}
+    allowed = {"preset", "lens", "blur", "random", "prescription", "seed", "pixel_pitch", "camera", "render"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise _fail(where, f"unknown key(s) {unknown}; allowed: {sorted(allowed)}")
-    kinds = [k for k in ("preset", "lens", "blur", "random") if k in data]
+    kinds = [k for k in ("preset", "lens", "blur", "random", "prescription") if k in data]
     if len(kinds) != 1:
-        raise _fail(where, f"give exactly one of preset / lens / blur / random, got {kinds or 'none'}")
+        raise _fail(where, f"give exactly one of preset / lens / blur / random / prescription, got {kinds or 'none'}")
     kind = kinds[0]
     spec = LensSpec(kind=kind)
     if "pixel_pitch" in data:
@@ -188,9 +244,14 @@ def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec") -> LensSp
             raise _fail(where, f"seed must be an int >= 0, got {s!r}")
         spec.seed = s
     spec.camera = _parse_camera(where, data, kind, spec.pixel_pitch)
-    {"preset": _parse_preset, "lens": _parse_lens, "blur": _parse_blur_table, "random": _parse_random}[kind](
-        where, data[kind], spec)
-    spec.render = _parse_render(where, data.get("render", {}))
+    if kind == "prescription":
+        _parse_prescription(where, data[kind], spec, Path(base_dir) if base_dir is not None else Path.cwd())
+    else:
+        {"preset": _parse_preset, "lens": _parse_lens, "blur": _parse_blur_table, "random": _parse_random}[kind](
+            where, data[kind], spec)
+    spec.render = _parse_render(where, data.get("render", {}), kind)
+    if kind == "prescription":
+        _check_prescription_renders(where, spec)
     return spec
 
 
@@ -212,8 +273,6 @@ def _parse_camera(where: str, data: Mapping[str, Any], kind: str, pixel_pitch: f
 
 
 def _parse_preset(where: str, v: Any, spec: LensSpec) -> None:
-    from .presets import PRESETS
-
     if isinstance(v, str):
         name, defocus = v, 0.0
     else:
@@ -273,22 +332,102 @@ def _parse_random(where: str, v: Any, spec: LensSpec) -> None:
         raise _fail(where, f"[random] {err}") from None
 
 
-def _parse_render(where: str, v: Any) -> dict[str, Any]:
-    render = _table(where, "render", v)
-    bad = sorted(set(render) - set(RENDER_KEYS))
-    if bad:
-        raise _fail(where, f"[render] unknown key(s) {bad}; allowed: {list(RENDER_KEYS)}")
-    if "grid" in render and isinstance(render["grid"], list):
-        render["grid"] = tuple(render["grid"])
+def _parse_prescription(where: str, v: Any, spec: LensSpec, base_dir: Path) -> None:
+    """``prescription = "lens.zmx"``, ``[prescription] file = ...`` or a ``Prescription.to_dict()`` table."""
+    if isinstance(v, str):
+        v = {"file": v}
+    t = _table(where, "prescription", v)
+    spec.prescription_defocus = _number(where, "prescription.defocus", t.pop("defocus", 0.0))
+    if "file" in t:
+        if set(t) != {"file"}:
+            raise _fail(where, f"[prescription] give a Zemax file or the surfaces, not both (extra keys "
+                               f"{sorted(set(t) - {'file'})}); with a file only 'defocus' may be added")
+        name = t["file"]
+        if not isinstance(name, str) or not name:
+            raise _fail(where, f"prescription.file must be the path of a .zmx file, got {name!r}")
+        path = Path(name) if Path(name).is_absolute() else base_dir / name
+        if path.suffix.lower() != ZEMAX_SUFFIX:
+            raise _fail(where, f"prescription.file must be a Zemax {ZEMAX_SUFFIX} file, got {name!r}")
+        if not path.is_file():
+            raise _fail(where, f"prescription.file {str(path)!r} not found (a relative path is taken from the lens "
+                               "file's folder)")
+        try:
+            presc = Prescription.from_zemax(path)
+        except (OSError, TypeError, ValueError, KeyError, IndexError) as err:
+            raise _fail(where, f"prescription file {str(path)!r}: {err}") from None
+        spec.prescription_source = str(path)
+    else:
+        if "surfaces" not in t:
+            raise _fail(where, "[prescription] needs 'surfaces' (Prescription.to_dict() form) or 'file' (a .zmx "
+                               f"file); allowed keys: the Prescription fields and {list(PRESCRIPTION_EXTRA_KEYS)}")
+        _check_surfaces(where, t["surfaces"])
+        try:
+            presc = Prescription.from_dict(t)
+        except (TypeError, ValueError, KeyError, IndexError, AttributeError) as err:
+            raise _fail(where, f"[prescription] {err}") from None
+    if len(presc.batch_shape) != 0:
+        raise _fail(where, f"[prescription] must describe one lens, got a batch {tuple(presc.batch_shape)}")
+    spec.prescription = presc.to_dict()
+    if spec.pixel_pitch is None and presc.field_angle is None and presc.field_height is None:
+        raise _fail(where, "a prescription without a maximum field (field_angle / field_height) needs pixel_pitch "
+                           "(mm); with a field, the picture's corner is the lens's maximum field")
+
+
+def _check_surfaces(where: str, surfaces: Any) -> None:
+    """Each entry of ``[prescription] surfaces`` a table that ``Surface.from_dict`` takes (errors name the surface)."""
+    if not isinstance(surfaces, (list, tuple)) or not surfaces:
+        raise _fail(where, f"prescription.surfaces must be a non-empty list of surface tables, got {surfaces!r}")
+    for i, sd in enumerate(surfaces):
+        if not isinstance(sd, Mapping):
+            raise _fail(where, f"[prescription] surface {i + 1} must be a table/object, got {type(sd).__name__}")
+        try:
+            Surface.from_dict(sd)
+        except (TypeError, ValueError, KeyError, IndexError, AttributeError) as err:
+            msg = str(err)
+            raise _fail(where, f"[prescription] {msg if msg.startswith('surface') else f'surface {i + 1}: {msg}'}"
+                        ) from None
+
+
+def _check_prescription_renders(where: str, spec: LensSpec) -> None:
+    """The third-order path needs ``to_lens()`` to work (air around the lens, a field, a finite exit pupil)."""
+    if spec.real_rays:
+        return
     try:
-        RenderOptions(**render)
+        spec.prescription_obj().to_lens(defocus=spec.prescription_defocus)
     except (TypeError, ValueError) as err:
-        raise _fail(where, f"[render] {err}") from None
+        raise _fail(where, f"[prescription] cannot become the paper's Lens (to_lens): {err}; "
+                           f"[render] model = {REAL_RAYS!r} renders it with real rays instead") from None
+
+
+def _parse_render(where: str, v: Any, kind: str = "") -> dict[str, Any]:
+    render = _table(where, "render", v)
+    if render.get("model") == REAL_RAYS:
+        if kind != "prescription":
+            raise _fail(where, f"[render] model = {REAL_RAYS!r} needs a real lens: a [prescription] table or a "
+                               ".zmx file")
+        bad = sorted(set(render) - set(REAL_RAYS_RENDER_KEYS))
+        if bad:
+            raise _fail(where, f"[render] key(s) {bad} are not used by model = {REAL_RAYS!r}; allowed: "
+                               f"{list(REAL_RAYS_RENDER_KEYS)}")
+        check = {k: x for k, x in render.items() if k != "model"}
+    else:
+        bad = sorted(set(render) - set(RENDER_KEYS))
+        if bad:
+            raise _fail(where, f"[render] unknown key(s) {bad}; allowed: {list(RENDER_KEYS)}")
+        check = render
+    if "grid" in check and isinstance(check["grid"], list):
+        check["grid"] = tuple(check["grid"])
+    try:
+        RenderOptions(**check)
+    except (TypeError, ValueError) as err:
+        raise _fail(where, f"[render] {err}" + (f" (or {REAL_RAYS!r} with a prescription)"
+                                                  if "model must be" in str(err) else "")) from None
     return {k: (list(x) if isinstance(x, tuple) else x) for k, x in render.items()}
 
 
 def load_lens_spec(path: str | os.PathLike) -> LensSpec:
-    """Read and validate a lens file: ``.toml`` (tomllib) or ``.json``.
+    """Read and validate a lens file: ``.toml`` (tomllib), ``.json``, or a Zemax ``.zmx`` file
+    (the lens itself: ``{"prescription": {"file": path}}``).
 
     Example (TOML)::
 
@@ -305,6 +444,8 @@ def load_lens_spec(path: str | os.PathLike) -> LensSpec:
     where = str(p)
     if not p.is_file():
         raise LensSpecError(f"{where}: lens file not found")
+    if p.suffix.lower() == ZEMAX_SUFFIX:
+        return parse_lens_spec({"prescription": {"file": p.name}}, where, base_dir=p.parent)
     raw = p.read_bytes()
     try:
         import tomllib  # Python >= 3.11
@@ -316,7 +457,7 @@ def load_lens_spec(path: str | os.PathLike) -> LensSpec:
         elif p.suffix.lower() == ".json":
             data = json.loads(raw.decode("utf-8"))
         else:
-            raise LensSpecError(f"{where}: lens file must end in .toml or .json, got {p.suffix!r}")
+            raise LensSpecError(f"{where}: lens file must end in .toml, .json or .zmx, got {p.suffix!r}")
     except tomllib.TOMLDecodeError as err:
         raise LensSpecError(f"{where}: invalid TOML: {err}") from None
     except json.JSONDecodeError as err:
@@ -327,7 +468,7 @@ def load_lens_spec(path: str | os.PathLike) -> LensSpec:
         data = dict(data)
         data["random"] = dict(data["random"])
         data.setdefault("seed", data["random"].pop("seed"))
-    return parse_lens_spec(data, where)
+    return parse_lens_spec(data, where, base_dir=p.parent)
 
 
 # ----------------------------------------------------------------------------------------
@@ -458,8 +599,6 @@ def read_image_info(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
 
 
 def _read_tiff(p: Path, notes: dict[str, Any]) -> np.ndarray:
-    import tifffile
-
     try:
         with tifffile.TiffFile(p) as tif:
             if not tif.series:
@@ -485,8 +624,6 @@ def _read_tiff(p: Path, notes: dict[str, Any]) -> np.ndarray:
 
 
 def _read_pillow(p: Path, notes: dict[str, Any]) -> np.ndarray:
-    from PIL import Image, ImageOps, UnidentifiedImageError
-
     try:
         with Image.open(p) as im:
             n_frames = int(getattr(im, "n_frames", 1))
@@ -556,8 +693,6 @@ def _atomic_write(path: Path, write) -> None:
 
 
 def write_image(path: Path, arr: np.ndarray) -> None:
-    import imageio.v3 as iio
-
     _atomic_write(path, lambda tmp: iio.imwrite(tmp, arr))
 
 
@@ -575,12 +710,33 @@ def write_json(path: Path, obj: Mapping[str, Any]) -> None:
 # ----------------------------------------------------------------------------------------
 # one image
 # ----------------------------------------------------------------------------------------
-def lens_for_image(spec: LensSpec, image_id: str, image_size: tuple[int, int]) -> tuple[Lens, float, dict[str, Any]]:
-    """The lens, pixel pitch and sidecar extras for one image (deterministic in its id)."""
-    extras: dict[str, Any] = {}
-    if spec.kind == "preset":
-        from .presets import PRESETS, SENSORS
+def lens_for_image(spec: LensSpec, image_id: str,
+                   image_size: tuple[int, int]) -> tuple[Lens | None, float, dict[str, Any]]:
+    """The lens, pixel pitch and sidecar extras for one image (deterministic in its id).
 
+    The lens is ``None`` for a prescription rendered with real rays (``spec.real_rays``): the
+    prescription (in the extras) is then the lens.
+    """
+    extras: dict[str, Any] = {}
+    if spec.kind == "prescription":
+        presc = spec.prescription_obj()
+        extras["prescription"] = spec.prescription
+        extras["prescription_defocus_mm"] = spec.prescription_defocus
+        if spec.prescription_source is not None:
+            extras["prescription_source"] = spec.prescription_source
+        if spec.pixel_pitch is not None:
+            pitch = spec.pixel_pitch
+        else:
+            pitch = prescription_pixel_pitch(presc, image_size)
+            corner_mm = pitch * max(math.hypot((image_size[0] - 1) / 2.0, (image_size[1] - 1) / 2.0), 0.5)
+            extras["sensor_mapping"] = (
+                f"the {image_size[0]}x{image_size[1]} picture's corner is the lens's maximum field "
+                f"({corner_mm:.4g} mm image height): pixel pitch {pitch * 1000:.4g} µm "
+                "(--pixel-pitch or pixel_pitch overrides)"
+            )
+        lens = None if spec.real_rays else presc.to_lens(defocus=spec.prescription_defocus)
+        return lens, float(pitch), extras
+    if spec.kind == "preset":
         assert spec.preset is not None  # parse_lens_spec set it
         lens = PRESETS[spec.preset](defocus=spec.preset_defocus)
         sensor = SENSORS[spec.preset]
@@ -617,6 +773,37 @@ def lens_for_image(spec: LensSpec, image_id: str, image_size: tuple[int, int]) -
     return lens, float(pitch), extras
 
 
+def prescription_pixel_pitch(prescription: Prescription, image_size: tuple[int, int]) -> float:
+    """Pixel pitch (mm) that puts the corner pixel's centre at the lens's maximum field.
+
+    ``p = h_max / hypot((H − 1)/2, (W − 1)/2)``, ``h_max`` the paraxial image height of the
+    prescription's maximum field (``paraxial().field_height``); the optical axis is the image
+    centre, as in :class:`svblur.PSFField`.
+
+    Raises
+    ------
+    ValueError
+        The prescription states no maximum field.
+    """
+    if prescription.field_angle is None and prescription.field_height is None:
+        raise ValueError("the prescription has no maximum field (field_angle / field_height): give pixel_pitch")
+    h, w = image_size
+    corner = max(math.hypot((h - 1) / 2.0, (w - 1) / 2.0), 0.5)
+    field_height = prescription.paraxial().field_height
+    assert field_height is not None  # the prescription has a field (checked above)
+    return abs(float(field_height)) / corner
+
+
+def shift_sensor(prescription: Prescription, defocus: float) -> Prescription:
+    """The prescription with its sensor moved ``defocus`` mm (+ away from the lens), as
+    ``Prescription.to_lens(defocus=...)`` moves it in the paper's model (Z2 + defocus)."""
+    if defocus == 0.0:
+        return prescription
+    last = prescription.surfaces[-1]
+    moved = last.replace(thickness=float(prescription.image_distance) + float(defocus))
+    return prescription.replace(surfaces=prescription.surfaces[:-1] + (moved,))
+
+
 def _render_options(spec: LensSpec) -> RenderOptions:
     """The render options of a spec (its ``[render]`` table, the camera's wavelength)."""
     opts = RenderOptions.from_dict(spec.render)
@@ -639,18 +826,59 @@ def blur_array(arr: np.ndarray, lens: Lens, pixel_pitch: float, render: RenderOp
     x, dtype = to_tensor(arr)
     x = x.to(device)
     layer = LensBlur(lens, pixel_pitch, options=opts)
-    c = x.shape[1]
     with torch.no_grad():
-        if c in (2, 4):
-            alpha = x[:, -1:]
-            y = layer(torch.cat([x[:, :-1] * alpha, alpha], dim=1))
-            a_out = y[:, -1:]
-            eps = torch.finfo(y.dtype).eps
-            colour = torch.where(a_out > eps, y[:, :-1] / a_out.clamp_min(eps), torch.zeros_like(y[:, :-1]))
-            y = torch.cat([colour, a_out], dim=1)
-        else:
-            y = layer(x)
+        y = _blur_with_alpha(x, layer)
     return from_tensor(y, dtype, arr.ndim), layer.last_plan
+
+
+def _blur_with_alpha(x: torch.Tensor, blur: Any) -> torch.Tensor:
+    """``blur(x)``, with a last alpha channel (2 or 4 channels) blurred premultiplied (see :func:`blur_array`)."""
+    if x.shape[1] not in (2, 4):
+        return blur(x)
+    alpha = x[:, -1:]
+    y = blur(torch.cat([x[:, :-1] * alpha, alpha], dim=1))
+    a_out = y[:, -1:]
+    eps = torch.finfo(y.dtype).eps
+    colour = torch.where(a_out > eps, y[:, :-1] / a_out.clamp_min(eps), torch.zeros_like(y[:, :-1]))
+    return torch.cat([colour, a_out], dim=1)
+
+
+def blur_array_real_rays(arr: np.ndarray, prescription: Prescription, pixel_pitch: float,
+                         render: Mapping[str, Any], defocus: float = 0.0,
+                         device: str = "cpu") -> tuple[np.ndarray, dict[str, Any]]:
+    """Blur one image array with the exact real-ray PSF field of ``prescription``.
+
+    ``PSFField(prescription, model="real_rays")`` (a ``RealRayField``, docs/real_rays.md) with the sensor moved
+    ``defocus`` mm (:func:`shift_sensor`), the ``[render]`` options ``grid``, ``kernel_size``
+    (otherwise the field's own suggestion), ``boundary``, ``window`` and ``check_finite``;
+    alpha as in :func:`blur_array`. Returns the array (input dtype) and the plan record of the
+    sidecar.
+
+    Raises
+    ------
+    ValueError
+        NaN/inf pixels (unless ``check_finite`` is false), or what the field refuses (a grid
+        larger than the image, a lost chief ray, a folding distortion).
+    """
+    opts = dict(render)
+    grid = opts.get("grid")
+    x, dtype = to_tensor(arr)
+    x = x.to(device)
+    if opts.get("check_finite", True) and not bool(torch.isfinite(x).all()):
+        raise ValueError("the image has NaN/inf pixels (a NaN pixel spreads over its whole PSF); clean the input, or "
+                         "set check_finite = false in [render]")
+    h, w = arr.shape[:2]
+    fld = RealRayField(shift_sensor(prescription, defocus), (h, w), pixel_pitch,
+                   grid=tuple(grid) if grid is not None else None, kernel_size=opts.get("kernel_size"),
+                   model=REAL_RAYS, dtype=x.dtype, device=device)
+    boundary = opts.get("boundary", DEFAULT_RENDER_OPTIONS.boundary)
+    op_kw = {"window": opts.get("window", DEFAULT_RENDER_OPTIONS.window), "check_finite": False}
+    with torch.no_grad():
+        y = _blur_with_alpha(x, lambda t: fld.apply(t, boundary=boundary, **op_kw))
+    record = {"model": REAL_RAYS, "grid": list(fld.grid), "kernel_size": fld.kernel_size,
+              "settings": fld.settings.reason, "ray_aiming": fld.ray_aiming, "lost": float(fld.lost),
+              "real_distortion": float(fld.real_distortion), "blurred": True, "warped": fld.real_distortion >= 1e-9}
+    return from_tensor(y, dtype, arr.ndim), record
 
 
 def _psf_kwargs(spec: LensSpec) -> dict[str, Any] | None:
@@ -699,18 +927,26 @@ def process_image(path: Path, image_id: str, out_root: Path, spec: LensSpec, *, 
     except OSError as err:
         return {"id": image_id, "status": "failed", "error": str(err)}
     h, w = arr.shape[:2]
+    plan: Any = None
     try:
         lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
-        render = _render_options(spec)
-        out, plan = blur_array(arr, lens, pitch, render, device=device)
+        if lens is None:  # a prescription rendered with real rays
+            out, plan_record = blur_array_real_rays(arr, spec.prescription_obj(), pitch, spec.render,
+                                                    spec.prescription_defocus, device=device)
+            render_record: dict[str, Any] = dict(spec.render)
+            psf_kwargs_record = None
+        else:
+            render = _render_options(spec)
+            out, plan = blur_array(arr, lens, pitch, render, device=device)
+            plan_record = _plan_record(plan)
+            render_record = {k: v for k, v in render.to_dict().items() if k != "psf_kwargs"}
+            psf_kwargs_record = dict(render.psf_kwargs) or None
     except Exception as err:  # e.g. a lens out of range for this image size, or out of memory
         return {"id": image_id, "status": "failed", "error": f"{image_id}: {_one_line(err)}"}
     try:
         write_image(out_path, out)
     except Exception as err:  # the encoder could not write this array (format/dtype)
         return {"id": image_id, "status": "failed", "error": f"{image_id}: cannot write {out_path}: {err}"}
-    from . import __version__
-
     sidecar = {
         "format": SIDECAR_FORMAT,
         "svblur_version": __version__,
@@ -719,23 +955,25 @@ def process_image(path: Path, image_id: str, out_root: Path, spec: LensSpec, *, 
         "source_dtype": str(arr.dtype),
         "source_stamp": stamp,
         "output": out_path.name,
-        "lens": lens.to_dict(),
+        "lens": None if lens is None else lens.to_dict(),
         "pixel_pitch": pitch,
-        "render": {k: v for k, v in render.to_dict().items() if k != "psf_kwargs"},
-        "psf_kwargs": dict(render.psf_kwargs) or None,
-        "blur_sizes_at_corner": {k: float(v) for k, v in lens_blur_sizes(lens, (h, w), pitch).items()},
-        "plan": _plan_record(plan),
+        "render": render_record,
+        "psf_kwargs": psf_kwargs_record,
+        **({} if lens is None else
+           {"blur_sizes_at_corner": {k: float(v) for k, v in lens_blur_sizes(lens, (h, w), pitch).items()}}),
+        "plan": plan_record,
         "spec": spec.to_dict(),
         "config_hash": chash,
         **({"read": notes} if notes else {}),
         **extras,
     }
-    if plan.warning:
-        sidecar["warning"] = plan.warning
+    warning = plan.warning if plan is not None else None
+    if warning:
+        sidecar["warning"] = warning
     write_json(side_path, sidecar)  # last: its presence marks the image as finished
     res: dict[str, Any] = {"id": image_id, "status": "done", "seconds": time.perf_counter() - t0}
-    if plan.warning:
-        res["warning"] = f"{image_id}: {plan.warning}"
+    if warning:
+        res["warning"] = f"{image_id}: {warning}"
     return res
 
 
@@ -747,11 +985,19 @@ def _one_line(err: BaseException) -> str:
 
 def rebuild_from_sidecar(sidecar: str | os.PathLike | Mapping[str, Any], image: np.ndarray | str | os.PathLike,
                          device: str = "cpu") -> np.ndarray:
-    """Recompute a blurred image from its sidecar and the source image (bit-identical on the same setup)."""
+    """Recompute a blurred image from its sidecar and the source image (bit-identical on the same setup).
+
+    A real-ray rendering (``render.model == "real_rays"``) is rebuilt from the sidecar's
+    ``prescription`` and ``prescription_defocus_mm``; every other from its ``lens``.
+    """
     side = json.loads(Path(sidecar).read_text()) if not isinstance(sidecar, Mapping) else sidecar
     if side.get("format") != SIDECAR_FORMAT:
         raise ValueError(f"not an svblur-simulate sidecar (format {side.get('format')!r})")
     arr = read_image(Path(image)) if not isinstance(image, np.ndarray) else image
+    if side.get("render", {}).get("model") == REAL_RAYS:
+        out, _ = blur_array_real_rays(arr, Prescription.from_dict(side["prescription"]), float(side["pixel_pitch"]),
+                                      side["render"], float(side.get("prescription_defocus_mm", 0.0)), device=device)
+        return out
     lens = Lens.from_dict(side["lens"])
     render = dict(side.get("render", {}))
     if isinstance(render.get("grid"), list):
@@ -772,13 +1018,8 @@ def _exit_with_parent(parent_pid: int) -> None:
     Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; everywhere: a daemon thread that polls the
     parent's pid once a second (an orphan is re-parented, so ``getppid()`` changes).
     """
-    import signal
-    import threading
-
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
-
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG = 1
         except (OSError, AttributeError):  # pragma: no cover - no prctl: the thread below does it
@@ -797,12 +1038,10 @@ def _exit_with_parent(parent_pid: int) -> None:
 
 def _worker_init(out_root: str, spec: LensSpec, output_format: str, overwrite: bool, device: str, threads: int,
                  parent_pid: int | None = None) -> None:
-    import signal
-
-    # Ctrl-C goes to the whole process group: the parent decides (it cancels pending images and
-    # waits for the ones in progress, whose writes are atomic), so workers ignore SIGINT
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if parent_pid is not None:
+    if parent_pid is not None:  # a worker process (not an in-process call)
+        # Ctrl-C goes to the whole process group: the parent decides (it cancels pending images
+        # and waits for the ones in progress, whose writes are atomic), so workers ignore SIGINT
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         _exit_with_parent(parent_pid)
     torch.set_num_threads(max(1, threads))
     _WORKER.update(out_root=Path(out_root), spec=spec, output_format=output_format, overwrite=overwrite,
@@ -844,7 +1083,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("output", help="output folder (mirrors the input tree)")
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--preset", help="a preset lens name (svblur.presets.PRESETS)")
-    src.add_argument("--lens", metavar="FILE", help="a lens file (.toml or .json); see docs/augmentation.md")
+    src.add_argument("--lens", metavar="FILE", help="a lens file (.toml or .json; see docs/augmentation.md) or a "
+                     "Zemax lens file (.zmx)")
     src.add_argument("--blur", nargs="+", metavar="KEY=VALUE",
                      help="fixed blur sizes: defocus, spherical, coma, astigmatism, field_curvature (px at the "
                           "corner), distortion (%%), f_number")
@@ -864,6 +1104,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--overwrite", action="store_true", help="redo finished images")
     ap.add_argument("--explain", action="store_true", help="say what would be computed for the first image; exit")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--depth", metavar="DIR", help="depth of field from the depth maps in DIR: a separate mode with "
+                    "its own options (--focus-distance, --depth-units; `svblur-simulate --depth DIR --help`)")
     return ap
 
 
@@ -951,6 +1193,12 @@ def _make_output_folder(out_root: Path) -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``svblur-simulate``; returns the exit status (0 ok, 1 some images failed,
     2 bad arguments, lens file or folders, 130 interrupted)."""
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    if any(a == "--depth" or a.startswith("--depth=") for a in argv_list):
+        # depth of field from depth maps (svblur.depth.cli imports this module: imported here)
+        from .depth.cli import main as depth_main
+
+        return depth_main(argv_list)
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
@@ -993,8 +1241,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: argparse.Namespace, spec: LensSpec, device: str, output_format: str, out_root: Path,
          mine: Sequence[tuple[Path, str]], files: Sequence[tuple[Path, str]], rank: int, world: int) -> int:
-    from tqdm import tqdm
-
     counts = {"done": 0, "skipped": 0, "failed": 0}
     failures: list[str] = []
     warned: list[str] = []
@@ -1044,9 +1290,6 @@ def _run_pool(args: argparse.Namespace, spec: LensSpec, device: str, output_form
     worker, written atomically) are awaited and counted, so the summary matches the disk; a
     second Ctrl-C kills the workers (their images in progress are then not written).
     """
-    import multiprocessing as mp
-    from concurrent.futures import wait
-
     threads = max(1, (os.cpu_count() or 1) // args.workers)
     pool = ProcessPoolExecutor(
         max_workers=args.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
@@ -1095,12 +1338,18 @@ def _explain(mine: Sequence[tuple[Path, str]], spec: LensSpec, device: str) -> i
         print(f"first image {image_id} ({h}x{w}x{c}):")
         try:
             lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
-            plan = LensBlur(lens, pitch, options=_render_options(spec)).plan((1, c, h, w))
+            plan = None if lens is None else LensBlur(lens, pitch, options=_render_options(spec)).plan((1, c, h, w))
         except Exception as err:  # what the run would report for this image, as one line
             print(f"  the run would fail on this image: {_one_line(err)}")
             return 1
         if "sensor_mapping" in extras:
             print("  sensor mapping: " + extras["sensor_mapping"])
+        if plan is None:
+            print(f"  real-ray PSF field of the prescription (PSFField(prescription, model={REAL_RAYS!r})) at pixel "
+                  f"pitch {pitch * 1000:.4g} µm, sensor shift {spec.prescription_defocus:g} mm; grid and kernel size "
+                  + ("from [render]" if "grid" in spec.render and "kernel_size" in spec.render
+                     else "suggested by the field when it is built"))
+            return 0
         if "blur_sizes" in extras:
             print("  blur sizes: " + ", ".join(f"{k}={v:.3g}" for k, v in extras["blur_sizes"].items()))
         print(plan.explain())

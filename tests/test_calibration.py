@@ -4,6 +4,7 @@ Properties: exact recovery from noise-free spots, errors that scale with the noi
 with the reported uncertainties, held-out predictions (points between the grid's spots) better
 than a spatially invariant PSF, identifiability warnings, and clear errors for bad input.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -24,8 +25,13 @@ def _truth(defocus: float = -0.06) -> svblur.Lens:
 
 
 def _geometry(lens: svblur.Lens) -> dict:
-    return dict(pixel_pitch=P, aperture_radius=float(lens.aperture_radius),
-                pupil_magnification=float(lens.pupil_magnification), z1=float(lens.z1), z2=float(lens.z2))
+    return dict(
+        pixel_pitch=P,
+        aperture_radius=float(lens.aperture_radius),
+        pupil_magnification=float(lens.pupil_magnification),
+        z1=float(lens.z1),
+        z2=float(lens.z2),
+    )
 
 
 def _grid(n: int = 4, lo: float = 16.0, size: int = N) -> torch.Tensor:
@@ -34,14 +40,20 @@ def _grid(n: int = 4, lo: float = 16.0, size: int = N) -> torch.Tensor:
     return torch.stack((R.reshape(-1), C.reshape(-1)), -1)
 
 
-def _scene(lens: svblur.Lens, model: str = "gaussian", positions: torch.Tensor | None = None, **kw) -> torch.Tensor:
+def _scene(
+    lens: svblur.Lens, model: str = "gaussian", positions: torch.Tensor | None = None, quadrature: dict | None = None
+) -> torch.Tensor:
     pos = _grid() if positions is None else positions
-    img = render_point_sources(lens, (N, N), P, pos, flux=1.0, model=model, kernel_size=31, **kw)
+    img = render_point_sources(lens, (N, N), P, pos, flux=1.0, model=model, kernel_size=31, **(quadrature or {}))
     return img / img.max()
 
 
 def _rel(fit, lens, names):
     return torch.tensor([fit.values[n] / float(getattr(lens, n)) - 1.0 for n in names])
+
+
+def test_public_names():
+    assert svblur.fit_lens is fit_lens and svblur.fit_lens_from_pair is fit_lens_from_pair
 
 
 def test_exact_recovery_noise_free_gaussian():
@@ -57,22 +69,28 @@ def test_exact_recovery_noise_free_gaussian():
 def test_exact_recovery_noise_free_rays():
     lens = _truth()
     quad = dict(n_radial=48, n_angular=96)
-    img = _scene(lens, model="rays", **quad)
+    img = _scene(lens, model="rays", quadrature=quad)
     fit = fit_lens(img, positions=_grid(), model="rays", psf_kwargs=quad, **_geometry(lens))
     assert float(_rel(fit, lens, fit.fitted).abs().max()) < 1e-6
 
 
 def test_error_grows_like_the_noise():
     """Same noise pattern at two amplitudes: in the linear regime the error scales with it."""
-    lens = _truth()
+    lens = _truth().replace(E=0.0, F=0.0)  # the unfitted fields held at their true values (0)
     clean = _scene(lens)
     pattern = torch.randn(clean.shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     errs, sds = [], []
     for sigma in (1e-3, 4e-3):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", IdentifiabilityWarning)
-            fit = fit_lens(clean + sigma * pattern, positions=_grid(), model="gaussian", fit=("B", "C", "D"),
-                           robust=False, **_geometry(lens))
+            fit = fit_lens(
+                clean + sigma * pattern,
+                positions=_grid(),
+                model="gaussian",
+                fit=("B", "C", "D"),
+                robust=False,
+                **_geometry(lens),
+            )
         errs.append(torch.tensor([fit.values[n] - float(getattr(lens, n)) for n in fit.fitted]))
         sds.append(torch.tensor([fit.uncertainties[n] for n in fit.fitted]))
     ratio = errs[1].norm() / errs[0].norm()
@@ -97,19 +115,35 @@ def test_held_out_points_beat_a_spatially_invariant_psf():
     err_fit = (kf - kt).norm(dim=(-1, -2)) / kt.norm(dim=(-1, -2))
     centre = svblur.psf_kernel(lens, 0.0, 0.0, P, 25, model="gaussian", plane="sensor", dtype=torch.float64)
     # a shift-invariant model's best case: the true centre PSF moved onto each true centroid
-    err_inv = torch.stack([(torch.roll(centre, (round(float(kt[i].sum(-1) @ torch.arange(25.0).double()) - 12),
-                                                round(float(kt[i].sum(-2) @ torch.arange(25.0).double()) - 12)),
-                                       (0, 1)) - kt[i]).norm() / kt[i].norm() for i in range(len(kt))])
+    err_inv = torch.stack(
+        [
+            (
+                torch.roll(
+                    centre,
+                    (
+                        round(float(kt[i].sum(-1) @ torch.arange(25.0).double()) - 12),
+                        round(float(kt[i].sum(-2) @ torch.arange(25.0).double()) - 12),
+                    ),
+                    (0, 1),
+                )
+                - kt[i]
+            ).norm()
+            / kt[i].norm()
+            for i in range(len(kt))
+        ]
+    )
     assert float(err_fit.max()) < 0.1 * float(err_inv.median())
 
 
 def test_E_without_positions_is_dropped_with_a_warning():
     lens = _truth().replace(E=0.0)
     with pytest.warns(IdentifiabilityWarning, match="E .*not identifiable without positions"):
-        fit = fit_lens(_scene(lens), model="skew_normal", fit=("B", "C", "D", "E", "F"), **_geometry(lens))
+        fit = fit_lens(
+            _scene(lens), model="gaussian", fit=("B", "C", "D", "E"), initial={"F": 0.008}, **_geometry(lens)
+        )
     assert "E" not in fit.fitted
     assert any("positions" in s for s in fit.identifiability)
-    assert float(_rel(fit, lens, ("B", "C", "D")).abs().max()) < 1e-4
+    assert float(_rel(fit, lens, ("B", "C", "D")).abs().max()) < 1e-6
 
 
 def test_sign_ambiguity_at_focus_is_reported():
@@ -147,10 +181,13 @@ def test_fit_lens_from_pair_recovers_the_lens():
     lens = _truth()
     g = torch.Generator().manual_seed(1)
     sharp = (torch.rand(16, 16, generator=g) > 0.5).double().repeat_interleave(8, 0).repeat_interleave(8, 1)
-    field = svblur.PSFField(lens, (N, N), P, grid=(5, 5), kernel_size=21, model="gaussian", distortion="kernel",
-                            dtype=torch.float64)
+    field = svblur.PSFField(
+        lens, (N, N), P, grid=(5, 5), kernel_size=21, model="gaussian", distortion="kernel", dtype=torch.float64
+    )
     sigma = 0.01
-    y = field.operator(boundary="reflect")(sharp[None, None])[0, 0] + sigma * torch.randn(N, N, generator=g, dtype=torch.float64)
+    y = field.operator(boundary="reflect")(sharp[None, None])[0, 0] + sigma * torch.randn(
+        N, N, generator=g, dtype=torch.float64
+    )
     fit = fit_lens_from_pair(y, sharp, kernel_size=21, fit=("B", "C", "D", "F"), initial={"E": 0.3}, **_geometry(lens))
     for n in fit.fitted:
         assert abs(fit.values[n] - float(getattr(lens, n))) < 5 * fit.uncertainties[n], n
@@ -159,8 +196,24 @@ def test_fit_lens_from_pair_recovers_the_lens():
 
 
 @pytest.mark.slow
-def test_channels_give_a_batched_lens():
+def test_gamma_encoded_float_image_is_rejected():
+    """A float image with a display gamma (not on the 8-bit lattice): the rays spots' profiles betray it."""
     lens = _truth()
+    quad = dict(n_radial=48, n_angular=96)
+    img = _scene(lens, model="rays", quadrature=quad) + 0.05
+    img = add_sensor_noise(img, photons_per_unit=3000.0, read_noise=2e-3, generator=torch.Generator().manual_seed(0))
+    geo = _geometry(lens)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        linear = fit_lens(img, positions=_grid(), model="rays", psf_kwargs=quad, **geo)
+        assert any("exponent" in s for s in linear.identifiability)
+        with pytest.raises(ValueError, match="not linear"):
+            fit_lens(img.clamp_min(0) ** (1 / 2.2), positions=_grid(), model="rays", psf_kwargs=quad, **geo)
+
+
+@pytest.mark.slow
+def test_channels_give_a_batched_lens():
+    lens = _truth().replace(E=0.0, F=0.0)
     img = _scene(lens)
     fit = fit_lens(torch.stack((img, img)), positions=_grid(), model="gaussian", fit=("B", "C", "D"), **_geometry(lens))
     assert fit.lens.batch_shape == (2,)

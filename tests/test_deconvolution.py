@@ -209,10 +209,10 @@ def test_cg_matches_dense_solve_of_the_normal_equations(penalty):
     if penalty == "identity":
         LtL = torch.eye(30, dtype=torch.float64)
     else:
-        from svblur.deconvolution import _div, _grad
+        from svblur.deconvolution._differences import div, grad
 
         eye = torch.eye(30, dtype=torch.float64).reshape(30, *shape)
-        LtL = (-_div(*_grad(eye))).reshape(30, 30).T
+        LtL = (-div(*grad(eye))).reshape(30, 30).T
     y = torch.rand((1, *shape), generator=gen, dtype=torch.float64)
     lam = 0.05
     dense = torch.linalg.solve(A.T @ A + lam * LtL, A.T @ y.flatten())

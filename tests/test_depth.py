@@ -70,7 +70,9 @@ def test_prescription_moves_its_object_plane_and_keeps_the_sensor():
     scene = m.operator(depth).parts[0][1]
     focused = pres.replace(object_distance=focus).refocus(0.0)
     assert float(focused.paraxial().image_z) == pytest.approx(float(focused.paraxial().sensor_z), abs=1e-9)
-    lens = scene.fields[0].lens
+    field = scene.fields[0]
+    assert field is not None
+    lens = field.lens
     expected = focused.replace(object_distance=800.0).to_lens()
     for name in ("z1", "z2", "B", "F", "aperture_radius"):
         assert float(getattr(lens, name)) == pytest.approx(float(getattr(expected, name)), rel=1e-12), name
@@ -101,10 +103,12 @@ def test_focal_plane_gets_the_in_focus_psf():
     op = m.operator(torch.full((H, W), focus, dtype=torch.float64))
     scene = op.parts[0][1]
     assert scene.plan.disparities == (1.0 / focus,)
-    lens = scene.fields[0].lens
+    field = scene.fields[0]
+    assert field is not None
+    lens = field.lens
     assert float(lens.z1) == pytest.approx(float(lens.z2), rel=1e-12)
     in_focus = svblur.PSFField(cam.lens.replace(z1=lens.z2, z2=lens.z2), (H, W), p, dtype=torch.float64)
-    assert torch.allclose(scene.fields[0].kernels, in_focus.kernels, rtol=0, atol=1e-12)
+    assert torch.allclose(field.kernels, in_focus.kernels, rtol=0, atol=1e-12)
     # pure defocus at the focal plane: a point PSF, below a pixel -> no work at all
     dl = defocus_lens()
     m0 = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, dtype=torch.float64)
@@ -137,6 +141,14 @@ def test_layer_count_grows_with_aperture_and_depth_range():
     assert n2 > n1 and n3 > n1
 
 
+def test_max_layers_caps_the_grid_and_says_so():
+    dl = defocus_lens(1.0)
+    H, W, focus = 16, 24, 1000.0
+    ramp = 1.0 / torch.linspace(1.0 / focus, 1.0 / 200.0, W, dtype=torch.float64).expand(1, 1, H, W)
+    plan = DepthBlur(dl, (H, W), PITCH, focus, max_layers=4, variance_floor=0.0).operator(ramp).plans[0]
+    assert plan.n_layers <= 5 and "capped at max_layers=4" in plan.reason
+
+
 def test_flat_scene_is_one_layer_one_operator():
     dl = defocus_lens()
     H, W = 24, 32
@@ -166,16 +178,15 @@ def test_unoccupied_layers_cost_nothing():
     m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, hidden="none", dtype=torch.float64)
     probe = two_plane_depth(H, W, 2000.0, 400.0, (6, 18, 8, 24))
     d_bg, d_fg = on_grid(m, probe, -1), on_grid(m, probe, 4)
-    built = m.fields_built
-    op = m.operator(two_plane_depth(H, W, d_bg, d_fg, (6, 18, 8, 24)))
-    plan = op.plans[0]
-    assert plan.indices == (-1, 4)  # layers 0..3 lie between the planes and are never built
-    assert m.fields_built - built == 2 - len({-1, 4} & set(m.operator(probe).plans[0].indices))
+    fresh = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, hidden="none", dtype=torch.float64)
+    op = fresh.operator(two_plane_depth(H, W, d_bg, d_fg, (6, 18, 8, 24)))
+    assert op.plans[0].indices == (-1, 4)  # layers 0..3 lie between the planes and are never built
+    assert fresh.fields_built == 2
 
 
 def test_soft_coverage_partitions_each_pixel():
     tau = torch.linspace(-2.0, 3.0, 101, dtype=torch.float64)
-    shares = sum(layer_coverage(tau, k, torch.float64)[1] for k in range(-3, 5))
+    shares = torch.stack([layer_coverage(tau, k, torch.float64)[1] for k in range(-3, 5)]).sum(0)
     assert torch.allclose(shares, torch.ones_like(tau), atol=1e-15)
     # with identity blurs the layered model returns the image exactly (no steps, no loss)
     x = torch.rand(1, 2, 1, 101, dtype=torch.float64)
@@ -234,7 +245,9 @@ def _two_plane_setup(hidden: str):
     op = m.operator(depth)
     assert op.plans[0].indices == (-2, 5)
     scene = op.parts[0][1]
-    k_bg, k_fg = (f.kernels.reshape(-1, f.kernel_size, f.kernel_size)[0] for f in scene.fields)
+    fields = [f for f in scene.fields if f is not None]
+    assert len(fields) == 2
+    k_bg, k_fg = (f.kernels.reshape(-1, f.kernel_size, f.kernel_size)[0] for f in fields)
     fg = (depth == d_fg).to(torch.float64)
     return m, op, depth, fg, k_bg, k_fg, box
 
@@ -335,6 +348,25 @@ def test_smooth_adjoint_is_its_transpose():
         assert abs(float(lhs - rhs)) < 1e-12 * float(a.norm() * b.norm())
 
 
+def test_windowed_fill_equals_the_whole_image_formula():
+    """The hidden-content term computed on its window equals e ⊙ G_σ(β ⊙ x)/G_σ(β) over the image."""
+    from svblur.depth.composite import _content, pyramid_factor
+
+    H, W = 40, 52
+    tau = torch.zeros(1, 1, H, W, dtype=torch.float64)
+    tau[..., 10:30, 14:40] = 2.0  # a nearer plate hides layer 0 there
+    tau[..., 30:, :] = 0.4  # a soft band
+    a, s_, h = layer_coverage(tau, 0, torch.float64)
+    layer = CompositeLayer(None, a, s_, h)
+    x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    for sigma in (1.5, 3.0, 5.5):
+        f = pyramid_factor(sigma, (H, W))
+        g = smooth(s_, sigma, f)
+        e = h * (g / 0.02).clamp(0, 1)
+        expected = a * x + e * smooth(s_ * x, sigma, f) / g.clamp_min(1e-3)
+        assert torch.allclose(_content(x, layer, sigma, "inpaint"), expected, rtol=0, atol=1e-12)
+
+
 def test_gradcheck_with_respect_to_the_image():
     dl = defocus_lens(0.5)
     H, W = 8, 10
@@ -382,6 +414,88 @@ def test_deconvolve_with_a_known_depth_map():
     res = svblur.deconvolve(y, op, method="cg", n_iter=25)
     assert float((op(res.image) - y).norm()) < 0.05 * float(y.norm())
     assert float((res.image - x).norm()) < float((y - x).norm())
+
+
+# ------------------------------------------------------------------------------------ augmentation
+def test_random_depth_blur_is_reproducible_and_replayable():
+    from svblur.depth import RandomDepthBlur
+
+    dl = defocus_lens(0.6)
+    H, W = 16, 20
+    depth = torch.full((3, 1, H, W), 2000.0)
+    depth[:, :, :, 10:] = 400.0
+    x = torch.rand(3, 1, H, W, generator=torch.Generator().manual_seed(0))
+    a = RandomDepthBlur(dl, PITCH, generator=torch.Generator().manual_seed(5), variance_floor=0.0)
+    b = RandomDepthBlur(dl, PITCH, generator=torch.Generator().manual_seed(5), variance_floor=0.0)
+    ya, yb = a(x, depth), b(x, depth)
+    assert torch.equal(ya, yb)
+    assert a.last_params is not None and a.last_params == b.last_params
+    for f in a.last_params.focus_distance:  # uniform in disparity inside the scene's own range
+        assert 400.0 <= f <= 2000.0
+    assert all(0.5 <= s <= 2.0 for s in a.last_params.aperture_scale)
+    assert torch.equal(a(x, depth, params=a.last_params), ya)  # replay
+    assert not torch.equal(a(x, depth), ya)  # the next draw differs
+    off = RandomDepthBlur(dl, PITCH, p=0.0, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(off(x, depth), x)
+
+
+def test_aperture_scale_widens_the_blur():
+    dl = defocus_lens(0.5)
+    wide = dl.with_aperture(2.0)
+    assert float(wide.lens.aperture_radius) == pytest.approx(1.0)
+    assert defocus_rms_px(wide, 1000.0, 400.0) == pytest.approx(2 * defocus_rms_px(dl, 1000.0, 400.0), rel=1e-12)
+
+
+# ------------------------------------------------------------------------------------ tools
+def test_read_depth_units_and_missing_values(tmp_path):
+    import imageio.v3 as iio
+    import numpy as np
+
+    from svblur.depth.io import read_depth
+
+    raw = np.array([[1000, 0], [250, 65535]], dtype=np.uint16)
+    iio.imwrite(tmp_path / "d.png", raw)
+    d = read_depth(tmp_path / "d.png", "mm")
+    assert d.shape == (1, 1, 2, 2) and d.dtype == torch.float64
+    assert d[0, 0, 0, 0] == 1000.0 and math.isinf(float(d[0, 0, 0, 1])) and d[0, 0, 1, 1] == 65535.0
+    np.save(tmp_path / "d.npy", raw.astype(np.float32) / 1000)
+    assert float(read_depth(tmp_path / "d.npy", "m")[0, 0, 1, 0]) == pytest.approx(250.0)
+    assert float(read_depth(tmp_path / "d.png", 3.90625)[0, 0, 1, 0]) == pytest.approx(250 * 3.90625)
+    with pytest.raises(ValueError, match="no valid depth"):
+        read_depth(tmp_path / "d.png", missing="error")
+    with pytest.raises(ValueError, match="units"):
+        read_depth(tmp_path / "d.png", "furlong")
+
+
+def test_simulate_depth_folder(tmp_path):
+    import imageio.v3 as iio
+    import numpy as np
+
+    from svblur.simulate import main
+
+    (tmp_path / "in").mkdir()
+    (tmp_path / "depth").mkdir()
+    img = (np.random.default_rng(0).random((24, 32, 3)) * 255).astype(np.uint8)
+    iio.imwrite(tmp_path / "in" / "a.png", img)
+    depth = np.full((24, 32), 3000, np.uint16)
+    depth[:, 16:] = 700
+    iio.imwrite(tmp_path / "depth" / "a.png", depth)
+    args = [str(tmp_path / "in"), str(tmp_path / "out"), "--depth", str(tmp_path / "depth"), "--preset",
+            "cooke_triplet", "--pixel-pitch", "0.05", "--focus-distance", "3000", "--quiet"]
+    assert main(args) == 0
+    out = iio.imread(tmp_path / "out" / "a.png")
+    assert out.shape == img.shape and out.dtype == img.dtype
+    import json
+
+    side = json.loads((tmp_path / "out" / "a.png.json").read_text())
+    assert side["focus_distance"] == 3000.0 and side["depth_units_mm"] == 1.0 and len(side["layers"]) >= 2
+    # the same scene through the library gives the same picture
+    from svblur.simulate import from_tensor, to_tensor
+
+    x, dt = to_tensor(img)
+    y = DepthBlur(svblur.presets.cooke_triplet(), (24, 32), 0.05, 3000.0)(x, torch.from_numpy(depth.astype(float)))
+    assert np.array_equal(from_tensor(y, dt, 3), out)
+    assert main(args[:-1] + ["--depth-units", "furlong"]) == 2
 
 
 # ------------------------------------------------------------------------------------ bad input

@@ -166,11 +166,9 @@ def test_marechal_strehl(case: tuple[str, Lens, float, float]) -> None:
     """Intensity at the reference point of a weakly aberrated pupil = 1 − (2πσ_W/λ)² + O((2πσ/λ)⁴)."""
     _, lens, x, sigma = case
     pu = lens_pupil(lens, x, 0.0, 256)
-    par = float(lens.ratio) * x
-    strehl = float(pupil_intensity(pu, LAM, torch.tensor([0.0], dtype=torch.float64),
-                                   torch.tensor([0.0], dtype=torch.float64))[0]) if par == 0 else None
-    if strehl is None:  # off axis the reference point is the paraxial image: offset 0 from the kernel centre
-        strehl = float(pupil_intensity(pu, LAM, torch.zeros(1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))[0])
+    # the reference point is the paraxial image point, offset 0 from the kernel centre (on or off axis)
+    zero = torch.zeros(1, dtype=torch.float64)
+    strehl = float(pupil_intensity(pu, LAM, zero, zero)[0])
     phase_var = (2 * math.pi * sigma / LAM) ** 2
     assert strehl == pytest.approx(1 - phase_var, abs=phase_var**2 + 2e-4)  # 2e-4: grey-edge pupil quadrature
 
@@ -237,12 +235,13 @@ def test_centroid_is_the_geometric_centroid() -> None:
 def test_batched_over_nodes_and_wavelengths_equals_single_calls() -> None:
     xs = torch.tensor([0.0, 0.2, -0.3], dtype=torch.float64)
     lam = torch.tensor([[450e-6], [550e-6], [650e-6]], dtype=torch.float64)  # [3, 1] against x [3]
-    kw = dict(pupil_samples=96, supersample=4, dtype=torch.float64)
-    kb = diffraction_kernel(COMATIC, xs, 0.1, 0.003, 15, wavelength=lam, **kw)
+    kb = diffraction_kernel(COMATIC, xs, 0.1, 0.003, 15, wavelength=lam, pupil_samples=96, supersample=4,
+                            dtype=torch.float64)
     assert kb.shape == (3, 3, 15, 15)
     for i in range(3):
         for j in range(3):
-            kij = diffraction_kernel(COMATIC, xs[j], 0.1, 0.003, 15, wavelength=lam[i, 0], **kw)
+            kij = diffraction_kernel(COMATIC, xs[j], 0.1, 0.003, 15, wavelength=lam[i, 0], pupil_samples=96,
+                                     supersample=4, dtype=torch.float64)
             torch.testing.assert_close(kb[i, j], kij, rtol=0, atol=1e-13)
 
 
@@ -250,13 +249,14 @@ def test_batched_over_nodes_and_wavelengths_equals_single_calls() -> None:
 def test_spectrum_is_the_weighted_sum_of_monochromatic_energies() -> None:
     lam = torch.tensor([450e-6, 550e-6, 650e-6], dtype=torch.float64)
     wts = torch.tensor([1.0, 2.0, 1.0], dtype=torch.float64)
-    kw = dict(pupil_samples=96, supersample=4, dtype=torch.float64, return_info=True)
-    kp, ip = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 15, wavelength=lam, wavelength_weights=wts, **kw)
+    kp, ip = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 15, wavelength=lam, wavelength_weights=wts,
+                                pupil_samples=96, supersample=4, dtype=torch.float64, return_info=True)
     mono = []
     for lv in lam:
-        k, i = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 15, wavelength=lv, **kw)
+        k, i = diffraction_kernel(COMATIC, 0.2, 0.1, 0.003, 15, wavelength=lv, pupil_samples=96, supersample=4,
+                                  dtype=torch.float64, return_info=True)
         mono.append(k * (1 - i.energy_outside))
-    expect = sum(w * m for w, m in zip(wts / wts.sum(), mono))
+    expect = sum(w * m for w, m in zip(wts / wts.sum(), mono, strict=True))
     torch.testing.assert_close(kp * (1 - ip.energy_outside), expect, rtol=0, atol=1e-13)
 
 
@@ -333,7 +333,7 @@ def test_bad_input_names_the_parameter() -> None:
     with pytest.raises(ValueError, match="pixel_pitch"):
         diffraction_kernel(PERFECT, 0.0, 0.0, 0.0, 11)
     with pytest.raises(TypeError, match="lens"):
-        diffraction_kernel("lens", 0.0, 0.0, 0.003, 11)  # type: ignore[arg-type]
+        diffraction_kernel("lens", 0.0, 0.0, 0.003, 11)  # type: ignore[call-overload]
 
 
 # ----------------------------------------------------------------------------- the cheap alternatives
@@ -360,10 +360,12 @@ def test_criterion_rule() -> None:
     lam_n = LAM * float(PERFECT.f_number)
     c = diffraction_criterion(PERFECT, 0.0, 0.0, lam_n / 2)
     assert bool(c.use_diffraction) and "diffraction" in c.reason()
-    blurred = PERFECT.replace(z2=20.5)  # geometric blur radius 0.5/20.5 mm ≈ 4.4 Airy radii... ×R
+    blurred = PERFECT.replace(z2=25.0)  # defocus blur radius 5/25 mm: RMS 0.14 mm, 21x the Airy radius
     c2 = diffraction_criterion(blurred, 0.0, 0.0, 0.01)
     assert not bool(c2.use_diffraction) and "geometric" in c2.reason()
-    assert float(c2.airy_to_spot) < 0.5
+    assert float(c2.airy_to_spot) < 0.05
+    c3 = diffraction_criterion(PERFECT, 0.0, 0.0, 10 * lam_n)  # a pixel of 10 λN hides the Airy pattern
+    assert not bool(c3.use_diffraction) and float(c3.airy_to_pixel) < 0.3
 
 
 def test_no_warning_for_a_well_sampled_request() -> None:
@@ -426,19 +428,155 @@ def test_prescription_orientation_and_centroid(aiming: str) -> None:
 
 
 def test_prescription_vignetting_stays_finite() -> None:
-    """A front aperture clipping 57 % of the light at 15 mm: the real pupil's shape, finite, unit sum."""
+    """A front aperture clipping 57 % of the light at 15 mm: the real pupil's shape and amplitude.
+
+    Clipping moves the real-ray centroid from 2.2 px to 5.2 px; the wave PSF's centroid must follow
+    (the centroid is the mean ray), within energy_outside × the kernel half-width (≈ 0.011 × 30 px).
+    """
     import dataclasses
+
+    from svblur.psf.real_rays import real_ray_kernel
 
     pr = _triplet()
     surfaces = list(pr.surfaces)
     surfaces[0] = dataclasses.replace(surfaces[0], semi_diameter=4.0)
     clipped = pr.replace(surfaces=tuple(surfaces))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DiffractionSamplingWarning)
-        k = psf_kernel(clipped, 0.0, 15.0, 0.003, 31, model="diffraction", wavelength=LAM, ray_aiming="paraxial",
-                       pupil_samples=64, dtype=torch.float64)
-        k_open = psf_kernel(pr, 0.0, 15.0, 0.003, 31, model="diffraction", wavelength=LAM, ray_aiming="paraxial",
-                            pupil_samples=64, dtype=torch.float64)
+    k, info = psf_kernel(clipped, 0.0, 15.0, 0.003, 61, model="diffraction", wavelength=LAM, ray_aiming="paraxial",
+                         dtype=torch.float64, return_info=True)
+    kr = real_ray_kernel(clipped, 0.0, 15.0, 0.003, 61, wavelength=LAM, ray_aiming="paraxial", dtype=torch.float64,
+                         n_radial=64, n_angular=256)
     assert bool(torch.isfinite(k).all()) and float(k.sum()) == pytest.approx(1.0, abs=1e-12)
-    # a smaller pupil diffracts more: the vignetted kernel's peak is lower
-    assert float(k.max()) < float(k_open.max())
+    c = torch.arange(61, dtype=torch.float64) - 30
+    bound = float(info.energy_outside.max()) * 30
+    assert float((k.sum(1) * c).sum()) == pytest.approx(float((kr.sum(1) * c).sum()), abs=bound)
+    assert float((kr.sum(1) * c).sum()) > 4.5  # the clipped beam's centroid, far from the open lens's 2.2 px
+
+
+def test_rgb_channel_kernels_of_a_perfect_lens() -> None:
+    """Per-channel kernels: the Airy core widens with λ (peak R < G < B), each the weighted spectral sum."""
+    from svblur.psf.diffraction import channel_diffraction_kernels
+    from svblur.psf.spectrum import rgb_response
+
+    resp = rgb_response(3)
+    k = channel_diffraction_kernels(PERFECT, 0.0, 0.0, 0.003, 15, resp, dtype=torch.float64, pupil_samples=64,
+                                    supersample=6)
+    assert k.shape == (3, 15, 15)
+    peaks = k.amax((-1, -2))
+    assert float(peaks[0]) < float(peaks[1]) < float(peaks[2])
+    g = diffraction_kernel(PERFECT, 0.0, 0.0, 0.003, 15, wavelength=resp.wavelengths[1],
+                           wavelength_weights=resp.weights[1], dtype=torch.float64, pupil_samples=64, supersample=6)
+    torch.testing.assert_close(k[1], g, rtol=0, atol=1e-13)
+
+
+# ----------------------------------------------------------------------------- oracle (optional)
+def test_against_prysm_for_the_third_order_wavefront() -> None:
+    """prysm (an independent optics package; optional, never a core dependency) on the same pupil.
+
+    W040 = 0.3, W020 = −0.4, W222 = 0.2 waves (field along x) at F/10: point intensities on a
+    λN/4 grid, in Strehl units, agree to 2e-3 of the peak (measured 4e-4 with prysm 0.21.1: both
+    sample a 256-cell pupil, prysm with a hard edge), and the astigmatic focal line has the same
+    orientation (the transposed prysm PSF differs by 1e-2).
+    Run with prysm importable, e.g. ``pip install --target DIR --no-deps prysm==0.21.1
+    "setuptools<70"`` and ``PYTHONPATH=DIR``.
+    """
+    prysm = pytest.importorskip("prysm")
+    from prysm import coordinates, geometry, propagation
+
+    del prysm
+    lam, R, Z, n = LAM, 1.0, 20.0, 256
+    w040, w020, w222 = 0.3, -0.4, 0.2
+    x = 2.0
+    th = x / Z
+    lens = Lens(B=-4 * w040 * lam / R**4, C=-w222 * lam / (R**2 * th**2), aperture_radius=R, z1=Z,
+                z2=1 / (1 / Z - 2 * w020 * lam / R**2))
+    pu = lens_pupil(lens, x, 0.0, n)
+    lam_n = lam * float(lens.f_number)
+    m, dxo = 33, lam_n / 4
+    o = (torch.arange(m, dtype=torch.float64) - m // 2) * dxo
+    ox, oy = torch.meshgrid(o, o, indexing="xy")
+    mine = pupil_intensity(pu, lam, ox.reshape(-1), oy.reshape(-1)).reshape(m, m).numpy()
+    xg, yg = coordinates.make_xy_grid(n, diameter=2 * R)
+    r, t = coordinates.cart_to_polar(xg, yg)
+    amp = geometry.circle(R, r).astype(float)
+    rho = r / R
+    w_nm = (w040 * rho**4 + w020 * rho**2 + w222 * (rho * np.cos(t)) ** 2) * lam * 1e6
+
+    def psf(w: np.ndarray) -> np.ndarray:
+        wf = propagation.Wavefront.from_amp_and_phase(amp, w, lam * 1e3, 2 * R / n)
+        return wf.focus_fixed_sampling(float(lens.z2), dxo * 1e3, m).intensity.data
+
+    ref = psf(w_nm) / psf(0 * w_nm).max()
+    assert np.abs(mine - ref).max() < 2e-3
+    assert np.abs(mine - ref.T).max() > 5 * np.abs(mine - ref).max()
+
+
+# ----------------------------------------------------------------------------- PSFField
+def test_psffield_auto_chooses_per_lens_and_says_why() -> None:
+    """A sharp lens on fine pixels gets diffraction, a strongly defocused one rays; a batch of both mixes."""
+    from svblur import PSFField
+
+    lam_n = LAM * float(PERFECT.f_number)
+    sharp = PSFField(PERFECT, (32, 32), lam_n, grid=(2, 2), kernel_size=21, model="auto", wavelength=LAM)
+    assert sharp.model_choice is not None and sharp.model_choice.model == "diffraction"
+    assert "model auto -> diffraction" in sharp.explain()
+    direct = psf_kernel(PERFECT, sharp.node_x[0, 0], sharp.node_y[0, 0], lam_n, 21, model="diffraction",
+                        wavelength=LAM, plane="sensor", dtype=torch.float32)
+    torch.testing.assert_close(sharp.kernels[0, 0], direct, rtol=0, atol=1e-6)
+    both = Lens.stack([PERFECT, PERFECT.replace(z2=25.0)])
+    mixed = PSFField(both, (32, 32), lam_n, grid=(2, 2), kernel_size=21, model="auto", wavelength=LAM)
+    assert mixed.model_choice is not None and mixed.model_choice.model == "mixed"
+    assert mixed.model_choice.use_diffraction.tolist() == [True, False]
+    # one sampling plan serves the whole batch (n from the blurred lens's reach): the sharp lens's kernels
+    # then differ by the pupil-sampling error of the Airy test (≤ 2e-3 of the peak), not by the model
+    torch.testing.assert_close(mixed.kernels[0], sharp.kernels, rtol=0, atol=2e-3 * float(sharp.kernels.max()))
+    rays = PSFField(PERFECT.replace(z2=25.0), (32, 32), lam_n, grid=(2, 2), kernel_size=21, model="rays")
+    torch.testing.assert_close(mixed.kernels[1], rays.kernels, rtol=0, atol=1e-6)
+
+
+def test_psffield_diffraction_raises_the_kernel_size_for_the_airy_rings() -> None:
+    from svblur import PSFField
+
+    lam_n = LAM * float(PERFECT.f_number)
+    f = PSFField(PERFECT, (32, 32), lam_n / 2, model="diffraction", wavelength=LAM)
+    assert f.kernel_size >= 2 * 16 + 1  # 8 λN = 16 px each side beyond the geometric kernel
+    assert "Airy rings" in f.explain()
+
+
+# ----------------------------------------------------------------------------- slow checks
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::svblur.psf.diffraction.DiffractionSamplingWarning")  # λ/16 hits the caps
+def test_ray_limit_converges_monotonically() -> None:
+    """λ over a factor 16 on the comatic lens: the L1 distance to the rays kernel keeps falling."""
+    x, y = torch.tensor(0.3, dtype=torch.float64), torch.tensor(-0.2, dtype=torch.float64)
+    rays = psf_kernel(COMATIC, x, y, 0.004, 21, model="rays", dtype=torch.float64, n_radial=200, n_angular=400)
+    errs = [float((diffraction_kernel(COMATIC, x, y, 0.004, 21, wavelength=lam, dtype=torch.float64)
+                   - rays).abs().sum()) for lam in (1e-3, 2.5e-4, 6.25e-5)]
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 0.12
+
+
+@pytest.mark.slow
+def test_energy_outside_a_large_kernel_is_the_airy_tail() -> None:
+    """K = 101 at Q = 2: energy_outside equals 1 − (closed-form Airy energy over the square) to 3e-3.
+
+    The bound: the grey pupil edge damps the far field by up to 9 % at the window's edge (the n rule),
+    applied to the ≈ 3 % of the energy that lies beyond 5 λN inside the kernel.
+    """
+    lam_n = LAM * float(PERFECT.f_number)
+    p = lam_n / 2
+    _, info = diffraction_kernel(PERFECT, 0.0, 0.0, p, 101, wavelength=LAM, return_info=True, dtype=torch.float64)
+    ref = _airy_pixels(lam_n, p, 101, n_gl=8)
+    assert abs(float(info.energy_outside) - (1 - float(ref.sum()))) < 3e-3
+
+
+@pytest.mark.slow
+def test_psffield_of_a_prescription_uses_the_real_pupil() -> None:
+    """PSFField(prescription, model="diffraction") node kernels are psf_kernel's real-pupil kernels."""
+    from svblur import PSFField
+
+    pr = _triplet()
+    f = PSFField(pr, (16, 16), 0.003, grid=(1, 1), kernel_size=15, model="diffraction", ray_aiming="paraxial")
+    k = psf_kernel(pr, 0.0, 0.0, 0.003, 15, model="diffraction", ray_aiming="paraxial", plane="sensor",
+                   center=(0.0, 0.0), dtype=torch.float32)
+    torch.testing.assert_close(f.kernels[0, 0], k, rtol=0, atol=1e-6)
+    assert "real exit pupil" in f.explain()

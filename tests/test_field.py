@@ -167,7 +167,8 @@ def test_symmetry_changes_nothing(model, size, grid, kind):
 
 def test_symmetry_off_for_even_kernels_and_off_axis():
     lens = aberrated()
-    assert PSFField(lens, (32, 32), PITCH, grid=4, kernel_size=12).symmetry_used == "none"
+    with pytest.warns(UserWarning, match="even"):
+        assert PSFField(lens, (32, 32), PITCH, grid=4, kernel_size=12).symmetry_used == "none"
     assert PSFField(lens, (32, 32), PITCH, grid=4, kernel_size=11, axis=(10.0, 15.5)).symmetry_used == "none"
     assert PSFField(lens, (32, 32), PITCH, grid=4, kernel_size=11, axis=(15.5, 15.5)).symmetry_used != "none"
 

@@ -131,6 +131,8 @@ def test_scaling(surfs, k):
     ]:
         assert float(a) == pytest.approx(k * float(b), rel=1e-9, abs=1e-9)
     assert float(qx.pupil_magnification) == pytest.approx(float(px.pupil_magnification), rel=1e-9)
+    # Seidel sums have the dimension of a length (Welford): they scale by k at a fixed field angle
+    assert torch.allclose(p.scaled(k).seidel().total, k * p.seidel().total, rtol=1e-8, atol=1e-15)
     if float(px.efl) > 0:
         f = p.scaled(focal_length=123.0).paraxial().efl
         assert float(f) == pytest.approx(123.0, rel=1e-12)

@@ -118,6 +118,11 @@ def test_stack_matches_members_and_tensors_shapes():
     assert t.semi_diameter.shape == (2, 2) and t.object_distance.shape == (2,) and t.stop == 0
     with pytest.raises(ValueError, match="surfaces"):
         Prescription.stack([a, presets.cooke_triplet()])
+    # indexing the batch gives the members back
+    assert float(s[1].paraxial().efl) == pytest.approx(float(b.paraxial().efl), rel=1e-15)
+    assert s[0:1].batch_shape == (1,)
+    with pytest.raises(IndexError):
+        a[0]
 
 
 def test_gradcheck_paraxial():

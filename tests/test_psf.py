@@ -443,3 +443,15 @@ def test_device_matches_cpu(model, accelerator):
     dev = psf_kernel(CAM.to(accelerator), x.to(accelerator), y.to(accelerator), PITCH, 21, model=model)
     assert dev.device.type == accelerator.type
     assert torch.allclose(dev.cpu(), cpu, atol=1e-10)
+
+
+@pytest.mark.parametrize("model", ["gaussian", "skew_normal", "rays"])
+def test_kernels_on_the_device_have_the_model_moments(model, device):
+    lens = CAM.to(device)
+    x = torch.tensor([0.0, 0.2, -0.3], dtype=F64, device=device)
+    k, info = psf_kernel(lens, x, 0.5 * x, 2e-3, 41, model=model, return_info=True, dtype=F64)
+    assert k.device.type == device.type and torch.isfinite(k).all() and bool((k >= 0).all())
+    torch.testing.assert_close(k.sum(dim=(-2, -1)), torch.ones(3, dtype=F64, device=device), rtol=0, atol=1e-12)
+    (mx, my), _, _ = kernel_moments(k.cpu())
+    # centroid within 0.05 px of the model's (pixel integration keeps the mean; rays: quadrature error)
+    assert torch.allclose(torch.stack((mx, my), -1), info.mean_px.cpu(), atol=0.05)

@@ -286,7 +286,8 @@ def test_rays_that_miss_a_small_sphere_are_counted():
 @settings(max_examples=25, deadline=None, derandomize=True)
 @given(
     c1=st.floats(-0.08, 0.08), c2=st.floats(-0.08, 0.08), t1=st.floats(0.5, 8.0), t2=st.floats(5.0, 80.0),
-    n=st.floats(1.4, 1.9), field=st.floats(0.0, 30.0), epr=st.floats(0.5, 12.0), aim=st.sampled_from(["real", "paraxial"]),
+    n=st.floats(1.4, 1.9), field=st.floats(0.0, 30.0), epr=st.floats(0.5, 12.0),
+    aim=st.sampled_from(["real", "paraxial"]),
 )
 def test_random_singlets_stay_finite(c1, c2, t1, t2, n, field, epr, aim):
     rad = [1 / c1 if c1 != 0 else math.inf, 1 / c2 if c2 != 0 else math.inf]
@@ -329,3 +330,33 @@ def test_ray_fan_and_distortion_shapes_and_axis():
     assert float(real_distortion(sysm, 0.0, 0.0).abs().max()) == 0.0
     d = real_distortion(sysm, 0.0, float(field_from_angle(sysm, 15.0)[1]))
     assert bool(torch.isfinite(d).all()) and abs(float(d)) < 0.05
+
+
+def _at_gaussian_plane(tr, y, m, n, l_, zs, zg):
+    return y + m / n * (zg - zs)
+
+
+def test_real_aberrations_reduce_to_the_seidel_sums():
+    """Cooke triplet (LENSES' Welford sums): the marginal ray's transverse aberration at the paraxial
+    focus tends to S_I/(2n′u′) with a relative residual ∝ (aperture)², and the chief ray's distortion
+    to S_V/(2n′u′) with a residual ∝ (field)² (fifth order)."""
+    from svblur import presets
+
+    base = presets.cooke_triplet()
+    res_sa, res_d = [], []
+    for epd, h in ((1.0, 0.2), (0.5, 0.1)):
+        P = base.replace(entrance_pupil_diameter=epd, f_number=None)
+        par, s = P.paraxial(), P.seidel(field_height=h)
+        u = float(par.marginal.u[..., -1])
+        zs, zg = float(P.total_track), float(par.image_z)
+        one, zero = torch.ones(1, dtype=F64), torch.zeros(1, dtype=F64)
+        tr = trace_rays(P, 0.0, 0.0, pupil=(zero, one), ray_aiming="paraxial", wavelengths=[P.wavelength])
+        y_g = _at_gaussian_plane(tr, tr.y[0, 0], tr.M[0, 0], tr.N[0, 0], tr.L[0, 0], zs, zg)
+        res_sa.append(float(y_g) / (float(s.total[0]) / (2 * u)) - 1)
+        tc = trace_rays(P, 0.0, h, pupil=(zero, zero), ray_aiming="paraxial", wavelengths=[P.wavelength])
+        nz = torch.sqrt(1 - tc.chief_l[0] ** 2 - tc.chief_m[0] ** 2)
+        yc = _at_gaussian_plane(tc, tc.chief_y[0], tc.chief_m[0], nz, tc.chief_l[0], zs, zg)
+        res_d.append(float(yc - h) / (float(s.total[4]) / (2 * u)) - 1)
+    assert all(abs(r) < 0.01 for r in res_sa + res_d)
+    assert res_sa[0] / res_sa[1] == pytest.approx(4.0, rel=0.1)
+    assert res_d[0] / res_d[1] == pytest.approx(4.0, rel=0.15)

@@ -6,6 +6,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from svblur import Lens, presets
 from svblur.lenses import Prescription, Surface
@@ -44,6 +46,32 @@ def test_thin_lens_closed_forms(X):
     S2 = y**2 * H * K**2 / 2 * ((n + 1) / (n * (n - 1)) * X + (2 * n + 1) / n * C)
     tol = 1e-5  # the 1e-7 mm thickness
     assert s.total.tolist() == pytest.approx([S1, S2, H * H * K, H * H * K / n, 0.0], rel=tol, abs=1e-9)
+
+
+@settings(max_examples=15, deadline=None, derandomize=True)
+@given(st.floats(-3.0, 3.0), st.floats(1.4, 2.0), st.floats(20.0, 500.0))
+def test_thin_lens_limit_sweep(X, n, f):
+    """Random shape factor, index and focal length: the thin-lens closed forms in the limit t -> 0."""
+    p = thin_lens(X, n, f, y=2.0, field=2.0)
+    s = p.seidel()
+    K, C, y, H = 1 / f, -1.0, 2.0, float(s.lagrange)
+    S1 = (
+        y**4
+        * K**3
+        / 4
+        * (
+            (n / (n - 1)) ** 2
+            + (n + 2) / (n * (n - 1) ** 2) * X**2
+            + 4 * (n + 1) / (n * (n - 1)) * X * C
+            + (3 * n + 2) / n * C**2
+        )
+    )
+    S2 = y**2 * H * K**2 / 2 * ((n + 1) / (n * (n - 1)) * X + (2 * n + 1) / n * C)
+    got = s.total.tolist()
+    assert got[0] == pytest.approx(S1, rel=1e-4)
+    assert got[1] == pytest.approx(S2, rel=1e-4, abs=1e-6 * abs(S1))
+    assert got[2] == pytest.approx(H * H * K, rel=1e-4)
+    assert got[3] == pytest.approx(H * H * K / n, rel=1e-9)
 
 
 def test_single_surface_and_aplanatic_conic():
@@ -192,3 +220,138 @@ def test_gradcheck_seidel():
     r1 = torch.tensor(40.0, dtype=torch.float64, requires_grad=True)
     t = torch.tensor(4.0, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(f, (r1, t))
+
+
+# --- cross-check against rayoptics 0.9.10 (compute_third_order, first-order data) -----------------
+# Two lenses with model glasses (the sums need n at the primary wavelength only). RAYOPTICS holds
+# what rayoptics 0.9.10 printed for them (its per-surface table summed over the surfaces), run in a
+# separate Python 3.12 environment by _rayoptics_numbers() below; the second test reruns it where
+# rayoptics is installed (set refractiveindexinfodb to an empty folder off-line).
+def _cross_check_lenses():
+    cooke = Prescription(
+        [
+            Surface(22.01359, 3.25896, (1.62, 60.3)),
+            Surface(-435.76044, 6.00755),
+            Surface(-22.21328, 0.99997, (1.62, 36.4)),
+            Surface(20.29192, 4.75041, stop=True),
+            Surface(79.68360, 2.95208, (1.62, 60.3)),
+            Surface(-18.39533, 42.20778),
+        ],
+        entrance_pupil_diameter=10.0,
+        field_angle=20.0,
+        object_distance=1e10,
+    )
+    finite = Prescription(
+        [Surface(40.0, 5.0, (1.7, 50.0), stop=True), Surface(-80.0, 60.0)],
+        entrance_pupil_diameter=8.0,
+        field_angle=5.0,
+        object_distance=300.0,
+    )
+    return {"cooke": cooke, "finite": finite}
+
+
+RAYOPTICS = {
+    "cooke": dict(
+        total=[
+            0.007048306434683786,
+            -0.001241811591497017,
+            -0.009097778875133584,
+            0.025773075297519918,
+            -0.0016781423377699861,
+        ],
+        efl=50.109665585184985,
+        bfl=42.527753706312446,
+        opt_inv=1.8198511713310117,
+    ),
+    "finite": dict(
+        total=[
+            0.006855762573242189,
+            -0.001759555582469281,
+            0.0028292287169030825,
+            0.00189105401360705,
+            0.00029632905995850356,
+        ],
+        efl=38.76024225151408,
+        bfl=36.76522978268615,
+        opt_inv=0.34995465410369603,
+    ),
+}
+
+
+def _check(name, p, ref):
+    s, px = p.seidel(), p.paraxial()
+    # rel 1e-7: rayoptics starts the chief ray at the object plane 1e10 mm away, y = -tan(20°)(1e10 + z_ep),
+    # and loses ~7 digits of its height at the first surface to cancellation (the finite case agrees to 1e-15)
+    assert s.total.tolist() == pytest.approx(ref["total"], rel=2e-7, abs=1e-12)
+    assert float(px.efl) == pytest.approx(ref["efl"], rel=1e-12)
+    assert float(px.bfd) == pytest.approx(ref["bfl"], rel=1e-12)
+    assert float(px.lagrange) == pytest.approx(ref["opt_inv"], rel=1e-12)
+
+
+@pytest.mark.parametrize("name", ["cooke", "finite"])
+def test_recorded_rayoptics_numbers(name):
+    _check(name, _cross_check_lenses()[name], RAYOPTICS[name])
+
+
+def _rayoptics_numbers():
+    env = pytest.importorskip("rayoptics.environment")
+    third = pytest.importorskip("rayoptics.parax.thirdorder")
+    out = {}
+    rows = {
+        "cooke": (
+            [
+                (22.01359, 3.25896, 1.62, 60.3),
+                (-435.76044, 6.00755),
+                (-22.21328, 0.99997, 1.62, 36.4),
+                (20.29192, 4.75041, "stop"),
+                (79.68360, 2.95208, 1.62, 60.3),
+                (-18.39533, 42.20778),
+            ],
+            10.0,
+            20.0,
+            1e10,
+        ),
+        "finite": ([(40.0, 5.0, 1.7, 50.0, "stop"), (-80.0, 60.0)], 8.0, 5.0, 300.0),
+    }
+    for name, (surfs, epd, fld, obj) in rows.items():
+        opm = env.OpticalModel()
+        sm, osp = opm["seq_model"], opm["optical_spec"]
+        osp["pupil"] = env.PupilSpec(osp, key=["object", "epd"], value=epd)
+        osp["fov"] = env.FieldSpec(osp, key=["object", "angle"], flds=[0.0, fld])
+        osp["wvls"] = env.WvlSpec([(587.5618, 1.0)], ref_wl=0)
+        opm.radius_mode = True
+        sm.gaps[0].thi = obj
+        for s in surfs:
+            sm.add_surface([v for v in s if v != "stop"])
+            if "stop" in s:
+                sm.set_stop()
+        opm.update_model()
+        table = third.compute_third_order(opm)
+        fod = opm["analysis_results"]["parax_data"].fod
+        per_surface = table.drop(index=["sum"]) if "sum" in table.index else table  # rows: surfaces
+        out[name] = dict(
+            total=[float(v) for v in per_surface[["S-I", "S-II", "S-III", "S-IV", "S-V"]].sum(axis=0)],
+            efl=fod.efl,
+            bfl=fod.bfl,
+            opt_inv=fod.opt_inv,
+        )
+    return out
+
+
+def test_against_rayoptics_when_installed():
+    ref = _rayoptics_numbers()
+    for name, p in _cross_check_lenses().items():
+        _check(name, p, ref[name])
+
+
+def test_gradcheck_to_lens():
+    def f(r1, n):
+        p = Prescription(
+            [Surface(math.inf, 3.0, stop=True, semi_diameter=2.0), Surface(r1, 4.0, n), Surface(-80.0, None)],
+            field_angle=3.0,
+        )
+        lens = p.to_lens()
+        return torch.stack([lens.B, lens.C, lens.D, lens.E, lens.F, lens.z1, lens.aperture_radius])
+
+    args = tuple(torch.tensor(v, dtype=torch.float64, requires_grad=True) for v in (35.0, 1.65))
+    assert torch.autograd.gradcheck(f, args)

@@ -7,6 +7,8 @@ from importlib import resources
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from svblur import presets
 from svblur.lenses import Prescription, Surface
@@ -108,3 +110,50 @@ def test_units_and_cosmetic_keys():
     inch = read_zemax_text(BASE.format(extra="").replace("UNIT MM", "UNIT IN"))
     assert float(inch.paraxial().efl) == pytest.approx(25.4 * float(mm.paraxial().efl), rel=1e-12)
     assert "SURF 3" in zemax_text(mm)
+
+
+def test_aperture_and_field_types():
+    base = BASE.format(extra="").replace("DISZ INFINITY", "DISZ 200")
+    # OBNA: object-space NA = the marginal ray's paraxial slope (air) from the axial object point
+    p = read_zemax_text(base.replace("ENPD 10", "OBNA 0.02"))
+    assert float(p.paraxial().object_na) == pytest.approx(0.02, rel=1e-12)
+    # FTYP 1: object height; the ideal image height is |m| times it
+    q = read_zemax_text(base + "FTYP 1 0 2 2 0 0 0\nYFLN 0 5\n")
+    qx = q.paraxial()
+    assert qx.field_height is not None
+    assert float(qx.field_height) == pytest.approx(5.0 * abs(float(qx.magnification)), rel=1e-12)
+    # FLOA: the stop's fixed DIAM sets the aperture
+    r = read_zemax_text(BASE.format(extra=" DIAM 3 1 0 0 1\n").replace("ENPD 10", "FLOA"))
+    assert r.surfaces[0].semi_diameter == 3.0 and float(r.paraxial().entrance_pupil.radius) == 3.0
+    # FNUM: image-space F/# = efl / EPD
+    s = read_zemax_text(BASE.format(extra="").replace("ENPD 10", "FNUM 8 0"))
+    assert float(s.paraxial().f_number) == pytest.approx(8.0, rel=1e-12)
+
+
+def test_wavelengths_and_catalog_order():
+    p = read_zemax_text(BASE.format(extra="") + "WAVL 0.4861327 0.5875618 0.6562725\nWWGT 1 2 1\nPWAV 2\n")
+    assert p.wavelength == pytest.approx(0.5875618e-3) and p.wavelength_weights == (2.0, 1.0, 1.0)
+    # GCAT decides which maker's glass of a shared name is used
+    shared = "BAF10"
+    hoya = read_zemax_text(BASE.format(extra="").replace("GLAS N-BK7", f"GLAS {shared}") + "GCAT HOYA\n")
+    assert hoya.catalogs == ("HOYA",)
+    assert float(hoya.paraxial().efl) > 0
+
+
+def test_double_gauss_file_is_opticstudio_style():
+    p = presets.double_gauss()
+    assert p.catalogs == ("SCHOTT",) and p.field_angle == 14.0 and p.wavelength == pytest.approx(0.5875618e-3)
+    assert p.surfaces[0].drawn_semi_diameter == 29.225 and p.surfaces[0].semi_diameter is None
+    assert p.stop_index == 5
+
+
+@settings(max_examples=20, deadline=None, derandomize=True)
+@given(st.lists(st.floats(5.0, 500.0), min_size=2, max_size=4), st.floats(0.5, 10.0))
+def test_round_trip_of_random_radii(radii, t):
+    """Zemax stores curvatures: 1/(1/R) is R to 1 ulp, and a file read back is a fixed point."""
+    surfs = [Surface(r * (-1) ** i, t, "N-BK7" if i % 2 == 0 else "air", stop=(i == 0)) for i, r in enumerate(radii)]
+    p = Prescription(surfs, entrance_pupil_diameter=1.0)
+    q = read_zemax_text(zemax_text(p))
+    for a, b in zip(p.surfaces, q.surfaces, strict=True):
+        assert float(b.radius) == pytest.approx(float(a.radius), rel=2.5e-16)
+    assert read_zemax_text(zemax_text(q)) == q

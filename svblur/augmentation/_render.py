@@ -19,17 +19,19 @@ from dataclasses import field as dc_field
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-from .._checks import compute_dtype, require_finite_float, shape4, to_bchw
+from .._checks import MAX_KERNEL_BYTES, compute_dtype, require_finite_float, shape4, to_bchw
+from ..field import MAX_WARP_DISTORTION, PSFField, distortion_coefficient, suggest_field_settings
+from ..operator.blur import SpatiallyVaryingBlur
 from ..optics.lens import Lens
 from .blur_sizes import EFFECTS
 from .options import RenderOptions
 
 __all__ = ["LensBlurPlan", "lens_blur", "plan_lens_blur", "active_effects"]
 
-#: Kernel memory (bytes) one call may allocate for its node kernels before it is refused.
-MAX_KERNEL_BYTES = 2 * 2**30
+# MAX_KERNEL_BYTES (svblur/_checks.py, shared with PSFField): the node-kernel memory one call may allocate.
 #: Seidel field of each effect (for "which effects are active").
 _EFFECT_FIELD = {"spherical": "B", "astigmatism": "C", "field_curvature": "D", "distortion": "E", "coma": "F"}
 
@@ -199,8 +201,6 @@ class _PaddedField:
         return t if self._warp is None else self._warp.warp(t, boundary=boundary)
 
     def pad(self, t: Tensor, boundary: str) -> Tensor:
-        import torch.nn.functional as F
-
         py, px = self.pad_rc
         mode = {"zero": "constant", "reflect": "reflect", "replicate": "replicate", "circular": "circular"}[boundary]
         return F.pad(t, (px, px, py, py), mode=mode)
@@ -221,8 +221,6 @@ def _check_finite_pixels(x: Tensor) -> None:
 
 def _check_warp_range(lens: Lens, image_size: tuple[int, int], pixel_pitch: float) -> None:
     """The distortion warp's validity range, with options the lens-blur callers actually have."""
-    from ..field import MAX_WARP_DISTORTION, distortion_coefficient
-
     e = lens.E.detach()
     if not bool((e != 0).any()):
         return
@@ -262,8 +260,6 @@ def _check_kernel_memory(lens_ps: Lens, per_sample: bool, n_blurred: int, grid: 
 def _warp_stage(warp_only: Tensor, lens_ps: Lens, per_sample: bool, image_size: tuple[int, int],
                 pixel_pitch: float, cdtype: torch.dtype, device: torch.device) -> tuple[Tensor | None, Any, None]:
     """The stage that only warps the samples ``warp_only`` (their PSF is below the identity threshold)."""
-    from ..field import PSFField
-
     b = warp_only.numel()
     widx = torch.nonzero(warp_only).reshape(-1)
     lens_w = lens_ps[widx.to(lens_ps.device)] if per_sample and widx.numel() != b else lens_ps
@@ -324,9 +320,6 @@ def _render_impl(
        non-varying field one convolution;
     4. the distortion warp runs only for samples with E != 0.
     """
-    from ..field import PSFField, suggest_field_settings
-    from ..operator.blur import SpatiallyVaryingBlur
-
     b, c, h, w = x.shape
     image_size = (h, w)
     grad_lens = lens.requires_grad and torch.is_grad_enabled()

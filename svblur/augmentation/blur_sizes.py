@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from .._checks import as_float64, check_range, require_finite_float
+from ..optics.lens import Lens
 
 #: The six effects a person sets, in the order they are drawn.
 EFFECTS: tuple[str, ...] = ("defocus", "spherical", "coma", "astigmatism", "field_curvature", "distortion")
@@ -188,8 +189,6 @@ def blur_sizes_to_lens(
     defocus, S2 = ... + C r t w M² R²); the sizes are then the per-effect sizes, not the size
     of the total blur.
     """
-    from ..optics.lens import Lens
-
     cam = camera if camera is not None else VirtualCamera()
     h, w = _check_image_size(image_size)
     p = cam.pixel_pitch

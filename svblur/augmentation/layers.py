@@ -37,9 +37,12 @@ from kornia.geometry.boxes import Boxes
 from kornia.geometry.keypoints import Keypoints
 from torch import Tensor, nn
 
+from .. import presets
 from .._checks import check_choice, require_finite_float, shape4, to_bchw
 from ..field import distort, distortion_coefficient, undistort  # the distortion map D and D⁻¹ (px)
+from ..field._real_rays import render_prescription  # LensBlur(prescription): real rays (RAYS)
 from ..optics.lens import Lens
+from ..psf.real_rays import is_prescription
 from ._render import (  # noqa: F401 - the renderer; its public names are re-exported
     LensBlurPlan,
     _MetaShape,
@@ -81,8 +84,6 @@ __all__ = [
 # lens sources: Lens objects, presets, blur sizes
 # ----------------------------------------------------------------------------------------
 def _preset_lens(name: str) -> tuple[Lens, float]:
-    from .. import presets
-
     check_choice("lens", name, sorted(presets.PRESETS))
     lens = presets.PRESETS[name]()
     return lens, float(presets.SENSORS[name].pixel_pitch)
@@ -153,6 +154,9 @@ class LensBlur(nn.Module):
           sample ``(B,)``/``(B, 1)``/``(B, C)``); needs ``pixel_pitch``;
         * a preset name (``svblur.presets.PRESETS``), using its sensor's pixel pitch unless
           ``pixel_pitch`` is given;
+        * a :class:`svblur.Prescription` (a real lens; needs ``pixel_pitch``): blurred by its
+          real-ray field (``svblur/field/_real_rays.py``, docs/real_rays.md), real distortion
+          included; ``channels="rgb"`` (or a ``SpectralResponse``) gives per-channel colour;
         * a mapping of blur sizes (keys of :func:`blur_sizes_to_lens`: ``defocus``,
           ``spherical``, ``coma``, ``astigmatism``, ``field_curvature`` in px at the corner,
           ``distortion`` in %, ``f_number``, ``reference_f_number``): the lens is built for each
@@ -193,6 +197,8 @@ class LensBlur(nn.Module):
         **overrides: Any,
     ) -> None:
         super().__init__()
+        self.channels = overrides.pop("channels", None)  # a Prescription's colour channels (docs/real_rays.md)
+        self.prescription: Any = None
         self.options = RenderOptions.resolve(options, DEFAULT_RENDER_OPTIONS, **overrides)
         self.camera = camera if camera is not None else VirtualCamera()
         self._cache: dict = {}
@@ -204,6 +210,11 @@ class LensBlur(nn.Module):
             self.lens = lens_
             self.pixel_pitch = pitch if pixel_pitch is None else require_finite_float("pixel_pitch", pixel_pitch,
                                                                                        positive=True)
+        elif is_prescription(lens):  # a real lens: its real-ray field (svblur/field/_real_rays.py)
+            if pixel_pitch is None:
+                raise ValueError("pixel_pitch (mm) is required with a Prescription")
+            self.prescription = lens
+            self.pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
         elif isinstance(lens, Lens):
             if pixel_pitch is None:
                 raise ValueError("pixel_pitch (mm) is required with a Lens")
@@ -223,6 +234,8 @@ class LensBlur(nn.Module):
             self.pixel_pitch = self.camera.pixel_pitch
         else:
             raise TypeError(f"lens must be a Lens, a preset name or a mapping of blur sizes, got {type(lens).__name__}")
+        if self.channels is not None and self.prescription is None:
+            raise ValueError("channels= (spectral responses) needs a svblur.Prescription lens")
         if self.camera.wavelength is not None:
             self.options = self.options.with_psf_kwargs(wavelength=self.camera.wavelength)
 
@@ -238,6 +251,10 @@ class LensBlur(nn.Module):
         xb, restore = to_bchw(x)
         if xb.numel() == 0:
             return x  # an empty batch, channel or axis: an empty output, as kornia does
+        if self.prescription is not None:  # real rays: warp + blur by the lens's RealRayField (cached per size)
+            blurred, _ = render_prescription(xb, self.prescription, self.pixel_pitch, channels=self.channels,
+                                             boundary=self.options.boundary, cache=self._cache)
+            return restore(blurred)
         out, self.last_plan = _render(xb, self.lens_for(xb.shape[-2:]), self.pixel_pitch, self.options,
                                       cache=self._cache)
         assert out is not None  # not planning: an image comes back

@@ -19,7 +19,16 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from .._checks import check_choice, check_pair, check_positive_int, require_finite_float
+from .._checks import (  # the bounds have one home, shared with psf_kernel and PSFField
+    MAX_GRID,
+    MAX_KERNEL_SIZE,
+    MAX_RAYS,
+    MAX_SUPERSAMPLE,
+    check_choice,
+    check_pair,
+    check_positive_int,
+    require_finite_float,
+)
 from ..operator.nodes import BOUNDARIES, WINDOWS  # the operator's names, one home
 
 __all__ = [
@@ -36,14 +45,8 @@ __all__ = [
 ]
 
 MODELS = ("auto", "gaussian", "skew_normal", "rays")
-#: Largest kernel side (px): 1025² float32 = 4 MiB per node kernel.
-MAX_KERNEL_SIZE = 1025
-#: Largest node grid per axis.
-MAX_GRID = 64
-#: Largest sub-pixel integration per axis (``psf_kwargs["supersample"]``).
-MAX_SUPERSAMPLE = 32
-#: Largest ``n_radial`` / ``n_angular`` of the ray model (``psf_kwargs``).
-MAX_RAYS = 4096
+# MAX_KERNEL_SIZE (1025 px), MAX_GRID (64 per axis), MAX_SUPERSAMPLE (32, psf_kwargs["supersample"]) and
+# MAX_RAYS (4096, psf_kwargs n_radial / n_angular) are defined in svblur/_checks.py and re-exported here.
 #: Keywords of :func:`svblur.psf.psf_kernel` that may go in ``psf_kwargs``.
 PSF_KWARGS = ("supersample", "variance_floor", "wavelength", "q_max", "n_radial", "n_angular")
 

@@ -5,6 +5,7 @@
 and its registered sharp content, with the spatially varying operator in the loop). Both return
 a :class:`LensFit` (:mod:`.result`). See ``docs/calibration.md``.
 """
+
 from __future__ import annotations
 
 from .fit import PSF_MODELS, check_linear_image, fit_lens
@@ -14,7 +15,16 @@ from .result import IdentifiabilityWarning, LensFit, SpotFit
 from .spots import NoiseEstimate, SpotDetections, detect_spots, estimate_background
 
 __all__ = [
-    "fit_lens", "fit_lens_from_pair", "LensFit", "SpotFit", "IdentifiabilityWarning",
-    "detect_spots", "estimate_background", "SpotDetections", "NoiseEstimate", "FITTABLE", "PSF_MODELS",
+    "fit_lens",
+    "fit_lens_from_pair",
+    "LensFit",
+    "SpotFit",
+    "IdentifiabilityWarning",
+    "detect_spots",
+    "estimate_background",
+    "SpotDetections",
+    "NoiseEstimate",
+    "FITTABLE",
+    "PSF_MODELS",
     "check_linear_image",
 ]

@@ -12,6 +12,7 @@ The stages, each in its own module:
    determined or degenerate parameters — reported in :meth:`LensFit.explain` and as
    :class:`IdentifiabilityWarning`.
 """
+
 from __future__ import annotations
 
 import math
@@ -61,10 +62,15 @@ def check_linear_image(image: object, name: str = "image", *, lattice: bool = Tr
         ``lattice`` and the image has at least 16 distinct levels in [0, 1]).
     """
     if not isinstance(image, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor (HW or CHW, linear float intensities), got {type(image).__name__}")
+        raise TypeError(
+            f"{name} must be a torch.Tensor (HW or CHW, linear float intensities), got {type(image).__name__}"
+        )
     if not image.is_floating_point():
-        hint = (" 8-bit images are almost always gamma-encoded (sRGB): use the camera's linear raw data"
-                if image.dtype == torch.uint8 else " convert linear raw counts with .double()")
+        hint = (
+            " 8-bit images are almost always gamma-encoded (sRGB): use the camera's linear raw data"
+            if image.dtype == torch.uint8
+            else " convert linear raw counts with .double()"
+        )
         raise TypeError(f"{name} must be a floating-point tensor of linear intensities, got {image.dtype}.{hint}")
     if image.ndim not in (2, 3):
         raise ValueError(f"{name} must be HW or CHW, got shape {tuple(image.shape)}")
@@ -103,7 +109,9 @@ def _match_positions(det: SpotDetections, positions: Tensor, radius: float) -> t
             assigned.append(j)
             used.add(j)
         else:
-            notes.append(f"spot at (row {cen[i, 0]:.1f}, col {cen[i, 1]:.1f}) matches no given position within {radius:.1f} px")
+            notes.append(
+                f"spot at (row {cen[i, 0]:.1f}, col {cen[i, 1]:.1f}) matches no given position within {radius:.1f} px"
+            )
     missing = positions.shape[0] - len(used)
     if missing:
         notes.append(f"{missing} given position(s) have no accepted spot")
@@ -139,7 +147,9 @@ _MIRRORS: tuple[tuple[str, tuple[str, ...]], ...] = (
 )
 
 
-def _mirror_checks(kmodel: KernelModel, ref: RefineResult, names: tuple[str, ...], lens: Lens) -> list[tuple[str, float]]:
+def _mirror_checks(
+    kmodel: KernelModel, ref: RefineResult, names: tuple[str, ...], lens: Lens
+) -> list[tuple[str, float]]:
     """Δχ² of the sign-flipped solutions (the model's discrete symmetries), in residual-variance units."""
     out = []
     scale = ref.chi2 / ref.dof if ref.dof > 0 and ref.chi2 > 0 else 1.0
@@ -165,16 +175,25 @@ def _mirror_checks(kmodel: KernelModel, ref: RefineResult, names: tuple[str, ...
     return out
 
 
-def _identifiability(fit_names: tuple[str, ...], dropped: list[str], ref: RefineResult, mirrors: list[tuple[str, float]],
-                     lens: Lens, model: str, positions_given: bool) -> tuple[list[str], list[str]]:
+def _identifiability(
+    fit_names: tuple[str, ...],
+    dropped: list[str],
+    ref: RefineResult,
+    mirrors: list[tuple[str, float]],
+    lens: Lens,
+    model: str,
+    positions_given: bool,
+) -> tuple[list[str], list[str]]:
     """Statements for explain() and the subset that deserve a warning."""
     notes: list[str] = []
     warn: list[str] = []
     for n in dropped:
         if n == "E":
-            msg = ("E (distortion) is not identifiable without positions=: distortion moves a spot without "
-                   "blurring it, so only the known ideal image points reveal it; E was held at "
-                   f"{float(lens.E):.4g}. Pass positions= (the chart's layout) to fit it.")
+            msg = (
+                "E (distortion) is not identifiable without positions=: distortion moves a spot without "
+                "blurring it, so only the known ideal image points reveal it; E was held at "
+                f"{float(lens.E):.4g}. Pass positions= (the chart's layout) to fit it."
+            )
             notes.append(msg)
             warn.append(msg)
     t = float(1.0 - lens.ratio)
@@ -182,8 +201,11 @@ def _identifiability(fit_names: tuple[str, ...], dropped: list[str], ref: Refine
         if dchi < AMBIGUITY_DCHI2:
             why = ""
             if label.startswith("B"):
-                why = (f" The PSF is exactly invariant under this flip when the sensor is at focus (t = 1 − z2/z1 = {t:.3g}); "
-                       "the fitted PSF field is still determined, only the signs are not.")
+                why = (
+                    " The PSF is exactly invariant under this flip when the sensor is at focus "
+                    f"(t = 1 − z2/z1 = {t:.3g}); "
+                    "the fitted PSF field is still determined, only the signs are not."
+                )
             elif label == "F" and model == "gaussian" and not positions_given:
                 why = " The Gaussian model carries no third moments, and without positions no centroid shift fixes it."
             msg = f"the sign of {label} is not identified: the sign-flipped lens fits within Δχ² = {dchi:.3g}.{why}"
@@ -206,9 +228,51 @@ def _identifiability(fit_names: tuple[str, ...], dropped: list[str], ref: Refine
         for i in range(len(fit_names)):
             for j in range(i + 1, len(fit_names)):
                 if abs(float(C[i, j])) > 0.99:
-                    notes.append(f"{fit_names[i]} and {fit_names[j]} are nearly degenerate (correlation {float(C[i, j]):.4f}):"
-                                 " their combination is determined better than either")
+                    notes.append(
+                        f"{fit_names[i]} and {fit_names[j]} are nearly degenerate (correlation {float(C[i, j]):.4f}):"
+                        " their combination is determined better than either"
+                    )
     return notes, warn
+
+
+# ----------------------------------------------------------------------------- linearity
+#: |γ̂ − 1| above which the photograph is declared non-linear (and more than 5 standard errors).
+GAMMA_TOLERANCE = 0.15
+
+
+def response_exponent(kmodel: KernelModel, ref: RefineResult) -> tuple[float, float]:
+    """Exponent γ̂ of the sensor response fitted to the spots, and its standard error.
+
+    Model of a window: d = b + a·k_max·(k/k_max)^γ (γ = 1 for linear data). One Gauss–Newton
+    step from γ = 1 on the residuals of the fitted lens, with the basis a·k·ln(k/k_max) made
+    orthogonal (per spot, weighted) to the flux and background directions k and 1::
+
+        γ̂ − 1 = Σ w g r / Σ w g²,   se = √(σ̂² / Σ w g²)
+
+    A gamma-encoded image (γ ≈ 0.45) flattens every spot's core against its wings, which no
+    lens reproduces; the misfit then points along g.
+    """
+    k = ref.kernels
+    w = ref.weight
+    m = ref.flux[:, None, None] * k
+    r = kmodel.spots.data - m - ref.background[:, None, None]
+    kn = (k / k.amax(dim=(-1, -2), keepdim=True)).clamp_min(1e-12)
+    basis = m * torch.log(kn)
+
+    def dot(a: Tensor, b: Tensor) -> Tensor:
+        return (w * a * b).sum((-1, -2), keepdim=True)
+
+    e1 = k / torch.sqrt(dot(k, k)).clamp_min(1e-300)  # weighted Gram–Schmidt of (k, 1), per spot
+    one = torch.ones_like(k)
+    e2 = one - dot(one, e1) * e1
+    e2 = e2 / torch.sqrt(dot(e2, e2)).clamp_min(1e-300)
+    g = basis - dot(basis, e1) * e1 - dot(basis, e2) * e2
+    num = float((w * g * r).sum())
+    den = float((w * g * g).sum())
+    if den <= 0:
+        return 1.0, math.inf
+    scale = ref.chi2 / ref.dof if ref.dof > 0 else 1.0
+    return 1.0 + num / den, math.sqrt(max(scale, 0.0) / den)
 
 
 # ----------------------------------------------------------------------------- the fit
@@ -228,22 +292,31 @@ def _spot_fits(det_spots: list, kmodel: KernelModel, ref: RefineResult, lens: Le
         w = ref.weight[i]
         r = (kmodel.spots.data[i] - ref.flux[i] * ref.kernels[i] - ref.background[i]) * torch.sqrt(w)
         chi = float((r * r)[wmask].sum()) / max(int(wmask.sum()), 1)
-        out.append(SpotFit(
-            row=s.row, col=s.col,
-            ideal_row=float(uy[i] / p + kmodel.axis[0]), ideal_col=float(ux[i] / p + kmodel.axis[1]),
-            measured=s.moments, predicted=pm,
-            measured_kernel=meas / meas.sum(), predicted_kernel=pred / pred.sum(),
-            correlation=float(correlation(meas, pred)), chi2=chi, weight=float(ref.spot_weight[i]), snr=s.snr,
-        ))
+        out.append(
+            SpotFit(
+                row=s.row,
+                col=s.col,
+                ideal_row=float(uy[i] / p + kmodel.axis[0]),
+                ideal_col=float(ux[i] / p + kmodel.axis[1]),
+                measured=s.moments,
+                predicted=pm,
+                measured_kernel=meas / meas.sum(),
+                predicted_kernel=pred / pred.sum(),
+                correlation=float(correlation(meas, pred)),
+                chi2=chi,
+                weight=float(ref.spot_weight[i]),
+                snr=s.snr,
+            )
+        )
     return out
 
 
-def _check_counts(det: SpotDetections, n_params: int) -> None:
+def _check_counts(det: SpotDetections, n_params: int, threshold: float) -> None:
     n = len(det.spots)
     if n == 0:
         if det.n_components == 0:
             raise ValueError(
-                f"no spots found: nothing rises {5}σ above the background (level {det.noise.level:.4g}, "
+                f"no spots found: nothing rises {threshold:g}σ above the background (level {det.noise.level:.4g}, "
                 f"noise σ {det.noise.sigma:.3g}). Check the exposure, or lower threshold=."
             )
         sat = [r for r in det.rejected if r.reason.startswith("saturated")]
@@ -365,11 +438,30 @@ def fit_lens(
         else:
             raise TypeError(f"initial must be a Lens or a dict of B..F, got {type(initial).__name__}")
     if img.ndim == 3 and img.shape[0] > 1:
-        fits = [fit_lens(img[c], pixel_pitch=pixel_pitch, aperture_radius=aperture_radius,
-                         pupil_magnification=pupil_magnification, z1=z1, z2=z2, positions=positions, fit=fit,
-                         model=model, axis=axis, initial=initial, gain=gain, saturation=saturation,
-                         threshold=threshold, max_iter=max_iter, robust=robust, ray_spacing=ray_spacing, n_branches=n_branches,
-                         psf_kwargs=psf_kwargs) for c in range(img.shape[0])]
+        fits = [
+            fit_lens(
+                img[c],
+                pixel_pitch=pixel_pitch,
+                aperture_radius=aperture_radius,
+                pupil_magnification=pupil_magnification,
+                z1=z1,
+                z2=z2,
+                positions=positions,
+                fit=fit,
+                model=model,
+                axis=axis,
+                initial=initial,
+                gain=gain,
+                saturation=saturation,
+                threshold=threshold,
+                max_iter=max_iter,
+                robust=robust,
+                ray_spacing=ray_spacing,
+                n_branches=n_branches,
+                psf_kwargs=psf_kwargs,
+            )
+            for c in range(img.shape[0])
+        ]
         return _stack_channels(fits)
     if img.ndim == 3:
         img = img[0]
@@ -407,7 +499,7 @@ def fit_lens(
         names = tuple(n for n in names if n != "E")
         if not names:
             raise ValueError("fit=('E',) needs positions=: distortion is only visible against the ideal image points")
-    _check_counts(det, len(names))
+    _check_counts(det, len(names), threshold)
     spots = det.spots
 
     # 2. linear start
@@ -422,20 +514,26 @@ def fit_lens(
         r0, c0 = data[:, 1], data[:, 0]
     ux0, uy0 = pixel_to_sensor(r0, c0, ax, p)
     k = float(base.pupil_magnification / base.z2)
-    dmm = torch.stack([data[:, 2] - ev, data[:, 3], data[:, 4] - ev, data[:, 5], data[:, 6], data[:, 7], data[:, 8]], -1)
+    dmm = torch.stack(
+        [data[:, 2] - ev, data[:, 3], data[:, 4] - ev, data[:, 5], data[:, 6], data[:, 7], data[:, 8]], -1
+    )
     powers = torch.tensor([2, 2, 2, 3, 3, 3, 3], dtype=torch.float64)
     scale = p**powers
-    lin: LinearFit = fit_slope_constants(k * ux0, k * uy0, dmm * scale, cov[:, 2:, 2:] * torch.outer(scale, scale),
-                                         use_third=use_third)
-    mmodel = MomentModel.build(base, names, p, ax, data, cov, pos_t, use_third,
-                               torch.full((len(spots),), ev, dtype=torch.float64))
+    lin: LinearFit = fit_slope_constants(
+        k * ux0, k * uy0, dmm * scale, cov[:, 2:, 2:] * torch.outer(scale, scale), use_third=use_third
+    )
+    mmodel = MomentModel.build(
+        base, names, p, ax, data, cov, pos_t, use_third, torch.full((len(spots),), ev, dtype=torch.float64)
+    )
     starts = constants_to_candidates(lin.constants, base, names, use_third=use_third)
     starts.append(start_vector(base, names))
     branches = fit_moments(mmodel, starts)
     timings["linear"] = time.perf_counter() - t0
     if lin.dof > 0 and lin.reduced_chi2 > 100:
-        notes.append(f"the spot moments follow the model's polynomials poorly (linear chi2/dof = {lin.reduced_chi2:.3g}): "
-                     "check that the image is linear, the background flat and the axis right")
+        notes.append(
+            f"the spot moments follow the model's polynomials poorly (linear chi2/dof = {lin.reduced_chi2:.3g}): "
+            "check that the image is linear, the background flat and the axis right"
+        )
 
     # 3. kernel-space refinement
     t0 = time.perf_counter()
@@ -447,10 +545,26 @@ def fit_lens(
     sd = SpotData.from_spots(img, spots)
     cen = torch.tensor([[s.row, s.col] for s in spots], dtype=torch.float64)
     kmodel = KernelModel(base, names, p, ax, model, sd, pos_t, cen, kw)
-    ref = refine_kernel_space(kmodel, list(zip(branches.vectors, branches.normal)), det.noise, max_iter=max_iter,
-                              robust=robust, n_branches=n_branches)
+    ref = refine_kernel_space(
+        kmodel,
+        list(zip(branches.vectors, branches.normal, strict=True)),
+        det.noise,
+        max_iter=max_iter,
+        robust=robust,
+        n_branches=n_branches,
+    )
     timings["refine"] = time.perf_counter() - t0
+    timings["lbfgs_evaluations"] = float(ref.iterations)
     lens = lens_from_vector(base, names, ref.vector).detach()
+
+    gamma, gamma_se = response_exponent(kmodel, ref)
+    if abs(gamma - 1.0) > GAMMA_TOLERANCE and abs(gamma - 1.0) > 5 * gamma_se:
+        raise ValueError(
+            f"image is not linear: the spots' profiles follow a response exponent γ ≈ {gamma:.2f} ± {gamma_se:.2g} "
+            "(1 for linear data; ≈ 0.45 for sRGB/gamma-encoded images) that no lens reproduces. Use linear raw "
+            "intensities; if the data are linear, the lens is outside the model (see docs/calibration.md)."
+        )
+    ident_gamma = f"sensor response exponent γ = {gamma:.4f} ± {gamma_se:.2g} (1 = linear)"
 
     # 4. identifiability and the result
     mirrors = _mirror_checks(kmodel, ref, names, lens)
@@ -458,21 +572,36 @@ def fit_lens(
     if len(branches.vectors) > 1:
         second = branches.chi2[1] - branches.chi2[0]
         ident.append(f"moment stage: next-best branch worse by chi2 {second:.4g} (of {len(branches.vectors)} branches)")
-    ident += notes
+    ident += notes + [ident_gamma]
     for msg in to_warn:
         warnings.warn(msg, IdentifiabilityWarning, stacklevel=2)
         warned.append(msg)
     sdv = torch.sqrt(torch.diagonal(ref.covariance).clamp_min(0))
     timings["total"] = time.perf_counter() - t_start
     return LensFit(
-        lens=lens, model=model, fitted=names,
+        lens=lens,
+        model=model,
+        fitted=names,
         values={n: float(ref.vector[i]) for i, n in enumerate(names)},
         uncertainties={n: float(sdv[i]) for i, n in enumerate(names)},
-        covariance=ref.covariance, spots=_spot_fits(spots, kmodel, ref, lens), rejected=det.rejected,
+        covariance=ref.covariance,
+        spots=_spot_fits(spots, kmodel, ref, lens),
+        rejected=det.rejected,
         linear=lin,
-        branches=[({n: float(v[i]) for i, n in enumerate(names)}, c) for v, c in zip(branches.vectors, branches.chi2)],
-        identifiability=ident, warnings=warned, chi2=ref.chi2, dof=ref.dof, noise=det.noise,
-        pixel_pitch=p, axis=ax, image_size=(H, W), psf_kwargs=kw, timings=timings,
+        branches=[
+            ({n: float(v[i]) for i, n in enumerate(names)}, c)
+            for v, c in zip(branches.vectors, branches.chi2, strict=True)
+        ],
+        identifiability=ident,
+        warnings=warned,
+        chi2=ref.chi2,
+        dof=ref.dof,
+        noise=det.noise,
+        pixel_pitch=p,
+        axis=ax,
+        image_size=(H, W),
+        psf_kwargs=kw,
+        timings=timings,
         positions_given=pos_t is not None,
     )
 
@@ -485,5 +614,5 @@ def _stack_channels(fits: list[LensFit]) -> LensFit:
     out.identifiability = [f"channel {c}: {s}" for c, f in enumerate(fits) for s in f.identifiability]
     out.values = {f"{n}[{c}]": f.values[n] for c, f in enumerate(fits) for n in f.fitted}
     out.uncertainties = {f"{n}[{c}]": f.uncertainties[n] for c, f in enumerate(fits) for n in f.fitted}
-    out.channels = fits  # type: ignore[attr-defined]
+    out.channels = fits
     return out

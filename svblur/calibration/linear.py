@@ -21,6 +21,7 @@ as a function of the lens fields (which, for a fixed geometry, equals the K-spac
 ‖K(B..F) − K̂‖²_{ΣAᵀC⁻¹A} up to a constant). The best branch starts the kernel-space
 refinement; branches that fit as well are reported as ambiguities.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,7 +32,7 @@ import torch
 from torch import Tensor
 
 from ..optics import Lens, psf_moments
-from .params import forward_jacobian, lens_from_vector, vector_from_lens
+from .params import difference_steps, forward_jacobian, lens_from_vector, vector_from_lens
 
 __all__ = [
     "slope_design",
@@ -166,14 +167,21 @@ def constants_to_candidates(K: Tensor, base: Lens, names: Sequence[str], *, use_
     t = float(1.0 - base.ratio)
     a = Z2 / M
     fixed = {n: float(getattr(base, n)) for n in ("B", "C", "D", "E", "F")}
-    Ds = [math.copysign(2 * math.sqrt(max(k[4], 0.0)) / (abs(a) * R), s) for s in (1.0, -1.0)] if "D" in names else [fixed["D"]]
+    Ds = (
+        [math.copysign(2 * math.sqrt(max(k[4], 0.0)) / (abs(a) * R), s) for s in (1.0, -1.0)]
+        if "D" in names
+        else [fixed["D"]]
+    )
     cands: list[dict[str, float]] = []
     for D in Ds:
         q = k[3] / (a * a * R * R)
         Cs = _roots(1.0, D, -q) if "C" in names else [fixed["C"]]
         for C in Cs:
-            Bs = (_roots(Z2 * Z2 * R**6 / (8 * M * M), t * Z2 * R**4 / 3, t * t * M * M * R * R / 4 - k[0])
-                  if "B" in names else [fixed["B"]])
+            Bs = (
+                _roots(Z2 * Z2 * R**6 / (8 * M * M), t * Z2 * R**4 / 3, t * t * M * M * R * R / 4 - k[0])
+                if "B" in names
+                else [fixed["B"]]
+            )
             for B in Bs:
                 Fs = [fixed["F"]]
                 if "F" in names:
@@ -182,8 +190,11 @@ def constants_to_candidates(K: Tensor, base: Lens, names: Sequence[str], *, use_
                     f_abs = math.sqrt(max(0.5 * (f2a + f2b), 0.0))
                     Fs = [f_abs, -f_abs]
                     if use_third:
-                        g = (-M * R**4 * t * t * Z2 / 6 - 7 * B * R**6 * t * Z2 * Z2 / (24 * M)
-                             - B * B * R**8 * Z2**3 / (8 * M**3))
+                        g = (
+                            -M * R**4 * t * t * Z2 / 6
+                            - 7 * B * R**6 * t * Z2 * Z2 / (24 * M)
+                            - B * B * R**8 * Z2**3 / (8 * M**3)
+                        )
                         if abs(g) > 1e-300:
                             Fs.append(k[9] / g)
                 for F in Fs:
@@ -236,8 +247,18 @@ class MomentModel:
     extra_var: Tensor
 
     @classmethod
-    def build(cls, base: Lens, names: Sequence[str], pitch: float, axis: tuple[float, float],
-              data: Tensor, cov: Tensor, positions: Tensor | None, use_third: bool, extra_var: Tensor) -> MomentModel:
+    def build(
+        cls,
+        base: Lens,
+        names: Sequence[str],
+        pitch: float,
+        axis: tuple[float, float],
+        data: Tensor,
+        cov: Tensor,
+        positions: Tensor | None,
+        use_third: bool,
+        extra_var: Tensor,
+    ) -> MomentModel:
         rows = ([0, 1] if positions is not None else []) + [2, 3, 4] + ([5, 6, 7, 8] if use_third else [])
         idx = torch.tensor(rows)
         Wh = _whiten(cov[:, idx][:, :, idx])
@@ -272,11 +293,20 @@ class MomentModel:
         m = psf_moments(lens, ux, uy, plane="sensor")
         p = self.pitch
         ev = self.extra_var
-        return torch.stack([
-            m.mean_x / p + self.axis[1], m.mean_y / p + self.axis[0],
-            m.mu20 / p**2 + ev, m.mu11 / p**2, m.mu02 / p**2 + ev,
-            m.mu30 / p**3, m.mu21 / p**3, m.mu12 / p**3, m.mu03 / p**3,
-        ], dim=-1)
+        return torch.stack(
+            [
+                m.mean_x / p + self.axis[1],
+                m.mean_y / p + self.axis[0],
+                m.mu20 / p**2 + ev,
+                m.mu11 / p**2,
+                m.mu02 / p**2 + ev,
+                m.mu30 / p**3,
+                m.mu21 / p**3,
+                m.mu12 / p**3,
+                m.mu03 / p**3,
+            ],
+            dim=-1,
+        )
 
     def residual(self, v: Tensor) -> Tensor:
         """Whitened residuals of the used rows, flattened (``[B, n]`` for a batch ``v`` ``[B, P]``)."""
@@ -284,20 +314,9 @@ class MomentModel:
         out = (self.whiten @ diff[..., None])[..., 0]
         return out.reshape(v.shape[0], -1) if v.ndim == 2 else out.reshape(-1)
 
-    def steps(self, v: Tensor) -> Tensor:
-        """Finite-difference steps: 1e-6 of each field's size or of its one-pixel-of-blur unit."""
-        R = float(self.base.aperture_radius)
-        Z2 = float(self.base.z2)
-        M = abs(float(self.base.pupil_magnification))
-        p = self.pitch
-        unit = {"B": p / (Z2 * R**3), "C": 100 * p / (R * Z2), "D": 100 * p / (R * Z2), "E": 1e-2,
-                "F": 10 * p / (R * R * Z2), "z2": p * abs(float(self.base.z1)) / (M * R) if math.isfinite(float(self.base.z1)) else p / (M * R) * Z2,
-                "aperture_radius": 1e-2 * R}
-        return 1e-6 * torch.tensor([max(abs(float(v[i])), unit[n]) for i, n in enumerate(self.names)], dtype=torch.float64)
-
     def jacobian(self, v: Tensor) -> Tensor:
         """Central-difference Jacobian of :meth:`residual`, all columns in one batched evaluation."""
-        h = self.steps(v)
+        h = difference_steps(v, self.base, self.names, self.pitch)
         P = v.numel()
         E = torch.diag(h)
         batch = torch.cat((v + E, v - E), 0)
@@ -305,8 +324,14 @@ class MomentModel:
         return ((r[:P] - r[P:]) / (2 * h[:, None])).T
 
 
-def levenberg_marquardt(fn: Callable[[Tensor], Tensor], v0: Tensor, *, n_iter: int = 60, tol: float = 1e-13,
-                        jacobian: Callable[[Tensor], Tensor] | None = None) -> tuple[Tensor, float, Tensor]:
+def levenberg_marquardt(
+    fn: Callable[[Tensor], Tensor],
+    v0: Tensor,
+    *,
+    n_iter: int = 60,
+    tol: float = 1e-13,
+    jacobian: Callable[[Tensor], Tensor] | None = None,
+) -> tuple[Tensor, float, Tensor]:
     """Minimise ‖fn(v)‖² by Levenberg–Marquardt (Marquardt's diagonal scaling).
 
     ``jacobian(v)`` gives ∂fn/∂v (default: forward-mode AD). Returns the minimiser, the final

@@ -19,6 +19,7 @@ start with the lowest coarse misfit (at an aberration-free lens the gradient in 
 Uncertainties: Gauss–Newton with a central-difference Jacobian of the residual image,
 covariance σ̂²(JᵀJ)⁻¹, σ̂² the residual variance.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,27 +35,28 @@ from torch import Tensor
 from ..field import PSFField
 from ..optics import Lens
 from .fit import PSF_MODELS, check_linear_image
-from .params import COEFFICIENTS, check_fit_names, lens_from_vector, vector_from_lens
+from .params import COEFFICIENTS, check_fit_names, lens_from_vector, natural_units, vector_from_lens
 from .result import IdentifiabilityWarning, LensFit
 
 __all__ = ["fit_lens_from_pair"]
 
 
-def _units(base: Lens, names: Sequence[str], pitch: float) -> Tensor:
-    """Natural step of each field: the change that alters the blur by about one pixel."""
-    R, Z2 = float(base.aperture_radius), float(base.z2)
-    M = abs(float(base.pupil_magnification))
-    u = {"B": pitch / (Z2 * R**3), "C": 100 * pitch / (R * Z2), "D": 100 * pitch / (R * Z2), "E": 1e-2,
-         "F": 10 * pitch / (R * R * Z2), "z2": pitch * Z2 / (M * R), "aperture_radius": 1e-2 * R}
-    return torch.tensor([u[n] for n in names], dtype=torch.float64)
-
-
 class _PairModel:
     """g·A(lens)x + o against y on the interior, at one resolution level."""
 
-    def __init__(self, blurred: Tensor, sharp: Tensor, base: Lens, names: tuple[str, ...], pitch: float,
-                 axis: tuple[float, float] | None, grid: tuple[int, int], kernel_size: int, model: str,
-                 psf_kwargs: dict[str, Any]) -> None:
+    def __init__(
+        self,
+        blurred: Tensor,
+        sharp: Tensor,
+        base: Lens,
+        names: tuple[str, ...],
+        pitch: float,
+        axis: tuple[float, float] | None,
+        grid: tuple[int, int],
+        kernel_size: int,
+        model: str,
+        psf_kwargs: dict[str, Any],
+    ) -> None:
         self.y = blurred.double()
         self.x = sharp.double()
         self.base, self.names, self.pitch = base, names, pitch
@@ -63,13 +65,23 @@ class _PairModel:
         m = kernel_size // 2
         H, W = self.y.shape
         self.mask = torch.zeros(H, W, dtype=torch.bool)
-        self.mask[m:H - m, m:W - m] = True
+        self.mask[m : H - m, m : W - m] = True
 
     def field(self, v: Tensor) -> PSFField:
         lens = lens_from_vector(self.base, self.names, v)
         kw: dict[str, Any] = {} if self.axis is None else {"axis": self.axis}
-        return PSFField(lens, tuple(self.y.shape), self.pitch, grid=self.grid, kernel_size=self.K, model=self.model,
-                        distortion="kernel", dtype=torch.float64, **kw, **self.psf_kwargs)
+        return PSFField(
+            lens,
+            (int(self.y.shape[0]), int(self.y.shape[1])),
+            self.pitch,
+            grid=self.grid,
+            kernel_size=self.K,
+            model=self.model,
+            distortion="kernel",
+            dtype=torch.float64,
+            **kw,
+            **self.psf_kwargs,
+        )
 
     def residual(self, v: Tensor) -> Tensor:
         op = self.field(v).operator(boundary="reflect")
@@ -98,10 +110,17 @@ def _pool(img: Tensor, f: int) -> Tensor:
 
 def _lbfgs(model: _PairModel, v0: Tensor, unit: Tensor, max_iter: int) -> tuple[Tensor, int]:
     z = torch.zeros_like(v0, requires_grad=True)
-    opt = torch.optim.LBFGS([z], lr=1.0, max_iter=max_iter, history_size=10, line_search_fn="strong_wolfe",
-                            tolerance_grad=1e-12, tolerance_change=1e-15)
+    opt = torch.optim.LBFGS(
+        [z],
+        lr=1.0,
+        max_iter=max_iter,
+        history_size=10,
+        line_search_fn="strong_wolfe",
+        tolerance_grad=1e-12,
+        tolerance_change=1e-15,
+    )
     count = [0]
-    scale = [None]
+    scale: list[float] = []
 
     def closure() -> Tensor:
         opt.zero_grad()
@@ -110,8 +129,8 @@ def _lbfgs(model: _PairModel, v0: Tensor, unit: Tensor, max_iter: int) -> tuple[
             loss = model.loss(v0 + unit * z)
         except ValueError:
             loss = (z * 0).sum() + 1e30
-        if scale[0] is None:
-            scale[0] = float(loss.detach()) or 1.0
+        if not scale:
+            scale.append(float(loss.detach()) or 1.0)
         loss = loss / scale[0]
         loss.backward()
         return loss
@@ -242,18 +261,20 @@ def fit_lens_from_pair(
         pm = _PairModel(_pool(y, f), _pool(x, f), base, names, p, ax, g, k, model, kw)
         if level == levels - 1:
             v = _start_scan(pm, v, base)
-        v, n = _lbfgs(pm, v, _units(base, names, p), max_iter)
+        v, n = _lbfgs(pm, v, natural_units(base, names, p), max_iter)
         n_eval += n
         timings[f"level_{f}x"] = time.perf_counter() - t0
     assert pm is not None
 
     # Gauss–Newton uncertainties at full resolution (central differences).
     t0 = time.perf_counter()
-    unit = _units(base, names, pixel_pitch) * 1e-3
+    unit = natural_units(base, names, pixel_pitch) * 1e-3
     with torch.no_grad():
         r0 = pm.residual(v)
-        cols = [(pm.residual(v + unit[i] * e) - pm.residual(v - unit[i] * e)) / (2 * unit[i])
-                for i, e in enumerate(torch.eye(len(names), dtype=torch.float64))]
+        cols = [
+            (pm.residual(v + unit[i] * e) - pm.residual(v - unit[i] * e)) / (2 * unit[i])
+            for i, e in enumerate(torch.eye(len(names), dtype=torch.float64))
+        ]
     J = torch.stack(cols, 1)
     dof = r0.numel() - len(names) - 2
     s2 = float(r0 @ r0) / max(dof, 1)
@@ -264,26 +285,44 @@ def fit_lens_from_pair(
     lens = lens_from_vector(base, names, v).detach()
     ident: list[str] = []
     warned: list[str] = []
-    for i, n in enumerate(names):
+    for i, name in enumerate(names):
         val, e = float(v[i]), float(sd[i])
         if val != 0 and e > 0.5 * abs(val):
-            msg = f"{n} is poorly determined by this chart ({val:.4g} ± {e:.2g})"
+            msg = f"{name} is poorly determined by this chart ({val:.4g} ± {e:.2g})"
             warnings.warn(msg, IdentifiabilityWarning, stacklevel=2)
             warned.append(msg)
             ident.append(msg)
         else:
-            ident.append(f"{n} identified: {val:.6g} ± {e:.2g}")
+            ident.append(f"{name} identified: {val:.6g} ± {e:.2g}")
     t = float(1.0 - base.ratio)
     if any(n in names for n in ("B", "C", "D")) and abs(t) < 1e-3:
-        ident.append(f"the sensor is at focus (t = {t:.2g}): the PSF is invariant under (B, C, D) -> -(B, C, D), "
-                     "so their common sign is not determined (the PSF field is)")
+        ident.append(
+            f"the sensor is at focus (t = {t:.2g}): the PSF is invariant under (B, C, D) -> -(B, C, D), "
+            "so their common sign is not determined (the PSF field is)"
+        )
     ident.append(f"{n_eval} LBFGS evaluations over {levels} level(s); residual rms {math.sqrt(s2):.3g}")
     timings["total"] = time.perf_counter() - t_start
     return LensFit(
-        lens=lens, model=model, fitted=names, values={n: float(v[i]) for i, n in enumerate(names)},
-        uncertainties={n: float(sd[i]) for i, n in enumerate(names)}, covariance=cov, spots=[], rejected=[],
-        linear=None, branches=[], identifiability=ident, warnings=warned, chi2=float(r0 @ r0) / max(s2, 1e-300),
-        dof=dof, noise=None, pixel_pitch=float(pixel_pitch),
+        lens=lens,
+        model=model,
+        fitted=names,
+        values={n: float(v[i]) for i, n in enumerate(names)},
+        uncertainties={n: float(sd[i]) for i, n in enumerate(names)},
+        covariance=cov,
+        spots=[],
+        rejected=[],
+        linear=None,
+        branches=[],
+        identifiability=ident,
+        warnings=warned,
+        chi2=float(r0 @ r0) / max(s2, 1e-300),
+        dof=dof,
+        noise=None,
+        pixel_pitch=float(pixel_pitch),
         axis=((H - 1) / 2.0, (W - 1) / 2.0) if axis is None else (float(axis[0]), float(axis[1])),
-        image_size=(H, W), psf_kwargs=kw, timings=timings, positions_given=True, source="pair",
+        image_size=(H, W),
+        psf_kwargs=kw,
+        timings=timings,
+        positions_given=True,
+        source="pair",
     )

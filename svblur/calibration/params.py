@@ -7,8 +7,10 @@ sensor point ``u = ((col − axis_col)·p, (row − axis_row)·p)`` (``docs/arch
 point that :func:`~svblur.psf_moments` and :func:`~svblur.psf_kernel` take with
 ``plane="sensor"``.
 """
+
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import torch
@@ -17,8 +19,18 @@ from torch import Tensor
 
 from ..optics import Lens
 
-__all__ = ["FITTABLE", "COEFFICIENTS", "check_fit_names", "lens_from_vector", "vector_from_lens",
-           "pixel_to_sensor", "sensor_to_pixel", "forward_jacobian"]
+__all__ = [
+    "FITTABLE",
+    "COEFFICIENTS",
+    "check_fit_names",
+    "lens_from_vector",
+    "vector_from_lens",
+    "pixel_to_sensor",
+    "sensor_to_pixel",
+    "forward_jacobian",
+    "natural_units",
+    "difference_steps",
+]
 
 #: Lens fields a calibration may fit.
 FITTABLE: tuple[str, ...] = ("B", "C", "D", "E", "F", "z2", "aperture_radius")
@@ -84,3 +96,32 @@ def forward_jacobian(fn: Callable[[Tensor], Tensor], v: Tensor, tangents: Tensor
             t = fwAD.unpack_dual(out).tangent
         cols.append(torch.zeros(out.numel(), dtype=torch.float64) if t is None else t.reshape(-1).double())
     return torch.stack(cols, dim=1)
+
+
+def natural_units(base: Lens, names: Sequence[str], pitch: float) -> Tensor:
+    """The change of each field that alters the blur by about one pixel (third-order estimates).
+
+    B: p/(Z2R³) (spherical blur Z2·B·R³); C, D: 100p/(R Z2) (astigmatic blur C R θ² Z2 at
+    θ ≈ 0.1); F: 10p/(R²Z2) (coma F R² θ Z2); E: 0.01; z2: p Z2/(|M|R) (defocus blur);
+    aperture_radius: 1 % of R.
+    """
+    R, Z2 = float(base.aperture_radius), float(base.z2)
+    M = abs(float(base.pupil_magnification))
+    u = {
+        "B": pitch / (Z2 * R**3),
+        "C": 100 * pitch / (R * Z2),
+        "D": 100 * pitch / (R * Z2),
+        "E": 1e-2,
+        "F": 10 * pitch / (R * R * Z2),
+        "z2": pitch * Z2 / (M * R),
+        "aperture_radius": 1e-2 * R,
+    }
+    return torch.tensor([u[n] for n in names], dtype=torch.float64)
+
+
+def difference_steps(v: Tensor, base: Lens, names: Sequence[str], pitch: float, rel: float = 1e-6) -> Tensor:
+    """Central-difference steps: ``rel`` of each field's size or of its natural unit, whichever is larger."""
+    unit = natural_units(base, names, pitch)
+    steps = rel * torch.maximum(v.detach().abs(), unit)
+    assert all(math.isfinite(float(h)) for h in steps)
+    return steps

@@ -19,10 +19,13 @@ through the centroid law plus a free sub-pixel offset δ_i.
 
 The lens fields are whitened with the Gauss–Newton matrix of the moment stage (v = v₀ + T z)
 and z, δ are minimised with ``torch.optim.LBFGS`` (strong-Wolfe line search, gradients by
-autograd). A final Gauss–Newton step with the forward-mode Jacobian J of the whitened residuals
-polishes the minimum; the parameter covariance is the Fisher/Gauss–Newton approximation
+autograd). A final Gauss–Newton step with the Jacobian J of the whitened residuals
+(central differences; the δ columns of all spots from one pair of evaluations per direction,
+since each spot's pixels depend on its own δ only) polishes the minimum; the parameter
+covariance is the Fisher/Gauss–Newton approximation
 ``σ̂² (JᵀJ)⁻¹`` (nuisance offsets δ included, then marginalised), σ̂² = χ²/dof.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,7 +39,7 @@ from torch import Tensor
 
 from ..optics import Lens
 from ..psf import psf_kernel
-from .params import forward_jacobian, lens_from_vector
+from .params import difference_steps, lens_from_vector
 from .spots import NoiseEstimate, Spot
 
 __all__ = ["SpotData", "KernelModel", "RefineResult", "refine_kernel_space", "HUBER_C"]
@@ -95,8 +98,8 @@ class KernelModel:
     axis: tuple[float, float]
     model: str
     spots: SpotData
-    positions: Tensor | None          # [N, 2] (row, col) ideal points, or None
-    centroids: Tensor                 # [N, 2] measured (row, col)
+    positions: Tensor | None  # [N, 2] (row, col) ideal points, or None
+    centroids: Tensor  # [N, 2] measured (row, col)
     psf_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def sensor_points(self, lens: Lens, delta: Tensor | None) -> tuple[Tensor, Tensor]:
@@ -122,8 +125,18 @@ class KernelModel:
         p = self.pitch
         cx = (self.spots.center_cols - self.axis[1]) * p
         cy = (self.spots.center_rows - self.axis[0]) * p
-        k = psf_kernel(lens, ux, uy, p, self.spots.size, model=self.model, center=(cx, cy), plane="sensor",
-                       dtype=torch.float64, **self.psf_kwargs)
+        k = psf_kernel(
+            lens,
+            ux,
+            uy,
+            p,
+            self.spots.size,
+            model=self.model,
+            center=(cx, cy),
+            plane="sensor",
+            dtype=torch.float64,
+            **self.psf_kwargs,
+        )
         return k
 
     def project(self, k: Tensor, weight: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -193,18 +206,29 @@ def _whitening(normal: Tensor) -> Tensor:
     return (V / torch.sqrt(lam)) / s[:, None]
 
 
-def _lbfgs(model: KernelModel, v0: Tensor, T: Tensor, weight: Tensor, fit_delta: bool,
-           delta0: Tensor | None, max_iter: int) -> tuple[Tensor, Tensor | None, int]:
+def _lbfgs(
+    model: KernelModel, v0: Tensor, T: Tensor, weight: Tensor, fit_delta: bool, delta0: Tensor | None, max_iter: int
+) -> tuple[Tensor, Tensor | None, int]:
     z = torch.zeros(v0.numel(), dtype=torch.float64, requires_grad=True)
     params = [z]
     delta = None
     if fit_delta:
-        delta = (torch.zeros(model.spots.data.shape[0], 2, dtype=torch.float64) if delta0 is None
-                 else delta0.clone()).requires_grad_(True)
+        delta = (
+            torch.zeros(model.spots.data.shape[0], 2, dtype=torch.float64) if delta0 is None else delta0.clone()
+        ).requires_grad_(True)
         params.append(delta)
-    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, history_size=20, line_search_fn="strong_wolfe",
-                            tolerance_grad=1e-12, tolerance_change=1e-15)
+    opt = torch.optim.LBFGS(
+        params,
+        lr=1.0,
+        max_iter=max_iter,
+        max_eval=max_iter,  # max_iter bounds the function evaluations, line searches included
+        history_size=20,
+        line_search_fn="strong_wolfe",
+        tolerance_grad=1e-12,
+        tolerance_change=1e-12,
+    )
     count = [0]
+    scale: list[float] = []  # the loss is divided by its starting value: tolerances are relative
 
     def closure() -> Tensor:
         opt.zero_grad()
@@ -214,6 +238,9 @@ def _lbfgs(model: KernelModel, v0: Tensor, T: Tensor, weight: Tensor, fit_delta:
             loss = 0.5 * (r * r).sum()
         except ValueError:  # an invalid lens (e.g. a negative radius) on a trial step
             loss = (z * 0).sum() + 1e30
+        if not scale:
+            scale.append(max(float(loss.detach()), 1e-300))
+        loss = loss / scale[0]
         loss.backward()
         return loss
 
@@ -276,8 +303,8 @@ def refine_kernel_space(
         and the best of those is carried on.
     noise : NoiseEstimate
     max_iter : int
-        LBFGS evaluations of the first pass (the short branch runs and the second, robust pass
-        get half).
+        LBFGS evaluations of the first pass: a quarter for each short branch run, the rest for
+        the carried-on branch; the second, robust pass gets a quarter.
     robust : bool
         Re-weight (noise model, Huber, per-spot) and run a second pass.
     n_branches : int
@@ -292,9 +319,9 @@ def refine_kernel_space(
     spot_w = torch.ones(mask.shape[0], dtype=torch.float64)
     scored = sorted(((_chi2(model, v, weight), i) for i, (v, _) in enumerate(starts)), key=lambda e: e[0])
     n_eval = len(starts)
-    short = max(max_iter // 2, 5)
+    short = max(max_iter // 4, 5)
     tried = []
-    for chi, i in scored[:max(1, n_branches)]:
+    for chi, i in scored[: max(1, n_branches)]:
         if not math.isfinite(chi):
             continue
         v_i, normal_i = starts[i]
@@ -319,7 +346,7 @@ def refine_kernel_space(
             r_raw = (model.spots.data - m) * mask
             var, shot = _noise_model(model, r_raw, m, noise)
             weight, spot_w = _robust_weights(model, r_raw, var)
-        v, delta, n2 = _lbfgs(model, v, T, weight, fit_delta, delta, max(max_iter // 2, 5))
+        v, delta, n2 = _lbfgs(model, v, T, weight, fit_delta, delta, max(max_iter // 4, 5))
         n_eval += n2
 
     # Gauss–Newton polish and Fisher covariance (forward-mode Jacobian; δ columns by colouring).
@@ -331,15 +358,25 @@ def refine_kernel_space(
         d = None
         if fit_delta:
             assert delta is not None
-            d = delta + torch.stack((theta[P] * torch.ones(N, dtype=theta.dtype), theta[P + 1] * torch.ones(N, dtype=theta.dtype)), -1)
+            d = delta + torch.stack(
+                (theta[P] * torch.ones(N, dtype=theta.dtype), theta[P + 1] * torch.ones(N, dtype=theta.dtype)), -1
+            )
         return model.residuals(theta[:P], d, weight)[mask]
 
     theta = torch.cat((v, torch.zeros(nd, dtype=torch.float64)))
-    J_lens = forward_jacobian(resid_flat, theta, torch.eye(P + nd, dtype=torch.float64)[:P])
-    r = resid_flat(theta).detach()
+    steps = torch.cat(
+        (difference_steps(v, model.base, model.names, model.pitch), torch.full((nd,), 1e-5, dtype=torch.float64))
+    )
+    with torch.no_grad():
+        r = resid_flat(theta)
+        cols = [
+            (resid_flat(theta + steps[i] * e) - resid_flat(theta - steps[i] * e)) / (2 * steps[i])
+            for i, e in enumerate(torch.eye(P + nd, dtype=torch.float64))
+        ]
+    J_lens = torch.stack(cols[:P], 1)
     if fit_delta:
-        # One pass per offset direction: each spot's pixels depend on its own δ only.
-        J_d = forward_jacobian(resid_flat, theta, torch.eye(P + nd, dtype=torch.float64)[P:])
+        # One pair of evaluations per offset direction: each spot's pixels depend on its own δ only.
+        J_d = torch.stack(cols[P:], 1)
         spot_of_row = torch.arange(N)[:, None, None].expand(mask.shape)[mask]
         Jd_full = torch.zeros(r.numel(), 2 * N, dtype=torch.float64)
         rows = torch.arange(r.numel())
@@ -369,5 +406,19 @@ def refine_kernel_space(
     with torch.no_grad():
         k = model.kernels(v, delta)
         a, b, _ = model.project(k, weight)
-    return RefineResult(v, delta, cov, chi2, dof, weight, k.detach(), a.detach(), b.detach(), spot_w, shot,
-                        n_eval, time.perf_counter() - t0, fisher)
+    return RefineResult(
+        v,
+        delta,
+        cov,
+        chi2,
+        dof,
+        weight,
+        k.detach(),
+        a.detach(),
+        b.detach(),
+        spot_w,
+        shot,
+        n_eval,
+        time.perf_counter() - t0,
+        fisher,
+    )

@@ -7,6 +7,7 @@ detections with their reasons, the branches of the moment stage, each fitted par
 standard error with the parameter correlations (Fisher/Gauss–Newton approximation), and the
 identifiability statements (what the data fixed and what it could not).
 """
+
 from __future__ import annotations
 
 import math
@@ -102,6 +103,7 @@ class LensFit:
     timings : dict                  seconds per stage
     positions_given : bool          ideal image points known (positions=, or a registered chart)
     source : str                    "spots" (fit_lens) or "pair" (fit_lens_from_pair)
+    channels : list of LensFit      per-channel fits of a CHW photograph (empty otherwise)
     """
 
     lens: Lens
@@ -126,6 +128,7 @@ class LensFit:
     timings: dict[str, float] = field(default_factory=dict)
     positions_given: bool = False
     source: str = "spots"
+    channels: list[LensFit] = field(default_factory=list)
 
     # ------------------------------------------------------------------ per-spot arrays
     @property
@@ -167,8 +170,17 @@ class LensFit:
         r = torch.as_tensor(rows, dtype=torch.float64)
         c = torch.as_tensor(cols, dtype=torch.float64)
         ux, uy = pixel_to_sensor(r, c, self.axis, self.pixel_pitch)
-        return psf_kernel(self.lens, ux, uy, self.pixel_pitch, size, model=model or self.model, plane="sensor",
-                          dtype=torch.float64, **self.psf_kwargs)
+        return psf_kernel(
+            self.lens,
+            ux,
+            uy,
+            self.pixel_pitch,
+            size,
+            model=model or self.model,
+            plane="sensor",
+            dtype=torch.float64,
+            **self.psf_kwargs,
+        )
 
     def field(self, **kwargs: Any) -> PSFField:
         """``PSFField`` of the fitted lens on the photograph's pixel grid (same model and axis)."""
@@ -182,25 +194,38 @@ class LensFit:
     def explain(self) -> str:
         """What was fitted, how well, and what the data did and did not determine."""
         if self.source == "pair":
-            lines = [f"fit_lens_from_pair: model={self.model!r}, image {self.image_size[0]}x{self.image_size[1]}, "
-                     "chart content registered (ideal image points known)"]
+            lines = [
+                f"fit_lens_from_pair: model={self.model!r}, image {self.image_size[0]}x{self.image_size[1]}, "
+                "chart content registered (ideal image points known)"
+            ]
         else:
-            lines = [f"fit_lens: model={self.model!r}, {len(self.spots)} spots used, {len(self.rejected)} rejected"
-                     + (", positions given" if self.positions_given else ", positions inferred from the centroids")]
+            lines = [
+                f"fit_lens: model={self.model!r}, {len(self.spots)} spots used, {len(self.rejected)} rejected"
+                + (", positions given" if self.positions_given else ", positions inferred from the centroids")
+            ]
         for r in self.rejected[:10]:
             lines.append(f"  rejected at (row {r.row:.1f}, col {r.col:.1f}): {r.reason}")
         if len(self.rejected) > 10:
             lines.append(f"  ... and {len(self.rejected) - 10} more rejected")
         if self.noise is not None:
-            lines.append(f"background {self.noise.level:.4g}, noise sigma {self.noise.sigma:.3g}"
-                         + ("" if self.noise.gain is None else f", gain {self.noise.gain:.3g}"))
+            lines.append(
+                f"background {self.noise.level:.4g}, noise sigma {self.noise.sigma:.3g}"
+                + ("" if self.noise.gain is None else f", gain {self.noise.gain:.3g}")
+            )
         if self.linear is not None:
-            lines.append(f"linear stage (moment constants): chi2/dof = {self.linear.reduced_chi2:.3g} "
-                         f"(dof {self.linear.dof}, rank {self.linear.rank}"
-                         f"{', with third moments' if self.linear.used_third else ', second moments only'})")
+            lines.append(
+                f"linear stage (moment constants): chi2/dof = {self.linear.reduced_chi2:.3g} "
+                f"(dof {self.linear.dof}, rank {self.linear.rank}"
+                f"{', with third moments' if self.linear.used_third else ', second moments only'})"
+            )
         if self.branches:
-            lines.append(f"moment-stage branches: {len(self.branches)} distinct minima; best chi2 {self.branches[0][1]:.4g}")
-        lines.append(("image-space" if self.source == "pair" else "kernel-space") + f" fit: chi2/dof = {self.reduced_chi2:.4g} (dof {self.dof})")
+            lines.append(
+                f"moment-stage branches: {len(self.branches)} distinct minima; best chi2 {self.branches[0][1]:.4g}"
+            )
+        lines.append(
+            ("image-space" if self.source == "pair" else "kernel-space")
+            + f" fit: chi2/dof = {self.reduced_chi2:.4g} (dof {self.dof})"
+        )
         lines.append("fitted parameters (value ± standard error):")
         for n in self.fitted:
             v, e = self.values[n], self.uncertainties[n]
@@ -208,7 +233,9 @@ class LensFit:
             lines.append(f"  {n:>15} = {v: .6g} ± {e:.2g} {_UNITS.get(n, '')}  (relative {rel:.2g})")
         fixed = [n for n in ("B", "C", "D", "E", "F", "z2", "aperture_radius") if n not in self.fitted]
         if fixed:
-            lines.append("held at the given values: " + ", ".join(f"{n} = {float(getattr(self.lens, n)):.6g}" for n in fixed))
+            lines.append(
+                "held at the given values: " + ", ".join(f"{n} = {float(getattr(self.lens, n)):.6g}" for n in fixed)
+            )
         if self.spots:
             c = self.correlations
             lines.append(f"spot kernels: correlation min {float(c.min()):.4f}, median {float(c.median()):.4f}")

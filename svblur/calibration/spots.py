@@ -26,6 +26,7 @@ pixel values (first-order propagation)::
     ∂x̄/∂I_i   = (x_i − x̄)/S
     ∂μ_pq/∂I_i = [dx_i^p dy_i^q − μ_pq − p μ_{p−1,q} dx_i − q μ_{p,q−1} dy_i]/S
 """
+
 from __future__ import annotations
 
 import math
@@ -203,17 +204,20 @@ def _smooth(img: Tensor, sigma: float) -> tuple[Tensor, float]:
 
 
 def _auto_saturation(img: Tensor, level: float, sigma: float) -> float | None:
-    """The clipping level when several pixels share the image maximum (a flat top), else None."""
+    """The clipping level when two touching pixels share the image maximum (a flat top), else None."""
     top = float(img.max())
     if top <= level + 10 * sigma:
         return None
-    n_top = int((img >= top).sum())
-    return top if n_top >= 2 else None
+    at_top = (img >= top).double()[None, None]
+    neighbours = nnf.conv2d(at_top, torch.ones(1, 1, 3, 3, dtype=torch.float64), padding=1)[0, 0] - at_top[0, 0]
+    flat = bool(((neighbours > 0) & (at_top[0, 0] > 0)).any())  # two touching pixels at the maximum
+    return top if flat else None
 
 
 # ----------------------------------------------------------------------------- moments
-def spot_moments(window: Tensor, variance: Tensor, background_variance: float,
-                 row0: int, col0: int) -> tuple[Tensor, Tensor, float]:
+def spot_moments(
+    window: Tensor, variance: Tensor, background_variance: float, row0: int, col0: int
+) -> tuple[Tensor, Tensor, float]:
     """Flux-normalised centroid and central moments of a background-subtracted window.
 
     Parameters
@@ -265,8 +269,9 @@ def spot_moments(window: Tensor, variance: Tensor, background_variance: float,
 
 
 # ----------------------------------------------------------------------------- detection
-def _ring_background(img: Tensor, owner: np.ndarray, label_id: int, cr: int, cc: int, half: int,
-                     width: int) -> tuple[float, int]:
+def _ring_background(
+    img: Tensor, owner: np.ndarray, label_id: int, cr: int, cc: int, half: int, width: int
+) -> tuple[float, int]:
     """Median of the ring between half+1 and half+width around (cr, cc), other spots excluded."""
     H, W = img.shape
     r0, r1 = max(cr - half - width, 0), min(cr + half + width + 1, H)
@@ -284,8 +289,15 @@ def _ring_background(img: Tensor, owner: np.ndarray, label_id: int, cr: int, cc:
 
 
 def _measure_component(
-    img: Tensor, owner: np.ndarray, label_id: int, comp_rows: np.ndarray, comp_cols: np.ndarray,
-    noise: NoiseEstimate, n_sigma: float, ring: int, max_iter: int = 10,
+    img: Tensor,
+    owner: np.ndarray,
+    label_id: int,
+    comp_rows: np.ndarray,
+    comp_cols: np.ndarray,
+    noise: NoiseEstimate,
+    n_sigma: float,
+    ring: int,
+    max_iter: int = 10,
 ) -> tuple[dict | None, str | None]:
     """Iterate the window of one component; returns its measurement or a rejection reason."""
     H, W = img.shape
@@ -305,14 +317,14 @@ def _measure_component(
             half = int(math.ceil(foot))
         if cr - half - ring < 0 or cc - half - ring < 0 or cr + half + ring >= H or cc + half + ring >= W:
             return None, "clipped by the image edge"
-        own = owner[cr - half:cr + half + 1, cc - half:cc + half + 1]
+        own = owner[cr - half : cr + half + 1, cc - half : cc + half + 1]
         others = (own != 0) & (own != label_id)
         if bool(others.any()):
             return None, "overlaps a neighbouring spot"
         bg, n_ring = _ring_background(img, owner, label_id, cr, cc, half, ring)
         if not math.isfinite(bg):
             return None, "no background ring (crowded)"
-        win = img[cr - half:cr + half + 1, cc - half:cc + half + 1].double() - bg
+        win = img[cr - half : cr + half + 1, cc - half : cc + half + 1].double() - bg
         var = noise.variance(win)
         var_b = _MEDIAN_EFFICIENCY * noise.sigma**2 / max(n_ring, 1)
         try:
@@ -326,12 +338,22 @@ def _measure_component(
         new_half = int(math.ceil(min(max(n_sigma * math.sqrt(max(lam, 0.0)), foot, 3.0), 1.5 * foot + 2.0)))
         state = (int(round(cy)), int(round(cx)), new_half)
         same_centre = (int(round(cy)), int(round(cx))) == (cr, cc)
-        if state == last or (same_centre and (new_half == half or (it >= 3 and abs(new_half - half) <= 1))):
+        if state == last or (same_centre and (new_half == half or (it >= 3 and new_half <= half))):
             snr = flux / math.sqrt(float(var.sum()) + var_b * win.numel() ** 2)
-            return dict(row=cy, col=cx, window=(cr - half, cr + half + 1, cc - half, cc + half + 1),
-                        center_row=cr, center_col=cc, half=half, background=bg, flux=flux, snr=snr,
-                        moments=m, covariance=cov,
-                        peak=float(img[cr - half:cr + half + 1, cc - half:cc + half + 1].max())), None
+            return dict(
+                row=cy,
+                col=cx,
+                window=(cr - half, cr + half + 1, cc - half, cc + half + 1),
+                center_row=cr,
+                center_col=cc,
+                half=half,
+                background=bg,
+                flux=flux,
+                snr=snr,
+                moments=m,
+                covariance=cov,
+                peak=float(img[cr - half : cr + half + 1, cc - half : cc + half + 1].max()),
+            ), None
         last = (cr, cc, half)
         # After a few rounds the window may only grow: no oscillation between two sizes.
         half = new_half if it < 3 else max(new_half, half)
@@ -364,8 +386,8 @@ def detect_spots(
     gain : float, optional
         Shot-noise variance = signal/gain; unknown (None) uses the background noise only.
     saturation : float, optional
-        Pixel value at which the sensor clips; default: the image maximum if two or more pixels
-        share it (a flat top), else none.
+        Pixel value at which the sensor clips; default: the image maximum if two touching
+        pixels share it (a flat top), else none.
     min_pixels : int
         Smallest component (after a 1-px dilation) kept; smaller ones are hot pixels or hits.
     min_snr : float

@@ -5,6 +5,7 @@ pixel-integrated PSF kernel of the lens there (:func:`svblur.psf_kernel`, ``plan
 placed about the nearest pixel. Noise: Poisson shot noise of ``photons`` per unit signal plus
 Gaussian read noise, on top of a constant background (all drawn with a ``torch.Generator``).
 """
+
 from __future__ import annotations
 
 import math
@@ -20,8 +21,9 @@ from .params import pixel_to_sensor
 __all__ = ["grid_positions", "render_point_sources", "add_sensor_noise"]
 
 
-def grid_positions(image_size: tuple[int, int], n: int | tuple[int, int], *, margin: float = 0.5,
-                   offset: float = 0.0) -> Tensor:
+def grid_positions(
+    image_size: tuple[int, int], n: int | tuple[int, int], *, margin: float = 0.5, offset: float = 0.0
+) -> Tensor:
     """``[n_r·n_c, 2]`` (row, col) of an evenly spaced grid: cell centres (margin 0.5 cell).
 
     ``offset`` shifts the grid by that fraction of a cell (0.5 gives the points between).
@@ -81,18 +83,20 @@ def render_point_sources(
         raise ValueError(f"kernel_size {K} does not fit around every position inside the {H}x{W} image")
     ux, uy = pixel_to_sensor(pos[:, 0], pos[:, 1], ax, pixel_pitch)
     cx, cy = pixel_to_sensor(cr.double(), cc.double(), ax, pixel_pitch)
-    k = psf_kernel(lens, ux, uy, pixel_pitch, K, model=model, center=(cx, cy), plane="sensor",
-                   dtype=torch.float64, **psf_kwargs)
+    k = psf_kernel(
+        lens, ux, uy, pixel_pitch, K, model=model, center=(cx, cy), plane="sensor", dtype=torch.float64, **psf_kwargs
+    )
     fl = torch.as_tensor(flux, dtype=torch.float64).expand(pos.shape[0])
     img = torch.full((H, W), float(background), dtype=torch.float64)
     for i in range(pos.shape[0]):
         r, c = int(cr[i]), int(cc[i])
-        img[r - half:r + half + 1, c - half:c + half + 1] += fl[i] * k[i]
+        img[r - half : r + half + 1, c - half : c + half + 1] += fl[i] * k[i]
     return img
 
 
-def add_sensor_noise(image: Tensor, *, photons_per_unit: float, read_noise: float,
-                     generator: torch.Generator) -> Tensor:
+def add_sensor_noise(
+    image: Tensor, *, photons_per_unit: float, read_noise: float, generator: torch.Generator
+) -> Tensor:
     """Poisson shot noise (``photons_per_unit`` photons per unit of signal) plus Gaussian read noise.
 
     Returns ``Poisson(g·I)/g + N(0, read_noise²)`` in the units of ``image`` (I ≥ 0 required).

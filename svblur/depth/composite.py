@@ -28,15 +28,18 @@ to blurred layers, as in layered depth-of-field rendering)::
 For a fixed depth map every α_l, β_l, e_l and the products Π(1 − A(α)) are independent of x,
 so the model is **linear in x**, and its transpose is
 
-    xᵀ-side:  x̂ = Σ_l c_lᵀ( A_lᵀ( T_l ⊙ y ) ),    T_l = Π_{l' nearer} (1 − A_l'(α_l')),
+    x̂ = Σ_l c_lᵀ( A_lᵀ( T_l ⊙ y ) ),    T_l = Π_{l' nearer} (1 − A_l'(α_l')),
     c_lᵀ(v) = α_l ⊙ v + β_l ⊙ G_σᵀ(e_l ⊙ v / G_σ(β_l)),
 
-exact to rounding (G_σᵀ by reverse-mode differentiation of the linear map G_σ).
+exact to rounding (G_σᵀ by reverse-mode differentiation of the linear map G_σ). The fill is
+computed only on the window where e_l can be non-zero (near the layer's occlusion edges),
+with the same values as over the whole image (:class:`_Fill`).
 
 Streaming: the forward keeps one accumulator and processes one layer at a time (its content
-and coverage blurred in one operator call with C + 1 channels); the farthest layer's coverage
-is never blurred (nothing lies behind it). The adjoint runs near to far, carrying T_l. Memory
-is the image, the accumulator and one layer's few buffers, whatever the number of layers.
+blurred with the image's C channels, its coverage in a 1-channel call); the farthest layer's
+coverage is never blurred (nothing lies behind it). The adjoint runs near to far, carrying
+T_l. Memory is the image, the accumulator and one layer's few buffers, whatever the number of
+layers.
 
 With all A_l the identity and hidden="none" the model returns x exactly: at a pixel split
 between a nearer layer (α = τ − k) and a farther one (α = 1),
@@ -46,7 +49,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Protocol
 
 import torch
@@ -60,6 +62,7 @@ __all__ = [
     "composite_adjoint",
     "smooth",
     "smooth_adjoint",
+    "pyramid_factor",
     "fill_sigma",
     "HIDDEN_MODES",
 ]
@@ -77,22 +80,52 @@ class LayerBlur(Protocol):
     def adjoint(self, y: Tensor) -> Tensor: ...
 
 
-@dataclass
+Box = tuple[int, int, int, int]  # (r0, r1, c0, c1), half-open
+WindowFn = Callable[[slice, slice], Tensor]
+
+
 class CompositeLayer:
     """One depth layer as the compositor sees it.
 
-    Attributes
+    Parameters
     ----------
     blur : LayerBlur or None
         A_l; ``None`` is the identity (a sub-pixel PSF: no work).
-    alpha, share, hidden : Tensor ``(B or 1, 1, H, W)``
-        Opacity α_l, visible share β_l, and the mask of pixels nearer layers cover completely.
+    alpha : Tensor ``(B or 1, 1, H, W)``
+        Opacity α_l.
+    share, hidden : Tensor or callable
+        Visible share β_l and the mask of pixels nearer layers cover completely (same shape as
+        ``alpha``), or callables ``(rows, cols) -> window`` computing them on a window: they
+        are only needed by the hidden-content fill, which only looks near occlusion edges.
+    boxes : callable, optional
+        ``() -> (hidden box, share box)``: bounding boxes (r0, r1, c0, c1) of the hidden pixels
+        (exact) and of the share's support (may be larger), ``None`` when empty. Required with
+        callable ``share``/``hidden``; computed from the tensors otherwise.
     """
 
-    blur: LayerBlur | None
-    alpha: Tensor
-    share: Tensor
-    hidden: Tensor
+    def __init__(self, blur: LayerBlur | None, alpha: Tensor, share: Tensor | WindowFn, hidden: Tensor | WindowFn,
+                 boxes: Callable[[], tuple[Box | None, Box | None]] | None = None) -> None:
+        if boxes is None and not (isinstance(share, Tensor) and isinstance(hidden, Tensor)):
+            raise TypeError("CompositeLayer needs boxes= when share or hidden is a callable")
+        self.blur = blur
+        self.alpha = alpha
+        self._share = share
+        self._hidden = hidden
+        self._boxes = boxes
+
+    def share_window(self, rows: slice, cols: slice) -> Tensor:
+        s = self._share
+        return s[..., rows, cols] if isinstance(s, Tensor) else s(rows, cols)
+
+    def hidden_window(self, rows: slice, cols: slice) -> Tensor:
+        h = self._hidden
+        return h[..., rows, cols] if isinstance(h, Tensor) else h(rows, cols)
+
+    def boxes(self) -> tuple[Box | None, Box | None]:
+        if self._boxes is not None:
+            return self._boxes()
+        assert isinstance(self._hidden, Tensor) and isinstance(self._share, Tensor)
+        return _bbox(self._hidden), _bbox(self._share)
 
 
 LayerSource = Callable[[int], CompositeLayer]
@@ -121,25 +154,32 @@ def _blur_axis(v: Tensor, taps: list[float], dim: int) -> Tensor:
     return out
 
 
-def smooth(v: Tensor, sigma: float) -> Tensor:
+def pyramid_factor(sigma: float, image_size: tuple[int, int]) -> int:
+    """f = 2^⌈log2 σ⌉ for σ > 1 (so σ/f lies in (0.5, 1]), at most half the smaller image side."""
+    H, W = image_size
+    f = 2 ** math.ceil(math.log2(sigma)) if sigma > 1.0 else 1
+    return max(1, min(f, 2 ** math.floor(math.log2(max(1, min(H, W) // 2)))))
+
+
+def smooth(v: Tensor, sigma: float, factor: int | None = None) -> Tensor:
     """G_σ(v): a Gaussian-like low-pass of ``v`` (BCHW), linear in ``v``, edges replicated.
 
-    For σ >= 2 px the image is first averaged over f × f blocks (f = 2^⌊log2 σ⌋, so that
-    σ/f lies in [1, 2)), blurred with the Gaussian of width σ/f (at most 13 taps per axis), and
-    upsampled bilinearly: a pyramid approximation of G_σ whose cost does not grow with σ.
-    σ < 0.5 returns ``v``.
+    For σ > 1 px the image is first averaged over f × f blocks (f = :func:`pyramid_factor`,
+    or ``factor``), blurred with the Gaussian of width σ/f (at most 7 taps per axis), and
+    upsampled bilinearly: a pyramid approximation of G_σ whose cost falls with σ. σ < 0.5
+    returns ``v``.
     """
     if sigma < 0.5:
         return v
-    H, W = v.shape[-2:]
-    f = 2 ** math.floor(math.log2(sigma)) if sigma >= 2.0 else 1
-    f = max(1, min(f, 2 ** math.floor(math.log2(max(1, min(H, W) // 2)))))
+    B, C, H, W = v.shape
+    f = pyramid_factor(sigma, (H, W)) if factor is None else factor
     work = v
     if f > 1:
         ph, pw = (-H) % f, (-W) % f
         if ph or pw:
             work = F_nn.pad(work, (0, pw, 0, ph), mode="replicate")
-        work = F_nn.avg_pool2d(work, f)
+        hb, wb = work.shape[-2] // f, work.shape[-1] // f
+        work = work.reshape(B, C, hb, f, wb, f).mean(dim=(3, 5))
     taps = _gaussian_taps(sigma / f)
     work = _blur_axis(_blur_axis(work, taps, 3), taps, 2)
     if f > 1:
@@ -147,13 +187,13 @@ def smooth(v: Tensor, sigma: float) -> Tensor:
     return work
 
 
-def smooth_adjoint(w: Tensor, sigma: float) -> Tensor:
+def smooth_adjoint(w: Tensor, sigma: float, factor: int | None = None) -> Tensor:
     """G_σᵀ(w): the exact transpose of :func:`smooth` (reverse-mode derivative of the linear map)."""
     if sigma < 0.5:
         return w
     with torch.enable_grad():
         z = torch.zeros_like(w, requires_grad=True)
-        (g,) = torch.autograd.grad(smooth(z, sigma), z, grad_outputs=w)
+        (g,) = torch.autograd.grad(smooth(z, sigma, factor), z, grad_outputs=w)
     return g
 
 
@@ -165,31 +205,97 @@ def fill_sigma(radii: Sequence[int], i: int) -> float:
     return 0.5 * max(radii[i:])
 
 
-def _extension(layer: CompositeLayer, sigma: float, hidden_mode: str) -> tuple[Tensor, Tensor] | None:
-    """(e_l, G_σ(β_l) floored) of the hidden-content term, or ``None`` when it is zero."""
-    if hidden_mode == "none" or sigma < 0.5 or not bool((layer.hidden > 0).any()):
-        return None
-    g_share = smooth(layer.share, sigma)
-    ext = layer.hidden * (g_share / _FILL_EDGE).clamp(0.0, 1.0)
-    if not bool((ext > 0).any()):
-        return None
-    return ext, g_share.clamp_min(_FILL_EPS)
+def _needs_fill(layer: CompositeLayer, sigma: float, hidden_mode: str) -> bool:
+    return hidden_mode == "inpaint" and sigma >= 0.5
 
 
-def _content(x: Tensor, layer: CompositeLayer, ext: tuple[Tensor, Tensor] | None, sigma: float) -> Tensor:
+def _bbox(mask: Tensor) -> tuple[int, int, int, int] | None:
+    """(r0, r1, c0, c1) of the non-zero pixels of a ``(..., H, W)`` mask (over all leading dims)."""
+    on = (mask > 0).reshape(-1, *mask.shape[-2:]).any(0)
+    rows, cols = on.any(1).nonzero(), on.any(0).nonzero()
+    if rows.numel() == 0:
+        return None
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+class _Fill:
+    """The hidden-content term of one layer, computed only where it can be non-zero.
+
+    ``w = e / max(G_σ(β), eps)`` with ``e = hidden ⊙ min(1, G_σ(β)/0.02)``. G_σ reaches
+    ``reach`` pixels, so e can be non-zero only on ``inner``: the hidden pixels' bounding box
+    cut down to the share's bounding box grown by the reach. Both smoothings (G_σ(β) and
+    G_σ(β ⊙ x)) are computed on ``outer``: ``inner`` grown by the reach, its start aligned to
+    the pyramid blocks, so their values inside ``inner`` are those of the whole-image
+    computation (the pyramid blocks coincide and the replicated crop edges lie beyond the
+    reach): the result equals the formula over the whole image, at the cost of the window.
+    """
+
+    def __init__(self, layer: CompositeLayer, sigma: float) -> None:
+        H, W = layer.alpha.shape[-2:]
+        self.sigma = sigma
+        f = self.factor = pyramid_factor(sigma, (H, W))
+        reach = f * (len(_gaussian_taps(sigma / f)) // 2 + 2)
+        self.empty = True
+        box_h, box_s = layer.boxes()
+        if box_h is None or box_s is None:
+            return
+        r0, r1 = max(box_h[0], box_s[0] - reach), min(box_h[1], box_s[1] + reach)
+        c0, c1 = max(box_h[2], box_s[2] - reach), min(box_h[3], box_s[3] + reach)
+        if r0 >= r1 or c0 >= c1:
+            return
+        R0, C0 = max(0, (r0 - reach) // f * f), max(0, (c0 - reach) // f * f)
+        R1, C1 = min(H, r1 + reach), min(W, c1 + reach)
+        self.inner = (slice(r0, r1), slice(c0, c1))
+        self.outer = (slice(R0, R1), slice(C0, C1))
+        ri, ci = self.inner_in_outer = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
+        self.share_outer = layer.share_window(slice(R0, R1), slice(C0, C1))
+        g_share = smooth(self.share_outer, sigma, f)[..., ri, ci]
+        ext = layer.hidden_window(slice(r0, r1), slice(c0, c1)) * (g_share / _FILL_EDGE).clamp(0.0, 1.0)
+        if not bool((ext > 0).any()):
+            return
+        self.empty = False
+        self.weight = ext / g_share.clamp_min(_FILL_EPS)
+
+    def add_forward(self, c: Tensor, x: Tensor) -> Tensor:
+        """c + e ⊙ G_σ(β ⊙ x)/G_σ(β) (on the window)."""
+        (R, Cc), (ri, ci) = self.outer, self.inner_in_outer
+        num = smooth(self.share_outer * x[..., R, Cc], self.sigma, self.factor)
+        r, cc = self.inner
+        c[..., r, cc] += self.weight * num[..., ri, ci]
+        return c
+
+    def add_adjoint(self, out: Tensor, v: Tensor) -> Tensor:
+        """out + β ⊙ G_σᵀ(w ⊙ v) (the transpose of :meth:`add_forward`)."""
+        (R, Cc), (ri, ci) = self.outer, self.inner_in_outer
+        big = v.new_zeros(v.shape[:2] + (R.stop - R.start, Cc.stop - Cc.start))
+        r, cc = self.inner
+        big[..., ri, ci] = self.weight * v[..., r, cc]
+        out[..., R, Cc] += self.share_outer * smooth_adjoint(big, self.sigma, self.factor)
+        return out
+
+
+def _content(x: Tensor, layer: CompositeLayer, sigma: float, hidden_mode: str) -> Tensor:
+    """c_l = α_l ⊙ x + e_l ⊙ G_σ(β_l ⊙ x) / G_σ(β_l)."""
     c = layer.alpha * x
-    if ext is not None:
-        e, den = ext
-        c = c + e * smooth(layer.share * x, sigma) / den
-    return c
+    if not _needs_fill(layer, sigma, hidden_mode):
+        return c
+    fill = _Fill(layer, sigma)
+    if fill.empty:
+        return c
+    c = c.expand(x.shape).clone() if c.shape != x.shape else c
+    return fill.add_forward(c, x)
 
 
-def _content_adjoint(v: Tensor, layer: CompositeLayer, ext: tuple[Tensor, Tensor] | None, sigma: float) -> Tensor:
+def _content_adjoint(v: Tensor, layer: CompositeLayer, sigma: float, hidden_mode: str) -> Tensor:
+    """c_lᵀ(v) = α_l ⊙ v + β_l ⊙ G_σᵀ(w_l ⊙ v)."""
     out = layer.alpha * v
-    if ext is not None:
-        e, den = ext
-        out = out + layer.share * smooth_adjoint(e * v / den, sigma)
-    return out
+    if not _needs_fill(layer, sigma, hidden_mode):
+        return out
+    fill = _Fill(layer, sigma)
+    if fill.empty:
+        return out
+    out = out.expand(v.shape).clone() if out.shape != v.shape else out
+    return fill.add_adjoint(out, v)
 
 
 def _blur(op: LayerBlur | None, v: Tensor) -> Tensor:
@@ -203,20 +309,16 @@ def composite_forward(
 
     ``x`` is BCHW in the compute dtype; ``layer_at(i)`` builds layer ``i`` on demand (so only
     one layer's maps exist at a time); ``radii[i]`` is its kernel radius (0 for the identity).
-    The nearer layers' content and coverage go through their operator in one call
-    (``C + 1`` channels).
+    Each layer's light goes through its operator with the image's C channels and, for all but
+    the farthest layer, its coverage in a second, 1-channel call.
     """
-    C = x.shape[1]
     y: Tensor | None = None
     for i in range(n_layers):
         layer = layer_at(i)
-        sigma = fill_sigma(radii, i)
-        c = _content(x, layer, _extension(layer, sigma, hidden_mode), sigma)
-        if y is None:
-            y = _blur(layer.blur, c)
-            continue
-        both = _blur(layer.blur, torch.cat([c, layer.alpha.expand(c.shape[0], 1, -1, -1)], dim=1))
-        y = y * (1.0 - both[:, C:]) + both[:, :C]
+        c = _blur(layer.blur, _content(x, layer, fill_sigma(radii, i), hidden_mode))
+        # y (1 − A(α)) + A(c); the coverage is blurred in its own 1-channel call: the light's call
+        # then has the image's channel count, exactly as a single-layer blur of the image
+        y = c if y is None else torch.addcmul(c, y, 1.0 - _blur(layer.blur, layer.alpha))
     if y is None:
         raise ValueError("composite_forward needs at least one layer")
     return y
@@ -237,7 +339,7 @@ def composite_adjoint(
         sigma = fill_sigma(radii, i)
         ty = y if trans is None else trans * y
         v = ty if layer.blur is None else layer.blur.adjoint(ty)
-        term = _content_adjoint(v, layer, _extension(layer, sigma, hidden_mode), sigma)
+        term = _content_adjoint(v, layer, sigma, hidden_mode)
         xh = term if xh is None else xh + term
         if i > 0:
             t_l = 1.0 - _blur(layer.blur, layer.alpha)

@@ -228,6 +228,16 @@ class ThickLens:
         out.min_object_distance = self.min_object_distance
         return out
 
+    def with_aperture(self, scale: float) -> ThickLens:
+        """The same lens with its entrance-pupil radius multiplied by ``scale`` (> 0)."""
+        scale = require_finite_float("scale", scale, positive=True)
+        out = ThickLens.__new__(ThickLens)
+        out.lens = self.lens.replace(aperture_radius=self.lens.aperture_radius * scale)
+        out.focal_length = self.focal_length
+        out.exit_pupil_offset = self.exit_pupil_offset
+        out.min_object_distance = self.min_object_distance
+        return out
+
     def sensor_distance(self) -> float:
         """Z2 (mm): the sensor's distance behind the exit pupil."""
         return float(self.lens.z2)

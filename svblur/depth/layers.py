@@ -56,6 +56,9 @@ __all__ = [
     "plan_layers",
     "layer_position",
     "layer_coverage",
+    "layer_opacity",
+    "layer_share",
+    "layer_hidden",
     "occupied_layers",
     "STEP_SAFETY",
 ]
@@ -65,6 +68,7 @@ STEP_SAFETY = 0.98
 _N_SLOPE_SAMPLES = 257
 _N_SPAN_SAMPLES = 65
 _SNAP = 1e-9  # layer positions this close to an integer are snapped to it
+_NO_LIMIT = 2**62  # grid end when every disparity forms a real image
 
 RmsFunction = Callable[[Tensor], Tensor]  # disparities [n] (1/mm) -> RMS radius [n, P] (px)
 
@@ -201,11 +205,11 @@ def plan_layers(
             f"the PSF's RMS radius varies by {span:.3g} px < tolerance {tolerance:g} px over the scene: one layer at "
             f"{where}", (rho,),
         )
-    lo, hi = _slope_range(u_max, u_f, u_limit)
+    lo, hi = _slope_range(u_max, u_f, u_limit)  # u_limit may be inf
     step, slope = layer_step(rms_of, lo, hi, tolerance)
     note = ""
     k_lo = math.ceil((0.0 - u_f) / step - 1e-9)
-    k_hi = math.floor((u_limit - u_f) / step - 1e-9)
+    k_hi = math.floor((u_limit - u_f) / step - 1e-9) if math.isfinite(u_limit) else _NO_LIMIT
     need_lo = max(k_lo, math.floor((u_min - u_f) / step + 1e-9))
     need_hi = min(k_hi, math.ceil((u_max - u_f) / step - 1e-9))
     if need_hi - need_lo + 1 > max_layers:
@@ -214,7 +218,7 @@ def plan_layers(
                 f"layers differ by up to {tolerance * step_new / step:.3g} px")
         step = step_new
         k_lo = math.ceil((0.0 - u_f) / step - 1e-9)
-        k_hi = math.floor((u_limit - u_f) / step - 1e-9)
+        k_hi = math.floor((u_limit - u_f) / step - 1e-9) if math.isfinite(u_limit) else _NO_LIMIT
         need_lo = max(k_lo, math.floor((u_min - u_f) / step + 1e-9))
         need_hi = min(k_hi, math.ceil((u_max - u_f) / step - 1e-9))
     grid = LayerPlan(u_f, step, tuple(range(need_lo, need_hi + 1)),
@@ -257,6 +261,22 @@ def occupied_layers(tau: Tensor) -> tuple[int, ...]:
     lower = torch.unique(f)
     upper = torch.unique(f[frac > 0] + 1)
     return tuple(sorted({int(v) for v in lower.tolist()} | {int(v) for v in upper.tolist()}))
+
+
+def layer_opacity(tau: Tensor, k: int) -> Tensor:
+    """α_k alone: ``min(1, max(0, 1 + d))``, and 0 where d >= 1, with d = τ − k (see :func:`layer_coverage`)."""
+    d = tau - k
+    return (1.0 + d).clamp_(0.0, 1.0).masked_fill_(d >= 1, 0.0)
+
+
+def layer_share(tau: Tensor, k: int) -> Tensor:
+    """β_k alone: ``max(0, 1 − |τ − k|)``."""
+    return (1.0 - (tau - k).abs_()).clamp_min_(0.0)
+
+
+def layer_hidden(tau: Tensor, k: int) -> Tensor:
+    """1 where τ ≥ k + 1 (nearer layers cover the pixel completely), else 0."""
+    return torch.zeros_like(tau).masked_fill_(tau >= k + 1, 1.0)
 
 
 def layer_coverage(tau: Tensor, k: int, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import Tensor, nn
@@ -34,7 +34,10 @@ from .layers import (
     LayerPlan,
     disparity,
     layer_coverage,
+    layer_hidden,
+    layer_opacity,
     layer_position,
+    layer_share,
     occupied_layers,
     plan_layers,
     probe_offsets,
@@ -121,8 +124,8 @@ class _Scene:
         self.depth = warp_depth(depth, self.warp_field)
         u = disparity(self.depth)
         u_min, u_max = float(u.min()), float(u.max())
-        u_limit = 1.0 / self.optics.min_object_distance
-        self._u = u
+        d_min = self.optics.min_object_distance
+        u_limit = 1.0 / d_min if d_min > 0 else math.inf
 
         def occupied(grid: LayerPlan) -> tuple[int, ...]:
             return occupied_layers(layer_position(u, grid))
@@ -130,6 +133,8 @@ class _Scene:
         self.plan = plan_layers(u_min, u_max, u_f, self._rms_function(), owner.tolerance, u_limit=u_limit,
                                 occupied=occupied, max_layers=owner.max_layers)
         self.tau = layer_position(u, self.plan)
+        t = self.tau.reshape(-1, *self.tau.shape[-2:])
+        self._extremes = (t.amin(dim=(0, 2)), t.amax(dim=(0, 2)), t.amin(dim=(0, 1)), t.amax(dim=(0, 1)))
         self._tau_in: dict[torch.dtype, Tensor] = {}
         self.fields: list[PSFField | None] = []
         self.blurs: list[_CountingBlur | None] = []
@@ -139,7 +144,7 @@ class _Scene:
             self.blurs.append(None if op is None else _CountingBlur(op))
         self.radii = [0 if f is None else f.kernel_size // 2 for f in self.fields]
 
-    def _rms_function(self):
+    def _rms_function(self) -> Callable[[Tensor], Tensor]:
         optics, owner = self.optics, self.owner
         sx, sy = owner._probes
 
@@ -154,8 +159,28 @@ class _Scene:
         tau = self._tau_in.get(dtype)
         if tau is None:  # layer positions in the compute dtype, once per scene and dtype
             tau = self._tau_in[dtype] = self.tau.to(dtype)
-        alpha, share, hidden = layer_coverage(tau, self.plan.indices[i], dtype)
-        return CompositeLayer(self.blurs[i], alpha, share, hidden)
+        k = self.plan.indices[i]
+        return CompositeLayer(
+            self.blurs[i], layer_opacity(tau, k),
+            lambda r, c: layer_share(tau[..., r, c], k), lambda r, c: layer_hidden(tau[..., r, c], k),
+            boxes=lambda: self._boxes(k),
+        )
+
+    def _boxes(self, k: int) -> tuple[tuple[int, int, int, int] | None, tuple[int, int, int, int] | None]:
+        """Bounding boxes of layer k's hidden pixels (τ >= k + 1, exact) and of its share's support
+        (k − 1 < τ < k + 1; a row or column qualifies when its τ range overlaps), from the
+        per-row and per-column extremes of τ: O(H + W) per layer."""
+        rmin, rmax, cmin, cmax = self._extremes
+
+        def box(rows: Tensor, cols: Tensor) -> tuple[int, int, int, int] | None:
+            r, c = rows.nonzero(), cols.nonzero()
+            if r.numel() == 0 or c.numel() == 0:
+                return None
+            return int(r[0]), int(r[-1]) + 1, int(c[0]), int(c[-1]) + 1
+
+        hidden = box(rmax >= k + 1, cmax >= k + 1)
+        share = box((rmin < k + 1) & (rmax > k - 1), (cmin < k + 1) & (cmax > k - 1))
+        return hidden, share
 
     def forward(self, x: Tensor) -> Tensor:
         xw = warp_image(x, self.warp_field, self.owner.boundary)
@@ -182,14 +207,15 @@ class _Scene:
                 cost = f"identity (PSF RMS radius < {self.owner.negligible_px:g} px: no work)"
             else:
                 plan = blur.op.plan((1, 1, *self.owner.image_size))
-                what = "its light" if i == 0 else "its light and its coverage (C + 1 channels)"
+                what = "its light" if i == 0 else "its light (C channels) and its coverage (1 channel)"
                 cost = (f"{field.grid[0]}x{field.grid[1]} grid, K={field.kernel_size}, {plan.path}-{plan.method}, "
                         f"est. {plan.est_seconds * 1e3:.3g} ms per channel; blurs {what}")
             rho = p.rms_px[i] if i < len(p.rms_px) else float("nan")
             lines.append(f"  layer {k:+d}: depth {d:.6g} mm, RMS radius up to {rho:.3g} px, covers "
                          f"{100 * frac:.3g} % of pixels; {cost}")
-        lines.append("  distortion: " + ("none (E = 0) or inside the kernels" if self.warp_field is None else
-                                         "applied once to the scene (image bilinear, depth nearest), same for all layers"))
+        warp = ("none (E = 0) or inside the kernels" if self.warp_field is None
+                else "applied once to the scene (image bilinear, depth nearest), same for all layers")
+        lines.append("  distortion: " + warp)
         hidden = ("inpainted from each layer's neighbourhood" if self.owner.hidden == "inpaint"
                   else "not extended (hidden='none')")
         lines.append(f"  hidden content: {hidden}")
@@ -468,4 +494,5 @@ def depth_blur(
     ``kwargs`` are :class:`DepthBlur`'s keyword arguments.
     """
     xb, _ = to_bchw(image, "image")
-    return DepthBlur(optics, (int(xb.shape[-2]), int(xb.shape[-1])), pixel_pitch, focus_distance, **kwargs)(image, depth)
+    module = DepthBlur(optics, (int(xb.shape[-2]), int(xb.shape[-1])), pixel_pitch, focus_distance, **kwargs)
+    return module(image, depth)

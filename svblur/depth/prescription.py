@@ -54,7 +54,9 @@ class PrescriptionFocus:
     def __init__(self, prescription: Any, wavelength: float | None = None) -> None:
         px = prescription.paraxial(wavelength)
         if px.efl.ndim != 0:
-            raise ValueError(f"PrescriptionFocus needs an unbatched prescription, got batch shape {tuple(px.efl.shape)}")
+            raise ValueError(
+                f"PrescriptionFocus needs an unbatched prescription, got batch shape {tuple(px.efl.shape)}"
+            )
         if not (math.isfinite(float(px.efl)) and float(px.efl) > 0):
             raise ValueError(f"the prescription must form real images (efl > 0), got efl = {float(px.efl):.6g} mm")
         self.prescription = prescription
@@ -62,13 +64,14 @@ class PrescriptionFocus:
         self.min_object_distance = max(0.0, float(px.ffd))
         self._sensor_z = float(px.sensor_z)
 
-    def focus(self, distance: float) -> "PrescriptionFocus":
+    def focus(self, distance: float) -> PrescriptionFocus:
         """The prescription with its sensor at the paraxial image of an object at ``distance`` (mm)."""
         if isinstance(distance, bool) or not isinstance(distance, (int, float)) or math.isnan(distance) \
                 or distance <= self.min_object_distance:
             raise ValueError(
-                f"focus_distance must be an object distance (mm from the first vertex) > {self.min_object_distance:.6g} "
-                f"(the front focal distance: nearer objects form no real image) or inf, got {distance}"
+                "focus_distance must be an object distance (mm from the first vertex) > "
+                f"{self.min_object_distance:.6g} (the front focal distance: nearer objects form no real image) "
+                f"or inf, got {distance}"
             )
         focused = self.prescription.replace(object_distance=float(distance)).refocus(0.0)
         return PrescriptionFocus(focused, self.wavelength)
@@ -82,6 +85,14 @@ class PrescriptionFocus:
         if isinstance(d, Tensor):
             d = d.to(torch.float64)
         return self.prescription.replace(object_distance=d).to_lens(self.wavelength)
+
+    def with_aperture(self, scale: float) -> PrescriptionFocus:
+        """The same lens with its entrance-pupil diameter multiplied by ``scale`` (> 0)."""
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale must be a finite number > 0, got {scale!r}")
+        epd = 2.0 * float(self.prescription.paraxial(self.wavelength).entrance_pupil.radius)
+        wider = self.prescription.replace(entrance_pupil_diameter=epd * float(scale), f_number=None)
+        return PrescriptionFocus(wider, self.wavelength)
 
     def sensor_distance(self) -> float:
         """Sensor position (mm from the first vertex)."""

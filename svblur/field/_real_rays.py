@@ -30,15 +30,18 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import check_choice, check_pair, check_positive_int, require_finite_float
-from ..lenses.raytrace import trace_rays
+from .._checks import check_choice, check_kernel_bytes, check_kernel_size, check_pair, require_finite_float
+from ..lenses.raytrace import chief_ray_table, trace_rays
+from ..psf.real_pupil import prescription_diffraction_kernel
 from ..psf.real_rays import correlation, real_ray_kernel
 from ..psf.spectrum import SpectralResponse, rgb_response
 from ._geometry import DISTORTIONS, centred_offsets, check_axis, check_grid, node_pixel_coordinates
 from .field import SYMMETRIES, PSFField, _rebuild, _symmetry_plan
 from .settings import FieldSettings
 
-__all__ = ["RealRayField", "suggest_real_ray_settings", "real_distortion_table", "WARN_CORRELATION"]
+__all__ = [
+    "RealRayField", "suggest_real_ray_settings", "real_distortion_table", "render_prescription", "WARN_CORRELATION",
+]
 
 #: Below this Eq. 29 correlation against real rays a cheap model on a prescription warns.
 WARN_CORRELATION = 0.9
@@ -56,8 +59,28 @@ def real_distortion_table(
     """Paraxial sensor radius ρ_s (px) and the real chief ray's radius ρ_q (px), ``n`` samples on
     [0, 1.05·radius_px], along +y (the lens is rotationally symmetric), primary wavelength.
 
+    Real aiming: chief rays through the stop centre from :func:`svblur.lenses.raytrace.chief_ray_table`
+    (two passes, no iteration), interpolated onto the ρ_s samples; paraxial aiming: one trace.
     Raises ValueError if a chief ray is lost or ρ_q(ρ_s) is not increasing (the warp would fold)."""
     rho = np.linspace(0.0, 1.05 * max(radius_px, 1.0), n)
+    if ray_aiming == "real":
+        with torch.no_grad():
+            s_mm, q_mm, ok = chief_ray_table(prescription, float(rho[-1]) * pixel_pitch, n=2 * n)
+        s_px, q_px = s_mm.numpy() / pixel_pitch, q_mm.numpy() / pixel_pitch
+        good = ok.numpy()
+        if not good.all() or not np.all(np.diff(s_px) > 0) or s_px[-1] < rho[-1]:
+            # lost chief rays, a pupil that folds, or too short a table: aim each chief ray instead
+            return _distortion_by_aiming(prescription, rho, pixel_pitch, ray_aiming)
+        rq = np.interp(rho, s_px, q_px)
+    else:
+        return _distortion_by_aiming(prescription, rho, pixel_pitch, ray_aiming)
+    if not np.all(np.diff(rq) > 0):
+        raise ValueError("the real distortion folds the image (chief-ray height not increasing with field)")
+    return rho, rq
+
+
+def _distortion_by_aiming(prescription: Any, rho: np.ndarray, pixel_pitch: float, ray_aiming: str
+                          ) -> tuple[np.ndarray, np.ndarray]:
     lam = torch.as_tensor([float(prescription.wavelength)], dtype=torch.float64)
     zero = torch.zeros(1, dtype=torch.float64)
     with torch.no_grad():
@@ -103,9 +126,10 @@ class RealRayField(PSFField):
         self.ray_aiming = check_choice("ray_aiming", ray_aiming, ("real", "paraxial"))
         self.probe_correlation: float | None = None
         self._probe_report = ""
-        if model != "real_rays":
+        if model not in ("real_rays", "diffraction"):  # "diffraction": the real exit pupil (docs/diffraction.md)
             if channels is not None:
-                raise ValueError("channels= needs model='real_rays' (cheap models run on prescription.to_lens())")
+                raise ValueError("channels= needs model='real_rays' or 'diffraction' (cheap models run on "
+                                 "prescription.to_lens())")
             PSFField.__init__(self, lens.to_lens(), image_size, pixel_pitch, grid, kernel_size, model, axis=axis,
                               distortion=distortion, dtype=dtype, device=device, symmetry=symmetry, **psf_kwargs)
             self.channels = None
@@ -137,7 +161,7 @@ class RealRayField(PSFField):
         self.max_distortion = self.real_distortion
         self._warp_is_identity = self.distortion == "kernel" or self.real_distortion < 1e-9
         grid_c = None if grid is None else check_grid(grid, self.image_size)
-        k_c = None if kernel_size is None else check_positive_int("kernel_size", kernel_size)
+        k_c = None if kernel_size is None else check_kernel_size("kernel_size", kernel_size)
         if grid_c is None or k_c is None:
             self.settings = suggest_real_ray_settings(
                 lens, self.image_size, p, axis=None if self._centred else self.axis, distortion=self.distortion,
@@ -149,6 +173,8 @@ class RealRayField(PSFField):
                                           "the caller.")
             self._settings_suggested = False
         self.grid, self.kernel_size = self.settings.grid, self.settings.kernel_size
+        check_kernel_bytes(len(spectra) * self.grid[0] * self.grid[1], self.kernel_size, self.dtype,
+                           "grid / kernel_size, or use fewer channels")  # memory, before any ray is traced
         H, W = self.image_size
         gy, gx = self.grid
         self.node_rows, self.node_cols = node_pixel_coordinates(self.image_size, self.grid)
@@ -191,7 +217,8 @@ class RealRayField(PSFField):
         if unknown:
             raise TypeError(f"PSFField(model='real_rays') got unexpected keywords {sorted(unknown)}")
         for spec in spectra:
-            k, info = real_ray_kernel(
+            kernel_fn = prescription_diffraction_kernel if self.model == "diffraction" else real_ray_kernel
+            k, info = kernel_fn(
                 self.prescription, sx * p, sy * p, p, self.kernel_size, center=(qx * p, qy * p), plane="sensor",
                 ray_aiming=self.ray_aiming, spectrum=spec, dtype=self.dtype, return_info=True, **kw,
             )
@@ -202,7 +229,7 @@ class RealRayField(PSFField):
 
     # -- distortion ----------------------------------------------------------------------------
     def _warp_grid(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-        if self.model != "real_rays":
+        if self.model not in ("real_rays", "diffraction"):
             return PSFField._warp_grid(self, device, dtype)
         key = (str(device), dtype)
         if self._warp_grid_cache is not None and self._warp_grid_cache[0] == key:
@@ -247,21 +274,24 @@ class RealRayField(PSFField):
         parts = ", ".join(f"{float(r):.3f} at {100 * float(f):.0f}%" for r, f in zip(corr, frac, strict=True))
         self._probe_report = f"  accuracy vs real rays (Eq. 29 correlation, field fraction of the corner): {parts}"
         if self.probe_correlation < WARN_CORRELATION:
-            msg = (f"the third-order model {self.model!r} correlates only {self.probe_correlation:.3f} with this lens's "
+            msg = (f"the third-order model {self.model!r} correlates only {self.probe_correlation:.3f} with this lens's"
+                   " "
                    f"real-ray PSF (< {WARN_CORRELATION}); use model='real_rays' for this lens")
             self._probe_report += "\n  WARNING: " + msg
             warnings.warn(msg, stacklevel=3)
 
     def explain(self) -> str:
         """What this field is: the model, settings, distortion, colour, and (cheap models) the accuracy check."""
-        if self.model != "real_rays":
+        if self.model not in ("real_rays", "diffraction"):
             base = PSFField.explain(self)
             head = f"PSFField of a prescription: model {self.model!r} on prescription.to_lens() (third-order optics)"
             return "\n".join([head, base, self._probe_report])
         H, W = self.image_size
         gy, gx = self.grid
         lines = [
-            f"PSFField: real_rays kernels (exact real rays, ray aiming {self.ray_aiming!r}) on a {gy}x{gx} grid, "
+            f"PSFField: {self.model} kernels ("
+            + ("exact real rays" if self.model == "real_rays" else "wave optics of the real exit pupil")
+            + f", ray aiming {self.ray_aiming!r}) on a {gy}x{gx} grid, "
             f"K={self.kernel_size}, for a {H}x{W} image at pixel pitch {self.pixel_pitch * 1000:.4g} µm",
             f"  settings ({'suggested' if self._settings_suggested else 'given'}): {self.settings.reason}",
             f"  kernels {tuple(self.kernels.shape)}"
@@ -365,3 +395,29 @@ def suggest_real_ray_settings(
     else:
         g = grid
     return FieldSettings(g, K, "; ".join(reasons) + "." if reasons else "given by the caller.", None, extent, need)
+
+
+def render_prescription(
+    x: Tensor, prescription: Any, pixel_pitch: float, *, channels: SpectralResponse | str | None = None,
+    boundary: str = "zero", cache: dict[Any, RealRayField] | None = None, ray_aiming: str = "real",
+) -> tuple[Tensor, RealRayField]:
+    """Blur a BCHW image with a prescription's real-ray field (warp, then blur): the image it forms.
+
+    The field (suggested grid and K) is built once per image size and cached in ``cache``.
+    ``channels`` as for :class:`RealRayField` (its C must equal the image's channel count; None uses
+    the prescription's spectrum for every channel). What ``svblur.LensBlur(prescription, ...)`` runs.
+
+    Raises ValueError when the per-channel responses do not match the image's channels.
+    """
+    B, C, H, W = x.shape
+    names = None if channels is None else _resolve_channels(channels)[0]
+    if names is not None and len(names) != C:
+        raise ValueError(f"channels has {len(names)} responses {names} but the image has {C} channels")
+    key = (H, W, float(pixel_pitch), None if names is None else (names, id(channels)), ray_aiming)
+    field = None if cache is None else cache.get(key)
+    if field is None:
+        field = RealRayField(prescription, (H, W), pixel_pitch, channels=channels, ray_aiming=ray_aiming,
+                             dtype=x.dtype if x.is_floating_point() else torch.float32, device=x.device)
+        if cache is not None:
+            cache[key] = field
+    return field.apply(x, boundary=boundary), field

@@ -58,7 +58,15 @@ import torch
 import torch.nn.functional as F_nn
 from torch import Tensor
 
-from .._checks import check_choice, check_pair, check_positive_int, require_finite_float, to_bchw
+from .._checks import (
+    check_choice,
+    check_float_dtype,
+    check_kernel_bytes,
+    check_kernel_size,
+    check_pair,
+    require_finite_float,
+    to_bchw,
+)
 from ..operator.blur import SpatiallyVaryingBlur
 from ..operator.nodes import BOUNDARIES
 from ..optics.lens import Lens
@@ -83,12 +91,6 @@ __all__ = ["PSFField", "SYMMETRIES"]
 
 SYMMETRIES = ("auto", "none")
 _WARP_MODE = "bilinear"
-
-
-def _check_dtype(dtype: object) -> torch.dtype:
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise TypeError(f"dtype must be a floating-point torch.dtype, got {dtype!r}")
-    return dtype
 
 
 # ---------------------------------------------------------------------------------------------
@@ -265,11 +267,11 @@ class PSFField:
         self.distortion = check_choice("distortion", distortion, DISTORTIONS)
         self.symmetry = check_choice("symmetry", symmetry, SYMMETRIES)
         self.axis, self._centred = check_axis(axis, self.image_size)
-        self.dtype = _check_dtype(dtype)
+        self.dtype = check_float_dtype("dtype", dtype)
         self.device = torch.device(device) if device is not None else None
         self.psf_kwargs = check_psf_kwargs(psf_kwargs)
         grid = None if grid is None else check_grid(grid, self.image_size)
-        kernel_size = None if kernel_size is None else check_positive_int("kernel_size", kernel_size)
+        kernel_size = None if kernel_size is None else check_kernel_size("kernel_size", kernel_size)
         if kernel_size is not None and kernel_size % 2 == 0:
             warnings.warn(f"kernel_size {kernel_size} is even: the kernel centre falls between pixels and the blurred "
                           "image shifts by half a pixel against the model; use an odd kernel_size", stacklevel=2)
@@ -305,6 +307,9 @@ class PSFField:
         if wave and kernel_size is None:  # the Airy pattern's rings reach beyond the geometric spot
             self.kernel_size = diffraction_kernel_size(self.lens, self.pixel_pitch, self.psf_kwargs.get("wavelength"),
                                                        self.kernel_size)
+        # memory, before any kernel is computed (svblur/_checks.py: MAX_KERNEL_BYTES)
+        check_kernel_bytes(math.prod(tuple(self.lens.batch_shape)) * self.grid[0] * self.grid[1], self.kernel_size,
+                           self.dtype, "grid / kernel_size, or split the lens batch")
 
         H, W = self.image_size
         gy, gx = self.grid
@@ -405,6 +410,8 @@ class PSFField:
         self._check_image(xb)
         if self._warp_is_identity:
             return x
+        if xb.numel() == 0:  # batch or channels 0: an empty result, as kornia gives
+            return x.clone()
         B, C, H, W = xb.shape
         grid, flux = self._warp_grid(xb.device, xb.dtype)
         pad = {"zero": "zeros", "reflect": "reflection", "replicate": "border", "circular": "border"}[boundary]
@@ -440,6 +447,9 @@ class PSFField:
         """
         xb, _ = to_bchw(x)
         self._check_image(xb)
+        if xb.numel() == 0:  # batch or channels 0: an empty result, as kornia gives
+            check_choice("boundary", boundary, BOUNDARIES)
+            return x.clone()
         key = repr((boundary, sorted(operator_kwargs.items())))
         op = self._operators.get(key)
         if op is None:

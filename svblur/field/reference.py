@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F_nn
 from torch import Tensor
 
-from .._checks import check_choice, check_positive_int, require_finite_float, to_bchw
+from .._checks import MAX_SUPERSAMPLE, check_choice, check_positive_int, check_ray_count, require_finite_float, to_bchw
 from ..optics.lens import Lens
 from ..optics.trace import trace_spots
 from ..psf.kernel import MODELS, psf_kernel
@@ -131,9 +131,11 @@ def traced_blur(
     lens = check_lens(lens)
     xb, restore = to_bchw(x)
     pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
-    n_radial = check_positive_int("n_radial", n_radial)
-    n_angular = check_positive_int("n_angular", n_angular)
+    n_radial = check_ray_count("n_radial", n_radial)
+    n_angular = check_ray_count("n_angular", n_angular)
     s = check_positive_int("supersample", supersample)
+    if s > MAX_SUPERSAMPLE:
+        raise ValueError(f"supersample must be an integer in [1, {MAX_SUPERSAMPLE}], got {s}")
     chunk_elements = check_positive_int("chunk_elements", chunk_elements)
     B, C, H, W = xb.shape
     (ar, ac), _ = check_axis(axis, (H, W))

@@ -11,6 +11,8 @@ from typing import Any
 from .glass import GlassRangeWarning, find_glass, glass_names, model_glass_index, refractive_index
 from .paraxial import Paraxial, ParaxialRay, Pupil
 from .prescription import MaterialStack, Prescription, Surface, SurfaceTensors
+from .seidel import SEIDEL_NAMES, Seidel, seidel, thick_lens_data, to_lens
+from .zemax import read_zemax, write_zemax
 
 __all__ = [
     "Surface",
@@ -25,11 +27,29 @@ __all__ = [
     "glass_names",
     "model_glass_index",
     "GlassRangeWarning",
+    "Seidel",
+    "SEIDEL_NAMES",
+    "seidel",
+    "to_lens",
+    "thick_lens_data",
+    "read_zemax",
+    "write_zemax",
     "trace_rays",
+    "RayTrace",
+    "RaySystem",
+    "RayFan",
+    "ray_fan",
+    "chief_ray",
+    "real_distortion",
+    "field_from_angle",
+    "field_from_object_height",
 ]
 
 # Names of modules written later in the tree (the real-ray tracer), loaded on first use.
-_LAZY: dict[str, str] = {"trace_rays": "raytrace"}
+_LAZY: dict[str, str] = {
+    n: "raytrace" for n in ("trace_rays", "RayTrace", "RaySystem", "RayFan", "ray_fan", "chief_ray",
+                            "real_distortion", "field_from_angle", "field_from_object_height")
+}
 
 
 def __getattr__(name: str) -> Any:

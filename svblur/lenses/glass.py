@@ -42,6 +42,7 @@ from .._checks import Number
 
 __all__ = [
     "Material",
+    "MaterialStack",
     "Glass",
     "GlassRangeWarning",
     "refractive_index",
@@ -68,6 +69,10 @@ LINE_Fp = 479.9914e-6
 LINE_Cp = 643.8469e-6
 
 Material = str | float | int | Tensor | tuple
+
+
+class MaterialStack(tuple):
+    """Per-lens materials of one surface in a stacked batch (built by ``Prescription.stack``)."""
 
 
 class GlassRangeWarning(UserWarning):
@@ -304,6 +309,8 @@ def material_key(material: Material) -> Any:
     """A hashable, comparable key for a material (tensors by value)."""
     if isinstance(material, Tensor):
         return ("tensor", tuple(material.shape), tuple(material.detach().reshape(-1).tolist()))
+    if isinstance(material, MaterialStack):
+        return ("stack",) + tuple(material_key(m) for m in material)
     if isinstance(material, tuple):
         return ("model",) + tuple(material_key(m) for m in material)
     if isinstance(material, str):

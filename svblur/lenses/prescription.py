@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from .._checks import Number
-from .glass import LINE_D, Material, describe_material, material_key, refractive_index
+from .glass import LINE_D, Material, MaterialStack, describe_material, material_key, refractive_index
 from .paraxial import Paraxial, image_distance_from_last, paraxial_data
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -78,10 +78,6 @@ class SurfaceTensors(NamedTuple):
     stop: int
     object_distance: Tensor
     wavelengths: Tensor
-
-
-class MaterialStack(tuple):
-    """Per-lens materials of one surface in a stacked batch (built by :meth:`Prescription.stack`)."""
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -574,9 +570,6 @@ class Prescription:
     def __hash__(self) -> int:
         return hash(self._identity())
 
-    def __len__(self) -> int:
-        return len(self.surfaces)
-
     @property
     def num_surfaces(self) -> int:
         return len(self.surfaces)
@@ -634,7 +627,7 @@ class Prescription:
             wl = t.wavelengths
             index = t.index
         else:
-            wl = torch.as_tensor(wavelengths, dtype=torch.float64).reshape(-1)
+            wl = torch.as_tensor(wavelengths, dtype=torch.float64).reshape(-1).to(t.wavelengths.device)
             index = self._index(wl)
         dev = torch.device(device) if device is not None else None
 
@@ -653,9 +646,26 @@ class Prescription:
             cv(wl),
         )
 
+    @property
+    def device(self) -> torch.device:
+        """Device of the tensors built from this prescription: that of its first tensor field (else CPU)."""
+        vals: list[Any] = [
+            self.entrance_pupil_diameter,
+            self.f_number,
+            self.object_distance,
+            self.field_angle,
+            self.field_height,
+        ]
+        for srf in self.surfaces:
+            vals += [srf.radius, srf.thickness, srf.semi_diameter, srf.conic, srf.aspheric, srf.material]
+            vals += list(srf.aspheric) if not isinstance(srf.aspheric, Tensor) else []
+            vals += list(srf.material) if isinstance(srf.material, tuple) else []
+        return next((v.device for v in vals if isinstance(v, Tensor)), torch.device("cpu"))
+
     def _index(self, wl: Tensor) -> Tensor:
         b = self.batch_shape
-        cols = [torch.ones(*b, wl.shape[0], dtype=torch.float64)]
+        wl = wl.to(self.device)
+        cols = [torch.ones(*b, wl.shape[0], dtype=torch.float64, device=wl.device)]
         for i, s in enumerate(self.surfaces):
             n = _index_of(s.material, wl, self.catalogs, i + 1)
             cols.append(n.expand(*b, wl.shape[0]) if n.shape != (*b, wl.shape[0]) else n)
@@ -667,8 +677,10 @@ class Prescription:
             return cache["base"]
         b = self.batch_shape
 
+        dev = self.device
+
         def col(vals: Iterable[Any]) -> Tensor:
-            out = [torch.as_tensor(v, dtype=torch.float64).expand(b) for v in vals]
+            out = [torch.as_tensor(v, dtype=torch.float64, device=dev).expand(b) for v in vals]
             return torch.stack(out, -1)
 
         surfs = self.surfaces
@@ -681,20 +693,20 @@ class Prescription:
                 a = s.aspheric.expand(*b, s.aspheric.shape[-1])
             else:
                 a = (
-                    torch.stack([torch.as_tensor(v, dtype=torch.float64).expand(b) for v in s.aspheric], -1)
+                    torch.stack([torch.as_tensor(v, dtype=torch.float64, device=dev).expand(b) for v in s.aspheric], -1)
                     if len(s.aspheric)
-                    else torch.zeros(*b, 0, dtype=torch.float64)
+                    else torch.zeros(*b, 0, dtype=torch.float64, device=dev)
                 )
             rows.append(torch.nn.functional.pad(a, (0, a_len - a.shape[-1])))
         aspheric = torch.stack(rows, -2)
         sd = col(math.inf if s.semi_diameter is None else s.semi_diameter for s in surfs)
-        wl = torch.tensor(self.wavelengths, dtype=torch.float64)
+        wl = torch.tensor(self.wavelengths, dtype=torch.float64, device=dev)
         index = self._index(wl)
-        od = torch.as_tensor(self.object_distance, dtype=torch.float64).expand(b)
+        od = torch.as_tensor(self.object_distance, dtype=torch.float64, device=dev).expand(b)
         last = surfs[-1].thickness
         head = [s.thickness for s in surfs[:-1]]
         if last is None:
-            t_head = col(head) if head else torch.zeros(*b, 0, dtype=torch.float64)
+            t_head = col(head) if head else torch.zeros(*b, 0, dtype=torch.float64, device=dev)
             t_last = image_distance_from_last(curvature, t_head, index[..., 0, :], od)
             thickness = torch.cat([t_head, t_last[..., None]], -1)
         else:
@@ -751,7 +763,7 @@ class Prescription:
         if wavelength is None:
             n = t.index[..., 0, :]
         else:
-            n = self._index(torch.tensor([float(wavelength)], dtype=torch.float64))[..., 0, :]
+            n = self._index(torch.tensor([float(wavelength)], dtype=torch.float64, device=self.device))[..., 0, :]
         sd_stop = self.surfaces[self.stop_index].semi_diameter
         return paraxial_data(
             t.curvature,
@@ -834,7 +846,9 @@ class Prescription:
         for srf in self.surfaces:
             asp = srf.aspheric
             if isinstance(asp, Tensor):
-                powers = torch.tensor([1.0 - (2 * j + 4) for j in range(asp.shape[-1])], dtype=torch.float64)
+                powers = torch.tensor(
+                    [1.0 - (2 * j + 4) for j in range(asp.shape[-1])], dtype=torch.float64, device=asp.device
+                )
                 new_asp: Any = asp * torch.as_tensor(s, dtype=torch.float64)[..., None] ** powers
             else:
                 new_asp = tuple(a * s ** (1 - (2 * j + 4)) for j, a in enumerate(asp))
@@ -891,6 +905,59 @@ class Prescription:
         return Prescription(**kw)
 
     # ------------------------------------------------------------------ batching
+    def __getitem__(self, index: Any) -> Prescription:
+        """Index the batch dimensions (``p[3]``, ``p[1:4]``); a batched prescription only.
+
+        Raises
+        ------
+        IndexError
+            An unbatched prescription, or a material stack indexed other than along one axis.
+        """
+        b = self.batch_shape
+        if not b:
+            raise IndexError("an unbatched prescription (batch_shape ()) cannot be indexed")
+
+        def pick(v: Any) -> Any:
+            if isinstance(v, Tensor):
+                return v.expand(b)[index] if v.shape != b else v[index]
+            return v
+
+        def pick_material(m: Any) -> Any:
+            if isinstance(m, MaterialStack):
+                if len(b) != 1:
+                    raise IndexError("a surface with per-lens catalog glasses indexes along one batch axis only")
+                got = list(m)[index] if isinstance(index, slice) else m[int(index)]
+                return MaterialStack(got) if isinstance(index, slice) else got
+            if isinstance(m, tuple):
+                return tuple(pick(x) for x in m)
+            return pick(m)
+
+        surfs = []
+        for srf in self.surfaces:
+            asp = srf.aspheric
+            if isinstance(asp, Tensor):
+                asp = asp.expand(*b, asp.shape[-1])[index] if asp.shape[:-1] != b else asp[index]
+            else:
+                asp = tuple(pick(a) for a in asp)
+            surfs.append(
+                srf.replace(
+                    radius=pick(srf.radius),
+                    thickness=pick(srf.thickness),
+                    semi_diameter=pick(srf.semi_diameter),
+                    conic=pick(srf.conic),
+                    aspheric=asp,
+                    material=pick_material(srf.material),
+                )
+            )
+        return self.replace(
+            surfaces=tuple(surfs),
+            entrance_pupil_diameter=pick(self.entrance_pupil_diameter),
+            f_number=pick(self.f_number),
+            object_distance=pick(self.object_distance),
+            field_angle=pick(self.field_angle),
+            field_height=pick(self.field_height),
+        )
+
     @staticmethod
     def stack(prescriptions: Sequence[Prescription]) -> Prescription:
         """Stack single prescriptions with the same surface count and stop into a batch [B].
@@ -937,7 +1004,8 @@ class Prescription:
         def st(vals: list[Any]) -> Any:
             if all(v is None for v in vals):
                 return None
-            return torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in vals])
+            dev = next((v.device for v in vals if isinstance(v, Tensor)), None)
+            return torch.stack([torch.as_tensor(v, dtype=torch.float64, device=dev) for v in vals])
 
         surfs = []
         for i in range(len(first.surfaces)):

@@ -25,7 +25,8 @@ Conventions
   each ray still stands for the light of its patch of a uniformly filled entrance pupil. Up to
   ``FAST_AIM_MIN_RAYS`` pupil rays each ray is aimed by its own Newton iteration; for denser
   pupils (PSF kernels) a control set is aimed that way and the rest through the fitted
-  stop → entrance-pupil map, refined by Newton steps to 1e-9·r_stop.
+  stop → entrance-pupil map, refined by Newton steps; every real-aimed ray is checked at the stop
+  in the final trace and dropped (reason 4) if it is more than 1e-8·r_stop off its target.
 * Rays that miss a surface, meet it beyond a conic's rim, are clipped by a semi-diameter
   (vignetting), are totally internally reflected, or cannot be aimed are dropped: ``valid`` is
   False, their weight is 0, their coordinates are finite placeholders, and ``reason`` says why.
@@ -62,6 +63,7 @@ __all__ = [
     "field_from_angle",
     "field_from_object_height",
     "pupil_grid",
+    "chief_ray_table",
 ]
 
 #: Codes in :attr:`RayTrace.reason`: why a ray was dropped (0 = it arrived).
@@ -87,7 +89,7 @@ class RaySystem(NamedTuple):
     aspheric: Tensor
     thickness: Tensor
     semi_diameter: Tensor
-    index: Tensor
+    index: Tensor  # type: ignore[assignment]  # shadows tuple.index; the name the team uses
     primary_index: Tensor
     stop: int
     object_distance: Tensor
@@ -144,7 +146,8 @@ class RaySystem(NamedTuple):
         k = torch.zeros_like(c) if conic is None else torch.as_tensor(conic, dtype=torch.float64)
         a = torch.zeros(c.shape + (0,), dtype=torch.float64) if aspheric is None else torch.as_tensor(
             aspheric, dtype=torch.float64)
-        sd = torch.full_like(c, math.inf) if semi_diameter is None else torch.as_tensor(semi_diameter, dtype=torch.float64)
+        sd = (torch.full_like(c, math.inf) if semi_diameter is None
+              else torch.as_tensor(semi_diameter, dtype=torch.float64))
         lam = torch.full((w,), 0.5875618e-3, dtype=torch.float64) if wavelengths is None else torch.as_tensor(
             wavelengths, dtype=torch.float64)
         ww = torch.full((w,), 1.0 / w, dtype=torch.float64) if wavelength_weights is None else torch.as_tensor(
@@ -259,9 +262,14 @@ def trace_through(
     vz = system.vertex_z
     asph = system.aspheric
     pad = (1,) * (nd - 1)
+    # surfaces without aspheric terms take the closed-form path (no polynomial work)
+    n_s = asph.shape[-2]
+    has_asph = ((asph != 0).reshape(-1, n_s, asph.shape[-1]).any(0).any(-1).tolist() if asph.shape[-1]
+                else [False] * n_s)
+    no_asph = asph.new_zeros((1,) * nd + (0,))
     for i in range(first, last):
         c, k = _s(system.curvature, i, nd), _s(system.conic, i, nd)
-        a = asph[..., i, :].reshape(asph.shape[:-2] + (1,) * nd + asph.shape[-1:])
+        a = asph[..., i, :].reshape(asph.shape[:-2] + (1,) * nd + asph.shape[-1:]) if has_asph[i] else no_asph
         z0 = _s(vz, i, nd)
         n1 = index[..., i].reshape(index.shape[:-1] + pad)
         n2 = index[..., i + 1].reshape(index.shape[:-1] + pad)
@@ -340,13 +348,17 @@ def _launch(
 
 def _aim_real(
     tx: Tensor, ty: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor,
-    nd: int, iters: int = 12,
+    nd: int, iters: int = 12, exact_jacobian: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Entrance-pupil crossings (ax, ay) whose rays meet the stop surface at the targets (tx, ty).
 
-    Newton's method with a forward-difference Jacobian (no autograd), from the paraxial aim; then
-    one Newton step with autograd and the Jacobian held fixed, which gives the implicit-function
-    gradient of the converged aim. Returns (ax, ay, ok, |det ∂a/∂t|).
+    ``exact_jacobian=False`` (weights not needed, no autograd) keeps the last forward-difference
+    Jacobian instead of re-evaluating it by central differences at the solution.
+
+    Newton's method from the paraxial aim (no autograd), with a forward-difference Jacobian at the
+    start and Broyden's rank-1 updates after it; then one Newton step with autograd and the
+    (central-difference) Jacobian held fixed, which gives the implicit-function gradient of the
+    converged aim. Returns (ax, ay, ok, |det ∂a/∂t|).
     """
     s = system.stop
     R = par.entrance_pupil_radius.reshape(par.entrance_pupil_radius.shape + (1,) * nd)
@@ -360,23 +372,44 @@ def _aim_real(
         rs = par.stop_radius.reshape(par.stop_radius.shape + (1,) * nd).detach().abs()
         ax = tx.detach() * (R / rs).detach() + 0 * ox.detach()
         ay = ty.detach() * (R / rs).detach() + 0 * oy.detach()
-        for _ in range(iters):
-            sx, sy, ok0 = stop_hit(ax, ay)
-            sx1, sy1, ok1 = stop_hit(ax + h, ay)
-            sx2, sy2, ok2 = stop_hit(ax, ay + h)
-            j11, j21 = (sx1 - sx) / h, (sy1 - sy) / h
-            j12, j22 = (sx2 - sx) / h, (sy2 - sy) / h
-            det = j11 * j22 - j12 * j21
-            good = ok0 & ok1 & ok2 & (det.abs() > 1e-12)
-            det_s = torch.where(good, det, torch.ones_like(det))
-            rx, ry = sx - tx.detach(), sy - ty.detach()
-            dax = torch.where(good, (j22 * rx - j12 * ry) / det_s, torch.zeros_like(rx))
-            day = torch.where(good, (-j21 * rx + j11 * ry) / det_s, torch.zeros_like(ry))
-            ax, ay = ax - dax, ay - day
-            if bool((torch.maximum(dax.abs(), day.abs()) < 1e-14 * R).all()):
-                break
+        tx0, ty0 = tx.detach(), ty.detach()
+        # Newton with a forward-difference Jacobian at the start, then Broyden's rank-1 updates
+        # (one partial trace per iteration instead of three)
         sx, sy, ok0 = stop_hit(ax, ay)
-        err = torch.maximum((sx - tx).abs(), (sy - ty).abs())
+        sx1, sy1, ok1 = stop_hit(ax + h, ay)
+        sx2, sy2, ok2 = stop_hit(ax, ay + h)
+        j11, j21 = (sx1 - sx) / h, (sy1 - sy) / h
+        j12, j22 = (sx2 - sx) / h, (sy2 - sy) / h
+        alive = ok0 & ok1 & ok2
+        rx, ry = sx - tx0, sy - ty0
+        for _ in range(iters):
+            det = j11 * j22 - j12 * j21
+            good = alive & ok0 & (det.abs() > 1e-12)
+            det_s = torch.where(good, det, torch.ones_like(det))
+            dax = torch.where(good, -(j22 * rx - j12 * ry) / det_s, torch.zeros_like(rx))
+            day = torch.where(good, -(-j21 * rx + j11 * ry) / det_s, torch.zeros_like(ry))
+            ax, ay = ax + dax, ay + day
+            sx, sy, ok0 = stop_hit(ax, ay)
+            nrx, nry = sx - tx0, sy - ty0
+            # J ← J + ((Δr − J Δa) Δaᵀ) / (Δaᵀ Δa)
+            den = dax * dax + day * day
+            upd = good & (den > (1e-9 * R) ** 2)  # tiny steps carry only rounding: keep J
+            den_s = torch.where(upd, den, torch.ones_like(den))
+            ex = torch.where(upd, (nrx - rx) - (j11 * dax + j12 * day), torch.zeros_like(rx)) / den_s
+            ey = torch.where(upd, (nry - ry) - (j21 * dax + j22 * day), torch.zeros_like(ry)) / den_s
+            j11, j12, j21, j22 = j11 + ex * dax, j12 + ex * day, j21 + ey * dax, j22 + ey * day
+            rx, ry = nrx, nry
+            if bool((torch.maximum(dax.abs(), day.abs()) < 1e-14 * R).all()) or bool(
+                    (torch.maximum(rx.abs(), ry.abs())[ok0 & alive] < 1e-13 * rs.expand_as(rx)[ok0 & alive]).all()):
+                break
+        det = j11 * j22 - j12 * j21
+        good = alive & ok0 & (det.abs() > 1e-12)
+        det_s = torch.where(good, det, torch.ones_like(det))
+        err = torch.maximum(rx.abs(), ry.abs())
+    if not exact_jacobian and not torch.is_grad_enabled():
+        conv = ok0 & good & (err < 1e-8 * rs.clamp_min(1e-6))
+        return ax, ay, conv, torch.where(conv, 1.0 / det_s.abs(), torch.zeros_like(det_s))
+    with torch.no_grad():
         # the Jacobian at the solution by central differences (its determinant weights the ray)
         hc = 1e-4 * h / 1e-7
         xp, yp, okp = stop_hit(ax + hc, ay)
@@ -423,7 +456,7 @@ def _aim_real_mapped(
     """Real aiming for a dense pupil: Newton-aim a control set (chief + 4 rings × 12), fit the map
     stop → entrance pupil by a degree-5 polynomial per field point and wavelength, evaluate it at all
     pupil points and refine with Newton steps that use the fitted map's Jacobian (one partial trace
-    each) until the stop residual is below 1e-9·r_stop. Weights |det ∂a/∂t| from the fitted map
+    each) until the stop residual is below 1e-8·r_stop. Weights |det ∂a/∂t| from the fitted map
     (relative accuracy ~ the fit's, 1e-6 on smooth pupils). Returns None if a control ray fails
     (the caller then aims every ray exactly)."""
     s = system.stop
@@ -433,7 +466,8 @@ def _aim_real_mapped(
     cu = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.cos(ang)).reshape(-1)))
     cv = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.sin(ang)).reshape(-1)))
     with torch.no_grad():
-        cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd)
+        cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd,
+                                     exact_jacobian=False)
         if not bool(cok.all()):
             return None
         V, _, _ = _monomials(cu, cv, _MAP_DEGREE)
@@ -459,12 +493,16 @@ def _aim_real_mapped(
         return ax - dax, ay - day, ok, torch.maximum(rx.abs(), ry.abs())
 
     with torch.no_grad():
-        for _ in range(6):
-            ax, ay, ok, err = step(ax, ay)
-            if bool((err[ok] < 1e-10).all()):
+        # two corrections, then the caller's full trace measures the residual at the stop
+        # (trace_rays drops rays left above 1e-8·r_stop); more while the first leaves it large
+        for it in range(6):
+            ax_new, ay_new, ok, err = step(ax, ay)  # err: the residual at (ax, ay), before the step
+            if bool((err[ok] < 1e-8).all()):
                 break
-        _, _, ok, err = step(ax, ay)
-        conv = ok & good & (err < 1e-9)
+            ax, ay = ax_new, ay_new
+            if it >= 1 and bool((err[ok] < 1e-5).all()):
+                break  # the second correction of a residual below 1e-5 lands far below 1e-8
+        conv = ok & good
     if torch.is_grad_enabled():
         # one step with autograd (Jacobian from the fit, held fixed): the implicit-function gradient
         # to the fit's accuracy; exact gradients need the per-ray path (fewer rays, or the plain trace)
@@ -577,10 +615,12 @@ def ray_system(lens: object, wavelengths: object | None = None) -> RaySystem:
         if lam is None:
             lam, ww = (p.wavelength,), None
     else:
-        lam = as_float64("wavelengths", wavelengths).reshape(-1).tolist()
+        wl = wavelengths if isinstance(wavelengths, Tensor) else torch.as_tensor(wavelengths, dtype=torch.float64)
+        lam = as_float64("wavelengths", wl).reshape(-1).tolist()
         ww = None
     lam_t = torch.as_tensor(tuple(float(v) for v in lam), dtype=torch.float64)
-    ww_t = torch.full_like(lam_t, 1.0) if ww is None else torch.as_tensor(tuple(float(v) for v in ww), dtype=torch.float64)
+    ww_t = (torch.full_like(lam_t, 1.0) if ww is None
+            else torch.as_tensor(tuple(float(v) for v in ww), dtype=torch.float64))
     st = p.tensors(lam_t)
     prim = p.tensors(torch.as_tensor((float(p.wavelength),), dtype=torch.float64))
     epr = _entrance_pupil_radius(p, prim)
@@ -598,20 +638,23 @@ def _entrance_pupil_radius(p: Any, prim: Any) -> Tensor:
 
 
 def field_from_angle(lens: object, angle_deg: object, azimuth_deg: object = 90.0) -> tuple[Tensor, Tensor]:
-    """Ideal image point ``(x, y)`` (mm) of an object at infinity at field angle θ (degrees):
-    ``g·tan θ·(cos φ, sin φ)`` with g the paraxial image height per unit slope (efl in air) and φ the
-    azimuth (default 90°: along +y).
+    """Ideal image point ``(x, y)`` (mm) of the object point seen at field angle θ (degrees) from the
+    entrance pupil, at azimuth φ (default 90°: along +y).
 
-    Raises ValueError for a finite object distance or |θ| ≥ 90°."""
+    Object at infinity: ``g·tan θ·(cos φ, sin φ)`` with g the paraxial image height per unit slope
+    (efl in air). Finite object: the object point at height −(d + z_ep)·tan θ (its chief ray has
+    slope tan θ), times the paraxial magnification. Raises ValueError for |θ| ≥ 90°."""
     sysm = ray_system(lens)
     par = system_paraxial(sysm)
-    if not bool(par.infinite.all()):
-        raise ValueError("field_from_angle needs an object at infinity; use field_from_object_height")
     th = as_float64("angle_deg", angle_deg)
     if bool((th.abs() >= 90).any()):
         raise ValueError(f"angle_deg must lie in (-90, 90), got {th}")
     ph = torch.deg2rad(as_float64("azimuth_deg", azimuth_deg))
-    h = par.image_height_factor * torch.tan(torch.deg2rad(th))
+    d = torch.where(par.infinite, torch.ones_like(sysm.object_distance), sysm.object_distance)
+    # the chief ray's object-space slope is tan θ in both cases: a finite object point sits at height
+    # −(d + z_ep)·tan θ, so a positive angle gives a positive ideal image height either way
+    lever = torch.where(par.infinite, torch.ones_like(d), -(d + par.entrance_pupil_z))
+    h = par.image_height_factor * lever * torch.tan(torch.deg2rad(th))
     return h * torch.cos(ph), h * torch.sin(ph)
 
 
@@ -730,13 +773,20 @@ def trace_rays(
         if PX.numel() > FAST_AIM_MIN_RAYS:
             mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd)
         if mapped is None:
-            mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd)
+            # one pupil ray: its weight normalises to 1 whatever the Jacobian
+            mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 2)
         ax, ay, aim_ok, jac = mapped
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     shape = batch + (system.wavelengths.numel(), PX.numel())
     rays = _Rays(*(t.expand(shape) for t in rays))
     rays = rays._replace(reason=torch.where(aim_ok.expand(shape), rays.reason, torch.full_like(rays.reason, 4)))
-    rays = trace_through(rays, system, index, 0, system.n_surfaces, clip=clip, nd=nd)
+    rays = trace_through(rays, system, index, 0, system.stop + 1, clip=clip, nd=nd)
+    if ray_aiming == "real":  # the aim, checked where it counts: rays off their stop target are dropped
+        rs = v(par.stop_radius.abs())
+        miss = torch.maximum((rays.x - rs * PX).abs(), (rays.y - rs * PY).abs()) > 1e-8 * rs
+        rays = rays._replace(reason=torch.where((rays.reason == 0) & miss, torch.full_like(rays.reason, 4),
+                                                rays.reason))
+    rays = trace_through(rays, system, index, system.stop + 1, system.n_surfaces, clip=clip, nd=nd)
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
     rays = _to_plane(rays, v(system.image_z), n_img)
     return _assemble(rays, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
@@ -789,6 +839,78 @@ def _assemble(
         (sigma * torch.sqrt(R2))[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
+
+
+def _trace_backward(rays: _Rays, system: RaySystem, index: Tensor, last: int, nd: int) -> _Rays:
+    """Trace rays travelling toward −z (global frame) back through surfaces ``last, last−1, …, 0``,
+    refracting from the medium after each surface into the one before it."""
+    x, y, z, L, M, N, opl, reason = rays
+    vz = system.vertex_z
+    asph = system.aspheric
+    pad = (1,) * (nd - 1)
+    for i in range(last, -1, -1):
+        c, k = _s(system.curvature, i, nd), _s(system.conic, i, nd)
+        a = asph[..., i, :].reshape(asph.shape[:-2] + (1,) * nd + asph.shape[-1:])
+        z0 = _s(vz, i, nd)
+        n_after = index[..., i + 1].reshape(index.shape[:-1] + pad)
+        n_before = index[..., i].reshape(index.shape[:-1] + pad)
+        hit = intersect(x, y, z - z0, L, M, N, c, k, a)
+        slope, _ = sag_slope(hit.x * hit.x + hit.y * hit.y, c, k, a)
+        nx, ny, nz = surface_normal(hit.x, hit.y, slope)
+        L2, M2, N2, ok_r = refract(L, M, N, nx, ny, nz, n_after, n_before)
+        ok = hit.ok & ok_r
+        reason = torch.where((reason == 0) & ~ok, torch.ones_like(reason), reason)
+        alive = reason == 0
+        zero, one = torch.zeros_like(x), torch.ones_like(x)
+        x, y = torch.where(alive, hit.x, zero), torch.where(alive, hit.y, zero)
+        z = torch.where(alive, hit.z + z0, z0 + zero)
+        L, M, N = torch.where(alive, L2, zero), torch.where(alive, M2, zero), torch.where(alive, N2, -one)
+    return _Rays(x, y, z, L, M, N, opl, reason)
+
+
+def chief_ray_table(lens: object, max_sensor_height: float, n: int = 129) -> tuple[Tensor, Tensor, Tensor]:
+    """Real chief rays through the centre of the stop, without aiming: ``(s, q, ok)`` ``[n]``.
+
+    Rays leave the stop's vertex toward the image at slopes 0 … 1.3× the paraxial slope of the
+    chief ray of sensor height ``max_sensor_height`` (primary wavelength, +y); each is traced
+    forward to the sensor (its real height q) and backward to object space, where its direction
+    (object at infinity) or object-plane height (finite object) names its field point, converted
+    to the paraxial sensor point s (mm) as :func:`trace_rays` names fields with
+    ``plane="sensor"``. Two passes instead of a Newton iteration per ray: what the real-ray field
+    uses for its distortion map. ``ok`` is False for rays lost either way. Scalar lens only.
+    """
+    sysm = ray_system(lens)
+    prim = sysm.primary_index[..., None, :]
+    par = system_paraxial(sysm)
+    if len(sysm.batch_shape) != 0:
+        raise ValueError("chief_ray_table needs an unbatched lens")
+    st = sysm.stop
+    c, t, nn = sysm.curvature, sysm.thickness, sysm.primary_index
+    # paraxial chief ray of unit field (slope or height), as in system_paraxial
+    d = torch.where(par.infinite, torch.ones_like(sysm.object_distance), sysm.object_distance)
+    u_c = torch.where(par.infinite, torch.ones_like(d), -1.0 / (par.entrance_pupil_z + d))
+    y0 = -u_c * par.entrance_pupil_z
+    _, nu_s = _ynu(y0, nn[..., 0] * u_c, c[..., : st + 1], t[..., : st + 1], nn[..., : st + 2])
+    u_stop = nu_s / nn[..., st + 1]  # slope after the stop surface per unit field
+    ratio = (sysm.image_z - par.exit_pupil_z) / (par.gaussian_image_z - par.exit_pupil_z)
+    per_height = u_stop / (ratio * par.image_height_factor)  # stop slope per mm of paraxial sensor height
+    slopes = torch.linspace(0.0, 1.3, n, dtype=torch.float64) * per_height * float(max_sensor_height)
+    norm = torch.rsqrt(1.0 + slopes * slopes)
+    zs = sysm.vertex_z[..., st]
+    zero = torch.zeros_like(slopes)
+    r8 = torch.zeros(n, dtype=torch.int8)
+    fwd = _Rays(zero, zero, zs + zero, zero, slopes * norm, norm, zero, r8)
+    fwd = trace_through(fwd, sysm, prim, st + 1, sysm.n_surfaces, clip=False, nd=1)
+    fwd = _to_plane(fwd, sysm.image_z, nn[..., -1])
+    # backward: undo the stop surface's refraction, then the front group
+    bwd = _Rays(zero, zero, zs + zero, zero, -slopes * norm, -norm, zero, r8)
+    bwd = _trace_backward(bwd, sysm, prim, st, nd=1)
+    Lo, Mo, No = -bwd.L, -bwd.M, -bwd.N  # object-space direction of travel
+    ok = (fwd.reason == 0) & (bwd.reason == 0) & (No > 1e-12)
+    Ns = torch.where(ok, No, torch.ones_like(No))
+    field = torch.where(par.infinite, Mo / Ns, bwd.y + Mo / Ns * (-d - bwd.z))  # slope, or object height
+    s = ratio * par.image_height_factor * field
+    return torch.where(ok, s, zero), torch.where(ok, fwd.y, zero), ok
 
 
 class RayFan(NamedTuple):

@@ -179,7 +179,9 @@ def _chromatic_pair(p: Prescription, chromatic_wavelengths: tuple[float, float] 
         return (min(a, b), max(a, b))
     if len(set(p.wavelengths)) >= 2:
         return (min(p.wavelengths), max(p.wavelengths))
-    return (LINE_F, LINE_C)
+    if 0.38e-3 <= p.wavelength <= 0.78e-3:
+        return (LINE_F, LINE_C)
+    return (0.95 * p.wavelength, 1.05 * p.wavelength)  # outside the visible: ±5 % about the primary
 
 
 def seidel(
@@ -201,7 +203,8 @@ def seidel(
         prescription's maximum field.
     chromatic_wavelengths : (float, float), optional
         The two wavelengths of δn; default the shortest and longest of the prescription's
-        wavelengths, or the F and C lines when it has one.
+        wavelengths; with one wavelength, the F and C lines when it is visible (380–780 nm),
+        else 0.95 and 1.05 times it.
 
     Returns
     -------

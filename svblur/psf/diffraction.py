@@ -27,9 +27,10 @@ diffraction PSF tends to the ``rays`` PSF as λ → 0, with the same orientation
 
 Sampling (decided from the physics, reported in :class:`DiffractionInfo`):
 
-* the transform lands directly on s×s sub-samples of every pixel (a matrix DFT, two matrix
-  products, :mod:`._czt`), averaged per pixel: s = ⌈2/Q⌉, Q = λN/p, so the sub-sample step is at
-  most λN/2, the Nyquist step of the intensity (band limit 1/(λN));
+* the transform lands directly on s×s Gauss–Legendre sub-samples of every pixel (a matrix DFT,
+  two matrix products, :mod:`._czt`), integrated per pixel: s = ⌈2/Q⌉ + 2, Q = λN/p; the
+  intensity is band-limited to 1/(λN), so the rule converges exponentially (measured: the
+  pixel-integrated Airy pattern to ≤ 2e-4 of its peak at Q = 0.5–4);
 * the pupil grid has n cells across the diameter with n ≥ 8|g|·r (g = s p/λ, r the farthest
   geometric ray from the kernel centre in pixels), which keeps the OPD change per sample below
   λ/4, and n ≥ 2|g|·(w/2 + max(w, r + 4Q)) for a window of w pixels, which puts the periodic
@@ -39,16 +40,22 @@ Sampling (decided from the physics, reported in :class:`DiffractionInfo`):
   sinc²(π g o δu));
 * the evaluated window is the kernel, or a smaller centred one when the PSF (geometric reach +
   20 λN, which holds 99 % of an Airy pattern's energy) is much smaller than the kernel;
-* energy is normalised by Parseval (the pupil's total power), so ``energy_outside`` is the true
-  fraction of the PSF that falls outside the kernel; kernels are then normalised to sum 1 like
-  every other svblur kernel.
+* energy is normalised by Parseval (the pupil's total power Σ weight·amplitude²), so
+  ``energy_outside`` is the true fraction of the PSF that falls outside the kernel; kernels are
+  then normalised to sum 1 like every other svblur kernel.
+
+The cheap alternatives: :func:`airy_kernel` (diffraction-limited only, ``model=
+"diffraction_limited"``) and :func:`rays_airy_kernel` (geometric ⊛ diffraction-limited,
+``model="rays_airy"``); :func:`diffraction_criterion` / :func:`choose_model` decide when the wave
+model is needed (``PSFField(model="auto")``). Prescriptions: :mod:`svblur.psf.real_pupil`.
 """
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Literal, NamedTuple, overload
 
 import torch
 from torch import Tensor
@@ -67,11 +74,13 @@ from ..optics.moments import psf_moments
 from ..optics.trace import pupil_quadrature, ray_map
 from ._czt import dft_matrix, matrix_dft, pupil_coordinates, subpixel_offsets
 from .rays import ray_kernels
+from .spectrum import SpectralResponse, rgb_response
 
 __all__ = [
     "AIRY_PIXEL_RATIO",
     "AIRY_SPOT_RATIO",
     "WAVE_MODELS",
+    "channel_diffraction_kernels",
     "AUTO_GEOMETRIC_MODEL",
     "ModelChoice",
     "choose_model",
@@ -111,9 +120,12 @@ _CHUNK_BYTES = 256 << 20
 
 #: ``diffraction_criterion`` thresholds: diffraction is simulated where the Airy radius 1.22 λN is
 #: at least this fraction of the geometric RMS spot radius ...
-AIRY_SPOT_RATIO = 0.5
-#: ... and at least this fraction of the pixel pitch (measured in docs/diffraction.md).
-AIRY_PIXEL_RATIO = 0.5
+AIRY_SPOT_RATIO = 0.05
+#: ... and at least this fraction of the pixel pitch. Measured (``scripts/accuracy_vs_time.py``,
+#: docs/diffraction.md): above both, the geometric kernel misses the monochromatic wave kernel by
+#: 10-35 % (relative L2); below the spot ratio (> 16 waves of defocus) or the pixel ratio (pixel
+#: ≥ 4 λN) it comes within about 5-15 %.
+AIRY_PIXEL_RATIO = 0.3
 
 
 class DiffractionSamplingWarning(UserWarning):
@@ -159,6 +171,8 @@ class DiffractionInfo:
     energy_outside: Tensor      # [...] fraction of the PSF energy outside the kernel
     aliased: Tensor             # [...] bool: a sampling rule was not met
     notes: list[str] = field(default_factory=list)
+    #: fraction of the (spectrally weighted) light the lens drops: vignetting, TIR (0 for a Lens)
+    lost: Tensor = field(default_factory=lambda: torch.zeros((), dtype=torch.float64))
 
     def explain(self) -> str:
         """A readable summary: Q, pupil samples, largest OPD step, energy outside, warnings."""
@@ -265,21 +279,27 @@ def lens_wavefront(
         cx = check_finite("center[0]", as_float64("center[0]", center[0], device=dev))
         cy = check_finite("center[1]", as_float64("center[1]", center[1], device=dev))
     nd = torch.broadcast_shapes(ux.shape, uy.shape)
-    tail = (None,) * len(nd)
-
-    def e(t: Tensor) -> Tensor:
-        return t[(...,) + tail]
-
-    f = {k: e(v) for k, v in lens.fields().items()}
-    R, M, Z2 = f["aperture_radius"], f["pupil_magnification"], f["z2"]
-    tx, ty = e(thx), e(thy)
+    ux, uy = ux.to(torch.float64).expand(nd), uy.to(torch.float64).expand(nd)
+    # W = Σ_k c_k(field) b_k(u): nine pupil monomials, so the batch costs one matrix product
     uu = ux * ux + uy * uy
-    ut = ux * tx + uy * ty
-    tt = tx * tx + ty * ty
-    w = (-f["B"] * R**4 * uu * uu / 4 + f["F"] * R**3 * uu * ut - f["C"] * R**2 * ut * ut
-         - f["D"] * R**2 * tt * uu / 2 + f["E"] * R * tt * ut)
-    w = w + (M * R) ** 2 * uu / 2 * (1.0 / f["z1"] - 1.0 / Z2)
-    return w + M * R * (ux * e(cx - parx) + uy * e(cy - pary)) / Z2
+    basis = torch.stack((uu * uu, uu, uu * ux, uu * uy, ux * ux, ux * uy, uy * uy, ux, uy), -1)  # nd + (9,)
+    f = lens.fields()
+    R, M, Z2 = f["aperture_radius"], f["pupil_magnification"], f["z2"]
+    tt = thx * thx + thy * thy
+    R2, R3 = R * R, R * R * R
+    tilt = M * R / Z2
+    dcx, dcy = cx - parx, cy - pary
+    coef = [
+        -f["B"] * R2 * R2 / 4,                                                  # |u|⁴
+        -f["D"] * R2 * tt / 2 + (M * R) ** 2 / 2 * (1.0 / f["z1"] - 1.0 / Z2),  # |u|²: W220 and W020
+        f["F"] * R3 * thx, f["F"] * R3 * thy,                                   # |u|²(u·θ): W131
+        -f["C"] * R2 * thx * thx, -2 * f["C"] * R2 * thx * thy, -f["C"] * R2 * thy * thy,  # (u·θ)²: W222
+        f["E"] * R * tt * thx + tilt * dcx, f["E"] * R * tt * thy + tilt * dcy,  # u: W311 and the tilt
+    ]
+    shape = torch.broadcast_shapes(*(c.shape for c in coef))
+    c = torch.stack([t.expand(shape) for t in coef], -1)  # shape + (9,)
+    flat = basis.reshape(-1, 9)
+    return (c.reshape(-1, 9) @ flat.T).reshape(shape + nd)
 
 
 def lens_pupil(
@@ -311,7 +331,7 @@ def lens_pupil(
     cover = _disk_amplitude(u).expand(batch + (n, n))
     scale = (lens.pupil_magnification * lens.aperture_radius / lens.z2).expand(batch)
     reach = _ray_reach(lens, xt, yt, plane, cx, cy, batch)
-    return Pupil(cover, torch.ones_like(cover), w, u, scale, reach)
+    return Pupil(cover, torch.ones((), dtype=torch.float64, device=dev).expand(cover.shape), w, u, scale, reach)
 
 
 def _ray_reach(lens: Lens, xt: Tensor, yt: Tensor, plane: str, cx: Tensor, cy: Tensor, batch: torch.Size) -> Tensor:
@@ -381,10 +401,17 @@ def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None,
 def _opd_step(amplitude: Tensor, opd: Tensor) -> Tensor:
     """Largest |ΔW| (mm) between horizontally or vertically neighbouring samples inside the pupil."""
     with torch.no_grad():
+        if amplitude.ndim > 2 and all(st == 0 for st in amplitude.stride()[:-2]):
+            amplitude = amplitude[(0,) * (amplitude.ndim - 2)]  # one mask for the whole batch
         inside = amplitude > 0
-        dx = (opd[..., :, 1:] - opd[..., :, :-1]).abs() * (inside[..., :, 1:] & inside[..., :, :-1])
-        dy = (opd[..., 1:, :] - opd[..., :-1, :]).abs() * (inside[..., 1:, :] & inside[..., :-1, :])
+        dx = (opd[..., :, 1:] - opd[..., :, :-1]).abs().masked_fill(~(inside[..., :, 1:] & inside[..., :, :-1]), 0.0)
+        dy = (opd[..., 1:, :] - opd[..., :-1, :]).abs().masked_fill(~(inside[..., 1:, :] & inside[..., :-1, :]), 0.0)
         return torch.maximum(dx.flatten(-2).amax(-1), dy.flatten(-2).amax(-1))
+
+
+def _is_clear(amplitude: Tensor) -> bool:
+    """A clear pupil (an expanded scalar 1): the cell weights alone say where the pupil is."""
+    return amplitude.numel() > 0 and all(st == 0 for st in amplitude.stride()) and bool(amplitude.reshape(-1)[0] == 1)
 
 
 def pupil_kernel(
@@ -399,7 +426,7 @@ def pupil_kernel(
     supersample: int | None = None,
     max_pupil_samples: int = MAX_PUPIL_SAMPLES,
     max_supersample: int = MAX_DIFFRACTION_SUPERSAMPLE,
-    resample: object | None = None,
+    resample: Callable[[int], Pupil] | None = None,
     model: str = "diffraction",
 ) -> tuple[Tensor, DiffractionInfo]:
     """Pixel-integrated, spectrally weighted PSF kernels of sampled pupils (the engine).
@@ -423,9 +450,15 @@ def pupil_kernel(
     -----
     Per wavelength, with g = s p/λ (cycles per pixel per unit u), δu = 2/n and sub-sample
     offsets o (px), ``U = A P Aᵀ`` with ``A[a, i] = exp(−2πi g u_i o_a)``,
-    ``P = A(u) exp(−2πi W(u)/λ)``; the pixel value is the mean of |U|² over its s×s sub-samples
-    and, by Parseval over one period L = 1/(|g| δu) px, the fraction of the PSF energy in the
-    pixel is ``mean|U|² / (L² Σ|P|²)``. Kernels are Σ_λ weight·fraction, then normalised.
+    ``P = weight·amplitude·exp(−2πi W(u)/λ)``; the pixel value is the Gauss–Legendre mean of |U|²
+    over its s×s sub-samples and, by Parseval over one period L = 1/(|g| δu) px, the fraction of
+    the PSF energy in the pixel is ``mean|U|² / (L² Σ weight·amplitude²)``. Kernels are
+    Σ_λ weight_λ·fraction_λ, then normalised to sum 1 (``energy_outside`` keeps the difference).
+
+    Raises
+    ------
+    ValueError
+        The pupil's grid does not match the plan and no ``resample`` is given.
     """
     batch = pupil.scale.shape
     dev = pupil.scale.device
@@ -439,7 +472,7 @@ def pupil_kernel(
     if pupil.u.numel() != plan.n:
         if resample is None:
             raise ValueError(f"pupil has {pupil.u.numel()} samples but the sampling plan needs {plan.n}")
-        pupil = resample(plan.n)  # type: ignore[operator]
+        pupil = resample(plan.n)
     n, s, w = plan.n, plan.s, plan.window
     cdtype = torch.complex64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else torch.complex128
     rdtype = torch.float32 if cdtype == torch.complex64 else torch.float64
@@ -478,7 +511,8 @@ def pupil_kernel(
         pad = (size - w) // 2
         kern = torch.nn.functional.pad(kern, (pad, pad, pad, pad))
     kern = kern.reshape(batch + (size, size))
-    opd_step = _opd_step(pupil.weight * pupil.amplitude, pupil.opd)[..., None] / lam.detach()
+    opd_step = _opd_step(pupil.weight if _is_clear(pupil.amplitude) else pupil.weight * pupil.amplitude,
+                         pupil.opd)[..., None] / lam.detach()
     aliased = plan.aliased.reshape(batch + (nl,)).any(-1) | (opd_step > 0.25).any(-1)
     info = DiffractionInfo(
         model=model,
@@ -560,6 +594,48 @@ def _out_dtype(x: object, dtype: torch.dtype | None) -> torch.dtype:
     if isinstance(x, Tensor) and x.is_floating_point():
         return x.dtype
     return torch.get_default_dtype()
+
+
+@overload
+def diffraction_kernel(
+    lens: Lens,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    pixel_pitch: Number | Tensor,
+    size: int,
+    *,
+    wavelength: Number | Tensor = 550e-6,
+    wavelength_weights: Number | Tensor | None = None,
+    center: tuple[Number | Tensor, Number | Tensor] | None = None,
+    plane: str = "focused",
+    pupil_samples: int | None = None,
+    supersample: int | None = None,
+    max_pupil_samples: int = MAX_PUPIL_SAMPLES,
+    max_supersample: int = MAX_DIFFRACTION_SUPERSAMPLE,
+    dtype: torch.dtype | None = None,
+    return_info: Literal[False] = False,
+) -> Tensor: ...
+
+
+@overload
+def diffraction_kernel(
+    lens: Lens,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    pixel_pitch: Number | Tensor,
+    size: int,
+    *,
+    wavelength: Number | Tensor = 550e-6,
+    wavelength_weights: Number | Tensor | None = None,
+    center: tuple[Number | Tensor, Number | Tensor] | None = None,
+    plane: str = "focused",
+    pupil_samples: int | None = None,
+    supersample: int | None = None,
+    max_pupil_samples: int = MAX_PUPIL_SAMPLES,
+    max_supersample: int = MAX_DIFFRACTION_SUPERSAMPLE,
+    dtype: torch.dtype | None = None,
+    return_info: Literal[True],
+) -> tuple[Tensor, DiffractionInfo]: ...
 
 
 def diffraction_kernel(
@@ -655,6 +731,40 @@ def diffraction_kernel(
     return (kern, info) if return_info else kern
 
 
+@overload
+def airy_kernel(
+    lens: Lens,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    pixel_pitch: Number | Tensor,
+    size: int,
+    *,
+    wavelength: Number | Tensor = 550e-6,
+    wavelength_weights: Number | Tensor | None = None,
+    center: tuple[Number | Tensor, Number | Tensor] | None = None,
+    plane: str = "focused",
+    dtype: torch.dtype | None = None,
+    return_info: Literal[False] = False,
+) -> Tensor: ...
+
+
+@overload
+def airy_kernel(
+    lens: Lens,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    pixel_pitch: Number | Tensor,
+    size: int,
+    *,
+    wavelength: Number | Tensor = 550e-6,
+    wavelength_weights: Number | Tensor | None = None,
+    center: tuple[Number | Tensor, Number | Tensor] | None = None,
+    plane: str = "focused",
+    dtype: torch.dtype | None = None,
+    return_info: Literal[True],
+) -> tuple[Tensor, DiffractionInfo]: ...
+
+
 def airy_kernel(
     lens: Lens,
     x: Number | Tensor,
@@ -732,13 +842,15 @@ def rays_airy_kernel(
 ) -> Tensor:
     """The geometric (``rays``) PSF convolved with the diffraction-limited PSF of the same pupil.
 
-    ``k = k_rays ⊛ Airy``, done as a product with the diffraction-limited OTF
-    (:func:`diffraction_limited_otf`, cutoff p/(λN) cycles per pixel) on a zero-padded 2K grid,
-    cropped back to K, clipped at 0 and normalised. Exact in the two limits the cheap models
-    straddle: a large aberration (the ray limit) and a negligible one at focus (the Airy
-    pattern); in between it misses the interference of the aberrated wave (measured in
-    docs/diffraction.md). ``supersample``, ``n_radial``, ``n_angular`` are those of the ``rays`` model.
-    Same parameters and returns as :func:`diffraction_kernel` (no info).
+    ``k = box ⊛ (spot ⊛ Airy)`` sampled at the pixels: the traced rays are splatted on a fine grid of
+    f×f sub-pixels (f odd, ≤ 9, sub-pixel ≤ λN/2: the Nyquist step of the Airy intensity, so the product
+    with the diffraction-limited OTF (:func:`diffraction_limited_otf`, cutoff 1/(λN)) on a
+    zero-padded grid is the exact convolution of the splatted spot), then summed per pixel (the
+    box). Exact in the two limits the cheap models straddle, a large aberration (the ray limit)
+    and a negligible one (the Airy pattern); in between it misses the interference of the
+    aberrated wave (measured in docs/diffraction.md). ``supersample``, ``n_radial``,
+    ``n_angular`` are those of the ``rays`` model on the fine grid. Same parameters and returns
+    as :func:`diffraction_kernel` (no info).
     """
     lens = _check_lens(lens)
     size = check_positive_int("size", size)
@@ -749,22 +861,29 @@ def rays_airy_kernel(
     batch = torch.broadcast_shapes(batch, lam.shape[:-1])
     _, _, parx, pary = _slope_and_paraxial(lens, xt, yt, plane)
     cx, cy = (parx, pary) if c is None else c
+    n_w = (lens.z2 / (2.0 * lens.pupil_magnification.abs() * lens.aperture_radius)).expand(batch)
+    lam_n = lam.expand(batch + lam.shape[-1:]) * n_w[..., None]  # [..., L]
+    q_min = float((lam_n.detach() / p.expand(batch)[..., None].detach()).min())
+    # odd, so fine pixels tile every pixel symmetrically; at most 9: an Airy pattern narrower than a
+    # ninth of a pixel changes no pixel sum appreciably (the convolution then acts on the splat tent)
+    fine = min(2 * math.ceil(1.0 / q_min) + 1, 9)
+    m = size * fine
     mom = psf_moments(lens, xt, yt, plane=plane)
-    spread = float(torch.sqrt((mom.mu20 + mom.mu02) / (p * p)).detach().max())
-    geo = ray_kernels(lens, xt, yt, cx, cy, p, batch, size, plane=plane, spread_px=spread,
-                      supersample=supersample, n_radial=n_radial, n_angular=n_angular)
-    geo = torch.as_tensor(geo).expand(batch + (size, size))
-    big = 2 * size
+    spread = float(torch.sqrt((mom.mu20 + mom.mu02) / (p * p)).detach().max()) * fine
+    geo = ray_kernels(lens, xt, yt, cx, cy, p / fine, batch, m, plane=plane, spread_px=spread,
+                      supersample=1 if supersample is None else supersample, n_radial=n_radial, n_angular=n_angular)
+    geo = torch.as_tensor(geo).expand(batch + (m, m))
+    big = 2 * m
     fy = torch.fft.fftfreq(big, dtype=torch.float64, device=lens.device)
     fx = torch.fft.rfftfreq(big, dtype=torch.float64, device=lens.device)
-    nu = torch.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)
-    n_w = (lens.z2 / (2.0 * lens.pupil_magnification.abs() * lens.aperture_radius)).expand(batch)
-    cutoff = (p.expand(batch)[..., None] / (lam.expand(batch + lam.shape[-1:]) * n_w[..., None]))  # [..., L]
+    nu = torch.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)  # cycles per fine pixel
+    cutoff = (p.expand(batch)[..., None] / fine) / lam_n  # 1/(λN) in cycles per fine pixel, [..., L]
     otf = (diffraction_limited_otf(nu, cutoff[..., None, None]) * wts.expand(cutoff.shape)[..., None, None]).sum(-3)
-    spec = torch.fft.rfft2(torch.nn.functional.pad(geo, (0, size, 0, size)))
+    spec = torch.fft.rfft2(torch.nn.functional.pad(geo, (0, m, 0, m)))
     # The OTF is real and even (a zero-phase filter): the result stays centred, and what the
     # circular product spills past either edge lands in the padding, which is cropped away.
-    out = torch.fft.irfft2(spec * otf, s=(big, big))[..., :size, :size].clamp_min(0.0)
+    out = torch.fft.irfft2(spec * otf, s=(big, big))[..., :m, :m].clamp_min(0.0)
+    out = out.reshape(batch + (size, fine, size, fine)).sum(dim=(-3, -1))
     out = out / out.sum(dim=(-2, -1), keepdim=True).clamp_min(1e-300)
     return out.to(out_dtype)
 
@@ -875,16 +994,16 @@ def wave_kernel(
     """
     check_choice("model", model, WAVE_MODELS)
     lam = 550e-6 if wavelength is None else wavelength
-    common = dict(wavelength=lam, wavelength_weights=wavelength_weights, center=center, plane=plane, dtype=dtype)
     if model == "diffraction":
-        k, info = diffraction_kernel(lens, x, y, pixel_pitch, size, pupil_samples=pupil_samples,
-                                     supersample=supersample, return_info=True, **common)  # type: ignore[arg-type]
-        return k, info
+        return diffraction_kernel(lens, x, y, pixel_pitch, size, wavelength=lam, wavelength_weights=wavelength_weights,
+                                  center=center, plane=plane, dtype=dtype, pupil_samples=pupil_samples,
+                                  supersample=supersample, return_info=True)
     if model == "diffraction_limited":
-        k, info = airy_kernel(lens, x, y, pixel_pitch, size, return_info=True, **common)  # type: ignore[arg-type]
-        return k, info
-    k = rays_airy_kernel(lens, x, y, pixel_pitch, size, supersample=supersample, n_radial=n_radial,
-                         n_angular=n_angular, **common)  # type: ignore[arg-type]
+        return airy_kernel(lens, x, y, pixel_pitch, size, wavelength=lam, wavelength_weights=wavelength_weights,
+                           center=center, plane=plane, dtype=dtype, return_info=True)
+    k = rays_airy_kernel(lens, x, y, pixel_pitch, size, wavelength=lam, wavelength_weights=wavelength_weights,
+                         center=center, plane=plane, dtype=dtype, supersample=supersample, n_radial=n_radial,
+                         n_angular=n_angular)
     return k, None
 
 
@@ -935,6 +1054,8 @@ def choose_model(
     cols = torch.linspace(0, W - 1, 5, dtype=torch.float64) - axis[1]
     qy, qx = torch.meshgrid(rows, cols, indexing="ij")
     lam_cpu = lam.detach().cpu() if isinstance(lam, Tensor) else lam
+    if isinstance(lam_cpu, Tensor) and lam_cpu.ndim > lens.ndim and all(d == 1 for d in lam_cpu.shape[lens.ndim:]):
+        lam_cpu = lam_cpu.reshape(lam_cpu.shape[:lens.ndim])  # a field's per-lens λ, shaped [..., 1] for the nodes
     crit = diffraction_criterion(lens.detach().to("cpu"), (qx * pixel_pitch).reshape(-1),
                                  (qy * pixel_pitch).reshape(-1), pixel_pitch, lam_cpu)
     use = crit.use_diffraction
@@ -951,3 +1072,51 @@ def diffraction_kernel_size(
     half = geometric_size // 2 + math.ceil(_AIRY_KERNEL_REACH * lam_n / pixel_pitch)
     cap = max_size if max_size % 2 else max_size - 1
     return int(min(2 * half + 1, cap))
+
+
+def channel_diffraction_kernels(
+    lens: object,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    pixel_pitch: Number | Tensor,
+    size: int,
+    response: SpectralResponse | None = None,
+    *,
+    plane: str = "focused",
+    pupil_samples: int | None = None,
+    supersample: int | None = None,
+    dtype: torch.dtype | None = None,
+    ray_aiming: str = "real",
+) -> Tensor:
+    """Per-channel wave-optics kernels ``[C, *batch, K, K]`` from a sensor's spectral response.
+
+    Channel c is ``h_c = Σ_λ w_{c,λ} h_λ`` (incoherent light; :mod:`svblur.psf.spectrum`), each
+    monochromatic PSF at its energy, so longer wavelengths give wider Airy cores. ``response``
+    defaults to :func:`svblur.psf.spectrum.rgb_response` (5 nodes per channel). A
+    :class:`Lens` runs all channels and wavelengths in one batched transform
+    (:func:`diffraction_kernel`); a prescription runs its real pupil per channel
+    (:func:`svblur.psf.real_pupil.prescription_diffraction_kernel`, with ``ray_aiming``).
+
+    Raises
+    ------
+    TypeError
+        ``response`` is not a SpectralResponse; as the kernel functions otherwise.
+    """
+    resp = rgb_response(5) if response is None else response
+    if not isinstance(resp, SpectralResponse):
+        raise TypeError(f"response must be a SpectralResponse, got {type(resp).__name__}")
+    if isinstance(lens, Lens):
+        _, _, _, _, batch = _prepare(lens, x, y, pixel_pitch, None, plane)
+        view = (resp.n_channels,) + (1,) * len(batch) + (resp.wavelengths.shape[-1],)
+        return diffraction_kernel(lens, x, y, pixel_pitch, size, wavelength=resp.wavelengths.reshape(view),
+                                  wavelength_weights=resp.weights.reshape(view), plane=plane,
+                                  pupil_samples=pupil_samples, supersample=supersample, dtype=dtype)
+    # a prescription: its real pupil per channel (imported here: real_pupil imports this module)
+    from .real_pupil import prescription_diffraction_kernel
+
+    chans = [prescription_diffraction_kernel(lens, x, y, pixel_pitch, size,
+                                             spectrum=(resp.wavelengths[c], resp.weights[c]), plane=plane,
+                                             ray_aiming=ray_aiming, pupil_samples=pupil_samples,
+                                             supersample=supersample, dtype=dtype)
+             for c in range(resp.n_channels)]
+    return torch.stack(chans, 0)

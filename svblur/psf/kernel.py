@@ -18,11 +18,21 @@ from typing import Literal, NamedTuple, overload
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, check_choice, check_finite, check_range
+from .._checks import (
+    as_float64,
+    check_choice,
+    check_finite,
+    check_kernel_size,
+    check_positive_int,
+    check_range,
+    check_ray_count,
+    check_supersample,
+    output_dtype,
+)
 from ..optics.lens import Lens
 from ..optics.moments import PSFMoments, psf_moments
 from ._pixel import PIXEL_INTEGRATION_FLOOR, check_size, clamp_psd
-from .diffraction import WAVE_MODELS, DiffractionInfo, wave_kernel
+from .diffraction import MAX_PUPIL_SAMPLES, WAVE_MODELS, DiffractionInfo, wave_kernel
 from .gaussian import gaussian_kernel
 from .rays import ray_kernels
 from .real_pupil import prescription_diffraction_kernel
@@ -74,15 +84,17 @@ class _FieldPoints(NamedTuple):
     mean_px: Tensor  # centroid offset from the kernel centre (px), ``batch + (2,)``
 
 
-def _resolve_dtype(x: object, dtype: torch.dtype | None) -> torch.dtype:
-    if dtype is not None:
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
-        return dtype
-    if isinstance(x, Tensor) and x.is_floating_point():
-        return x.dtype
-    return torch.get_default_dtype()
-
+def _check_request(size: object, supersample: object, n_radial: object, n_angular: object,
+                   pupil_samples: object) -> None:
+    """The sizes that set the memory of a call, bounded up front (limits in svblur/_checks.py, issue 9)."""
+    k = check_kernel_size("size", size)
+    if supersample is not None:
+        check_supersample("supersample", supersample, k)
+    for name, n in (("n_radial", n_radial), ("n_angular", n_angular)):
+        if n is not None:
+            check_ray_count(name, n)
+    if pupil_samples is not None and check_positive_int("pupil_samples", pupil_samples) > MAX_PUPIL_SAMPLES:
+        raise ValueError(f"pupil_samples must be an integer in [2, {MAX_PUPIL_SAMPLES}], got {pupil_samples}")
 
 
 def _field_points(lens: Lens, x: object, y: object, pixel_pitch: object, center: object, plane: str) -> _FieldPoints:
@@ -321,7 +333,9 @@ def psf_kernel(
     ------
     TypeError, ValueError
         Bad lens, coordinates, pitch, size, model, plane, floor or wavelength (the message
-        names the parameter, the value and the allowed range).
+        names the parameter, the value and the allowed range). Checked before any work:
+        ``size`` ≤ 1025, ``supersample`` ≤ min(32, 8200 // size), ``n_radial``/``n_angular``
+        ≤ 4096, ``pupil_samples`` ≤ 1024 (the limits of ``svblur/_checks.py``).
 
     Examples
     --------
@@ -335,6 +349,7 @@ def psf_kernel(
     >>> tuple(ks.shape)
     (2, 15, 15)
     """
+    _check_request(size, supersample, n_radial, n_angular, pupil_samples)
     if not isinstance(lens, Lens):
         if is_prescription(lens) and model == "diffraction":  # its real exit pupil (docs/diffraction.md)
             spectrum = None if wavelength_weights is None else (wavelength, wavelength_weights)
@@ -355,7 +370,7 @@ def psf_kernel(
     size = check_size(size)
     check_choice("model", model, MODELS)
     check_choice("plane", plane, ("focused", "sensor"))
-    out_dtype = _resolve_dtype(x, dtype)
+    out_dtype = output_dtype(x, dtype)
     pts = _field_points(lens, x, y, pixel_pitch, center, plane)
     if model in WAVE_MODELS:  # docs/diffraction.md; the raw moments describe the geometric spot
         kern, dinfo = wave_kernel(

@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor
 
-from .._checks import _show, check_finite, check_positive_int
+from .._checks import _show, check_finite, check_positive_int, check_ray_count
 from ..optics.lens import Lens
 from ..optics.trace import pupil_quadrature, ray_map
 from ._pixel import check_size
@@ -23,6 +23,8 @@ __all__ = ["rasterize_spots", "ray_kernels", "splat_points", "fine_to_pixels"]
 DEFAULT_RAY_SUPERSAMPLE = 4
 #: Rays alive at once when tracing kernels (chunked over kernels beyond this).
 _RAYS_PER_CHUNK = 4 << 20
+#: Sub-pixel cells of the splatting grids alive at once (chunked over kernels beyond this).
+_FINE_CELLS_PER_CHUNK = 32 << 20
 
 
 def splat_points(fine: Tensor, col: Tensor, row: Tensor, weight: Tensor, supersample: int, width: int) -> Tensor:
@@ -134,8 +136,8 @@ def ray_quadrature_size(spread_px: float, n_radial: int | None, n_angular: int |
         na = int(min(max(math.ceil(2 * math.pi * 2.5 * spread_px / 0.5), 32), 256))
         na = 4 * math.ceil(na / 4)
     else:
-        na = check_positive_int("n_angular", n_angular)
-    nr = max(na // 2, 8) if n_radial is None else check_positive_int("n_radial", n_radial)
+        na = check_ray_count("n_angular", n_angular)
+    nr = max(na // 2, 8) if n_radial is None else check_ray_count("n_radial", n_radial)
     return nr, na
 
 
@@ -158,12 +160,15 @@ def ray_kernels(
     """Traced kernels ``batch + (K, K)``: the pupil quadrature traced through the ray map and splatted.
 
     ``x``, ``y`` (mm, on ``plane``), the kernel centres and the pitch broadcast with
-    ``lens.batch_shape`` to ``batch``. Chunked over kernels so at most ~4M rays are alive.
+    ``lens.batch_shape`` to ``batch``. Chunked over kernels so at most ~4M rays and ~32M
+    sub-pixel cells are alive.
     """
     nr, na = ray_quadrature_size(spread_px, n_radial, n_angular)
     flat_lens = lens.expand(batch).reshape(-1)
     X, Y, CX, CY, P = (t.expand(batch).reshape(-1) for t in (x, y, center_x, center_y, pixel_pitch))
-    chunk = max(1, _RAYS_PER_CHUNK // (nr * na))
+    s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_positive_int("supersample", supersample)
+    # at most ~4M rays and ~32M sub-pixel cells ((K·s)² per kernel) alive at once
+    chunk = max(1, min(_RAYS_PER_CHUNK // (nr * na), _FINE_CELLS_PER_CHUNK // (size * s) ** 2))
     out = []
     for i in range(0, X.shape[0], chunk):
         sl = slice(i, i + chunk)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal, overload
 
 import torch
 from torch import Tensor
@@ -39,10 +39,14 @@ from ..lenses.raytrace import RaySystem, ray_system, trace_rays
 from ._czt import pupil_coordinates
 from .diffraction import DiffractionInfo, Pupil, pupil_kernel
 
-__all__ = ["prescription_diffraction_kernel", "prescription_pupils", "FIT_DEGREE"]
+__all__ = ["prescription_diffraction_kernel", "prescription_pupils", "FIT_DEGREE", "MAX_TRACED_PUPIL_SAMPLES"]
 
 #: Degree of the least-squares polynomial of the inverse direction map (l, m) → p.
 FIT_DEGREE = 5
+#: Most direction-grid cells across the pupil chosen automatically for a prescription: n² exact
+#: rays are traced per field point and wavelength (256² ≈ 50k rays, seconds each), so beyond this
+#: the request warns as aliased instead (pixels much larger than λN make the rules ask for more).
+MAX_TRACED_PUPIL_SAMPLES = 256
 
 
 def _spectral_system(lens: object, wavelength: Number | Tensor | None, spectrum: Any) -> RaySystem:
@@ -79,8 +83,10 @@ def _monomials(ux: Tensor, uy: Tensor, degree: int) -> tuple[Tensor, Tensor, Ten
 
 
 def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
-    return system._replace(index=system.index[..., w:w + 1, :], wavelengths=system.wavelengths[w:w + 1],
-                           wavelength_weights=torch.ones(1, dtype=torch.float64))
+    fields = system._asdict()  # (the field "index" shadows tuple.index for attribute access)
+    fields.update(index=fields["index"][..., w:w + 1, :], wavelengths=system.wavelengths[w:w + 1],
+                  wavelength_weights=torch.ones(1, dtype=torch.float64))
+    return RaySystem(**fields)
 
 
 def prescription_pupils(
@@ -93,13 +99,14 @@ def prescription_pupils(
     ray_aiming: str = "real",
     wavelength: Number | Tensor | None = None,
     spectrum: Any = None,
-) -> tuple[Callable[[int], Pupil], Pupil, Tensor, Tensor]:
+) -> tuple[Callable[[int], Pupil], Pupil, Tensor, Tensor, Tensor]:
     """The sampled real exit pupils of a prescription at field points (module docstring, steps 1–3).
 
-    Returns ``(build, probe, wavelengths, weights)``: ``build(n)`` gives the :class:`Pupil` of
-    batch ``[*batch, W]`` on an n×n direction grid; ``probe`` the same at n = 2 (scale and reach
+    Returns ``(build, probe, wavelengths, weights, lost)``: ``build(n)`` gives the :class:`Pupil`
+    of batch ``[*batch, W]`` on an n×n direction grid; ``probe`` the same at n = 2 (scale and reach
     for the sampling plan); the wavelengths ``[W]`` (mm); the effective spectral weights
-    ``[*batch, W]`` (weight × transmitted fraction, normalised).
+    ``[*batch, W]`` (weight × transmitted fraction, normalised); the fraction of the spectrally
+    weighted light the lens drops ``[*batch]`` (vignetting, TIR, misses; from the coarse trace).
     """
     check_choice("plane", plane, ("focused", "sensor"))
     check_choice("ray_aiming", ray_aiming, ("real", "paraxial"))
@@ -147,6 +154,7 @@ def prescription_pupils(
     reach = torch.where(valid, torch.sqrt(ex * ex + ey * ey), torch.zeros_like(ex)).amax(-1).detach()
     # the spectrum's weights times the light each wavelength passes
     ww = system.wavelength_weights * (1.0 - coarse.lost)
+    lost = 1.0 - ww.sum(-1)
     ww = ww / ww.sum(-1, keepdim=True).clamp_min(1e-300)
     flat_x, flat_y = xt.expand(batch).reshape(-1), yt.expand(batch).reshape(-1)
     singles = [_single_wavelength(system, w) for w in range(nw)]
@@ -208,7 +216,49 @@ def prescription_pupils(
 
     dummy = torch.zeros(batch + (nw, 2, 2), dtype=torch.float64)
     probe = Pupil(dummy + 1.0, dummy + 1.0, dummy, pupil_coordinates(2), scale.detach(), reach)
-    return build, probe, system.wavelengths, ww
+    return build, probe, system.wavelengths, ww, lost.detach()
+
+
+@overload
+def prescription_diffraction_kernel(
+    lens: object,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    pixel_pitch: Number | Tensor,
+    size: int,
+    center: tuple[Number | Tensor, Number | Tensor] | None = None,
+    *,
+    plane: str = "focused",
+    ray_aiming: str = "real",
+    wavelength: Number | Tensor | None = None,
+    spectrum: Any = None,
+    pupil_samples: int | None = None,
+    supersample: int | None = None,
+    max_pupil_samples: int = MAX_TRACED_PUPIL_SAMPLES,
+    dtype: torch.dtype | None = None,
+    return_info: Literal[False] = False,
+) -> Tensor: ...
+
+
+@overload
+def prescription_diffraction_kernel(
+    lens: object,
+    x: Number | Tensor,
+    y: Number | Tensor,
+    pixel_pitch: Number | Tensor,
+    size: int,
+    center: tuple[Number | Tensor, Number | Tensor] | None = None,
+    *,
+    plane: str = "focused",
+    ray_aiming: str = "real",
+    wavelength: Number | Tensor | None = None,
+    spectrum: Any = None,
+    pupil_samples: int | None = None,
+    supersample: int | None = None,
+    max_pupil_samples: int = MAX_TRACED_PUPIL_SAMPLES,
+    dtype: torch.dtype | None = None,
+    return_info: Literal[True],
+) -> tuple[Tensor, DiffractionInfo]: ...
 
 
 def prescription_diffraction_kernel(
@@ -225,6 +275,7 @@ def prescription_diffraction_kernel(
     spectrum: Any = None,
     pupil_samples: int | None = None,
     supersample: int | None = None,
+    max_pupil_samples: int = MAX_TRACED_PUPIL_SAMPLES,
     dtype: torch.dtype | None = None,
     return_info: bool = False,
 ) -> Tensor | tuple[Tensor, DiffractionInfo]:
@@ -250,6 +301,8 @@ def prescription_diffraction_kernel(
     pupil_samples, supersample : int, optional
         Force the direction grid n or the sub-pixel factor (default: the sampling rules of
         :func:`svblur.psf.diffraction.pupil_kernel`).
+    max_pupil_samples : int
+        Cap of the automatic n (default ``MAX_TRACED_PUPIL_SAMPLES``; the trace costs n² rays).
     dtype : torch.dtype, optional
     return_info : bool
 
@@ -270,18 +323,20 @@ def prescription_diffraction_kernel(
     p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch), low=0.0, low_inclusive=False)
     if p.ndim:
         raise ValueError("pixel_pitch must be a scalar for a prescription's diffraction kernels")
-    build, probe, lam, ww = prescription_pupils(lens, x, y, center=center, plane=plane, ray_aiming=ray_aiming,
-                                                wavelength=wavelength, spectrum=spectrum)
+    build, probe, lam, ww, lost = prescription_pupils(lens, x, y, center=center, plane=plane,
+                                                      ray_aiming=ray_aiming, wavelength=wavelength, spectrum=spectrum)
     batch = ww.shape[:-1]
     nw = lam.numel()
     lam_e = lam.expand(batch + (nw,))[..., None]
     kern, info = pupil_kernel(probe, lam_e, torch.ones_like(lam_e), p, size, dtype=dtype,
                               pupil_samples=pupil_samples, supersample=supersample, resample=build,
-                              model="diffraction (prescription)")
+                              max_pupil_samples=max_pupil_samples, model="diffraction (prescription)")
     raw = kern * (1.0 - info.energy_outside).to(kern.dtype)[..., None, None]
     poly = (raw * ww.to(kern.dtype)[..., None, None]).sum(-3)
     energy = poly.sum((-2, -1), keepdim=True)
     out = poly / energy.clamp_min(1e-300)
+    info.lost = lost
+    info.notes.append(f"light lost by the lens (vignetting, TIR) up to {float(lost.max()):.3g}")
     info.notes.append(f"polychromatic energy outside the kernel {float((1 - energy.detach()).max()):.3g} "
                       f"({nw} wavelengths, ray aiming {ray_aiming})")
     out = out.to(dtype)

@@ -20,23 +20,25 @@ the benchmark lenses it keeps the kernel's L1 change under doubling the rays bel
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, overload
 
 import torch
 from torch import Tensor
 
 from .._checks import as_float64, check_choice, check_finite, check_positive_int, check_range
 from ..lenses.prescription import Prescription
-from ..lenses.raytrace import RayTrace, RaySystem, ray_system, trace_rays
+from ..lenses.raytrace import RaySystem, RayTrace, ray_system, trace_rays
 from ._pixel import check_size
 from .rays import rasterize_spots
 
 __all__ = [
     "RealRayInfo", "real_ray_kernel", "real_ray_spots", "kernel_noise", "correlation", "prescription_kernel",
-    "is_prescription", "polar_pupil", "fine_map_size",
+    "is_prescription", "polar_pupil", "fine_map_size", "coarse_map_size",
 ]
 
 _RAYS_PER_CHUNK = 1 << 20
+#: Spacing (px) of the interpolated ray map on the spot's 3σ ring.
+FINE_SPACING_PX = 0.5
 
 
 class RealRayInfo(NamedTuple):
@@ -93,7 +95,8 @@ def _spot_moments(tr: RayTrace, cx: Tensor, cy: Tensor, p: Tensor) -> tuple[Tens
     Y = (tr.y - cy[..., None, None]) / p[..., None, None]
     mx, my = (w * X).sum((-1, -2)) / ts, (w * Y).sum((-1, -2)) / ts
     dx, dy = X - mx[..., None, None], Y - my[..., None, None]
-    sxx, sxy, syy = ((w * dx * dx).sum((-1, -2)) / ts, (w * dx * dy).sum((-1, -2)) / ts, (w * dy * dy).sum((-1, -2)) / ts)
+    sxx, sxy = (w * dx * dx).sum((-1, -2)) / ts, (w * dx * dy).sum((-1, -2)) / ts
+    syy = (w * dy * dy).sum((-1, -2)) / ts
     cov = torch.stack((torch.stack((sxx, sxy), -1), torch.stack((sxy, syy), -1)), -2)
     lost = 1.0 - ((1.0 - tr.lost) * ww).sum(-1)
     return torch.stack((mx, my), -1), cov, lost
@@ -107,6 +110,69 @@ def real_ray_spots(
     spectrum resolved as :func:`real_ray_kernel` does)."""
     sysm = _spectral_system(lens, wavelength, spectrum)
     return trace_rays(sysm, x, y, plane=plane, ray_aiming=ray_aiming, n_radial=n_radial, n_angular=n_angular)
+
+
+@overload
+def real_ray_kernel(
+    lens: object,
+    x: object,
+    y: object,
+    pixel_pitch: object,
+    size: int,
+    center: tuple[object, object] | None = None,
+    *,
+    plane: str = "focused",
+    ray_aiming: str = "real",
+    wavelength: object | None = None,
+    spectrum: Any = None,
+    dtype: torch.dtype | None = None,
+    supersample: int | None = None,
+    n_radial: int | None = None,
+    n_angular: int | None = None,
+    return_info: Literal[False] = False,
+) -> Tensor: ...
+
+
+@overload
+def real_ray_kernel(
+    lens: object,
+    x: object,
+    y: object,
+    pixel_pitch: object,
+    size: int,
+    center: tuple[object, object] | None = None,
+    *,
+    plane: str = "focused",
+    ray_aiming: str = "real",
+    wavelength: object | None = None,
+    spectrum: Any = None,
+    dtype: torch.dtype | None = None,
+    supersample: int | None = None,
+    n_radial: int | None = None,
+    n_angular: int | None = None,
+    return_info: Literal[True],
+) -> tuple[Tensor, RealRayInfo]: ...
+
+
+@overload
+def real_ray_kernel(
+    lens: object,
+    x: object,
+    y: object,
+    pixel_pitch: object,
+    size: int,
+    center: tuple[object, object] | None = None,
+    *,
+    plane: str = "focused",
+    ray_aiming: str = "real",
+    wavelength: object | None = None,
+    spectrum: Any = None,
+    dtype: torch.dtype | None = None,
+    supersample: int | None = None,
+    n_radial: int | None = None,
+    n_angular: int | None = None,
+    return_info: bool = False,
+) -> Tensor | tuple[Tensor, RealRayInfo]: ...
 
 
 def real_ray_kernel(
@@ -172,7 +238,7 @@ def real_ray_kernel(
     p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch), low=0.0, low_inclusive=False)
     xt, yt = check_finite("x", as_float64("x", x)), check_finite("y", as_float64("y", y))
     # coarse probe: the spot size that sets the ray count, the paraxial centres, the batch shape
-    probe = trace_rays(sysm, xt.detach(), yt.detach(), plane=plane, ray_aiming=ray_aiming, n_radial=6, n_angular=12)
+    probe = trace_rays(sysm, xt.detach(), yt.detach(), plane=plane, ray_aiming="paraxial", n_radial=6, n_angular=12)
     if center is None:
         cx, cy = probe.paraxial_x, probe.paraxial_y
         if xt.requires_grad or yt.requires_grad or any(t.requires_grad for t in sysm[:6]):
@@ -191,24 +257,31 @@ def real_ray_kernel(
                          f"{tuple(probe.x.shape[:-2])}") from err
     cxb, cyb, pb = cx.expand(batch), cy.expand(batch), p.expand(batch)
     _, cov0, _ = _spot_moments(probe, cxb.detach(), cyb.detach(), pb)
-    spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max()) if cov0.numel() else 0.0
-    nr = 25 if n_radial is None else check_positive_int("n_radial", n_radial, minimum=3)
-    na = 48 if n_angular is None else check_positive_int("n_angular", n_angular, minimum=4)
+    spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max().detach()) if cov0.numel() else 0.0
+    nr, na = coarse_map_size(spread, n_radial, n_angular)
     kern, info = _traced_kernels(sysm, xt, yt, cxb, cyb, pb, batch, size, plane, ray_aiming, nr, na, supersample,
                                  spread)
     kern = kern.to(dtype)
     return (kern, info) if return_info else kern
 
 
+def _radius_of(rho: Tensor) -> tuple[Tensor, Tensor]:
+    """Pupil radius r = sin(πρ/2) of the map coordinate ρ ∈ [0, 1] and dr/dρ: nodes uniform in ρ crowd
+    toward the rim, where the aberrations (∝ r³, r⁵) change fastest; r is odd in ρ, so the map stays
+    smooth through the axis."""
+    return torch.sin(0.5 * math.pi * rho), 0.5 * math.pi * torch.cos(0.5 * math.pi * rho)
+
+
 def polar_pupil(n_radial: int, n_angular: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Coarse polar pupil nodes for the interpolated ray map: radii k/(n_radial−1) (0 and the rim
-    included), angles (j + ½)·2π/n_angular; trapezoid weights r·Δr·Δφ. Flattened ``[n_radial·n_angular]``
-    in (radius, angle) order."""
-    r = torch.linspace(0.0, 1.0, n_radial, dtype=torch.float64)
+    """Coarse polar pupil nodes of the interpolated ray map: ρ_k = k/(n_radial − 1) (axis and rim
+    included), r = sin(πρ/2), angles (j + ½)·2π/n_angular; trapezoid weights r·(dr/dρ)·Δρ·Δφ.
+    Flattened ``[n_radial·n_angular]`` in (radius, angle) order."""
+    rho = torch.linspace(0.0, 1.0, n_radial, dtype=torch.float64)
+    r, dr = _radius_of(rho)
+    wr = r * dr
+    wr[-1] = 0.5 * wr[-1]
+    wr[0] = 0.125 * float(dr[0]) ** 2 / (n_radial - 1)  # the centre disc of radius Δr/2
     phi = (torch.arange(n_angular, dtype=torch.float64) + 0.5) * (2 * math.pi / n_angular)
-    wr = r.clone()
-    wr[-1] = 0.5 * r[-1]
-    wr[0] = 1.0 / (8 * (n_radial - 1))  # the centre disc of radius Δr/2 (area ∝ Δr²/8 in r·Δr units)
     w = (wr[:, None] / n_angular).expand(n_radial, n_angular)
     px, py = r[:, None] * torch.cos(phi), r[:, None] * torch.sin(phi)
     return px.reshape(-1), py.reshape(-1), (w / w.sum()).reshape(-1)
@@ -261,7 +334,8 @@ def _upsample_ray_map(tr: RayTrace, nr: int, na: int, fr: int, fa: int) -> tuple
     ms = torch.where(mm > 0, mm, torch.ones_like(mm))
     x = torch.where(full_f, cub[:, 0], lin[:, 0] / ms)
     y = torch.where(full_f, cub[:, 1], lin[:, 1] / ms)
-    w = torch.where(ok, lin[:, 3] / ms * rf[:, None], torch.zeros_like(mm))
+    r_f, dr_f = _radius_of(rf)
+    w = torch.where(ok, lin[:, 3] / ms * (r_f * dr_f)[:, None], torch.zeros_like(mm))
     x, y, w = (t.reshape(lead + (fr * fa,)) for t in (torch.where(ok, x, torch.zeros_like(x)),
                                                       torch.where(ok, y, torch.zeros_like(y)), w))
     arrived = (1.0 - tr.lost)[..., None]
@@ -269,10 +343,23 @@ def _upsample_ray_map(tr: RayTrace, nr: int, na: int, fr: int, fa: int) -> tuple
     return x, y, w / torch.where(tot > 0, tot, torch.ones_like(tot)) * arrived
 
 
+def coarse_map_size(spread_px: float, n_radial: int | None = None, n_angular: int | None = None) -> tuple[int, int]:
+    """Traced polar pupil (radii, angles) of the ray map: ``n_angular`` = 16 per px of RMS spot radius,
+    a multiple of 4 in [32, 256] (mirror-symmetric node sets), ``n_radial`` = n_angular/2 + 1. Measured
+    on the Cooke triplet (docs/real_rays.md): kernel L1 noise ≈ 0.5 % against 320 000 rays."""
+    if n_angular is None:
+        na = int(min(max(16 * math.ceil(max(spread_px, 0.0)), 32), 256))
+        na = 4 * math.ceil(na / 4)
+    else:
+        na = check_positive_int("n_angular", n_angular, minimum=4)
+    nr = na // 2 + 1 if n_radial is None else check_positive_int("n_radial", n_radial, minimum=3)
+    return nr, na
+
+
 def fine_map_size(spread_px: float) -> tuple[int, int]:
-    """Fine ray-map grid (radii, angles): about 0.25 px between points on the 3σ ring, angles a multiple
+    """Fine ray-map grid (radii, angles): about ``FINE_SPACING_PX`` between points on the 3σ ring, angles a multiple
     of 4 in [64, 1024], radii half the angles (at least 32)."""
-    fa = int(min(max(math.ceil(2 * math.pi * 3.0 * spread_px / 0.25), 64), 1024))
+    fa = int(min(max(math.ceil(2 * math.pi * 3.0 * spread_px / FINE_SPACING_PX), 64), 1024))
     fa = 4 * math.ceil(fa / 4)
     return max(fa // 2, 32), fa
 
@@ -292,24 +379,22 @@ def _traced_kernels(
     n = X.shape[0]
     per_node_lens = len(lens_b) > 0 and math.prod(lens_b) > 1
     sysm_full = _expand_system(sysm, full) if per_node_lens else _squeeze_system(sysm)
+    if X.dim() == 0:
+        X, Y = X.reshape(1), Y.reshape(1)
+    tr_all = trace_rays(sysm_full, X, Y, plane=plane, ray_aiming=ray_aiming, pupil=(px, py, pw))
+    mean, cov, lost = _spot_moments(tr_all, CX, CY, P)
     chunk = max(1, _RAYS_PER_CHUNK // (fr * fa * nw))
-    ks, means, covs, losts, chx, chy = [], [], [], [], [], []
+    ks = []
     for i in range(0, n, chunk):
         sl = slice(i, i + chunk)
-        sub = _index_system(sysm_full, sl) if per_node_lens else sysm_full
-        tr = trace_rays(sub, X[sl], Y[sl], plane=plane, ray_aiming=ray_aiming, pupil=(px, py, pw))
+        tr = RayTrace(*(t[sl] if isinstance(t, Tensor) and t.dim() > 1 and t.shape[0] == n else t for t in tr_all))
         fx, fy, fw = _upsample_ray_map(tr, nr, na, fr, fa)
         Pc = P[sl][:, None]
         w = (fw * tr.wavelength_weights[:, None]).reshape(fw.shape[0], -1)
         xs = (fx.reshape(w.shape) - CX[sl][:, None]) / Pc
         ys = (fy.reshape(w.shape) - CY[sl][:, None]) / Pc
         ks.append(rasterize_spots(xs, ys, w, size, supersample=supersample))
-        m, c, lost = _spot_moments(tr, CX[sl], CY[sl], P[sl])
-        means.append(m)
-        covs.append(c)
-        losts.append(lost)
-        chx.append(tr.chief_x[..., 0])
-        chy.append(tr.chief_y[..., 0])
+    means, covs, losts, chx, chy = [mean], [cov], [lost], [tr_all.chief_x[..., 0]], [tr_all.chief_y[..., 0]]
     kern = torch.cat(ks, 0).reshape(full + (size, size))
     info = RealRayInfo(
         "real_rays", torch.cat(means, 0).reshape(full + (2,)), torch.cat(covs, 0).reshape(full + (2, 2)),

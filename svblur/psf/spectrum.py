@@ -94,7 +94,8 @@ def _quantile_nodes(lam_nm: np.ndarray, curve: np.ndarray, n: int) -> tuple[np.n
 
 
 def response_from_table(
-    wavelengths_nm: Sequence[float], responses: Sequence[Sequence[float]], n_per_channel: int = 5,
+    wavelengths_nm: Sequence[float] | np.ndarray, responses: Sequence[Sequence[float]] | np.ndarray,
+    n_per_channel: int = 5,
     names: Sequence[str] | None = None,
 ) -> SpectralResponse:
     """Wavelength nodes from tabulated responses (e.g. a sensor data sheet).
@@ -124,9 +125,8 @@ def response_from_table(
     if len(names_t) != r.shape[0]:
         raise ValueError(f"names has {len(names_t)} entries for {r.shape[0]} channels")
     wl, ww = zip(*(_quantile_nodes(lam, row, n) for row in r), strict=True)
-    return SpectralResponse(
-        names_t, torch.as_tensor(np.stack(wl) * 1e-6, dtype=torch.float64), torch.as_tensor(np.stack(ww), dtype=torch.float64)
-    )
+    wl_mm = torch.as_tensor(np.stack(wl) * 1e-6, dtype=torch.float64)
+    return SpectralResponse(names_t, wl_mm, torch.as_tensor(np.stack(ww), dtype=torch.float64))
 
 
 def rgb_response(n_per_channel: int = 5, *, lo_nm: float = 400.0, hi_nm: float = 700.0) -> SpectralResponse:
