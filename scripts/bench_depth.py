@@ -4,7 +4,10 @@
 1. **Cost.** A 1024² scene (``--quick``: 256²) whose depth is a horizontal ramp spanning
    exactly 4 layers (the first grid layer nearer than 1.1 m and the three after it), imaged by
    the Cooke triplet preset (50 mm F/5, a 7.68 mm square sensor, 14.6° to the corner) focused
-   at 3 m. The depth blur's forward (and adjoint) is timed against the floor the
+   at 3 m: its layer fields are invariant (one kernel each), so each layer blurs only its own
+   box. And at half the size (512², ``--quick``: 128²) the paper's single-lens camera over its
+   whole 0.67 mm sensor: strongly field-varying layer fields (grids up to 30×30), which blur the
+   whole image. The depth blur's forward (and adjoint) is timed against the floor the
    issue sets: the same 4 layer operators each applied once to the image. RGB and grey. Fields
    are built before timing (they are cached per layer); medians over round-robin repeats of
    this process's CPU time (one thread: the compute itself, robust to the shared machine's
@@ -49,25 +52,28 @@ RAMP_FROM_MM = 1100.0
 
 
 def ramp_depth(module: DepthBlur, size: int, n_layers: int) -> torch.Tensor:
-    """A left-to-right disparity ramp over exactly ``n_layers`` grid layers, from the first one nearer than
-    ``RAMP_FROM_MM``.
+    """A left-to-right disparity ramp over exactly ``n_layers`` grid layers, from the first one nearer
+    than ``RAMP_FROM_MM`` (or than a nearer distance, for lenses whose blur barely changes there).
 
     The step depends (through its power-of-two range) on the scene, so the ramp is rebuilt
     from its own plan until the step no longer changes.
     """
-    depth = torch.full((1, 1, size, size), FOCUS, dtype=torch.float64)
-    depth[..., :, size // 2 :] = 1100.0
-    step = None
-    for _ in range(4):
-        plan = module.operator(depth).plans[0]
-        assert plan.step is not None
-        if plan.step == step:
-            return depth
-        step = plan.step
-        u0 = 1 / FOCUS + math.ceil((1 / RAMP_FROM_MM - 1 / FOCUS) / step) * step
-        u = torch.linspace(u0, u0 + (n_layers - 1) * step, size, dtype=torch.float64)
-        depth = (1.0 / u).expand(1, 1, size, size).contiguous()
-    raise RuntimeError("the layer step did not settle")
+    for near in (RAMP_FROM_MM, 400.0, 150.0, 60.0):
+        depth = torch.full((1, 1, size, size), FOCUS, dtype=torch.float64)
+        depth[..., :, size // 2 :] = near
+        step = module.operator(depth).plans[0].step
+        if step is None:
+            continue
+        for _ in range(4):
+            u0 = 1 / FOCUS + math.ceil((1 / near - 1 / FOCUS) / step) * step
+            u = torch.linspace(u0, u0 + (n_layers - 1) * step, size, dtype=torch.float64)
+            depth = (1.0 / u).expand(1, 1, size, size).contiguous()
+            new = module.operator(depth).plans[0].step
+            if new == step:
+                return depth
+            assert new is not None
+            step = new
+    raise RuntimeError("no ramp with a settled layer step")
 
 
 def camera_module(size: int) -> DepthBlur:
@@ -88,9 +94,14 @@ def round_robin(fns: Mapping[str, Callable[[], object]], repeats: int) -> dict[s
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def cost_table(size: int, repeats: int) -> tuple[str, list[list[object]]]:
+def varying_module(size: int) -> DepthBlur:
+    """The paper's single-lens camera over its whole sensor: strongly field-varying layer fields."""
+    return DepthBlur(ThickLens.preset("single_lens_camera"), (size, size), 0.672 / size, FOCUS)
+
+
+def cost_table(size: int, repeats: int, kind: str = "invariant") -> tuple[str, list[list[object]]]:
     rows: list[list[object]] = []
-    module = camera_module(size)
+    module = camera_module(size) if kind == "invariant" else varying_module(size)
     depth = ramp_depth(module, size, 4)
     op = module.operator(depth)
     scene = op.parts[0][1]
@@ -105,7 +116,7 @@ def cost_table(size: int, repeats: int) -> tuple[str, list[list[object]]]:
             "floor_adj": lambda x=x: [o.adjoint(x) for o in layer_ops],
         }
         t = round_robin(fns, repeats)
-        name = f"{size}² {'RGB' if channels == 3 else 'grey'}"
+        name = f"{size}² {'RGB' if channels == 3 else 'grey'}, {kind} layer fields"
         rows.append([name, len(layer_ops), t["floor"] * 1e3, t["depth"] * 1e3,
                      t["depth"] / t["floor"], t["depth_adj"] / t["floor_adj"]])
     return op.explain(), rows
@@ -207,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     size = 256 if args.quick else 1024
     repeats = args.repeats or (3 if args.quick else 5)
     explain, cost = cost_table(size, repeats)
+    explain_v, cost_v = cost_table(size // 2, max(2, repeats - 2), "varying")
+    cost += cost_v
     mem = memory_rows(256 if args.quick else 1024)
     acc = accuracy_rows(args.quick)
     text = "\n\n".join([
@@ -221,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         "per-pixel-depth layered reference (every column its own layer, same occlusion model); (b) the "
         "occlusion-free per-pixel scatter:\n\n"
         + markdown_table(["tolerance (px)", "layers", "error vs (a)", "error vs (b)"], acc),
-        "The 4-layer scene:\n\n```\n" + explain + "\n```",
+        "The 4-layer scenes:\n\n```\n" + explain + "\n\n" + explain_v + "\n```",
     ])
     print(text)
     if not args.no_write and not args.quick:

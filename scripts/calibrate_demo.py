@@ -17,6 +17,7 @@ and fewer iterations in step 3; the fit of step 2 is the same 6×6 / 320² fit).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -69,7 +70,7 @@ def restore(y: torch.Tensor, op, weights, n_iter: int) -> list[tuple[torch.Tenso
 
 
 def figure(fit, path: Path) -> None:
-    spots = fit.spots
+    spots = sorted(fit.spots, key=lambda s: (round(s.row / 10), s.col))  # the grid's layout, row by row
     n = len(spots)
     cols = 6
     rows = (n + cols - 1) // cols
@@ -90,6 +91,82 @@ def figure(fit, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def results_weight(rows: list, name: str) -> float:
+    """The best TV weight found for ``name`` in the PSNR table."""
+    return next(float(r[2]) for r in rows if r[0] == name)
+
+
+def real_lens_case(x: torch.Tensor, gen: torch.Generator, *, n_iter: int, weight: float, quick: bool) -> str:
+    """A real lens: real-ray PSFs of the prescription that reproduces Table 2 (``presets.table2_singlet``).
+
+    The Seidel model cannot reproduce them exactly; the fit finds the effective Seidel lens.
+    Compared at held-out points with the third-order coefficients of the prescription itself
+    (``Prescription.to_lens()``), and, unless ``quick``, by deblurring.
+    """
+    pitch = 3.5e-3
+    pr = svblur.presets.table2_singlet()
+    seidel = pr.to_lens()
+    grid = star_grid(5)
+    img = render_point_sources(pr, (SIZE, SIZE), pitch, grid, model="real_rays", kernel_size=61)
+    img = add_sensor_noise(0.8 * img / img.max() + 0.01, photons_per_unit=2000.0, read_noise=2e-3, generator=gen)
+    geo = dict(
+        pixel_pitch=pitch,
+        aperture_radius=float(seidel.aperture_radius),
+        pupil_magnification=float(seidel.pupil_magnification),
+        z1=float(seidel.z1),
+        z2=float(seidel.z2),
+    )
+    t0 = time.perf_counter()
+    fit = svblur.fit_lens(img, positions=grid, model="rays", **geo)
+    t_fit = time.perf_counter() - t0
+    held = star_grid(5, offset=0.5)
+    ux, uy = (held[:, 1] - (SIZE - 1) / 2) * pitch, (held[:, 0] - (SIZE - 1) / 2) * pitch
+    kt = svblur.psf_kernel(pr, ux, uy, pitch, 51, model="real_rays", plane="sensor", dtype=torch.float64)
+    kf = fit.predict_kernels(held[:, 0], held[:, 1], 51)
+    ks = svblur.psf_kernel(seidel, ux, uy, pitch, 51, model="rays", plane="sensor", dtype=torch.float64)
+
+    def err(k: torch.Tensor) -> torch.Tensor:
+        return (k - kt).norm(dim=(-1, -2)) / kt.norm(dim=(-1, -2))
+
+    rows = [
+        ["fitted Seidel lens (fit_lens)", float(err(kf).median()), float(err(kf).max())],
+        ["the prescription's own Seidel coefficients", float(err(ks).median()), float(err(ks).max())],
+    ]
+    print(f"real lens: fit {t_fit:.1f} s, {len(fit.spots)} spots")
+    held_table = bt.markdown_table(["PSF model at held-out points", "rel. L2 error median", "max"], rows)
+    print(held_table)
+    md = (
+        f"Real lens (`presets.table2_singlet()`, a plano-convex N-BK7 singlet behind a stop that reproduces "
+        f'Table 2; real-ray PSFs, `model="real_rays"`): 5×5 star grid, {SIZE}² px of {pitch * 1e3:.1f} µm, '
+        f"same noise; the Seidel fit took {t_fit:.1f} s ({len(fit.spots)} spots, kernel-space χ²/dof "
+        f"{fit.reduced_chi2:.3f}, spot correlation min {float(fit.correlations.min()):.4f}).\n\n{held_table}\n"
+    )
+    if quick:
+        return md
+    kw = dict(distortion="kernel", dtype=torch.float64)
+    f_true = svblur.PSFField(pr, (SIZE, SIZE), pitch, model="real_rays", **kw)
+    ops = {
+        "fitted Seidel lens": svblur.PSFField(
+            fit.lens, (SIZE, SIZE), pitch, model="rays", grid=f_true.grid, kernel_size=f_true.kernel_size, **kw
+        ).operator(boundary="reflect"),
+        "prescription's Seidel coefficients": svblur.PSFField(
+            seidel, (SIZE, SIZE), pitch, model="rays", grid=f_true.grid, kernel_size=f_true.kernel_size, **kw
+        ).operator(boundary="reflect"),
+        "true (real-ray) PSF field": f_true.operator(boundary="reflect"),
+    }
+    y = ops["true (real-ray) PSF field"](x[None, None])[0, 0] + 0.005 * torch.randn(
+        x.shape, generator=gen, dtype=torch.float64
+    )
+    margin = f_true.kernel_size // 2
+    prow = [["blurred input", psnr(y.clamp(0, 1), x, margin)]]
+    for name, op in ops.items():
+        img_r = restore(y, op, [weight], n_iter)[0][0]
+        prow.append([name, psnr(img_r.clamp(0, 1), x, margin)])
+    ptable = bt.markdown_table([f"restorer (TV, weight {weight:.3g}, {n_iter} iterations)", "PSNR dB"], prow)
+    print(ptable)
+    return md + f"\nDeblurring with each (the photo blurred by the real-ray field, noise σ = 0.005):\n\n{ptable}\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,9 +193,13 @@ def main(argv: list[str] | None = None) -> int:
     shot = add_sensor_noise(stars, photons_per_unit=2000.0, read_noise=2e-3, generator=gen)
 
     # 2. the fit (one core), and held-out kernels
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     fit = svblur.fit_lens(shot, positions=grid, model="rays", **geo)
     t_fit = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    svblur.fit_lens(shot, positions=grid, model="gaussian", **geo)  # the same photograph, the cheapest model
+    t_gauss = time.perf_counter() - t0
     print(fit.explain())
     held = star_grid(offset=0.5)
     kf = fit.predict_kernels(held[:, 0], held[:, 1], 41)
@@ -126,7 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     kt = svblur.psf_kernel(true, ux, uy, PITCH, 41, model="rays", plane="sensor", dtype=torch.float64)
     held_err = (kf - kt).norm(dim=(-1, -2)) / kt.norm(dim=(-1, -2))
     print(
-        f"fit: {t_fit:.1f} s on 1 thread; held-out kernel error median {float(held_err.median()):.4f}, "
+        f"fit: {t_fit:.1f} s on 1 thread (gaussian model {t_gauss:.1f} s, load average {load:.1f}); "
+        f"held-out kernel error median {float(held_err.median()):.4f}, "
         f"max {float(held_err.max()):.4f}"
     )
 
@@ -143,8 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     sigma = 0.005
     y = op_true(x[None, None])[0, 0] + sigma * torch.randn(x.shape, generator=gen, dtype=torch.float64)
-    weights = [1e-3] if args.quick else [2.5e-4, 5e-4, 1e-3, 2e-3]
-    n_iter = 25 if args.quick else 50
+    weights = [2.5e-4] if args.quick else [6e-5, 1.25e-4, 2.5e-4, 5e-4]
+    n_iter = 10 if args.quick else 50
     margin = f_true.kernel_size // 2
     rows = []
     results = {}
@@ -165,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     fit_table = bt.markdown_table(["field", "fitted", "true", "rel. error", "rel. std error"], fit_rows)
     print(fit_table)
+    real_md = real_lens_case(x, gen, n_iter=n_iter, weight=results_weight(rows, "fitted lens"), quick=args.quick)
     if not args.no_write:
         figure(fit, FIG)
         md = (
@@ -172,12 +255,15 @@ def main(argv: list[str] | None = None) -> int:
             f"{bt.env_line()}. True lens: Table-2 singlet, defocus −0.06 mm, traced-ray PSFs; 6×6 star grid on "
             f"{SIZE}² px of {PITCH * 1e3:.1f} µm, 2000 photons per unit signal, read noise 2e-3, background 0.01. "
             f'`fit_lens(model="rays", positions=grid)`: **{t_fit:.1f} s on one thread** '
-            f"({len(fit.spots)} spots, {len(fit.rejected)} rejected); held-out kernels (between the grid's "
+            f"({len(fit.spots)} spots, {len(fit.rejected)} rejected, "
+            f"{int(fit.timings.get('lbfgs_evaluations', 0))} LBFGS evaluations; the same fit with the Gaussian "
+            f"model: {t_gauss:.1f} s; load average {load:.1f} at the start — the machine is shared, so quiet-machine "
+            "timings are lower); held-out kernels (between the grid's "
             f"spots) relative L2 error median {float(held_err.median()):.4f}, max {float(held_err.max()):.4f}.\n\n"
             f"{fit_table}\n\nDeblurring a photo blurred by the true lens (noise σ = {sigma}), total variation, "
             f"weight chosen per restorer from {weights} (oracle), {n_iter} iterations, PSNR on the interior:\n\n"
             f"{table}\n\nFitted lens vs true lens: {gap:+.3f} dB (target ≤ 0.3 dB). "
-            "Figure: `docs/figures/calibration_spots.png`.\n"
+            "Figure: `docs/figures/calibration_spots.png`.\n\n" + real_md
         )
         bt.write_section("calibration", md)
     return 0

@@ -29,6 +29,9 @@ _EXPORTS: dict[str, str] = {
     "rasterize_spots": "psf",
     "psf_kernel": "psf",
     "PSFInfo": "psf",
+    "diffraction_kernel": "psf",
+    "diffraction_criterion": "psf",
+    "DiffractionSamplingWarning": "psf",
     # field and operator
     "PSFField": "field",
     "FieldSettings": "field",
@@ -41,6 +44,8 @@ _EXPORTS: dict[str, str] = {
     "adjoint_test": "operator",
     "operator_norm": "operator",
     "BlurPlan": "operator",
+    "LinearOperator": "operator",
+    "LensSettings": "field",
     # restoration and augmentation
     "deconvolve": "deconvolution",
     "DeconvolutionResult": "deconvolution",
@@ -55,16 +60,21 @@ _EXPORTS: dict[str, str] = {
     "lens_blur_sizes": "augmentation",
     "LensParameterSampler": "augmentation",
     "VirtualCamera": "augmentation",
+    "RenderOptions": "augmentation",
     # real lenses (svblur/lenses/): prescriptions, glass, lens files, first/third-order optics, real rays
     "Surface": "lenses",
     "Prescription": "lenses",
     "refractive_index": "lenses",
     "trace_rays": "lenses",
+    "spot_diagram": "lenses",
+    "rgb_response": "psf",
     # calibration and depth
     "fit_lens": "calibration",
     "fit_lens_from_pair": "calibration",
     "DepthBlur": "depth",
     "depth_blur": "depth",
+    "ThickLens": "depth",
+    "RandomDepthBlur": "depth",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

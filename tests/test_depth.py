@@ -80,20 +80,34 @@ def test_prescription_moves_its_object_plane_and_keeps_the_sensor():
     assert float(lens.z1) > float(lens.z2)  # a nearer object focuses behind the sensor
     with pytest.raises(ValueError, match="focus_distance"):
         DepthBlur(pres, (H, W), pitch, 0.5 * float(pres.paraxial().ffd))
+    # a two-plane scene through the real lens: varying fields, exact adjoint; its distortion moves
+    # the corners by far less than 0.1 px, so the scene is not remapped (no work)
+    depth[..., :, 16:] = 5000.0
+    op = m.operator(depth)
+    full = svblur.PSFField(focused.to_lens(), (H, W), pitch, grid=(1, 1), kernel_size=3)
+    assert full.max_distortion * math.hypot((H - 1) / 2, (W - 1) / 2) < 0.1
+    assert op.n_layers >= 2 and op.parts[0][1].warp_field is None
+    assert svblur.adjoint_test(op, (1, 1, H, W), generator=torch.Generator().manual_seed(1)) < 1e-12
+    text = op.explain()
+    assert "layer(s)" in text and "mm" in text and "grid" in text
 
 
 # ------------------------------------------------------------------------------------ layers
 def test_uniform_depth_equals_the_single_layer_field():
     cam = ThickLens.preset("single_lens_camera")
-    H, W, p = 40, 56, 6 * 1.4e-3
-    x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     d = 350.0
-    m = DepthBlur(cam, (H, W), p, 1000.0, dtype=torch.float64)
-    op = m.operator(torch.full((1, 1, H, W), d, dtype=torch.float64))
-    assert op.n_layers == 1 and op.n_operators == 1 and m.fields_built == 1
-    field = svblur.PSFField(cam.focus(1000.0).lens_at(d), (H, W), p, dtype=torch.float64)
-    ref = field.apply(x)  # warp (distortion) then blur
-    assert torch.allclose(op(x), ref, rtol=0, atol=1e-12)
+    for (H, W), warped in (((60, 80), True), ((40, 56), False)):
+        p = 336 * 1.4e-3 / W
+        x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        m = DepthBlur(cam, (H, W), p, 1000.0, dtype=torch.float64)
+        op = m.operator(torch.full((1, 1, H, W), d, dtype=torch.float64))
+        assert op.n_layers == 1 and op.n_operators == 1 and m.fields_built == 1
+        field = svblur.PSFField(cam.focus(1000.0).lens_at(d), (H, W), p, dtype=torch.float64)
+        shift = field.max_distortion * math.hypot((H - 1) / 2, (W - 1) / 2)  # px at the corners
+        assert (shift >= 0.1) == warped and (op.parts[0][1].warp_field is not None) == warped
+        # warp (distortion) then blur; a remap of less than 0.1 px is skipped: the blur alone
+        ref = field.apply(x) if warped else field.operator()(x)
+        assert torch.allclose(op(x), ref, rtol=0, atol=1e-12)
 
 
 def test_focal_plane_gets_the_in_focus_psf():
@@ -326,11 +340,13 @@ def test_inpainting_keeps_a_blurred_background_uniform_next_to_a_sharp_foregroun
 
 # ------------------------------------------------------------------------------------ linear algebra
 def test_adjoint_identity_float64():
-    cam = ThickLens.preset("single_lens_camera")  # distortion, coma: the warp and varying fields
-    H, W, p = 28, 36, 6 * 1.4e-3
-    depth = 1.0 / torch.linspace(1 / 2000.0, 1 / 200.0, W, dtype=torch.float64).expand(1, 1, H, W).clone()
-    depth[..., 8:20, 10:22] = 150.0
-    m = DepthBlur(cam, (H, W), p, 800.0, dtype=torch.float64, tolerance=0.5)
+    # distortion, coma: the warp and varying fields; twice the aperture for several layers
+    cam = ThickLens.preset("single_lens_camera").with_aperture(2.0)
+    H, W = 28, 36
+    p = 640 * 1.4e-3 / W  # the preset's whole sensor: 0.2 px of distortion at the corners
+    depth = 1.0 / torch.linspace(1 / 2000.0, 1 / 60.0, W, dtype=torch.float64).expand(1, 1, H, W).clone()
+    depth[..., 8:20, 10:22] = 40.0
+    m = DepthBlur(cam, (H, W), p, 800.0, dtype=torch.float64)
     op = m.operator(depth)
     assert op.n_layers >= 3
     assert op.parts[0][1].warp_field is not None
@@ -350,7 +366,7 @@ def test_smooth_adjoint_is_its_transpose():
 
 def test_windowed_fill_equals_the_whole_image_formula():
     """The hidden-content term computed on its window equals e ⊙ G_σ(β ⊙ x)/G_σ(β) over the image."""
-    from svblur.depth.composite import _content, pyramid_factor
+    from svblur.depth.composite import _content, _layer_fill, pyramid_factor
 
     H, W = 40, 52
     tau = torch.zeros(1, 1, H, W, dtype=torch.float64)
@@ -364,16 +380,48 @@ def test_windowed_fill_equals_the_whole_image_formula():
         g = smooth(s_, sigma, f)
         e = h * (g / 0.02).clamp(0, 1)
         expected = a * x + e * smooth(s_ * x, sigma, f) / g.clamp_min(1e-3)
-        assert torch.allclose(_content(x, layer, sigma, "inpaint"), expected, rtol=0, atol=1e-12)
+        got = _content(x, layer, _layer_fill(layer, sigma, "inpaint"))
+        assert torch.allclose(got, expected, rtol=0, atol=1e-12)
+
+
+def test_cropped_invariant_blur_equals_the_whole_image_blur():
+    """An invariant layer blur runs on its content's box: the same result, and the same adjoint."""
+    dl = defocus_lens(0.8)
+    H, W, focus = 40, 64, 1000.0
+    depth = torch.full((1, 1, H, W), 3000.0, dtype=torch.float64)
+    depth[..., 8:30, 6:26] = 450.0
+    x = torch.rand(1, 2, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(7))
+    outs = []
+    for boundary in ("zero", "replicate"):  # only the zero boundary allows crops
+        m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, boundary=boundary, dtype=torch.float64)
+        op = m.operator(depth)
+        locals_ = [b.local is not None for b in op.parts[0][1].blurs if b is not None]
+        assert len(locals_) >= 2 and all(locals_) == (boundary == "zero")
+        outs.append(op(x))
+        assert svblur.adjoint_test(op, (1, 2, H, W), generator=torch.Generator().manual_seed(2)) < 1e-12
+    # reference: the same layers, blurred over the whole image (no crop)
+    m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, dtype=torch.float64)
+    op = m.operator(depth)
+    for b in op.parts[0][1].blurs:
+        if b is not None:
+            b.local = None
+    far = depth == 3000.0
+    assert torch.allclose(outs[0], op(x), rtol=0, atol=1e-12)
+    inner = ~F_nn.max_pool2d((~far).to(torch.float64), 31, stride=1, padding=15).bool()  # far from the plate
+    inner[..., :12, :] = False  # and from the zero/replicate image borders
+    inner[..., -12:, :] = False
+    inner[..., :, :12] = False
+    inner[..., :, -12:] = False
+    assert torch.allclose(outs[0][inner.expand_as(outs[0])], outs[1][inner.expand_as(outs[1])], atol=1e-12)
 
 
 def test_gradcheck_with_respect_to_the_image():
     dl = defocus_lens(0.5)
-    H, W = 8, 10
+    H, W = 6, 8
     m = DepthBlur(dl, (H, W), PITCH, 1000.0, variance_floor=0.0, dtype=torch.float64)
     depth = torch.full((1, 1, H, W), 1000.0, dtype=torch.float64)
-    depth[..., :, 5:] = 400.0
-    depth[..., 2:6, 1:4] = 700.0
+    depth[..., :, 4:] = 400.0
+    depth[..., 1:4, 1:3] = 700.0
     op = m.operator(depth)
     assert op.n_operators >= 2
     x = torch.rand(1, 1, H, W, dtype=torch.float64, requires_grad=True)
@@ -403,15 +451,15 @@ def test_auto_focus_uses_the_centre_median():
 
 def test_deconvolve_with_a_known_depth_map():
     dl = defocus_lens(0.8)
-    H, W = 32, 32
+    H, W = 24, 24
     depth = torch.full((1, 1, H, W), 1000.0, dtype=torch.float64)
-    depth[..., :, 16:] = 400.0
+    depth[..., :, 12:] = 400.0
     m = DepthBlur(dl, (H, W), PITCH, 700.0, variance_floor=0.0, dtype=torch.float64)
     op = m.operator(depth)
     x = torch.zeros(1, 1, H, W, dtype=torch.float64)
-    x[..., 8:24:4, 4:28:4] = 1.0
+    x[..., 6:18:4, 4:20:4] = 1.0
     y = op(x)
-    res = svblur.deconvolve(y, op, method="cg", n_iter=25)
+    res = svblur.deconvolve(y, op, method="cg", n_iter=12)
     assert float((op(res.image) - y).norm()) < 0.05 * float(y.norm())
     assert float((res.image - x).norm()) < float((y - x).norm())
 

@@ -15,13 +15,17 @@ import numpy as np
 import pytest
 import torch
 
-from svblur import Lens, psf_kernel
+from svblur import Lens, PSFField, psf_kernel
+from svblur.augmentation import LensBlur, lens_blur, plan_lens_blur
+from svblur.operator.blur import SpatiallyVaryingBlur
 from svblur.optics.moments import psf_moments
 from svblur.optics.trace import ray_map
 from svblur.psf.diffraction import (
     DiffractionSamplingWarning,
     Pupil,
     airy_kernel,
+    auto_model_choice,
+    choose_model,
     diffraction_criterion,
     diffraction_kernel,
     lens_pupil,
@@ -542,6 +546,95 @@ def test_psffield_diffraction_raises_the_kernel_size_for_the_airy_rings() -> Non
     assert "Airy rings" in f.explain()
 
 
+# ----------------------------------------------------------------------------- augmentation layers
+#: A nearly perfect MWIR lens: F/10 (λN = 40 µm at 4 µm), 0.05 waves of spherical; 20 µm pixels (Q = 2).
+IR_LAM, IR_PITCH = 4e-3, 0.02
+IR_SHARP = Lens(B=-2e-5, aperture_radius=2.5, z1=50.0, z2=50.0)
+#: An F/2 lens 2 mm out of focus: a 0.5 mm blur radius (RMS spot 354 µm), 35x the Airy radius 9.8 µm.
+IR_BLURRED = Lens(aperture_radius=12.5, z1=50.0, z2=52.0)
+
+
+def _delta(n: int) -> torch.Tensor:
+    x = torch.zeros(1, 1, n, n)
+    x[..., n // 2, n // 2] = 1.0
+    return x
+
+
+def test_layer_auto_renders_the_diffraction_kernels_of_psffield() -> None:
+    """Under model="auto" a diffraction-dominated lens gets PSFField(model="diffraction")'s kernels.
+
+    The layer and the reference share the kernels' code, so the difference is the float32 FFT
+    convolution's rounding (≲ 10 eps32 log2(N) of the peak, below 1e-5 of it); the geometric
+    rendering of the same lens misses it by more than 2 % of the peak, so the test can fail.
+    """
+    x = _delta(64)
+    plan = plan_lens_blur(x.shape, IR_SHARP, IR_PITCH, model="auto", boundary="zero",
+                          psf_kwargs={"wavelength": IR_LAM})
+    assert plan.model == "diffraction" and plan.diffraction is not None and plan.diffraction.tolist() == [True]
+    assert "diffraction kernels: 1 of 1" in plan.explain() and "model auto -> diffraction" in plan.explain()
+    # the kernel holds the Airy rings: the geometric K plus 8 λN/p = 16 px each side
+    assert plan.kernel_size >= 33
+    y = lens_blur(x, IR_SHARP, IR_PITCH, model="auto", boundary="zero", psf_kwargs={"wavelength": IR_LAM})
+    ref = PSFField(IR_SHARP, (64, 64), IR_PITCH, plan.grid, plan.kernel_size, "diffraction", wavelength=IR_LAM)
+    y_ref = SpatiallyVaryingBlur(ref.kernels, boundary="zero")(x)
+    peak = float(y_ref.max())
+    torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-5 * peak)
+    # an invariant field (spherical only): the blurred delta is the kernel itself, centred on it
+    h = plan.kernel_size // 2
+    k = ref.kernels.reshape(-1, plan.kernel_size, plan.kernel_size)[0]
+    torch.testing.assert_close(y[0, 0, 32 - h:32 + h + 1, 32 - h:32 + h + 1], k, rtol=0, atol=1e-5 * peak)
+    # the geometric Gaussian with its Airy-core variance floor (0.42 λN)² misses the rings: 4.5 % of the
+    # peak (measured), three orders of magnitude above the tolerance of the comparison
+    geo = lens_blur(x, IR_SHARP, IR_PITCH, model="geometric", boundary="zero", psf_kwargs={"wavelength": IR_LAM})
+    assert float((geo - y).abs().max()) > 0.02 * peak
+
+
+def test_layer_auto_keeps_a_blur_dominated_lens_geometric_and_says_why() -> None:
+    x = _delta(64)
+    kw = dict(model="auto", boundary="zero", psf_kwargs={"wavelength": IR_LAM})
+    plan = plan_lens_blur(x.shape, IR_BLURRED, IR_PITCH, **kw)
+    crit = choose_model(IR_BLURRED, (64, 64), IR_PITCH, (31.5, 31.5), IR_LAM).criterion
+    assert not bool(crit.use_diffraction) and float(crit.airy_to_spot) < 0.05  # the rule's verdict
+    assert plan.model == "gaussian" and plan.diffraction is not None and not bool(plan.diffraction.any())
+    assert "model auto -> gaussian" in plan.explain() and "geometric:" in plan.explain()
+    torch.testing.assert_close(lens_blur(x, IR_BLURRED, IR_PITCH, **kw),
+                               lens_blur(x, IR_BLURRED, IR_PITCH, **{**kw, "model": "geometric"}), rtol=0, atol=0)
+
+
+def test_layer_auto_mixes_per_sample_and_matches_single_renders() -> None:
+    """A per-sample batch of both lenses: one stage each, every sample as rendered alone."""
+    x = _delta(64).expand(2, 1, 64, 64).clone()
+    layer = LensBlur(Lens.stack([IR_SHARP, IR_BLURRED]), IR_PITCH, model="auto", boundary="zero",
+                     psf_kwargs={"wavelength": IR_LAM})
+    y = layer(x)
+    plan = layer.last_plan
+    assert plan is not None and plan.model == "gaussian+diffraction" and plan.diffraction.tolist() == [True, False]
+    assert "diffraction kernels: 1 of 2" in layer.explain(x.shape)
+    for i, lens in enumerate((IR_SHARP, IR_BLURRED)):
+        alone = lens_blur(x[i:i + 1], lens, IR_PITCH, model="auto", boundary="zero",
+                          psf_kwargs={"wavelength": IR_LAM}, grid=plan.grid)
+        torch.testing.assert_close(y[i:i + 1], alone, rtol=0, atol=1e-5 * float(alone.max()))
+
+
+def test_auto_model_choice_skips_only_where_the_pixel_rule_fails() -> None:
+    """The cheap pre-test is the rule's pixel condition: None exactly when no lens can pass it."""
+    big_pixels = 1.22 * LAM * float(PERFECT.f_number) / 0.3 * 1.01  # just below the pixel ratio 0.3
+    assert auto_model_choice(PERFECT, (32, 32), big_pixels, (15.5, 15.5), LAM) is None
+    crit = choose_model(PERFECT, (32, 32), big_pixels, (15.5, 15.5), LAM).criterion
+    assert not bool(crit.use_diffraction) and float(crit.airy_to_pixel) < 0.3
+    small = auto_model_choice(PERFECT, (32, 32), big_pixels / 1.02, (15.5, 15.5), LAM)
+    assert small is not None and bool(small.use_diffraction)
+
+
+def test_forced_diffraction_blurs_a_lens_the_geometric_model_leaves_alone() -> None:
+    """A perfect lens is the identity geometrically; its Airy core (Q = 2) is not, so it is blurred."""
+    x = _delta(64)
+    assert plan_lens_blur(x.shape, IR_SHARP.replace(B=0.0), IR_PITCH, model="geometric").n_blurred == 0
+    plan = plan_lens_blur(x.shape, IR_SHARP.replace(B=0.0), IR_PITCH, model="diffraction",
+                          psf_kwargs={"wavelength": IR_LAM})
+    assert plan.n_blurred == 1 and plan.model == "diffraction"
+
+
 # ----------------------------------------------------------------------------- slow checks
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::svblur.psf.diffraction.DiffractionSamplingWarning")  # λ/16 hits the caps
@@ -580,3 +673,43 @@ def test_psffield_of_a_prescription_uses_the_real_pupil() -> None:
                    center=(0.0, 0.0), dtype=torch.float32)
     torch.testing.assert_close(f.kernels[0, 0], k, rtol=0, atol=1e-6)
     assert "real exit pupil" in f.explain()
+
+
+@pytest.mark.parametrize("aiming", ["paraxial", "real"])
+def test_prescription_batched_pupil_equals_the_cell_by_cell_trace(monkeypatch: pytest.MonkeyPatch,
+                                                                  aiming: str) -> None:
+    """The batched pupil (one trace of a TRACE_SAMPLES² entrance-pupil grid for every field point and
+    wavelength, interpolated bicubically at the direction grid's entrance-pupil points) gives the
+    kernels of the pupil traced cell by cell at its own points (``exact=True``), to 2e-3 of the peak.
+
+    The bicubic error of a smooth W is ~h⁴ max|W⁽⁴⁾|/384, 1e-6 wave at h = 2/96; what remains is the
+    validity staircase at vignetting edges, which falls as h² (measured 3e-4 to 9e-4 of the peak
+    here, on- and off-axis, both aimings). The batched path traces twice (the coarse extent and the
+    grid) however many field points and wavelengths.
+    """
+    import svblur.lenses.raytrace as rt
+    import svblur.psf.real_pupil as rp
+
+    pr = _triplet()
+    ys = torch.tensor([0.0, 12.0], dtype=torch.float64)
+    calls = {"n": 0}
+    real_trace = rt.trace_rays
+
+    def counting(*args: object, **kwargs: object) -> object:
+        calls["n"] += 1
+        return real_trace(*args, **kwargs)  # type: ignore[arg-type]
+
+    def kernels(exact: bool) -> torch.Tensor:
+        build, probe, lam, _, _ = rp.prescription_pupils(pr, torch.zeros_like(ys), ys, ray_aiming=aiming,
+                                                         exact=exact)
+        lam_e = lam.expand((2, lam.numel()))[..., None]
+        k, _ = pupil_kernel(probe, lam_e, torch.ones_like(lam_e), torch.tensor(0.003, dtype=torch.float64), 21,
+                            resample=build, pupil_samples=128)
+        return k
+
+    monkeypatch.setattr(rp, "trace_rays", counting)
+    batched = kernels(False)
+    assert calls["n"] == 2  # 2 field points x 3 wavelengths, one batched trace (and the coarse one)
+    exact = kernels(True)
+    assert calls["n"] == 2 + 1 + 2 * 3  # the reference: the coarse trace, then one per field point and wavelength
+    assert float((batched - exact).abs().max()) < 2e-3 * float(exact.max())

@@ -58,7 +58,9 @@ def test_prescription_table_renders_through_to_lens_and_rebuilds(one_image: Path
     assert side["prescription_defocus_mm"] == 0.2
     assert side["lens"] == p.to_lens(defocus=0.2).to_dict()
     # the picture's corner pixel centre is the lens's maximum field: h_max / hypot(19/2, 27/2)
-    h_max = abs(float(p.paraxial().field_height))
+    field_height = p.paraxial().field_height
+    assert field_height is not None
+    h_max = abs(float(field_height))
     assert side["pixel_pitch"] == pytest.approx(h_max / math.hypot(9.5, 13.5), rel=1e-12)
     assert "maximum field" in side["sensor_mapping"]
     blurred = _read(out / "a.png")
@@ -70,9 +72,8 @@ def test_zemax_file_relative_to_the_lens_file_and_directly(one_image: Path, tmp_
     lens_dir = tmp_path / "lenses"
     lens_dir.mkdir()
     shutil.copy(LENS_FILES / "plano_convex_LA1131.zmx", lens_dir / "LA1131.zmx")
-    (lens_dir / "lens.toml").write_text('prescription = "LA1131.zmx"\n\n[render]\nboundary = "replicate"\n')
-    (lens_dir / "table.toml").write_text('[prescription]\nfile = "LA1131.zmx"\ndefocus = 0.0\n\n'
-                                         '[render]\nboundary = "replicate"\n')
+    (lens_dir / "lens.toml").write_text('prescription = "LA1131.zmx"\n')
+    (lens_dir / "table.toml").write_text('[prescription]\nfile = "LA1131.zmx"\ndefocus = 0.0\n')
     monkeypatch.chdir(tmp_path)  # the path is taken from the lens file's folder, not the working folder
     spec = load_lens_spec(lens_dir / "lens.toml")
     assert spec.kind == "prescription" and spec.prescription == _plano_convex_dict()
@@ -80,12 +81,11 @@ def test_zemax_file_relative_to_the_lens_file_and_directly(one_image: Path, tmp_
     assert load_lens_spec(lens_dir / "table.toml").to_dict() == spec.to_dict()
     outs = {}
     for name, lens_arg in (("toml", lens_dir / "lens.toml"), ("zmx", lens_dir / "LA1131.zmx")):
-        extra = [] if name == "toml" else []
-        assert main([str(one_image), str(tmp_path / name), "--lens", str(lens_arg), "--quiet", *extra]) == 0
+        assert main([str(one_image), str(tmp_path / name), "--lens", str(lens_arg), "--quiet"]) == 0
         outs[name] = _read(tmp_path / name / "a.png")
     # the same lens gives the same picture from a TOML pointing to the file and from the file itself
-    # (the TOML's boundary differs from the default only at the border, so compare the interior)
-    assert np.array_equal(outs["toml"][4:-4, 4:-4], outs["zmx"][4:-4, 4:-4])
+    assert np.array_equal(outs["toml"], outs["zmx"])
+    assert not np.array_equal(outs["zmx"], _read(one_image / "a.png"))
     side = json.loads((tmp_path / "zmx" / "a.png.json").read_text())
     assert side["prescription_source"].endswith("LA1131.zmx")
     assert Prescription.from_dict(side["prescription"]) == presets.plano_convex()
@@ -204,6 +204,12 @@ def test_psf_kernel_bounds_are_checked_up_front(kwargs, message):
                           if "pupil_samples" not in kwargs else kwargs)
 
 
+def test_psf_kernel_bounds_the_memory_of_all_its_kernels():
+    # 10^5 field points x 1025² float32 = 391 GiB: refused before any kernel is rendered
+    with pytest.raises(ValueError, match=r"391 GiB \(100000 kernels of 1025²\); at most 2 GiB per call"):
+        svblur.psf_kernel(LENS, torch.zeros(10**5), 0.0, 0.01, 1025)
+
+
 def test_psf_kernel_accepts_the_largest_allowed_values():
     # the bound is on K·s: supersample 8 at K = 1025 (8200 sub-pixels across) is allowed, and a
     # small kernel may take the full 32; the kernels still sum to 1
@@ -223,6 +229,23 @@ def test_psf_field_bounds_kernel_size_and_memory():
         svblur.PSFField(presets.plano_convex(), (4000, 4000), 1e-3, grid=64, kernel_size=1025, model="real_rays")
     with pytest.raises(ValueError, match=r"n_angular must be an integer in \[1, 4096\]"):
         svblur.PSFField(LENS, (32, 32), PITCH, grid=2, kernel_size=7, model="rays", n_angular=10**7)
+
+
+def test_the_kernel_renderers_and_the_real_ray_field_are_bounded_too():
+    from svblur.psf.gaussian import gaussian_kernel
+    from svblur.psf.rays import rasterize_spots
+
+    with pytest.raises(ValueError, match=r"size must be an integer in \[1, 1025\], got 5000"):
+        gaussian_kernel(torch.zeros(2), torch.eye(2), 5000)
+    with pytest.raises(ValueError, match=r"supersample must be an integer in \[1, 32\] for kernel size 9"):
+        gaussian_kernel(torch.zeros(2), torch.eye(2), 9, supersample=10**4)
+    with pytest.raises(ValueError, match=r"supersample must be an integer in \[1, 32\] for kernel size 9"):
+        rasterize_spots(torch.zeros(3), torch.zeros(3), torch.ones(3), 9, supersample=10**4)
+    p = presets.plano_convex()
+    with pytest.raises(ValueError, match=r"n_angular must be an integer in \[4, 4096\]"):
+        svblur.PSFField(p, (32, 32), 0.1, grid=2, kernel_size=5, model="real_rays", n_angular=10**7)
+    with pytest.raises(ValueError, match=r"supersample must be an integer in \[1, 32\] for kernel size 5"):
+        svblur.PSFField(p, (32, 32), 0.1, grid=2, kernel_size=5, model="real_rays", supersample=10**4)
 
 
 def test_traced_blur_bounds():
@@ -305,3 +328,17 @@ def test_deconvolve_uses_A_and_A_adjoint_of_a_deepinv_physics():
         warnings.simplefilter("error", DeprecationWarning)
         own = svblur.deconvolve(y, op, method="conjugate_gradient", n_iter=8, weight=1e-3)
     assert torch.equal(own.image, ref.image)
+
+
+def test_explain_and_pixel_pitch_with_a_prescription(one_image: Path, tmp_path: Path, capsys):
+    zmx = LENS_FILES / "plano_convex_LA1131.zmx"
+    assert main([str(one_image), str(tmp_path / "o"), "--lens", str(zmx), "--explain"]) == 0
+    assert "maximum field" in capsys.readouterr().out
+    real = tmp_path / "real.json"
+    real.write_text(json.dumps({"prescription": {"file": str(zmx)}, "render": {"model": "real_rays"}}))
+    assert main([str(one_image), str(tmp_path / "o"), "--lens", str(real), "--explain"]) == 0
+    assert "real-ray PSF field" in capsys.readouterr().out
+    assert not (tmp_path / "o").exists()  # --explain writes nothing
+    assert main([str(one_image), str(tmp_path / "p"), "--lens", str(zmx), "--pixel-pitch", "0.05", "--quiet"]) == 0
+    side = json.loads((tmp_path / "p" / "a.png.json").read_text())
+    assert side["pixel_pitch"] == 0.05 and "sensor_mapping" not in side

@@ -287,12 +287,15 @@ def test_rays_that_miss_a_small_sphere_are_counted():
 @given(
     c1=st.floats(-0.08, 0.08), c2=st.floats(-0.08, 0.08), t1=st.floats(0.5, 8.0), t2=st.floats(5.0, 80.0),
     n=st.floats(1.4, 1.9), field=st.floats(0.0, 30.0), epr=st.floats(0.5, 12.0),
-    aim=st.sampled_from(["real", "paraxial"]),
+    aim=st.sampled_from(["real", "paraxial"]), k=st.floats(-2.0, 1.0), a4=st.floats(-1e-4, 1e-4),
 )
-def test_random_singlets_stay_finite(c1, c2, t1, t2, n, field, epr, aim):
+def test_random_singlets_stay_finite(c1, c2, t1, t2, n, field, epr, aim, k, a4):
+    """Random singlets (conic and A4 on the front), any field and aperture: whatever is lost is
+    counted, nothing is NaN, weights sum to 1 (or 0 when all is lost)."""
     rad = [1 / c1 if c1 != 0 else math.inf, 1 / c2 if c2 != 0 else math.inf]
+    asph = torch.tensor([[a4], [0.0]], dtype=F64)
     sysm = RaySystem.from_arrays(rad, [t1, t2], [1.0, n, 1.0], stop=0, entrance_pupil_radius=epr,
-                                 semi_diameter=[15.0, 15.0])
+                                 semi_diameter=[15.0, 15.0], conic=[k, 0.0], aspheric=asph)
     par = system_paraxial(sysm)
     if not bool(torch.isfinite(par.image_height_factor)) or abs(float(par.image_height_factor)) < 1e-6:
         return
@@ -306,19 +309,23 @@ def test_random_singlets_stay_finite(c1, c2, t1, t2, n, field, epr, aim):
 
 
 def test_gradcheck_through_the_trace_asphere_and_real_aiming():
+    """Through the closed-form and Newton (asphere) intersections, refraction, the real aim
+    (implicit-function step) and the OPD: curvatures on both sides of the stop, thicknesses
+    before and after it, and an A4 term."""
     base = _triplet_like()
 
-    def f(curv, thick, a4):
-        asph = torch.zeros(6, 1, dtype=F64)
-        asph = asph + torch.nn.functional.pad(a4.reshape(1, 1), (0, 0, 5, 0))
+    def f(c_mid, t_mid, a4):
+        curv = torch.cat((base.curvature[:2], c_mid, base.curvature[5:]))
+        thick = torch.cat((base.thickness[:2], t_mid, base.thickness[4:]))
+        asph = torch.nn.functional.pad(a4.reshape(1, 1), (0, 0, 5, 0))
         sysm = base._replace(curvature=curv, thickness=thick, aspheric=asph)
         tr = trace_rays(sysm, 0.0, 2.0, pupil=(torch.tensor([0.0, 0.3]), torch.tensor([0.5, -0.4])), clip=False)
         return torch.cat((tr.x.reshape(-1), tr.y.reshape(-1), tr.opd.reshape(-1)))
 
-    curv = base.curvature.clone().requires_grad_(True)
-    thick = base.thickness.clone().requires_grad_(True)
+    c_mid = base.curvature[2:5].clone().requires_grad_(True)
+    t_mid = base.thickness[2:4].clone().requires_grad_(True)
     a4 = torch.tensor(1e-5, dtype=F64, requires_grad=True)
-    assert torch.autograd.gradcheck(f, (curv, thick, a4), eps=1e-6, atol=1e-6, rtol=1e-5)
+    assert torch.autograd.gradcheck(f, (c_mid, t_mid, a4), eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
 def test_ray_fan_and_distortion_shapes_and_axis():
@@ -360,3 +367,55 @@ def test_real_aberrations_reduce_to_the_seidel_sums():
     assert all(abs(r) < 0.01 for r in res_sa + res_d)
     assert res_sa[0] / res_sa[1] == pytest.approx(4.0, rel=0.1)
     assert res_d[0] / res_d[1] == pytest.approx(4.0, rel=0.15)
+
+
+def test_chief_ray_table_equals_the_aimed_chief_rays():
+    """Chief rays started at the stop centre and traced both ways land where Newton-aimed chief rays
+    of the same field points land (to rounding), for objects at infinity and at a finite distance."""
+    from svblur import presets
+    from svblur.lenses.raytrace import chief_ray_table
+
+    zero = torch.zeros(1, dtype=F64)
+    for lens in (presets.cooke_triplet(), presets.table2_singlet()):
+        hmax = float(field_from_angle(lens, float(lens.field_angle or 0.0))[1])
+        s, q, ok = chief_ray_table(lens, hmax, n=17)
+        assert bool(ok.all()) and float(s.max()) > hmax
+        tr = trace_rays(lens, 0.0, s, plane="sensor", pupil=(zero, zero), wavelengths=[lens.wavelength])
+        assert torch.allclose(tr.chief_y[:, 0], q, atol=1e-12 * max(hmax, 1.0))
+
+
+def test_dense_real_aiming_matches_per_ray_newton():
+    """The fitted stop → entrance-pupil map (dense pupils) gives the per-ray Newton positions, refined
+    (default tolerance) to rounding and unrefined (aim_tolerance 1e-4) to the fit's accuracy."""
+    import svblur.lenses.raytrace as rt
+
+    sysm = _triplet_like()
+    y = torch.tensor([0.0, float(field_from_angle(sysm, 20.0)[1])], dtype=F64)
+    old = rt.FAST_AIM_MIN_RAYS
+    try:
+        rt.FAST_AIM_MIN_RAYS = 10**9
+        exact = trace_rays(sysm, 0.0, y, n_radial=12, n_angular=24)
+        rt.FAST_AIM_MIN_RAYS = 100
+        refined = trace_rays(sysm, 0.0, y, n_radial=12, n_angular=24)
+        fitted = trace_rays(sysm, 0.0, y, n_radial=12, n_angular=24, aim_tolerance=1e-4)
+    finally:
+        rt.FAST_AIM_MIN_RAYS = old
+    assert torch.allclose(refined.y, exact.y, atol=1e-12) and torch.allclose(refined.x, exact.x, atol=1e-12)
+    spot = float((exact.y - exact.chief_y[..., None]).abs().max())
+    assert float((fitted.y - exact.y).abs().max()) < 1e-3 * spot
+    assert bool(fitted.valid.all())
+
+
+def test_spot_diagram_of_the_perfect_ellipsoid_and_a_sphere():
+    from svblur.lenses.raytrace import spot_diagram
+
+    n, R = 1.7, 10.0
+    f = n * R / (n - 1)
+    perfect = RaySystem.from_arrays([R], [f], [1.0, n], conic=[-1 / n**2], entrance_pupil_radius=4.0)
+    sd = spot_diagram(perfect, 0.0, 0.0, n_radial=6, n_angular=12)
+    assert float(sd.rms_radius.max()) < 1e-11 and float(sd.geometric_radius.max()) < 1e-11
+    sphere = RaySystem.from_arrays([R], [f], [1.0, n], entrance_pupil_radius=4.0)
+    sd = spot_diagram(sphere, 0.0, 0.0, n_radial=6, n_angular=12)
+    # on axis: centred (odd symmetry), RMS radius below the geometric one
+    assert abs(float(sd.centroid_y[0])) < 1e-12
+    assert 0 < float(sd.rms_radius[0]) < float(sd.geometric_radius[0])

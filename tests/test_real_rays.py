@@ -111,12 +111,16 @@ def test_gradcheck_through_the_kernel():
     # no ray crosses its border, where the splat has kinks
     sysm = RaySystem.from_arrays([20.0, -60.0], [3.0, 26.0], [1.0, 1.6, 1.0], stop=0, entrance_pupil_radius=0.7)
 
+    proj = torch.rand(121, 6, generator=torch.Generator().manual_seed(0), dtype=F64)  # 6 fixed projections
+
     def f(curv):
         k = real_ray_kernel(sysm._replace(curvature=curv), 0.0, 0.5, 0.02, 11, n_radial=5, n_angular=8,
                             center=(0.0, 0.54), dtype=F64)
-        return k.reshape(-1)
+        return k.reshape(-1) @ proj
 
     c = sysm.curvature.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(f(c).sum(), c)
+    assert float(g.abs().max()) > 1e-3  # the check below is not of a zero gradient
     assert torch.autograd.gradcheck(f, (c,), eps=1e-7, atol=1e-5, rtol=1e-3)
 
 
@@ -220,3 +224,55 @@ def test_lens_blur_layer_accepts_a_prescription_and_colour(cooke):
     assert torch.allclose(y, field.apply(x), atol=1e-6)
     with pytest.raises(ValueError, match="channels"):
         LensBlur(cooke, 0.05, channels="rgb")(torch.rand(1, 1, 48, 48))
+
+
+def test_suggested_settings_hold_the_real_spots(cooke):
+    from svblur.field import suggest_field_settings
+
+    s = suggest_field_settings(cooke, (256, 256), 0.02, model="real_rays")
+    # the corner spot about its real chief ray, from a dense trace, fits in K
+    corner = 127.5 * 0.02
+    tr = trace_rays(cooke, corner, corner, plane="sensor", n_radial=16, n_angular=32)
+    w = tr.weight * tr.wavelength_weights[:, None]
+    dx = (tr.x - tr.chief_x[0, None, None]) / 0.02
+    dy = (tr.y - tr.chief_y[0, None, None]) / 0.02
+    reach = float(torch.sqrt((w * (dx**2 + dy**2)).sum() / w.sum()))
+    assert s.kernel_size >= 2 * reach + 1 and s.kernel_size % 2 == 1
+    assert "real spot" in s.reason
+
+
+@pytest.mark.slow
+def test_validate_models_quick_runs():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "validate_models.py"
+    spec = importlib.util.spec_from_file_location("validate_models", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    text = mod.main(["--quick", "--no-write"])
+    assert "Cooke triplet" in text and "double Gauss" in text and "Table 2 singlet" in text
+
+
+def test_distortion_kept_in_the_kernels_moves_their_centroids():
+    """distortion="kernel": no warp, and each node kernel's centroid sits at the real chief ray's
+    offset from the paraxial point (the distortion, ~2 % on the Table 2 singlet), which "warp" removes."""
+    lens: Any = presets.table2_singlet()
+    p = 0.015
+    kw: dict[str, Any] = {"grid": 4, "kernel_size": 31, "dtype": F64}
+    fk: Any = PSFField(lens, (64, 64), p, distortion="kernel", **kw)
+    fw: Any = PSFField(lens, (64, 64), p, **kw)
+    x = torch.rand(1, 1, 64, 64, dtype=F64)
+    assert fk.warp(x) is x
+    mx_k, my_k, _, _ = _moments(fk.kernels)
+    mx_w, my_w, _, _ = _moments(fw.kernels)
+    i, j = 0, 3  # a corner node
+    qx, qy = float(fk.node_x[i, j]), float(fk.node_y[i, j])
+    zero = torch.zeros(1, dtype=F64)
+    tr = trace_rays(lens, qx, qy, plane="sensor", pupil=(zero, zero), wavelengths=[lens.wavelength])
+    shift_x, shift_y = (float(tr.chief_x[0]) - qx) / p, (float(tr.chief_y[0]) - qy) / p
+    assert abs(shift_x) > 0.3  # the distortion is visible at this pitch
+    # the warp field's kernels are traced at D⁻¹(q), the kernel field's at q: compare the offsets
+    assert float(mx_k[i, j] - mx_w[i, j]) == pytest.approx(shift_x, abs=0.1)
+    assert float(my_k[i, j] - my_w[i, j]) == pytest.approx(shift_y, abs=0.1)

@@ -22,10 +22,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .._checks import MAX_KERNEL_BYTES, compute_dtype, require_finite_float, shape4, to_bchw
+from .._checks import MAX_KERNEL_BYTES, MAX_KERNEL_SIZE, compute_dtype, require_finite_float, shape4, to_bchw
 from ..field import MAX_WARP_DISTORTION, PSFField, distortion_coefficient, suggest_field_settings
 from ..operator.blur import SpatiallyVaryingBlur
 from ..optics.lens import Lens
+from ..psf.diffraction import ModelChoice, auto_model_choice, diffraction_kernel_size, wave_identity
 from .blur_sizes import EFFECTS
 from .options import RenderOptions
 
@@ -49,7 +50,10 @@ class LensBlurPlan:
     effects : active effects over the batch (``defocus``, ``spherical``, ``coma``,
         ``astigmatism``, ``field_curvature``, ``distortion``).
     model : PSF model used for the kernels (``"gaussian"`` unless coma is present with
-        ``model="auto"``).
+        ``model="geometric"``/``"auto"``; ``"diffraction"`` or ``"<geometric>+diffraction"`` when wave
+        kernels are used).
+    diffraction, model_reason : per-sample bool ``[B]`` of the samples given wave-optics kernels,
+        and why ``model="auto"`` chose them (the rule of ``PSFField(model="auto")``).
     blurred : per-sample bool tensor ``[B]``: samples whose PSF reaches beyond the identity
         threshold somewhere (the others are not blurred).
     warped : per-sample bool tensor ``[B]``: samples with E ≠ 0 (warped by the distortion remap).
@@ -80,6 +84,10 @@ class LensBlurPlan:
     settings: Any = dc_field(default=None, repr=False)
     kernel_size_needed: int = 0
     est_peak_bytes: int = 0
+    #: per-sample bool ``[B]``: samples rendered with wave-optics (diffraction) kernels
+    diffraction: Tensor | None = None
+    #: why ``model="auto"`` chose geometric or diffraction kernels (the rule of ``PSFField(model="auto")``)
+    model_reason: str = ""
 
     @property
     def kernel_capped(self) -> bool:
@@ -116,6 +124,10 @@ class LensBlurPlan:
             )
             if self.kernel_capped:
                 lines.append("  warning: " + self.warning)
+            if self.model_reason:
+                n_wave = 0 if self.diffraction is None else int(self.diffraction.sum())
+                lines.append(f"  diffraction kernels: {n_wave} of {self.n_blurred} blurred samples; "
+                             f"{self.model_reason}")
             lines.append(
                 f"  operator: path {self.path}, method {self.method}, estimated {self.est_seconds * 1e3:.3g} ms "
                 "(operator cost model, CPU constants)"
@@ -171,9 +183,83 @@ def _warp_mask(lens_ps: Lens, per_sample: bool, b: int) -> Tensor:
 
 
 def _choose_model(option: str, lens: Lens) -> str:
-    if option != "auto":
+    """The geometric model (the field settings' model; the kernels' where diffraction is not used)."""
+    if option not in ("auto", "geometric", "diffraction"):
         return option
     return "skew_normal" if bool((lens.F.detach() != 0).any()) else "gaussian"
+
+
+def _wave_samples(opts: RenderOptions, lens_sel: Lens, per_sample: bool, n_sel: int, image_size: tuple[int, int],
+                  pixel_pitch: float, geometric: str) -> tuple[Tensor, ModelChoice | None]:
+    """Per selected sample: wave-optics kernels? (``model="diffraction"``, or the rule under ``"auto"``)."""
+    if opts.model == "diffraction":
+        return torch.ones(n_sel, dtype=torch.bool), None
+    if opts.model != "auto":
+        return torch.zeros(n_sel, dtype=torch.bool), None
+    h, w = image_size
+    choice = auto_model_choice(lens_sel, image_size, pixel_pitch, ((h - 1) / 2.0, (w - 1) / 2.0),
+                               dict(opts.psf_kwargs).get("wavelength"), geometric_model=geometric)
+    if choice is None:
+        return torch.zeros(n_sel, dtype=torch.bool), None
+    use = torch.broadcast_to(choice.use_diffraction, tuple(lens_sel.batch_shape)).cpu()
+    return (use.reshape(n_sel, -1).any(-1) if per_sample else use.any().expand(n_sel)), choice
+
+
+def _with_wave_identity(identity: Tensor, wave_sel: Tensor, per_sample: bool, reach_px: Tensor, lens_sel: Lens,
+                        pixel_pitch: float, lam: float | None, identity_radius: float) -> Tensor:
+    """The per-lens identity flags with the wave samples' test widened by the Airy core (``wave_identity``).
+
+    The Airy core widens the PSF: a sample whose geometric PSF is the identity may need a wave kernel.
+    """
+    if not bool(wave_sel.any()):
+        return identity
+    wave_lens = wave_sel.reshape((-1,) + (1,) * (identity.ndim - 1)) if per_sample else wave_sel[:1].reshape(())
+    return torch.where(wave_lens, wave_identity(reach_px, lens_sel, pixel_pitch, lam, identity_radius), identity)
+
+
+def _note_wave_choice(plan: LensBlurPlan, wave: Tensor, blurred: Tensor, choice: ModelChoice | None, model: str,
+                      option: str) -> None:
+    """Record in the plan which samples get wave kernels and why."""
+    plan.diffraction = wave
+    if choice is not None:
+        plan.model_reason = choice.reason().replace(f"({choice.geometric_model} where geometric)",
+                                                    f"({model} where geometric)")
+    elif option == "auto":
+        plan.model_reason = (f"model auto -> {model}: the Airy radius 1.22 lambda N is below the pixel rule "
+                             "(diffraction_criterion) for every lens")
+    if bool(wave.any()):
+        plan.model = "diffraction" if bool((wave == blurred).all()) else f"{model}+diffraction"
+
+
+def _wave_group(wave: Tensor, sel: Tensor, lens_ps: Lens, per_sample: bool, pixel_pitch: float, lam: float | None,
+                settings: Any, opts: RenderOptions, plan: LensBlurPlan) -> tuple[Tensor, str, int, dict[str, Any]]:
+    """The wave-optics stage: its samples, model, K and psf_kwargs (the wavelength).
+
+    K is the geometric K of the wave samples' own lenses (``settings.per_lens``, so a sample renders as it
+    would alone) plus the Airy rings (:func:`~svblur.psf.diffraction.diffraction_kernel_size`).
+    """
+    if not bool(wave.any()) or opts.kernel_size is not None:
+        return wave, "diffraction", settings.kernel_size, ({} if lam is None else {"wavelength": lam})
+    lens_w = lens_ps[torch.nonzero(wave).reshape(-1).to(lens_ps.device)] if per_sample else lens_ps
+    k_lens = settings.per_lens.kernel_size
+    k_rows = k_lens.reshape(sel.numel(), -1).amax(-1) if per_sample else k_lens.amax().expand(sel.numel())
+    geometric_k = int(k_rows[wave[sel]].max())
+    k_wave = diffraction_kernel_size(lens_w, pixel_pitch, lam, geometric_k, max_size=opts.max_kernel_size)
+    plan.kernel_size_needed = max(plan.kernel_size_needed, diffraction_kernel_size(
+        lens_w, pixel_pitch, lam, geometric_k, max_size=MAX_KERNEL_SIZE))
+    return wave, "diffraction", k_wave, ({} if lam is None else {"wavelength": lam})
+
+
+def _add_stage_to_plan(plan: LensBlurPlan, oplan: Any, fld: Any, lens_b: Lens, k: int, *, first: bool) -> None:
+    """Fold one blur stage's operator plan into the lens-blur plan (sums of costs, joined paths)."""
+    plan.kernel_size = k if first else max(plan.kernel_size, k)
+    plan.path = oplan.path if first or plan.path == oplan.path else f"{plan.path}+{oplan.path}"
+    plan.method = oplan.method if first or plan.method == oplan.method else f"{plan.method}+{oplan.method}"
+    plan.est_seconds = (0.0 if first else plan.est_seconds) + oplan.est_seconds
+    peak = int(oplan.est_peak_bytes) + fld.kernels.numel() * fld.kernels.element_size()
+    plan.est_peak_bytes = peak if first else max(plan.est_peak_bytes, peak)
+    n_k = fld.n_kernels_computed * max(1, math.prod(tuple(lens_b.batch_shape)))
+    plan.n_kernels = n_k if first else plan.n_kernels + n_k
 
 
 def _corner_padding(image_size: tuple[int, int], grid: tuple[int, int]) -> tuple[int, int]:
@@ -354,6 +440,11 @@ def _render_impl(
         max_kernel_size=opts.max_kernel_size, identity_radius=opts.identity_radius)
     assert settings.per_lens is not None
     identity = settings.per_lens.identity
+    # wave-optics kernels per sample (model "diffraction", or the diffraction rule under "auto")
+    wave_sel, choice = _wave_samples(opts, lens_sel, per_sample, sel.numel(), image_size, pixel_pitch, model)
+    lam = dict(opts.psf_kwargs).get("wavelength")
+    identity = _with_wave_identity(identity, wave_sel, per_sample, settings.per_lens.reach_px, lens_sel,
+                                   pixel_pitch, lam, opts.identity_radius)
     blurred = torch.zeros(b, dtype=torch.bool)
     if grad_lens:
         blurred[sel] = True  # no data-dependent shortcut when differentiating w.r.t. the lens
@@ -361,6 +452,10 @@ def _render_impl(
         ident = identity.reshape(sel.numel(), -1).all(-1) if per_sample else identity.all().expand(sel.numel())
         blurred[sel] = ~ident
     plan.blurred = blurred
+    wave = torch.zeros(b, dtype=torch.bool)
+    wave[sel] = wave_sel
+    wave &= blurred
+    _note_wave_choice(plan, wave, blurred, choice, model, opts.model)
     todo = blurred | warped
     if not bool(todo.any()):
         plan.reason = "every selected PSF is below the identity threshold and E = 0: identity"
@@ -372,18 +467,23 @@ def _render_impl(
     psf_kwargs = dict(opts.psf_kwargs)
     needed = settings.kernel_size if opts.kernel_size is not None else settings.kernel_size_needed
     plan.kernel_size_needed = int(needed if needed is not None else settings.kernel_size)
-    _check_kernel_memory(lens_ps, per_sample, int(blurred.sum()), settings.grid, settings.kernel_size, c, cdtype,
-                         image_size, opts)
+    # (samples, model, K, psf_kwargs): the geometric samples, then the wave-optics ones (their K holds
+    # the Airy rings, docs/diffraction.md; only the wavelength applies to them)
+    groups = [(blurred & ~wave, model, settings.kernel_size, psf_kwargs),
+              _wave_group(wave, sel, lens_ps, per_sample, pixel_pitch, lam, settings, opts, plan)]
+    groups = [g for g in groups if bool(g[0].any())]
+    k_max = max((g[2] for g in groups), default=settings.kernel_size)
+    _check_kernel_memory(lens_ps, per_sample, int(blurred.sum()), settings.grid, k_max, c, cdtype, image_size, opts)
     reasons = [settings.reason]
     stages: list[tuple[Tensor | None, Any, Any]] = []  # (sample indices or None for all, field, operator or None)
-    if bool(blurred.any()):
-        bidx = torch.nonzero(blurred).reshape(-1)
+    for mask, model_g, k_g, kwargs_g in groups:
+        bidx = torch.nonzero(mask).reshape(-1)
         n_b = bidx.numel()
         lens_b = lens_ps[bidx.to(lens_ps.device)] if per_sample and n_b != b else lens_ps
         pad = _corner_padding(image_size, settings.grid) if opts.exact_corners else (0, 0)
         size_b = (h + 2 * pad[0], w + 2 * pad[1])
-        fld: Any = PSFField(lens_b, size_b, pixel_pitch, settings.grid, settings.kernel_size, model,
-                       distortion="warp", dtype=cdtype, device=x.device, **psf_kwargs)
+        fld: Any = PSFField(lens_b, size_b, pixel_pitch, settings.grid, k_g, model_g,
+                            distortion="warp", dtype=cdtype, device=x.device, **kwargs_g)
         if pad != (0, 0):
             reasons.append(f"exact_corners: padded by {pad[0]}x{pad[1]} px so the outermost nodes sit on the border")
             # the warp runs on the original image: a field of that size carries it (when E != 0)
@@ -393,12 +493,10 @@ def _render_impl(
         # the pixels were checked once above (or the caller opted out)
         op = SpatiallyVaryingBlur(fld.kernels, boundary=opts.boundary, window=opts.window, check_finite=False)
         oplan = op.plan((n_b, c) + size_b)
-        plan.grid, plan.kernel_size = settings.grid, settings.kernel_size
-        plan.path, plan.method, plan.est_seconds = oplan.path, oplan.method, oplan.est_seconds
-        plan.est_peak_bytes = int(oplan.est_peak_bytes) + fld.kernels.numel() * fld.kernels.element_size()
-        plan.n_kernels = fld.n_kernels_computed * max(1, math.prod(tuple(lens_b.batch_shape)))
-        plan.settings = settings
-        reasons.append(f"operator: {oplan.reason}")
+        _add_stage_to_plan(plan, oplan, fld, lens_b, k_g, first=not stages)
+        plan.grid, plan.settings = settings.grid, settings
+        reasons.append(f"operator{'' if model_g == model else ' (' + model_g + ' kernels, K ' + str(k_g) + ')'}: "
+                       f"{oplan.reason}")
         stages.append((None if n_b == b else bidx, fld, op))
     warp_only = warped & ~blurred
     if bool(warp_only.any()):
@@ -489,8 +587,10 @@ def lens_blur(
         The render options (default :data:`~svblur.augmentation.DEFAULT_RENDER_OPTIONS`).
     **overrides
         Any :class:`~svblur.augmentation.RenderOptions` field, overriding ``options``:
-        ``model`` ({"auto", "gaussian", "skew_normal", "rays"}; ``"auto"``: skew-normal kernels
-        when coma is present), ``boundary`` (scene beyond the image, for the blur and the warp),
+        ``model`` ({"geometric", "auto", "gaussian", "skew_normal", "rays", "diffraction"};
+        ``"geometric"``, the default: skew-normal kernels when coma is present, else Gaussian;
+        ``"auto"``: that, or wave-optics kernels per sample where the diffraction rule asks for
+        them, at ``psf_kwargs["wavelength"]``), ``boundary`` (scene beyond the image, for the blur and the warp),
         ``grid``/``kernel_size`` (fixed; otherwise chosen from the lens, worst case over the
         batch), ``tolerance``, ``max_grid``, ``max_kernel_size``, ``n_sigma``,
         ``identity_radius`` (a sample whose PSF stays within this many px of its paraxial point

@@ -14,7 +14,7 @@
 
 Both simulate only what the input calls for (see :func:`plan_lens_blur`): a zero coefficient
 costs nothing; the skew-normal model is used only where coma (F) makes the PSF skewed
-(``model="auto"``; every third moment carries a factor F, model.md §0); a PSF below a pixel
+(``model="geometric"``, the default; every third moment carries a factor F, model.md §0); a PSF below a pixel
 everywhere is the identity (the sample is not touched); a field that does not vary across the
 image is one FFT convolution; distortion is a geometric warp (bilinear ``grid_sample``, what
 kornia's ``remap`` wraps) applied only where E ≠ 0. ``explain()`` says what will be computed.

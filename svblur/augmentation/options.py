@@ -44,7 +44,7 @@ __all__ = [
     "MAX_RAYS",
 ]
 
-MODELS = ("auto", "gaussian", "skew_normal", "rays")
+MODELS = ("auto", "geometric", "gaussian", "skew_normal", "rays", "diffraction")
 # MAX_KERNEL_SIZE (1025 px), MAX_GRID (64 per axis), MAX_SUPERSAMPLE (32, psf_kwargs["supersample"]) and
 # MAX_RAYS (4096, psf_kwargs n_radial / n_angular) are defined in svblur/_checks.py and re-exported here.
 #: Keywords of :func:`svblur.psf.psf_kernel` that may go in ``psf_kwargs``.
@@ -90,9 +90,12 @@ class RenderOptions:
 
     Parameters
     ----------
-    model : {"auto", "gaussian", "skew_normal", "rays"}
-        PSF model; ``"auto"``: skew-normal kernels where coma (F ≠ 0) is present, Gaussian
-        otherwise (every third moment carries a factor F, model.md §0).
+    model : {"auto", "geometric", "gaussian", "skew_normal", "rays", "diffraction"}
+        PSF model; ``"geometric"``: skew-normal kernels where coma (F ≠ 0) is present, Gaussian
+        otherwise (every third moment carries a factor F, model.md §0); ``"auto"``: that, or
+        wave-optics kernels (``"diffraction"``, svblur.psf.diffraction) per sample where the rule of
+        ``PSFField(model="auto")`` asks for them (Airy radius 1.22 λN ≥ 0.05 × the geometric RMS
+        spot and ≥ 0.3 px; ``psf_kwargs["wavelength"]``, default 550 nm; docs/diffraction.md).
     boundary : {"zero", "reflect", "replicate", "circular"}
         Scene beyond the image, for the blur and the distortion warp.
     grid : (gy, gx) or int, optional
@@ -141,7 +144,7 @@ class RenderOptions:
     4
     """
 
-    model: str = "auto"
+    model: str = "geometric"
     boundary: str = "reflect"
     grid: tuple[int, int] | None = None
     kernel_size: int | None = None

@@ -13,6 +13,7 @@ from .pair import fit_lens_from_pair
 from .params import FITTABLE
 from .result import IdentifiabilityWarning, LensFit, SpotFit
 from .spots import NoiseEstimate, SpotDetections, detect_spots, estimate_background
+from .synthetic import add_sensor_noise, grid_positions, render_point_sources
 
 __all__ = [
     "fit_lens",
@@ -27,4 +28,7 @@ __all__ = [
     "FITTABLE",
     "PSF_MODELS",
     "check_linear_image",
+    "render_point_sources",
+    "add_sensor_noise",
+    "grid_positions",
 ]

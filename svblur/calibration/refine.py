@@ -19,9 +19,9 @@ through the centroid law plus a free sub-pixel offset δ_i.
 
 The lens fields are whitened with the Gauss–Newton matrix of the moment stage (v = v₀ + T z)
 and z, δ are minimised with ``torch.optim.LBFGS`` (strong-Wolfe line search, gradients by
-autograd). A final Gauss–Newton step with the Jacobian J of the whitened residuals
+autograd). Up to three Gauss–Newton steps with the Jacobian J of the whitened residuals
 (central differences; the δ columns of all spots from one pair of evaluations per direction,
-since each spot's pixels depend on its own δ only) polishes the minimum; the parameter
+since each spot's pixels depend on its own δ only) polish the minimum; the parameter
 covariance is the Fisher/Gauss–Newton approximation
 ``σ̂² (JᵀJ)⁻¹`` (nuisance offsets δ included, then marginalised), σ̂² = χ²/dof.
 """
@@ -291,6 +291,7 @@ def refine_kernel_space(
     max_iter: int = 40,
     robust: bool = True,
     n_branches: int = 2,
+    gn_steps: int = 3,
 ) -> RefineResult:
     """Minimise the robust kernel-space misfit from the moment-stage branches.
 
@@ -308,6 +309,8 @@ def refine_kernel_space(
     robust : bool
         Re-weight (noise model, Huber, per-spot) and run a second pass.
     n_branches : int
+    gn_steps : int
+        Gauss–Newton polish steps at most (each costs one central-difference Jacobian).
     """
     t0 = time.perf_counter()
     fit_delta = model.positions is None
@@ -363,18 +366,20 @@ def refine_kernel_space(
             )
         return model.residuals(theta[:P], d, weight)[mask]
 
-    theta = torch.cat((v, torch.zeros(nd, dtype=torch.float64)))
-    steps = torch.cat(
-        (difference_steps(v, model.base, model.names, model.pitch), torch.full((nd,), 1e-5, dtype=torch.float64))
-    )
-    with torch.no_grad():
-        r = resid_flat(theta)
-        cols = [
-            (resid_flat(theta + steps[i] * e) - resid_flat(theta - steps[i] * e)) / (2 * steps[i])
-            for i, e in enumerate(torch.eye(P + nd, dtype=torch.float64))
-        ]
-    J_lens = torch.stack(cols[:P], 1)
-    if fit_delta:
+    def jacobian(v: Tensor) -> tuple[Tensor, Tensor]:
+        theta = torch.cat((v, torch.zeros(nd, dtype=torch.float64)))
+        steps = torch.cat(
+            (difference_steps(v, model.base, model.names, model.pitch), torch.full((nd,), 1e-5, dtype=torch.float64))
+        )
+        with torch.no_grad():
+            r = resid_flat(theta)
+            cols = [
+                (resid_flat(theta + steps[i] * e) - resid_flat(theta - steps[i] * e)) / (2 * steps[i])
+                for i, e in enumerate(torch.eye(P + nd, dtype=torch.float64))
+            ]
+        J_lens = torch.stack(cols[:P], 1)
+        if not fit_delta:
+            return r, J_lens
         # One pair of evaluations per offset direction: each spot's pixels depend on its own δ only.
         J_d = torch.stack(cols[P:], 1)
         spot_of_row = torch.arange(N)[:, None, None].expand(mask.shape)[mask]
@@ -382,22 +387,30 @@ def refine_kernel_space(
         rows = torch.arange(r.numel())
         Jd_full[rows, 2 * spot_of_row] = J_d[:, 0]
         Jd_full[rows, 2 * spot_of_row + 1] = J_d[:, 1]
-        J = torch.cat((J_lens, Jd_full), dim=1)
-    else:
-        J = J_lens
+        return r, torch.cat((J_lens, Jd_full), dim=1)
+
+    r, J = jacobian(v)
     chi2 = float(r @ r)
+    for _ in range(gn_steps):
+        H = J.T @ J
+        g = J.T @ r
+        s = torch.sqrt(torch.diagonal(H)).clamp_min(1e-300)
+        try:
+            step = -torch.linalg.lstsq(H / torch.outer(s, s), (g / s)[:, None], rcond=1e-13).solution[:, 0] / s
+            v_new = v + step[:P]
+            d_new = None if not fit_delta else delta + step[P:].reshape(N, 2)
+            r_new = model.residuals(v_new, d_new, weight)[mask].detach()
+        except (RuntimeError, ValueError):
+            break
+        chi_new = float(r_new @ r_new)
+        if not chi_new < chi2:
+            break
+        gain = (chi2 - chi_new) / max(chi2, 1e-300)
+        v, delta, chi2 = v_new, d_new, chi_new
+        r, J = jacobian(v)
+        if gain < 1e-10:
+            break
     H = J.T @ J
-    g = J.T @ r
-    s = torch.sqrt(torch.diagonal(H)).clamp_min(1e-300)
-    try:
-        step = -torch.linalg.lstsq(H / torch.outer(s, s), (g / s)[:, None], rcond=1e-13).solution[:, 0] / s
-        v_new = v + step[:P]
-        d_new = None if not fit_delta else delta + step[P:].reshape(N, 2)
-        r_new = model.residuals(v_new, d_new, weight)[mask].detach()
-        if float(r_new @ r_new) < chi2:
-            v, delta, r, chi2 = v_new, d_new, r_new, float(r_new @ r_new)
-    except (RuntimeError, ValueError):
-        pass
     dof = int(mask.sum()) - P - 2 * N - (2 * N if fit_delta else 0)
     scale = chi2 / dof if dof > 0 else float("nan")
     Hinv = torch.linalg.pinv(H, hermitian=True, rtol=1e-14)

@@ -22,7 +22,7 @@ from ..optics import Lens
 from ..psf import psf_kernel
 from .linear import LinearFit
 from .params import pixel_to_sensor
-from .spots import MOMENT_NAMES, NoiseEstimate, RejectedSpot
+from .spots import NoiseEstimate, RejectedSpot
 
 __all__ = ["SpotFit", "LensFit", "IdentifiabilityWarning", "correlation"]
 
@@ -246,8 +246,3 @@ class LensFit:
     def __repr__(self) -> str:
         vals = ", ".join(f"{n}={self.values[n]:.4g}±{self.uncertainties[n]:.2g}" for n in self.fitted)
         return f"LensFit(model={self.model!r}, spots={len(self.spots)}, {vals})"
-
-
-def moment_table(names: tuple[str, ...] = MOMENT_NAMES) -> str:
-    """Header of the moment columns (for reports)."""
-    return " ".join(names)

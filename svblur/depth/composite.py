@@ -243,18 +243,27 @@ class _Fill:
         c0, c1 = max(box_h[2], box_s[2] - reach), min(box_h[3], box_s[3] + reach)
         if r0 >= r1 or c0 >= c1:
             return
+        # stage 1 (one channel): G_σ(β) and e on the candidate window
         R0, C0 = max(0, (r0 - reach) // f * f), max(0, (c0 - reach) // f * f)
         R1, C1 = min(H, r1 + reach), min(W, c1 + reach)
+        g_share = smooth(layer.share_window(slice(R0, R1), slice(C0, C1)), sigma, f)[..., r0 - R0 : r1 - R0,
+                                                                                      c0 - C0 : c1 - C0]
+        ext = layer.hidden_window(slice(r0, r1), slice(c0, c1)) * (g_share / _FILL_EDGE).clamp(0.0, 1.0)
+        box_e = _bbox(ext)
+        if box_e is None:
+            return
+        # stage 2: the window where e > 0 exactly, for the C-channel numerator
+        e0, e1, f0, f1 = box_e
+        weight = (ext / g_share.clamp_min(_FILL_EPS))[..., e0:e1, f0:f1]
+        r0, r1, c0, c1 = r0 + e0, r0 + e1, c0 + f0, c0 + f1
+        R0, C0 = max(0, (r0 - reach) // f * f), max(0, (c0 - reach) // f * f)
+        R1, C1 = min(H, r1 + reach), min(W, c1 + reach)
+        self.empty = False
+        self.weight = weight
         self.inner = (slice(r0, r1), slice(c0, c1))
         self.outer = (slice(R0, R1), slice(C0, C1))
-        ri, ci = self.inner_in_outer = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
+        self.inner_in_outer = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
         self.share_outer = layer.share_window(slice(R0, R1), slice(C0, C1))
-        g_share = smooth(self.share_outer, sigma, f)[..., ri, ci]
-        ext = layer.hidden_window(slice(r0, r1), slice(c0, c1)) * (g_share / _FILL_EDGE).clamp(0.0, 1.0)
-        if not bool((ext > 0).any()):
-            return
-        self.empty = False
-        self.weight = ext / g_share.clamp_min(_FILL_EPS)
 
     def add_forward(self, c: Tensor, x: Tensor) -> Tensor:
         """c + e ⊙ G_σ(β ⊙ x)/G_σ(β) (on the window)."""
@@ -274,32 +283,69 @@ class _Fill:
         return out
 
 
-def _content(x: Tensor, layer: CompositeLayer, sigma: float, hidden_mode: str) -> Tensor:
+def _layer_fill(layer: CompositeLayer, sigma: float, hidden_mode: str) -> _Fill | None:
+    if not _needs_fill(layer, sigma, hidden_mode):
+        return None
+    fill = _Fill(layer, sigma)
+    return None if fill.empty else fill
+
+
+def _support(layer: CompositeLayer, fill: _Fill | None) -> Box | None:
+    """A box holding the layer's content c_l (its share's support and the fill's window)."""
+    box = layer.boxes()[1]
+    if box is None or fill is None:
+        return box
+    r, c = fill.inner
+    return min(box[0], r.start), max(box[1], r.stop), min(box[2], c.start), max(box[3], c.stop)
+
+
+def _content(x: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Tensor:
     """c_l = α_l ⊙ x + e_l ⊙ G_σ(β_l ⊙ x) / G_σ(β_l)."""
     c = layer.alpha * x
-    if not _needs_fill(layer, sigma, hidden_mode):
-        return c
-    fill = _Fill(layer, sigma)
-    if fill.empty:
+    if fill is None:
         return c
     c = c.expand(x.shape).clone() if c.shape != x.shape else c
     return fill.add_forward(c, x)
 
 
-def _content_adjoint(v: Tensor, layer: CompositeLayer, sigma: float, hidden_mode: str) -> Tensor:
+def _content_adjoint(v: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Tensor:
     """c_lᵀ(v) = α_l ⊙ v + β_l ⊙ G_σᵀ(w_l ⊙ v)."""
     out = layer.alpha * v
-    if not _needs_fill(layer, sigma, hidden_mode):
-        return out
-    fill = _Fill(layer, sigma)
-    if fill.empty:
+    if fill is None:
         return out
     out = out.expand(v.shape).clone() if out.shape != v.shape else out
     return fill.add_adjoint(out, v)
 
 
-def _blur(op: LayerBlur | None, v: Tensor) -> Tensor:
-    return v if op is None else op(v)
+def _blur(op: LayerBlur | None, v: Tensor, box: Box | None, adjoint: bool = False) -> Tensor:
+    """A_l(v) (or A_lᵀ(v)), on a crop when the operator allows it.
+
+    An operator with a ``local`` attribute ``(r, crop_op)`` (an invariant kernel reaching at
+    most r px, zero boundary; ``crop_op`` the same blur for images of any size) is applied to
+    ``box`` grown by r only. Forward: ``v`` vanishes outside
+    ``box``, so A(v) vanishes beyond box ± r and inside it equals the crop's zero-boundary
+    convolution exactly. Adjoint: Aᵀ(v) is returned on ``box`` only (zero elsewhere), where it
+    needs v on box ± r: the compositor only reads it there (it multiplies by α_l and reads the
+    fill window, both inside the content's box).
+    """
+    if op is None:
+        return v
+    local = getattr(op, "local", None)
+    H, W = v.shape[-2:]
+    if local is None or box is None:
+        return op.adjoint(v) if adjoint else op(v)
+    r, crop_op = local
+    r0, r1, c0, c1 = box
+    R0, R1, C0, C1 = max(0, r0 - r), min(H, r1 + r), max(0, c0 - r), min(W, c1 + r)
+    if (R0, R1, C0, C1) == (0, H, 0, W):
+        return op.adjoint(v) if adjoint else op(v)
+    sub = v[..., R0:R1, C0:C1]
+    out = v.new_zeros(v.shape[:-2] + (H, W))
+    if adjoint:
+        out[..., r0:r1, c0:c1] = crop_op.adjoint(sub)[..., r0 - R0 : r1 - R0, c0 - C0 : c1 - C0]
+    else:
+        out[..., R0:R1, C0:C1] = crop_op(sub)
+    return out
 
 
 def composite_forward(
@@ -310,15 +356,18 @@ def composite_forward(
     ``x`` is BCHW in the compute dtype; ``layer_at(i)`` builds layer ``i`` on demand (so only
     one layer's maps exist at a time); ``radii[i]`` is its kernel radius (0 for the identity).
     Each layer's light goes through its operator with the image's C channels and, for all but
-    the farthest layer, its coverage in a second, 1-channel call.
+    the farthest layer, its coverage in a second, 1-channel call; operators that allow it
+    (``local``) work on the layer's box only.
     """
     y: Tensor | None = None
     for i in range(n_layers):
         layer = layer_at(i)
-        c = _blur(layer.blur, _content(x, layer, fill_sigma(radii, i), hidden_mode))
+        fill = _layer_fill(layer, fill_sigma(radii, i), hidden_mode)
+        box = _support(layer, fill)
+        c = _blur(layer.blur, _content(x, layer, fill), box)
         # y (1 − A(α)) + A(c); the coverage is blurred in its own 1-channel call: the light's call
         # then has the image's channel count, exactly as a single-layer blur of the image
-        y = c if y is None else torch.addcmul(c, y, 1.0 - _blur(layer.blur, layer.alpha))
+        y = c if y is None else torch.addcmul(c, y, 1.0 - _blur(layer.blur, layer.alpha, box))
     if y is None:
         raise ValueError("composite_forward needs at least one layer")
     return y
@@ -336,13 +385,13 @@ def composite_adjoint(
     trans: Tensor | None = None
     for i in reversed(range(n_layers)):
         layer = layer_at(i)
-        sigma = fill_sigma(radii, i)
+        fill = _layer_fill(layer, fill_sigma(radii, i), hidden_mode)
+        box = _support(layer, fill)
         ty = y if trans is None else trans * y
-        v = ty if layer.blur is None else layer.blur.adjoint(ty)
-        term = _content_adjoint(v, layer, sigma, hidden_mode)
+        term = _content_adjoint(_blur(layer.blur, ty, box, adjoint=True), layer, fill)
         xh = term if xh is None else xh + term
         if i > 0:
-            t_l = 1.0 - _blur(layer.blur, layer.alpha)
+            t_l = 1.0 - _blur(layer.blur, layer.alpha, box)
             trans = t_l if trans is None else trans * t_l
     if xh is None:
         raise ValueError("composite_adjoint needs at least one layer")

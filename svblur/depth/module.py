@@ -19,13 +19,15 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from .._checks import check_choice, check_pair, check_positive_int, compute_dtype, require_finite_float, to_bchw
 from ..field import PSFField
+from ..operator import SpatiallyVaryingBlur
 from ..optics import Lens, psf_moments
 from ..psf import DEFAULT_WAVELENGTH, PIXEL_INTEGRATION_FLOOR
 from .composite import HIDDEN_MODES, CompositeLayer, composite_adjoint, composite_forward
@@ -47,6 +49,9 @@ from .warp import warp_depth, warp_image, warp_image_adjoint
 __all__ = ["DepthBlur", "DepthOperator", "depth_blur", "check_depth", "auto_focus_distance"]
 
 _BOUNDARIES = ("zero", "reflect", "replicate", "circular")
+#: Largest distortion displacement (px, at the farthest corner) below which the scene is not
+#: remapped: a bilinear remap adds up to 0.25 px² of variance, more than such a shift matters.
+NEGLIGIBLE_SHIFT_PX = 0.1
 _MAX_CACHED_FIELDS = 64
 
 
@@ -99,9 +104,12 @@ def auto_focus_distance(depth: Tensor, fraction: float = 0.5) -> list[float]:
 class _CountingBlur:
     """A layer operator that counts its calls (the work the tests and explain() report)."""
 
-    def __init__(self, op: Any) -> None:
+    def __init__(self, op: Any, local: tuple[int, Any] | None = None) -> None:
         self.op = op
         self.calls = 0
+        #: (radius, operator for any image size), set for one invariant kernel with the zero
+        #: boundary: the compositor may then apply the blur to a crop (exactly)
+        self.local = None if local is None else (local[0], _CountingCrop(self, local[1]))
 
     def __call__(self, x: Tensor) -> Tensor:
         self.calls += 1
@@ -109,6 +117,22 @@ class _CountingBlur:
 
     def adjoint(self, y: Tensor) -> Tensor:
         self.calls += 1
+        return self.op.adjoint(y)
+
+
+class _CountingCrop:
+    """The crop operator of a :class:`_CountingBlur`, counted as its parent's calls."""
+
+    def __init__(self, parent: _CountingBlur, op: Any) -> None:
+        self.parent = parent
+        self.op = op
+
+    def __call__(self, x: Tensor) -> Tensor:
+        self.parent.calls += 1
+        return self.op(x)
+
+    def adjoint(self, y: Tensor) -> Tensor:
+        self.parent.calls += 1
         return self.op.adjoint(y)
 
 
@@ -120,7 +144,7 @@ class _Scene:
         self.focus_distance = focus_distance
         self.optics = owner._focused(focus_distance)
         u_f = 0.0 if math.isinf(focus_distance) else 1.0 / focus_distance
-        self.warp_field = owner._warp_field(self.optics)  # None without distortion
+        self.warp_field, self._warp_note = owner._warp_field(self.optics)  # None without distortion
         self.depth = warp_depth(depth, self.warp_field)
         u = disparity(self.depth)
         u_min, u_max = float(u.min()), float(u.max())
@@ -141,7 +165,7 @@ class _Scene:
         for uk in self.plan.disparities:
             field, op = owner._layer(self.optics, uk)
             self.fields.append(field)
-            self.blurs.append(None if op is None else _CountingBlur(op))
+            self.blurs.append(None if op is None or field is None else _CountingBlur(op, owner._local(field, op)))
         self.radii = [0 if f is None else f.kernel_size // 2 for f in self.fields]
 
     def _rms_function(self) -> Callable[[Tensor], Tensor]:
@@ -213,9 +237,7 @@ class _Scene:
             rho = p.rms_px[i] if i < len(p.rms_px) else float("nan")
             lines.append(f"  layer {k:+d}: depth {d:.6g} mm, RMS radius up to {rho:.3g} px, covers "
                          f"{100 * frac:.3g} % of pixels; {cost}")
-        warp = ("none (E = 0) or inside the kernels" if self.warp_field is None
-                else "applied once to the scene (image bilinear, depth nearest), same for all layers")
-        lines.append("  distortion: " + warp)
+        lines.append("  distortion: " + self._warp_note)
         hidden = ("inpainted from each layer's neighbourhood" if self.owner.hidden == "inpaint"
                   else "not extended (hidden='none')")
         lines.append(f"  hidden content: {hidden}")
@@ -442,16 +464,40 @@ class DepthBlur(nn.Module):
             self._fields.popitem(last=False)
         return entry
 
-    def _warp_field(self, optics: FocusableOptics) -> PSFField | None:
-        """A 1x1 field of the focused lens that carries the (depth-independent) distortion warp, or ``None``."""
-        if self.field_kwargs.get("distortion", "warp") != "warp":
+    def _local(self, field: PSFField, op: nn.Module) -> tuple[int, SpatiallyVaryingBlur] | None:
+        """(K, a blur of that one kernel for any image size) when the layer's field is one
+        invariant kernel (node kernels equal to 10 ulp of their dtype: a field-independent PSF
+        computed at each node) and the boundary is zero (the blur can then run on a crop,
+        exactly); else ``None``."""
+        if self.boundary != "zero":
             return None
+        k = field.kernels
+        tol = 10 * torch.finfo(k.dtype).eps * float(k.abs().max())
+        if float((k - k[..., :1, :1, :, :]).abs().max()) > tol:
+            return None
+        return field.kernel_size, SpatiallyVaryingBlur(k[..., :1, :1, :, :].contiguous(), boundary="zero")
+
+    def _warp_field(self, optics: FocusableOptics) -> tuple[PSFField | None, str]:
+        """A 1x1 field of the focused lens that carries the (depth-independent) distortion warp, or
+        ``None``; and what explain() says about it."""
+        if self.field_kwargs.get("distortion", "warp") != "warp":
+            return None, "inside the kernels (distortion='kernel')"
         lens = optics.lens_at(math.inf)
         if bool((lens.E == 0).all()):
-            return None
+            return None, "none (E = 0)"
         kwargs = {k: v for k, v in self.field_kwargs.items() if k in ("axis", "distortion")}
-        return PSFField(lens, self.image_size, self.pixel_pitch, grid=(1, 1), kernel_size=3, dtype=self.dtype,
-                        device=self.device, **kwargs)
+        field = PSFField(lens, self.image_size, self.pixel_pitch, grid=(1, 1), kernel_size=3, dtype=self.dtype,
+                         device=self.device, **kwargs)
+        H, W = self.image_size
+        (ar, ac), corner = field.axis, 0.0
+        for r in (0, H - 1):
+            for c in (0, W - 1):
+                corner = max(corner, math.hypot(r - ar, c - ac))
+        shift = field.max_distortion * corner
+        if shift < NEGLIGIBLE_SHIFT_PX:  # a sub-0.1-px remap would blur (bilinear) more than it moves
+            return None, f"not applied: it moves the corners by {shift:.2g} px < {NEGLIGIBLE_SHIFT_PX} px"
+        return field, (f"applied once to the scene (image bilinear, depth nearest), the same for all layers: "
+                       f"{shift:.3g} px at the corners")
 
     # -- public ------------------------------------------------------------------------------------
     def operator(self, depth: Tensor, batch_size: int | None = None) -> DepthOperator:

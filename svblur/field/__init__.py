@@ -8,12 +8,13 @@ and ``_geometry`` (node layout, axis, distortion map).
 from __future__ import annotations
 
 from ._geometry import MAX_WARP_DISTORTION, distort, distortion_coefficient, node_pixel_coordinates, undistort
+from ._real_rays import RealRayField
 from .field import PSFField
 from .reference import per_pixel_blur, traced_blur
 from .settings import FieldSettings, LensSettings, interpolation_error, suggest_field_settings
 
 __all__ = [
-    "PSFField", "FieldSettings", "LensSettings", "suggest_field_settings", "interpolation_error",
+    "PSFField", "RealRayField", "FieldSettings", "LensSettings", "suggest_field_settings", "interpolation_error",
     "node_pixel_coordinates", "distortion_coefficient", "distort", "undistort", "MAX_WARP_DISTORTION",
     "per_pixel_blur", "traced_blur",
 ]

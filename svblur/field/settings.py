@@ -313,13 +313,15 @@ def suggest_field_settings(
     >>> s.grid, s.kernel_size
     ((15, 20), 15)
     """
-    if not isinstance(lens, Lens) and hasattr(lens, "tensors") and model == "real_rays":
-        # a Prescription with real rays: sized from real spots (svblur/field/_real_rays.py, docs/real_rays.md)
-        from ._real_rays import suggest_real_ray_settings  # import cycle: _real_rays imports this module
+    if not isinstance(lens, Lens) and hasattr(lens, "to_lens"):  # a Prescription (docs/real_rays.md)
+        if model == "real_rays":  # sized from real spots (svblur/field/_real_rays.py)
+            from ._real_rays import suggest_real_ray_settings  # import cycle: _real_rays imports this module
 
-        g = None if grid is None else check_grid(grid, check_pair("image_size", image_size))
-        return suggest_real_ray_settings(lens, image_size, pixel_pitch, axis=axis, distortion=distortion, grid=g,
-                                         kernel_size=kernel_size, max_grid=max_grid, max_kernel_size=max_kernel_size)
+            g = None if grid is None else check_grid(grid, check_pair("image_size", image_size))
+            return suggest_real_ray_settings(lens, image_size, pixel_pitch, axis=axis, distortion=distortion, grid=g,
+                                             kernel_size=kernel_size, max_grid=max_grid,
+                                             max_kernel_size=max_kernel_size)
+        lens = lens.to_lens()  # the third-order models run on the paper's Lens of it
     lens = check_lens(lens)
     image_size = check_pair("image_size", image_size)
     pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)

@@ -43,12 +43,15 @@ __all__ = [
     "real_distortion",
     "field_from_angle",
     "field_from_object_height",
+    "spot_diagram",
+    "SpotDiagram",
 ]
 
 # Names of modules written later in the tree (the real-ray tracer), loaded on first use.
 _LAZY: dict[str, str] = {
     n: "raytrace" for n in ("trace_rays", "RayTrace", "RaySystem", "RayFan", "ray_fan", "chief_ray",
-                            "real_distortion", "field_from_angle", "field_from_object_height")
+                            "real_distortion", "field_from_angle", "field_from_object_height", "spot_diagram",
+                            "SpotDiagram")
 }
 
 

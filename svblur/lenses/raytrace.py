@@ -64,6 +64,8 @@ __all__ = [
     "field_from_object_height",
     "pupil_grid",
     "chief_ray_table",
+    "SpotDiagram",
+    "spot_diagram",
 ]
 
 #: Codes in :attr:`RayTrace.reason`: why a ray was dropped (0 = it arrived).
@@ -452,6 +454,7 @@ def _monomials(u: Tensor, v: Tensor, degree: int) -> tuple[Tensor, Tensor, Tenso
 
 def _aim_real_mapped(
     PX: Tensor, PY: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor, nd: int,
+    refine: bool = True,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
     """Real aiming for a dense pupil: Newton-aim a control set (chief + 4 rings × 12), fit the map
     stop → entrance pupil by a degree-5 polynomial per field point and wavelength, evaluate it at all
@@ -493,6 +496,9 @@ def _aim_real_mapped(
         return ax - dax, ay - day, ok, torch.maximum(rx.abs(), ry.abs())
 
     with torch.no_grad():
+        if not refine:  # the fit alone (≈1e-5·r_stop on the presets); the caller checks it at the stop
+            good_all = good & torch.ones_like(ax, dtype=torch.bool)
+            return ax, ay, good_all, torch.where(good_all, det_s.abs(), torch.zeros_like(det_s))
         # two corrections, then the caller's full trace measures the residual at the stop
         # (trace_rays drops rays left above 1e-8·r_stop); more while the first leaves it large
         for it in range(6):
@@ -691,6 +697,7 @@ def trace_rays(
     n_angular: int = 24,
     wavelengths: object | None = None,
     clip: bool = True,
+    aim_tolerance: float = 1e-8,
 ) -> RayTrace:
     """Trace a pupil full of exact real rays from field points to the sensor.
 
@@ -712,6 +719,10 @@ def trace_rays(
         Wavelengths (mm) overriding the prescription's spectrum.
     clip : bool
         Apply the semi-diameters (vignetting). False traces the unclipped beam.
+    aim_tolerance : float
+        Real aiming: a ray more than ``aim_tolerance·r_stop`` off its stop target is dropped
+        (reason 4). At 1e-6 and above, dense pupils take the fitted aiming map without Newton
+        refinement (kernels use 1e-4); if any ray then misses, the trace is redone refined.
 
     Returns
     -------
@@ -770,8 +781,11 @@ def trace_rays(
     else:
         rs = v(par.stop_radius.abs())
         mapped = None
+        wants_grad = torch.is_grad_enabled() and any(
+            isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt))
+        refine = aim_tolerance < 1e-6 or wants_grad  # the implicit-function gradient needs the Newton step
         if PX.numel() > FAST_AIM_MIN_RAYS:
-            mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd)
+            mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd, refine=refine)
         if mapped is None:
             # one pupil ray: its weight normalises to 1 whatever the Jacobian
             mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 2)
@@ -783,9 +797,12 @@ def trace_rays(
     rays = trace_through(rays, system, index, 0, system.stop + 1, clip=clip, nd=nd)
     if ray_aiming == "real":  # the aim, checked where it counts: rays off their stop target are dropped
         rs = v(par.stop_radius.abs())
-        miss = torch.maximum((rays.x - rs * PX).abs(), (rays.y - rs * PY).abs()) > 1e-8 * rs
-        rays = rays._replace(reason=torch.where((rays.reason == 0) & miss, torch.full_like(rays.reason, 4),
-                                                rays.reason))
+        miss = torch.maximum((rays.x - rs * PX).abs(), (rays.y - rs * PY).abs()) > aim_tolerance * rs
+        miss = (rays.reason == 0) & miss
+        if not refine and PX.numel() > FAST_AIM_MIN_RAYS and bool(miss.any()):
+            return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
+                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8)
+        rays = rays._replace(reason=torch.where(miss, torch.full_like(rays.reason, 4), rays.reason))
     rays = trace_through(rays, system, index, system.stop + 1, system.n_surfaces, clip=clip, nd=nd)
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
     rays = _to_plane(rays, v(system.image_z), n_img)
@@ -905,7 +922,7 @@ def chief_ray_table(lens: object, max_sensor_height: float, n: int = 129) -> tup
     # backward: undo the stop surface's refraction, then the front group
     bwd = _Rays(zero, zero, zs + zero, zero, -slopes * norm, -norm, zero, r8)
     bwd = _trace_backward(bwd, sysm, prim, st, nd=1)
-    Lo, Mo, No = -bwd.L, -bwd.M, -bwd.N  # object-space direction of travel
+    Mo, No = -bwd.M, -bwd.N  # object-space direction of travel (meridional: L = 0)
     ok = (fwd.reason == 0) & (bwd.reason == 0) & (No > 1e-12)
     Ns = torch.where(ok, No, torch.ones_like(No))
     field = torch.where(par.infinite, Mo / Ns, bwd.y + Mo / Ns * (-d - bwd.z))  # slope, or object height
@@ -935,6 +952,35 @@ def ray_fan(lens: object, x: object = 0.0, y: object = 0.0, *, n: int = 21, sect
     ex = torch.where(tr.valid, tr.x - tr.chief_x[..., None], torch.zeros_like(tr.x))
     ey = torch.where(tr.valid, tr.y - tr.chief_y[..., None], torch.zeros_like(tr.y))
     return RayFan(s, ex, ey, tr.valid)
+
+
+class SpotDiagram(NamedTuple):
+    """Spot diagram relative to the real chief ray: dx, dy ``[*batch, W, R]`` (mm), valid, weight, and
+    per (batch, wavelength) the weighted centroid offset (cx, cy), RMS radius about the centroid and
+    geometric (largest) radius about the chief ray."""
+
+    dx: Tensor
+    dy: Tensor
+    valid: Tensor
+    weight: Tensor
+    centroid_x: Tensor
+    centroid_y: Tensor
+    rms_radius: Tensor
+    geometric_radius: Tensor
+
+
+def spot_diagram(lens: object, x: object = 0.0, y: object = 0.0, **trace_kwargs: Any) -> SpotDiagram:
+    """Spot diagram of field points (see :func:`trace_rays` for the arguments): ray landing points
+    relative to the real chief ray, with the RMS radius (about the centroid, pupil-weighted) and
+    the geometric radius (about the chief ray) per wavelength."""
+    tr = trace_rays(lens, x, y, **trace_kwargs)
+    dx = torch.where(tr.valid, tr.x - tr.chief_x[..., None], torch.zeros_like(tr.x))
+    dy = torch.where(tr.valid, tr.y - tr.chief_y[..., None], torch.zeros_like(tr.y))
+    w = tr.weight
+    cx, cy = (w * dx).sum(-1), (w * dy).sum(-1)
+    rms = torch.sqrt((w * ((dx - cx[..., None]) ** 2 + (dy - cy[..., None]) ** 2)).sum(-1).clamp_min(0))
+    geo = torch.sqrt(dx * dx + dy * dy).amax(-1)
+    return SpotDiagram(dx, dy, tr.valid, w, cx, cy, rms, geo)
 
 
 def chief_ray(lens: object, x: object = 0.0, y: object = 0.0, **trace_kwargs: Any) -> tuple[Tensor, Tensor, Tensor]:

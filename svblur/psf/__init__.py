@@ -19,7 +19,9 @@ from .diffraction import (
 from .gaussian import gaussian_kernel
 from .kernel import DEFAULT_WAVELENGTH, MODELS, PSFInfo, psf_kernel
 from .rays import rasterize_spots
+from .real_rays import RealRayInfo, correlation, kernel_noise, real_ray_kernel
 from .skew_normal import PHI_SN, SkewNormalFit, fit_skew_normal, skew_normal_kernel
+from .spectrum import SpectralResponse, response_from_table, rgb_response
 
 __all__ = [
     "gaussian_kernel", "fit_skew_normal", "SkewNormalFit", "skew_normal_kernel", "rasterize_spots",
@@ -27,4 +29,6 @@ __all__ = [
     "PIXEL_BOX_VARIANCE",
     "diffraction_kernel", "airy_kernel", "rays_airy_kernel", "channel_diffraction_kernels", "diffraction_criterion",
     "DiffractionInfo", "DiffractionSamplingWarning",
+    "real_ray_kernel", "RealRayInfo", "correlation", "kernel_noise",
+    "SpectralResponse", "rgb_response", "response_from_table",
 ]

@@ -22,7 +22,7 @@ import math
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_positive_int
+from .._checks import check_finite, check_kernel_size, check_supersample
 
 __all__ = [
     "MAX_SUPERSAMPLE",
@@ -100,8 +100,8 @@ def _auto_supersample(min_var: Tensor) -> Tensor:
 
 
 def check_size(size: object) -> int:
-    """The kernel side K, a positive int (``ValueError``/``TypeError`` naming ``size`` otherwise)."""
-    return check_positive_int("size", size)
+    """The kernel side K, an int in [1, MAX_KERNEL_SIZE] (``ValueError``/``TypeError`` naming ``size`` otherwise)."""
+    return check_kernel_size("size", size)
 
 
 def _check_tail(name: str, t: object, tail: tuple[int, ...]) -> Tensor:
@@ -217,7 +217,7 @@ def render_bucketed(
     if supersample is None:
         s_all = _auto_supersample(sharp_var)
     else:
-        s_all = torch.full((n,), check_positive_int("supersample", supersample), dtype=torch.int64, device=dev)
+        s_all = torch.full((n,), check_supersample("supersample", supersample, size), dtype=torch.int64, device=dev)
     half = size // 2
     box = PIXEL_BOX_VARIANCE / s_all.to(mean.dtype) ** 2  # the sub-pixel box, h²/12
     a, b, c = cov_a + box, cov_b, cov_c + box

@@ -68,6 +68,7 @@ from .._checks import (
     check_finite,
     check_positive_int,
     check_range,
+    output_dtype,
 )
 from ..optics.lens import Lens
 from ..optics.moments import psf_moments
@@ -77,6 +78,7 @@ from .rays import ray_kernels
 from .spectrum import SpectralResponse, rgb_response
 
 __all__ = [
+    "AIRY_CORE_SIGMA",
     "AIRY_PIXEL_RATIO",
     "AIRY_SPOT_RATIO",
     "WAVE_MODELS",
@@ -84,6 +86,8 @@ __all__ = [
     "AUTO_GEOMETRIC_MODEL",
     "ModelChoice",
     "choose_model",
+    "auto_model_choice",
+    "wave_identity",
     "diffraction_kernel_size",
     "wave_kernel",
     "MAX_DIFFRACTION_SUPERSAMPLE",
@@ -586,16 +590,6 @@ def _prepare(
     return xt, yt, p, c, batch
 
 
-def _out_dtype(x: object, dtype: torch.dtype | None) -> torch.dtype:
-    if dtype is not None:
-        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-            raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
-        return dtype
-    if isinstance(x, Tensor) and x.is_floating_point():
-        return x.dtype
-    return torch.get_default_dtype()
-
-
 @overload
 def diffraction_kernel(
     lens: Lens,
@@ -703,7 +697,7 @@ def diffraction_kernel(
     lens = _check_lens(lens)
     size = check_positive_int("size", size)
     check_choice("plane", plane, ("focused", "sensor"))
-    out_dtype = _out_dtype(x, dtype)
+    out_dtype = output_dtype(x, dtype)
     check_positive_int("max_pupil_samples", max_pupil_samples, minimum=2)
     check_positive_int("max_supersample", max_supersample)
     xt, yt, p, c, batch = _prepare(lens, x, y, pixel_pitch, center, plane)
@@ -792,7 +786,7 @@ def airy_kernel(
     lens = _check_lens(lens)
     size = check_positive_int("size", size)
     check_choice("plane", plane, ("focused", "sensor"))
-    out_dtype = _out_dtype(x, dtype)
+    out_dtype = output_dtype(x, dtype)
     xt, yt, p, c, batch = _prepare(lens, x, y, pixel_pitch, center, plane)
     lam, wts = _wavelengths(wavelength, wavelength_weights, lens.device)
     batch = torch.broadcast_shapes(batch, lam.shape[:-1])
@@ -855,7 +849,7 @@ def rays_airy_kernel(
     lens = _check_lens(lens)
     size = check_positive_int("size", size)
     check_choice("plane", plane, ("focused", "sensor"))
-    out_dtype = _out_dtype(x, dtype)
+    out_dtype = output_dtype(x, dtype)
     xt, yt, p, c, batch = _prepare(lens, x, y, pixel_pitch, center, plane)
     lam, wts = _wavelengths(wavelength, wavelength_weights, lens.device)
     batch = torch.broadcast_shapes(batch, lam.shape[:-1])
@@ -1061,6 +1055,48 @@ def choose_model(
     use = crit.use_diffraction
     model = "diffraction" if bool(use.all()) else geometric_model if not bool(use.any()) else "mixed"
     return ModelChoice(use, crit, model, geometric_model)
+
+
+#: σ of the Gaussian fitted to the Airy core, in λN (Zhang, Zerubia & Olivo-Marin 2007), for the
+#: identity test of wave kernels (the Airy pattern's own second moment diverges).
+AIRY_CORE_SIGMA = 0.42
+
+
+def auto_model_choice(
+    lens: Lens,
+    image_size: tuple[int, int],
+    pixel_pitch: float,
+    axis: tuple[float, float],
+    wavelength: Number | Tensor | None = None,
+    *,
+    geometric_model: str = AUTO_GEOMETRIC_MODEL,
+) -> ModelChoice | None:
+    """:func:`choose_model`, or ``None`` (geometric everywhere) when no lens meets the pixel condition.
+
+    The rule is the conjunction ``1.22 λN/p ≥ AIRY_PIXEL_RATIO`` and ``1.22 λN/rms ≥
+    AIRY_SPOT_RATIO``; the first needs only the working F-number, so a batch that fails it
+    everywhere skips the moments (the augmentation layers' hot path: about 2 ms per call saved).
+    """
+    lens = _check_lens(lens)
+    lam = as_float64("wavelength", 550e-6 if wavelength is None else wavelength)
+    n_w = lens.f_number.detach().cpu()
+    if not bool((1.22 * lam.cpu() * n_w[..., None] / pixel_pitch >= AIRY_PIXEL_RATIO).any()):
+        return None
+    return choose_model(lens, image_size, pixel_pitch, axis, wavelength, geometric_model=geometric_model)
+
+
+def wave_identity(
+    reach_px: Tensor, lens: Lens, pixel_pitch: float, wavelength: Number | Tensor | None, identity_radius: float
+) -> Tensor:
+    """Whether a wave kernel stays within ``identity_radius`` px: ``reach + 2·0.42 λN/p < radius``.
+
+    ``reach_px`` (``lens.batch_shape``) is the geometric ``|centroid offset| + 2σ_max`` of
+    :func:`svblur.field.suggest_field_settings`; the Airy core adds its Gaussian-equivalent σ
+    (:data:`AIRY_CORE_SIGMA` λN), bounded above by the sum since √(σ² + σ_A²) ≤ σ + σ_A.
+    """
+    lam = as_float64("wavelength", 550e-6 if wavelength is None else wavelength)
+    sigma_px = AIRY_CORE_SIGMA * float(lam.max()) * lens.f_number.detach().cpu() / pixel_pitch
+    return (reach_px.cpu() + 2.0 * sigma_px) < identity_radius
 
 
 def diffraction_kernel_size(

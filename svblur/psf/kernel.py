@@ -22,6 +22,7 @@ from .._checks import (
     as_float64,
     check_choice,
     check_finite,
+    check_kernel_bytes,
     check_kernel_size,
     check_positive_int,
     check_range,
@@ -372,6 +373,7 @@ def psf_kernel(
     check_choice("plane", plane, ("focused", "sensor"))
     out_dtype = output_dtype(x, dtype)
     pts = _field_points(lens, x, y, pixel_pitch, center, plane)
+    check_kernel_bytes(pts.batch.numel(), size, out_dtype, "size or the number of field points per call")
     if model in WAVE_MODELS:  # docs/diffraction.md; the raw moments describe the geometric spot
         kern, dinfo = wave_kernel(
             model, lens, pts.x, pts.y, pts.pitch, size, center=(pts.center_x, pts.center_y), plane=plane,

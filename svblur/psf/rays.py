@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor
 
-from .._checks import _show, check_finite, check_positive_int, check_ray_count
+from .._checks import _show, check_finite, check_ray_count, check_supersample
 from ..optics.lens import Lens
 from ..optics.trace import pupil_quadrature, ray_map
 from ._pixel import check_size
@@ -91,7 +91,7 @@ def rasterize_spots(
         Non-finite values, negative weights, or shapes that do not broadcast.
     """
     size = check_size(size)
-    s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_positive_int("supersample", supersample)
+    s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_supersample("supersample", supersample, size)
     for name, t in (("x", x), ("y", y), ("weight", weight)):
         if not isinstance(t, Tensor) or not t.is_floating_point():
             raise TypeError(f"{name} must be a floating-point tensor")
@@ -166,7 +166,7 @@ def ray_kernels(
     nr, na = ray_quadrature_size(spread_px, n_radial, n_angular)
     flat_lens = lens.expand(batch).reshape(-1)
     X, Y, CX, CY, P = (t.expand(batch).reshape(-1) for t in (x, y, center_x, center_y, pixel_pitch))
-    s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_positive_int("supersample", supersample)
+    s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_supersample("supersample", supersample, size)
     # at most ~4M rays and ~32M sub-pixel cells ((K·s)² per kernel) alive at once
     chunk = max(1, min(_RAYS_PER_CHUNK // (nr * na), _FINE_CELLS_PER_CHUNK // (size * s) ** 2))
     out = []

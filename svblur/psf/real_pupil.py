@@ -34,39 +34,28 @@ from typing import Any, Literal, overload
 import torch
 from torch import Tensor
 
-from .._checks import Number, as_float64, check_choice, check_finite, check_positive_int, check_range
-from ..lenses.raytrace import RaySystem, ray_system, trace_rays
+from .._checks import Number, as_float64, check_choice, check_finite, check_positive_int, check_range, output_dtype
+from ..lenses.raytrace import RaySystem, trace_rays
 from ._czt import pupil_coordinates
 from .diffraction import DiffractionInfo, Pupil, pupil_kernel
+from .real_rays import _spectral_system  # one home for wavelength= / spectrum= (RAYS' module)
 
-__all__ = ["prescription_diffraction_kernel", "prescription_pupils", "FIT_DEGREE", "MAX_TRACED_PUPIL_SAMPLES"]
+__all__ = [
+    "prescription_diffraction_kernel", "prescription_pupils", "FIT_DEGREE", "MAX_TRACED_PUPIL_SAMPLES", "TRACE_SAMPLES",
+]
 
 #: Degree of the least-squares polynomial of the inverse direction map (l, m) → p.
 FIT_DEGREE = 5
-#: Most direction-grid cells across the pupil chosen automatically for a prescription: n² exact
-#: rays are traced per field point and wavelength (256² ≈ 50k rays, seconds each), so beyond this
-#: the request warns as aliased instead (pixels much larger than λN make the rules ask for more).
-MAX_TRACED_PUPIL_SAMPLES = 256
-
-
-def _spectral_system(lens: object, wavelength: Number | Tensor | None, spectrum: Any) -> RaySystem:
-    if wavelength is not None and spectrum is not None:
-        raise ValueError("give wavelength= or spectrum=, not both")
-    if isinstance(lens, RaySystem):
-        if wavelength is None and spectrum is None:
-            return lens
-        raise ValueError("wavelength/spectrum need a Prescription (a RaySystem has fixed indices)")
-    if wavelength is not None:
-        lam = check_range("wavelength", as_float64("wavelength", wavelength).reshape(-1), low=0.0, low_inclusive=False)
-        return ray_system(lens, lam)
-    if spectrum is not None:
-        wl, ww = spectrum
-        lam = check_range("spectrum", as_float64("spectrum", wl).reshape(-1), low=0.0, low_inclusive=False)
-        w = check_range("spectrum", as_float64("spectrum", ww).reshape(-1), low=0.0)
-        if w.shape != lam.shape or not float(w.sum()) > 0:
-            raise ValueError("spectrum weights must match the wavelengths and have a positive sum")
-        return ray_system(lens, lam)._replace(wavelength_weights=w / w.sum())
-    return ray_system(lens)
+#: Most direction-grid cells across the pupil chosen automatically for a prescription (as for a
+#: Lens); at most TRACE_SAMPLES² rays are traced per field point and wavelength whatever n is.
+MAX_TRACED_PUPIL_SAMPLES = 1024
+#: Real aiming: the fitted stop map without Newton refinement (rays off their stop target by more than
+#: this many stop radii are retraced refined by trace_rays); as the real-ray kernels. The traced ray's own
+#: direction enters the OPD correction, so the aim error moves a sample, not its wavefront.
+AIM_TOLERANCE = 1e-4
+#: Cells across the entrance-pupil grid traced once for all field points and wavelengths; every
+#: direction grid (any n) is interpolated from it.
+TRACE_SAMPLES = 96
 
 
 def _monomials(ux: Tensor, uy: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -80,6 +69,26 @@ def _monomials(ux: Tensor, uy: Tensor, degree: int) -> tuple[Tensor, Tensor, Ten
             dx.append(i * ux ** (i - 1) * uy**j if i > 0 else zero)
             dy.append(j * ux**i * uy ** (j - 1) if j > 0 else zero)
     return torch.stack(terms, -1), torch.stack(dx, -1), torch.stack(dy, -1)
+
+
+def _extend_smooth(values: Tensor, known: Tensor, gx: Tensor, gy: Tensor, degree: int = 8) -> Tensor:
+    """``values`` ``[..., C, m²]`` where ``known`` ``[..., m²]``, else a degree-8 least-squares polynomial in
+    (gx, gy) fitted on the known cells of every other row and column (a quarter of them: the fit has 45
+    terms), so that an interpolation stencil that reaches past the known cells sees smooth values."""
+    basis, _, _ = _monomials(gx, gy, degree)  # [m², T]
+    m = math.isqrt(gx.numel())
+    sub = torch.zeros(m, m, dtype=torch.bool)
+    sub[::2, ::2] = True
+    sub = sub.reshape(-1)
+    b_sub = basis[sub]
+    w = known[..., sub].to(torch.float64)  # [..., r]
+    gram = (b_sub.T * w[..., None, :]) @ b_sub  # [..., T, T]
+    gram = gram + 1e-9 * torch.eye(basis.shape[-1], dtype=torch.float64) * gram.diagonal(
+        dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)[..., None, None]
+    rhs = (values[..., sub] * w[..., None, :]) @ b_sub  # [..., C, T]
+    coef = torch.linalg.solve(gram, rhs.transpose(-1, -2))  # [..., T, C]
+    fit = (basis @ coef).transpose(-1, -2)  # [..., C, m²]
+    return torch.where(known[..., None, :], values, fit)
 
 
 def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
@@ -99,8 +108,12 @@ def prescription_pupils(
     ray_aiming: str = "real",
     wavelength: Number | Tensor | None = None,
     spectrum: Any = None,
+    exact: bool = False,
 ) -> tuple[Callable[[int], Pupil], Pupil, Tensor, Tensor, Tensor]:
     """The sampled real exit pupils of a prescription at field points (module docstring, steps 1–3).
+
+    ``exact=True`` traces every cell of the n-grid at its own entrance-pupil point, one field point
+    and wavelength at a time (the reference the batched default is tested against).
 
     Returns ``(build, probe, wavelengths, weights, lost)``: ``build(n)`` gives the :class:`Pupil`
     of batch ``[*batch, W]`` on an n×n direction grid; ``probe`` the same at n = 2 (scale and reach
@@ -159,60 +172,122 @@ def prescription_pupils(
     flat_x, flat_y = xt.expand(batch).reshape(-1), yt.expand(batch).reshape(-1)
     singles = [_single_wavelength(system, w) for w in range(nw)]
 
-    def build(n: int) -> Pupil:
+    def geometry(n: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """The fitted map on the n-grid: u, grid (u_x, u_y), entrance-pupil p, |∂p/∂u|, grey rim cover."""
         u = pupil_coordinates(n)
-        du = 2.0 / n
         gx, gy = u[None, :].expand(n, n), u[:, None].expand(n, n)
         mono, mdx, mdy = _monomials(gx, gy, FIT_DEGREE)  # [n, n, T]
-        px = torch.einsum("ijt,...t->...ij", mono, coef[..., 0])
-        py = torch.einsum("ijt,...t->...ij", mono, coef[..., 1])
-        jxx = torch.einsum("ijt,...t->...ij", mdx, coef[..., 0])
-        jxy = torch.einsum("ijt,...t->...ij", mdy, coef[..., 0])
-        jyx = torch.einsum("ijt,...t->...ij", mdx, coef[..., 1])
-        jyy = torch.einsum("ijt,...t->...ij", mdy, coef[..., 1])
-        det = (jxx * jyy - jxy * jyx).abs()  # |∂p/∂u|, [*batch, W, n, n]
+
+        def ev(m: Tensor, k: int) -> Tensor:
+            return torch.einsum("ijt,...t->...ij", m, coef[..., k])
+
+        px, py = ev(mono, 0), ev(mono, 1)
+        det = (ev(mdx, 0) * ev(mdy, 1) - ev(mdy, 0) * ev(mdx, 1)).abs()  # |∂p/∂u|, [*batch, W, n, n]
         rad = torch.sqrt(px * px + py * py)
-        cover = ((1.0 - rad) / (torch.sqrt(det) * du).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
+        cover = ((1.0 - rad) / (torch.sqrt(det) * (2.0 / n)).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
+        return u, gx, gy, px, py, det, cover
+
+    def finish(u: Tensor, gx: Tensor, gy: Tensor, det: Tensor, cover: Tensor, inside: Tensor, opd: Tensor,
+               urx: Tensor, ury: Tensor, epx: Tensor, epy: Tensor, jac: Tensor, ix: Tensor, iy: Tensor,
+               n1: Tensor) -> Pupil:
+        """The pupil from the rays at the grid cells (step 3): OPD at the exact grid direction, amplitude."""
+        def e(t: Tensor) -> Tensor:  # [*batch, W] -> [*batch, W, 1, 1]
+            return t[..., None, None]
+
+        # W at the exact grid direction: first order with ∂W/∂(l, m) = n′ε (checked in the tests)
+        w_rays = opd + e(n1 * half) * (epx * (gx - urx) + epy * (gy - ury))
+        # plus the tilt from the sphere centre to the kernel centre (engine: ray error −∇_u W / s)
+        w_eng = w_rays + e(scale) * (gx * e(cx[..., None] - ix) + gy * e(cy[..., None] - iy))
+        amp = torch.sqrt((jac * det).clamp_min(0.0))
+        ok = inside & (cover > 0) & (amp > 0)
+        zero = torch.zeros_like(w_eng)
+        return Pupil(torch.where(ok, cover, zero), torch.where(ok, amp, zero), torch.where(ok, w_eng, zero), u,
+                     scale, reach)
+
+    def ray_values(tr: Any, cl: Tensor, cm: Tensor, hw: Tensor) -> tuple[Tensor, ...]:
+        """Per traced ray ``[..., W, R]``: validity, OPD, direction (grid units; extent centre ``cl, cm`` and
+        half-width ``hw`` ``[..., W]``), ray error, relative Jacobian; then the chief ray ``[..., W]``."""
+        ok = tr.valid
+        urx = (tr.pupil_l - tr.chief_l[..., None] - cl[..., None]) / hw[..., None]
+        ury = (tr.pupil_m - tr.chief_m[..., None] - cm[..., None]) / hw[..., None]
+        epx, epy = tr.x - tr.chief_x[..., None], tr.y - tr.chief_y[..., None]
+        wsum = torch.where(ok, tr.weight, torch.zeros_like(tr.weight))
+        mean = wsum.sum(-1, keepdim=True) / ok.sum(-1, keepdim=True).clamp_min(1)
+        jac = tr.weight / mean.clamp_min(1e-300)
+        return ok, tr.opd, urx, ury, epx, epy, jac, tr.chief_x, tr.chief_y, tr.image_index
+
+    def traced(n: int) -> Pupil:
+        """Reference (``exact=True``): every cell of the n-grid traced at its own p, field point by field
+        point and wavelength by wavelength (n² rays each, a Python loop)."""
+        u, gx, gy, px, py, det, cover = geometry(n)
         shape = batch + (nw, n, n)
-        opd = torch.zeros(shape, dtype=torch.float64)
-        amp = torch.zeros(shape, dtype=torch.float64)
-        fc = cover.reshape((-1, nw, n * n))
-        fpx, fpy = px.reshape(fc.shape), py.reshape(fc.shape)
-        o_flat, a_flat = opd.reshape(fc.shape), amp.reshape(fc.shape)
-        fcx, fcy = cx.reshape(-1), cy.reshape(-1)
-        fs = scale.reshape(-1, nw)
-        fh = half.reshape(-1, nw)
-        fcl, fcm = c_l.reshape(-1, nw), c_m.reshape(-1, nw)
-        fdet = det.reshape(fc.shape)
-        for b in range(fc.shape[0]):
+        vals = [torch.zeros(shape, dtype=torch.float64) for _ in range(7)]  # ok, opd, urx, ury, epx, epy, jac
+        chief = [torch.zeros(batch + (nw,), dtype=torch.float64) for _ in range(3)]  # ix, iy, n1
+        flat_v = [v.reshape((-1, nw, n * n)) for v in vals]
+        flat_c = [c.reshape((-1, nw)) for c in chief]
+        fpx, fpy, fcov = px.reshape(flat_v[0].shape), py.reshape(flat_v[0].shape), cover.reshape(flat_v[0].shape)
+        fcl, fcm, fh = c_l.reshape(-1, nw), c_m.reshape(-1, nw), half.reshape(-1, nw)
+        for b in range(fcov.shape[0]):
             for w in range(nw):
-                sel = fc[b, w] > 0
+                sel = fcov[b, w] > 0
                 if not bool(sel.any()):
                     continue
                 qx, qy = fpx[b, w][sel], fpy[b, w][sel]
                 r = torch.sqrt(qx * qx + qy * qy).clamp_min(1e-300)
                 shrink = torch.where(r > 1 - 1e-12, (1 - 1e-12) / r, torch.ones_like(r))
                 tr = trace_rays(singles[w], flat_x[b], flat_y[b], plane=plane, ray_aiming=ray_aiming,
-                                pupil=(qx * shrink, qy * shrink))
-                ok = tr.valid[..., 0, :].reshape(-1)
-                n1 = tr.image_index.reshape(-1)[0]
-                # exact direction of the traced ray in grid units, and its ray error on the sensor
-                ur_x = (tr.pupil_l.reshape(-1) - tr.chief_l.reshape(-1) - fcl[b, w]) / fh[b, w]
-                ur_y = (tr.pupil_m.reshape(-1) - tr.chief_m.reshape(-1) - fcm[b, w]) / fh[b, w]
-                ix, iy = tr.chief_x.reshape(-1), tr.chief_y.reshape(-1)
-                eps_x, eps_y = tr.x.reshape(-1) - ix, tr.y.reshape(-1) - iy
-                tx, ty = gx.reshape(-1)[sel], gy.reshape(-1)[sel]
-                # W at the exact grid direction: first order with ∂W/∂(l, m) = n′ε (checked in the tests)
-                w_rays = tr.opd.reshape(-1) + n1 * fh[b, w] * (eps_x * (tx - ur_x) + eps_y * (ty - ur_y))
-                # plus the tilt from the sphere centre to the kernel centre (engine: ray error −∇_u W / s)
-                w_eng = w_rays + fs[b, w] * (tx * (fcx[b] - ix) + ty * (fcy[b] - iy))
-                jac = tr.weight.reshape(-1)
-                jac = jac / jac[ok].mean().clamp_min(1e-300) if bool(ok.any()) else jac
-                a = torch.sqrt((jac * fdet[b, w][sel]).clamp_min(0.0))
-                o_flat[b, w, sel] = torch.where(ok, w_eng, torch.zeros_like(w_eng))
-                a_flat[b, w, sel] = torch.where(ok, a, torch.zeros_like(a))
-        cover = torch.where(amp > 0, cover, torch.zeros_like(cover))
-        return Pupil(cover, amp, opd, u, scale, reach)
+                                pupil=(qx * shrink, qy * shrink), aim_tolerance=AIM_TOLERANCE)
+                got = ray_values(tr, fcl[b, w], fcm[b, w], fh[b, w])
+                for k in range(7):
+                    flat_v[k][b, w, sel] = got[k].reshape(-1).to(torch.float64)
+                for k in range(3):
+                    flat_c[k][b, w] = got[7 + k].reshape(-1)[0]
+        return finish(u, gx, gy, det, cover, vals[0] > 0, *vals[1:], *chief)
+
+    # the batched path: one trace of a shared entrance-pupil grid for every field point and wavelength
+    grid_cache: dict[str, tuple[Tensor, ...]] = {}
+
+    def p_grid() -> tuple[Tensor, ...]:
+        """Ray values on TRACE_SAMPLES² cells of the entrance pupil, smoothly extended beyond the valid
+        rays (degree-8 least squares), as ``[B·W, C, m, m]`` images for the interpolation."""
+        if "g" in grid_cache:
+            return grid_cache["g"]
+        m = TRACE_SAMPLES
+        c = pupil_coordinates(m)
+        cgx, cgy = c[None, :].expand(m, m), c[:, None].expand(m, m)
+        disk = (cgx * cgx + cgy * cgy) < 1.0
+        tr = trace_rays(system, flat_x, flat_y, plane=plane, ray_aiming=ray_aiming,
+                        pupil=(cgx[disk], cgy[disk]), aim_tolerance=AIM_TOLERANCE)  # [B, W, R]
+        nb = flat_x.numel()
+        ok, *rest = ray_values(tr, c_l.reshape(nb, nw), c_m.reshape(nb, nw), half.reshape(nb, nw))
+        per_ray, chief = rest[:6], rest[6:]
+        cells = torch.zeros((nb, nw, m * m), dtype=torch.bool)
+        cells[..., disk.reshape(-1)] = ok.reshape(nb, nw, -1)
+        full = torch.zeros((nb, nw, len(per_ray), m * m), dtype=torch.float64)
+        full[..., disk.reshape(-1)] = torch.stack([torch.where(ok, v, torch.zeros_like(v)) for v in per_ray],
+                                                  -2).reshape(nb, nw, len(per_ray), -1)
+        imgs = list(_extend_smooth(full, cells, cgx.reshape(-1), cgy.reshape(-1)).unbind(-2))
+        # validity for the interpolation: the rays, and "valid" beyond the rim (the analytic grey edge)
+        imgs.append((cells | ~disk.reshape(-1)).to(torch.float64))
+        stack = torch.stack(imgs, 2).reshape(nb * nw, len(imgs), m, m)
+        grid_cache["g"] = (stack,) + tuple(t.reshape(batch + (nw,)) for t in chief)
+        return grid_cache["g"]
+
+    def interpolated(n: int) -> Pupil:
+        """The n-grid's rays by interpolation in the entrance pupil (bicubic; validity bilinear ≥ 1/2)."""
+        u, gx, gy, px, py, det, cover = geometry(n)
+        stack, ix, iy, n1 = p_grid()
+        where = torch.stack((px, py), -1).reshape(-1, n, n, 2)
+        sm = torch.nn.functional.grid_sample(stack[:, :-1], where, mode="bicubic", padding_mode="border",
+                                             align_corners=False).reshape(batch + (nw, stack.shape[1] - 1, n, n))
+        inside = torch.nn.functional.grid_sample(stack[:, -1:], where, mode="bilinear", padding_mode="border",
+                                                 align_corners=False).reshape(batch + (nw, n, n)) >= 0.5
+        opd, urx, ury, epx, epy, jac = sm.unbind(-3)
+        return finish(u, gx, gy, det, cover, inside, opd, urx, ury, epx, epy, jac, ix, iy, n1)
+
+    def build(n: int) -> Pupil:
+        """The pupil at n (module docstring): interpolated from one batched trace, or traced cell by cell."""
+        return traced(n) if exact else interpolated(n)
 
     dummy = torch.zeros(batch + (nw, 2, 2), dtype=torch.float64)
     probe = Pupil(dummy + 1.0, dummy + 1.0, dummy, pupil_coordinates(2), scale.detach(), reach)
@@ -318,8 +393,7 @@ def prescription_diffraction_kernel(
         Bad lens (or a lens batch), pitch, size, plane, ray aiming, wavelength or spectrum.
     """
     size = check_positive_int("size", size)
-    if dtype is None:
-        dtype = x.dtype if isinstance(x, Tensor) and x.is_floating_point() else torch.get_default_dtype()
+    dtype = output_dtype(x, dtype)
     p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch), low=0.0, low_inclusive=False)
     if p.ndim:
         raise ValueError("pixel_pitch must be a scalar for a prescription's diffraction kernels")

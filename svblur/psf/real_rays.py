@@ -1,21 +1,22 @@
-"""Real-ray PSF kernels of a prescription: exact rays traced, splatted onto the pixel grid.
+"""Real-ray PSF kernels of a prescription: exact rays traced, their ray map interpolated, splatted.
 
 ``real_ray_kernel`` is what ``psf_kernel(prescription, ..., model="real_rays")`` computes:
-the pupil quadrature of :func:`svblur.lenses.raytrace.pupil_grid` traced exactly through the
-lens (:func:`svblur.lenses.raytrace.trace_rays`), each ray weighted by its pupil weight (and
-its aiming Jacobian), its wavelength's weight, and splatted bilinearly on an s×s sub-pixel grid
-summed per pixel (:func:`svblur.psf.rays.rasterize_spots`, the ``model="rays"`` rule). Rays the
-lens drops (vignetting, TIR, misses) carry no light; the kernel is renormalised to unit sum
-and ``RealRayInfo.lost`` says how much was lost.
 
-Polychromatic light: the kernel is ``Σ_λ w_λ h_λ`` with the prescription's
-``wavelength_weights`` (or a given ``spectrum``), each wavelength's pupil normalised to its
-weight, so a wavelength whose rays are all lost gives no light.
+1. a coarse polar pupil (:func:`polar_pupil`: ρ uniform in [0, 1], r = sin(πρ/2), axis and rim
+   included; size from the spot by :func:`coarse_map_size`) is traced exactly through the lens
+   (:func:`svblur.lenses.raytrace.trace_rays`, real or paraxial aiming);
+2. the ray map (sensor position against pupil position, a smooth function) is interpolated
+   bicubically onto a fine midpoint grid (:func:`fine_map_size`: ~0.5 px between points on the
+   spot's 3σ ring; bilinear over arrived neighbours only next to a loss);
+3. the fine points, weighted by r·dr/dρ, the aiming Jacobian and their wavelength's weight, are
+   splatted bilinearly on an s×s sub-pixel grid and summed per pixel
+   (:func:`svblur.psf.rays.rasterize_spots`, the ``model="rays"`` rule).
 
-Ray count: the same rule as ``model="rays"`` (about 0.5 px between rays on the 2.5σ ring of
-the spot, measured on a coarse probe trace; ``n_angular`` ∈ [32, 256], a multiple of 4). On
-the benchmark lenses it keeps the kernel's L1 change under doubling the rays below 1 %
-(``scripts/bench_psf_kernel.py``, ``docs/real_rays.md``).
+Rays the lens drops (vignetting, TIR, misses) carry no light; the kernel is renormalised to unit
+sum and ``RealRayInfo.lost`` says how much was lost. Polychromatic light: ``Σ_λ w_λ h_λ`` with
+the prescription's ``wavelength_weights`` (or a given ``spectrum``), each wavelength carrying the
+light that arrived. Noise (relative L1 against 320 000 densely traced rays, :func:`kernel_noise`):
+0.2–0.5 % on the Cooke triplet at 2–5 µm pixels (docs/real_rays.md).
 """
 from __future__ import annotations
 
@@ -25,7 +26,14 @@ from typing import Any, Literal, NamedTuple, overload
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, check_choice, check_finite, check_positive_int, check_range
+from .._checks import (
+    as_float64,
+    check_choice,
+    check_finite,
+    check_range,
+    check_ray_count,
+    check_supersample,
+)
 from ..lenses.prescription import Prescription
 from ..lenses.raytrace import RaySystem, RayTrace, ray_system, trace_rays
 from ._pixel import check_size
@@ -37,6 +45,9 @@ __all__ = [
 ]
 
 _RAYS_PER_CHUNK = 1 << 20
+#: Real-aiming tolerance of kernel rays (× r_stop): a pupil sample 1e-4 off its place moves its ray by
+#: 1e-4 of the spot size, far below the kernel noise; the fitted aiming map (≈1e-5) meets it unrefined.
+AIM_TOLERANCE = 1e-4
 #: Spacing (px) of the interpolated ray map on the spot's 3σ ring.
 FINE_SPACING_PX = 0.5
 
@@ -230,6 +241,8 @@ def real_ray_kernel(
         Bad lens, pitch, size, centre, ``plane``, ``ray_aiming``, wavelength or spectrum.
     """
     size = check_size(size)
+    if supersample is not None:  # bounded with the kernel size (svblur/_checks.py)
+        check_supersample("supersample", supersample, size)
     check_choice("ray_aiming", ray_aiming, ("real", "paraxial"))
     check_choice("plane", plane, ("focused", "sensor"))
     if dtype is None:
@@ -351,8 +364,8 @@ def coarse_map_size(spread_px: float, n_radial: int | None = None, n_angular: in
         na = int(min(max(16 * math.ceil(max(spread_px, 0.0)), 32), 256))
         na = 4 * math.ceil(na / 4)
     else:
-        na = check_positive_int("n_angular", n_angular, minimum=4)
-    nr = na // 2 + 1 if n_radial is None else check_positive_int("n_radial", n_radial, minimum=3)
+        na = check_ray_count("n_angular", n_angular, minimum=4)
+    nr = na // 2 + 1 if n_radial is None else check_ray_count("n_radial", n_radial, minimum=3)
     return nr, na
 
 
@@ -381,7 +394,8 @@ def _traced_kernels(
     sysm_full = _expand_system(sysm, full) if per_node_lens else _squeeze_system(sysm)
     if X.dim() == 0:
         X, Y = X.reshape(1), Y.reshape(1)
-    tr_all = trace_rays(sysm_full, X, Y, plane=plane, ray_aiming=ray_aiming, pupil=(px, py, pw))
+    tr_all = trace_rays(sysm_full, X, Y, plane=plane, ray_aiming=ray_aiming, pupil=(px, py, pw),
+                        aim_tolerance=AIM_TOLERANCE)
     mean, cov, lost = _spot_moments(tr_all, CX, CY, P)
     chunk = max(1, _RAYS_PER_CHUNK // (fr * fa * nw))
     ks = []
