@@ -143,6 +143,7 @@ def diffraction_section(small: bool, repeats: int) -> str:
         op(img)
         fwd = interleaved({"forward": lambda: op(img)}, max(3, repeats))["forward"]
         tb_build = statistics.median(build)
+        t_pr, npts_pr = _prescription_pupil_timing(small, repeats)
     finally:
         torch.set_num_threads(threads)
     text = (
@@ -154,9 +155,34 @@ def diffraction_section(small: bool, repeats: int) -> str:
         f"8×8 field at {size}², K = 31, Q = {lam_n / pitch:.2f}: built in {tb_build:.3g} s "
         f"({field.n_kernels_computed} kernels computed, symmetry {field.symmetry_used}); one operator forward "
         f"{fwd:.3g} s; build = {tb_build / fwd:.2f} forwards (budget ≤ 2). Without the symmetry (all "
-        f"{full.n_kernels_computed} node kernels): {t_full:.3g} s = {t_full / fwd:.2f} forwards."
+        f"{full.n_kernels_computed} node kernels): {t_full:.3g} s = {t_full / fwd:.2f} forwards.\n\n"
+        f"Prescription (Cooke triplet, its 3 wavelengths, {npts_pr} field points, K = 31, 4 µm pixels): the real "
+        f"pupils from one batched trace {t_pr['batched']:.3g} s, traced cell by cell per field point and "
+        f"wavelength (`exact=True`, the reference) {t_pr['exact']:.3g} s ({t_pr['exact'] / t_pr['batched']:.2f}× "
+        "slower)."
     )
     return text
+
+
+def _prescription_pupil_timing(small: bool, repeats: int) -> tuple[dict, int]:
+    """Real-pupil kernels of the Cooke triplet: the batched trace against the cell-by-cell reference."""
+    from svblur.psf.diffraction import pupil_kernel
+    from svblur.psf.real_pupil import prescription_pupils
+
+    pr = presets.cooke_triplet()
+    npts = 2 if small else 4
+    ys = torch.linspace(0.0, 15.0, npts, dtype=torch.float64)
+
+    def kernels(exact: bool) -> torch.Tensor:
+        build, probe, lam, ww, _ = prescription_pupils(pr, torch.zeros_like(ys), ys, exact=exact)
+        lam_e = lam.expand(ww.shape)[..., None]
+        return pupil_kernel(probe, lam_e, torch.ones_like(lam_e), torch.tensor(0.004, dtype=torch.float64), 31,
+                            resample=build)[0]
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return interleaved({"batched": lambda: kernels(False), "exact": lambda: kernels(True)},
+                           max(1, repeats // 2)), npts
 
 
 def _contenders(lens, xx, yy, pitch, K, wavelength, kw) -> dict:

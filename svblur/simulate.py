@@ -93,7 +93,10 @@ DEFAULT_RANDOM = {"defocus": (-2.0, 2.0), "coma": (0.0, 1.0), "astigmatism": (0.
 #: ``[render] model`` of a prescription rendered with exact real rays (``PSFField(prescription, model=...)``).
 REAL_RAYS = "real_rays"
 #: The ``[render]`` keys that ``model = "real_rays"`` uses (the others tune the third-order renderer).
-REAL_RAYS_RENDER_KEYS = ("model", "boundary", "grid", "kernel_size", "window", "check_finite")
+REAL_RAYS_RENDER_KEYS = ("model", "boundary", "grid", "kernel_size", "window", "check_finite", "channels")
+#: ``[render] channels`` values of ``model = "real_rays"``: per-channel kernels from the RGB responses
+#: (svblur.psf.spectrum.rgb_response) for 3-channel pictures (lateral and axial colour).
+REAL_RAYS_CHANNELS = ("rgb",)
 #: Keys of a ``[prescription]`` table besides those of ``Prescription.to_dict()``.
 PRESCRIPTION_EXTRA_KEYS = ("file", "defocus")
 ZEMAX_SUFFIX = ".zmx"
@@ -409,7 +412,10 @@ def _parse_render(where: str, v: Any, kind: str = "") -> dict[str, Any]:
         if bad:
             raise _fail(where, f"[render] key(s) {bad} are not used by model = {REAL_RAYS!r}; allowed: "
                                f"{list(REAL_RAYS_RENDER_KEYS)}")
-        check = {k: x for k, x in render.items() if k != "model"}
+        if "channels" in render and render["channels"] not in REAL_RAYS_CHANNELS:
+            raise _fail(where, f"[render] channels must be one of {list(REAL_RAYS_CHANNELS)}, got "
+                               f"{render['channels']!r}")
+        check = {k: x for k, x in render.items() if k not in ("model", "channels")}
     else:
         bad = sorted(set(render) - set(RENDER_KEYS))
         if bad:
@@ -850,9 +856,10 @@ def blur_array_real_rays(arr: np.ndarray, prescription: Prescription, pixel_pitc
 
     ``PSFField(prescription, model="real_rays")`` (a ``RealRayField``, docs/real_rays.md) with the sensor moved
     ``defocus`` mm (:func:`shift_sensor`), the ``[render]`` options ``grid``, ``kernel_size``
-    (otherwise the field's own suggestion), ``boundary``, ``window`` and ``check_finite``;
-    alpha as in :func:`blur_array`. Returns the array (input dtype) and the plan record of the
-    sidecar.
+    (otherwise the field's own suggestion), ``boundary``, ``window``, ``check_finite`` and ``channels``
+    (``"rgb"``: per-channel kernels from :func:`svblur.psf.spectrum.rgb_response`, lateral and axial
+    colour, for 3-channel pictures); alpha as in :func:`blur_array`. Returns the array (input dtype)
+    and the plan record of the sidecar.
 
     Raises
     ------
@@ -868,16 +875,21 @@ def blur_array_real_rays(arr: np.ndarray, prescription: Prescription, pixel_pitc
         raise ValueError("the image has NaN/inf pixels (a NaN pixel spreads over its whole PSF); clean the input, or "
                          "set check_finite = false in [render]")
     h, w = arr.shape[:2]
+    channels = opts.get("channels")  # "rgb": per-channel kernels (colour), for 3-channel pictures only
+    if channels is not None and int(x.shape[1]) != 3:
+        raise ValueError(f"[render] channels = {channels!r} needs a 3-channel (RGB) picture, got {int(x.shape[1])} "
+                         "channel(s) (grey, grey+alpha and RGBA pictures: leave channels out)")
     fld = RealRayField(shift_sensor(prescription, defocus), (h, w), pixel_pitch,
                    grid=tuple(grid) if grid is not None else None, kernel_size=opts.get("kernel_size"),
-                   model=REAL_RAYS, dtype=x.dtype, device=device)
+                   model=REAL_RAYS, dtype=x.dtype, device=device, channels=channels)
     boundary = opts.get("boundary", DEFAULT_RENDER_OPTIONS.boundary)
     op_kw = {"window": opts.get("window", DEFAULT_RENDER_OPTIONS.window), "check_finite": False}
     with torch.no_grad():
         y = _blur_with_alpha(x, lambda t: fld.apply(t, boundary=boundary, **op_kw))
     record = {"model": REAL_RAYS, "grid": list(fld.grid), "kernel_size": fld.kernel_size,
               "settings": fld.settings.reason, "ray_aiming": fld.ray_aiming, "lost": float(fld.lost),
-              "real_distortion": float(fld.real_distortion), "blurred": True, "warped": fld.real_distortion >= 1e-9}
+              "real_distortion": float(fld.real_distortion), "blurred": True, "warped": fld.real_distortion >= 1e-9,
+              "channels": None if fld.channels is None else list(fld.channels)}
     return from_tensor(y, dtype, arr.ndim), record
 
 

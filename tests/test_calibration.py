@@ -133,6 +133,10 @@ def test_held_out_points_beat_a_spatially_invariant_psf():
         ]
     )
     assert float(err_fit.max()) < 0.1 * float(err_inv.median())
+    # Gaussian spots carry no third moments: when the fit took the other root of the defocus /
+    # spherical quadratic (same PSFs, as the held-out check shows), it must have said so.
+    wrong_root = abs(fit.values["B"] / float(lens.B) - 1) > 0.1
+    assert not wrong_root or any("two lenses fit equally well" in s for s in fit.identifiability)
 
 
 def test_E_without_positions_is_dropped_with_a_warning():
@@ -193,6 +197,28 @@ def test_fit_lens_from_pair_recovers_the_lens():
         assert abs(fit.values[n] - float(getattr(lens, n))) < 5 * fit.uncertainties[n], n
     assert abs(fit.reduced_chi2 - 1.0) < 0.1
     assert "fit_lens_from_pair" in fit.explain()
+
+
+@pytest.mark.slow
+def test_uncertainties_describe_the_errors():
+    """Over noise draws the errors are distributed like the reported standard errors.
+
+    Skew-normal spots and model: the third moments separate the two roots of the defocus /
+    spherical quadratic that second moments alone cannot (see the held-out test)."""
+    lens = _truth()
+    clean = _scene(lens, model="skew_normal")
+    z = []
+    for seed in range(4):
+        img = add_sensor_noise(
+            clean + 0.01, photons_per_unit=3000.0, read_noise=2e-3, generator=torch.Generator().manual_seed(seed)
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", IdentifiabilityWarning)
+            fit = fit_lens(img, positions=_grid(), model="skew_normal", **_geometry(lens))
+        z += [(fit.values[n] - float(getattr(lens, n))) / fit.uncertainties[n] for n in fit.fitted]
+    zt = torch.tensor(z)
+    assert float(zt.abs().max()) < 4.0
+    assert 0.25 < float((zt * zt).mean()) < 3.0  # chi^2 with 20 dof: mean 1, 5-95 % range ~0.5-1.6
 
 
 @pytest.mark.slow

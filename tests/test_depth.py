@@ -9,7 +9,7 @@ import torch.nn.functional as F_nn
 
 import svblur
 from svblur.depth import DepthBlur, ThickLens, depth_blur
-from svblur.depth.composite import CompositeLayer, composite_forward, smooth, smooth_adjoint
+from svblur.depth.composite import CompositeLayer, composite_forward, push_pull, push_pull_adjoint
 from svblur.depth.layers import layer_coverage, layer_position
 from svblur.optics import Lens, psf_moments
 
@@ -354,34 +354,93 @@ def test_adjoint_identity_float64():
     assert err < 1e-12
 
 
-def test_smooth_adjoint_is_its_transpose():
+def test_push_pull_adjoint_is_its_transpose_and_keeps_known_pixels():
     g = torch.Generator().manual_seed(2)
-    for sigma in (1.3, 6.0, 11.0):
-        a = torch.randn(1, 1, 19, 23, dtype=torch.float64, generator=g)
-        b = torch.randn(1, 1, 19, 23, dtype=torch.float64, generator=g)
-        lhs = (smooth(a, sigma) * b).sum()
-        rhs = (a * smooth_adjoint(b, sigma)).sum()
+    known = (torch.rand(1, 1, 19, 23, generator=g) > 0.6).to(torch.float64)
+    for levels in (1, 3, 5):
+        a = torch.randn(1, 2, 19, 23, dtype=torch.float64, generator=g) * known
+        b = torch.randn(1, 2, 19, 23, dtype=torch.float64, generator=g)
+        lhs = (push_pull(a, known, levels) * b).sum()
+        rhs = (a * push_pull_adjoint(b, known, levels)).sum()
         assert abs(float(lhs - rhs)) < 1e-12 * float(a.norm() * b.norm())
+        # known pixels keep their value; a constant is filled with itself
+        assert torch.allclose(push_pull(a, known, levels) * known, a, atol=1e-14)
+        assert torch.allclose(push_pull(0.7 * known, known, levels), torch.full_like(known, 0.7), atol=1e-12)
 
 
 def test_windowed_fill_equals_the_whole_image_formula():
-    """The hidden-content term computed on its window equals e ⊙ G_σ(β ⊙ x)/G_σ(β) over the image."""
-    from svblur.depth.composite import _content, _layer_fill, pyramid_factor
+    """The hidden-content terms computed on their window equal h ⊙ P(α ⊙ x), h ⊙ P(α) over the image."""
+    from svblur.depth.composite import _content, _coverage, _layer_fill, fill_levels
 
-    H, W = 40, 52
+    H, W = 80, 100
     tau = torch.zeros(1, 1, H, W, dtype=torch.float64)
-    tau[..., 10:30, 14:40] = 2.0  # a nearer plate hides layer 0 there
-    tau[..., 30:, :] = 0.4  # a soft band
+    tau[..., 30:52, 40:70] = 2.0  # a nearer plate hides layer 0 there
+    tau[..., 62:, :] = 0.4  # a soft band
     a, s_, h = layer_coverage(tau, 0, torch.float64)
     layer = CompositeLayer(None, a, s_, h)
     x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
-    for sigma in (1.5, 3.0, 5.5):
-        f = pyramid_factor(sigma, (H, W))
-        g = smooth(s_, sigma, f)
-        e = h * (g / 0.02).clamp(0, 1)
-        expected = a * x + e * smooth(s_ * x, sigma, f) / g.clamp_min(1e-3)
-        got = _content(x, layer, _layer_fill(layer, sigma, "inpaint"))
-        assert torch.allclose(got, expected, rtol=0, atol=1e-12)
+    for radius in (2, 3, 6):
+        L = fill_levels(radius)
+        fill = _layer_fill(layer, radius, "inpaint")
+        assert fill is not None and fill.outer != (slice(0, H), slice(0, W))  # a real window
+        expected = a * x + h * push_pull(a * x, 1 - h, L)
+        assert torch.allclose(_content(x, layer, fill), expected, rtol=0, atol=1e-12)
+        assert torch.allclose(_coverage(layer, fill), a + h * push_pull(a, 1 - h, L), rtol=0, atol=1e-12)
+
+
+def fill_errors(truth: torch.Tensor, known: torch.Tensor, radius: int) -> dict[str, tuple[float, float]]:
+    """RMS error against the true hidden background of the pull-push fill and of the former
+    Gaussian normalised convolution (σ = r/2), in the hidden bands within r/4 and r of the edge."""
+    from svblur.depth.composite import fill_levels
+
+    pp = push_pull(truth * known, known, fill_levels(radius))
+    sigma, reach = radius / 2, 3 * radius
+    g = torch.exp(-0.5 * (torch.arange(-reach, reach + 1, dtype=truth.dtype) / sigma) ** 2)
+    g2 = (g[:, None] * g[None, :] / g.sum() ** 2)[None, None]
+    nc = F_nn.conv2d(truth * known, g2, padding=reach) / F_nn.conv2d(known, g2, padding=reach).clamp_min(1e-3)
+    out = {}
+    for name, depth in (("r/4", radius // 4), ("r", radius)):
+        band = (1 - known).bool() & (F_nn.max_pool2d(known, 2 * depth + 1, stride=1, padding=depth) > 0)
+        out[name] = (float((pp - truth)[band].pow(2).mean().sqrt()), float((nc - truth)[band].pow(2).mean().sqrt()))
+    return out
+
+
+def test_fill_continues_a_textured_background_better_than_a_normalised_convolution():
+    """Behind a plate, the pull-push fill is nearer the true hidden background than the former
+    normalised convolution, most of all near the edge (where hidden content shows most)."""
+    import numpy as np
+    from skimage import data
+
+    H, W, r = 96, 96, 12
+    yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64),
+                            indexing="ij")
+    texture = (0.5 + 0.2 * torch.sin(xx / 5) * torch.cos(yy / 7) + 0.15 * torch.sin((xx + 2 * yy) / 11))[None, None]
+    photo = torch.from_numpy(data.camera()[::4, ::4][:H, :W].astype(np.float64) / 255)[None, None]
+    known = torch.ones(1, 1, H, W, dtype=torch.float64)
+    known[..., 30:70, 28:64] = 0.0  # the plate
+    for truth in (texture, photo):
+        err = fill_errors(truth, known, r)
+        assert err["r/4"][0] < 0.8 * err["r/4"][1], err
+        assert err["r"][0] < err["r"][1], err
+
+
+def test_a_plane_between_two_layers_is_extended_once():
+    """A background between two grid layers (split by soft coverage) behind a sharp plate: both
+    of its layers are extended, and premultiplied, they compose to the plane again (no glow)."""
+    dl = defocus_lens(0.8)
+    H, W, focus = 40, 56, 500.0
+    box = (10, 30, 20, 40)
+    m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, dtype=torch.float64)
+    d0, d1 = on_grid(m, two_plane_depth(H, W, 1500.0, focus, box), -4), on_grid(
+        m, two_plane_depth(H, W, 1500.0, focus, box), -3)
+    d_bg = 2.0 / (1.0 / d0 + 1.0 / d1)  # half-way in disparity
+    depth = two_plane_depth(H, W, d_bg, focus, box)
+    op = m.operator(depth)
+    assert op.plans[0].indices == (-4, -3, 0)
+    fg = (depth == focus).to(torch.float64)
+    y = op(0.5 * fg + (1 - fg))
+    r = (box[0] + box[1]) // 2
+    assert torch.allclose(y[0, 0, r, box[2] - 4 : box[2]], torch.ones(4, dtype=torch.float64), atol=1e-9)
 
 
 def test_cropped_invariant_blur_equals_the_whole_image_blur():

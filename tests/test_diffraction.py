@@ -591,14 +591,14 @@ def test_layer_auto_renders_the_diffraction_kernels_of_psffield() -> None:
 
 def test_layer_auto_keeps_a_blur_dominated_lens_geometric_and_says_why() -> None:
     x = _delta(64)
-    kw = dict(model="auto", boundary="zero", psf_kwargs={"wavelength": IR_LAM})
-    plan = plan_lens_blur(x.shape, IR_BLURRED, IR_PITCH, **kw)
+    kw: dict[str, object] = dict(model="auto", boundary="zero", psf_kwargs={"wavelength": IR_LAM})
+    plan = plan_lens_blur(x.shape, IR_BLURRED, IR_PITCH, None, **kw)
     crit = choose_model(IR_BLURRED, (64, 64), IR_PITCH, (31.5, 31.5), IR_LAM).criterion
     assert not bool(crit.use_diffraction) and float(crit.airy_to_spot) < 0.05  # the rule's verdict
     assert plan.model == "gaussian" and plan.diffraction is not None and not bool(plan.diffraction.any())
     assert "model auto -> gaussian" in plan.explain() and "geometric:" in plan.explain()
-    torch.testing.assert_close(lens_blur(x, IR_BLURRED, IR_PITCH, **kw),
-                               lens_blur(x, IR_BLURRED, IR_PITCH, **{**kw, "model": "geometric"}), rtol=0, atol=0)
+    torch.testing.assert_close(lens_blur(x, IR_BLURRED, IR_PITCH, None, **kw),
+                               lens_blur(x, IR_BLURRED, IR_PITCH, None, **{**kw, "model": "geometric"}), rtol=0, atol=0)
 
 
 def test_layer_auto_mixes_per_sample_and_matches_single_renders() -> None:
@@ -608,7 +608,8 @@ def test_layer_auto_mixes_per_sample_and_matches_single_renders() -> None:
                      psf_kwargs={"wavelength": IR_LAM})
     y = layer(x)
     plan = layer.last_plan
-    assert plan is not None and plan.model == "gaussian+diffraction" and plan.diffraction.tolist() == [True, False]
+    assert plan is not None and plan.model == "gaussian+diffraction"
+    assert plan.diffraction is not None and plan.diffraction.tolist() == [True, False]
     assert "diffraction kernels: 1 of 2" in layer.explain(x.shape)
     for i, lens in enumerate((IR_SHARP, IR_BLURRED)):
         alone = lens_blur(x[i:i + 1], lens, IR_PITCH, model="auto", boundary="zero",

@@ -16,9 +16,11 @@ from .layers import (
     seed_worker,
 )
 from .options import DEFAULT_RENDER_OPTIONS, FAST_RENDER_OPTIONS, RenderOptions
+from .prescriptions import PrescriptionPool, shift_and_stop
 
 __all__ = [
     "RandomLensBlur", "LensBlur", "LensBlurPlan", "LensParameterSampler", "EffectDistribution",
     "VirtualCamera", "blur_sizes_to_lens", "lens_blur_sizes", "lens_blur", "plan_lens_blur",
     "seed_worker", "EFFECTS", "RenderOptions", "DEFAULT_RENDER_OPTIONS", "FAST_RENDER_OPTIONS",
+    "PrescriptionPool", "shift_and_stop",
 ]

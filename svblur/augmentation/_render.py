@@ -229,6 +229,9 @@ def _note_wave_choice(plan: LensBlurPlan, wave: Tensor, blurred: Tensor, choice:
                              "(diffraction_criterion) for every lens")
     if bool(wave.any()):
         plan.model = "diffraction" if bool((wave == blurred).all()) else f"{model}+diffraction"
+        plan.model_reason += ("; a wave sample is the identity only if its geometric reach + 2 x 0.42 lambda N/p "
+                              "(the Airy core) stays below identity_radius, so the geometric identity count in "
+                              "'why' does not apply to it")
 
 
 def _wave_group(wave: Tensor, sel: Tensor, lens_ps: Lens, per_sample: bool, pixel_pitch: float, lam: float | None,

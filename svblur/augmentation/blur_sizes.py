@@ -39,6 +39,8 @@ UNITS: dict[str, str] = {
     "field_curvature": "px",
     "distortion": "%",
     "f_number": "",
+    "sensor_shift": "mm",  # RandomLensBlur with prescriptions (svblur/augmentation/prescriptions.py)
+    "aperture_scale": "",
 }
 #: Hard validity bounds on magnitudes: beyond them the kernels get huge (blur sizes) or the
 #: distortion warp leaves its validity range (PSFField allows |E θ²| <= 0.1, i.e. 10 % at the corner).
@@ -50,6 +52,8 @@ LIMITS: dict[str, tuple[float, float]] = {
     "field_curvature": (-64.0, 64.0),
     "distortion": (-10.0, 10.0),
     "f_number": (0.5, 64.0),
+    "sensor_shift": (-100.0, 100.0),  # mm; prescriptions.py also keeps the sensor behind the last surface
+    "aperture_scale": (0.01, 4.0),
 }
 
 

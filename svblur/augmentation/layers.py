@@ -60,6 +60,12 @@ from .blur_sizes import (  # noqa: F401 - lens_blur_sizes is re-exported
     lens_blur_sizes,
 )
 from .options import BOUNDARIES, DEFAULT_RENDER_OPTIONS, FAST_RENDER_OPTIONS, MODELS, RenderOptions  # noqa: F401
+from .prescriptions import (  # RandomLensBlur(lenses=prescriptions): real lenses
+    PrescriptionPool,
+    check_layer_arguments,
+    is_prescription_pool,
+    pop_prescription_model,
+)
 
 __all__ = [
     "RandomLensBlur",
@@ -330,6 +336,19 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         (default: the first preset's).
     pixel_pitch : float, optional
         mm; with ``lenses``, the common pitch; with sizes, overrides ``camera.pixel_pitch``.
+    sensor_shift, aperture_scale : spec, optional
+        Only with ``lenses`` = a :class:`svblur.Prescription` or a list of them (a real lens; needs
+        ``pixel_pitch``): the per-sample sensor shift in mm (+ away from the lens, from where the
+        prescription puts the sensor; default 0) and the factor on the entrance-pupil diameter (and
+        the stop's semi-diameter; default 1); the px sizes above must then be 0 or unset. The
+        params are ``prescription_index``, ``sensor_shift``, ``aperture_scale``. Rendered through
+        ``Prescription.to_lens()`` by the batched renderer, or per sample by real-ray fields with
+        ``model="real_rays"`` (``svblur/augmentation/prescriptions.py``, ``docs/augmentation.md``).
+    channels : "rgb" or SpectralResponse, optional
+        With prescriptions: per-channel kernels (lateral and axial colour) for images with that
+        many channels.
+    ray_aiming : {"real", "paraxial"}, optional
+        With prescriptions and ``model="real_rays"`` (default ``"real"``).
     camera : VirtualCamera, optional
         Geometry for the sizes (pixel pitch, field angle, wavelength).
     options : RenderOptions or mapping, optional
@@ -397,7 +416,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
 
     def __init__(
         self,
-        defocus: Any = (-2.0, 2.0),
+        defocus: Any = _DEFAULT,  # (-2.0, 2.0) px; unset so that prescriptions can refuse a px defocus
         spherical: Any = 0.0,
         coma: Any = _DEFAULT,
         astigmatism: Any = _DEFAULT,
@@ -408,6 +427,10 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         reference_f_number: float | None = None,
         lenses: Any = None,
         pixel_pitch: float | None = None,
+        sensor_shift: Any = None,
+        aperture_scale: Any = None,
+        channels: Any = None,
+        ray_aiming: str | None = None,
         camera: VirtualCamera | None = None,
         options: RenderOptions | Mapping[str, Any] | None = None,
         generator: torch.Generator | None = None,
@@ -416,6 +439,13 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         keepdim: bool = False,
         **overrides: Any,
     ) -> None:
+        real_lenses = is_prescription_pool(lenses)  # prescriptions: svblur/augmentation/prescriptions.py
+        check_layer_arguments(real_lenses, _DEFAULT, defocus=defocus, spherical=spherical, coma=coma,
+                              astigmatism=astigmatism, field_curvature=field_curvature, distortion=distortion,
+                              sensor_shift=sensor_shift, aperture_scale=aperture_scale, channels=channels,
+                              ray_aiming=ray_aiming)
+        prescription_model = pop_prescription_model(lenses, overrides) or "to_lens"
+        defocus = (-2.0, 2.0) if defocus is _DEFAULT else defocus
         opts = RenderOptions.resolve(options, FAST_RENDER_OPTIONS, **overrides)
         p = require_finite_float("p", p)
         if not 0.0 <= p <= 1.0:
@@ -429,7 +459,16 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         self.options = opts
         self.camera = camera if camera is not None else VirtualCamera()
         self.lens_pool: Lens | None
-        if lenses is not None:
+        self.prescription_pool: PrescriptionPool | None = None
+        if real_lenses:
+            self.lens_pool = None
+            self.prescription_pool = PrescriptionPool(
+                lenses, pixel_pitch, sensor_shift=0.0 if sensor_shift is None else sensor_shift,
+                aperture_scale=1.0 if aperture_scale is None else aperture_scale, model=prescription_model,
+                channels=channels, ray_aiming="real" if ray_aiming is None else ray_aiming)
+            self.pixel_pitch = self.prescription_pool.pixel_pitch
+            self.sampler = LensParameterSampler(defocus=0.0)
+        elif lenses is not None:
             for name, v in (("coma", coma), ("astigmatism", astigmatism), ("field_curvature", field_curvature)):
                 if v is not _DEFAULT and not EffectDistribution.parse(name, v).always_zero:
                     raise ValueError(f"with lenses=, {name} must be 0 (only a defocus offset can be drawn)")
@@ -506,6 +545,8 @@ class RandomLensBlur(IntensityAugmentationBase2D):
 
     def generate_parameters(self, batch_shape: tuple[int, ...]) -> dict[str, Tensor]:
         b = int(batch_shape[0])
+        if self.prescription_pool is not None:
+            return self.prescription_pool.draw(b, self.generator, self.same_on_batch)
         params = self.sampler(b, generator=self.generator, same_on_batch=self.same_on_batch)
         if self.lens_pool is not None:
             n = self.lens_pool.batch_shape[0]
@@ -525,7 +566,14 @@ class RandomLensBlur(IntensityAugmentationBase2D):
 
     # -- lens from parameters ----------------------------------------------------------------
     def lens_from_params(self, params: Mapping[str, Tensor], image_size: tuple[int, int]) -> Lens:
-        """The per-sample lens ``[B]`` these parameters describe for an image of ``image_size``."""
+        """The per-sample lens ``[B]`` these parameters describe for an image of ``image_size``.
+
+        With prescriptions: their ``to_lens()`` lenses at the primary wavelength (what the targets' distortion
+        follows; the colour channels are in ``self.prescription_pool.lenses``).
+        """
+        if self.prescription_pool is not None:
+            n = int(params["prescription_index"].numel()) if "prescription_index" in params else 0
+            return self.prescription_pool.lenses(params, n, colour=False)[0]
         if self.lens_pool is not None:
             if "lens_index" not in params:
                 raise ValueError("params must contain 'lens_index' (this layer draws from a lens pool)")
@@ -543,6 +591,9 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         )
 
     def _check_params_batch(self, params: Mapping[str, Tensor], b: int) -> None:
+        if self.prescription_pool is not None:
+            self.prescription_pool.check_params(params, b)
+            return
         names = ("lens_index",) if self.lens_pool is not None else LensParameterSampler.names
         for name in names:
             v = params.get(name)
@@ -564,9 +615,13 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         b = input.shape[0]
         self._check_params_batch(params, b)
         image_size = (int(input.shape[-2]), int(input.shape[-1]))
-        lens = self.lens_from_params(params, image_size)
         gate = params.get("batch_prob")
         apply = None if gate is None or (self.p == 1.0 and self.p_batch == 1.0) else (gate.detach().cpu() > 0.5)
+        if self.prescription_pool is not None:  # real lenses: to_lens (batched) or real-ray fields
+            blurred, self.last_plan = self.prescription_pool.render(input, params, self.options, apply,
+                                                                    self.same_on_batch)
+            return blurred
+        lens = self.lens_from_params(params, image_size)
         if self.same_on_batch and b > 1:
             lens = lens[0]  # one shared field, broadcast by the operator
         out, plan = _render(input, lens, self.pixel_pitch, self.options, apply=apply)
@@ -663,6 +718,12 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         """
         shape = shape4(x_or_shape.shape if isinstance(x_or_shape, Tensor) else x_or_shape)
         b = shape[0]
+        if self.prescription_pool is not None:  # the to_lens path's plan (real rays: see the fields' explain())
+            pool_params = self.prescription_pool.worst_case(b) if params is None else params
+            gate = pool_params.get("batch_prob")
+            return self.prescription_pool.plan(shape, pool_params, self.options,
+                                               None if gate is None else (gate.detach().cpu() > 0.5),
+                                               self.same_on_batch)
         if params is None:
             if self.lens_pool is not None:
                 worst_defocus = self.sampler.worst_case()["defocus"]
@@ -682,6 +743,10 @@ class RandomLensBlur(IntensityAugmentationBase2D):
 
     def explain(self, x_or_shape: Tensor | Sequence[int], params: Mapping[str, Tensor] | None = None) -> str:
         """Say what a call computes for this input (worst case over the ranges, or ``params``)."""
+        if self.prescription_pool is not None:
+            return self.prescription_pool.explain(shape4(x_or_shape.shape if isinstance(x_or_shape, Tensor)
+                                                         else x_or_shape), params, self.options, self.same_on_batch,
+                                                  f"RandomLensBlur(p={self.p}, same_on_batch={self.same_on_batch})")
         head = [f"RandomLensBlur(p={self.p}, same_on_batch={self.same_on_batch}): draws "
                 + (f"a lens from a pool of {self.lens_pool.batch_shape[0]}, defocus offset "
                    f"{self.sampler.distributions['defocus'].describe()}" if self.lens_pool is not None else
@@ -692,6 +757,8 @@ class RandomLensBlur(IntensityAugmentationBase2D):
     def __repr__(self) -> str:
         src = (f"lenses={self.lens_pool.batch_shape[0]}" if self.lens_pool is not None else
                ", ".join(f"{k}={v}" for k, v in self.sampler.describe().items()))
+        if self.prescription_pool is not None:
+            src = self.prescription_pool.describe()
         return (f"RandomLensBlur({src}, model={self.options.model!r}, boundary={self.options.boundary!r}, "
                 f"p={self.p}, same_on_batch={self.same_on_batch}, keepdim={self.keepdim})")
 

@@ -214,6 +214,19 @@ def _identifiability(
         else:
             notes.append(f"the sign of {label} is identified (the flipped lens is worse by Δχ² = {dchi:.3g})")
     sd = torch.sqrt(torch.diagonal(ref.covariance).clamp_min(0))
+    scale = ref.chi2 / ref.dof if ref.dof > 0 and ref.chi2 > 0 else 1.0
+    for dchi, v_alt in ref.alternatives:
+        z = ((v_alt - ref.vector).abs() / sd.clamp_min(1e-300)).max()
+        if dchi / max(scale, 1e-300) < AMBIGUITY_DCHI2 and float(z) > 5:
+            alt = ", ".join(f"{n} = {float(v_alt[i]):.4g}" for i, n in enumerate(fit_names))
+            msg = (
+                f"two lenses fit equally well (Δχ² = {dchi / max(scale, 1e-300):.3g}): the other is {alt}. "
+                "Their PSFs agree to within the noise here (e.g. the two roots of the defocus/spherical "
+                "quadratic when the model has no third moments); a model with third moments "
+                "(skew_normal, rays), positions, or a more defocused target separates them."
+            )
+            notes.append(msg)
+            warn.append(msg)
     for i, n in enumerate(fit_names):
         v, e = float(ref.vector[i]), float(sd[i])
         if not math.isfinite(e) or (v != 0 and e > 0.5 * abs(v)):
@@ -418,8 +431,9 @@ def fit_lens(
     Warns
     -----
     IdentifiabilityWarning
-        E requested without positions (dropped), a sign not determined (a flip fits as well), a
-        parameter with a standard error above half its value.
+        E requested without positions (dropped), a sign not determined (a flip fits as well),
+        two refined branches that fit equally well (Δχ² < 9), a parameter with a standard error
+        above half its value.
     """
     t_start = time.perf_counter()
     img = check_linear_image(image)

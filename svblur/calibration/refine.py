@@ -178,6 +178,9 @@ class RefineResult:
     iterations : int                 LBFGS function evaluations
     seconds : float
     fisher : Tensor [P, P]           JᵀJ of the lens fields (nuisances marginalised)
+    alternatives : list of (Δχ², Tensor [P])
+        The other refined branches (short runs): their misfit above the optimum (final
+        weights) and their lens fields.
     """
 
     vector: Tensor
@@ -194,6 +197,7 @@ class RefineResult:
     iterations: int
     seconds: float
     fisher: Tensor
+    alternatives: list[tuple[float, Tensor]] = field(default_factory=list)
 
 
 def _whitening(normal: Tensor) -> Tensor:
@@ -416,6 +420,21 @@ def refine_kernel_space(
     Hinv = torch.linalg.pinv(H, hermitian=True, rtol=1e-14)
     cov = scale * Hinv[:P, :P]
     fisher = torch.linalg.pinv(Hinv[:P, :P], hermitian=True, rtol=1e-14)
+    alternatives = []
+    for _, v_alt, d_alt, T_alt in tried[1:]:
+        try:
+            with torch.no_grad():
+                r_alt = model.residuals(v_alt, d_alt, weight)[mask]
+            d_chi = float(r_alt @ r_alt) - chi2
+            if d_chi < 100 * max(scale, 1e-300):  # a close competitor: polish it under the final weights
+                v_alt, d_alt, n = _lbfgs(model, v_alt, T_alt, weight, fit_delta, d_alt, short)
+                n_eval += n
+                with torch.no_grad():
+                    r_alt = model.residuals(v_alt, d_alt, weight)[mask]
+                d_chi = float(r_alt @ r_alt) - chi2
+            alternatives.append((d_chi, v_alt))
+        except ValueError:
+            continue
     with torch.no_grad():
         k = model.kernels(v, delta)
         a, b, _ = model.project(k, weight)
@@ -434,4 +453,5 @@ def refine_kernel_space(
         n_eval,
         time.perf_counter() - t0,
         fisher,
+        alternatives,
     )

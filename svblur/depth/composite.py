@@ -60,16 +60,17 @@ __all__ = [
     "LayerBlur",
     "composite_forward",
     "composite_adjoint",
-    "smooth",
-    "smooth_adjoint",
-    "pyramid_factor",
-    "fill_sigma",
+    "push_pull",
+    "push_pull_adjoint",
+    "push_pull_reach",
+    "fill_radius",
+    "fill_levels",
     "HIDDEN_MODES",
 ]
 
 HIDDEN_MODES = ("inpaint", "none")
-_FILL_EPS = 1e-3  # floor of G_σ(β) in the normalised convolution (F stays within the range of x)
-_FILL_EDGE = 0.02  # G_σ(β) at which the extension weight reaches 1 (a straight edge's value at 2σ)
+_PULL_THETA = 0.25  # known fraction from which a pyramid block's own mean is trusted fully
+_PULL_EPS = 1e-3  # floor of the pulled confidence (the fill stays within the data's range, fades beyond reach)
 
 
 class LayerBlur(Protocol):
@@ -131,82 +132,75 @@ class CompositeLayer:
 LayerSource = Callable[[int], CompositeLayer]
 
 
-def _gaussian_taps(sigma: float) -> list[float]:
-    r = max(1, math.ceil(3.0 * sigma))
-    g = [math.exp(-0.5 * (t / sigma) ** 2) for t in range(-r, r + 1)]
-    total = sum(g)
-    return [v / total for v in g]
+def _down(v: Tensor) -> Tensor:
+    """2 × 2 block means (even sizes)."""
+    B, C, h, w = v.shape
+    return v.reshape(B, C, h // 2, 2, w // 2, 2).mean(dim=(3, 5))
 
 
-def _blur_axis(v: Tensor, taps: list[float], dim: int) -> Tensor:
-    """Correlate ``v`` with ``taps`` along ``dim`` (replicated edges) by shifted multiply-adds.
+def push_pull(data: Tensor, known: Tensor, levels: int) -> Tensor:
+    """Pull-push fill (Gortler et al., *The Lumigraph*, SIGGRAPH 1996, §3.5; Grossman & Dally 1998).
 
-    A handful of taps on a reduced image: shifted adds are faster than a convolution call, and
-    their reverse-mode derivative (slices and pads) is cheap, which the adjoint relies on.
+    ``data`` (BCHW, zero where unknown) holds premultiplied values, ``known`` (B or 1, 1, H, W,
+    in [0, 1]) how much of each pixel is known. Push (``levels`` times, ↓ the 2 × 2 block mean):
+    ``n_{j+1} = ↓n_j``, ``d_{j+1} = ↓d_j``, with n_0 = data, d_0 = known. Pull, coarse to fine,
+    on confidence-weighted values (↑ bilinear, a_j = min(1, d_j/θ), θ = 1/4: a block is trusted
+    as soon as a quarter of it is known):
+
+        p_L = n_L / max(d_L, θ),   c_L = a_L,
+        p_j = n_j / max(d_j, θ) + (1 − a_j) · ↑p_{j+1},   c_j = a_j + (1 − a_j) · ↑c_{j+1},
+        P(data) = p_0 / max(c_0, ε)            (ε = 1e-3)
+
+    Known pixels keep their value (a_0 = 1); an unknown one takes the finest level that has
+    data near it, so the fill continues the local neighbourhood; a constant is filled with
+    itself wherever some data lies within reach (c_0 ≥ ε), and fades to 0 beyond. For a fixed
+    ``known`` the map is **linear in data** (its transpose: :func:`push_pull_adjoint`). A value
+    depends on data at most :func:`push_pull_reach` px away.
     """
-    r = (len(taps) - 1) // 2
-    n = v.shape[dim]
-    pad = (r, r, 0, 0) if dim == 3 else (0, 0, r, r)
-    vp = F_nn.pad(v, pad, mode="replicate")
-    out = vp.narrow(dim, 0, n) * taps[0]
-    for j in range(1, len(taps)):
-        out = out + vp.narrow(dim, j, n) * taps[j]
-    return out
+    h, w = data.shape[-2:]
+    f = 2**levels
+    ph, pw = (-h) % f, (-w) % f
+    n = F_nn.pad(data, (0, pw, 0, ph)) if ph or pw else data
+    d = F_nn.pad(known, (0, pw, 0, ph)) if ph or pw else known
+    ns, ds = [n], [d]
+    for _ in range(levels):
+        ns.append(_down(ns[-1]))
+        ds.append(_down(ds[-1]))
+    p = ns[-1] / ds[-1].clamp_min(_PULL_THETA)
+    c = (ds[-1] / _PULL_THETA).clamp(max=1.0)
+    for j in range(levels - 1, -1, -1):
+        a_j = (ds[j] / _PULL_THETA).clamp(max=1.0)
+        up_p = F_nn.interpolate(p, scale_factor=2, mode="bilinear", align_corners=False)
+        up_c = F_nn.interpolate(c, scale_factor=2, mode="bilinear", align_corners=False)
+        p = ns[j] / ds[j].clamp_min(_PULL_THETA) + (1.0 - a_j) * up_p
+        c = a_j + (1.0 - a_j) * up_c
+    return (p / c.clamp_min(_PULL_EPS))[..., :h, :w]
 
 
-def pyramid_factor(sigma: float, image_size: tuple[int, int]) -> int:
-    """f = 2^⌈log2 σ⌉ for σ > 1 (so σ/f lies in (0.5, 1]), at most half the smaller image side."""
-    H, W = image_size
-    f = 2 ** math.ceil(math.log2(sigma)) if sigma > 1.0 else 1
-    return max(1, min(f, 2 ** math.floor(math.log2(max(1, min(H, W) // 2)))))
-
-
-def smooth(v: Tensor, sigma: float, factor: int | None = None) -> Tensor:
-    """G_σ(v): a Gaussian-like low-pass of ``v`` (BCHW), linear in ``v``, edges replicated.
-
-    For σ > 1 px the image is first averaged over f × f blocks (f = :func:`pyramid_factor`,
-    or ``factor``), blurred with the Gaussian of width σ/f (at most 7 taps per axis), and
-    upsampled bilinearly: a pyramid approximation of G_σ whose cost falls with σ. σ < 0.5
-    returns ``v``.
-    """
-    if sigma < 0.5:
-        return v
-    B, C, H, W = v.shape
-    f = pyramid_factor(sigma, (H, W)) if factor is None else factor
-    work = v
-    if f > 1:
-        ph, pw = (-H) % f, (-W) % f
-        if ph or pw:
-            work = F_nn.pad(work, (0, pw, 0, ph), mode="replicate")
-        hb, wb = work.shape[-2] // f, work.shape[-1] // f
-        work = work.reshape(B, C, hb, f, wb, f).mean(dim=(3, 5))
-    taps = _gaussian_taps(sigma / f)
-    work = _blur_axis(_blur_axis(work, taps, 3), taps, 2)
-    if f > 1:
-        work = F_nn.interpolate(work, scale_factor=f, mode="bilinear", align_corners=False)[..., :H, :W]
-    return work
-
-
-def smooth_adjoint(w: Tensor, sigma: float, factor: int | None = None) -> Tensor:
-    """G_σᵀ(w): the exact transpose of :func:`smooth` (reverse-mode derivative of the linear map)."""
-    if sigma < 0.5:
-        return w
+def push_pull_adjoint(w: Tensor, known: Tensor, levels: int) -> Tensor:
+    """The exact transpose of :func:`push_pull` in ``data`` (reverse-mode derivative of the linear map)."""
     with torch.enable_grad():
         z = torch.zeros_like(w, requires_grad=True)
-        (g,) = torch.autograd.grad(smooth(z, sigma, factor), z, grad_outputs=w)
+        (g,) = torch.autograd.grad(push_pull(z, known, levels), z, grad_outputs=w)
     return g
 
 
-def fill_sigma(radii: Sequence[int], i: int) -> float:
-    """σ of layer ``i``'s hidden-content fill: half the largest kernel radius of the layer itself
-    and the nearer layers (0 for the nearest layer: nothing hides it)."""
+def push_pull_reach(levels: int) -> int:
+    """Pixels beyond which data cannot change a :func:`push_pull` value (3 · 2^levels ≥ Σ_j 2^j + 2^(L−1) + 2^L)."""
+    return 3 * 2**levels
+
+
+def fill_radius(radii: Sequence[int], i: int) -> int:
+    """How far (px) layer ``i``'s hidden content can show: the largest kernel radius of the layer
+    itself and of the nearer layers (0 for the nearest layer: nothing hides it)."""
     if i + 1 >= len(radii):
-        return 0.0
-    return 0.5 * max(radii[i:])
+        return 0
+    return int(max(radii[i:]))
 
 
-def _needs_fill(layer: CompositeLayer, sigma: float, hidden_mode: str) -> bool:
-    return hidden_mode == "inpaint" and sigma >= 0.5
+def fill_levels(radius: int) -> int:
+    """Pyramid levels of the fill: 2^L ≥ radius (the coarsest block spans the reach of hidden content)."""
+    return max(1, math.ceil(math.log2(radius))) if radius > 1 else 1
 
 
 def _bbox(mask: Tensor) -> tuple[int, int, int, int] | None:
@@ -219,22 +213,24 @@ def _bbox(mask: Tensor) -> tuple[int, int, int, int] | None:
 
 
 class _Fill:
-    """The hidden-content term of one layer, computed only where it can be non-zero.
+    """The hidden-content term of one layer (premultiplied pull-push), only where it can be non-zero.
 
-    ``w = e / max(G_σ(β), eps)`` with ``e = hidden ⊙ min(1, G_σ(β)/0.02)``. G_σ reaches
-    ``reach`` pixels, so e can be non-zero only on ``inner``: the hidden pixels' bounding box
-    cut down to the share's bounding box grown by the reach. Both smoothings (G_σ(β) and
-    G_σ(β ⊙ x)) are computed on ``outer``: ``inner`` grown by the reach, its start aligned to
-    the pyramid blocks, so their values inside ``inner`` are those of the whole-image
-    computation (the pyramid blocks coincide and the replicated crop edges lie beyond the
-    reach): the result equals the formula over the whole image, at the cost of the window.
+    Layer l's light ``α ⊙ x`` and its opacity ``α`` are extended together into the pixels
+    nearer layers hide, by :func:`push_pull` with the visible pixels ``known = 1 − hidden`` as
+    weights: ``c = α ⊙ x + hidden ⊙ P(α ⊙ x)`` and ``ᾱ = α + hidden ⊙ P(α)``. Premultiplied,
+    so a plane split between two layers (soft coverage) is extended as a whole: behind an
+    occluder its two layers' opacities again compose to the plane's, and their light to its
+    colour (no double counting). P reaches ``push_pull_reach`` px, so the term can be non-zero
+    only on ``inner``: the hidden pixels' box cut to the share's box grown by the reach. P is
+    computed on ``outer`` (``inner`` grown by the reach, its start aligned to the pyramid
+    blocks): inside ``inner`` its values are those of the whole-image computation exactly.
     """
 
-    def __init__(self, layer: CompositeLayer, sigma: float) -> None:
+    def __init__(self, layer: CompositeLayer, radius: int) -> None:
         H, W = layer.alpha.shape[-2:]
-        self.sigma = sigma
-        f = self.factor = pyramid_factor(sigma, (H, W))
-        reach = f * (len(_gaussian_taps(sigma / f)) // 2 + 2)
+        self.levels = levels = fill_levels(radius)
+        f = 2**levels
+        reach = push_pull_reach(levels)
         self.empty = True
         box_h, box_s = layer.boxes()
         if box_h is None or box_s is None:
@@ -243,50 +239,55 @@ class _Fill:
         c0, c1 = max(box_h[2], box_s[2] - reach), min(box_h[3], box_s[3] + reach)
         if r0 >= r1 or c0 >= c1:
             return
-        # stage 1 (one channel): G_σ(β) and e on the candidate window
         R0, C0 = max(0, (r0 - reach) // f * f), max(0, (c0 - reach) // f * f)
         R1, C1 = min(H, r1 + reach), min(W, c1 + reach)
-        g_share = smooth(layer.share_window(slice(R0, R1), slice(C0, C1)), sigma, f)[..., r0 - R0 : r1 - R0,
-                                                                                      c0 - C0 : c1 - C0]
-        ext = layer.hidden_window(slice(r0, r1), slice(c0, c1)) * (g_share / _FILL_EDGE).clamp(0.0, 1.0)
+        rows, cols = slice(R0, R1), slice(C0, C1)
+        hidden = layer.hidden_window(rows, cols)
+        self.known = 1.0 - hidden
+        self.alpha_outer = layer.alpha[..., rows, cols]
+        ii = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
+        ext = (hidden * push_pull(self.alpha_outer, self.known, levels))[..., ii[0], ii[1]]
         box_e = _bbox(ext)
         if box_e is None:
             return
-        # stage 2: the window where e > 0 exactly, for the C-channel numerator
         e0, e1, f0, f1 = box_e
-        weight = (ext / g_share.clamp_min(_FILL_EPS))[..., e0:e1, f0:f1]
-        r0, r1, c0, c1 = r0 + e0, r0 + e1, c0 + f0, c0 + f1
-        R0, C0 = max(0, (r0 - reach) // f * f), max(0, (c0 - reach) // f * f)
-        R1, C1 = min(H, r1 + reach), min(W, c1 + reach)
         self.empty = False
-        self.weight = weight
+        self.hidden_inner = hidden[..., ii[0], ii[1]][..., e0:e1, f0:f1]
+        self.alpha_ext = ext[..., e0:e1, f0:f1]  # hidden ⊙ P(α) on inner
+        r0, r1, c0, c1 = r0 + e0, r0 + e1, c0 + f0, c0 + f1
         self.inner = (slice(r0, r1), slice(c0, c1))
-        self.outer = (slice(R0, R1), slice(C0, C1))
+        self.outer = (rows, cols)
         self.inner_in_outer = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
-        self.share_outer = layer.share_window(slice(R0, R1), slice(C0, C1))
+
+    def coverage(self, alpha: Tensor) -> Tensor:
+        """ᾱ = α + hidden ⊙ P(α): the opacity with its extension (a new tensor)."""
+        out = alpha.clone()
+        r, c = self.inner
+        out[..., r, c] += self.alpha_ext
+        return out
 
     def add_forward(self, c: Tensor, x: Tensor) -> Tensor:
-        """c + e ⊙ G_σ(β ⊙ x)/G_σ(β) (on the window)."""
+        """c + hidden ⊙ P(α ⊙ x) (on the window)."""
         (R, Cc), (ri, ci) = self.outer, self.inner_in_outer
-        num = smooth(self.share_outer * x[..., R, Cc], self.sigma, self.factor)
+        num = push_pull(self.alpha_outer * x[..., R, Cc], self.known, self.levels)
         r, cc = self.inner
-        c[..., r, cc] += self.weight * num[..., ri, ci]
+        c[..., r, cc] += self.hidden_inner * num[..., ri, ci]
         return c
 
     def add_adjoint(self, out: Tensor, v: Tensor) -> Tensor:
-        """out + β ⊙ G_σᵀ(w ⊙ v) (the transpose of :meth:`add_forward`)."""
+        """out + α ⊙ Pᵀ(hidden ⊙ v) (the transpose of :meth:`add_forward`)."""
         (R, Cc), (ri, ci) = self.outer, self.inner_in_outer
         big = v.new_zeros(v.shape[:2] + (R.stop - R.start, Cc.stop - Cc.start))
         r, cc = self.inner
-        big[..., ri, ci] = self.weight * v[..., r, cc]
-        out[..., R, Cc] += self.share_outer * smooth_adjoint(big, self.sigma, self.factor)
+        big[..., ri, ci] = self.hidden_inner * v[..., r, cc]
+        out[..., R, Cc] += self.alpha_outer * push_pull_adjoint(big, self.known, self.levels)
         return out
 
 
-def _layer_fill(layer: CompositeLayer, sigma: float, hidden_mode: str) -> _Fill | None:
-    if not _needs_fill(layer, sigma, hidden_mode):
+def _layer_fill(layer: CompositeLayer, radius: int, hidden_mode: str) -> _Fill | None:
+    if hidden_mode != "inpaint" or radius < 1:
         return None
-    fill = _Fill(layer, sigma)
+    fill = _Fill(layer, radius)
     return None if fill.empty else fill
 
 
@@ -300,7 +301,7 @@ def _support(layer: CompositeLayer, fill: _Fill | None) -> Box | None:
 
 
 def _content(x: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Tensor:
-    """c_l = α_l ⊙ x + e_l ⊙ G_σ(β_l ⊙ x) / G_σ(β_l)."""
+    """c_l = α_l ⊙ x + h_l ⊙ P_l(α_l ⊙ x)."""
     c = layer.alpha * x
     if fill is None:
         return c
@@ -309,12 +310,17 @@ def _content(x: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Tensor:
 
 
 def _content_adjoint(v: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Tensor:
-    """c_lᵀ(v) = α_l ⊙ v + β_l ⊙ G_σᵀ(w_l ⊙ v)."""
+    """c_lᵀ(v) = α_l ⊙ v + α_l ⊙ P_lᵀ(h_l ⊙ v)."""
     out = layer.alpha * v
     if fill is None:
         return out
     out = out.expand(v.shape).clone() if out.shape != v.shape else out
     return fill.add_adjoint(out, v)
+
+
+def _coverage(layer: CompositeLayer, fill: _Fill | None) -> Tensor:
+    """ᾱ_l = α_l + h_l ⊙ P_l(α_l): the opacity, extended with the layer's hidden content."""
+    return layer.alpha if fill is None else fill.coverage(layer.alpha)
 
 
 def _blur(op: LayerBlur | None, v: Tensor, box: Box | None, adjoint: bool = False) -> Tensor:
@@ -333,6 +339,10 @@ def _blur(op: LayerBlur | None, v: Tensor, box: Box | None, adjoint: bool = Fals
     local = getattr(op, "local", None)
     H, W = v.shape[-2:]
     if local is None or box is None:
+        boxed = getattr(op, "box_apply", None)  # a field-varying blur over the nodes that reach the box
+        out = None if boxed is None or box is None else boxed(v, box, adjoint)
+        if out is not None:
+            return out
         return op.adjoint(v) if adjoint else op(v)
     r, crop_op = local
     r0, r1, c0, c1 = box
@@ -362,12 +372,18 @@ def composite_forward(
     y: Tensor | None = None
     for i in range(n_layers):
         layer = layer_at(i)
-        fill = _layer_fill(layer, fill_sigma(radii, i), hidden_mode)
+        fill = _layer_fill(layer, fill_radius(radii, i), hidden_mode)
         box = _support(layer, fill)
-        c = _blur(layer.blur, _content(x, layer, fill), box)
-        # y (1 − A(α)) + A(c); the coverage is blurred in its own 1-channel call: the light's call
-        # then has the image's channel count, exactly as a single-layer blur of the image
-        y = c if y is None else torch.addcmul(c, y, 1.0 - _blur(layer.blur, layer.alpha, box))
+        content = _content(x, layer, fill)
+        if y is None:  # the farthest layer: nothing lies behind it, its coverage is not needed
+            y = _blur(layer.blur, content, box)
+            continue
+        # y (1 − A(ᾱ)) + A(c): the light (C channels) and the coverage (1 channel) blurred in one
+        # call, as C + 1 stacked channels (one plan, one pass over the kernel spectra)
+        cov = _coverage(layer, fill).expand(x.shape[0], 1, *x.shape[-2:])
+        both = _blur(layer.blur, torch.cat([content.expand(x.shape), cov], 1), box)
+        C = x.shape[1]
+        y = torch.addcmul(both[:, :C], y, 1.0 - both[:, C:])
     if y is None:
         raise ValueError("composite_forward needs at least one layer")
     return y
@@ -385,13 +401,13 @@ def composite_adjoint(
     trans: Tensor | None = None
     for i in reversed(range(n_layers)):
         layer = layer_at(i)
-        fill = _layer_fill(layer, fill_sigma(radii, i), hidden_mode)
+        fill = _layer_fill(layer, fill_radius(radii, i), hidden_mode)
         box = _support(layer, fill)
         ty = y if trans is None else trans * y
         term = _content_adjoint(_blur(layer.blur, ty, box, adjoint=True), layer, fill)
         xh = term if xh is None else xh + term
         if i > 0:
-            t_l = 1.0 - _blur(layer.blur, layer.alpha, box)
+            t_l = 1.0 - _blur(layer.blur, _coverage(layer, fill), box)
             trans = t_l if trans is None else trans * t_l
     if xh is None:
         raise ValueError("composite_adjoint needs at least one layer")

@@ -30,6 +30,7 @@ from ..field import PSFField
 from ..operator import SpatiallyVaryingBlur
 from ..optics import Lens, psf_moments
 from ..psf import DEFAULT_WAVELENGTH, PIXEL_INTEGRATION_FLOOR
+from ._box_blur import box_apply
 from .composite import HIDDEN_MODES, CompositeLayer, composite_adjoint, composite_forward
 from .focus import FocusableOptics, as_focusable
 from .layers import (
@@ -107,6 +108,8 @@ class _CountingBlur:
     def __init__(self, op: Any, local: tuple[int, Any] | None = None) -> None:
         self.op = op
         self.calls = 0
+        #: whether a field-varying blur may run over the nodes that reach the content's box only
+        self.boxed = True
         #: (radius, operator for any image size), set for one invariant kernel with the zero
         #: boundary: the compositor may then apply the blur to a crop (exactly)
         self.local = None if local is None else (local[0], _CountingCrop(self, local[1]))
@@ -118,6 +121,16 @@ class _CountingBlur:
     def adjoint(self, y: Tensor) -> Tensor:
         self.calls += 1
         return self.op.adjoint(y)
+
+    def box_apply(self, v: Tensor, box: tuple[int, int, int, int], adjoint: bool = False) -> Tensor | None:
+        """A(v) (or Aᵀ(v) on the box) over the field nodes that reach ``box`` (exact), or ``None``
+        where the whole operator is needed (:func:`svblur.depth._box_blur.box_apply`)."""
+        if not self.boxed:
+            return None
+        out = box_apply(self.op, v, box, adjoint)
+        if out is not None:
+            self.calls += 1
+        return out
 
 
 class _CountingCrop:

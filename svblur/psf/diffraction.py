@@ -402,15 +402,20 @@ def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None,
     return _Plan(n, s, w, notes, aliased)
 
 
-def _opd_step(amplitude: Tensor, opd: Tensor) -> Tensor:
-    """Largest |ΔW| (mm) between horizontally or vertically neighbouring samples inside the pupil."""
+def _opd_step(amplitude: Tensor, opd: Tensor, dtype: torch.dtype = torch.float64) -> Tensor:
+    """Largest |ΔW| (mm) between horizontally or vertically neighbouring samples inside the pupil.
+
+    Computed in ``dtype`` (the transform's: float32 resolves a step to 1e-7 of the OPD's range, far
+    below the λ/4 rule), in place, with one mask for the batch when the pupils share it.
+    """
     with torch.no_grad():
         if amplitude.ndim > 2 and all(st == 0 for st in amplitude.stride()[:-2]):
             amplitude = amplitude[(0,) * (amplitude.ndim - 2)]  # one mask for the whole batch
         inside = amplitude > 0
-        dx = (opd[..., :, 1:] - opd[..., :, :-1]).abs().masked_fill(~(inside[..., :, 1:] & inside[..., :, :-1]), 0.0)
-        dy = (opd[..., 1:, :] - opd[..., :-1, :]).abs().masked_fill(~(inside[..., 1:, :] & inside[..., :-1, :]), 0.0)
-        return torch.maximum(dx.flatten(-2).amax(-1), dy.flatten(-2).amax(-1))
+        w = opd.detach().to(dtype)
+        dx = (w[..., :, 1:] - w[..., :, :-1]).abs_().mul_((inside[..., :, 1:] & inside[..., :, :-1]).to(dtype))
+        dy = (w[..., 1:, :] - w[..., :-1, :]).abs_().mul_((inside[..., 1:, :] & inside[..., :-1, :]).to(dtype))
+        return torch.maximum(dx.flatten(-2).amax(-1), dy.flatten(-2).amax(-1)).to(torch.float64)
 
 
 def _is_clear(amplitude: Tensor) -> bool:
@@ -492,13 +497,18 @@ def pupil_kernel(
     opd = pupil.opd.reshape((-1, n, n))
     lam_f = lam.reshape(-1, lam.shape[-1])
     nb, nl = lam_f.shape
+    wavenumber = ((-2.0 * math.pi) / lam_f).to(rdtype)
+    # |P| = cell weight × amplitude, in the transform's dtype; one [n, n] mask when all pupils share it
+    shared_mag = _is_clear(pupil.amplitude) and all(st == 0 for st in pupil.weight.stride()[:-2])
+    mag = (pupil.weight.reshape((-1, n, n))[:1] if shared_mag else wgt * amp).to(rdtype)[:, None]
     m = w * s
     per = max(1, _CHUNK_BYTES // (16 * nl * (2 * n * n + 2 * m * n + m * m)))
     out = []
     for i in range(0, nb, per):
         sl = slice(i, i + per)
-        phase = (-2.0 * math.pi) * opd[sl, None] / lam_f[sl, :, None, None]  # [b, L, n, n]
-        P = torch.polar((wgt[sl] * amp[sl])[:, None].expand(phase.shape).to(rdtype), phase.to(rdtype))
+        # the phase in the transform's precision (float32: |error| ≈ 6e-8·|phase|, 6e-5 rad at 1000 rad)
+        phase = opd[sl, None].to(rdtype) * wavenumber[sl, :, None, None]  # [b, L, n, n]
+        P = torch.polar(mag if mag.shape[0] == 1 else mag[sl], phase)
         A = dft_matrix(pupil.u, offsets, flat_g[:1] if shared else flat_g[sl], cdtype)  # [b|1, L, m, n]
         U = matrix_dft(P, A)  # [b, L, m, m]
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
@@ -516,7 +526,7 @@ def pupil_kernel(
         kern = torch.nn.functional.pad(kern, (pad, pad, pad, pad))
     kern = kern.reshape(batch + (size, size))
     opd_step = _opd_step(pupil.weight if _is_clear(pupil.amplitude) else pupil.weight * pupil.amplitude,
-                         pupil.opd)[..., None] / lam.detach()
+                         pupil.opd, rdtype)[..., None] / lam.detach()
     aliased = plan.aliased.reshape(batch + (nl,)).any(-1) | (opd_step > 0.25).any(-1)
     info = DiffractionInfo(
         model=model,

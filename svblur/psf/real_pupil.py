@@ -14,8 +14,11 @@ entrance-pupil coordinates to (l, m) is nonlinear: 19 % on the Table 2 singlet a
    (degree 5) of the inverse map (l, m) → entrance-pupil point p;
 2. the uniform n×n grid of directions ``(l, m) = c + a·u`` (c the extent's centre, a its
    half-width; the centre offset only multiplies U by a phase, so the chief-ray tilt is gone
-   before the transform) is mapped back to p and traced exactly there;
-3. each sample gets the traced OPD ``W`` (RAYS' sign; its ray error is ε = (1/n′) ∂W/∂(l, m) with
+   before the transform) is mapped back to entrance-pupil points p; the rays there are
+   interpolated (bicubic) from one batched trace of a shared ``TRACE_SAMPLES``² grid of the entrance
+   pupil for every field point and wavelength (``exact=True``: each cell traced at its own p, one
+   field point and wavelength at a time, the reference);
+3. each sample gets the ray's OPD ``W`` (RAYS' sign; its ray error is ε = (1/n′) ∂W/∂(l, m) with
    (l, m) relative to the chief ray, verified in the tests), corrected to the exact grid
    direction with its own ray error (first order: ``W += n′ ε·δ(l, m)``), the
    amplitude ``√(I_p |∂p/∂(l, m)|)`` (energy conservation; I_p the aiming Jacobian, 0 where the
