@@ -107,18 +107,30 @@ def cost_table(size: int, repeats: int, kind: str = "invariant") -> tuple[str, l
     scene = op.parts[0][1]
     assert op.n_layers == 4, op.explain()
     layer_ops = [b.op for b in scene.blurs if b is not None]
+
+    def boxed(on: bool) -> None:  # field-varying layer blurs over the nodes reaching the layer's box only
+        for b in scene.blurs:
+            if b is not None:
+                b.boxed = on
+
     for channels in (3, 1):
         x = torch.rand(1, channels, size, size, generator=torch.Generator().manual_seed(0))
         fns = {
             "floor": lambda x=x: [o(x) for o in layer_ops],
-            "depth": lambda x=x: op(x),
-            "depth_adj": lambda x=x: op.adjoint(x),
+            "depth": lambda x=x: (boxed(True), op(x)),
+            "depth_adj": lambda x=x: (boxed(True), op.adjoint(x)),
             "floor_adj": lambda x=x: [o.adjoint(x) for o in layer_ops],
         }
+        if kind == "varying":
+            fns["whole"] = lambda x=x: (boxed(False), op(x))
+            fns["whole_adj"] = lambda x=x: (boxed(False), op.adjoint(x))
         t = round_robin(fns, repeats)
+        boxed(True)
         name = f"{size}² {'RGB' if channels == 3 else 'grey'}, {kind} layer fields"
+        whole = (f"{t['whole'] / t['floor']:.3g} / {t['whole_adj'] / t['floor_adj']:.3g}" if kind == "varying"
+                 else "(crops)")
         rows.append([name, len(layer_ops), t["floor"] * 1e3, t["depth"] * 1e3,
-                     t["depth"] / t["floor"], t["depth_adj"] / t["floor_adj"]])
+                     t["depth"] / t["floor"], t["depth_adj"] / t["floor_adj"], whole])
     return op.explain(), rows
 
 
@@ -226,8 +238,10 @@ def main(argv: list[str] | None = None) -> int:
         f"### Depth-aware blur (`scripts/bench_depth.py{' --quick' if args.quick else ''}`)\n\n{env_line()}",
         "Cost of a scene whose depth ramp spans 4 layers, against the floor of the same 4 layer operators "
         "each applied once to the image (times in ms, medians, side by side):\n\n"
-        + markdown_table(["scene", "layer ops", "4 ops (ms)", "depth blur (ms)", "forward ratio", "adjoint ratio"],
-                         cost),
+        + markdown_table(["scene", "layer ops", "4 ops (ms)", "depth blur (ms)", "forward ratio", "adjoint ratio",
+                          "ratios, whole-image layer blurs"], cost)
+        + "\n\nThe last column: the same depth blur with every field-varying layer blurred over the whole "
+        "image (as before the layer blurs were restricted to the nodes that reach the layer's box).",
         "Peak memory added by one call (fresh process each, RGB float32), in multiples of the image:\n\n"
         + markdown_table(["case", "layers", "peak / image"], mem),
         "Accuracy against layer count on a smooth ramp (pure defocus, relative RMS error): (a) the "

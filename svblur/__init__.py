@@ -71,6 +71,8 @@ _EXPORTS: dict[str, str] = {
     # calibration and depth
     "fit_lens": "calibration",
     "fit_lens_from_pair": "calibration",
+    "LensFit": "calibration",
+    "IdentifiabilityWarning": "calibration",
     "DepthBlur": "depth",
     "depth_blur": "depth",
     "ThickLens": "depth",

@@ -270,3 +270,43 @@ def test_pickles_for_dataloader_workers(cooke):
     y = aug(x)
     copy = pickle.loads(pickle.dumps(aug))
     assert torch.equal(copy(x, params=aug._params), y)
+
+
+def test_real_rays_targets_follow_the_real_chief_ray():
+    """Keypoints move to where the real chief ray lands (trace_rays), not to the third-order distortion's point."""
+    import kornia.augmentation as K
+
+    from svblur.lenses.raytrace import trace_rays
+
+    lens = presets.double_gauss()
+    n = 48
+    pitch = _edge_pitch(lens, n)
+    aug = _layer(lens, pixel_pitch=pitch, model="real_rays", grid=2, kernel_size=3)
+    pipe = K.AugmentationSequential(aug, data_keys=["input", "keypoints", "mask"])
+    c = (n - 1) / 2.0
+    pts = torch.tensor([[[c, c], [c + 20.0, c], [c + 16.0, c + 15.0]]])
+    mask = torch.zeros(1, 1, n, n)
+    mask[..., 5:10, 40:45] = 1.0
+    _, kp, moved_mask = pipe(torch.rand(1, 1, n, n), pts, mask)
+    s = (pts[0] - c).to(torch.float64) * pitch  # paraxial sensor points (x, y), mm
+    rho = torch.sqrt((s * s).sum(-1))
+    zero = torch.zeros(1, dtype=torch.float64)
+    with torch.no_grad():
+        tr = trace_rays(lens, 0.0, rho, plane="sensor", ray_aiming="real", pupil=(zero, zero),
+                        wavelengths=torch.tensor([lens.wavelength], dtype=torch.float64))
+    scale = torch.where(rho > 0, tr.chief_y[..., 0] / torch.where(rho > 0, rho, torch.ones_like(rho)), 1.0)
+    expect = s * scale[:, None] / pitch + c
+    torch.testing.assert_close(kp[0].to(torch.float64), expect, atol=2e-3, rtol=0)
+    assert float((kp[0, 1, 0] - pts[0, 1, 0]).abs()) > 0.03  # moved (0.056 px barrel here), not the identity
+    assert 0 < float(moved_mask.sum()) and torch.equal(moved_mask.unique(), torch.tensor([0.0, 1.0]))
+
+
+def test_a_lens_to_lens_cannot_model_is_refused_at_construction_pointing_to_real_rays():
+    from svblur.lenses import Prescription
+
+    d = presets.plano_convex().to_dict()
+    d["surfaces"][-1]["material"] = 1.33  # image space in water: the paper's model assumes air
+    wet = Prescription.from_dict(d)
+    with pytest.raises(ValueError, match=r"lenses\[0\].*real_rays"):
+        RandomLensBlur(lenses=wet, pixel_pitch=0.01)
+    RandomLensBlur(lenses=wet, pixel_pitch=0.01, model="real_rays")  # accepted

@@ -369,7 +369,8 @@ def test_push_pull_adjoint_is_its_transpose_and_keeps_known_pixels():
 
 
 def test_windowed_fill_equals_the_whole_image_formula():
-    """The hidden-content terms computed on their window equal h ⊙ P(α ⊙ x), h ⊙ P(α) over the image."""
+    """The hidden-content terms computed on their window equal e ⊙ P(α ⊙ x), e ⊙ P(α) over the image,
+    e the hidden pixels within the radius of the layer's support."""
     from svblur.depth.composite import _content, _coverage, _layer_fill, fill_levels
 
     H, W = 80, 100
@@ -383,9 +384,10 @@ def test_windowed_fill_equals_the_whole_image_formula():
         L = fill_levels(radius)
         fill = _layer_fill(layer, radius, "inpaint")
         assert fill is not None and fill.outer != (slice(0, H), slice(0, W))  # a real window
-        expected = a * x + h * push_pull(a * x, 1 - h, L)
+        e = h * F_nn.max_pool2d((s_ > 0).to(torch.float64), 2 * radius + 1, stride=1, padding=radius)
+        expected = a * x + e * push_pull(a * x, 1 - h, L)
         assert torch.allclose(_content(x, layer, fill), expected, rtol=0, atol=1e-12)
-        assert torch.allclose(_coverage(layer, fill), a + h * push_pull(a, 1 - h, L), rtol=0, atol=1e-12)
+        assert torch.allclose(_coverage(layer, fill), a + e * push_pull(a, 1 - h, L), rtol=0, atol=1e-12)
 
 
 def fill_errors(truth: torch.Tensor, known: torch.Tensor, radius: int) -> dict[str, tuple[float, float]]:

@@ -88,7 +88,8 @@ def test_non_finite_pixels_are_refused_at_every_entry():
             call()
     # the check can be skipped: the NaN then spreads over the PSF support
     y = lens_blur(x, lens, PITCH, check_finite=False)
-    assert 1 < int(torch.isnan(y).sum()) < y.numel()
+    n_nan = int(torch.isnan(y).sum())
+    assert n_nan > 1 and n_nan < y.numel()
     k = torch.full((1, 1, 3, 3), 1 / 9.0)
     assert torch.isnan(SpatiallyVaryingBlur(k, check_finite=False)(x)).any()
 

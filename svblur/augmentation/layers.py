@@ -660,6 +660,8 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any], transform: Tensor | None = None
     ) -> Tensor:
         """Masks follow the distortion (nearest-neighbour remap, zeros outside); the blur leaves them."""
+        if self.prescription_pool is not None and self.prescription_pool.model == "real_rays":
+            return self.prescription_pool.remap_mask(input, params)  # the real chief ray's distortion
         b, c, h, w = input.shape
         k = self._distortion_k(params, (h, w), b)
         if k is None:
@@ -680,6 +682,10 @@ class RandomLensBlur(IntensityAugmentationBase2D):
     ) -> Keypoints:
         """Keypoints ``(x, y)`` go where the distortion moves them: ``D(s)``; the blur leaves them."""
         data = input.data
+        if self.prescription_pool is not None and self.prescription_pool.model == "real_rays":
+            moved = input.clone()  # the real chief ray's distortion
+            moved._data = self.prescription_pool.map_points(data, params, self._image_size(params))
+            return moved
         k = self._distortion_k(params, self._image_size(params), data.shape[0])
         if k is None:
             return input
@@ -693,6 +699,10 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         """A box becomes the axis-aligned box enclosing its distorted outline (16 points per edge)."""
         data = input.data  # [B, N, 4, 2] corner points (x, y)
         size = self._image_size(params)
+        if self.prescription_pool is not None and self.prescription_pool.model == "real_rays":
+            boxed = input.clone()  # the real chief ray's distortion
+            boxed._data = self.prescription_pool.map_boxes(data, params, size)
+            return boxed
         k = self._distortion_k(params, size, data.shape[0])
         if k is None:
             return input

@@ -22,6 +22,10 @@ Rendering (``model=``):
   chief ray's distortion), one field per sample (a Python loop: real-ray fields are not batched), the
   most recent ones cached.
 
+Targets (masks, boxes, keypoints) follow the image's distortion: the ``to_lens`` lens's E on the default
+path (:class:`RandomLensBlur`'s own code), the real chief ray's radial map with real rays
+(:meth:`PrescriptionPool.map_points`, :meth:`~PrescriptionPool.remap_mask`, :meth:`~PrescriptionPool.map_boxes`).
+
 Colour (``channels="rgb"`` or a :class:`svblur.psf.spectrum.SpectralResponse`, 3-channel images for
 RGB): with real rays, per-channel kernels ``[C, gy, gx, K, K]`` from the channel responses (lateral
 colour as channel-dependent centroids, axial colour as channel-dependent blur). On the ``to_lens``
@@ -39,12 +43,13 @@ from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F_nn
 from torch import Tensor
 
 from .._checks import check_choice, require_finite_float
-from ..field._real_rays import RealRayField, _resolve_channels, suggest_real_ray_settings
+from ..field._real_rays import RealRayField, _resolve_channels, real_distortion_table, suggest_real_ray_settings
 from ..lenses.prescription import Prescription
 from ..optics.lens import Lens
 from ..psf.spectrum import SpectralResponse
@@ -239,7 +244,14 @@ class PrescriptionPool:
             if t_last + lo_shift <= 0:
                 raise ValueError(f"sensor_shift reaches {lo_shift:g} mm, which puts the sensor of lenses[{i}] at or "
                                  f"in front of its last surface (last thickness {t_last:g} mm)")
+        if self.model == "to_lens":  # refuse now what the third-order path cannot model, naming the lens
+            for i, p in enumerate(self.prescriptions):
+                try:
+                    p.to_lens()
+                except ValueError as err:
+                    raise ValueError(f"lenses[{i}]: {err}; model='real_rays' renders it with real rays") from None
         self._fields: OrderedDict[tuple, RealRayField] = OrderedDict()
+        self._tables: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.last_fields: list[RealRayField | None] = []
 
     # -- draws -------------------------------------------------------------------------------
@@ -445,6 +457,80 @@ class PrescriptionPool:
         gate = use.get("batch_prob")
         plan = self.plan(shape, use, options, None if gate is None else gate.detach().cpu() > 0.5, same_on_batch)
         return "\n".join(lines) + "\n" + plan.explain()
+
+    # -- targets under the real distortion (model="real_rays") ----------------------------------------
+    def distortion_tables(self, params: Mapping[str, Tensor], image_size: tuple[int, int], b: int
+                          ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per sample, the real chief ray's radial map ``ρ_s -> ρ_q`` (px from the image centre; the table of
+        :func:`svblur.field._real_rays.real_distortion_table`, the one the sample's RealRayField warps with)."""
+        idx, shift, scale = self.check_params(params, b)
+        h, w = image_size
+        corner = math.hypot((h - 1) / 2.0, (w - 1) / 2.0)
+        out = []
+        for i in range(b):
+            key = (image_size, int(idx[i]), float(shift[i]), float(scale[i]))
+            table = self._tables.get(key)
+            if table is None:
+                pres = shift_and_stop(self.prescriptions[int(idx[i])], float(shift[i]), float(scale[i]))
+                table = real_distortion_table(pres, corner, self.pixel_pitch, ray_aiming=self.ray_aiming)
+                self._tables[key] = table
+                while len(self._tables) > 4 * _FIELD_CACHE_SIZE:
+                    self._tables.popitem(last=False)
+            out.append(table)
+        return out
+
+    def map_points(self, pts: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int]) -> Tensor:
+        """Points ``[B, ..., 2]`` (x = column, y = row, px) through the real distortion ``q = D(s)``.
+
+        ``D`` is radial about the image centre: ``ρ_q = interp(ρ_s; table)``, ``q = c + (s − c) ρ_q / ρ_s``.
+        """
+        b = int(pts.shape[0])
+        h, w = image_size
+        ar, ac = (h - 1) / 2.0, (w - 1) / 2.0
+        rows = []
+        for i, (rho_s, rho_q) in enumerate(self.distortion_tables(params, image_size, b)):
+            p64 = pts[i].detach().cpu().to(torch.float64)
+            dx, dy = p64[..., 0] - ac, p64[..., 1] - ar
+            rs = torch.sqrt(dx * dx + dy * dy)
+            rq = torch.as_tensor(np.interp(rs.numpy(), rho_s, rho_q), dtype=torch.float64)
+            ratio = torch.where(rs > 0, rq / torch.where(rs > 0, rs, torch.ones_like(rs)), torch.ones_like(rs))
+            rows.append(torch.stack([dx * ratio + ac, dy * ratio + ar], -1))
+        return torch.stack(rows, 0).to(device=pts.device, dtype=pts.dtype) if rows else pts
+
+    def map_boxes(self, boxes: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int]) -> Tensor:
+        """Boxes ``[B, N, 4, 2]`` (corners) -> the axis-aligned boxes enclosing their distorted outlines
+        (16 points per edge), as :class:`RandomLensBlur` does for the paper model's distortion."""
+        t = torch.linspace(0.0, 1.0, 17, dtype=boxes.dtype, device=boxes.device)[:-1].reshape(-1, 1)
+        corners = boxes.unsqueeze(-2)
+        nxt = torch.roll(boxes, -1, dims=-2).unsqueeze(-2)
+        outline = (corners + (nxt - corners) * t).flatten(-3, -2)
+        moved = self.map_points(outline, params, image_size)
+        lo, hi = moved.amin(-2), moved.amax(-2)
+        x0, y0, x1, y1 = lo[..., 0], lo[..., 1], hi[..., 0], hi[..., 1]
+        return torch.stack([torch.stack([x0, y0], -1), torch.stack([x1, y0], -1), torch.stack([x1, y1], -1),
+                            torch.stack([x0, y1], -1)], dim=-2).to(boxes.dtype)
+
+    def remap_mask(self, mask: Tensor, params: Mapping[str, Tensor]) -> Tensor:
+        """Masks ``[B, C, H, W]``: output pixel q takes the mask at ``D⁻¹(q)`` (nearest neighbour, zeros outside)."""
+        b, c, h, w = mask.shape
+        rows = torch.arange(h, dtype=torch.float64) - (h - 1) / 2.0
+        cols = torch.arange(w, dtype=torch.float64) - (w - 1) / 2.0
+        qy, qx = torch.meshgrid(rows, cols, indexing="ij")
+        rq = torch.sqrt(qx * qx + qy * qy)
+        grids = []
+        for rho_s, rho_q in self.distortion_tables(params, (h, w), b):
+            rs = torch.as_tensor(np.interp(rq.numpy(), rho_q, rho_s), dtype=torch.float64)
+            ratio = torch.where(rq > 0, rs / torch.where(rq > 0, rq, torch.ones_like(rq)), torch.ones_like(rq))
+            sx, sy = qx * ratio, qy * ratio
+            gx = 2 * (sx + (w - 1) / 2.0) / (w - 1) - 1 if w > 1 else torch.zeros_like(sx)
+            gy = 2 * (sy + (h - 1) / 2.0) / (h - 1) - 1 if h > 1 else torch.zeros_like(sy)
+            grids.append(torch.stack([gx, gy], -1))
+        if not grids:
+            return mask
+        src = mask if mask.is_floating_point() else mask.to(torch.float32)
+        grid = torch.stack(grids, 0).to(device=mask.device, dtype=src.dtype)
+        out = F_nn.grid_sample(src, grid, mode="nearest", padding_mode="zeros", align_corners=True)
+        return out.to(mask.dtype)
 
     def describe(self) -> str:
         n = len(self.prescriptions)

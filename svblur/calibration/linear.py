@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from ..optics import Lens, psf_moments
-from .params import difference_steps, forward_jacobian, lens_from_vector, vector_from_lens
+from .params import difference_steps, forward_jacobian, lens_from_vector, source_points, vector_from_lens
 
 __all__ = [
     "slope_design",
@@ -273,18 +273,7 @@ class MomentModel:
     def sensor_points(self, lens: Lens) -> tuple[Tensor, Tensor]:
         """Paraxial sensor points u (mm) of the spots: the given positions, or the centroids
         mapped back through the centroid law u = c/(1 − F R² − E|θ|²) (fixed point)."""
-        p = self.pitch
-        if self.positions is not None:
-            r, c = self.positions[:, 0], self.positions[:, 1]
-            return (c - self.axis[1]) * p, (r - self.axis[0]) * p
-        cx = (self.centroids[:, 1] - self.axis[1]) * p
-        cy = (self.centroids[:, 0] - self.axis[0]) * p
-        k2 = (lens.pupil_magnification / lens.z2) ** 2
-        ux, uy = cx, cy
-        for _ in range(8):
-            shrink = 1.0 - lens.F * lens.aperture_radius**2 - lens.E * k2 * (ux * ux + uy * uy)
-            ux, uy = cx / shrink, cy / shrink
-        return ux, uy
+        return source_points(lens, self.pitch, self.axis, self.positions, self.centroids)
 
     def predict(self, v: Tensor) -> Tensor:
         """``[N, 9]`` (or ``[B, N, 9]``) predicted measured moments (px units, pixel integration included)."""

@@ -23,6 +23,7 @@ __all__ = [
     "FITTABLE",
     "COEFFICIENTS",
     "check_fit_names",
+    "source_points",
     "lens_from_vector",
     "vector_from_lens",
     "pixel_to_sensor",
@@ -125,3 +126,26 @@ def difference_steps(v: Tensor, base: Lens, names: Sequence[str], pitch: float, 
     steps = rel * torch.maximum(v.detach().abs(), unit)
     assert all(math.isfinite(float(h)) for h in steps)
     return steps
+
+
+def source_points(
+    lens: Lens, pitch: float, axis: tuple[float, float], positions: Tensor | None, centroids: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Paraxial sensor points u (mm) of the spots.
+
+    The given ideal positions (pixel row, column) when there are any; otherwise the measured
+    centroids c mapped back through the centroid law (``docs/model.md`` §4, first moments)
+    ``c = u · (1 − F R² − E M² |u|²/Z2²)`` by a fixed-point iteration (8 steps: the bracket is
+    within a few per cent of 1, so each step gains about two digits).
+    """
+    if positions is not None:
+        r, c = positions[:, 0], positions[:, 1]
+        return (c - axis[1]) * pitch, (r - axis[0]) * pitch
+    cx = (centroids[:, 1] - axis[1]) * pitch
+    cy = (centroids[:, 0] - axis[0]) * pitch
+    k2 = (lens.pupil_magnification / lens.z2) ** 2
+    ux, uy = cx, cy
+    for _ in range(8):
+        shrink = 1.0 - lens.F * lens.aperture_radius**2 - lens.E * k2 * (ux * ux + uy * uy)
+        ux, uy = cx / shrink, cy / shrink
+    return ux, uy

@@ -39,7 +39,7 @@ from torch import Tensor
 
 from ..optics import Lens
 from ..psf import psf_kernel
-from .params import difference_steps, lens_from_vector
+from .params import difference_steps, lens_from_vector, source_points
 from .spots import NoiseEstimate, Spot
 
 __all__ = ["SpotData", "KernelModel", "RefineResult", "refine_kernel_space", "HUBER_C"]
@@ -104,16 +104,7 @@ class KernelModel:
 
     def sensor_points(self, lens: Lens, delta: Tensor | None) -> tuple[Tensor, Tensor]:
         p = self.pitch
-        if self.positions is not None:
-            r, c = self.positions[:, 0], self.positions[:, 1]
-            return (c - self.axis[1]) * p, (r - self.axis[0]) * p
-        cx = (self.centroids[:, 1] - self.axis[1]) * p
-        cy = (self.centroids[:, 0] - self.axis[0]) * p
-        k2 = (lens.pupil_magnification / lens.z2) ** 2
-        ux, uy = cx, cy
-        for _ in range(8):
-            shrink = 1.0 - lens.F * lens.aperture_radius**2 - lens.E * k2 * (ux * ux + uy * uy)
-            ux, uy = cx / shrink, cy / shrink
+        ux, uy = source_points(lens, p, self.axis, self.positions, self.centroids)
         if delta is not None:
             ux, uy = ux + p * delta[:, 0], uy + p * delta[:, 1]
         return ux, uy

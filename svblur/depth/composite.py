@@ -60,6 +60,7 @@ __all__ = [
     "LayerBlur",
     "composite_forward",
     "composite_adjoint",
+    "PushPull",
     "push_pull",
     "push_pull_adjoint",
     "push_pull_reach",
@@ -132,20 +133,15 @@ class CompositeLayer:
 LayerSource = Callable[[int], CompositeLayer]
 
 
-def _down(v: Tensor) -> Tensor:
-    """2 × 2 block means (even sizes)."""
-    B, C, h, w = v.shape
-    return v.reshape(B, C, h // 2, 2, w // 2, 2).mean(dim=(3, 5))
+class PushPull:
+    """Pull-push fill (Gortler et al., *The Lumigraph*, SIGGRAPH 1996, §3.5; Grossman & Dally 1998)
+    for a fixed map of known pixels.
 
-
-def push_pull(data: Tensor, known: Tensor, levels: int) -> Tensor:
-    """Pull-push fill (Gortler et al., *The Lumigraph*, SIGGRAPH 1996, §3.5; Grossman & Dally 1998).
-
-    ``data`` (BCHW, zero where unknown) holds premultiplied values, ``known`` (B or 1, 1, H, W,
-    in [0, 1]) how much of each pixel is known. Push (``levels`` times, ↓ the 2 × 2 block mean):
-    ``n_{j+1} = ↓n_j``, ``d_{j+1} = ↓d_j``, with n_0 = data, d_0 = known. Pull, coarse to fine,
-    on confidence-weighted values (↑ bilinear, a_j = min(1, d_j/θ), θ = 1/4: a block is trusted
-    as soon as a quarter of it is known):
+    ``known`` (B or 1, 1, H, W, in [0, 1]) says how much of each pixel is known; ``P(data)``
+    fills premultiplied ``data`` (BCHW, zero where unknown). Push (``levels`` times, ↓ the 2 × 2
+    block mean): ``n_{j+1} = ↓n_j``, ``d_{j+1} = ↓d_j``, with n_0 = data, d_0 = known. Pull, coarse
+    to fine, on confidence-weighted values (↑ bilinear, a_j = min(1, d_j/θ), θ = 1/4: a block
+    is trusted as soon as a quarter of it is known):
 
         p_L = n_L / max(d_L, θ),   c_L = a_L,
         p_j = n_j / max(d_j, θ) + (1 − a_j) · ↑p_{j+1},   c_j = a_j + (1 − a_j) · ↑c_{j+1},
@@ -153,41 +149,87 @@ def push_pull(data: Tensor, known: Tensor, levels: int) -> Tensor:
 
     Known pixels keep their value (a_0 = 1); an unknown one takes the finest level that has
     data near it, so the fill continues the local neighbourhood; a constant is filled with
-    itself wherever some data lies within reach (c_0 ≥ ε), and fades to 0 beyond. For a fixed
-    ``known`` the map is **linear in data** (its transpose: :func:`push_pull_adjoint`). A value
-    depends on data at most :func:`push_pull_reach` px away.
+    itself wherever some data lies within reach (c_0 ≥ ε), and fades to 0 beyond. The d_j, a_j
+    and c_0 depend on ``known`` only (computed once): **P is linear in data**, and
+    :meth:`adjoint` is its exact transpose. A value depends on data at most :func:`push_pull_reach`
+    px away.
     """
-    h, w = data.shape[-2:]
-    f = 2**levels
-    ph, pw = (-h) % f, (-w) % f
-    n = F_nn.pad(data, (0, pw, 0, ph)) if ph or pw else data
-    d = F_nn.pad(known, (0, pw, 0, ph)) if ph or pw else known
-    ns, ds = [n], [d]
-    for _ in range(levels):
-        ns.append(_down(ns[-1]))
-        ds.append(_down(ds[-1]))
-    p = ns[-1] / ds[-1].clamp_min(_PULL_THETA)
-    c = (ds[-1] / _PULL_THETA).clamp(max=1.0)
-    for j in range(levels - 1, -1, -1):
-        a_j = (ds[j] / _PULL_THETA).clamp(max=1.0)
-        up_p = F_nn.interpolate(p, scale_factor=2, mode="bilinear", align_corners=False)
-        up_c = F_nn.interpolate(c, scale_factor=2, mode="bilinear", align_corners=False)
-        p = ns[j] / ds[j].clamp_min(_PULL_THETA) + (1.0 - a_j) * up_p
-        c = a_j + (1.0 - a_j) * up_c
-    return (p / c.clamp_min(_PULL_EPS))[..., :h, :w]
+
+    def __init__(self, known: Tensor, levels: int, window: tuple[slice, slice] | None = None) -> None:
+        self.levels = levels
+        h, w = self.size = known.shape[-2:]
+        f = 2**levels
+        self.pad = ((-w) % f, (-h) % f)
+        d = self._padded(known)
+        ds = [d]
+        for _ in range(levels):
+            ds.append(F_nn.avg_pool2d(ds[-1], 2))
+        # the pull runs only where the output window needs it: level j on a box R_j with
+        # R_0 = window and R_{j+1} = [⌊a/2⌋ − 1, ⌈b/2⌉ + 1) (the coarse pixels ↑ reads)
+        rows, cols = window if window is not None else (slice(0, h), slice(0, w))
+        self.boxes = [(rows.start, rows.stop, cols.start, cols.stop)]
+        for j in range(1, levels + 1):
+            r0, r1, c0, c1 = self.boxes[-1]
+            hj, wj = ds[j].shape[-2:]
+            self.boxes.append((max(0, r0 // 2 - 1), min(hj, -(-r1 // 2) + 1), max(0, c0 // 2 - 1),
+                               min(wj, -(-c1 // 2) + 1)))
+        crops = [self._crop(dj, j) for j, dj in enumerate(ds)]
+        self.inv = [1.0 / dj.clamp_min(_PULL_THETA) for dj in crops]  # 1 / max(d_j, θ) on R_j
+        self.rest = [1.0 - (dj / _PULL_THETA).clamp(max=1.0) for dj in crops]  # 1 − a_j on R_j
+        c = 1.0 - self.rest[-1]
+        for j in range(levels - 1, -1, -1):
+            c = (1.0 - self.rest[j]) + self.rest[j] * self._up(c, j)
+        self.norm = 1.0 / c.clamp_min(_PULL_EPS)
+
+    def _crop(self, v: Tensor, j: int) -> Tensor:
+        r0, r1, c0, c1 = self.boxes[j]
+        return v[..., r0:r1, c0:c1]
+
+    def _up(self, v: Tensor, j: int) -> Tensor:
+        """↑ of level j + 1 (given on R_{j+1}), on R_j."""
+        r0, r1, c0, c1 = self.boxes[j]
+        q0, _, p0, _ = self.boxes[j + 1]
+        up = F_nn.interpolate(v, scale_factor=2, mode="bilinear", align_corners=False)
+        return up[..., r0 - 2 * q0 : r1 - 2 * q0, c0 - 2 * p0 : c1 - 2 * p0]
+
+    def _padded(self, v: Tensor) -> Tensor:
+        pw, ph = self.pad
+        return F_nn.pad(v, (0, pw, 0, ph)) if ph or pw else v
+
+    def __call__(self, data: Tensor) -> Tensor:
+        """P(data) on the window (the whole image when none was given)."""
+        ns = [self._padded(data)]
+        for _ in range(self.levels):
+            ns.append(F_nn.avg_pool2d(ns[-1], 2))
+        p = self._crop(ns[-1], self.levels) * self.inv[-1]
+        for j in range(self.levels - 1, -1, -1):
+            p = torch.addcmul(self._crop(ns[j], j) * self.inv[j], self.rest[j], self._up(p, j))
+        return p * self.norm
+
+    def adjoint(self, w: Tensor) -> Tensor:
+        """Pᵀ(w) (``w`` on the window, the result on the whole input): the exact transpose
+        (reverse-mode derivative of the linear map)."""
+        with torch.enable_grad():
+            z = w.new_zeros(w.shape[:-2] + tuple(self.size)).requires_grad_(True)
+            (g,) = torch.autograd.grad(self(z), z, grad_outputs=w)
+        return g
+
+
+def push_pull(data: Tensor, known: Tensor, levels: int) -> Tensor:
+    """``PushPull(known, levels)(data)``: the pull-push fill of :class:`PushPull`."""
+    return PushPull(known, levels)(data)
 
 
 def push_pull_adjoint(w: Tensor, known: Tensor, levels: int) -> Tensor:
-    """The exact transpose of :func:`push_pull` in ``data`` (reverse-mode derivative of the linear map)."""
-    with torch.enable_grad():
-        z = torch.zeros_like(w, requires_grad=True)
-        (g,) = torch.autograd.grad(push_pull(z, known, levels), z, grad_outputs=w)
-    return g
+    """The exact transpose of :func:`push_pull` in ``data``."""
+    return PushPull(known, levels).adjoint(w)
 
 
 def push_pull_reach(levels: int) -> int:
-    """Pixels beyond which data cannot change a :func:`push_pull` value (3 · 2^levels ≥ Σ_j 2^j + 2^(L−1) + 2^L)."""
-    return 3 * 2**levels
+    """Pixels beyond which data cannot change a :func:`push_pull` value: a level-j value reads its
+    own block and, through ↑, level-(j+1) values less than 2^(j+1) px away, so the reach is
+    Σ_{j=1}^{L} 2^j + 2^(L−1) < 2.5 · 2^L."""
+    return 5 * 2 ** (levels - 1) if levels > 0 else 1
 
 
 def fill_radius(radii: Sequence[int], i: int) -> int:
@@ -199,8 +241,24 @@ def fill_radius(radii: Sequence[int], i: int) -> int:
 
 
 def fill_levels(radius: int) -> int:
-    """Pyramid levels of the fill: 2^L ≥ radius (the coarsest block spans the reach of hidden content)."""
-    return max(1, math.ceil(math.log2(radius))) if radius > 1 else 1
+    """Pyramid levels of the fill: 2^(L+1) ≥ radius. The pull reads coarse values up to 2^(j+1) px
+    away at level j, so a hidden pixel ``radius`` deep behind an edge still meets data at the
+    coarsest level (and the window the fill is computed on stays about 5·radius/2 wide)."""
+    return max(1, math.ceil(math.log2(radius)) - 1) if radius > 2 else 1
+
+
+def _dilate(mask: Tensor, radius: int) -> Tensor:
+    """Binary dilation of a 0/1 ``(..., h, w)`` mask by a (2r + 1)² square (box sums by cumulative
+    sums along each axis: O(1) per pixel whatever r)."""
+    out = mask
+    for dim in (-1, -2):
+        n = out.shape[dim]
+        pad = [0, 0, 0, 0]
+        pad[0 if dim == -1 else 2] = radius + 1
+        pad[1 if dim == -1 else 3] = radius
+        cs = F_nn.pad(out, tuple(pad)).cumsum(dim)
+        out = (cs.narrow(dim, 2 * radius + 1, n) - cs.narrow(dim, 0, n) > 0.5).to(mask.dtype)
+    return out
 
 
 def _bbox(mask: Tensor) -> tuple[int, int, int, int] | None:
@@ -213,17 +271,18 @@ def _bbox(mask: Tensor) -> tuple[int, int, int, int] | None:
 
 
 class _Fill:
-    """The hidden-content term of one layer (premultiplied pull-push), only where it can be non-zero.
+    """The hidden-content term of one layer (premultiplied pull-push), only where it is non-zero.
 
     Layer l's light ``α ⊙ x`` and its opacity ``α`` are extended together into the pixels
     nearer layers hide, by :func:`push_pull` with the visible pixels ``known = 1 − hidden`` as
-    weights: ``c = α ⊙ x + hidden ⊙ P(α ⊙ x)`` and ``ᾱ = α + hidden ⊙ P(α)``. Premultiplied,
-    so a plane split between two layers (soft coverage) is extended as a whole: behind an
-    occluder its two layers' opacities again compose to the plane's, and their light to its
-    colour (no double counting). P reaches ``push_pull_reach`` px, so the term can be non-zero
-    only on ``inner``: the hidden pixels' box cut to the share's box grown by the reach. P is
-    computed on ``outer`` (``inner`` grown by the reach, its start aligned to the pyramid
-    blocks): inside ``inner`` its values are those of the whole-image computation exactly.
+    weights: ``c = α ⊙ x + e ⊙ P(α ⊙ x)`` and ``ᾱ = α + e ⊙ P(α)``, over ``e = hidden ⊙ near``,
+    ``near`` the pixels within ``radius`` (Chebyshev distance) of the layer's support: hidden
+    content shows at most a kernel radius deep behind an occluder's edge. Premultiplied, so a
+    plane split between two layers (soft coverage) is extended as a whole: behind an occluder
+    its two layers' opacities again compose to the plane's, and their light to its colour (no
+    double counting). ``inner`` is the box of e; P is computed on ``outer`` (``inner`` grown by
+    P's reach, its start aligned to the pyramid blocks), so its values inside ``inner`` are those
+    of the whole-image computation exactly, at the cost of the window.
     """
 
     def __init__(self, layer: CompositeLayer, radius: int) -> None:
@@ -235,52 +294,48 @@ class _Fill:
         box_h, box_s = layer.boxes()
         if box_h is None or box_s is None:
             return
-        r0, r1 = max(box_h[0], box_s[0] - reach), min(box_h[1], box_s[1] + reach)
-        c0, c1 = max(box_h[2], box_s[2] - reach), min(box_h[3], box_s[3] + reach)
+        # e = hidden ⊙ near: the hidden pixels within `radius` (Chebyshev) of the layer's support
+        r0, r1 = max(box_h[0], box_s[0] - radius), min(box_h[1], box_s[1] + radius)
+        c0, c1 = max(box_h[2], box_s[2] - radius), min(box_h[3], box_s[3] + radius)
         if r0 >= r1 or c0 >= c1:
             return
-        R0, C0 = max(0, (r0 - reach) // f * f), max(0, (c0 - reach) // f * f)
-        R1, C1 = min(H, r1 + reach), min(W, c1 + reach)
-        rows, cols = slice(R0, R1), slice(C0, C1)
-        hidden = layer.hidden_window(rows, cols)
-        self.known = 1.0 - hidden
-        self.alpha_outer = layer.alpha[..., rows, cols]
-        ii = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
-        ext = (hidden * push_pull(self.alpha_outer, self.known, levels))[..., ii[0], ii[1]]
-        box_e = _bbox(ext)
+        D0, D1, E0, E1 = max(0, r0 - radius), min(H, r1 + radius), max(0, c0 - radius), min(W, c1 + radius)
+        near = _dilate((layer.share_window(slice(D0, D1), slice(E0, E1)) > 0).to(layer.alpha.dtype), radius)
+        ext_mask = layer.hidden_window(slice(r0, r1), slice(c0, c1)) * near[..., r0 - D0 : r1 - D0, c0 - E0 : c1 - E0]
+        box_e = _bbox(ext_mask)
         if box_e is None:
             return
         e0, e1, f0, f1 = box_e
-        self.empty = False
-        self.hidden_inner = hidden[..., ii[0], ii[1]][..., e0:e1, f0:f1]
-        self.alpha_ext = ext[..., e0:e1, f0:f1]  # hidden ⊙ P(α) on inner
+        self.ext_mask = ext_mask[..., e0:e1, f0:f1]
         r0, r1, c0, c1 = r0 + e0, r0 + e1, c0 + f0, c0 + f1
+        # P on `outer`: inner grown by P's reach, its start aligned to the pyramid blocks
+        R0, C0 = max(0, (r0 - reach) // f * f), max(0, (c0 - reach) // f * f)
+        R1, C1 = min(H, r1 + reach), min(W, c1 + reach)
+        rows, cols = slice(R0, R1), slice(C0, C1)
+        self.empty = False
+        self.alpha_outer = layer.alpha[..., rows, cols]
         self.inner = (slice(r0, r1), slice(c0, c1))
         self.outer = (rows, cols)
         self.inner_in_outer = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
+        self.pull = PushPull(1.0 - layer.hidden_window(rows, cols), levels, self.inner_in_outer)
 
     def coverage(self, alpha: Tensor) -> Tensor:
-        """ᾱ = α + hidden ⊙ P(α): the opacity with its extension (a new tensor)."""
-        out = alpha.clone()
-        r, c = self.inner
-        out[..., r, c] += self.alpha_ext
-        return out
+        """ᾱ = α + e ⊙ P(α): the opacity with its extension (a new tensor)."""
+        return self.add_forward(alpha.clone(), torch.ones_like(alpha))
 
     def add_forward(self, c: Tensor, x: Tensor) -> Tensor:
-        """c + hidden ⊙ P(α ⊙ x) (on the window)."""
-        (R, Cc), (ri, ci) = self.outer, self.inner_in_outer
-        num = push_pull(self.alpha_outer * x[..., R, Cc], self.known, self.levels)
+        """c + e ⊙ P(α ⊙ x) (on the window)."""
+        R, Cc = self.outer
+        num = self.pull(self.alpha_outer * x[..., R, Cc])  # on inner
         r, cc = self.inner
-        c[..., r, cc] += self.hidden_inner * num[..., ri, ci]
+        c[..., r, cc] += self.ext_mask * num
         return c
 
     def add_adjoint(self, out: Tensor, v: Tensor) -> Tensor:
-        """out + α ⊙ Pᵀ(hidden ⊙ v) (the transpose of :meth:`add_forward`)."""
-        (R, Cc), (ri, ci) = self.outer, self.inner_in_outer
-        big = v.new_zeros(v.shape[:2] + (R.stop - R.start, Cc.stop - Cc.start))
+        """out + α ⊙ Pᵀ(e ⊙ v) (the transpose of :meth:`add_forward`)."""
+        R, Cc = self.outer
         r, cc = self.inner
-        big[..., ri, ci] = self.hidden_inner * v[..., r, cc]
-        out[..., R, Cc] += self.alpha_outer * push_pull_adjoint(big, self.known, self.levels)
+        out[..., R, Cc] += self.alpha_outer * self.pull.adjoint(self.ext_mask * v[..., r, cc])
         return out
 
 
@@ -370,20 +425,19 @@ def composite_forward(
     (``local``) work on the layer's box only.
     """
     y: Tensor | None = None
+    C = x.shape[1]
+    # [x, 1]: the content of [x, 1] is [c_l, ᾱ_l] (the fill is linear channel by channel), so a
+    # layer's light (C channels) and its coverage (1 channel) go through its blur in one call
+    x1 = torch.cat([x, x.new_ones(x.shape[0], 1, *x.shape[-2:])], 1) if n_layers > 1 else x
     for i in range(n_layers):
         layer = layer_at(i)
         fill = _layer_fill(layer, fill_radius(radii, i), hidden_mode)
         box = _support(layer, fill)
-        content = _content(x, layer, fill)
         if y is None:  # the farthest layer: nothing lies behind it, its coverage is not needed
-            y = _blur(layer.blur, content, box)
+            y = _blur(layer.blur, _content(x, layer, fill), box)
             continue
-        # y (1 − A(ᾱ)) + A(c): the light (C channels) and the coverage (1 channel) blurred in one
-        # call, as C + 1 stacked channels (one plan, one pass over the kernel spectra)
-        cov = _coverage(layer, fill).expand(x.shape[0], 1, *x.shape[-2:])
-        both = _blur(layer.blur, torch.cat([content.expand(x.shape), cov], 1), box)
-        C = x.shape[1]
-        y = torch.addcmul(both[:, :C], y, 1.0 - both[:, C:])
+        both = _blur(layer.blur, _content(x1, layer, fill), box)
+        y = torch.addcmul(both[:, :C], y, 1.0 - both[:, C:])  # y (1 − A(ᾱ)) + A(c)
     if y is None:
         raise ValueError("composite_forward needs at least one layer")
     return y

@@ -296,6 +296,10 @@ class DepthOperator:
         self.owner._check_image(xb)
         if self.batch not in (1, xb.shape[0]):
             raise ValueError(f"the depth map has batch {self.batch} but the image has batch {xb.shape[0]}")
+        finite = torch.isfinite(xb)  # once here: the layer blurs run without their own checks
+        if not bool(finite.all()):
+            name = "y" if adjoint else "x"
+            raise ValueError(f"{name} must be finite: it has {int((~finite).sum())} NaN/inf value(s) of {xb.numel()}")
         cdtype = compute_dtype(xb.dtype)
         xc = xb.to(cdtype)
         outs = []
@@ -488,7 +492,8 @@ class DepthBlur(nn.Module):
         tol = 10 * torch.finfo(k.dtype).eps * float(k.abs().max())
         if float((k - k[..., :1, :1, :, :]).abs().max()) > tol:
             return None
-        return field.kernel_size, SpatiallyVaryingBlur(k[..., :1, :1, :, :].contiguous(), boundary="zero")
+        return field.kernel_size, SpatiallyVaryingBlur(k[..., :1, :1, :, :].contiguous(), boundary="zero",
+                                                       check_finite=False)  # the input is checked once per call
 
     def _warp_field(self, optics: FocusableOptics) -> tuple[PSFField | None, str]:
         """A 1x1 field of the focused lens that carries the (depth-independent) distortion warp, or
