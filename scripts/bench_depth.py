@@ -8,7 +8,9 @@
    box. And at half the size (512², ``--quick``: 128²) the paper's single-lens camera over its
    whole 0.67 mm sensor: strongly field-varying layer fields (grids up to 30×30), which blur the
    whole image. The depth blur's forward (and adjoint) is timed against the floor the
-   issue sets: the same 4 layer operators each applied once to the image. RGB and grey. Fields
+   issue sets: the same 4 layer operators each applied once to the image. RGB and grey; for the
+   field-varying scene also with every layer blurred over the whole image (the ratio before
+   layer blurs were restricted to the field nodes that reach each layer's box). Fields
    are built before timing (they are cached per layer); medians over round-robin repeats of
    this process's CPU time (one thread: the compute itself, robust to the shared machine's
    other load; on a GPU, wall time after synchronisation would be the measure).
@@ -20,12 +22,15 @@
    (every column its own layer with its exact PSF, same occlusion model) and (b) the
    occlusion-free per-pixel scatter (every pixel spreads with its own depth's PSF, nothing
    occludes).
+4. **Hidden-content fill** against the true hidden background of a textured plane behind a
+   plate (:func:`fill_rows`): the pull-push fill and the normalised convolution it replaced.
 
 The tables are printed and written to ``docs/benchmarks.md`` (section ``depth``).
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import statistics
@@ -35,15 +40,19 @@ import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
+import numpy as np
 import torch
+import torch.nn.functional as F_nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from skimage import data  # noqa: E402
+
 import svblur  # noqa: E402
 from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E402
 from svblur.depth import DepthBlur, ThickLens  # noqa: E402
-from svblur.depth.composite import CompositeLayer, composite_forward  # noqa: E402
+from svblur.depth.composite import CompositeLayer, composite_forward, fill_levels, push_pull  # noqa: E402
 from svblur.optics import Lens  # noqa: E402
 
 SENSOR_MM = 7.68
@@ -99,6 +108,11 @@ def varying_module(size: int) -> DepthBlur:
     return DepthBlur(ThickLens.preset("single_lens_camera"), (size, size), 0.672 / size, FOCUS)
 
 
+def _each(ops: list, x: torch.Tensor, adjoint: bool) -> list[torch.Tensor]:
+    """Every layer operator applied once to ``x`` (the floor the depth blur is compared with)."""
+    return [o.adjoint(x) if adjoint else o(x) for o in ops]
+
+
 def cost_table(size: int, repeats: int, kind: str = "invariant") -> tuple[str, list[list[object]]]:
     rows: list[list[object]] = []
     module = camera_module(size) if kind == "invariant" else varying_module(size)
@@ -108,24 +122,30 @@ def cost_table(size: int, repeats: int, kind: str = "invariant") -> tuple[str, l
     assert op.n_layers == 4, op.explain()
     layer_ops = [b.op for b in scene.blurs if b is not None]
 
-    def boxed(on: bool) -> None:  # field-varying layer blurs over the nodes reaching the layer's box only
-        for b in scene.blurs:
-            if b is not None:
-                b.boxed = on
+    def run(on: bool, fn: Callable[[], object]) -> Callable[[], object]:
+        """``fn`` with the field-varying layer blurs over the nodes reaching each layer's box (or not)."""
+
+        def go() -> object:
+            for b in scene.blurs:
+                if b is not None:
+                    b.boxed = on
+            return fn()
+
+        return go
 
     for channels in (3, 1):
         x = torch.rand(1, channels, size, size, generator=torch.Generator().manual_seed(0))
-        fns = {
-            "floor": lambda x=x: [o(x) for o in layer_ops],
-            "depth": lambda x=x: (boxed(True), op(x)),
-            "depth_adj": lambda x=x: (boxed(True), op.adjoint(x)),
-            "floor_adj": lambda x=x: [o.adjoint(x) for o in layer_ops],
+        fns: dict[str, Callable[[], object]] = {
+            "floor": functools.partial(_each, layer_ops, x, False),
+            "depth": run(True, functools.partial(op, x)),
+            "depth_adj": run(True, functools.partial(op.adjoint, x)),
+            "floor_adj": functools.partial(_each, layer_ops, x, True),
         }
         if kind == "varying":
-            fns["whole"] = lambda x=x: (boxed(False), op(x))
-            fns["whole_adj"] = lambda x=x: (boxed(False), op.adjoint(x))
+            fns["whole"] = run(False, functools.partial(op, x))
+            fns["whole_adj"] = run(False, functools.partial(op.adjoint, x))
         t = round_robin(fns, repeats)
-        boxed(True)
+        run(True, lambda: None)()
         name = f"{size}² {'RGB' if channels == 3 else 'grey'}, {kind} layer fields"
         whole = (f"{t['whole'] / t['floor']:.3g} / {t['whole_adj'] / t['floor_adj']:.3g}" if kind == "varying"
                  else "(crops)")
@@ -221,6 +241,42 @@ def accuracy_rows(quick: bool) -> list[list[object]]:
     return rows
 
 
+def fill_rows() -> list[list[object]]:
+    """The hidden-content fill against the true hidden background: a 96² textured background
+    (a sum of sinusoids, and scikit-image's camera photo) behind a 40×36 plate, fill radius r = 12 px.
+    RMS error in the hidden bands within r/4 and r of the plate's edge, for the pull-push fill
+    and for the Gaussian normalised convolution (σ = r/2) it replaced; and the error of the
+    band's mean (the local mean the blurred background shows next to the plate)."""
+    H = W = 96
+    r = 12
+    yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64),
+                            indexing="ij")
+    scenes = {
+        "sinusoid texture": (0.5 + 0.2 * torch.sin(xx / 5) * torch.cos(yy / 7) + 0.15 * torch.sin((xx + 2 * yy) / 11)),
+        "camera photo": torch.from_numpy(data.camera()[::4, ::4][:H, :W].astype(np.float64) / 255),
+    }
+    known = torch.ones(1, 1, H, W, dtype=torch.float64)
+    known[..., 30:70, 28:64] = 0.0
+    g = torch.exp(-0.5 * (torch.arange(-3 * r, 3 * r + 1, dtype=torch.float64) / (r / 2)) ** 2)
+    g2 = (g[:, None] * g[None, :] / g.sum() ** 2)[None, None]
+    rows: list[list[object]] = []
+    for name, truth2 in scenes.items():
+        truth = truth2[None, None]
+        fills = {
+            "pull-push": push_pull(truth * known, known, fill_levels(r)),
+            "normalised convolution": F_nn.conv2d(truth * known, g2, padding=3 * r)
+            / F_nn.conv2d(known, g2, padding=3 * r).clamp_min(1e-3),
+        }
+        for method, fill in fills.items():
+            row: list[object] = [name, method]
+            for depth in (r // 4, r):
+                band = (1 - known).bool() & (F_nn.max_pool2d(known, 2 * depth + 1, stride=1, padding=depth) > 0)
+                err = (fill - truth)[band]
+                row += [float(err.pow(2).mean().sqrt()), abs(float(err.mean()))]
+            rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="256² cost, smaller memory and accuracy cases")
@@ -234,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     cost += cost_v
     mem = memory_rows(256 if args.quick else 1024)
     acc = accuracy_rows(args.quick)
+    fill = fill_rows()
     text = "\n\n".join([
         f"### Depth-aware blur (`scripts/bench_depth.py{' --quick' if args.quick else ''}`)\n\n{env_line()}",
         "Cost of a scene whose depth ramp spans 4 layers, against the floor of the same 4 layer operators "
@@ -248,6 +305,10 @@ def main(argv: list[str] | None = None) -> int:
         "per-pixel-depth layered reference (every column its own layer, same occlusion model); (b) the "
         "occlusion-free per-pixel scatter:\n\n"
         + markdown_table(["tolerance (px)", "layers", "error vs (a)", "error vs (b)"], acc),
+        "Hidden-content fill against the true hidden background (textured background behind a plate, "
+        "fill radius r = 12 px; RMS error and absolute mean error in the hidden bands within r/4 and r of "
+        "the edge):\n\n"
+        + markdown_table(["background", "fill", "RMS ≤ r/4", "mean error ≤ r/4", "RMS ≤ r", "mean error ≤ r"], fill),
         "The 4-layer scenes:\n\n```\n" + explain + "\n\n" + explain_v + "\n```",
     ])
     print(text)

@@ -1,8 +1,20 @@
-"""Shared test configuration: the ``--device`` option and ``device`` fixture, fixed hypothesis
-seeds, and the hypothesis strategy of lens fields used by the property tests.
+"""Shared test configuration: the ``--device`` option, fixed hypothesis seeds, and the
+hypothesis strategy of lens fields used by the property tests.
 
-``python -m pytest --device cuda`` runs the device-aware tests (those taking the ``device``
-fixture) on the GPU and compares them with CPU references; the default is ``cpu``.
+``python -m pytest --device cuda`` runs the whole suite on the GPU: the device becomes torch's
+default device (``torch.set_default_device``) from the start of the session, before the test
+modules are imported, so module-level lenses and every tensor a test creates without an explicit
+``device=`` live on it. Random draws in the tests use :func:`make_generator`, a generator on that
+default device (``torch.Generator()`` is always a CPU generator, and a draw on the GPU from a CPU
+generator fails). Tests that are inherently CPU-only carry ``@pytest.mark.cpu_only(reason=...)``
+(subprocess/CLI runs, file IO, the docs' code blocks and doctests, numpy oracles, DataLoader
+worker processes, the real-ray tracer, which runs on the CPU by design) and are skipped under a
+non-CPU device. ``--device cpu`` takes the same path on the CPU (it sets the default device and
+skips nothing), which is how the machinery is checked where no GPU is present. Without
+``--device`` nothing is changed: torch's default device stays the CPU.
+
+The ``device`` fixture is the ``--device`` (CPU without it); ``accelerator`` is that device for
+the tests comparing a device with an explicit CPU reference, skipped when it is the CPU.
 """
 from __future__ import annotations
 
@@ -17,21 +29,64 @@ from hypothesis import strategies as st
 settings.register_profile("svblur", derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("svblur")
 
+_PREVIOUS_DEFAULT = pytest.StashKey[torch.device]()
+
 
 def pytest_addoption(parser: pytest.Parser) -> None:
-    parser.addoption("--device", action="store", default="cpu",
-                     help="torch device for the device-aware tests (cpu, cuda, cuda:1, ...); default cpu")
+    parser.addoption("--device", action="store", default=None,
+                     help="run the suite with this torch default device (cpu, cuda, cuda:1, ...); "
+                          "default: leave torch's default (the CPU) untouched")
+
+
+def _requested_device(config: pytest.Config) -> torch.device | None:
+    name = config.getoption("--device")
+    return None if name is None else torch.device(name)
+
+
+def _check_available(dev: torch.device) -> None:
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise pytest.UsageError(f"--device {dev} given but CUDA is not available")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise pytest.UsageError(f"--device {dev} given but MPS is not available")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Make ``--device`` torch's default device before collection imports the test modules."""
+    dev = _requested_device(config)
+    if dev is None:
+        return
+    _check_available(dev)
+    config.stash[_PREVIOUS_DEFAULT] = torch.get_default_device()
+    torch.set_default_device(dev)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if _PREVIOUS_DEFAULT in config.stash:
+        torch.set_default_device(config.stash[_PREVIOUS_DEFAULT])
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Skip the ``cpu_only`` tests, with their reason, when ``--device`` is not a CPU."""
+    dev = _requested_device(config)
+    if dev is None or dev.type == "cpu":
+        return
+    for item in items:
+        mark = item.get_closest_marker("cpu_only")
+        if mark is not None:
+            reason = mark.kwargs.get("reason") or (mark.args[0] if mark.args else "CPU-only")
+            item.add_marker(pytest.mark.skip(reason=f"cpu_only under --device {dev}: {reason}"))
+
+
+def make_generator(seed: int) -> torch.Generator:
+    """A ``torch.Generator`` seeded with ``seed`` on the current default device (the ``--device``)."""
+    return torch.Generator(device=torch.get_default_device()).manual_seed(seed)
 
 
 @pytest.fixture(scope="session")
 def device(request: pytest.FixtureRequest) -> torch.device:
-    """The device of ``--device``; the tests that take it are skipped if that device is absent."""
-    dev = torch.device(request.config.getoption("--device"))
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        pytest.skip(f"--device {dev} given but CUDA is not available")
-    if dev.type == "mps" and not torch.backends.mps.is_available():
-        pytest.skip(f"--device {dev} given but MPS is not available")
-    return dev
+    """The ``--device`` (the CPU without it): also torch's default device for the session."""
+    dev = _requested_device(request.config)
+    return torch.device("cpu") if dev is None else dev
 
 
 @pytest.fixture(scope="session")

@@ -10,6 +10,8 @@ from svblur import Lens, presets
 from svblur.augmentation import LensBlur, RandomLensBlur
 from svblur.augmentation.prescriptions import shift_and_stop
 
+pytestmark = pytest.mark.cpu_only(reason="real-ray kernels are traced on the CPU by design (docs/real_rays.md)")
+
 
 @pytest.fixture(scope="module")
 def cooke():

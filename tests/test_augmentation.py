@@ -11,6 +11,7 @@ import pytest
 import torch
 from kornia.geometry.boxes import Boxes
 
+from conftest import make_generator
 from svblur.augmentation.layers import (
     EffectDistribution,
     LensBlur,
@@ -88,7 +89,7 @@ def test_distortion_percent_and_signs():
 
 
 def test_combined_effects_round_trip_and_batch():
-    g = torch.Generator().manual_seed(3)
+    g = make_generator(3)
     vals = {k: (torch.rand(5, generator=g, dtype=torch.float64) - 0.5) * 6 for k in
             ("defocus", "spherical", "coma", "astigmatism", "field_curvature", "distortion")}
     lens = blur_sizes_to_lens(SIZE, f_number=torch.tensor([2.0, 2.8, 4.0, 5.6, 8.0], dtype=torch.float64), **vals)
@@ -269,6 +270,7 @@ class _Images(torch.utils.data.Dataset):
         return self.aug._params["defocus"].clone()
 
 
+@pytest.mark.cpu_only(reason="DataLoader worker processes (and its CPU sampler generator)")
 def test_pickle_and_dataloader_workers():
     aug = _aug(5, defocus=(0.5, 2.0))
     clone = pickle.loads(pickle.dumps(aug))
@@ -313,9 +315,16 @@ def test_disabling_an_effect_removes_its_work(monkeypatch):
     real_gs = field_mod.F_nn.grid_sample
     real_init = field_mod.PSFField.__init__
 
+    inside: list[int] = []
+
     def gs(*a, **k):
-        calls["grid_sample"] += 1
-        return real_gs(*a, **k)
+        # count the calls, not their torch-function re-dispatch (torch.set_default_device, --device)
+        calls["grid_sample"] += 0 if inside else 1
+        inside.append(1)
+        try:
+            return real_gs(*a, **k)
+        finally:
+            inside.pop()
 
     def init(self, *a, **k):
         calls["field"] += 1
@@ -352,7 +361,7 @@ def test_disabling_an_effect_removes_its_work(monkeypatch):
 
 
 def test_per_sample_batch_equals_individual_calls():
-    g = torch.Generator().manual_seed(0)
+    g = make_generator(0)
     x = torch.rand(3, 2, 28, 36, generator=g)
     sizes = dict(defocus=torch.tensor([1.0, -2.0, 1.5], dtype=torch.float64),
                  astigmatism=torch.tensor([1.0, 0.5, 2.0], dtype=torch.float64),
@@ -435,7 +444,7 @@ def test_explain_and_plan_report_the_work():
 
 @pytest.mark.gpu
 def test_device_matches_cpu(accelerator):
-    x = torch.rand(4, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    x = torch.rand(4, 3, 64, 64, generator=torch.Generator(device="cpu").manual_seed(0), device="cpu")  # CPU ref
     aug = _aug(0, distortion=(-1.0, 1.0))
     y_cpu = aug(x)
     params = aug._params

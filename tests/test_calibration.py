@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import svblur
+from conftest import make_generator
 from svblur.calibration import IdentifiabilityWarning, fit_lens, fit_lens_from_pair
 from svblur.calibration.synthetic import add_sensor_noise, render_point_sources
 
@@ -78,7 +79,7 @@ def test_error_grows_like_the_noise():
     """Same noise pattern at two amplitudes: in the linear regime the error scales with it."""
     lens = _truth().replace(E=0.0, F=0.0)  # the unfitted fields held at their true values (0)
     clean = _scene(lens)
-    pattern = torch.randn(clean.shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    pattern = torch.randn(clean.shape, generator=make_generator(3), dtype=torch.float64)
     errs, sds = [], []
     for sigma in (1e-3, 4e-3):
         with warnings.catch_warnings():
@@ -162,7 +163,7 @@ def test_sign_ambiguity_at_focus_is_reported():
 def test_bad_input_errors():
     lens = _truth()
     geo = _geometry(lens)
-    noise = 0.01 * torch.randn(N, N, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    noise = 0.01 * torch.randn(N, N, generator=make_generator(0), dtype=torch.float64)
     with pytest.raises(ValueError, match="no spots found"):
         fit_lens(noise, model="gaussian", **geo)
     img = _scene(lens)
@@ -183,7 +184,7 @@ def test_bad_input_errors():
 
 def test_fit_lens_from_pair_recovers_the_lens():
     lens = _truth()
-    g = torch.Generator().manual_seed(1)
+    g = make_generator(1)
     sharp = (torch.rand(16, 16, generator=g) > 0.5).double().repeat_interleave(8, 0).repeat_interleave(8, 1)
     field = svblur.PSFField(
         lens, (N, N), P, grid=(5, 5), kernel_size=21, model="gaussian", distortion="kernel", dtype=torch.float64

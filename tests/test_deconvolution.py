@@ -13,6 +13,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from conftest import make_generator
 from svblur.deconvolution import (
     DeconvolutionResult,
     conjugate_gradient,
@@ -107,7 +108,7 @@ def problem():
     """Camera 48^2, Gaussian blur sigma 1.5 px (zero boundary), noise sigma 0.002."""
     x = make_image(48)
     op = ConvOp(gaussian_kernel(1.5, 11))
-    gen = torch.Generator().manual_seed(1)
+    gen = make_generator(1)
     y = op(x) + 0.002 * torch.randn(x.shape, generator=gen, dtype=x.dtype)
     return x, op, y.clamp_min(0), 0.002
 
@@ -119,7 +120,7 @@ def error_trace(solver, y, op, x_true, **kw):
 
 
 def test_test_operators_are_exact_adjoints():
-    gen = torch.Generator().manual_seed(0)
+    gen = make_generator(0)
     op = ConvOp(gaussian_kernel(1.3, 7) + 0.01 * torch.rand(7, 7, generator=gen, dtype=torch.float64))
     x = torch.randn(2, 3, 17, 13, generator=gen, dtype=torch.float64)
     y = torch.randn(2, 3, 17, 13, generator=gen, dtype=torch.float64)
@@ -181,7 +182,7 @@ def test_richardson_lucy_normalisation_leaves_no_edge_artefact():
 def test_richardson_lucy_tv_term_improves_noisy_restoration():
     x = make_image(48)
     op = ConvOp(gaussian_kernel(1.5, 11))
-    gen = torch.Generator().manual_seed(3)
+    gen = make_generator(3)
     y = (op(x) + 0.03 * torch.randn(x.shape, generator=gen, dtype=x.dtype)).clamp_min(0)
     plain = richardson_lucy(y, op, n_iter=60, tol=0.0)
     tv = richardson_lucy(y, op, n_iter=60, tol=0.0, tv_weight=0.01)
@@ -202,7 +203,7 @@ def test_richardson_lucy_discrepancy_stop(problem):
 
 @pytest.mark.parametrize("penalty", ["identity", "gradient"])
 def test_cg_matches_dense_solve_of_the_normal_equations(penalty):
-    gen = torch.Generator().manual_seed(0)
+    gen = make_generator(0)
     shape = (1, 6, 5)
     op = ConvOp(gaussian_kernel(1.0, 5))
     A = dense_matrix(op, shape)
@@ -275,7 +276,7 @@ def test_tv_fista_beats_pdhg_per_iteration(problem):
 
 
 def test_tv_without_weight_and_bounds_is_least_squares():
-    gen = torch.Generator().manual_seed(2)
+    gen = make_generator(2)
     shape = (1, 5, 5)
     op = ConvOp(gaussian_kernel(0.6, 3))  # condition number 6.4: FISTA reaches 1e-7 in 500 steps
     A = dense_matrix(op, shape)
@@ -300,7 +301,7 @@ def test_discrepancy_weight_search_for_tv(problem):
 @pytest.mark.parametrize("name", list(SOLVERS))
 def test_batch_equals_individual_solves(name):
     op = ConvOp(gaussian_kernel(1.2, 7))
-    gen = torch.Generator().manual_seed(4)
+    gen = make_generator(4)
     x = torch.stack([make_image(24)[0], 0.5 * make_image(24)[0].flip(-1)])
     y = (op(x) + 0.01 * torch.randn(x.shape, generator=gen, dtype=x.dtype)).clamp_min(0)
     kw = {"n_iter": 12, "tol": 0.0}
@@ -406,7 +407,7 @@ def test_deconvolve_dispatch(problem):
 
 
 def test_estimate_noise_sigma():
-    gen = torch.Generator().manual_seed(5)
+    gen = make_generator(5)
     noise = 0.05 * torch.randn(2, 1, 64, 64, generator=gen, dtype=torch.float64)
     smooth = ConvOp(gaussian_kernel(2.0, 11))(make_image(64).expand(2, 1, -1, -1))
     est = estimate_noise_sigma(smooth + noise)
@@ -430,7 +431,7 @@ def test_validation_errors(problem, name):
     x, op, y, _ = problem
     solve = SOLVERS[name]
     with pytest.raises(TypeError, match="y must be a torch.Tensor"):
-        solve(y.numpy(), op)
+        solve(y.cpu().numpy(), op)
     with pytest.raises(TypeError, match="floating-point"):
         solve(y.to(torch.int64), op)
     with pytest.raises(TypeError, match="op must be a linear operator"):
@@ -523,7 +524,7 @@ def sv_problem():
     x = make_image(48)
     kernels = gaussian_field(4, 11, 0.8, 2.4)
     op = SpatiallyVaryingBlur(kernels)
-    gen = torch.Generator().manual_seed(7)
+    gen = make_generator(7)
     y = (op(x) + 0.003 * torch.randn(x.shape, generator=gen, dtype=x.dtype)).clamp_min(0)
     centre = SpatiallyVaryingBlur(kernels[1:3, 1:3].mean(dim=(0, 1))[None, None])  # 1x1 grid: the centre PSF
     return x, op, centre, y

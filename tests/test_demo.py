@@ -7,6 +7,8 @@ import pytest
 
 from svblur.demo import DEMO_DEFOCUS, kernel_mosaic, main, run_demo, shown_nodes
 
+pytestmark = pytest.mark.cpu_only(reason="the svblur-demo CLI: image and PNG file IO")
+
 
 # the telescope's defocus disk (radius 107 µm) is sub-pixel on a 64-px picture spread over its
 # 7.7 mm sensor, so that case takes the pixel pitch of the default 384-px demo instead

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F_nn
 
 import svblur
+from conftest import make_generator
 from svblur.depth import DepthBlur, ThickLens, depth_blur
 from svblur.depth.composite import CompositeLayer, composite_forward, push_pull, push_pull_adjoint
 from svblur.depth.layers import layer_coverage, layer_position
@@ -87,7 +88,7 @@ def test_prescription_moves_its_object_plane_and_keeps_the_sensor():
     full = svblur.PSFField(focused.to_lens(), (H, W), pitch, grid=(1, 1), kernel_size=3)
     assert full.max_distortion * math.hypot((H - 1) / 2, (W - 1) / 2) < 0.1
     assert op.n_layers >= 2 and op.parts[0][1].warp_field is None
-    assert svblur.adjoint_test(op, (1, 1, H, W), generator=torch.Generator().manual_seed(1)) < 1e-12
+    assert svblur.adjoint_test(op, (1, 1, H, W), generator=make_generator(1)) < 1e-12
     text = op.explain()
     assert "layer(s)" in text and "mm" in text and "grid" in text
 
@@ -98,7 +99,7 @@ def test_uniform_depth_equals_the_single_layer_field():
     d = 350.0
     for (H, W), warped in (((60, 80), True), ((40, 56), False)):
         p = 336 * 1.4e-3 / W
-        x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=make_generator(0))
         m = DepthBlur(cam, (H, W), p, 1000.0, dtype=torch.float64)
         op = m.operator(torch.full((1, 1, H, W), d, dtype=torch.float64))
         assert op.n_layers == 1 and op.n_operators == 1 and m.fields_built == 1
@@ -222,7 +223,7 @@ def test_more_layers_converge_to_the_per_pixel_depth_reference():
     H, W, focus = 24, 48, 1000.0
     u = torch.linspace(1 / 2000.0, 1 / 300.0, W, dtype=torch.float64).expand(1, 1, H, W).contiguous()
     depth = 1.0 / u
-    x = torch.rand(1, 1, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    x = torch.rand(1, 1, H, W, dtype=torch.float64, generator=make_generator(3))
     zf = dl.focus(focus)
     ref = torch.zeros_like(x)
     for c in range(W):  # each column is one depth: its pixels spread with that depth's PSF
@@ -269,7 +270,7 @@ def _two_plane_setup(hidden: str):
 def test_two_planes_equal_the_layered_formula_with_plain_convolutions():
     m, op, depth, fg, k_bg, k_fg, _ = _two_plane_setup("none")
     H, W = depth.shape[-2:]
-    x = torch.rand(1, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    x = torch.rand(1, 3, H, W, dtype=torch.float64, generator=make_generator(1))
     a_bg, a_fg = 1.0 - fg, fg
     kb, kf = k_bg.expand(1, 1, -1, -1)[0, 0], k_fg
     ref = torch.cat([_plain_conv(a_bg * x[:, c : c + 1], kb) for c in range(3)], 1) * (1 - _plain_conv(a_fg, kf)) \
@@ -350,12 +351,12 @@ def test_adjoint_identity_float64():
     op = m.operator(depth)
     assert op.n_layers >= 3
     assert op.parts[0][1].warp_field is not None
-    err = svblur.adjoint_test(op, (1, 2, H, W), generator=torch.Generator().manual_seed(0))
+    err = svblur.adjoint_test(op, (1, 2, H, W), generator=make_generator(0))
     assert err < 1e-12
 
 
 def test_push_pull_adjoint_is_its_transpose_and_keeps_known_pixels():
-    g = torch.Generator().manual_seed(2)
+    g = make_generator(2)
     known = (torch.rand(1, 1, 19, 23, generator=g) > 0.6).to(torch.float64)
     for levels in (1, 3, 5):
         a = torch.randn(1, 2, 19, 23, dtype=torch.float64, generator=g) * known
@@ -379,7 +380,7 @@ def test_windowed_fill_equals_the_whole_image_formula():
     tau[..., 62:, :] = 0.4  # a soft band
     a, s_, h = layer_coverage(tau, 0, torch.float64)
     layer = CompositeLayer(None, a, s_, h)
-    x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    x = torch.rand(2, 3, H, W, dtype=torch.float64, generator=make_generator(4))
     for radius in (2, 3, 6):
         L = fill_levels(radius)
         fill = _layer_fill(layer, radius, "inpaint")
@@ -451,7 +452,7 @@ def test_cropped_invariant_blur_equals_the_whole_image_blur():
     H, W, focus = 40, 64, 1000.0
     depth = torch.full((1, 1, H, W), 3000.0, dtype=torch.float64)
     depth[..., 8:30, 6:26] = 450.0
-    x = torch.rand(1, 2, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(7))
+    x = torch.rand(1, 2, H, W, dtype=torch.float64, generator=make_generator(7))
     outs = []
     for boundary in ("zero", "replicate"):  # only the zero boundary allows crops
         m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, boundary=boundary, dtype=torch.float64)
@@ -459,7 +460,7 @@ def test_cropped_invariant_blur_equals_the_whole_image_blur():
         locals_ = [b.local is not None for b in op.parts[0][1].blurs if b is not None]
         assert len(locals_) >= 2 and all(locals_) == (boundary == "zero")
         outs.append(op(x))
-        assert svblur.adjoint_test(op, (1, 2, H, W), generator=torch.Generator().manual_seed(2)) < 1e-12
+        assert svblur.adjoint_test(op, (1, 2, H, W), generator=make_generator(2)) < 1e-12
     # reference: the same layers, blurred over the whole image (no crop)
     m = DepthBlur(dl, (H, W), PITCH, focus, variance_floor=0.0, dtype=torch.float64)
     op = m.operator(depth)
@@ -474,6 +475,42 @@ def test_cropped_invariant_blur_equals_the_whole_image_blur():
     inner[..., :, :12] = False
     inner[..., :, -12:] = False
     assert torch.allclose(outs[0][inner.expand_as(outs[0])], outs[1][inner.expand_as(outs[1])], atol=1e-12)
+
+
+def test_field_varying_blur_over_the_nodes_that_reach_a_box_is_exact():
+    """A field-varying layer blur of content vanishing outside a box, computed over the nodes whose
+    windows meet the box only: the whole-image forward everywhere, and the adjoint on the box."""
+    from svblur.depth._box_blur import box_apply
+
+    g = make_generator(8)
+    H, W, box = 48, 64, (10, 30, 20, 41)
+    kernels = torch.rand(5, 7, 9, 9, dtype=torch.float64, generator=g)
+    kernels /= kernels.sum((-1, -2), keepdim=True)
+    inside = torch.zeros(1, 1, H, W, dtype=torch.float64)
+    inside[..., box[0] : box[1], box[2] : box[3]] = 1.0
+    v = torch.rand(2, 3, H, W, dtype=torch.float64, generator=g) * inside
+    for method in ("fft", "direct"):
+        for tiling in ("interval", "node"):
+            op = svblur.SpatiallyVaryingBlur(kernels, method=method, tiling=tiling)
+            fwd, adj = box_apply(op, v, box), box_apply(op, v, box, adjoint=True)
+            assert fwd is not None and adj is not None, (method, tiling)
+            assert torch.allclose(fwd, op(v), rtol=0, atol=1e-13), (method, tiling)
+            assert torch.allclose(adj, op.adjoint(v) * inside, rtol=0, atol=1e-13), (method, tiling)
+    # what it does not handle goes to the whole operator
+    assert box_apply(svblur.SpatiallyVaryingBlur(kernels, boundary="reflect"), v, box) is None
+    # in a depth blur: used for every field-varying layer of a two-plane scene, the same result
+    cam = ThickLens.preset("single_lens_camera").with_aperture(2.0)
+    depth = torch.full((1, 1, H, W), 2000.0, dtype=torch.float64)
+    depth[..., 12:30, 30:50] = 120.0
+    op = DepthBlur(cam, (H, W), 640 * 1.4e-3 / W, 2000.0, dtype=torch.float64).operator(depth)
+    blurs = [b for b in op.parts[0][1].blurs if b is not None]
+    assert blurs and all(b.local is None for b in blurs)  # field-varying
+    assert box_apply(blurs[-1].op, x_box := v[:, :1] * inside, box) is not None and x_box.shape[1] == 1
+    x = torch.rand(1, 2, H, W, dtype=torch.float64, generator=g)
+    y, xa = op(x), op.adjoint(x)
+    for b in blurs:
+        b.boxed = False
+    assert torch.allclose(y, op(x), rtol=0, atol=1e-12) and torch.allclose(xa, op.adjoint(x), rtol=0, atol=1e-12)
 
 
 def test_gradcheck_with_respect_to_the_image():
@@ -533,9 +570,9 @@ def test_random_depth_blur_is_reproducible_and_replayable():
     H, W = 16, 20
     depth = torch.full((3, 1, H, W), 2000.0)
     depth[:, :, :, 10:] = 400.0
-    x = torch.rand(3, 1, H, W, generator=torch.Generator().manual_seed(0))
-    a = RandomDepthBlur(dl, PITCH, generator=torch.Generator().manual_seed(5), variance_floor=0.0)
-    b = RandomDepthBlur(dl, PITCH, generator=torch.Generator().manual_seed(5), variance_floor=0.0)
+    x = torch.rand(3, 1, H, W, generator=make_generator(0))
+    a = RandomDepthBlur(dl, PITCH, generator=make_generator(5), variance_floor=0.0)
+    b = RandomDepthBlur(dl, PITCH, generator=make_generator(5), variance_floor=0.0)
     ya, yb = a(x, depth), b(x, depth)
     assert torch.equal(ya, yb)
     assert a.last_params is not None and a.last_params == b.last_params
@@ -544,8 +581,19 @@ def test_random_depth_blur_is_reproducible_and_replayable():
     assert all(0.5 <= s <= 2.0 for s in a.last_params.aperture_scale)
     assert torch.equal(a(x, depth, params=a.last_params), ya)  # replay
     assert not torch.equal(a(x, depth), ya)  # the next draw differs
-    off = RandomDepthBlur(dl, PITCH, p=0.0, generator=torch.Generator().manual_seed(5))
+    off = RandomDepthBlur(dl, PITCH, p=0.0, generator=make_generator(5))
     assert torch.equal(off(x, depth), x)
+    # same_on_batch (kornia's convention): one draw for the batch, one blur of the whole batch
+    same = RandomDepthBlur(dl, PITCH, same_on_batch=True, generator=make_generator(6),
+                           variance_floor=0.0)
+    ys = same(x, depth)
+    prm = same.last_params
+    assert prm is not None and len(set(prm.focus_distance)) == 1 and len(set(prm.aperture_scale)) == 1
+    one = DepthBlur(dl.with_aperture(prm.aperture_scale[0]), (H, W), PITCH, prm.focus_distance[0], variance_floor=0.0)
+    assert torch.allclose(ys[1:2], one(x[1:2], depth[1:2]), atol=1e-6)
+    assert torch.equal(same(x, depth, params=prm), ys)
+    with pytest.raises(TypeError, match="same_on_batch"):
+        RandomDepthBlur(dl, PITCH, same_on_batch=1)  # type: ignore[arg-type]
 
 
 def test_aperture_scale_widens_the_blur():
@@ -634,6 +682,10 @@ def test_bad_input_is_rejected_with_clear_errors():
         m(torch.rand(1, 1, H + 1, W), torch.full((1, 1, H + 1, W), 500.0))
     with pytest.raises(TypeError, match="depth"):
         m(x, [[500.0]])
+    nan_image = x.clone()
+    nan_image[0, 0, 2, 2] = float("nan")
+    with pytest.raises(ValueError, match="finite"):  # checked once per call (the layer blurs skip it)
+        m(nan_image, torch.full((1, 1, H, W), 500.0))
 
 
 def test_layer_position_and_psf_moments_agree_with_the_defocus_closed_form():

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import make_generator
 from svblur import Lens, PSFField, psf_kernel
 from svblur.augmentation import LensBlur, lens_blur, plan_lens_blur
 from svblur.operator.blur import SpatiallyVaryingBlur
@@ -70,7 +71,7 @@ def test_wavefront_gradient_is_the_ray_map(plane: str) -> None:
     """−∇_u W / (MR/Z2) + c equals ray_map at the same pupil point (all five Seidel terms, W020, tilt)."""
     x, y = torch.tensor(0.3, dtype=torch.float64), torch.tensor(-0.2, dtype=torch.float64)
     c = (torch.tensor(0.31, dtype=torch.float64), torch.tensor(-0.19, dtype=torch.float64))
-    g = torch.Generator().manual_seed(3)
+    g = make_generator(3)
     ux = (torch.rand(50, generator=g, dtype=torch.float64) - 0.5).requires_grad_()
     uy = (torch.rand(50, generator=g, dtype=torch.float64) - 0.5).requires_grad_()
     w = lens_wavefront(COMATIC, x, y, ux, uy, center=c, plane=plane)
@@ -385,6 +386,10 @@ def _triplet():
     return presets.cooke_triplet()
 
 
+_REAL = pytest.mark.cpu_only(reason="real-lens optics (prescriptions, real rays) run on the CPU by design")
+
+
+@_REAL
 def test_real_opd_gradient_is_the_ray_error() -> None:
     """The sign the real pupil relies on: ε = (1/n′) ∂W/∂(l, m), (l, m) relative to the real chief ray.
 
@@ -411,6 +416,7 @@ def test_real_opd_gradient_is_the_ray_error() -> None:
 
 
 @pytest.mark.parametrize("aiming", ["paraxial", "real"])
+@_REAL
 def test_prescription_orientation_and_centroid(aiming: str) -> None:
     """Off axis (8 mm on a Cooke triplet): the wave PSF has the real-ray PSF's centroid and orientation.
 
@@ -431,6 +437,7 @@ def test_prescription_orientation_and_centroid(aiming: str) -> None:
     assert "prescription" in info.explain()
 
 
+@_REAL
 def test_prescription_vignetting_stays_finite() -> None:
     """A front aperture clipping 57 % of the light at 15 mm: the real pupil's shape and amplitude.
 
@@ -498,7 +505,7 @@ def test_against_prysm_for_the_third_order_wavefront() -> None:
     m, dxo = 33, lam_n / 4
     o = (torch.arange(m, dtype=torch.float64) - m // 2) * dxo
     ox, oy = torch.meshgrid(o, o, indexing="xy")
-    mine = pupil_intensity(pu, lam, ox.reshape(-1), oy.reshape(-1)).reshape(m, m).numpy()
+    mine = pupil_intensity(pu, lam, ox.reshape(-1), oy.reshape(-1)).reshape(m, m).cpu().numpy()
     xg, yg = coordinates.make_xy_grid(n, diameter=2 * R)
     r, t = coordinates.cart_to_polar(xg, yg)
     amp = geometry.circle(R, r).astype(float)
@@ -664,6 +671,7 @@ def test_energy_outside_a_large_kernel_is_the_airy_tail() -> None:
 
 
 @pytest.mark.slow
+@_REAL
 def test_psffield_of_a_prescription_uses_the_real_pupil() -> None:
     """PSFField(prescription, model="diffraction") node kernels are psf_kernel's real-pupil kernels."""
     from svblur import PSFField
@@ -677,6 +685,7 @@ def test_psffield_of_a_prescription_uses_the_real_pupil() -> None:
 
 
 @pytest.mark.parametrize("aiming", ["paraxial", "real"])
+@_REAL
 def test_prescription_batched_pupil_equals_the_cell_by_cell_trace(monkeypatch: pytest.MonkeyPatch,
                                                                   aiming: str) -> None:
     """The batched pupil (one trace of a TRACE_SAMPLES² entrance-pupil grid for every field point and

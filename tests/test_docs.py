@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
+pytestmark = pytest.mark.cpu_only(reason="the docs' code blocks run as written, on torch's CPU default device")
 REPO = Path(__file__).resolve().parents[1]
 _FENCE = re.compile(r"^```python[^\n]*\n(.*?)^```", re.S | re.M)
 

@@ -17,6 +17,7 @@ def _modules_with_examples() -> list[str]:
     return sorted(n for n in names if any(t.examples for t in finder.find(importlib.import_module(n), n)))
 
 
+pytestmark = pytest.mark.cpu_only(reason="docstring examples print CPU tensors (torch's default device)")
 MODULES = _modules_with_examples()
 
 

@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 
+from conftest import make_generator
 from svblur import presets
 from svblur.field import (
     FieldSettings,
@@ -304,7 +305,7 @@ def test_warp_then_blur_matches_the_per_pixel_model_with_distortion():
     H = W = 48
     lens = aberrated(E=3.0)
     # a smooth scene (the bilinear remap attenuates detail finer than a pixel, see docs/field.md)
-    noise = torch.rand(1, 1, H + 12, W + 12, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    noise = torch.rand(1, 1, H + 12, W + 12, dtype=torch.float64, generator=make_generator(2))
     g = torch.exp(-torch.arange(-6, 7, dtype=torch.float64) ** 2 / 8)
     x = torch.nn.functional.conv2d(noise, (g[:, None] * g[None, :] / g.sum() ** 2)[None, None])
     ref = per_pixel_blur(lens, x, PITCH, 15, model="gaussian")
@@ -370,7 +371,7 @@ def test_constant_field_equals_the_per_pixel_reference():
 def test_finer_grids_approach_the_per_pixel_reference():
     lens = aberrated()
     H = W = 40
-    x = torch.rand(1, 1, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    x = torch.rand(1, 1, H, W, dtype=torch.float64, generator=make_generator(0))
     ref = per_pixel_blur(lens, x, PITCH, 15, model="gaussian")
     errs = []
     for g in (1, 3, 9):
@@ -385,7 +386,7 @@ def test_gradients_reach_the_lens_through_the_kernels():
     B = torch.tensor(-0.0397, dtype=torch.float64, requires_grad=True)
     lens = CAMERA.replace(B=B)
     field = PSFField(lens, (16, 16), PITCH, grid=2, kernel_size=7, dtype=torch.float64)
-    w = torch.rand(field.kernels.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    w = torch.rand(field.kernels.shape, dtype=torch.float64, generator=make_generator(1))
     (field.kernels * w).sum().backward()
     assert B.grad is not None and torch.isfinite(B.grad) and B.grad != 0
 
@@ -435,13 +436,14 @@ def test_apply_checks_the_image_size():
 # --------------------------------------------------------------------------- device
 @pytest.mark.gpu
 def test_field_on_device_matches_cpu(accelerator):
-    lens = aberrated(E=3.0)
+    lens = aberrated(E=3.0).to("cpu")  # the CPU reference, whatever the default device
     kw = dict(grid=(3, 4), kernel_size=9, dtype=torch.float64)
-    cpu = PSFField(lens, (24, 32), PITCH, **kw)
+    cpu = PSFField(lens, (24, 32), PITCH, device="cpu", **kw)
     dev = PSFField(lens, (24, 32), PITCH, device=accelerator, **kw)
     assert dev.kernels.device.type == accelerator.type
     assert torch.allclose(dev.kernels.cpu(), cpu.kernels, atol=1e-12)
-    x = torch.rand(2, 3, 24, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    x = torch.rand(2, 3, 24, 32, dtype=torch.float64, generator=torch.Generator(device="cpu").manual_seed(0),
+                   device="cpu")
     assert torch.allclose(dev.apply(x.to(accelerator)).cpu(), cpu.apply(x), atol=1e-10)
 
 

@@ -12,11 +12,13 @@ import pytest
 import torch
 
 import svblur
+from conftest import make_generator
 from svblur import presets, simulate
 from svblur.lenses import Prescription
 from svblur.simulate import LensSpecError, load_lens_spec, main, parse_lens_spec, rebuild_from_sidecar
 
 LENS_FILES = Path(svblur.__file__).parent / "lenses" / "files"
+_CLI = pytest.mark.cpu_only(reason="svblur-simulate lens files, image file IO and real-ray optics (CPU by design)")
 
 
 def _write(path: Path, arr: np.ndarray) -> None:
@@ -46,6 +48,7 @@ def _plano_convex_dict() -> dict:
 # ---------------------------------------------------------------------------------------------
 # issue 10: lens files accept a prescription
 # ---------------------------------------------------------------------------------------------
+@_CLI
 def test_prescription_table_renders_through_to_lens_and_rebuilds(one_image: Path, tmp_path: Path):
     lens_file = tmp_path / "lens.json"
     lens_file.write_text(json.dumps({"prescription": {**_plano_convex_dict(), "defocus": 0.2}}))
@@ -68,6 +71,7 @@ def test_prescription_table_renders_through_to_lens_and_rebuilds(one_image: Path
     assert not np.array_equal(blurred, _read(one_image / "a.png"))  # 0.2 mm behind focus at F/5 blurs
 
 
+@_CLI
 def test_zemax_file_relative_to_the_lens_file_and_directly(one_image: Path, tmp_path: Path, monkeypatch):
     lens_dir = tmp_path / "lenses"
     lens_dir.mkdir()
@@ -91,6 +95,7 @@ def test_zemax_file_relative_to_the_lens_file_and_directly(one_image: Path, tmp_
     assert Prescription.from_dict(side["prescription"]) == presets.plano_convex()
 
 
+@_CLI
 def test_config_hash_follows_the_prescription_not_the_file_name(tmp_path: Path):
     d = _plano_convex_dict()
     a = parse_lens_spec({"prescription": d})
@@ -103,6 +108,7 @@ def test_config_hash_follows_the_prescription_not_the_file_name(tmp_path: Path):
     assert c.config_hash("auto") == a.config_hash("auto")  # same lens, other file name: same outputs
 
 
+@_CLI
 def test_real_rays_render_model(one_image: Path, tmp_path: Path):
     lens_file = tmp_path / "lens.json"
     render = {"model": "real_rays", "grid": [2, 3], "kernel_size": 5, "boundary": "replicate"}
@@ -147,6 +153,7 @@ def test_real_rays_render_model(one_image: Path, tmp_path: Path):
         ({"prescription": _plano_convex_dict(), "render": {"model": "rayz"}}, "real_rays"),
     ],
 )
+@_CLI
 def test_bad_prescriptions_exit_2_naming_the_key_or_surface(tmp_path: Path, one_image: Path, capsys, data, message):
     lens_file = tmp_path / "bad.json"
     lens_file.write_text(json.dumps(data))
@@ -157,6 +164,7 @@ def test_bad_prescriptions_exit_2_naming_the_key_or_surface(tmp_path: Path, one_
     assert message in err and "Traceback" not in err
 
 
+@_CLI
 def test_bad_zemax_file_exits_2_naming_the_surface(tmp_path: Path, one_image: Path, capsys):
     text = (LENS_FILES / "plano_convex_LA1131.zmx").read_text(encoding="utf-8-sig")
     bad = tmp_path / "bad.zmx"
@@ -168,6 +176,7 @@ def test_bad_zemax_file_exits_2_naming_the_surface(tmp_path: Path, one_image: Pa
     assert "surface 2" in err.lower() and "bad.zmx" in err and "Traceback" not in err
 
 
+@_CLI
 def test_a_lens_that_to_lens_refuses_points_to_real_rays():
     d = _plano_convex_dict()
     d["surfaces"][-1]["material"] = 1.33  # image space in water: the paper's model assumes air
@@ -231,6 +240,7 @@ def test_psf_field_bounds_kernel_size_and_memory():
         svblur.PSFField(LENS, (32, 32), PITCH, grid=2, kernel_size=7, model="rays", n_angular=10**7)
 
 
+@_CLI
 def test_the_kernel_renderers_and_the_real_ray_field_are_bounded_too():
     from svblur.psf.gaussian import gaussian_kernel
     from svblur.psf.rays import rasterize_spots
@@ -316,7 +326,7 @@ def test_deconvolve_uses_A_and_A_adjoint_of_a_deepinv_physics():
 
     fld = svblur.PSFField(LENS, (24, 30), PITCH)
     op = fld.operator(boundary="reflect")
-    x = torch.rand(1, 1, 24, 30, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    x = torch.rand(1, 1, 24, 30, dtype=torch.float64, generator=make_generator(0))
     y = op(x)
     physics = _NoisyPhysics(op)
     got = svblur.deconvolve(y, physics, method="conjugate_gradient", n_iter=8, weight=1e-3)
@@ -330,6 +340,7 @@ def test_deconvolve_uses_A_and_A_adjoint_of_a_deepinv_physics():
     assert torch.equal(own.image, ref.image)
 
 
+@_CLI
 def test_explain_and_pixel_pitch_with_a_prescription(one_image: Path, tmp_path: Path, capsys):
     zmx = LENS_FILES / "plano_convex_LA1131.zmx"
     assert main([str(one_image), str(tmp_path / "o"), "--lens", str(zmx), "--explain"]) == 0

@@ -11,6 +11,8 @@ import torch
 from svblur.lenses import GlassRangeWarning, Prescription, Surface, find_glass, glass_names, refractive_index
 from svblur.lenses.glass import LINE_C, LINE_D, LINE_F
 
+pytestmark = pytest.mark.cpu_only(reason="the real-lens family (glass catalog) runs on the CPU in float64 by design")
+
 # SCHOTT N-BK7 data sheet: n_d 1.51680, n_F 1.52238, n_C 1.51432 (5 decimals -> tolerance 5e-6).
 SCHOTT_NBK7 = {LINE_D: 1.51680, LINE_F: 1.52238, LINE_C: 1.51432}
 

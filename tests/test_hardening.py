@@ -294,6 +294,7 @@ print(est, peak - before + x.numel() * 4)
 
 
 @pytest.mark.slow
+@pytest.mark.cpu_only(reason="measures the CPU peak memory of a subprocess")
 @pytest.mark.skipif(not __import__("os").path.exists("/proc/self/statm"), reason="needs Linux /proc")
 def test_plan_peak_bytes_is_in_bytes_and_close_to_the_measured_peak():
     import subprocess

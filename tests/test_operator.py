@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from conftest import make_generator
 from svblur.operator import (
     SpatiallyVaryingBlur,
     adjoint_test,
@@ -86,7 +87,7 @@ def scatter_reference(x: np.ndarray, k: np.ndarray, mode: str, weights=_hat_weig
 
 
 def _rand(shape, gen, dtype=torch.float64):
-    return torch.rand(shape, generator=gen, dtype=dtype)
+    return torch.rand(shape, generator=gen, dtype=dtype, device=gen.device)
 
 
 def _relerr(a: torch.Tensor, b: np.ndarray) -> float:
@@ -110,10 +111,10 @@ CASES = [
 @pytest.mark.parametrize("case", CASES)
 def test_matches_scatter_reference_float64(case, mode):
     hh, ww, gy, gx, ks = case
-    gen = torch.Generator().manual_seed(zlib.crc32(repr((case, mode)).encode()))  # fixed per case, every process
+    gen = make_generator(zlib.crc32(repr((case, mode)).encode()))  # fixed per case, every process
     x = torch.randn(hh, ww, generator=gen, dtype=torch.float64)
     k = _rand((gy, gx, ks, ks), gen)
-    ref = scatter_reference(x.numpy(), k.numpy(), mode)
+    ref = scatter_reference(x.cpu().numpy(), k.cpu().numpy(), mode)
     for method, tiling in itertools.product(("fft", "direct"), ("interval", "node")):
         y = spatially_varying_blur(x, k, mode, method=method, tiling=tiling)
         assert y.dtype == torch.float64 and y.shape == x.shape
@@ -122,10 +123,10 @@ def test_matches_scatter_reference_float64(case, mode):
 
 @pytest.mark.parametrize("mode", MODES)
 def test_matches_scatter_reference_float32(mode):
-    gen = torch.Generator().manual_seed(3)
+    gen = make_generator(3)
     x = torch.randn(11, 13, generator=gen, dtype=torch.float64)
     k = _rand((3, 4, 5, 5), gen)
-    ref = scatter_reference(x.numpy(), k.numpy(), mode)
+    ref = scatter_reference(x.cpu().numpy(), k.cpu().numpy(), mode)
     for method in ("fft", "direct"):
         y = spatially_varying_blur(x.float(), k.float(), mode, method=method)
         assert y.dtype == torch.float32
@@ -133,27 +134,27 @@ def test_matches_scatter_reference_float32(mode):
 
 
 def test_rectangular_kernel_and_grid_larger_than_image():
-    gen = torch.Generator().manual_seed(4)
+    gen = make_generator(4)
     x = torch.randn(5, 4, generator=gen, dtype=torch.float64)
     k = _rand((6, 3, 3, 5), gen)  # 6 node rows for 5 image rows; 3x5 kernels
     for mode in ("zero", "reflect"):
-        ref = scatter_reference(x.numpy(), k.numpy(), mode)
+        ref = scatter_reference(x.cpu().numpy(), k.cpu().numpy(), mode)
         for method in ("fft", "direct"):
             assert _relerr(spatially_varying_blur(x, k, mode, method=method), ref) <= 1e-12
 
 
 def test_window_none_is_nearest_node_tiles():
-    gen = torch.Generator().manual_seed(5)
+    gen = make_generator(5)
     x = torch.randn(10, 9, generator=gen, dtype=torch.float64)
     k = _rand((3, 2, 3, 3), gen)
-    ref = scatter_reference(x.numpy(), k.numpy(), "reflect", weights=_nearest_weights)
+    ref = scatter_reference(x.cpu().numpy(), k.cpu().numpy(), "reflect", weights=_nearest_weights)
     for method in ("fft", "direct"):
         y = spatially_varying_blur(x, k, "reflect", window="none", method=method)
         assert _relerr(y, ref) <= 1e-12
 
 
 def test_cosine_window_approximates_bilinear():
-    gen = torch.Generator().manual_seed(6)
+    gen = make_generator(6)
     x = torch.rand(32, 32, generator=gen, dtype=torch.float64)
     base = _rand((1, 1, 5, 5), gen)
     # a smoothly varying field: the cosine window interpolates it differently but closely
@@ -169,7 +170,7 @@ def test_cosine_window_approximates_bilinear():
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("window", ("bilinear", "cosine", "none"))
 def test_adjoint_identity(mode, window):
-    gen = torch.Generator().manual_seed(7)
+    gen = make_generator(7)
     for (hh, ww, gy, gx, ks), method, tiling in itertools.product(
         [(9, 11, 3, 2, 5), (6, 5, 2, 2, 8)], ("fft", "direct"), ("interval", "node")
     ):
@@ -179,7 +180,7 @@ def test_adjoint_identity(mode, window):
 
 
 def test_functional_adjoint_matches_module():
-    gen = torch.Generator().manual_seed(8)
+    gen = make_generator(8)
     k = _rand((3, 2, 3, 5, 5), gen)
     y = torch.randn(2, 3, 10, 12, generator=gen, dtype=torch.float64)
     op = SpatiallyVaryingBlur(k, "replicate")
@@ -188,7 +189,7 @@ def test_functional_adjoint_matches_module():
 
 def test_adjoint_is_transpose_of_explicit_matrix():
     # build the forward matrix column by column; the adjoint must be its transpose
-    gen = torch.Generator().manual_seed(9)
+    gen = make_generator(9)
     k = _rand((2, 2, 3, 3), gen)
     hh, ww = 5, 4
     eye = torch.eye(hh * ww, dtype=torch.float64).view(-1, 1, hh, ww)
@@ -201,7 +202,7 @@ def test_adjoint_is_transpose_of_explicit_matrix():
 # ----------------------------------------------------------------------------- autograd
 @pytest.mark.parametrize("method", ("fft", "direct"))
 def test_gradcheck_forward_and_adjoint(method):
-    gen = torch.Generator().manual_seed(10)
+    gen = make_generator(10)
     x = torch.randn(1, 1, 6, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     k = _rand((2, 2, 3, 3), gen).requires_grad_(True)
     for mode in ("zero", "reflect"):
@@ -213,7 +214,7 @@ def test_gradcheck_forward_and_adjoint(method):
 
 def test_kernel_gradient_through_fast_path_shapes():
     # kernels that happen to be constant / deltas still get the full gradient of the model
-    gen = torch.Generator().manual_seed(11)
+    gen = make_generator(11)
     x = torch.randn(1, 1, 6, 6, generator=gen, dtype=torch.float64, requires_grad=True)
     k = torch.zeros(2, 2, 3, 3, dtype=torch.float64)
     k[..., 1, 1] = 1.0
@@ -233,7 +234,7 @@ def _conv_reference(x: torch.Tensor, k: torch.Tensor, mode: str) -> torch.Tensor
 
 @pytest.mark.parametrize("mode", MODES)
 def test_constant_field_is_plain_convolution(mode):
-    gen = torch.Generator().manual_seed(12)
+    gen = make_generator(12)
     x = torch.randn(2, 1, 17, 14, generator=gen, dtype=torch.float64)
     k0 = _rand((7, 6), gen)
     field = k0.expand(3, 4, 7, 6).clone()
@@ -261,19 +262,19 @@ def test_delta_field_is_identity_and_offset_moves_right():
 
 
 def test_field_varying_along_one_axis_drops_the_other():
-    gen = torch.Generator().manual_seed(13)
+    gen = make_generator(13)
     row_kernels = _rand((1, 3, 5, 5), gen)
     k = row_kernels.expand(4, 3, 5, 5).clone()  # varies along columns only
     op = SpatiallyVaryingBlur(k, "reflect")
     plan = op.plan((1, 1, 12, 12))
     assert plan.path == "overlap-add" and plan.grid == (1, 3)
     x = torch.randn(1, 1, 12, 12, generator=gen, dtype=torch.float64)
-    ref = scatter_reference(x[0, 0].numpy(), k.numpy(), "reflect")
+    ref = scatter_reference(x[0, 0].cpu().numpy(), k.cpu().numpy(), "reflect")
     assert _relerr(op(x)[0, 0], ref) <= 1e-12
 
 
 def test_per_channel_and_per_sample_kernels_route():
-    gen = torch.Generator().manual_seed(14)
+    gen = make_generator(14)
     x = torch.randn(3, 2, 10, 9, generator=gen, dtype=torch.float64)
     kc = _rand((2, 2, 3, 5, 5), gen)  # per channel
     ks = _rand((3, 2, 2, 3, 5, 5), gen)  # per sample
@@ -321,7 +322,7 @@ def test_module_to_and_buffer():
 
 
 def test_non_contiguous_input():
-    gen = torch.Generator().manual_seed(15)
+    gen = make_generator(15)
     x = torch.randn(1, 1, 12, 10, generator=gen, dtype=torch.float64)
     k = _rand((2, 2, 3, 3), gen)
     xt = x.transpose(-1, -2).contiguous().transpose(-1, -2)[..., ::1, :]
@@ -332,8 +333,8 @@ def test_non_contiguous_input():
 
 @pytest.mark.gpu
 def test_device_matches_cpu(accelerator):
-    gen = torch.Generator().manual_seed(16)
-    x = torch.randn(2, 3, 40, 36, generator=gen)
+    gen = torch.Generator(device="cpu").manual_seed(16)  # the CPU reference
+    x = torch.randn(2, 3, 40, 36, generator=gen, device="cpu")
     k = _rand((2, 3, 4, 4, 7, 7), gen, torch.float32)
     op = SpatiallyVaryingBlur(k, "reflect")
     y = op(x)
@@ -343,7 +344,7 @@ def test_device_matches_cpu(accelerator):
 
 
 def test_adjoint_identity_on_device(device):
-    gen = torch.Generator().manual_seed(17)
+    gen = make_generator(17)
     k = _rand((3, 4, 9, 9), gen).to(device)
     for method in ("fft", "direct"):
         op = SpatiallyVaryingBlur(k, "reflect", method=method)
@@ -353,7 +354,7 @@ def test_adjoint_identity_on_device(device):
 
 # ----------------------------------------------------------------------------- fast-path choice
 def test_cost_model_choice_is_readable():
-    gen = torch.Generator().manual_seed(17)
+    gen = make_generator(17)
     small = SpatiallyVaryingBlur(_rand((4, 4, 3, 3), gen, torch.float32))
     large = SpatiallyVaryingBlur(_rand((4, 4, 63, 63), gen, torch.float32))
     shape = (1, 1, 256, 256)
@@ -375,11 +376,11 @@ def test_adjoint_test_detects_wrong_adjoint():
             return spatially_varying_blur(y, k, "reflect")  # forward, not transpose
 
     k = torch.rand(2, 2, 5, 5, dtype=torch.float64)
-    assert adjoint_test(Wrong(), (1, 1, 8, 8), generator=torch.Generator().manual_seed(0)) > 1e-3
+    assert adjoint_test(Wrong(), (1, 1, 8, 8), generator=make_generator(0)) > 1e-3
 
 
 def test_operator_norm_of_normalised_nonnegative_circular_blur_is_one():
-    gen = torch.Generator().manual_seed(18)
+    gen = make_generator(18)
     k = _rand((1, 1, 5, 5), gen)
     k = k / k.sum()
     op = SpatiallyVaryingBlur(k.expand(2, 2, 5, 5).clone(), "circular")
@@ -431,7 +432,7 @@ def test_chunked_evaluation_matches_one_shot(monkeypatch):
     # tiny chunk budget: samples one at a time and node rows in chunks (bounded memory)
     import svblur.operator.blur as svop
 
-    gen = torch.Generator().manual_seed(19)
+    gen = make_generator(19)
     x = torch.randn(3, 2, 23, 19, generator=gen, dtype=torch.float64)
     ks = _rand((3, 2, 5, 3, 7, 7), gen)
     kshared = _rand((5, 3, 7, 7), gen)
@@ -454,14 +455,14 @@ def test_chunked_evaluation_matches_one_shot(monkeypatch):
 def test_blur_satisfies_the_linear_operator_protocol():
     from svblur.operator import LinearOperator
 
-    op = SpatiallyVaryingBlur(_rand((2, 2, 3, 3), torch.Generator().manual_seed(3)))
+    op = SpatiallyVaryingBlur(_rand((2, 2, 3, 3), make_generator(3)))
     assert isinstance(op, LinearOperator)
     assert not isinstance(torch.nn.Identity(), LinearOperator)  # no adjoint
 
 
 def test_deepinv_names_are_deprecated_aliases():
-    op = SpatiallyVaryingBlur(_rand((2, 2, 3, 3), torch.Generator().manual_seed(4)))
-    x = torch.randn(1, 1, 10, 12, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    op = SpatiallyVaryingBlur(_rand((2, 2, 3, 3), make_generator(4)))
+    x = torch.randn(1, 1, 10, 12, dtype=torch.float64, generator=make_generator(5))
     with pytest.warns(DeprecationWarning, match="to_deepinv"):
         assert torch.equal(op.A(x), op(x))
     with pytest.warns(DeprecationWarning, match="to_deepinv"):
@@ -470,7 +471,7 @@ def test_deepinv_names_are_deprecated_aliases():
 
 def test_to_deepinv_gives_a_linear_physics():
     dinv = pytest.importorskip("deepinv")
-    gen = torch.Generator().manual_seed(6)
+    gen = make_generator(6)
     op = SpatiallyVaryingBlur(_rand((2, 2, 5, 5), gen), boundary="reflect")
     physics = op.to_deepinv()
     assert isinstance(physics, dinv.physics.LinearPhysics)

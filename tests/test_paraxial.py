@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 
 from svblur.lenses import Prescription, Surface
 
+pytestmark = pytest.mark.cpu_only(reason="the real-lens family (prescriptions) runs on the CPU in float64 by design")
+
 
 def thick_lens(r1, r2, t, n, **kw):
     return Prescription([Surface(r1, t, n, stop=True), Surface(r2, None)], entrance_pupil_diameter=2.0, **kw)

@@ -11,6 +11,8 @@ import torch
 from svblur import presets
 from svblur.lenses import Prescription, Surface
 
+pytestmark = pytest.mark.cpu_only(reason="the real-lens family (prescriptions) runs on the CPU in float64 by design")
+
 
 def singlet(**kw):
     return Prescription(

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.special import ndtr
 
-from conftest import lens_fields
+from conftest import lens_fields, make_generator
 from svblur import presets
 from svblur.optics import Lens, psf_moments
 from svblur.psf import (
@@ -117,7 +117,7 @@ def _sn_moments(xi, Omega, eta):
 
 
 def test_fit_round_trip_on_exact_skew_normal_moments():
-    g = torch.Generator().manual_seed(1)
+    g = make_generator(1)
     for _ in range(20):
         A = torch.randn(2, 2, generator=g, dtype=F64)
         Omega = A @ A.T + 0.3 * torch.eye(2, dtype=F64)
@@ -146,7 +146,7 @@ def test_direction_search_finds_the_cubic_root_maximum():
 
     from svblur.psf.skew_normal import _best_direction, _trilinear
 
-    g = torch.Generator().manual_seed(5)
+    g = make_generator(5)
     T = torch.randn(200, 4, generator=g, dtype=F64)
     T[:5, 1:3] = 0.0  # degenerate cases: no mixed terms
     T[5:10, 2] = 0.0  # leading coefficient 0: a root at τ = ∞
@@ -382,7 +382,7 @@ def test_property_kernels_finite_nonnegative_unit_sum(fields, u, v, model, dtype
 # --------------------------------------------------------------------------- rays / rasterize
 def test_rasterize_spots_conserves_mass_and_centroid():
     # Broad random spots (σ ≥ 0.7 px, smooth): the pixel-sum centroid equals the rays'.
-    g = torch.Generator().manual_seed(0)
+    g = make_generator(0)
     x = torch.randn(3, 20000, generator=g, dtype=F64) * 1.5
     y = torch.randn(3, 20000, generator=g, dtype=F64) * 0.7 + 0.3
     w = torch.rand(3, 20000, generator=g, dtype=F64)
@@ -439,7 +439,7 @@ def test_gradcheck_kernels_wrt_lens_coefficients(model):
 def test_device_matches_cpu(model, accelerator):
     x = torch.linspace(-0.3, 0.3, 7, dtype=F64)
     y = 0.5 * x
-    cpu = psf_kernel(CAM, x, y, PITCH, 21, model=model)
+    cpu = psf_kernel(CAM.to("cpu"), x.cpu(), y.cpu(), PITCH, 21, model=model)  # the CPU reference
     dev = psf_kernel(CAM.to(accelerator), x.to(accelerator), y.to(accelerator), PITCH, 21, model=model)
     assert dev.device.type == accelerator.type
     assert torch.allclose(dev.cpu(), cpu, atol=1e-10)

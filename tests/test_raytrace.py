@@ -19,6 +19,7 @@ from svblur.lenses.raytrace import (
     trace_rays,
 )
 
+pytestmark = pytest.mark.cpu_only(reason="the real-ray tracer runs on the CPU in float64 by design (docs/real_rays.md)")
 F64 = torch.float64
 
 

@@ -16,6 +16,8 @@ from svblur.psf.rays import rasterize_spots
 from svblur.psf.real_rays import correlation, kernel_noise, real_ray_kernel
 from svblur.psf.spectrum import cie1931_xyz, response_from_table, rgb_response
 
+pytestmark = pytest.mark.cpu_only(reason="real-ray optics run on the CPU in float64 by design (docs/real_rays.md)")
+
 F64 = torch.float64
 
 

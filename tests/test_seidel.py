@@ -13,6 +13,8 @@ from svblur import Lens, presets
 from svblur.lenses import Prescription, Surface
 from svblur.lenses.seidel import thick_lens_data
 
+pytestmark = pytest.mark.cpu_only(reason="the real-lens family (prescriptions) runs on the CPU in float64 by design")
+
 
 def thin_lens(X, n=1.5, f=100.0, y=10.0, field=5.0):
     K = 1 / f

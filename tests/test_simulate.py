@@ -22,6 +22,8 @@ from svblur.simulate import (
     shard,
 )
 
+pytestmark = pytest.mark.cpu_only(reason="svblur-simulate CLI: subprocess runs and image file IO")
+
 
 def _write(path: Path, arr: np.ndarray) -> None:
     import imageio.v3 as iio

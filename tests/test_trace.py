@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from _optics_cases import COEFS, FIELD_X, FIELD_Y, GEOM, relative_errors
+from conftest import make_generator
 from svblur.optics import Lens
 from svblur.optics.trace import RaySpots, pupil_quadrature, ray_map, spot_moments, trace_spots
 
@@ -38,7 +39,7 @@ def test_quadrature_moments_independent_of_resolution():
 
 
 def test_monte_carlo_agrees_within_its_standard_error():
-    g = torch.Generator().manual_seed(3)
+    g = make_generator(3)
     n = 200_000
     spots = trace_spots(LENS, FIELD_X[1:3], FIELD_Y[1:3], method="monte_carlo", n_rays=n, generator=g, relative=True)
     mc = spot_moments(spots)
@@ -52,9 +53,9 @@ def test_monte_carlo_agrees_within_its_standard_error():
 
 
 def test_monte_carlo_generator_reproducible():
-    a = trace_spots(LENS, 0.2, 0.1, method="monte_carlo", n_rays=1000, generator=torch.Generator().manual_seed(7))
-    b = trace_spots(LENS, 0.2, 0.1, method="monte_carlo", n_rays=1000, generator=torch.Generator().manual_seed(7))
-    c = trace_spots(LENS, 0.2, 0.1, method="monte_carlo", n_rays=1000, generator=torch.Generator().manual_seed(8))
+    a = trace_spots(LENS, 0.2, 0.1, method="monte_carlo", n_rays=1000, generator=make_generator(7))
+    b = trace_spots(LENS, 0.2, 0.1, method="monte_carlo", n_rays=1000, generator=make_generator(7))
+    c = trace_spots(LENS, 0.2, 0.1, method="monte_carlo", n_rays=1000, generator=make_generator(8))
     assert torch.equal(a.x, b.x) and not torch.equal(a.x, c.x)
     assert float(a.weight.sum()) == pytest.approx(1.0)
 

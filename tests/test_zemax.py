@@ -14,6 +14,8 @@ from svblur import presets
 from svblur.lenses import Prescription, Surface
 from svblur.lenses.zemax import decode_zemax, read_zemax_text, write_zemax, zemax_text
 
+pytestmark = pytest.mark.cpu_only(reason="lens file IO (.zmx); the real-lens family runs on the CPU by design")
+
 FILES = [
     "cooke_triplet.zmx",
     "double_gauss.zmx",

@@ -111,5 +111,8 @@ def add_sensor_noise(
     if bool((image < 0).any()):
         raise ValueError("image must be non-negative for shot noise")
     g = float(photons_per_unit)
-    shot = torch.poisson(image * g, generator=generator) / g
-    return shot + read_noise * torch.randn(image.shape, generator=generator, dtype=image.dtype)
+    # Draw on the generator's device (the image's without one), then move to the image's device.
+    draw_device = generator.device if generator is not None else image.device
+    shot = torch.poisson((image * g).to(draw_device), generator=generator).to(image.device) / g
+    read = torch.randn(image.shape, generator=generator, dtype=image.dtype, device=draw_device).to(image.device)
+    return shot + read_noise * read

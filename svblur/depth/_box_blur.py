@@ -11,8 +11,9 @@ and returned there only (zero elsewhere), as the compositor reads it only there.
 
 This is the field-varying counterpart of the crop an invariant layer blur runs on. It uses
 the operator's private engine (its plans, pair gathers and spectrum products) unchanged and
-applies to the zero boundary, bilinear windows and both methods (FFT, direct) with shared (not per-sample) kernels; for
-anything else :func:`box_apply` returns ``None`` and the caller uses the whole operator.
+applies to the zero boundary, bilinear windows and both methods (FFT, direct) with shared
+(not per-sample, not per-channel) kernels; for anything else :func:`box_apply` returns
+``None`` and the caller uses the whole operator.
 """
 from __future__ import annotations
 
@@ -172,7 +173,7 @@ def box_apply(op: SpatiallyVaryingBlur, v: Tensor, box: Box, adjoint: bool = Fal
     ``v``: BCHW in the compute dtype. Same results as ``op(v)`` / ``op.adjoint(v)`` (on the box)
     to rounding: the skipped pair patches are exactly zero.
     """
-    if op.boundary != "zero" or op.window != "bilinear" or not isinstance(op, SpatiallyVaryingBlur):
+    if not isinstance(op, SpatiallyVaryingBlur) or op.boundary != "zero" or op.window != "bilinear":
         return None
     k6 = op._k6()
     B, C, H, W = v.shape

@@ -63,6 +63,9 @@ class DepthBlurSampler:
         disparity. Default: each sample's own 2nd–98th disparity percentiles.
     aperture_scale : (low, high)
         Range of the entrance-pupil radius factor, drawn log-uniformly (default (0.5, 2)).
+    same_on_batch : bool
+        One draw for the whole batch (kornia's convention): the same decision, focus distance
+        (between the batch's pooled 2nd–98th disparity percentiles by default) and aperture.
 
     Raises
     ------
@@ -71,7 +74,10 @@ class DepthBlurSampler:
     """
 
     def __init__(self, p: float = 1.0, focus_range: tuple[float, float] | None = None,
-                 aperture_scale: tuple[float, float] = (0.5, 2.0)) -> None:
+                 aperture_scale: tuple[float, float] = (0.5, 2.0), same_on_batch: bool = False) -> None:
+        if not isinstance(same_on_batch, bool):
+            raise TypeError(f"same_on_batch must be a bool, got {type(same_on_batch).__name__}")
+        self.same_on_batch = same_on_batch
         self.p = require_finite_float("p", p)
         if not 0.0 <= self.p <= 1.0:
             raise ValueError(f"p must lie in [0, 1], got {p}")
@@ -84,20 +90,25 @@ class DepthBlurSampler:
     def sample(self, depth: Tensor, generator: torch.Generator | None = None) -> DepthBlurParams:
         """Draw for every sample of ``depth`` (B1HW, mm)."""
         B = depth.shape[0]
-        draws = torch.rand(B, 3, generator=generator, dtype=torch.float64)
+        n = 1 if self.same_on_batch else B
+        # draw where the generator lives (a CPU generator also under another default device)
+        dev = generator.device if generator is not None else torch.device("cpu")
+        draws = torch.rand(n, 3, generator=generator, dtype=torch.float64, device=dev)
         applied, focus, scale = [], [], []
         a0, a1 = math.log(self.aperture_scale[0]), math.log(self.aperture_scale[1])
-        for b in range(B):
+        for b in range(n):
             if self.focus_range is not None:
                 u_lo, u_hi = 1.0 / self.focus_range[1], 1.0 / self.focus_range[0]
             else:
-                u = (1.0 / depth[b].to(torch.float64)).reshape(-1)
+                u = (1.0 / (depth if self.same_on_batch else depth[b]).to(torch.float64)).reshape(-1)
                 q = torch.quantile(u, torch.tensor([0.02, 0.98], dtype=torch.float64))
                 u_lo, u_hi = float(q[0]), float(q[1])
             u_f = u_lo + float(draws[b, 1]) * (u_hi - u_lo)
             applied.append(bool(draws[b, 0] < self.p))
             focus.append(math.inf if u_f == 0 else 1.0 / u_f)
             scale.append(math.exp(a0 + float(draws[b, 2]) * (a1 - a0)))
+        if self.same_on_batch:
+            applied, focus, scale = applied * B, focus * B, scale * B
         return DepthBlurParams(tuple(applied), tuple(focus), tuple(scale))
 
 
@@ -110,8 +121,8 @@ class RandomDepthBlur(nn.Module):
         As for :class:`~svblur.depth.DepthBlur` (it must offer ``with_aperture``).
     pixel_pitch : float
         mm.
-    p, focus_range, aperture_scale
-        See :class:`DepthBlurSampler`.
+    p, focus_range, aperture_scale, same_on_batch
+        See :class:`DepthBlurSampler` (kornia's names and meanings).
     generator : torch.Generator, optional
         Source of every draw (default torch's global generator).
     **depth_blur_kwargs
@@ -127,13 +138,14 @@ class RandomDepthBlur(nn.Module):
 
     def __init__(self, optics: Any, pixel_pitch: float, *, p: float = 1.0,
                  focus_range: tuple[float, float] | None = None, aperture_scale: tuple[float, float] = (0.5, 2.0),
-                 generator: torch.Generator | None = None, **depth_blur_kwargs: Any) -> None:
+                 same_on_batch: bool = False, generator: torch.Generator | None = None,
+                 **depth_blur_kwargs: Any) -> None:
         super().__init__()
         self.optics = as_focusable(optics)
         if not hasattr(self.optics, "with_aperture"):
             raise TypeError(f"optics {type(self.optics).__name__} cannot scale its aperture (no with_aperture)")
         self.pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
-        self.sampler = DepthBlurSampler(p, focus_range, aperture_scale)
+        self.sampler = DepthBlurSampler(p, focus_range, aperture_scale, same_on_batch)
         self.generator = generator
         self.depth_blur_kwargs = dict(depth_blur_kwargs)
         self.last_params: DepthBlurParams | None = None
@@ -148,13 +160,21 @@ class RandomDepthBlur(nn.Module):
         if len(params.applied) != B:
             raise ValueError(f"params hold {len(params.applied)} samples, the batch has {B}")
         self.last_params = params
+        if B > 1 and len(set(params.to_dict()["applied"])) == 1 and len(set(params.focus_distance)) == 1 and len(
+                set(params.aperture_scale)) == 1:  # one draw for all (same_on_batch): one blur for the batch
+            if not params.applied[0]:
+                return restore(xb.clone())
+            return restore(self._blur(params, 0, H, W, xb)(xb, d))
         outs = []
         for b in range(B):
             if not params.applied[b]:
                 outs.append(xb[b : b + 1])
                 continue
-            optics_b = cast(Any, self.optics).with_aperture(params.aperture_scale[b])
-            blur = DepthBlur(optics_b, (H, W), self.pixel_pitch, params.focus_distance[b], dtype=xb.dtype,
-                             device=xb.device, **self.depth_blur_kwargs)
-            outs.append(blur(xb[b : b + 1], d[b : b + 1]))
+            outs.append(self._blur(params, b, H, W, xb)(xb[b : b + 1], d[b : b + 1]))
         return restore(torch.cat(outs))
+
+    def _blur(self, params: DepthBlurParams, b: int, H: int, W: int, xb: Tensor) -> DepthBlur:
+        """The depth blur of sample ``b``'s draws."""
+        optics_b = cast(Any, self.optics).with_aperture(params.aperture_scale[b])
+        return DepthBlur(optics_b, (H, W), self.pixel_pitch, params.focus_distance[b], dtype=xb.dtype,
+                         device=xb.device, **self.depth_blur_kwargs)

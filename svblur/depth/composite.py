@@ -4,41 +4,47 @@ For layers l ordered far to near, each with a spatially varying blur A_l and a c
 (opacity) map α_l, the image of the scene x is (the "over" operator of Porter & Duff applied
 to blurred layers, as in layered depth-of-field rendering)::
 
-    y = Σ_l A_l(c_l) · Π_{l' nearer than l} (1 − A_l'(α_l')),        c_l = α_l ⊙ x + e_l ⊙ F_l(x)
+    y = Σ_l A_l(c_l) · Π_{l' nearer than l} (1 − A_l'(ᾱ_l')),
+    c_l = α_l ⊙ x + e_l ⊙ P_l(α_l ⊙ x),        ᾱ_l = α_l + e_l ⊙ P_l(α_l)
 
 * ``A_l(c_l)``: the layer's light, blurred with the layer's own PSF field;
-* ``1 − A_l'(α_l')``: how much of what lies behind a nearer layer gets past its *blurred*
+* ``1 − A_l'(ᾱ_l')``: how much of what lies behind a nearer layer gets past its *blurred*
   coverage, so a defocused foreground spreads over the background at its edge and nothing
   leaks through an opaque foreground's interior;
-* ``e_l ⊙ F_l(x)``: hidden content. A layer's scene behind nearer layers is unknown; without
+* ``e_l ⊙ P_l(·)``: hidden content. A layer's scene behind nearer layers is unknown; without
   it, a blurred foreground edge would reveal black (a dark halo). The standard remedy, used
-  here, is to inpaint the hidden part of each layer from its visible neighbourhood:
-  ``F_l(x) = G_σ(β_l ⊙ x) / G_σ(β_l)`` (normalised convolution of the layer's visible share
-  β_l with a Gaussian G_σ), over the hidden pixels near the layer's support with the weight
-  ``e_l = hidden_l ⊙ min(1, G_σ(β_l)/0.02)``. Hidden content shows in two ways: through a
-  nearer layer's blurred edge (up to that layer's kernel radius inside the occluder), and
-  through the layer's own blur (a pixel just outside a *sharp* occluder sees, across the
-  aperture, scene points that lie behind it, up to the layer's own kernel radius away). So
-  σ = r/2 with r the largest kernel radius of the layer itself and of the nearer layers; a
-  straight edge's G_σ(β) falls to 0.02 at 2σ = r inside the occluder, so the extension is
-  complete wherever hidden content can show, and fades beyond. ``hidden="none"`` drops the
-  term (e_l = 0): then a blurred layer darkens next to a sharp occluder and a blurred
-  occluder's edge darkens over a sharp background.
+  here, is to inpaint the hidden part of each layer from its visible neighbourhood, by the
+  pull-push fill of layered and point-based rendering (:class:`PushPull`; Gortler et al. 1996,
+  Grossman & Dally 1998), *premultiplied*: the layer's light α_l ⊙ x and its opacity α_l are
+  extended together, with the pixels not hidden from layer l (``known = 1 − hidden_l``) as
+  the data weights. So a plane split between two layers by soft coverage is extended as a
+  whole (its two layers' extended opacities compose to the plane's again: no double counting,
+  no glow), and a layer's extension fades where the visible neighbourhood belongs to other
+  layers. e_l = hidden_l ⊙ near_l, near_l the pixels within r (Chebyshev distance) of the
+  layer's support, r the largest kernel radius of the layer itself and of the nearer layers:
+  hidden content shows through a nearer layer's blurred edge (up to that layer's kernel
+  radius inside the occluder) and through the layer's own blur (a pixel just outside a
+  *sharp* occluder sees, across the aperture, scene points up to the layer's own kernel
+  radius behind it). ``hidden="none"`` drops the term (e_l = 0): then a blurred layer darkens
+  next to a sharp occluder and a blurred occluder's edge darkens over a sharp background.
 
-For a fixed depth map every α_l, β_l, e_l and the products Π(1 − A(α)) are independent of x,
-so the model is **linear in x**, and its transpose is
+For a fixed depth map every α_l, e_l, P_l (its weights depend on the depth map only) and the
+products Π(1 − A(ᾱ)) are independent of x, so the model is **linear in x**, and its transpose is
 
-    x̂ = Σ_l c_lᵀ( A_lᵀ( T_l ⊙ y ) ),    T_l = Π_{l' nearer} (1 − A_l'(α_l')),
-    c_lᵀ(v) = α_l ⊙ v + β_l ⊙ G_σᵀ(e_l ⊙ v / G_σ(β_l)),
+    x̂ = Σ_l c_lᵀ( A_lᵀ( T_l ⊙ y ) ),    T_l = Π_{l' nearer} (1 − A_l'(ᾱ_l')),
+    c_lᵀ(v) = α_l ⊙ v + α_l ⊙ P_lᵀ(e_l ⊙ v),
 
-exact to rounding (G_σᵀ by reverse-mode differentiation of the linear map G_σ). The fill is
-computed only on the window where e_l can be non-zero (near the layer's occlusion edges),
-with the same values as over the whole image (:class:`_Fill`).
+exact to rounding (P_lᵀ by reverse-mode differentiation of the linear map P_l). The fill is
+computed only on the window where e_l is non-zero (near the layer's occlusion edges), with
+the same values as over the whole image (:class:`_Fill`).
 
-Streaming: the forward keeps one accumulator and processes one layer at a time (its content
-blurred with the image's C channels, its coverage in a 1-channel call); the farthest layer's
-coverage is never blurred (nothing lies behind it). The adjoint runs near to far, carrying
-T_l. Memory is the image, the accumulator and one layer's few buffers, whatever the number of
+Streaming: the forward keeps one accumulator and processes one layer at a time: its light
+and its coverage go through its blur in one call, as C + 1 stacked channels (the content of
+[x, 1] is [c_l, ᾱ_l]); the farthest layer's coverage is never blurred (nothing lies behind
+it). A layer blur works on the layer's box only: an invariant kernel on the box grown by its
+radius (:func:`_blur`), a field-varying one over the field nodes whose windows reach the box
+(:mod:`svblur.depth._box_blur`), both exactly. The adjoint runs near to far, carrying T_l.
+Memory is the image, the accumulator and one layer's few buffers, whatever the number of
 layers.
 
 With all A_l the identity and hidden="none" the model returns x exactly: at a pixel split
@@ -241,10 +247,9 @@ def fill_radius(radii: Sequence[int], i: int) -> int:
 
 
 def fill_levels(radius: int) -> int:
-    """Pyramid levels of the fill: 2^(L+1) ≥ radius. The pull reads coarse values up to 2^(j+1) px
-    away at level j, so a hidden pixel ``radius`` deep behind an edge still meets data at the
-    coarsest level (and the window the fill is computed on stays about 5·radius/2 wide)."""
-    return max(1, math.ceil(math.log2(radius)) - 1) if radius > 2 else 1
+    """Pyramid levels of the fill: 2^L ≥ radius (the coarsest block spans the depth hidden content
+    shows at: with one level fewer, pixels ``radius`` deep meet no data and the fill fades)."""
+    return max(1, math.ceil(math.log2(radius))) if radius > 1 else 1
 
 
 def _dilate(mask: Tensor, radius: int) -> Tensor:
@@ -310,7 +315,8 @@ class _Fill:
         r0, r1, c0, c1 = r0 + e0, r0 + e1, c0 + f0, c0 + f1
         # P on `outer`: inner grown by P's reach, its start aligned to the pyramid blocks
         R0, C0 = max(0, (r0 - reach) // f * f), max(0, (c0 - reach) // f * f)
-        R1, C1 = min(H, r1 + reach), min(W, c1 + reach)
+        # whole pyramid blocks where the image allows (no padding of the data then)
+        R1, C1 = min(H, R0 - (R0 - r1 - reach) // f * f), min(W, C0 - (C0 - c1 - reach) // f * f)
         rows, cols = slice(R0, R1), slice(C0, C1)
         self.empty = False
         self.alpha_outer = layer.alpha[..., rows, cols]
@@ -356,7 +362,7 @@ def _support(layer: CompositeLayer, fill: _Fill | None) -> Box | None:
 
 
 def _content(x: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Tensor:
-    """c_l = α_l ⊙ x + h_l ⊙ P_l(α_l ⊙ x)."""
+    """c_l = α_l ⊙ x + e_l ⊙ P_l(α_l ⊙ x) (whole image; the forward builds it on the box)."""
     c = layer.alpha * x
     if fill is None:
         return c
@@ -365,7 +371,7 @@ def _content(x: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Tensor:
 
 
 def _content_adjoint(v: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Tensor:
-    """c_lᵀ(v) = α_l ⊙ v + α_l ⊙ P_lᵀ(h_l ⊙ v)."""
+    """c_lᵀ(v) = α_l ⊙ v + α_l ⊙ P_lᵀ(e_l ⊙ v)."""
     out = layer.alpha * v
     if fill is None:
         return out
@@ -374,7 +380,7 @@ def _content_adjoint(v: Tensor, layer: CompositeLayer, fill: _Fill | None) -> Te
 
 
 def _coverage(layer: CompositeLayer, fill: _Fill | None) -> Tensor:
-    """ᾱ_l = α_l + h_l ⊙ P_l(α_l): the opacity, extended with the layer's hidden content."""
+    """ᾱ_l = α_l + e_l ⊙ P_l(α_l): the opacity, extended with the layer's hidden content."""
     return layer.alpha if fill is None else fill.coverage(layer.alpha)
 
 
@@ -413,34 +419,122 @@ def _blur(op: LayerBlur | None, v: Tensor, box: Box | None, adjoint: bool = Fals
     return out
 
 
+def _region(op: LayerBlur | None, box: Box, size: tuple[int, int]) -> Box:
+    """Where A_l of content on ``box`` can be non-zero: the box itself (identity), the box grown
+    by an invariant kernel's radius (``local``), else the whole image."""
+    H, W = size
+    r0, r1, c0, c1 = box
+    if op is None:
+        return box
+    local = getattr(op, "local", None)
+    if local is None:
+        return 0, H, 0, W
+    r = local[0]
+    return max(0, r0 - r), min(H, r1 + r), max(0, c0 - r), min(W, c1 + r)
+
+
+def _content_on_region(x: Tensor, layer: CompositeLayer, fill: _Fill | None, box: Box, region: Box,
+                       coverage: bool) -> Tensor:
+    """c_l on ``region`` (zero outside ``box``, which holds its support), with ᾱ_l appended as
+    channel C when ``coverage``: the content of [x, 1] is [c_l, ᾱ_l] (the fill is linear channel
+    by channel)."""
+    r0, r1, c0, c1 = box
+    R0, R1, C0, C1 = region
+    B, C = x.shape[:2]
+    alpha = layer.alpha[..., r0:r1, c0:c1]
+    c = x.new_zeros(B, C + int(coverage), R1 - R0, C1 - C0)
+    inside = c[..., r0 - R0 : r1 - R0, c0 - C0 : c1 - C0]
+    inside[:, :C] = alpha * x[..., r0:r1, c0:c1]
+    if coverage:
+        inside[:, C:] = alpha
+    if fill is not None:
+        R, Cc = fill.outer
+        xo = x[..., R, Cc]
+        if coverage:
+            xo = torch.cat([xo, xo.new_ones(B, 1, *xo.shape[-2:])], 1)
+        (ri, ci) = fill.inner
+        c[..., ri.start - R0 : ri.stop - R0, ci.start - C0 : ci.stop - C0] += fill.ext_mask * fill.pull(
+            fill.alpha_outer * xo)
+    return c
+
+
+def _blur_on_region(op: LayerBlur | None, c: Tensor, box: Box) -> Tensor:
+    """A_l of the content ``c`` given on its :func:`_region` (zero outside ``box``), on that region:
+    an invariant kernel by the region's zero-boundary convolution (exact: A_l(c) vanishes
+    beyond it), any other blur over the whole image (over the field nodes that reach the box
+    when it can)."""
+    if op is None:
+        return c
+    local = getattr(op, "local", None)
+    if local is not None:
+        return local[1](c)
+    return _blur(op, c, box)
+
+
 def composite_forward(
     x: Tensor, n_layers: int, layer_at: LayerSource, radii: Sequence[int], hidden_mode: str = "inpaint"
 ) -> Tensor:
-    """y = Σ_l A_l(c_l) Π_{nearer}(1 − A_l'(α_l')), layers streamed far (0) to near.
+    """y = Σ_l A_l(c_l) Π_{nearer}(1 − A_l'(ᾱ_l')), layers streamed far (0) to near.
 
     ``x`` is BCHW in the compute dtype; ``layer_at(i)`` builds layer ``i`` on demand (so only
     one layer's maps exist at a time); ``radii[i]`` is its kernel radius (0 for the identity).
-    Each layer's light goes through its operator with the image's C channels and, for all but
-    the farthest layer, its coverage in a second, 1-channel call; operators that allow it
-    (``local``) work on the layer's box only.
+    Each layer's content is built on its box only, its light and (for all but the farthest
+    layer) its coverage go through its blur in one call as C + 1 channels, and the accumulator
+    is updated in place on the region the blurred content reaches (elsewhere A(c) = A(ᾱ) = 0,
+    and y (1 − 0) + 0 = y).
     """
+    B, C, H, W = x.shape
     y: Tensor | None = None
-    C = x.shape[1]
-    # [x, 1]: the content of [x, 1] is [c_l, ᾱ_l] (the fill is linear channel by channel), so a
-    # layer's light (C channels) and its coverage (1 channel) go through its blur in one call
-    x1 = torch.cat([x, x.new_ones(x.shape[0], 1, *x.shape[-2:])], 1) if n_layers > 1 else x
     for i in range(n_layers):
         layer = layer_at(i)
         fill = _layer_fill(layer, fill_radius(radii, i), hidden_mode)
         box = _support(layer, fill)
-        if y is None:  # the farthest layer: nothing lies behind it, its coverage is not needed
-            y = _blur(layer.blur, _content(x, layer, fill), box)
+        if box is None:  # no content at all: nothing to add, nothing covered
             continue
-        both = _blur(layer.blur, _content(x1, layer, fill), box)
-        y = torch.addcmul(both[:, :C], y, 1.0 - both[:, C:])  # y (1 − A(ᾱ)) + A(c)
+        first = y is None
+        R0, R1, C0, C1 = region = _region(layer.blur, box, (H, W))
+        blurred = _blur_on_region(layer.blur, _content_on_region(x, layer, fill, box, region, not first), box)
+        if y is None:  # the farthest layer: nothing lies behind it, its coverage is not needed
+            y = x.new_zeros(B, C, H, W)
+            y[..., R0:R1, C0:C1] = blurred
+            continue
+        behind = y[..., R0:R1, C0:C1]
+        if behind.requires_grad:  # autograd needs the old values after y is overwritten in place
+            behind = behind.clone()
+        y[..., R0:R1, C0:C1] = torch.addcmul(blurred[:, :C], behind, 1.0 - blurred[:, C:])  # y (1 − A(ᾱ)) + A(c)
     if y is None:
-        raise ValueError("composite_forward needs at least one layer")
+        raise ValueError("composite_forward needs at least one layer with content")
     return y
+
+
+def _coverage_on_region(layer: CompositeLayer, fill: _Fill | None, box: Box, region: Box) -> Tensor:
+    """ᾱ_l on ``region`` (zero outside ``box``, which holds its support)."""
+    r0, r1, c0, c1 = box
+    R0, R1, C0, C1 = region
+    alpha = layer.alpha
+    cov = alpha.new_zeros(alpha.shape[0], 1, R1 - R0, C1 - C0)
+    cov[..., r0 - R0 : r1 - R0, c0 - C0 : c1 - C0] = alpha[..., r0:r1, c0:c1]
+    if fill is not None:
+        (ri, ci) = fill.inner
+        cov[..., ri.start - R0 : ri.stop - R0, ci.start - C0 : ci.stop - C0] += fill.ext_mask * fill.pull(
+            fill.alpha_outer)
+    return cov
+
+
+def _transposed_light_on_box(op: LayerBlur | None, y: Tensor, trans: Tensor | None, box: Box) -> Tensor:
+    """A_lᵀ(T_l ⊙ y) on ``box`` (the only pixels c_lᵀ reads): T_l ⊙ y is formed on the box grown by
+    an invariant kernel's radius only, else over the image."""
+    H, W = y.shape[-2:]
+    r0, r1, c0, c1 = box
+    local = getattr(op, "local", None) if op is not None else None
+    if op is None or local is not None:
+        r = 0 if local is None else local[0]
+        R0, R1, C0, C1 = max(0, r0 - r), min(H, r1 + r), max(0, c0 - r), min(W, c1 + r)
+        ty = y[..., R0:R1, C0:C1] if trans is None else trans[..., R0:R1, C0:C1] * y[..., R0:R1, C0:C1]
+        out = ty if local is None else local[1].adjoint(ty)
+        return out[..., r0 - R0 : r1 - R0, c0 - C0 : c1 - C0]
+    ty = y if trans is None else trans * y
+    return _blur(op, ty, box, adjoint=True)[..., r0:r1, c0:c1]
 
 
 def composite_adjoint(
@@ -448,21 +542,37 @@ def composite_adjoint(
 ) -> Tensor:
     """The exact transpose of :func:`composite_forward` for the same layers (streamed near to far).
 
-    ``x̂ = Σ_l c_lᵀ(A_lᵀ(T_l ⊙ y))`` with ``T_l = Π_{nearer}(1 − A_l'(α_l'))`` accumulated as
-    the loop moves away from the camera.
+    ``x̂ = Σ_l c_lᵀ(A_lᵀ(T_l ⊙ y))`` with ``T_l = Π_{nearer}(1 − A_l'(ᾱ_l'))`` accumulated as
+    the loop moves away from the camera. c_lᵀ(v) lives on the layer's box (α_l vanishes outside
+    its share's support, and the fill reads v on its window inside the box), so each term is
+    computed and added there; T_l is updated in place on the region each coverage blur reaches.
     """
-    xh: Tensor | None = None
+    B, C, H, W = y.shape
+    xh = y.new_zeros(B, C, H, W)
     trans: Tensor | None = None
     for i in reversed(range(n_layers)):
         layer = layer_at(i)
         fill = _layer_fill(layer, fill_radius(radii, i), hidden_mode)
         box = _support(layer, fill)
-        ty = y if trans is None else trans * y
-        term = _content_adjoint(_blur(layer.blur, ty, box, adjoint=True), layer, fill)
-        xh = term if xh is None else xh + term
+        if box is None:  # no content (c_l = 0) and no coverage (T unchanged)
+            continue
+        r0, r1, c0, c1 = box
+        v = _transposed_light_on_box(layer.blur, y, trans, box)
+        term = layer.alpha[..., r0:r1, c0:c1] * v
+        if fill is not None:  # α ⊙ Pᵀ(e ⊙ v): non-zero only where α is, inside the box
+            (R, Cc), (ri, ci) = fill.outer, fill.inner
+            back = fill.alpha_outer * fill.pull.adjoint(
+                fill.ext_mask * v[..., ri.start - r0 : ri.stop - r0, ci.start - c0 : ci.stop - c0])
+            q0, q1 = max(R.start, r0), min(R.stop, r1)
+            p0, p1 = max(Cc.start, c0), min(Cc.stop, c1)
+            term = term.expand(B, C, *term.shape[-2:]).clone() if term.shape[0] != B else term
+            term[..., q0 - r0 : q1 - r0, p0 - c0 : p1 - c0] += back[..., q0 - R.start : q1 - R.start,
+                                                                   p0 - Cc.start : p1 - Cc.start]
+        xh[..., r0:r1, c0:c1] += term
         if i > 0:
-            t_l = 1.0 - _blur(layer.blur, _coverage(layer, fill), box)
-            trans = t_l if trans is None else trans * t_l
-    if xh is None:
-        raise ValueError("composite_adjoint needs at least one layer")
+            R0, R1, C0, C1 = region = _region(layer.blur, box, (H, W))
+            blurred = _blur_on_region(layer.blur, _coverage_on_region(layer, fill, box, region), box)
+            if trans is None:
+                trans = y.new_ones(blurred.shape[0], 1, H, W)
+            trans[..., R0:R1, C0:C1] *= 1.0 - blurred
     return xh

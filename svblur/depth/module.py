@@ -197,8 +197,13 @@ class _Scene:
         if tau is None:  # layer positions in the compute dtype, once per scene and dtype
             tau = self._tau_in[dtype] = self.tau.to(dtype)
         k = self.plan.indices[i]
+        share_box = self._boxes(k)[1]
+        alpha = torch.zeros_like(tau)
+        if share_box is not None:  # α vanishes outside the share's support (k − 1 < τ < k + 1)
+            r0, r1, c0, c1 = share_box
+            alpha[..., r0:r1, c0:c1] = layer_opacity(tau[..., r0:r1, c0:c1], k)
         return CompositeLayer(
-            self.blurs[i], layer_opacity(tau, k),
+            self.blurs[i], alpha,
             lambda r, c: layer_share(tau[..., r, c], k), lambda r, c: layer_hidden(tau[..., r, c], k),
             boxes=lambda: self._boxes(k),
         )
@@ -244,7 +249,11 @@ class _Scene:
                 cost = f"identity (PSF RMS radius < {self.owner.negligible_px:g} px: no work)"
             else:
                 plan = blur.op.plan((1, 1, *self.owner.image_size))
-                what = "its light" if i == 0 else "its light (C channels) and its coverage (1 channel)"
+                what = "its light" if i == 0 else "its light and its coverage (C + 1 channels, one call)"
+                if blur.local is not None:
+                    what += ", on its box grown by K/2"
+                elif blur.boxed:
+                    what += ", over the field nodes that reach its box"
                 cost = (f"{field.grid[0]}x{field.grid[1]} grid, K={field.kernel_size}, {plan.path}-{plan.method}, "
                         f"est. {plan.est_seconds * 1e3:.3g} ms per channel; blurs {what}")
             rho = p.rms_px[i] if i < len(p.rms_px) else float("nan")

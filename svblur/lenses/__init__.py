@@ -5,12 +5,22 @@ See ``docs/lenses.md``. Conventions are stated at the top of :mod:`svblur.lenses
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
 from .glass import GlassRangeWarning, find_glass, glass_names, model_glass_index, refractive_index
 from .paraxial import Paraxial, ParaxialRay, Pupil
 from .prescription import MaterialStack, Prescription, Surface, SurfaceTensors
+from .raytrace import (
+    RayFan,
+    RaySystem,
+    RayTrace,
+    SpotDiagram,
+    chief_ray,
+    field_from_angle,
+    field_from_object_height,
+    ray_fan,
+    real_distortion,
+    spot_diagram,
+    trace_rays,
+)
 from .seidel import SEIDEL_NAMES, Seidel, seidel, thick_lens_data, to_lens
 from .zemax import read_zemax, write_zemax
 
@@ -46,19 +56,3 @@ __all__ = [
     "spot_diagram",
     "SpotDiagram",
 ]
-
-# Names of modules written later in the tree (the real-ray tracer), loaded on first use.
-_LAZY: dict[str, str] = {
-    n: "raytrace" for n in ("trace_rays", "RayTrace", "RaySystem", "RayFan", "ray_fan", "chief_ray",
-                            "real_distortion", "field_from_angle", "field_from_object_height", "spot_diagram",
-                            "SpotDiagram")
-}
-
-
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'svblur.lenses' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value

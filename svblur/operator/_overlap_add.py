@@ -161,7 +161,18 @@ class AxisPlan:
 def axis_plan(
     n_image: int, n_nodes: int, ksize: int, boundary: str, window: str, overlap: float, tiling: str, use_fft: bool
 ) -> AxisPlan:
-    """Build the 1-D plan (see module docstring). Cached: it depends only on sizes."""
+    """Build the 1-D plan (see module docstring). Cached: it depends only on sizes.
+
+    Built on the CPU whatever torch's default device (``torch.set_default_device``), as the
+    cache key holds no device; :func:`device_plan` moves it.
+    """
+    with torch.device("cpu"):
+        return _build_axis_plan(n_image, n_nodes, ksize, boundary, window, overlap, tiling, use_fft)
+
+
+def _build_axis_plan(
+    n_image: int, n_nodes: int, ksize: int, boundary: str, window: str, overlap: float, tiling: str, use_fft: bool
+) -> AxisPlan:
     if boundary == "zero":
         before = after = 0
     else:

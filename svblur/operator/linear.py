@@ -34,6 +34,12 @@ def operator_device(op: object) -> torch.device:
     return k.device if isinstance(k, Tensor) else torch.device("cpu")
 
 
+def _standard_normal(shape: tuple[int, ...], generator: torch.Generator | None, dtype: torch.dtype) -> Tensor:
+    """A standard normal draw on the generator's device (the CPU without one), whatever torch's default device."""
+    device = generator.device if generator is not None else torch.device("cpu")
+    return torch.randn(shape, generator=generator, dtype=dtype, device=device)
+
+
 def adjoint_test(
     op: LinearOperator,
     shape: tuple[int, ...] | torch.Size,
@@ -44,8 +50,8 @@ def adjoint_test(
     """Relative mismatch of the adjoint identity ``<A x, y> = <x, Aᵀ y>``.
 
     ``op`` is any object with ``op(x)`` and ``op.adjoint(y)`` whose input and output have
-    ``shape``. Draws standard normal ``x`` and ``y`` (from ``generator``, on CPU, then moved to
-    the operator's device) and returns ``|<Ax, y> − <x, Aᵀy>| / (‖Ax‖·‖y‖)``, which is ~1e-16
+    ``shape``. Draws standard normal ``x`` and ``y`` (from ``generator``, on its device, the CPU
+    without one, then moved to the operator's device) and returns ``|<Ax, y> − <x, Aᵀy>| / (‖Ax‖·‖y‖)``, which is ~1e-16
     in float64 for an exact adjoint (pylops' ``dottest``, deepinv's ``adjointness_test``).
 
     Examples
@@ -58,8 +64,8 @@ def adjoint_test(
     """
     shape = tuple(int(s) for s in shape)
     device = operator_device(op)
-    x = torch.randn(shape, generator=generator, dtype=dtype).to(device)
-    y = torch.randn(shape, generator=generator, dtype=dtype).to(device)
+    x = _standard_normal(shape, generator, dtype).to(device)
+    y = _standard_normal(shape, generator, dtype).to(device)
     with torch.no_grad():
         ax = op(x)
         aty = op.adjoint(y)
@@ -84,8 +90,8 @@ def operator_norm(
 ) -> float:
     """Spectral norm ``‖A‖₂`` by power iteration on ``AᵀA`` (deepinv's ``compute_norm``).
 
-    ``v ← AᵀA v / ‖AᵀA v‖`` from a standard normal start (drawn from ``generator`` on CPU, then
-    moved to ``device``, default the operator's); the estimate ``√‖AᵀA v‖`` converges to ‖A‖₂
+    ``v ← AᵀA v / ‖AᵀA v‖`` from a standard normal start (drawn from ``generator`` on its device, the
+    CPU without one, then moved to ``device``, default the operator's); the estimate ``√‖AᵀA v‖`` converges to ‖A‖₂
     from below. Stops after ``n_iter`` iterations or when the estimate changes by less than
     ``tol`` (relative). Returns 0 for the zero operator, and the last finite estimate if the
     operator returns non-finite values.
@@ -99,7 +105,7 @@ def operator_norm(
     tol = require_finite_float("tol", tol, positive=True)
     shape = tuple(int(s) for s in shape)
     dev = operator_device(op) if device is None else torch.device(device)
-    v = torch.randn(shape, generator=generator, dtype=dtype).to(dev)
+    v = _standard_normal(shape, generator, dtype).to(dev)
     v = v / torch.linalg.vector_norm(v)
     est = 0.0
     with torch.no_grad():
