@@ -48,6 +48,7 @@ error without removing work; it is therefore not offered.
 """
 from __future__ import annotations
 
+import inspect
 import math
 import time
 import warnings
@@ -501,3 +502,10 @@ class PSFField:
             f"PSFField(model={self.model!r}, image_size={self.image_size}, grid={self.grid}, "
             f"kernel_size={self.kernel_size}, kernels={tuple(self.kernels.shape)})"
         )
+
+
+# ``__new__`` (the Prescription dispatch) takes *args: show the real signature to help() and IDEs.
+_init_signature = inspect.signature(PSFField.__init__)
+PSFField.__signature__ = _init_signature.replace(  # type: ignore[attr-defined]
+    parameters=list(_init_signature.parameters.values())[1:]
+)
