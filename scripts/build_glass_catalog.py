@@ -106,6 +106,12 @@ def laurent(powers: list[float], coefs: list[float]) -> tuple[str, list[float]]:
 
 
 def evaluate(formula: str, c: list[float], lam_um: np.ndarray) -> np.ndarray:
+    """The dispersion formulas in numpy, µm: the twin of ``svblur.lenses.glass.dispersion``.
+
+    Kept apart on purpose: this script runs in an environment without torch (see the module
+    docstring); tests/test_glass.py holds the package's evaluator to the n_d, V_d this one
+    wrote for every maker's glass.
+    """
     l2 = lam_um**2
     if formula == "sellmeier":
         n2 = np.full_like(lam_um, c[0])

@@ -39,6 +39,17 @@ PITCH = 2.8e-3
 SIZE = 320
 
 
+def _geometry(lens: svblur.Lens, pitch: float) -> dict[str, float]:
+    """The known camera geometry fit_lens takes (what a user reads off the lens and sensor)."""
+    return dict(
+        pixel_pitch=pitch,
+        aperture_radius=float(lens.aperture_radius),
+        pupil_magnification=float(lens.pupil_magnification),
+        z1=float(lens.z1),
+        z2=float(lens.z2),
+    )
+
+
 def star_grid(n: int = 6, lo: float = 32.0, size: int = SIZE, offset: float = 0.0) -> torch.Tensor:
     step = (size - 1 - 2 * lo) / (n - 1)
     r = lo + offset * step + step * torch.arange(n if offset == 0 else n - 1, dtype=torch.float64)
@@ -111,13 +122,7 @@ def real_lens_case(x: torch.Tensor, gen: torch.Generator, *, n_iter: int, weight
     grid = star_grid(5)
     img = render_point_sources(pr, (SIZE, SIZE), pitch, grid, model="real_rays", kernel_size=61)
     img = add_sensor_noise(0.8 * img / img.max() + 0.01, photons_per_unit=2000.0, read_noise=2e-3, generator=gen)
-    geo = dict(
-        pixel_pitch=pitch,
-        aperture_radius=float(seidel.aperture_radius),
-        pupil_magnification=float(seidel.pupil_magnification),
-        z1=float(seidel.z1),
-        z2=float(seidel.z2),
-    )
+    geo = _geometry(seidel, pitch)
     t0 = time.perf_counter()
     fit = svblur.fit_lens(img, positions=grid, model="rays", **geo)
     t_fit = time.perf_counter() - t0
@@ -178,13 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     gen = torch.Generator().manual_seed(0)
 
     true = svblur.presets.single_lens_camera(defocus=-0.06)
-    geo = dict(
-        pixel_pitch=PITCH,
-        aperture_radius=float(true.aperture_radius),
-        pupil_magnification=float(true.pupil_magnification),
-        z1=float(true.z1),
-        z2=float(true.z2),
-    )
+    geo = _geometry(true, PITCH)
 
     # 1. the star-grid photograph
     grid = star_grid()

@@ -32,6 +32,7 @@ from skimage.transform import resize
 
 from . import presets
 from .field import PSFField
+from .operator import BOUNDARIES
 
 PICTURES = ("astronaut", "camera", "chelsea", "coffee", "rocket")
 
@@ -235,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kernel-size", type=int, default=None, help="kernel size K (default: suggested)")
     p.add_argument("--pixel-pitch", type=float, default=None,
                    help="demo pixel pitch in mm (default: the picture spans the sensor height)")
-    p.add_argument("--boundary", default="reflect", choices=("zero", "reflect", "replicate", "circular"))
+    p.add_argument("--boundary", default="reflect", choices=BOUNDARIES)
     return p
 
 

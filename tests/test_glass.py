@@ -43,7 +43,12 @@ def test_every_maker_is_present_and_consistent():
     cats = {q.split(":")[0] for q in glass_names()}
     assert {"SCHOTT", "OHARA", "HOYA", "HIKARI", "SUMITA", "CDGM", "CRYSTAL", "INFRARED", "SCHOTT_LEGACY"} <= cats
     assert len(glass_names()) > 1000
-    for q in glass_names("OHARA")[:40] + glass_names("HIKARI")[:40] + glass_names("CDGM")[:40]:
+    # every maker's glass: the runtime evaluator (glass.dispersion) reproduces the n_d and V_d
+    # the catalog lists, so it agrees with the build script's own evaluator that vetted the data
+    makers = ("SCHOTT", "OHARA", "HOYA", "HIKARI", "SUMITA", "CDGM")
+    names = [q for q in glass_names() if q.split(":")[0] in makers]
+    assert len(names) > 1000
+    for q in names:
         g = find_glass(q)
         n = g.index(torch.tensor([LINE_D, LINE_F, LINE_C], dtype=torch.float64))
         assert float(n[0]) == pytest.approx(g.nd, abs=1e-6)

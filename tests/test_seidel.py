@@ -26,6 +26,19 @@ def thin_lens(X, n=1.5, f=100.0, y=10.0, field=5.0):
     )
 
 
+def _thin_lens_s1_s2(X: float, n: float, K: float, C: float, y: float, H: float) -> tuple[float, float]:
+    """Welford §8.4: S_I and S_II of a thin lens in air, stop at the lens (shape factor X,
+    conjugate factor C, power K, marginal height y, Lagrange invariant H)."""
+    S1 = y**4 * K**3 / 4 * (
+        (n / (n - 1)) ** 2
+        + (n + 2) / (n * (n - 1) ** 2) * X**2
+        + 4 * (n + 1) / (n * (n - 1)) * X * C
+        + (3 * n + 2) / n * C**2
+    )
+    S2 = y**2 * H * K**2 / 2 * ((n + 1) / (n * (n - 1)) * X + (2 * n + 1) / n * C)
+    return S1, S2
+
+
 @pytest.mark.parametrize("X", [-1.0, 0.0, 0.7, 1.0])
 def test_thin_lens_closed_forms(X):
     """Welford §8.4, object at infinity (conjugate factor −1), stop at the lens."""
@@ -34,18 +47,7 @@ def test_thin_lens_closed_forms(X):
     s = p.seidel()
     K, C = 1 / f, -1.0
     H = float(s.lagrange)
-    S1 = (
-        y**4
-        * K**3
-        / 4
-        * (
-            (n / (n - 1)) ** 2
-            + (n + 2) / (n * (n - 1) ** 2) * X**2
-            + 4 * (n + 1) / (n * (n - 1)) * X * C
-            + (3 * n + 2) / n * C**2
-        )
-    )
-    S2 = y**2 * H * K**2 / 2 * ((n + 1) / (n * (n - 1)) * X + (2 * n + 1) / n * C)
+    S1, S2 = _thin_lens_s1_s2(X, n, K, C, y, H)
     tol = 1e-5  # the 1e-7 mm thickness
     assert s.total.tolist() == pytest.approx([S1, S2, H * H * K, H * H * K / n, 0.0], rel=tol, abs=1e-9)
 
@@ -57,18 +59,7 @@ def test_thin_lens_limit_sweep(X, n, f):
     p = thin_lens(X, n, f, y=2.0, field=2.0)
     s = p.seidel()
     K, C, y, H = 1 / f, -1.0, 2.0, float(s.lagrange)
-    S1 = (
-        y**4
-        * K**3
-        / 4
-        * (
-            (n / (n - 1)) ** 2
-            + (n + 2) / (n * (n - 1) ** 2) * X**2
-            + 4 * (n + 1) / (n * (n - 1)) * X * C
-            + (3 * n + 2) / n * C**2
-        )
-    )
-    S2 = y**2 * H * K**2 / 2 * ((n + 1) / (n * (n - 1)) * X + (2 * n + 1) / n * C)
+    S1, S2 = _thin_lens_s1_s2(X, n, K, C, y, H)
     got = s.total.tolist()
     assert got[0] == pytest.approx(S1, rel=1e-4)
     assert got[1] == pytest.approx(S2, rel=1e-4, abs=1e-6 * abs(S1))

@@ -24,6 +24,7 @@ from torch import Tensor
 
 from .._checks import MAX_KERNEL_BYTES, MAX_KERNEL_SIZE, compute_dtype, require_finite_float, shape4, to_bchw
 from ..field import MAX_WARP_DISTORTION, PSFField, distortion_coefficient, suggest_field_settings
+from ..field._geometry import corner_distortion, default_axis
 from ..operator.blur import SpatiallyVaryingBlur
 from ..optics.lens import Lens
 from ..psf.diffraction import ModelChoice, auto_model_choice, diffraction_kernel_size, wave_identity
@@ -314,8 +315,7 @@ def _check_warp_range(lens: Lens, image_size: tuple[int, int], pixel_pitch: floa
     if not bool((e != 0).any()):
         return
     h, w = image_size
-    rho2 = ((h - 1) / 2.0) ** 2 + ((w - 1) / 2.0) ** 2
-    worst = float(distortion_coefficient(lens.detach(), pixel_pitch).abs().max()) * rho2
+    worst = corner_distortion(distortion_coefficient(lens.detach(), pixel_pitch), image_size, default_axis(image_size))
     if worst > MAX_WARP_DISTORTION:
         raise ValueError(
             f"the lens distortion reaches a relative {worst:.3g} at the corner of this {h}x{w} image (pixel_pitch "

@@ -33,7 +33,7 @@ from .module import DepthBlur
 __all__ = ["main", "build_parser", "optics_from_args", "process_depth_image"]
 
 SIDECAR_FORMAT = "svblur-simulate-depth/1"
-REAL_PRESETS = ("cooke_triplet", "double_gauss", "achromat", "plano_convex", "table2_singlet")
+REAL_PRESETS = tuple(presets.PRESCRIPTIONS)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from .._checks import check_choice, check_pair, check_positive_int, compute_dtype, require_finite_float, to_bchw
 from ..field import PSFField
-from ..operator import SpatiallyVaryingBlur
+from ..operator import BOUNDARIES, SpatiallyVaryingBlur
 from ..optics import Lens, psf_moments
 from ..psf import DEFAULT_WAVELENGTH, PIXEL_INTEGRATION_FLOOR
 from ._box_blur import box_apply
@@ -49,7 +49,6 @@ from .warp import warp_depth, warp_image, warp_image_adjoint
 
 __all__ = ["DepthBlur", "DepthOperator", "depth_blur", "check_depth", "auto_focus_distance"]
 
-_BOUNDARIES = ("zero", "reflect", "replicate", "circular")
 #: Largest distortion displacement (px, at the farthest corner) below which the scene is not
 #: remapped: a bilinear remap adds up to 0.25 px² of variance, more than such a shift matters.
 NEGLIGIBLE_SHIFT_PX = 0.1
@@ -418,7 +417,7 @@ class DepthBlur(nn.Module):
             raise ValueError(f"negligible_px must be >= 0, got {self.negligible_px}")
         self.hidden = check_choice("hidden", hidden, HIDDEN_MODES)
         self.model = model
-        self.boundary = check_choice("boundary", boundary, _BOUNDARIES)
+        self.boundary = check_choice("boundary", boundary, BOUNDARIES)
         self.max_layers = check_positive_int("max_layers", max_layers, minimum=2)
         self.dtype = dtype
         self.device = device

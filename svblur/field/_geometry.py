@@ -16,7 +16,8 @@ from ..operator.nodes import node_positions
 from ..optics.lens import Lens
 
 __all__ = [
-    "DISTORTIONS", "MAX_WARP_DISTORTION", "node_pixel_coordinates", "centred_offsets", "default_axis",
+    "DISTORTIONS", "MAX_WARP_DISTORTION", "corner_distortion", "node_pixel_coordinates", "centred_offsets",
+    "default_axis",
     "distortion_coefficient", "distort", "undistort", "source_points", "check_warp_range", "check_lens",
     "check_axis", "check_grid", "check_psf_kwargs",
 ]
@@ -103,12 +104,18 @@ def source_points(k: Tensor, qx: Tensor, qy: Tensor, distortion: str) -> tuple[T
     return qx + 0 * k, qy + 0 * k
 
 
-def check_warp_range(k: Tensor, image_size: tuple[int, int], axis: tuple[float, float], distortion: str) -> float:
-    """Largest relative distortion |k|·ρ² at the image corners; too large for a warp -> ValueError."""
+def corner_distortion(k: Tensor, image_size: tuple[int, int], axis: tuple[float, float]) -> float:
+    """Largest relative distortion |k|·ρ² of the map ``D(s) = s(1 − k|s|²)`` at the image corners
+    (ρ in pixels from the axis), over every lens of the batch."""
     H, W = image_size
     ar, ac = axis
     rho2 = max((r - ar) ** 2 + (c - ac) ** 2 for r in (0.0, H - 1.0) for c in (0.0, W - 1.0))
-    worst = float(k.detach().abs().max()) * rho2
+    return float(k.detach().abs().max()) * rho2
+
+
+def check_warp_range(k: Tensor, image_size: tuple[int, int], axis: tuple[float, float], distortion: str) -> float:
+    """:func:`corner_distortion`; too large for a warp -> ValueError."""
+    worst = corner_distortion(k, image_size, axis)
     if distortion == "warp" and worst > MAX_WARP_DISTORTION:
         raise ValueError(
             f"lens.E gives a relative distortion |E θ²| = {worst:.3g} at the image corner; distortion='warp' "
