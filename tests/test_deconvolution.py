@@ -603,3 +603,22 @@ def test_no_scalar_conversion_warning_with_grad_requiring_data(problem, recwarn)
     for name in SOLVERS:
         SOLVERS[name](yg, op, n_iter=3)
     assert not [w for w in recwarn.list if "requires_grad" in str(w.message)], [str(w.message) for w in recwarn.list]
+
+
+def test_solvers_check_the_data_once_not_every_operator_call(sv_problem, monkeypatch):
+    """The data is validated finite once; the per-iteration operator calls skip the isfinite pass."""
+    from svblur.operator import blur as blur_mod
+
+    x, op, _, y = sv_problem
+    checked: list[str] = []
+    real = blur_mod._check_finite_input
+    monkeypatch.setattr(blur_mod, "_check_finite_input", lambda t, name: (checked.append(name), real(t, name)))
+    res = total_variation(y, op, weight=3e-4, n_iter=4, tol=0.0, op_norm=1.0)
+    assert res.iterations == 4 and checked == []
+    op(y)  # called directly, the operator still checks its input
+    assert checked == ["x"]
+    bad = y.clone()
+    bad[..., 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        total_variation(bad, op, weight=3e-4, n_iter=2)
+    assert torch.isnan(op(bad, check_finite=False)).any()  # the per-call override

@@ -86,6 +86,12 @@ class _CountingOperator:
             # use as the forward (svblur's own operator keeps A/A_adjoint only as deprecated aliases)
             physics: Any = op
             self._forward, self._adjoint = physics.A, physics.A_adjoint
+        elif isinstance(op, SpatiallyVaryingBlur):
+            # the data is checked finite once (_prepare_data) and the iterates stay finite: skip
+            # the operator's per-call isfinite pass (a full read of the image, twice an iteration)
+            blur = op
+            self._forward = lambda x: blur(x, check_finite=False)
+            self._adjoint = lambda y: blur.adjoint(y, check_finite=False)
         elif callable(op) and callable(getattr(op, "adjoint", None)):
             self._forward, self._adjoint = op, op.adjoint
         else:

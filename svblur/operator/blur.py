@@ -597,25 +597,29 @@ class SpatiallyVaryingBlur(nn.Module):
                              f"built for), got {tuple(t.shape[-2:])}")
 
     @torch.compiler.disable
-    def forward(self, x: Tensor) -> Tensor:
-        """Blur ``x`` (``(B, C, H, W)``, ``(C, H, W)`` or ``(H, W)``); same shape and dtype."""
+    def forward(self, x: Tensor, *, check_finite: bool | None = None) -> Tensor:
+        """Blur ``x`` (``(B, C, H, W)``, ``(C, H, W)`` or ``(H, W)``); same shape and dtype.
+
+        ``check_finite`` overrides the operator's setting for this call (the solvers validate
+        their data once and skip the per-iteration pass)."""
         if isinstance(x, Tensor):
             self._check_size(x)
         cache = self._cache()
         out, self.last_plan = _apply(x, self._k6(), self.boundary, self.window, self.overlap, self.method,
                                      adjoint=False, info=self._info, spectra=cache, tiling=self.tiling,
-                                     check_finite=self.check_finite)
+                                     check_finite=self.check_finite if check_finite is None else check_finite)
         return out
 
     @torch.compiler.disable
-    def adjoint(self, y: Tensor) -> Tensor:
-        """Exact transpose of :meth:`forward` for the same boundary, window and method."""
+    def adjoint(self, y: Tensor, *, check_finite: bool | None = None) -> Tensor:
+        """Exact transpose of :meth:`forward` for the same boundary, window and method
+        (``check_finite`` as for :meth:`forward`)."""
         if isinstance(y, Tensor):
             self._check_size(y)
         cache = self._cache()
         out, self.last_plan = _apply(y, self._k6(), self.boundary, self.window, self.overlap, self.method,
                                      adjoint=True, info=self._info, spectra=cache, tiling=self.tiling,
-                                     check_finite=self.check_finite)
+                                     check_finite=self.check_finite if check_finite is None else check_finite)
         return out
 
     def to_deepinv(self) -> Any:
