@@ -71,7 +71,18 @@ MAX_TRACED_PUPIL_SAMPLES = 1024
 
 #: Cells across the entrance-pupil grid traced once for all field points and wavelengths; every
 #: direction grid (any n) is interpolated from it.
-TRACE_SAMPLES = 96
+TRACE_SAMPLES = 48
+#: Refinement of the table by its interpolating cubic spline before the bilinear read.
+UPSAMPLE = 4
+#: The table where rays are lost inside the pupil (vignetting, TIR): the validity mask is read bilinearly
+#: from the table, so its edge needs the finer cells (as fine as the 96-cell table before issue 23).
+VIGNETTED_TRACE_SAMPLES = 104
+
+
+def table_span(m: int) -> float:
+    """Half-side of an m-cell table's square (the unit pupil's radius is 1): 2.5 cells of smooth
+    extension beyond the rim, so that the spline's stencil (2 cells) never leaves the table."""
+    return m / (m - 5.0)
 
 
 _BASES: dict[tuple, Tensor] = {}
@@ -137,6 +148,42 @@ def _extend_smooth(values: Tensor, known: Tensor, gx: Tensor, gy: Tensor, degree
     return torch.where(known[..., None, :], values, fit)
 
 
+def _bspline_prefilter(m: int, dtype: torch.dtype) -> Tensor:
+    """``[m, m]`` inverse of the cubic B-spline interpolation condition f_i = (c_{i−1} + 4c_i + c_{i+1})/6
+    (end rows f = c: the linear extension c_{−1} = 2c_0 − c_1), built once per size."""
+    key = ("bspline", m, dtype)
+    if key not in _BASES:
+        a = torch.diag(torch.full((m,), 4.0 / 6.0, dtype=torch.float64))
+        off = torch.full((m - 1,), 1.0 / 6.0, dtype=torch.float64)
+        a += torch.diag(off, 1) + torch.diag(off, -1)
+        a[0, :2] = torch.tensor([1.0, 0.0], dtype=torch.float64)
+        a[-1, -2:] = torch.tensor([0.0, 1.0], dtype=torch.float64)
+        _BASES[key] = torch.linalg.inv(a).to(dtype)
+    return _BASES[key]
+
+
+def _spline_upsampler(m: int, factor: int, dtype: torch.dtype) -> Tensor:
+    """``[factor·m, m]``: the cubic interpolating spline of m cell values (B-spline coefficients by
+    :func:`_bspline_prefilter`, linear extension past the ends) evaluated at the centres of a grid
+    ``factor`` times finer over the same cells, built once per size."""
+    key = ("upsample", m, factor, dtype)
+    if key not in _BASES:
+        xf = (torch.arange(m * factor, dtype=torch.float64) + 0.5) / factor - 0.5  # coarse index coordinates
+        i0 = torch.floor(xf)
+        t = xf - i0
+        w = torch.stack(((1 - t) ** 3 / 6, (3 * t ** 3 - 6 * t ** 2 + 4) / 6,
+                         (-3 * t ** 3 + 3 * t ** 2 + 3 * t + 1) / 6, t ** 3 / 6), -1)  # of coefficients i0-1 .. i0+2
+        ev = torch.zeros(m * factor, m + 2, dtype=torch.float64)  # coefficients -1 .. m
+        cols = (i0.to(torch.int64)[:, None] + torch.arange(4)[None, :]).clamp(0, m + 1)
+        ev.scatter_add_(1, cols, w)
+        ext = torch.zeros(m + 2, m, dtype=torch.float64)  # c_{-1} = 2c_0 - c_1, c_m = 2c_{m-1} - c_{m-2}
+        ext[1:-1] = torch.eye(m, dtype=torch.float64)
+        ext[0, 0], ext[0, 1] = 2.0, -1.0
+        ext[-1, -1], ext[-1, -2] = 2.0, -1.0
+        _BASES[key] = (ev @ ext @ _bspline_prefilter(m, torch.float64)).to(dtype)
+    return _BASES[key]
+
+
 def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
     fields = system._asdict()  # (the field "index" shadows tuple.index for attribute access)
     fields.update(index=fields["index"][..., w:w + 1, :], wavelengths=system.wavelengths[w:w + 1],
@@ -145,7 +192,7 @@ def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
 
 
 def _ray_table(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_aiming: str,
-               batch: torch.Size) -> tuple[Tensor, ...]:
+               batch: torch.Size, m: int = TRACE_SAMPLES) -> tuple[Tensor, ...]:
     """Ray values on TRACE_SAMPLES² cells of the entrance pupil, smoothly extended beyond the valid
     rays (degree-8 least squares), as ``[B·W, C, m, m]`` images for the interpolation.
 
@@ -155,8 +202,7 @@ def _ray_table(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ra
     error x, y relative to the chief ray, in the turned frame; relative Jacobian; validity), the turn
     back ``cos, sin`` ``[B]`` (R(θ)·(0, r) = (x, y)), and the chief ray's sensor point and image-space
     index ``[*batch, W]`` in the field point's own frame."""
-    m = TRACE_SAMPLES
-    c = pupil_coordinates(m)
+    c = pupil_coordinates(m) * table_span(m)
     cgx, cgy = c[None, :].expand(m, m), c[:, None].expand(m, m)
     disk = (cgx * cgx + cgy * cgy) < 1.0
     nb, nw = flat_x.numel(), system.wavelengths.numel()
@@ -203,6 +249,69 @@ def _ray_table(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ra
     return (stack, cos, sin) + tuple(t.reshape(batch + (nw,)) for t in (ix, iy, tr.image_index))
 
 
+def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor,
+                        scale: Tensor, cx: Tensor, cy: Tensor, reach: Tensor, wd: torch.dtype) -> Pupil:
+    """The batched pupil at n (module docstring, steps 2–3) from the ray table of :func:`_ray_table`, in ``wd``.
+
+    The fitted map gives the entrance-pupil points p of the direction grid, the rays there are
+    interpolated from the table (cubic spline; validity bilinear ≥ 1/2) and each sample's OPD is
+    moved to the exact grid direction g = c + a·u to first order with ∂W/∂(l, m) = n′ε: with the
+    turn R of the table, n′ (Rε)·(g − R d) = n′ ε·(Rᵀg − d), so the grid direction is turned (a row
+    plus a column) instead of the interpolated vectors. ``coef`` ``[*batch, W, T, 2]`` the map's
+    coefficients; ``c_l, c_m, half, scale`` ``[*batch, W]``; ``cx, cy, reach`` ``[*batch]``.
+    """
+    stack, cos, sin, ix, iy, n1 = table
+    batch_w = half.shape  # [*batch, W]
+    u = pupil_coordinates(n, dtype=wd)
+    px, pxx, pxy = _separable_poly(coef[..., 0].to(wd), u, FIT_DEGREE)  # [*batch, W, n, n]
+    py, pyx, pyy = _separable_poly(coef[..., 1].to(wd), u, FIT_DEGREE)
+    det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
+    del pxx, pxy, pyx, pyy
+    rad = torch.sqrt(px * px + py * py)
+    cover = ((1.0 - rad) / (torch.sqrt(det) * (2.0 / n)).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
+    # the entrance-pupil points in the turned frame of each field point, in the table's coordinates
+    m = stack.shape[-1]
+    span = table_span(m)
+    cb = (cos / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
+    sb = (sin / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
+    where = torch.stack((cb * px + sb * py, cb * py - sb * px), -1).reshape(-1, n, n, 2).to(torch.float32)
+    del px, py, rad
+    # float32 interpolation: a relative 6e-8 of the ray values is 1e-6 wave of OPD, and 6e-8 of the
+    # unit pupil a 3e-6-cell position error. The table is refined UPSAMPLE times by its interpolating
+    # cubic spline (two small matrix products per image; fourth order in the table step), then read
+    # bilinearly (second order in the fine step): on a table half as fine, 1.3x more accurate than
+    # torch's bicubic was (Keys, a = −0.75: first order, it does not even reproduce a linear ramp).
+    up = _spline_upsampler(m, UPSAMPLE, torch.float32)
+    fine = up @ stack[:, :-1].to(torch.float32) @ up.T
+    sm = torch.nn.functional.grid_sample(fine, where, mode="bilinear", padding_mode="border",
+                                         align_corners=False).to(wd).reshape(batch_w + (stack.shape[1] - 1, n, n))
+    del fine
+    # the validity mask, unless every cell is valid (no ray lost: nothing to read)
+    inside = None if bool((stack[:, -1] == 1).all()) else torch.nn.functional.grid_sample(
+        stack[:, -1:].to(torch.float32), where, mode="bilinear", padding_mode="border",
+        align_corners=False).reshape(batch_w + (n, n)) >= 0.5
+    opd, dl, dm, ex, ey, jac = sm.unbind(-3)
+    cw = cos.reshape(batch_w[:-1] + (1, 1)).to(torch.float64)
+    sw = sin.reshape(batch_w[:-1] + (1, 1)).to(torch.float64)
+    hu = half[..., None] * u.to(torch.float64)  # [*batch, W, n]: a·u
+    gl, gm = c_l[..., None] + hu, c_m[..., None] + hu  # g_x on the columns, g_y on the rows
+    # Rᵀg = (cos g_x + sin g_y, −sin g_x + cos g_y), each a row plus a column
+    gtx = (cw * gl).to(wd)[..., None, :] + (sw * gm).to(wd)[..., :, None]
+    gty = (cw * gm).to(wd)[..., :, None] - (sw * gl).to(wd)[..., None, :]
+    corr = torch.addcmul((gtx - dl) * ex, gty - dm, ey)
+    del gtx, gty
+    # plus the tilt from the sphere centre to the kernel centre (engine: ray error −∇_u W / s): separable too
+    tilt_x = ((scale * (cx[..., None] - ix))[..., None] * u.to(torch.float64)).to(wd)  # [*batch, W, n]
+    tilt_y = ((scale * (cy[..., None] - iy))[..., None] * u.to(torch.float64)).to(wd)
+    w = torch.addcmul(opd + (tilt_x[..., None, :] + tilt_y[..., :, None]), corr, n1.to(wd)[..., None, None])
+    amp = torch.sqrt((jac * det).clamp_min(0.0))
+    ok = (cover > 0) & (amp > 0)
+    if inside is not None:
+        ok = ok & inside
+    zero = torch.zeros((), dtype=wd)
+    return Pupil(torch.where(ok, cover, zero), torch.where(ok, amp, zero), torch.where(ok, w, zero), u, scale, reach)
+
+
 def prescription_pupils(
     lens: object,
     x: Number | Tensor,
@@ -214,6 +323,7 @@ def prescription_pupils(
     wavelength: Number | Tensor | None = None,
     spectrum: Any = None,
     exact: bool = False,
+    work_dtype: torch.dtype = torch.float64,
 ) -> tuple[Callable[[int], Pupil], Pupil, Tensor, Tensor, Tensor]:
     """The sampled real exit pupils of a prescription at field points (module docstring, steps 1–3).
 
@@ -225,6 +335,8 @@ def prescription_pupils(
     for the sampling plan); the wavelengths ``[W]`` (mm); the effective spectral weights
     ``[*batch, W]`` (weight × transmitted fraction, normalised); the fraction of the spectrally
     weighted light the lens drops ``[*batch]`` (vignetting, TIR, misses; from the coarse trace).
+    ``work_dtype``: the dtype of the batched pupil's arrays (float32 when the kernels are float32: the
+    transform runs in float32 then anyway); the rays are traced and fitted in float64 either way.
     """
     check_choice("plane", plane, ("focused", "sensor"))
     check_choice("ray_aiming", ray_aiming, ("real", "paraxial"))
@@ -351,32 +463,17 @@ def prescription_pupils(
     def p_grid() -> tuple[Tensor, ...]:
         """The traced ray table (:func:`_ray_table`), once per call whatever n the plan asks for."""
         if "g" not in grid_cache:
-            grid_cache["g"] = _ray_table(system, flat_x, flat_y, plane, ray_aiming, batch)
+            # the coarse table when no ray is lost inside the pupil, else the fine one (the validity edge)
+            m = TRACE_SAMPLES if bool(valid.all()) else VIGNETTED_TRACE_SAMPLES
+            table = _ray_table(system, flat_x, flat_y, plane, ray_aiming, batch, m)
+            if m != VIGNETTED_TRACE_SAMPLES and not bool((table[0][:, -1] == 1).all()):
+                table = _ray_table(system, flat_x, flat_y, plane, ray_aiming, batch, VIGNETTED_TRACE_SAMPLES)
+            grid_cache["g"] = table
         return grid_cache["g"]
 
     def interpolated(n: int) -> Pupil:
-        """The n-grid's rays by interpolation in the entrance pupil (bicubic; validity bilinear ≥ 1/2)."""
-        u, gx, gy, px, py, det, cover = geometry(n)
-        stack, cos, sin, ix, iy, n1 = p_grid()
-        # the entrance-pupil points in the turned frame of each field point
-        cb = cos.reshape(batch + (1, 1, 1)).to(torch.float64)
-        sb = sin.reshape(batch + (1, 1, 1)).to(torch.float64)
-        where = torch.stack((cb * px + sb * py, -sb * px + cb * py), -1).reshape(-1, n, n, 2).to(torch.float32)
-        # float32 interpolation (2x faster): a relative 6e-8 of the ray values is 1e-6 wave of OPD,
-        # and 6e-8 of the unit pupil a 3e-6-cell position error
-        sm = torch.nn.functional.grid_sample(stack[:, :-1].to(torch.float32), where, mode="bicubic",
-                                             padding_mode="border", align_corners=False).to(torch.float64).reshape(
-            batch + (nw, stack.shape[1] - 1, n, n))
-        inside = torch.nn.functional.grid_sample(stack[:, -1:].to(torch.float32), where, mode="bilinear",
-                                                 padding_mode="border", align_corners=False).reshape(
-            batch + (nw, n, n)) >= 0.5
-        opd, dl, dm, ex, ey, jac = sm.unbind(-3)
-        # back to the field point's frame; directions in grid units about the extent's centre
-        dlg, dmg = cb * dl - sb * dm, sb * dl + cb * dm
-        epx, epy = cb * ex - sb * ey, sb * ex + cb * ey
-        hw = half[..., None, None]
-        urx, ury = (dlg - c_l[..., None, None]) / hw, (dmg - c_m[..., None, None]) / hw
-        return finish(u, gx, gy, det, cover, inside, opd, urx, ury, epx, epy, jac, ix, iy, n1)
+        """The n-grid's rays by interpolation in the entrance pupil (:func:`_interpolated_pupil`)."""
+        return _interpolated_pupil(n, p_grid(), coef, c_l, c_m, half, scale, cx, cy, reach, work_dtype)
 
     def build(n: int) -> Pupil:
         """The pupil at n (module docstring): interpolated from one batched trace, or traced cell by cell."""
@@ -502,8 +599,10 @@ def prescription_diffraction_kernel(
     p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch), low=0.0, low_inclusive=False)
     if p.ndim:
         raise ValueError("pixel_pitch must be a scalar for a prescription's diffraction kernels")
+    work = torch.float32 if dtype in (torch.float32, torch.float16, torch.bfloat16) else torch.float64
     build, probe, lam, ww, lost = prescription_pupils(lens, x, y, center=center, plane=plane,
-                                                      ray_aiming=ray_aiming, wavelength=wavelength, spectrum=spectrum)
+                                                      ray_aiming=ray_aiming, wavelength=wavelength, spectrum=spectrum,
+                                                      work_dtype=work)
     batch = ww.shape[:-1]
     nw = lam.numel()
     lam_e = lam.expand(batch + (nw,))[..., None]
