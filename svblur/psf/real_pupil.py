@@ -184,6 +184,17 @@ def _spline_upsampler(m: int, factor: int, dtype: torch.dtype) -> Tensor:
     return _BASES[key]
 
 
+def _refined(images: Tensor) -> Tensor:
+    """``images`` ``[N, C, m, m]`` refined UPSAMPLE times by their interpolating cubic spline, float32
+    ``[N, C, f, f]`` (f = UPSAMPLE·m): ``U X Uᵀ`` per image as two large matrix products for all of them."""
+    nb, nc, m, _ = images.shape
+    up = _spline_upsampler(m, UPSAMPLE, torch.float32)
+    f = up.shape[0]
+    rows = images.to(torch.float32).permute(2, 0, 1, 3).reshape(m, -1)  # [m(y), N·C·m(x)]
+    left = (up @ rows).reshape(f * nb * nc, m)  # [f(y)·N·C, m(x)]
+    return (left @ up.T).reshape(f, nb, nc, f).permute(1, 2, 0, 3)  # [N, C, f(y), f(x)] (a view)
+
+
 def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
     fields = system._asdict()  # (the field "index" shadows tuple.index for attribute access)
     fields.update(index=fields["index"][..., w:w + 1, :], wavelengths=system.wavelengths[w:w + 1],
@@ -281,29 +292,31 @@ def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Te
     # cubic spline (two small matrix products per image; fourth order in the table step), then read
     # bilinearly (second order in the fine step): on a table half as fine, 1.3x more accurate than
     # torch's bicubic was (Keys, a = −0.75: first order, it does not even reproduce a linear ramp).
-    up = _spline_upsampler(m, UPSAMPLE, torch.float32)
-    fine = up @ stack[:, :-1].to(torch.float32) @ up.T
-    sm = torch.nn.functional.grid_sample(fine, where, mode="bilinear", padding_mode="border",
-                                         align_corners=False).to(wd).reshape(batch_w + (stack.shape[1] - 1, n, n))
-    del fine
+    # W at the exact grid direction g is W + n′ε·(Rᵀg − d) (above) = W′ + n′ε·Rᵀg with W′ = W − n′ε·d
+    # formed on the table: four smooth images to interpolate (W′, ε, Jacobian) instead of six
+    opd_t, dl_t, dm_t, ex_t, ey_t, jac_t = stack[:, :-1].unbind(1)
+    w_prime = opd_t - n1.reshape(-1, 1, 1) * (ex_t * dl_t + ey_t * dm_t)
+    images = torch.stack((w_prime, ex_t, ey_t, jac_t), 1)
+    sm = torch.nn.functional.grid_sample(_refined(images), where, mode="bilinear", padding_mode="border",
+                                         align_corners=False).to(wd).reshape(batch_w + (4, n, n))
     # the validity mask, unless every cell is valid (no ray lost: nothing to read)
     inside = None if bool((stack[:, -1] == 1).all()) else torch.nn.functional.grid_sample(
         stack[:, -1:].to(torch.float32), where, mode="bilinear", padding_mode="border",
         align_corners=False).reshape(batch_w + (n, n)) >= 0.5
-    opd, dl, dm, ex, ey, jac = sm.unbind(-3)
+    w_p, ex, ey, jac = sm.unbind(-3)
     cw = cos.reshape(batch_w[:-1] + (1, 1)).to(torch.float64)
     sw = sin.reshape(batch_w[:-1] + (1, 1)).to(torch.float64)
     hu = half[..., None] * u.to(torch.float64)  # [*batch, W, n]: a·u
     gl, gm = c_l[..., None] + hu, c_m[..., None] + hu  # g_x on the columns, g_y on the rows
-    # Rᵀg = (cos g_x + sin g_y, −sin g_x + cos g_y), each a row plus a column
-    gtx = (cw * gl).to(wd)[..., None, :] + (sw * gm).to(wd)[..., :, None]
-    gty = (cw * gm).to(wd)[..., :, None] - (sw * gl).to(wd)[..., None, :]
-    corr = torch.addcmul((gtx - dl) * ex, gty - dm, ey)
-    del gtx, gty
+    # Rᵀg = (cos g_x + sin g_y, −sin g_x + cos g_y), each a row plus a column; n′ folded in
+    n1c = n1[..., None]
+    gtx = (n1c * cw * gl).to(wd)[..., None, :] + (n1c * sw * gm).to(wd)[..., :, None]
+    gty = (n1c * cw * gm).to(wd)[..., :, None] - (n1c * sw * gl).to(wd)[..., None, :]
     # plus the tilt from the sphere centre to the kernel centre (engine: ray error −∇_u W / s): separable too
     tilt_x = ((scale * (cx[..., None] - ix))[..., None] * u.to(torch.float64)).to(wd)  # [*batch, W, n]
     tilt_y = ((scale * (cy[..., None] - iy))[..., None] * u.to(torch.float64)).to(wd)
-    w = torch.addcmul(opd + (tilt_x[..., None, :] + tilt_y[..., :, None]), corr, n1.to(wd)[..., None, None])
+    w = torch.addcmul(torch.addcmul(w_p + (tilt_x[..., None, :] + tilt_y[..., :, None]), ex, gtx), ey, gty)
+    del gtx, gty
     amp = torch.sqrt((jac * det).clamp_min(0.0))
     ok = (cover > 0) & (amp > 0)
     if inside is not None:
@@ -346,7 +359,8 @@ def prescription_pupils(
                          f"{tuple(system.batch_shape)} (loop over the lenses)")
     xt = check_finite("x", as_float64("x", x))
     yt = check_finite("y", as_float64("y", y))
-    coarse = trace_rays(system, xt, yt, plane=plane, ray_aiming=ray_aiming, n_radial=8, n_angular=32)
+    coarse = trace_rays(system, xt, yt, plane=plane, ray_aiming=ray_aiming, n_radial=8, n_angular=32,
+                        aim_tolerance=AIM_TOLERANCE)  # as the table: the fitted aim map, one partial trace less
     batch = coarse.x.shape[:-2]
     nw = system.wavelengths.numel()
     if center is None:
