@@ -21,7 +21,7 @@ relative (``tests/test_moments.py``).
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -97,9 +97,14 @@ def seidel_constants(lens: Lens) -> SeidelConstants:
     """
     if not isinstance(lens, Lens):
         raise TypeError(f"lens must be a svblur.Lens, got {type(lens).__name__}")
-    B, C, D, F = lens.B, lens.C, lens.D, lens.F
-    R, M, Z2 = lens.aperture_radius, lens.pupil_magnification, lens.z2
-    r, w = lens.ratio, lens.inv_z1
+    terms = _seidel_terms(lens.B, lens.C, lens.D, lens.F, lens.aperture_radius, lens.pupil_magnification, lens.z2,
+                          lens.ratio, lens.inv_z1)
+    shape = lens.batch_shape
+    return SeidelConstants(*(s.expand(shape) for s in terms))
+
+
+def _seidel_terms(B: Any, C: Any, D: Any, F: Any, R: Any, M: Any, Z2: Any, r: Any, w: Any) -> tuple[Any, ...]:
+    """S1…S10 of :func:`seidel_constants` from the lens values (tensors, or plain floats for one lens)."""
     t = 1.0 - r
     M2, R2 = M * M, R * R
     R4 = R2 * R2
@@ -118,8 +123,7 @@ def seidel_constants(lens: Lens) -> SeidelConstants:
           - B * (6 * C + 7 * D) * F * R6 * r**3 / 24 - F**3 * R6 * r**3 / 12)
     S10 = (-F * M2 * R4 * t * t * r / 6 - 7 * B * F * R6 * t * r * Z2 / 24
            - B * B * F * R6 * R2 * r * Z2 * Z2 / (8 * M2))
-    shape = lens.batch_shape
-    return SeidelConstants(*(s.expand(shape) for s in (S1, S2, S3, S4, S5, S6, S7, S8, S9, S10)))
+    return S1, S2, S3, S4, S5, S6, S7, S8, S9, S10
 
 
 def _slope_constants(lens: Lens) -> SeidelConstants:
@@ -127,9 +131,15 @@ def _slope_constants(lens: Lens) -> SeidelConstants:
 
     Written with a = Z2/M and t = 1 − Z2/Z1 only, so no 1/Z1 appears (finite at Z1 = ±inf).
     """
-    B, C, D, F = lens.B, lens.C, lens.D, lens.F
-    R, M, Z2 = lens.aperture_radius, lens.pupil_magnification, lens.z2
-    t = 1.0 - lens.ratio
+    terms = _slope_terms(lens.B, lens.C, lens.D, lens.F, lens.aperture_radius, lens.pupil_magnification, lens.z2,
+                         lens.ratio)
+    shape = lens.batch_shape
+    return SeidelConstants(*(k.expand(shape) for k in terms))
+
+
+def _slope_terms(B: Any, C: Any, D: Any, F: Any, R: Any, M: Any, Z2: Any, r: Any) -> tuple[Any, ...]:
+    """K1…K10 of :func:`_slope_constants` from the lens values (tensors, or plain floats for one lens)."""
+    t = 1.0 - r
     a = Z2 / M
     M2, R2 = M * M, R * R
     R4 = R2 * R2
@@ -149,12 +159,11 @@ def _slope_constants(lens: Lens) -> SeidelConstants:
           - B * (6 * C + 7 * D) * F * R6 * a3 / 24 - F**3 * R6 * a3 / 12)
     K10 = (-F * M * R4 * t * t * Z2 / 6 - 7 * B * F * R6 * t * Z2 * Z2 / (24 * M)
            - B * B * F * R6 * R2 * Z2**3 / (8 * M2 * M))
-    shape = lens.batch_shape
-    return SeidelConstants(*(k.expand(shape) for k in (K1, K2, K3, K4, K5, K6, K7, K8, K9, K10)))
+    return K1, K2, K3, K4, K5, K6, K7, K8, K9, K10
 
 
-def _moment_polynomials(S: SeidelConstants, x: Tensor, y: Tensor) -> tuple[Tensor, ...]:
-    """Eq. 4–10 with the corrected basis of Eq. 7 and Eq. 10 (``docs/model.md`` §4)."""
+def _moment_polynomials(S: Any, x: Any, y: Any) -> tuple[Any, ...]:
+    """Eq. 4–10 with the corrected basis of Eq. 7 and Eq. 10 (``docs/model.md`` §4); tensors or plain floats."""
     S1, S2, S3, S4, S5, S6, S7, S8, S9, S10 = S
     x2, y2 = x * x, y * y
     rr = x2 + y2
@@ -196,6 +205,40 @@ def field_slope(lens: Lens, x: object, y: object, *, plane: str = "focused") -> 
     return k * xt, k * yt
 
 
+def _one_lens(lens: Lens, xt: Tensor, yt: Tensor) -> tuple[float, ...] | None:
+    """One lens at one field point, on the CPU, with no gradient: its values as plain floats
+    (B, C, D, E, F, R, M, Z1, Z2), so that the moments cost float arithmetic instead of a hundred
+    scalar tensor operations (issue 23); None otherwise."""
+    if lens.batch_shape or xt.ndim or yt.ndim or xt.device.type != "cpu":
+        return None
+    vals = (lens.B, lens.C, lens.D, lens.E, lens.F, lens.aperture_radius, lens.pupil_magnification, lens.z1, lens.z2)
+    if torch.is_grad_enabled() and (xt.requires_grad or yt.requires_grad or any(v.requires_grad for v in vals)):
+        return None
+    if any(v.ndim or v.device.type != "cpu" for v in vals):
+        return None
+    return tuple(float(v) for v in vals)
+
+
+def _scalar_moments(vals: tuple[float, ...], x: float, y: float, plane: str) -> PSFMoments:
+    """:func:`psf_moments` of one lens at one point in float64 arithmetic (the same formulas)."""
+    B, C, D, E, F, R, M, Z1, Z2 = vals
+    r, w = Z2 / Z1, 1.0 / Z1  # 0 at Z1 = ±inf, as Lens.ratio and Lens.inv_z1
+    if plane == "focused":
+        S: tuple[float, ...] = _seidel_terms(B, C, D, F, R, M, Z2, r, w)
+        px, py = x, y
+        theta2 = M * M * w * w * (x * x + y * y)
+        ux, uy = r * x, r * y
+    else:
+        S = _slope_terms(B, C, D, F, R, M, Z2, r)
+        k = M / Z2
+        px, py = k * x, k * y
+        theta2 = px * px + py * py
+        ux, uy = x, y
+    shrink = 1.0 - F * R * R - E * theta2
+    out = (ux * shrink, uy * shrink) + _moment_polynomials(S, px, py)
+    return PSFMoments(*torch.tensor(out, dtype=torch.float64).unbind())
+
+
 def psf_moments(lens: Lens, x: object, y: object, *, plane: str = "focused") -> PSFMoments:
     """Centroid and second/third central moments of the PSF at a field point (closed form).
 
@@ -231,6 +274,12 @@ def psf_moments(lens: Lens, x: object, y: object, *, plane: str = "focused") -> 
     """
     check_choice("plane", plane, ("focused", "sensor"))
     xt, yt = _coords(lens, x, y)
+    one = _one_lens(lens, xt, yt)
+    if one is not None:
+        try:
+            return _scalar_moments(one, float(xt), float(yt), plane)
+        except (ZeroDivisionError, OverflowError):
+            pass  # a degenerate value: the tensor path gives its inf/nan as before
     M, Z2, R = lens.pupil_magnification, lens.z2, lens.aperture_radius
     if plane == "focused":
         S = seidel_constants(lens)
