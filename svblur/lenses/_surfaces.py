@@ -52,7 +52,7 @@ NEWTON_ITERS = 30
 
 
 def _safe_sqrt(arg: Tensor, ok: Tensor) -> Tensor:
-    return torch.sqrt(torch.where(ok, arg, torch.ones_like(arg)))
+    return torch.sqrt(torch.where(ok, arg, 1.0))
 
 
 def _poly(u: Tensor, aspheric: Tensor) -> tuple[Tensor, Tensor]:
@@ -115,9 +115,10 @@ def sag_slope(
     arg = 1.0 - (1.0 + conic) * curvature * curvature * u
     ok = arg > 0.0
     root = _safe_sqrt(arg, ok)
-    _, dp = _poly(u, aspheric)
-    _, dq = _odd_poly(u, odd)
-    return torch.where(ok, curvature / (2.0 * root) + dp + dq, torch.zeros_like(u)), ok
+    slope = curvature / (2.0 * root)
+    if aspheric.shape[-1] or (odd is not None and odd.shape[-1]):  # (a conic alone: no zero terms to add)
+        slope = slope + _poly(u, aspheric)[1] + _odd_poly(u, odd)[1]
+    return torch.where(ok, slope, 0.0), ok
 
 
 def surface_normal(x: Tensor, y: Tensor, slope: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -153,16 +154,17 @@ def _conic_root(
     q = c * (x * x + y * y + kk * z * z) - 2.0 * z
     disc = h * h - a * q
     ok = disc >= 0.0
-    sgn = torch.where(N >= 0.0, torch.ones_like(N), -torch.ones_like(N))
-    root = sgn * _safe_sqrt(disc, ok)
-    den = -h + root  # t = q/den ...
-    num2 = -h - root  # ... = num2/a: use whichever denominator is larger (no 0/0 when q → 0)
+    sq = _safe_sqrt(disc, ok)
+    root = torch.where(N >= 0.0, sq, -sq)  # σ√(h² − a q), σ = sgn(N)
+    nh = -h
+    den = nh + root  # t = q/den ...
+    num2 = nh - root  # ... = num2/a: use whichever denominator is larger (no 0/0 when q → 0)
     first = den.abs() >= num2.abs()
     d = torch.where(first, den, a)
     ok = ok & (d.abs() > 1e-300)
-    d = torch.where(ok, d, torch.ones_like(d))
-    t = torch.where(first, q / d, num2 / d)
-    return torch.where(ok, t, torch.zeros_like(t)), ok
+    d = torch.where(ok, d, 1.0)
+    t = torch.where(first, q, num2) / d
+    return torch.where(ok, t, 0.0), ok
 
 
 def intersect(
@@ -203,14 +205,16 @@ def intersect(
         t = tt - torch.where(conv, f, torch.zeros_like(f)) / fp_safe
         ok = conv  # Newton may rescue a ray whose base-conic root does not exist
     px, py, pz = x + t * L, y + t * M, z + t * N
-    _, ok_rim = sag(px * px + py * py, curvature, conic, aspheric, odd)
+    if has_asph:
+        _, ok_rim = sag(px * px + py * py, curvature, conic, aspheric, odd)
+    else:  # sag()'s mask alone (the conic exists: 1 − (1+k)c²u ≥ 0), without the sag it would compute
+        ok_rim = 1.0 - (1.0 + conic) * curvature * curvature * (px * px + py * py) >= 0.0
     ok = ok & ok_rim & torch.isfinite(t)
     if not has_asph:
         # On the vertex sheet 1 − (1+k)c z = √(1 − (1+k)c²u) ≥ 0; the far sheet has the opposite sign.
         ok = ok & (1.0 - (1.0 + conic) * curvature * pz >= -1e-12)
-    zero = torch.zeros_like(t)
     return Intersection(
-        torch.where(ok, px, zero), torch.where(ok, py, zero), torch.where(ok, pz, zero), torch.where(ok, t, zero), ok
+        torch.where(ok, px, 0.0), torch.where(ok, py, 0.0), torch.where(ok, pz, 0.0), torch.where(ok, t, 0.0), ok
     )
 
 
@@ -227,8 +231,8 @@ def refract(
     cos_i = L * nx + M * ny + N * nz
     k = 1.0 - mu * mu * (1.0 - cos_i * cos_i)
     ok = k >= 0.0
-    sgn = torch.where(cos_i >= 0.0, torch.ones_like(cos_i), -torch.ones_like(cos_i))
-    g = sgn * _safe_sqrt(k, ok) - mu * cos_i
+    sq = _safe_sqrt(k, ok)
+    g = torch.where(cos_i >= 0.0, sq, -sq) - mu * cos_i
     L2, M2, N2 = mu * L + g * nx, mu * M + g * ny, mu * N + g * nz
     return torch.where(ok, L2, L), torch.where(ok, M2, M), torch.where(ok, N2, N), ok
 

@@ -275,11 +275,11 @@ def trace_through(
         ok = hit.ok
         # a ray must travel forward in its medium (t ≥ 0 except at the start plane)
         u = hit.x * hit.x + hit.y * hit.y
-        code = torch.where(ok, torch.zeros_like(reason), torch.ones_like(reason))
+        code = (~ok).to(reason.dtype)  # 0 where it met the surface, else 1 (missed)
         if clip:
             sd = _s(system.semi_diameter, i, nd)
             inside = u <= sd * sd
-            code = torch.where(ok & ~inside, torch.full_like(reason, 2), code)
+            code = torch.where(ok & ~inside, 2, code)
             ok = ok & inside
         slope, ok_s = sag_slope(u, c, k, a, odd)
         nx, ny, nz = surface_normal(hit.x, hit.y, slope)
@@ -288,16 +288,15 @@ def trace_through(
             opl = opl + d_opl
         else:
             L2, M2, N2, ok_r = refract(L, M, N, nx, ny, nz, n1, n2)
-        code = torch.where(ok & ~ok_r, torch.full_like(reason, 3), code)
+        code = torch.where(ok & ~ok_r, 3, code)
         ok = ok & ok_r
-        code = torch.where(ok & ~ok_s & (u > 0), torch.ones_like(reason), code)
+        code = torch.where(ok & ~ok_s & (u > 0), 1, code)
         reason = torch.where((reason == 0) & ~ok, code, reason)
         alive = reason == 0
-        zero, one = torch.zeros_like(x), torch.ones_like(x)
-        opl = torch.where(alive, opl + n1 * hit.t, zero)
-        x, y = torch.where(alive, hit.x, zero), torch.where(alive, hit.y, zero)
-        z = torch.where(alive, hit.z + z0, z0 + zero)
-        L, M, N = torch.where(alive, L2, zero), torch.where(alive, M2, zero), torch.where(alive, N2, one)
+        opl = torch.where(alive, opl + n1 * hit.t, 0.0)
+        x, y = torch.where(alive, hit.x, 0.0), torch.where(alive, hit.y, 0.0)
+        z = torch.where(alive, hit.z + z0, z0)
+        L, M, N = torch.where(alive, L2, 0.0), torch.where(alive, M2, 0.0), torch.where(alive, N2, 1.0)
     return _Rays(x, y, z, L, M, N, opl, reason)
 
 
