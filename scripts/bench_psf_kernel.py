@@ -17,6 +17,7 @@ being ``s=8 full`` rendered in float64. The skew-normal rows time the default pa
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -202,41 +203,50 @@ def _cost_run(tree: Path, repeats: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def kernel_cost_section(parent: str | None, rounds: int = 2, repeats: int = 5) -> str:
+def kernel_cost_section(parents: list[str] | str | None, rounds: int = 2, repeats: int = 5) -> str:
     """Per model and optics: one 31×31 kernel alone, and per kernel in a batch, for this tree and
-    (side by side, alternating subprocesses) the ``parent`` tree; the thread's CPU time, medians."""
+    (side by side, alternating subprocesses) each parent tree (``label=path`` or a path); the thread's
+    CPU time, medians."""
+    if isinstance(parents, str):
+        parents = [parents]
     trees = {"this": Path(__file__).resolve().parents[1]}
-    if parent:
-        trees["parent"] = Path(parent).resolve()
+    for spec in parents or []:
+        label, _, path = spec.rpartition("=")
+        path_t = Path(path).resolve()
+        trees[label or path_t.name] = path_t
     runs: dict[str, list[dict]] = {k: [] for k in trees}
     for _ in range(rounds):
         for k, t in trees.items():
             runs[k].append(_cost_run(t, repeats))
     med = {k: {case: {f: statistics.median(r[case][f] for r in v) for f in ("single", "batch")}
                for case in v[0]} for k, v in runs.items()}
+    others = [k for k in trees if k != "this"]
     rows = []
     for case, cur in med["this"].items():
         n = runs["this"][0][case]["n"]
         per = 1e3 * cur["batch"] / n
         single = 1e3 * cur["single"]
         row = [case, n, per, single, single - per]
-        if "parent" in med:
-            par = med["parent"][case]
+        for k in others:
+            par = med[k][case]
             row += [1e3 * par["batch"] / n, 1e3 * par["single"]]
         tb, ts = _COST_TARGETS.get(case, (None, None))
-        row.append("; ".join(t for t in (f"batch ≤ {tb:g}" if tb else "", f"single ≤ {ts:g}" if ts else "",
-                                         "single ≤ share + 2") if t))
+        met = [(f"batch ≤ {tb:g}", per <= tb) if tb else None, (f"single ≤ {ts:g}", single <= ts) if ts else None,
+               ("single ≤ share + 2", single - per <= 2.0)]
+        row.append("; ".join(f"{t}: {'met' if ok else 'NOT met'}" for t, ok in (m for m in met if m)))
         rows.append(row)
     head = ["kernel", "batch", "per kernel in the batch (ms)", "one call alone (ms)", "alone − share (ms)"]
-    if "parent" in med:
-        head += ["parent: per kernel (ms)", "parent: alone (ms)"]
+    for k in others:
+        head += [f"{k}: per kernel (ms)", f"{k}: alone (ms)"]
     head.append("issue 23 target")
     samp = runs["this"][0].get("Cooke diffraction", {}).get("sampling", "")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return (
         "### What one 31×31 kernel costs, per model and optics (issue 23)\n\n"
-        f"{env_line()} (1 thread in each worker). CPU time of the thread (`time.process_time`), medians of "
-        f"{repeats} calls after a warm-up, {rounds} alternating rounds of subprocesses per tree"
-        + (f" (`parent` = {trees['parent'].name})" if parent else "") + ". Lens = `single_lens_camera(defocus="
+        f"{env_line()} (1 thread in each worker), load average {load:.1f} at the end. CPU time of the thread "
+        f"(`time.process_time`), medians of {repeats} calls after a warm-up, {rounds} alternating rounds of "
+        "subprocesses per tree" + (" (" + ", ".join(f"`{k}` = {trees[k].name}" for k in others) + ")" if others
+                                   else "") + ". Lens = `single_lens_camera(defocus="
         "-0.084)` at 4 µm pixels; Cooke = `cooke_triplet()` with its 3 wavelengths (real rays on the 1024² sensor's "
         f"pitch, diffraction at 4 µm pixels, {samp}). Batches: field points along the diagonal.\n\n"
         + markdown_table(head, rows)
@@ -260,7 +270,9 @@ def main(argv=None) -> str:
     ap.add_argument("--real-rays-only", action="store_true", help="only the real-ray field section")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--kernel-cost", action="store_true", help="only the per-model kernel cost table (issue 23)")
-    ap.add_argument("--parent", default=None, help="a checkout of the code before (e.g. a git worktree) to time beside")
+    ap.add_argument("--parent", action="append", default=None,
+                    help="a checkout of the code before (e.g. a git worktree) to time beside, as PATH or LABEL=PATH; "
+                         "may be given more than once")
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
     args = ap.parse_args(argv)
     if args.kernel_cost:

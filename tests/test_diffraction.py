@@ -690,14 +690,14 @@ def test_psffield_of_a_prescription_uses_the_real_pupil() -> None:
 def test_prescription_batched_pupil_equals_the_cell_by_cell_trace(monkeypatch: pytest.MonkeyPatch,
                                                                   aiming: str) -> None:
     """The batched pupil (one trace of a TRACE_SAMPLES² entrance-pupil grid for every field point and
-    wavelength, interpolated bicubically at the direction grid's entrance-pupil points) gives the
-    kernels of the pupil traced cell by cell at its own points (``exact=True``), to 2e-3 of the peak.
+    wavelength, refined by its cubic spline and read at the direction grid's entrance-pupil points) gives
+    the kernels of the pupil traced cell by cell at its own points (``exact=True``), to 1e-3 of the peak.
 
-    torch's bicubic (Keys, a = −0.75) is second order: measured 2e-4 to 8e-4 of the peak at h = 2/96
-    and 3e-3 at h = 2/48, on the unvignetted triplet, both aimings (and the validity staircase at a
-    vignetting edge also falls as h²). The off-axis point (−7, 8) mm is traced turned onto the y
-    axis with half its pupil mirrored. The batched path traces twice (the coarse extent and the
-    grid) however many field points and wavelengths.
+    Measured 1.7e-4 to 6.3e-4 of the peak with the 48-cell table, both aimings (torch's bicubic on the
+    96-cell table before issue 23: 2.3e-4 to 8.1e-4; it is first order, a = −0.75, and gave 3e-3 at 48
+    cells). The off-axis point (−7, 8) mm is traced turned onto the y axis with half its pupil
+    mirrored. The batched path traces twice (the coarse extent and the grid) however many field points
+    and wavelengths: no ray is lost on this triplet, so the coarse table serves (no retrace on the fine one).
     """
     import svblur.lenses.raytrace as rt
     import svblur.psf.real_pupil as rp
@@ -724,7 +724,7 @@ def test_prescription_batched_pupil_equals_the_cell_by_cell_trace(monkeypatch: p
     assert calls["n"] == 2  # 2 field points x 3 wavelengths, one batched trace (and the coarse one)
     exact = kernels(True)
     assert calls["n"] == 2 + 1 + 2 * 3  # the reference: the coarse trace, then one per field point and wavelength
-    assert float((batched - exact).abs().max()) < 2e-3 * float(exact.max())
+    assert float((batched - exact).abs().max()) < 1e-3 * float(exact.max())
 
 
 # ----------------------------------------------------------------------------- sampling under autograd (issue 22)
@@ -802,3 +802,26 @@ def test_aliasing_warning_leads_with_its_cause_and_the_setting_that_lifts_it() -
     assert msg.startswith("diffraction PSF: sub-samples per pixel limited to 3 (cap; Q asks for ")
     assert "raise max_supersample= to" in msg and msg.index("max_supersample") < msg.index("aliased")
     assert rec[0].filename == __file__  # points at this call, not at the library
+
+
+def test_ray_table_spline_reproduces_lines_and_converges_at_fourth_order() -> None:
+    """The real pupil's ray table is refined by its interpolating cubic spline (psf/real_pupil.py): a linear
+    ramp comes back exactly (ends included: the linear end extension), and a smooth function converges
+    as h⁴ ten cells from the ends (the error falls ≥ 12x when the table step halves, 16x in theory; nearer
+    the ends the end rows' h² error, decaying as 0.27 per cell, takes over)."""
+    from svblur.psf.real_pupil import UPSAMPLE, _spline_upsampler
+
+    def err(m: int) -> float:
+        up = _spline_upsampler(m, UPSAMPLE, torch.float64)
+        c = (torch.arange(m, dtype=torch.float64) + 0.5) / m
+        f = (torch.arange(m * UPSAMPLE, dtype=torch.float64) + 0.5) / (m * UPSAMPLE)
+        got = up @ torch.sin(3.0 * c)
+        inner = slice(10 * UPSAMPLE, -10 * UPSAMPLE)
+        return float((got - torch.sin(3.0 * f))[inner].abs().max())
+
+    m = 24
+    up = _spline_upsampler(m, UPSAMPLE, torch.float64)
+    ramp = torch.arange(m, dtype=torch.float64)
+    fine = (torch.arange(m * UPSAMPLE, dtype=torch.float64) + 0.5) / UPSAMPLE - 0.5
+    torch.testing.assert_close(up @ ramp, fine, rtol=0, atol=1e-12)
+    assert err(32) > 12.0 * err(64)

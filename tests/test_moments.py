@@ -191,3 +191,28 @@ def test_bad_input(bad, err):
     kw.update(bad)
     with pytest.raises(err):
         psf_moments(kw["lens"], kw["x"], kw["y"], plane=kw["plane"])
+
+
+@pytest.mark.parametrize("plane", ["focused", "sensor"])
+@pytest.mark.parametrize("z1", [4.0757, -50.0, math.inf])
+def test_one_lens_at_one_point_equals_the_batched_path(plane, z1):
+    """A single lens at a single point takes the float arithmetic path (issue 23): the same moments as the
+    tensor path of a batch holding that point, to rounding (1e-14 relative)."""
+    if plane == "focused" and math.isinf(z1):
+        pytest.skip("x* is infinite at Z1 = inf on the focused plane")
+    lens = Lens(B=-0.04, C=-0.17, D=-0.28, E=0.3, F=0.008, aperture_radius=0.47, pupil_magnification=-1.36,
+                z1=z1, z2=4.0761)
+    one = psf_moments(lens, 0.3, -0.2, plane=plane)
+    many = psf_moments(lens, torch.tensor([0.3, 0.1], dtype=torch.float64),
+                       torch.tensor([-0.2, 0.4], dtype=torch.float64), plane=plane)
+    for a, b in zip(one, many, strict=True):
+        assert a.shape == () and a.dtype == torch.float64
+        assert float(a) == pytest.approx(float(b[0]), rel=1e-14, abs=1e-300)
+
+
+def test_one_lens_with_a_gradient_keeps_the_tensor_path():
+    """A lens field that requires grad still gets its gradient from a single-point call."""
+    b = torch.tensor(-0.04, dtype=torch.float64, requires_grad=True)
+    lens = Lens(B=b, C=-0.17, D=-0.28, E=0.3, F=0.008, aperture_radius=0.47, z1=10.0, z2=4.0)
+    psf_moments(lens, 0.3, 0.2).mu20.backward()
+    assert b.grad is not None and float(b.grad) != 0.0

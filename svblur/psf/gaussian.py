@@ -52,3 +52,16 @@ def gaussian_kernel(mean: Tensor, cov: Tensor, kernel_size: int | None = None, *
     lo = lo.clamp_min(0.0).to(dtype)
     k = render_bucketed(m, a, b, c, None, size, supersample, lo)
     return k.reshape(batch + (size, size))
+
+
+def _psd_gaussian_kernel(mean: Tensor, cov: Tensor, size: int, supersample: int | None) -> Tensor:
+    """:func:`gaussian_kernel` of a mean and a covariance already checked and PSD (what ``psf_kernel``
+    builds: clamped, plus the floors): the render alone, without the validation and the eigenvalue
+    clamp done once upstream (issue 23: a single kernel's setup). ``mean`` ``[..., 2]``, ``cov`` ``[..., 2, 2]``
+    of one dtype and batch."""
+    batch = mean.shape[:-1]
+    m = mean.reshape(-1, 2)
+    a, b, c = (t.reshape(-1) for t in cov_parts(cov.expand(batch + (2, 2))))
+    lo, _ = sym_eig(a.detach().double(), b.detach().double(), c.detach().double())  # as gaussian_kernel
+    return render_bucketed(m, a, b, c, None, size, supersample, lo.clamp_min(0.0).to(m.dtype)).reshape(
+        batch + (size, size))

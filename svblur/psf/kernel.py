@@ -37,7 +37,7 @@ from ..optics.lens import Lens
 from ..optics.moments import PSFMoments, psf_moments
 from ._pixel import PIXEL_BOX_VARIANCE, PIXEL_INTEGRATION_FLOOR, check_size, clamp_psd
 from .diffraction import MAX_PUPIL_SAMPLES, DiffractionInfo, diffraction_kernel_size, wave_kernel
-from .gaussian import gaussian_kernel
+from .gaussian import _psd_gaussian_kernel
 from .rays import DEFAULT_RAY_SUPERSAMPLE, ray_kernels
 from .real_pupil import prescription_diffraction_kernel
 from .real_rays import real_ray_kernel
@@ -143,7 +143,8 @@ def _floored_covariance(lens: Lens, pts: _FieldPoints, variance_floor: object, w
 # ----------------------------------------------------------------------------- the models
 def _gaussian_branch(pts: _FieldPoints, cov_px: Tensor, size: int, out_dtype: torch.dtype,
                      supersample: int | None) -> Tensor:
-    return gaussian_kernel(pts.mean_px.to(out_dtype), cov_px.to(out_dtype), size, supersample=supersample)
+    # the covariance is PSD-clamped with its floors (_floored_covariance): gaussian_kernel's checks are done
+    return _psd_gaussian_kernel(pts.mean_px.to(out_dtype), cov_px.to(out_dtype), size, supersample)
 
 
 def _skew_normal_branch(

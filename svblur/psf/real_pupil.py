@@ -15,9 +15,11 @@ entrance-pupil coordinates to (l, m) is nonlinear: 19 % on the Table 2 singlet a
 2. the uniform n×n grid of directions ``(l, m) = c + a·u`` (c the extent's centre, a its
    half-width; the centre offset only multiplies U by a phase, so the chief-ray tilt is gone
    before the transform) is mapped back to entrance-pupil points p; the rays there are
-   interpolated (bicubic) from one batched trace of a shared ``TRACE_SAMPLES``² grid of the entrance
-   pupil for every field point and wavelength (``exact=True``: each cell traced at its own p, one
-   field point and wavelength at a time, the reference);
+   interpolated from one batched trace of a shared ``TRACE_SAMPLES``² grid of the entrance pupil
+   for every field point and wavelength (its interpolating cubic spline, refined ``UPSAMPLE`` times
+   and read bilinearly; ``VIGNETTED_TRACE_SAMPLES`` cells where rays are lost inside the pupil;
+   ``exact=True``: each cell traced at its own p, one field point and wavelength at a time, the
+   reference);
 3. each sample gets the ray's OPD ``W`` (RAYS' sign; its ray error is ε = (1/n′) ∂W/∂(l, m) with
    (l, m) relative to the chief ray, verified in the tests), corrected to the exact grid
    direction with its own ray error (first order: ``W += n′ ε·δ(l, m)``), the
@@ -57,6 +59,7 @@ from .real_rays import _spectral_system  # one home for wavelength= / spectrum= 
 
 __all__ = [
     "prescription_diffraction_kernel", "prescription_pupils", "FIT_DEGREE", "MAX_TRACED_PUPIL_SAMPLES", "TRACE_SAMPLES",
+    "UPSAMPLE", "VIGNETTED_TRACE_SAMPLES", "table_span",
 ]
 
 #: Degree of the least-squares polynomial of the inverse direction map (l, m) → p.
@@ -70,7 +73,8 @@ MAX_TRACED_PUPIL_SAMPLES = 1024
 # AIM_TOLERANCE: svblur/_constants.py (one home, shared with psf/real_rays.py)
 
 #: Cells across the entrance-pupil grid traced once for all field points and wavelengths; every
-#: direction grid (any n) is interpolated from it.
+#: direction grid (any n) is interpolated from it (96 before issue 23, read by torch's bicubic: the
+#: spline on 48 cells is more accurate, and a quarter of the rays).
 TRACE_SAMPLES = 48
 #: Refinement of the table by its interpolating cubic spline before the bilinear read.
 UPSAMPLE = 4
@@ -164,8 +168,8 @@ def _bspline_prefilter(m: int, dtype: torch.dtype) -> Tensor:
 
 def _spline_upsampler(m: int, factor: int, dtype: torch.dtype) -> Tensor:
     """``[factor·m, m]``: the cubic interpolating spline of m cell values (B-spline coefficients by
-    :func:`_bspline_prefilter`, linear extension past the ends) evaluated at the centres of a grid
-    ``factor`` times finer over the same cells, built once per size."""
+    :func:`_bspline_prefilter`, extended linearly by two past each end) evaluated at the centres of a
+    grid ``factor`` times finer over the same cells, built once per size."""
     key = ("upsample", m, factor, dtype)
     if key not in _BASES:
         xf = (torch.arange(m * factor, dtype=torch.float64) + 0.5) / factor - 0.5  # coarse index coordinates
@@ -173,13 +177,14 @@ def _spline_upsampler(m: int, factor: int, dtype: torch.dtype) -> Tensor:
         t = xf - i0
         w = torch.stack(((1 - t) ** 3 / 6, (3 * t ** 3 - 6 * t ** 2 + 4) / 6,
                          (-3 * t ** 3 + 3 * t ** 2 + 3 * t + 1) / 6, t ** 3 / 6), -1)  # of coefficients i0-1 .. i0+2
-        ev = torch.zeros(m * factor, m + 2, dtype=torch.float64)  # coefficients -1 .. m
-        cols = (i0.to(torch.int64)[:, None] + torch.arange(4)[None, :]).clamp(0, m + 1)
+        ev = torch.zeros(m * factor, m + 4, dtype=torch.float64)  # coefficients -2 .. m+1
+        cols = i0.to(torch.int64)[:, None] + torch.arange(4)[None, :] + 1
         ev.scatter_add_(1, cols, w)
-        ext = torch.zeros(m + 2, m, dtype=torch.float64)  # c_{-1} = 2c_0 - c_1, c_m = 2c_{m-1} - c_{m-2}
-        ext[1:-1] = torch.eye(m, dtype=torch.float64)
-        ext[0, 0], ext[0, 1] = 2.0, -1.0
-        ext[-1, -1], ext[-1, -2] = 2.0, -1.0
+        ext = torch.zeros(m + 4, m, dtype=torch.float64)  # the linear extension: c_{-k} = (k+1)c_0 − k c_1
+        ext[2:-2] = torch.eye(m, dtype=torch.float64)
+        for k, row in ((1, 1), (2, 0)):
+            ext[row, 0], ext[row, 1] = k + 1.0, -float(k)
+            ext[-1 - row, -1], ext[-1 - row, -2] = k + 1.0, -float(k)
         _BASES[key] = (ev @ ext @ _bspline_prefilter(m, torch.float64)).to(dtype)
     return _BASES[key]
 
