@@ -24,7 +24,7 @@ from torch import Tensor
 
 from .._quadrature import gauss_legendre
 
-__all__ = ["dft_matrix", "matrix_dft", "pupil_coordinates", "subpixel_offsets"]
+__all__ = ["dft_matrix", "matrix_dft", "pixel_dft_matrix", "pupil_coordinates", "subpixel_offsets"]
 
 
 def pupil_coordinates(n: int, *, dtype: torch.dtype = torch.float64, device: torch.device | None = None) -> Tensor:
@@ -56,6 +56,23 @@ def dft_matrix(u: Tensor, offsets: Tensor, g: Tensor, dtype: torch.dtype) -> Ten
     phase = (-2.0 * math.pi) * g[..., None, None] * offsets[:, None] * u[None, :]
     real = torch.float32 if dtype == torch.complex64 else torch.float64
     return torch.polar(torch.ones((), dtype=real, device=u.device).expand(phase.shape), phase.to(real))
+
+
+def pixel_dft_matrix(u: Tensor, size: int, supersample: int, g: Tensor, dtype: torch.dtype) -> Tensor:
+    """:func:`dft_matrix` at the offsets of :func:`subpixel_offsets` (``size·supersample`` rows), formed as
+    the product of a per-pixel and a per-sub-sample factor: with o = j + ξ_b,
+    ``exp(−2πi g u o) = exp(−2πi g u j) · exp(−2πi g u ξ_b)``, so (size + s)·n phases are taken
+    instead of size·s·n (issue 23). Same values to the rounding of ``dtype``."""
+    xi, _ = gauss_legendre(supersample)
+    pix = torch.arange(size, dtype=torch.float64, device=u.device) - size // 2
+    sub = torch.as_tensor(xi / 2.0, dtype=torch.float64, device=u.device)
+    real = torch.float32 if dtype == torch.complex64 else torch.float64
+    gu = (-2.0 * math.pi) * g[..., None] * u  # [..., n]
+    per_pix = torch.polar(torch.ones((), dtype=real, device=u.device).expand(g.shape + (size, u.numel())),
+                          (gu[..., None, :] * pix[:, None]).to(real))
+    per_sub = torch.polar(torch.ones((), dtype=real, device=u.device).expand(g.shape + (supersample, u.numel())),
+                          (gu[..., None, :] * sub[:, None]).to(real))
+    return (per_pix[..., :, None, :] * per_sub[..., None, :, :]).reshape(g.shape + (size * supersample, u.numel()))
 
 
 def matrix_dft(pupil: Tensor, a: Tensor) -> Tensor:

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from .._checks import Number, _show, as_float64, check_positive_int, check_range, user_stacklevel
-from ._czt import dft_matrix, matrix_dft, subpixel_offsets
+from ._czt import matrix_dft, pixel_dft_matrix, subpixel_offsets
 
 __all__ = [
     "MAX_DIFFRACTION_SUPERSAMPLE", "MAX_PUPIL_SAMPLES", "MIN_PUPIL_SAMPLES", "DiffractionInfo",
@@ -379,7 +379,7 @@ def pupil_kernel(
         # the phase in the transform's precision (float32: |error| ≈ 6e-8·|phase|, 6e-5 rad at 1000 rad)
         phase = opd[sl, None].to(rdtype) * wavenumber[sl, :, None, None]  # [b, L, n, n]
         P = torch.polar(mag if mag.shape[0] == 1 else mag[sl], phase)
-        A = dft_matrix(pupil.u, offsets, flat_g[:1] if shared else flat_g[sl], cdtype)  # [b|1, L, m, n]
+        A = pixel_dft_matrix(pupil.u, w, s, flat_g[:1] if shared else flat_g[sl], cdtype)  # [b|1, L, m, n]
         U = matrix_dft(P, A)  # [b, L, m, m]
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
         # Σ weight·|amplitude|²: the power of the continuous pupil by the same cell quadrature
