@@ -191,13 +191,13 @@ def _spline_upsampler(m: int, factor: int, dtype: torch.dtype) -> Tensor:
 
 def _refined(images: Tensor) -> Tensor:
     """``images`` ``[N, C, m, m]`` refined UPSAMPLE times by their interpolating cubic spline, float32
-    ``[N, C, f, f]`` (f = UPSAMPLE·m): ``U X Uᵀ`` per image as two large matrix products for all of them."""
+    ``[N, C, f, f]`` contiguous (f = UPSAMPLE·m): ``U X Uᵀ`` per image, the columns as one large matrix
+    product for all images, then the rows as one batched product."""
     nb, nc, m, _ = images.shape
     up = _spline_upsampler(m, UPSAMPLE, torch.float32)
     f = up.shape[0]
-    rows = images.to(torch.float32).permute(2, 0, 1, 3).reshape(m, -1)  # [m(y), N·C·m(x)]
-    left = (up @ rows).reshape(f * nb * nc, m)  # [f(y)·N·C, m(x)]
-    return (left @ up.T).reshape(f, nb, nc, f).permute(1, 2, 0, 3)  # [N, C, f(y), f(x)] (a view)
+    cols = (images.to(torch.float32).reshape(-1, m) @ up.T).reshape(nb * nc, m, f)  # [N·C, m(y), f(x)]
+    return torch.matmul(up, cols).reshape(nb, nc, f, f)
 
 
 def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
