@@ -288,9 +288,12 @@ def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Te
     # the entrance-pupil points in the turned frame of each field point, in the table's coordinates
     m = stack.shape[-1]
     span = table_span(m)
-    cb = (cos / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
-    sb = (sin / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
-    where = torch.stack((cb * px + sb * py, cb * py - sb * px), -1).reshape(-1, n, n, 2).to(torch.float32)
+    if bool((sin == 0).all() & (cos == 1).all()):  # every field point on the +y axis: no turn
+        where = (torch.stack((px, py), -1) * (1.0 / span)).reshape(-1, n, n, 2).to(torch.float32)
+    else:
+        cb = (cos / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
+        sb = (sin / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
+        where = torch.stack((cb * px + sb * py, cb * py - sb * px), -1).reshape(-1, n, n, 2).to(torch.float32)
     del px, py, rad
     # float32 interpolation: a relative 6e-8 of the ray values is 1e-6 wave of OPD, and 6e-8 of the
     # unit pupil a 3e-6-cell position error. The table is refined UPSAMPLE times by its interpolating
