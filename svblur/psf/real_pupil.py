@@ -81,6 +81,8 @@ UPSAMPLE = 4
 #: The table where rays are lost inside the pupil (vignetting, TIR): the validity mask is read bilinearly
 #: from the table, so its edge needs the finer cells (as fine as the 96-cell table before issue 23).
 VIGNETTED_TRACE_SAMPLES = 104
+#: Bytes of refined (fine) table images alive at once.
+_FINE_TABLE_BYTES = 64 << 20
 
 
 def table_span(m: int) -> float:
@@ -305,8 +307,11 @@ def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Te
     opd_t, dl_t, dm_t, ex_t, ey_t, jac_t = stack[:, :-1].unbind(1)
     w_prime = opd_t - n1.reshape(-1, 1, 1) * (ex_t * dl_t + ey_t * dm_t)
     images = torch.stack((w_prime, ex_t, ey_t, jac_t), 1)
-    sm = torch.nn.functional.grid_sample(_refined(images), where, mode="bilinear", padding_mode="border",
-                                         align_corners=False).to(wd).reshape(batch_w + (4, n, n))
+    # refined and read in chunks of images: the fine tables stay within _FINE_TABLE_BYTES
+    per = max(1, _FINE_TABLE_BYTES // (4 * 4 * (UPSAMPLE * m) ** 2))
+    sm = torch.cat([torch.nn.functional.grid_sample(_refined(images[i:i + per]), where[i:i + per], mode="bilinear",
+                                                    padding_mode="border", align_corners=False)
+                    for i in range(0, images.shape[0], per)]).to(wd).reshape(batch_w + (4, n, n))
     # the validity mask, unless every cell is valid (no ray lost: nothing to read)
     inside = None if bool((stack[:, -1] == 1).all()) else torch.nn.functional.grid_sample(
         stack[:, -1:].to(torch.float32), where, mode="bilinear", padding_mode="border",
