@@ -1,8 +1,9 @@
 """Worker of ``bench_psf_kernel.py --kernel-cost``: times one tree's kernels, prints JSON (run in a subprocess).
 
 Each case is timed as the thread's CPU time (``time.process_time``, one torch thread), the median
-of ``repeats`` after a warm-up call, so that the other processes of a shared machine change the
-figures less than wall time would. Imports svblur from ``sys.path`` (the caller sets PYTHONPATH).
+of ``repeats`` after a warm-up call (cheap calls repeated until 0.3 s of CPU time), so that the
+other processes of a shared machine change the figures less than wall time would. Imports svblur
+from ``sys.path`` (the caller sets PYTHONPATH).
 """
 from __future__ import annotations
 
@@ -52,8 +53,11 @@ def main() -> None:
         row: dict[str, float | str] = {"n": n}
         for label, fn in (("single", single), ("batch", batch)):
             fn()
-            ts = []
-            for _ in range(repeats if label == "single" or n == 64 else max(2, repeats // 2)):
+            ts: list[float] = []
+            least = repeats if label == "single" or n == 64 else max(2, repeats // 2)
+            # cheap calls repeat until 0.3 s of CPU time is spent (at most 300): a median that a busy
+            # machine's preemptions do not move
+            while len(ts) < least or (sum(ts) < 0.3 and len(ts) < 300):
                 t0 = time.process_time()
                 fn()
                 ts.append(time.process_time() - t0)

@@ -244,7 +244,8 @@ def kernel_cost_section(parents: list[str] | str | None, rounds: int = 2, repeat
     return (
         "### What one 31×31 kernel costs, per model and optics (issue 23)\n\n"
         f"{env_line()} (1 thread in each worker), load average {load:.1f} at the end. CPU time of the thread "
-        f"(`time.process_time`), medians of {repeats} calls after a warm-up, {rounds} alternating rounds of "
+        f"(`time.process_time`), medians of {repeats} calls or more (0.3 s of CPU time) after a warm-up, {rounds} "
+        "alternating rounds of "
         "subprocesses per tree" + (" (" + ", ".join(f"`{k}` = {trees[k].name}" for k in others) + ")" if others
                                    else "") + ". Lens = `single_lens_camera(defocus="
         "-0.084)` at 4 µm pixels; Cooke = `cooke_triplet()` with its 3 wavelengths (real rays on the 1024² sensor's "
