@@ -63,7 +63,37 @@ def lens_wavefront(
     Shapes: the field batch ``broadcast(lens.batch_shape, x, y, center)`` plus the trailing
     dimensions of ``ux``/``uy`` (which broadcast with each other). Differentiable in all inputs.
     """
-    lens = _check_lens(lens)
+    c, shape = _wavefront_coefficients(_check_lens(lens), x, y, center, plane)
+    nd = torch.broadcast_shapes(ux.shape, uy.shape)
+    basis = _monomial_basis(ux.to(torch.float64).expand(nd), uy.to(torch.float64).expand(nd))
+    return (c.reshape(-1, 9) @ basis.reshape(-1, 9).T).reshape(shape + nd)
+
+
+def _monomial_basis(ux: Tensor, uy: Tensor) -> Tensor:
+    """The nine pupil monomials of :func:`lens_wavefront` at the points (ux, uy): ``[..., 9]``."""
+    uu = ux * ux + uy * uy
+    return torch.stack((uu * uu, uu, uu * ux, uu * uy, ux * ux, ux * uy, uy * uy, ux, uy), -1)
+
+
+_GRID_BASES: dict[tuple[int, torch.device], tuple[Tensor, Tensor]] = {}
+
+
+def _grid_basis(n: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The cell centres u ``[n]`` and the monomials on the n×n grid ``[n·n, 9]``, built once per n (issue 23:
+    a single kernel's pupil; they do not depend on the lens)."""
+    key = (n, torch.device(device))
+    if key not in _GRID_BASES:
+        u = pupil_coordinates(n, device=device)
+        if len(_GRID_BASES) >= 16:
+            _GRID_BASES.pop(next(iter(_GRID_BASES)))
+        _GRID_BASES[key] = (u, _monomial_basis(u[None, :].expand(n, n), u[:, None].expand(n, n)).reshape(-1, 9))
+    return _GRID_BASES[key]
+
+
+def _wavefront_coefficients(lens: Lens, x: Number | Tensor, y: Number | Tensor,
+                            center: tuple[Number | Tensor, Number | Tensor] | None,
+                            plane: str) -> tuple[Tensor, torch.Size]:
+    """The coefficients ``shape + (9,)`` of :func:`lens_wavefront` on the monomials of :func:`_monomial_basis`."""
     check_choice("plane", plane, ("focused", "sensor"))
     dev = lens.device
     xt = check_finite("x", as_float64("x", x, device=dev))
@@ -76,11 +106,6 @@ def lens_wavefront(
             raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
         cx = check_finite("center[0]", as_float64("center[0]", center[0], device=dev))
         cy = check_finite("center[1]", as_float64("center[1]", center[1], device=dev))
-    nd = torch.broadcast_shapes(ux.shape, uy.shape)
-    ux, uy = ux.to(torch.float64).expand(nd), uy.to(torch.float64).expand(nd)
-    # W = Σ_k c_k(field) b_k(u): nine pupil monomials, so the batch costs one matrix product
-    uu = ux * ux + uy * uy
-    basis = torch.stack((uu * uu, uu, uu * ux, uu * uy, ux * ux, ux * uy, uy * uy, ux, uy), -1)  # nd + (9,)
     f = lens.fields()
     R, M, Z2 = f["aperture_radius"], f["pupil_magnification"], f["z2"]
     tt = thx * thx + thy * thy
@@ -95,9 +120,7 @@ def lens_wavefront(
         f["E"] * R * tt * thx + tilt * dcx, f["E"] * R * tt * thy + tilt * dcy,  # u: W311 and the tilt
     ]
     shape = torch.broadcast_shapes(*(c.shape for c in coef))
-    c = torch.stack([t.expand(shape) for t in coef], -1)  # shape + (9,)
-    flat = basis.reshape(-1, 9)
-    return (c.reshape(-1, 9) @ flat.T).reshape(shape + nd)
+    return torch.stack([t.expand(shape) for t in coef], -1), shape
 
 
 def lens_pupil(
@@ -118,9 +141,9 @@ def lens_pupil(
     """
     lens = _check_lens(lens)
     n = check_positive_int("pupil_samples", pupil_samples, minimum=2)
-    u = pupil_coordinates(n, device=lens.device)
-    w = lens_wavefront(lens, x, y, u[None, :], u[:, None], center=center, plane=plane)
-    batch = w.shape[:-2]
+    u, basis = _grid_basis(n, lens.device)
+    c, batch = _wavefront_coefficients(lens, x, y, center, plane)
+    w = (c.reshape(-1, 9) @ basis.T).reshape(batch + (n, n))  # lens_wavefront on the grid
     dev = lens.device
     xt = as_float64("x", x, device=dev)
     yt = as_float64("y", y, device=dev)
