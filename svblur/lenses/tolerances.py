@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,7 +50,8 @@ from .frames import Frame
 from .glass import find_glass
 from .prescription import Prescription, Surface
 
-__all__ = ["Tolerance", "Tolerances", "OPERANDS", "DISTRIBUTIONS", "FRINGE_WAVELENGTH"]
+__all__ = ["Tolerance", "Tolerances", "Sensitivities", "first_order_sensitivities", "OPERANDS", "DISTRIBUTIONS",
+           "FRINGE_WAVELENGTH"]
 
 #: Test wavelength of fringe (TFRN) tolerances, mm (He–Ne, Zemax's default).
 FRINGE_WAVELENGTH = 632.8e-6
@@ -58,6 +59,8 @@ DISTRIBUTIONS = ("uniform", "normal", "truncated")
 _ELEMENT = ("TEDX", "TEDY", "TETX", "TETY")
 _SURFACE = ("TTHI", "TRAD", "TFRN", "TIND", "TABB")
 _SENSOR = ("SETX", "SETY", "SEDX", "SEDY", "SETH")
+#: Operands whose copies stay rotationally symmetric (today's PSFField and to_lens() take them).
+_SYMMETRIC = _SURFACE + ("SETH",)
 #: The operands and what they perturb (the module docstring's table).
 OPERANDS = {
     "TEDX": "element decentre x (mm)", "TEDY": "element decentre y (mm)",
@@ -172,6 +175,36 @@ class Tolerances:
     def labels(self) -> tuple[str, ...]:
         return tuple(t.label for t in self.items)
 
+    @property
+    def keeps_symmetry(self) -> bool:
+        """True when every copy stays rotationally symmetric: only TTHI, TRAD, TFRN, TIND, TABB and
+        SETH, or element and sensor decentres/tilts whose limits are both 0."""
+        return all(t.operand in _SYMMETRIC or (t.low == 0.0 and t.high == 0.0) for t in self.items)
+
+    def errors(self, values: Tensor | Sequence[float]) -> list[dict[str, Any]]:
+        """The drawn errors as records ``{"operand", "first", "last", "value"}`` (what a sidecar stores;
+        :meth:`replay` rebuilds the copy from them). ``last`` is None for one surface and the sensor."""
+        vals = [float(v) for v in (values.tolist() if isinstance(values, Tensor) else values)]
+        if len(vals) != len(self.items):
+            raise ValueError(f"values must have {len(self.items)} entries (one per tolerance), got {len(vals)}")
+        return [{"operand": t.operand, "first": t.first, "last": t.last, "value": v}
+                for t, v in zip(self.items, vals, strict=True)]
+
+    @classmethod
+    def replay(cls, prescription: Prescription, errors: Sequence[Mapping[str, Any]], *, refocus: bool = True
+               ) -> Prescription:
+        """The copy of ``prescription`` with these recorded errors (:meth:`errors`): bit-identical to the
+        draw that produced them (the same :meth:`apply`)."""
+        items, vals = [], []
+        for k, e in enumerate(errors):
+            if not isinstance(e, Mapping) or not {"operand", "first", "value"} <= set(e):
+                raise ValueError(f"errors[{k}] must be a mapping with operand, first, (last,) value; got {e!r}")
+            v = float(e["value"])
+            items.append(Tolerance(str(e["operand"]), int(e["first"]), None if e.get("last") is None
+                                   else int(e["last"]), v, v, "uniform"))
+            vals.append(v)
+        return cls(items, refocus=refocus).apply(prescription, vals)
+
     def draw(self, generator: torch.Generator | None = None, n: int = 1) -> Tensor:
         """Drawn values ``[n, len(items)]`` (float64), in the order of :attr:`labels`."""
         if not self.items:
@@ -226,10 +259,15 @@ class Tolerances:
             medium_i = _medium_before(base, i)
             before.setdefault(i, []).append(Surface(thickness=0.0, material=medium_i, coordinate_break=True,
                                                     frame_before=f, comment=f"tolerance {i}-{j}"))
-            inv = f.inverse()
-            after.setdefault(j, []).append(Surface(thickness=surfs[j].thickness, material=surfs[j].material,
-                                                   coordinate_break=True, frame_before=inv,
-                                                   comment=f"tolerance {i}-{j} (return)"))
+            # back along the tilted axis to the pivot (surface i's vertex), undo the frame there, then on
+            # to where surface j + 1 was: the rest of the system stays in place (Zemax's dummy + break)
+            span = sum((surfs[k].thickness for k in range(i, j)), 0.0)
+            medium_j = surfs[j].material if not (surfs[j].mirror or surfs[j].coordinate_break) else medium_i
+            after.setdefault(j, []).extend([
+                Surface(thickness=-span, material=medium_j, coordinate_break=True,
+                        comment=f"tolerance {i}-{j} (back to the pivot)"),
+                Surface(thickness=_add(span, surfs[j].thickness), material=medium_j, coordinate_break=True,
+                        frame_before=f.inverse(), comment=f"tolerance {i}-{j} (return)")])
         out: list[Surface] = []
         for k, s in enumerate(surfs):
             out += before.get(k, [])
@@ -330,6 +368,125 @@ class Tolerances:
             last = i2 - 1 if op in _ELEMENT and i2 >= i1 else None
             items.append(Tolerance(op, i1 - 1, last, lo, hi, distribution))
         return cls(items, refocus=refocus)
+
+
+# ----------------------------------------------------------------------------- closed forms
+@dataclass(frozen=True)
+class Sensitivities:
+    """First-order sensitivities of a nominal (rotationally symmetric) design to each operand.
+
+    Attributes
+    ----------
+    labels : tuple of str
+        The operands' labels (:attr:`Tolerances.labels`).
+    focus : Tensor [M]
+        ∂bfd/∂value: how far refocusing moves the sensor (mm per operand unit: mm, fringe, Δn_d, ΔV_d);
+        0 for the element decentres and tilts (their focus change is second order), NaN for the sensor
+        operands.
+    image_shift : Tensor [M, 2]
+        ∂(x, y)/∂value of the on-axis object's image on the Gaussian image plane, in the sensor's frame
+        (mm per mm or per degree; 0 for the surface operands).
+    """
+
+    labels: tuple[str, ...]
+    focus: Tensor
+    image_shift: Tensor
+
+    def as_dict(self) -> dict[str, tuple[float, float, float]]:
+        """``label -> (focus, shift_x, shift_y)``."""
+        return {lab: (float(f), float(d[0]), float(d[1]))
+                for lab, f, d in zip(self.labels, self.focus, self.image_shift, strict=True)}
+
+
+def first_order_sensitivities(prescription: Prescription, tolerances: Tolerances) -> Sensitivities:
+    r"""Closed-form first-order sensitivities of ``prescription`` to the operands of ``tolerances``.
+
+    From the paraxial marginal ray of the nominal design (heights :math:`y_s`, slopes :math:`u_s` after
+    surface s, indices :math:`n_s` after it, :math:`n'u'` in image space; one y–nu trace, primary
+    wavelength). A perturbation of the ray after surface s by a reduced angle :math:`\delta\omega`
+    reaches the Gaussian image plane at height :math:`-y_s\,\delta\omega/(n'u')`, and one by a height
+    :math:`\delta y` at :math:`\omega_s\,\delta y/(n'u')` (the Lagrange invariant of that ray with the
+    marginal ray; derived in docs/lenses.md, "Tolerances"). Hence:
+
+    * power change :math:`\delta\varphi_s` (TRAD: :math:`\delta c = -\delta R/R^2`; TFRN:
+      :math:`\delta c = N\lambda_t/h^2`): :math:`\partial\,\mathrm{bfd} = -y_s^2\,\delta\varphi_s/(n'u'^2)`;
+    * thickness after surface k (TTHI, not the sensor gap): :math:`\partial\,\mathrm{bfd}/\partial t_k =
+      -n_k u_k^2/(n'u'^2)` (the rear group's longitudinal magnification);
+    * index of the glass after k (TIND, TABB through :math:`\partial n/\partial` value at the primary
+      wavelength): :math:`\partial\,\mathrm{bfd}/\partial n_k = (-y_k^2 c_k + y_{k+1}^2 c_{k+1} + t_k u_k^2)/(n'u'^2)`;
+    * element decentre d (TEDX/TEDY, surfaces i..j): each surface deviates the beam by
+      :math:`\delta\omega_s = (n_s - n_{s-1}) c_s d`, so the image moves by
+      :math:`-d\sum_s y_s (n_s - n_{s-1}) c_s/(n'u')` (a thin lens in air: :math:`d(1 - m)`);
+    * element tilt α about the first vertex (TETX about x, TETY about y): a sphere turned about the
+      pivot is the sphere whose centre moved sideways by α(Z_s + R_s) (Z_s its vertex from the pivot),
+      :math:`\delta\omega_s = \mp\alpha (n_s - n_{s-1})(c_s Z_s + 1)`;
+    * sensor decentre (SEDX/SEDY): the image moves by −d in the sensor's frame.
+
+    Raises
+    ------
+    ValueError
+        A non-symmetric nominal design (what :meth:`Prescription.paraxial` refuses), a lens batch.
+    """
+    if prescription.batch_shape != torch.Size([]):
+        raise ValueError("first_order_sensitivities takes one lens, not a batch")
+    base = prescription if prescription.surfaces[-1].thickness is not None else prescription.refocus(0.0)
+    par = base.paraxial()
+    ten = base.tensors()
+    n_idx = ten.index[0].detach()
+    c = ten.curvature.detach()
+    t = ten.thickness.detach()
+    y = par.marginal.y.detach()
+    u = par.marginal.u.detach()
+    z = par.surface_z.detach()
+    N = base.num_surfaces
+    nu_img = n_idx[N] * u[N]
+    den = nu_img * u[N]
+    power_dn = n_idx[1:] - n_idx[:-1]  # n_s − n_{s−1} of surface s
+    focus, shift = [], []
+    for item in tolerances.items:
+        op, k = item.operand, item.first
+        last = k if item.last is None else item.last
+        f, dx, dy = 0.0, 0.0, 0.0
+        if op not in _SENSOR and last >= N:
+            raise ValueError(f"Tolerance {item.label}: surface {last} is outside the prescription (0..{N - 1})")
+        if op == "TTHI":
+            f = 0.0 if k == N - 1 else float(-n_idx[k + 1] * u[k + 1] ** 2 / den)
+        elif op in ("TRAD", "TFRN"):
+            s = base.surfaces[k]
+            if op == "TRAD":
+                if float(c[k]) == 0.0:
+                    raise ValueError(f"Tolerance TRAD {k}: surface {k} is flat; tolerance its power in fringes (TFRN)")
+                dc = -float(c[k]) ** 2
+            else:
+                h = s.semi_diameter if s.semi_diameter is not None else s.drawn_semi_diameter
+                if h is None or not math.isfinite(float(torch.as_tensor(h))):
+                    raise ValueError(f"Tolerance TFRN {k}: surface {k} has no semi-diameter to count fringes over")
+                dc = FRINGE_WAVELENGTH / float(torch.as_tensor(h)) ** 2
+            f = float(-y[k] ** 2 * power_dn[k] * dc / den)
+        elif op in ("TIND", "TABB"):
+            step = 1e-4 if op == "TIND" else 1e-3  # the model glass's n(λ) is linear in n_d, smooth in V_d
+            probe = Tolerances([Tolerance(op, k, low=-step, high=-step)], refocus=False)
+            lo = float(probe.apply(base, [-step]).tensors().index[0, k + 1])
+            hi = float(probe.apply(base, [step]).tensors().index[0, k + 1])
+            dn = (hi - lo) / (2 * step)
+            if k + 1 >= N:
+                raise ValueError(f"Tolerance {op} {k}: the medium after surface {k} is image space")
+            f = float(dn * (-y[k] ** 2 * c[k] + y[k + 1] ** 2 * c[k + 1] + t[k] * u[k + 1] ** 2) / den)
+        elif op in ("TEDX", "TEDY"):
+            g = float(-(y[k : last + 1] * power_dn[k : last + 1] * c[k : last + 1]).sum() / nu_img)
+            dx, dy = (g, 0.0) if op == "TEDX" else (0.0, g)
+        elif op in ("TETX", "TETY"):
+            zz = z[k : last + 1] - z[k]
+            g = float((y[k : last + 1] * power_dn[k : last + 1] * (c[k : last + 1] * zz + 1)).sum() / nu_img)
+            g *= math.pi / 180.0  # per degree; tilt about x moves the image along +y, about y along −x
+            dx, dy = (0.0, g) if op == "TETX" else (-g, 0.0)
+        else:  # the sensor
+            f = math.nan
+            dx, dy = {"SEDX": (-1.0, 0.0), "SEDY": (0.0, -1.0)}.get(op, (0.0, 0.0))
+        focus.append(f)
+        shift.append((dx, dy))
+    return Sensitivities(tolerances.labels, torch.tensor(focus, dtype=torch.float64),
+                         torch.tensor(shift, dtype=torch.float64).reshape(-1, 2))
 
 
 # ----------------------------------------------------------------------------- helpers
