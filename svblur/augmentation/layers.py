@@ -367,6 +367,12 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         many channels.
     ray_aiming : {"real", "paraxial"}, optional
         With prescriptions and a real-lens model (default ``"real"``).
+    tolerances : svblur.Tolerances, "standard" or a list of them, optional
+        With prescriptions: a manufactured copy per sample (:meth:`svblur.Tolerances.apply` of errors drawn
+        with this layer's generator, before the sensor shift and aperture); the errors are in the params
+        (``tolerance_operand``/``_first``/``_last``/``_value``, ``[B, M]``; ``layer.prescription_pool.
+        drawn_errors(params)`` names them), so ``params=`` replays the same copies. ``explain()`` states
+        what a new copy costs (``docs/augmentation.md``, "Manufactured copies").
     camera : VirtualCamera, optional
         Geometry for the sizes (pixel pitch, field angle, wavelength).
     options : RenderOptions or mapping, optional
@@ -449,6 +455,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         aperture_scale: Any = None,
         channels: Any = None,
         ray_aiming: str | None = None,
+        tolerances: Any = None,
         camera: VirtualCamera | None = None,
         options: RenderOptions | Mapping[str, Any] | None = None,
         generator: torch.Generator | None = None,
@@ -461,7 +468,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         check_layer_arguments(real_lenses, _DEFAULT, defocus=defocus, spherical=spherical, coma=coma,
                               astigmatism=astigmatism, field_curvature=field_curvature, distortion=distortion,
                               sensor_shift=sensor_shift, aperture_scale=aperture_scale, channels=channels,
-                              ray_aiming=ray_aiming)
+                              ray_aiming=ray_aiming, tolerances=tolerances)
         prescription_model = pop_prescription_model(lenses, overrides)  # the catalogue, as PSFField(prescription)
         defocus = (-2.0, 2.0) if defocus is _DEFAULT else defocus
         opts = RenderOptions.resolve(options, FAST_RENDER_OPTIONS, **overrides)
@@ -485,7 +492,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
             self.prescription_pool = PrescriptionPool(
                 lenses, pixel_pitch, sensor_shift=0.0 if sensor_shift is None else sensor_shift,
                 aperture_scale=1.0 if aperture_scale is None else aperture_scale, model=prescription_model or "to_lens",
-                channels=channels, ray_aiming="real" if ray_aiming is None else ray_aiming)
+                channels=channels, ray_aiming="real" if ray_aiming is None else ray_aiming, tolerances=tolerances)
             self.pixel_pitch = self.prescription_pool.pixel_pitch
             self.sampler = LensParameterSampler(defocus=0.0)
         elif lenses is not None:

@@ -45,6 +45,7 @@ centre (flux kept: divided by m_c²) before the blur.
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -58,6 +59,7 @@ from torch import Tensor
 from .._checks import check_choice, require_finite_float
 from ..field import PSFField, real_distortion_table, resolve_channels, suggest_real_ray_settings
 from ..lenses.prescription import Prescription
+from ..lenses.tolerances import OPERANDS, Tolerances
 from ..optics.lens import Lens
 from ..psf.registry import get_model, model_names
 from ..psf.spectrum import SpectralResponse
@@ -68,6 +70,7 @@ from .options import RENDER_CHOICES, RenderOptions
 __all__ = [
     "PrescriptionPool",
     "PRESCRIPTION_PARAMS",
+    "TOLERANCE_PARAMS",
     "check_layer_arguments",
     "is_prescription_pool",
     "pop_prescription_model",
@@ -77,6 +80,14 @@ __all__ = [
 
 #: The params keys of a prescription draw (besides kornia's ``batch_prob`` and ``forward_input_shape``).
 PRESCRIPTION_PARAMS = ("prescription_index", "sensor_shift", "aperture_scale")
+#: The params keys of a manufactured copy (``tolerances=``): per sample ``[B, M]`` tensors, M the largest
+#: budget of the pool; operand codes index :data:`TOLERANCE_OPERANDS`, -1 pads a shorter budget.
+TOLERANCE_PARAMS = ("tolerance_operand", "tolerance_first", "tolerance_last", "tolerance_value")
+#: Operand codes of ``params["tolerance_operand"]``.
+TOLERANCE_OPERANDS = tuple(OPERANDS)
+#: PSFField of a non-symmetric prescription (element decentres and tilts, sensor tilts): not in this build
+#: (helper branch nonsym2); until then such budgets are refused in one line.
+_NONSYMMETRIC_FIELDS = False
 #: Real-ray fields kept per layer (keyed by the draw and the image): repeated draws reuse them.
 _FIELD_CACHE_SIZE = 8
 #: Below this many px of lateral-colour shift at the image corner the channel resampling is skipped.
@@ -207,15 +218,15 @@ def check_layer_arguments(prescriptions: bool, unset: object, **given: Any) -> N
 
     With prescriptions the per-sample draws are ``sensor_shift`` (mm) and ``aperture_scale``: the paper-model
     sizes (``defocus`` in px, ``spherical``, ``coma``, ``astigmatism``, ``field_curvature``, ``distortion``)
-    must be left unset or 0. Without prescriptions ``sensor_shift``, ``aperture_scale``, ``channels`` and
-    ``ray_aiming`` must stay ``None``.
+    must be left unset or 0. Without prescriptions ``sensor_shift``, ``aperture_scale``, ``channels``,
+    ``ray_aiming`` and ``tolerances`` must stay ``None``.
 
     Raises
     ------
     ValueError
         Naming the first offending argument.
     """
-    real_lens_args = ("sensor_shift", "aperture_scale", "channels", "ray_aiming")
+    real_lens_args = ("sensor_shift", "aperture_scale", "channels", "ray_aiming", "tolerances")
     if not prescriptions:
         for name in real_lens_args:
             if given.get(name) is not None:
@@ -228,6 +239,61 @@ def check_layer_arguments(prescriptions: bool, unset: object, **given: Any) -> N
             hint = " (give the defocus as sensor_shift, in mm)" if name == "defocus" else ""
             raise ValueError(f"with prescriptions, {name} must be 0 or left unset{hint}; the drawn parameters are "
                              "sensor_shift (mm) and aperture_scale")
+
+
+def resolve_tolerances(tolerances: Any, prescriptions: Sequence[Prescription], model: str
+                       ) -> tuple[Tolerances | None, ...]:
+    """One budget (or None) per prescription of the pool, each checked on its lens.
+
+    Raises
+    ------
+    TypeError
+        Not a Tolerances, ``"standard"``, None, or a sequence of them.
+    ValueError
+        A sequence of the wrong length; a budget its lens refuses (a surface outside it, TRAD on a flat
+        surface, ...), naming the lens; a budget with decentres or tilts (a non-symmetric copy) on the
+        ``to_lens`` path, or while this build's PSFField takes symmetric systems only.
+    """
+    n = len(prescriptions)
+    if tolerances is None:
+        return (None,) * n
+    if isinstance(tolerances, (str, Tolerances)):
+        items: list[Any] = [tolerances] * n
+    elif isinstance(tolerances, (list, tuple)):
+        if len(tolerances) != n:
+            raise ValueError(f"tolerances must have one entry per prescription ({n}), got {len(tolerances)}")
+        items = list(tolerances)
+    else:
+        raise TypeError(f"tolerances must be a svblur.Tolerances, 'standard', or a list of them (one per "
+                        f"prescription), got {type(tolerances).__name__}")
+    out: list[Tolerances | None] = []
+    for i, (t, p) in enumerate(zip(items, prescriptions, strict=True)):
+        if isinstance(t, str):
+            if t != "standard":
+                raise ValueError(f"tolerances must be a svblur.Tolerances or 'standard', got {t!r}")
+            t = Tolerances.standard(p)
+        if t is None or not t.items:
+            out.append(None)
+            continue
+        if not isinstance(t, Tolerances):
+            raise TypeError(f"tolerances[{i}] must be a svblur.Tolerances, 'standard' or None, got "
+                            f"{type(t).__name__}")
+        try:
+            t.apply(p, [0.0] * len(t.items))
+        except ValueError as err:
+            raise ValueError(f"tolerances for lenses[{i}]: {err}") from None
+        if not t.keeps_symmetry:
+            ops = sorted({x.operand for x in t.items if x.operand in ("TEDX", "TEDY", "TETX", "TETY", "SETX", "SETY",
+                                                                      "SEDX", "SEDY") and (x.low or x.high)})
+            fix = "leave them out (Tolerances.standard(lens, decenter=0, tilt=0))"
+            if model == "to_lens":
+                raise ValueError(f"tolerances for lenses[{i}]: {ops} make a non-symmetric copy, which to_lens() (the "
+                                 f"third-order path) cannot model: use model='real_rays', or {fix}")
+            if not _NONSYMMETRIC_FIELDS:
+                raise ValueError(f"tolerances for lenses[{i}]: {ops} make a non-symmetric copy, and this build's "
+                                 f"PSFField takes rotationally symmetric lenses only: {fix}")
+        out.append(t)
+    return tuple(out)
 
 
 class PrescriptionPool:
@@ -252,6 +318,11 @@ class PrescriptionPool:
     channels : "rgb", SpectralResponse or None
     ray_aiming : {"real", "paraxial"}
         For real rays.
+    tolerances : Tolerances, "standard", or a sequence of them (one per prescription, None for none)
+        A manufactured copy per sample (:meth:`svblur.Tolerances.apply` of the drawn errors, then the
+        sensor shift and aperture): one budget for every prescription, ``"standard"``
+        (:meth:`svblur.Tolerances.standard` of each), or one per prescription. The errors are in the
+        params (:data:`TOLERANCE_PARAMS`; :meth:`drawn_errors` reads them).
 
     Raises
     ------
@@ -262,7 +333,7 @@ class PrescriptionPool:
         A pool member that is not a Prescription.
     """
 
-    names = PRESCRIPTION_PARAMS
+    names: tuple[str, ...] = PRESCRIPTION_PARAMS
 
     def __init__(
         self,
@@ -274,6 +345,7 @@ class PrescriptionPool:
         model: str = "to_lens",
         channels: SpectralResponse | str | None = None,
         ray_aiming: str = "real",
+        tolerances: Any = None,
     ) -> None:
         items = [prescriptions] if isinstance(prescriptions, Prescription) else list(prescriptions)
         if not items:
@@ -307,9 +379,14 @@ class PrescriptionPool:
                     p.to_lens()
                 except ValueError as err:
                     raise ValueError(f"lenses[{i}]: {err}; model='real_rays' renders it with real rays") from None
+        self.budgets = resolve_tolerances(tolerances, self.prescriptions, self.model)
+        self.max_operands = max((len(b.items) for b in self.budgets if b is not None), default=0)
+        self.names = PRESCRIPTION_PARAMS + (TOLERANCE_PARAMS if self.max_operands else ())
         self._fields: OrderedDict[tuple, PSFField] = OrderedDict()
         self._tables: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._copies: OrderedDict[tuple, Prescription] = OrderedDict()
         self.last_fields: list[PSFField | None] = []
+        self.last_copy_seconds: float | None = None  # per manufactured copy in the last call
 
     @property
     def traces(self) -> bool:
@@ -328,16 +405,87 @@ class PrescriptionPool:
         shift = self.sensor_shift.sample(m, generator).cpu()
         scale = self.aperture_scale.sample(m, generator).cpu()
         out = {"prescription_index": idx, "sensor_shift": shift, "aperture_scale": scale}
-        return {k: (v.expand(b).clone() if m != b else v) for k, v in out.items()}
+        if self.max_operands:  # after the other draws: a pool without tolerances draws what it drew before
+            out.update(self._draw_errors(idx, generator))
+        return {k: (v.expand(b, *v.shape[1:]).clone() if m != b else v) for k, v in out.items()}
+
+    def _draw_errors(self, idx: Tensor, generator: torch.Generator | None) -> dict[str, Tensor]:
+        """Each sample's errors from its prescription's budget, as the ``[m, M]`` params tensors."""
+        m, width = int(idx.numel()), self.max_operands
+        code = torch.full((m, width), -1, dtype=torch.long)
+        first = torch.zeros(m, width, dtype=torch.long)
+        last = torch.zeros(m, width, dtype=torch.long)
+        value = torch.zeros(m, width, dtype=torch.float64)
+        for i in range(m):
+            budget = self.budgets[int(idx[i])]
+            if budget is None:
+                continue
+            k = len(budget.items)
+            code[i, :k] = torch.tensor([TOLERANCE_OPERANDS.index(t.operand) for t in budget.items])
+            first[i, :k] = torch.tensor([t.first for t in budget.items])
+            last[i, :k] = torch.tensor([t.first if t.last is None else t.last for t in budget.items])
+            value[i, :k] = budget.draw(generator)[0]
+        return {"tolerance_operand": code, "tolerance_first": first, "tolerance_last": last, "tolerance_value": value}
+
+    def errors_key(self, params: Mapping[str, Tensor], i: int) -> tuple[tuple[int, int, int, float], ...]:
+        """Sample ``i``'s drawn errors ``((operand code, first, last, value), ...)`` (empty without tolerances)."""
+        if not self.max_operands:
+            return ()
+        missing = [k for k in TOLERANCE_PARAMS if k not in params]
+        if missing:
+            raise ValueError(f"params is missing {missing} (this layer draws manufactured copies: tolerances=)")
+        rows = [params[k][i].detach().cpu().reshape(-1) for k in TOLERANCE_PARAMS]
+        n_codes = len(TOLERANCE_OPERANDS)
+        out = []
+        for c, f, la, v in zip(*(r.tolist() for r in rows), strict=True):
+            c = int(c)
+            if c < 0:
+                continue
+            if c >= n_codes:
+                raise ValueError(f"params['tolerance_operand'] must hold codes in [-1, {n_codes - 1}], got {c}")
+            out.append((c, int(f), int(la), float(v)))
+        return tuple(out)
+
+    def drawn_errors(self, params: Mapping[str, Tensor]) -> list[list[dict[str, Any]]]:
+        """Per sample, its manufacturing errors ``{"operand", "first", "last", "value"}`` (surfaces are
+        0-based indices of its prescription; units those of :data:`svblur.lenses.tolerances.OPERANDS`)."""
+        b = int(params["prescription_index"].numel())
+        return [[{"operand": TOLERANCE_OPERANDS[c], "first": f, "last": la, "value": v}
+                 for c, f, la, v in self.errors_key(params, i)] for i in range(b)]
+
+    def copy(self, index: int, errors: tuple[tuple[int, int, int, float], ...]) -> Prescription:
+        """The manufactured copy of pool member ``index`` with these errors (cached; the nominal one without)."""
+        if not errors:
+            return self.prescriptions[index]
+        key = (index, errors)
+        hit = self._copies.get(key)
+        if hit is not None:
+            self._copies.move_to_end(key)
+            return hit
+        budget = self.budgets[index]
+        records = [{"operand": TOLERANCE_OPERANDS[c], "first": f, "last": la, "value": v} for c, f, la, v in errors]
+        out = Tolerances.replay(self.prescriptions[index], records,
+                                refocus=True if budget is None else budget.refocus)
+        self._copies[key] = out
+        while len(self._copies) > 4 * _FIELD_CACHE_SIZE:
+            self._copies.popitem(last=False)
+        return out
 
     def worst_case(self, b: int) -> dict[str, Tensor]:
         """Parameters that bound the blur: the largest |shift| and aperture, cycling through the pool."""
         n = len(self.prescriptions)
-        return {
+        out = {
             "prescription_index": torch.arange(b) % n,
             "sensor_shift": torch.full((b,), self._signed_extreme(self.sensor_shift), dtype=torch.float64),
             "aperture_scale": torch.full((b,), self.aperture_scale.max_abs(), dtype=torch.float64),
         }
+        if self.max_operands:  # the nominal lenses: a copy's errors move its blur by a little
+            width = self.max_operands
+            out.update(tolerance_operand=torch.full((b, width), -1, dtype=torch.long),
+                       tolerance_first=torch.zeros(b, width, dtype=torch.long),
+                       tolerance_last=torch.zeros(b, width, dtype=torch.long),
+                       tolerance_value=torch.zeros(b, width, dtype=torch.float64))
+        return out
 
     @staticmethod
     def _signed_extreme(dist: EffectDistribution) -> float:
@@ -358,6 +506,11 @@ class PrescriptionPool:
                 raise ValueError(f"params were drawn for a batch of {v.shape[0]} ({name!r} has shape "
                                  f"{tuple(v.shape)}) but the input has batch size {b}: draw new parameters "
                                  "(call without params=) or pass the params of a batch of the same size")
+        for name in TOLERANCE_PARAMS if self.max_operands else ():
+            v = params[name]
+            if v.ndim != 2 or v.shape[0] != b:
+                raise ValueError(f"params[{name!r}] must have shape [{b}, M] (one row of errors per sample), got "
+                                 f"{tuple(v.shape)}")
         n = len(self.prescriptions)
         if b and (int(idx.min()) < 0 or int(idx.max()) >= n):
             raise ValueError(f"params['prescription_index'] must lie in [0, {n - 1}], got {idx.tolist()}")
@@ -366,7 +519,11 @@ class PrescriptionPool:
     def prescription(self, params: Mapping[str, Tensor], i: int) -> Prescription:
         """Sample ``i``'s prescription (``shift_and_stop`` of its pool member)."""
         idx, shift, scale = self.check_params(params, int(params["prescription_index"].numel()))
-        return shift_and_stop(self.prescriptions[int(idx[i])], float(shift[i]), float(scale[i]))
+        errors = self.errors_key(params, i)
+        pres = self.copy(int(idx[i]), errors)
+        if errors and float(shift[i]) == 0.0 and float(scale[i]) == 1.0:
+            return pres  # a copy has its sensor set (refocused or nominal): nothing to move or scale
+        return shift_and_stop(pres, float(shift[i]), float(scale[i]))
 
     # -- the to_lens path ----------------------------------------------------------------------
     def lenses(self, params: Mapping[str, Tensor], b: int, *, colour: bool = True) -> tuple[Lens, Tensor | None]:
@@ -377,6 +534,8 @@ class PrescriptionPool:
         """
         idx, shift, scale = self.check_params(params, b)
         lam_c = self.channel_wavelengths() if colour else None
+        if self.max_operands:
+            return self._copy_lenses(params, b, lam_c)
         parts: list[tuple[Tensor, Lens, Tensor | None]] = []
         for k in sorted(set(idx.tolist())):
             rows = torch.nonzero(idx == k).reshape(-1)
@@ -394,6 +553,23 @@ class PrescriptionPool:
         mags = [m for _, _, m in parts if m is not None]
         mag = torch.cat(mags, 0)[inverse] if mags else None
         return lens, mag
+
+    def _copy_lenses(self, params: Mapping[str, Tensor], b: int, lam_c: list[float] | None
+                     ) -> tuple[Lens, Tensor | None]:
+        """The ``to_lens`` lenses of per-sample manufactured copies: one copy and ``to_lens`` per sample."""
+        t0 = time.perf_counter()
+        lenses: list[Lens] = []
+        ratios: list[Tensor] = []
+        for i in range(b):
+            pres = self.prescription(params, i)
+            if lam_c is None:
+                lenses.append(pres.to_lens().broadcast())
+                continue
+            lenses.append(Lens.stack([pres.to_lens(wavelength=lam).broadcast() for lam in lam_c], dim=-1))
+            y0 = pres.paraxial().chief.y_sensor
+            ratios.append(torch.stack([pres.paraxial(lam).chief.y_sensor / y0 for lam in lam_c], -1))
+        self.last_copy_seconds = (time.perf_counter() - t0) / max(b, 1)
+        return Lens.stack(lenses), (torch.stack(ratios, 0) if ratios else None)
 
     def channel_wavelengths(self) -> list[float] | None:
         """Each channel's response-weighted mean wavelength ``λ̄_c = Σ w λ`` (mm), or None without channels."""
@@ -466,28 +642,35 @@ class PrescriptionPool:
         idx, shift, scale = self.check_params(params, b)
         out = x.clone()
         self.last_fields = []
+        t0, n_copies = time.perf_counter(), 0
         for i in range(b):
             if apply is not None and not bool(apply[i]):
                 self.last_fields.append(None)
                 continue
+            errors = self.errors_key(params, i)
+            n_copies += bool(errors)
             fld = self.real_ray_field((h, w), int(idx[i]), float(shift[i]), float(scale[i]), options, x.dtype,
-                                      x.device)
+                                      x.device, errors=errors)
             out[i : i + 1] = fld.apply(x[i : i + 1], boundary=options.boundary)
             self.last_fields.append(fld)
+        if self.max_operands:  # a copy is a new lens: its field (and the blur) per sample
+            self.last_copy_seconds = (time.perf_counter() - t0) / max(n_copies, 1)
         return out
 
     def real_ray_field(self, image_size: tuple[int, int], index: int, shift: float, scale: float,
                        options: RenderOptions, dtype: torch.dtype = torch.float32,
-                       device: torch.device | str | None = None) -> PSFField:
+                       device: torch.device | str | None = None,
+                       errors: tuple[tuple[int, int, int, float], ...] = ()) -> PSFField:
         """The real-ray field of one draw (cached): grid and K by :func:`suggest_real_ray_settings` under
         the options' ``grid``, ``kernel_size``, ``tolerance``, ``max_grid``, ``max_kernel_size``, ``n_sigma``."""
         key = (image_size, index, shift, scale, str(dtype), str(device), options.grid, options.kernel_size,
-               options.tolerance, options.max_grid, options.max_kernel_size, options.n_sigma, options.psf_kwargs)
+               options.tolerance, options.max_grid, options.max_kernel_size, options.n_sigma, options.psf_kwargs,
+               errors)
         fld = self._fields.get(key)
         if fld is not None:
             self._fields.move_to_end(key)
             return fld
-        pres = shift_and_stop(self.prescriptions[index], shift, scale)
+        pres = shift_and_stop(self.copy(index, errors), shift, scale)
         settings = suggest_real_ray_settings(
             pres, image_size, self.pixel_pitch, grid=options.grid, kernel_size=options.kernel_size,
             ray_aiming=self.ray_aiming, n_sigma=options.n_sigma, tolerance=options.tolerance,
@@ -510,6 +693,8 @@ class PrescriptionPool:
                 same_on_batch: bool, head: str) -> str:
         """What a call computes: the draws, then the to_lens plan or the real-ray fields of the last call."""
         lines = [f"{head}: draws {self.describe()}"]
+        if self.max_operands:
+            lines.append(self._explain_copies())
         if self.traces:
             lines.append(f"{self.model} fields (PSFField(prescription, model={self.model!r})), one per blurred "
                          f"sample (grid <= {options.max_grid}, tolerance "
@@ -535,10 +720,11 @@ class PrescriptionPool:
         corner = math.hypot((h - 1) / 2.0, (w - 1) / 2.0)
         out = []
         for i in range(b):
-            key = (image_size, int(idx[i]), float(shift[i]), float(scale[i]))
+            errors = self.errors_key(params, i)
+            key = (image_size, int(idx[i]), float(shift[i]), float(scale[i]), errors)
             table = self._tables.get(key)
             if table is None:
-                pres = shift_and_stop(self.prescriptions[int(idx[i])], float(shift[i]), float(scale[i]))
+                pres = shift_and_stop(self.copy(int(idx[i]), errors), float(shift[i]), float(scale[i]))
                 table = real_distortion_table(pres, corner, self.pixel_pitch, ray_aiming=self.ray_aiming)
                 self._tables[key] = table
                 while len(self._tables) > 4 * _FIELD_CACHE_SIZE:
@@ -599,9 +785,38 @@ class PrescriptionPool:
         out = F_nn.grid_sample(src, grid, mode="nearest", padding_mode="zeros", align_corners=True)
         return out.to(mask.dtype)
 
+    def _explain_copies(self) -> str:
+        """The tolerance line of :meth:`explain`: the budgets and what a new copy costs (timed now)."""
+        parts = [f"lenses[{i}]: {len(b.items)} operands ({', '.join(b.labels[:6])}"
+                 f"{', ...' if len(b.items) > 6 else ''}), refocus {b.refocus}"
+                 for i, b in enumerate(self.budgets) if b is not None]
+        k = next(i for i, b in enumerate(self.budgets) if b is not None)
+        budget = self.budgets[k]
+        assert budget is not None
+        values = budget.draw(torch.Generator().manual_seed(0))[0]
+        t0 = time.perf_counter()
+        pres = budget.apply(self.prescriptions[k], values)
+        t_copy = time.perf_counter() - t0
+        t_lens = 0.0
+        if not self.traces:
+            t0 = time.perf_counter()
+            pres.to_lens()
+            t_lens = time.perf_counter() - t0
+        cost = (f"a new copy costs {1e3 * (t_copy + t_lens):.2g} ms here (Tolerances.apply and refocus "
+                f"{1e3 * t_copy:.2g} ms, to_lens {1e3 * t_lens:.2g} ms), one per sample instead of one batched "
+                "to_lens per lens" if not self.traces else
+                f"a new copy costs {1e3 * t_copy:.2g} ms here (Tolerances.apply and refocus) plus its own PSFField "
+                "(no field is reused across draws)")
+        last = ("" if self.last_copy_seconds is None else
+                f"; the last call: {1e3 * self.last_copy_seconds:.2g} ms per copy"
+                + (" (field included)" if self.traces else ""))
+        return "tolerances: a manufactured copy per sample (" + "; ".join(parts) + f"): {cost}{last}"
+
     def describe(self) -> str:
         n = len(self.prescriptions)
         colour = "" if self.channel_names is None else f", channels {self.channel_names}"
+        if self.max_operands:
+            colour += ", a manufactured copy per sample (tolerances)"
         return (f"a prescription from a pool of {n}, sensor shift {self.sensor_shift.describe()}, aperture scale "
                 f"{self.aperture_scale.describe()}, rendered by "
                 + (f"{self.model} (each sample's PSFField)" if self.traces else "to_lens (third order)") + colour)
@@ -609,5 +824,6 @@ class PrescriptionPool:
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         state["_fields"] = OrderedDict()  # fields hold operator closures; rebuilt on first use
+        state["_copies"] = OrderedDict()
         state["last_fields"] = []
         return state

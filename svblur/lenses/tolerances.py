@@ -133,7 +133,8 @@ class Tolerance:
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """``n`` draws (float64 ``[n]``) from this tolerance's distribution."""
         lo, hi = self.low, self.high
-        u = torch.rand(n, generator=generator, dtype=torch.float64)
+        dev = generator.device if generator is not None else None  # a CUDA generator draws on its device
+        u = torch.rand(n, generator=generator, dtype=torch.float64, device=dev).cpu()
         if self.distribution == "uniform" or hi == lo:
             return lo + (hi - lo) * u
         mid, sigma = 0.5 * (lo + hi), (hi - lo) / (2.0 * self.n_sigma)
@@ -261,12 +262,12 @@ class Tolerances:
                                                     frame_before=f, comment=f"tolerance {i}-{j}"))
             # back along the tilted axis to the pivot (surface i's vertex), undo the frame there, then on
             # to where surface j + 1 was: the rest of the system stays in place (Zemax's dummy + break)
-            span = sum((surfs[k].thickness for k in range(i, j)), 0.0)
+            span: Any = sum((_add(surfs[k].thickness, 0.0) for k in range(i, j)), 0.0)
             medium_j = surfs[j].material if not (surfs[j].mirror or surfs[j].coordinate_break) else medium_i
             after.setdefault(j, []).extend([
                 Surface(thickness=-span, material=medium_j, coordinate_break=True,
                         comment=f"tolerance {i}-{j} (back to the pivot)"),
-                Surface(thickness=_add(span, surfs[j].thickness), material=medium_j, coordinate_break=True,
+                Surface(thickness=_add(surfs[j].thickness, span), material=medium_j, coordinate_break=True,
                         frame_before=f.inverse(), comment=f"tolerance {i}-{j} (return)")])
         out: list[Surface] = []
         for k, s in enumerate(surfs):
