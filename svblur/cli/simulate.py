@@ -67,6 +67,7 @@ from ..io.images import (  # re-exported: svblur.simulate.<name> keeps working
     write_json,
 )
 from ..lenses import Prescription
+from ..lenses.tolerances import Tolerances
 from ..optics.lens import Lens
 from ..presets import PRESETS, SENSORS
 from .outputs import (  # re-exported: svblur.simulate.<name> keeps working
@@ -91,6 +92,8 @@ from .spec import (  # re-exported: svblur.simulate.<name> keeps working
     load_lens_spec,
     parse_lens_spec,
     parse_sensor_table,
+    parse_tolerance_spec,
+    read_tolerance_option,
     real_lens_models,
 )
 
@@ -105,6 +108,7 @@ __all__ = [
     "capture_array",
     "process_image",
     "rebuild_from_sidecar",
+    "prescription_for_image",
     "main",
     # moved to svblur.cli.spec and svblur.io.images (issue 17), still reachable here
     "LOSSLESS_EXTENSIONS", "SIDECAR_SUFFIX", "PRESCRIPTION_EXTRA_KEYS", "REAL_RAYS_CHANNELS", "REAL_RAYS_RENDER_KEYS",
@@ -145,6 +149,26 @@ def image_seed(seed: int, image_id: str) -> int:
 # ----------------------------------------------------------------------------------------
 # one image
 # ----------------------------------------------------------------------------------------
+def prescription_for_image(spec: LensSpec, image_id: str) -> tuple[Prescription, dict[str, Any] | None]:
+    """The prescription an image is rendered with, and its tolerance record (None without tolerances).
+
+    With ``tolerances``: a manufactured copy, its errors drawn from ``image_seed(seed, "tolerances/" + id)``
+    (the run's seed and the image's relative path only, so shards, resumes and workers agree); the record
+    holds them (``errors``: operand, first, last, value) and ``refocus``, which
+    :meth:`svblur.Tolerances.replay` turns back into the same copy.
+    """
+    presc = spec.prescription_obj()
+    budget = spec.tolerances_obj()
+    if budget is None:
+        return presc, None
+    assert spec.tolerances is not None  # tolerances_obj() read it
+    s = image_seed(spec.seed, "tolerances/" + image_id)
+    values = budget.draw(torch.Generator().manual_seed(s))[0]
+    record = {"source": spec.tolerances["source"], "refocus": budget.refocus, "seed": spec.seed, "image_seed": s,
+              "errors": budget.errors(values)}
+    return budget.apply(presc, values), record
+
+
 def lens_for_image(spec: LensSpec, image_id: str,
                    image_size: tuple[int, int]) -> tuple[Lens | None, float, dict[str, Any]]:
     """The lens, pixel pitch and sidecar extras for one image (deterministic in its id).
@@ -155,7 +179,10 @@ def lens_for_image(spec: LensSpec, image_id: str,
     extras: dict[str, Any] = {}
     if spec.kind == "prescription":
         presc = spec.prescription_obj()
-        extras["prescription"] = spec.prescription
+        copy, tol_record = prescription_for_image(spec, image_id)
+        extras["prescription"] = spec.prescription  # the nominal lens; a copy is its errors applied to it
+        if tol_record is not None:
+            extras["tolerances"] = tol_record
         extras["prescription_defocus_mm"] = spec.prescription_defocus
         if spec.prescription_source is not None:
             extras["prescription_source"] = spec.prescription_source
@@ -169,7 +196,7 @@ def lens_for_image(spec: LensSpec, image_id: str,
                 f"({corner_mm:.4g} mm image height): pixel pitch {pitch * 1000:.4g} µm "
                 "(--pixel-pitch or pixel_pitch overrides)"
             )
-        lens = None if spec.real_rays else presc.to_lens(defocus=spec.prescription_defocus)
+        lens = None if spec.real_rays else copy.to_lens(defocus=spec.prescription_defocus)
         return lens, float(pitch), extras
     if spec.kind == "preset":
         assert spec.preset is not None  # parse_lens_spec set it
@@ -398,9 +425,9 @@ def process_image(path: Path, image_id: str, out_root: Path, spec: LensSpec, *, 
     plan: Any = None
     try:
         lens, pitch, extras = lens_for_image(spec, image_id, (h, w))
-        if lens is None:  # a prescription rendered with real rays
-            out, plan_record = blur_array_real_rays(arr, spec.prescription_obj(), pitch, spec.render,
-                                                    spec.prescription_defocus, device=device)
+        if lens is None:  # a prescription rendered with real rays (its manufactured copy with tolerances)
+            out, plan_record = blur_array_real_rays(arr, prescription_for_image(spec, image_id)[0], pitch,
+                                                    spec.render, spec.prescription_defocus, device=device)
             render_record: dict[str, Any] = dict(spec.render)
             psf_kwargs_record = None
         else:
@@ -463,15 +490,20 @@ def rebuild_from_sidecar(sidecar: str | os.PathLike | Mapping[str, Any], image: 
     """Recompute a blurred image from its sidecar and the source image (bit-identical on the same setup).
 
     A real-ray rendering (``render.model == "real_rays"``) is rebuilt from the sidecar's
-    ``prescription`` and ``prescription_defocus_mm``; every other from its ``lens``.
+    ``prescription`` and ``prescription_defocus_mm`` (and, with ``tolerances``, its recorded errors applied
+    to it: :meth:`svblur.Tolerances.replay`); every other from its ``lens`` (a copy's ``to_lens()``).
     """
     side = json.loads(Path(sidecar).read_text()) if not isinstance(sidecar, Mapping) else sidecar
     if side.get("format") != SIDECAR_FORMAT:
         raise ValueError(f"not an svblur-simulate sidecar (format {side.get('format')!r})")
     arr = read_image(Path(image)) if not isinstance(image, np.ndarray) else image
     if "prescription" in side and side.get("render", {}).get("model") in real_lens_models():
-        out, _ = blur_array_real_rays(arr, Prescription.from_dict(side["prescription"]), float(side["pixel_pitch"]),
-                                      side["render"], float(side.get("prescription_defocus_mm", 0.0)), device=device)
+        presc = Prescription.from_dict(side["prescription"])
+        tol = side.get("tolerances")
+        if tol is not None:  # the manufactured copy: the recorded errors on the nominal lens
+            presc = Tolerances.replay(presc, tol["errors"], refocus=bool(tol["refocus"]))
+        out, _ = blur_array_real_rays(arr, presc, float(side["pixel_pitch"]), side["render"],
+                                      float(side.get("prescription_defocus_mm", 0.0)), device=device)
     else:
         lens = Lens.from_dict(side["lens"])
         render = dict(side.get("render", {}))
@@ -571,7 +603,11 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--random", action="store_true",
                      help="a random lens per image with the default ranges (a lens file's [random] sets others)")
     ap.add_argument("--preset-defocus", type=float, default=0.0, help="sensor shift for --preset, mm (default 0)")
-    ap.add_argument("--seed", type=int, default=None, help="seed for random lenses (default 0)")
+    ap.add_argument("--tolerances", metavar="SPEC", default=None,
+                    help="a manufactured copy of the --lens prescription per image: 'standard' (Tolerances.standard), "
+                         "'file' (the .zmx file's TOL operands), a .json file or inline JSON (docs/augmentation.md, "
+                         "\"Manufactured copies\"); the drawn errors go to the sidecar")
+    ap.add_argument("--seed", type=int, default=None, help="seed for random lenses and tolerances (default 0)")
     ap.add_argument("--pixel-pitch", type=float, default=None, help="pixel pitch in mm (overrides the preset's)")
     ap.add_argument("--format", default="auto", type=str.lower, choices=OUTPUT_FORMATS, metavar="FORMAT",
                     help="output format: auto (keep png/tif/bmp, write png for lossy inputs; the output keeps the "
@@ -604,6 +640,12 @@ def spec_from_args(args: argparse.Namespace) -> LensSpec:
     from .spec import _parse_render
 
     spec = _lens_spec_from_args(args)
+    tol = getattr(args, "tolerances", None)
+    if tol is not None:
+        if spec.kind != "prescription":
+            raise LensSpecError("--tolerances needs --lens with a real lens (a [prescription] table or a .zmx/.seq "
+                                "file)")
+        spec.tolerances = parse_tolerance_spec("--tolerances", read_tolerance_option(tol), spec)
     photometry = getattr(args, "photometry", None)
     if photometry is not None:
         spec.render = _parse_render("--photometry", {**spec.render, "photometry": photometry}, spec.kind)
@@ -623,8 +665,8 @@ def _lens_spec_from_args(args: argparse.Namespace) -> LensSpec:
     if args.lens is not None:
         spec = load_lens_spec(args.lens)
         if args.seed is not None:
-            if spec.kind != "random":
-                raise LensSpecError("--seed is only used with random lenses")
+            if spec.kind != "random" and spec.tolerances is None and getattr(args, "tolerances", None) is None:
+                raise LensSpecError("--seed is only used with random lenses or --tolerances")
             spec.seed = args.seed
         if args.pixel_pitch is not None:
             spec.pixel_pitch = args.pixel_pitch
@@ -840,6 +882,11 @@ def _explain(mine: Sequence[tuple[Path, str]], spec: LensSpec, device: str) -> i
             return 1
         if "sensor_mapping" in extras:
             print("  sensor mapping: " + extras["sensor_mapping"])
+        if "tolerances" in extras:
+            errs = extras["tolerances"]["errors"]
+            print(f"  a manufactured copy per image ({len(errs)} operands drawn from --seed and the image's path, "
+                  "recorded in the sidecar): one Tolerances.apply (and refocus) per image, then "
+                  + ("its own real-lens PSF field" if plan is None else "its to_lens()"))
         if plan is None:
             print(f"  real-lens PSF field of the prescription (PSFField(prescription, model="
                   f"{spec.render.get('model')!r})) at pixel "

@@ -23,7 +23,9 @@ from ..augmentation import (
     VirtualCamera,
     blur_sizes_to_lens,
 )
+from ..augmentation.prescriptions import resolve_tolerances
 from ..lenses import Prescription, Surface
+from ..lenses.tolerances import DISTRIBUTIONS, Tolerance, Tolerances
 from ..optics.lens import LENS_FIELDS, Lens
 from ..presets import PRESETS
 from ..psf.registry import get_model, model_names
@@ -34,6 +36,9 @@ __all__ = [
     "LensSpecError",
     "load_lens_spec",
     "parse_lens_spec",
+    "parse_tolerance_spec",
+    "read_tolerance_option",
+    "TOLERANCE_KEYS",
     "RENDER_KEYS",
     "DEFAULT_RANDOM",
     "REAL_RAYS",
@@ -79,6 +84,13 @@ SENSOR_OUTPUTS = ("processed", "raw")
 PRESCRIPTION_EXTRA_KEYS = ("file", "defocus")
 
 
+#: Keys of a tolerance spec (``tolerances = {...}`` in a lens file, or ``--tolerances JSON``).
+TOLERANCE_KEYS = ("standard", "file", "operands", "refocus", "distribution")
+#: Keys of one ``operands`` entry (``first``/``last``: 0-based indices of ``prescription.surfaces``).
+TOLERANCE_OPERAND_KEYS = ("operand", "first", "last", "low", "high", "distribution", "n_sigma")
+#: Keyword limits of ``{"standard": {...}}`` (those of :meth:`svblur.Tolerances.standard`).
+STANDARD_KEYS = ("decenter", "tilt", "thickness", "fringes", "index", "abbe", "sensor_tilt")
+
 ZEMAX_SUFFIX = ".zmx"
 #: Lens-design files the readers take (Prescription.from_file picks the reader by content).
 LENS_FILE_SUFFIXES = (".zmx", ".seq")
@@ -117,6 +129,8 @@ class LensSpec:
     prescription_defocus: float = 0.0
     prescription_source: str | None = None
     sensor: dict[str, Any] | None = None  # a [sensor] table: the camera that captures the blurred image
+    #: a manufactured copy per image: ``{"source", "refocus", "operands": [Tolerance fields, ...]}``
+    tolerances: dict[str, Any] | None = None
 
     @property
     def real_rays(self) -> bool:
@@ -128,6 +142,12 @@ class LensSpec:
         """The :class:`~svblur.lenses.Prescription` of a ``"prescription"`` spec."""
         assert self.prescription is not None  # parse_lens_spec set it
         return Prescription.from_dict(self.prescription)
+
+    def tolerances_obj(self) -> Tolerances | None:
+        """The tolerance budget of the spec (None without ``tolerances``)."""
+        if self.tolerances is None:
+            return None
+        return Tolerances([Tolerance(**t) for t in self.tolerances["operands"]], refocus=self.tolerances["refocus"])
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"kind": self.kind}
@@ -149,6 +169,8 @@ class LensSpec:
         d["render"] = self.render
         if self.sensor is not None:
             d["sensor"] = self.sensor
+        if self.tolerances is not None:
+            d.update(tolerances=self.tolerances, seed=self.seed)
         return d
 
     def config_hash(self, output_format: str) -> str:
@@ -212,7 +234,7 @@ def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec",
     if not isinstance(data, Mapping):
         raise _fail(where, f"the top level must be a table/object, got {type(data).__name__}")
     allowed = {"preset", "lens", "blur", "random", "prescription", "seed", "pixel_pitch", "camera", "render",
-               "sensor"}
+               "sensor", "tolerances"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise _fail(where, f"unknown key(s) {unknown}; allowed: {sorted(allowed)}")
@@ -224,8 +246,8 @@ def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec",
     if "pixel_pitch" in data:
         spec.pixel_pitch = _number(where, "pixel_pitch", data["pixel_pitch"], positive=True)
     if "seed" in data:
-        if kind != "random":
-            raise _fail(where, "seed is only used with [random]")
+        if kind != "random" and "tolerances" not in data:
+            raise _fail(where, "seed is only used with [random] or tolerances")
         s = data["seed"]
         if isinstance(s, bool) or not isinstance(s, int) or s < 0:
             raise _fail(where, f"seed must be an int >= 0, got {s!r}")
@@ -239,9 +261,110 @@ def parse_lens_spec(data: Mapping[str, Any], where: str = "lens spec",
     spec.render = _parse_render(where, data.get("render", {}), kind)
     if kind == "prescription":
         _check_prescription_renders(where, spec)
+    if "tolerances" in data:
+        if kind != "prescription":
+            raise _fail(where, "tolerances need a real lens: a [prescription] table or a lens-design file")
+        spec.tolerances = parse_tolerance_spec(where, data["tolerances"], spec)
     if "sensor" in data:
         spec.sensor = parse_sensor_table(where, data["sensor"])
     return spec
+
+
+def read_tolerance_option(value: str) -> Any:
+    """The value of ``--tolerances``: ``standard``, ``file``, a ``.json`` file's content, or inline JSON."""
+    text = value.strip()
+    if text in ("standard", "file"):
+        return text
+    if text.startswith("{"):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as err:
+            raise LensSpecError(f"--tolerances: invalid JSON: {err}") from None
+    path = Path(text)
+    if path.suffix.lower() != ".json":
+        raise LensSpecError(f"--tolerances must be 'standard', 'file' (the lens file's TOL operands), a .json file "
+                            f"or inline JSON, got {value!r}")
+    if not path.is_file():
+        raise LensSpecError(f"--tolerances: {str(path)!r} not found")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise LensSpecError(f"--tolerances {str(path)!r}: invalid JSON: {err}") from None
+
+
+def parse_tolerance_spec(where: str, v: Any, spec: LensSpec) -> dict[str, Any]:
+    """A tolerance spec (docs/augmentation.md, "Manufactured copies") made explicit for ``spec``'s lens.
+
+    ``"standard"`` (:meth:`svblur.Tolerances.standard`), ``"file"`` (the ``TOL`` operands of the lens's
+    ``.zmx`` file) or a table: exactly one of ``standard`` (``true`` or a table of its limits,
+    :data:`STANDARD_KEYS`), ``file = true`` or ``operands`` (a list of ``{operand, first, last, low, high,
+    distribution, n_sigma}``, surfaces 0-based), with optional ``refocus`` (default true) and
+    ``distribution`` (the default of every operand: ``"normal"``). The result lists every operand (what the
+    sidecar and the configuration hash hold).
+
+    Raises
+    ------
+    LensSpecError
+        Naming the key: an unknown key or operand, a bad limit, a budget the lens refuses, decentres or
+        tilts that the chosen renderer cannot take.
+    """
+    where = f"{where}: tolerances"
+    t: dict[str, Any] = {str(v): True} if isinstance(v, str) else _table(where, "tolerances", v)
+    bad = sorted(set(t) - set(TOLERANCE_KEYS))
+    if bad:
+        raise _fail(where, f"unknown key(s) {bad}; allowed: {list(TOLERANCE_KEYS)} (or 'standard' / 'file')")
+    kinds = [k for k in ("standard", "file", "operands") if k in t]
+    if len(kinds) != 1:
+        raise _fail(where, f"give exactly one of standard / file / operands, got {kinds or 'none'}")
+    refocus = t.get("refocus", True)
+    dist = t.get("distribution", "normal")
+    if not isinstance(refocus, bool):
+        raise _fail(where, f"refocus must be true or false, got {refocus!r}")
+    if dist not in DISTRIBUTIONS:
+        raise _fail(where, f"distribution must be one of {list(DISTRIBUTIONS)}, got {dist!r}")
+    presc = spec.prescription_obj()
+    try:
+        if "standard" in t:
+            limits = t["standard"]
+            limits = {} if limits is True else _table(where, "standard", limits)
+            bad = sorted(set(limits) - set(STANDARD_KEYS))
+            if bad:
+                raise _fail(where, f"standard: unknown key(s) {bad}; allowed: {list(STANDARD_KEYS)}")
+            budget = Tolerances.standard(presc, distribution=dist, refocus=refocus,
+                                         **{k: _number(where, f"standard.{k}", x) for k, x in limits.items()})
+        elif "file" in t:
+            src = spec.prescription_source
+            if t["file"] is not True or src is None or Path(src).suffix.lower() != ZEMAX_SUFFIX:
+                raise _fail(where, "'file' reads the TOL operands of the lens's Zemax .zmx file: give the lens as a "
+                                   ".zmx file (--lens lens.zmx, or prescription = 'lens.zmx')")
+            budget = Tolerances.from_zemax(src, distribution=dist, refocus=refocus)
+            if not budget.items:
+                raise _fail(where, f"{src!r} has no TOL operands this reader takes (TEDX TEDY TETX TETY TTHI TRAD "
+                                   "TFRN TIND TABB)")
+        else:
+            ops = t["operands"]
+            if not isinstance(ops, list) or not ops:
+                raise _fail(where, f"operands must be a non-empty list of tables, got {ops!r}")
+            items = []
+            for k, op in enumerate(ops):
+                o = _table(where, f"operands[{k}]", op)
+                bad = sorted(set(o) - set(TOLERANCE_OPERAND_KEYS))
+                if bad:
+                    raise _fail(where, f"operands[{k}]: unknown key(s) {bad}; allowed: {list(TOLERANCE_OPERAND_KEYS)}")
+                o.setdefault("distribution", dist)
+                try:
+                    items.append(Tolerance(**o))
+                except (TypeError, ValueError) as err:
+                    raise _fail(where, f"operands[{k}]: {err}") from None
+            budget = Tolerances(items, refocus=refocus)
+        resolve_tolerances(budget, [presc], "real_rays" if spec.real_rays else "to_lens")
+    except ValueError as err:
+        if isinstance(err, LensSpecError):
+            raise
+        raise _fail(where, str(err)) from None
+    return {"source": kinds[0], "refocus": refocus,
+            "operands": [{"operand": x.operand, "first": x.first, "last": x.last, "low": x.low, "high": x.high,
+                          "distribution": x.distribution, "n_sigma": x.n_sigma} for x in budget.items]}
 
 
 def parse_sensor_table(where: str, v: Any) -> dict[str, Any]:
