@@ -141,3 +141,52 @@ def test_bad_tolerances() -> None:
         Tolerance("TTHI", 0, distribution="cauchy")
     with pytest.raises(ValueError, match="repeated"):
         Tolerances([Tolerance("TTHI", 0), Tolerance("TTHI", 0)])
+
+
+def test_element_tilt_leaves_the_rest_of_the_system_in_place() -> None:
+    p = presets.cooke_triplet()
+    q = Tolerances([Tolerance("TETX", 2, 3, low=3.0, high=3.0), Tolerance("TEDY", 2, 3, low=0.1, high=0.1)],
+                   refocus=False).sample(p)
+    a, b = general_system(q).placement, general_system(p).placement
+    assert float((a.image_origin - b.image_origin).abs().max()) < 1e-12  # Zemax's return to the pivot
+    assert float((a.image_rotation - b.image_rotation).abs().max()) < 1e-15
+
+
+def test_focus_sensitivities_are_the_exact_trace_in_the_linear_regime() -> None:
+    from svblur.lenses.tolerances import first_order_sensitivities
+
+    p = presets.cooke_triplet().refocus(0.0)
+    ops = [Tolerance("TTHI", 1), Tolerance("TTHI", 3), Tolerance("TRAD", 4), Tolerance("TFRN", 2),
+           Tolerance("TIND", 0), Tolerance("TABB", 2)]
+    sens = first_order_sensitivities(p, Tolerances(ops))
+    steps = {"TTHI": 1e-4, "TRAD": 1e-3, "TFRN": 1e-2, "TIND": 1e-5, "TABB": 1e-3}
+    for t, closed in zip(ops, sens.focus.tolist(), strict=True):
+        one, h = Tolerances([t], refocus=True), steps[t.operand]
+        exact = (float(one.apply(p, [h]).image_distance) - float(one.apply(p, [-h]).image_distance)) / (2 * h)
+        assert closed == pytest.approx(exact, rel=1e-5), t.label  # central difference: O(h²) left
+        # each moves the focus, but V_d: the model glass keeps n_d, and the primary wavelength is the d line
+        assert abs(closed) > 1e-6 if t.operand != "TABB" else abs(closed) < 1e-9
+    assert torch.equal(sens.image_shift, torch.zeros(len(ops), 2, dtype=F64))
+    # thickness: the rear group's longitudinal magnification; the sensor gap has no focus effect
+    last = first_order_sensitivities(p, Tolerances([Tolerance("TTHI", 5)])).focus
+    assert float(last[0]) == 0.0
+
+
+def test_decentre_and_tilt_image_shifts_are_the_exact_trace() -> None:
+    from svblur.lenses.tolerances import first_order_sensitivities
+
+    p = presets.cooke_triplet().refocus(0.0)
+    ops = [Tolerance("TEDX", 2, 3), Tolerance("TEDY", 0, 1), Tolerance("TETX", 4, 5), Tolerance("TETY", 2, 3)]
+    sens = first_order_sensitivities(p, Tolerances(ops))
+    for t, closed in zip(ops, sens.image_shift, strict=True):
+        # the axial ray of the on-axis beam meets the Gaussian image plane at the image point, to first order
+        one, h = Tolerances([t], refocus=False), 1e-4
+        hit = [trace_general_rays(general_system(one.apply(p, [v])), _axial_ray()).position[0, :2] for v in (h, -h)]
+        exact = (hit[0] - hit[1]) / (2 * h)
+        assert float((closed - exact).abs().max()) <= 1e-6 * float(exact.abs().max()), t.label
+        assert float(sens.focus[ops.index(t)]) == 0.0  # a decentre's focus change is second order
+    # a thin lens in air with the object at infinity: the image follows the lens (d·(1 − m), m = 0)
+    thin = Prescription([Surface(radius=1e4, thickness=1e-6, material=1.5, stop=True),
+                         Surface(radius=-50.0, thickness=100.0)], entrance_pupil_diameter=4.0)
+    d = first_order_sensitivities(thin, Tolerances([Tolerance("TEDY", 0, 1)])).image_shift[0]
+    assert d.tolist() == pytest.approx([0.0, 1.0], abs=1e-6)
