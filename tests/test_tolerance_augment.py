@@ -138,3 +138,17 @@ def test_tolerance_specs(tmp_path, cooke) -> None:
     zmx.write_text(text + "\nTOL TTHI 2 0 -0.02 0.02 0 0 0\nTOL TFRN 5 0 -1 1 0 0 0\n")
     spec = parse_lens_spec({"prescription": {"file": zmx.name}, "tolerances": "file"}, base_dir=tmp_path)
     assert spec.tolerances_obj().labels == ("TTHI 1", "TFRN 4")
+
+
+def test_lens_blur_keeps_one_manufactured_copy(cooke, budget) -> None:
+    from svblur.augmentation import LensBlur
+
+    x = torch.rand(1, 1, 16, 16, generator=torch.Generator().manual_seed(0))
+    layer = LensBlur(cooke, 0.01, model="gaussian", tolerances=budget, generator=torch.Generator().manual_seed(4))
+    values = budget.draw(torch.Generator().manual_seed(4))[0]
+    assert [e["value"] for e in layer.tolerance_errors] == values.tolist()
+    assert layer.nominal_prescription is cooke
+    same = LensBlur(budget.apply(cooke, values), 0.01, model="gaussian")
+    assert torch.equal(layer(x), same(x))
+    with pytest.raises(ValueError, match="needs lens to be a svblur.Prescription"):
+        LensBlur("ir_telescope", tolerances=budget)

@@ -69,6 +69,7 @@ from .prescriptions import (  # RandomLensBlur(lenses=prescriptions): real lense
     check_layer_arguments,
     is_prescription_pool,
     pop_prescription_model,
+    resolve_tolerances,
 )
 
 __all__ = [
@@ -180,6 +181,11 @@ class LensBlur(nn.Module):
         Geometry for blur sizes.
     options : RenderOptions or mapping, optional
         Render options (default :data:`DEFAULT_RENDER_OPTIONS`: accuracy first).
+    tolerances : svblur.Tolerances or "standard", optional
+        With a Prescription: one manufactured copy drawn now (with ``generator``) and kept as this
+        layer's lens (``tolerance_errors`` records its errors, ``nominal_prescription`` the design).
+    generator : torch.Generator, optional
+        The draw of ``tolerances``.
     **overrides
         Any :class:`RenderOptions` field (``model``, ``boundary``, ``grid``, ``kernel_size``,
         ``tolerance``, ``max_grid``, ``max_kernel_size``, ``n_sigma``, ``identity_radius``,
@@ -207,10 +213,25 @@ class LensBlur(nn.Module):
         *,
         camera: VirtualCamera | None = None,
         options: RenderOptions | Mapping[str, Any] | None = None,
+        tolerances: Any = None,
+        generator: torch.Generator | None = None,
         **overrides: Any,
     ) -> None:
         super().__init__()
         self.channels = overrides.pop("channels", None)  # a Prescription's colour channels (docs/real_rays.md)
+        self.tolerance_errors: list[dict[str, Any]] | None = None
+        self.nominal_prescription: Any = None
+        if tolerances is not None:  # one manufactured copy, drawn now: this layer's fixed lens
+            if not is_prescription(lens):
+                raise ValueError("tolerances= needs lens to be a svblur.Prescription")
+            traced = "prescription" in get_model(overrides.get("model", default_model("prescription")),
+                                                 "prescription").compute
+            budget = resolve_tolerances(tolerances, [lens], "real_rays" if traced else "to_lens")[0]  # type: ignore
+            if budget is not None:
+                values = budget.draw(generator)[0]
+                self.tolerance_errors = budget.errors(values)
+                self.nominal_prescription = lens
+                lens = budget.apply(lens, values)  # type: ignore[arg-type,assignment]
         self.prescription: Any = None
         self.prescription_model: str | None = None
         if is_prescription(lens):  # the catalogue: a real-lens model traces it, a third-order one uses to_lens()
