@@ -15,6 +15,10 @@ Images per second for batches of 32 RGB images at 256² and 512² (``--quick``: 
   same size K as svblur's (rfft2 / product / irfft2 at size H + K − 1);
 * ``svblur RandomSensor`` (issue 20), a separate row: per-sample camera profile, ISO and exposure,
   Bayer mosaic, shot + read noise, quantisation, bilinear demosaic (target ≤ 0.2× the floor).
+* tolerances (issue 19), two rows side by side: ``RandomLensBlur(lenses=cooke_triplet)`` (a fixed
+  prescription, third-order ``to_lens`` path) and the same with ``tolerances=`` a symmetric standard
+  budget (a new manufactured copy per sample: ``Tolerances.apply``, refocus and ``to_lens`` each);
+  ``--only-tolerances`` times just these two and the floor and writes its own section.
 
 Every timing is a median over repeats after warm-up, measured round-robin so that the machine's
 load affects all rows alike. The ratio column is time per image relative to the floor. The
@@ -120,6 +124,69 @@ def sensor_baseline(checkout: str, b: int, size: int, k: int, repeats: int) -> f
     return med["sensor"] / med["floor"]
 
 
+def tolerance_layers(size: int):
+    """The fixed-prescription layer and the same with a new manufactured copy per sample (same seed: the
+    same per-sample sensor shifts, ±0.2 mm, so both blur by a few px at 20 µm pixels)."""
+    from svblur import Tolerances, presets  # noqa: PLC0415
+
+    lens = presets.cooke_triplet().refocus(0.0)
+    budget = Tolerances.standard(lens, decenter=0.0, tilt=0.0)  # symmetric: the to_lens path takes it
+    kw = dict(lenses=lens, pixel_pitch=0.02, sensor_shift=(-0.2, 0.2), p=1.0)
+    fixed = RandomLensBlur(**kw, generator=torch.Generator().manual_seed(0))
+    copies = RandomLensBlur(**kw, tolerances=budget, generator=torch.Generator().manual_seed(0))
+    return fixed, copies, len(budget.items)
+
+
+def lens_seconds(layer, b: int, size: int, repeats: int) -> float:
+    """Median seconds of the layer's per-sample lenses alone (draws and to_lens: for copies, apply_batch too)."""
+    pool = layer.prescription_pool
+    params = layer.forward_parameters((b, 3, size, size))
+    times = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        pool.lenses(params, b)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times[1:])
+
+
+FIXED_ROW = "svblur RandomLensBlur(lenses=cooke_triplet), a fixed prescription"
+COPIES_ROW = "  the same, tolerances=: a new manufactured copy per sample"
+
+
+def bench_tolerances(b: int, size: int, repeats: int, device: torch.device) -> tuple[list[list[object]], str]:
+    """The two tolerance rows and the floor alone (``--only-tolerances``)."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(b, 3, size, size, generator=gen).to(device)
+    fixed, copies, n_ops = tolerance_layers(size)
+    copies(x)
+    fixed(x)
+    k = copies.last_plan.kernel_size
+    kern = torch.rand(b, 1, k, k, generator=gen).to(device)
+    kern = kern / kern.sum((-1, -2), keepdim=True)
+    fns = {"floor: invariant FFT blur per image": lambda: fft_floor(x, kern), FIXED_ROW: lambda: fixed(x),
+           COPIES_ROW: lambda: copies(x)}
+    with torch.no_grad():
+        med = round_robin(fns, repeats)
+    floor = med["floor: invariant FFT blur per image"]
+    rows = [[f"{size}²", name, b / t, t / b * 1e3, t / floor] for name, t in med.items()]
+    return rows, _tolerance_note(size, b, repeats, med, fixed, copies, n_ops)
+
+
+def _tolerance_note(size: int, b: int, repeats: int, med: dict[str, float], fixed, copies, n_ops: int) -> str:
+    lf, lc = [], []
+    for _ in range(3):  # alternating: the same load on both
+        lf.append(lens_seconds(fixed, b, size, repeats))
+        lc.append(lens_seconds(copies, b, size, repeats))
+    t_f, t_c = statistics.median(lf), statistics.median(lc)
+    return (f"{size}², tolerances ({n_ops} operands, the Cooke triplet at 20 µm pixels, sensor shift ±0.2 mm on "
+            f"both): a new copy per sample costs {med[COPIES_ROW] / med[FIXED_ROW]:.2g}× the fixed prescription's "
+            f"call; the per-sample lenses alone {t_c * 1e3:.3g} ms vs {t_f * 1e3:.3g} ms per batch of {b} "
+            f"({(t_c - t_f) / b * 1e3:.2g} ms more per sample: one Tolerances.apply_batch and refocus per batch, "
+            f"then the same batched to_lens); copies' plan grid {copies.last_plan.grid[0]}x"
+            f"{copies.last_plan.grid[1]}, K={copies.last_plan.kernel_size}, the fixed one's grid "
+            f"{fixed.last_plan.grid[0]}x{fixed.last_plan.grid[1]}, K={fixed.last_plan.kernel_size}")
+
+
 def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls=None,
                sensor_checkout: str | None = None) -> tuple[list[list[object]], str]:
     gen = torch.Generator().manual_seed(0)
@@ -152,6 +219,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     gauss = KA.RandomGaussianBlur((13, 13), (0.1, 2.0), p=1.0)
     motion = KA.RandomMotionBlur(13, (-90.0, 90.0), (-1.0, 1.0), p=1.0)
     sensor = RandomSensor(p=1.0, generator=torch.Generator(device=device).manual_seed(0))
+    fixed, copies, n_ops = tolerance_layers(size)
     # the capture alone (mosaic, shot + read noise, gain, black level, quantisation, clipping) at a per-sample
     # ISO, on expected electrons (1 = one stop under saturation at ISO 100)
     camera = camera_sensor("nikon_d850")
@@ -170,6 +238,8 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
         "svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)": lambda: sensor(x),
         "  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)":
             lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen),
+        FIXED_ROW: lambda: fixed(x),
+        COPIES_ROW: lambda: copies(x),
     }
     if parent_cls is not None:  # the same draw (same seed) through the parent commit's code
         paug = parent_cls(p=1.0, generator=torch.Generator().manual_seed(0))
@@ -207,7 +277,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
         note += (f"; side by side with {sensor_checkout!r} (alternating fresh processes, each over its floor): this "
                  f"checkout {', '.join(f'{r:.2g}×' for r in own_ratios)}, that one "
                  f"{', '.join(f'{r:.2g}×' for r in base_ratios)}")
-    note += "."
+    note += ". " + _tolerance_note(size, b, repeats, med, fixed, copies, n_ops) + "."
     return rows, note
 
 
@@ -220,7 +290,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parent", default=None, help="checkout whose RandomLensBlur is timed as a regression row")
     ap.add_argument("--sensor-baseline", metavar="CHECKOUT", default=None,
                     help="also time RandomSensor of another checkout (e.g. a git worktree of main), CPU only")
+    ap.add_argument("--only-tolerances", action="store_true",
+                    help="time only the tolerance rows (and the floor); writes the section augmentation-tolerances")
     args = ap.parse_args(argv)
+    if args.only_tolerances:
+        return _main_tolerances(args)
     parent_cls = load_parent_augment(args.parent) if args.parent else None
     device = torch.device(args.device)
     configs = [(8, 128)] if args.quick else [(32, 256), (32, 512)]
@@ -246,6 +320,26 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_write and not args.quick:
         # the GPU figures get their own section (scripts/gpu_check.sh), next to the CPU ones
         write_section("augmentation" if device.type == "cpu" else f"augmentation-{device.type}", text)
+    return 0
+
+
+def _main_tolerances(args: argparse.Namespace) -> int:
+    device = torch.device(args.device)
+    configs = [(8, 128)] if args.quick else [(32, 256), (32, 512)]
+    rows, notes = [], []
+    for b, size in configs:
+        r, n = bench_tolerances(b, size, args.repeats, device)
+        rows += r
+        notes.append(n)
+    table = markdown_table(["size", f"what (batch of {configs[0][0]} RGB)", "images/s", "ms/image", "× floor"], rows)
+    text = "\n".join([
+        "## Augmentation with manufactured copies (scripts/bench_augment.py --only-tolerances)", "",
+        env_line() + f"; machine load {os.getloadavg()[0]:.1f}; medians of {args.repeats} round-robin repeats.", "",
+        table, "", *[f"- {n}." for n in notes]])
+    print(text)
+    if not args.no_write and not args.quick:
+        write_section("augmentation-tolerances" if device.type == "cpu" else f"augmentation-tolerances-{device.type}",
+                      text)
     return 0
 
 

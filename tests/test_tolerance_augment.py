@@ -56,7 +56,7 @@ def test_layer_draws_a_copy_per_sample_and_replays_it(cooke, budget) -> None:
     for name in LENS_FIELDS:
         assert torch.equal(getattr(lens, name), getattr(ref, name))
     text = aug.explain(x.shape)
-    assert "a new copy costs" in text and f"{m} operands" in text
+    assert "one copy costs" in text and f"{m} operands" in text
 
 
 def test_layer_refuses_what_it_cannot_render(cooke, budget) -> None:

@@ -534,12 +534,11 @@ class PrescriptionPool:
         """
         idx, shift, scale = self.check_params(params, b)
         lam_c = self.channel_wavelengths() if colour else None
-        if self.max_operands:
-            return self._copy_lenses(params, b, lam_c)
         parts: list[tuple[Tensor, Lens, Tensor | None]] = []
+        t0 = time.perf_counter()
         for k in sorted(set(idx.tolist())):
             rows = torch.nonzero(idx == k).reshape(-1)
-            batched = shift_and_stop(self.prescriptions[k], shift[rows], scale[rows])
+            batched = shift_and_stop(self._batched_copies(k, rows, params), shift[rows], scale[rows])
             if lam_c is None:
                 parts.append((rows, batched.to_lens(), None))
                 continue
@@ -552,24 +551,27 @@ class PrescriptionPool:
         lens = Lens.stack([lens_k[j] for _, lens_k, _ in parts for j in range(lens_k.batch_shape[0])])[inverse]
         mags = [m for _, _, m in parts if m is not None]
         mag = torch.cat(mags, 0)[inverse] if mags else None
+        if self.max_operands:
+            self.last_copy_seconds = (time.perf_counter() - t0) / max(b, 1)
         return lens, mag
 
-    def _copy_lenses(self, params: Mapping[str, Tensor], b: int, lam_c: list[float] | None
-                     ) -> tuple[Lens, Tensor | None]:
-        """The ``to_lens`` lenses of per-sample manufactured copies: one copy and ``to_lens`` per sample."""
-        t0 = time.perf_counter()
-        lenses: list[Lens] = []
-        ratios: list[Tensor] = []
-        for i in range(b):
-            pres = self.prescription(params, i)
-            if lam_c is None:
-                lenses.append(pres.to_lens().broadcast())
-                continue
-            lenses.append(Lens.stack([pres.to_lens(wavelength=lam).broadcast() for lam in lam_c], dim=-1))
-            y0 = pres.paraxial().chief.y_sensor
-            ratios.append(torch.stack([pres.paraxial(lam).chief.y_sensor / y0 for lam in lam_c], -1))
-        self.last_copy_seconds = (time.perf_counter() - t0) / max(b, 1)
-        return Lens.stack(lenses), (torch.stack(ratios, 0) if ratios else None)
+    def _batched_copies(self, k: int, rows: Tensor, params: Mapping[str, Tensor]) -> Prescription:
+        """Pool member ``k`` (unbatched), or its copies for these rows as one batched prescription
+        (:meth:`svblur.Tolerances.apply_batch`: row by row :meth:`copy`'s numbers, at about one copy's cost)."""
+        budget = self.budgets[k]
+        if budget is None:
+            return self.prescriptions[k]
+        m = len(budget.items)
+        want = torch.tensor([TOLERANCE_OPERANDS.index(t.operand) for t in budget.items])
+        first = torch.tensor([t.first for t in budget.items])
+        got = params["tolerance_operand"].detach().cpu().long()[rows]
+        if bool((got == -1).all()):  # no errors (worst_case's nominal lenses)
+            return self.prescriptions[k]
+        if not (bool((got[:, :m] == want).all()) and bool((got[:, m:] == -1).all())
+                and bool((params["tolerance_first"].detach().cpu().long()[rows, :m] == first).all())):
+            raise ValueError(f"params' tolerance operands of lenses[{k}] are not those of its budget "
+                             f"({', '.join(budget.labels[:4])}, ...): pass the params this layer drew")
+        return budget.apply_batch(self.prescriptions[k], params["tolerance_value"].detach().cpu()[rows, :m])
 
     def channel_wavelengths(self) -> list[float] | None:
         """Each channel's response-weighted mean wavelength ``λ̄_c = Σ w λ`` (mm), or None without channels."""
@@ -798,18 +800,19 @@ class PrescriptionPool:
         pres = budget.apply(self.prescriptions[k], values)
         t_copy = time.perf_counter() - t0
         t_lens = 0.0
-        if not self.traces:
+        if not self.traces:  # the copies of a batch are one batched prescription: about one copy's cost
             t0 = time.perf_counter()
             pres.to_lens()
             t_lens = time.perf_counter() - t0
-        cost = (f"a new copy costs {1e3 * (t_copy + t_lens):.2g} ms here (Tolerances.apply and refocus "
-                f"{1e3 * t_copy:.2g} ms, to_lens {1e3 * t_lens:.2g} ms), one per sample instead of one batched "
-                "to_lens per lens" if not self.traces else
+        cost = (f"one copy costs {1e3 * (t_copy + t_lens):.2g} ms here (Tolerances.apply and refocus "
+                f"{1e3 * t_copy:.2g} ms, to_lens {1e3 * t_lens:.2g} ms); a batch's copies are one batched "
+                "prescription per lens (Tolerances.apply_batch, one to_lens), about that cost per batch"
+                if not self.traces else
                 f"a new copy costs {1e3 * t_copy:.2g} ms here (Tolerances.apply and refocus) plus its own PSFField "
                 "(no field is reused across draws)")
         last = ("" if self.last_copy_seconds is None else
-                f"; the last call: {1e3 * self.last_copy_seconds:.2g} ms per copy"
-                + (" (field included)" if self.traces else ""))
+                f"; the last call: {1e3 * self.last_copy_seconds:.2g} ms per sample"
+                + (" (its field included)" if self.traces else " (copies and to_lens)"))
         return "tolerances: a manufactured copy per sample (" + "; ".join(parts) + f"): {cost}{last}"
 
     def describe(self) -> str:

@@ -283,12 +283,48 @@ class Tolerances:
         sensor = {t.operand: v for t, v in zip(self.items, vals, strict=True) if t.operand in _SENSOR}
         if sensor:
             final = p.surfaces[-1]
-            p = p.replace(surfaces=p.surfaces[:-1] + (
-                final.replace(thickness=_add(final.thickness, sensor.get("SETH", 0.0))),
-                Surface.make_coordinate_break(sensor.get("SEDX", 0.0), sensor.get("SEDY", 0.0), sensor.get("SETX", 0.0),
-                                              sensor.get("SETY", 0.0), material=_medium_after(p),
-                                              comment="sensor tolerance"),
-            ))
+            moved: tuple[Surface, ...] = (final.replace(thickness=_add(final.thickness, sensor.get("SETH", 0.0))),)
+            dx, dy, tx, ty = (sensor.get(k, 0.0) for k in ("SEDX", "SEDY", "SETX", "SETY"))
+            if dx or dy or tx or ty:  # a zero sensor tilt/decentre adds no break: the copy stays symmetric
+                moved += (Surface.make_coordinate_break(dx, dy, tx, ty, material=_medium_after(p),
+                                                        comment="sensor tolerance"),)
+            p = p.replace(surfaces=p.surfaces[:-1] + moved)
+        return p
+
+    def apply_batch(self, prescription: Prescription, values: Tensor, *, refocus: bool | None = None) -> Prescription:
+        """Copies ``[B]`` of ``prescription`` as one batched prescription, one row of ``values [B, M]`` each.
+
+        For a budget that :attr:`keeps_symmetry` (its copies differ in radii, thicknesses, glasses and the
+        sensor distance only): the same operations as :meth:`apply` on tensors, so row b is
+        ``apply(prescription, values[b])`` to the last bit, at the cost of about one copy for the batch.
+
+        Raises
+        ------
+        ValueError
+            A budget with decentres or tilts, ``values`` not ``[B, len(items)]``, what :meth:`apply` refuses.
+        """
+        if not self.keeps_symmetry:
+            raise ValueError("Tolerances.apply_batch takes budgets whose copies stay symmetric (no decentres or "
+                             "tilts); use apply() per copy")
+        vals = torch.as_tensor(values, dtype=torch.float64).detach().cpu()
+        if vals.ndim != 2 or vals.shape[1] != len(self.items):
+            raise ValueError(f"values must have shape [B, {len(self.items)}], got {tuple(vals.shape)}")
+        if prescription.batch_shape != torch.Size([]):
+            raise ValueError("Tolerances.apply_batch takes one lens, not a batch")
+        self.apply(prescription, [0.0] * len(self.items), refocus=False)  # the same checks as apply
+        base = prescription if prescription.surfaces[-1].thickness is not None else prescription.refocus(0.0)
+        surfs = list(base.surfaces)
+        for j, t in enumerate(self.items):
+            if t.operand in _SURFACE:
+                surfs[t.first] = _perturb_surface(surfs[t.first], t.operand, vals[:, j], t.first, base)
+        p = base.replace(surfaces=tuple(surfs))
+        if self.refocus if refocus is None else refocus:
+            p = p.refocus(0.0)
+        seth = [j for j, t in enumerate(self.items) if t.operand == "SETH"]
+        if seth:
+            final = p.surfaces[-1]
+            moved = final.replace(thickness=_add(final.thickness, vals[:, seth[0]]))
+            p = p.replace(surfaces=p.surfaces[:-1] + (moved,))
         return p
 
     # ------------------------------------------------------------------ budgets and files
@@ -321,7 +357,8 @@ class Tolerances:
             if k < n - 1:
                 add("TTHI", k, None, thickness)
             h = s.semi_diameter if s.semi_diameter is not None else s.drawn_semi_diameter
-            if h is not None and bool(torch.isfinite(torch.as_tensor(h))) and not s.coordinate_break:
+            finite = h is not None and bool(torch.isfinite(torch.as_tensor(h, dtype=torch.float64)))
+            if finite and not s.coordinate_break:
                 add("TFRN", k, None, fringes)
             if bool(idx[k + 1] != 1.0) and not s.mirror and not s.coordinate_break:
                 add("TIND", k, None, index)
@@ -460,9 +497,9 @@ def first_order_sensitivities(prescription: Prescription, tolerances: Tolerances
                 dc = -float(c[k]) ** 2
             else:
                 h = s.semi_diameter if s.semi_diameter is not None else s.drawn_semi_diameter
-                if h is None or not math.isfinite(float(torch.as_tensor(h))):
+                if h is None or not math.isfinite(float(torch.as_tensor(h, dtype=torch.float64))):
                     raise ValueError(f"Tolerance TFRN {k}: surface {k} has no semi-diameter to count fringes over")
-                dc = FRINGE_WAVELENGTH / float(torch.as_tensor(h)) ** 2
+                dc = FRINGE_WAVELENGTH / float(torch.as_tensor(h, dtype=torch.float64)) ** 2
             f = float(-y[k] ** 2 * power_dn[k] * dc / den)
         elif op in ("TIND", "TABB"):
             step = 1e-4 if op == "TIND" else 1e-3  # the model glass's n(λ) is linear in n_d, smooth in V_d
@@ -491,8 +528,13 @@ def first_order_sensitivities(prescription: Prescription, tolerances: Tolerances
 
 
 # ----------------------------------------------------------------------------- helpers
-def _add(v: Any, d: float) -> Any:
+def _add(v: Any, d: Any) -> Any:
     return v + d
+
+
+def _scalar_or_batch(v: Any) -> Any:
+    """A float, or the tensor of a batch of copies as it is (apply_batch's glasses)."""
+    return v if isinstance(v, Tensor) and v.ndim > 0 else float(torch.as_tensor(v, dtype=torch.float64))
 
 
 def _medium_before(p: Prescription, i: int) -> Any:
@@ -507,25 +549,28 @@ def _medium_after(p: Prescription) -> Any:
     return _medium_before(p, p.num_surfaces)
 
 
-def _perturb_surface(s: Surface, op: str, v: float, k: int, p: Prescription) -> Surface:
+def _perturb_surface(s: Surface, op: str, v: Any, k: int, p: Prescription) -> Surface:
     if op == "TTHI":
         return s.replace(thickness=_add(s.thickness, v))
     if op == "TRAD":
-        r = float(torch.as_tensor(s.radius))
+        r = float(torch.as_tensor(s.radius, dtype=torch.float64))
         if math.isinf(r):
             raise ValueError(f"Tolerance TRAD {k}: surface {k} is flat; tolerance its power in fringes (TFRN)")
         return s.replace(radius=r + v)
     if op == "TFRN":
         h = s.semi_diameter if s.semi_diameter is not None else s.drawn_semi_diameter
-        if h is None or not math.isfinite(float(torch.as_tensor(h))):
+        if h is None or not math.isfinite(float(torch.as_tensor(h, dtype=torch.float64))):
             raise ValueError(f"Tolerance TFRN {k}: surface {k} has no semi-diameter to count fringes over")
-        c = float(torch.as_tensor(s.curvature)) + v * FRINGE_WAVELENGTH / float(torch.as_tensor(h)) ** 2
+        h_mm = float(torch.as_tensor(h, dtype=torch.float64))
+        c = float(torch.as_tensor(s.curvature, dtype=torch.float64)) + v * FRINGE_WAVELENGTH / h_mm**2
+        if isinstance(c, Tensor):  # a batch of copies (apply_batch)
+            return s.replace(radius=torch.where(c == 0, torch.full_like(c, math.inf), 1.0 / c))
         return s.replace(radius=math.inf if c == 0 else 1.0 / c)
     # TIND / TABB: a model glass of the perturbed (n_d, V_d)
     m = s.material
     extra: tuple = ()  # a model glass's dP_gF stays as it is
     if isinstance(m, tuple):
-        nd, vd = float(torch.as_tensor(m[0])), float(torch.as_tensor(m[1]))
+        nd, vd = _scalar_or_batch(m[0]), _scalar_or_batch(m[1])
         extra = tuple(m[2:])
     elif isinstance(m, str) and m.lower() != "air":
         g = find_glass(m, p.catalogs, surface=k + 1)
