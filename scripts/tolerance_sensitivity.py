@@ -85,25 +85,26 @@ def montecarlo_rows(name: str, p, budget: Tolerances, draws: int, g: torch.Gener
     values = sym.draw(g, n=draws)
     travel = sym.apply_batch(p, values).image_distance - p.image_distance
     rows.append([name, "compensator travel σ (µm)", len(sym.items), draws, pred_f * 1e3, float(travel.std()) * 1e3,
-                 float(travel.std()) / pred_f])
+                 f"{float(travel.std()) / pred_f:.3f} ± {1 / math.sqrt(2 * draws):.3f}"])
     # the same draws through the closed form (linear model): what the exact copies add beyond first order
     lin = (values * f).sum(-1)
     rows.append([name, "  residual exact − linear, rms (µm)", len(sym.items), draws, 0.0,
-                 float((travel - lin).pow(2).mean().sqrt()) * 1e3, float("nan")])
+                 float((travel - lin).pow(2).mean().sqrt()) * 1e3, "—"])
     # image shift of the on-axis beam: decentres and tilts, the sensor at the nominal focus
     el = Tolerances([t for t in budget.items if t.operand in ELEMENT], refocus=False)
     gsh = sens.image_shift[element]
     pred = torch.sqrt(((gsh * sig[element, None]) ** 2).sum(0))
-    n_el = max(draws // 10, 20)
+    n_el = max(draws // 2, 20)  # one real-ray trace per copy
     vals = el.draw(g, n=n_el)
     nominal = axial_hit(p)
     hits = torch.stack([axial_hit(el.apply(p, vals[i])) - nominal for i in range(n_el)])
     for axis, k in (("x", 0), ("y", 1)):
         rows.append([name, f"image shift σ_{axis} (µm)", len(el.items), n_el, float(pred[k]) * 1e3,
-                     float(hits[:, k].std()) * 1e3, float(hits[:, k].std() / pred[k])])
+                     float(hits[:, k].std()) * 1e3, f"{float(hits[:, k].std() / pred[k]):.3f} ± "
+                     f"{1 / math.sqrt(2 * n_el):.3f}"])
     lin_hits = vals @ gsh
     rows.append([name, "  residual exact − linear, rms (µm)", len(el.items), n_el, 0.0,
-                 float((hits - lin_hits).pow(2).sum(-1).mean().sqrt()) * 1e3, float("nan")])
+                 float((hits - lin_hits).pow(2).sum(-1).mean().sqrt()) * 1e3, "—"])
     return rows
 
 
@@ -123,7 +124,7 @@ def main() -> None:
     t1 = markdown_table(["lens", "closed form", "operands", "worst rel. error vs the exact trace", "worst operand",
                          "largest sensitivity (mm per unit)"], checks)
     t2 = markdown_table(["lens", "quantity", "operands", "draws", "closed form (RSS)", "Monte-Carlo",
-                         "Monte-Carlo / closed form"], mc)
+                         "Monte-Carlo / closed form (± its sampling σ)"], mc)
     text = ("## Tolerance sensitivities: closed forms vs exact traces and Monte-Carlo "
             f"(scripts/tolerance_sensitivity.py)\n\n{env_line()}; machine load {os.getloadavg()[0]:.1f}.\n\n"
             "Each operand of `Tolerances.standard` "
