@@ -93,6 +93,14 @@ from ._geometry import (
     node_pixel_coordinates,
     undistort,
 )
+from .general import (
+    TRACERS,
+    ChiefRayMap,
+    GeneralField,
+    build_general_field,
+    general_explain_lines,
+    suggest_general_settings,
+)
 from .real_rays import (
     WARN_CORRELATION,
     corner_radius_px,
@@ -294,13 +302,22 @@ class PSFField:
         ray_aiming: str = "real",
         photometry: str = "unit",
         layout: str = "cartesian",
+        tracer: str = "auto",
         **psf_kwargs: Any,
     ) -> None:
         t0 = time.perf_counter()
         self.photometry = check_photometry(photometry)
         check_choice("layout", layout, ("cartesian", "polar", "auto"))
+        self.tracer = check_choice("tracer", tracer, TRACERS)
         self._polar: Any = None  # layout "polar": the ring field this field delegates to (one class, two layouts)
+        self._general: GeneralField | None = None  # a non-symmetric prescription's 2-D field (field/general.py)
         self.layout, self.layout_reason = "cartesian", "the default layout"
+        nonsym = optics_kind(lens) == "prescription" and not getattr(lens, "rotationally_symmetric", True)
+        if nonsym and layout != "cartesian":  # the ring layout rotates kernels: it needs rotational symmetry
+            if layout == "polar":
+                raise ValueError("layout='polar' needs a rotationally symmetric system; this prescription is not "
+                                 "(frames, mirrors, shapes or apertures): use layout='cartesian'")
+            layout, self.layout_reason = "cartesian", "a non-symmetric prescription: no polar layout"
         if layout != "cartesian" and self._build_polar(lens, (image_size, pixel_pitch, grid, kernel_size, model), dict(
                 axis=axis, distortion=distortion, dtype=dtype, device=device, symmetry=symmetry, channels=channels,
                 ray_aiming=ray_aiming, layout=layout, **psf_kwargs)):
@@ -334,7 +351,19 @@ class PSFField:
         self._real = kind == "prescription" and kind in entry.compute  # a real-lens model (docs/real_rays.md)
         self._operators: dict[str, Any] = {}
         self._warp_grid_cache: tuple | None = None
-        if self._real:
+        general = self._real and (tracer == "general" or (tracer == "auto" and nonsym))
+        if tracer == "symmetric" and nonsym:
+            raise ValueError("tracer='symmetric' needs a rotationally symmetric prescription; this one has frames, "
+                             "mirrors, shapes or apertures: use tracer='auto' or 'general'")
+        if tracer != "auto" and not self._real:
+            raise ValueError(f"tracer={tracer!r} chooses the real-ray tracer of a prescription with a real-lens model; "
+                             f"model {self.model!r} on {kind} optics traces no rays")
+        if nonsym and not self._real:
+            raise ValueError(f"model {self.model!r} needs a rotationally symmetric system (third-order optics); this "
+                             "prescription is not (frames, mirrors, shapes or apertures): use model='real_rays'")
+        if general:
+            self._build_general(grid, kernel_size, channels, psf_kwargs)
+        elif self._real:
             self._build_real(grid, kernel_size, channels, psf_kwargs)
         else:
             if channels is not None:
@@ -460,11 +489,65 @@ class PSFField:
         self.distortion_coefficient = torch.zeros((), dtype=torch.float64)
 
 
+    def _build_general(self, grid: tuple[int, int] | None, kernel_size: int | None,
+                       channels: SpectralResponse | str | None, psf_kwargs: dict[str, Any]) -> None:
+        """Kernels and the 2-D warp of a non-symmetric prescription (field/general.py, docs/real_rays.md)."""
+        lens = self.prescription
+        self.psf_kwargs = dict(psf_kwargs)
+        self.lens = lens
+        if len(getattr(lens, "batch_shape", ())) != 0:
+            raise ValueError("PSFField of a prescription needs a single (unbatched) prescription")
+        if self.model != "real_rays":
+            raise ValueError(f"model {self.model!r}: a non-symmetric prescription's field has real-ray kernels only "
+                             "(model='real_rays')")
+        if self.ray_aiming != "real":
+            raise ValueError("ray_aiming='paraxial' needs a rotationally symmetric prescription; the general tracer "
+                             "aims every ray at the real stop (ray_aiming='real')")
+        if self.photometry != "unit":
+            raise ValueError("photometry='relative' is not available for a non-symmetric prescription yet")
+        unknown = set(self.psf_kwargs) - {"supersample", "n_radial", "n_angular"}
+        if unknown:
+            raise TypeError(f"PSFField(model='real_rays') got unexpected keywords {sorted(unknown)}; it takes "
+                            "['n_angular', 'n_radial', 'supersample']")
+        self.channels, spectra = resolve_channels(channels)
+        p = self.pixel_pitch
+        chief = ChiefRayMap(lens)
+        ax = self.axis
+        if grid is None or kernel_size is None:
+            self.settings = suggest_general_settings(lens, self.image_size, p, axis=ax, distortion=self.distortion,
+                                                     grid=grid, kernel_size=kernel_size, chief=chief)
+            self._settings_suggested = True
+        else:
+            self.settings = FieldSettings(grid, kernel_size, f"grid {grid[0]}x{grid[1]} and kernel_size {kernel_size} "
+                                          "given by the caller.")
+            self._settings_suggested = False
+        self.grid, self.kernel_size = self.settings.grid, self.settings.kernel_size
+        check_kernel_bytes(len(spectra) * self.grid[0] * self.grid[1], self.kernel_size, self.dtype,
+                           "grid / kernel_size, or use fewer channels", copies=3)
+        self._place_nodes()
+        g = build_general_field(
+            lens, image_size=self.image_size, pixel_pitch=p, axis=ax, centred=self._centred,
+            off_x=self.node_x[0] / p, off_y=self.node_y[:, 0] / p, grid_given=grid, settings=self.settings,
+            settings_suggested=self._settings_suggested, spectra=spectra, channels=self.channels is not None,
+            distortion=self.distortion, symmetry=self.symmetry, dtype=self.dtype, psf_kwargs=self.psf_kwargs,
+            chief=chief)
+        self._general = g
+        self.kernels = g.kernels if self.device is None else g.kernels.to(self.device)
+        self.lost, self.clipped = g.lost, None
+        self.symmetry_used, self.n_kernels_computed = g.symmetry_used, g.n_kernels_computed
+        self._warp_is_identity = g.warp_is_identity
+        # the largest chief-ray displacement relative to the half-diagonal (no radial distortion here)
+        self.real_distortion = g.max_displacement_px / max(corner_radius_px(self.image_size, ax), 1.0)
+        self.max_distortion = self.real_distortion
+        self.distortion_coefficient = torch.zeros((), dtype=torch.float64)
+
     # -- real lenses ---------------------------------------------------------------------------
     def source_points(self, qx: Tensor, qy: Tensor) -> tuple[Tensor, Tensor]:
         """Paraxial sensor points s (px) whose real chief ray lands at q (px): s = D⁻¹(q)."""
         if self.distortion == "kernel" or self._warp_is_identity:
             return qx, qy
+        if self._general is not None:
+            return self._general.source_pixels(qx, qy)
         rq = torch.sqrt(qx * qx + qy * qy)
         rs = torch.as_tensor(np.interp(rq.detach().cpu().numpy(), self._rho_q, self._rho_s), dtype=qx.dtype)
         scale = torch.where(rq > 0, rs / torch.where(rq > 0, rq, torch.ones_like(rq)), torch.ones_like(rq))
@@ -499,6 +582,9 @@ class PSFField:
         """The warp grid and flux of the real chief ray's distortion (module docstring of field/real_rays.py)."""
         key = (str(device), dtype)
         if self._warp_grid_cache is not None and self._warp_grid_cache[0] == key:
+            return self._warp_grid_cache[1]
+        if self._general is not None:
+            self._warp_grid_cache = (key, self._general.warp_grid(self.image_size, self.axis, device, dtype))
             return self._warp_grid_cache[1]
         H, W = self.image_size
         rows = torch.arange(H, dtype=torch.float64) - self.axis[0]
@@ -559,7 +645,9 @@ class PSFField:
             f" per channel, built in {self.build_time_s * 1000:.1f} ms",
             f"  largest fraction of light lost at a node (vignetting, TIR): {self.lost:.3g}",
         ]
-        if self.distortion == "warp":
+        if self._general is not None:
+            lines += general_explain_lines(self._general, self.distortion)
+        elif self.distortion == "warp":
             lines.append(f"  distortion: the real chief ray's, {100 * self.real_distortion:.3g} % at most, applied by "
                          "warp; kernels are centred on the real chief ray" if not self._warp_is_identity else
                          "  distortion: none")

@@ -57,6 +57,9 @@ __all__ = [
     "trace_general",
     "trace_general_rays",
     "aim_at_stop",
+    "aim_pupil",
+    "launch_rays",
+    "PupilAim",
     "first_order",
 ]
 
@@ -352,6 +355,97 @@ def aim_at_stop(
             step = torch.stack((step0, step1), -1)
             a = torch.where((good & ~ok).unsqueeze(-1), a - step, a)
     return a, ok
+
+
+class PupilAim(NamedTuple):
+    """Aimed pupil rays (:func:`aim_pupil`): launch parameters ``a [..., R, 2]``, the rays that met
+    their stop target ``ok [..., R]``, and ``det [..., R]`` = det ∂(stop x, y)/∂a at the solution
+    (the weight of a ray uniform in the launch parameters is ∝ 1/|det|)."""
+
+    a: Tensor
+    ok: Tensor
+    det: Tensor
+
+
+def _stop_jacobian_fd(
+    system: GeneralSystem, start: tuple[Tensor, Tensor, Tensor], a: Tensor, wavelength: int, h: float
+) -> Tensor:
+    """∂(stop-local x, y)/∂a ``[..., 2, 2]`` by central differences (step ``h``)."""
+    cols = []
+    for j in range(2):
+        da = torch.zeros_like(a)
+        da[..., j] = h
+        qp, _ = _stop_local(system, _launch(system, start, a + da), wavelength)
+        qm, _ = _stop_local(system, _launch(system, start, a - da), wavelength)
+        cols.append((qp - qm) / (2 * h))
+    return torch.stack(cols, -1)
+
+
+def _solve2(jac: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
+    """``jac⁻¹ res`` for 2 × 2 systems, and where the determinant is usable."""
+    det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
+    good = det.abs() > 1e-300
+    det = torch.where(good, det, torch.ones_like(det))
+    s0 = (jac[..., 1, 1] * res[..., 0] - jac[..., 0, 1] * res[..., 1]) / det
+    s1 = (-jac[..., 1, 0] * res[..., 0] + jac[..., 0, 0] * res[..., 1]) / det
+    return torch.stack((s0, s1), -1), good
+
+
+def aim_pupil(
+    system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
+    scale: float = 1.0, tolerance: float = 1e-4, iters: int = 40,
+) -> PupilAim:
+    """Aim a whole pupil of rays per field point at the stop, cheaply (the kernels' aiming).
+
+    ``field`` has shape ``[...]`` (as :func:`trace_general`), ``target [R, 2]`` the stop-local
+    points, the first of them (0, 0) (the chief ray). The chief rays are aimed by Newton's method
+    (:func:`aim_at_stop`, to 1e-12); the other rays start from the chief ray's linear map
+    ``a = a_c + J_c⁻¹ t`` and iterate the chord method with that Jacobian (one partial trace per
+    step) until they are within ``tolerance · scale`` of their target; their Jacobian is then
+    taken by central differences at the solution (for the ray weights).
+
+    Returns
+    -------
+    PupilAim with shapes ``[..., R]``.
+    """
+    fx, fy = field
+    fshape = torch.broadcast_shapes(fx.shape, fy.shape)
+    f = (fx.expand(fshape).reshape(fshape + (1,)), fy.expand(fshape).reshape(fshape + (1,)))
+    zero = torch.zeros(1, 2, dtype=torch.float64, device=target.device)
+    a_c, ok_c = aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale)  # [..., 1, 2]
+    start = _object_start(system, f)
+    start = tuple(v.expand(fshape + (1, 3)) for v in start)  # type: ignore[assignment]
+    h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
+    shape = fshape + (target.shape[0],)
+    tol = tolerance * max(scale, 1e-300)
+    with torch.no_grad():
+        j_c = _stop_jacobian_fd(system, start, a_c, wavelength, h)  # [..., 1, 2, 2]
+        step, good_c = _solve2(j_c, target.expand(shape + (2,)))
+        a = a_c + step
+        start_r = tuple(v.expand(shape + (3,)) for v in start)
+        ok = torch.zeros(shape, dtype=torch.bool, device=target.device)
+        for _ in range(iters):
+            q, reason = _stop_local(system, _launch(system, start_r, a), wavelength)  # type: ignore[arg-type]
+            res = q - target
+            ok = (reason == 0) & (res.abs().amax(-1) <= tol)
+            if bool(ok.all()):
+                break
+            live = (reason == 0) & ~ok
+            if not bool(live.any()):
+                break
+            d, _ = _solve2(j_c, res)
+            a = torch.where(live.unsqueeze(-1), a - d, a)
+        jac = _stop_jacobian_fd(system, start_r, a, wavelength, h)  # type: ignore[arg-type]
+    det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
+    ok = ok & ok_c & good_c
+    return PupilAim(a, ok, det)
+
+
+def launch_rays(system: GeneralSystem, field: tuple[Tensor, Tensor], a: Tensor) -> GeneralRays:
+    """The rays of launch parameters ``a [..., 2]`` (from :func:`aim_pupil` or :func:`aim_at_stop`)
+    from field points ``field`` (``[...]`` each, broadcasting against ``a``'s leading dims)."""
+    start = _object_start(system, field)
+    return _launch(system, tuple(v.expand(a.shape[:-1] + (3,)) for v in start), a)  # type: ignore[arg-type]
 
 
 def _check_wavelength(system: GeneralSystem, wavelength: int) -> None:
