@@ -100,6 +100,7 @@ from .general import (
     build_general_field,
     general_explain_lines,
     suggest_general_settings,
+    warp_table,
 )
 from .real_rays import (
     WARN_CORRELATION,
@@ -513,9 +514,15 @@ class PSFField:
         p = self.pixel_pitch
         chief = ChiefRayMap(lens)
         ax = self.axis
+        nodes = None
+        if grid is not None and kernel_size is not None:  # the nodes' D⁻¹ in the table's batch of chief rays
+            self.grid, self.kernel_size = grid, kernel_size
+            self._place_nodes()
+            nodes = torch.stack((self.node_x, self.node_y), -1).reshape(-1, 2) / p
+        table = warp_table(chief, self.image_size, ax, p, self.distortion, nodes)
         if grid is None or kernel_size is None:
             self.settings = suggest_general_settings(lens, self.image_size, p, axis=ax, distortion=self.distortion,
-                                                     grid=grid, kernel_size=kernel_size, chief=chief)
+                                                     grid=grid, kernel_size=kernel_size, chief=chief, table=table)
             self._settings_suggested = True
         else:
             self.settings = FieldSettings(grid, kernel_size, f"grid {grid[0]}x{grid[1]} and kernel_size {kernel_size} "
@@ -530,7 +537,7 @@ class PSFField:
             off_x=self.node_x[0] / p, off_y=self.node_y[:, 0] / p, grid_given=grid, settings=self.settings,
             settings_suggested=self._settings_suggested, spectra=spectra, channels=self.channels is not None,
             distortion=self.distortion, symmetry=self.symmetry, dtype=self.dtype, psf_kwargs=self.psf_kwargs,
-            chief=chief)
+            chief=chief, table=table)
         self._general = g
         self.kernels = g.kernels if self.device is None else g.kernels.to(self.device)
         self.lost, self.clipped = g.lost, None

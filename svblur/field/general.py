@@ -63,7 +63,8 @@ from ..psf.general_rays import field_directions, general_ray_kernels, general_sp
 from .settings import FieldSettings
 
 __all__ = [
-    "ChiefRayMap", "GeneralField", "mirror_symmetry", "suggest_general_settings", "build_general_field",
+    "ChiefRayMap", "GeneralField", "WarpTable", "warp_table", "mirror_symmetry", "suggest_general_settings",
+    "build_general_field",
     "TRACERS",
 ]
 
@@ -71,7 +72,7 @@ __all__ = [
 #: "symmetric" (refused for a non-symmetric prescription), "general" (this module, always).
 TRACERS = ("auto", "symmetric", "general")
 #: The inverse chief-ray map is solved to this residual (px).
-_INVERSE_TOLERANCE_PX = 1e-9
+_INVERSE_TOLERANCE_PX = 1e-7
 #: Coarse warp-table spacing (px) before the per-pixel bicubic interpolation.
 _TABLE_SPACING_PX = 16
 
@@ -110,7 +111,7 @@ class ChiefRayMap:
         self.step = 1e-4 if self.infinite else 1e-4 * max(1.0, self.system.object_distance)
         h = self.step
         u = torch.tensor([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h], [0.0, 0.0]], dtype=torch.float64)
-        q, ok = self.chief(u)
+        q, ok, _ = self.chief(u)
         if not bool(ok.all()):
             raise ValueError("the real chief ray of the field centre cannot be aimed through the stop or is lost")
         self.jacobian = torch.stack(((q[0] - q[1]) / (2 * h), (q[2] - q[3]) / (2 * h)), -1)  # [2 (q), 2 (u)]
@@ -120,26 +121,29 @@ class ChiefRayMap:
         self.inverse_jacobian = torch.linalg.inv(self.jacobian)
         self.centre = q[4]  # C(0): where the chief ray of the field centre lands
 
-    def chief(self, u: Tensor) -> tuple[Tensor, Tensor]:
-        """Sensor points ``[..., 2]`` (mm) of the real chief rays of field points ``u [..., 2]``, and ok."""
+    def chief(self, u: Tensor, initial: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Sensor points ``[..., 2]`` (mm) of the real chief rays of field points ``u [..., 2]``, ok, and
+        their launch parameters ``[..., 2]`` (``initial``: a guess of those, e.g. of nearby points)."""
         shape = u.shape[:-1]
         uf = u.reshape(-1, 2)
         f = field_directions(self.system, uf)
         zero = torch.zeros(1, 2, dtype=torch.float64)
         ff = (f[0].reshape(-1, 1), f[1].reshape(-1, 1))
-        a, ok = aim_at_stop(self.system, ff, zero, scale=max(self.stop_radius))
+        a, ok = aim_at_stop(self.system, ff, zero, scale=max(self.stop_radius),
+                            initial=None if initial is None else initial.reshape(-1, 1, 2))
         with torch.no_grad():
             tr = _trace(self.system, launch_rays(self.system, ff, a), clip=False)
         q = torch.stack((tr.x[:, 0], tr.y[:, 0]), -1)
-        return q.reshape(shape + (2,)), (ok[:, 0] & tr.valid[:, 0]).reshape(shape)
+        return q.reshape(shape + (2,)), (ok[:, 0] & tr.valid[:, 0]).reshape(shape), a[:, 0].reshape(shape + (2,))
 
     def field_of_scene(self, s: Tensor) -> Tensor:
         """``u = J⁻¹ s`` of scene points ``s [..., 2]`` (mm)."""
         return s @ self.inverse_jacobian.T
 
-    def source(self, q: Tensor, pixel_pitch: float, iters: int = 50) -> Tensor:
-        """Scene points ``s = D⁻¹(q)`` (mm) of sensor points ``q [..., 2]`` (mm): the chord method
-        ``s ← s − (D(s) − q)`` (D is the identity to first order), to ``1e-9`` px.
+    def source(self, q: Tensor, pixel_pitch: float, iters: int = 30) -> Tensor:
+        """Scene points ``s = D⁻¹(q)`` (mm) of sensor points ``q [..., 2]`` (mm), to 1e-7 px: the chord
+        method with the Jacobian of D at the first guess ``s = q − C(0)`` (forward differences), each
+        chief ray aimed from the previous one's launch.
 
         Raises
         ------
@@ -148,15 +152,32 @@ class ChiefRayMap:
         """
         s = q - self.centre
         tol = _INVERSE_TOLERANCE_PX * pixel_pitch
+        lost = ValueError("the real chief ray is lost inside the image (vignetted or missed); cannot map the warp")
+        d, ok, a = self.chief(self.field_of_scene(s))
+        h = self.step * float(self.jacobian.abs().max())
+        cols = []
+        for j in range(2):
+            e = torch.zeros(2, dtype=torch.float64)
+            e[j] = h
+            dj, okj, _ = self.chief(self.field_of_scene(s + e), initial=a)
+            ok = ok & okj
+            cols.append((dj - d) / h)
+        if not bool(ok.all()):
+            raise lost
+        jac = torch.stack(cols, -1)  # [..., 2 (D), 2 (s)]
+        det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
+        if not bool((det.abs() > 1e-12).all()):
+            raise ValueError("the real chief ray's map folds inside the image (its Jacobian is singular)")
         for _ in range(iters):
-            d, ok = self.chief(self.field_of_scene(s))
-            if not bool(ok.all()):
-                raise ValueError("the real chief ray is lost inside the image (vignetted or missed); cannot map "
-                                 "the warp")
             res = d - q
             if float(res.abs().max()) <= tol:
                 return s
-            s = s - res
+            step = torch.stack((jac[..., 1, 1] * res[..., 0] - jac[..., 0, 1] * res[..., 1],
+                                -jac[..., 1, 0] * res[..., 0] + jac[..., 0, 0] * res[..., 1]), -1) / det[..., None]
+            s = s - step
+            d, ok, a = self.chief(self.field_of_scene(s), initial=a)
+            if not bool(ok.all()):
+                raise lost
         raise ValueError("the real chief ray's map could not be inverted inside the image (the warp folds)")
 
 
@@ -178,22 +199,11 @@ class GeneralField:
     max_displacement_px: float
     warp_is_identity: bool
     node_u: Tensor
-    table_rows: Tensor
-    table_cols: Tensor
-    table_source: Tensor  # [my, mx, 2] scene pixel offsets s (px from the axis) of the table's q
+    table: WarpTable
 
     def source_pixels(self, qx: Tensor, qy: Tensor) -> tuple[Tensor, Tensor]:
         """Scene offsets (px from the axis) of output offsets ``q`` (px), by the table (bicubic)."""
-        disp = (self.table_source - torch.stack((self.table_cols[None, :].expand_as(self.table_source[..., 0]),
-                                                  self.table_rows[:, None].expand_as(self.table_source[..., 0])),
-                                                 -1)).permute(2, 0, 1)[None]
-        r0, r1 = float(self.table_rows[0]), float(self.table_rows[-1])
-        c0, c1 = float(self.table_cols[0]), float(self.table_cols[-1])
-        gx = 2 * (qx - c0) / (c1 - c0) - 1 if c1 > c0 else torch.zeros_like(qx)
-        gy = 2 * (qy - r0) / (r1 - r0) - 1 if r1 > r0 else torch.zeros_like(qy)
-        g = torch.stack((gx, gy), -1).reshape(1, 1, -1, 2).to(torch.float64)
-        d = F_nn.grid_sample(disp, g, mode="bicubic", align_corners=True, padding_mode="border")[0, :, 0]
-        return qx + d[0].reshape(qx.shape), qy + d[1].reshape(qy.shape)
+        return self.table.source_pixels(qx, qy)
 
     def warp_grid(self, image_size: tuple[int, int], axis: tuple[float, float], device: torch.device,
                   dtype: torch.dtype) -> tuple[Tensor, Tensor]:
@@ -215,6 +225,50 @@ class GeneralField:
         return grid.to(device=device, dtype=dtype), flux.to(device=device, dtype=dtype)
 
 
+@dataclass
+class WarpTable:
+    """``D⁻¹`` on a coarse grid of output offsets (px from the axis): rows ``[my]``, cols ``[mx]``,
+    the scene offsets ``source [my, mx, 2]`` (px), and the largest |q − s| (px)."""
+
+    rows: Tensor
+    cols: Tensor
+    source: Tensor
+    max_displacement_px: float
+    extra: Tensor | None = None  # exact D⁻¹ (px) of the extra points asked for
+
+    def source_pixels(self, qx: Tensor, qy: Tensor) -> tuple[Tensor, Tensor]:
+        """Scene offsets (px) of output offsets ``q`` (px): the table's displacement, bicubic."""
+        grid_q = torch.stack(torch.meshgrid(self.cols, self.rows, indexing="xy"), -1)  # [my, mx, 2] (x, y)
+        disp = (self.source - grid_q).permute(2, 0, 1)[None]
+        r0, r1 = float(self.rows[0]), float(self.rows[-1])
+        c0, c1 = float(self.cols[0]), float(self.cols[-1])
+        qx64, qy64 = qx.to(torch.float64), qy.to(torch.float64)
+        gx = 2 * (qx64 - c0) / (c1 - c0) - 1
+        gy = 2 * (qy64 - r0) / (r1 - r0) - 1
+        g = torch.stack((gx, gy), -1).reshape(1, 1, -1, 2)
+        d = F_nn.grid_sample(disp, g, mode="bicubic", align_corners=True, padding_mode="border")[0, :, 0]
+        return (qx64 + d[0].reshape(qx.shape)).to(qx.dtype), (qy64 + d[1].reshape(qy.shape)).to(qy.dtype)
+
+
+def warp_table(chief: ChiefRayMap, image_size: tuple[int, int], axis: tuple[float, float], pixel_pitch: float,
+               distortion: str, extra: Tensor | None = None) -> WarpTable:
+    """``D⁻¹`` at output pixels every ~16 px, from a pixel beyond the image on every side (solved exactly,
+    :meth:`ChiefRayMap.source`); the identity for ``distortion="kernel"``. ``extra [m, 2]``: more output
+    offsets (px) solved in the same call (one batch of chief rays), kept in ``table.extra``."""
+    H, W = image_size
+    ty = torch.linspace(-1.0, float(H), max(4, math.ceil((H + 1) / _TABLE_SPACING_PX) + 1), dtype=torch.float64)
+    tx = torch.linspace(-1.0, float(W), max(4, math.ceil((W + 1) / _TABLE_SPACING_PX) + 1), dtype=torch.float64)
+    ty, tx = ty - axis[0], tx - axis[1]
+    TY, TX = torch.meshgrid(ty, tx, indexing="ij")
+    q = torch.stack((TX, TY), -1)
+    m = 0 if extra is None else extra.shape[0]
+    allq = q.reshape(-1, 2) if extra is None else torch.cat((q.reshape(-1, 2), extra.to(torch.float64)))
+    src = allq.clone() if distortion == "kernel" else chief.source(allq * pixel_pitch, pixel_pitch) / pixel_pitch
+    table_src = src[: src.shape[0] - m].reshape(q.shape)
+    return WarpTable(ty, tx, table_src, float((q - table_src).norm(dim=-1).max()),
+                     None if extra is None else src[src.shape[0] - m:])
+
+
 def _probe_pixels(image_size: tuple[int, int], axis: tuple[float, float], n: int = 5) -> tuple[Tensor, Tensor]:
     """Output offsets (px) of an n × n probe grid over the image, corners included: ``[n, n]`` each."""
     H, W = image_size
@@ -224,26 +278,34 @@ def _probe_pixels(image_size: tuple[int, int], axis: tuple[float, float], n: int
     return qx, qy
 
 
-def _scene_of(chief: ChiefRayMap, qx: Tensor, qy: Tensor, p: float, distortion: str) -> Tensor:
-    """Scene points (mm) ``[..., 2]`` whose kernels sit at output offsets q (px)."""
+def _scene_of(chief: ChiefRayMap, qx: Tensor, qy: Tensor, p: float, distortion: str,
+              table: WarpTable | None = None) -> Tensor:
+    """Scene points (mm) ``[..., 2]`` whose kernels sit at output offsets q (px): exact, or by ``table``."""
     q = torch.stack((qx, qy), -1) * p
-    return q if distortion == "kernel" else chief.source(q, p)
+    if distortion == "kernel":
+        return q
+    if table is not None:
+        sx, sy = table.source_pixels(qx, qy)
+        return torch.stack((sx, sy), -1) * p
+    return chief.source(q, p)
 
 
 def suggest_general_settings(
     prescription: Prescription, image_size: tuple[int, int], pixel_pitch: float, *, axis: tuple[float, float],
     distortion: str = "warp", grid: tuple[int, int] | None = None, kernel_size: int | None = None,
-    chief: ChiefRayMap | None = None, n_sigma: float = 3.0, tolerance: float = 0.1, max_grid: int = 32,
+    chief: ChiefRayMap | None = None, table: WarpTable | None = None, n_sigma: float = 3.0,
+    tolerance: float = 0.1, max_grid: int = 32,
     max_kernel_size: int = 255, n_probes: int = 5,
 ) -> FieldSettings:
     """Grid and K of a non-symmetric prescription's field from real spots at an ``n_probes``² grid of
     probe pixels (module docstring): K = 2·ceil(max |centroid offset| + n_sigma·σ_max + ½) + 1; per
     axis a node spacing that keeps the bilinear interpolation error (Δ²/8)|∂²v| of the spot variance
-    v = tr Σ + 1/6 below ``tolerance``·v and that of the centroid below 0.25 px."""
+    v = tr Σ + 1/6 below ``tolerance``·v and that of the centroid below 0.25 px. ``table``: the warp
+    table that places the probes' scene points (else each is solved exactly)."""
     cm = ChiefRayMap(prescription) if chief is None else chief
     p = float(pixel_pitch)
     qx, qy = _probe_pixels(image_size, axis, n_probes)
-    s = _scene_of(cm, qx, qy, p, distortion)
+    s = _scene_of(cm, qx, qy, p, distortion, table)
     u = cm.field_of_scene(s).reshape(-1, 2)
     centre = torch.stack((qx, qy), -1).reshape(-1, 2) * p
     with torch.no_grad():
@@ -304,7 +366,7 @@ def build_general_field(
     prescription: Prescription, *, image_size: tuple[int, int], pixel_pitch: float, axis: tuple[float, float],
     centred: bool, off_x: Tensor, off_y: Tensor, grid_given: tuple[int, int] | None, settings: FieldSettings,
     settings_suggested: bool, spectra: list[Any], channels: bool, distortion: str, symmetry: str, dtype: torch.dtype,
-    psf_kwargs: dict[str, Any], chief: ChiefRayMap,
+    psf_kwargs: dict[str, Any], chief: ChiefRayMap, table: WarpTable,
 ) -> GeneralField:
     """Kernels at the ``(gy, gx)`` nodes (offsets ``off_y [gy]``, ``off_x [gx]`` px from the axis) and
     the warp table of a non-symmetric prescription (module docstring)."""
@@ -317,7 +379,11 @@ def build_general_field(
     cols, col_src, col_flip = _mirror_axis(off_x, use_x)
     rows, row_src, row_flip = _mirror_axis(off_y, use_y)
     qy, qx = torch.meshgrid(off_y[rows], off_x[cols], indexing="ij")
-    s = _scene_of(chief, qx, qy, p, distortion)
+    extra = table.extra
+    if extra is not None and extra.shape[0] == gy * gx and distortion == "warp":  # the nodes, solved with the table
+        s = (extra.reshape(gy, gx, 2)[rows][:, cols] * p)
+    else:
+        s = _scene_of(chief, qx, qy, p, distortion)
     u = chief.field_of_scene(s).reshape(-1, 2)
     centre = torch.stack((qx, qy), -1).reshape(-1, 2) * p
     out, lost = [], 0.0
@@ -336,21 +402,12 @@ def build_general_field(
     full = torch.where(row_flip[:, None, None, None], full.flip(-2), full)
     kind = {(False, False): "none", (True, False): "mirror x (about the y-z plane)",
             (False, True): "mirror y (about the x-z plane)", (True, True): "mirror x and y"}[(use_x, use_y)]
-    # the warp table: D⁻¹ on a coarse grid of output pixels, a half-cell beyond the image
-    H, W = image_size
-    ty = torch.linspace(-1.0, H, max(2, math.ceil((H + 1) / _TABLE_SPACING_PX) + 1), dtype=torch.float64) - axis[0]
-    tx = torch.linspace(-1.0, W, max(2, math.ceil((W + 1) / _TABLE_SPACING_PX) + 1), dtype=torch.float64) - axis[1]
-    TY, TX = torch.meshgrid(ty, tx, indexing="ij")
-    if distortion == "kernel":
-        src = torch.stack((TX, TY), -1)
-    else:
-        src = chief.source(torch.stack((TX, TY), -1) * p, p) / p
-    disp = float((torch.stack((TX, TY), -1) - src).norm(dim=-1).max())
+    disp = table.max_displacement_px
     shift = chief.centre / p
     return GeneralField(
         settings, settings_suggested, (gy, gx), K, full, lost, kind, int(rows.numel() * cols.numel()), (mx, my),
         chief, (float(shift[0]), float(shift[1])), disp, distortion == "kernel" or disp < 1e-9,
-        u.reshape(rows.numel(), cols.numel(), 2), ty, tx, src,
+        u.reshape(rows.numel(), cols.numel(), 2), table,
     )
 
 

@@ -313,11 +313,12 @@ def _stop_local(system: GeneralSystem, rays: GeneralRays, wavelength: int) -> tu
 
 def aim_at_stop(
     system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
-    iters: int = 30, scale: float = 1.0,
+    iters: int = 30, scale: float = 1.0, initial: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Launch parameters ``a [..., 2]`` of rays from ``field`` that meet the stop surface at the
     local points ``target [..., 2]``, and a bool mask of the rays that converged (Newton with a
-    central-difference Jacobian, step ``1e-6 · scale``).
+    central-difference Jacobian, step ``1e-6 · scale``). ``initial``: a starting guess of ``a``
+    (e.g. the solution for a nearby field point), broadcasting to the result.
     """
     start = _object_start(system, field)
     shape = torch.broadcast_shapes(start[0].shape[:-1], target.shape[:-1])
@@ -329,9 +330,13 @@ def aim_at_stop(
         o = system.placement.origins[system.stop]
         dv = o - start[0]
         a = (dv[..., :2] / dv[..., 2:]).clone()
+    if initial is not None:
+        a = initial.to(a).expand_as(a).clone()
     h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
     tol = AIM_TOLERANCE * max(scale, 1e-300)
     ok = torch.zeros(shape, dtype=torch.bool, device=target.device)
+    jac: Tensor | None = None
+    prev = math.inf
     with torch.no_grad():
         for _ in range(iters):
             q, reason = _stop_local(system, _launch(system, start, a), wavelength)
@@ -339,14 +344,12 @@ def aim_at_stop(
             ok = (reason == 0) & (res.abs().amax(-1) <= tol)
             if bool(ok.all()):
                 break
-            cols = []
-            for j in range(2):
-                da = torch.zeros_like(a)
-                da[..., j] = h
-                qp, _ = _stop_local(system, _launch(system, start, a + da), wavelength)
-                qm, _ = _stop_local(system, _launch(system, start, a - da), wavelength)
-                cols.append((qp - qm) / (2 * h))
-            jac = torch.stack(cols, -1)  # [..., 2 (q), 2 (a)]
+            worst = float(torch.where(reason == 0, res.abs().amax(-1), torch.zeros_like(res[..., 0])).max())
+            # a fresh Jacobian unless the last step cut the residual a hundredfold (then the old one
+            # is as good: the chord method converges as fast, at a fifth of the traces)
+            if jac is None or not worst <= 1e-2 * prev:
+                jac = _stop_jacobian_fd(system, start, a, wavelength, h)  # [..., 2 (q), 2 (a)]
+            prev = worst
             det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
             good = det.abs() > 1e-300
             det = torch.where(good, det, torch.ones_like(det))
@@ -393,7 +396,7 @@ def _solve2(jac: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
 
 def aim_pupil(
     system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
-    scale: float = 1.0, tolerance: float = 1e-4, iters: int = 40,
+    scale: float = 1.0, tolerance: float = 1e-4, iters: int = 40, initial: Tensor | None = None,
 ) -> PupilAim:
     """Aim a whole pupil of rays per field point at the stop, cheaply (the kernels' aiming).
 
@@ -404,6 +407,8 @@ def aim_pupil(
     step) until they are within ``tolerance · scale`` of their target; their Jacobian is then
     taken by central differences at the solution (for the ray weights).
 
+    ``initial``: a guess of the chief rays' launch parameters ``[..., 2]``.
+
     Returns
     -------
     PupilAim with shapes ``[..., R]``.
@@ -412,7 +417,8 @@ def aim_pupil(
     fshape = torch.broadcast_shapes(fx.shape, fy.shape)
     f = (fx.expand(fshape).reshape(fshape + (1,)), fy.expand(fshape).reshape(fshape + (1,)))
     zero = torch.zeros(1, 2, dtype=torch.float64, device=target.device)
-    a_c, ok_c = aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale)  # [..., 1, 2]
+    a_c, ok_c = aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale,
+                            initial=None if initial is None else initial.unsqueeze(-2))  # [..., 1, 2]
     start = _object_start(system, f)
     start = tuple(v.expand(fshape + (1, 3)) for v in start)  # type: ignore[assignment]
     h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
@@ -428,14 +434,20 @@ def aim_pupil(
             q, reason = _stop_local(system, _launch(system, start_r, a), wavelength)  # type: ignore[arg-type]
             res = q - target
             ok = (reason == 0) & (res.abs().amax(-1) <= tol)
-            if bool(ok.all()):
-                break
             live = (reason == 0) & ~ok
             if not bool(live.any()):
                 break
             d, _ = _solve2(j_c, res)
             a = torch.where(live.unsqueeze(-1), a - d, a)
-        jac = _stop_jacobian_fd(system, start_r, a, wavelength, h)  # type: ignore[arg-type]
+        # the Jacobian at the solution by forward differences from the last evaluation (the weights
+        # need it to ~1e-4; the step's truncation error is ~1e-6 of it)
+        cols = []
+        for j in range(2):
+            da = torch.zeros_like(a)
+            da[..., j] = h
+            qp, _ = _stop_local(system, _launch(system, start_r, a + da), wavelength)  # type: ignore[arg-type]
+            cols.append((qp - q) / h)
+        jac = torch.stack(cols, -1)
     det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
     ok = ok & ok_c & good_c
     return PupilAim(a, ok, det)
