@@ -57,6 +57,9 @@ __all__ = [
     "trace_general",
     "trace_general_rays",
     "aim_at_stop",
+    "aim_pupil",
+    "launch_rays",
+    "PupilAim",
     "first_order",
 ]
 
@@ -310,11 +313,12 @@ def _stop_local(system: GeneralSystem, rays: GeneralRays, wavelength: int) -> tu
 
 def aim_at_stop(
     system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
-    iters: int = 30, scale: float = 1.0,
+    iters: int = 30, scale: float = 1.0, initial: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Launch parameters ``a [..., 2]`` of rays from ``field`` that meet the stop surface at the
     local points ``target [..., 2]``, and a bool mask of the rays that converged (Newton with a
-    central-difference Jacobian, step ``1e-6 · scale``).
+    central-difference Jacobian, step ``1e-6 · scale``). ``initial``: a starting guess of ``a``
+    (e.g. the solution for a nearby field point), broadcasting to the result.
     """
     start = _object_start(system, field)
     shape = torch.broadcast_shapes(start[0].shape[:-1], target.shape[:-1])
@@ -326,9 +330,13 @@ def aim_at_stop(
         o = system.placement.origins[system.stop]
         dv = o - start[0]
         a = (dv[..., :2] / dv[..., 2:]).clone()
+    if initial is not None:
+        a = initial.to(a).expand_as(a).clone()
     h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
     tol = AIM_TOLERANCE * max(scale, 1e-300)
     ok = torch.zeros(shape, dtype=torch.bool, device=target.device)
+    jac: Tensor | None = None
+    prev = math.inf
     with torch.no_grad():
         for _ in range(iters):
             q, reason = _stop_local(system, _launch(system, start, a), wavelength)
@@ -336,14 +344,12 @@ def aim_at_stop(
             ok = (reason == 0) & (res.abs().amax(-1) <= tol)
             if bool(ok.all()):
                 break
-            cols = []
-            for j in range(2):
-                da = torch.zeros_like(a)
-                da[..., j] = h
-                qp, _ = _stop_local(system, _launch(system, start, a + da), wavelength)
-                qm, _ = _stop_local(system, _launch(system, start, a - da), wavelength)
-                cols.append((qp - qm) / (2 * h))
-            jac = torch.stack(cols, -1)  # [..., 2 (q), 2 (a)]
+            worst = float(torch.where(reason == 0, res.abs().amax(-1), torch.zeros_like(res[..., 0])).max())
+            # a fresh Jacobian unless the last step cut the residual a hundredfold (then the old one
+            # is as good: the chord method converges as fast, at a fifth of the traces)
+            if jac is None or not worst <= 1e-2 * prev:
+                jac = _stop_jacobian_fd(system, start, a, wavelength, h)  # [..., 2 (q), 2 (a)]
+            prev = worst
             det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
             good = det.abs() > 1e-300
             det = torch.where(good, det, torch.ones_like(det))
@@ -352,6 +358,106 @@ def aim_at_stop(
             step = torch.stack((step0, step1), -1)
             a = torch.where((good & ~ok).unsqueeze(-1), a - step, a)
     return a, ok
+
+
+class PupilAim(NamedTuple):
+    """Aimed pupil rays (:func:`aim_pupil`): launch parameters ``a [..., R, 2]``, the rays that met
+    their stop target ``ok [..., R]``, and ``det [..., R]`` = det ∂(stop x, y)/∂a at the solution
+    (the weight of a ray uniform in the launch parameters is ∝ 1/|det|)."""
+
+    a: Tensor
+    ok: Tensor
+    det: Tensor
+
+
+def _stop_jacobian_fd(
+    system: GeneralSystem, start: tuple[Tensor, Tensor, Tensor], a: Tensor, wavelength: int, h: float
+) -> Tensor:
+    """∂(stop-local x, y)/∂a ``[..., 2, 2]`` by central differences (step ``h``)."""
+    cols = []
+    for j in range(2):
+        da = torch.zeros_like(a)
+        da[..., j] = h
+        qp, _ = _stop_local(system, _launch(system, start, a + da), wavelength)
+        qm, _ = _stop_local(system, _launch(system, start, a - da), wavelength)
+        cols.append((qp - qm) / (2 * h))
+    return torch.stack(cols, -1)
+
+
+def _solve2(jac: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
+    """``jac⁻¹ res`` for 2 × 2 systems, and where the determinant is usable."""
+    det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
+    good = det.abs() > 1e-300
+    det = torch.where(good, det, torch.ones_like(det))
+    s0 = (jac[..., 1, 1] * res[..., 0] - jac[..., 0, 1] * res[..., 1]) / det
+    s1 = (-jac[..., 1, 0] * res[..., 0] + jac[..., 0, 0] * res[..., 1]) / det
+    return torch.stack((s0, s1), -1), good
+
+
+def aim_pupil(
+    system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
+    scale: float = 1.0, tolerance: float = 1e-4, iters: int = 40, initial: Tensor | None = None,
+) -> PupilAim:
+    """Aim a whole pupil of rays per field point at the stop, cheaply (the kernels' aiming).
+
+    ``field`` has shape ``[...]`` (as :func:`trace_general`), ``target [R, 2]`` the stop-local
+    points, the first of them (0, 0) (the chief ray). The chief rays are aimed by Newton's method
+    (:func:`aim_at_stop`, to 1e-12); the other rays start from the chief ray's linear map
+    ``a = a_c + J_c⁻¹ t`` and iterate the chord method with that Jacobian (one partial trace per
+    step) until they are within ``tolerance · scale`` of their target; their Jacobian is then
+    taken by central differences at the solution (for the ray weights).
+
+    ``initial``: a guess of the chief rays' launch parameters ``[..., 2]``.
+
+    Returns
+    -------
+    PupilAim with shapes ``[..., R]``.
+    """
+    fx, fy = field
+    fshape = torch.broadcast_shapes(fx.shape, fy.shape)
+    f = (fx.expand(fshape).reshape(fshape + (1,)), fy.expand(fshape).reshape(fshape + (1,)))
+    zero = torch.zeros(1, 2, dtype=torch.float64, device=target.device)
+    a_c, ok_c = aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale,
+                            initial=None if initial is None else initial.unsqueeze(-2))  # [..., 1, 2]
+    start = _object_start(system, f)
+    start = tuple(v.expand(fshape + (1, 3)) for v in start)  # type: ignore[assignment]
+    h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
+    shape = fshape + (target.shape[0],)
+    tol = tolerance * max(scale, 1e-300)
+    with torch.no_grad():
+        j_c = _stop_jacobian_fd(system, start, a_c, wavelength, h)  # [..., 1, 2, 2]
+        step, good_c = _solve2(j_c, target.expand(shape + (2,)))
+        a = a_c + step
+        start_r = tuple(v.expand(shape + (3,)) for v in start)
+        ok = torch.zeros(shape, dtype=torch.bool, device=target.device)
+        for _ in range(iters):
+            q, reason = _stop_local(system, _launch(system, start_r, a), wavelength)  # type: ignore[arg-type]
+            res = q - target
+            ok = (reason == 0) & (res.abs().amax(-1) <= tol)
+            live = (reason == 0) & ~ok
+            if not bool(live.any()):
+                break
+            d, _ = _solve2(j_c, res)
+            a = torch.where(live.unsqueeze(-1), a - d, a)
+        # the Jacobian at the solution by forward differences from the last evaluation (the weights
+        # need it to ~1e-4; the step's truncation error is ~1e-6 of it)
+        cols = []
+        for j in range(2):
+            da = torch.zeros_like(a)
+            da[..., j] = h
+            qp, _ = _stop_local(system, _launch(system, start_r, a + da), wavelength)  # type: ignore[arg-type]
+            cols.append((qp - q) / h)
+        jac = torch.stack(cols, -1)
+    det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
+    ok = ok & ok_c & good_c
+    return PupilAim(a, ok, det)
+
+
+def launch_rays(system: GeneralSystem, field: tuple[Tensor, Tensor], a: Tensor) -> GeneralRays:
+    """The rays of launch parameters ``a [..., 2]`` (from :func:`aim_pupil` or :func:`aim_at_stop`)
+    from field points ``field`` (``[...]`` each, broadcasting against ``a``'s leading dims)."""
+    start = _object_start(system, field)
+    return _launch(system, tuple(v.expand(a.shape[:-1] + (3,)) for v in start), a)  # type: ignore[arg-type]
 
 
 def _check_wavelength(system: GeneralSystem, wavelength: int) -> None:
