@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -60,9 +61,22 @@ def test_layer_draws_a_copy_per_sample_and_replays_it(cooke, budget) -> None:
 
 
 def test_layer_refuses_what_it_cannot_render(cooke, budget) -> None:
-    decentred = Tolerances([Tolerance("TEDY", 0, 1, -0.02, 0.02), Tolerance("TTHI", 1, low=-0.05, high=0.05)])
+    decentred = Tolerances([Tolerance("TEDY", 0, 1, -0.02, 0.02), Tolerance("TTHI", 1, low=-0.05, high=0.05)],
+                           refocus=False)  # (refocusing a non-symmetric copy traces its real axis: slower)
     with pytest.raises(ValueError, match=r"non-symmetric copy.*model='real_rays'"):
         RandomLensBlur(lenses=cooke, pixel_pitch=0.01, tolerances=decentred)
+    with pytest.raises(ValueError, match=r"real-ray kernels only: use model='real_rays' \(not 'diffraction'\)"):
+        with warnings.catch_warnings():  # the once-per-process note that 'diffraction' changed its meaning
+            warnings.simplefilter("ignore", DeprecationWarning)
+            RandomLensBlur(lenses=cooke, pixel_pitch=0.01, tolerances=decentred, model="diffraction")
+    # with real rays the copies are the decentred lenses, drawn and replayed like any other
+    aug = RandomLensBlur(lenses=cooke, pixel_pitch=0.01, tolerances=decentred, model="real_rays", p=1.0,
+                         generator=torch.Generator().manual_seed(3))
+    params = aug.forward_parameters((2, 1, 16, 16))
+    copy = aug.prescription_pool.prescription(params, 1)
+    assert not copy.rotationally_symmetric and copy == decentred.apply(cooke, params["tolerance_value"][1])
+    with pytest.raises(ValueError, match="do not follow a decentred or tilted copy"):
+        aug.prescription_pool.map_points(torch.zeros(2, 1, 2), params, (16, 16))
     with pytest.raises(ValueError, match="tolerances= needs lenses="):
         RandomLensBlur(tolerances=budget)
     with pytest.raises(TypeError, match="tolerances must be"):
@@ -152,3 +166,24 @@ def test_lens_blur_keeps_one_manufactured_copy(cooke, budget) -> None:
     assert torch.equal(layer(x), same(x))
     with pytest.raises(ValueError, match="needs lens to be a svblur.Prescription"):
         LensBlur("ir_telescope", tolerances=budget)
+
+
+@pytest.mark.slow
+def test_layer_decentred_copy_moves_the_image_by_the_closed_form(cooke) -> None:
+    from svblur.lenses.tolerances import first_order_sensitivities
+
+    lens, d, pitch = cooke.refocus(0.0), 0.005, 0.005
+    tol = Tolerances([Tolerance("TEDY", 2, 3, low=d, high=d)], refocus=False)
+    shift = float(first_order_sensitivities(lens, tol).image_shift[0, 1]) * d / pitch  # px, along the rows
+    x = torch.zeros(1, 1, 21, 21, dtype=torch.float64)
+    x[0, 0, 10, 10] = 1.0
+    aug = RandomLensBlur(lenses=lens, pixel_pitch=pitch, tolerances=tol, model="real_rays", p=1.0, grid=(1, 1),
+                         kernel_size=9, generator=torch.Generator().manual_seed(0))
+    y = aug(x)[0, 0]
+    r = torch.arange(21, dtype=torch.float64)
+    row, col = float((y.sum(1) * r).sum() / y.sum()) - 10, float((y.sum(0) * r).sum() / y.sum()) - 10
+    assert abs(col) < 1e-6 and float(y.sum()) == pytest.approx(1.0, abs=1e-6)
+    # the Gaussian image point moves by the closed form; the decentre's field-constant coma adds a few % to
+    # the centroid (2 % here: 2.28 px measured, 2.23 px closed form)
+    assert row == pytest.approx(shift, rel=0.05) and abs(shift) > 2.0
+    assert torch.equal(aug(x, params=aug._params)[0, 0], y)

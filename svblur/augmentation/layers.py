@@ -224,9 +224,9 @@ class LensBlur(nn.Module):
         if tolerances is not None:  # one manufactured copy, drawn now: this layer's fixed lens
             if not is_prescription(lens):
                 raise ValueError("tolerances= needs lens to be a svblur.Prescription")
-            traced = "prescription" in get_model(overrides.get("model", default_model("prescription")),
-                                                 "prescription").compute
-            budget = resolve_tolerances(tolerances, [lens], "real_rays" if traced else "to_lens")[0]  # type: ignore
+            chosen = get_model(overrides.get("model", default_model("prescription")), "prescription")
+            path = chosen.name if "prescription" in chosen.compute else "to_lens"
+            budget = resolve_tolerances(tolerances, [lens], path)[0]  # type: ignore
             if budget is not None:
                 values = budget.draw(generator)[0]
                 self.tolerance_errors = budget.errors(values)

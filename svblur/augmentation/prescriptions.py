@@ -58,6 +58,7 @@ from torch import Tensor
 
 from .._checks import check_choice, require_finite_float
 from ..field import PSFField, real_distortion_table, resolve_channels, suggest_real_ray_settings
+from ..field.general import suggest_general_settings
 from ..lenses.prescription import Prescription
 from ..lenses.tolerances import OPERANDS, Tolerances
 from ..optics.lens import Lens
@@ -85,9 +86,9 @@ PRESCRIPTION_PARAMS = ("prescription_index", "sensor_shift", "aperture_scale")
 TOLERANCE_PARAMS = ("tolerance_operand", "tolerance_first", "tolerance_last", "tolerance_value")
 #: Operand codes of ``params["tolerance_operand"]``.
 TOLERANCE_OPERANDS = tuple(OPERANDS)
-#: PSFField of a non-symmetric prescription (element decentres and tilts, sensor tilts): not in this build
-#: (helper branch nonsym2); until then such budgets are refused in one line.
-_NONSYMMETRIC_FIELDS = False
+#: The one model whose PSFField takes a non-symmetric prescription (svblur/field/general.py): a copy with
+#: element decentres or tilts, or a sensor tilt or shift, is rendered by it.
+NONSYMMETRIC_MODEL = "real_rays"
 #: Real-ray fields kept per layer (keyed by the draw and the image): repeated draws reuse them.
 _FIELD_CACHE_SIZE = 8
 #: Below this many px of lateral-colour shift at the image corner the channel resampling is skipped.
@@ -251,8 +252,8 @@ def resolve_tolerances(tolerances: Any, prescriptions: Sequence[Prescription], m
         Not a Tolerances, ``"standard"``, None, or a sequence of them.
     ValueError
         A sequence of the wrong length; a budget its lens refuses (a surface outside it, TRAD on a flat
-        surface, ...), naming the lens; a budget with decentres or tilts (a non-symmetric copy) on the
-        ``to_lens`` path, or while this build's PSFField takes symmetric systems only.
+        surface, ...), naming the lens; a budget with decentres or tilts (a non-symmetric copy) with a
+        model other than ``"real_rays"`` (the non-symmetric field's one model).
     """
     n = len(prescriptions)
     if tolerances is None:
@@ -288,10 +289,10 @@ def resolve_tolerances(tolerances: Any, prescriptions: Sequence[Prescription], m
             fix = "leave them out (Tolerances.standard(lens, decenter=0, tilt=0))"
             if model == "to_lens":
                 raise ValueError(f"tolerances for lenses[{i}]: {ops} make a non-symmetric copy, which to_lens() (the "
-                                 f"third-order path) cannot model: use model='real_rays', or {fix}")
-            if not _NONSYMMETRIC_FIELDS:
-                raise ValueError(f"tolerances for lenses[{i}]: {ops} make a non-symmetric copy, and this build's "
-                                 f"PSFField takes rotationally symmetric lenses only: {fix}")
+                                 f"third-order path) cannot model: use model={NONSYMMETRIC_MODEL!r}, or {fix}")
+            if model != NONSYMMETRIC_MODEL:
+                raise ValueError(f"tolerances for lenses[{i}]: {ops} make a non-symmetric copy, whose PSFField has "
+                                 f"real-ray kernels only: use model={NONSYMMETRIC_MODEL!r} (not {model!r}), or {fix}")
         out.append(t)
     return tuple(out)
 
@@ -673,11 +674,17 @@ class PrescriptionPool:
             self._fields.move_to_end(key)
             return fld
         pres = shift_and_stop(self.copy(index, errors), shift, scale)
-        settings = suggest_real_ray_settings(
-            pres, image_size, self.pixel_pitch, grid=options.grid, kernel_size=options.kernel_size,
-            ray_aiming=self.ray_aiming, n_sigma=options.n_sigma, tolerance=options.tolerance,
-            max_grid=options.max_grid, max_kernel_size=options.max_kernel_size,
-        )
+        if pres.rotationally_symmetric:
+            settings = suggest_real_ray_settings(
+                pres, image_size, self.pixel_pitch, grid=options.grid, kernel_size=options.kernel_size,
+                ray_aiming=self.ray_aiming, n_sigma=options.n_sigma, tolerance=options.tolerance,
+                max_grid=options.max_grid, max_kernel_size=options.max_kernel_size,
+            )
+        else:  # a decentred or tilted copy: the 2-D field's own criterion, under the layer's options
+            settings = suggest_general_settings(
+                pres, image_size, self.pixel_pitch, axis=((image_size[0] - 1) / 2.0, (image_size[1] - 1) / 2.0),
+                grid=options.grid, kernel_size=options.kernel_size, n_sigma=options.n_sigma,
+                tolerance=options.tolerance, max_grid=options.max_grid, max_kernel_size=options.max_kernel_size)
         read = get_model(self.model, "prescription").options  # the psf_kwargs this model takes
         kw = {k: v for k, v in dict(options.psf_kwargs).items()
               if k in ("supersample", "n_radial", "n_angular") and k in read}
@@ -727,6 +734,10 @@ class PrescriptionPool:
             table = self._tables.get(key)
             if table is None:
                 pres = shift_and_stop(self.copy(int(idx[i]), errors), float(shift[i]), float(scale[i]))
+                if not pres.rotationally_symmetric:
+                    raise ValueError("masks, boxes and keypoints do not follow a decentred or tilted copy's 2-D warp "
+                                     "yet (RandomLensBlur(tolerances=...) with TEDX/TEDY/TETX/TETY or a sensor tilt "
+                                     "or shift): transform the images only, or leave those operands out")
                 table = real_distortion_table(pres, corner, self.pixel_pitch, ray_aiming=self.ray_aiming)
                 self._tables[key] = table
                 while len(self._tables) > 4 * _FIELD_CACHE_SIZE:

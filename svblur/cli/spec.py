@@ -357,7 +357,7 @@ def parse_tolerance_spec(where: str, v: Any, spec: LensSpec) -> dict[str, Any]:
                 except (TypeError, ValueError) as err:
                     raise _fail(where, f"operands[{k}]: {err}") from None
             budget = Tolerances(items, refocus=refocus)
-        resolve_tolerances(budget, [presc], "real_rays" if spec.real_rays else "to_lens")
+        resolve_tolerances(budget, [presc], str(spec.render.get("model")) if spec.real_rays else "to_lens")
     except ValueError as err:
         if isinstance(err, LensSpecError):
             raise
