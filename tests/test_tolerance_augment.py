@@ -135,6 +135,8 @@ def test_tolerance_specs(tmp_path, cooke) -> None:
     table = {"prescription": cooke.to_dict(), "pixel_pitch": 0.01}
     with pytest.raises(LensSpecError, match="non-symmetric"):  # the standard budget decentres: not on to_lens
         parse_lens_spec({**table, "tolerances": "standard"})
+    real = parse_lens_spec({**table, "tolerances": "standard", "render": {"model": "real_rays"}})  # the 2-D field
+    assert real.tolerances_obj().labels == Tolerances.standard(cooke).labels
     spec = parse_lens_spec({**table, "tolerances": {"standard": {"decenter": 0, "tilt": 0}}, "seed": 3})
     assert spec.tolerances_obj().labels == Tolerances.standard(cooke, decenter=0, tilt=0).labels and spec.seed == 3
     for bad, msg in (({"standrd": True}, "unknown key"), ({"file": True}, "Zemax .zmx"),
@@ -187,3 +189,18 @@ def test_layer_decentred_copy_moves_the_image_by_the_closed_form(cooke) -> None:
     # the centroid (2 % here: 2.28 px measured, 2.23 px closed form)
     assert row == pytest.approx(shift, rel=0.05) and abs(shift) > 2.0
     assert torch.equal(aug(x, params=aug._params)[0, 0], y)
+
+
+@pytest.mark.slow
+def test_simulate_decentred_copy_replays_bit_identically(tmp_path) -> None:
+    src = _images(tmp_path)
+    lens = Path(sim.__file__).parents[1] / "lenses" / "files" / "cooke_triplet.zmx"
+    spec_file = tmp_path / "lens.toml"
+    spec_file.write_text(f'prescription = "{lens}"\npixel_pitch = 0.01\nseed = 1\n[render]\nmodel = "real_rays"\n'
+                         'grid = [2, 2]\nkernel_size = 7\n[tolerances]\nrefocus = false\n'
+                         '[tolerances.standard]\nthickness = 0\nfringes = 0\nindex = 0\nabbe = 0\n')
+    assert sim.main([str(src), str(tmp_path / "out"), "--lens", str(spec_file), "--quiet"]) == 0
+    side = json.loads((tmp_path / "out" / "a.png.json").read_text())
+    assert {e["operand"] for e in side["tolerances"]["errors"]} == {"TEDX", "TEDY", "TETX", "TETY"}
+    out = sim.read_image(tmp_path / "out" / "a.png")
+    assert np.array_equal(sim.rebuild_from_sidecar(tmp_path / "out" / "a.png.json", src / "a.png"), out)
