@@ -393,7 +393,8 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         with this layer's generator, before the sensor shift and aperture); the errors are in the params
         (``tolerance_operand``/``_first``/``_last``/``_value``, ``[B, M]``; ``layer.prescription_pool.
         drawn_errors(params)`` names them), so ``params=`` replays the same copies. ``explain()`` states
-        what a new copy costs (``docs/augmentation.md``, "Manufactured copies").
+        what a new copy costs (``docs/augmentation.md``, "Manufactured copies"). Decentres and tilts
+        (a non-symmetric copy) need ``model="real_rays"``.
     camera : VirtualCamera, optional
         Geometry for the sizes (pixel pitch, field angle, wavelength).
     options : RenderOptions or mapping, optional
