@@ -308,7 +308,7 @@ def parse_tolerance_spec(where: str, v: Any, spec: LensSpec) -> dict[str, Any]:
         Naming the key: an unknown key or operand, a bad limit, a budget the lens refuses, decentres or
         tilts that the chosen renderer cannot take.
     """
-    where = f"{where}: tolerances"
+    where = where if where.startswith("--tolerances") else f"{where}: tolerances"
     t: dict[str, Any] = {str(v): True} if isinstance(v, str) else _table(where, "tolerances", v)
     bad = sorted(set(t) - set(TOLERANCE_KEYS))
     if bad:
@@ -361,7 +361,9 @@ def parse_tolerance_spec(where: str, v: Any, spec: LensSpec) -> dict[str, Any]:
     except ValueError as err:
         if isinstance(err, LensSpecError):
             raise
-        raise _fail(where, str(err)) from None
+        msg = str(err).replace("tolerances for lenses[0]: ", "").replace(
+            "use model='real_rays'", 'use [render] model = "real_rays"')
+        raise _fail(where, msg) from None
     return {"source": kinds[0], "refocus": refocus,
             "operands": [{"operand": x.operand, "first": x.first, "last": x.last, "low": x.low, "high": x.high,
                           "distribution": x.distribution, "n_sigma": x.n_sigma} for x in budget.items]}
