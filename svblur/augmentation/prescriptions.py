@@ -12,6 +12,12 @@ draws, per sample, what makes sense for a real lens (:class:`PrescriptionPool`):
   stop's semi-diameter ``r_stop → a·r_stop`` (a lens floating by stop size: the stop alone). The other
   semi-diameters stay, so opening a lens up vignettes as the real one does.
 
+With ``tolerances=`` (a :class:`svblur.Tolerances` budget, ``"standard"``, or one per prescription) each sample
+is a manufactured copy first: :meth:`svblur.Tolerances.apply` of errors drawn after the parameters above (so a
+pool without tolerances draws what it drew before), held in the params (:data:`TOLERANCE_PARAMS`, ``[B, M]``) and
+replayed from them. On the ``to_lens`` path a batch's copies of one prescription are one batched prescription
+(:meth:`svblur.Tolerances.apply_batch`); decentred or tilted copies (not symmetric) need ``model="real_rays"``.
+
 Rendering (``model=``):
 
 * default (any :class:`~svblur.augmentation.RenderOptions` model): the per-sample prescriptions become
