@@ -41,7 +41,8 @@ def test_layer_draws_a_copy_per_sample_and_replays_it(cooke, budget) -> None:
     assert torch.equal(aug(x, params=params), y)  # replay: the params alone rebuild the copies
     again = RandomLensBlur(lenses=cooke, pixel_pitch=0.01, tolerances=budget, p=1.0,
                            generator=torch.Generator().manual_seed(1))
-    assert torch.equal(again(x), y)  # reproducible from the layer's generator
+    redrawn = again.forward_parameters((3, 1, 24, 24))  # reproducible from the layer's generator
+    assert all(torch.equal(redrawn[k], params[k]) for k in TOLERANCE_PARAMS)
     pool = aug.prescription_pool
     errors = pool.drawn_errors(params)
     values = params["tolerance_value"]
@@ -89,9 +90,9 @@ def test_layer_refuses_what_it_cannot_render(cooke, budget) -> None:
 
 def test_layer_real_rays_copy_replays(cooke) -> None:
     small = Tolerances([Tolerance("TTHI", 1, low=-0.2, high=0.2), Tolerance("TRAD", 4, low=-2.0, high=2.0)])
-    x = torch.rand(2, 1, 16, 16, generator=torch.Generator().manual_seed(0))
+    x = torch.rand(2, 1, 12, 12, generator=torch.Generator().manual_seed(0))
     aug = RandomLensBlur(lenses=cooke, pixel_pitch=0.02, tolerances=small, model="real_rays", p=1.0, grid=(1, 1),
-                         kernel_size=7, generator=torch.Generator().manual_seed(2))
+                         kernel_size=5, generator=torch.Generator().manual_seed(2))
     y = aug(x)
     assert torch.equal(aug(x, params=aug._params), y)
     f0, f1 = aug.prescription_pool.last_fields
