@@ -76,7 +76,7 @@ def test_layer_refuses_what_it_cannot_render(cooke, budget) -> None:
     params = aug.forward_parameters((2, 1, 16, 16))
     copy = aug.prescription_pool.prescription(params, 1)
     assert not copy.rotationally_symmetric and copy == decentred.apply(cooke, params["tolerance_value"][1])
-    with pytest.raises(ValueError, match="do not follow a decentred or tilted copy"):
+    with pytest.raises(ValueError, match="need the layer's render options"):  # its targets follow its own field
         aug.prescription_pool.map_points(torch.zeros(2, 1, 2), params, (16, 16))
     with pytest.raises(ValueError, match="tolerances= needs lenses="):
         RandomLensBlur(tolerances=budget)
@@ -190,6 +190,16 @@ def test_layer_decentred_copy_moves_the_image_by_the_closed_form(cooke) -> None:
     # the centroid (2 % here: 2.28 px measured, 2.23 px closed form)
     assert row == pytest.approx(shift, rel=0.05) and abs(shift) > 2.0
     assert torch.equal(aug(x, params=aug._params)[0, 0], y)
+    # targets follow the copy's 2-D warp: the centre goes where the chief ray goes (the closed form, to 1 %)
+    # and the mask's D⁻¹ brings it back
+    pool = aug.prescription_pool
+    q = pool.map_points(torch.tensor([[[10.0, 10.0]]], dtype=torch.float64), aug._params, (21, 21), aug.options)
+    assert float(q[0, 0, 0]) == pytest.approx(10.0, abs=1e-6)
+    assert float(q[0, 0, 1]) - 10 == pytest.approx(shift, rel=0.01)
+    mask = torch.zeros(1, 1, 21, 21)
+    mask[0, 0, 10, 10] = 1.0
+    moved = pool.remap_mask(mask, aug._params, aug.options)[0, 0]
+    assert moved.sum() == 1 and int(moved.argmax()) == 21 * round(10 + shift) + 10
 
 
 @pytest.mark.slow

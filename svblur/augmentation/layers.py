@@ -710,7 +710,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
     ) -> Tensor:
         """Masks follow the distortion (nearest-neighbour remap, zeros outside); the blur leaves them."""
         if self.prescription_pool is not None and self.prescription_pool.traces:
-            return self.prescription_pool.remap_mask(input, params)  # the real chief ray's distortion
+            return self.prescription_pool.remap_mask(input, params, self.options)  # the real chief ray's distortion
         b, c, h, w = input.shape
         k = self._distortion_k(params, (h, w), b)
         if k is None:
@@ -733,7 +733,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         data = input.data
         if self.prescription_pool is not None and self.prescription_pool.traces:
             moved = input.clone()  # the real chief ray's distortion
-            moved._data = self.prescription_pool.map_points(data, params, self._image_size(params))
+            moved._data = self.prescription_pool.map_points(data, params, self._image_size(params), self.options)
             return moved
         k = self._distortion_k(params, self._image_size(params), data.shape[0])
         if k is None:
@@ -750,7 +750,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         size = self._image_size(params)
         if self.prescription_pool is not None and self.prescription_pool.traces:
             boxed = input.clone()  # the real chief ray's distortion
-            boxed._data = self.prescription_pool.map_boxes(data, params, size)
+            boxed._data = self.prescription_pool.map_boxes(data, params, size, self.options)
             return boxed
         k = self._distortion_k(params, size, data.shape[0])
         if k is None:

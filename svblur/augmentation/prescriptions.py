@@ -727,13 +727,14 @@ class PrescriptionPool:
 
     # -- targets under the real distortion (a real-lens model) ----------------------------------------
     def distortion_tables(self, params: Mapping[str, Tensor], image_size: tuple[int, int], b: int
-                          ) -> list[tuple[np.ndarray, np.ndarray]]:
+                          ) -> list[tuple[np.ndarray, np.ndarray] | None]:
         """Per sample, the real chief ray's radial map ``ρ_s -> ρ_q`` (px from the image centre; the table of
-        :func:`svblur.field.real_distortion_table`, the one the sample's PSFField warps with)."""
+        :func:`svblur.field.real_distortion_table`, the one the sample's PSFField warps with); None for a
+        decentred or tilted copy (its map is two-dimensional: :meth:`map_points` uses its field)."""
         idx, shift, scale = self.check_params(params, b)
         h, w = image_size
         corner = math.hypot((h - 1) / 2.0, (w - 1) / 2.0)
-        out = []
+        out: list[tuple[np.ndarray, np.ndarray] | None] = []
         for i in range(b):
             errors = self.errors_key(params, i)
             key = (image_size, int(idx[i]), float(shift[i]), float(scale[i]), errors)
@@ -741,9 +742,8 @@ class PrescriptionPool:
             if table is None:
                 pres = shift_and_stop(self.copy(int(idx[i]), errors), float(shift[i]), float(scale[i]))
                 if not pres.rotationally_symmetric:
-                    raise ValueError("masks, boxes and keypoints do not follow a decentred or tilted copy's 2-D warp "
-                                     "yet (RandomLensBlur(tolerances=...) with TEDX/TEDY/TETX/TETY or a sensor tilt "
-                                     "or shift): transform the images only, or leave those operands out")
+                    out.append(None)
+                    continue
                 table = real_distortion_table(pres, corner, self.pixel_pitch, ray_aiming=self.ray_aiming)
                 self._tables[key] = table
                 while len(self._tables) > 4 * _FIELD_CACHE_SIZE:
@@ -751,49 +751,85 @@ class PrescriptionPool:
             out.append(table)
         return out
 
-    def map_points(self, pts: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int]) -> Tensor:
+    def _copy_field(self, params: Mapping[str, Tensor], i: int, image_size: tuple[int, int],
+                    options: RenderOptions | None) -> PSFField:
+        """Sample i's field (the one its image was blurred with: cached), for a non-symmetric copy's 2-D map."""
+        if options is None:
+            raise ValueError("a decentred or tilted copy's targets need the layer's render options "
+                             "(call through RandomLensBlur, or pass options=)")
+        idx, shift, scale = self.check_params(params, int(params["prescription_index"].numel()))
+        return self.real_ray_field(image_size, int(idx[i]), float(shift[i]), float(scale[i]), options,
+                                   errors=self.errors_key(params, i))
+
+    @staticmethod
+    def _forward_2d(fld: PSFField, sx: Tensor, sy: Tensor, iters: int = 50) -> tuple[Tensor, Tensor]:
+        """``q = D(s)`` (px from the axis) from the field's ``D⁻¹``: the fixed point ``q ← q + s − D⁻¹(q)``
+        (D is near a shift plus the identity; stops at 1e-6 px)."""
+        qx, qy = sx.clone(), sy.clone()
+        for _ in range(iters):
+            bx, by = fld.source_points(qx, qy)
+            rx, ry = sx - bx, sy - by
+            qx, qy = qx + rx, qy + ry
+            if rx.numel() == 0 or float(torch.maximum(rx.abs().max(), ry.abs().max())) < 1e-6:
+                break
+        return qx, qy
+
+    def map_points(self, pts: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int],
+                   options: RenderOptions | None = None) -> Tensor:
         """Points ``[B, ..., 2]`` (x = column, y = row, px) through the real distortion ``q = D(s)``.
 
-        ``D`` is radial about the image centre: ``ρ_q = interp(ρ_s; table)``, ``q = c + (s − c) ρ_q / ρ_s``.
+        ``D`` is radial about the image centre: ``ρ_q = interp(ρ_s; table)``, ``q = c + (s − c) ρ_q / ρ_s``;
+        for a decentred or tilted copy, the 2-D map of its field (``options``: the layer's render options).
         """
         b = int(pts.shape[0])
         h, w = image_size
         ar, ac = (h - 1) / 2.0, (w - 1) / 2.0
         rows = []
-        for i, (rho_s, rho_q) in enumerate(self.distortion_tables(params, image_size, b)):
+        for i, table in enumerate(self.distortion_tables(params, image_size, b)):
             p64 = pts[i].detach().cpu().to(torch.float64)
             dx, dy = p64[..., 0] - ac, p64[..., 1] - ar
+            if table is None:
+                qx, qy = self._forward_2d(self._copy_field(params, i, image_size, options), dx, dy)
+                rows.append(torch.stack([qx + ac, qy + ar], -1))
+                continue
+            rho_s, rho_q = table
             rs = torch.sqrt(dx * dx + dy * dy)
             rq = torch.as_tensor(np.interp(rs.numpy(), rho_s, rho_q), dtype=torch.float64)
             ratio = torch.where(rs > 0, rq / torch.where(rs > 0, rs, torch.ones_like(rs)), torch.ones_like(rs))
             rows.append(torch.stack([dx * ratio + ac, dy * ratio + ar], -1))
         return torch.stack(rows, 0).to(device=pts.device, dtype=pts.dtype) if rows else pts
 
-    def map_boxes(self, boxes: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int]) -> Tensor:
+    def map_boxes(self, boxes: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int],
+                  options: RenderOptions | None = None) -> Tensor:
         """Boxes ``[B, N, 4, 2]`` (corners) -> the axis-aligned boxes enclosing their distorted outlines
         (16 points per edge), as :class:`RandomLensBlur` does for the paper model's distortion."""
         t = torch.linspace(0.0, 1.0, 17, dtype=boxes.dtype, device=boxes.device)[:-1].reshape(-1, 1)
         corners = boxes.unsqueeze(-2)
         nxt = torch.roll(boxes, -1, dims=-2).unsqueeze(-2)
         outline = (corners + (nxt - corners) * t).flatten(-3, -2)
-        moved = self.map_points(outline, params, image_size)
+        moved = self.map_points(outline, params, image_size, options)
         lo, hi = moved.amin(-2), moved.amax(-2)
         x0, y0, x1, y1 = lo[..., 0], lo[..., 1], hi[..., 0], hi[..., 1]
         return torch.stack([torch.stack([x0, y0], -1), torch.stack([x1, y0], -1), torch.stack([x1, y1], -1),
                             torch.stack([x0, y1], -1)], dim=-2).to(boxes.dtype)
 
-    def remap_mask(self, mask: Tensor, params: Mapping[str, Tensor]) -> Tensor:
-        """Masks ``[B, C, H, W]``: output pixel q takes the mask at ``D⁻¹(q)`` (nearest neighbour, zeros outside)."""
+    def remap_mask(self, mask: Tensor, params: Mapping[str, Tensor], options: RenderOptions | None = None) -> Tensor:
+        """Masks ``[B, C, H, W]``: output pixel q takes the mask at ``D⁻¹(q)`` (nearest neighbour, zeros outside;
+        a decentred or tilted copy: its field's 2-D ``D⁻¹``)."""
         b, c, h, w = mask.shape
         rows = torch.arange(h, dtype=torch.float64) - (h - 1) / 2.0
         cols = torch.arange(w, dtype=torch.float64) - (w - 1) / 2.0
         qy, qx = torch.meshgrid(rows, cols, indexing="ij")
         rq = torch.sqrt(qx * qx + qy * qy)
         grids = []
-        for rho_s, rho_q in self.distortion_tables(params, (h, w), b):
-            rs = torch.as_tensor(np.interp(rq.numpy(), rho_q, rho_s), dtype=torch.float64)
-            ratio = torch.where(rq > 0, rs / torch.where(rq > 0, rq, torch.ones_like(rq)), torch.ones_like(rq))
-            sx, sy = qx * ratio, qy * ratio
+        for i, table in enumerate(self.distortion_tables(params, (h, w), b)):
+            if table is None:
+                sx, sy = self._copy_field(params, i, (h, w), options).source_points(qx, qy)
+            else:
+                rho_s, rho_q = table
+                rs = torch.as_tensor(np.interp(rq.numpy(), rho_q, rho_s), dtype=torch.float64)
+                ratio = torch.where(rq > 0, rs / torch.where(rq > 0, rq, torch.ones_like(rq)), torch.ones_like(rq))
+                sx, sy = qx * ratio, qy * ratio
             gx = 2 * (sx + (w - 1) / 2.0) / (w - 1) - 1 if w > 1 else torch.zeros_like(sx)
             gy = 2 * (sy + (h - 1) / 2.0) / (h - 1) - 1 if h > 1 else torch.zeros_like(sy)
             grids.append(torch.stack([gx, gy], -1))
