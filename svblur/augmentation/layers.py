@@ -69,6 +69,7 @@ from .prescriptions import (  # RandomLensBlur(lenses=prescriptions): real lense
     check_layer_arguments,
     is_prescription_pool,
     pop_prescription_model,
+    resolve_tolerances,
 )
 
 __all__ = [
@@ -180,6 +181,11 @@ class LensBlur(nn.Module):
         Geometry for blur sizes.
     options : RenderOptions or mapping, optional
         Render options (default :data:`DEFAULT_RENDER_OPTIONS`: accuracy first).
+    tolerances : svblur.Tolerances or "standard", optional
+        With a Prescription: one manufactured copy drawn now (with ``generator``) and kept as this
+        layer's lens (``tolerance_errors`` records its errors, ``nominal_prescription`` the design).
+    generator : torch.Generator, optional
+        The draw of ``tolerances``.
     **overrides
         Any :class:`RenderOptions` field (``model``, ``boundary``, ``grid``, ``kernel_size``,
         ``tolerance``, ``max_grid``, ``max_kernel_size``, ``n_sigma``, ``identity_radius``,
@@ -207,10 +213,25 @@ class LensBlur(nn.Module):
         *,
         camera: VirtualCamera | None = None,
         options: RenderOptions | Mapping[str, Any] | None = None,
+        tolerances: Any = None,
+        generator: torch.Generator | None = None,
         **overrides: Any,
     ) -> None:
         super().__init__()
         self.channels = overrides.pop("channels", None)  # a Prescription's colour channels (docs/real_rays.md)
+        self.tolerance_errors: list[dict[str, Any]] | None = None
+        self.nominal_prescription: Any = None
+        if tolerances is not None:  # one manufactured copy, drawn now: this layer's fixed lens
+            if not is_prescription(lens):
+                raise ValueError("tolerances= needs lens to be a svblur.Prescription")
+            chosen = get_model(overrides.get("model", default_model("prescription")), "prescription")
+            path = chosen.name if "prescription" in chosen.compute else "to_lens"
+            budget = resolve_tolerances(tolerances, [lens], path)[0]  # type: ignore
+            if budget is not None:
+                values = budget.draw(generator)[0]
+                self.tolerance_errors = budget.errors(values)
+                self.nominal_prescription = lens
+                lens = budget.apply(lens, values)  # type: ignore[arg-type,assignment]
         self.prescription: Any = None
         self.prescription_model: str | None = None
         if is_prescription(lens):  # the catalogue: a real-lens model traces it, a third-order one uses to_lens()
@@ -367,6 +388,13 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         many channels.
     ray_aiming : {"real", "paraxial"}, optional
         With prescriptions and a real-lens model (default ``"real"``).
+    tolerances : svblur.Tolerances, "standard" or a list of them, optional
+        With prescriptions: a manufactured copy per sample (:meth:`svblur.Tolerances.apply` of errors drawn
+        with this layer's generator, before the sensor shift and aperture); the errors are in the params
+        (``tolerance_operand``/``_first``/``_last``/``_value``, ``[B, M]``; ``layer.prescription_pool.
+        drawn_errors(params)`` names them), so ``params=`` replays the same copies. ``explain()`` states
+        what a new copy costs (``docs/augmentation.md``, "Manufactured copies"). Decentres and tilts
+        (a non-symmetric copy) need ``model="real_rays"``.
     camera : VirtualCamera, optional
         Geometry for the sizes (pixel pitch, field angle, wavelength).
     options : RenderOptions or mapping, optional
@@ -449,6 +477,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         aperture_scale: Any = None,
         channels: Any = None,
         ray_aiming: str | None = None,
+        tolerances: Any = None,
         camera: VirtualCamera | None = None,
         options: RenderOptions | Mapping[str, Any] | None = None,
         generator: torch.Generator | None = None,
@@ -461,7 +490,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         check_layer_arguments(real_lenses, _DEFAULT, defocus=defocus, spherical=spherical, coma=coma,
                               astigmatism=astigmatism, field_curvature=field_curvature, distortion=distortion,
                               sensor_shift=sensor_shift, aperture_scale=aperture_scale, channels=channels,
-                              ray_aiming=ray_aiming)
+                              ray_aiming=ray_aiming, tolerances=tolerances)
         prescription_model = pop_prescription_model(lenses, overrides)  # the catalogue, as PSFField(prescription)
         defocus = (-2.0, 2.0) if defocus is _DEFAULT else defocus
         opts = RenderOptions.resolve(options, FAST_RENDER_OPTIONS, **overrides)
@@ -485,7 +514,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
             self.prescription_pool = PrescriptionPool(
                 lenses, pixel_pitch, sensor_shift=0.0 if sensor_shift is None else sensor_shift,
                 aperture_scale=1.0 if aperture_scale is None else aperture_scale, model=prescription_model or "to_lens",
-                channels=channels, ray_aiming="real" if ray_aiming is None else ray_aiming)
+                channels=channels, ray_aiming="real" if ray_aiming is None else ray_aiming, tolerances=tolerances)
             self.pixel_pitch = self.prescription_pool.pixel_pitch
             self.sampler = LensParameterSampler(defocus=0.0)
         elif lenses is not None:
@@ -681,7 +710,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
     ) -> Tensor:
         """Masks follow the distortion (nearest-neighbour remap, zeros outside); the blur leaves them."""
         if self.prescription_pool is not None and self.prescription_pool.traces:
-            return self.prescription_pool.remap_mask(input, params)  # the real chief ray's distortion
+            return self.prescription_pool.remap_mask(input, params, self.options)  # the real chief ray's distortion
         b, c, h, w = input.shape
         k = self._distortion_k(params, (h, w), b)
         if k is None:
@@ -704,7 +733,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         data = input.data
         if self.prescription_pool is not None and self.prescription_pool.traces:
             moved = input.clone()  # the real chief ray's distortion
-            moved._data = self.prescription_pool.map_points(data, params, self._image_size(params))
+            moved._data = self.prescription_pool.map_points(data, params, self._image_size(params), self.options)
             return moved
         k = self._distortion_k(params, self._image_size(params), data.shape[0])
         if k is None:
@@ -721,7 +750,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         size = self._image_size(params)
         if self.prescription_pool is not None and self.prescription_pool.traces:
             boxed = input.clone()  # the real chief ray's distortion
-            boxed._data = self.prescription_pool.map_boxes(data, params, size)
+            boxed._data = self.prescription_pool.map_boxes(data, params, size, self.options)
             return boxed
         k = self._distortion_k(params, size, data.shape[0])
         if k is None:
