@@ -3,7 +3,11 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
+import subprocess
+import sys
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -555,3 +559,40 @@ def test_small_kernel_spectra_by_dft_matrices_match_the_padded_fft():
     assert torch.allclose(oa.kernel_spectra(k.float(), 36, 40), ref.to(torch.complex64), rtol=0, atol=1e-6 * scale)
     small = _rand((1, 1, 1, 1, 3, 3), gen).requires_grad_()
     assert torch.autograd.gradcheck(lambda t: torch.view_as_real(oa.kernel_spectra(t, 12, 12)), (small,))
+
+
+# ----------------------------------------------------------------------------- lazy compiler guard
+_LAZY_DYNAMO = """
+import sys, torch
+import svblur.operator
+from svblur.operator import SpatiallyVaryingBlur as S
+assert "torch._dynamo" not in sys.modules, "import svblur.operator loaded torch._dynamo"
+assert not getattr(S.forward, "_torchdynamo_disable", False)
+import torch._dynamo  # what torch.compile does first
+assert S.forward._torchdynamo_disable and S.adjoint._torchdynamo_disable
+op = S(torch.ones(2, 2, 3, 3) / 9)
+x = torch.rand(1, 1, 8, 8)
+assert torch.allclose(op(x), op.adjoint(x))  # symmetric kernels, zero boundary: A = A^T here
+"""
+
+
+def test_operator_import_defers_dynamo_until_it_loads():
+    """``import svblur.operator`` does not import torch._dynamo; once it is imported the methods are
+    ``torch.compiler.disable``d (a compiled caller runs them eagerly: the slow test in test_hardening)."""
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), OMP_NUM_THREADS="1")
+    run = subprocess.run([sys.executable, "-c", _LAZY_DYNAMO], env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+
+
+def test_eager_under_compile_disables_at_once_when_dynamo_is_loaded():
+    import torch._dynamo  # noqa: F401 - the case under test: already imported
+
+    from svblur.operator.eager import eager_under_compile
+
+    class Layer:
+        @eager_under_compile
+        def forward(self, v: int) -> int:
+            return v + 1
+
+    assert Layer.forward._torchdynamo_disable
+    assert Layer().forward(1) == 2

@@ -42,6 +42,7 @@ from .._checks import (
     to_bchw,
 )
 from . import _overlap_add as _oa
+from .eager import eager_under_compile
 
 __all__ = [
     "SpatiallyVaryingBlur",
@@ -651,7 +652,7 @@ class SpatiallyVaryingBlur(nn.Module):
             raise ValueError(f"x must have spatial size image_size {self.image_size} (the field these kernels were "
                              f"built for), got {tuple(t.shape[-2:])}")
 
-    @torch.compiler.disable
+    @eager_under_compile
     def forward(self, x: Tensor, *, check_finite: bool | None = None) -> Tensor:
         """Blur ``x`` (``(B, C, H, W)``, ``(C, H, W)`` or ``(H, W)``); same shape and dtype.
 
@@ -665,7 +666,7 @@ class SpatiallyVaryingBlur(nn.Module):
                                      check_finite=self.check_finite if check_finite is None else check_finite)
         return out
 
-    @torch.compiler.disable
+    @eager_under_compile
     def adjoint(self, y: Tensor, *, check_finite: bool | None = None) -> Tensor:
         """Exact transpose of :meth:`forward` for the same boundary, window and method
         (``check_finite`` as for :meth:`forward`)."""
