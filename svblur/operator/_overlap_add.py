@@ -477,20 +477,15 @@ def _segment_pairs(ay: AxisPlan, t0: int, t1: int) -> tuple[int, int, list[tuple
 
 
 def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, m_x: int,
-                     n_seg: int, b: int, c: int, out: Tensor | None = None) -> Tensor:
+                     n_seg: int, b: int, c: int) -> Tensor:
     """Pair spectra ``[N, Pc, gx·m_x, Fy, Fx]`` (the pairs of a run of ``n_seg`` segment rows,
     :func:`_segment_pairs`) times their node spectra, summed per segment tile ->
-    ``[N, n_seg, gx + m_x − 1, Fy, Fx]``: the forward's Fourier-domain overlap-add (into ``out``,
-    a reused buffer of that many elements, when given and no gradient is recorded)."""
+    ``[N, n_seg, gx + m_x − 1, Fy, Fx]``: the forward's Fourier-domain overlap-add."""
     gx = spec.shape[3]
     pc = f.shape[1]
     fv = f.view(b, c, pc, gx, m_x, *f.shape[-2:])
     grad = torch.is_grad_enabled() and (f.requires_grad or spec.requires_grad)
-    shape = (b, c, n_seg, gx + m_x - 1, *f.shape[-2:])
-    if grad:
-        out = f.new_zeros(shape)
-    else:
-        out = f.new_empty(shape) if out is None else out.view(shape)
+    out = (f.new_zeros if grad else f.new_empty)(b, c, n_seg, gx + m_x - 1, *f.shape[-2:])
     for i, (q, node, cnt, s) in enumerate(groups):
         fq = fv[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
         sq = spec[:, :, node : node + cnt]
@@ -507,15 +502,13 @@ def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, 
 
 
 def _segment_product_adjoint(seg: Tensor, cspec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int,
-                             m_x: int, pc: int, b: int, c: int, out: Tensor | None = None) -> Tensor:
+                             m_x: int, pc: int, b: int, c: int) -> Tensor:
     """Transpose of :func:`_segment_product` (``cspec``: the conjugate node spectra):
-    segment tile spectra ``[N, n_seg, Tx, Fy, Fx]`` -> pair spectra ``[N, Pc, Px, Fy, Fx]`` (into
-    ``out``, a reused buffer, when given and no gradient is recorded)."""
+    segment tile spectra ``[N, n_seg, Tx, Fy, Fx]`` -> pair spectra ``[N, Pc, Px, Fy, Fx]``."""
     gx = cspec.shape[3]
     sv = seg.view(b, c, *seg.shape[1:])
+    out = seg.new_empty(b, c, pc, gx, m_x, *seg.shape[-2:])
     grad = torch.is_grad_enabled() and (seg.requires_grad or cspec.requires_grad)
-    shape = (b, c, pc, gx, m_x, *seg.shape[-2:])
-    out = seg.new_empty(shape) if grad or out is None else out.view(shape)
     for q, node, cnt, s in groups:
         oq = out[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
         cq = cspec[:, :, node : node + cnt]
@@ -545,28 +538,6 @@ def _fill_pairs(xd: Tensor, rows: Tensor, weight_y: Tensor, p: DevicePlan, buf: 
     return buf
 
 
-class _Workspace:
-    """Work buffers of one call, reused across its chunks (a fresh multi-MiB buffer per chunk costs
-    its page faults on the CPU: measured 3.5 vs 5.7 ms for a chunk's irfft2 into a reused buffer).
-    ``fresh=True`` (a gradient is recorded) hands out new buffers every time."""
-
-    def __init__(self, device: torch.device, fresh: bool = False) -> None:
-        self.device, self.fresh = device, fresh
-        self.bufs: dict[tuple, Tensor] = {}
-
-    def get(self, name: str, shape: tuple[int, ...], dtype: torch.dtype, zero: bool = False) -> Tensor:
-        """A buffer of ``shape`` (zeroed when ``zero``), the same storage on every call with this name."""
-        key = (name, dtype)
-        n = math.prod(shape)
-        t = None if self.fresh else self.bufs.get(key)
-        if t is None or t.numel() < n:
-            t = torch.empty(n, dtype=dtype, device=self.device)
-            if not self.fresh:
-                self.bufs[key] = t
-        v = t[:n].view(shape)
-        return v.zero_() if zero else v
-
-
 def _segment_chunks(n_segments: int, rows_per_chunk: int | None) -> list[tuple[int, int]]:
     return _row_chunks(n_segments, rows_per_chunk)
 
@@ -589,9 +560,6 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     out = x.new_zeros(n, h + 1, ax.n_image)
     bufs: dict[int, Tensor] = {}
     cols = None
-    grad = torch.is_grad_enabled() and (x.requires_grad or spec.requires_grad)
-    ws = _Workspace(x.device)
-    cdt = spec.dtype
     for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc = p1 - p0
@@ -600,14 +568,11 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
             buf = bufs[pc] = x.new_zeros(n, pc, ax.n_pairs, ny, nx)
         _fill_pairs(xd, p.gather_y[p0 * ly : p1 * ly], p.weight_y[p0:p1], p, buf)
         f = torch.fft.rfft2(buf)
-        ts = t1 - t0
-        tile_shape = (n, ts, ax.n_segments, ny, nx // 2 + 1)
-        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, None if grad else ws.get("seg", tile_shape, cdt))
+        seg = _segment_product(f, spec, groups, ay.m, ax.m, t1 - t0, b, c)
         del f
-        # [N, Ts, Tx, ny, nx]; into a reused buffer: a fresh one per chunk costs its page faults on the CPU
-        z = (torch.fft.irfft2(seg, s=(ny, nx)) if grad else
-             torch.fft.irfft2(seg, s=(ny, nx), out=ws.get("z", tile_shape[:-1] + (nx,), x.dtype)))
+        z = torch.fft.irfft2(seg, s=(ny, nx))  # [N, Ts, Tx, ny, nx]
         del seg
+        ts = t1 - t0
         if cols is None or cols.shape[1] != ts:
             cols = z.new_empty(n, ts, ny, size)
         cols.zero_()
@@ -636,38 +601,27 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))  # crop transposes; dummy row
     xd = y.new_zeros(n, ay.n_image, ax.n_dom + lx)
     seg_rows = _segment_rows(p)
-    grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
-    ws = _Workspace(y.device, fresh=grad)
-    cdt = cspec.dtype
     for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc = p1 - p0
         ts = t1 - t0
         rows = yp.index_select(-2, p.out_y[t0 * ny : t1 * ny]).view(n, ts, ny, size)
-        z = ws.get("tiles", (n, ts, len(p.out_start_x), ny, nx), y.dtype)
+        z = rows.new_empty(n, ts, len(p.out_start_x), ny, nx)
         for j, s0 in enumerate(p.out_start_x):
             z[:, :, j] = rows[..., s0 : s0 + nx]
         del rows
         f = torch.fft.rfft2(z)
         del z
-        pair_shape = (n, pc, ax.n_pairs, ny, nx // 2 + 1)
-        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, ws.get("pairs", pair_shape, cdt))
-        # the pairs' inverses, split by axes so that the real inverse along columns runs on the Ly rows that
-        # are kept only (irfft2 would transform all ny rows, then drop ny - Ly of them)
-        if grad:
-            g = torch.fft.irfft(torch.fft.ifft(f, dim=-2)[..., :ly, :], n=nx)  # [N, Pc, Px, Ly, nx]
-        else:
-            fc = torch.fft.ifft(f, dim=-2, out=ws.get("pairs_c", pair_shape, cdt))
-            g = torch.fft.irfft(fc[..., :ly, :], n=nx, out=ws.get("pairs_r", pair_shape[:3] + (ly, nx), y.dtype))
-            del fc
+        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c)
+        g = torch.fft.irfft2(f, s=(ny, nx))[..., :ly, :]  # [N, Pc, Px, Ly, nx]
         del f
         wy = p.weight_y[p0:p1, None]  # [Pc, 1, Ly, 1]
-        acc = ws.get("acc", (n, ts, *g.shape[2:]), y.dtype, zero=True)
+        acc = g.new_zeros(n, ts, *g.shape[2:])
         for q, _node, cnt, s in groups:
             sl = slice(q, q + (cnt - 1) * ay.m + 1, ay.m)
             acc[:, s : s + cnt].addcmul_(g[:, sl], wy[sl])
         del g
-        cols = ws.get("cols", (n, ts, ly, ax.n_dom + lx), y.dtype, zero=True)
+        cols = acc.new_zeros(n, ts, ly, ax.n_dom + lx)
         for j, s0 in enumerate(p.start_x):
             cols[..., s0 : s0 + lx].addcmul_(acc[:, :, j, :, :lx], p.weight_x[j])
         del acc

@@ -60,12 +60,18 @@ WINDOWS = _oa.WINDOWS
 METHODS = ("auto", "fft", "direct")
 
 # Cost model constants, seconds per unit, fitted to single-thread CPU times on a 2-core x86
-# (AVX-512, MKL FFT) with torch 2.13. Only their ratios matter for the choice; the absolute
-# values make explain()'s estimates readable. MKL's complex-to-real transform is ~2.5x slower
-# than the real-to-complex one, which is why the adjoint (4·g² inverse transforms) costs more
-# than the forward (4·g² forward transforms).
+# (AMD EPYC, MKL FFT) with torch 2.13 (minimum thread CPU time of batched transforms, sizes
+# 48-540: r2c 0.12-0.18 ns, c2r 0.21-0.29 ns per n·log2(n), plus ~2 µs per transform that
+# dominates the smallest sizes). Only their ratios matter for the choice; the absolute values
+# make explain()'s estimates readable. The complex-to-real transform is ~1.6x slower than the
+# real-to-complex one, which is why the adjoint of the interval tiling (4·g² inverse
+# transforms) costs more than its forward (4·g² forward transforms); the node tiling has g² of
+# each both ways. (Until 0.2 the constants were 0.15/0.40 ns: fitted with fresh output buffers
+# per call, they overstated c2r and kept fine grids on the interval tiling where the node tiling
+# is faster.)
 _SEC_PER_R2C = 0.15e-9  # per n·log2(n) of a real-to-complex 2-D FFT of n points
-_SEC_PER_C2R = 0.40e-9  # per n·log2(n) of a complex-to-real 2-D FFT
+_SEC_PER_C2R = 0.25e-9  # per n·log2(n) of a complex-to-real 2-D FFT
+_SEC_PER_TRANSFORM = 2.0e-6  # per 2-D transform (call and plan overhead, small sizes)
 _SEC_PER_MAC_DIRECT = 0.06e-9  # per multiply-add of the depthwise (transposed) convolution
 _SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, overlap-add
 _SEC_PER_ELEMENT_DIRECT = 2.0e-9  # the same on the direct path (patch layouts for conv)
@@ -203,7 +209,7 @@ def _estimate(
         work = _fft_nlogn(ny, nx)
         n_r2c, n_c2r = (ty * tx, py * px) if adjoint else (py * px, ty * tx)
         spec_elems = py * px * ny * (nx // 2 + 1) * 2
-        sec = nimg * work * (_SEC_PER_R2C * n_r2c + _SEC_PER_C2R * n_c2r)
+        sec = nimg * (work * (_SEC_PER_R2C * n_r2c + _SEC_PER_C2R * n_c2r) + _SEC_PER_TRANSFORM * (n_r2c + n_c2r))
         sec += nspec * ay.n_nodes * ax.n_nodes * work * _SEC_PER_R2C
         sec += _SEC_PER_ELEMENT * nimg * (gathered + 2 * spec_elems)
         peak = nimg * (py * px * ny * nx + 2 * spec_elems)
