@@ -115,19 +115,27 @@ def peak_memory_mib(fn, device: torch.device | None = None) -> float:
 
 
 # ----------------------------------------------------------------------------- timing
-def interleaved(fns: dict, repeats: int) -> dict:
-    """Median seconds of each callable, timed round-robin after one warm-up each (a GPU is
-    synchronised around every call)."""
+def interleaved(fns: dict, repeats: int, cpu: dict | None = None) -> dict:
+    """Median wall seconds of each callable, timed round-robin after one warm-up each (a GPU is
+    synchronised around every call). With ``cpu`` (a dict) it also receives each callable's
+    *minimum thread CPU time* (``time.thread_time``): on a shared machine the wall time counts
+    the slices another process took, the calling thread's CPU time does not, and its minimum
+    over the repeats is the least disturbed run. It is meaningful for single-threaded work only
+    (other threads' CPU time is not counted)."""
     for f in fns.values():
         f()
     sync()
     times = {k: [] for k in fns}
+    cpus = {k: [] for k in fns}
     for _ in range(repeats):
         for k, f in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             f()
             sync()
             times[k].append(time.perf_counter() - t0)
+            cpus[k].append(time.thread_time() - c0)
+    if cpu is not None:
+        cpu.update({k: min(v) for k, v in cpus.items()})
     return {k: statistics.median(v) for k, v in times.items()}
 
 
@@ -421,7 +429,10 @@ def main(argv=None) -> None:
                             pop = parent_cls(k)
                             fns["pfwd"] = lambda pop=pop, x=x: pop(x)
                             fns["padj"] = lambda pop=pop, x=x: pop.adjoint(x)
-                        t = interleaved(fns, repeats)
+                        cpu: dict = {}
+                        t = interleaved(fns, repeats, cpu)
+                        if threads == 1 and not on_gpu:  # one thread: the least disturbed CPU times decide
+                            t = cpu
                         r_fwd, r_adj = t["fwd"] / t["floor"], t["adj"] / t["fwd"]
                         row = [f"{n}²", g, kk, f"{plan.method}/{plan.tiling}", t["floor"] * 1e3, t["fwd"] * 1e3, r_fwd,
                                t["adj"] * 1e3, r_adj]
@@ -474,8 +485,9 @@ def main(argv=None) -> None:
         "",
         "Float32, zero boundary, bilinear windows (the exact model), a smooth lens-like Gaussian field. "
         "*floor* = one spatially invariant FFT convolution of the same image with one K×K kernel "
-        "(fast FFT size, kernel spectrum precomputed). Times: medians of "
-        f"{repeats} interleaved repeats"
+        "(fast FFT size, kernel spectrum precomputed). Times: with one thread the *minimum thread CPU time* "
+        f"of {repeats} interleaved repeats (robust on a shared machine: the slices other processes take are not "
+        "counted); with several threads (other threads' CPU time is invisible to the caller) the median wall time"
         + (f"; *parent* = the operator of `{args.parent}` (the parent commit), timed in the same loop" if
            parent_cls is not None else "") + ". Each thread configuration is its own table, all from one run.",
     ]
