@@ -562,28 +562,44 @@ def test_small_kernel_spectra_by_dft_matrices_match_the_padded_fft():
 
 
 # ----------------------------------------------------------------------------- lazy compiler guard
-_LAZY_DYNAMO = """
+_NO_DYNAMO = """
 import sys, torch
 import svblur.operator
 from svblur.operator import SpatiallyVaryingBlur as S
+from svblur.operator import eager
 assert "torch._dynamo" not in sys.modules, "import svblur.operator loaded torch._dynamo"
 assert not getattr(S.forward, "_torchdynamo_disable", False)
+assert eager._WATCH in sys.meta_path and (S, "forward") in eager._PENDING and (S, "adjoint") in eager._PENDING
+"""
+
+_THEN_DYNAMO = _NO_DYNAMO + """
 import torch._dynamo  # what torch.compile does first
-assert S.forward._torchdynamo_disable and S.adjoint._torchdynamo_disable
+assert S.forward._torchdynamo_disable and S.adjoint._torchdynamo_disable and eager._WATCH not in sys.meta_path
 op = S(torch.ones(2, 2, 3, 3) / 9)
 x = torch.rand(1, 1, 8, 8)
 assert torch.allclose(op(x), op.adjoint(x))  # symmetric kernels, zero boundary: A = A^T here
 """
 
 
-def test_operator_import_defers_dynamo_until_it_loads():
-    """``import svblur.operator`` does not import torch._dynamo; once it is imported the methods are
-    ``torch.compiler.disable``d (a compiled caller runs them eagerly: the slow test in test_hardening)."""
+def _run_python(code: str) -> None:
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]), OMP_NUM_THREADS="1")
-    run = subprocess.run([sys.executable, "-c", _LAZY_DYNAMO], env=env, capture_output=True, text=True, timeout=120)
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
 
 
+def test_operator_import_defers_dynamo():
+    """``import svblur.operator`` does not import torch._dynamo: the methods wait, plain, for its import."""
+    _run_python(_NO_DYNAMO)
+
+
+@pytest.mark.slow  # imports torch._dynamo (~1.4 s) in a fresh process
+def test_dynamo_import_disables_the_operator_methods():
+    """Once torch._dynamo is imported the methods are ``torch.compiler.disable``d (a compiled caller runs
+    them eagerly: test_hardening's compiled training step) and the hook is gone."""
+    _run_python(_THEN_DYNAMO)
+
+
+@pytest.mark.slow  # imports torch._dynamo when no earlier test did
 def test_eager_under_compile_disables_at_once_when_dynamo_is_loaded():
     import torch._dynamo  # noqa: F401 - the case under test: already imported
 
