@@ -45,6 +45,7 @@ from ..field import (  # the distortion map D and D⁻¹ (px)
     render_prescription,  # LensBlur(prescription): real rays (RAYS)
     undistort,
 )
+from ..operator.eager import eager_under_compile
 from ..optics.lens import Lens
 from ..psf.registry import default_model, get_model, is_prescription
 from ._render import (  # noqa: F401 - the renderer; its public names are re-exported
@@ -288,7 +289,7 @@ class LensBlur(nn.Module):
         assert self.lens is not None
         return self.lens
 
-    @torch.compiler.disable
+    @eager_under_compile
     def forward(self, x: Tensor) -> Tensor:
         xb, restore = to_bchw(x)
         if xb.numel() == 0:
@@ -651,7 +652,7 @@ class RandomLensBlur(IntensityAugmentationBase2D):
                                  f"{tuple(v.shape)}) but the input has batch size {b}: draw new parameters "
                                  "(call without params=) or pass the params of a batch of the same size")
 
-    @torch.compiler.disable
+    @eager_under_compile
     def forward(self, input: Tensor, params: dict[str, Tensor] | None = None, **kwargs: Any) -> Tensor:
         """Blur ``input`` (kornia semantics: BCHW out unless ``keepdim``); replay with ``params``."""
         if isinstance(input, Tensor) and input.numel() == 0:
