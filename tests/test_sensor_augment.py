@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from svblur import RandomLensBlur
-from svblur.sensor import CAMERAS, RandomSensor, Sensor, camera_profile, camera_response, camera_sensor
+from svblur.sensor import CAMERAS, RandomSensor, Sensor, camera_profile, camera_response, camera_sensor, mosaic
 
 
 def test_replay_reproducibility_and_per_sample_draws():
@@ -92,3 +92,54 @@ def test_bad_arguments():
         RandomSensor([3.0])  # type: ignore[list-item]
     with pytest.raises(ValueError, match="exposure must be a finite number > 0"):
         RandomSensor(exposure=0.0)
+
+
+def test_fused_capture_equals_the_capture_then_develop():
+    """Noise version 2 (the default): the fused pass per chunk (mosaic scaled to DN, capture, develop
+    folded into the demosaic weights) gives what its parts give one after another, with the same
+    inverse-CDF draws: Sensor.capture(normals="inverse_cdf") of the mosaicked electrons, then
+    Sensor.develop. Float rounding may move a pixel across a DN boundary: at most a few, by one DN."""
+    x = torch.rand(3, 3, 16, 20, generator=torch.Generator().manual_seed(0))
+    aug = RandomSensor("nikon_d850", iso=(100, 6400), exposure=(0.05, 1.0), p=1.0,
+                       generator=torch.Generator().manual_seed(1))
+    y = aug(x)
+    p = aug._params
+    assert int(p["noise_version"]) == 2
+    s = aug.sensors[0]
+    per_unit = torch.tensor([s.saturation_electrons(float(v)) for v in p["iso"]], dtype=torch.float64) * p["exposure"]
+    pu = per_unit.float().reshape(-1, 1, 1, 1)
+    gen = torch.Generator().manual_seed(int(p["noise_seed"]))
+    raw = s.capture(mosaic(x, s.cfa) * pu, iso=p["iso"], generator=gen, normals="inverse_cdf")
+    assert bool((raw - s.black_level < 25 / s.gain_at(6400)).any())  # some pixels took exact Poisson counts
+    ref = s.develop(raw, iso=p["iso"], scale=pu.reshape(-1))
+    step = (torch.tensor([s.gain_at(float(v)) for v in p["iso"]]) / pu.reshape(-1)).reshape(-1, 1, 1, 1)
+    off = ((y - ref).abs() / step).double()
+    assert float(off.max()) < 1.01 and float((off > 1e-3).double().mean()) < 0.01
+    # the previous stream: parameters without a version replay as version 1 (torch.randn), as normals="randn" draws
+    old = {k: v for k, v in p.items() if k != "noise_version"}
+    v1 = RandomSensor("nikon_d850", iso=(100, 6400), exposure=(0.05, 1.0), p=1.0, normals="randn",
+                      generator=torch.Generator().manual_seed(1))
+    y1 = v1(x)
+    assert int(v1._params["noise_version"]) == 1 and torch.equal(aug(x, params=old), y1)
+    assert not torch.equal(y1, y)
+    with pytest.raises(ValueError, match="noise_version"):
+        aug(x, params={**p, "noise_version": torch.tensor([7])})
+    with pytest.raises(ValueError, match="must be finite"):
+        aug(torch.full_like(x, float("nan")))
+
+
+def test_fused_capture_follows_the_photon_transfer_line():
+    """Flat fields through RandomSensor's fused path: the temporal variance per pixel (electrons) is
+    the Poisson-Gaussian law ē + σ_r² of the camera at each sample's ISO, within 3 sigma of the estimate."""
+    x = torch.full((6, 3, 64, 64), 0.3)
+    aug = RandomSensor("canon_5d4", iso=(100, 6400), p=1.0, generator=torch.Generator().manual_seed(4))
+    y = aug(x)
+    p, s = aug._params, aug.sensors[0]
+    for i in range(6):
+        iso = float(p["iso"][i])
+        sat = s.saturation_electrons(iso)
+        e = y[i, 0, ::2, ::2].double() * sat  # red pixels: sampled, not interpolated
+        var = e.var() - s.gain_at(iso) ** 2 / 12  # quantisation
+        expected = 0.3 * sat + s.read_noise_electrons(iso) ** 2
+        assert float(e.mean()) == pytest.approx(0.3 * sat, rel=0.01)
+        assert float(var) == pytest.approx(expected, rel=3 * (2 / e.numel()) ** 0.5)

@@ -21,12 +21,29 @@ from torch import Tensor
 
 from .._checks import check_choice, compute_dtype, require_finite_float
 from .cameras import camera_sensor
-from .mosaic import DEMOSAIC_METHODS, _bilinear, demosaic, mosaic
-from .noise import Sensor
+from .mosaic import (
+    DEMOSAIC_METHODS,
+    _bilinear,
+    _bilinear_phase_terms,
+    _bilinear_phases_into,
+    _mosaic_row_weights,
+    _mosaic_scaled_into,
+    _phase_rows,
+    _scaled_phase_terms,
+    demosaic,
+    mosaic,
+)
+from .noise import GAUSSIAN_BLOCK_PIXELS, CaptureConstants, Sensor, gaussian_dn_
 
-__all__ = ["RandomSensor"]
+__all__ = ["RandomSensor", "NOISE_VERSIONS"]
 
 _MAX_SEED = 2**62
+#: ``params["noise_version"]``: how the noise of a call is drawn from its ``noise_seed``. 1: each
+#: camera's samples through :meth:`Sensor.capture` with ``torch.randn`` normals (the stream before
+#: the version field; parameters without the field replay so); 2 (``normals="inverse_cdf"``, the
+#: default): one fused pass per chunk of samples (mosaic, capture, develop, demosaic) with
+#: inverse-CDF normals from 16-bit uniforms (:mod:`svblur.sensor.normals`).
+NOISE_VERSIONS: dict[int, str] = {1: "randn", 2: "inverse_cdf"}
 
 
 def _range(name: str, value: Any, *, positive: bool) -> tuple[float, float]:
@@ -56,6 +73,11 @@ class RandomSensor(IntensityAugmentationBase2D):
         the drawn ISO (1 = just saturating; 0.25 = two stops under). A pair draws it log-uniformly.
     demosaic : {"bilinear", "malvar"}
         How a CFA sensor's mosaic is turned back into RGB.
+    normals : {"inverse_cdf", "randn"}
+        The noise's normal generator, stored with the draw as ``params["noise_version"]``
+        (:data:`NOISE_VERSIONS`): ``"inverse_cdf"`` (default; version 2, about a third of the random
+        bits of ``torch.randn`` and one fused pass per chunk of samples) or ``"randn"`` (version 1,
+        the stream of earlier releases: their seeds replay bit for bit).
     generator : torch.Generator, optional
         Source of every draw (camera, ISO, exposure, the noise seed, the gate).
     p : float
@@ -68,7 +90,7 @@ class RandomSensor(IntensityAugmentationBase2D):
     Input: linear images (BCHW) with 1 channel, or 3 (R, G, B) for a CFA sensor's mosaic; values
     above ``1/exposure`` clip. Output: same shape, dtype and device. Parameters of the last call are
     in ``self._params``: ``camera_index`` (long), ``iso``, ``exposure`` (float64), ``noise_seed``
-    (long), ``batch_prob``.
+    (long), ``noise_version`` (long; absent: 1), ``batch_prob``.
 
     Examples
     --------
@@ -87,6 +109,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         exposure: float | tuple[float, float] = 1.0,
         *,
         demosaic: str = "bilinear",
+        normals: str = "inverse_cdf",
         generator: torch.Generator | None = None,
         p: float = 1.0,
         same_on_batch: bool = False,
@@ -112,6 +135,8 @@ class RandomSensor(IntensityAugmentationBase2D):
         self.iso_range = _range("iso", iso, positive=True)
         self.exposure_range = _range("exposure", exposure, positive=True)
         self.demosaic = check_choice("demosaic", demosaic, DEMOSAIC_METHODS)
+        self.normals = check_choice("normals", normals, tuple(NOISE_VERSIONS.values()))
+        self.noise_version = next(v for v, name in NOISE_VERSIONS.items() if name == self.normals)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         self.generator = generator
@@ -137,7 +162,8 @@ class RandomSensor(IntensityAugmentationBase2D):
         seed = torch.randint(_MAX_SEED, (1,), generator=g, device=g.device if g is not None else "cpu").cpu()
         if m != b:
             cam, iso, expo = cam.expand(b).clone(), iso.expand(b).clone(), expo.expand(b).clone()
-        return {"camera_index": cam, "iso": iso, "exposure": expo, "noise_seed": seed}
+        return {"camera_index": cam, "iso": iso, "exposure": expo, "noise_seed": seed,
+                "noise_version": torch.tensor([self.noise_version], dtype=torch.long)}
 
     def forward_parameters(self, batch_shape: tuple[int, ...]) -> dict[str, Tensor]:
         b = int(batch_shape[0])
@@ -165,6 +191,9 @@ class RandomSensor(IntensityAugmentationBase2D):
         gate = params.get("batch_prob")
         active = torch.ones(b, dtype=torch.bool) if gate is None else gate.detach().cpu().reshape(-1) > 0.5
         gen = torch.Generator(device=input.device).manual_seed(int(params["noise_seed"].reshape(-1)[0]))
+        version = int(params["noise_version"].reshape(-1)[0]) if "noise_version" in params else 1
+        if version not in NOISE_VERSIONS:
+            raise ValueError(f"params['noise_version'] must be one of {sorted(NOISE_VERSIONS)}, got {version}")
         out: Tensor | None = None
         # one pass per CFA (the profiles share RGGB): mosaic the batch once, capture each camera's samples,
         # develop them together, demosaic once; every step after the mosaic runs on one channel per pixel
@@ -175,7 +204,11 @@ class RandomSensor(IntensityAugmentationBase2D):
                 continue
             whole = bool(sel.all())
             idx = torch.nonzero(sel).reshape(-1)
-            img = self._capture_group(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen)
+            if version == 2 and self._fuses(input, group):
+                img = self._capture_fused(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen)
+            else:
+                img = self._capture_group(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen,
+                                          normals=NOISE_VERSIONS[version])
             if whole:
                 return img.to(input.dtype)
             if out is None:
@@ -183,8 +216,64 @@ class RandomSensor(IntensityAugmentationBase2D):
             out.index_copy_(0, idx.to(input.device), img.to(input.dtype))
         return input if out is None else out
 
-    def _capture_group(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
+    def _fuses(self, x: Tensor, group: list[int]) -> bool:
+        """Whether the fused capture (:meth:`_capture_fused`) covers these sensors and this input: a
+        CFA, RGB input of even height (>= 2) and width >= 2, the bilinear demosaic, a float32/64 input,
+        no fixed pattern or dark current."""
+        h, w = x.shape[-2:]
+        return (self.sensors[group[0]].cfa is not None and x.shape[1] == 3 and h % 2 == 0 and h >= 2 and w >= 2
+                and self.demosaic == "bilinear" and compute_dtype(x.dtype) == x.dtype
+                and all(self.sensors[c].prnu == 0 and self.sensors[c].dsnu == 0 and self.sensors[c].dark_current == 0
+                        for c in group))
+
+    def _capture_fused(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
                        gen: torch.Generator) -> Tensor:
+        """:meth:`_capture_group` in one pass per chunk of samples that stays in the CPU's cache: the
+        mosaic scaled to expected DN, the capture (:func:`~svblur.sensor.noise.gaussian_dn_`, inverse-CDF
+        normals), and the bilinear demosaic with the develop folded into its weights; every sample with
+        its own camera and ISO (no per-camera passes). Noise version 2."""
+        sensors = [self.sensors[int(c)] for c in cam]
+        cfa = sensors[0].cfa
+        assert cfa is not None
+        n, h, w = cam.numel(), x.shape[-2], x.shape[-1]
+        gain = [s.gain_at(float(v)) for s, v in zip(sensors, iso, strict=True)]
+        read_dn = [s.read_noise_dn(float(v)) for s, v in zip(sensors, iso, strict=True)]
+        black = [s.black_level for s in sensors]
+        # the full well folds into the top code (rounding is monotone), as in Sensor.capture
+        top = [min(round(s.full_well / g + s.black_level), s.max_code) for s, g in zip(sensors, gain, strict=True)]
+        per_unit = [s.saturation_electrons(float(v)) * float(e) for s, v, e in zip(sensors, iso, exposure, strict=True)]
+
+        def col(values: list[float]) -> Tensor:
+            return torch.tensor(values, dtype=torch.float64).reshape(-1, 1, 1, 1).to(dtype=x.dtype, device=x.device)
+
+        read_e = [r * g for r, g in zip(read_dn, gain, strict=True)]
+        consts = CaptureConstants(col([1 / g for g in gain]), col([r * r for r in read_dn]), col(black),
+                                  col([float(t) for t in top]), col(gain), col(read_e))
+        to_dn = col([p / g for p, g in zip(per_unit, gain, strict=True)])  # scene value -> expected DN above black
+        scale = col([g / p for p, g in zip(per_unit, gain, strict=True)])  # develop: DN above black -> scene value
+        offset = col([-b * g / p for b, p, g in zip(black, per_unit, gain, strict=True)])
+        out = x.new_empty((n, 3, h, w))
+        mosaic_rows = _mosaic_row_weights(cfa, w, to_dn)
+        phases = _scaled_phase_terms(_bilinear_phase_terms(cfa, w, x.dtype, x.device), scale)
+        # chunks of samples: each pass reads the cache, and the ~40 passes per chunk stay few
+        step = max(1, GAUSSIAN_BLOCK_PIXELS // (h * w))
+        q_buf = x.new_empty((min(step, n), 1, h, w))
+        scratch = torch.empty_like(q_buf)
+        for i in range(0, n, step):
+            m = min(step, n - i)
+            xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))
+            q = q_buf[:m]
+            rows = tuple(tuple((c, wc[i:i + m]) for c, wc in row) for row in mosaic_rows)
+            _mosaic_scaled_into(xc, (rows[0], rows[1]), q)
+            if not bool(torch.isfinite(q.sum())):
+                raise ValueError("the input must be finite (linear scene values)")
+            q.clamp_min_(0)
+            gaussian_dn_(q, consts.rows(i, m), scratch=scratch[:m], generator=gen, normals="inverse_cdf")
+            _bilinear_phases_into(q, _phase_rows(phases, i, m), out[i:i + m], offset=offset[i:i + m])
+        return out
+
+    def _capture_group(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
+                       gen: torch.Generator, normals: str = "randn") -> Tensor:
         """Scene values -> expected electrons -> raw -> the input's scale (demosaicked), for the samples
         ``idx`` of ``x`` (``None``: all), whose sensors share one CFA; ``cam``/``iso``/``exposure`` per sample."""
         first = self.sensors[int(cam[0])]
@@ -209,11 +298,12 @@ class RandomSensor(IntensityAugmentationBase2D):
         for ci in sorted(set(cam.tolist())):  # camera order, as the draws have always been taken
             sensor = self.sensors[ci]
             if raw is None:  # one camera: its capture is the batch
-                raw = sensor.capture(electrons, iso=iso, generator=gen)
+                raw = sensor.capture(electrons, iso=iso, generator=gen, normals=normals)
                 break
             pos = torch.nonzero(cam == ci).reshape(-1).to(x.device)
             # the capture reads its electrons before the copy back overwrites them (disjoint samples)
-            raw.index_copy_(0, pos, sensor.capture(electrons.index_select(0, pos), iso=iso[pos.cpu()], generator=gen))
+            raw.index_copy_(0, pos, sensor.capture(electrons.index_select(0, pos), iso=iso[pos.cpu()], generator=gen,
+                                                   normals=normals))
         assert raw is not None
         # develop: black level off, electrons per DN at the ISO, over the electrons per unit (per sample)
         black = torch.tensor([s.black_level for s in sensors], dtype=dt, device=x.device).reshape(-1, 1, 1, 1)

@@ -78,6 +78,31 @@ def mosaic(rgb: Tensor, cfa: str = "RGGB") -> Tensor:
     return restore(out)
 
 
+RowWeights = tuple[tuple[int, Tensor], ...]
+
+
+def _mosaic_row_weights(cfa: str, width: int, scale: Tensor) -> tuple[RowWeights, RowWeights]:
+    """Per row phase (0, 1): the two colours ``(channel, weights [B, 1, W])`` a Bayer tile's row holds,
+    with the one-row 0/1 map of that colour times the per-sample ``scale`` ``[B, 1, 1, 1]``."""
+    tile = [_CHANNEL[c] for c in cfa]
+    cols = torch.arange(width, device=scale.device) % 2
+    s = scale.reshape(-1, 1, 1)
+    rows = tuple(tuple((tile[2 * r + j], (cols == j).to(scale.dtype) * s) for j in range(2)) for r in range(2))
+    return rows[0], rows[1]
+
+
+def _mosaic_scaled_into(rgb: Tensor, rows: tuple[RowWeights, RowWeights], out: Tensor) -> None:
+    """``out ← scale·mosaic(rgb)`` for an even height, row phase by row phase (weights from
+    :func:`_mosaic_row_weights`): one multiply and one multiply-add of the row's two channels (the
+    third channel is not read). ``rgb`` ``[B, 3, H, W]``, ``out`` ``[B, 1, H, W]``."""
+    b, _, h, w = rgb.shape
+    dst_all = out.reshape(b, h // 2, 2, w)
+    for r, ((c0, w0), (c1, w1)) in enumerate(rows):
+        dst = dst_all[:, :, r]
+        torch.mul(rgb[:, c0, r::2], w0, out=dst)
+        dst.addcmul_(rgb[:, c1, r::2], w1)
+
+
 # Malvar, He & Cutler (2004), "High-quality linear interpolation for demosaicing of Bayer-patterned
 # color images", ICASSP: gradient-corrected bilinear interpolation, four 5x5 filters (x 1/8).
 _MALVAR_G_AT_RB = [[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1], [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]]
@@ -154,26 +179,46 @@ def _bilinear_into(raw: Tensor, weights: Tensor, out: Tensor) -> None:
             dst.addcmul_(sums[k], weights[c, k])
 
 
-def _bilinear_phases_into(raw: Tensor, phases: tuple[tuple[tuple[tuple[int, Tensor], ...], ...], ...],
-                          out: Tensor) -> None:
+PhaseTerms = tuple[tuple[tuple[tuple[int, Tensor], ...], ...], ...]
+
+
+def _bilinear_phases_into(raw: Tensor, phases: PhaseTerms, out: Tensor, offset: Tensor | None = None) -> None:
     """:func:`_bilinear_into` for an even height, per row phase: ``phases[r][c]`` lists the nonzero
     ``(k, one-row weights)`` of colour ``c`` on rows ``r::2``; the first term is a multiply, the others
-    multiply-adds, as there (a skipped term adds an exact 0)."""
+    multiply-adds, as there (a skipped term adds an exact 0).
+
+    Per-sample weights ``[B, 1, W]`` (:func:`_scaled_phase_terms`) and ``offset`` ``[B, 1, 1, 1]`` give
+    ``out = scale·demosaic(raw) + offset`` (the weights of every output pixel sum to one, so an offset
+    of the mosaic is one of the output: a develop ``(raw − black)·scale`` is ``offset = −black·scale``)."""
     b, _, h, w = raw.shape
     sums = [s.reshape(b, h // 2, 2, w) for s in _neighbour_sums(raw)]
     dst_all = out.reshape(b, 3, h // 2, 2, w)
+    off = None if offset is None else offset.reshape(-1, 1, 1)
     for r in range(2):
         for c in range(3):
             dst = dst_all[:, c, :, r]
             (k0, w0), *rest = phases[r][c]
-            torch.mul(sums[k0][:, :, r], w0, out=dst)
+            if off is None:
+                torch.mul(sums[k0][:, :, r], w0, out=dst)
+            else:
+                torch.addcmul(off, sums[k0][:, :, r], w0, out=dst)
             for k, wk in rest:
                 dst.addcmul_(sums[k][:, :, r], wk)
 
 
+def _scaled_phase_terms(phases: PhaseTerms, scale: Tensor) -> PhaseTerms:
+    """The weights of :func:`_bilinear_phase_terms` times a per-sample ``scale`` ``[B, 1, 1, 1]``: ``[B, 1, W]``."""
+    s = scale.reshape(-1, 1, 1)
+    return tuple(tuple(tuple((k, wk * s) for k, wk in terms) for terms in row) for row in phases)
+
+
+def _phase_rows(phases: PhaseTerms, start: int, count: int) -> PhaseTerms:
+    """Samples ``start:start + count`` of per-sample phase weights."""
+    return tuple(tuple(tuple((k, wk[start:start + count]) for k, wk in terms) for terms in row) for row in phases)
+
+
 @functools.lru_cache(maxsize=8)
-def _bilinear_phase_terms(cfa: str, w: int, dtype: torch.dtype,
-                          device: torch.device) -> tuple[tuple[tuple[tuple[int, Tensor], ...], ...], ...]:
+def _bilinear_phase_terms(cfa: str, w: int, dtype: torch.dtype, device: torch.device) -> PhaseTerms:
     """Per row phase (0, 1) and colour (R, G, B): the ``(k, weights [W])`` of :func:`_bilinear_weights`
     whose row is not all zero (rows 0 and 1 of the maps; the maps repeat every 2 rows)."""
     wts = _bilinear_weights(cfa, 2, w, dtype, device)

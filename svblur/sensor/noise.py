@@ -32,18 +32,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
 from .._checks import check_choice, compute_dtype, require_finite_float, to_bchw
 from .mosaic import CFA_PATTERNS, demosaic, mosaic
+from .normals import NORMAL_GENERATORS, standard_normal, standard_normal_
 
 __all__ = ["Sensor", "SHOT_NOISE_MODES", "GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS"]
 
 #: Pixels per chunk of the batch in the capture's element-wise passes (they stay in the CPU's cache).
 _CACHE_BLOCK_PIXELS: int = 1 << 17
+#: Pixels per chunk of samples of the ``normals="inverse_cdf"`` capture (and of RandomSensor's fused
+#: one): the draws follow the chunks, so a change of it changes that stream (a new noise version).
+GAUSSIAN_BLOCK_PIXELS: int = 1 << 18
 #: ``Sensor.capture(shot_noise=...)`` modes.
 SHOT_NOISE_MODES: tuple[str, ...] = ("auto", "poisson", "gaussian")
 #: ``shot_noise="auto"`` draws exact Poisson counts below this mean and the Gaussian of the same mean
@@ -267,7 +271,8 @@ class Sensor:
         return g, torch.tensor(after, dtype=dtype, device=device).reshape(b, 1, 1, 1)
 
     def capture(self, electrons: Tensor, *, iso: float | Tensor | None = None, exposure: float = 1.0,
-                generator: torch.Generator | None = None, shot_noise: str = "auto") -> Tensor:
+                generator: torch.Generator | None = None, shot_noise: str = "auto",
+                normals: str = "randn") -> Tensor:
         """Raw digital numbers of a capture of ``electrons`` (the expected photo-electrons per pixel).
 
         Parameters
@@ -288,6 +293,12 @@ class Sensor:
             ``"poisson"``: exact counts; ``"gaussian"``: a normal of the same mean and variance;
             ``"auto"`` (default): exact below :data:`GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS` e⁻, Gaussian above
             (the cost of a training augmentation; the variance is exact either way).
+        normals : {"randn", "inverse_cdf"}
+            The standard normals' generator (:mod:`svblur.sensor.normals`): ``"randn"`` (default;
+            ``torch.randn``, the stream of every earlier release, so a stored seed replays as before)
+            or ``"inverse_cdf"`` (16-bit uniforms from the generator's 64-bit integers through the
+            normal's quantile table; half the cost, a different stream; what
+            :class:`~svblur.sensor.RandomSensor` uses).
 
         Returns
         -------
@@ -304,6 +315,7 @@ class Sensor:
         """
         x, restore = to_bchw(electrons, "electrons")
         check_choice("shot_noise", shot_noise, SHOT_NOISE_MODES)
+        check_choice("normals", normals, NORMAL_GENERATORS)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         t = _nonneg("exposure", exposure)
@@ -324,17 +336,34 @@ class Sensor:
             mean = self._mean_electrons(x, t)
             e = torch.poisson(mean, generator=generator).clamp_(max=self.full_well)
             if read_e2 > 0:
-                e = e + math.sqrt(read_e2) * _randn_like(e, generator)
+                e = e + math.sqrt(read_e2) * standard_normal(e.shape, generator=generator, dtype=e.dtype,
+                                                             device=e.device, method=normals)
             dn = e / g_iso + self.black_level
             if bool((after_gain > 0).any()):
-                dn = dn + after_gain * _randn_like(dn, generator)
+                dn = dn + after_gain * standard_normal(dn.shape, generator=generator, dtype=dn.dtype,
+                                                       device=dn.device, method=normals)
             return restore(dn.round_().clamp_(0, self.max_code))
         # quantise and clip in one pass: round(min(e, fw)/g + black) = min(round(e/g + black),
         # round(fw/g + black)) (rounding is monotone), so the full well folds into the top code
         top = torch.full_like(g_iso, self.full_well).div_(g_iso).add_(self.black_level).round_()
         top.clamp_(max=self.max_code)
-        return restore(self._gaussian_capture(self._mean_electrons(x, t), read_e2 + after_e2, g_iso, top,
-                                              exact_dark=shot_noise == "auto", generator=generator))
+        mean = self._mean_electrons(x, t)
+        if normals == "randn":  # the stream of earlier releases, kept bit for bit
+            return restore(self._gaussian_capture(mean, read_e2 + after_e2, g_iso, top,
+                                                  exact_dark=shot_noise == "auto", generator=generator))
+        # expected DN above black; the variance in DN² is q/g + σ_r²/g²
+        q = torch.div(mean, g_iso)
+        read_var_dn = (read_e2 + after_e2) / g_iso**2
+        consts = CaptureConstants(1 / g_iso, read_var_dn, torch.full_like(g_iso, self.black_level), top,
+                                  g_iso, read_var_dn.sqrt() * g_iso)
+        per = q[0].numel() if q.shape[0] else 1
+        step = max(1, GAUSSIAN_BLOCK_PIXELS // max(per, 1))
+        scratch = torch.empty(q[:step].shape, dtype=q.dtype, device=q.device)
+        for i in range(0, q.shape[0], step):
+            chunk = q[i:i + step]
+            gaussian_dn_(chunk, consts.rows(i, chunk.shape[0]), scratch=scratch[:chunk.shape[0]],
+                         exact_dark=shot_noise == "auto", generator=generator, normals=normals)
+        return restore(q)
 
     def _mean_electrons(self, x: Tensor, exposure: float) -> Tensor:
         """The expected electrons of each pixel: the signal through the PRNU gain map, the DSNU offset and
@@ -433,10 +462,64 @@ class Sensor:
             "gain", "read_noise", "black_level")) + ")"
 
 
+class CaptureConstants(NamedTuple):
+    """Per-sample constants of a Gaussian capture in DN, each ``[B, 1, 1, 1]`` (or ``[1, 1, 1, 1]`` for all):
+    ``inv_gain`` (DN/e⁻), ``read_var`` (read noise, DN², before quantisation), ``black`` (DN), ``top``
+    (largest code: the full well or the ADC's), ``gain`` (e⁻/DN), ``read_sd`` (read noise, e⁻ rms)."""
+
+    inv_gain: Tensor
+    read_var: Tensor
+    black: Tensor
+    top: Tensor
+    gain: Tensor
+    read_sd: Tensor
+
+    def rows(self, start: int, count: int) -> CaptureConstants:
+        """The constants of samples ``start:start + count``."""
+        return CaptureConstants(*(_rows(t, start, count) for t in self))
+
+
+def gaussian_dn_(q: Tensor, consts: CaptureConstants, *, scratch: Tensor, exact_dark: bool = True,
+                 generator: torch.Generator | None = None, normals: str = "inverse_cdf") -> Tensor:
+    """Raw DN from the expected DN above black ``q`` (>= 0, contiguous ``[n, ...]``), in place.
+
+    ``DN = min(max(round(q + black + sqrt(q/g + σ²)·z), 0), top)`` with one standard normal ``z``
+    per pixel (shot and read noise together: their sum is the Gaussian of the summed variance; with
+    ``exact_dark`` the pixels below :data:`GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS` e⁻ draw exact Poisson
+    counts instead, as :meth:`Sensor.capture` does). ``scratch``: a buffer of ``q``'s shape.
+    Draws: the normals of ``q`` (:func:`~svblur.sensor.normals.standard_normal_`), then the dark
+    pixels' counts and read noise in flat order.
+    """
+    n = q.shape[0]
+    per = q[0].numel() if n else 1
+    flat = q.view(-1)
+    dark: Tensor | None = None
+    q_dark: Tensor | None = None
+    if exact_dark:
+        # q·g < 25 e⁻: exact counts where the Gaussian would be visibly wrong (the darkest pixels)
+        found = torch.nonzero(torch.lt(q, consts.inv_gain * GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS).view(-1)).view(-1)
+        if found.numel():
+            dark, q_dark = found, flat[found]
+    # one per-sample operand per pass: torch's CPU loops vectorise a broadcast scalar only when it is
+    # the sole one (two of them, as in addcmul(read_var, q, inv_gain), run ~10x slower)
+    z = standard_normal_(scratch, generator=generator, method=normals)
+    sd = torch.mul(q, consts.inv_gain).add_(consts.read_var).sqrt_()
+    q.addcmul_(sd, z).add_(consts.black).round_().clamp_min_(0)
+    torch.minimum(q, consts.top, out=q)
+    if dark is not None and q_dark is not None:
+        sample = torch.div(dark, per, rounding_mode="floor")
+        g = consts.gain.expand(n, *consts.gain.shape[1:]).reshape(n)[sample]
+        sd = consts.read_sd.expand(n, *consts.read_sd.shape[1:]).reshape(n)[sample]
+        counts = torch.poisson(q_dark * g, generator=generator)
+        counts.addcmul_(sd, standard_normal(counts.shape, generator=generator, dtype=q.dtype, device=q.device,
+                                            method=normals))
+        black = consts.black.expand(n, *consts.black.shape[1:]).reshape(n)[sample]
+        top = consts.top.expand(n, *consts.top.shape[1:]).reshape(n)[sample]
+        flat[dark] = torch.minimum(counts.div_(g).add_(black).round_().clamp_min_(0), top)
+    return q
+
+
 def _rows(per_sample: Tensor, start: int, count: int) -> Tensor:
     """Samples ``start:start + count`` of a per-sample ``[B, 1, 1, 1]`` tensor (a ``[1, ...]`` one as it is)."""
     return per_sample if per_sample.shape[0] == 1 else per_sample[start:start + count]
 
-
-def _randn_like(x: Tensor, generator: torch.Generator | None) -> Tensor:
-    return torch.randn(x.shape, generator=generator, dtype=x.dtype, device=x.device)

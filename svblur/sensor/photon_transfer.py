@@ -31,12 +31,12 @@ class PhotonTransfer(NamedTuple):
 
 
 def flat_field_pairs(sensor: Sensor, levels: Sequence[float], *, iso: float | None = None, size: int = 128,
-                     generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+                     generator: torch.Generator | None = None, normals: str = "randn") -> tuple[Tensor, Tensor]:
     """Two captures of uniform fields at each level of expected electrons: ``[L, 2, 1, size, size]``
-    raw DN (float64), and the levels ``[L]``."""
+    raw DN (float64), and the levels ``[L]``; ``normals``: the capture's normal generator."""
     lv = torch.as_tensor(list(levels), dtype=torch.float64)
     e = lv.reshape(-1, 1, 1, 1, 1).expand(-1, 2, 1, size, size).reshape(-1, 1, size, size)
-    raw = sensor.capture(e.contiguous(), iso=iso, generator=generator)
+    raw = sensor.capture(e.contiguous(), iso=iso, generator=generator, normals=normals)
     return raw.reshape(lv.numel(), 2, 1, size, size), lv
 
 
