@@ -14,7 +14,9 @@ Images per second for batches of 32 RGB images at 256² and 512² (``--quick``: 
 * the physical floor: one invariant FFT convolution per image with a per-image kernel of the
   same size K as svblur's (rfft2 / product / irfft2 at size H + K − 1);
 * ``svblur RandomSensor`` (issue 20), a separate row: per-sample camera profile, ISO and exposure,
-  Bayer mosaic, shot + read noise, quantisation, bilinear demosaic (target ≤ 0.2× the floor).
+  Bayer mosaic, shot + read noise, quantisation, bilinear demosaic (target ≤ 0.2× the floor); beside
+  it the previous code (``normals="randn"``, noise version 1: per-camera captures with
+  ``torch.randn``, the develop and demosaic after) and the capture alone with either generator.
 
 Every timing is a median over repeats after warm-up, measured round-robin so that the machine's
 load affects all rows alike. The ratio column is time per image relative to the floor. The
@@ -152,6 +154,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     gauss = KA.RandomGaussianBlur((13, 13), (0.1, 2.0), p=1.0)
     motion = KA.RandomMotionBlur(13, (-90.0, 90.0), (-1.0, 1.0), p=1.0)
     sensor = RandomSensor(p=1.0, generator=torch.Generator(device=device).manual_seed(0))
+    sensor_v1 = RandomSensor(p=1.0, normals="randn", generator=torch.Generator(device=device).manual_seed(0))
     # the capture alone (mosaic, shot + read noise, gain, black level, quantisation, clipping) at a per-sample
     # ISO, on expected electrons (1 = one stop under saturation at ISO 100)
     camera = camera_sensor("nikon_d850")
@@ -168,8 +171,11 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
         "kornia RandomGaussianBlur (K=13)": lambda: gauss(x),
         "kornia RandomMotionBlur (K=13)": lambda: motion(x),
         "svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)": lambda: sensor(x),
+        "  previous code: RandomSensor(normals='randn') (noise version 1)": lambda: sensor_v1(x),
         "  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)":
             lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen),
+        "  part: Sensor.capture(normals='inverse_cdf')":
+            lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen, normals="inverse_cdf"),
     }
     if parent_cls is not None:  # the same draw (same seed) through the parent commit's code
         paug = parent_cls(p=1.0, generator=torch.Generator().manual_seed(0))
@@ -193,6 +199,8 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     verdict = "meets" if total <= 3.0 else "misses"
     sensor_ratio = med["svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)"] / floor
     capture_ratio = med["  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)"] / floor
+    v1_ratio = med["  previous code: RandomSensor(normals='randn') (noise version 1)"] / floor
+    fast_capture_ratio = med["  part: Sensor.capture(normals='inverse_cdf')"] / floor
     note = (f"{size}²: svblur chose grid {plan.grid[0]}x{plan.grid[1]}, K={k}, model {plan.model}, operator "
             f"{plan.path}/{plan.method} (tiling {op.plan(x.shape).tiling!r}); the invariant layer ran "
             f"{inv.last_plan.path if inv.last_plan else '?'}. Per-sample lenses cost {total:.2g}× the floor "
@@ -200,9 +208,11 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
             f"{part_f:.2g}×."
             + (f" The parent commit's code: {med['parent commit: RandomLensBlur (per-sample lenses)'] / floor:.2g}×."
                if parent_cls is not None else "")
-            + f" The sensor stage (RandomSensor, demosaic included) costs {sensor_ratio:.2g}× the floor, "
-            f"its capture (mosaic, noise, quantisation) {capture_ratio:.2g}× (target 0.2×: "
-            f"{'met' if sensor_ratio <= 0.2 else 'met by the capture' if capture_ratio <= 0.2 else 'missed'})")
+            + f" The sensor stage (RandomSensor, demosaic included) costs {sensor_ratio:.2g}× the floor "
+            f"(the previous code, measured beside it: {v1_ratio:.2g}×, so {v1_ratio / sensor_ratio:.2g}× faster), "
+            f"its capture (mosaic, noise, quantisation) {capture_ratio:.2g}× with torch.randn, "
+            f"{fast_capture_ratio:.2g}× with the inverse-CDF normals (target 0.2×: "
+            f"{'met' if sensor_ratio <= 0.2 else 'met by the capture' if fast_capture_ratio <= 0.2 else 'missed'})")
     if base_ratios:
         note += (f"; side by side with {sensor_checkout!r} (alternating fresh processes, each over its floor): this "
                  f"checkout {', '.join(f'{r:.2g}×' for r in own_ratios)}, that one "
