@@ -42,11 +42,15 @@ import torch
 from torch import Tensor
 
 from .._checks import as_float64, check_choice, check_positive_int
-from ..lenses import Prescription, trace_rays
+from ..lenses import Prescription, RaySystem, trace_rays
+from ..lenses.raytrace import ray_system, trace_through
 from ..optics.lens import Lens
 
 __all__ = ["relative_illumination", "lens_relative_illumination", "prescription_relative_illumination",
-           "relative_illumination_map"]
+           "relative_illumination_map", "vignetted_fraction", "VIGNETTING_EDGE"]
+
+#: Width of the soft aperture edge of :func:`vignetted_fraction`, in ray spacings on the surface.
+VIGNETTING_EDGE: float = 1.5
 
 
 def lens_relative_illumination(lens: Lens, x: Any, y: Any) -> Tensor:
@@ -77,6 +81,80 @@ def _beam_area(lens: Prescription, x: Tensor, y: Tensor, wavelengths: Any, n_edg
     L, M = tr.pupil_l[..., 0, :], tr.pupil_m[..., 0, :]  # the first (primary) wavelength
     shoelace = L * torch.roll(M, -1, dims=-1) - torch.roll(L, -1, dims=-1) * M
     return 0.5 * shoelace.sum(-1).abs()
+
+
+def _soft_step(t: Tensor) -> Tensor:
+    """0 below −1, 1 above 1, the quintic smoothstep between (twice continuously differentiable,
+    symmetric about 0: the area it adds outside an edge is the area it removes inside, to first order)."""
+    u = ((t + 1) / 2).clamp(0.0, 1.0)
+    return u * u * u * (u * (6 * u - 15) + 10)
+
+
+def _reversed_system(system: RaySystem) -> RaySystem:
+    """The lens seen from the sensor: surfaces in reverse order in the frame ``z′ = z_last − z``
+    (sags change sign, so curvature, aspheric and odd terms do; conics and ideal powers do not),
+    media reversed, the last vertex at ``z′ = 0``. A ray traced through it from the sensor retraces
+    the forward ray (reversibility), meeting every surface where the forward ray met it."""
+    flip = lambda t: torch.flip(t, dims=(-1,))  # noqa: E731
+    thick = torch.cat((flip(system.thickness[..., :-1]), torch.zeros_like(system.thickness[..., :1])), -1)
+    odd = None if system.odd_aspheric is None else -torch.flip(system.odd_aspheric, dims=(0,))
+    power = None if system.ideal_power is None else flip(system.ideal_power)
+    return system._replace(curvature=-flip(system.curvature), conic=flip(system.conic),
+                           aspheric=-torch.flip(system.aspheric, dims=(-2,)), thickness=thick,
+                           semi_diameter=flip(system.semi_diameter), index=flip(system.index),
+                           stop=system.n_surfaces - 1 - system.stop, ideal_power=power, odd_aspheric=odd)
+
+
+def vignetted_fraction(lens: Prescription, x: Any, y: Any, *, wavelength: float | None = None, plane: str = "sensor",
+                       n_radial: int = 16, n_angular: int = 32, edge: float = VIGNETTING_EDGE) -> Tensor:
+    r"""The fraction of the beam from image point ``(x, y)`` that the semi-diameters pass, smoothly.
+
+    The unclipped beam (``n_radial × n_angular`` rays, real aiming, uniform over the entrance
+    pupil) is traced to the sensor and back through the reversed lens (:func:`_reversed_system`),
+    which gives every ray's height :math:`h_i` on every surface. A ray passes surface :math:`i` of
+    semi-diameter :math:`a_i` with the soft weight :math:`\sigma(m_i/\epsilon_i)`,
+    :math:`m_i = (a_i^2 - h_i^2)/(2a_i)` (the margin :math:`a_i - h_i` to first order, smooth at
+    the axis), :math:`\sigma` the logistic function and :math:`\epsilon_i` = ``edge`` × the beam's
+    radius on that surface / ``n_radial`` (a fraction of the ray spacing there). The fraction is
+    the pupil-weighted mean of the product over the clipping surfaces (the stop, which defines the
+    pupil, is not one of them). Unlike the count of passed rays, which is piecewise constant, it
+    is differentiable in radii, thicknesses, stop size, semi-diameters and field; as the sampling
+    grows the edge narrows and it converges to the clipped area (a symmetric edge errs by
+    :math:`O(\epsilon^2)`, against the count's :math:`O(1/n)`). Float64, the shape of the lens
+    batch and the points.
+    """
+    check_choice("plane", plane, ("sensor", "focused"))
+    n_radial = check_positive_int("n_radial", n_radial)
+    wl = None if wavelength is None else (float(wavelength),)
+    system = ray_system(lens, wl)
+    tr = trace_rays(system, x, y, plane=plane, n_radial=n_radial, n_angular=n_angular, clip=False)
+    w = tr.weight[..., 0, :]  # the primary wavelength; weights sum to 1 over the rays that arrive
+    clipping = [i for i in range(system.n_surfaces) if i != system.stop
+                and bool(torch.isfinite(system.semi_diameter[..., i]).any())]
+    if not clipping:
+        return w.sum(-1)
+    rev = _reversed_system(system)
+    index = torch.flip(system.index[..., :1, :], dims=(-1,))
+    start = (-system.thickness[..., -1]).reshape(system.batch_shape + (1, 1))
+    sl = slice(0, 1)
+    zero = torch.zeros_like(tr.x[..., sl, :])
+    rays: Any = (tr.x[..., sl, :], tr.y[..., sl, :], start + zero, -tr.L[..., sl, :], -tr.M[..., sl, :], tr.N[..., sl, :],
+            zero, tr.reason[..., sl, :])
+    soft = torch.ones_like(w)
+    for j in range(system.n_surfaces):
+        rays = trace_through(rays, rev, index, j, j + 1, clip=False)
+        i = system.n_surfaces - 1 - j
+        if i not in clipping:
+            continue
+        hx, hy = rays[0][..., 0, :], rays[1][..., 0, :]
+        a = system.semi_diameter[..., i].reshape(system.batch_shape + (1,))
+        # the beam's radius on this surface (RMS about its centroid: √2 × RMS for a filled disc)
+        cx, cy = (w * hx).sum(-1, keepdim=True), (w * hy).sum(-1, keepdim=True)
+        radius = torch.sqrt(2 * (w * ((hx - cx) ** 2 + (hy - cy) ** 2)).sum(-1, keepdim=True))
+        eps = (edge * radius / n_radial).clamp_min(1e-12)
+        margin = (a * a - hx * hx - hy * hy) / (2 * a)
+        soft = soft * torch.where(torch.isfinite(a), _soft_step(margin / eps), torch.ones_like(margin))
+    return (w * soft).sum(-1)
 
 
 def prescription_relative_illumination(lens: Prescription, x: Any, y: Any, *, wavelength: float | None = None,
@@ -115,12 +193,11 @@ def prescription_relative_illumination(lens: Prescription, x: Any, y: Any, *, wa
     ri = area / area0
     if not vignetting:
         return ri
-    clipped = trace_rays(lens, xt.detach(), yt.detach(), plane=plane, n_radial=n_radial, n_angular=n_angular,
-                         clip=True, wavelengths=wl)
-    clipped0 = trace_rays(lens, zero, zero, plane=plane, n_radial=n_radial, n_angular=n_angular, clip=True,
-                          wavelengths=wl)
-    passed = (1 - clipped.lost[..., 0]) / (1 - clipped0.lost[..., 0]).clamp_min(1e-12)
-    return ri * passed.to(ri.dtype)
+    passed = vignetted_fraction(lens, xt, yt, wavelength=wavelength, plane=plane, n_radial=n_radial,
+                                n_angular=n_angular)
+    passed0 = vignetted_fraction(lens, zero, zero, wavelength=wavelength, plane=plane, n_radial=n_radial,
+                                 n_angular=n_angular)
+    return ri * passed / passed0.clamp_min(1e-12)
 
 
 def relative_illumination(optics: Lens | Prescription, x: Any, y: Any, *, wavelength: float | None = None,
