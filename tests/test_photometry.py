@@ -73,6 +73,61 @@ def test_mechanical_vignetting_is_the_clipped_pupil_fraction():
     assert torch.allclose(with_v / without, fraction / fraction[0], atol=0.01)
 
 
+def _vignetting_lens(sd=5.0, radius=51.68, stop_distance=15.0, epd=8.0):
+    return Prescription([Surface(thickness=stop_distance, stop=True),
+                         Surface(radius=radius, thickness=0.8, material=N_BK7, semi_diameter=sd),
+                         Surface(radius=-51.68, thickness=None)], entrance_pupil_diameter=epd)
+
+
+def test_smooth_vignetted_fraction_converges_to_the_clipped_area_and_has_a_gradient():
+    """The soft-edged clipped area: closer to a dense brute-force count than the count at the same
+    sampling, exact where nothing clips, and differentiable (the count's gradient is zero): its
+    derivative in the semi-diameter and the field matches central differences."""
+    from svblur.photometry import vignetted_fraction
+
+    lens = _vignetting_lens()
+    x, y = field_from_angle(lens, torch.tensor([0.0, 11.0, 17.0], dtype=torch.float64), 0.0)
+    n = 141
+    u = torch.linspace(-1, 1, n, dtype=torch.float64)
+    px, py = torch.meshgrid(u, u, indexing="xy")
+    inside = px**2 + py**2 <= 1
+    brute = trace_rays(lens, x, y, plane="focused", pupil=(px[inside], py[inside])).valid[..., 0, :].double().mean(-1)
+    smooth = vignetted_fraction(lens, x, y, plane="focused", n_radial=12, n_angular=24)
+    count = 1 - trace_rays(lens, x, y, plane="focused", n_radial=12, n_angular=24).lost[..., 0]
+    assert float(smooth[0]) == 1.0 and float(brute[-1]) < 0.5
+    # the brute-force grid itself is good to ~1e-3 (141² pixels of the disc's edge)
+    assert float((smooth - brute).abs().max()) < 3e-3 < float((count - brute).abs().max())
+
+    def frac(sd, h):
+        return vignetted_fraction(_vignetting_lens(sd=sd), h, 0.0, plane="focused", n_radial=8, n_angular=16)
+
+    sd = torch.tensor(5.0, dtype=torch.float64, requires_grad=True)
+    h = x[1].clone().requires_grad_(True)
+    g_sd, g_h = torch.autograd.grad(frac(sd, h), (sd, h))
+    d = 1e-5
+    with torch.no_grad():
+        fd_sd = (frac(sd + d, h) - frac(sd - d, h)) / (2 * d)
+        fd_h = (frac(sd, h + d) - frac(sd, h - d)) / (2 * d)
+    assert float(g_sd) > 0.05 and float(g_h) < -0.005  # a larger aperture passes more; a farther field less
+    assert float(g_sd) == pytest.approx(float(fd_sd), rel=1e-4)
+    assert float(g_h) == pytest.approx(float(fd_h), rel=1e-4)
+
+
+@pytest.mark.slow
+def test_gradcheck_vignetting():
+    """float64 gradcheck of the vignetted relative illumination in radius, thickness, stop size, field."""
+    def ri(radius, stop_distance, epd, h):
+        lens = _vignetting_lens(radius=radius, stop_distance=stop_distance, epd=epd)
+        return relative_illumination(lens, h, 0.0, plane="focused", n_edge=12, n_radial=8, n_angular=16)
+
+    args = (torch.tensor(51.68, dtype=torch.float64, requires_grad=True),
+            torch.tensor(15.0, dtype=torch.float64, requires_grad=True),
+            torch.tensor(8.0, dtype=torch.float64, requires_grad=True),
+            torch.tensor(9.0, dtype=torch.float64, requires_grad=True))
+    assert float(ri(*args)) < 0.85  # vignetted there
+    assert torch.autograd.gradcheck(ri, args, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
 def test_paper_lens_pinhole_is_cos4_and_a_large_pupil_is_brighter_at_the_edge():
     z2 = 10.0
     s = z2 * torch.tan(torch.deg2rad(torch.tensor([10.0, 25.0, 40.0], dtype=torch.float64)))

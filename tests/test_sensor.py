@@ -17,14 +17,17 @@ def _sensor(**kw):
     return Sensor(**base)
 
 
+@pytest.mark.parametrize("normals", ["randn", "inverse_cdf"])
 @pytest.mark.parametrize("iso", [100, 800, 6400])
-def test_photon_transfer_recovers_gain_and_read_noise(iso):
+def test_photon_transfer_recovers_gain_and_read_noise(iso, normals):
     """Mean against variance of flat-field pairs (EMVA 1288) gives back the sensor's gain at that
-    ISO and its input-referred read noise within 2 %, with a fixed pattern and ADC noise present."""
+    ISO and its input-referred read noise within 2 %, with a fixed pattern and ADC noise present,
+    with either normal generator (torch.randn, or the 16-bit inverse-CDF table RandomSensor uses)."""
     s = _sensor(prnu=0.01, dsnu=2.0, adc_noise=0.5, dark_current=1.0)
     sat = s.saturation_electrons(iso)
     levels = [0.0] + [sat * f for f in (0.02, 0.05, 0.1, 0.2, 0.4, 0.7)]
-    pairs, _ = flat_field_pairs(s, levels, iso=iso, size=160, generator=torch.Generator().manual_seed(iso))
+    pairs, _ = flat_field_pairs(s, levels, iso=iso, size=160, generator=torch.Generator().manual_seed(iso),
+                                normals=normals)
     # dark current adds dark_current·1 s electrons to every level: shot noise, part of the line's signal
     fit = photon_transfer(pairs, s.black_level)
     assert fit.gain == pytest.approx(s.gain_at(iso), rel=0.02)
@@ -205,3 +208,23 @@ def test_bilinear_row_phase_path_equals_the_per_pixel_maps(cfa):
         r = raw[:, :, :h].contiguous()
         want = demosaic((r - black) * gain / scale, cfa)
         assert torch.equal(mm._bilinear(r.clone(), cfa, develop=(black, gain, scale)), want)
+
+
+def test_inverse_cdf_normals():
+    """The 16-bit quantile table is a unit normal to 2^-16 in CDF; draws use every one of its cells
+    (all 16 bits of each field random: a stuck bit would halve the values seen), reproducibly."""
+    from svblur.sensor.normals import normal_quantile_table, standard_normal
+
+    z = normal_quantile_table(torch.float64)
+    assert abs(float(z.mean())) < 1e-12 and abs(float(z.square().mean()) - 1) < 1e-12
+    assert bool((z[1:] > z[:-1]).all()) and 4.3 < float(z.max()) < 4.35
+    cdf = 0.5 * torch.erfc(-z / 2**0.5)
+    cells = (torch.arange(z.numel(), dtype=torch.float64) + 0.5) / z.numel()
+    assert float((cdf - cells).abs().max()) < 2**-16
+    n = 1 << 19
+    a = standard_normal((n,), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, standard_normal((n,), generator=torch.Generator().manual_seed(0)))
+    assert a.unique().numel() > 65000  # 2^19 draws over 2^16 cells: all but ~22 seen
+    assert abs(float(a.mean())) < 4 / n**0.5 and abs(float(a.double().var()) - 1) < 4 * (2 / n) ** 0.5
+    with pytest.raises(ValueError, match="normals must be one of"):
+        standard_normal((4,), method="ziggurat")

@@ -10,12 +10,14 @@ from .apply import (
     illuminate_kernels,
 )
 from .relative_illumination import (
+    VIGNETTING_EDGE,
     lens_relative_illumination,
     prescription_relative_illumination,
     relative_illumination,
     relative_illumination_map,
+    vignetted_fraction,
 )
 
 __all__ = ["relative_illumination", "lens_relative_illumination", "prescription_relative_illumination",
            "relative_illumination_map", "PHOTOMETRIES", "GREY_LEVEL_SKIP", "check_photometry", "corner_falloff",
-           "illuminate_kernels", "illuminate_image"]
+           "illuminate_kernels", "illuminate_image", "vignetted_fraction", "VIGNETTING_EDGE"]

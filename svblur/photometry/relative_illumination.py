@@ -138,8 +138,9 @@ def vignetted_fraction(lens: Prescription, x: Any, y: Any, *, wavelength: float 
     start = (-system.thickness[..., -1]).reshape(system.batch_shape + (1, 1))
     sl = slice(0, 1)
     zero = torch.zeros_like(tr.x[..., sl, :])
-    rays: Any = (tr.x[..., sl, :], tr.y[..., sl, :], start + zero, -tr.L[..., sl, :], -tr.M[..., sl, :], tr.N[..., sl, :],
-            zero, tr.reason[..., sl, :])
+    # the image-space rays, reversed: (x, y, z′, −L, −M, N) in the flipped frame (trace_through's ray tuple)
+    rays: Any = (tr.x[..., sl, :], tr.y[..., sl, :], start + zero, -tr.L[..., sl, :], -tr.M[..., sl, :],
+                 tr.N[..., sl, :], zero, tr.reason[..., sl, :])
     soft = torch.ones_like(w)
     for j in range(system.n_surfaces):
         rays = trace_through(rays, rev, index, j, j + 1, clip=False)
