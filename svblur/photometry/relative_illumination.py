@@ -24,14 +24,18 @@ One entry point, :func:`relative_illumination`, with one small function per kind
   reference sphere centred on the real chief ray's sensor point; the direction cosines from each
   outline point to that centre (``RayTrace.pupil_l/m``: geometric directions, so the rays'
   transverse aberrations do not enlarge the area) give :math:`\Omega_\perp` by the shoelace
-  sum; the vignetted fraction is the traced pupil weight that does not arrive (``RayTrace.lost``).
+  sum; the vignetted fraction is the clipped pupil area with a soft edge
+  (:func:`vignetted_fraction`: each ray's height on every clipping surface from a trace back
+  through the reversed lens, a compact smooth step in its margin to the semi-diameter).
   The beam's own ray directions would be wrong here: an aberrated beam spreads in direction by
   its transverse aberration over the pupil distance, which for a fast singlet at 20° is as large
   as the beam's angular size.
 
-Both are differentiable with respect to the lens parameters (radii, thicknesses, stop size, pupil
-geometry) and the field point; the vignetted fraction is a count of rays, piecewise constant (its
-gradient is zero; the outline's is not).
+Both are differentiable with respect to the lens parameters (radii, thicknesses, stop size,
+semi-diameters, pupil geometry) and the field point, the vignetted fraction included (a count of
+the rays that pass, the previous form, is piecewise constant: its gradient is zero; the soft area
+converges to the same value, closer to a dense brute-force count at equal sampling, and agrees
+with it exactly where nothing clips).
 """
 from __future__ import annotations
 
@@ -41,7 +45,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, check_choice, check_positive_int
+from .._checks import as_float64, check_choice, check_positive_int, require_finite_float
 from ..lenses import Prescription, RaySystem, trace_rays
 from ..lenses.raytrace import ray_system, trace_through
 from ..optics.lens import Lens
@@ -125,6 +129,7 @@ def vignetted_fraction(lens: Prescription, x: Any, y: Any, *, wavelength: float 
     """
     check_choice("plane", plane, ("sensor", "focused"))
     n_radial = check_positive_int("n_radial", n_radial)
+    edge = require_finite_float("edge", edge, positive=True)
     wl = None if wavelength is None else (float(wavelength),)
     system = ray_system(lens, wl)
     tr = trace_rays(system, x, y, plane=plane, n_radial=n_radial, n_angular=n_angular, clip=False)
@@ -148,13 +153,15 @@ def vignetted_fraction(lens: Prescription, x: Any, y: Any, *, wavelength: float 
         if i not in clipping:
             continue
         hx, hy = rays[0][..., 0, :], rays[1][..., 0, :]
-        a = system.semi_diameter[..., i].reshape(system.batch_shape + (1,))
+        a_all = system.semi_diameter[..., i].reshape(system.batch_shape + (1,))
+        finite = torch.isfinite(a_all)
+        a = torch.where(finite, a_all, torch.ones_like(a_all))  # no aperture in some batch entries: no NaN there
         # the beam's radius on this surface (RMS about its centroid: √2 × RMS for a filled disc)
         cx, cy = (w * hx).sum(-1, keepdim=True), (w * hy).sum(-1, keepdim=True)
         radius = torch.sqrt(2 * (w * ((hx - cx) ** 2 + (hy - cy) ** 2)).sum(-1, keepdim=True))
         eps = (edge * radius / n_radial).clamp_min(1e-12)
         margin = (a * a - hx * hx - hy * hy) / (2 * a)
-        soft = soft * torch.where(torch.isfinite(a), _soft_step(margin / eps), torch.ones_like(margin))
+        soft = soft * torch.where(finite, _soft_step(margin / eps), torch.ones_like(margin))
     return (w * soft).sum(-1)
 
 
@@ -175,7 +182,8 @@ def prescription_relative_illumination(lens: Prescription, x: Any, y: Any, *, wa
         Rays on the stop's rim that outline the beam (>= 8; the polygon's area error is
         ~ (2π/n)²/6 relative: 0.08 % at 64).
     n_radial, n_angular : int
-        Pupil sampling for the vignetted fraction.
+        Pupil sampling for the vignetted fraction (:func:`vignetted_fraction`: within 0.1 % of a
+        dense brute-force count at the default 16 × 32 on the tests' clipped singlet).
     vignetting : bool
         Include the rays the semi-diameters clip (default). False: the obliquity and pupil terms only.
 
@@ -265,7 +273,7 @@ def relative_illumination_map(optics: Lens | Prescription, image_size: tuple[int
     ValueError
         ``image_size`` not two positive ints, ``pixel_pitch`` <= 0, ``n_samples`` < 2.
     """
-    from .._checks import check_pair, require_finite_float
+    from .._checks import check_pair
 
     h, w = check_pair("image_size", image_size)
     p = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
