@@ -124,7 +124,7 @@ def test_gradcheck_vignetting():
             torch.tensor(15.0, dtype=torch.float64, requires_grad=True),
             torch.tensor(8.0, dtype=torch.float64, requires_grad=True),
             torch.tensor(9.0, dtype=torch.float64, requires_grad=True))
-    assert float(ri(*args)) < 0.85  # vignetted there
+    assert float(ri(*args).detach()) < 0.85  # vignetted there
     assert torch.autograd.gradcheck(ri, args, eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
