@@ -75,9 +75,9 @@ class RandomSensor(IntensityAugmentationBase2D):
         How a CFA sensor's mosaic is turned back into RGB.
     normals : {"inverse_cdf", "randn"}
         The noise's normal generator, stored with the draw as ``params["noise_version"]``
-        (:data:`NOISE_VERSIONS`): ``"inverse_cdf"`` (default; version 2, about a third of the random
-        bits of ``torch.randn`` and one fused pass per chunk of samples) or ``"randn"`` (version 1,
-        the stream of earlier releases: their seeds replay bit for bit).
+        (:data:`NOISE_VERSIONS`): ``"inverse_cdf"`` (default; version 2: 16 random bits per normal
+        through the normal's quantile table, and one fused pass per chunk of samples) or ``"randn"``
+        (version 1, the stream of earlier releases: their seeds replay bit for bit).
     generator : torch.Generator, optional
         Source of every draw (camera, ISO, exposure, the noise seed, the gate).
     p : float

@@ -283,7 +283,9 @@ class Sensor:
             count as 0. With a ``cfa`` a 3-channel (R, G, B) input is mosaicked first; a
             1-channel input is taken as already mosaicked.
         iso : float or Tensor, optional
-            ISO speed (default ``base_iso``); a tensor ``[B]`` gives each sample its own.
+            ISO speed (default ``base_iso``); a tensor ``[B]`` gives each sample its own. The default
+            is the sensor's base ISO rather than 100: for a camera whose base ISO is 64 or 200, 100
+            would apply a gain it was not asked for (the shipped profiles' base ISO is 100).
         exposure : float
             Exposure time, seconds, >= 0: multiplies the dark current (the signal is already in
             ``electrons``).
