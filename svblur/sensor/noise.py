@@ -498,10 +498,13 @@ def gaussian_dn_(q: Tensor, consts: CaptureConstants, *, scratch: Tensor, exact_
     dark: Tensor | None = None
     q_dark: Tensor | None = None
     if exact_dark:
-        # q·g < 25 e⁻: exact counts where the Gaussian would be visibly wrong (the darkest pixels)
-        found = torch.nonzero(torch.lt(q, consts.inv_gain * GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS).view(-1)).view(-1)
-        if found.numel():
-            dark, q_dark = found, flat[found]
+        # q·g < 25 e⁻: exact counts where the Gaussian would be visibly wrong (the darkest pixels);
+        # the per-sample minimum first (one reduction) spares the scan where no pixel is that dark
+        limit = consts.inv_gain * GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS
+        if n and bool((q.amin(dim=tuple(range(1, q.ndim)), keepdim=True) < limit).any()):
+            found = torch.nonzero(torch.lt(q, limit).view(-1)).view(-1)
+            if found.numel():
+                dark, q_dark = found, flat[found]
     # one per-sample operand per pass: torch's CPU loops vectorise a broadcast scalar only when it is
     # the sole one (two of them, as in addcmul(read_var, q, inv_gain), run ~10x slower)
     z = standard_normal_(scratch, generator=generator, method=normals)
