@@ -38,6 +38,9 @@ from .noise import GAUSSIAN_BLOCK_PIXELS, CaptureConstants, Sensor, gaussian_dn_
 __all__ = ["RandomSensor", "NOISE_VERSIONS"]
 
 _MAX_SEED = 2**62
+#: Pixels per piece of the fused path's demosaic (smaller than the capture's chunks: its neighbour
+#: sums and three output planes must stay in the cache; no draws, so the stream does not depend on it).
+_DEMOSAIC_BLOCK_PIXELS: int = 1 << 17
 #: ``params["noise_version"]``: how the noise of a call is drawn from its ``noise_seed``. 1: each
 #: camera's samples through :meth:`Sensor.capture` with ``torch.randn`` normals (the stream before
 #: the version field; parameters without the field replay so); 2 (``normals="inverse_cdf"``, the
@@ -257,6 +260,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         phases = _scaled_phase_terms(_bilinear_phase_terms(cfa, w, x.dtype, x.device), scale)
         # chunks of samples: each pass reads the cache, and the ~40 passes per chunk stay few
         step = max(1, GAUSSIAN_BLOCK_PIXELS // (h * w))
+        sub = max(1, _DEMOSAIC_BLOCK_PIXELS // (h * w))
         q_buf = x.new_empty((min(step, n), 1, h, w))
         scratch = torch.empty_like(q_buf)
         for i in range(0, n, step):
@@ -269,7 +273,11 @@ class RandomSensor(IntensityAugmentationBase2D):
                 raise ValueError("the input must be finite (linear scene values)")
             q.clamp_min_(0)
             gaussian_dn_(q, consts.rows(i, m), scratch=scratch[:m], generator=gen, normals="inverse_cdf")
-            _bilinear_phases_into(q, _phase_rows(phases, i, m), out[i:i + m], offset=offset[i:i + m])
+            # the demosaic's neighbour sums and output rows stay in the cache in smaller pieces
+            for k in range(0, m, sub):
+                e = min(k + sub, m)
+                _bilinear_phases_into(q[k:e], _phase_rows(phases, i + k, e - k), out[i + k:i + e],
+                                      offset=offset[i + k:i + e])
         return out
 
     def _capture_group(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
