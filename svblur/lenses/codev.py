@@ -39,7 +39,9 @@ from typing import Any
 
 from ._messages import LensFileError, WarningLog, user_stacklevel
 from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, resolve_glass
+from .frames import Frame
 from .prescription import Prescription, Surface
+from .shapes import Aperture
 
 __all__ = ["read_codev", "read_codev_text", "codev_text", "write_codev"]
 
@@ -49,27 +51,19 @@ _IGNORED = frozenset(
     "SPH THI DSC CVT LBL SCO SCC SDI MFR DIM_ CA EDG SAV RES".split()
 )
 _REFUSED = {
-    "REFL": "a mirror (REFL)",
-    "XDE": "a decentre (XDE)",
-    "YDE": "a decentre (YDE)",
-    "ZDE": "a decentre (ZDE)",
-    "ADE": "a tilt (ADE)",
-    "BDE": "a tilt (BDE)",
-    "CDE": "a tilt (CDE)",
-    "DAR": "a decentre-and-return (DAR)",
-    "BEN": "a bend (BEN)",
-    "REV": "a reverse decentre (REV)",
     "DIF": "a diffractive surface (DIF)",
     "HOE": "a holographic surface (HOE)",
     "SPS": "a special surface (SPS)",
-    "REX": "a rectangular aperture (REX)",
-    "REY": "a rectangular aperture (REY)",
     "ELX": "an elliptical aperture (ELX)",
     "ELY": "an elliptical aperture (ELY)",
     "GRT": "a grating (GRT)",
     "XTO": "a toroid (XTO)",
     "YTO": "a toroid (YTO)",
+    "ARO": "a rotated aperture (ARO)",
 }
+#: Decentre commands (CODE V's "surface decentres"): the values, then the kind (DAR, REV, BEN).
+_DECENTRES = ("XDE", "YDE", "ZDE", "ADE", "BDE", "CDE")
+_DECENTRE_KINDS = ("DAR", "REV", "BEN")
 _ASPHERIC_LETTERS = "ABCDEFGHJ"  # r^4, r^6, ... r^20
 
 
@@ -86,6 +80,13 @@ class _Surf:
         self.asp: dict[int, float] = {}
         self.clip: float | None = None
         self.edge: float | None = None
+        self.mirror = False
+        self.dec: dict[str, float] = {}  # XDE ... CDE
+        self.dec_kind = ""  # "", DAR, REV or BEN
+        self.dec_line = line
+        self.rect: dict[str, float] = {}  # REX, REY half widths
+        self.ap_offset: dict[str, float] = {}  # ADX, ADY
+        self.obscuration: tuple[str, float] | None = None  # (OBS or HOL, radius)
 
 
 def _commands(text: str) -> list[tuple[int, list[str]]]:
@@ -283,7 +284,7 @@ def _surface_command(q: _Seq, key: str, args: list[str]) -> _Surf:
     if len(args) > 2:
         s.glass, s.glass_line = args[2], q.line
         if args[2].upper() == "REFL":
-            raise q.fail("a mirror (REFL) is not supported", s)
+            s.mirror, s.glass = True, None  # the medium after a mirror is the one before it
     if key == "SO":
         q.obj = s
     elif key == "SI":
@@ -330,12 +331,26 @@ def _surface_option(q: _Seq, s: _Surf, key: str, args: list[str]) -> bool:
         s.stop = True
     elif key == "CIR":
         sub = args[0].upper() if args else ""
+        vals = [a for a in args if _is_number(a)]  # qualifiers (EDG, OBS, HOL) and labels (L'A') dropped
         if sub in ("OBS", "HOL"):
-            raise q.fail(f"an obscuration (CIR {sub}) is not supported", s)
-        if sub == "EDG":
-            s.edge = q.num(args[1], s)
-        elif args:
-            s.clip = q.num(args[0], s)
+            # an obscuration, or a hole in a mirror: the light inside it leaves the sequential path
+            s.obscuration = (sub, q.num(vals[0], s))
+        elif sub == "EDG":
+            s.edge = q.num(vals[0], s)
+        elif vals:
+            s.clip = q.num(vals[0], s)
+    elif key in ("REX", "REY"):
+        if args and not _is_number(args[0]):
+            raise q.fail(f"a rectangular obscuration or hole ({key} {' '.join(args)}) is not supported", s)
+        s.rect[key] = q.num(args[0], s)
+    elif key in ("ADX", "ADY"):
+        s.ap_offset[key] = q.num(args[-1], s)
+    elif key in _DECENTRES:
+        s.dec[key] = q.num(args[0], s)
+        s.dec_line = q.line
+    elif key in _DECENTRE_KINDS:
+        s.dec_kind = key
+        s.dec_line = q.line
     elif key in ("ASP", "CON"):
         pass
     elif key == "K":
@@ -407,24 +422,100 @@ def _is_number(t: str) -> bool:
         return False
 
 
+def _frames(q: _Seq, s: _Surf) -> tuple[dict[str, Any], float]:
+    """The surface's decentre as Surface keywords, and its z decentre (``ZDE``, lens units).
+
+    CODE V's tilts α (``ADE``), β (``BDE``) are left-handed about x and y, γ (``CDE``)
+    right-handed about z, applied after the decentre in the order α, β, γ about the moving
+    axes, so the frame is svblur's order-0 :class:`Frame` (x, y, −α, −β, γ) (the rotation
+    ray-optics builds from CODE V's Euler angles, ``misc_math.euler2rot3d``). The kinds: a basic
+    decentre moves this surface and all that follow; ``DAR`` returns to the frame before it
+    after the surface; ``REV`` applies the inverse after the surface only; ``BEN`` (a fold
+    mirror) applies the tilts a second time after the surface, so the axis follows the beam.
+    """
+    k = q.unit
+    d = s.dec
+    if not any(d.values()):
+        return {}, 0.0
+    frame = Frame(d.get("XDE", 0.0) * k, d.get("YDE", 0.0) * k, -d.get("ADE", 0.0), -d.get("BDE", 0.0),
+                  d.get("CDE", 0.0))
+    dz = d.get("ZDE", 0.0)
+    kind = s.dec_kind
+    if kind == "REV":
+        if dz:
+            q.line = s.dec_line
+            raise q.fail("a z decentre (ZDE) with a reverse decentre (REV) is not supported", s)
+        return {"frame_after": frame.inverse()}, 0.0
+    if kind == "DAR":
+        return {"frame_before": frame, "frame_after": "reverse"}, dz
+    if kind == "BEN":
+        return {"frame_before": frame, "frame_after": Frame(0.0, 0.0, frame.tilt_x, frame.tilt_y, frame.tilt_z)}, dz
+    return {"frame_before": frame}, dz
+
+
+def _aperture(q: _Seq, s: _Surf) -> tuple[Aperture | None, float | None]:
+    """The surface's :class:`Aperture` (rectangular, decentred or an obscuration) and its
+    centred circular clip (semi-diameter, lens units) where that is all it has."""
+    k = q.unit
+    clip = s.clip if s.clip and s.clip > 0 else None
+    dx, dy = s.ap_offset.get("ADX", 0.0) * k, s.ap_offset.get("ADY", 0.0) * k
+    shapes = [name for name, there in (("rectangular", bool(s.rect)), ("circular", dx != 0 or dy != 0))
+              if there]
+    if s.obscuration is not None:
+        if s.rect or dx or dy:
+            q.line = s.line
+            raise q.fail("an obscuration together with a rectangular or decentred aperture is not supported", s)
+        r = s.obscuration[1] * k
+        if not r > 0:
+            q.line = s.line
+            raise q.fail(f"an obscuration (CIR {s.obscuration[0]}) needs a radius > 0, got {r:g}", s)
+        return Aperture(radius=r, obscuration=True), clip
+    if s.rect:
+        hw, hh = s.rect.get("REX"), s.rect.get("REY")
+        hw = hh if hw is None else hw
+        hh = hw if hh is None else hh
+        assert hw is not None and hh is not None
+        return Aperture(shape="rectangular", half_width=hw * k, half_height=hh * k, decenter_x=dx,
+                        decenter_y=dy), None
+    if shapes and clip is not None:
+        return Aperture(radius=clip * k, decenter_x=dx, decenter_y=dy), None
+    return None, clip
+
+
 def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: str) -> Prescription:
     if not q.surfs:
         raise LensFileError(f"{q.source}: no surfaces (S commands) found")
     k = q.unit
     out: list[Surface] = []
+    medium: Any = "air"
+    od_shift = 0.0  # a z decentre of the first surface moves it from the object
+    if q.obj is not None and q.obj.glass:
+        medium = _material(q, q.obj, catalogs, subs, unknown)
     for s in q.surfs:
         top = max(s.asp) + 1 if s.asp else 0
-        clip = s.clip if s.clip and s.clip > 0 else None
+        placed, dz = _frames(q, s)
+        if dz:
+            if out:
+                out[-1] = out[-1].replace(thickness=float(out[-1].thickness or 0.0) + dz * k)
+            else:
+                od_shift = dz * k
+        thickness = s.thickness * k - (dz * k if placed.get("frame_after") == "reverse" else 0.0)
+        aperture, clip = _aperture(q, s)
+        if not s.mirror:
+            medium = _material(q, s, catalogs, subs, unknown)
         out.append(
             Surface(
                 radius=math.inf if s.curv == 0 else k / s.curv,
-                thickness=s.thickness * k,
-                material=_material(q, s, catalogs, subs, unknown),
+                thickness=thickness,
+                material=medium,
                 semi_diameter=None if clip is None else clip * k,
                 conic=s.conic,
                 aspheric=tuple(s.asp.get(j, 0.0) * k ** (-3 - 2 * j) for j in range(top)),
                 stop=s.stop,
                 drawn_semi_diameter=None if s.edge is None else s.edge * k,
+                mirror=s.mirror,
+                aperture=aperture,
+                **placed,
             )
         )
     if not any(s.stop for s in out):
@@ -433,12 +524,22 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
     if q.image is not None and q.image.thickness:
         last = out[-1]
         out[-1] = last.replace(thickness=float(last.thickness or 0.0) + q.image.thickness * k)
+    if q.image is not None and any(q.image.dec.values()):
+        # a decentred or tilted image plane: a coordinate break in front of it (what follows it is nothing)
+        placed, dz = _frames(q, q.image)
+        if dz:
+            out[-1] = out[-1].replace(thickness=float(out[-1].thickness or 0.0) + dz * k)
+        frame = placed.get("frame_before") or Frame()
+        if placed.get("frame_after") not in (None, "reverse") and "frame_before" not in placed:
+            frame = placed["frame_after"]  # REV on the image: its inverse frame, after the last gap
+        out.append(Surface(thickness=0.0, material=medium, coordinate_break=True, frame_before=frame))
     wl = [w * 1e-6 for w in (q.wl or [587.5618])]
     wt = (q.wtw + [1.0] * len(wl))[: len(wl)]
     prim = min(max(q.ref - 1, 0), len(wl) - 1)
     od = q.obj.thickness * k if q.obj is not None else math.inf
     if od >= 1e10 * k:  # CODE V writes infinity as 1e10 or more
         od = math.inf
+    od += od_shift
     kw: dict[str, Any] = dict(
         object_distance=od,
         wavelength=wl[prim],
@@ -467,6 +568,11 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
         kw["f_number"] = value
         if fkind != "object":
             return _checked(q, Prescription(out, **kw))
+    if not all(s.rotationally_symmetric for s in out):
+        raise LensFileError(
+            f"{q.source}: this aperture or field ({kind}{', object heights XOB/YOB' if fkind == 'object' else ''}) "
+            "of a non-symmetric system (mirrors, decentres, apertures) is not supported yet; EPD or FNO are"
+        )
     probe = {key: v for key, v in kw.items() if key not in ("entrance_pupil_diameter", "f_number")}
     px = Prescription(out, **dict(probe, entrance_pupil_diameter=kw.get("entrance_pupil_diameter", 1.0))).paraxial()
     if kind in ("NAO", "NA"):
@@ -497,6 +603,14 @@ def _pupil_from_na(q: _Seq, kind: str, value: float, px: Any, od: float) -> floa
 
 def _checked(q: _Seq, p: Prescription) -> Prescription:
     """First-order data exist, and radii read without an ``RDM`` command are plausible as radii."""
+    if not p.rotationally_symmetric:
+        from .general_trace import first_order  # the general tracer imports this family's prescription
+
+        try:
+            first_order(p)
+        except ValueError as err:
+            raise LensFileError(f"{q.source}: {err}") from None
+        return p
     try:
         px = p.paraxial()
     except ValueError as err:
