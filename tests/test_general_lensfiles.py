@@ -78,7 +78,7 @@ ORACLE_FILES = (
     "optiland/one_mirror_up_45deg.zmx", "optiland/simple_fold_mirror_up.zmx",
     "optiland/complicated_fold_mirrors_setup_v2.zmx", "rayoptics/HoO-V2C18Ex03.zmx", "rayoptics/HoO-V2C18Ex27.zmx",
     "rayoptics/HoO-V2C18Ex46.zmx", "rayoptics/HoO-V2C18Ex66.zmx", "rayoptics/HoO-V2C18Ex66NEW.zmx",
-    "rayoptics/US05331467-1.zmx",
+    "rayoptics/US05331467-1.zmx", "optiland/thorlabs_lj1598l1.zmx", "rayoptics/US08011793-1.zmx", "zospy/prism_TIR.zmx",
 )
 
 

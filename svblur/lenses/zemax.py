@@ -103,12 +103,10 @@ IGNORED_SURFACE_KEYS = frozenset(
 )
 _APERTURE_REFUSED = {
     "OBSC": "an obscuration",
-    "SQAP": "a rectangular aperture",
     "ELAP": "an elliptical aperture",
     "SPID": "a spider aperture",
     "UDAP": "a user-defined aperture",
     "UDOB": "a user-defined obscuration",
-    "SQOB": "a rectangular obscuration",
     "ELOB": "an elliptical obscuration",
 }
 _TYPES_REFUSED = {
@@ -127,7 +125,7 @@ _TYPES_REFUSED = {
     "FZERNSAG": "a Zernike sag surface",
     "CYLINDER": "a cylinder",
 }
-_TILTS = ("DECX", "DECY", "TILX", "TILY", "TILZ", "SCBD", "SCAD")
+_TILTS = ("DECX", "DECY", "TILX", "TILY", "TILZ", "SCAD")
 
 
 def decode_zemax(data: bytes) -> str:
@@ -166,6 +164,8 @@ class _Surf:
         self.inner = 0.0  # CLAP/FLAP inner radius (an annulus)
         self.obsc: tuple[float, float] | None = None  # OBSC inner, outer
         self.obdc = (0.0, 0.0)  # aperture decentre
+        self.rect: tuple[float, float, bool] | None = None  # SQAP / SQOB half widths, obscuration
+        self.tilt_before: Frame | None = None  # SCBD
 
 
 class _Reader:
@@ -433,6 +433,13 @@ def _surface_aperture_key(r: _Reader, cur: _Surf, key: str, toks: list[str], res
         cur.obsc = (lo, hi)
     elif key == "OBDC":
         cur.obdc = (r.num(toks[0], cur), r.num(toks[1], cur) if len(toks) > 1 else 0.0)
+    elif key in ("SQAP", "SQOB"):
+        hw, hh = r.num(toks[0], cur), r.num(toks[1], cur)
+        if not (hw > 0 and hh > 0):
+            raise r.fail(f"a rectangular aperture ({key} {rest}) needs half widths > 0", cur)
+        cur.rect = (hw, hh, key == "SQOB")
+    elif key == "SCBD":
+        cur.tilt_before = _surface_tilt(r, cur, toks, rest)
     elif key in _APERTURE_REFUSED:
         raise r.fail(f"{_APERTURE_REFUSED[key]} ({key}) is not supported", cur)
     elif key in _TILTS:
@@ -442,6 +449,31 @@ def _surface_aperture_key(r: _Reader, cur: _Surf, key: str, toks: list[str], res
     else:
         return False
     return True
+
+
+def _surface_tilt(r: _Reader, cur: _Surf, toks: list[str], rest: str) -> Frame | None:
+    """The frame of a surface tilt/decentre before the surface (``SCBD``), or None if it is zero.
+
+    Read as ``SCBD m o n dx dy tx ty tz``: the last five numbers the decentres x, y and the tilts
+    about x, y, z, applied before the surface as a coordinate break would (OpticStudio manual,
+    "Tilt/Decenter"). The format of the first three numbers (the order flag among them) is not
+    documented publicly, so only a tilt/decentre whose result does not depend on the order is read
+    (a decentre alone, or a tilt about one axis alone); any other is refused. The reading of the
+    last five comes from the one public file with the line (an off-axis parabola whose image
+    plane is tilted 90 degrees about x to face the reflected beam; tests/data/README.md).
+    """
+    vals = [r.num(t, cur) for t in toks]
+    if len(vals) < 8:
+        raise r.fail(f"malformed SCBD line 'SCBD {rest}': 8 numbers expected", cur)
+    dx, dy, tx, ty, tz = vals[3:8]
+    tilts = [t for t in (tx, ty, tz) if t != 0]
+    if not (dx or dy or tilts):
+        return None
+    if len(tilts) > 1 or (tilts and (dx or dy)):
+        raise r.fail(
+            f"a surface tilt/decentre (SCBD {rest}) whose result depends on its order flag (a decentre with a "
+            "tilt, or tilts about several axes) is not supported: write it as a coordinate break", cur)
+    return Frame(dx * r.unit, dy * r.unit, tx, ty, tz)
 
 
 def _is_nonzero(tok: str) -> bool:
@@ -592,9 +624,20 @@ def _placed(r: _Reader, s: _Surf) -> dict[str, Any]:
         coef = tuple(s.parm.get(i, 0.0) * k ** (1 - 2 * (i - 1)) for i in range(2, top + 1))
         rot = s.parm.get(1, 0.0)
         kw["shape"] = Toroid(radius_x=math.inf if rot == 0 else rot * k, coefficients=coef)
+    if s.tilt_before is not None:
+        if s.type == "COORDBRK":
+            raise r.fail("a coordinate break cannot carry a surface tilt/decentre (SCBD)", s)
+        kw["frame_before"] = s.tilt_before
     if s.mirror:
         kw["mirror"] = True
     dx, dy = s.obdc
+    if s.rect is not None:
+        if s.obsc is not None or s.inner > 0:
+            raise r.fail("a rectangular aperture (SQAP/SQOB) together with an obscuration or annulus", s)
+        hw, hh, blocks = s.rect
+        kw["aperture"] = Aperture(shape="rectangular", half_width=hw * k, half_height=hh * k, decenter_x=dx * k,
+                                  decenter_y=dy * k, obscuration=blocks)
+        return kw
     if s.obsc is not None:
         kw["aperture"] = Aperture(radius=s.obsc[1] * k, inner_radius=s.obsc[0] * k, decenter_x=dx * k,
                                   decenter_y=dy * k, obscuration=True)
@@ -613,9 +656,11 @@ def _surface(r: _Reader, s: _Surf, material: Any) -> Surface:
     if placed.get("coordinate_break"):
         return Surface(thickness=s.disz * k, material=material, comment=s.comment, **placed)
     ap = placed.get("aperture")
-    if ap is not None and (ap.decenter_x, ap.decenter_y) != (0.0, 0.0):
-        s.clip = None  # the decentred aperture clips, not a centred semi-diameter
-    clip = s.clip if s.clip is not None else (s.diam if s.diam_fixed else None)
+    if ap is not None and ((ap.decenter_x, ap.decenter_y) != (0.0, 0.0) or (ap.shape == "rectangular"
+                                                                           and not ap.obscuration)):
+        clip = None  # the decentred or rectangular aperture clips, not a centred semi-diameter (nor DIAM)
+    else:
+        clip = s.clip if s.clip is not None else (s.diam if s.diam_fixed else None)
     if clip is not None and clip <= 0:
         clip = None  # DIAM 0 / CLAP 0 0: a dummy surface with no aperture
     return Surface(
@@ -716,6 +761,9 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
     if img.stop:
         raise r.fail("the image surface cannot be the stop", img, img.line)
     out = [_surface(r, s, _material(r, s, gcat, subs, unknown, by_number)) for s in body]
+    if img.tilt_before is not None:  # a tilted or decentred image plane: a coordinate break before it
+        out.append(Surface(thickness=0.0, material=out[-1].material, coordinate_break=True,
+                           frame_before=img.tilt_before))
     if not any(s.stop for s in out):
         first = next(i for i, s in enumerate(out) if not s.coordinate_break)
         out[first] = out[first].replace(stop=True)  # Zemax's default: the stop on surface 1
