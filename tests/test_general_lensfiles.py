@@ -15,8 +15,9 @@ import pytest
 import torch
 
 from svblur.lenses import Prescription
-from svblur.lenses.general_trace import GeneralRays, first_order, general_system, trace_general_rays
-from svblur.lenses.shapes import Toroid
+from svblur.lenses.frames import Frame
+from svblur.lenses.general_trace import GeneralRays, first_order, general_system, trace_general, trace_general_rays
+from svblur.lenses.shapes import Biconic, Toroid
 from svblur.lenses.zemax import read_zemax_text
 
 pytestmark = pytest.mark.cpu_only(reason="lens files on disk")
@@ -139,3 +140,202 @@ def test_optiland_first_order_of_coaxial_mirror_files(name: str) -> None:
     fo = first_order(_load(name))
     assert float(fo.efl[1]) == pytest.approx(float(op.paraxial.f2()), rel=1e-6)
     assert math.isfinite(float(fo.bfd[1]))
+
+
+# ----------------------------------------------------------------------------- CODE V, SQAP, SCBD
+SEQ_HEAD = "RDM N\nLEN\nEPD 4\nWL 550\nDIM M\nSO 0 1e11\n"
+
+
+def _codev(text: str) -> Prescription:
+    from svblur.lenses.codev import read_codev_text
+
+    return read_codev_text(SEQ_HEAD + text)
+
+
+def _on_axis_ray(p: Prescription, height: float = 0.0):
+    """The ray parallel to the axis at height y through the whole system (global frame)."""
+    rays = GeneralRays(torch.tensor([0.0, height, -1.0], dtype=F64), torch.tensor([0.0, 0.0, 1.0], dtype=F64),
+                       torch.zeros((), dtype=F64), torch.zeros((), dtype=torch.int8))
+    return trace_general_rays(general_system(p), rays, clip=False, record=True)
+
+
+def test_codev_fold_mirror_bend_sends_the_axis_along_the_beam():
+    # a flat mirror tilted by ADE 45 with BEN: the beam (along +z) leaves along -y, and the frame
+    # after the mirror is turned twice (90 degrees), so its -10 thickness lands 10 mm down the beam
+    p = _codev("S 0 5\nSTO\nS 0 -10 REFL\nADE 45\nBEN\nSI 0 0\n")
+    mirror = p.surfaces[1]
+    assert mirror.mirror and mirror.frame_before is not None and mirror.frame_after is not None
+    tr = _on_axis_ray(p, 0.3)
+    assert torch.allclose(tr.direction, torch.tensor([0.0, -1.0, 0.0], dtype=F64), atol=1e-15)
+    pl = general_system(p).placement
+    assert torch.allclose(pl.image_origin, torch.tensor([0.0, -10.0, 5.0], dtype=F64), atol=1e-14)
+    # the ray 0.3 above the axis meets the plane 10 mm down the beam 0.3 from its centre, along its z
+    assert float(tr.x) == pytest.approx(0.0, abs=1e-14) and abs(float(tr.y)) == pytest.approx(0.3, abs=1e-14)
+
+
+def test_codev_decentre_kinds_return_reverse_and_persist():
+    # DAR: only that surface moves; a basic decentre moves all that follow; REV undoes a decentre after it
+    dar = _codev("S 0 5\nSTO\nS 0 5\nYDE 1\nADE 10\nDAR\nS 0 5\nSI 0 0\n")
+    basic = _codev("S 0 5\nSTO\nS 0 5\nYDE 1\nS 0 5\nSI 0 0\n")
+    rev = _codev("S 0 5\nSTO\nS 0 0\nYDE 1\nADE 10\nS 0 5\nREV\nYDE 1\nADE 10\nSI 0 0\n")
+    o = general_system(dar).placement.origins
+    assert torch.allclose(o[2], torch.tensor([0.0, 0.0, 10.0], dtype=F64), atol=1e-14)  # back on the axis
+    assert general_system(basic).placement.origins[2].tolist() == [0.0, 1.0, 10.0]
+    assert basic.surfaces[1].coordinate_break  # a decentred flat dummy in air only moves the frame
+    pr = general_system(rev).placement
+    assert torch.allclose(pr.image_origin, torch.tensor([0.0, 0.0, 10.0], dtype=F64), atol=1e-14)
+    assert torch.allclose(pr.image_rotation, torch.eye(3, dtype=F64), atol=1e-15)
+
+
+def test_codev_obscuration_hole_and_rectangular_apertures():
+    p = _codev("S -0.01 -50 REFL\nSTO\nCIR 20\nCIR HOL 3\nS 0 30\nCIR OBS L'A' 2\nS 0 0\nREX 4\nREY 2\nADY 1\n"
+               "SI 0 0\n")
+    m, obs, rect = p.surfaces
+    assert m.semi_diameter == 20.0 and m.aperture is not None and m.aperture.obscuration and m.aperture.radius == 3
+    assert obs.aperture is not None and obs.aperture.obscuration and obs.aperture.radius == 2.0
+    assert rect.aperture is not None and rect.aperture.shape == "rectangular" and rect.semi_diameter is None
+    assert (rect.aperture.half_width, rect.aperture.half_height, rect.aperture.decenter_y) == (4.0, 2.0, 1.0)
+    # a concave mirror of radius R focuses at R/2: its efl is |R|/2 (positive, as Zemax reports it)
+    assert float(first_order(p).efl[1]) == pytest.approx(50.0, rel=1e-12)
+
+
+def test_zemax_rectangular_aperture_and_surface_tilt():
+    text = HEAD + (
+        "SURF 1\n STOP\n DISZ 20\n DIAM 30 1 0 0 1\n SQAP 6 4 0\n OBDC 0 1\n"
+        "SURF 2\n CURV -0.01\n GLAS MIRROR\n DISZ -50\n SCBD 1 0 0 0 0 10 0 0\n"
+        "SURF 3\n SCBD 1 0 0 0 0 20 0 0\n"
+    )
+    p = read_zemax_text(text)
+    stop, mirror, image = p.surfaces
+    assert stop.aperture is not None and stop.aperture.shape == "rectangular" and stop.semi_diameter is None
+    assert (stop.aperture.half_width, stop.aperture.half_height, stop.aperture.decenter_y) == (6.0, 4.0, 1.0)
+    assert mirror.frame_before == Frame(tilt_x=10.0) and image.coordinate_break
+    assert image.frame_before == Frame(tilt_x=20.0)  # the tilted image plane (SCBD on the image surface)
+    # a tilt 10 degrees about x turns the mirror's normal, so the axial ray leaves 20 degrees off the axis
+    tr = _on_axis_ray(p)
+    assert math.degrees(math.atan2(float(tr.direction[1]), -float(tr.direction[2]))) == pytest.approx(20.0, abs=1e-12)
+    with pytest.raises(ValueError, match=r"<zmx>:\d+: surface 2: a surface tilt/decentre \(SCBD .*order flag"):
+        read_zemax_text(text.replace("SCBD 1 0 0 0 0 10 0 0", "SCBD 1 0 0 0 1 10 0 0"))
+
+
+@pytest.mark.parametrize("name, efl", [("rayoptics/zmax_37992.zmx", 190.6), ("rayoptics/CODV_35571.seq", 177.8)])
+def test_off_axis_parabola_files_focus_on_their_tilted_image_plane(name, efl):
+    # a 90-degree off-axis paraboloid (parent focal length f, used 2f off axis): an axial collimated
+    # beam meets at one point of the image plane the file tilts to face it, at the distance 2f
+    p = _load(name)
+    tr = trace_general(p, (0.0, 0.0), n_radial=3, n_angular=6)
+    assert bool(tr.valid.all())
+    assert float(tr.x.std()) < 1e-12 and float(tr.y.std()) < 1e-12
+    assert torch.allclose(tr.direction[0], torch.tensor([0.0, -1.0, 0.0], dtype=F64), atol=1e-12)
+    assert float(first_order(p).efl.abs().min()) == pytest.approx(efl, rel=1e-12)
+
+
+#: CODE V files with mirrors, decentres, obscurations: ray-optics (which reads .seq natively) traces them too.
+RAYOPTICS_FILES = (
+    "optiland/mirror.seq", "rayoptics/achroMangin_ok.seq", "rayoptics/dar_test.seq", "rayoptics/dec_rev_tilt_test.seq",
+    "rayoptics/dec_test.seq", "rayoptics/dec_tilt_test.seq", "rayoptics/folded_lenses.seq",
+    "rayoptics/lens_reflection_test.seq", "rayoptics/mangin.seq", "rayoptics/paraboloid.seq",
+    "rayoptics/paraboloid_f8.seq", "rayoptics/questar35.seq", "rayoptics/rc_f16.seq", "rayoptics/schmidt.seq",
+    "rayoptics/schmidt_sph.seq", "rayoptics/threemir.seq", "rayoptics/tilt_test.seq",
+)
+
+
+def _rayoptics(path: Path, tmp: Path):
+    cmdproc = pytest.importorskip("rayoptics.codev.cmdproc")
+    text = path.read_text(encoding="latin-1")
+    if not any(w.upper() == "RDM" or w.upper().startswith("RDM ") for w in text.replace(";", "\n").split("\n")):
+        # CODE V's default is radii; ray-optics's is curvatures: say it for the files that rely on it
+        path = tmp / path.name
+        path.write_text("RDM Y\n" + text, encoding="latin-1")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        opm, _ = cmdproc.read_lens(path)
+    scale = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4, "inches": 25.4}[opm.system_spec.dimensions]
+    return opm, scale
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", RAYOPTICS_FILES)
+def test_rayoptics_traces_the_same_rays(name: str, tmp_path: Path) -> None:
+    """Real-ray intercepts and directions in each surface's local frame agree with ray-optics to 1e-9."""
+    np = pytest.importorskip("numpy")
+    raytrace = pytest.importorskip("rayoptics.raytr.raytrace")
+    opm, k = _rayoptics(DATA / name, tmp_path)
+    sm = opm["seq_model"]
+    p = _load(name)
+    surfs = list(p.surfaces)
+    if surfs[-1].coordinate_break and len(surfs) == len(sm.ifcs) - 1:
+        surfs = surfs[:-1]  # the coordinate break svblur puts before a decentred image surface
+    assert len(surfs) == len(sm.ifcs) - 2  # object, the surfaces, image
+    last = max(i for i, s in enumerate(surfs) if not s.coordinate_break)
+    sm.gaps[0].thi = 20.0  # launch 20 mm before surface 1 (not from 1e11 away)
+    # ray-optics drops the SI command's thickness (CODE V's defocus of the image, which svblur adds to
+    # the last gap: it is what brings threemir.seq to focus): give it the same last gap
+    sm.gaps[len(surfs)].thi = float(p.surfaces[last].thickness) / k if last == len(surfs) - 1 else sm.gaps[-1].thi
+    opm.update_model()
+    wvl = sm.central_wavelength()
+    w = list(sm.wvlns).index(wvl)
+    n_ro = [abs(float(np.asarray(r).ravel()[w])) for r in sm.rndx]  # the same media, the same indices
+    cols = [n_ro[0]] + [n_ro[min(i + 1, len(n_ro) - 1)] for i in range(len(p.surfaces))]
+    gs = general_system(p)
+    gs = gs._replace(index=torch.tensor([cols], dtype=F64))
+    pl = gs.placement
+    r = 0.2 * float(p.entrance_pupil_diameter or 10.0) / k
+    checked = 0
+    for hx, hy in ((0.0, 0.0), (0.3, 0.5), (-0.4, 0.1), (0.0, -0.6), (0.5, 0.0)):
+        d0 = np.array([0.01 * hx, 0.005, 1.0])
+        ray, _, _ = raytrace.trace(sm, np.array([hx * r, hy * r, 0.0]), d0 / np.linalg.norm(d0), wvl)
+        o, rot = pl.origins[0].numpy(), pl.rotations[0].numpy()
+        p1, d1 = o + rot @ (k * np.asarray(ray[1][0])), rot @ np.asarray(ray[1][1])
+        start = GeneralRays(torch.tensor(p1), torch.tensor(d1),
+                            torch.zeros((), dtype=F64), torch.zeros((), dtype=torch.int8))
+        tr = trace_general_rays(gs, start, first=1, clip=False, record=True)
+        for i in range(1, len(surfs)):
+            if surfs[i].coordinate_break:
+                continue
+            oi, ri = pl.origins[i].numpy(), pl.rotations[i].numpy()
+            local_p = ri.T @ (tr.surface_positions[i - 1].numpy() - oi)
+            local_d = ri.T @ tr.surface_directions[i - 1].numpy()
+            assert np.abs(local_p - k * np.asarray(ray[i + 1][0])).max() < 1e-9, (name, i)
+            assert np.abs(local_d - np.asarray(ray[i + 1][1])).max() < 1e-9, (name, i)
+            checked += 1
+        img = pl.image_rotation.numpy().T @ (tr.position.numpy() - pl.image_origin.numpy())
+        assert np.abs(img - k * np.asarray(ray[-1][0])).max() < 1e-9, name
+        checked += 1
+    assert checked >= 5
+
+
+#: coaxial CODE V mirror systems: ray-optics's paraxial data exist (svblur's efl sign is Zemax's: a concave mirror > 0)
+RAYOPTICS_COAXIAL = (
+    "optiland/mirror.seq", "rayoptics/paraboloid.seq", "rayoptics/paraboloid_f8.seq", "rayoptics/rc_f16.seq",
+    "rayoptics/schmidt.seq", "rayoptics/mangin.seq", "rayoptics/achroMangin_ok.seq", "rayoptics/questar35.seq",
+    "rayoptics/lens_reflection_test.seq", "rayoptics/folded_lenses.seq",
+)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", RAYOPTICS_COAXIAL)
+def test_rayoptics_first_order_of_coaxial_mirror_files(name: str, tmp_path: Path) -> None:
+    opm, k = _rayoptics(DATA / name, tmp_path)
+    opm.update_model()
+    fod = opm["analysis_results"]["parax_data"].fod
+    fo = first_order(_load(name))
+    # |efl|, |bfd| and the EPD to 1e-6 (ray-optics signs them by the image space's direction, -z after a mirror)
+    assert abs(float(fo.efl[1])) == pytest.approx(abs(fod.efl) * k, rel=1e-6)
+    assert abs(float(fo.bfd[1])) == pytest.approx(abs(fod.bfl) * k, rel=1e-6)
+    assert 2 * fo.entrance_pupil_radius == pytest.approx(2 * fod.enp_radius * k, rel=1e-6)
+
+
+def test_zemax_biconic_is_a_cylinder_or_the_standard_surface():
+    text = HEAD + ("SURF 1\n STOP\n TYPE BICONICX\n CURV 0.02\n CONI -0.5\n PARM 1 {rx}\n PARM 2 {kx}\n DISZ 5\n"
+                   " GLAS N-BK7\nSURF 2\n DISZ 40\nSURF 3\n")
+    standard = read_zemax_text(text.replace("TYPE BICONICX", "TYPE STANDARD").format(rx=0, kx=0))
+    cylinder = read_zemax_text(text.format(rx=0, kx=0))  # PARM 1 = 0: flat in x
+    assert cylinder.surfaces[0].shape == Biconic(radius_x=math.inf, conic_x=0.0)
+    fo = first_order(cylinder)
+    assert math.isinf(float(fo.efl[0]))  # a cylinder has power in y only, that of the sphere's y section
+    assert float(fo.efl[1]) == pytest.approx(float(standard.paraxial().efl), rel=1e-9)
+    # equal radii and conics in x and y: the standard surface's real rays
+    same = read_zemax_text(text.format(rx=50, kx=-0.5))
+    a, b = (trace_general(p, (0.5, 1.0), n_radial=3, n_angular=6) for p in (same, standard))
+    assert float((a.position - b.position).abs().max()) < 1e-12 and float((a.direction - b.direction).abs().max()) < 1e-12

@@ -65,6 +65,14 @@ LOADS_GENERAL = {
     "optiland/complicated_fold_mirrors_setup_v2.zmx", "rayoptics/HoO-V2C18Ex03.zmx", "rayoptics/HoO-V2C18Ex27.zmx",
     "rayoptics/HoO-V2C18Ex46.zmx", "rayoptics/HoO-V2C18Ex66.zmx", "rayoptics/HoO-V2C18Ex66NEW.zmx",
     "rayoptics/US05331467-1.zmx",
+    # rectangular apertures (SQAP), a surface tilt (SCBD)
+    "optiland/thorlabs_lj1598l1.zmx", "rayoptics/US08011793-1.zmx", "rayoptics/zmax_37992.zmx", "zospy/prism_TIR.zmx",
+    # CODE V mirrors (REFL), decentres (DAR, REV, BEN), obscurations (CIR OBS, HOL), rectangular apertures
+    "optiland/mirror.seq", "rayoptics/CODV_35571.seq", "rayoptics/achroMangin_ok.seq", "rayoptics/dar_test.seq",
+    "rayoptics/dec_rev_tilt_test.seq", "rayoptics/dec_test.seq", "rayoptics/dec_tilt_test.seq",
+    "rayoptics/folded_lenses.seq", "rayoptics/lens_reflection_test.seq", "rayoptics/mangin.seq",
+    "rayoptics/paraboloid.seq", "rayoptics/paraboloid_f8.seq", "rayoptics/questar35.seq", "rayoptics/rc_f16.seq",
+    "rayoptics/schmidt.seq", "rayoptics/schmidt_sph.seq", "rayoptics/threemir.seq", "rayoptics/tilt_test.seq",
 }
 
 

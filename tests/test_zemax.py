@@ -84,8 +84,8 @@ BASE = (
 @pytest.mark.parametrize(
     "extra, match",
     [
-        (" TYPE BICONICX\n", "surface 1: a biconic"),
-        (" SQAP 1 2\n", "surface 1: a rectangular aperture"),
+        (" TYPE BICONICX\n PARM 3 1e-5\n", "surface 1: a biconic's polynomial"),
+        (" ELAP 1 2\n", "surface 1: an elliptical aperture"),
         (" TYPE EVENASPH\n PARM 1 0.001\n", "surface 1: an EVENASPH r\\^2 term"),
         (" CLAP 6 5 0\n", "surface 1: an aperture"),
         (" DECX 1\n", "surface 1: a tilt or decentre"),

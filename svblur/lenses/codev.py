@@ -38,8 +38,8 @@ from pathlib import Path
 from typing import Any
 
 from ._messages import LensFileError, WarningLog, user_stacklevel
-from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, resolve_glass
 from .frames import Frame
+from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, resolve_glass
 from .prescription import Prescription, Surface
 from .shapes import Aperture
 
@@ -482,9 +482,10 @@ def _aperture(q: _Seq, s: _Surf) -> tuple[Aperture | None, float | None]:
     return None, clip
 
 
-def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: str) -> Prescription:
-    if not q.surfs:
-        raise LensFileError(f"{q.source}: no surfaces (S commands) found")
+def _surfaces(
+    q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: str
+) -> tuple[list[Surface], Any, float]:
+    """The S commands as Surfaces, the image-space medium, and the shift of the first surface along z (ZDE)."""
     k = q.unit
     out: list[Surface] = []
     medium: Any = "air"
@@ -501,8 +502,15 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
                 od_shift = dz * k
         thickness = s.thickness * k - (dz * k if placed.get("frame_after") == "reverse" else 0.0)
         aperture, clip = _aperture(q, s)
+        before = medium
         if not s.mirror:
             medium = _material(q, s, catalogs, subs, unknown)
+        if (s.curv == 0 and not any(s.asp.values()) and not s.mirror and not s.stop and aperture is None
+                and clip is None and medium == before and set(placed) == {"frame_before"}):
+            # a decentred flat dummy between equal media only moves the frame: a coordinate break (so a
+            # beam folded into its plane, as after a 90-degree off-axis parabola, is not traced into it)
+            out.append(Surface(thickness=thickness, material=medium, coordinate_break=True, **placed))
+            continue
         out.append(
             Surface(
                 radius=math.inf if s.curv == 0 else k / s.curv,
@@ -518,6 +526,25 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
                 **placed,
             )
         )
+    return out, medium, od_shift
+
+
+def _image_frame(q: _Seq, image: _Surf, out: list[Surface], medium: Any) -> list[Surface]:
+    """A decentred or tilted image plane: a coordinate break in front of it (nothing follows it)."""
+    placed, dz = _frames(q, image)
+    if dz:
+        out[-1] = out[-1].replace(thickness=float(out[-1].thickness or 0.0) + dz * q.unit)
+    frame = placed.get("frame_before")
+    if frame is None:
+        frame = placed["frame_after"]  # REV on the image: its inverse frame, after the last gap
+    return out + [Surface(thickness=0.0, material=medium, coordinate_break=True, frame_before=frame)]
+
+
+def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: str) -> Prescription:
+    if not q.surfs:
+        raise LensFileError(f"{q.source}: no surfaces (S commands) found")
+    k = q.unit
+    out, medium, od_shift = _surfaces(q, catalogs, subs, unknown)
     if not any(s.stop for s in out):
         out[0] = out[0].replace(stop=True)
     # the image surface's own thickness (defocus) adds to the last gap
@@ -525,14 +552,7 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
         last = out[-1]
         out[-1] = last.replace(thickness=float(last.thickness or 0.0) + q.image.thickness * k)
     if q.image is not None and any(q.image.dec.values()):
-        # a decentred or tilted image plane: a coordinate break in front of it (what follows it is nothing)
-        placed, dz = _frames(q, q.image)
-        if dz:
-            out[-1] = out[-1].replace(thickness=float(out[-1].thickness or 0.0) + dz * k)
-        frame = placed.get("frame_before") or Frame()
-        if placed.get("frame_after") not in (None, "reverse") and "frame_before" not in placed:
-            frame = placed["frame_after"]  # REV on the image: its inverse frame, after the last gap
-        out.append(Surface(thickness=0.0, material=medium, coordinate_break=True, frame_before=frame))
+        out = _image_frame(q, q.image, out, medium)
     wl = [w * 1e-6 for w in (q.wl or [587.5618])]
     wt = (q.wtw + [1.0] * len(wl))[: len(wl)]
     prim = min(max(q.ref - 1, 0), len(wl) - 1)

@@ -74,7 +74,7 @@ from ._surfaces import qcon_to_even_asphere
 from .frames import Frame
 from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, refractive_index, resolve_glass
 from .prescription import FieldPoint, MaterialStack, Prescription, Surface
-from .shapes import Aperture, Toroid
+from .shapes import Aperture, Biconic, Toroid
 
 __all__ = [
     "read_zemax",
@@ -117,7 +117,6 @@ _TYPES_REFUSED = {
     "GRINSUR4": "gradient index",
     "TILTSURF": "a tilted surface",
     "NONSEQCO": "a non-sequential component",
-    "BICONICX": "a biconic",
     "SZERNSAG": "a Zernike sag surface",
     "XOSPHERE": "an extended polynomial surface",
     "XPOLYNOM": "an extended polynomial surface",
@@ -385,7 +384,8 @@ def _surface_key(r: _Reader, cur: _Surf, key: str, toks: list[str], rest: str) -
         t = toks[0].upper() if toks else "STANDARD"
         if t in _TYPES_REFUSED:
             raise r.fail(f"{_TYPES_REFUSED[t]} (TYPE {t}) is not supported", cur)
-        if t not in ("STANDARD", "EVENASPH", "ODDASPHE", "QED_TYPE", "QTYPE", "PARAXIAL", "COORDBRK", "TOROIDAL"):
+        if t not in ("STANDARD", "EVENASPH", "ODDASPHE", "QED_TYPE", "QTYPE", "PARAXIAL", "COORDBRK", "TOROIDAL",
+                     "BICONICX"):
             raise r.fail(f"surface type {t} is not supported", cur)
         cur.type, cur.type_line = t, r.line
     elif key == "CURV":
@@ -619,6 +619,13 @@ def _placed(r: _Reader, s: _Surf) -> dict[str, Any]:
         kw["frame_before"] = Frame(pm.get(1, 0.0) * k, pm.get(2, 0.0) * k, pm.get(3, 0.0), pm.get(4, 0.0),
                                    pm.get(5, 0.0), 1 if pm.get(6, 0.0) != 0 else 0)
         kw["coordinate_break"] = True
+    if s.type == "BICONICX":
+        extra = sorted(i for i, v in s.parm.items() if v != 0 and i > 2) + sorted(i for i, v in s.xdat.items() if v)
+        if extra:
+            raise r.fail(f"a biconic's polynomial or extra-data terms (TYPE BICONICX, PARM/XDAT {extra[0]}) are not "
+                         "supported (its radius and conic in x, PARM 1 and 2, are)", s, s.type_line)
+        rx = s.parm.get(1, 0.0)
+        kw["shape"] = Biconic(radius_x=math.inf if rx == 0 else rx * k, conic_x=s.parm.get(2, 0.0))
     if s.type == "TOROIDAL":
         top = max([i for i, v in s.parm.items() if v != 0 and i >= 2] or [1])
         coef = tuple(s.parm.get(i, 0.0) * k ** (1 - 2 * (i - 1)) for i in range(2, top + 1))
