@@ -338,4 +338,5 @@ def test_zemax_biconic_is_a_cylinder_or_the_standard_surface():
     # equal radii and conics in x and y: the standard surface's real rays
     same = read_zemax_text(text.format(rx=50, kx=-0.5))
     a, b = (trace_general(p, (0.5, 1.0), n_radial=3, n_angular=6) for p in (same, standard))
-    assert float((a.position - b.position).abs().max()) < 1e-12 and float((a.direction - b.direction).abs().max()) < 1e-12
+    assert float((a.position - b.position).abs().max()) < 1e-12
+    assert float((a.direction - b.direction).abs().max()) < 1e-12
