@@ -643,3 +643,44 @@ def test_simulate_takes_a_codev_file_in_both_modes(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert main([str(tmp_path / "in"), str(tmp_path / "o3"), "--lens", str(spec), "--explain"]) == 0
+
+
+def test_vignetting_factors_give_the_pupil_the_apertures_leave():
+    """The file's intent: OpticStudio's vignetting factors of US00583336 (set from its apertures, with
+    real ray aiming) give the vignetted pupil whose top and bottom rays just pass the apertures."""
+    from svblur.lenses import trace_rays
+    from svblur.lenses.vignetting import apply_vignetting, field_fraction, vignetted_pupil_mask, vignetting_factors
+
+    p = _load(DATA / "rayoptics/US00583336-2-scaled.zmx")
+    assert p.ray_aiming == "real"
+    y_max = float(p.paraxial().chief.y_image)
+    py = torch.linspace(-1, 1, 401, dtype=torch.float64)
+    px = torch.zeros_like(py)
+    for fp in p.field_points[1:]:
+        angle = math.radians(fp.hy * float(p.field_angle))
+        y = y_max * math.tan(angle) / math.tan(math.radians(float(p.field_angle)))  # the paraxial chief height
+        clipped = trace_rays(p, 0.0, y, pupil=(px, py), plane="sensor", wavelengths=[p.wavelength])
+        assert field_fraction(p, clipped.paraxial_x, clipped.paraxial_y)[1] == pytest.approx(fp.hy, rel=1e-12)
+        passing = py[clipped.valid[0]]
+        vdy, vcy = fp.vdy, fp.vcy
+        # the aperture-limited pupil spans the vignetted one, [VDY - (1 - VCY), VDY + (1 - VCY)], to 0.01
+        assert float(passing.min()) == pytest.approx(vdy - (1 - vcy), abs=0.01)  # (the grid's step is 0.005)
+        assert float(passing.max()) == pytest.approx(vdy + (1 - vcy), abs=0.01)
+        inside = vignetted_pupil_mask(px, py, vignetting_factors(p, torch.tensor(0.0), torch.tensor(fp.hy)))
+        assert float((inside ^ clipped.valid[0]).double().mean()) < 0.01
+    # applied to an unclipped trace: the rays outside drop (reason 2), the weights renormalise, and the
+    # light kept is the ellipse's share of the pupil, (1 - VCX)(1 - VCY) (it lies inside the unit disc)
+    fp = p.field_points[1]
+    y = y_max * math.tan(math.radians(fp.hy * 24.0)) / math.tan(math.radians(24.0))
+    full = trace_rays(p, torch.tensor([0.0, 0.0]), torch.tensor([0.0, y]), clip=False, n_radial=16, n_angular=32,
+                      wavelengths=[p.wavelength], plane="sensor")
+    vig = apply_vignetting(p, full)
+    assert float(vig.lost[0, 0]) == pytest.approx(0.0, abs=1e-12)  # on axis: no factors
+    assert float(1 - vig.lost[1, 0]) == pytest.approx((1 - fp.vcx) * (1 - fp.vcy), abs=0.01)
+    assert torch.allclose(vig.weight.sum(-1), torch.ones(2, 1, dtype=torch.float64), rtol=1e-12)
+    assert bool((vig.reason[1, 0][~vig.valid[1, 0]] == 2).all())
+    # a symmetric lens: the same field along +x has the pupil turned by 90 degrees with it
+    a = vignetted_pupil_mask(px, py, vignetting_factors(p, torch.tensor(0.0), torch.tensor(fp.hy)))
+    b = vignetted_pupil_mask(py, -px, vignetting_factors(p, torch.tensor(fp.hy), torch.tensor(0.0)))
+    assert torch.equal(a, b)
+    assert apply_vignetting(p.replace(field_points=None), full) is not None
