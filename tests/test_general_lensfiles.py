@@ -340,3 +340,60 @@ def test_zemax_biconic_is_a_cylinder_or_the_standard_surface():
     a, b = (trace_general(p, (0.5, 1.0), n_radial=3, n_angular=6) for p in (same, standard))
     assert float((a.position - b.position).abs().max()) < 1e-12
     assert float((a.direction - b.direction).abs().max()) < 1e-12
+
+
+def test_qbfs_on_a_conic_reduces_to_forbes_2007_and_has_its_slope():
+    from svblur.lenses._surfaces import qbfs_conic_sag, qbfs_sag
+
+    a = torch.tensor([0.3, -0.1, 0.02], dtype=F64)
+    x = torch.linspace(-6.0, 6.0, 13, dtype=F64)
+    y = 0.5 * x
+    c = 1 / 25.0
+    # k = 0: the sphere of Forbes 2007, whose normal factor is 1/sqrt(1 - c^2 u)
+    z, zx, zy, ok = qbfs_conic_sag(x, y, c, 0.0, 8.0, a)
+    ref, _ = qbfs_sag(x * x + y * y, torch.tensor(c, dtype=F64), torch.tensor(8.0, dtype=F64), a)
+    assert bool(ok.all()) and torch.allclose(z, ref, rtol=1e-14, atol=1e-15)
+    # the gradient is the sag's (central differences, a conic base)
+    h = 1e-6
+    zp = qbfs_conic_sag(x + h, y, c, -0.7, 8.0, a)[0]
+    zm = qbfs_conic_sag(x - h, y, c, -0.7, 8.0, a)[0]
+    assert torch.allclose(qbfs_conic_sag(x, y, c, -0.7, 8.0, a)[1], (zp - zm) / (2 * h), rtol=1e-7, atol=1e-9)
+    zp = qbfs_conic_sag(x, y + h, c, -0.7, 8.0, a)[0]
+    zm = qbfs_conic_sag(x, y - h, c, -0.7, 8.0, a)[0]
+    assert torch.allclose(qbfs_conic_sag(x, y, c, -0.7, 8.0, a)[2], (zp - zm) / (2 * h), rtol=1e-7, atol=1e-9)
+
+
+def test_qbfs_asphere_file_focuses_where_its_image_surface_is():
+    """Thorlabs ASL5040-UV (f 40 mm, NA 0.65, 405 nm): its Q-bfs departure on the conic base,
+    measured along the conic's normal, brings the full 45.72 mm beam to a sub-micrometre focus at
+    the file's own image surface (the base sphere, radius 17.4 mm, is smaller than the 22.9 mm
+    aperture, so Forbes 2007's sphere-normal reading has no sag there; with no normal factor the
+    spot is 0.18 mm: tests/data/README.md)."""
+    from svblur.lenses.shapes import ForbesQbfs
+
+    p = _load("rayoptics/ASL5040-UV.zmx")
+    assert isinstance(p.surfaces[0].shape, ForbesQbfs) and p.wavelengths == pytest.approx((0.405e-3,), rel=1e-14)
+    fo = first_order(p)
+    assert float(fo.efl[1]) == pytest.approx(40.0, abs=1e-3)  # Thorlabs' nominal focal length
+    assert float(fo.focus_shift.abs().max()) < 1e-3  # the paraxial focus is on the file's image surface
+    tr = trace_general(p, (0.0, 0.0), n_radial=4, n_angular=6, stop_radius=tuple(fo.stop_radius.tolist()))
+    assert bool(tr.valid.all()) and float(torch.hypot(tr.x, tr.y).max()) < 1e-3
+
+
+@pytest.mark.slow
+def test_qbfs_on_a_conic_is_optilands_forbes_surface():
+    np = pytest.importorskip("numpy")
+    forbes = pytest.importorskip("optiland.geometries.forbes.geometry")
+    from optiland.coordinate_system import CoordinateSystem
+
+    from svblur.lenses._surfaces import qbfs_conic_sag
+
+    # coefficients exact in float32 (optiland keeps them in single precision)
+    a = (-0.8125, -0.3125, 0.125, -0.0625, 0.0078125, -0.001953125)
+    c, k, rn = 5.756078762782423e-02, -0.67609120640407927, 27.0
+    cfg = forbes.ForbesSurfaceConfig(radius=1 / c, conic=k, norm_radius=rn, terms=dict(enumerate(a)))
+    geo = forbes.ForbesQNormalSlopeGeometry(CoordinateSystem(), cfg)
+    x = np.linspace(-22.0, 22.0, 23)
+    y = 0.4 * x[::-1]
+    z = qbfs_conic_sag(torch.tensor(x), torch.tensor(y), c, k, rn, torch.tensor(a, dtype=F64))[0].numpy()
+    assert np.abs(z - np.asarray(geo.sag(x, y))).max() < 1e-12

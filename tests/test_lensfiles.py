@@ -65,7 +65,8 @@ LOADS_GENERAL = {
     "optiland/complicated_fold_mirrors_setup_v2.zmx", "rayoptics/HoO-V2C18Ex03.zmx", "rayoptics/HoO-V2C18Ex27.zmx",
     "rayoptics/HoO-V2C18Ex46.zmx", "rayoptics/HoO-V2C18Ex66.zmx", "rayoptics/HoO-V2C18Ex66NEW.zmx",
     "rayoptics/US05331467-1.zmx",
-    # rectangular apertures (SQAP), a surface tilt (SCBD)
+    # a Forbes Q-bfs asphere on a conic; rectangular apertures (SQAP), a surface tilt (SCBD)
+    "rayoptics/ASL5040-UV.zmx",
     "optiland/thorlabs_lj1598l1.zmx", "rayoptics/US08011793-1.zmx", "rayoptics/zmax_37992.zmx", "zospy/prism_TIR.zmx",
     # CODE V mirrors (REFL), decentres (DAR, REV, BEN), obscurations (CIR OBS, HOL), rectangular apertures
     "optiland/mirror.seq", "rayoptics/CODV_35571.seq", "rayoptics/achroMangin_ok.seq", "rayoptics/dar_test.seq",
@@ -268,8 +269,11 @@ def test_qcon_polynomials_and_their_even_asphere():
         "SURF 2\n DISZ 30\nSURF 3\n"
     )
     assert read_zemax_text(text).surfaces[0].aspheric == pytest.approx(asp, rel=1e-15)
-    with pytest.raises(ValueError, match="<zmx>:8: surface 1: a Forbes Q-bfs asphere"):
-        read_zemax_text(text.replace("XDAT 1 1", "XDAT 1 0"))
+    from svblur.lenses.shapes import ForbesQbfs
+
+    # Q-bfs (XDAT 1 = 0): the departure on the conic, not an even asphere (tests/test_general_lensfiles.py)
+    qbfs = read_zemax_text(text.replace("XDAT 1 1", "XDAT 1 0")).surfaces[0]
+    assert qbfs.shape == ForbesQbfs(norm_radius=7.0, coefficients=(1e-3, -2e-4, 5e-5, 3e-6)) and qbfs.aspheric == ()
 
 
 def test_wavm_fillers_and_object_medium():

@@ -392,6 +392,41 @@ def qbfs_sag_slope(
     return torch.where(ok, d, torch.zeros_like(d)), ok
 
 
+def qbfs_conic_sag(
+    x: Tensor, y: Tensor, curvature: Tensor | float, conic: Tensor | float, norm_radius: float, coefficients: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Sag and gradient (z, ∂z/∂x, ∂z/∂y, ok) of a Forbes Q-bfs departure on a conic base.
+
+    z = c u/(1 + √B) + φ(u) t(1 − t) Σ a_m Q_m^bfs(t),  u = x² + y², t = u/r_n²,
+    B = 1 − (1+k) c² u,  φ = √((1 − k c² u)/B) = √(1 + z_conic′²):
+
+    the departure is measured along the base conic's normal (Forbes, Opt. Express 19, 9923 (2011),
+    generalising Forbes 2007's sphere, where φ = 1/√(1 − c²u): :func:`qbfs_sag`; the form optiland
+    implements, ``ForbesQNormalSlopeGeometry``, and the one that focuses Thorlabs' ASL5040-UV file
+    where its image surface lies, tests/test_general_lensfiles.py). With
+    dφ/du = c²/(2 φ B²): ds/du = c/(2√B) + φ′ D + φ D′, ∂z/∂x = 2x ds/du. ``ok`` is False where
+    B ≤ 0 (beyond the conic's rim).
+    """
+    c = torch.as_tensor(curvature, dtype=x.dtype, device=x.device)
+    k = torch.as_tensor(conic, dtype=x.dtype, device=x.device)
+    u = x * x + y * y
+    c2 = c * c
+    b = 1.0 - (1.0 + k) * c2 * u
+    a = 1.0 - k * c2 * u
+    ok = (b > 0.0) & (a > 0.0)
+    rb = _safe_sqrt(b, ok)
+    phi = _safe_sqrt(a, ok) / rb
+    r2 = norm_radius * norm_radius
+    t = u / r2
+    poly, dpoly = _qbfs_poly(t, coefficients)
+    dep = t * (1.0 - t) * poly
+    ddep = ((1.0 - 2.0 * t) * poly + t * (1.0 - t) * dpoly) / r2
+    z = c * u / (1.0 + rb) + phi * dep
+    ds = c / (2.0 * rb) + c2 / (2.0 * phi * b * b) * dep + phi * ddep
+    zero = torch.zeros_like(z)
+    return (torch.where(ok, z, zero), torch.where(ok, 2.0 * x * ds, zero), torch.where(ok, 2.0 * y * ds, zero), ok)
+
+
 def qbfs_intersect(
     x: Tensor, y: Tensor, z: Tensor, L: Tensor, M: Tensor, N: Tensor,
     curvature: Tensor, norm_radius: Tensor, coefficients: Tensor, *,

@@ -43,10 +43,10 @@ from torch import Tensor
 
 from .._checks import as_float64, check_positive_int
 from ._general_surfaces import biconic_sag, intersect_freeform, reflect, toroid_sag
-from ._surfaces import intersect, refract, sag_slope, surface_normal
+from ._surfaces import intersect, qbfs_conic_sag, refract, sag_slope, surface_normal
 from .frames import Placement, place_surfaces
 from .prescription import Prescription, Surface
-from .shapes import Biconic, Toroid
+from .shapes import Biconic, ForbesQbfs, Toroid
 
 __all__ = [
     "GeneralSystem",
@@ -180,6 +180,11 @@ def _surface_hit(
 
         def sagf(xx: Tensor, yy: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
             return biconic_sag(xx, yy, cx, c, kx, k)
+    elif isinstance(shape, ForbesQbfs):
+        rn, qa = shape.norm_radius, torch.tensor(shape.coefficients, dtype=torch.float64)
+
+        def sagf(xx: Tensor, yy: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+            return qbfs_conic_sag(xx, yy, c, k, rn, qa)
     else:
         assert isinstance(shape, Toroid)
         cr, coef = shape.curvature_x, shape.coefficients

@@ -36,7 +36,7 @@ from .._checks import Number
 from .frames import Frame
 from .glass import LINE_D, Material, MaterialStack, describe_material, material_key, refractive_index
 from .paraxial import Paraxial, image_distance_from_last, paraxial_data
-from .shapes import Aperture, Biconic, Toroid, shape_from_dict
+from .shapes import Aperture, Biconic, ForbesQbfs, Toroid, shape_from_dict
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..optics.lens import Lens
@@ -250,7 +250,7 @@ class Surface:
     coordinate_break : bool
         The surface is only a change of frame (``frame_before``) and a thickness, a Zemax
         ``COORDBRK``: it neither refracts nor clips (:meth:`Surface.make_coordinate_break`).
-    shape : Biconic or Toroid, optional
+    shape : Biconic, Toroid or ForbesQbfs, optional
         A surface with two curvatures (:mod:`svblur.lenses.shapes`); ``radius`` and ``conic``
         are then those of the y section.
     aperture : Aperture, optional
@@ -283,7 +283,7 @@ class Surface:
     frame_before: Frame | None = None
     frame_after: Frame | str | None = None
     coordinate_break: bool = False
-    shape: Biconic | Toroid | None = None
+    shape: Biconic | Toroid | ForbesQbfs | None = None
     aperture: Aperture | None = None
     odd_aspheric: tuple[float, ...] = ()
 
@@ -350,8 +350,9 @@ class Surface:
         fa = self.frame_after
         if fa is not None and not isinstance(fa, Frame) and fa != "reverse":
             raise TypeError(f"{where}frame_after must be a Frame, 'reverse' or None, got {fa!r}")
-        if self.shape is not None and not isinstance(self.shape, (Biconic, Toroid)):
-            raise TypeError(f"{where}shape must be a Biconic, a Toroid or None, got {type(self.shape).__name__}")
+        if self.shape is not None and not isinstance(self.shape, (Biconic, Toroid, ForbesQbfs)):
+            raise TypeError(f"{where}shape must be a Biconic, a Toroid, a ForbesQbfs or None, got "
+                            f"{type(self.shape).__name__}")
         if self.aperture is not None and not isinstance(self.aperture, Aperture):
             raise TypeError(
                 f"{where}aperture must be a svblur.lenses.Aperture or None, got {type(self.aperture).__name__}"

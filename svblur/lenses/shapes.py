@@ -8,6 +8,10 @@
   α) swept about an axis parallel to y at ``z = radius_x`` (the radius of rotation; ``inf``:
   a cylinder with power in y only). In closed form, with ``c_ρ = 1/(radius_x − z_y)``:
   ``z = z_y + c_ρ x²/(1 + √(1 − c_ρ² x²))``.
+* :class:`ForbesQbfs`: Zemax ``QED_TYPE``/``QTYPE`` Q-bfs (``XDAT 1 = 0``); a Forbes Q-bfs departure
+  (normalisation radius, coefficients a_m) on the surface's conic, measured along the conic's
+  normal (:func:`svblur.lenses._surfaces.qbfs_conic_sag`). Rotationally symmetric, but traced by
+  the general tracer (its paraxial data come from the exact Jacobian of :func:`first_order`).
 * :class:`Aperture`: a circular (optionally annular: a central obscuration), or rectangular
   aperture, decentred, or the same shape as an obscuration (it blocks instead of passing).
   Checked at the ray's intersection in the surface's local frame; a surface's
@@ -21,7 +25,7 @@ from typing import Any
 
 from torch import Tensor
 
-__all__ = ["Biconic", "Toroid", "Aperture", "APERTURE_SHAPES"]
+__all__ = ["Biconic", "Toroid", "ForbesQbfs", "Aperture", "APERTURE_SHAPES"]
 
 APERTURE_SHAPES = ("circular", "rectangular")
 
@@ -83,7 +87,27 @@ class Toroid:
                 "coefficients": list(self.coefficients)}
 
 
-def shape_from_dict(d: dict[str, Any]) -> Biconic | Toroid:
+@dataclass(frozen=True)
+class ForbesQbfs:
+    """A Forbes Q-bfs departure: normalisation radius ``norm_radius`` (mm, > 0) and the
+    coefficients a_0, a_1, ... (mm) of the Q_m^bfs polynomials (Zemax ``XDAT 3``, ``XDAT 4 ...``)."""
+
+    norm_radius: float = 1.0
+    coefficients: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        r = _finite("ForbesQbfs", "norm_radius", self.norm_radius)
+        if not r > 0:
+            raise ValueError(f"ForbesQbfs.norm_radius must be > 0 (mm), got {self.norm_radius!r}")
+        object.__setattr__(self, "norm_radius", r)
+        coef = tuple(_finite("ForbesQbfs", f"coefficients[{i}]", a) for i, a in enumerate(self.coefficients))
+        object.__setattr__(self, "coefficients", coef)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "qbfs", "norm_radius": self.norm_radius, "coefficients": list(self.coefficients)}
+
+
+def shape_from_dict(d: dict[str, Any]) -> Biconic | Toroid | ForbesQbfs:
     d = dict(d)
     kind = d.pop("kind")
     if d.get("radius_x") == "inf":
@@ -92,7 +116,9 @@ def shape_from_dict(d: dict[str, Any]) -> Biconic | Toroid:
         return Biconic(**d)
     if kind == "toroid":
         return Toroid(radius_x=d["radius_x"], coefficients=tuple(d.get("coefficients", ())))
-    raise ValueError(f"unknown surface shape kind {kind!r}; allowed: 'biconic', 'toroid'")
+    if kind == "qbfs":
+        return ForbesQbfs(norm_radius=d["norm_radius"], coefficients=tuple(d.get("coefficients", ())))
+    raise ValueError(f"unknown surface shape kind {kind!r}; allowed: 'biconic', 'toroid', 'qbfs'")
 
 
 @dataclass(frozen=True)

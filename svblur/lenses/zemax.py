@@ -14,9 +14,10 @@ Understood:
   tan(asin(NA/n₀)) as Zemax traces it), ``OBNA v 1`` (object cone angle θ in degrees), ``FLOA``
   (float by stop size: the stop's ``DIAM``); ``RAIM`` (its second number: 0 off, 1 paraxial,
   2 real); ``WAVM``/``WAVL``/``WWGT`` and ``PWAV``, only the first *n* wavelength slots where
-  ``FTYP``'s fourth number is *n* (OpticStudio fills the other 23 of its 24 slots with
-  0.55 µm); ``FTYP type telecentric n_fields n_waves normalisation`` (0 angle, 1 object
-  height, 2 paraxial image height, 3 real image height read as paraxial with a warning);
+  ``FTYP``'s fourth number is *n* (OpticStudio fills the others of its 24 slots with 0.55 µm,
+  or leaves an earlier design's values there); ``FTYP type telecentric n_fields n_waves
+  normalisation`` (0 angle, 1 object height, 2 paraxial image height, 3 real image height read
+  as paraxial with a warning);
   ``XFLN``/``YFLN`` (``XFLD``/``YFLD``; the first *n_fields* values, the largest radial field
   kept); vignetting factors ``VDXN VDYN VCXN VCYN VANN`` (non-zero ones: every field is kept in
   ``Prescription.field_points`` with its factors, not applied, warned: svblur clips rays by the
@@ -27,7 +28,9 @@ Understood:
   ``ODDASPHE`` (``PARM i`` the coefficient of rⁱ: the even terms from r⁴ on become A4, A6, ...,
   the odd ones from r³ on ``Surface.odd_aspheric``; an r or r² term is refused),
   ``QED_TYPE``/``QTYPE`` (Forbes Q-con, ``XDAT 1 = 1``, converted exactly to even-asphere terms;
-  Q-bfs, ``XDAT 1 = 0``, is refused), ``PARAXIAL`` (an ideal
+  Q-bfs, ``XDAT 1 = 0``: a :class:`~svblur.lenses.shapes.ForbesQbfs` departure on the conic, traced by
+  the general tracer), ``BICONICX`` (``PARM 1, 2`` the x radius, 0 flat, and x conic: a
+  :class:`~svblur.lenses.shapes.Biconic`), ``PARAXIAL`` (an ideal
   thin lens of focal length ``PARM 1``), ``COORDBRK`` (``PARM 1–5`` decentre x, y and tilts
   about x, y, z in degrees, ``PARM 6`` the order flag: :class:`svblur.lenses.frames.Frame`),
   ``TOROIDAL`` (``PARM 1`` the radius of rotation, 0 a cylinder; ``PARM 2 ...`` the y², y⁴, ...
@@ -51,11 +54,17 @@ warning). A name found nowhere is a ``ValueError`` (surface, glass, closest name
 makes the ``GLAS`` line's n_d/V_d a model glass (warned once per glass): for catalog glasses
 those two numbers are often placeholders (1.5, 40).
 
-Refused: surface tilts and decentres (``DECX``/``TILX``/``SCBD``/``SCAD``: write them as
-coordinate breaks), biconics, gratings and every other surface type, gradient index,
-non-sequential mode (``MODE NSC``, ``NSOB`` objects; the ``NSCD`` header line of sequential
-files is not that), rectangular, elliptical, spider and user apertures, telecentric object
-space; object NA, cone angle, working F/# and object-height fields of a non-symmetric file.
+Also understood: rectangular apertures and obscurations ``SQAP``/``SQOB`` (half widths x, y;
+with ``OBDC`` decentred; the ``DIAM`` then does not clip), a surface tilt/decentre before the
+surface ``SCBD`` (``SCBD m o n dx dy tx ty tz``, read where its order flag cannot matter: a
+decentre alone or a tilt about one axis; on the image surface it tilts the image plane).
+
+Refused: other surface tilts and decentres (``DECX``/``TILX``/``SCAD`` and an ``SCBD`` whose
+order matters: write them as coordinate breaks), biconic polynomial terms, gratings and every
+other surface type, gradient index, non-sequential mode (``MODE NSC``, ``NSOB`` objects; the
+``NSCD`` header line of sequential files is not that), elliptical, spider and user apertures,
+telecentric object space; object NA, cone angle, working F/# and object-height fields of a
+non-symmetric file.
 
 Warnings point at the caller's line and are emitted once per cause.
 """
@@ -74,7 +83,7 @@ from ._surfaces import qcon_to_even_asphere
 from .frames import Frame
 from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, refractive_index, resolve_glass
 from .prescription import FieldPoint, MaterialStack, Prescription, Surface
-from .shapes import Aperture, Biconic, Toroid
+from .shapes import Aperture, Biconic, ForbesQbfs, Toroid
 
 __all__ = [
     "read_zemax",
@@ -592,7 +601,7 @@ def _aspheric(r: _Reader, s: _Surf, k: float) -> tuple[tuple[float, ...], float 
         if not any(a):
             return (), None, ()
         if int(s.xdat.get(1, 0)) != 1:
-            raise r.fail(f"a Forbes Q-bfs asphere (TYPE {t}, XDAT 1 = 0) is not supported (Q-con is)", s, s.type_line)
+            return (), None, ()  # Q-bfs: a ForbesQbfs shape (_placed)
         return qcon_to_even_asphere(a, s.xdat.get(3, 1.0) * k), None, ()
     if t == "PARAXIAL":
         f = s.parm.get(1, 0.0)
@@ -619,6 +628,14 @@ def _placed(r: _Reader, s: _Surf) -> dict[str, Any]:
         kw["frame_before"] = Frame(pm.get(1, 0.0) * k, pm.get(2, 0.0) * k, pm.get(3, 0.0), pm.get(4, 0.0),
                                    pm.get(5, 0.0), 1 if pm.get(6, 0.0) != 0 else 0)
         kw["coordinate_break"] = True
+    if s.type in ("QED_TYPE", "QTYPE") and int(s.xdat.get(1, 0)) != 1:
+        a = [s.xdat.get(4 + m, 0.0) * k for m in range(int(s.xdat.get(2, 0)))]
+        if any(a):
+            rn = s.xdat.get(3, 0.0)
+            if not rn > 0:
+                raise r.fail(f"a Forbes Q-bfs asphere (TYPE {s.type}) needs a normalisation radius XDAT 3 > 0, got "
+                             f"{rn:g}", s, s.type_line)
+            kw["shape"] = ForbesQbfs(norm_radius=rn * k, coefficients=tuple(a))
     if s.type == "BICONICX":
         extra = sorted(i for i, v in s.parm.items() if v != 0 and i > 2) + sorted(i for i, v in s.xdat.items() if v)
         if extra:
@@ -691,14 +708,9 @@ def _wavelengths(r: _Reader) -> tuple[list[float], list[float], int]:
     if r.waves:
         nums = sorted(r.waves)
         if r.nwaves is not None and 0 < r.nwaves < len(nums):
-            extra = [r.waves[i] for i in nums if i > r.nwaves]
-            if all(w == (0.55, 1.0) for w in extra):  # OpticStudio's unused slots
-                nums = [i for i in nums if i <= r.nwaves]
-            else:
-                r.log.add(
-                    f"{r.source}: FTYP gives {r.nwaves} wavelengths but WAVM lists {len(nums)} that are not "
-                    "OpticStudio's 0.55 µm fillers; all of them are used"
-                )
+            # FTYP's count is the number in use: OpticStudio keeps all 24 slots, the unused ones
+            # filled with 0.55 µm or left with an earlier design's values (ASL5040-UV.zmx: 0.527, 0.532)
+            nums = [i for i in nums if i <= r.nwaves]
         if not nums or any(r.waves[i][0] <= 0 for i in nums):
             raise LensFileError(
                 f"{r.source}: no usable wavelength: WAVM slots {sorted(r.waves)}, FTYP count {r.nwaves}"
