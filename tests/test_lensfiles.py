@@ -57,6 +57,8 @@ LOADS = {
     "rayoptics/ag_dblgauss.seq",
     "rayoptics/unfolded_lenses_w_ape.seq",
     "zospy/simple_system.zmx",
+    "zospy/huygens_psf_asymmetric_24.1.3.zmx",
+    "zospy/object_height_25.1.1.zmx",
 }
 #: Files with mirrors, coordinate breaks, toroids, obscurations (issue 19): they load as
 #: non-symmetric prescriptions (tests/test_general_lensfiles.py checks them against optiland).
