@@ -690,3 +690,18 @@ def test_vignetting_factors_give_the_pupil_the_apertures_leave():
     b = vignetted_pupil_mask(py, -px, vignetting_factors(p, torch.tensor(fp.hy), torch.tensor(0.0)))
     assert torch.equal(a, b)
     assert apply_vignetting(p.replace(field_points=None), full) is not None
+
+
+def test_codev_vignetting_factors_are_zemax_factors():
+    # CODE V's VUY/VLY cut the pupil's upper and lower edges: ag_dblgauss's 2nd field (VUY 0.2,
+    # VLY 0.25) keeps pupil y in [-0.75, 0.8], the 3rd (0.4, 0.4) in [-0.6, 0.6]
+    from svblur.lenses.vignetting import vignetted_pupil_mask, vignetting_factors
+
+    p = _load(DATA / "rayoptics/ag_dblgauss.seq")
+    assert [fp.hy for fp in p.field_points] == pytest.approx([0.0, 10.0 / 14.0, 1.0], rel=1e-9)
+    py = torch.tensor([-0.7501, -0.7499, 0.7999, 0.8001], dtype=torch.float64)
+    inside = vignetted_pupil_mask(torch.zeros(4), py, vignetting_factors(p, torch.tensor(0.0),
+                                                                         torch.tensor(p.field_points[1].hy)))
+    assert inside.tolist() == [False, True, True, False]
+    fp = p.field_points[2]
+    assert (fp.vdy, fp.vcy, fp.vdx, fp.vcx) == (0.0, 0.4, 0.0, 0.0)

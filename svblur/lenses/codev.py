@@ -10,7 +10,8 @@ commands):
   paraxial marginal slope is tan θ′), ``WL`` (nm), ``REF`` (the primary, 1-based), ``WTW``,
   fields ``XAN``/``YAN`` (degrees), ``XOB``/``YOB`` (object heights), ``XIM``/``YIM``
   (paraxial image heights), ``XRI``/``YRI`` (real image heights, read as paraxial with a
-  warning), vignetting ``VUX VUY VLX VLY`` (read; non-zero values warn), ``TEM``/``PRE``
+  warning), vignetting ``VUX VUY VLX VLY`` (kept per field in ``Prescription.field_points`` as
+  Zemax's factors: :func:`_field`), ``TEM``/``PRE``
   (other than 20 °C / 1 atm warn), a private glass catalog ``PRV`` ... ``END`` (``PWL``
   wavelengths and ``'NAME' n1 n2 ...``: the indices at the d, F and C lines, interpolated,
   make a model glass, with a warning);
@@ -40,7 +41,7 @@ from typing import Any
 from ._messages import LensFileError, WarningLog, user_stacklevel
 from .frames import Frame
 from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, resolve_glass
-from .prescription import Prescription, Surface
+from .prescription import FieldPoint, Prescription, Surface
 from .shapes import Aperture
 
 __all__ = ["read_codev", "read_codev_text", "codev_text", "write_codev"]
@@ -570,9 +571,11 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
     )
     if q.obj is not None and q.obj.glass:
         kw["object_material"] = _material(q, q.obj, catalogs, subs, unknown)
-    fkind, fmax = _field(q)
+    fkind, fmax, points = _field(q)
     if fmax == 0:
         fkind = ""  # an on-axis-only lens: no field
+    if points is not None and fkind:
+        kw["field_points"] = points
     if fkind == "angle":
         kw["field_angle"] = fmax
     elif fkind == "image":
@@ -648,11 +651,13 @@ def _checked(q: _Seq, p: Prescription) -> Prescription:
     return p
 
 
-def _field(q: _Seq) -> tuple[str, float]:
-    """("angle" | "object" | "image" | "", the largest radial field)."""
-    vig = [key for key in ("VUX", "VUY", "VLX", "VLY") if any(v != 0 for v in q.fields.get(key, []))]
-    if vig:
-        q.log.add(f"{q.source}: vignetting factors ({', '.join(vig)}) are not applied: rays are clipped by apertures")
+def _field(q: _Seq) -> tuple[str, float, tuple[FieldPoint, ...] | None]:
+    """("angle" | "object" | "image" | "", the largest radial field, the fields with their vignetting).
+
+    CODE V's vignetting factors ``VUY``/``VLY`` (``VUX``/``VLX``) are the fractions of the pupil
+    cut from its upper and lower (+ and −) edges: the pupil spans −(1 − VLY) .. 1 − VUY, so in
+    Zemax's terms (:class:`FieldPoint`) VDY = (VLY − VUY)/2 and VCY = (VUY + VLY)/2.
+    """
     for kind, (xk, yk) in (
         ("angle", ("XAN", "YAN")),
         ("object", ("XOB", "YOB")),
@@ -665,8 +670,18 @@ def _field(q: _Seq) -> tuple[str, float]:
             x, y = (x + [0.0] * n)[:n], (y + [0.0] * n)[:n]
             if xk == "XRI":
                 q.log.add(f"{q.source}: real image heights (YRI) are read as paraxial image heights")
-            return kind, max(math.hypot(a, b) for a, b in zip(x, y, strict=True))
-    return "", 0.0
+            fmax = max(math.hypot(a, b) for a, b in zip(x, y, strict=True))
+            vig = {key: (q.fields.get(key, []) + [0.0] * n)[:n] for key in ("VUX", "VLX", "VUY", "VLY")}
+            points = None
+            if fmax > 0 and any(v != 0 for col in vig.values() for v in col):
+                points = tuple(
+                    FieldPoint(x[i] / fmax, y[i] / fmax, (vig["VLX"][i] - vig["VUX"][i]) / 2,
+                               (vig["VLY"][i] - vig["VUY"][i]) / 2, (vig["VUX"][i] + vig["VLX"][i]) / 2,
+                               (vig["VUY"][i] + vig["VLY"][i]) / 2)
+                    for i in range(n)
+                )
+            return kind, fmax, points
+    return "", 0.0, None
 
 
 # ------------------------------------------------------------------------------- writing

@@ -55,8 +55,8 @@ class FieldPoint(NamedTuple):
     ``vcx``, ``vcy`` (compression) and ``van`` (rotation, degrees) are Zemax's vignetting factors
     (``VDXN VDYN VCXN VCYN VANN``), which define the vignetted pupil in normalised pupil
     coordinates: P'x = VDX + Px (1 − VCX), P'y = VDY + Py (1 − VCY) (OpticStudio manual,
-    "Vignetting factors"). They are stored, not applied: svblur's tracer samples the full
-    entrance pupil and clips rays by the surfaces' apertures (docs/lenses.md).
+    "Vignetting factors"; CODE V's ``VUY``/``VLY`` are read into them). The tracer samples the full
+    pupil; :func:`svblur.lenses.vignetting.apply_vignetting` restricts a trace to this one.
     """
 
     hx: float

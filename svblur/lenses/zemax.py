@@ -20,8 +20,8 @@ Understood:
   as paraxial with a warning);
   ``XFLN``/``YFLN`` (``XFLD``/``YFLD``; the first *n_fields* values, the largest radial field
   kept); vignetting factors ``VDXN VDYN VCXN VCYN VANN`` (non-zero ones: every field is kept in
-  ``Prescription.field_points`` with its factors, not applied, warned: svblur clips rays by the
-  apertures); ``GCAT`` (catalog search order); ``MNUM`` (more
+  ``Prescription.field_points`` with its factors, warned: :mod:`svblur.lenses.vignetting`
+  applies them to a traced pupil); ``GCAT`` (catalog search order); ``MNUM`` (more
   than one configuration: configuration 1 is read, with a warning); ``ENVD`` (temperature
   and pressure other than 20 °C, 1 atm warn: indices are the catalogs' at 20 °C);
 * surfaces: ``TYPE`` ``STANDARD``, ``EVENASPH`` (``PARM 2`` = A4, ``PARM 3`` = A6, ...),
@@ -741,8 +741,8 @@ def _max_field(r: _Reader) -> tuple[float, tuple[FieldPoint, ...] | None]:
         return fmax, None
     r.log.add(
         f"{r.source}: vignetting factors ({', '.join(sorted({key for key, _ in vig}))}) are stored in "
-        "Prescription.field_points, not applied: svblur traces the full entrance pupil and clips rays by the "
-        "surfaces' apertures"
+        "Prescription.field_points; svblur.lenses.vignetting.apply_vignetting restricts a traced pupil to them "
+        "(the surfaces' apertures clip rays as well)"
     )
     cols = [(r.fields.get(key, []) + [0.0] * n_f)[:n_f] for key in _VIGNETTING_KEYS]
     scale = 1.0 / fmax if fmax > 0 else 0.0
