@@ -168,9 +168,9 @@ def test_bad_prescriptions_exit_2_naming_the_key_or_surface(tmp_path: Path, one_
 def test_bad_zemax_file_exits_2_naming_the_surface(tmp_path: Path, one_image: Path, capsys):
     text = (LENS_FILES / "plano_convex_LA1131.zmx").read_text(encoding="utf-8-sig")
     bad = tmp_path / "bad.zmx"
-    bad.write_text(text.replace("SURF 2\n", "SURF 2\n  TYPE BICONICX\n", 1).replace(
-        "SURF 2\r\n", "SURF 2\r\n  TYPE BICONICX\r\n", 1), encoding="utf-8")
-    assert "BICONICX" in bad.read_text()  # toroids load since issue 19; biconics are refused
+    bad.write_text(text.replace("SURF 2\n", "SURF 2\n  TYPE DGRATING\n", 1).replace(
+        "SURF 2\r\n", "SURF 2\r\n  TYPE DGRATING\r\n", 1), encoding="utf-8")
+    assert "DGRATING" in bad.read_text()  # toroids and biconics load since issue 19; gratings are refused
     assert main([str(one_image), str(tmp_path / "out"), "--lens", str(bad), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "surface 2" in err.lower() and "bad.zmx" in err and "Traceback" not in err
