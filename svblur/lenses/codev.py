@@ -460,8 +460,6 @@ def _aperture(q: _Seq, s: _Surf) -> tuple[Aperture | None, float | None]:
     k = q.unit
     clip = s.clip if s.clip and s.clip > 0 else None
     dx, dy = s.ap_offset.get("ADX", 0.0) * k, s.ap_offset.get("ADY", 0.0) * k
-    shapes = [name for name, there in (("rectangular", bool(s.rect)), ("circular", dx != 0 or dy != 0))
-              if there]
     if s.obscuration is not None:
         if s.rect or dx or dy:
             q.line = s.line
@@ -478,7 +476,7 @@ def _aperture(q: _Seq, s: _Surf) -> tuple[Aperture | None, float | None]:
         assert hw is not None and hh is not None
         return Aperture(shape="rectangular", half_width=hw * k, half_height=hh * k, decenter_x=dx,
                         decenter_y=dy), None
-    if shapes and clip is not None:
+    if (dx or dy) and clip is not None:  # a decentred circle clips in its place, not the centred one
         return Aperture(radius=clip * k, decenter_x=dx, decenter_y=dy), None
     return None, clip
 
