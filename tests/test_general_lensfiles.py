@@ -373,6 +373,7 @@ def test_qbfs_asphere_file_focuses_where_its_image_surface_is():
 
     p = _load("rayoptics/ASL5040-UV.zmx")
     assert isinstance(p.surfaces[0].shape, ForbesQbfs) and p.wavelengths == pytest.approx((0.405e-3,), rel=1e-14)
+    assert Prescription.from_dict(p.to_dict()) == p  # the shape serialises
     fo = first_order(p)
     assert float(fo.efl[1]) == pytest.approx(40.0, abs=1e-3)  # Thorlabs' nominal focal length
     assert float(fo.focus_shift.abs().max()) < 1e-3  # the paraxial focus is on the file's image surface
