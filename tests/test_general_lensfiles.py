@@ -242,6 +242,10 @@ RAYOPTICS_FILES = (
 
 def _rayoptics(path: Path, tmp: Path):
     cmdproc = pytest.importorskip("rayoptics.codev.cmdproc")
+    # ray-optics logs every command to ./cv_cmd_proc.log (a file handler made at import): not here
+    handler = getattr(cmdproc, "_fh", None)
+    if handler is not None and handler in cmdproc.logger.handlers:
+        cmdproc.logger.removeHandler(handler)
     text = path.read_text(encoding="latin-1")
     if not any(w.upper() == "RDM" or w.upper().startswith("RDM ") for w in text.replace(";", "\n").split("\n")):
         # CODE V's default is radii; ray-optics's is curvatures: say it for the files that rely on it
