@@ -238,9 +238,17 @@ def read_codev_text(
     except LensFileError:
         raise
     except ValueError as err:  # a Prescription or paraxial error: name the file
-        raise LensFileError(f"{source}: {err}") from None
+        raise LensFileError(f"{source}: {err}{_radius_hint(q)}") from None
     q.log.emit()
     return p
+
+
+def _radius_hint(q: _Seq) -> str:
+    """What a file without ``RDM`` should be told when its lens makes no sense."""
+    if q.radius_mode_given:
+        return ""
+    return (" (the file has no RDM command, so its S numbers were read as radii, CODE V's default; if they are "
+            "curvatures, add 'RDM N')")
 
 
 def _private_catalog(q: _Seq, cmds: list[tuple[int, list[str]]], i: int) -> int:
@@ -635,7 +643,7 @@ def _checked(q: _Seq, p: Prescription) -> Prescription:
     try:
         px = p.paraxial()
     except ValueError as err:
-        raise LensFileError(f"{q.source}: {err}") from None
+        raise LensFileError(f"{q.source}: {err}{_radius_hint(q)}") from None
     if not q.radius_mode_given:
         y = px.marginal.y.abs()
         for i, s in enumerate(p.surfaces):
