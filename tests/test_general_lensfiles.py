@@ -182,6 +182,10 @@ def test_codev_decentre_kinds_return_reverse_and_persist():
     assert torch.allclose(o[2], torch.tensor([0.0, 0.0, 10.0], dtype=F64), atol=1e-14)  # back on the axis
     assert general_system(basic).placement.origins[2].tolist() == [0.0, 1.0, 10.0]
     assert basic.surfaces[1].coordinate_break  # a decentred flat dummy in air only moves the frame
+    # a z decentre moves the surface along the axis (basic: with all that follow; DAR: it alone)
+    zb = general_system(_codev("S 0 5\nSTO\nS 0.02 5 500.700\nZDE 2\nS 0 5\nSI 0 0\n")).placement.origins
+    zd = general_system(_codev("S 0 5\nSTO\nS 0.02 5 500.700\nZDE 2\nDAR\nS 0 5\nSI 0 0\n")).placement.origins
+    assert zb[1, 2].item() == 7.0 and zb[2, 2].item() == 12.0 and zd[1, 2].item() == 7.0 and zd[2, 2].item() == 10.0
     pr = general_system(rev).placement
     assert torch.allclose(pr.image_origin, torch.tensor([0.0, 0.0, 10.0], dtype=F64), atol=1e-14)
     assert torch.allclose(pr.image_rotation, torch.eye(3, dtype=F64), atol=1e-15)
