@@ -406,3 +406,34 @@ def test_qbfs_on_a_conic_is_optilands_forbes_surface():
     y = 0.4 * x[::-1]
     z = qbfs_conic_sag(torch.tensor(x), torch.tensor(y), c, k, rn, torch.tensor(a, dtype=F64))[0].numpy()
     assert np.abs(z - np.asarray(geo.sag(x, y))).max() < 1e-12
+
+
+def _general_files() -> list[str]:
+    from test_lensfiles import LOADS_GENERAL  # the corpus's non-symmetric files (tests/ is on the path)
+
+    return sorted(LOADS_GENERAL)
+
+
+ROUND_TRIP_FAST = ("rayoptics/CODV_35571.seq",)  # decentres, a mirror, breaks; the slow tier: every file
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=() if n in ROUND_TRIP_FAST else pytest.mark.slow) for n in _general_files()]
+)
+def test_non_symmetric_files_round_trip_through_zemax(name: str, tmp_path: Path) -> None:
+    # frames are written as coordinate breaks around their surface, mirrors, shapes and apertures
+    # as Zemax writes them: the same first-order matrix and the same real rays to 1e-12
+    p = _load(name)
+    p.to_zemax(tmp_path / "a.zmx")
+    q = _load_path(tmp_path / "a.zmx")
+    a, b = first_order(p), first_order(q)
+    assert torch.allclose(a.matrix, b.matrix, rtol=1e-12, atol=1e-12)
+    ta, tb = (trace_general(x, (0.0, 0.0), n_radial=2, n_angular=4, clip=False) for x in (p, q))
+    assert torch.equal(ta.valid, tb.valid)
+    assert float((ta.position - tb.position).abs().max()) < 1e-12
+
+
+def _load_path(path: Path) -> Prescription:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return Prescription.from_file(path)

@@ -1472,8 +1472,7 @@ class Prescription:
         """Write a Zemax ``.zmx`` file: see :func:`svblur.lenses.zemax.write_zemax`."""
         from .zemax import write_zemax  # import cycle: zemax imports this module
 
-        self._require_symmetric("writing a lens file (write_zemax)")
-        write_zemax(self, path)
+        write_zemax(self, path)  # frames as coordinate breaks, mirrors, shapes and apertures too
 
     def __repr__(self) -> str:
         head = f"Prescription({self.name!r}, " if self.name else "Prescription("

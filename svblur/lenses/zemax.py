@@ -890,48 +890,113 @@ def zemax_text(p: Prescription) -> str:
     lines = _header_lines(p)
     lines += ["SURF 0", "  TYPE STANDARD", "  CURV 0.0", f"  DISZ {_num(p.object_distance)}"]
     lines += _glas_lines(p.object_material, 0)
+    # frames become coordinate breaks around their surface (Zemax's own reading of a surface
+    # tilt/decentre); a break sits in, and carries, the medium the light is in there
+    number, medium = 0, p.object_material
     for i, s in enumerate(p.surfaces):
-        asp = s.aspheric
-        if isinstance(asp, Tensor):
-            asp = tuple(float(a) for a in asp.reshape(-1))
-        has_asp = any(float(a) != 0 for a in asp)
-        lines.append(f"SURF {i + 1}")
-        if s.stop:
-            lines.append("  STOP")
-        if s.comment:
-            lines.append(f'  COMM "{s.comment}"')
-        kind = (
-            "PARAXIAL"
-            if s.focal_length is not None
-            else "ODDASPHE"
-            if s.odd_aspheric
-            else "EVENASPH"
-            if has_asp
-            else "STANDARD"
-        )
-        lines.append(f"  TYPE {kind}")
-        curv = 0.0 if math.isinf(float(s.radius)) else 1.0 / float(s.radius)
-        lines.append(f'  CURV {_num(curv)} 0 0 0 0 ""')
-        if s.focal_length is not None:
-            lines += [f"  PARM 1 {_num(s.focal_length)}", "  PARM 2 0"]
-        if kind == "ODDASPHE":
-            terms = {2 * j + 4: a for j, a in enumerate(asp)} | {2 * j + 3: b for j, b in enumerate(s.odd_aspheric)}
-            for j in range(1, max(terms) + 1):
-                lines.append(f"  PARM {j} {_num(terms.get(j, 0.0))}")
-        elif has_asp:
-            lines.append("  PARM 1 0")
-            for j, a in enumerate(asp):
-                lines.append(f"  PARM {j + 2} {_num(a)}")
-        lines.append(f"  DISZ {_num(t.thickness[..., i])}")
-        lines += _glas_lines(s.material, i + 1)
-        if float(s.conic) != 0:
-            lines.append(f"  CONI {_num(s.conic)}")
-        if s.drawn_semi_diameter is not None:
-            lines.append(f'  DIAM {_num(s.drawn_semi_diameter)} 0 0 0 1 ""')
-        if s.semi_diameter is not None:
-            lines.append(f"  CLAP 0 {_num(s.semi_diameter)} 0")
-    lines += [f"SURF {len(p.surfaces) + 1}", "  TYPE STANDARD", "  CURV 0.0", "  DISZ 0"]
+        thickness = float(t.thickness[..., i])
+        if s.coordinate_break:
+            number += 1
+            lines += _break_lines(number, s.frame_before, thickness, s.comment, medium)
+            continue
+        if s.frame_before is not None and not s.frame_before.is_identity:
+            number += 1
+            lines += _break_lines(number, s.frame_before, 0.0, "", medium)
+        after = s.frame_before.inverse() if s.frame_after == "reverse" and s.frame_before is not None else s.frame_after
+        after = None if isinstance(after, str) or (after is not None and after.is_identity) else after
+        number += 1
+        lines += _surface_lines(number, s, 0.0 if after is not None else thickness)
+        medium = medium if s.mirror else s.material
+        if after is not None:
+            number += 1
+            lines += _break_lines(number, after, thickness, "", medium)
+    lines += [f"SURF {number + 1}", "  TYPE STANDARD", "  CURV 0.0", "  DISZ 0"]
     return "\r\n".join(lines) + "\r\n"
+
+
+def _break_lines(number: int, frame: Any, thickness: float, comment: str, medium: Any) -> list[str]:
+    """A ``COORDBRK`` surface of this frame (identity when None), thickness and medium."""
+    f = frame if frame is not None else Frame()
+    out = [f"SURF {number}", "  TYPE COORDBRK"]
+    if comment:
+        out.append(f'  COMM "{comment}"')
+    vals = (f.decenter_x, f.decenter_y, f.tilt_x, f.tilt_y, f.tilt_z, float(f.order))
+    out += [f"  PARM {j} {_num(v)}" for j, v in enumerate(vals, 1)]
+    return out + [f"  DISZ {_num(thickness)}"] + _glas_lines(medium, number)
+
+
+def _surface_lines(number: int, s: Surface, thickness: float) -> list[str]:
+    """One optical surface: its type, shape, glass (or mirror), aperture."""
+    asp = s.aspheric
+    if isinstance(asp, Tensor):
+        asp = tuple(float(a) for a in asp.reshape(-1))
+    has_asp = any(float(a) != 0 for a in asp)
+    shape = s.shape
+    lines = [f"SURF {number}"]
+    if s.stop:
+        lines.append("  STOP")
+    if s.comment:
+        lines.append(f'  COMM "{s.comment}"')
+    if shape is not None and (has_asp or s.odd_aspheric):
+        raise ValueError(f"surface {number}: a {type(shape).__name__} with aspheric terms has no Zemax surface "
+                         "type here")
+    kind = (
+        "PARAXIAL"
+        if s.focal_length is not None
+        else {Toroid: "TOROIDAL", Biconic: "BICONICX", ForbesQbfs: "QTYPE"}[type(shape)]
+        if shape is not None
+        else "ODDASPHE"
+        if s.odd_aspheric
+        else "EVENASPH"
+        if has_asp
+        else "STANDARD"
+    )
+    lines.append(f"  TYPE {kind}")
+    curv = 0.0 if math.isinf(float(s.radius)) else 1.0 / float(s.radius)
+    lines.append(f'  CURV {_num(curv)} 0 0 0 0 ""')
+    if s.focal_length is not None:
+        lines += [f"  PARM 1 {_num(s.focal_length)}", "  PARM 2 0"]
+    if isinstance(shape, (Toroid, Biconic)):
+        rx = 0.0 if math.isinf(shape.radius_x) else shape.radius_x
+        parms = (rx, *shape.coefficients) if isinstance(shape, Toroid) else (rx, shape.conic_x)
+        lines += [f"  PARM {j} {_num(v)}" for j, v in enumerate(parms, 1)]
+    elif isinstance(shape, ForbesQbfs):
+        xdat = (0.0, float(len(shape.coefficients)), shape.norm_radius, *shape.coefficients)
+        lines += [f"  XDAT {j} {_num(v)}" for j, v in enumerate(xdat, 1)]
+    elif kind == "ODDASPHE":
+        terms = {2 * j + 4: a for j, a in enumerate(asp)} | {2 * j + 3: b for j, b in enumerate(s.odd_aspheric)}
+        for j in range(1, max(terms) + 1):
+            lines.append(f"  PARM {j} {_num(terms.get(j, 0.0))}")
+    elif has_asp:
+        lines.append("  PARM 1 0")
+        for j, a in enumerate(asp):
+            lines.append(f"  PARM {j + 2} {_num(a)}")
+    lines.append(f"  DISZ {_num(thickness)}")
+    lines += ["  GLAS MIRROR 0 0 0 0 0 0 0 0 0 0"] if s.mirror else _glas_lines(s.material, number)
+    if float(s.conic) != 0:
+        lines.append(f"  CONI {_num(s.conic)}")
+    if s.drawn_semi_diameter is not None:
+        lines.append(f'  DIAM {_num(s.drawn_semi_diameter)} 0 0 0 1 ""')
+    return lines + _aperture_lines(number, s)
+
+
+def _aperture_lines(number: int, s: Surface) -> list[str]:
+    """``CLAP``/``OBSC``/``SQAP``/``SQOB`` with ``OBDC``: one aperture per surface, as Zemax has it."""
+    ap, sd = s.aperture, s.semi_diameter
+    if ap is None:
+        return [] if sd is None else [f"  CLAP 0 {_num(sd)} 0"]
+    if sd is not None and not (ap.shape == "circular" and not ap.obscuration and float(sd) == ap.radius):
+        raise ValueError(f"surface {number}: a semi-diameter and an {'obscuration' if ap.obscuration else 'aperture'} "
+                         "on one surface have no single Zemax aperture")
+    if ap.shape == "rectangular":
+        out = [f"  {'SQOB' if ap.obscuration else 'SQAP'} {_num(ap.half_width)} {_num(ap.half_height)} 0"]
+    else:
+        out = [f"  {'OBSC' if ap.obscuration else 'CLAP'} {_num(ap.inner_radius)} {_num(ap.radius)} 0"]
+    if (ap.decenter_x, ap.decenter_y) != (0.0, 0.0):
+        out.append(f"  OBDC {_num(ap.decenter_x)} {_num(ap.decenter_y)}")
+    return out
+
+
 
 
 def _header_lines(p: Prescription) -> list[str]:
