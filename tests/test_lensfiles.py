@@ -57,6 +57,8 @@ LOADS = {
     "rayoptics/ag_dblgauss.seq",
     "rayoptics/unfolded_lenses_w_ape.seq",
     "zospy/simple_system.zmx",
+    "zospy/huygens_psf_asymmetric_24.1.3.zmx",
+    "zospy/object_height_25.1.1.zmx",
 }
 #: Files with mirrors, coordinate breaks, toroids, obscurations (issue 19): they load as
 #: non-symmetric prescriptions (tests/test_general_lensfiles.py checks them against optiland).
@@ -65,6 +67,15 @@ LOADS_GENERAL = {
     "optiland/complicated_fold_mirrors_setup_v2.zmx", "rayoptics/HoO-V2C18Ex03.zmx", "rayoptics/HoO-V2C18Ex27.zmx",
     "rayoptics/HoO-V2C18Ex46.zmx", "rayoptics/HoO-V2C18Ex66.zmx", "rayoptics/HoO-V2C18Ex66NEW.zmx",
     "rayoptics/US05331467-1.zmx",
+    # a Forbes Q-bfs asphere on a conic; rectangular apertures (SQAP), a surface tilt (SCBD)
+    "rayoptics/ASL5040-UV.zmx",
+    "optiland/thorlabs_lj1598l1.zmx", "rayoptics/US08011793-1.zmx", "rayoptics/zmax_37992.zmx", "zospy/prism_TIR.zmx",
+    # CODE V mirrors (REFL), decentres (DAR, REV, BEN), obscurations (CIR OBS, HOL), rectangular apertures
+    "optiland/mirror.seq", "rayoptics/CODV_35571.seq", "rayoptics/achroMangin_ok.seq", "rayoptics/dar_test.seq",
+    "rayoptics/dec_rev_tilt_test.seq", "rayoptics/dec_test.seq", "rayoptics/dec_tilt_test.seq",
+    "rayoptics/folded_lenses.seq", "rayoptics/lens_reflection_test.seq", "rayoptics/mangin.seq",
+    "rayoptics/paraboloid.seq", "rayoptics/paraboloid_f8.seq", "rayoptics/questar35.seq", "rayoptics/rc_f16.seq",
+    "rayoptics/schmidt.seq", "rayoptics/schmidt_sph.seq", "rayoptics/threemir.seq", "rayoptics/tilt_test.seq",
 }
 
 
@@ -260,8 +271,11 @@ def test_qcon_polynomials_and_their_even_asphere():
         "SURF 2\n DISZ 30\nSURF 3\n"
     )
     assert read_zemax_text(text).surfaces[0].aspheric == pytest.approx(asp, rel=1e-15)
-    with pytest.raises(ValueError, match="<zmx>:8: surface 1: a Forbes Q-bfs asphere"):
-        read_zemax_text(text.replace("XDAT 1 1", "XDAT 1 0"))
+    from svblur.lenses.shapes import ForbesQbfs
+
+    # Q-bfs (XDAT 1 = 0): the departure on the conic, not an even asphere (tests/test_general_lensfiles.py)
+    qbfs = read_zemax_text(text.replace("XDAT 1 1", "XDAT 1 0")).surfaces[0]
+    assert qbfs.shape == ForbesQbfs(norm_radius=7.0, coefficients=(1e-3, -2e-4, 5e-5, 3e-6)) and qbfs.aspheric == ()
 
 
 def test_wavm_fillers_and_object_medium():
@@ -635,3 +649,59 @@ def test_simulate_takes_a_codev_file_in_both_modes(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert main([str(tmp_path / "in"), str(tmp_path / "o3"), "--lens", str(spec), "--explain"]) == 0
+
+
+def test_vignetting_factors_give_the_pupil_the_apertures_leave():
+    """The file's intent: OpticStudio's vignetting factors of US00583336 (set from its apertures, with
+    real ray aiming) give the vignetted pupil whose top and bottom rays just pass the apertures."""
+    from svblur.lenses import trace_rays
+    from svblur.lenses.vignetting import apply_vignetting, field_fraction, vignetted_pupil_mask, vignetting_factors
+
+    p = _load(DATA / "rayoptics/US00583336-2-scaled.zmx")
+    assert p.ray_aiming == "real"
+    y_max = float(p.paraxial().chief.y_image)
+    py = torch.linspace(-1, 1, 401, dtype=torch.float64)
+    px = torch.zeros_like(py)
+    for fp in p.field_points[1:]:
+        angle = math.radians(fp.hy * float(p.field_angle))
+        y = y_max * math.tan(angle) / math.tan(math.radians(float(p.field_angle)))  # the paraxial chief height
+        clipped = trace_rays(p, 0.0, y, pupil=(px, py), plane="sensor", wavelengths=[p.wavelength])
+        assert field_fraction(p, clipped.paraxial_x, clipped.paraxial_y)[1] == pytest.approx(fp.hy, rel=1e-12)
+        passing = py[clipped.valid[0]]
+        vdy, vcy = fp.vdy, fp.vcy
+        # the aperture-limited pupil spans the vignetted one, [VDY - (1 - VCY), VDY + (1 - VCY)], to 0.01
+        assert float(passing.min()) == pytest.approx(vdy - (1 - vcy), abs=0.01)  # (the grid's step is 0.005)
+        assert float(passing.max()) == pytest.approx(vdy + (1 - vcy), abs=0.01)
+        inside = vignetted_pupil_mask(px, py, vignetting_factors(p, torch.tensor(0.0), torch.tensor(fp.hy)))
+        assert float((inside ^ clipped.valid[0]).double().mean()) < 0.01
+    # applied to an unclipped trace: the rays outside drop (reason 2), the weights renormalise, and the
+    # light kept is the ellipse's share of the pupil, (1 - VCX)(1 - VCY) (it lies inside the unit disc)
+    fp = p.field_points[1]
+    y = y_max * math.tan(math.radians(fp.hy * 24.0)) / math.tan(math.radians(24.0))
+    full = trace_rays(p, torch.tensor([0.0, 0.0]), torch.tensor([0.0, y]), clip=False, n_radial=16, n_angular=32,
+                      wavelengths=[p.wavelength], plane="sensor")
+    vig = apply_vignetting(p, full)
+    assert float(vig.lost[0, 0]) == pytest.approx(0.0, abs=1e-12)  # on axis: no factors
+    assert float(1 - vig.lost[1, 0]) == pytest.approx((1 - fp.vcx) * (1 - fp.vcy), abs=0.01)
+    assert torch.allclose(vig.weight.sum(-1), torch.ones(2, 1, dtype=torch.float64), rtol=1e-12)
+    assert bool((vig.reason[1, 0][~vig.valid[1, 0]] == 2).all())
+    # a symmetric lens: the same field along +x has the pupil turned by 90 degrees with it
+    a = vignetted_pupil_mask(px, py, vignetting_factors(p, torch.tensor(0.0), torch.tensor(fp.hy)))
+    b = vignetted_pupil_mask(py, -px, vignetting_factors(p, torch.tensor(fp.hy), torch.tensor(0.0)))
+    assert torch.equal(a, b)
+    assert apply_vignetting(p.replace(field_points=None), full) is not None
+
+
+def test_codev_vignetting_factors_are_zemax_factors():
+    # CODE V's VUY/VLY cut the pupil's upper and lower edges: ag_dblgauss's 2nd field (VUY 0.2,
+    # VLY 0.25) keeps pupil y in [-0.75, 0.8], the 3rd (0.4, 0.4) in [-0.6, 0.6]
+    from svblur.lenses.vignetting import vignetted_pupil_mask, vignetting_factors
+
+    p = _load(DATA / "rayoptics/ag_dblgauss.seq")
+    assert [fp.hy for fp in p.field_points] == pytest.approx([0.0, 10.0 / 14.0, 1.0], rel=1e-9)
+    py = torch.tensor([-0.7501, -0.7499, 0.7999, 0.8001], dtype=torch.float64)
+    inside = vignetted_pupil_mask(torch.zeros(4), py, vignetting_factors(p, torch.tensor(0.0),
+                                                                         torch.tensor(p.field_points[1].hy)))
+    assert inside.tolist() == [False, True, True, False]
+    fp = p.field_points[2]
+    assert (fp.vdy, fp.vcy, fp.vdx, fp.vcx) == (0.0, 0.4, 0.0, 0.0)
