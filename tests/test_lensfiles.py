@@ -705,3 +705,26 @@ def test_codev_vignetting_factors_are_zemax_factors():
     assert inside.tolist() == [False, True, True, False]
     fp = p.field_points[2]
     assert (fp.vdy, fp.vcy, fp.vdx, fp.vcx) == (0.0, 0.4, 0.0, 0.0)
+
+
+def test_real_ray_kernels_apply_the_files_vignetting_factors():
+    """real_ray_kernel restricts each field's pupil to the file's vignetted pupil: at the 2nd field of
+    US00583336 it loses more light than the apertures alone clip (the factors were set with real
+    aiming, the kernel's trace differs slightly) and its centroid moves; on axis (no factors) the
+    kernel is the same; every kernel still sums to one."""
+    from svblur.psf.real_rays import real_ray_kernel
+
+    p = _load(DATA / "rayoptics/US00583336-2-scaled.zmx")
+    bare = p.replace(field_points=None)
+    fp = p.field_points[1]
+    y_max = float(p.paraxial().chief.y_image)
+    y = y_max * math.tan(math.radians(fp.hy * float(p.field_angle))) / math.tan(math.radians(float(p.field_angle)))
+    on = [real_ray_kernel(q, 0.0, 0.0, 0.02, 21, dtype=torch.float64) for q in (p, bare)]
+    assert torch.allclose(on[0], on[1], rtol=0, atol=1e-15)  # (the weights renormalise: rounding only)
+    (k, info), (k0, info0) = (real_ray_kernel(q, 0.0, y, 0.02, 21, return_info=True, dtype=torch.float64)
+                              for q in (p, bare))
+    for kern in (k, k0):
+        assert float(kern.sum()) == pytest.approx(1.0, abs=1e-9)
+    assert float(info.lost.mean()) > float(info0.lost.mean()) + 0.005
+    rows = torch.arange(21, dtype=torch.float64) - 10
+    assert abs(float((k.sum(-1) * rows).sum() - (k0.sum(-1) * rows).sum())) > 0.01  # px

@@ -741,8 +741,8 @@ def _max_field(r: _Reader) -> tuple[float, tuple[FieldPoint, ...] | None]:
         return fmax, None
     r.log.add(
         f"{r.source}: vignetting factors ({', '.join(sorted({key for key, _ in vig}))}) are stored in "
-        "Prescription.field_points; svblur.lenses.vignetting.apply_vignetting restricts a traced pupil to them "
-        "(the surfaces' apertures clip rays as well)"
+        "Prescription.field_points; real-ray kernels restrict each field's pupil to them "
+        "(svblur.lenses.vignetting.apply_vignetting; the surfaces' apertures clip rays as well)"
     )
     cols = [(r.fields.get(key, []) + [0.0] * n_f)[:n_f] for key in _VIGNETTING_KEYS]
     scale = 1.0 / fmax if fmax > 0 else 0.0

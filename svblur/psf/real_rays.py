@@ -39,6 +39,7 @@ from .._checks import (
 from .._constants import AIM_TOLERANCE
 from ..lenses.prescription import Prescription
 from ..lenses.raytrace import RaySystem, RayTrace, ray_system, trace_rays
+from ..lenses.vignetting import apply_vignetting  # a lens file's vignetting factors (a no-op without)
 from ._pixel import check_size
 from .rays import rasterize_spots
 from .registry import is_prescription as _is_prescription
@@ -277,7 +278,7 @@ def real_ray_kernel(
     # The smallest pupil first: it gives the paraxial centres and the spot size that sets the ray
     # count, and it is the kernel's own trace whenever the spot asks for no more (no separate probe).
     nr, na = coarse_map_size(0.0, n_radial, n_angular)
-    tr_all = _trace_map(sysm_full, X, Y, plane, ray_aiming, nr, na)
+    tr_all = apply_vignetting(lens, _trace_map(sysm_full, X, Y, plane, ray_aiming, nr, na))
     if center is None:
         cx, cy = tr_all.paraxial_x.reshape(field_batch), tr_all.paraxial_y.reshape(field_batch)
     cxb, cyb, pb = cx.expand(batch), cy.expand(batch), p.expand(batch)
@@ -285,7 +286,7 @@ def real_ray_kernel(
     spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max().detach()) if cov0.numel() else 0.0
     if coarse_map_size(spread, n_radial, n_angular) != (nr, na):
         nr, na = coarse_map_size(spread, n_radial, n_angular)
-        tr_all = _trace_map(sysm_full, X, Y, plane, ray_aiming, nr, na)
+        tr_all = apply_vignetting(lens, _trace_map(sysm_full, X, Y, plane, ray_aiming, nr, na))
     kern, info = _traced_kernels(tr_all, sysm.wavelengths.numel(), cxb, cyb, pb, batch, size, ray_aiming, nr, na,
                                  supersample, spread)
     check_lost_light(sysm, xt, yt, info.lost.detach(), plane=plane, ray_aiming=ray_aiming, what="real_rays")
