@@ -56,6 +56,10 @@ LOADS = {
     "rayoptics/CODV_65988_noDOE.seq",
     "rayoptics/ag_dblgauss.seq",
     "rayoptics/unfolded_lenses_w_ape.seq",
+    # no RDM command, curvatures (ray-optics writes them so): read as curvatures with a warning
+    "rayoptics/landscape_lens.seq",
+    "rayoptics/singlet.seq",
+    "rayoptics/test.seq",
     "zospy/simple_system.zmx",
     "zospy/huygens_psf_asymmetric_24.1.3.zmx",
     "zospy/object_height_25.1.1.zmx",
@@ -299,7 +303,7 @@ def test_optiland_agrees():
 
     checked = 0
     for path in FILES:
-        if _name(path) not in LOADS:
+        if _name(path) not in LOADS or _name(path) in CURVATURES_WITHOUT_RDM:  # optiland reads radii there
             continue
         p = _load(path)
         try:
@@ -334,7 +338,44 @@ def test_optiland_agrees():
             s_o = [-float(x) * scale for x in np.asarray(o.aberrations.seidels()).ravel()]
             assert p.seidel().total.tolist() == pytest.approx(s_o, rel=1e-6, abs=1e-9 * max(map(abs, s_o))), path.name
         checked += 1
-    assert checked == len(LOADS)  # optiland reads every file svblur loads
+    assert checked == len(LOADS - CURVATURES_WITHOUT_RDM)  # optiland reads every other file svblur loads
+
+
+#: .seq files without RDM whose numbers are curvatures: svblur reads them so with a warning (read as
+#: radii, CODE V's default, they describe no lens); ray-optics, which wrote them, reads curvatures
+CURVATURES_WITHOUT_RDM = {"rayoptics/landscape_lens.seq", "rayoptics/singlet.seq", "rayoptics/test.seq"}
+
+
+@pytest.mark.parametrize("name", sorted(CURVATURES_WITHOUT_RDM))
+def test_rayoptics_agrees_on_seq_files_without_rdm(name):
+    """With the same indices (ray-optics resolves 'bk7'/'f2' to other makers' glasses), efl agrees with
+    ray-optics, which reads these files as curvatures, to 1e-9; EPD and bfd where both define them alike
+    (ray-optics's F/# of the finite-conjugate singlet is not efl/EPD; test.seq's bfd is measured from
+    its trailing flat surface by svblur and from the curved one before it by ray-optics)."""
+    from pathlib import Path as _P
+
+    cmdproc = pytest.importorskip("rayoptics.codev.cmdproc")
+    medium = pytest.importorskip("opticalglass.opticalmedium")
+    handler = getattr(cmdproc, "_fh", None)  # ray-optics logs to ./cv_cmd_proc.log: not here
+    if handler is not None and handler in cmdproc.logger.handlers:
+        cmdproc.logger.removeHandler(handler)
+    with pytest.warns(UserWarning, match="no RDM command.*read as curvatures"):
+        p = Prescription.from_file(DATA / name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        opm, _ = cmdproc.read_lens(_P(DATA / name))
+        sm = opm["seq_model"]
+        n = p.tensors([sm.central_wavelength() * 1e-6]).index[..., 0, :].tolist()
+        for i, gap in enumerate(sm.gaps[1:]):
+            gap.medium = medium.ConstantIndex(n[i + 1] if i + 1 < len(n) else 1.0, "svblur")
+        opm.update_model()
+    fod = opm["analysis_results"]["parax_data"].fod
+    px = p.paraxial()
+    assert float(px.efl) == pytest.approx(fod.efl, rel=1e-9)
+    if "singlet" not in name:
+        assert 2 * float(px.entrance_pupil.radius) == pytest.approx(2 * fod.enp_radius, rel=1e-9)
+    if "test.seq" not in name:
+        assert float(px.bfd) == pytest.approx(fod.bfl, rel=1e-9)
 
 
 def test_ideal_thin_lens_real_rays_image_perfectly():
@@ -530,6 +571,13 @@ def test_codev_apertures_glass_codes_and_radius_mode():
     with pytest.raises(ValueError, match=r"<seq>:5: surface 1: radius 0.025 is smaller than the beam.*RDM N"):
         read_codev_text(base.format(ap="EPD 10", so="1e10").replace("RDM\n", "").replace("S 40", "S 0.025"))
     radii = read_codev_text(base.format(ap="EPD 10", so="1e10"))
+    # without RDM, numbers that describe no lens as radii but one as curvatures are read as curvatures
+    # (ray-optics writes its files so), and a warning says it
+    no_rdm = (base.format(ap="EPD 10", so="1e10").replace("RDM\n", "").replace("S 40", "S 0.025")
+              .replace("S -60", "S -0.016666666666666666"))
+    with pytest.warns(UserWarning, match="no RDM command.*read as curvatures"):
+        guessed = read_codev_text(no_rdm)
+    assert float(guessed.paraxial().efl) == pytest.approx(float(radii.paraxial().efl), rel=1e-14)
     curv = read_codev_text(
         base.format(ap="EPD 10", so="1e10")
         .replace("RDM\n", "RDM N\n")

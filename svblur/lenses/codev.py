@@ -170,6 +170,7 @@ class _Seq:
         self.private: dict[str, tuple[float, float]] = {}
         self.private_refused: dict[str, str] = {}
         self.radius_mode_given = False
+        self.curvatures_guessed = False  # no RDM, and the radius reading described no lens
         self.obj: _Surf | None = None
         self.surfs: list[_Surf] = []
         self.image: _Surf | None = None
@@ -199,10 +200,42 @@ def read_codev_text(
     source: str = "<seq>",
 ) -> Prescription:
     """Parse the text of a ``.seq`` file (see :func:`read_codev`; the keywords as in
-    :func:`svblur.lenses.zemax.read_zemax_text`)."""
+    :func:`svblur.lenses.zemax.read_zemax_text`).
+
+    A file without an ``RDM`` command has its ``S`` numbers read as radii (CODE V's default). When
+    that reading describes no lens (a radius smaller than the beam, or no first-order data) and the
+    same numbers read as curvatures do (ray-optics writes its ``.seq`` files so), the file is read
+    as curvatures with a warning that says so; otherwise the radius reading's one-line error stands.
+    """
     if unknown_glass not in ("error", "model"):
         raise ValueError(f"unknown_glass must be 'error' or 'model', got {unknown_glass!r}")
+    try:
+        return _read_codev_text(text, catalogs, glass_substitutions, unknown_glass, source, curvatures=False)
+    except LensFileError as err:
+        if "no RDM command" not in str(err):
+            raise
+        try:
+            return _read_codev_text(text, catalogs, glass_substitutions, unknown_glass, source, curvatures=True)
+        except LensFileError:
+            raise err from None
+
+
+def _read_codev_text(
+    text: str,
+    catalogs: list[str] | None,
+    glass_substitutions: dict[str, Any] | None,
+    unknown_glass: str,
+    source: str,
+    *,
+    curvatures: bool,
+) -> Prescription:
     q = _Seq(source)
+    if curvatures:  # the second reading of a file without RDM (read_codev_text)
+        q.curvature_mode = q.radius_mode_given = q.curvatures_guessed = True
+        q.log.add(
+            f"{source}: the file has no RDM command and its S numbers read as radii (CODE V's default) describe "
+            "no lens; read as curvatures (RDM N), as ray-optics writes its files: add 'RDM N' to say so"
+        )
     cmds = _commands(text)
     i = 0
     cur: _Surf | None = None
@@ -644,7 +677,7 @@ def _checked(q: _Seq, p: Prescription) -> Prescription:
         px = p.paraxial()
     except ValueError as err:
         raise LensFileError(f"{q.source}: {err}{_radius_hint(q)}") from None
-    if not q.radius_mode_given:
+    if not q.radius_mode_given or q.curvatures_guessed:  # the guess must describe a lens too
         y = px.marginal.y.abs()
         for i, s in enumerate(p.surfaces):
             r = float(s.radius)
