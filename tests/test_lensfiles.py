@@ -346,6 +346,7 @@ def test_optiland_agrees():
 CURVATURES_WITHOUT_RDM = {"rayoptics/landscape_lens.seq", "rayoptics/singlet.seq", "rayoptics/test.seq"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CURVATURES_WITHOUT_RDM))
 def test_rayoptics_agrees_on_seq_files_without_rdm(name):
     """With the same indices (ray-optics resolves 'bk7'/'f2' to other makers' glasses), efl agrees with
