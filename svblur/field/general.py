@@ -100,7 +100,14 @@ def mirror_symmetry(prescription: Prescription) -> tuple[bool, bool]:
 
 class ChiefRayMap:
     """The real chief ray's map ``C(u)`` from field points to sensor points (mm, image frame), its
-    first-order part ``J`` and the inverse (module docstring), at the primary wavelength."""
+    first-order part ``J`` and the inverse (module docstring), at the primary wavelength.
+
+    A chief ray is ``x = (u, a)``: its field point and its launch parameters (as
+    :func:`svblur.lenses.general_trace.aim_at_stop` has them), with the four equations
+    ``F(x) = (stop-local x, y; image x, y)``. ``G = ∂F/∂x`` at the field centre's chief ray (central
+    differences, one batch of rays) gives ``J = G_qu − G_qa G_sa⁻¹ G_su`` (the image moves with u while
+    the ray stays on the stop centre), and every inverse is the chord method with ``G``: one full
+    trace per step for all points at once (a fresh per-point G after 8 slow steps)."""
 
     def __init__(self, prescription: Prescription, system: GeneralSystem | None = None) -> None:
         self.system = general_system(prescription) if system is None else system
@@ -108,77 +115,100 @@ class ChiefRayMap:
         self.first_order = fo
         self.stop_radius = (float(fo.stop_radius[0]), float(fo.stop_radius[1]))
         self.infinite = math.isinf(self.system.object_distance)
-        self.step = 1e-4 if self.infinite else 1e-4 * max(1.0, self.system.object_distance)
-        h = self.step
-        u = torch.tensor([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h], [0.0, 0.0]], dtype=torch.float64)
-        q, ok, _ = self.chief(u)
+        scale = max(self.stop_radius)
+        self._steps = torch.tensor([1e-4, 1e-4, 1e-4 * scale, 1e-4 * scale] if self.infinite else
+                                   [1e-4 * max(1.0, self.system.object_distance)] * 2 + [1e-5, 1e-5],
+                                   dtype=torch.float64)
+        zero = torch.zeros((), dtype=torch.float64)
+        a0, ok = aim_at_stop(self.system, (zero.reshape(1), zero.reshape(1)), torch.zeros(1, 2, dtype=torch.float64),
+                             scale=scale)
         if not bool(ok.all()):
-            raise ValueError("the real chief ray of the field centre cannot be aimed through the stop or is lost")
-        self.jacobian = torch.stack(((q[0] - q[1]) / (2 * h), (q[2] - q[3]) / (2 * h)), -1)  # [2 (q), 2 (u)]
+            raise ValueError("the real chief ray of the field centre cannot be aimed through the stop")
+        self._x0 = torch.cat((torch.zeros(1, 2, dtype=torch.float64), a0.reshape(1, 2)), -1)
+        _, img, ok = self._evaluate(self._x0)
+        if not bool(ok.all()):
+            raise ValueError("the real chief ray of the field centre is lost before the image")
+        self.centre = img[0]  # C(0): where the chief ray of the field centre lands
+        g = self._jacobian(self._x0)[0]
+        self._g_inv = torch.linalg.inv(g)
+        g_sa_inv = torch.linalg.inv(g[:2, 2:])
+        self.jacobian = g[2:, :2] - g[2:, 2:] @ g_sa_inv @ g[:2, :2]  # [2 (q), 2 (u)]
         det = float(torch.linalg.det(self.jacobian))
         if not math.isfinite(det) or abs(det) < 1e-300:
             raise ValueError("the chief-ray map of this system is singular at the field centre (no image)")
         self.inverse_jacobian = torch.linalg.inv(self.jacobian)
-        self.centre = q[4]  # C(0): where the chief ray of the field centre lands
 
-    def chief(self, u: Tensor, initial: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-        """Sensor points ``[..., 2]`` (mm) of the real chief rays of field points ``u [..., 2]``, ok, and
-        their launch parameters ``[..., 2]`` (``initial``: a guess of those, e.g. of nearby points)."""
-        shape = u.shape[:-1]
-        uf = u.reshape(-1, 2)
-        f = field_directions(self.system, uf)
-        zero = torch.zeros(1, 2, dtype=torch.float64)
-        ff = (f[0].reshape(-1, 1), f[1].reshape(-1, 1))
-        a, ok = aim_at_stop(self.system, ff, zero, scale=max(self.stop_radius),
-                            initial=None if initial is None else initial.reshape(-1, 1, 2))
+    def _evaluate(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Stop-local point, image point ``[m, 2]`` and ok ``[m]`` of the rays ``x [m, 4]`` (one trace)."""
+        f = field_directions(self.system, x[:, :2])
         with torch.no_grad():
-            tr = _trace(self.system, launch_rays(self.system, ff, a), clip=False)
-        q = torch.stack((tr.x[:, 0], tr.y[:, 0]), -1)
-        return q.reshape(shape + (2,)), (ok[:, 0] & tr.valid[:, 0]).reshape(shape), a[:, 0].reshape(shape + (2,))
+            tr = _trace(self.system, launch_rays(self.system, f, x[:, 2:]), clip=False, record=True)
+        st, pl = self.system.stop, self.system.placement
+        stop = ((tr.surface_positions[st] - pl.origins[st]) @ pl.rotations[st])[:, :2]
+        return stop, torch.stack((tr.x, tr.y), -1), tr.valid
+
+    def _jacobian(self, x: Tensor) -> Tensor:
+        """``∂F/∂x [m, 4, 4]`` by central differences (all 8 m rays in one trace)."""
+        m = x.shape[0]
+        e = torch.diag(self._steps)
+        xs = torch.cat((x[None] + e[:, None], x[None] - e[:, None]), 0).reshape(-1, 4)  # [8 m, 4]
+        stop, img, _ = self._evaluate(xs)
+        f = torch.cat((stop, img), -1).reshape(2, 4, m, 4)  # [±, which x, m, F]
+        return ((f[0] - f[1]) / (2 * self._steps[:, None, None])).permute(1, 2, 0)
 
     def field_of_scene(self, s: Tensor) -> Tensor:
         """``u = J⁻¹ s`` of scene points ``s [..., 2]`` (mm)."""
         return s @ self.inverse_jacobian.T
 
-    def source(self, q: Tensor, pixel_pitch: float, iters: int = 30) -> Tensor:
-        """Scene points ``s = D⁻¹(q)`` (mm) of sensor points ``q [..., 2]`` (mm), to 1e-7 px: the chord
-        method with the Jacobian of D at the first guess ``s = q − C(0)`` (forward differences), each
-        chief ray aimed from the previous one's launch.
+    def _solve(self, q: Tensor | None, u: Tensor | None, tol_img: float, iters: int) -> tuple[Tensor, Tensor]:
+        """Chief rays ``x [m, 4]`` landing on ``q [m, 2]`` (mm) or of field points ``u [m, 2]``; and ok."""
+        m = (q if q is not None else u).shape[0]  # type: ignore[union-attr]
+        x = self._x0.expand(m, 4).clone()
+        if u is not None:
+            x[:, :2] = u
+        g_inv = self._g_inv.expand(m, 4, 4)
+        tol_stop = 1e-10 * max(self.stop_radius)
+        ok = torch.zeros(m, dtype=torch.bool)
+        for k in range(iters):
+            stop, img, valid = self._evaluate(x)
+            res = torch.cat((stop, img - q if q is not None else torch.zeros_like(img)), -1)
+            done = (stop.abs().amax(-1) <= tol_stop) & ((img - q).abs().amax(-1) <= tol_img if q is not None else True)
+            ok = valid & done
+            if bool(ok.all()) or not bool(valid.all()):
+                break
+            if k == 8:  # slow: the field-centre G is too far from these rays' own
+                g_inv = torch.linalg.inv(self._jacobian(x))
+            if u is not None:  # only the launch moves: the stop rows of the (a, a) block
+                g = torch.linalg.inv(g_inv)
+                step_a = torch.linalg.solve(g[:, :2, 2:], res[:, :2, None])[..., 0]
+                x = torch.cat((x[:, :2], x[:, 2:] - step_a), -1)
+            else:
+                x = x - (g_inv @ res[..., None])[..., 0]
+        return x, ok
+
+    def chief(self, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Sensor points ``[..., 2]`` (mm) of the real chief rays of field points ``u [..., 2]``, and ok."""
+        shape = u.shape[:-1]
+        x, ok = self._solve(None, u.reshape(-1, 2).to(torch.float64), 0.0, 40)
+        _, img, valid = self._evaluate(x)
+        return img.reshape(shape + (2,)), (ok & valid).reshape(shape)
+
+    def source(self, q: Tensor, pixel_pitch: float, iters: int = 40) -> tuple[Tensor, Tensor]:
+        """Scene points ``s = J u = D⁻¹(q)`` (mm) of sensor points ``q [..., 2]`` (mm), to 1e-7 px, and the
+        chief rays' launch parameters ``[..., 2]`` (module docstring; the chord method of the class).
 
         Raises
         ------
         ValueError
             A chief ray is lost, or the iteration does not converge (the warp folds).
         """
-        s = q - self.centre
-        tol = _INVERSE_TOLERANCE_PX * pixel_pitch
-        lost = ValueError("the real chief ray is lost inside the image (vignetted or missed); cannot map the warp")
-        d, ok, a = self.chief(self.field_of_scene(s))
-        h = self.step * float(self.jacobian.abs().max())
-        cols = []
-        for j in range(2):
-            e = torch.zeros(2, dtype=torch.float64)
-            e[j] = h
-            dj, okj, _ = self.chief(self.field_of_scene(s + e), initial=a)
-            ok = ok & okj
-            cols.append((dj - d) / h)
+        shape = q.shape[:-1]
+        x, ok = self._solve(q.reshape(-1, 2).to(torch.float64), None, _INVERSE_TOLERANCE_PX * pixel_pitch, iters)
         if not bool(ok.all()):
-            raise lost
-        jac = torch.stack(cols, -1)  # [..., 2 (D), 2 (s)]
-        det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
-        if not bool((det.abs() > 1e-12).all()):
-            raise ValueError("the real chief ray's map folds inside the image (its Jacobian is singular)")
-        for _ in range(iters):
-            res = d - q
-            if float(res.abs().max()) <= tol:
-                return s
-            step = torch.stack((jac[..., 1, 1] * res[..., 0] - jac[..., 0, 1] * res[..., 1],
-                                -jac[..., 1, 0] * res[..., 0] + jac[..., 0, 0] * res[..., 1]), -1) / det[..., None]
-            s = s - step
-            d, ok, a = self.chief(self.field_of_scene(s), initial=a)
-            if not bool(ok.all()):
-                raise lost
-        raise ValueError("the real chief ray's map could not be inverted inside the image (the warp folds)")
+            raise ValueError("the real chief ray's map could not be inverted inside the image: a chief ray is lost "
+                             "(vignetted or missed) or the warp folds")
+        s = x[:, :2] @ self.jacobian.T
+        return s.reshape(shape + (2,)), x[:, 2:].reshape(shape + (2,))
 
 
 @dataclass
@@ -235,6 +265,7 @@ class WarpTable:
     source: Tensor
     max_displacement_px: float
     extra: Tensor | None = None  # exact D⁻¹ (px) of the extra points asked for
+    extra_launch: Tensor | None = None  # their chief rays' launch parameters
 
     def source_pixels(self, qx: Tensor, qy: Tensor) -> tuple[Tensor, Tensor]:
         """Scene offsets (px) of output offsets ``q`` (px): the table's displacement, bicubic."""
@@ -263,10 +294,15 @@ def warp_table(chief: ChiefRayMap, image_size: tuple[int, int], axis: tuple[floa
     q = torch.stack((TX, TY), -1)
     m = 0 if extra is None else extra.shape[0]
     allq = q.reshape(-1, 2) if extra is None else torch.cat((q.reshape(-1, 2), extra.to(torch.float64)))
-    src = allq.clone() if distortion == "kernel" else chief.source(allq * pixel_pitch, pixel_pitch) / pixel_pitch
+    if distortion == "kernel":
+        src, launch = allq.clone(), None
+    else:
+        src_mm, launch = chief.source(allq * pixel_pitch, pixel_pitch)
+        src = src_mm / pixel_pitch
     table_src = src[: src.shape[0] - m].reshape(q.shape)
     return WarpTable(ty, tx, table_src, float((q - table_src).norm(dim=-1).max()),
-                     None if extra is None else src[src.shape[0] - m:])
+                     None if extra is None else src[src.shape[0] - m:],
+                     None if extra is None or launch is None else launch[launch.shape[0] - m:])
 
 
 def _probe_pixels(image_size: tuple[int, int], axis: tuple[float, float], n: int = 5) -> tuple[Tensor, Tensor]:
@@ -287,7 +323,7 @@ def _scene_of(chief: ChiefRayMap, qx: Tensor, qy: Tensor, p: float, distortion: 
     if table is not None:
         sx, sy = table.source_pixels(qx, qy)
         return torch.stack((sx, sy), -1) * p
-    return chief.source(q, p)
+    return chief.source(q, p)[0]
 
 
 def suggest_general_settings(
@@ -379,11 +415,15 @@ def build_general_field(
     cols, col_src, col_flip = _mirror_axis(off_x, use_x)
     rows, row_src, row_flip = _mirror_axis(off_y, use_y)
     qy, qx = torch.meshgrid(off_y[rows], off_x[cols], indexing="ij")
-    extra = table.extra
-    if extra is not None and extra.shape[0] == gy * gx and distortion == "warp":  # the nodes, solved with the table
-        s = (extra.reshape(gy, gx, 2)[rows][:, cols] * p)
+    extra, launch = table.extra, table.extra_launch
+    if extra is not None and launch is not None and extra.shape[0] == gy * gx:  # the nodes, solved with the table
+        s = extra.reshape(gy, gx, 2)[rows][:, cols] * p
+        launch = launch.reshape(gy, gx, 2)[rows][:, cols].reshape(-1, 2)
+    elif distortion == "warp":
+        s, launch = chief.source(torch.stack((qx, qy), -1) * p, p)
+        launch = launch.reshape(-1, 2)
     else:
-        s = _scene_of(chief, qx, qy, p, distortion)
+        s, launch = torch.stack((qx, qy), -1) * p, None
     u = chief.field_of_scene(s).reshape(-1, 2)
     centre = torch.stack((qx, qy), -1).reshape(-1, 2) * p
     out, lost = [], 0.0
@@ -392,7 +432,7 @@ def build_general_field(
             k, info = general_ray_kernels(prescription, u, centre, p, K, spectrum=spec, dtype=dtype,
                                           supersample=psf_kwargs.get("supersample"),
                                           n_radial=psf_kwargs.get("n_radial"), n_angular=psf_kwargs.get("n_angular"),
-                                          stop_radius=chief.stop_radius)
+                                          stop_radius=chief.stop_radius, chief_launch=launch)
         out.append(k.reshape(rows.numel(), cols.numel(), K, K))
         lost = max(lost, float(info.lost.max()))
     kern = torch.stack(out, 0) if channels else out[0]

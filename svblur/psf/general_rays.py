@@ -79,7 +79,7 @@ def field_directions(system: GeneralSystem, u: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _trace_pupil(system: GeneralSystem, field: tuple[Tensor, Tensor], stop_radius: tuple[float, float],
-                 nr: int, na: int) -> _Traced:
+                 nr: int, na: int, chief_launch: Tensor | None = None) -> _Traced:
     """The polar pupil aimed and traced from ``field`` ``[n]`` at every wavelength of ``system``."""
     px, py, pw = polar_pupil(nr, na)
     rx, ry = stop_radius
@@ -88,7 +88,8 @@ def _trace_pupil(system: GeneralSystem, field: tuple[Tensor, Tensor], stop_radiu
     xs, ys, vs, ws, ls = [], [], [], [], []
     n = field[0].shape[0]
     for w in range(system.wavelengths.numel()):
-        aim = aim_pupil(system, field, target, wavelength=w, scale=max(rx, ry), tolerance=AIM_TOLERANCE)
+        aim = aim_pupil(system, field, target, wavelength=w, scale=max(rx, ry), tolerance=AIM_TOLERANCE,
+                        initial=chief_launch)
         f = (field[0].reshape(n, 1), field[1].reshape(n, 1))
         rays = launch_rays(system, f, aim.a)
         rays = rays._replace(reason=torch.where(aim.ok, rays.reason, torch.full_like(rays.reason, 4)))
@@ -163,6 +164,7 @@ def general_ray_kernels(
     spectrum: tuple[Sequence[float] | Tensor, Sequence[float] | Tensor] | None = None,
     dtype: torch.dtype = torch.float32, supersample: int | None = None, n_radial: int | None = None,
     n_angular: int | None = None, stop_radius: tuple[float, float] | None = None,
+    chief_launch: Tensor | None = None,
 ) -> tuple[Tensor, GeneralRayInfo]:
     """Pixel-integrated real-ray PSF kernels of any sequential system (module docstring).
 
@@ -184,6 +186,9 @@ def general_ray_kernels(
         As :func:`svblur.psf.real_rays.real_ray_kernel`.
     stop_radius : (r_x, r_y), optional
         Stop semi-axes the pupil fills; default :func:`~svblur.lenses.general_trace.first_order`'s.
+    chief_launch : Tensor ``[n, 2]``, optional
+        A guess of the chief rays' launch parameters (the field's chief-ray map has them): fewer
+        aiming steps.
 
     Returns
     -------
@@ -208,12 +213,12 @@ def general_ray_kernels(
     field = field_directions(system, u)
     cx, cy = center[:, 0], center[:, 1]
     nr, na = coarse_map_size(0.0, n_radial, n_angular)
-    tr = _trace_pupil(system, field, rs, nr, na)
+    tr = _trace_pupil(system, field, rs, nr, na, chief_launch)
     _, cov0, _ = _moments(tr, ww, cx, cy, pixel_pitch)
     spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max()) if cov0.numel() else 0.0
     if coarse_map_size(spread, n_radial, n_angular) != (nr, na):
         nr, na = coarse_map_size(spread, n_radial, n_angular)
-        tr = _trace_pupil(system, field, rs, nr, na)
+        tr = _trace_pupil(system, field, rs, nr, na, chief_launch)
     mean, cov, lost = _moments(tr, ww, cx, cy, pixel_pitch)
     if bool((lost >= 1.0 - 1e-12).any()):
         k = int(lost.argmax())
