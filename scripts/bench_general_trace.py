@@ -10,7 +10,13 @@
    best-focus surface through the corners (arcmin): each corner's best focus along z is the
    least-squares one of its rays, dz* = −Σ (p − p̄)·(u − ū)/Σ |u − ū|², u the ray slopes.
 
-Run: ``python scripts/bench_general_trace.py [--draws N]``; writes its section of docs/benchmarks.md.
+3. ``--field``: the cost of a non-symmetric PSF field against a symmetric one of the same size
+   (``PSFField(model="real_rays")``, same image, grid and K, the Cooke triplet's three wavelengths):
+   the symmetric lens by its fast path (octant symmetry) and by ``tracer="general"`` (every node
+   traced), a y-decentred copy (mirror symmetry about the y–z plane: half the nodes) and an x- and
+   y-decentred one (every node), in interleaved rounds; its own section of docs/benchmarks.md.
+
+Run: ``python scripts/bench_general_trace.py [--draws N] [--field]``; writes its section of docs/benchmarks.md.
 """
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ import math
 import os
 import statistics
 import sys
+import time
 
 import torch
 
@@ -112,14 +119,60 @@ def montecarlo_rows(draws: int) -> list[list[object]]:
     return rows
 
 
+def field_rows(rounds: int, image_size: tuple[int, int], pixel_pitch: float, grid: tuple[int, int],
+               kernel_size: int) -> list[list[object]]:
+    """Median build time of each field kind over interleaved rounds, and its ratio to the symmetric field."""
+    from svblur import PSFField
+    from svblur.lenses.tolerances import Tolerance
+
+    p = presets.cooke_triplet()
+    dy = Tolerances([Tolerance("TEDY", 0, 1, 0.02, 0.02, "uniform")], refocus=False).apply(p, [0.02])
+    dxy = Tolerances([Tolerance("TEDX", 0, 1, 0.02, 0.02, "uniform"), Tolerance("TEDY", 0, 1, 0.02, 0.02, "uniform")],
+                     refocus=False).apply(p, [0.02, 0.02])
+    cases = [("symmetric lens, symmetric fast path", p, {}), ("symmetric lens, tracer='general'", p,
+             {"tracer": "general"}), ("y-decentred copy (mirror x)", dy, {}), ("x- and y-decentred copy", dxy, {})]
+    times: dict[str, list[float]] = {c[0]: [] for c in cases}
+    built: dict[str, object] = {}
+    for _ in range(rounds):
+        for name, lens, kw in cases:
+            t0 = time.perf_counter()
+            built[name] = PSFField(lens, image_size, pixel_pitch, grid=grid, kernel_size=kernel_size, **kw)
+            times[name].append(time.perf_counter() - t0)
+    base = times[cases[0][0]]
+    rows = []
+    for name, _, _ in cases:
+        f = built[name]
+        ratios = [t / b for t, b in zip(times[name], base, strict=True)]
+        rows.append([name, f.n_kernels_computed, statistics.median(times[name]) * 1e3,  # type: ignore[attr-defined]
+                     statistics.median(ratios),
+                     statistics.median(times[name]) * 1e3 / f.n_kernels_computed])  # type: ignore[attr-defined]
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=40)
     ap.add_argument("--rays", type=int, default=4096)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--cost-only", action="store_true", help="print the cost table only (writes nothing)")
+    ap.add_argument("--field", action="store_true", help="the non-symmetric field's cost (its own section)")
+    ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.field:
+        size, pitch, grid, K = (240, 320), 0.05, (6, 8), 15
+        load0 = os.getloadavg()[0]
+        table = markdown_table(["field", "kernels traced", "build ms (median)", "/ symmetric (median of rounds)",
+                                "ms per traced kernel"], field_rows(args.rounds, size, pitch, grid, K))
+        text = (f"## A non-symmetric PSF field against a symmetric one (scripts/bench_general_trace.py --field)\n\n"
+                f"{env_line()}; machine load {load0:.1f} before, {os.getloadavg()[0]:.1f} after. "
+                f"`PSFField(p, {size}, {pitch}, grid={grid}, kernel_size={K})`, model real_rays, the Cooke "
+                f"triplet's three wavelengths, decentres 0.02 mm; {args.rounds} interleaved rounds. The build "
+                "includes the chief-ray map and the 2-D warp table.\n\n" + table + "\n")
+        print(text)
+        if not args.no_write:
+            write_section("bench_general_field", text)
+        return
     cost = markdown_table(["lens", "rays", "symmetric ms", "general ms", "general / symmetric (median of 15 pairs)"],
                           cost_rows(args.rays))
     if args.cost_only:

@@ -397,6 +397,7 @@ def _solve2(jac: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
 def aim_pupil(
     system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
     scale: float = 1.0, tolerance: float = 1e-4, iters: int = 40, initial: Tensor | None = None,
+    initial_pupil: Tensor | None = None,
 ) -> PupilAim:
     """Aim a whole pupil of rays per field point at the stop, cheaply (the kernels' aiming).
 
@@ -407,7 +408,8 @@ def aim_pupil(
     step) until they are within ``tolerance · scale`` of their target; their Jacobian is then
     taken by central differences at the solution (for the ray weights).
 
-    ``initial``: a guess of the chief rays' launch parameters ``[..., 2]``.
+    ``initial``: a guess of the chief rays' launch parameters ``[..., 2]``; ``initial_pupil``: of every
+    ray's, ``[..., R, 2]`` (e.g. the solution at another wavelength), used instead of the linear map.
 
     Returns
     -------
@@ -427,7 +429,7 @@ def aim_pupil(
     with torch.no_grad():
         j_c = _stop_jacobian_fd(system, start, a_c, wavelength, h)  # [..., 1, 2, 2]
         step, good_c = _solve2(j_c, target.expand(shape + (2,)))
-        a = a_c + step
+        a = a_c + step if initial_pupil is None else initial_pupil.to(a_c).expand(shape + (2,)).clone()
         start_r = tuple(v.expand(shape + (3,)) for v in start)
         ok = torch.zeros(shape, dtype=torch.bool, device=target.device)
         for _ in range(iters):
