@@ -320,6 +320,15 @@ def aim_at_stop(
     central-difference Jacobian, step ``1e-6 · scale``). ``initial``: a starting guess of ``a``
     (e.g. the solution for a nearby field point), broadcasting to the result.
     """
+    a, ok, _ = _aim_at_stop(system, field, target, wavelength=wavelength, iters=iters, scale=scale, initial=initial)
+    return a, ok
+
+
+def _aim_at_stop(
+    system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
+    iters: int = 30, scale: float = 1.0, initial: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """:func:`aim_at_stop`, and the last Jacobian ∂(stop x, y)/∂a it used (None if none was needed)."""
     start = _object_start(system, field)
     shape = torch.broadcast_shapes(start[0].shape[:-1], target.shape[:-1])
     start = tuple(v.expand(shape + (3,)) for v in start)  # type: ignore[assignment]
@@ -357,7 +366,7 @@ def aim_at_stop(
             step1 = (-jac[..., 1, 0] * res[..., 0] + jac[..., 0, 0] * res[..., 1]) / det
             step = torch.stack((step0, step1), -1)
             a = torch.where((good & ~ok).unsqueeze(-1), a - step, a)
-    return a, ok
+    return a, ok, jac
 
 
 class PupilAim(NamedTuple):
@@ -419,15 +428,16 @@ def aim_pupil(
     fshape = torch.broadcast_shapes(fx.shape, fy.shape)
     f = (fx.expand(fshape).reshape(fshape + (1,)), fy.expand(fshape).reshape(fshape + (1,)))
     zero = torch.zeros(1, 2, dtype=torch.float64, device=target.device)
-    a_c, ok_c = aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale,
-                            initial=None if initial is None else initial.unsqueeze(-2))  # [..., 1, 2]
+    a_c, ok_c, j_used = _aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale,
+                                     initial=None if initial is None else initial.unsqueeze(-2))  # [..., 1, 2]
     start = _object_start(system, f)
     start = tuple(v.expand(fshape + (1, 3)) for v in start)  # type: ignore[assignment]
     h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
     shape = fshape + (target.shape[0],)
     tol = tolerance * max(scale, 1e-300)
     with torch.no_grad():
-        j_c = _stop_jacobian_fd(system, start, a_c, wavelength, h)  # [..., 1, 2, 2]
+        # the chief ray's Jacobian: the aim's last one (a step or two from the solution: as good for chord steps)
+        j_c = _stop_jacobian_fd(system, start, a_c, wavelength, h) if j_used is None else j_used  # [..., 1, 2, 2]
         step, good_c = _solve2(j_c, target.expand(shape + (2,)))
         a = a_c + step if initial_pupil is None else initial_pupil.to(a_c).expand(shape + (2,)).clone()
         start_r = tuple(v.expand(shape + (3,)) for v in start)
