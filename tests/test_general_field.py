@@ -134,3 +134,18 @@ def test_a_tilted_sensor_blurs_along_its_tilt_and_not_across_it(cooke):
     assert float(grown) > 0.2
     # along the tilt axis (the middle row) the sensor is where it was
     assert float((vt[1] - vn[1]).abs().max()) < 0.05 * expected
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"tracer": "symmetric"}, "tracer='symmetric' needs a rotationally symmetric"),
+    ({"tracer": "fast"}, "tracer"),
+    ({"model": "diffraction"}, "real-ray kernels only"),
+    ({"model": "gaussian"}, "needs a rotationally symmetric system"),
+    ({"ray_aiming": "paraxial"}, "ray_aiming='paraxial' needs a rotationally symmetric"),
+    ({"photometry": "relative"}, "photometry='relative'"),
+    ({"layout": "polar"}, "layout='polar' needs a rotationally symmetric"),
+])
+def test_a_non_symmetric_prescription_refuses_what_its_field_cannot_do_in_one_line(cooke, kw, match):
+    q = _perturbed(cooke, "TEDY", 0.05)
+    with pytest.raises(ValueError, match=match):
+        PSFField(q, (16, 16), 0.01, grid=(1, 1), kernel_size=5, **kw)

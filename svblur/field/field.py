@@ -250,6 +250,12 @@ class PSFField:
         one warp at the primary wavelength).
     ray_aiming : {"real", "paraxial"}, keyword-only
         Ray aiming of the real-lens models (see :func:`svblur.trace_rays`).
+    tracer : {"auto", "symmetric", "general"}, keyword-only
+        A prescription's real-ray tracer: ``"auto"`` uses the symmetric fast path when
+        :attr:`~svblur.Prescription.rotationally_symmetric` holds and otherwise the 2-D field of
+        :mod:`svblur.field.general` (every node traced by the general tracer, the chief ray's 2-D
+        warp, mirror symmetry from the frames); ``"general"`` forces that one; ``"symmetric"``
+        refuses a non-symmetric prescription.
     **psf_kwargs
         Passed to ``psf_kernel`` (e.g. ``variance_floor``, ``wavelength``).
 
