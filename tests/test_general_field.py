@@ -149,3 +149,19 @@ def test_a_non_symmetric_prescription_refuses_what_its_field_cannot_do_in_one_li
     q = _perturbed(cooke, "TEDY", 0.05)
     with pytest.raises(ValueError, match=match):
         PSFField(q, (16, 16), 0.01, grid=(1, 1), kernel_size=5, **kw)
+
+
+def test_suggested_settings_hold_the_largest_spot_and_follow_it_across_the_2d_field(cooke):
+    from svblur.psf.general_rays import general_spot_moments
+
+    q = _perturbed(cooke, "TEDX", 0.1)
+    f = PSFField(q, (24, 32), 0.004, symmetry="none", n_radial=9, n_angular=16)
+    assert f._settings_suggested and "5x5 real-ray probes" in f.settings.reason
+    gy, gx = f.grid
+    assert 2 <= gy <= 24 and 2 <= gx <= 32 and f.kernel_size % 2 == 1
+    # every node's spot (centroid offset + 3σ of its larger axis) fits in the kernel's half width
+    g = f._general
+    centre = torch.stack((f.node_x, f.node_y), -1).reshape(-1, 2)
+    mean, cov, _ = general_spot_moments(q, g.node_u.reshape(-1, 2), centre, 0.004, stop_radius=g.chief.stop_radius)
+    reach = mean.norm(dim=-1) + 3 * torch.linalg.eigvalsh(cov)[:, -1].sqrt()
+    assert float(reach.max()) <= f.kernel_size // 2
