@@ -165,3 +165,34 @@ def test_suggested_settings_hold_the_largest_spot_and_follow_it_across_the_2d_fi
     mean, cov, _ = general_spot_moments(q, g.node_u.reshape(-1, 2), centre, 0.004, stop_radius=g.chief.stop_radius)
     reach = mean.norm(dim=-1) + 3 * torch.linalg.eigvalsh(cov)[:, -1].sqrt()
     assert float(reach.max()) <= f.kernel_size // 2
+
+
+def test_gradients_flow_through_a_frames_decentre_and_tilt_to_the_rays():
+    # an element decentred by dy and tilted by tx (degrees), as tensors: the general system's frames
+    # and the traced rays carry their gradient (gradcheck: autograd against central differences)
+    from svblur.lenses.frames import Frame
+    from svblur.lenses.general_trace import GeneralRays, general_system, trace_general_rays
+
+    base = _mono(_singlet())
+    x = torch.tensor([0.0, 1.0, -0.7], dtype=F64)
+    y = torch.tensor([0.5, -1.2, 0.3], dtype=F64)
+    pos = torch.stack((x, y, torch.full_like(x, -1.0)), -1)
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.01, 0.0, 1.0], [0.0, -0.02, 1.0]], dtype=F64)
+    zero = torch.zeros(3, dtype=F64)
+    rays = GeneralRays(pos, d / d.norm(dim=-1, keepdim=True), zero, torch.zeros(3, dtype=torch.int8))
+
+    def image(dy, tx):
+        f = Frame(decenter_y=dy, tilt_x=tx)
+        s = base.surfaces
+        p = base.replace(surfaces=(s[0], Surface(thickness=0.0, coordinate_break=True, frame_before=f), s[1],
+                                   s[2].replace(thickness=0.0),
+                                   Surface(thickness=s[2].thickness, coordinate_break=True, frame_before=f.inverse())))
+        tr = trace_general_rays(general_system(p), rays)
+        return torch.stack((tr.x, tr.y, tr.direction[:, 1]))
+
+    dy = torch.tensor(0.05, dtype=F64, requires_grad=True)
+    tx = torch.tensor(0.3, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(image, (dy, tx), eps=1e-6, atol=1e-7)
+    # on the focal plane a ray parallel to the axis meets the rear focal point, which moves with the lens: ∂y/∂dy = 1
+    g = torch.autograd.grad(image(dy, tx)[1, 0], dy)[0]
+    assert float(g) == pytest.approx(1.0, abs=2e-3)

@@ -38,8 +38,19 @@ from torch import Tensor
 __all__ = ["Frame", "rotation_matrix", "axis_rotation", "Placement"]
 
 
-def axis_rotation(axis: str, degrees: float) -> Tensor:
-    """The right-handed rotation by ``degrees`` about the coordinate ``axis`` ("x", "y" or "z"), float64 3 × 3."""
+def axis_rotation(axis: str, degrees: float | Tensor) -> Tensor:
+    """The right-handed rotation by ``degrees`` about the coordinate ``axis`` ("x", "y" or "z"), float64 3 × 3.
+
+    ``degrees`` may be a 0-dim float tensor: the matrix then carries its gradient."""
+    if isinstance(degrees, Tensor):
+        if axis not in ("x", "y", "z"):
+            raise ValueError(f"axis must be 'x', 'y' or 'z', got {axis!r}")
+        a_t = torch.deg2rad(degrees.to(torch.float64))
+        ct, st, one, zero = torch.cos(a_t), torch.sin(a_t), torch.ones_like(a_t), torch.zeros_like(a_t)
+        rows = {"x": ((one, zero, zero), (zero, ct, -st), (zero, st, ct)),
+                "y": ((ct, zero, st), (zero, one, zero), (-st, zero, ct)),
+                "z": ((ct, -st, zero), (st, ct, zero), (zero, zero, one))}[axis]
+        return torch.stack([torch.stack(r) for r in rows])
     a = math.radians(float(degrees))
     c, s = math.cos(a), math.sin(a)
     if degrees % 90 == 0:  # exact quarter turns: no 6e-17 residues in the fold-mirror closed forms
@@ -56,7 +67,8 @@ def axis_rotation(axis: str, degrees: float) -> Tensor:
     return torch.tensor(m, dtype=torch.float64)
 
 
-def rotation_matrix(tilt_x: float = 0.0, tilt_y: float = 0.0, tilt_z: float = 0.0, order: int = 0) -> Tensor:
+def rotation_matrix(tilt_x: float | Tensor = 0.0, tilt_y: float | Tensor = 0.0, tilt_z: float | Tensor = 0.0,
+                    order: int = 0) -> Tensor:
     """``Rx Ry Rz`` (order 0) or ``Rz Ry Rx`` (order 1) of the tilts in degrees (module docstring)."""
     if order not in (0, 1):
         raise ValueError(f"order must be 0 (decentre, then tilt x, y, z) or 1 (tilt z, y, x, then decentre), "
@@ -71,10 +83,13 @@ class Frame:
 
     Parameters
     ----------
-    decenter_x, decenter_y : float
+    decenter_x, decenter_y : float or 0-dim Tensor
         Decentre of the new frame's origin along the current x and y axes (mm).
-    tilt_x, tilt_y, tilt_z : float
+    tilt_x, tilt_y, tilt_z : float or 0-dim Tensor
         Right-handed rotations (degrees) about the x, y, z axes, in the order of ``order``.
+        A float tensor (e.g. with ``requires_grad``) is kept as a float64 tensor, and the frame
+        chain, the general system and the rays of :func:`svblur.lenses.trace_general_rays` carry
+        its gradient.
     order : int
         0: decentre, then tilt about x, y, z; 1: tilt about z, y, x, then decentre (Zemax's
         order flag, ``PARM 6`` of a ``COORDBRK``).
@@ -85,16 +100,21 @@ class Frame:
         A non-finite value, or an order other than 0 or 1.
     """
 
-    decenter_x: float = 0.0
-    decenter_y: float = 0.0
-    tilt_x: float = 0.0
-    tilt_y: float = 0.0
-    tilt_z: float = 0.0
+    decenter_x: float | Tensor = 0.0
+    decenter_y: float | Tensor = 0.0
+    tilt_x: float | Tensor = 0.0
+    tilt_y: float | Tensor = 0.0
+    tilt_z: float | Tensor = 0.0
     order: int = 0
 
     def __post_init__(self) -> None:
         for f in fields(self)[:5]:
             v = getattr(self, f.name)
+            if isinstance(v, Tensor):
+                if v.numel() != 1 or not v.is_floating_point() or not bool(torch.isfinite(v.detach()).all()):
+                    raise ValueError(f"Frame.{f.name} must be a finite number or a one-element float tensor, got {v!r}")
+                object.__setattr__(self, f.name, v.reshape(()).to(torch.float64))
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
                 raise ValueError(f"Frame.{f.name} must be a finite number, got {v!r}")
             object.__setattr__(self, f.name, float(v))
@@ -105,8 +125,11 @@ class Frame:
 
     @property
     def is_identity(self) -> bool:
-        """No decentre and no tilt."""
-        return not any((self.decenter_x, self.decenter_y, self.tilt_x, self.tilt_y, self.tilt_z))
+        """No decentre and no tilt (a value that carries a gradient never counts as zero)."""
+        vals = (self.decenter_x, self.decenter_y, self.tilt_x, self.tilt_y, self.tilt_z)
+        if any(isinstance(v, Tensor) and v.requires_grad for v in vals):
+            return False
+        return not any(float(v) != 0 for v in vals)
 
     @property
     def matrix(self) -> Tensor:
@@ -119,14 +142,17 @@ class Frame:
 
     def apply(self, origin: Tensor, rotation: Tensor) -> tuple[Tensor, Tensor]:
         """The new frame ``(o', R')`` of this change applied in the frame ``(origin [3], rotation [3, 3])``."""
-        d = torch.tensor([self.decenter_x, self.decenter_y, 0.0], dtype=torch.float64)
-        rot = rotation @ self.matrix
+        zero = torch.zeros((), dtype=torch.float64, device=origin.device)
+        d = torch.stack([torch.as_tensor(v, dtype=torch.float64).to(origin.device)
+                         for v in (self.decenter_x, self.decenter_y)] + [zero])
+        rot = rotation @ self.matrix.to(rotation.device)
         if self.order == 0:
             return origin + rotation @ d, rot
         return origin + rot @ d, rot
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) != 0}
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        return {k: (float(v) if isinstance(v, Tensor) else v) for k, v in out.items() if float(v) != 0}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Frame:
