@@ -101,6 +101,16 @@ def test_the_warp_of_a_decentred_singlet_moves_the_image_by_the_paraxial_closed_
         # the warp: output pixel q takes the scene at D⁻¹(q) ≈ q − shift (a near-uniform 2-D shift)
         src = f.source_points(torch.tensor([0.0]), torch.tensor([0.0]))
         assert float(src[1]) == pytest.approx(-shift[1], abs=1e-3)
+        # and the chief ray of that scene point lands on the node (the map and its inverse agree)
+        land, ok = f._general.chief.chief(f._general.node_u.reshape(-1, 2))
+        assert bool(ok.all()) and float(land.abs().max()) < 1e-7 * p_px
+    # distortion="kernel": no warp, the shift is inside the kernel (its centroid, in px)
+    k = PSFField(_perturbed(_singlet(delta), "TEDY", d, 1, 2), (16, 16), p_px, grid=(1, 1), kernel_size=15,
+                 distortion="kernel", **FEW_RAYS)
+    assert k.warp_is_identity
+    rows = torch.arange(15, dtype=F64) - 7
+    centroid = float((k.kernels[0, 0].double().sum(-1) * rows).sum())
+    assert centroid == pytest.approx(shift[1], abs=0.05)
 
 
 def test_a_tilted_sensor_blurs_along_its_tilt_and_not_across_it(cooke):
@@ -196,3 +206,45 @@ def test_gradients_flow_through_a_frames_decentre_and_tilt_to_the_rays():
     # on the focal plane a ray parallel to the axis meets the rear focal point, which moves with the lens: ∂y/∂dy = 1
     g = torch.autograd.grad(image(dy, tx)[1, 0], dy)[0]
     assert float(g) == pytest.approx(1.0, abs=2e-3)
+
+
+def test_channels_give_per_channel_kernels_with_lateral_colour():
+    from svblur.psf.general_rays import general_ray_kernels
+    from svblur.psf.spectrum import SpectralResponse
+
+    q = _perturbed(presets.cooke_triplet(), "TEDY", 0.05)
+    lam = torch.tensor([[4.861e-4], [6.563e-4]], dtype=F64)
+    resp = SpectralResponse(("F", "C"), lam, torch.ones(2, 1, dtype=F64))
+    # a 16 x 16 crop 10 mm right of the axis (the axis pixel far outside it), one node
+    f = PSFField(q, (16, 16), 0.005, grid=(1, 1), kernel_size=9, channels=resp, axis=(7.5, 7.5 - 2000.0),
+                 **FEW_RAYS)
+    assert f.kernels.shape == (2, 1, 1, 9, 9) and f.channels == ("F", "C")
+    g = f._general
+    centre = torch.stack((f.node_x, f.node_y), -1).reshape(-1, 2)
+    for c in range(2):  # each channel is its wavelength's kernel of the same field point
+        ref, _ = general_ray_kernels(q, g.node_u.reshape(-1, 2), centre, 0.005, 9, spectrum=(lam[c], [1.0]),
+                                     stop_radius=g.chief.stop_radius, **FEW_RAYS)
+        assert float((f.kernels[c, 0, 0] - ref[0]).abs().max()) < 1e-6
+    cols = torch.arange(9, dtype=F64) - 4
+    cx = [(f.kernels[c, 0, 0].double().sum(-2) * cols).sum() for c in range(2)]
+    assert abs(float(cx[0] - cx[1])) > 0.1  # lateral colour: the channels' centroids part (px)
+
+
+def test_an_obscured_pupil_warns_once_and_a_blocked_one_is_refused(cooke):
+    from svblur.lenses.general_trace import first_order
+    from svblur.lenses.shapes import Aperture
+    from svblur.psf.real_rays import LostLightWarning
+
+    stop = next(i for i, s in enumerate(cooke.surfaces) if s.stop)
+    r = float(first_order(cooke).stop_radius[1])
+
+    def obscured(frac):
+        s = list(cooke.surfaces)
+        s[stop] = s[stop].replace(aperture=Aperture(inner_radius=frac * r))
+        return cooke.replace(surfaces=tuple(s))
+
+    with pytest.warns(LostLightWarning, match="is lost before the sensor") as rec:
+        f = PSFField(obscured(0.8), (16, 16), 0.005, grid=(1, 1), kernel_size=9, **FEW_RAYS)
+    assert len(rec) == 1 and 0.55 < f.lost < 0.75  # an annulus 0.8 < r < 1 of a uniform pupil: 64 % lost
+    with pytest.raises(ValueError, match="no ray of field point"):
+        PSFField(obscured(1.5), (16, 16), 0.005, grid=(1, 1), kernel_size=9, **FEW_RAYS)

@@ -23,20 +23,28 @@ the object point (mm) otherwise; kernel centres are sensor points (mm) in the im
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
-from .._checks import check_supersample
+from .._checks import check_supersample, user_stacklevel
 from .._constants import AIM_TOLERANCE
 from ..lenses.general_trace import GeneralSystem, aim_pupil, first_order, general_system, launch_rays
 from ..lenses.general_trace import trace_general_rays as _trace
 from ..lenses.prescription import Prescription
 from ._pixel import check_size
 from .rays import rasterize_spots
-from .real_rays import _upsample_ray_map, coarse_map_size, fine_map_size, polar_pupil
+from .real_rays import (
+    LOST_LIGHT_WARNING,
+    LostLightWarning,
+    _upsample_ray_map,
+    coarse_map_size,
+    fine_map_size,
+    polar_pupil,
+)
 
 __all__ = ["GeneralRayInfo", "general_ray_kernels", "general_spot_moments", "field_directions"]
 
@@ -201,6 +209,11 @@ def general_ray_kernels(
     ------
     ValueError
         Bad shapes, a non-positive pitch, a field point whose every ray is lost.
+
+    Warns
+    -----
+    LostLightWarning
+        Some field point loses more than half its light (once per call).
     """
     size = check_size(size)
     if supersample is not None:
@@ -228,6 +241,13 @@ def general_ray_kernels(
         raise ValueError(f"no ray of field point u = ({float(u[k, 0]):.4g}, {float(u[k, 1]):.4g}) reaches the "
                          "sensor (vignetted, missed or totally reflected): there is no kernel; check the "
                          "apertures, the frames and the field")
+    if bool((lost > LOST_LIGHT_WARNING).any()):
+        k = int(lost.argmax())
+        warnings.warn(f"real_rays: {100 * float(lost[k]):.4g} % of the light of field point u = ({float(u[k, 0]):.4g}, "
+                      f"{float(u[k, 1]):.4g}) is lost before the sensor (vignetting, apertures, TIR); "
+                      f"{int((lost > LOST_LIGHT_WARNING).sum())} of {lost.numel()} kernels lose more than "
+                      f"{LOST_LIGHT_WARNING:.0%} (each is renormalised to unit sum)", LostLightWarning,
+                      stacklevel=user_stacklevel())
     fr, fa = fine_map_size(spread)
     n, nw = u.shape[0], system.wavelengths.numel()
     chunk = max(1, _POINTS_PER_CHUNK // (fr * fa * nw))
