@@ -22,10 +22,10 @@ the scene point of ``u`` is ``s = J u``. The warp is the rest of the chief ray's
 a 2-D table (not a radial distortion): the image shift of a decentred element (D(0) = C(0), the
 chief ray of the field centre), keystone from a tilted sensor, anamorphic and ordinary distortion.
 :meth:`~svblur.PSFField.warp` applies it as the symmetric field does: output pixel q takes the scene
-at ``s = D⁻¹(q)`` (solved on a coarse table of q by the chord method with J, then interpolated
-bicubically per pixel) times ``det ∂D⁻¹/∂q`` (flux kept). For a symmetric system J = g·I (g the
-paraxial image-height factor at the sensor) and D is the radial real distortion of the symmetric
-field.
+at ``s = D⁻¹(q)`` (solved exactly on a coarse table of q, every ~16 px, by the chord method of
+:class:`ChiefRayMap`, then interpolated bicubically per pixel) times ``det ∂D⁻¹/∂q`` (flux
+kept). For a symmetric system J = g·I (g the paraxial image-height factor at the sensor) and D
+is the radial real distortion of the symmetric field.
 
 Kernels
 -------
@@ -64,7 +64,7 @@ from .settings import FieldSettings
 
 __all__ = [
     "ChiefRayMap", "GeneralField", "WarpTable", "warp_table", "mirror_symmetry", "suggest_general_settings",
-    "build_general_field",
+    "build_general_field", "general_explain_lines",
     "TRACERS",
 ]
 
@@ -111,11 +111,18 @@ class ChiefRayMap:
 
     def __init__(self, prescription: Prescription, system: GeneralSystem | None = None) -> None:
         self.system = general_system(prescription) if system is None else system
-        fo = first_order(self.system, entrance=prescription)
-        self.first_order = fo
-        self.stop_radius = (float(fo.stop_radius[0]), float(fo.stop_radius[1]))
         self.infinite = math.isinf(self.system.object_distance)
-        scale = max(self.stop_radius)
+        epd = prescription.entrance_pupil_diameter
+        # an object at infinity with a given EPD: the stop radii follow from G below (the launch plane
+        # is the entrance-pupil plane of first_order), without first_order's autograd Jacobians
+        quick = self.infinite and epd is not None
+        if quick:
+            r_ep = 0.5 * float(torch.as_tensor(epd, dtype=torch.float64))
+            scale = r_ep
+        else:
+            fo = first_order(self.system, entrance=prescription)
+            self.stop_radius = (float(fo.stop_radius[0]), float(fo.stop_radius[1]))
+            scale = max(self.stop_radius)
         self._steps = torch.tensor([1e-4, 1e-4, 1e-4 * scale, 1e-4 * scale] if self.infinite else
                                    [1e-4 * max(1.0, self.system.object_distance)] * 2 + [1e-5, 1e-5],
                                    dtype=torch.float64)
@@ -130,6 +137,8 @@ class ChiefRayMap:
             raise ValueError("the real chief ray of the field centre is lost before the image")
         self.centre = img[0]  # C(0): where the chief ray of the field centre lands
         g = self._jacobian(self._x0)[0]
+        if quick:
+            self.stop_radius = (abs(float(g[0, 2])) * r_ep, abs(float(g[1, 3])) * r_ep)
         self._g_inv = torch.linalg.inv(g)
         g_sa_inv = torch.linalg.inv(g[:2, 2:])
         self.jacobian = g[2:, :2] - g[2:, 2:] @ g_sa_inv @ g[:2, :2]  # [2 (q), 2 (u)]
@@ -472,5 +481,3 @@ def general_explain_lines(g: GeneralField, distortion: str) -> list[str]:
         lines.append(f"  distortion: kept in the kernels (the chief ray moves up to {g.max_displacement_px:.3g} px)")
     return lines
 
-
-__all__ += ["general_explain_lines"]

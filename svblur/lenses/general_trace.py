@@ -326,9 +326,10 @@ def aim_at_stop(
 
 def _aim_at_stop(
     system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
-    iters: int = 30, scale: float = 1.0, initial: Tensor | None = None,
+    iters: int = 30, scale: float = 1.0, initial: Tensor | None = None, jacobian: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor | None]:
-    """:func:`aim_at_stop`, and the last Jacobian ∂(stop x, y)/∂a it used (None if none was needed)."""
+    """:func:`aim_at_stop`, and the last Jacobian ∂(stop x, y)/∂a it used (None if none was needed);
+    ``jacobian``: one to start with (kept while it cuts the residual a hundredfold per step)."""
     start = _object_start(system, field)
     shape = torch.broadcast_shapes(start[0].shape[:-1], target.shape[:-1])
     start = tuple(v.expand(shape + (3,)) for v in start)  # type: ignore[assignment]
@@ -344,8 +345,8 @@ def _aim_at_stop(
     h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
     tol = AIM_TOLERANCE * max(scale, 1e-300)
     ok = torch.zeros(shape, dtype=torch.bool, device=target.device)
-    jac: Tensor | None = None
-    prev = math.inf
+    jac: Tensor | None = jacobian
+    prev = math.inf if jacobian is None else -1.0  # a given Jacobian is used for the first step
     with torch.no_grad():
         for _ in range(iters):
             q, reason = _stop_local(system, _launch(system, start, a), wavelength)
@@ -356,7 +357,7 @@ def _aim_at_stop(
             worst = float(torch.where(reason == 0, res.abs().amax(-1), torch.zeros_like(res[..., 0])).max())
             # a fresh Jacobian unless the last step cut the residual a hundredfold (then the old one
             # is as good: the chord method converges as fast, at a fifth of the traces)
-            if jac is None or not worst <= 1e-2 * prev:
+            if jac is None or (prev >= 0 and not worst <= 1e-2 * prev and worst > 1e2 * tol):
                 jac = _stop_jacobian_fd(system, start, a, wavelength, h)  # [..., 2 (q), 2 (a)]
             prev = worst
             det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
@@ -377,6 +378,7 @@ class PupilAim(NamedTuple):
     a: Tensor
     ok: Tensor
     det: Tensor
+    chief_jacobian: Tensor | None = None  # [..., 1, 2, 2] the chord matrix used (to pass on as ``jacobian``)
 
 
 def _stop_jacobian_fd(
@@ -406,7 +408,7 @@ def _solve2(jac: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
 def aim_pupil(
     system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
     scale: float = 1.0, tolerance: float = 1e-4, iters: int = 40, initial: Tensor | None = None,
-    initial_pupil: Tensor | None = None,
+    initial_pupil: Tensor | None = None, jacobian: Tensor | None = None,
 ) -> PupilAim:
     """Aim a whole pupil of rays per field point at the stop, cheaply (the kernels' aiming).
 
@@ -418,7 +420,9 @@ def aim_pupil(
     taken by central differences at the solution (for the ray weights).
 
     ``initial``: a guess of the chief rays' launch parameters ``[..., 2]``; ``initial_pupil``: of every
-    ray's, ``[..., R, 2]`` (e.g. the solution at another wavelength), used instead of the linear map.
+    ray's, ``[..., R, 2]`` (e.g. the solution at another wavelength), used instead of the linear map;
+    ``jacobian``: the chief rays' chord matrix ``[..., 1, 2, 2]`` (e.g. ``PupilAim.chief_jacobian`` of
+    another wavelength), which saves its finite differences.
 
     Returns
     -------
@@ -429,7 +433,10 @@ def aim_pupil(
     f = (fx.expand(fshape).reshape(fshape + (1,)), fy.expand(fshape).reshape(fshape + (1,)))
     zero = torch.zeros(1, 2, dtype=torch.float64, device=target.device)
     a_c, ok_c, j_used = _aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale,
-                                     initial=None if initial is None else initial.unsqueeze(-2))  # [..., 1, 2]
+                                     initial=None if initial is None else initial.unsqueeze(-2),
+                                     jacobian=jacobian)  # [..., 1, 2]
+    if j_used is None:
+        j_used = jacobian
     start = _object_start(system, f)
     start = tuple(v.expand(fshape + (1, 3)) for v in start)  # type: ignore[assignment]
     h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
@@ -462,7 +469,7 @@ def aim_pupil(
         jac = torch.stack(cols, -1)
     det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
     ok = ok & ok_c & good_c
-    return PupilAim(a, ok, det)
+    return PupilAim(a, ok, det, j_c)
 
 
 def launch_rays(system: GeneralSystem, field: tuple[Tensor, Tensor], a: Tensor) -> GeneralRays:

@@ -95,11 +95,14 @@ def _trace_pupil(system: GeneralSystem, field: tuple[Tensor, Tensor], stop_radiu
     target = torch.cat((torch.zeros(1, 2, dtype=torch.float64), target))  # ray 0: the chief ray
     xs, ys, vs, ws, ls = [], [], [], [], []
     n = field[0].shape[0]
-    previous = None
+    previous, jac = None, None
     for w in range(system.wavelengths.numel()):
-        # each wavelength starts from the last one's solution (the aim changes little with colour)
+        # each wavelength starts from the last one's solution and chord matrix (the aim changes little
+        # with colour)
         aim = aim_pupil(system, field, target, wavelength=w, scale=max(rx, ry), tolerance=AIM_TOLERANCE,
-                        initial=chief_launch if previous is None else previous[:, 0], initial_pupil=previous)
+                        initial=chief_launch if previous is None else previous[:, 0], initial_pupil=previous,
+                        jacobian=jac)
+        jac = aim.chief_jacobian
         previous = torch.where(aim.ok.unsqueeze(-1), aim.a, previous) if previous is not None else aim.a
         f = (field[0].reshape(n, 1), field[1].reshape(n, 1))
         rays = launch_rays(system, f, aim.a)
