@@ -248,3 +248,18 @@ def test_an_obscured_pupil_warns_once_and_a_blocked_one_is_refused(cooke):
     assert len(rec) == 1 and 0.55 < f.lost < 0.75  # an annulus 0.8 < r < 1 of a uniform pupil: 64 % lost
     with pytest.raises(ValueError, match="no ray of field point"):
         PSFField(obscured(1.5), (16, 16), 0.005, grid=(1, 1), kernel_size=9, **FEW_RAYS)
+
+
+@pytest.mark.slow
+def test_a_finite_object_gets_the_symmetric_fields_kernels_and_warp_from_the_general_tracer(cooke):
+    # object 400 mm away: the field points are object points (mm), J the (negative) magnification
+    p = cooke.replace(object_distance=400.0).refocus(0.0)
+    kw = dict(grid=(3, 3), kernel_size=11, **FEW_RAYS)
+    sym = PSFField(p, (30, 40), 0.01, **kw)
+    gen = PSFField(p, (30, 40), 0.01, tracer="general", **kw)
+    assert float((sym.kernels - gen.kernels).abs().sum((-1, -2)).max()) < 1e-3
+    j = gen._general.chief.jacobian  # at the paraxial focus: the paraxial magnification
+    assert float(j[0, 1].abs()) < 1e-12 and float(j[0, 0]) < 0
+    assert float(j[0, 0]) == pytest.approx(float(p.paraxial().magnification), rel=1e-6)
+    diff = (sym.source_grid() - gen.source_grid()) * torch.tensor([39 / 2, 29 / 2], dtype=F64)
+    assert float(diff.abs().max()) < 1e-3

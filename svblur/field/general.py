@@ -123,9 +123,11 @@ class ChiefRayMap:
             fo = first_order(self.system, entrance=prescription)
             self.stop_radius = (float(fo.stop_radius[0]), float(fo.stop_radius[1]))
             scale = max(self.stop_radius)
+        # finite differences that move a ray across the pupil by ~1e-4 of its radius (larger steps
+        # would read the pupil's aberrations into G)
+        d = max(abs(self.system.object_distance), 1.0) if not self.infinite else 1.0
         self._steps = torch.tensor([1e-4, 1e-4, 1e-4 * scale, 1e-4 * scale] if self.infinite else
-                                   [1e-4 * max(1.0, self.system.object_distance)] * 2 + [1e-5, 1e-5],
-                                   dtype=torch.float64)
+                                   [1e-4 * scale] * 2 + [1e-4 * scale / d] * 2, dtype=torch.float64)
         zero = torch.zeros((), dtype=torch.float64)
         a0, ok = aim_at_stop(self.system, (zero.reshape(1), zero.reshape(1)), torch.zeros(1, 2, dtype=torch.float64),
                              scale=scale)
