@@ -69,7 +69,15 @@ def test_the_general_tracer_gives_a_symmetric_lens_the_symmetric_fields_kernels_
     assert float(err.max()) < 1e-3
     diff = (sym.source_grid() - gen.source_grid()) * torch.tensor([39 / 2, 29 / 2], dtype=F64)
     assert float(diff.abs().max()) < 1e-3  # px
-    assert gen._general.chief.jacobian[0, 1].abs() < 1e-12 and float(gen._general.chief.jacobian[0, 0]) > 0
+    # J = g·I: the paraxial chief ray's sensor height per unit tan θ (the image-height factor at the sensor)
+    from svblur.lenses.raytrace import ray_system, system_paraxial
+
+    rs = ray_system(cooke)
+    par = system_paraxial(rs)
+    g = float(par.image_height_factor * (rs.image_z - par.exit_pupil_z) / (par.gaussian_image_z - par.exit_pupil_z))
+    j = gen._general.chief.jacobian
+    assert float(j[0, 1].abs()) < 1e-12 and float(j[1, 0].abs()) < 1e-12
+    assert float(j[0, 0]) == pytest.approx(g, rel=1e-9) and float(j[1, 1]) == pytest.approx(g, rel=1e-9)
 
 
 def test_a_y_decentre_keeps_the_mirror_about_the_yz_plane_and_the_field_uses_it(cooke):
