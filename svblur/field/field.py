@@ -99,6 +99,7 @@ from .general import (
     GeneralField,
     build_general_field,
     general_explain_lines,
+    probe_pixels,
     suggest_general_settings,
     warp_table,
 )
@@ -520,15 +521,20 @@ class PSFField:
         p = self.pixel_pitch
         chief = ChiefRayMap(lens)
         ax = self.axis
-        nodes = None
-        if grid is not None and kernel_size is not None:  # the nodes' D⁻¹ in the table's batch of chief rays
+        # the nodes' (grid and K given) or the settings probes' D⁻¹ in the table's batch of chief rays
+        if grid is not None and kernel_size is not None:
             self.grid, self.kernel_size = grid, kernel_size
             self._place_nodes()
-            nodes = torch.stack((self.node_x, self.node_y), -1).reshape(-1, 2) / p
-        table = warp_table(chief, self.image_size, ax, p, self.distortion, nodes)
+            extra = torch.stack((self.node_x, self.node_y), -1).reshape(-1, 2) / p
+        else:
+            extra = torch.stack(probe_pixels(self.image_size, ax), -1).reshape(-1, 2)
+        table = warp_table(chief, self.image_size, ax, p, self.distortion, extra)
         if grid is None or kernel_size is None:
+            probes = None if table.extra is None else (table.extra, table.extra_launch)
             self.settings = suggest_general_settings(lens, self.image_size, p, axis=ax, distortion=self.distortion,
-                                                     grid=grid, kernel_size=kernel_size, chief=chief, table=table)
+                                                     grid=grid, kernel_size=kernel_size, chief=chief, table=table,
+                                                     probe_solution=probes)
+            table.extra = table.extra_launch = None  # those were the probes, not the nodes
             self._settings_suggested = True
         else:
             self.settings = FieldSettings(grid, kernel_size, f"grid {grid[0]}x{grid[1]} and kernel_size {kernel_size} "

@@ -64,7 +64,7 @@ from .settings import FieldSettings
 
 __all__ = [
     "ChiefRayMap", "GeneralField", "WarpTable", "warp_table", "mirror_symmetry", "suggest_general_settings",
-    "build_general_field", "general_explain_lines",
+    "build_general_field", "general_explain_lines", "probe_pixels",
     "TRACERS",
 ]
 
@@ -316,7 +316,7 @@ def warp_table(chief: ChiefRayMap, image_size: tuple[int, int], axis: tuple[floa
                      None if extra is None or launch is None else launch[launch.shape[0] - m:])
 
 
-def _probe_pixels(image_size: tuple[int, int], axis: tuple[float, float], n: int = 5) -> tuple[Tensor, Tensor]:
+def probe_pixels(image_size: tuple[int, int], axis: tuple[float, float], n: int = 5) -> tuple[Tensor, Tensor]:
     """Output offsets (px) of an n × n probe grid over the image, corners included: ``[n, n]`` each."""
     H, W = image_size
     rows = torch.linspace(0.0, H - 1.0, n, dtype=torch.float64) - axis[0]
@@ -341,23 +341,29 @@ def suggest_general_settings(
     prescription: Prescription, image_size: tuple[int, int], pixel_pitch: float, *, axis: tuple[float, float],
     distortion: str = "warp", grid: tuple[int, int] | None = None, kernel_size: int | None = None,
     chief: ChiefRayMap | None = None, table: WarpTable | None = None, n_sigma: float = 3.0,
-    tolerance: float = 0.1, max_grid: int = 32,
+    tolerance: float = 0.1, max_grid: int = 32, probe_solution: tuple[Tensor, Tensor | None] | None = None,
     max_kernel_size: int = 255, n_probes: int = 5,
 ) -> FieldSettings:
     """Grid and K of a non-symmetric prescription's field from real spots at an ``n_probes``² grid of
     probe pixels (module docstring): K = 2·ceil(max |centroid offset| + n_sigma·σ_max + ½) + 1; per
     axis a node spacing that keeps the bilinear interpolation error (Δ²/8)|∂²v| of the spot variance
     v = tr Σ + 1/6 below ``tolerance``·v and that of the centroid below 0.25 px. ``table``: the warp
-    table that places the probes' scene points (else each is solved exactly)."""
+    table that places the probes' scene points (else each is solved exactly); ``probe_solution``:
+    their exact scene offsets (px) ``[n², 2]`` and chief launches, solved with the table
+    (:func:`probe_pixels`)."""
     cm = ChiefRayMap(prescription) if chief is None else chief
     p = float(pixel_pitch)
-    qx, qy = _probe_pixels(image_size, axis, n_probes)
-    s = _scene_of(cm, qx, qy, p, distortion, table)
+    qx, qy = probe_pixels(image_size, axis, n_probes)
+    launch = None
+    if probe_solution is not None and probe_solution[0].shape[0] == qx.numel():
+        s, launch = probe_solution[0] * p, probe_solution[1]
+    else:
+        s = _scene_of(cm, qx, qy, p, distortion, table)
     u = cm.field_of_scene(s).reshape(-1, 2)
     centre = torch.stack((qx, qy), -1).reshape(-1, 2) * p
     with torch.no_grad():
         mean, cov, _ = general_spot_moments(prescription, u, centre, p, n_radial=6, n_angular=12,
-                                            stop_radius=cm.stop_radius)
+                                            stop_radius=cm.stop_radius, chief_launch=launch)
     sxx, syy, sxy = cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1]
     lam = 0.5 * (sxx + syy) + torch.sqrt(0.25 * (sxx - syy) ** 2 + sxy**2) + 1.0 / 12
     extent = float((mean.norm(dim=-1) + n_sigma * lam.sqrt()).max()) + 0.5

@@ -5,9 +5,9 @@ prescription that is not rotationally symmetric (:attr:`svblur.Prescription.rota
 False). It is the symmetric real-ray kernel (:mod:`svblur.psf.real_rays`, docs/real_rays.md) with
 the general tracer (:mod:`svblur.lenses.general_trace`) underneath:
 
-1. the same coarse polar pupil (:func:`~svblur.psf.real_rays.polar_pupil`, size from the spot by
-   :func:`~svblur.psf.real_rays.coarse_map_size`) is aimed at the real stop for every node at once,
-   per wavelength (:func:`svblur.lenses.general_trace.aim_pupil`: the stop-local target
+1. the same coarse polar pupil (:func:`~svblur.psf.real_rays.polar_pupil`, size from the spot of a
+   6 × 12 probe pupil by :func:`~svblur.psf.real_rays.coarse_map_size`) is aimed at the real stop
+   for every node at once, per wavelength (:func:`svblur.lenses.general_trace.aim_pupil`: the stop-local target
    ``(r_x px, r_y py)``, the stop semi-axes of :func:`~svblur.lenses.general_trace.first_order`),
    and traced to the image plane, whose own frame gives the ray's sensor point (x, y);
 2. each ray weighs its pupil weight times ``1/|det ∂(stop x, y)/∂a|`` (light uniform over the
@@ -157,12 +157,14 @@ def general_spot_moments(
     lens: Prescription | GeneralSystem, u: Tensor, center: Tensor, pixel_pitch: float, *,
     spectrum: tuple[Sequence[float] | Tensor, Sequence[float] | Tensor] | None = None,
     n_radial: int = 6, n_angular: int = 12, stop_radius: tuple[float, float] | None = None,
+    chief_launch: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Spot centroid offset (px) from ``center``, covariance (px²) and lost light of a small pupil
-    at field points ``u [n, 2]`` (what the field's settings probe)."""
+    at field points ``u [n, 2]`` (what the field's settings probe; ``chief_launch`` as for
+    :func:`general_ray_kernels`)."""
     system, ww = _system_and_weights(lens, spectrum)
     rs = _stop_radius(lens, system, stop_radius)
-    tr = _trace_pupil(system, field_directions(system, u), rs, n_radial, n_angular)
+    tr = _trace_pupil(system, field_directions(system, u), rs, n_radial, n_angular, chief_launch)
     return _moments(tr, ww, center[:, 0], center[:, 1], pixel_pitch)
 
 
@@ -231,14 +233,19 @@ def general_ray_kernels(
     rs = _stop_radius(lens, system, stop_radius)
     field = field_directions(system, u)
     cx, cy = center[:, 0], center[:, 1]
-    nr, na = coarse_map_size(0.0, n_radial, n_angular)
+    def rms(cov: Tensor) -> float:
+        return float(torch.sqrt((cov[..., 0, 0] + cov[..., 1, 1]).clamp_min(0)).max()) if cov.numel() else 0.0
+
+    if n_radial is None or n_angular is None:
+        # the spot size from a 6 x 12 pupil (an eighth of the smallest map), then the ray map it asks
+        # for, traced once (not the smallest map first and again when the spot is larger)
+        probe = _trace_pupil(system, field, rs, 6, 12, chief_launch)
+        nr, na = coarse_map_size(rms(_moments(probe, ww, cx, cy, pixel_pitch)[1]), n_radial, n_angular)
+    else:
+        nr, na = coarse_map_size(0.0, n_radial, n_angular)
     tr = _trace_pupil(system, field, rs, nr, na, chief_launch)
-    _, cov0, _ = _moments(tr, ww, cx, cy, pixel_pitch)
-    spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max()) if cov0.numel() else 0.0
-    if coarse_map_size(spread, n_radial, n_angular) != (nr, na):
-        nr, na = coarse_map_size(spread, n_radial, n_angular)
-        tr = _trace_pupil(system, field, rs, nr, na, chief_launch)
     mean, cov, lost = _moments(tr, ww, cx, cy, pixel_pitch)
+    spread = rms(cov)
     if bool((lost >= 1.0 - 1e-12).any()):
         k = int(lost.argmax())
         raise ValueError(f"no ray of field point u = ({float(u[k, 0]):.4g}, {float(u[k, 1]):.4g}) reaches the "
