@@ -80,6 +80,16 @@ def test_the_general_tracer_gives_a_symmetric_lens_the_symmetric_fields_kernels_
     assert float(j[0, 0]) == pytest.approx(g, rel=1e-9) and float(j[1, 1]) == pytest.approx(g, rel=1e-9)
 
 
+def test_one_node_at_three_wavelengths_is_the_symmetric_kernel():
+    # each wavelength's aim starts from the last one's (launches and chord matrix): a single node
+    # (a batch of one) at the Cooke triplet's three wavelengths, against the symmetric tracer
+    p = presets.cooke_triplet()
+    kw = dict(grid=(1, 1), kernel_size=9, axis=(7.5, -400.0), **FEW_RAYS)  # the node 2 mm off axis
+    sym = PSFField(p, (16, 16), 0.005, **kw)
+    gen = PSFField(p, (16, 16), 0.005, tracer="general", **kw)
+    assert float((sym.kernels - gen.kernels).abs().sum()) < 1e-3
+
+
 def test_a_y_decentre_keeps_the_mirror_about_the_yz_plane_and_the_field_uses_it(cooke):
     kw = dict(grid=(2, 2), kernel_size=9, symmetry="none", **FEW_RAYS)
     f_y = PSFField(_perturbed(cooke, "TEDY", 0.1), (20, 40), 0.005, **kw)

@@ -12,6 +12,12 @@ draws, per sample, what makes sense for a real lens (:class:`PrescriptionPool`):
   stop's semi-diameter ``r_stop → a·r_stop`` (a lens floating by stop size: the stop alone). The other
   semi-diameters stay, so opening a lens up vignettes as the real one does.
 
+With ``tolerances=`` (a :class:`svblur.Tolerances` budget, ``"standard"``, or one per prescription) each sample
+is a manufactured copy first: :meth:`svblur.Tolerances.apply` of errors drawn after the parameters above (so a
+pool without tolerances draws what it drew before), held in the params (:data:`TOLERANCE_PARAMS`, ``[B, M]``) and
+replayed from them. On the ``to_lens`` path a batch's copies of one prescription are one batched prescription
+(:meth:`svblur.Tolerances.apply_batch`); decentred or tilted copies (not symmetric) need ``model="real_rays"``.
+
 Rendering (``model=``):
 
 * default (any :class:`~svblur.augmentation.RenderOptions` model): the per-sample prescriptions become
@@ -45,6 +51,7 @@ centre (flux kept: divided by m_c²) before the blur.
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -57,7 +64,9 @@ from torch import Tensor
 
 from .._checks import check_choice, require_finite_float
 from ..field import PSFField, real_distortion_table, resolve_channels, suggest_real_ray_settings
+from ..field.general import suggest_general_settings
 from ..lenses.prescription import Prescription
+from ..lenses.tolerances import OPERANDS, Tolerances
 from ..optics.lens import Lens
 from ..psf.registry import get_model, model_names
 from ..psf.spectrum import SpectralResponse
@@ -68,6 +77,7 @@ from .options import RENDER_CHOICES, RenderOptions
 __all__ = [
     "PrescriptionPool",
     "PRESCRIPTION_PARAMS",
+    "TOLERANCE_PARAMS",
     "check_layer_arguments",
     "is_prescription_pool",
     "pop_prescription_model",
@@ -77,6 +87,14 @@ __all__ = [
 
 #: The params keys of a prescription draw (besides kornia's ``batch_prob`` and ``forward_input_shape``).
 PRESCRIPTION_PARAMS = ("prescription_index", "sensor_shift", "aperture_scale")
+#: The params keys of a manufactured copy (``tolerances=``): per sample ``[B, M]`` tensors, M the largest
+#: budget of the pool; operand codes index :data:`TOLERANCE_OPERANDS`, -1 pads a shorter budget.
+TOLERANCE_PARAMS = ("tolerance_operand", "tolerance_first", "tolerance_last", "tolerance_value")
+#: Operand codes of ``params["tolerance_operand"]``.
+TOLERANCE_OPERANDS = tuple(OPERANDS)
+#: The one model whose PSFField takes a non-symmetric prescription (svblur/field/general.py): a copy with
+#: element decentres or tilts, or a sensor tilt or shift, is rendered by it.
+NONSYMMETRIC_MODEL = "real_rays"
 #: Real-ray fields kept per layer (keyed by the draw and the image): repeated draws reuse them.
 _FIELD_CACHE_SIZE = 8
 #: Below this many px of lateral-colour shift at the image corner the channel resampling is skipped.
@@ -207,15 +225,15 @@ def check_layer_arguments(prescriptions: bool, unset: object, **given: Any) -> N
 
     With prescriptions the per-sample draws are ``sensor_shift`` (mm) and ``aperture_scale``: the paper-model
     sizes (``defocus`` in px, ``spherical``, ``coma``, ``astigmatism``, ``field_curvature``, ``distortion``)
-    must be left unset or 0. Without prescriptions ``sensor_shift``, ``aperture_scale``, ``channels`` and
-    ``ray_aiming`` must stay ``None``.
+    must be left unset or 0. Without prescriptions ``sensor_shift``, ``aperture_scale``, ``channels``,
+    ``ray_aiming`` and ``tolerances`` must stay ``None``.
 
     Raises
     ------
     ValueError
         Naming the first offending argument.
     """
-    real_lens_args = ("sensor_shift", "aperture_scale", "channels", "ray_aiming")
+    real_lens_args = ("sensor_shift", "aperture_scale", "channels", "ray_aiming", "tolerances")
     if not prescriptions:
         for name in real_lens_args:
             if given.get(name) is not None:
@@ -228,6 +246,61 @@ def check_layer_arguments(prescriptions: bool, unset: object, **given: Any) -> N
             hint = " (give the defocus as sensor_shift, in mm)" if name == "defocus" else ""
             raise ValueError(f"with prescriptions, {name} must be 0 or left unset{hint}; the drawn parameters are "
                              "sensor_shift (mm) and aperture_scale")
+
+
+def resolve_tolerances(tolerances: Any, prescriptions: Sequence[Prescription], model: str
+                       ) -> tuple[Tolerances | None, ...]:
+    """One budget (or None) per prescription of the pool, each checked on its lens.
+
+    Raises
+    ------
+    TypeError
+        Not a Tolerances, ``"standard"``, None, or a sequence of them.
+    ValueError
+        A sequence of the wrong length; a budget its lens refuses (a surface outside it, TRAD on a flat
+        surface, ...), naming the lens; a budget with decentres or tilts (a non-symmetric copy) with a
+        model other than ``"real_rays"`` (the non-symmetric field's one model).
+    """
+    n = len(prescriptions)
+    if tolerances is None:
+        return (None,) * n
+    if isinstance(tolerances, (str, Tolerances)):
+        items: list[Any] = [tolerances] * n
+    elif isinstance(tolerances, (list, tuple)):
+        if len(tolerances) != n:
+            raise ValueError(f"tolerances must have one entry per prescription ({n}), got {len(tolerances)}")
+        items = list(tolerances)
+    else:
+        raise TypeError(f"tolerances must be a svblur.Tolerances, 'standard', or a list of them (one per "
+                        f"prescription), got {type(tolerances).__name__}")
+    out: list[Tolerances | None] = []
+    for i, (t, p) in enumerate(zip(items, prescriptions, strict=True)):
+        if isinstance(t, str):
+            if t != "standard":
+                raise ValueError(f"tolerances must be a svblur.Tolerances or 'standard', got {t!r}")
+            t = Tolerances.standard(p)
+        if t is None or not t.items:
+            out.append(None)
+            continue
+        if not isinstance(t, Tolerances):
+            raise TypeError(f"tolerances[{i}] must be a svblur.Tolerances, 'standard' or None, got "
+                            f"{type(t).__name__}")
+        try:
+            t.apply(p, [0.0] * len(t.items))
+        except ValueError as err:
+            raise ValueError(f"tolerances for lenses[{i}]: {err}") from None
+        if not t.keeps_symmetry:
+            ops = sorted({x.operand for x in t.items if x.operand in ("TEDX", "TEDY", "TETX", "TETY", "SETX", "SETY",
+                                                                      "SEDX", "SEDY") and (x.low or x.high)})
+            fix = "leave them out (Tolerances.standard(lens, decenter=0, tilt=0))"
+            if model == "to_lens":
+                raise ValueError(f"tolerances for lenses[{i}]: {ops} make a non-symmetric copy, which to_lens() (the "
+                                 f"third-order path) cannot model: use model={NONSYMMETRIC_MODEL!r}, or {fix}")
+            if model != NONSYMMETRIC_MODEL:
+                raise ValueError(f"tolerances for lenses[{i}]: {ops} make a non-symmetric copy, whose PSFField has "
+                                 f"real-ray kernels only: use model={NONSYMMETRIC_MODEL!r} (not {model!r}), or {fix}")
+        out.append(t)
+    return tuple(out)
 
 
 class PrescriptionPool:
@@ -252,6 +325,11 @@ class PrescriptionPool:
     channels : "rgb", SpectralResponse or None
     ray_aiming : {"real", "paraxial"}
         For real rays.
+    tolerances : Tolerances, "standard", or a sequence of them (one per prescription, None for none)
+        A manufactured copy per sample (:meth:`svblur.Tolerances.apply` of the drawn errors, then the
+        sensor shift and aperture): one budget for every prescription, ``"standard"``
+        (:meth:`svblur.Tolerances.standard` of each), or one per prescription. The errors are in the
+        params (:data:`TOLERANCE_PARAMS`; :meth:`drawn_errors` reads them).
 
     Raises
     ------
@@ -262,7 +340,7 @@ class PrescriptionPool:
         A pool member that is not a Prescription.
     """
 
-    names = PRESCRIPTION_PARAMS
+    names: tuple[str, ...] = PRESCRIPTION_PARAMS
 
     def __init__(
         self,
@@ -274,6 +352,7 @@ class PrescriptionPool:
         model: str = "to_lens",
         channels: SpectralResponse | str | None = None,
         ray_aiming: str = "real",
+        tolerances: Any = None,
     ) -> None:
         items = [prescriptions] if isinstance(prescriptions, Prescription) else list(prescriptions)
         if not items:
@@ -307,9 +386,14 @@ class PrescriptionPool:
                     p.to_lens()
                 except ValueError as err:
                     raise ValueError(f"lenses[{i}]: {err}; model='real_rays' renders it with real rays") from None
+        self.budgets = resolve_tolerances(tolerances, self.prescriptions, self.model)
+        self.max_operands = max((len(b.items) for b in self.budgets if b is not None), default=0)
+        self.names = PRESCRIPTION_PARAMS + (TOLERANCE_PARAMS if self.max_operands else ())
         self._fields: OrderedDict[tuple, PSFField] = OrderedDict()
         self._tables: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._copies: OrderedDict[tuple, Prescription] = OrderedDict()
         self.last_fields: list[PSFField | None] = []
+        self.last_copy_seconds: float | None = None  # per manufactured copy in the last call
 
     @property
     def traces(self) -> bool:
@@ -328,16 +412,87 @@ class PrescriptionPool:
         shift = self.sensor_shift.sample(m, generator).cpu()
         scale = self.aperture_scale.sample(m, generator).cpu()
         out = {"prescription_index": idx, "sensor_shift": shift, "aperture_scale": scale}
-        return {k: (v.expand(b).clone() if m != b else v) for k, v in out.items()}
+        if self.max_operands:  # after the other draws: a pool without tolerances draws what it drew before
+            out.update(self._draw_errors(idx, generator))
+        return {k: (v.expand(b, *v.shape[1:]).clone() if m != b else v) for k, v in out.items()}
+
+    def _draw_errors(self, idx: Tensor, generator: torch.Generator | None) -> dict[str, Tensor]:
+        """Each sample's errors from its prescription's budget, as the ``[m, M]`` params tensors."""
+        m, width = int(idx.numel()), self.max_operands
+        code = torch.full((m, width), -1, dtype=torch.long)
+        first = torch.zeros(m, width, dtype=torch.long)
+        last = torch.zeros(m, width, dtype=torch.long)
+        value = torch.zeros(m, width, dtype=torch.float64)
+        for i in range(m):
+            budget = self.budgets[int(idx[i])]
+            if budget is None:
+                continue
+            k = len(budget.items)
+            code[i, :k] = torch.tensor([TOLERANCE_OPERANDS.index(t.operand) for t in budget.items])
+            first[i, :k] = torch.tensor([t.first for t in budget.items])
+            last[i, :k] = torch.tensor([t.first if t.last is None else t.last for t in budget.items])
+            value[i, :k] = budget.draw(generator)[0]
+        return {"tolerance_operand": code, "tolerance_first": first, "tolerance_last": last, "tolerance_value": value}
+
+    def errors_key(self, params: Mapping[str, Tensor], i: int) -> tuple[tuple[int, int, int, float], ...]:
+        """Sample ``i``'s drawn errors ``((operand code, first, last, value), ...)`` (empty without tolerances)."""
+        if not self.max_operands:
+            return ()
+        missing = [k for k in TOLERANCE_PARAMS if k not in params]
+        if missing:
+            raise ValueError(f"params is missing {missing} (this layer draws manufactured copies: tolerances=)")
+        rows = [params[k][i].detach().cpu().reshape(-1) for k in TOLERANCE_PARAMS]
+        n_codes = len(TOLERANCE_OPERANDS)
+        out = []
+        for c, f, la, v in zip(*(r.tolist() for r in rows), strict=True):
+            c = int(c)
+            if c < 0:
+                continue
+            if c >= n_codes:
+                raise ValueError(f"params['tolerance_operand'] must hold codes in [-1, {n_codes - 1}], got {c}")
+            out.append((c, int(f), int(la), float(v)))
+        return tuple(out)
+
+    def drawn_errors(self, params: Mapping[str, Tensor]) -> list[list[dict[str, Any]]]:
+        """Per sample, its manufacturing errors ``{"operand", "first", "last", "value"}`` (surfaces are
+        0-based indices of its prescription; units those of :data:`svblur.lenses.tolerances.OPERANDS`)."""
+        b = int(params["prescription_index"].numel())
+        return [[{"operand": TOLERANCE_OPERANDS[c], "first": f, "last": la, "value": v}
+                 for c, f, la, v in self.errors_key(params, i)] for i in range(b)]
+
+    def copy(self, index: int, errors: tuple[tuple[int, int, int, float], ...]) -> Prescription:
+        """The manufactured copy of pool member ``index`` with these errors (cached; the nominal one without)."""
+        if not errors:
+            return self.prescriptions[index]
+        key = (index, errors)
+        hit = self._copies.get(key)
+        if hit is not None:
+            self._copies.move_to_end(key)
+            return hit
+        budget = self.budgets[index]
+        records = [{"operand": TOLERANCE_OPERANDS[c], "first": f, "last": la, "value": v} for c, f, la, v in errors]
+        out = Tolerances.replay(self.prescriptions[index], records,
+                                refocus=True if budget is None else budget.refocus)
+        self._copies[key] = out
+        while len(self._copies) > 4 * _FIELD_CACHE_SIZE:
+            self._copies.popitem(last=False)
+        return out
 
     def worst_case(self, b: int) -> dict[str, Tensor]:
         """Parameters that bound the blur: the largest |shift| and aperture, cycling through the pool."""
         n = len(self.prescriptions)
-        return {
+        out = {
             "prescription_index": torch.arange(b) % n,
             "sensor_shift": torch.full((b,), self._signed_extreme(self.sensor_shift), dtype=torch.float64),
             "aperture_scale": torch.full((b,), self.aperture_scale.max_abs(), dtype=torch.float64),
         }
+        if self.max_operands:  # the nominal lenses: a copy's errors move its blur by a little
+            width = self.max_operands
+            out.update(tolerance_operand=torch.full((b, width), -1, dtype=torch.long),
+                       tolerance_first=torch.zeros(b, width, dtype=torch.long),
+                       tolerance_last=torch.zeros(b, width, dtype=torch.long),
+                       tolerance_value=torch.zeros(b, width, dtype=torch.float64))
+        return out
 
     @staticmethod
     def _signed_extreme(dist: EffectDistribution) -> float:
@@ -358,6 +513,11 @@ class PrescriptionPool:
                 raise ValueError(f"params were drawn for a batch of {v.shape[0]} ({name!r} has shape "
                                  f"{tuple(v.shape)}) but the input has batch size {b}: draw new parameters "
                                  "(call without params=) or pass the params of a batch of the same size")
+        for name in TOLERANCE_PARAMS if self.max_operands else ():
+            v = params[name]
+            if v.ndim != 2 or v.shape[0] != b:
+                raise ValueError(f"params[{name!r}] must have shape [{b}, M] (one row of errors per sample), got "
+                                 f"{tuple(v.shape)}")
         n = len(self.prescriptions)
         if b and (int(idx.min()) < 0 or int(idx.max()) >= n):
             raise ValueError(f"params['prescription_index'] must lie in [0, {n - 1}], got {idx.tolist()}")
@@ -366,7 +526,11 @@ class PrescriptionPool:
     def prescription(self, params: Mapping[str, Tensor], i: int) -> Prescription:
         """Sample ``i``'s prescription (``shift_and_stop`` of its pool member)."""
         idx, shift, scale = self.check_params(params, int(params["prescription_index"].numel()))
-        return shift_and_stop(self.prescriptions[int(idx[i])], float(shift[i]), float(scale[i]))
+        errors = self.errors_key(params, i)
+        pres = self.copy(int(idx[i]), errors)
+        if errors and float(shift[i]) == 0.0 and float(scale[i]) == 1.0:
+            return pres  # a copy has its sensor set (refocused or nominal): nothing to move or scale
+        return shift_and_stop(pres, float(shift[i]), float(scale[i]))
 
     # -- the to_lens path ----------------------------------------------------------------------
     def lenses(self, params: Mapping[str, Tensor], b: int, *, colour: bool = True) -> tuple[Lens, Tensor | None]:
@@ -378,9 +542,10 @@ class PrescriptionPool:
         idx, shift, scale = self.check_params(params, b)
         lam_c = self.channel_wavelengths() if colour else None
         parts: list[tuple[Tensor, Lens, Tensor | None]] = []
+        t0 = time.perf_counter()
         for k in sorted(set(idx.tolist())):
             rows = torch.nonzero(idx == k).reshape(-1)
-            batched = shift_and_stop(self.prescriptions[k], shift[rows], scale[rows])
+            batched = shift_and_stop(self._batched_copies(k, rows, params), shift[rows], scale[rows])
             if lam_c is None:
                 parts.append((rows, batched.to_lens(), None))
                 continue
@@ -393,7 +558,27 @@ class PrescriptionPool:
         lens = Lens.stack([lens_k[j] for _, lens_k, _ in parts for j in range(lens_k.batch_shape[0])])[inverse]
         mags = [m for _, _, m in parts if m is not None]
         mag = torch.cat(mags, 0)[inverse] if mags else None
+        if self.max_operands:
+            self.last_copy_seconds = (time.perf_counter() - t0) / max(b, 1)
         return lens, mag
+
+    def _batched_copies(self, k: int, rows: Tensor, params: Mapping[str, Tensor]) -> Prescription:
+        """Pool member ``k`` (unbatched), or its copies for these rows as one batched prescription
+        (:meth:`svblur.Tolerances.apply_batch`: row by row :meth:`copy`'s numbers, at about one copy's cost)."""
+        budget = self.budgets[k]
+        if budget is None:
+            return self.prescriptions[k]
+        m = len(budget.items)
+        want = torch.tensor([TOLERANCE_OPERANDS.index(t.operand) for t in budget.items])
+        first = torch.tensor([t.first for t in budget.items])
+        got = params["tolerance_operand"].detach().cpu().long()[rows]
+        if bool((got == -1).all()):  # no errors (worst_case's nominal lenses)
+            return self.prescriptions[k]
+        if not (bool((got[:, :m] == want).all()) and bool((got[:, m:] == -1).all())
+                and bool((params["tolerance_first"].detach().cpu().long()[rows, :m] == first).all())):
+            raise ValueError(f"params' tolerance operands of lenses[{k}] are not those of its budget "
+                             f"({', '.join(budget.labels[:4])}, ...): pass the params this layer drew")
+        return budget.apply_batch(self.prescriptions[k], params["tolerance_value"].detach().cpu()[rows, :m])
 
     def channel_wavelengths(self) -> list[float] | None:
         """Each channel's response-weighted mean wavelength ``λ̄_c = Σ w λ`` (mm), or None without channels."""
@@ -466,33 +651,46 @@ class PrescriptionPool:
         idx, shift, scale = self.check_params(params, b)
         out = x.clone()
         self.last_fields = []
+        t0, n_copies = time.perf_counter(), 0
         for i in range(b):
             if apply is not None and not bool(apply[i]):
                 self.last_fields.append(None)
                 continue
+            errors = self.errors_key(params, i)
+            n_copies += bool(errors)
             fld = self.real_ray_field((h, w), int(idx[i]), float(shift[i]), float(scale[i]), options, x.dtype,
-                                      x.device)
+                                      x.device, errors=errors)
             out[i : i + 1] = fld.apply(x[i : i + 1], boundary=options.boundary)
             self.last_fields.append(fld)
+        if self.max_operands:  # a copy is a new lens: its field (and the blur) per sample
+            self.last_copy_seconds = (time.perf_counter() - t0) / max(n_copies, 1)
         return out
 
     def real_ray_field(self, image_size: tuple[int, int], index: int, shift: float, scale: float,
                        options: RenderOptions, dtype: torch.dtype = torch.float32,
-                       device: torch.device | str | None = None) -> PSFField:
+                       device: torch.device | str | None = None,
+                       errors: tuple[tuple[int, int, int, float], ...] = ()) -> PSFField:
         """The real-ray field of one draw (cached): grid and K by :func:`suggest_real_ray_settings` under
         the options' ``grid``, ``kernel_size``, ``tolerance``, ``max_grid``, ``max_kernel_size``, ``n_sigma``."""
         key = (image_size, index, shift, scale, str(dtype), str(device), options.grid, options.kernel_size,
-               options.tolerance, options.max_grid, options.max_kernel_size, options.n_sigma, options.psf_kwargs)
+               options.tolerance, options.max_grid, options.max_kernel_size, options.n_sigma, options.psf_kwargs,
+               errors)
         fld = self._fields.get(key)
         if fld is not None:
             self._fields.move_to_end(key)
             return fld
-        pres = shift_and_stop(self.prescriptions[index], shift, scale)
-        settings = suggest_real_ray_settings(
-            pres, image_size, self.pixel_pitch, grid=options.grid, kernel_size=options.kernel_size,
-            ray_aiming=self.ray_aiming, n_sigma=options.n_sigma, tolerance=options.tolerance,
-            max_grid=options.max_grid, max_kernel_size=options.max_kernel_size,
-        )
+        pres = shift_and_stop(self.copy(index, errors), shift, scale)
+        if pres.rotationally_symmetric:
+            settings = suggest_real_ray_settings(
+                pres, image_size, self.pixel_pitch, grid=options.grid, kernel_size=options.kernel_size,
+                ray_aiming=self.ray_aiming, n_sigma=options.n_sigma, tolerance=options.tolerance,
+                max_grid=options.max_grid, max_kernel_size=options.max_kernel_size,
+            )
+        else:  # a decentred or tilted copy: the 2-D field's own criterion, under the layer's options
+            settings = suggest_general_settings(
+                pres, image_size, self.pixel_pitch, axis=((image_size[0] - 1) / 2.0, (image_size[1] - 1) / 2.0),
+                grid=options.grid, kernel_size=options.kernel_size, n_sigma=options.n_sigma,
+                tolerance=options.tolerance, max_grid=options.max_grid, max_kernel_size=options.max_kernel_size)
         read = get_model(self.model, "prescription").options  # the psf_kwargs this model takes
         kw = {k: v for k, v in dict(options.psf_kwargs).items()
               if k in ("supersample", "n_radial", "n_angular") and k in read}
@@ -510,6 +708,8 @@ class PrescriptionPool:
                 same_on_batch: bool, head: str) -> str:
         """What a call computes: the draws, then the to_lens plan or the real-ray fields of the last call."""
         lines = [f"{head}: draws {self.describe()}"]
+        if self.max_operands:
+            lines.append(self._explain_copies())
         if self.traces:
             lines.append(f"{self.model} fields (PSFField(prescription, model={self.model!r})), one per blurred "
                          f"sample (grid <= {options.max_grid}, tolerance "
@@ -527,18 +727,23 @@ class PrescriptionPool:
 
     # -- targets under the real distortion (a real-lens model) ----------------------------------------
     def distortion_tables(self, params: Mapping[str, Tensor], image_size: tuple[int, int], b: int
-                          ) -> list[tuple[np.ndarray, np.ndarray]]:
+                          ) -> list[tuple[np.ndarray, np.ndarray] | None]:
         """Per sample, the real chief ray's radial map ``ρ_s -> ρ_q`` (px from the image centre; the table of
-        :func:`svblur.field.real_distortion_table`, the one the sample's PSFField warps with)."""
+        :func:`svblur.field.real_distortion_table`, the one the sample's PSFField warps with); None for a
+        decentred or tilted copy (its map is two-dimensional: :meth:`map_points` uses its field)."""
         idx, shift, scale = self.check_params(params, b)
         h, w = image_size
         corner = math.hypot((h - 1) / 2.0, (w - 1) / 2.0)
-        out = []
+        out: list[tuple[np.ndarray, np.ndarray] | None] = []
         for i in range(b):
-            key = (image_size, int(idx[i]), float(shift[i]), float(scale[i]))
+            errors = self.errors_key(params, i)
+            key = (image_size, int(idx[i]), float(shift[i]), float(scale[i]), errors)
             table = self._tables.get(key)
             if table is None:
-                pres = shift_and_stop(self.prescriptions[int(idx[i])], float(shift[i]), float(scale[i]))
+                pres = shift_and_stop(self.copy(int(idx[i]), errors), float(shift[i]), float(scale[i]))
+                if not pres.rotationally_symmetric:
+                    out.append(None)
+                    continue
                 table = real_distortion_table(pres, corner, self.pixel_pitch, ray_aiming=self.ray_aiming)
                 self._tables[key] = table
                 while len(self._tables) > 4 * _FIELD_CACHE_SIZE:
@@ -546,49 +751,85 @@ class PrescriptionPool:
             out.append(table)
         return out
 
-    def map_points(self, pts: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int]) -> Tensor:
+    def _copy_field(self, params: Mapping[str, Tensor], i: int, image_size: tuple[int, int],
+                    options: RenderOptions | None) -> PSFField:
+        """Sample i's field (the one its image was blurred with: cached), for a non-symmetric copy's 2-D map."""
+        if options is None:
+            raise ValueError("a decentred or tilted copy's targets need the layer's render options "
+                             "(call through RandomLensBlur, or pass options=)")
+        idx, shift, scale = self.check_params(params, int(params["prescription_index"].numel()))
+        return self.real_ray_field(image_size, int(idx[i]), float(shift[i]), float(scale[i]), options,
+                                   errors=self.errors_key(params, i))
+
+    @staticmethod
+    def _forward_2d(fld: PSFField, sx: Tensor, sy: Tensor, iters: int = 50) -> tuple[Tensor, Tensor]:
+        """``q = D(s)`` (px from the axis) from the field's ``D⁻¹``: the fixed point ``q ← q + s − D⁻¹(q)``
+        (D is near a shift plus the identity; stops at 1e-6 px)."""
+        qx, qy = sx.clone(), sy.clone()
+        for _ in range(iters):
+            bx, by = fld.source_points(qx, qy)
+            rx, ry = sx - bx, sy - by
+            qx, qy = qx + rx, qy + ry
+            if rx.numel() == 0 or float(torch.maximum(rx.abs().max(), ry.abs().max())) < 1e-6:
+                break
+        return qx, qy
+
+    def map_points(self, pts: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int],
+                   options: RenderOptions | None = None) -> Tensor:
         """Points ``[B, ..., 2]`` (x = column, y = row, px) through the real distortion ``q = D(s)``.
 
-        ``D`` is radial about the image centre: ``ρ_q = interp(ρ_s; table)``, ``q = c + (s − c) ρ_q / ρ_s``.
+        ``D`` is radial about the image centre: ``ρ_q = interp(ρ_s; table)``, ``q = c + (s − c) ρ_q / ρ_s``;
+        for a decentred or tilted copy, the 2-D map of its field (``options``: the layer's render options).
         """
         b = int(pts.shape[0])
         h, w = image_size
         ar, ac = (h - 1) / 2.0, (w - 1) / 2.0
         rows = []
-        for i, (rho_s, rho_q) in enumerate(self.distortion_tables(params, image_size, b)):
+        for i, table in enumerate(self.distortion_tables(params, image_size, b)):
             p64 = pts[i].detach().cpu().to(torch.float64)
             dx, dy = p64[..., 0] - ac, p64[..., 1] - ar
+            if table is None:
+                qx, qy = self._forward_2d(self._copy_field(params, i, image_size, options), dx, dy)
+                rows.append(torch.stack([qx + ac, qy + ar], -1))
+                continue
+            rho_s, rho_q = table
             rs = torch.sqrt(dx * dx + dy * dy)
             rq = torch.as_tensor(np.interp(rs.numpy(), rho_s, rho_q), dtype=torch.float64)
             ratio = torch.where(rs > 0, rq / torch.where(rs > 0, rs, torch.ones_like(rs)), torch.ones_like(rs))
             rows.append(torch.stack([dx * ratio + ac, dy * ratio + ar], -1))
         return torch.stack(rows, 0).to(device=pts.device, dtype=pts.dtype) if rows else pts
 
-    def map_boxes(self, boxes: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int]) -> Tensor:
+    def map_boxes(self, boxes: Tensor, params: Mapping[str, Tensor], image_size: tuple[int, int],
+                  options: RenderOptions | None = None) -> Tensor:
         """Boxes ``[B, N, 4, 2]`` (corners) -> the axis-aligned boxes enclosing their distorted outlines
         (16 points per edge), as :class:`RandomLensBlur` does for the paper model's distortion."""
         t = torch.linspace(0.0, 1.0, 17, dtype=boxes.dtype, device=boxes.device)[:-1].reshape(-1, 1)
         corners = boxes.unsqueeze(-2)
         nxt = torch.roll(boxes, -1, dims=-2).unsqueeze(-2)
         outline = (corners + (nxt - corners) * t).flatten(-3, -2)
-        moved = self.map_points(outline, params, image_size)
+        moved = self.map_points(outline, params, image_size, options)
         lo, hi = moved.amin(-2), moved.amax(-2)
         x0, y0, x1, y1 = lo[..., 0], lo[..., 1], hi[..., 0], hi[..., 1]
         return torch.stack([torch.stack([x0, y0], -1), torch.stack([x1, y0], -1), torch.stack([x1, y1], -1),
                             torch.stack([x0, y1], -1)], dim=-2).to(boxes.dtype)
 
-    def remap_mask(self, mask: Tensor, params: Mapping[str, Tensor]) -> Tensor:
-        """Masks ``[B, C, H, W]``: output pixel q takes the mask at ``D⁻¹(q)`` (nearest neighbour, zeros outside)."""
+    def remap_mask(self, mask: Tensor, params: Mapping[str, Tensor], options: RenderOptions | None = None) -> Tensor:
+        """Masks ``[B, C, H, W]``: output pixel q takes the mask at ``D⁻¹(q)`` (nearest neighbour, zeros outside;
+        a decentred or tilted copy: its field's 2-D ``D⁻¹``)."""
         b, c, h, w = mask.shape
         rows = torch.arange(h, dtype=torch.float64) - (h - 1) / 2.0
         cols = torch.arange(w, dtype=torch.float64) - (w - 1) / 2.0
         qy, qx = torch.meshgrid(rows, cols, indexing="ij")
         rq = torch.sqrt(qx * qx + qy * qy)
         grids = []
-        for rho_s, rho_q in self.distortion_tables(params, (h, w), b):
-            rs = torch.as_tensor(np.interp(rq.numpy(), rho_q, rho_s), dtype=torch.float64)
-            ratio = torch.where(rq > 0, rs / torch.where(rq > 0, rq, torch.ones_like(rq)), torch.ones_like(rq))
-            sx, sy = qx * ratio, qy * ratio
+        for i, table in enumerate(self.distortion_tables(params, (h, w), b)):
+            if table is None:
+                sx, sy = self._copy_field(params, i, (h, w), options).source_points(qx, qy)
+            else:
+                rho_s, rho_q = table
+                rs = torch.as_tensor(np.interp(rq.numpy(), rho_q, rho_s), dtype=torch.float64)
+                ratio = torch.where(rq > 0, rs / torch.where(rq > 0, rq, torch.ones_like(rq)), torch.ones_like(rq))
+                sx, sy = qx * ratio, qy * ratio
             gx = 2 * (sx + (w - 1) / 2.0) / (w - 1) - 1 if w > 1 else torch.zeros_like(sx)
             gy = 2 * (sy + (h - 1) / 2.0) / (h - 1) - 1 if h > 1 else torch.zeros_like(sy)
             grids.append(torch.stack([gx, gy], -1))
@@ -599,9 +840,39 @@ class PrescriptionPool:
         out = F_nn.grid_sample(src, grid, mode="nearest", padding_mode="zeros", align_corners=True)
         return out.to(mask.dtype)
 
+    def _explain_copies(self) -> str:
+        """The tolerance line of :meth:`explain`: the budgets and what a new copy costs (timed now)."""
+        parts = [f"lenses[{i}]: {len(b.items)} operands ({', '.join(b.labels[:6])}"
+                 f"{', ...' if len(b.items) > 6 else ''}), refocus {b.refocus}"
+                 for i, b in enumerate(self.budgets) if b is not None]
+        k = next(i for i, b in enumerate(self.budgets) if b is not None)
+        budget = self.budgets[k]
+        assert budget is not None
+        values = budget.draw(torch.Generator().manual_seed(0))[0]
+        t0 = time.perf_counter()
+        pres = budget.apply(self.prescriptions[k], values)
+        t_copy = time.perf_counter() - t0
+        t_lens = 0.0
+        if not self.traces:  # the copies of a batch are one batched prescription: about one copy's cost
+            t0 = time.perf_counter()
+            pres.to_lens()
+            t_lens = time.perf_counter() - t0
+        cost = (f"one copy costs {1e3 * (t_copy + t_lens):.2g} ms here (Tolerances.apply and refocus "
+                f"{1e3 * t_copy:.2g} ms, to_lens {1e3 * t_lens:.2g} ms); a batch's copies are one batched "
+                "prescription per lens (Tolerances.apply_batch, one to_lens), about that cost per batch"
+                if not self.traces else
+                f"a new copy costs {1e3 * t_copy:.2g} ms here (Tolerances.apply and refocus) plus its own PSFField "
+                "(no field is reused across draws)")
+        last = ("" if self.last_copy_seconds is None else
+                f"; the last call: {1e3 * self.last_copy_seconds:.2g} ms per sample"
+                + (" (its field included)" if self.traces else " (copies and to_lens)"))
+        return "tolerances: a manufactured copy per sample (" + "; ".join(parts) + f"): {cost}{last}"
+
     def describe(self) -> str:
         n = len(self.prescriptions)
         colour = "" if self.channel_names is None else f", channels {self.channel_names}"
+        if self.max_operands:
+            colour += ", a manufactured copy per sample (tolerances)"
         return (f"a prescription from a pool of {n}, sensor shift {self.sensor_shift.describe()}, aperture scale "
                 f"{self.aperture_scale.describe()}, rendered by "
                 + (f"{self.model} (each sample's PSFField)" if self.traces else "to_lens (third order)") + colour)
@@ -609,5 +880,6 @@ class PrescriptionPool:
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         state["_fields"] = OrderedDict()  # fields hold operator closures; rebuilt on first use
+        state["_copies"] = OrderedDict()
         state["last_fields"] = []
         return state

@@ -330,6 +330,8 @@ def _aim_at_stop(
 ) -> tuple[Tensor, Tensor, Tensor | None]:
     """:func:`aim_at_stop`, and the last Jacobian ∂(stop x, y)/∂a it used (None if none was needed);
     ``jacobian``: one to start with (kept while it cuts the residual a hundredfold per step)."""
+    if jacobian is not None and tuple(jacobian.shape[-2:]) != (2, 2):
+        raise ValueError(f"jacobian must be [..., 2, 2] (∂ stop x, y / ∂ a), got shape {tuple(jacobian.shape)}")
     start = _object_start(system, field)
     shape = torch.broadcast_shapes(start[0].shape[:-1], target.shape[:-1])
     start = tuple(v.expand(shape + (3,)) for v in start)  # type: ignore[assignment]

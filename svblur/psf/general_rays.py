@@ -110,8 +110,8 @@ def _trace_pupil(system: GeneralSystem, field: tuple[Tensor, Tensor], stop_radiu
         with torch.no_grad():
             tr = _trace(system, rays, wavelength=w)
         valid = tr.valid[:, 1:]
-        jac = 1.0 / aim.det[:, 1:].abs().clamp_min(1e-300)
-        full = pw * jac
+        inv_det = 1.0 / aim.det[:, 1:].abs().clamp_min(1e-300)
+        full = pw * inv_det
         wt = torch.where(valid, full, torch.zeros_like(full))
         tot = wt.sum(-1, keepdim=True)
         xs.append(tr.x[:, 1:])
