@@ -14,20 +14,23 @@ Understood:
   tan(asin(NA/n₀)) as Zemax traces it), ``OBNA v 1`` (object cone angle θ in degrees), ``FLOA``
   (float by stop size: the stop's ``DIAM``); ``RAIM`` (its second number: 0 off, 1 paraxial,
   2 real); ``WAVM``/``WAVL``/``WWGT`` and ``PWAV``, only the first *n* wavelength slots where
-  ``FTYP``'s fourth number is *n* (OpticStudio fills the other 23 of its 24 slots with
-  0.55 µm); ``FTYP type telecentric n_fields n_waves normalisation`` (0 angle, 1 object
-  height, 2 paraxial image height, 3 real image height read as paraxial with a warning);
+  ``FTYP``'s fourth number is *n* (OpticStudio fills the others of its 24 slots with 0.55 µm,
+  or leaves an earlier design's values there); ``FTYP type telecentric n_fields n_waves
+  normalisation`` (0 angle, 1 object height, 2 paraxial image height, 3 real image height read
+  as paraxial with a warning);
   ``XFLN``/``YFLN`` (``XFLD``/``YFLD``; the first *n_fields* values, the largest radial field
   kept); vignetting factors ``VDXN VDYN VCXN VCYN VANN`` (non-zero ones: every field is kept in
-  ``Prescription.field_points`` with its factors, not applied, warned: svblur clips rays by the
-  apertures); ``GCAT`` (catalog search order); ``MNUM`` (more
+  ``Prescription.field_points`` with its factors, warned: :mod:`svblur.lenses.vignetting`
+  applies them to a traced pupil); ``GCAT`` (catalog search order); ``MNUM`` (more
   than one configuration: configuration 1 is read, with a warning); ``ENVD`` (temperature
   and pressure other than 20 °C, 1 atm warn: indices are the catalogs' at 20 °C);
 * surfaces: ``TYPE`` ``STANDARD``, ``EVENASPH`` (``PARM 2`` = A4, ``PARM 3`` = A6, ...),
   ``ODDASPHE`` (``PARM i`` the coefficient of rⁱ: the even terms from r⁴ on become A4, A6, ...,
   the odd ones from r³ on ``Surface.odd_aspheric``; an r or r² term is refused),
   ``QED_TYPE``/``QTYPE`` (Forbes Q-con, ``XDAT 1 = 1``, converted exactly to even-asphere terms;
-  Q-bfs, ``XDAT 1 = 0``, is refused), ``PARAXIAL`` (an ideal
+  Q-bfs, ``XDAT 1 = 0``: a :class:`~svblur.lenses.shapes.ForbesQbfs` departure on the conic, traced by
+  the general tracer), ``BICONICX`` (``PARM 1, 2`` the x radius, 0 flat, and x conic: a
+  :class:`~svblur.lenses.shapes.Biconic`), ``PARAXIAL`` (an ideal
   thin lens of focal length ``PARM 1``), ``COORDBRK`` (``PARM 1–5`` decentre x, y and tilts
   about x, y, z in degrees, ``PARM 6`` the order flag: :class:`svblur.lenses.frames.Frame`),
   ``TOROIDAL`` (``PARM 1`` the radius of rotation, 0 a cylinder; ``PARM 2 ...`` the y², y⁴, ...
@@ -51,11 +54,17 @@ warning). A name found nowhere is a ``ValueError`` (surface, glass, closest name
 makes the ``GLAS`` line's n_d/V_d a model glass (warned once per glass): for catalog glasses
 those two numbers are often placeholders (1.5, 40).
 
-Refused: surface tilts and decentres (``DECX``/``TILX``/``SCBD``/``SCAD``: write them as
-coordinate breaks), biconics, gratings and every other surface type, gradient index,
-non-sequential mode (``MODE NSC``, ``NSOB`` objects; the ``NSCD`` header line of sequential
-files is not that), rectangular, elliptical, spider and user apertures, telecentric object
-space; object NA, cone angle, working F/# and object-height fields of a non-symmetric file.
+Also understood: rectangular apertures and obscurations ``SQAP``/``SQOB`` (half widths x, y;
+with ``OBDC`` decentred; the ``DIAM`` then does not clip), a surface tilt/decentre before the
+surface ``SCBD`` (``SCBD m o n dx dy tx ty tz``, read where its order flag cannot matter: a
+decentre alone or a tilt about one axis; on the image surface it tilts the image plane).
+
+Refused: other surface tilts and decentres (``DECX``/``TILX``/``SCAD`` and an ``SCBD`` whose
+order matters: write them as coordinate breaks), biconic polynomial terms, gratings and every
+other surface type, gradient index, non-sequential mode (``MODE NSC``, ``NSOB`` objects; the
+``NSCD`` header line of sequential files is not that), elliptical, spider and user apertures,
+telecentric object space; object NA, cone angle, working F/# and object-height fields of a
+non-symmetric file.
 
 Warnings point at the caller's line and are emitted once per cause.
 """
@@ -74,7 +83,7 @@ from ._surfaces import qcon_to_even_asphere
 from .frames import Frame
 from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, refractive_index, resolve_glass
 from .prescription import FieldPoint, MaterialStack, Prescription, Surface
-from .shapes import Aperture, Toroid
+from .shapes import Aperture, Biconic, ForbesQbfs, Toroid
 
 __all__ = [
     "read_zemax",
@@ -103,12 +112,10 @@ IGNORED_SURFACE_KEYS = frozenset(
 )
 _APERTURE_REFUSED = {
     "OBSC": "an obscuration",
-    "SQAP": "a rectangular aperture",
     "ELAP": "an elliptical aperture",
     "SPID": "a spider aperture",
     "UDAP": "a user-defined aperture",
     "UDOB": "a user-defined obscuration",
-    "SQOB": "a rectangular obscuration",
     "ELOB": "an elliptical obscuration",
 }
 _TYPES_REFUSED = {
@@ -119,7 +126,6 @@ _TYPES_REFUSED = {
     "GRINSUR4": "gradient index",
     "TILTSURF": "a tilted surface",
     "NONSEQCO": "a non-sequential component",
-    "BICONICX": "a biconic",
     "SZERNSAG": "a Zernike sag surface",
     "XOSPHERE": "an extended polynomial surface",
     "XPOLYNOM": "an extended polynomial surface",
@@ -127,7 +133,7 @@ _TYPES_REFUSED = {
     "FZERNSAG": "a Zernike sag surface",
     "CYLINDER": "a cylinder",
 }
-_TILTS = ("DECX", "DECY", "TILX", "TILY", "TILZ", "SCBD", "SCAD")
+_TILTS = ("DECX", "DECY", "TILX", "TILY", "TILZ", "SCAD")
 
 
 def decode_zemax(data: bytes) -> str:
@@ -166,6 +172,8 @@ class _Surf:
         self.inner = 0.0  # CLAP/FLAP inner radius (an annulus)
         self.obsc: tuple[float, float] | None = None  # OBSC inner, outer
         self.obdc = (0.0, 0.0)  # aperture decentre
+        self.rect: tuple[float, float, bool] | None = None  # SQAP / SQOB half widths, obscuration
+        self.tilt_before: Frame | None = None  # SCBD
 
 
 class _Reader:
@@ -385,7 +393,8 @@ def _surface_key(r: _Reader, cur: _Surf, key: str, toks: list[str], rest: str) -
         t = toks[0].upper() if toks else "STANDARD"
         if t in _TYPES_REFUSED:
             raise r.fail(f"{_TYPES_REFUSED[t]} (TYPE {t}) is not supported", cur)
-        if t not in ("STANDARD", "EVENASPH", "ODDASPHE", "QED_TYPE", "QTYPE", "PARAXIAL", "COORDBRK", "TOROIDAL"):
+        if t not in ("STANDARD", "EVENASPH", "ODDASPHE", "QED_TYPE", "QTYPE", "PARAXIAL", "COORDBRK", "TOROIDAL",
+                     "BICONICX"):
             raise r.fail(f"surface type {t} is not supported", cur)
         cur.type, cur.type_line = t, r.line
     elif key == "CURV":
@@ -433,6 +442,13 @@ def _surface_aperture_key(r: _Reader, cur: _Surf, key: str, toks: list[str], res
         cur.obsc = (lo, hi)
     elif key == "OBDC":
         cur.obdc = (r.num(toks[0], cur), r.num(toks[1], cur) if len(toks) > 1 else 0.0)
+    elif key in ("SQAP", "SQOB"):
+        hw, hh = r.num(toks[0], cur), r.num(toks[1], cur)
+        if not (hw > 0 and hh > 0):
+            raise r.fail(f"a rectangular aperture ({key} {rest}) needs half widths > 0", cur)
+        cur.rect = (hw, hh, key == "SQOB")
+    elif key == "SCBD":
+        cur.tilt_before = _surface_tilt(r, cur, toks, rest)
     elif key in _APERTURE_REFUSED:
         raise r.fail(f"{_APERTURE_REFUSED[key]} ({key}) is not supported", cur)
     elif key in _TILTS:
@@ -442,6 +458,31 @@ def _surface_aperture_key(r: _Reader, cur: _Surf, key: str, toks: list[str], res
     else:
         return False
     return True
+
+
+def _surface_tilt(r: _Reader, cur: _Surf, toks: list[str], rest: str) -> Frame | None:
+    """The frame of a surface tilt/decentre before the surface (``SCBD``), or None if it is zero.
+
+    Read as ``SCBD m o n dx dy tx ty tz``: the last five numbers the decentres x, y and the tilts
+    about x, y, z, applied before the surface as a coordinate break would (OpticStudio manual,
+    "Tilt/Decenter"). The format of the first three numbers (the order flag among them) is not
+    documented publicly, so only a tilt/decentre whose result does not depend on the order is read
+    (a decentre alone, or a tilt about one axis alone); any other is refused. The reading of the
+    last five comes from the one public file with the line (an off-axis parabola whose image
+    plane is tilted 90 degrees about x to face the reflected beam; tests/data/README.md).
+    """
+    vals = [r.num(t, cur) for t in toks]
+    if len(vals) < 8:
+        raise r.fail(f"malformed SCBD line 'SCBD {rest}': 8 numbers expected", cur)
+    dx, dy, tx, ty, tz = vals[3:8]
+    tilts = [t for t in (tx, ty, tz) if t != 0]
+    if not (dx or dy or tilts):
+        return None
+    if len(tilts) > 1 or (tilts and (dx or dy)):
+        raise r.fail(
+            f"a surface tilt/decentre (SCBD {rest}) whose result depends on its order flag (a decentre with a "
+            "tilt, or tilts about several axes) is not supported: write it as a coordinate break", cur)
+    return Frame(dx * r.unit, dy * r.unit, tx, ty, tz)
 
 
 def _is_nonzero(tok: str) -> bool:
@@ -560,7 +601,7 @@ def _aspheric(r: _Reader, s: _Surf, k: float) -> tuple[tuple[float, ...], float 
         if not any(a):
             return (), None, ()
         if int(s.xdat.get(1, 0)) != 1:
-            raise r.fail(f"a Forbes Q-bfs asphere (TYPE {t}, XDAT 1 = 0) is not supported (Q-con is)", s, s.type_line)
+            return (), None, ()  # Q-bfs: a ForbesQbfs shape (_placed)
         return qcon_to_even_asphere(a, s.xdat.get(3, 1.0) * k), None, ()
     if t == "PARAXIAL":
         f = s.parm.get(1, 0.0)
@@ -587,14 +628,40 @@ def _placed(r: _Reader, s: _Surf) -> dict[str, Any]:
         kw["frame_before"] = Frame(pm.get(1, 0.0) * k, pm.get(2, 0.0) * k, pm.get(3, 0.0), pm.get(4, 0.0),
                                    pm.get(5, 0.0), 1 if pm.get(6, 0.0) != 0 else 0)
         kw["coordinate_break"] = True
+    if s.type in ("QED_TYPE", "QTYPE") and int(s.xdat.get(1, 0)) != 1:
+        a = [s.xdat.get(4 + m, 0.0) * k for m in range(int(s.xdat.get(2, 0)))]
+        if any(a):
+            rn = s.xdat.get(3, 0.0)
+            if not rn > 0:
+                raise r.fail(f"a Forbes Q-bfs asphere (TYPE {s.type}) needs a normalisation radius XDAT 3 > 0, got "
+                             f"{rn:g}", s, s.type_line)
+            kw["shape"] = ForbesQbfs(norm_radius=rn * k, coefficients=tuple(a))
+    if s.type == "BICONICX":
+        extra = sorted(i for i, v in s.parm.items() if v != 0 and i > 2) + sorted(i for i, v in s.xdat.items() if v)
+        if extra:
+            raise r.fail(f"a biconic's polynomial or extra-data terms (TYPE BICONICX, PARM/XDAT {extra[0]}) are not "
+                         "supported (its radius and conic in x, PARM 1 and 2, are)", s, s.type_line)
+        rx = s.parm.get(1, 0.0)
+        kw["shape"] = Biconic(radius_x=math.inf if rx == 0 else rx * k, conic_x=s.parm.get(2, 0.0))
     if s.type == "TOROIDAL":
         top = max([i for i, v in s.parm.items() if v != 0 and i >= 2] or [1])
         coef = tuple(s.parm.get(i, 0.0) * k ** (1 - 2 * (i - 1)) for i in range(2, top + 1))
         rot = s.parm.get(1, 0.0)
         kw["shape"] = Toroid(radius_x=math.inf if rot == 0 else rot * k, coefficients=coef)
+    if s.tilt_before is not None:
+        if s.type == "COORDBRK":
+            raise r.fail("a coordinate break cannot carry a surface tilt/decentre (SCBD)", s)
+        kw["frame_before"] = s.tilt_before
     if s.mirror:
         kw["mirror"] = True
     dx, dy = s.obdc
+    if s.rect is not None:
+        if s.obsc is not None or s.inner > 0:
+            raise r.fail("a rectangular aperture (SQAP/SQOB) together with an obscuration or annulus", s)
+        hw, hh, blocks = s.rect
+        kw["aperture"] = Aperture(shape="rectangular", half_width=hw * k, half_height=hh * k, decenter_x=dx * k,
+                                  decenter_y=dy * k, obscuration=blocks)
+        return kw
     if s.obsc is not None:
         kw["aperture"] = Aperture(radius=s.obsc[1] * k, inner_radius=s.obsc[0] * k, decenter_x=dx * k,
                                   decenter_y=dy * k, obscuration=True)
@@ -613,9 +680,11 @@ def _surface(r: _Reader, s: _Surf, material: Any) -> Surface:
     if placed.get("coordinate_break"):
         return Surface(thickness=s.disz * k, material=material, comment=s.comment, **placed)
     ap = placed.get("aperture")
-    if ap is not None and (ap.decenter_x, ap.decenter_y) != (0.0, 0.0):
-        s.clip = None  # the decentred aperture clips, not a centred semi-diameter
-    clip = s.clip if s.clip is not None else (s.diam if s.diam_fixed else None)
+    if ap is not None and ((ap.decenter_x, ap.decenter_y) != (0.0, 0.0) or (ap.shape == "rectangular"
+                                                                           and not ap.obscuration)):
+        clip = None  # the decentred or rectangular aperture clips, not a centred semi-diameter (nor DIAM)
+    else:
+        clip = s.clip if s.clip is not None else (s.diam if s.diam_fixed else None)
     if clip is not None and clip <= 0:
         clip = None  # DIAM 0 / CLAP 0 0: a dummy surface with no aperture
     return Surface(
@@ -639,14 +708,9 @@ def _wavelengths(r: _Reader) -> tuple[list[float], list[float], int]:
     if r.waves:
         nums = sorted(r.waves)
         if r.nwaves is not None and 0 < r.nwaves < len(nums):
-            extra = [r.waves[i] for i in nums if i > r.nwaves]
-            if all(w == (0.55, 1.0) for w in extra):  # OpticStudio's unused slots
-                nums = [i for i in nums if i <= r.nwaves]
-            else:
-                r.log.add(
-                    f"{r.source}: FTYP gives {r.nwaves} wavelengths but WAVM lists {len(nums)} that are not "
-                    "OpticStudio's 0.55 µm fillers; all of them are used"
-                )
+            # FTYP's count is the number in use: OpticStudio keeps all 24 slots, the unused ones
+            # filled with 0.55 µm or left with an earlier design's values (ASL5040-UV.zmx: 0.527, 0.532)
+            nums = [i for i in nums if i <= r.nwaves]
         if not nums or any(r.waves[i][0] <= 0 for i in nums):
             raise LensFileError(
                 f"{r.source}: no usable wavelength: WAVM slots {sorted(r.waves)}, FTYP count {r.nwaves}"
@@ -677,8 +741,8 @@ def _max_field(r: _Reader) -> tuple[float, tuple[FieldPoint, ...] | None]:
         return fmax, None
     r.log.add(
         f"{r.source}: vignetting factors ({', '.join(sorted({key for key, _ in vig}))}) are stored in "
-        "Prescription.field_points, not applied: svblur traces the full entrance pupil and clips rays by the "
-        "surfaces' apertures"
+        "Prescription.field_points; real-ray kernels restrict each field's pupil to them "
+        "(svblur.lenses.vignetting.apply_vignetting; the surfaces' apertures clip rays as well)"
     )
     cols = [(r.fields.get(key, []) + [0.0] * n_f)[:n_f] for key in _VIGNETTING_KEYS]
     scale = 1.0 / fmax if fmax > 0 else 0.0
@@ -716,6 +780,9 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
     if img.stop:
         raise r.fail("the image surface cannot be the stop", img, img.line)
     out = [_surface(r, s, _material(r, s, gcat, subs, unknown, by_number)) for s in body]
+    if img.tilt_before is not None:  # a tilted or decentred image plane: a coordinate break before it
+        out.append(Surface(thickness=0.0, material=out[-1].material, coordinate_break=True,
+                           frame_before=img.tilt_before))
     if not any(s.stop for s in out):
         first = next(i for i, s in enumerate(out) if not s.coordinate_break)
         out[first] = out[first].replace(stop=True)  # Zemax's default: the stop on surface 1
@@ -823,48 +890,113 @@ def zemax_text(p: Prescription) -> str:
     lines = _header_lines(p)
     lines += ["SURF 0", "  TYPE STANDARD", "  CURV 0.0", f"  DISZ {_num(p.object_distance)}"]
     lines += _glas_lines(p.object_material, 0)
+    # frames become coordinate breaks around their surface (Zemax's own reading of a surface
+    # tilt/decentre); a break sits in, and carries, the medium the light is in there
+    number, medium = 0, p.object_material
     for i, s in enumerate(p.surfaces):
-        asp = s.aspheric
-        if isinstance(asp, Tensor):
-            asp = tuple(float(a) for a in asp.reshape(-1))
-        has_asp = any(float(a) != 0 for a in asp)
-        lines.append(f"SURF {i + 1}")
-        if s.stop:
-            lines.append("  STOP")
-        if s.comment:
-            lines.append(f'  COMM "{s.comment}"')
-        kind = (
-            "PARAXIAL"
-            if s.focal_length is not None
-            else "ODDASPHE"
-            if s.odd_aspheric
-            else "EVENASPH"
-            if has_asp
-            else "STANDARD"
-        )
-        lines.append(f"  TYPE {kind}")
-        curv = 0.0 if math.isinf(float(s.radius)) else 1.0 / float(s.radius)
-        lines.append(f'  CURV {_num(curv)} 0 0 0 0 ""')
-        if s.focal_length is not None:
-            lines += [f"  PARM 1 {_num(s.focal_length)}", "  PARM 2 0"]
-        if kind == "ODDASPHE":
-            terms = {2 * j + 4: a for j, a in enumerate(asp)} | {2 * j + 3: b for j, b in enumerate(s.odd_aspheric)}
-            for j in range(1, max(terms) + 1):
-                lines.append(f"  PARM {j} {_num(terms.get(j, 0.0))}")
-        elif has_asp:
-            lines.append("  PARM 1 0")
-            for j, a in enumerate(asp):
-                lines.append(f"  PARM {j + 2} {_num(a)}")
-        lines.append(f"  DISZ {_num(t.thickness[..., i])}")
-        lines += _glas_lines(s.material, i + 1)
-        if float(s.conic) != 0:
-            lines.append(f"  CONI {_num(s.conic)}")
-        if s.drawn_semi_diameter is not None:
-            lines.append(f'  DIAM {_num(s.drawn_semi_diameter)} 0 0 0 1 ""')
-        if s.semi_diameter is not None:
-            lines.append(f"  CLAP 0 {_num(s.semi_diameter)} 0")
-    lines += [f"SURF {len(p.surfaces) + 1}", "  TYPE STANDARD", "  CURV 0.0", "  DISZ 0"]
+        thickness = float(t.thickness[..., i])
+        if s.coordinate_break:
+            number += 1
+            lines += _break_lines(number, s.frame_before, thickness, s.comment, medium)
+            continue
+        if s.frame_before is not None and not s.frame_before.is_identity:
+            number += 1
+            lines += _break_lines(number, s.frame_before, 0.0, "", medium)
+        after = s.frame_before.inverse() if s.frame_after == "reverse" and s.frame_before is not None else s.frame_after
+        after = None if isinstance(after, str) or (after is not None and after.is_identity) else after
+        number += 1
+        lines += _surface_lines(number, s, 0.0 if after is not None else thickness)
+        medium = medium if s.mirror else s.material
+        if after is not None:
+            number += 1
+            lines += _break_lines(number, after, thickness, "", medium)
+    lines += [f"SURF {number + 1}", "  TYPE STANDARD", "  CURV 0.0", "  DISZ 0"]
     return "\r\n".join(lines) + "\r\n"
+
+
+def _break_lines(number: int, frame: Any, thickness: float, comment: str, medium: Any) -> list[str]:
+    """A ``COORDBRK`` surface of this frame (identity when None), thickness and medium."""
+    f = frame if frame is not None else Frame()
+    out = [f"SURF {number}", "  TYPE COORDBRK"]
+    if comment:
+        out.append(f'  COMM "{comment}"')
+    vals = (f.decenter_x, f.decenter_y, f.tilt_x, f.tilt_y, f.tilt_z, float(f.order))
+    out += [f"  PARM {j} {_num(v)}" for j, v in enumerate(vals, 1)]
+    return out + [f"  DISZ {_num(thickness)}"] + _glas_lines(medium, number)
+
+
+def _surface_lines(number: int, s: Surface, thickness: float) -> list[str]:
+    """One optical surface: its type, shape, glass (or mirror), aperture."""
+    asp = s.aspheric
+    if isinstance(asp, Tensor):
+        asp = tuple(float(a) for a in asp.reshape(-1))
+    has_asp = any(float(a) != 0 for a in asp)
+    shape = s.shape
+    lines = [f"SURF {number}"]
+    if s.stop:
+        lines.append("  STOP")
+    if s.comment:
+        lines.append(f'  COMM "{s.comment}"')
+    if shape is not None and (has_asp or s.odd_aspheric):
+        raise ValueError(f"surface {number}: a {type(shape).__name__} with aspheric terms has no Zemax surface "
+                         "type here")
+    kind = (
+        "PARAXIAL"
+        if s.focal_length is not None
+        else {Toroid: "TOROIDAL", Biconic: "BICONICX", ForbesQbfs: "QTYPE"}[type(shape)]
+        if shape is not None
+        else "ODDASPHE"
+        if s.odd_aspheric
+        else "EVENASPH"
+        if has_asp
+        else "STANDARD"
+    )
+    lines.append(f"  TYPE {kind}")
+    curv = 0.0 if math.isinf(float(s.radius)) else 1.0 / float(s.radius)
+    lines.append(f'  CURV {_num(curv)} 0 0 0 0 ""')
+    if s.focal_length is not None:
+        lines += [f"  PARM 1 {_num(s.focal_length)}", "  PARM 2 0"]
+    if isinstance(shape, (Toroid, Biconic)):
+        rx = 0.0 if math.isinf(shape.radius_x) else shape.radius_x
+        parms = (rx, *shape.coefficients) if isinstance(shape, Toroid) else (rx, shape.conic_x)
+        lines += [f"  PARM {j} {_num(v)}" for j, v in enumerate(parms, 1)]
+    elif isinstance(shape, ForbesQbfs):
+        xdat = (0.0, float(len(shape.coefficients)), shape.norm_radius, *shape.coefficients)
+        lines += [f"  XDAT {j} {_num(v)}" for j, v in enumerate(xdat, 1)]
+    elif kind == "ODDASPHE":
+        terms = {2 * j + 4: a for j, a in enumerate(asp)} | {2 * j + 3: b for j, b in enumerate(s.odd_aspheric)}
+        for j in range(1, max(terms) + 1):
+            lines.append(f"  PARM {j} {_num(terms.get(j, 0.0))}")
+    elif has_asp:
+        lines.append("  PARM 1 0")
+        for j, a in enumerate(asp):
+            lines.append(f"  PARM {j + 2} {_num(a)}")
+    lines.append(f"  DISZ {_num(thickness)}")
+    lines += ["  GLAS MIRROR 0 0 0 0 0 0 0 0 0 0"] if s.mirror else _glas_lines(s.material, number)
+    if float(s.conic) != 0:
+        lines.append(f"  CONI {_num(s.conic)}")
+    if s.drawn_semi_diameter is not None:
+        lines.append(f'  DIAM {_num(s.drawn_semi_diameter)} 0 0 0 1 ""')
+    return lines + _aperture_lines(number, s)
+
+
+def _aperture_lines(number: int, s: Surface) -> list[str]:
+    """``CLAP``/``OBSC``/``SQAP``/``SQOB`` with ``OBDC``: one aperture per surface, as Zemax has it."""
+    ap, sd = s.aperture, s.semi_diameter
+    if ap is None:
+        return [] if sd is None else [f"  CLAP 0 {_num(sd)} 0"]
+    if sd is not None and not (ap.shape == "circular" and not ap.obscuration and float(sd) == ap.radius):
+        raise ValueError(f"surface {number}: a semi-diameter and an {'obscuration' if ap.obscuration else 'aperture'} "
+                         "on one surface have no single Zemax aperture")
+    if ap.shape == "rectangular":
+        out = [f"  {'SQOB' if ap.obscuration else 'SQAP'} {_num(ap.half_width)} {_num(ap.half_height)} 0"]
+    else:
+        out = [f"  {'OBSC' if ap.obscuration else 'CLAP'} {_num(ap.inner_radius)} {_num(ap.radius)} 0"]
+    if (ap.decenter_x, ap.decenter_y) != (0.0, 0.0):
+        out.append(f"  OBDC {_num(ap.decenter_x)} {_num(ap.decenter_y)}")
+    return out
+
+
 
 
 def _header_lines(p: Prescription) -> list[str]:
