@@ -69,7 +69,25 @@ def test_the_general_tracer_gives_a_symmetric_lens_the_symmetric_fields_kernels_
     assert float(err.max()) < 1e-3
     diff = (sym.source_grid() - gen.source_grid()) * torch.tensor([39 / 2, 29 / 2], dtype=F64)
     assert float(diff.abs().max()) < 1e-3  # px
-    assert gen._general.chief.jacobian[0, 1].abs() < 1e-12 and float(gen._general.chief.jacobian[0, 0]) > 0
+    # J = g·I: the paraxial chief ray's sensor height per unit tan θ (the image-height factor at the sensor)
+    from svblur.lenses.raytrace import ray_system, system_paraxial
+
+    rs = ray_system(cooke)
+    par = system_paraxial(rs)
+    g = float(par.image_height_factor * (rs.image_z - par.exit_pupil_z) / (par.gaussian_image_z - par.exit_pupil_z))
+    j = gen._general.chief.jacobian
+    assert float(j[0, 1].abs()) < 1e-12 and float(j[1, 0].abs()) < 1e-12
+    assert float(j[0, 0]) == pytest.approx(g, rel=1e-9) and float(j[1, 1]) == pytest.approx(g, rel=1e-9)
+
+
+def test_one_node_at_three_wavelengths_is_the_symmetric_kernel():
+    # each wavelength's aim starts from the last one's (launches and chord matrix): a single node
+    # (a batch of one) at the Cooke triplet's three wavelengths, against the symmetric tracer
+    p = presets.cooke_triplet()
+    kw = dict(grid=(1, 1), kernel_size=9, axis=(7.5, -400.0), **FEW_RAYS)  # the node 2 mm off axis
+    sym = PSFField(p, (16, 16), 0.005, **kw)
+    gen = PSFField(p, (16, 16), 0.005, tracer="general", **kw)
+    assert float((sym.kernels - gen.kernels).abs().sum()) < 1e-3
 
 
 def test_a_y_decentre_keeps_the_mirror_about_the_yz_plane_and_the_field_uses_it(cooke):
@@ -101,6 +119,16 @@ def test_the_warp_of_a_decentred_singlet_moves_the_image_by_the_paraxial_closed_
         # the warp: output pixel q takes the scene at D⁻¹(q) ≈ q − shift (a near-uniform 2-D shift)
         src = f.source_points(torch.tensor([0.0]), torch.tensor([0.0]))
         assert float(src[1]) == pytest.approx(-shift[1], abs=1e-3)
+        # and the chief ray of that scene point lands on the node (the map and its inverse agree)
+        land, ok = f._general.chief.chief(f._general.node_u.reshape(-1, 2))
+        assert bool(ok.all()) and float(land.abs().max()) < 1e-7 * p_px
+    # distortion="kernel": no warp, the shift is inside the kernel (its centroid, in px)
+    k = PSFField(_perturbed(_singlet(delta), "TEDY", d, 1, 2), (16, 16), p_px, grid=(1, 1), kernel_size=15,
+                 distortion="kernel", **FEW_RAYS)
+    assert k.warp_is_identity
+    rows = torch.arange(15, dtype=F64) - 7
+    centroid = float((k.kernels[0, 0].double().sum(-1) * rows).sum())
+    assert centroid == pytest.approx(shift[1], abs=0.05)
 
 
 def test_a_tilted_sensor_blurs_along_its_tilt_and_not_across_it(cooke):
@@ -134,3 +162,122 @@ def test_a_tilted_sensor_blurs_along_its_tilt_and_not_across_it(cooke):
     assert float(grown) > 0.2
     # along the tilt axis (the middle row) the sensor is where it was
     assert float((vt[1] - vn[1]).abs().max()) < 0.05 * expected
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"tracer": "symmetric"}, "tracer='symmetric' needs a rotationally symmetric"),
+    ({"tracer": "fast"}, "tracer"),
+    ({"model": "diffraction"}, "real-ray kernels only"),
+    ({"model": "gaussian"}, "needs a rotationally symmetric system"),
+    ({"ray_aiming": "paraxial"}, "ray_aiming='paraxial' needs a rotationally symmetric"),
+    ({"photometry": "relative"}, "photometry='relative'"),
+    ({"layout": "polar"}, "layout='polar' needs a rotationally symmetric"),
+])
+def test_a_non_symmetric_prescription_refuses_what_its_field_cannot_do_in_one_line(cooke, kw, match):
+    q = _perturbed(cooke, "TEDY", 0.05)
+    with pytest.raises(ValueError, match=match):
+        PSFField(q, (16, 16), 0.01, grid=(1, 1), kernel_size=5, **kw)
+
+
+def test_suggested_settings_hold_the_largest_spot_and_follow_it_across_the_2d_field(cooke):
+    from svblur.psf.general_rays import general_spot_moments
+
+    q = _perturbed(cooke, "TEDX", 0.1)
+    f = PSFField(q, (24, 32), 0.004, symmetry="none", n_radial=9, n_angular=16)
+    assert f._settings_suggested and "5x5 real-ray probes" in f.settings.reason
+    gy, gx = f.grid
+    assert 2 <= gy <= 24 and 2 <= gx <= 32 and f.kernel_size % 2 == 1
+    # every node's spot (centroid offset + 3σ of its larger axis) fits in the kernel's half width
+    g = f._general
+    centre = torch.stack((f.node_x, f.node_y), -1).reshape(-1, 2)
+    mean, cov, _ = general_spot_moments(q, g.node_u.reshape(-1, 2), centre, 0.004, stop_radius=g.chief.stop_radius)
+    reach = mean.norm(dim=-1) + 3 * torch.linalg.eigvalsh(cov)[:, -1].sqrt()
+    assert float(reach.max()) <= f.kernel_size // 2
+
+
+def test_gradients_flow_through_a_frames_decentre_and_tilt_to_the_rays():
+    # an element decentred by dy and tilted by tx (degrees), as tensors: the general system's frames
+    # and the traced rays carry their gradient (gradcheck: autograd against central differences)
+    from svblur.lenses.frames import Frame
+    from svblur.lenses.general_trace import GeneralRays, general_system, trace_general_rays
+
+    base = _mono(_singlet())
+    x = torch.tensor([0.0, 1.0, -0.7], dtype=F64)
+    y = torch.tensor([0.5, -1.2, 0.3], dtype=F64)
+    pos = torch.stack((x, y, torch.full_like(x, -1.0)), -1)
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.01, 0.0, 1.0], [0.0, -0.02, 1.0]], dtype=F64)
+    zero = torch.zeros(3, dtype=F64)
+    rays = GeneralRays(pos, d / d.norm(dim=-1, keepdim=True), zero, torch.zeros(3, dtype=torch.int8))
+
+    def image(dy, tx):
+        f = Frame(decenter_y=dy, tilt_x=tx)
+        s = base.surfaces
+        p = base.replace(surfaces=(s[0], Surface(thickness=0.0, coordinate_break=True, frame_before=f), s[1],
+                                   s[2].replace(thickness=0.0),
+                                   Surface(thickness=s[2].thickness, coordinate_break=True, frame_before=f.inverse())))
+        tr = trace_general_rays(general_system(p), rays)
+        return torch.stack((tr.x, tr.y, tr.direction[:, 1]))
+
+    dy = torch.tensor(0.05, dtype=F64, requires_grad=True)
+    tx = torch.tensor(0.3, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(image, (dy, tx), eps=1e-6, atol=1e-7)
+    # on the focal plane a ray parallel to the axis meets the rear focal point, which moves with the lens: ∂y/∂dy = 1
+    g = torch.autograd.grad(image(dy, tx)[1, 0], dy)[0]
+    assert float(g) == pytest.approx(1.0, abs=2e-3)
+
+
+def test_channels_give_per_channel_kernels_with_lateral_colour():
+    from svblur.psf.general_rays import general_ray_kernels
+    from svblur.psf.spectrum import SpectralResponse
+
+    q = _perturbed(presets.cooke_triplet(), "TEDY", 0.05)
+    lam = torch.tensor([[4.861e-4], [6.563e-4]], dtype=F64)
+    resp = SpectralResponse(("F", "C"), lam, torch.ones(2, 1, dtype=F64))
+    # a 16 x 16 crop 10 mm right of the axis (the axis pixel far outside it), one node
+    f = PSFField(q, (16, 16), 0.005, grid=(1, 1), kernel_size=9, channels=resp, axis=(7.5, 7.5 - 2000.0),
+                 **FEW_RAYS)
+    assert f.kernels.shape == (2, 1, 1, 9, 9) and f.channels == ("F", "C")
+    g = f._general
+    centre = torch.stack((f.node_x, f.node_y), -1).reshape(-1, 2)
+    for c in range(2):  # each channel is its wavelength's kernel of the same field point
+        ref, _ = general_ray_kernels(q, g.node_u.reshape(-1, 2), centre, 0.005, 9, spectrum=(lam[c], [1.0]),
+                                     stop_radius=g.chief.stop_radius, **FEW_RAYS)
+        assert float((f.kernels[c, 0, 0] - ref[0]).abs().max()) < 1e-6
+    cols = torch.arange(9, dtype=F64) - 4
+    cx = [(f.kernels[c, 0, 0].double().sum(-2) * cols).sum() for c in range(2)]
+    assert abs(float(cx[0] - cx[1])) > 0.1  # lateral colour: the channels' centroids part (px)
+
+
+def test_an_obscured_pupil_warns_once_and_a_blocked_one_is_refused(cooke):
+    from svblur.lenses.general_trace import first_order
+    from svblur.lenses.shapes import Aperture
+    from svblur.psf.real_rays import LostLightWarning
+
+    stop = next(i for i, s in enumerate(cooke.surfaces) if s.stop)
+    r = float(first_order(cooke).stop_radius[1])
+
+    def obscured(frac):
+        s = list(cooke.surfaces)
+        s[stop] = s[stop].replace(aperture=Aperture(inner_radius=frac * r))
+        return cooke.replace(surfaces=tuple(s))
+
+    with pytest.warns(LostLightWarning, match="is lost before the sensor") as rec:
+        f = PSFField(obscured(0.8), (16, 16), 0.005, grid=(1, 1), kernel_size=9, **FEW_RAYS)
+    assert len(rec) == 1 and 0.55 < f.lost < 0.75  # an annulus 0.8 < r < 1 of a uniform pupil: 64 % lost
+    with pytest.raises(ValueError, match="no ray of field point"):
+        PSFField(obscured(1.5), (16, 16), 0.005, grid=(1, 1), kernel_size=9, **FEW_RAYS)
+
+
+@pytest.mark.slow
+def test_a_finite_object_gets_the_symmetric_fields_kernels_and_warp_from_the_general_tracer(cooke):
+    # object 400 mm away: the field points are object points (mm), J the (negative) magnification
+    p = cooke.replace(object_distance=400.0).refocus(0.0)
+    kw = dict(grid=(3, 3), kernel_size=11, **FEW_RAYS)
+    sym = PSFField(p, (30, 40), 0.01, **kw)
+    gen = PSFField(p, (30, 40), 0.01, tracer="general", **kw)
+    assert float((sym.kernels - gen.kernels).abs().sum((-1, -2)).max()) < 1e-3
+    j = gen._general.chief.jacobian  # at the paraxial focus: the paraxial magnification
+    assert float(j[0, 1].abs()) < 1e-12 and float(j[0, 0]) < 0
+    assert float(j[0, 0]) == pytest.approx(float(p.paraxial().magnification), rel=1e-6)
+    diff = (sym.source_grid() - gen.source_grid()) * torch.tensor([39 / 2, 29 / 2], dtype=F64)
+    assert float(diff.abs().max()) < 1e-3

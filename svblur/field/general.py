@@ -22,10 +22,10 @@ the scene point of ``u`` is ``s = J u``. The warp is the rest of the chief ray's
 a 2-D table (not a radial distortion): the image shift of a decentred element (D(0) = C(0), the
 chief ray of the field centre), keystone from a tilted sensor, anamorphic and ordinary distortion.
 :meth:`~svblur.PSFField.warp` applies it as the symmetric field does: output pixel q takes the scene
-at ``s = D⁻¹(q)`` (solved on a coarse table of q by the chord method with J, then interpolated
-bicubically per pixel) times ``det ∂D⁻¹/∂q`` (flux kept). For a symmetric system J = g·I (g the
-paraxial image-height factor at the sensor) and D is the radial real distortion of the symmetric
-field.
+at ``s = D⁻¹(q)`` (solved exactly on a coarse table of q, every ~16 px, by the chord method of
+:class:`ChiefRayMap`, then interpolated bicubically per pixel) times ``det ∂D⁻¹/∂q`` (flux
+kept). For a symmetric system J = g·I (g the paraxial image-height factor at the sensor) and D
+is the radial real distortion of the symmetric field.
 
 Kernels
 -------
@@ -64,7 +64,7 @@ from .settings import FieldSettings
 
 __all__ = [
     "ChiefRayMap", "GeneralField", "WarpTable", "warp_table", "mirror_symmetry", "suggest_general_settings",
-    "build_general_field",
+    "build_general_field", "general_explain_lines", "probe_pixels",
     "TRACERS",
 ]
 
@@ -100,85 +100,126 @@ def mirror_symmetry(prescription: Prescription) -> tuple[bool, bool]:
 
 class ChiefRayMap:
     """The real chief ray's map ``C(u)`` from field points to sensor points (mm, image frame), its
-    first-order part ``J`` and the inverse (module docstring), at the primary wavelength."""
+    first-order part ``J`` and the inverse (module docstring), at the primary wavelength.
+
+    A chief ray is ``x = (u, a)``: its field point and its launch parameters (as
+    :func:`svblur.lenses.general_trace.aim_at_stop` has them), with the four equations
+    ``F(x) = (stop-local x, y; image x, y)``. ``G = ∂F/∂x`` at the field centre's chief ray (central
+    differences, one batch of rays) gives ``J = G_qu − G_qa G_sa⁻¹ G_su`` (the image moves with u while
+    the ray stays on the stop centre), and every inverse is the chord method with ``G``: one full
+    trace per step for all points at once (a fresh per-point G after 8 slow steps)."""
 
     def __init__(self, prescription: Prescription, system: GeneralSystem | None = None) -> None:
         self.system = general_system(prescription) if system is None else system
-        fo = first_order(self.system, entrance=prescription)
-        self.first_order = fo
-        self.stop_radius = (float(fo.stop_radius[0]), float(fo.stop_radius[1]))
         self.infinite = math.isinf(self.system.object_distance)
-        self.step = 1e-4 if self.infinite else 1e-4 * max(1.0, self.system.object_distance)
-        h = self.step
-        u = torch.tensor([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h], [0.0, 0.0]], dtype=torch.float64)
-        q, ok, _ = self.chief(u)
+        epd = prescription.entrance_pupil_diameter
+        # an object at infinity with a given EPD: the stop radii follow from G below (the launch plane
+        # is the entrance-pupil plane of first_order), without first_order's autograd Jacobians
+        quick = self.infinite and epd is not None
+        if quick:
+            r_ep = 0.5 * float(torch.as_tensor(epd, dtype=torch.float64))
+            scale = r_ep
+        else:
+            fo = first_order(self.system, entrance=prescription)
+            self.stop_radius = (float(fo.stop_radius[0]), float(fo.stop_radius[1]))
+            scale = max(self.stop_radius)
+        # finite differences that move a ray across the pupil by ~1e-4 of its radius (larger steps
+        # would read the pupil's aberrations into G)
+        d = max(abs(self.system.object_distance), 1.0) if not self.infinite else 1.0
+        self._steps = torch.tensor([1e-4, 1e-4, 1e-4 * scale, 1e-4 * scale] if self.infinite else
+                                   [1e-4 * scale] * 2 + [1e-4 * scale / d] * 2, dtype=torch.float64)
+        zero = torch.zeros((), dtype=torch.float64)
+        a0, ok = aim_at_stop(self.system, (zero.reshape(1), zero.reshape(1)), torch.zeros(1, 2, dtype=torch.float64),
+                             scale=scale)
         if not bool(ok.all()):
-            raise ValueError("the real chief ray of the field centre cannot be aimed through the stop or is lost")
-        self.jacobian = torch.stack(((q[0] - q[1]) / (2 * h), (q[2] - q[3]) / (2 * h)), -1)  # [2 (q), 2 (u)]
+            raise ValueError("the real chief ray of the field centre cannot be aimed through the stop")
+        self._x0 = torch.cat((torch.zeros(1, 2, dtype=torch.float64), a0.reshape(1, 2)), -1)
+        _, img, ok = self._evaluate(self._x0)
+        if not bool(ok.all()):
+            raise ValueError("the real chief ray of the field centre is lost before the image")
+        self.centre = img[0]  # C(0): where the chief ray of the field centre lands
+        g = self._jacobian(self._x0)[0]
+        if quick:
+            self.stop_radius = (abs(float(g[0, 2])) * r_ep, abs(float(g[1, 3])) * r_ep)
+        self._g_inv = torch.linalg.inv(g)
+        g_sa_inv = torch.linalg.inv(g[:2, 2:])
+        self.jacobian = g[2:, :2] - g[2:, 2:] @ g_sa_inv @ g[:2, :2]  # [2 (q), 2 (u)]
         det = float(torch.linalg.det(self.jacobian))
         if not math.isfinite(det) or abs(det) < 1e-300:
             raise ValueError("the chief-ray map of this system is singular at the field centre (no image)")
         self.inverse_jacobian = torch.linalg.inv(self.jacobian)
-        self.centre = q[4]  # C(0): where the chief ray of the field centre lands
 
-    def chief(self, u: Tensor, initial: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-        """Sensor points ``[..., 2]`` (mm) of the real chief rays of field points ``u [..., 2]``, ok, and
-        their launch parameters ``[..., 2]`` (``initial``: a guess of those, e.g. of nearby points)."""
-        shape = u.shape[:-1]
-        uf = u.reshape(-1, 2)
-        f = field_directions(self.system, uf)
-        zero = torch.zeros(1, 2, dtype=torch.float64)
-        ff = (f[0].reshape(-1, 1), f[1].reshape(-1, 1))
-        a, ok = aim_at_stop(self.system, ff, zero, scale=max(self.stop_radius),
-                            initial=None if initial is None else initial.reshape(-1, 1, 2))
+    def _evaluate(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Stop-local point, image point ``[m, 2]`` and ok ``[m]`` of the rays ``x [m, 4]`` (one trace)."""
+        f = field_directions(self.system, x[:, :2])
         with torch.no_grad():
-            tr = _trace(self.system, launch_rays(self.system, ff, a), clip=False)
-        q = torch.stack((tr.x[:, 0], tr.y[:, 0]), -1)
-        return q.reshape(shape + (2,)), (ok[:, 0] & tr.valid[:, 0]).reshape(shape), a[:, 0].reshape(shape + (2,))
+            tr = _trace(self.system, launch_rays(self.system, f, x[:, 2:]), clip=False, record=True)
+        st, pl = self.system.stop, self.system.placement
+        stop = ((tr.surface_positions[st] - pl.origins[st]) @ pl.rotations[st])[:, :2]
+        return stop, torch.stack((tr.x, tr.y), -1), tr.valid
+
+    def _jacobian(self, x: Tensor) -> Tensor:
+        """``∂F/∂x [m, 4, 4]`` by central differences (all 8 m rays in one trace)."""
+        m = x.shape[0]
+        e = torch.diag(self._steps)
+        xs = torch.cat((x[None] + e[:, None], x[None] - e[:, None]), 0).reshape(-1, 4)  # [8 m, 4]
+        stop, img, _ = self._evaluate(xs)
+        f = torch.cat((stop, img), -1).reshape(2, 4, m, 4)  # [±, which x, m, F]
+        return ((f[0] - f[1]) / (2 * self._steps[:, None, None])).permute(1, 2, 0)
 
     def field_of_scene(self, s: Tensor) -> Tensor:
         """``u = J⁻¹ s`` of scene points ``s [..., 2]`` (mm)."""
         return s @ self.inverse_jacobian.T
 
-    def source(self, q: Tensor, pixel_pitch: float, iters: int = 30) -> Tensor:
-        """Scene points ``s = D⁻¹(q)`` (mm) of sensor points ``q [..., 2]`` (mm), to 1e-7 px: the chord
-        method with the Jacobian of D at the first guess ``s = q − C(0)`` (forward differences), each
-        chief ray aimed from the previous one's launch.
+    def _solve(self, q: Tensor | None, u: Tensor | None, tol_img: float, iters: int) -> tuple[Tensor, Tensor]:
+        """Chief rays ``x [m, 4]`` landing on ``q [m, 2]`` (mm) or of field points ``u [m, 2]``; and ok."""
+        m = (q if q is not None else u).shape[0]  # type: ignore[union-attr]
+        x = self._x0.expand(m, 4).clone()
+        if u is not None:
+            x[:, :2] = u
+        g_inv = self._g_inv.expand(m, 4, 4)
+        tol_stop = 1e-10 * max(self.stop_radius)
+        ok = torch.zeros(m, dtype=torch.bool)
+        for k in range(iters):
+            stop, img, valid = self._evaluate(x)
+            res = torch.cat((stop, img - q if q is not None else torch.zeros_like(img)), -1)
+            done = (stop.abs().amax(-1) <= tol_stop) & ((img - q).abs().amax(-1) <= tol_img if q is not None else True)
+            ok = valid & done
+            if bool(ok.all()) or not bool(valid.all()):
+                break
+            if k == 8:  # slow: the field-centre G is too far from these rays' own
+                g_inv = torch.linalg.inv(self._jacobian(x))
+            if u is not None:  # only the launch moves: the stop rows of the (a, a) block
+                g = torch.linalg.inv(g_inv)
+                step_a = torch.linalg.solve(g[:, :2, 2:], res[:, :2, None])[..., 0]
+                x = torch.cat((x[:, :2], x[:, 2:] - step_a), -1)
+            else:
+                x = x - (g_inv @ res[..., None])[..., 0]
+        return x, ok
+
+    def chief(self, u: Tensor) -> tuple[Tensor, Tensor]:
+        """Sensor points ``[..., 2]`` (mm) of the real chief rays of field points ``u [..., 2]``, and ok."""
+        shape = u.shape[:-1]
+        x, ok = self._solve(None, u.reshape(-1, 2).to(torch.float64), 0.0, 40)
+        _, img, valid = self._evaluate(x)
+        return img.reshape(shape + (2,)), (ok & valid).reshape(shape)
+
+    def source(self, q: Tensor, pixel_pitch: float, iters: int = 40) -> tuple[Tensor, Tensor]:
+        """Scene points ``s = J u = D⁻¹(q)`` (mm) of sensor points ``q [..., 2]`` (mm), to 1e-7 px, and the
+        chief rays' launch parameters ``[..., 2]`` (module docstring; the chord method of the class).
 
         Raises
         ------
         ValueError
             A chief ray is lost, or the iteration does not converge (the warp folds).
         """
-        s = q - self.centre
-        tol = _INVERSE_TOLERANCE_PX * pixel_pitch
-        lost = ValueError("the real chief ray is lost inside the image (vignetted or missed); cannot map the warp")
-        d, ok, a = self.chief(self.field_of_scene(s))
-        h = self.step * float(self.jacobian.abs().max())
-        cols = []
-        for j in range(2):
-            e = torch.zeros(2, dtype=torch.float64)
-            e[j] = h
-            dj, okj, _ = self.chief(self.field_of_scene(s + e), initial=a)
-            ok = ok & okj
-            cols.append((dj - d) / h)
+        shape = q.shape[:-1]
+        x, ok = self._solve(q.reshape(-1, 2).to(torch.float64), None, _INVERSE_TOLERANCE_PX * pixel_pitch, iters)
         if not bool(ok.all()):
-            raise lost
-        jac = torch.stack(cols, -1)  # [..., 2 (D), 2 (s)]
-        det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
-        if not bool((det.abs() > 1e-12).all()):
-            raise ValueError("the real chief ray's map folds inside the image (its Jacobian is singular)")
-        for _ in range(iters):
-            res = d - q
-            if float(res.abs().max()) <= tol:
-                return s
-            step = torch.stack((jac[..., 1, 1] * res[..., 0] - jac[..., 0, 1] * res[..., 1],
-                                -jac[..., 1, 0] * res[..., 0] + jac[..., 0, 0] * res[..., 1]), -1) / det[..., None]
-            s = s - step
-            d, ok, a = self.chief(self.field_of_scene(s), initial=a)
-            if not bool(ok.all()):
-                raise lost
-        raise ValueError("the real chief ray's map could not be inverted inside the image (the warp folds)")
+            raise ValueError("the real chief ray's map could not be inverted inside the image: a chief ray is lost "
+                             "(vignetted or missed) or the warp folds")
+        s = x[:, :2] @ self.jacobian.T
+        return s.reshape(shape + (2,)), x[:, 2:].reshape(shape + (2,))
 
 
 @dataclass
@@ -235,6 +276,7 @@ class WarpTable:
     source: Tensor
     max_displacement_px: float
     extra: Tensor | None = None  # exact D⁻¹ (px) of the extra points asked for
+    extra_launch: Tensor | None = None  # their chief rays' launch parameters
 
     def source_pixels(self, qx: Tensor, qy: Tensor) -> tuple[Tensor, Tensor]:
         """Scene offsets (px) of output offsets ``q`` (px): the table's displacement, bicubic."""
@@ -263,13 +305,18 @@ def warp_table(chief: ChiefRayMap, image_size: tuple[int, int], axis: tuple[floa
     q = torch.stack((TX, TY), -1)
     m = 0 if extra is None else extra.shape[0]
     allq = q.reshape(-1, 2) if extra is None else torch.cat((q.reshape(-1, 2), extra.to(torch.float64)))
-    src = allq.clone() if distortion == "kernel" else chief.source(allq * pixel_pitch, pixel_pitch) / pixel_pitch
+    if distortion == "kernel":
+        src, launch = allq.clone(), None
+    else:
+        src_mm, launch = chief.source(allq * pixel_pitch, pixel_pitch)
+        src = src_mm / pixel_pitch
     table_src = src[: src.shape[0] - m].reshape(q.shape)
     return WarpTable(ty, tx, table_src, float((q - table_src).norm(dim=-1).max()),
-                     None if extra is None else src[src.shape[0] - m:])
+                     None if extra is None else src[src.shape[0] - m:],
+                     None if extra is None or launch is None else launch[launch.shape[0] - m:])
 
 
-def _probe_pixels(image_size: tuple[int, int], axis: tuple[float, float], n: int = 5) -> tuple[Tensor, Tensor]:
+def probe_pixels(image_size: tuple[int, int], axis: tuple[float, float], n: int = 5) -> tuple[Tensor, Tensor]:
     """Output offsets (px) of an n × n probe grid over the image, corners included: ``[n, n]`` each."""
     H, W = image_size
     rows = torch.linspace(0.0, H - 1.0, n, dtype=torch.float64) - axis[0]
@@ -287,30 +334,36 @@ def _scene_of(chief: ChiefRayMap, qx: Tensor, qy: Tensor, p: float, distortion: 
     if table is not None:
         sx, sy = table.source_pixels(qx, qy)
         return torch.stack((sx, sy), -1) * p
-    return chief.source(q, p)
+    return chief.source(q, p)[0]
 
 
 def suggest_general_settings(
     prescription: Prescription, image_size: tuple[int, int], pixel_pitch: float, *, axis: tuple[float, float],
     distortion: str = "warp", grid: tuple[int, int] | None = None, kernel_size: int | None = None,
     chief: ChiefRayMap | None = None, table: WarpTable | None = None, n_sigma: float = 3.0,
-    tolerance: float = 0.1, max_grid: int = 32,
+    tolerance: float = 0.1, max_grid: int = 32, probe_solution: tuple[Tensor, Tensor | None] | None = None,
     max_kernel_size: int = 255, n_probes: int = 5,
 ) -> FieldSettings:
     """Grid and K of a non-symmetric prescription's field from real spots at an ``n_probes``² grid of
     probe pixels (module docstring): K = 2·ceil(max |centroid offset| + n_sigma·σ_max + ½) + 1; per
     axis a node spacing that keeps the bilinear interpolation error (Δ²/8)|∂²v| of the spot variance
     v = tr Σ + 1/6 below ``tolerance``·v and that of the centroid below 0.25 px. ``table``: the warp
-    table that places the probes' scene points (else each is solved exactly)."""
+    table that places the probes' scene points (else each is solved exactly); ``probe_solution``:
+    their exact scene offsets (px) ``[n², 2]`` and chief launches, solved with the table
+    (:func:`probe_pixels`)."""
     cm = ChiefRayMap(prescription) if chief is None else chief
     p = float(pixel_pitch)
-    qx, qy = _probe_pixels(image_size, axis, n_probes)
-    s = _scene_of(cm, qx, qy, p, distortion, table)
+    qx, qy = probe_pixels(image_size, axis, n_probes)
+    launch = None
+    if probe_solution is not None and probe_solution[0].shape[0] == qx.numel():
+        s, launch = probe_solution[0] * p, probe_solution[1]
+    else:
+        s = _scene_of(cm, qx, qy, p, distortion, table)
     u = cm.field_of_scene(s).reshape(-1, 2)
     centre = torch.stack((qx, qy), -1).reshape(-1, 2) * p
     with torch.no_grad():
         mean, cov, _ = general_spot_moments(prescription, u, centre, p, n_radial=6, n_angular=12,
-                                            stop_radius=cm.stop_radius)
+                                            stop_radius=cm.stop_radius, chief_launch=launch)
     sxx, syy, sxy = cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1]
     lam = 0.5 * (sxx + syy) + torch.sqrt(0.25 * (sxx - syy) ** 2 + sxy**2) + 1.0 / 12
     extent = float((mean.norm(dim=-1) + n_sigma * lam.sqrt()).max()) + 0.5
@@ -379,11 +432,15 @@ def build_general_field(
     cols, col_src, col_flip = _mirror_axis(off_x, use_x)
     rows, row_src, row_flip = _mirror_axis(off_y, use_y)
     qy, qx = torch.meshgrid(off_y[rows], off_x[cols], indexing="ij")
-    extra = table.extra
-    if extra is not None and extra.shape[0] == gy * gx and distortion == "warp":  # the nodes, solved with the table
-        s = (extra.reshape(gy, gx, 2)[rows][:, cols] * p)
+    extra, launch = table.extra, table.extra_launch
+    if extra is not None and launch is not None and extra.shape[0] == gy * gx:  # the nodes, solved with the table
+        s = extra.reshape(gy, gx, 2)[rows][:, cols] * p
+        launch = launch.reshape(gy, gx, 2)[rows][:, cols].reshape(-1, 2)
+    elif distortion == "warp":
+        s, launch = chief.source(torch.stack((qx, qy), -1) * p, p)
+        launch = launch.reshape(-1, 2)
     else:
-        s = _scene_of(chief, qx, qy, p, distortion)
+        s, launch = torch.stack((qx, qy), -1) * p, None
     u = chief.field_of_scene(s).reshape(-1, 2)
     centre = torch.stack((qx, qy), -1).reshape(-1, 2) * p
     out, lost = [], 0.0
@@ -392,7 +449,7 @@ def build_general_field(
             k, info = general_ray_kernels(prescription, u, centre, p, K, spectrum=spec, dtype=dtype,
                                           supersample=psf_kwargs.get("supersample"),
                                           n_radial=psf_kwargs.get("n_radial"), n_angular=psf_kwargs.get("n_angular"),
-                                          stop_radius=chief.stop_radius)
+                                          stop_radius=chief.stop_radius, chief_launch=launch)
         out.append(k.reshape(rows.numel(), cols.numel(), K, K))
         lost = max(lost, float(info.lost.max()))
     kern = torch.stack(out, 0) if channels else out[0]
@@ -432,5 +489,3 @@ def general_explain_lines(g: GeneralField, distortion: str) -> list[str]:
         lines.append(f"  distortion: kept in the kernels (the chief ray moves up to {g.max_displacement_px:.3g} px)")
     return lines
 
-
-__all__ += ["general_explain_lines"]

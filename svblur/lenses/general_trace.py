@@ -325,6 +325,18 @@ def aim_at_stop(
     central-difference Jacobian, step ``1e-6 · scale``). ``initial``: a starting guess of ``a``
     (e.g. the solution for a nearby field point), broadcasting to the result.
     """
+    a, ok, _ = _aim_at_stop(system, field, target, wavelength=wavelength, iters=iters, scale=scale, initial=initial)
+    return a, ok
+
+
+def _aim_at_stop(
+    system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
+    iters: int = 30, scale: float = 1.0, initial: Tensor | None = None, jacobian: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """:func:`aim_at_stop`, and the last Jacobian ∂(stop x, y)/∂a it used (None if none was needed);
+    ``jacobian``: one to start with (kept while it cuts the residual a hundredfold per step)."""
+    if jacobian is not None and tuple(jacobian.shape[-2:]) != (2, 2):
+        raise ValueError(f"jacobian must be [..., 2, 2] (∂ stop x, y / ∂ a), got shape {tuple(jacobian.shape)}")
     start = _object_start(system, field)
     shape = torch.broadcast_shapes(start[0].shape[:-1], target.shape[:-1])
     start = tuple(v.expand(shape + (3,)) for v in start)  # type: ignore[assignment]
@@ -340,8 +352,8 @@ def aim_at_stop(
     h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
     tol = AIM_TOLERANCE * max(scale, 1e-300)
     ok = torch.zeros(shape, dtype=torch.bool, device=target.device)
-    jac: Tensor | None = None
-    prev = math.inf
+    jac: Tensor | None = jacobian
+    prev = math.inf if jacobian is None else -1.0  # a given Jacobian is used for the first step
     with torch.no_grad():
         for _ in range(iters):
             q, reason = _stop_local(system, _launch(system, start, a), wavelength)
@@ -352,7 +364,7 @@ def aim_at_stop(
             worst = float(torch.where(reason == 0, res.abs().amax(-1), torch.zeros_like(res[..., 0])).max())
             # a fresh Jacobian unless the last step cut the residual a hundredfold (then the old one
             # is as good: the chord method converges as fast, at a fifth of the traces)
-            if jac is None or not worst <= 1e-2 * prev:
+            if jac is None or (prev >= 0 and not worst <= 1e-2 * prev and worst > 1e2 * tol):
                 jac = _stop_jacobian_fd(system, start, a, wavelength, h)  # [..., 2 (q), 2 (a)]
             prev = worst
             det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
@@ -362,7 +374,7 @@ def aim_at_stop(
             step1 = (-jac[..., 1, 0] * res[..., 0] + jac[..., 0, 0] * res[..., 1]) / det
             step = torch.stack((step0, step1), -1)
             a = torch.where((good & ~ok).unsqueeze(-1), a - step, a)
-    return a, ok
+    return a, ok, jac
 
 
 class PupilAim(NamedTuple):
@@ -373,6 +385,7 @@ class PupilAim(NamedTuple):
     a: Tensor
     ok: Tensor
     det: Tensor
+    chief_jacobian: Tensor | None = None  # [..., 1, 2, 2] the chord matrix used (to pass on as ``jacobian``)
 
 
 def _stop_jacobian_fd(
@@ -402,6 +415,7 @@ def _solve2(jac: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
 def aim_pupil(
     system: GeneralSystem, field: tuple[Tensor, Tensor], target: Tensor, *, wavelength: int = 0,
     scale: float = 1.0, tolerance: float = 1e-4, iters: int = 40, initial: Tensor | None = None,
+    initial_pupil: Tensor | None = None, jacobian: Tensor | None = None,
 ) -> PupilAim:
     """Aim a whole pupil of rays per field point at the stop, cheaply (the kernels' aiming).
 
@@ -412,7 +426,10 @@ def aim_pupil(
     step) until they are within ``tolerance · scale`` of their target; their Jacobian is then
     taken by central differences at the solution (for the ray weights).
 
-    ``initial``: a guess of the chief rays' launch parameters ``[..., 2]``.
+    ``initial``: a guess of the chief rays' launch parameters ``[..., 2]``; ``initial_pupil``: of every
+    ray's, ``[..., R, 2]`` (e.g. the solution at another wavelength), used instead of the linear map;
+    ``jacobian``: the chief rays' chord matrix ``[..., 1, 2, 2]`` (e.g. ``PupilAim.chief_jacobian`` of
+    another wavelength), which saves its finite differences.
 
     Returns
     -------
@@ -422,17 +439,21 @@ def aim_pupil(
     fshape = torch.broadcast_shapes(fx.shape, fy.shape)
     f = (fx.expand(fshape).reshape(fshape + (1,)), fy.expand(fshape).reshape(fshape + (1,)))
     zero = torch.zeros(1, 2, dtype=torch.float64, device=target.device)
-    a_c, ok_c = aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale,
-                            initial=None if initial is None else initial.unsqueeze(-2))  # [..., 1, 2]
+    a_c, ok_c, j_used = _aim_at_stop(system, f, zero, wavelength=wavelength, scale=scale,
+                                     initial=None if initial is None else initial.unsqueeze(-2),
+                                     jacobian=jacobian)  # [..., 1, 2]
+    if j_used is None:
+        j_used = jacobian
     start = _object_start(system, f)
     start = tuple(v.expand(fshape + (1, 3)) for v in start)  # type: ignore[assignment]
     h = 1e-6 * scale if math.isinf(system.object_distance) else 1e-6
     shape = fshape + (target.shape[0],)
     tol = tolerance * max(scale, 1e-300)
     with torch.no_grad():
-        j_c = _stop_jacobian_fd(system, start, a_c, wavelength, h)  # [..., 1, 2, 2]
+        # the chief ray's Jacobian: the aim's last one (a step or two from the solution: as good for chord steps)
+        j_c = _stop_jacobian_fd(system, start, a_c, wavelength, h) if j_used is None else j_used  # [..., 1, 2, 2]
         step, good_c = _solve2(j_c, target.expand(shape + (2,)))
-        a = a_c + step
+        a = a_c + step if initial_pupil is None else initial_pupil.to(a_c).expand(shape + (2,)).clone()
         start_r = tuple(v.expand(shape + (3,)) for v in start)
         ok = torch.zeros(shape, dtype=torch.bool, device=target.device)
         for _ in range(iters):
@@ -455,7 +476,7 @@ def aim_pupil(
         jac = torch.stack(cols, -1)
     det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
     ok = ok & ok_c & good_c
-    return PupilAim(a, ok, det)
+    return PupilAim(a, ok, det, j_c)
 
 
 def launch_rays(system: GeneralSystem, field: tuple[Tensor, Tensor], a: Tensor) -> GeneralRays:

@@ -5,9 +5,9 @@ prescription that is not rotationally symmetric (:attr:`svblur.Prescription.rota
 False). It is the symmetric real-ray kernel (:mod:`svblur.psf.real_rays`, docs/real_rays.md) with
 the general tracer (:mod:`svblur.lenses.general_trace`) underneath:
 
-1. the same coarse polar pupil (:func:`~svblur.psf.real_rays.polar_pupil`, size from the spot by
-   :func:`~svblur.psf.real_rays.coarse_map_size`) is aimed at the real stop for every node at once,
-   per wavelength (:func:`svblur.lenses.general_trace.aim_pupil`: the stop-local target
+1. the same coarse polar pupil (:func:`~svblur.psf.real_rays.polar_pupil`, size from the spot of a
+   6 × 12 probe pupil by :func:`~svblur.psf.real_rays.coarse_map_size`) is aimed at the real stop
+   for every node at once, per wavelength (:func:`svblur.lenses.general_trace.aim_pupil`: the stop-local target
    ``(r_x px, r_y py)``, the stop semi-axes of :func:`~svblur.lenses.general_trace.first_order`),
    and traced to the image plane, whose own frame gives the ray's sensor point (x, y);
 2. each ray weighs its pupil weight times ``1/|det ∂(stop x, y)/∂a|`` (light uniform over the
@@ -23,20 +23,28 @@ the object point (mm) otherwise; kernel centres are sensor points (mm) in the im
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
-from .._checks import check_supersample
+from .._checks import check_supersample, user_stacklevel
 from .._constants import AIM_TOLERANCE
 from ..lenses.general_trace import GeneralSystem, aim_pupil, first_order, general_system, launch_rays
 from ..lenses.general_trace import trace_general_rays as _trace
 from ..lenses.prescription import Prescription
 from ._pixel import check_size
 from .rays import rasterize_spots
-from .real_rays import _upsample_ray_map, coarse_map_size, fine_map_size, polar_pupil
+from .real_rays import (
+    LOST_LIGHT_WARNING,
+    LostLightWarning,
+    _upsample_ray_map,
+    coarse_map_size,
+    fine_map_size,
+    polar_pupil,
+)
 
 __all__ = ["GeneralRayInfo", "general_ray_kernels", "general_spot_moments", "field_directions"]
 
@@ -79,7 +87,7 @@ def field_directions(system: GeneralSystem, u: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _trace_pupil(system: GeneralSystem, field: tuple[Tensor, Tensor], stop_radius: tuple[float, float],
-                 nr: int, na: int) -> _Traced:
+                 nr: int, na: int, chief_launch: Tensor | None = None) -> _Traced:
     """The polar pupil aimed and traced from ``field`` ``[n]`` at every wavelength of ``system``."""
     px, py, pw = polar_pupil(nr, na)
     rx, ry = stop_radius
@@ -87,16 +95,23 @@ def _trace_pupil(system: GeneralSystem, field: tuple[Tensor, Tensor], stop_radiu
     target = torch.cat((torch.zeros(1, 2, dtype=torch.float64), target))  # ray 0: the chief ray
     xs, ys, vs, ws, ls = [], [], [], [], []
     n = field[0].shape[0]
+    previous, jac = None, None
     for w in range(system.wavelengths.numel()):
-        aim = aim_pupil(system, field, target, wavelength=w, scale=max(rx, ry), tolerance=AIM_TOLERANCE)
+        # each wavelength starts from the last one's solution and chord matrix (the aim changes little
+        # with colour)
+        aim = aim_pupil(system, field, target, wavelength=w, scale=max(rx, ry), tolerance=AIM_TOLERANCE,
+                        initial=chief_launch if previous is None else previous[:, 0], initial_pupil=previous,
+                        jacobian=jac)
+        jac = aim.chief_jacobian
+        previous = torch.where(aim.ok.unsqueeze(-1), aim.a, previous) if previous is not None else aim.a
         f = (field[0].reshape(n, 1), field[1].reshape(n, 1))
         rays = launch_rays(system, f, aim.a)
         rays = rays._replace(reason=torch.where(aim.ok, rays.reason, torch.full_like(rays.reason, 4)))
         with torch.no_grad():
             tr = _trace(system, rays, wavelength=w)
         valid = tr.valid[:, 1:]
-        jac = 1.0 / aim.det[:, 1:].abs().clamp_min(1e-300)
-        full = pw * jac
+        inv_det = 1.0 / aim.det[:, 1:].abs().clamp_min(1e-300)
+        full = pw * inv_det
         wt = torch.where(valid, full, torch.zeros_like(full))
         tot = wt.sum(-1, keepdim=True)
         xs.append(tr.x[:, 1:])
@@ -142,12 +157,14 @@ def general_spot_moments(
     lens: Prescription | GeneralSystem, u: Tensor, center: Tensor, pixel_pitch: float, *,
     spectrum: tuple[Sequence[float] | Tensor, Sequence[float] | Tensor] | None = None,
     n_radial: int = 6, n_angular: int = 12, stop_radius: tuple[float, float] | None = None,
+    chief_launch: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Spot centroid offset (px) from ``center``, covariance (px²) and lost light of a small pupil
-    at field points ``u [n, 2]`` (what the field's settings probe)."""
+    at field points ``u [n, 2]`` (what the field's settings probe; ``chief_launch`` as for
+    :func:`general_ray_kernels`)."""
     system, ww = _system_and_weights(lens, spectrum)
     rs = _stop_radius(lens, system, stop_radius)
-    tr = _trace_pupil(system, field_directions(system, u), rs, n_radial, n_angular)
+    tr = _trace_pupil(system, field_directions(system, u), rs, n_radial, n_angular, chief_launch)
     return _moments(tr, ww, center[:, 0], center[:, 1], pixel_pitch)
 
 
@@ -163,6 +180,7 @@ def general_ray_kernels(
     spectrum: tuple[Sequence[float] | Tensor, Sequence[float] | Tensor] | None = None,
     dtype: torch.dtype = torch.float32, supersample: int | None = None, n_radial: int | None = None,
     n_angular: int | None = None, stop_radius: tuple[float, float] | None = None,
+    chief_launch: Tensor | None = None,
 ) -> tuple[Tensor, GeneralRayInfo]:
     """Pixel-integrated real-ray PSF kernels of any sequential system (module docstring).
 
@@ -184,6 +202,9 @@ def general_ray_kernels(
         As :func:`svblur.psf.real_rays.real_ray_kernel`.
     stop_radius : (r_x, r_y), optional
         Stop semi-axes the pupil fills; default :func:`~svblur.lenses.general_trace.first_order`'s.
+    chief_launch : Tensor ``[n, 2]``, optional
+        A guess of the chief rays' launch parameters (the field's chief-ray map has them): fewer
+        aiming steps.
 
     Returns
     -------
@@ -193,6 +214,11 @@ def general_ray_kernels(
     ------
     ValueError
         Bad shapes, a non-positive pitch, a field point whose every ray is lost.
+
+    Warns
+    -----
+    LostLightWarning
+        Some field point loses more than half its light (once per call).
     """
     size = check_size(size)
     if supersample is not None:
@@ -207,19 +233,31 @@ def general_ray_kernels(
     rs = _stop_radius(lens, system, stop_radius)
     field = field_directions(system, u)
     cx, cy = center[:, 0], center[:, 1]
-    nr, na = coarse_map_size(0.0, n_radial, n_angular)
-    tr = _trace_pupil(system, field, rs, nr, na)
-    _, cov0, _ = _moments(tr, ww, cx, cy, pixel_pitch)
-    spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max()) if cov0.numel() else 0.0
-    if coarse_map_size(spread, n_radial, n_angular) != (nr, na):
-        nr, na = coarse_map_size(spread, n_radial, n_angular)
-        tr = _trace_pupil(system, field, rs, nr, na)
+    def rms(cov: Tensor) -> float:
+        return float(torch.sqrt((cov[..., 0, 0] + cov[..., 1, 1]).clamp_min(0)).max()) if cov.numel() else 0.0
+
+    if n_radial is None or n_angular is None:
+        # the spot size from a 6 x 12 pupil (an eighth of the smallest map), then the ray map it asks
+        # for, traced once (not the smallest map first and again when the spot is larger)
+        probe = _trace_pupil(system, field, rs, 6, 12, chief_launch)
+        nr, na = coarse_map_size(rms(_moments(probe, ww, cx, cy, pixel_pitch)[1]), n_radial, n_angular)
+    else:
+        nr, na = coarse_map_size(0.0, n_radial, n_angular)
+    tr = _trace_pupil(system, field, rs, nr, na, chief_launch)
     mean, cov, lost = _moments(tr, ww, cx, cy, pixel_pitch)
+    spread = rms(cov)
     if bool((lost >= 1.0 - 1e-12).any()):
         k = int(lost.argmax())
         raise ValueError(f"no ray of field point u = ({float(u[k, 0]):.4g}, {float(u[k, 1]):.4g}) reaches the "
                          "sensor (vignetted, missed or totally reflected): there is no kernel; check the "
                          "apertures, the frames and the field")
+    if bool((lost > LOST_LIGHT_WARNING).any()):
+        k = int(lost.argmax())
+        warnings.warn(f"real_rays: {100 * float(lost[k]):.4g} % of the light of field point u = ({float(u[k, 0]):.4g}, "
+                      f"{float(u[k, 1]):.4g}) is lost before the sensor (vignetting, apertures, TIR); "
+                      f"{int((lost > LOST_LIGHT_WARNING).sum())} of {lost.numel()} kernels lose more than "
+                      f"{LOST_LIGHT_WARNING:.0%} (each is renormalised to unit sum)", LostLightWarning,
+                      stacklevel=user_stacklevel())
     fr, fa = fine_map_size(spread)
     n, nw = u.shape[0], system.wavelengths.numel()
     chunk = max(1, _POINTS_PER_CHUNK // (fr * fa * nw))
