@@ -570,6 +570,8 @@ from svblur.operator import eager
 assert "torch._dynamo" not in sys.modules, "import svblur.operator loaded torch._dynamo"
 assert not getattr(S.forward, "_torchdynamo_disable", False)
 assert eager._WATCH in sys.meta_path and (S, "forward") in eager._PENDING and (S, "adjoint") in eager._PENDING
+import svblur.augmentation  # its layers use the same lazy guard
+assert "torch._dynamo" not in sys.modules, "import svblur.augmentation loaded torch._dynamo"
 """
 
 _THEN_DYNAMO = _NO_DYNAMO + """
@@ -587,6 +589,7 @@ def _run_python(code: str) -> None:
     assert run.returncode == 0, run.stderr[-2000:]
 
 
+@pytest.mark.slow  # a fresh process (~2 s, mostly importing torch)
 def test_operator_import_defers_dynamo():
     """``import svblur.operator`` does not import torch._dynamo: the methods wait, plain, for its import."""
     _run_python(_NO_DYNAMO)
