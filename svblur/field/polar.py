@@ -57,7 +57,8 @@ from ..psf.real_rays import is_prescription
 from ._geometry import default_axis
 
 __all__ = [
-    "PolarPSFField", "PolarSettings", "rotate_kernels", "rotation_clipped", "ring_sectors", "suggest_polar_settings",
+    "PolarPSFField", "PolarSettings", "rotate_kernels", "rotated_spot_kernels", "rotation_clipped", "ring_sectors",
+    "suggest_polar_settings",
     "is_rotationally_symmetric", "LAYOUTS", "resolve_layout",
 ]
 
@@ -162,6 +163,45 @@ def rotate_kernels(kernels: Tensor, angles: Tensor | float, *, supersample: int 
     out = torch.where(ok, samp * (1.0 + poly), samp * renorm)
     out = out.to(dt).reshape(lead + (n, K, K))
     return out[..., 0, :, :] if scalar else out
+
+
+def rotated_spot_kernels(dx: Tensor, dy: Tensor, weight: Tensor, angles: Tensor, kernel_size: int, *,
+                         supersample: int | None = None, mirror_symmetric: bool = False) -> Tensor:
+    """Kernels of one spot diagram rotated by ``angles``: the ray offsets turned, then splatted (exact rotation).
+
+    ``dx, dy, weight [N]``: ray offsets (px, x = column, y = row, y down) from the kernel's centre pixel
+    and their weights; ``angles [n]`` (rad, + turns +x toward +y). The rays are rotated *before*
+    rasterising (:func:`svblur.psf.rays.rasterize_spots`, the one splatting rule), so the kernel of
+    angle φ is exactly the kernel of the rotated spot: no resampling, no supersampled kernel. For an
+    odd ``kernel_size`` the pixel grid is invariant under quarter turns, so only angles folded into
+    ``[0, π/2)`` are splatted (the rest are exact permutations, ``torch.rot90``); with
+    ``mirror_symmetric`` (the spot is symmetric about its x axis, as a rotationally symmetric lens's
+    spot at ``(r, 0)`` is) only ``[0, π/4]`` (``k(π/2 − ψ) = k(ψ)ᵀ``). Returns ``[n, K, K]``.
+    """
+    from ..psf.rays import rasterize_spots
+
+    a = torch.as_tensor(angles, dtype=torch.float64).reshape(-1)
+    K = int(kernel_size)
+    if K % 2 == 0:  # no quarter-turn symmetry of an even window about its centre pixel K//2
+        c, sn = torch.cos(a).to(dx.dtype)[:, None], torch.sin(a).to(dx.dtype)[:, None]
+        return rasterize_spots(c * dx - sn * dy, sn * dx + c * dy, weight.expand(a.numel(), -1), K,
+                               supersample=supersample)
+    quarter = math.pi / 2
+    q = torch.floor(a / quarter + 1e-12)
+    psi = a - q * quarter  # in [0, π/2)
+    fold = mirror_symmetric & (psi > math.pi / 4 + 1e-12)
+    base = torch.where(fold, quarter - psi, psi)
+    key = torch.round(base * 1e9)  # equal angles splatted once
+    uniq, inverse = torch.unique(key, return_inverse=True)
+    ub = uniq.to(torch.float64) / 1e9
+    c, sn = torch.cos(ub).to(dx.dtype)[:, None], torch.sin(ub).to(dx.dtype)[:, None]
+    kb = rasterize_spots(c * dx - sn * dy, sn * dx + c * dy, weight.expand(ub.numel(), -1), K, supersample=supersample)
+    out = kb[inverse]
+    out = torch.where(fold[:, None, None], out.transpose(-1, -2), out)
+    turns = q.long().remainder(4)
+    # a quarter turn (x, y) -> (−y, x) on [row, col]: new[r, c] = old[K−1−c, r]
+    rot = [out, out.transpose(-1, -2).flip(-1), out.flip(-1).flip(-2), out.transpose(-1, -2).flip(-2)]
+    return torch.stack(rot, 0)[turns, torch.arange(a.numel())]
 
 
 def rotation_clipped(kernels: Tensor, angles: Tensor) -> float:
@@ -390,10 +430,22 @@ class PolarPSFField:
     tolerance : float
         Of the settings rule (when ``n_radii`` or ``sectors`` is not given).
     rotation_supersample : int, optional
-        The ring kernels are evaluated this many times finer than the pixels and rotated on that grid
+        For the models whose kernels are images (Gaussian, skew-normal, Seidel rays, diffraction): the
+        ring kernels are evaluated this many times finer than the pixels and rotated on that grid
         (:func:`rotate_kernels`): a pixel-integrated kernel of a few pixels cannot be rotated without
         its sub-pixel shape. Default 4 for the closed-form models (cheap) and for K ≤ 16, else 2 (a
-        kernel s times finer costs about s² as much; measured in docs/field.md).
+        kernel s times finer costs about s² as much; measured in docs/field.md). Not used by a
+        prescription's ``real_rays`` kernels: their rays are rotated before they are splatted
+        (:func:`rotated_spot_kernels`, exact, one trace per ring).
+    radii : sequence of float, optional
+        The ring radii (px from the axis, ascending, ≥ 0) instead of ``n_radii`` equally spaced ones;
+        the kernels are constant beyond the first and last rings.
+    radius_power : float
+        Ring ``i`` of ``n_radii`` at ``R (i/(n_radii − 1))^radius_power`` (``R`` the farthest corner).
+    radial : {"cubic", "linear"}
+        The interpolation over radius (:mod:`svblur.operator.polar`): Keys' cubic convolution (default:
+        2.5-4× lower error than the hats at 4-6 rings on the real-ray lenses of docs/field.md, up to
+        eight terms per pixel, small negative weights) or the hat functions (four terms, non-negative).
 
     Attributes
     ----------
@@ -422,6 +474,7 @@ class PolarPSFField:
         rotation_supersample: int | None = None,
         radii: Tensor | list[float] | None = None,
         radius_power: float = 1.0,
+        radial: str = "cubic",
         **kwargs: Any,
     ) -> None:
         from .field import PSFField  # one field class builds the kernels and the warp
@@ -459,16 +512,16 @@ class PolarPSFField:
                                                    tolerance=tolerance)
         n_r = n_radii if n_radii is not None else (0 if radii is not None else self.settings.n_radii)  # type: ignore[union-attr]
         cap = sectors if sectors is not None else self.settings.max_sectors  # type: ignore[union-attr]
-        if radii is not None:
+        if radii is not None:  # any ascending radii (polar_layout checks them); constant beyond the end rings
             self.radii = torch.as_tensor(radii, dtype=torch.float64).reshape(-1).clone()
-            if self.radii.numel() < 2 or float(self.radii[0]) != 0.0 or float(self.radii[-1]) < R - 1e-9:
-                raise ValueError(f"radii must start at 0 (the axis) and reach the farthest corner {R:.2f} px, "
+            if self.radii.numel() < 1 or not bool(torch.isfinite(self.radii).all()) or float(self.radii.min()) < 0:
+                raise ValueError(f"radii must be finite radii >= 0 px (the farthest corner is at {R:.2f} px), "
                                  f"got {self.radii.tolist()}")
             n_r = self.radii.numel()
         else:
             self.radii = R * (torch.linspace(0.0, 1.0, n_r, dtype=torch.float64) ** radius_power)
         per_ring = ring_sectors(self.radii, cap) if isinstance(cap, int) else tuple(int(s) for s in cap)
-        self.layout: PolarLayout = polar_layout(self.radii, per_ring)
+        self.layout: PolarLayout = polar_layout(self.radii, per_ring, radial=radial)
 
         # kernels along +x, sampled `rotation_supersample` times finer so that the rotation resolves them;
         # ring 0 (r = 0, one sector: the on-axis PSF of a symmetric lens needs no rotation) is the base node
@@ -479,32 +532,91 @@ class PolarPSFField:
         self.rotation_supersample = rotation_supersample
         if self.rotation_supersample < 1:
             raise ValueError(f"rotation_supersample must be an int >= 1, got {rotation_supersample!r}")
-        centred = b._centred
+        # real-ray kernels are splatted points: rotating the rays is exact and needs no finer kernel
+        self._spot_rotation = bool(b._real) and self.model == "real_rays"
+        centred = b._centred and float(self.radii[0]) == 0.0
         angles = self.layout.angles()
         rings = self.layout.ring_of_term()
         first = 1 if centred else 0
-        fine = self._evaluate_fine(self.radii[first:])
-        sub = self.rotation_supersample
         parts, ring_parts = [], []
-        if centred:
+        if centred:  # ring 0 is the axis (one sector): the base node's kernel
             k0 = b.kernels[..., 0, :, :, :]  # batch + (1, K, K)
             parts.append(k0)
             ring_parts.append(k0)
-        for i in range(first, n_r):
-            f_i = fine[..., i - first, :, :]
-            parts.append(rotate_kernels(f_i, angles[rings == i], supersample=sub))
-            ring_parts.append((F_nn.avg_pool2d(f_i.reshape(-1, 1, sub * self.kernel_size, sub * self.kernel_size),
-                                               sub) * sub * sub).reshape(f_i.shape[:-2] + (1, self.kernel_size,
-                                                                                           self.kernel_size)))
+        self.rotation = "spots" if self._spot_rotation else "resampled"
+        if self._spot_rotation:  # real rays: the ray offsets are rotated before rasterising (exact)
+            terms, ring0 = self._real_spot_terms(self.radii[first:], angles, rings, first)
+            parts.append(terms)
+            ring_parts.append(ring0)
+        else:
+            fine = self._evaluate_fine(self.radii[first:])
+            sub = self.rotation_supersample
+            for i in range(first, n_r):
+                f_i = fine[..., i - first, :, :]
+                parts.append(rotate_kernels(f_i, angles[rings == i], supersample=sub))
+                ring_parts.append((F_nn.avg_pool2d(f_i.reshape(-1, 1, sub * self.kernel_size,
+                                                               sub * self.kernel_size), sub) * sub * sub
+                                   ).reshape(f_i.shape[:-2] + (1, self.kernel_size, self.kernel_size)))
         out_dev = b.kernels.device
         self.kernels = torch.cat([t.to(out_dev, self.dtype) for t in parts], dim=-3)
         self.ring_kernels = torch.cat([t.to(out_dev, self.dtype) for t in ring_parts], dim=-3)
         # the base node is ring 0 on a centred axis, else one evaluation more
         self.n_kernels_computed = n_r if centred else n_r + 1
-        self.rotation_clipped = rotation_clipped(self.ring_kernels, angles)
+        # exact spot rotation keeps every ray that lands in the window; resampling can push mass out
+        self.rotation_clipped = 0.0 if self._spot_rotation else rotation_clipped(self.ring_kernels, angles)
         self.layout_reason = "PolarPSFField"
         self.build_time_s = time.perf_counter() - t0
         self._operators: dict[str, PolarBlur] = {}
+
+    def _real_spot_terms(self, radii: Tensor, angles: Tensor, rings: Tensor, first: int) -> tuple[Tensor, Tensor]:
+        """Term kernels ``batch + (n_terms − first, K, K)`` of the rings at ``radii`` and their unrotated ring
+        kernels ``batch + (m, K, K)``: one real-ray trace at ``(r_i, 0)`` per ring (all rings and each channel's
+        spectrum in one call), the ray offsets rotated to every sector of the ring and splatted
+        (:func:`rotated_spot_kernels`). Pupil: the polar grid ``real_ray_kernel`` traces for its ray map
+        (:func:`svblur.psf.real_rays.coarse_map_size` of the widest spot: 16 angles per px of RMS radius,
+        at least 17 × 32), splatted as traced (Gauss–Legendre rings) instead of interpolated to a finer map:
+        measured in docs/field.md, the image error equals that of 32 × 64 and 64 × 128 traced rays."""
+        from ..lenses.raytrace import ray_system
+        from ..psf.real_rays import check_lost_light, coarse_map_size, real_ray_spots
+        from .real_rays import resolve_channels
+
+        b = self._base
+        p, K = self.pixel_pitch, self.kernel_size
+        _, spectra = resolve_channels(self._channels_response)
+        qx = radii.to(torch.float64)
+        sx, sy = b.source_points(qx, torch.zeros_like(qx))
+        given = {k: b.psf_kwargs[k] for k in ("n_radial", "n_angular") if k in b.psf_kwargs}
+        supersample = b.psf_kwargs.get("supersample")
+        terms_c, ring_c = [], []
+        for spec in spectra:
+            quad = coarse_map_size(0.0, given.get("n_radial"), given.get("n_angular"))
+            for _ in range(2):  # the minimum pupil first; again with more rays if the widest spot asks for them
+                tr = real_ray_spots(self.lens, sx * p, sy * p, plane="sensor", ray_aiming=b.ray_aiming, spectrum=spec,
+                                    n_radial=quad[0], n_angular=quad[1])
+                w = tr.weight * tr.wavelength_weights[..., None]  # [m, W, R]
+                dx = (tr.x - qx[:, None, None] * p) / p
+                dy = tr.y / p
+                tot = w.sum((-1, -2)).clamp_min(1e-300)
+                mx, my = (w * dx).sum((-1, -2)) / tot, (w * dy).sum((-1, -2)) / tot
+                var = (w * ((dx - mx[:, None, None]) ** 2 + (dy - my[:, None, None]) ** 2)).sum((-1, -2)) / tot
+                spread = float(var.clamp_min(0).sqrt().max()) if var.numel() else 0.0
+                need = coarse_map_size(spread, given.get("n_radial"), given.get("n_angular"))
+                if need[0] <= quad[0] and need[1] <= quad[1]:
+                    break
+                quad = need
+            lost = (tr.lost * tr.wavelength_weights).sum(-1)
+            check_lost_light(ray_system(self.lens), sx * p, sy * p, lost.detach(), plane="sensor",
+                             ray_aiming=b.ray_aiming, what="real_rays")
+            dxf, dyf, wf = dx.flatten(-2), dy.flatten(-2), w.flatten(-2)
+            per_ring = []
+            for i in range(radii.numel()):
+                per_ring.append(rotated_spot_kernels(dxf[i], dyf[i], wf[i], angles[rings == i + first], K,
+                                                     supersample=supersample, mirror_symmetric=True))
+            terms_c.append(torch.cat(per_ring, 0))
+            ring_c.append(torch.stack([t[0] for t in per_ring], 0))  # sector 0 is the angle 0
+        terms = torch.stack(terms_c, 0) if b.channels is not None else terms_c[0]
+        ring = torch.stack(ring_c, 0) if b.channels is not None else ring_c[0]
+        return terms, ring
 
     def _evaluate_fine(self, radii: Tensor) -> Tensor:
         """Kernels ``batch + (m, sK, sK)`` at ``(r, 0)`` (px from the axis), at pitch ``p/s``, the centre of

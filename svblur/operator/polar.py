@@ -7,10 +7,20 @@ about the axis has the PSF
 
     h_s = Σ_k w_k(s) h_k,   w_(i,j)(s) = a_i(ρ) · b_ij(φ),
 
-with ``a_i`` the hat functions over the ring radii (constant beyond the outermost rings, as the
-Cartesian operator's windows, docs/operator.md §1) and ``b_ij`` the periodic hat functions over
-ring ``i``'s sector azimuths (a ring of one sector has ``b = 1``). The weights sum to one at every
-pixel, and every pixel has at most four non-zero terms. As for the Cartesian operator
+with ``b_ij`` the periodic hat functions over ring ``i``'s sector azimuths (a ring of one sector
+has ``b = 1``) and ``a_i`` the radial weights of the layout's ``radial`` rule, both constant beyond
+the outermost rings (as the Cartesian operator's windows, docs/operator.md §1):
+
+- ``"linear"``: the hat functions over the ring radii (two rings, so at most four terms per pixel);
+- ``"cubic"``: Keys' cubic convolution (a = −½) over the ring index ``u = i + t``, ``t`` the
+  fractional position between rings ``i`` and ``i + 1``: weights ``((−t³ + 2t² − t)/2,
+  (3t³ − 5t² + 2)/2, (−3t³ + 4t² + t)/2, (t³ − t²)/2)`` on rings ``i − 1 … i + 2`` (clamped to the
+  first/last ring at the ends), which reproduce quadratics in ``u``: the radial interpolation error
+  falls as Δ³ instead of Δ² (measured on the real-ray lenses of docs/field.md: 2.5-4× lower image
+  error at 4-6 rings). Up to eight terms per pixel; the outer weights are negative (at most
+  −0.074), so an interpolated kernel may hold small negative values.
+
+The weights sum to one at every pixel. As for the Cartesian operator
 (docs/operator.md §2) the interpolation *is* the window, so the scatter
 
     y = crop( Σ_k h_k ⊛ (w_k ⊙ pad(x)) ),     Aᵀ y = padᵀ( Σ_k w_k ⊙ (h_k ⋆ cropᵀ y) )
@@ -42,19 +52,23 @@ from .._checks import check_choice, check_pair, to_bchw
 from ._overlap_add import pad_index
 from .nodes import BOUNDARIES
 
-__all__ = ["PolarBlur", "PolarLayout", "polar_layout", "polar_pixel_terms", "TILE_SIZES"]
+__all__ = ["PolarBlur", "PolarLayout", "polar_layout", "polar_pixel_terms", "TILE_SIZES", "RADIAL_RULES"]
 
 #: Candidate tile sides; the plan takes the one of least estimated FFT work.
 TILE_SIZES: tuple[int, ...] = (16, 24, 32, 48, 64, 96, 128)
+#: Interpolation rules over radius (module notes): hats over the ring radii, or Keys' cubic convolution.
+RADIAL_RULES: tuple[str, ...] = ("linear", "cubic")
 
 
 @dataclass(frozen=True)
 class PolarLayout:
     """Rings and sectors of a polar field: ``radii [n_r]`` (px, ascending, ≥ 0), ``sectors`` per ring,
-    ``offsets[i]`` the index of ring ``i``'s first term (terms are ring-major, sector-minor)."""
+    ``radial`` the interpolation over radius (:data:`RADIAL_RULES`), ``offsets[i]`` the index of ring
+    ``i``'s first term (terms are ring-major, sector-minor)."""
 
     radii: tuple[float, ...]
     sectors: tuple[int, ...]
+    radial: str = "linear"
 
     @property
     def offsets(self) -> tuple[int, ...]:
@@ -76,8 +90,11 @@ class PolarLayout:
         return torch.cat([torch.full((n,), i, dtype=torch.long) for i, n in enumerate(self.sectors)])
 
 
-def polar_layout(radii: Sequence[float] | Tensor, sectors: Sequence[int] | int) -> PolarLayout:
-    """Validated :class:`PolarLayout`. ``sectors``: one count for every ring, or one per ring (≥ 1)."""
+def polar_layout(radii: Sequence[float] | Tensor, sectors: Sequence[int] | int, radial: str = "linear"
+                 ) -> PolarLayout:
+    """Validated :class:`PolarLayout`. ``sectors``: one count for every ring, or one per ring (≥ 1);
+    ``radial``: ``"linear"`` or ``"cubic"`` (module notes)."""
+    radial = check_choice("radial", radial, RADIAL_RULES)
     r = [float(v) for v in (radii.tolist() if isinstance(radii, Tensor) else radii)]
     if len(r) == 0:
         raise ValueError("radii must hold at least one ring radius (px)")
@@ -93,16 +110,17 @@ def polar_layout(radii: Sequence[float] | Tensor, sectors: Sequence[int] | int) 
             raise ValueError(f"sectors must be an int or one count per ring ({len(r)}), got {len(s)} counts")
     if any(v < 1 for v in s):
         raise ValueError(f"sectors must be >= 1 per ring, got {s}")
-    return PolarLayout(tuple(r), tuple(s))
+    return PolarLayout(tuple(r), tuple(s), radial)
 
 
 def polar_pixel_terms(rows: Tensor, cols: Tensor, axis: tuple[float, float], layout: PolarLayout
                       ) -> tuple[Tensor, Tensor]:
-    """The (at most) four terms of each pixel and their weights ``w = a_i(ρ)·b_ij(φ)``.
+    """The terms of each pixel and their weights ``w = a_i(ρ)·b_ij(φ)`` (module notes).
 
-    ``rows``, ``cols``: pixel coordinates (any equal shape, float64). Returns ``ids [..., 4]`` (int64)
-    and ``weights [..., 4]`` (float64, summing to 1 per pixel); slots of a ring with one sector, or
-    beyond the outermost rings, repeat a term with the complementary weight (they add up).
+    ``rows``, ``cols``: pixel coordinates (any equal shape, float64). Returns ``ids [..., S]`` (int64)
+    and ``weights [..., S]`` (float64, summing to 1 per pixel), ``S`` = 4 for ``layout.radial ==
+    "linear"`` and 8 for ``"cubic"`` (two sector slots per ring slot); slots of a ring with one
+    sector, beyond the outermost rings or clamped at the ends repeat a term (the weights add up).
     """
     y = rows.to(torch.float64) - axis[0]
     x = cols.to(torch.float64) - axis[1]
@@ -119,8 +137,14 @@ def polar_pixel_terms(rows: Tensor, cols: Tensor, axis: tuple[float, float], lay
         t = ((rho - radii[i0]) / (radii[i1] - radii[i0])).clamp(0.0, 1.0)  # constant beyond the end rings
     sectors = torch.tensor(layout.sectors, dtype=torch.long)
     offsets = torch.tensor(layout.offsets, dtype=torch.long)
+    if layout.radial == "cubic" and n_r > 2:
+        t2, t3 = t * t, t * t * t
+        ring_weights = [((i0 - 1).clamp(0, n_r - 1), (-t3 + 2 * t2 - t) / 2), (i0, (3 * t3 - 5 * t2 + 2) / 2),
+                        (i1, (-3 * t3 + 4 * t2 + t) / 2), ((i1 + 1).clamp(0, n_r - 1), (t3 - t2) / 2)]
+    else:  # linear (two rings: the cubic rule's clamped nodes reduce to the hats)
+        ring_weights = [(i0, 1.0 - t), (i1, t)]
     ids, weights = [], []
-    for ring, a in ((i0, 1.0 - t), (i1, t)):
+    for ring, a in ring_weights:
         n = sectors[ring]
         s = phi * n.to(torch.float64) / (2 * math.pi)
         j0 = s.floor()
@@ -183,7 +207,7 @@ def _plan(size: tuple[int, int], K: int, axis: tuple[float, float], layout: Pola
         tr = torch.arange(Dh) // T
         tc = torch.arange(Dw) // T
         tile_of = (tr[:, None] * n_tx + tc[None, :]).expand(Dh, Dw)
-        nz = wts > 0
+        nz = wts != 0  # the cubic rule's outer weights are negative
         active = torch.zeros(n_ty * n_tx * n_terms, dtype=torch.bool)
         active[(tile_of[..., None] * n_terms + ids)[nz]] = True
         fft = _good_size(T + K - 1)
@@ -349,8 +373,9 @@ class PolarBlur(nn.Module):
     def explain(self) -> str:
         p = self._plan
         n_tiles = p.n_ty * p.n_tx
-        return (f"PolarBlur: {len(self.layout.radii)} rings, {self.layout.n_terms} terms (sectors "
-                f"{list(self.layout.sectors)}), K={self.kernel_size[0]}, boundary {self.boundary!r}; tiles "
+        return (f"PolarBlur: {len(self.layout.radii)} rings ({self.layout.radial} over radius), "
+                f"{self.layout.n_terms} terms (sectors {list(self.layout.sectors)}), K={self.kernel_size[0]}, "
+                f"boundary {self.boundary!r}; tiles "
                 f"{p.tile}x{p.tile} ({p.n_ty}x{p.n_tx}), FFT {p.fft}², {p.n_pairs} (tile, term) pairs = "
                 f"{p.n_pairs / n_tiles:.2f} forward FFTs per tile, one inverse per tile")
 
