@@ -557,6 +557,29 @@ def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int) -> tupl
     return out[..., K // 2:K // 2 + H, K // 2:K // 2 + W].reshape(x.shape), uu.numel()
 
 
+def _cpu_time(fn) -> float:
+    """CPU seconds of one call (one torch thread: robust to the other processes of a shared machine)."""
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
+
+
+def _what(r: dict) -> str:
+    """A setting's label (also what polar_rows_from_log parses back)."""
+    if r["layout"] == "cartesian":
+        return f"cartesian grid {r['n']}x{r['n']}"
+    return f"polar {r['radial']} {r['n']} radii, <= {r['sectors']} sectors ({r['terms']} terms)"
+
+
+def _series(r: dict) -> str:
+    """The plotted series of a row: the Cartesian grid, the default polar field, its variants."""
+    if r["layout"] == "cartesian":
+        return "cartesian"
+    if (r["radial"], r["sectors"]) == ("cubic", 32):
+        return "polar"
+    return f"polar {r['radial']}, <= {r['sectors']} sectors"
+
+
 def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: str | None = None
                     ) -> tuple[list[dict], dict]:
     from svblur.field.polar import PolarPSFField
@@ -581,21 +604,26 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     print(f"\n== polar vs Cartesian: {sc['name']}: {sc['note']}\n   K={K}; per-pixel {model} reference: {n_ref} "
           f"kernels (real rays: an octant; -1: from the cache), {t_ref:.1f} s")
     x = x64.float()
-    grids, rings = ((2, 4, 8, 12), (2, 3, 5)) if quick else ((2, 3, 4, 6, 8, 12, 16), (2, 3, 4, 5, 6, 8, 10))
+    grids = (2, 4, 8, 12) if quick else (2, 3, 4, 6, 8, 12, 16)
+    # polar: the default field (cubic over radius, up to 32 sectors) at every count; fewer sectors (a cheaper
+    # operator: the time front) and the hats over radius (what the cubic rule buys) at a few counts
+    polar = [("cubic", 32, n) for n in ((2, 3, 5) if quick else (2, 3, 4, 5, 6, 8, 10, 16, 21))]
+    polar += [("cubic", 8, n) for n in ((3,) if quick else (3, 4, 6, 10))]
+    polar += [("linear", 32, n) for n in ((3,) if quick else (3, 6, 10))]
     if model == "gaussian" and not quick:  # cheap kernels: the denser settings too
-        grids, rings = grids + (24, 32), rings + (12, 16)
-    settings = [("cartesian", g, None) for g in grids] + [("polar", n, 32) for n in rings]
+        grids = grids + (24, 32)
+    settings = [("cartesian", g, None, "") for g in grids] + [("polar", n, sec, rule) for rule, sec, n in polar]
     rows = []
-    for layout, n, sec in settings:
-        def build(layout=layout, n=n, sec=sec):
+    for layout, n, sec, rule in settings:
+        def build(layout=layout, n=n, sec=sec, rule=rule):
             if layout == "cartesian":
                 return PSFField(lens, (size, size), p, grid=n, kernel_size=K, model=model, distortion="kernel")
             return PolarPSFField(lens, (size, size), p, n_radii=n, sectors=sec, kernel_size=K, model=model,
-                                 distortion="kernel")
+                                 distortion="kernel", radial=rule)
 
-        t0 = time.perf_counter()
+        build()  # warm-up: the first build of a process pays its one-time costs (bench_first_build.py)
+        t_build = min(_cpu_time(build) for _ in range(2))  # CPU time of the one thread: the machine is shared
         field = build()
-        t_build = time.perf_counter() - t0
         op = field.operator(boundary="zero")
 
         def fwd(op=op):
@@ -603,54 +631,62 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
                 return op(x)
 
         y = fwd()
-        t_fwd = timeit(fwd, repeats=repeats, warmup=1)[0]
+        t_fwd = float(np.median([_cpu_time(fwd) for _ in range(max(3, repeats))]))
         terms = field.layout.n_terms if layout == "polar" else n * n
-        row = dict(layout=layout, n=n, sectors=sec, terms=terms, n_kern=field.n_kernels_computed,
+        row = dict(layout=layout, n=n, sectors=sec, radial=rule, terms=terms, n_kern=field.n_kernels_computed,
                    t_build=t_build * 1e3, t_fwd=t_fwd * 1e3, t_total=(t_build + t_fwd) * 1e3,
                    err=rel_err(y, ref, margin), err_full=rel_err(y, ref))
         rows.append(row)
-        what = f"grid {n}x{n}" if layout == "cartesian" else f"{n} radii, <= {sec} sectors ({terms} terms)"
-        print(f"   {layout:<9} {what:<32} kernels {row['n_kern']:>3}  build {row['t_build']:8.1f} ms  fwd "
-              f"{row['t_fwd']:7.1f} ms  err {row['err']:.3e}  (full image {row['err_full']:.3e})")
+        print(f"   {_what(row):<44} kernels {row['n_kern']:>3}  build {row['t_build']:8.1f} ms  fwd "
+              f"{row['t_fwd']:7.1f} ms  err {row['err']:.3e}  (full image {row['err_full']:.3e})", flush=True)
     return rows, dict(scene=sc, K=K, n_ref=n_ref, t_ref=t_ref, margin=margin)
 
 
-def _kernels_to_reach(rows: list[dict], layout: str, err: float, key: str) -> int | None:
-    ok = [r["n_kern"] for r in rows if r["layout"] == layout and r[key] <= err]
+def _kernels_to_reach(rows: list[dict], series: str, err: float, key: str) -> int | None:
+    ok = [r["n_kern"] for r in rows if _series(r) == series and r[key] <= err]
     return min(ok) if ok else None
 
 
 def polar_summary(rows: list[dict]) -> tuple[str, dict]:
-    """The issue's measure (fewest kernel evaluations reaching POLAR_TARGET in the interior, and the error
-    at equal counts), then the same over the whole image, where the corners are included."""
+    """The issue's measure over the interior, then over the whole image (with the corners): the fewest
+    kernel evaluations reaching POLAR_TARGET, the error ratio at each count of the Cartesian grid (the
+    default polar field at that count, or at the nearest count below it), and the ratio at equal or
+    lower time (build + one forward, any polar setting)."""
     parts, out = [], {}
+    cart = [r for r in rows if r["layout"] == "cartesian"]
+    pol = [r for r in rows if _series(r) == "polar"]
     for key, where in (("err", "interior"), ("err_full", "whole image")):
         need = {lay: _kernels_to_reach(rows, lay, POLAR_TARGET, key) for lay in ("cartesian", "polar")}
-        out[key] = need
+        out[key] = {"need": need, "ratio_at_count": {}, "ratio_at_time": {}}
         if need["cartesian"] is not None and need["polar"] is not None:
             parts.append(f"{where} error {POLAR_TARGET:g}: Cartesian {need['cartesian']} kernel evaluations, polar "
                          f"{need['polar']}")
         else:
             missing = " and ".join(k for k, v in need.items() if v is None)
             parts.append(f"{where} error {POLAR_TARGET:g}: not reached by {missing}")
-        # each polar setting: the Cartesian kernels needed for the same error (None: no grid tried reaches it)
-        fewer = []
-        for r in rows:
-            if r["layout"] != "polar":
-                continue
-            c = _kernels_to_reach(rows, "cartesian", r[key], key)
-            fewer.append(f"{r['n_kern']}→{c if c is not None else '>' + str(max(q['n_kern'] for q in rows))}")
-        parts.append(f"{where}, polar kernels → Cartesian kernels for the same error: " + ", ".join(fewer))
         ratios = []
-        for r in rows:
-            if r["layout"] != "cartesian":
+        for c in sorted({r["n_kern"] for r in cart}):
+            ec = min(r[key] for r in cart if r["n_kern"] == c)
+            cand = [q for q in pol if q["n_kern"] <= c]
+            if not cand:
+                ratios.append(f"{c}: polar needs >= {min(q['n_kern'] for q in pol)}")
                 continue
-            cand = [q for q in rows if q["layout"] == "polar" and q["n_kern"] <= r["n_kern"]]
+            best = min(cand, key=lambda q: q[key])
+            out[key]["ratio_at_count"][c] = ec / best[key]
+            at = "" if best["n_kern"] == c else f" with {best['n_kern']}"
+            ratios.append(f"{c}: {ec / best[key]:.2g}{at}")
+        parts.append(f"{where}, Cartesian error / polar error at the same kernel count (count: ratio): "
+                     + ", ".join(ratios))
+        tr = []
+        for r in cart:
+            cand = [q for q in rows if q["layout"] == "polar" and q["t_total"] <= r["t_total"]]
             if cand:
                 best = min(cand, key=lambda q: q[key])
-                ratios.append(f"{r[key] / best[key]:.2g} ({r['n_kern']})")
-        parts.append(f"{where}, Cartesian error / polar error at equal or fewer kernels (count): "
-                     + ", ".join(ratios))
+                out[key]["ratio_at_time"][r["n"]] = r[key] / best[key]
+                tr.append(f"{r['n']}x{r['n']} ({r['t_total']:.0f} ms): {r[key] / best[key]:.2g}")
+            else:
+                tr.append(f"{r['n']}x{r['n']} ({r['t_total']:.0f} ms): no polar setting as fast")
+        parts.append(f"{where}, Cartesian error / best polar error at equal or lower time: " + ", ".join(tr))
     return "; ".join(parts), out
 
 
@@ -659,9 +695,9 @@ def polar_rows_from_log(path: Path) -> list[tuple[list[dict], dict]]:
     import re
 
     results: list[tuple[list[dict], dict]] = []
-    pat = re.compile(r"(cartesian|polar)\s+(?:grid (\d+)x\d+|(\d+) radii, <= (\d+) sectors \((\d+) terms\))\s+"
-                     r"kernels\s+(\d+)\s+build\s+([\d.]+) ms\s+fwd\s+([\d.]+) ms\s+err ([\d.e+-]+)\s+"
-                     r"\(full image ([\d.e+-]+)\)")
+    pat = re.compile(r"(cartesian|polar)\s+(?:grid (\d+)x\d+|(?:(linear|cubic) )?(\d+) radii, <= (\d+) sectors "
+                     r"\((\d+) terms\))\s+kernels\s+(\d+)\s+build\s+([\d.]+) ms\s+fwd\s+([\d.]+) ms\s+"
+                     r"err ([\d.e+-]+)\s+\(full image ([\d.e+-]+)\)")
     for line in path.read_text().splitlines():
         if line.startswith("== polar vs Cartesian: "):
             note = line[len("== polar vs Cartesian: "):]
@@ -675,12 +711,14 @@ def polar_rows_from_log(path: Path) -> list[tuple[list[dict], dict]]:
             m = pat.search(line)
             if m and results:
                 lay = m.group(1)
-                n = int(m.group(2) or m.group(3))
-                terms = n * n if lay == "cartesian" else int(m.group(5))
-                tb, tf = float(m.group(7)), float(m.group(8))
-                results[-1][0].append(dict(layout=lay, n=n, sectors=None if lay == "cartesian" else int(m.group(4)),
-                                           terms=terms, n_kern=int(m.group(6)), t_build=tb, t_fwd=tf,
-                                           t_total=tb + tf, err=float(m.group(9)), err_full=float(m.group(10))))
+                n = int(m.group(2) or m.group(4))
+                terms = n * n if lay == "cartesian" else int(m.group(6))
+                tb, tf = float(m.group(8)), float(m.group(9))
+                results[-1][0].append(dict(
+                    layout=lay, n=n, sectors=None if lay == "cartesian" else int(m.group(5)),
+                    radial="" if lay == "cartesian" else (m.group(3) or "linear"), terms=terms,
+                    n_kern=int(m.group(7)), t_build=tb, t_fwd=tf, t_total=tb + tf, err=float(m.group(10)),
+                    err_full=float(m.group(11))))
     return results
 
 
@@ -691,16 +729,22 @@ def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, len(results), figsize=(6.0 * len(results), 8.4), squeeze=False)
-    style = {"cartesian": ("o", "tab:blue"), "polar": ("^", "tab:red")}
+    palette = [("^", "tab:red"), ("s", "tab:orange"), ("v", "tab:purple"), ("D", "tab:green")]
     for col, (rows, info) in enumerate(results):
+        names = ["cartesian"] + sorted({_series(r) for r in rows} - {"cartesian"}, key=lambda v: (v != "polar", v))
+        style = {"cartesian": ("o", "tab:blue")}
+        style.update({nm: palette[i % len(palette)] for i, nm in enumerate(names[1:])})
         for row_i, (tkey, xlabel) in enumerate((("n_kern", "kernel evaluations (per channel)"),
-                                                ("t_total", "time: field build + one forward (ms)"))):
+                                                ("t_total", "CPU time: field build + one forward (ms)"))):
             ax = axes[row_i][col]
-            for lay, (mk, colr) in style.items():
-                rs = [r for r in rows if r["layout"] == lay]
+            for nm in names:
+                mk, colr = style[nm]
+                rs = [r for r in rows if _series(r) == nm]
                 for ekey, face, ls, what in (("err", colr, "--", "interior"), ("err_full", "none", ":", "whole image")):
+                    if nm not in ("cartesian", "polar") and ekey == "err_full":
+                        continue  # the variants: interior only (the issue's measure), to keep the plot readable
                     ax.scatter([r[tkey] for r in rs], [r[ekey] for r in rs], marker=mk, facecolors=face,
-                               edgecolors=colr, s=36, label=f"{lay}, {what}", zorder=3)
+                               edgecolors=colr, s=36, label=f"{nm}, {what}", zorder=3)
                     front = pareto(rs, tkey=tkey, ekey=ekey)
                     ax.plot([r[tkey] for r in front], [r[ekey] for r in front], ls, color=colr, lw=1)
             ax.axhline(POLAR_TARGET, color="gray", lw=0.8, ls=":")
@@ -710,8 +754,9 @@ def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
             ax.set_ylabel("rel. L2 error vs the per-pixel reference")
             ax.set_title(textwrap.fill(info["scene"]["note"], 70), fontsize=8)
             ax.grid(True, which="both", alpha=0.3)
-            ax.legend(fontsize=7)
-    fig.suptitle("svblur: polar field (rotated ring kernels) against the Cartesian grid", fontsize=10)
+            ax.legend(fontsize=6)
+    fig.suptitle("svblur: polar field (rotated ring kernels) against the Cartesian grid; dashed: the Pareto fronts",
+                 fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
@@ -722,6 +767,7 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
               from_log: str | None = None) -> str:
     t0 = time.perf_counter()
     size = size or (64 if quick else 128)
+    load_note = f"machine load {os.getloadavg()[0]:.1f} at the start" if from_log is None else "see the log's load"
     if from_log is not None:
         results = polar_rows_from_log(Path(from_log))
     else:
@@ -734,10 +780,10 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
         lines.append(f"- **{info['scene']['name']}** ({info['scene']['note']}, K={info['K']}): {text}.")
         for r in rows:
             what = f"{r['n']}x{r['n']}" if r["layout"] == "cartesian" else f"{r['n']} radii, <= {r['sectors']} sectors"
-            table_rows.append([info["scene"]["name"], r["layout"], what, r["terms"], r["n_kern"], r["t_build"],
-                               r["t_fwd"], r["err"], r["err_full"]])
-    table = markdown_table(["lens", "layout", "nodes", "operator terms", "kernel evaluations", "build ms",
-                            "forward ms", "interior error", "whole-image error"], table_rows)
+            table_rows.append([info["scene"]["name"], r["layout"] + (f" ({r['radial']})" if r["radial"] else ""),
+                               what, r["terms"], r["n_kern"], r["t_build"], r["t_fwd"], r["err"], r["err_full"]])
+    table = markdown_table(["lens", "layout", "nodes", "operator terms", "kernel evaluations", "build CPU ms",
+                            "forward CPU ms", "interior error", "whole-image error"], table_rows)
     run_note = (f"run time {time.perf_counter() - t0:.0f} s" if from_log is None else
                 f"table redrawn from the log of the run ({from_log})")
     md = "\n".join([
@@ -749,11 +795,13 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
         "point, distortion inside the kernel, zero boundary); for the Seidel camera its own Gaussian kernel "
         "(`per_pixel_blur`). Both layouts: `model=\"real_rays\"` (Seidel camera: `\"gaussian\"`), "
         "`distortion=\"kernel\"`, the same K, float32. Cartesian: `PSFField(grid=g)` (kernel evaluations = the "
-        "octant of the grid); polar: `PSFField(layout=\"polar\", n_radii=n, sectors=32)` (kernel evaluations = n, "
-        "the sector kernels are rotated copies). Errors: relative L2 over the interior (1/8 of the side left out: "
-        "the issue's measure) and over the whole image (with the corners, where the PSF rotates fastest and the "
-        "Cartesian grid holds its outermost kernels constant over half a cell). Build times on a shared 2-core "
-        "machine under heavy load (load average 7-11): orders of magnitude only.",
+        "octant of the grid). Polar: `PSFField(layout=\"polar\", n_radii=n, sectors=32)` (the default: Keys' cubic "
+        "interpolation over radius; kernel evaluations = n, one real-ray trace per ring whose rays are rotated to "
+        "every sector before they are splatted), and two variants: at most 8 sectors (fewer operator terms) and "
+        "`radial=\"linear\"` (the hats over radius). Errors: relative L2 over the interior (1/8 of the side left "
+        "out: the issue's measure) and over the whole image (with the corners, where the PSF rotates fastest and "
+        "the Cartesian grid holds its outermost kernels constant over half a cell). Times: CPU time of the one "
+        f"torch thread (build: the faster of two after a warm-up build; forward: median), {load_note}.",
         "",
         *lines,
         "",

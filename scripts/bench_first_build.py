@@ -1,13 +1,20 @@
-"""First builds against warm ones (issue 21 item 3): a real-ray field and a diffraction field of a
-new lens, measured in fresh subprocesses, side by side with the code before (``--parent DIR``).
+"""First builds against warm ones (issue 21 item 3): real-ray, diffraction and polar fields of a new
+lens, and a RandomLensBlur batch with a new prescription per sample, measured in fresh subprocesses,
+side by side with the code before (``--parent DIR``).
 
-Per tree, one subprocess (first call in the process: nothing cached but the imports) builds, in
-order: the Cooke triplet's ``PSFField(model="real_rays")`` (8×8, K 31, 3 wavelengths, 1024²) =
-**first**; the same field of a new lens (the triplet scaled by 1.002, which changes every ray)
-= **new**; the first lens again = **warm**; then one operator forward of a 1024² image. The same
-for ``model="diffraction"`` on a 4×4 grid at 4 µm pixels (K 31) in a second subprocess. CPU
-time of the one torch thread (``time.process_time``); the machine is shared, so the ratios (build /
-forward, first / warm) are what to read.
+Per tree and case, one subprocess (nothing cached but the imports) times, CPU time of its one torch
+thread (``time.process_time``; the machine is shared, so the ratios are what to read):
+
+- fields (Cooke triplet, 1024², K 31, its 3 wavelengths): **first** = the first build in the process;
+  **new** = the median of three builds of new lenses (the triplet scaled by 1.002, 1.003, 1.004: every
+  ray changes); **warm** = the median of three rebuilds of the first lens; then one operator forward of
+  a 1024² image (median of 3). ``real_rays``: an 8×8 grid (10 kernels) at the full-field pitch;
+  ``diffraction``: 4×4 at 4 µm pixels; ``polar``: ``PSFField(layout="polar", n_radii=10, sectors=16)``
+  (10 kernel evaluations, real rays).
+- ``RandomLensBlur(lenses=cooke_triplet, model="real_rays")``, sensor shift ±0.02 mm and aperture
+  ×0.8-1.2 drawn per sample (so every sample is a new prescription and a new field), batch 4 of 256²
+  grey images: **first** = the first batch, **warm** = the median of the next three batches (new
+  draws each); the "forward" column is one 256² operator forward of the last field.
 
     python scripts/bench_first_build.py [--parent ../kernelcost-parent] [--no-write]
 """
@@ -24,43 +31,67 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchtools import env_line, markdown_table, write_section  # noqa: E402
 
 _WORKER = r'''
-import json, math, sys, time, warnings
+import json, math, statistics, sys, time, warnings
 import torch
 torch.set_num_threads(1)
 warnings.simplefilter("ignore")
 from svblur import presets
+case = sys.argv[1]
+lens = presets.cooke_triplet()
+cpu = time.process_time
+
+def fwd_time(op, x):
+    op(x)
+    fw = []
+    for _ in range(3):
+        t0 = cpu(); op(x); fw.append(cpu() - t0)
+    return statistics.median(fw)
+
+if case == "augment":
+    from svblur.augmentation import RandomLensBlur
+    from svblur.lenses.raytrace import field_from_angle
+    H = 256
+    full = float(field_from_angle(lens, float(lens.field_angle))[1])
+    pitch = full / (math.sqrt(2.0) * (H - 1) / 2)
+    aug = RandomLensBlur(lenses=lens, pixel_pitch=pitch, model="real_rays", sensor_shift=(-0.02, 0.02),
+                         aperture_scale=(0.8, 1.2), p=1.0, generator=torch.Generator().manual_seed(0))
+    x = torch.rand(4, 1, H, H, generator=torch.Generator().manual_seed(1))
+    times = []
+    for _ in range(4):
+        t0 = cpu(); aug(x); times.append(cpu() - t0)
+    fld = aug.prescription_pool.last_fields[-1]
+    print(json.dumps({"first": times[0], "new": None, "warm": statistics.median(times[1:]),
+                      "forward": fwd_time(fld.operator(), x[:1]), "kernels": int(fld.n_kernels_computed)}))
+    sys.exit()
+
 from svblur.field import PSFField
 from svblur.lenses.raytrace import field_from_angle
-model = sys.argv[1]
-lens = presets.cooke_triplet()
-new = lens.scaled(1.002)
 H = 1024
-if model == "real_rays":
+if case in ("real_rays", "polar"):
     full = float(field_from_angle(lens, float(lens.field_angle))[1])
-    pitch, grid = full / (math.sqrt(2.0) * (H - 1) / 2), 8
+    pitch = full / (math.sqrt(2.0) * (H - 1) / 2)
+    kw = dict(grid=8, model="real_rays") if case == "real_rays" else dict(layout="polar", n_radii=10, sectors=16)
 else:
-    pitch, grid = 0.004, 4
+    pitch, kw = 0.004, dict(grid=4, model="diffraction")
 def build(l):
-    t0 = time.process_time()
-    f = PSFField(l, (H, H), pitch, grid=grid, kernel_size=31, model=model)
-    return time.process_time() - t0, f
+    t0 = cpu()
+    f = PSFField(l, (H, H), pitch, kernel_size=31, **kw)
+    return cpu() - t0, f
 t_first, f = build(lens)
-t_new, _ = build(new)
-t_warm, _ = build(lens)
+news = [lens.scaled(1.002 + 0.001 * i) for i in range(3)]  # made before the clock starts
+t_new = statistics.median(build(l)[0] for l in news)
+t_warm = statistics.median(build(lens)[0] for _ in range(3))
 x = torch.rand(1, 1, H, H, generator=torch.Generator().manual_seed(0))
-op = f.operator()
-op(x)
-fw = []
-for _ in range(3):
-    t0 = time.process_time(); op(x); fw.append(time.process_time() - t0)
-print(json.dumps({"first": t_first, "new": t_new, "warm": t_warm, "forward": sorted(fw)[1],
+print(json.dumps({"first": t_first, "new": t_new, "warm": t_warm, "forward": fwd_time(f.operator(), x),
                   "kernels": int(f.n_kernels_computed)}))
 '''
 
+CASES = ("real_rays", "diffraction", "polar", "augment")
 
-def _run(tree: Path, model: str) -> dict:
+
+def _run(tree: Path, case: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    out = subprocess.run([sys.executable, "-c", _WORKER, model], env=env, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", _WORKER, case], env=env, capture_output=True, text=True,
                          check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -68,26 +99,38 @@ def _run(tree: Path, model: str) -> dict:
 def main(argv: list[str] | None = None) -> str:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parent", default=None, help="a checkout of the code before, timed beside")
+    ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {','.join(CASES)}")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
     trees = {"this": Path(__file__).resolve().parents[1]}
     if args.parent:
         trees["parent"] = Path(args.parent).resolve()
+    load0 = os.getloadavg()[0]
     rows = []
-    for model in ("real_rays", "diffraction"):
-        for name, tree in trees.items():
-            r = _run(tree, model)
-            fw = r["forward"]
-            rows.append([model, name, r["kernels"], r["first"], r["new"], r["warm"], fw, r["first"] / fw,
-                         r["new"] / fw, r["warm"] / fw, r["first"] / r["warm"], r["new"] / r["warm"]])
-    table = markdown_table(["field", "tree", "kernels", "first (s)", "new lens (s)", "warm (s)", "forward (s)",
+    for case in args.cases.split(","):
+        for name, tree in trees.items():  # alternating trees, case by case
+            try:
+                r = _run(tree, case)
+            except subprocess.CalledProcessError as err:  # e.g. a parent without the polar field
+                print(f"{case} / {name}: failed ({err.stderr.strip().splitlines()[-1] if err.stderr else err})")
+                continue
+            fw, new = r["forward"], r["new"]
+            rows.append([case, name, r["kernels"], r["first"], "" if new is None else new, r["warm"], fw,
+                         r["first"] / fw, "" if new is None else new / fw, r["warm"] / fw, r["first"] / r["warm"],
+                         "" if new is None else new / r["warm"]])
+    table = markdown_table(["case", "tree", "kernels", "first (s)", "new lens (s)", "warm (s)", "forward (s)",
                             "first / fwd", "new / fwd", "warm / fwd", "first / warm", "new / warm"], rows)
     text = ("### First builds against warm ones (issue 21 item 3)\n\n"
-            f"{env_line()} (1 thread per subprocess, its CPU time). Cooke triplet, K = 31, 3 wavelengths, 1024² image; "
-            "real_rays on an 8×8 grid at the full-field pitch, diffraction on 4×4 at 4 µm pixels. first = "
-            "the first build in a fresh process, new = a new lens (scaled by 1.002) next, warm = the first "
-            "lens again; forward = one operator forward of the 1024² image (median of 3). Targets: first "
-            "and new within 1.5× of warm, a new lens's real-ray field ≤ 2 forwards.\n\n" + table)
+            f"{env_line()} (1 thread per subprocess, its CPU time); machine load {load0:.1f} at the start, "
+            f"{os.getloadavg()[0]:.1f} at the end. Fields: the Cooke triplet, K = 31, 3 wavelengths, 1024²; "
+            "real_rays on an 8×8 grid at the full-field pitch, diffraction on 4×4 at 4 µm pixels, polar = "
+            "`layout=\"polar\"` with 10 rings and ≤ 16 sectors (10 kernel evaluations, real rays). first = the first "
+            "build in a fresh process, new = a new lens (the triplet scaled by 1.002-1.004, median of 3), warm = "
+            "the first lens again (median of 3); forward = one operator forward of the 1024² image (median of 3). "
+            "augment = `RandomLensBlur(lenses=cooke_triplet, model=\"real_rays\")` with the sensor shift and the "
+            "aperture drawn per sample (a new prescription per sample), batch 4 of 256²: first batch against "
+            "the median of the next three (new draws each); its forward is one sample's 256² operator. "
+            "Targets: first and new within 1.5× of warm, a new lens's real-ray field ≤ 2 forwards.\n\n" + table)
     print(text)
     if not args.no_write:
         write_section("bench_first_build", text)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from svblur import SpatiallyVaryingBlur, presets
-from svblur.field.polar import PolarPSFField, ring_sectors, rotate_kernels
+from svblur.field.polar import PolarPSFField, ring_sectors, rotate_kernels, rotated_spot_kernels
 from svblur.operator.linear import adjoint_test
 from svblur.operator.polar import PolarBlur, polar_layout, polar_pixel_terms
 from svblur.psf import gaussian_kernel, psf_kernel
@@ -16,8 +16,8 @@ from svblur.psf import gaussian_kernel, psf_kernel
 D = torch.float64
 
 
-def _layout():
-    return polar_layout([0.0, 5.0, 11.0, 18.0], [1, 4, 6, 8])
+def _layout(radial="linear"):
+    return polar_layout([0.0, 5.0, 11.0, 18.0], [1, 4, 6, 8], radial)
 
 
 def _brute(x: torch.Tensor, k: torch.Tensor, layout, K: int) -> torch.Tensor:
@@ -41,20 +41,43 @@ def test_weights_partition_of_unity_and_at_most_four_terms():
     assert int(ids.max()) < lay.n_terms
 
 
-@pytest.mark.parametrize("tile", [None, 5, 16])
-def test_forward_equals_per_pixel_scatter(tile):
+def test_cubic_weights_sum_to_one_and_reproduce_quadratics_over_the_ring_index():
+    """Keys' cubic convolution (a = −½) reproduces quadratics: with term values q(i) = quadratic in the ring index
+    (the same on every sector), Σ w q = q(u) at every pixel between rings 1 and n − 2, u = i + t its ring index."""
+    radii = [0.0, 4.0, 8.0, 12.0, 16.0, 20.0]
+    lay = polar_layout(radii, [1, 4, 8, 8, 12, 12], "cubic")
+    rr, cc = torch.meshgrid(torch.arange(41, dtype=D), torch.arange(41, dtype=D), indexing="ij")
+    ids, w = polar_pixel_terms(rr, cc, (20.0, 20.0), lay)
+    assert ids.shape[-1] == 8 and float((w.sum(-1) - 1).abs().max()) < 1e-13
+    assert float(w.min()) < -0.01  # the outer weights are negative (as documented)
+    ring = lay.ring_of_term().to(D)
+    q = 0.7 - 0.3 * ring + 0.45 * ring**2
+    rho = torch.sqrt((rr - 20) ** 2 + (cc - 20) ** 2)
+    u = rho / 4.0
+    inside = (u >= 1) & (u <= 3)  # the clamped end intervals are not quadratic-exact
+    got = (w * q[ids]).sum(-1)
+    assert float((got - (0.7 - 0.3 * u + 0.45 * u**2))[inside].abs().max()) < 1e-12
+    lin = polar_pixel_terms(rr, cc, (20.0, 20.0), polar_layout(radii, lay.sectors))[1]
+    assert bool((lin >= 0).all())
+    with pytest.raises(ValueError, match="radial"):
+        polar_layout(radii, 4, "quintic")
+
+
+@pytest.mark.parametrize("tile,radial", [(None, "linear"), (5, "linear"), (16, "linear"), (7, "cubic")])
+def test_forward_equals_per_pixel_scatter(tile, radial):
     g = torch.Generator().manual_seed(0)
-    lay, K, H, W = _layout(), 5, 17, 22
+    lay, K, H, W = _layout(radial), 5, 17, 22
     k = torch.rand(lay.n_terms, K, K, dtype=D, generator=g)
     x = torch.rand(H, W, dtype=D, generator=g)
     op = PolarBlur(k, lay, (H, W), tile=tile)
     assert float((op(x) - _brute(x, k, lay, K)).abs().max()) < 1e-12
 
 
-@pytest.mark.parametrize("boundary", ["zero", "reflect", "replicate", "circular"])
-def test_adjoint_exact_and_equal_kernels_match_invariant_blur(boundary):
+@pytest.mark.parametrize("boundary,radial", [("zero", "cubic"), ("reflect", "linear"), ("replicate", "linear"),
+                                             ("circular", "cubic")])
+def test_adjoint_exact_and_equal_kernels_match_invariant_blur(boundary, radial):
     g = torch.Generator().manual_seed(1)
-    lay, K, H, W = _layout(), 7, 15, 20
+    lay, K, H, W = _layout(radial), 7, 15, 20
     k = torch.rand(lay.n_terms, K, K, dtype=D, generator=g)
     op = PolarBlur(k, lay, (H, W), boundary=boundary, tile=8)
     assert adjoint_test(op, (2, 1, H, W), generator=g) < 1e-6 * 1e-6  # ~1e-17 in float64
@@ -149,6 +172,48 @@ def test_rotated_ring_kernel_matches_kernel_at_the_rotated_point(model):
             worst = max(worst, float((rot - direct).norm() / direct.norm()))
     # pixel-integrated kernels of σ 0.3-1.6 px resampled once: a few per cent (coarse-grid rotation: 10-50 %)
     assert worst < 0.05, worst
+
+
+def test_rotated_spot_kernels_equal_the_splat_of_the_rotated_rays():
+    """The quarter-turn and mirror shortcuts are exact: every angle against the rays rotated and splatted."""
+    from svblur.psf.rays import rasterize_spots
+
+    g = torch.Generator().manual_seed(6)
+    dx = torch.randn(150, generator=g, dtype=D) * 1.4 + 0.9
+    dy = torch.randn(150, generator=g, dtype=D) * 0.7
+    w = torch.rand(150, generator=g, dtype=D)
+    a = torch.cat([torch.arange(24, dtype=D) * (2 * math.pi / 24), torch.tensor([-0.4, 7.0], dtype=D)])
+    c, s = torch.cos(a)[:, None], torch.sin(a)[:, None]
+    for K, (x, y, wt), mirror in ((9, (dx, dy, w), False), (8, (dx, dy, w), False),
+                                  (9, (torch.cat([dx, dx]), torch.cat([dy, -dy]), torch.cat([w, w])), True)):
+        got = rotated_spot_kernels(x, y, wt, a, K, mirror_symmetric=mirror)
+        direct = rasterize_spots(c * x - s * y, s * x + c * y, wt.expand(a.numel(), -1), K)
+        assert got.shape == (a.numel(), K, K)
+        assert float((got - direct).abs().max()) < 1e-9, (K, mirror)
+
+
+def test_real_ray_sector_kernels_match_the_kernel_at_the_rotated_point():
+    """The Cooke triplet: a polar field's sector kernels (one trace per ring, rays rotated before splatting)
+    against real_ray_kernel evaluated at each sector's point (its own interpolated ray map: a different
+    quadrature, so agreement to the kernels' ray noise, measured 0.2-1.4 % L1 on the corner spots)."""
+    from svblur.lenses.raytrace import field_from_angle
+    from svblur.psf.real_rays import real_ray_kernel
+
+    lens = presets.cooke_triplet()
+    N, K = 24, 9
+    p = float(field_from_angle(lens, 20.0)[1]) / (2**0.5 * (N - 1) / 2)
+    f = PolarPSFField(lens, N, p, n_radii=3, sectors=8, kernel_size=K, distortion="kernel", dtype=D)
+    assert f.rotation == "spots" and f.n_kernels_computed == 3 and f.rotation_clipped == 0.0
+    lay = f.layout
+    a, r = lay.angles(), torch.tensor(lay.radii, dtype=D)[lay.ring_of_term()]
+    direct = real_ray_kernel(lens, r * torch.cos(a) * p, r * torch.sin(a) * p, p, K, plane="sensor", dtype=D)
+    l1 = (f.kernels - direct).abs().sum((-1, -2))
+    assert float(l1.max()) < 0.03, l1
+    # rotated copies of one ring are exact: a quarter turn is a permutation of the kernel at angle 0
+    ring2 = f.kernels[lay.offsets[2]:lay.offsets[2] + lay.sectors[2]]
+    quarter = lay.sectors[2] // 4
+    assert float((ring2[quarter] - ring2[0].transpose(-1, -2).flip(-1)).abs().max()) < 1e-12
+    assert float((f.kernels.sum((-1, -2)) - 1).abs().max()) < 1e-12
 
 
 def test_ring_sectors_rule():
