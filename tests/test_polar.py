@@ -193,22 +193,29 @@ def test_rotated_spot_kernels_equal_the_splat_of_the_rotated_rays():
 
 
 def test_real_ray_sector_kernels_match_the_kernel_at_the_rotated_point():
-    """The Cooke triplet: a polar field's sector kernels (one trace per ring, rays rotated before splatting)
-    against real_ray_kernel evaluated at each sector's point (its own interpolated ray map: a different
-    quadrature, so agreement to the kernels' ray noise, measured 0.2-1.4 % L1 on the corner spots)."""
+    """The Cooke triplet opened 2x (spots 0.6-1.7 px, coma and astigmatism toward 20°), the axis off the image so
+    that it spans the outer field: a polar field's sector kernels (one trace per ring, rays rotated before
+    splatting) against real_ray_kernel at each sector's point (its own interpolated ray map: a different
+    quadrature, so agreement to the kernels' ray noise, measured ≤ 0.5 % L1 at mid-field and ≤ 5 % at the
+    corner; the opposite sense of rotation is 17-31 % off)."""
+    from svblur.augmentation.prescriptions import shift_and_stop
     from svblur.lenses.raytrace import field_from_angle
     from svblur.psf.real_rays import real_ray_kernel
 
-    lens = presets.cooke_triplet()
-    N, K = 24, 9
-    p = float(field_from_angle(lens, 20.0)[1]) / (2**0.5 * (N - 1) / 2)
-    f = PolarPSFField(lens, N, p, n_radii=3, sectors=8, kernel_size=K, distortion="kernel", dtype=D)
-    assert f.rotation == "spots" and f.n_kernels_computed == 3 and f.rotation_clipped == 0.0
+    base = presets.cooke_triplet()
+    lens = shift_and_stop(base, 0.0, 2.0)
+    N, K = 20, 11
+    p = float(field_from_angle(base, 20.0)[1]) / (2**0.5 * 127 / 2)  # the 20° corner 90 px from the axis
+    f = PolarPSFField(lens, N, p, n_radii=3, sectors=8, kernel_size=K, distortion="kernel", dtype=D,
+                      axis=(-45.0, -45.0))
+    # three ring traces, and the base field's node (the image centre: the axis is off it)
+    assert f.rotation == "spots" and f.n_kernels_computed == 4 and f.rotation_clipped == 0.0
     lay = f.layout
-    a, r = lay.angles(), torch.tensor(lay.radii, dtype=D)[lay.ring_of_term()]
+    pick = torch.tensor([1, 2, 3, 9, 10, 11])  # sectors at 0°, 45°, 90° of the two outer rings
+    a, r = lay.angles()[pick], torch.tensor(lay.radii, dtype=D)[lay.ring_of_term()[pick]]
     direct = real_ray_kernel(lens, r * torch.cos(a) * p, r * torch.sin(a) * p, p, K, plane="sensor", dtype=D)
-    l1 = (f.kernels - direct).abs().sum((-1, -2))
-    assert float(l1.max()) < 0.03, l1
+    l1 = (f.kernels[pick] - direct).abs().sum((-1, -2))
+    assert float(l1[:3].max()) < 0.01 and float(l1.max()) < 0.07, l1
     # rotated copies of one ring are exact: a quarter turn is a permutation of the kernel at angle 0
     ring2 = f.kernels[lay.offsets[2]:lay.offsets[2] + lay.sectors[2]]
     quarter = lay.sectors[2] // 4
