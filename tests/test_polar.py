@@ -223,6 +223,20 @@ def test_real_ray_sector_kernels_match_the_kernel_at_the_rotated_point():
     assert float((f.kernels.sum((-1, -2)) - 1).abs().max()) < 1e-12
 
 
+def test_gaussian_sector_kernels_are_the_kernels_at_the_rotated_points():
+    """Gaussian kernels rotate exactly through their moments (R m, R Σ Rᵀ): the polar field's sector kernels equal
+    psf_kernel evaluated at each sector's point, to rounding (no resampling)."""
+    lens = presets.single_lens_camera(defocus=-0.084)
+    N, p, K = 40, 2.8e-3 * 12, 11
+    f = PolarPSFField(lens, N, p, n_radii=4, sectors=8, kernel_size=K, distortion="kernel", dtype=D)
+    assert f.rotation == "moments" and f.n_kernels_computed == 4
+    lay = f.layout
+    a, r = lay.angles(), torch.tensor(lay.radii, dtype=D)[lay.ring_of_term()]
+    direct = psf_kernel(lens, r * torch.cos(a) * p, r * torch.sin(a) * p, p, K, model="gaussian", plane="sensor",
+                        dtype=D)
+    assert float((f.kernels - direct).abs().max()) < 1e-12
+
+
 def test_ring_sectors_rule():
     r = torch.linspace(0, 40, 5, dtype=D)
     n = ring_sectors(r, 32)

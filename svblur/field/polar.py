@@ -532,8 +532,12 @@ class PolarPSFField:
         self.rotation_supersample = rotation_supersample
         if self.rotation_supersample < 1:
             raise ValueError(f"rotation_supersample must be an int >= 1, got {rotation_supersample!r}")
-        # real-ray kernels are splatted points: rotating the rays is exact and needs no finer kernel
+        # real-ray kernels are splatted points: rotating the rays is exact and needs no finer kernel; a
+        # Gaussian kernel is its mean and covariance: rotating those (R m, R Σ Rᵀ) is exact too
         self._spot_rotation = bool(b._real) and self.model == "real_rays"
+        choice = getattr(b, "model_choice", None)
+        resolved = ("diffraction" if choice.model == "mixed" else choice.model) if choice is not None else b.model
+        self._moment_rotation = not b._real and resolved == "gaussian"
         centred = b._centred and float(self.radii[0]) == 0.0
         angles = self.layout.angles()
         rings = self.layout.ring_of_term()
@@ -543,9 +547,10 @@ class PolarPSFField:
             k0 = b.kernels[..., 0, :, :, :]  # batch + (1, K, K)
             parts.append(k0)
             ring_parts.append(k0)
-        self.rotation = "spots" if self._spot_rotation else "resampled"
-        if self._spot_rotation:  # real rays: the ray offsets are rotated before rasterising (exact)
-            terms, ring0 = self._real_spot_terms(self.radii[first:], angles, rings, first)
+        self.rotation = "spots" if self._spot_rotation else "moments" if self._moment_rotation else "resampled"
+        if self._spot_rotation or self._moment_rotation:  # exact rotations: rays, or Gaussian moments
+            make = self._real_spot_terms if self._spot_rotation else self._gaussian_terms
+            terms, ring0 = make(self.radii[first:], angles, rings, first)
             parts.append(terms)
             ring_parts.append(ring0)
         else:
@@ -563,7 +568,8 @@ class PolarPSFField:
         # the base node is ring 0 on a centred axis, else one evaluation more
         self.n_kernels_computed = n_r if centred else n_r + 1
         # exact spot rotation keeps every ray that lands in the window; resampling can push mass out
-        self.rotation_clipped = 0.0 if self._spot_rotation else rotation_clipped(self.ring_kernels, angles)
+        self.rotation_clipped = (0.0 if self._spot_rotation or self._moment_rotation
+                                 else rotation_clipped(self.ring_kernels, angles))
         self.layout_reason = "PolarPSFField"
         self.build_time_s = time.perf_counter() - t0
         self._operators: dict[str, PolarBlur] = {}
@@ -616,6 +622,44 @@ class PolarPSFField:
             ring_c.append(torch.stack([t[0] for t in per_ring], 0))  # sector 0 is the angle 0
         terms = torch.stack(terms_c, 0) if b.channels is not None else terms_c[0]
         ring = torch.stack(ring_c, 0) if b.channels is not None else ring_c[0]
+        return terms, ring
+
+    def _gaussian_terms(self, radii: Tensor, angles: Tensor, rings: Tensor, first: int) -> tuple[Tensor, Tensor]:
+        """Gaussian term kernels ``batch + (n_terms − first, K, K)`` and ring kernels ``batch + (m, K, K)``: the
+        model's centroid offset and floored covariance (px) at ``(r_i, 0)`` (one ``psf_kernel`` call for all
+        rings), rotated exactly (``R m``, ``R Σ Rᵀ``) and rendered by :func:`svblur.psf.gaussian_kernel` (the
+        renderer ``psf_kernel`` uses): each sector kernel is the kernel at its rotated point, no resampling."""
+        from ..psf.gaussian import gaussian_kernel
+        from ..psf.kernel import psf_kernel
+        from ._geometry import undistort
+
+        b = self._base
+        p, K = self.pixel_pitch, self.kernel_size
+        dev = b.device if b.device is not None else b.lens.E.device
+        lens_e = b.lens.reshape(tuple(b.lens.batch_shape) + (1,))
+        qx = radii.to(torch.float64).to(dev)
+        qy = torch.zeros_like(qx)
+        if b.distortion == "warp" and not b._warp_is_identity:
+            k_e = b.distortion_coefficient.to(dev).reshape(tuple(b.lens.batch_shape) + (1,))
+            sxp, syp = undistort(k_e, qx, qy)
+        else:
+            sxp, syp = qx, qy
+        shape = torch.broadcast_shapes(sxp.shape, qx.shape)
+        center = (torch.broadcast_to(qx * p, shape), torch.broadcast_to(qy * p, shape))
+        ring, info = psf_kernel(lens_e, sxp * p, syp * p, p, K, model="gaussian", center=center, plane="sensor",
+                                dtype=torch.float64, return_info=True, **b.psf_kwargs)
+        lead = tuple(b.lens.batch_shape)
+        mean = torch.broadcast_to(info.mean_px, lead + (qx.numel(), 2))
+        cov = torch.broadcast_to(info.cov_px, lead + (qx.numel(), 2, 2))
+        ring = torch.broadcast_to(ring, lead + (qx.numel(), K, K))
+        ring_of = (rings[rings >= first] - first).to(dev)
+        a = angles[rings >= first].to(dev)
+        c, sn = torch.cos(a), torch.sin(a)
+        rot = torch.stack([torch.stack([c, -sn], -1), torch.stack([sn, c], -1)], -2)  # [n, 2, 2]
+        m_t = (rot @ mean[..., ring_of, :, None])[..., 0]
+        cov_t = rot @ cov[..., ring_of, :, :] @ rot.transpose(-1, -2)
+        terms = gaussian_kernel(m_t, 0.5 * (cov_t + cov_t.transpose(-1, -2)), K,
+                                supersample=b.psf_kwargs.get("supersample"))
         return terms, ring
 
     def _evaluate_fine(self, radii: Tensor) -> Tensor:
