@@ -649,6 +649,7 @@ class PolarPSFField:
         ring, info = psf_kernel(lens_e, sxp * p, syp * p, p, K, model="gaussian", center=center, plane="sensor",
                                 dtype=torch.float64, return_info=True, **b.psf_kwargs)
         lead = tuple(b.lens.batch_shape)
+        assert info.mean_px is not None and info.cov_px is not None  # the Gaussian model reports both
         mean = torch.broadcast_to(info.mean_px, lead + (qx.numel(), 2))
         cov = torch.broadcast_to(info.cov_px, lead + (qx.numel(), 2, 2))
         ring = torch.broadcast_to(ring, lead + (qx.numel(), K, K))
