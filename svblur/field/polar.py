@@ -738,9 +738,12 @@ class PolarPSFField:
             f"  optical axis at pixel (row {self.axis[0]:.1f}, col {self.axis[1]:.1f})",
             f"  layout: {self.layout_reason}",
             f"  settings: {self.settings.reason if self.settings is not None else 'rings and sectors given'}",
-            f"  {self.n_kernels_computed} kernel evaluations per channel; rotation puts at most "
-            f"{self.rotation_clipped:.2g} of a kernel's mass on the window border; built in "
-            f"{self.build_time_s * 1000:.1f} ms",
+            f"  {self.layout.radial} interpolation over radius; sector kernels by "
+            + {"spots": "rotating the traced rays before splatting (exact)",
+               "moments": "rotating the Gaussian's mean and covariance (exact)",
+               "resampled": f"resampling {self.rotation_supersample}x finer kernels (rotation puts at most "
+                            f"{self.rotation_clipped:.2g} of a kernel's mass on the window border)"}[self.rotation],
+            f"  {self.n_kernels_computed} kernel evaluations per channel; built in {self.build_time_s * 1000:.1f} ms",
         ]
         return "\n".join(lines)
 
