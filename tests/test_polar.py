@@ -208,8 +208,8 @@ def test_real_ray_sector_kernels_match_the_kernel_at_the_rotated_point():
     p = float(field_from_angle(base, 20.0)[1]) / (2**0.5 * 127 / 2)  # the 20° corner 90 px from the axis
     f = PolarPSFField(lens, N, p, n_radii=3, sectors=8, kernel_size=K, distortion="kernel", dtype=D,
                       axis=(-45.0, -45.0))
-    # three ring traces, and the base field's node (the image centre: the axis is off it)
-    assert f.rotation == "spots" and f.n_kernels_computed == 4 and f.rotation_clipped == 0.0
+    # three ring kernels in one trace (the axis among them); the base field traces nothing
+    assert f.rotation == "spots" and f.n_kernels_computed == 3 and f.rotation_clipped == 0.0
     lay = f.layout
     pick = torch.tensor([1, 2, 3, 9, 10, 11])  # sectors at 0°, 45°, 90° of the two outer rings
     a, r = lay.angles()[pick], torch.tensor(lay.radii, dtype=D)[lay.ring_of_term()[pick]]

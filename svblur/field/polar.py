@@ -403,6 +403,26 @@ def polar_from_psf_field_args(lens: Any, args: tuple, kwargs: dict, reason: str)
     return field
 
 
+_RING_BASE: list[type] = []
+
+
+def _ring_base_class() -> type:
+    """A :class:`svblur.PSFField` whose one node evaluates no real-ray kernel (zeros): the polar field's base
+    for real rays, which keeps the kernel size rule, the channels and the warp, while the ring trace
+    (:meth:`PolarPSFField._real_spot_terms`) includes the axis: one trace per field, not two."""
+    if not _RING_BASE:
+        from .field import PSFField
+
+        class _RingBase(PSFField):
+            def _compute_real(self, qx: Tensor, qy: Tensor, spectra: list[Any]) -> tuple[Tensor, float]:
+                K = self.kernel_size
+                shape = (len(spectra),) if self.channels is not None else ()
+                return torch.zeros(shape + (qx.numel(), K, K), dtype=self.dtype), 0.0
+
+        _RING_BASE.append(_RingBase)
+    return _RING_BASE[0]
+
+
 # ---------------------------------------------------------------------------------------------
 # the field
 # ---------------------------------------------------------------------------------------------
@@ -497,7 +517,9 @@ class PolarPSFField:
             raise ValueError(f"sectors must be >= 1, got {sectors}")
         self._channels_response = kwargs.get("channels")
         # the base field: one node (grid 1x1) gives the kernel size rule, the kernel machinery and the warp
-        self._base = PSFField(lens, self.image_size, self.pixel_pitch, grid=(1, 1), kernel_size=kernel_size,
+        # (for real rays it evaluates no kernel: the ring trace below includes the axis)
+        base_cls = _ring_base_class() if prescription and model == "real_rays" else PSFField
+        self._base = base_cls(lens, self.image_size, self.pixel_pitch, grid=(1, 1), kernel_size=kernel_size,
                               model=model, axis=axis, distortion=distortion, dtype=dtype, device=device,
                               symmetry="none", **kwargs)
         b = self._base
@@ -538,7 +560,8 @@ class PolarPSFField:
         choice = getattr(b, "model_choice", None)
         resolved = ("diffraction" if choice.model == "mixed" else choice.model) if choice is not None else b.model
         self._moment_rotation = not b._real and resolved == "gaussian"
-        centred = b._centred and float(self.radii[0]) == 0.0
+        base_traced = not (self._spot_rotation and isinstance(b, _ring_base_class()))
+        centred = base_traced and b._centred and float(self.radii[0]) == 0.0
         angles = self.layout.angles()
         rings = self.layout.ring_of_term()
         first = 1 if centred else 0
@@ -565,8 +588,8 @@ class PolarPSFField:
         out_dev = b.kernels.device
         self.kernels = torch.cat([t.to(out_dev, self.dtype) for t in parts], dim=-3)
         self.ring_kernels = torch.cat([t.to(out_dev, self.dtype) for t in ring_parts], dim=-3)
-        # the base node is ring 0 on a centred axis, else one evaluation more
-        self.n_kernels_computed = n_r if centred else n_r + 1
+        # the base node is ring 0 on a centred axis, else one evaluation more (none for real rays: not traced)
+        self.n_kernels_computed = n_r if centred or not base_traced else n_r + 1
         # exact spot rotation keeps every ray that lands in the window; resampling can push mass out
         self.rotation_clipped = (0.0 if self._spot_rotation or self._moment_rotation
                                  else rotation_clipped(self.ring_kernels, angles))
