@@ -57,7 +57,8 @@ from ..psf.real_rays import is_prescription
 from ._geometry import default_axis
 
 __all__ = [
-    "PolarPSFField", "PolarSettings", "rotate_kernels", "rotation_clipped", "ring_sectors", "suggest_polar_settings",
+    "PolarPSFField", "PolarSettings", "rotate_kernels", "rotated_spot_kernels", "rotation_clipped", "ring_sectors",
+    "suggest_polar_settings",
     "is_rotationally_symmetric", "LAYOUTS", "resolve_layout",
 ]
 
@@ -162,6 +163,45 @@ def rotate_kernels(kernels: Tensor, angles: Tensor | float, *, supersample: int 
     out = torch.where(ok, samp * (1.0 + poly), samp * renorm)
     out = out.to(dt).reshape(lead + (n, K, K))
     return out[..., 0, :, :] if scalar else out
+
+
+def rotated_spot_kernels(dx: Tensor, dy: Tensor, weight: Tensor, angles: Tensor, kernel_size: int, *,
+                         supersample: int | None = None, mirror_symmetric: bool = False) -> Tensor:
+    """Kernels of one spot diagram rotated by ``angles``: the ray offsets turned, then splatted (exact rotation).
+
+    ``dx, dy, weight [N]``: ray offsets (px, x = column, y = row, y down) from the kernel's centre pixel
+    and their weights; ``angles [n]`` (rad, + turns +x toward +y). The rays are rotated *before*
+    rasterising (:func:`svblur.psf.rays.rasterize_spots`, the one splatting rule), so the kernel of
+    angle φ is exactly the kernel of the rotated spot: no resampling, no supersampled kernel. For an
+    odd ``kernel_size`` the pixel grid is invariant under quarter turns, so only angles folded into
+    ``[0, π/2)`` are splatted (the rest are exact permutations, ``torch.rot90``); with
+    ``mirror_symmetric`` (the spot is symmetric about its x axis, as a rotationally symmetric lens's
+    spot at ``(r, 0)`` is) only ``[0, π/4]`` (``k(π/2 − ψ) = k(ψ)ᵀ``). Returns ``[n, K, K]``.
+    """
+    from ..psf.rays import rasterize_spots
+
+    a = torch.as_tensor(angles, dtype=torch.float64).reshape(-1)
+    K = int(kernel_size)
+    if K % 2 == 0:  # no quarter-turn symmetry of an even window about its centre pixel K//2
+        c, sn = torch.cos(a).to(dx.dtype)[:, None], torch.sin(a).to(dx.dtype)[:, None]
+        return rasterize_spots(c * dx - sn * dy, sn * dx + c * dy, weight.expand(a.numel(), -1), K,
+                               supersample=supersample)
+    quarter = math.pi / 2
+    q = torch.floor(a / quarter + 1e-12)
+    psi = a - q * quarter  # in [0, π/2)
+    fold = mirror_symmetric & (psi > math.pi / 4 + 1e-12)
+    base = torch.where(fold, quarter - psi, psi)
+    key = torch.round(base * 1e9)  # equal angles splatted once
+    uniq, inverse = torch.unique(key, return_inverse=True)
+    ub = uniq.to(torch.float64) / 1e9
+    c, sn = torch.cos(ub).to(dx.dtype)[:, None], torch.sin(ub).to(dx.dtype)[:, None]
+    kb = rasterize_spots(c * dx - sn * dy, sn * dx + c * dy, weight.expand(ub.numel(), -1), K, supersample=supersample)
+    out = kb[inverse]
+    out = torch.where(fold[:, None, None], out.transpose(-1, -2), out)
+    turns = q.long().remainder(4)
+    # a quarter turn (x, y) -> (−y, x) on [row, col]: new[r, c] = old[K−1−c, r]
+    rot = [out, out.transpose(-1, -2).flip(-1), out.flip(-1).flip(-2), out.transpose(-1, -2).flip(-2)]
+    return torch.stack(rot, 0)[turns, torch.arange(a.numel())]
 
 
 def rotation_clipped(kernels: Tensor, angles: Tensor) -> float:
@@ -363,6 +403,26 @@ def polar_from_psf_field_args(lens: Any, args: tuple, kwargs: dict, reason: str)
     return field
 
 
+_RING_BASE: list[type] = []
+
+
+def _ring_base_class() -> type:
+    """A :class:`svblur.PSFField` whose one node evaluates no real-ray kernel (zeros): the polar field's base
+    for real rays, which keeps the kernel size rule, the channels and the warp, while the ring trace
+    (:meth:`PolarPSFField._real_spot_terms`) includes the axis: one trace per field, not two."""
+    if not _RING_BASE:
+        from .field import PSFField
+
+        class _RingBase(PSFField):
+            def _compute_real(self, qx: Tensor, qy: Tensor, spectra: list[Any]) -> tuple[Tensor, float]:
+                K = self.kernel_size
+                shape = (len(spectra),) if self.channels is not None else ()
+                return torch.zeros(shape + (qx.numel(), K, K), dtype=self.dtype), 0.0
+
+        _RING_BASE.append(_RingBase)
+    return _RING_BASE[0]
+
+
 # ---------------------------------------------------------------------------------------------
 # the field
 # ---------------------------------------------------------------------------------------------
@@ -390,10 +450,22 @@ class PolarPSFField:
     tolerance : float
         Of the settings rule (when ``n_radii`` or ``sectors`` is not given).
     rotation_supersample : int, optional
-        The ring kernels are evaluated this many times finer than the pixels and rotated on that grid
+        For the models whose kernels are images (Gaussian, skew-normal, Seidel rays, diffraction): the
+        ring kernels are evaluated this many times finer than the pixels and rotated on that grid
         (:func:`rotate_kernels`): a pixel-integrated kernel of a few pixels cannot be rotated without
         its sub-pixel shape. Default 4 for the closed-form models (cheap) and for K ≤ 16, else 2 (a
-        kernel s times finer costs about s² as much; measured in docs/field.md).
+        kernel s times finer costs about s² as much; measured in docs/field.md). Not used by a
+        prescription's ``real_rays`` kernels: their rays are rotated before they are splatted
+        (:func:`rotated_spot_kernels`, exact, one trace per ring).
+    radii : sequence of float, optional
+        The ring radii (px from the axis, ascending, ≥ 0) instead of ``n_radii`` equally spaced ones;
+        the kernels are constant beyond the first and last rings.
+    radius_power : float
+        Ring ``i`` of ``n_radii`` at ``R (i/(n_radii − 1))^radius_power`` (``R`` the farthest corner).
+    radial : {"cubic", "linear"}
+        The interpolation over radius (:mod:`svblur.operator.polar`): Keys' cubic convolution (default:
+        2.5-4× lower error than the hats at 4-6 rings on the real-ray lenses of docs/field.md, up to
+        eight terms per pixel, small negative weights) or the hat functions (four terms, non-negative).
 
     Attributes
     ----------
@@ -422,6 +494,7 @@ class PolarPSFField:
         rotation_supersample: int | None = None,
         radii: Tensor | list[float] | None = None,
         radius_power: float = 1.0,
+        radial: str = "cubic",
         **kwargs: Any,
     ) -> None:
         from .field import PSFField  # one field class builds the kernels and the warp
@@ -444,7 +517,9 @@ class PolarPSFField:
             raise ValueError(f"sectors must be >= 1, got {sectors}")
         self._channels_response = kwargs.get("channels")
         # the base field: one node (grid 1x1) gives the kernel size rule, the kernel machinery and the warp
-        self._base = PSFField(lens, self.image_size, self.pixel_pitch, grid=(1, 1), kernel_size=kernel_size,
+        # (for real rays it evaluates no kernel: the ring trace below includes the axis)
+        base_cls = _ring_base_class() if prescription and model == "real_rays" else PSFField
+        self._base = base_cls(lens, self.image_size, self.pixel_pitch, grid=(1, 1), kernel_size=kernel_size,
                               model=model, axis=axis, distortion=distortion, dtype=dtype, device=device,
                               symmetry="none", **kwargs)
         b = self._base
@@ -459,16 +534,16 @@ class PolarPSFField:
                                                    tolerance=tolerance)
         n_r = n_radii if n_radii is not None else (0 if radii is not None else self.settings.n_radii)  # type: ignore[union-attr]
         cap = sectors if sectors is not None else self.settings.max_sectors  # type: ignore[union-attr]
-        if radii is not None:
+        if radii is not None:  # any ascending radii (polar_layout checks them); constant beyond the end rings
             self.radii = torch.as_tensor(radii, dtype=torch.float64).reshape(-1).clone()
-            if self.radii.numel() < 2 or float(self.radii[0]) != 0.0 or float(self.radii[-1]) < R - 1e-9:
-                raise ValueError(f"radii must start at 0 (the axis) and reach the farthest corner {R:.2f} px, "
+            if self.radii.numel() < 1 or not bool(torch.isfinite(self.radii).all()) or float(self.radii.min()) < 0:
+                raise ValueError(f"radii must be finite radii >= 0 px (the farthest corner is at {R:.2f} px), "
                                  f"got {self.radii.tolist()}")
             n_r = self.radii.numel()
         else:
             self.radii = R * (torch.linspace(0.0, 1.0, n_r, dtype=torch.float64) ** radius_power)
         per_ring = ring_sectors(self.radii, cap) if isinstance(cap, int) else tuple(int(s) for s in cap)
-        self.layout: PolarLayout = polar_layout(self.radii, per_ring)
+        self.layout: PolarLayout = polar_layout(self.radii, per_ring, radial=radial)
 
         # kernels along +x, sampled `rotation_supersample` times finer so that the rotation resolves them;
         # ring 0 (r = 0, one sector: the on-axis PSF of a symmetric lens needs no rotation) is the base node
@@ -479,32 +554,137 @@ class PolarPSFField:
         self.rotation_supersample = rotation_supersample
         if self.rotation_supersample < 1:
             raise ValueError(f"rotation_supersample must be an int >= 1, got {rotation_supersample!r}")
-        centred = b._centred
+        # real-ray kernels are splatted points: rotating the rays is exact and needs no finer kernel; a
+        # Gaussian kernel is its mean and covariance: rotating those (R m, R Σ Rᵀ) is exact too
+        self._spot_rotation = bool(b._real) and self.model == "real_rays"
+        choice = getattr(b, "model_choice", None)
+        resolved = ("diffraction" if choice.model == "mixed" else choice.model) if choice is not None else b.model
+        self._moment_rotation = not b._real and resolved == "gaussian"
+        base_traced = not (self._spot_rotation and isinstance(b, _ring_base_class()))
+        centred = base_traced and b._centred and float(self.radii[0]) == 0.0
         angles = self.layout.angles()
         rings = self.layout.ring_of_term()
         first = 1 if centred else 0
-        fine = self._evaluate_fine(self.radii[first:])
-        sub = self.rotation_supersample
         parts, ring_parts = [], []
-        if centred:
+        if centred:  # ring 0 is the axis (one sector): the base node's kernel
             k0 = b.kernels[..., 0, :, :, :]  # batch + (1, K, K)
             parts.append(k0)
             ring_parts.append(k0)
-        for i in range(first, n_r):
-            f_i = fine[..., i - first, :, :]
-            parts.append(rotate_kernels(f_i, angles[rings == i], supersample=sub))
-            ring_parts.append((F_nn.avg_pool2d(f_i.reshape(-1, 1, sub * self.kernel_size, sub * self.kernel_size),
-                                               sub) * sub * sub).reshape(f_i.shape[:-2] + (1, self.kernel_size,
-                                                                                           self.kernel_size)))
+        self.rotation = "spots" if self._spot_rotation else "moments" if self._moment_rotation else "resampled"
+        if self._spot_rotation or self._moment_rotation:  # exact rotations: rays, or Gaussian moments
+            make = self._real_spot_terms if self._spot_rotation else self._gaussian_terms
+            terms, ring0 = make(self.radii[first:], angles, rings, first)
+            parts.append(terms)
+            ring_parts.append(ring0)
+        else:
+            fine = self._evaluate_fine(self.radii[first:])
+            sub = self.rotation_supersample
+            for i in range(first, n_r):
+                f_i = fine[..., i - first, :, :]
+                parts.append(rotate_kernels(f_i, angles[rings == i], supersample=sub))
+                ring_parts.append((F_nn.avg_pool2d(f_i.reshape(-1, 1, sub * self.kernel_size,
+                                                               sub * self.kernel_size), sub) * sub * sub
+                                   ).reshape(f_i.shape[:-2] + (1, self.kernel_size, self.kernel_size)))
         out_dev = b.kernels.device
         self.kernels = torch.cat([t.to(out_dev, self.dtype) for t in parts], dim=-3)
         self.ring_kernels = torch.cat([t.to(out_dev, self.dtype) for t in ring_parts], dim=-3)
-        # the base node is ring 0 on a centred axis, else one evaluation more
-        self.n_kernels_computed = n_r if centred else n_r + 1
-        self.rotation_clipped = rotation_clipped(self.ring_kernels, angles)
+        # the base node is ring 0 on a centred axis, else one evaluation more (none for real rays: not traced)
+        self.n_kernels_computed = n_r if centred or not base_traced else n_r + 1
+        # exact spot rotation keeps every ray that lands in the window; resampling can push mass out
+        self.rotation_clipped = (0.0 if self._spot_rotation or self._moment_rotation
+                                 else rotation_clipped(self.ring_kernels, angles))
         self.layout_reason = "PolarPSFField"
         self.build_time_s = time.perf_counter() - t0
         self._operators: dict[str, PolarBlur] = {}
+
+    def _real_spot_terms(self, radii: Tensor, angles: Tensor, rings: Tensor, first: int) -> tuple[Tensor, Tensor]:
+        """Term kernels ``batch + (n_terms − first, K, K)`` of the rings at ``radii`` and their unrotated ring
+        kernels ``batch + (m, K, K)``: one real-ray trace at ``(r_i, 0)`` per ring (all rings and each channel's
+        spectrum in one call), the ray offsets rotated to every sector of the ring and splatted
+        (:func:`rotated_spot_kernels`). Pupil: the polar grid ``real_ray_kernel`` traces for its ray map
+        (:func:`svblur.psf.real_rays.coarse_map_size` of the widest spot: 16 angles per px of RMS radius,
+        at least 17 × 32), splatted as traced (Gauss–Legendre rings) instead of interpolated to a finer map:
+        measured in docs/field.md, the image error equals that of 32 × 64 and 64 × 128 traced rays."""
+        from ..lenses.raytrace import ray_system
+        from ..psf.real_rays import check_lost_light, coarse_map_size, real_ray_spots
+        from .real_rays import resolve_channels
+
+        b = self._base
+        p, K = self.pixel_pitch, self.kernel_size
+        _, spectra = resolve_channels(self._channels_response)
+        qx = radii.to(torch.float64)
+        sx, sy = b.source_points(qx, torch.zeros_like(qx))
+        given = {k: b.psf_kwargs[k] for k in ("n_radial", "n_angular") if k in b.psf_kwargs}
+        supersample = b.psf_kwargs.get("supersample")
+        terms_c, ring_c = [], []
+        for spec in spectra:
+            quad = coarse_map_size(0.0, given.get("n_radial"), given.get("n_angular"))
+            for _ in range(2):  # the minimum pupil first; again with more rays if the widest spot asks for them
+                tr = real_ray_spots(self.lens, sx * p, sy * p, plane="sensor", ray_aiming=b.ray_aiming, spectrum=spec,
+                                    n_radial=quad[0], n_angular=quad[1])
+                w = tr.weight * tr.wavelength_weights[..., None]  # [m, W, R]
+                dx = (tr.x - qx[:, None, None] * p) / p
+                dy = tr.y / p
+                tot = w.sum((-1, -2)).clamp_min(1e-300)
+                mx, my = (w * dx).sum((-1, -2)) / tot, (w * dy).sum((-1, -2)) / tot
+                var = (w * ((dx - mx[:, None, None]) ** 2 + (dy - my[:, None, None]) ** 2)).sum((-1, -2)) / tot
+                spread = float(var.clamp_min(0).sqrt().max()) if var.numel() else 0.0
+                need = coarse_map_size(spread, given.get("n_radial"), given.get("n_angular"))
+                if need[0] <= quad[0] and need[1] <= quad[1]:
+                    break
+                quad = need
+            lost = (tr.lost * tr.wavelength_weights).sum(-1)
+            check_lost_light(ray_system(self.lens), sx * p, sy * p, lost.detach(), plane="sensor",
+                             ray_aiming=b.ray_aiming, what="real_rays")
+            dxf, dyf, wf = dx.flatten(-2), dy.flatten(-2), w.flatten(-2)
+            per_ring = []
+            for i in range(radii.numel()):
+                per_ring.append(rotated_spot_kernels(dxf[i], dyf[i], wf[i], angles[rings == i + first], K,
+                                                     supersample=supersample, mirror_symmetric=True))
+            terms_c.append(torch.cat(per_ring, 0))
+            ring_c.append(torch.stack([t[0] for t in per_ring], 0))  # sector 0 is the angle 0
+        terms = torch.stack(terms_c, 0) if b.channels is not None else terms_c[0]
+        ring = torch.stack(ring_c, 0) if b.channels is not None else ring_c[0]
+        return terms, ring
+
+    def _gaussian_terms(self, radii: Tensor, angles: Tensor, rings: Tensor, first: int) -> tuple[Tensor, Tensor]:
+        """Gaussian term kernels ``batch + (n_terms − first, K, K)`` and ring kernels ``batch + (m, K, K)``: the
+        model's centroid offset and floored covariance (px) at ``(r_i, 0)`` (one ``psf_kernel`` call for all
+        rings), rotated exactly (``R m``, ``R Σ Rᵀ``) and rendered by :func:`svblur.psf.gaussian_kernel` (the
+        renderer ``psf_kernel`` uses): each sector kernel is the kernel at its rotated point, no resampling."""
+        from ..psf.gaussian import gaussian_kernel
+        from ..psf.kernel import psf_kernel
+        from ._geometry import undistort
+
+        b = self._base
+        p, K = self.pixel_pitch, self.kernel_size
+        dev = b.device if b.device is not None else b.lens.E.device
+        lens_e = b.lens.reshape(tuple(b.lens.batch_shape) + (1,))
+        qx = radii.to(torch.float64).to(dev)
+        qy = torch.zeros_like(qx)
+        if b.distortion == "warp" and not b._warp_is_identity:
+            k_e = b.distortion_coefficient.to(dev).reshape(tuple(b.lens.batch_shape) + (1,))
+            sxp, syp = undistort(k_e, qx, qy)
+        else:
+            sxp, syp = qx, qy
+        shape = torch.broadcast_shapes(sxp.shape, qx.shape)
+        center = (torch.broadcast_to(qx * p, shape), torch.broadcast_to(qy * p, shape))
+        ring, info = psf_kernel(lens_e, sxp * p, syp * p, p, K, model="gaussian", center=center, plane="sensor",
+                                dtype=torch.float64, return_info=True, **b.psf_kwargs)
+        lead = tuple(b.lens.batch_shape)
+        assert info.mean_px is not None and info.cov_px is not None  # the Gaussian model reports both
+        mean = torch.broadcast_to(info.mean_px, lead + (qx.numel(), 2))
+        cov = torch.broadcast_to(info.cov_px, lead + (qx.numel(), 2, 2))
+        ring = torch.broadcast_to(ring, lead + (qx.numel(), K, K))
+        ring_of = (rings[rings >= first] - first).to(dev)
+        a = angles[rings >= first].to(dev)
+        c, sn = torch.cos(a), torch.sin(a)
+        rot = torch.stack([torch.stack([c, -sn], -1), torch.stack([sn, c], -1)], -2)  # [n, 2, 2]
+        m_t = (rot @ mean[..., ring_of, :, None])[..., 0]
+        cov_t = rot @ cov[..., ring_of, :, :] @ rot.transpose(-1, -2)
+        terms = gaussian_kernel(m_t, 0.5 * (cov_t + cov_t.transpose(-1, -2)), K,
+                                supersample=b.psf_kwargs.get("supersample"))
+        return terms, ring
 
     def _evaluate_fine(self, radii: Tensor) -> Tensor:
         """Kernels ``batch + (m, sK, sK)`` at ``(r, 0)`` (px from the axis), at pitch ``p/s``, the centre of
@@ -581,9 +761,12 @@ class PolarPSFField:
             f"  optical axis at pixel (row {self.axis[0]:.1f}, col {self.axis[1]:.1f})",
             f"  layout: {self.layout_reason}",
             f"  settings: {self.settings.reason if self.settings is not None else 'rings and sectors given'}",
-            f"  {self.n_kernels_computed} kernel evaluations per channel; rotation puts at most "
-            f"{self.rotation_clipped:.2g} of a kernel's mass on the window border; built in "
-            f"{self.build_time_s * 1000:.1f} ms",
+            f"  {self.layout.radial} interpolation over radius; sector kernels by "
+            + {"spots": "rotating the traced rays before splatting (exact)",
+               "moments": "rotating the Gaussian's mean and covariance (exact)",
+               "resampled": f"resampling {self.rotation_supersample}x finer kernels (rotation puts at most "
+                            f"{self.rotation_clipped:.2g} of a kernel's mass on the window border)"}[self.rotation],
+            f"  {self.n_kernels_computed} kernel evaluations per channel; built in {self.build_time_s * 1000:.1f} ms",
         ]
         return "\n".join(lines)
 
