@@ -308,3 +308,18 @@ def test_per_channel_lens_polar_field_adjoint_is_the_autograd_transpose():
     y = torch.randn(2, 3, 24, 24, dtype=D, generator=g)
     (vjp,) = torch.autograd.grad((op(x) * y).sum(), x)
     assert float((op.adjoint(y) - vjp).abs().max() / vjp.abs().max()) < 1e-12
+
+
+def test_a_non_symmetric_prescription_is_not_polar():
+    """The polar premise needs rotational symmetry: a decentred copy is refused by the layout check."""
+    from svblur import presets
+    from svblur.field.polar import is_rotationally_symmetric
+    from svblur.lenses.frames import Frame
+
+    lens = presets.cooke_triplet()
+    assert is_rotationally_symmetric(lens)[0]
+    s = lens.surfaces[2]
+    moved = lens.replace(surfaces=lens.surfaces[:2] + (s.replace(frame_before=Frame(decenter_x=0.05)),)
+                         + lens.surfaces[3:])
+    ok, why = is_rotationally_symmetric(moved)
+    assert not moved.rotationally_symmetric and not ok and "non-symmetric" in why

@@ -321,6 +321,8 @@ def is_rotationally_symmetric(lens: Any, axis_centred: bool = True) -> tuple[boo
     if is_prescription(lens):
         if len(getattr(lens, "batch_shape", ())) != 0:
             return False, "a batched prescription (one polar field per lens)"
+        if not getattr(lens, "rotationally_symmetric", True):
+            return False, "a non-symmetric prescription (frames, mirrors, shapes or apertures): no rotation to use"
         return True, "a prescription of centred surfaces: rotationally symmetric about its axis"
     from ..optics.lens import Lens
 
