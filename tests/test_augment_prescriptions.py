@@ -110,6 +110,7 @@ def test_pool_of_prescriptions_draws_each(cooke, singlet):
 
 
 # -- the to_lens path is LensBlur of the to_lens lens -----------------------------------------------------
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_to_lens_path_equals_lens_blur_of_the_drawn_lens(cooke):
     """Bit-identical to LensBlur of the drawn lenses (the batch shares one grid and K, so the reference is the
     stacked lens; one sample alone may get a smaller K, which cuts tails beyond n_sigma)."""

@@ -142,6 +142,7 @@ def test_held_out_points_beat_a_spatially_invariant_psf():
     assert not wrong_root or any("two lenses fit equally well" in s for s in fit.identifiability)
 
 
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_E_without_positions_is_dropped_with_a_warning():
     lens = _truth().replace(E=0.0)
     with pytest.warns(IdentifiabilityWarning, match="E .*not identifiable without positions"):
@@ -153,6 +154,7 @@ def test_E_without_positions_is_dropped_with_a_warning():
     assert float(_rel(fit, lens, ("B", "C", "D")).abs().max()) < 1e-6
 
 
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_sign_ambiguity_at_focus_is_reported():
     lens = _truth().replace(F=0.0, E=0.0)
     lens = lens.replace(z2=lens.z1)  # t = 0: the PSF is invariant under (B, C, D) -> -(B, C, D)

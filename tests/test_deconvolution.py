@@ -275,6 +275,7 @@ def test_tv_fista_beats_pdhg_per_iteration(problem):
     assert f - ref < 0.5 * (p - ref)
 
 
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_tv_without_weight_and_bounds_is_least_squares():
     gen = make_generator(2)
     shape = (1, 5, 5)
@@ -286,6 +287,7 @@ def test_tv_without_weight_and_bounds_is_least_squares():
     torch.testing.assert_close(res.image.flatten(), ls, rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_discrepancy_weight_search_for_tv(problem):
     x, op, y, sigma = problem
     res = total_variation(y, op, weight="discrepancy", noise_sigma=sigma, n_iter=60)

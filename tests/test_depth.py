@@ -215,6 +215,7 @@ def test_soft_coverage_partitions_each_pixel():
     assert torch.allclose(y, x, atol=1e-14)
 
 
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_more_layers_converge_to_the_per_pixel_depth_reference():
     """On a smooth ramp the layered model converges to the per-pixel scatter: every pixel spreads
     with its own depth's PSF (soft coverage ramps linearly inside a layer, and a symmetric blur
@@ -408,7 +409,8 @@ def fill_errors(truth: torch.Tensor, known: torch.Tensor, radius: int) -> dict[s
     return out
 
 
-@pytest.mark.parametrize("background", ["texture", pytest.param("photo", marks=pytest.mark.slow)])
+@pytest.mark.slow  # 0.7 s per background: in the slow tier to keep the fast one under 60 s
+@pytest.mark.parametrize("background", ["texture", "photo"])
 def test_fill_continues_a_textured_background_better_than_a_normalised_convolution(background):
     """Behind a plate, the pull-push fill is nearer the true hidden background than the former
     normalised convolution, most of all near the edge (where hidden content shows most)."""
@@ -549,6 +551,7 @@ def test_auto_focus_uses_the_centre_median():
     assert op.parts[0][1].focus_distance == 700.0
 
 
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_deconvolve_with_a_known_depth_map():
     dl = defocus_lens(0.8)
     H, W = 24, 24
@@ -565,6 +568,7 @@ def test_deconvolve_with_a_known_depth_map():
 
 
 # ------------------------------------------------------------------------------------ augmentation
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_random_depth_blur_is_reproducible_and_replayable():
     from svblur.depth import RandomDepthBlur
 

@@ -331,6 +331,7 @@ def _rayoptics_numbers():
     return out
 
 
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_against_rayoptics_when_installed():
     ref = _rayoptics_numbers()
     for name, p in _cross_check_lenses().items():

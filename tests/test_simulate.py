@@ -93,6 +93,7 @@ def test_resume_skips_finished_and_redoes_missing(image_dir: Path, tmp_path: Pat
     assert not [p for p in out.rglob(".*")]
 
 
+@pytest.mark.slow  # 0.4-1 s: in the slow tier to keep the fast one under 60 s
 def test_sharding_partitions_and_matches_single_run(image_dir: Path, tmp_path: Path, monkeypatch):
     whole = tmp_path / "whole"
     assert main([str(image_dir), str(whole), "--random", "--seed", "1", "--quiet"]) == 0
