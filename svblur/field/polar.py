@@ -656,19 +656,13 @@ class PolarPSFField:
         renderer ``psf_kernel`` uses): each sector kernel is the kernel at its rotated point, no resampling."""
         from ..psf.gaussian import gaussian_kernel
         from ..psf.kernel import psf_kernel
-        from ._geometry import undistort
 
         b = self._base
         p, K = self.pixel_pitch, self.kernel_size
         dev = b.device if b.device is not None else b.lens.E.device
-        lens_e = b.lens.reshape(tuple(b.lens.batch_shape) + (1,))
         qx = radii.to(torch.float64).to(dev)
         qy = torch.zeros_like(qx)
-        if b.distortion == "warp" and not b._warp_is_identity:
-            k_e = b.distortion_coefficient.to(dev).reshape(tuple(b.lens.batch_shape) + (1,))
-            sxp, syp = undistort(k_e, qx, qy)
-        else:
-            sxp, syp = qx, qy
+        lens_e, sxp, syp = self._lens_source_px(qx, qy, dev)
         shape = torch.broadcast_shapes(sxp.shape, qx.shape)
         center = (torch.broadcast_to(qx * p, shape), torch.broadcast_to(qy * p, shape))
         ring, info = psf_kernel(lens_e, sxp * p, syp * p, p, K, model="gaussian", center=center, plane="sensor",
@@ -687,6 +681,19 @@ class PolarPSFField:
         terms = gaussian_kernel(m_t, 0.5 * (cov_t + cov_t.transpose(-1, -2)), K,
                                 supersample=b.psf_kwargs.get("supersample"))
         return terms, ring
+
+    def _lens_source_px(self, qx: Tensor, qy: Tensor, dev: torch.device) -> tuple[Any, Tensor, Tensor]:
+        """The base field's lens with a trailing node axis, and the source points (px) whose image is
+        ``(qx, qy)``: the Seidel cubic map's inverse when the field warps, else the points themselves."""
+        from ._geometry import undistort
+
+        b = self._base
+        lens_e = b.lens.reshape(tuple(b.lens.batch_shape) + (1,))
+        if b.distortion == "warp" and not b._warp_is_identity:
+            k_e = b.distortion_coefficient.to(dev).reshape(tuple(b.lens.batch_shape) + (1,))
+            sxp, syp = undistort(k_e, qx, qy)
+            return lens_e, sxp, syp
+        return lens_e, qx, qy
 
     def _evaluate_fine(self, radii: Tensor) -> Tensor:
         """Kernels ``batch + (m, sK, sK)`` at ``(r, 0)`` (px from the axis), at pitch ``p/s``, the centre of
@@ -715,16 +722,10 @@ class PolarPSFField:
             kern = torch.stack(out, 0) if b.channels is not None else out[0]
             return kern if b.device is None else kern.to(b.device)
         from ..psf.kernel import psf_kernel
-        from ._geometry import undistort
 
         dev = b.device if b.device is not None else b.lens.E.device
-        lens_e = b.lens.reshape(tuple(b.lens.batch_shape) + (1,))
         qx, qy = qx.to(dev), qy.to(dev)
-        if b.distortion == "warp" and not b._warp_is_identity:
-            k_e = b.distortion_coefficient.to(dev).reshape(tuple(b.lens.batch_shape) + (1,))
-            sxp, syp = undistort(k_e, qx, qy)
-        else:
-            sxp, syp = qx, qy
+        lens_e, sxp, syp = self._lens_source_px(qx, qy, dev)
         shape = torch.broadcast_shapes(sxp.shape, qx.shape)
         center = (torch.broadcast_to(qx * p + shift, shape), torch.broadcast_to(qy * p + shift, shape))
         model = b.model
