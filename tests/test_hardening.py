@@ -278,7 +278,7 @@ def test_a_worker_that_did_not_reseed_the_generator_warns(monkeypatch):
 
 # ----------------------------------------------------------------------------- memory estimate
 _PEAK_SCRIPT = """
-import os, resource, sys, torch
+import os, sys, torch
 torch.set_num_threads(1)
 from svblur.operator import SpatiallyVaryingBlur
 k = torch.rand(4, 4, 31, 31); k /= k.sum((-1, -2), keepdim=True)
@@ -288,7 +288,9 @@ x = torch.rand(1, 3, 2000, 2000)
 est = op.plan(x.shape).est_peak_bytes
 before = int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 y = op(x)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+# VmHWM: this process's own high-water mark (ru_maxrss inherits the forking parent's at exec,
+# so a large pytest process made it read its own size)
+peak = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")) * 1024
 print(est, peak - before + x.numel() * 4)
 """
 
