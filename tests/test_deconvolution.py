@@ -555,6 +555,7 @@ def test_spatially_varying_operator_restores_and_beats_the_centre_psf(sv_problem
     assert psnr(res.image, x) > psnr(res_centre.image, x) + 0.5
 
 
+@pytest.mark.slow  # 0.4 s: in the slow tier to keep the fast one under 60 s
 def test_spatially_varying_rl_conserves_flux_and_uses_operator_norm(sv_problem):
     x, op, _, y = sv_problem
     res = richardson_lucy(y, op, n_iter=10, tol=0.0)

@@ -116,6 +116,7 @@ def test_sharding_partitions_and_matches_single_run(image_dir: Path, tmp_path: P
         shard(items, 3, 3)
 
 
+@pytest.mark.slow  # 0.4 s: in the slow tier to keep the fast one under 60 s
 def test_worker_functions_in_process(image_dir: Path, tmp_path: Path):
     """The code a worker process runs gives the single-process result (fast, no subprocess)."""
     one, two = tmp_path / "one", tmp_path / "two"
