@@ -6,7 +6,17 @@ import pytest
 import torch
 
 from svblur import RandomLensBlur
-from svblur.sensor import CAMERAS, RandomSensor, Sensor, camera_profile, camera_response, camera_sensor, mosaic
+from svblur.sensor import (
+    CAMERAS,
+    RandomSensor,
+    Sensor,
+    camera_profile,
+    camera_response,
+    camera_sensor,
+    flat_field_pairs,
+    mosaic,
+    photon_transfer,
+)
 
 
 def test_replay_reproducibility_and_per_sample_draws():
@@ -64,7 +74,13 @@ def test_camera_profiles(name):
     p = camera_profile(name)
     assert p.cfa in ("RGGB", "BGGR", "GRBG", "GBRG") and p.bit_depth == 14
     assert 0 <= p.black_level < p.white_level <= 2**14 - 1
-    assert 1.0 < p.gain < 20.0
+    # the sensor built from the profile has the profile's gain: a photon-transfer fit of its flat fields
+    # (mean against variance at base ISO) gives it back (96² pixels per pair, 6 levels: ~1 % error)
+    s_pt = camera_sensor(name, cfa=False)
+    sat_e = s_pt.saturation_electrons(p.base_iso)
+    pairs, _ = flat_field_pairs(s_pt, [sat_e * f for f in (0.02, 0.05, 0.1, 0.2, 0.4, 0.7)], iso=p.base_iso,
+                                size=96, generator=torch.Generator().manual_seed(1))
+    assert photon_transfer(pairs, p.black_level).gain == pytest.approx(p.gain, rel=0.03)
     # the sensor clips where the raw does: twice the full well reads the white level, 90 % of it below
     s0 = camera_sensor(name, cfa=False)
     flat = torch.full((1, 1, 8, 8), 1.0, dtype=torch.float64)
