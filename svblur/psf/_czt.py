@@ -18,13 +18,37 @@ plan of :mod:`svblur.psf.diffraction` sizes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
 
 from .._quadrature import gauss_legendre
 
-__all__ = ["dft_matrix", "matrix_dft", "pixel_dft_matrix", "pupil_coordinates", "subpixel_offsets"]
+__all__ = ["dft_matrix", "matrix_dft", "pixel_dft_matrix", "pupil_coordinates", "subpixel_offsets", "subpixel_weights2"]
+
+#: What depends only on sizes (pixel indices, sub-pixel nodes and weights) by (what, sizes, dtype,
+#: device): built once, read-only (issue 23: a single kernel rebuilt them every call).
+_SIZED: dict[tuple, Tensor] = {}
+_SIZED_MAX = 64
+
+
+def _sized(key: tuple, make: Callable[[], Tensor]) -> Tensor:
+    hit = _SIZED.get(key)
+    if hit is None:
+        while len(_SIZED) >= _SIZED_MAX:
+            _SIZED.pop(next(iter(_SIZED)))
+        hit = _SIZED[key] = make()
+    return hit
+
+
+def subpixel_weights2(supersample: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``[s, s]`` products ``w_a w_b`` of the Gauss–Legendre sub-sample weights of :func:`subpixel_offsets`
+    (summing to 1) in ``dtype``, built once per (s, dtype, device)."""
+    def make() -> Tensor:
+        wi = torch.as_tensor(gauss_legendre(supersample)[1] / 2.0, dtype=torch.float64, device=device)
+        return (wi[:, None] * wi[None, :]).to(dtype)
+    return _sized(("w2", supersample, dtype, torch.device(device)), make)
 
 
 def pupil_coordinates(n: int, *, dtype: torch.dtype = torch.float64, device: torch.device | None = None) -> Tensor:
@@ -63,15 +87,17 @@ def pixel_dft_matrix(u: Tensor, size: int, supersample: int, g: Tensor, dtype: t
     the product of a per-pixel and a per-sub-sample factor: with o = j + ξ_b,
     ``exp(−2πi g u o) = exp(−2πi g u j) · exp(−2πi g u ξ_b)``, so (size + s)·n phases are taken
     instead of size·s·n (issue 23). Same values to the rounding of ``dtype``."""
-    xi, _ = gauss_legendre(supersample)
-    pix = torch.arange(size, dtype=torch.float64, device=u.device) - size // 2
-    sub = torch.as_tensor(xi / 2.0, dtype=torch.float64, device=u.device)
+    dev = torch.device(u.device)
+    pix = _sized(("pix", size, dev), lambda: torch.arange(size, dtype=torch.float64, device=dev) - size // 2)
+    sub = _sized(("sub", supersample, dev),
+                 lambda: torch.as_tensor(gauss_legendre(supersample)[0] / 2.0, dtype=torch.float64, device=dev))
     real = torch.float32 if dtype == torch.complex64 else torch.float64
     gu = (-2.0 * math.pi) * g[..., None] * u  # [..., n]
-    per_pix = torch.polar(torch.ones((), dtype=real, device=u.device).expand(g.shape + (size, u.numel())),
-                          (gu[..., None, :] * pix[:, None]).to(real))
-    per_sub = torch.polar(torch.ones((), dtype=real, device=u.device).expand(g.shape + (supersample, u.numel())),
-                          (gu[..., None, :] * sub[:, None]).to(real))
+    ph_pix = (gu[..., None, :] * pix[:, None]).to(real)
+    ph_sub = (gu[..., None, :] * sub[:, None]).to(real)
+    # e^{iφ} as cos + i sin (faster than torch.polar on CPU; the same values to the rounding of ``real``)
+    per_pix = torch.complex(torch.cos(ph_pix), torch.sin(ph_pix))
+    per_sub = torch.complex(torch.cos(ph_sub), torch.sin(ph_sub))
     return (per_pix[..., :, None, :] * per_sub[..., None, :, :]).reshape(g.shape + (size * supersample, u.numel()))
 
 

@@ -12,7 +12,7 @@ from torch import Tensor
 
 from .._checks import Number, as_float64, check_choice, check_finite, check_positive_int
 from ..optics.lens import Lens
-from ..optics.trace import pupil_quadrature, ray_map
+from ..optics.trace import pupil_quadrature
 from ._czt import pupil_coordinates
 from .pupil_transform import Pupil
 
@@ -75,19 +75,45 @@ def _monomial_basis(ux: Tensor, uy: Tensor) -> Tensor:
     return torch.stack((uu * uu, uu, uu * ux, uu * uy, ux * ux, ux * uy, uy * uy, ux, uy), -1)
 
 
-_GRID_BASES: dict[tuple[int, torch.device], tuple[Tensor, Tensor]] = {}
+_GRID_BASES: dict[tuple[int, torch.device], tuple[Tensor, Tensor, Tensor]] = {}
 
 
-def _grid_basis(n: int, device: torch.device) -> tuple[Tensor, Tensor]:
-    """The cell centres u ``[n]`` and the monomials on the n×n grid ``[n·n, 9]``, built once per n (issue 23:
-    a single kernel's pupil; they do not depend on the lens)."""
+def _grid_basis(n: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """The cell centres u ``[n]``, the monomials on the n×n grid ``[n·n, 9]`` and the grey-edge disk
+    ``[n, n]`` (:func:`_disk_amplitude`), built once per n and device (issue 23: they do not depend on
+    the lens). Shared read-only: callers only read them (or expand them)."""
     key = (n, torch.device(device))
-    if key not in _GRID_BASES:
+    hit = _GRID_BASES.get(key)
+    if hit is None:
         u = pupil_coordinates(n, device=device)
         if len(_GRID_BASES) >= 16:
             _GRID_BASES.pop(next(iter(_GRID_BASES)))
-        _GRID_BASES[key] = (u, _monomial_basis(u[None, :].expand(n, n), u[:, None].expand(n, n)).reshape(-1, 9))
-    return _GRID_BASES[key]
+        hit = (u, _monomial_basis(u[None, :].expand(n, n), u[:, None].expand(n, n)).reshape(-1, 9), _disk_amplitude(u))
+        _GRID_BASES[key] = hit
+    return hit
+
+
+#: The points of the geometric reach (an interior quadrature of 6 × 24 and 48 rim points of the unit
+#: pupil) and the u-gradients of the nine monomials there, by device: ``(∂/∂u_x, ∂/∂u_y)`` ``[120, 9]``.
+_REACH_BASES: dict[torch.device, tuple[Tensor, Tensor]] = {}
+
+
+def _reach_basis(device: torch.device) -> tuple[Tensor, Tensor]:
+    """The monomial gradients at the reach points (:func:`_ray_reach`), built once per device."""
+    key = torch.device(device)
+    hit = _REACH_BASES.get(key)
+    if hit is None:
+        one = torch.ones((), dtype=torch.float64, device=device)
+        px, py, _ = pupil_quadrature(one, 6, 24)
+        phi = torch.arange(48, dtype=torch.float64, device=device) * (2 * math.pi / 48)
+        ux, uy = torch.cat((px, torch.cos(phi))), torch.cat((py, torch.sin(phi)))
+        uu, zero, one_ = ux * ux + uy * uy, torch.zeros_like(ux), torch.ones_like(ux)
+        # the nine monomials of _monomial_basis: |u|⁴, |u|², |u|²u_x, |u|²u_y, u_x², u_x u_y, u_y², u_x, u_y
+        gx = torch.stack((4 * uu * ux, 2 * ux, uu + 2 * ux * ux, 2 * ux * uy, 2 * ux, uy, zero, one_, zero), -1)
+        gy = torch.stack((4 * uu * uy, 2 * uy, 2 * ux * uy, uu + 2 * uy * uy, zero, ux, 2 * uy, zero, one_), -1)
+        hit = (gx, gy)
+        _REACH_BASES[key] = hit
+    return hit
 
 
 def _wavefront_coefficients(lens: Lens, x: Number | Tensor, y: Number | Tensor,
@@ -137,36 +163,36 @@ def lens_pupil(
 
     Returns a :class:`Pupil` of batch shape ``broadcast(lens.batch_shape, x, y, center)`` on an
     n×n grid of cell centres (n = ``pupil_samples``), with the farthest geometric ray as ``reach``
-    (traced unless given: it does not depend on n, so a resampled pupil takes its probe's).
+    (computed unless given: it does not depend on n, so a resampled pupil takes its probe's).
     """
     lens = _check_lens(lens)
     n = check_positive_int("pupil_samples", pupil_samples, minimum=2)
-    u, basis = _grid_basis(n, lens.device)
-    c, batch = _wavefront_coefficients(lens, x, y, center, plane)
-    w = (c.reshape(-1, 9) @ basis.T).reshape(batch + (n, n))  # lens_wavefront on the grid
-    dev = lens.device
-    xt = as_float64("x", x, device=dev)
-    yt = as_float64("y", y, device=dev)
-    if center is None:
-        _, _, cx, cy = _slope_and_paraxial(lens, xt, yt, plane)
-    else:
-        cx, cy = as_float64("center[0]", center[0], device=dev), as_float64("center[1]", center[1], device=dev)
-    cover = _disk_amplitude(u).expand(batch + (n, n))
+    coef, batch = _wavefront_coefficients(lens, x, y, center, plane)
     scale = (lens.pupil_magnification * lens.aperture_radius / lens.z2).expand(batch)
     if reach is None:
-        reach = _ray_reach(lens, xt, yt, plane, cx, cy, batch)
-    return Pupil(cover, torch.ones((), dtype=torch.float64, device=dev).expand(cover.shape), w, u, scale, reach)
+        reach = _ray_reach(coef, scale)
+    return _grid_pupil(coef, batch, scale, reach, n, lens.device)
 
 
-def _ray_reach(lens: Lens, xt: Tensor, yt: Tensor, plane: str, cx: Tensor, cy: Tensor, batch: torch.Size) -> Tensor:
-    """Farthest traced ray from the kernel centre (mm), over an interior quadrature and the rim."""
+def _grid_pupil(coef: Tensor, batch: torch.Size, scale: Tensor, reach: Tensor, n: int, device: torch.device) -> Pupil:
+    """The :class:`Pupil` on the n×n grid from the wavefront coefficients ``batch + (9,)`` (one matrix
+    product on the cached monomials; the grey disk cached too)."""
+    u, basis, disk = _grid_basis(n, device)
+    w = (coef.reshape(-1, 9) @ basis.T).reshape(batch + (n, n))  # lens_wavefront on the grid
+    cover = disk.expand(batch + (n, n))
+    return Pupil(cover, torch.ones((), dtype=torch.float64, device=device).expand(cover.shape), w, u, scale, reach)
+
+
+def _ray_reach(coef: Tensor, scale: Tensor) -> Tensor:
+    """Farthest geometric ray from the kernel centre (mm), over an interior quadrature and the rim.
+
+    The ray error from the centre is the wavefront's gradient, ``−∇_u W / s`` with s = MR/Z2
+    (docs/diffraction.md §1; it equals :func:`svblur.trace.ray_map` minus the centre to 3e-15
+    relative), so the reach is two small products on the cached monomial gradients (issue 23: no
+    ray map and no quadrature rebuilt per call)."""
     with torch.no_grad():
-        R = lens.aperture_radius.detach().expand(batch)
-        px, py, _ = pupil_quadrature(R, 6, 24)
-        phi = torch.arange(48, dtype=torch.float64, device=R.device) * (2 * math.pi / 48)
-        px = torch.cat((px, R[..., None] * torch.cos(phi)), -1)
-        py = torch.cat((py, R[..., None] * torch.sin(phi)), -1)
-        sx, sy = ray_map(lens.detach(), xt.detach(), yt.detach(), px, py, plane=plane)
-        d = torch.sqrt((sx - cx.detach()[..., None]) ** 2 + (sy - cy.detach()[..., None]) ** 2)
-        return d.amax(-1).expand(batch)
-
+        gx, gy = _reach_basis(coef.device)
+        c = coef.detach()
+        s = scale.detach()[..., None]
+        dx, dy = (c @ gx.T) / s, (c @ gy.T) / s
+        return torch.sqrt(dx * dx + dy * dy).amax(-1)

@@ -14,7 +14,14 @@ from .._constants import DEFAULT_WAVELENGTH
 from ..optics.lens import Lens
 from ..optics.moments import psf_moments
 from ._czt import pupil_coordinates
-from .hopkins_pupil import _check_lens, _disk_amplitude, _slope_and_paraxial, lens_pupil
+from .hopkins_pupil import (
+    _check_lens,
+    _disk_amplitude,
+    _grid_pupil,
+    _ray_reach,
+    _slope_and_paraxial,
+    _wavefront_coefficients,
+)
 from .pupil_transform import (
     MAX_DIFFRACTION_SUPERSAMPLE,
     MAX_PUPIL_SAMPLES,
@@ -188,10 +195,15 @@ def diffraction_kernel(
     xt, yt, p = xt.expand(batch), yt.expand(batch), p.expand(batch)
     cc = None if c is None else (c[0].expand(batch), c[1].expand(batch))
 
-    probe = lens_pupil(lens, xt, yt, 2, center=cc, plane=plane)
+    # the wavefront's coefficients once: the probe (n = 2: scale, reach, and the graph that decides
+    # whether the plan is frozen) and the pupil at the plan's n are products on cached grids (issue 23)
+    coef, cbatch = _wavefront_coefficients(lens, xt, yt, cc, plane)
+    scale = (lens.pupil_magnification * lens.aperture_radius / lens.z2).expand(cbatch)
+    reach = _ray_reach(coef, scale)
+    probe = _grid_pupil(coef, cbatch, scale, reach, 2, lens.device)
 
     def build(n: int) -> Pupil:
-        return lens_pupil(lens, xt, yt, n, center=cc, plane=plane, reach=probe.reach)
+        return _grid_pupil(coef, cbatch, scale, reach, n, lens.device)
 
     kern, info = pupil_kernel(
         probe, lam.expand(batch + lam.shape[-1:]), wts.expand(batch + lam.shape[-1:]), p, size, dtype=out_dtype,
