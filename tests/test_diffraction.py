@@ -696,8 +696,9 @@ def test_prescription_batched_pupil_equals_the_cell_by_cell_trace(monkeypatch: p
     Measured 1.7e-4 to 6.3e-4 of the peak with the 48-cell table, both aimings (torch's bicubic on the
     96-cell table before issue 23: 2.3e-4 to 8.1e-4; it is first order, a = −0.75, and gave 3e-3 at 48
     cells). The off-axis point (−7, 8) mm is traced turned onto the y axis with half its pupil
-    mirrored. The batched path traces twice (the coarse extent and the grid) however many field points
-    and wavelengths: no ray is lost on this triplet, so the coarse table serves (no retrace on the fine one).
+    mirrored. The batched path traces once (the coarse extent's rays and the grid's in one pupil, issue 23)
+    however many field points and wavelengths: no ray is lost on this triplet, so the coarse table serves
+    (no retrace on the fine one).
     """
     import svblur.lenses.raytrace as rt
     import svblur.psf.real_pupil as rp
@@ -721,9 +722,9 @@ def test_prescription_batched_pupil_equals_the_cell_by_cell_trace(monkeypatch: p
 
     monkeypatch.setattr(rp, "trace_rays", counting)
     batched = kernels(False)
-    assert calls["n"] == 2  # 2 field points x 3 wavelengths, one batched trace (and the coarse one)
+    assert calls["n"] == 1  # 2 field points x 3 wavelengths, one batched trace (the coarse rays in it)
     exact = kernels(True)
-    assert calls["n"] == 2 + 1 + 2 * 3  # the reference: the coarse trace, then one per field point and wavelength
+    assert calls["n"] == 1 + 1 + 2 * 3  # the reference: the coarse trace, then one per field point and wavelength
     assert float((batched - exact).abs().max()) < 1e-3 * float(exact.max())
 
 

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, Literal, overload
+from typing import Any, Literal, NamedTuple, overload
 
 import torch
 from torch import Tensor
@@ -52,7 +52,7 @@ from .._checks import (
 )
 from .._constants import AIM_TOLERANCE
 from ..lenses.polynomials import monomials as _monomials  # one home, shared with lenses/raytrace.py
-from ..lenses.raytrace import RaySystem, trace_rays
+from ..lenses.raytrace import RaySystem, pupil_grid, trace_rays
 from ._czt import pupil_coordinates
 from .pupil_transform import DiffractionInfo, DiffractionSampling, Pupil, pupil_kernel
 from .real_rays import _spectral_system  # one home for wavelength= / spectrum= (RAYS' module)
@@ -209,36 +209,144 @@ def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
     return RaySystem(**fields)
 
 
-def _ray_table(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_aiming: str,
-               batch: torch.Size, m: int = TRACE_SAMPLES) -> tuple[Tensor, ...]:
-    """Ray values on TRACE_SAMPLES² cells of the entrance pupil, smoothly extended beyond the valid
+#: The coarse trace of step 1: Gauss–Legendre rings × equally spaced angles of the unit pupil.
+COARSE_RADIAL, COARSE_ANGULAR = 8, 32
+#: Pupil weight of a table ray in the one trace that also carries the coarse rays: a power of two so
+#: small that the table adds nothing to the coarse rays' sums (their lost fraction is the coarse
+#: quadrature's, bit for bit), while the table's relative Jacobians (weight / mean weight) are unchanged.
+_TABLE_RAY_WEIGHT = 2.0 ** -600
+_GEOMETRY: dict[tuple, tuple[Tensor, ...]] = {}
+
+
+def _coarse_pattern() -> tuple[Tensor, Tensor, Tensor]:
+    """The coarse trace's pupil points and weights (``trace_rays``' default grid at 8 × 32), built once."""
+    key = ("coarse",)
+    if key not in _GEOMETRY:
+        _GEOMETRY[key] = pupil_grid(COARSE_RADIAL, COARSE_ANGULAR)
+    return _GEOMETRY[key]  # type: ignore[return-value]
+
+
+def _table_cells(m: int, half: bool) -> tuple[Tensor, ...]:
+    """The m×m table's cell centres (span :func:`table_span`), the unit disk's cells among them, the traced
+    ones (the u_x > 0 half when ``half``) and their pupil points, built once per (m, half)."""
+    key = ("table", m, half)
+    if key not in _GEOMETRY:
+        c = pupil_coordinates(m) * table_span(m)
+        cgx, cgy = c[None, :].expand(m, m), c[:, None].expand(m, m)
+        disk = (cgx * cgx + cgy * cgy) < 1.0
+        cols = slice(m // 2, m) if half else slice(0, m)
+        sel = disk[:, cols]
+        _GEOMETRY[key] = (cgx, cgy, disk, sel, cgx[:, cols][sel], cgy[:, cols][sel])
+    return _GEOMETRY[key]
+
+
+def _turn(flat_x: Tensor, flat_y: Tensor, turn: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The traced field points and the turn back ``cos, sin`` ``[B]``: R(θ)·(0, r) = (x, y) when ``turn``
+    (the field point onto the +y axis), else the field points themselves and the identity."""
+    if not turn:
+        return flat_x, flat_y, torch.ones_like(flat_x), torch.zeros_like(flat_x)
+    r = torch.sqrt(flat_x * flat_x + flat_y * flat_y)
+    cos = torch.where(r > 0, flat_y / r.clamp_min(1e-300), torch.ones_like(r))
+    sin = torch.where(r > 0, -flat_x / r.clamp_min(1e-300), torch.zeros_like(r))
+    return torch.zeros_like(r), r, cos, sin
+
+
+class _Coarse(NamedTuple):
+    """The coarse trace (step 1) in the field point's own frame: per ray ``[*batch, W, R]`` (pupil
+    points ``[*batch, 1, R]``), per field point ``[*batch]`` and per wavelength ``[*batch, W]``."""
+
+    x: Tensor
+    y: Tensor
+    valid: Tensor
+    dl: Tensor  # pupil_l − chief_l
+    dm: Tensor
+    pupil_x: Tensor
+    pupil_y: Tensor
+    paraxial_x: Tensor
+    paraxial_y: Tensor
+    image_index: Tensor
+    lost: Tensor
+
+
+def _rays(tr: Any, part: slice) -> Any:
+    """The per-ray fields of a RayTrace restricted to the rays ``part`` (the rest as they are)."""
+    per_ray = ("x", "y", "valid", "weight", "opd", "pupil_l", "pupil_m")
+    return tr._replace(**{f: getattr(tr, f)[..., part] for f in per_ray},
+                       pupil_x=tr.pupil_x[part], pupil_y=tr.pupil_y[part])
+
+
+def _coarse_back(tr: Any, cos: Tensor, sin: Tensor, batch: torch.Size) -> _Coarse:
+    """The coarse rays of a trace at the turned field points, turned back by R = (cos, sin) ``[B]``: spots,
+    directions and pupil points rotate with the field point (the lens is rotationally symmetric)."""
+    nb = cos.numel()
+    c3, s3 = cos.reshape(nb, 1, 1), sin.reshape(nb, 1, 1)
+    sh = batch + tr.x.shape[-2:]
+
+    def back(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+        a3, b3 = a.reshape((nb,) + a.shape[-2:]), b.reshape((nb,) + b.shape[-2:])
+        return (c3 * a3 - s3 * b3).reshape(sh), (s3 * a3 + c3 * b3).reshape(sh)
+
+    x, y = back(tr.x, tr.y)
+    dl, dm = back(tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None])
+    px, py = tr.pupil_x, tr.pupil_y  # [R]
+    pb = batch + (1, px.numel())
+    pxb = (c3 * px - s3 * py).reshape(pb)
+    pyb = (s3 * px + c3 * py).reshape(pb)
+    qx, qy = tr.paraxial_x.reshape(-1).expand(nb), tr.paraxial_y.reshape(-1).expand(nb)
+    parx = (cos * qx - sin * qy).reshape(batch)
+    pary = (sin * qx + cos * qy).reshape(batch)
+    per_w = batch + tr.x.shape[-2:-1]
+    return _Coarse(x, y, tr.valid.reshape(sh), dl, dm, pxb, pyb, parx, pary, tr.image_index.reshape(per_w),
+                   tr.lost.reshape(per_w))
+
+
+def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_aiming: str, batch: torch.Size,
+            table: bool) -> tuple[_Coarse, tuple[Tensor, ...] | None]:
+    """The coarse rays (step 1) and, with ``table``, the ray table (step 2, :func:`_table_images`) from
+    one batched trace for every field point and wavelength (issue 23: one trace per call, not two).
+
+    The lens is rotationally symmetric, so each field point is traced turned onto the +y axis (unless
+    the field point carries a gradient): the table's half-grid and the coarse pattern in one pupil, the
+    table rays weighted ``_TABLE_RAY_WEIGHT`` so that the coarse rays' lost fraction is theirs alone. The
+    table is the coarse one (``TRACE_SAMPLES``) when no ray is lost, else the fine one
+    (``VIGNETTED_TRACE_SAMPLES``, traced again on its own)."""
+    turn = not (flat_x.requires_grad or flat_y.requires_grad)  # both table sizes are even
+    tx, ty, cos, sin = _turn(flat_x, flat_y, turn)
+    cpx, cpy, cpw = _coarse_pattern()
+    nc = cpx.numel()
+    if table:
+        *_, qx, qy = _table_cells(TRACE_SAMPLES, turn)
+        pupil = (torch.cat((cpx, qx)), torch.cat((cpy, qy)),
+                 torch.cat((cpw, torch.full_like(qx, _TABLE_RAY_WEIGHT))))
+    else:
+        pupil = (cpx, cpy, cpw)
+    tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=pupil,
+                    aim_tolerance=AIM_TOLERANCE)  # [B, W, R]
+    coarse = _coarse_back(_rays(tr, slice(0, nc)) if table else tr, cos, sin, batch)
+    if not table or not bool(coarse.valid.any(-1).all()):  # (the caller refuses a point that no ray reaches)
+        return coarse, None
+    images = None
+    if bool(coarse.valid.all()):
+        images = _table_images(_rays(tr, slice(nc, None)), TRACE_SAMPLES, turn, cos, sin, batch)
+    if images is None or not bool((images[0][:, -1] == 1).all()):  # rays lost inside the pupil: the fine table
+        *_, qx, qy = _table_cells(VIGNETTED_TRACE_SAMPLES, turn)
+        tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=(qx, qy),
+                        aim_tolerance=AIM_TOLERANCE)
+        images = _table_images(tr, VIGNETTED_TRACE_SAMPLES, turn, cos, sin, batch)
+    return coarse, images
+
+
+def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: torch.Size) -> tuple[Tensor, ...]:
+    """Ray values on m² cells of the entrance pupil from their trace, smoothly extended beyond the valid
     rays (degree-8 least squares), as ``[B·W, C, m, m]`` images for the interpolation.
 
-    The lens is rotationally symmetric, so each field point is traced turned onto the +y axis, where
-    its pupil is mirror-symmetric in x: half the cells are traced, the other half mirrored (half the
-    rays of the unturned trace). Returns the images ``[B·W, 7, m, m]`` (OPD, direction l, m and ray
-    error x, y relative to the chief ray, in the turned frame; relative Jacobian; validity), the turn
-    back ``cos, sin`` ``[B]`` (R(θ)·(0, r) = (x, y)), and the chief ray's sensor point and image-space
-    index ``[*batch, W]`` in the field point's own frame."""
-    c = pupil_coordinates(m) * table_span(m)
-    cgx, cgy = c[None, :].expand(m, m), c[:, None].expand(m, m)
-    disk = (cgx * cgx + cgy * cgy) < 1.0
-    nb, nw = flat_x.numel(), system.wavelengths.numel()
-    # turning needs no gradient through the field point (else the plain, unturned trace)
-    turn = m % 2 == 0 and not (flat_x.requires_grad or flat_y.requires_grad)
-    if turn:
-        r = torch.sqrt(flat_x * flat_x + flat_y * flat_y)
-        cos = torch.where(r > 0, flat_y / r.clamp_min(1e-300), torch.ones_like(r))
-        sin = torch.where(r > 0, -flat_x / r.clamp_min(1e-300), torch.zeros_like(r))
-        cols = slice(m // 2, m)  # the cells with u_x > 0
-        traced_x, traced_y = torch.zeros_like(r), r
-    else:
-        cos, sin = torch.ones_like(flat_x), torch.zeros_like(flat_x)
-        cols = slice(0, m)
-        traced_x, traced_y = flat_x, flat_y
-    sel = disk[:, cols]
-    tr = trace_rays(system, traced_x, traced_y, plane=plane, ray_aiming=ray_aiming,
-                    pupil=(cgx[:, cols][sel], cgy[:, cols][sel]), aim_tolerance=AIM_TOLERANCE)  # [B, W, R]
+    Turned (``turn``), each field point's pupil is mirror-symmetric in x: half the cells were traced,
+    the other half are mirrored (half the rays of the unturned trace). Returns the images ``[B·W, 7, m,
+    m]`` (OPD, direction l, m and ray error x, y relative to the chief ray, in the turned frame; relative
+    Jacobian; validity), the turn back ``cos, sin`` ``[B]`` (R(θ)·(0, r) = (x, y)), and the chief ray's
+    sensor point and image-space index ``[*batch, W]`` in the field point's own frame."""
+    cgx, cgy, disk, sel, _, _ = _table_cells(m, turn)
+    nb, nw = cos.numel(), tr.x.shape[-2]
     ok = tr.valid
     wsum = torch.where(ok, tr.weight, torch.zeros_like(tr.weight))
     mean = wsum.sum(-1, keepdim=True) / ok.sum(-1, keepdim=True).clamp_min(1)
@@ -372,10 +480,14 @@ def prescription_pupils(
                          f"{tuple(system.batch_shape)} (loop over the lenses)")
     xt = check_finite("x", as_float64("x", x))
     yt = check_finite("y", as_float64("y", y))
-    coarse = trace_rays(system, xt, yt, plane=plane, ray_aiming=ray_aiming, n_radial=8, n_angular=32,
-                        aim_tolerance=AIM_TOLERANCE)  # as the table: the fitted aim map, one partial trace less
-    batch = coarse.x.shape[:-2]
+    try:
+        batch = torch.broadcast_shapes(xt.shape, yt.shape)
+    except RuntimeError as err:
+        raise ValueError(f"x {tuple(xt.shape)} and y {tuple(yt.shape)} must broadcast") from err
     nw = system.wavelengths.numel()
+    flat_x, flat_y = xt.expand(batch).reshape(-1), yt.expand(batch).reshape(-1)
+    # one trace: the coarse rays and (unless exact) the ray table; the fitted aim map as the table's
+    coarse, table = _traces(system, flat_x, flat_y, plane, ray_aiming, batch, table=not exact)
     if center is None:
         cx, cy = coarse.paraxial_x.expand(batch), coarse.paraxial_y.expand(batch)
     else:
@@ -387,8 +499,7 @@ def prescription_pupils(
     if not bool(valid.any(-1).all()):
         raise ValueError("no ray of the coarse trace reaches the sensor at some field point and wavelength")
     big = torch.tensor(math.inf, dtype=torch.float64)
-    dl = coarse.pupil_l - coarse.chief_l[..., None]
-    dm = coarse.pupil_m - coarse.chief_m[..., None]
+    dl, dm = coarse.dl, coarse.dm
     lo_l, hi_l = torch.where(valid, dl, big).amin(-1), torch.where(valid, dl, -big).amax(-1)
     lo_m, hi_m = torch.where(valid, dm, big).amin(-1), torch.where(valid, dm, -big).amax(-1)
     c_l, c_m = (lo_l + hi_l) / 2, (lo_m + hi_m) / 2
@@ -413,8 +524,6 @@ def prescription_pupils(
     ww = system.wavelength_weights * (1.0 - coarse.lost)
     lost = 1.0 - ww.sum(-1)
     ww = ww / ww.sum(-1, keepdim=True).clamp_min(1e-300)
-    flat_x, flat_y = xt.expand(batch).reshape(-1), yt.expand(batch).reshape(-1)
-    singles = [_single_wavelength(system, w) for w in range(nw)]
 
     def geometry(n: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
         """The fitted map on the n-grid: u, grid (u_x, u_y), entrance-pupil p, |∂p/∂u|, grey rim cover."""
@@ -467,6 +576,7 @@ def prescription_pupils(
         flat_c = [c.reshape((-1, nw)) for c in chief]
         fpx, fpy, fcov = px.reshape(flat_v[0].shape), py.reshape(flat_v[0].shape), cover.reshape(flat_v[0].shape)
         fcl, fcm, fh = c_l.reshape(-1, nw), c_m.reshape(-1, nw), half.reshape(-1, nw)
+        singles = [_single_wavelength(system, w) for w in range(nw)]
         for b in range(fcov.shape[0]):
             for w in range(nw):
                 sel = fcov[b, w] > 0
@@ -484,23 +594,10 @@ def prescription_pupils(
                     flat_c[k][b, w] = got[7 + k].reshape(-1)[0]
         return finish(u, gx, gy, det, cover, vals[0] > 0, *vals[1:], *chief)
 
-    # the batched path: one trace of a shared entrance-pupil grid for every field point and wavelength
-    grid_cache: dict[str, tuple[Tensor, ...]] = {}
-
-    def p_grid() -> tuple[Tensor, ...]:
-        """The traced ray table (:func:`_ray_table`), once per call whatever n the plan asks for."""
-        if "g" not in grid_cache:
-            # the coarse table when no ray is lost inside the pupil, else the fine one (the validity edge)
-            m = TRACE_SAMPLES if bool(valid.all()) else VIGNETTED_TRACE_SAMPLES
-            table = _ray_table(system, flat_x, flat_y, plane, ray_aiming, batch, m)
-            if m != VIGNETTED_TRACE_SAMPLES and not bool((table[0][:, -1] == 1).all()):
-                table = _ray_table(system, flat_x, flat_y, plane, ray_aiming, batch, VIGNETTED_TRACE_SAMPLES)
-            grid_cache["g"] = table
-        return grid_cache["g"]
-
     def interpolated(n: int) -> Pupil:
         """The n-grid's rays by interpolation in the entrance pupil (:func:`_interpolated_pupil`)."""
-        return _interpolated_pupil(n, p_grid(), coef, c_l, c_m, half, scale, cx, cy, reach, work_dtype)
+        assert table is not None
+        return _interpolated_pupil(n, table, coef, c_l, c_m, half, scale, cx, cy, reach, work_dtype)
 
     def build(n: int) -> Pupil:
         """The pupil at n (module docstring): interpolated from one batched trace, or traced cell by cell."""
