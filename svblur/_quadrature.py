@@ -2,6 +2,7 @@
 depend on the lens is not recomputed per call)."""
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -9,16 +10,49 @@ import numpy as np
 __all__ = ["gauss_legendre"]
 
 
+def _legendre_nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights of the n-point Gauss–Legendre rule by Newton's method on P_n (three-term
+    recurrence, Abramowitz & Stegun 22.7.10; start cos(π(i − ¼)/(n + ½)), Tricomi), in plain numpy.
+
+    The rule of ``numpy.polynomial.legendre.leggauss`` (nodes to 1 ulp, weights to 4e-15 for n ≤ 64:
+    its moments err by up to 7e-15, these by ≤ 3.3e-16; tests/test_diffraction.py holds both), without
+    importing ``numpy.polynomial``: that import is 8 ms of a process's first kernel (issue 21, first
+    builds). Symmetrised and normalised to Σw = 2 as leggauss does.
+    """
+    i = np.arange(1, n + 1, dtype=np.float64)
+    x = np.cos(math.pi * (i - 0.25) / (n + 0.5))
+    for _ in range(100):
+        p0, p1 = np.ones_like(x), x.copy()
+        for k in range(2, n + 1):
+            p0, p1 = p1, ((2 * k - 1) * x * p1 - (k - 1) * p0) / k
+        dp = n * (x * p1 - p0) / (x * x - 1.0)  # P_n'(x) from P_n and P_{n-1}
+        step = p1 / dp if n > 0 else np.zeros_like(x)
+        x = x - step
+        if np.max(np.abs(step)) < 1e-16:
+            break
+    p0, p1 = np.ones_like(x), x.copy()
+    for k in range(2, n + 1):
+        p0, p1 = p1, ((2 * k - 1) * x * p1 - (k - 1) * p0) / k
+    dp = n * (x * p1 - p0) / (x * x - 1.0)
+    w = 2.0 / ((1.0 - x * x) * dp * dp)
+    x = np.sort(x)
+    w = w[::-1].copy()  # x descended from cos(): reverse the weights with it
+    x = (x - x[::-1]) / 2
+    w = (w + w[::-1]) / 2
+    return x, w * (2.0 / w.sum())
+
+
 @lru_cache(maxsize=64)
 def _nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
-    xi, wi = np.polynomial.legendre.leggauss(n)
+    xi, wi = _legendre_nodes(n)
     xi.setflags(write=False)
     wi.setflags(write=False)
     return xi, wi
 
 
 def gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The n-point Gauss–Legendre nodes and weights on [−1, 1] (``numpy.polynomial.legendre.leggauss``),
-    computed once per n; fresh copies (``torch.as_tensor`` may share and write them)."""
+    """The n-point Gauss–Legendre nodes (ascending) and weights on [−1, 1] (the rule of
+    ``numpy.polynomial.legendre.leggauss``, :func:`_legendre_nodes`), computed once per n; fresh copies
+    (``torch.as_tensor`` may share and write them)."""
     xi, wi = _nodes(int(n))
     return xi.copy(), wi.copy()

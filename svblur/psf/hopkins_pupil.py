@@ -11,8 +11,8 @@ import torch
 from torch import Tensor
 
 from .._checks import Number, as_float64, check_choice, check_finite, check_positive_int
+from .._quadrature import gauss_legendre
 from ..optics.lens import Lens
-from ..optics.trace import pupil_quadrature
 from ._czt import pupil_coordinates
 from .pupil_transform import Pupil
 
@@ -103,8 +103,11 @@ def _reach_basis(device: torch.device) -> tuple[Tensor, Tensor]:
     key = torch.device(device)
     hit = _REACH_BASES.get(key)
     if hit is None:
-        one = torch.ones((), dtype=torch.float64, device=device)
-        px, py, _ = pupil_quadrature(one, 6, 24)
+        # svblur.trace.pupil_quadrature(1, 6, 24)'s nodes (from the shared rule: no numpy.polynomial import)
+        xi, _ = gauss_legendre(6)
+        r01 = torch.as_tensor((xi + 1.0) / 2.0, dtype=torch.float64, device=device)
+        ang = (torch.arange(24, dtype=torch.float64, device=device)[None, :] + 0.5) * (2.0 * math.pi / 24)
+        px, py = (r01[:, None] * torch.cos(ang)).reshape(-1), (r01[:, None] * torch.sin(ang)).reshape(-1)
         phi = torch.arange(48, dtype=torch.float64, device=device) * (2 * math.pi / 48)
         ux, uy = torch.cat((px, torch.cos(phi))), torch.cat((py, torch.sin(phi)))
         uu, zero, one_ = ux * ux + uy * uy, torch.zeros_like(ux), torch.ones_like(ux)

@@ -1,0 +1,59 @@
+"""What a wave kernel pays per call (issue 23) and in a process's first build (issue 21): the shared
+rules and caches are the same numbers as the code they replace, and never stale."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from svblur._quadrature import gauss_legendre
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 7, 12, 24, 32, 48, 64])
+def test_gauss_legendre_is_numpys_rule_and_exact_to_its_degree(n: int) -> None:
+    """The Newton-polished rule (no numpy.polynomial import) gives numpy's leggauss nodes to 1 ulp and
+    its weights to 5e-15, and integrates x^k exactly (to 5e-16) for every k ≤ 2n − 1 (measured: ≤ 3.3e-16
+    here against up to 7e-15 for leggauss's weights)."""
+    x, w = gauss_legendre(n)
+    x0, w0 = np.polynomial.legendre.leggauss(n)
+    assert np.all(np.diff(x) > 0)
+    assert np.abs(x - x0).max() <= 2.3e-16
+    assert np.abs(w - w0).max() <= 5e-15
+    k = np.arange(2 * n)
+    exact = np.where(k % 2 == 0, 2.0 / (k + 1), 0.0)
+    moments = (w[None, :] * x[None, :] ** k[:, None]).sum(-1)
+    assert np.abs(moments - exact).max() <= 5e-16
+    x[0] = 5.0  # fresh copies: writing one leaves the cached rule alone
+    assert gauss_legendre(n)[0][0] != 5.0
+
+
+@pytest.mark.parametrize("plane", ["focused", "sensor"])
+def test_lens_reach_from_the_wavefront_gradient_is_the_ray_maps(plane: str) -> None:
+    """The sampling plan's reach of a Lens (farthest geometric ray from the kernel centre) is taken from
+    the wavefront's gradient on cached monomial gradients instead of a ray map per call: the ray error
+    −∇_u W / (MR/Z2) is the model's ray map minus the centre, so both reaches agree to 1e-13 relative
+    (all five Seidel terms, defocus, M < 0, an off-centre kernel)."""
+    import math
+
+    from svblur import Lens
+    from svblur.optics.trace import pupil_quadrature, ray_map
+    from svblur.psf.hopkins_pupil import _ray_reach, _slope_and_paraxial, _wavefront_coefficients
+
+    lens = Lens(B=torch.tensor(0.03), C=torch.tensor(0.002), D=torch.tensor(-0.004), E=torch.tensor(0.01),
+                F=torch.tensor(0.006), aperture_radius=torch.tensor(2.5), z1=torch.tensor(50.0),
+                z2=torch.tensor(50.6), pupil_magnification=torch.tensor(-0.9))
+    x = torch.tensor([0.3, -0.7, 0.0, 1.2], dtype=torch.float64)
+    y = torch.tensor([0.2, 0.5, 0.0, -0.9], dtype=torch.float64)
+    _, _, parx, pary = _slope_and_paraxial(lens, x, y, plane)
+    cx, cy = parx + 0.004, pary - 0.002
+    R = lens.aperture_radius.expand(x.shape)
+    px, py, _ = pupil_quadrature(R, 6, 24)
+    phi = torch.arange(48, dtype=torch.float64) * (2 * math.pi / 48)
+    px = torch.cat((px, R[..., None] * torch.cos(phi)), -1)
+    py = torch.cat((py, R[..., None] * torch.sin(phi)), -1)
+    sx, sy = ray_map(lens, x, y, px, py, plane=plane)
+    ref = torch.sqrt((sx - cx[..., None]) ** 2 + (sy - cy[..., None]) ** 2).amax(-1)
+    coef, _ = _wavefront_coefficients(lens, x, y, (cx, cy), plane)
+    scale = lens.pupil_magnification * lens.aperture_radius / lens.z2
+    got = _ray_reach(coef, scale.expand(x.shape))
+    assert torch.allclose(got, ref, rtol=1e-13, atol=0.0)
