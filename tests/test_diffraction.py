@@ -396,8 +396,8 @@ def test_real_opd_gradient_is_the_ray_error() -> None:
     A degree-8 polynomial fit of the traced OPD over the valid rays has residual < 1e-4 waves; its
     gradient must reproduce the traced ray errors to 1e-3 of their largest value.
     """
+    from svblur.lenses.polynomials import monomials as _monomials
     from svblur.lenses.raytrace import trace_rays
-    from svblur.psf.real_pupil import _monomials
 
     tr = trace_rays(_triplet(), 0.0, 8.0, n_radial=16, n_angular=64, ray_aiming="paraxial",
                     wavelengths=torch.tensor([LAM], dtype=torch.float64))

@@ -57,3 +57,18 @@ def test_lens_reach_from_the_wavefront_gradient_is_the_ray_maps(plane: str) -> N
     scale = lens.pupil_magnification * lens.aperture_radius / lens.z2
     got = _ray_reach(coef, scale.expand(x.shape))
     assert torch.allclose(got, ref, rtol=1e-13, atol=0.0)
+
+
+@pytest.mark.parametrize("degree", [0, 1, 5, 8])
+def test_monomial_values_are_the_monomials(degree: int) -> None:
+    """The power-table monomials (the real pupil's fits) equal :func:`monomials`' values term by term to
+    2 ulp of 1 on the unit square, in the same order."""
+    from svblur.lenses.polynomials import monomial_values, monomials
+
+    g = torch.Generator().manual_seed(3)
+    u = torch.rand(2, 3, 40, generator=g, dtype=torch.float64) * 2 - 1
+    v = torch.rand(2, 3, 40, generator=g, dtype=torch.float64) * 2 - 1
+    ref = monomials(u, v, degree)[0]
+    got = monomial_values(u, v, degree)
+    assert got.shape == ref.shape == (2, 3, 40, (degree + 1) * (degree + 2) // 2)
+    assert float((got - ref).abs().max()) <= 4.5e-16

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["monomials"]
+__all__ = ["monomial_values", "monomials"]
 
 
 def monomials(u: Tensor, v: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -20,3 +20,16 @@ def monomials(u: Tensor, v: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor
             du.append(i * u ** (i - 1) * v**j if i > 0 else zero)
             dv.append(j * u**i * v ** (j - 1) if j > 0 else zero)
     return torch.stack(cols, -1), torch.stack(du, -1), torch.stack(dv, -1)
+
+
+def monomial_values(u: Tensor, v: Tensor, degree: int) -> Tensor:
+    """The values of :func:`monomials` alone ``[..., T]`` (same order), from the power tables
+    [1, u, …, u^d] and [1, v, …, v^d] by repeated products: a handful of tensor operations instead of
+    several per term (issue 23: a fit per call); equal to them to the rounding of the products."""
+    pu, pv = [torch.ones_like(u)], [torch.ones_like(v)]
+    for _ in range(degree):
+        pu.append(pu[-1] * u)
+        pv.append(pv[-1] * v)
+    ii = [d - j for d in range(degree + 1) for j in range(d + 1)]
+    jj = [j for d in range(degree + 1) for j in range(d + 1)]
+    return torch.stack(pu, -1)[..., ii] * torch.stack(pv, -1)[..., jj]

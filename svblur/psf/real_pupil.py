@@ -51,7 +51,7 @@ from .._checks import (
     pupil_work_bytes,
 )
 from .._constants import AIM_TOLERANCE
-from ..lenses.polynomials import monomials as _monomials  # one home, shared with lenses/raytrace.py
+from ..lenses.polynomials import monomial_values  # one home, shared with lenses/raytrace.py
 from ..lenses.raytrace import RaySystem, pupil_grid, trace_rays
 from ._czt import pupil_coordinates
 from .pupil_transform import DiffractionInfo, DiffractionSampling, Pupil, pupil_kernel
@@ -91,34 +91,47 @@ def table_span(m: int) -> float:
     return m / (m - 5.0)
 
 
-_BASES: dict[tuple, Tensor] = {}
+_BASES: dict[tuple, Any] = {}
 
 
 def _grid_basis(gx: Tensor, gy: Tensor, degree: int) -> Tensor:
-    """:func:`_monomials` of a fixed grid (the ray table's), built once: it does not depend on the lens."""
+    """The monomials (the order of :func:`svblur.lenses.polynomials.monomials`) of a fixed grid (the ray
+    table's), built once: it does not depend on the lens."""
     key = (degree, gx.numel(), *gx.reshape(-1)[:2].tolist(), *gy.reshape(-1)[-2:].tolist())
     if key not in _BASES:
-        _BASES[key] = _monomials(gx, gy, degree)[0]
+        _BASES[key] = monomial_values(gx, gy, degree)
     return _BASES[key]
 
 
-def _separable_poly(coef: Tensor, u: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Σ_t coef_t u_x^i u_y^j (the :func:`_monomials` order) and its x and y derivatives on the tensor
-    grid ``u_x = u[col], u_y = u[row]``: ``P Cᵀ Pᵀ`` with ``P[k, a] = u_k^a`` and ``C[i, j] = coef_t``, so
-    the n × n grid costs three small matrix products per batch instead of n²·T monomials.
+def _poly_tables(n: int, degree: int, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The n-grid's cell centres u, the power table ``P[k, a] = u_k^a`` and its derivative ``D`` ``[n,
+    d+1]``, and the (i, j) exponents of the monomials' order, built once per (n, degree, dtype)."""
+    key = ("poly", n, degree, dtype)
+    if key not in _BASES:
+        u = pupil_coordinates(n, dtype=dtype)
+        powers = torch.arange(degree + 1, dtype=dtype)
+        P = u[:, None] ** powers  # [n, d+1]
+        D = torch.where(powers > 0, powers * u[:, None] ** (powers - 1).clamp_min(0), torch.zeros_like(P))
+        ij = [(total - j, j) for total in range(degree + 1) for j in range(total + 1)]
+        _BASES[key] = (u, P, D, torch.tensor([a for a, _ in ij]), torch.tensor([b for _, b in ij]))
+    return _BASES[key]
+
+
+def _separable_poly(coef: Tensor, n: int, degree: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Σ_t coef_t u_x^i u_y^j (the order of :func:`svblur.lenses.polynomials.monomials`) and its x and y
+    derivatives on the n-grid ``u_x = u[col], u_y = u[row]`` (u = :func:`pupil_coordinates` in ``coef``'s
+    dtype): ``P Cᵀ Pᵀ`` with
+    ``P[k, a] = u_k^a`` and ``C[i, j] = coef_t``, so the n × n grid costs three small matrix products per
+    batch instead of n²·T monomials (the tables cached, :func:`_poly_tables`).
 
     ``coef`` ``[..., T]``; returns three ``[..., n, n]`` (rows y, columns x)."""
-    ij = [(total - j, j) for total in range(degree + 1) for j in range(total + 1)]
+    _, P, D, ii, jj = _poly_tables(n, degree, coef.dtype)
     C = coef.new_zeros(coef.shape[:-1] + (degree + 1, degree + 1))
-    ii = torch.tensor([a for a, _ in ij])
-    jj = torch.tensor([b for _, b in ij])
     C[..., ii, jj] = coef
-    powers = torch.arange(degree + 1, dtype=u.dtype)
-    P = u[:, None] ** powers  # [n, d+1]
-    D = torch.where(powers > 0, powers * u[:, None] ** (powers - 1).clamp_min(0), torch.zeros_like(P))
     Ct = C.transpose(-1, -2)  # [..., j, i]
-    val = P @ Ct @ P.T       # [r, c] = Σ C[i, j] P[r, j] P[c, i]
-    dx = P @ Ct @ D.T
+    PC = P @ Ct
+    val = PC @ P.T       # [r, c] = Σ C[i, j] P[r, j] P[c, i]
+    dx = PC @ D.T
     dy = D @ Ct @ P.T
     return val, dx, dy
 
@@ -388,9 +401,10 @@ def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Te
     """
     stack, cos, sin, ix, iy, n1 = table
     batch_w = half.shape  # [*batch, W]
-    u = pupil_coordinates(n, dtype=wd)
-    px, pxx, pxy = _separable_poly(coef[..., 0].to(wd), u, FIT_DEGREE)  # [*batch, W, n, n]
-    py, pyx, pyy = _separable_poly(coef[..., 1].to(wd), u, FIT_DEGREE)
+    u = _poly_tables(n, FIT_DEGREE, wd)[0]
+    # both components of the map in one call: [*batch, W, 2, n, n]
+    (px, py), (pxx, pyx), (pxy, pyy) = (t.unbind(-3) for t in _separable_poly(
+        coef.transpose(-1, -2).to(wd), n, FIT_DEGREE))
     det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
     del pxx, pxy, pyx, pyy
     rad = torch.sqrt(px * px + py * py)
@@ -509,7 +523,7 @@ def prescription_pupils(
     # inverse map u -> p by least squares on the valid coarse rays
     ux = ((dl - c_l[..., None]) / half[..., None]).detach()
     uy = ((dm - c_m[..., None]) / half[..., None]).detach()
-    basis, _, _ = _monomials(ux, uy, FIT_DEGREE)  # [*batch, W, R, T]
+    basis = monomial_values(ux, uy, FIT_DEGREE)  # [*batch, W, R, T]
     v = valid.to(torch.float64)[..., None]
     gram = (basis * v).transpose(-1, -2) @ basis
     gram = gram + 1e-10 * torch.eye(gram.shape[-1], dtype=torch.float64) * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[
@@ -529,8 +543,8 @@ def prescription_pupils(
         """The fitted map on the n-grid: u, grid (u_x, u_y), entrance-pupil p, |∂p/∂u|, grey rim cover."""
         u = pupil_coordinates(n)
         gx, gy = u[None, :].expand(n, n), u[:, None].expand(n, n)
-        px, pxx, pxy = _separable_poly(coef[..., 0], u, FIT_DEGREE)  # [*batch, W, n, n]
-        py, pyx, pyy = _separable_poly(coef[..., 1], u, FIT_DEGREE)
+        (px, py), (pxx, pyx), (pxy, pyy) = (t.unbind(-3) for t in _separable_poly(
+            coef.transpose(-1, -2), n, FIT_DEGREE))  # [*batch, W, n, n] each
         det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
         rad = torch.sqrt(px * px + py * py)
         cover = ((1.0 - rad) / (torch.sqrt(det) * (2.0 / n)).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
