@@ -72,3 +72,42 @@ def test_monomial_values_are_the_monomials(degree: int) -> None:
     got = monomial_values(u, v, degree)
     assert got.shape == ref.shape == (2, 3, 40, (degree + 1) * (degree + 2) // 2)
     assert float((got - ref).abs().max()) <= 4.5e-16
+
+
+def test_a_shared_pupil_mask_cached_by_identity_is_never_stale() -> None:
+    """A clear pupil's shared cell weights give the transform's magnitude, power and OPD-step masks from
+    a cache keyed by their identity (a Lens's disk is one cached grid): editing those weights in place,
+    or passing new ones at the same shape, gives the kernels of the edited weights (equal to a fresh
+    copy's), and the cached Lens kernels equal an uncached run to the last bit."""
+    import svblur.psf.pupil_transform as pt
+    from svblur import presets
+    from svblur.psf.diffraction import diffraction_kernel, pupil_kernel
+
+    lens = presets.single_lens_camera(defocus=-0.084)
+    pt._MASK_TERMS.clear()
+    first = diffraction_kernel(lens, 0.3, 0.2, 0.004, 15, dtype=torch.float64)
+    assert len(pt._MASK_TERMS) == 1
+    again = diffraction_kernel(lens, 0.3, 0.2, 0.004, 15, dtype=torch.float64)
+    pt._MASK_TERMS.clear()
+    assert torch.equal(first, again)
+
+    n = 64
+    u = (torch.arange(n, dtype=torch.float64) + 0.5) * (2.0 / n) - 1.0
+    r = torch.sqrt(u[None, :] ** 2 + u[:, None] ** 2)
+    weight = ((1.0 - r) / (2.0 / n) + 0.5).clamp(0.0, 1.0)
+    opd = 2e-4 * (u[None, :] ** 3 + 0.5 * u[:, None] ** 2).expand(2, n, n)
+
+    def kernels(w: torch.Tensor) -> torch.Tensor:
+        one = torch.ones((), dtype=torch.float64).expand(2, n, n)
+        pupil = pt.Pupil(w.expand(2, n, n), one, opd, u, torch.full((2,), 0.05, dtype=torch.float64),
+                         torch.zeros(2, dtype=torch.float64))
+        lam = torch.full((2, 1), 5.5e-4, dtype=torch.float64)
+        return pupil_kernel(pupil, lam, torch.ones_like(lam), torch.tensor(0.004, dtype=torch.float64), 15,
+                            pupil_samples=n, supersample=4)[0]
+
+    before = kernels(weight)
+    weight[:, : n // 2] *= 0.5  # in place: the same memory, a new version
+    edited = kernels(weight)
+    fresh = kernels(weight.clone())
+    assert torch.equal(edited, fresh)
+    assert float((edited - before).abs().max()) > 1e-3 * float(before.max())

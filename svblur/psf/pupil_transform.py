@@ -243,20 +243,59 @@ def _alias_cause(plan: _Plan, opd_step: float) -> str:
     return "; ".join(causes) if causes else "the sampling rules are not met"
 
 
-def _opd_step(amplitude: Tensor, opd: Tensor, dtype: torch.dtype = torch.float64) -> Tensor:
+def _pair_masks(inside: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """1 where both horizontal (vertical) neighbours are inside the pupil, in ``dtype``."""
+    return ((inside[..., :, 1:] & inside[..., :, :-1]).to(dtype), (inside[..., 1:, :] & inside[..., :-1, :]).to(dtype))
+
+
+def _opd_step(amplitude: Tensor, opd: Tensor, dtype: torch.dtype = torch.float64,
+              masks: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """Largest |ΔW| (mm) between horizontally or vertically neighbouring samples inside the pupil.
 
     Computed in ``dtype`` (the transform's: float32 resolves a step to 1e-7 of the OPD's range, far
-    below the λ/4 rule), in place, with one mask for the batch when the pupils share it.
+    below the λ/4 rule), in place, with one mask for the batch when the pupils share it (``masks``: its
+    :func:`_pair_masks`, when the caller has them).
     """
     with torch.no_grad():
-        if amplitude.ndim > 2 and all(st == 0 for st in amplitude.stride()[:-2]):
-            amplitude = amplitude[(0,) * (amplitude.ndim - 2)]  # one mask for the whole batch
-        inside = amplitude > 0
+        if masks is None:
+            if amplitude.ndim > 2 and all(st == 0 for st in amplitude.stride()[:-2]):
+                amplitude = amplitude[(0,) * (amplitude.ndim - 2)]  # one mask for the whole batch
+            masks = _pair_masks(amplitude > 0, dtype)
         w = opd.detach().to(dtype)
-        dx = (w[..., :, 1:] - w[..., :, :-1]).abs_().mul_((inside[..., :, 1:] & inside[..., :, :-1]).to(dtype))
-        dy = (w[..., 1:, :] - w[..., :-1, :]).abs_().mul_((inside[..., 1:, :] & inside[..., :-1, :]).to(dtype))
+        dx = (w[..., :, 1:] - w[..., :, :-1]).abs_().mul_(masks[0])
+        dy = (w[..., 1:, :] - w[..., :-1, :]).abs_().mul_(masks[1])
         return torch.maximum(dx.flatten(-2).amax(-1), dy.flatten(-2).amax(-1)).to(torch.float64)
+
+
+class _MaskTerms(NamedTuple):
+    source: Tensor  # the [n, n] cell weights these were made from (held: its memory is not reused meanwhile)
+    magnitude: Tensor  # [1, 1, n, n] |P| in the transform's dtype
+    power: Tensor  # [] Σ weight (the clear pupil's power)
+    pairs: tuple[Tensor, Tensor]  # _pair_masks of weight > 0
+
+
+#: What a clear pupil's shared cell weights give the transform, by the identity of those weights (their
+#: memory, view and version: an in-place edit changes the version): a Lens's disk is one cached grid,
+#: so its single kernels reuse its magnitude, power and OPD-step masks (issue 23).
+_MASK_TERMS: dict[tuple, _MaskTerms] = {}
+_MASK_TERMS_MAX = 8
+
+
+def _mask_terms(weight: Tensor, dtype: torch.dtype) -> _MaskTerms:
+    """:class:`_MaskTerms` of a shared ``[n, n]`` weight grid, cached by identity (not while it records a graph)."""
+    key = (weight.data_ptr(), weight.storage_offset(), tuple(weight.shape), tuple(weight.stride()), weight._version,
+           dtype, weight.device)
+    hit = _MASK_TERMS.get(key)
+    if hit is not None and hit.source._version == weight._version:
+        return hit
+    with torch.no_grad():
+        terms = _MaskTerms(weight, weight.to(dtype)[None, None], weight.sum(dim=(-2, -1)),
+                           _pair_masks(weight > 0, dtype))
+    if not weight.requires_grad:
+        while len(_MASK_TERMS) >= _MASK_TERMS_MAX:
+            _MASK_TERMS.pop(next(iter(_MASK_TERMS)))
+        _MASK_TERMS[key] = terms
+    return terms
 
 
 def _is_clear(amplitude: Tensor) -> bool:
@@ -369,7 +408,12 @@ def pupil_kernel(
     wavenumber = ((-2.0 * math.pi) / lam_f).to(rdtype)
     # |P| = cell weight × amplitude, in the transform's dtype; one [n, n] mask when all pupils share it
     shared_mag = _is_clear(pupil.amplitude) and all(st == 0 for st in pupil.weight.stride()[:-2])
-    mag = (pupil.weight.reshape((-1, n, n))[:1] if shared_mag else wgt * amp).to(rdtype)[:, None]
+    terms = None
+    if shared_mag and not _records_graph(pupil.weight):
+        terms = _mask_terms(pupil.weight[(0,) * (pupil.weight.ndim - 2)], rdtype)
+        mag = terms.magnitude
+    else:
+        mag = (pupil.weight.reshape((-1, n, n))[:1] if shared_mag else wgt * amp).to(rdtype)[:, None]
     m = w * s
     per = max(1, _CHUNK_BYTES // (16 * nl * (2 * n * n + 2 * m * n + m * m)))
     out = []
@@ -387,7 +431,8 @@ def pupil_kernel(
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
         # Σ weight·|amplitude|²: the power of the continuous pupil by the same cell quadrature
         # (not Σ|P|², which under-weights the grey edge cells by δu/3 and biases the peak).
-        power = (wgt[sl] * amp[sl] ** 2).sum(dim=(-2, -1))[:, None]
+        power = (terms.power.expand(opd[sl].shape[:1]) if terms is not None
+                 else (wgt[sl] * amp[sl] ** 2).sum(dim=(-2, -1)))[:, None]
         period = 1.0 / (flat_g[sl].abs() * (2.0 / n))  # px
         frac = inten / (period ** 2 * power).to(rdtype)[..., None, None]
         out.append((frac * wts.reshape(-1, nl)[sl, :, None, None].to(rdtype)).sum(1))
@@ -399,7 +444,7 @@ def pupil_kernel(
         kern = torch.nn.functional.pad(kern, (pad, pad, pad, pad))
     kern = kern.reshape(batch + (size, size))
     opd_step = _opd_step(pupil.weight if _is_clear(pupil.amplitude) else pupil.weight * pupil.amplitude,
-                         pupil.opd, rdtype)[..., None] / lam.detach()
+                         pupil.opd, rdtype, None if terms is None else terms.pairs)[..., None] / lam.detach()
     aliased = plan.aliased.reshape(batch + (nl,)).any(-1) | (opd_step > 0.25).any(-1)
     info = DiffractionInfo(
         model=model,

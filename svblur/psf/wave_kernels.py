@@ -13,10 +13,9 @@ from .._checks import Number, as_float64, check_choice, check_finite, check_posi
 from .._constants import DEFAULT_WAVELENGTH
 from ..optics.lens import Lens
 from ..optics.moments import psf_moments
-from ._czt import pupil_coordinates
 from .hopkins_pupil import (
     _check_lens,
-    _disk_amplitude,
+    _grid_basis,
     _grid_pupil,
     _ray_reach,
     _slope_and_paraxial,
@@ -287,9 +286,9 @@ def airy_kernel(
     reach = torch.sqrt(dx.detach() ** 2 + dy.detach() ** 2)
 
     def build(n: int) -> Pupil:
-        u = pupil_coordinates(n, device=lens.device)
+        u, _, disk = _grid_basis(n, lens.device)  # the cached grid and disk (as diffraction_kernel's)
         opd = scale[..., None, None] * (u[None, :] * dx[..., None, None] + u[:, None] * dy[..., None, None])
-        cover = _disk_amplitude(u).expand(batch + (n, n))
+        cover = disk.expand(batch + (n, n))
         return Pupil(cover, torch.ones_like(cover), opd, u, scale, reach)
 
     kern, info = pupil_kernel(build(2), lam.expand(batch + lam.shape[-1:]), wts.expand(batch + lam.shape[-1:]),
