@@ -135,6 +135,19 @@ def _wavefront_coefficients(lens: Lens, x: Number | Tensor, y: Number | Tensor,
             raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
         cx = check_finite("center[0]", as_float64("center[0]", center[0], device=dev))
         cy = check_finite("center[1]", as_float64("center[1]", center[1], device=dev))
+    return _coefficients(lens, xt, yt, cx, cy, parx, pary, thx, thy)
+
+
+def _coefficients(lens: Lens, xt: Tensor, yt: Tensor, cx: Tensor | None, cy: Tensor | None, *par_slope: Tensor,
+                  plane: str = "focused") -> tuple[Tensor, torch.Size]:
+    """:func:`_wavefront_coefficients` of checked float64 field points and centre (None: the paraxial
+    point); ``par_slope`` = (parx, pary, thx, thy) when the caller has them, else from ``plane``."""
+    if par_slope:
+        parx, pary, thx, thy = par_slope
+    else:
+        thx, thy, parx, pary = _slope_and_paraxial(lens, xt, yt, plane)
+    if cx is None or cy is None:
+        cx, cy = parx, pary
     f = lens.fields()
     R, M, Z2 = f["aperture_radius"], f["pupil_magnification"], f["z2"]
     tt = thx * thx + thy * thy

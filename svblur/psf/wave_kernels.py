@@ -15,11 +15,11 @@ from ..optics.lens import Lens
 from ..optics.moments import psf_moments
 from .hopkins_pupil import (
     _check_lens,
+    _coefficients,
     _grid_basis,
     _grid_pupil,
     _ray_reach,
     _slope_and_paraxial,
-    _wavefront_coefficients,
 )
 from .pupil_transform import (
     MAX_DIFFRACTION_SUPERSAMPLE,
@@ -196,7 +196,7 @@ def diffraction_kernel(
 
     # the wavefront's coefficients once: the probe (n = 2: scale, reach, and the graph that decides
     # whether the plan is frozen) and the pupil at the plan's n are products on cached grids (issue 23)
-    coef, cbatch = _wavefront_coefficients(lens, xt, yt, cc, plane)
+    coef, cbatch = _coefficients(lens, xt, yt, *((None, None) if cc is None else cc), plane=plane)  # checked
     scale = (lens.pupil_magnification * lens.aperture_radius / lens.z2).expand(cbatch)
     reach = _ray_reach(coef, scale)
     probe = _grid_pupil(coef, cbatch, scale, reach, 2, lens.device)
