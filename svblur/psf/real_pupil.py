@@ -136,33 +136,55 @@ def _separable_poly(coef: Tensor, n: int, degree: int) -> tuple[Tensor, Tensor, 
     return val, dx, dy
 
 
+def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor]:
+    """For one mask ``known`` ``[m²]``: the fitted cells (every other row and column), the cells to fill
+    and the linear map E ``[#unknown, #fitted]`` from the fitted cells' values to the least-squares
+    polynomial's values at the cells to fill (:func:`_extend_smooth`), built once per mask (issue 23:
+    the pupils of a lens without vignetting all share the disk's mask, call after call)."""
+    key = ("extend", degree, gx.numel(), known.cpu().numpy().tobytes())
+    if key not in _BASES:
+        basis = _grid_basis(gx, gy, degree)  # [m², T]
+        m = math.isqrt(gx.numel())
+        sub = torch.zeros(m, m, dtype=torch.bool)
+        sub[::2, ::2] = True
+        idx_sub = torch.nonzero(sub.reshape(-1)).reshape(-1)
+        b_sub = basis[idx_sub]
+        w = known[idx_sub].to(torch.float64)
+        gram = (b_sub.T * w) @ b_sub
+        gram = gram + 1e-9 * torch.eye(basis.shape[-1], dtype=torch.float64) * gram.diagonal().mean().clamp_min(1e-300)
+        idx_unknown = torch.nonzero(~known).reshape(-1)
+        # fit = basis[unknown] · G⁻¹ · (b_sub · w)ᵀ · values[sub]
+        op = basis[idx_unknown] @ torch.linalg.solve(gram, (b_sub * w[:, None]).T)
+        if len(_BASES) >= 256:
+            _BASES.pop(next(k for k in _BASES if k[0] == "extend"), None)
+        _BASES[key] = (idx_sub, idx_unknown, op)
+    return _BASES[key]
+
+
 def _extend_smooth(values: Tensor, known: Tensor, gx: Tensor, gy: Tensor, degree: int = 8) -> Tensor:
     """``values`` ``[..., C, m²]`` where ``known`` ``[..., m²]``, else a degree-8 least-squares polynomial in
     (gx, gy) fitted on the known cells of every other row and column (a quarter of them: the fit has 45
     terms), so that an interpolation stencil that reaches past the known cells sees smooth values."""
+    flat = known.reshape(-1, known.shape[-1])
+    # the pupils of a batch usually share their mask (no vignetting): one fit operator for all of them
+    # (cached per mask), one matrix product instead of a Gram matrix and a solve per field point and λ
+    if bool((flat == flat[:1]).all()):
+        idx_sub, idx_unknown, op = _extension_operator(flat[0], gx, gy, degree)
+        out = values.clone()
+        out[..., idx_unknown] = values[..., idx_sub] @ op.T  # [..., C, #unknown]
+        return out
     basis = _grid_basis(gx, gy, degree)  # [m², T]
     m = math.isqrt(gx.numel())
     sub = torch.zeros(m, m, dtype=torch.bool)
     sub[::2, ::2] = True
     sub = sub.reshape(-1)
     b_sub = basis[sub]
-    flat = known.reshape(-1, known.shape[-1])
-    # the pupils of a batch usually share their mask (no vignetting): one Gram matrix and one set of
-    # cells to fill for all of them, instead of one per field point and wavelength
-    shared = bool((flat == flat[:1]).all())
-    w = (flat[:1] if shared else known)[..., sub].to(torch.float64)  # [..., r]
+    w = known[..., sub].to(torch.float64)  # [..., r]
     gram = (b_sub.T * w[..., None, :]) @ b_sub  # [..., T, T]
     gram = gram + 1e-9 * torch.eye(basis.shape[-1], dtype=torch.float64) * gram.diagonal(
         dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)[..., None, None]
-    if shared:
-        gram = gram.reshape(gram.shape[-2:])
     rhs = (values[..., sub] * w[..., None, :]) @ b_sub  # [..., C, T]
     coef = torch.linalg.solve(gram, rhs.transpose(-1, -2))  # [..., T, C]
-    if shared:
-        unknown = ~flat[0]
-        out = values.clone()
-        out[..., unknown] = (basis[unknown] @ coef).transpose(-1, -2)  # [..., C, #unknown]
-        return out
     fit = (basis @ coef).transpose(-1, -2)  # [..., C, m²]
     return torch.where(known[..., None, :], values, fit)
 
