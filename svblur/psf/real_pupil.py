@@ -136,10 +136,11 @@ def _separable_poly(coef: Tensor, n: int, degree: int) -> tuple[Tensor, Tensor, 
     return val, dx, dy
 
 
-def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor]:
+def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """For one mask ``known`` ``[m²]``: the fitted cells (every other row and column), the cells to fill
-    and the linear map E ``[#unknown, #fitted]`` from the fitted cells' values to the least-squares
-    polynomial's values at the cells to fill (:func:`_extend_smooth`), built once per mask (issue 23:
+    and the two factors ``[#fitted, T]``, ``[T, #unknown]`` of the linear map from the fitted cells' values
+    to the least-squares polynomial's values at the cells to fill (:func:`_extend_smooth`: the coefficients,
+    then the monomials there), built once per mask (issue 23:
     the pupils of a lens without vignetting all share the disk's mask, call after call)."""
     key = ("extend", degree, gx.numel(), known.cpu().numpy().tobytes())
     if key not in _BASES:
@@ -153,11 +154,12 @@ def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> t
         gram = (b_sub.T * w) @ b_sub
         gram = gram + 1e-9 * torch.eye(basis.shape[-1], dtype=torch.float64) * gram.diagonal().mean().clamp_min(1e-300)
         idx_unknown = torch.nonzero(~known).reshape(-1)
-        # fit = basis[unknown] · G⁻¹ · (b_sub · w)ᵀ · values[sub]
-        op = basis[idx_unknown] @ torch.linalg.solve(gram, (b_sub * w[:, None]).T)
+        # fit = basis[unknown] · G⁻¹ (b_sub · w)ᵀ · values[sub], kept as its two factors (T = 45 terms: far
+        # fewer products than the #unknown × #fitted map itself)
+        fit = torch.linalg.solve(gram, (b_sub * w[:, None]).T)  # [T, #fitted]
         if len(_BASES) >= 256:
             _BASES.pop(next(k for k in _BASES if k[0] == "extend"), None)
-        _BASES[key] = (idx_sub, idx_unknown, op)
+        _BASES[key] = (idx_sub, idx_unknown, fit.T.contiguous(), basis[idx_unknown].T.contiguous())
     return _BASES[key]
 
 
@@ -169,9 +171,9 @@ def _extend_smooth(values: Tensor, known: Tensor, gx: Tensor, gy: Tensor, degree
     # the pupils of a batch usually share their mask (no vignetting): one fit operator for all of them
     # (cached per mask), one matrix product instead of a Gram matrix and a solve per field point and λ
     if bool((flat == flat[:1]).all()):
-        idx_sub, idx_unknown, op = _extension_operator(flat[0], gx, gy, degree)
+        idx_sub, idx_unknown, fit_t, basis_t = _extension_operator(flat[0], gx, gy, degree)
         out = values.clone()
-        out[..., idx_unknown] = values[..., idx_sub] @ op.T  # [..., C, #unknown]
+        out[..., idx_unknown] = (values[..., idx_sub] @ fit_t) @ basis_t  # [..., C, #unknown]
         return out
     basis = _grid_basis(gx, gy, degree)  # [m², T]
     m = math.isqrt(gx.numel())
