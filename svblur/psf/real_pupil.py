@@ -253,6 +253,8 @@ COARSE_RADIAL, COARSE_ANGULAR = 8, 32
 #: quadrature's, bit for bit), while the table's relative Jacobians (weight / mean weight) are unchanged.
 _TABLE_RAY_WEIGHT = 2.0 ** -600
 _GEOMETRY: dict[tuple, tuple[Tensor, ...]] = {}
+#: The mirrored half's signs of the six table values (OPD, l, m, ε_x, ε_y, Jacobian): u_x → −u_x.
+_MIRROR_SIGN = torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, 1.0], dtype=torch.float64)
 
 
 def _coarse_pattern() -> tuple[Tensor, Tensor, Tensor]:
@@ -273,7 +275,8 @@ def _table_cells(m: int, half: bool) -> tuple[Tensor, ...]:
         disk = (cgx * cgx + cgy * cgy) < 1.0
         cols = slice(m // 2, m) if half else slice(0, m)
         sel = disk[:, cols]
-        _GEOMETRY[key] = (cgx, cgy, disk, sel, cgx[:, cols][sel], cgy[:, cols][sel])
+        _GEOMETRY[key] = (cgx, cgy, disk, sel, cgx[:, cols][sel], cgy[:, cols][sel],
+                          torch.nonzero(sel.reshape(-1)).reshape(-1), (~disk).reshape(-1))
     return _GEOMETRY[key]
 
 
@@ -352,7 +355,7 @@ def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_a
     cpx, cpy, cpw = _coarse_pattern()
     nc = cpx.numel()
     if table:
-        *_, qx, qy = _table_cells(TRACE_SAMPLES, turn)
+        qx, qy = _table_cells(TRACE_SAMPLES, turn)[4:6]
         pupil = (torch.cat((cpx, qx)), torch.cat((cpy, qy)),
                  torch.cat((cpw, torch.full_like(qx, _TABLE_RAY_WEIGHT))))
     else:
@@ -366,7 +369,7 @@ def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_a
     if bool(coarse.valid.all()):
         images = _table_images(_rays(tr, slice(nc, None)), TRACE_SAMPLES, turn, cos, sin, batch)
     if images is None or not bool((images[0][:, -1] == 1).all()):  # rays lost inside the pupil: the fine table
-        *_, qx, qy = _table_cells(VIGNETTED_TRACE_SAMPLES, turn)
+        qx, qy = _table_cells(VIGNETTED_TRACE_SAMPLES, turn)[4:6]
         tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=(qx, qy),
                         aim_tolerance=AIM_TOLERANCE)
         images = _table_images(tr, VIGNETTED_TRACE_SAMPLES, turn, cos, sin, batch)
@@ -382,28 +385,30 @@ def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: 
     m]`` (OPD, direction l, m and ray error x, y relative to the chief ray, in the turned frame; relative
     Jacobian; validity), the turn back ``cos, sin`` ``[B]`` (R(θ)·(0, r) = (x, y)), and the chief ray's
     sensor point and image-space index ``[*batch, W]`` in the field point's own frame."""
-    cgx, cgy, disk, sel, _, _ = _table_cells(m, turn)
+    cgx, cgy, disk, sel, _, _, idx, outside = _table_cells(m, turn)
     nb, nw = cos.numel(), tr.x.shape[-2]
     ok = tr.valid
     wsum = torch.where(ok, tr.weight, torch.zeros_like(tr.weight))
     mean = wsum.sum(-1, keepdim=True) / ok.sum(-1, keepdim=True).clamp_min(1)
-    per_ray = [tr.opd, tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None],
-               tr.x - tr.chief_x[..., None], tr.y - tr.chief_y[..., None], tr.weight / mean.clamp_min(1e-300)]
+    per_ray = torch.stack([tr.opd, tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None],
+                           tr.x - tr.chief_x[..., None], tr.y - tr.chief_y[..., None],
+                           tr.weight / mean.clamp_min(1e-300)], -2)  # [B, W, 6, R]
+    nv = per_ray.shape[-2]
     width = sel.shape[-1]
     cells = torch.zeros((nb, nw, m * width), dtype=torch.bool)
-    cells[..., sel.reshape(-1)] = ok.reshape(nb, nw, -1)
-    full = torch.zeros((nb, nw, len(per_ray), m * width), dtype=torch.float64)
-    full[..., sel.reshape(-1)] = torch.stack([torch.where(ok, v, torch.zeros_like(v)) for v in per_ray],
-                                             -2).reshape(nb, nw, len(per_ray), -1)
+    cells[..., idx] = ok.reshape(nb, nw, -1)
+    full = torch.zeros((nb, nw, nv, m * width), dtype=torch.float64)
+    zero = torch.zeros((), dtype=torch.float64)
+    full[..., idx] = torch.where(ok[..., None, :], per_ray, zero).reshape(nb, nw, nv, -1)
     if turn:  # the mirror half: u_x -> -u_x flips the x components (direction, ray error)
-        sign = torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, 1.0], dtype=torch.float64)[:, None, None]
-        half_img = full.reshape(nb, nw, len(per_ray), m, width)
-        full = torch.cat((half_img.flip(-1) * sign, half_img), -1).reshape(nb, nw, len(per_ray), m * m)
+        sign = _MIRROR_SIGN[:, None, None]
+        half_img = full.reshape(nb, nw, nv, m, width)
+        full = torch.cat((half_img.flip(-1) * sign, half_img), -1).reshape(nb, nw, nv, m * m)
         half_cells = cells.reshape(nb, nw, m, width)
         cells = torch.cat((half_cells.flip(-1), half_cells), -1).reshape(nb, nw, m * m)
     imgs = list(_extend_smooth(full, cells, cgx.reshape(-1), cgy.reshape(-1)).unbind(-2))
     # validity for the interpolation: the rays, and "valid" beyond the rim (the analytic grey edge)
-    imgs.append((cells | ~disk.reshape(-1)).to(torch.float64))
+    imgs.append((cells | outside).to(torch.float64))
     stack = torch.stack(imgs, 2).reshape(nb * nw, len(imgs), m, m)
     # the chief ray back in the field point's frame
     cxl, cyl = tr.chief_x, tr.chief_y  # [B, W]
