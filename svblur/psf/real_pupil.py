@@ -9,9 +9,10 @@ integral (Born & Wolf §8.8.1; Goodman §6.1)
 is a plain Fourier transform, while on the entrance-pupil grid it is not (off axis the map from
 entrance-pupil coordinates to (l, m) is nonlinear: 19 % on the Table 2 singlet at 10°). So:
 
-1. a coarse exact trace (:func:`svblur.lenses.raytrace.trace_rays`, either ray aiming) gives the
-   real pupil's extent in (l, m) around the real chief ray and a least-squares polynomial
-   (degree 5) of the inverse map (l, m) → entrance-pupil point p;
+1. a coarse exact trace (:func:`svblur.lenses.raytrace.trace_rays`, either ray aiming; 8 × 32 rays,
+   carried in the same trace as step 2's table: one trace per call) gives the real pupil's extent in
+   (l, m) around the real chief ray and a least-squares polynomial (degree 5) of the inverse map
+   (l, m) → entrance-pupil point p;
 2. the uniform n×n grid of directions ``(l, m) = c + a·u`` (c the extent's centre, a its
    half-width; the centre offset only multiplies U by a phase, so the chief-ray tilt is gone
    before the transform) is mapped back to entrance-pupil points p; the rays there are
@@ -419,7 +420,8 @@ def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: 
 
 def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor,
                         scale: Tensor, cx: Tensor, cy: Tensor, reach: Tensor, wd: torch.dtype) -> Pupil:
-    """The batched pupil at n (module docstring, steps 2–3) from the ray table of :func:`_ray_table`, in ``wd``.
+    """The batched pupil at n (module docstring, steps 2–3) from the ray table of :func:`_table_images`, in
+    ``wd``.
 
     The fitted map gives the entrance-pupil points p of the direction grid, the rays there are
     interpolated from the table (cubic spline; validity bilinear ≥ 1/2) and each sample's OPD is
