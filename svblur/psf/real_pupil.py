@@ -254,6 +254,7 @@ COARSE_RADIAL, COARSE_ANGULAR = 8, 32
 #: quadrature's, bit for bit), while the table's relative Jacobians (weight / mean weight) are unchanged.
 _TABLE_RAY_WEIGHT = 2.0 ** -600
 _GEOMETRY: dict[tuple, tuple[Tensor, ...]] = {}
+_INF = torch.tensor(math.inf, dtype=torch.float64)
 #: The mirrored half's signs of the six table values (OPD, l, m, ε_x, ε_y, Jacobian): u_x → −u_x.
 _MIRROR_SIGN = torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, 1.0], dtype=torch.float64)
 
@@ -543,10 +544,12 @@ def prescription_pupils(
     valid = coarse.valid
     if not bool(valid.any(-1).all()):
         raise ValueError("no ray of the coarse trace reaches the sensor at some field point and wavelength")
-    big = torch.tensor(math.inf, dtype=torch.float64)
     dl, dm = coarse.dl, coarse.dm
-    lo_l, hi_l = torch.where(valid, dl, big).amin(-1), torch.where(valid, dl, -big).amax(-1)
-    lo_m, hi_m = torch.where(valid, dm, big).amin(-1), torch.where(valid, dm, -big).amax(-1)
+    dlm = torch.stack((dl, dm), -2)  # [*batch, W, 2, R]: both extents in one pass
+    vm = valid[..., None, :]
+    lo = torch.where(vm, dlm, _INF).amin(-1)
+    hi = torch.where(vm, dlm, -_INF).amax(-1)
+    (lo_l, lo_m), (hi_l, hi_m) = lo.unbind(-1), hi.unbind(-1)
     c_l, c_m = (lo_l + hi_l) / 2, (lo_m + hi_m) / 2
     half = 1.02 * torch.maximum(hi_l - lo_l, hi_m - lo_m) / 2  # [*batch, W]
     n_img = coarse.image_index  # [*batch, W]
@@ -555,12 +558,11 @@ def prescription_pupils(
     ux = ((dl - c_l[..., None]) / half[..., None]).detach()
     uy = ((dm - c_m[..., None]) / half[..., None]).detach()
     basis = monomial_values(ux, uy, FIT_DEGREE)  # [*batch, W, R, T]
-    v = valid.to(torch.float64)[..., None]
-    gram = (basis * v).transpose(-1, -2) @ basis
+    bv_t = (basis * valid.to(torch.float64)[..., None]).transpose(-1, -2)
+    gram = bv_t @ basis
     gram = gram + 1e-10 * torch.eye(gram.shape[-1], dtype=torch.float64) * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[
         ..., None, None]
-    rhs = (basis * v).transpose(-1, -2) @ torch.stack((coarse.pupil_x, coarse.pupil_y), -1).expand(
-        basis.shape[:-1] + (2,))
+    rhs = bv_t @ torch.stack((coarse.pupil_x, coarse.pupil_y), -1).expand(basis.shape[:-1] + (2,))
     coef = torch.linalg.solve(gram, rhs)  # [*batch, W, T, 2]
     # reach of the geometric rays from the kernel centre, for the sampling plan
     ex, ey = coarse.x - cx[..., None, None], coarse.y - cy[..., None, None]
