@@ -111,3 +111,52 @@ def test_a_shared_pupil_mask_cached_by_identity_is_never_stale() -> None:
     fresh = kernels(weight.clone())
     assert torch.equal(edited, fresh)
     assert float((edited - before).abs().max()) > 1e-3 * float(before.max())
+
+
+@pytest.mark.filterwarnings("ignore::svblur.psf.real_rays.LostLightWarning")
+@pytest.mark.parametrize("aiming", ["paraxial", "real"])
+def test_one_trace_keeps_the_coarse_lost_fraction_bit_for_bit(aiming: str) -> None:
+    """The coarse extent's rays ride in the ray table's trace with the table rays weighted 2⁻⁶⁰⁰: on a
+    triplet whose front aperture clips a third or more of the light off axis, the light the lens loses
+    per wavelength is exactly (bit for bit) that of the coarse pattern traced alone at the turned field
+    point, and one trace serves the call when no ray is lost (the open lens), two when some are (the
+    fine table traced on its own)."""
+    import dataclasses
+
+    import svblur.psf.real_pupil as rp
+    from svblur import presets
+    from svblur._constants import AIM_TOLERANCE
+    from svblur.lenses.raytrace import ray_system, trace_rays
+
+    pr = presets.cooke_triplet()
+    surfaces = list(pr.surfaces)
+    surfaces[0] = dataclasses.replace(surfaces[0], semi_diameter=4.0)
+    clipped = pr.replace(surfaces=tuple(surfaces))
+    xs = torch.tensor([-6.0, 3.0], dtype=torch.float64)
+    ys = torch.tensor([11.0, 9.0], dtype=torch.float64)
+    calls = {"n": 0}
+    real_trace = rp.trace_rays
+
+    def counting(*args: object, **kwargs: object) -> object:
+        calls["n"] += 1
+        return real_trace(*args, **kwargs)  # type: ignore[arg-type]
+
+    system = ray_system(clipped)
+    r = torch.sqrt(xs * xs + ys * ys)
+    alone = trace_rays(system, torch.zeros_like(r), r, ray_aiming=aiming, pupil=rp._coarse_pattern(),
+                       aim_tolerance=AIM_TOLERANCE)
+    passed = system.wavelength_weights * (1.0 - alone.lost)
+    expected = 1.0 - passed.sum(-1)
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setattr(rp, "trace_rays", counting)
+        _, _, _, _, lost = rp.prescription_pupils(clipped, xs, ys, ray_aiming=aiming)
+        assert calls["n"] == 2  # the merged trace, then the fine table on its own
+        calls["n"] = 0
+        _, _, _, _, lost_open = rp.prescription_pupils(pr, xs, ys, ray_aiming=aiming)
+        assert calls["n"] == 1
+    finally:
+        mp.undo()
+    assert float(expected.min()) > 0.3
+    assert torch.equal(lost, expected)
+    assert float(lost_open.abs().max()) == 0.0
