@@ -321,8 +321,16 @@ def _coarse_back(tr: Any, cos: Tensor, sin: Tensor, batch: torch.Size) -> _Coars
     """The coarse rays of a trace at the turned field points, turned back by R = (cos, sin) ``[B]``: spots,
     directions and pupil points rotate with the field point (the lens is rotationally symmetric)."""
     nb = cos.numel()
-    c3, s3 = cos.reshape(nb, 1, 1), sin.reshape(nb, 1, 1)
     sh = batch + tr.x.shape[-2:]
+    per_w = batch + tr.x.shape[-2:-1]
+    px, py = tr.pupil_x, tr.pupil_y  # [R]
+    pb = batch + (1, px.numel())
+    if bool((sin == 0).all() & (cos == 1).all()):  # every field point on the +y axis: the turn is the identity
+        dl0, dm0 = tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None]
+        return _Coarse(tr.x.reshape(sh), tr.y.reshape(sh), tr.valid.reshape(sh), dl0.reshape(sh), dm0.reshape(sh),
+                       px.expand(pb), py.expand(pb), tr.paraxial_x.reshape(batch), tr.paraxial_y.reshape(batch),
+                       tr.image_index.reshape(per_w), tr.lost.reshape(per_w))
+    c3, s3 = cos.reshape(nb, 1, 1), sin.reshape(nb, 1, 1)
 
     def back(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
         a3, b3 = a.reshape((nb,) + a.shape[-2:]), b.reshape((nb,) + b.shape[-2:])
@@ -330,14 +338,11 @@ def _coarse_back(tr: Any, cos: Tensor, sin: Tensor, batch: torch.Size) -> _Coars
 
     x, y = back(tr.x, tr.y)
     dl, dm = back(tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None])
-    px, py = tr.pupil_x, tr.pupil_y  # [R]
-    pb = batch + (1, px.numel())
     pxb = (c3 * px - s3 * py).reshape(pb)
     pyb = (s3 * px + c3 * py).reshape(pb)
     qx, qy = tr.paraxial_x.reshape(-1).expand(nb), tr.paraxial_y.reshape(-1).expand(nb)
     parx = (cos * qx - sin * qy).reshape(batch)
     pary = (sin * qx + cos * qy).reshape(batch)
-    per_w = batch + tr.x.shape[-2:-1]
     return _Coarse(x, y, tr.valid.reshape(sh), dl, dm, pxb, pyb, parx, pary, tr.image_index.reshape(per_w),
                    tr.lost.reshape(per_w))
 
