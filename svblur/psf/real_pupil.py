@@ -9,9 +9,10 @@ integral (Born & Wolf §8.8.1; Goodman §6.1)
 is a plain Fourier transform, while on the entrance-pupil grid it is not (off axis the map from
 entrance-pupil coordinates to (l, m) is nonlinear: 19 % on the Table 2 singlet at 10°). So:
 
-1. a coarse exact trace (:func:`svblur.lenses.raytrace.trace_rays`, either ray aiming) gives the
-   real pupil's extent in (l, m) around the real chief ray and a least-squares polynomial
-   (degree 5) of the inverse map (l, m) → entrance-pupil point p;
+1. a coarse exact trace (:func:`svblur.lenses.raytrace.trace_rays`, either ray aiming; 8 × 32 rays,
+   carried in the same trace as step 2's table: one trace per call) gives the real pupil's extent in
+   (l, m) around the real chief ray and a least-squares polynomial (degree 5) of the inverse map
+   (l, m) → entrance-pupil point p;
 2. the uniform n×n grid of directions ``(l, m) = c + a·u`` (c the extent's centre, a its
    half-width; the centre offset only multiplies U by a phase, so the chief-ray tilt is gone
    before the transform) is mapped back to entrance-pupil points p; the rays there are
@@ -34,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, Literal, overload
+from typing import Any, Literal, NamedTuple, overload
 
 import torch
 from torch import Tensor
@@ -51,8 +52,8 @@ from .._checks import (
     pupil_work_bytes,
 )
 from .._constants import AIM_TOLERANCE
-from ..lenses.polynomials import monomials as _monomials  # one home, shared with lenses/raytrace.py
-from ..lenses.raytrace import RaySystem, trace_rays
+from ..lenses.polynomials import monomial_values  # one home, shared with lenses/raytrace.py
+from ..lenses.raytrace import RaySystem, pupil_grid, trace_rays
 from ._czt import pupil_coordinates
 from .pupil_transform import DiffractionInfo, DiffractionSampling, Pupil, pupil_kernel
 from .real_rays import _spectral_system  # one home for wavelength= / spectrum= (RAYS' module)
@@ -91,65 +92,102 @@ def table_span(m: int) -> float:
     return m / (m - 5.0)
 
 
-_BASES: dict[tuple, Tensor] = {}
+_BASES: dict[tuple, Any] = {}
 
 
 def _grid_basis(gx: Tensor, gy: Tensor, degree: int) -> Tensor:
-    """:func:`_monomials` of a fixed grid (the ray table's), built once: it does not depend on the lens."""
+    """The monomials (the order of :func:`svblur.lenses.polynomials.monomials`) of a fixed grid (the ray
+    table's), built once: it does not depend on the lens."""
     key = (degree, gx.numel(), *gx.reshape(-1)[:2].tolist(), *gy.reshape(-1)[-2:].tolist())
     if key not in _BASES:
-        _BASES[key] = _monomials(gx, gy, degree)[0]
+        _BASES[key] = monomial_values(gx, gy, degree)
     return _BASES[key]
 
 
-def _separable_poly(coef: Tensor, u: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Σ_t coef_t u_x^i u_y^j (the :func:`_monomials` order) and its x and y derivatives on the tensor
-    grid ``u_x = u[col], u_y = u[row]``: ``P Cᵀ Pᵀ`` with ``P[k, a] = u_k^a`` and ``C[i, j] = coef_t``, so
-    the n × n grid costs three small matrix products per batch instead of n²·T monomials.
+def _poly_tables(n: int, degree: int, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The n-grid's cell centres u, the power table ``P[k, a] = u_k^a`` and its derivative ``D`` ``[n,
+    d+1]``, and the (i, j) exponents of the monomials' order, built once per (n, degree, dtype)."""
+    key = ("poly", n, degree, dtype)
+    if key not in _BASES:
+        u = pupil_coordinates(n, dtype=dtype)
+        powers = torch.arange(degree + 1, dtype=dtype)
+        P = u[:, None] ** powers  # [n, d+1]
+        D = torch.where(powers > 0, powers * u[:, None] ** (powers - 1).clamp_min(0), torch.zeros_like(P))
+        ij = [(total - j, j) for total in range(degree + 1) for j in range(total + 1)]
+        _BASES[key] = (u, P, D, torch.tensor([a for a, _ in ij]), torch.tensor([b for _, b in ij]))
+    return _BASES[key]
+
+
+def _separable_poly(coef: Tensor, n: int, degree: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Σ_t coef_t u_x^i u_y^j (the order of :func:`svblur.lenses.polynomials.monomials`) and its x and y
+    derivatives on the n-grid ``u_x = u[col], u_y = u[row]`` (u = :func:`pupil_coordinates` in ``coef``'s
+    dtype): ``P Cᵀ Pᵀ`` with
+    ``P[k, a] = u_k^a`` and ``C[i, j] = coef_t``, so the n × n grid costs three small matrix products per
+    batch instead of n²·T monomials (the tables cached, :func:`_poly_tables`).
 
     ``coef`` ``[..., T]``; returns three ``[..., n, n]`` (rows y, columns x)."""
-    ij = [(total - j, j) for total in range(degree + 1) for j in range(total + 1)]
+    _, P, D, ii, jj = _poly_tables(n, degree, coef.dtype)
     C = coef.new_zeros(coef.shape[:-1] + (degree + 1, degree + 1))
-    ii = torch.tensor([a for a, _ in ij])
-    jj = torch.tensor([b for _, b in ij])
     C[..., ii, jj] = coef
-    powers = torch.arange(degree + 1, dtype=u.dtype)
-    P = u[:, None] ** powers  # [n, d+1]
-    D = torch.where(powers > 0, powers * u[:, None] ** (powers - 1).clamp_min(0), torch.zeros_like(P))
     Ct = C.transpose(-1, -2)  # [..., j, i]
-    val = P @ Ct @ P.T       # [r, c] = Σ C[i, j] P[r, j] P[c, i]
-    dx = P @ Ct @ D.T
+    PC = P @ Ct
+    val = PC @ P.T       # [r, c] = Σ C[i, j] P[r, j] P[c, i]
+    dx = PC @ D.T
     dy = D @ Ct @ P.T
     return val, dx, dy
+
+
+def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """For one mask ``known`` ``[m²]``: the fitted cells (every other row and column), the cells to fill
+    and the two factors ``[#fitted, T]``, ``[T, #unknown]`` of the linear map from the fitted cells' values
+    to the least-squares polynomial's values at the cells to fill (:func:`_extend_smooth`: the coefficients,
+    then the monomials there), built once per mask (issue 23:
+    the pupils of a lens without vignetting all share the disk's mask, call after call)."""
+    key = ("extend", degree, gx.numel(), known.cpu().numpy().tobytes())
+    if key not in _BASES:
+        basis = _grid_basis(gx, gy, degree)  # [m², T]
+        m = math.isqrt(gx.numel())
+        sub = torch.zeros(m, m, dtype=torch.bool)
+        sub[::2, ::2] = True
+        idx_sub = torch.nonzero(sub.reshape(-1)).reshape(-1)
+        b_sub = basis[idx_sub]
+        w = known[idx_sub].to(torch.float64)
+        gram = (b_sub.T * w) @ b_sub
+        gram = gram + 1e-9 * torch.eye(basis.shape[-1], dtype=torch.float64) * gram.diagonal().mean().clamp_min(1e-300)
+        idx_unknown = torch.nonzero(~known).reshape(-1)
+        # fit = basis[unknown] · G⁻¹ (b_sub · w)ᵀ · values[sub], kept as its two factors (T = 45 terms: far
+        # fewer products than the #unknown × #fitted map itself)
+        fit = torch.linalg.solve(gram, (b_sub * w[:, None]).T)  # [T, #fitted]
+        if len(_BASES) >= 256:
+            _BASES.pop(next(k for k in _BASES if k[0] == "extend"), None)
+        _BASES[key] = (idx_sub, idx_unknown, fit.T.contiguous(), basis[idx_unknown].T.contiguous())
+    return _BASES[key]
 
 
 def _extend_smooth(values: Tensor, known: Tensor, gx: Tensor, gy: Tensor, degree: int = 8) -> Tensor:
     """``values`` ``[..., C, m²]`` where ``known`` ``[..., m²]``, else a degree-8 least-squares polynomial in
     (gx, gy) fitted on the known cells of every other row and column (a quarter of them: the fit has 45
     terms), so that an interpolation stencil that reaches past the known cells sees smooth values."""
+    flat = known.reshape(-1, known.shape[-1])
+    # the pupils of a batch usually share their mask (no vignetting): one fit operator for all of them
+    # (cached per mask), one matrix product instead of a Gram matrix and a solve per field point and λ
+    if bool((flat == flat[:1]).all()):
+        idx_sub, idx_unknown, fit_t, basis_t = _extension_operator(flat[0], gx, gy, degree)
+        out = values.clone()
+        out[..., idx_unknown] = (values[..., idx_sub] @ fit_t) @ basis_t  # [..., C, #unknown]
+        return out
     basis = _grid_basis(gx, gy, degree)  # [m², T]
     m = math.isqrt(gx.numel())
     sub = torch.zeros(m, m, dtype=torch.bool)
     sub[::2, ::2] = True
     sub = sub.reshape(-1)
     b_sub = basis[sub]
-    flat = known.reshape(-1, known.shape[-1])
-    # the pupils of a batch usually share their mask (no vignetting): one Gram matrix and one set of
-    # cells to fill for all of them, instead of one per field point and wavelength
-    shared = bool((flat == flat[:1]).all())
-    w = (flat[:1] if shared else known)[..., sub].to(torch.float64)  # [..., r]
+    w = known[..., sub].to(torch.float64)  # [..., r]
     gram = (b_sub.T * w[..., None, :]) @ b_sub  # [..., T, T]
     gram = gram + 1e-9 * torch.eye(basis.shape[-1], dtype=torch.float64) * gram.diagonal(
         dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)[..., None, None]
-    if shared:
-        gram = gram.reshape(gram.shape[-2:])
     rhs = (values[..., sub] * w[..., None, :]) @ b_sub  # [..., C, T]
     coef = torch.linalg.solve(gram, rhs.transpose(-1, -2))  # [..., T, C]
-    if shared:
-        unknown = ~flat[0]
-        out = values.clone()
-        out[..., unknown] = (basis[unknown] @ coef).transpose(-1, -2)  # [..., C, #unknown]
-        return out
     fit = (basis @ coef).transpose(-1, -2)  # [..., C, m²]
     return torch.where(known[..., None, :], values, fit)
 
@@ -209,56 +247,175 @@ def _single_wavelength(system: RaySystem, w: int) -> RaySystem:
     return RaySystem(**fields)
 
 
-def _ray_table(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_aiming: str,
-               batch: torch.Size, m: int = TRACE_SAMPLES) -> tuple[Tensor, ...]:
-    """Ray values on TRACE_SAMPLES² cells of the entrance pupil, smoothly extended beyond the valid
+#: The coarse trace of step 1: Gauss–Legendre rings × equally spaced angles of the unit pupil.
+COARSE_RADIAL, COARSE_ANGULAR = 8, 32
+#: Pupil weight of a table ray in the one trace that also carries the coarse rays: a power of two so
+#: small that the table adds nothing to the coarse rays' sums (their lost fraction is the coarse
+#: quadrature's, bit for bit), while the table's relative Jacobians (weight / mean weight) are unchanged.
+_TABLE_RAY_WEIGHT = 2.0 ** -600
+_GEOMETRY: dict[tuple, tuple[Tensor, ...]] = {}
+_INF = torch.tensor(math.inf, dtype=torch.float64)
+#: The mirrored half's signs of the six table values (OPD, l, m, ε_x, ε_y, Jacobian): u_x → −u_x.
+_MIRROR_SIGN = torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, 1.0], dtype=torch.float64)
+
+
+def _coarse_pattern() -> tuple[Tensor, Tensor, Tensor]:
+    """The coarse trace's pupil points and weights (``trace_rays``' default grid at 8 × 32), built once."""
+    key = ("coarse",)
+    if key not in _GEOMETRY:
+        _GEOMETRY[key] = pupil_grid(COARSE_RADIAL, COARSE_ANGULAR)
+    return _GEOMETRY[key]  # type: ignore[return-value]
+
+
+def _table_cells(m: int, half: bool) -> tuple[Tensor, ...]:
+    """The m×m table's cell centres (span :func:`table_span`), the unit disk's cells among them, the traced
+    ones (the u_x > 0 half when ``half``) and their pupil points, built once per (m, half)."""
+    key = ("table", m, half)
+    if key not in _GEOMETRY:
+        c = pupil_coordinates(m) * table_span(m)
+        cgx, cgy = c[None, :].expand(m, m), c[:, None].expand(m, m)
+        disk = (cgx * cgx + cgy * cgy) < 1.0
+        cols = slice(m // 2, m) if half else slice(0, m)
+        sel = disk[:, cols]
+        _GEOMETRY[key] = (cgx, cgy, disk, sel, cgx[:, cols][sel], cgy[:, cols][sel],
+                          torch.nonzero(sel.reshape(-1)).reshape(-1), (~disk).reshape(-1))
+    return _GEOMETRY[key]
+
+
+def _turn(flat_x: Tensor, flat_y: Tensor, turn: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The traced field points and the turn back ``cos, sin`` ``[B]``: R(θ)·(0, r) = (x, y) when ``turn``
+    (the field point onto the +y axis), else the field points themselves and the identity."""
+    if not turn:
+        return flat_x, flat_y, torch.ones_like(flat_x), torch.zeros_like(flat_x)
+    r = torch.sqrt(flat_x * flat_x + flat_y * flat_y)
+    cos = torch.where(r > 0, flat_y / r.clamp_min(1e-300), torch.ones_like(r))
+    sin = torch.where(r > 0, -flat_x / r.clamp_min(1e-300), torch.zeros_like(r))
+    return torch.zeros_like(r), r, cos, sin
+
+
+class _Coarse(NamedTuple):
+    """The coarse trace (step 1) in the field point's own frame: per ray ``[*batch, W, R]`` (pupil
+    points ``[*batch, 1, R]``), per field point ``[*batch]`` and per wavelength ``[*batch, W]``."""
+
+    x: Tensor
+    y: Tensor
+    valid: Tensor
+    dl: Tensor  # pupil_l − chief_l
+    dm: Tensor
+    pupil_x: Tensor
+    pupil_y: Tensor
+    paraxial_x: Tensor
+    paraxial_y: Tensor
+    image_index: Tensor
+    lost: Tensor
+
+
+def _rays(tr: Any, part: slice) -> Any:
+    """The per-ray fields of a RayTrace restricted to the rays ``part`` (the rest as they are)."""
+    per_ray = ("x", "y", "valid", "weight", "opd", "pupil_l", "pupil_m")
+    return tr._replace(**{f: getattr(tr, f)[..., part] for f in per_ray},
+                       pupil_x=tr.pupil_x[part], pupil_y=tr.pupil_y[part])
+
+
+def _coarse_back(tr: Any, cos: Tensor, sin: Tensor, batch: torch.Size) -> _Coarse:
+    """The coarse rays of a trace at the turned field points, turned back by R = (cos, sin) ``[B]``: spots,
+    directions and pupil points rotate with the field point (the lens is rotationally symmetric)."""
+    nb = cos.numel()
+    sh = batch + tr.x.shape[-2:]
+    per_w = batch + tr.x.shape[-2:-1]
+    px, py = tr.pupil_x, tr.pupil_y  # [R]
+    pb = batch + (1, px.numel())
+    if bool((sin == 0).all() & (cos == 1).all()):  # every field point on the +y axis: the turn is the identity
+        dl0, dm0 = tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None]
+        return _Coarse(tr.x.reshape(sh), tr.y.reshape(sh), tr.valid.reshape(sh), dl0.reshape(sh), dm0.reshape(sh),
+                       px.expand(pb), py.expand(pb), tr.paraxial_x.reshape(batch), tr.paraxial_y.reshape(batch),
+                       tr.image_index.reshape(per_w), tr.lost.reshape(per_w))
+    c3, s3 = cos.reshape(nb, 1, 1), sin.reshape(nb, 1, 1)
+
+    def back(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+        a3, b3 = a.reshape((nb,) + a.shape[-2:]), b.reshape((nb,) + b.shape[-2:])
+        return (c3 * a3 - s3 * b3).reshape(sh), (s3 * a3 + c3 * b3).reshape(sh)
+
+    x, y = back(tr.x, tr.y)
+    dl, dm = back(tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None])
+    pxb = (c3 * px - s3 * py).reshape(pb)
+    pyb = (s3 * px + c3 * py).reshape(pb)
+    qx, qy = tr.paraxial_x.reshape(-1).expand(nb), tr.paraxial_y.reshape(-1).expand(nb)
+    parx = (cos * qx - sin * qy).reshape(batch)
+    pary = (sin * qx + cos * qy).reshape(batch)
+    return _Coarse(x, y, tr.valid.reshape(sh), dl, dm, pxb, pyb, parx, pary, tr.image_index.reshape(per_w),
+                   tr.lost.reshape(per_w))
+
+
+def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_aiming: str, batch: torch.Size,
+            table: bool) -> tuple[_Coarse, tuple[Tensor, ...] | None]:
+    """The coarse rays (step 1) and, with ``table``, the ray table (step 2, :func:`_table_images`) from
+    one batched trace for every field point and wavelength (issue 23: one trace per call, not two).
+
+    The lens is rotationally symmetric, so each field point is traced turned onto the +y axis (unless
+    the field point carries a gradient): the table's half-grid and the coarse pattern in one pupil, the
+    table rays weighted ``_TABLE_RAY_WEIGHT`` so that the coarse rays' lost fraction is theirs alone. The
+    table is the coarse one (``TRACE_SAMPLES``) when no ray is lost, else the fine one
+    (``VIGNETTED_TRACE_SAMPLES``, traced again on its own)."""
+    turn = not (flat_x.requires_grad or flat_y.requires_grad)  # both table sizes are even
+    tx, ty, cos, sin = _turn(flat_x, flat_y, turn)
+    cpx, cpy, cpw = _coarse_pattern()
+    nc = cpx.numel()
+    if table:
+        qx, qy = _table_cells(TRACE_SAMPLES, turn)[4:6]
+        pupil = (torch.cat((cpx, qx)), torch.cat((cpy, qy)),
+                 torch.cat((cpw, torch.full_like(qx, _TABLE_RAY_WEIGHT))))
+    else:
+        pupil = (cpx, cpy, cpw)
+    tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=pupil,
+                    aim_tolerance=AIM_TOLERANCE)  # [B, W, R]
+    coarse = _coarse_back(_rays(tr, slice(0, nc)) if table else tr, cos, sin, batch)
+    if not table or not bool(coarse.valid.any(-1).all()):  # (the caller refuses a point that no ray reaches)
+        return coarse, None
+    images = None
+    if bool(coarse.valid.all()):
+        images = _table_images(_rays(tr, slice(nc, None)), TRACE_SAMPLES, turn, cos, sin, batch)
+    if images is None or not bool((images[0][:, -1] == 1).all()):  # rays lost inside the pupil: the fine table
+        qx, qy = _table_cells(VIGNETTED_TRACE_SAMPLES, turn)[4:6]
+        tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=(qx, qy),
+                        aim_tolerance=AIM_TOLERANCE)
+        images = _table_images(tr, VIGNETTED_TRACE_SAMPLES, turn, cos, sin, batch)
+    return coarse, images
+
+
+def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: torch.Size) -> tuple[Tensor, ...]:
+    """Ray values on m² cells of the entrance pupil from their trace, smoothly extended beyond the valid
     rays (degree-8 least squares), as ``[B·W, C, m, m]`` images for the interpolation.
 
-    The lens is rotationally symmetric, so each field point is traced turned onto the +y axis, where
-    its pupil is mirror-symmetric in x: half the cells are traced, the other half mirrored (half the
-    rays of the unturned trace). Returns the images ``[B·W, 7, m, m]`` (OPD, direction l, m and ray
-    error x, y relative to the chief ray, in the turned frame; relative Jacobian; validity), the turn
-    back ``cos, sin`` ``[B]`` (R(θ)·(0, r) = (x, y)), and the chief ray's sensor point and image-space
-    index ``[*batch, W]`` in the field point's own frame."""
-    c = pupil_coordinates(m) * table_span(m)
-    cgx, cgy = c[None, :].expand(m, m), c[:, None].expand(m, m)
-    disk = (cgx * cgx + cgy * cgy) < 1.0
-    nb, nw = flat_x.numel(), system.wavelengths.numel()
-    # turning needs no gradient through the field point (else the plain, unturned trace)
-    turn = m % 2 == 0 and not (flat_x.requires_grad or flat_y.requires_grad)
-    if turn:
-        r = torch.sqrt(flat_x * flat_x + flat_y * flat_y)
-        cos = torch.where(r > 0, flat_y / r.clamp_min(1e-300), torch.ones_like(r))
-        sin = torch.where(r > 0, -flat_x / r.clamp_min(1e-300), torch.zeros_like(r))
-        cols = slice(m // 2, m)  # the cells with u_x > 0
-        traced_x, traced_y = torch.zeros_like(r), r
-    else:
-        cos, sin = torch.ones_like(flat_x), torch.zeros_like(flat_x)
-        cols = slice(0, m)
-        traced_x, traced_y = flat_x, flat_y
-    sel = disk[:, cols]
-    tr = trace_rays(system, traced_x, traced_y, plane=plane, ray_aiming=ray_aiming,
-                    pupil=(cgx[:, cols][sel], cgy[:, cols][sel]), aim_tolerance=AIM_TOLERANCE)  # [B, W, R]
+    Turned (``turn``), each field point's pupil is mirror-symmetric in x: half the cells were traced,
+    the other half are mirrored (half the rays of the unturned trace). Returns the images ``[B·W, 7, m,
+    m]`` (OPD, direction l, m and ray error x, y relative to the chief ray, in the turned frame; relative
+    Jacobian; validity), the turn back ``cos, sin`` ``[B]`` (R(θ)·(0, r) = (x, y)), and the chief ray's
+    sensor point and image-space index ``[*batch, W]`` in the field point's own frame."""
+    cgx, cgy, disk, sel, _, _, idx, outside = _table_cells(m, turn)
+    nb, nw = cos.numel(), tr.x.shape[-2]
     ok = tr.valid
     wsum = torch.where(ok, tr.weight, torch.zeros_like(tr.weight))
     mean = wsum.sum(-1, keepdim=True) / ok.sum(-1, keepdim=True).clamp_min(1)
-    per_ray = [tr.opd, tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None],
-               tr.x - tr.chief_x[..., None], tr.y - tr.chief_y[..., None], tr.weight / mean.clamp_min(1e-300)]
+    per_ray = torch.stack([tr.opd, tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None],
+                           tr.x - tr.chief_x[..., None], tr.y - tr.chief_y[..., None],
+                           tr.weight / mean.clamp_min(1e-300)], -2)  # [B, W, 6, R]
+    nv = per_ray.shape[-2]
     width = sel.shape[-1]
     cells = torch.zeros((nb, nw, m * width), dtype=torch.bool)
-    cells[..., sel.reshape(-1)] = ok.reshape(nb, nw, -1)
-    full = torch.zeros((nb, nw, len(per_ray), m * width), dtype=torch.float64)
-    full[..., sel.reshape(-1)] = torch.stack([torch.where(ok, v, torch.zeros_like(v)) for v in per_ray],
-                                             -2).reshape(nb, nw, len(per_ray), -1)
+    cells[..., idx] = ok.reshape(nb, nw, -1)
+    full = torch.zeros((nb, nw, nv, m * width), dtype=torch.float64)
+    zero = torch.zeros((), dtype=torch.float64)
+    full[..., idx] = torch.where(ok[..., None, :], per_ray, zero).reshape(nb, nw, nv, -1)
     if turn:  # the mirror half: u_x -> -u_x flips the x components (direction, ray error)
-        sign = torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, 1.0], dtype=torch.float64)[:, None, None]
-        half_img = full.reshape(nb, nw, len(per_ray), m, width)
-        full = torch.cat((half_img.flip(-1) * sign, half_img), -1).reshape(nb, nw, len(per_ray), m * m)
+        sign = _MIRROR_SIGN[:, None, None]
+        half_img = full.reshape(nb, nw, nv, m, width)
+        full = torch.cat((half_img.flip(-1) * sign, half_img), -1).reshape(nb, nw, nv, m * m)
         half_cells = cells.reshape(nb, nw, m, width)
         cells = torch.cat((half_cells.flip(-1), half_cells), -1).reshape(nb, nw, m * m)
     imgs = list(_extend_smooth(full, cells, cgx.reshape(-1), cgy.reshape(-1)).unbind(-2))
     # validity for the interpolation: the rays, and "valid" beyond the rim (the analytic grey edge)
-    imgs.append((cells | ~disk.reshape(-1)).to(torch.float64))
+    imgs.append((cells | outside).to(torch.float64))
     stack = torch.stack(imgs, 2).reshape(nb * nw, len(imgs), m, m)
     # the chief ray back in the field point's frame
     cxl, cyl = tr.chief_x, tr.chief_y  # [B, W]
@@ -269,7 +426,8 @@ def _ray_table(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ra
 
 def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor,
                         scale: Tensor, cx: Tensor, cy: Tensor, reach: Tensor, wd: torch.dtype) -> Pupil:
-    """The batched pupil at n (module docstring, steps 2–3) from the ray table of :func:`_ray_table`, in ``wd``.
+    """The batched pupil at n (module docstring, steps 2–3) from the ray table of :func:`_table_images`, in
+    ``wd``.
 
     The fitted map gives the entrance-pupil points p of the direction grid, the rays there are
     interpolated from the table (cubic spline; validity bilinear ≥ 1/2) and each sample's OPD is
@@ -280,9 +438,10 @@ def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Te
     """
     stack, cos, sin, ix, iy, n1 = table
     batch_w = half.shape  # [*batch, W]
-    u = pupil_coordinates(n, dtype=wd)
-    px, pxx, pxy = _separable_poly(coef[..., 0].to(wd), u, FIT_DEGREE)  # [*batch, W, n, n]
-    py, pyx, pyy = _separable_poly(coef[..., 1].to(wd), u, FIT_DEGREE)
+    u = _poly_tables(n, FIT_DEGREE, wd)[0]
+    # both components of the map in one call: [*batch, W, 2, n, n]
+    (px, py), (pxx, pyx), (pxy, pyy) = (t.unbind(-3) for t in _separable_poly(
+        coef.transpose(-1, -2).to(wd), n, FIT_DEGREE))
     det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
     del pxx, pxy, pyx, pyy
     rad = torch.sqrt(px * px + py * py)
@@ -372,10 +531,14 @@ def prescription_pupils(
                          f"{tuple(system.batch_shape)} (loop over the lenses)")
     xt = check_finite("x", as_float64("x", x))
     yt = check_finite("y", as_float64("y", y))
-    coarse = trace_rays(system, xt, yt, plane=plane, ray_aiming=ray_aiming, n_radial=8, n_angular=32,
-                        aim_tolerance=AIM_TOLERANCE)  # as the table: the fitted aim map, one partial trace less
-    batch = coarse.x.shape[:-2]
+    try:
+        batch = torch.broadcast_shapes(xt.shape, yt.shape)
+    except RuntimeError as err:
+        raise ValueError(f"x {tuple(xt.shape)} and y {tuple(yt.shape)} must broadcast") from err
     nw = system.wavelengths.numel()
+    flat_x, flat_y = xt.expand(batch).reshape(-1), yt.expand(batch).reshape(-1)
+    # one trace: the coarse rays and (unless exact) the ray table; the fitted aim map as the table's
+    coarse, table = _traces(system, flat_x, flat_y, plane, ray_aiming, batch, table=not exact)
     if center is None:
         cx, cy = coarse.paraxial_x.expand(batch), coarse.paraxial_y.expand(batch)
     else:
@@ -386,11 +549,12 @@ def prescription_pupils(
     valid = coarse.valid
     if not bool(valid.any(-1).all()):
         raise ValueError("no ray of the coarse trace reaches the sensor at some field point and wavelength")
-    big = torch.tensor(math.inf, dtype=torch.float64)
-    dl = coarse.pupil_l - coarse.chief_l[..., None]
-    dm = coarse.pupil_m - coarse.chief_m[..., None]
-    lo_l, hi_l = torch.where(valid, dl, big).amin(-1), torch.where(valid, dl, -big).amax(-1)
-    lo_m, hi_m = torch.where(valid, dm, big).amin(-1), torch.where(valid, dm, -big).amax(-1)
+    dl, dm = coarse.dl, coarse.dm
+    dlm = torch.stack((dl, dm), -2)  # [*batch, W, 2, R]: both extents in one pass
+    vm = valid[..., None, :]
+    lo = torch.where(vm, dlm, _INF).amin(-1)
+    hi = torch.where(vm, dlm, -_INF).amax(-1)
+    (lo_l, lo_m), (hi_l, hi_m) = lo.unbind(-1), hi.unbind(-1)
     c_l, c_m = (lo_l + hi_l) / 2, (lo_m + hi_m) / 2
     half = 1.02 * torch.maximum(hi_l - lo_l, hi_m - lo_m) / 2  # [*batch, W]
     n_img = coarse.image_index  # [*batch, W]
@@ -398,13 +562,12 @@ def prescription_pupils(
     # inverse map u -> p by least squares on the valid coarse rays
     ux = ((dl - c_l[..., None]) / half[..., None]).detach()
     uy = ((dm - c_m[..., None]) / half[..., None]).detach()
-    basis, _, _ = _monomials(ux, uy, FIT_DEGREE)  # [*batch, W, R, T]
-    v = valid.to(torch.float64)[..., None]
-    gram = (basis * v).transpose(-1, -2) @ basis
+    basis = monomial_values(ux, uy, FIT_DEGREE)  # [*batch, W, R, T]
+    bv_t = (basis * valid.to(torch.float64)[..., None]).transpose(-1, -2)
+    gram = bv_t @ basis
     gram = gram + 1e-10 * torch.eye(gram.shape[-1], dtype=torch.float64) * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[
         ..., None, None]
-    rhs = (basis * v).transpose(-1, -2) @ torch.stack((coarse.pupil_x, coarse.pupil_y), -1).expand(
-        basis.shape[:-1] + (2,))
+    rhs = bv_t @ torch.stack((coarse.pupil_x, coarse.pupil_y), -1).expand(basis.shape[:-1] + (2,))
     coef = torch.linalg.solve(gram, rhs)  # [*batch, W, T, 2]
     # reach of the geometric rays from the kernel centre, for the sampling plan
     ex, ey = coarse.x - cx[..., None, None], coarse.y - cy[..., None, None]
@@ -413,15 +576,13 @@ def prescription_pupils(
     ww = system.wavelength_weights * (1.0 - coarse.lost)
     lost = 1.0 - ww.sum(-1)
     ww = ww / ww.sum(-1, keepdim=True).clamp_min(1e-300)
-    flat_x, flat_y = xt.expand(batch).reshape(-1), yt.expand(batch).reshape(-1)
-    singles = [_single_wavelength(system, w) for w in range(nw)]
 
     def geometry(n: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
         """The fitted map on the n-grid: u, grid (u_x, u_y), entrance-pupil p, |∂p/∂u|, grey rim cover."""
         u = pupil_coordinates(n)
         gx, gy = u[None, :].expand(n, n), u[:, None].expand(n, n)
-        px, pxx, pxy = _separable_poly(coef[..., 0], u, FIT_DEGREE)  # [*batch, W, n, n]
-        py, pyx, pyy = _separable_poly(coef[..., 1], u, FIT_DEGREE)
+        (px, py), (pxx, pyx), (pxy, pyy) = (t.unbind(-3) for t in _separable_poly(
+            coef.transpose(-1, -2), n, FIT_DEGREE))  # [*batch, W, n, n] each
         det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
         rad = torch.sqrt(px * px + py * py)
         cover = ((1.0 - rad) / (torch.sqrt(det) * (2.0 / n)).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
@@ -467,6 +628,7 @@ def prescription_pupils(
         flat_c = [c.reshape((-1, nw)) for c in chief]
         fpx, fpy, fcov = px.reshape(flat_v[0].shape), py.reshape(flat_v[0].shape), cover.reshape(flat_v[0].shape)
         fcl, fcm, fh = c_l.reshape(-1, nw), c_m.reshape(-1, nw), half.reshape(-1, nw)
+        singles = [_single_wavelength(system, w) for w in range(nw)]
         for b in range(fcov.shape[0]):
             for w in range(nw):
                 sel = fcov[b, w] > 0
@@ -484,23 +646,10 @@ def prescription_pupils(
                     flat_c[k][b, w] = got[7 + k].reshape(-1)[0]
         return finish(u, gx, gy, det, cover, vals[0] > 0, *vals[1:], *chief)
 
-    # the batched path: one trace of a shared entrance-pupil grid for every field point and wavelength
-    grid_cache: dict[str, tuple[Tensor, ...]] = {}
-
-    def p_grid() -> tuple[Tensor, ...]:
-        """The traced ray table (:func:`_ray_table`), once per call whatever n the plan asks for."""
-        if "g" not in grid_cache:
-            # the coarse table when no ray is lost inside the pupil, else the fine one (the validity edge)
-            m = TRACE_SAMPLES if bool(valid.all()) else VIGNETTED_TRACE_SAMPLES
-            table = _ray_table(system, flat_x, flat_y, plane, ray_aiming, batch, m)
-            if m != VIGNETTED_TRACE_SAMPLES and not bool((table[0][:, -1] == 1).all()):
-                table = _ray_table(system, flat_x, flat_y, plane, ray_aiming, batch, VIGNETTED_TRACE_SAMPLES)
-            grid_cache["g"] = table
-        return grid_cache["g"]
-
     def interpolated(n: int) -> Pupil:
         """The n-grid's rays by interpolation in the entrance pupil (:func:`_interpolated_pupil`)."""
-        return _interpolated_pupil(n, p_grid(), coef, c_l, c_m, half, scale, cx, cy, reach, work_dtype)
+        assert table is not None
+        return _interpolated_pupil(n, table, coef, c_l, c_m, half, scale, cx, cy, reach, work_dtype)
 
     def build(n: int) -> Pupil:
         """The pupil at n (module docstring): interpolated from one batched trace, or traced cell by cell."""

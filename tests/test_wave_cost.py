@@ -1,0 +1,162 @@
+"""What a wave kernel pays per call (issue 23) and in a process's first build (issue 21): the shared
+rules and caches are the same numbers as the code they replace, and never stale."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from svblur._quadrature import gauss_legendre
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 7, 12, 24, 32, 48, 64])
+def test_gauss_legendre_is_numpys_rule_and_exact_to_its_degree(n: int) -> None:
+    """The Newton-polished rule (no numpy.polynomial import) gives numpy's leggauss nodes to 1 ulp and
+    its weights to 5e-15, and integrates x^k exactly (to 5e-16) for every k ≤ 2n − 1 (measured: ≤ 3.3e-16
+    here against up to 7e-15 for leggauss's weights)."""
+    x, w = gauss_legendre(n)
+    x0, w0 = np.polynomial.legendre.leggauss(n)
+    assert np.all(np.diff(x) > 0)
+    assert np.abs(x - x0).max() <= 2.3e-16
+    assert np.abs(w - w0).max() <= 5e-15
+    k = np.arange(2 * n)
+    exact = np.where(k % 2 == 0, 2.0 / (k + 1), 0.0)
+    moments = (w[None, :] * x[None, :] ** k[:, None]).sum(-1)
+    assert np.abs(moments - exact).max() <= 5e-16
+    x[0] = 5.0  # fresh copies: writing one leaves the cached rule alone
+    assert gauss_legendre(n)[0][0] != 5.0
+
+
+@pytest.mark.parametrize("plane", ["focused", "sensor"])
+def test_lens_reach_from_the_wavefront_gradient_is_the_ray_maps(plane: str) -> None:
+    """The sampling plan's reach of a Lens (farthest geometric ray from the kernel centre) is taken from
+    the wavefront's gradient on cached monomial gradients instead of a ray map per call: the ray error
+    −∇_u W / (MR/Z2) is the model's ray map minus the centre, so both reaches agree to 1e-13 relative
+    (all five Seidel terms, defocus, M < 0, an off-centre kernel)."""
+    import math
+
+    from svblur import Lens
+    from svblur.optics.trace import pupil_quadrature, ray_map
+    from svblur.psf.hopkins_pupil import _ray_reach, _slope_and_paraxial, _wavefront_coefficients
+
+    lens = Lens(B=torch.tensor(0.03), C=torch.tensor(0.002), D=torch.tensor(-0.004), E=torch.tensor(0.01),
+                F=torch.tensor(0.006), aperture_radius=torch.tensor(2.5), z1=torch.tensor(50.0),
+                z2=torch.tensor(50.6), pupil_magnification=torch.tensor(-0.9))
+    x = torch.tensor([0.3, -0.7, 0.0, 1.2], dtype=torch.float64)
+    y = torch.tensor([0.2, 0.5, 0.0, -0.9], dtype=torch.float64)
+    _, _, parx, pary = _slope_and_paraxial(lens, x, y, plane)
+    cx, cy = parx + 0.004, pary - 0.002
+    R = lens.aperture_radius.expand(x.shape)
+    px, py, _ = pupil_quadrature(R, 6, 24)
+    phi = torch.arange(48, dtype=torch.float64) * (2 * math.pi / 48)
+    px = torch.cat((px, R[..., None] * torch.cos(phi)), -1)
+    py = torch.cat((py, R[..., None] * torch.sin(phi)), -1)
+    sx, sy = ray_map(lens, x, y, px, py, plane=plane)
+    ref = torch.sqrt((sx - cx[..., None]) ** 2 + (sy - cy[..., None]) ** 2).amax(-1)
+    coef, _ = _wavefront_coefficients(lens, x, y, (cx, cy), plane)
+    scale = lens.pupil_magnification * lens.aperture_radius / lens.z2
+    got = _ray_reach(coef, scale.expand(x.shape))
+    assert torch.allclose(got, ref, rtol=1e-13, atol=0.0)
+
+
+@pytest.mark.parametrize("degree", [0, 1, 5, 8])
+def test_monomial_values_are_the_monomials(degree: int) -> None:
+    """The power-table monomials (the real pupil's fits) equal :func:`monomials`' values term by term to
+    2 ulp of 1 on the unit square, in the same order."""
+    from svblur.lenses.polynomials import monomial_values, monomials
+
+    g = torch.Generator().manual_seed(3)
+    u = torch.rand(2, 3, 40, generator=g, dtype=torch.float64) * 2 - 1
+    v = torch.rand(2, 3, 40, generator=g, dtype=torch.float64) * 2 - 1
+    ref = monomials(u, v, degree)[0]
+    got = monomial_values(u, v, degree)
+    assert got.shape == ref.shape == (2, 3, 40, (degree + 1) * (degree + 2) // 2)
+    assert float((got - ref).abs().max()) <= 4.5e-16
+
+
+def test_a_shared_pupil_mask_cached_by_identity_is_never_stale() -> None:
+    """A clear pupil's shared cell weights give the transform's magnitude, power and OPD-step masks from
+    a cache keyed by their identity (a Lens's disk is one cached grid): editing those weights in place,
+    or passing new ones at the same shape, gives the kernels of the edited weights (equal to a fresh
+    copy's), and the cached Lens kernels equal an uncached run to the last bit."""
+    import svblur.psf.pupil_transform as pt
+    from svblur import presets
+    from svblur.psf.diffraction import diffraction_kernel, pupil_kernel
+
+    lens = presets.single_lens_camera(defocus=-0.084)
+    pt._MASK_TERMS.clear()
+    first = diffraction_kernel(lens, 0.3, 0.2, 0.004, 15, dtype=torch.float64)
+    assert len(pt._MASK_TERMS) == 1
+    again = diffraction_kernel(lens, 0.3, 0.2, 0.004, 15, dtype=torch.float64)
+    pt._MASK_TERMS.clear()
+    assert torch.equal(first, again)
+
+    n = 64
+    u = (torch.arange(n, dtype=torch.float64) + 0.5) * (2.0 / n) - 1.0
+    r = torch.sqrt(u[None, :] ** 2 + u[:, None] ** 2)
+    weight = ((1.0 - r) / (2.0 / n) + 0.5).clamp(0.0, 1.0)
+    opd = 2e-4 * (u[None, :] ** 3 + 0.5 * u[:, None] ** 2).expand(2, n, n)
+
+    def kernels(w: torch.Tensor) -> torch.Tensor:
+        one = torch.ones((), dtype=torch.float64).expand(2, n, n)
+        pupil = pt.Pupil(w.expand(2, n, n), one, opd, u, torch.full((2,), 0.05, dtype=torch.float64),
+                         torch.zeros(2, dtype=torch.float64))
+        lam = torch.full((2, 1), 5.5e-4, dtype=torch.float64)
+        return pupil_kernel(pupil, lam, torch.ones_like(lam), torch.tensor(0.004, dtype=torch.float64), 15,
+                            pupil_samples=n, supersample=4)[0]
+
+    before = kernels(weight)
+    weight[:, : n // 2] *= 0.5  # in place: the same memory, a new version
+    edited = kernels(weight)
+    fresh = kernels(weight.clone())
+    assert torch.equal(edited, fresh)
+    assert float((edited - before).abs().max()) > 1e-3 * float(before.max())
+
+
+@pytest.mark.filterwarnings("ignore::svblur.psf.real_rays.LostLightWarning")
+@pytest.mark.parametrize("aiming", ["paraxial", "real"])
+def test_one_trace_keeps_the_coarse_lost_fraction_bit_for_bit(aiming: str) -> None:
+    """The coarse extent's rays ride in the ray table's trace with the table rays weighted 2⁻⁶⁰⁰: on a
+    triplet whose front aperture clips a third or more of the light off axis, the light the lens loses
+    per wavelength is exactly (bit for bit) that of the coarse pattern traced alone at the turned field
+    point, and one trace serves the call when no ray is lost (the open lens), two when some are (the
+    fine table traced on its own)."""
+    import dataclasses
+
+    import svblur.psf.real_pupil as rp
+    from svblur import presets
+    from svblur._constants import AIM_TOLERANCE
+    from svblur.lenses.raytrace import ray_system, trace_rays
+
+    pr = presets.cooke_triplet()
+    surfaces = list(pr.surfaces)
+    surfaces[0] = dataclasses.replace(surfaces[0], semi_diameter=4.0)
+    clipped = pr.replace(surfaces=tuple(surfaces))
+    xs = torch.tensor([-6.0, 3.0], dtype=torch.float64)
+    ys = torch.tensor([11.0, 9.0], dtype=torch.float64)
+    calls = {"n": 0}
+    real_trace = rp.trace_rays
+
+    def counting(*args: object, **kwargs: object) -> object:
+        calls["n"] += 1
+        return real_trace(*args, **kwargs)  # type: ignore[arg-type]
+
+    system = ray_system(clipped)
+    r = torch.sqrt(xs * xs + ys * ys)
+    alone = trace_rays(system, torch.zeros_like(r), r, ray_aiming=aiming, pupil=rp._coarse_pattern(),
+                       aim_tolerance=AIM_TOLERANCE)
+    passed = system.wavelength_weights * (1.0 - alone.lost)
+    expected = 1.0 - passed.sum(-1)
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setattr(rp, "trace_rays", counting)
+        _, _, _, _, lost = rp.prescription_pupils(clipped, xs, ys, ray_aiming=aiming)
+        assert calls["n"] == 2  # the merged trace, then the fine table on its own
+        calls["n"] = 0
+        _, _, _, _, lost_open = rp.prescription_pupils(pr, xs, ys, ray_aiming=aiming)
+        assert calls["n"] == 1
+    finally:
+        mp.undo()
+    assert float(expected.min()) > 0.3
+    assert torch.equal(lost, expected)
+    assert float(lost_open.abs().max()) == 0.0
