@@ -118,9 +118,11 @@ def test_fused_capture_equals_the_capture_then_develop():
     x = torch.rand(3, 3, 16, 20, generator=torch.Generator().manual_seed(0))
     aug = RandomSensor("nikon_d850", iso=(100, 6400), exposure=(0.05, 1.0), p=1.0,
                        generator=torch.Generator().manual_seed(1))
-    y = aug(x)
-    p = aug._params
-    assert int(p["noise_version"]) == 2
+    aug(x)
+    # stored parameters of version 2 (no shot_noise field) replay with the code that drew them
+    p = {k: v for k, v in aug._params.items() if k != "shot_noise"}
+    p["noise_version"] = torch.tensor([2])
+    y = aug(x, params=p)
     s = aug.sensors[0]
     per_unit = torch.tensor([s.saturation_electrons(float(v)) for v in p["iso"]], dtype=torch.float64) * p["exposure"]
     pu = per_unit.float().reshape(-1, 1, 1, 1)

@@ -26,6 +26,8 @@ from .mosaic import (
     _bilinear,
     _bilinear_phase_terms,
     _bilinear_phases_into,
+    _bilinear_planes_into,
+    _mosaic_planes_into,
     _mosaic_row_weights,
     _mosaic_scaled_into,
     _phase_rows,
@@ -33,20 +35,39 @@ from .mosaic import (
     demosaic,
     mosaic,
 )
-from .noise import GAUSSIAN_BLOCK_PIXELS, CaptureConstants, Sensor, gaussian_dn_
+from .noise import (
+    GAUSSIAN_BLOCK_PIXELS,
+    CaptureConstants,
+    DevelopConstants,
+    Sensor,
+    gaussian_developed_,
+    gaussian_dn_,
+)
 
-__all__ = ["RandomSensor", "NOISE_VERSIONS"]
+__all__ = ["RandomSensor", "NOISE_VERSIONS", "AUGMENT_SHOT_NOISE"]
 
 _MAX_SEED = 2**62
 #: Pixels per piece of the fused path's demosaic (smaller than the capture's chunks: its neighbour
 #: sums and three output planes must stay in the cache; no draws, so the stream does not depend on it).
 _DEMOSAIC_BLOCK_PIXELS: int = 1 << 17
+#: Pixels per chunk of samples of noise version 3's fused path (its passes stay in the CPU's cache; the
+#: draws do not depend on it: the normals are drawn in sample order, the exact dark counts from their
+#: own generator in pixel order).
+_PLANAR_BLOCK_PIXELS: int = 1 << 18
 #: ``params["noise_version"]``: how the noise of a call is drawn from its ``noise_seed``. 1: each
 #: camera's samples through :meth:`Sensor.capture` with ``torch.randn`` normals (the stream before
-#: the version field; parameters without the field replay so); 2 (``normals="inverse_cdf"``, the
-#: default): one fused pass per chunk of samples (mosaic, capture, develop, demosaic) with
-#: inverse-CDF normals from 16-bit uniforms (:mod:`svblur.sensor.normals`).
-NOISE_VERSIONS: dict[int, str] = {1: "randn", 2: "inverse_cdf"}
+#: the version field; parameters without the field replay so); 2: one fused pass per chunk of samples
+#: (mosaic, capture, develop, demosaic at full resolution) with inverse-CDF normals from 16-bit uniforms
+#: (:mod:`svblur.sensor.normals`), exact counts below 25 e⁻; 3 (``normals="inverse_cdf"``, the default):
+#: the fused pass on the four CFA phase planes, in electrons, with the shot noise of
+#: ``params["shot_noise"]`` (:data:`AUGMENT_SHOT_NOISE`). Versions 1 and 2 replay bit for bit.
+NOISE_VERSIONS: dict[int, str] = {1: "randn", 2: "inverse_cdf", 3: "inverse_cdf_planes"}
+#: ``RandomSensor(shot_noise=...)`` and its code in ``params["shot_noise"]`` (noise version 3):
+#: ``"gaussian"`` (0; the default) one heteroscedastic Gaussian N(ē, ē + σ_r²) per pixel; ``"auto"``
+#: (1) exact Poisson counts below 25 e⁻ as :meth:`Sensor.capture` draws them, the Gaussian above.
+AUGMENT_SHOT_NOISE: dict[int, str] = {0: "gaussian", 1: "auto"}
+#: Xor-ed into the noise seed for the generator of version 3's exact dark-pixel counts.
+_DARK_SEED_SALT: int = 0x2545F4914F6CDD1D
 
 
 def _range(name: str, value: Any, *, positive: bool) -> tuple[float, float]:
@@ -78,9 +99,17 @@ class RandomSensor(IntensityAugmentationBase2D):
         How a CFA sensor's mosaic is turned back into RGB.
     normals : {"inverse_cdf", "randn"}
         The noise's normal generator, stored with the draw as ``params["noise_version"]``
-        (:data:`NOISE_VERSIONS`): ``"inverse_cdf"`` (default; version 2: 16 random bits per normal
-        through the normal's quantile table, and one fused pass per chunk of samples) or ``"randn"``
-        (version 1, the stream of earlier releases: their seeds replay bit for bit).
+        (:data:`NOISE_VERSIONS`): ``"inverse_cdf"`` (default; version 3: 16 random bits per normal
+        through the normal's quantile table, and one fused pass per chunk of samples on the CFA phase
+        planes) or ``"randn"`` (version 1, the stream of earlier releases: their seeds replay bit for
+        bit). Stored parameters of version 2 replay with the code that drew them.
+    shot_noise : {"gaussian", "auto"}, optional
+        Version 3's shot noise, stored as ``params["shot_noise"]`` (:data:`AUGMENT_SHOT_NOISE`):
+        ``"gaussian"`` (default with ``"inverse_cdf"``): one draw of N(ē, ē + σ_r²) per pixel, the
+        Poisson–Gaussian's mean and variance exactly (the model of Foi et al. 2008 and of Brooks et
+        al. 2019 for training data; ``docs/sensor.md`` measures what it changes); ``"auto"``: exact
+        Poisson counts below 25 e⁻, as :meth:`Sensor.capture` draws them (the only choice, and the
+        default, with ``"randn"``).
     generator : torch.Generator, optional
         Source of every draw (camera, ISO, exposure, the noise seed, the gate).
     p : float
@@ -113,6 +142,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         *,
         demosaic: str = "bilinear",
         normals: str = "inverse_cdf",
+        shot_noise: str | None = None,
         generator: torch.Generator | None = None,
         p: float = 1.0,
         same_on_batch: bool = False,
@@ -139,7 +169,13 @@ class RandomSensor(IntensityAugmentationBase2D):
         self.exposure_range = _range("exposure", exposure, positive=True)
         self.demosaic = check_choice("demosaic", demosaic, DEMOSAIC_METHODS)
         self.normals = check_choice("normals", normals, tuple(NOISE_VERSIONS.values()))
-        self.noise_version = next(v for v, name in NOISE_VERSIONS.items() if name == self.normals)
+        self.noise_version = 1 if self.normals == "randn" else 3
+        if shot_noise is None:
+            shot_noise = "auto" if self.normals == "randn" else "gaussian"
+        self.shot_noise = check_choice("shot_noise", shot_noise, tuple(AUGMENT_SHOT_NOISE.values()))
+        if self.normals == "randn" and self.shot_noise != "auto":
+            raise ValueError('shot_noise must be "auto" with normals="randn" (noise version 1 draws exact counts '
+                             f"below 25 e-), got {shot_noise!r}")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         self.generator = generator
@@ -165,8 +201,12 @@ class RandomSensor(IntensityAugmentationBase2D):
         seed = torch.randint(_MAX_SEED, (1,), generator=g, device=g.device if g is not None else "cpu").cpu()
         if m != b:
             cam, iso, expo = cam.expand(b).clone(), iso.expand(b).clone(), expo.expand(b).clone()
-        return {"camera_index": cam, "iso": iso, "exposure": expo, "noise_seed": seed,
-                "noise_version": torch.tensor([self.noise_version], dtype=torch.long)}
+        params = {"camera_index": cam, "iso": iso, "exposure": expo, "noise_seed": seed,
+                  "noise_version": torch.tensor([self.noise_version], dtype=torch.long)}
+        if self.noise_version == 3:
+            code = next(k for k, v in AUGMENT_SHOT_NOISE.items() if v == self.shot_noise)
+            params["shot_noise"] = torch.tensor([code], dtype=torch.long)
+        return params
 
     def forward_parameters(self, batch_shape: tuple[int, ...]) -> dict[str, Tensor]:
         b = int(batch_shape[0])
@@ -197,6 +237,13 @@ class RandomSensor(IntensityAugmentationBase2D):
         version = int(params["noise_version"].reshape(-1)[0]) if "noise_version" in params else 1
         if version not in NOISE_VERSIONS:
             raise ValueError(f"params['noise_version'] must be one of {sorted(NOISE_VERSIONS)}, got {version}")
+        shot = "auto"
+        if version == 3:
+            code = int(params["shot_noise"].reshape(-1)[0]) if "shot_noise" in params else 0
+            if code not in AUGMENT_SHOT_NOISE:
+                raise ValueError(f"params['shot_noise'] must be one of {sorted(AUGMENT_SHOT_NOISE)} "
+                                 f"({AUGMENT_SHOT_NOISE}), got {code}")
+            shot = AUGMENT_SHOT_NOISE[code]
         out: Tensor | None = None
         # one pass per CFA (the profiles share RGGB): mosaic the batch once, capture each camera's samples,
         # develop them together, demosaic once; every step after the mosaic runs on one channel per pixel
@@ -207,11 +254,16 @@ class RandomSensor(IntensityAugmentationBase2D):
                 continue
             whole = bool(sel.all())
             idx = torch.nonzero(sel).reshape(-1)
-            if version == 2 and self._fuses(input, group):
+            if version == 3 and self._fuses(input, group, planes=True):
+                img = self._capture_planes(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen,
+                                           dark_seed=int(params["noise_seed"].reshape(-1)[0]) ^ _DARK_SEED_SALT
+                                           if shot == "auto" else None)
+            elif version == 2 and self._fuses(input, group):
                 img = self._capture_fused(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen)
             else:
                 img = self._capture_group(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen,
-                                          normals=NOISE_VERSIONS[version])
+                                          normals="randn" if version == 1 else "inverse_cdf",
+                                          shot_noise="gaussian" if version == 3 and shot == "gaussian" else "auto")
             if whole:
                 return img.to(input.dtype)
             if out is None:
@@ -219,11 +271,14 @@ class RandomSensor(IntensityAugmentationBase2D):
             out.index_copy_(0, idx.to(input.device), img.to(input.dtype))
         return input if out is None else out
 
-    def _fuses(self, x: Tensor, group: list[int]) -> bool:
-        """Whether the fused capture (:meth:`_capture_fused`) covers these sensors and this input: a
-        CFA, RGB input of even height (>= 2) and width >= 2, the bilinear demosaic, a float32/64 input,
-        no fixed pattern or dark current."""
+    def _fuses(self, x: Tensor, group: list[int], *, planes: bool = False) -> bool:
+        """Whether the fused capture (:meth:`_capture_fused`; :meth:`_capture_planes` with ``planes``,
+        which needs an even width too) covers these sensors and this input: a CFA, RGB input of even
+        height (>= 2) and width >= 2, the bilinear demosaic, a float32/64 input, no fixed pattern or
+        dark current."""
         h, w = x.shape[-2:]
+        if planes and w % 2:
+            return False
         return (self.sensors[group[0]].cfa is not None and x.shape[1] == 3 and h % 2 == 0 and h >= 2 and w >= 2
                 and self.demosaic == "bilinear" and compute_dtype(x.dtype) == x.dtype
                 and all(self.sensors[c].prnu == 0 and self.sensors[c].dsnu == 0 and self.sensors[c].dark_current == 0
@@ -280,8 +335,59 @@ class RandomSensor(IntensityAugmentationBase2D):
                                       offset=offset[i + k:i + e])
         return out
 
+    def _capture_planes(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
+                        gen: torch.Generator, dark_seed: int | None) -> Tensor:
+        """Noise version 3: :meth:`_capture_group` in one pass per chunk of samples on the four CFA phase
+        planes (quarter-size, contiguous): the mosaic as the planes scaled to expected electrons
+        (:func:`~svblur.sensor.mosaic._mosaic_planes_into`), the capture and develop in electrons
+        (:func:`~svblur.sensor.noise.gaussian_developed_`), the bilinear demosaic by pair means on the
+        planes, interleaved into the output (:func:`~svblur.sensor.mosaic._bilinear_planes_into`).
+        Every sample keeps its own camera and ISO. The normals are drawn chunk after chunk in sample
+        order (a chunk holds a multiple of 4 values, so the stream is that of one draw over the batch);
+        ``dark_seed``: the exact dark-pixel counts' generator (``shot_noise="auto"``), else none."""
+        sensors = [self.sensors[int(c)] for c in cam]
+        cfa = sensors[0].cfa
+        assert cfa is not None
+        n, h, w = cam.numel(), x.shape[-2], x.shape[-1]
+        gain = [s.gain_at(float(v)) for s, v in zip(sensors, iso, strict=True)]
+        read_e = [s.read_noise_dn(float(v)) * g for s, v, g in zip(sensors, iso, gain, strict=True)]
+        black = [s.black_level for s in sensors]
+        # the full well folds into the top code (rounding is monotone), as in Sensor.capture
+        top = [min(round(s.full_well / g + s.black_level), s.max_code) for s, g in zip(sensors, gain, strict=True)]
+        per_unit = [s.saturation_electrons(float(v)) * float(e) for s, v, e in zip(sensors, iso, exposure, strict=True)]
+
+        def col(values: list[float]) -> Tensor:
+            return torch.tensor(values, dtype=torch.float64).reshape(-1, 1, 1, 1).to(dtype=x.dtype, device=x.device)
+
+        consts = DevelopConstants(col([r * r for r in read_e]), col([1 / g for g in gain]), col(black),
+                                  col([-b for b in black]), col([t - b for t, b in zip(top, black, strict=True)]),
+                                  col([g / p for g, p in zip(gain, per_unit, strict=True)]), col(read_e))
+        to_e = col(per_unit)
+        integer_black = all(float(b).is_integer() for b in black)
+        dark_gen = None if dark_seed is None else torch.Generator(device=x.device).manual_seed(dark_seed)
+        out = x.new_empty((n, 3, h, w))
+        step = max(1, _PLANAR_BLOCK_PIXELS // (h * w))
+        m0 = min(step, n)
+        q_buf = x.new_empty((m0, 4, h // 2, w // 2))
+        normals, scratch = torch.empty_like(q_buf), torch.empty_like(q_buf)
+        work = x.new_empty((m0, 10, h // 2, w // 2))
+        for i in range(0, n, step):
+            m = min(step, n - i)
+            xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))
+            q = q_buf[:m]
+            _mosaic_planes_into(xc, cfa, to_e[i:i + m], q)
+            lo, hi = torch.aminmax(q)  # one reduction: finiteness, and the clip at 0 only where it is needed
+            if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
+                raise ValueError("the input must be finite (linear scene values)")
+            if float(lo) < 0:
+                q.clamp_min_(0)
+            gaussian_developed_(q, consts.rows(i, m), normals=normals[:m], scratch=scratch[:m], generator=gen,
+                                integer_black=integer_black, dark_generator=dark_gen)
+            _bilinear_planes_into(q, cfa, work[:m], out[i:i + m])
+        return out
+
     def _capture_group(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
-                       gen: torch.Generator, normals: str = "randn") -> Tensor:
+                       gen: torch.Generator, normals: str = "randn", shot_noise: str = "auto") -> Tensor:
         """Scene values -> expected electrons -> raw -> the input's scale (demosaicked), for the samples
         ``idx`` of ``x`` (``None``: all), whose sensors share one CFA; ``cam``/``iso``/``exposure`` per sample."""
         first = self.sensors[int(cam[0])]
@@ -306,12 +412,12 @@ class RandomSensor(IntensityAugmentationBase2D):
         for ci in sorted(set(cam.tolist())):  # camera order, as the draws have always been taken
             sensor = self.sensors[ci]
             if raw is None:  # one camera: its capture is the batch
-                raw = sensor.capture(electrons, iso=iso, generator=gen, normals=normals)
+                raw = sensor.capture(electrons, iso=iso, generator=gen, normals=normals, shot_noise=shot_noise)
                 break
             pos = torch.nonzero(cam == ci).reshape(-1).to(x.device)
             # the capture reads its electrons before the copy back overwrites them (disjoint samples)
             raw.index_copy_(0, pos, sensor.capture(electrons.index_select(0, pos), iso=iso[pos.cpu()], generator=gen,
-                                                   normals=normals))
+                                                   normals=normals, shot_noise=shot_noise))
         assert raw is not None
         # develop: black level off, electrons per DN at the ISO, over the electrons per unit (per sample)
         black = torch.tensor([s.black_level for s in sensors], dtype=dt, device=x.device).reshape(-1, 1, 1, 1)

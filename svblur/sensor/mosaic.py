@@ -103,6 +103,78 @@ def _mosaic_scaled_into(rgb: Tensor, rows: tuple[RowWeights, RowWeights], out: T
         dst.addcmul_(rgb[:, c1, r::2], w1)
 
 
+def _mosaic_planes_into(rgb: Tensor, cfa: str, scale: Tensor, out: Tensor) -> None:
+    """``out[:, 2r + s] ← scale·rgb[:, colour(r, s), r::2, s::2]``: the mosaic as its four CFA phase
+    planes (each ``[B, H/2, W/2]``, contiguous), scaled per sample (``scale`` ``[B, 1, 1, 1]``).
+    ``rgb`` ``[B, 3, H, W]`` with H and W even; ``out`` ``[B, 4, H/2, W/2]``."""
+    tile = [_CHANNEL[c] for c in cfa]
+    s = scale.reshape(-1, 1, 1)
+    for p in range(4):
+        r, c = divmod(p, 2)
+        torch.mul(rgb[:, tile[p], r::2, c::2], s, out=out[:, p])
+
+
+def _pair_mean_into(src: Tensor, dim: int, forward: bool, out: Tensor) -> None:
+    """The mean of neighbouring entries of a CFA phase plane along ``dim`` (-1: columns, -2: rows):
+    ``(src[i] + src[i+1])/2`` (``forward``; the last entry ``src[-1]``) or ``(src[i-1] + src[i])/2``
+    (the first ``src[0]``). The mosaic's mirrored border (pixel -1 is pixel 1, of the same colour) is a
+    repeated border on a phase plane. ``torch.lerp(a, b, 0.5)``: one pass, no scaling pass after."""
+    n = src.shape[dim]
+    a, b = src.narrow(dim, 0, n - 1), src.narrow(dim, 1, n - 1)
+    edge = n - 1 if forward else 0
+    torch.lerp(a, b, 0.5, out=out.narrow(dim, 0 if forward else 1, n - 1))
+    out.narrow(dim, edge, 1).copy_(src.narrow(dim, edge, 1))
+
+
+def _bilinear_planes_into(planes: Tensor, cfa: str, work: Tensor, out: Tensor) -> None:
+    """The bilinear demosaic of :func:`_bilinear` computed on the four CFA phase planes.
+
+    ``planes`` ``[B, 4, H/2, W/2]`` (phase ``(r, s)`` at index ``2r + s``, as
+    :func:`_mosaic_planes_into` writes them), ``work`` ``[B, 10, H/2, W/2]`` scratch, ``out``
+    ``[B, 3, H, W]`` (float32 or float64, H and W even). Every interpolated value is a mean of 2 or
+    of 2 means of 2 (:func:`_pair_mean_into`; 3 full-size passes in all). In any Bayer order a
+    plane's mean along its row (column) is the missing colour at the neighbouring phase of that row
+    (column), forward for the planes of column (row) phase 0, backward for the others: so the four
+    directions each take two planes in one pass. The 12 planes of the result (3 colours × 4 phases,
+    4 of them the samples themselves) are interleaved into ``out`` by writing each row as complex
+    numbers (real: even column, imaginary: odd), one contiguous pass per colour and row phase:
+    writes to every other column cost ~2x more on a CPU. Equal to :func:`_bilinear` up to float
+    rounding (``lerp`` rounds ``(a + b)/2`` its own way).
+    """
+    tile = [_CHANNEL[c] for c in cfa]
+    # work slots: 0-1 row means of planes (0, 2), 2-3 of planes (1, 3), 4-5 column means of planes (0, 1),
+    # 6-7 of planes (2, 3), 8-9 the diagonal means of red and blue
+    _pair_mean_into(planes[:, 0::2], -1, True, work[:, 0:2])
+    _pair_mean_into(planes[:, 1::2], -1, False, work[:, 2:4])
+    _pair_mean_into(planes[:, 0:2], -2, True, work[:, 4:6])
+    _pair_mean_into(planes[:, 2:4], -2, False, work[:, 6:8])
+    row_mean = {0: 0, 2: 1, 1: 2, 3: 3}  # plane -> its row mean's slot
+    col_mean = {0: 4, 1: 5, 2: 6, 3: 7}
+    res: list[list[Tensor | None]] = [[None] * 4 for _ in range(3)]
+    for p in range(4):
+        res[tile[p]][p] = planes[:, p]
+    for c, slot in ((0, 8), (2, 9)):  # red and blue: one sample per 2x2 tile, at phase (rc, sc)
+        pc = tile.index(c)
+        rc, sc = divmod(pc, 2)
+        h = work[:, row_mean[pc]]
+        res[c][2 * rc + 1 - sc] = h
+        res[c][2 * (1 - rc) + sc] = work[:, col_mean[pc]]
+        _pair_mean_into(h, -2, rc == 0, work[:, slot])  # the diagonal phase: the 4 diagonal neighbours
+        res[c][3 - pc] = work[:, slot]
+    for p in range(4):  # green at the red and blue phases: the mean of its 2 row and 2 column neighbours
+        if tile[p] == 1:
+            continue
+        r, s = divmod(p, 2)
+        a = work[:, row_mean[2 * r + 1 - s]]
+        res[1][p] = torch.lerp(a, work[:, col_mean[2 * (1 - r) + s]], 0.5, out=a)
+    complex_dtype = torch.complex64 if out.dtype == torch.float32 else torch.complex128
+    for c in range(3):
+        for r in range(2):
+            even, odd = res[c][2 * r], res[c][2 * r + 1]
+            assert even is not None and odd is not None
+            torch.complex(even, odd, out=out[:, c, r::2].view(complex_dtype))
+
+
 # Malvar, He & Cutler (2004), "High-quality linear interpolation for demosaicing of Bayer-patterned
 # color images", ICASSP: gradient-corrected bilinear interpolation, four 5x5 filters (x 1/8).
 _MALVAR_G_AT_RB = [[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1], [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]]

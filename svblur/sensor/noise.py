@@ -528,3 +528,71 @@ def _rows(per_sample: Tensor, start: int, count: int) -> Tensor:
     """Samples ``start:start + count`` of a per-sample ``[B, 1, 1, 1]`` tensor (a ``[1, ...]`` one as it is)."""
     return per_sample if per_sample.shape[0] == 1 else per_sample[start:start + count]
 
+
+
+class DevelopConstants(NamedTuple):
+    """Per-sample constants of :func:`gaussian_developed_`, each ``[B, 1, 1, 1]`` (or ``[1, 1, 1, 1]``):
+    ``read_var`` (read noise, e⁻², input-referred), ``inv_gain`` (DN/e⁻), ``black`` (DN), ``low``
+    (``−black``) and ``high`` (the top code minus black, DN), ``develop`` (scene units per DN: gain over
+    the electrons per unit), ``read_sd`` (e⁻ rms)."""
+
+    read_var: Tensor
+    inv_gain: Tensor
+    black: Tensor
+    low: Tensor
+    high: Tensor
+    develop: Tensor
+    read_sd: Tensor
+
+    def rows(self, start: int, count: int) -> DevelopConstants:
+        """The constants of samples ``start:start + count``."""
+        return DevelopConstants(*(_rows(t, start, count) for t in self))
+
+
+def gaussian_developed_(q: Tensor, consts: DevelopConstants, *, normals: Tensor, scratch: Tensor,
+                        generator: torch.Generator | None = None, integer_black: bool = True,
+                        dark_generator: torch.Generator | None = None) -> Tensor:
+    r"""A capture developed back to scene units, from the expected electrons ``q`` (>= 0), in place.
+
+    .. math::
+
+        v = \Big(\operatorname{clip}\big(\operatorname{round}(e/g + b),\ 0,\ \text{top}\big) - b\Big)
+            \cdot \frac{g}{P}, \qquad e = \bar e + \sqrt{\bar e + \sigma_r^2}\; z,
+
+    one standard normal ``z`` per pixel (:func:`~svblur.sensor.normals.standard_normal_`,
+    ``"inverse_cdf"``, into ``normals``): shot and read noise as the heteroscedastic Gaussian of the
+    Poisson–Gaussian's mean and variance (Foi et al. 2008), the model of
+    :meth:`Sensor.capture` with ``shot_noise="gaussian"``; the raw DN is that of the capture, ``v`` is
+    :meth:`Sensor.develop`'s value of it. Worked in electrons so that the noise passes take no per-sample
+    operand (torch's CPU loops vectorise one broadcast operand per pass, ~10x slower with two). With
+    ``integer_black`` (every sample's black level an integer) ``round(y + b) − b = round(y)`` exactly
+    and the black level never enters. ``dark_generator``: the pixels below
+    :data:`GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS` e⁻ draw exact Poisson counts plus Gaussian read noise from
+    it instead (``shot_noise="auto"``; a separate stream, so the other pixels' noise is the same in both
+    modes). ``scratch``, ``normals``: buffers of ``q``'s shape.
+    """
+    flat = q.view(-1)
+    dark: Tensor | None = None
+    q_dark: Tensor | None = None
+    n = q.shape[0]
+    if dark_generator is not None and n and bool(q.amin() < GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS):
+        found = torch.nonzero(torch.lt(flat, GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS)).view(-1)
+        dark, q_dark = found, flat[found]
+    z = standard_normal_(normals, generator=generator, method="inverse_cdf")
+    sd = torch.add(q, consts.read_var, out=scratch).sqrt_()
+    q.addcmul_(sd, z)
+    if dark is not None and q_dark is not None:
+        per = q[0].numel()
+        sample = torch.div(dark, per, rounding_mode="floor")
+        read_sd = consts.read_sd.expand(n, *consts.read_sd.shape[1:]).reshape(n)[sample]
+        counts = torch.poisson(q_dark, generator=dark_generator)
+        flat[dark] = counts.addcmul_(read_sd, standard_normal(counts.shape, generator=dark_generator,
+                                                              dtype=q.dtype, device=q.device))
+    q.mul_(consts.inv_gain)
+    if integer_black:
+        q.round_()
+    else:
+        q.add_(consts.black).round_().sub_(consts.black)
+    torch.maximum(q, consts.low, out=q)
+    torch.minimum(q, consts.high, out=q)
+    return q.mul_(consts.develop)
