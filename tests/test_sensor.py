@@ -228,3 +228,48 @@ def test_inverse_cdf_normals():
     assert abs(float(a.mean())) < 4 / n**0.5 and abs(float(a.double().var()) - 1) < 4 * (2 / n) ** 0.5
     with pytest.raises(ValueError, match="normals must be one of"):
         standard_normal((4,), method="ziggurat")
+
+
+@pytest.mark.parametrize("shot_noise", ["poisson", "gaussian"])
+def test_dn_distribution_is_the_captures_histogram(shot_noise):
+    """dn_distribution is the exact law of Sensor.capture's raw codes: it sums to one, its mean and
+    variance are the photon-transfer line's (Sheppard's 1/12 included), and a histogram of 2e5 captured
+    pixels is within sampling error of it (total variation ~ sqrt(codes / (2π N)))."""
+    from svblur.sensor.noise import dn_distribution
+
+    s = _sensor(gain=0.5, read_noise=1.2, black_level=8)  # a few DN per electron: the comb is there
+    lam = 3.0
+    codes, p = dn_distribution(s, lam, 100, shot_noise=shot_noise)
+    assert float(p.sum()) == pytest.approx(1.0, abs=1e-12) and bool((p >= 0).all())
+    mean = float((codes * p).sum())
+    var = float((codes**2 * p).sum()) - mean**2
+    assert mean - s.black_level == pytest.approx(lam / 0.5, rel=1e-3)
+    assert var == pytest.approx(float(s.variance_dn(lam, 100)), rel=0.01)
+    raw = s.capture(torch.full((1, 1, 400, 500), lam, dtype=torch.float64), iso=100, shot_noise=shot_noise,
+                    generator=torch.Generator().manual_seed(0))
+    hist = torch.bincount(raw.reshape(-1).long() - int(codes[0]), minlength=codes.numel()).double() / raw.numel()
+    assert hist.numel() == codes.numel()
+    tv = 0.5 * float((hist - p).abs().sum())
+    assert tv < 3 * (int((p > 1e-4).sum()) / (2 * torch.pi * raw.numel())) ** 0.5
+
+
+def test_gaussian_shot_noise_distance_falls_with_the_signal():
+    """The total-variation distance of the heteroscedastic Gaussian to the exact Poisson-Gaussian law:
+    without read noise at 1 e-/DN it falls with the mean (skewness 1/sqrt(ē)); at 25 e- it is a few
+    percent; read noise of a few electrons smooths the comb and shrinks it at every mean (most where it
+    dominates the variance, at 1 e-)."""
+    from svblur.sensor.noise import dn_distribution
+
+    def tv(sensor, lam):
+        _, p = dn_distribution(sensor, lam)
+        _, q = dn_distribution(sensor, lam, shot_noise="gaussian")
+        return 0.5 * float((p - q).abs().sum())
+
+    bare = Sensor(1.0, 0.0, 1e5, 0, 16)
+    d = [tv(bare, lam) for lam in (1.0, 5.0, 25.0, 100.0)]
+    assert d[0] > d[1] > d[2] > d[3] and 0.01 < d[2] < 0.05
+    noisy = Sensor(1.0, 3.0, 1e5, 64, 16)
+    smoothed = [tv(noisy, lam) for lam in (1.0, 5.0, 25.0)]
+    assert all(a < b for a, b in zip(smoothed, d, strict=False)) and smoothed[0] < d[0] / 10
+    with pytest.raises(ValueError, match="shot_noise must be one of"):
+        dn_distribution(bare, 1.0, shot_noise="auto")

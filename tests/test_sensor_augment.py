@@ -161,3 +161,161 @@ def test_fused_capture_follows_the_photon_transfer_line():
         expected = 0.3 * sat + s.read_noise_electrons(iso) ** 2
         assert float(e.mean()) == pytest.approx(0.3 * sat, rel=0.01)
         assert float(var) == pytest.approx(expected, rel=3 * (2 / e.numel()) ** 0.5)
+
+
+# -- noise version 3: the fused capture on the CFA phase planes ---------------------------------------
+
+def _raw_from_developed(y, sensor, iso, per_unit):
+    """The raw mosaic (DN) behind a developed capture: every pixel's own colour, times P/g, plus black."""
+    from svblur.sensor import cfa_channel_map
+    idx = cfa_channel_map(sensor.cfa, y.shape[-2], y.shape[-1])
+    own = y.gather(1, idx.expand(y.shape[0], 1, *idx.shape)).double()
+    g = torch.tensor([sensor.gain_at(float(v)) for v in iso], dtype=torch.float64).reshape(-1, 1, 1, 1)
+    return (own * per_unit.reshape(-1, 1, 1, 1) / g + sensor.black_level).round()
+
+
+@pytest.mark.parametrize("cfa", ["RGGB", "GBRG"])
+def test_planes_path_equals_its_model_and_does_not_depend_on_the_chunks(cfa, monkeypatch):
+    """Version 3 (the default; shot_noise="gaussian") is, pixel by pixel, the model it states: the mosaic
+    in electrons ē, e = ē + sqrt(ē + σ_r²)·z with the inverse-CDF normals drawn over the four phase
+    planes in sample order, DN = clip(round(e/g + black), 0, top), then Sensor.develop (bilinear
+    demosaic). Float rounding may move a pixel across a DN boundary (rarely, by one DN). Chunks of any
+    size give the same stream."""
+    import svblur.sensor.augment as augment
+    from svblur.sensor.normals import standard_normal
+
+    s = Sensor(2.0, 3.0, 30000, 512, 14, cfa=cfa, adc_noise=0.5)
+    x = torch.rand(5, 3, 12, 18, generator=torch.Generator().manual_seed(0)) * 3  # some pixels clip
+    aug = RandomSensor(s, iso=(100, 6400), exposure=(0.2, 1.0), p=1.0, generator=torch.Generator().manual_seed(1))
+    y = aug(x)
+    p = aug._params
+    assert int(p["noise_version"]) == 3 and int(p["shot_noise"]) == 0
+    per_unit = torch.tensor([s.saturation_electrons(float(v)) for v in p["iso"]], dtype=torch.float64) * p["exposure"]
+    pu = per_unit.float().reshape(-1, 1, 1, 1)
+    mean = mosaic(x, cfa) * pu
+    z_planes = standard_normal((5, 4, 6, 9), generator=torch.Generator().manual_seed(int(p["noise_seed"])))
+    z = torch.empty_like(mean)
+    for k in range(4):
+        z[:, 0, k // 2::2, k % 2::2] = z_planes[:, k]
+    g = torch.tensor([s.gain_at(float(v)) for v in p["iso"]]).reshape(-1, 1, 1, 1)
+    read = torch.tensor([s.read_noise_electrons(float(v)) for v in p["iso"]]).reshape(-1, 1, 1, 1)
+    top = torch.clamp((s.full_well / g + s.black_level).round(), max=s.max_code)
+    e = mean + (mean + read**2).sqrt() * z
+    raw = torch.minimum((e / g + s.black_level).round().clamp_min(0), top)
+    assert bool((raw == top).any())  # the clip at the top acted
+    ref = s.develop(raw, iso=p["iso"], scale=pu.reshape(-1))
+    off = ((y - ref).abs() / (g / pu)).double()  # in DN; float32 rounding of ~1e4 DN is ~1e-3 DN
+    assert float(off.max()) < 1.01 and float((off > 0.02).double().mean()) < 0.01
+    monkeypatch.setattr(augment, "_PLANAR_BLOCK_PIXELS", 12 * 18)  # one sample per chunk
+    assert torch.equal(aug(x, params=p), y)
+
+
+def test_planes_demosaic_equals_the_bilinear_demosaic():
+    from svblur.sensor.mosaic import _bilinear, _bilinear_planes_into, _mosaic_planes_into
+
+    for dt, tol in ((torch.float32, 1e-6), (torch.float64, 1e-14)):
+        for cfa in ("RGGB", "BGGR", "GRBG", "GBRG"):
+            for h, w in ((2, 2), (4, 6), (10, 8)):
+                x = torch.rand(2, 3, h, w, dtype=dt, generator=torch.Generator().manual_seed(h * w))
+                scale = torch.tensor([0.5, 2.0], dtype=dt).reshape(2, 1, 1, 1)
+                planes = torch.empty(2, 4, h // 2, w // 2, dtype=dt)
+                _mosaic_planes_into(x, cfa, scale, planes)
+                out = torch.empty(2, 3, h, w, dtype=dt)
+                _bilinear_planes_into(planes, cfa, torch.empty(2, 6, h // 2, w // 2, dtype=dt), out)
+                assert torch.allclose(out, _bilinear(mosaic(x, cfa) * scale, cfa), rtol=0, atol=tol), (cfa, h, w)
+
+
+@pytest.mark.parametrize("iso", [100, 800, 6400])
+def test_planes_path_photon_transfer_recovers_gain_and_read_noise(iso):
+    """Flat-field pairs through RandomSensor's default (heteroscedastic Gaussian shot noise): the
+    photon-transfer fit gives back the gain at that ISO and the input-referred read noise within 2 %
+    (mean and variance are the Poisson-Gaussian's exactly)."""
+    s = Sensor(2.0, 3.0, 30000, 512, 14, cfa="RGGB", adc_noise=0.5)
+    fractions = torch.tensor([0.0, 0.02, 0.05, 0.1, 0.2, 0.4, 0.7], dtype=torch.float64)
+    x = fractions.float().repeat_interleave(2).reshape(-1, 1, 1, 1).expand(-1, 3, 160, 160).contiguous()
+    aug = RandomSensor(s, iso=iso, p=1.0, generator=torch.Generator().manual_seed(iso))
+    y = aug(x)
+    per_unit = torch.full((x.shape[0],), s.saturation_electrons(iso), dtype=torch.float64)
+    raw = _raw_from_developed(y, s, aug._params["iso"], per_unit)
+    fit = photon_transfer(raw.reshape(len(fractions), 2, 1, 160, 160), s.black_level)
+    assert fit.gain == pytest.approx(s.gain_at(iso), rel=0.02)
+    assert fit.read_noise == pytest.approx(s.read_noise_electrons(iso), rel=0.02)
+
+
+def test_auto_shot_noise_draws_exact_counts_in_the_dark():
+    """shot_noise="auto": below 25 e- the electrons are Poisson counts (with no read noise, whole
+    electrons: at 0.25 e-/DN every fourth code, the discrete comb), P(0) = exp(-ē); "gaussian" fills
+    the codes between. Above 25 e- the two modes draw the same normals (their own stream for the
+    counts), so a bright flat field is the same image in both."""
+    s = Sensor(0.25, 0.0, 100000, 64, 16, cfa="RGGB")
+    sat = s.saturation_electrons(100)
+    x = torch.full((2, 3, 64, 64), 4.0 / sat)
+    kw = dict(iso=100, p=1.0)
+    auto = RandomSensor(s, shot_noise="auto", generator=torch.Generator().manual_seed(0), **kw)
+    gauss = RandomSensor(s, generator=torch.Generator().manual_seed(0), **kw)
+    e_auto = _raw_from_developed(auto(x), s, auto._params["iso"], torch.full((2,), sat)) - s.black_level
+    e_gauss = _raw_from_developed(gauss(x), s, gauss._params["iso"], torch.full((2,), sat)) - s.black_level
+    assert int(auto._params["shot_noise"]) == 1 and int(gauss._params["shot_noise"]) == 0
+    counts, codes = e_auto * 0.25, e_gauss * 0.25  # electrons
+    assert torch.equal(counts, counts.round())
+    assert float((codes != codes.round()).double().mean()) > 0.5
+    n = counts.numel()
+    for v in (counts, codes):  # mean 4, variance 4 (plus the quantisation's 1/12 DN² for the Gaussian)
+        assert float(v.mean()) == pytest.approx(4.0, abs=3 * (4 / n) ** 0.5)
+        assert float(v.var()) == pytest.approx(4.0, rel=3 * (2 / n) ** 0.5 + 0.01)
+    p0 = float((counts == 0).double().mean())
+    assert p0 == pytest.approx(float(torch.exp(torch.tensor(-4.0))), abs=3 * (0.0183 / n) ** 0.5)
+    bright = torch.full((2, 3, 32, 32), 200.0 / sat)
+    a2 = RandomSensor(s, shot_noise="auto", generator=torch.Generator().manual_seed(3), **kw)
+    g2 = RandomSensor(s, generator=torch.Generator().manual_seed(3), **kw)
+    assert torch.equal(a2(bright), g2(bright))
+
+
+def test_clip_bounds_skip_only_what_cannot_act():
+    """The clips skipped by clip_bounds_hold change nothing: the capture with every clip equals the one
+    without the clips it proves idle; its lower bound is the brute-force minimum of ē - z_max·sqrt(ē + σ²)
+    over ē >= 0 at the table's largest |z|; a sensor whose black level is within the read noise keeps its
+    clip at 0."""
+    from svblur.sensor.noise import DevelopConstants, _normal_bound, clip_bounds_hold, gaussian_developed_
+    from svblur.sensor.normals import normal_quantile_table
+
+    z = _normal_bound()
+    assert z >= float(normal_quantile_table().abs().max()) and 4.32 < z < 4.33  # covers the float32 table
+    grid = torch.linspace(0, 100, 200001, dtype=torch.float64)
+    for rv in (0.25, 4.0, 9.0, 100.0):  # both branches of the closed-form minimum
+        brute = float((grid - z * (grid + rv).sqrt()).min())
+        low_e = -z * z / 4 - rv if rv <= z * z / 4 else -z * rv**0.5
+        assert brute == pytest.approx(low_e, abs=1e-6)
+        # the bound decides the flag: a black level just above / below -low_e/g (with the 1 DN margin)
+        assert clip_bounds_hold(rv, 1.0, -low_e + 1.01, 1e9, 0.0)[0] and not clip_bounds_hold(rv, 1.0, -low_e + 0.99,
+                                                                                                 1e9, 0.0)[0]
+    assert clip_bounds_hold(9.0, 2.0, 512, 15000, 1000.0) == (True, True)
+    assert clip_bounds_hold(9.0, 2.0, 2, 15000, None) == (False, False)
+    top_e = 1000.0 + z * (1000.0 + 9.0) ** 0.5  # the largest electrons of a 1000 e- pixel
+    assert clip_bounds_hold(9.0, 2.0, 512, top_e / 2 + 1.01, 1000.0)[1]
+    assert not clip_bounds_hold(9.0, 2.0, 512, top_e / 2 + 0.99, 1000.0)[1]
+    q0 = torch.linspace(0, 1000, 4096).reshape(1, 1, 64, 64)
+    c = DevelopConstants(*(torch.tensor(v).reshape(1, 1, 1, 1) for v in (9.0, 0.5, 512.0, -512.0, 15000.0, 0.01, 3.0)))
+    outs = []
+    for flags in ((True, True), clip_bounds_hold(9.0, 2.0, 512, 15000, 1000.0)):
+        outs.append(gaussian_developed_(q0.clone(), c, normals=torch.empty_like(q0), scratch=torch.empty_like(q0),
+                                        generator=torch.Generator().manual_seed(0), clip_low=flags[0],
+                                        clip_high=flags[1]))
+    assert torch.equal(outs[0], outs[1])
+    s = Sensor(1.0, 5.0, 30000, 0, 14, cfa="RGGB")
+    y = RandomSensor(s, iso=100, p=1.0, generator=torch.Generator().manual_seed(0))(torch.zeros(1, 3, 32, 32))
+    assert float(y.min()) == 0.0 and float((y[:, 0, ::2, ::2] == 0).double().mean()) > 0.4  # clipped at 0 DN
+
+
+def test_shot_noise_option_and_fallback_paths():
+    with pytest.raises(ValueError, match="shot_noise must be one of"):
+        RandomSensor(shot_noise="poisson")
+    with pytest.raises(ValueError, match='shot_noise must be "auto" with normals="randn"'):
+        RandomSensor(normals="randn", shot_noise="gaussian")
+    assert RandomSensor(normals="randn").shot_noise == "auto"
+    aug = RandomSensor("nikon_d850", iso=(100, 6400), p=1.0, generator=torch.Generator().manual_seed(0))
+    x = torch.rand(2, 3, 9, 11, generator=torch.Generator().manual_seed(0))  # odd sizes: the per-camera path
+    y = aug(x)
+    assert y.shape == x.shape and torch.equal(aug(x, params=aug._params), y) and not torch.equal(y, x)
+    with pytest.raises(ValueError, match="shot_noise"):
+        aug(x, params={**aug._params, "shot_noise": torch.tensor([5])})

@@ -40,6 +40,7 @@ from .noise import (
     CaptureConstants,
     DevelopConstants,
     Sensor,
+    clip_bounds_hold,
     gaussian_developed_,
     gaussian_dn_,
 )
@@ -370,7 +371,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         m0 = min(step, n)
         q_buf = x.new_empty((m0, 4, h // 2, w // 2))
         normals, scratch = torch.empty_like(q_buf), torch.empty_like(q_buf)
-        work = x.new_empty((m0, 10, h // 2, w // 2))
+        work = x.new_empty((m0, 6, h // 2, w // 2))
         for i in range(0, n, step):
             m = min(step, n - i)
             xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))
@@ -381,8 +382,12 @@ class RandomSensor(IntensityAugmentationBase2D):
                 raise ValueError("the input must be finite (linear scene values)")
             if float(lo) < 0:
                 q.clamp_min_(0)
+            q_max = None if dark_gen is not None else max(float(hi), 0.0)
+            holds = [clip_bounds_hold(read_e[k] ** 2, gain[k], black[k], top[k] - black[k], q_max)
+                     for k in range(i, i + m)]
             gaussian_developed_(q, consts.rows(i, m), normals=normals[:m], scratch=scratch[:m], generator=gen,
-                                integer_black=integer_black, dark_generator=dark_gen)
+                                integer_black=integer_black, dark_generator=dark_gen,
+                                clip_low=not all(h[0] for h in holds), clip_high=not all(h[1] for h in holds))
             _bilinear_planes_into(q, cfa, work[:m], out[i:i + m])
         return out
 

@@ -130,49 +130,44 @@ def _bilinear_planes_into(planes: Tensor, cfa: str, work: Tensor, out: Tensor) -
     """The bilinear demosaic of :func:`_bilinear` computed on the four CFA phase planes.
 
     ``planes`` ``[B, 4, H/2, W/2]`` (phase ``(r, s)`` at index ``2r + s``, as
-    :func:`_mosaic_planes_into` writes them), ``work`` ``[B, 10, H/2, W/2]`` scratch, ``out``
+    :func:`_mosaic_planes_into` writes them), ``work`` ``[B, 6, H/2, W/2]`` scratch, ``out``
     ``[B, 3, H, W]`` (float32 or float64, H and W even). Every interpolated value is a mean of 2 or
-    of 2 means of 2 (:func:`_pair_mean_into`; 3 full-size passes in all). In any Bayer order a
-    plane's mean along its row (column) is the missing colour at the neighbouring phase of that row
-    (column), forward for the planes of column (row) phase 0, backward for the others: so the four
-    directions each take two planes in one pass. The 12 planes of the result (3 colours × 4 phases,
-    4 of them the samples themselves) are interleaved into ``out`` by writing each row as complex
-    numbers (real: even column, imaginary: odd), one contiguous pass per colour and row phase:
-    writes to every other column cost ~2x more on a CPU. Equal to :func:`_bilinear` up to float
-    rounding (``lerp`` rounds ``(a + b)/2`` its own way).
+    of 2 means of 2 (:func:`_pair_mean_into`). In any Bayer order a plane's mean along its row is the
+    missing colour at the other column phase of that row, forward for the planes of column phase 0,
+    backward for the others (one pass for two planes). Red (blue) on its own rows is its samples and
+    their row means, written into ``out`` as complex numbers (real: even column, imaginary: odd; one
+    contiguous pass: writes to every other column cost ~2x more on a CPU); on the other rows it is
+    the mean of the rows above and below, read and written as whole rows of ``out`` (the diagonal
+    phase is the column mean of the row means). Green at the red and blue phases is the mean of its
+    row and column means, and both its rows are written as complex numbers.
+    Equal to :func:`_bilinear` up to float rounding (``lerp`` rounds ``(a + b)/2`` its own way).
     """
     tile = [_CHANNEL[c] for c in cfa]
-    # work slots: 0-1 row means of planes (0, 2), 2-3 of planes (1, 3), 4-5 column means of planes (0, 1),
-    # 6-7 of planes (2, 3), 8-9 the diagonal means of red and blue
+    # work slots 0-1: the row means of planes 0 and 2 (forward), 2-3 of planes 1 and 3 (backward)
     _pair_mean_into(planes[:, 0::2], -1, True, work[:, 0:2])
     _pair_mean_into(planes[:, 1::2], -1, False, work[:, 2:4])
-    _pair_mean_into(planes[:, 0:2], -2, True, work[:, 4:6])
-    _pair_mean_into(planes[:, 2:4], -2, False, work[:, 6:8])
-    row_mean = {0: 0, 2: 1, 1: 2, 3: 3}  # plane -> its row mean's slot
-    col_mean = {0: 4, 1: 5, 2: 6, 3: 7}
-    res: list[list[Tensor | None]] = [[None] * 4 for _ in range(3)]
-    for p in range(4):
-        res[tile[p]][p] = planes[:, p]
-    for c, slot in ((0, 8), (2, 9)):  # red and blue: one sample per 2x2 tile, at phase (rc, sc)
+    row_mean = {0: 0, 2: 1, 1: 2, 3: 3}  # plane -> the slot of its row mean
+    complex_dtype = torch.complex64 if out.dtype == torch.float32 else torch.complex128
+    for c in (0, 2):  # red and blue: one sample per 2x2 tile, at phase (rc, sc)
         pc = tile.index(c)
         rc, sc = divmod(pc, 2)
-        h = work[:, row_mean[pc]]
-        res[c][2 * rc + 1 - sc] = h
-        res[c][2 * (1 - rc) + sc] = work[:, col_mean[pc]]
-        _pair_mean_into(h, -2, rc == 0, work[:, slot])  # the diagonal phase: the 4 diagonal neighbours
-        res[c][3 - pc] = work[:, slot]
+        own, mean = planes[:, pc], work[:, row_mean[pc]]
+        torch.complex(*((own, mean) if sc == 0 else (mean, own)), out=out[:, c, rc::2].view(complex_dtype))
+        _pair_mean_into(out[:, c, rc::2], -2, rc == 0, out[:, c, 1 - rc::2])
+    g_rows: list[Tensor] = []
+    slot = 4
     for p in range(4):  # green at the red and blue phases: the mean of its 2 row and 2 column neighbours
         if tile[p] == 1:
+            g_rows.append(planes[:, p])
             continue
         r, s = divmod(p, 2)
+        col = work[:, slot]
+        slot += 1
+        _pair_mean_into(planes[:, 2 * (1 - r) + s], -2, r == 1, col)
         a = work[:, row_mean[2 * r + 1 - s]]
-        res[1][p] = torch.lerp(a, work[:, col_mean[2 * (1 - r) + s]], 0.5, out=a)
-    complex_dtype = torch.complex64 if out.dtype == torch.float32 else torch.complex128
-    for c in range(3):
-        for r in range(2):
-            even, odd = res[c][2 * r], res[c][2 * r + 1]
-            assert even is not None and odd is not None
-            torch.complex(even, odd, out=out[:, c, r::2].view(complex_dtype))
+        g_rows.append(torch.lerp(a, col, 0.5, out=a))
+    for r in range(2):
+        torch.complex(g_rows[2 * r], g_rows[2 * r + 1], out=out[:, 1, r::2].view(complex_dtype))
 
 
 # Malvar, He & Cutler (2004), "High-quality linear interpolation for demosaicing of Bayer-patterned

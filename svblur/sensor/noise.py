@@ -30,6 +30,7 @@ noise modeling and fitting for single-image raw-data", IEEE TIP 17 (2008); R. N.
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -39,7 +40,7 @@ from torch import Tensor
 
 from .._checks import check_choice, compute_dtype, require_finite_float, to_bchw
 from .mosaic import CFA_PATTERNS, demosaic, mosaic
-from .normals import NORMAL_GENERATORS, standard_normal, standard_normal_
+from .normals import NORMAL_GENERATORS, normal_quantile_table, standard_normal, standard_normal_
 
 __all__ = ["Sensor", "SHOT_NOISE_MODES", "GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS"]
 
@@ -551,7 +552,8 @@ class DevelopConstants(NamedTuple):
 
 def gaussian_developed_(q: Tensor, consts: DevelopConstants, *, normals: Tensor, scratch: Tensor,
                         generator: torch.Generator | None = None, integer_black: bool = True,
-                        dark_generator: torch.Generator | None = None) -> Tensor:
+                        dark_generator: torch.Generator | None = None, clip_low: bool = True,
+                        clip_high: bool = True) -> Tensor:
     r"""A capture developed back to scene units, from the expected electrons ``q`` (>= 0), in place.
 
     .. math::
@@ -569,7 +571,8 @@ def gaussian_developed_(q: Tensor, consts: DevelopConstants, *, normals: Tensor,
     and the black level never enters. ``dark_generator``: the pixels below
     :data:`GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS` e⁻ draw exact Poisson counts plus Gaussian read noise from
     it instead (``shot_noise="auto"``; a separate stream, so the other pixels' noise is the same in both
-    modes). ``scratch``, ``normals``: buffers of ``q``'s shape.
+    modes). ``scratch``, ``normals``: buffers of ``q``'s shape. ``clip_low``/``clip_high``: ``False``
+    skips a clip that :func:`clip_bounds_hold` shows cannot act (the normals are bounded).
     """
     flat = q.view(-1)
     dark: Tensor | None = None
@@ -593,6 +596,84 @@ def gaussian_developed_(q: Tensor, consts: DevelopConstants, *, normals: Tensor,
         q.round_()
     else:
         q.add_(consts.black).round_().sub_(consts.black)
-    torch.maximum(q, consts.low, out=q)
-    torch.minimum(q, consts.high, out=q)
+    if clip_low:
+        torch.maximum(q, consts.low, out=q)
+    if clip_high:
+        torch.minimum(q, consts.high, out=q)
     return q.mul_(consts.develop)
+
+
+@functools.lru_cache(maxsize=1)
+def _normal_bound() -> float:
+    """An upper bound of ``|z|`` for the inverse-CDF normals (the table's last entry, 4.32), in float32 or
+    float64 (float32 rounds it up by ~2e-7)."""
+    return max(float(normal_quantile_table(dt).abs().max()) for dt in (torch.float32, torch.float64)) * (1 + 1e-6)
+
+
+def clip_bounds_hold(read_var: float, gain: float, black: float, high: float, max_electrons: float | None,
+                     ) -> tuple[bool, bool]:
+    r"""Whether :func:`gaussian_developed_`'s clips at 0 DN and at the top code provably never act on a
+    sample: ``(low, high)``. The inverse-CDF normals are bounded, :math:`|z| \le z_{\max}` (4.32), so
+    :math:`ar e + \sqrt{ar e + \sigma_r^2}\,z` is at least
+    :math:`\min_{ar e \ge 0} (ar e - z_{\max}\sqrt{ar e + \sigma_r^2})` (:math:`-z_{\max}^2/4 -
+    \sigma_r^2` where :math:`\sigma_r^2 \le z_{\max}^2/4`, else :math:`-z_{\max}\sigma_r`: an exact count
+    plus its read noise is too) and at most :math:`ar e_{\max} + z_{\max}\sqrt{ar e_{\max} +
+    \sigma_r^2}`. With a margin of one DN. ``max_electrons`` None: the top is not bounded (exact
+    Poisson counts have no upper bound)."""
+    z = _normal_bound()
+    low_e = -z * z / 4 - read_var if read_var <= z * z / 4 else -z * math.sqrt(read_var)
+    low_ok = low_e / gain >= -black + 1
+    high_ok = max_electrons is not None and (max_electrons + z * math.sqrt(max_electrons + read_var)) / gain <= high - 1
+    return low_ok, high_ok
+
+
+def dn_distribution(sensor: Sensor, mean_electrons: float, iso: float | None = None, *,
+                    shot_noise: str = "poisson") -> tuple[Tensor, Tensor]:
+    r"""The exact distribution of one pixel's raw DN: ``(codes, probabilities)``, float64.
+
+    A pixel of ``mean_electrons`` expected e⁻ (no fixed pattern or dark current; far below the full
+    well) at ``iso``: its electrons ``e`` are ``"poisson"``: a Poisson count plus Gaussian read noise
+    (:meth:`Sensor.capture`'s exact model), or ``"gaussian"``: one Gaussian of the same mean and
+    variance, :math:`\mathcal N(\bar e, \bar e + \sigma_r^2)` (``RandomSensor``'s default); the code is
+    :math:`\operatorname{clip}(\operatorname{round}(e/g + b), 0, 2^{\text{bits}} - 1)`, so code ``d``
+    collects :math:`e \in [(d - b - \tfrac12)g, (d - b + \tfrac12)g)` (the end codes their tails):
+
+    .. math::
+
+        P(d) = \sum_k \frac{\bar e^k e^{-\bar e}}{k!}
+              \Big[\Phi\big(\tfrac{u_d - k}{\sigma_r}\big) - \Phi\big(\tfrac{l_d - k}{\sigma_r}\big)\Big]
+        \quad\text{or}\quad
+        \Phi\big(\tfrac{u_d - \bar e}{s}\big) - \Phi\big(\tfrac{l_d - \bar e}{s}\big),\ s^2 = \bar e + \sigma_r^2,
+
+    with the input-referred read noise :math:`\sigma_r` (:meth:`Sensor.read_noise_electrons`). The codes
+    span the mean ± 12 standard deviations (clipped to the ADC's range); the probabilities sum to 1.
+    Used to measure what the Gaussian shot noise changes (``docs/sensor.md``).
+    """
+    check_choice("shot_noise", shot_noise, ("poisson", "gaussian"))
+    lam = _nonneg("mean_electrons", mean_electrons)
+    g = sensor.gain_at(iso)
+    sigma = sensor.read_noise_electrons(iso)
+    sd = math.sqrt(lam + sigma * sigma)
+    b = sensor.black_level
+    lo_code = max(0, math.floor((lam - 12 * sd - 1) / g + b))
+    hi_code = min(sensor.max_code, math.ceil((lam + 12 * sd + 1) / g + b))
+    codes = torch.arange(lo_code, hi_code + 1, dtype=torch.float64)
+    lower = (codes - b - 0.5) * g
+    upper = (codes - b + 0.5) * g
+    lower[0] = -math.inf if lo_code == 0 else lower[0]
+    upper[-1] = math.inf if hi_code == sensor.max_code else upper[-1]
+
+    def mass(centre: Tensor, scale: float) -> Tensor:  # P(l <= e < u) for e ~ N(centre, scale²), per code
+        if scale == 0:
+            return ((centre >= lower) & (centre < upper)).to(torch.float64)
+        return torch.special.ndtr((upper - centre) / scale) - torch.special.ndtr((lower - centre) / scale)
+
+    if shot_noise == "gaussian":
+        p = mass(torch.tensor(lam, dtype=torch.float64), sd)
+    else:
+        k = torch.arange(0, math.ceil(lam + 12 * math.sqrt(lam) + 12) + 1, dtype=torch.float64)
+        weights = torch.exp(k * math.log(lam) - lam - torch.lgamma(k + 1)) if lam > 0 else (k == 0).double()
+        p = (weights[:, None] * mass(k[:, None], sigma)).sum(0)
+    # the tails beyond ±12 sd (< 1e-30) go to the end codes, so that the distribution sums to one
+    p[0] += 1.0 - float(p.sum()) if lo_code > 0 else 0.0
+    return codes, p / p.sum()
