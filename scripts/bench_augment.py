@@ -20,9 +20,10 @@ Images per second for batches of 32 RGB images at 256² and 512² (``--quick``: 
   budget (a new manufactured copy per sample: ``Tolerances.apply``, refocus and ``to_lens`` each);
   ``--only-tolerances`` times just these two and the floor and writes its own section.
 
-  Bayer mosaic, shot + read noise, quantisation, bilinear demosaic (target ≤ 0.2× the floor); beside
-  it the previous code (``normals="randn"``, noise version 1: per-camera captures with
-  ``torch.randn``, the develop and demosaic after) and the capture alone with either generator.
+  Bayer mosaic, shot + read noise, quantisation, bilinear demosaic (target ≤ 0.2× the floor): noise
+  version 3 (the default: the fused pass on the CFA phase planes, heteroscedastic Gaussian shot noise),
+  the same with ``shot_noise="auto"`` (exact counts below 25 e⁻), the previous default (noise version 2,
+  its stored parameters replayed) and the capture alone with either generator.
 
 Every timing is a median over repeats after warm-up, measured round-robin so that the machine's
 load affects all rows alike. The ratio column is time per image relative to the floor. The
@@ -225,7 +226,11 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     sensor = RandomSensor(p=1.0, generator=torch.Generator(device=device).manual_seed(0))
     fixed, copies, n_ops = tolerance_layers(size)
 
-    sensor_v1 = RandomSensor(p=1.0, normals="randn", generator=torch.Generator(device=device).manual_seed(0))
+    sensor_auto = RandomSensor(p=1.0, shot_noise="auto", generator=torch.Generator(device=device).manual_seed(0))
+    # the previous default, noise version 2: the same draw's parameters replayed with that version
+    sensor(x)
+    v2_params = {k: v for k, v in sensor._params.items() if k != "shot_noise"}
+    v2_params["noise_version"] = torch.tensor([2])
     # the capture alone (mosaic, shot + read noise, gain, black level, quantisation, clipping) at a per-sample
     # ISO, on expected electrons (1 = one stop under saturation at ISO 100)
     camera = camera_sensor("nikon_d850")
@@ -242,7 +247,8 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
         "kornia RandomGaussianBlur (K=13)": lambda: gauss(x),
         "kornia RandomMotionBlur (K=13)": lambda: motion(x),
         "svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)": lambda: sensor(x),
-        "  previous code: RandomSensor(normals='randn') (noise version 1)": lambda: sensor_v1(x),
+        "  RandomSensor(shot_noise='auto'): exact Poisson counts below 25 e⁻": lambda: sensor_auto(x),
+        "  previous code: noise version 2 (the previous default), replayed": lambda: sensor(x, params=v2_params),
         "  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)":
             lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen),
         FIXED_ROW: lambda: fixed(x),
@@ -273,7 +279,8 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     verdict = "meets" if total <= 3.0 else "misses"
     sensor_ratio = med["svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)"] / floor
     capture_ratio = med["  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)"] / floor
-    v1_ratio = med["  previous code: RandomSensor(normals='randn') (noise version 1)"] / floor
+    v1_ratio = med["  previous code: noise version 2 (the previous default), replayed"] / floor
+    auto_ratio = med["  RandomSensor(shot_noise='auto'): exact Poisson counts below 25 e⁻"] / floor
     fast_capture_ratio = med["  part: Sensor.capture(normals='inverse_cdf')"] / floor
     note = (f"{size}²: svblur chose grid {plan.grid[0]}x{plan.grid[1]}, K={k}, model {plan.model}, operator "
             f"{plan.path}/{plan.method} (tiling {op.plan(x.shape).tiling!r}); the invariant layer ran "
@@ -283,12 +290,14 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
             + (f" The parent commit's code: {med['parent commit: RandomLensBlur (per-sample lenses)'] / floor:.2g}×."
                if parent_cls is not None else "")
             + f" The sensor stage (RandomSensor, demosaic included) costs {sensor_ratio:.2g}× the floor "
-            f"(the previous code, measured beside it: {v1_ratio:.2g}×, so {v1_ratio / sensor_ratio:.2g}× faster), "
+            f"(with shot_noise='auto' {auto_ratio:.2g}×; the previous default, noise version 2, measured beside it: "
+            f"{v1_ratio:.2g}×, so {v1_ratio / sensor_ratio:.2g}× faster), "
             f"its capture (mosaic, noise, quantisation) {capture_ratio:.2g}× with torch.randn, "
             f"{fast_capture_ratio:.2g}× with the inverse-CDF normals (target 0.2×: "
             f"{'met' if sensor_ratio <= 0.2 else 'met by the capture' if fast_capture_ratio <= 0.2 else 'missed'})")
     if base_ratios:
-        note += (f"; side by side with {sensor_checkout!r} (alternating fresh processes, each over its floor): this "
+        note += (f"; machine load {os.getloadavg()[0]:.1f}; side by side with {sensor_checkout!r} (its default "
+                 f"RandomSensor; alternating fresh processes, each over its floor): this "
                  f"checkout {', '.join(f'{r:.2g}×' for r in own_ratios)}, that one "
                  f"{', '.join(f'{r:.2g}×' for r in base_ratios)}")
     note += ". " + _tolerance_note(size, b, repeats, med, fixed, copies, n_ops) + "."

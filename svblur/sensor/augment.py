@@ -54,7 +54,7 @@ _DEMOSAIC_BLOCK_PIXELS: int = 1 << 17
 #: Pixels per chunk of samples of noise version 3's fused path (its passes stay in the CPU's cache; the
 #: draws do not depend on it: the normals are drawn in sample order, the exact dark counts from their
 #: own generator in pixel order).
-_PLANAR_BLOCK_PIXELS: int = 1 << 18
+_PLANAR_BLOCK_PIXELS: int = 1 << 19
 #: ``params["noise_version"]``: how the noise of a call is drawn from its ``noise_seed``. 1: each
 #: camera's samples through :meth:`Sensor.capture` with ``torch.randn`` normals (the stream before
 #: the version field; parameters without the field replay so); 2: one fused pass per chunk of samples
