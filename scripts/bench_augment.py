@@ -114,14 +114,15 @@ t = {n: [] for n in fns}
 with torch.no_grad():
     for _ in range(repeats):
         for n, f in fns.items():
-            t0 = time.perf_counter(); f(); t[n].append(time.perf_counter() - t0)
+            t0 = time.thread_time(); f(); t[n].append(time.thread_time() - t0)
 print(json.dumps({n: statistics.median(v) for n, v in t.items()}))
 """
 
 
 def sensor_baseline(checkout: str, b: int, size: int, k: int, repeats: int) -> float:
     """RandomSensor of another checkout (e.g. a worktree of main) over the floor, timed round-robin in a
-    subprocess (one process cannot import two versions of svblur), one thread like this one."""
+    subprocess (one process cannot import two versions of svblur), one thread like this one, in thread
+    CPU time (on a shared machine the slices other processes take are not counted)."""
     env = dict(os.environ, OMP_NUM_THREADS=str(torch.get_num_threads()))
     res = subprocess.run([sys.executable, "-c", _SENSOR_BASELINE, checkout, str(b), str(size), str(k), str(repeats)],
                          capture_output=True, text=True, check=True, env=env)
@@ -155,6 +156,40 @@ def lens_seconds(layer, b: int, size: int, repeats: int) -> float:
 
 
 FIXED_ROW = "svblur RandomLensBlur(lenses=cooke_triplet), a fixed prescription"
+SENSOR_BOUND_ROW = "  bound: the mosaic read, one normal per pixel, the RGB written (no arithmetic)"
+
+
+def _sensor_traffic_bound(x: torch.Tensor):
+    """What any eager implementation of the sensor stage does at least, in RandomSensor's chunks: read the
+    mosaic into the four CFA phase planes, draw one inverse-CDF normal per pixel, write the three output
+    channels (as the interleave does). The noise arithmetic and the demosaic's means are left out."""
+    from svblur.sensor.augment import _PLANAR_BLOCK_PIXELS  # noqa: PLC0415
+    from svblur.sensor.mosaic import _mosaic_planes_into  # noqa: PLC0415
+    from svblur.sensor.normals import standard_normal_  # noqa: PLC0415
+
+    n, _, h, w = x.shape
+    step = max(1, _PLANAR_BLOCK_PIXELS // (h * w))
+    planes = x.new_empty((min(step, n), 4, h // 2, w // 2))
+    normals = torch.empty_like(planes)
+    words = torch.empty((planes.numel() + 3) // 4, dtype=torch.int64, device=x.device)
+    index = torch.empty(planes.numel(), dtype=torch.int32, device=x.device)
+    one = torch.ones(n, 1, 1, 1, dtype=x.dtype, device=x.device)
+    gen = torch.Generator(device=x.device).manual_seed(0)
+    cplx = torch.complex64 if x.dtype == torch.float32 else torch.complex128
+
+    def run() -> torch.Tensor:
+        out = x.new_empty((n, 3, h, w))
+        for i in range(0, n, step):
+            m = min(step, n - i)
+            q = planes[:m]
+            _mosaic_planes_into(x[i:i + m], "RGGB", one[i:i + m], q)
+            standard_normal_(normals[:m], generator=gen, words=words, index=index)
+            for c in range(3):
+                for r in range(2):
+                    torch.complex(q[:, 2 * r], q[:, 2 * r + 1], out=out[i:i + m, c, r::2].view(cplx))
+        return out
+
+    return run
 COPIES_ROW = "  the same, tolerances=: a new manufactured copy per sample"
 
 
@@ -227,6 +262,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     fixed, copies, n_ops = tolerance_layers(size)
 
     sensor_auto = RandomSensor(p=1.0, shot_noise="auto", generator=torch.Generator(device=device).manual_seed(0))
+    sensor_bound = _sensor_traffic_bound(x)
     # the previous default, noise version 2: the same draw's parameters replayed with that version
     sensor(x)
     v2_params = {k: v for k, v in sensor._params.items() if k != "shot_noise"}
@@ -249,6 +285,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
         "svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)": lambda: sensor(x),
         "  RandomSensor(shot_noise='auto'): exact Poisson counts below 25 e⁻": lambda: sensor_auto(x),
         "  previous code: noise version 2 (the previous default), replayed": lambda: sensor(x, params=v2_params),
+        SENSOR_BOUND_ROW: sensor_bound,
         "  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)":
             lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen),
         FIXED_ROW: lambda: fixed(x),
@@ -281,6 +318,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     capture_ratio = med["  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)"] / floor
     v1_ratio = med["  previous code: noise version 2 (the previous default), replayed"] / floor
     auto_ratio = med["  RandomSensor(shot_noise='auto'): exact Poisson counts below 25 e⁻"] / floor
+    bound_ratio = med[SENSOR_BOUND_ROW] / floor
     fast_capture_ratio = med["  part: Sensor.capture(normals='inverse_cdf')"] / floor
     note = (f"{size}²: svblur chose grid {plan.grid[0]}x{plan.grid[1]}, K={k}, model {plan.model}, operator "
             f"{plan.path}/{plan.method} (tiling {op.plan(x.shape).tiling!r}); the invariant layer ran "
@@ -290,7 +328,8 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
             + (f" The parent commit's code: {med['parent commit: RandomLensBlur (per-sample lenses)'] / floor:.2g}×."
                if parent_cls is not None else "")
             + f" The sensor stage (RandomSensor, demosaic included) costs {sensor_ratio:.2g}× the floor "
-            f"(with shot_noise='auto' {auto_ratio:.2g}×; the previous default, noise version 2, measured beside it: "
+            f"(with shot_noise='auto' {auto_ratio:.2g}×; its bound, the mosaic read, the normals and the RGB write "
+            f"alone, {bound_ratio:.2g}×; the previous default, noise version 2, measured beside it: "
             f"{v1_ratio:.2g}×, so {v1_ratio / sensor_ratio:.2g}× faster), "
             f"its capture (mosaic, noise, quantisation) {capture_ratio:.2g}× with torch.randn, "
             f"{fast_capture_ratio:.2g}× with the inverse-CDF normals (target 0.2×: "

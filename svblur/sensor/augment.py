@@ -371,6 +371,8 @@ class RandomSensor(IntensityAugmentationBase2D):
         m0 = min(step, n)
         q_buf = x.new_empty((m0, 4, h // 2, w // 2))
         normals, scratch = torch.empty_like(q_buf), torch.empty_like(q_buf)
+        words = torch.empty((q_buf.numel() + 3) // 4, dtype=torch.int64, device=x.device)
+        index = torch.empty(q_buf.numel(), dtype=torch.int32, device=x.device)
         work = x.new_empty((m0, 6, h // 2, w // 2))
         for i in range(0, n, step):
             m = min(step, n - i)
@@ -387,7 +389,8 @@ class RandomSensor(IntensityAugmentationBase2D):
                      for k in range(i, i + m)]
             gaussian_developed_(q, consts.rows(i, m), normals=normals[:m], scratch=scratch[:m], generator=gen,
                                 integer_black=integer_black, dark_generator=dark_gen,
-                                clip_low=not all(h[0] for h in holds), clip_high=not all(h[1] for h in holds))
+                                clip_low=not all(h[0] for h in holds), clip_high=not all(h[1] for h in holds),
+                                words=words, index=index)
             _bilinear_planes_into(q, cfa, work[:m], out[i:i + m])
         return out
 

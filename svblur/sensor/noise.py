@@ -553,7 +553,8 @@ class DevelopConstants(NamedTuple):
 def gaussian_developed_(q: Tensor, consts: DevelopConstants, *, normals: Tensor, scratch: Tensor,
                         generator: torch.Generator | None = None, integer_black: bool = True,
                         dark_generator: torch.Generator | None = None, clip_low: bool = True,
-                        clip_high: bool = True) -> Tensor:
+                        clip_high: bool = True, words: Tensor | None = None,
+                        index: Tensor | None = None) -> Tensor:
     r"""A capture developed back to scene units, from the expected electrons ``q`` (>= 0), in place.
 
     .. math::
@@ -572,7 +573,8 @@ def gaussian_developed_(q: Tensor, consts: DevelopConstants, *, normals: Tensor,
     :data:`GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS` e⁻ draw exact Poisson counts plus Gaussian read noise from
     it instead (``shot_noise="auto"``; a separate stream, so the other pixels' noise is the same in both
     modes). ``scratch``, ``normals``: buffers of ``q``'s shape. ``clip_low``/``clip_high``: ``False``
-    skips a clip that :func:`clip_bounds_hold` shows cannot act (the normals are bounded).
+    skips a clip that :func:`clip_bounds_hold` shows cannot act (the normals are bounded). ``words``,
+    ``index``: the normals' scratch (:func:`~svblur.sensor.normals.standard_normal_`).
     """
     flat = q.view(-1)
     dark: Tensor | None = None
@@ -581,7 +583,7 @@ def gaussian_developed_(q: Tensor, consts: DevelopConstants, *, normals: Tensor,
     if dark_generator is not None and n and bool(q.amin() < GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS):
         found = torch.nonzero(torch.lt(flat, GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS)).view(-1)
         dark, q_dark = found, flat[found]
-    z = standard_normal_(normals, generator=generator, method="inverse_cdf")
+    z = standard_normal_(normals, generator=generator, method="inverse_cdf", words=words, index=index)
     sd = torch.add(q, consts.read_var, out=scratch).sqrt_()
     q.addcmul_(sd, z)
     if dark is not None and q_dark is not None:

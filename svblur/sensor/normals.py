@@ -53,19 +53,29 @@ def normal_quantile_table(dtype: torch.dtype = torch.float32, device: torch.devi
     return z.to(dtype=dtype, device=device)
 
 
-def standard_normal_(out: Tensor, *, generator: torch.Generator | None = None, method: str = "inverse_cdf") -> Tensor:
+def standard_normal_(out: Tensor, *, generator: torch.Generator | None = None, method: str = "inverse_cdf",
+                     words: Tensor | None = None, index: Tensor | None = None) -> Tensor:
     """Fill contiguous ``out`` with independent standard normals from ``generator`` by ``method``.
 
     ``"inverse_cdf"`` draws ``ceil(n/4)`` 64-bit integers (one ``random_`` call) and maps their
-    16-bit fields, in memory order, through :func:`normal_quantile_table`.
+    16-bit fields, in memory order, through :func:`normal_quantile_table`. ``words`` (int64, at least
+    ``ceil(n/4)``) and ``index`` (int32, at least ``n``): optional scratch buffers, for a caller that
+    draws chunk after chunk (the values do not depend on them).
     """
     check_choice("normals", method, NORMAL_GENERATORS)
     if method == "randn":
         return torch.randn(out.shape, generator=generator, dtype=out.dtype, device=out.device, out=out)
     n = out.numel()
-    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=out.device)
+    nw = (n + 3) // 4
+    if words is None:
+        words = torch.empty(nw, dtype=torch.int64, device=out.device)
+    words = words.view(-1)[:nw]
     words.random_(-(2**63), None, generator=generator)
-    index = words.view(torch.uint16)[:n].to(torch.int32)
+    if index is None:
+        index = words.view(torch.uint16)[:n].to(torch.int32)
+    else:
+        index = index.view(-1)[:n]
+        index.copy_(words.view(torch.uint16)[:n])
     table = normal_quantile_table(out.dtype, out.device)
     torch.index_select(table, 0, index, out=out.view(-1))
     return out
