@@ -19,6 +19,10 @@ Images per second for batches of 32 RGB images at 256² and 512² (``--quick``: 
   prescription, third-order ``to_lens`` path) and the same with ``tolerances=`` a symmetric standard
   budget (a new manufactured copy per sample: ``Tolerances.apply``, refocus and ``to_lens`` each);
   ``--only-tolerances`` times just these two and the floor and writes its own section.
+* ``--only-sensor``: the floor (K = 13, the kernel size the lens rows get at both sizes) and the sensor
+  rows alone, in the thread's CPU time (on a shared machine the slices other processes take are not
+  counted), with the side-by-side checkout of ``--sensor-baseline``; its own section
+  (``augmentation-sensor``).
 
   Bayer mosaic, shot + read noise, quantisation, bilinear demosaic (target ≤ 0.2× the floor): noise
   version 3 (the default: the fused pass on the CFA phase planes, heteroscedastic Gaussian shot noise),
@@ -68,18 +72,19 @@ def fft_floor(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     return y[..., c : c + h, c : c + w]
 
 
-def round_robin(fns: dict[str, callable], repeats: int) -> dict[str, float]:
-    """Median seconds of each function, calling them in turn ``repeats`` times (after a warm-up)."""
+def round_robin(fns: dict[str, callable], repeats: int, timer=time.perf_counter) -> dict[str, float]:
+    """Median seconds of each function, calling them in turn ``repeats`` times (after a warm-up);
+    ``timer``: the clock (``time.thread_time`` for the thread's CPU time)."""
     for fn in fns.values():
         fn()
     sync()
     times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = timer()
             fn()
             sync()
-            times[name].append(time.perf_counter() - t0)
+            times[name].append(timer() - t0)
     return {k: statistics.median(v) for k, v in times.items()}
 
 
@@ -227,6 +232,68 @@ def _tolerance_note(size: int, b: int, repeats: int, med: dict[str, float], fixe
             f"{fixed.last_plan.grid[0]}x{fixed.last_plan.grid[1]}, K={fixed.last_plan.kernel_size}")
 
 
+SENSOR_ROW = "svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)"
+AUTO_ROW = "  RandomSensor(shot_noise='auto'): exact Poisson counts below 25 e⁻"
+V2_ROW = "  previous code: noise version 2 (the previous default), replayed"
+
+
+def sensor_rows(x: torch.Tensor, device: torch.device) -> dict[str, callable]:
+    """The sensor rows (issue 20): version 3 in both shot-noise modes, the previous default (version 2,
+    the same draw replayed), the traffic bound, and the capture alone with either normal generator."""
+    b = x.shape[0]
+    sensor = RandomSensor(p=1.0, generator=torch.Generator(device=device).manual_seed(0))
+    sensor_auto = RandomSensor(p=1.0, shot_noise="auto", generator=torch.Generator(device=device).manual_seed(0))
+    sensor(x)
+    v2_params = {k: v for k, v in sensor._params.items() if k != "shot_noise"}
+    v2_params["noise_version"] = torch.tensor([2])
+    camera = camera_sensor("nikon_d850")
+    cap_iso = torch.exp(torch.linspace(math.log(100), math.log(6400), b))
+    cap_e = x * (0.5 * camera.saturation_electrons(100))
+    cap_gen = torch.Generator(device=device).manual_seed(0)
+    return {
+        SENSOR_ROW: lambda: sensor(x),
+        AUTO_ROW: lambda: sensor_auto(x),
+        V2_ROW: lambda: sensor(x, params=v2_params),
+        SENSOR_BOUND_ROW: _sensor_traffic_bound(x),
+        "  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)":
+            lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen),
+        "  part: Sensor.capture(normals='inverse_cdf')":
+            lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen, normals="inverse_cdf"),
+    }
+
+
+def bench_sensor(b: int, size: int, repeats: int, device: torch.device,
+                 sensor_checkout: str | None) -> tuple[list[list[object]], str]:
+    """``--only-sensor``: the floor and the sensor rows, in the thread's CPU time."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(b, 3, size, size, generator=gen).to(device)
+    k = 13
+    kern = torch.rand(b, 1, k, k, generator=gen).to(device)
+    kern = kern / kern.sum((-1, -2), keepdim=True)
+    fns = {"floor: invariant FFT blur per image": lambda: fft_floor(x, kern), **sensor_rows(x, device)}
+    load0 = os.getloadavg()[0]
+    with torch.no_grad():
+        med = round_robin(fns, repeats, timer=time.thread_time)
+    floor = med["floor: invariant FFT blur per image"]
+    rows = [[f"{size}²", name, b / t, t / b * 1e3, t / floor] for name, t in med.items()]
+    ratio = med[SENSOR_ROW] / floor
+    note = (f"{size}²: RandomSensor {ratio:.2g}× the floor (target 0.2×: {'met' if ratio <= 0.2 else 'missed'}), "
+            f"shot_noise='auto' {med[AUTO_ROW] / floor:.2g}×, the previous default (version 2) "
+            f"{med[V2_ROW] / floor:.2g}× ({med[V2_ROW] / med[SENSOR_ROW]:.2g}× the time of version 3), the traffic "
+            f"bound {med[SENSOR_BOUND_ROW] / floor:.2g}×; machine load {load0:.1f} at the start, "
+            f"{os.getloadavg()[0]:.1f} at the end")
+    if sensor_checkout is not None:
+        here = str(Path(__file__).resolve().parents[1])
+        own, base = [], []
+        for _ in range(3):  # alternating fresh processes (same load)
+            own.append(sensor_baseline(here, b, size, k, repeats))
+            base.append(sensor_baseline(sensor_checkout, b, size, k, repeats))
+        note += (f"; side by side with {sensor_checkout!r} (its default RandomSensor, alternating fresh processes, "
+                 f"each over its own floor): this checkout {', '.join(f'{r:.2g}×' for r in own)}, that one "
+                 f"{', '.join(f'{r:.2g}×' for r in base)}")
+    return rows, note
+
+
 def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls=None,
                sensor_checkout: str | None = None) -> tuple[list[list[object]], str]:
     gen = torch.Generator().manual_seed(0)
@@ -258,21 +325,8 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     cosine = RandomLensBlur(p=1.0, window="cosine", generator=torch.Generator().manual_seed(0))
     gauss = KA.RandomGaussianBlur((13, 13), (0.1, 2.0), p=1.0)
     motion = KA.RandomMotionBlur(13, (-90.0, 90.0), (-1.0, 1.0), p=1.0)
-    sensor = RandomSensor(p=1.0, generator=torch.Generator(device=device).manual_seed(0))
     fixed, copies, n_ops = tolerance_layers(size)
 
-    sensor_auto = RandomSensor(p=1.0, shot_noise="auto", generator=torch.Generator(device=device).manual_seed(0))
-    sensor_bound = _sensor_traffic_bound(x)
-    # the previous default, noise version 2: the same draw's parameters replayed with that version
-    sensor(x)
-    v2_params = {k: v for k, v in sensor._params.items() if k != "shot_noise"}
-    v2_params["noise_version"] = torch.tensor([2])
-    # the capture alone (mosaic, shot + read noise, gain, black level, quantisation, clipping) at a per-sample
-    # ISO, on expected electrons (1 = one stop under saturation at ISO 100)
-    camera = camera_sensor("nikon_d850")
-    cap_iso = torch.exp(torch.linspace(math.log(100), math.log(6400), b))
-    cap_e = x * (0.5 * camera.saturation_electrons(100))
-    cap_gen = torch.Generator(device=device).manual_seed(0)
     fns = {
         "floor: invariant FFT blur per image": lambda: fft_floor(x, kern),
         "svblur RandomLensBlur (per-sample lenses)": lambda: aug(x),
@@ -282,17 +336,11 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
         "svblur, invariant field (defocus + spherical)": lambda: inv(x),
         "kornia RandomGaussianBlur (K=13)": lambda: gauss(x),
         "kornia RandomMotionBlur (K=13)": lambda: motion(x),
-        "svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)": lambda: sensor(x),
-        "  RandomSensor(shot_noise='auto'): exact Poisson counts below 25 e⁻": lambda: sensor_auto(x),
-        "  previous code: noise version 2 (the previous default), replayed": lambda: sensor(x, params=v2_params),
-        SENSOR_BOUND_ROW: sensor_bound,
-        "  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)":
-            lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen),
         FIXED_ROW: lambda: fixed(x),
         COPIES_ROW: lambda: copies(x),
-
-        "  part: Sensor.capture(normals='inverse_cdf')":
-            lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen, normals="inverse_cdf"),
+        # the sensor rows: the previous default is the same draw's parameters replayed with version 2; the
+        # capture alone (mosaic, noise, quantisation, clipping) on expected electrons, ISO per sample
+        **sensor_rows(x, device),
     }
     if parent_cls is not None:  # the same draw (same seed) through the parent commit's code
         paug = parent_cls(p=1.0, generator=torch.Generator().manual_seed(0))
@@ -314,10 +362,10 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     part_f = med["  part: per-sample PSF fields (settings + kernels)"] / floor
     part_o = med["  part: operator (overlap-add)"] / floor
     verdict = "meets" if total <= 3.0 else "misses"
-    sensor_ratio = med["svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)"] / floor
+    sensor_ratio = med[SENSOR_ROW] / floor
     capture_ratio = med["  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)"] / floor
-    v1_ratio = med["  previous code: noise version 2 (the previous default), replayed"] / floor
-    auto_ratio = med["  RandomSensor(shot_noise='auto'): exact Poisson counts below 25 e⁻"] / floor
+    v1_ratio = med[V2_ROW] / floor
+    auto_ratio = med[AUTO_ROW] / floor
     bound_ratio = med[SENSOR_BOUND_ROW] / floor
     fast_capture_ratio = med["  part: Sensor.capture(normals='inverse_cdf')"] / floor
     note = (f"{size}²: svblur chose grid {plan.grid[0]}x{plan.grid[1]}, K={k}, model {plan.model}, operator "
@@ -352,11 +400,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parent", default=None, help="checkout whose RandomLensBlur is timed as a regression row")
     ap.add_argument("--sensor-baseline", metavar="CHECKOUT", default=None,
                     help="also time RandomSensor of another checkout (e.g. a git worktree of main), CPU only")
+    ap.add_argument("--only-sensor", action="store_true",
+                    help="time only the floor and the sensor rows (thread CPU time); writes augmentation-sensor")
     ap.add_argument("--only-tolerances", action="store_true",
                     help="time only the tolerance rows (and the floor); writes the section augmentation-tolerances")
     args = ap.parse_args(argv)
     if args.only_tolerances:
         return _main_tolerances(args)
+    if args.only_sensor:
+        return _main_sensor(args)
     parent_cls = load_parent_augment(args.parent) if args.parent else None
     device = torch.device(args.device)
     configs = [(8, 128)] if args.quick else [(32, 256), (32, 512)]
@@ -382,6 +434,27 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_write and not args.quick:
         # the GPU figures get their own section (scripts/gpu_check.sh), next to the CPU ones
         write_section("augmentation" if device.type == "cpu" else f"augmentation-{device.type}", text)
+    return 0
+
+
+def _main_sensor(args: argparse.Namespace) -> int:
+    device = torch.device(args.device)
+    configs = [(8, 128)] if args.quick else [(32, 256), (32, 512)]
+    rows, notes = [], []
+    for b, size in configs:
+        r, n = bench_sensor(b, size, args.repeats, device, args.sensor_baseline)
+        rows += r
+        notes.append(n)
+    table = markdown_table(["size", f"what (batch of {configs[0][0]} RGB)", "images/s", "ms/image", "× floor"], rows)
+    text = "\n".join([
+        "## The sensor stage (scripts/bench_augment.py --only-sensor)", "",
+        env_line() + f"; medians of {args.repeats} round-robin repeats of the thread's CPU time; '× floor' = time "
+        "per image relative to one invariant FFT blur per image (K = 13). Target (issue 20): RandomSensor ≤ 0.2× "
+        "the floor at 256², batch 32.", "",
+        table, "", *[f"- {n}." for n in notes]])
+    print(text)
+    if not args.no_write and not args.quick:
+        write_section("augmentation-sensor" if device.type == "cpu" else f"augmentation-sensor-{device.type}", text)
     return 0
 
 

@@ -123,7 +123,8 @@ class RandomSensor(IntensityAugmentationBase2D):
     Input: linear images (BCHW) with 1 channel, or 3 (R, G, B) for a CFA sensor's mosaic; values
     above ``1/exposure`` clip. Output: same shape, dtype and device. Parameters of the last call are
     in ``self._params``: ``camera_index`` (long), ``iso``, ``exposure`` (float64), ``noise_seed``
-    (long), ``noise_version`` (long; absent: 1), ``batch_prob``.
+    (long), ``noise_version`` (long; absent: 1), ``shot_noise`` (long, version 3:
+    :data:`AUGMENT_SHOT_NOISE`), ``batch_prob``.
 
     Examples
     --------
