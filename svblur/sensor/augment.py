@@ -26,11 +26,11 @@ from .mosaic import (
     _bilinear,
     _bilinear_phase_terms,
     _bilinear_phases_into,
-    _bilinear_planes_into,
     _mosaic_planes_into,
     _mosaic_row_weights,
     _mosaic_scaled_into,
     _phase_rows,
+    _PlanesDemosaic,
     _scaled_phase_terms,
     demosaic,
     mosaic,
@@ -343,7 +343,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         planes (quarter-size, contiguous): the mosaic as the planes scaled to expected electrons
         (:func:`~svblur.sensor.mosaic._mosaic_planes_into`), the capture and develop in electrons
         (:func:`~svblur.sensor.noise.gaussian_developed_`), the bilinear demosaic by pair means on the
-        planes, interleaved into the output (:func:`~svblur.sensor.mosaic._bilinear_planes_into`).
+        planes, interleaved into the output (:class:`~svblur.sensor.mosaic._PlanesDemosaic`).
         Every sample keeps its own camera and ISO. The normals are drawn chunk after chunk in sample
         order (a chunk holds a multiple of 4 values, so the stream is that of one draw over the batch);
         ``dark_seed``: the exact dark-pixel counts' generator (``shot_noise="auto"``), else none."""
@@ -375,6 +375,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         words = torch.empty((q_buf.numel() + 3) // 4, dtype=torch.int64, device=x.device)
         index = torch.empty(q_buf.numel(), dtype=torch.int32, device=x.device)
         work = x.new_empty((m0, 6, h // 2, w // 2))
+        demosaic_chunk = _PlanesDemosaic(q_buf, cfa, work, out)
         for i in range(0, n, step):
             m = min(step, n - i)
             xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))
@@ -392,7 +393,7 @@ class RandomSensor(IntensityAugmentationBase2D):
                                 integer_black=integer_black, dark_generator=dark_gen,
                                 clip_low=not all(h[0] for h in holds), clip_high=not all(h[1] for h in holds),
                                 words=words, index=index)
-            _bilinear_planes_into(q, cfa, work[:m], out[i:i + m])
+            demosaic_chunk.run(i, m)
         return out
 
     def _capture_group(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,

@@ -13,6 +13,8 @@ gradients). The tests compare both methods with colour-demosaicing where it is i
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F_nn
@@ -131,43 +133,94 @@ def _bilinear_planes_into(planes: Tensor, cfa: str, work: Tensor, out: Tensor) -
 
     ``planes`` ``[B, 4, H/2, W/2]`` (phase ``(r, s)`` at index ``2r + s``, as
     :func:`_mosaic_planes_into` writes them), ``work`` ``[B, 6, H/2, W/2]`` scratch, ``out``
-    ``[B, 3, H, W]`` (float32 or float64, H and W even). Every interpolated value is a mean of 2 or
-    of 2 means of 2 (:func:`_pair_mean_into`). In any Bayer order a plane's mean along its row is the
-    missing colour at the other column phase of that row, forward for the planes of column phase 0,
-    backward for the others (one pass for two planes). Red (blue) on its own rows is its samples and
-    their row means, written into ``out`` as complex numbers (real: even column, imaginary: odd; one
-    contiguous pass: writes to every other column cost ~2x more on a CPU); on the other rows it is
-    the mean of the rows above and below, read and written as whole rows of ``out`` (the diagonal
-    phase is the column mean of the row means). Green at the red and blue phases is the mean of its
-    row and column means, and both its rows are written as complex numbers.
-    Equal to :func:`_bilinear` up to float rounding (``lerp`` rounds ``(a + b)/2`` its own way).
+    ``[B, 3, H, W]`` (float32 or float64, H and W even). See :class:`_PlanesDemosaic`.
     """
-    tile = [_CHANNEL[c] for c in cfa]
-    # work slots 0-1: the row means of planes 0 and 2 (forward), 2-3 of planes 1 and 3 (backward)
-    _pair_mean_into(planes[:, 0::2], -1, True, work[:, 0:2])
-    _pair_mean_into(planes[:, 1::2], -1, False, work[:, 2:4])
-    row_mean = {0: 0, 2: 1, 1: 2, 3: 3}  # plane -> the slot of its row mean
-    complex_dtype = torch.complex64 if out.dtype == torch.float32 else torch.complex128
-    for c in (0, 2):  # red and blue: one sample per 2x2 tile, at phase (rc, sc)
-        pc = tile.index(c)
-        rc, sc = divmod(pc, 2)
-        own, mean = planes[:, pc], work[:, row_mean[pc]]
-        torch.complex(*((own, mean) if sc == 0 else (mean, own)), out=out[:, c, rc::2].view(complex_dtype))
-        _pair_mean_into(out[:, c, rc::2], -2, rc == 0, out[:, c, 1 - rc::2])
-    g_rows: list[Tensor] = []
-    slot = 4
-    for p in range(4):  # green at the red and blue phases: the mean of its 2 row and 2 column neighbours
-        if tile[p] == 1:
-            g_rows.append(planes[:, p])
-            continue
-        r, s = divmod(p, 2)
-        col = work[:, slot]
-        slot += 1
-        _pair_mean_into(planes[:, 2 * (1 - r) + s], -2, r == 1, col)
-        a = work[:, row_mean[2 * r + 1 - s]]
-        g_rows.append(torch.lerp(a, col, 0.5, out=a))
-    for r in range(2):
-        torch.complex(g_rows[2 * r], g_rows[2 * r + 1], out=out[:, 1, r::2].view(complex_dtype))
+    _PlanesDemosaic(planes, cfa, work, out).run(0, planes.shape[0])
+
+
+class _OutRows(NamedTuple):
+    """A view of the whole batch's output, taken per chunk as ``view[start:start + count]``."""
+
+    view: Tensor
+
+
+class _PlanesDemosaic:
+    """The bilinear demosaic on the CFA phase planes as a fixed list of torch calls on views made once.
+
+    Every interpolated value is a mean of 2 or of 2 means of 2 (``torch.lerp(a, b, 0.5)``, one pass; the
+    mosaic's mirrored border, pixel -1 being pixel 1 of the same colour, is a repeated border on a phase
+    plane). In any Bayer order a plane's mean along its row is the missing colour at the other column
+    phase of that row, forward for the planes of column phase 0, backward for the others (one pass for
+    two planes). Red (blue) on its own rows is its samples and their row means, written into the output
+    as complex numbers (real: even column, imaginary: odd; one contiguous pass: writes to every other
+    column cost ~2x more on a CPU); on the other rows it is the mean of the output rows above and below,
+    read and written as whole rows (the diagonal phase is the column mean of the row means). Green at the
+    red and blue phases is the mean of its row and column means, and both its rows are written as complex
+    numbers. Equal to :func:`_bilinear` up to float rounding (``lerp`` rounds ``(a + b)/2`` its own way).
+
+    ``planes``, ``work`` (``[B0, 6, H/2, W/2]``): a chunk's buffers, of which :meth:`run` uses the first
+    ``count`` samples; ``out``: the output ``[N, 3, H, W]``, of which :meth:`run` writes samples
+    ``start:start + count``. The views are made here once: their dispatch (~2 µs each, ~60 per chunk)
+    would otherwise be a third of the demosaic's cost at 256².
+    """
+
+    def __init__(self, planes: Tensor, cfa: str, work: Tensor, out: Tensor) -> None:
+        self.size = planes.shape[0]
+        self.steps: list[tuple[Callable[..., object], tuple[object, ...], dict[str, object]]] = []
+        tile = [_CHANNEL[c] for c in cfa]
+        # work slots 0-1: the row means of planes 0 and 2 (forward), 2-3 of planes 1 and 3 (backward)
+        self._pair_mean(planes[:, 0::2], -1, True, work[:, 0:2])
+        self._pair_mean(planes[:, 1::2], -1, False, work[:, 2:4])
+        row_mean = {0: 0, 2: 1, 1: 2, 3: 3}  # plane -> the slot of its row mean
+        complex_dtype = torch.complex64 if out.dtype == torch.float32 else torch.complex128
+        for c in (0, 2):  # red and blue: one sample per 2x2 tile, at phase (rc, sc)
+            pc = tile.index(c)
+            rc, sc = divmod(pc, 2)
+            own, mean = planes[:, pc], work[:, row_mean[pc]]
+            self.steps.append((torch.complex, (own, mean) if sc == 0 else (mean, own),
+                               {"out": _OutRows(out[:, c, rc::2].view(complex_dtype))}))
+            self._pair_mean(_OutRows(out[:, c, rc::2]), -2, rc == 0, _OutRows(out[:, c, 1 - rc::2]))
+        g_rows: list[Tensor] = []
+        slot = 4
+        for p in range(4):  # green at the red and blue phases: the mean of its 2 row and 2 column neighbours
+            if tile[p] == 1:
+                g_rows.append(planes[:, p])
+                continue
+            r, s = divmod(p, 2)
+            col = work[:, slot]
+            slot += 1
+            self._pair_mean(planes[:, 2 * (1 - r) + s], -2, r == 1, col)
+            a = work[:, row_mean[2 * r + 1 - s]]
+            self.steps.append((torch.lerp, (a, col, 0.5), {"out": a}))
+            g_rows.append(a)
+        for r in range(2):
+            self.steps.append((torch.complex, (g_rows[2 * r], g_rows[2 * r + 1]),
+                               {"out": _OutRows(out[:, 1, r::2].view(complex_dtype))}))
+
+    def _pair_mean(self, src: Tensor | _OutRows, dim: int, forward: bool, dst: Tensor | _OutRows) -> None:
+        """The steps of :func:`_pair_mean_into` (``src``, ``dst``: chunk buffers or output rows)."""
+        def views(t: Tensor | _OutRows, start: int, length: int) -> Tensor | _OutRows:
+            return _OutRows(t.view.narrow(dim, start, length)) if isinstance(t, _OutRows) else t.narrow(dim, start,
+                                                                                                      length)
+        n = (src.view if isinstance(src, _OutRows) else src).shape[dim]
+        edge = n - 1 if forward else 0
+        self.steps.append((torch.lerp, (views(src, 0, n - 1), views(src, 1, n - 1), 0.5),
+                           {"out": views(dst, 0 if forward else 1, n - 1)}))
+        self.steps.append((Tensor.copy_, (views(dst, edge, 1), views(src, edge, 1)), {}))
+
+    def run(self, start: int, count: int) -> None:
+        """The demosaic of the chunk's first ``count`` samples into output samples ``start:start + count``."""
+        whole = count == self.size
+
+        def take(v: object) -> object:
+            if isinstance(v, _OutRows):
+                return v.view[start:start + count]
+            if isinstance(v, Tensor) and not whole:
+                return v[:count]
+            return v
+
+        for fn, args, kwargs in self.steps:
+            fn(*(take(a) for a in args), **{k: take(v) for k, v in kwargs.items()})
 
 
 # Malvar, He & Cutler (2004), "High-quality linear interpolation for demosaicing of Bayer-patterned
