@@ -313,6 +313,8 @@ def test_shot_noise_option_and_fallback_paths():
     with pytest.raises(ValueError, match='shot_noise must be "auto" with normals="randn"'):
         RandomSensor(normals="randn", shot_noise="gaussian")
     assert RandomSensor(normals="randn").shot_noise == "auto"
+    with pytest.raises(ValueError, match="normals must be one of"):
+        RandomSensor(normals="inverse_cdf_planes")  # a version's name, not a normal generator
     aug = RandomSensor("nikon_d850", iso=(100, 6400), p=1.0, generator=torch.Generator().manual_seed(0))
     x = torch.rand(2, 3, 9, 11, generator=torch.Generator().manual_seed(0))  # odd sizes: the per-camera path
     y = aug(x)

@@ -44,6 +44,7 @@ from .noise import (
     gaussian_developed_,
     gaussian_dn_,
 )
+from .normals import NORMAL_GENERATORS
 
 __all__ = ["RandomSensor", "NOISE_VERSIONS", "AUGMENT_SHOT_NOISE"]
 
@@ -51,9 +52,10 @@ _MAX_SEED = 2**62
 #: Pixels per piece of the fused path's demosaic (smaller than the capture's chunks: its neighbour
 #: sums and three output planes must stay in the cache; no draws, so the stream does not depend on it).
 _DEMOSAIC_BLOCK_PIXELS: int = 1 << 17
-#: Pixels per chunk of samples of noise version 3's fused path (its passes stay in the CPU's cache; the
-#: draws do not depend on it: the normals are drawn in sample order, the exact dark counts from their
-#: own generator in pixel order).
+#: Pixels per chunk of samples of noise version 3's fused path: large enough that torch's dispatch of the
+#: ~50 calls per chunk stays small (L2-sized chunks lose more to it than they gain in cache; measured best
+#: at 2^19 on a 32 x 256² batch). The draws do not depend on it: the normals are drawn in sample order,
+#: the exact dark counts from their own generator in pixel order.
 _PLANAR_BLOCK_PIXELS: int = 1 << 19
 #: ``params["noise_version"]``: how the noise of a call is drawn from its ``noise_seed``. 1: each
 #: camera's samples through :meth:`Sensor.capture` with ``torch.randn`` normals (the stream before
@@ -170,7 +172,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         self.iso_range = _range("iso", iso, positive=True)
         self.exposure_range = _range("exposure", exposure, positive=True)
         self.demosaic = check_choice("demosaic", demosaic, DEMOSAIC_METHODS)
-        self.normals = check_choice("normals", normals, tuple(NOISE_VERSIONS.values()))
+        self.normals = check_choice("normals", normals, NORMAL_GENERATORS)
         self.noise_version = 1 if self.normals == "randn" else 3
         if shot_noise is None:
             shot_noise = "auto" if self.normals == "randn" else "gaussian"
