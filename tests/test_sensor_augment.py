@@ -321,3 +321,9 @@ def test_shot_noise_option_and_fallback_paths():
     assert y.shape == x.shape and torch.equal(aug(x, params=aug._params), y) and not torch.equal(y, x)
     with pytest.raises(ValueError, match="shot_noise"):
         aug(x, params={**aug._params, "shot_noise": torch.tensor([5])})
+    colour = torch.tensor([0.2, 0.5, 0.8], dtype=torch.float64)
+    x64 = colour.reshape(1, 3, 1, 1).expand(2, 3, 32, 40).contiguous()  # float64: complex128 rows
+    y64 = aug(x64)
+    assert y64.dtype == torch.float64 and torch.equal(aug(x64, params=aug._params), y64)
+    # a flat colour comes back (the demosaic is exact on it) with its shot noise: sd <= sqrt(0.8 / 600 e-) = 0.04
+    assert torch.allclose(y64.mean((0, 2, 3)), colour, atol=0.01)
