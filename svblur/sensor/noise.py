@@ -676,6 +676,5 @@ def dn_distribution(sensor: Sensor, mean_electrons: float, iso: float | None = N
         k = torch.arange(0, math.ceil(lam + 12 * math.sqrt(lam) + 12) + 1, dtype=torch.float64)
         weights = torch.exp(k * math.log(lam) - lam - torch.lgamma(k + 1)) if lam > 0 else (k == 0).double()
         p = (weights[:, None] * mass(k[:, None], sigma)).sum(0)
-    # the tails beyond ±12 sd (< 1e-30) go to the end codes, so that the distribution sums to one
-    p[0] += 1.0 - float(p.sum()) if lo_code > 0 else 0.0
+    # the tails beyond ±12 sd (< 1e-30) are left out: normalised, the distribution sums to one
     return codes, p / p.sum()
