@@ -382,8 +382,10 @@ def overlap_add_adjoint(y: Tensor, out_y: Tensor, starts_x: tuple[int, ...], ax:
 
 
 # ----------------------------------------------------------------------------- FFT path
-def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int) -> Tensor:
-    """``[kb, kc, gy, gx, K1, K2]`` -> rfft2 zero-padded to ``(n_out_y, n_out_x)``.
+def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int, transposed: bool = False) -> Tensor:
+    """``[kb, kc, gy, gx, K1, K2]`` -> rfft2 zero-padded to ``(n_out_y, n_out_x)``, shape
+    ``[..., Fy, Fx//2 + 1]`` (``transposed``: ``[..., Fx//2 + 1, Fy]``, contiguous, the layout
+    of :func:`fft_forward`).
 
     A kernel much smaller than the transform is mostly zero padding: its DFT is then two small
     matrix products (``W_y · k · W_xᵀ``, the DFT matrices restricted to the kernel's support),
@@ -394,10 +396,13 @@ def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int) -> Tensor:
     k1, k2 = kernels.shape[-2:]
     # (CPU and CUDA only: complex matrix products are not supported on every backend)
     if 4 * k1 > n_out_y or 4 * k2 > n_out_x or kernels.device.type not in ("cpu", "cuda"):
-        return torch.fft.rfft2(kernels, s=(n_out_y, n_out_x))
+        spec = torch.fft.rfft2(kernels, s=(n_out_y, n_out_x))
+        return spec.transpose(-1, -2).contiguous() if transposed else spec
     cos_x, sin_x = _dft_matrix(n_out_x, k2, True, kernels.dtype, kernels.device)  # [K2, Fx] each
     wy = _dft_matrix(n_out_y, k1, False, kernels.dtype, kernels.device)  # complex [Fy, K1]
     rows = torch.complex(kernels @ cos_x, kernels @ sin_x)  # [..., K1, Fx]: the row transforms
+    if transposed:  # (W_y · R)ᵀ = Rᵀ · W_yᵀ, computed in that layout
+        return rows.transpose(-1, -2) @ wy.transpose(0, 1)
     return wy @ rows
 
 
@@ -542,8 +547,47 @@ def _segment_chunks(n_segments: int, rows_per_chunk: int | None) -> list[tuple[i
     return _row_chunks(n_segments, rows_per_chunk)
 
 
+def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool) -> Tensor:
+    """Column-windowed patches of the segment rows ``rows`` (flat image rows, ``Ts * Ly``) of the
+    column-padded image ``xd``, written into ``buf[..., :Lx]`` of a buffer ``[N, Ts, Px, Ly, Fx]``
+    zero-padded along the columns (the padding is never written, so the buffer is reused)."""
+    n = xd.shape[0]
+    ts, lx = buf.shape[1], p.ax.length
+    ly = buf.shape[3]
+    r = xd.index_select(-2, rows).view(n, ts, ly, -1)
+    for j, s in enumerate(p.start_x):
+        if grad:  # out= is not differentiable
+            buf[:, :, j, :, :lx] = r[..., s : s + lx] * p.weight_x[j]
+        else:
+            torch.mul(r[..., s : s + lx], p.weight_x[j], out=buf[:, :, j, :, :lx])
+    return buf
+
+
+def _row_weight(p: DevicePlan, first: int, cnt: int, step: int) -> Tensor:
+    """Row windows of the pairs ``first, first + step, …`` (``cnt`` of them), ``[cnt, 1, 1, Ly]``."""
+    w = p.weight_y[first : first + (cnt - 1) * step + 1 : step]  # [cnt, Ly, 1]
+    return w.reshape(cnt, 1, 1, w.shape[1])
+
+
+def _sum_pairs_per_segment(gw: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, ts: int,
+                           grad: bool) -> Tensor:
+    """``[N, Pc, ...]`` per pair -> ``[N, Ts, ...]`` per segment row (:func:`_segment_pairs`'s groups)."""
+    q, _node, cnt, s = groups[0]
+    if len(groups) == 1 and cnt == ts and m_y == 1:
+        return gw
+    acc = gw.new_zeros(gw.shape[0], ts, *gw.shape[2:])
+    for q, _node, cnt, s in groups:
+        part = gw[:, q : q + (cnt - 1) * m_y + 1 : m_y]
+        if grad:
+            acc = torch.cat([acc[:, :s], acc[:, s : s + cnt] + part, acc[:, s + cnt :]], 1)
+        else:
+            acc[:, s : s + cnt] += part
+    return acc
+
+
 def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
-    """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec`` from :func:`kernel_spectra`.
+    """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec``: the node spectra from :func:`kernel_spectra`
+    with ``transposed=True`` (``[kb, kc, gy, gx, Fx//2 + 1, Fy]``).
 
     Each windowed pair patch is zero-padded to the FFT size ``>= L + K - 1`` (so the circular
     convolution is the linear one), multiplied by its node's spectrum, summed per segment in
@@ -551,29 +595,56 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     ``rows_per_chunk`` *segment* rows at a time (bounded memory, cache-sized buffers): the
     pairs of a segment row all live in that chunk, so every pair is transformed once and every
     segment inverse-transformed once.
+
+    The 2-D transform is split by axes because the windows are separable: a row window is a
+    scalar per row, so it commutes with the transform along the rows (the columns' axis). The
+    real transform along the columns therefore runs once per (segment row, column pair) on the
+    ``Ly`` rows that hold data, not once per (row pair, column pair) on all ``Fy`` rows (half the
+    count at ``m_y = 2``); the row windows are applied to its half spectra while they are
+    transposed into the layout of the complex transform along the rows, which then runs along
+    the contiguous last axis (torch's CPU FFT along a non-last axis is ~2× slower). Products and
+    segment sums happen in that transposed layout, the inverse undoes the two steps.
     """
     n, h, _ = x.shape
     ay, ax = p.ay, p.ax
     ly, ny, nx = ay.length, ay.n_out, ax.n_out
+    hx = nx // 2 + 1
+    grad = torch.is_grad_enabled() and (x.requires_grad or spec.requires_grad)
     xd = _pad_columns(x, p)
+    seg_rows = _segment_rows(p)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
     out = x.new_zeros(n, h + 1, ax.n_image)
-    bufs: dict[int, Tensor] = {}
+    bufs: dict[tuple[int, int], Tensor] = {}
+    tbufs: dict[int, Tensor] = {}
     cols = None
     for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
-        pc = p1 - p0
-        buf = bufs.get(pc)
-        if buf is None:
-            buf = bufs[pc] = x.new_zeros(n, pc, ax.n_pairs, ny, nx)
-        _fill_pairs(xd, p.gather_y[p0 * ly : p1 * ly], p.weight_y[p0:p1], p, buf)
-        f = torch.fft.rfft2(buf)
-        seg = _segment_product(f, spec, groups, ay.m, ax.m, t1 - t0, b, c)
+        pc, ts = p1 - p0, t1 - t0
+        buf = bufs.get((ts, 0))
+        if buf is None or grad:
+            buf = bufs[(ts, 0)] = x.new_zeros(n, ts, ax.n_pairs, ly, nx)
+        _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad)
+        fx = torch.fft.rfft(buf, dim=-1)  # [N, Ts, Px, Ly, hx]: the columns' real transform
+        tb = tbufs.get(pc)
+        if tb is None or grad:
+            tb = tbufs[pc] = fx.new_zeros(n, pc, ax.n_pairs, hx, ny)
+        fxt = fx.transpose(-1, -2)  # [N, Ts, Px, hx, Ly]
+        for q, _node, cnt, s in groups:
+            wy = _row_weight(p, p0 + q, cnt, ay.m)
+            src = fxt[:, s : s + cnt]
+            if grad:
+                tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly] = src * wy
+            else:  # (complex times real: a real view with its size-2 last axis is 4× slower)
+                torch.mul(src, wy, out=tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly])
+        del fx, fxt
+        f = torch.fft.fft(tb, dim=-1)  # [N, Pc, Px, hx, Fy]: the rows' complex transform
+        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c)
         del f
-        z = torch.fft.irfft2(seg, s=(ny, nx))  # [N, Ts, Tx, ny, nx]
+        zt = torch.fft.ifft(seg, dim=-1)  # [N, Ts, Tx, hx, Fy]
         del seg
-        ts = t1 - t0
-        if cols is None or cols.shape[1] != ts:
+        z = torch.fft.irfft(zt.transpose(-1, -2).contiguous(), n=nx, dim=-1)  # [N, Ts, Tx, Fy, Fx]
+        del zt
+        if cols is None or cols.shape[1] != ts or grad:
             cols = z.new_empty(n, ts, ny, size)
         cols.zero_()
         for j, s0 in enumerate(p.out_start_x):
@@ -585,46 +656,56 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
 
 
 def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
-    """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of the node spectra
-    (circular correlation), and every gather is replaced by its scatter, in reverse order
-    (chunks of segment rows, as in the forward: each segment transformed once).
+    """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of its node spectra (same
+    transposed layout: circular correlation), and every step is replaced by its transpose, in
+    reverse order (chunks of segment rows, as in the forward: each segment transformed once).
 
-    Each pair's 2-D real inverse keeps its ``Ly`` rows; the row window is applied there and the
-    pairs of one segment row (which read the same image rows) are summed before the column
-    windows scatter them, so the image-sized passes run once per segment row.
+    The pairs' inverse transforms are split as the forward's: the complex inverse along the rows
+    per pair, then the row windows and the sum over the pairs of one segment row (which read the
+    same image rows), then one real inverse along the columns per (segment row, column pair) on
+    its ``Ly`` rows only, before the column windows scatter them.
     """
     n = y.shape[0]
     ay, ax = p.ay, p.ax
     ly, ny, nx = ay.length, ay.n_out, ax.n_out
     lx = ax.length
+    grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
     yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))  # crop transposes; dummy row
     xd = y.new_zeros(n, ay.n_image, ax.n_dom + lx)
     seg_rows = _segment_rows(p)
     for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
-        pc = p1 - p0
-        ts = t1 - t0
+        pc, ts = p1 - p0, t1 - t0
         rows = yp.index_select(-2, p.out_y[t0 * ny : t1 * ny]).view(n, ts, ny, size)
         z = rows.new_empty(n, ts, len(p.out_start_x), ny, nx)
         for j, s0 in enumerate(p.out_start_x):
             z[:, :, j] = rows[..., s0 : s0 + nx]
         del rows
-        f = torch.fft.rfft2(z)
+        f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
         del z
-        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c)
-        g = torch.fft.irfft2(f, s=(ny, nx))[..., :ly, :]  # [N, Pc, Px, Ly, nx]
+        f = torch.fft.fft(f.transpose(-1, -2).contiguous(), dim=-1)  # [N, Ts, Tx, hx, Fy]
+        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c)  # [N, Pc, Px, hx, Fy]
+        g = torch.fft.ifft(f, dim=-1)[..., :ly]  # [N, Pc, Px, hx, Ly]
         del f
-        wy = p.weight_y[p0:p1, None]  # [Pc, 1, Ly, 1]
-        acc = g.new_zeros(n, ts, *g.shape[2:])
-        for q, _node, cnt, s in groups:
+        # the row windows, transposed back (one write per pair), then the sum over each segment's pairs
+        gw = g.new_empty(n, pc, ax.n_pairs, ly, g.shape[-2])  # [N, Pc, Px, Ly, hx]
+        for q, _node, cnt, _s in groups:
+            wy = _row_weight(p, p0 + q, cnt, ay.m).transpose(-1, -2)  # [cnt, 1, Ly, 1]
             sl = slice(q, q + (cnt - 1) * ay.m + 1, ay.m)
-            acc[:, s : s + cnt].addcmul_(g[:, sl], wy[sl])
+            if grad:
+                gw[:, sl] = g[:, sl].transpose(-1, -2) * wy
+            else:
+                torch.mul(g[:, sl].transpose(-1, -2), wy, out=gw[:, sl])
         del g
-        cols = acc.new_zeros(n, ts, ly, ax.n_dom + lx)
-        for j, s0 in enumerate(p.start_x):
-            cols[..., s0 : s0 + lx].addcmul_(acc[:, :, j, :, :lx], p.weight_x[j])
+        acc = _sum_pairs_per_segment(gw, groups, ay.m, ts, grad)  # [N, Ts, Px, Ly, hx]
+        del gw
+        gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
         del acc
+        cols = gx.new_zeros(n, ts, ly, ax.n_dom + lx)
+        for j, s0 in enumerate(p.start_x):
+            cols[..., s0 : s0 + lx].addcmul_(gx[:, :, j, :, :lx], p.weight_x[j])
+        del gx
         xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
     return _unpad_columns(xd, p)
 

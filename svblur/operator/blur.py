@@ -427,7 +427,7 @@ def _apply(
     use_fft = plan.method == "fft"
     spec = None
     if use_fft and not per_sample:
-        spec = _spectra(kr, ay, ax, adjoint, spectra)
+        spec = _spectra(kr, ay, ax, adjoint, spectra, True)
     # Work on chunks of samples whose pair buffers fit in cache: the FFT path is memory-bound
     # and this keeps its working set (and the peak memory) a small multiple of one chunk.
     elem = torch.finfo(cdtype).bits // 8
@@ -445,7 +445,7 @@ def _apply(
             xs = xf[b0:b1].reshape((b1 - b0) * c, h, w)
             ks = kr[b0:b1] if per_sample else kr
             if use_fft:
-                sp = spec if spec is not None else _spectra(ks, ay, ax, adjoint, None)
+                sp = spec if spec is not None else _spectra(ks, ay, ax, adjoint, None, True)
                 fft = _oa.fft_adjoint if adjoint else _oa.fft_forward
                 outs.append(fft(xs, sp, p, b1 - b0, c, rows_per_chunk))
             else:
@@ -458,14 +458,16 @@ def _apply(
     return restore(out), plan
 
 
-def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cache: dict | None) -> Tensor:
+def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cache: dict | None,
+             transposed: bool = False) -> Tensor:
     """Node kernel spectra at the plan's FFT size (conjugated for the adjoint), cached when
-    ``cache`` is given and the kernels need no gradient."""
-    key = (ay.n_out, ax.n_out, kr.dtype, str(kr.device), tuple(kr.shape), adjoint)
+    ``cache`` is given and the kernels need no gradient; ``transposed``: the engine's layout
+    ``[..., Fx//2 + 1, Fy]`` (:func:`_oa.fft_forward`), else ``[..., Fy, Fx//2 + 1]``."""
+    key = (ay.n_out, ax.n_out, kr.dtype, str(kr.device), tuple(kr.shape), adjoint, transposed)
     store = cache if cache is not None and not kr.requires_grad else None
     spec = None if store is None else store.get(key)
     if spec is None:
-        spec = _oa.kernel_spectra(kr, ay.n_out, ax.n_out)
+        spec = _oa.kernel_spectra(kr, ay.n_out, ax.n_out, transposed)
         if adjoint:
             spec = spec.conj().resolve_conj()
         if store is not None:
