@@ -553,13 +553,17 @@ def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool)
     zero-padded along the columns (the padding is never written, so the buffer is reused)."""
     n = xd.shape[0]
     ts, lx = buf.shape[1], p.ax.length
-    ly = buf.shape[3]
+    ly, width = buf.shape[3], xd.shape[-1]
     r = xd.index_select(-2, rows).view(n, ts, ly, -1)
     for j, s in enumerate(p.start_x):
+        # a run past the (unpadded, zero-boundary) image meets zero weights only: it is clipped
+        e = min(lx, width - s)
         if grad:  # out= is not differentiable
-            buf[:, :, j, :, :lx] = r[..., s : s + lx] * p.weight_x[j]
+            buf[:, :, j, :, :e] = r[..., s : s + e] * p.weight_x[j, :e]
         else:
-            torch.mul(r[..., s : s + lx], p.weight_x[j], out=buf[:, :, j, :, :lx])
+            torch.mul(r[..., s : s + e], p.weight_x[j, :e], out=buf[:, :, j, :, :e])
+        if e < lx:
+            buf[:, :, j, :, e:lx] = 0
     return buf
 
 
@@ -610,24 +614,29 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     ly, ny, nx = ay.length, ay.n_out, ax.n_out
     hx = nx // 2 + 1
     grad = torch.is_grad_enabled() and (x.requires_grad or spec.requires_grad)
-    xd = _pad_columns(x, p)
+    xd = x if p.src_x is None else _pad_columns(x, p)  # (zero boundary: runs are clipped to the image)
     seg_rows = _segment_rows(p)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
     out = x.new_zeros(n, h + 1, ax.n_image)
-    bufs: dict[tuple[int, int], Tensor] = {}
+    bufs: dict[int, Tensor] = {}
     tbufs: dict[int, Tensor] = {}
     cols = None
     for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0
-        buf = bufs.get((ts, 0))
+        buf = bufs.get(ts)
         if buf is None or grad:
-            buf = bufs[(ts, 0)] = x.new_zeros(n, ts, ax.n_pairs, ly, nx)
+            # only the zero padding is zeroed: the patches overwrite the rest in every chunk
+            buf = bufs[ts] = (x.new_zeros if grad else x.new_empty)(n, ts, ax.n_pairs, ly, nx)
+            if not grad:
+                buf[..., ax.length :].zero_()
         _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad)
         fx = torch.fft.rfft(buf, dim=-1)  # [N, Ts, Px, Ly, hx]: the columns' real transform
         tb = tbufs.get(pc)
         if tb is None or grad:
-            tb = tbufs[pc] = fx.new_zeros(n, pc, ax.n_pairs, hx, ny)
+            tb = tbufs[pc] = (fx.new_zeros if grad else fx.new_empty)(n, pc, ax.n_pairs, hx, ny)
+            if not grad:
+                tb[..., ly:].zero_()
         fxt = fx.transpose(-1, -2)  # [N, Ts, Px, hx, Ly]
         for q, _node, cnt, s in groups:
             wy = _row_weight(p, p0 + q, cnt, ay.m)
@@ -672,7 +681,9 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
     yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))  # crop transposes; dummy row
-    xd = y.new_zeros(n, ay.n_image, ax.n_dom + lx)
+    zero_x = p.src_x is None  # zero boundary: the columns are the image's, runs are clipped to it
+    width = ax.n_image if zero_x else ax.n_dom + lx
+    xd = y.new_zeros(n, ay.n_image, width)
     seg_rows = _segment_rows(p)
     for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
@@ -702,12 +713,13 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         del gw
         gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
         del acc
-        cols = gx.new_zeros(n, ts, ly, ax.n_dom + lx)
+        cols = gx.new_zeros(n, ts, ly, width)
         for j, s0 in enumerate(p.start_x):
-            cols[..., s0 : s0 + lx].addcmul_(gx[:, :, j, :, :lx], p.weight_x[j])
+            e = min(lx, width - s0)
+            cols[..., s0 : s0 + e].addcmul_(gx[:, :, j, :, :e], p.weight_x[j, :e])
         del gx
         xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
-    return _unpad_columns(xd, p)
+    return xd if zero_x else _unpad_columns(xd, p)
 
 
 def _segment_rows(p: DevicePlan) -> Tensor:
