@@ -573,22 +573,6 @@ def _row_weight(p: DevicePlan, first: int, cnt: int, step: int) -> Tensor:
     return w.reshape(cnt, 1, 1, w.shape[1])
 
 
-def _sum_pairs_per_segment(gw: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, ts: int,
-                           grad: bool) -> Tensor:
-    """``[N, Pc, ...]`` per pair -> ``[N, Ts, ...]`` per segment row (:func:`_segment_pairs`'s groups)."""
-    q, _node, cnt, s = groups[0]
-    if len(groups) == 1 and cnt == ts and m_y == 1:
-        return gw
-    acc = gw.new_zeros(gw.shape[0], ts, *gw.shape[2:])
-    for q, _node, cnt, s in groups:
-        part = gw[:, q : q + (cnt - 1) * m_y + 1 : m_y]
-        if grad:
-            acc = torch.cat([acc[:, :s], acc[:, s : s + cnt] + part, acc[:, s + cnt :]], 1)
-        else:
-            acc[:, s : s + cnt] += part
-    return acc
-
-
 def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
     """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec``: the node spectra from :func:`kernel_spectra`
     with ``transposed=True`` (``[kb, kc, gy, gx, Fx//2 + 1, Fy]``).
@@ -699,18 +683,31 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c)  # [N, Pc, Px, hx, Fy]
         g = torch.fft.ifft(f, dim=-1)[..., :ly]  # [N, Pc, Px, hx, Ly]
         del f
-        # the row windows, transposed back (one write per pair), then the sum over each segment's pairs
-        gw = g.new_empty(n, pc, ax.n_pairs, ly, g.shape[-2])  # [N, Pc, Px, Ly, hx]
-        for q, _node, cnt, _s in groups:
+        # the row windows, transposed back, summed over each segment's pairs: the first group of
+        # pairs (one per segment) is written in place, the others are added
+        acc = g.new_empty(n, ts, ax.n_pairs, ly, g.shape[-2])  # [N, Ts, Px, Ly, hx]
+        covered = [False] * ts
+        for q, _node, cnt, s in groups:
             wy = _row_weight(p, p0 + q, cnt, ay.m).transpose(-1, -2)  # [cnt, 1, Ly, 1]
-            sl = slice(q, q + (cnt - 1) * ay.m + 1, ay.m)
+            src = g[:, q : q + (cnt - 1) * ay.m + 1 : ay.m].transpose(-1, -2)
+            fresh = not any(covered[s : s + cnt])
+            if not fresh:  # added to: what no earlier group wrote is zeroed first
+                for t in range(s, s + cnt):
+                    if not covered[t]:
+                        acc[:, t] = 0
+                        covered[t] = True
             if grad:
-                gw[:, sl] = g[:, sl].transpose(-1, -2) * wy
+                part = src * wy
+                acc = torch.cat([acc[:, :s], part if fresh else acc[:, s : s + cnt] + part, acc[:, s + cnt :]], 1)
+            elif fresh:
+                torch.mul(src, wy, out=acc[:, s : s + cnt])
             else:
-                torch.mul(g[:, sl].transpose(-1, -2), wy, out=gw[:, sl])
+                acc[:, s : s + cnt] += src * wy
+            covered[s : s + cnt] = [True] * cnt
+        for t, done in enumerate(covered):
+            if not done:
+                acc[:, t] = 0
         del g
-        acc = _sum_pairs_per_segment(gw, groups, ay.m, ts, grad)  # [N, Ts, Px, Ly, hx]
-        del gw
         gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
         del acc
         cols = gx.new_zeros(n, ts, ly, width)
