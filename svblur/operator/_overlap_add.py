@@ -40,7 +40,7 @@ from .nodes import BOUNDARIES, WINDOWS, bilinear_weights, node_positions
 __all__ = [
     "BOUNDARIES", "WINDOWS", "TILINGS", "AxisPlan", "DevicePlan", "axis_plan", "device_plan", "window_weights",
     "pad_index", "gather_pairs", "gather_pairs_adjoint", "overlap_add", "overlap_add_adjoint", "kernel_spectra",
-    "fft_forward", "fft_adjoint", "direct_forward", "direct_adjoint",
+    "fft_forward", "fft_adjoint", "direct_forward", "direct_adjoint", "RunGroup", "run_groups",
 ]
 
 TILINGS = ("interval", "node")
@@ -547,23 +547,93 @@ def _segment_chunks(n_segments: int, rows_per_chunk: int | None) -> list[tuple[i
     return _row_chunks(n_segments, rows_per_chunk)
 
 
+# ----------------------------------------------------------------------------- column runs in groups
+@dataclass(frozen=True)
+class RunGroup:
+    """Items ``first + i·item_step + r`` (``i < count``, ``r < rep``: ``rep`` consecutive items
+    share one run) whose runs of ``width`` columns start at ``start + i·step``."""
+
+    first: int
+    rep: int
+    count: int
+    item_step: int
+    start: int
+    step: int
+    width: int
+
+    @property
+    def items(self) -> slice:
+        return slice(self.first, self.first + (self.count - 1) * self.item_step + self.rep)
+
+    def runs(self, t: Tensor) -> Tensor:
+        """``t[..., columns]`` -> the runs ``[..., count, width]`` (a view)."""
+        return t[..., self.start : self.start + (self.count - 1) * self.step + self.width].unfold(
+            -1, self.width, max(self.step, 1))
+
+
+@lru_cache(maxsize=256)
+def run_groups(starts: tuple[int, ...], length: int, limit: int, disjoint: bool) -> tuple[RunGroup, ...]:
+    """Group items (pairs or tiles) whose runs of ``length`` columns (clipped at ``limit``) start
+    at equal steps, so that one strided view covers a group: a short loop over the groups replaces
+    one torch call per item (2–3 groups where the image size is a multiple of the grid, whatever
+    the grid). Consecutive items with one start (the interval tiling's two pairs of a segment)
+    share a run. With ``disjoint`` (for writes) a group's runs do not overlap (``step ≥ width``):
+    overlapping runs are split by residue into interleaved groups."""
+    out: list[RunGroup] = []
+    n, i = len(starts), 0
+
+    def rep_at(j: int) -> int:
+        r = 1
+        while j + r < n and starts[j + r] == starts[j]:
+            r += 1
+        return r
+
+    def extend(i: int) -> tuple[int, int, int, int, int]:
+        rep = rep_at(i)
+        width = min(length, limit - starts[i])
+        count, step, j = 1, 0, i + rep
+        while j < n and rep_at(j) == rep and min(length, limit - starts[j]) == width:
+            d = starts[j] - starts[j - rep]
+            if d <= 0 or (step and d != step):
+                break
+            step, count, j = d, count + 1, j + rep
+        return rep, width, count, step, j
+
+    while i < n:
+        rep, width, count, step, j = extend(i)
+        if count == 2 and j < n and extend(i + rep)[2] > 2:  # an edge item before a regular run
+            count, step, j = 1, 0, i + rep
+        if disjoint and count > 1 and step < width:
+            q = -(-width // step)
+            for r0 in range(min(q, count)):
+                out.append(RunGroup(i + r0 * rep, rep, -(-(count - r0) // q), q * rep, starts[i] + r0 * step,
+                                    q * step, width))
+        else:
+            out.append(RunGroup(i, rep, count, rep, starts[i], step, width))
+        i = j
+    return tuple(out)
+
+
 def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool) -> Tensor:
     """Column-windowed patches of the segment rows ``rows`` (flat image rows, ``Ts * Ly``) of the
     column-padded image ``xd``, written into ``buf[..., :Lx]`` of a buffer ``[N, Ts, Px, Ly, Fx]``
-    zero-padded along the columns (the padding is never written, so the buffer is reused)."""
+    zero-padded along the columns (the padding is never written, so the buffer is reused). A run
+    past the (unpadded, zero-boundary) image meets zero weights only: it is clipped."""
     n = xd.shape[0]
     ts, lx = buf.shape[1], p.ax.length
     ly, width = buf.shape[3], xd.shape[-1]
-    r = xd.index_select(-2, rows).view(n, ts, ly, -1)
-    for j, s in enumerate(p.start_x):
-        # a run past the (unpadded, zero-boundary) image meets zero weights only: it is clipped
-        e = min(lx, width - s)
+    r = xd.index_select(-2, rows).view(n, ts, ly, width)
+    for grp in run_groups(p.start_x, lx, width, False):
+        e, sl = grp.width, grp.items
+        src = grp.runs(r).movedim(-2, 2).unsqueeze(3)  # [N, Ts, count, 1, Ly, e]
+        w = p.weight_x[sl, :e].reshape(grp.count, grp.rep, 1, e)
+        dst = buf[:, :, sl, :, :e].unflatten(2, (grp.count, grp.rep))
         if grad:  # out= is not differentiable
-            buf[:, :, j, :, :e] = r[..., s : s + e] * p.weight_x[j, :e]
+            dst[...] = src * w
         else:
-            torch.mul(r[..., s : s + e], p.weight_x[j, :e], out=buf[:, :, j, :, :e])
+            torch.mul(src, w, out=dst)
         if e < lx:
-            buf[:, :, j, :, e:lx] = 0
+            buf[:, :, sl, :, e:lx] = 0
     return buf
 
 
@@ -640,8 +710,8 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
         if cols is None or cols.shape[1] != ts or grad:
             cols = z.new_empty(n, ts, ny, size)
         cols.zero_()
-        for j, s0 in enumerate(p.out_start_x):
-            cols[..., s0 : s0 + nx] += z[:, :, j]
+        for grp in run_groups(p.out_start_x, nx, size, True):  # tiles: one item per run
+            grp.runs(cols).add_(z[:, :, grp.first : grp.items.stop : grp.item_step].movedim(2, -2))
         del z
         out.index_add_(-2, p.out_y[t0 * ny : t1 * ny],
                        cols[..., ax.shift : ax.shift + ax.n_image].reshape(n, ts * ny, ax.n_image))
@@ -674,8 +744,8 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         pc, ts = p1 - p0, t1 - t0
         rows = yp.index_select(-2, p.out_y[t0 * ny : t1 * ny]).view(n, ts, ny, size)
         z = rows.new_empty(n, ts, len(p.out_start_x), ny, nx)
-        for j, s0 in enumerate(p.out_start_x):
-            z[:, :, j] = rows[..., s0 : s0 + nx]
+        for grp in run_groups(p.out_start_x, nx, size, False):
+            z[:, :, grp.items] = grp.runs(rows).movedim(-2, 2)
         del rows
         f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
         del z
@@ -711,9 +781,12 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
         del acc
         cols = gx.new_zeros(n, ts, ly, width)
-        for j, s0 in enumerate(p.start_x):
-            e = min(lx, width - s0)
-            cols[..., s0 : s0 + e].addcmul_(gx[:, :, j, :, :e], p.weight_x[j, :e])
+        for grp in run_groups(p.start_x, lx, width, True):
+            e = grp.width
+            for r in range(grp.rep):  # the pairs that share a run, one at a time
+                sl = slice(grp.first + r, grp.items.stop, grp.item_step)
+                w = p.weight_x[sl, :e][:, None]  # [count, 1, e]
+                grp.runs(cols).addcmul_(gx[:, :, sl, :, :e].movedim(2, -2), w.movedim(0, -2))
         del gx
         xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
     return xd if zero_x else _unpad_columns(xd, p)

@@ -60,17 +60,19 @@ WINDOWS = _oa.WINDOWS
 METHODS = ("auto", "fft", "direct")
 
 # Cost model constants, seconds per unit, fitted to single-thread CPU times on a 2-core x86
-# (AMD EPYC, MKL FFT) with torch 2.13 (minimum thread CPU time of batched transforms, sizes
-# 48-540: r2c 0.12-0.18 ns, c2r 0.21-0.29 ns per n·log2(n), plus ~2 µs per transform that
-# dominates the smallest sizes). Only their ratios matter for the choice; the absolute values
-# make explain()'s estimates readable. The complex-to-real transform is ~1.6x slower than the
-# real-to-complex one, which is why the adjoint of the interval tiling (4·g² inverse
-# transforms) costs more than its forward (4·g² forward transforms); the node tiling has g² of
-# each both ways. (Until 0.2 the constants were 0.15/0.40 ns: fitted with fresh output buffers
-# per call, they overstated c2r and kept fine grids on the interval tiling where the node tiling
-# is faster.)
-_SEC_PER_R2C = 0.15e-9  # per n·log2(n) of a real-to-complex 2-D FFT of n points
-_SEC_PER_C2R = 0.25e-9  # per n·log2(n) of a complex-to-real 2-D FFT
+# (AMD EPYC, MKL FFT) with torch 2.13 (minimum thread CPU time of batched 1-D transforms along
+# the last axis, lengths 80 and 160: real r2c/c2r 44 ns + 0.115 ns·n·log2(n) per row, complex
+# 17.5 ns + 0.22 ns·n·log2(n) per row). Only their ratios matter for the choice; the absolute
+# values make explain()'s estimates readable. The engine splits every 2-D transform by axes
+# (real along the columns, complex along the rows, see _overlap_add.fft_forward), and its
+# adjoint runs the same transforms transposed, so forward and adjoint cost the same.
+# (Until 0.2 the model counted whole 2-D transforms, c2r ~1.6x dearer than r2c, and the adjoint
+# of the interval tiling was dearer than its forward.)
+_SEC_PER_REAL_ROW = 44e-9  # per row of a real 1-D transform (r2c or c2r) along the last axis
+_SEC_PER_REAL_NLOGN = 0.115e-9  # per n·log2(n) of that row
+_SEC_PER_COMPLEX_ROW = 17.5e-9  # per row of a complex 1-D transform along the last axis
+_SEC_PER_COMPLEX_NLOGN = 0.22e-9  # per n·log2(n) of that row
+_SEC_PER_R2C = 0.15e-9  # per n·log2(n) of a real-to-complex 2-D FFT of n points (node spectra)
 _SEC_PER_TRANSFORM = 2.0e-6  # per 2-D transform (call and plan overhead, small sizes)
 _SEC_PER_MAC_DIRECT = 0.06e-9  # per multiply-add of the depthwise (transposed) convolution
 _SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, overlap-add
@@ -195,9 +197,11 @@ def _estimate(
 ) -> tuple[float, int]:
     """Estimated seconds and peak working elements of one call (forward, or adjoint).
 
-    FFT: ``P = Py·Px`` pair transforms and ``T = Ty·Tx`` segment transforms of size
-    ``Fy × Fx`` (forward: P real-to-complex, T complex-to-real; adjoint: the reverse), plus
-    ``nspec`` node-spectrum transforms when they are not cached, plus the memory passes.
+    FFT (:func:`_oa.fft_forward`; the adjoint runs the same transforms transposed): real
+    transforms of length ``Fx`` over ``Ty·Px·Ly`` pair rows and ``Ty·Tx·Fy`` segment rows, complex
+    ones of length ``Fy`` over ``(Py·Px + Ty·Tx)·(Fx//2 + 1)`` rows, ``nspec`` node-spectrum
+    transforms when they are not cached, plus the memory passes (column-windowed patches, their
+    row-windowed transposed half spectra, the products, the inverse's transposes, the overlap-add).
     Direct: ``P·Ly·Lx·K²`` multiply-adds plus the patch layouts.
     """
     py, ly = ay.weight.shape
@@ -206,13 +210,16 @@ def _estimate(
     gathered = py * px * ly * lx
     if method == "fft":
         ny, nx = ay.n_out, ax.n_out
-        work = _fft_nlogn(ny, nx)
-        n_r2c, n_c2r = (ty * tx, py * px) if adjoint else (py * px, ty * tx)
-        spec_elems = py * px * ny * (nx // 2 + 1) * 2
-        sec = nimg * (work * (_SEC_PER_R2C * n_r2c + _SEC_PER_C2R * n_c2r) + _SEC_PER_TRANSFORM * (n_r2c + n_c2r))
-        sec += nspec * ay.n_nodes * ax.n_nodes * work * _SEC_PER_R2C
-        sec += _SEC_PER_ELEMENT * nimg * (gathered + 2 * spec_elems)
-        peak = nimg * (py * px * ny * nx + 2 * spec_elems)
+        hx = nx // 2 + 1
+        real_rows = ty * px * ly + ty * tx * ny
+        complex_rows = (py * px + ty * tx) * hx
+        sec = nimg * (real_rows * (_SEC_PER_REAL_ROW + _SEC_PER_REAL_NLOGN * nx * math.log2(max(nx, 2)))
+                      + complex_rows * (_SEC_PER_COMPLEX_ROW + _SEC_PER_COMPLEX_NLOGN * ny * math.log2(max(ny, 2))))
+        sec += nspec * ay.n_nodes * ax.n_nodes * _fft_nlogn(ny, nx) * _SEC_PER_R2C
+        passes = ty * px * ly * lx + py * px * hx * (ly + ny) + ty * tx * (hx * ny + ny * nx)
+        sec += _SEC_PER_ELEMENT * nimg * passes
+        spec_elems = py * px * ny * hx * 2
+        peak = nimg * (ty * px * ly * nx + 2 * spec_elems)
     else:
         my, mx = ay.n_out, ax.n_out
         sec = _SEC_PER_MAC_DIRECT * nimg * gathered * ksize[0] * ksize[1]
