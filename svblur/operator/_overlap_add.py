@@ -771,8 +771,9 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
                 acc = torch.cat([acc[:, :s], part if fresh else acc[:, s : s + cnt] + part, acc[:, s + cnt :]], 1)
             elif fresh:
                 torch.mul(src, wy, out=acc[:, s : s + cnt])
-            else:
-                acc[:, s : s + cnt] += src * wy
+            else:  # (into a contiguous buffer first: a product of the transposed view keeps its layout)
+                tmp = torch.mul(src, wy, out=acc.new_empty(n, cnt, *acc.shape[2:]))
+                acc[:, s : s + cnt] += tmp
             covered[s : s + cnt] = [True] * cnt
         for t, done in enumerate(covered):
             if not done:
