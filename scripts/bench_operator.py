@@ -114,6 +114,21 @@ def peak_memory_mib(fn, device: torch.device | None = None) -> float:
     return max(0, peak - base) / 1024
 
 
+def settle_allocator() -> None:
+    """Put glibc's allocator in the state of a process that has already freed a large tensor.
+
+    glibc serves allocations above its *mmap threshold* (128 KiB in a young process) by ``mmap``
+    and returns them on free, so every call of a young process faults its buffers in afresh; the
+    threshold rises to the size of each larger mmapped block freed (up to 32 MiB), and the heap is
+    trimmed only beyond twice that. Without this the first row of a run is timed in the young
+    state and every later row in the settled one (measured: 512², grid 8, K 15 at 7.2× the floor
+    as the first row, 3.7× as the second, parent alike). A training loop or any process that has
+    freed a > 32 MiB tensor is in the settled state."""
+    t = torch.empty(31 * 2**18)  # 31 MiB: just under glibc's 32 MiB ceiling of the dynamic threshold
+    t.fill_(0)
+    del t
+
+
 # ----------------------------------------------------------------------------- timing
 def interleaved(fns: dict, repeats: int, cpu: dict | None = None) -> dict:
     """Median wall seconds of each callable, timed round-robin after one warm-up each (a GPU is
@@ -390,6 +405,8 @@ def main(argv=None) -> None:
     max_bytes = args.max_mem_gb * 2**30
 
     torch.set_num_threads(configs[0][0])  # env_line reports the first configuration's threads
+    if not on_gpu:
+        settle_allocator()
     env = env_line()
     load_start = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     check = cross_check()
