@@ -114,7 +114,7 @@ def peak_memory_mib(fn, device: torch.device | None = None) -> float:
     return max(0, peak - base) / 1024
 
 
-def settle_allocator() -> None:
+def settle_allocator(device: torch.device) -> None:
     """Put glibc's allocator in the state of a process that has already freed a large tensor.
 
     glibc serves allocations above its *mmap threshold* (128 KiB in a young process) by ``mmap``
@@ -124,6 +124,8 @@ def settle_allocator() -> None:
     state and every later row in the settled one (measured: 512², grid 8, K 15 at 7.2× the floor
     as the first row, 3.7× as the second, parent alike). A training loop or any process that has
     freed a > 32 MiB tensor is in the settled state."""
+    if device.type != "cpu":
+        return
     t = torch.empty(31 * 2**18)  # 31 MiB: just under glibc's 32 MiB ceiling of the dynamic threshold
     t.fill_(0)
     del t
@@ -405,8 +407,7 @@ def main(argv=None) -> None:
     max_bytes = args.max_mem_gb * 2**30
 
     torch.set_num_threads(configs[0][0])  # env_line reports the first configuration's threads
-    if not on_gpu:
-        settle_allocator()
+    settle_allocator(device)
     env = env_line()
     load_start = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     check = cross_check()

@@ -459,6 +459,49 @@ def test_chunked_evaluation_matches_one_shot(monkeypatch):
         assert adjoint_test(op, x.shape, generator=gen) <= 1e-12
 
 
+def test_run_groups_cover_every_item_once_at_its_start():
+    # the engine's strided column groups: every pair or tile exactly once, its run where the plan
+    # puts it, clipped at the limit, and (for writes) no two runs of one group overlapping
+    from svblur.operator import _overlap_add as oa
+
+    plans = [oa.axis_plan(n, g, k, b, "bilinear", 0.25, til, True)
+             for n, g, k, b, til in [(512, 8, 15, "zero", "interval"), (1000, 16, 31, "zero", "interval"),
+                                     (512, 8, 63, "reflect", "node"), (37, 5, 9, "circular", "interval")]]
+    for a in plans:
+        for starts, length in ((tuple(int(v) for v in a.pair_start), a.length),
+                               (tuple(int(v) for v in a.seg_start), a.n_out)):
+            for limit in (a.n_image, a.n_dom + a.length, 10**6):
+                for disjoint in (False, True):
+                    seen = {}
+                    for grp in oa.run_groups(starts, length, limit, disjoint):
+                        assert disjoint is False or grp.count == 1 or grp.step >= grp.width
+                        for i in range(grp.count):
+                            for r in range(grp.rep):
+                                item = grp.first + i * grp.item_step + r
+                                assert item not in seen
+                                seen[item] = (grp.start + i * grp.step, grp.width)
+                    assert sorted(seen) == list(range(len(starts)))
+                    for item, (st, w) in seen.items():
+                        assert st == starts[item] and w == min(length, limit - starts[item])
+    # uniform spacing: one group for the interior, two for the edges (interval tiling, 512/8)
+    a = plans[0]
+    assert len(oa.run_groups(tuple(int(v) for v in a.pair_start), a.length, a.n_image, False)) == 3
+
+
+@pytest.mark.parametrize("mode", ["zero", "reflect"])
+def test_grouped_runs_match_scatter_reference(mode):
+    # sizes that are multiples of the grid: the interior pairs and tiles go through one strided
+    # view per group (and overlapping tiles through interleaved groups), against the reference
+    gen = make_generator(zlib.crc32(repr(("groups", mode)).encode()))
+    x = torch.randn(40, 48, generator=gen, dtype=torch.float64)
+    k = _rand((4, 6, 7, 7), gen)
+    ref = scatter_reference(x.numpy(), k.numpy(), mode)
+    for tiling in ("interval", "node"):
+        op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
+        assert _relerr(op(x), ref) <= 1e-12, tiling
+        assert adjoint_test(op, (1, 1, 40, 48), generator=gen) <= 1e-12, tiling
+
+
 # ----------------------------------------------------------------------------- the operator contract
 def test_blur_satisfies_the_linear_operator_protocol():
     from svblur.operator import LinearOperator
@@ -557,6 +600,11 @@ def test_small_kernel_spectra_by_dft_matrices_match_the_padded_fft():
     assert torch.allclose(oa.kernel_spectra(k, 36, 40), ref, rtol=0, atol=1e-14 * float(ref.abs().max()))
     scale = float(ref.abs().max())
     assert torch.allclose(oa.kernel_spectra(k.float(), 36, 40), ref.to(torch.complex64), rtol=0, atol=1e-6 * scale)
+    # the engine's transposed layout [..., Fx//2 + 1, Fy], by both routes (DFT matrices; padded rfft2)
+    for kk in (k, _rand((1, 1, 2, 2, 13, 11), gen)):
+        want = torch.fft.rfft2(kk, s=(36, 40)).transpose(-1, -2)
+        got = oa.kernel_spectra(kk, 36, 40, transposed=True)
+        assert got.is_contiguous() and torch.allclose(got, want, rtol=0, atol=1e-14 * float(want.abs().max()))
     small = _rand((1, 1, 1, 1, 3, 3), gen).requires_grad_()
     assert torch.autograd.gradcheck(lambda t: torch.view_as_real(oa.kernel_spectra(t, 12, 12)), (small,))
 
