@@ -482,7 +482,7 @@ def _segment_pairs(ay: AxisPlan, t0: int, t1: int) -> tuple[int, int, list[tuple
 
 
 def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, m_x: int,
-                     n_seg: int, b: int, c: int) -> Tensor:
+                     n_seg: int, b: int, c: int, work: dict | None = None) -> Tensor:
     """Pair spectra ``[N, Pc, gx·m_x, Fy, Fx]`` (the pairs of a run of ``n_seg`` segment rows,
     :func:`_segment_pairs`) times their node spectra, summed per segment tile ->
     ``[N, n_seg, gx + m_x − 1, Fy, Fx]``: the forward's Fourier-domain overlap-add."""
@@ -490,7 +490,8 @@ def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, 
     pc = f.shape[1]
     fv = f.view(b, c, pc, gx, m_x, *f.shape[-2:])
     grad = torch.is_grad_enabled() and (f.requires_grad or spec.requires_grad)
-    out = (f.new_zeros if grad else f.new_empty)(b, c, n_seg, gx + m_x - 1, *f.shape[-2:])
+    shape = (b, c, n_seg, gx + m_x - 1, *f.shape[-2:])
+    out = f.new_zeros(shape) if grad else _work(work, "seg", f, shape)
     for i, (q, node, cnt, s) in enumerate(groups):
         fq = fv[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
         sq = spec[:, :, node : node + cnt]
@@ -507,13 +508,14 @@ def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, 
 
 
 def _segment_product_adjoint(seg: Tensor, cspec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int,
-                             m_x: int, pc: int, b: int, c: int) -> Tensor:
+                             m_x: int, pc: int, b: int, c: int, work: dict | None = None) -> Tensor:
     """Transpose of :func:`_segment_product` (``cspec``: the conjugate node spectra):
     segment tile spectra ``[N, n_seg, Tx, Fy, Fx]`` -> pair spectra ``[N, Pc, Px, Fy, Fx]``."""
     gx = cspec.shape[3]
     sv = seg.view(b, c, *seg.shape[1:])
-    out = seg.new_empty(b, c, pc, gx, m_x, *seg.shape[-2:])
     grad = torch.is_grad_enabled() and (seg.requires_grad or cspec.requires_grad)
+    shape = (b, c, pc, gx, m_x, *seg.shape[-2:])
+    out = seg.new_empty(shape) if grad else _work(work, "pairs", seg, shape)
     for q, node, cnt, s in groups:
         oq = out[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
         cq = cspec[:, :, node : node + cnt]
@@ -540,6 +542,17 @@ def _fill_pairs(xd: Tensor, rows: Tensor, weight_y: Tensor, p: DevicePlan, buf: 
         return buf
     for j, s in enumerate(p.start_x):
         torch.mul(r[..., s : s + lx], p.weight_x[j], out=buf[:, :, j, :ly, :lx])
+    return buf
+
+
+def _work(work: dict | None, name: str, like: Tensor, shape: tuple[int, ...]) -> Tensor:
+    """An uninitialised buffer ``shape`` like ``like``, kept in ``work`` for the next chunk of the
+    same call (fewer fresh multi-MiB allocations: each can cost page faults, see docs/operator.md)."""
+    if work is None:
+        return like.new_empty(shape)
+    buf = work.get((name, shape))
+    if buf is None:
+        buf = work[(name, shape)] = like.new_empty(shape)
     return buf
 
 
@@ -674,6 +687,7 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     out = x.new_zeros(n, h + 1, ax.n_image)
     bufs: dict[int, Tensor] = {}
     tbufs: dict[int, Tensor] = {}
+    work: dict = {}
     cols = None
     for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
@@ -701,7 +715,7 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
                 torch.mul(src, wy, out=tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly])
         del fx, fxt
         f = torch.fft.fft(tb, dim=-1)  # [N, Pc, Px, hx, Fy]: the rows' complex transform
-        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c)
+        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, work)
         del f
         zt = torch.fft.ifft(seg, dim=-1)  # [N, Ts, Tx, hx, Fy]
         del seg
@@ -735,6 +749,7 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
     yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))  # crop transposes; dummy row
+    work: dict = {}
     zero_x = p.src_x is None  # zero boundary: the columns are the image's, runs are clipped to it
     width = ax.n_image if zero_x else ax.n_dom + lx
     xd = y.new_zeros(n, ay.n_image, width)
@@ -750,12 +765,12 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
         del z
         f = torch.fft.fft(f.transpose(-1, -2).contiguous(), dim=-1)  # [N, Ts, Tx, hx, Fy]
-        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c)  # [N, Pc, Px, hx, Fy]
+        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, work)  # [N, Pc, Px, hx, Fy]
         g = torch.fft.ifft(f, dim=-1)[..., :ly]  # [N, Pc, Px, hx, Ly]
         del f
         # the row windows, transposed back, summed over each segment's pairs: the first group of
         # pairs (one per segment) is written in place, the others are added
-        acc = g.new_empty(n, ts, ax.n_pairs, ly, g.shape[-2])  # [N, Ts, Px, Ly, hx]
+        acc = _work(None if grad else work, "acc", g, (n, ts, ax.n_pairs, ly, g.shape[-2]))  # [N,Ts,Px,Ly,hx]
         covered = [False] * ts
         for q, _node, cnt, s in groups:
             wy = _row_weight(p, p0 + q, cnt, ay.m).transpose(-1, -2)  # [cnt, 1, Ly, 1]
@@ -772,7 +787,7 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
             elif fresh:
                 torch.mul(src, wy, out=acc[:, s : s + cnt])
             else:  # (into a contiguous buffer first: a product of the transposed view keeps its layout)
-                tmp = torch.mul(src, wy, out=acc.new_empty(n, cnt, *acc.shape[2:]))
+                tmp = torch.mul(src, wy, out=_work(work, "tmp", acc, (n, cnt, *acc.shape[2:])))
                 acc[:, s : s + cnt] += tmp
             covered[s : s + cnt] = [True] * cnt
         for t, done in enumerate(covered):
