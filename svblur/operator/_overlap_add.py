@@ -748,7 +748,6 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     lx = ax.length
     grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
-    yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))  # crop transposes; dummy row
     work: dict = {}
     zero_x = p.src_x is None  # zero boundary: the columns are the image's, runs are clipped to it
     width = ax.n_image if zero_x else ax.n_dom + lx
@@ -757,7 +756,7 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0
-        rows = yp.index_select(-2, p.out_y[t0 * ny : t1 * ny]).view(n, ts, ny, size)
+        rows = _output_rows(y, ay, ax.shift, t0, t1, size, work)  # [N, Ts, Fy, size]
         z = rows.new_empty(n, ts, len(p.out_start_x), ny, nx)
         for grp in run_groups(p.out_start_x, nx, size, False):
             z[:, :, grp.items] = grp.runs(rows).movedim(-2, 2)
@@ -806,6 +805,31 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         del gx
         xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
     return xd if zero_x else _unpad_columns(xd, p)
+
+
+def _output_rows(y: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int, size: int, work: dict) -> Tensor:
+    """The transpose of the forward's crop for segment rows ``[t0, t1)``: each segment's ``Fy``
+    output rows of the full output, ``[N, Ts, Fy, size]`` (image columns at ``shift_x``; rows and
+    columns outside the image zero), copied from ``y`` by row runs into a buffer kept in ``work``
+    (no padded copy of the whole image)."""
+    n, h, w = y.shape
+    ny = ay.n_out
+    shape = (n, t1 - t0, ny, size)
+    rows = work.get(("rows", shape))
+    if rows is None or y.requires_grad:
+        rows = y.new_zeros(shape)  # its column margins stay zero
+        if not y.requires_grad:
+            work[("rows", shape)] = rows
+    for i, t in enumerate(range(t0, t1)):
+        base = int(ay.seg_start[t]) - ay.shift  # image row of the segment's first output row
+        j0, j1 = max(0, -base), max(0, min(ny, h - base))
+        if j0:
+            rows[:, i, :j0] = 0
+        if j1 < ny:
+            rows[:, i, j1:] = 0
+        if j1 > j0:
+            rows[:, i, j0:j1, shift_x : shift_x + w] = y[:, base + j0 : base + j1]
+    return rows
 
 
 def _segment_rows(p: DevicePlan) -> Tensor:
