@@ -684,7 +684,7 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     xd = x if p.src_x is None else _pad_columns(x, p)  # (zero boundary: runs are clipped to the image)
     seg_rows = _segment_rows(p)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
-    out = x.new_zeros(n, h + 1, ax.n_image)
+    out = x.new_zeros(n, h, ax.n_image)
     bufs: dict[int, Tensor] = {}
     tbufs: dict[int, Tensor] = {}
     work: dict = {}
@@ -727,9 +727,8 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
         for grp in run_groups(p.out_start_x, nx, size, True):  # tiles: one item per run
             grp.runs(cols).add_(z[:, :, grp.first : grp.items.stop : grp.item_step].movedim(2, -2))
         del z
-        out.index_add_(-2, p.out_y[t0 * ny : t1 * ny],
-                       cols[..., ax.shift : ax.shift + ax.n_image].reshape(n, ts * ny, ax.n_image))
-    return out[:, :h]
+        _add_output_rows(out, cols, ay, ax.shift, t0, t1)
+    return out
 
 
 def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
@@ -805,6 +804,19 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         del gx
         xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
     return xd if zero_x else _unpad_columns(xd, p)
+
+
+def _add_output_rows(out: Tensor, cols: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int) -> None:
+    """The forward's crop and row overlap-add: segment outputs ``cols`` ``[N, Ts, Fy, size]`` of
+    segment rows ``[t0, t1)`` added to the image rows they reach, by row runs (transpose of
+    :func:`_output_rows`)."""
+    h, w = out.shape[-2:]
+    ny = ay.n_out
+    for i, t in enumerate(range(t0, t1)):
+        base = int(ay.seg_start[t]) - ay.shift
+        j0, j1 = max(0, -base), max(0, min(ny, h - base))
+        if j1 > j0:
+            out[:, base + j0 : base + j1] += cols[:, i, j0:j1, shift_x : shift_x + w]
 
 
 def _output_rows(y: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int, size: int, work: dict) -> Tensor:
