@@ -743,7 +743,7 @@ class SpatiallyVaryingBlur(nn.Module):
         text = format_plan(self.plan(shape), tuple(self._k6().shape), self.boundary, self.window, elem)
         adj = self.plan(shape, adjoint=True)
         if adj.path != "identity":
-            why = ("; its complex-to-real FFTs are the pair transforms, so it costs more than the forward"
+            why = ("; the forward's transforms and passes transposed, so it costs what the forward does"
                    if adj.method == "fft" else "")
             text += (f"\n  adjoint (exact transpose): {adj.method}, tiling {adj.tiling!r}, "
                      f"estimated {adj.est_seconds * 1e3:.3g} ms{why}")
