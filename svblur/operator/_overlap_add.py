@@ -627,7 +627,8 @@ def run_groups(starts: tuple[int, ...], length: int, limit: int, disjoint: bool)
     return tuple(out)
 
 
-def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool) -> Tensor:
+def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool, start_x: tuple[int, ...],
+               weight_x: Tensor) -> Tensor:
     """Column-windowed patches of the segment rows ``rows`` (flat image rows, ``Ts * Ly``) of the
     column-padded image ``xd``, written into ``buf[..., :Lx]`` of a buffer ``[N, Ts, Px, Ly, Fx]``
     zero-padded along the columns (the padding is never written, so the buffer is reused). A run
@@ -636,10 +637,10 @@ def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool)
     ts, lx = buf.shape[1], p.ax.length
     ly, width = buf.shape[3], xd.shape[-1]
     r = xd.index_select(-2, rows).view(n, ts, ly, width)
-    for grp in run_groups(p.start_x, lx, width, False):
+    for grp in run_groups(start_x, lx, width, False):
         e, sl = grp.width, grp.items
         src = grp.runs(r).movedim(-2, 2).unsqueeze(3)  # [N, Ts, count, 1, Ly, e]
-        w = p.weight_x[sl, :e].reshape(grp.count, grp.rep, 1, e)
+        w = weight_x[sl, :e].reshape(grp.count, grp.rep, 1, e)
         dst = buf[:, :, sl, :, :e].unflatten(2, (grp.count, grp.rep))
         if grad:  # out= is not differentiable
             dst[...] = src * w
@@ -656,7 +657,23 @@ def _row_weight(p: DevicePlan, first: int, cnt: int, step: int) -> Tensor:
     return w.reshape(cnt, 1, 1, w.shape[1])
 
 
-def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
+def _columns(p: DevicePlan, col_nodes: tuple[int, int] | None) -> tuple[tuple[int, ...], Tensor, tuple[int, ...]]:
+    """Column pair starts and windows and tile starts of the column nodes ``[b0, b1)`` (all:
+    ``None``): the pairs of those nodes and the tiles they land in."""
+    if col_nodes is None:
+        return p.start_x, p.weight_x, p.out_start_x
+    b0, b1 = col_nodes
+    m = p.ax.m
+    return p.start_x[b0 * m : b1 * m], p.weight_x[b0 * m : b1 * m], p.out_start_x[b0 : b1 + m - 1]
+
+
+def _chunks_in(seg_range: tuple[int, int] | None, n_segments: int, rows_per_chunk: int | None) -> list[tuple[int, int]]:
+    s0, s1 = seg_range if seg_range is not None else (0, n_segments)
+    return [(a + s0, b + s0) for a, b in _segment_chunks(s1 - s0, rows_per_chunk)]
+
+
+def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
+                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None) -> Tensor:
     """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec``: the node spectra from :func:`kernel_spectra`
     with ``transposed=True`` (``[kb, kc, gy, gx, Fx//2 + 1, Fy]``).
 
@@ -666,6 +683,10 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     ``rows_per_chunk`` *segment* rows at a time (bounded memory, cache-sized buffers): the
     pairs of a segment row all live in that chunk, so every pair is transformed once and every
     segment inverse-transformed once.
+
+    ``seg_range`` (segment rows ``[t0, t1)``) and ``col_nodes`` (column nodes ``[b0, b1)``, with
+    ``spec`` sliced to them) restrict the work to the pairs that land there: exact for an image
+    that vanishes outside the windows of the nodes they cover (:mod:`svblur.operator.box`).
 
     The 2-D transform is split by axes because the windows are separable: a row window is a
     scalar per row, so it commutes with the transform along the rows (the columns' axis). The
@@ -683,26 +704,28 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     grad = torch.is_grad_enabled() and (x.requires_grad or spec.requires_grad)
     xd = x if p.src_x is None else _pad_columns(x, p)  # (zero boundary: runs are clipped to the image)
     seg_rows = _segment_rows(p)
+    start_x, weight_x, out_start_x = _columns(p, col_nodes)
+    px = len(start_x)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
     out = x.new_zeros(n, h, ax.n_image)
     bufs: dict[int, Tensor] = {}
     tbufs: dict[int, Tensor] = {}
     work: dict = {}
     cols = None
-    for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
+    for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0
         buf = bufs.get(ts)
         if buf is None or grad:
             # only the zero padding is zeroed: the patches overwrite the rest in every chunk
-            buf = bufs[ts] = (x.new_zeros if grad else x.new_empty)(n, ts, ax.n_pairs, ly, nx)
+            buf = bufs[ts] = (x.new_zeros if grad else x.new_empty)(n, ts, px, ly, nx)
             if not grad:
                 buf[..., ax.length :].zero_()
-        _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad)
+        _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad, start_x, weight_x)
         fx = torch.fft.rfft(buf, dim=-1)  # [N, Ts, Px, Ly, hx]: the columns' real transform
         tb = tbufs.get(pc)
         if tb is None or grad:
-            tb = tbufs[pc] = (fx.new_zeros if grad else fx.new_empty)(n, pc, ax.n_pairs, hx, ny)
+            tb = tbufs[pc] = (fx.new_zeros if grad else fx.new_empty)(n, pc, px, hx, ny)
             if not grad:
                 tb[..., ly:].zero_()
         fxt = fx.transpose(-1, -2)  # [N, Ts, Px, hx, Ly]
@@ -724,14 +747,15 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
         if cols is None or cols.shape[1] != ts or grad:
             cols = z.new_empty(n, ts, ny, size)
         cols.zero_()
-        for grp in run_groups(p.out_start_x, nx, size, True):  # tiles: one item per run
+        for grp in run_groups(out_start_x, nx, size, True):  # tiles: one item per run
             grp.runs(cols).add_(z[:, :, grp.first : grp.items.stop : grp.item_step].movedim(2, -2))
         del z
         _add_output_rows(out, cols, ay, ax.shift, t0, t1)
     return out
 
 
-def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
+def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
+                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None) -> Tensor:
     """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of its node spectra (same
     transposed layout: circular correlation), and every step is replaced by its transpose, in
     reverse order (chunks of segment rows, as in the forward: each segment transformed once).
@@ -746,18 +770,20 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     ly, ny, nx = ay.length, ay.n_out, ax.n_out
     lx = ax.length
     grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
+    start_x, weight_x, out_start_x = _columns(p, col_nodes)
+    px = len(start_x)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
     work: dict = {}
     zero_x = p.src_x is None  # zero boundary: the columns are the image's, runs are clipped to it
     width = ax.n_image if zero_x else ax.n_dom + lx
     xd = y.new_zeros(n, ay.n_image, width)
     seg_rows = _segment_rows(p)
-    for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
+    for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0
         rows = _output_rows(y, ay, ax.shift, t0, t1, size, work)  # [N, Ts, Fy, size]
-        z = rows.new_empty(n, ts, len(p.out_start_x), ny, nx)
-        for grp in run_groups(p.out_start_x, nx, size, False):
+        z = rows.new_empty(n, ts, len(out_start_x), ny, nx)
+        for grp in run_groups(out_start_x, nx, size, False):
             z[:, :, grp.items] = grp.runs(rows).movedim(-2, 2)
         del rows
         f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
@@ -768,7 +794,7 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         del f
         # the row windows, transposed back, summed over each segment's pairs: the first group of
         # pairs (one per segment) is written in place, the others are added
-        acc = _work(None if grad else work, "acc", g, (n, ts, ax.n_pairs, ly, g.shape[-2]))  # [N,Ts,Px,Ly,hx]
+        acc = _work(None if grad else work, "acc", g, (n, ts, px, ly, g.shape[-2]))  # [N,Ts,Px,Ly,hx]
         covered = [False] * ts
         for q, _node, cnt, s in groups:
             wy = _row_weight(p, p0 + q, cnt, ay.m).transpose(-1, -2)  # [cnt, 1, Ly, 1]
@@ -795,11 +821,11 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
         del acc
         cols = gx.new_zeros(n, ts, ly, width)
-        for grp in run_groups(p.start_x, lx, width, True):
+        for grp in run_groups(start_x, lx, width, True):
             e = grp.width
             for r in range(grp.rep):  # the pairs that share a run, one at a time
                 sl = slice(grp.first + r, grp.items.stop, grp.item_step)
-                w = p.weight_x[sl, :e][:, None]  # [count, 1, e]
+                w = weight_x[sl, :e][:, None]  # [count, 1, e]
                 grp.runs(cols).addcmul_(gx[:, :, sl, :, :e].movedim(2, -2), w.movedim(0, -2))
         del gx
         xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))

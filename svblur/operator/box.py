@@ -49,82 +49,18 @@ def _node_range(a: _oa.AxisPlan, lo: int, hi: int) -> tuple[int, int] | None:
 
 def _forward(x: Tensor, spec: Tensor, p: _oa.DevicePlan, c: int, ys: tuple[int, int], xs: tuple[int, int],
              rows_per_chunk: int | None) -> Tensor:
-    """:func:`_oa.fft_forward` over the nodes ``ys × xs`` only (``x``: ``[C, H, W]``, batch 1)."""
-    n, h, _ = x.shape
-    ay, ax = p.ay, p.ax
-    my, mx, ly, lx, ny, nx = ay.m, ax.m, ay.length, ax.length, ay.n_out, ax.n_out
-    b0, b1 = xs
-    xd = F_nn.pad(x, (0, lx))
-    size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
-    out = x.new_zeros(n, h + 1, ax.n_image)
-    pairs_x = range(b0 * mx, b1 * mx)
-    segs_x = range(b0, b1 + mx - 1)
-    step = (ys[1] - ys[0]) if not rows_per_chunk else max(1, rows_per_chunk)
-    for n0 in range(ys[0], ys[1], step):
-        n1 = min(ys[1], n0 + step)
-        rows = p.gather_y[n0 * my * ly : n1 * my * ly]
-        wy = p.weight_y[n0 * my : n1 * my]
-        pc = wy.shape[0]
-        r = xd.index_select(-2, rows).view(n, pc, ly, -1) * wy
-        buf = r.new_zeros(n, pc, len(pairs_x), ny, nx)
-        for jj, j in enumerate(pairs_x):
-            s = p.start_x[j]
-            buf[:, :, jj, :ly, :lx] = r[..., s : s + lx] * p.weight_x[j]
-        del r
-        f = torch.fft.rfft2(buf)
-        del buf
-        seg = _oa._spectrum_product(f, spec[:, :, n0:n1, b0:b1], my, mx, 1, c)
-        del f
-        z = torch.fft.irfft2(seg, s=(ny, nx))  # [N, Ts, Tx', ny, nx]
-        del seg
-        ts = z.shape[1]
-        cols = z.new_zeros(n, ts, ny, size)
-        for jj, t in enumerate(segs_x):
-            s0 = p.out_start_x[t]
-            cols[..., s0 : s0 + nx] += z[:, :, jj]
-        del z
-        cols = cols[..., ax.shift : ax.shift + ax.n_image].reshape(n, ts * ny, ax.n_image)
-        out.index_add_(-2, p.out_y[n0 * ny : (n0 + ts) * ny], cols)
-    return out[:, :h]
+    """:func:`_oa.fft_forward` over the nodes ``ys × xs`` only (``x``: ``[C, H, W]``, batch 1;
+    ``spec`` in the engine's transposed layout): the segment rows those nodes' pairs land in and
+    their column pairs (pairs of other nodes in those segment rows are zero patches)."""
+    seg_range = (ys[0], ys[1] + p.ay.m - 1)
+    return _oa.fft_forward(x, spec[:, :, :, xs[0] : xs[1]], p, 1, c, rows_per_chunk, seg_range, xs)
 
 
 def _adjoint(y: Tensor, cspec: Tensor, p: _oa.DevicePlan, c: int, ys: tuple[int, int], xs: tuple[int, int],
              rows_per_chunk: int | None) -> Tensor:
     """:func:`_oa.fft_adjoint` over the nodes ``ys × xs`` only (exact on the pixels they cover)."""
-    n = y.shape[0]
-    ay, ax = p.ay, p.ax
-    my, mx, ly, lx, ny, nx = ay.m, ax.m, ay.length, ax.length, ay.n_out, ax.n_out
-    b0, b1 = xs
-    size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
-    yp = F_nn.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))
-    xd = y.new_zeros(n, ay.n_image, ax.n_dom + lx)
-    pairs_x = range(b0 * mx, b1 * mx)
-    segs_x = range(b0, b1 + mx - 1)
-    step = (ys[1] - ys[0]) if not rows_per_chunk else max(1, rows_per_chunk)
-    for n0 in range(ys[0], ys[1], step):
-        n1 = min(ys[1], n0 + step)
-        ts = (n1 - n0) + my - 1
-        rows = yp.index_select(-2, p.out_y[n0 * ny : (n0 + ts) * ny]).view(n, ts, ny, size)
-        z = rows.new_empty(n, ts, len(segs_x), ny, nx)
-        for jj, t in enumerate(segs_x):
-            s0 = p.out_start_x[t]
-            z[:, :, jj] = rows[..., s0 : s0 + nx]
-        del rows
-        f = torch.fft.rfft2(z)
-        del z
-        f = _oa._spectrum_product_adjoint(f, cspec[:, :, n0:n1, b0:b1], my, mx, 1, c)
-        pairs = torch.fft.ifft(f, dim=-2)[..., :ly, :]
-        del f
-        pairs = torch.fft.irfft(pairs, n=nx, dim=-1)  # [N, Pc, Px', Ly, nx]
-        pc = pairs.shape[1]
-        cols = pairs.new_zeros(n, pc, ly, ax.n_dom + lx)
-        for jj, j in enumerate(pairs_x):
-            s0 = p.start_x[j]
-            cols[..., s0 : s0 + lx] += pairs[:, :, jj, :, :lx] * p.weight_x[j]
-        del pairs
-        cols = (cols * p.weight_y[n0 * my : n1 * my]).view(n, pc * ly, -1)
-        xd.index_add_(-2, p.gather_y[n0 * my * ly : n1 * my * ly], cols)
-    return xd[..., : ax.n_image]
+    seg_range = (ys[0], ys[1] + p.ay.m - 1)
+    return _oa.fft_adjoint(y, cspec[:, :, :, xs[0] : xs[1]], p, 1, c, rows_per_chunk, seg_range, xs)
 
 
 def _direct_forward(x: Tensor, kr: Tensor, p: _oa.DevicePlan, c: int, ys: tuple[int, int],
@@ -198,7 +134,7 @@ def box_apply(op: SpatiallyVaryingBlur, v: Tensor, box: Box, adjoint: bool = Fal
         direct = _direct_adjoint if adjoint else _direct_forward
         out = torch.stack([direct(v[b].contiguous(), kr, p, C, ys, xs) for b in range(B)])
         return _on_box(out, box) if adjoint else out
-    spec = _spectra(kr, ay, ax, adjoint, cache)
+    spec = _spectra(kr, ay, ax, adjoint, cache, True)
     elem = torch.finfo(v.dtype).bits // 8
     row_bytes = C * ay.m * (xs[1] - xs[0]) * ax.m * ay.n_out * ax.n_out * elem
     budget = _chunk_budget(C * H * W * elem, v.device)
