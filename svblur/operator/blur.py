@@ -77,10 +77,12 @@ _SEC_PER_TRANSFORM = 2.0e-6  # per 2-D transform (call and plan overhead, small 
 _SEC_PER_MAC_DIRECT = 0.06e-9  # per multiply-add of the depthwise (transposed) convolution
 _SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, overlap-add
 _SEC_PER_ELEMENT_DIRECT = 2.0e-9  # the same on the direct path (patch layouts for conv)
-# Samples (or node rows of one sample) are processed in chunks whose pair buffers take about
-# this many bytes: the working set stays in cache (measured: 4 MiB chunks run ~25% faster than
-# 16 MiB ones on the development CPU) and the peak memory is a small multiple of the image.
-_CHUNK_BYTES = 4 * 2**20
+# Samples (or segment rows of one sample) are processed in chunks whose pair buffers take about
+# this many bytes: the working set stays in cache and the peak memory is a small multiple of the
+# image (measured with the 0.2 engine: 4 MiB chunks ~25% faster than 16 MiB ones; with the split
+# transforms 8 MiB chunks 0-7% faster than 4 MiB ones at 512²-2048², grid 8, and 3-7% for
+# 32 x 3 x 256² per-sample batches: fewer chunks, fewer small torch calls).
+_CHUNK_BYTES = 8 * 2**20
 # Floor on the segment rows per chunk (chunks are runs of segment rows: every pair and segment is
 # transformed once whatever the chunking; 1: cache locality wins).
 _MIN_ROWS_INTERVAL = 1
