@@ -40,7 +40,7 @@ from .nodes import BOUNDARIES, WINDOWS, bilinear_weights, node_positions
 __all__ = [
     "BOUNDARIES", "WINDOWS", "TILINGS", "AxisPlan", "DevicePlan", "axis_plan", "device_plan", "window_weights",
     "pad_index", "gather_pairs", "gather_pairs_adjoint", "overlap_add", "overlap_add_adjoint", "kernel_spectra",
-    "fft_forward", "fft_adjoint", "direct_forward", "direct_adjoint",
+    "fft_forward", "fft_adjoint", "direct_forward", "direct_adjoint", "RunGroup", "run_groups",
 ]
 
 TILINGS = ("interval", "node")
@@ -382,8 +382,10 @@ def overlap_add_adjoint(y: Tensor, out_y: Tensor, starts_x: tuple[int, ...], ax:
 
 
 # ----------------------------------------------------------------------------- FFT path
-def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int) -> Tensor:
-    """``[kb, kc, gy, gx, K1, K2]`` -> rfft2 zero-padded to ``(n_out_y, n_out_x)``.
+def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int, transposed: bool = False) -> Tensor:
+    """``[kb, kc, gy, gx, K1, K2]`` -> rfft2 zero-padded to ``(n_out_y, n_out_x)``, shape
+    ``[..., Fy, Fx//2 + 1]`` (``transposed``: ``[..., Fx//2 + 1, Fy]``, contiguous, the layout
+    of :func:`fft_forward`).
 
     A kernel much smaller than the transform is mostly zero padding: its DFT is then two small
     matrix products (``W_y · k · W_xᵀ``, the DFT matrices restricted to the kernel's support),
@@ -394,10 +396,13 @@ def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int) -> Tensor:
     k1, k2 = kernels.shape[-2:]
     # (CPU and CUDA only: complex matrix products are not supported on every backend)
     if 4 * k1 > n_out_y or 4 * k2 > n_out_x or kernels.device.type not in ("cpu", "cuda"):
-        return torch.fft.rfft2(kernels, s=(n_out_y, n_out_x))
+        spec = torch.fft.rfft2(kernels, s=(n_out_y, n_out_x))
+        return spec.transpose(-1, -2).contiguous() if transposed else spec
     cos_x, sin_x = _dft_matrix(n_out_x, k2, True, kernels.dtype, kernels.device)  # [K2, Fx] each
     wy = _dft_matrix(n_out_y, k1, False, kernels.dtype, kernels.device)  # complex [Fy, K1]
     rows = torch.complex(kernels @ cos_x, kernels @ sin_x)  # [..., K1, Fx]: the row transforms
+    if transposed:  # (W_y · R)ᵀ = Rᵀ · W_yᵀ, computed in that layout
+        return rows.transpose(-1, -2) @ wy.transpose(0, 1)
     return wy @ rows
 
 
@@ -477,7 +482,7 @@ def _segment_pairs(ay: AxisPlan, t0: int, t1: int) -> tuple[int, int, list[tuple
 
 
 def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, m_x: int,
-                     n_seg: int, b: int, c: int) -> Tensor:
+                     n_seg: int, b: int, c: int, work: dict | None = None) -> Tensor:
     """Pair spectra ``[N, Pc, gx·m_x, Fy, Fx]`` (the pairs of a run of ``n_seg`` segment rows,
     :func:`_segment_pairs`) times their node spectra, summed per segment tile ->
     ``[N, n_seg, gx + m_x − 1, Fy, Fx]``: the forward's Fourier-domain overlap-add."""
@@ -485,7 +490,8 @@ def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, 
     pc = f.shape[1]
     fv = f.view(b, c, pc, gx, m_x, *f.shape[-2:])
     grad = torch.is_grad_enabled() and (f.requires_grad or spec.requires_grad)
-    out = (f.new_zeros if grad else f.new_empty)(b, c, n_seg, gx + m_x - 1, *f.shape[-2:])
+    shape = (b, c, n_seg, gx + m_x - 1, *f.shape[-2:])
+    out = f.new_zeros(shape) if grad else _work(work, "seg", f, shape)
     for i, (q, node, cnt, s) in enumerate(groups):
         fq = fv[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
         sq = spec[:, :, node : node + cnt]
@@ -502,13 +508,14 @@ def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, 
 
 
 def _segment_product_adjoint(seg: Tensor, cspec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int,
-                             m_x: int, pc: int, b: int, c: int) -> Tensor:
+                             m_x: int, pc: int, b: int, c: int, work: dict | None = None) -> Tensor:
     """Transpose of :func:`_segment_product` (``cspec``: the conjugate node spectra):
     segment tile spectra ``[N, n_seg, Tx, Fy, Fx]`` -> pair spectra ``[N, Pc, Px, Fy, Fx]``."""
     gx = cspec.shape[3]
     sv = seg.view(b, c, *seg.shape[1:])
-    out = seg.new_empty(b, c, pc, gx, m_x, *seg.shape[-2:])
     grad = torch.is_grad_enabled() and (seg.requires_grad or cspec.requires_grad)
+    shape = (b, c, pc, gx, m_x, *seg.shape[-2:])
+    out = seg.new_empty(shape) if grad else _work(work, "pairs", seg, shape)
     for q, node, cnt, s in groups:
         oq = out[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
         cq = cspec[:, :, node : node + cnt]
@@ -538,12 +545,137 @@ def _fill_pairs(xd: Tensor, rows: Tensor, weight_y: Tensor, p: DevicePlan, buf: 
     return buf
 
 
+def _work(work: dict | None, name: str, like: Tensor, shape: tuple[int, ...]) -> Tensor:
+    """An uninitialised buffer ``shape`` like ``like``, kept in ``work`` for the next chunk of the
+    same call (fewer fresh multi-MiB allocations: each can cost page faults, see docs/operator.md)."""
+    if work is None:
+        return like.new_empty(shape)
+    buf = work.get((name, shape))
+    if buf is None:
+        buf = work[(name, shape)] = like.new_empty(shape)
+    return buf
+
+
 def _segment_chunks(n_segments: int, rows_per_chunk: int | None) -> list[tuple[int, int]]:
     return _row_chunks(n_segments, rows_per_chunk)
 
 
-def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
-    """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec`` from :func:`kernel_spectra`.
+# ----------------------------------------------------------------------------- column runs in groups
+@dataclass(frozen=True)
+class RunGroup:
+    """Items ``first + i·item_step + r`` (``i < count``, ``r < rep``: ``rep`` consecutive items
+    share one run) whose runs of ``width`` columns start at ``start + i·step``."""
+
+    first: int
+    rep: int
+    count: int
+    item_step: int
+    start: int
+    step: int
+    width: int
+
+    @property
+    def items(self) -> slice:
+        return slice(self.first, self.first + (self.count - 1) * self.item_step + self.rep)
+
+    def runs(self, t: Tensor) -> Tensor:
+        """``t[..., columns]`` -> the runs ``[..., count, width]`` (a view)."""
+        return t[..., self.start : self.start + (self.count - 1) * self.step + self.width].unfold(
+            -1, self.width, max(self.step, 1))
+
+
+@lru_cache(maxsize=256)
+def run_groups(starts: tuple[int, ...], length: int, limit: int, disjoint: bool) -> tuple[RunGroup, ...]:
+    """Group items (pairs or tiles) whose runs of ``length`` columns (clipped at ``limit``) start
+    at equal steps, so that one strided view covers a group: a short loop over the groups replaces
+    one torch call per item (2–3 groups where the image size is a multiple of the grid, whatever
+    the grid). Consecutive items with one start (the interval tiling's two pairs of a segment)
+    share a run. With ``disjoint`` (for writes) a group's runs do not overlap (``step ≥ width``):
+    overlapping runs are split by residue into interleaved groups."""
+    out: list[RunGroup] = []
+    n, i = len(starts), 0
+
+    def rep_at(j: int) -> int:
+        r = 1
+        while j + r < n and starts[j + r] == starts[j]:
+            r += 1
+        return r
+
+    def extend(i: int) -> tuple[int, int, int, int, int]:
+        rep = rep_at(i)
+        width = min(length, limit - starts[i])
+        count, step, j = 1, 0, i + rep
+        while j < n and rep_at(j) == rep and min(length, limit - starts[j]) == width:
+            d = starts[j] - starts[j - rep]
+            if d <= 0 or (step and d != step):
+                break
+            step, count, j = d, count + 1, j + rep
+        return rep, width, count, step, j
+
+    while i < n:
+        rep, width, count, step, j = extend(i)
+        if count == 2 and j < n and extend(i + rep)[2] > 2:  # an edge item before a regular run
+            count, step, j = 1, 0, i + rep
+        if disjoint and count > 1 and step < width:
+            q = -(-width // step)
+            for r0 in range(min(q, count)):
+                out.append(RunGroup(i + r0 * rep, rep, -(-(count - r0) // q), q * rep, starts[i] + r0 * step,
+                                    q * step, width))
+        else:
+            out.append(RunGroup(i, rep, count, rep, starts[i], step, width))
+        i = j
+    return tuple(out)
+
+
+def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool, start_x: tuple[int, ...],
+               weight_x: Tensor) -> Tensor:
+    """Column-windowed patches of the segment rows ``rows`` (flat image rows, ``Ts * Ly``) of the
+    column-padded image ``xd``, written into ``buf[..., :Lx]`` of a buffer ``[N, Ts, Px, Ly, Fx]``
+    zero-padded along the columns (the padding is never written, so the buffer is reused). A run
+    past the (unpadded, zero-boundary) image meets zero weights only: it is clipped."""
+    n = xd.shape[0]
+    ts, lx = buf.shape[1], p.ax.length
+    ly, width = buf.shape[3], xd.shape[-1]
+    r = xd.index_select(-2, rows).view(n, ts, ly, width)
+    for grp in run_groups(start_x, lx, width, False):
+        e, sl = grp.width, grp.items
+        src = grp.runs(r).movedim(-2, 2).unsqueeze(3)  # [N, Ts, count, 1, Ly, e]
+        w = weight_x[sl, :e].reshape(grp.count, grp.rep, 1, e)
+        dst = buf[:, :, sl, :, :e].unflatten(2, (grp.count, grp.rep))
+        if grad:  # out= is not differentiable
+            dst[...] = src * w
+        else:
+            torch.mul(src, w, out=dst)
+        if e < lx:
+            buf[:, :, sl, :, e:lx] = 0
+    return buf
+
+
+def _row_weight(p: DevicePlan, first: int, cnt: int, step: int) -> Tensor:
+    """Row windows of the pairs ``first, first + step, …`` (``cnt`` of them), ``[cnt, 1, 1, Ly]``."""
+    w = p.weight_y[first : first + (cnt - 1) * step + 1 : step]  # [cnt, Ly, 1]
+    return w.reshape(cnt, 1, 1, w.shape[1])
+
+
+def _columns(p: DevicePlan, col_nodes: tuple[int, int] | None) -> tuple[tuple[int, ...], Tensor, tuple[int, ...]]:
+    """Column pair starts and windows and tile starts of the column nodes ``[b0, b1)`` (all:
+    ``None``): the pairs of those nodes and the tiles they land in."""
+    if col_nodes is None:
+        return p.start_x, p.weight_x, p.out_start_x
+    b0, b1 = col_nodes
+    m = p.ax.m
+    return p.start_x[b0 * m : b1 * m], p.weight_x[b0 * m : b1 * m], p.out_start_x[b0 : b1 + m - 1]
+
+
+def _chunks_in(seg_range: tuple[int, int] | None, n_segments: int, rows_per_chunk: int | None) -> list[tuple[int, int]]:
+    s0, s1 = seg_range if seg_range is not None else (0, n_segments)
+    return [(a + s0, b + s0) for a, b in _segment_chunks(s1 - s0, rows_per_chunk)]
+
+
+def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
+                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None) -> Tensor:
+    """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec``: the node spectra from :func:`kernel_spectra`
+    with ``transposed=True`` (``[kb, kc, gy, gx, Fx//2 + 1, Fy]``).
 
     Each windowed pair patch is zero-padded to the FFT size ``>= L + K - 1`` (so the circular
     convolution is the linear one), multiplied by its node's spectrum, summed per segment in
@@ -551,82 +683,191 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     ``rows_per_chunk`` *segment* rows at a time (bounded memory, cache-sized buffers): the
     pairs of a segment row all live in that chunk, so every pair is transformed once and every
     segment inverse-transformed once.
+
+    ``seg_range`` (segment rows ``[t0, t1)``) and ``col_nodes`` (column nodes ``[b0, b1)``, with
+    ``spec`` sliced to them) restrict the work to the pairs that land there: exact for an image
+    that vanishes outside the windows of the nodes they cover (:mod:`svblur.operator.box`).
+
+    The 2-D transform is split by axes because the windows are separable: a row window is a
+    scalar per row, so it commutes with the transform along the rows (the columns' axis). The
+    real transform along the columns therefore runs once per (segment row, column pair) on the
+    ``Ly`` rows that hold data, not once per (row pair, column pair) on all ``Fy`` rows (half the
+    count at ``m_y = 2``); the row windows are applied to its half spectra while they are
+    transposed into the layout of the complex transform along the rows, which then runs along
+    the contiguous last axis (torch's CPU FFT along a non-last axis is ~2× slower). Products and
+    segment sums happen in that transposed layout, the inverse undoes the two steps.
     """
     n, h, _ = x.shape
     ay, ax = p.ay, p.ax
     ly, ny, nx = ay.length, ay.n_out, ax.n_out
-    xd = _pad_columns(x, p)
+    hx = nx // 2 + 1
+    grad = torch.is_grad_enabled() and (x.requires_grad or spec.requires_grad)
+    xd = x if p.src_x is None else _pad_columns(x, p)  # (zero boundary: runs are clipped to the image)
+    seg_rows = _segment_rows(p)
+    start_x, weight_x, out_start_x = _columns(p, col_nodes)
+    px = len(start_x)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
-    out = x.new_zeros(n, h + 1, ax.n_image)
+    out = x.new_zeros(n, h, ax.n_image)
     bufs: dict[int, Tensor] = {}
+    tbufs: dict[int, Tensor] = {}
+    work: dict = {}
     cols = None
-    for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
+    for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
-        pc = p1 - p0
-        buf = bufs.get(pc)
-        if buf is None:
-            buf = bufs[pc] = x.new_zeros(n, pc, ax.n_pairs, ny, nx)
-        _fill_pairs(xd, p.gather_y[p0 * ly : p1 * ly], p.weight_y[p0:p1], p, buf)
-        f = torch.fft.rfft2(buf)
-        seg = _segment_product(f, spec, groups, ay.m, ax.m, t1 - t0, b, c)
+        pc, ts = p1 - p0, t1 - t0
+        buf = bufs.get(ts)
+        if buf is None or grad:
+            # only the zero padding is zeroed: the patches overwrite the rest in every chunk
+            buf = bufs[ts] = (x.new_zeros if grad else x.new_empty)(n, ts, px, ly, nx)
+            if not grad:
+                buf[..., ax.length :].zero_()
+        _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad, start_x, weight_x)
+        fx = torch.fft.rfft(buf, dim=-1)  # [N, Ts, Px, Ly, hx]: the columns' real transform
+        tb = tbufs.get(pc)
+        if tb is None or grad:
+            tb = tbufs[pc] = (fx.new_zeros if grad else fx.new_empty)(n, pc, px, hx, ny)
+            if not grad:
+                tb[..., ly:].zero_()
+        fxt = fx.transpose(-1, -2)  # [N, Ts, Px, hx, Ly]
+        for q, _node, cnt, s in groups:
+            wy = _row_weight(p, p0 + q, cnt, ay.m)
+            src = fxt[:, s : s + cnt]
+            if grad:
+                tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly] = src * wy
+            else:  # (complex times real: a real view with its size-2 last axis is 4× slower)
+                torch.mul(src, wy, out=tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly])
+        del fx, fxt
+        f = torch.fft.fft(tb, dim=-1)  # [N, Pc, Px, hx, Fy]: the rows' complex transform
+        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, work)
         del f
-        z = torch.fft.irfft2(seg, s=(ny, nx))  # [N, Ts, Tx, ny, nx]
+        zt = torch.fft.ifft(seg, dim=-1)  # [N, Ts, Tx, hx, Fy]
         del seg
-        ts = t1 - t0
-        if cols is None or cols.shape[1] != ts:
+        z = torch.fft.irfft(zt.transpose(-1, -2).contiguous(), n=nx, dim=-1)  # [N, Ts, Tx, Fy, Fx]
+        del zt
+        if cols is None or cols.shape[1] != ts or grad:
             cols = z.new_empty(n, ts, ny, size)
         cols.zero_()
-        for j, s0 in enumerate(p.out_start_x):
-            cols[..., s0 : s0 + nx] += z[:, :, j]
+        for grp in run_groups(out_start_x, nx, size, True):  # tiles: one item per run
+            grp.runs(cols).add_(z[:, :, grp.first : grp.items.stop : grp.item_step].movedim(2, -2))
         del z
-        out.index_add_(-2, p.out_y[t0 * ny : t1 * ny],
-                       cols[..., ax.shift : ax.shift + ax.n_image].reshape(n, ts * ny, ax.n_image))
-    return out[:, :h]
+        _add_output_rows(out, cols, ay, ax.shift, t0, t1)
+    return out
 
 
-def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None) -> Tensor:
-    """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of the node spectra
-    (circular correlation), and every gather is replaced by its scatter, in reverse order
-    (chunks of segment rows, as in the forward: each segment transformed once).
+def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
+                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None) -> Tensor:
+    """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of its node spectra (same
+    transposed layout: circular correlation), and every step is replaced by its transpose, in
+    reverse order (chunks of segment rows, as in the forward: each segment transformed once).
 
-    Each pair's 2-D real inverse keeps its ``Ly`` rows; the row window is applied there and the
-    pairs of one segment row (which read the same image rows) are summed before the column
-    windows scatter them, so the image-sized passes run once per segment row.
+    The pairs' inverse transforms are split as the forward's: the complex inverse along the rows
+    per pair, then the row windows and the sum over the pairs of one segment row (which read the
+    same image rows), then one real inverse along the columns per (segment row, column pair) on
+    its ``Ly`` rows only, before the column windows scatter them.
     """
     n = y.shape[0]
     ay, ax = p.ay, p.ax
     ly, ny, nx = ay.length, ay.n_out, ax.n_out
     lx = ax.length
+    grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
+    start_x, weight_x, out_start_x = _columns(p, col_nodes)
+    px = len(start_x)
     size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
-    yp = F.pad(y, (ax.shift, size - ax.shift - ax.n_image, 0, 1))  # crop transposes; dummy row
-    xd = y.new_zeros(n, ay.n_image, ax.n_dom + lx)
+    work: dict = {}
+    zero_x = p.src_x is None  # zero boundary: the columns are the image's, runs are clipped to it
+    width = ax.n_image if zero_x else ax.n_dom + lx
+    xd = y.new_zeros(n, ay.n_image, width)
     seg_rows = _segment_rows(p)
-    for t0, t1 in _segment_chunks(ay.n_segments, rows_per_chunk):
+    for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
-        pc = p1 - p0
-        ts = t1 - t0
-        rows = yp.index_select(-2, p.out_y[t0 * ny : t1 * ny]).view(n, ts, ny, size)
-        z = rows.new_empty(n, ts, len(p.out_start_x), ny, nx)
-        for j, s0 in enumerate(p.out_start_x):
-            z[:, :, j] = rows[..., s0 : s0 + nx]
+        pc, ts = p1 - p0, t1 - t0
+        rows = _output_rows(y, ay, ax.shift, t0, t1, size, work)  # [N, Ts, Fy, size]
+        z = rows.new_empty(n, ts, len(out_start_x), ny, nx)
+        for grp in run_groups(out_start_x, nx, size, False):
+            z[:, :, grp.items] = grp.runs(rows).movedim(-2, 2)
         del rows
-        f = torch.fft.rfft2(z)
+        f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
         del z
-        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c)
-        g = torch.fft.irfft2(f, s=(ny, nx))[..., :ly, :]  # [N, Pc, Px, Ly, nx]
+        f = torch.fft.fft(f.transpose(-1, -2).contiguous(), dim=-1)  # [N, Ts, Tx, hx, Fy]
+        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, work)  # [N, Pc, Px, hx, Fy]
+        g = torch.fft.ifft(f, dim=-1)[..., :ly]  # [N, Pc, Px, hx, Ly]
         del f
-        wy = p.weight_y[p0:p1, None]  # [Pc, 1, Ly, 1]
-        acc = g.new_zeros(n, ts, *g.shape[2:])
+        # the row windows, transposed back, summed over each segment's pairs: the first group of
+        # pairs (one per segment) is written in place, the others are added
+        acc = _work(None if grad else work, "acc", g, (n, ts, px, ly, g.shape[-2]))  # [N,Ts,Px,Ly,hx]
+        covered = [False] * ts
         for q, _node, cnt, s in groups:
-            sl = slice(q, q + (cnt - 1) * ay.m + 1, ay.m)
-            acc[:, s : s + cnt].addcmul_(g[:, sl], wy[sl])
+            wy = _row_weight(p, p0 + q, cnt, ay.m).transpose(-1, -2)  # [cnt, 1, Ly, 1]
+            src = g[:, q : q + (cnt - 1) * ay.m + 1 : ay.m].transpose(-1, -2)
+            fresh = not any(covered[s : s + cnt])
+            if not fresh:  # added to: what no earlier group wrote is zeroed first
+                for t in range(s, s + cnt):
+                    if not covered[t]:
+                        acc[:, t] = 0
+                        covered[t] = True
+            if grad:
+                part = src * wy
+                acc = torch.cat([acc[:, :s], part if fresh else acc[:, s : s + cnt] + part, acc[:, s + cnt :]], 1)
+            elif fresh:
+                torch.mul(src, wy, out=acc[:, s : s + cnt])
+            else:  # (into a contiguous buffer first: a product of the transposed view keeps its layout)
+                tmp = torch.mul(src, wy, out=_work(work, "tmp", acc, (n, cnt, *acc.shape[2:])))
+                acc[:, s : s + cnt] += tmp
+            covered[s : s + cnt] = [True] * cnt
+        for t, done in enumerate(covered):
+            if not done:
+                acc[:, t] = 0
         del g
-        cols = acc.new_zeros(n, ts, ly, ax.n_dom + lx)
-        for j, s0 in enumerate(p.start_x):
-            cols[..., s0 : s0 + lx].addcmul_(acc[:, :, j, :, :lx], p.weight_x[j])
+        gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
         del acc
+        cols = gx.new_zeros(n, ts, ly, width)
+        for grp in run_groups(start_x, lx, width, True):
+            e = grp.width
+            for r in range(grp.rep):  # the pairs that share a run, one at a time
+                sl = slice(grp.first + r, grp.items.stop, grp.item_step)
+                w = weight_x[sl, :e][:, None]  # [count, 1, e]
+                grp.runs(cols).addcmul_(gx[:, :, sl, :, :e].movedim(2, -2), w.movedim(0, -2))
+        del gx
         xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
-    return _unpad_columns(xd, p)
+    return xd if zero_x else _unpad_columns(xd, p)
+
+
+def _add_output_rows(out: Tensor, cols: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int) -> None:
+    """The forward's crop and row overlap-add: segment outputs ``cols`` ``[N, Ts, Fy, size]`` of
+    segment rows ``[t0, t1)`` added to the image rows they reach, by row runs (transpose of
+    :func:`_output_rows`)."""
+    h, w = out.shape[-2:]
+    ny = ay.n_out
+    for i, t in enumerate(range(t0, t1)):
+        base = int(ay.seg_start[t]) - ay.shift
+        j0, j1 = max(0, -base), max(0, min(ny, h - base))
+        if j1 > j0:
+            out[:, base + j0 : base + j1] += cols[:, i, j0:j1, shift_x : shift_x + w]
+
+
+def _output_rows(y: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int, size: int, work: dict) -> Tensor:
+    """The transpose of the forward's crop for segment rows ``[t0, t1)``: each segment's ``Fy``
+    output rows of the full output, ``[N, Ts, Fy, size]`` (image columns at ``shift_x``; rows and
+    columns outside the image zero), copied from ``y`` by row runs into a buffer kept in ``work``
+    (no padded copy of the whole image)."""
+    n, h, w = y.shape
+    ny = ay.n_out
+    shape = (n, t1 - t0, ny, size)
+    rows = work.get(("rows", shape))
+    if rows is None or y.requires_grad:
+        rows = y.new_zeros(shape)  # its column margins stay zero
+        if not y.requires_grad:
+            work[("rows", shape)] = rows
+    for i, t in enumerate(range(t0, t1)):
+        base = int(ay.seg_start[t]) - ay.shift  # image row of the segment's first output row
+        j0, j1 = max(0, -base), max(0, min(ny, h - base))
+        if j0:
+            rows[:, i, :j0] = 0
+        if j1 < ny:
+            rows[:, i, j1:] = 0
+        if j1 > j0:
+            rows[:, i, j0:j1, shift_x : shift_x + w] = y[:, base + j0 : base + j1]
+    return rows
 
 
 def _segment_rows(p: DevicePlan) -> Tensor:
