@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _benchtools import env_line, markdown_table, write_section  # noqa: E402
 
 _WORKER = r'''
-import json, math, statistics, sys, time, warnings
+import json, math, resource, statistics, sys, time, warnings
 import torch
 torch.set_num_threads(1)
 warnings.simplefilter("ignore")
@@ -73,17 +73,26 @@ if case in ("real_rays", "polar"):
     kw = dict(grid=8, model="real_rays") if case == "real_rays" else dict(layout="polar", n_radii=10, sectors=16)
 else:
     pitch, kw = 0.004, dict(grid=4, model="diffraction")
-def build(l):
+faults = {"first": 0, "new": [], "warm": []}  # minor page faults: fresh memory the build touches
+def build(l, kind):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     t0 = cpu()
     f = PSFField(l, (H, H), pitch, kernel_size=31, **kw)
-    return cpu() - t0, f
-t_first, f = build(lens)
+    t = cpu() - t0
+    got = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+    if kind == "first":
+        faults["first"] = got
+    else:
+        faults[kind].append(got)
+    return t, f
+t_first, f = build(lens, "first")
 news = [lens.scaled(1.002 + 0.001 * i) for i in range(3)]  # made before the clock starts
-t_new = statistics.median(build(l)[0] for l in news)
-t_warm = statistics.median(build(lens)[0] for _ in range(3))
+t_new = statistics.median(build(l, "new")[0] for l in news)
+t_warm = statistics.median(build(lens, "warm")[0] for _ in range(3))
 x = torch.rand(1, 1, H, H, generator=torch.Generator().manual_seed(0))
 print(json.dumps({"first": t_first, "new": t_new, "warm": t_warm, "forward": fwd_time(f.operator(), x),
-                  "kernels": int(f.n_kernels_computed)}))
+                  "kernels": int(f.n_kernels_computed),
+                  "faults": [faults["first"], statistics.median(faults["new"]), statistics.median(faults["warm"])]}))
 '''
 
 CASES = ("real_rays", "diffraction", "polar", "augment")
@@ -115,6 +124,9 @@ def main(argv: list[str] | None = None) -> str:
                 print(f"{case} / {name}: failed ({err.stderr.strip().splitlines()[-1] if err.stderr else err})")
                 continue
             fw, new = r["forward"], r["new"]
+            if "faults" in r:  # a diagnostic, not a column: the first build's fresh pages against the rebuilds'
+                print(f"{case} / {name}: minor page faults first {r['faults'][0]}, new lens {r['faults'][1]:.0f}, "
+                      f"warm {r['faults'][2]:.0f} (median)")
             rows.append([case, name, r["kernels"], r["first"], "" if new is None else new, r["warm"], fw,
                          r["first"] / fw, "" if new is None else new / fw, r["warm"] / fw, r["first"] / r["warm"],
                          "" if new is None else new / r["warm"]])
