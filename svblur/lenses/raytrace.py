@@ -246,6 +246,214 @@ def _s(t: Tensor, i: int, nd: int) -> Tensor:
     return v.reshape(v.shape + (1,) * nd)
 
 
+class _Surface(NamedTuple):
+    """What one trace step needs of a surface: Python floats for an unbatched system without
+    gradients (so spheres, planes and unclipped surfaces skip terms), else broadcastable views."""
+
+    c: Tensor | float
+    k: Tensor | float
+    z0: Tensor | float
+    sd2: Tensor | float | None  # None: no semi-diameter to clip by
+    closed: bool  # a sphere or conic: the closed-form step (no aspheric, odd or ideal-lens term)
+
+
+#: Per-system step data, keyed by the system's identity and its tensors' versions (an in-place
+#: edit changes a version, so no stale entry is ever returned); never built under autograd.
+_PLANS: dict[tuple, tuple[Any, tuple[int, ...], Any]] = {}
+_PLANS_MAX = 64
+
+
+def _system_tensors(system: RaySystem) -> tuple[Tensor, ...]:
+    return tuple(t for t in system if isinstance(t, Tensor))
+
+
+def _memo(system: RaySystem, what: Any, build: Any) -> Any:
+    """``build()`` cached per (system, what): reused while the system is the same object with the
+    same tensor versions; not cached while a tensor of it carries a gradient."""
+    tensors = _system_tensors(system)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return build()
+    key = (id(system), what)
+    versions = tuple(t._version for t in tensors)
+    hit = _PLANS.get(key)
+    if hit is not None and hit[0] is system and hit[1] == versions:
+        return hit[2]
+    out = build()
+    while len(_PLANS) >= _PLANS_MAX:
+        _PLANS.pop(next(iter(_PLANS)))
+    _PLANS[key] = (system, versions, out)
+    return out
+
+
+def _surface_plan(system: RaySystem, nd: int) -> list[_Surface]:
+    """The per-surface step data of a system whose rays have ``nd`` trailing dims."""
+
+    def build() -> list[_Surface]:
+        n_s = system.n_surfaces
+        asph = system.aspheric
+        has_asph = ((asph != 0).reshape(-1, n_s, asph.shape[-1]).any(0).any(-1).tolist() if asph.shape[-1]
+                    else [False] * n_s)
+        odd = system.odd_aspheric
+        has_odd = (odd != 0).any(-1).tolist() if odd is not None and odd.shape[-1] else [False] * n_s
+        ideal = (system.ideal_power != 0).tolist() if system.ideal_power is not None else [False] * n_s
+        closed = [not (a or o or p) for a, o, p in zip(has_asph, has_odd, ideal, strict=True)]
+        params = (system.curvature, system.conic, system.vertex_z, system.semi_diameter)
+        grads = any(t.requires_grad for t in params)
+        if len(system.batch_shape) == 0 and not grads:
+            c, k, z0, sd = (t.tolist() for t in params)
+            return [_Surface(c[i], k[i], z0[i], None if math.isinf(sd[i]) else sd[i] * sd[i], closed[i])
+                    for i in range(n_s)]
+        pad = (1,) * nd
+        c, k, z0, sd = (t.movedim(-1, 0).reshape((n_s,) + t.shape[:-1] + pad).unbind(0) for t in params)
+        clip = torch.isfinite(system.semi_diameter).reshape(-1, n_s).any(0).tolist()
+        return [_Surface(c[i], k[i], z0[i], sd[i] * sd[i] if clip[i] else None, closed[i]) for i in range(n_s)]
+
+    return _memo(system, ("plan", nd), build)  # type: ignore[no-any-return]
+
+
+def _media(system: RaySystem, index: Tensor, nd: int) -> tuple[tuple[Tensor, ...], ...]:
+    """Per surface i: n₁ (before it), μ = n₁/n₂, μ² and 1 − μ², viewed as ``[*b, W] + (1,)*(nd−1)``."""
+
+    def build() -> tuple[tuple[Tensor, ...], ...]:
+        nn = index.movedim(-1, 0)
+        nn = nn.reshape(nn.shape + (1,) * (nd - 1))
+        mu = nn[:-1] / nn[1:]
+        mu2 = mu * mu
+        return tuple(t.unbind(0) for t in (nn, mu, mu2, 1.0 - mu2))
+
+    if index is system.index or index is system.primary_index:
+        return _memo(system, ("media", nd, index is system.index), build)  # type: ignore[no-any-return]
+    return build()
+
+
+_DIR_PARKED: dict[tuple, Tensor] = {}
+
+
+def _parked_direction(like: Tensor) -> Tensor:
+    """(0, 0, 1) shaped ``[3] + (1,)*(like.dim() − 1)``: a dropped ray's direction (along +z)."""
+    key = (like.dim(), like.dtype, like.device)
+    t = _DIR_PARKED.get(key)
+    if t is None:
+        t = torch.tensor([0.0, 0.0, 1.0], dtype=like.dtype, device=like.device).reshape((3,) + (1,) * (like.dim() - 1))
+        _DIR_PARKED[key] = t
+    return t
+
+
+def _tiny(x: Tensor) -> Tensor:
+    """x clamped to ≥ 1e-300: a square root of it has a finite gradient (0 where x < 0 was cut)."""
+    return x.clamp_min(1e-300)
+
+
+def _closed_step(
+    P: Tensor, D: Tensor, opl: Tensor, reason: Tensor, alive: Tensor, s: _Surface, n1: Tensor, mu: Tensor,
+    mu2: Tensor, one_mu2: Tensor, clip: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """One sphere/conic surface on stacked rays P = (x, y, z) and D = (L, M, N) ``[3, ...]``.
+
+    The conic root of Spencer & Murty (1962) in the stable form of :func:`._surfaces._conic_root`
+    (a = c(1 + k N²) for a unit direction), the normal m = (−c x, −c y, 1 − (1+k) c z)/|m| (unit on
+    a sphere: no normalisation) and the vector Snell law of :func:`._surfaces.refract`, fused: the
+    same rays with about a third of the tensor operations. A ray that fails here or before keeps
+    its first failure code and is frozen (its step and bend are 0: finite numbers, zero gradients);
+    :func:`trace_through` parks the dropped rays once at the end.
+    """
+    c, k, z0 = s.c, s.k, s.z0
+    x, y, z = P.unbind(0)
+    L, M, N = D.unbind(0)
+    zl = z - z0
+    sphere = isinstance(k, float) and k == 0.0
+    kz = zl if sphere else zl * (1.0 + k)
+    # −h = N − c(xL + yM + (1+k) z N),  q = c(x² + y² + (1+k) z²) − 2z
+    dot = torch.addcmul(torch.addcmul(x * L, y, M), kz, N)
+    sq2 = torch.addcmul(torch.addcmul(x * x, y, y), kz, zl)
+    if isinstance(c, float):
+        nh = torch.sub(N, dot, alpha=c)
+        q = torch.sub(sq2 * c, zl, alpha=2.0)
+    else:
+        nh = N - c * dot
+        q = c * sq2 - 2.0 * zl
+    a: Tensor | float = c if sphere else c * (1.0 + k * (N * N))
+    disc = torch.sub(nh * nh, q, alpha=a) if isinstance(a, float) else nh * nh - a * q
+    ok = disc >= 0.0
+    root = torch.copysign(torch.sqrt(_tiny(disc)), N)
+    den, num2 = nh + root, nh - root
+    first = den.abs() >= num2.abs()
+    d = torch.where(first, den, a)
+    d_ok = d.abs() > 1e-300
+    ok = ok & d_ok
+    t = torch.where(ok, torch.where(first, q, num2) / torch.where(d_ok, d, 1.0), 0.0)
+    P2 = torch.addcmul(P, t, D)
+    px, py, pzg = P2.unbind(0)
+    pz = pzg - z0
+    u = torch.addcmul(px * px, py, py)
+    kc = c if sphere else c * (1.0 + k)
+    w = 1.0 - kc * pz  # on the vertex sheet √(1 − (1+k)c²u) ≥ 0; the far sheet has the other sign
+    ok = ok & (1.0 - (kc * c) * u >= 0.0) & (w >= -1e-12) & torch.isfinite(t)
+    # the normal m = (−c x, −c y, w), unit on a sphere; cos I = D·m̂
+    cdot = torch.addcmul(L * px, M, py)
+    cos_i = torch.sub(N * w, cdot, alpha=c) if isinstance(c, float) else N * w - c * cdot
+    inv = None
+    if not sphere:
+        inv = torch.rsqrt(_tiny(w * w + (c * c) * u))
+        cos_i = cos_i * inv
+    kq = torch.addcmul(one_mu2, mu2, cos_i * cos_i)
+    ok_r = kq >= 0.0
+    g = torch.addcmul(torch.copysign(torch.sqrt(_tiny(kq)), cos_i), mu, cos_i, value=-1.0)
+    # first failure code: 1 missed, 2 vignetted, 3 total internal reflection
+    code = torch.where(ok_r, 0, 3).to(reason.dtype)
+    if clip and s.sd2 is not None:
+        inside = u <= s.sd2
+        code = torch.where(inside, code, 2)
+    code = torch.where(ok, code, 1)
+    reason = torch.where(alive, code, reason)
+    alive = reason == 0
+    t = torch.where(alive, t, 0.0)
+    g = torch.where(alive, g if inv is None else g * inv, 0.0)
+    P = torch.addcmul(P, t, D)
+    opl = torch.addcmul(opl, n1, t)
+    D = mu * D  # D′ = μ D + g m̂
+    D[:2].addcmul_(g * c, P2[:2], value=-1.0)
+    D[2].addcmul_(g, w)
+    return P, D, opl, reason, alive
+
+
+def _general_step(
+    rays: _Rays, system: RaySystem, i: int, nd: int, n1: Tensor, n2: Tensor, clip: bool, z0: Tensor | float,
+) -> _Rays:
+    """One surface of any kind (aspheres, odd terms, an ideal lens): the per-surface functions of
+    :mod:`._surfaces`. A ray that fails keeps its first failure code and is parked on the axis."""
+    x, y, z, L, M, N, opl, reason = rays
+    asph = system.aspheric
+    c, k = _s(system.curvature, i, nd), _s(system.conic, i, nd)
+    a = asph[..., i, :].reshape(asph.shape[:-2] + (1,) * nd + asph.shape[-1:])
+    odd = None if system.odd_aspheric is None else system.odd_aspheric[i]
+    hit = intersect(x, y, z - z0, L, M, N, c, k, a, odd=odd)
+    ok = hit.ok
+    u = hit.x * hit.x + hit.y * hit.y
+    code = (~ok).to(reason.dtype)  # 0 where it met the surface, else 1 (missed)
+    if clip:
+        sd = _s(system.semi_diameter, i, nd)
+        inside = u <= sd * sd
+        code = torch.where(ok & ~inside, 2, code)
+        ok = ok & inside
+    slope, _ = sag_slope(u, c, k, a, odd)
+    nx, ny, nz = surface_normal(hit.x, hit.y, slope)
+    if system.ideal_power is not None and float(system.ideal_power[i]) != 0:  # a flat ideal thin lens
+        L2, M2, N2, ok_r, d_opl = ideal_lens(hit.x, hit.y, L, M, N, system.ideal_power[i], n1, n2)
+        opl = opl + d_opl
+    else:
+        L2, M2, N2, ok_r = refract(L, M, N, nx, ny, nz, n1, n2)
+    code = torch.where(ok & ~ok_r, 3, code)
+    ok = ok & ok_r
+    reason = torch.where((reason == 0) & ~ok, code, reason)
+    alive = reason == 0
+    opl = torch.where(alive, opl + n1 * hit.t, 0.0)
+    x, y = torch.where(alive, hit.x, 0.0), torch.where(alive, hit.y, 0.0)
+    z = torch.where(alive, hit.z + z0, z0)
+    L, M, N = torch.where(alive, L2, 0.0), torch.where(alive, M2, 0.0), torch.where(alive, N2, 1.0)
+    return _Rays(x, y, z, L, M, N, opl, reason)
+
+
 def trace_through(
     rays: _Rays, system: RaySystem, index: Tensor, first: int, last: int, *, clip: bool = True, nd: int = 2
 ) -> _Rays:
@@ -253,50 +461,36 @@ def trace_through(
 
     ``index [*b, W, N+1]`` is viewed to broadcast as ``[*b, W] + (1,)*(nd-1)`` with the ray tensors,
     whose trailing ``nd`` dims are (W, rays...). A ray that fails keeps its first failure code and
-    is parked on the axis travelling along +z, so later surfaces see finite numbers.
+    is parked on the axis travelling along +z, so later surfaces see finite numbers. Spheres and
+    conics take the fused closed-form step (:func:`_closed_step`), other surfaces the per-surface
+    functions of :mod:`._surfaces`.
     """
-    x, y, z, L, M, N, opl, reason = rays
-    vz = system.vertex_z
-    asph = system.aspheric
-    pad = (1,) * (nd - 1)
-    # surfaces without aspheric terms take the closed-form path (no polynomial work)
-    n_s = asph.shape[-2]
-    has_asph = ((asph != 0).reshape(-1, n_s, asph.shape[-1]).any(0).any(-1).tolist() if asph.shape[-1]
-                else [False] * n_s)
-    no_asph = asph.new_zeros((1,) * nd + (0,))
+    if first >= last:
+        return rays
+    plan = _surface_plan(system, nd)
+    n1s, mus, mu2s, one_mu2s = _media(system, index, nd)
+    x, y, z, L, M, N, opl, reason = torch.broadcast_tensors(*rays)
+    P, D = torch.stack((x, y, z)), torch.stack((L, M, N))
+    alive = reason == 0
+    parked = True
     for i in range(first, last):
-        c, k = _s(system.curvature, i, nd), _s(system.conic, i, nd)
-        a = asph[..., i, :].reshape(asph.shape[:-2] + (1,) * nd + asph.shape[-1:]) if has_asph[i] else no_asph
-        z0 = _s(vz, i, nd)
-        n1 = index[..., i].reshape(index.shape[:-1] + pad)
-        n2 = index[..., i + 1].reshape(index.shape[:-1] + pad)
-        odd = None if system.odd_aspheric is None else system.odd_aspheric[i]
-        hit = intersect(x, y, z - z0, L, M, N, c, k, a, odd=odd)
-        ok = hit.ok
-        # a ray must travel forward in its medium (t ≥ 0 except at the start plane)
-        u = hit.x * hit.x + hit.y * hit.y
-        code = (~ok).to(reason.dtype)  # 0 where it met the surface, else 1 (missed)
-        if clip:
-            sd = _s(system.semi_diameter, i, nd)
-            inside = u <= sd * sd
-            code = torch.where(ok & ~inside, 2, code)
-            ok = ok & inside
-        slope, ok_s = sag_slope(u, c, k, a, odd)
-        nx, ny, nz = surface_normal(hit.x, hit.y, slope)
-        if system.ideal_power is not None and float(system.ideal_power[i]) != 0:  # a flat ideal thin lens
-            L2, M2, N2, ok_r, d_opl = ideal_lens(hit.x, hit.y, L, M, N, system.ideal_power[i], n1, n2)
-            opl = opl + d_opl
+        s = plan[i]
+        if s.closed:
+            P, D, opl, reason, alive = _closed_step(P, D, opl, reason, alive, s, n1s[i], mus[i], mu2s[i],
+                                                    one_mu2s[i], clip)
+            parked = False
         else:
-            L2, M2, N2, ok_r = refract(L, M, N, nx, ny, nz, n1, n2)
-        code = torch.where(ok & ~ok_r, 3, code)
-        ok = ok & ok_r
-        code = torch.where(ok & ~ok_s & (u > 0), 1, code)
-        reason = torch.where((reason == 0) & ~ok, code, reason)
-        alive = reason == 0
-        opl = torch.where(alive, opl + n1 * hit.t, 0.0)
-        x, y = torch.where(alive, hit.x, 0.0), torch.where(alive, hit.y, 0.0)
-        z = torch.where(alive, hit.z + z0, z0)
-        L, M, N = torch.where(alive, L2, 0.0), torch.where(alive, M2, 0.0), torch.where(alive, N2, 1.0)
+            r = _general_step(_Rays(*P.unbind(0), *D.unbind(0), opl, reason), system, i, nd, n1s[i], n1s[i + 1],
+                              clip, s.z0)
+            P, D, opl, reason = torch.stack(r[:3]), torch.stack(r[3:6]), r.opl, r.reason
+            alive = reason == 0
+            parked = True
+    x, y, z = P.unbind(0)
+    L, M, N = D.unbind(0)
+    if not parked:  # dropped rays: on the axis at the last vertex, along +z, no path
+        x, y, L, M, opl = (torch.where(alive, t, 0.0) for t in (x, y, L, M, opl))
+        z = torch.where(alive, z, plan[last - 1].z0)
+        N = torch.where(alive, N, 1.0)
     return _Rays(x, y, z, L, M, N, opl, reason)
 
 
