@@ -300,15 +300,16 @@ def _surface_plan(system: RaySystem, nd: int) -> list[_Surface]:
         params = (system.curvature, system.conic, system.vertex_z, system.semi_diameter)
         grads = any(t.requires_grad for t in params)
         if len(system.batch_shape) == 0 and not grads:
-            c, k, z0, sd = (t.tolist() for t in params)
-            return [_Surface(c[i], k[i], z0[i], None if math.isinf(sd[i]) else sd[i] * sd[i], closed[i])
+            cf, kf, zf, sf = (t.tolist() for t in params)
+            return [_Surface(cf[i], kf[i], zf[i], None if math.isinf(sf[i]) else sf[i] * sf[i], closed[i])
                     for i in range(n_s)]
         pad = (1,) * nd
         c, k, z0, sd = (t.movedim(-1, 0).reshape((n_s,) + t.shape[:-1] + pad).unbind(0) for t in params)
         clip = torch.isfinite(system.semi_diameter).reshape(-1, n_s).any(0).tolist()
         return [_Surface(c[i], k[i], z0[i], sd[i] * sd[i] if clip[i] else None, closed[i]) for i in range(n_s)]
 
-    return _memo(system, ("plan", nd), build)  # type: ignore[no-any-return]
+    plan: list[_Surface] = _memo(system, ("plan", nd), build)
+    return plan
 
 
 def _media(system: RaySystem, index: Tensor, nd: int) -> tuple[tuple[Tensor, ...], ...]:
@@ -322,7 +323,8 @@ def _media(system: RaySystem, index: Tensor, nd: int) -> tuple[tuple[Tensor, ...
         return tuple(t.unbind(0) for t in (nn, mu, mu2, 1.0 - mu2))
 
     if index is system.index or index is system.primary_index:
-        return _memo(system, ("media", nd, index is system.index), build)  # type: ignore[no-any-return]
+        media: tuple[tuple[Tensor, ...], ...] = _memo(system, ("media", nd, index is system.index), build)
+        return media
     return build()
 
 
@@ -480,8 +482,8 @@ def trace_through(
                                                     one_mu2s[i], clip)
             parked = False
         else:
-            r = _general_step(_Rays(*P.unbind(0), *D.unbind(0), opl, reason), system, i, nd, n1s[i], n1s[i + 1],
-                              clip, s.z0)
+            (x, y, z), (L, M, N) = P.unbind(0), D.unbind(0)
+            r = _general_step(_Rays(x, y, z, L, M, N, opl, reason), system, i, nd, n1s[i], n1s[i + 1], clip, s.z0)
             P, D, opl, reason = torch.stack(r[:3]), torch.stack(r[3:6]), r.opl, r.reason
             alive = reason == 0
             parked = True
