@@ -36,6 +36,7 @@ exit-pupil reference sphere) and ch. 5; Spencer & Murty, JOSA 52, 672 (1962).
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -195,8 +196,13 @@ def system_paraxial(system: RaySystem) -> ParaxialData:
     Two rays from the first vertex plane, A = (y 1, nu 0) and B = (y 0, nu 1), reach the stop at
     heights y_A, y_B; the chief ray (through the stop centre) then crosses the axis in object
     space at z_ep = n₀ y_B / y_A (Welford §2.4). The exit pupil is where that chief ray crosses the
-    axis in image space.
+    axis in image space. Kept per system (identity and tensor versions) while no gradient flows.
     """
+    out: ParaxialData = _memo(system, "paraxial", lambda: _system_paraxial(system))
+    return out
+
+
+def _system_paraxial(system: RaySystem) -> ParaxialData:
     c, t, n = system.curvature, system.thickness, system.primary_index
     one, zero = torch.ones_like(c[..., 0]), torch.zeros_like(c[..., 0])
     s = system.stop
@@ -648,19 +654,88 @@ _AIM_MAPS_MAX = 32
 
 
 def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) -> tuple | None:
-    """The value key of a control-set aim (None while any input carries a gradient)."""
+    """The value key of a control-set aim (None while any input carries a gradient). The front
+    group's bytes are kept per system; only the field points are read per call."""
     s = system.stop
     parts = (system.curvature[..., : s + 1], system.conic[..., : s + 1], system.aspheric[..., : s + 1, :],
              system.thickness[..., : s + 1], index[..., : s + 2], system.object_distance,
-             system.entrance_pupil_radius, ox, oy)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in parts):
+             system.entrance_pupil_radius)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (*parts, ox, oy)):
         return None
-    return (s, nd) + tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in parts)
+
+    def front() -> tuple:
+        return tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in parts)
+
+    lens_key = (_memo(system, ("aim_key", index is system.index), front) if index is system.index
+                or index is system.primary_index else front())
+    return (s, nd) + lens_key + tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in (ox, oy))
+
+
+@functools.lru_cache(maxsize=1)
+def _control_set() -> tuple[Tensor, Tensor, Tensor]:
+    """The aiming control set (chief + 4 rings × 12, normalised stop coordinates) and the
+    pseudo-inverse of its degree-5 monomials (internal constants, never handed out)."""
+    rings = torch.tensor([0.35, 0.65, 0.88, 1.0], dtype=torch.float64)
+    ang = torch.arange(12, dtype=torch.float64) * (2 * math.pi / 12)
+    cu = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.cos(ang)).reshape(-1)))
+    cv = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.sin(ang)).reshape(-1)))
+    V, _, _ = _monomials(cu, cv, _MAP_DEGREE)
+    return cu, cv, torch.linalg.pinv(V)  # pinv [T, n_control]
+
+
+class _PupilEntry(NamedTuple):
+    """A validated pupil with the chief ray in front (``PX``, ``PY`` ``[R+1]``) and its weights."""
+
+    px: Tensor
+    py: Tensor
+    pw: Tensor
+    PX: Tensor
+    PY: Tensor
+    versions: tuple[int, ...]
+    monomials: dict  # degree -> (V, V_u, V_v) of PX, PY, filled on first use
+
+
+_PUPILS: dict[tuple, _PupilEntry] = {}
+_PUPILS_MAX = 32
+
+
+def _pupil_entry(px: Tensor, py: Tensor, pw: Tensor, validate: Any) -> _PupilEntry:
+    """The pupil entry of (px, py, pw), kept by the tensors' identity and versions (so a pupil that
+    is traced again is validated once and its monomials built once); ``validate()`` checks it."""
+    if px.requires_grad or py.requires_grad or pw.requires_grad:
+        validate()
+        return _new_pupil_entry(px, py, pw)
+    key = (id(px), id(py), id(pw))
+    ver = (px._version, py._version, pw._version)
+    hit = _PUPILS.get(key)
+    if hit is not None and hit.px is px and hit.py is py and hit.pw is pw and hit.versions == ver:
+        return hit
+    validate()
+    out = _new_pupil_entry(px, py, pw)
+    while len(_PUPILS) >= _PUPILS_MAX:
+        _PUPILS.pop(next(iter(_PUPILS)))
+    _PUPILS[key] = out
+    return out
+
+
+def _new_pupil_entry(px: Tensor, py: Tensor, pw: Tensor) -> _PupilEntry:
+    zero = torch.zeros(1, dtype=torch.float64, device=px.device)
+    return _PupilEntry(px, py, pw, torch.cat((zero, px)), torch.cat((zero, py)),
+                       (px._version, py._version, pw._version), {})
+
+
+def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    if entry is None:
+        return _monomials(PX, PY, _MAP_DEGREE)
+    hit = entry.monomials.get(_MAP_DEGREE)
+    if hit is None:
+        hit = entry.monomials[_MAP_DEGREE] = _monomials(PX, PY, _MAP_DEGREE)
+    return hit
 
 
 def _aim_real_mapped(
     PX: Tensor, PY: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor, nd: int,
-    refine: bool = True,
+    refine: bool = True, pupil: _PupilEntry | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
     """Real aiming for a dense pupil: Newton-aim a control set (chief + 4 rings × 12), fit the map
     stop → entrance pupil by a degree-5 polynomial per field point and wavelength, evaluate it at all
@@ -670,10 +745,7 @@ def _aim_real_mapped(
     (the caller then aims every ray exactly)."""
     s = system.stop
     rs = par.stop_radius.abs().reshape(par.stop_radius.shape + (1,) * nd)
-    rings = torch.tensor([0.35, 0.65, 0.88, 1.0], dtype=torch.float64)
-    ang = torch.arange(12, dtype=torch.float64) * (2 * math.pi / 12)
-    cu = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.cos(ang)).reshape(-1)))
-    cv = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.sin(ang)).reshape(-1)))
+    cu, cv, pinv = _control_set()
     with torch.no_grad():
         key = _aim_key(system, index, ox, oy, nd)
         hit = _AIM_MAPS.get(key) if key is not None else None
@@ -683,15 +755,13 @@ def _aim_real_mapped(
                                          exact_jacobian=False, tol=1e-10)
             if not bool(cok.all()):
                 return None
-            V, _, _ = _monomials(cu, cv, _MAP_DEGREE)
-            pinv = torch.linalg.pinv(V)  # [T, n_control]
             hit = (cax @ pinv.T, cay @ pinv.T)  # [..., T]
             if key is not None:
                 while len(_AIM_MAPS) >= _AIM_MAPS_MAX:
                     _AIM_MAPS.pop(next(iter(_AIM_MAPS)))
                 _AIM_MAPS[key] = hit
         coef_x, coef_y = hit
-        Va, Vu, Vv = _monomials(PX, PY, _MAP_DEGREE)
+        Va, Vu, Vv = _pupil_monomials(pupil, PX, PY)
         ax, ay = coef_x @ Va.T, coef_y @ Va.T
         axu, axv, ayu, ayv = coef_x @ Vu.T, coef_x @ Vv.T, coef_y @ Vu.T, coef_y @ Vv.T
         det = axu * ayv - axv * ayu
@@ -990,19 +1060,24 @@ def trace_rays(
     except RuntimeError as err:
         raise ValueError(f"x {tuple(xt.shape)}, y {tuple(yt.shape)} and the lens batch "
                          f"{tuple(system.batch_shape)} must broadcast") from err
+    entry = None
     if pupil is None:
         px, py, pw = pupil_grid(n_radial, n_angular)
+    elif len(pupil) == 3 and all(isinstance(t, Tensor) and t.dtype == torch.float64 and t.dim() == 1
+                                 for t in pupil):
+        px, py, pw = pupil
+        entry = _pupil_entry(px, py, pw, lambda: _check_pupil(px, py, pw))
     else:
         px, py = as_float64("pupil[0]", pupil[0]).reshape(-1), as_float64("pupil[1]", pupil[1]).reshape(-1)
         pw = (torch.full_like(px, 1.0 / px.numel()) if len(pupil) == 2
               else as_float64("pupil[2]", pupil[2]).reshape(-1))
-        if px.shape != py.shape or pw.shape != px.shape:
-            raise ValueError("pupil coordinates and weights must have the same length")
-        if bool((px * px + py * py > 1 + 1e-12).any()):
-            raise ValueError("pupil coordinates must lie in the unit disc")
+        _check_pupil(px, py, pw)
     # chief ray first, then the pupil
-    PX = torch.cat((torch.zeros(1, dtype=torch.float64), px))
-    PY = torch.cat((torch.zeros(1, dtype=torch.float64), py))
+    if entry is not None:
+        PX, PY = entry.PX, entry.PY
+    else:
+        PX = torch.cat((torch.zeros(1, dtype=torch.float64), px))
+        PY = torch.cat((torch.zeros(1, dtype=torch.float64), py))
     ox, oy, parx, pary = _field_to_object(xt, yt, par, system, plane)
 
     def v(t: Tensor) -> Tensor:  # [*b or batch] -> [..., 1(W), 1(R)]
@@ -1022,7 +1097,7 @@ def trace_rays(
             isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt))
         refine = aim_tolerance < 1e-6 or wants_grad  # the implicit-function gradient needs the Newton step
         if PX.numel() > FAST_AIM_MIN_RAYS:
-            mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd, refine=refine)
+            mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd, refine=refine, pupil=entry)
         if mapped is None:
             # one pupil ray: its weight normalises to 1 whatever the Jacobian
             mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 2)
@@ -1044,6 +1119,15 @@ def trace_rays(
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
     rays = _to_plane(rays, v(system.image_z), n_img)
     return _assemble(rays, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+
+
+def _check_pupil(px: Tensor, py: Tensor, pw: Tensor) -> None:
+    if torch.isnan(px).any() or torch.isnan(py).any() or torch.isnan(pw).any():
+        raise ValueError("pupil coordinates and weights must not be NaN")
+    if px.shape != py.shape or pw.shape != px.shape:
+        raise ValueError("pupil coordinates and weights must have the same length")
+    if bool((px * px + py * py > 1 + 1e-12).any()):
+        raise ValueError("pupil coordinates must lie in the unit disc")
 
 
 def _assemble(

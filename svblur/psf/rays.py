@@ -110,9 +110,14 @@ def rasterize_spots(
     X = x.to(dtype).expand(shape).reshape(-1, n)
     Y = y.to(dtype).expand(shape).reshape(-1, n)
     Wt = weight.to(dtype).expand(shape).reshape(-1, n)
+    return _rasterize(X, Y, Wt, size, s).reshape(batch + (size, size))
+
+
+def _rasterize(X: Tensor, Y: Tensor, Wt: Tensor, size: int, s: int) -> Tensor:
+    """:func:`rasterize_spots` on checked ``[M, N]`` rays of one dtype: ``[M, K, K]``."""
     nb = X.shape[0]
     half = size // 2
-    fine = torch.zeros(nb, size * s * size * s, dtype=dtype, device=X.device)
+    fine = torch.zeros(nb, size * s * size * s, dtype=X.dtype, device=X.device)
     k = fine_to_pixels(splat_points(fine, X + half, Y + half, Wt, s, size), size, size, s)
     total = k.sum(dim=(1, 2), keepdim=True)
     empty = total[:, 0, 0] <= 0
@@ -120,11 +125,11 @@ def rasterize_spots(
         wsum = Wt.sum(-1).clamp_min(1e-300)
         cx = ((Wt * X).sum(-1) / wsum).round().clamp(-half, size - 1 - half).to(torch.int64) + half
         cy = ((Wt * Y).sum(-1) / wsum).round().clamp(-half, size - 1 - half).to(torch.int64) + half
-        delta = torch.zeros(nb, size, size, dtype=dtype, device=X.device)
+        delta = torch.zeros(nb, size, size, dtype=X.dtype, device=X.device)
         delta[torch.arange(nb, device=X.device), cy, cx] = 1.0
         k = torch.where(empty[:, None, None], delta, k)
         total = torch.where(empty[:, None, None], torch.ones_like(total), total)
-    return (k / total).reshape(batch + (size, size))
+    return k / total
 
 
 def ray_quadrature_size(spread_px: float, n_radial: int | None, n_angular: int | None) -> tuple[int, int]:

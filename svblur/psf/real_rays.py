@@ -20,6 +20,7 @@ light that arrived. Noise (relative L1 against 320 000 densely traced rays, :fun
 """
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from typing import Any, Literal, NamedTuple, overload
@@ -41,7 +42,7 @@ from ..lenses.prescription import Prescription
 from ..lenses.raytrace import RaySystem, RayTrace, ray_system, trace_rays
 from ..lenses.vignetting import apply_vignetting  # a lens file's vignetting factors (a no-op without)
 from ._pixel import check_size
-from .rays import rasterize_spots
+from .rays import DEFAULT_RAY_SUPERSAMPLE, _rasterize
 from .registry import is_prescription as _is_prescription
 
 __all__ = [
@@ -282,13 +283,16 @@ def real_ray_kernel(
     if center is None:
         cx, cy = tr_all.paraxial_x.reshape(field_batch), tr_all.paraxial_y.reshape(field_batch)
     cxb, cyb, pb = cx.expand(batch), cy.expand(batch), p.expand(batch)
-    _, cov0, _ = _spot_moments(tr_all, cxb.detach().reshape(-1), cyb.detach().reshape(-1), pb.reshape(-1))
-    spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max().detach()) if cov0.numel() else 0.0
+    moments: tuple[Tensor, Tensor, Tensor] | None = _spot_moments(tr_all, cxb.reshape(-1), cyb.reshape(-1),
+                                                                   pb.reshape(-1))
+    cov0 = moments[1].detach()  # type: ignore[index]
+    spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max()) if cov0.numel() else 0.0
     if coarse_map_size(spread, n_radial, n_angular) != (nr, na):
         nr, na = coarse_map_size(spread, n_radial, n_angular)
         tr_all = apply_vignetting(lens, _trace_map(sysm_full, X, Y, plane, ray_aiming, nr, na))
+        moments = None  # of the finer trace, in _traced_kernels
     kern, info = _traced_kernels(tr_all, sysm.wavelengths.numel(), cxb, cyb, pb, batch, size, ray_aiming, nr, na,
-                                 supersample, spread)
+                                 supersample, spread, moments)
     check_lost_light(sysm, xt, yt, info.lost.detach(), plane=plane, ray_aiming=ray_aiming, what="real_rays")
     kern = kern.to(dtype)
     return (kern, info) if return_info else kern
@@ -387,6 +391,27 @@ def polar_pupil(n_radial: int, n_angular: int) -> tuple[Tensor, Tensor, Tensor]:
     return px.reshape(-1), py.reshape(-1), (w / w.sum()).reshape(-1)
 
 
+@functools.lru_cache(maxsize=32)
+def _polar_pupil(n_radial: int, n_angular: int) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`polar_pupil`, built once per size for the kernels' own traces (never handed out: the
+    tracer keeps its validation and monomials by these tensors' identity)."""
+    return polar_pupil(n_radial, n_angular)
+
+
+@functools.lru_cache(maxsize=32)
+def _fine_grid(nr: int, na: int, fr: int, fa: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The sampling grid of the fine ray map on the padded coarse map (``grid_sample``'s [-1, 1]
+    coordinates, ``[1, fr, fa, 2]``), the fine radii r and r·dr/dρ ``[fr]``."""
+    rf = (torch.arange(fr, dtype=torch.float64) + 0.5) / fr
+    pf = (torch.arange(fa, dtype=torch.float64) + 0.5) / fa
+    gi_r = 2 * (rf * (nr - 1) + 1) / (nr + 1) - 1  # align_corners=True over the nr + 2 padded rows
+    idx_p = pf * na - 0.5 + 2
+    gi_p = 2 * idx_p / (na + 4 - 1) - 1
+    gy, gx = torch.meshgrid(gi_r, gi_p, indexing="ij")
+    r_f, dr_f = _radius_of(rf)
+    return torch.stack((gx, gy), -1)[None], rf, r_f * dr_f
+
+
 def _upsample_ray_map(tr: RayTrace, nr: int, na: int, fr: int, fa: int) -> tuple[Tensor, Tensor, Tensor]:
     """Interpolate the traced ray map (sensor x, y over the polar pupil) onto a fr × fa midpoint grid.
 
@@ -396,9 +421,11 @@ def _upsample_ray_map(tr: RayTrace, nr: int, na: int, fr: int, fa: int) -> tuple
     Returns x, y, weight ``[n, W, fr·fa]``.
     """
     lead = tr.x.shape[:-1]  # [n, W]
-    m = tr.valid.to(tr.x.dtype)
     jac = tr.weight  # ∝ r·Δr·jac on arrived rays
-    pw = polar_pupil(nr, na)[2]
+    pw = _polar_pupil(nr, na)[2]
+    if tr.x.dtype == torch.float64 and bool(tr.valid.all()):
+        return _upsample_arrived(tr, nr, na, fr, fa, jac / pw.clamp_min(1e-300))
+    m = tr.valid.to(tr.x.dtype)
     jac_only = torch.where(tr.valid, jac / pw.clamp_min(1e-300), torch.zeros_like(jac))
 
     def grid_img(t: Tensor, mask: bool = False) -> Tensor:
@@ -443,6 +470,33 @@ def _upsample_ray_map(tr: RayTrace, nr: int, na: int, fr: int, fa: int) -> tuple
     return x, y, w / torch.where(tot > 0, tot, torch.ones_like(tot)) * arrived
 
 
+def _pad_map(t: Tensor, nr: int, na: int) -> Tensor:
+    """The coarse map ``[..., nr·na]`` as images ``[-1, 1, nr + 2, na + 4]`` padded as
+    :func:`_upsample_ray_map` pads a map of values (a row through the axis, one extrapolated past
+    the rim, two columns of circular padding each side)."""
+    g = t.reshape(-1, 1, nr, na)
+    g = torch.cat((torch.roll(g[..., 1:2, :], na // 2, dims=-1), g, 2 * g[..., -1:, :] - g[..., -2:-1, :]), -2)
+    return torch.cat((g[..., -2:], g, g[..., :2]), -1)
+
+
+def _upsample_arrived(tr: RayTrace, nr: int, na: int, fr: int, fa: int, jac_only: Tensor) -> tuple[Tensor, Tensor,
+                                                                                                   Tensor]:
+    """:func:`_upsample_ray_map` when every coarse ray arrived: bicubic positions and bilinear
+    weights everywhere (what the masked path computes then), in two ``grid_sample`` calls."""
+    lead = tr.x.shape[:-1]
+    grid, _, rdr = _fine_grid(nr, na, fr, fa)
+    n = tr.x.reshape(-1, nr * na).shape[0]
+    grid = grid.expand(n, fr, fa, 2)
+    stack = _pad_map(torch.stack((tr.x, tr.y), -2), nr, na).reshape(n, 2, nr + 2, na + 4)
+    cub = torch.nn.functional.grid_sample(stack, grid, mode="bicubic", align_corners=True, padding_mode="border")
+    lin = torch.nn.functional.grid_sample(_pad_map(jac_only, nr, na), grid, mode="bilinear", align_corners=True)
+    w = (lin[:, 0] * rdr[:, None]).reshape(lead + (fr * fa,))
+    x, y = cub[:, 0].reshape(lead + (fr * fa,)), cub[:, 1].reshape(lead + (fr * fa,))
+    arrived = (1.0 - tr.lost)[..., None]
+    tot = w.sum(-1, keepdim=True)
+    return x, y, w / torch.where(tot > 0, tot, torch.ones_like(tot)) * arrived
+
+
 def coarse_map_size(spread_px: float, n_radial: int | None = None, n_angular: int | None = None) -> tuple[int, int]:
     """Traced polar pupil (radii, angles) of the ray map: ``n_angular`` = 16 per px of RMS spot radius,
     a multiple of 4 in [32, 256] (mirror-symmetric node sets), ``n_radial`` = n_angular/2 + 1. Measured
@@ -478,22 +532,24 @@ def _flat_field(sysm: RaySystem, xt: Tensor, yt: Tensor, batch: torch.Size) -> t
 def _trace_map(sysm_full: RaySystem, X: Tensor, Y: Tensor, plane: str, ray_aiming: str, nr: int,
                na: int) -> RayTrace:
     """The coarse polar pupil (:func:`polar_pupil`) traced from the flattened field points."""
-    px, py, pw = polar_pupil(nr, na)
-    return trace_rays(sysm_full, X, Y, plane=plane, ray_aiming=ray_aiming, pupil=(px, py, pw),
+    return trace_rays(sysm_full, X, Y, plane=plane, ray_aiming=ray_aiming, pupil=_polar_pupil(nr, na),
                       aim_tolerance=AIM_TOLERANCE)
 
 
 def _traced_kernels(
     tr_all: RayTrace, nw: int, cx: Tensor, cy: Tensor, p: Tensor, batch: torch.Size, size: int, ray_aiming: str,
-    nr: int, na: int, supersample: int | None, spread: float,
+    nr: int, na: int, supersample: int | None, spread: float, moments: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, RealRayInfo]:
-    """Interpolate the traced ray map, splat; chunked over kernels."""
+    """Interpolate the traced ray map, splat; chunked over kernels. ``moments``: the spot moments of
+    this very trace when the caller has them."""
     fr, fa = fine_map_size(spread)
     full = batch
     CX, CY, P = cx.reshape(-1), cy.reshape(-1), p.reshape(-1)
     n = CX.shape[0]
-    mean, cov, lost = _spot_moments(tr_all, CX, CY, P)
+    mean, cov, lost = _spot_moments(tr_all, CX, CY, P) if moments is None else moments
     chunk = max(1, _RAYS_PER_CHUNK // (fr * fa * nw))
+    # the traced points are finite and the weights non-negative: the splat without rasterize_spots' checks
+    s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_supersample("supersample", supersample, size)
     ks = []
     for i in range(0, n, chunk):
         sl = slice(i, i + chunk)
@@ -503,7 +559,7 @@ def _traced_kernels(
         w = (fw * tr.wavelength_weights[:, None]).reshape(fw.shape[0], -1)
         xs = (fx.reshape(w.shape) - CX[sl][:, None]) / Pc
         ys = (fy.reshape(w.shape) - CY[sl][:, None]) / Pc
-        ks.append(rasterize_spots(xs, ys, w, size, supersample=supersample))
+        ks.append(_rasterize(xs, ys, w, size, s))
     means, covs, losts, chx, chy = [mean], [cov], [lost], [tr_all.chief_x[..., 0]], [tr_all.chief_y[..., 0]]
     kern = torch.cat(ks, 0).reshape(full + (size, size))
     info = RealRayInfo(
