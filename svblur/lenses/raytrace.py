@@ -347,6 +347,18 @@ def _parked_direction(like: Tensor) -> Tensor:
     return t
 
 
+_CODES: dict[tuple, tuple[Tensor, ...]] = {}
+
+
+def _failure_codes(reason: Tensor) -> tuple[Tensor, ...]:
+    """The codes 0–3 as 0-d tensors of the reason's dtype and device (so ``where`` keeps int8)."""
+    key = (reason.dtype, reason.device)
+    hit = _CODES.get(key)
+    if hit is None:
+        hit = _CODES[key] = tuple(torch.tensor(i, dtype=reason.dtype, device=reason.device) for i in range(4))
+    return hit
+
+
 def _tiny(x: Tensor) -> Tensor:
     """x clamped to ≥ 1e-300: a square root of it has a finite gradient (0 where x < 0 was cut)."""
     return x.clamp_min(1e-300)
@@ -384,19 +396,20 @@ def _closed_step(
     disc = torch.sub(nh * nh, q, alpha=a) if isinstance(a, float) else nh * nh - a * q
     ok = disc >= 0.0
     root = torch.copysign(torch.sqrt(_tiny(disc)), N)
-    den, num2 = nh + root, nh - root
-    first = den.abs() >= num2.abs()
-    d = torch.where(first, den, a)
+    # t = q/(−h + σ√·) where −h and σ√· agree in sign (|den| ≥ |num2|), else (−h − σ√·)/a
+    first = nh * root >= 0.0
+    d = torch.where(first, nh + root, a)
     d_ok = d.abs() > 1e-300
     ok = ok & d_ok
-    t = torch.where(ok, torch.where(first, q, num2) / torch.where(d_ok, d, 1.0), 0.0)
+    t = torch.where(ok, torch.where(first, q, nh - root) / torch.where(d_ok, d, 1.0), 0.0)
     P2 = torch.addcmul(P, t, D)
     px, py, pzg = P2.unbind(0)
-    pz = pzg - z0
     u = torch.addcmul(px * px, py, py)
     kc = c if sphere else c * (1.0 + k)
-    w = 1.0 - kc * pz  # on the vertex sheet √(1 − (1+k)c²u) ≥ 0; the far sheet has the other sign
-    ok = ok & (1.0 - (kc * c) * u >= 0.0) & (w >= -1e-12) & torch.isfinite(t)
+    # w = 1 − (1+k)c z: on the vertex sheet w = √(1 − (1+k)c²u) ≥ 0 (so the conic's rim test holds
+    # on the intersection); the far sheet has the other sign
+    w = 1.0 - kc * (pzg - z0)
+    ok = ok & (w >= -1e-12) & torch.isfinite(t)
     # the normal m = (−c x, −c y, w), unit on a sphere; cos I = D·m̂
     cdot = torch.addcmul(L * px, M, py)
     cos_i = torch.sub(N * w, cdot, alpha=c) if isinstance(c, float) else N * w - c * cdot
@@ -408,11 +421,11 @@ def _closed_step(
     ok_r = kq >= 0.0
     g = torch.addcmul(torch.copysign(torch.sqrt(_tiny(kq)), cos_i), mu, cos_i, value=-1.0)
     # first failure code: 1 missed, 2 vignetted, 3 total internal reflection
-    code = torch.where(ok_r, 0, 3).to(reason.dtype)
+    codes = _failure_codes(reason)
+    code = torch.where(ok_r, codes[0], codes[3])
     if clip and s.sd2 is not None:
-        inside = u <= s.sd2
-        code = torch.where(inside, code, 2)
-    code = torch.where(ok, code, 1)
+        code = torch.where(u <= s.sd2, code, codes[2])
+    code = torch.where(ok, code, codes[1])
     reason = torch.where(alive, code, reason)
     alive = reason == 0
     t = torch.where(alive, t, 0.0)
@@ -1134,47 +1147,45 @@ def _assemble(
     rays: _Rays, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor, jac: Tensor,
     n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
 ) -> RayTrace:
-    """Split off the chief ray, build the reference sphere and the OPD, normalise the weights."""
+    """Split off the chief ray, build the reference sphere and the OPD, normalise the weights.
+
+    On stacked positions and directions ``[3, ...]`` (a third of the tensor operations of doing
+    each coordinate apart; the chief's |D| = 1 gives |E − I|² = t_E²)."""
+    S = torch.stack(rays[:7])  # x, y, z, L, M, N, opl
+    C, R = S[..., :1], S[..., 1:]
+    cz, cN = C[2], C[5]
     valid_all = rays.reason == 0
-    cx, cy, cz = rays.x[..., :1], rays.y[..., :1], rays.z[..., :1]
-    cL, cM, cN = rays.L[..., :1], rays.M[..., :1], rays.N[..., :1]
     chief_ok = valid_all[..., :1]
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
     # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
-    tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, torch.ones_like(cN))
-    ex, ey, ez = cx + tE * cL, cy + tE * cM, cz + tE * cN
-    R2 = (ex - cx) ** 2 + (ey - cy) ** 2 + (ez - cz) ** 2
-    sigma = torch.where(tE < 0, -torch.ones_like(tE), torch.ones_like(tE))
-    opl_E = rays.opl[..., :1] + n_img * tE
-    sl = slice(1, None)
-    X, Y, Z = rays.x[..., sl], rays.y[..., sl], rays.z[..., sl]
-    L, M, N = rays.L[..., sl], rays.M[..., sl], rays.N[..., sl]
-    dx, dy, dz = X - cx, Y - cy, Z - cz
-    b = dx * L + dy * M + dz * N
-    q = dx * dx + dy * dy + dz * dz - R2
-    disc = b * b - q
-    valid = valid_all[..., sl] & chief_ok
+    tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, 1.0)
+    R2 = tE * tE
+    sigma = torch.where(tE < 0, -1.0, 1.0)
+    opl_E = torch.addcmul(C[6], n_img, tE)
+    P, D = R[:3], R[3:6]
+    d = P - C[:3]
+    b = (d * D).sum(0)
+    disc = b * b - ((d * d).sum(0) - R2)
+    valid = valid_all[..., 1:] & chief_ok
     ok_s = valid & (disc >= 0)
-    t = -b + sigma * torch.sqrt(torch.where(ok_s, disc, torch.ones_like(disc)))
-    t = torch.where(ok_s, t, torch.zeros_like(t))
-    sx, sy, sz = X + t * L, Y + t * M, Z + t * N
-    opd = torch.where(ok_s, opl_E - (rays.opl[..., sl] + n_img * t), torch.zeros_like(t))
-    rr = torch.sqrt(torch.where(ok_s, R2, torch.ones_like(R2)))
-    pl = torch.where(ok_s, (cx - sx) / rr * (-sigma), torch.zeros_like(t))
-    pm = torch.where(ok_s, (cy - sy) / rr * (-sigma), torch.zeros_like(t))
-    reason = rays.reason[..., sl]
-    reason = torch.where((reason == 0) & ~valid, torch.full_like(reason, 4), reason)
-    w0 = (pw * jac[..., sl] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
-    w = torch.where(valid, w0, torch.zeros_like(w0))
+    t = torch.where(ok_s, torch.addcmul(-b, sigma, torch.sqrt(torch.where(ok_s, disc, 1.0))), 0.0)
+    Q = torch.addcmul(P, t, D)  # the sphere points
+    opd = torch.where(ok_s, opl_E - torch.addcmul(R[6], n_img, t), 0.0)
+    # unit vector from the sphere point to its centre: (I − Q)/|R|, oriented by −σ
+    lm = torch.where(ok_s, (C[:2] - Q[:2]) * (-sigma * torch.rsqrt(torch.where(R2 > 0, R2, 1.0))), 0.0)
+    reason = rays.reason[..., 1:]
+    reason = torch.where(valid_all[..., 1:] & ~valid, 4, reason).to(reason.dtype)
+    w0 = (pw * jac[..., 1:] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
+    w = torch.where(valid, w0, 0.0)
     total0 = w0.sum(-1)
     total = w.sum(-1, keepdim=True)
-    weight = w / torch.where(total > 0, total, torch.ones_like(total))
-    lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, torch.ones_like(total0))
-    z = torch.zeros_like(X)
+    weight = w / torch.where(total > 0, total, 1.0)
+    lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, 1.0)
+    XY = torch.where(valid, P[:2], 0.0)
     return RayTrace(
-        torch.where(valid, X, z), torch.where(valid, Y, z), valid, weight, L, M, N, opd, sx, sy, sz, pl, pm,
-        PX[1:], PY[1:], cx[..., 0], cy[..., 0], chief_ok[..., 0], cL[..., 0], cM[..., 0],
-        (sigma * torch.sqrt(R2))[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        XY[0], XY[1], valid, weight, D[0], D[1], D[2], opd, Q[0], Q[1], Q[2], lm[0], lm[1],
+        PX[1:], PY[1:], C[0, ..., 0], C[1, ..., 0], chief_ok[..., 0], C[3, ..., 0], C[4, ..., 0],
+        (sigma * tE.abs())[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
 

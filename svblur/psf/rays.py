@@ -41,18 +41,22 @@ def splat_points(fine: Tensor, col: Tensor, row: Tensor, weight: Tensor, supersa
     wf = width * s
     hf = fine.shape[1] // wf
     shape = torch.broadcast_shapes(col.shape, row.shape, weight.shape)
-    fx = ((col + 0.5) * s - 0.5).expand(shape).reshape(m, -1)
-    fy = ((row + 0.5) * s - 0.5).expand(shape).reshape(m, -1)
+    # On a grid padded by one fine pixel on the left/top and two on the right/bottom, a point
+    # clamped to [−1, w] keeps its in-grid corners and sends the rest to the padding (dropped with
+    # it): no per-corner tests, and the indices are formed in floating point (exact below 2⁵³),
+    # converted once per corner.
+    fx = ((col + 0.5) * s - 0.5).expand(shape).reshape(m, -1).clamp(-1.0, float(wf))
+    fy = ((row + 0.5) * s - 0.5).expand(shape).reshape(m, -1).clamp(-1.0, float(hf))
     wt = weight.expand(shape).reshape(m, -1)
     x0, y0 = torch.floor(fx), torch.floor(fy)
     tx, ty = fx - x0, fy - y0
-    ix0, iy0 = x0.to(torch.int64), y0.to(torch.int64)
-    zero = torch.zeros((), dtype=fine.dtype, device=fine.device)
-    for ox, oy, share in ((0, 0, (1 - tx) * (1 - ty)), (1, 0, tx * (1 - ty)), (0, 1, (1 - tx) * ty), (1, 1, tx * ty)):
-        ix, iy = ix0 + ox, iy0 + oy
-        inside = (ix >= 0) & (ix < wf) & (iy >= 0) & (iy < hf)
-        flat = iy.clamp(0, hf - 1) * wf + ix.clamp(0, wf - 1)
-        fine.scatter_add_(1, flat, torch.where(inside, share * wt, zero))
+    wp = wf + 3
+    base = torch.addcmul(x0 + (wp + 1), y0, torch.tensor(float(wp), dtype=fx.dtype, device=fx.device))
+    padded = torch.zeros(m, (hf + 3) * wp, dtype=fine.dtype, device=fine.device)
+    w_top, w_bottom = wt * (1 - ty), wt * ty
+    for off, share in ((0, (1 - tx) * w_top), (1, tx * w_top), (wp, (1 - tx) * w_bottom), (wp + 1, tx * w_bottom)):
+        padded.scatter_add_(1, (base + off).to(torch.int64), share.to(fine.dtype))
+    fine += padded.reshape(m, hf + 3, wp)[:, 1:hf + 1, 1:wf + 1].reshape(m, -1)
     return fine
 
 

@@ -553,7 +553,8 @@ def _traced_kernels(
     ks = []
     for i in range(0, n, chunk):
         sl = slice(i, i + chunk)
-        tr = RayTrace(*(t[sl] if isinstance(t, Tensor) and t.dim() > 1 and t.shape[0] == n else t for t in tr_all))
+        tr = tr_all if chunk >= n else RayTrace(
+            *(t[sl] if isinstance(t, Tensor) and t.dim() > 1 and t.shape[0] == n else t for t in tr_all))
         fx, fy, fw = _upsample_ray_map(tr, nr, na, fr, fa)
         Pc = P[sl][:, None]
         w = (fw * tr.wavelength_weights[:, None]).reshape(fw.shape[0], -1)
