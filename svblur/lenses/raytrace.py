@@ -275,9 +275,9 @@ def _system_tensors(system: RaySystem) -> tuple[Tensor, ...]:
 
 def _memo(system: RaySystem, what: Any, build: Any) -> Any:
     """``build()`` cached per (system, what): reused while the system is the same object with the
-    same tensor versions; not cached while a tensor of it carries a gradient."""
+    same tensor versions; never cached for a system with a tensor that requires a gradient."""
     tensors = _system_tensors(system)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+    if any(t.requires_grad for t in tensors):
         return build()
     key = (id(system), what)
     versions = tuple(t._version for t in tensors)

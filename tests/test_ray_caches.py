@@ -1,0 +1,117 @@
+"""The real-ray fast paths (issue 23): the fused sphere/conic step against the per-surface
+functions, the per-system caches against in-place edits and autograd, the padded splat against
+its definition."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from svblur import presets
+from svblur.lenses import raytrace as rt
+from svblur.psf.rays import splat_points
+
+F64 = torch.float64
+
+
+def _copy(system: rt.RaySystem) -> rt.RaySystem:
+    return system._replace(**{f: getattr(system, f).clone() for f in system._fields
+                              if isinstance(getattr(system, f), torch.Tensor)})
+
+
+def _conic_system() -> rt.RaySystem:
+    """A system with a sphere, a parabola, a hyperbola, a flat and tight semi-diameters (so that
+    some rays are vignetted, some miss a rim and some are totally internally reflected)."""
+    return rt.RaySystem.from_arrays(
+        [12.0, -25.0, math.inf, 18.0], [4.0, 3.0, 2.0, 30.0], [1.0, 1.9, 1.0, 1.6, 1.0],
+        conic=[0.0, -1.0, 0.0, -2.5], semi_diameter=[9.0, 8.0, 6.5, 7.0], stop=2, entrance_pupil_radius=5.0,
+    )
+
+
+def _random_rays(n: int, spread: float) -> rt._Rays:
+    g = torch.Generator().manual_seed(3)
+    x, y = (torch.rand(1, n, generator=g, dtype=F64) - 0.5) * 20, (torch.rand(1, n, generator=g, dtype=F64) - 0.5) * 20
+    L, M = (torch.rand(1, n, generator=g, dtype=F64) - 0.5) * spread, (torch.rand(1, n, generator=g, dtype=F64) - 0.5) * spread
+    N = torch.sqrt(1 - L * L - M * M)
+    z = torch.full_like(x, -1.0)
+    return rt._Rays(x, y, z, L, M, N, torch.zeros_like(x), torch.zeros(1, n, dtype=torch.int8))
+
+
+@pytest.mark.parametrize("clip", [True, False])
+def test_fused_step_gives_the_rays_of_the_per_surface_functions(monkeypatch, clip):
+    system = _conic_system()
+    rays = _random_rays(600, 1.2)
+    fused = rt.trace_through(rays, system, system.index, 0, system.n_surfaces, clip=clip, nd=1)
+    plan = rt._surface_plan(system, 1)
+    monkeypatch.setattr(rt, "_surface_plan", lambda s, nd: [p._replace(closed=False) for p in plan])
+    ref = rt.trace_through(rays, system, system.index, 0, system.n_surfaces, clip=clip, nd=1)
+    # every failure kind occurs, and each ray fails for the same reason at the same surface
+    assert torch.equal(fused.reason, ref.reason)
+    kinds = set(ref.reason.unique().tolist())
+    assert {0, 1, 3} <= kinds and (2 in kinds) == clip
+    for a, b in zip(fused[:7], ref[:7], strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-11)
+
+
+def test_an_in_place_edit_is_never_served_from_the_cache():
+    system = _copy(rt.ray_system(presets.cooke_triplet()))
+    before = rt.trace_rays(system, 0.0, 5.0, n_radial=6, n_angular=12)
+    with torch.no_grad():
+        system.curvature[1] *= 1.01
+        system.thickness[2] += 0.05
+    after = rt.trace_rays(system, 0.0, 5.0, n_radial=6, n_angular=12)
+    fresh = rt.trace_rays(_copy(system), 0.0, 5.0, n_radial=6, n_angular=12)
+    assert (after.x - before.x).abs().max() > 1e-4
+    torch.testing.assert_close(after.x, fresh.x, rtol=0, atol=1e-12)
+    torch.testing.assert_close(after.opd, fresh.opd, rtol=0, atol=1e-12)
+
+
+def test_a_pupil_edited_in_place_is_validated_again():
+    system = rt.ray_system(presets.cooke_triplet())
+    px, py, pw = (t.clone() for t in rt.pupil_grid(4, 8))
+    rt.trace_rays(system, 0.0, 3.0, pupil=(px, py, pw))
+    px[0] = 1.5
+    with pytest.raises(ValueError, match="unit disc"):
+        rt.trace_rays(system, 0.0, 3.0, pupil=(px, py, pw))
+
+
+def test_no_cache_entry_under_autograd_and_gradients_follow_the_values():
+    base = rt.ray_system(presets.cooke_triplet())
+    c = base.curvature.clone().requires_grad_(True)
+    system = base._replace(curvature=c)
+    n_cached = len(rt._PLANS)
+    tr = rt.trace_rays(system, 0.0, 4.0, n_radial=4, n_angular=8)
+    assert len(rt._PLANS) == n_cached  # nothing kept for a system that carries a gradient
+    (g,) = torch.autograd.grad(tr.x.sum() + tr.y.sum(), c)
+    assert torch.isfinite(g).all() and g.abs().max() > 0
+    # a central difference of the same sum along the first curvature
+    h = 1e-6
+    def total(dc: float) -> float:
+        cc = base.curvature.clone()
+        cc[0] += dc
+        t = rt.trace_rays(base._replace(curvature=cc), 0.0, 4.0, n_radial=4, n_angular=8)
+        return float(t.x.sum() + t.y.sum())
+    assert float(g[0]) == pytest.approx((total(h) - total(-h)) / (2 * h), rel=1e-5, abs=1e-8)
+
+
+def test_padded_splat_is_the_bilinear_rule():
+    """Each point's weight on its four nearest fine pixels (bilinear), corners off the grid dropped:
+    against a direct per-point loop, with points inside, on the edges and far outside."""
+    g = torch.Generator().manual_seed(0)
+    s, width, height = 3, 4, 5
+    col = torch.rand(2, 40, generator=g, dtype=F64) * 7 - 1.5
+    row = torch.rand(2, 40, generator=g, dtype=F64) * 8 - 1.5
+    w = torch.rand(2, 40, generator=g, dtype=F64)
+    fine = splat_points(torch.zeros(2, height * s * width * s, dtype=F64), col, row, w, s, width)
+    ref = torch.zeros(2, height * s, width * s, dtype=F64)
+    for m in range(2):
+        for j in range(40):
+            fx, fy = (float(col[m, j]) + 0.5) * s - 0.5, (float(row[m, j]) + 0.5) * s - 0.5
+            x0, y0 = math.floor(fx), math.floor(fy)
+            for ix, iy, share in ((x0, y0, (1 - (fx - x0)) * (1 - (fy - y0))), (x0 + 1, y0, (fx - x0) * (1 - (fy - y0))),
+                                  (x0, y0 + 1, (1 - (fx - x0)) * (fy - y0)), (x0 + 1, y0 + 1, (fx - x0) * (fy - y0))):
+                if 0 <= ix < width * s and 0 <= iy < height * s:
+                    ref[m, iy, ix] += share * float(w[m, j])
+    torch.testing.assert_close(fine.reshape(ref.shape), ref, rtol=0, atol=1e-14)
+    assert 0 < float(fine.sum()) < float(w.sum())  # some light fell off the grid
