@@ -31,8 +31,7 @@ def _conic_system() -> rt.RaySystem:
 
 def _random_rays(n: int, spread: float) -> rt._Rays:
     g = torch.Generator().manual_seed(3)
-    x, y = (torch.rand(1, n, generator=g, dtype=F64) - 0.5) * 20, (torch.rand(1, n, generator=g, dtype=F64) - 0.5) * 20
-    L, M = (torch.rand(1, n, generator=g, dtype=F64) - 0.5) * spread, (torch.rand(1, n, generator=g, dtype=F64) - 0.5) * spread
+    x, y, L, M = ((torch.rand(1, n, generator=g, dtype=F64) - 0.5) * scale for scale in (20, 20, spread, spread))
     N = torch.sqrt(1 - L * L - M * M)
     z = torch.full_like(x, -1.0)
     return rt._Rays(x, y, z, L, M, N, torch.zeros_like(x), torch.zeros(1, n, dtype=torch.int8))
@@ -109,8 +108,9 @@ def test_padded_splat_is_the_bilinear_rule():
         for j in range(40):
             fx, fy = (float(col[m, j]) + 0.5) * s - 0.5, (float(row[m, j]) + 0.5) * s - 0.5
             x0, y0 = math.floor(fx), math.floor(fy)
-            for ix, iy, share in ((x0, y0, (1 - (fx - x0)) * (1 - (fy - y0))), (x0 + 1, y0, (fx - x0) * (1 - (fy - y0))),
-                                  (x0, y0 + 1, (1 - (fx - x0)) * (fy - y0)), (x0 + 1, y0 + 1, (fx - x0) * (fy - y0))):
+            tx, ty = fx - x0, fy - y0
+            for ix, iy, share in ((x0, y0, (1 - tx) * (1 - ty)), (x0 + 1, y0, tx * (1 - ty)),
+                                  (x0, y0 + 1, (1 - tx) * ty), (x0 + 1, y0 + 1, tx * ty)):
                 if 0 <= ix < width * s and 0 <= iy < height * s:
                     ref[m, iy, ix] += share * float(w[m, j])
     torch.testing.assert_close(fine.reshape(ref.shape), ref, rtol=0, atol=1e-14)
