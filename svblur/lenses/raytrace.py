@@ -565,8 +565,11 @@ def _launch(
 def _aim_real(
     tx: Tensor, ty: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor,
     nd: int, iters: int = 12, exact_jacobian: bool = True, tol: float = 1e-13,
+    start: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Entrance-pupil crossings (ax, ay) whose rays meet the stop surface at the targets (tx, ty).
+
+    ``start``: the first guess (default the paraxial aim), e.g. a nearby lens's solution.
 
     ``exact_jacobian=False`` (weights not needed, no autograd) keeps the last forward-difference
     Jacobian instead of re-evaluating it by central differences at the solution.
@@ -598,6 +601,8 @@ def _aim_real(
         rs = par.stop_radius.reshape(par.stop_radius.shape + (1,) * nd).detach().abs()
         ax = tx.detach() * (R / rs).detach() + 0 * ox.detach()
         ay = ty.detach() * (R / rs).detach() + 0 * oy.detach()
+        if start is not None:
+            ax, ay = start[0] + 0 * ax, start[1] + 0 * ay
         tx0, ty0 = tx.detach(), ty.detach()
         # Newton with a forward-difference Jacobian at the start, then Broyden's rank-1 updates
         # (one partial trace per iteration instead of three)
@@ -662,7 +667,7 @@ _MAP_DEGREE = 5
 #: Fitted stop → entrance-pupil maps by (front group, field points, wavelengths): a map depends on
 #: nothing else, so the traces that share it (a wave kernel's coarse extent and its pupil grid, a
 #: field's repeated builds) aim once. Keyed by value, never with gradients; most recent last.
-_AIM_MAPS: dict[tuple, tuple[Tensor, Tensor]] = {}
+_AIM_MAPS: dict[tuple, tuple[Tensor, Tensor, Any]] = {}
 _AIM_MAPS_MAX = 32
 
 
@@ -682,6 +687,42 @@ def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) 
     lens_key = (_memo(system, ("aim_key", index is system.index), front) if index is system.index
                 or index is system.primary_index else front())
     return (s, nd) + lens_key + tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in (ox, oy))
+
+
+def _warm_tag(system: RaySystem, par: ParaxialData) -> tuple | None:
+    """What a later lens compares to warm-start from this aim: the front group's layout and
+    first-order data (stop, surfaces to it, an unbatched lens only) and its entrance pupil."""
+    if len(system.batch_shape) != 0:
+        return None
+    s = system.stop
+    front = torch.cat((system.curvature[: s + 1], system.thickness[: s + 1])).detach()
+    return (s, system.n_surfaces, front, float(par.entrance_pupil_radius), float(par.stop_radius.abs()))
+
+
+def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size) -> tuple[Tensor, Tensor] | None:
+    """A first guess for a new lens's control-set aim (issue 21: first builds): the most recent
+    kept aim of a lens with the same layout whose front group is within 5 % (curvatures and
+    thicknesses), evaluated at the control set and scaled by the ratio of the paraxial entrance
+    pupils, so that Newton starts next to the solution instead of at the paraxial aim."""
+    tag = _warm_tag(system, par)
+    if tag is None or not _AIM_MAPS:
+        return None
+    s, n, front, r_ep, _ = tag
+    for coef_x, coef_y, other in reversed(_AIM_MAPS.values()):
+        if other is None or other[:2] != (s, n) or coef_x.shape[:-1] != shape[:-1]:
+            continue
+        if not bool(((other[2] - front).abs() <= 0.05 * front.abs().clamp_min(1e-3)).all()):
+            continue
+        V = _control_monomials()
+        scale = r_ep / other[3]
+        return (coef_x @ V.T) * scale, (coef_y @ V.T) * scale
+    return None
+
+
+@functools.lru_cache(maxsize=1)
+def _control_monomials() -> Tensor:
+    cu, cv, _ = _control_set()
+    return _monomials(cu, cv, _MAP_DEGREE)[0]
 
 
 @functools.lru_cache(maxsize=1)
@@ -764,16 +805,21 @@ def _aim_real_mapped(
         hit = _AIM_MAPS.get(key) if key is not None else None
         if hit is None:
             # 1e-10·r_stop: four orders below the degree-5 fit's own error (≈1e-5·r_stop)
+            shape = torch.broadcast_shapes(ox.shape[:-1], index.shape[:-1]) + (cu.numel(),)
+            start = _warm_start(system, par, shape) if key is not None else None
             cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd,
-                                         exact_jacobian=False, tol=1e-10)
+                                         exact_jacobian=False, tol=1e-10, start=start)
+            if start is not None and not bool(cok.all()):  # a poor guess: from the paraxial aim
+                cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd,
+                                             exact_jacobian=False, tol=1e-10)
             if not bool(cok.all()):
                 return None
-            hit = (cax @ pinv.T, cay @ pinv.T)  # [..., T]
+            hit = (cax @ pinv.T, cay @ pinv.T, _warm_tag(system, par))  # [..., T]
             if key is not None:
                 while len(_AIM_MAPS) >= _AIM_MAPS_MAX:
                     _AIM_MAPS.pop(next(iter(_AIM_MAPS)))
                 _AIM_MAPS[key] = hit
-        coef_x, coef_y = hit
+        coef_x, coef_y, _ = hit
         Va, Vu, Vv = _pupil_monomials(pupil, PX, PY)
         ax, ay = coef_x @ Va.T, coef_y @ Va.T
         axu, axv, ayu, ayv = coef_x @ Vu.T, coef_x @ Vv.T, coef_y @ Vu.T, coef_y @ Vv.T
