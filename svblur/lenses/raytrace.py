@@ -1238,7 +1238,28 @@ def _assemble(
 
 def _trace_backward(rays: _Rays, system: RaySystem, index: Tensor, last: int, nd: int) -> _Rays:
     """Trace rays travelling toward −z (global frame) back through surfaces ``last, last−1, …, 0``,
-    refracting from the medium after each surface into the one before it."""
+    refracting from the medium after each surface into the one before it. Spheres and conics take
+    the fused step (:func:`_closed_step`, whose root and refraction follow the sign of N); any
+    failure is reason 1 here."""
+    plan = _surface_plan(system, nd)
+    if all(plan[i].closed for i in range(last + 1)):
+        nn = index.movedim(-1, 0)
+        nn = nn.reshape(nn.shape + (1,) * (nd - 1))
+        mu = nn[1:] / nn[:-1]  # from the medium after surface i into the one before it
+        mu2 = mu * mu
+        x, y, z, L, M, N, opl, reason = torch.broadcast_tensors(*rays)
+        P, D, opl0 = torch.stack((x, y, z)), torch.stack((L, M, N)), opl
+        alive = reason == 0
+        zero = torch.zeros_like(nn[0])
+        for i in range(last, -1, -1):
+            P, D, opl, reason, alive = _closed_step(P, D, opl, reason, alive, plan[i], zero, mu[i], mu2[i],
+                                                    1.0 - mu2[i], clip=False)
+        reason = torch.where(reason != 0, torch.ones_like(reason), reason)
+        x, y, z = (torch.where(alive, t, 0.0) for t in P.unbind(0))
+        z = torch.where(alive, z, plan[0].z0)
+        L, M, N = D.unbind(0)
+        return _Rays(x, y, z, torch.where(alive, L, 0.0), torch.where(alive, M, 0.0), torch.where(alive, N, -1.0),
+                     opl0, reason)
     x, y, z, L, M, N, opl, reason = rays
     vz = system.vertex_z
     asph = system.aspheric
