@@ -488,12 +488,33 @@ def trace_through(
     """
     if first >= last:
         return rays
+    return _unpack(_trace_state(_pack(rays), system, index, first, last, clip, nd), system, nd)
+
+
+class _State(NamedTuple):
+    """Rays while they are traced: stacked positions and directions ``[3, ...]``, the optical path,
+    the first failure code, whether each ray still travels, and whether the dropped ones are
+    parked (on the axis, along +z) or frozen where they failed (the fused step's way)."""
+
+    P: Tensor
+    D: Tensor
+    opl: Tensor
+    reason: Tensor
+    alive: Tensor
+    parked: bool
+    z_last: Tensor | float  # the vertex of the last surface traced (where a parked ray sits)
+
+
+def _pack(rays: _Rays) -> _State:
+    x, y, z, L, M, N, opl, reason = torch.broadcast_tensors(*rays)
+    return _State(torch.stack((x, y, z)), torch.stack((L, M, N)), opl, reason, reason == 0, True, 0.0)
+
+
+def _trace_state(st: _State, system: RaySystem, index: Tensor, first: int, last: int, clip: bool, nd: int) -> _State:
+    """:func:`trace_through` on a :class:`_State` (no packing, no parking)."""
     plan = _surface_plan(system, nd)
     n1s, mus, mu2s, one_mu2s = _media(system, index, nd)
-    x, y, z, L, M, N, opl, reason = torch.broadcast_tensors(*rays)
-    P, D = torch.stack((x, y, z)), torch.stack((L, M, N))
-    alive = reason == 0
-    parked = True
+    P, D, opl, reason, alive, parked, z_last = st
     for i in range(first, last):
         s = plan[i]
         if s.closed:
@@ -501,18 +522,30 @@ def trace_through(
                                                     one_mu2s[i], clip)
             parked = False
         else:
+            if not parked:
+                P, D, opl = _park(P, D, opl, alive, z_last)
             (x, y, z), (L, M, N) = P.unbind(0), D.unbind(0)
             r = _general_step(_Rays(x, y, z, L, M, N, opl, reason), system, i, nd, n1s[i], n1s[i + 1], clip, s.z0)
             P, D, opl, reason = torch.stack(r[:3]), torch.stack(r[3:6]), r.opl, r.reason
             alive = reason == 0
             parked = True
+        z_last = s.z0
+    return _State(P, D, opl, reason, alive, parked, z_last)
+
+
+def _park(P: Tensor, D: Tensor, opl: Tensor, alive: Tensor, z: Tensor | float) -> tuple[Tensor, Tensor, Tensor]:
+    """Dropped rays on the axis at z, along +z, with no optical path."""
+    x, y, zz = P.unbind(0)
+    L, M, N = D.unbind(0)
+    x, y, L, M, opl = (torch.where(alive, t, 0.0) for t in (x, y, L, M, opl))
+    return (torch.stack((x, y, torch.where(alive, zz, z))), torch.stack((L, M, torch.where(alive, N, 1.0))), opl)
+
+
+def _unpack(st: _State, system: RaySystem, nd: int) -> _Rays:
+    P, D, opl = (st.P, st.D, st.opl) if st.parked else _park(st.P, st.D, st.opl, st.alive, st.z_last)
     x, y, z = P.unbind(0)
     L, M, N = D.unbind(0)
-    if not parked:  # dropped rays: on the axis at the last vertex, along +z, no path
-        x, y, L, M, opl = (torch.where(alive, t, 0.0) for t in (x, y, L, M, opl))
-        z = torch.where(alive, z, plan[last - 1].z0)
-        N = torch.where(alive, N, 1.0)
-    return _Rays(x, y, z, L, M, N, opl, reason)
+    return _Rays(x, y, z, L, M, N, opl, st.reason)
 
 
 def _to_plane(rays: _Rays, z_plane: Tensor, n: Tensor) -> _Rays:
@@ -529,6 +562,21 @@ def _to_plane(rays: _Rays, z_plane: Tensor, n: Tensor) -> _Rays:
     )
 
 
+def _state_to_plane(st: _State, z_plane: Tensor, n: Tensor) -> _Rays:
+    """:func:`_to_plane` of a traced state: the same rays, the dropped ones parked on the plane."""
+    P, D, opl, reason, alive = st.P, st.D, st.opl, st.reason, st.alive
+    N = D[2]
+    fwd = N > 1e-12
+    reason = torch.where(alive & ~fwd, 1, reason).to(reason.dtype)
+    alive = alive & fwd
+    t = torch.where(alive, (z_plane - P[2]) / torch.where(fwd, N, 1.0), 0.0)
+    XY = torch.where(alive, torch.addcmul(P[:2], t, D[:2]), 0.0)
+    Dp = torch.where(alive, D, _parked_direction(D))
+    zero = torch.zeros_like(t)
+    return _Rays(XY[0], XY[1], z_plane + zero, Dp[0], Dp[1], Dp[2], torch.where(alive, torch.addcmul(opl, n, t), 0.0),
+                 reason)
+
+
 # ----------------------------------------------------------------------------- ray aiming
 def _launch(
     ax: Tensor, ay: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, nd: int
@@ -542,8 +590,17 @@ def _launch(
     def v(t: Tensor) -> Tensor:
         return t.reshape(t.shape + (1,) * nd)
 
-    inf = v(par.infinite)
     zep = v(par.entrance_pupil_z)
+    if par.infinite.dim() == 0 and bool(par.infinite):  # one lens at infinity: that branch alone
+        norm = torch.rsqrt(torch.addcmul(torch.addcmul(torch.ones_like(ox), ox, ox), oy, oy))
+        L, M, N = ox * norm, oy * norm, norm
+        s = -torch.addcmul(ax * L, ay, M)
+        x, y, z = torch.addcmul(ax, s, L), torch.addcmul(ay, s, M), torch.addcmul(zep, s, N)
+        shape = torch.broadcast_shapes(x.shape, y.shape, z.shape, L.shape)
+        P = torch.stack(torch.broadcast_tensors(x, y, z, L, M, N))
+        zero = torch.zeros(shape, dtype=x.dtype, device=x.device)
+        return _Rays(*P.expand((6,) + shape).unbind(0), zero, torch.zeros(shape, dtype=torch.int8, device=x.device))
+    inf = v(par.infinite)
     d = v(torch.where(par.infinite, torch.ones_like(system.object_distance), system.object_distance))
     # infinite: direction from slopes; finite: from the object point to the aim point
     dx = torch.where(inf, ox, ax - ox)
@@ -1165,18 +1222,18 @@ def trace_rays(
     shape = batch + (system.wavelengths.numel(), PX.numel())
     rays = _Rays(*(t.expand(shape) for t in rays))
     rays = rays._replace(reason=torch.where(aim_ok.expand(shape), rays.reason, torch.full_like(rays.reason, 4)))
-    rays = trace_through(rays, system, index, 0, system.stop + 1, clip=clip, nd=nd)
+    st = _trace_state(_pack(rays), system, index, 0, system.stop + 1, clip, nd)
     if ray_aiming == "real":  # the aim, checked where it counts: rays off their stop target are dropped
         rs = v(par.stop_radius.abs())
-        miss = torch.maximum((rays.x - rs * PX).abs(), (rays.y - rs * PY).abs()) > aim_tolerance * rs
-        miss = (rays.reason == 0) & miss
+        miss = torch.maximum((st.P[0] - rs * PX).abs(), (st.P[1] - rs * PY).abs()) > aim_tolerance * rs
+        miss = st.alive & miss
         if not refine and PX.numel() > FAST_AIM_MIN_RAYS and bool(miss.any()):
             return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
                               n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8)
-        rays = rays._replace(reason=torch.where(miss, torch.full_like(rays.reason, 4), rays.reason))
-    rays = trace_through(rays, system, index, system.stop + 1, system.n_surfaces, clip=clip, nd=nd)
+        st = st._replace(reason=torch.where(miss, 4, st.reason).to(st.reason.dtype), alive=st.alive & ~miss)
+    st = _trace_state(st, system, index, system.stop + 1, system.n_surfaces, clip, nd)
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
-    rays = _to_plane(rays, v(system.image_z), n_img)
+    rays = _state_to_plane(st, v(system.image_z), n_img)
     return _assemble(rays, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
 
 
