@@ -599,7 +599,8 @@ def _launch(
         shape = torch.broadcast_shapes(x.shape, y.shape, z.shape, L.shape)
         P = torch.stack(torch.broadcast_tensors(x, y, z, L, M, N))
         zero = torch.zeros(shape, dtype=x.dtype, device=x.device)
-        return _Rays(*P.expand((6,) + shape).unbind(0), zero, torch.zeros(shape, dtype=torch.int8, device=x.device))
+        xs, ys, zs, Ls, Ms, Ns = P.expand((6,) + shape).unbind(0)
+        return _Rays(xs, ys, zs, Ls, Ms, Ns, zero, torch.zeros(shape, dtype=torch.int8, device=x.device))
     inf = v(par.infinite)
     d = v(torch.where(par.infinite, torch.ones_like(system.object_distance), system.object_distance))
     # infinite: direction from slopes; finite: from the object point to the aim point
