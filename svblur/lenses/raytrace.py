@@ -836,12 +836,13 @@ def _new_pupil_entry(px: Tensor, py: Tensor, pw: Tensor) -> _PupilEntry:
                        (px._version, py._version, pw._version), {})
 
 
-def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> Tensor:
+    """The aiming map's monomials and their u, v derivatives at the pupil points, stacked ``[3R, T]``."""
     if entry is None:
-        return _monomials(PX, PY, _MAP_DEGREE)
+        return torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
     hit = entry.monomials.get(_MAP_DEGREE)
     if hit is None:
-        hit = entry.monomials[_MAP_DEGREE] = _monomials(PX, PY, _MAP_DEGREE)
+        hit = entry.monomials[_MAP_DEGREE] = torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
     return hit
 
 
@@ -878,9 +879,12 @@ def _aim_real_mapped(
                     _AIM_MAPS.pop(next(iter(_AIM_MAPS)))
                 _AIM_MAPS[key] = hit
         coef_x, coef_y, _ = hit
-        Va, Vu, Vv = _pupil_monomials(pupil, PX, PY)
-        ax, ay = coef_x @ Va.T, coef_y @ Va.T
-        axu, axv, ayu, ayv = coef_x @ Vu.T, coef_x @ Vv.T, coef_y @ Vu.T, coef_y @ Vv.T
+        # the map and its two derivatives at every pupil point, for x and y, in one product
+        Vcat = _pupil_monomials(pupil, PX, PY)
+        nr = PX.numel()
+        out = torch.stack((coef_x, coef_y), -2) @ Vcat.T  # [..., 2, 3R]
+        ax, axu, axv = out[..., 0, :nr], out[..., 0, nr:2 * nr], out[..., 0, 2 * nr:]
+        ay, ayu, ayv = out[..., 1, :nr], out[..., 1, nr:2 * nr], out[..., 1, 2 * nr:]
         det = axu * ayv - axv * ayu
         good = det.abs() > 1e-12
         det_s = torch.where(good, det, torch.ones_like(det))
@@ -899,8 +903,7 @@ def _aim_real_mapped(
 
     with torch.no_grad():
         if not refine:  # the fit alone (≈1e-5·r_stop on the presets); the caller checks it at the stop
-            good_all = good & torch.ones_like(ax, dtype=torch.bool)
-            return ax, ay, good_all, torch.where(good_all, det_s.abs(), torch.zeros_like(det_s))
+            return ax, ay, good, torch.where(good, det_s.abs(), 0.0)
         # two corrections, then the caller's full trace measures the residual at the stop
         # (trace_rays drops rays left above 1e-8·r_stop); more while the first leaves it large
         for it in range(6):

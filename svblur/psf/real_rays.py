@@ -487,9 +487,10 @@ def _upsample_arrived(tr: RayTrace, nr: int, na: int, fr: int, fa: int, jac_only
     grid, _, rdr = _fine_grid(nr, na, fr, fa)
     n = tr.x.reshape(-1, nr * na).shape[0]
     grid = grid.expand(n, fr, fa, 2)
-    stack = _pad_map(torch.stack((tr.x, tr.y), -2), nr, na).reshape(n, 2, nr + 2, na + 4)
-    cub = torch.nn.functional.grid_sample(stack, grid, mode="bicubic", align_corners=True, padding_mode="border")
-    lin = torch.nn.functional.grid_sample(_pad_map(jac_only, nr, na), grid, mode="bilinear", align_corners=True)
+    stack = _pad_map(torch.stack((tr.x, tr.y, jac_only), -2), nr, na).reshape(n, 3, nr + 2, na + 4)
+    cub = torch.nn.functional.grid_sample(stack[:, :2], grid, mode="bicubic", align_corners=True,
+                                          padding_mode="border")
+    lin = torch.nn.functional.grid_sample(stack[:, 2:], grid, mode="bilinear", align_corners=True)
     w = (lin[:, 0] * rdr[:, None]).reshape(lead + (fr * fa,))
     x, y = cub[:, 0].reshape(lead + (fr * fa,)), cub[:, 1].reshape(lead + (fr * fa,))
     arrived = (1.0 - tr.lost)[..., None]
