@@ -158,6 +158,7 @@ def register_model(model: PSFModel, *, replace: bool = False) -> PSFModel:
     if model.name in _REGISTRY and not replace:
         raise ValueError(f"a PSF model named {model.name!r} is already registered (pass replace=True)")
     _REGISTRY[model.name] = model
+    _NAMES.clear()
     return model
 
 
@@ -173,15 +174,24 @@ def model_names(
     """The registered model names, optionally only those that accept ``optics`` (a kind of
     :data:`OPTICS_KINDS`), are (not) wave models, are fittable, or (with ``per_lens_choice=False``)
     are not ``"auto"``."""
+    key = (optics, wave, fittable, per_lens_choice, tuple(_REGISTRY))
+    hit = _NAMES.get(key)
+    if hit is not None:
+        return hit
     if optics is not None and optics not in OPTICS_KINDS:
         raise ValueError(f"optics must be one of {OPTICS_KINDS}, got {optics!r}")
-    return tuple(
+    hit = _NAMES[key] = tuple(
         m.name for m in _REGISTRY.values()
         if (optics is None or m.accepts(optics))
         and (wave is None or m.wave == wave)
         and (fittable is None or m.fittable == fittable)
         and (per_lens_choice or not m.per_lens_choice)
     )
+    return hit
+
+
+#: model_names' answers per catalogue state (psf_kernel asks on every call); cleared on registration.
+_NAMES: dict[tuple, tuple[str, ...]] = {}
 
 
 def get_model(
