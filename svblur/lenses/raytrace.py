@@ -1266,20 +1266,19 @@ def _assemble(
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
     # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
     tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, 1.0)
-    R2 = tE * tE
-    sigma = torch.where(tE < 0, -1.0, 1.0)
     opl_E = torch.addcmul(C[6], n_img, tE)
     P, D = R[:3], R[3:6]
     d = P - C[:3]
     b = (d * D).sum(0)
-    disc = b * b - ((d * d).sum(0) - R2)
+    disc = b * b - ((d * d).sum(0) - tE * tE)  # R² = t_E²
     valid = valid_all[..., 1:] & chief_ok
     ok_s = valid & (disc >= 0)
-    t = torch.where(ok_s, torch.addcmul(-b, sigma, torch.sqrt(torch.where(ok_s, disc, 1.0))), 0.0)
+    # t = −b + σ√disc with σ the side of the pupil, the sign of t_E
+    t = torch.where(ok_s, torch.copysign(torch.sqrt(torch.where(ok_s, disc, 1.0)), tE) - b, 0.0)
     Q = torch.addcmul(P, t, D)  # the sphere points
     opd = torch.where(ok_s, opl_E - torch.addcmul(R[6], n_img, t), 0.0)
-    # unit vector from the sphere point to its centre: (I − Q)/|R|, oriented by −σ
-    lm = torch.where(ok_s, (C[:2] - Q[:2]) * (-sigma * torch.rsqrt(torch.where(R2 > 0, R2, 1.0))), 0.0)
+    # unit vector from the sphere point to its centre, oriented by −σ: (I − Q)·(−σ/|t_E|) = (Q − I)/t_E
+    lm = torch.where(ok_s, (Q[:2] - C[:2]) / torch.where(tE != 0, tE, 1.0), 0.0)
     reason = rays.reason[..., 1:]
     reason = torch.where(valid_all[..., 1:] & ~valid, 4, reason).to(reason.dtype)
     w0 = (pw * jac[..., 1:] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
@@ -1292,7 +1291,7 @@ def _assemble(
     return RayTrace(
         XY[0], XY[1], valid, weight, D[0], D[1], D[2], opd, Q[0], Q[1], Q[2], lm[0], lm[1],
         PX[1:], PY[1:], C[0, ..., 0], C[1, ..., 0], chief_ok[..., 0], C[3, ..., 0], C[4, ..., 0],
-        (sigma * tE.abs())[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        tE[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
 

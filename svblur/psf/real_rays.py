@@ -109,16 +109,17 @@ def _spot_moments(tr: RayTrace, cx: Tensor, cy: Tensor, p: Tensor) -> tuple[Tens
     ww = tr.wavelength_weights
     w = tr.weight * ww[:, None]  # [*batch, W, R]; each wavelength's rays sum to its weight (or 0)
     tot = w.sum((-1, -2))
-    ts = torch.where(tot > 0, tot, torch.ones_like(tot))
-    X = (tr.x - cx[..., None, None]) / p[..., None, None]
-    Y = (tr.y - cy[..., None, None]) / p[..., None, None]
-    mx, my = (w * X).sum((-1, -2)) / ts, (w * Y).sum((-1, -2)) / ts
-    dx, dy = X - mx[..., None, None], Y - my[..., None, None]
-    sxx, sxy = (w * dx * dx).sum((-1, -2)) / ts, (w * dx * dy).sum((-1, -2)) / ts
-    syy = (w * dy * dy).sum((-1, -2)) / ts
-    cov = torch.stack((torch.stack((sxx, sxy), -1), torch.stack((sxy, syy), -1)), -2)
+    ts = torch.where(tot > 0, tot, 1.0)[..., None]
+    # x and y stacked last-but-two: [*batch, 2, W, R]
+    XY = (torch.stack((tr.x, tr.y), -3) - torch.stack((cx, cy), -1)[..., None, None]) / p[..., None, None, None]
+    m = (w[..., None, :, :] * XY).sum((-1, -2)) / ts  # [*batch, 2]
+    d = XY - m[..., None, None]
+    wd = w[..., None, :, :] * d
+    sxx_syy = (wd * d).sum((-1, -2)) / ts
+    sxy = (wd[..., 0, :, :] * d[..., 1, :, :]).sum((-1, -2)) / ts[..., 0]
+    cov = torch.stack((sxx_syy[..., 0], sxy, sxy, sxx_syy[..., 1]), -1).reshape(sxy.shape + (2, 2))
     lost = 1.0 - ((1.0 - tr.lost) * ww).sum(-1)
-    return torch.stack((mx, my), -1), cov, lost
+    return m, cov, lost
 
 
 def real_ray_spots(
@@ -562,12 +563,10 @@ def _traced_kernels(
         xs = (fx.reshape(w.shape) - CX[sl][:, None]) / Pc
         ys = (fy.reshape(w.shape) - CY[sl][:, None]) / Pc
         ks.append(_rasterize(xs, ys, w, size, s))
-    means, covs, losts, chx, chy = [mean], [cov], [lost], [tr_all.chief_x[..., 0]], [tr_all.chief_y[..., 0]]
-    kern = torch.cat(ks, 0).reshape(full + (size, size))
+    kern = (ks[0] if len(ks) == 1 else torch.cat(ks, 0)).reshape(full + (size, size))
     info = RealRayInfo(
-        "real_rays", torch.cat(means, 0).reshape(full + (2,)), torch.cat(covs, 0).reshape(full + (2, 2)),
-        torch.cat(losts, 0).reshape(full), torch.cat(chx, 0).reshape(full), torch.cat(chy, 0).reshape(full),
-        cx, cy, nr, na, ray_aiming,
+        "real_rays", mean.reshape(full + (2,)), cov.reshape(full + (2, 2)), lost.reshape(full),
+        tr_all.chief_x[..., 0].reshape(full), tr_all.chief_y[..., 0].reshape(full), cx, cy, nr, na, ray_aiming,
     )
     return kern, info
 
