@@ -733,15 +733,18 @@ def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) 
     """The value key of a control-set aim (None while any input carries a gradient). The front
     group's bytes are kept per system; only the field points are read per call."""
     s = system.stop
-    parts = (system.curvature[..., : s + 1], system.conic[..., : s + 1], system.aspheric[..., : s + 1, :],
-             system.thickness[..., : s + 1], index[..., : s + 2], system.object_distance,
-             system.entrance_pupil_radius)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (*parts, ox, oy)):
-        return None
+
+    def parts() -> tuple[Tensor, ...]:
+        return (system.curvature[..., : s + 1], system.conic[..., : s + 1], system.aspheric[..., : s + 1, :],
+                system.thickness[..., : s + 1], index[..., : s + 2], system.object_distance,
+                system.entrance_pupil_radius)
 
     def front() -> tuple:
-        return tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in parts)
+        return tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in parts())
 
+    if torch.is_grad_enabled() and (ox.requires_grad or oy.requires_grad or index.requires_grad
+                                    or any(t.requires_grad for t in parts())):
+        return None
     lens_key = (_memo(system, ("aim_key", index is system.index), front) if index is system.index
                 or index is system.primary_index else front())
     return (s, nd) + lens_key + tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in (ox, oy))
@@ -888,6 +891,8 @@ def _aim_real_mapped(
         det = axu * ayv - axv * ayu
         good = det.abs() > 1e-12
         det_s = torch.where(good, det, torch.ones_like(det))
+        if not refine:  # the fit alone (≈1e-5·r_stop on the presets); the caller checks it at the stop
+            return ax, ay, good, torch.where(good, det_s.abs(), 0.0)
     tx, ty = rs * PX, rs * PY
 
     def stop_hit(ax: Tensor, ay: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -902,8 +907,6 @@ def _aim_real_mapped(
         return ax - dax, ay - day, ok, torch.maximum(rx.abs(), ry.abs())
 
     with torch.no_grad():
-        if not refine:  # the fit alone (≈1e-5·r_stop on the presets); the caller checks it at the stop
-            return ax, ay, good, torch.where(good, det_s.abs(), 0.0)
         # two corrections, then the caller's full trace measures the residual at the stop
         # (trace_rays drops rays left above 1e-8·r_stop); more while the first leaves it large
         for it in range(6):
