@@ -281,8 +281,9 @@ def _memo(system: RaySystem, what: Any, build: Any) -> Any:
         return build()
     key = (id(system), what)
     versions = tuple(t._version for t in tensors)
-    hit = _PLANS.get(key)
+    hit = _PLANS.pop(key, None)
     if hit is not None and hit[0] is system and hit[1] == versions:
+        _PLANS[key] = hit  # most recently used last: systems made per call do not push it out
         return hit[2]
     out = build()
     while len(_PLANS) >= _PLANS_MAX:
@@ -882,12 +883,12 @@ def _aim_real_mapped(
                     _AIM_MAPS.pop(next(iter(_AIM_MAPS)))
                 _AIM_MAPS[key] = hit
         coef_x, coef_y, _ = hit
-        # the map and its two derivatives at every pupil point, for x and y, in one product
+        # the map and its two derivatives at every pupil point, one product for x and one for y
         Vcat = _pupil_monomials(pupil, PX, PY)
         nr = PX.numel()
-        out = torch.stack((coef_x, coef_y), -2) @ Vcat.T  # [..., 2, 3R]
-        ax, axu, axv = out[..., 0, :nr], out[..., 0, nr:2 * nr], out[..., 0, 2 * nr:]
-        ay, ayu, ayv = out[..., 1, :nr], out[..., 1, nr:2 * nr], out[..., 1, 2 * nr:]
+        out_x, out_y = coef_x @ Vcat.T, coef_y @ Vcat.T  # [..., 3R]
+        ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
+        ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]
         det = axu * ayv - axv * ayu
         good = det.abs() > 1e-12
         det_s = torch.where(good, det, torch.ones_like(det))
