@@ -352,11 +352,11 @@ _CODES: dict[tuple, tuple[Tensor, ...]] = {}
 
 
 def _failure_codes(reason: Tensor) -> tuple[Tensor, ...]:
-    """The codes 0–3 as 0-d tensors of the reason's dtype and device (so ``where`` keeps int8)."""
+    """The codes 0–4 as 0-d tensors of the reason's dtype and device (so ``where`` keeps int8)."""
     key = (reason.dtype, reason.device)
     hit = _CODES.get(key)
     if hit is None:
-        hit = _CODES[key] = tuple(torch.tensor(i, dtype=reason.dtype, device=reason.device) for i in range(4))
+        hit = _CODES[key] = tuple(torch.tensor(i, dtype=reason.dtype, device=reason.device) for i in range(5))
     return hit
 
 
@@ -563,8 +563,9 @@ def _to_plane(rays: _Rays, z_plane: Tensor, n: Tensor) -> _Rays:
     )
 
 
-def _state_to_plane(st: _State, z_plane: Tensor, n: Tensor) -> _Rays:
-    """:func:`_to_plane` of a traced state: the same rays, the dropped ones parked on the plane."""
+def _state_to_plane(st: _State, z_plane: Tensor, n: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`_to_plane` of a traced state: the same rays, the dropped ones parked on the plane,
+    stacked (x, y, z, L, M, N, opl) ``[7, ...]``, and their reasons."""
     P, D, opl, reason, alive = st.P, st.D, st.opl, st.reason, st.alive
     N = D[2]
     fwd = N > 1e-12
@@ -573,9 +574,9 @@ def _state_to_plane(st: _State, z_plane: Tensor, n: Tensor) -> _Rays:
     t = torch.where(alive, (z_plane - P[2]) / torch.where(fwd, N, 1.0), 0.0)
     XY = torch.where(alive, torch.addcmul(P[:2], t, D[:2]), 0.0)
     Dp = torch.where(alive, D, _parked_direction(D))
-    zero = torch.zeros_like(t)
-    return _Rays(XY[0], XY[1], z_plane + zero, Dp[0], Dp[1], Dp[2], torch.where(alive, torch.addcmul(opl, n, t), 0.0),
-                 reason)
+    opl = torch.where(alive, torch.addcmul(opl, n, t), 0.0)
+    S = torch.cat((XY, (z_plane + torch.zeros_like(t))[None], Dp, opl[None]))
+    return S, reason
 
 
 # ----------------------------------------------------------------------------- ray aiming
@@ -1228,9 +1229,12 @@ def trace_rays(
         ax, ay, aim_ok, jac = mapped
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     shape = batch + (system.wavelengths.numel(), PX.numel())
-    rays = _Rays(*(t.expand(shape) for t in rays))
-    rays = rays._replace(reason=torch.where(aim_ok.expand(shape), rays.reason, torch.full_like(rays.reason, 4)))
-    st = _trace_state(_pack(rays), system, index, 0, system.stop + 1, clip, nd)
+    # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
+    codes = _failure_codes(rays.reason)
+    reason = torch.where(aim_ok, codes[0], codes[4]).expand(shape)
+    opl0 = torch.zeros(shape, dtype=rays.x.dtype, device=rays.x.device)
+    st = _State(torch.stack(rays[:3]), torch.stack(rays[3:6]), opl0, reason, reason == 0, True, 0.0)
+    st = _trace_state(st, system, index, 0, system.stop + 1, clip, nd)
     if ray_aiming == "real":  # the aim, checked where it counts: rays off their stop target are dropped
         rs = v(par.stop_radius.abs())
         miss = torch.maximum((st.P[0] - rs * PX).abs(), (st.P[1] - rs * PY).abs()) > aim_tolerance * rs
@@ -1241,8 +1245,8 @@ def trace_rays(
         st = st._replace(reason=torch.where(miss, 4, st.reason).to(st.reason.dtype), alive=st.alive & ~miss)
     st = _trace_state(st, system, index, system.stop + 1, system.n_surfaces, clip, nd)
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
-    rays = _state_to_plane(st, v(system.image_z), n_img)
-    return _assemble(rays, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+    S, reason = _state_to_plane(st, v(system.image_z), n_img)
+    return _assemble(S, reason, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
 
 
 def _check_pupil(px: Tensor, py: Tensor, pw: Tensor) -> None:
@@ -1255,17 +1259,16 @@ def _check_pupil(px: Tensor, py: Tensor, pw: Tensor) -> None:
 
 
 def _assemble(
-    rays: _Rays, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor, jac: Tensor,
-    n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+    S: Tensor, ray_reason: Tensor, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor,
+    jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
 ) -> RayTrace:
     """Split off the chief ray, build the reference sphere and the OPD, normalise the weights.
 
     On stacked positions and directions ``[3, ...]`` (a third of the tensor operations of doing
     each coordinate apart; the chief's |D| = 1 gives |E − I|² = t_E²)."""
-    S = torch.stack(rays[:7])  # x, y, z, L, M, N, opl
-    C, R = S[..., :1], S[..., 1:]
+    C, R = S[..., :1], S[..., 1:]  # S: x, y, z, L, M, N, opl stacked
     cz, cN = C[2], C[5]
-    valid_all = rays.reason == 0
+    valid_all = ray_reason == 0
     chief_ok = valid_all[..., :1]
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
     # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
@@ -1283,7 +1286,7 @@ def _assemble(
     opd = torch.where(ok_s, opl_E - torch.addcmul(R[6], n_img, t), 0.0)
     # unit vector from the sphere point to its centre, oriented by −σ: (I − Q)·(−σ/|t_E|) = (Q − I)/t_E
     lm = torch.where(ok_s, (Q[:2] - C[:2]) / torch.where(tE != 0, tE, 1.0), 0.0)
-    reason = rays.reason[..., 1:]
+    reason = ray_reason[..., 1:]
     reason = torch.where(valid_all[..., 1:] & ~valid, 4, reason).to(reason.dtype)
     w0 = (pw * jac[..., 1:] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
     w = torch.where(valid, w0, 0.0)
