@@ -115,3 +115,33 @@ def test_padded_splat_is_the_bilinear_rule():
                     ref[m, iy, ix] += share * float(w[m, j])
     torch.testing.assert_close(fine.reshape(ref.shape), ref, rtol=0, atol=1e-14)
     assert 0 < float(fine.sum()) < float(w.sum())  # some light fell off the grid
+
+
+def test_a_new_lens_aims_from_a_kept_aim_of_a_similar_one_to_the_same_rays(monkeypatch):
+    """Issue 21 (first builds): a lens scaled by 0.3 % starts its control-set Newton from the kept
+    aim of the first lens (fewer partial traces) and lands on the rays of a cold start."""
+    lens = presets.cooke_triplet()
+    new = lens.scaled(1.003)
+    pupil = rt.pupil_grid(18, 24)  # 432 rays: the fitted aiming map
+    x = torch.tensor([0.0, 6.0, 12.0], dtype=F64)
+    rt._AIM_MAPS.clear()
+    cold = rt.trace_rays(new, 0.3 * x, x, pupil=pupil)
+    rt._AIM_MAPS.clear()
+    rt.trace_rays(lens, 0.3 * x, x, pupil=pupil)
+    traces: list[int] = []
+    inner = rt._closed_step
+
+    def counting(*args, **kwargs):
+        traces.append(1)
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(rt, "_closed_step", counting)
+    warm = rt.trace_rays(new, 0.3 * x, x, pupil=pupil)
+    rt._AIM_MAPS.clear()
+    traces_warm = len(traces)
+    traces.clear()
+    rt.trace_rays(new, 0.3 * x, x, pupil=pupil)
+    assert traces_warm < len(traces)  # fewer surface steps: fewer Newton traces of the front group
+    assert torch.equal(warm.valid, cold.valid)
+    torch.testing.assert_close(warm.x, cold.x, rtol=0, atol=1e-9)
+    torch.testing.assert_close(warm.weight, cold.weight, rtol=1e-7, atol=1e-12)
