@@ -409,7 +409,7 @@ def _closed_step(
     kc = c if sphere else c * (1.0 + k)
     # w = 1 − (1+k)c z: on the vertex sheet w = √(1 − (1+k)c²u) ≥ 0 (so the conic's rim test holds
     # on the intersection); the far sheet has the other sign
-    w = 1.0 - kc * (pzg - z0)
+    w = (pzg * -kc).add_(1.0 + kc * z0) if isinstance(kc, float) else 1.0 - kc * (pzg - z0)
     ok = ok & (w >= -1e-12) & torch.isfinite(t)
     # the normal m = (−c x, −c y, w), unit on a sphere; cos I = D·m̂
     cdot = torch.addcmul(L * px, M, py)
@@ -434,7 +434,10 @@ def _closed_step(
     P = torch.addcmul(P, t, D)
     opl = torch.addcmul(opl, n1, t)
     D = mu * D  # D′ = μ D + g m̂
-    D[:2].addcmul_(g * c, P2[:2], value=-1.0)
+    if isinstance(c, float):
+        D[:2].addcmul_(g, P2[:2], value=-c)
+    else:
+        D[:2].addcmul_(g * c, P2[:2], value=-1.0)
     D[2].addcmul_(g, w)
     return P, D, opl, reason, alive
 
