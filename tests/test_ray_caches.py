@@ -145,3 +145,34 @@ def test_a_new_lens_aims_from_a_kept_aim_of_a_similar_one_to_the_same_rays(monke
     assert torch.equal(warm.valid, cold.valid)
     torch.testing.assert_close(warm.x, cold.x, rtol=0, atol=1e-9)
     torch.testing.assert_close(warm.weight, cold.weight, rtol=1e-7, atol=1e-12)
+
+
+def test_a_new_field_point_aims_from_the_kept_aim_turned_to_its_azimuth(monkeypatch):
+    """The aim of a rotationally symmetric lens turns with the field: a point at the radius of a kept
+    one but 70° round starts from that aim rotated, needs fewer front-group traces than from the
+    paraxial aim, and lands on the same rays."""
+    system = rt.ray_system(presets.cooke_triplet())
+    pupil = rt.pupil_grid(18, 24)
+    r, phi = 9.0, math.radians(70.0)
+    x2, y2 = torch.tensor([r * math.cos(phi)], dtype=F64), torch.tensor([r * math.sin(phi)], dtype=F64)
+    rt._AIM_MAPS.clear()
+    cold = rt.trace_rays(system, x2, y2, pupil=pupil)
+    rt._AIM_MAPS.clear()
+    rt.trace_rays(system, torch.tensor([r], dtype=F64), torch.tensor([0.0], dtype=F64), pupil=pupil)
+    steps: list[int] = []
+    inner = rt._closed_step
+
+    def counting(*args, **kwargs):
+        steps.append(1)
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(rt, "_closed_step", counting)
+    warm = rt.trace_rays(system, x2, y2, pupil=pupil)
+    n_warm = len(steps)
+    rt._AIM_MAPS.clear()
+    steps.clear()
+    rt.trace_rays(system, x2, y2, pupil=pupil)
+    assert n_warm < len(steps)
+    assert torch.equal(warm.valid, cold.valid)
+    torch.testing.assert_close(warm.x, cold.x, rtol=0, atol=1e-9)
+    torch.testing.assert_close(warm.y, cold.y, rtol=0, atol=1e-9)

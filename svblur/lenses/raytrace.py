@@ -755,40 +755,52 @@ def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) 
     return (s, nd) + lens_key + tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in (ox, oy))
 
 
-def _warm_tag(system: RaySystem, par: ParaxialData) -> tuple | None:
-    """What a later lens compares to warm-start from this aim: the front group's layout and
-    first-order data (stop, surfaces to it, an unbatched lens only) and its entrance pupil."""
+def _warm_tag(system: RaySystem, par: ParaxialData, ox: Tensor, oy: Tensor) -> tuple | None:
+    """What a later aim compares to warm-start from this one: the front group's layout and
+    first-order data (stop, surfaces to it, an unbatched lens only), its entrance pupil and the
+    field points ``[n]`` (object slopes or heights)."""
     if len(system.batch_shape) != 0:
         return None
     s = system.stop
     front = torch.cat((system.curvature[: s + 1], system.thickness[: s + 1])).detach()
-    return (s, system.n_surfaces, front, float(par.entrance_pupil_radius), float(par.stop_radius.abs()))
+    return (s, system.n_surfaces, front, float(par.entrance_pupil_radius), float(par.stop_radius.abs()),
+            ox.detach().reshape(-1), oy.detach().reshape(-1))
 
 
-def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size) -> tuple[Tensor, Tensor] | None:
-    """A first guess for a new lens's control-set aim (issue 21: first builds): the most recent
-    kept aim of a lens with the same layout whose front group is within 5 % (curvatures and
-    thicknesses), evaluated at the control set and scaled by the ratio of the paraxial entrance
+def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Tensor,
+                oy: Tensor) -> tuple[Tensor, Tensor] | None:
+    """A first guess for a control-set aim ``shape = [n, W, n_control]`` (issue 21: first builds;
+    issue 23: a kernel at a new field point): for each field point, the kept aim of the field
+    point nearest in field radius, of a lens with the same layout whose front group is within 5 %
+    (curvatures and thicknesses), rotated to the point's azimuth (a rotationally symmetric lens's
+    aim turns with the field: a(c; R f) = R a(R⁻¹ c; f)) and scaled by the ratio of the entrance
     pupils, so that Newton starts next to the solution instead of at the paraxial aim."""
-    tag = _warm_tag(system, par)
-    if tag is None or not _AIM_MAPS:
+    tag = _warm_tag(system, par, ox, oy)
+    if tag is None or not _AIM_MAPS or len(shape) != 3:
         return None
-    s, n, front, r_ep, _ = tag
+    s, n_s, front, r_ep, _, tx, ty = tag
+    if tx.numel() != shape[0]:
+        return None
+    pool = []
     for coef_x, coef_y, other in reversed(_AIM_MAPS.values()):
-        if other is None or other[:2] != (s, n) or coef_x.shape[:-1] != shape[:-1]:
+        if (other is None or other[:2] != (s, n_s) or coef_x.dim() != 3 or coef_x.shape[1] != shape[1]
+                or other[5].numel() != coef_x.shape[0]):
             continue
         if not bool(((other[2] - front).abs() <= 0.05 * front.abs().clamp_min(1e-3)).all()):
             continue
-        V = _control_monomials()
-        scale = r_ep / other[3]
-        return (coef_x @ V.T) * scale, (coef_y @ V.T) * scale
-    return None
-
-
-@functools.lru_cache(maxsize=1)
-def _control_monomials() -> Tensor:
+        pool.append((coef_x, coef_y, other[5], other[6], torch.full_like(other[5], r_ep / other[3])))
+    if not pool:
+        return None
+    CX, CY, FX, FY, SC = (torch.cat(parts) for parts in zip(*pool, strict=True))
+    j = (torch.hypot(tx, ty)[:, None] - torch.hypot(FX, FY)[None, :]).abs().argmin(1)
+    dphi = torch.atan2(ty, tx) - torch.atan2(FY[j], FX[j])
+    cs, sn = torch.cos(dphi)[:, None], torch.sin(dphi)[:, None]
     cu, cv, _ = _control_set()
-    return _monomials(cu, cv, _MAP_DEGREE)[0]
+    V = _monomials(cs * cu + sn * cv, cs * cv - sn * cu, _MAP_DEGREE)[0]  # at R⁻¹ c, [n, n_control, T]
+    ax = torch.einsum("nwt,nct->nwc", CX[j], V)
+    ay = torch.einsum("nwt,nct->nwc", CY[j], V)
+    cs, sn, sc = cs[..., None], sn[..., None], SC[j][:, None, None]
+    return (cs * ax - sn * ay) * sc, (sn * ax + cs * ay) * sc
 
 
 @functools.lru_cache(maxsize=1)
@@ -873,7 +885,7 @@ def _aim_real_mapped(
         if hit is None:
             # 1e-10·r_stop: four orders below the degree-5 fit's own error (≈1e-5·r_stop)
             shape = torch.broadcast_shapes(ox.shape[:-1], index.shape[:-1]) + (cu.numel(),)
-            start = _warm_start(system, par, shape) if key is not None else None
+            start = _warm_start(system, par, shape, ox, oy) if key is not None else None
             cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd,
                                          exact_jacobian=False, tol=1e-10, start=start)
             if start is not None and not bool(cok.all()):  # a poor guess: from the paraxial aim
@@ -881,7 +893,7 @@ def _aim_real_mapped(
                                              exact_jacobian=False, tol=1e-10)
             if not bool(cok.all()):
                 return None
-            hit = (cax @ pinv.T, cay @ pinv.T, _warm_tag(system, par))  # [..., T]
+            hit = (cax @ pinv.T, cay @ pinv.T, _warm_tag(system, par, ox, oy))  # [..., T]
             if key is not None:
                 while len(_AIM_MAPS) >= _AIM_MAPS_MAX:
                     _AIM_MAPS.pop(next(iter(_AIM_MAPS)))
