@@ -263,8 +263,10 @@ class _Surface(NamedTuple):
     closed: bool  # a sphere or conic: the closed-form step (no aspheric, odd or ideal-lens term)
 
 
-#: Per-system step data, keyed by the system's identity and its tensors' versions (an in-place
-#: edit changes a version, so no stale entry is ever returned); never built under autograd.
+#: Per-system data (the step plan, the media, the paraxial data, the aim key), keyed by the system's
+#: identity and its tensors' versions (an in-place edit changes a version, so no stale entry is ever
+#: returned; the entry holds the system, so its id is not reused); never kept for a system with a
+#: tensor that requires grad. Most recently used last, at most _PLANS_MAX entries.
 _PLANS: dict[tuple, tuple[Any, tuple[int, ...], Any]] = {}
 _PLANS_MAX = 64
 
