@@ -36,6 +36,7 @@ exit-pupil reference sphere) and ch. 5; Spencer & Murty, JOSA 52, 672 (1962).
 """
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -195,8 +196,13 @@ def system_paraxial(system: RaySystem) -> ParaxialData:
     Two rays from the first vertex plane, A = (y 1, nu 0) and B = (y 0, nu 1), reach the stop at
     heights y_A, y_B; the chief ray (through the stop centre) then crosses the axis in object
     space at z_ep = n₀ y_B / y_A (Welford §2.4). The exit pupil is where that chief ray crosses the
-    axis in image space.
+    axis in image space. Kept per system (identity and tensor versions) while no gradient flows.
     """
+    out: ParaxialData = _memo(system, "paraxial", lambda: _system_paraxial(system))
+    return out
+
+
+def _system_paraxial(system: RaySystem) -> ParaxialData:
     c, t, n = system.curvature, system.thickness, system.primary_index
     one, zero = torch.ones_like(c[..., 0]), torch.zeros_like(c[..., 0])
     s = system.stop
@@ -246,6 +252,235 @@ def _s(t: Tensor, i: int, nd: int) -> Tensor:
     return v.reshape(v.shape + (1,) * nd)
 
 
+class _Surface(NamedTuple):
+    """What one trace step needs of a surface: Python floats for an unbatched system without
+    gradients (so spheres, planes and unclipped surfaces skip terms), else broadcastable views."""
+
+    c: Tensor | float
+    k: Tensor | float
+    z0: Tensor | float
+    sd2: Tensor | float | None  # None: no semi-diameter to clip by
+    closed: bool  # a sphere or conic: the closed-form step (no aspheric, odd or ideal-lens term)
+
+
+#: Per-system data (the step plan, the media, the paraxial data, the aim key), keyed by the system's
+#: identity and its tensors' versions (an in-place edit changes a version, so no stale entry is ever
+#: returned; the entry holds the system, so its id is not reused); never kept for a system with a
+#: tensor that requires grad. Most recently used last, at most _PLANS_MAX entries.
+_PLANS: dict[tuple, tuple[Any, tuple[int, ...], Any]] = {}
+_PLANS_MAX = 64
+
+
+def _system_tensors(system: RaySystem) -> tuple[Tensor, ...]:
+    return tuple(t for t in system if isinstance(t, Tensor))
+
+
+def _memo(system: RaySystem, what: Any, build: Any) -> Any:
+    """``build()`` cached per (system, what): reused while the system is the same object with the
+    same tensor versions; never cached for a system with a tensor that requires a gradient."""
+    tensors = _system_tensors(system)
+    if any(t.requires_grad for t in tensors):
+        return build()
+    key = (id(system), what)
+    versions = tuple(t._version for t in tensors)
+    hit = _PLANS.pop(key, None)
+    if hit is not None and hit[0] is system and hit[1] == versions:
+        _PLANS[key] = hit  # most recently used last: systems made per call do not push it out
+        return hit[2]
+    out = build()
+    while len(_PLANS) >= _PLANS_MAX:
+        _PLANS.pop(next(iter(_PLANS)))
+    _PLANS[key] = (system, versions, out)
+    return out
+
+
+def _surface_plan(system: RaySystem, nd: int) -> list[_Surface]:
+    """The per-surface step data of a system whose rays have ``nd`` trailing dims."""
+
+    def build() -> list[_Surface]:
+        n_s = system.n_surfaces
+        asph = system.aspheric
+        has_asph = ((asph != 0).reshape(-1, n_s, asph.shape[-1]).any(0).any(-1).tolist() if asph.shape[-1]
+                    else [False] * n_s)
+        odd = system.odd_aspheric
+        has_odd = (odd != 0).any(-1).tolist() if odd is not None and odd.shape[-1] else [False] * n_s
+        ideal = (system.ideal_power != 0).tolist() if system.ideal_power is not None else [False] * n_s
+        closed = [not (a or o or p) for a, o, p in zip(has_asph, has_odd, ideal, strict=True)]
+        params = (system.curvature, system.conic, system.vertex_z, system.semi_diameter)
+        grads = any(t.requires_grad for t in params)
+        if len(system.batch_shape) == 0 and not grads:
+            cf, kf, zf, sf = (t.tolist() for t in params)
+            return [_Surface(cf[i], kf[i], zf[i], None if math.isinf(sf[i]) else sf[i] * sf[i], closed[i])
+                    for i in range(n_s)]
+        pad = (1,) * nd
+        c, k, z0, sd = (t.movedim(-1, 0).reshape((n_s,) + t.shape[:-1] + pad).unbind(0) for t in params)
+        clip = torch.isfinite(system.semi_diameter).reshape(-1, n_s).any(0).tolist()
+        return [_Surface(c[i], k[i], z0[i], sd[i] * sd[i] if clip[i] else None, closed[i]) for i in range(n_s)]
+
+    plan: list[_Surface] = _memo(system, ("plan", nd), build)
+    return plan
+
+
+def _media(system: RaySystem, index: Tensor, nd: int) -> tuple[tuple[Tensor, ...], ...]:
+    """Per surface i: n₁ (before it), μ = n₁/n₂, μ² and 1 − μ², viewed as ``[*b, W] + (1,)*(nd−1)``."""
+
+    def build() -> tuple[tuple[Tensor, ...], ...]:
+        nn = index.movedim(-1, 0)
+        nn = nn.reshape(nn.shape + (1,) * (nd - 1))
+        mu = nn[:-1] / nn[1:]
+        mu2 = mu * mu
+        return tuple(t.unbind(0) for t in (nn, mu, mu2, 1.0 - mu2))
+
+    if index is system.index or index is system.primary_index:
+        media: tuple[tuple[Tensor, ...], ...] = _memo(system, ("media", nd, index is system.index), build)
+        return media
+    return build()
+
+
+_DIR_PARKED: dict[tuple, Tensor] = {}
+
+
+def _parked_direction(like: Tensor) -> Tensor:
+    """(0, 0, 1) shaped ``[3] + (1,)*(like.dim() − 1)``: a dropped ray's direction (along +z)."""
+    key = (like.dim(), like.dtype, like.device)
+    t = _DIR_PARKED.get(key)
+    if t is None:
+        t = torch.tensor([0.0, 0.0, 1.0], dtype=like.dtype, device=like.device).reshape((3,) + (1,) * (like.dim() - 1))
+        _DIR_PARKED[key] = t
+    return t
+
+
+_CODES: dict[tuple, tuple[Tensor, ...]] = {}
+
+
+def _failure_codes(reason: Tensor) -> tuple[Tensor, ...]:
+    """The codes 0–4 as 0-d tensors of the reason's dtype and device (so ``where`` keeps int8)."""
+    key = (reason.dtype, reason.device)
+    hit = _CODES.get(key)
+    if hit is None:
+        hit = _CODES[key] = tuple(torch.tensor(i, dtype=reason.dtype, device=reason.device) for i in range(5))
+    return hit
+
+
+def _tiny(x: Tensor) -> Tensor:
+    """x clamped to ≥ 1e-300: a square root of it has a finite gradient (0 where x < 0 was cut)."""
+    return x.clamp_min(1e-300)
+
+
+def _closed_step(
+    P: Tensor, D: Tensor, opl: Tensor, reason: Tensor, alive: Tensor, s: _Surface, n1: Tensor, mu: Tensor,
+    mu2: Tensor, one_mu2: Tensor, clip: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """One sphere/conic surface on stacked rays P = (x, y, z) and D = (L, M, N) ``[3, ...]``.
+
+    The conic root of Spencer & Murty (1962) in the stable form of :func:`._surfaces._conic_root`
+    (a = c(1 + k N²) for a unit direction), the normal m = (−c x, −c y, 1 − (1+k) c z)/|m| (unit on
+    a sphere: no normalisation) and the vector Snell law of :func:`._surfaces.refract`, fused: the
+    same rays with about a third of the tensor operations. A ray that fails here or before keeps
+    its first failure code and is frozen (its step and bend are 0: finite numbers, zero gradients);
+    :func:`trace_through` parks the dropped rays once at the end.
+    """
+    c, k, z0 = s.c, s.k, s.z0
+    x, y, z = P.unbind(0)
+    L, M, N = D.unbind(0)
+    zl = z - z0
+    sphere = isinstance(k, float) and k == 0.0
+    kz = zl if sphere else zl * (1.0 + k)
+    # −h = N − c(xL + yM + (1+k) z N),  q = c(x² + y² + (1+k) z²) − 2z
+    dot = torch.addcmul(torch.addcmul(x * L, y, M), kz, N)
+    sq2 = torch.addcmul(torch.addcmul(x * x, y, y), kz, zl)
+    if isinstance(c, float):
+        nh = torch.sub(N, dot, alpha=c)
+        q = torch.sub(sq2 * c, zl, alpha=2.0)
+    else:
+        nh = N - c * dot
+        q = c * sq2 - 2.0 * zl
+    a: Tensor | float = c if sphere else c * (1.0 + k * (N * N))
+    disc = torch.sub(nh * nh, q, alpha=a) if isinstance(a, float) else nh * nh - a * q
+    ok = disc >= 0.0
+    root = torch.copysign(torch.sqrt(_tiny(disc)), N)
+    # t = q/(−h + σ√·) where −h and σ√· agree in sign (|den| ≥ |num2|), else (−h − σ√·)/a
+    first = nh * root >= 0.0
+    d = torch.where(first, nh + root, a)
+    d_ok = d.abs() > 1e-300
+    ok = ok & d_ok
+    t = torch.where(ok, torch.where(first, q, nh - root) / torch.where(d_ok, d, 1.0), 0.0)
+    P2 = torch.addcmul(P, t, D)
+    px, py, pzg = P2.unbind(0)
+    u = torch.addcmul(px * px, py, py)
+    kc = c if sphere else c * (1.0 + k)
+    # w = 1 − (1+k)c z: on the vertex sheet w = √(1 − (1+k)c²u) ≥ 0 (so the conic's rim test holds
+    # on the intersection); the far sheet has the other sign
+    w = (pzg * -kc).add_(1.0 + kc * z0) if isinstance(kc, float) else 1.0 - kc * (pzg - z0)
+    ok = ok & (w >= -1e-12) & torch.isfinite(t)
+    # the normal m = (−c x, −c y, w), unit on a sphere; cos I = D·m̂
+    cdot = torch.addcmul(L * px, M, py)
+    cos_i = torch.sub(N * w, cdot, alpha=c) if isinstance(c, float) else N * w - c * cdot
+    inv = None
+    if not sphere:
+        inv = torch.rsqrt(_tiny(w * w + (c * c) * u))
+        cos_i = cos_i * inv
+    kq = torch.addcmul(one_mu2, mu2, cos_i * cos_i)
+    ok_r = kq >= 0.0
+    g = torch.addcmul(torch.copysign(torch.sqrt(_tiny(kq)), cos_i), mu, cos_i, value=-1.0)
+    # first failure code: 1 missed, 2 vignetted, 3 total internal reflection
+    codes = _failure_codes(reason)
+    code = torch.where(ok_r, codes[0], codes[3])
+    if clip and s.sd2 is not None:
+        code = torch.where(u <= s.sd2, code, codes[2])
+    code = torch.where(ok, code, codes[1])
+    reason = torch.where(alive, code, reason)
+    alive = reason == 0
+    t = torch.where(alive, t, 0.0)
+    g = torch.where(alive, g if inv is None else g * inv, 0.0)
+    P = torch.addcmul(P, t, D)
+    opl = torch.addcmul(opl, n1, t)
+    D = mu * D  # D′ = μ D + g m̂
+    if isinstance(c, float):
+        D[:2].addcmul_(g, P2[:2], value=-c)
+    else:
+        D[:2].addcmul_(g * c, P2[:2], value=-1.0)
+    D[2].addcmul_(g, w)
+    return P, D, opl, reason, alive
+
+
+def _general_step(
+    rays: _Rays, system: RaySystem, i: int, nd: int, n1: Tensor, n2: Tensor, clip: bool, z0: Tensor | float,
+) -> _Rays:
+    """One surface of any kind (aspheres, odd terms, an ideal lens): the per-surface functions of
+    :mod:`._surfaces`. A ray that fails keeps its first failure code and is parked on the axis."""
+    x, y, z, L, M, N, opl, reason = rays
+    asph = system.aspheric
+    c, k = _s(system.curvature, i, nd), _s(system.conic, i, nd)
+    a = asph[..., i, :].reshape(asph.shape[:-2] + (1,) * nd + asph.shape[-1:])
+    odd = None if system.odd_aspheric is None else system.odd_aspheric[i]
+    hit = intersect(x, y, z - z0, L, M, N, c, k, a, odd=odd)
+    ok = hit.ok
+    u = hit.x * hit.x + hit.y * hit.y
+    code = (~ok).to(reason.dtype)  # 0 where it met the surface, else 1 (missed)
+    if clip:
+        sd = _s(system.semi_diameter, i, nd)
+        inside = u <= sd * sd
+        code = torch.where(ok & ~inside, 2, code)
+        ok = ok & inside
+    slope, _ = sag_slope(u, c, k, a, odd)
+    nx, ny, nz = surface_normal(hit.x, hit.y, slope)
+    if system.ideal_power is not None and float(system.ideal_power[i]) != 0:  # a flat ideal thin lens
+        L2, M2, N2, ok_r, d_opl = ideal_lens(hit.x, hit.y, L, M, N, system.ideal_power[i], n1, n2)
+        opl = opl + d_opl
+    else:
+        L2, M2, N2, ok_r = refract(L, M, N, nx, ny, nz, n1, n2)
+    code = torch.where(ok & ~ok_r, 3, code)
+    ok = ok & ok_r
+    reason = torch.where((reason == 0) & ~ok, code, reason)
+    alive = reason == 0
+    opl = torch.where(alive, opl + n1 * hit.t, 0.0)
+    x, y = torch.where(alive, hit.x, 0.0), torch.where(alive, hit.y, 0.0)
+    z = torch.where(alive, hit.z + z0, z0)
+    L, M, N = torch.where(alive, L2, 0.0), torch.where(alive, M2, 0.0), torch.where(alive, N2, 1.0)
+    return _Rays(x, y, z, L, M, N, opl, reason)
+
+
 def trace_through(
     rays: _Rays, system: RaySystem, index: Tensor, first: int, last: int, *, clip: bool = True, nd: int = 2
 ) -> _Rays:
@@ -253,51 +488,70 @@ def trace_through(
 
     ``index [*b, W, N+1]`` is viewed to broadcast as ``[*b, W] + (1,)*(nd-1)`` with the ray tensors,
     whose trailing ``nd`` dims are (W, rays...). A ray that fails keeps its first failure code and
-    is parked on the axis travelling along +z, so later surfaces see finite numbers.
+    is parked on the axis travelling along +z, so later surfaces see finite numbers. Spheres and
+    conics take the fused closed-form step (:func:`_closed_step`), other surfaces the per-surface
+    functions of :mod:`._surfaces`.
     """
-    x, y, z, L, M, N, opl, reason = rays
-    vz = system.vertex_z
-    asph = system.aspheric
-    pad = (1,) * (nd - 1)
-    # surfaces without aspheric terms take the closed-form path (no polynomial work)
-    n_s = asph.shape[-2]
-    has_asph = ((asph != 0).reshape(-1, n_s, asph.shape[-1]).any(0).any(-1).tolist() if asph.shape[-1]
-                else [False] * n_s)
-    no_asph = asph.new_zeros((1,) * nd + (0,))
+    if first >= last:
+        return rays
+    return _unpack(_trace_state(_pack(rays), system, index, first, last, clip, nd), system, nd)
+
+
+class _State(NamedTuple):
+    """Rays while they are traced: stacked positions and directions ``[3, ...]``, the optical path,
+    the first failure code, whether each ray still travels, and whether the dropped ones are
+    parked (on the axis, along +z) or frozen where they failed (the fused step's way)."""
+
+    P: Tensor
+    D: Tensor
+    opl: Tensor
+    reason: Tensor
+    alive: Tensor
+    parked: bool
+    z_last: Tensor | float  # the vertex of the last surface traced (where a parked ray sits)
+
+
+def _pack(rays: _Rays) -> _State:
+    x, y, z, L, M, N, opl, reason = torch.broadcast_tensors(*rays)
+    return _State(torch.stack((x, y, z)), torch.stack((L, M, N)), opl, reason, reason == 0, True, 0.0)
+
+
+def _trace_state(st: _State, system: RaySystem, index: Tensor, first: int, last: int, clip: bool, nd: int) -> _State:
+    """:func:`trace_through` on a :class:`_State` (no packing, no parking)."""
+    plan = _surface_plan(system, nd)
+    n1s, mus, mu2s, one_mu2s = _media(system, index, nd)
+    P, D, opl, reason, alive, parked, z_last = st
     for i in range(first, last):
-        c, k = _s(system.curvature, i, nd), _s(system.conic, i, nd)
-        a = asph[..., i, :].reshape(asph.shape[:-2] + (1,) * nd + asph.shape[-1:]) if has_asph[i] else no_asph
-        z0 = _s(vz, i, nd)
-        n1 = index[..., i].reshape(index.shape[:-1] + pad)
-        n2 = index[..., i + 1].reshape(index.shape[:-1] + pad)
-        odd = None if system.odd_aspheric is None else system.odd_aspheric[i]
-        hit = intersect(x, y, z - z0, L, M, N, c, k, a, odd=odd)
-        ok = hit.ok
-        # a ray must travel forward in its medium (t ≥ 0 except at the start plane)
-        u = hit.x * hit.x + hit.y * hit.y
-        code = (~ok).to(reason.dtype)  # 0 where it met the surface, else 1 (missed)
-        if clip:
-            sd = _s(system.semi_diameter, i, nd)
-            inside = u <= sd * sd
-            code = torch.where(ok & ~inside, 2, code)
-            ok = ok & inside
-        slope, ok_s = sag_slope(u, c, k, a, odd)
-        nx, ny, nz = surface_normal(hit.x, hit.y, slope)
-        if system.ideal_power is not None and float(system.ideal_power[i]) != 0:  # a flat ideal thin lens
-            L2, M2, N2, ok_r, d_opl = ideal_lens(hit.x, hit.y, L, M, N, system.ideal_power[i], n1, n2)
-            opl = opl + d_opl
+        s = plan[i]
+        if s.closed:
+            P, D, opl, reason, alive = _closed_step(P, D, opl, reason, alive, s, n1s[i], mus[i], mu2s[i],
+                                                    one_mu2s[i], clip)
+            parked = False
         else:
-            L2, M2, N2, ok_r = refract(L, M, N, nx, ny, nz, n1, n2)
-        code = torch.where(ok & ~ok_r, 3, code)
-        ok = ok & ok_r
-        code = torch.where(ok & ~ok_s & (u > 0), 1, code)
-        reason = torch.where((reason == 0) & ~ok, code, reason)
-        alive = reason == 0
-        opl = torch.where(alive, opl + n1 * hit.t, 0.0)
-        x, y = torch.where(alive, hit.x, 0.0), torch.where(alive, hit.y, 0.0)
-        z = torch.where(alive, hit.z + z0, z0)
-        L, M, N = torch.where(alive, L2, 0.0), torch.where(alive, M2, 0.0), torch.where(alive, N2, 1.0)
-    return _Rays(x, y, z, L, M, N, opl, reason)
+            if not parked:
+                P, D, opl = _park(P, D, opl, alive, z_last)
+            (x, y, z), (L, M, N) = P.unbind(0), D.unbind(0)
+            r = _general_step(_Rays(x, y, z, L, M, N, opl, reason), system, i, nd, n1s[i], n1s[i + 1], clip, s.z0)
+            P, D, opl, reason = torch.stack(r[:3]), torch.stack(r[3:6]), r.opl, r.reason
+            alive = reason == 0
+            parked = True
+        z_last = s.z0
+    return _State(P, D, opl, reason, alive, parked, z_last)
+
+
+def _park(P: Tensor, D: Tensor, opl: Tensor, alive: Tensor, z: Tensor | float) -> tuple[Tensor, Tensor, Tensor]:
+    """Dropped rays on the axis at z, along +z, with no optical path."""
+    x, y, zz = P.unbind(0)
+    L, M, N = D.unbind(0)
+    x, y, L, M, opl = (torch.where(alive, t, 0.0) for t in (x, y, L, M, opl))
+    return (torch.stack((x, y, torch.where(alive, zz, z))), torch.stack((L, M, torch.where(alive, N, 1.0))), opl)
+
+
+def _unpack(st: _State, system: RaySystem, nd: int) -> _Rays:
+    P, D, opl = (st.P, st.D, st.opl) if st.parked else _park(st.P, st.D, st.opl, st.alive, st.z_last)
+    x, y, z = P.unbind(0)
+    L, M, N = D.unbind(0)
+    return _Rays(x, y, z, L, M, N, opl, st.reason)
 
 
 def _to_plane(rays: _Rays, z_plane: Tensor, n: Tensor) -> _Rays:
@@ -314,6 +568,22 @@ def _to_plane(rays: _Rays, z_plane: Tensor, n: Tensor) -> _Rays:
     )
 
 
+def _state_to_plane(st: _State, z_plane: Tensor, n: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`_to_plane` of a traced state: the same rays, the dropped ones parked on the plane,
+    stacked (x, y, z, L, M, N, opl) ``[7, ...]``, and their reasons."""
+    P, D, opl, reason, alive = st.P, st.D, st.opl, st.reason, st.alive
+    N = D[2]
+    fwd = N > 1e-12
+    reason = torch.where(alive & ~fwd, 1, reason).to(reason.dtype)
+    alive = alive & fwd
+    t = torch.where(alive, (z_plane - P[2]) / torch.where(fwd, N, 1.0), 0.0)
+    XY = torch.where(alive, torch.addcmul(P[:2], t, D[:2]), 0.0)
+    Dp = torch.where(alive, D, _parked_direction(D))
+    opl = torch.where(alive, torch.addcmul(opl, n, t), 0.0)
+    S = torch.cat((XY, (z_plane + torch.zeros_like(t))[None], Dp, opl[None]))
+    return S, reason
+
+
 # ----------------------------------------------------------------------------- ray aiming
 def _launch(
     ax: Tensor, ay: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, nd: int
@@ -327,8 +597,18 @@ def _launch(
     def v(t: Tensor) -> Tensor:
         return t.reshape(t.shape + (1,) * nd)
 
-    inf = v(par.infinite)
     zep = v(par.entrance_pupil_z)
+    if par.infinite.dim() == 0 and bool(par.infinite):  # one lens at infinity: that branch alone
+        norm = torch.rsqrt(torch.addcmul(torch.addcmul(torch.ones_like(ox), ox, ox), oy, oy))
+        L, M, N = ox * norm, oy * norm, norm
+        s = -torch.addcmul(ax * L, ay, M)
+        x, y, z = torch.addcmul(ax, s, L), torch.addcmul(ay, s, M), torch.addcmul(zep, s, N)
+        shape = torch.broadcast_shapes(x.shape, y.shape, z.shape, L.shape)
+        P = torch.stack(torch.broadcast_tensors(x, y, z, L, M, N))
+        zero = torch.zeros(shape, dtype=x.dtype, device=x.device)
+        xs, ys, zs, Ls, Ms, Ns = P.expand((6,) + shape).unbind(0)
+        return _Rays(xs, ys, zs, Ls, Ms, Ns, zero, torch.zeros(shape, dtype=torch.int8, device=x.device))
+    inf = v(par.infinite)
     d = v(torch.where(par.infinite, torch.ones_like(system.object_distance), system.object_distance))
     # infinite: direction from slopes; finite: from the object point to the aim point
     dx = torch.where(inf, ox, ax - ox)
@@ -350,8 +630,11 @@ def _launch(
 def _aim_real(
     tx: Tensor, ty: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor,
     nd: int, iters: int = 12, exact_jacobian: bool = True, tol: float = 1e-13,
+    start: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Entrance-pupil crossings (ax, ay) whose rays meet the stop surface at the targets (tx, ty).
+
+    ``start``: the first guess (default the paraxial aim), e.g. a nearby lens's solution.
 
     ``exact_jacobian=False`` (weights not needed, no autograd) keeps the last forward-difference
     Jacobian instead of re-evaluating it by central differences at the solution.
@@ -383,6 +666,8 @@ def _aim_real(
         rs = par.stop_radius.reshape(par.stop_radius.shape + (1,) * nd).detach().abs()
         ax = tx.detach() * (R / rs).detach() + 0 * ox.detach()
         ay = ty.detach() * (R / rs).detach() + 0 * oy.detach()
+        if start is not None:
+            ax, ay = start[0] + 0 * ax, start[1] + 0 * ay
         tx0, ty0 = tx.detach(), ty.detach()
         # Newton with a forward-difference Jacobian at the start, then Broyden's rank-1 updates
         # (one partial trace per iteration instead of three)
@@ -447,24 +732,145 @@ _MAP_DEGREE = 5
 #: Fitted stop → entrance-pupil maps by (front group, field points, wavelengths): a map depends on
 #: nothing else, so the traces that share it (a wave kernel's coarse extent and its pupil grid, a
 #: field's repeated builds) aim once. Keyed by value, never with gradients; most recent last.
-_AIM_MAPS: dict[tuple, tuple[Tensor, Tensor]] = {}
+_AIM_MAPS: dict[tuple, tuple[Tensor, Tensor, Any]] = {}
 _AIM_MAPS_MAX = 32
 
 
 def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) -> tuple | None:
-    """The value key of a control-set aim (None while any input carries a gradient)."""
+    """The value key of a control-set aim (None while any input carries a gradient). The front
+    group's bytes are kept per system; only the field points are read per call."""
     s = system.stop
-    parts = (system.curvature[..., : s + 1], system.conic[..., : s + 1], system.aspheric[..., : s + 1, :],
-             system.thickness[..., : s + 1], index[..., : s + 2], system.object_distance,
-             system.entrance_pupil_radius, ox, oy)
-    if torch.is_grad_enabled() and any(t.requires_grad for t in parts):
+
+    def parts() -> tuple[Tensor, ...]:
+        return (system.curvature[..., : s + 1], system.conic[..., : s + 1], system.aspheric[..., : s + 1, :],
+                system.thickness[..., : s + 1], index[..., : s + 2], system.object_distance,
+                system.entrance_pupil_radius)
+
+    def front() -> tuple:
+        return tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in parts())
+
+    if torch.is_grad_enabled() and (ox.requires_grad or oy.requires_grad or index.requires_grad
+                                    or any(t.requires_grad for t in parts())):
         return None
-    return (s, nd) + tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in parts)
+    lens_key = (_memo(system, ("aim_key", index is system.index), front) if index is system.index
+                or index is system.primary_index else front())
+    return (s, nd) + lens_key + tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in (ox, oy))
+
+
+def _warm_tag(system: RaySystem, par: ParaxialData, ox: Tensor, oy: Tensor) -> tuple | None:
+    """What a later aim compares to warm-start from this one: the front group's layout and
+    first-order data (stop, surfaces to it, an unbatched lens only), its entrance pupil and the
+    field points ``[n]`` (object slopes or heights)."""
+    if len(system.batch_shape) != 0:
+        return None
+    s = system.stop
+    front = torch.cat((system.curvature[: s + 1], system.thickness[: s + 1])).detach()
+    return (s, system.n_surfaces, front, float(par.entrance_pupil_radius), float(par.stop_radius.abs()),
+            ox.detach().reshape(-1), oy.detach().reshape(-1))
+
+
+def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Tensor,
+                oy: Tensor) -> tuple[Tensor, Tensor] | None:
+    """A first guess for a control-set aim ``shape = [n, W, n_control]`` (issue 21: first builds;
+    issue 23: a kernel at a new field point): for each field point, the kept aim of the field
+    point nearest in field radius, of a lens with the same layout whose front group is within 5 %
+    (curvatures and thicknesses), rotated to the point's azimuth (a rotationally symmetric lens's
+    aim turns with the field: a(c; R f) = R a(R⁻¹ c; f)) and scaled by the ratio of the entrance
+    pupils, so that Newton starts next to the solution instead of at the paraxial aim."""
+    tag = _warm_tag(system, par, ox, oy)
+    if tag is None or not _AIM_MAPS or len(shape) != 3:
+        return None
+    s, n_s, front, r_ep, _, tx, ty = tag
+    if tx.numel() != shape[0]:
+        return None
+    pool = []
+    for coef_x, coef_y, other in reversed(_AIM_MAPS.values()):
+        if (other is None or other[:2] != (s, n_s) or coef_x.dim() != 3 or coef_x.shape[1] != shape[1]
+                or other[5].numel() != coef_x.shape[0]):
+            continue
+        if not bool(((other[2] - front).abs() <= 0.05 * front.abs().clamp_min(1e-3)).all()):
+            continue
+        pool.append((coef_x, coef_y, other[5], other[6], torch.full_like(other[5], r_ep / other[3])))
+    if not pool:
+        return None
+    CX, CY, FX, FY, SC = (torch.cat(parts) for parts in zip(*pool, strict=True))
+    j = (torch.hypot(tx, ty)[:, None] - torch.hypot(FX, FY)[None, :]).abs().argmin(1)
+    dphi = torch.atan2(ty, tx) - torch.atan2(FY[j], FX[j])
+    cs, sn = torch.cos(dphi)[:, None], torch.sin(dphi)[:, None]
+    cu, cv, _ = _control_set()
+    V = _monomials(cs * cu + sn * cv, cs * cv - sn * cu, _MAP_DEGREE)[0]  # at R⁻¹ c, [n, n_control, T]
+    ax = torch.einsum("nwt,nct->nwc", CX[j], V)
+    ay = torch.einsum("nwt,nct->nwc", CY[j], V)
+    cs, sn, sc = cs[..., None], sn[..., None], SC[j][:, None, None]
+    return (cs * ax - sn * ay) * sc, (sn * ax + cs * ay) * sc
+
+
+@functools.lru_cache(maxsize=1)
+def _control_set() -> tuple[Tensor, Tensor, Tensor]:
+    """The aiming control set (chief + 4 rings × 12, normalised stop coordinates) and the
+    pseudo-inverse of its degree-5 monomials (internal constants, never handed out)."""
+    rings = torch.tensor([0.35, 0.65, 0.88, 1.0], dtype=torch.float64)
+    ang = torch.arange(12, dtype=torch.float64) * (2 * math.pi / 12)
+    cu = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.cos(ang)).reshape(-1)))
+    cv = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.sin(ang)).reshape(-1)))
+    V, _, _ = _monomials(cu, cv, _MAP_DEGREE)
+    return cu, cv, torch.linalg.pinv(V)  # pinv [T, n_control]
+
+
+class _PupilEntry(NamedTuple):
+    """A validated pupil with the chief ray in front (``PX``, ``PY`` ``[R+1]``) and its weights."""
+
+    px: Tensor
+    py: Tensor
+    pw: Tensor
+    PX: Tensor
+    PY: Tensor
+    versions: tuple[int, ...]
+    monomials: dict  # degree -> (V, V_u, V_v) of PX, PY, filled on first use
+
+
+_PUPILS: dict[tuple, _PupilEntry] = {}
+_PUPILS_MAX = 32
+
+
+def _pupil_entry(px: Tensor, py: Tensor, pw: Tensor, validate: Any) -> _PupilEntry:
+    """The pupil entry of (px, py, pw), kept by the tensors' identity and versions (so a pupil that
+    is traced again is validated once and its monomials built once); ``validate()`` checks it."""
+    if px.requires_grad or py.requires_grad or pw.requires_grad:
+        validate()
+        return _new_pupil_entry(px, py, pw)
+    key = (id(px), id(py), id(pw))
+    ver = (px._version, py._version, pw._version)
+    hit = _PUPILS.get(key)
+    if hit is not None and hit.px is px and hit.py is py and hit.pw is pw and hit.versions == ver:
+        return hit
+    validate()
+    out = _new_pupil_entry(px, py, pw)
+    while len(_PUPILS) >= _PUPILS_MAX:
+        _PUPILS.pop(next(iter(_PUPILS)))
+    _PUPILS[key] = out
+    return out
+
+
+def _new_pupil_entry(px: Tensor, py: Tensor, pw: Tensor) -> _PupilEntry:
+    zero = torch.zeros(1, dtype=torch.float64, device=px.device)
+    return _PupilEntry(px, py, pw, torch.cat((zero, px)), torch.cat((zero, py)),
+                       (px._version, py._version, pw._version), {})
+
+
+def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> Tensor:
+    """The aiming map's monomials and their u, v derivatives at the pupil points, stacked ``[3R, T]``."""
+    if entry is None:
+        return torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
+    hit = entry.monomials.get(_MAP_DEGREE)
+    if hit is None:
+        hit = entry.monomials[_MAP_DEGREE] = torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
+    return hit
 
 
 def _aim_real_mapped(
     PX: Tensor, PY: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor, nd: int,
-    refine: bool = True,
+    refine: bool = True, pupil: _PupilEntry | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
     """Real aiming for a dense pupil: Newton-aim a control set (chief + 4 rings × 12), fit the map
     stop → entrance pupil by a degree-5 polynomial per field point and wavelength, evaluate it at all
@@ -474,33 +880,38 @@ def _aim_real_mapped(
     (the caller then aims every ray exactly)."""
     s = system.stop
     rs = par.stop_radius.abs().reshape(par.stop_radius.shape + (1,) * nd)
-    rings = torch.tensor([0.35, 0.65, 0.88, 1.0], dtype=torch.float64)
-    ang = torch.arange(12, dtype=torch.float64) * (2 * math.pi / 12)
-    cu = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.cos(ang)).reshape(-1)))
-    cv = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.sin(ang)).reshape(-1)))
+    cu, cv, pinv = _control_set()
     with torch.no_grad():
         key = _aim_key(system, index, ox, oy, nd)
         hit = _AIM_MAPS.get(key) if key is not None else None
         if hit is None:
             # 1e-10·r_stop: four orders below the degree-5 fit's own error (≈1e-5·r_stop)
+            shape = torch.broadcast_shapes(ox.shape[:-1], index.shape[:-1]) + (cu.numel(),)
+            start = _warm_start(system, par, shape, ox, oy) if key is not None else None
             cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd,
-                                         exact_jacobian=False, tol=1e-10)
+                                         exact_jacobian=False, tol=1e-10, start=start)
+            if start is not None and not bool(cok.all()):  # a poor guess: from the paraxial aim
+                cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd,
+                                             exact_jacobian=False, tol=1e-10)
             if not bool(cok.all()):
                 return None
-            V, _, _ = _monomials(cu, cv, _MAP_DEGREE)
-            pinv = torch.linalg.pinv(V)  # [T, n_control]
-            hit = (cax @ pinv.T, cay @ pinv.T)  # [..., T]
+            hit = (cax @ pinv.T, cay @ pinv.T, _warm_tag(system, par, ox, oy))  # [..., T]
             if key is not None:
                 while len(_AIM_MAPS) >= _AIM_MAPS_MAX:
                     _AIM_MAPS.pop(next(iter(_AIM_MAPS)))
                 _AIM_MAPS[key] = hit
-        coef_x, coef_y = hit
-        Va, Vu, Vv = _monomials(PX, PY, _MAP_DEGREE)
-        ax, ay = coef_x @ Va.T, coef_y @ Va.T
-        axu, axv, ayu, ayv = coef_x @ Vu.T, coef_x @ Vv.T, coef_y @ Vu.T, coef_y @ Vv.T
+        coef_x, coef_y, _ = hit
+        # the map and its two derivatives at every pupil point, one product for x and one for y
+        Vcat = _pupil_monomials(pupil, PX, PY)
+        nr = PX.numel()
+        out_x, out_y = coef_x @ Vcat.T, coef_y @ Vcat.T  # [..., 3R]
+        ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
+        ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]
         det = axu * ayv - axv * ayu
         good = det.abs() > 1e-12
         det_s = torch.where(good, det, torch.ones_like(det))
+        if not refine:  # the fit alone (≈1e-5·r_stop on the presets); the caller checks it at the stop
+            return ax, ay, good, torch.where(good, det_s.abs(), 0.0)
     tx, ty = rs * PX, rs * PY
 
     def stop_hit(ax: Tensor, ay: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -515,9 +926,6 @@ def _aim_real_mapped(
         return ax - dax, ay - day, ok, torch.maximum(rx.abs(), ry.abs())
 
     with torch.no_grad():
-        if not refine:  # the fit alone (≈1e-5·r_stop on the presets); the caller checks it at the stop
-            good_all = good & torch.ones_like(ax, dtype=torch.bool)
-            return ax, ay, good_all, torch.where(good_all, det_s.abs(), torch.zeros_like(det_s))
         # two corrections, then the caller's full trace measures the residual at the stop
         # (trace_rays drops rays left above 1e-8·r_stop); more while the first leaves it large
         for it in range(6):
@@ -794,19 +1202,24 @@ def trace_rays(
     except RuntimeError as err:
         raise ValueError(f"x {tuple(xt.shape)}, y {tuple(yt.shape)} and the lens batch "
                          f"{tuple(system.batch_shape)} must broadcast") from err
+    entry = None
     if pupil is None:
         px, py, pw = pupil_grid(n_radial, n_angular)
+    elif len(pupil) == 3 and all(isinstance(t, Tensor) and t.dtype == torch.float64 and t.dim() == 1
+                                 for t in pupil):
+        px, py, pw = pupil
+        entry = _pupil_entry(px, py, pw, lambda: _check_pupil(px, py, pw))
     else:
         px, py = as_float64("pupil[0]", pupil[0]).reshape(-1), as_float64("pupil[1]", pupil[1]).reshape(-1)
         pw = (torch.full_like(px, 1.0 / px.numel()) if len(pupil) == 2
               else as_float64("pupil[2]", pupil[2]).reshape(-1))
-        if px.shape != py.shape or pw.shape != px.shape:
-            raise ValueError("pupil coordinates and weights must have the same length")
-        if bool((px * px + py * py > 1 + 1e-12).any()):
-            raise ValueError("pupil coordinates must lie in the unit disc")
+        _check_pupil(px, py, pw)
     # chief ray first, then the pupil
-    PX = torch.cat((torch.zeros(1, dtype=torch.float64), px))
-    PY = torch.cat((torch.zeros(1, dtype=torch.float64), py))
+    if entry is not None:
+        PX, PY = entry.PX, entry.PY
+    else:
+        PX = torch.cat((torch.zeros(1, dtype=torch.float64), px))
+        PY = torch.cat((torch.zeros(1, dtype=torch.float64), py))
     ox, oy, parx, pary = _field_to_object(xt, yt, par, system, plane)
 
     def v(t: Tensor) -> Tensor:  # [*b or batch] -> [..., 1(W), 1(R)]
@@ -826,82 +1239,111 @@ def trace_rays(
             isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt))
         refine = aim_tolerance < 1e-6 or wants_grad  # the implicit-function gradient needs the Newton step
         if PX.numel() > FAST_AIM_MIN_RAYS:
-            mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd, refine=refine)
+            mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd, refine=refine, pupil=entry)
         if mapped is None:
             # one pupil ray: its weight normalises to 1 whatever the Jacobian
             mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 2)
         ax, ay, aim_ok, jac = mapped
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     shape = batch + (system.wavelengths.numel(), PX.numel())
-    rays = _Rays(*(t.expand(shape) for t in rays))
-    rays = rays._replace(reason=torch.where(aim_ok.expand(shape), rays.reason, torch.full_like(rays.reason, 4)))
-    rays = trace_through(rays, system, index, 0, system.stop + 1, clip=clip, nd=nd)
+    # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
+    codes = _failure_codes(rays.reason)
+    reason = torch.where(aim_ok, codes[0], codes[4]).expand(shape)
+    opl0 = torch.zeros(shape, dtype=rays.x.dtype, device=rays.x.device)
+    st = _State(torch.stack(rays[:3]), torch.stack(rays[3:6]), opl0, reason, reason == 0, True, 0.0)
+    st = _trace_state(st, system, index, 0, system.stop + 1, clip, nd)
     if ray_aiming == "real":  # the aim, checked where it counts: rays off their stop target are dropped
         rs = v(par.stop_radius.abs())
-        miss = torch.maximum((rays.x - rs * PX).abs(), (rays.y - rs * PY).abs()) > aim_tolerance * rs
-        miss = (rays.reason == 0) & miss
+        miss = torch.maximum((st.P[0] - rs * PX).abs(), (st.P[1] - rs * PY).abs()) > aim_tolerance * rs
+        miss = st.alive & miss
         if not refine and PX.numel() > FAST_AIM_MIN_RAYS and bool(miss.any()):
             return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
                               n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8)
-        rays = rays._replace(reason=torch.where(miss, torch.full_like(rays.reason, 4), rays.reason))
-    rays = trace_through(rays, system, index, system.stop + 1, system.n_surfaces, clip=clip, nd=nd)
+        st = st._replace(reason=torch.where(miss, 4, st.reason).to(st.reason.dtype), alive=st.alive & ~miss)
+    st = _trace_state(st, system, index, system.stop + 1, system.n_surfaces, clip, nd)
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
-    rays = _to_plane(rays, v(system.image_z), n_img)
-    return _assemble(rays, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+    S, reason = _state_to_plane(st, v(system.image_z), n_img)
+    return _assemble(S, reason, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+
+
+def _check_pupil(px: Tensor, py: Tensor, pw: Tensor) -> None:
+    if torch.isnan(px).any() or torch.isnan(py).any() or torch.isnan(pw).any():
+        raise ValueError("pupil coordinates and weights must not be NaN")
+    if px.shape != py.shape or pw.shape != px.shape:
+        raise ValueError("pupil coordinates and weights must have the same length")
+    if bool((px * px + py * py > 1 + 1e-12).any()):
+        raise ValueError("pupil coordinates must lie in the unit disc")
 
 
 def _assemble(
-    rays: _Rays, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor, jac: Tensor,
-    n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+    S: Tensor, ray_reason: Tensor, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor,
+    jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
 ) -> RayTrace:
-    """Split off the chief ray, build the reference sphere and the OPD, normalise the weights."""
-    valid_all = rays.reason == 0
-    cx, cy, cz = rays.x[..., :1], rays.y[..., :1], rays.z[..., :1]
-    cL, cM, cN = rays.L[..., :1], rays.M[..., :1], rays.N[..., :1]
+    """Split off the chief ray, build the reference sphere and the OPD, normalise the weights.
+
+    On stacked positions and directions ``[3, ...]`` (a third of the tensor operations of doing
+    each coordinate apart; the chief's |D| = 1 gives |E − I|² = t_E²)."""
+    C, R = S[..., :1], S[..., 1:]  # S: x, y, z, L, M, N, opl stacked
+    cz, cN = C[2], C[5]
+    valid_all = ray_reason == 0
     chief_ok = valid_all[..., :1]
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
     # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
-    tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, torch.ones_like(cN))
-    ex, ey, ez = cx + tE * cL, cy + tE * cM, cz + tE * cN
-    R2 = (ex - cx) ** 2 + (ey - cy) ** 2 + (ez - cz) ** 2
-    sigma = torch.where(tE < 0, -torch.ones_like(tE), torch.ones_like(tE))
-    opl_E = rays.opl[..., :1] + n_img * tE
-    sl = slice(1, None)
-    X, Y, Z = rays.x[..., sl], rays.y[..., sl], rays.z[..., sl]
-    L, M, N = rays.L[..., sl], rays.M[..., sl], rays.N[..., sl]
-    dx, dy, dz = X - cx, Y - cy, Z - cz
-    b = dx * L + dy * M + dz * N
-    q = dx * dx + dy * dy + dz * dz - R2
-    disc = b * b - q
-    valid = valid_all[..., sl] & chief_ok
+    tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, 1.0)
+    opl_E = torch.addcmul(C[6], n_img, tE)
+    P, D = R[:3], R[3:6]
+    d = P - C[:3]
+    b = (d * D).sum(0)
+    disc = b * b - ((d * d).sum(0) - tE * tE)  # R² = t_E²
+    valid = valid_all[..., 1:] & chief_ok
     ok_s = valid & (disc >= 0)
-    t = -b + sigma * torch.sqrt(torch.where(ok_s, disc, torch.ones_like(disc)))
-    t = torch.where(ok_s, t, torch.zeros_like(t))
-    sx, sy, sz = X + t * L, Y + t * M, Z + t * N
-    opd = torch.where(ok_s, opl_E - (rays.opl[..., sl] + n_img * t), torch.zeros_like(t))
-    rr = torch.sqrt(torch.where(ok_s, R2, torch.ones_like(R2)))
-    pl = torch.where(ok_s, (cx - sx) / rr * (-sigma), torch.zeros_like(t))
-    pm = torch.where(ok_s, (cy - sy) / rr * (-sigma), torch.zeros_like(t))
-    reason = rays.reason[..., sl]
-    reason = torch.where((reason == 0) & ~valid, torch.full_like(reason, 4), reason)
-    w0 = (pw * jac[..., sl] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
-    w = torch.where(valid, w0, torch.zeros_like(w0))
+    # t = −b + σ√disc with σ the side of the pupil, the sign of t_E
+    t = torch.where(ok_s, torch.copysign(torch.sqrt(torch.where(ok_s, disc, 1.0)), tE) - b, 0.0)
+    Q = torch.addcmul(P, t, D)  # the sphere points
+    opd = torch.where(ok_s, opl_E - torch.addcmul(R[6], n_img, t), 0.0)
+    # unit vector from the sphere point to its centre, oriented by −σ: (I − Q)·(−σ/|t_E|) = (Q − I)/t_E
+    lm = torch.where(ok_s, (Q[:2] - C[:2]) / torch.where(tE != 0, tE, 1.0), 0.0)
+    reason = ray_reason[..., 1:]
+    reason = torch.where(valid_all[..., 1:] & ~valid, 4, reason).to(reason.dtype)
+    w0 = (pw * jac[..., 1:] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
+    w = torch.where(valid, w0, 0.0)
     total0 = w0.sum(-1)
     total = w.sum(-1, keepdim=True)
-    weight = w / torch.where(total > 0, total, torch.ones_like(total))
-    lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, torch.ones_like(total0))
-    z = torch.zeros_like(X)
+    weight = w / torch.where(total > 0, total, 1.0)
+    lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, 1.0)
+    XY = torch.where(valid, P[:2], 0.0)
     return RayTrace(
-        torch.where(valid, X, z), torch.where(valid, Y, z), valid, weight, L, M, N, opd, sx, sy, sz, pl, pm,
-        PX[1:], PY[1:], cx[..., 0], cy[..., 0], chief_ok[..., 0], cL[..., 0], cM[..., 0],
-        (sigma * torch.sqrt(R2))[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        XY[0], XY[1], valid, weight, D[0], D[1], D[2], opd, Q[0], Q[1], Q[2], lm[0], lm[1],
+        PX[1:], PY[1:], C[0, ..., 0], C[1, ..., 0], chief_ok[..., 0], C[3, ..., 0], C[4, ..., 0],
+        tE[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
 
 
 def _trace_backward(rays: _Rays, system: RaySystem, index: Tensor, last: int, nd: int) -> _Rays:
     """Trace rays travelling toward −z (global frame) back through surfaces ``last, last−1, …, 0``,
-    refracting from the medium after each surface into the one before it."""
+    refracting from the medium after each surface into the one before it. Spheres and conics take
+    the fused step (:func:`_closed_step`, whose root and refraction follow the sign of N); any
+    failure is reason 1 here."""
+    plan = _surface_plan(system, nd)
+    if all(plan[i].closed for i in range(last + 1)):
+        nn = index.movedim(-1, 0)
+        nn = nn.reshape(nn.shape + (1,) * (nd - 1))
+        mu = nn[1:] / nn[:-1]  # from the medium after surface i into the one before it
+        mu2 = mu * mu
+        x, y, z, L, M, N, opl, reason = torch.broadcast_tensors(*rays)
+        P, D, opl0 = torch.stack((x, y, z)), torch.stack((L, M, N)), opl
+        alive = reason == 0
+        zero = torch.zeros_like(nn[0])
+        for i in range(last, -1, -1):
+            P, D, opl, reason, alive = _closed_step(P, D, opl, reason, alive, plan[i], zero, mu[i], mu2[i],
+                                                    1.0 - mu2[i], clip=False)
+        reason = torch.where(reason != 0, torch.ones_like(reason), reason)
+        x, y, z = (torch.where(alive, t, 0.0) for t in P.unbind(0))
+        z = torch.where(alive, z, plan[0].z0)
+        L, M, N = D.unbind(0)
+        return _Rays(x, y, z, torch.where(alive, L, 0.0), torch.where(alive, M, 0.0), torch.where(alive, N, -1.0),
+                     opl0, reason)
     x, y, z, L, M, N, opl, reason = rays
     vz = system.vertex_z
     asph = system.aspheric
