@@ -104,6 +104,11 @@ def pixel_dft_matrix(u: Tensor, size: int, supersample: int, g: Tensor, dtype: t
 def matrix_dft(pupil: Tensor, a: Tensor) -> Tensor:
     """``U = A P Aᵀ`` batched: pupil ``[..., n, n]`` (rows y, columns x), ``A`` ``[..., m, n]``.
 
-    One batched product for the whole batch (broadcasting ``A`` over kernels that share it).
+    One batched product for the whole batch (broadcasting ``A`` over kernels that share it); one kernel
+    takes two plain matrix products (the same products without the broadcast's expands and reshapes).
     """
+    if pupil.numel() == pupil.shape[-1] * pupil.shape[-2] and a.numel() == a.shape[-1] * a.shape[-2]:
+        a2 = a.reshape(a.shape[-2:])
+        lead = torch.broadcast_shapes(pupil.shape[:-2], a.shape[:-2])
+        return torch.mm(torch.mm(a2, pupil.reshape(pupil.shape[-2:])), a2.t()).reshape(lead + (a.shape[-2],) * 2)
     return torch.matmul(torch.matmul(a, pupil), a.transpose(-1, -2))

@@ -142,6 +142,10 @@ def _coefficients(lens: Lens, xt: Tensor, yt: Tensor, cx: Tensor | None, cy: Ten
                   plane: str = "focused") -> tuple[Tensor, torch.Size]:
     """:func:`_wavefront_coefficients` of checked float64 field points and centre (None: the paraxial
     point); ``par_slope`` = (parx, pary, thx, thy) when the caller has them, else from ``plane``."""
+    if not par_slope:
+        fast = _scalar_coefficients(lens, xt, yt, cx, cy, plane)
+        if fast is not None:
+            return fast, torch.Size(())
     if par_slope:
         parx, pary, thx, thy = par_slope
     else:
@@ -163,6 +167,47 @@ def _coefficients(lens: Lens, xt: Tensor, yt: Tensor, cx: Tensor | None, cy: Ten
     ]
     shape = torch.broadcast_shapes(*(c.shape for c in coef))
     return torch.stack([t.expand(shape) for t in coef], -1), shape
+
+
+def _scalar_coefficients(lens: Lens, xt: Tensor, yt: Tensor, cx: Tensor | None, cy: Tensor | None,
+                         plane: str) -> Tensor | None:
+    """:func:`_coefficients` of one unbatched lens and field point without a graph, in Python floats.
+
+    The same float64 operations in the same order as the tensor path (IEEE double either way, so the
+    same bits), read with one ``tolist`` and returned as one tensor ``[9]``: a single kernel otherwise
+    pays some forty scalar tensor operations for nine numbers (issue 23). None when anything is batched
+    or records a graph (the tensor path then keeps the gradients).
+    """
+    ts = [getattr(lens, name) for name in _FAST_FIELDS] + [xt, yt] + ([] if cx is None or cy is None else [cx, cy])
+    if any(t.ndim != 0 or t.requires_grad or t.dtype != torch.float64 for t in ts):
+        return None
+    vals = torch.stack(ts).tolist()
+    B, C, D, E, F, R, M, z1, Z2, x, y = vals[:11]
+    try:
+        if plane == "focused":  # _slope_and_paraxial
+            thx, thy, ratio = M * x / z1, M * y / z1, Z2 / z1
+            parx, pary = ratio * x, ratio * y
+        else:
+            thx, thy, parx, pary = M * x / Z2, M * y / Z2, x, y
+        cxv, cyv = (parx, pary) if len(vals) == 11 else (vals[11], vals[12])
+        tt = thx * thx + thy * thy
+        R2, R3 = R * R, R * R * R
+        tilt = M * R / Z2
+        dcx, dcy = cxv - parx, cyv - pary
+        coef = [
+            -B * R2 * R2 / 4,
+            -D * R2 * tt / 2 + (M * R) ** 2 / 2 * (1.0 / z1 - 1.0 / Z2),
+            F * R3 * thx, F * R3 * thy,
+            -C * R2 * thx * thx, -2 * C * R2 * thx * thy, -C * R2 * thy * thy,
+            E * R * tt * thx + tilt * dcx, E * R * tt * thy + tilt * dcy,
+        ]
+    except ZeroDivisionError:  # torch gives ±inf there: let the tensor path say so
+        return None
+    return torch.tensor(coef, dtype=torch.float64, device=lens.device)
+
+
+#: The lens fields :func:`_scalar_coefficients` reads, in its order.
+_FAST_FIELDS = ("B", "C", "D", "E", "F", "aperture_radius", "pupil_magnification", "z1", "z2")
 
 
 def lens_pupil(

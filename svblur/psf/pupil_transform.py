@@ -131,6 +131,10 @@ def _wavelengths(
     wavelength: Number | Tensor, weights: Number | Tensor | None, device: torch.device
 ) -> tuple[Tensor, Tensor]:
     """(λ ``[..., L]``, normalised weights ``[..., L]``); a monochromatic λ gets L = 1."""
+    if weights is None and isinstance(wavelength, float) and math.isfinite(wavelength) and wavelength > 0.0:
+        # one Python float (the default 550 nm): checked here, one tensor made (issue 23: not eight scalar ops)
+        lam1 = torch.tensor([wavelength], dtype=torch.float64, device=device)
+        return lam1, torch.ones_like(lam1)
     lam = check_range("wavelength", as_float64("wavelength", wavelength, device=device), low=0.0, low_inclusive=False)
     if weights is None:
         return lam[..., None], torch.ones_like(lam)[..., None]
@@ -398,7 +402,7 @@ def pupil_kernel(
     # Frequency scale with gradients (it carries the lens through s and p), per kernel and λ.
     g_grad = pupil.scale[..., None] * p[..., None] / lam
     flat_g = g_grad.reshape(-1, lam.shape[-1])
-    shared = bool((flat_g.detach() == flat_g.detach()[:1]).all())
+    shared = flat_g.shape[0] == 1 or bool((flat_g.detach() == flat_g.detach()[:1]).all())
     sub_w2 = subpixel_weights2(s, rdtype, dev)
     wgt = pupil.weight.expand(pupil.opd.shape).reshape((-1, n, n))
     amp = pupil.amplitude.expand(pupil.opd.shape).reshape((-1, n, n))
@@ -407,7 +411,8 @@ def pupil_kernel(
     nb, nl = lam_f.shape
     wavenumber = ((-2.0 * math.pi) / lam_f).to(rdtype)
     # |P| = cell weight × amplitude, in the transform's dtype; one [n, n] mask when all pupils share it
-    shared_mag = _is_clear(pupil.amplitude) and all(st == 0 for st in pupil.weight.stride()[:-2])
+    clear = _is_clear(pupil.amplitude)
+    shared_mag = clear and all(st == 0 for st in pupil.weight.stride()[:-2])
     terms = None
     if shared_mag and not _records_graph(pupil.weight):
         terms = _mask_terms(pupil.weight[(0,) * (pupil.weight.ndim - 2)], rdtype)
@@ -436,14 +441,14 @@ def pupil_kernel(
         period = 1.0 / (flat_g[sl].abs() * (2.0 / n))  # px
         frac = inten / (period ** 2 * power).to(rdtype)[..., None, None]
         out.append((frac * wts.reshape(-1, nl)[sl, :, None, None].to(rdtype)).sum(1))
-    kern = torch.cat(out, 0)
+    kern = out[0] if len(out) == 1 else torch.cat(out, 0)
     energy = kern.sum(dim=(-2, -1))
     kern = kern / energy[:, None, None]
     if w < size:
         pad = (size - w) // 2
         kern = torch.nn.functional.pad(kern, (pad, pad, pad, pad))
     kern = kern.reshape(batch + (size, size))
-    opd_step = _opd_step(pupil.weight if _is_clear(pupil.amplitude) else pupil.weight * pupil.amplitude,
+    opd_step = _opd_step(pupil.weight if clear else pupil.weight * pupil.amplitude,
                          pupil.opd, rdtype, None if terms is None else terms.pairs)[..., None] / lam.detach()
     aliased = plan.aliased.reshape(batch + (nl,)).any(-1) | (opd_step > 0.25).any(-1)
     info = DiffractionInfo(

@@ -43,15 +43,20 @@ def _prepare(
     lens: Lens, x: Number | Tensor, y: Number | Tensor, pixel_pitch: Number | Tensor, center: _Center, plane: str
 ) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor] | None, torch.Size]:
     dev = lens.device
-    xt = check_finite("x", as_float64("x", x, device=dev))
-    yt = check_finite("y", as_float64("y", y, device=dev))
-    p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch, device=dev), low=0.0, low_inclusive=False)
     c = None
-    if center is not None:
-        if not isinstance(center, (tuple, list)) or len(center) != 2:
-            raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
-        c = (check_finite("center[0]", as_float64("center[0]", center[0], device=dev)),
-             check_finite("center[1]", as_float64("center[1]", center[1], device=dev)))
+    if center is not None and (not isinstance(center, (tuple, list)) or len(center) != 2):
+        raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
+    fast = _scalar_inputs(dev, x, y, pixel_pitch, center)
+    if fast is not None:
+        xt, yt, p, c = fast
+    else:
+        xt = check_finite("x", as_float64("x", x, device=dev))
+        yt = check_finite("y", as_float64("y", y, device=dev))
+        p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch, device=dev), low=0.0,
+                        low_inclusive=False)
+        if center is not None:
+            c = (check_finite("center[0]", as_float64("center[0]", center[0], device=dev)),
+                 check_finite("center[1]", as_float64("center[1]", center[1], device=dev)))
     shapes = [lens.batch_shape, xt.shape, yt.shape, p.shape] + ([] if c is None else [c[0].shape, c[1].shape])
     try:
         batch = torch.broadcast_shapes(*shapes)
@@ -59,6 +64,21 @@ def _prepare(
         raise ValueError(f"lens batch {tuple(lens.batch_shape)}, x, y, pixel_pitch and center must broadcast, "
                          f"got shapes {[tuple(s) for s in shapes]}") from err
     return xt, yt, p, c, batch
+
+
+def _scalar_inputs(dev: torch.device, x: object, y: object, pixel_pitch: object,
+                   center: object) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor] | None] | None:
+    """The checks of :func:`_prepare` for one field point given as 0-d float64 tensors on ``dev`` (what
+    ``psf_kernel`` passes after its own checks): one ``tolist`` and Python comparisons instead of some
+    forty scalar tensor operations (issue 23). None for anything else (the general path checks it)."""
+    given = [x, y, pixel_pitch] + ([] if center is None else list(center))  # type: ignore[call-overload]
+    ts = [t for t in given if isinstance(t, Tensor) and t.ndim == 0 and t.dtype == torch.float64 and t.device == dev]
+    if len(ts) != len(given):
+        return None
+    vals = [float(t) for t in ts]
+    if not all(math.isfinite(v) for v in vals) or not vals[2] > 0.0:
+        return None  # the general path raises the message that names the parameter
+    return ts[0], ts[1], ts[2], None if center is None else (ts[3], ts[4])
 
 
 @overload
