@@ -10,7 +10,7 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -192,22 +192,30 @@ def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None,
     ``g_abs`` ``[B, L]``: |s| p/λ, the frequency scale per unit u in cycles per pixel
     (Q = 1/(2|g|)); ``reach_px`` ``[B, 1]``: the farthest geometric ray from the kernel centre (px).
     """
+    dev = g_abs.device
+    scalar = g_abs.numel() == 1 and reach_px.numel() == 1
+    # one kernel at one λ: the same float64 rules on Python floats (issue 23: no scalar tensor ops)
+    g: Any = float(g_abs) if scalar else g_abs
+    reach: Any = float(reach_px) if scalar else reach_px
+    ceil: Any = math.ceil if scalar else torch.ceil
+    maximum: Any = max if scalar else torch.maximum
+    g_abs, reach_px = g, reach
     q = 0.5 / g_abs
     notes: list[str] = []
     half = size // 2
-    hw_need = torch.ceil(reach_px + _TAIL_REACH * q + 0.5)
-    hw = int(min(half, float(hw_need.max())))
+    hw_need = ceil(reach_px + _TAIL_REACH * q + 0.5)
+    hw = int(min(half, float(hw_need if scalar else hw_need.max())))
     w = 2 * hw + 1 if frozen is None else frozen.window
     a = reach_px + _LOBE_REACH * q
     n_opd = 8.0 * g_abs * reach_px * 1.1
-    n_period = 2.0 * g_abs * (w / 2 + torch.clamp(a, min=float(w)))
+    n_period = 2.0 * g_abs * (w / 2 + maximum(a, float(w)) if scalar else w / 2 + torch.clamp(a, min=float(w)))
     # The grey pupil edge is the hard edge smoothed over one cell δu: it damps the far field at
     # o px by sinc²(π g o δu); n = 6|g|w keeps that ≥ 0.91 at the window's edge, ≥ 0.98 halfway.
     n_edge = 6.0 * g_abs * w
-    n_need = torch.maximum(torch.maximum(n_opd, n_period), n_edge)
-    s_need = torch.ceil(2.0 / q) + 2.0
-    n_req = max(MIN_PUPIL_SAMPLES, math.ceil(float(n_need.max()) / 8.0) * 8)
-    s_req = max(1, int(s_need.max()))
+    n_need = maximum(maximum(n_opd, n_period), n_edge)
+    s_need = ceil(2.0 / q) + 2.0
+    n_req = max(MIN_PUPIL_SAMPLES, math.ceil(float(n_need if scalar else n_need.max()) / 8.0) * 8)
+    s_req = max(1, int(s_need if scalar else s_need.max()))
     n_from = s_from = "rules"
     if frozen is not None:
         n, s, n_from, s_from = frozen.pupil_samples, frozen.supersample, "frozen", "frozen"
@@ -227,7 +235,8 @@ def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None,
             s_from = "cap"
             notes.append(f"sub-samples per pixel capped at {s} (Q asks for {s_req}): the pixel is much larger than the "
                          "PSF, so the pixel integral of its core is coarse")
-    aliased = (n_need > n) | (s_need > s)
+    aliased = (torch.tensor([[n_need > n or s_need > s]], device=dev) if scalar
+               else (n_need > n) | (s_need > s))
     return _Plan(n, s, w, notes, aliased, n_req, s_req, n_from, s_from)
 
 
