@@ -160,3 +160,40 @@ def test_one_trace_keeps_the_coarse_lost_fraction_bit_for_bit(aiming: str) -> No
     assert float(expected.min()) > 0.3
     assert torch.equal(lost, expected)
     assert float(lost_open.abs().max()) == 0.0
+
+
+def test_single_lens_kernel_float_paths_are_the_tensor_paths_bit_for_bit() -> None:
+    """One field point of an unbatched Lens takes Python-float paths (coefficients, input checks, the
+    sampling plan, 2-D DFT products: issue 23, wave6). They are the same float64 operations, so a
+    single kernel equals the same kernel computed through the tensor paths (a batch of one, [1]-shaped
+    inputs) bit for bit, in both planes, both dtypes, with a centre; the scalar plan equals the tensor
+    plan over g and reach spanning the rules' regimes; bad scalar input still raises, naming it."""
+    from svblur import Lens
+    from svblur.psf.pupil_transform import _plan
+    from svblur.psf.wave_kernels import diffraction_kernel
+
+    lens = Lens(aperture_radius=1.2, z1=30.0, z2=24.0, B=2e-4, C=3e-4, D=-1e-4, E=2e-5, F=1e-4)
+    one = torch.ones(1, dtype=torch.float64)
+    cases: list[tuple[str, torch.dtype, tuple[float, float] | None]] = [
+        ("focused", torch.float64, None), ("sensor", torch.float32, (0.5, -0.25)),
+        ("focused", torch.float32, (0.5, 0.1))]
+    for plane, dtype, center in cases:
+        a = diffraction_kernel(lens, 0.7, -0.4, 0.006, 9, plane=plane, dtype=dtype, center=center)
+        cb = None if center is None else (center[0] * one, center[1] * one)
+        b = diffraction_kernel(lens, 0.7 * one, -0.4 * one, 0.006 * one, 9, plane=plane, dtype=dtype,
+                               center=cb, wavelength=5.5e-4 * one)
+        assert torch.equal(a, b[0])
+    for g in (0.05, 0.3, 0.61, 1.7):
+        for reach in (0.0, 0.8, 3.3, 40.0):
+            gt, rt = torch.tensor([[g]], dtype=torch.float64), torch.tensor([[reach]], dtype=torch.float64)
+            p1 = _plan(gt, rt, 31, None, None, 512, 9)
+            p2 = _plan(gt.expand(2, 1), rt.expand(2, 1), 31, None, None, 512, 9)  # the tensor rules
+            assert (p1.n, p1.s, p1.window, p1.n_req, p1.s_req, p1.notes) == (p2.n, p2.s, p2.window, p2.n_req,
+                                                                             p2.s_req, p2.notes)
+            assert torch.equal(p1.aliased, p2.aliased[:1])
+    with pytest.raises(ValueError, match="x"):
+        diffraction_kernel(lens, torch.tensor(float("nan"), dtype=torch.float64), 0.0, 0.003, 15)
+    with pytest.raises(ValueError, match="pixel_pitch"):
+        diffraction_kernel(lens, 0.0, 0.0, torch.tensor(-1.0, dtype=torch.float64), 15)
+    with pytest.raises(ValueError, match="wavelength"):
+        diffraction_kernel(lens, 0.0, 0.0, 0.003, 15, wavelength=-5e-4)
