@@ -197,3 +197,25 @@ def test_single_lens_kernel_float_paths_are_the_tensor_paths_bit_for_bit() -> No
         diffraction_kernel(lens, 0.0, 0.0, torch.tensor(-1.0, dtype=torch.float64), 15)
     with pytest.raises(ValueError, match="wavelength"):
         diffraction_kernel(lens, 0.0, 0.0, 0.003, 15, wavelength=-5e-4)
+
+
+def test_a_single_kernels_cached_dft_matrix_is_the_uncached_one_and_never_stale() -> None:
+    """One kernel's DFT matrix is cached by its frequency scale g and the identity and version of u: a hit
+    is the uncached matrix exactly, another g or an edited u makes a new one, a graph through g is not
+    cached (its matrix keeps the gradient)."""
+    from svblur.psf._czt import pixel_dft_matrix, pupil_coordinates, single_pixel_dft_matrix
+
+    u = pupil_coordinates(24)
+    g = torch.tensor([[0.37]], dtype=torch.float64)
+    a1 = single_pixel_dft_matrix(u, 5, 3, g, torch.complex128)
+    assert single_pixel_dft_matrix(u, 5, 3, g.clone(), torch.complex128) is a1
+    assert torch.equal(a1, pixel_dft_matrix(u, 5, 3, g, torch.complex128))
+    g2 = torch.tensor([[0.41]], dtype=torch.float64)
+    assert torch.equal(single_pixel_dft_matrix(u, 5, 3, g2, torch.complex128),
+                       pixel_dft_matrix(u, 5, 3, g2, torch.complex128))
+    u.mul_(0.5)  # an in-place edit: a new version, so no stale hit
+    assert torch.equal(single_pixel_dft_matrix(u, 5, 3, g, torch.complex128),
+                       pixel_dft_matrix(u, 5, 3, g, torch.complex128))
+    gg = g.clone().requires_grad_(True)
+    a3 = single_pixel_dft_matrix(u, 5, 3, gg, torch.complex128)
+    assert a3.requires_grad and a3 is not single_pixel_dft_matrix(u, 5, 3, gg, torch.complex128)

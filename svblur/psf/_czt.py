@@ -25,7 +25,8 @@ from torch import Tensor
 
 from .._quadrature import gauss_legendre
 
-__all__ = ["dft_matrix", "matrix_dft", "pixel_dft_matrix", "pupil_coordinates", "subpixel_offsets", "subpixel_weights2"]
+__all__ = ["dft_matrix", "matrix_dft", "pixel_dft_matrix", "pupil_coordinates", "single_pixel_dft_matrix",
+           "subpixel_offsets", "subpixel_weights2"]
 
 #: What depends only on sizes (pixel indices, sub-pixel nodes and weights) by (what, sizes, dtype,
 #: device): built once, read-only (issue 23: a single kernel rebuilt them every call).
@@ -99,6 +100,30 @@ def pixel_dft_matrix(u: Tensor, size: int, supersample: int, g: Tensor, dtype: t
     per_pix = torch.complex(torch.cos(ph_pix), torch.sin(ph_pix))
     per_sub = torch.complex(torch.cos(ph_sub), torch.sin(ph_sub))
     return (per_pix[..., :, None, :] * per_sub[..., None, :, :]).reshape(g.shape + (size * supersample, u.numel()))
+
+
+#: One kernel's DFT matrix by (g, size, s, dtype, u's identity): it depends on the lens, pitch and λ only
+#: through g, not on the field point, so repeated single kernels of one lens reuse it (issue 23). Each
+#: entry holds its u, so that memory is not reused while the entry lives.
+_SINGLE_DFT: dict[tuple, tuple[Tensor, Tensor]] = {}
+_SINGLE_DFT_MAX = 8
+
+
+def single_pixel_dft_matrix(u: Tensor, size: int, supersample: int, g: Tensor, dtype: torch.dtype) -> Tensor:
+    """:func:`pixel_dft_matrix` of one frequency scale (``g`` of one element), cached while no graph is
+    recorded through ``g`` or ``u`` (the same tensor as the uncached call: read-only, do not edit it)."""
+    if g.numel() != 1 or g.requires_grad or u.requires_grad:
+        return pixel_dft_matrix(u, size, supersample, g, dtype)
+    key = (float(g), tuple(g.shape), size, supersample, dtype, u.device, u.data_ptr(), u.storage_offset(),
+           u.numel(), u.stride(), u._version)
+    hit = _SINGLE_DFT.get(key)
+    if hit is not None:  # u edited in place has a new version, so a new key
+        return hit[1]
+    a = pixel_dft_matrix(u, size, supersample, g, dtype)
+    while len(_SINGLE_DFT) >= _SINGLE_DFT_MAX:
+        _SINGLE_DFT.pop(next(iter(_SINGLE_DFT)))
+    _SINGLE_DFT[key] = (u, a)
+    return a
 
 
 def matrix_dft(pupil: Tensor, a: Tensor) -> Tensor:

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from .._checks import Number, _show, as_float64, check_positive_int, check_range, user_stacklevel
-from ._czt import matrix_dft, pixel_dft_matrix, subpixel_weights2
+from ._czt import matrix_dft, pixel_dft_matrix, single_pixel_dft_matrix, subpixel_weights2
 
 __all__ = [
     "MAX_DIFFRACTION_SUPERSAMPLE", "MAX_PUPIL_SAMPLES", "MIN_PUPIL_SAMPLES", "DiffractionInfo",
@@ -380,7 +380,8 @@ def pupil_kernel(
     wts = weights.expand(lam.shape)
     p = pixel_pitch.expand(batch)
     g = (pupil.scale.detach()[..., None] * p.detach()[..., None] / lam.detach())  # [..., L]
-    g_abs = g.abs().reshape(-1, lam.shape[-1])
+    g_abs_b = g.abs()
+    g_abs = g_abs_b.reshape(-1, lam.shape[-1])
     reach_px = (pupil.reach / p.detach()).reshape(-1, 1)
     if sampling is not None and not isinstance(sampling, DiffractionSampling):
         raise TypeError(f"sampling must be a DiffractionSampling (info.sampling), got {type(sampling).__name__}")
@@ -440,7 +441,8 @@ def pupil_kernel(
         mg = mag if mag.shape[0] == 1 else mag[sl]
         P = torch.complex(torch.cos(phase).mul_(mg), torch.sin(phase).mul_(mg))
         del phase
-        A = pixel_dft_matrix(pupil.u, w, s, flat_g[:1] if shared else flat_g[sl], cdtype)  # [b|1, L, m, n]
+        A = (single_pixel_dft_matrix(pupil.u, w, s, flat_g[:1], cdtype) if shared and nl == 1
+             else pixel_dft_matrix(pupil.u, w, s, flat_g[:1] if shared else flat_g[sl], cdtype))  # [b|1, L, m, n]
         U = matrix_dft(P, A)  # [b, L, m, m]
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
         # Σ weight·|amplitude|²: the power of the continuous pupil by the same cell quadrature
@@ -464,11 +466,11 @@ def pupil_kernel(
         model=model,
         wavelength=lam.detach(),
         f_number=(0.5 / pupil.scale.detach().abs()),
-        Q=(0.5 / g.abs()).detach(),
+        Q=(0.5 / g_abs_b).detach(),
         pupil_samples=n,
         supersample=s,
         window=w,
-        period_px=(1.0 / (g.abs() * (2.0 / n))).detach(),
+        period_px=(1.0 / (g_abs_b * (2.0 / n))).detach(),
         opd_step_waves=opd_step,
         energy_outside=(1.0 - energy.detach().double()).clamp_min(0.0).reshape(batch),
         aliased=aliased,
