@@ -193,10 +193,15 @@ def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None,
     (Q = 1/(2|g|)); ``reach_px`` ``[B, 1]``: the farthest geometric ray from the kernel centre (px).
     """
     dev = g_abs.device
-    scalar = g_abs.numel() == 1 and reach_px.numel() == 1
-    # one kernel at one λ: the same float64 rules on Python floats (issue 23: no scalar tensor ops)
-    g: Any = float(g_abs) if scalar else g_abs
-    reach: Any = float(reach_px) if scalar else reach_px
+    g: Any = g_abs
+    reach: Any = reach_px
+    if g_abs.numel() == 1 and reach_px.numel() == 1:
+        # one kernel at one λ: the same float64 rules on Python floats (issue 23: no scalar tensor ops);
+        # a zero or non-finite value keeps the tensor rules (torch's inf where Python would raise)
+        gf, rf = float(g_abs), float(reach_px)
+        if gf > 0.0 and math.isfinite(gf) and math.isfinite(rf):
+            g, reach = gf, rf
+    scalar = isinstance(g, float)
     ceil: Any = math.ceil if scalar else torch.ceil
     maximum: Any = max if scalar else torch.maximum
     g_abs, reach_px = g, reach
