@@ -10,13 +10,13 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
 from .._checks import Number, _show, as_float64, check_positive_int, check_range, user_stacklevel
-from ._czt import matrix_dft, pixel_dft_matrix, subpixel_weights2
+from ._czt import matrix_dft, pixel_dft_matrix, single_pixel_dft_matrix, subpixel_weights2
 
 __all__ = [
     "MAX_DIFFRACTION_SUPERSAMPLE", "MAX_PUPIL_SAMPLES", "MIN_PUPIL_SAMPLES", "DiffractionInfo",
@@ -131,6 +131,10 @@ def _wavelengths(
     wavelength: Number | Tensor, weights: Number | Tensor | None, device: torch.device
 ) -> tuple[Tensor, Tensor]:
     """(λ ``[..., L]``, normalised weights ``[..., L]``); a monochromatic λ gets L = 1."""
+    if weights is None and isinstance(wavelength, float) and math.isfinite(wavelength) and wavelength > 0.0:
+        # one Python float (the default 550 nm): checked here, one tensor made (issue 23: not eight scalar ops)
+        lam1 = torch.tensor([wavelength], dtype=torch.float64, device=device)
+        return lam1, torch.ones_like(lam1)
     lam = check_range("wavelength", as_float64("wavelength", wavelength, device=device), low=0.0, low_inclusive=False)
     if weights is None:
         return lam[..., None], torch.ones_like(lam)[..., None]
@@ -188,22 +192,35 @@ def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None,
     ``g_abs`` ``[B, L]``: |s| p/λ, the frequency scale per unit u in cycles per pixel
     (Q = 1/(2|g|)); ``reach_px`` ``[B, 1]``: the farthest geometric ray from the kernel centre (px).
     """
+    dev = g_abs.device
+    g: Any = g_abs
+    reach: Any = reach_px
+    if g_abs.numel() == 1 and reach_px.numel() == 1:
+        # one kernel at one λ: the same float64 rules on Python floats (issue 23: no scalar tensor ops);
+        # a zero or non-finite value keeps the tensor rules (torch's inf where Python would raise)
+        gf, rf = float(g_abs), float(reach_px)
+        if gf > 0.0 and math.isfinite(gf) and math.isfinite(rf):
+            g, reach = gf, rf
+    scalar = isinstance(g, float)
+    ceil: Any = math.ceil if scalar else torch.ceil
+    maximum: Any = max if scalar else torch.maximum
+    g_abs, reach_px = g, reach
     q = 0.5 / g_abs
     notes: list[str] = []
     half = size // 2
-    hw_need = torch.ceil(reach_px + _TAIL_REACH * q + 0.5)
-    hw = int(min(half, float(hw_need.max())))
+    hw_need = ceil(reach_px + _TAIL_REACH * q + 0.5)
+    hw = int(min(half, float(hw_need if scalar else hw_need.max())))
     w = 2 * hw + 1 if frozen is None else frozen.window
     a = reach_px + _LOBE_REACH * q
     n_opd = 8.0 * g_abs * reach_px * 1.1
-    n_period = 2.0 * g_abs * (w / 2 + torch.clamp(a, min=float(w)))
+    n_period = 2.0 * g_abs * (w / 2 + maximum(a, float(w)) if scalar else w / 2 + torch.clamp(a, min=float(w)))
     # The grey pupil edge is the hard edge smoothed over one cell δu: it damps the far field at
     # o px by sinc²(π g o δu); n = 6|g|w keeps that ≥ 0.91 at the window's edge, ≥ 0.98 halfway.
     n_edge = 6.0 * g_abs * w
-    n_need = torch.maximum(torch.maximum(n_opd, n_period), n_edge)
-    s_need = torch.ceil(2.0 / q) + 2.0
-    n_req = max(MIN_PUPIL_SAMPLES, math.ceil(float(n_need.max()) / 8.0) * 8)
-    s_req = max(1, int(s_need.max()))
+    n_need = maximum(maximum(n_opd, n_period), n_edge)
+    s_need = ceil(2.0 / q) + 2.0
+    n_req = max(MIN_PUPIL_SAMPLES, math.ceil(float(n_need if scalar else n_need.max()) / 8.0) * 8)
+    s_req = max(1, int(s_need if scalar else s_need.max()))
     n_from = s_from = "rules"
     if frozen is not None:
         n, s, n_from, s_from = frozen.pupil_samples, frozen.supersample, "frozen", "frozen"
@@ -223,7 +240,8 @@ def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None,
             s_from = "cap"
             notes.append(f"sub-samples per pixel capped at {s} (Q asks for {s_req}): the pixel is much larger than the "
                          "PSF, so the pixel integral of its core is coarse")
-    aliased = (n_need > n) | (s_need > s)
+    aliased = (torch.tensor([[n_need > n or s_need > s]], device=dev) if scalar
+               else (n_need > n) | (s_need > s))
     return _Plan(n, s, w, notes, aliased, n_req, s_req, n_from, s_from)
 
 
@@ -367,7 +385,8 @@ def pupil_kernel(
     wts = weights.expand(lam.shape)
     p = pixel_pitch.expand(batch)
     g = (pupil.scale.detach()[..., None] * p.detach()[..., None] / lam.detach())  # [..., L]
-    g_abs = g.abs().reshape(-1, lam.shape[-1])
+    g_abs_b = g.abs()
+    g_abs = g_abs_b.reshape(-1, lam.shape[-1])
     reach_px = (pupil.reach / p.detach()).reshape(-1, 1)
     if sampling is not None and not isinstance(sampling, DiffractionSampling):
         raise TypeError(f"sampling must be a DiffractionSampling (info.sampling), got {type(sampling).__name__}")
@@ -398,7 +417,7 @@ def pupil_kernel(
     # Frequency scale with gradients (it carries the lens through s and p), per kernel and λ.
     g_grad = pupil.scale[..., None] * p[..., None] / lam
     flat_g = g_grad.reshape(-1, lam.shape[-1])
-    shared = bool((flat_g.detach() == flat_g.detach()[:1]).all())
+    shared = flat_g.shape[0] == 1 or bool((flat_g.detach() == flat_g.detach()[:1]).all())
     sub_w2 = subpixel_weights2(s, rdtype, dev)
     wgt = pupil.weight.expand(pupil.opd.shape).reshape((-1, n, n))
     amp = pupil.amplitude.expand(pupil.opd.shape).reshape((-1, n, n))
@@ -407,7 +426,8 @@ def pupil_kernel(
     nb, nl = lam_f.shape
     wavenumber = ((-2.0 * math.pi) / lam_f).to(rdtype)
     # |P| = cell weight × amplitude, in the transform's dtype; one [n, n] mask when all pupils share it
-    shared_mag = _is_clear(pupil.amplitude) and all(st == 0 for st in pupil.weight.stride()[:-2])
+    clear = _is_clear(pupil.amplitude)
+    shared_mag = clear and all(st == 0 for st in pupil.weight.stride()[:-2])
     terms = None
     if shared_mag and not _records_graph(pupil.weight):
         terms = _mask_terms(pupil.weight[(0,) * (pupil.weight.ndim - 2)], rdtype)
@@ -426,7 +446,8 @@ def pupil_kernel(
         mg = mag if mag.shape[0] == 1 else mag[sl]
         P = torch.complex(torch.cos(phase).mul_(mg), torch.sin(phase).mul_(mg))
         del phase
-        A = pixel_dft_matrix(pupil.u, w, s, flat_g[:1] if shared else flat_g[sl], cdtype)  # [b|1, L, m, n]
+        A = (single_pixel_dft_matrix(pupil.u, w, s, flat_g[:1], cdtype) if shared and nl == 1
+             else pixel_dft_matrix(pupil.u, w, s, flat_g[:1] if shared else flat_g[sl], cdtype))  # [b|1, L, m, n]
         U = matrix_dft(P, A)  # [b, L, m, m]
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
         # Σ weight·|amplitude|²: the power of the continuous pupil by the same cell quadrature
@@ -436,25 +457,25 @@ def pupil_kernel(
         period = 1.0 / (flat_g[sl].abs() * (2.0 / n))  # px
         frac = inten / (period ** 2 * power).to(rdtype)[..., None, None]
         out.append((frac * wts.reshape(-1, nl)[sl, :, None, None].to(rdtype)).sum(1))
-    kern = torch.cat(out, 0)
+    kern = out[0] if len(out) == 1 else torch.cat(out, 0)
     energy = kern.sum(dim=(-2, -1))
     kern = kern / energy[:, None, None]
     if w < size:
         pad = (size - w) // 2
         kern = torch.nn.functional.pad(kern, (pad, pad, pad, pad))
     kern = kern.reshape(batch + (size, size))
-    opd_step = _opd_step(pupil.weight if _is_clear(pupil.amplitude) else pupil.weight * pupil.amplitude,
+    opd_step = _opd_step(pupil.weight if clear else pupil.weight * pupil.amplitude,
                          pupil.opd, rdtype, None if terms is None else terms.pairs)[..., None] / lam.detach()
     aliased = plan.aliased.reshape(batch + (nl,)).any(-1) | (opd_step > 0.25).any(-1)
     info = DiffractionInfo(
         model=model,
         wavelength=lam.detach(),
         f_number=(0.5 / pupil.scale.detach().abs()),
-        Q=(0.5 / g.abs()).detach(),
+        Q=(0.5 / g_abs_b).detach(),
         pupil_samples=n,
         supersample=s,
         window=w,
-        period_px=(1.0 / (g.abs() * (2.0 / n))).detach(),
+        period_px=(1.0 / (g_abs_b * (2.0 / n))).detach(),
         opd_step_waves=opd_step,
         energy_outside=(1.0 - energy.detach().double()).clamp_min(0.0).reshape(batch),
         aliased=aliased,
