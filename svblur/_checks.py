@@ -29,11 +29,33 @@ def as_float64(name: str, value: object, device: torch.device | None = None) -> 
         t = value.to(dtype=torch.float64, device=device if device is not None else value.device)
     elif isinstance(value, (bool,)) or not isinstance(value, (int, float)):
         raise TypeError(f"{name} must be a real number or a tensor, got {type(value).__name__}")
-    else:
-        t = torch.tensor(float(value), dtype=torch.float64, device=device)
-    if torch.isnan(t).any():
+    else:  # a Python number: checked in Python, one tensor op (issue 23)
+        v = float(value)
+        if math.isnan(v):
+            raise ValueError(f"{name} must not be NaN, got {v!r}")
+        return torch.tensor(v, dtype=torch.float64, device=device)
+    if _scalar_of(t, math.isnan) if t.numel() == 1 else bool(torch.isnan(t).any()):
         raise ValueError(f"{name} must not be NaN, got {_show(t)}")
     return t
+
+
+def finite_float64(name: str, value: object, device: torch.device | None = None) -> Tensor:
+    """:func:`as_float64` then :func:`check_finite`, with a Python number checked in Python
+    (one tensor op for a scalar argument, issue 23)."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        v = float(value)
+        if math.isnan(v):
+            raise ValueError(f"{name} must not be NaN, got {v!r}")
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v!r}")
+        return torch.tensor(v, dtype=torch.float64, device=device)
+    return check_finite(name, as_float64(name, value, device=device))
+
+
+def _scalar_of(t: Tensor, test: Callable[[float], bool]) -> bool:
+    """``test`` on the value of a one-element tensor: one ``item()`` instead of an elementwise op,
+    a reduction and a read (what a call's scalar checks cost, issue 23)."""
+    return test(float(t.item()))
 
 
 _INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
@@ -49,7 +71,7 @@ def _show(t: Tensor) -> str:
 
 
 def check_finite(name: str, t: Tensor) -> Tensor:
-    if not torch.isfinite(t).all():
+    if not (_scalar_of(t, math.isfinite) if t.numel() == 1 else bool(torch.isfinite(t).all())):
         raise ValueError(f"{name} must be finite, got {_show(t)}")
     return t
 
@@ -65,10 +87,17 @@ def check_range(
     allow_inf: bool = False,
 ) -> Tensor:
     """Check ``low <= t <= high`` elementwise (strict where asked) and finiteness unless allowed."""
-    if not allow_inf:
-        check_finite(name, t)
-    lo_ok = True if low is None else bool(((t >= low) if low_inclusive else (t > low)).all())
-    hi_ok = True if high is None else bool(((t <= high) if high_inclusive else (t < high)).all())
+    if t.numel() == 1:  # one read, then float comparisons (issue 23)
+        v = float(t.item())
+        if not allow_inf and not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v!r}")
+        lo_ok = low is None or (v >= low if low_inclusive else v > low)
+        hi_ok = high is None or (v <= high if high_inclusive else v < high)
+    else:
+        if not allow_inf:
+            check_finite(name, t)
+        lo_ok = True if low is None else bool(((t >= low) if low_inclusive else (t > low)).all())
+        hi_ok = True if high is None else bool(((t <= high) if high_inclusive else (t < high)).all())
     if not (lo_ok and hi_ok):
         lb = "-inf" if low is None else f"{low:g}"
         hb = "inf" if high is None else f"{high:g}"

@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, check_choice, check_finite
+from .._checks import check_choice, finite_float64
 from .lens import Lens
 
 __all__ = ["PSFMoments", "SeidelConstants", "seidel_constants", "psf_moments", "field_slope"]
@@ -182,11 +182,21 @@ def _moment_polynomials(S: Any, x: Any, y: Any) -> tuple[Any, ...]:
     return mu20, mu11, mu02, mu30, mu21, mu12, mu03
 
 
-def _coords(lens: Lens, x: object, y: object) -> tuple[Tensor, Tensor]:
+def field_coordinates(lens: Lens, x: object, y: object) -> tuple[Tensor, Tensor]:
+    """The checked field point of :func:`psf_moments`: ``x``, ``y`` as finite float64 tensors on
+    ``lens.device`` that broadcast with ``lens.batch_shape`` (what :func:`checked_psf_moments` takes).
+
+    Raises
+    ------
+    TypeError
+        ``lens`` is not a :class:`Lens` or x/y are not real.
+    ValueError
+        Non-finite x/y, or shapes that do not broadcast.
+    """
     if not isinstance(lens, Lens):
         raise TypeError(f"lens must be a svblur.Lens, got {type(lens).__name__}")
-    xt = check_finite("x", as_float64("x", x, device=lens.device))
-    yt = check_finite("y", as_float64("y", y, device=lens.device))
+    xt = finite_float64("x", x, device=lens.device)
+    yt = finite_float64("y", y, device=lens.device)
     try:
         torch.broadcast_shapes(xt.shape, yt.shape, lens.batch_shape)
     except RuntimeError as err:
@@ -197,10 +207,13 @@ def _coords(lens: Lens, x: object, y: object) -> tuple[Tensor, Tensor]:
     return xt, yt
 
 
+_coords = field_coordinates  # the name svblur/optics/trace.py imports
+
+
 def field_slope(lens: Lens, x: object, y: object, *, plane: str = "focused") -> tuple[Tensor, Tensor]:
     """The object-space field slope θ = M x*/Z1 (= M u/Z2 for the sensor point u), float64."""
     check_choice("plane", plane, ("focused", "sensor"))
-    xt, yt = _coords(lens, x, y)
+    xt, yt = field_coordinates(lens, x, y)
     k = lens.pupil_magnification * (lens.inv_z1 if plane == "focused" else 1.0 / lens.z2)
     return k * xt, k * yt
 
@@ -273,7 +286,13 @@ def psf_moments(lens: Lens, x: object, y: object, *, plane: str = "focused") -> 
     and defocus do not.
     """
     check_choice("plane", plane, ("focused", "sensor"))
-    xt, yt = _coords(lens, x, y)
+    xt, yt = field_coordinates(lens, x, y)
+    return checked_psf_moments(lens, xt, yt, plane)
+
+
+def checked_psf_moments(lens: Lens, xt: Tensor, yt: Tensor, plane: str) -> PSFMoments:
+    """:func:`psf_moments` of a field point already checked by :func:`field_coordinates` (and a
+    checked ``plane``): a caller that needs the checked point too converts it once (issue 23)."""
     one = _one_lens(lens, xt, yt)
     if one is not None:
         try:

@@ -21,20 +21,20 @@ from torch import Tensor
 from .._checks import (
     as_float64,
     check_choice,
-    check_finite,
     check_kernel_bytes,
     check_kernel_size,
     check_positive_int,
     check_range,
     check_ray_count,
     check_supersample,
+    finite_float64,
     output_dtype,
     pupil_work_bytes,
     resolve_kernel_size,
 )
 from .._constants import AIRY_SIGMA_PER_LAMBDA_N, DEFAULT_WAVELENGTH
 from ..optics.lens import Lens
-from ..optics.moments import PSFMoments, psf_moments
+from ..optics.moments import PSFMoments, checked_psf_moments, field_coordinates
 from ._pixel import PIXEL_BOX_VARIANCE, PIXEL_INTEGRATION_FLOOR, check_size, clamp_psd
 from .diffraction import MAX_PUPIL_SAMPLES, DiffractionInfo, diffraction_kernel_size, wave_kernel
 from .gaussian import _psd_gaussian_kernel
@@ -99,17 +99,16 @@ def _check_request(size: object, supersample: object, n_radial: object, n_angula
 def _field_points(lens: Lens, x: object, y: object, pixel_pitch: object, center: object, plane: str) -> _FieldPoints:
     dev = lens.device
     p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch, device=dev), low=0.0, low_inclusive=False)
-    mom = psf_moments(lens, x, y, plane=plane)
-    xt = as_float64("x", x, device=dev)
-    yt = as_float64("y", y, device=dev)
+    xt, yt = field_coordinates(lens, x, y)  # checked and converted once (issue 23)
+    mom = checked_psf_moments(lens, xt, yt, plane)  # plane: checked by _lens_frame
     if center is None:
         k = lens.ratio if plane == "focused" else torch.ones((), dtype=torch.float64, device=dev)
         cx, cy = k * xt, k * yt
     else:
         if not isinstance(center, (tuple, list)) or len(center) != 2:
             raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
-        cx = check_finite("center[0]", as_float64("center[0]", center[0], device=dev))
-        cy = check_finite("center[1]", as_float64("center[1]", center[1], device=dev))
+        cx = finite_float64("center[0]", center[0], device=dev)
+        cy = finite_float64("center[1]", center[1], device=dev)
     try:
         batch = torch.broadcast_shapes(mom.mu20.shape, p.shape, cx.shape, cy.shape)
     except RuntimeError as err:
