@@ -52,6 +52,15 @@ def finite_float64(name: str, value: object, device: torch.device | None = None)
     return check_finite(name, as_float64(name, value, device=device))
 
 
+def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
+    """``torch.broadcast_shapes`` with the common case (all shapes equal, e.g. scalars) answered
+    without its Python reference implementation (a call's setup, issue 23); ``RuntimeError`` as it."""
+    first = shapes[0]
+    if all(s == first for s in shapes[1:]):
+        return torch.Size(first)
+    return torch.broadcast_shapes(*shapes)
+
+
 def _scalar_of(t: Tensor, test: Callable[[float], bool]) -> bool:
     """``test`` on the value of a one-element tensor: one ``item()`` instead of an elementwise op,
     a reduction and a read (what a call's scalar checks cost, issue 23)."""

@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import check_choice, finite_float64
+from .._checks import broadcast_shapes, check_choice, finite_float64
 from .lens import Lens
 
 __all__ = ["PSFMoments", "SeidelConstants", "seidel_constants", "psf_moments", "field_slope"]
@@ -198,7 +198,7 @@ def field_coordinates(lens: Lens, x: object, y: object) -> tuple[Tensor, Tensor]
     xt = finite_float64("x", x, device=lens.device)
     yt = finite_float64("y", y, device=lens.device)
     try:
-        torch.broadcast_shapes(xt.shape, yt.shape, lens.batch_shape)
+        broadcast_shapes(xt.shape, yt.shape, lens.batch_shape)
     except RuntimeError as err:
         raise ValueError(
             f"x {tuple(xt.shape)}, y {tuple(yt.shape)} and lens batch_shape {tuple(lens.batch_shape)} "
@@ -316,5 +316,5 @@ def checked_psf_moments(lens: Lens, xt: Tensor, yt: Tensor, plane: str) -> PSFMo
     shrink = 1.0 - lens.F * R * R - lens.E * theta2
     mean_x, mean_y = ux * shrink, uy * shrink
     mus = _moment_polynomials(S, px, py)
-    shape = torch.broadcast_shapes(lens.batch_shape, xt.shape, yt.shape)
+    shape = broadcast_shapes(lens.batch_shape, xt.shape, yt.shape)
     return PSFMoments(*(m.expand(shape) for m in (mean_x, mean_y) + mus))

@@ -20,6 +20,7 @@ from torch import Tensor
 
 from .._checks import (
     as_float64,
+    broadcast_shapes,
     check_choice,
     check_kernel_bytes,
     check_kernel_size,
@@ -110,7 +111,7 @@ def _field_points(lens: Lens, x: object, y: object, pixel_pitch: object, center:
         cx = finite_float64("center[0]", center[0], device=dev)
         cy = finite_float64("center[1]", center[1], device=dev)
     try:
-        batch = torch.broadcast_shapes(mom.mu20.shape, p.shape, cx.shape, cy.shape)
+        batch = broadcast_shapes(mom.mu20.shape, p.shape, cx.shape, cy.shape)
     except RuntimeError as err:
         raise ValueError(
             f"pixel_pitch {tuple(p.shape)} and center must broadcast with the field batch {tuple(mom.mu20.shape)}"
@@ -363,7 +364,7 @@ def _check_prescription_bytes(req: KernelRequest, wave: bool) -> None:
     """:func:`check_kernel_bytes` for a prescription's kernels (real rays, or its real exit pupil: ``wave``),
     before any ray is traced (issue 18)."""
     try:
-        batch = torch.broadcast_shapes(*(tuple(t.shape) for t in (req.x, req.y, req.pixel_pitch)
+        batch = broadcast_shapes(*(tuple(t.shape) for t in (req.x, req.y, req.pixel_pitch)
                                          if isinstance(t, Tensor)), tuple(getattr(req.optics, "batch_shape", ())))
     except RuntimeError:
         return  # the kernel function reports the shapes
