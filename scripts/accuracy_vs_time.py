@@ -529,10 +529,24 @@ def polar_scenes(size: int) -> list[dict]:
     return out
 
 
-def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int) -> tuple[torch.Tensor, int]:
-    """Every source pixel blurred by its own real-ray kernel (zero boundary, distortion inside the kernels),
-    with the exact mirror/transpose symmetry of a centred axis (one kernel per octant pixel)."""
-    from svblur.psf.real_rays import real_ray_kernel
+#: Traced pupil of the per-pixel real-ray reference (Gauss-Legendre radii x angles, splatted as traced):
+#: its kernels are within 3.2e-4 relative L2 of 240 x 480 rays on the opened double Gauss (spots of
+#: 1-3 px RMS) and 3e-5 on the triplet, below both layouts' interpolation errors. The default
+#: ``real_ray_kernel`` (an interpolated ray map) differs from them by 0.7-2.5e-3, a floor that the
+#: Cartesian field (same kernels, errors correlated with the reference's) and the polar field
+#: would share.
+REFERENCE_RAYS = (129, 256)
+
+
+def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int, rays: tuple[int, int] = REFERENCE_RAYS
+                            ) -> tuple[torch.Tensor, int]:
+    """Every source pixel blurred by its own real-ray kernel (zero boundary, distortion inside the kernels:
+    the kernel's centre pixel on the paraxial chief ray's point), with the exact mirror/transpose symmetry
+    of a centred axis (one kernel per octant pixel). Kernels: ``rays`` = (radii, angles) of a Gauss-Legendre
+    pupil traced exactly (real aiming, the lens's spectrum) and splatted as traced (``rasterize_spots``,
+    the one splatting rule, 4x4 sub-pixels): no ray map interpolation (REFERENCE_RAYS)."""
+    from svblur.psf.rays import rasterize_spots
+    from svblur.psf.real_rays import real_ray_spots
 
     H, W = x.shape[-2:]
     assert H == W
@@ -545,9 +559,14 @@ def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int) -> tupl
     uu = (uniq // (4 * H)).double() / 2
     vv = (uniq % (4 * H)).double() / 2
     kern = []
-    for i0 in range(0, uu.numel(), 64):
-        kern.append(real_ray_kernel(lens, uu[i0:i0 + 64] * pitch, vv[i0:i0 + 64] * pitch, pitch, K, plane="sensor",
-                                    dtype=torch.float64))
+    for i0 in range(0, uu.numel(), 8):
+        qx, qy = uu[i0:i0 + 8] * pitch, vv[i0:i0 + 8] * pitch
+        with torch.no_grad():
+            tr = real_ray_spots(lens, qx, qy, plane="sensor", n_radial=rays[0], n_angular=rays[1])
+        w = tr.weight * tr.wavelength_weights[..., None]
+        dx = (tr.x - tr.paraxial_x[:, None, None]) / pitch
+        dy = (tr.y - tr.paraxial_y[:, None, None]) / pitch
+        kern.append(rasterize_spots(dx.flatten(-2), dy.flatten(-2), w.flatten(-2), K))
     kern = torch.cat(kern)[inverse.reshape(-1)].reshape(H, W, K, K)
     kern = torch.where((b > a)[..., None, None], kern.transpose(-1, -2), kern)
     kern = torch.where((xx < 0)[..., None, None], kern.flip(-1), kern)
@@ -590,7 +609,9 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     base = PSFField(lens, (size, size), p, grid=1, model=model, distortion="kernel")
     K = base.kernel_size
     t0 = time.perf_counter()
-    cache = None if cache_dir is None else Path(cache_dir) / f"ref_{sc['name'].replace(' ', '_')}_{size}_K{K + 4}.pt"
+    tag = f"traced{REFERENCE_RAYS[0]}x{REFERENCE_RAYS[1]}"
+    cache = (None if cache_dir is None
+             else Path(cache_dir) / f"ref_{sc['name'].replace(' ', '_')}_{size}_K{K + 4}_{tag}.pt")
     if cache is not None and cache.exists():  # the reference costs minutes: reruns may reuse it
         ref, n_ref = torch.load(cache), -1
     elif model == "gaussian":

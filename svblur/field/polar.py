@@ -58,6 +58,7 @@ from ._geometry import default_axis
 
 __all__ = [
     "PolarPSFField", "PolarSettings", "rotate_kernels", "rotated_spot_kernels", "rotation_clipped", "ring_sectors",
+    "ring_pupil_size",
     "suggest_polar_settings",
     "is_rotationally_symmetric", "LAYOUTS", "resolve_layout",
 ]
@@ -66,6 +67,12 @@ __all__ = [
 LAYOUTS = ("auto", "cartesian", "polar")
 _RTOL = 1e-6  # pseudo-inverse cut of the normalised moment system
 _MAX_TILT = 0.05  # largest change ‖k' − k‖₁/‖k‖₁ the moment match may make (else: the sum only)
+#: Traced pupil angles per px of RMS spot radius of the polar field's rings (``ring_pupil_size``): four
+#: times the ray map's 16 (:func:`svblur.psf.real_rays.coarse_map_size`), because the ring rays are
+#: splatted as traced (no interpolated map) and a ring kernel stands for a whole annulus of pixels.
+RING_ANGLES_PER_PX = 64
+#: Bounds of the ring pupil's angle count (radii: half of it, plus one).
+RING_ANGLES_MIN, RING_ANGLES_MAX = 64, 256
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,6 +226,29 @@ def rotation_clipped(kernels: Tensor, angles: Tensor) -> float:
 # ---------------------------------------------------------------------------------------------
 # rings, sectors and the settings rule
 # ---------------------------------------------------------------------------------------------
+def ring_pupil_size(spread_px: float, n_radial: int | None = None, n_angular: int | None = None) -> tuple[int, int]:
+    """Gauss–Legendre pupil (radii, angles) traced at each ring of a real-ray polar field.
+
+    ``RING_ANGLES_PER_PX`` angles per px of RMS spot radius, a multiple of 4 in
+    [``RING_ANGLES_MIN``, ``RING_ANGLES_MAX``], radii half the angles plus one; a given ``n_radial``
+    or ``n_angular`` (the field's PSF keywords) wins. Why so many: the rings' rays are splatted as
+    traced, and a splatted quadrature's kernel error falls steeply with the ray count (relative L2
+    against 240 × 480 rays on the opened double Gauss of docs/field.md, spots of 1–3 px RMS: 0.4–2.4 %
+    at 25 × 48, the ray map's count; 0.05–0.4 % at 97 × 192, this rule's; the interpolated map of
+    ``real_ray_kernel`` 0.07–0.25 %). At the ray map's count that noise was the polar field's error
+    floor there (2e-3 image error from 6 rings on). A ring costs one trace, so the rays are cheap.
+    """
+    from ..psf.real_rays import coarse_map_size
+
+    if n_angular is None:
+        na = min(max(math.ceil(RING_ANGLES_PER_PX * max(spread_px, 0.0)), RING_ANGLES_MIN), RING_ANGLES_MAX)
+        na = 4 * math.ceil(na / 4)
+    else:
+        na = coarse_map_size(0.0, None, n_angular)[1]
+    nr = na // 2 + 1 if n_radial is None else coarse_map_size(0.0, n_radial, na)[0]
+    return nr, na
+
+
 def ring_sectors(radii: Tensor, max_sectors: int) -> tuple[int, ...]:
     """Sector count per ring: 1 at the axis, else ``min(max_sectors, max(4, ⌈2π r_i/Δ⌉))`` rounded up
     to a multiple of 4 (``Δ`` the mean ring spacing)."""
@@ -403,6 +433,33 @@ def polar_from_psf_field_args(lens: Any, args: tuple, kwargs: dict, reason: str)
     field = PolarPSFField(lens, bound.pop("image_size"), bound.pop("pixel_pitch"), **bound, **kw)
     field.layout_reason = reason
     return field
+
+
+def _mirrored_ring_trace(lens: Any, sysm: Any, x: Tensor, y: Tensor, ray_aiming: str, quad: tuple[int, int]
+                         ) -> tuple[Any, Tensor, Tensor, Tensor]:
+    """Real rays of the ring points ``(x, 0)`` (mm, sensor plane) through the ``quad`` Gauss–Legendre pupil
+    (:func:`svblur.lenses.raytrace.pupil_grid`), of which only the half ``py ≥ 0`` is traced: the spot of a
+    rotationally symmetric lens at ``(x, 0)`` is mirror-symmetric about the x axis, so the rays of
+    ``py > 0`` are mirrored (``y → −y``; the grid's angles are symmetric for an angle count that is a
+    multiple of 4) and the weights renormalised per wavelength. Aiming tolerance and vignetting factors as
+    :func:`svblur.psf.real_rays.real_ray_kernel`'s rays. Returns the half trace (its ``lost``,
+    ``wavelength_weights``) and the full spot's ``x, y, weight`` ``[m, W, R]``."""
+    from .._constants import AIM_TOLERANCE
+    from ..lenses.raytrace import pupil_grid, trace_rays
+    from ..lenses.vignetting import apply_vignetting
+
+    px, py, pw = pupil_grid(*quad)
+    eps = 1e-12
+    keep = py >= -eps
+    px, py, pw = px[keep], py[keep], pw[keep]
+    tr = apply_vignetting(lens, trace_rays(sysm, x, y, plane="sensor", ray_aiming=ray_aiming, pupil=(px, py, pw),
+                                           aim_tolerance=AIM_TOLERANCE))
+    upper = py > eps  # mirrored; the rays on the axis (py = 0) count once
+    rx = torch.cat([tr.x, tr.x[..., upper]], -1)
+    ry = torch.cat([tr.y, -tr.y[..., upper]], -1)
+    rw = torch.cat([tr.weight, tr.weight[..., upper]], -1)
+    tot = rw.sum(-1, keepdim=True)
+    return tr, rx, ry, rw / torch.where(tot > 0, tot, torch.ones_like(tot))
 
 
 _RING_BASE: list[type] = []
@@ -603,12 +660,12 @@ class PolarPSFField:
         """Term kernels ``batch + (n_terms − first, K, K)`` of the rings at ``radii`` and their unrotated ring
         kernels ``batch + (m, K, K)``: one real-ray trace at ``(r_i, 0)`` per ring (all rings and each channel's
         spectrum in one call), the ray offsets rotated to every sector of the ring and splatted
-        (:func:`rotated_spot_kernels`). Pupil: the polar grid ``real_ray_kernel`` traces for its ray map
-        (:func:`svblur.psf.real_rays.coarse_map_size` of the widest spot: 16 angles per px of RMS radius,
-        at least 17 × 32), splatted as traced (Gauss–Legendre rings) instead of interpolated to a finer map:
-        measured in docs/field.md, the image error equals that of 32 × 64 and 64 × 128 traced rays."""
+        (:func:`rotated_spot_kernels`). Pupil: Gauss–Legendre radii × angles, :func:`ring_pupil_size` of the
+        widest spot (64 angles per px of RMS radius, 33 × 64 to 129 × 256; traced once at the smallest, again
+        if the widest spot asks for more), splatted as traced: no interpolated ray map, so the count is what
+        keeps the ray noise below the interpolation error (docs/field.md, "The polar field")."""
         from ..lenses.raytrace import ray_system
-        from ..psf.real_rays import check_lost_light, coarse_map_size, real_ray_spots
+        from ..psf.real_rays import check_lost_light
         from .real_rays import resolve_channels
 
         b = self._base
@@ -620,18 +677,22 @@ class PolarPSFField:
         supersample = b.psf_kwargs.get("supersample")
         terms_c, ring_c = [], []
         for spec in spectra:
-            quad = coarse_map_size(0.0, given.get("n_radial"), given.get("n_angular"))
+            if spec is None:  # the lens's own spectrum
+                sysm = ray_system(self.lens)
+            else:  # one channel: its wavelengths and weights (resolve_channels validated them)
+                wl, ww = (torch.as_tensor(t, dtype=torch.float64).reshape(-1) for t in spec)
+                sysm = ray_system(self.lens, wl)._replace(wavelength_weights=ww / ww.sum())
+            quad = ring_pupil_size(0.0, given.get("n_radial"), given.get("n_angular"))
             for _ in range(2):  # the minimum pupil first; again with more rays if the widest spot asks for them
-                tr = real_ray_spots(self.lens, sx * p, sy * p, plane="sensor", ray_aiming=b.ray_aiming, spectrum=spec,
-                                    n_radial=quad[0], n_angular=quad[1])
-                w = tr.weight * tr.wavelength_weights[..., None]  # [m, W, R]
-                dx = (tr.x - qx[:, None, None] * p) / p
-                dy = tr.y / p
+                tr, rx, ry, rw = _mirrored_ring_trace(self.lens, sysm, sx * p, sy * p, b.ray_aiming, quad)
+                w = rw * tr.wavelength_weights[..., None]  # [m, W, R]
+                dx = (rx - qx[:, None, None] * p) / p
+                dy = ry / p
                 tot = w.sum((-1, -2)).clamp_min(1e-300)
                 mx, my = (w * dx).sum((-1, -2)) / tot, (w * dy).sum((-1, -2)) / tot
                 var = (w * ((dx - mx[:, None, None]) ** 2 + (dy - my[:, None, None]) ** 2)).sum((-1, -2)) / tot
                 spread = float(var.clamp_min(0).sqrt().max()) if var.numel() else 0.0
-                need = coarse_map_size(spread, given.get("n_radial"), given.get("n_angular"))
+                need = ring_pupil_size(spread, given.get("n_radial"), given.get("n_angular"))
                 if need[0] <= quad[0] and need[1] <= quad[1]:
                     break
                 quad = need
