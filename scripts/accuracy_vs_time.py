@@ -530,12 +530,12 @@ def polar_scenes(size: int) -> list[dict]:
 
 
 #: Traced pupil of the per-pixel real-ray reference (Gauss-Legendre radii x angles, splatted as traced):
-#: its kernels are within 3.2e-4 relative L2 of 240 x 480 rays on the opened double Gauss (spots of
-#: 1-3 px RMS) and 3e-5 on the triplet, below both layouts' interpolation errors. The default
+#: its kernels are within 5.5e-4 relative L2 of 240 x 480 rays on the opened double Gauss (spots of
+#: 1-3 px RMS) and 9e-5 on the triplet, below both layouts' interpolation errors. The default
 #: ``real_ray_kernel`` (an interpolated ray map) differs from them by 0.7-2.5e-3, a floor that the
 #: Cartesian field (same kernels, errors correlated with the reference's) and the polar field
 #: would share.
-REFERENCE_RAYS = (129, 256)
+REFERENCE_RAYS = (97, 192)
 
 
 def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int, rays: tuple[int, int] = REFERENCE_RAYS
@@ -561,8 +561,9 @@ def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int, rays: t
     kern = []
     for i0 in range(0, uu.numel(), 8):
         qx, qy = uu[i0:i0 + 8] * pitch, vv[i0:i0 + 8] * pitch
-        with torch.no_grad():
-            tr = real_ray_spots(lens, qx, qy, plane="sensor", n_radial=rays[0], n_angular=rays[1])
+        # not under torch.no_grad(): there the tracer's real aiming skips its last Newton correction and drops
+        # ~10 % of the rim rays of this opened double Gauss as "not aimed" (a lenses/raytrace.py issue)
+        tr = real_ray_spots(lens, qx, qy, plane="sensor", n_radial=rays[0], n_angular=rays[1])
         w = tr.weight * tr.wavelength_weights[..., None]
         dx = (tr.x - tr.paraxial_x[:, None, None]) / pitch
         dy = (tr.y - tr.paraxial_y[:, None, None]) / pitch

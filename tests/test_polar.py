@@ -323,3 +323,55 @@ def test_a_non_symmetric_prescription_is_not_polar():
                          + lens.surfaces[3:])
     ok, why = is_rotationally_symmetric(moved)
     assert not moved.rotationally_symmetric and not ok and "non-symmetric" in why
+
+
+# ---------------------------------------------------------------------------------------------
+# the rings' traced pupil (the double Gauss floor, docs/field.md)
+# ---------------------------------------------------------------------------------------------
+def test_ring_pupil_size_rule():
+    from svblur.field.polar import RING_ANGLES_MAX, RING_ANGLES_MIN, RING_ANGLES_PER_PX, ring_pupil_size
+
+    assert ring_pupil_size(0.0) == (RING_ANGLES_MIN // 2 + 1, RING_ANGLES_MIN)
+    nr, na = ring_pupil_size(3.2)  # 64 angles per px of RMS radius, a multiple of 4
+    assert na % 4 == 0 and RING_ANGLES_PER_PX * 3.2 <= na < RING_ANGLES_PER_PX * 3.2 + 4 and nr == na // 2 + 1
+    assert ring_pupil_size(50.0) == (RING_ANGLES_MAX // 2 + 1, RING_ANGLES_MAX)
+    assert ring_pupil_size(3.2, n_angular=48) == (25, 48)  # the field's PSF keywords win
+    assert ring_pupil_size(3.2, n_radial=9, n_angular=48) == (9, 48)
+
+
+def test_half_pupil_mirrored_is_the_full_trace():
+    """The ring spot at (r, 0) is mirror-symmetric about the x axis: tracing the half pupil py >= 0 and mirroring
+    it gives the kernel of the full Gauss-Legendre pupil (the same rays and weights) to rounding."""
+    from svblur.field.polar import _mirrored_ring_trace
+    from svblur.lenses.raytrace import ray_system
+    from svblur.psf.rays import rasterize_spots
+    from svblur.psf.real_rays import real_ray_spots
+
+    lens = presets.cooke_triplet()
+    x = torch.tensor([0.0, 11.0], dtype=D)
+    tr, rx, ry, rw = _mirrored_ring_trace(lens, ray_system(lens), x, 0 * x, "real", (5, 8))
+    assert tr.x.shape[-1] < rx.shape[-1] == 5 * 8  # about half traced
+    full = real_ray_spots(lens, x, 0 * x, plane="sensor", n_radial=5, n_angular=8)
+    p = 0.005
+
+    def kern(xs, ys, ws, ww):
+        w = ws * ww[..., None]
+        return rasterize_spots(((xs - x[:, None, None]) / p).flatten(-2), (ys / p).flatten(-2), w.flatten(-2), 9)
+
+    got = kern(rx, ry, rw, tr.wavelength_weights)
+    want = kern(full.x, full.y, full.weight, full.wavelength_weights)
+    assert float((got - want).abs().max()) < 1e-12
+
+
+def test_ring_kernels_do_not_depend_on_grad_mode():
+    """Built under torch.no_grad() (inference code) the ring kernels are those of a grad-enabled build: the ring
+    trace runs in grad mode, where the tracer's real aiming converges on every rim ray of the aberrated pupil of
+    the double Gauss opened 2x (under no_grad it dropped ~10 % of them: 2 % kernel change at the corner)."""
+    from svblur.augmentation.prescriptions import shift_and_stop
+
+    lens = shift_and_stop(presets.double_gauss(), 0.0, 2.0)
+    kw = dict(n_radii=2, sectors=4, kernel_size=15, dtype=D, n_radial=17, n_angular=32)
+    a = PolarPSFField(lens, 96, 0.369, **kw).ring_kernels
+    with torch.no_grad():
+        b = PolarPSFField(lens, 96, 0.369, **kw).ring_kernels
+    assert float((a - b).abs().max()) < 1e-12
