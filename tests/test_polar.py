@@ -375,3 +375,19 @@ def test_ring_kernels_do_not_depend_on_grad_mode():
     with torch.no_grad():
         b = PolarPSFField(lens, 96, 0.369, **kw).ring_kernels
     assert float((a - b).abs().max()) < 1e-12
+
+
+def test_keys_cubic_bound_is_the_cubic_rules_error_on_a_cubic():
+    """suggest_polar_settings states the count the cubic rule's own moment bound would allow, Δ³|f‴|/62.35: Keys'
+    cubic over the ring index misses f(u) = u³ by exactly t(2t − 1)(t − 1) between rings, at most 6/62.35."""
+    from svblur.field.polar import _KEYS_CUBIC_BOUND
+
+    radii = [0.0, 4.0, 8.0, 12.0, 16.0, 20.0]
+    lay = polar_layout(radii, [1] * 6, "cubic")
+    cols = torch.linspace(4.0, 12.0, 801, dtype=D)  # rings 1..3 (the interior intervals), along the +x axis
+    ids, w = polar_pixel_terms(torch.zeros_like(cols), cols, (0.0, 0.0), lay)
+    u = cols / 4.0
+    err = (w * lay.ring_of_term().to(D)[ids] ** 3).sum(-1) - u**3
+    t = u - u.floor()
+    assert float((err - t * (2 * t - 1) * (t - 1)).abs().max()) < 1e-12
+    assert abs(float(err.abs().max()) - 6 / _KEYS_CUBIC_BOUND) < 1e-4

@@ -67,6 +67,9 @@ __all__ = [
 LAYOUTS = ("auto", "cartesian", "polar")
 _RTOL = 1e-6  # pseudo-inverse cut of the normalised moment system
 _MAX_TILT = 0.05  # largest change ‖k' − k‖₁/‖k‖₁ the moment match may make (else: the sum only)
+#: ``1/max|t(2t − 1)(t − 1)|·6``: Keys' cubic (a = −½) misses a cubic f by ``t(2t − 1)(t − 1)·Δ³ f‴/6``
+#: between rings, at most ``Δ³|f‴|/62.4`` (``suggest_polar_settings``).
+_KEYS_CUBIC_BOUND = 62.35
 #: Traced pupil angles per px of RMS spot radius of the polar field's rings (``ring_pupil_size``): four
 #: times the ray map's 16 (:func:`svblur.psf.real_rays.coarse_map_size`), because the ring rays are
 #: splatted as traced (no interpolated map) and a ring kernel stands for a whole annulus of pixels.
@@ -335,11 +338,20 @@ def suggest_polar_settings(
     lim_m = np.sqrt(8 * 0.25 / np.maximum(d2m, 1e-300))
     delta = float(min(lim_v.min(), lim_m.min(), R))
     n_r = int(min(max_radii, max(2, math.ceil(R / max(delta, 1e-9)) + 1)))
+    # the count the cubic rule's own bound on the moments would allow (docstring): stated, not used
+    n_cubic = n_r
+    if n_probes > 3:
+        d3v = np.abs(np.diff(v, 3)) / dr**3
+        d3m = np.abs(np.diff(m, 3)) / dr**3
+        lim3 = min(float(np.min(np.cbrt(_KEYS_CUBIC_BOUND * tolerance * v[1:-2] / np.maximum(d3v, 1e-300)))),
+                   float(np.min(np.cbrt(_KEYS_CUBIC_BOUND * 0.25 / np.maximum(d3m, 1e-300)))), R)
+        n_cubic = int(min(max_radii, max(2, math.ceil(R / max(lim3, 1e-9)) + 1)))
     dphi = np.sqrt(4 * tolerance * v / np.maximum(a + m * m, 1e-300))
     n_phi = int(min(max_sectors, max(4, math.ceil(2 * math.pi / max(float(dphi.min()), 1e-9)))))
     n_phi = 4 * math.ceil(n_phi / 4)
-    reason = (f"{n_r} rings (spacing {R / max(n_r - 1, 1):.1f} px ≤ {delta:.1f} px keeps the radially interpolated "
-              f"spot variance within {100 * tolerance:g} % and the centroid within 0.25 px), up to {n_phi} sectors "
+    reason = (f"{n_r} rings (spacing {R / max(n_r - 1, 1):.1f} px ≤ {delta:.1f} px keeps the spot variance of the hats "
+              f"over radius within {100 * tolerance:g} % and the centroid within 0.25 px: the Cartesian grid's bound, "
+              f"kept for the cubic rule, whose moment bound alone would allow {n_cubic}), up to {n_phi} sectors "
               f"per ring (the azimuthal error (a + |m|²)Δφ²/4 of the covariance within {100 * tolerance:g} % of the "
               f"variance; {n_probes} probes along the radius)")
     return PolarSettings(n_r, n_phi, -1 if kernel_size is None else int(kernel_size), reason)
