@@ -577,6 +577,28 @@ def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int, rays: t
     return out[..., K // 2:K // 2 + H, K // 2:K // 2 + W].reshape(x.shape), uu.numel()
 
 
+#: The converged polar reference (``SVBLUR_POLAR_REFERENCE=rings``): ring spacing, sector cap and ring pupil.
+RING_REFERENCE = dict(spacing_px=0.7, sectors=256, rays=(129, 256))
+
+
+def ring_reference_blur(lens, x: torch.Tensor, pitch: float, K: int) -> tuple[torch.Tensor, int]:
+    """The blur of a converged polar field: rings every 0.7 px from the axis to the corner, up to 256 sectors,
+    each ring traced through a 129 x 256 Gauss-Legendre pupil (rays rotated exactly, splatted as traced),
+    Keys' cubic over radius, float64, K the reference's window. Its radial error is that of the cubic rule at
+    0.7 px (Delta^3: ~1e-6 from the 1.2e-3 kernel error at 7.5 px), its azimuthal error that of 256 sectors
+    (~5e-6 from 3e-4 at 32); checked against per-pixel traced kernels (docs/field.md). ~100 traces instead of
+    the octant's ~1200 (the per-pixel reference did not finish on the shared machine at 96^2 in 40 min)."""
+    from svblur.field.polar import PolarPSFField, corner_radius
+
+    H, W = x.shape[-2:]
+    R = corner_radius((H, W), ((H - 1) / 2, (W - 1) / 2))
+    n = int(np.ceil(R / RING_REFERENCE["spacing_px"])) + 1
+    f = PolarPSFField(lens, (H, W), pitch, n_radii=n, sectors=RING_REFERENCE["sectors"], kernel_size=K,
+                      model="real_rays", distortion="kernel", dtype=torch.float64,
+                      n_radial=RING_REFERENCE["rays"][0], n_angular=RING_REFERENCE["rays"][1])
+    return f.operator(boundary="zero")(x.to(torch.float64)), n
+
+
 def _cpu_time(fn) -> float:
     """CPU seconds of one call (one torch thread: robust to the other processes of a shared machine)."""
     t0 = time.process_time()
@@ -610,7 +632,9 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     base = PSFField(lens, (size, size), p, grid=1, model=model, distortion="kernel")
     K = base.kernel_size
     t0 = time.perf_counter()
-    tag = f"traced{REFERENCE_RAYS[0]}x{REFERENCE_RAYS[1]}"
+    kind = os.environ.get("SVBLUR_POLAR_REFERENCE", "pixels")  # "pixels" (per-pixel kernels) or "rings"
+    tag = (f"traced{REFERENCE_RAYS[0]}x{REFERENCE_RAYS[1]}" if kind == "pixels" else
+           f"rings{RING_REFERENCE['spacing_px']}px_{RING_REFERENCE['rays'][0]}x{RING_REFERENCE['rays'][1]}")
     cache = (None if cache_dir is None
              else Path(cache_dir) / f"ref_{sc['name'].replace(' ', '_')}_{size}_K{K + 4}_{tag}.pt")
     if cache is not None and cache.exists():  # the reference costs minutes: reruns may reuse it
@@ -618,7 +642,7 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     elif model == "gaussian":
         ref, n_ref = per_pixel_blur(lens, x64, p, K + 4, model="gaussian"), size * size
     else:
-        ref, n_ref = per_pixel_real_ray_blur(lens, x64, p, K + 4)
+        ref, n_ref = (per_pixel_real_ray_blur if kind == "pixels" else ring_reference_blur)(lens, x64, p, K + 4)
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             torch.save(ref, cache)
@@ -808,14 +832,24 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
                             "forward CPU ms", "interior error", "whole-image error"], table_rows)
     run_note = (f"run time {time.perf_counter() - t0:.0f} s" if from_log is None else
                 f"table redrawn from the log of the run ({from_log})")
+    kind = os.environ.get("SVBLUR_POLAR_REFERENCE", "pixels")
+    ref_note = (
+        "Real-ray reference (`SVBLUR_POLAR_REFERENCE=rings`): a converged polar field, rings every "
+        f"{RING_REFERENCE['spacing_px']} px, up to {RING_REFERENCE['sectors']} sectors, each ring traced through a "
+        f"{RING_REFERENCE['rays'][0]} x {RING_REFERENCE['rays'][1]} pupil, float64, K + 4, distortion inside the "
+        "kernels, zero boundary (its own error, against per-pixel traced kernels: docs/field.md). "
+        if kind == "rings" else
+        "Real-ray reference: every source pixel blurred by its own real-ray kernel (distortion inside the kernel, "
+        f"zero boundary, K + 4), traced through a {REFERENCE_RAYS[0]} x {REFERENCE_RAYS[1]} Gauss-Legendre pupil and "
+        "splatted as traced (not `real_ray_kernel`, whose ray-map noise the Cartesian grid shares). ")
     md = "\n".join([
         "## Polar field against the Cartesian grid on real-ray lenses (`scripts/accuracy_vs_time.py`)",
         "",
         f"{env_line()}; {size}² images, {run_note}.",
         "",
-        "Reference: every source pixel blurred by its own real-ray kernel (`real_ray_kernel` at its paraxial "
-        "point, distortion inside the kernel, zero boundary); for the Seidel camera its own Gaussian kernel "
-        "(`per_pixel_blur`). Both layouts: `model=\"real_rays\"` (Seidel camera: `\"gaussian\"`), "
+        ref_note,
+        "For the Seidel camera every source pixel blurred by its own Gaussian kernel (`per_pixel_blur`). "
+        "Both layouts: `model=\"real_rays\"` (Seidel camera: `\"gaussian\"`), "
         "`distortion=\"kernel\"`, the same K, float32. Cartesian: `PSFField(grid=g)` (kernel evaluations = the "
         "octant of the grid). Polar: `PSFField(layout=\"polar\", n_radii=n, sectors=32)` (the default: Keys' cubic "
         "interpolation over radius; kernel evaluations = n, one real-ray trace per ring whose rays are rotated to "
