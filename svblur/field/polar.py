@@ -325,6 +325,14 @@ def suggest_polar_settings(
     Ring spacing Δ: ``(Δ²/8)|∂²v/∂ρ²| ≤ tolerance·v`` and ``(Δ²/8)|∂²|m|/∂ρ²| ≤ 0.25 px``; sectors:
     ``(a + |m|²)(2π/n)²/4 ≤ tolerance·v`` at every probe. ``kernel_size`` is kept (the caller's
     Cartesian rule gives it); only the count of rings and sectors is chosen here.
+
+    The ring bound is that of the hats over radius, the one the Cartesian rule uses, also for the
+    default cubic rule, so that ``layout="auto"`` compares the layouts under one criterion. The
+    cubic rule's own bound on the moments, ``(Δ³/62.35)|∂³v/∂ρ³|`` (Keys' a = −½ misses a cubic by
+    ``t(2t − 1)(t − 1)Δ³f‴/6``), is stated in the reason but not used: the moments are smoother in ρ
+    than the kernels. On the opened double Gauss of docs/field.md (96², K = 19) it allows 3 rings,
+    interior image error 9.2e-3, above the 2.6e-3 of the 6×6 grid the Cartesian rule suggests; the
+    hats' bound gives 5 rings, 1.4e-3.
     """
     size = check_pair("image_size", image_size)
     ax = default_axis(size) if axis is None else (float(axis[0]), float(axis[1]))
