@@ -84,3 +84,20 @@ def write_section(name: str, markdown: str, path: Path = BENCH_DOC) -> Path:
     text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
     path.write_text(text)
     return path
+
+
+def settle_allocator(device: torch.device) -> None:
+    """Put glibc's allocator in the state of a process that has already freed a large tensor.
+
+    glibc serves allocations above its *mmap threshold* (128 KiB in a young process) by ``mmap``
+    and returns them on free, so every call of a young process faults its buffers in afresh; the
+    threshold rises to the size of each larger mmapped block freed (up to 32 MiB), and the heap is
+    trimmed only beyond twice that. Without this the first row of a run is timed in the young
+    state and every later row in the settled one (measured: 512², grid 8, K 15 at 7.2× the floor
+    as the first row, 3.7× as the second, parent alike). A training loop or any process that has
+    freed a > 32 MiB tensor is in the settled state."""
+    if device.type != "cpu":
+        return
+    t = torch.empty(31 * 2**18)  # 31 MiB: just under glibc's 32 MiB ceiling of the dynamic threshold
+    t.fill_(0)
+    del t

@@ -52,7 +52,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import kornia.augmentation as KA  # noqa: E402
 
-from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E402
+from _benchtools import env_line, markdown_table, settle_allocator, sync, write_section  # noqa: E402
 from svblur.augmentation import RandomLensBlur  # noqa: E402
 from svblur.field import PSFField  # noqa: E402
 from svblur.operator._overlap_add import _good_size as good_fft_size  # noqa: E402  (the operator's FFT sizes)
@@ -405,6 +405,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only-tolerances", action="store_true",
                     help="time only the tolerance rows (and the floor); writes the section augmentation-tolerances")
     args = ap.parse_args(argv)
+    # time every row in the allocator state of a running training loop, not a young process's
+    settle_allocator(torch.device(args.device))
     if args.only_tolerances:
         return _main_tolerances(args)
     if args.only_sensor:
@@ -424,7 +426,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         env_line() + f"; medians of {args.repeats} round-robin repeats; '× floor' = time per image relative to one "
         "invariant FFT blur per image with the same kernel size. Target: svblur per-sample lenses ≤ 3× the floor "
-        "at 256², batch 32 (issue 21; it was ≤ 4×).",
+        "at 256², batch 32 (issue 21; it was ≤ 4×). glibc's allocator settled first (a > 32 MiB-class tensor "
+        "freed, as in any running training loop: `_benchtools.settle_allocator`).",
         "",
         table,
         "",

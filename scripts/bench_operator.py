@@ -63,7 +63,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _benchtools import env_line, markdown_table, sync, write_section  # noqa: E402
+from _benchtools import env_line, markdown_table, settle_allocator, sync, write_section  # noqa: E402
 from svblur.operator import _overlap_add as _oa  # noqa: E402
 from svblur.operator.blur import SpatiallyVaryingBlur  # noqa: E402
 
@@ -112,23 +112,6 @@ def peak_memory_mib(fn, device: torch.device | None = None) -> float:
     peak = _status_kb("VmHWM")
     del out
     return max(0, peak - base) / 1024
-
-
-def settle_allocator(device: torch.device) -> None:
-    """Put glibc's allocator in the state of a process that has already freed a large tensor.
-
-    glibc serves allocations above its *mmap threshold* (128 KiB in a young process) by ``mmap``
-    and returns them on free, so every call of a young process faults its buffers in afresh; the
-    threshold rises to the size of each larger mmapped block freed (up to 32 MiB), and the heap is
-    trimmed only beyond twice that. Without this the first row of a run is timed in the young
-    state and every later row in the settled one (measured: 512², grid 8, K 15 at 7.2× the floor
-    as the first row, 3.7× as the second, parent alike). A training loop or any process that has
-    freed a > 32 MiB tensor is in the settled state."""
-    if device.type != "cpu":
-        return
-    t = torch.empty(31 * 2**18)  # 31 MiB: just under glibc's 32 MiB ceiling of the dynamic threshold
-    t.fill_(0)
-    del t
 
 
 # ----------------------------------------------------------------------------- timing
