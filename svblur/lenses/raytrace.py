@@ -926,20 +926,34 @@ def _aim_real_mapped(
         return ax - dax, ay - day, ok, torch.maximum(rx.abs(), ry.abs())
 
     with torch.no_grad():
-        # two corrections, then the caller's full trace measures the residual at the stop
-        # (trace_rays drops rays left above 1e-8·r_stop); more while the first leaves it large
-        for it in range(6):
+        # corrections until the residual is below 1e-8·r_stop or predicted to be, then one last (below);
+        # the caller's full trace measures the residual at the stop (trace_rays drops rays left above it)
+        last, prev = None, None
+        for _ in range(8):
             ax_new, ay_new, ok, err = step(ax, ay)  # err: the residual at (ax, ay), before the step
-            if bool((err[ok] < 1e-8).all()):
+            e = float(err[ok].max()) if bool(ok.any()) else 0.0
+            if e < 1e-8:
+                last = (ax_new, ay_new)  # the last correction, already computed
                 break
             ax, ay = ax_new, ay_new
-            if it >= 1 and bool((err[ok] < 1e-5).all()):
-                break  # the second correction of a residual below 1e-5 lands far below 1e-8
+            # the contraction seen so far predicts e²/prev after this correction (the fitted Jacobian's
+            # error sets it: ~1e-4 on smooth pupils, ~0.15 on the opened double Gauss's rim); the last
+            # correction below takes that far under 1e-8
+            if prev is not None and e * e / prev < 1e-8:
+                break
+            prev = e
         conv = ok & good
+    # the last correction in both grad modes, so that torch.no_grad() keeps the same rays and kernels
+    # (it once skipped it, and a fixed two corrections left 1e-7·r_stop on the opened double Gauss's rim:
+    # 10 % of its rim rays dropped as not aimed under no_grad, and some in grad mode too)
     if torch.is_grad_enabled():
-        # one step with autograd (Jacobian from the fit, held fixed): the implicit-function gradient
-        # to the fit's accuracy; exact gradients need the per-ray path (fewer rays, or the plain trace)
+        # with autograd (Jacobian from the fit, held fixed): the implicit-function gradient to the
+        # fit's accuracy; exact gradients need the per-ray path (fewer rays, or the plain trace)
         ax, ay, _, _ = step(ax.detach(), ay.detach())
+    elif last is not None:
+        ax, ay = last
+    else:
+        ax, ay, _, _ = step(ax, ay)
     jac = torch.where(conv, det_s.abs(), torch.zeros_like(det_s))
     return ax, ay, conv, jac
 
@@ -1241,8 +1255,9 @@ def trace_rays(
         if PX.numel() > FAST_AIM_MIN_RAYS:
             mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd, refine=refine, pupil=entry)
         if mapped is None:
-            # one pupil ray: its weight normalises to 1 whatever the Jacobian
-            mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 2)
+            # one pupil ray: its weight normalises to 1 whatever the Jacobian (two or more: weighed by
+            # the central-difference Jacobian in both grad modes)
+            mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 1)
         ax, ay, aim_ok, jac = mapped
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     shape = batch + (system.wavelengths.numel(), PX.numel())
