@@ -428,3 +428,35 @@ def test_spot_diagram_of_the_perfect_ellipsoid_and_a_sphere():
     # on axis: centred (odd symmetry), RMS radius below the geometric one
     assert abs(float(sd.centroid_y[0])) < 1e-12
     assert 0 < float(sd.rms_radius[0]) < float(sd.geometric_radius[0])
+
+
+def test_real_aiming_keeps_the_same_rim_rays_under_no_grad():
+    """Real aiming of a dense pupil gives the same rays with and without grad mode (inference runs
+    under torch.no_grad()), and keeps the rim rays of a strongly aberrated pupil that per-ray Newton
+    aims: the opened double Gauss at its 14° field, where the fitted map's Jacobian converges slowly
+    on the rim (no_grad once skipped the last correction and dropped ~10 % of them as not aimed)."""
+    import svblur.lenses.raytrace as rt
+    from svblur import presets
+    from svblur.augmentation.prescriptions import shift_and_stop
+
+    lens = shift_and_stop(presets.double_gauss(), 0.0, 2.0)
+    y = torch.tensor([float(field_from_angle(presets.double_gauss(), 14.0)[1])], dtype=F64)
+    kw = dict(plane="sensor", n_radial=12, n_angular=24, wavelengths=[lens.wavelength])
+    assert 12 * 24 > rt.FAST_AIM_MIN_RAYS  # the fitted-map path
+    with torch.enable_grad():
+        grad = trace_rays(lens, 0.0, y, **kw)
+    with torch.no_grad():
+        nograd = trace_rays(lens, 0.0, y, **kw)
+    assert torch.equal(nograd.valid, grad.valid)
+    for a, b in ((nograd.x, grad.x), (nograd.y, grad.y), (nograd.weight, grad.weight)):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-12 * float(b.abs().max()))
+    old = rt.FAST_AIM_MIN_RAYS
+    try:
+        rt.FAST_AIM_MIN_RAYS = 10**9
+        with torch.no_grad():
+            exact = trace_rays(lens, 0.0, y, **kw)
+    finally:
+        rt.FAST_AIM_MIN_RAYS = old
+    assert torch.equal(nograd.valid, exact.valid) and int(nograd.lost_counts()["not aimed"]) == 0
+    spot = float((exact.y - exact.chief_y[..., None]).abs().max())
+    assert float((nograd.y - exact.y).abs().max()) < 1e-7 * spot  # aims within 1e-8·r_stop of their targets

@@ -472,12 +472,8 @@ def _mirrored_ring_trace(lens: Any, sysm: Any, x: Tensor, y: Tensor, ray_aiming:
     eps = 1e-12
     keep = py >= -eps
     px, py, pw = px[keep], py[keep], pw[keep]
-    # grad mode on (no graph is built unless the lens carries gradients): under the caller's torch.no_grad()
-    # the tracer's real aiming skips its last Newton correction and drops rim rays of strongly aberrated
-    # pupils as "not aimed" (2 % kernel change on the opened double Gauss; lenses/raytrace.py)
-    with torch.enable_grad():
-        tr = apply_vignetting(lens, trace_rays(sysm, x, y, plane="sensor", ray_aiming=ray_aiming,
-                                               pupil=(px, py, pw), aim_tolerance=AIM_TOLERANCE))
+    tr = apply_vignetting(lens, trace_rays(sysm, x, y, plane="sensor", ray_aiming=ray_aiming,
+                                           pupil=(px, py, pw), aim_tolerance=AIM_TOLERANCE))
     upper = py > eps  # mirrored; the rays on the axis (py = 0) count once
     rx = torch.cat([tr.x, tr.x[..., upper]], -1)
     ry = torch.cat([tr.y, -tr.y[..., upper]], -1)
