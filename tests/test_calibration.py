@@ -57,6 +57,7 @@ def test_public_names():
     assert svblur.fit_lens is fit_lens and svblur.fit_lens_from_pair is fit_lens_from_pair
 
 
+@pytest.mark.slow  # 2.5 s; the fast tier recovers a lens in test_fit_lens_from_pair_recovers_the_lens
 def test_exact_recovery_noise_free_gaussian():
     lens = _truth()
     fit = fit_lens(_scene(lens), positions=_grid(), model="gaussian", **_geometry(lens))

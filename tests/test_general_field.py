@@ -80,6 +80,7 @@ def test_the_general_tracer_gives_a_symmetric_lens_the_symmetric_fields_kernels_
     assert float(j[0, 0]) == pytest.approx(g, rel=1e-9) and float(j[1, 1]) == pytest.approx(g, rel=1e-9)
 
 
+@pytest.mark.slow  # the fast tier holds the general tracer to the symmetric kernels (test_the_general_tracer_gives_*)
 def test_one_node_at_three_wavelengths_is_the_symmetric_kernel():
     # each wavelength's aim starts from the last one's (launches and chord matrix): a single node
     # (a batch of one) at the Cooke triplet's three wavelengths, against the symmetric tracer
@@ -179,6 +180,7 @@ def test_a_non_symmetric_prescription_refuses_what_its_field_cannot_do_in_one_li
         PSFField(q, (16, 16), 0.01, grid=(1, 1), kernel_size=5, **kw)
 
 
+@pytest.mark.slow  # 0.35 s; suggest_general_settings is also exercised by every general field test
 def test_suggested_settings_hold_the_largest_spot_and_follow_it_across_the_2d_field(cooke):
     from svblur.psf.general_rays import general_spot_moments
 

@@ -73,6 +73,7 @@ def test_end_to_end_random_lenses_sidecars_rebuild(image_dir: Path, tmp_path: Pa
     assert len(lenses) == len(expected)
 
 
+@pytest.mark.slow  # the fast tier resumes in test_resume_redoes_a_changed_source
 def test_resume_skips_finished_and_redoes_missing(image_dir: Path, tmp_path: Path, capsys):
     out = tmp_path / "out"
     assert main([str(image_dir), str(out), "--blur", "defocus=1.5", "coma=0.5", "--quiet"]) == 0
