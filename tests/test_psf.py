@@ -411,7 +411,7 @@ def _grad_inputs():
     return names, tuple(torch.tensor(vals[n], dtype=F64, requires_grad=True) for n in names)
 
 
-@pytest.mark.parametrize("model", ["gaussian", pytest.param("skew_normal", marks=pytest.mark.slow)])  # skew-normal: slow
+@pytest.mark.parametrize("model", ["gaussian", pytest.param("skew_normal", marks=pytest.mark.slow)])  # skew: slow
 @pytest.mark.parametrize("fast_mode", [True, pytest.param(False, marks=pytest.mark.slow)])  # full Jacobian: slow tier
 def test_gradcheck_kernels_wrt_lens_coefficients(model, fast_mode):
     names, inputs = _grad_inputs()
