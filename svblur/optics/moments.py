@@ -207,7 +207,6 @@ def field_coordinates(lens: Lens, x: object, y: object) -> tuple[Tensor, Tensor]
     return xt, yt
 
 
-_coords = field_coordinates  # the name svblur/optics/trace.py imports
 
 
 def field_slope(lens: Lens, x: object, y: object, *, plane: str = "focused") -> tuple[Tensor, Tensor]:

@@ -21,13 +21,13 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from .._checks import check_choice, check_positive_int
+from .._quadrature import gauss_legendre
 from .lens import Lens
-from .moments import PSFMoments, _coords
+from .moments import PSFMoments, field_coordinates
 
 __all__ = ["RaySpots", "trace_spots", "spot_moments", "pupil_quadrature", "ray_map"]
 
@@ -54,7 +54,7 @@ def pupil_quadrature(
     ``n_angular`` is a multiple of 4, so traced kernels at mirrored field points are exact
     mirror images (which :class:`svblur.PSFField` relies on to compute one octant).
     """
-    xi, wi = np.polynomial.legendre.leggauss(n_radial)
+    xi, wi = gauss_legendre(n_radial)  # the shared rule (no numpy.polynomial import on a first call)
     r01 = torch.as_tensor((xi + 1.0) / 2.0, dtype=torch.float64, device=aperture_radius.device)
     w01 = torch.as_tensor(wi, dtype=torch.float64, device=aperture_radius.device) * r01
     w01 = w01 / w01.sum()
@@ -148,7 +148,7 @@ def trace_spots(
     """
     check_choice("plane", plane, ("focused", "sensor"))
     check_choice("method", method, ("quadrature", "monte_carlo"))
-    xt, yt = _coords(lens, x, y)
+    xt, yt = field_coordinates(lens, x, y)
     shape = torch.broadcast_shapes(lens.batch_shape, xt.shape, yt.shape)
     R = lens.aperture_radius.expand(shape)
     if method == "quadrature":

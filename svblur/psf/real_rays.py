@@ -31,10 +31,10 @@ from torch import Tensor
 from .._checks import (
     as_float64,
     check_choice,
-    check_finite,
     check_range,
     check_ray_count,
     check_supersample,
+    finite_float64,
     user_stacklevel,
 )
 from .._constants import AIM_TOLERANCE
@@ -258,7 +258,7 @@ def real_ray_kernel(
         dtype = x.dtype if isinstance(x, Tensor) and x.is_floating_point() else torch.get_default_dtype()
     sysm = _spectral_system(lens, wavelength, spectrum)
     p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch), low=0.0, low_inclusive=False)
-    xt, yt = check_finite("x", as_float64("x", x)), check_finite("y", as_float64("y", y))
+    xt, yt = finite_float64("x", x), finite_float64("y", y)
     try:
         field_batch = torch.broadcast_shapes(sysm.batch_shape, xt.shape, yt.shape)
     except RuntimeError as err:
@@ -268,8 +268,8 @@ def real_ray_kernel(
     if center is not None:
         if not isinstance(center, (tuple, list)) or len(center) != 2:
             raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
-        cx = check_finite("center[0]", as_float64("center[0]", center[0]))
-        cy = check_finite("center[1]", as_float64("center[1]", center[1]))
+        cx = finite_float64("center[0]", center[0])
+        cy = finite_float64("center[1]", center[1])
         shapes += [cx.shape, cy.shape]
     try:
         batch = torch.broadcast_shapes(*shapes)

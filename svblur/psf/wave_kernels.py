@@ -9,7 +9,15 @@ from typing import Literal, overload
 import torch
 from torch import Tensor
 
-from .._checks import Number, as_float64, check_choice, check_finite, check_positive_int, check_range, output_dtype
+from .._checks import (
+    Number,
+    as_float64,
+    check_choice,
+    check_positive_int,
+    check_range,
+    finite_float64,
+    output_dtype,
+)
 from .._constants import DEFAULT_WAVELENGTH
 from ..optics.lens import Lens
 from ..optics.moments import psf_moments
@@ -50,13 +58,13 @@ def _prepare(
     if fast is not None:
         xt, yt, p, c = fast
     else:
-        xt = check_finite("x", as_float64("x", x, device=dev))
-        yt = check_finite("y", as_float64("y", y, device=dev))
+        xt = finite_float64("x", x, device=dev)
+        yt = finite_float64("y", y, device=dev)
         p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch, device=dev), low=0.0,
                         low_inclusive=False)
         if center is not None:
-            c = (check_finite("center[0]", as_float64("center[0]", center[0], device=dev)),
-                 check_finite("center[1]", as_float64("center[1]", center[1], device=dev)))
+            c = (finite_float64("center[0]", center[0], device=dev),
+                 finite_float64("center[1]", center[1], device=dev))
     shapes = [lens.batch_shape, xt.shape, yt.shape, p.shape] + ([] if c is None else [c[0].shape, c[1].shape])
     try:
         batch = torch.broadcast_shapes(*shapes)
