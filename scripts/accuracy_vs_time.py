@@ -61,6 +61,7 @@ import torch  # noqa: E402
 from _benchtools import ROOT, env_line, markdown_table, timeit, write_section  # noqa: E402
 from svblur import presets  # noqa: E402
 from svblur.field import PSFField, per_pixel_blur, suggest_field_settings, traced_blur  # noqa: E402
+from svblur.field.reference import REFERENCE_PUPIL, per_pixel_real_ray_blur, per_pixel_real_ray_kernels  # noqa: E402
 
 FIGURE = ROOT / "docs" / "figures" / "accuracy_vs_time.png"
 
@@ -529,52 +530,50 @@ def polar_scenes(size: int) -> list[dict]:
     return out
 
 
-#: Traced pupil of the per-pixel real-ray reference (Gauss-Legendre radii x angles, splatted as traced):
-#: its kernels are within 5.5e-4 relative L2 of 240 x 480 rays on the opened double Gauss (spots of
-#: 1-3 px RMS) and 9e-5 on the triplet, below both layouts' interpolation errors. The default
-#: ``real_ray_kernel`` (an interpolated ray map) differs from them by 0.7-2.5e-3, a floor that the
-#: Cartesian field (same kernels, errors correlated with the reference's) and the polar field
-#: would share.
-REFERENCE_RAYS = (97, 192)
+#: Traced pupil of the per-pixel real-ray reference (``svblur.field.REFERENCE_PUPIL``: Gauss-Legendre radii x
+#: angles, splatted as traced). The default ``real_ray_kernel`` (an interpolated ray map) differs from such
+#: kernels by 0.7-2.5e-3, a floor that the Cartesian field (same kernels, errors correlated with the
+#: reference's) and the polar field would share. Its own noise at the image level is measured on each run
+#: (reference_noise: the same reference at coarser pupils).
+REFERENCE_RAYS = REFERENCE_PUPIL
+#: Coarser pupils of the noise estimate: each doubling of both counts.
+NOISE_PUPILS = ((25, 48), (49, 96))
 
 
-def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int, rays: tuple[int, int] = REFERENCE_RAYS
-                            ) -> tuple[torch.Tensor, int]:
-    """Every source pixel blurred by its own real-ray kernel (zero boundary, distortion inside the kernels:
-    the kernel's centre pixel on the paraxial chief ray's point), with the exact mirror/transpose symmetry
-    of a centred axis (one kernel per octant pixel). Kernels: ``rays`` = (radii, angles) of a Gauss-Legendre
-    pupil traced exactly (real aiming, the lens's spectrum) and splatted as traced (``rasterize_spots``,
-    the one splatting rule, 4x4 sub-pixels): no ray map interpolation (REFERENCE_RAYS)."""
-    from svblur.psf.rays import rasterize_spots
-    from svblur.psf.real_rays import real_ray_spots
-
+def per_pixel_real_ray_reference(lens, x: torch.Tensor, pitch: float, K: int, rays: tuple[int, int] = REFERENCE_RAYS
+                                 ) -> tuple[torch.Tensor, int]:
+    """Every source pixel blurred by its own real-ray kernel (``svblur.field.per_pixel_real_ray_blur``: zero
+    boundary, distortion inside the kernels, one dense trace per pixel of the octant of the centred image,
+    mirrored and transposed to the rest); returns the image and the number of traced kernels."""
     H, W = x.shape[-2:]
-    assert H == W
-    off = torch.arange(H, dtype=torch.float64) - (H - 1) / 2
-    yy, xx = torch.meshgrid(off, off, indexing="ij")
-    a, b = xx.abs(), yy.abs()
-    u, v = torch.maximum(a, b), torch.minimum(a, b)
-    key = torch.round(u * 2).long() * (4 * H) + torch.round(v * 2).long()
-    uniq, inverse = torch.unique(key, return_inverse=True)
-    uu = (uniq // (4 * H)).double() / 2
-    vv = (uniq % (4 * H)).double() / 2
-    kern = []
-    for i0 in range(0, uu.numel(), 8):
-        qx, qy = uu[i0:i0 + 8] * pitch, vv[i0:i0 + 8] * pitch
-        # not under torch.no_grad(): there the tracer's real aiming skips its last Newton correction and drops
-        # ~10 % of the rim rays of this opened double Gauss as "not aimed" (a lenses/raytrace.py issue)
-        tr = real_ray_spots(lens, qx, qy, plane="sensor", n_radial=rays[0], n_angular=rays[1])
-        w = tr.weight * tr.wavelength_weights[..., None]
-        dx = (tr.x - tr.paraxial_x[:, None, None]) / pitch
-        dy = (tr.y - tr.paraxial_y[:, None, None]) / pitch
-        kern.append(rasterize_spots(dx.flatten(-2), dy.flatten(-2), w.flatten(-2), K))
-    kern = torch.cat(kern)[inverse.reshape(-1)].reshape(H, W, K, K)
-    kern = torch.where((b > a)[..., None, None], kern.transpose(-1, -2), kern)
-    kern = torch.where((xx < 0)[..., None, None], kern.flip(-1), kern)
-    kern = torch.where((yy < 0)[..., None, None], kern.flip(-2), kern)
-    blocks = (x.reshape(H * W, 1) * kern.reshape(H * W, K * K)).T[None]
-    out = torch.nn.functional.fold(blocks, output_size=(H + K - 1, W + K - 1), kernel_size=K)
-    return out[..., K // 2:K // 2 + H, K // 2:K // 2 + W].reshape(x.shape), uu.numel()
+    kern = per_pixel_real_ray_kernels(lens, (H, W), pitch, K, n_radial=rays[0], n_angular=rays[1])
+    return per_pixel_real_ray_blur(lens, x, pitch, K, kernels=kern), kern[0].shape[0]
+
+
+def reference_noise(lens, x: torch.Tensor, pitch: float, K: int, ref: torch.Tensor, margin: int,
+                    cache: Path | None) -> dict:
+    """The reference's own ray noise at the image level: the same per-pixel reference at the coarser pupils
+    NOISE_PUPILS differs from it by d_25 and d_49 (relative L2, interior and whole image). With the error
+    falling by r = d_25 / d_49 per doubling of both ray counts (measured here, not assumed), the reference's
+    own error is about d_49 / (r - 1) (e_49 = r e_97 and d_49 >= e_49 - e_97); the estimate is stated beside
+    d_49 itself, its bound if the rate were only 2x."""
+    out: dict = {}
+    for rays in NOISE_PUPILS:
+        path = None if cache is None else cache.with_name(cache.stem + f"_noise{rays[0]}x{rays[1]}.pt")
+        if path is not None and path.exists():
+            coarse = torch.load(path)
+        else:
+            coarse, _ = per_pixel_real_ray_reference(lens, x, pitch, K, rays)
+            if path is not None:
+                torch.save(coarse.clone(), path)
+        out[rays] = (rel_err(coarse, ref, margin), rel_err(coarse, ref))
+    (a_in, a_full), (b_in, b_full) = out[NOISE_PUPILS[0]], out[NOISE_PUPILS[1]]
+    est = []
+    for a, b in ((a_in, b_in), (a_full, b_full)):
+        r = a / b if b > 0 else float("inf")
+        est.append((r, b / (r - 1) if r > 1 else float("inf")))
+    return dict(d_coarse=(a_in, a_full), d_mid=(b_in, b_full), rate=(est[0][0], est[1][0]),
+                noise=(est[0][1], est[1][1]))
 
 
 #: The converged polar reference (``SVBLUR_POLAR_REFERENCE=rings``): ring spacing, sector cap and ring pupil.
@@ -597,6 +596,21 @@ def ring_reference_blur(lens, x: torch.Tensor, pitch: float, K: int) -> tuple[to
                       model="real_rays", distortion="kernel", dtype=torch.float64,
                       n_radial=RING_REFERENCE["rays"][0], n_angular=RING_REFERENCE["rays"][1])
     return f.operator(boundary="zero")(x.to(torch.float64)), n
+
+
+def settled_allocator() -> None:
+    """Raise glibc's mmap threshold to its 32 MiB ceiling (and trim only beyond 1 GiB) for the polar part: with
+    the 128 KiB pinned for the RSS sampler (top of this file), every few-MiB buffer of a ray trace is mmapped
+    and faulted in afresh, and a dense per-pixel trace costs 5x its CPU time (1.6-1.8 s instead of 0.3 s
+    per double Gauss kernel, measured; sys time). A training loop's settled allocator is in this state."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: nothing pinned, nothing to undo
+        return
+    libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD
+    libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
 
 
 def _cpu_time(fn) -> float:
@@ -622,8 +636,8 @@ def _series(r: dict) -> str:
     return f"polar {r['radial']}, <= {r['sectors']} sectors"
 
 
-def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: str | None = None
-                    ) -> tuple[list[dict], dict]:
+def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: str | None = None,
+                    reference_only: bool = False) -> tuple[list[dict], dict]:
     from svblur.field.polar import PolarPSFField
 
     lens, p, model = sc["lens"], sc["pitch"], sc["model"]
@@ -642,13 +656,25 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     elif model == "gaussian":
         ref, n_ref = per_pixel_blur(lens, x64, p, K + 4, model="gaussian"), size * size
     else:
-        ref, n_ref = (per_pixel_real_ray_blur if kind == "pixels" else ring_reference_blur)(lens, x64, p, K + 4)
+        ref, n_ref = (per_pixel_real_ray_reference if kind == "pixels" else ring_reference_blur)(lens, x64, p, K + 4)
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
-            torch.save(ref, cache)
+            torch.save(ref.clone(), cache)
     t_ref = time.perf_counter() - t0
     print(f"\n== polar vs Cartesian: {sc['name']}: {sc['note']}\n   K={K}; per-pixel {model} reference: {n_ref} "
-          f"kernels (real rays: an octant; -1: from the cache), {t_ref:.1f} s")
+          f"kernels (real rays: an octant; -1: from the cache), {t_ref:.1f} s", flush=True)
+    noise = None
+    if model != "gaussian" and kind == "pixels":
+        t0 = time.perf_counter()
+        noise = reference_noise(lens, x64, p, K + 4, ref, margin, cache)
+        print(f"   reference noise: pupil {NOISE_PUPILS[0][0]}x{NOISE_PUPILS[0][1]} differs by "
+              f"{noise['d_coarse'][0]:.2e} / {noise['d_coarse'][1]:.2e} (interior / whole image), "
+              f"{NOISE_PUPILS[1][0]}x{NOISE_PUPILS[1][1]} by {noise['d_mid'][0]:.2e} / {noise['d_mid'][1]:.2e}; "
+              f"rate {noise['rate'][0]:.1f} / {noise['rate'][1]:.1f} per doubling; estimated noise of "
+              f"{REFERENCE_RAYS[0]}x{REFERENCE_RAYS[1]} {noise['noise'][0]:.1e} / {noise['noise'][1]:.1e} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    if reference_only:
+        return [], dict(scene=sc, K=K, n_ref=n_ref, t_ref=t_ref, margin=margin, noise=noise)
     x = x64.float()
     grids = (2, 4, 8, 12) if quick else (2, 3, 4, 6, 8, 12, 16)
     # polar: the default field (cubic over radius, up to 32 sectors) at every count; fewer sectors (a cheaper
@@ -685,7 +711,7 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
         rows.append(row)
         print(f"   {_what(row):<44} kernels {row['n_kern']:>3}  build {row['t_build']:8.1f} ms  fwd "
               f"{row['t_fwd']:7.1f} ms  err {row['err']:.3e}  (full image {row['err_full']:.3e})", flush=True)
-    return rows, dict(scene=sc, K=K, n_ref=n_ref, t_ref=t_ref, margin=margin)
+    return rows, dict(scene=sc, K=K, n_ref=n_ref, t_ref=t_ref, margin=margin, noise=noise)
 
 
 def _kernels_to_reach(rows: list[dict], series: str, err: float, key: str) -> int | None:
@@ -736,36 +762,51 @@ def polar_summary(rows: list[dict]) -> tuple[str, dict]:
     return "; ".join(parts), out
 
 
-def polar_rows_from_log(path: Path) -> list[tuple[list[dict], dict]]:
-    """Rows of a previous run, parsed from its printed log (to redraw the table and the plot)."""
+def polar_rows_from_log(paths: str) -> list[tuple[list[dict], dict]]:
+    """Rows of previous runs, parsed from their printed logs (comma-separated paths, to redraw the table and the
+    plot): a scene met again in a later log adds its rows and its reference-noise line to the first one's."""
     import re
 
     results: list[tuple[list[dict], dict]] = []
+    by_name: dict[str, tuple[list[dict], dict]] = {}
     pat = re.compile(r"(cartesian|polar)\s+(?:grid (\d+)x\d+|(?:(linear|cubic) )?(\d+) radii, <= (\d+) sectors "
                      r"\((\d+) terms\))\s+kernels\s+(\d+)\s+build\s+([\d.]+) ms\s+fwd\s+([\d.]+) ms\s+"
                      r"err ([\d.e+-]+)\s+\(full image ([\d.e+-]+)\)")
-    for line in path.read_text().splitlines():
-        if line.startswith("== polar vs Cartesian: "):
-            note = line[len("== polar vs Cartesian: "):]
-            name, _, rest = note.partition(": ")
-            if not rest:  # older logs: the name is the note's first item
-                name, rest = note.split(",")[0], note
-            results.append(([], dict(scene=dict(name=name, note=rest), K="?")))
-        elif line.strip().startswith("K=") and results:
-            results[-1][1]["K"] = line.strip().split(";")[0][2:]
-        else:
-            m = pat.search(line)
-            if m and results:
+    noise_pat = re.compile(r"reference noise: .* by ([\d.e+-]+) / ([\d.e+-]+) \(interior / whole image\), \S+ by "
+                           r"([\d.e+-]+) / ([\d.e+-]+); rate ([\d.inf]+) / ([\d.inf]+) per doubling; estimated noise "
+                           r"of \S+ ([\d.e+-]+|inf) / ([\d.e+-]+|inf)")
+    for path in paths.split(","):
+        cur = None
+        for line in Path(path).read_text().splitlines():
+            if line.startswith("== polar vs Cartesian: "):
+                note = line[len("== polar vs Cartesian: "):]
+                name, _, rest = note.partition(": ")
+                if not rest:  # older logs: the name is the note's first item
+                    name, rest = note.split(",")[0], note
+                if name not in by_name:
+                    by_name[name] = ([], dict(scene=dict(name=name, note=rest), K="?", noise=None, logs=[]))
+                    results.append(by_name[name])
+                cur = by_name[name]
+                cur[1]["logs"].append(path)
+            elif cur is None:
+                continue
+            elif line.strip().startswith("K="):
+                cur[1]["K"] = line.strip().split(";")[0][2:]
+            elif (mn := noise_pat.search(line)) is not None:
+                v = [float(g) for g in mn.groups()]
+                cur[1]["noise"] = dict(d_coarse=(v[0], v[1]), d_mid=(v[2], v[3]), rate=(v[4], v[5]),
+                                       noise=(v[6], v[7]))
+            elif (m := pat.search(line)) is not None:
                 lay = m.group(1)
                 n = int(m.group(2) or m.group(4))
                 terms = n * n if lay == "cartesian" else int(m.group(6))
                 tb, tf = float(m.group(8)), float(m.group(9))
-                results[-1][0].append(dict(
+                cur[0].append(dict(
                     layout=lay, n=n, sectors=None if lay == "cartesian" else int(m.group(5)),
                     radial="" if lay == "cartesian" else (m.group(3) or "linear"), terms=terms,
                     n_kern=int(m.group(7)), t_build=tb, t_fwd=tf, t_total=tb + tf, err=float(m.group(10)),
                     err_full=float(m.group(11))))
-    return results
+    return [r for r in results if r[0]] if any(r[0] for r in results) else results
 
 
 def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
@@ -810,16 +851,19 @@ def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
 
 
 def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, cache_dir: str | None = None,
-              from_log: str | None = None) -> str:
+              from_log: str | None = None, reference_only: bool = False) -> str:
     t0 = time.perf_counter()
+    settled_allocator()
     size = size or (64 if quick else 128)
     load_note = f"machine load {os.getloadavg()[0]:.1f} at the start" if from_log is None else "see the log's load"
     if from_log is not None:
-        results = polar_rows_from_log(Path(from_log))
+        results = polar_rows_from_log(from_log)
     else:
         only = os.environ.get("SVBLUR_POLAR_SCENES")  # e.g. "Cooke triplet": rerun one lens
-        results = [run_polar_scene(sc, size, quick, max(1, repeats // 2), cache_dir) for sc in polar_scenes(size)
-                   if only is None or sc["name"] in only.split(",")]
+        results = [run_polar_scene(sc, size, quick, max(1, repeats // 2), cache_dir, reference_only)
+                   for sc in polar_scenes(size) if only is None or sc["name"] in only.split(",")]
+        if reference_only:
+            return ""
     table_rows, lines = [], []
     for rows, info in results:
         text, _ = polar_summary(rows)
@@ -883,7 +927,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--diffraction-only", action="store_true", help="only the wave-optics part")
     ap.add_argument("--polar-only", action="store_true", help="only the polar-vs-Cartesian part (real-ray lenses)")
     ap.add_argument("--reference-cache", default=None, help="folder to keep/reuse the per-pixel real-ray references")
-    ap.add_argument("--polar-from-log", default=None, help="redraw the polar table/plot from a run's printed log")
+    ap.add_argument("--polar-from-log", default=None,
+                    help="redraw the polar table/plot from runs' printed logs (comma-separated)")
+    ap.add_argument("--reference-only", action="store_true",
+                    help="polar part: compute (or load) the references and their noise, then stop")
     args = ap.parse_args(argv)
     size = args.size or (48 if args.quick else 128)
     write = (not args.quick or args.write) and not args.no_write
@@ -891,7 +938,8 @@ def main(argv: list[str] | None = None) -> int:
         run_wave(args.quick, args.repeats, write)
         return 0
     if args.polar_only:
-        run_polar(args.quick, args.repeats, write, args.size, args.reference_cache, args.polar_from_log)
+        run_polar(args.quick, args.repeats, write, args.size, args.reference_cache, args.polar_from_log,
+                  args.reference_only)
         return 0
     t_start = time.perf_counter()
     results = [run_scene(sc, args.quick, args.repeats) for sc in scenes(size)]

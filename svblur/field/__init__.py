@@ -18,7 +18,13 @@ from ._geometry import (
 )
 from .field import PSFField, RealRayField, render_prescription  # noqa: F401  (RealRayField: deprecated alias)
 from .real_rays import WARN_CORRELATION, real_distortion_table, resolve_channels
-from .reference import per_pixel_blur, traced_blur
+from .reference import (
+    REFERENCE_PUPIL,
+    per_pixel_blur,
+    per_pixel_real_ray_blur,
+    per_pixel_real_ray_kernels,
+    traced_blur,
+)
 from .settings import (
     FieldSettings,
     LensSettings,
@@ -33,3 +39,4 @@ __all__ = [
     "per_pixel_blur", "traced_blur", "render_prescription", "real_distortion_table", "resolve_channels",
     "suggest_real_ray_settings", "WARN_CORRELATION", "corner_distortion", "default_axis",
 ]
+__all__ += ["per_pixel_real_ray_blur", "per_pixel_real_ray_kernels", "REFERENCE_PUPIL"]
