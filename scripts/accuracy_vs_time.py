@@ -809,6 +809,21 @@ def polar_rows_from_log(paths: str) -> list[tuple[list[dict], dict]]:
     return [r for r in results if r[0]] if any(r[0] for r in results) else results
 
 
+def noise_note(rows: list[dict], noise: dict | None) -> str:
+    """The reference's own noise (reference_noise) and the rows whose error it does not resolve (< 3x it)."""
+    if noise is None:
+        return ""
+    (ni, nf), (di, df) = noise["noise"], noise["d_mid"]
+    low = [_what(r) + f" ({r['err']:.2g})" for r in rows if r["err"] < 3 * ni]
+    low += [_what(r) + f" (whole image {r['err_full']:.2g})" for r in rows if r["err_full"] < 3 * nf]
+    p0, p1 = NOISE_PUPILS[1], REFERENCE_RAYS
+    return (f" Reference noise: the same reference with a {p0[0]} x {p0[1]} pupil differs by {di:.1e} (interior) / "
+            f"{df:.1e} (whole image), the error falling {noise['rate'][0]:.1f}x / {noise['rate'][1]:.1f}x per "
+            f"doubling of the pupil, so the {p1[0]} x {p1[1]} reference's own error is about {ni:.1e} / {nf:.1e} "
+            + ("(every error in the table is at least 3x that)." if not low else
+               f"(errors within 3x of it, not resolved: {'; '.join(low)})."))
+
+
 def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
     import matplotlib
 
@@ -835,6 +850,8 @@ def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
                     front = pareto(rs, tkey=tkey, ekey=ekey)
                     ax.plot([r[tkey] for r in front], [r[ekey] for r in front], ls, color=colr, lw=1)
             ax.axhline(POLAR_TARGET, color="gray", lw=0.8, ls=":")
+            if info.get("noise") is not None:  # what the reference itself resolves (interior)
+                ax.axhline(info["noise"]["noise"][0], color="k", lw=0.8, ls="-.", label="reference noise, interior")
             ax.set_xscale("log")
             ax.set_yscale("log")
             ax.set_xlabel(xlabel)
@@ -867,7 +884,8 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
     table_rows, lines = [], []
     for rows, info in results:
         text, _ = polar_summary(rows)
-        lines.append(f"- **{info['scene']['name']}** ({info['scene']['note']}, K={info['K']}): {text}.")
+        lines.append(f"- **{info['scene']['name']}** ({info['scene']['note']}, K={info['K']}): {text}."
+                     + noise_note(rows, info.get("noise")))
         for r in rows:
             what = f"{r['n']}x{r['n']}" if r["layout"] == "cartesian" else f"{r['n']} radii, <= {r['sectors']} sectors"
             table_rows.append([info["scene"]["name"], r["layout"] + (f" ({r['radial']})" if r["radial"] else ""),
@@ -875,7 +893,8 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
     table = markdown_table(["lens", "layout", "nodes", "operator terms", "kernel evaluations", "build CPU ms",
                             "forward CPU ms", "interior error", "whole-image error"], table_rows)
     run_note = (f"run time {time.perf_counter() - t0:.0f} s" if from_log is None else
-                f"table redrawn from the log of the run ({from_log})")
+                f"table redrawn from the logs of the runs ({from_log})")
+    run_note += os.environ.get("SVBLUR_POLAR_NOTE", "")  # what a combined table should say about its runs
     kind = os.environ.get("SVBLUR_POLAR_REFERENCE", "pixels")
     ref_note = (
         "Real-ray reference (`SVBLUR_POLAR_REFERENCE=rings`): a converged polar field, rings every "
