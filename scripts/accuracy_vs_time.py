@@ -61,7 +61,12 @@ import torch  # noqa: E402
 from _benchtools import ROOT, env_line, markdown_table, timeit, write_section  # noqa: E402
 from svblur import presets  # noqa: E402
 from svblur.field import PSFField, per_pixel_blur, suggest_field_settings, traced_blur  # noqa: E402
-from svblur.field.reference import REFERENCE_PUPIL, per_pixel_real_ray_blur, per_pixel_real_ray_kernels  # noqa: E402
+from svblur.field.reference import (  # noqa: E402
+    REFERENCE_PUPIL,
+    per_pixel_real_ray_blur,
+    per_pixel_real_ray_kernels,
+    per_pixel_reference_points,
+)
 
 FIGURE = ROOT / "docs" / "figures" / "accuracy_vs_time.png"
 
@@ -530,50 +535,87 @@ def polar_scenes(size: int) -> list[dict]:
     return out
 
 
-#: Traced pupil of the per-pixel real-ray reference (``svblur.field.REFERENCE_PUPIL``: Gauss-Legendre radii x
-#: angles, splatted as traced). The default ``real_ray_kernel`` (an interpolated ray map) differs from such
-#: kernels by 0.7-2.5e-3, a floor that the Cartesian field (same kernels, errors correlated with the
-#: reference's) and the polar field would share. Its own noise at the image level is measured on each run
-#: (reference_noise: the same reference at coarser pupils).
+#: Traced pupil of the per-pixel real-ray reference (``svblur.field.REFERENCE_PUPIL``, 97 x 192: Gauss-Legendre
+#: radii x angles, splatted as traced), per scene where its measured image-level noise (reference_noise) was
+#: more than a third of the errors it judges: the double Gauss's 97 x 192 reference has 1.9e-4 (interior), its
+#: 193 x 384 one about a quarter of that. ``SVBLUR_POLAR_REFERENCE_RAYS=NRxNA`` overrides. The default
+#: ``real_ray_kernel`` (an interpolated ray map) differs from such kernels by 0.7-2.5e-3, a floor that the
+#: Cartesian field (same kernels, errors correlated with the reference's) and the polar field would share.
 REFERENCE_RAYS = REFERENCE_PUPIL
-#: Coarser pupils of the noise estimate: each doubling of both counts.
-NOISE_PUPILS = ((25, 48), (49, 96))
+SCENE_REFERENCE_RAYS = {"double Gauss": (193, 384)}
 
 
-def per_pixel_real_ray_reference(lens, x: torch.Tensor, pitch: float, K: int, rays: tuple[int, int] = REFERENCE_RAYS
-                                 ) -> tuple[torch.Tensor, int]:
+def reference_rays(name: str) -> tuple[int, int]:
+    env = os.environ.get("SVBLUR_POLAR_REFERENCE_RAYS")
+    if env:
+        nr, na = (int(v) for v in env.lower().split("x"))
+        return nr, na
+    return SCENE_REFERENCE_RAYS.get(name, REFERENCE_RAYS)
+
+
+def noise_pupils(rays: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The two coarser pupils of the noise estimate: both counts halved once and twice (97 x 192 -> 49 x 96,
+    25 x 48; 193 x 384 -> 97 x 192, 49 x 96), angles kept a multiple of 4 (the octant symmetry)."""
+    def half(q: tuple[int, int]) -> tuple[int, int]:
+        return (q[0] + 1) // 2, max(4, q[1] // 8 * 4)
+    return half(half(rays)), half(rays)
+
+
+def _trace_points(args: tuple) -> torch.Tensor:
+    """One worker's share of the octant: each point traced alone, as a one-pixel image with the axis off it."""
+    lens, pitch, K, rays, points = args
+    torch.set_num_threads(1)
+    return torch.stack([per_pixel_real_ray_kernels(lens, 1, pitch, K, axis=(-v, -u), n_radial=rays[0],
+                                                   n_angular=rays[1], symmetry="none")[0][0] for u, v in points])
+
+
+def per_pixel_real_ray_reference(lens, x: torch.Tensor, pitch: float, K: int, rays: tuple[int, int] = REFERENCE_RAYS,
+                                 workers: int = 1) -> tuple[torch.Tensor, int]:
     """Every source pixel blurred by its own real-ray kernel (``svblur.field.per_pixel_real_ray_blur``: zero
     boundary, distortion inside the kernels, one dense trace per pixel of the octant of the centred image,
-    mirrored and transposed to the rest); returns the image and the number of traced kernels."""
+    mirrored and transposed to the rest); returns the image and the number of traced kernels. ``workers`` > 1
+    splits the octant's points over forked processes (the same kernels, to rounding)."""
     H, W = x.shape[-2:]
-    kern = per_pixel_real_ray_kernels(lens, (H, W), pitch, K, n_radial=rays[0], n_angular=rays[1])
+    if workers <= 1:
+        kern = per_pixel_real_ray_kernels(lens, (H, W), pitch, K, n_radial=rays[0], n_angular=rays[1])
+    else:
+        import multiprocessing as mp
+
+        uu, vv, index, transpose, flip = per_pixel_reference_points((H, W))
+        pts = list(zip(uu.tolist(), vv.tolist(), strict=True))
+        with mp.get_context("fork").Pool(workers) as pool:
+            parts = pool.map(_trace_points, [(lens, pitch, K, rays, pts[w::workers]) for w in range(workers)])
+        k = torch.empty((len(pts), K, K), dtype=torch.float64)
+        for w, part in enumerate(parts):
+            k[w::workers] = part
+        kern = (k, index, transpose, flip)
     return per_pixel_real_ray_blur(lens, x, pitch, K, kernels=kern), kern[0].shape[0]
 
 
 def reference_noise(lens, x: torch.Tensor, pitch: float, K: int, ref: torch.Tensor, margin: int,
-                    cache: Path | None) -> dict:
-    """The reference's own ray noise at the image level: the same per-pixel reference at the coarser pupils
-    NOISE_PUPILS differs from it by d_25 and d_49 (relative L2, interior and whole image). With the error
-    falling by r = d_25 / d_49 per doubling of both ray counts (measured here, not assumed), the reference's
-    own error is about d_49 / (r - 1) (e_49 = r e_97 and d_49 >= e_49 - e_97); the estimate is stated beside
-    d_49 itself, its bound if the rate were only 2x."""
+                    cache: Path | None, rays: tuple[int, int] = REFERENCE_RAYS, workers: int = 1) -> dict:
+    """The reference's own ray noise at the image level: the same per-pixel reference at the two coarser pupils
+    of noise_pupils(rays) differs from it by d_c and d_m (relative L2, interior and whole image). With the
+    error falling by r = d_c / d_m per doubling of both ray counts (measured here, not assumed), the
+    reference's own error is about d_m / (r - 1) (e_m = r e_ref and d_m >= e_m - e_ref)."""
     out: dict = {}
-    for rays in NOISE_PUPILS:
-        path = None if cache is None else cache.with_name(cache.stem + f"_noise{rays[0]}x{rays[1]}.pt")
+    levels = noise_pupils(rays)
+    for q in levels:
+        path = None if cache is None else cache.with_name(cache.stem + f"_noise{q[0]}x{q[1]}.pt")
         if path is not None and path.exists():
             coarse = torch.load(path)
         else:
-            coarse, _ = per_pixel_real_ray_reference(lens, x, pitch, K, rays)
+            coarse, _ = per_pixel_real_ray_reference(lens, x, pitch, K, q, workers)
             if path is not None:
                 torch.save(coarse.clone(), path)
-        out[rays] = (rel_err(coarse, ref, margin), rel_err(coarse, ref))
-    (a_in, a_full), (b_in, b_full) = out[NOISE_PUPILS[0]], out[NOISE_PUPILS[1]]
+        out[q] = (rel_err(coarse, ref, margin), rel_err(coarse, ref))
+    (a_in, a_full), (b_in, b_full) = out[levels[0]], out[levels[1]]
     est = []
     for a, b in ((a_in, b_in), (a_full, b_full)):
         r = a / b if b > 0 else float("inf")
         est.append((r, b / (r - 1) if r > 1 else float("inf")))
     return dict(d_coarse=(a_in, a_full), d_mid=(b_in, b_full), rate=(est[0][0], est[1][0]),
-                noise=(est[0][1], est[1][1]))
+                noise=(est[0][1], est[1][1]), pupils=levels, rays=rays)
 
 
 #: The converged polar reference (``SVBLUR_POLAR_REFERENCE=rings``): ring spacing, sector cap and ring pupil.
@@ -637,7 +679,7 @@ def _series(r: dict) -> str:
 
 
 def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: str | None = None,
-                    reference_only: bool = False) -> tuple[list[dict], dict]:
+                    reference_only: bool = False, workers: int = 1) -> tuple[list[dict], dict]:
     from svblur.field.polar import PolarPSFField
 
     lens, p, model = sc["lens"], sc["pitch"], sc["model"]
@@ -647,7 +689,8 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     K = base.kernel_size
     t0 = time.perf_counter()
     kind = os.environ.get("SVBLUR_POLAR_REFERENCE", "pixels")  # "pixels" (per-pixel kernels) or "rings"
-    tag = (f"traced{REFERENCE_RAYS[0]}x{REFERENCE_RAYS[1]}" if kind == "pixels" else
+    rays = reference_rays(sc["name"])
+    tag = (f"traced{rays[0]}x{rays[1]}" if kind == "pixels" else
            f"rings{RING_REFERENCE['spacing_px']}px_{RING_REFERENCE['rays'][0]}x{RING_REFERENCE['rays'][1]}")
     cache = (None if cache_dir is None
              else Path(cache_dir) / f"ref_{sc['name'].replace(' ', '_')}_{size}_K{K + 4}_{tag}.pt")
@@ -656,22 +699,25 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     elif model == "gaussian":
         ref, n_ref = per_pixel_blur(lens, x64, p, K + 4, model="gaussian"), size * size
     else:
-        ref, n_ref = (per_pixel_real_ray_reference if kind == "pixels" else ring_reference_blur)(lens, x64, p, K + 4)
+        ref, n_ref = (per_pixel_real_ray_reference(lens, x64, p, K + 4, rays, workers) if kind == "pixels" else
+                      ring_reference_blur(lens, x64, p, K + 4))
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             torch.save(ref.clone(), cache)
     t_ref = time.perf_counter() - t0
-    print(f"\n== polar vs Cartesian: {sc['name']}: {sc['note']}\n   K={K}; per-pixel {model} reference: {n_ref} "
-          f"kernels (real rays: an octant; -1: from the cache), {t_ref:.1f} s", flush=True)
+    ref_what = f"{rays[0]}x{rays[1]} rays, " if model != "gaussian" and kind == "pixels" else ""
+    print(f"\n== polar vs Cartesian: {sc['name']}: {sc['note']}\n   K={K}; per-pixel {model} reference: "
+          f"{ref_what}{n_ref} kernels (real rays: an octant; -1: from the cache), {t_ref:.1f} s", flush=True)
     noise = None
     if model != "gaussian" and kind == "pixels":
         t0 = time.perf_counter()
-        noise = reference_noise(lens, x64, p, K + 4, ref, margin, cache)
-        print(f"   reference noise: pupil {NOISE_PUPILS[0][0]}x{NOISE_PUPILS[0][1]} differs by "
+        noise = reference_noise(lens, x64, p, K + 4, ref, margin, cache, rays, workers)
+        (c0, c1), (m0, m1) = noise["pupils"]
+        print(f"   reference noise: pupil {c0}x{c1} differs by "
               f"{noise['d_coarse'][0]:.2e} / {noise['d_coarse'][1]:.2e} (interior / whole image), "
-              f"{NOISE_PUPILS[1][0]}x{NOISE_PUPILS[1][1]} by {noise['d_mid'][0]:.2e} / {noise['d_mid'][1]:.2e}; "
+              f"{m0}x{m1} by {noise['d_mid'][0]:.2e} / {noise['d_mid'][1]:.2e}; "
               f"rate {noise['rate'][0]:.1f} / {noise['rate'][1]:.1f} per doubling; estimated noise of "
-              f"{REFERENCE_RAYS[0]}x{REFERENCE_RAYS[1]} {noise['noise'][0]:.1e} / {noise['noise'][1]:.1e} "
+              f"{rays[0]}x{rays[1]} {noise['noise'][0]:.1e} / {noise['noise'][1]:.1e} "
               f"({time.perf_counter() - t0:.0f} s)", flush=True)
     if reference_only:
         return [], dict(scene=sc, K=K, n_ref=n_ref, t_ref=t_ref, margin=margin, noise=noise)
@@ -772,9 +818,9 @@ def polar_rows_from_log(paths: str) -> list[tuple[list[dict], dict]]:
     pat = re.compile(r"(cartesian|polar)\s+(?:grid (\d+)x\d+|(?:(linear|cubic) )?(\d+) radii, <= (\d+) sectors "
                      r"\((\d+) terms\))\s+kernels\s+(\d+)\s+build\s+([\d.]+) ms\s+fwd\s+([\d.]+) ms\s+"
                      r"err ([\d.e+-]+)\s+\(full image ([\d.e+-]+)\)")
-    noise_pat = re.compile(r"reference noise: .* by ([\d.e+-]+) / ([\d.e+-]+) \(interior / whole image\), \S+ by "
-                           r"([\d.e+-]+) / ([\d.e+-]+); rate ([\d.inf]+) / ([\d.inf]+) per doubling; estimated noise "
-                           r"of \S+ ([\d.e+-]+|inf) / ([\d.e+-]+|inf)")
+    noise_pat = re.compile(r"reference noise: pupil (\d+)x(\d+) differs by ([\d.e+-]+) / ([\d.e+-]+) \(interior / "
+                           r"whole image\), (\d+)x(\d+) by ([\d.e+-]+) / ([\d.e+-]+); rate ([\d.inf]+) / ([\d.inf]+) "
+                           r"per doubling; estimated noise of (\d+)x(\d+) ([\d.e+-]+|inf) / ([\d.e+-]+|inf)")
     for path in paths.split(","):
         cur = None
         for line in Path(path).read_text().splitlines():
@@ -794,8 +840,9 @@ def polar_rows_from_log(paths: str) -> list[tuple[list[dict], dict]]:
                 cur[1]["K"] = line.strip().split(";")[0][2:]
             elif (mn := noise_pat.search(line)) is not None:
                 v = [float(g) for g in mn.groups()]
-                cur[1]["noise"] = dict(d_coarse=(v[0], v[1]), d_mid=(v[2], v[3]), rate=(v[4], v[5]),
-                                       noise=(v[6], v[7]))
+                cur[1]["noise"] = dict(d_coarse=(v[2], v[3]), d_mid=(v[6], v[7]), rate=(v[8], v[9]),
+                                       noise=(v[12], v[13]), pupils=((int(v[0]), int(v[1])), (int(v[4]), int(v[5]))),
+                                       rays=(int(v[10]), int(v[11])))
             elif (m := pat.search(line)) is not None:
                 lay = m.group(1)
                 n = int(m.group(2) or m.group(4))
@@ -816,7 +863,7 @@ def noise_note(rows: list[dict], noise: dict | None) -> str:
     (ni, nf), (di, df) = noise["noise"], noise["d_mid"]
     low = [_what(r) + f" ({r['err']:.2g})" for r in rows if r["err"] < 3 * ni]
     low += [_what(r) + f" (whole image {r['err_full']:.2g})" for r in rows if r["err_full"] < 3 * nf]
-    p0, p1 = NOISE_PUPILS[1], REFERENCE_RAYS
+    p0, p1 = noise["pupils"][1], noise["rays"]
     return (f" Reference noise: the same reference with a {p0[0]} x {p0[1]} pupil differs by {di:.1e} (interior) / "
             f"{df:.1e} (whole image), the error falling {noise['rate'][0]:.1f}x / {noise['rate'][1]:.1f}x per "
             f"doubling of the pupil, so the {p1[0]} x {p1[1]} reference's own error is about {ni:.1e} / {nf:.1e} "
@@ -868,7 +915,7 @@ def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
 
 
 def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, cache_dir: str | None = None,
-              from_log: str | None = None, reference_only: bool = False) -> str:
+              from_log: str | None = None, reference_only: bool = False, workers: int = 1) -> str:
     t0 = time.perf_counter()
     settled_allocator()
     size = size or (64 if quick else 128)
@@ -877,7 +924,7 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
         results = polar_rows_from_log(from_log)
     else:
         only = os.environ.get("SVBLUR_POLAR_SCENES")  # e.g. "Cooke triplet": rerun one lens
-        results = [run_polar_scene(sc, size, quick, max(1, repeats // 2), cache_dir, reference_only)
+        results = [run_polar_scene(sc, size, quick, max(1, repeats // 2), cache_dir, reference_only, workers)
                    for sc in polar_scenes(size) if only is None or sc["name"] in only.split(",")]
         if reference_only:
             return ""
@@ -948,6 +995,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference-cache", default=None, help="folder to keep/reuse the per-pixel real-ray references")
     ap.add_argument("--polar-from-log", default=None,
                     help="redraw the polar table/plot from runs' printed logs (comma-separated)")
+    ap.add_argument("--reference-workers", type=int, default=1,
+                    help="polar part: processes tracing the per-pixel real-ray references (default 1)")
     ap.add_argument("--reference-only", action="store_true",
                     help="polar part: compute (or load) the references and their noise, then stop")
     args = ap.parse_args(argv)
@@ -958,7 +1007,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.polar_only:
         run_polar(args.quick, args.repeats, write, args.size, args.reference_cache, args.polar_from_log,
-                  args.reference_only)
+                  args.reference_only, args.reference_workers)
         return 0
     t_start = time.perf_counter()
     results = [run_scene(sc, args.quick, args.repeats) for sc in scenes(size)]

@@ -32,7 +32,7 @@ from ..psf.rays import fine_to_pixels, rasterize_spots, splat_points
 from ._geometry import check_axis, check_lens, check_psf_kwargs
 
 __all__ = ["per_pixel_blur", "traced_blur", "per_pixel_real_ray_blur", "per_pixel_real_ray_kernels",
-           "REFERENCE_PUPIL", "REFERENCE_SYMMETRIES"]
+           "per_pixel_reference_points", "REFERENCE_PUPIL", "REFERENCE_SYMMETRIES"]
 
 #: Pupil (Gauss–Legendre radii, equally spaced angles) of :func:`per_pixel_real_ray_blur`: its kernels are
 #: within 5.5e-4 relative L2 of 240 × 480 rays on the double Gauss opened 2× (spots of 1–3 px RMS) and 9e-5
@@ -186,11 +186,22 @@ def traced_blur(
     return restore(img.to(xb.dtype))
 
 
-def _reference_points(image_size: tuple[int, int], axis: tuple[float, float], symmetry: str
-                      ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The traced pixel offsets ``(u, v)`` (px from the axis) and, per image pixel, the index of its traced
-    point and whether its kernel is transposed / flipped in x / flipped in y (``[H, W]`` each)."""
-    H, W = image_size
+def per_pixel_reference_points(image_size: int | tuple[int, int], axis: tuple[float, float] | None = None,
+                               symmetry: str = "octant") -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Which pixels :func:`per_pixel_real_ray_kernels` traces, and how every pixel takes its kernel.
+
+    Returns the traced offsets ``u, v`` ``[n]`` (px from the axis along columns and rows; for ``"octant"``
+    the pixels with ``0 ≤ v ≤ u``), and per image pixel ``index`` ``[H, W]`` (its traced point),
+    ``transpose`` ``[H, W]`` and ``flip`` ``[2, H, W]`` (in x, in y), applied in that order. Tracing the
+    points yourself (e.g. split over processes, each point as a one-pixel image with ``axis=(−v, −u)``)
+    and stacking the kernels in this order gives :func:`per_pixel_real_ray_kernels`'s result.
+    """
+    H, W = check_pair("image_size", image_size)
+    check_choice("symmetry", symmetry, REFERENCE_SYMMETRIES)
+    axis, centred = check_axis(axis, (H, W))
+    if symmetry == "octant" and (H != W or not centred):
+        raise ValueError("symmetry='octant' needs a square image with the axis at its centre, got "
+                         f"image_size {(H, W)}, axis {axis}; use symmetry='none'")
     rows = torch.arange(H, dtype=torch.float64) - axis[0]
     cols = torch.arange(W, dtype=torch.float64) - axis[1]
     yy, xx = torch.meshgrid(rows, cols, indexing="ij")
@@ -286,7 +297,7 @@ def per_pixel_real_ray_kernels(
                              f"symmetric pupil), got {na}")
         if not getattr(lens, "rotationally_symmetric", True) or tuple(getattr(lens, "batch_shape", ())) != ():
             raise ValueError("symmetry='octant' needs one rotationally symmetric prescription; use symmetry='none'")
-    uu, vv, index, transpose, flip = _reference_points((H, W), axis_rc, symmetry)
+    uu, vv, index, transpose, flip = per_pixel_reference_points((H, W), axis_rc, symmetry)
     kern = []
     for i0 in range(0, uu.numel(), chunk):
         qx, qy = uu[i0:i0 + chunk] * p, vv[i0:i0 + chunk] * p
