@@ -949,9 +949,14 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
         f"{RING_REFERENCE['rays'][0]} x {RING_REFERENCE['rays'][1]} pupil, float64, K + 4, distortion inside the "
         "kernels, zero boundary (its own error, against per-pixel traced kernels: docs/field.md). "
         if kind == "rings" else
-        "Real-ray reference: every source pixel blurred by its own real-ray kernel (distortion inside the kernel, "
-        f"zero boundary, K + 4), traced through a {REFERENCE_RAYS[0]} x {REFERENCE_RAYS[1]} Gauss-Legendre pupil and "
-        "splatted as traced (not `real_ray_kernel`, whose ray-map noise the Cartesian grid shares). ")
+        "Real-ray reference (`svblur.field.per_pixel_real_ray_blur`): every source pixel blurred by its own "
+        "real-ray kernel (distortion inside the kernel, zero boundary, K + 4), traced from that pixel through a "
+        "dense Gauss-Legendre pupil (" + ", ".join(
+            f"{info['scene']['name']} {info['noise']['rays'][0]} x {info['noise']['rays'][1]}"
+            for _, info in results if info.get("noise")) + ") and splatted as traced (not `real_ray_kernel`, "
+        "whose ray-map noise the Cartesian grid shares); one trace per pixel of the octant of the centred image, "
+        "mirrored and transposed to the rest (exact). Independent of both layouts: no node grid, ray map or "
+        "rotation. Its own noise: the same reference at two coarser pupils (each lens's line below). ")
     md = "\n".join([
         "## Polar field against the Cartesian grid on real-ray lenses (`scripts/accuracy_vs_time.py`)",
         "",
