@@ -36,8 +36,10 @@ __all__ = ["per_pixel_blur", "traced_blur", "per_pixel_real_ray_blur", "per_pixe
 
 #: Pupil (Gauss–Legendre radii, equally spaced angles) of :func:`per_pixel_real_ray_blur`: its kernels are
 #: within 5.5e-4 relative L2 of 240 × 480 rays on the double Gauss opened 2× (spots of 1–3 px RMS) and 9e-5
-#: on the opened Cooke triplet (docs/field.md); the angle count is a multiple of 8, so the octant symmetry
-#: of a centred field maps the quadrature onto itself.
+#: on the opened Cooke triplet (docs/field.md); its blurred images' own error, measured against coarser
+#: pupils (``scripts/accuracy_vs_time.py``), 6.4e-5 on the triplet at 128² and 1.9e-4 on the double Gauss at
+#: 96² (the benchmark traces that one at 193 × 384). The angle count is a multiple of 4, so the octant
+#: symmetry of a centred field maps the quadrature onto itself.
 REFERENCE_PUPIL = (97, 192)
 #: ``"octant"``: one trace per pixel of the octant ``0 ≤ y ≤ x`` of a centred square image, mirrored and
 #: transposed to the others (exact for a rotationally symmetric lens); ``"none"``: one trace per pixel.
