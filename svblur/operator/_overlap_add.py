@@ -627,6 +627,76 @@ def run_groups(starts: tuple[int, ...], length: int, limit: int, disjoint: bool)
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class ClippedRuns:
+    """Items ``first + i·item_step`` (``i < count``) whose runs, clipped to a target axis, are the
+    samples ``[src, src + width)`` of each item, landing at target ``dst + i·step``."""
+
+    first: int
+    count: int
+    item_step: int
+    dst: int
+    step: int
+    src: int
+    width: int
+
+    @property
+    def items(self) -> slice:
+        return slice(self.first, self.first + (self.count - 1) * self.item_step + 1, self.item_step)
+
+    def runs(self, t: Tensor) -> Tensor:
+        """``t[..., target]`` -> the runs ``[..., count, width]`` (a view)."""
+        return t[..., self.dst : self.dst + (self.count - 1) * self.step + self.width].unfold(
+            -1, self.width, max(self.step, 1))
+
+
+@lru_cache(maxsize=256)
+def clipped_run_groups(starts: tuple[int, ...], length: int, offset: int, limit: int,
+                       disjoint: bool) -> tuple[ClippedRuns, ...]:
+    """Group items (segment tiles) whose runs of ``length`` samples start at ``starts`` (full-
+    output coordinates; target sample ``u`` is full-output sample ``u + offset``) and are clipped
+    to the target ``[0, limit)``, so that one strided view covers a group: items with the same
+    clipped part at equal steps. Items entirely outside the target are left out. With
+    ``disjoint`` (for writes) a group's runs do not overlap: overlapping runs are split by residue
+    into interleaved groups (as :func:`run_groups`). This is the forward's crop and overlap-add
+    in one pass (no full-output buffer)."""
+    clip = []
+    for s0 in starts:
+        a = s0 - offset
+        d0, d1 = max(0, a), min(limit, a + length)
+        clip.append((d0, d0 - a, d1 - d0) if d1 > d0 else None)
+    n = len(starts)
+
+    def extend(i: int) -> tuple[int, int, int]:
+        d0, off, wid = clip[i]  # type: ignore[misc]
+        count, step, j = 1, 0, i + 1
+        while j < n and clip[j] is not None and clip[j][1:] == (off, wid):  # type: ignore[index]
+            d = clip[j][0] - clip[j - 1][0]  # type: ignore[index]
+            if d <= 0 or (step and d != step):
+                break
+            step, count, j = d, count + 1, j + 1
+        return count, step, j
+
+    out: list[ClippedRuns] = []
+    i = 0
+    while i < n:
+        if clip[i] is None:
+            i += 1
+            continue
+        d0, off, wid = clip[i]  # type: ignore[misc]
+        count, step, j = extend(i)
+        if count == 2 and j < n and clip[i + 1] is not None and extend(i + 1)[0] > 2:
+            count, step, j = 1, 0, i + 1  # an edge item before a regular run
+        if disjoint and count > 1 and step < wid:
+            q = -(-wid // step)
+            for r0 in range(min(q, count)):
+                out.append(ClippedRuns(i + r0, -(-(count - r0) // q), q, d0 + r0 * step, q * step, off, wid))
+        else:
+            out.append(ClippedRuns(i, count, 1, d0, step, off, wid))
+        i = j
+    return tuple(out)
+
+
 def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool, start_x: tuple[int, ...],
                weight_x: Tensor) -> Tensor:
     """Column-windowed patches of the segment rows ``rows`` (flat image rows, ``Ts * Ly``) of the
@@ -706,12 +776,11 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     seg_rows = _segment_rows(p)
     start_x, weight_x, out_start_x = _columns(p, col_nodes)
     px = len(start_x)
-    size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
+    tile_groups = clipped_run_groups(out_start_x, nx, ax.shift, ax.n_image, True)
     out = x.new_zeros(n, h, ax.n_image)
     bufs: dict[int, Tensor] = {}
     tbufs: dict[int, Tensor] = {}
     work: dict = {}
-    cols = None
     for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0
@@ -742,16 +811,62 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
         del f
         zt = torch.fft.ifft(seg, dim=-1)  # [N, Ts, Tx, hx, Fy]
         del seg
-        z = torch.fft.irfft(zt.transpose(-1, -2).contiguous(), n=nx, dim=-1)  # [N, Ts, Tx, Fy, Fx]
+        z = torch.fft.irfft(zt.transpose(-1, -2), n=nx, dim=-1)  # [N, Ts, Tx, Fy, Fx]
         del zt
-        if cols is None or cols.shape[1] != ts or grad:
-            cols = z.new_empty(n, ts, ny, size)
-        cols.zero_()
-        for grp in run_groups(out_start_x, nx, size, True):  # tiles: one item per run
-            grp.runs(cols).add_(z[:, :, grp.first : grp.items.stop : grp.item_step].movedim(2, -2))
+        _add_tiles(out, z, ay, tile_groups, t0, t1)
         del z
-        _add_output_rows(out, cols, ay, ax.shift, t0, t1)
     return out
+
+
+def _add_tiles(out: Tensor, z: Tensor, ay: AxisPlan, groups: tuple[ClippedRuns, ...], t0: int, t1: int) -> None:
+    """The forward's crop and overlap-add in one pass: segment tiles ``z`` ``[N, Ts, Tx, Fy, Fx]``
+    of segment rows ``[t0, t1)`` added to the image where they reach it (row runs per segment
+    row, column runs per group of tiles; transpose of :func:`_take_tiles`)."""
+    h = out.shape[-2]
+    ny = ay.n_out
+    for i, t in enumerate(range(t0, t1)):
+        base = int(ay.seg_start[t]) - ay.shift  # image row of the segment's first output row
+        j0, j1 = max(0, -base), max(0, min(ny, h - base))
+        if j1 <= j0:
+            continue
+        rows = out[:, base + j0 : base + j1]
+        for grp in groups:
+            grp.runs(rows).add_(z[:, i, grp.items, j0:j1, grp.src : grp.src + grp.width].movedim(1, -2))
+
+
+def _take_tiles(y: Tensor, z: Tensor, ay: AxisPlan, groups: tuple[ClippedRuns, ...], t0: int, t1: int) -> Tensor:
+    """Transpose of :func:`_add_tiles`: the tiles ``z`` ``[N, Ts, Tx, Fy, Fx]`` (any contents on
+    entry) of segment rows ``[t0, t1)`` read from ``y`` where they reach the image, zero
+    elsewhere."""
+    h = y.shape[-2]
+    ny, nx = ay.n_out, z.shape[-1]
+    tx = z.shape[2]
+    covered = [False] * tx
+    for grp in groups:
+        for j in range(grp.first, grp.items.stop, grp.item_step):
+            covered[j] = True
+    for i, t in enumerate(range(t0, t1)):
+        base = int(ay.seg_start[t]) - ay.shift
+        j0, j1 = max(0, -base), max(0, min(ny, h - base))
+        if j1 <= j0:
+            z[:, i] = 0
+            continue
+        if j0:
+            z[:, i, :, :j0] = 0
+        if j1 < ny:
+            z[:, i, :, j1:] = 0
+        rows = y[:, base + j0 : base + j1]
+        for grp in groups:
+            zt = z[:, i, grp.items, j0:j1]  # [N, count, rows, Fx]
+            if grp.src:
+                zt[..., : grp.src] = 0
+            if grp.src + grp.width < nx:
+                zt[..., grp.src + grp.width :] = 0
+            zt[..., grp.src : grp.src + grp.width] = grp.runs(rows).movedim(-2, 1)
+        for j, done in enumerate(covered):
+            if not done:
+                z[:, i, j] = 0
+    return z
 
 
 def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
@@ -772,7 +887,7 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
     start_x, weight_x, out_start_x = _columns(p, col_nodes)
     px = len(start_x)
-    size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
+    tile_groups = clipped_run_groups(out_start_x, nx, ax.shift, ax.n_image, False)
     work: dict = {}
     zero_x = p.src_x is None  # zero boundary: the columns are the image's, runs are clipped to it
     width = ax.n_image if zero_x else ax.n_dom + lx
@@ -781,11 +896,8 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0
-        rows = _output_rows(y, ay, ax.shift, t0, t1, size, work)  # [N, Ts, Fy, size]
-        z = rows.new_empty(n, ts, len(out_start_x), ny, nx)
-        for grp in run_groups(out_start_x, nx, size, False):
-            z[:, :, grp.items] = grp.runs(rows).movedim(-2, 2)
-        del rows
+        shape = (n, ts, len(out_start_x), ny, nx)
+        z = _take_tiles(y, y.new_empty(shape) if grad else _work(work, "tiles", y, shape), ay, tile_groups, t0, t1)
         f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
         del z
         f = torch.fft.fft(f.transpose(-1, -2).contiguous(), dim=-1)  # [N, Ts, Tx, hx, Fy]
@@ -830,44 +942,6 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         del gx
         xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
     return xd if zero_x else _unpad_columns(xd, p)
-
-
-def _add_output_rows(out: Tensor, cols: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int) -> None:
-    """The forward's crop and row overlap-add: segment outputs ``cols`` ``[N, Ts, Fy, size]`` of
-    segment rows ``[t0, t1)`` added to the image rows they reach, by row runs (transpose of
-    :func:`_output_rows`)."""
-    h, w = out.shape[-2:]
-    ny = ay.n_out
-    for i, t in enumerate(range(t0, t1)):
-        base = int(ay.seg_start[t]) - ay.shift
-        j0, j1 = max(0, -base), max(0, min(ny, h - base))
-        if j1 > j0:
-            out[:, base + j0 : base + j1] += cols[:, i, j0:j1, shift_x : shift_x + w]
-
-
-def _output_rows(y: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int, size: int, work: dict) -> Tensor:
-    """The transpose of the forward's crop for segment rows ``[t0, t1)``: each segment's ``Fy``
-    output rows of the full output, ``[N, Ts, Fy, size]`` (image columns at ``shift_x``; rows and
-    columns outside the image zero), copied from ``y`` by row runs into a buffer kept in ``work``
-    (no padded copy of the whole image)."""
-    n, h, w = y.shape
-    ny = ay.n_out
-    shape = (n, t1 - t0, ny, size)
-    rows = work.get(("rows", shape))
-    if rows is None or y.requires_grad:
-        rows = y.new_zeros(shape)  # its column margins stay zero
-        if not y.requires_grad:
-            work[("rows", shape)] = rows
-    for i, t in enumerate(range(t0, t1)):
-        base = int(ay.seg_start[t]) - ay.shift  # image row of the segment's first output row
-        j0, j1 = max(0, -base), max(0, min(ny, h - base))
-        if j0:
-            rows[:, i, :j0] = 0
-        if j1 < ny:
-            rows[:, i, j1:] = 0
-        if j1 > j0:
-            rows[:, i, j0:j1, shift_x : shift_x + w] = y[:, base + j0 : base + j1]
-    return rows
 
 
 def _segment_rows(p: DevicePlan) -> Tensor:
