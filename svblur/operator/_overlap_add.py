@@ -481,6 +481,28 @@ def _segment_pairs(ay: AxisPlan, t0: int, t1: int) -> tuple[int, int, list[tuple
     return p0, p1, [(q - p0, lo, cnt, s) for q, lo, cnt, s in groups]
 
 
+@lru_cache(maxsize=1024)
+def _segment_pair_runs(n_nodes: int, m: int, t0: int, t1: int) -> tuple[tuple[int, int, int, int], ...]:
+    """The pairs of segment rows ``[t0, t1)`` by runs of segments: ``(first segment − t0, count,
+    first pair − p0, pairs per segment)``, where each of the ``count`` segments holds ``pairs per
+    segment`` consecutive pairs and the runs follow each other (pair ``(n, δ)``, index ``n·m + δ``,
+    lies in segment ``n + δ``, so an interior segment ``s`` holds the pairs ``s·m − m + 1 … s·m``
+    of ``m`` nodes; the outermost segments fewer)."""
+    p0 = min(max(0, t0 - d) * m + d for d in range(m) if min(n_nodes, t1 - d) > max(0, t0 - d))
+    runs: list[list[int]] = []
+    for t in range(t0, t1):
+        pairs = [n * m + (t - n) for n in range(max(0, t - m + 1), min(n_nodes, t + 1))]
+        if not pairs:
+            continue
+        first, mm = pairs[0] - p0, len(pairs)
+        last = runs[-1] if runs else None
+        if last is not None and last[3] == mm and last[0] + last[1] == t - t0 and last[2] + last[1] * mm == first:
+            last[1] += 1
+        else:
+            runs.append([t - t0, 1, first, mm])
+    return tuple((a, b, c, d) for a, b, c, d in runs)
+
+
 def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, m_x: int,
                      n_seg: int, b: int, c: int, work: dict | None = None) -> Tensor:
     """Pair spectra ``[N, Pc, gx·m_x, Fy, Fx]`` (the pairs of a run of ``n_seg`` segment rows,
@@ -798,13 +820,17 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
             if not grad:
                 tb[..., ly:].zero_()
         fxt = fx.transpose(-1, -2)  # [N, Ts, Px, hx, Ly]
-        for q, _node, cnt, s in groups:
-            wy = _row_weight(p, p0 + q, cnt, ay.m)
-            src = fxt[:, s : s + cnt]
+        for s, cnt, q, mm in _segment_pair_runs(ay.n_nodes, ay.m, t0, t1):
+            # the mm pairs of each of cnt segments are consecutive: one product writes them all,
+            # reading each segment's half spectra once (complex times real: a real view with its
+            # size-2 last axis is 4x slower)
+            wy = p.weight_y[p0 + q : p0 + q + cnt * mm].view(cnt, mm, 1, 1, ly)
+            src = fxt[:, s : s + cnt].unsqueeze(2)  # [N, cnt, 1, Px, hx, Ly]
+            dst = tb[:, q : q + cnt * mm].unflatten(1, (cnt, mm))[..., :ly]
             if grad:
-                tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly] = src * wy
-            else:  # (complex times real: a real view with its size-2 last axis is 4× slower)
-                torch.mul(src, wy, out=tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly])
+                dst[...] = src * wy
+            else:
+                torch.mul(src, wy, out=dst)
         del fx, fxt
         f = torch.fft.fft(tb, dim=-1)  # [N, Pc, Px, hx, Fy]: the rows' complex transform
         seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, work)
