@@ -27,7 +27,7 @@ the boundary mode maps it to), so ``pad`` costs nothing and its transpose is the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
@@ -253,6 +253,7 @@ class DevicePlan:
     out_start_x: tuple[int, ...]  # full-output column of each x segment's first output column
     pair_out_y: Tensor  # the same for pairs (direct path: every pair is overlap-added alone)
     seg_gather_y: Tensor | None = None  # [Ty * Ly] image row of each segment row (built on first use)
+    row_blocks: dict = field(default_factory=dict)  # (t0, t1) -> _row_block's answer
 
 
 _DEVICE_PLANS: dict = {}
@@ -719,16 +720,52 @@ def clipped_run_groups(starts: tuple[int, ...], length: int, offset: int, limit:
     return tuple(out)
 
 
+def _row_block(p: DevicePlan, t0: int, t1: int) -> tuple[int, int, int] | None:
+    """Where the rows of segment rows ``[t0, t1)`` are a strided block of the image: ``(first
+    image row, step between segments, rows per segment v)``, i.e. segment ``t0 + i`` reads image
+    rows ``first + i·step + j`` for ``j < v`` and only zero-weighted rows beyond ``v`` (``v < Ly``
+    only for a single segment: the slack past a zero-boundary image). ``None``: gather by index
+    (boundary padding, irregular starts). A view then replaces the row gather's copy."""
+    key = (t0, t1)
+    if key in p.row_blocks:
+        return p.row_blocks[key]
+    ay = p.ay
+    ly, h = ay.length, ay.n_image
+    rows = _segment_rows(p).view(ay.n_segments, ly)[t0:t1].cpu()
+    starts = rows[:, 0]
+    ok = rows - starts[:, None] == torch.arange(ly)
+    v = int(ok.all(0).to(torch.int8).cumprod(0).sum())  # rows before the first break
+    ans: tuple[int, int, int] | None = None
+    if v == ly or (t1 - t0 == 1 and v > 0):
+        step = int(starts[1] - starts[0]) if t1 - t0 > 1 else ly
+        regular = step > 0 and bool((starts - starts[0] == step * torch.arange(t1 - t0)).all())
+        if v < ly:  # the rows past the break must be unused: every pair of the segment weighs them 0
+            seg_pairs = (ay.pair_segment == t0).nonzero().flatten()
+            regular = regular and bool((ay.weight[seg_pairs, v:] == 0).all())
+        if regular and int(starts[-1]) + v <= h and int(starts[0]) >= 0:
+            ans = (int(starts[0]), step, v)
+    p.row_blocks[key] = ans
+    return ans
+
+
 def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool, start_x: tuple[int, ...],
-               weight_x: Tensor) -> Tensor:
+               weight_x: Tensor, block: tuple[int, int, int] | None = None) -> Tensor:
     """Column-windowed patches of the segment rows ``rows`` (flat image rows, ``Ts * Ly``) of the
     column-padded image ``xd``, written into ``buf[..., :Lx]`` of a buffer ``[N, Ts, Px, Ly, Fx]``
     zero-padded along the columns (the padding is never written, so the buffer is reused). A run
-    past the (unpadded, zero-boundary) image meets zero weights only: it is clipped."""
+    past the (unpadded, zero-boundary) image meets zero weights only: it is clipped. With
+    ``block`` (:func:`_row_block`) the rows are read through a strided view, not gathered."""
     n = xd.shape[0]
     ts, lx = buf.shape[1], p.ax.length
     ly, width = buf.shape[3], xd.shape[-1]
-    r = xd.index_select(-2, rows).view(n, ts, ly, width)
+    if block is None:
+        r = xd.index_select(-2, rows).view(n, ts, ly, width)
+    else:
+        first, step, v = block
+        r = xd[:, first : first + (ts - 1) * step + v].unfold(-2, v, step).transpose(-1, -2)  # [N, Ts, v, W]
+        if v < ly:
+            buf[:, :, :, v:, :lx] = 0
+            buf = buf[:, :, :, :v]
     for grp in run_groups(start_x, lx, width, False):
         e, sl = grp.width, grp.items
         src = grp.runs(r).movedim(-2, 2).unsqueeze(3)  # [N, Ts, count, 1, Ly, e]
@@ -812,7 +849,7 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
             buf = bufs[ts] = (x.new_zeros if grad else x.new_empty)(n, ts, px, ly, nx)
             if not grad:
                 buf[..., ax.length :].zero_()
-        _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad, start_x, weight_x)
+        _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad, start_x, weight_x, _row_block(p, t0, t1))
         fx = torch.fft.rfft(buf, dim=-1)  # [N, Ts, Px, Ly, hx]: the columns' real transform
         tb = tbufs.get(pc)
         if tb is None or grad:
@@ -966,7 +1003,16 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
                 w = weight_x[sl, :e][:, None]  # [count, 1, e]
                 grp.runs(cols).addcmul_(gx[:, :, sl, :, :e].movedim(2, -2), w.movedim(0, -2))
         del gx
-        xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
+        block = _row_block(p, t0, t1)
+        if block is None:
+            xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
+        else:  # the transpose of _fill_rows' strided view: row runs added (one add where disjoint)
+            first, step, v = block
+            if step >= v:
+                xd[:, first : first + (ts - 1) * step + v].unfold(-2, v, step).transpose(-1, -2).add_(cols[:, :, :v])
+            else:
+                for i in range(ts):
+                    xd[:, first + i * step : first + i * step + v] += cols[:, i, :v]
     return xd if zero_x else _unpad_columns(xd, p)
 
 
