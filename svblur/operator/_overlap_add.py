@@ -672,6 +672,11 @@ class ClippedRuns:
         return t[..., self.dst : self.dst + (self.count - 1) * self.step + self.width].unfold(
             -1, self.width, max(self.step, 1))
 
+    def row_runs(self, t: Tensor) -> Tensor:
+        """``t`` ``[N, rows, W]`` -> the row runs ``[N, count, width, W]`` (a view)."""
+        return t[:, self.dst : self.dst + (self.count - 1) * self.step + self.width].unfold(
+            1, self.width, max(self.step, 1)).transpose(-1, -2)
+
 
 @lru_cache(maxsize=256)
 def clipped_run_groups(starts: tuple[int, ...], length: int, offset: int, limit: int,
@@ -881,54 +886,59 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     return out
 
 
+def _tile_row_groups(ay: AxisPlan, t0: int, t1: int, disjoint: bool) -> tuple[ClippedRuns, ...]:
+    """The segment rows ``[t0, t1)`` (items ``0 … t1 − t0 − 1``) as row-run groups of the image
+    (:func:`clipped_run_groups` along the rows)."""
+    starts = tuple(int(v) for v in ay.seg_start[t0:t1])
+    return clipped_run_groups(starts, ay.n_out, ay.shift, ay.n_image, disjoint)
+
+
 def _add_tiles(out: Tensor, z: Tensor, ay: AxisPlan, groups: tuple[ClippedRuns, ...], t0: int, t1: int) -> None:
     """The forward's crop and overlap-add in one pass: segment tiles ``z`` ``[N, Ts, Tx, Fy, Fx]``
-    of segment rows ``[t0, t1)`` added to the image where they reach it (row runs per segment
-    row, column runs per group of tiles; transpose of :func:`_take_tiles`)."""
-    h = out.shape[-2]
-    ny = ay.n_out
-    for i, t in enumerate(range(t0, t1)):
-        base = int(ay.seg_start[t]) - ay.shift  # image row of the segment's first output row
-        j0, j1 = max(0, -base), max(0, min(ny, h - base))
-        if j1 <= j0:
-            continue
-        rows = out[:, base + j0 : base + j1]
-        for grp in groups:
-            grp.runs(rows).add_(z[:, i, grp.items, j0:j1, grp.src : grp.src + grp.width].movedim(1, -2))
+    of segment rows ``[t0, t1)`` added to the image where they reach it, one strided view per
+    (group of segment rows, group of tile columns) (transpose of :func:`_take_tiles`)."""
+    for gy in _tile_row_groups(ay, t0, t1, True):
+        rows = gy.row_runs(out)  # [N, cy, wy, W]
+        for gx in groups:
+            zz = z[:, gy.items, gx.items, gy.src : gy.src + gy.width, gx.src : gx.src + gx.width]
+            gx.runs(rows).add_(zz.transpose(2, 3))  # runs: [N, cy, wy, cx, wx]
 
 
 def _take_tiles(y: Tensor, z: Tensor, ay: AxisPlan, groups: tuple[ClippedRuns, ...], t0: int, t1: int) -> Tensor:
     """Transpose of :func:`_add_tiles`: the tiles ``z`` ``[N, Ts, Tx, Fy, Fx]`` (any contents on
     entry) of segment rows ``[t0, t1)`` read from ``y`` where they reach the image, zero
     elsewhere."""
-    h = y.shape[-2]
-    ny, nx = ay.n_out, z.shape[-1]
-    tx = z.shape[2]
-    covered = [False] * tx
-    for grp in groups:
-        for j in range(grp.first, grp.items.stop, grp.item_step):
-            covered[j] = True
-    for i, t in enumerate(range(t0, t1)):
-        base = int(ay.seg_start[t]) - ay.shift
-        j0, j1 = max(0, -base), max(0, min(ny, h - base))
-        if j1 <= j0:
+    ny, nx = z.shape[-2:]
+    ts, tx = z.shape[1:3]
+    row_groups = _tile_row_groups(ay, t0, t1, False)
+    cov_y, cov_x = [False] * ts, [False] * tx
+    for gy in row_groups:
+        zy = z[:, gy.items]
+        if gy.src:
+            zy[..., : gy.src, :] = 0
+        if gy.src + gy.width < ny:
+            zy[..., gy.src + gy.width :, :] = 0
+        for i in range(gy.first, gy.items.stop, gy.item_step):
+            cov_y[i] = True
+    for gx in groups:
+        zx = z[:, :, gx.items]
+        if gx.src:
+            zx[..., : gx.src] = 0
+        if gx.src + gx.width < nx:
+            zx[..., gx.src + gx.width :] = 0
+        for j in range(gx.first, gx.items.stop, gx.item_step):
+            cov_x[j] = True
+    for i, done in enumerate(cov_y):
+        if not done:
             z[:, i] = 0
-            continue
-        if j0:
-            z[:, i, :, :j0] = 0
-        if j1 < ny:
-            z[:, i, :, j1:] = 0
-        rows = y[:, base + j0 : base + j1]
-        for grp in groups:
-            zt = z[:, i, grp.items, j0:j1]  # [N, count, rows, Fx]
-            if grp.src:
-                zt[..., : grp.src] = 0
-            if grp.src + grp.width < nx:
-                zt[..., grp.src + grp.width :] = 0
-            zt[..., grp.src : grp.src + grp.width] = grp.runs(rows).movedim(-2, 1)
-        for j, done in enumerate(covered):
-            if not done:
-                z[:, i, j] = 0
+    for j, done in enumerate(cov_x):
+        if not done:
+            z[:, :, j] = 0
+    for gy in row_groups:
+        rows = gy.row_runs(y)  # [N, cy, wy, W]
+        for gx in groups:
+            z[:, gy.items, gx.items, gy.src : gy.src + gy.width, gx.src : gx.src + gx.width] = (
+                gx.runs(rows).transpose(2, 3))
     return z
 
 
