@@ -222,6 +222,49 @@ def _build_axis_plan(
     )
 
 
+_EDGE_GAIN = 0.8  # edge_plan: the most n·log2(n) of the edge rows' FFT against the main plan's
+
+
+@lru_cache(maxsize=256)
+def edge_plan(
+    n_image: int, n_nodes: int, ksize: int, boundary: str, window: str, overlap: float, tiling: str
+) -> AxisPlan | None:
+    """The outermost segments of the FFT plan :func:`axis_plan` as a plan of their own, with the
+    (shorter) length and FFT size they need, or ``None`` where that size is not smaller.
+
+    Either outermost segment holds one pair (node 0's first, node ``g − 1``'s last) and is shorter
+    than the others (half a node spacing plus the boundary pad, against a full one), yet the main
+    plan transforms it at the common FFT size. The forward and the adjoint are sums over segment
+    rows, so the engine runs the other segment rows with the main plan (``seg_range``) and these
+    two with this one (nodes ``0`` and ``1`` here are the main plan's ``0`` and ``g − 1``): at
+    1024², grid 8, K 31 the two edge rows transform ``96`` rows instead of ``160``.
+    """
+    main = axis_plan(n_image, n_nodes, ksize, boundary, window, overlap, tiling, True)
+    if main.n_segments < 3:
+        return None
+    with torch.device("cpu"):
+        seg_len = [int((main.pair_segment == t).nonzero().numel()) for t in (0, main.n_segments - 1)]
+        if seg_len != [1, 1]:
+            return None
+        pairs = [0, main.n_pairs - 1]
+        # length: the last nonzero window sample of either pair (every weight beyond it is zero)
+        nz = [int(torch.nonzero(main.weight[q] != 0).max()) + 1 if bool((main.weight[q] != 0).any()) else 1
+              for q in pairs]
+        length = max(nz)
+        n_out = _good_size(length + ksize - 1)
+        # worth a second pass of calls only where the edge rows' transforms get clearly cheaper
+        # (512², grid 16, K 63, node tiling: 120 against 128 rows measured 7 % slower overall)
+        if n_out * math.log2(n_out) > _EDGE_GAIN * main.n_out * math.log2(main.n_out):
+            return None
+        weight = main.weight[pairs, :length].clone()
+        pair_start = main.pair_start[pairs].clone()
+        seg_start = main.seg_start[[0, main.n_segments - 1]].clone()
+        return AxisPlan(
+            n_image, 2, 1, length, n_out, 2, main.n_dom, main.shift, main.src, weight, pair_start,
+            torch.tensor([0, 1], dtype=torch.long), seg_start, main.pad_before,
+        )
+
+
 # ----------------------------------------------------------------------------- plan on device
 def _runs(starts: Tensor, length: int) -> Tensor:
     return (starts[:, None] + torch.arange(length)).reshape(-1)
@@ -807,8 +850,10 @@ def _chunks_in(seg_range: tuple[int, int] | None, n_segments: int, rows_per_chun
 
 
 def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
-                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None) -> Tensor:
-    """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec``: the node spectra from :func:`kernel_spectra`
+                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None,
+                out: Tensor | None = None) -> Tensor:
+    """``[B*C, H, W]`` -> ``[B*C, H, W]`` (added to ``out`` when given); ``spec``: the node
+    spectra from :func:`kernel_spectra`
     with ``transposed=True`` (``[kb, kc, gy, gx, Fx//2 + 1, Fy]``).
 
     Each windowed pair patch is zero-padded to the FFT size ``>= L + K - 1`` (so the circular
@@ -841,7 +886,8 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     start_x, weight_x, out_start_x = _columns(p, col_nodes)
     px = len(start_x)
     tile_groups = clipped_run_groups(out_start_x, nx, ax.shift, ax.n_image, True)
-    out = x.new_zeros(n, h, ax.n_image)
+    if out is None:
+        out = x.new_zeros(n, h, ax.n_image)
     bufs: dict[int, Tensor] = {}
     tbufs: dict[int, Tensor] = {}
     work: dict = {}

@@ -186,6 +186,7 @@ class BlurPlan:
     est_seconds: float = 0.0
     est_alternatives: dict = field(default_factory=dict)
     est_peak_bytes: int = 0
+    edge_transform: int = 0  # FFT rows of the outermost segment rows when they run apart (0: they do not)
 
 
 def _fft_nlogn(ny: int, nx: int) -> float:
@@ -292,10 +293,11 @@ def make_plan(
     peak = int(5 * nimg * h * w * elem + work)
     alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
+    ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, chosen_tiling) if m == "fft" else None
     plan = BlurPlan(
         shape, path, m, f"{reason}; {m} ({why})", chosen_tiling, (ry, rx), (k1, k2),
         (ay.n_segments, ax.n_segments), (ay.weight.shape[0], ax.weight.shape[0]),
-        (ay.length, ax.length), (ay.n_out, ax.n_out), sec, alternatives, peak,
+        (ay.length, ax.length), (ay.n_out, ax.n_out), sec, alternatives, peak, 0 if ae is None else ae.n_out,
     )
     return plan, kr, ay, ax
 
@@ -315,6 +317,8 @@ def format_plan(plan: BlurPlan, k6_shape: tuple[int, ...], boundary: str, window
         f"  method: {plan.method}, tiling {plan.tiling!r}: grid {plan.grid[0]}x{plan.grid[1]}, "
         f"{plan.segments[0]}x{plan.segments[1]} segments, {plan.pairs[0]}x{plan.pairs[1]} windowed patches "
         f"of at most {plan.patch[0]}x{plan.patch[1]} px, {kind} {plan.transform[0]}x{plan.transform[1]}"
+        + (f" ({plan.edge_transform}x{plan.transform[1]} for the outermost segment rows)"
+           if plan.edge_transform else "")
     )
     alts = ", ".join(f"{k} {v * 1e3:.3g} ms" for k, v in sorted(plan.est_alternatives.items(), key=lambda kv: kv[1]))
     lines.append(f"  estimated cost (single-thread constants fitted on a 2-core x86 CPU): "
@@ -437,6 +441,15 @@ def _apply(
     spec = None
     if use_fft and not per_sample:
         spec = _spectra(kr, ay, ax, adjoint, spectra, True)
+    # the outermost segment rows at their own, smaller FFT size (``_oa.edge_plan``)
+    ae = _oa.edge_plan(h, ay.n_nodes, kr.shape[-2], boundary, window, overlap, plan.tiling) \
+        if use_fft and plan.edge_transform else None
+    pe = spec_e = kr_e = None
+    if ae is not None:
+        pe = _oa.device_plan(ae, ax, cdtype, xb.device)
+        kr_e = kr[:, :, [0, -1]]  # the node rows of the outermost segment rows
+        if not per_sample:
+            spec_e = _spectra(kr_e, ae, ax, adjoint, spectra, True)
     # Work on chunks of samples whose pair buffers fit in cache: the FFT path is memory-bound
     # and this keeps its working set (and the peak memory) a small multiple of one chunk.
     elem = torch.finfo(cdtype).bits // 8
@@ -455,8 +468,20 @@ def _apply(
             ks = kr[b0:b1] if per_sample else kr
             if use_fft:
                 sp = spec if spec is not None else _spectra(ks, ay, ax, adjoint, None, True)
-                fft = _oa.fft_adjoint if adjoint else _oa.fft_forward
-                outs.append(fft(xs, sp, p, b1 - b0, c, rows_per_chunk))
+                if pe is None or kr_e is None:
+                    fft = _oa.fft_adjoint if adjoint else _oa.fft_forward
+                    outs.append(fft(xs, sp, p, b1 - b0, c, rows_per_chunk))
+                    continue
+                ke = kr_e[b0:b1] if per_sample else kr_e
+                se = spec_e if spec_e is not None else _spectra(ke, ae, ax, adjoint, None, True)
+                inner = (1, ay.n_segments - 1)
+                if adjoint:
+                    part = _oa.fft_adjoint(xs, sp, p, b1 - b0, c, rows_per_chunk, seg_range=inner)
+                    outs.append(part.add_(_oa.fft_adjoint(xs, se, pe, b1 - b0, c)) if not part.requires_grad
+                                else part + _oa.fft_adjoint(xs, se, pe, b1 - b0, c))
+                else:
+                    part = _oa.fft_forward(xs, se, pe, b1 - b0, c)
+                    outs.append(_oa.fft_forward(xs, sp, p, b1 - b0, c, rows_per_chunk, seg_range=inner, out=part))
             else:
                 direct = _oa.direct_adjoint if adjoint else _oa.direct_forward
                 outs.append(direct(xs, ks, p, b1 - b0, c))
