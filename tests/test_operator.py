@@ -488,6 +488,55 @@ def test_run_groups_cover_every_item_once_at_its_start():
     assert len(oa.run_groups(tuple(int(v) for v in a.pair_start), a.length, a.n_image, False)) == 3
 
 
+def test_clipped_run_groups_cover_each_clipped_tile_once():
+    # the forward's crop-and-add groups: every tile that reaches the target exactly once, with the
+    # part of it that lands inside [0, limit) (source offset, target start, width); for writes no
+    # two runs of one group overlap
+    from svblur.operator import _overlap_add as oa
+
+    cases = [(tuple(range(0, 700, 64)), 96, 15, 512), ((0, 64, 192, 320, 448, 576), 160, 15, 600),
+             ((0, 5, 10, 40), 30, 50, 20), ((3,), 10, 0, 8)]
+    for starts, length, offset, limit in cases:
+        for disjoint in (False, True):
+            seen = {}
+            for grp in oa.clipped_run_groups(starts, length, offset, limit, disjoint):
+                assert not disjoint or grp.count == 1 or grp.step >= grp.width
+                for i in range(grp.count):
+                    item = grp.first + i * grp.item_step
+                    assert item not in seen
+                    seen[item] = (grp.dst + i * grp.step, grp.src, grp.width)
+            for item, s0 in enumerate(starts):
+                a = s0 - offset
+                lo, hi = max(0, a), min(limit, a + length)
+                assert seen.get(item) == ((lo, lo - a, hi - lo) if hi > lo else None)
+
+
+def test_outermost_segment_rows_apart_match_one_plan(monkeypatch):
+    # the outermost segment rows run at their own, smaller FFT size (edge_plan); the result is the
+    # same operator: equal to one plan for all rows, to the scatter reference, exact adjoint
+    from svblur.operator import _overlap_add as oa
+
+    gen = make_generator(23)
+    x = torch.randn(2, 1, 48, 20, generator=gen, dtype=torch.float64)
+    k = _rand((2, 1, 3, 2, 5, 5), gen)  # per-sample kernels
+    for mode, tiling in itertools.product(("zero", "reflect", "circular"), ("interval", "node")):
+        assert oa.edge_plan(48, 3, 5, mode, "bilinear", 0.25, tiling) is not None
+        op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
+        assert op.plan(x.shape).edge_transform > 0
+        y, ya = op(x), op.adjoint(x)
+        for b in range(2):
+            ref = scatter_reference(x[b, 0].numpy(), k[b, 0].numpy(), mode)
+            assert _relerr(y[b, 0], ref) <= 1e-12, (mode, tiling)
+        assert adjoint_test(op, x.shape, generator=gen) <= 1e-12, (mode, tiling)
+        with monkeypatch.context() as m:
+            m.setattr(oa, "_EDGE_GAIN", 0.0)  # no edge plan: every row at the main FFT size
+            oa.edge_plan.cache_clear()
+            one = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
+            assert one.plan(x.shape).edge_transform == 0
+            assert torch.allclose(one(x), y, atol=1e-13) and torch.allclose(one.adjoint(x), ya, atol=1e-13)
+        oa.edge_plan.cache_clear()
+
+
 @pytest.mark.parametrize("mode", ["zero", "reflect"])
 def test_grouped_runs_match_scatter_reference(mode):
     # sizes that are multiples of the grid: the interior pairs and tiles go through one strided
