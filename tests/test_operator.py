@@ -517,12 +517,12 @@ def test_outermost_segment_rows_apart_match_one_plan(monkeypatch):
     from svblur.operator import _overlap_add as oa
 
     gen = make_generator(23)
-    x = torch.randn(2, 1, 48, 20, generator=gen, dtype=torch.float64)
-    k = _rand((2, 1, 3, 2, 5, 5), gen)  # per-sample kernels
+    x = torch.randn(2, 1, 48, 48, generator=gen, dtype=torch.float64)
+    k = _rand((2, 1, 3, 3, 5, 5), gen)  # per-sample kernels
     for mode, tiling in itertools.product(("zero", "reflect", "circular"), ("interval", "node")):
-        assert oa.edge_plan(48, 3, 5, mode, "bilinear", 0.25, tiling) is not None
+        assert oa.edge_plan(48, 3, 5, mode, "bilinear", 0.25, tiling) is not None  # rows and columns
         op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
-        assert op.plan(x.shape).edge_transform > 0
+        assert all(op.plan(x.shape).edge_transform)
         y, ya = op(x), op.adjoint(x)
         for b in range(2):
             ref = scatter_reference(x[b, 0].numpy(), k[b, 0].numpy(), mode)
@@ -532,7 +532,7 @@ def test_outermost_segment_rows_apart_match_one_plan(monkeypatch):
             m.setattr(oa, "_EDGE_GAIN", 0.0)  # no edge plan: every row at the main FFT size
             oa.edge_plan.cache_clear()
             one = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
-            assert one.plan(x.shape).edge_transform == 0
+            assert one.plan(x.shape).edge_transform == (0, 0)
             assert torch.allclose(one(x), y, atol=1e-13) and torch.allclose(one.adjoint(x), ya, atol=1e-13)
         oa.edge_plan.cache_clear()
 

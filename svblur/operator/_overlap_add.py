@@ -223,6 +223,7 @@ def _build_axis_plan(
 
 
 _EDGE_GAIN = 0.8  # edge_plan: the most n·log2(n) of the edge rows' FFT against the main plan's
+_EDGE_MIN_SHARE = 0.04  # edge_plan: the least share of the axis' transform work it must save
 
 
 @lru_cache(maxsize=256)
@@ -252,9 +253,11 @@ def edge_plan(
               for q in pairs]
         length = max(nz)
         n_out = _good_size(length + ksize - 1)
-        # worth a second pass of calls only where the edge rows' transforms get clearly cheaper
-        # (512², grid 16, K 63, node tiling: 120 against 128 rows measured 7 % slower overall)
-        if n_out * math.log2(n_out) > _EDGE_GAIN * main.n_out * math.log2(main.n_out):
+        # worth a second series of engine calls only where it saves a clear share of the transforms:
+        # measured 7 % slower overall at 512², grid 16, K 63 (node tiling, 120 against 128 rows) and
+        # 5 % slower at 512², grid 16, K 31 (48 against 64 rows, 2 of 17 segment rows)
+        ratio = n_out * math.log2(n_out) / (main.n_out * math.log2(main.n_out))
+        if ratio > _EDGE_GAIN or 2 * (1 - ratio) / main.n_segments < _EDGE_MIN_SHARE:
             return None
         weight = main.weight[pairs, :length].clone()
         pair_start = main.pair_start[pairs].clone()
@@ -548,10 +551,16 @@ def _segment_pair_runs(n_nodes: int, m: int, t0: int, t1: int) -> tuple[tuple[in
 
 
 def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, m_x: int,
-                     n_seg: int, b: int, c: int, work: dict | None = None) -> Tensor:
+                     n_seg: int, b: int, c: int, work: dict | None = None, col_inner: bool = False) -> Tensor:
     """Pair spectra ``[N, Pc, gx·m_x, Fy, Fx]`` (the pairs of a run of ``n_seg`` segment rows,
     :func:`_segment_pairs`) times their node spectra, summed per segment tile ->
-    ``[N, n_seg, gx + m_x − 1, Fy, Fx]``: the forward's Fourier-domain overlap-add."""
+    ``[N, n_seg, gx + m_x − 1, Fy, Fx]``: the forward's Fourier-domain overlap-add.
+
+    ``col_inner``: only the inner column segments (all but the outermost two, which
+    :func:`edge_plan` handles): their ``m_x`` pairs each, segment-major (segment ``s`` holds the
+    pairs of nodes ``s − m_x + 1 … s``), ``[N, Pc, (Tx − 2)·m_x, …]`` -> ``[N, n_seg, Tx − 2, …]``."""
+    if col_inner:
+        return _inner_product(f, spec, groups, m_y, m_x, n_seg, b, c, work)
     gx = spec.shape[3]
     pc = f.shape[1]
     fv = f.view(b, c, pc, gx, m_x, *f.shape[-2:])
@@ -573,10 +582,49 @@ def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, 
     return out.view(b * c, *out.shape[2:])
 
 
+def _inner_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, m_x: int,
+                   n_seg: int, b: int, c: int, work: dict | None) -> Tensor:
+    """:func:`_segment_product` over the inner column segments (``col_inner``)."""
+    nt = spec.shape[3] + m_x - 3  # inner column segments
+    pc = f.shape[1]
+    fv = f.view(b, c, pc, nt, m_x, *f.shape[-2:])
+    grad = torch.is_grad_enabled() and (f.requires_grad or spec.requires_grad)
+    shape = (b, c, n_seg, nt, *f.shape[-2:])
+    out = f.new_zeros(shape) if grad else _work(work, "seg", f, shape)
+    for i, (q, node, cnt, s) in enumerate(groups):
+        fq = fv[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
+        for d in range(m_x):
+            sq = spec[:, :, node : node + cnt, d + 2 - m_x : d + 2 - m_x + nt]
+            if i == 0 and d == 0 and not grad:
+                out[:, :, :s].zero_()
+                out[:, :, s + cnt :].zero_()
+                torch.mul(fq[:, :, :, :, 0], sq, out=out[:, :, s : s + cnt])
+            else:
+                out[:, :, s : s + cnt].addcmul_(fq[:, :, :, :, d], sq)
+    return out.view(b * c, *out.shape[2:])
+
+
 def _segment_product_adjoint(seg: Tensor, cspec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int,
-                             m_x: int, pc: int, b: int, c: int, work: dict | None = None) -> Tensor:
+                             m_x: int, pc: int, b: int, c: int, work: dict | None = None,
+                             col_inner: bool = False) -> Tensor:
     """Transpose of :func:`_segment_product` (``cspec``: the conjugate node spectra):
-    segment tile spectra ``[N, n_seg, Tx, Fy, Fx]`` -> pair spectra ``[N, Pc, Px, Fy, Fx]``."""
+    segment tile spectra ``[N, n_seg, Tx, Fy, Fx]`` -> pair spectra ``[N, Pc, Px, Fy, Fx]``
+    (``col_inner``: the inner column segments' pairs, segment-major)."""
+    if col_inner:
+        nt = cspec.shape[3] + m_x - 3
+        sv = seg.view(b, c, *seg.shape[1:])
+        grad = torch.is_grad_enabled() and (seg.requires_grad or cspec.requires_grad)
+        shape = (b, c, pc, nt, m_x, *seg.shape[-2:])
+        out = seg.new_empty(shape) if grad else _work(work, "pairs", seg, shape)
+        for q, node, cnt, s in groups:
+            oq = out[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
+            for d in range(m_x):
+                cq = cspec[:, :, node : node + cnt, d + 2 - m_x : d + 2 - m_x + nt]
+                if grad:
+                    oq[:, :, :, :, d] = sv[:, :, s : s + cnt] * cq
+                else:
+                    torch.mul(sv[:, :, s : s + cnt], cq, out=oq[:, :, :, :, d])
+        return out.view(b * c, pc, nt * m_x, *seg.shape[-2:])
     gx = cspec.shape[3]
     sv = seg.view(b, c, *seg.shape[1:])
     grad = torch.is_grad_enabled() and (seg.requires_grad or cspec.requires_grad)
@@ -834,9 +882,12 @@ def _row_weight(p: DevicePlan, first: int, cnt: int, step: int) -> Tensor:
     return w.reshape(cnt, 1, 1, w.shape[1])
 
 
-def _columns(p: DevicePlan, col_nodes: tuple[int, int] | None) -> tuple[tuple[int, ...], Tensor, tuple[int, ...]]:
+def _columns(p: DevicePlan, col_nodes: tuple[int, int] | None,
+             col_inner: bool = False) -> tuple[tuple[int, ...], Tensor, tuple[int, ...]]:
     """Column pair starts and windows and tile starts of the column nodes ``[b0, b1)`` (all:
     ``None``): the pairs of those nodes and the tiles they land in."""
+    if col_inner:  # all but the outermost column segments and their pairs (one each)
+        return p.start_x[1:-1], p.weight_x[1:-1], p.out_start_x[1:-1]
     if col_nodes is None:
         return p.start_x, p.weight_x, p.out_start_x
     b0, b1 = col_nodes
@@ -851,7 +902,7 @@ def _chunks_in(seg_range: tuple[int, int] | None, n_segments: int, rows_per_chun
 
 def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
                 seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None,
-                out: Tensor | None = None) -> Tensor:
+                out: Tensor | None = None, col_inner: bool = False) -> Tensor:
     """``[B*C, H, W]`` -> ``[B*C, H, W]`` (added to ``out`` when given); ``spec``: the node
     spectra from :func:`kernel_spectra`
     with ``transposed=True`` (``[kb, kc, gy, gx, Fx//2 + 1, Fy]``).
@@ -883,7 +934,7 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     grad = torch.is_grad_enabled() and (x.requires_grad or spec.requires_grad)
     xd = x if p.src_x is None else _pad_columns(x, p)  # (zero boundary: runs are clipped to the image)
     seg_rows = _segment_rows(p)
-    start_x, weight_x, out_start_x = _columns(p, col_nodes)
+    start_x, weight_x, out_start_x = _columns(p, col_nodes, col_inner)
     px = len(start_x)
     tile_groups = clipped_run_groups(out_start_x, nx, ax.shift, ax.n_image, True)
     if out is None:
@@ -921,7 +972,7 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
                 torch.mul(src, wy, out=dst)
         del fx, fxt
         f = torch.fft.fft(tb, dim=-1)  # [N, Pc, Px, hx, Fy]: the rows' complex transform
-        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, work)
+        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, work, col_inner)
         del f
         zt = torch.fft.ifft(seg, dim=-1)  # [N, Ts, Tx, hx, Fy]
         del seg
@@ -989,8 +1040,11 @@ def _take_tiles(y: Tensor, z: Tensor, ay: AxisPlan, groups: tuple[ClippedRuns, .
 
 
 def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
-                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None) -> Tensor:
-    """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of its node spectra (same
+                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None,
+                col_inner: bool = False, acc: Tensor | None = None, raw: bool = False) -> Tensor:
+    """Transpose of :func:`fft_forward` (``acc``: a ``raw`` result of an earlier call, added to,
+    which must be at least as wide; ``raw``: the result on the column-padded domain, before
+    :func:`unpad_columns`): ``cspec`` is the conjugate of its node spectra (same
     transposed layout: circular correlation), and every step is replaced by its transpose, in
     reverse order (chunks of segment rows, as in the forward: each segment transformed once).
 
@@ -1004,13 +1058,16 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     ly, ny, nx = ay.length, ay.n_out, ax.n_out
     lx = ax.length
     grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
-    start_x, weight_x, out_start_x = _columns(p, col_nodes)
+    start_x, weight_x, out_start_x = _columns(p, col_nodes, col_inner)
     px = len(start_x)
     tile_groups = clipped_run_groups(out_start_x, nx, ax.shift, ax.n_image, False)
     work: dict = {}
     zero_x = p.src_x is None  # zero boundary: the columns are the image's, runs are clipped to it
     width = ax.n_image if zero_x else ax.n_dom + lx
-    xd = y.new_zeros(n, ay.n_image, width)
+    if acc is None:
+        xd = y.new_zeros(n, ay.n_image, width)
+    else:
+        xd, width = acc, acc.shape[-1]
     seg_rows = _segment_rows(p)
     for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
@@ -1020,7 +1077,7 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
         del z
         f = torch.fft.fft(f.transpose(-1, -2).contiguous(), dim=-1)  # [N, Ts, Tx, hx, Fy]
-        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, work)  # [N, Pc, Px, hx, Fy]
+        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, work, col_inner)  # [N,Pc,Px,hx,Fy]
         g = torch.fft.ifft(f, dim=-1)[..., :ly]  # [N, Pc, Px, hx, Ly]
         del f
         # the row windows, transposed back, summed over each segment's pairs: the first group of
@@ -1069,7 +1126,12 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
             else:
                 for i in range(ts):
                     xd[:, first + i * step : first + i * step + v] += cols[:, i, :v]
-    return xd if zero_x else _unpad_columns(xd, p)
+    return xd if zero_x or raw else _unpad_columns(xd, p)
+
+
+def unpad_columns(xd: Tensor, p: DevicePlan) -> Tensor:
+    """The image from a ``raw`` :func:`fft_adjoint` result (the boundary pads folded back)."""
+    return xd if p.src_x is None else _unpad_columns(xd, p)
 
 
 def _segment_rows(p: DevicePlan) -> Tensor:

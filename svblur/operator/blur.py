@@ -186,7 +186,8 @@ class BlurPlan:
     est_seconds: float = 0.0
     est_alternatives: dict = field(default_factory=dict)
     est_peak_bytes: int = 0
-    edge_transform: int = 0  # FFT rows of the outermost segment rows when they run apart (0: they do not)
+    # FFT lengths of the outermost segment rows and columns where they run apart (0: they do not)
+    edge_transform: tuple[int, int] = (0, 0)
 
 
 def _fft_nlogn(ny: int, nx: int) -> float:
@@ -294,10 +295,12 @@ def make_plan(
     alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
     ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, chosen_tiling) if m == "fft" else None
+    aex = _oa.edge_plan(w, rx, k2, boundary, window, overlap, chosen_tiling) if m == "fft" else None
     plan = BlurPlan(
         shape, path, m, f"{reason}; {m} ({why})", chosen_tiling, (ry, rx), (k1, k2),
         (ay.n_segments, ax.n_segments), (ay.weight.shape[0], ax.weight.shape[0]),
-        (ay.length, ax.length), (ay.n_out, ax.n_out), sec, alternatives, peak, 0 if ae is None else ae.n_out,
+        (ay.length, ax.length), (ay.n_out, ax.n_out), sec, alternatives, peak,
+        (0 if ae is None else ae.n_out, 0 if aex is None else aex.n_out),
     )
     return plan, kr, ay, ax
 
@@ -317,8 +320,8 @@ def format_plan(plan: BlurPlan, k6_shape: tuple[int, ...], boundary: str, window
         f"  method: {plan.method}, tiling {plan.tiling!r}: grid {plan.grid[0]}x{plan.grid[1]}, "
         f"{plan.segments[0]}x{plan.segments[1]} segments, {plan.pairs[0]}x{plan.pairs[1]} windowed patches "
         f"of at most {plan.patch[0]}x{plan.patch[1]} px, {kind} {plan.transform[0]}x{plan.transform[1]}"
-        + (f" ({plan.edge_transform}x{plan.transform[1]} for the outermost segment rows)"
-           if plan.edge_transform else "")
+        + (f" (outermost segment rows/columns: {plan.edge_transform[0] or '-'}/{plan.edge_transform[1] or '-'})"
+           if any(plan.edge_transform) else "")
     )
     alts = ", ".join(f"{k} {v * 1e3:.3g} ms" for k, v in sorted(plan.est_alternatives.items(), key=lambda kv: kv[1]))
     lines.append(f"  estimated cost (single-thread constants fitted on a 2-core x86 CPU): "
@@ -441,15 +444,10 @@ def _apply(
     spec = None
     if use_fft and not per_sample:
         spec = _spectra(kr, ay, ax, adjoint, spectra, True)
-    # the outermost segment rows at their own, smaller FFT size (``_oa.edge_plan``)
-    ae = _oa.edge_plan(h, ay.n_nodes, kr.shape[-2], boundary, window, overlap, plan.tiling) \
-        if use_fft and plan.edge_transform else None
-    pe = spec_e = kr_e = None
-    if ae is not None:
-        pe = _oa.device_plan(ae, ax, cdtype, xb.device)
-        kr_e = kr[:, :, [0, -1]]  # the node rows of the outermost segment rows
-        if not per_sample:
-            spec_e = _spectra(kr_e, ae, ax, adjoint, spectra, True)
+    # the outermost segment rows and columns at their own, smaller FFT sizes (``_oa.edge_plan``)
+    edges = _edge_parts(plan, kr, ay, ax, boundary, window, overlap, cdtype, xb.device) if use_fft else []
+    edge_spec = [None if per_sample else _spectra(ke, ae_y, ae_x, adjoint, spectra, True)
+                 for _pe, ke, ae_y, ae_x, _sr in edges]
     # Work on chunks of samples whose pair buffers fit in cache: the FFT path is memory-bound
     # and this keeps its working set (and the peak memory) a small multiple of one chunk.
     elem = torch.finfo(cdtype).bits // 8
@@ -468,20 +466,32 @@ def _apply(
             ks = kr[b0:b1] if per_sample else kr
             if use_fft:
                 sp = spec if spec is not None else _spectra(ks, ay, ax, adjoint, None, True)
-                if pe is None or kr_e is None:
-                    fft = _oa.fft_adjoint if adjoint else _oa.fft_forward
+                fft = _oa.fft_adjoint if adjoint else _oa.fft_forward
+                if not edges:
                     outs.append(fft(xs, sp, p, b1 - b0, c, rows_per_chunk))
                     continue
-                ke = kr_e[b0:b1] if per_sample else kr_e
-                se = spec_e if spec_e is not None else _spectra(ke, ae, ax, adjoint, None, True)
-                inner = (1, ay.n_segments - 1)
+                # the operator is a sum over segment rows and columns: the inner ones with the main
+                # plan, the outermost ones with theirs (the adjoint accumulates on the padded
+                # domain of the main plan, the widest)
+                inner_y = (1, ay.n_segments - 1) if plan.edge_transform[0] else None
+                inner_x = bool(plan.edge_transform[1])
                 if adjoint:
-                    part = _oa.fft_adjoint(xs, sp, p, b1 - b0, c, rows_per_chunk, seg_range=inner)
-                    outs.append(part.add_(_oa.fft_adjoint(xs, se, pe, b1 - b0, c)) if not part.requires_grad
-                                else part + _oa.fft_adjoint(xs, se, pe, b1 - b0, c))
+                    acc = _oa.fft_adjoint(xs, sp, p, b1 - b0, c, rows_per_chunk, seg_range=inner_y,
+                                          col_inner=inner_x, raw=True)
                 else:
-                    part = _oa.fft_forward(xs, se, pe, b1 - b0, c)
-                    outs.append(_oa.fft_forward(xs, sp, p, b1 - b0, c, rows_per_chunk, seg_range=inner, out=part))
+                    acc = _oa.fft_forward(xs, sp, p, b1 - b0, c, rows_per_chunk, seg_range=inner_y,
+                                          col_inner=inner_x)
+                for (pe, ke, ae_y, ae_x, seg_range), se in zip(edges, edge_spec, strict=True):
+                    if se is None:
+                        se = _spectra(ke[b0:b1], ae_y, ae_x, adjoint, None, True)
+                    if adjoint:
+                        acc = _oa.fft_adjoint(xs, se, pe, b1 - b0, c, rows_per_chunk, seg_range=seg_range, acc=acc,
+                                              raw=True)
+                    else:
+                        acc = _oa.fft_forward(xs, se, pe, b1 - b0, c, rows_per_chunk, seg_range=seg_range, out=acc)
+                if adjoint:
+                    acc = _oa.unpad_columns(acc, p)
+                outs.append(acc)
             else:
                 direct = _oa.direct_adjoint if adjoint else _oa.direct_forward
                 outs.append(direct(xs, ks, p, b1 - b0, c))
@@ -490,6 +500,27 @@ def _apply(
     if not xb.is_contiguous() and xb.is_contiguous(memory_format=torch.channels_last):
         out = out.contiguous(memory_format=torch.channels_last)  # keep the caller's memory format
     return restore(out), plan
+
+
+def _edge_parts(plan: BlurPlan, kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, boundary: str, window: str,
+                overlap: float, dtype: torch.dtype, device: torch.device) -> list:
+    """The engine calls for the outermost segment rows and columns (``plan.edge_transform``):
+    ``(device plan, their node kernels, row plan, column plan, segment rows)`` each. The rows
+    ``{0, Ty − 1}`` run over every column with the main column plan (so the corners are theirs),
+    the columns ``{0, Tx − 1}`` over the inner rows with the main row plan; the main plan then
+    takes the inner rows and columns."""
+    parts = []
+    k1, k2 = kr.shape[-2:]
+    if plan.edge_transform[0]:
+        ae = _oa.edge_plan(plan.shape[2], ay.n_nodes, k1, boundary, window, overlap, plan.tiling)
+        if ae is not None:
+            parts.append((_oa.device_plan(ae, ax, dtype, device), kr[:, :, [0, -1]], ae, ax, None))
+    if plan.edge_transform[1]:
+        ae = _oa.edge_plan(plan.shape[3], ax.n_nodes, k2, boundary, window, overlap, plan.tiling)
+        if ae is not None:
+            rows = (1, ay.n_segments - 1) if plan.edge_transform[0] else None
+            parts.append((_oa.device_plan(ay, ae, dtype, device), kr[:, :, :, [0, -1]], ay, ae, rows))
+    return parts
 
 
 def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cache: dict | None,
