@@ -346,6 +346,71 @@ def comparisons(args, n: int, g: int, kk: int, x: torch.Tensor, k: torch.Tensor,
     return rows
 
 
+# ----------------------------------------------------------------------------- structural bound
+def transforms_alone(n: int, g: int, k: int, tiling: str, repeats: int = 5) -> tuple[int, float]:
+    """Seconds of the four batched 1-D transforms one forward of the exact overlap-add makes at
+    ``n² / g / K`` (real along the columns over ``Ty·Px·Ly`` rows, complex along the rows over
+    ``Py·Px·(Fx//2+1)`` pair rows and ``Ty·Tx·(Fx//2+1)`` tile rows, real inverse over ``Ty·Tx·Fy``
+    rows), timed alone in batches of ~2 M points (the engine's chunks); with its FFT size."""
+    a = _oa.axis_plan(n, g, k, "zero", "bilinear", 0.25, tiling, True)
+    p, t, ly, f = a.n_pairs, a.n_segments, a.length, a.n_out
+    hx = f // 2 + 1
+
+    def batch(rows: int, kind: str) -> float:
+        per = max(1, 2**21 // f)
+        if kind == "r2c":
+            z = torch.rand(per, f)
+            fn = lambda: torch.fft.rfft(z)  # noqa: E731
+        elif kind == "c2r":
+            z = torch.rand(per, hx, dtype=torch.complex64)
+            fn = lambda: torch.fft.irfft(z, n=f)  # noqa: E731
+        else:
+            z = torch.rand(per, f, dtype=torch.complex64)
+            fn = lambda: torch.fft.fft(z)  # noqa: E731
+        fn()
+        best = min(_thread_seconds(fn) for _ in range(repeats))
+        return best * rows / per
+
+    return f, batch(t * p * ly, "r2c") + batch(p * p * hx, "c2c") + batch(t * t * hx, "c2c") + batch(t * t * f, "c2r")
+
+
+def _thread_seconds(fn) -> float:
+    t0 = time.thread_time()
+    fn()
+    return time.thread_time() - t0
+
+
+def _floor_transforms(fs: int) -> float:
+    xf = torch.rand(1, fs, fs)
+    sf = torch.fft.rfft2(xf)
+    fwd = min(_thread_seconds(lambda: torch.fft.rfft2(xf)) for _ in range(5))
+    return fwd + min(_thread_seconds(lambda: torch.fft.irfft2(sf, s=(fs, fs))) for _ in range(5))
+
+
+def structural_table(cases: list[tuple[int, int, int]]) -> str:
+    """Transforms alone against the floor's (its rfft2 + irfft2) for each tiling (one thread)."""
+    rows = []
+    for n, g, k in cases:
+        fs = _oa._good_size(n + k - 1)
+        row = [f"{n}²", g, k, n // g, fs]
+        floor_t = _floor_transforms(fs)
+        for tiling in _oa.TILINGS:
+            f, sec = transforms_alone(n, g, k, tiling)
+            row += [f, f"{sec / floor_t:.2f}"]
+        rows.append(row)
+    head = ["size", "grid", "K", "cell L", "floor FFT", "interval FFT", "transforms / floor's", "node FFT",
+            "transforms / floor's"]
+    return markdown_table(head, rows)
+
+
+def structural(args) -> None:
+    torch.set_num_threads(1)
+    cases = [(n, g, k) for n in (args.sizes or [512, 1024]) for g in (args.grids or [8, 16])
+             for k in (args.ksizes or [31, 63])]
+    print(env_line())
+    print(structural_table(cases))
+
+
 # ----------------------------------------------------------------------------- main
 def cross_check() -> float:
     gen = torch.Generator().manual_seed(1)
@@ -375,7 +440,16 @@ def main(argv=None) -> None:
     ap.add_argument("--pylops-max-pixels", type=int, default=512 * 512, help="pylops' numpy engine is per pixel")
     ap.add_argument("--no-compare", action="store_true")
     ap.add_argument("--no-write", action="store_true", help="do not update docs/benchmarks.md")
+    ap.add_argument("--structural", action="store_true",
+                    help="only the transforms alone against the floor's, per tiling (no operator timing)")
     args = ap.parse_args(argv)
+    if args.structural:
+        structural(args)
+    else:
+        run(args)
+
+
+def run(args) -> None:
     device = torch.device(args.device)
     on_gpu = device.type != "cpu"
     default_configs = ["1"] if on_gpu else ["1", "2busy"]  # threads only matter on the CPU
