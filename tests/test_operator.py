@@ -514,8 +514,10 @@ def test_clipped_run_groups_cover_each_clipped_tile_once():
 def test_outermost_segment_rows_apart_match_one_plan(monkeypatch):
     # the outermost segment rows run at their own, smaller FFT size (edge_plan); the result is the
     # same operator: equal to one plan for all rows, to the scatter reference, exact adjoint
+    import svblur.operator.blur as svop
     from svblur.operator import _overlap_add as oa
 
+    monkeypatch.setattr(svop, "_EDGE_MIN_SECONDS", 0.0)  # (a small image saves little time)
     gen = make_generator(23)
     x = torch.randn(2, 1, 48, 48, generator=gen, dtype=torch.float64)
     k = _rand((2, 1, 3, 3, 5, 5), gen)  # per-sample kernels

@@ -268,6 +268,12 @@ def edge_plan(
         )
 
 
+def edge_share(main: AxisPlan, edge: AxisPlan) -> float:
+    """Share of an axis' transform work that :func:`edge_plan` saves (``n log n`` model)."""
+    ratio = edge.n_out * math.log2(edge.n_out) / (main.n_out * math.log2(main.n_out))
+    return 2 * (1 - ratio) / main.n_segments
+
+
 # ----------------------------------------------------------------------------- plan on device
 def _runs(starts: Tensor, length: int) -> Tensor:
     return (starts[:, None] + torch.arange(length)).reshape(-1)

@@ -88,6 +88,10 @@ _CHUNK_BYTES = 8 * 2**20
 _MIN_ROWS_INTERVAL = 1
 
 
+# The outermost segment rows/columns run apart (``_oa.edge_plan``) only where that saves at least
+# this many estimated seconds per image and axis (the extra engine calls cost ~0.5 ms).
+_EDGE_MIN_SECONDS = 1.0e-3
+
 # On a GPU big batches win and there is no small cache to fit: chunks only bound the memory.
 _CHUNK_BYTES_GPU = 1 * 2**30
 
@@ -296,6 +300,13 @@ def make_plan(
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
     ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, chosen_tiling) if m == "fft" else None
     aex = _oa.edge_plan(w, rx, k2, boundary, window, overlap, chosen_tiling) if m == "fft" else None
+    # the edge parts' extra engine calls pay off only where they save enough time per image
+    # (measured neutral to 5 % slower at 512², grids 8-16, 0.5-0.7 ms estimated saving; faster from
+    # 512², grid 4 and 1024², 1.2 ms and more)
+    if ae is not None and _oa.edge_share(ay, ae) * sec / max(nimg, 1) < _EDGE_MIN_SECONDS:
+        ae = None
+    if aex is not None and _oa.edge_share(ax, aex) * sec / max(nimg, 1) < _EDGE_MIN_SECONDS:
+        aex = None
     plan = BlurPlan(
         shape, path, m, f"{reason}; {m} ({why})", chosen_tiling, (ry, rx), (k1, k2),
         (ay.n_segments, ax.n_segments), (ay.weight.shape[0], ax.weight.shape[0]),
@@ -509,7 +520,7 @@ def _edge_parts(plan: BlurPlan, kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, 
     ``{0, Ty − 1}`` run over every column with the main column plan (so the corners are theirs),
     the columns ``{0, Tx − 1}`` over the inner rows with the main row plan; the main plan then
     takes the inner rows and columns."""
-    parts = []
+    parts: list[tuple[_oa.DevicePlan, Tensor, _oa.AxisPlan, _oa.AxisPlan, tuple[int, int] | None]] = []
     k1, k2 = kr.shape[-2:]
     if plan.edge_transform[0]:
         ae = _oa.edge_plan(plan.shape[2], ay.n_nodes, k1, boundary, window, overlap, plan.tiling)
