@@ -1086,31 +1086,22 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, work, col_inner)  # [N,Pc,Px,hx,Fy]
         g = torch.fft.ifft(f, dim=-1)[..., :ly]  # [N, Pc, Px, hx, Ly]
         del f
-        # the row windows, transposed back, summed over each segment's pairs: the first group of
-        # pairs (one per segment) is written in place, the others are added
+        # the row windows, transposed back, summed over each segment's pairs (consecutive: one
+        # product and mm - 1 fused product-adds per run of segments, reading the transposed view)
         acc = _work(None if grad else work, "acc", g, (n, ts, px, ly, g.shape[-2]))  # [N,Ts,Px,Ly,hx]
-        covered = [False] * ts
-        for q, _node, cnt, s in groups:
-            wy = _row_weight(p, p0 + q, cnt, ay.m).transpose(-1, -2)  # [cnt, 1, Ly, 1]
-            src = g[:, q : q + (cnt - 1) * ay.m + 1 : ay.m].transpose(-1, -2)
-            fresh = not any(covered[s : s + cnt])
-            if not fresh:  # added to: what no earlier group wrote is zeroed first
-                for t in range(s, s + cnt):
-                    if not covered[t]:
-                        acc[:, t] = 0
-                        covered[t] = True
+        parts = []
+        for s, cnt, q, mm in _segment_pair_runs(ay.n_nodes, ay.m, t0, t1):
+            wy = p.weight_y[p0 + q : p0 + q + cnt * mm].view(cnt, mm, 1, ly, 1)
+            src = g[:, q : q + cnt * mm].unflatten(1, (cnt, mm)).transpose(-1, -2)  # [N, cnt, mm, Px, Ly, hx]
             if grad:
-                part = src * wy
-                acc = torch.cat([acc[:, :s], part if fresh else acc[:, s : s + cnt] + part, acc[:, s + cnt :]], 1)
-            elif fresh:
-                torch.mul(src, wy, out=acc[:, s : s + cnt])
-            else:  # (into a contiguous buffer first: a product of the transposed view keeps its layout)
-                tmp = torch.mul(src, wy, out=_work(work, "tmp", acc, (n, cnt, *acc.shape[2:])))
-                acc[:, s : s + cnt] += tmp
-            covered[s : s + cnt] = [True] * cnt
-        for t, done in enumerate(covered):
-            if not done:
-                acc[:, t] = 0
+                parts.append((src * wy).sum(2))
+                continue
+            dst = acc[:, s : s + cnt]
+            torch.mul(src[:, :, 0], wy[:, 0], out=dst)
+            for d in range(1, mm):
+                dst.addcmul_(src[:, :, d], wy[:, d])
+        if grad:  # (the runs cover the chunk's segment rows in order)
+            acc = torch.cat(parts, 1)
         del g
         gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
         del acc
