@@ -174,29 +174,39 @@ def _raw_from_developed(y, sensor, iso, per_unit):
     return (own * per_unit.reshape(-1, 1, 1, 1) / g + sensor.black_level).round()
 
 
-@pytest.mark.parametrize("cfa", ["RGGB", "GBRG"])
-def test_planes_path_equals_its_model_and_does_not_depend_on_the_chunks(cfa, monkeypatch):
-    """Version 3 (the default; shot_noise="gaussian") is, pixel by pixel, the model it states: the mosaic
-    in electrons ē, e = ē + sqrt(ē + σ_r²)·z with the inverse-CDF normals drawn over the four phase
-    planes in sample order, DN = clip(round(e/g + black), 0, top), then Sensor.develop (bilinear
+@pytest.mark.parametrize(("cfa", "version", "size"), [("RGGB", 4, (12, 18)), ("GBRG", 4, (11, 17)),
+                                                      ("RGGB", 3, (12, 18)), ("GBRG", 3, (12, 18))])
+def test_fused_paths_equal_their_model_and_do_not_depend_on_the_chunks(cfa, version, size, monkeypatch):
+    """Versions 4 (the default; any size) and 3 (replayed; even sizes), shot_noise="gaussian", are,
+    pixel by pixel, the model they state: the mosaic in electrons ē, e = ē + sqrt(ē + σ_r²)·z with the
+    inverse-CDF normals drawn in sample order over the mosaic in raster order (version 4) or over the
+    four phase planes (version 3), DN = clip(round(e/g + black), 0, top), then Sensor.develop (bilinear
     demosaic). Float rounding may move a pixel across a DN boundary (rarely, by one DN). Chunks of any
     size give the same stream."""
     import svblur.sensor.augment as augment
     from svblur.sensor.normals import standard_normal
 
     s = Sensor(2.0, 3.0, 30000, 512, 14, cfa=cfa, adc_noise=0.5)
-    x = torch.rand(5, 3, 12, 18, generator=torch.Generator().manual_seed(0)) * 3  # some pixels clip
+    h, w = size
+    x = torch.rand(5, 3, h, w, generator=torch.Generator().manual_seed(0)) * 3  # some pixels clip
     aug = RandomSensor(s, iso=(100, 6400), exposure=(0.2, 1.0), p=1.0, generator=torch.Generator().manual_seed(1))
     y = aug(x)
     p = aug._params
-    assert int(p["noise_version"]) == 3 and int(p["shot_noise"]) == 0
+    assert int(p["noise_version"]) == 4 and int(p["shot_noise"]) == 0
+    if version == 3:
+        p = {**p, "noise_version": torch.tensor([3])}
+        y = aug(x, params=p)
     per_unit = torch.tensor([s.saturation_electrons(float(v)) for v in p["iso"]], dtype=torch.float64) * p["exposure"]
     pu = per_unit.float().reshape(-1, 1, 1, 1)
     mean = mosaic(x, cfa) * pu
-    z_planes = standard_normal((5, 4, 6, 9), generator=torch.Generator().manual_seed(int(p["noise_seed"])))
-    z = torch.empty_like(mean)
-    for k in range(4):
-        z[:, 0, k // 2::2, k % 2::2] = z_planes[:, k]
+    gen = torch.Generator().manual_seed(int(p["noise_seed"]))
+    if version == 4:
+        z = standard_normal((5, 1, h, w), generator=gen)
+    else:
+        z_planes = standard_normal((5, 4, h // 2, w // 2), generator=gen)
+        z = torch.empty_like(mean)
+        for k in range(4):
+            z[:, 0, k // 2::2, k % 2::2] = z_planes[:, k]
     g = torch.tensor([s.gain_at(float(v)) for v in p["iso"]]).reshape(-1, 1, 1, 1)
     read = torch.tensor([s.read_noise_electrons(float(v)) for v in p["iso"]]).reshape(-1, 1, 1, 1)
     top = torch.clamp((s.full_well / g + s.black_level).round(), max=s.max_code)
@@ -206,7 +216,9 @@ def test_planes_path_equals_its_model_and_does_not_depend_on_the_chunks(cfa, mon
     ref = s.develop(raw, iso=p["iso"], scale=pu.reshape(-1))
     off = ((y - ref).abs() / (g / pu)).double()  # in DN; float32 rounding of ~1e4 DN is ~1e-3 DN
     assert float(off.max()) < 1.01 and float((off > 0.02).double().mean()) < 0.01
-    monkeypatch.setattr(augment, "_PLANAR_BLOCK_PIXELS", 12 * 18)  # one sample per chunk
+    # one sample per chunk (version 4 on an odd size: 4 samples, whole 64-bit words of normals)
+    monkeypatch.setattr(augment, "_PLANAR_BLOCK_PIXELS", h * w)
+    monkeypatch.setattr(augment, "_ROWS_BLOCK_PIXELS", h * w)
     assert torch.equal(aug(x, params=p), y)
 
 

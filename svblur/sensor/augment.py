@@ -28,9 +28,11 @@ from .mosaic import (
     _bilinear_phases_into,
     _mosaic_planes_into,
     _mosaic_row_weights,
+    _mosaic_rows_into,
     _mosaic_scaled_into,
     _phase_rows,
     _PlanesDemosaic,
+    _RowsDemosaic,
     _scaled_phase_terms,
     demosaic,
     mosaic,
@@ -46,7 +48,7 @@ from .noise import (
 )
 from .normals import NORMAL_GENERATORS
 
-__all__ = ["RandomSensor", "NOISE_VERSIONS", "AUGMENT_SHOT_NOISE"]
+__all__ = ["RandomSensor", "NOISE_VERSIONS", "DEFAULT_NOISE_VERSION", "AUGMENT_SHOT_NOISE"]
 
 _MAX_SEED = 2**62
 #: Pixels per piece of the fused path's demosaic (smaller than the capture's chunks: its neighbour
@@ -57,19 +59,28 @@ _DEMOSAIC_BLOCK_PIXELS: int = 1 << 17
 #: at 2^19 on a 32 x 256² batch). The draws do not depend on it: the normals are drawn in sample order,
 #: the exact dark counts from their own generator in pixel order.
 _PLANAR_BLOCK_PIXELS: int = 1 << 19
+#: Pixels per chunk of samples of noise version 4 (the mosaic, the noise and the demosaic at full
+#: resolution). The draws do not depend on it (the normals in sample order, a chunk a multiple of 4 of
+#: them). Measured on a 32 x 256² batch at load ~2 (thread CPU time): 2^17 / 2^18 / 2^19 / 2^20 pixels
+#: per chunk cost 1.08 / 1.00 / 1.01 / 1.07 (dispatch of the ~30 calls per chunk against the cache).
+_ROWS_BLOCK_PIXELS: int = 1 << 18
 #: ``params["noise_version"]``: how the noise of a call is drawn from its ``noise_seed``. 1: each
 #: camera's samples through :meth:`Sensor.capture` with ``torch.randn`` normals (the stream before
 #: the version field; parameters without the field replay so); 2: one fused pass per chunk of samples
 #: (mosaic, capture, develop, demosaic at full resolution) with inverse-CDF normals from 16-bit uniforms
-#: (:mod:`svblur.sensor.normals`), exact counts below 25 e⁻; 3 (``normals="inverse_cdf"``, the default):
-#: the fused pass on the four CFA phase planes, in electrons, with the shot noise of
-#: ``params["shot_noise"]`` (:data:`AUGMENT_SHOT_NOISE`). Versions 1 and 2 replay bit for bit.
-NOISE_VERSIONS: dict[int, str] = {1: "randn", 2: "inverse_cdf", 3: "inverse_cdf_planes"}
-#: ``RandomSensor(shot_noise=...)`` and its code in ``params["shot_noise"]`` (noise version 3):
+#: (:mod:`svblur.sensor.normals`), exact counts below 25 e⁻; 3: the fused pass on the four CFA phase
+#: planes, in electrons, with the shot noise of ``params["shot_noise"]`` (:data:`AUGMENT_SHOT_NOISE`);
+#: 4 (``normals="inverse_cdf"``, the default): the same model and shot noise, the fused pass on the
+#: mosaic in the image's own layout (the normals drawn in raster order of the mosaic, sample after
+#: sample; any size >= 2). Versions 1 to 3 replay bit for bit.
+NOISE_VERSIONS: dict[int, str] = {1: "randn", 2: "inverse_cdf", 3: "inverse_cdf_planes", 4: "inverse_cdf_rows"}
+#: The version ``RandomSensor(normals="inverse_cdf")`` draws (version 3 before this release).
+DEFAULT_NOISE_VERSION: int = 4
+#: ``RandomSensor(shot_noise=...)`` and its code in ``params["shot_noise"]`` (noise versions 3 and 4):
 #: ``"gaussian"`` (0; the default) one heteroscedastic Gaussian N(ē, ē + σ_r²) per pixel; ``"auto"``
 #: (1) exact Poisson counts below 25 e⁻ as :meth:`Sensor.capture` draws them, the Gaussian above.
 AUGMENT_SHOT_NOISE: dict[int, str] = {0: "gaussian", 1: "auto"}
-#: Xor-ed into the noise seed for the generator of version 3's exact dark-pixel counts.
+#: Xor-ed into the noise seed for the generator of versions 3 and 4's exact dark-pixel counts.
 _DARK_SEED_SALT: int = 0x2545F4914F6CDD1D
 
 
@@ -102,12 +113,12 @@ class RandomSensor(IntensityAugmentationBase2D):
         How a CFA sensor's mosaic is turned back into RGB.
     normals : {"inverse_cdf", "randn"}
         The noise's normal generator, stored with the draw as ``params["noise_version"]``
-        (:data:`NOISE_VERSIONS`): ``"inverse_cdf"`` (default; version 3: 16 random bits per normal
-        through the normal's quantile table, and one fused pass per chunk of samples on the CFA phase
-        planes) or ``"randn"`` (version 1, the stream of earlier releases: their seeds replay bit for
-        bit). Stored parameters of version 2 replay with the code that drew them.
+        (:data:`NOISE_VERSIONS`): ``"inverse_cdf"`` (default; version 4: 16 random bits per normal
+        through the normal's quantile table, and one fused pass per chunk of samples on the mosaic)
+        or ``"randn"`` (version 1, the stream of earlier releases: their seeds replay bit for bit).
+        Stored parameters of versions 2 and 3 replay with the code that drew them.
     shot_noise : {"gaussian", "auto"}, optional
-        Version 3's shot noise, stored as ``params["shot_noise"]`` (:data:`AUGMENT_SHOT_NOISE`):
+        Versions 3 and 4's shot noise, stored as ``params["shot_noise"]`` (:data:`AUGMENT_SHOT_NOISE`):
         ``"gaussian"`` (default with ``"inverse_cdf"``): one draw of N(ē, ē + σ_r²) per pixel, the
         Poisson–Gaussian's mean and variance exactly (the model of Foi et al. 2008 and of Brooks et
         al. 2019 for training data; ``docs/sensor.md`` measures what it changes); ``"auto"``: exact
@@ -125,8 +136,8 @@ class RandomSensor(IntensityAugmentationBase2D):
     Input: linear images (BCHW) with 1 channel, or 3 (R, G, B) for a CFA sensor's mosaic; values
     above ``1/exposure`` clip. Output: same shape, dtype and device. Parameters of the last call are
     in ``self._params``: ``camera_index`` (long), ``iso``, ``exposure`` (float64), ``noise_seed``
-    (long), ``noise_version`` (long; absent: 1), ``shot_noise`` (long, version 3:
-    :data:`AUGMENT_SHOT_NOISE`), ``batch_prob``.
+    (long), ``noise_version`` (long; absent: 1), ``shot_noise`` (long, versions 3
+    and 4: :data:`AUGMENT_SHOT_NOISE`), ``batch_prob``.
 
     Examples
     --------
@@ -173,7 +184,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         self.exposure_range = _range("exposure", exposure, positive=True)
         self.demosaic = check_choice("demosaic", demosaic, DEMOSAIC_METHODS)
         self.normals = check_choice("normals", normals, NORMAL_GENERATORS)
-        self.noise_version = 1 if self.normals == "randn" else 3
+        self.noise_version = 1 if self.normals == "randn" else DEFAULT_NOISE_VERSION
         if shot_noise is None:
             shot_noise = "auto" if self.normals == "randn" else "gaussian"
         self.shot_noise = check_choice("shot_noise", shot_noise, tuple(AUGMENT_SHOT_NOISE.values()))
@@ -207,7 +218,7 @@ class RandomSensor(IntensityAugmentationBase2D):
             cam, iso, expo = cam.expand(b).clone(), iso.expand(b).clone(), expo.expand(b).clone()
         params = {"camera_index": cam, "iso": iso, "exposure": expo, "noise_seed": seed,
                   "noise_version": torch.tensor([self.noise_version], dtype=torch.long)}
-        if self.noise_version == 3:
+        if self.noise_version >= 3:
             code = next(k for k, v in AUGMENT_SHOT_NOISE.items() if v == self.shot_noise)
             params["shot_noise"] = torch.tensor([code], dtype=torch.long)
         return params
@@ -242,7 +253,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         if version not in NOISE_VERSIONS:
             raise ValueError(f"params['noise_version'] must be one of {sorted(NOISE_VERSIONS)}, got {version}")
         shot = "auto"
-        if version == 3:
+        if version >= 3:
             code = int(params["shot_noise"].reshape(-1)[0]) if "shot_noise" in params else 0
             if code not in AUGMENT_SHOT_NOISE:
                 raise ValueError(f"params['shot_noise'] must be one of {sorted(AUGMENT_SHOT_NOISE)} "
@@ -258,16 +269,19 @@ class RandomSensor(IntensityAugmentationBase2D):
                 continue
             whole = bool(sel.all())
             idx = torch.nonzero(sel).reshape(-1)
-            if version == 3 and self._fuses(input, group, planes=True):
+            dark_seed = int(params["noise_seed"].reshape(-1)[0]) ^ _DARK_SEED_SALT if shot == "auto" else None
+            if version == 4 and self._fuses(input, group, rows=True):
+                img = self._capture_rows(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen,
+                                         dark_seed=dark_seed)
+            elif version == 3 and self._fuses(input, group, planes=True):
                 img = self._capture_planes(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen,
-                                           dark_seed=int(params["noise_seed"].reshape(-1)[0]) ^ _DARK_SEED_SALT
-                                           if shot == "auto" else None)
+                                           dark_seed=dark_seed)
             elif version == 2 and self._fuses(input, group):
                 img = self._capture_fused(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen)
             else:
                 img = self._capture_group(input, None if whole else idx, cam[idx], iso[idx], expo[idx], gen,
                                           normals="randn" if version == 1 else "inverse_cdf",
-                                          shot_noise="gaussian" if version == 3 and shot == "gaussian" else "auto")
+                                          shot_noise="gaussian" if version >= 3 and shot == "gaussian" else "auto")
             if whole:
                 return img.to(input.dtype)
             if out is None:
@@ -275,15 +289,16 @@ class RandomSensor(IntensityAugmentationBase2D):
             out.index_copy_(0, idx.to(input.device), img.to(input.dtype))
         return input if out is None else out
 
-    def _fuses(self, x: Tensor, group: list[int], *, planes: bool = False) -> bool:
+    def _fuses(self, x: Tensor, group: list[int], *, planes: bool = False, rows: bool = False) -> bool:
         """Whether the fused capture (:meth:`_capture_fused`; :meth:`_capture_planes` with ``planes``,
-        which needs an even width too) covers these sensors and this input: a CFA, RGB input of even
-        height (>= 2) and width >= 2, the bilinear demosaic, a float32/64 input, no fixed pattern or
-        dark current."""
+        which needs an even width too; :meth:`_capture_rows` with ``rows``, any height) covers these
+        sensors and this input: a CFA, RGB input of even height (>= 2) and width >= 2, the bilinear
+        demosaic, a float32/64 input, no fixed pattern or dark current."""
         h, w = x.shape[-2:]
         if planes and w % 2:
             return False
-        return (self.sensors[group[0]].cfa is not None and x.shape[1] == 3 and h % 2 == 0 and h >= 2 and w >= 2
+        return (self.sensors[group[0]].cfa is not None and x.shape[1] == 3 and (rows or h % 2 == 0)
+                and h >= 2 and w >= 2
                 and self.demosaic == "bilinear" and compute_dtype(x.dtype) == x.dtype
                 and all(self.sensors[c].prnu == 0 and self.sensors[c].dsnu == 0 and self.sensors[c].dark_current == 0
                         for c in group))
@@ -383,6 +398,67 @@ class RandomSensor(IntensityAugmentationBase2D):
             xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))
             q = q_buf[:m]
             _mosaic_planes_into(xc, cfa, to_e[i:i + m], q)
+            lo, hi = torch.aminmax(q)  # one reduction: finiteness, and the clip at 0 only where it is needed
+            if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
+                raise ValueError("the input must be finite (linear scene values)")
+            if float(lo) < 0:
+                q.clamp_min_(0)
+            q_max = None if dark_gen is not None else max(float(hi), 0.0)
+            holds = [clip_bounds_hold(read_e[k] ** 2, gain[k], black[k], top[k] - black[k], q_max)
+                     for k in range(i, i + m)]
+            gaussian_developed_(q, consts.rows(i, m), normals=normals[:m], scratch=scratch[:m], generator=gen,
+                                integer_black=integer_black, dark_generator=dark_gen,
+                                clip_low=not all(h[0] for h in holds), clip_high=not all(h[1] for h in holds),
+                                words=words, index=index)
+            demosaic_chunk.run(i, m)
+        return out
+
+    def _capture_rows(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
+                      gen: torch.Generator, dark_seed: int | None) -> Tensor:
+        """Noise version 4: :meth:`_capture_group` in one pass per chunk of samples on the mosaic in the
+        image's own layout: the mosaic scaled to expected electrons by one ``lerp`` per row phase
+        (:func:`~svblur.sensor.mosaic._mosaic_rows_into`), the capture and develop in electrons
+        (:func:`~svblur.sensor.noise.gaussian_developed_`, as version 3), the bilinear demosaic at full
+        resolution, each output row written once (:class:`~svblur.sensor.mosaic._RowsDemosaic`, in the
+        noise's spent buffers). Every sample keeps its own camera and ISO. The normals are drawn chunk
+        after chunk in sample order, raster order within a sample (a chunk holds a multiple of 4 of them,
+        so the stream is that of one draw over the batch: ``standard_normal((n, 1, H, W))``);
+        ``dark_seed``: the exact dark-pixel counts' generator (``shot_noise="auto"``), else none."""
+        sensors = [self.sensors[int(c)] for c in cam]
+        cfa = sensors[0].cfa
+        assert cfa is not None
+        n, h, w = cam.numel(), x.shape[-2], x.shape[-1]
+        gain = [s.gain_at(float(v)) for s, v in zip(sensors, iso, strict=True)]
+        read_e = [s.read_noise_dn(float(v)) * g for s, v, g in zip(sensors, iso, gain, strict=True)]
+        black = [s.black_level for s in sensors]
+        # the full well folds into the top code (rounding is monotone), as in Sensor.capture
+        top = [min(round(s.full_well / g + s.black_level), s.max_code) for s, g in zip(sensors, gain, strict=True)]
+        per_unit = [s.saturation_electrons(float(v)) * float(e) for s, v, e in zip(sensors, iso, exposure, strict=True)]
+
+        def col(values: list[float]) -> Tensor:
+            return torch.tensor(values, dtype=torch.float64).reshape(-1, 1, 1, 1).to(dtype=x.dtype, device=x.device)
+
+        consts = DevelopConstants(col([r * r for r in read_e]), col([1 / g for g in gain]), col(black),
+                                  col([-b for b in black]), col([t - b for t, b in zip(top, black, strict=True)]),
+                                  col([g / p for g, p in zip(gain, per_unit, strict=True)]), col(read_e))
+        to_e = col(per_unit)
+        integer_black = all(float(b).is_integer() for b in black)
+        dark_gen = None if dark_seed is None else torch.Generator(device=x.device).manual_seed(dark_seed)
+        out = x.new_empty((n, 3, h, w))
+        # a chunk of a multiple of 4 normals (whole 64-bit words): the stream does not depend on the chunks
+        quad = 4 // math.gcd(h * w, 4)
+        step = max(quad, _ROWS_BLOCK_PIXELS // (h * w) // quad * quad)
+        m0 = min(step, n)
+        q_buf = x.new_empty((m0, 1, h, w))  # [M, 1, H, W]: the per-sample constants are [M, 1, 1, 1]
+        normals, scratch, third = torch.empty_like(q_buf), torch.empty_like(q_buf), torch.empty_like(q_buf)
+        words = torch.empty((q_buf.numel() + 3) // 4, dtype=torch.int64, device=x.device)
+        index = torch.empty(q_buf.numel(), dtype=torch.int32, device=x.device)
+        demosaic_chunk = _RowsDemosaic(q_buf[:, 0], cfa, (normals[:, 0], scratch[:, 0], third[:, 0]), out)
+        for i in range(0, n, step):
+            m = min(step, n - i)
+            xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))
+            q = q_buf[:m]
+            _mosaic_rows_into(xc, cfa, to_e[i:i + m], q[:, 0])
             lo, hi = torch.aminmax(q)  # one reduction: finiteness, and the clip at 0 only where it is needed
             if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
                 raise ValueError("the input must be finite (linear scene values)")

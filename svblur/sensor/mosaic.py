@@ -223,6 +223,127 @@ class _PlanesDemosaic:
             fn(*(take(a) for a in args), **{k: take(v) for k, v in kwargs.items()})
 
 
+def _odd_column_weights(width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``[W]``: 0 at even columns, 1 at odd ones (the weight of ``torch.lerp`` that picks a row's odd
+    columns from its second operand: ``a + 0·(b − a) = a`` and ``b − (b − a)·0 = b`` exactly, as torch
+    evaluates a weight below and above ½)."""
+    return (torch.arange(width, device=device) % 2).to(dtype)
+
+
+def _mosaic_rows_into(rgb: Tensor, cfa: str, scale: Tensor, out: Tensor) -> None:
+    """``out ← scale·mosaic(rgb)`` in the image's own layout, ``out`` ``[B, H, W]`` (H >= 2), by
+    ``torch.lerp`` with 0/1 weights (exact selection) on whole rows (contiguous, vectorised: a
+    stride-2 read costs ~3x the time per value), then one multiply by the per-sample ``scale``
+    ``[B, 1, 1, 1]``. ``rgb`` ``[B, 3, H, W]``, contiguous for the one-pass form below. An infinite
+    value in a channel a pixel does not sample makes that pixel NaN.
+
+    With red on the even rows (RGGB, GRBG) and an even height, one ``lerp`` over the whole mosaic: green
+    where it is sampled, else the red-and-blue view ``rgb[:, 0]`` on the even rows and ``rgb[:, 2]`` on
+    the odd ones (one strided view: the blue channel is a fixed ``2HW + W`` elements past the red one's
+    row above), the output written contiguously. Otherwise one ``lerp`` per row phase of its two colours.
+    """
+    tile = [_CHANNEL[c] for c in cfa]
+    b, _, h, w = rgb.shape
+    if tile.index(0) < 2 and h % 2 == 0 and rgb.is_contiguous():
+        red_blue = rgb.as_strided((b, h // 2, 2, w), (3 * h * w, 2 * w, 2 * h * w + w, 1), rgb.storage_offset())
+        torch.lerp(rgb[:, 1].view(b, h // 2, 2, w), red_blue, _red_blue_weights(cfa, w, rgb.dtype, rgb.device),
+                   out=out.view(b, h // 2, 2, w))
+    else:
+        odd = _odd_column_weights(w, rgb.dtype, rgb.device)
+        for r in range(2):
+            torch.lerp(rgb[:, tile[2 * r], r::2], rgb[:, tile[2 * r + 1], r::2], odd, out=out[:, r::2])
+    out.mul_(scale.reshape(-1, 1, 1))
+
+
+@functools.lru_cache(maxsize=8)
+def _red_blue_weights(cfa: str, width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``[2, W]``: 1 where a pixel of row phase (0, 1) is red or blue, 0 where it is green."""
+    tile = [_CHANNEL[c] for c in cfa]
+    cols = torch.arange(width, device=device) % 2
+    return torch.stack([(cols == 0) if tile[2 * r] != 1 else (cols == 1) for r in range(2)]).to(dtype)
+
+
+@functools.lru_cache(maxsize=8)
+def _green_weights(cfa: str, height: int, width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``[H, W]``: 1 at the green pixels, 0 at the red and blue ones."""
+    return (cfa_channel_map(cfa, height, width, device) == 1).to(dtype)
+
+
+class _RowsDemosaic:
+    """The bilinear demosaic of :func:`_bilinear` at full resolution, for noise version 4 of
+    :class:`~svblur.RandomSensor`: three neighbour means of the mosaic, then every output row written once.
+
+    On the mosaic ``raw`` ``[M, H, W]`` (any H, W >= 2): ``hm`` the mean of the left and right
+    neighbours, ``vm`` of the upper and lower ones, ``dm`` the horizontal mean of ``vm`` (the mean of
+    the four diagonal ones), each a ``torch.lerp(a, b, 0.5)`` of shifted views (one pass), the border
+    mirrored (pixel -1 is pixel 1, of the same colour: the first and last columns/rows copy their one
+    neighbour). At every pixel the value of a colour is the pixel itself, or one of those means (the
+    colour of the row neighbours: ``hm``; of the column neighbours: ``vm``; of the diagonal ones:
+    ``dm``), or, for green at a red or blue pixel, the mean of ``hm`` and ``vm``. Along a row of one row
+    phase the pixels alternate between two colours, so red and blue on the rows of one phase are one
+    ``torch.lerp`` of two of those sources by the 0/1 column weights (exact selection), written straight
+    into the output rows (the phase-plane layout of version 3 must interleave its columns,
+    ``torch.complex``, which costs ~1.6x a vectorised pass there); green is one ``lerp`` over the whole
+    channel by its 0/1 map. Equal to :func:`_bilinear`
+    up to float rounding (``lerp`` rounds ``(a + b)/2`` its own way).
+
+    ``raw``, ``work`` (three buffers of ``raw``'s shape; free for this: e.g. the noise's normals and
+    scratch): a chunk's buffers, of which :meth:`run` uses the first ``count`` samples; ``out``: the
+    output ``[N, 3, H, W]``, of which :meth:`run` writes samples ``start:start + count``. The views are
+    made once (their dispatch would be a tenth of the demosaic's cost at 256²).
+    """
+
+    def __init__(self, raw: Tensor, cfa: str, work: tuple[Tensor, Tensor, Tensor], out: Tensor) -> None:
+        self.size = raw.shape[0]
+        self.steps: list[tuple[Callable[..., object], tuple[object, ...], dict[str, object]]] = []
+        hm, vm, dm = work
+        self._mean(raw, -1, hm)
+        self._mean(raw, -2, vm)
+        self._mean(vm, -1, dm)
+        tile = [_CHANNEL[c] for c in cfa]
+        odd = _odd_column_weights(raw.shape[-1], raw.dtype, raw.device)
+
+        def source(c: int, r: int, s: int) -> Tensor:
+            k = tile[2 * r + s]
+            if k == c:
+                return raw
+            if k == 1:  # a green pixel: colour c is either along its row or along its column
+                return hm if tile[2 * r + 1 - s] == c else vm
+            return dm  # red at blue, blue at red: the diagonal neighbours
+
+        for c in (0, 2):  # red and blue read hm first
+            for r in range(2):
+                a, b = source(c, r, 0)[:, r::2], source(c, r, 1)[:, r::2]
+                self.steps.append((torch.lerp, (a, b, odd), {"out": _OutRows(out[:, c, r::2])}))
+        # green: hm becomes its mean of 4 in place; then one pass over the whole channel (a contiguous
+        # write costs ~0.6x the time of the two row phases' writes)
+        self.steps.append((torch.lerp, (hm, vm, 0.5), {"out": hm}))
+        green = _green_weights(cfa, raw.shape[-2], raw.shape[-1], raw.dtype, raw.device)
+        self.steps.append((torch.lerp, (hm, raw, green), {"out": _OutRows(out[:, 1])}))
+
+    def _mean(self, src: Tensor, dim: int, dst: Tensor) -> None:
+        """``dst`` ← the mean of each entry's two neighbours along ``dim`` of ``src`` (mirrored border)."""
+        n = src.shape[dim]
+        self.steps.append((torch.lerp, (src.narrow(dim, 0, n - 2), src.narrow(dim, 2, n - 2), 0.5),
+                           {"out": dst.narrow(dim, 1, n - 2)}))
+        self.steps.append((Tensor.copy_, (dst.narrow(dim, 0, 1), src.narrow(dim, 1, 1)), {}))
+        self.steps.append((Tensor.copy_, (dst.narrow(dim, n - 1, 1), src.narrow(dim, n - 2, 1)), {}))
+
+    def run(self, start: int, count: int) -> None:
+        """The demosaic of the chunk's first ``count`` samples into output samples ``start:start + count``."""
+        whole = count == self.size
+
+        def take(v: object) -> object:
+            if isinstance(v, _OutRows):
+                return v.view[start:start + count]
+            if isinstance(v, Tensor) and not whole and v.ndim == 3:
+                return v[:count]
+            return v
+
+        for fn, args, kwargs in self.steps:
+            fn(*(take(a) for a in args), **{k: take(v) for k, v in kwargs.items()})
+
+
 # Malvar, He & Cutler (2004), "High-quality linear interpolation for demosaicing of Bayer-patterned
 # color images", ICASSP: gradient-corrected bilinear interpolation, four 5x5 filters (x 1/8).
 _MALVAR_G_AT_RB = [[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1], [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]]
