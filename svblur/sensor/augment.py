@@ -61,9 +61,9 @@ _DEMOSAIC_BLOCK_PIXELS: int = 1 << 17
 _PLANAR_BLOCK_PIXELS: int = 1 << 19
 #: Pixels per chunk of samples of noise version 4 (the mosaic, the noise and the demosaic at full
 #: resolution). The draws do not depend on it (the normals in sample order, a chunk a multiple of 4 of
-#: them). Measured on a 32 x 256² batch at load ~2 (thread CPU time): 2^17 / 2^18 / 2^19 / 2^20 pixels
-#: per chunk cost 1.08 / 1.00 / 1.01 / 1.07 (dispatch of the ~30 calls per chunk against the cache).
-_ROWS_BLOCK_PIXELS: int = 1 << 18
+#: them). Measured on a 32 x 256² batch at load ~5 (thread CPU time, medians of 25): 2^17 / 2^18 / 2^19
+#: pixels per chunk cost 1.25 / 1.07 / 1.00 (the dispatch of ~25 calls per chunk against the cache).
+_ROWS_BLOCK_PIXELS: int = 1 << 19
 #: ``params["noise_version"]``: how the noise of a call is drawn from its ``noise_seed``. 1: each
 #: camera's samples through :meth:`Sensor.capture` with ``torch.randn`` normals (the stream before
 #: the version field; parameters without the field replay so); 2: one fused pass per chunk of samples
@@ -450,10 +450,10 @@ class RandomSensor(IntensityAugmentationBase2D):
         step = max(quad, _ROWS_BLOCK_PIXELS // (h * w) // quad * quad)
         m0 = min(step, n)
         q_buf = x.new_empty((m0, 1, h, w))  # [M, 1, H, W]: the per-sample constants are [M, 1, 1, 1]
-        normals, scratch, third = torch.empty_like(q_buf), torch.empty_like(q_buf), torch.empty_like(q_buf)
+        normals, scratch = torch.empty_like(q_buf), torch.empty_like(q_buf)
         words = torch.empty((q_buf.numel() + 3) // 4, dtype=torch.int64, device=x.device)
         index = torch.empty(q_buf.numel(), dtype=torch.int32, device=x.device)
-        demosaic_chunk = _RowsDemosaic(q_buf[:, 0], cfa, (normals[:, 0], scratch[:, 0], third[:, 0]), out)
+        demosaic_chunk = _RowsDemosaic(q_buf[:, 0], normals[:, 0], scratch[:, 0], cfa, out)  # in the spent buffers
         for i in range(0, n, step):
             m = min(step, n - i)
             xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))

@@ -13,6 +13,7 @@ gradients). The tests compare both methods with colour-demosaicing where it is i
 from __future__ import annotations
 
 import functools
+import sys
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -110,10 +111,33 @@ def _mosaic_planes_into(rgb: Tensor, cfa: str, scale: Tensor, out: Tensor) -> No
     planes (each ``[B, H/2, W/2]``, contiguous), scaled per sample (``scale`` ``[B, 1, 1, 1]``).
     ``rgb`` ``[B, 3, H, W]`` with H and W even; ``out`` ``[B, 4, H/2, W/2]``."""
     tile = [_CHANNEL[c] for c in cfa]
+    if _pairs_as_words(rgb):
+        # each pair of columns as one 64-bit word (little-endian: the even column in the low half): the
+        # even plane is the word cast to int32 (it keeps the low 32 bits), the odd one the word shifted
+        # down by 32 and cast; contiguous, vectorised passes instead of stride-2 reads (~0.8x the time),
+        # then one multiply of the contiguous planes: the same single rounding, so the same values
+        words = rgb.view(torch.int64)
+        for p in range(4):
+            r, c = divmod(p, 2)
+            src, dst = words[:, tile[p], r::2], out[:, p].view(torch.int32)
+            if c == 0:
+                dst.copy_(src)
+            else:
+                torch.bitwise_right_shift(src, 32, out=dst)
+        out.mul_(scale.reshape(-1, 1, 1, 1))
+        return
     s = scale.reshape(-1, 1, 1)
     for p in range(4):
         r, c = divmod(p, 2)
         torch.mul(rgb[:, tile[p], r::2, c::2], s, out=out[:, p])
+
+
+def _pairs_as_words(rgb: Tensor) -> bool:
+    """Whether ``rgb``'s column pairs can be read as 64-bit words: float32 on a little-endian machine,
+    rows contiguous, even strides and storage offset (each pair 8-byte aligned)."""
+    return (rgb.dtype == torch.float32 and sys.byteorder == "little" and rgb.stride(-1) == 1
+            and rgb.shape[-1] % 2 == 0 and rgb.storage_offset() % 2 == 0
+            and all(st % 2 == 0 for st in rgb.stride()[:-1]))
 
 
 def _pair_mean_into(src: Tensor, dim: int, forward: bool, out: Tensor) -> None:
@@ -271,55 +295,51 @@ def _green_weights(cfa: str, height: int, width: int, dtype: torch.dtype, device
 
 class _RowsDemosaic:
     """The bilinear demosaic of :func:`_bilinear` at full resolution, for noise version 4 of
-    :class:`~svblur.RandomSensor`: three neighbour means of the mosaic, then every output row written once.
+    :class:`~svblur.RandomSensor`: two neighbour means of the mosaic, every output row written once.
 
-    On the mosaic ``raw`` ``[M, H, W]`` (any H, W >= 2): ``hm`` the mean of the left and right
-    neighbours, ``vm`` of the upper and lower ones, ``dm`` the horizontal mean of ``vm`` (the mean of
-    the four diagonal ones), each a ``torch.lerp(a, b, 0.5)`` of shifted views (one pass), the border
+    On the mosaic ``x`` ``[M, H, W]`` (any H, W >= 2): ``hm`` the mean of each pixel's left and right
+    neighbours (in any Bayer order: green at a red or blue pixel, red or blue at a green one), ``vm``
+    of its upper and lower ones, each one ``torch.lerp(a, b, 0.5)`` of shifted views, the border
     mirrored (pixel -1 is pixel 1, of the same colour: the first and last columns/rows copy their one
-    neighbour). At every pixel the value of a colour is the pixel itself, or one of those means (the
-    colour of the row neighbours: ``hm``; of the column neighbours: ``vm``; of the diagonal ones:
-    ``dm``), or, for green at a red or blue pixel, the mean of ``hm`` and ``vm``. Along a row of one row
-    phase the pixels alternate between two colours, so red and blue on the rows of one phase are one
-    ``torch.lerp`` of two of those sources by the 0/1 column weights (exact selection), written straight
-    into the output rows (the phase-plane layout of version 3 must interleave its columns,
-    ``torch.complex``, which costs ~1.6x a vectorised pass there); green is one ``lerp`` over the whole
-    channel by its 0/1 map. Equal to :func:`_bilinear`
-    up to float rounding (``lerp`` rounds ``(a + b)/2`` its own way).
+    neighbour). Red (blue) on its own rows alternates between the pixel and ``hm``: one ``lerp`` by
+    0/1 column weights (exact selection) writes them; on the other rows it is the mean of the output
+    rows above and below (one ``lerp`` of whole output rows, just written: the vertical mean at the
+    columns of green pixels, the mean of the four diagonal neighbours at the others). Green is the
+    pixel or, at red and blue pixels, the mean of ``hm`` and ``vm`` (the four edge neighbours): one
+    ``lerp`` over the whole channel by its 0/1 map. The mosaic in the image's layout needs no column
+    interleave (version 3's phase planes write theirs with ``torch.complex``, ~1.6x a vectorised
+    pass). Equal to :func:`_bilinear` up to float rounding (``lerp`` rounds ``(a + b)/2`` its own way).
 
-    ``raw``, ``work`` (three buffers of ``raw``'s shape; free for this: e.g. the noise's normals and
-    scratch): a chunk's buffers, of which :meth:`run` uses the first ``count`` samples; ``out``: the
-    output ``[N, 3, H, W]``, of which :meth:`run` writes samples ``start:start + count``. The views are
-    made once (their dispatch would be a tenth of the demosaic's cost at 256²).
+    ``x``, ``hm``, ``vm``: a chunk's buffers ``[M, H, W]`` (``hm`` and ``vm`` free for this: e.g. the
+    noise's spent normals and scratch), of which :meth:`run` uses the first ``count`` samples;
+    ``out``: the output ``[N, 3, H, W]``, of which :meth:`run` writes samples ``start:start + count``.
+    The views are made once (their dispatch would be a tenth of the demosaic's cost at 256²).
     """
 
-    def __init__(self, raw: Tensor, cfa: str, work: tuple[Tensor, Tensor, Tensor], out: Tensor) -> None:
-        self.size = raw.shape[0]
+    def __init__(self, x: Tensor, hm: Tensor, vm: Tensor, cfa: str, out: Tensor) -> None:
+        self.size, h, w = x.shape
         self.steps: list[tuple[Callable[..., object], tuple[object, ...], dict[str, object]]] = []
-        hm, vm, dm = work
-        self._mean(raw, -1, hm)
-        self._mean(raw, -2, vm)
-        self._mean(vm, -1, dm)
         tile = [_CHANNEL[c] for c in cfa]
-        odd = _odd_column_weights(raw.shape[-1], raw.dtype, raw.device)
-
-        def source(c: int, r: int, s: int) -> Tensor:
-            k = tile[2 * r + s]
-            if k == c:
-                return raw
-            if k == 1:  # a green pixel: colour c is either along its row or along its column
-                return hm if tile[2 * r + 1 - s] == c else vm
-            return dm  # red at blue, blue at red: the diagonal neighbours
-
-        for c in (0, 2):  # red and blue read hm first
-            for r in range(2):
-                a, b = source(c, r, 0)[:, r::2], source(c, r, 1)[:, r::2]
-                self.steps.append((torch.lerp, (a, b, odd), {"out": _OutRows(out[:, c, r::2])}))
-        # green: hm becomes its mean of 4 in place; then one pass over the whole channel (a contiguous
-        # write costs ~0.6x the time of the two row phases' writes)
-        self.steps.append((torch.lerp, (hm, vm, 0.5), {"out": hm}))
-        green = _green_weights(cfa, raw.shape[-2], raw.shape[-1], raw.dtype, raw.device)
-        self.steps.append((torch.lerp, (hm, raw, green), {"out": _OutRows(out[:, 1])}))
+        odd = _odd_column_weights(w, x.dtype, x.device)
+        self._mean(x, -1, hm)
+        for c in (0, 2):
+            r, s = divmod(tile.index(c), 2)
+            own, other = out[:, c, r::2], out[:, c, 1 - r::2]
+            ends = (x[:, r::2], hm[:, r::2]) if s == 0 else (hm[:, r::2], x[:, r::2])
+            self.steps.append((torch.lerp, (*ends, odd), {"out": _OutRows(own)}))
+            # the other rows: the mean of the own rows above and below (mirrored at the border)
+            n_own, n_other = own.shape[1], other.shape[1]
+            first = 1 if r == 1 else 0  # with the colour on odd rows, row 0 mirrors row 1
+            if first:
+                self.steps.append((Tensor.copy_, (_OutRows(other[:, :1]), _OutRows(own[:, :1])), {}))
+            self.steps.append((torch.lerp, (_OutRows(own[:, :n_own - 1]), _OutRows(own[:, 1:]), 0.5),
+                               {"out": _OutRows(other[:, first:first + n_own - 1])}))
+            if first + n_own - 1 < n_other:  # the last row mirrors the one above it
+                self.steps.append((Tensor.copy_, (_OutRows(other[:, -1:]), _OutRows(own[:, -1:])), {}))
+        self._mean(x, -2, vm)
+        self.steps.append((torch.lerp, (hm, vm, 0.5), {"out": hm}))  # green at red and blue: the mean of 4
+        green = _green_weights(cfa, h, w, x.dtype, x.device)
+        self.steps.append((torch.lerp, (hm, x, green), {"out": _OutRows(out[:, 1])}))
 
     def _mean(self, src: Tensor, dim: int, dst: Tensor) -> None:
         """``dst`` ← the mean of each entry's two neighbours along ``dim`` of ``src`` (mirrored border)."""
@@ -336,7 +356,7 @@ class _RowsDemosaic:
         def take(v: object) -> object:
             if isinstance(v, _OutRows):
                 return v.view[start:start + count]
-            if isinstance(v, Tensor) and not whole and v.ndim == 3:
+            if isinstance(v, Tensor) and not whole and v.ndim >= 3:  # a chunk buffer (the weights: 1-2 dims)
                 return v[:count]
             return v
 
