@@ -222,23 +222,45 @@ def test_fused_paths_equal_their_model_and_do_not_depend_on_the_chunks(cfa, vers
     assert torch.equal(aug(x, params=p), y)
 
 
-def test_planes_demosaic_equals_the_bilinear_demosaic():
-    from svblur.sensor.mosaic import _bilinear, _bilinear_planes_into, _mosaic_planes_into
+def test_planes_and_rows_demosaic_equal_the_bilinear_demosaic():
+    """Both fused layouts against the reference (_bilinear of mosaic(x)·scale): the mosaic exactly (the
+    phase planes' 64-bit-word reads in float32 and strided reads in float64; the image layout's 0/1
+    lerp), the demosaic up to float rounding, every Bayer order; the image layout also at odd sizes and
+    for a chunk written into the middle of the batch's output."""
+    from svblur.sensor.mosaic import (
+        _bilinear,
+        _bilinear_planes_into,
+        _mosaic_planes_into,
+        _mosaic_rows_into,
+        _RowsDemosaic,
+    )
 
     for dt, tol in ((torch.float32, 1e-6), (torch.float64, 1e-14)):
         for cfa in ("RGGB", "BGGR", "GRBG", "GBRG"):
-            for h, w in ((2, 2), (4, 6), (10, 8)):
-                x = torch.rand(2, 3, h, w, dtype=dt, generator=torch.Generator().manual_seed(h * w))
+            tile = ["RGB".index(c) for c in cfa]
+            for h, w in ((2, 2), (4, 6), (10, 8), (3, 5), (7, 2), (2, 9)):
+                x = torch.rand(3, 3, h, w, dtype=dt, generator=torch.Generator().manual_seed(h * w))[1:]
                 scale = torch.tensor([0.5, 2.0], dtype=dt).reshape(2, 1, 1, 1)
-                planes = torch.empty(2, 4, h // 2, w // 2, dtype=dt)
-                _mosaic_planes_into(x, cfa, scale, planes)
-                out = torch.empty(2, 3, h, w, dtype=dt)
-                _bilinear_planes_into(planes, cfa, torch.empty(2, 6, h // 2, w // 2, dtype=dt), out)
-                assert torch.allclose(out, _bilinear(mosaic(x, cfa) * scale, cfa), rtol=0, atol=tol), (cfa, h, w)
+                ref = _bilinear(mosaic(x, cfa) * scale, cfa)
+                if h % 2 == 0 and w % 2 == 0:
+                    planes = torch.empty(2, 4, h // 2, w // 2, dtype=dt)
+                    _mosaic_planes_into(x, cfa, scale, planes)
+                    for k in range(4):
+                        assert torch.equal(planes[:, k], x[:, tile[k], k // 2::2, k % 2::2] * scale[:, 0])
+                    out = torch.empty(2, 3, h, w, dtype=dt)
+                    _bilinear_planes_into(planes, cfa, torch.empty(2, 6, h // 2, w // 2, dtype=dt), out)
+                    assert torch.allclose(out, ref, rtol=0, atol=tol), (cfa, h, w)
+                raw = torch.empty(3, h, w, dtype=dt)  # a chunk buffer of 3 samples, 2 of them used
+                _mosaic_rows_into(x, cfa, scale, raw[:2])
+                assert torch.equal(raw[:2], (mosaic(x, cfa) * scale)[:, 0]), (cfa, h, w)
+                out = torch.zeros(4, 3, h, w, dtype=dt)
+                _RowsDemosaic(raw, torch.empty_like(raw), torch.empty_like(raw), cfa, out).run(1, 2)
+                assert torch.allclose(out[1:3], ref, rtol=0, atol=tol), (cfa, h, w)
+                assert not out[0].any() and not out[3].any()
 
 
 @pytest.mark.parametrize("iso", [100, 800, 6400])
-def test_planes_path_photon_transfer_recovers_gain_and_read_noise(iso):
+def test_default_path_photon_transfer_recovers_gain_and_read_noise(iso):
     """Flat-field pairs through RandomSensor's default (heteroscedastic Gaussian shot noise): the
     photon-transfer fit gives back the gain at that ISO and the input-referred read noise within 2 %
     (mean and variance are the Poisson-Gaussian's exactly)."""
