@@ -25,8 +25,9 @@ Images per second for batches of 32 RGB images at 256² and 512² (``--quick``: 
   (``augmentation-sensor``).
 
   Bayer mosaic, shot + read noise, quantisation, bilinear demosaic (target ≤ 0.2× the floor): noise
-  version 3 (the default: the fused pass on the CFA phase planes, heteroscedastic Gaussian shot noise),
-  the same with ``shot_noise="auto"`` (exact counts below 25 e⁻), the previous default (noise version 2,
+  version 4 (the default: the fused pass on the mosaic in the image's layout, heteroscedastic Gaussian
+  shot noise),
+  the same with ``shot_noise="auto"`` (exact counts below 25 e⁻), the previous default (noise version 3,
   its stored parameters replayed) and the capture alone with either generator.
 
 Every timing is a median over repeats after warm-up, measured round-robin so that the machine's
@@ -165,33 +166,32 @@ SENSOR_BOUND_ROW = "  bound: the mosaic read, one normal per pixel, the RGB writ
 
 
 def _sensor_traffic_bound(x: torch.Tensor):
-    """What any eager implementation of the sensor stage does at least, in RandomSensor's chunks: read the
-    mosaic into the four CFA phase planes, draw one inverse-CDF normal per pixel, write the three output
-    channels (as the interleave does). The noise arithmetic and the demosaic's means are left out."""
-    from svblur.sensor.augment import _PLANAR_BLOCK_PIXELS  # noqa: PLC0415
-    from svblur.sensor.mosaic import _mosaic_planes_into  # noqa: PLC0415
+    """What any eager implementation of the sensor stage does at least, in RandomSensor's chunks (noise
+    version 4): read the mosaic (one ``lerp`` by 0/1 weights and the scale), draw one inverse-CDF normal
+    per pixel, write the three output channels (each a contiguous copy of the mosaic: cheaper than any
+    demosaic's write). The noise arithmetic and the demosaic's means are left out."""
+    from svblur.sensor.augment import _ROWS_BLOCK_PIXELS  # noqa: PLC0415
+    from svblur.sensor.mosaic import _mosaic_rows_into  # noqa: PLC0415
     from svblur.sensor.normals import standard_normal_  # noqa: PLC0415
 
     n, _, h, w = x.shape
-    step = max(1, _PLANAR_BLOCK_PIXELS // (h * w))
-    planes = x.new_empty((min(step, n), 4, h // 2, w // 2))
-    normals = torch.empty_like(planes)
-    words = torch.empty((planes.numel() + 3) // 4, dtype=torch.int64, device=x.device)
-    index = torch.empty(planes.numel(), dtype=torch.int32, device=x.device)
+    step = max(1, _ROWS_BLOCK_PIXELS // (h * w))
+    raw = x.new_empty((min(step, n), h, w))
+    normals = torch.empty_like(raw)
+    words = torch.empty((raw.numel() + 3) // 4, dtype=torch.int64, device=x.device)
+    index = torch.empty(raw.numel(), dtype=torch.int32, device=x.device)
     one = torch.ones(n, 1, 1, 1, dtype=x.dtype, device=x.device)
     gen = torch.Generator(device=x.device).manual_seed(0)
-    cplx = torch.complex64 if x.dtype == torch.float32 else torch.complex128
 
     def run() -> torch.Tensor:
         out = x.new_empty((n, 3, h, w))
         for i in range(0, n, step):
             m = min(step, n - i)
-            q = planes[:m]
-            _mosaic_planes_into(x[i:i + m], "RGGB", one[i:i + m], q)
+            q = raw[:m]
+            _mosaic_rows_into(x[i:i + m], "RGGB", one[i:i + m], q)
             standard_normal_(normals[:m], generator=gen, words=words, index=index)
             for c in range(3):
-                for r in range(2):
-                    torch.complex(q[:, 2 * r], q[:, 2 * r + 1], out=out[i:i + m, c, r::2].view(cplx))
+                out[i:i + m, c].copy_(q)
         return out
 
     return run
@@ -234,18 +234,18 @@ def _tolerance_note(size: int, b: int, repeats: int, med: dict[str, float], fixe
 
 SENSOR_ROW = "svblur RandomSensor (camera, ISO, exposure per sample; mosaic, noise, demosaic)"
 AUTO_ROW = "  RandomSensor(shot_noise='auto'): exact Poisson counts below 25 e⁻"
-V2_ROW = "  previous code: noise version 2 (the previous default), replayed"
+V3_ROW = "  previous code: noise version 3 (the previous default), replayed"
 
 
 def sensor_rows(x: torch.Tensor, device: torch.device) -> dict[str, callable]:
-    """The sensor rows (issue 20): version 3 in both shot-noise modes, the previous default (version 2,
+    """The sensor rows (issue 20): version 4 in both shot-noise modes, the previous default (version 3,
     the same draw replayed), the traffic bound, and the capture alone with either normal generator."""
     b = x.shape[0]
     sensor = RandomSensor(p=1.0, generator=torch.Generator(device=device).manual_seed(0))
     sensor_auto = RandomSensor(p=1.0, shot_noise="auto", generator=torch.Generator(device=device).manual_seed(0))
     sensor(x)
-    v2_params = {k: v for k, v in sensor._params.items() if k != "shot_noise"}
-    v2_params["noise_version"] = torch.tensor([2])
+    v3_params = dict(sensor._params)
+    v3_params["noise_version"] = torch.tensor([3])
     camera = camera_sensor("nikon_d850")
     cap_iso = torch.exp(torch.linspace(math.log(100), math.log(6400), b))
     cap_e = x * (0.5 * camera.saturation_electrons(100))
@@ -253,7 +253,7 @@ def sensor_rows(x: torch.Tensor, device: torch.device) -> dict[str, callable]:
     return {
         SENSOR_ROW: lambda: sensor(x),
         AUTO_ROW: lambda: sensor_auto(x),
-        V2_ROW: lambda: sensor(x, params=v2_params),
+        V3_ROW: lambda: sensor(x, params=v3_params),
         SENSOR_BOUND_ROW: _sensor_traffic_bound(x),
         "  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)":
             lambda: camera.capture(cap_e, iso=cap_iso, generator=cap_gen),
@@ -278,10 +278,16 @@ def bench_sensor(b: int, size: int, repeats: int, device: torch.device,
     rows = [[f"{size}²", name, b / t, t / b * 1e3, t / floor] for name, t in med.items()]
     ratio = med[SENSOR_ROW] / floor
     note = (f"{size}²: RandomSensor {ratio:.2g}× the floor (target 0.2×: {'met' if ratio <= 0.2 else 'missed'}), "
-            f"shot_noise='auto' {med[AUTO_ROW] / floor:.2g}×, the previous default (version 2) "
-            f"{med[V2_ROW] / floor:.2g}× ({med[V2_ROW] / med[SENSOR_ROW]:.2g}× the time of version 3), the traffic "
+            f"shot_noise='auto' {med[AUTO_ROW] / floor:.2g}×, the previous default (version 3) "
+            f"{med[V3_ROW] / floor:.2g}× ({med[V3_ROW] / med[SENSOR_ROW]:.2g}× the time of version 4), the traffic "
             f"bound {med[SENSOR_BOUND_ROW] / floor:.2g}×; machine load {load0:.1f} at the start, "
             f"{os.getloadavg()[0]:.1f} at the end")
+    faults = _faults_and_system_time({"floor": fns["floor: invariant FFT blur per image"], "sensor": fns[SENSOR_ROW]})
+    if faults:
+        note += (f"; of the thread's CPU time, system time (page faults) takes {faults['floor'][1] * 1e3:.3g} ms "
+                 f"of the floor's batch ({faults['floor'][0]} minor faults"
+                 + (": its FFT buffers are mapped afresh at every call" if faults["floor"][0] > 1000 else "")
+                 + f") and {faults['sensor'][1] * 1e3:.2g} ms of the sensor stage's ({faults['sensor'][0]} faults)")
     if sensor_checkout is not None:
         here = str(Path(__file__).resolve().parents[1])
         own, base = [], []
@@ -292,6 +298,27 @@ def bench_sensor(b: int, size: int, repeats: int, device: torch.device,
                  f"each over its own floor): this checkout {', '.join(f'{r:.2g}×' for r in own)}, that one "
                  f"{', '.join(f'{r:.2g}×' for r in base)}")
     return rows, note
+
+
+def _faults_and_system_time(fns: dict[str, callable], repeats: int = 3) -> dict[str, tuple[int, float]]:
+    """Median minor page faults and system seconds of the calling thread per call of each function (Linux:
+    ``getrusage(RUSAGE_THREAD)``; empty elsewhere). The floor's FFTs map their large buffers afresh at every
+    call, and the kernel's page faults (zeroing included) are part of its thread CPU time."""
+    import resource  # noqa: PLC0415
+
+    if not hasattr(resource, "RUSAGE_THREAD"):
+        return {}
+    out = {}
+    with torch.no_grad():
+        for name, fn in fns.items():
+            runs = []
+            for _ in range(repeats):
+                r0 = resource.getrusage(resource.RUSAGE_THREAD)
+                fn()
+                r1 = resource.getrusage(resource.RUSAGE_THREAD)
+                runs.append((r1.ru_minflt - r0.ru_minflt, r1.ru_stime - r0.ru_stime))
+            out[name] = (int(statistics.median(r[0] for r in runs)), statistics.median(r[1] for r in runs))
+    return out
 
 
 def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls=None,
@@ -338,7 +365,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
         "kornia RandomMotionBlur (K=13)": lambda: motion(x),
         FIXED_ROW: lambda: fixed(x),
         COPIES_ROW: lambda: copies(x),
-        # the sensor rows: the previous default is the same draw's parameters replayed with version 2; the
+        # the sensor rows: the previous default is the same draw's parameters replayed with version 3; the
         # capture alone (mosaic, noise, quantisation, clipping) on expected electrons, ISO per sample
         **sensor_rows(x, device),
     }
@@ -364,7 +391,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
     verdict = "meets" if total <= 3.0 else "misses"
     sensor_ratio = med[SENSOR_ROW] / floor
     capture_ratio = med["  part: Sensor.capture (mosaic, noise, quantisation; ISO per sample)"] / floor
-    v1_ratio = med[V2_ROW] / floor
+    v1_ratio = med[V3_ROW] / floor
     auto_ratio = med[AUTO_ROW] / floor
     bound_ratio = med[SENSOR_BOUND_ROW] / floor
     fast_capture_ratio = med["  part: Sensor.capture(normals='inverse_cdf')"] / floor
@@ -377,7 +404,7 @@ def bench_size(b: int, size: int, repeats: int, device: torch.device, parent_cls
                if parent_cls is not None else "")
             + f" The sensor stage (RandomSensor, demosaic included) costs {sensor_ratio:.2g}× the floor "
             f"(with shot_noise='auto' {auto_ratio:.2g}×; its bound, the mosaic read, the normals and the RGB write "
-            f"alone, {bound_ratio:.2g}×; the previous default, noise version 2, measured beside it: "
+            f"alone, {bound_ratio:.2g}×; the previous default, noise version 3, measured beside it: "
             f"{v1_ratio:.2g}×, so {v1_ratio / sensor_ratio:.2g}× faster), "
             f"its capture (mosaic, noise, quantisation) {capture_ratio:.2g}× with torch.randn, "
             f"{fast_capture_ratio:.2g}× with the inverse-CDF normals (target 0.2×: "
