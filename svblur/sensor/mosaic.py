@@ -13,6 +13,7 @@ gradients). The tests compare both methods with colour-demosaicing where it is i
 from __future__ import annotations
 
 import functools
+import sys
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -110,10 +111,33 @@ def _mosaic_planes_into(rgb: Tensor, cfa: str, scale: Tensor, out: Tensor) -> No
     planes (each ``[B, H/2, W/2]``, contiguous), scaled per sample (``scale`` ``[B, 1, 1, 1]``).
     ``rgb`` ``[B, 3, H, W]`` with H and W even; ``out`` ``[B, 4, H/2, W/2]``."""
     tile = [_CHANNEL[c] for c in cfa]
+    if _pairs_as_words(rgb):
+        # each pair of columns as one 64-bit word (little-endian: the even column in the low half): the
+        # even plane is the word cast to int32 (it keeps the low 32 bits), the odd one the word shifted
+        # down by 32 and cast; contiguous, vectorised passes instead of stride-2 reads (~0.8x the time),
+        # then one multiply of the contiguous planes: the same single rounding, so the same values
+        words = rgb.view(torch.int64)
+        for p in range(4):
+            r, c = divmod(p, 2)
+            src, dst = words[:, tile[p], r::2], out[:, p].view(torch.int32)
+            if c == 0:
+                dst.copy_(src)
+            else:
+                torch.bitwise_right_shift(src, 32, out=dst)
+        out.mul_(scale.reshape(-1, 1, 1, 1))
+        return
     s = scale.reshape(-1, 1, 1)
     for p in range(4):
         r, c = divmod(p, 2)
         torch.mul(rgb[:, tile[p], r::2, c::2], s, out=out[:, p])
+
+
+def _pairs_as_words(rgb: Tensor) -> bool:
+    """Whether ``rgb``'s column pairs can be read as 64-bit words: float32 on a little-endian machine,
+    rows contiguous, even strides and storage offset (each pair 8-byte aligned)."""
+    return (rgb.dtype == torch.float32 and sys.byteorder == "little" and rgb.stride(-1) == 1
+            and rgb.shape[-1] % 2 == 0 and rgb.storage_offset() % 2 == 0
+            and all(st % 2 == 0 for st in rgb.stride()[:-1]))
 
 
 def _pair_mean_into(src: Tensor, dim: int, forward: bool, out: Tensor) -> None:
@@ -216,6 +240,123 @@ class _PlanesDemosaic:
             if isinstance(v, _OutRows):
                 return v.view[start:start + count]
             if isinstance(v, Tensor) and not whole:
+                return v[:count]
+            return v
+
+        for fn, args, kwargs in self.steps:
+            fn(*(take(a) for a in args), **{k: take(v) for k, v in kwargs.items()})
+
+
+def _odd_column_weights(width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``[W]``: 0 at even columns, 1 at odd ones (the weight of ``torch.lerp`` that picks a row's odd
+    columns from its second operand: ``a + 0·(b − a) = a`` and ``b − (b − a)·0 = b`` exactly, as torch
+    evaluates a weight below and above ½)."""
+    return (torch.arange(width, device=device) % 2).to(dtype)
+
+
+def _mosaic_rows_into(rgb: Tensor, cfa: str, scale: Tensor, out: Tensor) -> None:
+    """``out ← scale·mosaic(rgb)`` in the image's own layout, ``out`` ``[B, H, W]`` (H >= 2), by
+    ``torch.lerp`` with 0/1 weights (exact selection) on whole rows (contiguous, vectorised: a
+    stride-2 read costs ~3x the time per value), then one multiply by the per-sample ``scale``
+    ``[B, 1, 1, 1]``. ``rgb`` ``[B, 3, H, W]``, contiguous for the one-pass form below. An infinite
+    value in a channel a pixel does not sample makes that pixel NaN.
+
+    With red on the even rows (RGGB, GRBG) and an even height, one ``lerp`` over the whole mosaic: green
+    where it is sampled, else the red-and-blue view ``rgb[:, 0]`` on the even rows and ``rgb[:, 2]`` on
+    the odd ones (one strided view: the blue channel is a fixed ``2HW + W`` elements past the red one's
+    row above), the output written contiguously. Otherwise one ``lerp`` per row phase of its two colours.
+    """
+    tile = [_CHANNEL[c] for c in cfa]
+    b, _, h, w = rgb.shape
+    if tile.index(0) < 2 and h % 2 == 0 and rgb.is_contiguous():
+        red_blue = rgb.as_strided((b, h // 2, 2, w), (3 * h * w, 2 * w, 2 * h * w + w, 1), rgb.storage_offset())
+        torch.lerp(rgb[:, 1].view(b, h // 2, 2, w), red_blue, _red_blue_weights(cfa, w, rgb.dtype, rgb.device),
+                   out=out.view(b, h // 2, 2, w))
+    else:
+        odd = _odd_column_weights(w, rgb.dtype, rgb.device)
+        for r in range(2):
+            torch.lerp(rgb[:, tile[2 * r], r::2], rgb[:, tile[2 * r + 1], r::2], odd, out=out[:, r::2])
+    out.mul_(scale.reshape(-1, 1, 1))
+
+
+@functools.lru_cache(maxsize=8)
+def _red_blue_weights(cfa: str, width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``[2, W]``: 1 where a pixel of row phase (0, 1) is red or blue, 0 where it is green."""
+    tile = [_CHANNEL[c] for c in cfa]
+    cols = torch.arange(width, device=device) % 2
+    return torch.stack([(cols == 0) if tile[2 * r] != 1 else (cols == 1) for r in range(2)]).to(dtype)
+
+
+@functools.lru_cache(maxsize=8)
+def _green_weights(cfa: str, height: int, width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``[H, W]``: 1 at the green pixels, 0 at the red and blue ones."""
+    return (cfa_channel_map(cfa, height, width, device) == 1).to(dtype)
+
+
+class _RowsDemosaic:
+    """The bilinear demosaic of :func:`_bilinear` at full resolution, for noise version 4 of
+    :class:`~svblur.RandomSensor`: two neighbour means of the mosaic, every output row written once.
+
+    On the mosaic ``x`` ``[M, H, W]`` (any H, W >= 2): ``hm`` the mean of each pixel's left and right
+    neighbours (in any Bayer order: green at a red or blue pixel, red or blue at a green one), ``vm``
+    of its upper and lower ones, each one ``torch.lerp(a, b, 0.5)`` of shifted views, the border
+    mirrored (pixel -1 is pixel 1, of the same colour: the first and last columns/rows copy their one
+    neighbour). Red (blue) on its own rows alternates between the pixel and ``hm``: one ``lerp`` by
+    0/1 column weights (exact selection) writes them; on the other rows it is the mean of the output
+    rows above and below (one ``lerp`` of whole output rows, just written: the vertical mean at the
+    columns of green pixels, the mean of the four diagonal neighbours at the others). Green is the
+    pixel or, at red and blue pixels, the mean of ``hm`` and ``vm`` (the four edge neighbours): one
+    ``lerp`` over the whole channel by its 0/1 map. The mosaic in the image's layout needs no column
+    interleave (version 3's phase planes write theirs with ``torch.complex``, ~1.6x a vectorised
+    pass). Equal to :func:`_bilinear` up to float rounding (``lerp`` rounds ``(a + b)/2`` its own way).
+
+    ``x``, ``hm``, ``vm``: a chunk's buffers ``[M, H, W]`` (``hm`` and ``vm`` free for this: e.g. the
+    noise's spent normals and scratch), of which :meth:`run` uses the first ``count`` samples;
+    ``out``: the output ``[N, 3, H, W]``, of which :meth:`run` writes samples ``start:start + count``.
+    The views are made once (their dispatch would be a tenth of the demosaic's cost at 256²).
+    """
+
+    def __init__(self, x: Tensor, hm: Tensor, vm: Tensor, cfa: str, out: Tensor) -> None:
+        self.size, h, w = x.shape
+        self.steps: list[tuple[Callable[..., object], tuple[object, ...], dict[str, object]]] = []
+        tile = [_CHANNEL[c] for c in cfa]
+        odd = _odd_column_weights(w, x.dtype, x.device)
+        self._mean(x, -1, hm)
+        for c in (0, 2):
+            r, s = divmod(tile.index(c), 2)
+            own, other = out[:, c, r::2], out[:, c, 1 - r::2]
+            ends = (x[:, r::2], hm[:, r::2]) if s == 0 else (hm[:, r::2], x[:, r::2])
+            self.steps.append((torch.lerp, (*ends, odd), {"out": _OutRows(own)}))
+            # the other rows: the mean of the own rows above and below (mirrored at the border)
+            n_own, n_other = own.shape[1], other.shape[1]
+            first = 1 if r == 1 else 0  # with the colour on odd rows, row 0 mirrors row 1
+            if first:
+                self.steps.append((Tensor.copy_, (_OutRows(other[:, :1]), _OutRows(own[:, :1])), {}))
+            self.steps.append((torch.lerp, (_OutRows(own[:, :n_own - 1]), _OutRows(own[:, 1:]), 0.5),
+                               {"out": _OutRows(other[:, first:first + n_own - 1])}))
+            if first + n_own - 1 < n_other:  # the last row mirrors the one above it
+                self.steps.append((Tensor.copy_, (_OutRows(other[:, -1:]), _OutRows(own[:, -1:])), {}))
+        self._mean(x, -2, vm)
+        self.steps.append((torch.lerp, (hm, vm, 0.5), {"out": hm}))  # green at red and blue: the mean of 4
+        green = _green_weights(cfa, h, w, x.dtype, x.device)
+        self.steps.append((torch.lerp, (hm, x, green), {"out": _OutRows(out[:, 1])}))
+
+    def _mean(self, src: Tensor, dim: int, dst: Tensor) -> None:
+        """``dst`` ← the mean of each entry's two neighbours along ``dim`` of ``src`` (mirrored border)."""
+        n = src.shape[dim]
+        self.steps.append((torch.lerp, (src.narrow(dim, 0, n - 2), src.narrow(dim, 2, n - 2), 0.5),
+                           {"out": dst.narrow(dim, 1, n - 2)}))
+        self.steps.append((Tensor.copy_, (dst.narrow(dim, 0, 1), src.narrow(dim, 1, 1)), {}))
+        self.steps.append((Tensor.copy_, (dst.narrow(dim, n - 1, 1), src.narrow(dim, n - 2, 1)), {}))
+
+    def run(self, start: int, count: int) -> None:
+        """The demosaic of the chunk's first ``count`` samples into output samples ``start:start + count``."""
+        whole = count == self.size
+
+        def take(v: object) -> object:
+            if isinstance(v, _OutRows):
+                return v.view[start:start + count]
+            if isinstance(v, Tensor) and not whole and v.ndim >= 3:  # a chunk buffer (the weights: 1-2 dims)
                 return v[:count]
             return v
 
