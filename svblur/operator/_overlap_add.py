@@ -27,7 +27,7 @@ the boundary mode maps it to), so ``pad`` costs nothing and its transpose is the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
 
@@ -222,6 +222,58 @@ def _build_axis_plan(
     )
 
 
+_EDGE_GAIN = 0.8  # edge_plan: the most n·log2(n) of the edge rows' FFT against the main plan's
+_EDGE_MIN_SHARE = 0.04  # edge_plan: the least share of the axis' transform work it must save
+
+
+@lru_cache(maxsize=256)
+def edge_plan(
+    n_image: int, n_nodes: int, ksize: int, boundary: str, window: str, overlap: float, tiling: str
+) -> AxisPlan | None:
+    """The outermost segments of the FFT plan :func:`axis_plan` as a plan of their own, with the
+    (shorter) length and FFT size they need, or ``None`` where that size is not smaller.
+
+    Either outermost segment holds one pair (node 0's first, node ``g − 1``'s last) and is shorter
+    than the others (half a node spacing plus the boundary pad, against a full one), yet the main
+    plan transforms it at the common FFT size. The forward and the adjoint are sums over segment
+    rows, so the engine runs the other segment rows with the main plan (``seg_range``) and these
+    two with this one (nodes ``0`` and ``1`` here are the main plan's ``0`` and ``g − 1``): at
+    1024², grid 8, K 31 the two edge rows transform ``96`` rows instead of ``160``.
+    """
+    main = axis_plan(n_image, n_nodes, ksize, boundary, window, overlap, tiling, True)
+    if main.n_segments < 3:
+        return None
+    with torch.device("cpu"):
+        seg_len = [int((main.pair_segment == t).nonzero().numel()) for t in (0, main.n_segments - 1)]
+        if seg_len != [1, 1]:
+            return None
+        pairs = [0, main.n_pairs - 1]
+        # length: the last nonzero window sample of either pair (every weight beyond it is zero)
+        nz = [int(torch.nonzero(main.weight[q] != 0).max()) + 1 if bool((main.weight[q] != 0).any()) else 1
+              for q in pairs]
+        length = max(nz)
+        n_out = _good_size(length + ksize - 1)
+        # worth a second series of engine calls only where it saves a clear share of the transforms:
+        # measured 7 % slower overall at 512², grid 16, K 63 (node tiling, 120 against 128 rows) and
+        # 5 % slower at 512², grid 16, K 31 (48 against 64 rows, 2 of 17 segment rows)
+        ratio = n_out * math.log2(n_out) / (main.n_out * math.log2(main.n_out))
+        if ratio > _EDGE_GAIN or 2 * (1 - ratio) / main.n_segments < _EDGE_MIN_SHARE:
+            return None
+        weight = main.weight[pairs, :length].clone()
+        pair_start = main.pair_start[pairs].clone()
+        seg_start = main.seg_start[[0, main.n_segments - 1]].clone()
+        return AxisPlan(
+            n_image, 2, 1, length, n_out, 2, main.n_dom, main.shift, main.src, weight, pair_start,
+            torch.tensor([0, 1], dtype=torch.long), seg_start, main.pad_before,
+        )
+
+
+def edge_share(main: AxisPlan, edge: AxisPlan) -> float:
+    """Share of an axis' transform work that :func:`edge_plan` saves (``n log n`` model)."""
+    ratio = edge.n_out * math.log2(edge.n_out) / (main.n_out * math.log2(main.n_out))
+    return 2 * (1 - ratio) / main.n_segments
+
+
 # ----------------------------------------------------------------------------- plan on device
 def _runs(starts: Tensor, length: int) -> Tensor:
     return (starts[:, None] + torch.arange(length)).reshape(-1)
@@ -253,6 +305,7 @@ class DevicePlan:
     out_start_x: tuple[int, ...]  # full-output column of each x segment's first output column
     pair_out_y: Tensor  # the same for pairs (direct path: every pair is overlap-added alone)
     seg_gather_y: Tensor | None = None  # [Ty * Ly] image row of each segment row (built on first use)
+    row_blocks: dict = field(default_factory=dict)  # (t0, t1) -> _row_block's answer
 
 
 _DEVICE_PLANS: dict = {}
@@ -481,11 +534,39 @@ def _segment_pairs(ay: AxisPlan, t0: int, t1: int) -> tuple[int, int, list[tuple
     return p0, p1, [(q - p0, lo, cnt, s) for q, lo, cnt, s in groups]
 
 
+@lru_cache(maxsize=1024)
+def _segment_pair_runs(n_nodes: int, m: int, t0: int, t1: int) -> tuple[tuple[int, int, int, int], ...]:
+    """The pairs of segment rows ``[t0, t1)`` by runs of segments: ``(first segment − t0, count,
+    first pair − p0, pairs per segment)``, where each of the ``count`` segments holds ``pairs per
+    segment`` consecutive pairs and the runs follow each other (pair ``(n, δ)``, index ``n·m + δ``,
+    lies in segment ``n + δ``, so an interior segment ``s`` holds the pairs ``s·m − m + 1 … s·m``
+    of ``m`` nodes; the outermost segments fewer)."""
+    p0 = min(max(0, t0 - d) * m + d for d in range(m) if min(n_nodes, t1 - d) > max(0, t0 - d))
+    runs: list[list[int]] = []
+    for t in range(t0, t1):
+        pairs = [n * m + (t - n) for n in range(max(0, t - m + 1), min(n_nodes, t + 1))]
+        if not pairs:
+            continue
+        first, mm = pairs[0] - p0, len(pairs)
+        last = runs[-1] if runs else None
+        if last is not None and last[3] == mm and last[0] + last[1] == t - t0 and last[2] + last[1] * mm == first:
+            last[1] += 1
+        else:
+            runs.append([t - t0, 1, first, mm])
+    return tuple((a, b, c, d) for a, b, c, d in runs)
+
+
 def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, m_x: int,
-                     n_seg: int, b: int, c: int, work: dict | None = None) -> Tensor:
+                     n_seg: int, b: int, c: int, work: dict | None = None, col_inner: bool = False) -> Tensor:
     """Pair spectra ``[N, Pc, gx·m_x, Fy, Fx]`` (the pairs of a run of ``n_seg`` segment rows,
     :func:`_segment_pairs`) times their node spectra, summed per segment tile ->
-    ``[N, n_seg, gx + m_x − 1, Fy, Fx]``: the forward's Fourier-domain overlap-add."""
+    ``[N, n_seg, gx + m_x − 1, Fy, Fx]``: the forward's Fourier-domain overlap-add.
+
+    ``col_inner``: only the inner column segments (all but the outermost two, which
+    :func:`edge_plan` handles): their ``m_x`` pairs each, segment-major (segment ``s`` holds the
+    pairs of nodes ``s − m_x + 1 … s``), ``[N, Pc, (Tx − 2)·m_x, …]`` -> ``[N, n_seg, Tx − 2, …]``."""
+    if col_inner:
+        return _inner_product(f, spec, groups, m_y, m_x, n_seg, b, c, work)
     gx = spec.shape[3]
     pc = f.shape[1]
     fv = f.view(b, c, pc, gx, m_x, *f.shape[-2:])
@@ -507,10 +588,49 @@ def _segment_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, 
     return out.view(b * c, *out.shape[2:])
 
 
+def _inner_product(f: Tensor, spec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int, m_x: int,
+                   n_seg: int, b: int, c: int, work: dict | None) -> Tensor:
+    """:func:`_segment_product` over the inner column segments (``col_inner``)."""
+    nt = spec.shape[3] + m_x - 3  # inner column segments
+    pc = f.shape[1]
+    fv = f.view(b, c, pc, nt, m_x, *f.shape[-2:])
+    grad = torch.is_grad_enabled() and (f.requires_grad or spec.requires_grad)
+    shape = (b, c, n_seg, nt, *f.shape[-2:])
+    out = f.new_zeros(shape) if grad else _work(work, "seg", f, shape)
+    for i, (q, node, cnt, s) in enumerate(groups):
+        fq = fv[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
+        for d in range(m_x):
+            sq = spec[:, :, node : node + cnt, d + 2 - m_x : d + 2 - m_x + nt]
+            if i == 0 and d == 0 and not grad:
+                out[:, :, :s].zero_()
+                out[:, :, s + cnt :].zero_()
+                torch.mul(fq[:, :, :, :, 0], sq, out=out[:, :, s : s + cnt])
+            else:
+                out[:, :, s : s + cnt].addcmul_(fq[:, :, :, :, d], sq)
+    return out.view(b * c, *out.shape[2:])
+
+
 def _segment_product_adjoint(seg: Tensor, cspec: Tensor, groups: list[tuple[int, int, int, int]], m_y: int,
-                             m_x: int, pc: int, b: int, c: int, work: dict | None = None) -> Tensor:
+                             m_x: int, pc: int, b: int, c: int, work: dict | None = None,
+                             col_inner: bool = False) -> Tensor:
     """Transpose of :func:`_segment_product` (``cspec``: the conjugate node spectra):
-    segment tile spectra ``[N, n_seg, Tx, Fy, Fx]`` -> pair spectra ``[N, Pc, Px, Fy, Fx]``."""
+    segment tile spectra ``[N, n_seg, Tx, Fy, Fx]`` -> pair spectra ``[N, Pc, Px, Fy, Fx]``
+    (``col_inner``: the inner column segments' pairs, segment-major)."""
+    if col_inner:
+        nt = cspec.shape[3] + m_x - 3
+        sv = seg.view(b, c, *seg.shape[1:])
+        grad = torch.is_grad_enabled() and (seg.requires_grad or cspec.requires_grad)
+        shape = (b, c, pc, nt, m_x, *seg.shape[-2:])
+        out = seg.new_empty(shape) if grad else _work(work, "pairs", seg, shape)
+        for q, node, cnt, s in groups:
+            oq = out[:, :, q : q + (cnt - 1) * m_y + 1 : m_y]
+            for d in range(m_x):
+                cq = cspec[:, :, node : node + cnt, d + 2 - m_x : d + 2 - m_x + nt]
+                if grad:
+                    oq[:, :, :, :, d] = sv[:, :, s : s + cnt] * cq
+                else:
+                    torch.mul(sv[:, :, s : s + cnt], cq, out=oq[:, :, :, :, d])
+        return out.view(b * c, pc, nt * m_x, *seg.shape[-2:])
     gx = cspec.shape[3]
     sv = seg.view(b, c, *seg.shape[1:])
     grad = torch.is_grad_enabled() and (seg.requires_grad or cspec.requires_grad)
@@ -627,16 +747,127 @@ def run_groups(starts: tuple[int, ...], length: int, limit: int, disjoint: bool)
     return tuple(out)
 
 
+@dataclass(frozen=True)
+class ClippedRuns:
+    """Items ``first + i·item_step`` (``i < count``) whose runs, clipped to a target axis, are the
+    samples ``[src, src + width)`` of each item, landing at target ``dst + i·step``."""
+
+    first: int
+    count: int
+    item_step: int
+    dst: int
+    step: int
+    src: int
+    width: int
+
+    @property
+    def items(self) -> slice:
+        return slice(self.first, self.first + (self.count - 1) * self.item_step + 1, self.item_step)
+
+    def runs(self, t: Tensor) -> Tensor:
+        """``t[..., target]`` -> the runs ``[..., count, width]`` (a view)."""
+        return t[..., self.dst : self.dst + (self.count - 1) * self.step + self.width].unfold(
+            -1, self.width, max(self.step, 1))
+
+    def row_runs(self, t: Tensor) -> Tensor:
+        """``t`` ``[N, rows, W]`` -> the row runs ``[N, count, width, W]`` (a view)."""
+        return t[:, self.dst : self.dst + (self.count - 1) * self.step + self.width].unfold(
+            1, self.width, max(self.step, 1)).transpose(-1, -2)
+
+
+@lru_cache(maxsize=256)
+def clipped_run_groups(starts: tuple[int, ...], length: int, offset: int, limit: int,
+                       disjoint: bool) -> tuple[ClippedRuns, ...]:
+    """Group items (segment tiles) whose runs of ``length`` samples start at ``starts`` (full-
+    output coordinates; target sample ``u`` is full-output sample ``u + offset``) and are clipped
+    to the target ``[0, limit)``, so that one strided view covers a group: items with the same
+    clipped part at equal steps. Items entirely outside the target are left out. With
+    ``disjoint`` (for writes) a group's runs do not overlap: overlapping runs are split by residue
+    into interleaved groups (as :func:`run_groups`). This is the forward's crop and overlap-add
+    in one pass (no full-output buffer)."""
+    clip = []
+    for s0 in starts:
+        a = s0 - offset
+        d0, d1 = max(0, a), min(limit, a + length)
+        clip.append((d0, d0 - a, d1 - d0) if d1 > d0 else None)
+    n = len(starts)
+
+    def extend(i: int) -> tuple[int, int, int]:
+        d0, off, wid = clip[i]  # type: ignore[misc]
+        count, step, j = 1, 0, i + 1
+        while j < n and clip[j] is not None and clip[j][1:] == (off, wid):  # type: ignore[index]
+            d = clip[j][0] - clip[j - 1][0]  # type: ignore[index]
+            if d <= 0 or (step and d != step):
+                break
+            step, count, j = d, count + 1, j + 1
+        return count, step, j
+
+    out: list[ClippedRuns] = []
+    i = 0
+    while i < n:
+        if clip[i] is None:
+            i += 1
+            continue
+        d0, off, wid = clip[i]  # type: ignore[misc]
+        count, step, j = extend(i)
+        if count == 2 and j < n and clip[i + 1] is not None and extend(i + 1)[0] > 2:
+            count, step, j = 1, 0, i + 1  # an edge item before a regular run
+        if disjoint and count > 1 and step < wid:
+            q = -(-wid // step)
+            for r0 in range(min(q, count)):
+                out.append(ClippedRuns(i + r0, -(-(count - r0) // q), q, d0 + r0 * step, q * step, off, wid))
+        else:
+            out.append(ClippedRuns(i, count, 1, d0, step, off, wid))
+        i = j
+    return tuple(out)
+
+
+def _row_block(p: DevicePlan, t0: int, t1: int) -> tuple[int, int, int] | None:
+    """Where the rows of segment rows ``[t0, t1)`` are a strided block of the image: ``(first
+    image row, step between segments, rows per segment v)``, i.e. segment ``t0 + i`` reads image
+    rows ``first + i·step + j`` for ``j < v`` and only zero-weighted rows beyond ``v`` (``v < Ly``
+    only for a single segment: the slack past a zero-boundary image). ``None``: gather by index
+    (boundary padding, irregular starts). A view then replaces the row gather's copy."""
+    key = (t0, t1)
+    if key in p.row_blocks:
+        return p.row_blocks[key]
+    ay = p.ay
+    ly, h = ay.length, ay.n_image
+    rows = _segment_rows(p).view(ay.n_segments, ly)[t0:t1].cpu()
+    starts = rows[:, 0]
+    ok = rows - starts[:, None] == torch.arange(ly)
+    v = int(ok.all(0).to(torch.int8).cumprod(0).sum())  # rows before the first break
+    ans: tuple[int, int, int] | None = None
+    if v == ly or (t1 - t0 == 1 and v > 0):
+        step = int(starts[1] - starts[0]) if t1 - t0 > 1 else ly
+        regular = step > 0 and bool((starts - starts[0] == step * torch.arange(t1 - t0)).all())
+        if v < ly:  # the rows past the break must be unused: every pair of the segment weighs them 0
+            seg_pairs = (ay.pair_segment == t0).nonzero().flatten()
+            regular = regular and bool((ay.weight[seg_pairs, v:] == 0).all())
+        if regular and int(starts[-1]) + v <= h and int(starts[0]) >= 0:
+            ans = (int(starts[0]), step, v)
+    p.row_blocks[key] = ans
+    return ans
+
+
 def _fill_rows(xd: Tensor, rows: Tensor, p: DevicePlan, buf: Tensor, grad: bool, start_x: tuple[int, ...],
-               weight_x: Tensor) -> Tensor:
+               weight_x: Tensor, block: tuple[int, int, int] | None = None) -> Tensor:
     """Column-windowed patches of the segment rows ``rows`` (flat image rows, ``Ts * Ly``) of the
     column-padded image ``xd``, written into ``buf[..., :Lx]`` of a buffer ``[N, Ts, Px, Ly, Fx]``
     zero-padded along the columns (the padding is never written, so the buffer is reused). A run
-    past the (unpadded, zero-boundary) image meets zero weights only: it is clipped."""
+    past the (unpadded, zero-boundary) image meets zero weights only: it is clipped. With
+    ``block`` (:func:`_row_block`) the rows are read through a strided view, not gathered."""
     n = xd.shape[0]
     ts, lx = buf.shape[1], p.ax.length
     ly, width = buf.shape[3], xd.shape[-1]
-    r = xd.index_select(-2, rows).view(n, ts, ly, width)
+    if block is None:
+        r = xd.index_select(-2, rows).view(n, ts, ly, width)
+    else:
+        first, step, v = block
+        r = xd[:, first : first + (ts - 1) * step + v].unfold(-2, v, step).transpose(-1, -2)  # [N, Ts, v, W]
+        if v < ly:
+            buf[:, :, :, v:, :lx] = 0
+            buf = buf[:, :, :, :v]
     for grp in run_groups(start_x, lx, width, False):
         e, sl = grp.width, grp.items
         src = grp.runs(r).movedim(-2, 2).unsqueeze(3)  # [N, Ts, count, 1, Ly, e]
@@ -657,9 +888,12 @@ def _row_weight(p: DevicePlan, first: int, cnt: int, step: int) -> Tensor:
     return w.reshape(cnt, 1, 1, w.shape[1])
 
 
-def _columns(p: DevicePlan, col_nodes: tuple[int, int] | None) -> tuple[tuple[int, ...], Tensor, tuple[int, ...]]:
+def _columns(p: DevicePlan, col_nodes: tuple[int, int] | None,
+             col_inner: bool = False) -> tuple[tuple[int, ...], Tensor, tuple[int, ...]]:
     """Column pair starts and windows and tile starts of the column nodes ``[b0, b1)`` (all:
     ``None``): the pairs of those nodes and the tiles they land in."""
+    if col_inner:  # all but the outermost column segments and their pairs (one each)
+        return p.start_x[1:-1], p.weight_x[1:-1], p.out_start_x[1:-1]
     if col_nodes is None:
         return p.start_x, p.weight_x, p.out_start_x
     b0, b1 = col_nodes
@@ -673,8 +907,10 @@ def _chunks_in(seg_range: tuple[int, int] | None, n_segments: int, rows_per_chun
 
 
 def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
-                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None) -> Tensor:
-    """``[B*C, H, W]`` -> ``[B*C, H, W]``; ``spec``: the node spectra from :func:`kernel_spectra`
+                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None,
+                out: Tensor | None = None, col_inner: bool = False) -> Tensor:
+    """``[B*C, H, W]`` -> ``[B*C, H, W]`` (added to ``out`` when given); ``spec``: the node
+    spectra from :func:`kernel_spectra`
     with ``transposed=True`` (``[kb, kc, gy, gx, Fx//2 + 1, Fy]``).
 
     Each windowed pair patch is zero-padded to the FFT size ``>= L + K - 1`` (so the circular
@@ -704,14 +940,14 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     grad = torch.is_grad_enabled() and (x.requires_grad or spec.requires_grad)
     xd = x if p.src_x is None else _pad_columns(x, p)  # (zero boundary: runs are clipped to the image)
     seg_rows = _segment_rows(p)
-    start_x, weight_x, out_start_x = _columns(p, col_nodes)
+    start_x, weight_x, out_start_x = _columns(p, col_nodes, col_inner)
     px = len(start_x)
-    size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
-    out = x.new_zeros(n, h, ax.n_image)
+    tile_groups = clipped_run_groups(out_start_x, nx, ax.shift, ax.n_image, True)
+    if out is None:
+        out = x.new_zeros(n, h, ax.n_image)
     bufs: dict[int, Tensor] = {}
     tbufs: dict[int, Tensor] = {}
     work: dict = {}
-    cols = None
     for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0
@@ -721,7 +957,7 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
             buf = bufs[ts] = (x.new_zeros if grad else x.new_empty)(n, ts, px, ly, nx)
             if not grad:
                 buf[..., ax.length :].zero_()
-        _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad, start_x, weight_x)
+        _fill_rows(xd, seg_rows[t0 * ly : t1 * ly], p, buf, grad, start_x, weight_x, _row_block(p, t0, t1))
         fx = torch.fft.rfft(buf, dim=-1)  # [N, Ts, Px, Ly, hx]: the columns' real transform
         tb = tbufs.get(pc)
         if tb is None or grad:
@@ -729,34 +965,92 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
             if not grad:
                 tb[..., ly:].zero_()
         fxt = fx.transpose(-1, -2)  # [N, Ts, Px, hx, Ly]
-        for q, _node, cnt, s in groups:
-            wy = _row_weight(p, p0 + q, cnt, ay.m)
-            src = fxt[:, s : s + cnt]
+        for s, cnt, q, mm in _segment_pair_runs(ay.n_nodes, ay.m, t0, t1):
+            # the mm pairs of each of cnt segments are consecutive: one product writes them all,
+            # reading each segment's half spectra once (complex times real: a real view with its
+            # size-2 last axis is 4x slower)
+            wy = p.weight_y[p0 + q : p0 + q + cnt * mm].view(cnt, mm, 1, 1, ly)
+            src = fxt[:, s : s + cnt].unsqueeze(2)  # [N, cnt, 1, Px, hx, Ly]
+            dst = tb[:, q : q + cnt * mm].unflatten(1, (cnt, mm))[..., :ly]
             if grad:
-                tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly] = src * wy
-            else:  # (complex times real: a real view with its size-2 last axis is 4× slower)
-                torch.mul(src, wy, out=tb[:, q : q + (cnt - 1) * ay.m + 1 : ay.m, :, :, :ly])
+                dst[...] = src * wy
+            else:
+                torch.mul(src, wy, out=dst)
         del fx, fxt
         f = torch.fft.fft(tb, dim=-1)  # [N, Pc, Px, hx, Fy]: the rows' complex transform
-        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, work)
+        seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, work, col_inner)
         del f
         zt = torch.fft.ifft(seg, dim=-1)  # [N, Ts, Tx, hx, Fy]
         del seg
-        z = torch.fft.irfft(zt.transpose(-1, -2).contiguous(), n=nx, dim=-1)  # [N, Ts, Tx, Fy, Fx]
+        z = torch.fft.irfft(zt.transpose(-1, -2), n=nx, dim=-1)  # [N, Ts, Tx, Fy, Fx]
         del zt
-        if cols is None or cols.shape[1] != ts or grad:
-            cols = z.new_empty(n, ts, ny, size)
-        cols.zero_()
-        for grp in run_groups(out_start_x, nx, size, True):  # tiles: one item per run
-            grp.runs(cols).add_(z[:, :, grp.first : grp.items.stop : grp.item_step].movedim(2, -2))
+        _add_tiles(out, z, ay, tile_groups, t0, t1)
         del z
-        _add_output_rows(out, cols, ay, ax.shift, t0, t1)
     return out
 
 
+def _tile_row_groups(ay: AxisPlan, t0: int, t1: int, disjoint: bool) -> tuple[ClippedRuns, ...]:
+    """The segment rows ``[t0, t1)`` (items ``0 … t1 − t0 − 1``) as row-run groups of the image
+    (:func:`clipped_run_groups` along the rows)."""
+    starts = tuple(int(v) for v in ay.seg_start[t0:t1])
+    return clipped_run_groups(starts, ay.n_out, ay.shift, ay.n_image, disjoint)
+
+
+def _add_tiles(out: Tensor, z: Tensor, ay: AxisPlan, groups: tuple[ClippedRuns, ...], t0: int, t1: int) -> None:
+    """The forward's crop and overlap-add in one pass: segment tiles ``z`` ``[N, Ts, Tx, Fy, Fx]``
+    of segment rows ``[t0, t1)`` added to the image where they reach it, one strided view per
+    (group of segment rows, group of tile columns) (transpose of :func:`_take_tiles`)."""
+    for gy in _tile_row_groups(ay, t0, t1, True):
+        rows = gy.row_runs(out)  # [N, cy, wy, W]
+        for gx in groups:
+            zz = z[:, gy.items, gx.items, gy.src : gy.src + gy.width, gx.src : gx.src + gx.width]
+            gx.runs(rows).add_(zz.transpose(2, 3))  # runs: [N, cy, wy, cx, wx]
+
+
+def _take_tiles(y: Tensor, z: Tensor, ay: AxisPlan, groups: tuple[ClippedRuns, ...], t0: int, t1: int) -> Tensor:
+    """Transpose of :func:`_add_tiles`: the tiles ``z`` ``[N, Ts, Tx, Fy, Fx]`` (any contents on
+    entry) of segment rows ``[t0, t1)`` read from ``y`` where they reach the image, zero
+    elsewhere."""
+    ny, nx = z.shape[-2:]
+    ts, tx = z.shape[1:3]
+    row_groups = _tile_row_groups(ay, t0, t1, False)
+    cov_y, cov_x = [False] * ts, [False] * tx
+    for gy in row_groups:
+        zy = z[:, gy.items]
+        if gy.src:
+            zy[..., : gy.src, :] = 0
+        if gy.src + gy.width < ny:
+            zy[..., gy.src + gy.width :, :] = 0
+        for i in range(gy.first, gy.items.stop, gy.item_step):
+            cov_y[i] = True
+    for gx in groups:
+        zx = z[:, :, gx.items]
+        if gx.src:
+            zx[..., : gx.src] = 0
+        if gx.src + gx.width < nx:
+            zx[..., gx.src + gx.width :] = 0
+        for j in range(gx.first, gx.items.stop, gx.item_step):
+            cov_x[j] = True
+    for i, done in enumerate(cov_y):
+        if not done:
+            z[:, i] = 0
+    for j, done in enumerate(cov_x):
+        if not done:
+            z[:, :, j] = 0
+    for gy in row_groups:
+        rows = gy.row_runs(y)  # [N, cy, wy, W]
+        for gx in groups:
+            z[:, gy.items, gx.items, gy.src : gy.src + gy.width, gx.src : gx.src + gx.width] = (
+                gx.runs(rows).transpose(2, 3))
+    return z
+
+
 def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
-                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None) -> Tensor:
-    """Transpose of :func:`fft_forward`: ``cspec`` is the conjugate of its node spectra (same
+                seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None,
+                col_inner: bool = False, acc: Tensor | None = None, raw: bool = False) -> Tensor:
+    """Transpose of :func:`fft_forward` (``acc``: a ``raw`` result of an earlier call, added to,
+    which must be at least as wide; ``raw``: the result on the column-padded domain, before
+    :func:`unpad_columns`): ``cspec`` is the conjugate of its node spectra (same
     transposed layout: circular correlation), and every step is replaced by its transpose, in
     reverse order (chunks of segment rows, as in the forward: each segment transformed once).
 
@@ -770,53 +1064,44 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
     ly, ny, nx = ay.length, ay.n_out, ax.n_out
     lx = ax.length
     grad = torch.is_grad_enabled() and (y.requires_grad or cspec.requires_grad)
-    start_x, weight_x, out_start_x = _columns(p, col_nodes)
+    start_x, weight_x, out_start_x = _columns(p, col_nodes, col_inner)
     px = len(start_x)
-    size = max(max(p.out_start_x) + nx, ax.shift + ax.n_image)
+    tile_groups = clipped_run_groups(out_start_x, nx, ax.shift, ax.n_image, False)
     work: dict = {}
     zero_x = p.src_x is None  # zero boundary: the columns are the image's, runs are clipped to it
     width = ax.n_image if zero_x else ax.n_dom + lx
-    xd = y.new_zeros(n, ay.n_image, width)
+    if acc is None:
+        xd = y.new_zeros(n, ay.n_image, width)
+    else:
+        xd, width = acc, acc.shape[-1]
     seg_rows = _segment_rows(p)
     for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0
-        rows = _output_rows(y, ay, ax.shift, t0, t1, size, work)  # [N, Ts, Fy, size]
-        z = rows.new_empty(n, ts, len(out_start_x), ny, nx)
-        for grp in run_groups(out_start_x, nx, size, False):
-            z[:, :, grp.items] = grp.runs(rows).movedim(-2, 2)
-        del rows
+        shape = (n, ts, len(out_start_x), ny, nx)
+        z = _take_tiles(y, y.new_empty(shape) if grad else _work(work, "tiles", y, shape), ay, tile_groups, t0, t1)
         f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
         del z
         f = torch.fft.fft(f.transpose(-1, -2).contiguous(), dim=-1)  # [N, Ts, Tx, hx, Fy]
-        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, work)  # [N, Pc, Px, hx, Fy]
+        f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, work, col_inner)  # [N,Pc,Px,hx,Fy]
         g = torch.fft.ifft(f, dim=-1)[..., :ly]  # [N, Pc, Px, hx, Ly]
         del f
-        # the row windows, transposed back, summed over each segment's pairs: the first group of
-        # pairs (one per segment) is written in place, the others are added
+        # the row windows, transposed back, summed over each segment's pairs (consecutive: one
+        # product and mm - 1 fused product-adds per run of segments, reading the transposed view)
         acc = _work(None if grad else work, "acc", g, (n, ts, px, ly, g.shape[-2]))  # [N,Ts,Px,Ly,hx]
-        covered = [False] * ts
-        for q, _node, cnt, s in groups:
-            wy = _row_weight(p, p0 + q, cnt, ay.m).transpose(-1, -2)  # [cnt, 1, Ly, 1]
-            src = g[:, q : q + (cnt - 1) * ay.m + 1 : ay.m].transpose(-1, -2)
-            fresh = not any(covered[s : s + cnt])
-            if not fresh:  # added to: what no earlier group wrote is zeroed first
-                for t in range(s, s + cnt):
-                    if not covered[t]:
-                        acc[:, t] = 0
-                        covered[t] = True
+        parts = []
+        for s, cnt, q, mm in _segment_pair_runs(ay.n_nodes, ay.m, t0, t1):
+            wy = p.weight_y[p0 + q : p0 + q + cnt * mm].view(cnt, mm, 1, ly, 1)
+            src = g[:, q : q + cnt * mm].unflatten(1, (cnt, mm)).transpose(-1, -2)  # [N, cnt, mm, Px, Ly, hx]
             if grad:
-                part = src * wy
-                acc = torch.cat([acc[:, :s], part if fresh else acc[:, s : s + cnt] + part, acc[:, s + cnt :]], 1)
-            elif fresh:
-                torch.mul(src, wy, out=acc[:, s : s + cnt])
-            else:  # (into a contiguous buffer first: a product of the transposed view keeps its layout)
-                tmp = torch.mul(src, wy, out=_work(work, "tmp", acc, (n, cnt, *acc.shape[2:])))
-                acc[:, s : s + cnt] += tmp
-            covered[s : s + cnt] = [True] * cnt
-        for t, done in enumerate(covered):
-            if not done:
-                acc[:, t] = 0
+                parts.append((src * wy).sum(2))
+                continue
+            dst = acc[:, s : s + cnt]
+            torch.mul(src[:, :, 0], wy[:, 0], out=dst)
+            for d in range(1, mm):
+                dst.addcmul_(src[:, :, d], wy[:, d])
+        if grad:  # (the runs cover the chunk's segment rows in order)
+            acc = torch.cat(parts, 1)
         del g
         gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
         del acc
@@ -828,46 +1113,22 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
                 w = weight_x[sl, :e][:, None]  # [count, 1, e]
                 grp.runs(cols).addcmul_(gx[:, :, sl, :, :e].movedim(2, -2), w.movedim(0, -2))
         del gx
-        xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
-    return xd if zero_x else _unpad_columns(xd, p)
+        block = _row_block(p, t0, t1)
+        if block is None:
+            xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
+        else:  # the transpose of _fill_rows' strided view: row runs added (one add where disjoint)
+            first, step, v = block
+            if step >= v:
+                xd[:, first : first + (ts - 1) * step + v].unfold(-2, v, step).transpose(-1, -2).add_(cols[:, :, :v])
+            else:
+                for i in range(ts):
+                    xd[:, first + i * step : first + i * step + v] += cols[:, i, :v]
+    return xd if zero_x or raw else _unpad_columns(xd, p)
 
 
-def _add_output_rows(out: Tensor, cols: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int) -> None:
-    """The forward's crop and row overlap-add: segment outputs ``cols`` ``[N, Ts, Fy, size]`` of
-    segment rows ``[t0, t1)`` added to the image rows they reach, by row runs (transpose of
-    :func:`_output_rows`)."""
-    h, w = out.shape[-2:]
-    ny = ay.n_out
-    for i, t in enumerate(range(t0, t1)):
-        base = int(ay.seg_start[t]) - ay.shift
-        j0, j1 = max(0, -base), max(0, min(ny, h - base))
-        if j1 > j0:
-            out[:, base + j0 : base + j1] += cols[:, i, j0:j1, shift_x : shift_x + w]
-
-
-def _output_rows(y: Tensor, ay: AxisPlan, shift_x: int, t0: int, t1: int, size: int, work: dict) -> Tensor:
-    """The transpose of the forward's crop for segment rows ``[t0, t1)``: each segment's ``Fy``
-    output rows of the full output, ``[N, Ts, Fy, size]`` (image columns at ``shift_x``; rows and
-    columns outside the image zero), copied from ``y`` by row runs into a buffer kept in ``work``
-    (no padded copy of the whole image)."""
-    n, h, w = y.shape
-    ny = ay.n_out
-    shape = (n, t1 - t0, ny, size)
-    rows = work.get(("rows", shape))
-    if rows is None or y.requires_grad:
-        rows = y.new_zeros(shape)  # its column margins stay zero
-        if not y.requires_grad:
-            work[("rows", shape)] = rows
-    for i, t in enumerate(range(t0, t1)):
-        base = int(ay.seg_start[t]) - ay.shift  # image row of the segment's first output row
-        j0, j1 = max(0, -base), max(0, min(ny, h - base))
-        if j0:
-            rows[:, i, :j0] = 0
-        if j1 < ny:
-            rows[:, i, j1:] = 0
-        if j1 > j0:
-            rows[:, i, j0:j1, shift_x : shift_x + w] = y[:, base + j0 : base + j1]
-    return rows
+def unpad_columns(xd: Tensor, p: DevicePlan) -> Tensor:
+    """The image from a ``raw`` :func:`fft_adjoint` result (the boundary pads folded back)."""
+    return xd if p.src_x is None else _unpad_columns(xd, p)
 
 
 def _segment_rows(p: DevicePlan) -> Tensor:
