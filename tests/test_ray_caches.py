@@ -53,6 +53,24 @@ def test_fused_step_gives_the_rays_of_the_per_surface_functions(monkeypatch, cli
         torch.testing.assert_close(a, b, rtol=0, atol=1e-11)
 
 
+@pytest.mark.parametrize("clip", [True, False])
+def test_numpy_step_gives_the_rays_of_the_torch_step(monkeypatch, clip):
+    """Issue 23: an unbatched system without gradients takes the numpy twin of the fused step; it
+    computes the same rays (each failing for the same reason) to rounding."""
+    system = _conic_system()
+    rays = _random_rays(600, 1.2)
+    assert rt._numpy_ok(rt._pack(rays), rt._surface_plan(system, 1), 0, system.n_surfaces,
+                        rt._media(system, system.index, 1)[0][0])
+    fast = rt.trace_through(rays, system, system.index, 0, system.n_surfaces, clip=clip, nd=1)
+    monkeypatch.setattr(rt, "_numpy_ok", lambda *args: False)
+    ref = rt.trace_through(rays, system, system.index, 0, system.n_surfaces, clip=clip, nd=1)
+    assert torch.equal(fast.reason, ref.reason)
+    assert set(ref.reason.unique().tolist()) >= {0, 1, 3}
+    for a, b in zip(fast[:7], ref[:7], strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-13)
+
+
 def test_an_in_place_edit_is_never_served_from_the_cache():
     system = _copy(rt.ray_system(presets.cooke_triplet()))
     before = rt.trace_rays(system, 0.0, 5.0, n_radial=6, n_angular=12)
@@ -117,6 +135,18 @@ def test_padded_splat_is_the_bilinear_rule():
     assert 0 < float(fine.sum()) < float(w.sum())  # some light fell off the grid
 
 
+def _count_steps(monkeypatch, traces: list[int]) -> None:
+    """Count the fused surface steps (torch's and numpy's) into ``traces``."""
+    for name in ("_closed_step", "_closed_step_numpy"):
+        inner = getattr(rt, name)
+
+        def counting(*args, _inner=inner, **kwargs):
+            traces.append(1)
+            return _inner(*args, **kwargs)
+
+        monkeypatch.setattr(rt, name, counting)
+
+
 def test_a_new_lens_aims_from_a_kept_aim_of_a_similar_one_to_the_same_rays(monkeypatch):
     """Issue 21 (first builds): a lens scaled by 0.3 % starts its control-set Newton from the kept
     aim of the first lens (fewer partial traces) and lands on the rays of a cold start."""
@@ -129,13 +159,7 @@ def test_a_new_lens_aims_from_a_kept_aim_of_a_similar_one_to_the_same_rays(monke
     rt._AIM_MAPS.clear()
     rt.trace_rays(lens, 0.3 * x, x, pupil=pupil)
     traces: list[int] = []
-    inner = rt._closed_step
-
-    def counting(*args, **kwargs):
-        traces.append(1)
-        return inner(*args, **kwargs)
-
-    monkeypatch.setattr(rt, "_closed_step", counting)
+    _count_steps(monkeypatch, traces)
     warm = rt.trace_rays(new, 0.3 * x, x, pupil=pupil)
     rt._AIM_MAPS.clear()
     traces_warm = len(traces)
@@ -160,13 +184,7 @@ def test_a_new_field_point_aims_from_the_kept_aim_turned_to_its_azimuth(monkeypa
     rt._AIM_MAPS.clear()
     rt.trace_rays(system, torch.tensor([r], dtype=F64), torch.tensor([0.0], dtype=F64), pupil=pupil)
     steps: list[int] = []
-    inner = rt._closed_step
-
-    def counting(*args, **kwargs):
-        steps.append(1)
-        return inner(*args, **kwargs)
-
-    monkeypatch.setattr(rt, "_closed_step", counting)
+    _count_steps(monkeypatch, steps)
     warm = rt.trace_rays(system, x2, y2, pupil=pupil)
     n_warm = len(steps)
     rt._AIM_MAPS.clear()

@@ -41,6 +41,7 @@ import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -444,6 +445,80 @@ def _closed_step(
     return P, D, opl, reason, alive
 
 
+_NP_CODES = tuple(np.int8(i) for i in range(5))
+
+
+def _closed_step_numpy(
+    P: np.ndarray, D: np.ndarray, opl: np.ndarray, reason: np.ndarray, alive: np.ndarray, s: _Surface,
+    n1: np.ndarray, mu: np.ndarray, mu2: np.ndarray, one_mu2: np.ndarray, clip: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_closed_step` on numpy arrays, for an unbatched system (``s``'s values are floats) and
+    rays without gradients on the CPU: the same arithmetic in the same order (equal to ~1e-15), at
+    about half the fixed cost per operation of torch's eager dispatch, which is what a single kernel's
+    few thousand rays pay (issue 23). :func:`_trace_state` picks it; the test holds the two equal."""
+    c, k, z0 = s.c, s.k, s.z0
+    assert isinstance(c, float) and isinstance(k, float) and isinstance(z0, float)
+    x, y, z = P
+    L, M, N = D
+    zl = z - z0
+    sphere = k == 0.0
+    kz = zl if sphere else zl * (1.0 + k)
+    dot = x * L
+    dot += y * M
+    dot += kz * N
+    sq2 = x * x
+    sq2 += y * y
+    sq2 += kz * zl
+    nh = N - c * dot
+    q = sq2 * c
+    q -= 2.0 * zl
+    a: np.ndarray | float = c if sphere else c * (1.0 + k * (N * N))
+    disc = nh * nh
+    disc -= a * q
+    ok = disc >= 0.0
+    root = np.copysign(np.sqrt(np.maximum(disc, 1e-300)), N)
+    first = nh * root >= 0.0
+    d = np.where(first, nh + root, a)
+    d_ok = np.abs(d) > 1e-300
+    ok &= d_ok
+    t = np.where(ok, np.where(first, q, nh - root) / np.where(d_ok, d, 1.0), 0.0)
+    P2 = P + t * D
+    px, py, pzg = P2
+    u = px * px
+    u += py * py
+    kc = c if sphere else c * (1.0 + k)
+    w = pzg * -kc
+    w += 1.0 + kc * z0
+    ok &= (w >= -1e-12) & np.isfinite(t)
+    cdot = L * px
+    cdot += M * py
+    cos_i = N * w
+    cos_i -= c * cdot
+    inv = None
+    if not sphere:
+        inv = 1.0 / np.sqrt(np.maximum(w * w + (c * c) * u, 1e-300))
+        cos_i *= inv
+    kq = one_mu2 + mu2 * (cos_i * cos_i)
+    ok_r = kq >= 0.0
+    g = np.copysign(np.sqrt(np.maximum(kq, 1e-300)), cos_i)
+    g -= mu * cos_i
+    codes = _NP_CODES
+    code = np.where(ok_r, codes[0], codes[3])
+    if clip and s.sd2 is not None:
+        code = np.where(u <= s.sd2, code, codes[2])
+    code = np.where(ok, code, codes[1])
+    reason = np.where(alive, code, reason)
+    alive = reason == 0
+    t = np.where(alive, t, 0.0)
+    g = np.where(alive, g if inv is None else g * inv, 0.0)
+    P = P + t * D
+    opl = opl + n1 * t
+    D = mu * D
+    D[:2] -= (g * c) * P2[:2]
+    D[2] += g * w
+    return P, D, opl, reason, alive
+
+
 def _general_step(
     rays: _Rays, system: RaySystem, i: int, nd: int, n1: Tensor, n2: Tensor, clip: bool, z0: Tensor | float,
 ) -> _Rays:
@@ -520,6 +595,8 @@ def _trace_state(st: _State, system: RaySystem, index: Tensor, first: int, last:
     """:func:`trace_through` on a :class:`_State` (no packing, no parking)."""
     plan = _surface_plan(system, nd)
     n1s, mus, mu2s, one_mu2s = _media(system, index, nd)
+    if first < last and _numpy_ok(st, plan, first, last, n1s[first]):
+        return _trace_state_numpy(st, system, index, plan, first, last, clip, nd)
     P, D, opl, reason, alive, parked, z_last = st
     for i in range(first, last):
         s = plan[i]
@@ -537,6 +614,44 @@ def _trace_state(st: _State, system: RaySystem, index: Tensor, first: int, last:
             parked = True
         z_last = s.z0
     return _State(P, D, opl, reason, alive, parked, z_last)
+
+
+def _numpy_ok(st: _State, plan: list[_Surface], first: int, last: int, n1: Tensor) -> bool:
+    """Whether surfaces ``first .. last-1`` take :func:`_closed_step_numpy`: all spheres or conics of
+    an unbatched system held as floats, CPU float64 rays, and no gradient to carry."""
+    P = st.P
+    if P.device.type != "cpu" or P.dtype != torch.float64 or not all(
+            plan[i].closed and isinstance(plan[i].c, float) for i in range(first, last)):
+        return False
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in (P, st.D, st.opl, n1)))
+
+
+def _numpy_media(system: RaySystem, index: Tensor, nd: int) -> tuple[tuple[np.ndarray, ...], ...]:
+    """:func:`_media` as numpy arrays (kept per system like the media themselves)."""
+
+    def build() -> tuple[tuple[np.ndarray, ...], ...]:
+        return tuple(tuple(t.detach().numpy() for t in group) for group in _media(system, index, nd))
+
+    if index is system.index or index is system.primary_index:
+        media: tuple[tuple[np.ndarray, ...], ...] = _memo(system, ("numpy media", nd, index is system.index), build)
+        return media
+    return build()
+
+
+def _trace_state_numpy(st: _State, system: RaySystem, index: Tensor, plan: list[_Surface], first: int, last: int,
+                       clip: bool, nd: int) -> _State:
+    """:func:`_trace_state` through closed surfaces by :func:`_closed_step_numpy` (see :func:`_numpy_ok`);
+    the arrays share memory with the tensors both ways, so entering and leaving costs a few µs."""
+    n1s, mus, mu2s, one_mu2s = _numpy_media(system, index, nd)
+    P, D, opl = (t.detach().numpy() for t in (st.P, st.D, st.opl))
+    reason, alive = st.reason.numpy(), st.alive.numpy()
+    with np.errstate(all="ignore"):  # dropped rays' placeholders may overflow; they are masked as in torch
+        for i in range(first, last):
+            P, D, opl, reason, alive = _closed_step_numpy(P, D, opl, reason, alive, plan[i], n1s[i], mus[i],
+                                                          mu2s[i], one_mu2s[i], clip)
+    z_last = plan[last - 1].z0
+    return _State(torch.from_numpy(P), torch.from_numpy(D), torch.from_numpy(opl), torch.from_numpy(reason),
+                  torch.from_numpy(alive), False, z_last)
 
 
 def _park(P: Tensor, D: Tensor, opl: Tensor, alive: Tensor, z: Tensor | float) -> tuple[Tensor, Tensor, Tensor]:
