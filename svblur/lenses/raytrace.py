@@ -1276,6 +1276,7 @@ def trace_rays(
     wavelengths: object | None = None,
     clip: bool = True,
     aim_tolerance: float = 1e-8,
+    reference_sphere: bool = True,
 ) -> RayTrace:
     """Trace a pupil full of exact real rays from field points to the sensor.
 
@@ -1301,6 +1302,11 @@ def trace_rays(
         Real aiming: a ray more than ``aim_tolerance·r_stop`` off its stop target is dropped
         (reason 4). At 1e-6 and above, dense pupils take the fitted aiming map without Newton
         refinement (kernels use 1e-4); if any ray then misses, the trace is redone refined.
+    reference_sphere : bool
+        False: spots only. The reference sphere and the OPD are not computed (``opd``, ``sphere_*``,
+        ``pupil_l``, ``pupil_m``, ``reference_radius`` and the rays' ``L, M, N`` are zeros); the
+        spots, weights, chief ray and losses are those of the full trace (what real-ray kernels
+        need, at a third fewer tensor operations).
 
     Returns
     -------
@@ -1388,10 +1394,14 @@ def trace_rays(
         miss = st.alive & miss
         if not refine and PX.numel() > FAST_AIM_MIN_RAYS and bool(miss.any()):
             return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
-                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8)
+                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
+                              reference_sphere=reference_sphere)
         st = st._replace(reason=torch.where(miss, 4, st.reason).to(st.reason.dtype), alive=st.alive & ~miss)
     st = _trace_state(st, system, index, system.stop + 1, system.n_surfaces, clip, nd)
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
+    if not reference_sphere:
+        XY, reason = _spots_to_plane(st, v(system.image_z))
+        return _assemble_spots(XY, st.D, reason, system, PX, PY, pw, jac, n_img, parx, pary, shape)
     S, reason = _state_to_plane(st, v(system.image_z), n_img)
     return _assemble(S, reason, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
 
@@ -1415,8 +1425,8 @@ def _assemble(
     each coordinate apart; the chief's |D| = 1 gives |E − I|² = t_E²)."""
     C, R = S[..., :1], S[..., 1:]  # S: x, y, z, L, M, N, opl stacked
     cz, cN = C[2], C[5]
-    valid_all = ray_reason == 0
-    chief_ok = valid_all[..., :1]
+    chief_ok = ray_reason[..., :1] == 0
+    valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
     # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
     tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, 1.0)
@@ -1425,7 +1435,6 @@ def _assemble(
     d = P - C[:3]
     b = (d * D).sum(0)
     disc = b * b - ((d * d).sum(0) - tE * tE)  # R² = t_E²
-    valid = valid_all[..., 1:] & chief_ok
     ok_s = valid & (disc >= 0)
     # t = −b + σ√disc with σ the side of the pupil, the sign of t_E
     t = torch.where(ok_s, torch.copysign(torch.sqrt(torch.where(ok_s, disc, 1.0)), tE) - b, 0.0)
@@ -1433,6 +1442,20 @@ def _assemble(
     opd = torch.where(ok_s, opl_E - torch.addcmul(R[6], n_img, t), 0.0)
     # unit vector from the sphere point to its centre, oriented by −σ: (I − Q)·(−σ/|t_E|) = (Q − I)/t_E
     lm = torch.where(ok_s, (Q[:2] - C[:2]) / torch.where(tE != 0, tE, 1.0), 0.0)
+    XY = torch.where(valid, P[:2], 0.0)
+    return RayTrace(
+        XY[0], XY[1], valid, weight, D[0], D[1], D[2], opd, Q[0], Q[1], Q[2], lm[0], lm[1],
+        PX[1:], PY[1:], C[0, ..., 0], C[1, ..., 0], chief_ok[..., 0], C[3, ..., 0], C[4, ..., 0],
+        tE[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
+    )
+
+
+def _weights(ray_reason: Tensor, pw: Tensor, jac: Tensor, shape: torch.Size) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The pupil rays' validity (arrived, and so did the chief ray), reasons, normalised weights and
+    the lost fraction, from the reasons ``[..., 1 + R]`` of the chief ray and the pupil rays."""
+    valid_all = ray_reason == 0
+    valid = valid_all[..., 1:] & valid_all[..., :1]
     reason = ray_reason[..., 1:]
     reason = torch.where(valid_all[..., 1:] & ~valid, 4, reason).to(reason.dtype)
     w0 = (pw * jac[..., 1:] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
@@ -1441,11 +1464,37 @@ def _assemble(
     total = w.sum(-1, keepdim=True)
     weight = w / torch.where(total > 0, total, 1.0)
     lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, 1.0)
-    XY = torch.where(valid, P[:2], 0.0)
+    return valid, reason, weight, lost
+
+
+def _spots_to_plane(st: _State, z_plane: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`_state_to_plane`'s positions alone: x, y on the plane ``[2, ...]`` (0 for dropped rays)
+    and the reasons (a ray travelling backward is dropped, reason 1)."""
+    P, D, reason, alive = st.P, st.D, st.reason, st.alive
+    fwd = D[2] > 1e-12
+    reason = torch.where(alive & ~fwd, 1, reason).to(reason.dtype)
+    alive = alive & fwd
+    t = torch.where(alive, (z_plane - P[2]) / torch.where(fwd, D[2], 1.0), 0.0)
+    return torch.where(alive, torch.addcmul(P[:2], t, D[:2]), 0.0), reason
+
+
+def _assemble_spots(
+    XY: Tensor, D: Tensor, ray_reason: Tensor, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor, jac: Tensor,
+    n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+) -> RayTrace:
+    """:func:`_assemble` without the reference sphere (``trace_rays(reference_sphere=False)``): the
+    same spots, weights, chief ray and losses from the positions on the plane ``XY`` and the
+    directions ``D`` (chief ray first); the sphere's fields and the rays' directions are zeros."""
+    valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
+    chief_ok = ray_reason[..., 0] == 0
+    C = torch.where(chief_ok, torch.cat((XY[..., 0], D[:2, ..., 0])), 0.0)  # the chief ray: x, y, L, M
+    XY = torch.where(valid, XY[..., 1:], 0.0)
+    zero = torch.zeros((), dtype=XY.dtype, device=XY.device)
+    rays, chief = zero.expand(valid.shape), zero.expand(shape[:-1])
     return RayTrace(
-        XY[0], XY[1], valid, weight, D[0], D[1], D[2], opd, Q[0], Q[1], Q[2], lm[0], lm[1],
-        PX[1:], PY[1:], C[0, ..., 0], C[1, ..., 0], chief_ok[..., 0], C[3, ..., 0], C[4, ..., 0],
-        tE[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        XY[0], XY[1], valid, weight, rays, rays, rays, rays, rays, rays, rays, rays, rays,
+        PX[1:], PY[1:], C[0], C[1], chief_ok, C[2], C[3],
+        chief, parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
 

@@ -533,9 +533,10 @@ def _flat_field(sysm: RaySystem, xt: Tensor, yt: Tensor, batch: torch.Size) -> t
 
 def _trace_map(sysm_full: RaySystem, X: Tensor, Y: Tensor, plane: str, ray_aiming: str, nr: int,
                na: int) -> RayTrace:
-    """The coarse polar pupil (:func:`polar_pupil`) traced from the flattened field points."""
+    """The coarse polar pupil (:func:`polar_pupil`) traced from the flattened field points (spots only:
+    a kernel needs no reference sphere)."""
     return trace_rays(sysm_full, X, Y, plane=plane, ray_aiming=ray_aiming, pupil=_polar_pupil(nr, na),
-                      aim_tolerance=AIM_TOLERANCE)
+                      aim_tolerance=AIM_TOLERANCE, reference_sphere=False)
 
 
 def _traced_kernels(
