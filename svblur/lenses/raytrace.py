@@ -49,6 +49,7 @@ from .._checks import as_float64, check_choice, check_positive_int
 from .._quadrature import gauss_legendre
 from ._surfaces import ideal_lens, intersect, refract, sag_slope, surface_normal
 from .paraxial import ynu_trace as _ynu  # the one y–nu trace (issue 17)
+from .polynomials import monomial_values
 from .polynomials import monomials as _monomials  # one home, shared with psf/real_pupil.py
 from .prescription import _needs_grad
 
@@ -784,37 +785,14 @@ def _aim_real(
         if start is not None:
             ax, ay = start[0] + 0 * ax, start[1] + 0 * ay
         tx0, ty0 = tx.detach(), ty.detach()
-        # Newton with a forward-difference Jacobian at the start, then Broyden's rank-1 updates
-        # (one partial trace per iteration instead of three)
-        (sx, sy, ok0), (sx1, sy1, ok1), (sx2, sy2, ok2) = stop_hits((ax, ay), (ax + h, ay), (ax, ay + h))
-        j11, j21 = (sx1 - sx) / h, (sy1 - sy) / h
-        j12, j22 = (sx2 - sx) / h, (sy2 - sy) / h
-        alive = ok0 & ok1 & ok2
-        rx, ry = sx - tx0, sy - ty0
-        for _ in range(iters):
-            det = j11 * j22 - j12 * j21
-            good = alive & ok0 & (det.abs() > 1e-12)
-            det_s = torch.where(good, det, torch.ones_like(det))
-            dax = torch.where(good, -(j22 * rx - j12 * ry) / det_s, torch.zeros_like(rx))
-            day = torch.where(good, -(-j21 * rx + j11 * ry) / det_s, torch.zeros_like(ry))
-            ax, ay = ax + dax, ay + day
-            sx, sy, ok0 = stop_hit(ax, ay)
-            nrx, nry = sx - tx0, sy - ty0
-            # J ← J + ((Δr − J Δa) Δaᵀ) / (Δaᵀ Δa)
-            den = dax * dax + day * day
-            upd = good & (den > (1e-9 * R) ** 2)  # tiny steps carry only rounding: keep J
-            den_s = torch.where(upd, den, torch.ones_like(den))
-            ex = torch.where(upd, (nrx - rx) - (j11 * dax + j12 * day), torch.zeros_like(rx)) / den_s
-            ey = torch.where(upd, (nry - ry) - (j21 * dax + j22 * day), torch.zeros_like(ry)) / den_s
-            j11, j12, j21, j22 = j11 + ex * dax, j12 + ex * day, j21 + ey * dax, j22 + ey * day
-            rx, ry = nrx, nry
-            if bool((torch.maximum(dax.abs(), day.abs()) < 1e-14 * R).all()) or bool(
-                    (torch.maximum(rx.abs(), ry.abs())[ok0 & alive] < tol * rs.expand_as(rx)[ok0 & alive]).all()):
-                break
-        det = j11 * j22 - j12 * j21
-        good = alive & ok0 & (det.abs() > 1e-12)
-        det_s = torch.where(good, det, torch.ones_like(det))
-        err = torch.maximum(rx.abs(), ry.abs())
+        fast = _numpy_stop_hit(system, par, index, ox, oy, nd)
+        if fast is None:
+            ax, ay, ok0, good, det_s, err = _broyden(torch, stop_hits, stop_hit, ax, ay, tx0, ty0, h, R, rs, iters, tol)
+        else:  # the same iteration on numpy arrays (see _numpy_stop_hit)
+            np_hits = _split_hits(fast)
+            arrays = (t.detach().numpy() for t in (ax, ay, tx0, ty0, h, R, rs))
+            out = _broyden(np, np_hits, fast, *arrays, iters=iters, tol=tol)
+            ax, ay, ok0, good, det_s, err = (torch.from_numpy(np.ascontiguousarray(t)) for t in out)
     if not exact_jacobian and not torch.is_grad_enabled():
         conv = ok0 & good & (err < 1e-8 * rs.clamp_min(1e-6))
         return ax, ay, conv, torch.where(conv, 1.0 / det_s.abs(), torch.zeros_like(det_s))
@@ -837,6 +815,96 @@ def _aim_real(
         ay = ay - torch.where(conv, (-j21 * rx + j11 * ry) / det_s, torch.zeros_like(ry))
     jac = torch.where(conv, 1.0 / det_s.abs(), torch.zeros_like(det_s))
     return ax, ay, conv, jac
+
+
+def _broyden(xp: Any, stop_hits: Any, stop_hit: Any, ax: Any, ay: Any, tx0: Any, ty0: Any, h: Any, R: Any, rs: Any,
+             iters: int, tol: float) -> tuple[Any, ...]:
+    """:func:`_aim_real`'s iteration (no autograd) on arrays of the module ``xp`` (torch, or numpy
+    for :func:`_numpy_stop_hit`): Newton with a forward-difference Jacobian at the start, then
+    Broyden's rank-1 updates (one partial trace per iteration instead of three). Returns
+    (ax, ay, ok, good, det, err): the aim, its rays' arrival, where the Jacobian is usable, its
+    determinant (1 elsewhere) and the stop residual."""
+    (sx, sy, ok0), (sx1, sy1, ok1), (sx2, sy2, ok2) = stop_hits((ax, ay), (ax + h, ay), (ax, ay + h))
+    j11, j21 = (sx1 - sx) / h, (sy1 - sy) / h
+    j12, j22 = (sx2 - sx) / h, (sy2 - sy) / h
+    alive = ok0 & ok1 & ok2
+    rx, ry = sx - tx0, sy - ty0
+    for _ in range(iters):
+        det = j11 * j22 - j12 * j21
+        good = alive & ok0 & (xp.abs(det) > 1e-12)
+        det_s = xp.where(good, det, xp.ones_like(det))
+        dax = xp.where(good, -(j22 * rx - j12 * ry) / det_s, xp.zeros_like(rx))
+        day = xp.where(good, -(-j21 * rx + j11 * ry) / det_s, xp.zeros_like(ry))
+        ax, ay = ax + dax, ay + day
+        sx, sy, ok0 = stop_hit(ax, ay)
+        nrx, nry = sx - tx0, sy - ty0
+        # J ← J + ((Δr − J Δa) Δaᵀ) / (Δaᵀ Δa)
+        den = dax * dax + day * day
+        upd = good & (den > (1e-9 * R) ** 2)  # tiny steps carry only rounding: keep J
+        den_s = xp.where(upd, den, xp.ones_like(den))
+        ex = xp.where(upd, (nrx - rx) - (j11 * dax + j12 * day), xp.zeros_like(rx)) / den_s
+        ey = xp.where(upd, (nry - ry) - (j21 * dax + j22 * day), xp.zeros_like(ry)) / den_s
+        j11, j12, j21, j22 = j11 + ex * dax, j12 + ex * day, j21 + ey * dax, j22 + ey * day
+        rx, ry = nrx, nry
+        both = ok0 & alive
+        if bool((xp.maximum(xp.abs(dax), xp.abs(day)) < 1e-14 * R).all()) or bool(
+                (xp.maximum(xp.abs(rx), xp.abs(ry))[both] < (tol * xp.broadcast_to(rs, rx.shape))[both]).all()):
+            break
+    det = j11 * j22 - j12 * j21
+    good = alive & ok0 & (xp.abs(det) > 1e-12)
+    det_s = xp.where(good, det, xp.ones_like(det))
+    return ax, ay, ok0, good, det_s, xp.maximum(xp.abs(rx), xp.abs(ry))
+
+
+def _split_hits(stop_hit: Any) -> Any:
+    """``stop_hits`` of numpy arrays: several aims in one partial trace, side by side along the rays."""
+
+    def stop_hits(*aims: tuple[np.ndarray, np.ndarray]) -> list[tuple[np.ndarray, ...]]:
+        shape = np.broadcast_shapes(*(t.shape for a in aims for t in a))
+        n = shape[-1]
+        sx, sy, ok = stop_hit(np.concatenate([np.broadcast_to(a[0], shape) for a in aims], -1),
+                              np.concatenate([np.broadcast_to(a[1], shape) for a in aims], -1))
+        cuts = [n * i for i in range(1, len(aims))]
+        return list(zip(np.split(sx, cuts, -1), np.split(sy, cuts, -1), np.split(ok, cuts, -1), strict=True))
+
+    return stop_hits
+
+
+def _numpy_stop_hit(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor, oy: Tensor,
+                    nd: int) -> Any:
+    """The stop crossings of aimed rays ``(ax, ay) -> (sx, sy, ok)`` on numpy arrays, or None where
+    the numpy path does not apply. It applies to an unbatched system held as floats whose surfaces
+    up to the stop are spheres or conics, with an object at infinity and CPU float64 tensors: the
+    aim's small partial traces (tens of rays) are then dominated by the fixed cost of each torch
+    operation (issue 23: a kernel at a new field point)."""
+    s = system.stop
+    if (ox.device.type != "cpu" or ox.dtype != torch.float64 or par.infinite.dim() != 0
+            or not bool(par.infinite)):
+        return None
+    plan = _surface_plan(system, nd)
+    if not all(plan[i].closed and isinstance(plan[i].c, float) for i in range(s + 1)):
+        return None
+    media = _numpy_media(system, index, nd)
+    zep = float(par.entrance_pupil_z)
+    oxn, oyn = ox.detach().numpy(), oy.detach().numpy()
+    norm = 1.0 / np.sqrt(1.0 + oxn * oxn + oyn * oyn)
+    L, M, N = oxn * norm, oyn * norm, norm  # the beam's direction (as _launch)
+
+    def stop_hit(ax: np.ndarray, ay: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # _launch at infinity: the plane through the axial entrance-pupil point normal to the beam
+        sproj = -(ax * L + ay * M)
+        P = np.stack(np.broadcast_arrays(ax + sproj * L, ay + sproj * M, zep + sproj * N))
+        D = np.stack(np.broadcast_arrays(L, M, N, P[0])[:3])
+        opl = np.zeros(P.shape[1:])
+        reason = np.zeros(P.shape[1:], dtype=np.int8)
+        alive = np.ones(P.shape[1:], dtype=bool)
+        with np.errstate(all="ignore"):
+            for i in range(s + 1):
+                P, D, opl, reason, alive = _closed_step_numpy(P, D, opl, reason, alive, plan[i], media[0][i],
+                                                              media[1][i], media[2][i], media[3][i], False)
+        return np.where(alive, P[0], 0.0), np.where(alive, P[1], 0.0), alive
+
+    return stop_hit
 
 
 #: Above this many pupil rays per field point, real aiming Newton-aims a control set and maps the rest.
@@ -913,7 +981,7 @@ def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Ten
     dphi = torch.atan2(ty, tx) - torch.atan2(FY[j], FX[j])
     cs, sn = torch.cos(dphi)[:, None], torch.sin(dphi)[:, None]
     cu, cv, _ = _control_set()
-    V = _monomials(cs * cu + sn * cv, cs * cv - sn * cu, _MAP_DEGREE)[0]  # at R⁻¹ c, [n, n_control, T]
+    V = monomial_values(cs * cu + sn * cv, cs * cv - sn * cu, _MAP_DEGREE)  # at R⁻¹ c, [n, n_control, T]
     ax = torch.einsum("nwt,nct->nwc", CX[j], V)
     ay = torch.einsum("nwt,nct->nwc", CY[j], V)
     cs, sn, sc = cs[..., None], sn[..., None], SC[j][:, None, None]
