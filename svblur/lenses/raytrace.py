@@ -790,8 +790,8 @@ def _aim_real(
             ax, ay, ok0, good, det_s, err = _broyden(torch, stop_hits, stop_hit, ax, ay, tx0, ty0, h, R, rs, iters, tol)
         else:  # the same iteration on numpy arrays (see _numpy_stop_hit)
             np_hits = _split_hits(fast)
-            arrays = (t.detach().numpy() for t in (ax, ay, tx0, ty0, h, R, rs))
-            out = _broyden(np, np_hits, fast, *arrays, iters=iters, tol=tol)
+            axn, ayn, txn, tyn, hn, Rn, rsn = (t.detach().numpy() for t in (ax, ay, tx0, ty0, h, R, rs))
+            out = _broyden(np, np_hits, fast, axn, ayn, txn, tyn, hn, Rn, rsn, iters, tol)
             ax, ay, ok0, good, det_s, err = (torch.from_numpy(np.ascontiguousarray(t)) for t in out)
     if not exact_jacobian and not torch.is_grad_enabled():
         conv = ok0 & good & (err < 1e-8 * rs.clamp_min(1e-6))
