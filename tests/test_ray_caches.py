@@ -198,9 +198,9 @@ def test_a_new_field_point_aims_from_the_kept_aim_turned_to_its_azimuth(monkeypa
 
 @pytest.mark.parametrize("aiming", ["real", "paraxial"])
 def test_spots_only_trace_gives_the_spots_of_the_full_trace(aiming):
-    """Issue 23: ``trace_rays(reference_sphere=False)`` (what real-ray kernels trace) gives the full
-    trace's spots, weights, chief ray, losses and reasons, with some rays lost (the conic system's
-    rims, TIR) and a dense pupil (the fitted aim)."""
+    """Issue 23: ``trace_rays(reference_sphere=False)`` (what real-ray kernels trace, on numpy arrays
+    for this unbatched system) gives the full trace's spots, weights, chief ray, losses and reasons,
+    with some rays lost (the conic system's rims, TIR) and a dense pupil (the fitted aim)."""
     system = _conic_system()
     x, y = torch.tensor([0.0, 2.0, 2.5, 4.0], dtype=F64), torch.tensor([0.0, 1.0, 1.5, -2.0], dtype=F64)
     pupil = rt.pupil_grid(18, 24)
@@ -210,6 +210,9 @@ def test_spots_only_trace_gives_the_spots_of_the_full_trace(aiming):
     for f in ("x", "y", "valid", "weight", "pupil_x", "pupil_y", "chief_x", "chief_y", "chief_valid", "chief_l",
               "chief_m", "paraxial_x", "paraxial_y", "lost", "reason", "image_index"):
         a, b = getattr(spots, f), getattr(full, f)
-        assert a.shape == b.shape, f
-        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=f)
+        assert a.shape == b.shape and a.dtype == b.dtype, f
+        if a.dtype in (torch.bool, torch.int8):
+            assert torch.equal(a, b), f
+        else:  # the numpy path's rounding
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13, msg=f)
     assert float(spots.opd.abs().max()) == 0.0 and spots.opd.shape == full.opd.shape

@@ -870,41 +870,104 @@ def _split_hits(stop_hit: Any) -> Any:
     return stop_hits
 
 
-def _numpy_stop_hit(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor, oy: Tensor,
-                    nd: int) -> Any:
-    """The stop crossings of aimed rays ``(ax, ay) -> (sx, sy, ok)`` on numpy arrays, or None where
-    the numpy path does not apply. It applies to an unbatched system held as floats whose surfaces
-    up to the stop are spheres or conics, with an object at infinity and CPU float64 tensors: the
-    aim's small partial traces (tens of rays) are then dominated by the fixed cost of each torch
-    operation (issue 23: a kernel at a new field point)."""
-    s = system.stop
+class _NumpyBeam(NamedTuple):
+    """What the numpy path traces with: the surface plan and media (numpy), the entrance-pupil plane
+    and the beam's direction cosines ``[n, 1, 1]`` (an object at infinity)."""
+
+    plan: list[_Surface]
+    media: tuple[tuple[np.ndarray, ...], ...]
+    zep: float
+    L: np.ndarray
+    M: np.ndarray
+    N: np.ndarray
+
+
+def _numpy_beam(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor, oy: Tensor, nd: int,
+                last: int) -> _NumpyBeam | None:
+    """The numpy path's data for surfaces ``0 .. last-1``, or None where it does not apply. It
+    applies to an unbatched system held as floats whose surfaces are spheres or conics, with an
+    object at infinity and CPU float64 tensors: a single kernel's traces (tens to a few thousand
+    rays) are then dominated by the fixed cost of each torch operation (issue 23). The caller makes
+    sure that no gradient is wanted."""
     if (ox.device.type != "cpu" or ox.dtype != torch.float64 or par.infinite.dim() != 0
             or not bool(par.infinite)):
         return None
     plan = _surface_plan(system, nd)
-    if not all(plan[i].closed and isinstance(plan[i].c, float) for i in range(s + 1)):
+    if not all(plan[i].closed and isinstance(plan[i].c, float) for i in range(last)):
         return None
-    media = _numpy_media(system, index, nd)
-    zep = float(par.entrance_pupil_z)
     oxn, oyn = ox.detach().numpy(), oy.detach().numpy()
     norm = 1.0 / np.sqrt(1.0 + oxn * oxn + oyn * oyn)
-    L, M, N = oxn * norm, oyn * norm, norm  # the beam's direction (as _launch)
+    return _NumpyBeam(plan, _numpy_media(system, index, nd), float(par.entrance_pupil_z), oxn * norm, oyn * norm,
+                      norm)
+
+
+def _numpy_launch(beam: _NumpyBeam, ax: np.ndarray, ay: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_launch` at infinity on numpy arrays: stacked positions and directions ``[3, ...]`` on the
+    plane through the axial entrance-pupil point normal to the beam."""
+    L, M, N = beam.L, beam.M, beam.N
+    sproj = -(ax * L + ay * M)
+    P = np.stack(np.broadcast_arrays(ax + sproj * L, ay + sproj * M, beam.zep + sproj * N))
+    return P, np.stack(np.broadcast_arrays(L, M, N, P[0])[:3])
+
+
+def _numpy_steps(beam: _NumpyBeam, P: np.ndarray, D: np.ndarray, opl: np.ndarray, reason: np.ndarray,
+                 alive: np.ndarray, first: int, last: int, clip: bool) -> tuple[np.ndarray, ...]:
+    """Surfaces ``first .. last-1`` by :func:`_closed_step_numpy`."""
+    n1s, mus, mu2s, one_mu2s = beam.media
+    with np.errstate(all="ignore"):  # dropped rays' placeholders may overflow; they are masked as in torch
+        for i in range(first, last):
+            P, D, opl, reason, alive = _closed_step_numpy(P, D, opl, reason, alive, beam.plan[i], n1s[i], mus[i],
+                                                          mu2s[i], one_mu2s[i], clip)
+    return P, D, opl, reason, alive
+
+
+def _numpy_stop_hit(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor, oy: Tensor,
+                    nd: int) -> Any:
+    """The stop crossings of aimed rays ``(ax, ay) -> (sx, sy, ok)`` on numpy arrays (the aim's
+    partial traces of tens of rays, issue 23: a kernel at a new field point), or None where the
+    numpy path does not apply (:func:`_numpy_beam`)."""
+    s = system.stop
+    beam = _numpy_beam(system, par, index, ox, oy, nd, s + 1)
+    if beam is None:
+        return None
 
     def stop_hit(ax: np.ndarray, ay: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        # _launch at infinity: the plane through the axial entrance-pupil point normal to the beam
-        sproj = -(ax * L + ay * M)
-        P = np.stack(np.broadcast_arrays(ax + sproj * L, ay + sproj * M, zep + sproj * N))
-        D = np.stack(np.broadcast_arrays(L, M, N, P[0])[:3])
-        opl = np.zeros(P.shape[1:])
-        reason = np.zeros(P.shape[1:], dtype=np.int8)
-        alive = np.ones(P.shape[1:], dtype=bool)
-        with np.errstate(all="ignore"):
-            for i in range(s + 1):
-                P, D, opl, reason, alive = _closed_step_numpy(P, D, opl, reason, alive, plan[i], media[0][i],
-                                                              media[1][i], media[2][i], media[3][i], False)
+        P, D = _numpy_launch(beam, ax, ay)
+        shape = P.shape[1:]
+        P, D, _, _, alive = _numpy_steps(beam, P, D, np.zeros(shape), np.zeros(shape, dtype=np.int8),
+                                         np.ones(shape, dtype=bool), 0, s + 1, False)
         return np.where(alive, P[0], 0.0), np.where(alive, P[1], 0.0), alive
 
     return stop_hit
+
+
+def _numpy_spots(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, aim_ok: Tensor, shape: torch.Size,
+                 clip: bool, stop_targets: tuple[Tensor, Tensor, Tensor] | None,
+                 aim_tolerance: float) -> tuple[Tensor, Tensor, Tensor, bool]:
+    """The spots-only trace (:func:`trace_rays` with ``reference_sphere=False``) from the launch to
+    the sensor on numpy arrays: positions on the plane ``[2, ...]``, directions ``[3, ...]``, reasons,
+    and whether a real-aimed ray was found off its stop target (``stop_targets``: r_stop·px,
+    r_stop·py and r_stop; those rays are dropped, reason 4, as the torch path drops them)."""
+    P, D = _numpy_launch(beam, ax.detach().numpy(), ay.detach().numpy())
+    reason = np.broadcast_to(np.where(aim_ok.numpy(), _NP_CODES[0], _NP_CODES[4]), shape)
+    alive = reason == 0
+    s = system.stop
+    P, D, opl, reason, alive = _numpy_steps(beam, P, D, np.zeros(shape), reason, alive, 0, s + 1, clip)
+    missed = False
+    if stop_targets is not None:
+        tx, ty, rs = (t.numpy() for t in stop_targets)
+        miss = alive & (np.maximum(np.abs(P[0] - tx), np.abs(P[1] - ty)) > aim_tolerance * rs)
+        missed = bool(miss.any())
+        reason = np.where(miss, _NP_CODES[4], reason)
+        alive = alive & ~miss
+    P, D, opl, reason, alive = _numpy_steps(beam, P, D, opl, reason, alive, s + 1, system.n_surfaces, clip)
+    fwd = D[2] > 1e-12
+    reason = np.where(alive & ~fwd, _NP_CODES[1], reason)
+    alive = alive & fwd
+    with np.errstate(all="ignore"):
+        t = np.where(alive, (float(system.image_z) - P[2]) / np.where(fwd, D[2], 1.0), 0.0)
+    XY = np.where(alive, P[:2] + t * D[:2], 0.0)
+    return torch.from_numpy(XY), torch.from_numpy(D), torch.from_numpy(reason), missed
 
 
 #: Above this many pupil rays per field point, real aiming Newton-aims a control set and maps the rest.
@@ -1448,8 +1511,22 @@ def trace_rays(
             # the central-difference Jacobian in both grad modes)
             mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 1)
         ax, ay, aim_ok, jac = mapped
-    rays = _launch(ax, ay, OX, OY, par, system, nd)
     shape = batch + (system.wavelengths.numel(), PX.numel())
+    beam = None
+    if not reference_sphere and not (torch.is_grad_enabled() and any(
+            isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt, ax, ay))):
+        beam = _numpy_beam(system, par, index, OX, OY, nd, system.n_surfaces)
+    if beam is not None:  # the same trace on numpy arrays (a few µs per operation less)
+        rs = v(par.stop_radius.abs())
+        XY, D, reason, missed = _numpy_spots(beam, system, ax, ay, aim_ok, shape, clip,
+                                             (rs * PX, rs * PY, rs) if ray_aiming == "real" else None, aim_tolerance)
+        if missed and not refine and PX.numel() > FAST_AIM_MIN_RAYS:
+            return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
+                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
+                              reference_sphere=reference_sphere)
+        return _assemble_spots(XY, D, reason, system, PX, PY, pw, jac, index[..., -1].unsqueeze(-1), parx, pary,
+                               shape)
+    rays = _launch(ax, ay, OX, OY, par, system, nd)
     # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
     codes = _failure_codes(rays.reason)
     reason = torch.where(aim_ok, codes[0], codes[4]).expand(shape)
