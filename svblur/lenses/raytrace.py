@@ -1006,13 +1006,14 @@ def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) 
 def _warm_tag(system: RaySystem, par: ParaxialData, ox: Tensor, oy: Tensor) -> tuple | None:
     """What a later aim compares to warm-start from this one: the front group's layout and
     first-order data (stop, surfaces to it, an unbatched lens only), its entrance pupil and the
-    field points ``[n]`` (object slopes or heights)."""
+    field points ``[n]`` (object slopes or heights); numpy copies (the comparison is a handful of
+    small array operations, cheaper in numpy than in torch)."""
     if len(system.batch_shape) != 0:
         return None
     s = system.stop
-    front = torch.cat((system.curvature[: s + 1], system.thickness[: s + 1])).detach()
+    front = np.concatenate([t[: s + 1].detach().cpu().numpy() for t in (system.curvature, system.thickness)])
     return (s, system.n_surfaces, front, float(par.entrance_pupil_radius), float(par.stop_radius.abs()),
-            ox.detach().reshape(-1), oy.detach().reshape(-1))
+            ox.detach().reshape(-1).cpu().numpy(), oy.detach().reshape(-1).cpu().numpy())
 
 
 def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Tensor,
@@ -1027,28 +1028,37 @@ def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Ten
     if tag is None or not _AIM_MAPS or len(shape) != 3:
         return None
     s, n_s, front, r_ep, _, tx, ty = tag
-    if tx.numel() != shape[0]:
+    if tx.size != shape[0]:
         return None
     pool = []
     for coef_x, coef_y, other in reversed(_AIM_MAPS.values()):
         if (other is None or other[:2] != (s, n_s) or coef_x.dim() != 3 or coef_x.shape[1] != shape[1]
-                or other[5].numel() != coef_x.shape[0]):
+                or other[5].size != coef_x.shape[0] or other[2].shape != front.shape):
             continue
-        if not bool(((other[2] - front).abs() <= 0.05 * front.abs().clamp_min(1e-3)).all()):
+        if not bool((np.abs(other[2] - front) <= 0.05 * np.maximum(np.abs(front), 1e-3)).all()):
             continue
-        pool.append((coef_x, coef_y, other[5], other[6], torch.full_like(other[5], r_ep / other[3])))
+        pool.append((coef_x, coef_y, other[5], other[6], r_ep / other[3]))
     if not pool:
         return None
-    CX, CY, FX, FY, SC = (torch.cat(parts) for parts in zip(*pool, strict=True))
-    j = (torch.hypot(tx, ty)[:, None] - torch.hypot(FX, FY)[None, :]).abs().argmin(1)
-    dphi = torch.atan2(ty, tx) - torch.atan2(FY[j], FX[j])
-    cs, sn = torch.cos(dphi)[:, None], torch.sin(dphi)[:, None]
+    FX, FY = np.concatenate([p[2] for p in pool]), np.concatenate([p[3] for p in pool])
+    j = np.abs(np.hypot(tx, ty)[:, None] - np.hypot(FX, FY)[None, :]).argmin(1)
+    dphi = np.arctan2(ty, tx) - np.arctan2(FY[j], FX[j])
+    cs, sn = np.cos(dphi)[:, None], np.sin(dphi)[:, None]
+    # the kept fit nearest to each point (its lens, its row)
+    first = np.cumsum([0] + [p[2].size for p in pool])
+    k = np.searchsorted(first, j, side="right") - 1
+    rows = [(int(a), int(b)) for a, b in zip(k, j - first[k], strict=True)]
+    CX = np.stack([pool[a][0][b].detach().cpu().numpy() for a, b in rows])  # [n, W, T]
+    CY = np.stack([pool[a][1][b].detach().cpu().numpy() for a, b in rows])
+    sc = np.array([pool[a][4] for a, _ in rows])[:, None, None]
     cu, cv, _ = _control_set()
-    V = monomial_values(cs * cu + sn * cv, cs * cv - sn * cu, _MAP_DEGREE)  # at R⁻¹ c, [n, n_control, T]
-    ax = torch.einsum("nwt,nct->nwc", CX[j], V)
-    ay = torch.einsum("nwt,nct->nwc", CY[j], V)
-    cs, sn, sc = cs[..., None], sn[..., None], SC[j][:, None, None]
-    return (cs * ax - sn * ay) * sc, (sn * ax + cs * ay) * sc
+    rot = torch.from_numpy(np.stack((cs, sn)))  # [2, n, 1]
+    V = monomial_values(rot[0] * cu + rot[1] * cv, rot[0] * cv - rot[1] * cu, _MAP_DEGREE).numpy()  # at R⁻¹ c
+    ax, ay = np.einsum("nwt,nct->nwc", CX, V), np.einsum("nwt,nct->nwc", CY, V)
+    c3, s3 = cs[..., None], sn[..., None]
+    like = pool[0][0]
+    return (torch.from_numpy((c3 * ax - s3 * ay) * sc).to(like.device),
+            torch.from_numpy((s3 * ax + c3 * ay) * sc).to(like.device))
 
 
 @functools.lru_cache(maxsize=1)
