@@ -1346,20 +1346,25 @@ def _build_ray_system(p: Any, wavelengths: object | None) -> RaySystem:
     ip = getattr(st, "ideal_power", None)
     ideal = None if ip is None else ip.reshape(-1, ip.shape[-1])[0]  # one value per surface: not batched
     odd = getattr(st, "odd_aspheric", None)
-    prim = p.tensors(torch.as_tensor((float(p.wavelength),), dtype=torch.float64))
-    epr = _entrance_pupil_radius(p, prim)
+    # the primary wavelength's indices: a row of those already evaluated when it is one of the
+    # wavelengths (the usual case: a second evaluation of the glasses is ~140 tensor operations)
+    k = next((i for i, v in enumerate(lam_t.tolist()) if v == float(p.wavelength)), None)
+    prim_index = (st.index[..., k, :] if k is not None
+                  else p.tensors(torch.as_tensor((float(p.wavelength),), dtype=torch.float64)).index[..., 0, :])
+    epr = _entrance_pupil_radius(p, st)
     return RaySystem(
-        st.curvature, st.conic, st.aspheric, st.thickness, st.semi_diameter, st.index, prim.index[..., 0, :],
+        st.curvature, st.conic, st.aspheric, st.thickness, st.semi_diameter, st.index, prim_index,
         int(st.stop), torch.as_tensor(st.object_distance, dtype=torch.float64), epr, lam_t, ww_t / ww_t.sum(),
         ideal, odd,
     )
 
 
-def _entrance_pupil_radius(p: Any, prim: Any) -> Tensor:
+def _entrance_pupil_radius(p: Any, tensors: Any) -> Tensor:
     """R_ep of a prescription at its primary wavelength, from its own paraxial data (which reads
-    the entrance-pupil diameter, F-number or stop semi-diameter it was given)."""
+    the entrance-pupil diameter, F-number or stop semi-diameter it was given), over the batch of
+    its ``tensors``."""
     r = p.paraxial().entrance_pupil.radius
-    return torch.as_tensor(r, dtype=torch.float64).expand(prim.curvature.shape[:-1])
+    return torch.as_tensor(r, dtype=torch.float64).expand(tensors.curvature.shape[:-1])
 
 
 def field_from_angle(lens: object, angle_deg: object, azimuth_deg: object = 90.0) -> tuple[Tensor, Tensor]:

@@ -105,21 +105,22 @@ def _spectral_system(lens: object, wavelength: object | None, spectrum: Any) -> 
 
 
 def _spot_moments(tr: RayTrace, cx: Tensor, cy: Tensor, p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Spectrally weighted centroid offset (px) ``[*batch, 2]``, covariance ``[*batch, 2, 2]`` and lost light."""
+    """Spectrally weighted centroid offset (px) ``[*batch, 2]``, covariance ``[*batch, 2, 2]`` and lost light.
+
+    Two passes (the centroid, then the moments about it) as two matrix products over the rays of all
+    wavelengths: a dozen tensor operations, which is what a single kernel pays for (issue 23)."""
     ww = tr.wavelength_weights
-    w = tr.weight * ww[:, None]  # [*batch, W, R]; each wavelength's rays sum to its weight (or 0)
-    tot = w.sum((-1, -2))
-    ts = torch.where(tot > 0, tot, 1.0)[..., None]
-    # x and y stacked last-but-two: [*batch, 2, W, R]
-    XY = (torch.stack((tr.x, tr.y), -3) - torch.stack((cx, cy), -1)[..., None, None]) / p[..., None, None, None]
-    m = (w[..., None, :, :] * XY).sum((-1, -2)) / ts  # [*batch, 2]
-    d = XY - m[..., None, None]
-    wd = w[..., None, :, :] * d
-    sxx_syy = (wd * d).sum((-1, -2)) / ts
-    sxy = (wd[..., 0, :, :] * d[..., 1, :, :]).sum((-1, -2)) / ts[..., 0]
-    cov = torch.stack((sxx_syy[..., 0], sxy, sxy, sxx_syy[..., 1]), -1).reshape(sxy.shape + (2, 2))
+    lead = tr.x.shape[:-2]
+    w = (tr.weight * ww[:, None]).reshape(lead + (1, -1))  # [*batch, 1, W·R]; each wavelength sums to its weight
+    tot = w.sum(-1, keepdim=True)
+    w = w / torch.where(tot > 0, tot, 1.0)
+    XY = ((torch.stack((tr.x, tr.y), -3) - torch.stack((cx, cy), -1)[..., None, None])
+          / p[..., None, None, None]).reshape(lead + (2, -1))  # [*batch, 2, W·R]
+    m = XY @ w.transpose(-1, -2)  # [*batch, 2, 1]
+    d = XY - m
+    cov = (d * w) @ d.transpose(-1, -2)
     lost = 1.0 - ((1.0 - tr.lost) * ww).sum(-1)
-    return m, cov, lost
+    return m[..., 0], cov, lost
 
 
 def real_ray_spots(
