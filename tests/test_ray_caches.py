@@ -216,3 +216,18 @@ def test_spots_only_trace_gives_the_spots_of_the_full_trace(aiming):
         else:  # the numpy path's rounding
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13, msg=f)
     assert float(spots.opd.abs().max()) == 0.0 and spots.opd.shape == full.opd.shape
+
+
+def test_a_kernel_with_gradients_takes_the_torch_path_to_the_same_kernel():
+    """Issue 23: a lens whose tensors carry a gradient is traced by torch (the numpy path never sees
+    it) and gives the kernel of the numpy path; its gradient flows."""
+    from svblur import psf_kernel
+
+    system = rt.ray_system(presets.cooke_triplet())
+    c = system.curvature.clone().requires_grad_(True)
+    kw = dict(model="real_rays", plane="sensor", ray_aiming="paraxial", dtype=F64)
+    with_grad = psf_kernel(system._replace(curvature=c), 0.0, 8.0, 0.01, 9, **kw)
+    plain = psf_kernel(system, 0.0, 8.0, 0.01, 9, **kw)
+    torch.testing.assert_close(with_grad.detach(), plain, rtol=0, atol=1e-12)
+    (g,) = torch.autograd.grad((with_grad * torch.arange(81, dtype=F64).reshape(9, 9)).sum(), c)
+    assert bool(torch.isfinite(g).all()) and float(g.abs().max()) > 0
