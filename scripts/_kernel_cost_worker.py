@@ -34,6 +34,22 @@ def main() -> None:
     rr_x, rr_y = 0.6 * full * t16, 0.5 * full * t16
     df_y = 15.0 * t16
 
+    # a new field point every call (the aim's warm start from the kept ones, no kept aim of its own),
+    # and a new lens every call (its ray system, paraxial data and aim built afresh): issue 23
+    gen = torch.Generator().manual_seed(23)
+
+    def new_points(n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        u = torch.rand(2, n, generator=gen, dtype=torch.float64)
+        return 0.7 * full * u[0], 0.6 * full * u[1]
+
+    made = iter([pr.scaled(1.0 + 1e-4 * (i + 1)) for i in range(120)])
+
+    def new_lens():  # built before the timing while they last
+        return next(made, None) or pr.scaled(1.0 - 1e-4 * float(torch.rand((), generator=gen)))
+
+    def rr(lens, x, y):
+        return psf_kernel(lens, x, y, pitch_rr, 31, model="real_rays", plane="sensor")
+
     cases = {
         "Lens gaussian": (lambda: psf_kernel(lens, 0.3, 0.2, 0.004, 31),
                           lambda: psf_kernel(lens, 0.3 * t64, 0.2 * t64, 0.004, 31), 64),
@@ -42,6 +58,10 @@ def main() -> None:
         "Cooke real_rays": (
             lambda: psf_kernel(pr, float(rr_x[9]), float(rr_y[9]), pitch_rr, 31, model="real_rays", plane="sensor"),
             lambda: psf_kernel(pr, rr_x, rr_y, pitch_rr, 31, model="real_rays", plane="sensor"), 16),
+        "Cooke real_rays, new point": (lambda: rr(pr, *(float(t) for t in new_points(1))),
+                                       lambda: rr(pr, *new_points(16)), 16),
+        "Cooke real_rays, new lens": (lambda: rr(new_lens(), float(rr_x[9]), float(rr_y[9])),
+                                      lambda: rr(new_lens(), rr_x, rr_y), 16),
         "Cooke diffraction": (
             lambda: psf_kernel(pr, 0.0, float(df_y[9]), 0.004, 31, model="diffraction", plane="sensor"),
             lambda: psf_kernel(pr, 0.0 * df_y, df_y, 0.004, 31, model="diffraction", plane="sensor"), 16),

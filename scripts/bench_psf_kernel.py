@@ -192,18 +192,20 @@ _COST_TARGETS = {"Lens gaussian": (None, 2.0), "Lens diffraction": (None, None),
                  "Cooke diffraction": (20.0, None)}
 
 
-def _cost_run(tree: Path, repeats: int) -> dict:
+def _cost_run(tree: Path, repeats: int, cases: list[str] | None = None) -> dict:
     import json
     import os
     import subprocess
 
     env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    out = subprocess.run([sys.executable, str(Path(__file__).with_name("_kernel_cost_worker.py")), str(repeats)],
+    out = subprocess.run([sys.executable, str(Path(__file__).with_name("_kernel_cost_worker.py")), str(repeats)]
+                         + ([",".join(cases)] if cases else []),
                          env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def kernel_cost_section(parents: list[str] | str | None, rounds: int = 2, repeats: int = 5) -> str:
+def kernel_cost_section(parents: list[str] | str | None, rounds: int = 2, repeats: int = 5,
+                        cases: list[str] | None = None) -> str:
     """Per model and optics: one 31×31 kernel alone, and per kernel in a batch, for this tree and
     (side by side, alternating subprocesses) each parent tree (``label=path`` or a path); the thread's
     CPU time, medians."""
@@ -217,7 +219,7 @@ def kernel_cost_section(parents: list[str] | str | None, rounds: int = 2, repeat
     runs: dict[str, list[dict]] = {k: [] for k in trees}
     for _ in range(rounds):
         for k, t in trees.items():
-            runs[k].append(_cost_run(t, repeats))
+            runs[k].append(_cost_run(t, repeats, cases))
     med = {k: {case: {f: statistics.median(r[case][f] for r in v) for f in ("single", "batch")}
                for case in v[0]} for k, v in runs.items()}
     others = [k for k in trees if k != "this"]
@@ -249,7 +251,9 @@ def kernel_cost_section(parents: list[str] | str | None, rounds: int = 2, repeat
         "subprocesses per tree" + (" (" + ", ".join(f"`{k}` = {trees[k].name}" for k in others) + ")" if others
                                    else "") + ". Lens = `single_lens_camera(defocus="
         "-0.084)` at 4 µm pixels; Cooke = `cooke_triplet()` with its 3 wavelengths (real rays on the 1024² sensor's "
-        f"pitch, diffraction at 4 µm pixels, {samp}). Batches: field points along the diagonal.\n\n"
+        f"pitch, diffraction at 4 µm pixels, {samp}). Batches: field points along the diagonal. *New point*: a fresh "
+        "random field point every call (16 for the batch), so no kept aim of its own; *new lens*: a fresh scaled copy "
+        "of the triplet every call (its ray system, paraxial data and aim built anew).\n\n"
         + markdown_table(head, rows)
     )
 
@@ -275,9 +279,12 @@ def main(argv=None) -> str:
                     help="a checkout of the code before (e.g. a git worktree) to time beside, as PATH or LABEL=PATH; "
                          "may be given more than once")
     ap.add_argument("--no-write", action="store_true", help="print only, do not update docs/benchmarks.md")
+    ap.add_argument("--cases", default=None,
+                    help="--kernel-cost: comma-separated rows of _kernel_cost_worker.py to time (default all)")
     args = ap.parse_args(argv)
     if args.kernel_cost:
-        text = kernel_cost_section(args.parent, rounds=2 if args.small else 3, repeats=max(3, args.repeats))
+        text = kernel_cost_section(args.parent, rounds=2 if args.small else 3, repeats=max(3, args.repeats),
+                                   cases=args.cases.split(",") if args.cases else None)
         print(text)
         if not args.no_write:
             write_section("bench_psf_kernel_cost", text)
