@@ -58,9 +58,9 @@ def main() -> None:
         "Cooke real_rays": (
             lambda: psf_kernel(pr, float(rr_x[9]), float(rr_y[9]), pitch_rr, 31, model="real_rays", plane="sensor"),
             lambda: psf_kernel(pr, rr_x, rr_y, pitch_rr, 31, model="real_rays", plane="sensor"), 16),
-        "Cooke real_rays, new point": (lambda: rr(pr, *(float(t) for t in new_points(1))),
+        "Cooke real_rays (new point)": (lambda: rr(pr, *(float(t) for t in new_points(1))),
                                        lambda: rr(pr, *new_points(16)), 16),
-        "Cooke real_rays, new lens": (lambda: rr(new_lens(), float(rr_x[9]), float(rr_y[9])),
+        "Cooke real_rays (new lens)": (lambda: rr(new_lens(), float(rr_x[9]), float(rr_y[9])),
                                       lambda: rr(new_lens(), rr_x, rr_y), 16),
         "Cooke diffraction": (
             lambda: psf_kernel(pr, 0.0, float(df_y[9]), 0.004, 31, model="diffraction", plane="sensor"),
