@@ -1013,7 +1013,7 @@ def _warm_tag(system: RaySystem, par: ParaxialData, ox: Tensor, oy: Tensor) -> t
     s = system.stop
     front = np.concatenate([t[: s + 1].detach().cpu().numpy() for t in (system.curvature, system.thickness)])
     return (s, system.n_surfaces, front, float(par.entrance_pupil_radius), float(par.stop_radius.abs()),
-            ox.detach().reshape(-1).cpu().numpy(), oy.detach().reshape(-1).cpu().numpy())
+            ox.detach().reshape(-1).cpu().numpy(), oy.detach().reshape(-1).cpu().numpy(), front.tobytes())
 
 
 def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Tensor,
@@ -1027,7 +1027,7 @@ def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Ten
     tag = _warm_tag(system, par, ox, oy)
     if tag is None or not _AIM_MAPS or len(shape) != 3:
         return None
-    s, n_s, front, r_ep, _, tx, ty = tag
+    s, n_s, front, r_ep, _, tx, ty, front_bytes = tag
     if tx.size != shape[0]:
         return None
     pool = []
@@ -1035,7 +1035,9 @@ def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Ten
         if (other is None or other[:2] != (s, n_s) or coef_x.dim() != 3 or coef_x.shape[1] != shape[1]
                 or other[5].size != coef_x.shape[0] or other[2].shape != front.shape):
             continue
-        if not bool((np.abs(other[2] - front) <= 0.05 * np.maximum(np.abs(front), 1e-3)).all()):
+        # the same front group (the usual case: one lens, many points) without array operations
+        if other[7] != front_bytes and not bool((np.abs(other[2] - front) <= 0.05 * np.maximum(np.abs(front),
+                                                                                             1e-3)).all()):
             continue
         pool.append((coef_x, coef_y, other[5], other[6], r_ep / other[3]))
     if not pool:
