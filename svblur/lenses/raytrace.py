@@ -454,9 +454,16 @@ def _closed_step_numpy(
     n1: np.ndarray, mu: np.ndarray, mu2: np.ndarray, one_mu2: np.ndarray, clip: bool,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_closed_step` on numpy arrays, for an unbatched system (``s``'s values are floats) and
-    rays without gradients on the CPU: the same arithmetic in the same order (equal to ~1e-15), at
-    about half the fixed cost per operation of torch's eager dispatch, which is what a single kernel's
-    few thousand rays pay (issue 23). :func:`_trace_state` picks it; the test holds the two equal."""
+    rays without gradients on the CPU: the same arithmetic in the same order for the rays that
+    arrive (equal to ~1e-15), at about half the fixed cost per operation of torch's eager dispatch,
+    which is what a single kernel's few thousand rays pay (issue 23). :func:`_trace_state` picks it;
+    tests hold the two equal, reasons included.
+
+    Fewer operations than the torch step: a ray that misses gets a NaN root (no clamping; the
+    caller runs it under ``np.errstate(all="ignore")``) and fails the finiteness test; a ray that
+    fails keeps its place but may carry NaN directions from then on (every consumer masks them by
+    ``alive``); the failure codes are formed only where a ray fails here (1 missed, 2 vignetted,
+    3 total internal reflection, in that precedence). The outputs have torch's shapes."""
     c, k, z0 = s.c, s.k, s.z0
     assert isinstance(c, float) and isinstance(k, float) and isinstance(z0, float)
     x, y, z = P
@@ -476,13 +483,9 @@ def _closed_step_numpy(
     a: np.ndarray | float = c if sphere else c * (1.0 + k * (N * N))
     disc = nh * nh
     disc -= a * q
-    ok = disc >= 0.0
-    root = np.copysign(np.sqrt(np.maximum(disc, 1e-300)), N)
+    root = np.copysign(np.sqrt(disc), N)  # NaN where the ray misses (disc < 0)
     first = nh * root >= 0.0
-    d = np.where(first, nh + root, a)
-    d_ok = np.abs(d) > 1e-300
-    ok &= d_ok
-    t = np.where(ok, np.where(first, q, nh - root) / np.where(d_ok, d, 1.0), 0.0)
+    t = np.where(first, q, nh - root) / np.where(first, nh + root, a)  # inf or NaN where it cannot be met
     P2 = P + t * D
     px, py, pzg = P2
     u = px * px
@@ -490,7 +493,7 @@ def _closed_step_numpy(
     kc = c if sphere else c * (1.0 + k)
     w = pzg * -kc
     w += 1.0 + kc * z0
-    ok &= (w >= -1e-12) & np.isfinite(t)
+    ok = (w >= -1e-12) & np.isfinite(t)
     cdot = L * px
     cdot += M * py
     cos_i = N * w
@@ -501,19 +504,26 @@ def _closed_step_numpy(
         cos_i *= inv
     kq = one_mu2 + mu2 * (cos_i * cos_i)
     ok_r = kq >= 0.0
-    g = np.copysign(np.sqrt(np.maximum(kq, 1e-300)), cos_i)
+    g = np.copysign(np.sqrt(kq), cos_i)
     g -= mu * cos_i
-    codes = _NP_CODES
-    code = np.where(ok_r, codes[0], codes[3])
+    good = ok & ok_r
+    inside = None
     if clip and s.sd2 is not None:
-        code = np.where(u <= s.sd2, code, codes[2])
-    code = np.where(ok, code, codes[1])
-    reason = np.where(alive, code, reason)
-    alive = reason == 0
-    t = np.where(alive, t, 0.0)
-    g = np.where(alive, g if inv is None else g * inv, 0.0)
+        inside = u <= s.sd2
+        good &= inside
+    fails = alive & ~good
+    if fails.any():
+        codes = _NP_CODES
+        code = np.where(ok, codes[3] if inside is None else np.where(inside, codes[3], codes[2]), codes[1])
+        reason = np.where(fails, code, reason)
+    elif reason.shape != fails.shape:  # the rays' full shape, as torch's where gives it
+        reason = np.broadcast_to(reason, fails.shape).copy()
+    alive = alive & good
+    t = np.where(alive, t, 0.0)  # a dropped ray stays where it failed (and the rays take their full shape)
     P = P + t * D
     opl = opl + n1 * t
+    if inv is not None:
+        g *= inv
     D = mu * D
     D[:2] -= (g * c) * P2[:2]
     D[2] += g * w
