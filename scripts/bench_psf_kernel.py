@@ -286,7 +286,7 @@ def main(argv=None) -> str:
         text = kernel_cost_section(args.parent, rounds=2 if args.small else 3, repeats=max(3, args.repeats),
                                    cases=args.cases.split(",") if args.cases else None)
         print(text)
-        if not args.no_write:
+        if not args.no_write and not args.cases:  # the section holds every row
             write_section("bench_psf_kernel_cost", text)
         return text
     if args.real_rays_only:
