@@ -282,6 +282,33 @@ def _table_cells(m: int, half: bool) -> tuple[Tensor, ...]:
     return _GEOMETRY[key]
 
 
+def _traced_pupil(m: int | None, half: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """The pupil ``(px, py, weight)`` handed to ``trace_rays``, built once per (m, half): the coarse pattern
+    followed by the m-cell table's traced cells (weight ``_TABLE_RAY_WEIGHT``; m None: the coarse rays
+    alone). The same tensors call after call, so that ``trace_rays`` validates them and builds their aiming
+    monomials once (its pupil cache is by identity; issue 23: a single kernel rebuilt them every call)."""
+    key = ("traced", m, half)
+    if key not in _GEOMETRY:
+        cpx, cpy, cpw = _coarse_pattern()
+        if m is None:
+            _GEOMETRY[key] = (cpx, cpy, cpw)
+        else:
+            qx, qy = _table_cells(m, half)[4:6]
+            _GEOMETRY[key] = (torch.cat((cpx, qx)), torch.cat((cpy, qy)),
+                              torch.cat((cpw, torch.full_like(qx, _TABLE_RAY_WEIGHT))))
+    return _GEOMETRY[key]  # type: ignore[return-value]
+
+
+def _fine_pupil(m: int, half: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """The m-cell table's traced cells alone with equal weights (what ``trace_rays`` gives a pair of
+    coordinates), built once per (m, half) for the same reason as :func:`_traced_pupil`."""
+    key = ("fine", m, half)
+    if key not in _GEOMETRY:
+        qx, qy = _table_cells(m, half)[4:6]
+        _GEOMETRY[key] = (qx, qy, torch.full_like(qx, 1.0 / qx.numel()))
+    return _GEOMETRY[key]  # type: ignore[return-value]
+
+
 def _turn(flat_x: Tensor, flat_y: Tensor, turn: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The traced field points and the turn back ``cos, sin`` ``[B]``: R(θ)·(0, r) = (x, y) when ``turn``
     (the field point onto the +y axis), else the field points themselves and the identity."""
@@ -359,14 +386,8 @@ def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_a
     (``VIGNETTED_TRACE_SAMPLES``, traced again on its own)."""
     turn = not (flat_x.requires_grad or flat_y.requires_grad)  # both table sizes are even
     tx, ty, cos, sin = _turn(flat_x, flat_y, turn)
-    cpx, cpy, cpw = _coarse_pattern()
-    nc = cpx.numel()
-    if table:
-        qx, qy = _table_cells(TRACE_SAMPLES, turn)[4:6]
-        pupil = (torch.cat((cpx, qx)), torch.cat((cpy, qy)),
-                 torch.cat((cpw, torch.full_like(qx, _TABLE_RAY_WEIGHT))))
-    else:
-        pupil = (cpx, cpy, cpw)
+    nc = _coarse_pattern()[0].numel()
+    pupil = _traced_pupil(TRACE_SAMPLES if table else None, turn)
     tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=pupil,
                     aim_tolerance=AIM_TOLERANCE)  # [B, W, R]
     coarse = _coarse_back(_rays(tr, slice(0, nc)) if table else tr, cos, sin, batch)
@@ -376,8 +397,8 @@ def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_a
     if bool(coarse.valid.all()):
         images = _table_images(_rays(tr, slice(nc, None)), TRACE_SAMPLES, turn, cos, sin, batch)
     if images is None or not bool((images[0][:, -1] == 1).all()):  # rays lost inside the pupil: the fine table
-        qx, qy = _table_cells(VIGNETTED_TRACE_SAMPLES, turn)[4:6]
-        tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=(qx, qy),
+        tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming,
+                        pupil=_fine_pupil(VIGNETTED_TRACE_SAMPLES, turn),
                         aim_tolerance=AIM_TOLERANCE)
         images = _table_images(tr, VIGNETTED_TRACE_SAMPLES, turn, cos, sin, batch)
     return coarse, images
