@@ -162,7 +162,7 @@ def test_one_trace_keeps_the_coarse_lost_fraction_bit_for_bit(aiming: str) -> No
     assert float(lost_open.abs().max()) == 0.0
 
 
-def test_single_lens_kernel_float_paths_are_the_tensor_paths_bit_for_bit() -> None:
+def test_single_lens_kernel_float_paths_are_the_tensor_paths_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
     """One field point of an unbatched Lens takes Python-float paths (coefficients, input checks, the
     sampling plan, 2-D DFT products: issue 23, wave6). They are the same float64 operations, so a
     single kernel equals the same kernel computed through the tensor paths (a batch of one, [1]-shaped
@@ -183,14 +183,24 @@ def test_single_lens_kernel_float_paths_are_the_tensor_paths_bit_for_bit() -> No
         b = diffraction_kernel(lens, 0.7 * one, -0.4 * one, 0.006 * one, 9, plane=plane, dtype=dtype,
                                center=cb, wavelength=5.5e-4 * one)
         assert torch.equal(a, b[0])
+    import svblur.psf.pupil_transform as pt
+
+    def tensor_rules(*args: object) -> object:  # the same plan with the Python-float path switched off
+        with monkeypatch.context() as m:
+            m.setattr(pt, "_PLAN_FLOATS_MAX", 0)
+            return _plan(*args)  # type: ignore[arg-type]
+
     for g in (0.05, 0.3, 0.61, 1.7):
         for reach in (0.0, 0.8, 3.3, 40.0):
             gt, rt = torch.tensor([[g]], dtype=torch.float64), torch.tensor([[reach]], dtype=torch.float64)
-            p1 = _plan(gt, rt, 31, None, None, 512, 9)
-            p2 = _plan(gt.expand(2, 1), rt.expand(2, 1), 31, None, None, 512, 9)  # the tensor rules
-            assert (p1.n, p1.s, p1.window, p1.n_req, p1.s_req, p1.notes) == (p2.n, p2.s, p2.window, p2.n_req,
-                                                                             p2.s_req, p2.notes)
-            assert torch.equal(p1.aliased, p2.aliased[:1])
+            # one kernel at one λ, and a batch of kernels × three wavelengths (a prescription's), as floats
+            for gg, rr in ((gt, rt), (torch.cat((gt, 0.5 * gt, 1.3 * gt), 1).expand(3, 3) * torch.tensor(
+                    [[1.0], [0.7], [1.1]], dtype=torch.float64), rt * torch.tensor([[1.0], [2.0], [0.5]]))):
+                p1 = _plan(gg, rr, 31, None, None, 512, 9)
+                p2 = tensor_rules(gg, rr, 31, None, None, 512, 9)
+                assert (p1.n, p1.s, p1.window, p1.n_req, p1.s_req, p1.notes) == (
+                    p2.n, p2.s, p2.window, p2.n_req, p2.s_req, p2.notes)  # type: ignore[attr-defined]
+                assert torch.equal(p1.aliased, p2.aliased)  # type: ignore[attr-defined]
     with pytest.raises(ValueError, match="x"):
         diffraction_kernel(lens, torch.tensor(float("nan"), dtype=torch.float64), 0.0, 0.003, 15)
     with pytest.raises(ValueError, match="pixel_pitch"):

@@ -10,7 +10,7 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -185,42 +185,73 @@ def _records_graph(*tensors: Tensor) -> bool:
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
+#: Most kernels × wavelengths planned on Python floats (:func:`_plan`): a handful of values costs less
+#: as floats than as the plan's ~30 tensor operations (issue 23: a single call's setup).
+_PLAN_FLOATS_MAX = 256
+
+
+def _plan_values(g_abs: Tensor, reach_px: Tensor) -> tuple[list[list[float]], list[float]] | None:
+    """``g_abs`` ``[B, L]`` and ``reach_px`` ``[B, 1]`` as Python floats when there are few of them and
+    every g is positive and finite and every reach finite (else None: the tensor rules, where torch's
+    inf and NaN stand in for what Python would raise on)."""
+    if g_abs.numel() > _PLAN_FLOATS_MAX:
+        return None
+    gl: list[list[float]] = g_abs.tolist()
+    rl: list[float] = reach_px.reshape(-1).tolist()
+    if not all(math.isfinite(r) for r in rl) or not all(v > 0.0 and math.isfinite(v) for row in gl for v in row):
+        return None
+    return gl, rl
+
+
 def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None, supersample: int | None,
           max_pupil_samples: int, max_supersample: int, frozen: DiffractionSampling | None = None) -> _Plan:
     """Pupil samples n, sub-samples s and window w from the physics (module docstring).
 
     ``g_abs`` ``[B, L]``: |s| p/λ, the frequency scale per unit u in cycles per pixel
     (Q = 1/(2|g|)); ``reach_px`` ``[B, 1]``: the farthest geometric ray from the kernel centre (px).
+    Few kernels (B·L ≤ ``_PLAN_FLOATS_MAX``) are planned on Python floats, by the same float64
+    expressions in the same order (so the same plan), else on tensors.
     """
     dev = g_abs.device
-    g: Any = g_abs
-    reach: Any = reach_px
-    if g_abs.numel() == 1 and reach_px.numel() == 1:
-        # one kernel at one λ: the same float64 rules on Python floats (issue 23: no scalar tensor ops);
-        # a zero or non-finite value keeps the tensor rules (torch's inf where Python would raise)
-        gf, rf = float(g_abs), float(reach_px)
-        if gf > 0.0 and math.isfinite(gf) and math.isfinite(rf):
-            g, reach = gf, rf
-    scalar = isinstance(g, float)
-    ceil: Any = math.ceil if scalar else torch.ceil
-    maximum: Any = max if scalar else torch.maximum
-    g_abs, reach_px = g, reach
-    q = 0.5 / g_abs
+    floats = _plan_values(g_abs, reach_px)
     notes: list[str] = []
     half = size // 2
-    hw_need = ceil(reach_px + _TAIL_REACH * q + 0.5)
-    hw = int(min(half, float(hw_need if scalar else hw_need.max())))
-    w = 2 * hw + 1 if frozen is None else frozen.window
-    a = reach_px + _LOBE_REACH * q
-    n_opd = 8.0 * g_abs * reach_px * 1.1
-    n_period = 2.0 * g_abs * (w / 2 + maximum(a, float(w)) if scalar else w / 2 + torch.clamp(a, min=float(w)))
-    # The grey pupil edge is the hard edge smoothed over one cell δu: it damps the far field at
-    # o px by sinc²(π g o δu); n = 6|g|w keeps that ≥ 0.91 at the window's edge, ≥ 0.98 halfway.
-    n_edge = 6.0 * g_abs * w
-    n_need = maximum(maximum(n_opd, n_period), n_edge)
-    s_need = ceil(2.0 / q) + 2.0
-    n_req = max(MIN_PUPIL_SAMPLES, math.ceil(float(n_need if scalar else n_need.max()) / 8.0) * 8)
-    s_req = max(1, int(s_need if scalar else s_need.max()))
+    if floats is not None:
+        gl, rl = floats
+        # q = ½/g; window half-width, then the pupil and sub-sample needs per kernel and λ
+        hw = int(min(half, max(math.ceil(r + _TAIL_REACH * (0.5 / g) + 0.5)
+                               for row, r in zip(gl, rl, strict=True) for g in row)))
+        w = 2 * hw + 1 if frozen is None else frozen.window
+        n_list: list[list[float]] = []
+        s_list: list[list[float]] = []
+        for row, r in zip(gl, rl, strict=True):
+            nr, sr = [], []
+            for g in row:
+                q = 0.5 / g
+                a = r + _LOBE_REACH * q
+                n_opd = 8.0 * g * r * 1.1
+                n_period = 2.0 * g * (w / 2 + max(a, float(w)))
+                nr.append(max(max(n_opd, n_period), 6.0 * g * w))
+                sr.append(math.ceil(2.0 / q) + 2.0)
+            n_list.append(nr)
+            s_list.append(sr)
+        n_max = max(v for row in n_list for v in row)
+        s_max = max(v for row in s_list for v in row)
+    else:
+        q_t = 0.5 / g_abs
+        hw_need = torch.ceil(reach_px + _TAIL_REACH * q_t + 0.5)
+        hw = int(min(half, float(hw_need.max())))
+        w = 2 * hw + 1 if frozen is None else frozen.window
+        a_t = reach_px + _LOBE_REACH * q_t
+        n_opd_t = 8.0 * g_abs * reach_px * 1.1
+        n_period_t = 2.0 * g_abs * (w / 2 + torch.clamp(a_t, min=float(w)))
+        # The grey pupil edge is the hard edge smoothed over one cell δu: it damps the far field at
+        # o px by sinc²(π g o δu); n = 6|g|w keeps that ≥ 0.91 at the window's edge, ≥ 0.98 halfway.
+        n_need_t = torch.maximum(torch.maximum(n_opd_t, n_period_t), 6.0 * g_abs * w)
+        s_need_t = torch.ceil(2.0 / q_t) + 2.0
+        n_max, s_max = float(n_need_t.max()), float(s_need_t.max())
+    n_req = max(MIN_PUPIL_SAMPLES, math.ceil(n_max / 8.0) * 8)
+    s_req = max(1, int(s_max))
     n_from = s_from = "rules"
     if frozen is not None:
         n, s, n_from, s_from = frozen.pupil_samples, frozen.supersample, "frozen", "frozen"
@@ -240,8 +271,11 @@ def _plan(g_abs: Tensor, reach_px: Tensor, size: int, pupil_samples: int | None,
             s_from = "cap"
             notes.append(f"sub-samples per pixel capped at {s} (Q asks for {s_req}): the pixel is much larger than the "
                          "PSF, so the pixel integral of its core is coarse")
-    aliased = (torch.tensor([[n_need > n or s_need > s]], device=dev) if scalar
-               else (n_need > n) | (s_need > s))
+    if floats is not None:
+        aliased = torch.tensor([[nv > n or sv > s for nv, sv in zip(nr, sr, strict=True)]
+                                for nr, sr in zip(n_list, s_list, strict=True)], device=dev).reshape(g_abs.shape)
+    else:
+        aliased = (n_need_t > n) | (s_need_t > s)
     return _Plan(n, s, w, notes, aliased, n_req, s_req, n_from, s_from)
 
 

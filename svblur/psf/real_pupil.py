@@ -44,10 +44,10 @@ from .._checks import (
     Number,
     as_float64,
     check_choice,
-    check_finite,
     check_memory,
     check_positive_int,
     check_range,
+    finite_float64,
     output_dtype,
     pupil_work_bytes,
 )
@@ -104,9 +104,12 @@ def _grid_basis(gx: Tensor, gy: Tensor, degree: int) -> Tensor:
     return _BASES[key]
 
 
-def _poly_tables(n: int, degree: int, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _poly_tables(n: int, degree: int, dtype: torch.dtype) -> tuple[Tensor, ...]:
     """The n-grid's cell centres u, the power table ``P[k, a] = u_k^a`` and its derivative ``D`` ``[n,
-    d+1]``, and the (i, j) exponents of the monomials' order, built once per (n, degree, dtype)."""
+    d+1]``, the (i, j) exponents of the monomials' order, the one-hot map ``S`` ``[T, (d+1)²]`` of the
+    monomials onto the coefficient matrix ``C[i, j]`` (``coef @ S`` is C flattened: each entry a coefficient
+    times 1), ``[Pᵀ | Dᵀ]`` ``[d+1, 2n]`` and u in float64 (u of ``dtype``, converted), built once per
+    (n, degree, dtype)."""
     key = ("poly", n, degree, dtype)
     if key not in _BASES:
         u = pupil_coordinates(n, dtype=dtype)
@@ -114,7 +117,10 @@ def _poly_tables(n: int, degree: int, dtype: torch.dtype) -> tuple[Tensor, Tenso
         P = u[:, None] ** powers  # [n, d+1]
         D = torch.where(powers > 0, powers * u[:, None] ** (powers - 1).clamp_min(0), torch.zeros_like(P))
         ij = [(total - j, j) for total in range(degree + 1) for j in range(total + 1)]
-        _BASES[key] = (u, P, D, torch.tensor([a for a, _ in ij]), torch.tensor([b for _, b in ij]))
+        ii, jj = torch.tensor([a for a, _ in ij]), torch.tensor([b for _, b in ij])
+        sel = torch.zeros(len(ij), (degree + 1) ** 2, dtype=dtype)
+        sel[torch.arange(len(ij)), ii * (degree + 1) + jj] = 1.0
+        _BASES[key] = (u, P, D, ii, jj, sel, torch.cat((P.T, D.T), -1).contiguous(), u.to(torch.float64))
     return _BASES[key]
 
 
@@ -123,18 +129,16 @@ def _separable_poly(coef: Tensor, n: int, degree: int) -> tuple[Tensor, Tensor, 
     derivatives on the n-grid ``u_x = u[col], u_y = u[row]`` (u = :func:`pupil_coordinates` in ``coef``'s
     dtype): ``P Cᵀ Pᵀ`` with
     ``P[k, a] = u_k^a`` and ``C[i, j] = coef_t``, so the n × n grid costs three small matrix products per
-    batch instead of n²·T monomials (the tables cached, :func:`_poly_tables`).
+    batch instead of n²·T monomials (the tables cached, :func:`_poly_tables`; the value and the x
+    derivative share the first product: ``(P Cᵀ) [Pᵀ | Dᵀ]``).
 
     ``coef`` ``[..., T]``; returns three ``[..., n, n]`` (rows y, columns x)."""
-    _, P, D, ii, jj = _poly_tables(n, degree, coef.dtype)
-    C = coef.new_zeros(coef.shape[:-1] + (degree + 1, degree + 1))
-    C[..., ii, jj] = coef
-    Ct = C.transpose(-1, -2)  # [..., j, i]
-    PC = P @ Ct
-    val = PC @ P.T       # [r, c] = Σ C[i, j] P[r, j] P[c, i]
-    dx = PC @ D.T
-    dy = D @ Ct @ P.T
-    return val, dx, dy
+    _, P, D, _, _, sel, pd_t, _ = _poly_tables(n, degree, coef.dtype)
+    d1 = degree + 1
+    Ct = (coef @ sel).reshape(coef.shape[:-1] + (d1, d1)).transpose(-1, -2)  # [..., j, i]
+    val_dx = (P @ Ct) @ pd_t  # [r, c] = Σ C[i, j] P[r, j] (P | D)[c, i]
+    dy = (D @ Ct) @ P.T
+    return val_dx[..., :n], val_dx[..., n:], dy
 
 
 def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -309,32 +313,60 @@ def _fine_pupil(m: int, half: bool) -> tuple[Tensor, Tensor, Tensor]:
     return _GEOMETRY[key]  # type: ignore[return-value]
 
 
-def _turn(flat_x: Tensor, flat_y: Tensor, turn: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+#: Most field points turned on Python floats (:func:`_turn`) rather than by tensor operations.
+_TURN_FLOATS_MAX = 64
+
+
+def _turn(flat_x: Tensor, flat_y: Tensor, turn: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, bool]:
     """The traced field points and the turn back ``cos, sin`` ``[B]``: R(θ)·(0, r) = (x, y) when ``turn``
-    (the field point onto the +y axis), else the field points themselves and the identity."""
+    (the field point onto the +y axis), else the field points themselves and the identity; and whether
+    the turn is the identity for every point (all on the +y axis).
+
+    A few points are turned on Python floats: the same float64 operations (r = √(x² + y²), y/r, −x/r),
+    so the same values as the tensor expressions, without a dozen scalar tensor operations."""
     if not turn:
-        return flat_x, flat_y, torch.ones_like(flat_x), torch.zeros_like(flat_x)
+        return flat_x, flat_y, torch.ones_like(flat_x), torch.zeros_like(flat_x), True
+    if flat_x.numel() <= _TURN_FLOATS_MAX:
+        xs, ys = flat_x.tolist(), flat_y.tolist()
+        rs = [math.sqrt(x * x + y * y) for x, y in zip(xs, ys, strict=True)]
+        cl = [y / max(r, 1e-300) if r > 0 else 1.0 for y, r in zip(ys, rs, strict=True)]
+        sl = [-x / max(r, 1e-300) if r > 0 else 0.0 for x, r in zip(xs, rs, strict=True)]
+        t = torch.tensor([rs, cl, sl], dtype=torch.float64, device=flat_x.device)
+        identity = all(c == 1.0 for c in cl) and all(v == 0.0 for v in sl)
+        return torch.zeros_like(t[0]), t[0], t[1], t[2], identity
     r = torch.sqrt(flat_x * flat_x + flat_y * flat_y)
     cos = torch.where(r > 0, flat_y / r.clamp_min(1e-300), torch.ones_like(r))
     sin = torch.where(r > 0, -flat_x / r.clamp_min(1e-300), torch.zeros_like(r))
-    return torch.zeros_like(r), r, cos, sin
+    return torch.zeros_like(r), r, cos, sin, bool((sin == 0).all() & (cos == 1).all())
 
 
 class _Coarse(NamedTuple):
     """The coarse trace (step 1) in the field point's own frame: per ray ``[*batch, W, R]`` (pupil
-    points ``[*batch, 1, R]``), per field point ``[*batch]`` and per wavelength ``[*batch, W]``."""
+    points ``[*batch, 1, R]``; directions stacked ``[*batch, W, 2, R]``), per field point ``[*batch]``
+    and per wavelength ``[*batch, W]``."""
 
     x: Tensor
     y: Tensor
     valid: Tensor
-    dl: Tensor  # pupil_l − chief_l
-    dm: Tensor
-    pupil_x: Tensor
-    pupil_y: Tensor
+    dlm: Tensor  # (pupil_l − chief_l, pupil_m − chief_m) stacked on dim −2
+    pupil: Tensor  # the pupil points (x, y) stacked on the last dim: [*batch, 1, R, 2]
     paraxial_x: Tensor
     paraxial_y: Tensor
     image_index: Tensor
     lost: Tensor
+
+
+class _Table(NamedTuple):
+    """The ray table of :func:`_table_images`."""
+
+    images: Tensor  # [B·W, 7, m, m]: OPD, l, m, ε_x, ε_y (turned frame), relative Jacobian, validity
+    cos: Tensor  # [B] the turn back
+    sin: Tensor
+    ix: Tensor  # [*batch, W] the chief ray's sensor point in the field point's frame
+    iy: Tensor
+    image_index: Tensor  # [*batch, W]
+    identity: bool  # the turn is the identity for every field point
+    all_valid: bool  # every cell of the table is valid (no ray lost inside the pupil)
 
 
 def _rays(tr: Any, part: slice) -> Any:
@@ -344,19 +376,22 @@ def _rays(tr: Any, part: slice) -> Any:
                        pupil_x=tr.pupil_x[part], pupil_y=tr.pupil_y[part])
 
 
-def _coarse_back(tr: Any, cos: Tensor, sin: Tensor, batch: torch.Size) -> _Coarse:
+def _coarse_back(tr: Any, cos: Tensor, sin: Tensor, batch: torch.Size, identity: bool) -> _Coarse:
     """The coarse rays of a trace at the turned field points, turned back by R = (cos, sin) ``[B]``: spots,
-    directions and pupil points rotate with the field point (the lens is rotationally symmetric)."""
+    directions and pupil points rotate with the field point (the lens is rotationally symmetric).
+    ``identity``: every field point is on the +y axis (the turn is the identity)."""
     nb = cos.numel()
     sh = batch + tr.x.shape[-2:]
     per_w = batch + tr.x.shape[-2:-1]
+    # both directions relative to the chief ray in one pass: [B, W, 2, R]
+    dlm = torch.stack((tr.pupil_l, tr.pupil_m), -2) - torch.stack((tr.chief_l, tr.chief_m), -1)[..., None]
+    if identity:
+        return _Coarse(tr.x.reshape(sh), tr.y.reshape(sh), tr.valid.reshape(sh), dlm.reshape(batch + dlm.shape[-3:]),
+                       _pattern_points().expand(batch + (1, tr.pupil_x.numel(), 2)),
+                       tr.paraxial_x.reshape(batch), tr.paraxial_y.reshape(batch),
+                       tr.image_index.reshape(per_w), tr.lost.reshape(per_w))
     px, py = tr.pupil_x, tr.pupil_y  # [R]
     pb = batch + (1, px.numel())
-    if bool((sin == 0).all() & (cos == 1).all()):  # every field point on the +y axis: the turn is the identity
-        dl0, dm0 = tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None]
-        return _Coarse(tr.x.reshape(sh), tr.y.reshape(sh), tr.valid.reshape(sh), dl0.reshape(sh), dm0.reshape(sh),
-                       px.expand(pb), py.expand(pb), tr.paraxial_x.reshape(batch), tr.paraxial_y.reshape(batch),
-                       tr.image_index.reshape(per_w), tr.lost.reshape(per_w))
     c3, s3 = cos.reshape(nb, 1, 1), sin.reshape(nb, 1, 1)
 
     def back(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
@@ -364,18 +399,27 @@ def _coarse_back(tr: Any, cos: Tensor, sin: Tensor, batch: torch.Size) -> _Coars
         return (c3 * a3 - s3 * b3).reshape(sh), (s3 * a3 + c3 * b3).reshape(sh)
 
     x, y = back(tr.x, tr.y)
-    dl, dm = back(tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None])
+    dl, dm = back(*dlm.unbind(-2))
     pxb = (c3 * px - s3 * py).reshape(pb)
     pyb = (s3 * px + c3 * py).reshape(pb)
     qx, qy = tr.paraxial_x.reshape(-1).expand(nb), tr.paraxial_y.reshape(-1).expand(nb)
     parx = (cos * qx - sin * qy).reshape(batch)
     pary = (sin * qx + cos * qy).reshape(batch)
-    return _Coarse(x, y, tr.valid.reshape(sh), dl, dm, pxb, pyb, parx, pary, tr.image_index.reshape(per_w),
-                   tr.lost.reshape(per_w))
+    return _Coarse(x, y, tr.valid.reshape(sh), torch.stack((dl, dm), -2), torch.stack((pxb, pyb), -1), parx, pary,
+                   tr.image_index.reshape(per_w), tr.lost.reshape(per_w))
+
+
+def _pattern_points() -> Tensor:
+    """The coarse pattern's points stacked ``[R, 2]`` (the least squares' right-hand side), built once."""
+    key = ("coarse points",)
+    if key not in _GEOMETRY:
+        cpx, cpy, _ = _coarse_pattern()
+        _GEOMETRY[key] = (torch.stack((cpx, cpy), -1),)
+    return _GEOMETRY[key][0]
 
 
 def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_aiming: str, batch: torch.Size,
-            table: bool) -> tuple[_Coarse, tuple[Tensor, ...] | None]:
+            table: bool) -> tuple[_Coarse, _Table | None]:
     """The coarse rays (step 1) and, with ``table``, the ray table (step 2, :func:`_table_images`) from
     one batched trace for every field point and wavelength (issue 23: one trace per call, not two).
 
@@ -385,26 +429,27 @@ def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_a
     table is the coarse one (``TRACE_SAMPLES``) when no ray is lost, else the fine one
     (``VIGNETTED_TRACE_SAMPLES``, traced again on its own)."""
     turn = not (flat_x.requires_grad or flat_y.requires_grad)  # both table sizes are even
-    tx, ty, cos, sin = _turn(flat_x, flat_y, turn)
+    tx, ty, cos, sin, identity = _turn(flat_x, flat_y, turn)
     nc = _coarse_pattern()[0].numel()
     pupil = _traced_pupil(TRACE_SAMPLES if table else None, turn)
     tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=pupil,
                     aim_tolerance=AIM_TOLERANCE)  # [B, W, R]
-    coarse = _coarse_back(_rays(tr, slice(0, nc)) if table else tr, cos, sin, batch)
+    coarse = _coarse_back(_rays(tr, slice(0, nc)) if table else tr, cos, sin, batch, identity)
     if not table or not bool(coarse.valid.any(-1).all()):  # (the caller refuses a point that no ray reaches)
         return coarse, None
     images = None
     if bool(coarse.valid.all()):
-        images = _table_images(_rays(tr, slice(nc, None)), TRACE_SAMPLES, turn, cos, sin, batch)
-    if images is None or not bool((images[0][:, -1] == 1).all()):  # rays lost inside the pupil: the fine table
+        images = _table_images(_rays(tr, slice(nc, None)), TRACE_SAMPLES, turn, cos, sin, batch, identity)
+    if images is None or not images.all_valid:  # rays lost inside the pupil: the fine table
         tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming,
                         pupil=_fine_pupil(VIGNETTED_TRACE_SAMPLES, turn),
                         aim_tolerance=AIM_TOLERANCE)
-        images = _table_images(tr, VIGNETTED_TRACE_SAMPLES, turn, cos, sin, batch)
+        images = _table_images(tr, VIGNETTED_TRACE_SAMPLES, turn, cos, sin, batch, identity)
     return coarse, images
 
 
-def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: torch.Size) -> tuple[Tensor, ...]:
+def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: torch.Size,
+                  identity: bool = False) -> _Table:
     """Ray values on m² cells of the entrance pupil from their trace, smoothly extended beyond the valid
     rays (degree-8 least squares), as ``[B·W, C, m, m]`` images for the interpolation.
 
@@ -412,15 +457,18 @@ def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: 
     the other half are mirrored (half the rays of the unturned trace). Returns the images ``[B·W, 7, m,
     m]`` (OPD, direction l, m and ray error x, y relative to the chief ray, in the turned frame; relative
     Jacobian; validity), the turn back ``cos, sin`` ``[B]`` (R(θ)·(0, r) = (x, y)), and the chief ray's
-    sensor point and image-space index ``[*batch, W]`` in the field point's own frame."""
+    sensor point and image-space index ``[*batch, W]`` in the field point's own frame, and ``identity``
+    (the turn is the identity for every field point)."""
     cgx, cgy, disk, sel, _, _, idx, outside = _table_cells(m, turn)
     nb, nw = cos.numel(), tr.x.shape[-2]
     ok = tr.valid
     wsum = torch.where(ok, tr.weight, torch.zeros_like(tr.weight))
     mean = wsum.sum(-1, keepdim=True) / ok.sum(-1, keepdim=True).clamp_min(1)
-    per_ray = torch.stack([tr.opd, tr.pupil_l - tr.chief_l[..., None], tr.pupil_m - tr.chief_m[..., None],
-                           tr.x - tr.chief_x[..., None], tr.y - tr.chief_y[..., None],
-                           tr.weight / mean.clamp_min(1e-300)], -2)  # [B, W, 6, R]
+    # the directions and ray errors relative to the chief ray in one subtraction
+    rel = torch.stack((tr.pupil_l, tr.pupil_m, tr.x, tr.y), -2) - torch.stack(
+        (tr.chief_l, tr.chief_m, tr.chief_x, tr.chief_y), -1)[..., None]
+    per_ray = torch.cat((tr.opd[..., None, :], rel, (tr.weight / mean.clamp_min(1e-300))[..., None, :]),
+                        -2)  # [B, W, 6, R]
     nv = per_ray.shape[-2]
     width = sel.shape[-1]
     cells = torch.zeros((nb, nw, m * width), dtype=torch.bool)
@@ -434,18 +482,21 @@ def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: 
         full = torch.cat((half_img.flip(-1) * sign, half_img), -1).reshape(nb, nw, nv, m * m)
         half_cells = cells.reshape(nb, nw, m, width)
         cells = torch.cat((half_cells.flip(-1), half_cells), -1).reshape(nb, nw, m * m)
-    imgs = list(_extend_smooth(full, cells, cgx.reshape(-1), cgy.reshape(-1)).unbind(-2))
     # validity for the interpolation: the rays, and "valid" beyond the rim (the analytic grey edge)
-    imgs.append((cells | outside).to(torch.float64))
-    stack = torch.stack(imgs, 2).reshape(nb * nw, len(imgs), m, m)
+    stack = torch.cat((_extend_smooth(full, cells, cgx.reshape(-1), cgy.reshape(-1)),
+                       (cells | outside).to(torch.float64)[..., None, :]), -2).reshape(nb * nw, nv + 1, m, m)
     # the chief ray back in the field point's frame
     cxl, cyl = tr.chief_x, tr.chief_y  # [B, W]
-    ix = cos[:, None] * cxl - sin[:, None] * cyl
-    iy = sin[:, None] * cxl + cos[:, None] * cyl
-    return (stack, cos, sin) + tuple(t.reshape(batch + (nw,)) for t in (ix, iy, tr.image_index))
+    if identity:  # cos = 1, sin = 0: the products and sums below are exact
+        ix, iy = cxl, cyl
+    else:
+        ix = cos[:, None] * cxl - sin[:, None] * cyl
+        iy = sin[:, None] * cxl + cos[:, None] * cyl
+    return _Table(stack, cos, sin, ix.reshape(batch + (nw,)), iy.reshape(batch + (nw,)),
+                  tr.image_index.reshape(batch + (nw,)), identity, bool((stack[:, -1] == 1).all()))
 
 
-def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor,
+def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor,
                         scale: Tensor, cx: Tensor, cy: Tensor, reach: Tensor, wd: torch.dtype) -> Pupil:
     """The batched pupil at n (module docstring, steps 2–3) from the ray table of :func:`_table_images`, in
     ``wd``.
@@ -457,9 +508,10 @@ def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Te
     plus a column) instead of the interpolated vectors. ``coef`` ``[*batch, W, T, 2]`` the map's
     coefficients; ``c_l, c_m, half, scale`` ``[*batch, W]``; ``cx, cy, reach`` ``[*batch]``.
     """
-    stack, cos, sin, ix, iy, n1 = table
+    stack, cos, sin, ix, iy, n1 = table[:6]
     batch_w = half.shape  # [*batch, W]
-    u = _poly_tables(n, FIT_DEGREE, wd)[0]
+    tables = _poly_tables(n, FIT_DEGREE, wd)
+    u, u64 = tables[0], tables[-1]
     # both components of the map in one call: [*batch, W, 2, n, n]
     (px, py), (pxx, pyx), (pxy, pyy) = (t.unbind(-3) for t in _separable_poly(
         coef.transpose(-1, -2).to(wd), n, FIT_DEGREE))
@@ -470,7 +522,7 @@ def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Te
     # the entrance-pupil points in the turned frame of each field point, in the table's coordinates
     m = stack.shape[-1]
     span = table_span(m)
-    if bool((sin == 0).all() & (cos == 1).all()):  # every field point on the +y axis: no turn
+    if table.identity:  # every field point on the +y axis: no turn
         where = (torch.stack((px, py), -1) * (1.0 / span)).reshape(-1, n, n, 2).to(torch.float32)
     else:
         cb = (cos / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
@@ -489,25 +541,30 @@ def _interpolated_pupil(n: int, table: tuple[Tensor, ...], coef: Tensor, c_l: Te
     images = torch.stack((w_prime, ex_t, ey_t, jac_t), 1)
     # refined and read in chunks of images: the fine tables stay within _FINE_TABLE_BYTES
     per = max(1, _FINE_TABLE_BYTES // (4 * 4 * (UPSAMPLE * m) ** 2))
-    sm = torch.cat([torch.nn.functional.grid_sample(_refined(images[i:i + per]), where[i:i + per], mode="bilinear",
-                                                    padding_mode="border", align_corners=False)
-                    for i in range(0, images.shape[0], per)]).to(wd).reshape(batch_w + (4, n, n))
+    parts = [torch.nn.functional.grid_sample(_refined(images[i:i + per]), where[i:i + per], mode="bilinear",
+                                             padding_mode="border", align_corners=False)
+             for i in range(0, images.shape[0], per)]
+    sm = (parts[0] if len(parts) == 1 else torch.cat(parts)).to(wd).reshape(batch_w + (4, n, n))
     # the validity mask, unless every cell is valid (no ray lost: nothing to read)
-    inside = None if bool((stack[:, -1] == 1).all()) else torch.nn.functional.grid_sample(
+    inside = None if table.all_valid else torch.nn.functional.grid_sample(
         stack[:, -1:].to(torch.float32), where, mode="bilinear", padding_mode="border",
         align_corners=False).reshape(batch_w + (n, n)) >= 0.5
     w_p, ex, ey, jac = sm.unbind(-3)
-    cw = cos.reshape(batch_w[:-1] + (1, 1)).to(torch.float64)
-    sw = sin.reshape(batch_w[:-1] + (1, 1)).to(torch.float64)
-    hu = half[..., None] * u.to(torch.float64)  # [*batch, W, n]: a·u
+    hu = half[..., None] * u64  # [*batch, W, n]: a·u
     gl, gm = c_l[..., None] + hu, c_m[..., None] + hu  # g_x on the columns, g_y on the rows
     # Rᵀg = (cos g_x + sin g_y, −sin g_x + cos g_y), each a row plus a column; n′ folded in
     n1c = n1[..., None]
-    gtx = (n1c * cw * gl).to(wd)[..., None, :] + (n1c * sw * gm).to(wd)[..., :, None]
-    gty = (n1c * cw * gm).to(wd)[..., :, None] - (n1c * sw * gl).to(wd)[..., None, :]
+    if table.identity:  # cos = 1, sin = 0: Rᵀg = g, a row and a column (the same values: ×1 and +0 are exact)
+        gtx = (n1c * gl).to(wd)[..., None, :]
+        gty = (n1c * gm).to(wd)[..., :, None]
+    else:
+        cw = cos.reshape(batch_w[:-1] + (1, 1)).to(torch.float64)
+        sw = sin.reshape(batch_w[:-1] + (1, 1)).to(torch.float64)
+        gtx = (n1c * cw * gl).to(wd)[..., None, :] + (n1c * sw * gm).to(wd)[..., :, None]
+        gty = (n1c * cw * gm).to(wd)[..., :, None] - (n1c * sw * gl).to(wd)[..., None, :]
     # plus the tilt from the sphere centre to the kernel centre (engine: ray error −∇_u W / s): separable too
-    tilt_x = ((scale * (cx[..., None] - ix))[..., None] * u.to(torch.float64)).to(wd)  # [*batch, W, n]
-    tilt_y = ((scale * (cy[..., None] - iy))[..., None] * u.to(torch.float64)).to(wd)
+    tilt_x = ((scale * (cx[..., None] - ix))[..., None] * u64).to(wd)  # [*batch, W, n]
+    tilt_y = ((scale * (cy[..., None] - iy))[..., None] * u64).to(wd)
     w = torch.addcmul(torch.addcmul(w_p + (tilt_x[..., None, :] + tilt_y[..., :, None]), ex, gtx), ey, gty)
     del gtx, gty
     amp = torch.sqrt((jac * det).clamp_min(0.0))
@@ -550,8 +607,8 @@ def prescription_pupils(
     if len(system.batch_shape) != 0:
         raise ValueError(f"the diffraction model takes one prescription at a time, got a lens batch "
                          f"{tuple(system.batch_shape)} (loop over the lenses)")
-    xt = check_finite("x", as_float64("x", x))
-    yt = check_finite("y", as_float64("y", y))
+    xt = finite_float64("x", x)
+    yt = finite_float64("y", y)
     try:
         batch = torch.broadcast_shapes(xt.shape, yt.shape)
     except RuntimeError as err:
@@ -565,38 +622,36 @@ def prescription_pupils(
     else:
         if not isinstance(center, (tuple, list)) or len(center) != 2:
             raise TypeError(f"center must be a pair (cx, cy) in mm, got {center!r}")
-        cx = check_finite("center[0]", as_float64("center[0]", center[0])).expand(batch)
-        cy = check_finite("center[1]", as_float64("center[1]", center[1])).expand(batch)
+        cx = finite_float64("center[0]", center[0]).expand(batch)
+        cy = finite_float64("center[1]", center[1]).expand(batch)
     valid = coarse.valid
     if not bool(valid.any(-1).all()):
         raise ValueError("no ray of the coarse trace reaches the sensor at some field point and wavelength")
-    dl, dm = coarse.dl, coarse.dm
-    dlm = torch.stack((dl, dm), -2)  # [*batch, W, 2, R]: both extents in one pass
+    dlm = coarse.dlm  # [*batch, W, 2, R]: both extents in one pass
     vm = valid[..., None, :]
-    lo = torch.where(vm, dlm, _INF).amin(-1)
+    lo = torch.where(vm, dlm, _INF).amin(-1)  # [*batch, W, 2]
     hi = torch.where(vm, dlm, -_INF).amax(-1)
-    (lo_l, lo_m), (hi_l, hi_m) = lo.unbind(-1), hi.unbind(-1)
-    c_l, c_m = (lo_l + hi_l) / 2, (lo_m + hi_m) / 2
-    half = 1.02 * torch.maximum(hi_l - lo_l, hi_m - lo_m) / 2  # [*batch, W]
+    c_lm = (lo + hi) / 2
+    c_l, c_m = c_lm.unbind(-1)
+    half = 1.02 * (hi - lo).amax(-1) / 2  # [*batch, W]
     n_img = coarse.image_index  # [*batch, W]
     scale = -n_img * half
     # inverse map u -> p by least squares on the valid coarse rays
-    ux = ((dl - c_l[..., None]) / half[..., None]).detach()
-    uy = ((dm - c_m[..., None]) / half[..., None]).detach()
-    basis = monomial_values(ux, uy, FIT_DEGREE)  # [*batch, W, R, T]
-    bv_t = (basis * valid.to(torch.float64)[..., None]).transpose(-1, -2)
+    uxy = ((dlm - c_lm[..., None]) / half[..., None, None]).detach()
+    basis = monomial_values(uxy[..., 0, :], uxy[..., 1, :], FIT_DEGREE)  # [*batch, W, R, T]
+    bv_t = torch.where(valid[..., None], basis, 0.0).transpose(-1, -2)
     gram = bv_t @ basis
-    gram = gram + 1e-10 * torch.eye(gram.shape[-1], dtype=torch.float64) * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[
-        ..., None, None]
-    rhs = bv_t @ torch.stack((coarse.pupil_x, coarse.pupil_y), -1).expand(basis.shape[:-1] + (2,))
-    coef = torch.linalg.solve(gram, rhs)  # [*batch, W, T, 2]
+    # a relative 1e-10 ridge on the diagonal (the mean of the diagonal times 1e-10 added to it)
+    gram.diagonal(dim1=-2, dim2=-1).add_(1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True))
+    coef = torch.linalg.solve(gram, bv_t @ coarse.pupil)  # [*batch, W, T, 2]
     # reach of the geometric rays from the kernel centre, for the sampling plan
     ex, ey = coarse.x - cx[..., None, None], coarse.y - cy[..., None, None]
-    reach = torch.where(valid, torch.sqrt(ex * ex + ey * ey), torch.zeros_like(ex)).amax(-1).detach()
+    reach = torch.where(valid, torch.sqrt(ex * ex + ey * ey), 0.0).amax(-1).detach()
     # the spectrum's weights times the light each wavelength passes
     ww = system.wavelength_weights * (1.0 - coarse.lost)
-    lost = 1.0 - ww.sum(-1)
-    ww = ww / ww.sum(-1, keepdim=True).clamp_min(1e-300)
+    total = ww.sum(-1, keepdim=True)
+    lost = 1.0 - total[..., 0]
+    ww = ww / total.clamp_min(1e-300)
 
     def geometry(n: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
         """The fitted map on the n-grid: u, grid (u_x, u_y), entrance-pupil p, |∂p/∂u|, grey rim cover."""
@@ -678,10 +733,20 @@ def prescription_pupils(
                      f"wavelengths, {n}² samples)", "the field points, wavelengths or pupil_samples")  # issue 18
         return traced(n) if exact else interpolated(n)
 
-    dummy = torch.zeros(batch + (nw, 2, 2), dtype=torch.float64)
+    one, zero = _probe_values()
+    shape = batch + (nw, 2, 2)
     # the scale keeps its graph: the engine reads from it whether gradients are recorded (the plan is frozen then)
-    probe = Pupil(dummy + 1.0, dummy + 1.0, dummy, pupil_coordinates(2), scale, reach)
+    probe = Pupil(one.expand(shape), one.expand(shape), zero.expand(shape), _poly_tables(2, FIT_DEGREE,
+                  torch.float64)[0], scale, reach)
     return build, probe, system.wavelengths, ww, lost.detach()
+
+
+def _probe_values() -> tuple[Tensor, Tensor]:
+    """The probe pupil's cell values 1 and 0 (expanded, never written), built once."""
+    key = ("probe",)
+    if key not in _GEOMETRY:
+        _GEOMETRY[key] = (torch.ones((), dtype=torch.float64), torch.zeros((), dtype=torch.float64))
+    return _GEOMETRY[key]  # type: ignore[return-value]
 
 
 @overload
