@@ -643,7 +643,11 @@ def prescription_pupils(
     gram = bv_t @ basis
     # a relative 1e-10 ridge on the diagonal (the mean of the diagonal times 1e-10 added to it)
     gram.diagonal(dim1=-2, dim2=-1).add_(1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True))
-    coef = torch.linalg.solve(gram, bv_t @ coarse.pupil)  # [*batch, W, T, 2]
+    # the Gram matrix is symmetric positive definite (ridged): Cholesky, a quarter cheaper than LU here
+    chol, info = torch.linalg.cholesky_ex(gram)
+    rhs = bv_t @ coarse.pupil
+    coef = (torch.cholesky_solve(rhs, chol) if not bool(info.any())
+            else torch.linalg.solve(gram, rhs))  # [*batch, W, T, 2]
     # reach of the geometric rays from the kernel centre, for the sampling plan
     ex, ey = coarse.x - cx[..., None, None], coarse.y - cy[..., None, None]
     reach = torch.where(valid, torch.sqrt(ex * ex + ey * ey), 0.0).amax(-1).detach()
