@@ -418,8 +418,11 @@ def pupil_kernel(
     lam = wavelength.expand(batch + wavelength.shape[-1:])
     wts = weights.expand(lam.shape)
     p = pixel_pitch.expand(batch)
-    g = (pupil.scale.detach()[..., None] * p.detach()[..., None] / lam.detach())  # [..., L]
-    g_abs_b = g.abs()
+    # Frequency scale with gradients (it carries the lens through s and p), per kernel and λ; the plan
+    # reads its value
+    g_full = pupil.scale[..., None] * p[..., None] / lam  # [..., L]
+    probe_scale = pupil.scale
+    g_abs_b = g_full.detach().abs()
     g_abs = g_abs_b.reshape(-1, lam.shape[-1])
     reach_px = (pupil.reach / p.detach()).reshape(-1, 1)
     if sampling is not None and not isinstance(sampling, DiffractionSampling):
@@ -448,9 +451,9 @@ def pupil_kernel(
     cdtype = torch.complex64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else torch.complex128
     rdtype = torch.float32 if cdtype == torch.complex64 else torch.float64
 
-    # Frequency scale with gradients (it carries the lens through s and p), per kernel and λ.
-    g_grad = pupil.scale[..., None] * p[..., None] / lam
+    g_grad = g_full if pupil.scale is probe_scale else pupil.scale[..., None] * p[..., None] / lam
     flat_g = g_grad.reshape(-1, lam.shape[-1])
+    period = 1.0 / (flat_g.abs() * (2.0 / n))  # px: the transform's copies lie this far apart
     shared = flat_g.shape[0] == 1 or bool((flat_g.detach() == flat_g.detach()[:1]).all())
     sub_w2 = subpixel_weights2(s, rdtype, dev)
     wgt = pupil.weight.expand(pupil.opd.shape).reshape((-1, n, n))
@@ -463,11 +466,13 @@ def pupil_kernel(
     clear = _is_clear(pupil.amplitude)
     shared_mag = clear and all(st == 0 for st in pupil.weight.stride()[:-2])
     terms = None
+    wa = None
     if shared_mag and not _records_graph(pupil.weight):
         terms = _mask_terms(pupil.weight[(0,) * (pupil.weight.ndim - 2)], rdtype)
         mag = terms.magnitude
     else:
-        mag = (pupil.weight.reshape((-1, n, n))[:1] if shared_mag else wgt * amp).to(rdtype)[:, None]
+        wa = None if shared_mag else wgt * amp  # (also the OPD step's mask, below)
+        mag = (pupil.weight.reshape((-1, n, n))[:1] if wa is None else wa).to(rdtype)[:, None]
     m = w * s
     per = max(1, _CHUNK_BYTES // (16 * nl * (2 * n * n + 2 * m * n + m * m)))
     out = []
@@ -488,8 +493,7 @@ def pupil_kernel(
         # (not Σ|P|², which under-weights the grey edge cells by δu/3 and biases the peak).
         power = (terms.power.expand(opd[sl].shape[:1]) if terms is not None
                  else (wgt[sl] * amp[sl] ** 2).sum(dim=(-2, -1)))[:, None]
-        period = 1.0 / (flat_g[sl].abs() * (2.0 / n))  # px
-        frac = inten / (period ** 2 * power).to(rdtype)[..., None, None]
+        frac = inten / (period[sl] ** 2 * power).to(rdtype)[..., None, None]
         out.append((frac * wts.reshape(-1, nl)[sl, :, None, None].to(rdtype)).sum(1))
     kern = out[0] if len(out) == 1 else torch.cat(out, 0)
     energy = kern.sum(dim=(-2, -1))
@@ -498,7 +502,8 @@ def pupil_kernel(
         pad = (size - w) // 2
         kern = torch.nn.functional.pad(kern, (pad, pad, pad, pad))
     kern = kern.reshape(batch + (size, size))
-    opd_step = _opd_step(pupil.weight if clear else pupil.weight * pupil.amplitude,
+    opd_step = _opd_step(pupil.weight if clear else (wa.reshape(pupil.opd.shape) if wa is not None
+                                                     else pupil.weight * pupil.amplitude),
                          pupil.opd, rdtype, None if terms is None else terms.pairs)[..., None] / lam.detach()
     aliased = plan.aliased.reshape(batch + (nl,)).any(-1) | (opd_step > 0.25).any(-1)
     info = DiffractionInfo(
@@ -509,7 +514,7 @@ def pupil_kernel(
         pupil_samples=n,
         supersample=s,
         window=w,
-        period_px=(1.0 / (g_abs_b * (2.0 / n))).detach(),
+        period_px=period.detach().reshape(g_abs_b.shape),
         opd_step_waves=opd_step,
         energy_outside=(1.0 - energy.detach().double()).clamp_min(0.0).reshape(batch),
         aliased=aliased,
