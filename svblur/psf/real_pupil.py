@@ -876,8 +876,10 @@ def prescription_diffraction_kernel(
                               pupil_samples=pupil_samples, supersample=supersample, resample=build,
                               max_pupil_samples=max_pupil_samples, model="diffraction (prescription)",
                               sampling=sampling, freeze_sampling=freeze_sampling)
-    raw = kern * (1.0 - info.energy_outside).to(kern.dtype)[..., None, None]
-    poly = (raw * ww.to(kern.dtype)[..., None, None]).sum(-3)
+    # each wavelength's kernel (sum 1) times the energy it keeps inside the kernel and its spectral weight:
+    # one small weight per kernel and wavelength, then one pass over the kernels
+    kw = ((1.0 - info.energy_outside) * ww).to(kern.dtype)  # [*batch, W]
+    poly = (kern * kw[..., None, None]).sum(-3)
     energy = poly.sum((-2, -1), keepdim=True)
     out = poly / energy.clamp_min(1e-300)
     info.lost = lost
