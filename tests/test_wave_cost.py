@@ -229,3 +229,46 @@ def test_a_single_kernels_cached_dft_matrix_is_the_uncached_one_and_never_stale(
     gg = g.clone().requires_grad_(True)
     a3 = single_pixel_dft_matrix(u, 5, 3, gg, torch.complex128)
     assert a3.requires_grad and a3 is not single_pixel_dft_matrix(u, 5, 3, gg, torch.complex128)
+
+
+def test_prescription_wave_kernel_keeps_its_gradient_through_the_cached_setup() -> None:
+    """What a prescription's wave kernel caches between calls (issue 23, wave8: the traced pupils, the
+    probe's values, the map's tables) holds no graph: a kernel's projection differentiated with respect
+    to the singlet's curvatures (through the real pupil, the plan given) agrees with a central difference
+    (±1e-5: the no-grad kernel interpolates its table in float32, so smaller steps see its 1e-9 noise;
+    measured agreement 0.1 % and 0.5 %, asserted 2 %); a second graph through the same caches
+    differentiates again to the same gradient (a cached graph would refuse a second backward); and a
+    kernel computed after the graphs equals the one computed before them bit for bit."""
+    from svblur import presets
+    from svblur.lenses.raytrace import field_from_angle, ray_system
+    from svblur.psf.real_pupil import prescription_diffraction_kernel
+
+    f64 = torch.float64
+    lens = presets.table2_singlet()
+    system = ray_system(lens, torch.tensor([5.5e-4], dtype=f64))
+    y = 0.5 * float(field_from_angle(lens, float(lens.field_angle))[1])
+    before, info = prescription_diffraction_kernel(system, 0.0, y, 0.004, 15, plane="sensor", dtype=f64,
+                                                   return_info=True)
+    proj = torch.rand(15 * 15, generator=torch.Generator().manual_seed(0), dtype=f64)
+
+    def value(curvature: torch.Tensor) -> torch.Tensor:
+        k = prescription_diffraction_kernel(system._replace(curvature=curvature), 0.0, y, 0.004, 15,
+                                            plane="sensor", dtype=f64, sampling=info.sampling)
+        return k.reshape(-1) @ proj
+
+    c0 = system.curvature
+    grads = []
+    for _ in range(2):
+        c = c0.clone().requires_grad_(True)
+        grads.append(torch.autograd.grad(value(c), c)[0])
+    assert torch.equal(grads[0], grads[1])
+    eps = 1e-5
+    with torch.no_grad():
+        for i in (1, 2):  # the two glass surfaces (the stop is flat and barely moves the kernel)
+            step = torch.zeros_like(c0)
+            step[i] = eps
+            fd = float((value(c0 + step) - value(c0 - step)) / (2 * eps))
+            assert abs(float(grads[0][i])) > 0.1  # not a vanishing gradient
+            assert fd == pytest.approx(float(grads[0][i]), rel=2e-2)
+    after = prescription_diffraction_kernel(system, 0.0, y, 0.004, 15, plane="sensor", dtype=f64)
+    assert torch.equal(before, after)
