@@ -89,16 +89,16 @@ def pixel_dft_matrix(u: Tensor, size: int, supersample: int, g: Tensor, dtype: t
     ``exp(−2πi g u o) = exp(−2πi g u j) · exp(−2πi g u ξ_b)``, so (size + s)·n phases are taken
     instead of size·s·n (issue 23). Same values to the rounding of ``dtype``."""
     dev = torch.device(u.device)
-    pix = _sized(("pix", size, dev), lambda: torch.arange(size, dtype=torch.float64, device=dev) - size // 2)
-    sub = _sized(("sub", supersample, dev),
-                 lambda: torch.as_tensor(gauss_legendre(supersample)[0] / 2.0, dtype=torch.float64, device=dev))
+    # the pixel offsets then the sub-sample offsets, one column: one phase table for both factors
+    offsets = _sized(("pix+sub", size, supersample, dev), lambda: torch.cat((
+        torch.arange(size, dtype=torch.float64, device=dev) - size // 2,
+        torch.as_tensor(gauss_legendre(supersample)[0] / 2.0, dtype=torch.float64, device=dev)))[:, None])
     real = torch.float32 if dtype == torch.complex64 else torch.float64
     gu = (-2.0 * math.pi) * g[..., None] * u  # [..., n]
-    ph_pix = (gu[..., None, :] * pix[:, None]).to(real)
-    ph_sub = (gu[..., None, :] * sub[:, None]).to(real)
+    ph = (gu[..., None, :] * offsets).to(real)  # [..., size + s, n]
     # e^{iφ} as cos + i sin (faster than torch.polar on CPU; the same values to the rounding of ``real``)
-    per_pix = torch.complex(torch.cos(ph_pix), torch.sin(ph_pix))
-    per_sub = torch.complex(torch.cos(ph_sub), torch.sin(ph_sub))
+    factors = torch.complex(torch.cos(ph), torch.sin(ph))
+    per_pix, per_sub = factors[..., :size, :], factors[..., size:, :]
     return (per_pix[..., :, None, :] * per_sub[..., None, :, :]).reshape(g.shape + (size * supersample, u.numel()))
 
 
@@ -136,4 +136,8 @@ def matrix_dft(pupil: Tensor, a: Tensor) -> Tensor:
         a2 = a.reshape(a.shape[-2:])
         lead = torch.broadcast_shapes(pupil.shape[:-2], a.shape[:-2])
         return torch.mm(torch.mm(a2, pupil.reshape(pupil.shape[-2:])), a2.t()).reshape(lead + (a.shape[-2],) * 2)
+    if pupil.shape[:-2] == a.shape[:-2]:  # one A per pupil (e.g. a kernel's wavelengths): two batched products
+        a3 = a.reshape((-1,) + a.shape[-2:])
+        u = torch.bmm(torch.bmm(a3, pupil.reshape((-1,) + pupil.shape[-2:])), a3.transpose(-1, -2))
+        return u.reshape(a.shape[:-1] + (a.shape[-2],))
     return torch.matmul(torch.matmul(a, pupil), a.transpose(-1, -2))

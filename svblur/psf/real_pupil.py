@@ -43,6 +43,7 @@ from torch import Tensor
 from .._checks import (
     Number,
     as_float64,
+    broadcast_shapes,
     check_choice,
     check_memory,
     check_positive_int,
@@ -610,7 +611,7 @@ def prescription_pupils(
     xt = finite_float64("x", x)
     yt = finite_float64("y", y)
     try:
-        batch = torch.broadcast_shapes(xt.shape, yt.shape)
+        batch = broadcast_shapes(xt.shape, yt.shape)
     except RuntimeError as err:
         raise ValueError(f"x {tuple(xt.shape)} and y {tuple(yt.shape)} must broadcast") from err
     nw = system.wavelengths.numel()
