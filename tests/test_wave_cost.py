@@ -273,22 +273,3 @@ def test_prescription_wave_kernel_keeps_its_gradient_through_the_cached_setup() 
     after = prescription_diffraction_kernel(system, 0.0, y, 0.004, 15, plane="sensor", dtype=f64)
     assert torch.equal(before, after)
 
-
-def test_opd_step_of_per_pupil_masks_is_the_pair_mask_rule_bit_for_bit() -> None:
-    """A prescription's pupils each have their own mask: the OPD step reads it as NaN outside (issue 23,
-    wave8) and gives the pair-mask rule's values exactly, in both dtypes, including pupils with no pair
-    inside (0) and a shared mask."""
-    from svblur.psf.pupil_transform import _opd_step, _pair_masks
-
-    g = torch.Generator().manual_seed(1)
-    amp = (torch.rand(2, 3, 40, 40, generator=g) > 0.3).double() * torch.rand(2, 3, 40, 40, generator=g,
-                                                                                dtype=torch.float64)
-    amp[1, 2] = 0.0  # a pupil with nothing inside
-    opd = torch.randn(2, 3, 40, 40, generator=g, dtype=torch.float64) * 1e-3
-    for dtype in (torch.float32, torch.float64):
-        step = _opd_step(amp, opd, dtype)
-        assert torch.equal(step, _opd_step(amp, opd, dtype, _pair_masks(amp > 0, dtype)))
-        assert float(step[1, 2]) == 0.0 and float(step.min()) >= 0.0
-    shared = amp[0, 0].expand(2, 3, 40, 40)
-    assert torch.equal(_opd_step(shared, opd), _opd_step(shared, opd, torch.float64, _pair_masks(amp[0, 0] > 0,
-                                                                                               torch.float64)))

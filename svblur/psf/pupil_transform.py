@@ -312,13 +312,6 @@ def _opd_step(amplitude: Tensor, opd: Tensor, dtype: torch.dtype = torch.float64
         if masks is None:
             if amplitude.ndim > 2 and all(st == 0 for st in amplitude.stride()[:-2]):
                 amplitude = amplitude[(0,) * (amplitude.ndim - 2)]  # one mask for the whole batch
-            elif amplitude.shape == opd.shape:
-                # a mask per pupil (a prescription's): the OPD as NaN outside, so that a pair with a sample
-                # outside differs by NaN, read as 0 (fewer passes over the pupils than the pair masks)
-                wm = torch.where(amplitude > 0, opd.detach().to(dtype), math.nan)
-                dx = (wm[..., :, 1:] - wm[..., :, :-1]).abs_().nan_to_num_(0.0, math.inf, -math.inf)
-                dy = (wm[..., 1:, :] - wm[..., :-1, :]).abs_().nan_to_num_(0.0, math.inf, -math.inf)
-                return torch.maximum(dx.flatten(-2).amax(-1), dy.flatten(-2).amax(-1)).to(torch.float64)
             masks = _pair_masks(amplitude > 0, dtype)
         w = opd.detach().to(dtype)
         dx = (w[..., :, 1:] - w[..., :, :-1]).abs_().mul_(masks[0])

@@ -109,8 +109,7 @@ def _poly_tables(n: int, degree: int, dtype: torch.dtype) -> tuple[Tensor, ...]:
     """The n-grid's cell centres u, the power table ``P[k, a] = u_k^a`` and its derivative ``D`` ``[n,
     d+1]``, the (i, j) exponents of the monomials' order, the one-hot map ``S`` ``[T, (d+1)²]`` of the
     monomials onto the coefficient matrix ``C[i, j]`` (``coef @ S`` is C flattened: each entry a coefficient
-    times 1), ``[Pᵀ | Dᵀ]`` ``[d+1, 2n]`` and u in float64 (u of ``dtype``, converted), built once per
-    (n, degree, dtype)."""
+    times 1) and u in float64 (u of ``dtype``, converted), built once per (n, degree, dtype)."""
     key = ("poly", n, degree, dtype)
     if key not in _BASES:
         u = pupil_coordinates(n, dtype=dtype)
@@ -121,7 +120,7 @@ def _poly_tables(n: int, degree: int, dtype: torch.dtype) -> tuple[Tensor, ...]:
         ii, jj = torch.tensor([a for a, _ in ij]), torch.tensor([b for _, b in ij])
         sel = torch.zeros(len(ij), (degree + 1) ** 2, dtype=dtype)
         sel[torch.arange(len(ij)), ii * (degree + 1) + jj] = 1.0
-        _BASES[key] = (u, P, D, ii, jj, sel, torch.cat((P.T, D.T), -1).contiguous(), u.to(torch.float64))
+        _BASES[key] = (u, P, D, ii, jj, sel, u.to(torch.float64))
     return _BASES[key]
 
 
@@ -130,16 +129,19 @@ def _separable_poly(coef: Tensor, n: int, degree: int) -> tuple[Tensor, Tensor, 
     derivatives on the n-grid ``u_x = u[col], u_y = u[row]`` (u = :func:`pupil_coordinates` in ``coef``'s
     dtype): ``P Cᵀ Pᵀ`` with
     ``P[k, a] = u_k^a`` and ``C[i, j] = coef_t``, so the n × n grid costs three small matrix products per
-    batch instead of n²·T monomials (the tables cached, :func:`_poly_tables`; the value and the x
-    derivative share the first product: ``(P Cᵀ) [Pᵀ | Dᵀ]``).
+    batch instead of n²·T monomials (the tables cached, :func:`_poly_tables`; C from the coefficients by
+    one product with the selection table). Three contiguous results: one product ``(P Cᵀ)[Pᵀ | Dᵀ]``
+    for the value and the x derivative measured slower downstream (its halves are strided).
 
     ``coef`` ``[..., T]``; returns three ``[..., n, n]`` (rows y, columns x)."""
-    _, P, D, _, _, sel, pd_t, _ = _poly_tables(n, degree, coef.dtype)
+    _, P, D, _, _, sel, _ = _poly_tables(n, degree, coef.dtype)
     d1 = degree + 1
     Ct = (coef @ sel).reshape(coef.shape[:-1] + (d1, d1)).transpose(-1, -2)  # [..., j, i]
-    val_dx = (P @ Ct) @ pd_t  # [r, c] = Σ C[i, j] P[r, j] (P | D)[c, i]
+    PC = P @ Ct
+    val = PC @ P.T  # [r, c] = Σ C[i, j] P[r, j] P[c, i]
+    dx = PC @ D.T
     dy = (D @ Ct) @ P.T
-    return val_dx[..., :n], val_dx[..., n:], dy
+    return val, dx, dy
 
 
 def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
