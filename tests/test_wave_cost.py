@@ -162,7 +162,7 @@ def test_one_trace_keeps_the_coarse_lost_fraction_bit_for_bit(aiming: str) -> No
     assert float(lost_open.abs().max()) == 0.0
 
 
-def test_single_lens_kernel_float_paths_are_the_tensor_paths_bit_for_bit() -> None:
+def test_single_lens_kernel_float_paths_are_the_tensor_paths_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
     """One field point of an unbatched Lens takes Python-float paths (coefficients, input checks, the
     sampling plan, 2-D DFT products: issue 23, wave6). They are the same float64 operations, so a
     single kernel equals the same kernel computed through the tensor paths (a batch of one, [1]-shaped
@@ -183,14 +183,24 @@ def test_single_lens_kernel_float_paths_are_the_tensor_paths_bit_for_bit() -> No
         b = diffraction_kernel(lens, 0.7 * one, -0.4 * one, 0.006 * one, 9, plane=plane, dtype=dtype,
                                center=cb, wavelength=5.5e-4 * one)
         assert torch.equal(a, b[0])
+    import svblur.psf.pupil_transform as pt
+
+    def tensor_rules(*args: object) -> object:  # the same plan with the Python-float path switched off
+        with monkeypatch.context() as m:
+            m.setattr(pt, "_PLAN_FLOATS_MAX", 0)
+            return _plan(*args)  # type: ignore[arg-type]
+
     for g in (0.05, 0.3, 0.61, 1.7):
         for reach in (0.0, 0.8, 3.3, 40.0):
             gt, rt = torch.tensor([[g]], dtype=torch.float64), torch.tensor([[reach]], dtype=torch.float64)
-            p1 = _plan(gt, rt, 31, None, None, 512, 9)
-            p2 = _plan(gt.expand(2, 1), rt.expand(2, 1), 31, None, None, 512, 9)  # the tensor rules
-            assert (p1.n, p1.s, p1.window, p1.n_req, p1.s_req, p1.notes) == (p2.n, p2.s, p2.window, p2.n_req,
-                                                                             p2.s_req, p2.notes)
-            assert torch.equal(p1.aliased, p2.aliased[:1])
+            # one kernel at one λ, and a batch of kernels × three wavelengths (a prescription's), as floats
+            for gg, rr in ((gt, rt), (torch.cat((gt, 0.5 * gt, 1.3 * gt), 1).expand(3, 3) * torch.tensor(
+                    [[1.0], [0.7], [1.1]], dtype=torch.float64), rt * torch.tensor([[1.0], [2.0], [0.5]]))):
+                p1 = _plan(gg, rr, 31, None, None, 512, 9)
+                p2 = tensor_rules(gg, rr, 31, None, None, 512, 9)
+                assert (p1.n, p1.s, p1.window, p1.n_req, p1.s_req, p1.notes) == (
+                    p2.n, p2.s, p2.window, p2.n_req, p2.s_req, p2.notes)  # type: ignore[attr-defined]
+                assert torch.equal(p1.aliased, p2.aliased)  # type: ignore[attr-defined]
     with pytest.raises(ValueError, match="x"):
         diffraction_kernel(lens, torch.tensor(float("nan"), dtype=torch.float64), 0.0, 0.003, 15)
     with pytest.raises(ValueError, match="pixel_pitch"):
@@ -219,3 +229,47 @@ def test_a_single_kernels_cached_dft_matrix_is_the_uncached_one_and_never_stale(
     gg = g.clone().requires_grad_(True)
     a3 = single_pixel_dft_matrix(u, 5, 3, gg, torch.complex128)
     assert a3.requires_grad and a3 is not single_pixel_dft_matrix(u, 5, 3, gg, torch.complex128)
+
+
+def test_prescription_wave_kernel_keeps_its_gradient_through_the_cached_setup() -> None:
+    """What a prescription's wave kernel caches between calls (issue 23, wave8: the traced pupils, the
+    probe's values, the map's tables) holds no graph: a kernel's projection differentiated with respect
+    to the singlet's curvatures (through the real pupil, the plan given) agrees with a central difference
+    (±1e-5: the no-grad kernel interpolates its table in float32, so smaller steps see its 1e-9 noise;
+    measured agreement 0.1 % and 0.5 %, asserted 2 %); a second graph through the same caches
+    differentiates again to the same gradient (a cached graph would refuse a second backward); and a
+    kernel computed after the graphs equals the one computed before them bit for bit."""
+    from svblur import presets
+    from svblur.lenses.raytrace import field_from_angle, ray_system
+    from svblur.psf.real_pupil import prescription_diffraction_kernel
+
+    f64 = torch.float64
+    lens = presets.table2_singlet()
+    system = ray_system(lens, torch.tensor([5.5e-4], dtype=f64))
+    y = 0.5 * float(field_from_angle(lens, float(lens.field_angle))[1])
+    before, info = prescription_diffraction_kernel(system, 0.0, y, 0.004, 15, plane="sensor", dtype=f64,
+                                                   return_info=True)
+    proj = torch.rand(15 * 15, generator=torch.Generator().manual_seed(0), dtype=f64)
+
+    def value(curvature: torch.Tensor) -> torch.Tensor:
+        k = prescription_diffraction_kernel(system._replace(curvature=curvature), 0.0, y, 0.004, 15,
+                                            plane="sensor", dtype=f64, sampling=info.sampling)
+        return k.reshape(-1) @ proj
+
+    c0 = system.curvature
+    grads = []
+    for _ in range(2):
+        c = c0.clone().requires_grad_(True)
+        grads.append(torch.autograd.grad(value(c), c)[0])
+    assert torch.equal(grads[0], grads[1])
+    eps = 1e-5
+    with torch.no_grad():
+        for i in (1, 2):  # the two glass surfaces (the stop is flat and barely moves the kernel)
+            step = torch.zeros_like(c0)
+            step[i] = eps
+            fd = float((value(c0 + step) - value(c0 - step)) / (2 * eps))
+            assert abs(float(grads[0][i])) > 0.1  # not a vanishing gradient
+            assert fd == pytest.approx(float(grads[0][i]), rel=2e-2)
+    after = prescription_diffraction_kernel(system, 0.0, y, 0.004, 15, plane="sensor", dtype=f64)
+    assert torch.equal(before, after)
+

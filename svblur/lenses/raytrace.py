@@ -41,6 +41,7 @@ import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -48,6 +49,7 @@ from .._checks import as_float64, check_choice, check_positive_int
 from .._quadrature import gauss_legendre
 from ._surfaces import ideal_lens, intersect, refract, sag_slope, surface_normal
 from .paraxial import ynu_trace as _ynu  # the one y–nu trace (issue 17)
+from .polynomials import monomial_values
 from .polynomials import monomials as _monomials  # one home, shared with psf/real_pupil.py
 from .prescription import _needs_grad
 
@@ -444,6 +446,90 @@ def _closed_step(
     return P, D, opl, reason, alive
 
 
+_NP_CODES = tuple(np.int8(i) for i in range(5))
+
+
+def _closed_step_numpy(
+    P: np.ndarray, D: np.ndarray, opl: np.ndarray, reason: np.ndarray, alive: np.ndarray, s: _Surface,
+    n1: np.ndarray, mu: np.ndarray, mu2: np.ndarray, one_mu2: np.ndarray, clip: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_closed_step` on numpy arrays, for an unbatched system (``s``'s values are floats) and
+    rays without gradients on the CPU: the same arithmetic in the same order for the rays that
+    arrive (equal to ~1e-15), at about half the fixed cost per operation of torch's eager dispatch,
+    which is what a single kernel's few thousand rays pay (issue 23). :func:`_trace_state` picks it;
+    tests hold the two equal, reasons included.
+
+    Fewer operations than the torch step: a ray that misses gets a NaN root (no clamping; the
+    caller runs it under ``np.errstate(all="ignore")``) and fails the finiteness test; a ray that
+    fails keeps its place but may carry NaN directions from then on (every consumer masks them by
+    ``alive``); the failure codes are formed only where a ray fails here (1 missed, 2 vignetted,
+    3 total internal reflection, in that precedence). The outputs have torch's shapes."""
+    c, k, z0 = s.c, s.k, s.z0
+    assert isinstance(c, float) and isinstance(k, float) and isinstance(z0, float)
+    x, y, z = P
+    L, M, N = D
+    zl = z - z0
+    sphere = k == 0.0
+    kz = zl if sphere else zl * (1.0 + k)
+    dot = x * L
+    dot += y * M
+    dot += kz * N
+    sq2 = x * x
+    sq2 += y * y
+    sq2 += kz * zl
+    nh = N - c * dot
+    q = sq2 * c
+    q -= 2.0 * zl
+    a: np.ndarray | float = c if sphere else c * (1.0 + k * (N * N))
+    disc = nh * nh
+    disc -= a * q
+    root = np.copysign(np.sqrt(disc), N)  # NaN where the ray misses (disc < 0)
+    first = nh * root >= 0.0
+    t = np.where(first, q, nh - root) / np.where(first, nh + root, a)  # inf or NaN where it cannot be met
+    P2 = P + t * D
+    px, py, pzg = P2
+    u = px * px
+    u += py * py
+    kc = c if sphere else c * (1.0 + k)
+    w = pzg * -kc
+    w += 1.0 + kc * z0
+    ok = (w >= -1e-12) & np.isfinite(t)
+    cdot = L * px
+    cdot += M * py
+    cos_i = N * w
+    cos_i -= c * cdot
+    inv = None
+    if not sphere:
+        inv = 1.0 / np.sqrt(np.maximum(w * w + (c * c) * u, 1e-300))
+        cos_i *= inv
+    kq = one_mu2 + mu2 * (cos_i * cos_i)
+    ok_r = kq >= 0.0
+    g = np.copysign(np.sqrt(kq), cos_i)
+    g -= mu * cos_i
+    good = ok & ok_r
+    inside = None
+    if clip and s.sd2 is not None:
+        inside = u <= s.sd2
+        good &= inside
+    fails = alive & ~good
+    if fails.any():
+        codes = _NP_CODES
+        code = np.where(ok, codes[3] if inside is None else np.where(inside, codes[3], codes[2]), codes[1])
+        reason = np.where(fails, code, reason)
+    elif reason.shape != fails.shape:  # the rays' full shape, as torch's where gives it
+        reason = np.broadcast_to(reason, fails.shape).copy()
+    alive = alive & good
+    t = np.where(alive, t, 0.0)  # a dropped ray stays where it failed (and the rays take their full shape)
+    P = P + t * D
+    opl = opl + n1 * t
+    if inv is not None:
+        g *= inv
+    D = mu * D
+    D[:2] -= (g * c) * P2[:2]
+    D[2] += g * w
+    return P, D, opl, reason, alive
+
+
 def _general_step(
     rays: _Rays, system: RaySystem, i: int, nd: int, n1: Tensor, n2: Tensor, clip: bool, z0: Tensor | float,
 ) -> _Rays:
@@ -520,6 +606,8 @@ def _trace_state(st: _State, system: RaySystem, index: Tensor, first: int, last:
     """:func:`trace_through` on a :class:`_State` (no packing, no parking)."""
     plan = _surface_plan(system, nd)
     n1s, mus, mu2s, one_mu2s = _media(system, index, nd)
+    if first < last and _numpy_ok(st, plan, first, last, n1s[first]):
+        return _trace_state_numpy(st, system, index, plan, first, last, clip, nd)
     P, D, opl, reason, alive, parked, z_last = st
     for i in range(first, last):
         s = plan[i]
@@ -537,6 +625,44 @@ def _trace_state(st: _State, system: RaySystem, index: Tensor, first: int, last:
             parked = True
         z_last = s.z0
     return _State(P, D, opl, reason, alive, parked, z_last)
+
+
+def _numpy_ok(st: _State, plan: list[_Surface], first: int, last: int, n1: Tensor) -> bool:
+    """Whether surfaces ``first .. last-1`` take :func:`_closed_step_numpy`: all spheres or conics of
+    an unbatched system held as floats, CPU float64 rays, and no gradient to carry."""
+    P = st.P
+    if P.device.type != "cpu" or P.dtype != torch.float64 or not all(
+            plan[i].closed and isinstance(plan[i].c, float) for i in range(first, last)):
+        return False
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in (P, st.D, st.opl, n1)))
+
+
+def _numpy_media(system: RaySystem, index: Tensor, nd: int) -> tuple[tuple[np.ndarray, ...], ...]:
+    """:func:`_media` as numpy arrays (kept per system like the media themselves)."""
+
+    def build() -> tuple[tuple[np.ndarray, ...], ...]:
+        return tuple(tuple(t.detach().numpy() for t in group) for group in _media(system, index, nd))
+
+    if index is system.index or index is system.primary_index:
+        media: tuple[tuple[np.ndarray, ...], ...] = _memo(system, ("numpy media", nd, index is system.index), build)
+        return media
+    return build()
+
+
+def _trace_state_numpy(st: _State, system: RaySystem, index: Tensor, plan: list[_Surface], first: int, last: int,
+                       clip: bool, nd: int) -> _State:
+    """:func:`_trace_state` through closed surfaces by :func:`_closed_step_numpy` (see :func:`_numpy_ok`);
+    the arrays share memory with the tensors both ways, so entering and leaving costs a few µs."""
+    n1s, mus, mu2s, one_mu2s = _numpy_media(system, index, nd)
+    P, D, opl = (t.detach().numpy() for t in (st.P, st.D, st.opl))
+    reason, alive = st.reason.numpy(), st.alive.numpy()
+    with np.errstate(all="ignore"):  # dropped rays' placeholders may overflow; they are masked as in torch
+        for i in range(first, last):
+            P, D, opl, reason, alive = _closed_step_numpy(P, D, opl, reason, alive, plan[i], n1s[i], mus[i],
+                                                          mu2s[i], one_mu2s[i], clip)
+    z_last = plan[last - 1].z0
+    return _State(torch.from_numpy(P), torch.from_numpy(D), torch.from_numpy(opl), torch.from_numpy(reason),
+                  torch.from_numpy(alive), False, z_last)
 
 
 def _park(P: Tensor, D: Tensor, opl: Tensor, alive: Tensor, z: Tensor | float) -> tuple[Tensor, Tensor, Tensor]:
@@ -669,37 +795,14 @@ def _aim_real(
         if start is not None:
             ax, ay = start[0] + 0 * ax, start[1] + 0 * ay
         tx0, ty0 = tx.detach(), ty.detach()
-        # Newton with a forward-difference Jacobian at the start, then Broyden's rank-1 updates
-        # (one partial trace per iteration instead of three)
-        (sx, sy, ok0), (sx1, sy1, ok1), (sx2, sy2, ok2) = stop_hits((ax, ay), (ax + h, ay), (ax, ay + h))
-        j11, j21 = (sx1 - sx) / h, (sy1 - sy) / h
-        j12, j22 = (sx2 - sx) / h, (sy2 - sy) / h
-        alive = ok0 & ok1 & ok2
-        rx, ry = sx - tx0, sy - ty0
-        for _ in range(iters):
-            det = j11 * j22 - j12 * j21
-            good = alive & ok0 & (det.abs() > 1e-12)
-            det_s = torch.where(good, det, torch.ones_like(det))
-            dax = torch.where(good, -(j22 * rx - j12 * ry) / det_s, torch.zeros_like(rx))
-            day = torch.where(good, -(-j21 * rx + j11 * ry) / det_s, torch.zeros_like(ry))
-            ax, ay = ax + dax, ay + day
-            sx, sy, ok0 = stop_hit(ax, ay)
-            nrx, nry = sx - tx0, sy - ty0
-            # J ← J + ((Δr − J Δa) Δaᵀ) / (Δaᵀ Δa)
-            den = dax * dax + day * day
-            upd = good & (den > (1e-9 * R) ** 2)  # tiny steps carry only rounding: keep J
-            den_s = torch.where(upd, den, torch.ones_like(den))
-            ex = torch.where(upd, (nrx - rx) - (j11 * dax + j12 * day), torch.zeros_like(rx)) / den_s
-            ey = torch.where(upd, (nry - ry) - (j21 * dax + j22 * day), torch.zeros_like(ry)) / den_s
-            j11, j12, j21, j22 = j11 + ex * dax, j12 + ex * day, j21 + ey * dax, j22 + ey * day
-            rx, ry = nrx, nry
-            if bool((torch.maximum(dax.abs(), day.abs()) < 1e-14 * R).all()) or bool(
-                    (torch.maximum(rx.abs(), ry.abs())[ok0 & alive] < tol * rs.expand_as(rx)[ok0 & alive]).all()):
-                break
-        det = j11 * j22 - j12 * j21
-        good = alive & ok0 & (det.abs() > 1e-12)
-        det_s = torch.where(good, det, torch.ones_like(det))
-        err = torch.maximum(rx.abs(), ry.abs())
+        fast = _numpy_stop_hit(system, par, index, ox, oy, nd)
+        if fast is None:
+            ax, ay, ok0, good, det_s, err = _broyden(torch, stop_hits, stop_hit, ax, ay, tx0, ty0, h, R, rs, iters, tol)
+        else:  # the same iteration on numpy arrays (see _numpy_stop_hit)
+            np_hits = _split_hits(fast)
+            axn, ayn, txn, tyn, hn, Rn, rsn = (t.detach().numpy() for t in (ax, ay, tx0, ty0, h, R, rs))
+            out = _broyden(np, np_hits, fast, axn, ayn, txn, tyn, hn, Rn, rsn, iters, tol)
+            ax, ay, ok0, good, det_s, err = (torch.from_numpy(np.ascontiguousarray(t)) for t in out)
     if not exact_jacobian and not torch.is_grad_enabled():
         conv = ok0 & good & (err < 1e-8 * rs.clamp_min(1e-6))
         return ax, ay, conv, torch.where(conv, 1.0 / det_s.abs(), torch.zeros_like(det_s))
@@ -722,6 +825,159 @@ def _aim_real(
         ay = ay - torch.where(conv, (-j21 * rx + j11 * ry) / det_s, torch.zeros_like(ry))
     jac = torch.where(conv, 1.0 / det_s.abs(), torch.zeros_like(det_s))
     return ax, ay, conv, jac
+
+
+def _broyden(xp: Any, stop_hits: Any, stop_hit: Any, ax: Any, ay: Any, tx0: Any, ty0: Any, h: Any, R: Any, rs: Any,
+             iters: int, tol: float) -> tuple[Any, ...]:
+    """:func:`_aim_real`'s iteration (no autograd) on arrays of the module ``xp`` (torch, or numpy
+    for :func:`_numpy_stop_hit`): Newton with a forward-difference Jacobian at the start, then
+    Broyden's rank-1 updates (one partial trace per iteration instead of three). Returns
+    (ax, ay, ok, good, det, err): the aim, its rays' arrival, where the Jacobian is usable, its
+    determinant (1 elsewhere) and the stop residual."""
+    (sx, sy, ok0), (sx1, sy1, ok1), (sx2, sy2, ok2) = stop_hits((ax, ay), (ax + h, ay), (ax, ay + h))
+    j11, j21 = (sx1 - sx) / h, (sy1 - sy) / h
+    j12, j22 = (sx2 - sx) / h, (sy2 - sy) / h
+    alive = ok0 & ok1 & ok2
+    rx, ry = sx - tx0, sy - ty0
+    for _ in range(iters):
+        det = j11 * j22 - j12 * j21
+        good = alive & ok0 & (xp.abs(det) > 1e-12)
+        det_s = xp.where(good, det, xp.ones_like(det))
+        dax = xp.where(good, -(j22 * rx - j12 * ry) / det_s, xp.zeros_like(rx))
+        day = xp.where(good, -(-j21 * rx + j11 * ry) / det_s, xp.zeros_like(ry))
+        ax, ay = ax + dax, ay + day
+        sx, sy, ok0 = stop_hit(ax, ay)
+        nrx, nry = sx - tx0, sy - ty0
+        # J ← J + ((Δr − J Δa) Δaᵀ) / (Δaᵀ Δa)
+        den = dax * dax + day * day
+        upd = good & (den > (1e-9 * R) ** 2)  # tiny steps carry only rounding: keep J
+        den_s = xp.where(upd, den, xp.ones_like(den))
+        ex = xp.where(upd, (nrx - rx) - (j11 * dax + j12 * day), xp.zeros_like(rx)) / den_s
+        ey = xp.where(upd, (nry - ry) - (j21 * dax + j22 * day), xp.zeros_like(ry)) / den_s
+        j11, j12, j21, j22 = j11 + ex * dax, j12 + ex * day, j21 + ey * dax, j22 + ey * day
+        rx, ry = nrx, nry
+        both = ok0 & alive
+        if bool((xp.maximum(xp.abs(dax), xp.abs(day)) < 1e-14 * R).all()) or bool(
+                (xp.maximum(xp.abs(rx), xp.abs(ry))[both] < (tol * xp.broadcast_to(rs, rx.shape))[both]).all()):
+            break
+    det = j11 * j22 - j12 * j21
+    good = alive & ok0 & (xp.abs(det) > 1e-12)
+    det_s = xp.where(good, det, xp.ones_like(det))
+    return ax, ay, ok0, good, det_s, xp.maximum(xp.abs(rx), xp.abs(ry))
+
+
+def _split_hits(stop_hit: Any) -> Any:
+    """``stop_hits`` of numpy arrays: several aims in one partial trace, side by side along the rays."""
+
+    def stop_hits(*aims: tuple[np.ndarray, np.ndarray]) -> list[tuple[np.ndarray, ...]]:
+        shape = np.broadcast_shapes(*(t.shape for a in aims for t in a))
+        n = shape[-1]
+        sx, sy, ok = stop_hit(np.concatenate([np.broadcast_to(a[0], shape) for a in aims], -1),
+                              np.concatenate([np.broadcast_to(a[1], shape) for a in aims], -1))
+        cuts = [n * i for i in range(1, len(aims))]
+        return list(zip(np.split(sx, cuts, -1), np.split(sy, cuts, -1), np.split(ok, cuts, -1), strict=True))
+
+    return stop_hits
+
+
+class _NumpyBeam(NamedTuple):
+    """What the numpy path traces with: the surface plan and media (numpy), the entrance-pupil plane
+    and the beam's direction cosines ``[n, 1, 1]`` (an object at infinity)."""
+
+    plan: list[_Surface]
+    media: tuple[tuple[np.ndarray, ...], ...]
+    zep: float
+    L: np.ndarray
+    M: np.ndarray
+    N: np.ndarray
+
+
+def _numpy_beam(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor, oy: Tensor, nd: int,
+                last: int) -> _NumpyBeam | None:
+    """The numpy path's data for surfaces ``0 .. last-1``, or None where it does not apply. It
+    applies to an unbatched system held as floats whose surfaces are spheres or conics, with an
+    object at infinity and CPU float64 tensors: a single kernel's traces (tens to a few thousand
+    rays) are then dominated by the fixed cost of each torch operation (issue 23). The caller makes
+    sure that no gradient is wanted."""
+    if (ox.device.type != "cpu" or ox.dtype != torch.float64 or par.infinite.dim() != 0
+            or not bool(par.infinite)):
+        return None
+    plan = _surface_plan(system, nd)
+    if not all(plan[i].closed and isinstance(plan[i].c, float) for i in range(last)):
+        return None
+    oxn, oyn = ox.detach().numpy(), oy.detach().numpy()
+    norm = 1.0 / np.sqrt(1.0 + oxn * oxn + oyn * oyn)
+    return _NumpyBeam(plan, _numpy_media(system, index, nd), float(par.entrance_pupil_z), oxn * norm, oyn * norm,
+                      norm)
+
+
+def _numpy_launch(beam: _NumpyBeam, ax: np.ndarray, ay: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_launch` at infinity on numpy arrays: stacked positions and directions ``[3, ...]`` on the
+    plane through the axial entrance-pupil point normal to the beam."""
+    L, M, N = beam.L, beam.M, beam.N
+    sproj = -(ax * L + ay * M)
+    P = np.stack(np.broadcast_arrays(ax + sproj * L, ay + sproj * M, beam.zep + sproj * N))
+    return P, np.stack(np.broadcast_arrays(L, M, N, P[0])[:3])
+
+
+def _numpy_steps(beam: _NumpyBeam, P: np.ndarray, D: np.ndarray, opl: np.ndarray, reason: np.ndarray,
+                 alive: np.ndarray, first: int, last: int, clip: bool) -> tuple[np.ndarray, ...]:
+    """Surfaces ``first .. last-1`` by :func:`_closed_step_numpy`."""
+    n1s, mus, mu2s, one_mu2s = beam.media
+    with np.errstate(all="ignore"):  # dropped rays' placeholders may overflow; they are masked as in torch
+        for i in range(first, last):
+            P, D, opl, reason, alive = _closed_step_numpy(P, D, opl, reason, alive, beam.plan[i], n1s[i], mus[i],
+                                                          mu2s[i], one_mu2s[i], clip)
+    return P, D, opl, reason, alive
+
+
+def _numpy_stop_hit(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor, oy: Tensor,
+                    nd: int) -> Any:
+    """The stop crossings of aimed rays ``(ax, ay) -> (sx, sy, ok)`` on numpy arrays (the aim's
+    partial traces of tens of rays, issue 23: a kernel at a new field point), or None where the
+    numpy path does not apply (:func:`_numpy_beam`)."""
+    s = system.stop
+    beam = _numpy_beam(system, par, index, ox, oy, nd, s + 1)
+    if beam is None:
+        return None
+
+    def stop_hit(ax: np.ndarray, ay: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        P, D = _numpy_launch(beam, ax, ay)
+        shape = P.shape[1:]
+        P, D, _, _, alive = _numpy_steps(beam, P, D, np.zeros(shape), np.zeros(shape, dtype=np.int8),
+                                         np.ones(shape, dtype=bool), 0, s + 1, False)
+        return np.where(alive, P[0], 0.0), np.where(alive, P[1], 0.0), alive
+
+    return stop_hit
+
+
+def _numpy_spots(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, aim_ok: Tensor, shape: torch.Size,
+                 clip: bool, stop_targets: tuple[Tensor, Tensor, Tensor] | None,
+                 aim_tolerance: float) -> tuple[Tensor, Tensor, Tensor, bool]:
+    """The spots-only trace (:func:`trace_rays` with ``reference_sphere=False``) from the launch to
+    the sensor on numpy arrays: positions on the plane ``[2, ...]``, directions ``[3, ...]``, reasons,
+    and whether a real-aimed ray was found off its stop target (``stop_targets``: r_stop·px,
+    r_stop·py and r_stop; those rays are dropped, reason 4, as the torch path drops them)."""
+    P, D = _numpy_launch(beam, ax.detach().numpy(), ay.detach().numpy())
+    reason = np.broadcast_to(np.where(aim_ok.numpy(), _NP_CODES[0], _NP_CODES[4]), shape)
+    alive = reason == 0
+    s = system.stop
+    P, D, opl, reason, alive = _numpy_steps(beam, P, D, np.zeros(shape), reason, alive, 0, s + 1, clip)
+    missed = False
+    if stop_targets is not None:
+        tx, ty, rs = (t.numpy() for t in stop_targets)
+        miss = alive & (np.maximum(np.abs(P[0] - tx), np.abs(P[1] - ty)) > aim_tolerance * rs)
+        missed = bool(miss.any())
+        reason = np.where(miss, _NP_CODES[4], reason)
+        alive = alive & ~miss
+    P, D, opl, reason, alive = _numpy_steps(beam, P, D, opl, reason, alive, s + 1, system.n_surfaces, clip)
+    fwd = D[2] > 1e-12
+    reason = np.where(alive & ~fwd, _NP_CODES[1], reason)
+    alive = alive & fwd
+    with np.errstate(all="ignore"):
+        t = np.where(alive, (float(system.image_z) - P[2]) / np.where(fwd, D[2], 1.0), 0.0)
+    XY = np.where(alive, P[:2] + t * D[:2], 0.0)
+    return torch.from_numpy(XY), torch.from_numpy(D), torch.from_numpy(reason), missed
 
 
 #: Above this many pupil rays per field point, real aiming Newton-aims a control set and maps the rest.
@@ -760,13 +1016,14 @@ def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) 
 def _warm_tag(system: RaySystem, par: ParaxialData, ox: Tensor, oy: Tensor) -> tuple | None:
     """What a later aim compares to warm-start from this one: the front group's layout and
     first-order data (stop, surfaces to it, an unbatched lens only), its entrance pupil and the
-    field points ``[n]`` (object slopes or heights)."""
+    field points ``[n]`` (object slopes or heights); numpy copies (the comparison is a handful of
+    small array operations, cheaper in numpy than in torch)."""
     if len(system.batch_shape) != 0:
         return None
     s = system.stop
-    front = torch.cat((system.curvature[: s + 1], system.thickness[: s + 1])).detach()
+    front = np.concatenate([t[: s + 1].detach().cpu().numpy() for t in (system.curvature, system.thickness)])
     return (s, system.n_surfaces, front, float(par.entrance_pupil_radius), float(par.stop_radius.abs()),
-            ox.detach().reshape(-1), oy.detach().reshape(-1))
+            ox.detach().reshape(-1).cpu().numpy(), oy.detach().reshape(-1).cpu().numpy(), front.tobytes())
 
 
 def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Tensor,
@@ -780,29 +1037,40 @@ def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Ten
     tag = _warm_tag(system, par, ox, oy)
     if tag is None or not _AIM_MAPS or len(shape) != 3:
         return None
-    s, n_s, front, r_ep, _, tx, ty = tag
-    if tx.numel() != shape[0]:
+    s, n_s, front, r_ep, _, tx, ty, front_bytes = tag
+    if tx.size != shape[0]:
         return None
     pool = []
     for coef_x, coef_y, other in reversed(_AIM_MAPS.values()):
         if (other is None or other[:2] != (s, n_s) or coef_x.dim() != 3 or coef_x.shape[1] != shape[1]
-                or other[5].numel() != coef_x.shape[0]):
+                or other[5].size != coef_x.shape[0] or other[2].shape != front.shape):
             continue
-        if not bool(((other[2] - front).abs() <= 0.05 * front.abs().clamp_min(1e-3)).all()):
+        # the same front group (the usual case: one lens, many points) without array operations
+        if other[7] != front_bytes and not bool((np.abs(other[2] - front) <= 0.05 * np.maximum(np.abs(front),
+                                                                                             1e-3)).all()):
             continue
-        pool.append((coef_x, coef_y, other[5], other[6], torch.full_like(other[5], r_ep / other[3])))
+        pool.append((coef_x, coef_y, other[5], other[6], r_ep / other[3]))
     if not pool:
         return None
-    CX, CY, FX, FY, SC = (torch.cat(parts) for parts in zip(*pool, strict=True))
-    j = (torch.hypot(tx, ty)[:, None] - torch.hypot(FX, FY)[None, :]).abs().argmin(1)
-    dphi = torch.atan2(ty, tx) - torch.atan2(FY[j], FX[j])
-    cs, sn = torch.cos(dphi)[:, None], torch.sin(dphi)[:, None]
+    FX, FY = np.concatenate([p[2] for p in pool]), np.concatenate([p[3] for p in pool])
+    j = np.abs(np.hypot(tx, ty)[:, None] - np.hypot(FX, FY)[None, :]).argmin(1)
+    dphi = np.arctan2(ty, tx) - np.arctan2(FY[j], FX[j])
+    cs, sn = np.cos(dphi)[:, None], np.sin(dphi)[:, None]
+    # the kept fit nearest to each point (its lens, its row)
+    first = np.cumsum([0] + [p[2].size for p in pool])
+    k = np.searchsorted(first, j, side="right") - 1
+    rows = [(int(a), int(b)) for a, b in zip(k, j - first[k], strict=True)]
+    CX = np.stack([pool[a][0][b].detach().cpu().numpy() for a, b in rows])  # [n, W, T]
+    CY = np.stack([pool[a][1][b].detach().cpu().numpy() for a, b in rows])
+    sc = np.array([pool[a][4] for a, _ in rows])[:, None, None]
     cu, cv, _ = _control_set()
-    V = _monomials(cs * cu + sn * cv, cs * cv - sn * cu, _MAP_DEGREE)[0]  # at R⁻¹ c, [n, n_control, T]
-    ax = torch.einsum("nwt,nct->nwc", CX[j], V)
-    ay = torch.einsum("nwt,nct->nwc", CY[j], V)
-    cs, sn, sc = cs[..., None], sn[..., None], SC[j][:, None, None]
-    return (cs * ax - sn * ay) * sc, (sn * ax + cs * ay) * sc
+    rot = torch.from_numpy(np.stack((cs, sn)))  # [2, n, 1]
+    V = monomial_values(rot[0] * cu + rot[1] * cv, rot[0] * cv - rot[1] * cu, _MAP_DEGREE).numpy()  # at R⁻¹ c
+    ax, ay = np.einsum("nwt,nct->nwc", CX, V), np.einsum("nwt,nct->nwc", CY, V)
+    c3, s3 = cs[..., None], sn[..., None]
+    like = pool[0][0]
+    return (torch.from_numpy((c3 * ax - s3 * ay) * sc).to(like.device),
+            torch.from_numpy((s3 * ax + c3 * ay) * sc).to(like.device))
 
 
 @functools.lru_cache(maxsize=1)
@@ -1090,20 +1358,25 @@ def _build_ray_system(p: Any, wavelengths: object | None) -> RaySystem:
     ip = getattr(st, "ideal_power", None)
     ideal = None if ip is None else ip.reshape(-1, ip.shape[-1])[0]  # one value per surface: not batched
     odd = getattr(st, "odd_aspheric", None)
-    prim = p.tensors(torch.as_tensor((float(p.wavelength),), dtype=torch.float64))
-    epr = _entrance_pupil_radius(p, prim)
+    # the primary wavelength's indices: a row of those already evaluated when it is one of the
+    # wavelengths (the usual case: a second evaluation of the glasses is ~140 tensor operations)
+    k = next((i for i, v in enumerate(lam_t.tolist()) if v == float(p.wavelength)), None)
+    prim_index = (st.index[..., k, :] if k is not None
+                  else p.tensors(torch.as_tensor((float(p.wavelength),), dtype=torch.float64)).index[..., 0, :])
+    epr = _entrance_pupil_radius(p, st)
     return RaySystem(
-        st.curvature, st.conic, st.aspheric, st.thickness, st.semi_diameter, st.index, prim.index[..., 0, :],
+        st.curvature, st.conic, st.aspheric, st.thickness, st.semi_diameter, st.index, prim_index,
         int(st.stop), torch.as_tensor(st.object_distance, dtype=torch.float64), epr, lam_t, ww_t / ww_t.sum(),
         ideal, odd,
     )
 
 
-def _entrance_pupil_radius(p: Any, prim: Any) -> Tensor:
+def _entrance_pupil_radius(p: Any, tensors: Any) -> Tensor:
     """R_ep of a prescription at its primary wavelength, from its own paraxial data (which reads
-    the entrance-pupil diameter, F-number or stop semi-diameter it was given)."""
+    the entrance-pupil diameter, F-number or stop semi-diameter it was given), over the batch of
+    its ``tensors``."""
     r = p.paraxial().entrance_pupil.radius
-    return torch.as_tensor(r, dtype=torch.float64).expand(prim.curvature.shape[:-1])
+    return torch.as_tensor(r, dtype=torch.float64).expand(tensors.curvature.shape[:-1])
 
 
 def field_from_angle(lens: object, angle_deg: object, azimuth_deg: object = 90.0) -> tuple[Tensor, Tensor]:
@@ -1161,6 +1434,7 @@ def trace_rays(
     wavelengths: object | None = None,
     clip: bool = True,
     aim_tolerance: float = 1e-8,
+    reference_sphere: bool = True,
 ) -> RayTrace:
     """Trace a pupil full of exact real rays from field points to the sensor.
 
@@ -1186,6 +1460,11 @@ def trace_rays(
         Real aiming: a ray more than ``aim_tolerance·r_stop`` off its stop target is dropped
         (reason 4). At 1e-6 and above, dense pupils take the fitted aiming map without Newton
         refinement (kernels use 1e-4); if any ray then misses, the trace is redone refined.
+    reference_sphere : bool
+        False: spots only. The reference sphere and the OPD are not computed (``opd``, ``sphere_*``,
+        ``pupil_l``, ``pupil_m``, ``reference_radius`` and the rays' ``L, M, N`` are zeros); the
+        spots, weights, chief ray and losses are those of the full trace (what real-ray kernels
+        need, at a third fewer tensor operations).
 
     Returns
     -------
@@ -1259,8 +1538,22 @@ def trace_rays(
             # the central-difference Jacobian in both grad modes)
             mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 1)
         ax, ay, aim_ok, jac = mapped
-    rays = _launch(ax, ay, OX, OY, par, system, nd)
     shape = batch + (system.wavelengths.numel(), PX.numel())
+    beam = None
+    if not reference_sphere and not (torch.is_grad_enabled() and any(
+            isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt, ax, ay))):
+        beam = _numpy_beam(system, par, index, OX, OY, nd, system.n_surfaces)
+    if beam is not None:  # the same trace on numpy arrays (a few µs per operation less)
+        rs = v(par.stop_radius.abs())
+        XY, D, reason, missed = _numpy_spots(beam, system, ax, ay, aim_ok, shape, clip,
+                                             (rs * PX, rs * PY, rs) if ray_aiming == "real" else None, aim_tolerance)
+        if missed and not refine and PX.numel() > FAST_AIM_MIN_RAYS:
+            return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
+                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
+                              reference_sphere=reference_sphere)
+        return _assemble_spots(XY, D, reason, system, PX, PY, pw, jac, index[..., -1].unsqueeze(-1), parx, pary,
+                               shape)
+    rays = _launch(ax, ay, OX, OY, par, system, nd)
     # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
     codes = _failure_codes(rays.reason)
     reason = torch.where(aim_ok, codes[0], codes[4]).expand(shape)
@@ -1273,10 +1566,14 @@ def trace_rays(
         miss = st.alive & miss
         if not refine and PX.numel() > FAST_AIM_MIN_RAYS and bool(miss.any()):
             return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
-                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8)
+                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
+                              reference_sphere=reference_sphere)
         st = st._replace(reason=torch.where(miss, 4, st.reason).to(st.reason.dtype), alive=st.alive & ~miss)
     st = _trace_state(st, system, index, system.stop + 1, system.n_surfaces, clip, nd)
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
+    if not reference_sphere:
+        XY, reason = _spots_to_plane(st, v(system.image_z))
+        return _assemble_spots(XY, st.D, reason, system, PX, PY, pw, jac, n_img, parx, pary, shape)
     S, reason = _state_to_plane(st, v(system.image_z), n_img)
     return _assemble(S, reason, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
 
@@ -1300,8 +1597,8 @@ def _assemble(
     each coordinate apart; the chief's |D| = 1 gives |E − I|² = t_E²)."""
     C, R = S[..., :1], S[..., 1:]  # S: x, y, z, L, M, N, opl stacked
     cz, cN = C[2], C[5]
-    valid_all = ray_reason == 0
-    chief_ok = valid_all[..., :1]
+    chief_ok = ray_reason[..., :1] == 0
+    valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
     # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
     tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, 1.0)
@@ -1310,7 +1607,6 @@ def _assemble(
     d = P - C[:3]
     b = (d * D).sum(0)
     disc = b * b - ((d * d).sum(0) - tE * tE)  # R² = t_E²
-    valid = valid_all[..., 1:] & chief_ok
     ok_s = valid & (disc >= 0)
     # t = −b + σ√disc with σ the side of the pupil, the sign of t_E
     t = torch.where(ok_s, torch.copysign(torch.sqrt(torch.where(ok_s, disc, 1.0)), tE) - b, 0.0)
@@ -1318,6 +1614,20 @@ def _assemble(
     opd = torch.where(ok_s, opl_E - torch.addcmul(R[6], n_img, t), 0.0)
     # unit vector from the sphere point to its centre, oriented by −σ: (I − Q)·(−σ/|t_E|) = (Q − I)/t_E
     lm = torch.where(ok_s, (Q[:2] - C[:2]) / torch.where(tE != 0, tE, 1.0), 0.0)
+    XY = torch.where(valid, P[:2], 0.0)
+    return RayTrace(
+        XY[0], XY[1], valid, weight, D[0], D[1], D[2], opd, Q[0], Q[1], Q[2], lm[0], lm[1],
+        PX[1:], PY[1:], C[0, ..., 0], C[1, ..., 0], chief_ok[..., 0], C[3, ..., 0], C[4, ..., 0],
+        tE[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
+    )
+
+
+def _weights(ray_reason: Tensor, pw: Tensor, jac: Tensor, shape: torch.Size) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The pupil rays' validity (arrived, and so did the chief ray), reasons, normalised weights and
+    the lost fraction, from the reasons ``[..., 1 + R]`` of the chief ray and the pupil rays."""
+    valid_all = ray_reason == 0
+    valid = valid_all[..., 1:] & valid_all[..., :1]
     reason = ray_reason[..., 1:]
     reason = torch.where(valid_all[..., 1:] & ~valid, 4, reason).to(reason.dtype)
     w0 = (pw * jac[..., 1:] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
@@ -1326,11 +1636,37 @@ def _assemble(
     total = w.sum(-1, keepdim=True)
     weight = w / torch.where(total > 0, total, 1.0)
     lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, 1.0)
-    XY = torch.where(valid, P[:2], 0.0)
+    return valid, reason, weight, lost
+
+
+def _spots_to_plane(st: _State, z_plane: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`_state_to_plane`'s positions alone: x, y on the plane ``[2, ...]`` (0 for dropped rays)
+    and the reasons (a ray travelling backward is dropped, reason 1)."""
+    P, D, reason, alive = st.P, st.D, st.reason, st.alive
+    fwd = D[2] > 1e-12
+    reason = torch.where(alive & ~fwd, 1, reason).to(reason.dtype)
+    alive = alive & fwd
+    t = torch.where(alive, (z_plane - P[2]) / torch.where(fwd, D[2], 1.0), 0.0)
+    return torch.where(alive, torch.addcmul(P[:2], t, D[:2]), 0.0), reason
+
+
+def _assemble_spots(
+    XY: Tensor, D: Tensor, ray_reason: Tensor, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor, jac: Tensor,
+    n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+) -> RayTrace:
+    """:func:`_assemble` without the reference sphere (``trace_rays(reference_sphere=False)``): the
+    same spots, weights, chief ray and losses from the positions on the plane ``XY`` and the
+    directions ``D`` (chief ray first); the sphere's fields and the rays' directions are zeros."""
+    valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
+    chief_ok = ray_reason[..., 0] == 0
+    C = torch.where(chief_ok, torch.cat((XY[..., 0], D[:2, ..., 0])), 0.0)  # the chief ray: x, y, L, M
+    XY = torch.where(valid, XY[..., 1:], 0.0)
+    zero = torch.zeros((), dtype=XY.dtype, device=XY.device)
+    rays, chief = zero.expand(valid.shape), zero.expand(shape[:-1])
     return RayTrace(
-        XY[0], XY[1], valid, weight, D[0], D[1], D[2], opd, Q[0], Q[1], Q[2], lm[0], lm[1],
-        PX[1:], PY[1:], C[0, ..., 0], C[1, ..., 0], chief_ok[..., 0], C[3, ..., 0], C[4, ..., 0],
-        tE[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        XY[0], XY[1], valid, weight, rays, rays, rays, rays, rays, rays, rays, rays, rays,
+        PX[1:], PY[1:], C[0], C[1], chief_ok, C[2], C[3],
+        chief, parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
 
