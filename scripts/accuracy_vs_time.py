@@ -960,7 +960,7 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
     md = "\n".join([
         "## Polar field against the Cartesian grid on real-ray lenses (`scripts/accuracy_vs_time.py`)",
         "",
-        f"{env_line()}; {size}² images, {run_note}.",
+        f"{env_line()}; {f'{size}² images' if from_log is None else 'image sizes per lens below'}, {run_note}.",
         "",
         ref_note,
         "For the Seidel camera every source pixel blurred by its own Gaussian kernel (`per_pixel_blur`). "
