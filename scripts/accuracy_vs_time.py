@@ -61,6 +61,12 @@ import torch  # noqa: E402
 from _benchtools import ROOT, env_line, markdown_table, timeit, write_section  # noqa: E402
 from svblur import presets  # noqa: E402
 from svblur.field import PSFField, per_pixel_blur, suggest_field_settings, traced_blur  # noqa: E402
+from svblur.field.reference import (  # noqa: E402
+    REFERENCE_PUPIL,
+    per_pixel_real_ray_blur,
+    per_pixel_real_ray_kernels,
+    per_pixel_reference_points,
+)
 
 FIGURE = ROOT / "docs" / "figures" / "accuracy_vs_time.png"
 
@@ -529,52 +535,87 @@ def polar_scenes(size: int) -> list[dict]:
     return out
 
 
-#: Traced pupil of the per-pixel real-ray reference (Gauss-Legendre radii x angles, splatted as traced):
-#: its kernels are within 5.5e-4 relative L2 of 240 x 480 rays on the opened double Gauss (spots of
-#: 1-3 px RMS) and 9e-5 on the triplet, below both layouts' interpolation errors. The default
-#: ``real_ray_kernel`` (an interpolated ray map) differs from them by 0.7-2.5e-3, a floor that the
-#: Cartesian field (same kernels, errors correlated with the reference's) and the polar field
-#: would share.
-REFERENCE_RAYS = (97, 192)
+#: Traced pupil of the per-pixel real-ray reference (``svblur.field.REFERENCE_PUPIL``, 97 x 192: Gauss-Legendre
+#: radii x angles, splatted as traced), per scene where its measured image-level noise (reference_noise) was
+#: more than a third of the errors it judges: the double Gauss's 97 x 192 reference has 1.9e-4 (interior), its
+#: 193 x 384 one about a quarter of that. ``SVBLUR_POLAR_REFERENCE_RAYS=NRxNA`` overrides. The default
+#: ``real_ray_kernel`` (an interpolated ray map) differs from such kernels by 0.7-2.5e-3, a floor that the
+#: Cartesian field (same kernels, errors correlated with the reference's) and the polar field would share.
+REFERENCE_RAYS = REFERENCE_PUPIL
+SCENE_REFERENCE_RAYS = {"double Gauss": (193, 384)}
 
 
-def per_pixel_real_ray_blur(lens, x: torch.Tensor, pitch: float, K: int, rays: tuple[int, int] = REFERENCE_RAYS
-                            ) -> tuple[torch.Tensor, int]:
-    """Every source pixel blurred by its own real-ray kernel (zero boundary, distortion inside the kernels:
-    the kernel's centre pixel on the paraxial chief ray's point), with the exact mirror/transpose symmetry
-    of a centred axis (one kernel per octant pixel). Kernels: ``rays`` = (radii, angles) of a Gauss-Legendre
-    pupil traced exactly (real aiming, the lens's spectrum) and splatted as traced (``rasterize_spots``,
-    the one splatting rule, 4x4 sub-pixels): no ray map interpolation (REFERENCE_RAYS)."""
-    from svblur.psf.rays import rasterize_spots
-    from svblur.psf.real_rays import real_ray_spots
+def reference_rays(name: str) -> tuple[int, int]:
+    env = os.environ.get("SVBLUR_POLAR_REFERENCE_RAYS")
+    if env:
+        nr, na = (int(v) for v in env.lower().split("x"))
+        return nr, na
+    return SCENE_REFERENCE_RAYS.get(name, REFERENCE_RAYS)
 
+
+def noise_pupils(rays: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The two coarser pupils of the noise estimate: both counts halved once and twice (97 x 192 -> 49 x 96,
+    25 x 48; 193 x 384 -> 97 x 192, 49 x 96), angles kept a multiple of 4 (the octant symmetry)."""
+    def half(q: tuple[int, int]) -> tuple[int, int]:
+        return (q[0] + 1) // 2, max(4, q[1] // 8 * 4)
+    return half(half(rays)), half(rays)
+
+
+def _trace_points(args: tuple) -> torch.Tensor:
+    """One worker's share of the octant: each point traced alone, as a one-pixel image with the axis off it."""
+    lens, pitch, K, rays, points = args
+    torch.set_num_threads(1)
+    return torch.stack([per_pixel_real_ray_kernels(lens, 1, pitch, K, axis=(-v, -u), n_radial=rays[0],
+                                                   n_angular=rays[1], symmetry="none")[0][0] for u, v in points])
+
+
+def per_pixel_real_ray_reference(lens, x: torch.Tensor, pitch: float, K: int, rays: tuple[int, int] = REFERENCE_RAYS,
+                                 workers: int = 1) -> tuple[torch.Tensor, int]:
+    """Every source pixel blurred by its own real-ray kernel (``svblur.field.per_pixel_real_ray_blur``: zero
+    boundary, distortion inside the kernels, one dense trace per pixel of the octant of the centred image,
+    mirrored and transposed to the rest); returns the image and the number of traced kernels. ``workers`` > 1
+    splits the octant's points over forked processes (the same kernels, to rounding)."""
     H, W = x.shape[-2:]
-    assert H == W
-    off = torch.arange(H, dtype=torch.float64) - (H - 1) / 2
-    yy, xx = torch.meshgrid(off, off, indexing="ij")
-    a, b = xx.abs(), yy.abs()
-    u, v = torch.maximum(a, b), torch.minimum(a, b)
-    key = torch.round(u * 2).long() * (4 * H) + torch.round(v * 2).long()
-    uniq, inverse = torch.unique(key, return_inverse=True)
-    uu = (uniq // (4 * H)).double() / 2
-    vv = (uniq % (4 * H)).double() / 2
-    kern = []
-    for i0 in range(0, uu.numel(), 8):
-        qx, qy = uu[i0:i0 + 8] * pitch, vv[i0:i0 + 8] * pitch
-        # not under torch.no_grad(): there the tracer's real aiming skips its last Newton correction and drops
-        # ~10 % of the rim rays of this opened double Gauss as "not aimed" (a lenses/raytrace.py issue)
-        tr = real_ray_spots(lens, qx, qy, plane="sensor", n_radial=rays[0], n_angular=rays[1])
-        w = tr.weight * tr.wavelength_weights[..., None]
-        dx = (tr.x - tr.paraxial_x[:, None, None]) / pitch
-        dy = (tr.y - tr.paraxial_y[:, None, None]) / pitch
-        kern.append(rasterize_spots(dx.flatten(-2), dy.flatten(-2), w.flatten(-2), K))
-    kern = torch.cat(kern)[inverse.reshape(-1)].reshape(H, W, K, K)
-    kern = torch.where((b > a)[..., None, None], kern.transpose(-1, -2), kern)
-    kern = torch.where((xx < 0)[..., None, None], kern.flip(-1), kern)
-    kern = torch.where((yy < 0)[..., None, None], kern.flip(-2), kern)
-    blocks = (x.reshape(H * W, 1) * kern.reshape(H * W, K * K)).T[None]
-    out = torch.nn.functional.fold(blocks, output_size=(H + K - 1, W + K - 1), kernel_size=K)
-    return out[..., K // 2:K // 2 + H, K // 2:K // 2 + W].reshape(x.shape), uu.numel()
+    if workers <= 1:
+        kern = per_pixel_real_ray_kernels(lens, (H, W), pitch, K, n_radial=rays[0], n_angular=rays[1])
+    else:
+        import multiprocessing as mp
+
+        uu, vv, index, transpose, flip = per_pixel_reference_points((H, W))
+        pts = list(zip(uu.tolist(), vv.tolist(), strict=True))
+        with mp.get_context("fork").Pool(workers) as pool:
+            parts = pool.map(_trace_points, [(lens, pitch, K, rays, pts[w::workers]) for w in range(workers)])
+        k = torch.empty((len(pts), K, K), dtype=torch.float64)
+        for w, part in enumerate(parts):
+            k[w::workers] = part
+        kern = (k, index, transpose, flip)
+    return per_pixel_real_ray_blur(lens, x, pitch, K, kernels=kern), kern[0].shape[0]
+
+
+def reference_noise(lens, x: torch.Tensor, pitch: float, K: int, ref: torch.Tensor, margin: int,
+                    cache: Path | None, rays: tuple[int, int] = REFERENCE_RAYS, workers: int = 1) -> dict:
+    """The reference's own ray noise at the image level: the same per-pixel reference at the two coarser pupils
+    of noise_pupils(rays) differs from it by d_c and d_m (relative L2, interior and whole image). With the
+    error falling by r = d_c / d_m per doubling of both ray counts (measured here, not assumed), the
+    reference's own error is about d_m / (r - 1) (e_m = r e_ref and d_m >= e_m - e_ref)."""
+    out: dict = {}
+    levels = noise_pupils(rays)
+    for q in levels:
+        path = None if cache is None else cache.with_name(cache.stem + f"_noise{q[0]}x{q[1]}.pt")
+        if path is not None and path.exists():
+            coarse = torch.load(path)
+        else:
+            coarse, _ = per_pixel_real_ray_reference(lens, x, pitch, K, q, workers)
+            if path is not None:
+                torch.save(coarse.clone(), path)
+        out[q] = (rel_err(coarse, ref, margin), rel_err(coarse, ref))
+    (a_in, a_full), (b_in, b_full) = out[levels[0]], out[levels[1]]
+    est = []
+    for a, b in ((a_in, b_in), (a_full, b_full)):
+        r = a / b if b > 0 else float("inf")
+        est.append((r, b / (r - 1) if r > 1 else float("inf")))
+    return dict(d_coarse=(a_in, a_full), d_mid=(b_in, b_full), rate=(est[0][0], est[1][0]),
+                noise=(est[0][1], est[1][1]), pupils=levels, rays=rays)
 
 
 #: The converged polar reference (``SVBLUR_POLAR_REFERENCE=rings``): ring spacing, sector cap and ring pupil.
@@ -597,6 +638,21 @@ def ring_reference_blur(lens, x: torch.Tensor, pitch: float, K: int) -> tuple[to
                       model="real_rays", distortion="kernel", dtype=torch.float64,
                       n_radial=RING_REFERENCE["rays"][0], n_angular=RING_REFERENCE["rays"][1])
     return f.operator(boundary="zero")(x.to(torch.float64)), n
+
+
+def settled_allocator() -> None:
+    """Raise glibc's mmap threshold to its 32 MiB ceiling (and trim only beyond 1 GiB) for the polar part: with
+    the 128 KiB pinned for the RSS sampler (top of this file), every few-MiB buffer of a ray trace is mmapped
+    and faulted in afresh, and a dense per-pixel trace costs 5x its CPU time (1.6-1.8 s instead of 0.3 s
+    per double Gauss kernel, measured; sys time). A training loop's settled allocator is in this state."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: nothing pinned, nothing to undo
+        return
+    libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD
+    libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
 
 
 def _cpu_time(fn) -> float:
@@ -622,8 +678,8 @@ def _series(r: dict) -> str:
     return f"polar {r['radial']}, <= {r['sectors']} sectors"
 
 
-def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: str | None = None
-                    ) -> tuple[list[dict], dict]:
+def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: str | None = None,
+                    reference_only: bool = False, workers: int = 1) -> tuple[list[dict], dict]:
     from svblur.field.polar import PolarPSFField
 
     lens, p, model = sc["lens"], sc["pitch"], sc["model"]
@@ -633,7 +689,8 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     K = base.kernel_size
     t0 = time.perf_counter()
     kind = os.environ.get("SVBLUR_POLAR_REFERENCE", "pixels")  # "pixels" (per-pixel kernels) or "rings"
-    tag = (f"traced{REFERENCE_RAYS[0]}x{REFERENCE_RAYS[1]}" if kind == "pixels" else
+    rays = reference_rays(sc["name"])
+    tag = (f"traced{rays[0]}x{rays[1]}" if kind == "pixels" else
            f"rings{RING_REFERENCE['spacing_px']}px_{RING_REFERENCE['rays'][0]}x{RING_REFERENCE['rays'][1]}")
     cache = (None if cache_dir is None
              else Path(cache_dir) / f"ref_{sc['name'].replace(' ', '_')}_{size}_K{K + 4}_{tag}.pt")
@@ -642,13 +699,28 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
     elif model == "gaussian":
         ref, n_ref = per_pixel_blur(lens, x64, p, K + 4, model="gaussian"), size * size
     else:
-        ref, n_ref = (per_pixel_real_ray_blur if kind == "pixels" else ring_reference_blur)(lens, x64, p, K + 4)
+        ref, n_ref = (per_pixel_real_ray_reference(lens, x64, p, K + 4, rays, workers) if kind == "pixels" else
+                      ring_reference_blur(lens, x64, p, K + 4))
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
-            torch.save(ref, cache)
+            torch.save(ref.clone(), cache)
     t_ref = time.perf_counter() - t0
-    print(f"\n== polar vs Cartesian: {sc['name']}: {sc['note']}\n   K={K}; per-pixel {model} reference: {n_ref} "
-          f"kernels (real rays: an octant; -1: from the cache), {t_ref:.1f} s")
+    ref_what = f"{rays[0]}x{rays[1]} rays, " if model != "gaussian" and kind == "pixels" else ""
+    print(f"\n== polar vs Cartesian: {sc['name']}: {sc['note']}\n   K={K}; per-pixel {model} reference: "
+          f"{ref_what}{n_ref} kernels (real rays: an octant; -1: from the cache), {t_ref:.1f} s", flush=True)
+    noise = None
+    if model != "gaussian" and kind == "pixels":
+        t0 = time.perf_counter()
+        noise = reference_noise(lens, x64, p, K + 4, ref, margin, cache, rays, workers)
+        (c0, c1), (m0, m1) = noise["pupils"]
+        print(f"   reference noise: pupil {c0}x{c1} differs by "
+              f"{noise['d_coarse'][0]:.2e} / {noise['d_coarse'][1]:.2e} (interior / whole image), "
+              f"{m0}x{m1} by {noise['d_mid'][0]:.2e} / {noise['d_mid'][1]:.2e}; "
+              f"rate {noise['rate'][0]:.1f} / {noise['rate'][1]:.1f} per doubling; estimated noise of "
+              f"{rays[0]}x{rays[1]} {noise['noise'][0]:.1e} / {noise['noise'][1]:.1e} "
+              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    if reference_only:
+        return [], dict(scene=sc, K=K, n_ref=n_ref, t_ref=t_ref, margin=margin, noise=noise)
     x = x64.float()
     grids = (2, 4, 8, 12) if quick else (2, 3, 4, 6, 8, 12, 16)
     # polar: the default field (cubic over radius, up to 32 sectors) at every count; fewer sectors (a cheaper
@@ -685,7 +757,7 @@ def run_polar_scene(sc: dict, size: int, quick: bool, repeats: int, cache_dir: s
         rows.append(row)
         print(f"   {_what(row):<44} kernels {row['n_kern']:>3}  build {row['t_build']:8.1f} ms  fwd "
               f"{row['t_fwd']:7.1f} ms  err {row['err']:.3e}  (full image {row['err_full']:.3e})", flush=True)
-    return rows, dict(scene=sc, K=K, n_ref=n_ref, t_ref=t_ref, margin=margin)
+    return rows, dict(scene=sc, K=K, n_ref=n_ref, t_ref=t_ref, margin=margin, noise=noise)
 
 
 def _kernels_to_reach(rows: list[dict], series: str, err: float, key: str) -> int | None:
@@ -736,36 +808,67 @@ def polar_summary(rows: list[dict]) -> tuple[str, dict]:
     return "; ".join(parts), out
 
 
-def polar_rows_from_log(path: Path) -> list[tuple[list[dict], dict]]:
-    """Rows of a previous run, parsed from its printed log (to redraw the table and the plot)."""
+def polar_rows_from_log(paths: str) -> list[tuple[list[dict], dict]]:
+    """Rows of previous runs, parsed from their printed logs (comma-separated paths, to redraw the table and the
+    plot): a scene met again in a later log adds its rows and its reference-noise line to the first one's."""
     import re
 
     results: list[tuple[list[dict], dict]] = []
+    by_name: dict[str, tuple[list[dict], dict]] = {}
     pat = re.compile(r"(cartesian|polar)\s+(?:grid (\d+)x\d+|(?:(linear|cubic) )?(\d+) radii, <= (\d+) sectors "
                      r"\((\d+) terms\))\s+kernels\s+(\d+)\s+build\s+([\d.]+) ms\s+fwd\s+([\d.]+) ms\s+"
                      r"err ([\d.e+-]+)\s+\(full image ([\d.e+-]+)\)")
-    for line in path.read_text().splitlines():
-        if line.startswith("== polar vs Cartesian: "):
-            note = line[len("== polar vs Cartesian: "):]
-            name, _, rest = note.partition(": ")
-            if not rest:  # older logs: the name is the note's first item
-                name, rest = note.split(",")[0], note
-            results.append(([], dict(scene=dict(name=name, note=rest), K="?")))
-        elif line.strip().startswith("K=") and results:
-            results[-1][1]["K"] = line.strip().split(";")[0][2:]
-        else:
-            m = pat.search(line)
-            if m and results:
+    noise_pat = re.compile(r"reference noise: pupil (\d+)x(\d+) differs by ([\d.e+-]+) / ([\d.e+-]+) \(interior / "
+                           r"whole image\), (\d+)x(\d+) by ([\d.e+-]+) / ([\d.e+-]+); rate ([\d.inf]+) / ([\d.inf]+) "
+                           r"per doubling; estimated noise of (\d+)x(\d+) ([\d.e+-]+|inf) / ([\d.e+-]+|inf)")
+    for path in paths.split(","):
+        cur = None
+        for line in Path(path).read_text().splitlines():
+            if line.startswith("== polar vs Cartesian: "):
+                note = line[len("== polar vs Cartesian: "):]
+                name, _, rest = note.partition(": ")
+                if not rest:  # older logs: the name is the note's first item
+                    name, rest = note.split(",")[0], note
+                if name not in by_name:
+                    by_name[name] = ([], dict(scene=dict(name=name, note=rest), K="?", noise=None, logs=[]))
+                    results.append(by_name[name])
+                cur = by_name[name]
+                cur[1]["logs"].append(path)
+            elif cur is None:
+                continue
+            elif line.strip().startswith("K="):
+                cur[1]["K"] = line.strip().split(";")[0][2:]
+            elif (mn := noise_pat.search(line)) is not None:
+                v = [float(g) for g in mn.groups()]
+                cur[1]["noise"] = dict(d_coarse=(v[2], v[3]), d_mid=(v[6], v[7]), rate=(v[8], v[9]),
+                                       noise=(v[12], v[13]), pupils=((int(v[0]), int(v[1])), (int(v[4]), int(v[5]))),
+                                       rays=(int(v[10]), int(v[11])))
+            elif (m := pat.search(line)) is not None:
                 lay = m.group(1)
                 n = int(m.group(2) or m.group(4))
                 terms = n * n if lay == "cartesian" else int(m.group(6))
                 tb, tf = float(m.group(8)), float(m.group(9))
-                results[-1][0].append(dict(
+                cur[0].append(dict(
                     layout=lay, n=n, sectors=None if lay == "cartesian" else int(m.group(5)),
                     radial="" if lay == "cartesian" else (m.group(3) or "linear"), terms=terms,
                     n_kern=int(m.group(7)), t_build=tb, t_fwd=tf, t_total=tb + tf, err=float(m.group(10)),
                     err_full=float(m.group(11))))
-    return results
+    return [r for r in results if r[0]] if any(r[0] for r in results) else results
+
+
+def noise_note(rows: list[dict], noise: dict | None) -> str:
+    """The reference's own noise (reference_noise) and the rows whose error it does not resolve (< 3x it)."""
+    if noise is None:
+        return ""
+    (ni, nf), (di, df) = noise["noise"], noise["d_mid"]
+    low = [_what(r) + f" ({r['err']:.2g})" for r in rows if r["err"] < 3 * ni]
+    low += [_what(r) + f" (whole image {r['err_full']:.2g})" for r in rows if r["err_full"] < 3 * nf]
+    p0, p1 = noise["pupils"][1], noise["rays"]
+    return (f" Reference noise: the same reference with a {p0[0]} x {p0[1]} pupil differs by {di:.1e} (interior) / "
+            f"{df:.1e} (whole image), the error falling {noise['rate'][0]:.1f}x / {noise['rate'][1]:.1f}x per "
+            f"doubling of the pupil, so the {p1[0]} x {p1[1]} reference's own error is about {ni:.1e} / {nf:.1e} "
+            + ("(every error in the table is at least 3x that)." if not low else
+               f"(errors within 3x of it, not resolved: {'; '.join(low)})."))
 
 
 def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
@@ -794,6 +897,8 @@ def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
                     front = pareto(rs, tkey=tkey, ekey=ekey)
                     ax.plot([r[tkey] for r in front], [r[ekey] for r in front], ls, color=colr, lw=1)
             ax.axhline(POLAR_TARGET, color="gray", lw=0.8, ls=":")
+            if info.get("noise") is not None:  # what the reference itself resolves (interior)
+                ax.axhline(info["noise"]["noise"][0], color="k", lw=0.8, ls="-.", label="reference noise, interior")
             ax.set_xscale("log")
             ax.set_yscale("log")
             ax.set_xlabel(xlabel)
@@ -810,20 +915,24 @@ def plot_polar(results: list[tuple[list[dict], dict]], path: Path) -> None:
 
 
 def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, cache_dir: str | None = None,
-              from_log: str | None = None) -> str:
+              from_log: str | None = None, reference_only: bool = False, workers: int = 1) -> str:
     t0 = time.perf_counter()
+    settled_allocator()
     size = size or (64 if quick else 128)
     load_note = f"machine load {os.getloadavg()[0]:.1f} at the start" if from_log is None else "see the log's load"
     if from_log is not None:
-        results = polar_rows_from_log(Path(from_log))
+        results = polar_rows_from_log(from_log)
     else:
         only = os.environ.get("SVBLUR_POLAR_SCENES")  # e.g. "Cooke triplet": rerun one lens
-        results = [run_polar_scene(sc, size, quick, max(1, repeats // 2), cache_dir) for sc in polar_scenes(size)
-                   if only is None or sc["name"] in only.split(",")]
+        results = [run_polar_scene(sc, size, quick, max(1, repeats // 2), cache_dir, reference_only, workers)
+                   for sc in polar_scenes(size) if only is None or sc["name"] in only.split(",")]
+        if reference_only:
+            return ""
     table_rows, lines = [], []
     for rows, info in results:
         text, _ = polar_summary(rows)
-        lines.append(f"- **{info['scene']['name']}** ({info['scene']['note']}, K={info['K']}): {text}.")
+        lines.append(f"- **{info['scene']['name']}** ({info['scene']['note']}, K={info['K']}): {text}."
+                     + noise_note(rows, info.get("noise")))
         for r in rows:
             what = f"{r['n']}x{r['n']}" if r["layout"] == "cartesian" else f"{r['n']} radii, <= {r['sectors']} sectors"
             table_rows.append([info["scene"]["name"], r["layout"] + (f" ({r['radial']})" if r["radial"] else ""),
@@ -831,7 +940,8 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
     table = markdown_table(["lens", "layout", "nodes", "operator terms", "kernel evaluations", "build CPU ms",
                             "forward CPU ms", "interior error", "whole-image error"], table_rows)
     run_note = (f"run time {time.perf_counter() - t0:.0f} s" if from_log is None else
-                f"table redrawn from the log of the run ({from_log})")
+                f"table redrawn from the logs of the runs ({from_log})")
+    run_note += os.environ.get("SVBLUR_POLAR_NOTE", "")  # what a combined table should say about its runs
     kind = os.environ.get("SVBLUR_POLAR_REFERENCE", "pixels")
     ref_note = (
         "Real-ray reference (`SVBLUR_POLAR_REFERENCE=rings`): a converged polar field, rings every "
@@ -839,13 +949,18 @@ def run_polar(quick: bool, repeats: int, write: bool, size: int | None = None, c
         f"{RING_REFERENCE['rays'][0]} x {RING_REFERENCE['rays'][1]} pupil, float64, K + 4, distortion inside the "
         "kernels, zero boundary (its own error, against per-pixel traced kernels: docs/field.md). "
         if kind == "rings" else
-        "Real-ray reference: every source pixel blurred by its own real-ray kernel (distortion inside the kernel, "
-        f"zero boundary, K + 4), traced through a {REFERENCE_RAYS[0]} x {REFERENCE_RAYS[1]} Gauss-Legendre pupil and "
-        "splatted as traced (not `real_ray_kernel`, whose ray-map noise the Cartesian grid shares). ")
+        "Real-ray reference (`svblur.field.per_pixel_real_ray_blur`): every source pixel blurred by its own "
+        "real-ray kernel (distortion inside the kernel, zero boundary, K + 4), traced from that pixel through a "
+        "dense Gauss-Legendre pupil (" + ", ".join(
+            f"{info['scene']['name']} {info['noise']['rays'][0]} x {info['noise']['rays'][1]}"
+            for _, info in results if info.get("noise")) + ") and splatted as traced (not `real_ray_kernel`, "
+        "whose ray-map noise the Cartesian grid shares); one trace per pixel of the octant of the centred image, "
+        "mirrored and transposed to the rest (exact). Independent of both layouts: no node grid, ray map or "
+        "rotation. Its own noise: the same reference at two coarser pupils (each lens's line below). ")
     md = "\n".join([
         "## Polar field against the Cartesian grid on real-ray lenses (`scripts/accuracy_vs_time.py`)",
         "",
-        f"{env_line()}; {size}² images, {run_note}.",
+        f"{env_line()}; {f'{size}² images' if from_log is None else 'image sizes per lens below'}, {run_note}.",
         "",
         ref_note,
         "For the Seidel camera every source pixel blurred by its own Gaussian kernel (`per_pixel_blur`). "
@@ -883,7 +998,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--diffraction-only", action="store_true", help="only the wave-optics part")
     ap.add_argument("--polar-only", action="store_true", help="only the polar-vs-Cartesian part (real-ray lenses)")
     ap.add_argument("--reference-cache", default=None, help="folder to keep/reuse the per-pixel real-ray references")
-    ap.add_argument("--polar-from-log", default=None, help="redraw the polar table/plot from a run's printed log")
+    ap.add_argument("--polar-from-log", default=None,
+                    help="redraw the polar table/plot from runs' printed logs (comma-separated)")
+    ap.add_argument("--reference-workers", type=int, default=1,
+                    help="polar part: processes tracing the per-pixel real-ray references (default 1)")
+    ap.add_argument("--reference-only", action="store_true",
+                    help="polar part: compute (or load) the references and their noise, then stop")
     args = ap.parse_args(argv)
     size = args.size or (48 if args.quick else 128)
     write = (not args.quick or args.write) and not args.no_write
@@ -891,7 +1011,8 @@ def main(argv: list[str] | None = None) -> int:
         run_wave(args.quick, args.repeats, write)
         return 0
     if args.polar_only:
-        run_polar(args.quick, args.repeats, write, args.size, args.reference_cache, args.polar_from_log)
+        run_polar(args.quick, args.repeats, write, args.size, args.reference_cache, args.polar_from_log,
+                  args.reference_only, args.reference_workers)
         return 0
     t_start = time.perf_counter()
     results = [run_scene(sc, args.quick, args.repeats) for sc in scenes(size)]
