@@ -89,6 +89,28 @@ def test_adjoint_exact_and_equal_kernels_match_invariant_blur(boundary, radial):
     assert float((same(x) - ref(x)).abs().max()) < 1e-12
 
 
+def test_chunked_pairs_give_the_same_operator(monkeypatch):
+    """The forward/adjoint run over runs of (tile, term) pairs (``CHUNK_BYTES``): any chunking is the same
+    scatter (per-pixel brute force), the same exact adjoint and the same gradients."""
+    import svblur.operator.polar as polar_mod
+
+    g = torch.Generator().manual_seed(5)
+    lay, K, H, W = _layout("cubic"), 5, 17, 22
+    k = torch.rand(lay.n_terms, K, K, dtype=D, generator=g)
+    x = torch.rand(H, W, dtype=D, generator=g)
+    op = PolarBlur(k, lay, (H, W), tile=6)
+    per_pair = op._plan.fft * (op._plan.fft // 2 + 1) * 16  # complex128, one image
+    monkeypatch.setattr(polar_mod, "CHUNK_BYTES", 3 * per_pair)  # 3 pairs per chunk
+    assert len(op._chunks(1, torch.complex128)) == -(-op._plan.n_pairs // 3) > 3
+    assert float((op(x) - _brute(x, k, lay, K)).abs().max()) < 1e-12
+    assert adjoint_test(op, (2, 1, H, W), generator=g) < 1e-12
+    small = polar_layout([0.0, 4.0], [1, 4])
+    ks = torch.rand(small.n_terms, 3, 3, dtype=D, generator=g, requires_grad=True)
+    xs = torch.rand(1, 1, 6, 7, dtype=D, generator=g, requires_grad=True)
+    assert len(PolarBlur(ks, small, (6, 7), tile=4)._chunks(1, torch.complex128)) > 1
+    assert torch.autograd.gradcheck(lambda x, k: PolarBlur(k, small, (6, 7), tile=4)(x), (xs, ks))
+
+
 def test_gradcheck_image_and_kernels():
     g = torch.Generator().manual_seed(2)
     lay = polar_layout([0.0, 4.0], [1, 4])

@@ -58,6 +58,9 @@ __all__ = ["PolarBlur", "PolarLayout", "polar_layout", "polar_pixel_terms", "TIL
 TILE_SIZES: tuple[int, ...] = (16, 24, 32, 48, 64, 96, 128)
 #: Interpolation rules over radius (module notes): hats over the ring radii, or Keys' cubic convolution.
 RADIAL_RULES: tuple[str, ...] = ("linear", "cubic")
+#: Largest spectrum chunk (bytes) of (tile, term) pairs one step of the forward/adjoint transforms
+#: (``PolarBlur._chunks``): small enough for the C allocator to reuse instead of mapping fresh pages.
+CHUNK_BYTES = 8 << 20
 
 
 @dataclass(frozen=True)
@@ -283,6 +286,7 @@ class PolarBlur(nn.Module):
         K = max(self.kernel_size)
         self._plan = _plan(self.image_size, K, self.axis, layout, self.boundary, tile)
         self._spec_cache: dict[tuple[str, torch.dtype, bool], Tensor] = {}
+        self._weight_cache: dict[tuple[str, torch.dtype], Tensor] = {}
 
     # -- pieces ---------------------------------------------------------------------------------
     def _kernels5(self) -> Tensor:
@@ -303,6 +307,26 @@ class PolarBlur(nn.Module):
         if cacheable:
             self._spec_cache[key] = spec
         return spec
+
+    def _pair_weight(self, dtype: torch.dtype, device: torch.device) -> Tensor:
+        """The plan's float64 windows ``[P, T, T]`` in the image's dtype and device (converted once, cached)."""
+        key = (str(device), dtype)
+        w = self._weight_cache.get(key)
+        if w is None:
+            w = self._weight_cache[key] = self._plan.pair_weight.to(device, dtype)
+        return w
+
+    def _chunks(self, images: int, complex_dtype: torch.dtype) -> list[slice]:
+        """Runs of (tile, term) pairs whose spectra hold at most :data:`CHUNK_BYTES` for ``images`` images.
+
+        Why chunks: one pass over all pairs makes temporaries of hundreds of MB (1024², K 31: ~600 MB),
+        which the C allocator maps fresh and the kernel zero-fills on every call; at ≤ 8 MB they are
+        reused from the heap. Measured (1024², 10 rings, 137 terms, one thread): page faults were two
+        thirds of the forward's time (0.45-0.65 s against 0.15 s without them)."""
+        p = self._plan
+        per_pair = images * p.fft * (p.fft // 2 + 1) * torch.empty((), dtype=complex_dtype).element_size()
+        step = max(1, CHUNK_BYTES // max(per_pair, 1))
+        return [slice(i, i + step) for i in range(0, p.n_pairs, step)]
 
     def _check(self, t: Tensor, name: str) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
         if not isinstance(t, Tensor) or not t.is_floating_point():
@@ -331,10 +355,14 @@ class PolarBlur(nn.Module):
         Dh, Dw = xd.shape[-2:]
         xt = F.pad(xd, (0, p.n_tx * T - Dw, 0, p.n_ty * T - Dh))
         tiles = xt.reshape(B, C, p.n_ty, T, p.n_tx, T).permute(0, 1, 2, 4, 3, 5).reshape(B, C, -1, T, T)
-        patches = tiles.index_select(2, p.pair_tile.to(xb.device)) * p.pair_weight.to(xb.device, dtype)
-        spec = self._spectrum(dtype, xb.device, conj=False).index_select(2, p.pair_term.to(xb.device))
-        prod = torch.fft.rfft2(patches, s=(Fs, Fs)) * spec
-        summed = prod.new_zeros(B, C, p.n_ty * p.n_tx, Fs, Fs // 2 + 1).index_add_(2, p.pair_tile.to(xb.device), prod)
+        spec = self._spectrum(dtype, xb.device, conj=False)
+        pair_tile, pair_term = p.pair_tile.to(xb.device), p.pair_term.to(xb.device)
+        weight = self._pair_weight(dtype, xb.device)
+        summed = spec.new_zeros(B, C, p.n_ty * p.n_tx, Fs, Fs // 2 + 1)
+        for sl in self._chunks(B * C, spec.dtype):  # pairs are tile-major: the same sums, in the same order
+            patches = tiles.index_select(2, pair_tile[sl]) * weight[sl]
+            prod = torch.fft.rfft2(patches, s=(Fs, Fs)) * spec.index_select(2, pair_term[sl])
+            summed.index_add_(2, pair_tile[sl], prod)
         blocks = torch.fft.irfft2(summed, s=(Fs, Fs))  # [B, C, n_tiles, F, F]
         Hc, Wc = (p.n_ty - 1) * T + Fs, (p.n_tx - 1) * T + Fs
         canvas = F.fold(blocks.reshape(B * C, -1, Fs * Fs).transpose(1, 2), output_size=(Hc, Wc),
@@ -356,10 +384,15 @@ class PolarBlur(nn.Module):
         canvas = F.pad(yb, (oc, Wc - oc - W, o, Hc - o - H))
         blocks = F.unfold(canvas.reshape(B * C, 1, Hc, Wc), kernel_size=Fs, stride=T)  # [BC, F*F, n_tiles]
         blocks = blocks.transpose(1, 2).reshape(B, C, -1, Fs, Fs)
-        spec = self._spectrum(dtype, yb.device, conj=True).index_select(2, p.pair_term.to(yb.device))
-        f = torch.fft.rfft2(blocks).index_select(2, p.pair_tile.to(yb.device)) * spec
-        corr = torch.fft.irfft2(f, s=(Fs, Fs))[..., :T, :T] * p.pair_weight.to(yb.device, dtype)
-        tiles = corr.new_zeros(B, C, p.n_ty * p.n_tx, T, T).index_add_(2, p.pair_tile.to(yb.device), corr)
+        spec = self._spectrum(dtype, yb.device, conj=True)
+        pair_tile, pair_term = p.pair_tile.to(yb.device), p.pair_term.to(yb.device)
+        weight = self._pair_weight(dtype, yb.device)
+        block_spec = torch.fft.rfft2(blocks)
+        tiles = blocks.new_zeros(B, C, p.n_ty * p.n_tx, T, T)
+        for sl in self._chunks(B * C, spec.dtype):
+            f = block_spec.index_select(2, pair_tile[sl]) * spec.index_select(2, pair_term[sl])
+            corr = torch.fft.irfft2(f, s=(Fs, Fs))[..., :T, :T] * weight[sl]
+            tiles.index_add_(2, pair_tile[sl], corr)
         xt = tiles.reshape(B, C, p.n_ty, p.n_tx, T, T).permute(0, 1, 2, 4, 3, 5).reshape(B, C, p.n_ty * T,
                                                                                        p.n_tx * T)
         Dh, Dw = H + p.before + p.after, W + p.before + p.after
