@@ -103,6 +103,10 @@ from .general import (
     suggest_general_settings,
     warp_table,
 )
+
+# the polar layout at import, not inside the first build (its two modules cost ~5 ms to import, ~22 ms to
+# compile where no bytecode is cached: a once-per-process cost that the first polar build used to carry)
+from .polar import polar_from_psf_field_args, psf_field_layout
 from .real_rays import (
     WARN_CORRELATION,
     corner_radius_px,
@@ -805,8 +809,6 @@ class PSFField:
     # -- the polar layout ----------------------------------------------------------------------
     def _build_polar(self, lens: Any, args: tuple, kwargs: dict[str, Any]) -> bool:
         """Resolve ``layout`` ("polar" or "auto"); build the ring field when it is polar (True)."""
-        from .polar import polar_from_psf_field_args, psf_field_layout
-
         if kwargs["channels"] is None:
             del kwargs["channels"]
         if kwargs["ray_aiming"] == "real":
