@@ -951,13 +951,15 @@ def _numpy_stop_hit(system: RaySystem, par: ParaxialData, index: Tensor, ox: Ten
     return stop_hit
 
 
-def _numpy_spots(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, aim_ok: Tensor, shape: torch.Size,
-                 clip: bool, stop_targets: tuple[Tensor, Tensor, Tensor] | None,
-                 aim_tolerance: float) -> tuple[Tensor, Tensor, Tensor, bool]:
-    """The spots-only trace (:func:`trace_rays` with ``reference_sphere=False``) from the launch to
-    the sensor on numpy arrays: positions on the plane ``[2, ...]``, directions ``[3, ...]``, reasons,
-    and whether a real-aimed ray was found off its stop target (``stop_targets``: r_stop·px,
-    r_stop·py and r_stop; those rays are dropped, reason 4, as the torch path drops them)."""
+def _numpy_trace(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, aim_ok: Tensor, shape: torch.Size,
+                 clip: bool, stop_targets: tuple[Tensor, Tensor, Tensor] | None, aim_tolerance: float,
+                 n_img: Tensor | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """:func:`trace_rays`' trace from the launch to the sensor on numpy arrays: the spots-only trace
+    (``n_img`` None: positions on the plane ``[2, ...]`` and directions ``[3, ...]``) or the full one
+    (``n_img``, the image-space index ``[W, 1]``: the stacked rays on the plane ``[7, ...]`` of
+    :func:`_state_to_plane`, dropped rays parked there, for :func:`_assemble`), the reasons, and
+    whether a real-aimed ray was found off its stop target (``stop_targets``: r_stop·px, r_stop·py
+    and r_stop; those rays are dropped, reason 4, as the torch path drops them)."""
     P, D = _numpy_launch(beam, ax.detach().numpy(), ay.detach().numpy())
     reason = np.broadcast_to(np.where(aim_ok.numpy(), _NP_CODES[0], _NP_CODES[4]), shape)
     alive = reason == 0
@@ -971,13 +973,23 @@ def _numpy_spots(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, ai
         reason = np.where(miss, _NP_CODES[4], reason)
         alive = alive & ~miss
     P, D, opl, reason, alive = _numpy_steps(beam, P, D, opl, reason, alive, s + 1, system.n_surfaces, clip)
+    # to the sensor plane (:func:`_spots_to_plane`, :func:`_state_to_plane`)
     fwd = D[2] > 1e-12
     reason = np.where(alive & ~fwd, _NP_CODES[1], reason)
     alive = alive & fwd
+    z_plane = float(system.image_z)
     with np.errstate(all="ignore"):
-        t = np.where(alive, (float(system.image_z) - P[2]) / np.where(fwd, D[2], 1.0), 0.0)
+        t = np.where(alive, (z_plane - P[2]) / np.where(fwd, D[2], 1.0), 0.0)
     XY = np.where(alive, P[:2] + t * D[:2], 0.0)
-    return torch.from_numpy(XY), torch.from_numpy(D), torch.from_numpy(reason), missed
+    if n_img is None:
+        return XY, D, reason, missed
+    Dp = np.where(alive, D, _NP_PARKED.reshape((3,) + (1,) * (D.ndim - 1)))
+    opl = np.where(alive, opl + n_img.numpy() * t, 0.0)
+    S = np.concatenate((XY, np.full((1,) + t.shape, z_plane), Dp, opl[None]))
+    return S, D, reason, missed
+
+
+_NP_PARKED = np.array([0.0, 0.0, 1.0])  # a dropped ray's direction (along +z)
 
 
 #: Above this many pupil rays per field point, real aiming Newton-aims a control set and maps the rest.
@@ -1540,19 +1552,24 @@ def trace_rays(
         ax, ay, aim_ok, jac = mapped
     shape = batch + (system.wavelengths.numel(), PX.numel())
     beam = None
-    if not reference_sphere and not (torch.is_grad_enabled() and any(
+    n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
+    if not (torch.is_grad_enabled() and any(
             isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt, ax, ay))):
         beam = _numpy_beam(system, par, index, OX, OY, nd, system.n_surfaces)
     if beam is not None:  # the same trace on numpy arrays (a few µs per operation less)
         rs = v(par.stop_radius.abs())
-        XY, D, reason, missed = _numpy_spots(beam, system, ax, ay, aim_ok, shape, clip,
-                                             (rs * PX, rs * PY, rs) if ray_aiming == "real" else None, aim_tolerance)
+        S, D, reason_np, missed = _numpy_trace(beam, system, ax, ay, aim_ok, shape, clip,
+                                               (rs * PX, rs * PY, rs) if ray_aiming == "real" else None,
+                                               aim_tolerance, n_img if reference_sphere else None)
         if missed and not refine and PX.numel() > FAST_AIM_MIN_RAYS:
             return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
                               n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
                               reference_sphere=reference_sphere)
-        return _assemble_spots(XY, D, reason, system, PX, PY, pw, jac, index[..., -1].unsqueeze(-1), parx, pary,
-                               shape)
+        reason = torch.from_numpy(reason_np)
+        if reference_sphere:
+            return _assemble(S, reason, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+        return _assemble_spots(torch.from_numpy(S), torch.from_numpy(D), reason, system, PX, PY, pw, jac, n_img,
+                               parx, pary, shape)
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
     codes = _failure_codes(rays.reason)
@@ -1570,7 +1587,6 @@ def trace_rays(
                               reference_sphere=reference_sphere)
         st = st._replace(reason=torch.where(miss, 4, st.reason).to(st.reason.dtype), alive=st.alive & ~miss)
     st = _trace_state(st, system, index, system.stop + 1, system.n_surfaces, clip, nd)
-    n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
     if not reference_sphere:
         XY, reason = _spots_to_plane(st, v(system.image_z))
         return _assemble_spots(XY, st.D, reason, system, PX, PY, pw, jac, n_img, parx, pary, shape)
@@ -1588,39 +1604,60 @@ def _check_pupil(px: Tensor, py: Tensor, pw: Tensor) -> None:
 
 
 def _assemble(
-    S: Tensor, ray_reason: Tensor, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor,
-    jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+    S: Tensor | np.ndarray, ray_reason: Tensor, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor,
+    pw: Tensor, jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
 ) -> RayTrace:
-    """Split off the chief ray, build the reference sphere and the OPD, normalise the weights.
-
-    On stacked positions and directions ``[3, ...]`` (a third of the tensor operations of doing
-    each coordinate apart; the chief's |D| = 1 gives |E − I|² = t_E²)."""
-    C, R = S[..., :1], S[..., 1:]  # S: x, y, z, L, M, N, opl stacked
-    cz, cN = C[2], C[5]
-    chief_ok = ray_reason[..., :1] == 0
+    """Split off the chief ray, build the reference sphere and the OPD (:func:`_reference_sphere`),
+    normalise the weights. ``S``: the stacked rays on the plane ``[7, ...]`` (chief ray first), a
+    tensor, or a numpy array from :func:`_numpy_trace` (the sphere is then built on numpy arrays)."""
     valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
-    # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
-    tE = (zxp - cz) / torch.where(cN.abs() > 1e-12, cN, 1.0)
-    opl_E = torch.addcmul(C[6], n_img, tE)
-    P, D = R[:3], R[3:6]
-    d = P - C[:3]
-    b = (d * D).sum(0)
-    disc = b * b - ((d * d).sum(0) - tE * tE)  # R² = t_E²
-    ok_s = valid & (disc >= 0)
-    # t = −b + σ√disc with σ the side of the pupil, the sign of t_E
-    t = torch.where(ok_s, torch.copysign(torch.sqrt(torch.where(ok_s, disc, 1.0)), tE) - b, 0.0)
-    Q = torch.addcmul(P, t, D)  # the sphere points
-    opd = torch.where(ok_s, opl_E - torch.addcmul(R[6], n_img, t), 0.0)
-    # unit vector from the sphere point to its centre, oriented by −σ: (I − Q)·(−σ/|t_E|) = (Q − I)/t_E
-    lm = torch.where(ok_s, (Q[:2] - C[:2]) / torch.where(tE != 0, tE, 1.0), 0.0)
-    XY = torch.where(valid, P[:2], 0.0)
+    if isinstance(S, np.ndarray):
+        out = _reference_sphere(np, S, valid.numpy(), zxp.detach().numpy(), n_img.detach().numpy())
+        C, tE, D, Q, opd, lm, XY = (torch.from_numpy(t) for t in out)
+    else:
+        C, tE, D, Q, opd, lm, XY = _reference_sphere(torch, S, valid, zxp, n_img)
+    chief_ok = ray_reason[..., :1] == 0
     return RayTrace(
         XY[0], XY[1], valid, weight, D[0], D[1], D[2], opd, Q[0], Q[1], Q[2], lm[0], lm[1],
         PX[1:], PY[1:], C[0, ..., 0], C[1, ..., 0], chief_ok[..., 0], C[3, ..., 0], C[4, ..., 0],
         tE[..., 0], parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
+
+
+def _reference_sphere(xp: Any, S: Any, valid: Any, zxp: Any, n_img: Any) -> tuple[Any, ...]:
+    """The exit-pupil reference sphere and the OPD (:func:`trace_rays`' notes, Welford §5.3) on arrays
+    of the module ``xp`` (torch, or numpy for :func:`_numpy_trace`'s rays: the same arithmetic).
+
+    On stacked positions and directions ``[3, ...]`` (a third of the tensor operations of doing each
+    coordinate apart; the chief's |D| = 1 gives |E − I|² = t_E²). Returns the chief ray's stacked
+    values ``[7, ..., 1]``, t_E, the rays' directions, sphere points, OPD, sphere direction cosines
+    and spots (0 for invalid rays)."""
+    fma = torch.addcmul if xp is torch else _np_addcmul
+    C, R = S[..., :1], S[..., 1:]  # S: x, y, z, L, M, N, opl stacked
+    cz, cN = C[2], C[5]
+    # chief ray's crossing of the exit-pupil plane (E) and the sphere radius |E − I|
+    tE = (zxp - cz) / xp.where(xp.abs(cN) > 1e-12, cN, 1.0)
+    opl_E = fma(C[6], n_img, tE)
+    P, D = R[:3], R[3:6]
+    d = P - C[:3]
+    b = (d * D).sum(0)
+    disc = b * b - ((d * d).sum(0) - tE * tE)  # R² = t_E²
+    ok_s = valid & (disc >= 0)
+    # t = −b + σ√disc with σ the side of the pupil, the sign of t_E
+    t = xp.where(ok_s, xp.copysign(xp.sqrt(xp.where(ok_s, disc, 1.0)), tE) - b, 0.0)
+    Q = fma(P, t, D)  # the sphere points
+    opd = xp.where(ok_s, opl_E - fma(R[6], n_img, t), 0.0)
+    # unit vector from the sphere point to its centre, oriented by −σ: (I − Q)·(−σ/|t_E|) = (Q − I)/t_E
+    lm = xp.where(ok_s, (Q[:2] - C[:2]) / xp.where(tE != 0, tE, 1.0), 0.0)
+    XY = xp.where(valid, P[:2], 0.0)
+    return C, tE, D, Q, opd, lm, XY
+
+
+def _np_addcmul(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``torch.addcmul`` of numpy arrays: a + b·c."""
+    return a + b * c
 
 
 def _weights(ray_reason: Tensor, pw: Tensor, jac: Tensor, shape: torch.Size) -> tuple[Tensor, Tensor, Tensor, Tensor]:
