@@ -1558,17 +1558,17 @@ def trace_rays(
         beam = _numpy_beam(system, par, index, OX, OY, nd, system.n_surfaces)
     if beam is not None:  # the same trace on numpy arrays (a few µs per operation less)
         rs = v(par.stop_radius.abs())
-        S, D, reason_np, missed = _numpy_trace(beam, system, ax, ay, aim_ok, shape, clip,
-                                               (rs * PX, rs * PY, rs) if ray_aiming == "real" else None,
-                                               aim_tolerance, n_img if reference_sphere else None)
+        S_np, D_np, reason_np, missed = _numpy_trace(beam, system, ax, ay, aim_ok, shape, clip,
+                                                     (rs * PX, rs * PY, rs) if ray_aiming == "real" else None,
+                                                     aim_tolerance, n_img if reference_sphere else None)
         if missed and not refine and PX.numel() > FAST_AIM_MIN_RAYS:
             return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
                               n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
                               reference_sphere=reference_sphere)
         reason = torch.from_numpy(reason_np)
         if reference_sphere:
-            return _assemble(S, reason, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
-        return _assemble_spots(torch.from_numpy(S), torch.from_numpy(D), reason, system, PX, PY, pw, jac, n_img,
+            return _assemble(S_np, reason, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+        return _assemble_spots(torch.from_numpy(S_np), torch.from_numpy(D_np), reason, system, PX, PY, pw, jac, n_img,
                                parx, pary, shape)
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
