@@ -231,3 +231,62 @@ def test_a_kernel_with_gradients_takes_the_torch_path_to_the_same_kernel():
     torch.testing.assert_close(with_grad.detach(), plain, rtol=0, atol=1e-12)
     (g,) = torch.autograd.grad((with_grad * torch.arange(81, dtype=F64).reshape(9, 9)).sum(), c)
     assert bool(torch.isfinite(g).all()) and float(g.abs().max()) > 0
+
+
+def _torch_only(monkeypatch) -> None:
+    """Route every trace through torch (no numpy beam, no numpy surface steps)."""
+    monkeypatch.setattr(rt, "_numpy_beam", lambda *args: None)
+    monkeypatch.setattr(rt, "_numpy_ok", lambda *args: False)
+
+
+@pytest.mark.parametrize("aiming", ["real", "paraxial"])
+@pytest.mark.parametrize("lens", ["cooke", "conic"])
+def test_full_trace_on_numpy_gives_the_torch_trace(monkeypatch, aiming, lens):
+    """Issue 23: the full trace (reference sphere, OPD, exit-pupil quantities) of an unbatched system
+    without gradients runs on numpy arrays (:func:`rt._numpy_trace`) and gives torch's trace: reasons
+    and validity equal, the rest to rounding. Cooke at 1e-13 mm (the OPD, a difference of optical path
+    lengths of ~1e2 mm, at 5e-13 mm = 1e-9 waves); the conic system, whose rays graze rims and totally
+    internally reflect (both paths' rounding amplified there), at 1e-10 mm."""
+    if lens == "cooke":
+        system = rt.ray_system(presets.cooke_triplet())
+        x, y = torch.tensor([0.0], dtype=F64), torch.tensor([9.0], dtype=F64)
+        atol, atol_opd = 1e-13, 5e-13
+    else:
+        system = _conic_system()
+        x, y = torch.tensor([0.0, 2.0, 2.5, 4.0], dtype=F64), torch.tensor([0.0, 1.0, 1.5, -2.0], dtype=F64)
+        atol = atol_opd = 1e-10
+    kw = dict(pupil=rt.pupil_grid(18, 24), ray_aiming=aiming, aim_tolerance=1e-4)
+    taken = []
+    real_trace = rt._numpy_trace
+    monkeypatch.setattr(rt, "_numpy_trace", lambda *a: taken.append(a[-1] is not None) or real_trace(*a))
+    fast = rt.trace_rays(system, x, y, **kw)
+    assert taken and all(taken)  # the numpy path, with the reference sphere
+    with monkeypatch.context() as m:
+        _torch_only(m)
+        slow = rt.trace_rays(system, x, y, **kw)
+    if lens == "conic":
+        assert float(slow.lost.max()) > 0  # rays dropped: the reasons are compared where they differ
+    for f in fast._fields:
+        a, b = getattr(fast, f), getattr(slow, f)
+        assert a.shape == b.shape and a.dtype == b.dtype, f
+        if a.dtype in (torch.bool, torch.int8):
+            assert torch.equal(a, b), f
+        else:
+            tol = atol_opd if f == "opd" else atol
+            torch.testing.assert_close(a, b, rtol=1e-14, atol=tol, msg=f)
+    assert float(fast.opd.abs().max()) > 1e-6  # an OPD to compare (aberrated off axis)
+
+
+def test_full_trace_with_gradients_takes_torch_to_the_same_opd():
+    """Issue 23: a lens whose tensors carry a gradient is traced by torch (the reference sphere and
+    OPD included) and gives the numpy path's OPD; its gradient flows."""
+    system = rt.ray_system(presets.cooke_triplet())
+    c = system.curvature.clone().requires_grad_(True)
+    kw = dict(n_radial=4, n_angular=8, plane="sensor")
+    with_grad = rt.trace_rays(system._replace(curvature=c), 0.0, 8.0, **kw)
+    plain = rt.trace_rays(system, 0.0, 8.0, **kw)
+    assert with_grad.opd.requires_grad and not plain.opd.requires_grad
+    torch.testing.assert_close(with_grad.opd.detach(), plain.opd, rtol=0, atol=5e-13)
+    torch.testing.assert_close(with_grad.sphere_z.detach(), plain.sphere_z, rtol=1e-14, atol=1e-13)
+    (g,) = torch.autograd.grad(with_grad.opd.sum(), c)
+    assert bool(torch.isfinite(g).all()) and float(g.abs().max()) > 0
