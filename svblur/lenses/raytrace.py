@@ -1565,11 +1565,10 @@ def trace_rays(
             return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
                               n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
                               reference_sphere=reference_sphere)
-        reason = torch.from_numpy(reason_np)
         if reference_sphere:
-            return _assemble(S_np, reason, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
-        return _assemble_spots(torch.from_numpy(S_np), torch.from_numpy(D_np), reason, system, PX, PY, pw, jac, n_img,
-                               parx, pary, shape)
+            return _assemble(S_np, reason_np, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+        return _assemble_spots(torch.from_numpy(S_np), torch.from_numpy(D_np), reason_np, system, PX, PY, pw, jac,
+                               n_img, parx, pary, shape)
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
     codes = _failure_codes(rays.reason)
@@ -1604,13 +1603,15 @@ def _check_pupil(px: Tensor, py: Tensor, pw: Tensor) -> None:
 
 
 def _assemble(
-    S: Tensor | np.ndarray, ray_reason: Tensor, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor,
-    pw: Tensor, jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+    S: Tensor | np.ndarray, ray_reason: Tensor | np.ndarray, par: ParaxialData, system: RaySystem, PX: Tensor,
+    PY: Tensor, pw: Tensor, jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
 ) -> RayTrace:
     """Split off the chief ray, build the reference sphere and the OPD (:func:`_reference_sphere`),
     normalise the weights. ``S``: the stacked rays on the plane ``[7, ...]`` (chief ray first), a
     tensor, or a numpy array from :func:`_numpy_trace` (the sphere is then built on numpy arrays)."""
     valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
+    if isinstance(ray_reason, np.ndarray):
+        ray_reason = torch.from_numpy(ray_reason)
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
     if isinstance(S, np.ndarray):
         out = _reference_sphere(np, S, valid.numpy(), zxp.detach().numpy(), n_img.detach().numpy())
@@ -1660,19 +1661,31 @@ def _np_addcmul(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return a + b * c
 
 
-def _weights(ray_reason: Tensor, pw: Tensor, jac: Tensor, shape: torch.Size) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _weights(ray_reason: Tensor | np.ndarray, pw: Tensor, jac: Tensor,
+             shape: torch.Size) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The pupil rays' validity (arrived, and so did the chief ray), reasons, normalised weights and
-    the lost fraction, from the reasons ``[..., 1 + R]`` of the chief ray and the pupil rays."""
+    the lost fraction, from the reasons ``[..., 1 + R]`` of the chief ray and the pupil rays: a
+    tensor, or a numpy array of :func:`_numpy_trace` (the same arithmetic on numpy arrays; the
+    results are tensors either way)."""
+    if isinstance(ray_reason, np.ndarray):
+        out = _weights_xp(np, ray_reason, pw.detach().numpy(), jac.detach().numpy(), shape, _NP_CODES[4])
+        return tuple(torch.from_numpy(t) for t in out)  # type: ignore[return-value]
+    return _weights_xp(torch, ray_reason, pw, jac, shape, _failure_codes(ray_reason)[4])
+
+
+def _weights_xp(xp: Any, ray_reason: Any, pw: Any, jac: Any, shape: torch.Size, four: Any) -> tuple[Any, ...]:
+    """:func:`_weights` on arrays of the module ``xp`` (``four``: the code 4 in the reasons' dtype)."""
     valid_all = ray_reason == 0
     valid = valid_all[..., 1:] & valid_all[..., :1]
     reason = ray_reason[..., 1:]
-    reason = torch.where(valid_all[..., 1:] & ~valid, 4, reason).to(reason.dtype)
-    w0 = (pw * jac[..., 1:] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
-    w = torch.where(valid, w0, 0.0)
+    reason = xp.where(valid_all[..., 1:] & ~valid, four, reason)
+    w0 = pw * jac[..., 1:] if jac.ndim > 0 else pw
+    w0 = xp.broadcast_to(w0, tuple(shape[:-1]) + (pw.shape[-1],))
+    w = xp.where(valid, w0, 0.0)
     total0 = w0.sum(-1)
-    total = w.sum(-1, keepdim=True)
-    weight = w / torch.where(total > 0, total, 1.0)
-    lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, 1.0)
+    total = w.sum(-1)[..., None]
+    weight = w / xp.where(total > 0, total, 1.0)
+    lost = 1.0 - total[..., 0] / xp.where(total0 > 0, total0, 1.0)
     return valid, reason, weight, lost
 
 
@@ -1688,13 +1701,16 @@ def _spots_to_plane(st: _State, z_plane: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _assemble_spots(
-    XY: Tensor, D: Tensor, ray_reason: Tensor, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor, jac: Tensor,
+    XY: Tensor, D: Tensor, ray_reason: Tensor | np.ndarray, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor,
+    jac: Tensor,
     n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
 ) -> RayTrace:
     """:func:`_assemble` without the reference sphere (``trace_rays(reference_sphere=False)``): the
     same spots, weights, chief ray and losses from the positions on the plane ``XY`` and the
     directions ``D`` (chief ray first); the sphere's fields and the rays' directions are zeros."""
     valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
+    if isinstance(ray_reason, np.ndarray):
+        ray_reason = torch.from_numpy(ray_reason)
     chief_ok = ray_reason[..., 0] == 0
     C = torch.where(chief_ok, torch.cat((XY[..., 0], D[:2, ..., 0])), 0.0)  # the chief ray: x, y, L, M
     XY = torch.where(valid, XY[..., 1:], 0.0)
