@@ -1609,9 +1609,9 @@ def _assemble(
     """Split off the chief ray, build the reference sphere and the OPD (:func:`_reference_sphere`),
     normalise the weights. ``S``: the stacked rays on the plane ``[7, ...]`` (chief ray first), a
     tensor, or a numpy array from :func:`_numpy_trace` (the sphere is then built on numpy arrays)."""
-    valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
     if isinstance(ray_reason, np.ndarray):
         ray_reason = torch.from_numpy(ray_reason)
+    valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
     zxp = par.exit_pupil_z.reshape(par.exit_pupil_z.shape + (1, 1))
     if isinstance(S, np.ndarray):
         out = _reference_sphere(np, S, valid.numpy(), zxp.detach().numpy(), n_img.detach().numpy())
@@ -1661,31 +1661,23 @@ def _np_addcmul(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return a + b * c
 
 
-def _weights(ray_reason: Tensor | np.ndarray, pw: Tensor, jac: Tensor,
-             shape: torch.Size) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _weights(ray_reason: Tensor, pw: Tensor, jac: Tensor, shape: torch.Size) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The pupil rays' validity (arrived, and so did the chief ray), reasons, normalised weights and
-    the lost fraction, from the reasons ``[..., 1 + R]`` of the chief ray and the pupil rays: a
-    tensor, or a numpy array of :func:`_numpy_trace` (the same arithmetic on numpy arrays; the
-    results are tensors either way)."""
-    if isinstance(ray_reason, np.ndarray):
-        out = _weights_xp(np, ray_reason, pw.detach().numpy(), jac.detach().numpy(), shape, _NP_CODES[4])
-        return tuple(torch.from_numpy(t) for t in out)  # type: ignore[return-value]
-    return _weights_xp(torch, ray_reason, pw, jac, shape, _failure_codes(ray_reason)[4])
+    the lost fraction, from the reasons ``[..., 1 + R]`` of the chief ray and the pupil rays.
 
-
-def _weights_xp(xp: Any, ray_reason: Any, pw: Any, jac: Any, shape: torch.Size, four: Any) -> tuple[Any, ...]:
-    """:func:`_weights` on arrays of the module ``xp`` (``four``: the code 4 in the reasons' dtype)."""
+    On tensors on both paths: torch's sums keep a prefix of the rays' partial sums whatever follows
+    (numpy's pairwise sums regroup them by length), which the wave kernels' merged trace relies on
+    (its table rays weighted 2⁻⁶⁰⁰ leave the coarse rays' lost fraction bit for bit)."""
     valid_all = ray_reason == 0
     valid = valid_all[..., 1:] & valid_all[..., :1]
     reason = ray_reason[..., 1:]
-    reason = xp.where(valid_all[..., 1:] & ~valid, four, reason)
-    w0 = pw * jac[..., 1:] if jac.ndim > 0 else pw
-    w0 = xp.broadcast_to(w0, tuple(shape[:-1]) + (pw.shape[-1],))
-    w = xp.where(valid, w0, 0.0)
+    reason = torch.where(valid_all[..., 1:] & ~valid, 4, reason).to(reason.dtype)
+    w0 = (pw * jac[..., 1:] if jac.dim() > 0 else pw).expand(shape[:-1] + (pw.numel(),))
+    w = torch.where(valid, w0, 0.0)
     total0 = w0.sum(-1)
-    total = w.sum(-1)[..., None]
-    weight = w / xp.where(total > 0, total, 1.0)
-    lost = 1.0 - total[..., 0] / xp.where(total0 > 0, total0, 1.0)
+    total = w.sum(-1, keepdim=True)
+    weight = w / torch.where(total > 0, total, 1.0)
+    lost = 1.0 - total[..., 0] / torch.where(total0 > 0, total0, 1.0)
     return valid, reason, weight, lost
 
 
@@ -1708,9 +1700,9 @@ def _assemble_spots(
     """:func:`_assemble` without the reference sphere (``trace_rays(reference_sphere=False)``): the
     same spots, weights, chief ray and losses from the positions on the plane ``XY`` and the
     directions ``D`` (chief ray first); the sphere's fields and the rays' directions are zeros."""
-    valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
     if isinstance(ray_reason, np.ndarray):
         ray_reason = torch.from_numpy(ray_reason)
+    valid, reason, weight, lost = _weights(ray_reason, pw, jac, shape)
     chief_ok = ray_reason[..., 0] == 0
     C = torch.where(chief_ok, torch.cat((XY[..., 0], D[:2, ..., 0])), 0.0)  # the chief ray: x, y, L, M
     XY = torch.where(valid, XY[..., 1:], 0.0)
