@@ -984,7 +984,7 @@ def _numpy_trace(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, ai
     if n_img is None:
         return XY, D, reason, missed
     Dp = np.where(alive, D, _NP_PARKED.reshape((3,) + (1,) * (D.ndim - 1)))
-    opl = np.where(alive, opl + n_img.numpy() * t, 0.0)
+    opl = np.where(alive, opl + n_img.detach().numpy() * t, 0.0)
     S = np.concatenate((XY, np.full((1,) + t.shape, z_plane), Dp, opl[None]))
     return S, D, reason, missed
 
