@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from kornia.augmentation import IntensityAugmentationBase2D
@@ -94,6 +94,39 @@ def _range(name: str, value: Any, *, positive: bool) -> tuple[float, float]:
     if lo > hi:
         raise ValueError(f"{name} must have low <= high, got {value!r}")
     return lo, hi
+
+
+class _ElectronPlan(NamedTuple):
+    """The per-sample constants of noise versions 3 and 4 (the capture and develop in electrons) for one
+    group of samples that share a CFA, and the chunk step both versions run on them."""
+
+    cfa: str
+    gain: list[float]
+    read_e: list[float]
+    black: list[float]
+    top: list[int]
+    consts: DevelopConstants
+    to_e: Tensor  # [N, 1, 1, 1]: scene value -> expected electrons
+    integer_black: bool
+    dark_gen: torch.Generator | None
+
+    def develop_(self, q: Tensor, i: int, m: int, gen: torch.Generator, normals: Tensor, scratch: Tensor,
+                 words: Tensor, index: Tensor) -> None:
+        """Samples ``i .. i+m`` of the group, their expected electrons ``q`` (in place): the finiteness
+        check, the clip at 0 only where a value is negative, the clips at the codes' ends only where
+        they can bind (:func:`clip_bounds_hold`), then :func:`gaussian_developed_`."""
+        lo, hi = torch.aminmax(q)  # one reduction: finiteness, and the clip at 0 only where it is needed
+        if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
+            raise ValueError("the input must be finite (linear scene values)")
+        if float(lo) < 0:
+            q.clamp_min_(0)
+        q_max = None if self.dark_gen is not None else max(float(hi), 0.0)
+        holds = [clip_bounds_hold(self.read_e[k] ** 2, self.gain[k], self.black[k], self.top[k] - self.black[k],
+                                  q_max) for k in range(i, i + m)]
+        gaussian_developed_(q, self.consts.rows(i, m), normals=normals, scratch=scratch, generator=gen,
+                            integer_black=self.integer_black, dark_generator=self.dark_gen,
+                            clip_low=not all(h[0] for h in holds), clip_high=not all(h[1] for h in holds),
+                            words=words, index=index)
 
 
 class RandomSensor(IntensityAugmentationBase2D):
@@ -354,20 +387,13 @@ class RandomSensor(IntensityAugmentationBase2D):
                                       offset=offset[i + k:i + e])
         return out
 
-    def _capture_planes(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
-                        gen: torch.Generator, dark_seed: int | None) -> Tensor:
-        """Noise version 3: :meth:`_capture_group` in one pass per chunk of samples on the four CFA phase
-        planes (quarter-size, contiguous): the mosaic as the planes scaled to expected electrons
-        (:func:`~svblur.sensor.mosaic._mosaic_planes_into`), the capture and develop in electrons
-        (:func:`~svblur.sensor.noise.gaussian_developed_`), the bilinear demosaic by pair means on the
-        planes, interleaved into the output (:class:`~svblur.sensor.mosaic._PlanesDemosaic`).
-        Every sample keeps its own camera and ISO. The normals are drawn chunk after chunk in sample
-        order (a chunk holds a multiple of 4 values, so the stream is that of one draw over the batch);
-        ``dark_seed``: the exact dark-pixel counts' generator (``shot_noise="auto"``), else none."""
+    def _electron_plan(self, x: Tensor, cam: Tensor, iso: Tensor, exposure: Tensor,
+                       dark_seed: int | None) -> _ElectronPlan:
+        """The per-sample constants of noise versions 3 and 4 (:class:`_ElectronPlan`), on ``x``'s dtype
+        and device; ``dark_seed``: the exact dark-pixel counts' generator (``shot_noise="auto"``)."""
         sensors = [self.sensors[int(c)] for c in cam]
         cfa = sensors[0].cfa
         assert cfa is not None
-        n, h, w = cam.numel(), x.shape[-2], x.shape[-1]
         gain = [s.gain_at(float(v)) for s, v in zip(sensors, iso, strict=True)]
         read_e = [s.read_noise_dn(float(v)) * g for s, v, g in zip(sensors, iso, gain, strict=True)]
         black = [s.black_level for s in sensors]
@@ -381,9 +407,23 @@ class RandomSensor(IntensityAugmentationBase2D):
         consts = DevelopConstants(col([r * r for r in read_e]), col([1 / g for g in gain]), col(black),
                                   col([-b for b in black]), col([t - b for t, b in zip(top, black, strict=True)]),
                                   col([g / p for g, p in zip(gain, per_unit, strict=True)]), col(read_e))
-        to_e = col(per_unit)
-        integer_black = all(float(b).is_integer() for b in black)
         dark_gen = None if dark_seed is None else torch.Generator(device=x.device).manual_seed(dark_seed)
+        return _ElectronPlan(cfa, gain, read_e, black, top, consts, col(per_unit),
+                             all(float(b).is_integer() for b in black), dark_gen)
+
+    def _capture_planes(self, x: Tensor, idx: Tensor | None, cam: Tensor, iso: Tensor, exposure: Tensor,
+                        gen: torch.Generator, dark_seed: int | None) -> Tensor:
+        """Noise version 3: :meth:`_capture_group` in one pass per chunk of samples on the four CFA phase
+        planes (quarter-size, contiguous): the mosaic as the planes scaled to expected electrons
+        (:func:`~svblur.sensor.mosaic._mosaic_planes_into`), the capture and develop in electrons
+        (:func:`~svblur.sensor.noise.gaussian_developed_`), the bilinear demosaic by pair means on the
+        planes, interleaved into the output (:class:`~svblur.sensor.mosaic._PlanesDemosaic`).
+        Every sample keeps its own camera and ISO. The normals are drawn chunk after chunk in sample
+        order (a chunk holds a multiple of 4 values, so the stream is that of one draw over the batch);
+        ``dark_seed``: the exact dark-pixel counts' generator (``shot_noise="auto"``), else none."""
+        plan = self._electron_plan(x, cam, iso, exposure, dark_seed)
+        cfa, to_e = plan.cfa, plan.to_e
+        n, h, w = cam.numel(), x.shape[-2], x.shape[-1]
         out = x.new_empty((n, 3, h, w))
         step = max(1, _PLANAR_BLOCK_PIXELS // (h * w))
         m0 = min(step, n)
@@ -398,18 +438,7 @@ class RandomSensor(IntensityAugmentationBase2D):
             xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))
             q = q_buf[:m]
             _mosaic_planes_into(xc, cfa, to_e[i:i + m], q)
-            lo, hi = torch.aminmax(q)  # one reduction: finiteness, and the clip at 0 only where it is needed
-            if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
-                raise ValueError("the input must be finite (linear scene values)")
-            if float(lo) < 0:
-                q.clamp_min_(0)
-            q_max = None if dark_gen is not None else max(float(hi), 0.0)
-            holds = [clip_bounds_hold(read_e[k] ** 2, gain[k], black[k], top[k] - black[k], q_max)
-                     for k in range(i, i + m)]
-            gaussian_developed_(q, consts.rows(i, m), normals=normals[:m], scratch=scratch[:m], generator=gen,
-                                integer_black=integer_black, dark_generator=dark_gen,
-                                clip_low=not all(h[0] for h in holds), clip_high=not all(h[1] for h in holds),
-                                words=words, index=index)
+            plan.develop_(q, i, m, gen, normals[:m], scratch[:m], words, index)
             demosaic_chunk.run(i, m)
         return out
 
@@ -424,26 +453,9 @@ class RandomSensor(IntensityAugmentationBase2D):
         after chunk in sample order, raster order within a sample (a chunk holds a multiple of 4 of them,
         so the stream is that of one draw over the batch: ``standard_normal((n, 1, H, W))``);
         ``dark_seed``: the exact dark-pixel counts' generator (``shot_noise="auto"``), else none."""
-        sensors = [self.sensors[int(c)] for c in cam]
-        cfa = sensors[0].cfa
-        assert cfa is not None
+        plan = self._electron_plan(x, cam, iso, exposure, dark_seed)
+        cfa, to_e = plan.cfa, plan.to_e
         n, h, w = cam.numel(), x.shape[-2], x.shape[-1]
-        gain = [s.gain_at(float(v)) for s, v in zip(sensors, iso, strict=True)]
-        read_e = [s.read_noise_dn(float(v)) * g for s, v, g in zip(sensors, iso, gain, strict=True)]
-        black = [s.black_level for s in sensors]
-        # the full well folds into the top code (rounding is monotone), as in Sensor.capture
-        top = [min(round(s.full_well / g + s.black_level), s.max_code) for s, g in zip(sensors, gain, strict=True)]
-        per_unit = [s.saturation_electrons(float(v)) * float(e) for s, v, e in zip(sensors, iso, exposure, strict=True)]
-
-        def col(values: list[float]) -> Tensor:
-            return torch.tensor(values, dtype=torch.float64).reshape(-1, 1, 1, 1).to(dtype=x.dtype, device=x.device)
-
-        consts = DevelopConstants(col([r * r for r in read_e]), col([1 / g for g in gain]), col(black),
-                                  col([-b for b in black]), col([t - b for t, b in zip(top, black, strict=True)]),
-                                  col([g / p for g, p in zip(gain, per_unit, strict=True)]), col(read_e))
-        to_e = col(per_unit)
-        integer_black = all(float(b).is_integer() for b in black)
-        dark_gen = None if dark_seed is None else torch.Generator(device=x.device).manual_seed(dark_seed)
         out = x.new_empty((n, 3, h, w))
         # a chunk of a multiple of 4 normals (whole 64-bit words): the stream does not depend on the chunks
         quad = 4 // math.gcd(h * w, 4)
@@ -459,18 +471,7 @@ class RandomSensor(IntensityAugmentationBase2D):
             xc = x[i:i + m] if idx is None else x.index_select(0, idx[i:i + m].to(x.device))
             q = q_buf[:m]
             _mosaic_rows_into(xc, cfa, to_e[i:i + m], q[:, 0])
-            lo, hi = torch.aminmax(q)  # one reduction: finiteness, and the clip at 0 only where it is needed
-            if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
-                raise ValueError("the input must be finite (linear scene values)")
-            if float(lo) < 0:
-                q.clamp_min_(0)
-            q_max = None if dark_gen is not None else max(float(hi), 0.0)
-            holds = [clip_bounds_hold(read_e[k] ** 2, gain[k], black[k], top[k] - black[k], q_max)
-                     for k in range(i, i + m)]
-            gaussian_developed_(q, consts.rows(i, m), normals=normals[:m], scratch=scratch[:m], generator=gen,
-                                integer_black=integer_black, dark_generator=dark_gen,
-                                clip_low=not all(h[0] for h in holds), clip_high=not all(h[1] for h in holds),
-                                words=words, index=index)
+            plan.develop_(q, i, m, gen, normals[:m], scratch[:m], words, index)
             demosaic_chunk.run(i, m)
         return out
 
