@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, check_choice, check_positive_int
+from .._checks import as_float64, broadcast_shapes, check_choice, check_positive_int
 from .._quadrature import gauss_legendre
 from ._surfaces import ideal_lens, intersect, refract, sag_slope, surface_normal
 from .paraxial import ynu_trace as _ynu  # the one y–nu trace (issue 17)
@@ -1503,7 +1503,7 @@ def trace_rays(
     par = system_paraxial(system)
     xt, yt = as_float64("x", x), as_float64("y", y)
     try:
-        batch = torch.broadcast_shapes(system.batch_shape, xt.shape, yt.shape)
+        batch = broadcast_shapes(system.batch_shape, xt.shape, yt.shape)
     except RuntimeError as err:
         raise ValueError(f"x {tuple(xt.shape)}, y {tuple(yt.shape)} and the lens batch "
                          f"{tuple(system.batch_shape)} must broadcast") from err

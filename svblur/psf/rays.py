@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import _show, check_finite, check_ray_count, check_supersample, resolve_kernel_size
+from .._checks import _show, broadcast_shapes, check_finite, check_ray_count, check_supersample, resolve_kernel_size
 from ..optics.lens import Lens
 from ..optics.trace import pupil_quadrature, ray_map
 from ._pixel import check_size
@@ -40,7 +41,7 @@ def splat_points(fine: Tensor, col: Tensor, row: Tensor, weight: Tensor, supersa
     m = fine.shape[0]
     wf = width * s
     hf = fine.shape[1] // wf
-    shape = torch.broadcast_shapes(col.shape, row.shape, weight.shape)
+    shape = broadcast_shapes(col.shape, row.shape, weight.shape)
     # On a grid padded by one fine pixel on the left/top and two on the right/bottom, a point
     # clamped to [−1, w] keeps its in-grid corners and sends the rest to the padding (dropped with
     # it): no per-corner tests, and the indices are formed in floating point (exact below 2⁵³),
@@ -117,9 +118,38 @@ def rasterize_spots(
     return _rasterize(X, Y, Wt, size, s).reshape(batch + (size, size))
 
 
+def _splat_numpy(X: np.ndarray, Y: np.ndarray, Wt: np.ndarray, size: int, s: int) -> np.ndarray:
+    """:func:`splat_points` and :func:`fine_to_pixels` of ``[M, N]`` rays centred on a K×K kernel, on
+    numpy arrays: the same arithmetic, the four corners' deposits in one ``np.bincount`` over the
+    corners in the order of the four ``scatter_add_`` passes (so each cell adds its shares in the same
+    order). Returns the unnormalised pixel sums ``[M, K, K]``. For rays without gradients: a single
+    kernel's few thousand rays then cost a third of the torch path's fixed cost per operation (issue 23)."""
+    m, half, wf = X.shape[0], size // 2, size * s
+    wp, hp = wf + 3, wf + 3
+    fx = np.clip(((X + half) + 0.5) * s - 0.5, -1.0, float(wf))
+    fy = np.clip(((Y + half) + 0.5) * s - 0.5, -1.0, float(wf))
+    x0, y0 = np.floor(fx), np.floor(fy)
+    tx, ty = fx - x0, fy - y0
+    base = (x0 + (wp + 1)) + y0 * float(wp)
+    if m > 1:  # each kernel's own padded grid in one flat array
+        base += (np.arange(m, dtype=X.dtype) * float(hp * wp))[:, None]
+    w_top, w_bottom = Wt * (1 - ty), Wt * ty
+    idx = np.concatenate((base, base + 1, base + wp, base + (wp + 1)), axis=1).astype(np.int64)
+    share = np.concatenate(((1 - tx) * w_top, tx * w_top, (1 - tx) * w_bottom, tx * w_bottom), axis=1)
+    padded = np.bincount(idx.reshape(-1), share.reshape(-1), minlength=m * hp * wp).reshape(m, hp, wp)
+    return padded[:, 1:wf + 1, 1:wf + 1].reshape(m, size, s, size, s).sum(axis=(2, 4))
+
+
 def _rasterize(X: Tensor, Y: Tensor, Wt: Tensor, size: int, s: int) -> Tensor:
-    """:func:`rasterize_spots` on checked ``[M, N]`` rays of one dtype: ``[M, K, K]``."""
+    """:func:`rasterize_spots` on checked ``[M, N]`` rays of one dtype: ``[M, K, K]``. Rays without
+    gradients on the CPU in float64 take :func:`_splat_numpy` (equal to ~1e-16)."""
     nb = X.shape[0]
+    if (X.device.type == "cpu" and X.dtype == torch.float64 and X.shape[1] > 0
+            and not (torch.is_grad_enabled() and (X.requires_grad or Y.requires_grad or Wt.requires_grad))):
+        k_np = _splat_numpy(X.detach().numpy(), Y.detach().numpy(), Wt.detach().numpy(), size, s)
+        total_np = k_np.sum(axis=(1, 2), keepdims=True)
+        if bool((total_np > 0).all()):
+            return torch.from_numpy(k_np / total_np)
     half = size // 2
     fine = torch.zeros(nb, size * s * size * s, dtype=X.dtype, device=X.device)
     k = fine_to_pixels(splat_points(fine, X + half, Y + half, Wt, s, size), size, size, s)

@@ -30,6 +30,7 @@ from torch import Tensor
 
 from .._checks import (
     as_float64,
+    broadcast_shapes,
     check_choice,
     check_range,
     check_ray_count,
@@ -261,7 +262,7 @@ def real_ray_kernel(
     p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch), low=0.0, low_inclusive=False)
     xt, yt = finite_float64("x", x), finite_float64("y", y)
     try:
-        field_batch = torch.broadcast_shapes(sysm.batch_shape, xt.shape, yt.shape)
+        field_batch = broadcast_shapes(sysm.batch_shape, xt.shape, yt.shape)
     except RuntimeError as err:
         raise ValueError(f"x {tuple(xt.shape)}, y {tuple(yt.shape)} and the lens batch "
                          f"{tuple(sysm.batch_shape)} must broadcast") from err
@@ -273,7 +274,7 @@ def real_ray_kernel(
         cy = finite_float64("center[1]", center[1])
         shapes += [cx.shape, cy.shape]
     try:
-        batch = torch.broadcast_shapes(*shapes)
+        batch = broadcast_shapes(*shapes)
     except RuntimeError as err:
         raise ValueError(f"pixel_pitch {tuple(p.shape)} and center must broadcast with the field batch "
                          f"{tuple(field_batch)}") from err
