@@ -1567,8 +1567,7 @@ def trace_rays(
                               reference_sphere=reference_sphere)
         if reference_sphere:
             return _assemble(S_np, reason_np, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
-        return _assemble_spots(torch.from_numpy(S_np), torch.from_numpy(D_np), reason_np, system, PX, PY, pw, jac,
-                               n_img, parx, pary, shape)
+        return _assemble_spots_numpy(S_np, D_np, reason_np, system, PX, PY, pw, jac, n_img, parx, pary, shape)
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
     codes = _failure_codes(rays.reason)
@@ -1712,6 +1711,40 @@ def _assemble_spots(
         XY[0], XY[1], valid, weight, rays, rays, rays, rays, rays, rays, rays, rays, rays,
         PX[1:], PY[1:], C[0], C[1], chief_ok, C[2], C[3],
         chief, parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
+    )
+
+
+def _assemble_spots_numpy(
+    XY: np.ndarray, D: np.ndarray, ray_reason: np.ndarray, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor,
+    jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+) -> RayTrace:
+    """:func:`_assemble_spots` (with :func:`_weights`) on the numpy trace's arrays, for the spots-only
+    trace without gradients: the same values (sums regrouped, ~1e-16), a dozen numpy operations in
+    place of some sixty tensor operations on a single kernel's rays (issue 23). Only real-ray kernels
+    trace spots only; the full trace keeps :func:`_weights` on tensors (its sums' prefix property)."""
+    valid_all = ray_reason == 0
+    valid = valid_all[..., 1:] & valid_all[..., :1]
+    reason = ray_reason[..., 1:]
+    reason = np.where(valid_all[..., 1:] & ~valid, _NP_CODES[4], reason)
+    pw_np = pw.detach().numpy()
+    w0 = np.broadcast_to(pw_np * jac.detach().numpy()[..., 1:] if jac.dim() > 0 else pw_np,
+                         tuple(shape[:-1]) + (pw_np.shape[0],))
+    w = np.where(valid, w0, 0.0)
+    total0 = w0.sum(-1)
+    total = w.sum(-1, keepdims=True)
+    weight = w / np.where(total > 0, total, 1.0)
+    lost = 1.0 - total[..., 0] / np.where(total0 > 0, total0, 1.0)
+    chief_ok = ray_reason[..., 0] == 0
+    C = np.where(chief_ok, np.concatenate((XY[..., 0], D[:2, ..., 0])), 0.0)  # the chief ray: x, y, L, M
+    XYv = np.where(valid, XY[..., 1:], 0.0)
+    t = torch.from_numpy
+    zero = torch.zeros((), dtype=torch.float64)
+    rays, chief = zero.expand(valid.shape), zero.expand(shape[:-1])
+    return RayTrace(
+        t(XYv[0]), t(XYv[1]), t(valid), t(weight), rays, rays, rays, rays, rays, rays, rays, rays, rays,
+        PX[1:], PY[1:], t(C[0]), t(C[1]), t(chief_ok), t(C[2]), t(C[3]),
+        chief, parx.expand(shape[:-2]), pary.expand(shape[:-2]), t(lost), t(reason),
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
 

@@ -26,6 +26,9 @@ DEFAULT_RAY_SUPERSAMPLE = 4
 _RAYS_PER_CHUNK = 4 << 20
 #: Sub-pixel cells of the splatting grids alive at once (chunked over kernels beyond this).
 _FINE_CELLS_PER_CHUNK = 32 << 20
+#: At most this many rays (all kernels of a call) take the numpy splat (:func:`_rasterize`): a single
+#: kernel's, whose cost is torch's per-operation overhead; larger sets splat faster with torch.
+_NUMPY_SPLAT_MAX_RAYS = 8192
 
 
 def splat_points(fine: Tensor, col: Tensor, row: Tensor, weight: Tensor, supersample: int, width: int) -> Tensor:
@@ -142,9 +145,10 @@ def _splat_numpy(X: np.ndarray, Y: np.ndarray, Wt: np.ndarray, size: int, s: int
 
 def _rasterize(X: Tensor, Y: Tensor, Wt: Tensor, size: int, s: int) -> Tensor:
     """:func:`rasterize_spots` on checked ``[M, N]`` rays of one dtype: ``[M, K, K]``. Rays without
-    gradients on the CPU in float64 take :func:`_splat_numpy` (equal to ~1e-16)."""
+    gradients on the CPU in float64 take :func:`_splat_numpy` (equal to ~1e-16) while they are few
+    (``_NUMPY_SPLAT_MAX_RAYS``: beyond, ``scatter_add_`` is faster than ``np.bincount``)."""
     nb = X.shape[0]
-    if (X.device.type == "cpu" and X.dtype == torch.float64 and X.shape[1] > 0
+    if (X.device.type == "cpu" and X.dtype == torch.float64 and 0 < X.numel() <= _NUMPY_SPLAT_MAX_RAYS
             and not (torch.is_grad_enabled() and (X.requires_grad or Y.requires_grad or Wt.requires_grad))):
         k_np = _splat_numpy(X.detach().numpy(), Y.detach().numpy(), Wt.detach().numpy(), size, s)
         total_np = k_np.sum(axis=(1, 2), keepdims=True)
