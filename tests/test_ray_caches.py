@@ -290,3 +290,56 @@ def test_full_trace_with_gradients_takes_torch_to_the_same_opd():
     torch.testing.assert_close(with_grad.sphere_z.detach(), plain.sphere_z, rtol=1e-14, atol=1e-13)
     (g,) = torch.autograd.grad(with_grad.opd.sum(), c)
     assert bool(torch.isfinite(g).all()) and float(g.abs().max()) > 0
+
+
+@pytest.mark.parametrize("m", [1, 3])
+def test_numpy_splat_is_the_torch_splat(monkeypatch, m):
+    """Issue 23: a single kernel's rays without gradients splat on numpy arrays (one bincount over the
+    four corners) to the torch splat's kernel, rays off the grid dropped alike."""
+    from svblur.psf import rays as rays_mod
+
+    g = torch.Generator().manual_seed(5)
+    X, Y = ((torch.rand(m, 700, generator=g, dtype=F64) - 0.5) * 16 for _ in range(2))  # some off the 11² grid
+    W = torch.rand(m, 700, generator=g, dtype=F64)
+    taken = []
+    real = rays_mod._splat_numpy
+    monkeypatch.setattr(rays_mod, "_splat_numpy", lambda *a: taken.append(1) or real(*a))
+    fast = rays_mod._rasterize(X, Y, W, 11, 3)
+    ref = rays_mod._rasterize(X, Y, W.clone().requires_grad_(True), 11, 3)  # the torch path
+    assert taken == [1] and ref.requires_grad
+    assert fast.shape == ref.shape == (m, 11, 11) and fast.dtype == F64
+    torch.testing.assert_close(fast, ref.detach(), rtol=0, atol=1e-15)
+    assert float(ref.detach().sum(dim=(1, 2)).min()) == pytest.approx(1.0)
+
+
+def test_numpy_spot_assembly_moments_and_fitted_aim_are_the_tensor_ones(monkeypatch):
+    """Issue 23: a real-ray kernel's spots-only assembly, its fitted aiming map and its spot moments
+    run on numpy arrays for an unbatched system without gradients; each gives the tensor path's
+    values (reasons and masks equal, the rest to rounding), with rays lost (the conic system)."""
+    from svblur.psf import real_rays as rr
+
+    system = _conic_system()
+    x, y = torch.tensor([0.0, 2.0, 2.5, 4.0], dtype=F64), torch.tensor([0.0, 1.0, 1.5, -2.0], dtype=F64)
+    kw = dict(pupil=rr._polar_pupil(17, 32), aim_tolerance=1e-4, reference_sphere=False)
+    fast = rt.trace_rays(system, x, y, **kw)
+    with monkeypatch.context() as mp:
+        mp.setattr(rt, "_assemble_spots_numpy", lambda XY, D, *a: rt._assemble_spots(
+            torch.from_numpy(XY), torch.from_numpy(D), *a))
+        mp.setattr(rt, "_numpy_aim_ok", lambda *a: False)
+        slow = rt.trace_rays(system, x, y, **kw)
+    assert float(slow.lost.max()) > 0
+    for f in fast._fields:
+        a, b = getattr(fast, f), getattr(slow, f)
+        assert a.shape == b.shape and a.dtype == b.dtype, f
+        if a.dtype in (torch.bool, torch.int8):
+            assert torch.equal(a, b), f
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13, msg=f)
+    cx, cy, p = slow.paraxial_x, slow.paraxial_y, torch.full((4,), 0.01, dtype=F64)
+    got = rr._spot_moments(slow, cx, cy, p)  # numpy
+    want = rr._spot_moments(slow._replace(x=slow.x.clone().requires_grad_(True)), cx, cy, p)  # torch
+    assert want[0].requires_grad and not got[0].requires_grad
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        # rounding of sums of ~1e6 px² terms that cancel (the on-axis point's cross term)
+        torch.testing.assert_close(a, b.detach(), rtol=1e-13, atol=1e-14 * float(b.detach().abs().max()) + 1e-13)

@@ -1148,6 +1148,29 @@ def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> Tenso
     return hit
 
 
+def _numpy_aim_ok(coef: Tensor, Vcat: Tensor) -> bool:
+    """Whether the fitted map may be evaluated on numpy arrays (CPU float64; the caller has no gradient)."""
+    return coef.device.type == "cpu" and coef.dtype == Vcat.dtype == torch.float64
+
+
+def _fitted_aim_numpy(coef_x: np.ndarray, coef_y: np.ndarray, Vcat: np.ndarray,
+                      nr: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`_aim_real_mapped`'s fitted map alone (``refine=False``, no gradient: what kernels
+    take) on numpy arrays: the same products and Jacobian, a third of the tensor path's cost on a
+    single kernel's pupil (issue 23)."""
+    lead, vt = coef_x.shape[:-1], Vcat.T
+    # one 2-D product each (numpy's stacked matmul loops over the leading dims)
+    out_x = (coef_x.reshape(-1, coef_x.shape[-1]) @ vt).reshape(lead + (-1,))  # [..., 3R]
+    out_y = (coef_y.reshape(-1, coef_y.shape[-1]) @ vt).reshape(lead + (-1,))
+    ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
+    ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]
+    det = axu * ayv - axv * ayu
+    good = np.abs(det) > 1e-12
+    jac = np.where(good, np.abs(det), 0.0)
+    return (torch.from_numpy(np.ascontiguousarray(ax)), torch.from_numpy(np.ascontiguousarray(ay)),
+            torch.from_numpy(good), torch.from_numpy(jac))
+
+
 def _aim_real_mapped(
     PX: Tensor, PY: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor, nd: int,
     refine: bool = True, pupil: _PupilEntry | None = None,
@@ -1184,6 +1207,8 @@ def _aim_real_mapped(
         # the map and its two derivatives at every pupil point, one product for x and one for y
         Vcat = _pupil_monomials(pupil, PX, PY)
         nr = PX.numel()
+        if not refine and _numpy_aim_ok(coef_x, Vcat):
+            return _fitted_aim_numpy(coef_x.numpy(), coef_y.numpy(), Vcat.numpy(), nr)
         out_x, out_y = coef_x @ Vcat.T, coef_y @ Vcat.T  # [..., 3R]
         ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
         ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]

@@ -25,6 +25,7 @@ import math
 import warnings
 from typing import Any, Literal, NamedTuple, overload
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -109,8 +110,13 @@ def _spot_moments(tr: RayTrace, cx: Tensor, cy: Tensor, p: Tensor) -> tuple[Tens
     """Spectrally weighted centroid offset (px) ``[*batch, 2]``, covariance ``[*batch, 2, 2]`` and lost light.
 
     Two passes (the centroid, then the moments about it) as two matrix products over the rays of all
-    wavelengths: a dozen tensor operations, which is what a single kernel pays for (issue 23)."""
+    wavelengths: a dozen tensor operations, which is what a single kernel pays for (issue 23); on
+    numpy arrays (the same products, ~1e-16) for a float64 trace without gradients on the CPU."""
     ww = tr.wavelength_weights
+    parts = (tr.x, tr.y, tr.weight, tr.lost, ww, cx, cy, p)
+    if (tr.x.device.type == "cpu" and all(t.dtype == torch.float64 for t in parts)
+            and not (torch.is_grad_enabled() and any(t.requires_grad for t in parts))):
+        return _spot_moments_numpy(*(t.detach().numpy() for t in parts))
     lead = tr.x.shape[:-2]
     w = (tr.weight * ww[:, None]).reshape(lead + (1, -1))  # [*batch, 1, W·R]; each wavelength sums to its weight
     tot = w.sum(-1, keepdim=True)
@@ -122,6 +128,23 @@ def _spot_moments(tr: RayTrace, cx: Tensor, cy: Tensor, p: Tensor) -> tuple[Tens
     cov = (d * w) @ d.transpose(-1, -2)
     lost = 1.0 - ((1.0 - tr.lost) * ww).sum(-1)
     return m[..., 0], cov, lost
+
+
+def _spot_moments_numpy(x: np.ndarray, y: np.ndarray, weight: np.ndarray, lost: np.ndarray, ww: np.ndarray,
+                        cx: np.ndarray, cy: np.ndarray, p: np.ndarray) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_spot_moments` on numpy arrays (the trace ``[*batch, W, R]``, the centres and pitch
+    ``[*batch]``)."""
+    lead = x.shape[:-2]
+    w = (weight * ww[:, None]).reshape(lead + (1, -1))
+    tot = w.sum(-1, keepdims=True)
+    w = w / np.where(tot > 0, tot, 1.0)
+    XY = ((np.stack((x, y), -3) - np.stack((cx, cy), -1)[..., None, None])
+          / p[..., None, None, None]).reshape(lead + (2, -1))
+    m = XY @ np.swapaxes(w, -1, -2)
+    d = XY - m
+    cov = (d * w) @ np.swapaxes(d, -1, -2)
+    lost_w = 1.0 - ((1.0 - lost) * ww).sum(-1)
+    return torch.from_numpy(m[..., 0]), torch.from_numpy(cov), torch.from_numpy(lost_w)
 
 
 def real_ray_spots(
