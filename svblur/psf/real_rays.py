@@ -44,7 +44,7 @@ from ..lenses.prescription import Prescription
 from ..lenses.raytrace import RaySystem, RayTrace, ray_system, trace_rays
 from ..lenses.vignetting import apply_vignetting  # a lens file's vignetting factors (a no-op without)
 from ._pixel import check_size
-from .rays import DEFAULT_RAY_SUPERSAMPLE, _rasterize
+from .rays import _NUMPY_SPLAT_MAX_RAYS, DEFAULT_RAY_SUPERSAMPLE, _rasterize, _splat_numpy
 from .registry import is_prescription as _is_prescription
 
 __all__ = [
@@ -524,6 +524,40 @@ def _upsample_arrived(tr: RayTrace, nr: int, na: int, fr: int, fa: int, jac_only
     return x, y, w / torch.where(tot > 0, tot, torch.ones_like(tot)) * arrived
 
 
+def _single_kernel_numpy(tr: RayTrace, nr: int, na: int, fr: int, fa: int, cx: Tensor, cy: Tensor, p: Tensor,
+                         size: int, s: int) -> Tensor | None:
+    """:func:`_upsample_arrived` and the splat of :func:`_traced_kernels` on numpy arrays around the
+    two ``grid_sample`` calls, for a few kernels (at most ``_NUMPY_SPLAT_MAX_RAYS`` fine rays) of a
+    float64 trace without gradients whose coarse rays all arrived: the same arithmetic (sums
+    regrouped, ~1e-16) at a fraction of the tensor operations a single kernel otherwise pays for
+    (issue 23). None where it does not apply (the caller takes the tensor path)."""
+    n, nw = cx.shape[0], tr.x.shape[-2]
+    parts = (tr.x, tr.y, tr.weight, tr.lost, tr.wavelength_weights, cx, cy, p)
+    if (n * nw * fr * fa > _NUMPY_SPLAT_MAX_RAYS or tr.x.device.type != "cpu"
+            or any(t.dtype != torch.float64 for t in parts)
+            or (torch.is_grad_enabled() and any(t.requires_grad for t in parts)) or not bool(tr.valid.all())):
+        return None
+    x, y, jac, lost, ww, cxn, cyn, pn = (t.detach().numpy() for t in parts)
+    grid, _, rdr = _fine_grid(nr, na, fr, fa)
+    jac_only = jac / np.maximum(_polar_pupil(nr, na)[2].numpy(), 1e-300)
+    g = np.stack((x, y, jac_only), -2).reshape(-1, 1, nr, na)  # _pad_map
+    g = np.concatenate((np.roll(g[..., 1:2, :], na // 2, axis=-1), g, 2 * g[..., -1:, :] - g[..., -2:-1, :]), -2)
+    g = torch.from_numpy(np.concatenate((g[..., -2:], g, g[..., :2]), -1).reshape(n * nw, 3, nr + 2, na + 4))
+    grid = grid.expand(n * nw, fr, fa, 2)
+    cub = torch.nn.functional.grid_sample(g[:, :2], grid, mode="bicubic", align_corners=True,
+                                          padding_mode="border").numpy()
+    lin = torch.nn.functional.grid_sample(g[:, 2:], grid, mode="bilinear", align_corners=True).numpy()
+    w = (lin[:, 0] * rdr.numpy()[:, None]).reshape(n, nw, fr * fa)
+    tot = w.sum(-1, keepdims=True)
+    w = w / np.where(tot > 0, tot, 1.0) * (1.0 - lost)[..., None]
+    w = (w * ww[:, None]).reshape(n, -1)
+    xs = (cub[:, 0].reshape(n, -1) - cxn[:, None]) / pn[:, None]
+    ys = (cub[:, 1].reshape(n, -1) - cyn[:, None]) / pn[:, None]
+    k = _splat_numpy(xs, ys, w, size, s)
+    total = k.sum(axis=(1, 2), keepdims=True)
+    return torch.from_numpy(k / total) if bool((total > 0).all()) else None
+
+
 def coarse_map_size(spread_px: float, n_radial: int | None = None, n_angular: int | None = None) -> tuple[int, int]:
     """Traced polar pupil (radii, angles) of the ray map: ``n_angular`` = 16 per px of RMS spot radius,
     a multiple of 4 in [32, 256] (mirror-symmetric node sets), ``n_radial`` = n_angular/2 + 1. Measured
@@ -579,7 +613,10 @@ def _traced_kernels(
     # the traced points are finite and the weights non-negative: the splat without rasterize_spots' checks
     s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_supersample("supersample", supersample, size)
     ks = []
-    for i in range(0, n, chunk):
+    one = _single_kernel_numpy(tr_all, nr, na, fr, fa, CX, CY, P, size, s) if chunk >= n else None
+    if one is not None:
+        ks.append(one)
+    for i in range(0, n if one is None else 0, chunk):
         sl = slice(i, i + chunk)
         tr = tr_all if chunk >= n else RayTrace(
             *(t[sl] if isinstance(t, Tensor) and t.dim() > 1 and t.shape[0] == n else t for t in tr_all))
