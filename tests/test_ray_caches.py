@@ -343,3 +343,24 @@ def test_numpy_spot_assembly_moments_and_fitted_aim_are_the_tensor_ones(monkeypa
         assert a.shape == b.shape and a.dtype == b.dtype
         # rounding of sums of ~1e6 px² terms that cancel (the on-axis point's cross term)
         torch.testing.assert_close(a, b.detach(), rtol=1e-13, atol=1e-14 * float(b.detach().abs().max()) + 1e-13)
+
+
+def test_a_single_kernel_on_numpy_is_the_tensor_kernel(monkeypatch):
+    """Issue 23: one real-ray kernel without gradients is upsampled and splatted on numpy arrays
+    (around grid_sample); it is the tensor path's kernel to 1e-12, and its info the same."""
+    from svblur import psf_kernel
+    from svblur.psf import real_rays as rr
+
+    lens = presets.cooke_triplet()
+    kw = dict(model="real_rays", plane="sensor", dtype=F64, return_info=True)
+    taken = []
+    real = rr._single_kernel_numpy
+    monkeypatch.setattr(rr, "_single_kernel_numpy", lambda *a: taken.append(1) or real(*a))
+    fast, info = psf_kernel(lens, 3.0, 9.0, 0.006, 31, **kw)
+    assert taken == [1]
+    monkeypatch.setattr(rr, "_single_kernel_numpy", lambda *a: None)
+    slow, info_slow = psf_kernel(lens, 3.0, 9.0, 0.006, 31, **kw)
+    assert float(slow.max()) < 0.5  # a spread kernel, not a delta
+    torch.testing.assert_close(fast, slow, rtol=0, atol=1e-12)
+    for a, b in zip(info[1:7], info_slow[1:7], strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)  # the same trace and moments

@@ -542,11 +542,11 @@ def _single_kernel_numpy(tr: RayTrace, nr: int, na: int, fr: int, fa: int, cx: T
     jac_only = jac / np.maximum(_polar_pupil(nr, na)[2].numpy(), 1e-300)
     g = np.stack((x, y, jac_only), -2).reshape(-1, 1, nr, na)  # _pad_map
     g = np.concatenate((np.roll(g[..., 1:2, :], na // 2, axis=-1), g, 2 * g[..., -1:, :] - g[..., -2:-1, :]), -2)
-    g = torch.from_numpy(np.concatenate((g[..., -2:], g, g[..., :2]), -1).reshape(n * nw, 3, nr + 2, na + 4))
+    padded = torch.from_numpy(np.concatenate((g[..., -2:], g, g[..., :2]), -1).reshape(n * nw, 3, nr + 2, na + 4))
     grid = grid.expand(n * nw, fr, fa, 2)
-    cub = torch.nn.functional.grid_sample(g[:, :2], grid, mode="bicubic", align_corners=True,
+    cub = torch.nn.functional.grid_sample(padded[:, :2], grid, mode="bicubic", align_corners=True,
                                           padding_mode="border").numpy()
-    lin = torch.nn.functional.grid_sample(g[:, 2:], grid, mode="bilinear", align_corners=True).numpy()
+    lin = torch.nn.functional.grid_sample(padded[:, 2:], grid, mode="bilinear", align_corners=True).numpy()
     w = (lin[:, 0] * rdr.numpy()[:, None]).reshape(n, nw, fr * fa)
     tot = w.sum(-1, keepdims=True)
     w = w / np.where(tot > 0, tot, 1.0) * (1.0 - lost)[..., None]
