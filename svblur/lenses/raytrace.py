@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, check_choice, check_positive_int
+from .._checks import as_float64, broadcast_shapes, check_choice, check_positive_int
 from .._quadrature import gauss_legendre
 from ._surfaces import ideal_lens, intersect, refract, sag_slope, surface_normal
 from .paraxial import ynu_trace as _ynu  # the one y–nu trace (issue 17)
@@ -1148,6 +1148,29 @@ def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> Tenso
     return hit
 
 
+def _numpy_aim_ok(coef: Tensor, Vcat: Tensor) -> bool:
+    """Whether the fitted map may be evaluated on numpy arrays (CPU float64; the caller has no gradient)."""
+    return coef.device.type == "cpu" and coef.dtype == Vcat.dtype == torch.float64
+
+
+def _fitted_aim_numpy(coef_x: np.ndarray, coef_y: np.ndarray, Vcat: np.ndarray,
+                      nr: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`_aim_real_mapped`'s fitted map alone (``refine=False``, no gradient: what kernels
+    take) on numpy arrays: the same products and Jacobian, a third of the tensor path's cost on a
+    single kernel's pupil (issue 23)."""
+    lead, vt = coef_x.shape[:-1], Vcat.T
+    # one 2-D product each (numpy's stacked matmul loops over the leading dims)
+    out_x = (coef_x.reshape(-1, coef_x.shape[-1]) @ vt).reshape(lead + (-1,))  # [..., 3R]
+    out_y = (coef_y.reshape(-1, coef_y.shape[-1]) @ vt).reshape(lead + (-1,))
+    ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
+    ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]
+    det = axu * ayv - axv * ayu
+    good = np.abs(det) > 1e-12
+    jac = np.where(good, np.abs(det), 0.0)
+    return (torch.from_numpy(np.ascontiguousarray(ax)), torch.from_numpy(np.ascontiguousarray(ay)),
+            torch.from_numpy(good), torch.from_numpy(jac))
+
+
 def _aim_real_mapped(
     PX: Tensor, PY: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor, nd: int,
     refine: bool = True, pupil: _PupilEntry | None = None,
@@ -1184,6 +1207,8 @@ def _aim_real_mapped(
         # the map and its two derivatives at every pupil point, one product for x and one for y
         Vcat = _pupil_monomials(pupil, PX, PY)
         nr = PX.numel()
+        if not refine and _numpy_aim_ok(coef_x, Vcat):
+            return _fitted_aim_numpy(coef_x.numpy(), coef_y.numpy(), Vcat.numpy(), nr)
         out_x, out_y = coef_x @ Vcat.T, coef_y @ Vcat.T  # [..., 3R]
         ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
         ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]
@@ -1503,7 +1528,7 @@ def trace_rays(
     par = system_paraxial(system)
     xt, yt = as_float64("x", x), as_float64("y", y)
     try:
-        batch = torch.broadcast_shapes(system.batch_shape, xt.shape, yt.shape)
+        batch = broadcast_shapes(system.batch_shape, xt.shape, yt.shape)
     except RuntimeError as err:
         raise ValueError(f"x {tuple(xt.shape)}, y {tuple(yt.shape)} and the lens batch "
                          f"{tuple(system.batch_shape)} must broadcast") from err
@@ -1567,8 +1592,7 @@ def trace_rays(
                               reference_sphere=reference_sphere)
         if reference_sphere:
             return _assemble(S_np, reason_np, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
-        return _assemble_spots(torch.from_numpy(S_np), torch.from_numpy(D_np), reason_np, system, PX, PY, pw, jac,
-                               n_img, parx, pary, shape)
+        return _assemble_spots_numpy(S_np, D_np, reason_np, system, PX, PY, pw, jac, n_img, parx, pary, shape)
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
     codes = _failure_codes(rays.reason)
@@ -1712,6 +1736,40 @@ def _assemble_spots(
         XY[0], XY[1], valid, weight, rays, rays, rays, rays, rays, rays, rays, rays, rays,
         PX[1:], PY[1:], C[0], C[1], chief_ok, C[2], C[3],
         chief, parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, reason,
+        n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
+    )
+
+
+def _assemble_spots_numpy(
+    XY: np.ndarray, D: np.ndarray, ray_reason: np.ndarray, system: RaySystem, PX: Tensor, PY: Tensor, pw: Tensor,
+    jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+) -> RayTrace:
+    """:func:`_assemble_spots` (with :func:`_weights`) on the numpy trace's arrays, for the spots-only
+    trace without gradients: the same values (sums regrouped, ~1e-16), a dozen numpy operations in
+    place of some sixty tensor operations on a single kernel's rays (issue 23). Only real-ray kernels
+    trace spots only; the full trace keeps :func:`_weights` on tensors (its sums' prefix property)."""
+    valid_all = ray_reason == 0
+    valid = valid_all[..., 1:] & valid_all[..., :1]
+    reason = ray_reason[..., 1:]
+    reason = np.where(valid_all[..., 1:] & ~valid, _NP_CODES[4], reason)
+    pw_np = pw.detach().numpy()
+    w0 = np.broadcast_to(pw_np * jac.detach().numpy()[..., 1:] if jac.dim() > 0 else pw_np,
+                         tuple(shape[:-1]) + (pw_np.shape[0],))
+    w = np.where(valid, w0, 0.0)
+    total0 = w0.sum(-1)
+    total = w.sum(-1, keepdims=True)
+    weight = w / np.where(total > 0, total, 1.0)
+    lost = 1.0 - total[..., 0] / np.where(total0 > 0, total0, 1.0)
+    chief_ok = ray_reason[..., 0] == 0
+    C = np.where(chief_ok, np.concatenate((XY[..., 0], D[:2, ..., 0])), 0.0)  # the chief ray: x, y, L, M
+    XYv = np.where(valid, XY[..., 1:], 0.0)
+    t = torch.from_numpy
+    zero = torch.zeros((), dtype=torch.float64)
+    rays, chief = zero.expand(valid.shape), zero.expand(shape[:-1])
+    return RayTrace(
+        t(XYv[0]), t(XYv[1]), t(valid), t(weight), rays, rays, rays, rays, rays, rays, rays, rays, rays,
+        PX[1:], PY[1:], t(C[0]), t(C[1]), t(chief_ok), t(C[2]), t(C[3]),
+        chief, parx.expand(shape[:-2]), pary.expand(shape[:-2]), t(lost), t(reason),
         n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
     )
 
