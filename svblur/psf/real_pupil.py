@@ -37,6 +37,7 @@ import math
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple, overload
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -499,6 +500,102 @@ def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: 
                   tr.image_index.reshape(batch + (nw,)), identity, bool((stack[:, -1] == 1).all()))
 
 
+
+def _fit(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: Tensor) -> tuple[Tensor, ...]:
+    """The direction grid's extent and the fitted inverse map u -> p from the coarse rays (module docstring,
+    step 1): ``(c_l, c_m, half, scale, coef, reach, ww, lost)`` (extent centre, half-width, pupil scale
+    ``[*batch, W]``, map coefficients ``[*batch, W, T, 2]``, geometric reach ``[*batch, W]``, effective
+    spectral weights ``[*batch, W]``, lost light ``[*batch]``)."""
+    valid = coarse.valid
+    dlm = coarse.dlm  # [*batch, W, 2, R]: both extents in one pass
+    vm = valid[..., None, :]
+    lo = torch.where(vm, dlm, _INF).amin(-1)  # [*batch, W, 2]
+    hi = torch.where(vm, dlm, -_INF).amax(-1)
+    c_lm = (lo + hi) / 2
+    c_l, c_m = c_lm.unbind(-1)
+    half = 1.02 * (hi - lo).amax(-1) / 2  # [*batch, W]
+    n_img = coarse.image_index  # [*batch, W]
+    scale = -n_img * half
+    # inverse map u -> p by least squares on the valid coarse rays
+    uxy = ((dlm - c_lm[..., None]) / half[..., None, None]).detach()
+    basis = monomial_values(uxy[..., 0, :], uxy[..., 1, :], FIT_DEGREE)  # [*batch, W, R, T]
+    bv_t = torch.where(valid[..., None], basis, 0.0).transpose(-1, -2)
+    gram = bv_t @ basis
+    # a relative 1e-10 ridge on the diagonal (the mean of the diagonal times 1e-10 added to it)
+    gram.diagonal(dim1=-2, dim2=-1).add_(1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True))
+    # the Gram matrix is symmetric positive definite (ridged): Cholesky, a quarter cheaper than LU here
+    chol, info = torch.linalg.cholesky_ex(gram)
+    rhs = bv_t @ coarse.pupil
+    coef = (torch.cholesky_solve(rhs, chol) if not bool(info.any())
+            else torch.linalg.solve(gram, rhs))  # [*batch, W, T, 2]
+    # reach of the geometric rays from the kernel centre, for the sampling plan
+    ex, ey = coarse.x - cx[..., None, None], coarse.y - cy[..., None, None]
+    reach = torch.where(valid, torch.sqrt(ex * ex + ey * ey), 0.0).amax(-1).detach()
+    # the spectrum's weights times the light each wavelength passes
+    ww = wavelength_weights * (1.0 - coarse.lost)
+    total = ww.sum(-1, keepdim=True)
+    lost = 1.0 - total[..., 0]
+    ww = ww / total.clamp_min(1e-300)
+    return c_l, c_m, half, scale, coef, reach, ww, lost
+
+
+def _numpy_fit_ok(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: Tensor) -> bool:
+    """Whether :func:`_fit_numpy` applies: CPU float64 rays and no gradient to carry (issue 23: a single
+    kernel's fit is a few dozen operations on arrays of a few hundred values, where torch's per-operation
+    cost is most of the time)."""
+    ts = (coarse.x, coarse.y, coarse.dlm, coarse.pupil, coarse.image_index, coarse.lost, cx, cy, wavelength_weights)
+    if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in ts):
+        return False
+    return not any(t.requires_grad for t in ts)
+
+
+def _fit_numpy(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: Tensor) -> tuple[Tensor, ...]:
+    """:func:`_fit` on numpy arrays (see :func:`_numpy_fit_ok`): the same arithmetic step for step (the
+    Gram matrix's Cholesky solve on torch), so the same values to the rounding of the products."""
+    valid = coarse.valid.numpy()
+    dlm = coarse.dlm.numpy()  # [*batch, W, 2, R]
+    vm = valid[..., None, :]
+    lo = np.where(vm, dlm, np.inf).min(-1)  # [*batch, W, 2]
+    hi = np.where(vm, dlm, -np.inf).max(-1)
+    c_lm = (lo + hi) / 2
+    half = 1.02 * (hi - lo).max(-1) / 2  # [*batch, W]
+    scale = -coarse.image_index.numpy() * half
+    uxy = (dlm - c_lm[..., None]) / half[..., None, None]
+    # monomial_values' power tables and products, on numpy
+    u, v = uxy[..., 0, :], uxy[..., 1, :]
+    pu, pv = [np.ones_like(u)], [np.ones_like(v)]
+    for _ in range(FIT_DEGREE):
+        pu.append(pu[-1] * u)
+        pv.append(pv[-1] * v)
+    ii, jj = _monomial_exponents(FIT_DEGREE)
+    basis = np.stack(pu, -1)[..., ii] * np.stack(pv, -1)[..., jj]  # [*batch, W, R, T]
+    bv_t = np.swapaxes(np.where(valid[..., None], basis, 0.0), -1, -2)
+    gram = bv_t @ basis
+    diag = np.einsum("...ii->...i", gram)  # a writable view of the diagonal
+    diag += 1e-10 * diag.mean(-1, keepdims=True)
+    rhs = bv_t @ coarse.pupil.numpy()
+    gram_t, rhs_t = torch.from_numpy(gram), torch.from_numpy(rhs)
+    chol, info = torch.linalg.cholesky_ex(gram_t)
+    coef = (torch.cholesky_solve(rhs_t, chol) if not bool(info.any())
+            else torch.linalg.solve(gram_t, rhs_t))  # [*batch, W, T, 2]
+    ex = coarse.x.numpy() - cx.numpy()[..., None, None]
+    ey = coarse.y.numpy() - cy.numpy()[..., None, None]
+    reach = np.where(valid, np.sqrt(ex * ex + ey * ey), 0.0).max(-1)
+    ww = wavelength_weights.numpy() * (1.0 - coarse.lost.numpy())
+    total = ww.sum(-1, keepdims=True)
+    lost = 1.0 - total[..., 0]
+    ww = ww / np.maximum(total, 1e-300)
+    t = torch.from_numpy
+    return (t(np.ascontiguousarray(c_lm[..., 0])), t(np.ascontiguousarray(c_lm[..., 1])), t(half), t(scale), coef,
+            t(reach), t(ww), t(np.asarray(lost)))
+
+
+def _monomial_exponents(degree: int) -> tuple[list[int], list[int]]:
+    """The (i, j) exponents of :func:`svblur.lenses.polynomials.monomial_values`' order."""
+    return ([d - j for d in range(degree + 1) for j in range(d + 1)],
+            [j for d in range(degree + 1) for j in range(d + 1)])
+
+
 def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor,
                         scale: Tensor, cx: Tensor, cy: Tensor, reach: Tensor, wd: torch.dtype) -> Pupil:
     """The batched pupil at n (module docstring, steps 2–3) from the ray table of :func:`_table_images`, in
@@ -630,35 +727,10 @@ def prescription_pupils(
     valid = coarse.valid
     if not bool(valid.any(-1).all()):
         raise ValueError("no ray of the coarse trace reaches the sensor at some field point and wavelength")
-    dlm = coarse.dlm  # [*batch, W, 2, R]: both extents in one pass
-    vm = valid[..., None, :]
-    lo = torch.where(vm, dlm, _INF).amin(-1)  # [*batch, W, 2]
-    hi = torch.where(vm, dlm, -_INF).amax(-1)
-    c_lm = (lo + hi) / 2
-    c_l, c_m = c_lm.unbind(-1)
-    half = 1.02 * (hi - lo).amax(-1) / 2  # [*batch, W]
-    n_img = coarse.image_index  # [*batch, W]
-    scale = -n_img * half
-    # inverse map u -> p by least squares on the valid coarse rays
-    uxy = ((dlm - c_lm[..., None]) / half[..., None, None]).detach()
-    basis = monomial_values(uxy[..., 0, :], uxy[..., 1, :], FIT_DEGREE)  # [*batch, W, R, T]
-    bv_t = torch.where(valid[..., None], basis, 0.0).transpose(-1, -2)
-    gram = bv_t @ basis
-    # a relative 1e-10 ridge on the diagonal (the mean of the diagonal times 1e-10 added to it)
-    gram.diagonal(dim1=-2, dim2=-1).add_(1e-10 * gram.diagonal(dim1=-2, dim2=-1).mean(-1, keepdim=True))
-    # the Gram matrix is symmetric positive definite (ridged): Cholesky, a quarter cheaper than LU here
-    chol, info = torch.linalg.cholesky_ex(gram)
-    rhs = bv_t @ coarse.pupil
-    coef = (torch.cholesky_solve(rhs, chol) if not bool(info.any())
-            else torch.linalg.solve(gram, rhs))  # [*batch, W, T, 2]
-    # reach of the geometric rays from the kernel centre, for the sampling plan
-    ex, ey = coarse.x - cx[..., None, None], coarse.y - cy[..., None, None]
-    reach = torch.where(valid, torch.sqrt(ex * ex + ey * ey), 0.0).amax(-1).detach()
-    # the spectrum's weights times the light each wavelength passes
-    ww = system.wavelength_weights * (1.0 - coarse.lost)
-    total = ww.sum(-1, keepdim=True)
-    lost = 1.0 - total[..., 0]
-    ww = ww / total.clamp_min(1e-300)
+    if _numpy_fit_ok(coarse, cx, cy, system.wavelength_weights):
+        c_l, c_m, half, scale, coef, reach, ww, lost = _fit_numpy(coarse, cx, cy, system.wavelength_weights)
+    else:
+        c_l, c_m, half, scale, coef, reach, ww, lost = _fit(coarse, cx, cy, system.wavelength_weights)
 
     def geometry(n: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
         """The fitted map on the n-grid: u, grid (u_x, u_y), entrance-pupil p, |∂p/∂u|, grey rim cover."""
