@@ -443,13 +443,77 @@ def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_a
         return coarse, None
     images = None
     if bool(coarse.valid.all()):
-        images = _table_images(_rays(tr, slice(nc, None)), TRACE_SAMPLES, turn, cos, sin, batch, identity)
+        images = _table(tr, slice(nc, None), TRACE_SAMPLES, turn, cos, sin, batch, identity)
     if images is None or not images.all_valid:  # rays lost inside the pupil: the fine table
         tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming,
                         pupil=_fine_pupil(VIGNETTED_TRACE_SAMPLES, turn),
                         aim_tolerance=AIM_TOLERANCE)
-        images = _table_images(tr, VIGNETTED_TRACE_SAMPLES, turn, cos, sin, batch, identity)
+        images = _table(tr, slice(None), VIGNETTED_TRACE_SAMPLES, turn, cos, sin, batch, identity)
     return coarse, images
+
+
+_TABLE_FIELDS = ("valid", "weight", "opd", "pupil_l", "pupil_m", "x", "y", "chief_l", "chief_m", "chief_x", "chief_y")
+
+
+def _table(tr: Any, part: slice, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: torch.Size,
+           identity: bool) -> _Table:
+    """:func:`_table_images` of the rays ``part`` of a trace: on numpy (:func:`_table_images_numpy`) for CPU
+    float64 rays that carry no gradient, else on torch."""
+    ts = [getattr(tr, f) for f in _TABLE_FIELDS]
+    if all(t.device.type == "cpu" and not t.requires_grad for t in ts) and all(
+            t.dtype == torch.float64 for t in ts[1:]):
+        return _table_images_numpy(tr, part, m, turn, cos, sin, batch, identity)
+    return _table_images(_rays(tr, part), m, turn, cos, sin, batch, identity)
+
+
+def _table_images_numpy(tr: Any, part: slice, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: torch.Size,
+                        identity: bool) -> _Table:
+    """:func:`_table_images` of the rays ``part`` on numpy arrays, the same arithmetic step for step (issue
+    23: five dozen torch operations on a single kernel's few thousand values cost more than their work)."""
+    cgx, cgy, _, sel, _, _, idx, outside = _table_cells(m, turn)
+    nb, nw = cos.numel(), tr.x.shape[-2]
+
+    def rays(t: Tensor) -> np.ndarray:
+        return t.numpy()[..., part]
+
+    ok, weight = rays(tr.valid), rays(tr.weight)
+    mean = np.where(ok, weight, 0.0).sum(-1, keepdims=True) / np.maximum(ok.sum(-1, keepdims=True), 1)
+    rel = np.stack((rays(tr.pupil_l), rays(tr.pupil_m), rays(tr.x), rays(tr.y)), -2) - np.stack(
+        (tr.chief_l.numpy(), tr.chief_m.numpy(), tr.chief_x.numpy(), tr.chief_y.numpy()), -1)[..., None]
+    per_ray = np.concatenate((rays(tr.opd)[..., None, :], rel, (weight / np.maximum(mean, 1e-300))[..., None, :]),
+                             -2)  # [B, W, 6, R]
+    nv = per_ray.shape[-2]
+    width = sel.shape[-1]
+    idx_np = idx.numpy()
+    cells = np.zeros((nb, nw, m * width), dtype=bool)
+    cells[..., idx_np] = ok.reshape(nb, nw, -1)
+    full = np.zeros((nb, nw, nv, m * width), dtype=np.float64)
+    full[..., idx_np] = np.where(ok[..., None, :], per_ray, 0.0).reshape(nb, nw, nv, -1)
+    if turn:  # the mirror half (see _table_images)
+        half_img = full.reshape(nb, nw, nv, m, width)
+        full = np.concatenate((half_img[..., ::-1] * _MIRROR_SIGN.numpy()[:, None, None], half_img),
+                              -1).reshape(nb, nw, nv, m * m)
+        half_cells = cells.reshape(nb, nw, m, width)
+        cells = np.concatenate((half_cells[..., ::-1], half_cells), -1).reshape(nb, nw, m * m)
+    flat = cells.reshape(-1, cells.shape[-1])
+    if bool((flat == flat[:1]).all()):  # one mask: _extend_smooth's cached operator
+        idx_sub, idx_unknown, fit_t, basis_t = _extension_operator(torch.from_numpy(flat[0]), cgx.reshape(-1),
+                                                                   cgy.reshape(-1), 8)
+        ext = full.copy()
+        ext[..., idx_unknown.numpy()] = (full[..., idx_sub.numpy()] @ fit_t.numpy()) @ basis_t.numpy()
+    else:
+        ext = _extend_smooth(torch.from_numpy(full), torch.from_numpy(cells), cgx.reshape(-1),
+                             cgy.reshape(-1)).numpy()
+    stack = np.concatenate((ext, (cells | outside.numpy()).astype(np.float64)[..., None, :]),
+                           -2).reshape(nb * nw, nv + 1, m, m)
+    cxl, cyl = tr.chief_x, tr.chief_y  # [B, W]
+    if identity:
+        ix, iy = cxl, cyl
+    else:
+        ix = cos[:, None] * cxl - sin[:, None] * cyl
+        iy = sin[:, None] * cxl + cos[:, None] * cyl
+    return _Table(torch.from_numpy(stack), cos, sin, ix.reshape(batch + (nw,)), iy.reshape(batch + (nw,)),
+                  tr.image_index.reshape(batch + (nw,)), identity, bool((stack[:, -1] == 1).all()))
 
 
 def _table_images(tr: Any, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: torch.Size,
