@@ -102,20 +102,24 @@ def pixel_dft_matrix(u: Tensor, size: int, supersample: int, g: Tensor, dtype: t
     return (per_pix[..., :, None, :] * per_sub[..., None, :, :]).reshape(g.shape + (size * supersample, u.numel()))
 
 
-#: One kernel's DFT matrix by (g, size, s, dtype, u's identity): it depends on the lens, pitch and λ only
-#: through g, not on the field point, so repeated single kernels of one lens reuse it (issue 23). Each
-#: entry holds its u, so that memory is not reused while the entry lives.
+#: One kernel's DFT matrices by (g's values, size, s, dtype, u's identity): they depend on the lens, pitch
+#: and λ only through g, so repeated single kernels reuse them (issue 23): a Lens's kernels share one g; a
+#: prescription's kernel has one per wavelength (its scale depends on the field point, so it is the same
+#: call again that reuses them). Each entry holds its u, so that memory is not reused while the entry lives.
 _SINGLE_DFT: dict[tuple, tuple[Tensor, Tensor]] = {}
 _SINGLE_DFT_MAX = 8
+#: The most frequency scales one cached entry holds (one kernel's wavelengths; a batch is not cached)
+SINGLE_DFT_MAX_SCALES = 8
 
 
 def single_pixel_dft_matrix(u: Tensor, size: int, supersample: int, g: Tensor, dtype: torch.dtype) -> Tensor:
-    """:func:`pixel_dft_matrix` of one frequency scale (``g`` of one element), cached while no graph is
-    recorded through ``g`` or ``u`` (the same tensor as the uncached call: read-only, do not edit it)."""
-    if g.numel() != 1 or g.requires_grad or u.requires_grad:
+    """:func:`pixel_dft_matrix` of one kernel's frequency scales (``g`` of at most
+    ``SINGLE_DFT_MAX_SCALES`` elements), cached while no graph is recorded through ``g`` or ``u`` (the same
+    tensor as the uncached call: read-only, do not edit it)."""
+    if g.numel() > SINGLE_DFT_MAX_SCALES or g.requires_grad or u.requires_grad:
         return pixel_dft_matrix(u, size, supersample, g, dtype)
-    key = (float(g), tuple(g.shape), size, supersample, dtype, u.device, u.data_ptr(), u.storage_offset(),
-           u.numel(), u.stride(), u._version)
+    key = (tuple(g.reshape(-1).tolist()), tuple(g.shape), size, supersample, dtype, u.device, u.data_ptr(),
+           u.storage_offset(), u.numel(), u.stride(), u._version)
     hit = _SINGLE_DFT.get(key)
     if hit is not None:  # u edited in place has a new version, so a new key
         return hit[1]

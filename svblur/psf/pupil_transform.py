@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from .._checks import Number, _show, as_float64, check_positive_int, check_range, user_stacklevel
-from ._czt import matrix_dft, pixel_dft_matrix, single_pixel_dft_matrix, subpixel_weights2
+from ._czt import SINGLE_DFT_MAX_SCALES, matrix_dft, pixel_dft_matrix, single_pixel_dft_matrix, subpixel_weights2
 
 __all__ = [
     "MAX_DIFFRACTION_SUPERSAMPLE", "MAX_PUPIL_SAMPLES", "MIN_PUPIL_SAMPLES", "DiffractionInfo",
@@ -485,8 +485,11 @@ def pupil_kernel(
         mg = mag if mag.shape[0] == 1 else mag[sl]
         P = torch.complex(torch.cos(phase).mul_(mg), torch.sin(phase).mul_(mg))
         del phase
-        A = (single_pixel_dft_matrix(pupil.u, w, s, flat_g[:1], cdtype) if shared and nl == 1
-             else pixel_dft_matrix(pupil.u, w, s, flat_g[:1] if shared else flat_g[sl], cdtype))  # [b|1, L, m, n]
+        g_sl = flat_g[:1] if shared else flat_g[sl]
+        # one kernel's matrices (its wavelengths, or one λ shared by the batch) cached for the next such call
+        A = (single_pixel_dft_matrix(pupil.u, w, s, g_sl, cdtype) if g_sl.numel() <= SINGLE_DFT_MAX_SCALES
+             and (shared or nb * nl <= SINGLE_DFT_MAX_SCALES)
+             else pixel_dft_matrix(pupil.u, w, s, g_sl, cdtype))  # [b|1, L, m, n]
         U = matrix_dft(P, A)  # [b, L, m, m]
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
         # Σ weight·|amplitude|²: the power of the continuous pupil by the same cell quadrature
