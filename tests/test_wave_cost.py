@@ -230,6 +230,59 @@ def test_a_single_kernels_cached_dft_matrix_is_the_uncached_one_and_never_stale(
     a3 = single_pixel_dft_matrix(u, 5, 3, gg, torch.complex128)
     assert a3.requires_grad and a3 is not single_pixel_dft_matrix(u, 5, 3, gg, torch.complex128)
 
+    # one prescription kernel's scales (its wavelengths, [W, 1]) are cached as one entry too
+    gw = torch.tensor([[0.37], [0.33], [0.29]], dtype=torch.float64)
+    aw = single_pixel_dft_matrix(u, 5, 3, gw, torch.complex128)
+    assert single_pixel_dft_matrix(u, 5, 3, gw.clone(), torch.complex128) is aw
+    assert torch.equal(aw, pixel_dft_matrix(u, 5, 3, gw, torch.complex128))
+    gw2 = gw.clone()
+    gw2[1] = 0.34  # one scale differs: a new entry
+    assert torch.equal(single_pixel_dft_matrix(u, 5, 3, gw2, torch.complex128),
+                       pixel_dft_matrix(u, 5, 3, gw2, torch.complex128))
+
+
+@pytest.mark.parametrize("y", [9.0, 21.0])  # mid-field and near the edge (x = 0: the turn is the identity)
+def test_prescription_fit_and_table_on_numpy_are_the_torch_ones(y: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The no-grad float64 numpy paths of a prescription's wave kernel (issue 23, wave9: the map's fit and the
+    ray table's images) give the torch paths' values to the rounding of the products: each stage compared on
+    the same rays (the fit's outputs to 1e-12 relative, the table's images to 1e-12 of their range), and the
+    polychromatic kernel of the whole call to 1e-12 of its peak, at a turned off-axis point as well."""
+    from svblur import presets
+    from svblur.psf import real_pupil as rp
+
+    pr = presets.cooke_triplet()
+    seen: dict[str, tuple] = {}
+    fit_np, table_np = rp._fit_numpy, rp._table_images_numpy
+
+    def spy_fit(*a: object) -> tuple:
+        seen["fit"] = a
+        return fit_np(*a)  # type: ignore[arg-type]
+
+    def spy_table(*a: object) -> object:
+        seen["table"] = a
+        return table_np(*a)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(rp, "_fit_numpy", spy_fit)
+    monkeypatch.setattr(rp, "_table_images_numpy", spy_table)
+    for x in (0.0, 0.3 * y):
+        seen.clear()
+        k_np = rp.prescription_diffraction_kernel(pr, x, y, 0.004, 15, plane="sensor", dtype=torch.float64)
+        assert set(seen) == {"fit", "table"}  # both numpy paths taken
+        for a, b in zip(fit_np(*seen["fit"]), rp._fit(*seen["fit"]), strict=True):
+            assert a.shape == b.shape and a.dtype == b.dtype
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+        tr, part, *rest = seen["table"]
+        t_np, t_t = table_np(*seen["table"]), rp._table_images(rp._rays(tr, part), *rest)
+        scale = t_t.images.abs().amax(dim=(0, 2, 3), keepdim=True)
+        assert float(((t_np.images - t_t.images).abs() / scale).max()) < 1e-12
+        assert t_np.all_valid == t_t.all_valid and torch.equal(t_np.ix, t_t.ix) and torch.equal(t_np.iy, t_t.iy)
+        # the whole call on the torch paths
+        with monkeypatch.context() as m:
+            m.setattr(rp, "_numpy_fit_ok", lambda *a: False)
+            m.setattr(rp, "_table_images_numpy", lambda tr, part, *a: rp._table_images(rp._rays(tr, part), *a))
+            k_t = rp.prescription_diffraction_kernel(pr, x, y, 0.004, 15, plane="sensor", dtype=torch.float64)
+        assert float((k_np - k_t).abs().max()) < 1e-12 * float(k_t.max())
+
 
 def test_prescription_wave_kernel_keeps_its_gradient_through_the_cached_setup() -> None:
     """What a prescription's wave kernel caches between calls (issue 23, wave8: the traced pupils, the
