@@ -631,8 +631,8 @@ def _fit_numpy(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: Tens
     for _ in range(FIT_DEGREE):
         pu.append(pu[-1] * u)
         pv.append(pv[-1] * v)
-    ii, jj = _monomial_exponents(FIT_DEGREE)
-    basis = np.stack(pu, -1)[..., ii] * np.stack(pv, -1)[..., jj]  # [*batch, W, R, T]
+    basis = np.stack([pu[i] * pv[j] for i, j in zip(*_monomial_exponents(FIT_DEGREE), strict=True)],
+                     -1)  # [*batch, W, R, T]: the same products, one per term (cheaper than indexing here)
     bv_t = np.swapaxes(np.where(valid[..., None], basis, 0.0), -1, -2)
     gram = bv_t @ basis
     diag = np.einsum("...ii->...i", gram)  # a writable view of the diagonal
