@@ -511,9 +511,18 @@ def test_clipped_run_groups_cover_each_clipped_tile_once():
                 assert seen.get(item) == ((lo, lo - a, hi - lo) if hi > lo else None)
 
 
-def test_outermost_segment_rows_apart_match_one_plan(monkeypatch):
+_SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize("mode,tiling", [("zero", "interval"), ("reflect", "node"),
+                                         pytest.param("circular", "interval", marks=_SLOW),
+                                         pytest.param("zero", "node", marks=_SLOW),
+                                         pytest.param("reflect", "interval", marks=_SLOW),
+                                         pytest.param("circular", "node", marks=_SLOW)])
+def test_outermost_segment_rows_apart_match_one_plan(monkeypatch, mode, tiling):
     # the outermost segment rows run at their own, smaller FFT size (edge_plan); the result is the
     # same operator: equal to one plan for all rows, to the scatter reference, exact adjoint
+    # (two boundary/tiling pairs in the fast tier, the other four in the slow one)
     import svblur.operator.blur as svop
     from svblur.operator import _overlap_add as oa
 
@@ -521,22 +530,21 @@ def test_outermost_segment_rows_apart_match_one_plan(monkeypatch):
     gen = make_generator(23)
     x = torch.randn(2, 1, 48, 48, generator=gen, dtype=torch.float64)
     k = _rand((2, 1, 3, 3, 5, 5), gen)  # per-sample kernels
-    for mode, tiling in itertools.product(("zero", "reflect", "circular"), ("interval", "node")):
-        assert oa.edge_plan(48, 3, 5, mode, "bilinear", 0.25, tiling) is not None  # rows and columns
-        op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
-        assert all(op.plan(x.shape).edge_transform)
-        y, ya = op(x), op.adjoint(x)
-        for b in range(2):
-            ref = scatter_reference(x[b, 0].numpy(), k[b, 0].numpy(), mode)
-            assert _relerr(y[b, 0], ref) <= 1e-12, (mode, tiling)
-        assert adjoint_test(op, x.shape, generator=gen) <= 1e-12, (mode, tiling)
-        with monkeypatch.context() as m:
-            m.setattr(oa, "_EDGE_GAIN", 0.0)  # no edge plan: every row at the main FFT size
-            oa.edge_plan.cache_clear()
-            one = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
-            assert one.plan(x.shape).edge_transform == (0, 0)
-            assert torch.allclose(one(x), y, atol=1e-13) and torch.allclose(one.adjoint(x), ya, atol=1e-13)
+    assert oa.edge_plan(48, 3, 5, mode, "bilinear", 0.25, tiling) is not None  # rows and columns
+    op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
+    assert all(op.plan(x.shape).edge_transform)
+    y, ya = op(x), op.adjoint(x)
+    for b in range(2):
+        ref = scatter_reference(x[b, 0].numpy(), k[b, 0].numpy(), mode)
+        assert _relerr(y[b, 0], ref) <= 1e-12, (mode, tiling)
+    assert adjoint_test(op, x.shape, generator=gen) <= 1e-12, (mode, tiling)
+    with monkeypatch.context() as m:
+        m.setattr(oa, "_EDGE_GAIN", 0.0)  # no edge plan: every row at the main FFT size
         oa.edge_plan.cache_clear()
+        one = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
+        assert one.plan(x.shape).edge_transform == (0, 0)
+        assert torch.allclose(one(x), y, atol=1e-13) and torch.allclose(one.adjoint(x), ya, atol=1e-13)
+    oa.edge_plan.cache_clear()
 
 
 @pytest.mark.parametrize("mode", ["zero", "reflect"])
