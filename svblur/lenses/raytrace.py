@@ -1558,16 +1558,22 @@ def trace_rays(
     index = system.index
     nd = 2
     OX, OY = v(ox), v(oy)
+    rs = v(par.stop_radius.abs())
+    grad_on = torch.is_grad_enabled()
+    wants_grad = grad_on and any(isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt))
+    refine = aim_tolerance < 1e-6 or wants_grad  # the implicit-function gradient needs the Newton step
+
+    def refined() -> RayTrace:  # a fitted-map ray missed its stop target: the trace again, Newton-refined
+        return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
+                          n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
+                          reference_sphere=reference_sphere)
+
     if ray_aiming == "paraxial":
         ax, ay = v(par.entrance_pupil_radius) * PX, v(par.entrance_pupil_radius) * PY
         aim_ok = torch.ones((), dtype=torch.bool)
         jac = torch.ones((), dtype=torch.float64)
     else:
-        rs = v(par.stop_radius.abs())
         mapped = None
-        wants_grad = torch.is_grad_enabled() and any(
-            isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt))
-        refine = aim_tolerance < 1e-6 or wants_grad  # the implicit-function gradient needs the Newton step
         if PX.numel() > FAST_AIM_MIN_RAYS:
             mapped = _aim_real_mapped(PX, PY, OX, OY, par, system, index, nd, refine=refine, pupil=entry)
         if mapped is None:
@@ -1576,20 +1582,16 @@ def trace_rays(
             mapped = _aim_real(rs * PX, rs * PY, OX, OY, par, system, index, nd, exact_jacobian=PX.numel() > 1)
         ax, ay, aim_ok, jac = mapped
     shape = batch + (system.wavelengths.numel(), PX.numel())
-    beam = None
     n_img = index[..., -1].unsqueeze(-1)  # [*b, W, 1]
-    if not (torch.is_grad_enabled() and any(
-            isinstance(t, Tensor) and t.requires_grad for t in (*system, xt, yt, ax, ay))):
-        beam = _numpy_beam(system, par, index, OX, OY, nd, system.n_surfaces)
+    # the numpy path only where no gradient is wanted (the lens, the field points or the pupil)
+    no_grad = not (wants_grad or (grad_on and (px.requires_grad or py.requires_grad)))
+    beam = _numpy_beam(system, par, index, OX, OY, nd, system.n_surfaces) if no_grad else None
     if beam is not None:  # the same trace on numpy arrays (a few µs per operation less)
-        rs = v(par.stop_radius.abs())
         S_np, D_np, reason_np, missed = _numpy_trace(beam, system, ax, ay, aim_ok, shape, clip,
                                                      (rs * PX, rs * PY, rs) if ray_aiming == "real" else None,
                                                      aim_tolerance, n_img if reference_sphere else None)
         if missed and not refine and PX.numel() > FAST_AIM_MIN_RAYS:
-            return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
-                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
-                              reference_sphere=reference_sphere)
+            return refined()
         if reference_sphere:
             return _assemble(S_np, reason_np, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
         return _assemble_spots_numpy(S_np, D_np, reason_np, system, PX, PY, pw, jac, n_img, parx, pary, shape)
@@ -1601,13 +1603,10 @@ def trace_rays(
     st = _State(torch.stack(rays[:3]), torch.stack(rays[3:6]), opl0, reason, reason == 0, True, 0.0)
     st = _trace_state(st, system, index, 0, system.stop + 1, clip, nd)
     if ray_aiming == "real":  # the aim, checked where it counts: rays off their stop target are dropped
-        rs = v(par.stop_radius.abs())
         miss = torch.maximum((st.P[0] - rs * PX).abs(), (st.P[1] - rs * PY).abs()) > aim_tolerance * rs
         miss = st.alive & miss
         if not refine and PX.numel() > FAST_AIM_MIN_RAYS and bool(miss.any()):
-            return trace_rays(lens, x, y, ray_aiming=ray_aiming, plane=plane, pupil=pupil, n_radial=n_radial,
-                              n_angular=n_angular, wavelengths=wavelengths, clip=clip, aim_tolerance=1e-8,
-                              reference_sphere=reference_sphere)
+            return refined()
         st = st._replace(reason=torch.where(miss, 4, st.reason).to(st.reason.dtype), alive=st.alive & ~miss)
     st = _trace_state(st, system, index, system.stop + 1, system.n_surfaces, clip, nd)
     if not reference_sphere:
