@@ -627,12 +627,17 @@ def _trace_state(st: _State, system: RaySystem, index: Tensor, first: int, last:
     return _State(P, D, opl, reason, alive, parked, z_last)
 
 
+def _closed_floats(plan: list[_Surface], first: int, last: int) -> bool:
+    """Whether surfaces ``first .. last-1`` are spheres or conics held as floats (an unbatched
+    system): what :func:`_closed_step_numpy` takes."""
+    return all(plan[i].closed and isinstance(plan[i].c, float) for i in range(first, last))
+
+
 def _numpy_ok(st: _State, plan: list[_Surface], first: int, last: int, n1: Tensor) -> bool:
     """Whether surfaces ``first .. last-1`` take :func:`_closed_step_numpy`: all spheres or conics of
     an unbatched system held as floats, CPU float64 rays, and no gradient to carry."""
     P = st.P
-    if P.device.type != "cpu" or P.dtype != torch.float64 or not all(
-            plan[i].closed and isinstance(plan[i].c, float) for i in range(first, last)):
+    if P.device.type != "cpu" or P.dtype != torch.float64 or not _closed_floats(plan, first, last):
         return False
     return not (torch.is_grad_enabled() and any(t.requires_grad for t in (P, st.D, st.opl, n1)))
 
@@ -903,7 +908,7 @@ def _numpy_beam(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor,
             or not bool(par.infinite)):
         return None
     plan = _surface_plan(system, nd)
-    if not all(plan[i].closed and isinstance(plan[i].c, float) for i in range(last)):
+    if not _closed_floats(plan, 0, last):
         return None
     oxn, oyn = ox.detach().numpy(), oy.detach().numpy()
     norm = 1.0 / np.sqrt(1.0 + oxn * oxn + oyn * oyn)
