@@ -17,12 +17,22 @@ thread (``time.process_time``; the machine is shared, so the ratios are what to 
   draws each); the "forward" column is one 256² operator forward of the last field.
 
     python scripts/bench_first_build.py [--parent ../kernelcost-parent] [--no-write]
+
+``--stages``: instead, the stage table of the first, new-lens and warm builds (``real_rays``,
+``polar``, ``augment``): the inclusive CPU time and the minor page faults of each named stage
+(functions of svblur wrapped in the subprocess; names a tree lacks are skipped), medians over
+``--repeats`` fresh processes per tree. ``--settled`` first puts glibc's allocator in the state of a
+process that has freed a large tensor (:func:`_benchtools.settle_allocator`), which separates what
+a young allocator pays (every block above 128 KiB mapped and faulted in anew) from what only the
+first build pays (the build's working set touched for the first time, torch's and numpy's first
+calls, the aim of a lens traced for the first time).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -97,10 +107,156 @@ print(json.dumps({"first": t_first, "new": t_new, "warm": t_warm, "forward": fwd
 
 CASES = ("real_rays", "diffraction", "polar", "augment")
 
+# (label, module, attribute[, class]): the stages of a build, outermost first; wrapped where they are
+# defined and wherever a module of svblur imported them by name
+STAGES = (
+    ("build (total)", "", "", ""),
+    ("settings (real-ray suggestion)", "svblur.field.settings", "suggest_real_ray_settings", ""),
+    ("distortion table (field/real_rays)", "svblur.field.real_rays", "real_distortion_table", ""),
+    ("  chief_ray_table (raytrace)", "svblur.lenses.raytrace", "chief_ray_table", ""),
+    ("node bookkeeping (place nodes)", "svblur.field.field", "_place_nodes", "PSFField"),
+    ("  symmetry plan", "svblur.field.field", "_symmetry_plan", ""),
+    ("  rebuild from the octant", "svblur.field.field", "_rebuild", ""),
+    ("kernels: real_ray_kernel (psf)", "svblur.psf.real_rays", "real_ray_kernel", ""),
+    ("  coarse trace (_trace_map)", "svblur.psf.real_rays", "_trace_map", ""),
+    ("  kernels from the map (_traced_kernels)", "svblur.psf.real_rays", "_traced_kernels", ""),
+    ("    ray-map upsampling", "svblur.psf.real_rays", "_upsample_ray_map", ""),
+    ("polar: ring spots and terms", "svblur.field.polar", "_real_spot_terms", "PolarPSFField"),
+    ("  ring trace (half pupil, mirrored)", "svblur.field.polar", "_mirrored_ring_trace", ""),
+    ("  rotated spot kernels", "svblur.field.polar", "rotated_spot_kernels", ""),
+    ("  ring layout (polar_layout)", "svblur.operator.polar", "polar_layout", ""),
+    ("trace_rays (all calls)", "svblur.lenses.raytrace", "trace_rays", ""),
+    ("  aim of the field points (_aim_real_mapped)", "svblur.lenses.raytrace", "_aim_real_mapped", ""),
+    ("    aim fit of a new lens (_aim_real)", "svblur.lenses.raytrace", "_aim_real", ""),
+    ("splat (psf.rays._rasterize, all calls)", "svblur.psf.rays", "_rasterize", ""),
+    ("augment: field of a sample", "svblur.augmentation.prescriptions", "real_ray_field", "PrescriptionPool"),
+    ("augment: apply (warp + operator)", "svblur.field.field", "apply", "PSFField"),
+    ("  warp (distortion remap)", "svblur.field.field", "warp", "PSFField"),
+    ("  operator forward", "svblur.operator.blur", "forward", "SpatiallyVaryingBlur"),
+)
+
+_STAGE_WORKER = r'''
+import importlib, json, math, os, resource, statistics, sys, time, warnings
+import torch
+torch.set_num_threads(1)
+warnings.simplefilter("ignore")
+case, stages = sys.argv[1], json.loads(sys.argv[2])
+cpu = time.process_time
+faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+from svblur import presets
+from svblur.field import PSFField
+from svblur.lenses.raytrace import field_from_angle
+import svblur.augmentation, svblur.field.polar, svblur.operator.polar, svblur.psf.rays  # noqa: F401
+acc = {}
+def wrap(f, label):
+    def w(*a, **k):
+        t0, f0 = cpu(), faults()
+        try:
+            return f(*a, **k)
+        finally:
+            t, n = acc.get(label, (0.0, 0))
+            acc[label] = (t + cpu() - t0, n + faults() - f0)
+    return w
+for label, mod, attr, cls in stages[1:]:
+    try:
+        owner = getattr(importlib.import_module(mod), cls) if cls else importlib.import_module(mod)
+        f = owner.__dict__[attr] if cls else getattr(owner, attr)
+    except (ImportError, AttributeError, KeyError):
+        continue  # a tree without this stage
+    w = wrap(f, label)
+    setattr(owner, attr, w)
+    if not cls:  # from-imports of the same function elsewhere in svblur
+        for m in list(sys.modules.values()):
+            if getattr(m, "__name__", "").startswith("svblur") and getattr(m, attr, None) is f:
+                setattr(m, attr, w)
+if os.environ.get("SVBLUR_BENCH_SETTLED"):
+    sys.path.insert(0, os.environ["SVBLUR_BENCH_SCRIPTS"])
+    from _benchtools import settle_allocator
+    settle_allocator(torch.device("cpu"))
+lens = presets.cooke_triplet()
+out = {}
+def timed(tag, fn):
+    acc.clear()
+    t0, f0 = cpu(), faults()
+    fn()
+    acc[stages[0][0]] = (cpu() - t0, faults() - f0)
+    out[tag] = dict(acc)
+if case == "augment":
+    from svblur.augmentation import RandomLensBlur
+    H = 256
+    full = float(field_from_angle(lens, float(lens.field_angle))[1])
+    aug = RandomLensBlur(lenses=lens, pixel_pitch=full / (math.sqrt(2.0) * (H - 1) / 2), model="real_rays",
+                         sensor_shift=(-0.02, 0.02), aperture_scale=(0.8, 1.2), p=1.0,
+                         generator=torch.Generator().manual_seed(0))
+    x = torch.rand(4, 1, H, H, generator=torch.Generator().manual_seed(1))
+    for tag in ("first", "new", "new2", "warm", "warm2"):  # every batch draws new prescriptions
+        timed(tag, lambda: aug(x))
+else:
+    H = 1024
+    full = float(field_from_angle(lens, float(lens.field_angle))[1])
+    pitch = full / (math.sqrt(2.0) * (H - 1) / 2)
+    kw = dict(grid=8, model="real_rays") if case == "real_rays" else dict(layout="polar", n_radii=10, sectors=16)
+    news = [lens.scaled(1.002 + 0.001 * i) for i in range(2)]
+    for tag, l in (("first", lens), ("new", news[0]), ("new2", news[1]), ("warm", lens), ("warm2", lens)):
+        timed(tag, lambda: PSFField(l, (H, H), pitch, kernel_size=31, **kw))
+print(json.dumps(out))
+'''
+
+
+def _stage_rows(tree: Path, name: str, case: str, repeats: int, settled: bool) -> list[list[object]]:
+    env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               SVBLUR_BENCH_SCRIPTS=str(Path(__file__).resolve().parent))
+    if settled:
+        env["SVBLUR_BENCH_SETTLED"] = "1"
+    runs = []
+    for _ in range(repeats):
+        out = subprocess.run([sys.executable, "-c", _STAGE_WORKER, case, json.dumps(STAGES)], env=env, cwd=tree,
+                             capture_output=True, text=True, check=True)
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+
+    def med(tag: str, label: str, i: int) -> float:
+        # new and warm: the lower of the two builds of a run, then the median over runs
+        tags = (tag,) if tag == "first" else (tag, tag + "2")
+        return statistics.median(min(r[t].get(label, (0.0, 0))[i] for t in tags) for r in runs)
+
+    rows = []
+    for label, *_ in STAGES:
+        if not any(label in r["first"] for r in runs):
+            continue
+        f, n, w = (med(t, label, 0) * 1e3 for t in ("first", "new", "warm"))
+        pf = "/".join(f"{med(t, label, 1):.0f}" for t in ("first", "new", "warm"))
+        rows.append([case, name, label, f, n, w, f - w, pf])
+    return rows
+
+
+def stages_main(trees: dict[str, Path], cases: list[str], repeats: int, settled: bool, write: bool) -> str:
+    load0 = os.getloadavg()[0]
+    rows: list[list[object]] = []
+    for case in cases:
+        if case == "diffraction":
+            continue
+        for name, tree in trees.items():
+            rows += _stage_rows(tree, name, case, repeats, settled)
+    table = markdown_table(["case", "tree", "stage", "first (ms)", "new lens (ms)", "warm (ms)", "first − warm (ms)",
+                            "page faults first/new/warm"], rows)
+    text = ("### Where a first build's time goes (issue 21 item 3, `--stages`)\n\n"
+            f"{env_line()} (1 thread per subprocess, its CPU time, inclusive per stage; minor page faults); "
+            f"machine load {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end; medians of {repeats} fresh "
+            "processes per tree (new and warm: the lower of two builds per process). Cases as in the section "
+            "above; augment: per batch of 4 (every batch draws new prescriptions, so its new = warm = a later batch)."
+            + (" Allocator settled first (`settle_allocator`): what is left is what only a first build pays."
+               if settled else " Young allocator (as a user's fresh process).") + "\n\n" + table)
+    print(text)
+    if write:
+        write_section("bench_first_build_stages" + ("_settled" if settled else ""), text)
+    return text
+
 
 def _run(tree: Path, case: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    out = subprocess.run([sys.executable, "-c", _WORKER, case], env=env, capture_output=True, text=True,
+    # cwd: ``python -c`` puts the working directory ahead of PYTHONPATH, so from another checkout's root
+    # both columns would import that checkout's svblur
+    out = subprocess.run([sys.executable, "-c", _WORKER, case], env=env, cwd=tree, capture_output=True, text=True,
                          check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -110,10 +266,15 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--parent", default=None, help="a checkout of the code before, timed beside")
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {','.join(CASES)}")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--stages", action="store_true", help="the stage table instead (real_rays, polar, augment)")
+    ap.add_argument("--settled", action="store_true", help="with --stages: settle glibc's allocator first")
+    ap.add_argument("--repeats", type=int, default=3, help="with --stages: fresh processes per tree")
     args = ap.parse_args(argv)
     trees = {"this": Path(__file__).resolve().parents[1]}
     if args.parent:
         trees["parent"] = Path(args.parent).resolve()
+    if args.stages:
+        return stages_main(trees, args.cases.split(","), args.repeats, args.settled, not args.no_write)
     load0 = os.getloadavg()[0]
     rows = []
     for case in args.cases.split(","):

@@ -30,6 +30,11 @@ threads; ``Nbusy`` also starts one process that keeps a core busy for the whole 
 (the case of a data loader or a second job beside the training process): the operator's many
 short parallel regions then wait on the busy core, which one large FFT does not.
 
+Page faults (``--faults``): each version (this checkout, and ``--parent``'s) runs each case in a fresh
+plain process (no allocator settling, one thread) that calls the forward and the adjoint 12 times
+and reports the minor page faults per call (``getrusage().ru_minflt`` around each call) and the best
+call, over the last 10 calls; section ``operator-faults`` of docs/benchmarks.md.
+
 Run from the repository root::
 
     .venv/bin/python scripts/bench_operator.py --quick
@@ -116,7 +121,7 @@ def peak_memory_mib(fn, device: torch.device | None = None) -> float:
 
 # ----------------------------------------------------------------------------- timing
 def interleaved(fns: dict, repeats: int, cpu: dict | None = None) -> dict:
-    """Median wall seconds of each callable, timed round-robin after one warm-up each (a GPU is
+    """Median wall seconds of each callable, timed round-robin (the order rotating) after one warm-up each (a GPU is
     synchronised around every call). With ``cpu`` (a dict) it also receives each callable's
     *minimum thread CPU time* (``time.thread_time``): on a shared machine the wall time counts
     the slices another process took, the calling thread's CPU time does not, and its minimum
@@ -127,8 +132,12 @@ def interleaved(fns: dict, repeats: int, cpu: dict | None = None) -> dict:
     sync()
     times = {k: [] for k in fns}
     cpus = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, f in fns.items():
+    order = list(fns)
+    for r in range(repeats):
+        # the order rotates each repeat: a callable timed right after the floor's large transforms
+        # measured ~4 % slower than the same code timed after another (an A/A run at 512², grid 4)
+        for k in order[r % len(order):] + order[: r % len(order)]:
+            f = fns[k]
             t0, c0 = time.perf_counter(), time.thread_time()
             f()
             sync()
@@ -411,6 +420,80 @@ def structural(args) -> None:
     print(structural_table(cases))
 
 
+
+# ----------------------------------------------------------------------------- page faults per call
+FAULT_CALLS = 12  # calls per case and direction in the --faults child (the first two are not counted)
+
+
+def faults_child(root: str | None, cases: list[tuple[int, int, int]]) -> None:
+    """In a fresh process (nothing settled): the minor faults of each forward/adjoint call; one line
+    ``n g k median_fwd max_fwd best_fwd_ms median_adj max_adj best_adj_ms`` per case."""
+    import resource  # noqa: PLC0415 - POSIX only, and only here
+
+    torch.set_num_threads(1)
+    cls = load_parent(root) if root else SpatiallyVaryingBlur
+    for n, g, kk in cases:
+        gen = torch.Generator().manual_seed(0)
+        x = torch.rand(1, 1, n, n, generator=gen)
+        op = cls(gaussian_field(g, kk, gen))
+        out = []
+        for fn in (op, op.adjoint):
+            flt, sec = [], []
+            for _ in range(FAULT_CALLS):
+                r0, c0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.thread_time()
+                y = fn(x)
+                sec.append(time.thread_time() - c0)
+                flt.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
+                del y
+            out += [int(statistics.median(flt[2:])), max(flt[2:]), min(sec[2:]) * 1e3]
+        print("FAULTS", n, g, kk, *out, flush=True)
+
+
+def faults_table(args) -> None:
+    """Page faults per call of this checkout and of ``--parent`` (each in its own fresh process)."""
+    sizes = args.sizes or ([512, 1024] if args.quick else [512, 1024, 2048])
+    grids = args.grids or ([8] if args.quick else [4, 8, 16])
+    ksizes = args.ksizes or ([15, 31] if args.quick else [15, 31, 63])
+    spec = [f"{n}/{g}/{k}" for n in sizes for g in grids for k in ksizes]
+    load0 = os.getloadavg()[0]
+    results = {}
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("MALLOC_MMAP_THRESHOLD_", None)
+    for case in spec:  # one fresh process per case and version (what a process that runs one size sees)
+        for label, root in [("this", None)] + ([("parent", args.parent)] if args.parent else []):
+            cmd = [sys.executable, __file__, "--faults-child", case] + (["--parent", root] if root else [])
+            text = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env).stdout
+            for line in text.splitlines():
+                if line.startswith("FAULTS"):
+                    f = line.split()
+                    results[(label, int(f[1]), int(f[2]), int(f[3]))] = [float(v) for v in f[4:]]
+    rows = []
+    for n in sizes:
+        for g in grids:
+            for k in ksizes:
+                r = results[("this", n, g, k)]
+                row = [f"{n}²", g, k, f"{r[0]:.0f} / {r[1]:.0f}", f"{r[2]:.1f}", f"{r[3]:.0f} / {r[4]:.0f}",
+                       f"{r[5]:.1f}"]
+                if args.parent:
+                    q = results[("parent", n, g, k)]
+                    row += [f"{q[0]:.0f} / {q[1]:.0f}", f"{q[2]:.1f}", f"{q[3]:.0f} / {q[4]:.0f}", f"{q[5]:.1f}"]
+                rows.append(row)
+                print(" | ".join(str(v) for v in row), flush=True)
+    head = ["size", "grid", "K", "fwd faults median / max", "fwd best ms", "adj faults median / max", "adj best ms"]
+    if args.parent:
+        head += ["parent fwd faults", "parent fwd ms", "parent adj faults", "parent adj ms"]
+    md = ["## Page faults per operator call (`scripts/bench_operator.py --faults`)", "",
+          f"{env_line()}. Load average (1 min) {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end. "
+          f"Each case and version in a fresh plain process (no allocator settling, one thread), {FAULT_CALLS} forward "
+          f"then {FAULT_CALLS} adjoint calls per case on one image (the output dropped after each call), "
+          "the minor page faults of each call (`getrusage().ru_minflt`), median and max over the last "
+          f"{FAULT_CALLS - 2}, and the best call's thread CPU time"
+          + (f"; *parent* = `{args.parent}`" if args.parent else "") + ".", "", markdown_table(head, rows)]
+    text = "\n".join(md)
+    print(text)
+    if not args.no_write:
+        print(f"wrote section 'operator-faults' of {write_section('operator-faults', text)}")
+
 # ----------------------------------------------------------------------------- main
 def cross_check() -> float:
     gen = torch.Generator().manual_seed(1)
@@ -442,8 +525,15 @@ def main(argv=None) -> None:
     ap.add_argument("--no-write", action="store_true", help="do not update docs/benchmarks.md")
     ap.add_argument("--structural", action="store_true",
                     help="only the transforms alone against the floor's, per tiling (no operator timing)")
+    ap.add_argument("--faults", action="store_true",
+                    help="only the page faults per call, each version in a fresh plain process")
+    ap.add_argument("--faults-child", nargs="*", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.structural:
+    if args.faults_child is not None:
+        faults_child(args.parent, [tuple(int(v) for v in c.split("/")) for c in args.faults_child])
+    elif args.faults:
+        faults_table(args)
+    elif args.structural:
         structural(args)
     else:
         run(args)

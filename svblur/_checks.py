@@ -53,12 +53,26 @@ def finite_float64(name: str, value: object, device: torch.device | None = None)
 
 
 def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
-    """``torch.broadcast_shapes`` with the common case (all shapes equal, e.g. scalars) answered
-    without its Python reference implementation (a call's setup, issue 23); ``RuntimeError`` as it."""
+    """``torch.broadcast_shapes`` of shapes given as sequences, in plain Python: torch's reference
+    implementation costs ~80 µs a call, a single kernel's setup pays it several times (issue 23);
+    ``RuntimeError`` as it. Anything else (an int for a shape) goes to torch."""
     first = shapes[0]
     if all(s == first for s in shapes[1:]):
         return torch.Size(first)
-    return torch.broadcast_shapes(*shapes)
+    if not all(isinstance(s, (tuple, list)) for s in shapes):  # torch.Size is a tuple
+        return torch.broadcast_shapes(*shapes)
+    ndim = max(len(s) for s in shapes)
+    out = [1] * ndim
+    for s in shapes:
+        for i, d in enumerate(s, ndim - len(s)):
+            if not isinstance(d, int) or d < 0:
+                return torch.broadcast_shapes(*shapes)  # torch's own message
+            if d != 1 and out[i] != d:
+                if out[i] != 1:
+                    raise RuntimeError(f"Shape mismatch: objects cannot be broadcast to a single shape: "
+                                       f"{' and '.join(str(tuple(t)) for t in shapes)}")
+                out[i] = d
+    return torch.Size(out)
 
 
 def _scalar_of(t: Tensor, test: Callable[[float], bool]) -> bool:
@@ -391,12 +405,14 @@ def check_kernel_bytes(n_kernels: int, kernel_size: int, dtype: torch.dtype, wha
     """
     nbytes = int(n_kernels) * int(kernel_size) ** 2 * (torch.finfo(dtype).bits // 8)
     limit = memory_limit()
+    peak = int(copies) * nbytes + int(work_bytes)
+    if nbytes <= limit and peak <= limit:  # the messages are formed only when one is raised
+        return peak
     where = f"at most {format_bytes(limit)} per call"
     raise_it = f" (or raise the limit: svblur.set_memory_limit, {MEMORY_LIMIT_ENV})"
     if nbytes > limit:
         raise ValueError(f"the kernels would take {format_bytes(nbytes)} ({n_kernels} kernels of {kernel_size}²); "
                          f"{where}: lower {what}{raise_it}")
-    peak = int(copies) * nbytes + int(work_bytes)
     if peak > limit:
         extra = f", plus {format_bytes(work_bytes)} of {work}" if work_bytes else ""
         raise ValueError(f"computing the kernels would peak at about {format_bytes(peak)} ({n_kernels} kernels of "

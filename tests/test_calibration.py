@@ -198,7 +198,11 @@ def test_fit_lens_from_pair_recovers_the_lens():
     y = field.operator(boundary="reflect")(sharp[None, None])[0, 0] + sigma * torch.randn(
         N, N, generator=g, dtype=torch.float64
     )
-    fit = fit_lens_from_pair(y, sharp, kernel_size=21, fit=("B", "C", "D", "F"), initial={"E": 0.3}, **_geometry(lens))
+    # max_iter 15 (of the default 30) per level: LBFGS has converged by then (the same values to
+    # 0.01 sigma as with 30), so a fit that needs more evaluations fails here rather than passing slowly.
+    fit = fit_lens_from_pair(
+        y, sharp, kernel_size=21, fit=("B", "C", "D", "F"), initial={"E": 0.3}, max_iter=15, **_geometry(lens)
+    )
     for n in fit.fitted:
         assert abs(fit.values[n] - float(getattr(lens, n))) < 5 * fit.uncertainties[n], n
     assert abs(fit.reduced_chi2 - 1.0) < 0.1

@@ -502,13 +502,19 @@ def test_field_varying_blur_over_the_nodes_that_reach_a_box_is_exact():
     # what it does not handle goes to the whole operator
     assert box_apply(svblur.SpatiallyVaryingBlur(kernels, boundary="reflect"), v, box) is None
     # in a depth blur: used for every field-varying layer of a two-plane scene, the same result
+    # (a 24x32 readout of the same sensor: kernels of 15-19 px on 7x9-9x12 node grids, a quarter
+    # of the pixels of 48x64 and the same structure: three field-varying layers, each boxed)
+    H, W, box = 24, 32, (5, 15, 10, 20)
+    inside = torch.zeros(1, 1, H, W, dtype=torch.float64)
+    inside[..., box[0] : box[1], box[2] : box[3]] = 1.0
     cam = ThickLens.preset("single_lens_camera").with_aperture(2.0)
     depth = torch.full((1, 1, H, W), 2000.0, dtype=torch.float64)
-    depth[..., 12:30, 30:50] = 120.0
+    depth[..., 6:15, 15:25] = 120.0
     op = DepthBlur(cam, (H, W), 640 * 1.4e-3 / W, 2000.0, dtype=torch.float64).operator(depth)
     blurs = [b for b in op.parts[0][1].blurs if b is not None]
-    assert blurs and all(b.local is None for b in blurs)  # field-varying
-    assert box_apply(blurs[-1].op, x_box := v[:, :1] * inside, box) is not None and x_box.shape[1] == 1
+    assert len(blurs) >= 2 and all(b.local is None for b in blurs)  # field-varying
+    x_box = torch.rand(2, 1, H, W, dtype=torch.float64, generator=g) * inside
+    assert box_apply(blurs[-1].op, x_box, box) is not None
     x = torch.rand(1, 2, H, W, dtype=torch.float64, generator=g)
     y, xa = op(x), op.adjoint(x)
     for b in blurs:

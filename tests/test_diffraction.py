@@ -826,3 +826,22 @@ def test_ray_table_spline_reproduces_lines_and_converges_at_fourth_order() -> No
     fine = (torch.arange(m * UPSAMPLE, dtype=torch.float64) + 0.5) / UPSAMPLE - 0.5
     torch.testing.assert_close(up @ ramp, fine, rtol=0, atol=1e-12)
     assert err(32) > 12.0 * err(64)
+
+
+@pytest.mark.parametrize("n", [2, 37])
+def test_lens_pupil_on_the_grid_is_the_wavefront_polynomial(n):
+    """Issue 23: the grid pupil's W, of one kernel (two thin products V Cᵀ Vᵀ on the cells' powers) and of
+    a batch (the monomial table), is :func:`lens_wavefront` (the nine monomials) at the cell centres, for
+    every Seidel term and a centre, to rounding; and the gradient through the field point is kept."""
+    x = torch.tensor([0.0, 0.4, -0.7], dtype=torch.float64)
+    y = torch.tensor([0.0, -0.3, 0.5], dtype=torch.float64, requires_grad=True)
+    u = lens_pupil(COMATIC, 0.0, 0.0, n).u.to(torch.float64)
+    w = lens_wavefront(COMATIC, x, y, u[None, :], u[:, None], center=(0.1, -0.2))
+    batch = lens_pupil(COMATIC, x, y, n, center=(0.1, -0.2)).opd
+    singles = torch.stack([lens_pupil(COMATIC, x[i], y[i], n, center=(0.1, -0.2)).opd for i in range(3)])
+    assert batch.shape == singles.shape == w.shape == (3, n, n)
+    for got in (batch, singles):
+        torch.testing.assert_close(got, w, rtol=0, atol=1e-14 * float(w.detach().abs().max()))
+    (g,) = torch.autograd.grad(singles.sum(), y)
+    (g_ref,) = torch.autograd.grad(w.sum(), y)
+    torch.testing.assert_close(g, g_ref, rtol=0, atol=1e-12 * float(g_ref.abs().max()))

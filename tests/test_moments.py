@@ -151,7 +151,8 @@ def test_property_closed_form_matches_tracer(fields, u, v):
     assert max(errs.values()) <= TOL, errs
 
 
-def test_gradcheck_wrt_lens_fields():
+@pytest.mark.parametrize("fast_mode", [True, pytest.param(False, marks=pytest.mark.slow)])  # full Jacobian: slow tier
+def test_gradcheck_wrt_lens_fields(fast_mode):
     names = ["B", "C", "D", "E", "F", "aperture_radius", "pupil_magnification", "z1", "z2"]
     base = dict(B=-0.04, C=-0.17, D=-0.28, E=0.3, F=0.02, aperture_radius=0.9, pupil_magnification=1.36,
                 z1=4.08, z2=3.9)
@@ -162,7 +163,7 @@ def test_gradcheck_wrt_lens_fields():
             m = psf_moments(Lens(**dict(zip(names, vals, strict=True))), x, y, plane=plane)
             return torch.stack(tuple(m))
         inputs = tuple(torch.tensor(base[n], dtype=torch.float64, requires_grad=True) for n in names)
-        assert torch.autograd.gradcheck(f, inputs)
+        assert torch.autograd.gradcheck(f, inputs, fast_mode=fast_mode)
 
 
 def test_batched_lens_broadcasts_against_field_points():

@@ -722,3 +722,61 @@ def test_eager_under_compile_disables_at_once_when_dynamo_is_loaded():
 
     assert Layer.forward._torchdynamo_disable
     assert Layer().forward(1) == 2
+
+
+# ----------------------------------------------------------------------------- unscaled inverses, heap
+def test_engine_spectra_carry_the_inverse_normalisation():
+    # the engine's inverse transforms run unscaled (norm="forward"): its node spectra are the
+    # transposed kernel spectra times 1/(Fy·Fx), conjugated for the adjoint, by both spectrum routes
+    from svblur.operator import _overlap_add as oa
+
+    gen = make_generator(31)
+    for kk in (_rand((1, 1, 2, 3, 5, 7), gen), _rand((1, 1, 2, 2, 13, 11), gen)):
+        want = torch.fft.rfft2(kk, s=(36, 40)).transpose(-1, -2) / (36 * 40)
+        tol = 1e-14 * float(want.abs().max())
+        assert torch.allclose(oa.engine_spectra(kk, 36, 40), want, rtol=0, atol=tol)
+        got = oa.engine_spectra(kk, 36, 40, conjugate=True)
+        assert not got.is_conj() and torch.allclose(got, want.conj(), rtol=0, atol=tol)
+
+
+def test_the_cpu_engine_settles_the_heap_once(monkeypatch):
+    import svblur.operator.blur as svop
+    from svblur.operator import heap
+
+    calls = []
+    monkeypatch.setattr(svop, "settle_heap", lambda: calls.append(1))
+    op = SpatiallyVaryingBlur(_rand((2, 2, 3, 3), make_generator(3)))
+    op(torch.rand(1, 1, 8, 8)), op.adjoint(torch.rand(1, 1, 8, 8))
+    assert len(calls) == 2  # every CPU call asks; the function itself acts once
+    monkeypatch.setattr(heap, "_settled", False)
+    heap.settle_heap()
+    assert heap._settled
+    heap.settle_heap()  # a no-op now
+
+
+_FAULTS = """
+import resource, statistics, torch
+from svblur.operator import SpatiallyVaryingBlur
+torch.set_num_threads(1)
+gen = torch.Generator().manual_seed(0)
+k = torch.rand(8, 8, 31, 31, generator=gen)
+op = SpatiallyVaryingBlur(k / k.sum((-1, -2), keepdim=True))
+x = torch.rand(1, 1, 1024, 1024, generator=gen)
+for fn in (op, op.adjoint):
+    faults = []
+    for _ in range(10):
+        r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        y = fn(x)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
+        del y
+    assert statistics.median(faults[2:]) <= 64, faults  # 3-8 k per call unsettled (docs/operator.md)
+"""
+
+
+@pytest.mark.slow  # a fresh process (~3 s: importing torch, 20 calls at 1024²)
+@pytest.mark.skipif(not sys.platform.startswith("linux") or "glibc" not in (os.confstr("CS_GNU_LIBC_VERSION") or ""),
+                    reason="glibc's heap thresholds")
+def test_a_fresh_process_faults_no_pages_per_call():
+    """In a plain process (nothing settled by the caller) a call reuses the previous call's heap:
+    a median of ~0 minor page faults per forward and adjoint at 1024², grid 8, K 31."""
+    _run_python(_FAULTS)

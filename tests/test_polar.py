@@ -104,21 +104,27 @@ def test_chunked_pairs_give_the_same_operator(monkeypatch):
     assert len(op._chunks(1, torch.complex128)) == -(-op._plan.n_pairs // 3) > 3
     assert float((op(x) - _brute(x, k, lay, K)).abs().max()) < 1e-12
     assert adjoint_test(op, (2, 1, H, W), generator=g) < 1e-12
-    small = polar_layout([0.0, 4.0], [1, 4])
-    ks = torch.rand(small.n_terms, 3, 3, dtype=D, generator=g, requires_grad=True)
-    xs = torch.rand(1, 1, 6, 7, dtype=D, generator=g, requires_grad=True)
-    assert len(PolarBlur(ks, small, (6, 7), tile=4)._chunks(1, torch.complex128)) > 1
-    assert torch.autograd.gradcheck(lambda x, k: PolarBlur(k, small, (6, 7), tile=4)(x), (xs, ks))
+    # the gradients over several chunks: test_gradcheck_image_and_kernels (chunked=True)
 
 
-def test_gradcheck_image_and_kernels():
+@pytest.mark.parametrize("fast_mode", [True, pytest.param(False, marks=pytest.mark.slow)])  # full Jacobian: slow tier
+def test_gradcheck_image_and_kernels(fast_mode, monkeypatch):
+    """Gradients to the image and the kernels, in one chunk of (tile, term) pairs and over several
+    (``CHUNK_BYTES`` at 3 pairs), and through the ring kernels' rotation."""
+    import svblur.operator.polar as polar_mod
+
     g = torch.Generator().manual_seed(2)
     lay = polar_layout([0.0, 4.0], [1, 4])
     k = torch.rand(lay.n_terms, 3, 3, dtype=D, generator=g, requires_grad=True)
     x = torch.rand(1, 1, 6, 7, dtype=D, generator=g, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda x, k: PolarBlur(k, lay, (6, 7), tile=4)(x), (x, k))
+    assert len(PolarBlur(k, lay, (6, 7), tile=4)._chunks(1, torch.complex128)) == 1
+    assert torch.autograd.gradcheck(lambda x, k: PolarBlur(k, lay, (6, 7), tile=4)(x), (x, k), fast_mode=fast_mode)
+    op = PolarBlur(k, lay, (6, 7), tile=4)
+    monkeypatch.setattr(polar_mod, "CHUNK_BYTES", 3 * op._plan.fft * (op._plan.fft // 2 + 1) * 16)
+    assert len(PolarBlur(k, lay, (6, 7), tile=4)._chunks(1, torch.complex128)) > 1
+    assert torch.autograd.gradcheck(lambda x, k: PolarBlur(k, lay, (6, 7), tile=4)(x), (x, k), fast_mode=fast_mode)
     ring = torch.rand(6, 6, dtype=D, generator=g, requires_grad=True)  # rotation: autograd to the ring kernels
-    assert torch.autograd.gradcheck(lambda r: rotate_kernels(r, 0.4, supersample=2), (ring,))
+    assert torch.autograd.gradcheck(lambda r: rotate_kernels(r, 0.4, supersample=2), (ring,), fast_mode=fast_mode)
 
 
 def test_batched_kernels_broadcast_per_channel():
@@ -413,3 +419,29 @@ def test_keys_cubic_bound_is_the_cubic_rules_error_on_a_cubic():
     t = u - u.floor()
     assert float((err - t * (2 * t - 1) * (t - 1)).abs().max()) < 1e-12
     assert abs(float(err.abs().max()) - 6 / _KEYS_CUBIC_BOUND) < 1e-4
+
+
+def test_rotated_spot_kernels_gradient_is_the_direct_splat_gradient():
+    """The sector kernels are gathered from the base angles' (one index per pixel): the gradient with respect to
+    the rays is the rotated-and-splatted one's (float64, one quadrant's turns and the mirror fold)."""
+    from svblur.psf.rays import rasterize_spots
+
+    g = torch.Generator().manual_seed(7)
+    dx0 = torch.randn(40, generator=g, dtype=D) * 1.2 + 0.5
+    dy0 = torch.randn(40, generator=g, dtype=D) * 0.6
+    w = torch.rand(40, generator=g, dtype=D)
+    a = torch.arange(8, dtype=D) * (2 * math.pi / 8)
+    probe = torch.rand(a.numel(), 7, 7, generator=g, dtype=D)
+    grads = []
+    for rotated in (True, False):
+        dx, dy = dx0.clone().requires_grad_(True), dy0.clone().requires_grad_(True)
+        x, y, wt = torch.cat([dx, dx]), torch.cat([dy, -dy]), torch.cat([w, w])
+        if rotated:
+            k = rotated_spot_kernels(x, y, wt, a, 7, mirror_symmetric=True)
+        else:
+            c, s = torch.cos(a)[:, None], torch.sin(a)[:, None]
+            k = rasterize_spots(c * x - s * y, s * x + c * y, wt.expand(a.numel(), -1), 7)
+        (k * probe).sum().backward()
+        grads.append(torch.cat([dx.grad, dy.grad]))
+    assert float(grads[0].abs().max()) > 0
+    assert float((grads[0] - grads[1]).abs().max()) < 1e-9

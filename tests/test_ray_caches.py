@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from svblur import presets
+from svblur.lenses import _raytrace_numpy as rtn
 from svblur.lenses import raytrace as rt
 from svblur.psf.rays import splat_points
 
@@ -27,6 +29,20 @@ def _conic_system() -> rt.RaySystem:
         [12.0, -25.0, math.inf, 18.0], [4.0, 3.0, 2.0, 30.0], [1.0, 1.9, 1.0, 1.6, 1.0],
         conic=[0.0, -1.0, 0.0, -2.5], semi_diameter=[9.0, 8.0, 6.5, 7.0], stop=2, entrance_pupil_radius=5.0,
     )
+
+
+def _assert_same_trace(fast: rt.RayTrace, slow: rt.RayTrace, rtol: float = 0.0, atol: float = 0.0,
+                       atol_opd: float | None = None) -> None:
+    """Every field of two traces with the same shape and dtype: codes and masks equal, values to
+    ``rtol``/``atol`` (``atol_opd`` for the optical path; 0 and 0: equal to the bit)."""
+    for f in fast._fields:
+        a, b = getattr(fast, f), getattr(slow, f)
+        assert a.shape == b.shape and a.dtype == b.dtype, f
+        if a.dtype in (torch.bool, torch.int8) or (rtol == 0.0 and atol == 0.0 and atol_opd is None):
+            assert torch.equal(a, b), f
+        else:
+            tol = atol_opd if f == "opd" and atol_opd is not None else atol
+            torch.testing.assert_close(a, b, rtol=rtol, atol=tol, msg=f)
 
 
 def _random_rays(n: int, spread: float) -> rt._Rays:
@@ -136,7 +152,8 @@ def test_padded_splat_is_the_bilinear_rule():
 
 
 def _count_steps(monkeypatch, traces: list[int]) -> None:
-    """Count the fused surface steps (torch's and numpy's) into ``traces``."""
+    """Count the fused surface steps (torch's and numpy's, and the aim's front-group traces surface by
+    surface) into ``traces``."""
     for name in ("_closed_step", "_closed_step_numpy"):
         inner = getattr(rt, name)
 
@@ -144,7 +161,17 @@ def _count_steps(monkeypatch, traces: list[int]) -> None:
             traces.append(1)
             return _inner(*args, **kwargs)
 
-        monkeypatch.setattr(rt, name, counting)
+        # patched where each is called: raytrace (the tensor trace's steps) and _raytrace_numpy (the beam's)
+        for mod in (rt, rtn):
+            if hasattr(mod, name):
+                monkeypatch.setattr(mod, name, counting)
+    front = rt._numpy_front_trace
+
+    def counting_front(beam, ax, ay, stop):
+        traces.extend([1] * (stop + 1))
+        return front(beam, ax, ay, stop)
+
+    monkeypatch.setattr(rtn, "_numpy_front_trace", counting_front)  # called by rtn._numpy_stop_hit
 
 
 def test_a_new_lens_aims_from_a_kept_aim_of_a_similar_one_to_the_same_rays(monkeypatch):
@@ -235,7 +262,8 @@ def test_a_kernel_with_gradients_takes_the_torch_path_to_the_same_kernel():
 
 def _torch_only(monkeypatch) -> None:
     """Route every trace through torch (no numpy beam, no numpy surface steps)."""
-    monkeypatch.setattr(rt, "_numpy_beam", lambda *args: None)
+    for mod in (rt, rtn):  # trace_rays calls it from raytrace, the aim's stop hits from _raytrace_numpy
+        monkeypatch.setattr(mod, "_numpy_beam", lambda *args: None)
     monkeypatch.setattr(rt, "_numpy_ok", lambda *args: False)
 
 
@@ -266,14 +294,7 @@ def test_full_trace_on_numpy_gives_the_torch_trace(monkeypatch, aiming, lens):
         slow = rt.trace_rays(system, x, y, **kw)
     if lens == "conic":
         assert float(slow.lost.max()) > 0  # rays dropped: the reasons are compared where they differ
-    for f in fast._fields:
-        a, b = getattr(fast, f), getattr(slow, f)
-        assert a.shape == b.shape and a.dtype == b.dtype, f
-        if a.dtype in (torch.bool, torch.int8):
-            assert torch.equal(a, b), f
-        else:
-            tol = atol_opd if f == "opd" else atol
-            torch.testing.assert_close(a, b, rtol=1e-14, atol=tol, msg=f)
+    _assert_same_trace(fast, slow, rtol=1e-14, atol=atol, atol_opd=atol_opd)
     assert float(fast.opd.abs().max()) > 1e-6  # an OPD to compare (aberrated off axis)
 
 
@@ -292,10 +313,11 @@ def test_full_trace_with_gradients_takes_torch_to_the_same_opd():
     assert bool(torch.isfinite(g).all()) and float(g.abs().max()) > 0
 
 
-@pytest.mark.parametrize("m", [1, 3])
-def test_numpy_splat_is_the_torch_splat(monkeypatch, m):
+@pytest.mark.parametrize("m, groups", [(1, 1), (3, 1), (7, 3)])
+def test_numpy_splat_is_the_torch_splat(monkeypatch, m, groups):
     """Issue 23: a single kernel's rays without gradients splat on numpy arrays (one bincount over the
-    four corners) to the torch splat's kernel, rays off the grid dropped alike."""
+    four corners) to the torch splat's kernel, rays off the grid dropped alike; many kernels splat in
+    groups of at most ``_NUMPY_SPLAT_MAX_RAYS`` rays (here 3 kernels) to the same kernels."""
     from svblur.psf import rays as rays_mod
 
     g = torch.Generator().manual_seed(5)
@@ -304,9 +326,10 @@ def test_numpy_splat_is_the_torch_splat(monkeypatch, m):
     taken = []
     real = rays_mod._splat_numpy
     monkeypatch.setattr(rays_mod, "_splat_numpy", lambda *a: taken.append(1) or real(*a))
+    monkeypatch.setattr(rays_mod, "_NUMPY_SPLAT_MAX_RAYS", 3 * 700 if groups > 1 else 8192)
     fast = rays_mod._rasterize(X, Y, W, 11, 3)
     ref = rays_mod._rasterize(X, Y, W.clone().requires_grad_(True), 11, 3)  # the torch path
-    assert taken == [1] and ref.requires_grad
+    assert taken == [1] * groups and ref.requires_grad
     assert fast.shape == ref.shape == (m, 11, 11) and fast.dtype == F64
     torch.testing.assert_close(fast, ref.detach(), rtol=0, atol=1e-15)
     assert float(ref.detach().sum(dim=(1, 2)).min()) == pytest.approx(1.0)
@@ -328,13 +351,7 @@ def test_numpy_spot_assembly_moments_and_fitted_aim_are_the_tensor_ones(monkeypa
         mp.setattr(rt, "_numpy_aim_ok", lambda *a: False)
         slow = rt.trace_rays(system, x, y, **kw)
     assert float(slow.lost.max()) > 0
-    for f in fast._fields:
-        a, b = getattr(fast, f), getattr(slow, f)
-        assert a.shape == b.shape and a.dtype == b.dtype, f
-        if a.dtype in (torch.bool, torch.int8):
-            assert torch.equal(a, b), f
-        else:
-            torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13, msg=f)
+    _assert_same_trace(fast, slow, rtol=1e-13, atol=1e-13)
     cx, cy, p = slow.paraxial_x, slow.paraxial_y, torch.full((4,), 0.01, dtype=F64)
     got = rr._spot_moments(slow, cx, cy, p)  # numpy
     want = rr._spot_moments(slow._replace(x=slow.x.clone().requires_grad_(True)), cx, cy, p)  # torch
@@ -364,3 +381,129 @@ def test_a_single_kernel_on_numpy_is_the_tensor_kernel(monkeypatch):
     torch.testing.assert_close(fast, slow, rtol=0, atol=1e-12)
     for a, b in zip(info[1:7], info_slow[1:7], strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)  # the same trace and moments
+
+
+@pytest.mark.parametrize("sizes", [(17, 32, 32, 64), (9, 16, 64, 128), (33, 64, 40, 96)])
+def test_separable_fine_map_is_grid_sample(sizes):
+    """Issue 23: a single kernel's fine ray map as row matrix × map × column matrix (the padding
+    folded in) is ``grid_sample``'s bicubic (positions) and bilinear (weights) interpolation of the
+    padded map, to rounding, on random maps."""
+    from svblur.psf import real_rays as rr
+
+    nr, na, fr, fa = sizes
+    g = torch.Generator().manual_seed(nr)
+    maps = torch.rand(4, nr * na, generator=g, dtype=F64) * 10 - 5  # 4 maps (channels)
+    grid, _, rdr = rr._fine_grid(nr, na, fr, fa)
+    padded = rr._pad_map(maps, nr, na)  # [4, 1, nr + 2, na + 4]
+    grid4 = grid.expand(4, fr, fa, 2)
+    cub = torch.nn.functional.grid_sample(padded, grid4, mode="bicubic", align_corners=True, padding_mode="border")
+    lin = torch.nn.functional.grid_sample(padded, grid4, mode="bilinear", align_corners=True)
+    wy_c, wy_l, wx_c, wx_l, perm, _ = rr._fine_map_weights(nr, na, fr, fa)
+    m = maps.numpy().reshape(4, nr, na)
+    m = np.concatenate((m[:, 1:2, perm], m), 1)  # the row through the axis in front
+    got_c = wy_c @ (m.reshape(-1, na) @ wx_c).reshape(4, nr + 1, fa)
+    got_l = wy_l @ (m.reshape(-1, na) @ wx_l).reshape(4, nr + 1, fa)
+    np.testing.assert_allclose(got_c, cub[:, 0].numpy(), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(got_l, lin[:, 0].numpy() * rdr.numpy()[:, None], rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("s", [1, 3, 4])
+def test_numpy_splat_of_a_small_spot_is_the_torch_splat(s):
+    """Issue 23: the numpy splat (straight onto padded pixels, over lane copies of the grid) gives the
+    torch splat's kernel for a spot of a few pixels (most points in a few cells), rays off the grid
+    (every side) dropped alike, at each sub-pixel factor (s = 1: a point past the right edge two
+    fine cells out)."""
+    from svblur.psf import rays as rays_mod
+
+    g = torch.Generator().manual_seed(s)
+    X = torch.cat((torch.randn(1, 3000, generator=g, dtype=F64) * 0.4,
+                   (torch.rand(1, 200, generator=g, dtype=F64) - 0.5) * 14), 1)
+    Y = torch.cat((torch.randn(1, 3000, generator=g, dtype=F64) * 0.4 + 0.3,
+                   (torch.rand(1, 200, generator=g, dtype=F64) - 0.5) * 14), 1)
+    W = torch.rand(1, 3200, generator=g, dtype=F64)
+    fast = rays_mod._rasterize(X, Y, W, 9, s)
+    ref = rays_mod._rasterize(X, Y, W.clone().requires_grad_(True), 9, s).detach()  # the torch path
+    torch.testing.assert_close(fast, ref, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("case", ["3 wavelengths, s=4", "one wavelength, wide spot, s=3"])
+def test_single_kernels_on_numpy_are_the_tensor_kernels(monkeypatch, case):
+    """Issue 23: the numpy single-kernel path (its fine map as matrix products) gives the tensor
+    path's kernel to 1e-12 at the smallest fine map and at a larger one (one wavelength, a wide spot:
+    another set of interpolation matrices)."""
+    from svblur import psf_kernel
+    from svblur.psf import real_rays as rr
+
+    lens = presets.cooke_triplet()
+    kw = dict(model="real_rays", plane="sensor", dtype=F64)
+    if case.startswith("one"):
+        kw.update(wavelength=587.6e-6, supersample=3)
+        x, y, p = 2.0, 14.0, 0.002
+    else:
+        x, y, p = -1.0, 6.0, 0.008
+    taken = []
+    real = rr._single_kernel_numpy
+    monkeypatch.setattr(rr, "_single_kernel_numpy", lambda *a: taken.append(a[4]) or real(*a))
+    fast = psf_kernel(lens, x, y, p, 31, **kw)
+    assert len(taken) == 1 and (taken[0] > 64) == case.startswith("one")  # a larger fine map there
+    monkeypatch.setattr(rr, "_single_kernel_numpy", lambda *a: None)
+    slow = psf_kernel(lens, x, y, p, 31, **kw)
+    assert float(slow.max()) < 0.9  # not a delta
+    torch.testing.assert_close(fast, slow, rtol=0, atol=1e-12)
+
+
+def test_numpy_step_fast_path_when_every_ray_passes(monkeypatch):
+    """Issue 23: when every ray meets, refracts at and passes each surface (a thin beam near the
+    axis of the conic system: a sphere, a parabola, a flat, a hyperbola), the numpy step skips its
+    masks and gives the torch step's rays."""
+    system = _conic_system()
+    rays = _random_rays(400, 0.05)
+    rays = rays._replace(x=rays.x * 0.2, y=rays.y * 0.2)
+    fast = rt.trace_through(rays, system, system.index, 0, system.n_surfaces, clip=True, nd=1)
+    monkeypatch.setattr(rt, "_numpy_ok", lambda *args: False)
+    ref = rt.trace_through(rays, system, system.index, 0, system.n_surfaces, clip=True, nd=1)
+    assert int(ref.reason.abs().sum()) == 0  # every ray arrived
+    assert torch.equal(fast.reason, ref.reason)
+    for a, b in zip(fast[:7], ref[:7], strict=True):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-13)
+
+
+def test_plain_broadcast_shapes_is_torchs():
+    """Issue 23: svblur's broadcast_shapes (plain Python) answers as ``torch.broadcast_shapes``,
+    mismatches included (RuntimeError)."""
+    import itertools
+
+    from svblur._checks import broadcast_shapes
+
+    shapes = [(), (1,), (3,), (2, 1), (1, 3), (2, 3), (0,), (1, 0), (4, 1, 3), torch.Size([3, 1])]
+    for k in (2, 3):
+        for combo in itertools.product(shapes, repeat=k):
+            try:
+                want = torch.broadcast_shapes(*combo)
+            except RuntimeError:
+                with pytest.raises(RuntimeError):
+                    broadcast_shapes(*combo)
+                continue
+            got = broadcast_shapes(*combo)
+            assert isinstance(got, torch.Size) and got == want, combo
+
+
+@pytest.mark.parametrize("lens", ["cooke", "conic"])
+def test_numpy_assembly_of_the_full_trace_is_the_tensor_assembly(monkeypatch, lens):
+    """Issue 23: the full trace's assembly on numpy arrays (:func:`rt._assemble_numpy`: weights, reference
+    sphere and fields, tensors made once) gives :func:`rt._assemble`'s trace bit for bit: every field,
+    dtype and shape, on a trace where every ray arrives (the shortcut without masks) and on one that loses
+    rays to rims, misses and total internal reflection (the masked branch; the sums stay torch's)."""
+    if lens == "cooke":
+        system, x, y = rt.ray_system(presets.cooke_triplet()), 0.0, 9.0
+    else:
+        system = _conic_system()
+        x, y = torch.tensor([0.0, 2.0, 2.5, 4.0], dtype=F64), torch.tensor([0.0, 1.0, 1.5, -2.0], dtype=F64)
+    kw = dict(pupil=rt.pupil_grid(6, 12), aim_tolerance=1e-4)
+    fast = rt.trace_rays(system, x, y, **kw)
+    with monkeypatch.context() as m:
+        m.setattr(rt, "_assemble_numpy", rt._assemble)
+        slow = rt.trace_rays(system, x, y, **kw)
+    assert (float(fast.lost.max()) > 0) == (lens == "conic")
+    _assert_same_trace(fast, slow)  # bit for bit

@@ -244,15 +244,16 @@ def test_a_single_kernels_cached_dft_matrix_is_the_uncached_one_and_never_stale(
 @pytest.mark.parametrize("y", [9.0, 21.0])  # mid-field and near the edge (x = 0: the turn is the identity)
 def test_prescription_fit_and_table_on_numpy_are_the_torch_ones(y: float, monkeypatch: pytest.MonkeyPatch) -> None:
     """The no-grad float64 numpy paths of a prescription's wave kernel (issue 23, wave9: the map's fit and the
-    ray table's images) give the torch paths' values to the rounding of the products: each stage compared on
-    the same rays (the fit's outputs to 1e-12 relative, the table's images to 1e-12 of their range), and the
-    polychromatic kernel of the whole call to 1e-12 of its peak, at a turned off-axis point as well."""
+    ray table's images; wave10: the coarse rays turned back) give the torch paths' values: the coarse rays
+    bit for bit, the fit's outputs to 1e-12 relative, the table's images to 1e-12 of their range, each stage
+    compared on the same rays, and the polychromatic kernel of the whole call to 1e-12 of its peak, at a
+    turned off-axis point as well."""
     from svblur import presets
     from svblur.psf import real_pupil as rp
 
     pr = presets.cooke_triplet()
     seen: dict[str, tuple] = {}
-    fit_np, table_np = rp._fit_numpy, rp._table_images_numpy
+    fit_np, table_np, coarse_np = rp._fit_numpy, rp._table_images_numpy, rp._coarse_back_numpy
 
     def spy_fit(*a: object) -> tuple:
         seen["fit"] = a
@@ -262,13 +263,25 @@ def test_prescription_fit_and_table_on_numpy_are_the_torch_ones(y: float, monkey
         seen["table"] = a
         return table_np(*a)  # type: ignore[arg-type]
 
+    def spy_coarse(*a: object) -> object:
+        seen["coarse"] = a
+        return coarse_np(*a)  # type: ignore[arg-type]
+
     monkeypatch.setattr(rp, "_fit_numpy", spy_fit)
     monkeypatch.setattr(rp, "_table_images_numpy", spy_table)
+    monkeypatch.setattr(rp, "_coarse_back_numpy", spy_coarse)
     for x in (0.0, 0.3 * y):
         seen.clear()
         k_np = rp.prescription_diffraction_kernel(pr, x, y, 0.004, 15, plane="sensor", dtype=torch.float64)
-        assert set(seen) == {"fit", "table"}  # both numpy paths taken
-        for a, b in zip(fit_np(*seen["fit"]), rp._fit(*seen["fit"]), strict=True):
+        assert set(seen) == {"fit", "table", "coarse"}  # the numpy paths taken
+        tr, part, *turn = seen["coarse"]
+        coarse_t = rp._coarse_back(rp._rays(tr, part), *turn)
+        coarse = seen["fit"][0]
+        assert isinstance(coarse.x, np.ndarray)
+        for f in coarse_t._fields:
+            a, b = getattr(coarse, f), getattr(coarse_t, f)
+            assert torch.equal(a if isinstance(a, torch.Tensor) else torch.from_numpy(np.array(a)), b), f
+        for a, b in zip(fit_np(*seen["fit"]), rp._fit(coarse_t, *seen["fit"][1:]), strict=True):
             assert a.shape == b.shape and a.dtype == b.dtype
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
         tr, part, *rest = seen["table"]
@@ -276,12 +289,15 @@ def test_prescription_fit_and_table_on_numpy_are_the_torch_ones(y: float, monkey
         scale = t_t.images.abs().amax(dim=(0, 2, 3), keepdim=True)
         assert float(((t_np.images - t_t.images).abs() / scale).max()) < 1e-12
         assert t_np.all_valid == t_t.all_valid and torch.equal(t_np.ix, t_t.ix) and torch.equal(t_np.iy, t_t.iy)
-        # the whole call on the torch paths
+        # the whole call on the torch paths; and the torch fit on the numpy coarse rays (_coarse_tensors: what a
+        # gradient through the kernel centre takes)
         with monkeypatch.context() as m:
             m.setattr(rp, "_numpy_fit_ok", lambda *a: False)
-            m.setattr(rp, "_table_images_numpy", lambda tr, part, *a: rp._table_images(rp._rays(tr, part), *a))
+            k_f = rp.prescription_diffraction_kernel(pr, x, y, 0.004, 15, plane="sensor", dtype=torch.float64)
+            m.setattr(rp, "_numpy_rays", lambda tr: False)
             k_t = rp.prescription_diffraction_kernel(pr, x, y, 0.004, 15, plane="sensor", dtype=torch.float64)
         assert float((k_np - k_t).abs().max()) < 1e-12 * float(k_t.max())
+        assert float((k_f - k_t).abs().max()) < 1e-12 * float(k_t.max())
 
 
 def test_prescription_wave_kernel_keeps_its_gradient_through_the_cached_setup() -> None:
@@ -326,3 +342,32 @@ def test_prescription_wave_kernel_keeps_its_gradient_through_the_cached_setup() 
     after = prescription_diffraction_kernel(system, 0.0, y, 0.004, 15, plane="sensor", dtype=f64)
     assert torch.equal(before, after)
 
+
+
+def test_table_extension_operator_is_the_least_squares_fit_and_extends_polynomials_exactly() -> None:
+    """The ray table's cached extension operator (issue 21, wave10: built from the fitted and the unknown
+    cells' monomials on numpy, by Cholesky) has the monomials of ``monomial_values`` bit for bit; it extends
+    a polynomial of its degree (8) to 1e-4 of its range (the fit's 1e-9 relative ridge biases the
+    extrapolation to the table's corners: measured 2e-5; a wrong basis or solve errs by O(1)); and it is the
+    general per-mask least-squares fit of ``_extend_smooth`` (the path of pupils with different masks) to
+    1e-9 of the values' range on random values."""
+    from svblur.lenses.polynomials import monomial_values
+    from svblur.psf import real_pupil as rp
+
+    m = rp.TRACE_SAMPLES
+    cgx, cgy, disk = rp._table_cells(m, True)[:3]
+    gx, gy, known = cgx.reshape(-1), cgy.reshape(-1), disk.reshape(-1)
+    idx_sub, idx_unknown, fit_t, basis_t = rp._extension_operator(known, gx, gy, 8)
+    assert torch.equal(idx_unknown, torch.nonzero(~known).reshape(-1))
+    assert torch.equal(basis_t, monomial_values(gx, gy, 8)[idx_unknown].T)
+    poly = 0.3 + gx ** 3 * gy ** 2 - 0.7 * gx ** 8 + 0.2 * gy ** 7 * gx - gy ** 4
+    ext = (poly[idx_sub] @ fit_t) @ basis_t
+    assert float((ext - poly[idx_unknown]).abs().max()) < 1e-4 * float(poly.abs().max())
+    # two masks (the disk, and the disk less one inner cell): _extend_smooth's general fit, per mask
+    other = known.clone()
+    other[int(idx_sub[torch.nonzero(known[idx_sub]).reshape(-1)[0]])] = False  # a fitted cell inside the disk
+    values = torch.randn(2, 3, m * m, dtype=torch.float64, generator=torch.Generator().manual_seed(21))
+    general = rp._extend_smooth(values, torch.stack((known, other)), gx, gy)[0]
+    cached = values[0].clone()
+    cached[:, idx_unknown] = (values[0][:, idx_sub] @ fit_t) @ basis_t
+    assert float((general - cached).abs().max()) < 1e-9 * float(values.abs().max())

@@ -148,30 +148,32 @@ class _Mirror:
 
 
 def _symmetry_plan(off_y: Tensor, off_x: Tensor, centred: bool, kernel_size: int, symmetry: str) -> _SymmetryPlan:
+    # index bookkeeping on a few nodes: numpy (a dozen small torch ops cost more than the plan, more so on a
+    # process's first build, issue 21); the plan's tensors are made once at the end
     gy, gx = off_y.numel(), off_x.numel()
-    full_y, full_x = torch.meshgrid(off_y, off_x, indexing="ij")
+    oy, ox = off_y.detach().cpu().numpy(), off_x.detach().cpu().numpy()
+    t = torch.from_numpy
     if symmetry == "none" or not centred or kernel_size % 2 == 0 or gy * gx == 1:
-        return _SymmetryPlan(px=full_x.reshape(-1), py=full_y.reshape(-1), kind="none")
+        full_y, full_x = np.meshgrid(oy, ox, indexing="ij")
+        return _SymmetryPlan(px=t(full_x.reshape(-1)), py=t(full_y.reshape(-1)), kind="none")
     hy, hx = gy // 2, gx // 2
-    vy, vx = off_y[hy:], off_x[hx:]  # non-negative offsets, ascending
-    ny, nx = vy.numel(), vx.numel()
-    rows = torch.arange(gy)
-    cols = torch.arange(gx)
-    row_index = torch.where(rows >= hy, rows, gy - 1 - rows) - hy
-    col_index = torch.where(cols >= hx, cols, gx - 1 - cols) - hx
-    row_flip, col_flip = rows < hy, cols < hx
-    transposable = ny == nx and bool(torch.equal(vy, vx))
-    if transposable:
-        a, b = torch.triu_indices(ny, nx)  # computed nodes: y = v[a] <= x = v[b]
-        lookup = torch.full((ny, nx), -1, dtype=torch.long)
-        lookup[a, b] = torch.arange(a.numel())
-        aa, bb = torch.meshgrid(torch.arange(ny), torch.arange(nx), indexing="ij")
-        quad_index = lookup[torch.minimum(aa, bb), torch.maximum(aa, bb)].reshape(-1)
-        return _SymmetryPlan(px=vx[b], py=vy[a], kind="mirror+transpose", mirror=_Mirror(
-            quad_index, aa > bb, row_index, row_flip, col_index, col_flip, (ny, nx)))
-    qy, qx = torch.meshgrid(vy, vx, indexing="ij")
-    return _SymmetryPlan(px=qx.reshape(-1), py=qy.reshape(-1), kind="mirror", mirror=_Mirror(
-        torch.arange(ny * nx), torch.zeros(ny, nx, dtype=torch.bool), row_index, row_flip, col_index, col_flip,
+    vy, vx = oy[hy:], ox[hx:]  # non-negative offsets, ascending
+    ny, nx = vy.size, vx.size
+    rows, cols = np.arange(gy), np.arange(gx)
+    row_index = t(np.where(rows >= hy, rows, gy - 1 - rows) - hy)
+    col_index = t(np.where(cols >= hx, cols, gx - 1 - cols) - hx)
+    row_flip, col_flip = t(rows < hy), t(cols < hx)
+    if ny == nx and np.array_equal(vy, vx):  # transposable
+        a, b = np.triu_indices(ny, 0, nx)  # computed nodes: y = v[a] <= x = v[b]
+        lookup = np.full((ny, nx), -1, dtype=np.int64)
+        lookup[a, b] = np.arange(a.size)
+        aa, bb = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+        quad_index = lookup[np.minimum(aa, bb), np.maximum(aa, bb)].reshape(-1)
+        return _SymmetryPlan(px=t(vx[b]), py=t(vy[a]), kind="mirror+transpose", mirror=_Mirror(
+            t(quad_index), t(aa > bb), row_index, row_flip, col_index, col_flip, (ny, nx)))
+    qy, qx = np.meshgrid(vy, vx, indexing="ij")
+    return _SymmetryPlan(px=t(qx.reshape(-1)), py=t(qy.reshape(-1)), kind="mirror", mirror=_Mirror(
+        t(np.arange(ny * nx)), torch.zeros(ny, nx, dtype=torch.bool), row_index, row_flip, col_index, col_flip,
         (ny, nx)))
 
 

@@ -196,22 +196,47 @@ def rotated_spot_kernels(dx: Tensor, dy: Tensor, weight: Tensor, angles: Tensor,
         c, sn = torch.cos(a).to(dx.dtype)[:, None], torch.sin(a).to(dx.dtype)[:, None]
         return rasterize_spots(c * dx - sn * dy, sn * dx + c * dy, weight.expand(a.numel(), -1), K,
                                supersample=supersample)
-    quarter = math.pi / 2
-    q = torch.floor(a / quarter + 1e-12)
-    psi = a - q * quarter  # in [0, π/2)
-    fold = mirror_symmetric & (psi > math.pi / 4 + 1e-12)
-    base = torch.where(fold, quarter - psi, psi)
-    key = torch.round(base * 1e9)  # equal angles splatted once
-    uniq, inverse = torch.unique(key, return_inverse=True)
-    ub = uniq.to(torch.float64) / 1e9
+    base, inverse, combo = _fold_angles(a.detach().cpu().numpy(), mirror_symmetric)
+    ub = torch.as_tensor(base, dtype=torch.float64)
     c, sn = torch.cos(ub).to(dx.dtype)[:, None], torch.sin(ub).to(dx.dtype)[:, None]
     kb = rasterize_spots(c * dx - sn * dy, sn * dx + c * dy, weight.expand(ub.numel(), -1), K, supersample=supersample)
-    out = kb[inverse]
-    out = torch.where(fold[:, None, None], out.transpose(-1, -2), out)
-    turns = q.long().remainder(4)
-    # a quarter turn (x, y) -> (−y, x) on [row, col]: new[r, c] = old[K−1−c, r]
-    rot = [out, out.transpose(-1, -2).flip(-1), out.flip(-1).flip(-2), out.transpose(-1, -2).flip(-2)]
-    return torch.stack(rot, 0)[turns, torch.arange(a.numel())]
+    # every sector's kernel is a permutation of its base angle's: one gather (:func:`_quarter_turn_index`)
+    index = inverse[:, None] * (K * K) + _quarter_turn_index(K)[combo]
+    return kb.reshape(-1)[torch.from_numpy(index).to(kb.device)].reshape(a.numel(), K, K)
+
+
+def _fold_angles(a: np.ndarray, mirror_symmetric: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Angles ``a [n]`` (rad) as quarter turns of base angles: the distinct base angles in ``[0, π/2)``
+    (``[0, π/4]`` with ``mirror_symmetric``: ``k(π/2 − ψ) = k(ψ)ᵀ``), each angle's base (``inverse``) and
+    its :func:`_quarter_turn_index` row ``2·turns + fold``. Plain numpy on a few angles (the bookkeeping of
+    a polar build is no torch work)."""
+    quarter = math.pi / 2
+    q = np.floor(a / quarter + 1e-12)
+    psi = a - q * quarter  # in [0, π/2)
+    fold = (psi > math.pi / 4 + 1e-12) & mirror_symmetric
+    key = np.round(np.where(fold, quarter - psi, psi) * 1e9)  # equal angles splatted once
+    uniq, inverse = np.unique(key, return_inverse=True)
+    turns = q.astype(np.int64) % 4
+    return uniq / 1e9, inverse.reshape(-1), 2 * turns + fold
+
+
+_QUARTER_TURNS: dict[int, np.ndarray] = {}
+
+
+def _quarter_turn_index(K: int) -> np.ndarray:
+    """``[8, K·K]``: for ``2·turns + fold``, the flat pixel of the base kernel each pixel of the sector
+    kernel takes: the transpose when folded, then ``turns`` quarter turns ``(x, y) → (−y, x)`` on
+    ``[row, col]`` (``new[r, c] = old[K−1−c, r]``). Built once per K and process (a few µs)."""
+    hit = _QUARTER_TURNS.get(K)
+    if hit is None:
+        grid = np.arange(K * K, dtype=np.int64).reshape(K, K)
+        rows = []
+        for turns in range(4):
+            for fold in (False, True):
+                g = grid.T if fold else grid
+                rows.append((g, g.T[:, ::-1], g[::-1, ::-1], g.T[::-1, :])[turns].reshape(-1))
+        hit = _QUARTER_TURNS[K] = np.stack(rows)
+    return hit
 
 
 def rotation_clipped(kernels: Tensor, angles: Tensor) -> float:

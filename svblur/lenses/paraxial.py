@@ -16,7 +16,9 @@ float64 tensors with a batch shape ``[*b]`` and is differentiable.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, overload
 
 import torch
 from torch import Tensor
@@ -124,25 +126,46 @@ class Paraxial:
         return 1.0 / self.efl
 
 
+@overload
 def ynu_trace(
     y: Tensor, nu: Tensor, curvature: Tensor, thickness: Tensor, index: Tensor, upto: int | None = None,
     power: Tensor | None = None,
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor]: ...
+
+
+@overload
+def ynu_trace(
+    y: float, nu: float, curvature: Sequence[float], thickness: Sequence[float], index: Sequence[float],
+    upto: int | None = None, power: Sequence[float] | None = None,
+) -> tuple[float, float]: ...
+
+
+def ynu_trace(
+    y: Any, nu: Any, curvature: Any, thickness: Any, index: Any, upto: int | None = None, power: Any = None,
+) -> tuple[Any, Any]:
     """The paraxial y–nu trace (Welford eq. 2.11), the one implementation of svblur: refraction
     nu′ = nu − y c (n′ − n) − y φ (φ = 1/f of an ideal thin lens, ``power [..., N]``, else 0),
     transfer y ← y + t·(nu′/n′), from the first vertex plane.
 
     Returns ``(y, nu)`` at surface ``upto`` (before refracting it) or, with ``upto=None``, after
     the last surface at its vertex plane. :func:`trace_yu` keeps every surface's values; the real
-    tracer (:mod:`svblur.lenses.raytrace`) uses this one for its pupils and focus.
+    tracer (:mod:`svblur.lenses.raytrace`) uses this one for its pupils and focus. The surface data
+    may also be sequences of Python floats (one unbatched lens without gradients: the same
+    arithmetic in the same order, a few µs instead of a tensor operation per term, issue 23).
     """
-    last = curvature.shape[-1] if upto is None else upto
+    if isinstance(curvature, Tensor):
+        last = curvature.shape[-1] if upto is None else upto
+        c, nn, tt = curvature.unbind(-1), index.unbind(-1), thickness.unbind(-1)
+        pw = None if power is None else power.unbind(-1)
+    else:
+        last = len(curvature) if upto is None else upto
+        c, nn, tt, pw = curvature, index, thickness, power
     for i in range(last):
-        nu = nu - y * curvature[..., i] * (index[..., i + 1] - index[..., i])
-        if power is not None:
-            nu = nu - y * power[..., i]
+        nu = nu - y * c[i] * (nn[i + 1] - nn[i])
+        if pw is not None:
+            nu = nu - y * pw[i]
         if i < last - 1 or upto is not None:
-            y = y + thickness[..., i] * (nu / index[..., i + 1])
+            y = y + tt[i] * (nu / nn[i + 1])
     return y, nu
 
 

@@ -36,9 +36,7 @@ exit-pupil reference sphere) and ch. 5; Spencer & Murty, JOSA 52, 672 (1962).
 """
 from __future__ import annotations
 
-import functools
 import math
-from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -47,9 +45,58 @@ from torch import Tensor
 
 from .._checks import as_float64, broadcast_shapes, check_choice, check_positive_int
 from .._quadrature import gauss_legendre
+from ._ray_system import (  # noqa: F401 (re-exported: other modules and tests use raytrace.<name>)
+    _AIM_MAPS,  # noqa: F401
+    _AIM_MAPS_MAX,  # noqa: F401
+    _MAP_DEGREE,  # noqa: F401
+    _PLANS,  # noqa: F401
+    _PLANS_MAX,  # noqa: F401
+    REASONS,  # noqa: F401
+    ParaxialData,  # noqa: F401
+    RaySystem,  # noqa: F401
+    _closed_floats,  # noqa: F401
+    _control_set,  # noqa: F401
+    _media,  # noqa: F401
+    _memo,  # noqa: F401
+    _numpy_media,  # noqa: F401
+    _Surface,  # noqa: F401
+    _surface_floats,  # noqa: F401
+    _surface_plan,  # noqa: F401
+    _system_paraxial,  # noqa: F401
+    _system_paraxial_floats,  # noqa: F401
+    _system_tensors,  # noqa: F401
+    _warm_tag,  # noqa: F401
+    system_paraxial,  # noqa: F401
+)
+from ._raytrace_numpy import (  # noqa: F401 (re-exported)
+    _NP_CODES,  # noqa: F401
+    _NP_PARKED,  # noqa: F401
+    _broyden_numpy,
+    _closed_step_numpy,  # noqa: F401
+    _control_aim_numpy,  # noqa: F401
+    _control_set_numpy,  # noqa: F401
+    _converged,  # noqa: F401
+    _fitted_aim_numpy,  # noqa: F401
+    _monomial_powers,  # noqa: F401
+    _monomial_values_numpy,  # noqa: F401
+    _np_addcmul,  # noqa: F401
+    _numpy_beam,  # noqa: F401
+    _numpy_front_trace,  # noqa: F401
+    _numpy_launch,  # noqa: F401
+    _numpy_segment,  # noqa: F401
+    _numpy_steps,  # noqa: F401
+    _numpy_stop_hit,  # noqa: F401
+    _numpy_trace,  # noqa: F401
+    _NumpyBeam,  # noqa: F401
+    _radius_weights,  # noqa: F401
+    _split_hits,  # noqa: F401
+    _warm_entry,  # noqa: F401
+    _warm_pool,  # noqa: F401
+    _warm_start_numpy,  # noqa: F401
+    _weights_numpy,  # noqa: F401
+)
 from ._surfaces import ideal_lens, intersect, refract, sag_slope, surface_normal
 from .paraxial import ynu_trace as _ynu  # the one y–nu trace (issue 17)
-from .polynomials import monomial_values
 from .polynomials import monomials as _monomials  # one home, shared with psf/real_pupil.py
 from .prescription import _needs_grad
 
@@ -74,166 +121,7 @@ __all__ = [
     "spot_diagram",
 ]
 
-#: Codes in :attr:`RayTrace.reason`: why a ray was dropped (0 = it arrived).
-REASONS = {0: "arrived", 1: "missed a surface", 2: "vignetted", 3: "total internal reflection", 4: "not aimed"}
 RAY_AIMINGS = ("real", "paraxial")
-
-
-class RaySystem(NamedTuple):
-    """A lens as the tracer sees it (float64 tensors; ``*b`` a lens batch, W wavelengths, N surfaces).
-
-    curvature, conic, thickness, semi_diameter : ``[*b, N]`` (semi_diameter ``inf``: no clip)
-    aspheric : ``[*b, N, A]`` (A4, A6, ...; A may be 0)
-    index : ``[*b, W, N+1]``: index[..., 0] object space, index[..., i+1] after surface i
-    primary_index : ``[*b, N+1]`` at the primary wavelength (pupils, field naming)
-    stop : int, the stop surface
-    object_distance : ``[*b]`` from the first vertex (> 0 for a real object; ``inf`` allowed)
-    entrance_pupil_radius : ``[*b]`` (mm)
-    wavelengths, wavelength_weights : ``[W]`` (mm; weights sum to 1)
-    ideal_power : ``[N]`` or None: 1/f of the ideal thin lenses (0 elsewhere), not batched
-    odd_aspheric : ``[N, P]`` or None: odd terms B3, B5, ... of the sag (Zemax ODDASPHE), not batched
-    """
-
-    curvature: Tensor
-    conic: Tensor
-    aspheric: Tensor
-    thickness: Tensor
-    semi_diameter: Tensor
-    index: Tensor  # type: ignore[assignment]  # shadows tuple.index; the name the team uses
-    primary_index: Tensor
-    stop: int
-    object_distance: Tensor
-    entrance_pupil_radius: Tensor
-    wavelengths: Tensor
-    wavelength_weights: Tensor
-    ideal_power: Tensor | None = None
-    odd_aspheric: Tensor | None = None
-
-    @property
-    def batch_shape(self) -> torch.Size:
-        return self.curvature.shape[:-1]
-
-    @property
-    def n_surfaces(self) -> int:
-        return int(self.curvature.shape[-1])
-
-    @property
-    def vertex_z(self) -> Tensor:
-        """``[*b, N]`` axial position of each vertex."""
-        t = self.thickness
-        return torch.cumsum(torch.cat((torch.zeros_like(t[..., :1]), t[..., :-1]), -1), -1)
-
-    @property
-    def image_z(self) -> Tensor:
-        """``[*b]`` axial position of the image plane (the sensor)."""
-        return self.thickness.sum(-1)
-
-    @classmethod
-    def from_arrays(
-        cls, radius: Sequence[float] | Tensor, thickness: Sequence[float] | Tensor,
-        index: Sequence[float] | Tensor, *, conic: Sequence[float] | Tensor | None = None,
-        aspheric: Tensor | None = None, semi_diameter: Sequence[float] | Tensor | None = None,
-        stop: int = 0, object_distance: float | Tensor = math.inf, entrance_pupil_radius: float | Tensor = 1.0,
-        wavelengths: Sequence[float] | Tensor | None = None, wavelength_weights: Sequence[float] | Tensor | None = None,
-    ) -> RaySystem:
-        """A system from radii (``inf`` = flat), thicknesses and indices ``[..., (W,) N+1]``.
-
-        ``index`` of shape ``[*b, N+1]`` is one wavelength; ``[*b, W, N+1]`` several (the first
-        is the primary). Raises ValueError on inconsistent lengths or a stop out of range.
-        """
-        r = torch.as_tensor(radius, dtype=torch.float64)
-        c = torch.where(torch.isinf(r), torch.zeros_like(r), 1.0 / torch.where(torch.isinf(r), torch.ones_like(r), r))
-        t = torch.as_tensor(thickness, dtype=torch.float64)
-        n = torch.as_tensor(index, dtype=torch.float64)
-        ns = c.shape[-1]
-        if t.shape[-1] != ns or n.shape[-1] != ns + 1:
-            raise ValueError(
-                f"radius ({ns}), thickness ({t.shape[-1]}) and index ({n.shape[-1]}, must be N+1) lengths disagree"
-            )
-        if not 0 <= stop < ns:
-            raise ValueError(f"stop must be a surface number in [0, {ns - 1}], got {stop}")
-        if n.dim() == c.dim():
-            n = n.unsqueeze(-2)
-        w = n.shape[-2]
-        k = torch.zeros_like(c) if conic is None else torch.as_tensor(conic, dtype=torch.float64)
-        a = torch.zeros(c.shape + (0,), dtype=torch.float64) if aspheric is None else torch.as_tensor(
-            aspheric, dtype=torch.float64)
-        sd = (torch.full_like(c, math.inf) if semi_diameter is None
-              else torch.as_tensor(semi_diameter, dtype=torch.float64))
-        lam = torch.full((w,), 0.5875618e-3, dtype=torch.float64) if wavelengths is None else torch.as_tensor(
-            wavelengths, dtype=torch.float64)
-        ww = torch.full((w,), 1.0 / w, dtype=torch.float64) if wavelength_weights is None else torch.as_tensor(
-            wavelength_weights, dtype=torch.float64)
-        b = torch.broadcast_shapes(c.shape[:-1], t.shape[:-1], n.shape[:-2], k.shape[:-1], sd.shape[:-1])
-        return cls(
-            c.expand(b + (ns,)), k.expand(b + (ns,)), a.expand(b + a.shape[-2:]), t.expand(b + (ns,)),
-            sd.expand(b + (ns,)), n.expand(b + n.shape[-2:]), n[..., 0, :].expand(b + (ns + 1,)), stop,
-            torch.as_tensor(object_distance, dtype=torch.float64).expand(b),
-            torch.as_tensor(entrance_pupil_radius, dtype=torch.float64).expand(b), lam, ww / ww.sum(),
-        )
-
-
-# ----------------------------------------------------------------------------- paraxial (y–nu)
-class ParaxialData(NamedTuple):
-    """First-order data the tracer needs (``[*b]`` float64, primary wavelength; positions from vertex 1).
-
-    entrance_pupil_z, entrance_pupil_radius, exit_pupil_z, stop_radius (paraxial marginal height
-    at the stop), gaussian_image_z (paraxial focus), image_height_factor g (ideal image height per
-    unit object-space chief slope at infinity, or the magnification m for a finite object),
-    infinite (bool: object at infinity).
-    """
-
-    entrance_pupil_z: Tensor
-    entrance_pupil_radius: Tensor
-    exit_pupil_z: Tensor
-    stop_radius: Tensor
-    gaussian_image_z: Tensor
-    image_height_factor: Tensor
-    infinite: Tensor
-
-
-def system_paraxial(system: RaySystem) -> ParaxialData:
-    """Entrance/exit pupils, stop radius, paraxial focus and the field scale, by y–nu traces.
-
-    Two rays from the first vertex plane, A = (y 1, nu 0) and B = (y 0, nu 1), reach the stop at
-    heights y_A, y_B; the chief ray (through the stop centre) then crosses the axis in object
-    space at z_ep = n₀ y_B / y_A (Welford §2.4). The exit pupil is where that chief ray crosses the
-    axis in image space. Kept per system (identity and tensor versions) while no gradient flows.
-    """
-    out: ParaxialData = _memo(system, "paraxial", lambda: _system_paraxial(system))
-    return out
-
-
-def _system_paraxial(system: RaySystem) -> ParaxialData:
-    c, t, n = system.curvature, system.thickness, system.primary_index
-    one, zero = torch.ones_like(c[..., 0]), torch.zeros_like(c[..., 0])
-    s = system.stop
-    pw = system.ideal_power
-    ya, _ = _ynu(one, zero, c, t, n, upto=s, power=pw)
-    yb, _ = _ynu(zero, one, c, t, n, upto=s, power=pw)
-    n0 = n[..., 0]
-    z_ep = n0 * yb / ya
-    d = system.object_distance
-    infinite = torch.isinf(d)
-    d_f = torch.where(infinite, torch.ones_like(d), d)
-    R = system.entrance_pupil_radius
-    z_last = system.vertex_z[..., -1]
-    # chief ray with unit object-space slope (infinite object) or from unit object height (finite)
-    u_c = torch.where(infinite, one, -1.0 / (z_ep + d_f))
-    y0_c = -u_c * z_ep  # crosses z_ep at height 0
-    # marginal ray: parallel at height R (infinite) or from the axial object point through the EP rim
-    u_m = torch.where(infinite, zero, R / (z_ep + d_f))
-    y0_m = torch.where(infinite, R, u_m * d_f)
-    r_stop = y0_m * ya + n0 * u_m * yb
-    ym, num = _ynu(y0_m, n0 * u_m, c, t, n, power=pw)
-    yc, nuc = _ynu(y0_c, n0 * u_c, c, t, n, power=pw)
-    n_img = n[..., -1]
-    um, uc = num / n_img, nuc / n_img
-    tiny = torch.full_like(um, 1e-300)
-    z_gauss = z_last - ym / torch.where(um.abs() > 1e-300, um, tiny)
-    z_xp = z_last - yc / torch.where(uc.abs() > 1e-300, uc, tiny)
-    g = yc + uc * (z_gauss - z_last)  # chief height at the paraxial focus (per unit slope / height)
-    return ParaxialData(z_ep, R, z_xp, r_stop, z_gauss, g, infinite)
 
 
 # ----------------------------------------------------------------------------- the sequential trace
@@ -252,91 +140,6 @@ def _s(t: Tensor, i: int, nd: int) -> Tensor:
     """Surface parameter i of ``[*b, N]`` viewed as ``[*b] + (1,)*nd`` to broadcast with rays."""
     v = t[..., i]
     return v.reshape(v.shape + (1,) * nd)
-
-
-class _Surface(NamedTuple):
-    """What one trace step needs of a surface: Python floats for an unbatched system without
-    gradients (so spheres, planes and unclipped surfaces skip terms), else broadcastable views."""
-
-    c: Tensor | float
-    k: Tensor | float
-    z0: Tensor | float
-    sd2: Tensor | float | None  # None: no semi-diameter to clip by
-    closed: bool  # a sphere or conic: the closed-form step (no aspheric, odd or ideal-lens term)
-
-
-#: Per-system data (the step plan, the media, the paraxial data, the aim key), keyed by the system's
-#: identity and its tensors' versions (an in-place edit changes a version, so no stale entry is ever
-#: returned; the entry holds the system, so its id is not reused); never kept for a system with a
-#: tensor that requires grad. Most recently used last, at most _PLANS_MAX entries.
-_PLANS: dict[tuple, tuple[Any, tuple[int, ...], Any]] = {}
-_PLANS_MAX = 64
-
-
-def _system_tensors(system: RaySystem) -> tuple[Tensor, ...]:
-    return tuple(t for t in system if isinstance(t, Tensor))
-
-
-def _memo(system: RaySystem, what: Any, build: Any) -> Any:
-    """``build()`` cached per (system, what): reused while the system is the same object with the
-    same tensor versions; never cached for a system with a tensor that requires a gradient."""
-    tensors = _system_tensors(system)
-    if any(t.requires_grad for t in tensors):
-        return build()
-    key = (id(system), what)
-    versions = tuple(t._version for t in tensors)
-    hit = _PLANS.pop(key, None)
-    if hit is not None and hit[0] is system and hit[1] == versions:
-        _PLANS[key] = hit  # most recently used last: systems made per call do not push it out
-        return hit[2]
-    out = build()
-    while len(_PLANS) >= _PLANS_MAX:
-        _PLANS.pop(next(iter(_PLANS)))
-    _PLANS[key] = (system, versions, out)
-    return out
-
-
-def _surface_plan(system: RaySystem, nd: int) -> list[_Surface]:
-    """The per-surface step data of a system whose rays have ``nd`` trailing dims."""
-
-    def build() -> list[_Surface]:
-        n_s = system.n_surfaces
-        asph = system.aspheric
-        has_asph = ((asph != 0).reshape(-1, n_s, asph.shape[-1]).any(0).any(-1).tolist() if asph.shape[-1]
-                    else [False] * n_s)
-        odd = system.odd_aspheric
-        has_odd = (odd != 0).any(-1).tolist() if odd is not None and odd.shape[-1] else [False] * n_s
-        ideal = (system.ideal_power != 0).tolist() if system.ideal_power is not None else [False] * n_s
-        closed = [not (a or o or p) for a, o, p in zip(has_asph, has_odd, ideal, strict=True)]
-        params = (system.curvature, system.conic, system.vertex_z, system.semi_diameter)
-        grads = any(t.requires_grad for t in params)
-        if len(system.batch_shape) == 0 and not grads:
-            cf, kf, zf, sf = (t.tolist() for t in params)
-            return [_Surface(cf[i], kf[i], zf[i], None if math.isinf(sf[i]) else sf[i] * sf[i], closed[i])
-                    for i in range(n_s)]
-        pad = (1,) * nd
-        c, k, z0, sd = (t.movedim(-1, 0).reshape((n_s,) + t.shape[:-1] + pad).unbind(0) for t in params)
-        clip = torch.isfinite(system.semi_diameter).reshape(-1, n_s).any(0).tolist()
-        return [_Surface(c[i], k[i], z0[i], sd[i] * sd[i] if clip[i] else None, closed[i]) for i in range(n_s)]
-
-    plan: list[_Surface] = _memo(system, ("plan", nd), build)
-    return plan
-
-
-def _media(system: RaySystem, index: Tensor, nd: int) -> tuple[tuple[Tensor, ...], ...]:
-    """Per surface i: n₁ (before it), μ = n₁/n₂, μ² and 1 − μ², viewed as ``[*b, W] + (1,)*(nd−1)``."""
-
-    def build() -> tuple[tuple[Tensor, ...], ...]:
-        nn = index.movedim(-1, 0)
-        nn = nn.reshape(nn.shape + (1,) * (nd - 1))
-        mu = nn[:-1] / nn[1:]
-        mu2 = mu * mu
-        return tuple(t.unbind(0) for t in (nn, mu, mu2, 1.0 - mu2))
-
-    if index is system.index or index is system.primary_index:
-        media: tuple[tuple[Tensor, ...], ...] = _memo(system, ("media", nd, index is system.index), build)
-        return media
-    return build()
 
 
 _DIR_PARKED: dict[tuple, Tensor] = {}
@@ -446,90 +249,6 @@ def _closed_step(
     return P, D, opl, reason, alive
 
 
-_NP_CODES = tuple(np.int8(i) for i in range(5))
-
-
-def _closed_step_numpy(
-    P: np.ndarray, D: np.ndarray, opl: np.ndarray, reason: np.ndarray, alive: np.ndarray, s: _Surface,
-    n1: np.ndarray, mu: np.ndarray, mu2: np.ndarray, one_mu2: np.ndarray, clip: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_closed_step` on numpy arrays, for an unbatched system (``s``'s values are floats) and
-    rays without gradients on the CPU: the same arithmetic in the same order for the rays that
-    arrive (equal to ~1e-15), at about half the fixed cost per operation of torch's eager dispatch,
-    which is what a single kernel's few thousand rays pay (issue 23). :func:`_trace_state` picks it;
-    tests hold the two equal, reasons included.
-
-    Fewer operations than the torch step: a ray that misses gets a NaN root (no clamping; the
-    caller runs it under ``np.errstate(all="ignore")``) and fails the finiteness test; a ray that
-    fails keeps its place but may carry NaN directions from then on (every consumer masks them by
-    ``alive``); the failure codes are formed only where a ray fails here (1 missed, 2 vignetted,
-    3 total internal reflection, in that precedence). The outputs have torch's shapes."""
-    c, k, z0 = s.c, s.k, s.z0
-    assert isinstance(c, float) and isinstance(k, float) and isinstance(z0, float)
-    x, y, z = P
-    L, M, N = D
-    zl = z - z0
-    sphere = k == 0.0
-    kz = zl if sphere else zl * (1.0 + k)
-    dot = x * L
-    dot += y * M
-    dot += kz * N
-    sq2 = x * x
-    sq2 += y * y
-    sq2 += kz * zl
-    nh = N - c * dot
-    q = sq2 * c
-    q -= 2.0 * zl
-    a: np.ndarray | float = c if sphere else c * (1.0 + k * (N * N))
-    disc = nh * nh
-    disc -= a * q
-    root = np.copysign(np.sqrt(disc), N)  # NaN where the ray misses (disc < 0)
-    first = nh * root >= 0.0
-    t = np.where(first, q, nh - root) / np.where(first, nh + root, a)  # inf or NaN where it cannot be met
-    P2 = P + t * D
-    px, py, pzg = P2
-    u = px * px
-    u += py * py
-    kc = c if sphere else c * (1.0 + k)
-    w = pzg * -kc
-    w += 1.0 + kc * z0
-    ok = (w >= -1e-12) & np.isfinite(t)
-    cdot = L * px
-    cdot += M * py
-    cos_i = N * w
-    cos_i -= c * cdot
-    inv = None
-    if not sphere:
-        inv = 1.0 / np.sqrt(np.maximum(w * w + (c * c) * u, 1e-300))
-        cos_i *= inv
-    kq = one_mu2 + mu2 * (cos_i * cos_i)
-    ok_r = kq >= 0.0
-    g = np.copysign(np.sqrt(kq), cos_i)
-    g -= mu * cos_i
-    good = ok & ok_r
-    inside = None
-    if clip and s.sd2 is not None:
-        inside = u <= s.sd2
-        good &= inside
-    fails = alive & ~good
-    if fails.any():
-        codes = _NP_CODES
-        code = np.where(ok, codes[3] if inside is None else np.where(inside, codes[3], codes[2]), codes[1])
-        reason = np.where(fails, code, reason)
-    elif reason.shape != fails.shape:  # the rays' full shape, as torch's where gives it
-        reason = np.broadcast_to(reason, fails.shape).copy()
-    alive = alive & good
-    t = np.where(alive, t, 0.0)  # a dropped ray stays where it failed (and the rays take their full shape)
-    P = P + t * D
-    opl = opl + n1 * t
-    if inv is not None:
-        g *= inv
-    D = mu * D
-    D[:2] -= (g * c) * P2[:2]
-    D[2] += g * w
-    return P, D, opl, reason, alive
-
-
 def _general_step(
     rays: _Rays, system: RaySystem, i: int, nd: int, n1: Tensor, n2: Tensor, clip: bool, z0: Tensor | float,
 ) -> _Rays:
@@ -627,12 +346,6 @@ def _trace_state(st: _State, system: RaySystem, index: Tensor, first: int, last:
     return _State(P, D, opl, reason, alive, parked, z_last)
 
 
-def _closed_floats(plan: list[_Surface], first: int, last: int) -> bool:
-    """Whether surfaces ``first .. last-1`` are spheres or conics held as floats (an unbatched
-    system): what :func:`_closed_step_numpy` takes."""
-    return all(plan[i].closed and isinstance(plan[i].c, float) for i in range(first, last))
-
-
 def _numpy_ok(st: _State, plan: list[_Surface], first: int, last: int, n1: Tensor) -> bool:
     """Whether surfaces ``first .. last-1`` take :func:`_closed_step_numpy`: all spheres or conics of
     an unbatched system held as floats, CPU float64 rays, and no gradient to carry."""
@@ -640,18 +353,6 @@ def _numpy_ok(st: _State, plan: list[_Surface], first: int, last: int, n1: Tenso
     if P.device.type != "cpu" or P.dtype != torch.float64 or not _closed_floats(plan, first, last):
         return False
     return not (torch.is_grad_enabled() and any(t.requires_grad for t in (P, st.D, st.opl, n1)))
-
-
-def _numpy_media(system: RaySystem, index: Tensor, nd: int) -> tuple[tuple[np.ndarray, ...], ...]:
-    """:func:`_media` as numpy arrays (kept per system like the media themselves)."""
-
-    def build() -> tuple[tuple[np.ndarray, ...], ...]:
-        return tuple(tuple(t.detach().numpy() for t in group) for group in _media(system, index, nd))
-
-    if index is system.index or index is system.primary_index:
-        media: tuple[tuple[np.ndarray, ...], ...] = _memo(system, ("numpy media", nd, index is system.index), build)
-        return media
-    return build()
 
 
 def _trace_state_numpy(st: _State, system: RaySystem, index: Tensor, plan: list[_Surface], first: int, last: int,
@@ -662,9 +363,17 @@ def _trace_state_numpy(st: _State, system: RaySystem, index: Tensor, plan: list[
     P, D, opl = (t.detach().numpy() for t in (st.P, st.D, st.opl))
     reason, alive = st.reason.numpy(), st.alive.numpy()
     with np.errstate(all="ignore"):  # dropped rays' placeholders may overflow; they are masked as in torch
+        z_frame, r2 = 0.0, None
+        opl_out: np.ndarray | None = opl
         for i in range(first, last):
-            P, D, opl, reason, alive = _closed_step_numpy(P, D, opl, reason, alive, plan[i], n1s[i], mus[i],
-                                                          mu2s[i], one_mu2s[i], clip)
+            P, D, opl_out, reason, alive, r2 = _closed_step_numpy(P, D, opl_out, reason, alive, plan[i], n1s[i],
+                                                                  mus[i], mu2s[i], one_mu2s[i], clip, z_frame, r2)
+            z_frame = float(plan[i].z0)  # a float: _numpy_ok took only closed floats
+    assert opl_out is not None
+    opl = opl_out
+    P[2] += z_frame  # back to the global frame
+    if P.shape[1:] != alive.shape:  # a single refraction: the positions get the wavelength axis too
+        P = np.ascontiguousarray(np.broadcast_to(P, (3,) + alive.shape))
     z_last = plan[last - 1].z0
     return _State(torch.from_numpy(P), torch.from_numpy(D), torch.from_numpy(opl), torch.from_numpy(reason),
                   torch.from_numpy(alive), False, z_last)
@@ -803,10 +512,9 @@ def _aim_real(
         fast = _numpy_stop_hit(system, par, index, ox, oy, nd)
         if fast is None:
             ax, ay, ok0, good, det_s, err = _broyden(torch, stop_hits, stop_hit, ax, ay, tx0, ty0, h, R, rs, iters, tol)
-        else:  # the same iteration on numpy arrays (see _numpy_stop_hit)
-            np_hits = _split_hits(fast)
-            axn, ayn, txn, tyn, hn, Rn, rsn = (t.detach().numpy() for t in (ax, ay, tx0, ty0, h, R, rs))
-            out = _broyden(np, np_hits, fast, axn, ayn, txn, tyn, hn, Rn, rsn, iters, tol)
+        else:  # the same iterates on numpy arrays (an unbatched system: h, R and r_stop are one value each)
+            axn, ayn, txn, tyn = (t.detach().numpy() for t in (ax, ay, tx0, ty0))
+            out = _broyden_numpy(fast, axn, ayn, txn, tyn, float(h), float(R), float(rs), iters, tol)
             ax, ay, ok0, good, det_s, err = (torch.from_numpy(np.ascontiguousarray(t)) for t in out)
     if not exact_jacobian and not torch.is_grad_enabled():
         conv = ok0 & good & (err < 1e-8 * rs.clamp_min(1e-6))
@@ -834,8 +542,9 @@ def _aim_real(
 
 def _broyden(xp: Any, stop_hits: Any, stop_hit: Any, ax: Any, ay: Any, tx0: Any, ty0: Any, h: Any, R: Any, rs: Any,
              iters: int, tol: float) -> tuple[Any, ...]:
-    """:func:`_aim_real`'s iteration (no autograd) on arrays of the module ``xp`` (torch, or numpy
-    for :func:`_numpy_stop_hit`): Newton with a forward-difference Jacobian at the start, then
+    """:func:`_aim_real`'s iteration (no autograd) on arrays of the module ``xp`` (torch; numpy with
+    :func:`_split_hits` is the tests' reference of :func:`_broyden_numpy`, which the numpy aims run):
+    Newton with a forward-difference Jacobian at the start, then
     Broyden's rank-1 updates (one partial trace per iteration instead of three). Returns
     (ax, ay, ok, good, det, err): the aim, its rays' arrival, where the Jacobian is usable, its
     determinant (1 elsewhere) and the stop residual."""
@@ -871,235 +580,44 @@ def _broyden(xp: Any, stop_hits: Any, stop_hit: Any, ax: Any, ay: Any, tx0: Any,
     return ax, ay, ok0, good, det_s, xp.maximum(xp.abs(rx), xp.abs(ry))
 
 
-def _split_hits(stop_hit: Any) -> Any:
-    """``stop_hits`` of numpy arrays: several aims in one partial trace, side by side along the rays."""
-
-    def stop_hits(*aims: tuple[np.ndarray, np.ndarray]) -> list[tuple[np.ndarray, ...]]:
-        shape = np.broadcast_shapes(*(t.shape for a in aims for t in a))
-        n = shape[-1]
-        sx, sy, ok = stop_hit(np.concatenate([np.broadcast_to(a[0], shape) for a in aims], -1),
-                              np.concatenate([np.broadcast_to(a[1], shape) for a in aims], -1))
-        cuts = [n * i for i in range(1, len(aims))]
-        return list(zip(np.split(sx, cuts, -1), np.split(sy, cuts, -1), np.split(ok, cuts, -1), strict=True))
-
-    return stop_hits
-
-
-class _NumpyBeam(NamedTuple):
-    """What the numpy path traces with: the surface plan and media (numpy), the entrance-pupil plane
-    and the beam's direction cosines ``[n, 1, 1]`` (an object at infinity)."""
-
-    plan: list[_Surface]
-    media: tuple[tuple[np.ndarray, ...], ...]
-    zep: float
-    L: np.ndarray
-    M: np.ndarray
-    N: np.ndarray
-
-
-def _numpy_beam(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor, oy: Tensor, nd: int,
-                last: int) -> _NumpyBeam | None:
-    """The numpy path's data for surfaces ``0 .. last-1``, or None where it does not apply. It
-    applies to an unbatched system held as floats whose surfaces are spheres or conics, with an
-    object at infinity and CPU float64 tensors: a single kernel's traces (tens to a few thousand
-    rays) are then dominated by the fixed cost of each torch operation (issue 23). The caller makes
-    sure that no gradient is wanted."""
-    if (ox.device.type != "cpu" or ox.dtype != torch.float64 or par.infinite.dim() != 0
-            or not bool(par.infinite)):
-        return None
-    plan = _surface_plan(system, nd)
-    if not _closed_floats(plan, 0, last):
-        return None
-    oxn, oyn = ox.detach().numpy(), oy.detach().numpy()
-    norm = 1.0 / np.sqrt(1.0 + oxn * oxn + oyn * oyn)
-    return _NumpyBeam(plan, _numpy_media(system, index, nd), float(par.entrance_pupil_z), oxn * norm, oyn * norm,
-                      norm)
-
-
-def _numpy_launch(beam: _NumpyBeam, ax: np.ndarray, ay: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_launch` at infinity on numpy arrays: stacked positions and directions ``[3, ...]`` on the
-    plane through the axial entrance-pupil point normal to the beam."""
-    L, M, N = beam.L, beam.M, beam.N
-    sproj = -(ax * L + ay * M)
-    P = np.stack(np.broadcast_arrays(ax + sproj * L, ay + sproj * M, beam.zep + sproj * N))
-    return P, np.stack(np.broadcast_arrays(L, M, N, P[0])[:3])
-
-
-def _numpy_steps(beam: _NumpyBeam, P: np.ndarray, D: np.ndarray, opl: np.ndarray, reason: np.ndarray,
-                 alive: np.ndarray, first: int, last: int, clip: bool) -> tuple[np.ndarray, ...]:
-    """Surfaces ``first .. last-1`` by :func:`_closed_step_numpy`."""
-    n1s, mus, mu2s, one_mu2s = beam.media
-    with np.errstate(all="ignore"):  # dropped rays' placeholders may overflow; they are masked as in torch
-        for i in range(first, last):
-            P, D, opl, reason, alive = _closed_step_numpy(P, D, opl, reason, alive, beam.plan[i], n1s[i], mus[i],
-                                                          mu2s[i], one_mu2s[i], clip)
-    return P, D, opl, reason, alive
-
-
-def _numpy_stop_hit(system: RaySystem, par: ParaxialData, index: Tensor, ox: Tensor, oy: Tensor,
-                    nd: int) -> Any:
-    """The stop crossings of aimed rays ``(ax, ay) -> (sx, sy, ok)`` on numpy arrays (the aim's
-    partial traces of tens of rays, issue 23: a kernel at a new field point), or None where the
-    numpy path does not apply (:func:`_numpy_beam`)."""
-    s = system.stop
-    beam = _numpy_beam(system, par, index, ox, oy, nd, s + 1)
-    if beam is None:
-        return None
-
-    def stop_hit(ax: np.ndarray, ay: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        P, D = _numpy_launch(beam, ax, ay)
-        shape = P.shape[1:]
-        P, D, _, _, alive = _numpy_steps(beam, P, D, np.zeros(shape), np.zeros(shape, dtype=np.int8),
-                                         np.ones(shape, dtype=bool), 0, s + 1, False)
-        return np.where(alive, P[0], 0.0), np.where(alive, P[1], 0.0), alive
-
-    return stop_hit
-
-
-def _numpy_trace(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, aim_ok: Tensor, shape: torch.Size,
-                 clip: bool, stop_targets: tuple[Tensor, Tensor, Tensor] | None, aim_tolerance: float,
-                 n_img: Tensor | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    """:func:`trace_rays`' trace from the launch to the sensor on numpy arrays: the spots-only trace
-    (``n_img`` None: positions on the plane ``[2, ...]`` and directions ``[3, ...]``) or the full one
-    (``n_img``, the image-space index ``[W, 1]``: the stacked rays on the plane ``[7, ...]`` of
-    :func:`_state_to_plane`, dropped rays parked there, for :func:`_assemble`), the reasons, and
-    whether a real-aimed ray was found off its stop target (``stop_targets``: r_stop·px, r_stop·py
-    and r_stop; those rays are dropped, reason 4, as the torch path drops them)."""
-    P, D = _numpy_launch(beam, ax.detach().numpy(), ay.detach().numpy())
-    reason = np.broadcast_to(np.where(aim_ok.numpy(), _NP_CODES[0], _NP_CODES[4]), shape)
-    alive = reason == 0
-    s = system.stop
-    P, D, opl, reason, alive = _numpy_steps(beam, P, D, np.zeros(shape), reason, alive, 0, s + 1, clip)
-    missed = False
-    if stop_targets is not None:
-        tx, ty, rs = (t.numpy() for t in stop_targets)
-        miss = alive & (np.maximum(np.abs(P[0] - tx), np.abs(P[1] - ty)) > aim_tolerance * rs)
-        missed = bool(miss.any())
-        reason = np.where(miss, _NP_CODES[4], reason)
-        alive = alive & ~miss
-    P, D, opl, reason, alive = _numpy_steps(beam, P, D, opl, reason, alive, s + 1, system.n_surfaces, clip)
-    # to the sensor plane (:func:`_spots_to_plane`, :func:`_state_to_plane`)
-    fwd = D[2] > 1e-12
-    reason = np.where(alive & ~fwd, _NP_CODES[1], reason)
-    alive = alive & fwd
-    z_plane = float(system.image_z)
-    with np.errstate(all="ignore"):
-        t = np.where(alive, (z_plane - P[2]) / np.where(fwd, D[2], 1.0), 0.0)
-    XY = np.where(alive, P[:2] + t * D[:2], 0.0)
-    if n_img is None:
-        return XY, D, reason, missed
-    Dp = np.where(alive, D, _NP_PARKED.reshape((3,) + (1,) * (D.ndim - 1)))
-    opl = np.where(alive, opl + n_img.detach().numpy() * t, 0.0)
-    S = np.concatenate((XY, np.full((1,) + t.shape, z_plane), Dp, opl[None]))
-    return S, D, reason, missed
-
-
-_NP_PARKED = np.array([0.0, 0.0, 1.0])  # a dropped ray's direction (along +z)
-
-
 #: Above this many pupil rays per field point, real aiming Newton-aims a control set and maps the rest.
 FAST_AIM_MIN_RAYS = 256
-_MAP_DEGREE = 5
-
-
-#: Fitted stop → entrance-pupil maps by (front group, field points, wavelengths): a map depends on
-#: nothing else, so the traces that share it (a wave kernel's coarse extent and its pupil grid, a
-#: field's repeated builds) aim once. Keyed by value, never with gradients; most recent last.
-_AIM_MAPS: dict[tuple, tuple[Tensor, Tensor, Any]] = {}
-_AIM_MAPS_MAX = 32
 
 
 def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) -> tuple | None:
     """The value key of a control-set aim (None while any input carries a gradient). The front
     group's bytes are kept per system; only the field points are read per call."""
     s = system.stop
-
-    def parts() -> tuple[Tensor, ...]:
-        return (system.curvature[..., : s + 1], system.conic[..., : s + 1], system.aspheric[..., : s + 1, :],
-                system.thickness[..., : s + 1], index[..., : s + 2], system.object_distance,
-                system.entrance_pupil_radius)
+    whole = (system.curvature, system.conic, system.aspheric, system.thickness, index, system.object_distance,
+             system.entrance_pupil_radius)
 
     def front() -> tuple:
-        return tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in parts())
+        # the front group's slices cut on numpy views (the same C-order bytes as the tensors' slices)
+        c, k, a, t, n, d, r = (x.detach().cpu().numpy() for x in whole)
+        parts = (c[..., : s + 1], k[..., : s + 1], a[..., : s + 1, :], t[..., : s + 1], n[..., : s + 2], d, r)
+        return tuple((x.shape, x.tobytes()) for x in parts)
 
-    if torch.is_grad_enabled() and (ox.requires_grad or oy.requires_grad or index.requires_grad
-                                    or any(t.requires_grad for t in parts())):
+    # a slice carries a gradient where its tensor does: the whole tensors are tested, none is sliced
+    if torch.is_grad_enabled() and (ox.requires_grad or oy.requires_grad or any(t.requires_grad for t in whole)):
         return None
     lens_key = (_memo(system, ("aim_key", index is system.index), front) if index is system.index
                 or index is system.primary_index else front())
     return (s, nd) + lens_key + tuple((tuple(t.shape), t.detach().cpu().numpy().tobytes()) for t in (ox, oy))
 
 
-def _warm_tag(system: RaySystem, par: ParaxialData, ox: Tensor, oy: Tensor) -> tuple | None:
-    """What a later aim compares to warm-start from this one: the front group's layout and
-    first-order data (stop, surfaces to it, an unbatched lens only), its entrance pupil and the
-    field points ``[n]`` (object slopes or heights); numpy copies (the comparison is a handful of
-    small array operations, cheaper in numpy than in torch)."""
-    if len(system.batch_shape) != 0:
-        return None
-    s = system.stop
-    front = np.concatenate([t[: s + 1].detach().cpu().numpy() for t in (system.curvature, system.thickness)])
-    return (s, system.n_surfaces, front, float(par.entrance_pupil_radius), float(par.stop_radius.abs()),
-            ox.detach().reshape(-1).cpu().numpy(), oy.detach().reshape(-1).cpu().numpy(), front.tobytes())
-
-
 def _warm_start(system: RaySystem, par: ParaxialData, shape: torch.Size, ox: Tensor,
-                oy: Tensor) -> tuple[Tensor, Tensor] | None:
+                oy: Tensor, tag: tuple | None = None) -> tuple[Tensor, Tensor] | None:
     """A first guess for a control-set aim ``shape = [n, W, n_control]`` (issue 21: first builds;
     issue 23: a kernel at a new field point): for each field point, the kept aim of the field
     point nearest in field radius, of a lens with the same layout whose front group is within 5 %
     (curvatures and thicknesses), rotated to the point's azimuth (a rotationally symmetric lens's
     aim turns with the field: a(c; R f) = R a(R⁻¹ c; f)) and scaled by the ratio of the entrance
-    pupils, so that Newton starts next to the solution instead of at the paraxial aim."""
-    tag = _warm_tag(system, par, ox, oy)
-    if tag is None or not _AIM_MAPS or len(shape) != 3:
+    pupils, so that Newton starts next to the solution instead of at the paraxial aim. Tensors on
+    the kept maps' device (:func:`_warm_start_numpy` gives the numpy arrays)."""
+    out = _warm_start_numpy(system, par, shape, ox, oy, tag)
+    if out is None:
         return None
-    s, n_s, front, r_ep, _, tx, ty, front_bytes = tag
-    if tx.size != shape[0]:
-        return None
-    pool = []
-    for coef_x, coef_y, other in reversed(_AIM_MAPS.values()):
-        if (other is None or other[:2] != (s, n_s) or coef_x.dim() != 3 or coef_x.shape[1] != shape[1]
-                or other[5].size != coef_x.shape[0] or other[2].shape != front.shape):
-            continue
-        # the same front group (the usual case: one lens, many points) without array operations
-        if other[7] != front_bytes and not bool((np.abs(other[2] - front) <= 0.05 * np.maximum(np.abs(front),
-                                                                                             1e-3)).all()):
-            continue
-        pool.append((coef_x, coef_y, other[5], other[6], r_ep / other[3]))
-    if not pool:
-        return None
-    FX, FY = np.concatenate([p[2] for p in pool]), np.concatenate([p[3] for p in pool])
-    j = np.abs(np.hypot(tx, ty)[:, None] - np.hypot(FX, FY)[None, :]).argmin(1)
-    dphi = np.arctan2(ty, tx) - np.arctan2(FY[j], FX[j])
-    cs, sn = np.cos(dphi)[:, None], np.sin(dphi)[:, None]
-    # the kept fit nearest to each point (its lens, its row)
-    first = np.cumsum([0] + [p[2].size for p in pool])
-    k = np.searchsorted(first, j, side="right") - 1
-    rows = [(int(a), int(b)) for a, b in zip(k, j - first[k], strict=True)]
-    CX = np.stack([pool[a][0][b].detach().cpu().numpy() for a, b in rows])  # [n, W, T]
-    CY = np.stack([pool[a][1][b].detach().cpu().numpy() for a, b in rows])
-    sc = np.array([pool[a][4] for a, _ in rows])[:, None, None]
-    cu, cv, _ = _control_set()
-    rot = torch.from_numpy(np.stack((cs, sn)))  # [2, n, 1]
-    V = monomial_values(rot[0] * cu + rot[1] * cv, rot[0] * cv - rot[1] * cu, _MAP_DEGREE).numpy()  # at R⁻¹ c
-    ax, ay = np.einsum("nwt,nct->nwc", CX, V), np.einsum("nwt,nct->nwc", CY, V)
-    c3, s3 = cs[..., None], sn[..., None]
-    like = pool[0][0]
-    return (torch.from_numpy((c3 * ax - s3 * ay) * sc).to(like.device),
-            torch.from_numpy((s3 * ax + c3 * ay) * sc).to(like.device))
-
-
-@functools.lru_cache(maxsize=1)
-def _control_set() -> tuple[Tensor, Tensor, Tensor]:
-    """The aiming control set (chief + 4 rings × 12, normalised stop coordinates) and the
-    pseudo-inverse of its degree-5 monomials (internal constants, never handed out)."""
-    rings = torch.tensor([0.35, 0.65, 0.88, 1.0], dtype=torch.float64)
-    ang = torch.arange(12, dtype=torch.float64) * (2 * math.pi / 12)
-    cu = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.cos(ang)).reshape(-1)))
-    cv = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.sin(ang)).reshape(-1)))
-    V, _, _ = _monomials(cu, cv, _MAP_DEGREE)
-    return cu, cv, torch.linalg.pinv(V)  # pinv [T, n_control]
+    return torch.from_numpy(out[0]).to(out[2]), torch.from_numpy(out[1]).to(out[2])
 
 
 class _PupilEntry(NamedTuple):
@@ -1158,24 +676,6 @@ def _numpy_aim_ok(coef: Tensor, Vcat: Tensor) -> bool:
     return coef.device.type == "cpu" and coef.dtype == Vcat.dtype == torch.float64
 
 
-def _fitted_aim_numpy(coef_x: np.ndarray, coef_y: np.ndarray, Vcat: np.ndarray,
-                      nr: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:func:`_aim_real_mapped`'s fitted map alone (``refine=False``, no gradient: what kernels
-    take) on numpy arrays: the same products and Jacobian, a third of the tensor path's cost on a
-    single kernel's pupil (issue 23)."""
-    lead, vt = coef_x.shape[:-1], Vcat.T
-    # one 2-D product each (numpy's stacked matmul loops over the leading dims)
-    out_x = (coef_x.reshape(-1, coef_x.shape[-1]) @ vt).reshape(lead + (-1,))  # [..., 3R]
-    out_y = (coef_y.reshape(-1, coef_y.shape[-1]) @ vt).reshape(lead + (-1,))
-    ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
-    ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]
-    det = axu * ayv - axv * ayu
-    good = np.abs(det) > 1e-12
-    jac = np.where(good, np.abs(det), 0.0)
-    return (torch.from_numpy(np.ascontiguousarray(ax)), torch.from_numpy(np.ascontiguousarray(ay)),
-            torch.from_numpy(good), torch.from_numpy(jac))
-
-
 def _aim_real_mapped(
     PX: Tensor, PY: Tensor, ox: Tensor, oy: Tensor, par: ParaxialData, system: RaySystem, index: Tensor, nd: int,
     refine: bool = True, pupil: _PupilEntry | None = None,
@@ -1195,15 +695,21 @@ def _aim_real_mapped(
         if hit is None:
             # 1e-10·r_stop: four orders below the degree-5 fit's own error (≈1e-5·r_stop)
             shape = torch.broadcast_shapes(ox.shape[:-1], index.shape[:-1]) + (cu.numel(),)
-            start = _warm_start(system, par, shape, ox, oy) if key is not None else None
-            cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd,
-                                         exact_jacobian=False, tol=1e-10, start=start)
-            if start is not None and not bool(cok.all()):  # a poor guess: from the paraxial aim
+            tag = _warm_tag(system, par, ox, oy)  # once: the warm start reads it and the kept map holds it
+            coefs = _control_aim_numpy(system, par, index, ox, oy, nd, shape, key is not None, tag)
+            if coefs is None:
+                start = _warm_start(system, par, shape, ox, oy, tag) if key is not None else None
                 cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index, nd,
-                                             exact_jacobian=False, tol=1e-10)
-            if not bool(cok.all()):
+                                             exact_jacobian=False, tol=1e-10, start=start)
+                if start is not None and not bool(cok.all()):  # a poor guess: from the paraxial aim
+                    cax, cay, cok, _ = _aim_real(rs * cu, rs * cv, ox.detach(), oy.detach(), par, system, index,
+                                                 nd, exact_jacobian=False, tol=1e-10)
+                if not bool(cok.all()):
+                    return None
+                coefs = (cax @ pinv.T, cay @ pinv.T)  # [..., T]
+            elif not coefs:  # a control ray cannot be aimed
                 return None
-            hit = (cax @ pinv.T, cay @ pinv.T, _warm_tag(system, par, ox, oy))  # [..., T]
+            hit = (coefs[0], coefs[1], tag)
             if key is not None:
                 while len(_AIM_MAPS) >= _AIM_MAPS_MAX:
                     _AIM_MAPS.pop(next(iter(_AIM_MAPS)))
@@ -1396,7 +902,9 @@ def _build_ray_system(p: Any, wavelengths: object | None) -> RaySystem:
     lam_t = torch.as_tensor(tuple(float(v) for v in lam), dtype=torch.float64)
     ww_t = (torch.full_like(lam_t, 1.0) if ww is None
             else torch.as_tensor(tuple(float(v) for v in ww), dtype=torch.float64))
-    st = p.tensors(lam_t)
+    # the prescription's own spectrum: its kept tensors (the glass indices evaluated once, at its build)
+    own = wavelengths is None and getattr(p, "wavelengths", None) is not None and tuple(lam) == tuple(p.wavelengths)
+    st = p.tensors() if own else p.tensors(lam_t)
     ip = getattr(st, "ideal_power", None)
     ideal = None if ip is None else ip.reshape(-1, ip.shape[-1])[0]  # one value per surface: not batched
     odd = getattr(st, "odd_aspheric", None)
@@ -1405,7 +913,7 @@ def _build_ray_system(p: Any, wavelengths: object | None) -> RaySystem:
     k = next((i for i, v in enumerate(lam_t.tolist()) if v == float(p.wavelength)), None)
     prim_index = (st.index[..., k, :] if k is not None
                   else p.tensors(torch.as_tensor((float(p.wavelength),), dtype=torch.float64)).index[..., 0, :])
-    epr = _entrance_pupil_radius(p, st)
+    epr = _entrance_pupil_radius(p, st, prim_index)
     return RaySystem(
         st.curvature, st.conic, st.aspheric, st.thickness, st.semi_diameter, st.index, prim_index,
         int(st.stop), torch.as_tensor(st.object_distance, dtype=torch.float64), epr, lam_t, ww_t / ww_t.sum(),
@@ -1413,12 +921,86 @@ def _build_ray_system(p: Any, wavelengths: object | None) -> RaySystem:
     )
 
 
-def _entrance_pupil_radius(p: Any, tensors: Any) -> Tensor:
+def _entrance_pupil_radius(p: Any, tensors: Any, primary_index: Tensor | None = None) -> Tensor:
     """R_ep of a prescription at its primary wavelength, from its own paraxial data (which reads
     the entrance-pupil diameter, F-number or stop semi-diameter it was given), over the batch of
-    its ``tensors``."""
-    r = p.paraxial().entrance_pupil.radius
+    its ``tensors``. With the primary wavelength's indices, an unbatched prescription without
+    gradients takes it on Python floats (:func:`_entrance_pupil_radius_floats`)."""
+    r: Any = None if primary_index is None else _entrance_pupil_radius_floats(p, tensors, primary_index)
+    if r is None:
+        r = p.paraxial().entrance_pupil.radius
     return torch.as_tensor(r, dtype=torch.float64).expand(tensors.curvature.shape[:-1])
+
+
+def _plain_float(v: Any) -> float | None:
+    """A number or a 0-d CPU tensor without a gradient as a float, else None."""
+    if isinstance(v, Tensor):
+        return float(v) if v.dim() == 0 and not v.requires_grad and v.device.type == "cpu" else None
+    return None if v is None or isinstance(v, bool) else float(v)
+
+
+def _entrance_pupil_radius_floats(p: Any, tensors: Any, primary_index: Tensor) -> float | None:
+    """:func:`svblur.lenses.paraxial.paraxial_data`'s entrance-pupil radius on Python floats, the same
+    arithmetic in the same order (:func:`svblur.lenses.paraxial.ynu_trace` on floats), for an
+    unbatched, rotationally symmetric prescription on the CPU without gradients (issue 23: a new
+    lens's first kernel pays a y–nu trace of a few µs instead of the full paraxial data, ~200 tensor
+    operations). None (the caller then takes ``p.paraxial()``, which raises what it raises) where the
+    lens is not such a one or is near any case ``paraxial_data`` refuses: afocal, an entrance pupil
+    at infinity or in the object plane, an image at infinity, a zero chief-ray image height with a
+    ``field_height``, a non-positive F-number radius."""
+    if not getattr(p, "rotationally_symmetric", False) or len(getattr(p, "batch_shape", (0,))) != 0:
+        return None
+    parts = (tensors.curvature, tensors.thickness, primary_index, tensors.object_distance)
+    if any(t.requires_grad or t.device.type != "cpu" or t.dtype != torch.float64 for t in parts):
+        return None
+    ip = getattr(tensors, "ideal_power", None)
+    if ip is not None and (ip.requires_grad or ip.dim() != 1):
+        return None
+    epd, fno = p.entrance_pupil_diameter, p.f_number
+    sd = p.surfaces[p.stop_index].semi_diameter
+    epd_f, fno_f, sd_f = _plain_float(epd), _plain_float(fno), _plain_float(sd)
+    if (epd is not None and epd_f is None) or (fno is not None and fno_f is None) or (sd is not None and sd_f is None):
+        return None
+    fh = getattr(p, "field_height", None)
+    c, t, n = tensors.curvature.tolist(), tensors.thickness.tolist(), primary_index.tolist()
+    pw = None if ip is None else ip.tolist()
+    head, stop = t[:-1], int(p.stop_index)
+    ya_s, _ = _ynu(1.0, 0.0, c, head, n, upto=stop, power=pw)
+    yb_s, _ = _ynu(0.0, n[0] * 1.0, c, head, n, upto=stop, power=pw)
+    ya_k, nua = _ynu(1.0, 0.0, c, head, n, power=pw)
+    yb_k, nub = _ynu(0.0, n[0] * 1.0, c, head, n, power=pw)
+    nk = n[-1]
+    ua_k, ub_k = nua / nk, nub / nk
+    tiny = 1e-12
+    if abs(ua_k) < tiny or abs(ya_s) < tiny:  # afocal, or the entrance pupil at infinity
+        return None
+    if epd_f is not None:
+        R = epd_f / 2.0 * 1.0
+    elif fno_f is not None:
+        efl = 1.0 / (-nk * ua_k)
+        R = efl / (2.0 * fno_f)
+        if not R > 0:
+            return None
+    elif sd_f is not None:
+        R = sd_f / abs(ya_s)
+    else:
+        return None
+    d = float(tensors.object_distance)
+    z_ep = yb_s / ya_s
+    at_inf = math.isinf(d)
+    if not at_inf and abs(z_ep + d) < tiny * max(1.0, abs(d)):
+        return None
+    m_u0 = 0.0 if at_inf else R / (z_ep + d)
+    m_y1 = R if at_inf else m_u0 * d
+    um_k = m_y1 * ua_k + m_u0 * ub_k
+    if abs(um_k) < tiny * max(1.0, abs(R)):  # the image at infinity
+        return None
+    if fh is not None:
+        image_distance = -(m_y1 * ya_k + m_u0 * yb_k) / um_k
+        h_unit = (-z_ep * ya_k + yb_k) + (-z_ep * ua_k + ub_k) * image_distance
+        if not math.isfinite(h_unit) or abs(h_unit) < tiny:
+            return None
+    return R if math.isfinite(R) else None
 
 
 def field_from_angle(lens: object, angle_deg: object, azimuth_deg: object = 90.0) -> tuple[Tensor, Tensor]:
@@ -1593,12 +1175,12 @@ def trace_rays(
     beam = _numpy_beam(system, par, index, OX, OY, nd, system.n_surfaces) if no_grad else None
     if beam is not None:  # the same trace on numpy arrays (a few µs per operation less)
         S_np, D_np, reason_np, missed = _numpy_trace(beam, system, ax, ay, aim_ok, shape, clip,
-                                                     (rs * PX, rs * PY, rs) if ray_aiming == "real" else None,
+                                                     (rs, PX, PY) if ray_aiming == "real" else None,
                                                      aim_tolerance, n_img if reference_sphere else None)
         if missed and not refine and PX.numel() > FAST_AIM_MIN_RAYS:
             return refined()
         if reference_sphere:
-            return _assemble(S_np, reason_np, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
+            return _assemble_numpy(S_np, reason_np, par, system, PX, PY, pw, jac, n_img, parx, pary, shape)
         return _assemble_spots_numpy(S_np, D_np, reason_np, system, PX, PY, pw, jac, n_img, parx, pary, shape)
     rays = _launch(ax, ay, OX, OY, par, system, nd)
     # the launched rays broadcast over the wavelengths until the first refraction: no copies of them
@@ -1673,6 +1255,12 @@ def _reference_sphere(xp: Any, S: Any, valid: Any, zxp: Any, n_img: Any) -> tupl
     d = P - C[:3]
     b = (d * D).sum(0)
     disc = b * b - ((d * d).sum(0) - tE * tE)  # R² = t_E²
+    if xp is np and (disc.size == 0 or disc.min() >= 0) and valid.all():
+        # every ray arrived and meets the sphere (a kernel's usual trace): the same values, no masks
+        t = np.copysign(np.sqrt(disc), tE)
+        t -= b
+        Q = fma(P, t, D)
+        return C, tE, D, Q, opl_E - fma(R[6], n_img, t), (Q[:2] - C[:2]) / np.where(tE != 0, tE, 1.0), P[:2]
     ok_s = valid & (disc >= 0)
     # t = −b + σ√disc with σ the side of the pupil, the sign of t_E
     t = xp.where(ok_s, xp.copysign(xp.sqrt(xp.where(ok_s, disc, 1.0)), tE) - b, 0.0)
@@ -1684,9 +1272,30 @@ def _reference_sphere(xp: Any, S: Any, valid: Any, zxp: Any, n_img: Any) -> tupl
     return C, tE, D, Q, opd, lm, XY
 
 
-def _np_addcmul(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """``torch.addcmul`` of numpy arrays: a + b·c."""
-    return a + b * c
+def _assemble_numpy(
+    S: np.ndarray, ray_reason: np.ndarray, par: ParaxialData, system: RaySystem, PX: Tensor, PY: Tensor,
+    pw: Tensor, jac: Tensor, n_img: Tensor, parx: Tensor, pary: Tensor, shape: torch.Size,
+) -> RayTrace:
+    """:func:`_assemble` on :func:`_numpy_trace`'s arrays (no gradient, CPU float64): the weights
+    (:func:`_weights_numpy`), the reference sphere and the fields split on numpy arrays, tensors made
+    once at the end. The same values bit for bit (the sums are torch's); about a tenth of the tensor
+    operations of the torch assembly on a single kernel's rays (issue 23)."""
+    valid, reason, weight, lost = _weights_numpy(ray_reason, pw, jac, shape)
+    zxp = par.exit_pupil_z.detach().numpy()
+    zxp = zxp.reshape(zxp.shape + (1, 1))
+    C, tE, D, Q, opd, lm, XY = _reference_sphere(np, S, valid, zxp, n_img.detach().numpy())
+    chief_ok = ray_reason[..., 0] == 0
+    t = torch.from_numpy
+
+    def f(a: np.ndarray) -> Tensor:  # a read-only broadcast gets its own memory (from_numpy needs writable)
+        return t(a) if a.flags.writeable else t(a.copy())
+
+    return RayTrace(
+        f(XY[0]), f(XY[1]), f(valid), t(weight), f(D[0]), f(D[1]), f(D[2]), t(opd), f(Q[0]), f(Q[1]), f(Q[2]),
+        f(lm[0]), f(lm[1]), PX[1:], PY[1:], f(C[0, ..., 0]), f(C[1, ..., 0]), t(chief_ok), f(C[3, ..., 0]),
+        f(C[4, ..., 0]), f(tE[..., 0]), parx.expand(shape[:-2]), pary.expand(shape[:-2]), lost, f(reason),
+        n_img[..., 0].expand(shape[:-1]), system.wavelengths, system.wavelength_weights,
+    )
 
 
 def _weights(ray_reason: Tensor, pw: Tensor, jac: Tensor, shape: torch.Size) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -1753,20 +1362,24 @@ def _assemble_spots_numpy(
     place of some sixty tensor operations on a single kernel's rays (issue 23). Only real-ray kernels
     trace spots only; the full trace keeps :func:`_weights` on tensors (its sums' prefix property)."""
     valid_all = ray_reason == 0
-    valid = valid_all[..., 1:] & valid_all[..., :1]
-    reason = ray_reason[..., 1:]
-    reason = np.where(valid_all[..., 1:] & ~valid, _NP_CODES[4], reason)
     pw_np = pw.detach().numpy()
-    w0 = np.broadcast_to(pw_np * jac.detach().numpy()[..., 1:] if jac.dim() > 0 else pw_np,
-                         tuple(shape[:-1]) + (pw_np.shape[0],))
-    w = np.where(valid, w0, 0.0)
+    w0 = pw_np * jac.detach().numpy()[..., 1:] if jac.dim() > 0 else pw_np
+    if w0.shape != tuple(shape[:-1]) + pw_np.shape:
+        w0 = np.broadcast_to(w0, tuple(shape[:-1]) + pw_np.shape)
+    chief_ok = valid_all[..., 0]
+    if valid_all.all():  # every ray arrived (a single kernel's usual trace): the same values, no masking
+        valid, reason, w, XYv = valid_all[..., 1:], ray_reason[..., 1:], w0, np.ascontiguousarray(XY[..., 1:])
+        C = np.concatenate((XY[..., 0], D[:2, ..., 0]))
+    else:
+        valid = valid_all[..., 1:] & valid_all[..., :1]
+        reason = np.where(valid_all[..., 1:] & ~valid, _NP_CODES[4], ray_reason[..., 1:])
+        w = np.where(valid, w0, 0.0)
+        C = np.where(chief_ok, np.concatenate((XY[..., 0], D[:2, ..., 0])), 0.0)  # the chief ray: x, y, L, M
+        XYv = np.where(valid, XY[..., 1:], 0.0)
     total0 = w0.sum(-1)
-    total = w.sum(-1, keepdims=True)
+    total = total0[..., None] if w is w0 else w.sum(-1, keepdims=True)
     weight = w / np.where(total > 0, total, 1.0)
     lost = 1.0 - total[..., 0] / np.where(total0 > 0, total0, 1.0)
-    chief_ok = ray_reason[..., 0] == 0
-    C = np.where(chief_ok, np.concatenate((XY[..., 0], D[:2, ..., 0])), 0.0)  # the chief ray: x, y, L, M
-    XYv = np.where(valid, XY[..., 1:], 0.0)
     t = torch.from_numpy
     zero = torch.zeros((), dtype=torch.float64)
     rays, chief = zero.expand(valid.shape), zero.expand(shape[:-1])

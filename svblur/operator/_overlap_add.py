@@ -459,6 +459,15 @@ def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int, transposed: bool
     return wy @ rows
 
 
+def engine_spectra(kernels: Tensor, n_out_y: int, n_out_x: int, conjugate: bool = False) -> Tensor:
+    """The node spectra :func:`fft_forward` and :func:`fft_adjoint` take: :func:`kernel_spectra` in the
+    transposed layout ``[..., Fx//2 + 1, Fy]``, conjugated for the adjoint (circular correlation), and
+    scaled by ``1/(Fy·Fx)``, the normalisation of the inverse transforms, which then run unscaled
+    (``norm="forward"``: torch's scaled inverse costs an extra pass, 3-25 % of the inverse measured)."""
+    spec = kernel_spectra(kernels * (1.0 / (n_out_y * n_out_x)), n_out_y, n_out_x, True)
+    return spec.conj().resolve_conj() if conjugate else spec
+
+
 @lru_cache(maxsize=64)
 def _dft_matrix(n: int, k: int, half: bool, dtype: torch.dtype, device: torch.device) -> Any:
     """The first ``k`` columns of the ``n``-point DFT matrix ``exp(−2πi f u / n)``: for the
@@ -980,9 +989,9 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
         f = torch.fft.fft(tb, dim=-1)  # [N, Pc, Px, hx, Fy]: the rows' complex transform
         seg = _segment_product(f, spec, groups, ay.m, ax.m, ts, b, c, work, col_inner)
         del f
-        zt = torch.fft.ifft(seg, dim=-1)  # [N, Ts, Tx, hx, Fy]
+        zt = torch.fft.ifft(seg, dim=-1, norm="forward")  # [N, Ts, Tx, hx, Fy]
         del seg
-        z = torch.fft.irfft(zt.transpose(-1, -2), n=nx, dim=-1)  # [N, Ts, Tx, Fy, Fx]
+        z = torch.fft.irfft(zt.transpose(-1, -2), n=nx, dim=-1, norm="forward")  # [N, Ts, Tx, Fy, Fx]
         del zt
         _add_tiles(out, z, ay, tile_groups, t0, t1)
         del z
@@ -1082,17 +1091,19 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         z = _take_tiles(y, y.new_empty(shape) if grad else _work(work, "tiles", y, shape), ay, tile_groups, t0, t1)
         f = torch.fft.rfft(z, dim=-1)  # [N, Ts, Tx, Fy, hx]
         del z
+        # (a transposing copy first: torch's c2c reading the strided view measured 1.3-1.7x the copy and
+        # a contiguous transform alone, no faster in the engine)
         f = torch.fft.fft(f.transpose(-1, -2).contiguous(), dim=-1)  # [N, Ts, Tx, hx, Fy]
         f = _segment_product_adjoint(f, cspec, groups, ay.m, ax.m, pc, b, c, work, col_inner)  # [N,Pc,Px,hx,Fy]
-        g = torch.fft.ifft(f, dim=-1)[..., :ly]  # [N, Pc, Px, hx, Ly]
+        g = torch.fft.ifft(f, dim=-1, norm="forward")[..., :ly]  # [N, Pc, Px, hx, Ly]
         del f
-        # the row windows, transposed back, summed over each segment's pairs (consecutive: one
-        # product and mm - 1 fused product-adds per run of segments, reading the transposed view)
-        acc = _work(None if grad else work, "acc", g, (n, ts, px, ly, g.shape[-2]))  # [N,Ts,Px,Ly,hx]
+        # the row windows summed over each segment's pairs in the transposed layout (contiguous
+        # reads and writes), transposed back by the real inverse's own input copy
+        acc = _work(None if grad else work, "acc", g, (n, ts, px, g.shape[-2], ly))  # [N,Ts,Px,hx,Ly]
         parts = []
         for s, cnt, q, mm in _segment_pair_runs(ay.n_nodes, ay.m, t0, t1):
-            wy = p.weight_y[p0 + q : p0 + q + cnt * mm].view(cnt, mm, 1, ly, 1)
-            src = g[:, q : q + cnt * mm].unflatten(1, (cnt, mm)).transpose(-1, -2)  # [N, cnt, mm, Px, Ly, hx]
+            wy = p.weight_y[p0 + q : p0 + q + cnt * mm].view(cnt, mm, 1, 1, ly)
+            src = g[:, q : q + cnt * mm].unflatten(1, (cnt, mm))  # [N, cnt, mm, Px, hx, Ly]
             if grad:
                 parts.append((src * wy).sum(2))
                 continue
@@ -1100,30 +1111,42 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
             torch.mul(src[:, :, 0], wy[:, 0], out=dst)
             for d in range(1, mm):
                 dst.addcmul_(src[:, :, d], wy[:, d])
-        if grad:  # (the runs cover the chunk's segment rows in order)
+        if grad:
             acc = torch.cat(parts, 1)
         del g
-        gx = torch.fft.irfft(acc, n=nx, dim=-1)  # [N, Ts, Px, Ly, Fx]
+        gx = torch.fft.irfft(acc.transpose(-1, -2), n=nx, dim=-1, norm="forward")  # [N, Ts, Px, Ly, Fx]
         del acc
-        cols = gx.new_zeros(n, ts, ly, width)
-        for grp in run_groups(start_x, lx, width, True):
-            e = grp.width
-            for r in range(grp.rep):  # the pairs that share a run, one at a time
-                sl = slice(grp.first + r, grp.items.stop, grp.item_step)
-                w = weight_x[sl, :e][:, None]  # [count, 1, e]
-                grp.runs(cols).addcmul_(gx[:, :, sl, :, :e].movedim(2, -2), w.movedim(0, -2))
-        del gx
         block = _row_block(p, t0, t1)
+        if block is not None and block[1] >= block[2]:
+            # the transpose of _fill_rows' strided view: the column windows scatter the runs straight
+            # into the segment rows of the result (disjoint row runs: no row buffer, no second add)
+            first, step, v = block
+            rows = xd[:, first : first + (ts - 1) * step + v].unfold(-2, v, step).transpose(-1, -2)  # [N,Ts,v,W]
+            _scatter_runs(rows, gx[:, :, :, :v] if v < ly else gx, start_x, weight_x, lx, width)
+            del gx
+            continue
+        cols = gx.new_zeros(n, ts, ly, width)
+        _scatter_runs(cols, gx, start_x, weight_x, lx, width)
+        del gx
         if block is None:
             xd.index_add_(-2, seg_rows[t0 * ly : t1 * ly], cols.view(n, ts * ly, -1))
-        else:  # the transpose of _fill_rows' strided view: row runs added (one add where disjoint)
+        else:  # overlapping row runs (step < v): one add per segment row
             first, step, v = block
-            if step >= v:
-                xd[:, first : first + (ts - 1) * step + v].unfold(-2, v, step).transpose(-1, -2).add_(cols[:, :, :v])
-            else:
-                for i in range(ts):
-                    xd[:, first + i * step : first + i * step + v] += cols[:, i, :v]
+            for i in range(ts):
+                xd[:, first + i * step : first + i * step + v] += cols[:, i, :v]
     return xd if zero_x or raw else _unpad_columns(xd, p)
+
+
+def _scatter_runs(cols: Tensor, gx: Tensor, start_x: tuple[int, ...], weight_x: Tensor, lx: int, width: int) -> None:
+    """Transpose of :func:`_fill_rows`' column windows: the column pairs' runs ``gx``
+    ``[N, Ts, Px, v, >= Lx]`` weighted by their windows and added to ``cols`` ``[N, Ts, v, width]``
+    (one strided view per group of pairs, :func:`run_groups`; the pairs that share a run one at a time)."""
+    for grp in run_groups(start_x, lx, width, True):
+        e = grp.width
+        for r in range(grp.rep):
+            sl = slice(grp.first + r, grp.items.stop, grp.item_step)
+            w = weight_x[sl, :e][:, None]  # [count, 1, e]
+            grp.runs(cols).addcmul_(gx[:, :, sl, :, :e].movedim(2, -2), w.movedim(0, -2))
 
 
 def unpad_columns(xd: Tensor, p: DevicePlan) -> Tensor:

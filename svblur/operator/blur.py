@@ -43,6 +43,7 @@ from .._checks import (
 )
 from . import _overlap_add as _oa
 from .eager import eager_under_compile
+from .heap import settle_heap
 
 __all__ = [
     "SpatiallyVaryingBlur",
@@ -447,6 +448,8 @@ def _apply(
     plan, kr, ay, ax = hit
     if plan.path == "identity" or ay is None or ax is None:
         return x, plan
+    if xb.device.type == "cpu":
+        settle_heap()  # once per process: the engine's buffers are reused, not faulted in per call
     xf = xb.to(cdtype)
     kr = kr.to(device=xb.device, dtype=cdtype)
     p = _oa.device_plan(ay, ax, cdtype, xb.device)
@@ -543,9 +546,12 @@ def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cach
     store = cache if cache is not None and not kr.requires_grad else None
     spec = None if store is None else store.get(key)
     if spec is None:
-        spec = _oa.kernel_spectra(kr, ay.n_out, ax.n_out, transposed)
-        if adjoint:
-            spec = spec.conj().resolve_conj()
+        if transposed:  # the engine's spectra (normalised for its unscaled inverse transforms)
+            spec = _oa.engine_spectra(kr, ay.n_out, ax.n_out, adjoint)
+        else:
+            spec = _oa.kernel_spectra(kr, ay.n_out, ax.n_out, transposed)
+            if adjoint:
+                spec = spec.conj().resolve_conj()
         if store is not None:
             store[key] = spec
     return spec

@@ -26,6 +26,7 @@ from torch import Tensor
 
 from . import _overlap_add as _oa
 from .blur import SpatiallyVaryingBlur, _chunk_budget, _spectra, make_plan
+from .heap import settle_heap
 
 __all__ = ["box_apply"]
 
@@ -128,6 +129,8 @@ def box_apply(op: SpatiallyVaryingBlur, v: Tensor, box: Box, adjoint: bool = Fal
         return v.new_zeros(v.shape)
     if ys == (0, ay.n_nodes) and xs == (0, ax.n_nodes):
         return None  # the box meets every node: the whole operator is as cheap
+    if v.device.type == "cpu":
+        settle_heap()  # as the whole operator does (svblur/operator/heap.py)
     kr = kr.to(device=v.device, dtype=v.dtype)
     p = _oa.device_plan(ay, ax, v.dtype, v.device)
     if plan.method == "direct":

@@ -235,11 +235,50 @@ def lens_pupil(
     return _grid_pupil(coef, batch, scale, reach, n, lens.device)
 
 
+#: The nine monomials of :func:`_monomial_basis` as polynomials Σ C[b, a] u_x^a u_y^b of degree ≤ 4 in
+#: each coordinate: row k of this [9, 25] table is monomial k's C, flattened (b major).
+_POWER_TERMS = (((4, 0, 1.0), (2, 2, 2.0), (0, 4, 1.0)), ((2, 0, 1.0), (0, 2, 1.0)), ((3, 0, 1.0), (1, 2, 1.0)),
+                ((2, 1, 1.0), (0, 3, 1.0)), ((2, 0, 1.0),), ((1, 1, 1.0),), ((0, 2, 1.0),), ((1, 0, 1.0),),
+                ((0, 1, 1.0),))
+_POWER_BASES: dict[tuple[int, torch.device], tuple[Tensor, Tensor]] = {}
+
+
+def _power_basis(n: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The powers u⁰…u⁴ of the n cell centres ``[n, 5]`` and the monomials' power coefficients ``[9, 25]``
+    (:data:`_POWER_TERMS`), built once per n and device."""
+    key = (n, torch.device(device))
+    hit = _POWER_BASES.get(key)
+    if hit is None:
+        u = _grid_basis(n, device)[0]
+        powers = torch.stack([torch.ones_like(u), u, u * u, u * u * u, (u * u) * (u * u)], -1)
+        terms = torch.zeros(9, 5, 5, dtype=u.dtype)  # filled on the CPU (25 element writes), then moved
+        for k, monomial in enumerate(_POWER_TERMS):
+            for a, b, value in monomial:
+                terms[k, b, a] = value
+        terms = terms.to(u.device)
+        if len(_POWER_BASES) >= 16:
+            _POWER_BASES.pop(next(iter(_POWER_BASES)))
+        hit = (powers, terms.reshape(9, 25))
+        _POWER_BASES[key] = hit
+    return hit
+
+
 def _grid_pupil(coef: Tensor, batch: torch.Size, scale: Tensor, reach: Tensor, n: int, device: torch.device) -> Pupil:
-    """The :class:`Pupil` on the n×n grid from the wavefront coefficients ``batch + (9,)`` (one matrix
-    product on the cached monomials; the grey disk cached too)."""
+    """The :class:`Pupil` on the n×n grid from the wavefront coefficients ``batch + (9,)``; the grey disk
+    cached. A batch takes one product on the cached monomials ``[n², 9]``. One kernel's wavefront, a
+    polynomial of degree ≤ 4 in u_x and in u_y on a tensor grid, is W = V Cᵀ Vᵀ with V the powers of the
+    cell centres ``[n, 5]`` and C its 5×5 power coefficients: two thin products instead of reading the
+    [n², 9] table for one row of coefficients (a memory-bound product: 0.28 → 0.16 ms at n = 216, issue
+    23; in a batch the one product is the faster). Equal to :func:`lens_wavefront` on the grid to
+    rounding (tested)."""
     u, basis, disk = _grid_basis(n, device)
-    w = (coef.reshape(-1, 9) @ basis.T).reshape(batch + (n, n))  # lens_wavefront on the grid
+    flat = coef.reshape(-1, 9)
+    if flat.shape[0] == 1:
+        powers, terms = _power_basis(n, device)
+        ct = (flat @ terms).reshape(5, 5)  # [b, a]
+        w = torch.mm(torch.mm(powers, ct), powers.T).reshape(batch + (n, n))  # lens_wavefront on the grid
+    else:
+        w = (flat @ basis.T).reshape(batch + (n, n))
     cover = disk.expand(batch + (n, n))
     return Pupil(cover, torch.ones((), dtype=torch.float64, device=device).expand(cover.shape), w, u, scale, reach)
 

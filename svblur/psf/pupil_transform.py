@@ -454,7 +454,13 @@ def pupil_kernel(
     g_grad = g_full if pupil.scale is probe_scale else pupil.scale[..., None] * p[..., None] / lam
     flat_g = g_grad.reshape(-1, lam.shape[-1])
     period = 1.0 / (flat_g.abs() * (2.0 / n))  # px: the transform's copies lie this far apart
-    shared = flat_g.shape[0] == 1 or bool((flat_g.detach() == flat_g.detach()[:1]).all())
+    if flat_g.shape[0] == 1:
+        shared = True
+    elif flat_g.numel() <= _PLAN_FLOATS_MAX:  # a few values: compared as floats (one read, not six operations)
+        rows = flat_g.detach().tolist()
+        shared = all(r == rows[0] for r in rows)
+    else:
+        shared = bool((flat_g.detach() == flat_g.detach()[:1]).all())
     sub_w2 = subpixel_weights2(s, rdtype, dev)
     wgt = pupil.weight.expand(pupil.opd.shape).reshape((-1, n, n))
     amp = pupil.amplitude.expand(pupil.opd.shape).reshape((-1, n, n))
@@ -476,16 +482,21 @@ def pupil_kernel(
     m = w * s
     per = max(1, _CHUNK_BYTES // (16 * nl * (2 * n * n + 2 * m * n + m * m)))
     out = []
+    one_chunk = per >= nb  # (then no slicing: a dozen view operations fewer for a single kernel)
+
+    def part(t: Tensor, sl: slice) -> Tensor:
+        return t if one_chunk else t[sl]
+
     for i in range(0, nb, per):
         sl = slice(i, i + per)
         # the phase in the transform's precision (float32: |error| ≈ 6e-8·|phase|, 6e-5 rad at 1000 rad)
-        phase = opd[sl, None].to(rdtype) * wavenumber[sl, :, None, None]  # [b, L, n, n]
+        phase = part(opd, sl)[:, None].to(rdtype) * part(wavenumber, sl)[:, :, None, None]  # [b, L, n, n]
         # P = mag·e^{iφ}: cos and sin scaled in place (2.4x faster than torch.polar on CPU, same values to
         # the rounding of the dtype)
-        mg = mag if mag.shape[0] == 1 else mag[sl]
+        mg = mag if mag.shape[0] == 1 else part(mag, sl)
         P = torch.complex(torch.cos(phase).mul_(mg), torch.sin(phase).mul_(mg))
         del phase
-        g_sl = flat_g[:1] if shared else flat_g[sl]
+        g_sl = flat_g[:1] if shared and flat_g.shape[0] > 1 else part(flat_g, sl)
         # one kernel's matrices (its wavelengths, or one λ shared by the batch) cached for the next such call
         A = (single_pixel_dft_matrix(pupil.u, w, s, g_sl, cdtype) if g_sl.numel() <= SINGLE_DFT_MAX_SCALES
              and (shared or nb * nl <= SINGLE_DFT_MAX_SCALES)
@@ -494,10 +505,10 @@ def pupil_kernel(
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
         # Σ weight·|amplitude|²: the power of the continuous pupil by the same cell quadrature
         # (not Σ|P|², which under-weights the grey edge cells by δu/3 and biases the peak).
-        power = (terms.power.expand(opd[sl].shape[:1]) if terms is not None
-                 else (wgt[sl] * amp[sl] ** 2).sum(dim=(-2, -1)))[:, None]
-        frac = inten / (period[sl] ** 2 * power).to(rdtype)[..., None, None]
-        out.append((frac * wts.reshape(-1, nl)[sl, :, None, None].to(rdtype)).sum(1))
+        power = (terms.power.expand(part(opd, sl).shape[:1]) if terms is not None
+                 else (part(wgt, sl) * part(amp, sl) ** 2).sum(dim=(-2, -1)))[:, None]
+        frac = inten / (part(period, sl) ** 2 * power).to(rdtype)[..., None, None]
+        out.append((frac * part(wts.reshape(-1, nl), sl)[:, :, None, None].to(rdtype)).sum(1))
     kern = out[0] if len(out) == 1 else torch.cat(out, 0)
     energy = kern.sum(dim=(-2, -1))
     kern = kern / energy[:, None, None]
@@ -513,7 +524,7 @@ def pupil_kernel(
         model=model,
         wavelength=lam.detach(),
         f_number=(0.5 / pupil.scale.detach().abs()),
-        Q=(0.5 / g_abs_b).detach(),
+        Q=0.5 / g_abs_b,  # (g_abs_b is detached)
         pupil_samples=n,
         supersample=s,
         window=w,

@@ -7,6 +7,7 @@ pixel (the pixel box). :func:`rasterize_spots` (one kernel per spot diagram) and
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -26,8 +27,8 @@ DEFAULT_RAY_SUPERSAMPLE = 4
 _RAYS_PER_CHUNK = 4 << 20
 #: Sub-pixel cells of the splatting grids alive at once (chunked over kernels beyond this).
 _FINE_CELLS_PER_CHUNK = 32 << 20
-#: At most this many rays (all kernels of a call) take the numpy splat (:func:`_rasterize`): a single
-#: kernel's, whose cost is torch's per-operation overhead; larger sets splat faster with torch.
+#: Kernels of at most this many rays take the numpy splat (:func:`_rasterize`, in groups of at most this
+#: many rays): below, torch's per-operation overhead dominates; a kernel with more splats faster with torch.
 _NUMPY_SPLAT_MAX_RAYS = 8192
 
 
@@ -123,34 +124,91 @@ def rasterize_spots(
 
 def _splat_numpy(X: np.ndarray, Y: np.ndarray, Wt: np.ndarray, size: int, s: int) -> np.ndarray:
     """:func:`splat_points` and :func:`fine_to_pixels` of ``[M, N]`` rays centred on a K×K kernel, on
-    numpy arrays: the same arithmetic, the four corners' deposits in one ``np.bincount`` over the
-    corners in the order of the four ``scatter_add_`` passes (so each cell adds its shares in the same
-    order). Returns the unnormalised pixel sums ``[M, K, K]``. For rays without gradients: a single
-    kernel's few thousand rays then cost a third of the torch path's fixed cost per operation (issue 23)."""
-    m, half, wf = X.shape[0], size // 2, size * s
-    wp, hp = wf + 3, wf + 3
-    fx = np.clip(((X + half) + 0.5) * s - 0.5, -1.0, float(wf))
-    fy = np.clip(((Y + half) + 0.5) * s - 0.5, -1.0, float(wf))
-    x0, y0 = np.floor(fx), np.floor(fy)
-    tx, ty = fx - x0, fy - y0
-    base = (x0 + (wp + 1)) + y0 * float(wp)
-    if m > 1:  # each kernel's own padded grid in one flat array
-        base += (np.arange(m, dtype=X.dtype) * float(hp * wp))[:, None]
+    numpy arrays (:func:`_splat_fine_numpy` of their padded fine-grid coordinates). Returns the
+    unnormalised pixel sums ``[M, K, K]``. For rays without gradients: a single kernel's few thousand
+    rays then cost a fraction of the torch path's fixed cost per operation (issue 23)."""
+    G = np.stack((X, Y))
+    G *= float(s)
+    G += (size // 2 + 0.5) * s + 0.5
+    return _splat_fine_numpy(G, Wt, size, s)
+
+
+@functools.lru_cache(maxsize=16)
+def _fine_to_pixel(size: int, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Padded pixel index of padded fine cell i (fine cell i − 1 of the K·s grid; cell −1 and cells
+    past the grid go to the one-pixel border that is dropped), for the column and the next column,
+    and the same times the padded row length (rows): ``[K·s + 2]`` each."""
+    wf = size * s
+    f = np.arange(-1, wf + 2)
+    pix = np.where(f < 0, 0, np.where(f >= wf, size + 1, f // s + 1)).astype(np.intp)
+    col, col_next = pix[:-1].copy(), pix[1:].copy()
+    return col, col_next, col * (size + 2), col_next * (size + 2)
+
+
+def _splat_fine_numpy(G: np.ndarray, Wt: np.ndarray, size: int, s: int) -> np.ndarray:
+    """The splat of :func:`splat_points` summed per pixel (:func:`fine_to_pixels`) in one step, on
+    numpy arrays: ``G`` ``[2, M, N]`` holds the points' padded fine-grid columns and rows (the fine
+    index + 1, i.e. ``(u + 0.5)·s + 0.5`` for pixel coordinate u), ``Wt`` ``[M, N]`` their weights.
+    Each point's four bilinear shares go straight to the pixels of their fine cells (a fine cell lies
+    in one pixel, so this is the fine grid summed per pixel, the sums regrouped), corners off the
+    grid to a dropped border, in one ``np.bincount`` over the corners in the order of
+    :func:`splat_points`' four passes. Returns ``[M, K, K]``."""
+    _, m, n = G.shape
+    wf, kp = size * s, size + 2
+    frac, whole = np.modf(np.clip(G, 0.0, float(wf + 1)))  # the cell and the offset in it (exact, g ≥ 0)
+    ix, iy = whole.astype(np.intp)
+    tx, ty = frac
+    col, col_next, row, row_next = _fine_to_pixel(size, s)
+    a0, a1, b0, b1 = col[ix], col_next[ix], row[iy], row_next[iy]
+    step = _splat_lanes(m, n, kp * kp)
+    b0 += step
+    b1 += step
+    idx = np.empty((4, m, n), dtype=np.intp)
+    np.add(b0, a0, out=idx[0])
+    np.add(b0, a1, out=idx[1])
+    np.add(b1, a0, out=idx[2])
+    np.add(b1, a1, out=idx[3])
     w_top, w_bottom = Wt * (1 - ty), Wt * ty
-    idx = np.concatenate((base, base + 1, base + wp, base + (wp + 1)), axis=1).astype(np.int64)
-    share = np.concatenate(((1 - tx) * w_top, tx * w_top, (1 - tx) * w_bottom, tx * w_bottom), axis=1)
-    padded = np.bincount(idx.reshape(-1), share.reshape(-1), minlength=m * hp * wp).reshape(m, hp, wp)
-    return padded[:, 1:wf + 1, 1:wf + 1].reshape(m, size, s, size, s).sum(axis=(2, 4))
+    ux = 1 - tx
+    share = np.empty((4, m, n), dtype=np.result_type(Wt, G))
+    np.multiply(ux, w_top, out=share[0])
+    np.multiply(tx, w_top, out=share[1])
+    np.multiply(ux, w_bottom, out=share[2])
+    np.multiply(tx, w_bottom, out=share[3])
+    padded = np.bincount(idx.reshape(-1), share.reshape(-1), minlength=_LANES * m * kp * kp)
+    return padded.reshape(_LANES, m, kp, kp).sum(0)[:, 1:-1, 1:-1]
+
+
+#: Copies of the padded grids that consecutive points of :func:`_splat_fine_numpy` add to in turn:
+#: ``np.bincount``'s loop then does not wait on its own last store when a small spot's points fall
+#: in a few pixels (a third faster there); the copies are summed after.
+_LANES = 4
+
+
+@functools.lru_cache(maxsize=16)
+def _splat_lanes(m: int, n: int, cells: int) -> np.ndarray:
+    """The flat-index offset ``[m, n]`` of point j of kernel i in :func:`_splat_fine_numpy`: kernel i's
+    own grids (``cells`` each), point j in copy j mod ``_LANES`` of them."""
+    kernel = np.arange(m, dtype=np.intp)[:, None] * cells
+    lane = (np.arange(n, dtype=np.intp) % _LANES) * (m * cells)
+    out = kernel + lane[None, :]
+    out.flags.writeable = False
+    return out
 
 
 def _rasterize(X: Tensor, Y: Tensor, Wt: Tensor, size: int, s: int) -> Tensor:
     """:func:`rasterize_spots` on checked ``[M, N]`` rays of one dtype: ``[M, K, K]``. Rays without
-    gradients on the CPU in float64 take :func:`_splat_numpy` (equal to ~1e-16) while they are few
-    (``_NUMPY_SPLAT_MAX_RAYS``: beyond, ``scatter_add_`` is faster than ``np.bincount``)."""
-    nb = X.shape[0]
-    if (X.device.type == "cpu" and X.dtype == torch.float64 and 0 < X.numel() <= _NUMPY_SPLAT_MAX_RAYS
+    gradients on the CPU in float64 take :func:`_splat_numpy` (equal to ~1e-16), in groups of kernels of
+    at most ``_NUMPY_SPLAT_MAX_RAYS`` rays (a kernel with more takes ``scatter_add_``, faster there)."""
+    nb, n = X.shape
+    if (X.device.type == "cpu" and X.dtype == torch.float64 and 0 < n <= _NUMPY_SPLAT_MAX_RAYS
             and not (torch.is_grad_enabled() and (X.requires_grad or Y.requires_grad or Wt.requires_grad))):
-        k_np = _splat_numpy(X.detach().numpy(), Y.detach().numpy(), Wt.detach().numpy(), size, s)
+        # in groups of kernels of at most _NUMPY_SPLAT_MAX_RAYS rays: small temporaries, reused by the
+        # heap from group to group instead of one large block faulted in afresh (a field build's splat)
+        xs, ys, ws = X.detach().numpy(), Y.detach().numpy(), Wt.detach().numpy()
+        step = max(1, _NUMPY_SPLAT_MAX_RAYS // n)
+        k_np = np.concatenate([_splat_numpy(xs[i:i + step], ys[i:i + step], ws[i:i + step], size, s)
+                               for i in range(0, nb, step)]) if nb > step else _splat_numpy(xs, ys, ws, size, s)
         total_np = k_np.sum(axis=(1, 2), keepdims=True)
         if bool((total_np > 0).all()):
             return torch.from_numpy(k_np / total_np)

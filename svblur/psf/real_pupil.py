@@ -151,24 +151,40 @@ def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> t
     to the least-squares polynomial's values at the cells to fill (:func:`_extend_smooth`: the coefficients,
     then the monomials there), built once per mask (issue 23:
     the pupils of a lens without vignetting all share the disk's mask, call after call)."""
-    key = ("extend", degree, gx.numel(), known.cpu().numpy().tobytes())
+    known_np = known.cpu().numpy()
+    key = ("extend", degree, gx.numel(), known_np.tobytes())
     if key not in _BASES:
-        basis = _grid_basis(gx, gy, degree)  # [m², T]
         m = math.isqrt(gx.numel())
-        sub = torch.zeros(m, m, dtype=torch.bool)
+        sub = np.zeros((m, m), dtype=bool)
         sub[::2, ::2] = True
-        idx_sub = torch.nonzero(sub.reshape(-1)).reshape(-1)
-        b_sub = basis[idx_sub]
-        w = known[idx_sub].to(torch.float64)
+        idx_sub = np.flatnonzero(sub)
+        idx_unknown = np.flatnonzero(~known_np)
+        # the monomials of the fitted and the unknown cells alone, on numpy: the products of
+        # monomial_values (power tables, then one product per term), so the same values, without the
+        # m² × T table and the dozen torch kernels a fresh process runs for the first time (issue 21)
+        rows = np.concatenate((idx_sub, idx_unknown))
+        u, v = gx.reshape(-1).numpy()[rows], gy.reshape(-1).numpy()[rows]
+        pu, pv = [np.ones_like(u)], [np.ones_like(v)]
+        for _ in range(degree):
+            pu.append(pu[-1] * u)
+            pv.append(pv[-1] * v)
+        ii, jj = _monomial_exponents(degree)
+        basis = torch.from_numpy(np.stack([pu[i] * pv[j] for i, j in zip(ii, jj, strict=True)], -1))
+        b_sub, b_unknown = basis[:idx_sub.size], basis[idx_sub.size:]
+        w = torch.from_numpy(known_np[idx_sub].astype(np.float64))
         gram = (b_sub.T * w) @ b_sub
         gram = gram + 1e-9 * torch.eye(basis.shape[-1], dtype=torch.float64) * gram.diagonal().mean().clamp_min(1e-300)
-        idx_unknown = torch.nonzero(~known).reshape(-1)
         # fit = basis[unknown] · G⁻¹ (b_sub · w)ᵀ · values[sub], kept as its two factors (T = 45 terms: far
         # fewer products than the #unknown × #fitted map itself)
-        fit = torch.linalg.solve(gram, (b_sub * w[:, None]).T)  # [T, #fitted]
+        # the ridged Gram matrix is symmetric positive definite: Cholesky (the kernels that the map's fit
+        # runs anyway, so a fresh process starts no LU solver for this)
+        chol, info = torch.linalg.cholesky_ex(gram)
+        rhs = (b_sub * w[:, None]).T
+        fit = torch.cholesky_solve(rhs, chol) if not bool(info.any()) else torch.linalg.solve(gram, rhs)  # [T, #fitted]
         if len(_BASES) >= 256:
             _BASES.pop(next(k for k in _BASES if k[0] == "extend"), None)
-        _BASES[key] = (idx_sub, idx_unknown, fit.T.contiguous(), basis[idx_unknown].T.contiguous())
+        _BASES[key] = (torch.from_numpy(idx_sub), torch.from_numpy(idx_unknown), fit.T.contiguous(),
+                       b_unknown.T.contiguous())
     return _BASES[key]
 
 
@@ -347,17 +363,19 @@ def _turn(flat_x: Tensor, flat_y: Tensor, turn: bool) -> tuple[Tensor, Tensor, T
 class _Coarse(NamedTuple):
     """The coarse trace (step 1) in the field point's own frame: per ray ``[*batch, W, R]`` (pupil
     points ``[*batch, 1, R]``; directions stacked ``[*batch, W, 2, R]``), per field point ``[*batch]``
-    and per wavelength ``[*batch, W]``."""
+    and per wavelength ``[*batch, W]``. The per-ray and per-wavelength fields are tensors (:func:`_coarse_back`)
+    or numpy arrays (:func:`_coarse_back_numpy`; :func:`_coarse_tensors` converts); the paraxial point is a
+    tensor either way."""
 
-    x: Tensor
-    y: Tensor
-    valid: Tensor
-    dlm: Tensor  # (pupil_l − chief_l, pupil_m − chief_m) stacked on dim −2
-    pupil: Tensor  # the pupil points (x, y) stacked on the last dim: [*batch, 1, R, 2]
+    x: Any  # Tensor | np.ndarray, as the four below and image_index, lost
+    y: Any
+    valid: Any
+    dlm: Any  # (pupil_l − chief_l, pupil_m − chief_m) stacked on dim −2
+    pupil: Any  # the pupil points (x, y) stacked on the last dim: [*batch, 1, R, 2]
     paraxial_x: Tensor
     paraxial_y: Tensor
-    image_index: Tensor
-    lost: Tensor
+    image_index: Any
+    lost: Any
 
 
 class _Table(NamedTuple):
@@ -422,6 +440,56 @@ def _pattern_points() -> Tensor:
     return _GEOMETRY[key][0]
 
 
+def _coarse_back_numpy(tr: Any, part: slice, cos: Tensor, sin: Tensor, batch: torch.Size, identity: bool) -> _Coarse:
+    """:func:`_coarse_back` of the rays ``part`` of a no-grad CPU float64 trace on numpy arrays (issue 23: the
+    fit reads them as numpy arrays; two dozen tensor operations fewer per call): the per-ray and
+    per-wavelength fields as numpy arrays, the paraxial point ``[*batch]`` as tensors, the same arithmetic
+    (elementwise products and sums: the same values bit for bit). :func:`_coarse_tensors` gives the tensor
+    version."""
+    def rays(t: Tensor) -> np.ndarray:
+        return t.numpy()[..., part]
+
+    x, y, valid = rays(tr.x), rays(tr.y), rays(tr.valid)
+    sh = batch + x.shape[-2:]
+    per_w = batch + x.shape[-2:-1]
+    dlm = np.stack((rays(tr.pupil_l), rays(tr.pupil_m)), -2) - np.stack(
+        (tr.chief_l.numpy(), tr.chief_m.numpy()), -1)[..., None]  # [B, W, 2, R]
+    n_img, lost = tr.image_index.numpy().reshape(per_w), tr.lost.numpy().reshape(per_w)
+    if identity:
+        pts = _pattern_points().numpy()
+        return _Coarse(x.reshape(sh), y.reshape(sh), valid.reshape(sh), dlm.reshape(batch + dlm.shape[-3:]),
+                       np.broadcast_to(pts, batch + (1,) + pts.shape), tr.paraxial_x.reshape(batch),
+                       tr.paraxial_y.reshape(batch), n_img, lost)
+    nb = cos.numel()
+    c1, s1 = cos.numpy(), sin.numpy()
+    c3, s3 = c1.reshape(nb, 1, 1), s1.reshape(nb, 1, 1)
+
+    def back(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a3, b3 = a.reshape((nb,) + a.shape[-2:]), b.reshape((nb,) + b.shape[-2:])
+        return (c3 * a3 - s3 * b3).reshape(sh), (s3 * a3 + c3 * b3).reshape(sh)
+
+    xb, yb = back(x, y)
+    dl, dm = back(dlm[..., 0, :], dlm[..., 1, :])
+    px, py = tr.pupil_x.numpy()[part], tr.pupil_y.numpy()[part]  # [R]
+    pb = batch + (1, px.size)
+    pxb = (c3 * px - s3 * py).reshape(pb)
+    pyb = (s3 * px + c3 * py).reshape(pb)
+    qx = np.broadcast_to(tr.paraxial_x.numpy().reshape(-1), (nb,))
+    qy = np.broadcast_to(tr.paraxial_y.numpy().reshape(-1), (nb,))
+    parx = torch.from_numpy((c1 * qx - s1 * qy).reshape(batch))
+    pary = torch.from_numpy((s1 * qx + c1 * qy).reshape(batch))
+    return _Coarse(xb, yb, valid.reshape(sh), np.stack((dl, dm), -2), np.stack((pxb, pyb), -1), parx, pary, n_img,
+                   lost)
+
+
+def _coarse_tensors(coarse: _Coarse) -> _Coarse:
+    """The coarse rays as tensors (those of :func:`_coarse_back_numpy` shared, not copied; a read-only
+    or strided view copied, so torch gets a writable array and warns nothing)."""
+    return coarse._replace(**{f: torch.from_numpy(np.require(getattr(coarse, f), requirements=("C", "W")))
+                              for f in ("x", "y", "valid", "dlm", "pupil", "image_index", "lost")
+                              if isinstance(getattr(coarse, f), np.ndarray)})
+
+
 def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_aiming: str, batch: torch.Size,
             table: bool) -> tuple[_Coarse, _Table | None]:
     """The coarse rays (step 1) and, with ``table``, the ray table (step 2, :func:`_table_images`) from
@@ -438,7 +506,11 @@ def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_a
     pupil = _traced_pupil(TRACE_SAMPLES if table else None, turn)
     tr = trace_rays(system, tx, ty, plane=plane, ray_aiming=ray_aiming, pupil=pupil,
                     aim_tolerance=AIM_TOLERANCE)  # [B, W, R]
-    coarse = _coarse_back(_rays(tr, slice(0, nc)) if table else tr, cos, sin, batch, identity)
+    part = slice(0, nc) if table else slice(None)
+    if _numpy_rays(tr):  # the fit reads the coarse rays on numpy (see _fit_numpy): no tensors in between
+        coarse = _coarse_back_numpy(tr, part, cos, sin, batch, identity)
+    else:
+        coarse = _coarse_back(_rays(tr, part) if table else tr, cos, sin, batch, identity)
     if not table or not bool(coarse.valid.any(-1).all()):  # (the caller refuses a point that no ray reaches)
         return coarse, None
     images = None
@@ -452,16 +524,22 @@ def _traces(system: RaySystem, flat_x: Tensor, flat_y: Tensor, plane: str, ray_a
     return coarse, images
 
 
-_TABLE_FIELDS = ("valid", "weight", "opd", "pupil_l", "pupil_m", "x", "y", "chief_l", "chief_m", "chief_x", "chief_y")
+_TABLE_FIELDS = ("valid", "weight", "opd", "pupil_l", "pupil_m", "x", "y", "chief_l", "chief_m", "chief_x", "chief_y",
+                 "image_index", "lost", "paraxial_x", "paraxial_y", "pupil_x", "pupil_y")
+
+
+def _numpy_rays(tr: Any) -> bool:
+    """Whether the numpy stages take a trace's rays: CPU float64 fields (validity aside) and no gradient."""
+    ts = [getattr(tr, f) for f in _TABLE_FIELDS]
+    return all(t.device.type == "cpu" and not t.requires_grad for t in ts) and all(
+        t.dtype == torch.float64 for t in ts[1:])
 
 
 def _table(tr: Any, part: slice, m: int, turn: bool, cos: Tensor, sin: Tensor, batch: torch.Size,
            identity: bool) -> _Table:
     """:func:`_table_images` of the rays ``part`` of a trace: on numpy (:func:`_table_images_numpy`) for CPU
     float64 rays that carry no gradient, else on torch."""
-    ts = [getattr(tr, f) for f in _TABLE_FIELDS]
-    if all(t.device.type == "cpu" and not t.requires_grad for t in ts) and all(
-            t.dtype == torch.float64 for t in ts[1:]):
+    if _numpy_rays(tr):
         return _table_images_numpy(tr, part, m, turn, cos, sin, batch, identity)
     return _table_images(_rays(tr, part), m, turn, cos, sin, batch, identity)
 
@@ -607,23 +685,28 @@ def _numpy_fit_ok(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: T
     """Whether :func:`_fit_numpy` applies: CPU float64 rays and no gradient to carry (issue 23: a single
     kernel's fit is a few dozen operations on arrays of a few hundred values, where torch's per-operation
     cost is most of the time)."""
-    ts = (coarse.x, coarse.y, coarse.dlm, coarse.pupil, coarse.image_index, coarse.lost, cx, cy, wavelength_weights)
+    ts = tuple(t for t in (coarse.x, coarse.y, coarse.dlm, coarse.pupil, coarse.image_index, coarse.lost, cx, cy,
+                           wavelength_weights) if isinstance(t, Tensor))  # (numpy arrays: _coarse_back_numpy's)
     if any(t.device.type != "cpu" or t.dtype != torch.float64 for t in ts):
         return False
     return not any(t.requires_grad for t in ts)
 
 
+def _np(a: Tensor | np.ndarray) -> np.ndarray:
+    return a if isinstance(a, np.ndarray) else a.numpy()
+
+
 def _fit_numpy(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: Tensor) -> tuple[Tensor, ...]:
     """:func:`_fit` on numpy arrays (see :func:`_numpy_fit_ok`): the same arithmetic step for step (the
     Gram matrix's Cholesky solve on torch), so the same values to the rounding of the products."""
-    valid = coarse.valid.numpy()
-    dlm = coarse.dlm.numpy()  # [*batch, W, 2, R]
+    valid = _np(coarse.valid)
+    dlm = _np(coarse.dlm)  # [*batch, W, 2, R]
     vm = valid[..., None, :]
     lo = np.where(vm, dlm, np.inf).min(-1)  # [*batch, W, 2]
     hi = np.where(vm, dlm, -np.inf).max(-1)
     c_lm = (lo + hi) / 2
     half = 1.02 * (hi - lo).max(-1) / 2  # [*batch, W]
-    scale = -coarse.image_index.numpy() * half
+    scale = -_np(coarse.image_index) * half
     uxy = (dlm - c_lm[..., None]) / half[..., None, None]
     # monomial_values' power tables and products, on numpy
     u, v = uxy[..., 0, :], uxy[..., 1, :]
@@ -637,15 +720,15 @@ def _fit_numpy(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: Tens
     gram = bv_t @ basis
     diag = np.einsum("...ii->...i", gram)  # a writable view of the diagonal
     diag += 1e-10 * diag.mean(-1, keepdims=True)
-    rhs = bv_t @ coarse.pupil.numpy()
+    rhs = bv_t @ _np(coarse.pupil)
     gram_t, rhs_t = torch.from_numpy(gram), torch.from_numpy(rhs)
     chol, info = torch.linalg.cholesky_ex(gram_t)
     coef = (torch.cholesky_solve(rhs_t, chol) if not bool(info.any())
             else torch.linalg.solve(gram_t, rhs_t))  # [*batch, W, T, 2]
-    ex = coarse.x.numpy() - cx.numpy()[..., None, None]
-    ey = coarse.y.numpy() - cy.numpy()[..., None, None]
+    ex = _np(coarse.x) - cx.numpy()[..., None, None]
+    ey = _np(coarse.y) - cy.numpy()[..., None, None]
     reach = np.where(valid, np.sqrt(ex * ex + ey * ey), 0.0).max(-1)
-    ww = wavelength_weights.numpy() * (1.0 - coarse.lost.numpy())
+    ww = wavelength_weights.numpy() * (1.0 - _np(coarse.lost))
     total = ww.sum(-1, keepdims=True)
     lost = 1.0 - total[..., 0]
     ww = ww / np.maximum(total, 1e-300)
@@ -794,7 +877,8 @@ def prescription_pupils(
     if _numpy_fit_ok(coarse, cx, cy, system.wavelength_weights):
         c_l, c_m, half, scale, coef, reach, ww, lost = _fit_numpy(coarse, cx, cy, system.wavelength_weights)
     else:
-        c_l, c_m, half, scale, coef, reach, ww, lost = _fit(coarse, cx, cy, system.wavelength_weights)
+        c_l, c_m, half, scale, coef, reach, ww, lost = _fit(_coarse_tensors(coarse), cx, cy,
+                                                            system.wavelength_weights)
 
     def geometry(n: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
         """The fitted map on the n-grid: u, grid (u_x, u_y), entrance-pupil p, |∂p/∂u|, grey rim cover."""
@@ -879,9 +963,17 @@ def prescription_pupils(
     one, zero = _probe_values()
     shape = batch + (nw, 2, 2)
     # the scale keeps its graph: the engine reads from it whether gradients are recorded (the plan is frozen then)
-    probe = Pupil(one.expand(shape), one.expand(shape), zero.expand(shape), _poly_tables(2, FIT_DEGREE,
-                  torch.float64)[0], scale, reach)
+    probe = Pupil(one.expand(shape), one.expand(shape), zero.expand(shape), _probe_grid(), scale, reach)
     return build, probe, system.wavelengths, ww, lost.detach()
+
+
+def _probe_grid() -> Tensor:
+    """The probe pupil's two cell centres, built once (not the n = 2 map tables: a fresh process would run a
+    dozen float64 kernels for the first time only for these two values, issue 21)."""
+    key = ("probe grid",)
+    if key not in _GEOMETRY:
+        _GEOMETRY[key] = (pupil_coordinates(2),)
+    return _GEOMETRY[key][0]
 
 
 def _probe_values() -> tuple[Tensor, Tensor]:
@@ -1022,8 +1114,9 @@ def prescription_diffraction_kernel(
     energy = poly.sum((-2, -1), keepdim=True)
     out = poly / energy.clamp_min(1e-300)
     info.lost = lost
-    info.notes.append(f"light lost by the lens (vignetting, TIR) up to {float(lost.max()):.3g}")
-    info.notes.append(f"polychromatic energy outside the kernel {float((1 - energy.detach()).max()):.3g} "
+    # the notes' two numbers read as one value each (the most lost, 1 − the least energy kept)
+    info.notes.append(f"light lost by the lens (vignetting, TIR) up to {float(lost.max() if lost.ndim else lost):.3g}")
+    info.notes.append(f"polychromatic energy outside the kernel {1.0 - float(energy.detach().min()):.3g} "
                       f"({nw} wavelengths, ray aiming {ray_aiming})")
     out = out.to(dtype)
     return (out, info) if return_info else out

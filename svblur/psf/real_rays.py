@@ -44,7 +44,7 @@ from ..lenses.prescription import Prescription
 from ..lenses.raytrace import RaySystem, RayTrace, ray_system, trace_rays
 from ..lenses.vignetting import apply_vignetting  # a lens file's vignetting factors (a no-op without)
 from ._pixel import check_size
-from .rays import _NUMPY_SPLAT_MAX_RAYS, DEFAULT_RAY_SUPERSAMPLE, _rasterize, _splat_numpy
+from .rays import _NUMPY_SPLAT_MAX_RAYS, DEFAULT_RAY_SUPERSAMPLE, _rasterize, _splat_fine_numpy
 from .registry import is_prescription as _is_prescription
 
 __all__ = [
@@ -114,9 +114,8 @@ def _spot_moments(tr: RayTrace, cx: Tensor, cy: Tensor, p: Tensor) -> tuple[Tens
     numpy arrays (the same products, ~1e-16) for a float64 trace without gradients on the CPU."""
     ww = tr.wavelength_weights
     parts = (tr.x, tr.y, tr.weight, tr.lost, ww, cx, cy, p)
-    if (tr.x.device.type == "cpu" and all(t.dtype == torch.float64 for t in parts)
-            and not (torch.is_grad_enabled() and any(t.requires_grad for t in parts))):
-        return _spot_moments_numpy(*(t.detach().numpy() for t in parts))
+    if (tr.x.device.type == "cpu" and all(t.dtype == torch.float64 and not t.requires_grad for t in parts)):
+        return _spot_moments_numpy(*(t.numpy() for t in parts))
     lead = tr.x.shape[:-2]
     w = (tr.weight * ww[:, None]).reshape(lead + (1, -1))  # [*batch, 1, W·R]; each wavelength sums to its weight
     tot = w.sum(-1, keepdim=True)
@@ -308,16 +307,18 @@ def real_ray_kernel(
     tr_all = apply_vignetting(lens, _trace_map(sysm_full, X, Y, plane, ray_aiming, nr, na))
     if center is None:
         cx, cy = tr_all.paraxial_x.reshape(field_batch), tr_all.paraxial_y.reshape(field_batch)
-    cxb, cyb, pb = cx.expand(batch), cy.expand(batch), p.expand(batch)
-    moments: tuple[Tensor, Tensor, Tensor] | None = _spot_moments(tr_all, cxb.reshape(-1), cyb.reshape(-1),
-                                                                   pb.reshape(-1))
-    cov0 = moments[1].detach()  # type: ignore[index]
-    spread = float(torch.sqrt((cov0[..., 0, 0] + cov0[..., 1, 1]).clamp_min(0)).max()) if cov0.numel() else 0.0
+    cxb, cyb, pb = (t if t.shape == batch else t.expand(batch) for t in (cx, cy, p))
+    # the kernels' centres and pitch [n] (the paraxial points are flat already)
+    flat = ((tr_all.paraxial_x, tr_all.paraxial_y) if center is None and field_batch == batch
+            else (cxb.reshape(-1), cyb.reshape(-1))) + (pb.reshape(-1),)
+    moments: tuple[Tensor, Tensor, Tensor] | None = _spot_moments(tr_all, *flat)
+    cov0 = moments[1].detach().cpu().numpy()  # type: ignore[index]  # (numpy: a single kernel's few values)
+    spread = float(np.sqrt(np.maximum(cov0[..., 0, 0] + cov0[..., 1, 1], 0.0)).max()) if cov0.size else 0.0
     if coarse_map_size(spread, n_radial, n_angular) != (nr, na):
         nr, na = coarse_map_size(spread, n_radial, n_angular)
         tr_all = apply_vignetting(lens, _trace_map(sysm_full, X, Y, plane, ray_aiming, nr, na))
         moments = None  # of the finer trace, in _traced_kernels
-    kern, info = _traced_kernels(tr_all, sysm.wavelengths.numel(), cxb, cyb, pb, batch, size, ray_aiming, nr, na,
+    kern, info = _traced_kernels(tr_all, sysm.wavelengths.numel(), cxb, cyb, flat, batch, size, ray_aiming, nr, na,
                                  supersample, spread, moments)
     check_lost_light(sysm, xt, yt, info.lost.detach(), plane=plane, ray_aiming=ray_aiming, what="real_rays")
     kern = kern.to(dtype)
@@ -524,36 +525,99 @@ def _upsample_arrived(tr: RayTrace, nr: int, na: int, fr: int, fa: int, jac_only
     return x, y, w / torch.where(tot > 0, tot, torch.ones_like(tot)) * arrived
 
 
+def _cubic_weights(t: np.ndarray) -> np.ndarray:
+    """``grid_sample``'s bicubic convolution weights (A = −0.75, Keys 1981) of the taps −1, 0, 1, 2
+    at fractional offsets ``t`` ∈ [0, 1): ``[len(t), 4]``."""
+    a = -0.75
+
+    def near(x: np.ndarray) -> np.ndarray:  # |x| ≤ 1
+        return ((a + 2) * x - (a + 3)) * x * x + 1
+
+    def far(x: np.ndarray) -> np.ndarray:  # 1 < |x| < 2
+        return ((a * x - 5 * a) * x + 8 * a) * x - 4 * a
+
+    return np.stack((far(t + 1), near(t), near(1 - t), far(2 - t)), -1)
+
+
+def _interp_matrix(coord: np.ndarray, n_src: int, cubic: bool) -> np.ndarray:
+    """Dense 1-D interpolation matrix ``[len(coord), n_src]`` at source coordinates ``coord`` (in
+    source samples; every tap inside the source)."""
+    i0 = np.floor(coord)
+    t = coord - i0
+    taps = _cubic_weights(t) if cubic else np.stack((1 - t, t), -1)
+    first = i0.astype(np.intp) - (1 if cubic else 0)
+    out = np.zeros((coord.size, n_src))
+    rows = np.arange(coord.size)
+    for k in range(taps.shape[1]):
+        out[rows, first + k] += taps[:, k]
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def _fine_map_weights(nr: int, na: int, fr: int, fa: int) -> tuple[np.ndarray, ...]:
+    """:func:`_upsample_arrived`'s two ``grid_sample`` calls in separable form: on the tensor grid
+    of :func:`_fine_grid`, bicubic (and bilinear) interpolation is a row matrix times the map times
+    a column matrix. The padding of :func:`_pad_map` is folded in: the two circular columns each
+    side into the column matrices ``[na, fa]`` (no tap falls twice on one column), the row
+    extrapolated past the rim into the row matrices ``[fr, nr + 1]`` (which act on the map with the
+    row through the axis, ``perm`` of its row 1, in front); the bilinear row matrix carries the
+    fine weights r·dr/dρ. Returns the cubic and linear row matrices, the cubic and linear column
+    matrices (transposed), ``perm`` and 1/(coarse pupil weights)."""
+    grid, _, rdr = _fine_grid(nr, na, fr, fa)
+    g = grid[0].numpy()
+    # grid_sample's source coordinates (align_corners=True) on the padded map [nr + 2, na + 4]
+    cols = (g[0, :, 0] + 1) / 2 * (na + 3)
+    rows = (g[:, 0, 1] + 1) / 2 * (nr + 1)
+    out: list[np.ndarray] = []
+    for cubic in (True, False):
+        wy = _interp_matrix(rows, nr + 2, cubic)
+        wy[:, nr] += 2 * wy[:, nr + 1]  # the row past the rim: 2·(row nr − 1) − (row nr − 2)
+        wy[:, nr - 1] -= wy[:, nr + 1]
+        out.append(wy[:, :nr + 1] * (1.0 if cubic else rdr.numpy()[:, None]))
+    for cubic in (True, False):
+        wx = _interp_matrix(cols, na + 4, cubic)  # [fa, na + 4]; padded column j is column (j − 2) mod na
+        folded = np.zeros((na, fa))
+        np.add.at(folded, (np.arange(-2, na + 2) % na)[:, None], wx.T[:, None, :])
+        out.append(folded)
+    perm = (np.arange(na) - na // 2) % na  # np.roll(row, na // 2)
+    inv_pw = 1.0 / np.maximum(_polar_pupil(nr, na)[2].numpy(), 1e-300)
+    return (*out, perm, inv_pw)
+
+
 def _single_kernel_numpy(tr: RayTrace, nr: int, na: int, fr: int, fa: int, cx: Tensor, cy: Tensor, p: Tensor,
                          size: int, s: int) -> Tensor | None:
-    """:func:`_upsample_arrived` and the splat of :func:`_traced_kernels` on numpy arrays around the
-    two ``grid_sample`` calls, for a few kernels (at most ``_NUMPY_SPLAT_MAX_RAYS`` fine rays) of a
-    float64 trace without gradients whose coarse rays all arrived: the same arithmetic (sums
-    regrouped, ~1e-16) at a fraction of the tensor operations a single kernel otherwise pays for
-    (issue 23). None where it does not apply (the caller takes the tensor path)."""
+    """:func:`_upsample_arrived` and the splat of :func:`_traced_kernels` on numpy arrays, for a few
+    kernels (at most ``_NUMPY_SPLAT_MAX_RAYS`` fine rays) of a float64 trace without gradients whose
+    coarse rays all arrived: the same arithmetic regrouped (~1e-16), the interpolation as matrix
+    products (:func:`_fine_map_weights`) and the map taken to the splat's fine-grid coordinates
+    before it is interpolated (the weights of a point sum to 1), a few dozen operations in place of
+    the hundreds a single kernel otherwise pays for (issue 23). None where it does not apply (the
+    caller takes the tensor path)."""
     n, nw = cx.shape[0], tr.x.shape[-2]
     parts = (tr.x, tr.y, tr.weight, tr.lost, tr.wavelength_weights, cx, cy, p)
     if (n * nw * fr * fa > _NUMPY_SPLAT_MAX_RAYS or tr.x.device.type != "cpu"
             or any(t.dtype != torch.float64 for t in parts)
-            or (torch.is_grad_enabled() and any(t.requires_grad for t in parts)) or not bool(tr.valid.all())):
+            or any(t.requires_grad for t in parts) or not tr.valid.numpy().all()):
         return None
-    x, y, jac, lost, ww, cxn, cyn, pn = (t.detach().numpy() for t in parts)
-    grid, _, rdr = _fine_grid(nr, na, fr, fa)
-    jac_only = jac / np.maximum(_polar_pupil(nr, na)[2].numpy(), 1e-300)
-    g = np.stack((x, y, jac_only), -2).reshape(-1, 1, nr, na)  # _pad_map
-    g = np.concatenate((np.roll(g[..., 1:2, :], na // 2, axis=-1), g, 2 * g[..., -1:, :] - g[..., -2:-1, :]), -2)
-    padded = torch.from_numpy(np.concatenate((g[..., -2:], g, g[..., :2]), -1).reshape(n * nw, 3, nr + 2, na + 4))
-    grid = grid.expand(n * nw, fr, fa, 2)
-    cub = torch.nn.functional.grid_sample(padded[:, :2], grid, mode="bicubic", align_corners=True,
-                                          padding_mode="border").numpy()
-    lin = torch.nn.functional.grid_sample(padded[:, 2:], grid, mode="bilinear", align_corners=True).numpy()
-    w = (lin[:, 0] * rdr.numpy()[:, None]).reshape(n, nw, fr * fa)
-    tot = w.sum(-1, keepdims=True)
-    w = w / np.where(tot > 0, tot, 1.0) * (1.0 - lost)[..., None]
-    w = (w * ww[:, None]).reshape(n, -1)
-    xs = (cub[:, 0].reshape(n, -1) - cxn[:, None]) / pn[:, None]
-    ys = (cub[:, 1].reshape(n, -1) - cyn[:, None]) / pn[:, None]
-    k = _splat_numpy(xs, ys, w, size, s)
+    x, y, jac, lost, ww, cxn, cyn, pn = (t.numpy() for t in parts)  # none requires grad (checked)
+    wy_c, wy_l, wx_c, wx_l, perm, inv_pw = _fine_map_weights(nr, na, fr, fa)
+    # the splat's padded fine-grid coordinates (u + 0.5)·s + 0.5 of the pixel coordinate u, on the coarse map
+    maps = np.empty((3,) + x.shape)
+    scale = (float(s) / pn)[:, None, None]
+    off = (size // 2 + 0.5) * s + 0.5
+    for i, (v, c) in enumerate(((x, cxn), (y, cyn))):
+        np.subtract(v, c[:, None, None], out=maps[i])
+        maps[i] *= scale
+        maps[i] += off
+    np.multiply(jac, inv_pw, out=maps[2])
+    g = maps.reshape(3 * n * nw, nr, na)
+    g = np.concatenate((g[:, 1:2, perm], g), 1)  # the row through the axis in front
+    k2 = 2 * n * nw
+    pos = wy_c @ (g[:k2].reshape(-1, na) @ wx_c).reshape(k2, nr + 1, fa)  # [2·n·W, fr, fa]
+    w = wy_l @ (g[k2:].reshape(-1, na) @ wx_l).reshape(n * nw, nr + 1, fa)  # [n·W, fr, fa]
+    tot = w.sum((1, 2)).reshape(n, nw)
+    w *= ((1.0 - lost) * ww / np.where(tot > 0, tot, 1.0)).reshape(n * nw, 1, 1)
+    k = _splat_fine_numpy(pos.reshape(2, n, -1), w.reshape(n, -1), size, s)
     total = k.sum(axis=(1, 2), keepdims=True)
     return torch.from_numpy(k / total) if bool((total > 0).all()) else None
 
@@ -582,11 +646,9 @@ def fine_map_size(spread_px: float) -> tuple[int, int]:
 def _flat_field(sysm: RaySystem, xt: Tensor, yt: Tensor, batch: torch.Size) -> tuple[RaySystem, Tensor, Tensor]:
     """The system and the field points flattened to the kernel batch ``[n]`` (a per-node lens expanded)."""
     lens_b = sysm.batch_shape
-    X, Y = xt.expand(batch).reshape(-1), yt.expand(batch).reshape(-1)
+    X, Y = ((t if t.shape == batch else t.expand(batch)).reshape(-1) for t in (xt, yt))  # [n], n ≥ 1
     per_node_lens = len(lens_b) > 0 and math.prod(lens_b) > 1
     sysm_full = _expand_system(sysm, batch) if per_node_lens else _squeeze_system(sysm)
-    if X.dim() == 0:
-        X, Y = X.reshape(1), Y.reshape(1)
     return sysm_full, X, Y
 
 
@@ -599,14 +661,16 @@ def _trace_map(sysm_full: RaySystem, X: Tensor, Y: Tensor, plane: str, ray_aimin
 
 
 def _traced_kernels(
-    tr_all: RayTrace, nw: int, cx: Tensor, cy: Tensor, p: Tensor, batch: torch.Size, size: int, ray_aiming: str,
-    nr: int, na: int, supersample: int | None, spread: float, moments: tuple[Tensor, Tensor, Tensor] | None = None,
+    tr_all: RayTrace, nw: int, cx: Tensor, cy: Tensor, flat: tuple[Tensor, Tensor, Tensor], batch: torch.Size,
+    size: int, ray_aiming: str, nr: int, na: int, supersample: int | None, spread: float,
+    moments: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, RealRayInfo]:
-    """Interpolate the traced ray map, splat; chunked over kernels. ``moments``: the spot moments of
+    """Interpolate the traced ray map, splat; chunked over kernels. ``cx``, ``cy``: the kernel centres
+    ``batch``; ``flat``: the centres and the pitch flattened ``[n]``; ``moments``: the spot moments of
     this very trace when the caller has them."""
     fr, fa = fine_map_size(spread)
     full = batch
-    CX, CY, P = cx.reshape(-1), cy.reshape(-1), p.reshape(-1)
+    CX, CY, P = flat
     n = CX.shape[0]
     mean, cov, lost = _spot_moments(tr_all, CX, CY, P) if moments is None else moments
     chunk = max(1, _RAYS_PER_CHUNK // (fr * fa * nw))
