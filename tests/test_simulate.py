@@ -429,7 +429,8 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-def _start_run(tmp_path: Path, n: int = 24):
+def _start_run(tmp_path: Path, n: int = 200):
+    # Enough images that a fast machine is still mid-run when the signal comes (24 finished first).
     import subprocess
     import sys
 
@@ -462,7 +463,7 @@ def test_ctrl_c_with_workers_stops_promptly_and_the_summary_matches_the_disk(tmp
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130 and time.time() - t0 < 15
     done = int(err.split(" done,")[0].rsplit(" ", 1)[1])
-    assert done == len(list(out.glob("*.json"))) and done < 24
+    assert done == len(list(out.glob("*.json"))) and done < 200
     assert not [p for p in out.rglob(".*")]  # no temporaries left
     time.sleep(0.5)
     assert not [w for w in workers if _alive(w)]
