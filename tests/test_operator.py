@@ -561,6 +561,47 @@ def test_grouped_runs_match_scatter_reference(mode):
         assert adjoint_test(op, (1, 1, 40, 48), generator=gen) <= 1e-12, tiling
 
 
+def test_unaliased_length_pads_only_rows_of_an_even_number_of_cache_lines():
+    from svblur.operator import _overlap_add as oa
+
+    for itemsize in (8, 16):  # complex64, complex128
+        for n in range(1, 1100):
+            m = oa._unaliased_length(n, itemsize)
+            assert (m * itemsize) % 128 != 0, (n, itemsize)  # never an even number of 64-byte lines
+            assert m == (n if (n * itemsize) % 128 else n + 4), (n, itemsize)  # padded only where needed
+    assert oa._unaliased_length(512, 8) == 516 and oa._unaliased_length(271, 8) == 271
+
+
+@pytest.mark.parametrize("mode,dtype", [("zero", torch.float32), ("reflect", torch.float64),
+                                        ("circular", torch.float32)])
+def test_adjoint_rows_padded_against_cache_aliasing_are_bit_equal(monkeypatch, mode, dtype):
+    # the adjoint keeps its row-windowed inverse spectra in rows of an unaliased length (a layout
+    # change only: a transposing copy of 512-element complex64 rows measured 7x slower than of
+    # 516-element ones); bit-equal to unpadded rows, outermost segments apart included, exact adjoint
+    import svblur.operator.blur as svop
+    from svblur.operator import _overlap_add as oa
+
+    monkeypatch.setattr(svop, "_EDGE_MIN_SECONDS", 0.0)  # the edge plans' engine calls too
+    gen = make_generator(zlib.crc32(repr(("unaliased", mode)).encode()))
+    x = torch.randn(2, 1, 128, 128, generator=gen, dtype=dtype)
+    k = _rand((2, 1, 4, 4, 7, 7), gen, dtype)  # per-sample kernels; segment rows of 32 (16 + pad at the edges)
+    op = SpatiallyVaryingBlur(k, mode, method="fft", tiling="interval")
+    lengths: list[tuple[int, int]] = []
+    padded_length = oa._unaliased_length
+
+    def spy(n: int, itemsize: int) -> int:
+        lengths.append((n, padded_length(n, itemsize)))
+        return padded_length(n, itemsize)
+
+    monkeypatch.setattr(oa, "_unaliased_length", spy)
+    padded = op.adjoint(x)
+    assert (32, 36) in lengths and len({n for n, _ in lengths}) == 2, lengths  # padded; edge plans ran
+    monkeypatch.setattr(oa, "_unaliased_length", lambda n, itemsize: n)
+    assert torch.equal(op.adjoint(x), padded)
+    monkeypatch.setattr(oa, "_unaliased_length", padded_length)
+    assert adjoint_test(op, x.shape, generator=gen) <= 1e-12
+
+
 # ----------------------------------------------------------------------------- the operator contract
 def test_blur_satisfies_the_linear_operator_protocol():
     from svblur.operator import LinearOperator

@@ -685,6 +685,16 @@ def _work(work: dict | None, name: str, like: Tensor, shape: tuple[int, ...]) ->
     return buf
 
 
+def _unaliased_length(n: int, itemsize: int) -> int:
+    """The row length (``>= n`` elements of ``itemsize`` bytes) of a buffer whose rows are read by
+    columns (a transposing copy): ``n + 4`` where ``n`` elements span an even number of 64-byte
+    cache lines, else ``n``. Rows of such a byte length start on a fraction of the cache sets, and
+    a transposition reading them evicts its own lines: torch's transposing copy of ``[271, 512]``
+    complex64 measured 7x slower than of ``[271, 516]`` (1.6 vs 0.22 ms), of 288-element rows 2x
+    (one thread, AMD EPYC). The powers of two where this bites are the segment lengths ``n/g``."""
+    return n + 4 if (n * itemsize) % 128 == 0 else n
+
+
 def _segment_chunks(n_segments: int, rows_per_chunk: int | None) -> list[tuple[int, int]]:
     return _row_chunks(n_segments, rows_per_chunk)
 
@@ -1099,7 +1109,9 @@ def fft_adjoint(y: Tensor, cspec: Tensor, p: DevicePlan, b: int, c: int, rows_pe
         del f
         # the row windows summed over each segment's pairs in the transposed layout (contiguous
         # reads and writes), transposed back by the real inverse's own input copy
-        acc = _work(None if grad else work, "acc", g, (n, ts, px, g.shape[-2], ly))  # [N,Ts,Px,hx,Ly]
+        # its rows padded to an unaliased length: the real inverse's input copy reads them by columns
+        row = _unaliased_length(ly, g.element_size())
+        acc = _work(None if grad else work, "acc", g, (n, ts, px, g.shape[-2], row))[..., :ly]  # [N,Ts,Px,hx,Ly]
         parts = []
         for s, cnt, q, mm in _segment_pair_runs(ay.n_nodes, ay.m, t0, t1):
             wy = p.weight_y[p0 + q : p0 + q + cnt * mm].view(cnt, mm, 1, 1, ly)
