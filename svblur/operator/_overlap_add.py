@@ -689,9 +689,9 @@ def _unaliased_length(n: int, itemsize: int) -> int:
     """The row length (``>= n`` elements of ``itemsize`` bytes) of a buffer whose rows are read by
     columns (a transposing copy): ``n + 4`` where ``n`` elements span an even number of 64-byte
     cache lines, else ``n``. Rows of such a byte length start on a fraction of the cache sets, and
-    a transposition reading them evicts its own lines: torch's transposing copy of ``[271, 512]``
-    complex64 measured 7x slower than of ``[271, 516]`` (1.6 vs 0.22 ms), of 288-element rows 2x
-    (one thread, AMD EPYC). The powers of two where this bites are the segment lengths ``n/g``."""
+    a transposition reading them evicts its own lines: torch's transposing copy of ``[6, 271, 512]``
+    complex64 measured 7x slower than of ``[6, 271, 516]`` (1.6 vs 0.22 ms), of 288-element rows 2x
+    (one thread, AMD EPYC). Segment lengths ``n/g`` of power-of-two images are such lengths."""
     return n + 4 if (n * itemsize) % 128 == 0 else n
 
 
