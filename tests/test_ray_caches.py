@@ -507,3 +507,108 @@ def test_numpy_assembly_of_the_full_trace_is_the_tensor_assembly(monkeypatch, le
         slow = rt.trace_rays(system, x, y, **kw)
     assert (float(fast.lost.max()) > 0) == (lens == "conic")
     _assert_same_trace(fast, slow)  # bit for bit
+
+
+# ----------------------------------------------------------------------------- first builds (issue 21 item 3)
+def _numpy_steps_through(system: rt.RaySystem, rays: rt._Rays, clip: bool, scratch: bool) -> tuple[np.ndarray, ...]:
+    """All surfaces of ``system`` by the numpy step, as :func:`rt._trace_state_numpy` chains them, on
+    fresh copies of the rays (``scratch``: the step may write its rays over them)."""
+    plan = rt._surface_plan(system, 2)
+    n1s, mus, mu2s, one_mu2s = rt._numpy_media(system, system.index, 2)  # [W, 1]: rays [1, W, R]
+    P = np.stack([t.numpy()[:, None] for t in (rays.x, rays.y, rays.z)])
+    D = np.stack([t.numpy()[:, None] for t in (rays.L, rays.M, rays.N)])
+    reason = rays.reason.numpy()[:, None].copy()
+    opl, alive = np.zeros_like(P[0]), reason == 0
+    z_frame, r2 = 0.0, None
+    with np.errstate(all="ignore"):
+        for i in range(system.n_surfaces):
+            P, D, opl, reason, alive, r2 = rtn._closed_step_numpy(P, D, opl, reason, alive, plan[i], n1s[i], mus[i],
+                                                                  mu2s[i], one_mu2s[i], clip, z_frame, r2, scratch)
+            z_frame = float(plan[i].z0)
+    return P, D, opl, reason, alive, r2
+
+
+@pytest.mark.parametrize("clip", [True, False])
+@pytest.mark.parametrize("which", ["conic", "triplet"])
+def test_the_numpy_step_writing_over_its_rays_gives_the_same_bits(which, clip):
+    """A trace's own rays are overwritten by each step (``scratch``: one set of rays held instead of
+    two, the working set a first build faults in): the same rays, reasons and masks to the bit, on the
+    conic system (misses, vignetting, total internal reflection) and on the triplet at three
+    wavelengths (the wavelength axis appears at the first refraction)."""
+    system = _conic_system() if which == "conic" else rt.ray_system(presets.cooke_triplet())
+    rays = _random_rays(600, 1.2 if which == "conic" else 0.3)
+    if which == "triplet":
+        rays = rays._replace(x=rays.x * 0.5, y=rays.y * 0.5)
+    fresh = _numpy_steps_through(system, rays, clip, scratch=False)
+    over = _numpy_steps_through(system, rays, clip, scratch=True)
+    assert fresh[0].shape[1:] == fresh[3].shape == (1, system.index.reshape(-1, system.index.shape[-1]).shape[0], 600)
+    if which == "conic":
+        assert set(np.unique(fresh[3]).tolist()) >= {0, 1, 3}
+    for a, b in zip(fresh, over, strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_the_numpy_trace_takes_its_rays_as_scratch_and_gives_the_same_trace(monkeypatch):
+    """The numpy trace of a kernel's pupil lets each step write over its rays; the trace is the one
+    of fresh arrays per step, to the bit (spots and the full trace)."""
+    lens = presets.cooke_triplet()
+    x = torch.tensor([0.0, 5.0, 14.0], dtype=F64)
+    pupil = rt.pupil_grid(12, 24)
+    over = [rt.trace_rays(lens, 0.4 * x, x, pupil=pupil, reference_sphere=rs) for rs in (False, True)]
+    inner = rtn._numpy_segment
+
+    def fresh_arrays(*args, scratch=False, **kwargs):
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(rtn, "_numpy_segment", fresh_arrays)
+    fresh = [rt.trace_rays(lens, 0.4 * x, x, pupil=pupil, reference_sphere=rs) for rs in (False, True)]
+    for a, b in zip(over, fresh, strict=True):
+        _assert_same_trace(a, b)
+
+
+@pytest.mark.parametrize("shape", [(545,), (3, 49)])
+def test_monomials_without_gradients_are_the_monomials_to_the_bit(shape):
+    """The control set's and a pupil's monomials of the aiming map (:func:`_monomials_no_grad`: each
+    power formed once, the products in numpy) are :func:`svblur.lenses.polynomials.monomials`' values
+    and derivatives to the bit; with gradients the call is monomials' own (its gradients)."""
+    from svblur.lenses._ray_system import _monomials_no_grad
+    from svblur.lenses.polynomials import monomials
+
+    g = torch.Generator().manual_seed(5)
+    u, v = (torch.rand(shape, generator=g, dtype=F64) * 2 - 1 for _ in range(2))
+    ref = monomials(u, v, rt._MAP_DEGREE)
+    got = _monomials_no_grad(u, v, rt._MAP_DEGREE)
+    assert len(got) == 3
+    for a, b in zip(got, ref, strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)
+    assert torch.equal(_monomials_no_grad(u, v, rt._MAP_DEGREE, values_only=True)[0], ref[0])
+    ug = u.clone().requires_grad_(True)
+    vals = _monomials_no_grad(ug, v, rt._MAP_DEGREE)
+    assert vals[0].requires_grad and torch.equal(vals[0].detach(), ref[0])
+    (grad,) = torch.autograd.grad(vals[0].sum(), ug)
+    torch.testing.assert_close(grad, ref[1].sum(-1), rtol=1e-13, atol=1e-13)  # d/du of Σ monomials
+
+
+def test_the_control_set_fit_is_the_pseudo_inverse_of_its_monomials():
+    """The control set's pseudo-inverse is that of :func:`monomials` of its points (to the bit: the same
+    matrix goes into ``torch.linalg.pinv``)."""
+    from svblur.lenses.polynomials import monomials
+
+    cu, cv, pinv = rt._control_set()
+    assert cu.shape == cv.shape == (49,)
+    assert torch.equal(pinv, torch.linalg.pinv(monomials(cu, cv, rt._MAP_DEGREE)[0]))
+
+
+def test_a_field_build_settles_the_heap_before_its_first_trace(monkeypatch):
+    """A real-ray field's first work (its distortion table) raises glibc's heap thresholds first, as the
+    operator's first call does, so that a process's first build reuses its temporaries from the heap."""
+    from svblur.field import PSFField
+    from svblur.field import real_rays as field_real_rays
+
+    events: list[str] = []
+    monkeypatch.setattr(field_real_rays, "settle_heap", lambda: events.append("settle"))
+    inner = field_real_rays.chief_ray_table
+    monkeypatch.setattr(field_real_rays, "chief_ray_table", lambda *a, **k: (events.append("trace"), inner(*a, **k))[1])
+    PSFField(presets.cooke_triplet(), (64, 64), 0.02, kernel_size=15, grid=2, model="real_rays")
+    assert events[:2] == ["settle", "trace"]

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from ..lenses.raytrace import chief_ray_table, trace_rays
+from ..operator.heap import settle_heap
 from ..psf.spectrum import SpectralResponse, rgb_response
 
 __all__ = [
@@ -58,6 +59,10 @@ def real_distortion_table(
     Real aiming: chief rays through the stop centre from :func:`svblur.lenses.raytrace.chief_ray_table`
     (two passes, no iteration), interpolated onto the ρ_s samples; paraxial aiming: one trace.
     Raises ValueError if a chief ray is lost or ρ_q(ρ_s) is not increasing (the warp would fold)."""
+    # the first real-ray work of a field build: raise glibc's heap thresholds now, as the operator does
+    # on its first call, so that the build's temporaries are reused from the heap from the start instead
+    # of mapped and faulted in afresh until the dynamic threshold has climbed past them (issue 21 item 3)
+    settle_heap()
     rho = np.linspace(0.0, 1.05 * max(radius_px, 1.0), n)
     if ray_aiming == "real":
         with torch.no_grad():

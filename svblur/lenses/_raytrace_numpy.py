@@ -36,7 +36,7 @@ _NP_CODES = tuple(np.int8(i) for i in range(5))
 def _closed_step_numpy(
     P: np.ndarray, D: np.ndarray, opl: np.ndarray | None, reason: np.ndarray, alive: np.ndarray, s: _Surface,
     n1: np.ndarray, mu: np.ndarray, mu2: np.ndarray, one_mu2: np.ndarray, clip: bool, z_frame: float = 0.0,
-    r2: np.ndarray | None = None,
+    r2: np.ndarray | None = None, scratch: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`_closed_step` on numpy arrays, for an unbatched system (``s``'s values are floats) and
     rays without gradients on the CPU: the same rays to rounding (~1e-15) in half the array
@@ -55,7 +55,10 @@ def _closed_step_numpy(
     formed only where a reduction says some ray needs them (a step that every ray passes costs a
     few reductions); on a sphere cos I = −h − c·t (the unit direction's identity
     D·m = N − c(D·P + t)). The outputs have torch's shapes (positions possibly without the
-    wavelength axis before the first refraction); the last is x² + y² of the new positions."""
+    wavelength axis before the first refraction); the last is x² + y² of the new positions.
+    ``scratch``: P and D are the caller's own arrays, which it drops for the outputs: the new
+    positions and directions are then written into them where the shapes allow (the same sums and
+    products, commuted: the same bits), so that a trace holds one set of rays instead of two."""
     c, k, z0 = s.c, s.k, s.z0
     assert isinstance(c, float) and isinstance(k, float) and isinstance(z0, float)
     x, y, z = P
@@ -73,22 +76,36 @@ def _closed_step_numpy(
     else:
         sq2 = kz * zl
         sq2 += r2
+    # temporaries are dropped (del) or overwritten as soon as they are dead: the step's working set
+    # is what a process's first trace faults in page by page (issue 21 item 3); the same values
     nh = N - c * dot
-    q = sq2 * c
+    del dot
+    sq2 *= c
+    q = sq2
     q -= 2.0 * zl
     a: np.ndarray | float = c if sphere else c * (1.0 + k * (N * N))
     disc = nh * nh
     disc -= a * q
     root = np.copysign(np.sqrt(disc), N)  # NaN where the ray misses (disc < 0)
+    del disc
     # t = q/(−h + σ√·) where −h and σ√· agree in sign (|den| ≥ |num|), else (−h − σ√·)/a
     t = q / (nh + root)  # inf or NaN where it cannot be met
+    del q, sq2
     agree = nh * root
     if agree.size and not agree.min() >= 0.0:
         t = np.where(agree >= 0.0, t, (nh - root) / a)
+    del agree, root
     # the intersection, in the surface's frame
-    Pl = t * D  # the rays' shape (t has that of P, D that of P or more)
-    Pl[:2] += P[:2]
+    if scratch and P.shape == (3,) + np.broadcast_shapes(t.shape, D.shape[1:]) and P.flags.writeable:
+        Pl = P  # x, y, z (views of P) are not read from here on
+        for i in range(2):
+            Pl[i] += t * D[i]
+        np.multiply(t, D[2], out=Pl[2])
+    else:
+        Pl = t * D  # the rays' shape (t has that of P, D that of P or more)
+        Pl[:2] += P[:2]
     Pl[2] += zl
+    del zl
     px, py, pz = Pl
     u = px * px
     u += py * py
@@ -99,7 +116,9 @@ def _closed_step_numpy(
     inv = None
     if sphere:
         cos_i = nh - c * t
+        del nh
     else:
+        del nh
         w = pz * -kc
         w += 1.0
         cdot = L * px
@@ -112,6 +131,7 @@ def _closed_step_numpy(
     kq += one_mu2
     g = np.copysign(np.sqrt(kq), cos_i)
     g -= mu * cos_i
+    del cos_i
     sd2 = s.sd2 if clip else None
     # every ray met the surface (t finite, so u is: a NaN or inf t leaves u NaN or inf), on its vertex
     # sheet (the largest (1+k)c·z at most 1), refracts and passes the rim: three reductions
@@ -145,16 +165,26 @@ def _closed_step_numpy(
         elif reason.shape != fails.shape:  # the rays' full shape, as torch's where gives it
             reason = np.broadcast_to(reason, fails.shape).copy()
         alive = alive & good
+    del kq
     if opl is not None:
         opl = opl + n1 * t
-    D = mu * D  # D′ = μ D + g m̂
+    del t
+    if scratch and D.shape == (3,) + np.broadcast_shapes(np.shape(mu), D.shape[1:]) and D.flags.writeable:
+        D *= mu  # D′ = μ D + g m̂
+    else:
+        D = mu * D
+    # the correction (g·c)·P component by component: the same products, a third of the temporary
     if sphere:  # m = e_z − c·P
-        D -= (g * c) * Pl
+        gc = g * c
+        for i in range(3):
+            D[i] -= gc * Pl[i]
         D[2] += g
     else:
         assert w is not None
         g *= inv
-        D[:2] -= (g * c) * Pl[:2]
+        gc = g * c
+        for i in range(2):
+            D[i] -= gc * Pl[i]
         D[2] += g * w
     return Pl, D, opl, reason, alive, u
 
@@ -283,15 +313,17 @@ def _numpy_steps(beam: _NumpyBeam, P: np.ndarray, D: np.ndarray, opl: np.ndarray
 
 def _numpy_segment(beam: _NumpyBeam, P: np.ndarray, D: np.ndarray, opl: np.ndarray | None, reason: np.ndarray,
                    alive: np.ndarray, first: int, last: int, clip: bool, z_frame: float = 0.0,
-                   r2: np.ndarray | None = None) -> tuple[Any, ...]:
+                   r2: np.ndarray | None = None, scratch: bool = False) -> tuple[Any, ...]:
     """Surfaces ``first .. last-1`` by :func:`_closed_step_numpy`: ``(P, D, opl, reason, alive, z_frame,
     r2)``, the positions given and returned in the frame of the returned origin (the last surface's
-    vertex; ``z_frame`` that of the input), ``r2`` their x² + y² (None: not known)."""
+    vertex; ``z_frame`` that of the input), ``r2`` their x² + y² (None: not known). ``scratch``: P and
+    D are the caller's to overwrite (:func:`_closed_step_numpy`)."""
     n1s, mus, mu2s, one_mu2s = beam.media
     with np.errstate(all="ignore"):  # dropped rays' placeholders may overflow; they are masked as in torch
         for i in range(first, last):
             P, D, opl, reason, alive, r2 = _closed_step_numpy(P, D, opl, reason, alive, beam.plan[i], n1s[i],
-                                                              mus[i], mu2s[i], one_mu2s[i], clip, z_frame, r2)
+                                                              mus[i], mu2s[i], one_mu2s[i], clip, z_frame, r2,
+                                                              scratch)
             z_frame = float(beam.plan[i].z0)  # a float (_numpy_beam)
     return P, D, opl, reason, alive, z_frame, r2
 
@@ -397,7 +429,9 @@ def _numpy_trace(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, ai
         alive = reason == 0
     s = system.stop
     opl0 = np.zeros(shape) if n_img is not None else None
-    P, D, opl, reason, alive, z_frame, r2 = _numpy_segment(beam, P, D, opl0, reason, alive, 0, s + 1, clip)
+    # the launch's P and D are this trace's own: each step writes its rays over the last (scratch)
+    P, D, opl, reason, alive, z_frame, r2 = _numpy_segment(beam, P, D, opl0, reason, alive, 0, s + 1, clip,
+                                                           scratch=True)
     missed = False
     if stop_targets is not None:
         rs, PX, PY = (t.numpy() for t in stop_targets)
@@ -408,7 +442,7 @@ def _numpy_trace(beam: _NumpyBeam, system: RaySystem, ax: Tensor, ay: Tensor, ai
             reason = np.where(miss, _NP_CODES[4], reason)
             alive = alive & ~miss
     P, D, opl, reason, alive, z_frame, _ = _numpy_segment(beam, P, D, opl, reason, alive, s + 1,
-                                                          system.n_surfaces, clip, z_frame, r2)
+                                                          system.n_surfaces, clip, z_frame, r2, scratch=True)
     # to the sensor plane (:func:`_spots_to_plane`, :func:`_state_to_plane`); P in the last surface's frame
     z_plane = float(system.image_z)
     Nz = D[2]
