@@ -590,14 +590,28 @@ def test_monomials_without_gradients_are_the_monomials_to_the_bit(shape):
     torch.testing.assert_close(grad, ref[1].sum(-1), rtol=1e-13, atol=1e-13)  # d/du of Σ monomials
 
 
-def test_the_control_set_fit_is_the_pseudo_inverse_of_its_monomials():
-    """The control set's pseudo-inverse is that of :func:`monomials` of its points (to the bit: the same
-    matrix goes into ``torch.linalg.pinv``)."""
+def test_the_stored_control_set_fit_is_the_pseudo_inverse_of_its_monomials(monkeypatch, tmp_path):
+    """The control set's pseudo-inverse is read from its file (a constant of the aim, so that a process's
+    first aim pays no LAPACK call): it is ``torch.linalg.pinv`` of :func:`monomials` at the control
+    points (to rounding across LAPACK builds; written by that very call, so to the bit where it was
+    written), a left inverse of them, and without the file the aim computes it."""
+    from svblur.lenses import _ray_system as rs
     from svblur.lenses.polynomials import monomials
 
     cu, cv, pinv = rt._control_set()
-    assert cu.shape == cv.shape == (49,)
-    assert torch.equal(pinv, torch.linalg.pinv(monomials(cu, cv, rt._MAP_DEGREE)[0]))
+    V = monomials(cu, cv, rt._MAP_DEGREE)[0]
+    assert cu.shape == cv.shape == (49,) and pinv.shape == (V.shape[1], 49) and pinv.dtype == F64
+    stored = np.fromfile(rs._CONTROL_PINV_FILE, dtype="<f8").reshape(pinv.shape)
+    assert np.array_equal(pinv.numpy(), stored)  # the file is what the aim uses
+    computed = torch.linalg.pinv(V)
+    torch.testing.assert_close(pinv, computed, rtol=0, atol=1e-13 * float(computed.abs().max()))
+    torch.testing.assert_close(pinv @ V, torch.eye(V.shape[1], dtype=F64), rtol=0, atol=1e-12)
+    monkeypatch.setattr(rs, "_CONTROL_PINV_FILE", tmp_path / "missing.f64")
+    rs._control_set.cache_clear()
+    try:
+        assert torch.equal(rs._control_set()[2], computed)
+    finally:
+        rs._control_set.cache_clear()
 
 
 def test_a_field_build_settles_the_heap_before_its_first_trace(monkeypatch):

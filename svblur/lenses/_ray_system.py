@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -392,16 +393,44 @@ def _warm_tag(system: RaySystem, par: ParaxialData, ox: Tensor, oy: Tensor) -> t
             oy.detach().reshape(-1).cpu().numpy(), front_bytes, {})
 
 
-@functools.lru_cache(maxsize=1)
-def _control_set() -> tuple[Tensor, Tensor, Tensor]:
-    """The aiming control set (chief + 4 rings × 12, normalised stop coordinates) and the
-    pseudo-inverse of its degree-5 monomials (internal constants, never handed out)."""
+#: The pseudo-inverse of the control set's monomials, ``[T, n_control]`` little-endian float64: a
+#: constant of the aim (49 fixed points, degree 5; it depends on no lens), stored as
+#: :func:`_control_pinv_computed` gives it (``torch.linalg.pinv``) so that a process's first aim does
+#: not pay for its first LAPACK call and the monomials (~0.6-1 ms of a first real-ray build, issue 21
+#: item 3). Regenerate with ``_control_pinv_computed().numpy().astype("<f8").tofile(path)``; the
+#: tests hold it to the computed one.
+_CONTROL_PINV_FILE = Path(__file__).with_name("data") / "aim_control_pinv.f64"
+
+
+def _control_points() -> tuple[Tensor, Tensor]:
+    """The aiming control set: the chief ray and 4 rings × 12 (normalised stop coordinates ``[49]``)."""
     rings = torch.tensor([0.35, 0.65, 0.88, 1.0], dtype=torch.float64)
     ang = torch.arange(12, dtype=torch.float64) * (2 * math.pi / 12)
     cu = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.cos(ang)).reshape(-1)))
     cv = torch.cat((torch.zeros(1, dtype=torch.float64), (rings[:, None] * torch.sin(ang)).reshape(-1)))
-    V = _monomials_no_grad(cu, cv, _MAP_DEGREE, values_only=True)[0]
-    return cu, cv, torch.linalg.pinv(V)  # pinv [T, n_control]
+    return cu, cv
+
+
+def _control_pinv_computed() -> Tensor:
+    """The pseudo-inverse of the degree-5 monomials at the control points ``[T, n_control]``, computed."""
+    cu, cv = _control_points()
+    return torch.linalg.pinv(_monomials_no_grad(cu, cv, _MAP_DEGREE, values_only=True)[0])
+
+
+@functools.lru_cache(maxsize=1)
+def _control_set() -> tuple[Tensor, Tensor, Tensor]:
+    """The aiming control set (chief + 4 rings × 12, normalised stop coordinates) and the
+    pseudo-inverse of its degree-5 monomials (internal constants, never handed out): the stored
+    one (:data:`_CONTROL_PINV_FILE`), or computed where the file cannot be read."""
+    cu, cv = _control_points()
+    shape = ((_MAP_DEGREE + 1) * (_MAP_DEGREE + 2) // 2, cu.numel())
+    try:
+        raw = np.frombuffer(_CONTROL_PINV_FILE.read_bytes(), dtype="<f8")
+    except OSError:
+        raw = np.empty(0)
+    if raw.size != math.prod(shape):
+        return cu, cv, _control_pinv_computed()
+    return cu, cv, torch.from_numpy(raw.astype(np.float64).reshape(shape))  # a copy: writable, native order
 
 
 def _monomials_no_grad(u: Tensor, v: Tensor, degree: int, values_only: bool = False) -> tuple[Tensor, ...]:

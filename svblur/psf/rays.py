@@ -199,19 +199,26 @@ def _splat_lanes(m: int, n: int, cells: int) -> np.ndarray:
 def _rasterize(X: Tensor, Y: Tensor, Wt: Tensor, size: int, s: int) -> Tensor:
     """:func:`rasterize_spots` on checked ``[M, N]`` rays of one dtype: ``[M, K, K]``. Rays without
     gradients on the CPU in float64 take :func:`_splat_numpy` (equal to ~1e-16), in groups of kernels of
-    at most ``_NUMPY_SPLAT_MAX_RAYS`` rays (a kernel with more takes ``scatter_add_``, faster there)."""
-    nb, n = X.shape
+    at most ``_NUMPY_SPLAT_MAX_RAYS`` rays (a kernel with more takes ``scatter_add_``, faster there).
+    ``[M, ...]`` rays (one shape, any strides) are those of ``[M, N]`` in C order: the numpy path
+    flattens them group by group (a field build's rays are views of the ray map's interpolation, never
+    copied whole: a first build faults in every fresh array of that size, issue 21 item 3)."""
+    nb, n = X.shape[0], math.prod(X.shape[1:])
     if (X.device.type == "cpu" and X.dtype == torch.float64 and 0 < n <= _NUMPY_SPLAT_MAX_RAYS
             and not (torch.is_grad_enabled() and (X.requires_grad or Y.requires_grad or Wt.requires_grad))):
         # in groups of kernels of at most _NUMPY_SPLAT_MAX_RAYS rays: small temporaries, reused by the
         # heap from group to group instead of one large block faulted in afresh (a field build's splat)
         xs, ys, ws = X.detach().numpy(), Y.detach().numpy(), Wt.detach().numpy()
         step = max(1, _NUMPY_SPLAT_MAX_RAYS // n)
-        k_np = np.concatenate([_splat_numpy(xs[i:i + step], ys[i:i + step], ws[i:i + step], size, s)
-                               for i in range(0, nb, step)]) if nb > step else _splat_numpy(xs, ys, ws, size, s)
+
+        def group(i: int) -> np.ndarray:
+            return _splat_numpy(*(a[i:i + step].reshape(-1, n) for a in (xs, ys, ws)), size, s)
+
+        k_np = np.concatenate([group(i) for i in range(0, nb, step)]) if nb > step else group(0)
         total_np = k_np.sum(axis=(1, 2), keepdims=True)
         if bool((total_np > 0).all()):
             return torch.from_numpy(k_np / total_np)
+    X, Y, Wt = (t.reshape(nb, n) for t in (X, Y, Wt))
     half = size // 2
     fine = torch.zeros(nb, size * s * size * s, dtype=X.dtype, device=X.device)
     k = fine_to_pixels(splat_points(fine, X + half, Y + half, Wt, s, size), size, size, s)

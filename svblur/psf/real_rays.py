@@ -518,11 +518,22 @@ def _upsample_arrived(tr: RayTrace, nr: int, na: int, fr: int, fa: int, jac_only
     cub = torch.nn.functional.grid_sample(stack[:, :2], grid, mode="bicubic", align_corners=True,
                                           padding_mode="border")
     lin = torch.nn.functional.grid_sample(stack[:, 2:], grid, mode="bilinear", align_corners=True)
-    w = (lin[:, 0] * rdr[:, None]).reshape(lead + (fr * fa,))
     x, y = cub[:, 0].reshape(lead + (fr * fa,)), cub[:, 1].reshape(lead + (fr * fa,))
     arrived = (1.0 - tr.lost)[..., None]
+    if _no_grad(tr.x, tr.y, jac_only, tr.lost):
+        # the same products and quotients written over the interpolated weights: a process's first
+        # build faults in every fresh temporary of this size, page by page (issue 21 item 3)
+        w = lin.mul_(rdr[:, None]).reshape(lead + (fr * fa,))
+        tot = w.sum(-1, keepdim=True)
+        return x, y, w.div_(torch.where(tot > 0, tot, torch.ones_like(tot))).mul_(arrived)
+    w = (lin[:, 0] * rdr[:, None]).reshape(lead + (fr * fa,))
     tot = w.sum(-1, keepdim=True)
     return x, y, w / torch.where(tot > 0, tot, torch.ones_like(tot)) * arrived
+
+
+def _no_grad(*ts: Tensor) -> bool:
+    """Whether no autograd graph runs through ``ts`` (then fresh results may be overwritten in place)."""
+    return not torch.is_grad_enabled() or not any(t.requires_grad for t in ts)
 
 
 def _cubic_weights(t: np.ndarray) -> np.ndarray:
@@ -686,9 +697,17 @@ def _traced_kernels(
             *(t[sl] if isinstance(t, Tensor) and t.dim() > 1 and t.shape[0] == n else t for t in tr_all))
         fx, fy, fw = _upsample_ray_map(tr, nr, na, fr, fa)
         Pc = P[sl][:, None]
-        w = (fw * tr.wavelength_weights[:, None]).reshape(fw.shape[0], -1)
-        xs = (fx.reshape(w.shape) - CX[sl][:, None]) / Pc
-        ys = (fy.reshape(w.shape) - CY[sl][:, None]) / Pc
+        if _no_grad(fx, fy, fw, tr.wavelength_weights, CX, CY, P):
+            # the same values written over the interpolation's own output (fx, fy may be views of it,
+            # [n, W, F], which the splat takes as they are): no fresh array of the rays' size, which a
+            # process's first build would fault in page by page (issue 21 item 3)
+            w = fw.mul_(tr.wavelength_weights[:, None])
+            Pn = Pc[..., None]
+            xs, ys = fx.sub_(CX[sl][:, None, None]).div_(Pn), fy.sub_(CY[sl][:, None, None]).div_(Pn)
+        else:
+            w = (fw * tr.wavelength_weights[:, None]).reshape(fw.shape[0], -1)
+            xs = (fx.reshape(w.shape) - CX[sl][:, None]) / Pc
+            ys = (fy.reshape(w.shape) - CY[sl][:, None]) / Pc
         ks.append(_rasterize(xs, ys, w, size, s))
     kern = (ks[0] if len(ks) == 1 else torch.cat(ks, 0)).reshape(full + (size, size))
     info = RealRayInfo(
