@@ -212,7 +212,8 @@ def _rasterize(X: Tensor, Y: Tensor, Wt: Tensor, size: int, s: int) -> Tensor:
         step = max(1, _NUMPY_SPLAT_MAX_RAYS // n)
 
         def group(i: int) -> np.ndarray:
-            return _splat_numpy(*(a[i:i + step].reshape(-1, n) for a in (xs, ys, ws)), size, s)
+            gx, gy, gw = (a[i:i + step].reshape(-1, n) for a in (xs, ys, ws))
+            return _splat_numpy(gx, gy, gw, size, s)
 
         k_np = np.concatenate([group(i) for i in range(0, nb, step)]) if nb > step else group(0)
         total_np = k_np.sum(axis=(1, 2), keepdims=True)
