@@ -626,3 +626,36 @@ def test_a_field_build_settles_the_heap_before_its_first_trace(monkeypatch):
     monkeypatch.setattr(field_real_rays, "chief_ray_table", lambda *a, **k: (events.append("trace"), inner(*a, **k))[1])
     PSFField(presets.cooke_triplet(), (64, 64), 0.02, kernel_size=15, grid=2, model="real_rays")
     assert events[:2] == ["settle", "trace"]
+
+
+def test_a_batch_of_kernels_written_in_place_is_the_kernels_of_fresh_arrays(monkeypatch):
+    """A batch of kernels whose fine ray map takes the tensor path (here 6 kernels × 3 wavelengths)
+    interpolates and centres the fine rays in place (no fresh array of the rays' size, which a first
+    build faults in): the kernels and the info of fresh arrays per operation, to the bit."""
+    from svblur.psf import real_rays as rr
+
+    lens = presets.cooke_triplet()
+    x = torch.tensor([0.0, 2.0, 5.0, 9.0, 13.0, 16.0], dtype=F64)
+    args = (lens, 0.3 * x, x, 0.004, 31)
+    got, info = rr.real_ray_kernel(*args, return_info=True)
+    assert len(x) * 3 * math.prod(rr.fine_map_size(0.0)) > rr._NUMPY_SPLAT_MAX_RAYS  # not the single-kernel path
+    monkeypatch.setattr(rr, "_no_grad", lambda *ts: False)
+    ref, ref_info = rr.real_ray_kernel(*args, return_info=True)
+    assert torch.equal(got, ref)
+    for a, b in zip(info, ref_info, strict=True):
+        assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b
+
+
+def test_the_splat_of_strided_ray_maps_is_the_splat_of_their_rows():
+    """:func:`svblur.psf.rays._rasterize` takes ``[M, W, F]`` rays as they lie (views of the ray map's
+    interpolation, any strides): the kernels of the same rays as ``[M, W·F]`` rows, to the bit."""
+    from svblur.psf.rays import _rasterize
+
+    g = torch.Generator().manual_seed(7)
+    full = torch.rand(4, 2, 3, 500, generator=g, dtype=F64).mul_(6).sub_(3)
+    xs, ys = full[:, 0], full[:, 1]  # strided views [4, 3, 500], as the bicubic interpolation's channels
+    w = torch.rand(4, 3, 500, generator=g, dtype=F64)
+    assert not xs.is_contiguous()
+    got = _rasterize(xs, ys, w, 9, 4)
+    ref = _rasterize(xs.reshape(4, -1), ys.reshape(4, -1), w.reshape(4, -1), 9, 4)
+    assert got.shape == (4, 9, 9) and torch.equal(got, ref)

@@ -376,10 +376,13 @@ def _numpy_front_trace(beam: _NumpyBeam, ax: np.ndarray, ay: np.ndarray,
             a: Any = c if sphere else c * (1.0 + k * (N * N))
             root = np.copysign(np.sqrt(nh * nh - a * q), N)  # NaN where the ray misses
             t = q / (nh + root)  # the nearer sheet's root in its cancellation-free form (every ray, usually)
+            del q, sq2  # (dead temporaries dropped at once: the aim's working set, faulted in by a first build)
             agree = nh * root
             if agree.size and not agree.min() >= 0.0:
                 t = np.where(agree >= 0.0, t, (nh - root) / a)
+            del agree, root
             x, y, z = t * L + x, t * M + y, t * N + zl  # in the surface's frame
+            del zl, kz
             u = x * x + y * y
             kc = c if sphere else c * (1.0 + k)
             w = z * -kc + 1.0
@@ -391,12 +394,14 @@ def _numpy_front_trace(beam: _NumpyBeam, ax: np.ndarray, ay: np.ndarray,
                 cos_i = N * w - c * (L * x + M * y)
                 inv = 1.0 / np.sqrt(np.maximum(w * w + (c * c) * u, 1e-300))
                 cos_i = cos_i * inv
+            del nh, t
             kq = mu2s[i] * (cos_i * cos_i) + one_mu2s[i]
             if i == stop:
                 rim = rim & (kq >= 0.0)
                 break
             mu = mus[i]
             g = np.copysign(np.sqrt(kq), cos_i) - mu * cos_i  # NaN where totally internally reflected
+            del kq, cos_i
             if inv is None:
                 gc = g * c
                 L, M, N = mu * L - gc * x, mu * M - gc * y, mu * N - gc * z + g
@@ -404,6 +409,7 @@ def _numpy_front_trace(beam: _NumpyBeam, ax: np.ndarray, ay: np.ndarray,
                 g = g * inv
                 gc = g * c
                 L, M, N = mu * L - gc * x, mu * M - gc * y, mu * N + g * w
+            del g, gc, w
             z_frame, r2 = z0, u
         ok = rim & np.isfinite(x) & np.isfinite(y)
     return np.where(ok, x, 0.0), np.where(ok, y, 0.0), ok
