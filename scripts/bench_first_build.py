@@ -16,7 +16,11 @@ thread (``time.process_time``; the machine is shared, so the ratios are what to 
   grey images: **first** = the first batch, **warm** = the median of the next three batches (new
   draws each); the "forward" column is one 256² operator forward of the last field.
 
-    python scripts/bench_first_build.py [--parent ../kernelcost-parent] [--no-write]
+    python scripts/bench_first_build.py [--parent ../kernelcost-parent] [--repeats 3] [--no-write]
+
+Each column is the median over ``--repeats`` fresh processes per tree (trees alternating process by
+process, so that both see the same load); ``first / warm`` and ``new / warm`` are medians of the
+per-process ratios (a process's first and warm builds share its load).
 
 ``--stages``: instead, the stage table of the first, new-lens and warm builds (``real_rays``,
 ``polar``, ``augment``): the inclusive CPU time and the minor page faults of each named stage
@@ -261,6 +265,22 @@ def _run(tree: Path, case: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _table_row(case: str, name: str, rs: list[dict]) -> list[object]:
+    """One row of the table from the fresh processes ``rs`` of a tree: medians of each column, the
+    ratios to warm as medians of the per-process ratios."""
+    med = statistics.median
+    first, warm, fw = med(r["first"] for r in rs), med(r["warm"] for r in rs), med(r["forward"] for r in rs)
+    has_new = rs[0]["new"] is not None
+    new = med(r["new"] for r in rs) if has_new else None
+    if "faults" in rs[0]:  # a diagnostic, not a column: the first build's fresh pages against the rebuilds'
+        f = [med(r["faults"][i] for r in rs) for i in range(3)]
+        print(f"{case} / {name}: minor page faults first {f[0]:.0f}, new lens {f[1]:.0f}, warm {f[2]:.0f} "
+              f"(medians of {len(rs)} processes)")
+    return [case, name, rs[0]["kernels"], first, "" if new is None else new, warm, fw, first / fw,
+            "" if new is None else new / fw, warm / fw, med(r["first"] / r["warm"] for r in rs),
+            med(r["new"] / r["warm"] for r in rs) if has_new else ""]
+
+
 def main(argv: list[str] | None = None) -> str:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parent", default=None, help="a checkout of the code before, timed beside")
@@ -268,7 +288,7 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--stages", action="store_true", help="the stage table instead (real_rays, polar, augment)")
     ap.add_argument("--settled", action="store_true", help="with --stages: settle glibc's allocator first")
-    ap.add_argument("--repeats", type=int, default=3, help="with --stages: fresh processes per tree")
+    ap.add_argument("--repeats", type=int, default=3, help="fresh processes per tree (medians)")
     args = ap.parse_args(argv)
     trees = {"this": Path(__file__).resolve().parents[1]}
     if args.parent:
@@ -278,24 +298,23 @@ def main(argv: list[str] | None = None) -> str:
     load0 = os.getloadavg()[0]
     rows = []
     for case in args.cases.split(","):
-        for name, tree in trees.items():  # alternating trees, case by case
-            try:
-                r = _run(tree, case)
-            except subprocess.CalledProcessError as err:  # e.g. a parent without the polar field
-                print(f"{case} / {name}: failed ({err.stderr.strip().splitlines()[-1] if err.stderr else err})")
-                continue
-            fw, new = r["forward"], r["new"]
-            if "faults" in r:  # a diagnostic, not a column: the first build's fresh pages against the rebuilds'
-                print(f"{case} / {name}: minor page faults first {r['faults'][0]}, new lens {r['faults'][1]:.0f}, "
-                      f"warm {r['faults'][2]:.0f} (median)")
-            rows.append([case, name, r["kernels"], r["first"], "" if new is None else new, r["warm"], fw,
-                         r["first"] / fw, "" if new is None else new / fw, r["warm"] / fw, r["first"] / r["warm"],
-                         "" if new is None else new / r["warm"]])
+        runs: dict[str, list[dict]] = {name: [] for name in trees}
+        for _ in range(max(args.repeats, 1)):
+            for name, tree in trees.items():  # alternating trees, process by process
+                try:
+                    runs[name].append(_run(tree, case))
+                except subprocess.CalledProcessError as err:  # e.g. a parent without the polar field
+                    print(f"{case} / {name}: failed ({err.stderr.strip().splitlines()[-1] if err.stderr else err})")
+        for name, rs in runs.items():
+            if rs:
+                rows.append(_table_row(case, name, rs))
     table = markdown_table(["case", "tree", "kernels", "first (s)", "new lens (s)", "warm (s)", "forward (s)",
                             "first / fwd", "new / fwd", "warm / fwd", "first / warm", "new / warm"], rows)
     text = ("### First builds against warm ones (issue 21 item 3)\n\n"
-            f"{env_line()} (1 thread per subprocess, its CPU time); machine load {load0:.1f} at the start, "
-            f"{os.getloadavg()[0]:.1f} at the end. Fields: the Cooke triplet, K = 31, 3 wavelengths, 1024²; "
+            f"{env_line()} (1 thread per subprocess, its CPU time); medians of {max(args.repeats, 1)} fresh processes "
+            f"per tree, trees alternating (first / warm and new / warm: medians of the per-process ratios); "
+            f"machine load {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end. "
+            "Fields: the Cooke triplet, K = 31, 3 wavelengths, 1024²; "
             "real_rays on an 8×8 grid at the full-field pitch, diffraction on 4×4 at 4 µm pixels, polar = "
             "`layout=\"polar\"` with 10 rings and ≤ 16 sectors (10 kernel evaluations, real rays). first = the first "
             "build in a fresh process, new = a new lens (the triplet scaled by 1.002-1.004, median of 3), warm = "
