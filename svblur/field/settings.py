@@ -34,11 +34,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import check_choice, check_pair, check_positive_int, require_finite_float
+from .._checks import broadcast_shapes, check_choice, check_pair, check_positive_int, require_finite_float
 from ..lenses.raytrace import trace_rays
 from ..operator.nodes import bilinear_weights, node_positions
 from ..optics.lens import Lens
-from ..optics.moments import psf_moments
+from ..optics.moments import centroid_and_covariance
 from ..optics.trace import trace_spots
 from ..photometry.relative_illumination import relative_illumination_map
 from ..psf import PIXEL_BOX_VARIANCE
@@ -123,11 +123,27 @@ def _moments_px(lens: Lens, sx: Tensor, sy: Tensor, pixel_pitch: float, k: Tenso
 
     ``sx``, ``sy`` broadcast with ``lens.batch_shape`` (the lens already shaped with trailing
     dims). The kernel centre is ``D(s)`` with the warp (the output position), ``s`` without.
+    The values of :func:`~svblur.optics.psf_moments` bit for bit, without its third moments and
+    its check of the points (finite by construction here); not expanded to the broadcast shape.
     """
     p = pixel_pitch
-    m = psf_moments(lens, sx * p, sy * p, plane="sensor")
-    cx, cy = distort(k, sx, sy) if distortion == "warp" else (sx, sy)
-    return m.mean_x / p - cx, m.mean_y / p - cy, m.mu20 / p**2, m.mu11 / p**2, m.mu02 / p**2
+    mean_x, mean_y, mu20, mu11, mu02 = centroid_and_covariance(lens, sx * p, sy * p, "sensor")
+    cx, cy = distort(k, sx, sy) if distortion == "warp" and not _no_distortion(k) else (sx, sy)
+    return mean_x / p - cx, mean_y / p - cy, mu20 / p**2, mu11 / p**2, mu02 / p**2
+
+
+def _no_distortion(k: Tensor) -> bool:
+    """Every lens has ``k = 0``: ``D`` and ``D⁻¹`` are the identity (bit for bit: ``1 − 0·|s|² = 1``)."""
+    return bool((k == 0).all())
+
+
+def _source_points(k: Tensor, qx: Tensor, qy: Tensor, distortion: str) -> tuple[Tensor, Tensor]:
+    """:func:`source_points` (the same values), with ``D⁻¹`` skipped where no lens distorts: its
+    eight Newton steps on every probe are then multiplications by one."""
+    if distortion == "warp" and _no_distortion(k):
+        shape = broadcast_shapes(k.shape, qx.shape, qy.shape)
+        return torch.broadcast_to(qx, shape), torch.broadcast_to(qy, shape)
+    return source_points(k, qx, qy, distortion)
 
 
 def _per_lens_max(t: Tensor, batch: torch.Size, n_points: int) -> Tensor:
@@ -163,12 +179,14 @@ def _interpolation_error(lens_e: Lens, batch: torch.Size, image_size: tuple[int,
     ar, ac = axis
     dev = lens_e.device
     ny_, nx_ = torch.meshgrid(rows - ar, cols - ac, indexing="ij")
-    node = _moments_px(lens_e, *source_points(k_e, nx_.to(dev), ny_.to(dev), distortion), pixel_pitch, k_e, distortion)
+    node = _moments_px(lens_e, *_source_points(k_e, nx_.to(dev), ny_.to(dev), distortion), pixel_pitch, k_e,
+                       distortion)
     py_, px_ = torch.meshgrid(pr - ar, pc - ac, indexing="ij")
-    true = _moments_px(lens_e, *source_points(k_e, px_.to(dev), py_.to(dev), distortion), pixel_pitch, k_e, distortion)
+    true = _moments_px(lens_e, *_source_points(k_e, px_.to(dev), py_.to(dev), distortion), pixel_pitch, k_e,
+                       distortion)
     wr = bilinear_weights(pr, rows).T.to(dev)  # [Py, gy]
     wc = bilinear_weights(pc, cols).to(dev)  # [gx, Px]
-    shape = torch.broadcast_shapes(*(t.shape for t in node))
+    shape = broadcast_shapes(*(t.shape for t in node))
 
     def interp(v: Tensor) -> Tensor:  # separable: [Py, gy] @ v[..., gy, gx] @ [gx, Px]
         return wr @ torch.broadcast_to(v, shape) @ wc
@@ -357,7 +375,7 @@ def suggest_field_settings(
     pr = torch.linspace(0, H - 1, min(PROBE_LATTICE, H), dtype=torch.float64) - axis_rc[0]
     pc = torch.linspace(0, W - 1, min(PROBE_LATTICE, W), dtype=torch.float64) - axis_rc[1]
     qy, qx = torch.meshgrid(pr.to(dev), pc.to(dev), indexing="ij")
-    sx, sy = source_points(k_e, qx, qy, distortion)
+    sx, sy = _source_points(k_e, qx, qy, distortion)
     ox, oy, s20, s11, s02 = _moments_px(lens_e, sx, sy, pixel_pitch, k_e, distortion)
     n_pts = qx.numel()
     ext_map = torch.maximum(ox.abs() + n_sigma * torch.sqrt(s20.clamp_min(0) + PIXEL_BOX_VARIANCE),

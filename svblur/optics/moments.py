@@ -166,13 +166,10 @@ def _moment_polynomials(S: Any, x: Any, y: Any) -> tuple[Any, ...]:
     """Eq. 4–10 with the corrected basis of Eq. 7 and Eq. 10 (``docs/model.md`` §4); tensors or plain floats."""
     S1, S2, S3, S4, S5, S6, S7, S8, S9, S10 = S
     x2, y2 = x * x, y * y
-    rr = x2 + y2
     x3, y3 = x2 * x, y2 * y
     x4, y4 = x2 * x2, y2 * y2
     x5, y5 = x4 * x, y4 * y
-    mu20 = S1 + S2 * x2 + S3 * rr + S4 * (x4 + x2 * y2) + S5 * rr * rr
-    mu11 = S2 * x * y + S4 * (x3 * y + x * y3)
-    mu02 = S1 + S2 * y2 + S3 * rr + S4 * (y4 + x2 * y2) + S5 * rr * rr
+    mu20, mu11, mu02 = _second_moment_polynomials(S, x, y, (x2, y2, x3, y3, x4, y4))
     mu30 = S6 * (3 * x5 - 3 * x * y4) + S7 * (3 * x3 * y2 + 3 * x * y4) + S8 * x3 + 3 * S9 * x * y2 + 3 * S10 * x
     mu21 = (S6 * (5 * x4 * y + 4 * x2 * y3 - y5) + S7 * (y5 - 2 * x4 * y - x2 * y3)
             + S8 * x2 * y + S9 * (y3 - 2 * x2 * y) + S10 * y)
@@ -180,6 +177,21 @@ def _moment_polynomials(S: Any, x: Any, y: Any) -> tuple[Any, ...]:
             + S8 * x * y2 + S9 * (x3 - 2 * x * y2) + S10 * x)
     mu03 = S6 * (3 * y5 - 3 * x4 * y) + S7 * (3 * x2 * y3 + 3 * x4 * y) + S8 * y3 + 3 * S9 * x2 * y + 3 * S10 * y
     return mu20, mu11, mu02, mu30, mu21, mu12, mu03
+
+
+def _second_moment_polynomials(S: Any, x: Any, y: Any, powers: tuple[Any, ...] | None = None) -> tuple[Any, Any, Any]:
+    """mu20, mu11, mu02 of :func:`_moment_polynomials` alone (the same expressions, so the same bits);
+    ``powers``: ``x², y², x³, y³, x⁴, y⁴`` when the caller has them."""
+    S1, S2, S3, S4, S5 = S[:5]
+    if powers is None:
+        x2, y2 = x * x, y * y
+        powers = (x2, y2, x2 * x, y2 * y, x2 * x2, y2 * y2)
+    x2, y2, x3, y3, x4, y4 = powers
+    rr = x2 + y2
+    mu20 = S1 + S2 * x2 + S3 * rr + S4 * (x4 + x2 * y2) + S5 * rr * rr
+    mu11 = S2 * x * y + S4 * (x3 * y + x * y3)
+    mu02 = S1 + S2 * y2 + S3 * rr + S4 * (y4 + x2 * y2) + S5 * rr * rr
+    return mu20, mu11, mu02
 
 
 def field_coordinates(lens: Lens, x: object, y: object) -> tuple[Tensor, Tensor]:
@@ -298,6 +310,14 @@ def checked_psf_moments(lens: Lens, xt: Tensor, yt: Tensor, plane: str) -> PSFMo
             return _scalar_moments(one, float(xt), float(yt), plane)
         except (ZeroDivisionError, OverflowError):
             pass  # a degenerate value: the tensor path gives its inf/nan as before
+    S, px, py, mean_x, mean_y = _centroid_and_basis(lens, xt, yt, plane)
+    mus = _moment_polynomials(S, px, py)
+    shape = broadcast_shapes(lens.batch_shape, xt.shape, yt.shape)
+    return PSFMoments(*(m.expand(shape) for m in (mean_x, mean_y) + mus))
+
+
+def _centroid_and_basis(lens: Lens, xt: Tensor, yt: Tensor, plane: str) -> tuple[Any, Tensor, Tensor, Tensor, Tensor]:
+    """The constants and coordinates of the moment polynomials, and the centroid, of :func:`checked_psf_moments`."""
     M, Z2, R = lens.pupil_magnification, lens.z2, lens.aperture_radius
     if plane == "focused":
         S = seidel_constants(lens)
@@ -313,7 +333,12 @@ def checked_psf_moments(lens: Lens, xt: Tensor, yt: Tensor, plane: str) -> PSFMo
         theta2 = px * px + py * py
         ux, uy = xt, yt
     shrink = 1.0 - lens.F * R * R - lens.E * theta2
-    mean_x, mean_y = ux * shrink, uy * shrink
-    mus = _moment_polynomials(S, px, py)
-    shape = broadcast_shapes(lens.batch_shape, xt.shape, yt.shape)
-    return PSFMoments(*(m.expand(shape) for m in (mean_x, mean_y) + mus))
+    return S, px, py, ux * shrink, uy * shrink
+
+
+def centroid_and_covariance(lens: Lens, xt: Tensor, yt: Tensor, plane: str) -> tuple[Tensor, ...]:
+    """``mean_x, mean_y, mu20, mu11, mu02`` of :func:`checked_psf_moments` (the same bits, not
+    expanded to the broadcast shape), without the third moments: what the field settings need
+    (``svblur.field.settings``; the third-order polynomials are half the cost)."""
+    S, px, py, mean_x, mean_y = _centroid_and_basis(lens, xt, yt, plane)
+    return (mean_x, mean_y) + _second_moment_polynomials(S, px, py)
