@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, check_range, require_finite_float
+from .._checks import as_float64, broadcast_shapes, check_range, require_finite_float
 from ..optics.lens import Lens
 
 #: The six effects a person sets, in the order they are drawn.
@@ -238,7 +238,7 @@ def blur_sizes_to_lens(
     coeff_d = -t["field_curvature"] * p * z2 / (m * r_ref * s**2)
     coeff_e = -(t["distortion"] / 100.0) * z2**2 / (m**2 * s**2)
     z1_t = torch.full_like(z2, z1)
-    shape = torch.broadcast_shapes(*(v.shape for v in (coeff_b, coeff_c, coeff_d, coeff_e, coeff_f, r_use, z2)))
+    shape = broadcast_shapes(*(v.shape for v in (coeff_b, coeff_c, coeff_d, coeff_e, coeff_f, r_use, z2)))
 
     def full(v: Tensor) -> Tensor:
         return v.expand(shape) if v.shape != shape else v

@@ -758,7 +758,8 @@ class SpatiallyVaryingBlur(nn.Module):
         self.register_buffer("kernels", kernels)
         self._info = analyse_kernels(k6)
         self._spectra: dict = {}
-        self._spectra_key: tuple | None = None
+        # the kernels just analysed: the first call's _cache() does not analyse them again
+        self._spectra_key: tuple | None = self._kernel_key()
         self.last_plan: BlurPlan | None = None
 
     def _k6(self) -> Tensor:
@@ -767,9 +768,13 @@ class SpatiallyVaryingBlur(nn.Module):
             k = k.unsqueeze(0)
         return k
 
-    def _cache(self) -> dict:
+    def _kernel_key(self) -> tuple:
+        """What identifies the kernels' contents for the caches (an in-place change bumps ``_version``)."""
         k = self.kernels
-        key = (k.data_ptr(), k._version, k.dtype, str(k.device))
+        return (k.data_ptr(), k._version, k.dtype, str(k.device))
+
+    def _cache(self) -> dict:
+        key = self._kernel_key()
         if key != self._spectra_key:
             self._spectra = {}
             self._spectra_key = key

@@ -28,7 +28,16 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .._checks import Number, _show, as_float64, check_choice, check_finite, check_range, require_finite_float
+from .._checks import (
+    Number,
+    _show,
+    as_float64,
+    broadcast_shapes,
+    check_choice,
+    check_finite,
+    check_range,
+    require_finite_float,
+)
 from .._constants import DEFAULT_WAVELENGTH
 from .protocol import BARE_LENS_MESSAGE
 
@@ -165,7 +174,7 @@ class Lens:
         for name in LENS_FIELDS:
             object.__setattr__(self, name, fields[name])
         try:
-            shape = torch.broadcast_shapes(*(fields[n].shape for n in LENS_FIELDS))
+            shape = broadcast_shapes(*(fields[n].shape for n in LENS_FIELDS))  # plain Python: every Lens op pays it
         except RuntimeError as err:
             shapes = {n: tuple(fields[n].shape) for n in LENS_FIELDS}
             raise ValueError(f"Lens fields must broadcast to one batch shape, got shapes {shapes}") from err

@@ -22,7 +22,7 @@ import math
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_kernel_size, check_supersample
+from .._checks import broadcast_shapes, check_finite, check_kernel_size, check_supersample
 
 __all__ = [
     "MAX_SUPERSAMPLE",
@@ -119,7 +119,7 @@ def check_mean_cov(mean: object, cov: object) -> tuple[Tensor, Tensor]:
     m = _check_tail("mean", mean, (2,))
     c = _check_tail("cov", cov, (2, 2))
     try:
-        torch.broadcast_shapes(m.shape[:-1], c.shape[:-2])
+        broadcast_shapes(m.shape[:-1], c.shape[:-2])
     except RuntimeError as err:
         raise ValueError(f"mean {tuple(m.shape)} and cov {tuple(c.shape)} batch shapes must broadcast") from err
     return m, c

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .._checks import _show, resolve_kernel_size
+from .._checks import _show, broadcast_shapes, resolve_kernel_size
 from ._pixel import check_mean_cov, check_size, clamp_psd, cov_parts, render_bucketed, sym_eig
 
 __all__ = ["gaussian_kernel"]
@@ -40,7 +40,7 @@ def gaussian_kernel(mean: Tensor, cov: Tensor, kernel_size: int | None = None, *
     """
     size = check_size(resolve_kernel_size(kernel_size, size))
     mean, cov = check_mean_cov(mean, cov)
-    batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+    batch = broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
     dtype = torch.promote_types(mean.dtype, cov.dtype)
     m = mean.to(dtype).expand(batch + (2,)).reshape(-1, 2)
     a, b, c = (t.to(dtype).expand(batch).reshape(-1) for t in cov_parts(cov))

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import _show, check_finite, resolve_kernel_size
+from .._checks import _show, broadcast_shapes, check_finite, resolve_kernel_size
 from ._pixel import check_mean_cov, check_size, cov_parts, render_bucketed, sym_eig
 
 __all__ = ["PHI_SN", "SkewNormalFit", "fit_skew_normal", "skew_normal_kernel"]
@@ -151,7 +151,7 @@ def fit_skew_normal(
     check_finite("third", third)
     if isinstance(q_max, bool) or not isinstance(q_max, (int, float)) or not (0.0 < q_max < 1.0):
         raise ValueError(f"q_max must lie in (0, 1), got {q_max!r}")
-    batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2], third.shape[:-1])
+    batch = broadcast_shapes(mean.shape[:-1], cov.shape[:-2], third.shape[:-1])
     dtype = torch.promote_types(torch.promote_types(mean.dtype, cov.dtype), third.dtype)
     mean = mean.to(dtype).expand(batch + (2,))
     third = third.to(dtype).expand(batch + (4,))
