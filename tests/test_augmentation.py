@@ -468,3 +468,132 @@ def test_pixel_check_is_one_sum_and_exact_when_it_fails():
     huge = torch.full((2, 3, 8, 8), 3e38)
     assert math.isinf(huge.sum().item())
     _check_finite_pixels(huge)
+
+
+# ----------------------------------------------------------------------------- issue 21: the 256² batch's overheads
+def _per_sample_field(b: int, size: int, seed: int = 0):
+    """The layer's per-sample kernels ``[b, 1, gy, gx, K, K]`` for a batch of drawn lenses."""
+    aug = RandomLensBlur(p=1.0, generator=make_generator(seed))
+    x = torch.rand(b, 3, size, size, generator=make_generator(seed + 1))
+    params = aug.forward_parameters(tuple(x.shape))
+    plan = aug.plan(x.shape, params)
+    lens = aug.lens_from_params(params, (size, size)).reshape(b, 1)
+    fld = field_mod.PSFField(lens, (size, size), aug.pixel_pitch, plan.grid, plan.kernel_size, plan.model,
+                             distortion="warp", **dict(aug.options.psf_kwargs))
+    return x, fld.kernels, aug.options.boundary
+
+
+@pytest.mark.parametrize("chunk_bytes, group_bytes", [(None, None), (1, 1), (None, 1), (2**40, 2**40)])
+@pytest.mark.parametrize("size", [48, 512])
+def test_per_sample_operator_is_each_samples_own_bit_for_bit(monkeypatch, chunk_bytes, group_bytes, size):
+    # the batched forward (chunks written into one output, spectra computed a group of samples at a time) gives
+    # each sample what its own single-sample operator gives, bit for bit, whatever the chunks and groups
+    import svblur.operator.blur as blur_mod
+    from svblur.operator import SpatiallyVaryingBlur
+
+    if chunk_bytes is not None:
+        monkeypatch.setattr(blur_mod, "_CHUNK_BYTES", chunk_bytes)
+    if group_bytes is not None:
+        monkeypatch.setattr(blur_mod, "_SPECTRA_GROUP_BYTES", group_bytes)
+    b = 5 if size < 100 else 2
+    x, k6, boundary = _per_sample_field(b, size)
+    assert k6.shape[0] == b and k6.shape[2:4] != (1, 1)
+    op = SpatiallyVaryingBlur(k6, boundary=boundary, method="fft")
+    with torch.no_grad():
+        y = op(x)
+    assert op.last_plan is not None and op.last_plan.path == "overlap-add"
+    assert any(op.last_plan.edge_transform) == (size > 100)  # 512²: the outermost segments apart
+    for i in range(b):
+        yi = SpatiallyVaryingBlur(k6[i : i + 1], boundary=boundary, method="fft")(x[i : i + 1])
+        assert torch.equal(y[i : i + 1], yi)
+    # with autograd on the input the chunks are concatenated as before: the same bits, and a gradient
+    xg = x.clone().requires_grad_(True)
+    yg = op(xg)
+    assert torch.equal(yg.detach(), y)
+    yg.sum().backward()
+    assert xg.grad is not None and torch.isfinite(xg.grad).all()
+
+
+def test_sample_spectra_groups_are_the_per_sample_spectra(monkeypatch):
+    import svblur.operator.blur as blur_mod
+    from svblur.operator import _overlap_add as oa
+
+    _, k6, _ = _per_sample_field(7, 40)
+    ay = oa.axis_plan(40, k6.shape[2], k6.shape[-2], "reflect", "bilinear", 0.25, "interval", True)
+    ax = oa.axis_plan(40, k6.shape[3], k6.shape[-1], "reflect", "bilinear", 0.25, "interval", True)
+    for group_bytes in (1, 3 * 2**16, 2**40):
+        monkeypatch.setattr(blur_mod, "_SPECTRA_GROUP_BYTES", group_bytes)
+        for step in (1, 2, 3):
+            specs = blur_mod._SampleSpectra(k6, ay, ax, False, step)
+            assert specs.group % step == 0
+            for b0 in range(0, 7, step):
+                b1 = min(7, b0 + step)
+                own = blur_mod._spectra(k6[b0:b1], ay, ax, False, None, True)
+                assert torch.equal(specs.get(b0, b1), own)
+
+
+def test_operator_analyses_its_kernels_once_and_again_after_an_in_place_change(monkeypatch):
+    import svblur.operator.blur as blur_mod
+    from svblur.operator import SpatiallyVaryingBlur
+
+    x, k6, boundary = _per_sample_field(2, 32)
+    calls = []
+    real = blur_mod.analyse_kernels
+    monkeypatch.setattr(blur_mod, "analyse_kernels", lambda k: calls.append(1) or real(k))
+    op = SpatiallyVaryingBlur(k6.clone(), boundary=boundary)
+    op.plan(x.shape)
+    y = op(x)
+    assert len(calls) == 1  # at construction only (the renderer plans, then blurs)
+    with torch.no_grad():
+        op.kernels.zero_()
+        op.kernels[..., k6.shape[-2] // 2, k6.shape[-1] // 2] = 1.0  # deltas: the identity
+    assert torch.equal(op(x), x) and not torch.equal(y, x)
+    assert len(calls) == 2
+
+
+def test_settings_moments_are_psf_moments_bit_for_bit():
+    # the settings' second-order path (no third moments, no point check) and its D⁻¹ shortcut at k = 0
+    from svblur.field import settings as settings_mod
+    from svblur.field._geometry import distort, distortion_coefficient, source_points
+    from svblur.optics.moments import centroid_and_covariance
+
+    for distortion in (0.0, (-3.0, 3.0)):
+        aug = RandomLensBlur(p=1.0, distortion=distortion, generator=make_generator(4))
+        params = aug.forward_parameters((6, 3) + SIZE)
+        lens_e = aug.lens_from_params(params, SIZE).reshape(6, 1, 1, 1)
+        k_e = distortion_coefficient(lens_e, PITCH)
+        qy, qx = torch.meshgrid(torch.linspace(-19.5, 19.5, 9, dtype=torch.float64),
+                                torch.linspace(-27.5, 27.5, 11, dtype=torch.float64), indexing="ij")
+        sx, sy = settings_mod._source_points(k_e, qx, qy, "warp")
+        rx, ry = source_points(k_e, qx, qy, "warp")
+        assert torch.equal(sx, rx) and torch.equal(sy, ry)
+        for plane in ("sensor", "focused"):
+            ref = psf_moments(lens_e, sx * PITCH, sy * PITCH, plane=plane)
+            got = centroid_and_covariance(lens_e, sx * PITCH, sy * PITCH, plane)
+            for a, b in zip(got, (ref.mean_x, ref.mean_y, ref.mu20, ref.mu11, ref.mu02), strict=True):
+                assert torch.equal(torch.broadcast_to(a, b.shape), b)
+        m = psf_moments(lens_e, sx * PITCH, sy * PITCH, plane="sensor")
+        cx, cy = distort(k_e, sx, sy)
+        want = (m.mean_x / PITCH - cx, m.mean_y / PITCH - cy, m.mu20 / PITCH**2, m.mu11 / PITCH**2, m.mu02 / PITCH**2)
+        got = settings_mod._moments_px(lens_e, sx, sy, PITCH, k_e, "warp")
+        for a, b in zip(got, want, strict=True):
+            assert torch.equal(torch.broadcast_to(a, b.shape), b)
+
+
+@pytest.mark.parametrize("model", ["skew_normal", "gaussian", "rays"])
+def test_settings_shortcut_at_zero_distortion_changes_nothing(monkeypatch, model):
+    # D and D⁻¹ skipped when no lens distorts: the same settings, per-lens values and reasons as the general path
+    from svblur.field import settings as settings_mod
+
+    aug = RandomLensBlur(p=1.0, generator=make_generator(5))
+    params = aug.forward_parameters((8, 3) + SIZE)
+    lens = aug.lens_from_params(params, SIZE).reshape(8, 1)
+    assert bool((lens.E == 0).all())
+    kw = dict(model=model, identity_radius=0.5, tolerance=0.25, max_grid=6, n_sigma=3.0)
+    fast = settings_mod.suggest_field_settings(lens, SIZE, PITCH, **kw)
+    monkeypatch.setattr(settings_mod, "_no_distortion", lambda k: False)
+    slow = settings_mod.suggest_field_settings(lens, SIZE, PITCH, **kw)
+    assert (fast.grid, fast.kernel_size, fast.reason) == (slow.grid, slow.kernel_size, slow.reason)
+    assert (fast.interpolation_error, fast.kernel_extent_px) == (slow.interpolation_error, slow.kernel_extent_px)
+    for name in ("kernel_extent_px", "kernel_size", "interpolation_error", "reach_px", "identity"):
+        assert torch.equal(getattr(fast.per_lens, name), getattr(slow.per_lens, name))
