@@ -483,22 +483,22 @@ def _per_sample_field(b: int, size: int, seed: int = 0):
     return x, fld.kernels, aug.options.boundary
 
 
-@pytest.mark.parametrize("chunk_bytes, group_bytes", [(None, None), (1, 1), (None, 1), (2**40, 2**40)])
+@pytest.mark.parametrize("samples_per_chunk", [None, 1, 2, 100])
 @pytest.mark.parametrize("size", [48, 512])
-def test_per_sample_operator_is_each_samples_own_bit_for_bit(monkeypatch, chunk_bytes, group_bytes, size):
-    # the batched forward (chunks written into one output, spectra computed a group of samples at a time) gives
-    # each sample what its own single-sample operator gives, bit for bit, whatever the chunks and groups
+def test_per_sample_operator_is_each_samples_own_bit_for_bit(monkeypatch, samples_per_chunk, size):
+    # the batched forward (its chunks sharing the engine's work buffers) gives each sample what its own
+    # single-sample operator gives, bit for bit, whatever the chunks (one sample, several, the last one smaller)
     import svblur.operator.blur as blur_mod
     from svblur.operator import SpatiallyVaryingBlur
 
-    if chunk_bytes is not None:
-        monkeypatch.setattr(blur_mod, "_CHUNK_BYTES", chunk_bytes)
-    if group_bytes is not None:
-        monkeypatch.setattr(blur_mod, "_SPECTRA_GROUP_BYTES", group_bytes)
-    b = 5 if size < 100 else 2
+    b = 5 if size < 100 else 3
     x, k6, boundary = _per_sample_field(b, size)
     assert k6.shape[0] == b and k6.shape[2:4] != (1, 1)
     op = SpatiallyVaryingBlur(k6, boundary=boundary, method="fft")
+    if samples_per_chunk is not None:  # the pair buffers of that many samples per chunk (_apply's budget)
+        plan = op.plan(x.shape)
+        per_sample = 3 * plan.pairs[0] * plan.pairs[1] * plan.transform[0] * plan.transform[1] * 4
+        monkeypatch.setattr(blur_mod, "_CHUNK_BYTES", samples_per_chunk * per_sample)
     with torch.no_grad():
         y = op(x)
     assert op.last_plan is not None and op.last_plan.path == "overlap-add"
@@ -506,30 +506,12 @@ def test_per_sample_operator_is_each_samples_own_bit_for_bit(monkeypatch, chunk_
     for i in range(b):
         yi = SpatiallyVaryingBlur(k6[i : i + 1], boundary=boundary, method="fft")(x[i : i + 1])
         assert torch.equal(y[i : i + 1], yi)
-    # with autograd on the input the chunks are concatenated as before: the same bits, and a gradient
+    # with autograd on the input (fresh buffers): the same bits, and a gradient
     xg = x.clone().requires_grad_(True)
     yg = op(xg)
     assert torch.equal(yg.detach(), y)
     yg.sum().backward()
     assert xg.grad is not None and torch.isfinite(xg.grad).all()
-
-
-def test_sample_spectra_groups_are_the_per_sample_spectra(monkeypatch):
-    import svblur.operator.blur as blur_mod
-    from svblur.operator import _overlap_add as oa
-
-    _, k6, _ = _per_sample_field(7, 40)
-    ay = oa.axis_plan(40, k6.shape[2], k6.shape[-2], "reflect", "bilinear", 0.25, "interval", True)
-    ax = oa.axis_plan(40, k6.shape[3], k6.shape[-1], "reflect", "bilinear", 0.25, "interval", True)
-    for group_bytes in (1, 3 * 2**16, 2**40):
-        monkeypatch.setattr(blur_mod, "_SPECTRA_GROUP_BYTES", group_bytes)
-        for step in (1, 2, 3):
-            specs = blur_mod._SampleSpectra(k6, ay, ax, False, step)
-            assert specs.group % step == 0
-            for b0 in range(0, 7, step):
-                b1 = min(7, b0 + step)
-                own = blur_mod._spectra(k6[b0:b1], ay, ax, False, None, True)
-                assert torch.equal(specs.get(b0, b1), own)
 
 
 def test_operator_analyses_its_kernels_once_and_again_after_an_in_place_change(monkeypatch):
@@ -597,3 +579,26 @@ def test_settings_shortcut_at_zero_distortion_changes_nothing(monkeypatch, model
     assert (fast.interpolation_error, fast.kernel_extent_px) == (slow.interpolation_error, slow.kernel_extent_px)
     for name in ("kernel_extent_px", "kernel_size", "interpolation_error", "reach_px", "identity"):
         assert torch.equal(getattr(fast.per_lens, name), getattr(slow.per_lens, name))
+
+
+def test_forward_work_buffers_kept_between_calls_change_nothing():
+    # fft_forward(keep=...): buffers (and their zero padding) reused across calls of different plans and batch
+    # sizes give what fresh buffers give, bit for bit
+    from svblur.operator import _overlap_add as oa
+
+    g = make_generator(6)
+    k = torch.rand(3, 1, 4, 4, 13, 13, generator=g)
+    keep: dict = {}
+    configs = ((64, 80, "interval", 3), (72, 56, "node", 6), (64, 80, "interval", 6), (64, 80, "node", 3),
+               (64, 80, "interval", 3), (72, 56, "node", 6))  # the last two reuse the first two's buffers
+    for h, w, tiling, n in configs:
+        ay = oa.axis_plan(h, 4, 13, "reflect", "bilinear", 0.25, tiling, True)
+        ax = oa.axis_plan(w, 4, 13, "reflect", "bilinear", 0.25, tiling, True)
+        p = oa.device_plan(ay, ax, torch.float32, torch.device("cpu"))
+        spec = oa.engine_spectra(k[: n // 3], ay.n_out, ax.n_out)
+        x = torch.rand(n, h, w, generator=g)
+        with torch.no_grad():
+            fresh = oa.fft_forward(x, spec, p, n // 3, 3)
+            kept = oa.fft_forward(x, spec, p, n // 3, 3, keep=keep)
+        assert torch.equal(kept, fresh)
+    assert len(keep) == 4  # one store per buffer shape

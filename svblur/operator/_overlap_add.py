@@ -917,7 +917,7 @@ def _chunks_in(seg_range: tuple[int, int] | None, n_segments: int, rows_per_chun
 
 def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per_chunk: int | None = None,
                 seg_range: tuple[int, int] | None = None, col_nodes: tuple[int, int] | None = None,
-                out: Tensor | None = None, col_inner: bool = False) -> Tensor:
+                out: Tensor | None = None, col_inner: bool = False, keep: dict | None = None) -> Tensor:
     """``[B*C, H, W]`` -> ``[B*C, H, W]`` (added to ``out`` when given); ``spec``: the node
     spectra from :func:`kernel_spectra`
     with ``transposed=True`` (``[kb, kc, gy, gx, Fx//2 + 1, Fy]``).
@@ -932,6 +932,9 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     ``seg_range`` (segment rows ``[t0, t1)``) and ``col_nodes`` (column nodes ``[b0, b1)``, with
     ``spec`` sliced to them) restrict the work to the pairs that land there: exact for an image
     that vanishes outside the windows of the nodes they cover (:mod:`svblur.operator.box`).
+
+    ``keep`` (a dict the caller holds over its calls, e.g. its chunks of samples) keeps the work
+    buffers between calls: their zero padding is then written once, not once per call.
 
     The 2-D transform is split by axes because the windows are separable: a row window is a
     scalar per row, so it commutes with the transform along the rows (the columns' axis). The
@@ -954,9 +957,12 @@ def fft_forward(x: Tensor, spec: Tensor, p: DevicePlan, b: int, c: int, rows_per
     tile_groups = clipped_run_groups(out_start_x, nx, ax.shift, ax.n_image, True)
     if out is None:
         out = x.new_zeros(n, h, ax.n_image)
-    bufs: dict[int, Tensor] = {}
-    tbufs: dict[int, Tensor] = {}
-    work: dict = {}
+    # buffers by shape: a padding zeroed for one plan is the padding of another with the same key
+    key = (n, px, ly, ax.length, nx, ny, x.dtype, str(x.device))
+    store: dict = {} if keep is None or grad else keep.setdefault(("fft_forward",) + key, {})
+    bufs: dict[int, Tensor] = store.setdefault("bufs", {})
+    tbufs: dict[int, Tensor] = store.setdefault("tbufs", {})
+    work: dict = store.setdefault("work", {})
     for t0, t1 in _chunks_in(seg_range, ay.n_segments, rows_per_chunk):
         p0, p1, groups = _segment_pairs(ay, t0, t1)
         pc, ts = p1 - p0, t1 - t0

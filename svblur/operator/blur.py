@@ -93,9 +93,6 @@ _MIN_ROWS_INTERVAL = 1
 # this many estimated seconds per image and axis (the extra engine calls cost ~0.5 ms).
 _EDGE_MIN_SECONDS = 1.0e-3
 
-# Per-sample node spectra are computed for groups of samples of about this many bytes (see _SampleSpectra).
-_SPECTRA_GROUP_BYTES = 4 * 2**20
-
 # On a GPU big batches win and there is no small cache to fit: chunks only bound the memory.
 _CHUNK_BYTES_GPU = 1 * 2**30
 
@@ -476,24 +473,25 @@ def _apply(
     min_rows = _MIN_ROWS_INTERVAL if ay.m > 1 else 1
     rows_per_chunk = None if per_bytes <= budget else max(min_rows, int(budget // max(row_bytes, 1)))
     outs = []
-    # per-sample spectra: computed for a group of chunks at once (fewer, larger matrix products)
-    sample_spec = _SampleSpectra(kr, ay, ax, adjoint, step) if use_fft and per_sample else None
-    # the forward's chunks accumulate straight into one output (no concatenation pass at the end)
-    grad = torch.is_grad_enabled() and (xf.requires_grad or kr.requires_grad)
-    out_all = xf.new_empty(b * c, h, w) if use_fft and not adjoint and step < b and not grad else None
+    # The forward's work buffers, shared by its chunks (their zero padding written once per call, not per
+    # chunk: 4 % of a 32 x 3 x 256² per-sample batch). Per-sample spectra stay computed chunk by chunk, hot
+    # in cache for the engine: computed for 9 samples at once they cost 3-7 % more in the whole call (and
+    # one output written by every chunk in place of the concatenation 2-4 % more: a cold 25 MB zeroed).
+    keep: dict = {}
     with _engine_threads(xb.device):
         for b0 in range(0, b, step):
             b1 = min(b, b0 + step)
+            if b1 - b0 != step:
+                keep.clear()  # a last, smaller chunk: its own buffers, not beside the others
             xs = xf[b0:b1].reshape((b1 - b0) * c, h, w)
             ks = kr[b0:b1] if per_sample else kr
             if use_fft:
-                sp = spec if sample_spec is None else sample_spec.get(b0, b1)
-                dst = None if out_all is None else out_all[b0 * c : b1 * c].zero_()
+                sp = spec if spec is not None else _spectra(ks, ay, ax, adjoint, None, True)
                 if not edges:
                     if adjoint:
                         outs.append(_oa.fft_adjoint(xs, sp, p, b1 - b0, c, rows_per_chunk))
                     else:
-                        outs.append(_oa.fft_forward(xs, sp, p, b1 - b0, c, rows_per_chunk, out=dst))
+                        outs.append(_oa.fft_forward(xs, sp, p, b1 - b0, c, rows_per_chunk, keep=keep))
                     continue
                 # the operator is a sum over segment rows and columns: the inner ones with the main
                 # plan, the outermost ones with theirs (the adjoint accumulates on the padded
@@ -505,7 +503,7 @@ def _apply(
                                           col_inner=inner_x, raw=True)
                 else:
                     acc = _oa.fft_forward(xs, sp, p, b1 - b0, c, rows_per_chunk, seg_range=inner_y,
-                                          col_inner=inner_x, out=dst)
+                                          col_inner=inner_x, keep=keep)
                 for (pe, ke, ae_y, ae_x, seg_range), se in zip(edges, edge_spec, strict=True):
                     if se is None:
                         se = _spectra(ke[b0:b1], ae_y, ae_x, adjoint, None, True)
@@ -513,14 +511,15 @@ def _apply(
                         acc = _oa.fft_adjoint(xs, se, pe, b1 - b0, c, rows_per_chunk, seg_range=seg_range, acc=acc,
                                               raw=True)
                     else:
-                        acc = _oa.fft_forward(xs, se, pe, b1 - b0, c, rows_per_chunk, seg_range=seg_range, out=acc)
+                        acc = _oa.fft_forward(xs, se, pe, b1 - b0, c, rows_per_chunk, seg_range=seg_range, out=acc,
+                                              keep=keep)
                 if adjoint:
                     acc = _oa.unpad_columns(acc, p)
                 outs.append(acc)
             else:
                 direct = _oa.direct_adjoint if adjoint else _oa.direct_forward
                 outs.append(direct(xs, ks, p, b1 - b0, c))
-    out = out_all if out_all is not None else outs[0] if len(outs) == 1 else torch.cat(outs)
+    out = outs[0] if len(outs) == 1 else torch.cat(outs)
     out = out.reshape(b, c, h, w).to(out_dtype)
     if not xb.is_contiguous() and xb.is_contiguous(memory_format=torch.channels_last):
         out = out.contiguous(memory_format=torch.channels_last)  # keep the caller's memory format
@@ -546,34 +545,6 @@ def _edge_parts(plan: BlurPlan, kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, 
             rows = (1, ay.n_segments - 1) if plan.edge_transform[0] else None
             parts.append((_oa.device_plan(ay, ae, dtype, device), kr[:, :, :, [0, -1]], ay, ae, rows))
     return parts
-
-
-class _SampleSpectra:
-    """The engine spectra of per-sample node kernels, computed a group of samples at a time.
-
-    One sample's spectra are a few small matrix products (:func:`_oa.kernel_spectra`): per chunk
-    of one sample their call overhead is most of their cost (measured for 32 per-sample 4x4 fields
-    of 13x13 kernels at 80x80: 5.2 ms one sample at a time, 2.4-2.8 ms eight at a time). A group
-    is a whole number of chunks, about ``_SPECTRA_GROUP_BYTES`` of spectra, so it stays in cache
-    until its chunks use it. Each sample's spectra are the same bits whatever the group (the
-    products are batched over samples).
-    """
-
-    def __init__(self, kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, step: int) -> None:
-        self.kr, self.ay, self.ax, self.adjoint = kr, ay, ax, adjoint
-        elem = 2 * (torch.finfo(kr.dtype).bits // 8)  # complex
-        per_sample = math.prod(kr.shape[1:4]) * (ax.n_out // 2 + 1) * ay.n_out * elem
-        chunks = max(1, _SPECTRA_GROUP_BYTES // max(per_sample * step, 1))
-        self.group = step * chunks
-        self.start, self.spec = -1, None
-
-    def get(self, b0: int, b1: int) -> Tensor:
-        """Spectra of samples ``[b0, b1)`` (one chunk: inside one group)."""
-        g0 = b0 - b0 % self.group
-        if g0 != self.start or self.spec is None:
-            self.spec = _spectra(self.kr[g0 : g0 + self.group], self.ay, self.ax, self.adjoint, None, True)
-            self.start = g0
-        return self.spec[b0 - g0 : b1 - g0]
 
 
 def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cache: dict | None,
