@@ -563,22 +563,34 @@ def test_settings_moments_are_psf_moments_bit_for_bit():
 
 
 @pytest.mark.parametrize("model", ["skew_normal", "gaussian", "rays"])
-def test_settings_shortcut_at_zero_distortion_changes_nothing(monkeypatch, model):
-    # D and D⁻¹ skipped when no lens distorts: the same settings, per-lens values and reasons as the general path
+@pytest.mark.parametrize("distortion, size, axis", [(0.0, SIZE, None), ((-3.0, 3.0), SIZE, None),
+                                                    (0.0, (20, 17), None), ((-3.0, 3.0), (33, 40), (12.0, 20.5))])
+def test_settings_shortcuts_change_nothing(monkeypatch, model, distortion, size, axis):
+    # D and D⁻¹ skipped when no lens distorts, and the quarter of a lattice symmetric about the axis: the same
+    # settings, per-lens values and reasons (its worst pixel included) as the whole lattice, D⁻¹ evaluated
     from svblur.field import settings as settings_mod
 
-    aug = RandomLensBlur(p=1.0, generator=make_generator(5))
-    params = aug.forward_parameters((8, 3) + SIZE)
-    lens = aug.lens_from_params(params, SIZE).reshape(8, 1)
-    assert bool((lens.E == 0).all())
-    kw = dict(model=model, identity_radius=0.5, tolerance=0.25, max_grid=6, n_sigma=3.0)
-    fast = settings_mod.suggest_field_settings(lens, SIZE, PITCH, **kw)
+    aug = RandomLensBlur(p=1.0, distortion=distortion, generator=make_generator(5))
+    params = aug.forward_parameters((8, 3) + size)
+    lens = aug.lens_from_params(params, size).reshape(8, 1)
+    kw = dict(model=model, identity_radius=0.5, tolerance=0.25, max_grid=6, n_sigma=3.0, axis=axis)
+    fast = settings_mod.suggest_field_settings(lens, size, PITCH, **kw)
     monkeypatch.setattr(settings_mod, "_no_distortion", lambda k: False)
-    slow = settings_mod.suggest_field_settings(lens, SIZE, PITCH, **kw)
+    monkeypatch.setattr(settings_mod, "_mirror_half", lambda coords: coords.numel())
+    slow = settings_mod.suggest_field_settings(lens, size, PITCH, **kw)
     assert (fast.grid, fast.kernel_size, fast.reason) == (slow.grid, slow.kernel_size, slow.reason)
     assert (fast.interpolation_error, fast.kernel_extent_px) == (slow.interpolation_error, slow.kernel_extent_px)
     for name in ("kernel_extent_px", "kernel_size", "interpolation_error", "reach_px", "identity"):
         assert torch.equal(getattr(fast.per_lens, name), getattr(slow.per_lens, name))
+
+
+def test_mirror_half_only_for_a_lattice_symmetric_to_the_bit():
+    from svblur.field.settings import _mirror_half
+
+    assert _mirror_half(torch.linspace(0, 255, 33, dtype=torch.float64) - 127.5) == 17
+    assert _mirror_half(torch.arange(20, dtype=torch.float64) - 9.5) == 10
+    assert _mirror_half(torch.linspace(0, 255, 33, dtype=torch.float64) - 100.0) == 33  # an axis off the centre
+    assert _mirror_half(torch.tensor([-1.0, 0.0, 1.0 + 2**-40], dtype=torch.float64)) == 3
 
 
 def test_forward_work_buffers_kept_between_calls_change_nothing():

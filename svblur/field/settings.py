@@ -146,6 +146,19 @@ def _source_points(k: Tensor, qx: Tensor, qy: Tensor, distortion: str) -> tuple[
     return source_points(k, qx, qy, distortion)
 
 
+def _mirror_half(coords: Tensor) -> int:
+    """How many leading probe coordinates the lattice needs along this axis: half (the centre included)
+    when the coordinates are mirror-symmetric about the axis, to the bit, else all.
+
+    The centroid offsets and covariances are even or odd in each coordinate *exactly* (they are
+    polynomials in x², y², xy times per-lens constants, and a sign flip rounds nothing), so on a lattice
+    symmetric about the axis the quarter holds every value the maxima see, and the first worst point in
+    row-major order (the kernel-size reason's pixel) lies in it: a quarter of the probes, the same results.
+    """
+    n = coords.numel()
+    return (n + 1) // 2 if torch.equal(coords, -coords.flip(0)) else n
+
+
 def _per_lens_max(t: Tensor, batch: torch.Size, n_points: int) -> Tensor:
     """``t`` (``batch + point dims``, broadcastable) reduced to its maximum over the points: ``batch``."""
     return torch.broadcast_to(t, batch + t.shape[len(batch):]).reshape(batch + (n_points,)).amax(-1)
@@ -374,6 +387,8 @@ def suggest_field_settings(
     dev = lens.device
     pr = torch.linspace(0, H - 1, min(PROBE_LATTICE, H), dtype=torch.float64) - axis_rc[0]
     pc = torch.linspace(0, W - 1, min(PROBE_LATTICE, W), dtype=torch.float64) - axis_rc[1]
+    full_pr, full_pc = pr, pc
+    pr, pc = pr[: _mirror_half(pr)], pc[: _mirror_half(pc)]  # the lattice's quarter (all of it off-centre)
     qy, qx = torch.meshgrid(pr.to(dev), pc.to(dev), indexing="ij")
     sx, sy = _source_points(k_e, qx, qy, distortion)
     ox, oy, s20, s11, s02 = _moments_px(lens_e, sx, sy, pixel_pitch, k_e, distortion)
@@ -386,8 +401,9 @@ def suggest_field_settings(
     identity = reach < identity_radius if identity_radius > 0 else torch.zeros(batch, dtype=torch.bool)
     active = ~identity if bool((~identity).any()) else torch.ones(batch, dtype=torch.bool)
     ray_note = ""
-    if model == "rays":
-        rays = _ray_extent(lens_e, batch, sx, sy, pixel_pitch, k_e, distortion)
+    if model == "rays":  # the traced rays on the whole lattice (their spots are not mirrored to the bit)
+        fy, fx = torch.meshgrid(full_pr.to(dev), full_pc.to(dev), indexing="ij")
+        rays = _ray_extent(lens_e, batch, *_source_points(k_e, fx, fy, distortion), pixel_pitch, k_e, distortion)
         if bool((rays[active] > extent[active]).any()):
             ray_note = " (the farthest traced ray, +1 px)"
         extent = torch.maximum(extent, rays)
