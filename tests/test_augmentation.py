@@ -468,3 +468,149 @@ def test_pixel_check_is_one_sum_and_exact_when_it_fails():
     huge = torch.full((2, 3, 8, 8), 3e38)
     assert math.isinf(huge.sum().item())
     _check_finite_pixels(huge)
+
+
+# ----------------------------------------------------------------------------- issue 21: the 256² batch's overheads
+def _per_sample_field(b: int, size: int, seed: int = 0):
+    """The layer's per-sample kernels ``[b, 1, gy, gx, K, K]`` for a batch of drawn lenses."""
+    aug = RandomLensBlur(p=1.0, generator=make_generator(seed))
+    x = torch.rand(b, 3, size, size, generator=make_generator(seed + 1))
+    params = aug.forward_parameters(tuple(x.shape))
+    plan = aug.plan(x.shape, params)
+    lens = aug.lens_from_params(params, (size, size)).reshape(b, 1)
+    fld = field_mod.PSFField(lens, (size, size), aug.pixel_pitch, plan.grid, plan.kernel_size, plan.model,
+                             distortion="warp", **dict(aug.options.psf_kwargs))
+    return x, fld.kernels, aug.options.boundary
+
+
+@pytest.mark.parametrize("samples_per_chunk", [None, 1, 2, 100])
+@pytest.mark.parametrize("size", [48, 512])
+def test_per_sample_operator_is_each_samples_own_bit_for_bit(monkeypatch, samples_per_chunk, size):
+    # the batched forward (its chunks sharing the engine's work buffers) gives each sample what its own
+    # single-sample operator gives, bit for bit, whatever the chunks (one sample, several, the last one smaller)
+    import svblur.operator.blur as blur_mod
+    from svblur.operator import SpatiallyVaryingBlur
+
+    b = 5 if size < 100 else 3
+    x, k6, boundary = _per_sample_field(b, size)
+    assert k6.shape[0] == b and k6.shape[2:4] != (1, 1)
+    op = SpatiallyVaryingBlur(k6, boundary=boundary, method="fft")
+    if samples_per_chunk is not None:  # the pair buffers of that many samples per chunk (_apply's budget)
+        plan = op.plan(x.shape)
+        per_sample = 3 * plan.pairs[0] * plan.pairs[1] * plan.transform[0] * plan.transform[1] * 4
+        monkeypatch.setattr(blur_mod, "_CHUNK_BYTES", samples_per_chunk * per_sample)
+    with torch.no_grad():
+        y = op(x)
+    assert op.last_plan is not None and op.last_plan.path == "overlap-add"
+    assert any(op.last_plan.edge_transform) == (size > 100)  # 512²: the outermost segments apart
+    for i in range(b):
+        yi = SpatiallyVaryingBlur(k6[i : i + 1], boundary=boundary, method="fft")(x[i : i + 1])
+        assert torch.equal(y[i : i + 1], yi)
+    # with autograd on the input (fresh buffers): the same bits, and a gradient
+    xg = x.clone().requires_grad_(True)
+    yg = op(xg)
+    assert torch.equal(yg.detach(), y)
+    yg.sum().backward()
+    assert xg.grad is not None and torch.isfinite(xg.grad).all()
+
+
+def test_operator_analyses_its_kernels_once_and_again_after_an_in_place_change(monkeypatch):
+    import svblur.operator.blur as blur_mod
+    from svblur.operator import SpatiallyVaryingBlur
+
+    x, k6, boundary = _per_sample_field(2, 32)
+    calls = []
+    real = blur_mod.analyse_kernels
+    monkeypatch.setattr(blur_mod, "analyse_kernels", lambda k: calls.append(1) or real(k))
+    op = SpatiallyVaryingBlur(k6.clone(), boundary=boundary)
+    op.plan(x.shape)
+    y = op(x)
+    assert len(calls) == 1  # at construction only (the renderer plans, then blurs)
+    with torch.no_grad():
+        op.kernels.zero_()
+        op.kernels[..., k6.shape[-2] // 2, k6.shape[-1] // 2] = 1.0  # deltas: the identity
+    assert torch.equal(op(x), x) and not torch.equal(y, x)
+    assert len(calls) == 2
+
+
+def test_settings_moments_are_psf_moments_bit_for_bit():
+    # the settings' second-order path (no third moments, no point check) and its D⁻¹ shortcut at k = 0
+    from svblur.field import settings as settings_mod
+    from svblur.field._geometry import distort, distortion_coefficient, source_points
+    from svblur.optics.moments import centroid_and_covariance
+
+    for distortion in (0.0, (-3.0, 3.0)):
+        aug = RandomLensBlur(p=1.0, distortion=distortion, generator=make_generator(4))
+        params = aug.forward_parameters((6, 3) + SIZE)
+        lens_e = aug.lens_from_params(params, SIZE).reshape(6, 1, 1, 1)
+        k_e = distortion_coefficient(lens_e, PITCH)
+        qy, qx = torch.meshgrid(torch.linspace(-19.5, 19.5, 9, dtype=torch.float64),
+                                torch.linspace(-27.5, 27.5, 11, dtype=torch.float64), indexing="ij")
+        sx, sy = settings_mod._source_points(k_e, qx, qy, "warp")
+        rx, ry = source_points(k_e, qx, qy, "warp")
+        assert torch.equal(sx, rx) and torch.equal(sy, ry)
+        for plane in ("sensor", "focused"):
+            ref = psf_moments(lens_e, sx * PITCH, sy * PITCH, plane=plane)
+            got = centroid_and_covariance(lens_e, sx * PITCH, sy * PITCH, plane)
+            for a, b in zip(got, (ref.mean_x, ref.mean_y, ref.mu20, ref.mu11, ref.mu02), strict=True):
+                assert torch.equal(torch.broadcast_to(a, b.shape), b)
+        m = psf_moments(lens_e, sx * PITCH, sy * PITCH, plane="sensor")
+        cx, cy = distort(k_e, sx, sy)
+        want = (m.mean_x / PITCH - cx, m.mean_y / PITCH - cy, m.mu20 / PITCH**2, m.mu11 / PITCH**2, m.mu02 / PITCH**2)
+        got = settings_mod._moments_px(lens_e, sx, sy, PITCH, k_e, "warp")
+        for a, b in zip(got, want, strict=True):
+            assert torch.equal(torch.broadcast_to(a, b.shape), b)
+
+
+@pytest.mark.parametrize("model", ["skew_normal", "gaussian", "rays"])
+@pytest.mark.parametrize("distortion, size, axis", [(0.0, SIZE, None), ((-3.0, 3.0), SIZE, None),
+                                                    (0.0, (20, 17), None), ((-3.0, 3.0), (33, 40), (12.0, 20.5))])
+def test_settings_shortcuts_change_nothing(monkeypatch, model, distortion, size, axis):
+    # D and D⁻¹ skipped when no lens distorts, and the quarter of a lattice symmetric about the axis: the same
+    # settings, per-lens values and reasons (its worst pixel included) as the whole lattice, D⁻¹ evaluated
+    from svblur.field import settings as settings_mod
+
+    aug = RandomLensBlur(p=1.0, distortion=distortion, generator=make_generator(5))
+    params = aug.forward_parameters((8, 3) + size)
+    lens = aug.lens_from_params(params, size).reshape(8, 1)
+    kw = dict(model=model, identity_radius=0.5, tolerance=0.25, max_grid=6, n_sigma=3.0, axis=axis)
+    fast = settings_mod.suggest_field_settings(lens, size, PITCH, **kw)
+    monkeypatch.setattr(settings_mod, "_no_distortion", lambda k: False)
+    monkeypatch.setattr(settings_mod, "_mirror_half", lambda coords: coords.numel())
+    slow = settings_mod.suggest_field_settings(lens, size, PITCH, **kw)
+    assert (fast.grid, fast.kernel_size, fast.reason) == (slow.grid, slow.kernel_size, slow.reason)
+    assert (fast.interpolation_error, fast.kernel_extent_px) == (slow.interpolation_error, slow.kernel_extent_px)
+    for name in ("kernel_extent_px", "kernel_size", "interpolation_error", "reach_px", "identity"):
+        assert torch.equal(getattr(fast.per_lens, name), getattr(slow.per_lens, name))
+
+
+def test_mirror_half_only_for_a_lattice_symmetric_to_the_bit():
+    from svblur.field.settings import _mirror_half
+
+    assert _mirror_half(torch.linspace(0, 255, 33, dtype=torch.float64) - 127.5) == 17
+    assert _mirror_half(torch.arange(20, dtype=torch.float64) - 9.5) == 10
+    assert _mirror_half(torch.linspace(0, 255, 33, dtype=torch.float64) - 100.0) == 33  # an axis off the centre
+    assert _mirror_half(torch.tensor([-1.0, 0.0, 1.0 + 2**-40], dtype=torch.float64)) == 3
+
+
+def test_forward_work_buffers_kept_between_calls_change_nothing():
+    # fft_forward(keep=...): buffers (and their zero padding) reused across calls of different plans and batch
+    # sizes give what fresh buffers give, bit for bit
+    from svblur.operator import _overlap_add as oa
+
+    g = make_generator(6)
+    k = torch.rand(3, 1, 4, 4, 13, 13, generator=g)
+    keep: dict = {}
+    configs = ((64, 80, "interval", 3), (72, 56, "node", 6), (64, 80, "interval", 6), (64, 80, "node", 3),
+               (64, 80, "interval", 3), (72, 56, "node", 6))  # the last two reuse the first two's buffers
+    for h, w, tiling, n in configs:
+        ay = oa.axis_plan(h, 4, 13, "reflect", "bilinear", 0.25, tiling, True)
+        ax = oa.axis_plan(w, 4, 13, "reflect", "bilinear", 0.25, tiling, True)
+        p = oa.device_plan(ay, ax, torch.float32, torch.device("cpu"))
+        spec = oa.engine_spectra(k[: n // 3], ay.n_out, ax.n_out)
+        x = torch.rand(n, h, w, generator=g)
+        with torch.no_grad():
+            fresh = oa.fft_forward(x, spec, p, n // 3, 3)
+            kept = oa.fft_forward(x, spec, p, n // 3, 3, keep=keep)
+        assert torch.equal(kept, fresh)
+    assert len(keep) == 4  # one store per buffer shape

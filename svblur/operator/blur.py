@@ -473,16 +473,25 @@ def _apply(
     min_rows = _MIN_ROWS_INTERVAL if ay.m > 1 else 1
     rows_per_chunk = None if per_bytes <= budget else max(min_rows, int(budget // max(row_bytes, 1)))
     outs = []
+    # The forward's work buffers, shared by its chunks (their zero padding written once per call, not per
+    # chunk: 4 % of a 32 x 3 x 256² per-sample batch). Per-sample spectra stay computed chunk by chunk, hot
+    # in cache for the engine: computed for 9 samples at once they cost 3-7 % more in the whole call (and
+    # one output written by every chunk in place of the concatenation 2-4 % more: a cold 25 MB zeroed).
+    keep: dict = {}
     with _engine_threads(xb.device):
         for b0 in range(0, b, step):
             b1 = min(b, b0 + step)
+            if b1 - b0 != step:
+                keep.clear()  # a last, smaller chunk: its own buffers, not beside the others
             xs = xf[b0:b1].reshape((b1 - b0) * c, h, w)
             ks = kr[b0:b1] if per_sample else kr
             if use_fft:
                 sp = spec if spec is not None else _spectra(ks, ay, ax, adjoint, None, True)
-                fft = _oa.fft_adjoint if adjoint else _oa.fft_forward
                 if not edges:
-                    outs.append(fft(xs, sp, p, b1 - b0, c, rows_per_chunk))
+                    if adjoint:
+                        outs.append(_oa.fft_adjoint(xs, sp, p, b1 - b0, c, rows_per_chunk))
+                    else:
+                        outs.append(_oa.fft_forward(xs, sp, p, b1 - b0, c, rows_per_chunk, keep=keep))
                     continue
                 # the operator is a sum over segment rows and columns: the inner ones with the main
                 # plan, the outermost ones with theirs (the adjoint accumulates on the padded
@@ -494,7 +503,7 @@ def _apply(
                                           col_inner=inner_x, raw=True)
                 else:
                     acc = _oa.fft_forward(xs, sp, p, b1 - b0, c, rows_per_chunk, seg_range=inner_y,
-                                          col_inner=inner_x)
+                                          col_inner=inner_x, keep=keep)
                 for (pe, ke, ae_y, ae_x, seg_range), se in zip(edges, edge_spec, strict=True):
                     if se is None:
                         se = _spectra(ke[b0:b1], ae_y, ae_x, adjoint, None, True)
@@ -502,7 +511,8 @@ def _apply(
                         acc = _oa.fft_adjoint(xs, se, pe, b1 - b0, c, rows_per_chunk, seg_range=seg_range, acc=acc,
                                               raw=True)
                     else:
-                        acc = _oa.fft_forward(xs, se, pe, b1 - b0, c, rows_per_chunk, seg_range=seg_range, out=acc)
+                        acc = _oa.fft_forward(xs, se, pe, b1 - b0, c, rows_per_chunk, seg_range=seg_range, out=acc,
+                                              keep=keep)
                 if adjoint:
                     acc = _oa.unpad_columns(acc, p)
                 outs.append(acc)
@@ -719,7 +729,8 @@ class SpatiallyVaryingBlur(nn.Module):
         self.register_buffer("kernels", kernels)
         self._info = analyse_kernels(k6)
         self._spectra: dict = {}
-        self._spectra_key: tuple | None = None
+        # the kernels just analysed: the first call's _cache() does not analyse them again
+        self._spectra_key: tuple | None = self._kernel_key()
         self.last_plan: BlurPlan | None = None
 
     def _k6(self) -> Tensor:
@@ -728,9 +739,13 @@ class SpatiallyVaryingBlur(nn.Module):
             k = k.unsqueeze(0)
         return k
 
-    def _cache(self) -> dict:
+    def _kernel_key(self) -> tuple:
+        """What identifies the kernels' contents for the caches (an in-place change bumps ``_version``)."""
         k = self.kernels
-        key = (k.data_ptr(), k._version, k.dtype, str(k.device))
+        return (k.data_ptr(), k._version, k.dtype, str(k.device))
+
+    def _cache(self) -> dict:
+        key = self._kernel_key()
         if key != self._spectra_key:
             self._spectra = {}
             self._spectra_key = key
