@@ -80,8 +80,12 @@ def round_robin(fns: dict[str, callable], repeats: int, timer=time.perf_counter)
         fn()
     sync()
     times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
+    names = list(fns)
+    for r in range(repeats):
+        # The order rotates per repeat: a function timed right after one that frees large buffers (the
+        # floor) pays the heap's trim with fresh page faults; rotating spreads that over all rows.
+        for name in names[r % len(names):] + names[: r % len(names)]:
+            fn = fns[name]
             t0 = timer()
             fn()
             sync()
