@@ -1459,6 +1459,9 @@ def chief_ray_table(lens: object, max_sensor_height: float, n: int = 129) -> tup
     par = system_paraxial(sysm)
     if len(sysm.batch_shape) != 0:
         raise ValueError("chief_ray_table needs an unbatched lens")
+    fast = _chief_ray_table_numpy(sysm, par, float(max_sensor_height), n)
+    if fast is not None:
+        return fast
     st = sysm.stop
     c, t, nn = sysm.curvature, sysm.thickness, sysm.primary_index
     # paraxial chief ray of unit field (slope or height), as in system_paraxial
@@ -1487,6 +1490,73 @@ def chief_ray_table(lens: object, max_sensor_height: float, n: int = 129) -> tup
     field = torch.where(par.infinite, Mo / Ns, bwd.y + Mo / Ns * (-d - bwd.z))  # slope, or object height
     s = ratio * par.image_height_factor * field
     return torch.where(ok, s, zero), torch.where(ok, fwd.y, zero), ok
+
+
+def _chief_ray_table_numpy(sysm: RaySystem, par: ParaxialData, max_sensor_height: float,
+                           n: int) -> tuple[Tensor, Tensor, Tensor] | None:
+    """:func:`chief_ray_table` of an unbatched CPU float64 system of spheres and conics without
+    gradients, on Python floats and numpy arrays (the paraxial slope scale on floats, both traces
+    by :func:`_closed_step_numpy`), or None for any other system. The same formulas in the same
+    order; the numpy step's rounding differs from torch's fused products at ~1e-16, so ``s`` and
+    ``q`` agree with the tensor path to ≤ 1e-14 relative and ``ok`` exactly (tested, rays lost
+    included): 0.21 ms instead of 0.80 ms warm on the Cooke triplet, 0.7 ms instead of 1.6 ms at a
+    process's first call (the first real-ray work of a field build, issue 21)."""
+    tensors = _system_tensors(sysm)
+    if any(t.requires_grad or t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
+        return None
+    plan = _surface_plan(sysm, 1)
+    n_s, st = sysm.n_surfaces, sysm.stop
+    if not _closed_floats(plan, 0, n_s):
+        return None
+    c, t, nn = sysm.curvature.tolist(), sysm.thickness.tolist(), sysm.primary_index.tolist()
+    infinite = bool(par.infinite)
+    z_ep = float(par.entrance_pupil_z)
+    d = 1.0 if infinite else float(sysm.object_distance)
+    # the paraxial chief ray of unit field, its slope after the stop, the stop slope per mm of sensor height
+    u_c = 1.0 if infinite else -1.0 / (z_ep + d)
+    _, nu_s = _ynu(-u_c * z_ep, nn[0] * u_c, c[: st + 1], t[: st + 1], nn[: st + 2])
+    u_stop = nu_s / nn[st + 1]
+    z_xp = float(par.exit_pupil_z)
+    ratio = (float(sysm.image_z) - z_xp) / (float(par.gaussian_image_z) - z_xp)
+    scale = ratio * float(par.image_height_factor)
+    per_height = u_stop / scale
+    slopes = torch.linspace(0.0, 1.3, n, dtype=torch.float64).numpy() * per_height * max_sensor_height
+    norm = 1.0 / np.sqrt(1.0 + slopes * slopes)
+    zs = float(plan[st].z0)
+    zero = np.zeros(n)
+
+    def trace(D: np.ndarray, order: range, mus: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        # from the stop's vertex through ``order`` (unclipped); positions out in the last surface's frame
+        P = np.stack((zero, zero, zero + zs))
+        reason, alive = np.zeros(n, dtype=np.int8), np.ones(n, dtype=bool)
+        z_frame = 0.0
+        with np.errstate(all="ignore"):  # lost rays' placeholders may overflow; they are masked below
+            for i, mu_f in zip(order, mus, strict=True):
+                mu = np.array(mu_f)  # 0-d: the same float64 products as the floats
+                P, D, _, reason, alive, _ = _closed_step_numpy(P, D, None, reason, alive, plan[i], zero, mu, mu * mu,
+                                                               1.0 - mu * mu, False, z_frame)
+                z_frame = float(plan[i].z0)
+        return P, D, alive, z_frame
+
+    # forward to the sensor plane (:func:`_to_plane`)
+    P, D, alive_f, z_last = trace(np.stack((zero, slopes * norm, norm)), range(st + 1, n_s),
+                                  [nn[i] / nn[i + 1] for i in range(st + 1, n_s)])
+    with np.errstate(all="ignore"):
+        fwd = D[2] > 1e-12
+        ok_f = alive_f & fwd
+        tq = ((float(sysm.image_z) - z_last) - P[2]) / np.where(fwd, D[2], 1.0)
+        q = P[1] + tq * D[1]
+    # backward: undo the stop surface's refraction, then the front group (:func:`_trace_backward`)
+    P, D, alive_b, z_first = trace(np.stack((zero, -slopes * norm, -norm)), range(st, -1, -1),
+                                   [nn[i + 1] / nn[i] for i in range(st, -1, -1)])
+    Mo, No = -D[1], -D[2]  # object-space direction of travel (meridional: L = 0)
+    with np.errstate(all="ignore"):
+        ok = ok_f & alive_b & (No > 1e-12)
+        Ns = np.where(ok, No, 1.0)
+        field = Mo / Ns if infinite else P[1] + Mo / Ns * (-d - (P[2] + z_first))  # slope, or object height
+        s_mm = scale * field
+    return (torch.from_numpy(np.where(ok, s_mm, 0.0)), torch.from_numpy(np.where(ok, q, 0.0)),
+            torch.from_numpy(ok))
 
 
 class RayFan(NamedTuple):
