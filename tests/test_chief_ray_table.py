@@ -81,3 +81,20 @@ def test_aspheric_or_gradient_systems_keep_the_tensor_path(monkeypatch):
     assert rt._chief_ray_table_numpy(graded, rt.system_paraxial(graded), 8.0, 65) is None
     s, _, _ = rt.chief_ray_table(graded, 8.0, 65)
     assert s.requires_grad
+
+
+@pytest.mark.parametrize("lens", ["cooke_triplet", "double_gauss"])
+def test_a_fields_distortion_table_is_the_tensor_paths_to_1e_14(lens, monkeypatch):
+    """What the real-ray field reads (:func:`real_distortion_table`, ρ_q interpolated on the ρ_s
+    samples of a 1024² sensor) is the tensor path's to ≤ 1e-14 relative (measured ≤ 1.0e-15)."""
+    from svblur.field.real_rays import real_distortion_table
+
+    pr = presets.PRESCRIPTIONS[lens]()
+    radius = math.sqrt(2.0) * 1023 / 2
+    pitch = float(rt.field_from_angle(pr, float(pr.field_angle))[1]) / radius
+    rho, rq = real_distortion_table(pr, radius, pitch)
+    with monkeypatch.context() as m:
+        m.setattr(rt, "_chief_ray_table_numpy", lambda *args: None)
+        rho_t, rq_t = real_distortion_table(pr, radius, pitch)
+    assert (rho == rho_t).all() and rq[0] == rq_t[0] == 0.0
+    assert float((abs(rq[1:] - rq_t[1:]) / abs(rq_t[1:])).max()) <= 1e-14
