@@ -98,3 +98,20 @@ def test_a_fields_distortion_table_is_the_tensor_paths_to_1e_14(lens, monkeypatc
         rho_t, rq_t = real_distortion_table(pr, radius, pitch)
     assert (rho == rho_t).all() and rq[0] == rq_t[0] == 0.0
     assert float((abs(rq[1:] - rq_t[1:]) / abs(rq_t[1:])).max()) <= 1e-14
+
+
+@pytest.mark.parametrize("stop", [0, 4])
+@pytest.mark.parametrize("object_distance", [math.inf, 150.0])
+def test_a_stop_at_the_first_or_last_surface(stop, object_distance, monkeypatch):
+    """With the stop at the first surface (no front group behind the backward pass's stop bend) or
+    the last (no forward surfaces: the rays go from the stop straight to the sensor), the numpy
+    table is the tensor path's to ≤ 1e-14 relative (measured ≤ 6e-16)."""
+    system = rt.RaySystem.from_arrays(
+        [30.0, -60.0, math.inf, 25.0, -40.0], [5.0, 4.0, 3.0, 6.0, 40.0], [1.0, 1.7, 1.0, 1.0, 1.6, 1.0],
+        conic=[-1.0, 0.0, 0.0, -2.5, 0.0], stop=stop, object_distance=object_distance, entrance_pupil_radius=3.0,
+    )
+    assert rt._chief_ray_table_numpy(system, rt.system_paraxial(system), 8.0, 65) is not None
+    s, q, ok = rt.chief_ray_table(system, 8.0, 65)
+    s_t, q_t, ok_t = _tensor_path(system, 8.0, 65, monkeypatch)
+    assert torch.equal(ok, ok_t) and bool(ok.all())
+    assert _max_relative(s[1:], s_t[1:]) <= 1e-14 and _max_relative(q[1:], q_t[1:]) <= 1e-14
