@@ -1498,9 +1498,10 @@ def _chief_ray_table_numpy(sysm: RaySystem, par: ParaxialData, max_sensor_height
     gradients, on Python floats and numpy arrays (the paraxial slope scale on floats, both traces
     by :func:`_closed_step_numpy`), or None for any other system. The same formulas in the same
     order; the numpy step's rounding differs from torch's fused products at ~1e-16, so ``s`` and
-    ``q`` agree with the tensor path to ≤ 1e-14 relative and ``ok`` exactly (tested, rays lost
-    included): 0.21 ms instead of 0.80 ms warm on the Cooke triplet, 0.7 ms instead of 1.6 ms at a
-    process's first call (the first real-ray work of a field build, issue 21)."""
+    ``q`` agree with the tensor path to ≤ 1.1e-15 relative over 1.5× a preset's field (2e-14 at 4×,
+    where its chief rays graze) and ``ok`` exactly (tested, rays lost included): 0.21 ms instead
+    of 0.80 ms warm on the Cooke triplet, 0.7 ms instead of 1.6 ms at a process's first call (the
+    first real-ray work of a field build, issue 21)."""
     tensors = _system_tensors(sysm)
     if any(t.requires_grad or t.device.type != "cpu" or t.dtype != torch.float64 for t in tensors):
         return None
