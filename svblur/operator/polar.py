@@ -60,7 +60,7 @@ TILE_SIZES: tuple[int, ...] = (16, 24, 32, 48, 64, 96, 128)
 RADIAL_RULES: tuple[str, ...] = ("linear", "cubic")
 #: Largest spectrum chunk (bytes) of (tile, term) pairs one step of the forward/adjoint transforms
 #: (``PolarBlur._chunks``): small enough for the C allocator to reuse instead of mapping fresh pages.
-CHUNK_BYTES = 8 << 20
+CHUNK_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -179,8 +179,8 @@ class _TilePlan:
     fft: int
     n_ty: int
     n_tx: int
-    pair_tile: Tensor  # [P] tile index of each (tile, term) pair
-    pair_term: Tensor  # [P] term index
+    pair_tile: Tensor  # [P] tile index of each (tile, term) pair (pairs term-major, tiles ascending)
+    pair_term: Tensor  # [P] term index (non-decreasing)
     pair_weight: Tensor  # [P, T, T] float64 window of the term on the tile
     before: int
     after: int
@@ -227,15 +227,30 @@ def _plan(size: tuple[int, int], K: int, axis: tuple[float, float], layout: Pola
         pw = torch.zeros(n_pairs * T * T, dtype=torch.float64)
         flat = (pair_idx * (T * T) + local[..., None])[nz]
         pw.index_add_(0, flat, wts[nz])
+        pair_tile, pair_term = pair_flat // n_terms, pair_flat % n_terms
+        # term-major order: the pairs of a term are consecutive, so its spectrum multiplies them all
+        # as one broadcast operand (no per-pair copy of the spectrum)
+        order = torch.argsort(pair_term * (n_ty * n_tx) + pair_tile)
         best = _TilePlan(
-            tile=T, fft=fft, n_ty=n_ty, n_tx=n_tx, pair_tile=pair_flat // n_terms, pair_term=pair_flat % n_terms,
-            pair_weight=pw.reshape(n_pairs, T, T), before=before, after=after,
+            tile=T, fft=fft, n_ty=n_ty, n_tx=n_tx, pair_tile=pair_tile[order], pair_term=pair_term[order],
+            pair_weight=pw.reshape(n_pairs, T, T)[order], before=before, after=after,
             rows_index=None if boundary == "zero" else pad_index(H, before, after, boundary),
             cols_index=None if boundary == "zero" else pad_index(W, before, after, boundary),
             est_cost=cost,
         )
     assert best is not None
     return best
+
+
+def _times_term_spectra(f: Tensor, spec: Tensor, runs: list[tuple[int, int, int]], grad: bool) -> Tensor:
+    """Pair spectra ``f [B, C, P, F, F//2+1]`` times their terms' spectra ``spec [b, c, n_terms, F, F//2+1]``,
+    one broadcast product per term run ``(term, start, stop)`` (in place unless ``grad``: autograd
+    needs ``f`` as it was)."""
+    if grad:
+        return torch.cat([f[:, :, a:b] * spec[:, :, k : k + 1] for k, a, b in runs], 2)
+    for k, a, b in runs:
+        f[:, :, a:b].mul_(spec[:, :, k : k + 1])
+    return f
 
 
 class PolarBlur(nn.Module):
@@ -287,6 +302,7 @@ class PolarBlur(nn.Module):
         self._plan = _plan(self.image_size, K, self.axis, layout, self.boundary, tile)
         self._spec_cache: dict[tuple[str, torch.dtype, bool], Tensor] = {}
         self._weight_cache: dict[tuple[str, torch.dtype], Tensor] = {}
+        self._runs_cache: dict[tuple, list[tuple[slice, list[tuple[int, int, int]]]]] = {}
 
     # -- pieces ---------------------------------------------------------------------------------
     def _kernels5(self) -> Tensor:
@@ -320,13 +336,34 @@ class PolarBlur(nn.Module):
         """Runs of (tile, term) pairs whose spectra hold at most :data:`CHUNK_BYTES` for ``images`` images.
 
         Why chunks: one pass over all pairs makes temporaries of hundreds of MB (1024², K 31: ~600 MB),
-        which the C allocator maps fresh and the kernel zero-fills on every call; at ≤ 8 MB they are
-        reused from the heap. Measured (1024², 10 rings, 137 terms, one thread): page faults were two
-        thirds of the forward's time (0.45-0.65 s against 0.15 s without them)."""
+        which the C allocator maps fresh and the kernel zero-fills on every call, and every step of
+        the loop (window, transform, product, sum) then streams them through main memory. At
+        :data:`CHUNK_BYTES` a chunk's few temporaries stay in the core's L2 cache and are reused from
+        the heap."""
+        return [sl for sl, _ in self._chunk_runs(images, complex_dtype)]
+
+    def _chunk_runs(self, images: int, complex_dtype: torch.dtype) -> list[tuple[slice, list[tuple[int, int, int]]]]:
+        """:meth:`_chunks` with each chunk's term runs ``(term, start, stop)`` (pair offsets in the
+        chunk): the pairs are term-major, so one broadcast product per run applies its spectrum."""
+        key = (images, complex_dtype, CHUNK_BYTES)
+        got = self._runs_cache.get(key)
+        if got is not None:
+            return got
         p = self._plan
         per_pair = images * p.fft * (p.fft // 2 + 1) * torch.empty((), dtype=complex_dtype).element_size()
         step = max(1, CHUNK_BYTES // max(per_pair, 1))
-        return [slice(i, i + step) for i in range(0, p.n_pairs, step)]
+        terms = p.pair_term.tolist()
+        out = []
+        for i in range(0, p.n_pairs, step):
+            j = min(i + step, p.n_pairs)
+            runs, a = [], i
+            for q in range(i + 1, j + 1):
+                if q == j or terms[q] != terms[a]:
+                    runs.append((terms[a], a - i, q - i))
+                    a = q
+            out.append((slice(i, j), runs))
+        self._runs_cache[key] = out
+        return out
 
     def _check(self, t: Tensor, name: str) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
         if not isinstance(t, Tensor) or not t.is_floating_point():
@@ -356,13 +393,17 @@ class PolarBlur(nn.Module):
         xt = F.pad(xd, (0, p.n_tx * T - Dw, 0, p.n_ty * T - Dh))
         tiles = xt.reshape(B, C, p.n_ty, T, p.n_tx, T).permute(0, 1, 2, 4, 3, 5).reshape(B, C, -1, T, T)
         spec = self._spectrum(dtype, xb.device, conj=False)
-        pair_tile, pair_term = p.pair_tile.to(xb.device), p.pair_term.to(xb.device)
+        grad = torch.is_grad_enabled() and (xb.requires_grad or spec.requires_grad)
+        pair_tile = p.pair_tile.to(xb.device)
         weight = self._pair_weight(dtype, xb.device)
         summed = spec.new_zeros(B, C, p.n_ty * p.n_tx, Fs, Fs // 2 + 1)
-        for sl in self._chunks(B * C, spec.dtype):  # pairs are tile-major: the same sums, in the same order
-            patches = tiles.index_select(2, pair_tile[sl]) * weight[sl]
-            prod = torch.fft.rfft2(patches, s=(Fs, Fs)) * spec.index_select(2, pair_term[sl])
-            summed.index_add_(2, pair_tile[sl], prod)
+        for sl, runs in self._chunk_runs(B * C, spec.dtype):
+            tile_ids = pair_tile[sl]
+            patches = tiles.index_select(2, tile_ids)
+            patches = patches * weight[sl] if grad else patches.mul_(weight[sl])
+            f = torch.fft.rfft2(patches, s=(Fs, Fs))
+            f = _times_term_spectra(f, spec, runs, grad)
+            summed.index_add_(2, tile_ids, f)
         blocks = torch.fft.irfft2(summed, s=(Fs, Fs))  # [B, C, n_tiles, F, F]
         Hc, Wc = (p.n_ty - 1) * T + Fs, (p.n_tx - 1) * T + Fs
         canvas = F.fold(blocks.reshape(B * C, -1, Fs * Fs).transpose(1, 2), output_size=(Hc, Wc),
@@ -385,14 +426,20 @@ class PolarBlur(nn.Module):
         blocks = F.unfold(canvas.reshape(B * C, 1, Hc, Wc), kernel_size=Fs, stride=T)  # [BC, F*F, n_tiles]
         blocks = blocks.transpose(1, 2).reshape(B, C, -1, Fs, Fs)
         spec = self._spectrum(dtype, yb.device, conj=True)
-        pair_tile, pair_term = p.pair_tile.to(yb.device), p.pair_term.to(yb.device)
+        grad = torch.is_grad_enabled() and (yb.requires_grad or spec.requires_grad)
+        pair_tile = p.pair_tile.to(yb.device)
         weight = self._pair_weight(dtype, yb.device)
         block_spec = torch.fft.rfft2(blocks)
         tiles = blocks.new_zeros(B, C, p.n_ty * p.n_tx, T, T)
-        for sl in self._chunks(B * C, spec.dtype):
-            f = block_spec.index_select(2, pair_tile[sl]) * spec.index_select(2, pair_term[sl])
-            corr = torch.fft.irfft2(f, s=(Fs, Fs))[..., :T, :T] * weight[sl]
-            tiles.index_add_(2, pair_tile[sl], corr)
+        for sl, runs in self._chunk_runs(B * C, spec.dtype):
+            tile_ids = pair_tile[sl]
+            f = _times_term_spectra(block_spec.index_select(2, tile_ids), spec, runs, grad)
+            # the inverse transform split by axes: the rows' complex transform over all F columns'
+            # half spectra, then the columns' real transform of only the T rows the window keeps
+            g = torch.fft.ifft(f, dim=-2)[..., :T, :]
+            corr = torch.fft.irfft(g, n=Fs, dim=-1)[..., :T]
+            corr = corr * weight[sl] if grad else corr.mul_(weight[sl])
+            tiles.index_add_(2, tile_ids, corr)
         xt = tiles.reshape(B, C, p.n_ty, p.n_tx, T, T).permute(0, 1, 2, 4, 3, 5).reshape(B, C, p.n_ty * T,
                                                                                        p.n_tx * T)
         Dh, Dw = H + p.before + p.after, W + p.before + p.after
