@@ -242,6 +242,21 @@ def _plan(size: tuple[int, int], K: int, axis: tuple[float, float], layout: Pola
     return best
 
 
+@dataclass
+class _RowJobs:
+    """The rows of the (tile, term) pairs' windowed patches that hold data, pair-major: the forward's
+    real transform along the rows runs on these only (a term's window covers three quarters of a
+    tile's rows on average at 1024², 10 rings), not on all ``F`` rows of each zero-padded patch.
+    Pair ``q``'s rows are ``start[q] … start[q+1] − 1``; row ``j`` reads row ``src[j]`` of the
+    tiles (``tile · T + row[j]``), is weighed by ``weight[j]`` and is row ``row[j]`` of pair ``pair[j]``."""
+
+    start: Tensor  # [P + 1] (CPU)
+    src: Tensor  # [R]
+    pair: Tensor  # [R]
+    row: Tensor  # [R]
+    weight: Tensor  # [R, T]
+
+
 def _times_term_spectra(f: Tensor, spec: Tensor, runs: list[tuple[int, int, int]], grad: bool) -> Tensor:
     """Pair spectra ``f [B, C, P, F, F//2+1]`` times their terms' spectra ``spec [b, c, n_terms, F, F//2+1]``,
     one broadcast product per term run ``(term, start, stop)`` (in place unless ``grad``: autograd
@@ -300,8 +315,9 @@ class PolarBlur(nn.Module):
         self.kernel_size = (int(kernels.shape[-2]), int(kernels.shape[-1]))
         K = max(self.kernel_size)
         self._plan = _plan(self.image_size, K, self.axis, layout, self.boundary, tile)
-        self._spec_cache: dict[tuple[str, torch.dtype, bool], Tensor] = {}
+        self._spec_cache: dict[tuple[str, torch.dtype, bool, bool], Tensor] = {}
         self._weight_cache: dict[tuple[str, torch.dtype], Tensor] = {}
+        self._jobs_cache: dict[tuple[str, torch.dtype], _RowJobs] = {}
         self._runs_cache: dict[tuple, list[tuple[slice, list[tuple[int, int, int]]]]] = {}
 
     # -- pieces ---------------------------------------------------------------------------------
@@ -309,9 +325,10 @@ class PolarBlur(nn.Module):
         k = self.kernels
         return k.reshape((1,) * (5 - k.ndim) + tuple(k.shape))
 
-    def _spectrum(self, dtype: torch.dtype, device: torch.device, conj: bool) -> Tensor:
-        """``rfft2`` of the term kernels at the tile FFT size, ``[b, c, n_terms, F, F//2+1]`` (cached unless grad)."""
-        key = (str(device), dtype, conj)
+    def _spectrum(self, dtype: torch.dtype, device: torch.device, conj: bool, transposed: bool = False) -> Tensor:
+        """``rfft2`` of the term kernels at the tile FFT size, ``[b, c, n_terms, F, F//2+1]`` (cached unless
+        grad); ``transposed``: ``[b, c, n_terms, F//2+1, F]`` (contiguous), the layout of the forward's products."""
+        key = (str(device), dtype, conj, transposed)
         k5 = self._kernels5()
         cacheable = not k5.requires_grad
         if cacheable and key in self._spec_cache:
@@ -320,6 +337,8 @@ class PolarBlur(nn.Module):
         spec = torch.fft.rfft2(k5.to(device=device, dtype=dtype), s=(Fs, Fs))
         if conj:
             spec = spec.conj()
+        if transposed:
+            spec = spec.transpose(-1, -2).contiguous()
         if cacheable:
             self._spec_cache[key] = spec
         return spec
@@ -331,6 +350,22 @@ class PolarBlur(nn.Module):
         if w is None:
             w = self._weight_cache[key] = self._plan.pair_weight.to(device, dtype)
         return w
+
+    def _row_jobs(self, dtype: torch.dtype, device: torch.device) -> _RowJobs:
+        """The forward's row transforms (:class:`_RowJobs`) in the image's dtype and device (cached)."""
+        key = (str(device), dtype)
+        got = self._jobs_cache.get(key)
+        if got is None:
+            p = self._plan
+            T, Fs = p.tile, p.fft
+            has_data = p.pair_weight.ne(0).any(-1)  # [P, T]
+            q, r = has_data.nonzero(as_tuple=True)  # pair-major
+            counts = torch.zeros(p.n_pairs + 1, dtype=torch.long)
+            counts[1:] = has_data.sum(-1).cumsum(0)
+            got = self._jobs_cache[key] = _RowJobs(
+                start=counts, src=(p.pair_tile[q] * T + r).to(device), pair=q.to(device), row=r.to(device),
+                weight=p.pair_weight[q, r].to(device, dtype))
+        return got
 
     def _chunks(self, images: int, complex_dtype: torch.dtype) -> list[slice]:
         """Runs of (tile, term) pairs whose spectra hold at most :data:`CHUNK_BYTES` for ``images`` images.
@@ -392,19 +427,25 @@ class PolarBlur(nn.Module):
         Dh, Dw = xd.shape[-2:]
         xt = F.pad(xd, (0, p.n_tx * T - Dw, 0, p.n_ty * T - Dh))
         tiles = xt.reshape(B, C, p.n_ty, T, p.n_tx, T).permute(0, 1, 2, 4, 3, 5).reshape(B, C, -1, T, T)
-        spec = self._spectrum(dtype, xb.device, conj=False)
+        spec = self._spectrum(dtype, xb.device, conj=False, transposed=True)
         grad = torch.is_grad_enabled() and (xb.requires_grad or spec.requires_grad)
         pair_tile = p.pair_tile.to(xb.device)
-        weight = self._pair_weight(dtype, xb.device)
-        summed = spec.new_zeros(B, C, p.n_ty * p.n_tx, Fs, Fs // 2 + 1)
+        jobs = self._row_jobs(dtype, xb.device)
+        tile_rows = tiles.flatten(2, 3)  # [B, C, n_tiles * T, T]
+        summed = spec.new_zeros(B, C, p.n_ty * p.n_tx, Fs // 2 + 1, Fs)
         for sl, runs in self._chunk_runs(B * C, spec.dtype):
             tile_ids = pair_tile[sl]
-            patches = tiles.index_select(2, tile_ids)
-            patches = patches * weight[sl] if grad else patches.mul_(weight[sl])
-            f = torch.fft.rfft2(patches, s=(Fs, Fs))
-            f = _times_term_spectra(f, spec, runs, grad)
+            j0, j1 = int(jobs.start[sl.start]), int(jobs.start[sl.stop])
+            rows = tile_rows.index_select(2, jobs.src[j0:j1])
+            rows = rows * jobs.weight[j0:j1] if grad else rows.mul_(jobs.weight[j0:j1])
+            fr = torch.fft.rfft(rows, n=Fs, dim=-1)  # [B, C, R, F//2+1]: only the rows with data
+            # the half spectra transposed into the pairs' zero-padded columns, so that the columns'
+            # complex transform (and all that follows) runs along the contiguous last axis
+            z = fr.new_zeros(B, C, sl.stop - sl.start, Fs // 2 + 1, Fs)
+            z.transpose(-1, -2)[:, :, jobs.pair[j0:j1] - sl.start, jobs.row[j0:j1]] = fr
+            f = _times_term_spectra(torch.fft.fft(z, dim=-1), spec, runs, grad)  # [B, C, P, F//2+1, F]
             summed.index_add_(2, tile_ids, f)
-        blocks = torch.fft.irfft2(summed, s=(Fs, Fs))  # [B, C, n_tiles, F, F]
+        blocks = torch.fft.irfft(torch.fft.ifft(summed, dim=-1).transpose(-1, -2), n=Fs, dim=-1)  # [B, C, n_tiles, F, F]
         Hc, Wc = (p.n_ty - 1) * T + Fs, (p.n_tx - 1) * T + Fs
         canvas = F.fold(blocks.reshape(B * C, -1, Fs * Fs).transpose(1, 2), output_size=(Hc, Wc),
                         kernel_size=Fs, stride=T)
@@ -425,21 +466,23 @@ class PolarBlur(nn.Module):
         canvas = F.pad(yb, (oc, Wc - oc - W, o, Hc - o - H))
         blocks = F.unfold(canvas.reshape(B * C, 1, Hc, Wc), kernel_size=Fs, stride=T)  # [BC, F*F, n_tiles]
         blocks = blocks.transpose(1, 2).reshape(B, C, -1, Fs, Fs)
-        spec = self._spectrum(dtype, yb.device, conj=True)
+        spec = self._spectrum(dtype, yb.device, conj=True, transposed=True)
         grad = torch.is_grad_enabled() and (yb.requires_grad or spec.requires_grad)
         pair_tile = p.pair_tile.to(yb.device)
-        weight = self._pair_weight(dtype, yb.device)
-        block_spec = torch.fft.rfft2(blocks)
-        tiles = blocks.new_zeros(B, C, p.n_ty * p.n_tx, T, T)
+        jobs = self._row_jobs(dtype, yb.device)
+        # the block spectra in the forward's transposed layout [B, C, n_tiles, F//2+1, F]
+        block_spec = torch.fft.fft(torch.fft.rfft(blocks, dim=-1).transpose(-1, -2), dim=-1)
+        tile_rows = blocks.new_zeros(B, C, p.n_ty * p.n_tx * T, T)
         for sl, runs in self._chunk_runs(B * C, spec.dtype):
-            tile_ids = pair_tile[sl]
-            f = _times_term_spectra(block_spec.index_select(2, tile_ids), spec, runs, grad)
-            # the inverse transform split by axes: the rows' complex transform over all F columns'
-            # half spectra, then the columns' real transform of only the T rows the window keeps
-            g = torch.fft.ifft(f, dim=-2)[..., :T, :]
-            corr = torch.fft.irfft(g, n=Fs, dim=-1)[..., :T]
-            corr = corr * weight[sl] if grad else corr.mul_(weight[sl])
-            tiles.index_add_(2, tile_ids, corr)
+            j0, j1 = int(jobs.start[sl.start]), int(jobs.start[sl.stop])
+            f = _times_term_spectra(block_spec.index_select(2, pair_tile[sl]), spec, runs, grad)
+            g = torch.fft.ifft(f, dim=-1)  # [B, C, P, F//2+1, F]: the columns' inverse
+            # the rows the windows keep, transposed back: the rows' real inverse runs on these only
+            g_rows = g.transpose(-1, -2)[:, :, jobs.pair[j0:j1] - sl.start, jobs.row[j0:j1]]  # [B, C, R, F//2+1]
+            corr = torch.fft.irfft(g_rows, n=Fs, dim=-1)[..., :T]
+            corr = corr * jobs.weight[j0:j1] if grad else corr.mul_(jobs.weight[j0:j1])
+            tile_rows.index_add_(2, jobs.src[j0:j1], corr)
+        tiles = tile_rows.unflatten(2, (-1, T))
         xt = tiles.reshape(B, C, p.n_ty, p.n_tx, T, T).permute(0, 1, 2, 4, 3, 5).reshape(B, C, p.n_ty * T,
                                                                                        p.n_tx * T)
         Dh, Dw = H + p.before + p.after, W + p.before + p.after
