@@ -137,6 +137,65 @@ def test_batched_kernels_broadcast_per_channel():
         assert torch.allclose(y[:, c], PolarBlur(k[c], lay, (12, 13))(x[:, c]), atol=1e-13)
 
 
+def _tiled_reference(op: PolarBlur, x: torch.Tensor) -> torch.Tensor:
+    """The forward as the code before issue 21's rewrite computed it (per (tile, term) pair a zero-padded
+    ``rfft2`` of the windowed patch times the term's spectrum, summed per tile, ``irfft2`` per tile,
+    ``F.fold``), written out for one image; the rewrite must agree with it to float rounding."""
+    p, k = op._plan, op.kernels
+    T, Fs = p.tile, p.fft
+    H, W = x.shape
+    xd = x if p.rows_index is None else x[p.rows_index][:, p.cols_index]
+    xt = torch.nn.functional.pad(xd, (0, p.n_tx * T - xd.shape[1], 0, p.n_ty * T - xd.shape[0]))
+    tiles = xt.reshape(p.n_ty, T, p.n_tx, T).permute(0, 2, 1, 3).reshape(-1, T, T)
+    spec = torch.fft.rfft2(k, s=(Fs, Fs))
+    summed = torch.zeros(p.n_ty * p.n_tx, Fs, Fs // 2 + 1, dtype=spec.dtype)
+    for q in range(p.n_pairs):
+        t, term = int(p.pair_tile[q]), int(p.pair_term[q])
+        summed[t] += torch.fft.rfft2(tiles[t] * p.pair_weight[q], s=(Fs, Fs)) * spec[term]
+    blocks = torch.fft.irfft2(summed, s=(Fs, Fs))
+    Hc, Wc = (p.n_ty - 1) * T + Fs, (p.n_tx - 1) * T + Fs
+    canvas = torch.nn.functional.fold(blocks.reshape(1, -1, Fs * Fs).transpose(1, 2), (Hc, Wc), Fs, stride=T)[0, 0]
+    o, oc = p.before + k.shape[-2] // 2, p.before + k.shape[-1] // 2
+    return canvas[o : o + H, oc : oc + W]
+
+
+@pytest.mark.parametrize("boundary,radial,tile", [("zero", "cubic", None), ("reflect", "linear", 16),
+                                                  ("replicate", "cubic", 24)])
+def test_split_transforms_equal_the_zero_padded_rfft2_per_pair(boundary, radial, tile, monkeypatch):
+    """The forward's transforms split by axes over only the window rows with data, in the transposed
+    layout, term-major and chunked (3 pairs and the default), equal the zero-padded ``rfft2`` per pair
+    to float64 rounding (measured: ≤ 1e-15 relative), and the adjoint stays the exact transpose."""
+    import svblur.operator.polar as polar_mod
+
+    g = torch.Generator().manual_seed(11)
+    lay = polar_layout([0.0, 9.0, 20.0, 33.0, 47.0], [1, 4, 8, 12, 16], radial)
+    K, H, W = 9, 70, 83
+    k = torch.rand(lay.n_terms, K, K, dtype=D, generator=g)
+    x = torch.rand(H, W, dtype=D, generator=g)
+    op = PolarBlur(k, lay, (H, W), boundary=boundary, tile=tile)
+    ref = _tiled_reference(op, x)
+    assert float((op(x) - ref).abs().max() / ref.abs().max()) < 1e-13
+    monkeypatch.setattr(polar_mod, "CHUNK_BYTES", 3 * op._plan.fft * (op._plan.fft // 2 + 1) * 16)
+    assert len(op._chunks(1, torch.complex128)) > 3
+    assert float((op(x) - ref).abs().max() / ref.abs().max()) < 1e-13
+    assert adjoint_test(op, (2, 1, H, W), generator=g) < 1e-12
+
+
+def test_row_jobs_hold_every_nonzero_window_row_once():
+    """The row transforms (``_RowJobs``) are exactly the rows of the pair windows that hold a nonzero
+    weight, pair-major, with their weights: scattered back they give the plan's windows."""
+    lay = polar_layout([0.0, 6.0, 14.0, 23.0], [1, 4, 8, 8], "cubic")
+    op = PolarBlur(torch.rand(lay.n_terms, 5, 5, dtype=D), lay, (37, 41), tile=8)
+    p, jobs = op._plan, op._row_jobs(D, torch.device("cpu"))
+    T = p.tile
+    back = torch.zeros_like(p.pair_weight)
+    back[jobs.pair, jobs.row] = jobs.weight
+    assert torch.equal(back, p.pair_weight)
+    assert int(jobs.start[-1]) == int(p.pair_weight.ne(0).any(-1).sum()) < p.n_pairs * T  # rows skipped
+    assert torch.equal(jobs.src, p.pair_tile[jobs.pair] * T + jobs.row)
+    assert bool((jobs.pair.diff() >= 0).all()) and bool((p.pair_term.diff() >= 0).all())  # term-major pairs
+
+
 def test_bad_input_names_the_parameter():
     lay = _layout()
     with pytest.raises(ValueError, match="terms"):

@@ -50,6 +50,7 @@ from torch import Tensor, nn
 
 from .._checks import check_choice, check_pair, to_bchw
 from ._overlap_add import pad_index
+from .heap import settle_heap
 from .nodes import BOUNDARIES
 
 __all__ = ["PolarBlur", "PolarLayout", "polar_layout", "polar_pixel_terms", "TILE_SIZES", "RADIAL_RULES"]
@@ -367,6 +368,11 @@ class PolarBlur(nn.Module):
                 weight=p.pair_weight[q, r].to(device, dtype))
         return got
 
+    def _max_chunk_rows(self, images: int, complex_dtype: torch.dtype) -> int:
+        """The most row transforms (:class:`_RowJobs`) of one chunk of :meth:`_chunks`."""
+        start = self._row_jobs(torch.float64, torch.device("cpu")).start
+        return max(int(start[sl.stop] - start[sl.start]) for sl in self._chunks(images, complex_dtype))
+
     def _chunks(self, images: int, complex_dtype: torch.dtype) -> list[slice]:
         """Runs of (tile, term) pairs whose spectra hold at most :data:`CHUNK_BYTES` for ``images`` images.
 
@@ -416,6 +422,8 @@ class PolarBlur(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """``y = crop(Σ_k h_k ⊛ (w_k ⊙ pad(x)))``; ``x`` HW, CHW or BCHW, returned in kind."""
         xb, restore = self._check(x, "x")
+        if xb.device.type == "cpu":
+            settle_heap()  # as the Cartesian operator: the chunks' buffers are reused, not faulted in per call
         p = self._plan
         B, C, H, W = xb.shape
         T, Fs = p.tile, p.fft
@@ -432,13 +440,18 @@ class PolarBlur(nn.Module):
         pair_tile = p.pair_tile.to(xb.device)
         jobs = self._row_jobs(dtype, xb.device)
         tile_rows = tiles.flatten(2, 3)  # [B, C, n_tiles * T, T]
+        row_buf = None if grad else xb.new_zeros(B, C, self._max_chunk_rows(B * C, spec.dtype), Fs)
         summed = spec.new_zeros(B, C, p.n_ty * p.n_tx, Fs // 2 + 1, Fs)
         for sl, runs in self._chunk_runs(B * C, spec.dtype):
             tile_ids = pair_tile[sl]
             j0, j1 = int(jobs.start[sl.start]), int(jobs.start[sl.stop])
             rows = tile_rows.index_select(2, jobs.src[j0:j1])
-            rows = rows * jobs.weight[j0:j1] if grad else rows.mul_(jobs.weight[j0:j1])
-            fr = torch.fft.rfft(rows, n=Fs, dim=-1)  # [B, C, R, F//2+1]: only the rows with data
+            if grad:
+                fr = torch.fft.rfft(rows * jobs.weight[j0:j1], n=Fs, dim=-1)
+            else:  # the windowed rows written into a buffer whose zero padding is zeroed once
+                padded = row_buf[:, :, : j1 - j0]
+                torch.mul(rows, jobs.weight[j0:j1], out=padded[..., :T])
+                fr = torch.fft.rfft(padded, dim=-1)  # [B, C, R, F//2+1]: only the rows with data
             # the half spectra transposed into the pairs' zero-padded columns, so that the columns'
             # complex transform (and all that follows) runs along the contiguous last axis
             z = fr.new_zeros(B, C, sl.stop - sl.start, Fs // 2 + 1, Fs)
@@ -456,6 +469,8 @@ class PolarBlur(nn.Module):
     def adjoint(self, y: Tensor) -> Tensor:
         """``Aᵀ y = padᵀ(Σ_k w_k ⊙ (h_k ⋆ cropᵀ y))``, the exact transpose of :meth:`forward`."""
         yb, restore = self._check(y, "y")
+        if yb.device.type == "cpu":
+            settle_heap()
         p = self._plan
         B, C, H, W = yb.shape
         T, Fs = p.tile, p.fft
