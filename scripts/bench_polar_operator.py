@@ -99,13 +99,17 @@ def main() -> None:
     ap.add_argument("--parent", default=None, help="checkout whose svblur/ is timed beside (e.g. ../base71)")
     ap.add_argument("--full", action="store_true", help="every combination of the grid (72 cases)")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--case", action="append", default=None,
+                    help="only this case, N/K/rings/radial/boundary (e.g. 2048/31/10/cubic/zero); repeatable")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md alone")
     args = ap.parse_args()
     torch.set_num_threads(1)
     parent = load_parent_polar(args.parent) if args.parent else None
     gen = torch.Generator().manual_seed(0)
     rows = []
-    for n, K, n_rings, radial, boundary in cases(args.full):
+    todo = cases(args.full) if args.case is None else [
+        (int(n), int(kk), int(r), rad, bd) for n, kk, r, rad, bd in (c.split("/") for c in args.case)]
+    for n, K, n_rings, radial, boundary in todo:
         radii, sectors = layout_args(n, n_rings)
         lay = polar_layout(radii, sectors, radial)
         k = torch.rand(lay.n_terms, K, K, generator=gen)

@@ -101,7 +101,7 @@ def test_chunked_pairs_give_the_same_operator(monkeypatch):
     op = PolarBlur(k, lay, (H, W), tile=6)
     per_pair = op._plan.fft * (op._plan.fft // 2 + 1) * 16  # complex128, one image
     monkeypatch.setattr(polar_mod, "CHUNK_BYTES", 3 * per_pair)  # 3 pairs per chunk
-    assert len(op._chunks(1, torch.complex128)) == -(-op._plan.n_pairs // 3) > 3
+    assert len(op._chunks(1, torch.complex128)) >= -(-op._plan.n_pairs // 3) > 3  # (chunks stop at bands)
     assert float((op(x) - _brute(x, k, lay, K)).abs().max()) < 1e-12
     assert adjoint_test(op, (2, 1, H, W), generator=g) < 1e-12
     # the gradients over several chunks: test_gradcheck_image_and_kernels (chunked=True)
@@ -109,19 +109,20 @@ def test_chunked_pairs_give_the_same_operator(monkeypatch):
 
 @pytest.mark.parametrize("fast_mode", [True, pytest.param(False, marks=pytest.mark.slow)])  # full Jacobian: slow tier
 def test_gradcheck_image_and_kernels(fast_mode, monkeypatch):
-    """Gradients to the image and the kernels, in one chunk of (tile, term) pairs and over several
-    (``CHUNK_BYTES`` at 3 pairs), and through the ring kernels' rotation."""
+    """Gradients to the image and the kernels, in one chunk of (tile, term) pairs per band and over
+    several (``CHUNK_BYTES`` at 3 pairs), and through the ring kernels' rotation."""
     import svblur.operator.polar as polar_mod
 
     g = torch.Generator().manual_seed(2)
     lay = polar_layout([0.0, 4.0], [1, 4])
     k = torch.rand(lay.n_terms, 3, 3, dtype=D, generator=g, requires_grad=True)
     x = torch.rand(1, 1, 6, 7, dtype=D, generator=g, requires_grad=True)
-    assert len(PolarBlur(k, lay, (6, 7), tile=4)._chunks(1, torch.complex128)) == 1
+    one = PolarBlur(k, lay, (6, 7), tile=4)
+    assert len(one._chunks(1, torch.complex128)) == one._plan.n_ty  # one chunk per band (tile row)
     assert torch.autograd.gradcheck(lambda x, k: PolarBlur(k, lay, (6, 7), tile=4)(x), (x, k), fast_mode=fast_mode)
     op = PolarBlur(k, lay, (6, 7), tile=4)
     monkeypatch.setattr(polar_mod, "CHUNK_BYTES", 3 * op._plan.fft * (op._plan.fft // 2 + 1) * 16)
-    assert len(PolarBlur(k, lay, (6, 7), tile=4)._chunks(1, torch.complex128)) > 1
+    assert len(PolarBlur(k, lay, (6, 7), tile=4)._chunks(1, torch.complex128)) > one._plan.n_ty
     assert torch.autograd.gradcheck(lambda x, k: PolarBlur(k, lay, (6, 7), tile=4)(x), (x, k), fast_mode=fast_mode)
     ring = torch.rand(6, 6, dtype=D, generator=g, requires_grad=True)  # rotation: autograd to the ring kernels
     assert torch.autograd.gradcheck(lambda r: rotate_kernels(r, 0.4, supersample=2), (ring,), fast_mode=fast_mode)
@@ -193,7 +194,8 @@ def test_row_jobs_hold_every_nonzero_window_row_once():
     assert torch.equal(back, p.pair_weight)
     assert int(jobs.start[-1]) == int(p.pair_weight.ne(0).any(-1).sum()) < p.n_pairs * T  # rows skipped
     assert torch.equal(jobs.src, p.pair_tile[jobs.pair] * T + jobs.row)
-    assert bool((jobs.pair.diff() >= 0).all()) and bool((p.pair_term.diff() >= 0).all())  # term-major pairs
+    band_term = (p.pair_tile // p.n_tx) * lay.n_terms + p.pair_term  # pairs by band (tile row), then term
+    assert bool((jobs.pair.diff() >= 0).all()) and bool((band_term.diff() >= 0).all())
 
 
 def test_bad_input_names_the_parameter():

@@ -180,8 +180,8 @@ class _TilePlan:
     fft: int
     n_ty: int
     n_tx: int
-    pair_tile: Tensor  # [P] tile index of each (tile, term) pair (pairs term-major, tiles ascending)
-    pair_term: Tensor  # [P] term index (non-decreasing)
+    pair_tile: Tensor  # [P] tile index of each (tile, term) pair (ordered by tile row, term, tile)
+    pair_term: Tensor  # [P] term index
     pair_weight: Tensor  # [P, T, T] float64 window of the term on the tile
     before: int
     after: int
@@ -229,9 +229,12 @@ def _plan(size: tuple[int, int], K: int, axis: tuple[float, float], layout: Pola
         flat = (pair_idx * (T * T) + local[..., None])[nz]
         pw.index_add_(0, flat, wts[nz])
         pair_tile, pair_term = pair_flat // n_terms, pair_flat % n_terms
-        # term-major order: the pairs of a term are consecutive, so its spectrum multiplies them all
-        # as one broadcast operand (no per-pair copy of the spectrum)
-        order = torch.argsort(pair_term * (n_ty * n_tx) + pair_tile)
+        # by tile row ("band"), term-major inside a band: the pairs of a term in a band are
+        # consecutive, so its spectrum multiplies them all as one broadcast operand (no per-pair copy
+        # of the spectrum), and a band's tiles are complete (inverse-transformed and overlap-added
+        # while in cache) before the next band's pairs start
+        band = pair_tile // n_tx
+        order = torch.argsort((band * n_terms + pair_term) * (n_ty * n_tx) + pair_tile)
         best = _TilePlan(
             tile=T, fft=fft, n_ty=n_ty, n_tx=n_tx, pair_tile=pair_tile[order], pair_term=pair_term[order],
             pair_weight=pw.reshape(n_pairs, T, T)[order], before=before, after=after,
@@ -256,6 +259,18 @@ class _RowJobs:
     pair: Tensor  # [R]
     row: Tensor  # [R]
     weight: Tensor  # [R, T]
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """A run of pairs of one band (tile row ``band``): its term runs ``(term, start, stop)`` (pair
+    offsets in the chunk), and whether it is the band's first / last chunk."""
+
+    pairs: slice
+    runs: list[tuple[int, int, int]]
+    band: int
+    first: bool
+    last: bool
 
 
 def _times_term_spectra(f: Tensor, spec: Tensor, runs: list[tuple[int, int, int]], grad: bool) -> Tensor:
@@ -319,7 +334,7 @@ class PolarBlur(nn.Module):
         self._spec_cache: dict[tuple[str, torch.dtype, bool, bool], Tensor] = {}
         self._weight_cache: dict[tuple[str, torch.dtype], Tensor] = {}
         self._jobs_cache: dict[tuple[str, torch.dtype], _RowJobs] = {}
-        self._runs_cache: dict[tuple, list[tuple[slice, list[tuple[int, int, int]]]]] = {}
+        self._runs_cache: dict[tuple, list[_Chunk]] = {}
 
     # -- pieces ---------------------------------------------------------------------------------
     def _kernels5(self) -> Tensor:
@@ -374,18 +389,18 @@ class PolarBlur(nn.Module):
         return max(int(start[sl.stop] - start[sl.start]) for sl in self._chunks(images, complex_dtype))
 
     def _chunks(self, images: int, complex_dtype: torch.dtype) -> list[slice]:
-        """Runs of (tile, term) pairs whose spectra hold at most :data:`CHUNK_BYTES` for ``images`` images.
+        """Runs of (tile, term) pairs whose spectra hold at most :data:`CHUNK_BYTES` for ``images`` images,
+        each within one band (tile row) of the plan.
 
         Why chunks: one pass over all pairs makes temporaries of hundreds of MB (1024², K 31: ~600 MB),
         which the C allocator maps fresh and the kernel zero-fills on every call, and every step of
         the loop (window, transform, product, sum) then streams them through main memory. At
         :data:`CHUNK_BYTES` a chunk's few temporaries stay in the core's L2 cache and are reused from
         the heap."""
-        return [sl for sl, _ in self._chunk_runs(images, complex_dtype)]
+        return [c.pairs for c in self._chunk_runs(images, complex_dtype)]
 
-    def _chunk_runs(self, images: int, complex_dtype: torch.dtype) -> list[tuple[slice, list[tuple[int, int, int]]]]:
-        """:meth:`_chunks` with each chunk's term runs ``(term, start, stop)`` (pair offsets in the
-        chunk): the pairs are term-major, so one broadcast product per run applies its spectrum."""
+    def _chunk_runs(self, images: int, complex_dtype: torch.dtype) -> list[_Chunk]:
+        """:meth:`_chunks` as :class:`_Chunk` (with the term runs and the band's first and last chunk)."""
         key = (images, complex_dtype, CHUNK_BYTES)
         got = self._runs_cache.get(key)
         if got is not None:
@@ -394,15 +409,23 @@ class PolarBlur(nn.Module):
         per_pair = images * p.fft * (p.fft // 2 + 1) * torch.empty((), dtype=complex_dtype).element_size()
         step = max(1, CHUNK_BYTES // max(per_pair, 1))
         terms = p.pair_term.tolist()
-        out = []
-        for i in range(0, p.n_pairs, step):
-            j = min(i + step, p.n_pairs)
-            runs, a = [], i
-            for q in range(i + 1, j + 1):
-                if q == j or terms[q] != terms[a]:
-                    runs.append((terms[a], a - i, q - i))
-                    a = q
-            out.append((slice(i, j), runs))
+        bands = (p.pair_tile // p.n_tx).tolist()
+        out: list[_Chunk] = []
+        start = 0
+        while start < p.n_pairs:
+            band = bands[start]
+            stop = start
+            while stop < p.n_pairs and bands[stop] == band:
+                stop += 1
+            for i in range(start, stop, step):
+                j = min(i + step, stop)
+                runs, a = [], i
+                for q in range(i + 1, j + 1):
+                    if q == j or terms[q] != terms[a]:
+                        runs.append((terms[a], a - i, q - i))
+                        a = q
+                out.append(_Chunk(slice(i, j), runs, band, i == start, j == stop))
+            start = stop
         self._runs_cache[key] = out
         return out
 
@@ -441,8 +464,11 @@ class PolarBlur(nn.Module):
         jobs = self._row_jobs(dtype, xb.device)
         tile_rows = tiles.flatten(2, 3)  # [B, C, n_tiles * T, T]
         row_buf = None if grad else xb.new_zeros(B, C, self._max_chunk_rows(B * C, spec.dtype), Fs)
-        summed = spec.new_zeros(B, C, p.n_ty * p.n_tx, Fs // 2 + 1, Fs)
-        for sl, runs in self._chunk_runs(B * C, spec.dtype):
+        Hc, Wc = (p.n_ty - 1) * T + Fs, (p.n_tx - 1) * T + Fs
+        canvas = xb.new_zeros(B, C, Hc, Wc)
+        summed = spec.new_zeros(B, C, p.n_tx, Fs // 2 + 1, Fs)  # one band's tiles
+        for ch in self._chunk_runs(B * C, spec.dtype):
+            sl = ch.pairs
             tile_ids = pair_tile[sl]
             j0, j1 = int(jobs.start[sl.start]), int(jobs.start[sl.stop])
             rows = tile_rows.index_select(2, jobs.src[j0:j1])
@@ -456,12 +482,15 @@ class PolarBlur(nn.Module):
             # complex transform (and all that follows) runs along the contiguous last axis
             z = fr.new_zeros(B, C, sl.stop - sl.start, Fs // 2 + 1, Fs)
             z.transpose(-1, -2)[:, :, jobs.pair[j0:j1] - sl.start, jobs.row[j0:j1]] = fr
-            f = _times_term_spectra(torch.fft.fft(z, dim=-1), spec, runs, grad)  # [B, C, P, F//2+1, F]
-            summed.index_add_(2, tile_ids, f)
-        blocks = torch.fft.irfft(torch.fft.ifft(summed, dim=-1).transpose(-1, -2), n=Fs, dim=-1)  # [B, C, n_tiles, F, F]
-        Hc, Wc = (p.n_ty - 1) * T + Fs, (p.n_tx - 1) * T + Fs
-        canvas = F.fold(blocks.reshape(B * C, -1, Fs * Fs).transpose(1, 2), output_size=(Hc, Wc),
-                        kernel_size=Fs, stride=T)
+            f = _times_term_spectra(torch.fft.fft(z, dim=-1), spec, ch.runs, grad)  # [B, C, P, F//2+1, F]
+            summed.index_add_(2, tile_ids - ch.band * p.n_tx, f)
+            if ch.last:  # the band's tiles are complete: inverse transforms, overlap-add into the canvas
+                blocks = torch.fft.irfft(torch.fft.ifft(summed, dim=-1).transpose(-1, -2), n=Fs, dim=-1)
+                strip = F.fold(blocks.reshape(B * C, p.n_tx, Fs * Fs).transpose(1, 2), output_size=(Fs, Wc),
+                               kernel_size=Fs, stride=T)
+                r0 = ch.band * T
+                canvas[:, :, r0 : r0 + Fs] += strip.reshape(B, C, Fs, Wc)
+                summed = summed.new_zeros(summed.shape) if grad else summed.zero_()
         o = p.before + self.kernel_size[0] // 2
         oc = p.before + self.kernel_size[1] // 2
         return restore(canvas.reshape(B, C, Hc, Wc)[:, :, o : o + H, oc : oc + W])
@@ -479,18 +508,22 @@ class PolarBlur(nn.Module):
         o = p.before + self.kernel_size[0] // 2
         oc = p.before + self.kernel_size[1] // 2
         canvas = F.pad(yb, (oc, Wc - oc - W, o, Hc - o - H))
-        blocks = F.unfold(canvas.reshape(B * C, 1, Hc, Wc), kernel_size=Fs, stride=T)  # [BC, F*F, n_tiles]
-        blocks = blocks.transpose(1, 2).reshape(B, C, -1, Fs, Fs)
         spec = self._spectrum(dtype, yb.device, conj=True, transposed=True)
         grad = torch.is_grad_enabled() and (yb.requires_grad or spec.requires_grad)
         pair_tile = p.pair_tile.to(yb.device)
         jobs = self._row_jobs(dtype, yb.device)
-        # the block spectra in the forward's transposed layout [B, C, n_tiles, F//2+1, F]
-        block_spec = torch.fft.fft(torch.fft.rfft(blocks, dim=-1).transpose(-1, -2), dim=-1)
-        tile_rows = blocks.new_zeros(B, C, p.n_ty * p.n_tx * T, T)
-        for sl, runs in self._chunk_runs(B * C, spec.dtype):
+        tile_rows = canvas.new_zeros(B, C, p.n_ty * p.n_tx * T, T)
+        block_spec = canvas  # (set at each band's first chunk)
+        for ch in self._chunk_runs(B * C, spec.dtype):
+            sl = ch.pairs
+            if ch.first:  # the band's block spectra, in the forward's transposed layout [B, C, n_tx, F//2+1, F]
+                r0 = ch.band * T
+                strip = canvas[:, :, r0 : r0 + Fs].reshape(B * C, 1, Fs, Wc)
+                blocks = F.unfold(strip, kernel_size=Fs, stride=T).transpose(1, 2).reshape(B, C, p.n_tx, Fs, Fs)
+                block_spec = torch.fft.fft(torch.fft.rfft(blocks, dim=-1).transpose(-1, -2), dim=-1)
             j0, j1 = int(jobs.start[sl.start]), int(jobs.start[sl.stop])
-            f = _times_term_spectra(block_spec.index_select(2, pair_tile[sl]), spec, runs, grad)
+            f = _times_term_spectra(block_spec.index_select(2, pair_tile[sl] - ch.band * p.n_tx), spec, ch.runs,
+                                    grad)
             g = torch.fft.ifft(f, dim=-1)  # [B, C, P, F//2+1, F]: the columns' inverse
             # the rows the windows keep, transposed back: the rows' real inverse runs on these only
             g_rows = g.transpose(-1, -2)[:, :, jobs.pair[j0:j1] - sl.start, jobs.row[j0:j1]]  # [B, C, R, F//2+1]
