@@ -36,7 +36,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _benchtools import env_line, markdown_table, write_section  # noqa: E402
-
 from svblur import SpatiallyVaryingBlur  # noqa: E402
 from svblur.field.polar import ring_sectors  # noqa: E402
 from svblur.operator.polar import PolarBlur, polar_layout  # noqa: E402
@@ -80,7 +79,7 @@ def layout_args(n: int, n_rings: int) -> tuple[list[float], tuple[int, ...]]:
 def interleaved(fns: dict, repeats: int) -> dict[str, float]:
     """Median CPU time (s) of each function, the functions run in turn in every round (one warm-up)."""
     times: dict[str, list[float]] = {name: [] for name in fns}
-    for name, fn in fns.items():
+    for fn in fns.values():
         fn()
     for _ in range(repeats):
         for name, fn in fns.items():
@@ -118,12 +117,12 @@ def main() -> None:
         op = PolarBlur(k, lay, (n, n), boundary=boundary)
         g = max(1, round(math.sqrt(lay.n_terms)))
         cart = SpatiallyVaryingBlur(torch.rand(g, g, K, K, generator=gen) / (K * K), boundary=boundary)
-        fns = {"fwd": lambda: op(x), "adj": lambda: op.adjoint(x), "cfwd": lambda: cart(x),
-               "cadj": lambda: cart.adjoint(x)}
+        fns = {"fwd": lambda op=op, x=x: op(x), "adj": lambda op=op, x=x: op.adjoint(x),
+               "cfwd": lambda cart=cart, x=x: cart(x), "cadj": lambda cart=cart, x=x: cart.adjoint(x)}
         diff = ""
         if parent is not None:
             pop = parent[0](k, parent[1](radii, sectors, radial), (n, n), boundary=boundary)
-            fns["pfwd"], fns["padj"] = (lambda: pop(x)), (lambda: pop.adjoint(x))
+            fns["pfwd"], fns["padj"] = (lambda pop=pop, x=x: pop(x)), (lambda pop=pop, x=x: pop.adjoint(x))
             diff = f"{max(rel_diff(op(x), pop(x)), rel_diff(op.adjoint(x), pop.adjoint(x))):.1e}"
         t = interleaved(fns, args.repeats)
         row = [f"{n}²", K, f"{n_rings} ({lay.n_terms})", radial, boundary, f"{op._plan.tile}/{op._plan.fft}",

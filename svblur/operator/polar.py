@@ -373,7 +373,7 @@ class PolarBlur(nn.Module):
         got = self._jobs_cache.get(key)
         if got is None:
             p = self._plan
-            T, Fs = p.tile, p.fft
+            T = p.tile
             has_data = p.pair_weight.ne(0).any(-1)  # [P, T]
             q, r = has_data.nonzero(as_tuple=True)  # pair-major
             counts = torch.zeros(p.n_pairs + 1, dtype=torch.long)
@@ -472,7 +472,7 @@ class PolarBlur(nn.Module):
             tile_ids = pair_tile[sl]
             j0, j1 = int(jobs.start[sl.start]), int(jobs.start[sl.stop])
             rows = tile_rows.index_select(2, jobs.src[j0:j1])
-            if grad:
+            if row_buf is None:  # (grad)
                 fr = torch.fft.rfft(rows * jobs.weight[j0:j1], n=Fs, dim=-1)
             else:  # the windowed rows written into a buffer whose zero padding is zeroed once
                 padded = row_buf[:, :, : j1 - j0]
