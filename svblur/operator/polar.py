@@ -27,12 +27,27 @@ The weights sum to one at every pixel. As for the Cartesian operator
 
 is exact: a finite sum of ordinary convolutions of windowed copies of the input. It is computed
 tile by tile over only the terms active in a tile: the padded domain is cut into ``T × T`` tiles,
-each (tile, active term) pair's windowed patch is transformed (``rfft2`` at a fast size
-``F ≥ T + K − 1``, so circular = linear convolution), multiplied by the term's kernel spectrum,
-the products are summed per tile in the Fourier domain, one inverse transform per tile follows,
-and the tiles are overlap-added (``F.fold``). The adjoint runs the same steps transposed
-(``F.unfold``, conjugate spectra, the windows after the correlation), so ``<Ax, y> = <x, Aᵀy>``
-holds to rounding. Every step is a torch op, so autograd reaches the image and the kernels.
+each (tile, active term) pair's windowed patch is transformed (at a fast size ``F ≥ T + K − 1``, so
+circular = linear convolution), multiplied by the term's kernel spectrum, the products are summed
+per tile in the Fourier domain, one inverse transform per tile follows, and the tiles are
+overlap-added. The adjoint runs the same steps transposed (conjugate spectra, the windows after
+the correlation), so ``<Ax, y> = <x, Aᵀy>`` holds to rounding. Every step is a torch op, so autograd
+reaches the image and the kernels.
+
+How it is fast (the Cartesian engine's means, ``_overlap_add.fft_forward``, where the polar windows
+allow them; docs/operator.md, "The polar operator"):
+
+- the 2-D transforms are split by axes: the real transform along the rows runs only on the rows of
+  a pair's window that hold a nonzero weight (:class:`_RowJobs`; a quarter of a tile's rows and all
+  ``F − T`` padding rows are never transformed), its half spectra are scattered transposed into the
+  pair's zero-padded columns, and the complex transform along the columns, the products, the sums
+  and the inverse run along the contiguous last axis; the adjoint's inverse keeps only those rows;
+- the pairs are ordered by band (tile row), term-major inside a band, so a term's spectrum
+  multiplies its run of pairs as one broadcast operand (no per-pair copy of it), and a band's
+  tiles are inverse-transformed and overlap-added as soon as they are complete, while in cache
+  (the adjoint makes a band's block spectra when its first pair needs them);
+- the pairs run in chunks of :data:`CHUNK_BYTES` (L2-sized), with the heap settled once
+  (:func:`~svblur.operator.heap.settle_heap`) so the chunks' buffers are reused, not faulted in.
 
 No optics here: the kernels are whatever the field gives (rotated copies of its ring kernels).
 Boundary modes as for :class:`~svblur.operator.SpatiallyVaryingBlur` (docs/operator.md §3); the
