@@ -72,6 +72,11 @@ __all__ = ["PolarBlur", "PolarLayout", "polar_layout", "polar_pixel_terms", "TIL
 
 #: Candidate tile sides; the plan takes the one of least estimated FFT work.
 TILE_SIZES: tuple[int, ...] = (16, 24, 32, 48, 64, 96, 128)
+#: Cost (in the plan's FFT work units) of a (tile, term) pair beyond its transforms and product: its
+#: gathers, scatters and sums. Without it the plan took 32² tiles at 512², K 15, where 64² are 1.2-1.25×
+#: faster (one thread: 10 rings linear 10.3 → 8.8 ms, cubic 16.0 → 13.2 ms, 6 rings linear 8.6 → 6.9 ms);
+#: at 15 000 it changes no other pick of the benchmark grid but 2048², K 15, 6 rings (64² → 128², 80.7 → 79.2 ms).
+PAIR_OVERHEAD = 15_000
 #: Interpolation rules over radius (module notes): hats over the ring radii, or Keys' cubic convolution.
 RADIAL_RULES: tuple[str, ...] = ("linear", "cubic")
 #: Largest spectrum chunk (bytes) of (tile, term) pairs one step of the forward/adjoint transforms
@@ -232,7 +237,7 @@ def _plan(size: tuple[int, int], K: int, axis: tuple[float, float], layout: Pola
         fft = _good_size(T + K - 1)
         n_pairs = int(active.sum())
         n_tiles = n_ty * n_tx
-        cost = (n_pairs + n_tiles) * fft * fft * math.log2(fft * fft) + n_pairs * fft * fft * 4
+        cost = (n_pairs + n_tiles) * fft * fft * math.log2(fft * fft) + n_pairs * (fft * fft * 4 + PAIR_OVERHEAD)
         if best is not None and cost >= best.est_cost:
             continue
         pair_flat = active.nonzero().squeeze(1)
