@@ -27,12 +27,27 @@ The weights sum to one at every pixel. As for the Cartesian operator
 
 is exact: a finite sum of ordinary convolutions of windowed copies of the input. It is computed
 tile by tile over only the terms active in a tile: the padded domain is cut into ``T × T`` tiles,
-each (tile, active term) pair's windowed patch is transformed (``rfft2`` at a fast size
-``F ≥ T + K − 1``, so circular = linear convolution), multiplied by the term's kernel spectrum,
-the products are summed per tile in the Fourier domain, one inverse transform per tile follows,
-and the tiles are overlap-added (``F.fold``). The adjoint runs the same steps transposed
-(``F.unfold``, conjugate spectra, the windows after the correlation), so ``<Ax, y> = <x, Aᵀy>``
-holds to rounding. Every step is a torch op, so autograd reaches the image and the kernels.
+each (tile, active term) pair's windowed patch is transformed (at a fast size ``F ≥ T + K − 1``, so
+circular = linear convolution), multiplied by the term's kernel spectrum, the products are summed
+per tile in the Fourier domain, one inverse transform per tile follows, and the tiles are
+overlap-added. The adjoint runs the same steps transposed (conjugate spectra, the windows after
+the correlation), so ``<Ax, y> = <x, Aᵀy>`` holds to rounding. Every step is a torch op, so autograd
+reaches the image and the kernels.
+
+How it is fast (the Cartesian engine's means, ``_overlap_add.fft_forward``, where the polar windows
+allow them; docs/operator.md, "The polar operator"):
+
+- the 2-D transforms are split by axes: the real transform along the rows runs only on the rows of
+  a pair's window that hold a nonzero weight (:class:`_RowJobs`; a quarter of a tile's rows and all
+  ``F − T`` padding rows are never transformed), its half spectra are scattered transposed into the
+  pair's zero-padded columns, and the complex transform along the columns, the products, the sums
+  and the inverse run along the contiguous last axis; the adjoint's inverse keeps only those rows;
+- the pairs are ordered by band (tile row), term-major inside a band, so a term's spectrum
+  multiplies its run of pairs as one broadcast operand (no per-pair copy of it), and a band's
+  tiles are inverse-transformed and overlap-added as soon as they are complete, while in cache
+  (the adjoint makes a band's block spectra when its first pair needs them);
+- the pairs run in chunks of :data:`CHUNK_BYTES` (L2-sized), with the heap settled once
+  (:func:`~svblur.operator.heap.settle_heap`) so the chunks' buffers are reused, not faulted in.
 
 No optics here: the kernels are whatever the field gives (rotated copies of its ring kernels).
 Boundary modes as for :class:`~svblur.operator.SpatiallyVaryingBlur` (docs/operator.md §3); the
@@ -50,17 +65,23 @@ from torch import Tensor, nn
 
 from .._checks import check_choice, check_pair, to_bchw
 from ._overlap_add import pad_index
+from .heap import settle_heap
 from .nodes import BOUNDARIES
 
 __all__ = ["PolarBlur", "PolarLayout", "polar_layout", "polar_pixel_terms", "TILE_SIZES", "RADIAL_RULES"]
 
 #: Candidate tile sides; the plan takes the one of least estimated FFT work.
 TILE_SIZES: tuple[int, ...] = (16, 24, 32, 48, 64, 96, 128)
+#: Cost (in the plan's FFT work units) of a (tile, term) pair beyond its transforms and product: its
+#: gathers, scatters and sums. Without it the plan took 32² tiles at 512², K 15, where 64² are 1.2-1.25×
+#: faster (one thread: 10 rings linear 10.3 → 8.8 ms, cubic 16.0 → 13.2 ms, 6 rings linear 8.6 → 6.9 ms);
+#: at 15 000 it changes no other pick of the benchmark grid but 2048², K 15, 6 rings (64² → 128², 80.7 → 79.2 ms).
+PAIR_OVERHEAD = 15_000
 #: Interpolation rules over radius (module notes): hats over the ring radii, or Keys' cubic convolution.
 RADIAL_RULES: tuple[str, ...] = ("linear", "cubic")
 #: Largest spectrum chunk (bytes) of (tile, term) pairs one step of the forward/adjoint transforms
 #: (``PolarBlur._chunks``): small enough for the C allocator to reuse instead of mapping fresh pages.
-CHUNK_BYTES = 8 << 20
+CHUNK_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -179,7 +200,7 @@ class _TilePlan:
     fft: int
     n_ty: int
     n_tx: int
-    pair_tile: Tensor  # [P] tile index of each (tile, term) pair
+    pair_tile: Tensor  # [P] tile index of each (tile, term) pair (ordered by tile row, term, tile)
     pair_term: Tensor  # [P] term index
     pair_weight: Tensor  # [P, T, T] float64 window of the term on the tile
     before: int
@@ -216,7 +237,7 @@ def _plan(size: tuple[int, int], K: int, axis: tuple[float, float], layout: Pola
         fft = _good_size(T + K - 1)
         n_pairs = int(active.sum())
         n_tiles = n_ty * n_tx
-        cost = (n_pairs + n_tiles) * fft * fft * math.log2(fft * fft) + n_pairs * fft * fft * 4
+        cost = (n_pairs + n_tiles) * fft * fft * math.log2(fft * fft) + n_pairs * (fft * fft * 4 + PAIR_OVERHEAD)
         if best is not None and cost >= best.est_cost:
             continue
         pair_flat = active.nonzero().squeeze(1)
@@ -227,15 +248,60 @@ def _plan(size: tuple[int, int], K: int, axis: tuple[float, float], layout: Pola
         pw = torch.zeros(n_pairs * T * T, dtype=torch.float64)
         flat = (pair_idx * (T * T) + local[..., None])[nz]
         pw.index_add_(0, flat, wts[nz])
+        pair_tile, pair_term = pair_flat // n_terms, pair_flat % n_terms
+        # by tile row ("band"), term-major inside a band: the pairs of a term in a band are
+        # consecutive, so its spectrum multiplies them all as one broadcast operand (no per-pair copy
+        # of the spectrum), and a band's tiles are complete (inverse-transformed and overlap-added
+        # while in cache) before the next band's pairs start
+        band = pair_tile // n_tx
+        order = torch.argsort((band * n_terms + pair_term) * (n_ty * n_tx) + pair_tile)
         best = _TilePlan(
-            tile=T, fft=fft, n_ty=n_ty, n_tx=n_tx, pair_tile=pair_flat // n_terms, pair_term=pair_flat % n_terms,
-            pair_weight=pw.reshape(n_pairs, T, T), before=before, after=after,
+            tile=T, fft=fft, n_ty=n_ty, n_tx=n_tx, pair_tile=pair_tile[order], pair_term=pair_term[order],
+            pair_weight=pw.reshape(n_pairs, T, T)[order], before=before, after=after,
             rows_index=None if boundary == "zero" else pad_index(H, before, after, boundary),
             cols_index=None if boundary == "zero" else pad_index(W, before, after, boundary),
             est_cost=cost,
         )
     assert best is not None
     return best
+
+
+@dataclass
+class _RowJobs:
+    """The rows of the (tile, term) pairs' windowed patches that hold data, pair-major: the forward's
+    real transform along the rows runs on these only (a term's window covers three quarters of a
+    tile's rows on average at 1024², 10 rings), not on all ``F`` rows of each zero-padded patch.
+    Pair ``q``'s rows are ``start[q] … start[q+1] − 1``; row ``j`` reads row ``src[j]`` of the
+    tiles (``tile · T + row[j]``), is weighed by ``weight[j]`` and is row ``row[j]`` of pair ``pair[j]``."""
+
+    start: Tensor  # [P + 1] (CPU)
+    src: Tensor  # [R]
+    pair: Tensor  # [R]
+    row: Tensor  # [R]
+    weight: Tensor  # [R, T]
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """A run of pairs of one band (tile row ``band``): its term runs ``(term, start, stop)`` (pair
+    offsets in the chunk), and whether it is the band's first / last chunk."""
+
+    pairs: slice
+    runs: list[tuple[int, int, int]]
+    band: int
+    first: bool
+    last: bool
+
+
+def _times_term_spectra(f: Tensor, spec: Tensor, runs: list[tuple[int, int, int]], grad: bool) -> Tensor:
+    """Pair spectra ``f [B, C, P, F, F//2+1]`` times their terms' spectra ``spec [b, c, n_terms, F, F//2+1]``,
+    one broadcast product per term run ``(term, start, stop)`` (in place unless ``grad``: autograd
+    needs ``f`` as it was)."""
+    if grad:
+        return torch.cat([f[:, :, a:b] * spec[:, :, k : k + 1] for k, a, b in runs], 2)
+    for k, a, b in runs:
+        f[:, :, a:b].mul_(spec[:, :, k : k + 1])
+    return f
 
 
 class PolarBlur(nn.Module):
@@ -285,17 +351,20 @@ class PolarBlur(nn.Module):
         self.kernel_size = (int(kernels.shape[-2]), int(kernels.shape[-1]))
         K = max(self.kernel_size)
         self._plan = _plan(self.image_size, K, self.axis, layout, self.boundary, tile)
-        self._spec_cache: dict[tuple[str, torch.dtype, bool], Tensor] = {}
+        self._spec_cache: dict[tuple[str, torch.dtype, bool, bool], Tensor] = {}
         self._weight_cache: dict[tuple[str, torch.dtype], Tensor] = {}
+        self._jobs_cache: dict[tuple[str, torch.dtype], _RowJobs] = {}
+        self._runs_cache: dict[tuple, list[_Chunk]] = {}
 
     # -- pieces ---------------------------------------------------------------------------------
     def _kernels5(self) -> Tensor:
         k = self.kernels
         return k.reshape((1,) * (5 - k.ndim) + tuple(k.shape))
 
-    def _spectrum(self, dtype: torch.dtype, device: torch.device, conj: bool) -> Tensor:
-        """``rfft2`` of the term kernels at the tile FFT size, ``[b, c, n_terms, F, F//2+1]`` (cached unless grad)."""
-        key = (str(device), dtype, conj)
+    def _spectrum(self, dtype: torch.dtype, device: torch.device, conj: bool, transposed: bool = False) -> Tensor:
+        """``rfft2`` of the term kernels at the tile FFT size, ``[b, c, n_terms, F, F//2+1]`` (cached unless
+        grad); ``transposed``: ``[b, c, n_terms, F//2+1, F]`` (contiguous), the layout of the forward's products."""
+        key = (str(device), dtype, conj, transposed)
         k5 = self._kernels5()
         cacheable = not k5.requires_grad
         if cacheable and key in self._spec_cache:
@@ -304,6 +373,8 @@ class PolarBlur(nn.Module):
         spec = torch.fft.rfft2(k5.to(device=device, dtype=dtype), s=(Fs, Fs))
         if conj:
             spec = spec.conj()
+        if transposed:
+            spec = spec.transpose(-1, -2).contiguous()
         if cacheable:
             self._spec_cache[key] = spec
         return spec
@@ -316,17 +387,67 @@ class PolarBlur(nn.Module):
             w = self._weight_cache[key] = self._plan.pair_weight.to(device, dtype)
         return w
 
+    def _row_jobs(self, dtype: torch.dtype, device: torch.device) -> _RowJobs:
+        """The forward's row transforms (:class:`_RowJobs`) in the image's dtype and device (cached)."""
+        key = (str(device), dtype)
+        got = self._jobs_cache.get(key)
+        if got is None:
+            p = self._plan
+            T = p.tile
+            has_data = p.pair_weight.ne(0).any(-1)  # [P, T]
+            q, r = has_data.nonzero(as_tuple=True)  # pair-major
+            counts = torch.zeros(p.n_pairs + 1, dtype=torch.long)
+            counts[1:] = has_data.sum(-1).cumsum(0)
+            got = self._jobs_cache[key] = _RowJobs(
+                start=counts, src=(p.pair_tile[q] * T + r).to(device), pair=q.to(device), row=r.to(device),
+                weight=p.pair_weight[q, r].to(device, dtype))
+        return got
+
+    def _max_chunk_rows(self, images: int, complex_dtype: torch.dtype) -> int:
+        """The most row transforms (:class:`_RowJobs`) of one chunk of :meth:`_chunks`."""
+        start = self._row_jobs(torch.float64, torch.device("cpu")).start
+        return max(int(start[sl.stop] - start[sl.start]) for sl in self._chunks(images, complex_dtype))
+
     def _chunks(self, images: int, complex_dtype: torch.dtype) -> list[slice]:
-        """Runs of (tile, term) pairs whose spectra hold at most :data:`CHUNK_BYTES` for ``images`` images.
+        """Runs of (tile, term) pairs whose spectra hold at most :data:`CHUNK_BYTES` for ``images`` images,
+        each within one band (tile row) of the plan.
 
         Why chunks: one pass over all pairs makes temporaries of hundreds of MB (1024², K 31: ~600 MB),
-        which the C allocator maps fresh and the kernel zero-fills on every call; at ≤ 8 MB they are
-        reused from the heap. Measured (1024², 10 rings, 137 terms, one thread): page faults were two
-        thirds of the forward's time (0.45-0.65 s against 0.15 s without them)."""
+        which the C allocator maps fresh and the kernel zero-fills on every call, and every step of
+        the loop (window, transform, product, sum) then streams them through main memory. At
+        :data:`CHUNK_BYTES` a chunk's few temporaries stay in the core's L2 cache and are reused from
+        the heap."""
+        return [c.pairs for c in self._chunk_runs(images, complex_dtype)]
+
+    def _chunk_runs(self, images: int, complex_dtype: torch.dtype) -> list[_Chunk]:
+        """:meth:`_chunks` as :class:`_Chunk` (with the term runs and the band's first and last chunk)."""
+        key = (images, complex_dtype, CHUNK_BYTES)
+        got = self._runs_cache.get(key)
+        if got is not None:
+            return got
         p = self._plan
         per_pair = images * p.fft * (p.fft // 2 + 1) * torch.empty((), dtype=complex_dtype).element_size()
         step = max(1, CHUNK_BYTES // max(per_pair, 1))
-        return [slice(i, i + step) for i in range(0, p.n_pairs, step)]
+        terms = p.pair_term.tolist()
+        bands = (p.pair_tile // p.n_tx).tolist()
+        out: list[_Chunk] = []
+        start = 0
+        while start < p.n_pairs:
+            band = bands[start]
+            stop = start
+            while stop < p.n_pairs and bands[stop] == band:
+                stop += 1
+            for i in range(start, stop, step):
+                j = min(i + step, stop)
+                runs, a = [], i
+                for q in range(i + 1, j + 1):
+                    if q == j or terms[q] != terms[a]:
+                        runs.append((terms[a], a - i, q - i))
+                        a = q
+                out.append(_Chunk(slice(i, j), runs, band, i == start, j == stop))
+            start = stop
+        self._runs_cache[key] = out
+        return out
 
     def _check(self, t: Tensor, name: str) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
         if not isinstance(t, Tensor) or not t.is_floating_point():
@@ -344,6 +465,8 @@ class PolarBlur(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """``y = crop(Σ_k h_k ⊛ (w_k ⊙ pad(x)))``; ``x`` HW, CHW or BCHW, returned in kind."""
         xb, restore = self._check(x, "x")
+        if xb.device.type == "cpu":
+            settle_heap()  # as the Cartesian operator: the chunks' buffers are reused, not faulted in per call
         p = self._plan
         B, C, H, W = xb.shape
         T, Fs = p.tile, p.fft
@@ -355,18 +478,39 @@ class PolarBlur(nn.Module):
         Dh, Dw = xd.shape[-2:]
         xt = F.pad(xd, (0, p.n_tx * T - Dw, 0, p.n_ty * T - Dh))
         tiles = xt.reshape(B, C, p.n_ty, T, p.n_tx, T).permute(0, 1, 2, 4, 3, 5).reshape(B, C, -1, T, T)
-        spec = self._spectrum(dtype, xb.device, conj=False)
-        pair_tile, pair_term = p.pair_tile.to(xb.device), p.pair_term.to(xb.device)
-        weight = self._pair_weight(dtype, xb.device)
-        summed = spec.new_zeros(B, C, p.n_ty * p.n_tx, Fs, Fs // 2 + 1)
-        for sl in self._chunks(B * C, spec.dtype):  # pairs are tile-major: the same sums, in the same order
-            patches = tiles.index_select(2, pair_tile[sl]) * weight[sl]
-            prod = torch.fft.rfft2(patches, s=(Fs, Fs)) * spec.index_select(2, pair_term[sl])
-            summed.index_add_(2, pair_tile[sl], prod)
-        blocks = torch.fft.irfft2(summed, s=(Fs, Fs))  # [B, C, n_tiles, F, F]
+        spec = self._spectrum(dtype, xb.device, conj=False, transposed=True)
+        grad = torch.is_grad_enabled() and (xb.requires_grad or spec.requires_grad)
+        pair_tile = p.pair_tile.to(xb.device)
+        jobs = self._row_jobs(dtype, xb.device)
+        tile_rows = tiles.flatten(2, 3)  # [B, C, n_tiles * T, T]
+        row_buf = None if grad else xb.new_zeros(B, C, self._max_chunk_rows(B * C, spec.dtype), Fs)
         Hc, Wc = (p.n_ty - 1) * T + Fs, (p.n_tx - 1) * T + Fs
-        canvas = F.fold(blocks.reshape(B * C, -1, Fs * Fs).transpose(1, 2), output_size=(Hc, Wc),
-                        kernel_size=Fs, stride=T)
+        canvas = xb.new_zeros(B, C, Hc, Wc)
+        summed = spec.new_zeros(B, C, p.n_tx, Fs // 2 + 1, Fs)  # one band's tiles
+        for ch in self._chunk_runs(B * C, spec.dtype):
+            sl = ch.pairs
+            tile_ids = pair_tile[sl]
+            j0, j1 = int(jobs.start[sl.start]), int(jobs.start[sl.stop])
+            rows = tile_rows.index_select(2, jobs.src[j0:j1])
+            if row_buf is None:  # (grad)
+                fr = torch.fft.rfft(rows * jobs.weight[j0:j1], n=Fs, dim=-1)
+            else:  # the windowed rows written into a buffer whose zero padding is zeroed once
+                padded = row_buf[:, :, : j1 - j0]
+                torch.mul(rows, jobs.weight[j0:j1], out=padded[..., :T])
+                fr = torch.fft.rfft(padded, dim=-1)  # [B, C, R, F//2+1]: only the rows with data
+            # the half spectra transposed into the pairs' zero-padded columns, so that the columns'
+            # complex transform (and all that follows) runs along the contiguous last axis
+            z = fr.new_zeros(B, C, sl.stop - sl.start, Fs // 2 + 1, Fs)
+            z.transpose(-1, -2)[:, :, jobs.pair[j0:j1] - sl.start, jobs.row[j0:j1]] = fr
+            f = _times_term_spectra(torch.fft.fft(z, dim=-1), spec, ch.runs, grad)  # [B, C, P, F//2+1, F]
+            summed.index_add_(2, tile_ids - ch.band * p.n_tx, f)
+            if ch.last:  # the band's tiles are complete: inverse transforms, overlap-add into the canvas
+                blocks = torch.fft.irfft(torch.fft.ifft(summed, dim=-1).transpose(-1, -2), n=Fs, dim=-1)
+                strip = F.fold(blocks.reshape(B * C, p.n_tx, Fs * Fs).transpose(1, 2), output_size=(Fs, Wc),
+                               kernel_size=Fs, stride=T)
+                r0 = ch.band * T
+                canvas[:, :, r0 : r0 + Fs] += strip.reshape(B, C, Fs, Wc)
+                summed = summed.new_zeros(summed.shape) if grad else summed.zero_()
         o = p.before + self.kernel_size[0] // 2
         oc = p.before + self.kernel_size[1] // 2
         return restore(canvas.reshape(B, C, Hc, Wc)[:, :, o : o + H, oc : oc + W])
@@ -374,6 +518,8 @@ class PolarBlur(nn.Module):
     def adjoint(self, y: Tensor) -> Tensor:
         """``Aᵀ y = padᵀ(Σ_k w_k ⊙ (h_k ⋆ cropᵀ y))``, the exact transpose of :meth:`forward`."""
         yb, restore = self._check(y, "y")
+        if yb.device.type == "cpu":
+            settle_heap()
         p = self._plan
         B, C, H, W = yb.shape
         T, Fs = p.tile, p.fft
@@ -382,17 +528,29 @@ class PolarBlur(nn.Module):
         o = p.before + self.kernel_size[0] // 2
         oc = p.before + self.kernel_size[1] // 2
         canvas = F.pad(yb, (oc, Wc - oc - W, o, Hc - o - H))
-        blocks = F.unfold(canvas.reshape(B * C, 1, Hc, Wc), kernel_size=Fs, stride=T)  # [BC, F*F, n_tiles]
-        blocks = blocks.transpose(1, 2).reshape(B, C, -1, Fs, Fs)
-        spec = self._spectrum(dtype, yb.device, conj=True)
-        pair_tile, pair_term = p.pair_tile.to(yb.device), p.pair_term.to(yb.device)
-        weight = self._pair_weight(dtype, yb.device)
-        block_spec = torch.fft.rfft2(blocks)
-        tiles = blocks.new_zeros(B, C, p.n_ty * p.n_tx, T, T)
-        for sl in self._chunks(B * C, spec.dtype):
-            f = block_spec.index_select(2, pair_tile[sl]) * spec.index_select(2, pair_term[sl])
-            corr = torch.fft.irfft2(f, s=(Fs, Fs))[..., :T, :T] * weight[sl]
-            tiles.index_add_(2, pair_tile[sl], corr)
+        spec = self._spectrum(dtype, yb.device, conj=True, transposed=True)
+        grad = torch.is_grad_enabled() and (yb.requires_grad or spec.requires_grad)
+        pair_tile = p.pair_tile.to(yb.device)
+        jobs = self._row_jobs(dtype, yb.device)
+        tile_rows = canvas.new_zeros(B, C, p.n_ty * p.n_tx * T, T)
+        block_spec = canvas  # (set at each band's first chunk)
+        for ch in self._chunk_runs(B * C, spec.dtype):
+            sl = ch.pairs
+            if ch.first:  # the band's block spectra, in the forward's transposed layout [B, C, n_tx, F//2+1, F]
+                r0 = ch.band * T
+                strip = canvas[:, :, r0 : r0 + Fs].reshape(B * C, 1, Fs, Wc)
+                blocks = F.unfold(strip, kernel_size=Fs, stride=T).transpose(1, 2).reshape(B, C, p.n_tx, Fs, Fs)
+                block_spec = torch.fft.fft(torch.fft.rfft(blocks, dim=-1).transpose(-1, -2), dim=-1)
+            j0, j1 = int(jobs.start[sl.start]), int(jobs.start[sl.stop])
+            f = _times_term_spectra(block_spec.index_select(2, pair_tile[sl] - ch.band * p.n_tx), spec, ch.runs,
+                                    grad)
+            g = torch.fft.ifft(f, dim=-1)  # [B, C, P, F//2+1, F]: the columns' inverse
+            # the rows the windows keep, transposed back: the rows' real inverse runs on these only
+            g_rows = g.transpose(-1, -2)[:, :, jobs.pair[j0:j1] - sl.start, jobs.row[j0:j1]]  # [B, C, R, F//2+1]
+            corr = torch.fft.irfft(g_rows, n=Fs, dim=-1)[..., :T]
+            corr = corr * jobs.weight[j0:j1] if grad else corr.mul_(jobs.weight[j0:j1])
+            tile_rows.index_add_(2, jobs.src[j0:j1], corr)
+        tiles = tile_rows.unflatten(2, (-1, T))
         xt = tiles.reshape(B, C, p.n_ty, p.n_tx, T, T).permute(0, 1, 2, 4, 3, 5).reshape(B, C, p.n_ty * T,
                                                                                        p.n_tx * T)
         Dh, Dw = H + p.before + p.after, W + p.before + p.after
