@@ -23,7 +23,6 @@ polar field's layout) and each factor changed alone (512²/2048², K 15/63, 6 ri
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import itertools
 import math
 import statistics
@@ -47,12 +46,9 @@ FULL = ((512, 1024, 2048), (15, 31, 63), (6, 10), ("linear", "cubic"), ("zero", 
 
 def load_parent_polar(root: str):
     """``root/svblur`` imported as the package ``svblur_parent``; returns its ``(PolarBlur, polar_layout)``."""
-    pkg = Path(root).resolve() / "svblur"
-    spec = importlib.util.spec_from_file_location("svblur_parent", pkg / "__init__.py",
-                                                  submodule_search_locations=[str(pkg)])
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["svblur_parent"] = mod
-    spec.loader.exec_module(mod)
+    from bench_operator import load_parent  # noqa: PLC0415 - the same loader as the operator benchmark
+
+    load_parent(root)
     from svblur_parent.operator.polar import PolarBlur as ParentBlur  # noqa: PLC0415
     from svblur_parent.operator.polar import polar_layout as parent_layout  # noqa: PLC0415
     return ParentBlur, parent_layout
