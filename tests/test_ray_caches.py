@@ -567,27 +567,42 @@ def test_the_numpy_trace_takes_its_rays_as_scratch_and_gives_the_same_trace(monk
         _assert_same_trace(a, b)
 
 
+def _monomials_term_by_term(u, v, degree):
+    """The monomials as written, one term at a time (the reference of :func:`monomials`' vectorised form)."""
+    cols, du, dv = [], [], []
+    zero = torch.zeros_like(u)
+    for d in range(degree + 1):
+        for j in range(d + 1):
+            i = d - j
+            cols.append(u**i * v**j)
+            du.append(i * u ** (i - 1) * v**j if i > 0 else zero)
+            dv.append(j * u**i * v ** (j - 1) if j > 0 else zero)
+    return torch.stack(cols, -1), torch.stack(du, -1), torch.stack(dv, -1)
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
 @pytest.mark.parametrize("shape", [(545,), (3, 49)])
-def test_monomials_without_gradients_are_the_monomials_to_the_bit(shape):
-    """The control set's and a pupil's monomials of the aiming map (:func:`_monomials_no_grad`: each
-    power formed once, the products in numpy) are :func:`svblur.lenses.polynomials.monomials`' values
-    and derivatives to the bit; with gradients the call is monomials' own (its gradients)."""
-    from svblur.lenses._ray_system import _monomials_no_grad
+def test_monomials_are_the_term_by_term_products_to_the_bit(shape, dtype):
+    """:func:`svblur.lenses.polynomials.monomials` (each power formed once, one product per term; the
+    aiming control set's and a pupil's monomials) is the term-by-term formula's values and derivatives
+    to the bit, signed zeros included, at the aiming map's degree and others; with gradients its
+    gradient is d/du of the sum."""
     from svblur.lenses.polynomials import monomials
 
     g = torch.Generator().manual_seed(5)
-    u, v = (torch.rand(shape, generator=g, dtype=F64) * 2 - 1 for _ in range(2))
-    ref = monomials(u, v, rt._MAP_DEGREE)
-    got = _monomials_no_grad(u, v, rt._MAP_DEGREE)
-    assert len(got) == 3
-    for a, b in zip(got, ref, strict=True):
-        assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)
-    assert torch.equal(_monomials_no_grad(u, v, rt._MAP_DEGREE, values_only=True)[0], ref[0])
+    u, v = ((torch.rand(shape, generator=g, dtype=F64) * 2 - 1).to(dtype) for _ in range(2))
+    bits = torch.int64 if dtype == F64 else torch.int32
+    for degree in (1, 3, rt._MAP_DEGREE, 8):
+        got, ref = monomials(u, v, degree), _monomials_term_by_term(u, v, degree)
+        for a, b in zip(got, ref, strict=True):
+            assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a.view(bits), b.view(bits))
     ug = u.clone().requires_grad_(True)
-    vals = _monomials_no_grad(ug, v, rt._MAP_DEGREE)
+    vals = monomials(ug, v, rt._MAP_DEGREE)
+    ref = _monomials_term_by_term(u, v, rt._MAP_DEGREE)
     assert vals[0].requires_grad and torch.equal(vals[0].detach(), ref[0])
     (grad,) = torch.autograd.grad(vals[0].sum(), ug)
-    torch.testing.assert_close(grad, ref[1].sum(-1), rtol=1e-13, atol=1e-13)  # d/du of Σ monomials
+    tol = 1e-13 if dtype == F64 else 1e-5
+    torch.testing.assert_close(grad, ref[1].sum(-1), rtol=tol, atol=tol)  # d/du of Σ monomials
 
 
 def test_the_stored_control_set_fit_is_the_pseudo_inverse_of_its_monomials(monkeypatch, tmp_path):

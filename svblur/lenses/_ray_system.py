@@ -414,7 +414,7 @@ def _control_points() -> tuple[Tensor, Tensor]:
 def _control_pinv_computed() -> Tensor:
     """The pseudo-inverse of the degree-5 monomials at the control points ``[T, n_control]``, computed."""
     cu, cv = _control_points()
-    return torch.linalg.pinv(_monomials_no_grad(cu, cv, _MAP_DEGREE, values_only=True)[0])
+    return torch.linalg.pinv(_monomials(cu, cv, _MAP_DEGREE)[0])
 
 
 @functools.lru_cache(maxsize=1)
@@ -431,32 +431,3 @@ def _control_set() -> tuple[Tensor, Tensor, Tensor]:
     if raw.size != math.prod(shape):
         return cu, cv, _control_pinv_computed()
     return cu, cv, torch.from_numpy(raw.astype(np.float64).reshape(shape))  # a copy: writable, native order
-
-
-def _monomials_no_grad(u: Tensor, v: Tensor, degree: int, values_only: bool = False) -> tuple[Tensor, ...]:
-    """:func:`svblur.lenses.polynomials.monomials` of CPU float64 tensors without gradients, equal to
-    the bit: the same powers ``u**i``, ``v**j`` (torch's ``pow``, whose rounding is its own), each
-    formed once instead of once per term, and the products of the terms formed in numpy in the same
-    order (``i·u^(i−1)·v^j``: a product of doubles is correctly rounded, so the same bits). ~70 tensor
-    and array operations instead of ~330: what the control set and a new pupil's monomials cost a
-    process's first real-ray build (issue 21 item 3). ``values_only``: the values alone (a 1-tuple).
-    Other inputs go to :func:`monomials` itself."""
-    if (u.device.type != "cpu" or v.device.type != "cpu" or u.dtype != torch.float64 or v.dtype != torch.float64
-            or u.shape != v.shape or (torch.is_grad_enabled() and (u.requires_grad or v.requires_grad))):
-        out = _monomials(u, v, degree)
-        return out[:1] if values_only else out
-    with torch.no_grad():
-        pu = np.stack([(u**i).numpy() for i in range(degree + 1)])  # [d + 1, ...]
-        pv = np.stack([(v**j).numpy() for j in range(degree + 1)])
-    ii = np.array([d - j for d in range(degree + 1) for j in range(d + 1)])
-    jj = np.array([j for d in range(degree + 1) for j in range(d + 1)])
-    cols = [np.moveaxis(pu[ii] * pv[jj], 0, -1)]
-    if not values_only:
-        zero = np.zeros((1,) + pu.shape[1:])
-        ci, cj = ii.astype(np.float64).reshape((-1,) + (1,) * (pu.ndim - 1)), jj.astype(np.float64).reshape(
-            (-1,) + (1,) * (pu.ndim - 1))
-        # i·u^(i−1)·v^j where i > 0 (else 0), j·u^i·v^(j−1) where j > 0, left to right as monomials forms them
-        du = np.where(ci > 0, (ci * pu[np.maximum(ii - 1, 0)]) * pv[jj], zero)
-        dv = np.where(cj > 0, (cj * pu[ii]) * pv[np.maximum(jj - 1, 0)], zero)
-        cols += [np.moveaxis(du, 0, -1), np.moveaxis(dv, 0, -1)]
-    return tuple(torch.from_numpy(np.ascontiguousarray(c)) for c in cols)

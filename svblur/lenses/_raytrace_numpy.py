@@ -29,6 +29,7 @@ from ._ray_system import (
     _surface_plan,
     _warm_tag,
 )
+from .polynomials import monomial_exponents
 
 _NP_CODES = tuple(np.int8(i) for i in range(5))
 
@@ -611,9 +612,7 @@ def _warm_entry(tag: tuple, coef_x: Tensor, coef_y: Tensor) -> tuple:
 @functools.lru_cache(maxsize=1)
 def _monomial_powers() -> tuple[np.ndarray, np.ndarray]:
     """The powers (i, j) of each monomial u^i v^j in :func:`svblur.lenses.polynomials.monomials`' order."""
-    d = _MAP_DEGREE
-    i = np.array([k - j for k in range(d + 1) for j in range(k + 1)])
-    j = np.array([j for k in range(d + 1) for j in range(k + 1)])
+    i, j = (np.array(e) for e in monomial_exponents(_MAP_DEGREE))
     i.flags.writeable = j.flags.writeable = False
     return i, j
 

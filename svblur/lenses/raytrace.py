@@ -58,7 +58,6 @@ from ._ray_system import (  # noqa: F401 (re-exported: other modules and tests u
     _control_set,  # noqa: F401
     _media,  # noqa: F401
     _memo,  # noqa: F401
-    _monomials_no_grad,
     _numpy_media,  # noqa: F401
     _Surface,  # noqa: F401
     _surface_floats,  # noqa: F401
@@ -98,6 +97,7 @@ from ._raytrace_numpy import (  # noqa: F401 (re-exported)
 )
 from ._surfaces import ideal_lens, intersect, refract, sag_slope, surface_normal
 from .paraxial import ynu_trace as _ynu  # the one y–nu trace (issue 17)
+from .polynomials import monomials as _monomials  # one home, shared with psf/real_pupil.py
 from .prescription import _needs_grad
 
 __all__ = [
@@ -664,10 +664,10 @@ def _new_pupil_entry(px: Tensor, py: Tensor, pw: Tensor) -> _PupilEntry:
 def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> Tensor:
     """The aiming map's monomials and their u, v derivatives at the pupil points, stacked ``[3R, T]``."""
     if entry is None:
-        return torch.cat(_monomials_no_grad(PX, PY, _MAP_DEGREE), 0)
+        return torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
     hit = entry.monomials.get(_MAP_DEGREE)
     if hit is None:
-        hit = entry.monomials[_MAP_DEGREE] = torch.cat(_monomials_no_grad(PX, PY, _MAP_DEGREE), 0)
+        hit = entry.monomials[_MAP_DEGREE] = torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
     return hit
 
 

@@ -54,7 +54,7 @@ from .._checks import (
     pupil_work_bytes,
 )
 from .._constants import AIM_TOLERANCE
-from ..lenses.polynomials import monomial_values  # one home, shared with lenses/raytrace.py
+from ..lenses.polynomials import monomial_values, monomial_values_numpy  # one home, shared with lenses/raytrace.py
 from ..lenses.raytrace import RaySystem, pupil_grid, trace_rays
 from ._czt import pupil_coordinates
 from .pupil_transform import DiffractionInfo, DiffractionSampling, Pupil, pupil_kernel
@@ -164,12 +164,7 @@ def _extension_operator(known: Tensor, gx: Tensor, gy: Tensor, degree: int) -> t
         # m² × T table and the dozen torch kernels a fresh process runs for the first time (issue 21)
         rows = np.concatenate((idx_sub, idx_unknown))
         u, v = gx.reshape(-1).numpy()[rows], gy.reshape(-1).numpy()[rows]
-        pu, pv = [np.ones_like(u)], [np.ones_like(v)]
-        for _ in range(degree):
-            pu.append(pu[-1] * u)
-            pv.append(pv[-1] * v)
-        ii, jj = _monomial_exponents(degree)
-        basis = torch.from_numpy(np.stack([pu[i] * pv[j] for i, j in zip(ii, jj, strict=True)], -1))
+        basis = torch.from_numpy(monomial_values_numpy(u, v, degree))
         b_sub, b_unknown = basis[:idx_sub.size], basis[idx_sub.size:]
         w = torch.from_numpy(known_np[idx_sub].astype(np.float64))
         gram = (b_sub.T * w) @ b_sub
@@ -708,14 +703,8 @@ def _fit_numpy(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: Tens
     half = 1.02 * (hi - lo).max(-1) / 2  # [*batch, W]
     scale = -_np(coarse.image_index) * half
     uxy = (dlm - c_lm[..., None]) / half[..., None, None]
-    # monomial_values' power tables and products, on numpy
-    u, v = uxy[..., 0, :], uxy[..., 1, :]
-    pu, pv = [np.ones_like(u)], [np.ones_like(v)]
-    for _ in range(FIT_DEGREE):
-        pu.append(pu[-1] * u)
-        pv.append(pv[-1] * v)
-    basis = np.stack([pu[i] * pv[j] for i, j in zip(*_monomial_exponents(FIT_DEGREE), strict=True)],
-                     -1)  # [*batch, W, R, T]: the same products, one per term (cheaper than indexing here)
+    # monomial_values' power tables and products, on numpy: one product per term (cheaper than indexing here)
+    basis = monomial_values_numpy(uxy[..., 0, :], uxy[..., 1, :], FIT_DEGREE)  # [*batch, W, R, T]
     bv_t = np.swapaxes(np.where(valid[..., None], basis, 0.0), -1, -2)
     gram = bv_t @ basis
     diag = np.einsum("...ii->...i", gram)  # a writable view of the diagonal
@@ -735,12 +724,6 @@ def _fit_numpy(coarse: _Coarse, cx: Tensor, cy: Tensor, wavelength_weights: Tens
     t = torch.from_numpy
     return (t(np.ascontiguousarray(c_lm[..., 0])), t(np.ascontiguousarray(c_lm[..., 1])), t(half), t(scale), coef,
             t(reach), t(ww), t(np.asarray(lost)))
-
-
-def _monomial_exponents(degree: int) -> tuple[list[int], list[int]]:
-    """The (i, j) exponents of :func:`svblur.lenses.polynomials.monomial_values`' order."""
-    return ([d - j for d in range(degree + 1) for j in range(d + 1)],
-            [j for d in range(degree + 1) for j in range(d + 1)])
 
 
 def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor,
