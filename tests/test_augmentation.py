@@ -535,6 +535,7 @@ def test_operator_analyses_its_kernels_once_and_again_after_an_in_place_change(m
 
 def test_settings_moments_are_psf_moments_bit_for_bit():
     # the settings' second-order path (no third moments, no point check) and its D⁻¹ shortcut at k = 0
+    from svblur.field import _geometry as geometry_mod
     from svblur.field import settings as settings_mod
     from svblur.field._geometry import distort, distortion_coefficient, source_points
     from svblur.optics.moments import centroid_and_covariance
@@ -546,8 +547,10 @@ def test_settings_moments_are_psf_moments_bit_for_bit():
         k_e = distortion_coefficient(lens_e, PITCH)
         qy, qx = torch.meshgrid(torch.linspace(-19.5, 19.5, 9, dtype=torch.float64),
                                 torch.linspace(-27.5, 27.5, 11, dtype=torch.float64), indexing="ij")
-        sx, sy = settings_mod._source_points(k_e, qx, qy, "warp")
-        rx, ry = source_points(k_e, qx, qy, "warp")
+        sx, sy = source_points(k_e, qx, qy, "warp")  # D⁻¹ skipped at k = 0
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(geometry_mod, "_no_distortion", lambda k: False)
+            rx, ry = source_points(k_e, qx, qy, "warp")  # Newton's steps
         assert torch.equal(sx, rx) and torch.equal(sy, ry)
         for plane in ("sensor", "focused"):
             ref = psf_moments(lens_e, sx * PITCH, sy * PITCH, plane=plane)
@@ -568,6 +571,7 @@ def test_settings_moments_are_psf_moments_bit_for_bit():
 def test_settings_shortcuts_change_nothing(monkeypatch, model, distortion, size, axis):
     # D and D⁻¹ skipped when no lens distorts, and the quarter of a lattice symmetric about the axis: the same
     # settings, per-lens values and reasons (its worst pixel included) as the whole lattice, D⁻¹ evaluated
+    from svblur.field import _geometry as geometry_mod
     from svblur.field import settings as settings_mod
 
     aug = RandomLensBlur(p=1.0, distortion=distortion, generator=make_generator(5))
@@ -576,6 +580,7 @@ def test_settings_shortcuts_change_nothing(monkeypatch, model, distortion, size,
     kw = dict(model=model, identity_radius=0.5, tolerance=0.25, max_grid=6, n_sigma=3.0, axis=axis)
     fast = settings_mod.suggest_field_settings(lens, size, PITCH, **kw)
     monkeypatch.setattr(settings_mod, "_no_distortion", lambda k: False)
+    monkeypatch.setattr(geometry_mod, "_no_distortion", lambda k: False)
     monkeypatch.setattr(settings_mod, "_mirror_half", lambda coords: coords.numel())
     slow = settings_mod.suggest_field_settings(lens, size, PITCH, **kw)
     assert (fast.grid, fast.kernel_size, fast.reason) == (slow.grid, slow.kernel_size, slow.reason)

@@ -79,14 +79,24 @@ def distort(k: Tensor, sx: Tensor, sy: Tensor) -> tuple[Tensor, Tensor]:
     return sx * scale, sy * scale
 
 
+def _no_distortion(k: Tensor) -> bool:
+    """Every lens of ``k`` (a CPU tensor without gradient) has ``k = 0``: ``D`` and ``D⁻¹`` are the
+    identity, bit for bit (``1 − 0·|s|² = 1``; Newton's steps from ``u = 1`` stay at 1). Off the CPU
+    it says False (no device sync per call) and the maps are evaluated."""
+    return k.device.type == "cpu" and not k.requires_grad and bool((k == 0).all())
+
+
 def undistort(k: Tensor, qx: Tensor, qy: Tensor, n_iter: int = 8) -> tuple[Tensor, Tensor]:
     """Solve ``D(s) = q`` for ``s`` (px): ``s = u q`` with ``u (1 − c u²) = 1``, ``c = k|q|²``.
 
     Newton's method from ``u = 1``; for ``|c| ≤ MAX_WARP_DISTORTION`` the map is monotone and
-    eight steps reach rounding level. Differentiable in ``k`` (autograd through the steps).
+    eight steps reach rounding level. Differentiable in ``k`` (autograd through the steps). Where no
+    lens distorts (:func:`_no_distortion`) the steps are skipped: ``u = 1``, the same values.
     """
     c = k * (qx * qx + qy * qy)
     u = torch.ones_like(c)
+    if _no_distortion(k):
+        return qx * u, qy * u
     for _ in range(n_iter):
         g = u - c * u**3 - 1.0
         u = u - g / (1.0 - 3.0 * c * u * u)

@@ -45,6 +45,7 @@ from ..psf import PIXEL_BOX_VARIANCE
 from ..psf.registry import get_model, model_names, optics_kind
 from ._geometry import (
     DISTORTIONS,
+    _no_distortion,
     check_axis,
     check_grid,
     check_lens,
@@ -132,20 +133,6 @@ def _moments_px(lens: Lens, sx: Tensor, sy: Tensor, pixel_pitch: float, k: Tenso
     return mean_x / p - cx, mean_y / p - cy, mu20 / p**2, mu11 / p**2, mu02 / p**2
 
 
-def _no_distortion(k: Tensor) -> bool:
-    """Every lens has ``k = 0``: ``D`` and ``D⁻¹`` are the identity (bit for bit: ``1 − 0·|s|² = 1``)."""
-    return bool((k == 0).all())
-
-
-def _source_points(k: Tensor, qx: Tensor, qy: Tensor, distortion: str) -> tuple[Tensor, Tensor]:
-    """:func:`source_points` (the same values), with ``D⁻¹`` skipped where no lens distorts: its
-    eight Newton steps on every probe are then multiplications by one."""
-    if distortion == "warp" and _no_distortion(k):
-        shape = broadcast_shapes(k.shape, qx.shape, qy.shape)
-        return torch.broadcast_to(qx, shape), torch.broadcast_to(qy, shape)
-    return source_points(k, qx, qy, distortion)
-
-
 def _mirror_half(coords: Tensor) -> int:
     """How many leading probe coordinates the lattice needs along this axis: half (the centre included)
     when the coordinates are mirror-symmetric about the axis, to the bit, else all.
@@ -192,10 +179,10 @@ def _interpolation_error(lens_e: Lens, batch: torch.Size, image_size: tuple[int,
     ar, ac = axis
     dev = lens_e.device
     ny_, nx_ = torch.meshgrid(rows - ar, cols - ac, indexing="ij")
-    node = _moments_px(lens_e, *_source_points(k_e, nx_.to(dev), ny_.to(dev), distortion), pixel_pitch, k_e,
+    node = _moments_px(lens_e, *source_points(k_e, nx_.to(dev), ny_.to(dev), distortion), pixel_pitch, k_e,
                        distortion)
     py_, px_ = torch.meshgrid(pr - ar, pc - ac, indexing="ij")
-    true = _moments_px(lens_e, *_source_points(k_e, px_.to(dev), py_.to(dev), distortion), pixel_pitch, k_e,
+    true = _moments_px(lens_e, *source_points(k_e, px_.to(dev), py_.to(dev), distortion), pixel_pitch, k_e,
                        distortion)
     wr = bilinear_weights(pr, rows).T.to(dev)  # [Py, gy]
     wc = bilinear_weights(pc, cols).to(dev)  # [gx, Px]
@@ -390,7 +377,7 @@ def suggest_field_settings(
     full_pr, full_pc = pr, pc
     pr, pc = pr[: _mirror_half(pr)], pc[: _mirror_half(pc)]  # the lattice's quarter (all of it off-centre)
     qy, qx = torch.meshgrid(pr.to(dev), pc.to(dev), indexing="ij")
-    sx, sy = _source_points(k_e, qx, qy, distortion)
+    sx, sy = source_points(k_e, qx, qy, distortion)
     ox, oy, s20, s11, s02 = _moments_px(lens_e, sx, sy, pixel_pitch, k_e, distortion)
     n_pts = qx.numel()
     ext_map = torch.maximum(ox.abs() + n_sigma * torch.sqrt(s20.clamp_min(0) + PIXEL_BOX_VARIANCE),
@@ -403,7 +390,7 @@ def suggest_field_settings(
     ray_note = ""
     if model == "rays":  # the traced rays on the whole lattice (their spots are not mirrored to the bit)
         fy, fx = torch.meshgrid(full_pr.to(dev), full_pc.to(dev), indexing="ij")
-        rays = _ray_extent(lens_e, batch, *_source_points(k_e, fx, fy, distortion), pixel_pitch, k_e, distortion)
+        rays = _ray_extent(lens_e, batch, *source_points(k_e, fx, fy, distortion), pixel_pitch, k_e, distortion)
         if bool((rays[active] > extent[active]).any()):
             ray_note = " (the farthest traced ray, +1 px)"
         extent = torch.maximum(extent, rays)
