@@ -99,6 +99,21 @@ def check_finite(name: str, t: Tensor) -> Tensor:
     return t
 
 
+def check_finite_pixels(name: str, t: Tensor) -> Tensor:
+    """NaN/inf pixels of an image ``t`` -> ``ValueError`` naming ``name`` (one NaN spreads over a
+    kernel's support, or through a demosaic, silently).
+
+    One reduction decides the common case: a NaN or inf anywhere makes the sum non-finite (a finite
+    sum proves every pixel finite); only then the exact per-pixel pass runs, which also accepts huge
+    finite images whose sum overflowed (the operator's own check, ``operator/blur.py``, reads the same)."""
+    if t.numel() == 0 or math.isfinite(t.detach().sum().item()):
+        return t
+    finite = torch.isfinite(t)
+    if not bool(finite.all()):
+        raise ValueError(f"{name} must be finite: it has {int((~finite).sum())} NaN/inf value(s) of {t.numel()}")
+    return t
+
+
 def check_range(
     name: str,
     t: Tensor,
@@ -163,12 +178,23 @@ def check_pair(name: str, value: object, *, minimum: int = 1) -> tuple[int, int]
     return a, b
 
 
+def check_float_pair(name: str, value: object) -> tuple[float, float]:
+    """A pair of finite real numbers (a point such as an axis ``(row, col)``), ``TypeError``/``ValueError``
+    naming ``name`` and the element otherwise."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list, Tensor)) or len(value) != 2:
+        raise TypeError(f"{name} must be a pair of finite numbers, got {value!r}")
+    a, b = (require_finite_float(f"{name}[{i}]", v) for i, v in enumerate(value))
+    return a, b
+
+
 def to_bchw(x: object, name: str = "x") -> tuple[Tensor, Callable[[Tensor], Tensor]]:
     """View an HW, CHW or BCHW float tensor as BCHW; return it and a function restoring the rank."""
     if not isinstance(x, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     if not x.is_floating_point():
         raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+    if x.is_meta:  # a shape without data: every image computation needs the pixels
+        raise ValueError(f"{name} is on the meta device (a shape without data); pass a tensor on the CPU or a GPU")
     if x.ndim == 4:
         return x, lambda y: y
     if x.ndim == 3:
@@ -178,17 +204,82 @@ def to_bchw(x: object, name: str = "x") -> tuple[Tensor, Callable[[Tensor], Tens
     raise ValueError(f"{name} must have shape (H, W), (C, H, W) or (B, C, H, W), got {tuple(x.shape)}")
 
 
-def require_finite_float(name: str, value: object, *, positive: bool = False) -> float:
-    """A plain Python float parameter (a weight, a tolerance): finite, and > 0 if asked."""
+def require_finite_float(name: str, value: object, *, positive: bool = False, nonnegative: bool = False) -> float:
+    """A plain Python float parameter (a weight, a tolerance): finite, and > 0 (or >= 0) if asked."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         if isinstance(value, Tensor) and value.numel() == 1:
             value = float(value)
         else:
             raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
     v = float(value)
-    if not math.isfinite(v) or (positive and v <= 0):
-        raise ValueError(f"{name} must be a finite number{' > 0' if positive else ''}, got {v}")
+    if not math.isfinite(v) or (positive and v <= 0) or (nonnegative and v < 0):
+        bound = " > 0" if positive else " >= 0" if nonnegative else ""
+        raise ValueError(f"{name} must be a finite number{bound}, got {v}")
     return v
+
+
+def optional_float(name: str, value: object, *, positive: bool = False) -> float | None:
+    """``None``, or :func:`require_finite_float` of ``value`` (an optional level, gain or scale)."""
+    return None if value is None else require_finite_float(name, value, positive=positive)
+
+
+def check_generator(name: str, generator: object) -> torch.Generator | None:
+    """``None`` or a ``torch.Generator`` (a NumPy generator, a seed or a string is a ``TypeError``
+    naming ``name``: every random draw in svblur takes a ``torch.Generator``)."""
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"{name} must be a torch.Generator or None, got {type(generator).__module__}."
+                        f"{type(generator).__name__} (seed one with torch.Generator().manual_seed(n))")
+    return generator
+
+
+def check_device(name: str, device: object) -> torch.device | None:
+    """``None`` or a device torch can place tensors on: a ``torch.device``, a string such as
+    ``"cpu"`` or ``"cuda:0"``, or a CUDA index; an unknown name or a CUDA device on a machine
+    without one is a ``ValueError`` naming ``name``."""
+    if device is None:
+        return None
+    if isinstance(device, bool) or not isinstance(device, (torch.device, str, int)):
+        raise TypeError(f"{name} must be a torch.device, a string such as 'cpu' or 'cuda:0', or None, "
+                        f"got {type(device).__name__}")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as e:
+        raise ValueError(f"{name} must be a device such as 'cpu' or 'cuda:0', got {device!r}") from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{name} is {device!r} but CUDA is not available on this machine; use 'cpu'")
+    return dev
+
+
+def check_operator(name: str, op: object) -> Any:
+    """``op`` if it is a linear operator (callable, with a callable ``adjoint``), else a ``TypeError``
+    naming ``name`` (before ``op(x)`` or ``op.adjoint`` fails inside a loop)."""
+    if not (callable(op) and callable(getattr(op, "adjoint", None))):
+        raise TypeError(f"{name} must be a linear operator: callable as {name}(x) with a method {name}.adjoint(y) "
+                        f"(e.g. svblur.SpatiallyVaryingBlur), got {type(op).__name__}")
+    return op
+
+
+def check_shape(name: str, shape: object) -> tuple[int, ...]:
+    """A tensor shape: a non-empty sequence of integers, each >= 1 (``TypeError``/``ValueError`` naming ``name``)."""
+    if isinstance(shape, (str, bytes)) or not isinstance(shape, (tuple, list, torch.Size)) or not shape:
+        raise TypeError(f"{name} must be a tuple of positive ints such as (1, 1, 64, 64), got {shape!r}")
+    return tuple(check_positive_int(f"{name}[{i}]", v) for i, v in enumerate(shape))
+
+
+def check_sequence(name: str, value: object, what: str = "numbers") -> Sequence[Any]:
+    """``value`` if it is a list, tuple or 1-D tensor (not a string), else a ``TypeError`` naming
+    ``name`` and ``what`` it should hold (before ``for v in value`` fails, or iterates a string's letters)."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, Tensor)):
+        raise TypeError(f"{name} must be a sequence of {what}, got {type(value).__name__}")
+    return value  # type: ignore[return-value]
+
+
+def check_instance(name: str, value: object, types: type | tuple[type, ...], what: str) -> Any:
+    """``value`` if it is an instance of ``types``, else a ``TypeError`` naming ``name`` and ``what``
+    it must be (a public entry point's check of an object argument, before attribute access fails deep inside)."""
+    if not isinstance(value, types):
+        raise TypeError(f"{name} must be {what}, got {type(value).__name__}")
+    return value
 
 
 def compute_dtype(dtype: torch.dtype) -> torch.dtype:

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, broadcast_shapes, check_range, require_finite_float
+from .._checks import as_float64, broadcast_shapes, check_instance, check_range, require_finite_float
 from ..optics.lens import Lens
 
 #: The six effects a person sets, in the order they are drawn.
@@ -193,7 +193,8 @@ def blur_sizes_to_lens(
     defocus, S2 = ... + C r t w M² R²); the sizes are then the per-effect sizes, not the size
     of the total blur.
     """
-    cam = camera if camera is not None else VirtualCamera()
+    cam = VirtualCamera() if camera is None else check_instance("camera", camera, VirtualCamera,
+                                                                 "a svblur.VirtualCamera or None")
     h, w = _check_image_size(image_size)
     p = cam.pixel_pitch
     m = abs(cam.pupil_magnification)
@@ -270,6 +271,7 @@ def lens_blur_sizes(lens, image_size: tuple[int, int], pixel_pitch: float) -> di
         ``defocus, spherical, coma, astigmatism, field_curvature, distortion, f_number``,
         float64 tensors of the lens batch shape.
     """
+    check_instance("lens", lens, Lens, "a svblur.Lens")
     h, w = _check_image_size(image_size)
     p = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
     s = _corner_radius_mm((h, w), p)

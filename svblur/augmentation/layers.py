@@ -38,7 +38,15 @@ from kornia.geometry.keypoints import Keypoints
 from torch import Tensor, nn
 
 from .. import presets
-from .._checks import check_choice, require_finite_float, shape4, to_bchw, user_stacklevel
+from .._checks import (
+    check_choice,
+    check_generator,
+    check_instance,
+    require_finite_float,
+    shape4,
+    to_bchw,
+    user_stacklevel,
+)
 from ..field import (  # the distortion map D and D⁻¹ (px)
     distort,
     distortion_coefficient,
@@ -219,6 +227,7 @@ class LensBlur(nn.Module):
         **overrides: Any,
     ) -> None:
         super().__init__()
+        check_generator("generator", generator)
         self.channels = overrides.pop("channels", None)  # a Prescription's colour channels (docs/real_rays.md)
         self.tolerance_errors: list[dict[str, Any]] | None = None
         self.nominal_prescription: Any = None
@@ -243,7 +252,8 @@ class LensBlur(nn.Module):
             else:
                 lens = lens.to_lens()  # type: ignore[union-attr]  # a Prescription (is_prescription)
         self.options = RenderOptions.resolve(options, DEFAULT_RENDER_OPTIONS, **overrides)
-        self.camera = camera if camera is not None else VirtualCamera()
+        self.camera = VirtualCamera() if camera is None else check_instance("camera", camera, VirtualCamera,
+                                                                              "a svblur.VirtualCamera or None")
         self._cache: dict = {}
         self.blur_sizes: dict[str, Any] | None = None
         self.lens: Lens | None = None
@@ -501,13 +511,12 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"p must lie in [0, 1], got {p}")
         super().__init__(p=p, same_on_batch=same_on_batch, keepdim=keepdim)
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
-        self.generator = generator
+        self.generator = check_generator("generator", generator)
         self._reseeded_in: int | None = None  # the process that last reseeded the generator
         self._warned_unseeded = False
         self.options = opts
-        self.camera = camera if camera is not None else VirtualCamera()
+        self.camera = VirtualCamera() if camera is None else check_instance("camera", camera, VirtualCamera,
+                                                                              "a svblur.VirtualCamera or None")
         self.lens_pool: Lens | None
         self.prescription_pool: PrescriptionPool | None = None
         if real_lenses:

@@ -24,7 +24,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .._checks import user_stacklevel
+from .._checks import (
+    check_finite,
+    check_float_pair,
+    check_positive_int,
+    optional_float,
+    require_finite_float,
+    user_stacklevel,
+)
 from ..optics import Lens, psf_moments
 from ..psf.kernel import added_variance_px2
 from ..psf.registry import get_model, model_names
@@ -73,8 +80,8 @@ def check_linear_image(image: object, name: str = "image", *, lattice: bool = Tr
             else " convert linear raw counts with .double()"
         )
         raise TypeError(f"{name} must be a floating-point tensor of linear intensities, got {image.dtype}.{hint}")
-    if image.ndim not in (2, 3):
-        raise ValueError(f"{name} must be HW or CHW, got shape {tuple(image.shape)}")
+    if image.ndim not in (2, 3) or image.numel() == 0:
+        raise ValueError(f"{name} must be a non-empty HW or CHW tensor, got shape {tuple(image.shape)}")
     if not bool(torch.isfinite(image).all()):
         raise ValueError(f"{name} contains NaN or inf values")
     img = image.detach().double()
@@ -441,6 +448,14 @@ def fit_lens(
     get_model(model, "lens", allowed=model_names("lens", fittable=True))
     img = check_linear_image(image)
     names = check_fit_names(fit)
+    pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
+    threshold = require_finite_float("threshold", threshold, positive=True)
+    ray_spacing = require_finite_float("ray_spacing", ray_spacing, positive=True)
+    gain = optional_float("gain", gain, positive=True)
+    saturation = optional_float("saturation", saturation, positive=True)
+    max_iter = check_positive_int("max_iter", max_iter, minimum=0)
+    n_branches = check_positive_int("n_branches", n_branches)
+    axis = None if axis is None else check_float_pair("axis", axis)
     init = {"B": 0.0, "C": 0.0, "D": 0.0, "E": 0.0, "F": 0.0}
     if initial is not None:
         if isinstance(initial, Lens):
@@ -449,7 +464,7 @@ def fit_lens(
             bad = set(initial) - set(COEFFICIENTS)
             if bad:
                 raise ValueError(f"initial has unknown keys {sorted(bad)}; allowed {COEFFICIENTS}")
-            init.update({k: float(v) for k, v in initial.items()})
+            init.update({k: require_finite_float(f"initial[{k!r}]", v) for k, v in initial.items()})
         else:
             raise TypeError(f"initial must be a Lens or a dict of B..F, got {type(initial).__name__}")
     if img.ndim == 3 and img.shape[0] > 1:
@@ -498,7 +513,11 @@ def fit_lens(
     pos_t: Tensor | None = None
     notes: list[str] = []
     if positions is not None:
-        pos_all = torch.as_tensor(positions, dtype=torch.float64)
+        try:
+            pos_all = torch.as_tensor(positions, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise TypeError(f"positions must be [N, 2] (row, col) numbers, got {type(positions).__name__}") from err
+        check_finite("positions", pos_all)
         if pos_all.ndim != 2 or pos_all.shape[1] != 2:
             raise ValueError(f"positions must be [N, 2] (row, col), got shape {tuple(pos_all.shape)}")
         if len(det.spots) >= 2:

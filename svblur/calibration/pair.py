@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor
 
-from .._checks import user_stacklevel
+from .._checks import check_float_pair, check_kernel_size, check_positive_int, require_finite_float, user_stacklevel
 from ..field import PSFField
 from ..optics import Lens
 from ..psf.registry import get_model, model_names
@@ -228,6 +228,10 @@ def fit_lens_from_pair(
     aperture_radius, pupil_magnification, z1, z2 = known_geometry(lens, aperture_radius, pupil_magnification, z1, z2)
     y = check_linear_image(blurred, "blurred")
     x = check_linear_image(sharp, "sharp", lattice=False)  # designed content may be binary
+    pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
+    kernel_size = None if kernel_size is None else check_kernel_size("kernel_size", kernel_size)
+    max_iter = check_positive_int("max_iter", max_iter)
+    axis = None if axis is None else check_float_pair("axis", axis)
     if y.ndim == 3:
         y = y.mean(0)
     if x.ndim == 3:

@@ -18,6 +18,7 @@ import torch
 import torch.autograd.forward_ad as fwAD
 from torch import Tensor
 
+from .._checks import as_float64
 from ..optics import Lens
 
 __all__ = [
@@ -180,4 +181,7 @@ def known_geometry(lens: Any, aperture_radius: float | None, pupil_magnification
     if missing:
         raise TypeError(f"the known geometry is missing {missing}: pass lens=svblur.Lens(...) or all of "
                         "aperture_radius=, pupil_magnification=, z1=, z2=")
+    for n, v in zip(("aperture_radius", "pupil_magnification", "z1", "z2"), numbers, strict=True):
+        as_float64(n, v)  # a real number (a string or a list is a TypeError naming it)
+    Lens(aperture_radius=aperture_radius, pupil_magnification=pupil_magnification, z1=z1, z2=z2)  # the ranges
     return tuple(float(v) for v in numbers)  # type: ignore[return-value, arg-type]

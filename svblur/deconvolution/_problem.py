@@ -3,6 +3,7 @@ the result, argument checks, the step size from the operator norm and the discre
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, TypeAlias
@@ -86,7 +87,7 @@ class _CountingOperator:
             # use as the forward (svblur's own operator keeps A/A_adjoint only as deprecated aliases)
             physics: Any = op
             self._forward, self._adjoint = physics.A, physics.A_adjoint
-        elif isinstance(op, SpatiallyVaryingBlur):
+        elif isinstance(op, SpatiallyVaryingBlur) or _is_polar_blur(op):
             # the data is checked finite once (_prepare_data) and the iterates stay finite: skip
             # the operator's per-call isfinite pass (a full read of the image, twice an iteration)
             blur = op
@@ -109,6 +110,13 @@ class _CountingOperator:
     def adjoint(self, y: Tensor) -> Tensor:
         self.calls += 1
         return self._adjoint(y)
+
+
+def _is_polar_blur(op: object) -> bool:
+    """Whether ``op`` is a :class:`~svblur.operator.polar.PolarBlur` (which takes ``check_finite=`` as
+    the Cartesian operator does), without importing the polar module for other operators."""
+    polar = sys.modules.get("svblur.operator.polar")
+    return polar is not None and isinstance(op, polar.PolarBlur)
 
 
 class _Data(NamedTuple):

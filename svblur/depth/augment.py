@@ -20,7 +20,7 @@ from typing import Any, cast
 import torch
 from torch import Tensor, nn
 
-from .._checks import require_finite_float, to_bchw
+from .._checks import check_generator, require_finite_float, to_bchw
 from .focus import as_focusable
 from .module import DepthBlur, check_depth
 
@@ -146,7 +146,7 @@ class RandomDepthBlur(nn.Module):
             raise TypeError(f"optics {type(self.optics).__name__} cannot scale its aperture (no with_aperture)")
         self.pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
         self.sampler = DepthBlurSampler(p, focus_range, aperture_scale, same_on_batch)
-        self.generator = generator
+        self.generator = check_generator("generator", generator)
         self.depth_blur_kwargs = dict(depth_blur_kwargs)
         self.last_params: DepthBlurParams | None = None
 

@@ -62,6 +62,7 @@ from torch import Tensor
 from .._checks import (
     KernelExceedsImageWarning,
     check_choice,
+    check_device,
     check_float_dtype,
     check_kernel_bytes,
     check_kernel_size,
@@ -349,7 +350,7 @@ class PSFField:
         self.symmetry = check_choice("symmetry", symmetry, SYMMETRIES)
         self.axis, self._centred = check_axis(axis, self.image_size)
         self.dtype = check_float_dtype("dtype", dtype)
-        self.device = torch.device(device) if device is not None else None
+        self.device = check_device("device", device)
         self.ray_aiming = check_choice("ray_aiming", ray_aiming, ("real", "paraxial"))
         grid = None if grid is None else check_grid(grid, self.image_size)
         kernel_size = None if kernel_size is None else check_kernel_size("kernel_size", kernel_size)

@@ -19,6 +19,7 @@ from torch import Tensor
 from .._checks import (
     MAX_SUPERSAMPLE,
     check_choice,
+    check_finite,
     check_pair,
     check_positive_int,
     check_ray_count,
@@ -82,6 +83,7 @@ def per_pixel_blur(
     """
     lens = check_lens(lens)
     xb, restore = to_bchw(x)
+    check_finite("x", xb)
     pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
     K = check_positive_int("kernel_size", kernel_size)
     check_choice("model", model, MODELS)
@@ -153,6 +155,7 @@ def traced_blur(
     """
     lens = check_lens(lens)
     xb, restore = to_bchw(x)
+    check_finite("x", xb)
     pixel_pitch = require_finite_float("pixel_pitch", pixel_pitch, positive=True)
     n_radial = check_ray_count("n_radial", n_radial)
     n_angular = check_ray_count("n_angular", n_angular)

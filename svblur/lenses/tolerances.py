@@ -46,6 +46,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .._checks import check_generator, check_instance, check_positive_int, check_sequence, require_finite_float
 from .frames import Frame
 from .glass import find_glass
 from .prescription import Prescription, Surface
@@ -158,7 +159,7 @@ class Tolerances:
     """
 
     def __init__(self, items: Sequence[Tolerance], *, refocus: bool = True) -> None:
-        items = tuple(items)
+        items = tuple(check_sequence("items", items, "svblur.Tolerance"))
         for t in items:
             if not isinstance(t, Tolerance):
                 raise TypeError(f"Tolerances takes Tolerance items, got {type(t).__name__}")
@@ -182,12 +183,18 @@ class Tolerances:
         SETH, or element and sensor decentres/tilts whose limits are both 0."""
         return all(t.operand in _SYMMETRIC or (t.low == 0.0 and t.high == 0.0) for t in self.items)
 
+    def _values(self, values: Tensor | Sequence[float]) -> list[float]:
+        """Drawn ``values`` as floats, one finite number per item (``TypeError``/``ValueError`` naming ``values``)."""
+        seq = values.tolist() if isinstance(values, Tensor) else check_sequence("values", values)
+        vals = [require_finite_float(f"values[{i}]", v) for i, v in enumerate(seq)]
+        if len(vals) != len(self.items):
+            raise ValueError(f"values must have {len(self.items)} entries (one per tolerance), got {len(vals)}")
+        return vals
+
     def errors(self, values: Tensor | Sequence[float]) -> list[dict[str, Any]]:
         """The drawn errors as records ``{"operand", "first", "last", "value"}`` (what a sidecar stores;
         :meth:`replay` rebuilds the copy from them). ``last`` is None for one surface and the sensor."""
-        vals = [float(v) for v in (values.tolist() if isinstance(values, Tensor) else values)]
-        if len(vals) != len(self.items):
-            raise ValueError(f"values must have {len(self.items)} entries (one per tolerance), got {len(vals)}")
+        vals = self._values(values)
         return [{"operand": t.operand, "first": t.first, "last": t.last, "value": v}
                 for t, v in zip(self.items, vals, strict=True)]
 
@@ -208,6 +215,8 @@ class Tolerances:
 
     def draw(self, generator: torch.Generator | None = None, n: int = 1) -> Tensor:
         """Drawn values ``[n, len(items)]`` (float64), in the order of :attr:`labels`."""
+        check_generator("generator", generator)
+        n = check_positive_int("n", n, minimum=0)
         if not self.items:
             return torch.zeros(n, 0, dtype=torch.float64)
         return torch.stack([t.sample(n, generator) for t in self.items], -1)
@@ -216,6 +225,7 @@ class Tolerances:
         self, prescription: Prescription, generator: torch.Generator | None = None, *, refocus: bool | None = None
     ) -> Prescription:
         """One manufactured copy of ``prescription`` (:meth:`draw`, then :meth:`apply`)."""
+        check_instance("prescription", prescription, Prescription, "a svblur.Prescription")
         return self.apply(prescription, self.draw(generator)[0], refocus=refocus)
 
     def apply(self, prescription: Prescription, values: Tensor | Sequence[float], *,
@@ -228,9 +238,8 @@ class Tolerances:
             A surface index outside the prescription, TRAD on a flat surface, TFRN on a surface
             without a semi-diameter, TABB on a constant-index medium, a lens batch.
         """
-        vals = [float(v) for v in (values.tolist() if isinstance(values, Tensor) else values)]
-        if len(vals) != len(self.items):
-            raise ValueError(f"values must have {len(self.items)} entries (one per tolerance), got {len(vals)}")
+        check_instance("prescription", prescription, Prescription, "a svblur.Prescription")
+        vals = self._values(values)
         if prescription.batch_shape != torch.Size([]):
             raise ValueError("Tolerances.apply takes one lens, not a batch")
         n = prescription.num_surfaces

@@ -36,6 +36,7 @@ from torch import Tensor, nn
 
 from .._checks import (
     check_choice,
+    check_pair,
     compute_dtype,
     require_finite_float,
     shape4,
@@ -405,7 +406,8 @@ def _full_precision(fn: Any) -> Any:
 
     @functools.wraps(fn)
     def wrapper(x: Any, *args: Any, **kwargs: Any) -> Any:
-        dev = x.device.type if isinstance(x, Tensor) else "cpu"
+        # a meta tensor has no autocast state: to_bchw refuses it by name
+        dev = x.device.type if isinstance(x, Tensor) and not x.is_meta else "cpu"
         if not torch.is_autocast_enabled(dev):  # the common case: no context to enter per call
             return fn(x, *args, **kwargs)
         with torch.autocast(device_type=dev, enabled=False):
@@ -718,7 +720,7 @@ class SpatiallyVaryingBlur(nn.Module):
         if not isinstance(check_finite, bool):
             raise TypeError(f"check_finite must be a bool, got {type(check_finite).__name__}")
         self.check_finite = check_finite
-        self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
+        self.image_size = None if image_size is None else check_pair("image_size", image_size)
         self.tiling = tiling
         self.boundary = boundary
         self.window = window

@@ -14,7 +14,15 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from .._checks import check_positive_int, require_finite_float
+from .._checks import (
+    check_device,
+    check_float_dtype,
+    check_generator,
+    check_operator,
+    check_positive_int,
+    check_shape,
+    require_finite_float,
+)
 
 __all__ = ["LinearOperator", "adjoint_test", "operator_norm", "operator_device"]
 
@@ -62,7 +70,10 @@ def adjoint_test(
     >>> adjoint_test(op, (1, 1, 16, 16), generator=torch.Generator().manual_seed(0)) < 1e-13
     True
     """
-    shape = tuple(int(s) for s in shape)
+    op = check_operator("op", op)
+    shape = check_shape("shape", shape)
+    dtype = check_float_dtype("dtype", dtype)
+    generator = check_generator("generator", generator)
     device = operator_device(op)
     x = _standard_normal(shape, generator, dtype).to(device)
     y = _standard_normal(shape, generator, dtype).to(device)
@@ -103,8 +114,11 @@ def operator_norm(
     """
     n_iter = check_positive_int("n_iter", n_iter)
     tol = require_finite_float("tol", tol, positive=True)
-    shape = tuple(int(s) for s in shape)
-    dev = operator_device(op) if device is None else torch.device(device)
+    op = check_operator("op", op)
+    shape = check_shape("shape", shape)
+    dtype = check_float_dtype("dtype", dtype)
+    generator = check_generator("generator", generator)
+    dev = operator_device(op) if device is None else check_device("device", device)
     v = _standard_normal(shape, generator, dtype).to(dev)
     v = v / torch.linalg.vector_norm(v)
     est = 0.0

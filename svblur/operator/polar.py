@@ -63,7 +63,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_pair, to_bchw
+from .._checks import check_choice, check_finite_pixels, check_float_pair, check_pair, check_positive_int, to_bchw
 from ._overlap_add import pad_index
 from .heap import settle_heap
 from .nodes import BOUNDARIES
@@ -343,9 +343,8 @@ class PolarBlur(nn.Module):
         self.image_size = check_pair("image_size", image_size)
         self.boundary = check_choice("boundary", boundary, BOUNDARIES)
         H, W = self.image_size
-        self.axis = ((H - 1) / 2.0, (W - 1) / 2.0) if axis is None else (float(axis[0]), float(axis[1]))
-        if tile is not None and (not isinstance(tile, int) or tile < 1):
-            raise ValueError(f"tile must be a positive int (px), got {tile!r}")
+        self.axis = ((H - 1) / 2.0, (W - 1) / 2.0) if axis is None else check_float_pair("axis", axis)
+        tile = None if tile is None else check_positive_int("tile", tile)
         self.layout = layout
         self.kernels = kernels
         self.kernel_size = (int(kernels.shape[-2]), int(kernels.shape[-1]))
@@ -449,10 +448,12 @@ class PolarBlur(nn.Module):
         self._runs_cache[key] = out
         return out
 
-    def _check(self, t: Tensor, name: str) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
+    def _check(self, t: Tensor, name: str, check_finite: bool) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
         if not isinstance(t, Tensor) or not t.is_floating_point():
             raise TypeError(f"{name} must be a floating torch.Tensor, got {type(t).__name__}")
         tb, restore = to_bchw(t, name)
+        if check_finite:  # as the Cartesian operator: one NaN would spread over a kernel's support
+            check_finite_pixels(name, tb)
         if tuple(tb.shape[-2:]) != self.image_size:
             raise ValueError(f"{name} must have spatial size image_size {self.image_size}, got {tuple(tb.shape[-2:])}")
         b, c = self._kernels5().shape[:2]
@@ -462,9 +463,12 @@ class PolarBlur(nn.Module):
         return tb, restore
 
     # -- the operator ---------------------------------------------------------------------------
-    def forward(self, x: Tensor) -> Tensor:
-        """``y = crop(Σ_k h_k ⊛ (w_k ⊙ pad(x)))``; ``x`` HW, CHW or BCHW, returned in kind."""
-        xb, restore = self._check(x, "x")
+    def forward(self, x: Tensor, *, check_finite: bool = True) -> Tensor:
+        """``y = crop(Σ_k h_k ⊛ (w_k ⊙ pad(x)))``; ``x`` HW, CHW or BCHW, returned in kind.
+
+        NaN/inf in ``x`` is a ``ValueError`` unless ``check_finite=False`` (the solvers check their
+        data once and skip the per-iteration pass)."""
+        xb, restore = self._check(x, "x", check_finite)
         if xb.device.type == "cpu":
             settle_heap()  # as the Cartesian operator: the chunks' buffers are reused, not faulted in per call
         p = self._plan
@@ -515,9 +519,10 @@ class PolarBlur(nn.Module):
         oc = p.before + self.kernel_size[1] // 2
         return restore(canvas.reshape(B, C, Hc, Wc)[:, :, o : o + H, oc : oc + W])
 
-    def adjoint(self, y: Tensor) -> Tensor:
-        """``Aᵀ y = padᵀ(Σ_k w_k ⊙ (h_k ⋆ cropᵀ y))``, the exact transpose of :meth:`forward`."""
-        yb, restore = self._check(y, "y")
+    def adjoint(self, y: Tensor, *, check_finite: bool = True) -> Tensor:
+        """``Aᵀ y = padᵀ(Σ_k w_k ⊙ (h_k ⋆ cropᵀ y))``, the exact transpose of :meth:`forward`
+        (``check_finite`` as there)."""
+        yb, restore = self._check(y, "y", check_finite)
         if yb.device.type == "cpu":
             settle_heap()
         p = self._plan

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import check_choice, check_positive_int
+from .._checks import check_choice, check_generator, check_positive_int
 from .._quadrature import gauss_legendre
 from .lens import Lens
 from .moments import PSFMoments, field_coordinates
@@ -157,8 +157,7 @@ def trace_spots(
         px, py, weight = pupil_quadrature(R, nr, na)
     else:
         n = check_positive_int("n_rays", n_rays)
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        check_generator("generator", generator)
         u = torch.rand(shape + (n,), generator=generator, dtype=torch.float64, device=R.device)
         v = torch.rand(shape + (n,), generator=generator, dtype=torch.float64, device=R.device)
         rad = R[..., None] * torch.sqrt(u)

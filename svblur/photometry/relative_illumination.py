@@ -45,7 +45,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, check_choice, check_positive_int, require_finite_float
+from .._checks import check_choice, check_positive_int, finite_float64, require_finite_float
 from ..lenses import Prescription, RaySystem, trace_rays
 from ..lenses.raytrace import ray_system, trace_through
 from ..optics.lens import Lens
@@ -63,8 +63,8 @@ def lens_relative_illumination(lens: Lens, x: Any, y: Any) -> Tensor:
 
     Broadcasts the lens batch with the points; float64; differentiable in every input.
     """
-    xt = as_float64("x", x, lens.z2.device)
-    yt = as_float64("y", y, lens.z2.device)
+    xt = finite_float64("x", x, lens.z2.device)
+    yt = finite_float64("y", y, lens.z2.device)
     a2 = (lens.pupil_magnification * lens.aperture_radius) ** 2
     z2 = lens.z2 ** 2
     s2 = xt * xt + yt * yt
@@ -194,8 +194,8 @@ def prescription_relative_illumination(lens: Prescription, x: Any, y: Any, *, wa
     """
     check_choice("plane", plane, ("sensor", "focused"))
     n_edge = check_positive_int("n_edge", n_edge, minimum=8)
-    wl = None if wavelength is None else (float(wavelength),)
-    xt, yt = as_float64("x", x), as_float64("y", y)
+    wl = None if wavelength is None else (require_finite_float("wavelength", wavelength, positive=True),)
+    xt, yt = finite_float64("x", x), finite_float64("y", y)
     zero = torch.zeros((), dtype=torch.float64)
     area = _beam_area(lens, xt, yt, wl, n_edge, plane)
     area0 = _beam_area(lens, zero, zero, wl, n_edge, plane)

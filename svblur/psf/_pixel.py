@@ -99,9 +99,9 @@ def _auto_supersample(min_var: Tensor) -> Tensor:
     return (2 ** e).clamp(1, MAX_SUPERSAMPLE).to(torch.int64)
 
 
-def check_size(size: object) -> int:
-    """The kernel side K, an int in [1, MAX_KERNEL_SIZE] (``ValueError``/``TypeError`` naming ``size`` otherwise)."""
-    return check_kernel_size("size", size)
+def check_size(size: object, name: str = "size") -> int:
+    """The kernel side K, an int in [1, MAX_KERNEL_SIZE] (``ValueError``/``TypeError`` naming ``name`` otherwise)."""
+    return check_kernel_size(name, size)
 
 
 def _check_tail(name: str, t: object, tail: tuple[int, ...]) -> Tensor:

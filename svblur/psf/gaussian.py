@@ -38,7 +38,7 @@ def gaussian_kernel(mean: Tensor, cov: Tensor, kernel_size: int | None = None, *
     ValueError
         Wrong shapes, non-finite values, or a covariance with a negative eigenvalue.
     """
-    size = check_size(resolve_kernel_size(kernel_size, size))
+    size = check_size(resolve_kernel_size(kernel_size, size), "kernel_size")
     mean, cov = check_mean_cov(mean, cov)
     batch = broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
     dtype = torch.promote_types(mean.dtype, cov.dtype)

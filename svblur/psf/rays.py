@@ -92,7 +92,8 @@ def rasterize_spots(
     Returns
     -------
     Tensor ``[..., K, K]`` summing to 1. Rays outside the support are dropped; a kernel whose
-    rays all miss becomes a delta at the support pixel nearest the weighted centroid.
+    rays all miss becomes a delta at the support pixel nearest the weighted centroid (at the
+    centre pixel when all its weights are zero).
 
     Raises
     ------
@@ -101,7 +102,7 @@ def rasterize_spots(
     ValueError
         Non-finite values, negative weights, or shapes that do not broadcast.
     """
-    size = check_size(resolve_kernel_size(kernel_size, size))
+    size = check_size(resolve_kernel_size(kernel_size, size), "kernel_size")
     s = DEFAULT_RAY_SUPERSAMPLE if supersample is None else check_supersample("supersample", supersample, size)
     for name, t in (("x", x), ("y", y), ("weight", weight)):
         if not isinstance(t, Tensor) or not t.is_floating_point():
@@ -226,9 +227,13 @@ def _rasterize(X: Tensor, Y: Tensor, Wt: Tensor, size: int, s: int) -> Tensor:
     total = k.sum(dim=(1, 2), keepdim=True)
     empty = total[:, 0, 0] <= 0
     if bool(empty.any()):
-        wsum = Wt.sum(-1).clamp_min(1e-300)
-        cx = ((Wt * X).sum(-1) / wsum).round().clamp(-half, size - 1 - half).to(torch.int64) + half
-        cy = ((Wt * Y).sum(-1) / wsum).round().clamp(-half, size - 1 - half).to(torch.int64) + half
+        wsum = Wt.sum(-1)
+        has_weight = wsum > 0  # all-zero weights have no centroid: the centre pixel (not 0/0, a NaN index)
+        wsum = wsum.clamp_min(1e-300)
+        cx = torch.where(has_weight, (Wt * X).sum(-1) / wsum, 0.0)
+        cy = torch.where(has_weight, (Wt * Y).sum(-1) / wsum, 0.0)
+        cx = cx.round().clamp(-half, size - 1 - half).to(torch.int64) + half
+        cy = cy.round().clamp(-half, size - 1 - half).to(torch.int64) + half
         delta = torch.zeros(nb, size, size, dtype=X.dtype, device=X.device)
         delta[torch.arange(nb, device=X.device), cy, cx] = 1.0
         k = torch.where(empty[:, None, None], delta, k)

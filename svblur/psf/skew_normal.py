@@ -262,7 +262,7 @@ def skew_normal_kernel(fit: SkewNormalFit, kernel_size: int | None = None, *, su
     """
     if not isinstance(fit, SkewNormalFit):
         raise TypeError(f"fit must be a SkewNormalFit, got {type(fit).__name__}")
-    size = check_size(resolve_kernel_size(kernel_size, size))
+    size = check_size(resolve_kernel_size(kernel_size, size), "kernel_size")
     batch = fit.xi.shape[:-1]
     Om = fit.Omega.reshape(-1, 2, 2)
     eta = fit.eta.reshape(-1, 2)

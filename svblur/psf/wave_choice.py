@@ -9,7 +9,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import Number, as_float64, check_finite, check_range
+from .._checks import Number, as_float64, check_finite, check_range, require_finite_float
 from .._constants import AIRY_SIGMA_PER_LAMBDA_N, DEFAULT_WAVELENGTH
 from ..optics.lens import Lens
 from ..optics.moments import psf_moments
@@ -96,6 +96,8 @@ def diffraction_criterion(
     p = check_range("pixel_pitch", as_float64("pixel_pitch", pixel_pitch, device=dev), low=0.0, low_inclusive=False)
     xt = check_finite("x", as_float64("x", x, device=dev))
     yt = check_finite("y", as_float64("y", y, device=dev))
+    spot_ratio = require_finite_float("spot_ratio", spot_ratio, nonnegative=True)
+    pixel_ratio = require_finite_float("pixel_ratio", pixel_ratio, nonnegative=True)
     mom = psf_moments(Lens(**{k: v[..., None] for k, v in lens.fields().items()}),
                       xt.reshape(-1) if xt.ndim else xt[None], yt.reshape(-1) if yt.ndim else yt[None], plane=plane)
     rms = torch.sqrt((mom.mu20 + mom.mu02).clamp_min(0.0)).amin(-1)

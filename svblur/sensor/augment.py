@@ -19,7 +19,7 @@ import torch
 from kornia.augmentation import IntensityAugmentationBase2D
 from torch import Tensor
 
-from .._checks import check_choice, compute_dtype, require_finite_float
+from .._checks import check_choice, check_generator, compute_dtype, require_finite_float
 from .cameras import camera_sensor
 from .mosaic import (
     DEMOSAIC_METHODS,
@@ -224,9 +224,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         if self.normals == "randn" and self.shot_noise != "auto":
             raise ValueError('shot_noise must be "auto" with normals="randn" (noise version 1 draws exact counts '
                              f"below 25 e-), got {shot_noise!r}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
-        self.generator = generator
+        self.generator = check_generator("generator", generator)
 
     # -- parameters -------------------------------------------------------------------------
     def _rand(self, n: int) -> Tensor:
@@ -487,7 +485,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         dt = compute_dtype(x.dtype)
         if cfa is not None and channels == 3:
             # sample first (one read of the kept pixels); then pick the group's samples on one channel
-            m = mosaic(x, cfa).to(dt)
+            m = mosaic(x, cfa, check_finite=False).to(dt)  # the input was checked finite
             m = m if idx is None else m.index_select(0, idx.to(x.device))
         else:
             m = (x if idx is None else x.index_select(0, idx.to(x.device))).to(dt, copy=True)
@@ -521,7 +519,7 @@ class RandomSensor(IntensityAugmentationBase2D):
             return img
         img = raw.sub_(black).mul_(gain).div_(per_unit)
         if cfa is not None and img.shape[1] == 1:
-            img = demosaic(img, cfa, method=self.demosaic)
+            img = demosaic(img, cfa, method=self.demosaic, check_finite=False)  # finite: made here
             if channels == 1:  # a 1-channel image through a CFA sensor keeps one channel
                 img = img.mean(1, keepdim=True)
         assert img.shape[0] == n

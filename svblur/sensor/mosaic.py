@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F_nn
 from torch import Tensor
 
-from .._checks import check_choice, compute_dtype, to_bchw
+from .._checks import check_choice, check_finite_pixels, compute_dtype, to_bchw
 
 __all__ = ["CFA_PATTERNS", "DEMOSAIC_METHODS", "cfa_channel_map", "mosaic", "demosaic"]
 
@@ -46,7 +46,7 @@ def cfa_channel_map(cfa: str, height: int, width: int, device: torch.device | st
     return tile[rows[:, None], cols[None, :]]
 
 
-def mosaic(rgb: Tensor, cfa: str = "RGGB") -> Tensor:
+def mosaic(rgb: Tensor, cfa: str = "RGGB", *, check_finite: bool = True) -> Tensor:
     """Sample one colour per pixel: ``[B, 3, H, W]`` (CHW in kind) -> ``[B, 1, H, W]``.
 
     Parameters
@@ -55,17 +55,19 @@ def mosaic(rgb: Tensor, cfa: str = "RGGB") -> Tensor:
         A 3-channel image (R, G, B), CHW or BCHW, floating point.
     cfa : str
         One of :data:`CFA_PATTERNS`.
+    check_finite : bool, keyword-only
+        Refuse NaN/inf in ``rgb`` (default; the sensor's own calls, on checked data, skip it).
 
     Notes
     -----
     Computed as ``Σ_c rgb[:, c]·[pixel has colour c]`` (three contiguous multiply-adds, exact for
     finite values and ~3x faster on a CPU than strided copies): an infinite value in a channel that
-    a pixel does not sample makes that pixel NaN.
+    a pixel does not sample would make that pixel NaN, hence the check.
 
     Raises
     ------
     ValueError
-        Unknown ``cfa``; ``rgb`` without exactly 3 channels.
+        Unknown ``cfa``; ``rgb`` without exactly 3 channels; NaN/inf in ``rgb``.
     TypeError
         ``rgb`` not a floating-point tensor.
     """
@@ -73,6 +75,8 @@ def mosaic(rgb: Tensor, cfa: str = "RGGB") -> Tensor:
     x, restore = to_bchw(rgb, "rgb")
     if x.shape[1] != 3:
         raise ValueError(f"rgb must have 3 channels (R, G, B), got {x.shape[1]} (shape {tuple(rgb.shape)})")
+    if check_finite:
+        check_finite_pixels("rgb", x)
     # three contiguous multiply-adds by the colour's 0/1 map (exact: x·1 + y·0 + z·0 = x for finite
     # values) are ~3x faster on a CPU than four strided copies
     onehot = (cfa_channel_map(cfa, x.shape[-2], x.shape[-1], x.device)
@@ -527,7 +531,7 @@ def _malvar(raw: Tensor, cfa: str) -> Tensor:
     return torch.stack((out_r, out_g, out_b), dim=1)
 
 
-def demosaic(raw: Tensor, cfa: str = "RGGB", method: str = "bilinear") -> Tensor:
+def demosaic(raw: Tensor, cfa: str = "RGGB", method: str = "bilinear", *, check_finite: bool = True) -> Tensor:
     """Interpolate the two missing colours of every pixel: ``[B, 1, H, W]`` -> ``[B, 3, H, W]``.
 
     Parameters
@@ -542,6 +546,9 @@ def demosaic(raw: Tensor, cfa: str = "RGGB", method: str = "bilinear") -> Tensor
         border). ``"malvar"``: Malvar, He & Cutler (2004),
         gradient-corrected bilinear (5×5 filters; reflect padding, which keeps the CFA phase):
         about 5 dB better on natural images, exact on flat colour.
+    check_finite : bool, keyword-only
+        Refuse NaN/inf in ``raw`` (default: one would spread to its neighbours' colours; the
+        sensor's own calls, on checked data, skip it).
 
     Returns
     -------
@@ -552,7 +559,7 @@ def demosaic(raw: Tensor, cfa: str = "RGGB", method: str = "bilinear") -> Tensor
     Raises
     ------
     ValueError
-        Unknown ``cfa`` or ``method``; ``raw`` with more than one channel.
+        Unknown ``cfa`` or ``method``; ``raw`` with more than one channel; NaN/inf in ``raw``.
     TypeError
         ``raw`` not a floating-point tensor.
 
@@ -570,6 +577,8 @@ def demosaic(raw: Tensor, cfa: str = "RGGB", method: str = "bilinear") -> Tensor
     x, restore = to_bchw(raw, "raw")
     if x.shape[1] != 1:
         raise ValueError(f"raw must have one channel (a CFA mosaic), got {x.shape[1]} (shape {tuple(raw.shape)})")
+    if check_finite:
+        check_finite_pixels("raw", x)
     dt = x.dtype
     x = x.to(compute_dtype(dt))
     if method == "bilinear":

@@ -38,8 +38,17 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import check_choice, compute_dtype, require_finite_float, to_bchw
-from .mosaic import CFA_PATTERNS, demosaic, mosaic
+from .._checks import (
+    check_choice,
+    check_finite_pixels,
+    check_generator,
+    check_range,
+    compute_dtype,
+    finite_float64,
+    require_finite_float,
+    to_bchw,
+)
+from .mosaic import CFA_PATTERNS, DEMOSAIC_METHODS, demosaic, mosaic
 from .normals import NORMAL_GENERATORS, normal_quantile_table, standard_normal, standard_normal_
 
 __all__ = ["Sensor", "SHOT_NOISE_MODES", "GAUSSIAN_SHOT_NOISE_MIN_ELECTRONS"]
@@ -225,7 +234,7 @@ class Sensor:
         """Variance (DN²) of a pixel with ``mean_electrons`` expected e⁻ (no clipping, no fixed pattern):
         ``ē/g² + σ_r²/g² + σ_adc² (+ 1/12)``, the photon-transfer line."""
         g = self.gain_at(iso)
-        e = torch.as_tensor(mean_electrons, dtype=torch.float64)
+        e = check_range("mean_electrons", finite_float64("mean_electrons", mean_electrons), low=0.0)
         return e.clamp_min(0) / g**2 + self.read_noise_dn(iso) ** 2 + (1 / 12 if quantization else 0.0)
 
     def photons_to_electrons(self, photons: Tensor) -> Tensor:
@@ -319,8 +328,7 @@ class Sensor:
         x, restore = to_bchw(electrons, "electrons")
         check_choice("shot_noise", shot_noise, SHOT_NOISE_MODES)
         check_choice("normals", normals, NORMAL_GENERATORS)
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        check_generator("generator", generator)
         t = _nonneg("exposure", exposure)
         dt = compute_dtype(x.dtype)
         g_iso, after_gain = self._per_sample(iso, x.shape[0], dt, x.device)
@@ -331,7 +339,7 @@ class Sensor:
                              f"{float(lo):.4g}")
         x = x.to(dt).clamp_min(0) if float(lo) < 0 else x.to(dt)
         if self.cfa is not None and x.shape[1] == 3:
-            x = mosaic(x, self.cfa)
+            x = mosaic(x, self.cfa, check_finite=False)  # checked above
         # read noise as electrons before the gain (the ELD law gives it in DN after the gain)
         read_e2 = (self.read_noise**2 if self.read_noise_law is None else 0.0)
         after_e2 = (after_gain * g_iso) ** 2  # the part after the gain, referred to the input
@@ -424,6 +432,7 @@ class Sensor:
     def to_electrons(self, raw: Tensor, *, iso: float | Tensor | None = None) -> Tensor:
         """Black-subtracted raw DN back to electrons: ``(raw − black)·g_iso`` (noise and all)."""
         x, restore = to_bchw(raw, "raw")
+        check_finite_pixels("raw", x)
         g, _ = self._per_sample(iso, x.shape[0], x.dtype, x.device)
         return restore((x - self.black_level) * g)
 
@@ -433,6 +442,8 @@ class Sensor:
         electrons at ``iso``, so the clipping point is 1; a tensor ``[B]`` per sample),
         demosaicked when the sensor has a CFA and ``raw`` one channel (HW input -> ``[3, H, W]``)."""
         x, restore = to_bchw(raw, "raw")
+        check_finite_pixels("raw", x)
+        check_choice("demosaic_method", demosaic_method, DEMOSAIC_METHODS)
         g, _ = self._per_sample(iso, x.shape[0], x.dtype, x.device)
         if scale is None:
             s = torch.clamp(g * (self.max_code - self.black_level), max=self.full_well)
@@ -443,7 +454,7 @@ class Sensor:
                            device=x.device)
         img = (x - self.black_level) * g / s
         if self.cfa is not None and img.shape[1] == 1:
-            img = demosaic(img, self.cfa, method=demosaic_method)
+            img = demosaic(img, self.cfa, method=demosaic_method, check_finite=False)  # raw checked above
             return img[0] if raw.ndim == 2 else restore(img)
         return restore(img)
 
