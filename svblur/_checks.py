@@ -39,6 +39,29 @@ def as_float64(name: str, value: object, device: torch.device | None = None) -> 
     return t
 
 
+def real_values(name: str, value: object) -> Tensor:
+    """A number, a sequence of numbers or a real tensor as a float64 tensor (``torch.as_tensor``), with a
+    string, a bool or anything torch cannot read as numbers a ``TypeError`` naming ``name``."""
+    if isinstance(value, Tensor):
+        return as_float64(name, value)
+    if isinstance(value, (str, bytes, bool)):
+        raise TypeError(f"{name} must be a number, a sequence of numbers or a tensor, got {type(value).__name__}")
+    try:
+        return torch.as_tensor(value, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TypeError(f"{name} must be a number, a sequence of numbers or a tensor, got {value!r}") from err
+
+
+def finite_value(name: str, value: Any) -> Any:
+    """``value`` unchanged in kind when it is finite: a Python number as a float (checked in Python), a
+    real tensor as itself (autograd kept; every element checked). For a parameter that stays a number
+    or a tensor (a sensor shift, a scale factor); ``TypeError``/``ValueError`` naming ``name`` otherwise."""
+    if isinstance(value, Tensor):
+        check_finite(name, as_float64(name, value))
+        return value
+    return require_finite_float(name, value)
+
+
 def finite_float64(name: str, value: object, device: torch.device | None = None) -> Tensor:
     """:func:`as_float64` then :func:`check_finite`, with a Python number checked in Python
     (one tensor op for a scalar argument, issue 23)."""
@@ -187,14 +210,21 @@ def check_float_pair(name: str, value: object) -> tuple[float, float]:
     return a, b
 
 
+def check_has_data(name: str, x: Tensor) -> Tensor:
+    """``x`` unless it is a meta tensor (a shape without data: every image computation reads the
+    pixels, and torch's own error comes from deep inside, e.g. ``Tensor.item()``)."""
+    if x.is_meta:
+        raise ValueError(f"{name} is on the meta device (a shape without data); pass a tensor on the CPU or a GPU")
+    return x
+
+
 def to_bchw(x: object, name: str = "x") -> tuple[Tensor, Callable[[Tensor], Tensor]]:
     """View an HW, CHW or BCHW float tensor as BCHW; return it and a function restoring the rank."""
     if not isinstance(x, Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     if not x.is_floating_point():
         raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
-    if x.is_meta:  # a shape without data: every image computation needs the pixels
-        raise ValueError(f"{name} is on the meta device (a shape without data); pass a tensor on the CPU or a GPU")
+    check_has_data(name, x)
     if x.ndim == 4:
         return x, lambda y: y
     if x.ndim == 3:

@@ -41,6 +41,7 @@ from .. import presets
 from .._checks import (
     check_choice,
     check_generator,
+    check_has_data,
     check_instance,
     require_finite_float,
     shape4,
@@ -666,6 +667,8 @@ class RandomLensBlur(IntensityAugmentationBase2D):
         """Blur ``input`` (kornia semantics: BCHW out unless ``keepdim``); replay with ``params``."""
         if isinstance(input, Tensor) and input.numel() == 0:
             return input  # an empty batch, channel or axis: an empty output, as kornia does
+        if isinstance(input, Tensor):
+            check_has_data("input", input)
         return super().forward(input, params=params, **kwargs)
 
     def apply_transform(

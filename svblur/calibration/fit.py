@@ -26,6 +26,7 @@ from torch import Tensor
 
 from .._checks import (
     check_finite,
+    check_has_data,
     check_float_pair,
     check_positive_int,
     optional_float,
@@ -80,6 +81,7 @@ def check_linear_image(image: object, name: str = "image", *, lattice: bool = Tr
             else " convert linear raw counts with .double()"
         )
         raise TypeError(f"{name} must be a floating-point tensor of linear intensities, got {image.dtype}.{hint}")
+    check_has_data(name, image)
     if image.ndim not in (2, 3) or image.numel() == 0:
         raise ValueError(f"{name} must be a non-empty HW or CHW tensor, got shape {tuple(image.shape)}")
     if not bool(torch.isfinite(image).all()):

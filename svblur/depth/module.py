@@ -29,6 +29,9 @@ from torch import Tensor, nn
 from .._checks import (
     KernelExceedsImageWarning,
     check_choice,
+    check_device,
+    check_finite_pixels,
+    check_float_dtype,
     check_pair,
     check_positive_int,
     compute_dtype,
@@ -458,8 +461,8 @@ class DepthBlur(nn.Module):
         self._real = kind in get_model(self.model).compute and kind != "lens"
         self.boundary = check_choice("boundary", boundary, BOUNDARIES)
         self.max_layers = check_positive_int("max_layers", max_layers, minimum=2)
-        self.dtype = dtype
-        self.device = device
+        self.dtype = check_float_dtype("dtype", dtype)
+        self.device = check_device("device", device)
         self.field_kwargs = dict(field_kwargs)
         if focus_distance == "auto":
             self.focus_distance: float | str = "auto"
@@ -600,6 +603,7 @@ class DepthBlur(nn.Module):
         """Blur ``image`` (BCHW, CHW or HW; returned in kind) of a scene at object distances ``depth`` (mm)."""
         xb, _ = to_bchw(image, "image")
         self._check_image(xb)
+        check_finite_pixels("image", xb)  # by its name here (the operator calls its input x)
         return self.operator(depth, batch_size=xb.shape[0])(image)
 
     def explain(self, depth: Tensor) -> str:

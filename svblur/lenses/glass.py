@@ -39,7 +39,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .._checks import Number
+from .._checks import Number, real_values
 from ._messages import user_stacklevel
 
 __all__ = [
@@ -549,7 +549,7 @@ def refractive_index(
     GlassRangeWarning
         A catalog glass evaluated outside its valid wavelength range.
     """
-    wl = torch.as_tensor(wavelength, dtype=torch.float64)
+    wl = real_values("wavelength", wavelength)
     if not bool(torch.isfinite(wl).all()) or bool((wl <= 0).any()):
         raise ValueError(f"wavelength must be finite and > 0 (mm), got {wl.tolist()}")
     where = _where(surface)

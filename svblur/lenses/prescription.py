@@ -32,7 +32,16 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import Number
+from .._checks import (
+    Number,
+    as_float64,
+    check_float_dtype,
+    check_instance,
+    check_range,
+    check_sequence,
+    finite_value,
+    real_values,
+)
 from .frames import Frame
 from .glass import LINE_D, Material, MaterialStack, describe_material, material_key, refractive_index
 from .paraxial import Paraxial, image_distance_from_last, paraxial_data
@@ -640,7 +649,8 @@ class Prescription:
         field_points: Sequence[Any] | None = None,
     ) -> None:
         set_ = object.__setattr__
-        surfaces = tuple(surfaces) if not isinstance(surfaces, Surface) else (surfaces,)
+        surfaces = (tuple(check_sequence("surfaces", surfaces, "svblur.Surface")) if not isinstance(surfaces, Surface)
+                    else (surfaces,))
         if not surfaces:
             raise ValueError("a prescription needs at least one surface, got an empty sequence")
         for i, s in enumerate(surfaces):
@@ -682,10 +692,11 @@ class Prescription:
             raise ValueError(f"wavelength must be finite and > 0 (mm), got {wavelength!r}")
         if prim > 0.1:
             raise ValueError(f"wavelength is in mm (0.5876e-3 for the d line); got {prim!r}, which is over 0.1 mm")
-        wls = [prim] if wavelengths is None else [float(w) for w in wavelengths]
+        wls = [prim] if wavelengths is None else [float(w) for w in check_sequence("wavelengths", wavelengths)]
         if not wls or not all(math.isfinite(w) and 0 < w <= 0.1 for w in wls):
             raise ValueError(f"wavelengths must be finite, > 0 and in mm (<= 0.1), got {list(wavelengths or [])}")
-        weights = [1.0] * len(wls) if wavelength_weights is None else [float(w) for w in wavelength_weights]
+        weights = ([1.0] * len(wls) if wavelength_weights is None
+                   else [float(w) for w in check_sequence("wavelength_weights", wavelength_weights)])
         if len(weights) != len(wls) or not all(math.isfinite(w) and w >= 0 for w in weights) or sum(weights) <= 0:
             raise ValueError(
                 f"wavelength_weights must be {len(wls)} finite numbers >= 0 with a positive sum, "
@@ -836,12 +847,13 @@ class Prescription:
             The last thickness resolved (``None`` -> paraxial image distance at the primary
             wavelength).
         """
+        check_float_dtype("dtype", dtype)
         t = self._base_tensors()
         if wavelengths is None:
             wl = t.wavelengths
             index = t.index
         else:
-            wl = torch.as_tensor(wavelengths, dtype=torch.float64).reshape(-1).to(t.wavelengths.device)
+            wl = real_values("wavelengths", wavelengths).reshape(-1).to(t.wavelengths.device)
             index = self._index(wl)
         dev = torch.device(device) if device is not None else None
 
@@ -1071,7 +1083,7 @@ class Prescription:
     def paraxial_image_point(self, x: object, y: object) -> tuple[Tensor, Tensor]:
         """The paraxial sensor point (mm) of the focused-plane point x* = (x, y): r·x*, r = Z2/Z1 of
         :meth:`to_lens` (exit pupil to sensor over exit pupil to the paraxial image)."""
-        return self.to_lens().paraxial_image_point(x, y)
+        return self.to_lens().paraxial_image_point(finite_value("x", x), finite_value("y", y))
 
     @property
     def max_field(self) -> float | None:
@@ -1102,6 +1114,7 @@ class Prescription:
 
     def refocus(self, dz: Value = 0.0) -> Prescription:
         """The sensor moved to the paraxial image plane plus ``dz`` (mm, + away from the lens)."""
+        dz = finite_value("dz", dz)
         img = self.paraxial().image_distance
         if not isinstance(dz, Tensor) and not _needs_grad(self) and img.ndim == 0:
             new: Value = float(img) + float(dz)
@@ -1126,6 +1139,11 @@ class Prescription:
         """
         if (factor is None) == (focal_length is None):
             raise ValueError("give exactly one of factor and focal_length")
+        if focal_length is not None:
+            check_range("focal_length", as_float64("focal_length", finite_value("focal_length", focal_length)),
+                        low=0.0, low_inclusive=False)
+        if factor is not None:
+            check_range("factor", as_float64("factor", finite_value("factor", factor)), low=0.0, low_inclusive=False)
         self._require_symmetric("scaled()")  # decentres and radii of rotation would not scale
         if focal_length is not None:
             efl = self.paraxial().efl
@@ -1401,6 +1419,7 @@ class Prescription:
         ValueError
             Unknown keys or a missing ``surfaces`` list.
         """
+        check_instance("d", d, Mapping, "a mapping (what Prescription.to_dict returns)")
         allowed = set(_PRESCRIPTION_FIELDS) | {
             "surfaces", "catalogs", "ray_aiming", "name", "object_material", "field_points"
         }

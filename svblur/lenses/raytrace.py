@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, broadcast_shapes, check_choice, check_positive_int
+from .._checks import as_float64, broadcast_shapes, check_choice, check_positive_int, finite_float64, real_values, require_finite_float
 from .._quadrature import gauss_legendre
 from ._ray_system import (  # noqa: F401 (re-exported: other modules and tests use raytrace.<name>)
     _AIM_MAPS,  # noqa: F401
@@ -877,8 +877,8 @@ def ray_system(lens: object, wavelengths: object | None = None) -> RaySystem:
     cache = p.__dict__.get("_cache")
     key = None
     if isinstance(cache, dict) and not _needs_grad(p):
-        wl = wavelengths if wavelengths is None or isinstance(wavelengths, Tensor) else torch.as_tensor(
-            wavelengths, dtype=torch.float64)
+        wl = wavelengths if wavelengths is None or isinstance(wavelengths, Tensor) else real_values(
+            "wavelengths", wavelengths)
         key = ("ray_system", None if wl is None else tuple(as_float64("wavelengths", wl).reshape(-1).tolist()))
         hit = cache.get(key)
         if hit is not None:
@@ -1111,9 +1111,10 @@ def trace_rays(
     """
     check_choice("ray_aiming", ray_aiming, RAY_AIMINGS)
     check_choice("plane", plane, ("focused", "sensor"))
+    aim_tolerance = require_finite_float("aim_tolerance", aim_tolerance, positive=True)
     system = ray_system(lens, wavelengths)
     par = system_paraxial(system)
-    xt, yt = as_float64("x", x), as_float64("y", y)
+    xt, yt = finite_float64("x", x), finite_float64("y", y)  # a point at infinity has no ray
     try:
         batch = broadcast_shapes(system.batch_shape, xt.shape, yt.shape)
     except RuntimeError as err:

@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from .._checks import finite_value
 from ..optics.lens import Lens
 from .glass import LINE_C, LINE_F
 
@@ -315,6 +316,7 @@ def to_lens(
         Object or image space not air (the ray model assumes n = 1 there), no field, an
         exit pupil at infinity, or a sensor at the exit pupil (Z2 <= 0).
     """
+    defocus = finite_value("defocus", defocus)
     px = prescription.paraxial(wavelength)
     n0, nk = px.index[..., 0], px.index[..., -1]
     if bool((n0 != 1).any()) or bool((nk != 1).any()):

@@ -78,6 +78,7 @@ from typing import Any
 
 from torch import Tensor
 
+from .._checks import check_instance
 from ._messages import LensFileError, WarningLog
 from ._surfaces import qcon_to_even_asphere
 from .frames import Frame
@@ -1058,6 +1059,7 @@ def _glas_lines(m: Any, number: int) -> list[str]:
 def write_zemax(p: Prescription, path: str | os.PathLike[str], *, encoding: str = "utf-8") -> None:
     """Write ``p`` as a ``.zmx`` file; ``encoding="utf-16"`` writes UTF-16 with a BOM (what
     OpticStudio writes), the default UTF-8 without one. Lines end with CRLF."""
+    check_instance("p", p, Prescription, "a svblur.Prescription (Prescription.from_file reads one)")
     if encoding.lower().replace("-", "") not in ("utf8", "utf16"):
         raise ValueError(f"encoding must be 'utf-8' or 'utf-16', got {encoding!r}")
     Path(path).write_bytes(zemax_text(p).encode("utf-16" if "16" in encoding else "utf-8"))

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import check_positive_int
+from .._checks import check_positive_int, require_finite_float
 
 __all__ = ["SpectralResponse", "cie1931_xyz", "rgb_response", "response_from_table", "XYZ_TO_LINEAR_SRGB"]
 
@@ -136,6 +136,8 @@ def rgb_response(n_per_channel: int = 5, *, lo_nm: float = 400.0, hi_nm: float =
     IR-cut filter passes). Raises ValueError for fewer than 3 nodes or an empty band.
     """
     n = check_positive_int("n_per_channel", n_per_channel, minimum=3)
+    lo_nm = require_finite_float("lo_nm", lo_nm, positive=True)
+    hi_nm = require_finite_float("hi_nm", hi_nm, positive=True)
     if not (0 < lo_nm < hi_nm):
         raise ValueError(f"need 0 < lo_nm < hi_nm, got {lo_nm}, {hi_nm}")
     lam = np.linspace(lo_nm, hi_nm, 601)

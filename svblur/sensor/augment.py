@@ -19,7 +19,7 @@ import torch
 from kornia.augmentation import IntensityAugmentationBase2D
 from torch import Tensor
 
-from .._checks import check_choice, check_generator, compute_dtype, require_finite_float
+from .._checks import check_choice, check_generator, check_has_data, check_sequence, compute_dtype, require_finite_float
 from .cameras import camera_sensor
 from .mosaic import (
     DEMOSAIC_METHODS,
@@ -208,7 +208,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         elif isinstance(sensors, (Sensor, str)):
             items = (sensors,)
         else:
-            items = tuple(sensors)
+            items = tuple(check_sequence("sensors", sensors, "svblur.Sensor or camera names"))
         if not items:
             raise ValueError("sensors must name at least one sensor")
         self.sensors: tuple[Sensor, ...] = tuple(
@@ -270,6 +270,7 @@ class RandomSensor(IntensityAugmentationBase2D):
     # -- the capture --------------------------------------------------------------------------
     def apply_transform(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any],
                         transform: Tensor | None = None) -> Tensor:
+        check_has_data("input", input)
         b = input.shape[0]
         for k in ("camera_index", "iso", "exposure", "noise_seed"):
             if k not in params:
