@@ -17,7 +17,9 @@ in float32 and float64. Each call is classified:
 * ``hang``: the call ran past the time limit (``--timeout``, default 20 s).
 
 Run: ``PYTHONPATH=. OMP_NUM_THREADS=1 python scripts/fuzz_public_api.py [--only NAME] [--verbose]``;
-``--json FILE`` writes every record. The exit status is 1 when any call is not ``good``.
+``--json FILE`` writes every record; ``--parent TREE`` runs the same calls against another source
+tree's svblur as well and prints the bad calls per entry point in both. The exit status is 1 when
+any call is not ``good``.
 """
 from __future__ import annotations
 
@@ -197,7 +199,8 @@ def psf_cases() -> None:
     mean, cov = torch.zeros(2), torch.eye(2)
     gk = svblur.gaussian_kernel
     gbase = dict(mean=mean, cov=cov, kernel_size=9)
-    bad("gaussian_kernel", gk, gbase, "mean", [torch.zeros(3), torch.tensor([NAN, 0.0]), "m", torch.zeros(2, dtype=torch.int64)])
+    bad("gaussian_kernel", gk, gbase, "mean",
+        [torch.zeros(3), torch.tensor([NAN, 0.0]), "m", torch.zeros(2, dtype=torch.int64)])
     bad("gaussian_kernel", gk, gbase, "cov", [torch.eye(3), torch.tensor([[NAN, 0.0], [0.0, 1.0]]),
                                                -torch.eye(2), torch.tensor([[1.0, 2.0], [2.0, 1.0]]), "c"])
     bad("gaussian_kernel", gk, gbase, "kernel_size", SIZE + [10**6])
@@ -800,8 +803,10 @@ def _hard_cases_in(dtype: torch.dtype) -> None:
     hard("Sensor.capture", f"saturating light, {dn}", lambda: presets_sensor().capture(
         torch.full((1, 1, 16, 16), 1e9, dtype=dtype), generator=torch.Generator().manual_seed(0)))
     hard("DepthBlur", f"all at infinity, {dn}", lambda: svblur.DepthBlur(
-        svblur.ThickLens.preset("single_lens_camera"), (32, 32), PITCH, 300.0, dtype=dtype)(torch.rand(1, 3, 32, 32, dtype=dtype),
-                                                       torch.full((1, 1, 32, 32), INF, dtype=dtype)))
+        svblur.ThickLens.preset("single_lens_camera"), (32, 32), PITCH, 300.0, dtype=dtype)(
+            torch.rand(1, 3, 32, 32, dtype=dtype), torch.full((1, 1, 32, 32), INF, dtype=dtype)))
+    hard("rasterize_spots", f"all-zero weights, {dn}", lambda: svblur.rasterize_spots(
+        torch.ones(10, dtype=dtype), torch.zeros(10, dtype=dtype), torch.zeros(10, dtype=dtype), kernel_size=9))
     hard("relative_illumination", f"object at infinity, {dn}", lambda: svblur.relative_illumination(
         svblur.Lens(aperture_radius=0.47, z1=INF, z2=4.0), torch.tensor(0.3, dtype=dtype), 0.0))
 
@@ -809,7 +814,8 @@ def _hard_cases_in(dtype: torch.dtype) -> None:
 def _hard_real_ray_cases() -> None:
     cooke = presets.cooke_triplet()
     hard("real_ray_kernel", "on axis, object at infinity", lambda: svblur.real_ray_kernel(cooke, 0.0, 0.0, 0.01, 15))
-    hard("real_ray_kernel", "edge of field", lambda: svblur.real_ray_kernel(cooke, 0.0, float(cooke.max_field), 0.01, 15))
+    hard("real_ray_kernel", "edge of field",
+         lambda: svblur.real_ray_kernel(cooke, 0.0, float(cooke.max_field), 0.01, 15))
     hard("real_ray_kernel", "near object", lambda: svblur.real_ray_kernel(
         cooke.at_object_distance(500.0), 0.0, 2.0, 0.01, 31))
     hard("real_ray_kernel", "huge defocus", lambda: svblur.real_ray_kernel(cooke.refocus(5.0), 0.0, 2.0, 0.05, 63))
@@ -883,7 +889,7 @@ def classify(case: Case, timeout: float) -> tuple[str, str]:
         if any(n.lower() in str(e).lower() for n in names if n):
             return "good", msg
         return "vague", msg
-    except Exception as e:  # noqa: BLE001: the point is to record what escapes
+    except Exception as e:  # noqa: BLE001 (the point is to record what escapes)
         return "obscure", f"{type(e).__name__}: {e}".splitlines()[0][:240] if str(e) else type(e).__name__
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
@@ -902,7 +908,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=20.0, help="seconds per call before it counts as a hang")
     ap.add_argument("--verbose", action="store_true", help="print every call, not only the bad ones")
     ap.add_argument("--json", default=None, help="write every record to this file")
+    ap.add_argument("--parent", default=None, metavar="TREE",
+                    help="also run the same calls against the svblur of this source tree (a subprocess with it "
+                         "first on PYTHONPATH) and print both summaries, e.g. --parent /work/wt/base61")
     args = ap.parse_args(argv)
+    if args.parent:
+        return _compare_with_parent(args)
     torch.manual_seed(0)
     for build in BUILDERS:
         try:
@@ -928,6 +939,35 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "w") as f:
             json.dump(records, f, indent=1)
     return 1 if n_bad else 0
+
+
+def _compare_with_parent(args: argparse.Namespace) -> int:
+    """This script on ``args.parent``'s svblur and on this tree's, one subprocess each; both summaries,
+    and per entry point the calls that are bad in each."""
+    import subprocess
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    summaries: dict[str, list[dict[str, str]]] = {}
+    for label, tree in (("parent", os.path.abspath(args.parent)), ("this tree", here)):
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+            out = f.name
+        cmd = [sys.executable, os.path.abspath(__file__), "--json", out, "--timeout", str(args.timeout)]
+        cmd += ["--only", args.only] if args.only else []
+        env = {**os.environ, "PYTHONPATH": tree + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        run = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tempfile.gettempdir())
+        print(f"{label} ({tree}): {run.stdout.strip().splitlines()[-1] if run.stdout.strip() else run.stderr[-500:]}")
+        with open(out) as f:
+            summaries[label] = json.load(f)
+        os.unlink(out)
+    by_entry: dict[str, list[int]] = {}
+    for i, label in enumerate(summaries):
+        for r in summaries[label]:
+            by_entry.setdefault(r["entry"], [0, 0])[i] += r["outcome"] != "good"
+    print("\nbad calls per entry point (parent -> this tree):")
+    for entry, (a, b) in sorted(by_entry.items(), key=lambda e: (-e[1][0], e[0])):
+        if a or b:
+            print(f"  {entry}: {a} -> {b}")
+    return 1 if any(b for _, b in by_entry.values()) else 0
 
 
 if __name__ == "__main__":

@@ -26,8 +26,8 @@ from torch import Tensor
 
 from .._checks import (
     check_finite,
-    check_has_data,
     check_float_pair,
+    check_has_data,
     check_positive_int,
     optional_float,
     require_finite_float,

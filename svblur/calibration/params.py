@@ -183,5 +183,5 @@ def known_geometry(lens: Any, aperture_radius: float | None, pupil_magnification
                         "aperture_radius=, pupil_magnification=, z1=, z2=")
     for n, v in zip(("aperture_radius", "pupil_magnification", "z1", "z2"), numbers, strict=True):
         as_float64(n, v)  # a real number (a string or a list is a TypeError naming it)
-    Lens(aperture_radius=aperture_radius, pupil_magnification=pupil_magnification, z1=z1, z2=z2)  # the ranges
+    Lens(aperture_radius=aperture_radius, pupil_magnification=pupil_magnification, z1=z1, z2=z2)  # type: ignore[arg-type]  # the ranges
     return tuple(float(v) for v in numbers)  # type: ignore[return-value, arg-type]

@@ -90,7 +90,7 @@ class _CountingOperator:
         elif isinstance(op, SpatiallyVaryingBlur) or _is_polar_blur(op):
             # the data is checked finite once (_prepare_data) and the iterates stay finite: skip
             # the operator's per-call isfinite pass (a full read of the image, twice an iteration)
-            blur = op
+            blur: Any = op
             self._forward = lambda x: blur(x, check_finite=False)
             self._adjoint = lambda y: blur.adjoint(y, check_finite=False)
         elif callable(op) and callable(getattr(op, "adjoint", None)):

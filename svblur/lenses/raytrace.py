@@ -43,7 +43,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import as_float64, broadcast_shapes, check_choice, check_positive_int, finite_float64, real_values, require_finite_float
+from .._checks import (
+    as_float64,
+    broadcast_shapes,
+    check_choice,
+    check_positive_int,
+    finite_float64,
+    real_values,
+    require_finite_float,
+)
 from .._quadrature import gauss_legendre
 from ._ray_system import (  # noqa: F401 (re-exported: other modules and tests use raytrace.<name>)
     _AIM_MAPS,  # noqa: F401
