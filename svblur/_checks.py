@@ -9,7 +9,7 @@ import math
 import os
 import sys
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import torch
@@ -296,12 +296,13 @@ def check_shape(name: str, shape: object) -> tuple[int, ...]:
     return tuple(check_positive_int(f"{name}[{i}]", v) for i, v in enumerate(shape))
 
 
-def check_sequence(name: str, value: object, what: str = "numbers") -> Sequence[Any]:
-    """``value`` if it is a list, tuple or 1-D tensor (not a string), else a ``TypeError`` naming
-    ``name`` and ``what`` it should hold (before ``for v in value`` fails, or iterates a string's letters)."""
-    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, Tensor)):
+def check_sequence(name: str, value: object, what: str = "numbers") -> Iterable[Any]:
+    """``value`` if it is an iterable other than a string (a list, a tuple, a numpy array, a tensor, a
+    generator), else a ``TypeError`` naming ``name`` and ``what`` it should hold (before ``for v in value``
+    fails, or iterates a string's letters)."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
         raise TypeError(f"{name} must be a sequence of {what}, got {type(value).__name__}")
-    return value  # type: ignore[return-value]
+    return value
 
 
 def check_instance(name: str, value: object, types: type | tuple[type, ...], what: str) -> Any:

@@ -24,7 +24,7 @@ CAMERA = presets.single_lens_camera(defocus=-0.084)
 
 
 def _kernels(dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    k = torch.rand(2, 2, 5, 5, dtype=dtype, generator=torch.Generator().manual_seed(0)).to(torch.get_default_device())
+    k = torch.rand(2, 2, 5, 5, dtype=dtype, generator=torch.Generator().manual_seed(0)).to(torch.empty(0).device)
     return k / k.sum((-1, -2), keepdim=True)
 
 
@@ -263,7 +263,7 @@ def _spots() -> torch.Tensor:
     ({"aperture_radius": -1.0}, ValueError, r"aperture_radius"),
     ({"z2": 0.0}, ValueError, r"z2"),
     ({"threshold": 0.0}, ValueError, r"threshold must be a finite number > 0"),
-    ({"max_iter": -1}, ValueError, r"max_iter must be an integer >= 0"),
+    ({"max_iter": 0}, ValueError, r"max_iter must be an integer >= 1"),
     ({"max_iter": 2.5}, TypeError, r"max_iter must be an integer"),
     ({"ray_spacing": 0.0}, ValueError, r"ray_spacing"),
     ({"ray_spacing": INF}, ValueError, r"ray_spacing"),

@@ -455,7 +455,7 @@ def fit_lens(
     ray_spacing = require_finite_float("ray_spacing", ray_spacing, positive=True)
     gain = optional_float("gain", gain, positive=True)
     saturation = optional_float("saturation", saturation, positive=True)
-    max_iter = check_positive_int("max_iter", max_iter, minimum=0)
+    max_iter = check_positive_int("max_iter", max_iter)
     n_branches = check_positive_int("n_branches", n_branches)
     axis = None if axis is None else check_float_pair("axis", axis)
     init = {"B": 0.0, "C": 0.0, "D": 0.0, "E": 0.0, "F": 0.0}

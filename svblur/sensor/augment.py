@@ -486,7 +486,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         dt = compute_dtype(x.dtype)
         if cfa is not None and channels == 3:
             # sample first (one read of the kept pixels); then pick the group's samples on one channel
-            m = mosaic(x, cfa, check_finite=False).to(dt)  # the input was checked finite
+            m = mosaic(x, cfa, check_finite=False).to(dt)  # NaN/inf: refused in develop_ (its one reduction)
             m = m if idx is None else m.index_select(0, idx.to(x.device))
         else:
             m = (x if idx is None else x.index_select(0, idx.to(x.device))).to(dt, copy=True)
