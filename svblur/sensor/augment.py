@@ -19,7 +19,7 @@ import torch
 from kornia.augmentation import IntensityAugmentationBase2D
 from torch import Tensor
 
-from .._checks import check_choice, compute_dtype, require_finite_float
+from .._checks import check_choice, check_generator, check_has_data, check_sequence, compute_dtype, require_finite_float
 from .cameras import camera_sensor
 from .mosaic import (
     DEMOSAIC_METHODS,
@@ -208,7 +208,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         elif isinstance(sensors, (Sensor, str)):
             items = (sensors,)
         else:
-            items = tuple(sensors)
+            items = tuple(check_sequence("sensors", sensors, "svblur.Sensor or camera names"))
         if not items:
             raise ValueError("sensors must name at least one sensor")
         self.sensors: tuple[Sensor, ...] = tuple(
@@ -224,9 +224,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         if self.normals == "randn" and self.shot_noise != "auto":
             raise ValueError('shot_noise must be "auto" with normals="randn" (noise version 1 draws exact counts '
                              f"below 25 e-), got {shot_noise!r}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
-        self.generator = generator
+        self.generator = check_generator("generator", generator)
 
     # -- parameters -------------------------------------------------------------------------
     def _rand(self, n: int) -> Tensor:
@@ -272,6 +270,7 @@ class RandomSensor(IntensityAugmentationBase2D):
     # -- the capture --------------------------------------------------------------------------
     def apply_transform(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any],
                         transform: Tensor | None = None) -> Tensor:
+        check_has_data("input", input)
         b = input.shape[0]
         for k in ("camera_index", "iso", "exposure", "noise_seed"):
             if k not in params:
@@ -487,7 +486,7 @@ class RandomSensor(IntensityAugmentationBase2D):
         dt = compute_dtype(x.dtype)
         if cfa is not None and channels == 3:
             # sample first (one read of the kept pixels); then pick the group's samples on one channel
-            m = mosaic(x, cfa).to(dt)
+            m = mosaic(x, cfa, check_finite=False).to(dt)  # NaN/inf: refused in develop_ (its one reduction)
             m = m if idx is None else m.index_select(0, idx.to(x.device))
         else:
             m = (x if idx is None else x.index_select(0, idx.to(x.device))).to(dt, copy=True)
@@ -521,7 +520,7 @@ class RandomSensor(IntensityAugmentationBase2D):
             return img
         img = raw.sub_(black).mul_(gain).div_(per_unit)
         if cfa is not None and img.shape[1] == 1:
-            img = demosaic(img, cfa, method=self.demosaic)
+            img = demosaic(img, cfa, method=self.demosaic, check_finite=False)  # finite: made here
             if channels == 1:  # a 1-channel image through a CFA sensor keeps one channel
                 img = img.mean(1, keepdim=True)
         assert img.shape[0] == n
