@@ -63,6 +63,15 @@ LOADS = {
     "zospy/simple_system.zmx",
     "zospy/huygens_psf_asymmetric_24.1.3.zmx",
     "zospy/object_height_25.1.1.zmx",
+    # session 8: patent lenses (LensLibrary), OpticStudio 2014-2023 files in UTF-16, merit functions
+    "lenslibrary/10281683.zmx", "lenslibrary/1792917.zmx", "lenslibrary/1975678.ZMX", "lenslibrary/2076190.zmx",
+    "lenslibrary/4037934a.zmx", "lenslibrary/5852515a.zmx", "lenslibrary/6744570a.zmx", "lenslibrary/7301707.zmx",
+    "lenslibrary/7643216c.zmx", "lenslibrary/7821720a.zmx",
+    # object NA with a virtual entrance pupil in front of the object (microscope objectives)
+    "lenslibrary/2050024.zmx", "lenslibrary/5000548b.zmx", "lenslibrary/Liang2002b.zmx",
+    "optrace/UK565851-1.zmx", "optrace/zmax_49360.zmx", "patent_to_zemax/EP0770895A2-embodiment-1.zmx",
+    "skzemax/e01_new_file_and_quickfocus.zmx", "skzemax/e03_open_file_and_optimize.zmx",
+    "cots_objective/COTS-0002-12-1.zmx",
 }
 #: Files with mirrors, coordinate breaks, toroids, obscurations (issue 19): they load as
 #: non-symmetric prescriptions (tests/test_general_lensfiles.py checks them against optiland).
@@ -80,6 +89,36 @@ LOADS_GENERAL = {
     "rayoptics/folded_lenses.seq", "rayoptics/lens_reflection_test.seq", "rayoptics/mangin.seq",
     "rayoptics/paraboloid.seq", "rayoptics/paraboloid_f8.seq", "rayoptics/questar35.seq", "rayoptics/rc_f16.seq",
     "rayoptics/schmidt.seq", "rayoptics/schmidt_sph.seq", "rayoptics/threemir.seq", "rayoptics/tilt_test.seq",
+    # telescopes with obscurations and coordinate breaks, a three-mirror Shafer design, a tilted lens
+    "lenslibrary/JWST.zmx", "lenslibrary/Keck_f13.zmx", "lenslibrary/Shafer1980.zmx",
+    "skzemax/e07_TiltDecenterAndMFOperand.zmx",
+}
+#: Every other file is refused, in one line that names this (tests/data/README.md, "Load and refusal counts").
+REFUSALS = {
+    "deeplens/ef35mm_f2.0.zmx": "float by stop size (FLOA), but the stop (surface 6) has no semi-diameter",
+    "optiland/curved_reflective_grating.zmx": "a diffraction grating (TYPE DGRATING)",
+    "optiland/curved_transmission_grating.zmx": "a diffraction grating (TYPE DGRATING)",
+    "optiland/flat_transmission_grating.zmx": "a diffraction grating (TYPE DGRATING)",
+    "lenslibrary/Montero-Orille2011.zmx": "a diffraction grating (TYPE DGRATING)",
+    "lenslibrary/toroidal_grating_spectrometer.zmx": "a toroidal diffraction grating (TYPE TOROGRAT)",
+    "lenslibrary/double_amici_spect.zmx": "a tilted surface (TYPE TILTSURF)",
+    "zospy/polarization_pupil_map_24.1.3.zmx": "a Jones-matrix surface (TYPE JONESMAT)",
+    "rayoptics/CODV_65988.seq": "a diffractive surface (DIF)",
+    "zospy/Pseudophakic.zmx": "non-sequential mode (MODE NSC)",
+    "skzemax/e02_SimpleRayTrace.zmx": "non-sequential mode (MODE NSC)",
+    "rayoptics/asp46.seq": "afocal",
+    "lenslibrary/9201224.zmx": "surface 2: an EVENASPH r^2 term (PARM 1 = -4.6774e-06)",
+    "lenslibrary/Miyamoto1964.zmx": "a field angle of 90°",
+    "lenslibrary/Dyson1959.zmx": "(object NA, cone angle, working F/#, object height) of a non-symmetric system",
+    "optrace/zmax_45374.zmx": "puts the sensor in front of its vertex",  # a negative lens's virtual image
+    "lenslibrary/7558005c.zmx": "surface 6: edge thickness -2.7426 mm at height 1.9 mm",
+    # glasses no catalog here has (each message lists the close names; glass_substitutions= loads them)
+    "rayoptics/achroMangin.seq": "unknown glass 'SK19_Schott'",
+    "lenslibrary/Kidger2004.zmx": "unknown glass 'FK51'",
+    "lenslibrary/Liang2006a.zmx": "unknown glass 'COC'",
+    "lenslibrary/prism_spect.zmx": "unknown glass 'SF66'",
+    "kurvits/Nikon_1p25NA_60x_US7889433B2_MultiConfig_v2.zmx": "unknown glass 'LAH55'",
+    "kurvits/Nikon_1p4NA_100x_US6519092B2_Embodiment_2_v2.zmx": "unknown glass 'LAF7'",
 }
 
 
@@ -116,6 +155,9 @@ CORPUS_FAST = {
     "rayoptics/landscape_lens.seq",
     "rayoptics/CODV_65988_noDOE.seq",
     "optiland/one_mirror_up_45deg.zmx",
+    "lenslibrary/2050024.zmx",
+    "skzemax/e03_open_file_and_optimize.zmx",
+    "lenslibrary/Miyamoto1964.zmx",
 }
 
 
@@ -136,7 +178,13 @@ def test_every_file_loads_or_is_refused_in_one_line(path):
         with pytest.raises(ValueError) as err:
             _load(path)
         msg = str(err.value)
-        assert "\n" not in msg and path.name in msg, msg
+        assert "\n" not in msg and path.name in msg and REFUSALS[_name(path)] in msg, msg
+
+
+def test_every_file_is_listed_once():
+    names = {_name(p) for p in FILES}
+    assert not LOADS & LOADS_GENERAL and not (LOADS | LOADS_GENERAL) & set(REFUSALS)
+    assert names == LOADS | LOADS_GENERAL | set(REFUSALS), names ^ (LOADS | LOADS_GENERAL | set(REFUSALS))
 
 
 def _first_order(p: Prescription) -> list[float]:
@@ -460,11 +508,15 @@ def test_odd_asphere_round_trips_through_zemax(tmp_path):
         read_zemax_text(text.replace("PARM 1 0.0", "PARM 1 0.001", 1))
 
 
+#: The corpus files that set an asphere's r or r² term (the reader refuses them: REFUSALS).
+R2_TERM_FILES = {"lenslibrary/9201224.zmx"}
+
+
 def test_no_corpus_file_has_an_r_or_r2_asphere_term():
-    """The reader refuses EVENASPH PARM 1 (r²) and ODDASPHE PARM 1, 2 (r, r²); no real file in the
-    corpus sets them (tests/data/README.md), so none is refused for it. Scanned from the text, not
-    the reader, so a file added with such a term makes this fail and the README claim is revisited."""
-    seen = 0
+    """The reader refuses EVENASPH PARM 1 (r²) and ODDASPHE PARM 1, 2 (r, r²); only the files of
+    R2_TERM_FILES set them (tests/data/README.md). Scanned from the text, not the reader, so a file
+    added with such a term makes this fail and the README claim is revisited."""
+    seen, found = 0, set()
     for path in sorted(DATA.rglob("*")):
         if path.suffix.lower() != ".zmx":
             continue
@@ -480,9 +532,10 @@ def test_no_corpus_file_has_an_r_or_r2_asphere_term():
             elif w[0] == "PARM" and kind in ("EVENASPH", "ODDASPHE") and len(w) > 2:
                 low = {"EVENASPH": (1,), "ODDASPHE": (1, 2)}[kind]
                 seen += 1
-                if int(w[1]) in low:
-                    assert float(w[2]) == 0.0, f"{_name(path)}: {kind} PARM {w[1]} = {w[2]}"
-    assert seen > 20  # the four corpus files with EVENASPH/ODDASPHE surfaces were scanned
+                if int(w[1]) in low and float(w[2]) != 0.0:
+                    found.add(_name(path))
+    assert seen > 20  # the corpus files with EVENASPH/ODDASPHE surfaces were scanned
+    assert found == R2_TERM_FILES and R2_TERM_FILES <= set(REFUSALS)
 
 
 def _zmx(system: str = "", surface: str = "", first: str = " STOP\n CURV 0.02\n DISZ 5\n GLAS N-BK7\n") -> str:
@@ -777,3 +830,68 @@ def test_real_ray_kernels_apply_the_files_vignetting_factors():
     assert float(info.lost.mean()) > float(info0.lost.mean()) + 0.005
     rows = torch.arange(21, dtype=torch.float64) - 10
     assert abs(float((k.sum(-1) * rows).sum() - (k0.sum(-1) * rows).sum())) > 0.01  # px
+
+
+def test_merit_function_rows_are_skipped_without_a_warning():
+    """OpticStudio saves the merit function after the surfaces (``EFFL 0 2 0 0 0 0 1.0E+2 1 0 0``: an
+    unindented operand name and ten numbers); LensLibrary's 1792917 and skZemax's e03 carry one. They
+    load without the unknown-keys warning, while an unknown key of another shape still warns."""
+    for name in ("lenslibrary/1792917.zmx", "skzemax/e03_open_file_and_optimize.zmx",
+                 "cots_objective/COTS-0002-12-1.zmx"):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            Prescription.from_file(DATA / name)
+        unknown = [str(w.message) for w in caught if "keys not known" in str(w.message)]
+        assert all("EFFL" not in m and "MNCA" not in m and "CONS" not in m for m in unknown), unknown
+    text = _zmx() + "EFFL 0 1 0 0 0 0 100 1 0 0\nQWER 0 1 0 0 0 0 100 1 0 0\n"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        read_zemax_text(text)
+    assert not any("keys not known" in str(w.message) for w in caught)
+    with pytest.warns(UserWarning, match=r"keys not known to svblur, ignored: QWER \(line 15\)"):
+        read_zemax_text(_zmx() + "QWER 0 1 0 0 0 0 100 1 0\n")  # nine numbers: not an operand row
+
+
+def test_object_na_with_a_virtual_entrance_pupil():
+    """Three LensLibrary microscope objectives set OBNA with the entrance pupil imaged in front of the
+    object: the pupil diameter is the size of the cone's footprint there (before session 8 its signed
+    height, negative, and the files were refused). The paraxial marginal ray leaves the object with
+    |slope| tan(asin(NA/n0)), as Zemax defines NA = n0 sin θ, and efl and EPD are optiland 0.6.3's reading of the same files (given the same indices)."""
+    cases = {  # file: (OBNA of the file, optiland's efl and EPD)
+        "lenslibrary/2050024.zmx": (0.4, -2.597146, 0.744919),
+        "lenslibrary/5000548b.zmx": (0.25, 17.790153, 29.371001),
+        "lenslibrary/Liang2002b.zmx": (0.4, 1.494893, 4.007969),
+    }
+    for name, (na, efl, epd) in cases.items():
+        p = _load(DATA / name)
+        px = p.paraxial()
+        n0 = float(p.tensors([p.wavelength]).index[..., 0, 0])  # Liang2002b's object is in water (1.333)
+        assert float(px.object_na) == pytest.approx(n0 * math.tan(math.asin(na / n0)), rel=1e-12), name
+        assert float(px.entrance_pupil.z) + p.object_distance < 0, name  # the pupil lies before the object
+        assert float(px.efl) == pytest.approx(efl, rel=1e-6) and 2 * float(px.entrance_pupil.radius) == (
+            pytest.approx(epd, rel=1e-6)), name
+
+
+def test_numbers_of_the_new_real_files():
+    """What the files and their sources state: the EFFL targets of LensLibrary's merit functions (the
+    patents scaled to f = 100, 125 and 1 mm), the F/# and EPD the files set, OpticStudio's reading of
+    SCHOTT's lithography glasses (their GLAS lines), a patent lens at 4x reduction."""
+    from svblur.lenses.general_trace import first_order
+
+    p = _load(DATA / "lenslibrary/1792917.zmx")  # EFFL target 100, FNUM 4.5
+    assert float(p.paraxial().efl) == pytest.approx(100.0, rel=3e-3)
+    assert float(p.paraxial().f_number) == pytest.approx(4.5, rel=1e-12)
+    assert float(_load(DATA / "lenslibrary/4037934a.zmx").paraxial().efl) == pytest.approx(1.0, rel=2e-3)
+    shafer = first_order(_load(DATA / "lenslibrary/Shafer1980.zmx"))  # three mirrors, EFFL target 125
+    assert shafer.efl.flatten().tolist() == pytest.approx([125.0, 125.0], rel=1e-6)
+    e01 = _load(DATA / "skzemax/e01_new_file_and_quickfocus.zmx")  # a 400 mm F/10 singlet, ENPD 40
+    assert (float(e01.paraxial().efl), float(e01.paraxial().f_number)) == pytest.approx((400.0, 10.0), rel=1e-4)
+    # EP0770895A2: a mask-to-wafer projection lens (OBNA 0.184 on the mask) at 4x reduction
+    ep = _load(DATA / "patent_to_zemax/EP0770895A2-embodiment-1.zmx")
+    assert float(ep.paraxial().magnification) == pytest.approx(-0.25, abs=2e-3)
+    # SCHOTT's Lithosil Q and Lithotec CaF2 (the Kurvits objectives' GLAS lines: 1.4585/67.8, 1.43384927882/94.9958544133)
+    lam = torch.tensor([0.5875618e-3, 0.4861327e-3, 0.6562725e-3], dtype=torch.float64)
+    for name, nd, vd, tol in (("LITHOSIL-Q", 1.4585, 67.8, (5e-5, 0.05)),
+                              ("LITHOTEC-CAF2", 1.43384927882, 94.9958544133, (1e-6, 1e-3))):
+        n_d, n_f, n_c = refractive_index(name, lam).tolist()
+        assert n_d == pytest.approx(nd, abs=tol[0]) and (n_d - 1) / (n_f - n_c) == pytest.approx(vd, abs=tol[1])

@@ -323,6 +323,11 @@ GLASS_ALIASES: dict[str, tuple[str, str]] = {
     "SIO2": ("CRYSTAL:F_SILICA", "fused silica (chemical name)"),
     "C79-80": ("CRYSTAL:F_SILICA", "Corning 7980 HPFS fused silica (OpticStudio CORNING catalog)"),
     "CALCIUMFLUORIDE": ("CRYSTAL:CAF2", "calcium fluoride"),
+    # SCHOTT's lithography grades (withdrawn; OpticStudio's SCHOTT catalog keeps them): the same materials.
+    # Their GLAS lines in real files give n_d 1.4585, V_d 67.8 and n_d 1.43384927882, V_d 94.9958544133
+    # (Kurvits et al.'s microscope objectives), F_SILICA's and CAF2's to the digits given
+    "LITHOSIL-Q": ("CRYSTAL:F_SILICA", "SCHOTT Lithosil Q, fused silica"),
+    "LITHOTEC-CAF2": ("CRYSTAL:CAF2", "SCHOTT Lithotec CaF2, calcium fluoride"),
     "AL2O3": ("CRYSTAL:SAPPHIRE", "sapphire (chemical name; ordinary ray)"),
     "SI": ("INFRARED:SILICON", "silicon (chemical name)"),
     "GE": ("INFRARED:GERMANIUM", "germanium (chemical name)"),

@@ -66,6 +66,10 @@ other surface type, gradient index, non-sequential mode (``MODE NSC``, ``NSOB`` 
 telecentric object space; object NA, cone angle, working F/# and object-height fields of a
 non-symmetric file.
 
+Skipped without a warning: the merit function's operand rows (an unindented four-letter name and
+ten numbers, after the surfaces: ``EFFL 0 1 0 0 0 0 100 1 0 0``), which change nothing svblur
+computes.
+
 Warnings point at the caller's line and are emitted once per cause.
 """
 
@@ -132,6 +136,8 @@ _TYPES_REFUSED = {
     "USERSURF": "a user-defined surface",
     "FZERNSAG": "a Zernike sag surface",
     "CYLINDER": "a cylinder",
+    "TOROGRAT": "a toroidal diffraction grating",
+    "JONESMAT": "a Jones-matrix surface",
 }
 _TILTS = ("DECX", "DECY", "TILX", "TILY", "TILZ", "SCAD")
 
@@ -199,6 +205,7 @@ class _Reader:
         self.gcat: list[str] | None = None
         self.unknown: dict[str, int] = {}
         self.line = 0
+        self.field_line = 0  # the last XFLN/YFLN line
 
     def fail(self, what: str, surface: _Surf | None = None, line: int | None = None) -> LensFileError:
         where = f"surface {surface.number}: " if surface is not None else ""
@@ -280,6 +287,8 @@ def read_zemax_text(
                 pass
             elif cur is not None and _surface_key(r, cur, key, toks, rest):
                 pass
+            elif _merit_operand(raw, toks):
+                pass
             elif key not in IGNORED_SYSTEM_KEYS and key not in IGNORED_SURFACE_KEYS and not key.startswith("NSO"):
                 r.unknown.setdefault(key, line_no)
         except LensFileError:
@@ -307,6 +316,22 @@ def read_zemax_text(
         raise LensFileError(f"{source}: {err}") from None
     r.log.emit()
     return p
+
+
+def _merit_operand(raw: str, toks: list[str]) -> bool:
+    """Whether a line no table knows is a row of the file's merit function (``EFFL 0 1 0 0 0 0 100 1 0 0``).
+
+    OpticStudio writes each merit-function operand after the surfaces, unindented, as its
+    four-character name and ten numbers (two integers, four data, target, weight and two more);
+    there are hundreds of operand names, so the row's shape identifies it rather than a list. An
+    operand changes nothing svblur computes, so it is skipped without a warning.
+    """
+    if raw[:1].isspace() or len(toks) != 10 or len(raw.split()[0]) != 4:
+        return False
+    try:
+        return all(math.isfinite(float(t)) for t in toks)
+    except ValueError:
+        return False
 
 
 def _system_key(r: _Reader, key: str, toks: list[str], rest: str) -> bool:
@@ -344,6 +369,8 @@ def _system_key(r: _Reader, key: str, toks: list[str], rest: str) -> bool:
         r.nwaves = int(toks[3]) if len(toks) > 3 else None
     elif key in ("XFLN", "XFLD", "YFLN", "YFLD", "VDXN", "VDYN", "VCXN", "VCYN", "VANN"):
         r.fields[key[:3] if key[:3] in ("XFL", "YFL") else key] = [r.num(t) for t in toks]
+        if key[:3] in ("XFL", "YFL"):
+            r.field_line = r.line
     elif key == "GCAT":
         r.gcat = [t.upper() for t in toks]
     elif key in ("MNUM", "ENVD"):
@@ -755,6 +782,11 @@ def _max_field(r: _Reader) -> tuple[float, tuple[FieldPoint, ...] | None]:
 def _field(r: _Reader, ftyp: int, fmax: float) -> dict[str, float]:
     """The maximum field as a Prescription keyword (object heights are resolved later)."""
     if fmax > 0 and ftyp == 0:
+        if fmax >= 90.0:  # a fisheye's full field: tan θ, the paraxial chief ray's slope, is infinite
+            raise LensFileError(
+                f"{r.source}:{r.field_line}: a field angle of {fmax:g}° (XFLN/YFLN) is not supported: svblur's field "
+                "is the paraxial chief ray's slope tan θ, which needs |θ| < 90°"
+            )
         return {"field_angle": fmax}
     if fmax > 0 and ftyp in (2, 3):
         if ftyp == 3:
@@ -842,7 +874,10 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
             raise LensFileError(f"{r.source}:{ap_line}: object-space NA {value:g} must lie in (0, n0 = {n0:g})")
         # Zemax: NA = n0 sin(theta) of the marginal ray, whose paraxial slope is tan(theta)
         slope = math.tan(math.asin(value / n0)) if kind == "obna" else math.tan(math.radians(value))
-        kw["entrance_pupil_diameter"] = 2.0 * slope * (float(px.entrance_pupil.z) + obj.disz * k)
+        # the marginal ray's height on the entrance-pupil plane; a virtual pupil in front of the object
+        # (z_EP < -object distance, as in microscope objectives traced from the specimen) gives a negative
+        # height for the same cone: the pupil's diameter is its size
+        kw["entrance_pupil_diameter"] = abs(2.0 * slope * (float(px.entrance_pupil.z) + obj.disz * k))
     elif kind == "wfno":
         kw["entrance_pupil_diameter"] = float(px.working_f_number) / value  # W ∝ 1/EPD at fixed conjugates
     if ftyp == 1 and fmax > 0:
