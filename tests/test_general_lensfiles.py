@@ -80,7 +80,27 @@ ORACLE_FILES = (
     "optiland/complicated_fold_mirrors_setup_v2.zmx", "rayoptics/HoO-V2C18Ex03.zmx", "rayoptics/HoO-V2C18Ex27.zmx",
     "rayoptics/HoO-V2C18Ex46.zmx", "rayoptics/HoO-V2C18Ex66.zmx", "rayoptics/HoO-V2C18Ex66NEW.zmx",
     "rayoptics/US05331467-1.zmx", "optiland/thorlabs_lj1598l1.zmx", "rayoptics/US08011793-1.zmx", "zospy/prism_TIR.zmx",
-)
+    "lenslibrary/JWST.zmx", "lenslibrary/Keck_f13.zmx", "lenslibrary/Shafer1980.zmx",
+)  # not skzemax/e07: test_a_tilted_element_returns_to_the_axis
+
+
+def test_a_tilted_element_returns_to_the_axis() -> None:
+    """skZemax's e07 tilts and decentres the Cooke triplet's middle element as OpticStudio's Tilt/Decenter
+    Elements tool does: a break (order 0), the element, a -1 mm dummy back to its vertex, and the inverse
+    break (order 1: the negated tilts in reverse order, then the negated decentres). Every surface after it
+    is back on the axis, unturned. (optiland 0.6.3 leaves 6e-7 rad and 5e-5 mm there, so its rays differ from
+    the element on; up to the element they agree to 4e-8 mm.)"""
+    p = _load("skzemax/e07_TiltDecenterAndMFOperand.zmx")
+    breaks = [s.frame_before for s in p.surfaces if s.coordinate_break]
+    assert [f.order for f in breaks] == [0, 1] and breaks[1].tilt_y == -breaks[0].tilt_y
+    pl = general_system(p).placement
+    eye = torch.eye(3, dtype=F64)
+    for i in range(5, len(p.surfaces)):
+        assert float((pl.rotations[i] - eye).abs().max()) < 1e-15
+        assert float(pl.origins[i][:2].abs().max()) < 1e-15
+    z = [0.0] + [float(v) for v in torch.cumsum(p.tensors().thickness.reshape(-1), 0)]
+    assert float(pl.origins[6][2]) == pytest.approx(z[6], abs=1e-12)  # the gaps after it add along the axis
+    assert float((pl.rotations[2] - eye).abs().max()) == pytest.approx(math.radians(0.0723800022075038), rel=1e-3)
 
 
 @pytest.mark.slow

@@ -349,7 +349,7 @@ def test_optiland_agrees():
     optiland = pytest.importorskip("optiland.fileio")
     from optiland.materials import IdealMaterial
 
-    checked = 0
+    checked, flipped = 0, set()
     for path in FILES:
         if _name(path) not in LOADS or _name(path) in CURVATURES_WITHOUT_RDM:  # optiland reads radii there
             continue
@@ -372,7 +372,9 @@ def test_optiland_agrees():
         def v(x: object) -> float:
             return float(np.asarray(x).ravel()[0])
 
-        ours = [float(px.efl), 2 * float(px.entrance_pupil.radius), float(px.f_number)]
+        # optiland's f2 is the rear focal length n' f (its F/# f2/EPD): cots_objective's image is in water
+        n_image = n[-1]
+        ours = [float(px.efl) * n_image, 2 * float(px.entrance_pupil.radius), float(px.f_number) * n_image]
         theirs = [v(o.paraxial.f2()) * scale, v(o.paraxial.EPD()) * scale, v(o.paraxial.FNO())]
         floating = p.entrance_pupil_diameter is None and p.f_number is None
         if floating:  # FLOA: optiland takes the stop's DIAM, a semi-diameter, for the stop's diameter
@@ -382,11 +384,44 @@ def test_optiland_agrees():
         # optiland's Seidel sums have no aspheric (A4) term, only the conic's
         aspheric = any(any(float(a) != 0 for a in srf.aspheric) for srf in p.surfaces)
         fielded = p.field_angle is not None or p.field_height is not None
-        if fielded and not floating and not aspheric and path.name != "US05831776-1.zmx":
+        # an ideal lens (PARAXIAL) adds no Seidel sums in svblur; optiland's reading of 2050024's adds to S_V
+        ideal = any(srf.focal_length is not None for srf in p.surfaces)
+        if _ftyp(path) == 3:
+            # a real image height: both programs' real chief rays of the largest field land at the same height
+            # on the image surface (svblur solves for its paraxial field; optiland for its object slope). Their
+            # Seidel fields differ: optiland's is the paraxial chief ray of that height on the image surface
+            from svblur.lenses import zemax
+
+            chief = o.trace_generic(Hx=0, Hy=1, Px=0, Py=0, wavelength=o.primary_wavelength)
+            ours_h = zemax._real_chief_height(p.replace(ray_aiming="off"), float(p.field_height))
+            assert ours_h == pytest.approx(v(chief.y) * scale, rel=1e-3), path.name  # aiming: theirs paraxial
+            if p.ray_aiming != "real":
+                assert ours_h == pytest.approx(v(chief.y) * scale, rel=1e-9), path.name
+            fielded = False
+        if fielded and not floating and not aspheric and not ideal and path.name != "US05831776-1.zmx":
             s_o = [-float(x) * scale for x in np.asarray(o.aberrations.seidels()).ravel()]
-            assert p.seidel().total.tolist() == pytest.approx(s_o, rel=1e-6, abs=1e-9 * max(map(abs, s_o))), path.name
+            ours_s = p.seidel().total.tolist()
+            if ours_s[1] * s_o[1] < 0:  # S_II and S_V are odd in each ray: a ray of the other sign flips both
+                s_o[1], s_o[4] = -s_o[1], -s_o[4]
+                flipped.add(_name(path))
+            assert ours_s == pytest.approx(s_o, rel=1e-6, abs=1e-9 * max(map(abs, s_o))), path.name
         checked += 1
     assert checked == len(LOADS - CURVATURES_WITHOUT_RDM)  # optiland reads every other file svblur loads
+    # optiland's chief ray starts at a positive object height (FTYP 1), its marginal ray with a positive slope;
+    # svblur's chief ray has a positive image height and its marginal ray meets the pupil's top edge. They
+    # differ in one ray's sign for an inverted image of an object height (EP0770895A2, m = -0.25) and for a
+    # virtual entrance pupil before the object (5000548b, Liang2002b: svblur's marginal ray slopes down)
+    assert flipped == {"patent_to_zemax/EP0770895A2-embodiment-1.zmx", "lenslibrary/5000548b.zmx",
+                       "lenslibrary/Liang2002b.zmx"}, flipped
+
+
+def _ftyp(path: Path) -> int | None:
+    from svblur.lenses.zemax import decode_zemax
+
+    if path.suffix.lower() != ".zmx":
+        return None
+    rows = [ln.split() for ln in decode_zemax(path.read_bytes()).splitlines() if ln.startswith("FTYP")]
+    return int(rows[0][1]) if rows else 0
 
 
 #: .seq files without RDM whose numbers are curvatures: svblur reads them so with a warning (read as
@@ -895,3 +930,18 @@ def test_numbers_of_the_new_real_files():
                               ("LITHOTEC-CAF2", 1.43384927882, 94.9958544133, (1e-6, 1e-3))):
         n_d, n_f, n_c = refractive_index(name, lam).tolist()
         assert n_d == pytest.approx(nd, abs=tol[0]) and (n_d - 1) / (n_f - n_c) == pytest.approx(vd, abs=tol[1])
+
+
+def test_real_image_height_fields_are_solved_by_tracing_the_chief_ray():
+    """``FTYP 3``: the file's heights are where the real chief ray (aimed as ``RAIM`` says) meets the
+    image surface. svblur's field_height is the paraxial image height whose real chief ray lands
+    there: 1.7 % above the file's 0.0556 mm in the miniature lens 4037934a (its distortion), 2.0 %
+    above 13.6 mm in US08427765 (before session 8 the file's numbers were taken as paraxial)."""
+    from svblur.lenses import zemax
+
+    for name, height, excess in (("lenslibrary/4037934a.zmx", 0.0556, 0.0171),
+                                 ("rayoptics/US08427765-1.ZMX", 13.6, 0.0195)):
+        p = _load(DATA / name)
+        assert p.ray_aiming == "real"
+        assert zemax._real_chief_height(p, float(p.field_height)) == pytest.approx(height, rel=1e-11), name
+        assert float(p.field_height) / height - 1 == pytest.approx(excess, abs=5e-4), name

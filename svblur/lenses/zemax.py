@@ -16,8 +16,8 @@ Understood:
   2 real); ``WAVM``/``WAVL``/``WWGT`` and ``PWAV``, only the first *n* wavelength slots where
   ``FTYP``'s fourth number is *n* (OpticStudio fills the others of its 24 slots with 0.55 µm,
   or leaves an earlier design's values there); ``FTYP type telecentric n_fields n_waves
-  normalisation`` (0 angle, 1 object height, 2 paraxial image height, 3 real image height read
-  as paraxial with a warning);
+  normalisation`` (0 angle, 1 object height, 2 paraxial image height, 3 real image height: the
+  paraxial height whose real chief ray lands there, solved by tracing it);
   ``XFLN``/``YFLN`` (``XFLD``/``YFLD``; the first *n_fields* values, the largest radial field
   kept); vignetting factors ``VDXN VDYN VCXN VCYN VANN`` (non-zero ones: every field is kept in
   ``Prescription.field_points`` with its factors, warned: :mod:`svblur.lenses.vignetting`
@@ -788,9 +788,7 @@ def _field(r: _Reader, ftyp: int, fmax: float) -> dict[str, float]:
                 "is the paraxial chief ray's slope tan θ, which needs |θ| < 90°"
             )
         return {"field_angle": fmax}
-    if fmax > 0 and ftyp in (2, 3):
-        if ftyp == 3:
-            r.log.add(f"{r.source}: FTYP 3 (real image height) is read as the paraxial image height")
+    if fmax > 0 and ftyp in (2, 3):  # FTYP 3: the real image height, resolved by _real_image_height
         return {"field_height": fmax * r.unit}
     if fmax > 0 and ftyp != 1:
         raise LensFileError(
@@ -853,7 +851,7 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
             f"{r.source}: telecentric object space (FTYP) is not imposed: the pupils are those of the file's stop"
         )
     if kind in ("epd", "fnum", "float") and not (ftyp == 1 and fmax > 0):
-        return _prescription(r, out, kw)
+        return _real_image_height(r, _prescription(r, out, kw), ftyp)
     # apertures and fields that need the paraxial data of a provisional lens
     if not all(s.rotationally_symmetric for s in out):
         raise LensFileError(
@@ -884,7 +882,51 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
         if not finite:
             raise LensFileError(f"{r.source}: FTYP 1 (object height) needs a finite object distance")
         kw["field_height"] = abs(float(px.magnification)) * fmax * k
-    return _prescription(r, out, kw)
+    return _real_image_height(r, _prescription(r, out, kw), ftyp)
+
+
+def _real_image_height(r: _Reader, p: Prescription, ftyp: int) -> Prescription:
+    """``FTYP 3``: the field whose real chief ray meets the image surface at the file's height.
+
+    OpticStudio's real image height is where the traced chief ray (aimed as the file's ``RAIM``
+    says) lands on the image surface; svblur's ``field_height`` is the paraxial image height on the
+    Gaussian image plane. The two differ by the lens's distortion (1 % in LensLibrary's 4037934a),
+    so the paraxial height is solved for by secant steps on one traced ray. Non-symmetric systems
+    keep the file's number as the paraxial height, with a warning.
+    """
+    if ftyp != 3 or p.field_height is None:
+        return p
+    target = float(p.field_height)
+    if not p.rotationally_symmetric:
+        r.log.add(f"{r.source}: FTYP 3 (real image height) of a non-symmetric system is read as the paraxial "
+                  "image height")
+        return p
+    y_prev, h_prev = target, _real_chief_height(p, target)
+    y = target * target / h_prev if h_prev else target
+    for _ in range(30):
+        h = _real_chief_height(p, y)
+        if not math.isfinite(h):
+            raise LensFileError(f"{r.source}: FTYP 3: no real chief ray reaches the image surface near "
+                                f"{target:g} mm (the real image height of the file's largest field)")
+        if abs(h - target) <= 1e-12 * abs(target) or h == h_prev:
+            break
+        y_prev, y, h_prev = y, y + (target - h) * (y - y_prev) / (h - h_prev), h
+    else:
+        raise LensFileError(f"{r.source}: FTYP 3: the real image height {target:g} mm was not reached "
+                            f"(the closest real chief ray lands at {h:g} mm)")
+    return p.replace(field_height=y)
+
+
+def _real_chief_height(p: Prescription, y: float) -> float:
+    """Height on the image surface of the real chief ray of paraxial image height ``y`` (NaN if lost)."""
+    import torch
+
+    from .raytrace import trace_rays  # the tracer imports this family's prescription
+
+    zero = torch.zeros(1, dtype=torch.float64)
+    tr = trace_rays(p, 0.0, y, ray_aiming="real" if p.ray_aiming == "real" else "paraxial", plane="focused",
+                    pupil=(zero, zero), wavelengths=[p.wavelength], clip=False, reference_sphere=False)
+    return float(tr.chief_y.reshape(-1)[0]) if bool(tr.chief_valid.all()) else math.nan
 
 
 def _prescription(r: _Reader, surfaces: list[Surface], kw: dict[str, Any], *, quiet: bool = False) -> Prescription:
