@@ -66,7 +66,7 @@ LOADS = {
     # session 8: patent lenses (LensLibrary), OpticStudio 2014-2023 files in UTF-16, merit functions
     "lenslibrary/10281683.zmx", "lenslibrary/1792917.zmx", "lenslibrary/1975678.ZMX", "lenslibrary/2076190.zmx",
     "lenslibrary/4037934a.zmx", "lenslibrary/5852515a.zmx", "lenslibrary/6744570a.zmx", "lenslibrary/7301707.zmx",
-    "lenslibrary/7643216c.zmx", "lenslibrary/7821720a.zmx",
+    "lenslibrary/7643216c.zmx", "lenslibrary/7821720a.zmx", "lenslibrary/7558005c.zmx",
     # object NA with a virtual entrance pupil in front of the object (microscope objectives)
     "lenslibrary/2050024.zmx", "lenslibrary/5000548b.zmx", "lenslibrary/Liang2002b.zmx",
     "optrace/UK565851-1.zmx", "optrace/zmax_49360.zmx", "patent_to_zemax/EP0770895A2-embodiment-1.zmx",
@@ -111,7 +111,6 @@ REFUSALS = {
     "lenslibrary/Miyamoto1964.zmx": "a field angle of 90°",
     "lenslibrary/Dyson1959.zmx": "(object NA, cone angle, working F/#, object height) of a non-symmetric system",
     "optrace/zmax_45374.zmx": "puts the sensor in front of its vertex",  # a negative lens's virtual image
-    "lenslibrary/7558005c.zmx": "surface 6: edge thickness -2.7426 mm at height 1.9 mm",
     # glasses no catalog here has (each message lists the close names; glass_substitutions= loads them)
     "rayoptics/achroMangin.seq": "unknown glass 'SK19_Schott'",
     "lenslibrary/Kidger2004.zmx": "unknown glass 'FK51'",
@@ -945,3 +944,26 @@ def test_real_image_height_fields_are_solved_by_tracing_the_chief_ray():
         assert p.ray_aiming == "real"
         assert zemax._real_chief_height(p, float(p.field_height)) == pytest.approx(height, rel=1e-11), name
         assert float(p.field_height) / height - 1 == pytest.approx(excess, abs=5e-4), name
+
+
+def test_a_fixed_aperture_is_checked_against_its_neighbours_drawn_one():
+    """7558005c (a cell-phone lens): surface 8 has a fixed semi-diameter of 1.9 mm, the surface before it
+    (across an air gap) the automatic 1.189 mm. Its asphere, continued to 1.9 mm, crosses surface 8
+    (edge -2.74 mm), so checking both at 1.9 mm refused the file; the gap is checked where both exist, at
+    1.189 mm, where it is positive. Two automatic apertures are not checked (EP0770895A2's overlap)."""
+    from svblur.lenses.prescription import _sag
+
+    p = _load(DATA / "lenslibrary/7558005c.zmx")
+    back, front = p.surfaces[5], p.surfaces[6]  # Zemax's surfaces 7 and 8 (svblur's messages: 6 and 7)
+    assert back.semi_diameter is None and back.drawn_semi_diameter == pytest.approx(1.189000796286)
+    assert front.semi_diameter == 1.9
+    t = p.tensors()
+    gap = float(t.thickness[..., 5])
+
+    def edge(h: float) -> float:
+        y = torch.tensor(h, dtype=torch.float64)
+        return gap + float(_sag(t, 6, y) - _sag(t, 5, y))
+
+    assert edge(1.9) == pytest.approx(-2.7426, abs=1e-4) and edge(back.drawn_semi_diameter) > 0
+    with pytest.raises(ValueError, match="surface 6: edge thickness -2.7426 mm at height 1.9 mm"):
+        p.replace(surfaces=[*p.surfaces[:5], back.replace(semi_diameter=1.9), *p.surfaces[6:]])

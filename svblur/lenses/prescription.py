@@ -985,7 +985,7 @@ class Prescription:
                     f"surface {i + 1}: negative air thickness {_fmt(th.min())} mm between two refracting surfaces "
                     f"(surfaces {i + 1} and {i + 2} would cross)"
                 )
-            h = torch.minimum(t.semi_diameter[..., i], t.semi_diameter[..., i + 1]).detach()
+            h = _edge_height(t, surfs, i)
             if bool(torch.isfinite(h).all()) and (solid or refracting):
                 edge = th + _sag(t, i + 1, h) - _sag(t, i, h)
                 if bool((edge < -1e-9).any()):
@@ -1608,6 +1608,27 @@ def _positive(name: str, value: Any) -> Value:
     if (isinstance(v, Tensor) and bool((v <= 0).any())) or (not isinstance(v, Tensor) and v <= 0):
         raise ValueError(f"{name} must be > 0, got {_fmt(v)}")
     return v
+
+
+def _edge_height(t: SurfaceTensors, surfaces: Sequence[Surface], i: int) -> Tensor:
+    """The height at which the gap after surface i is checked: the smaller semi-diameter of the two.
+
+    Only a clear (clipping) semi-diameter bounds a surface; with none on either side there is no
+    check (inf). When only one of the two has one, the other's drawn semi-diameter (a lens file's
+    automatic ``DIAM``, the beam's footprint) bounds it: checking a neighbour's larger fixed aperture
+    against it would evaluate it where it does not exist, and an asphere's polynomial can turn
+    anywhere beyond (LensLibrary's 7558005c). Two drawn ones are not checked: OpticStudio's automatic
+    apertures of a design may overlap where the surfaces are never used (three patent lenses).
+    """
+    a, b = t.semi_diameter[..., i], t.semi_diameter[..., i + 1]
+    for k, other in ((i, b), (i + 1, a)):
+        drawn = surfaces[k].drawn_semi_diameter
+        if surfaces[k].semi_diameter is None and drawn and bool(torch.isfinite(other).all()):
+            if k == i:
+                a = torch.full_like(a, float(drawn))
+            else:
+                b = torch.full_like(b, float(drawn))
+    return torch.minimum(a, b).detach()
 
 
 def _sag(t: SurfaceTensors, i: int, h: Tensor) -> Tensor:
