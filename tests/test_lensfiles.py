@@ -890,7 +890,8 @@ def test_object_na_with_a_virtual_entrance_pupil():
     """Three LensLibrary microscope objectives set OBNA with the entrance pupil imaged in front of the
     object: the pupil diameter is the size of the cone's footprint there (before session 8 its signed
     height, negative, and the files were refused). The paraxial marginal ray leaves the object with
-    |slope| tan(asin(NA/n0)), as Zemax defines NA = n0 sin θ, and efl and EPD are optiland 0.6.3's reading of the same files (given the same indices)."""
+    |slope| tan(asin(NA/n0)), as Zemax defines NA = n0 sin θ, and efl and EPD are optiland 0.6.3's
+    reading of the same files (given the same indices)."""
     cases = {  # file: (OBNA of the file, optiland's efl and EPD)
         "lenslibrary/2050024.zmx": (0.4, -2.597146, 0.744919),
         "lenslibrary/5000548b.zmx": (0.25, 17.790153, 29.371001),
@@ -923,7 +924,8 @@ def test_numbers_of_the_new_real_files():
     # EP0770895A2: a mask-to-wafer projection lens (OBNA 0.184 on the mask) at 4x reduction
     ep = _load(DATA / "patent_to_zemax/EP0770895A2-embodiment-1.zmx")
     assert float(ep.paraxial().magnification) == pytest.approx(-0.25, abs=2e-3)
-    # SCHOTT's Lithosil Q and Lithotec CaF2 (the Kurvits objectives' GLAS lines: 1.4585/67.8, 1.43384927882/94.9958544133)
+    # SCHOTT's Lithosil Q and Lithotec CaF2: the Kurvits objectives' GLAS lines give
+    # 1.4585/67.8 and 1.43384927882/94.9958544133
     lam = torch.tensor([0.5875618e-3, 0.4861327e-3, 0.6562725e-3], dtype=torch.float64)
     for name, nd, vd, tol in (("LITHOSIL-Q", 1.4585, 67.8, (5e-5, 0.05)),
                               ("LITHOTEC-CAF2", 1.43384927882, 94.9958544133, (1e-6, 1e-3))):
