@@ -72,6 +72,9 @@ LOADS = {
     "optrace/UK565851-1.zmx", "optrace/zmax_49360.zmx", "patent_to_zemax/EP0770895A2-embodiment-1.zmx",
     "skzemax/e01_new_file_and_quickfocus.zmx", "skzemax/e03_open_file_and_optimize.zmx",
     "cots_objective/COTS-0002-12-1.zmx",
+    # CODE V 10.7 files (opticspy): NAME_MAKER glasses with and without hyphens, a curvature solve, zoom data
+    "opticspy/ag_dblgauss.seq", "opticspy/ag_triplet.seq", "opticspy/cooke1.seq", "opticspy/petzval.seq",
+    "opticspy/singlet.seq", "opticspy/triplet.seq", "opticspy/XF_HW3_PB2.seq", "opticspy/test.seq",
 }
 #: Files with mirrors, coordinate breaks, toroids, obscurations (issue 19): they load as
 #: non-symmetric prescriptions (tests/test_general_lensfiles.py checks them against optiland).
@@ -118,6 +121,9 @@ REFUSALS = {
     "lenslibrary/prism_spect.zmx": "unknown glass 'SF66'",
     "kurvits/Nikon_1p25NA_60x_US7889433B2_MultiConfig_v2.zmx": "unknown glass 'LAH55'",
     "kurvits/Nikon_1p4NA_100x_US6519092B2_Embodiment_2_v2.zmx": "unknown glass 'LAF7'",
+    "opticspy/doublet.seq": "unknown glass 'BSM24_OHARA'",
+    "opticspy/triplet_stop.seq": "unknown glass 'BSM18_OHARA'",
+    "opticspy/microscope.seq": "unknown glass 'FDS30_hoya'",
 }
 
 
@@ -157,6 +163,7 @@ CORPUS_FAST = {
     "lenslibrary/2050024.zmx",
     "skzemax/e03_open_file_and_optimize.zmx",
     "lenslibrary/Miyamoto1964.zmx",
+    "opticspy/XF_HW3_PB2.seq",
 }
 
 
@@ -969,3 +976,26 @@ def test_a_fixed_aperture_is_checked_against_its_neighbours_drawn_one():
     assert edge(1.9) == pytest.approx(-2.7426, abs=1e-4) and edge(back.drawn_semi_diameter) > 0
     with pytest.raises(ValueError, match="surface 6: edge thickness -2.7426 mm at height 1.9 mm"):
         p.replace(surfaces=[*p.surfaces[:5], back.replace(semi_diameter=1.9), *p.surfaces[6:]])
+
+
+def test_codev_10_files_solves_zoom_and_makers():
+    """opticspy's CODE V 10.7 files: the singlet's curvature solve ``CUY UMY -0.1`` (its result is the S
+    command's radius: the image-space marginal slope is -0.1, F/5, efl 100 as its title's lens), zoom data
+    warned once (24 ZOO commands), a glass whose maker's catalog here lacks it named as such."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        singlet = Prescription.from_file(DATA / "opticspy/singlet.seq")
+    assert not any("not known" in str(w.message) for w in caught), [str(w.message) for w in caught]
+    px = singlet.paraxial()
+    assert float(px.marginal.u[..., -1]) == pytest.approx(-0.1, rel=1e-9)
+    assert float(px.efl) == pytest.approx(100.0, rel=1e-9) and float(px.f_number) == pytest.approx(5.0, rel=1e-9)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        zoom = Prescription.from_file(DATA / "opticspy/XF_HW3_PB2.seq")
+    assert sum("ZOO" in str(w.message) for w in caught) == 1
+    assert float(zoom.paraxial().f_number) == pytest.approx(12.0, rel=1e-9)  # FNO 12
+    with pytest.warns(UserWarning, match="'F4' is not in the HOYA catalog here; using CDGM:F4, another maker's"):
+        cooke = Prescription.from_file(DATA / "opticspy/cooke1.seq")
+    assert float(cooke.paraxial().f_number) == pytest.approx(4.5, rel=1e-9)  # 'Cooke Triplet f/4.5'
+    tri = _load(DATA / "opticspy/ag_triplet.seq")  # 'Cooke Triplet f/5.0', EPD 10
+    assert (float(tri.paraxial().efl), float(tri.paraxial().f_number)) == pytest.approx((50.0, 5.0), rel=1e-6)

@@ -22,7 +22,8 @@ commands):
   ``nnn.vvv`` (n_d = 1.nnn, V_d = vv.v), ``n:v`` (n_d:V_d).
 
 Ignored (no optical effect here): optimisation variables and solves whose results the file
-stores (``CCY THC GLC CCK PIM PIK ...``), labels (``SLB``), ``INI``, ``DER``, ``GO``, ``CUF``.
+stores (``CCY THC GLC CCK PIM PIK ...``, curvature solves ``CUY UMY -0.1``), labels (``SLB``, the colour
+labels ``CLS``), ``INI``, ``DER``, ``GO``, ``CUF``.
 Refused in one line (file and line, surface, feature): mirrors (``REFL``), decentres and tilts
 (``XDE YDE ZDE ADE BDE CDE DAR BEN REV``), diffractive surfaces (``DIF``, ``HOE``), special
 surfaces (``SPS``), obscurations and non-circular apertures (``CIR OBS``, ``REX``, ``REY``,
@@ -49,7 +50,7 @@ __all__ = ["read_codev", "read_codev_text", "codev_text", "write_codev"]
 _DIM = {"M": 1.0, "C": 10.0, "I": 25.4}
 _IGNORED = frozenset(
     "LEN INI DER GO CUF CCY THC GLC CCK PIM PIK PUX PUY PUI PUB SLB AUT END NBR WTF TOL HTB RED RDY "
-    "SPH THI DSC CVT LBL SCO SCC SDI MFR DIM_ CA EDG SAV RES".split()
+    "SPH THI DSC CVT LBL SCO SCC SDI MFR DIM_ CA EDG SAV RES CLS".split()
 )
 _REFUSED = {
     "DIF": "a diffractive surface (DIF)",
@@ -175,6 +176,7 @@ class _Seq:
         self.surfs: list[_Surf] = []
         self.image: _Surf | None = None
         self.unknown: dict[str, int] = {}
+        self.zoom_seen = False  # ZOO warns once
         self.line = 0
 
     def fail(self, what: str, s: _Surf | None = None) -> LensFileError:
@@ -254,6 +256,8 @@ def _read_codev_text(
                 pass
             elif key in _REFUSED:
                 raise q.fail(f"{_REFUSED[key]} is not supported", cur)
+            elif key in ("CUX", "CUY") and args and not _is_number(args[0]):
+                pass  # a curvature solve (CUY UMY -0.1): the file's S command holds the curvature it gave
             elif key not in _IGNORED:
                 q.unknown.setdefault(key, q.line)
         except LensFileError:
@@ -361,8 +365,10 @@ def _system_command(q: _Seq, key: str, args: list[str]) -> bool:
     elif key in ("TEM", "PRE"):
         if args and q.num(args[0]) != (20.0 if key == "TEM" else 760.0) and q.num(args[0]) != 1.0:
             q.log.add(f"{q.source}:{q.line}: {key} {args[0]} is not applied: indices are the catalogs' (20 °C, 1 atm)")
-    elif key == "ZOO":
-        q.log.add(f"{q.source}:{q.line}: zoom/multi-position data (ZOO): position 1 is read")
+    elif key == "ZOO":  # one warning for the file's zoom data (an opticspy file has 24 ZOO commands)
+        if not q.zoom_seen:
+            q.log.add(f"{q.source}:{q.line}: zoom/multi-position data (ZOO): position 1 is read")
+        q.zoom_seen = True
     else:
         return False
     return True
@@ -439,10 +445,7 @@ def _material(q: _Seq, s: _Surf, catalogs: list[str] | None, subs: dict[str, Any
             except ValueError:
                 pass
             else:
-                q.log.add(
-                    f"{q.source}:{s.glass_line}: surface {s.number}: glass maker {maker!r} is not a catalog here; "
-                    f"using {glass.qualified_name} for {name!r}"
-                )
+                q.log.add(f"{q.source}:{s.glass_line}: surface {s.number}: {_maker_fallback(stem, maker, glass)}")
                 return glass.qualified_name
         raise LensFileError(
             f"{q.source}:{s.glass_line}: {err}; or pass glass_substitutions={{name: material}}"
@@ -454,6 +457,20 @@ def _material(q: _Seq, s: _Surf, catalogs: list[str] | None, subs: dict[str, Any
         return name
     except ValueError:
         return glass.qualified_name
+
+
+def _maker_fallback(stem: str, maker: str, glass: Any) -> str:
+    """Why ``STEM_MAKER`` became ``glass``: the maker's catalog here lacks the name (or there is none)."""
+    from .glass import glass_names
+
+    makers = {n.split(":")[0] for n in glass_names()}
+    used = glass.qualified_name
+    if maker.upper() not in makers:
+        return f"glass maker {maker!r} is not a catalog here; using {used} for {stem}_{maker}"
+    if used.split(":")[0] in (maker.upper(), maker.upper() + "_LEGACY"):
+        return f"{stem!r} is not in the {maker.upper()} catalog here; using {used}, its entry for that name"
+    return (f"{stem!r} is not in the {maker.upper()} catalog here; using {used}, another maker's glass of that "
+            "name (its indices may differ from the file's maker's)")
 
 
 def _is_number(t: str) -> bool:
