@@ -104,7 +104,7 @@ _UNITS = {"MM": 1.0, "CM": 10.0, "IN": 25.4, "INCH": 25.4, "M": 1000.0, "METER":
 #: System keys that do not change the first-order or real-ray optics svblur computes
 #: (file metadata, program settings, merit functions, tolerances, drawing, field weights).
 IGNORED_SYSTEM_KEYS = frozenset(
-    "VERS NOTE AUTH PFIL LANG GFAC SDMA OMMA ROPD HYPR PICB POLS GLRS GSTD NSCD COFN PUSH BLNK TOL TOLE "
+    "VERS NOTE AUTH PFIL LANG GFAC SDMA OMMA ROPD HYPR PICB POLS GLRS GSTD NSCD COFN PUSH BLNK TOL TOLE TCMM "
     "MOFF DMFS EERA IWDP LUID ACOS STUD EFLY REAX REAY GLCB OPDX TRAC RCMF DBDT FWGN ZVDX ZVDY ZVCX ZVCY "
     "ZVAN WFNO BLNK SLAB FLAT CONF MAZH PRIM".split()
 )
