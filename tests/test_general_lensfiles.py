@@ -81,7 +81,31 @@ ORACLE_FILES = (
     "rayoptics/HoO-V2C18Ex46.zmx", "rayoptics/HoO-V2C18Ex66.zmx", "rayoptics/HoO-V2C18Ex66NEW.zmx",
     "rayoptics/US05331467-1.zmx", "optiland/thorlabs_lj1598l1.zmx", "rayoptics/US08011793-1.zmx", "zospy/prism_TIR.zmx",
     "lenslibrary/JWST.zmx", "lenslibrary/Keck_f13.zmx", "lenslibrary/Shafer1980.zmx",
-)  # not skzemax/e07: test_a_tilted_element_returns_to_the_axis
+)  # not Dyson1959 (optiland's trace of it is NaN): test_dyson_relay_images_at_unit_magnification  # not skzemax/e07: test_a_tilted_element_returns_to_the_axis
+
+
+def test_dyson_relay_images_at_unit_magnification() -> None:
+    """LensLibrary's Dyson (1959) relay: an object height field (FTYP 1) on a system with a mirror.
+    Its magnification, 1/D of the first-order matrix along the real axis, is the y–nu product of the
+    unfolded system (a mirror is a refraction into n' = -n): -1.000019 (a Dyson relay is
+    unit-magnification by design), and the field is |m| times the file's 4 mm object height."""
+    p = _load("lenslibrary/Dyson1959.zmx")
+    n = float(p.tensors([p.wavelength]).index[..., 0, 0])  # F_SILICA at 253 nm, the object's medium
+    r1, r2 = float(p.surfaces[0].radius), float(p.surfaces[1].radius)
+    t = [float(v) for v in p.tensors().thickness.reshape(-1)]
+
+    def transfer(reduced: float) -> torch.Tensor:
+        return torch.tensor([[1.0, reduced], [0.0, 1.0]], dtype=F64)
+
+    def refract(power: float) -> torch.Tensor:
+        return torch.tensor([[1.0, 0.0], [-power, 1.0]], dtype=F64)
+
+    m = (transfer(t[2] / -n) @ refract((-n + 1.0) / r1) @ transfer(t[1] / -1.0) @ refract((-1.0 - 1.0) / r2)
+         @ transfer(t[0] / 1.0) @ refract((1.0 - n) / r1) @ transfer(p.object_distance / n))
+    magnification = 1.0 / float(m[1, 1])
+    assert magnification == pytest.approx(-1.000019026, rel=1e-8)
+    assert 1.0 / float(first_order(p).matrix[3, 3]) == pytest.approx(magnification, rel=1e-12)
+    assert float(p.field_height) == pytest.approx(4.0 * abs(magnification), rel=1e-12)
 
 
 def test_a_tilted_element_returns_to_the_axis() -> None:

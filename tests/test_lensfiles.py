@@ -95,6 +95,7 @@ LOADS_GENERAL = {
     # telescopes with obscurations and coordinate breaks, a three-mirror Shafer design, a tilted lens
     "lenslibrary/JWST.zmx", "lenslibrary/Keck_f13.zmx", "lenslibrary/Shafer1980.zmx",
     "skzemax/e07_TiltDecenterAndMFOperand.zmx",
+    "lenslibrary/Dyson1959.zmx",  # an object height on a system with a mirror (session 8)
 }
 #: Every other file is refused, in one line that names this (tests/data/README.md, "Load and refusal counts").
 REFUSALS = {
@@ -112,7 +113,6 @@ REFUSALS = {
     "rayoptics/asp46.seq": "afocal",
     "lenslibrary/9201224.zmx": "surface 2: an EVENASPH r^2 term (PARM 1 = -4.6774e-06)",
     "lenslibrary/Miyamoto1964.zmx": "a field angle of 90°",
-    "lenslibrary/Dyson1959.zmx": "(object NA, cone angle, working F/#, object height) of a non-symmetric system",
     "optrace/zmax_45374.zmx": "puts the sensor in front of its vertex",  # a negative lens's virtual image
     # glasses no catalog here has (each message lists the close names; glass_substitutions= loads them)
     "rayoptics/achroMangin.seq": "unknown glass 'SK19_Schott'",

@@ -63,8 +63,9 @@ Refused: other surface tilts and decentres (``DECX``/``TILX``/``SCAD`` and an ``
 order matters: write them as coordinate breaks), biconic polynomial terms, gratings and every
 other surface type, gradient index, non-sequential mode (``MODE NSC``, ``NSOB`` objects; the
 ``NSCD`` header line of sequential files is not that), elliptical, spider and user apertures,
-telecentric object space; object NA, cone angle, working F/# and object-height fields of a
-non-symmetric file.
+telecentric object space; object NA, cone angle and working F/# of a non-symmetric file (its
+object-height field is read: the ideal image height is ``|m|`` times it, ``m = 1/D`` of the
+first-order matrix along the real axis).
 
 Skipped without a warning: the merit function's operand rows (an unindented four-letter name and
 ten numbers, after the surfaces: ``EFFL 0 1 0 0 0 0 100 1 0 0``), which change nothing svblur
@@ -854,10 +855,11 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
         return _real_image_height(r, _prescription(r, out, kw), ftyp)
     # apertures and fields that need the paraxial data of a provisional lens
     if not all(s.rotationally_symmetric for s in out):
+        if kind in ("epd", "fnum", "float") and math.isfinite(obj.disz):  # an object height (FTYP 1)
+            return _prescription(r, out, dict(kw, field_height=_general_magnification(r, out, kw) * fmax * k))
         raise LensFileError(
-            f"{r.source}:{ap_line}: this aperture or field type (object NA, cone angle, working F/#, object "
-            "height) of a non-symmetric system (mirrors, coordinate breaks, toroids) is not supported yet; "
-            "ENPD, FNUM or FLOA are"
+            f"{r.source}:{ap_line}: this aperture type (object NA, cone angle, working F/#) of a non-symmetric "
+            "system (mirrors, coordinate breaks, toroids) is not supported yet; ENPD, FNUM or FLOA are"
         )
     probe = {key: v for key, v in kw.items() if key not in ("entrance_pupil_diameter", "f_number")}
     px = _prescription(r, out, dict(probe, entrance_pupil_diameter=1.0), quiet=True).paraxial()
@@ -883,6 +885,21 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
             raise LensFileError(f"{r.source}: FTYP 1 (object height) needs a finite object distance")
         kw["field_height"] = abs(float(px.magnification)) * fmax * k
     return _real_image_height(r, _prescription(r, out, kw), ftyp)
+
+
+def _general_magnification(r: _Reader, surfaces: list[Surface], kw: dict[str, Any]) -> float:
+    """|m| of a non-symmetric system at its object plane, along its real axis (the y section).
+
+    The first-order transfer matrix from the object plane to the sensor, in reduced slopes
+    ``(y, n u)``, has determinant 1, so moving to where ``B = 0`` (the Gaussian image plane) leaves
+    ``A - B C / D = 1 / D``: the magnification is ``1 / D`` (equal to ``paraxial().magnification`` of
+    symmetric lenses to 1e-15). An object height ``h`` then has the ideal image height ``|m| h``.
+    """
+    from .general_trace import first_order  # the general tracer imports this family's prescription
+
+    probe = {key: v for key, v in kw.items() if key not in ("field_height", "field_angle")}
+    d = float(first_order(_prescription(r, surfaces, probe, quiet=True)).matrix[3, 3])
+    return abs(1.0 / d)
 
 
 def _real_image_height(r: _Reader, p: Prescription, ftyp: int) -> Prescription:
