@@ -81,7 +81,8 @@ ORACLE_FILES = (
     "rayoptics/HoO-V2C18Ex46.zmx", "rayoptics/HoO-V2C18Ex66.zmx", "rayoptics/HoO-V2C18Ex66NEW.zmx",
     "rayoptics/US05331467-1.zmx", "optiland/thorlabs_lj1598l1.zmx", "rayoptics/US08011793-1.zmx", "zospy/prism_TIR.zmx",
     "lenslibrary/JWST.zmx", "lenslibrary/Keck_f13.zmx", "lenslibrary/Shafer1980.zmx",
-)  # not Dyson1959 (optiland's trace of it is NaN): test_dyson_relay_images_at_unit_magnification  # not skzemax/e07: test_a_tilted_element_returns_to_the_axis
+)  # not Dyson1959 (optiland's trace of it is NaN: test_dyson_relay_images_at_unit_magnification)
+# nor skzemax/e07 (test_a_tilted_element_returns_to_the_axis)
 
 
 def test_dyson_relay_images_at_unit_magnification() -> None:

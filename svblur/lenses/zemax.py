@@ -861,9 +861,22 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
             f"{r.source}:{ap_line}: this aperture type (object NA, cone angle, working F/#) of a non-symmetric "
             "system (mirrors, coordinate breaks, toroids) is not supported yet; ENPD, FNUM or FLOA are"
         )
+    kw.update(_conjugate_aperture_and_field(r, out, kw, (kind, value, ap_line), ftyp, fmax, obj.disz * k))
+    return _real_image_height(r, _prescription(r, out, kw), ftyp)
+
+
+def _conjugate_aperture_and_field(
+    r: _Reader, out: list[Surface], kw: dict[str, Any], aperture: tuple[str, float, int], ftyp: int, fmax: float,
+    object_distance: float,
+) -> dict[str, float]:
+    """The EPD of an object-space NA, cone angle or working F/#, and the ideal image height of an
+    object height, from the paraxial data of a provisional lens (EPD 1) of a symmetric system."""
+    kind, value, ap_line = aperture
+    k = r.unit
     probe = {key: v for key, v in kw.items() if key not in ("entrance_pupil_diameter", "f_number")}
     px = _prescription(r, out, dict(probe, entrance_pupil_diameter=1.0), quiet=True).paraxial()
-    finite = math.isfinite(obj.disz)
+    finite = math.isfinite(object_distance)
+    got: dict[str, float] = {}
     if kind in ("obna", "cone"):
         if not finite:
             raise LensFileError(
@@ -877,14 +890,14 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
         # the marginal ray's height on the entrance-pupil plane; a virtual pupil in front of the object
         # (z_EP < -object distance, as in microscope objectives traced from the specimen) gives a negative
         # height for the same cone: the pupil's diameter is its size
-        kw["entrance_pupil_diameter"] = abs(2.0 * slope * (float(px.entrance_pupil.z) + obj.disz * k))
+        got["entrance_pupil_diameter"] = abs(2.0 * slope * (float(px.entrance_pupil.z) + object_distance))
     elif kind == "wfno":
-        kw["entrance_pupil_diameter"] = float(px.working_f_number) / value  # W ∝ 1/EPD at fixed conjugates
+        got["entrance_pupil_diameter"] = float(px.working_f_number) / value  # W ∝ 1/EPD at fixed conjugates
     if ftyp == 1 and fmax > 0:
         if not finite:
             raise LensFileError(f"{r.source}: FTYP 1 (object height) needs a finite object distance")
-        kw["field_height"] = abs(float(px.magnification)) * fmax * k
-    return _real_image_height(r, _prescription(r, out, kw), ftyp)
+        got["field_height"] = abs(float(px.magnification)) * fmax * k
+    return got
 
 
 def _general_magnification(r: _Reader, surfaces: list[Surface], kw: dict[str, Any]) -> float:
