@@ -926,6 +926,8 @@ def test_numbers_of_the_new_real_files():
     assert float(_load(DATA / "lenslibrary/4037934a.zmx").paraxial().efl) == pytest.approx(1.0, rel=2e-3)
     shafer = first_order(_load(DATA / "lenslibrary/Shafer1980.zmx"))  # three mirrors, EFFL target 125
     assert shafer.efl.flatten().tolist() == pytest.approx([125.0, 125.0], rel=1e-6)
+    edmund = _load(DATA / "optrace/zmax_49360.zmx")  # Edmund 49-360: a 25 mm dia. x 100 mm FL achromat
+    assert float(edmund.paraxial().efl) == pytest.approx(100.0, abs=0.05)
     e01 = _load(DATA / "skzemax/e01_new_file_and_quickfocus.zmx")  # a 400 mm F/10 singlet, ENPD 40
     assert (float(e01.paraxial().efl), float(e01.paraxial().f_number)) == pytest.approx((400.0, 10.0), rel=1e-4)
     # EP0770895A2: a mask-to-wafer projection lens (OBNA 0.184 on the mask) at 4x reduction
