@@ -953,8 +953,10 @@ def _real_chief_height(p: Prescription, y: float) -> float:
 
     from .raytrace import trace_rays  # the tracer imports this family's prescription
 
+    # OpticStudio's paraxial and real ray aiming both trace the chief ray to the stop's centre (paraxial
+    # aiming only scales the pupil by the paraxial stop size); with aiming off it heads for the paraxial pupil's
     zero = torch.zeros(1, dtype=torch.float64)
-    tr = trace_rays(p, 0.0, y, ray_aiming="real" if p.ray_aiming == "real" else "paraxial", plane="focused",
+    tr = trace_rays(p, 0.0, y, ray_aiming="paraxial" if p.ray_aiming == "off" else "real", plane="focused",
                     pupil=(zero, zero), wavelengths=[p.wavelength], clip=False, reference_sphere=False)
     return float(tr.chief_y.reshape(-1)[0]) if bool(tr.chief_valid.all()) else math.nan
 
