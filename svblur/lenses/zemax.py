@@ -110,9 +110,10 @@ IGNORED_SYSTEM_KEYS = frozenset(
     "ZVAN WFNO BLNK SLAB FLAT CONF MAZH PRIM".split()
 )
 #: Surface keys that do not change the optics (drawing, coatings, labels, mechanical data,
-#: solves and pickups already applied to the stored values, the mirror substrate's drawing).
+#: solves and pickups already applied to the stored values, optimisation-variable flags ``VDSZ VPAR VCON``,
+#: the mirror substrate's drawing).
 IGNORED_SURFACE_KEYS = frozenset(
-    "HIDE MIRR SLAB POPS FIMP COAT MEMA OEMA MAZH PZUP VPAR PPAR SSID VDSZ TCE BLNK NSCS FLAT "
+    "HIDE MIRR SLAB POPS FIMP COAT MEMA OEMA MAZH PZUP VPAR PPAR SSID VDSZ VCON TCE BLNK NSCS FLAT "
     "THIC CUFF ZEMT EDGE SDMA".split()
 )
 _APERTURE_REFUSED = {
