@@ -914,6 +914,18 @@ def test_object_na_with_a_virtual_entrance_pupil():
             pytest.approx(epd, rel=1e-6)), name
 
 
+def test_codev_nao_with_a_virtual_entrance_pupil():
+    """CODE V's NAO has the Zemax OBNA reading: LensLibrary's 5000548b written as a .seq with NAO 0.25
+    in place of its EPD reads back to its EPD (its entrance pupil lies 65 mm before the object)."""
+    from svblur.lenses.codev import codev_text, read_codev_text
+
+    p = _load(DATA / "lenslibrary/5000548b.zmx")
+    text = "\n".join("NAO 0.25" if ln.startswith("EPD") else ln for ln in codev_text(p).splitlines())
+    q = read_codev_text(text)
+    assert q.entrance_pupil_diameter == pytest.approx(float(p.entrance_pupil_diameter), rel=1e-12)
+    assert float(q.paraxial().efl) == pytest.approx(float(p.paraxial().efl), rel=1e-12)
+
+
 def test_numbers_of_the_new_real_files():
     """What the files and their sources state: the EFFL targets of LensLibrary's merit functions (the
     patents scaled to f = 100, 125 and 1 mm), the F/# and EPD the files set, OpticStudio's reading of

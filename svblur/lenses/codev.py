@@ -672,7 +672,9 @@ def _pupil_from_na(q: _Seq, kind: str, value: float, px: Any, od: float) -> floa
         n0 = float(px.index[..., 0])
         if not 0 < value < n0:
             raise LensFileError(f"{q.source}: object-space NA {value:g} must lie in (0, n0 = {n0:g})")
-        return 2.0 * math.tan(math.asin(value / n0)) * (float(px.entrance_pupil.z) + od)
+        # the cone's footprint on the entrance-pupil plane, which may lie in front of the object (a
+        # virtual pupil: a negative height for the same cone): the pupil's diameter is its size
+        return abs(2.0 * math.tan(math.asin(value / n0)) * (float(px.entrance_pupil.z) + od))
     # image-space NA = n' sin(theta'): the paraxial marginal slope is tan(theta'), W = 1/(2 n' u')
     nk = float(px.index[..., -1])
     if not 0 < value < nk:
