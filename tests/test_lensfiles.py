@@ -914,6 +914,23 @@ def test_object_na_with_a_virtual_entrance_pupil():
             pytest.approx(epd, rel=1e-6)), name
 
 
+def test_codev_real_image_height_is_the_real_chief_rays():
+    """CODE V's YRI is Zemax's FTYP 3: opticspy's Cooke triplet (YAN 20°) written with its real chief ray's
+    height as YRI reads back to the same paraxial field (CODE V aims the chief ray at the stop)."""
+    from svblur.lenses import zemax
+    from svblur.lenses.codev import codev_text, read_codev_text
+
+    p = _load(DATA / "opticspy/ag_triplet.seq")
+    y = float(p.paraxial().chief.y_image)
+    h = zemax._real_chief_height(p, y, "real")
+    assert abs(h / y - 1) > 1e-4  # its distortion: the two heights differ
+    lines = [ln for ln in codev_text(p.replace(field_angle=None, field_height=y)).splitlines()]
+    text = "\n".join(f"YRI 0 {h!r}" if ln.startswith("YIM") else ln for ln in lines)
+    assert "YRI" in text
+    q = read_codev_text(text)
+    assert float(q.field_height) == pytest.approx(y, rel=1e-11)
+
+
 def test_codev_nao_with_a_virtual_entrance_pupil():
     """CODE V's NAO has the Zemax OBNA reading: LensLibrary's 5000548b written as a .seq with NAO 0.25
     in place of its EPD reads back to its EPD (its entrance pupil lies 65 mm before the object)."""

@@ -9,7 +9,8 @@ commands):
   ``NAO`` (object-space NA = n₀ sin θ, as in Zemax), ``NA`` (image-space NA = n′ sin θ′: the
   paraxial marginal slope is tan θ′), ``WL`` (nm), ``REF`` (the primary, 1-based), ``WTW``,
   fields ``XAN``/``YAN`` (degrees), ``XOB``/``YOB`` (object heights), ``XIM``/``YIM``
-  (paraxial image heights), ``XRI``/``YRI`` (real image heights, read as paraxial with a
+  (paraxial image heights), ``XRI``/``YRI`` (real image heights: the paraxial height whose real chief
+  ray lands there, solved by tracing it; a non-symmetric system's read as paraxial with a
   warning), vignetting ``VUX VUY VLX VLY`` (kept per field in ``Prescription.field_points`` as
   Zemax's factors: :func:`_field`), ``TEM``/``PRE``
   (other than 20 °C / 1 atm warn), a private glass catalog ``PRV`` ... ``END`` (``PWL``
@@ -634,19 +635,19 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
         kw["field_points"] = points
     if fkind == "angle":
         kw["field_angle"] = fmax
-    elif fkind == "image":
-        kw["field_height"] = fmax * k
+    elif fkind in ("image", "real image"):
+        kw["field_height"] = fmax * k  # a real image height: resolved by _real_field
     kind, value = q.aperture or ("EPD", 0.0)
     if kind == "EPD":
         if value <= 0:
             raise LensFileError(f"{q.source}: no aperture (EPD, FNO, NAO or NA)")
         kw["entrance_pupil_diameter"] = value * k
         if fkind != "object":
-            return _checked(q, Prescription(out, **kw))
+            return _real_field(q, _checked(q, Prescription(out, **kw)), fkind)
     elif kind == "FNO":
         kw["f_number"] = value
         if fkind != "object":
-            return _checked(q, Prescription(out, **kw))
+            return _real_field(q, _checked(q, Prescription(out, **kw)), fkind)
     if not all(s.rotationally_symmetric for s in out):
         raise LensFileError(
             f"{q.source}: this aperture or field ({kind}{', object heights XOB/YOB' if fkind == 'object' else ''}) "
@@ -660,7 +661,21 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
         if math.isinf(od):
             raise LensFileError(f"{q.source}: object-height fields (XOB/YOB) need a finite object distance")
         kw["field_height"] = abs(float(px.magnification)) * fmax * k
-    return _checked(q, Prescription(out, **kw))
+    return _real_field(q, _checked(q, Prescription(out, **kw)), fkind)
+
+
+def _real_field(q: _Seq, p: Prescription, fkind: str) -> Prescription:
+    """``XRI``/``YRI``: the paraxial image height whose real chief ray (CODE V aims it at the stop's
+    centre) meets the image surface at the file's height; a non-symmetric system's is read as
+    paraxial, with a warning."""
+    if fkind != "real image" or p.field_height is None:
+        return p
+    if not p.rotationally_symmetric:
+        q.log.add(f"{q.source}: real image heights (YRI) of a non-symmetric system are read as paraxial image heights")
+        return p
+    from .zemax import paraxial_height_of_real_image_height
+
+    return p.replace(field_height=paraxial_height_of_real_image_height(p, float(p.field_height), "real", q.source))
 
 
 def _pupil_from_na(q: _Seq, kind: str, value: float, px: Any, od: float) -> float:
@@ -710,7 +725,8 @@ def _checked(q: _Seq, p: Prescription) -> Prescription:
 
 
 def _field(q: _Seq) -> tuple[str, float, tuple[FieldPoint, ...] | None]:
-    """("angle" | "object" | "image" | "", the largest radial field, the fields with their vignetting).
+    """("angle" | "object" | "image" | "real image" | "", the largest radial field, the fields with their
+    vignetting).
 
     CODE V's vignetting factors ``VUY``/``VLY`` (``VUX``/``VLX``) are the fractions of the pupil
     cut from its upper and lower (+ and −) edges: the pupil spans −(1 − VLY) .. 1 − VUY, so in
@@ -720,14 +736,12 @@ def _field(q: _Seq) -> tuple[str, float, tuple[FieldPoint, ...] | None]:
         ("angle", ("XAN", "YAN")),
         ("object", ("XOB", "YOB")),
         ("image", ("XIM", "YIM")),
-        ("image", ("XRI", "YRI")),
+        ("real image", ("XRI", "YRI")),
     ):
         if xk in q.fields or yk in q.fields:
             x, y = q.fields.get(xk, []), q.fields.get(yk, [])
             n = max(len(x), len(y))
             x, y = (x + [0.0] * n)[:n], (y + [0.0] * n)[:n]
-            if xk == "XRI":
-                q.log.add(f"{q.source}: real image heights (YRI) are read as paraxial image heights")
             fmax = max(math.hypot(a, b) for a, b in zip(x, y, strict=True))
             vig = {key: (q.fields.get(key, []) + [0.0] * n)[:n] for key in ("VUX", "VLX", "VUY", "VLY")}
             points = None

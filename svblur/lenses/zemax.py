@@ -921,43 +921,55 @@ def _real_image_height(r: _Reader, p: Prescription, ftyp: int) -> Prescription:
 
     OpticStudio's real image height is where the traced chief ray (aimed as the file's ``RAIM``
     says) lands on the image surface; svblur's ``field_height`` is the paraxial image height on the
-    Gaussian image plane. The two differ by the lens's distortion (1 % in LensLibrary's 4037934a),
-    so the paraxial height is solved for by secant steps on one traced ray. Non-symmetric systems
-    keep the file's number as the paraxial height, with a warning.
+    Gaussian image plane. The two differ by the lens's distortion (1.7 % in LensLibrary's 4037934a),
+    so the paraxial height is solved for (:func:`paraxial_height_of_real_image_height`).
+    Non-symmetric systems keep the file's number as the paraxial height, with a warning.
     """
     if ftyp != 3 or p.field_height is None:
         return p
-    target = float(p.field_height)
     if not p.rotationally_symmetric:
         r.log.add(f"{r.source}: FTYP 3 (real image height) of a non-symmetric system is read as the paraxial "
                   "image height")
         return p
-    y_prev, h_prev = target, _real_chief_height(p, target)
+    aiming = "paraxial" if p.ray_aiming == "off" else "real"
+    return p.replace(field_height=paraxial_height_of_real_image_height(p, float(p.field_height), aiming, r.source))
+
+
+def paraxial_height_of_real_image_height(p: Prescription, target: float, aiming: str, source: str) -> float:
+    """The paraxial image height whose real chief ray meets the image surface at ``target``.
+
+    Secant steps on one traced chief ray (``aiming``: ``"real"``, through the stop's centre, or
+    ``"paraxial"``, toward the paraxial entrance pupil's), to 1e-12 relative; shared by the Zemax
+    (``FTYP 3``) and CODE V (``XRI``/``YRI``) readers. A lost ray or no convergence is a
+    :class:`LensFileError` naming ``source``.
+    """
+    y_prev, h_prev = target, _real_chief_height(p, target, aiming)
     y = target * target / h_prev if h_prev else target
+    h = h_prev
     for _ in range(30):
-        h = _real_chief_height(p, y)
+        h = _real_chief_height(p, y, aiming)
         if not math.isfinite(h):
-            raise LensFileError(f"{r.source}: FTYP 3: no real chief ray reaches the image surface near "
-                                f"{target:g} mm (the real image height of the file's largest field)")
+            raise LensFileError(f"{source}: no real chief ray reaches the image surface near the real image height "
+                                f"{target:g} mm of the file's largest field")
         if abs(h - target) <= 1e-12 * abs(target) or h == h_prev:
-            break
+            return y
         y_prev, y, h_prev = y, y + (target - h) * (y - y_prev) / (h - h_prev), h
-    else:
-        raise LensFileError(f"{r.source}: FTYP 3: the real image height {target:g} mm was not reached "
-                            f"(the closest real chief ray lands at {h:g} mm)")
-    return p.replace(field_height=y)
+    raise LensFileError(f"{source}: the real image height {target:g} mm was not reached (the closest real chief ray "
+                        f"lands at {h:g} mm)")
 
 
-def _real_chief_height(p: Prescription, y: float) -> float:
-    """Height on the image surface of the real chief ray of paraxial image height ``y`` (NaN if lost)."""
+def _real_chief_height(p: Prescription, y: float, aiming: str | None = None) -> float:
+    """Height on the image surface of the real chief ray of paraxial image height ``y`` (NaN if lost);
+    ``aiming`` ``"real"`` or ``"paraxial"``, by default as the prescription's ``ray_aiming``."""
     import torch
 
     from .raytrace import trace_rays  # the tracer imports this family's prescription
 
     # OpticStudio's paraxial and real ray aiming both trace the chief ray to the stop's centre (paraxial
     # aiming only scales the pupil by the paraxial stop size); with aiming off it heads for the paraxial pupil's
+    aiming = aiming or ("paraxial" if p.ray_aiming == "off" else "real")
     zero = torch.zeros(1, dtype=torch.float64)
-    tr = trace_rays(p, 0.0, y, ray_aiming="paraxial" if p.ray_aiming == "off" else "real", plane="focused",
+    tr = trace_rays(p, 0.0, y, ray_aiming=aiming, plane="focused",
                     pupil=(zero, zero), wavelengths=[p.wavelength], clip=False, reference_sphere=False)
     return float(tr.chief_y.reshape(-1)[0]) if bool(tr.chief_valid.all()) else math.nan
 
