@@ -422,6 +422,7 @@ def test_optiland_agrees():
 
 
 def _ftyp(path: Path) -> int | None:
+    """A .zmx file's field type (FTYP's first number; 0 without one), None for a .seq file."""
     from svblur.lenses.zemax import decode_zemax
 
     if path.suffix.lower() != ".zmx":
