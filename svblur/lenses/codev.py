@@ -42,7 +42,7 @@ from typing import Any
 
 from ._messages import LensFileError, WarningLog, user_stacklevel
 from .frames import Frame
-from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, resolve_glass
+from .glass import CAUCHY_PGF, Glass, describe_material, find_glass, glass_names, normal_line_pgf, resolve_glass
 from .prescription import FieldPoint, Prescription, Surface
 from .shapes import Aperture
 
@@ -460,10 +460,8 @@ def _material(q: _Seq, s: _Surf, catalogs: list[str] | None, subs: dict[str, Any
         return glass.qualified_name
 
 
-def _maker_fallback(stem: str, maker: str, glass: Any) -> str:
+def _maker_fallback(stem: str, maker: str, glass: Glass) -> str:
     """Why ``STEM_MAKER`` became ``glass``: the maker's catalog here lacks the name (or there is none)."""
-    from .glass import glass_names
-
     makers = {n.split(":")[0] for n in glass_names()}
     used = glass.qualified_name
     if maker.upper() not in makers:
