@@ -80,7 +80,52 @@ ORACLE_FILES = (
     "optiland/complicated_fold_mirrors_setup_v2.zmx", "rayoptics/HoO-V2C18Ex03.zmx", "rayoptics/HoO-V2C18Ex27.zmx",
     "rayoptics/HoO-V2C18Ex46.zmx", "rayoptics/HoO-V2C18Ex66.zmx", "rayoptics/HoO-V2C18Ex66NEW.zmx",
     "rayoptics/US05331467-1.zmx", "optiland/thorlabs_lj1598l1.zmx", "rayoptics/US08011793-1.zmx", "zospy/prism_TIR.zmx",
-)
+    "lenslibrary/JWST.zmx", "lenslibrary/Keck_f13.zmx", "lenslibrary/Shafer1980.zmx",
+)  # not Dyson1959 (optiland's trace of it is NaN: test_dyson_relay_images_at_unit_magnification)
+# nor skzemax/e07 (test_a_tilted_element_returns_to_the_axis)
+
+
+def test_dyson_relay_images_at_unit_magnification() -> None:
+    """LensLibrary's Dyson (1959) relay: an object height field (FTYP 1) on a system with a mirror.
+    Its magnification, 1/D of the first-order matrix along the real axis, is the y–nu product of the
+    unfolded system (a mirror is a refraction into n' = -n): -1.000019 (a Dyson relay is
+    unit-magnification by design), and the field is |m| times the file's 4 mm object height."""
+    p = _load("lenslibrary/Dyson1959.zmx")
+    n = float(p.tensors([p.wavelength]).index[..., 0, 0])  # F_SILICA at 253 nm, the object's medium
+    r1, r2 = float(p.surfaces[0].radius), float(p.surfaces[1].radius)
+    t = [float(v) for v in p.tensors().thickness.reshape(-1)]
+
+    def transfer(reduced: float) -> torch.Tensor:
+        return torch.tensor([[1.0, reduced], [0.0, 1.0]], dtype=F64)
+
+    def refract(power: float) -> torch.Tensor:
+        return torch.tensor([[1.0, 0.0], [-power, 1.0]], dtype=F64)
+
+    m = (transfer(t[2] / -n) @ refract((-n + 1.0) / r1) @ transfer(t[1] / -1.0) @ refract((-1.0 - 1.0) / r2)
+         @ transfer(t[0] / 1.0) @ refract((1.0 - n) / r1) @ transfer(p.object_distance / n))
+    magnification = 1.0 / float(m[1, 1])
+    assert magnification == pytest.approx(-1.000019026, rel=1e-8)
+    assert 1.0 / float(first_order(p).matrix[3, 3]) == pytest.approx(magnification, rel=1e-12)
+    assert float(p.field_height) == pytest.approx(4.0 * abs(magnification), rel=1e-12)
+
+
+def test_a_tilted_element_returns_to_the_axis() -> None:
+    """skZemax's e07 tilts and decentres the Cooke triplet's middle element as OpticStudio's Tilt/Decenter
+    Elements tool does: a break (order 0), the element, a -1 mm dummy back to its vertex, and the inverse
+    break (order 1: the negated tilts in reverse order, then the negated decentres). Every surface after it
+    is back on the axis, unturned. (optiland 0.6.3 leaves 6e-7 rad and 5e-5 mm there, so its rays differ from
+    the element on; up to the element they agree to 4e-8 mm.)"""
+    p = _load("skzemax/e07_TiltDecenterAndMFOperand.zmx")
+    breaks = [s.frame_before for s in p.surfaces if s.coordinate_break]
+    assert [f.order for f in breaks] == [0, 1] and breaks[1].tilt_y == -breaks[0].tilt_y
+    pl = general_system(p).placement
+    eye = torch.eye(3, dtype=F64)
+    for i in range(5, len(p.surfaces)):
+        assert float((pl.rotations[i] - eye).abs().max()) < 1e-15
+        assert float(pl.origins[i][:2].abs().max()) < 1e-15
+    z = [0.0] + [float(v) for v in torch.cumsum(p.tensors().thickness.reshape(-1), 0)]
+    assert float(pl.origins[6][2]) == pytest.approx(z[6], abs=1e-12)  # the gaps after it add along the axis
+    assert float((pl.rotations[2] - eye).abs().max()) == pytest.approx(math.radians(0.0723800022075038), rel=1e-3)
 
 
 @pytest.mark.slow

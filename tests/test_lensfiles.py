@@ -63,6 +63,18 @@ LOADS = {
     "zospy/simple_system.zmx",
     "zospy/huygens_psf_asymmetric_24.1.3.zmx",
     "zospy/object_height_25.1.1.zmx",
+    # session 8: patent lenses (LensLibrary), OpticStudio 2014-2023 files in UTF-16, merit functions
+    "lenslibrary/10281683.zmx", "lenslibrary/1792917.zmx", "lenslibrary/1975678.ZMX", "lenslibrary/2076190.zmx",
+    "lenslibrary/4037934a.zmx", "lenslibrary/5852515a.zmx", "lenslibrary/6744570a.zmx", "lenslibrary/7301707.zmx",
+    "lenslibrary/7643216c.zmx", "lenslibrary/7821720a.zmx", "lenslibrary/7558005c.zmx",
+    # object NA with a virtual entrance pupil in front of the object (microscope objectives)
+    "lenslibrary/2050024.zmx", "lenslibrary/5000548b.zmx", "lenslibrary/Liang2002b.zmx",
+    "optrace/UK565851-1.zmx", "optrace/zmax_49360.zmx", "patent_to_zemax/EP0770895A2-embodiment-1.zmx",
+    "skzemax/e01_new_file_and_quickfocus.zmx", "skzemax/e03_open_file_and_optimize.zmx",
+    "cots_objective/COTS-0002-12-1.zmx",
+    # CODE V 10.7 files (opticspy): NAME_MAKER glasses with and without hyphens, a curvature solve, zoom data
+    "opticspy/ag_dblgauss.seq", "opticspy/ag_triplet.seq", "opticspy/cooke1.seq", "opticspy/petzval.seq",
+    "opticspy/singlet.seq", "opticspy/triplet.seq", "opticspy/XF_HW3_PB2.seq", "opticspy/test.seq",
 }
 #: Files with mirrors, coordinate breaks, toroids, obscurations (issue 19): they load as
 #: non-symmetric prescriptions (tests/test_general_lensfiles.py checks them against optiland).
@@ -80,6 +92,38 @@ LOADS_GENERAL = {
     "rayoptics/folded_lenses.seq", "rayoptics/lens_reflection_test.seq", "rayoptics/mangin.seq",
     "rayoptics/paraboloid.seq", "rayoptics/paraboloid_f8.seq", "rayoptics/questar35.seq", "rayoptics/rc_f16.seq",
     "rayoptics/schmidt.seq", "rayoptics/schmidt_sph.seq", "rayoptics/threemir.seq", "rayoptics/tilt_test.seq",
+    # telescopes with obscurations and coordinate breaks, a three-mirror Shafer design, a tilted lens
+    "lenslibrary/JWST.zmx", "lenslibrary/Keck_f13.zmx", "lenslibrary/Shafer1980.zmx",
+    "skzemax/e07_TiltDecenterAndMFOperand.zmx",
+    "lenslibrary/Dyson1959.zmx",  # an object height on a system with a mirror (session 8)
+}
+#: Every other file is refused, in one line that names this (tests/data/README.md, "Load and refusal counts").
+REFUSALS = {
+    "deeplens/ef35mm_f2.0.zmx": "float by stop size (FLOA), but the stop (surface 6) has no semi-diameter",
+    "optiland/curved_reflective_grating.zmx": "a diffraction grating (TYPE DGRATING)",
+    "optiland/curved_transmission_grating.zmx": "a diffraction grating (TYPE DGRATING)",
+    "optiland/flat_transmission_grating.zmx": "a diffraction grating (TYPE DGRATING)",
+    "lenslibrary/Montero-Orille2011.zmx": "a diffraction grating (TYPE DGRATING)",
+    "lenslibrary/toroidal_grating_spectrometer.zmx": "a toroidal diffraction grating (TYPE TOROGRAT)",
+    "lenslibrary/double_amici_spect.zmx": "a tilted surface (TYPE TILTSURF)",
+    "zospy/polarization_pupil_map_24.1.3.zmx": "a Jones-matrix surface (TYPE JONESMAT)",
+    "rayoptics/CODV_65988.seq": "a diffractive surface (DIF)",
+    "zospy/Pseudophakic.zmx": "non-sequential mode (MODE NSC)",
+    "skzemax/e02_SimpleRayTrace.zmx": "non-sequential mode (MODE NSC)",
+    "rayoptics/asp46.seq": "afocal",
+    "lenslibrary/9201224.zmx": "surface 2: an EVENASPH r^2 term (PARM 1 = -4.6774e-06)",
+    "lenslibrary/Miyamoto1964.zmx": "a field angle of 90°",
+    "optrace/zmax_45374.zmx": "puts the sensor in front of its vertex",  # a negative lens's virtual image
+    # glasses no catalog here has (each message lists the close names; glass_substitutions= loads them)
+    "rayoptics/achroMangin.seq": "unknown glass 'SK19_Schott'",
+    "lenslibrary/Kidger2004.zmx": "unknown glass 'FK51'",
+    "lenslibrary/Liang2006a.zmx": "unknown glass 'COC'",
+    "lenslibrary/prism_spect.zmx": "unknown glass 'SF66'",
+    "kurvits/Nikon_1p25NA_60x_US7889433B2_MultiConfig_v2.zmx": "unknown glass 'LAH55'",
+    "kurvits/Nikon_1p4NA_100x_US6519092B2_Embodiment_2_v2.zmx": "unknown glass 'LAF7'",
+    "opticspy/doublet.seq": "unknown glass 'BSM24_OHARA'",
+    "opticspy/triplet_stop.seq": "unknown glass 'BSM18_OHARA'",
+    "opticspy/microscope.seq": "unknown glass 'FDS30_hoya'",
 }
 
 
@@ -116,6 +160,10 @@ CORPUS_FAST = {
     "rayoptics/landscape_lens.seq",
     "rayoptics/CODV_65988_noDOE.seq",
     "optiland/one_mirror_up_45deg.zmx",
+    "lenslibrary/2050024.zmx",
+    "skzemax/e03_open_file_and_optimize.zmx",
+    "lenslibrary/Miyamoto1964.zmx",
+    "opticspy/XF_HW3_PB2.seq",
 }
 
 
@@ -136,7 +184,13 @@ def test_every_file_loads_or_is_refused_in_one_line(path):
         with pytest.raises(ValueError) as err:
             _load(path)
         msg = str(err.value)
-        assert "\n" not in msg and path.name in msg, msg
+        assert "\n" not in msg and path.name in msg and REFUSALS[_name(path)] in msg, msg
+
+
+def test_every_file_is_listed_once():
+    names = {_name(p) for p in FILES}
+    assert not LOADS & LOADS_GENERAL and not (LOADS | LOADS_GENERAL) & set(REFUSALS)
+    assert names == LOADS | LOADS_GENERAL | set(REFUSALS), names ^ (LOADS | LOADS_GENERAL | set(REFUSALS))
 
 
 def _first_order(p: Prescription) -> list[float]:
@@ -301,7 +355,7 @@ def test_optiland_agrees():
     optiland = pytest.importorskip("optiland.fileio")
     from optiland.materials import IdealMaterial
 
-    checked = 0
+    checked, flipped = 0, set()
     for path in FILES:
         if _name(path) not in LOADS or _name(path) in CURVATURES_WITHOUT_RDM:  # optiland reads radii there
             continue
@@ -324,7 +378,9 @@ def test_optiland_agrees():
         def v(x: object) -> float:
             return float(np.asarray(x).ravel()[0])
 
-        ours = [float(px.efl), 2 * float(px.entrance_pupil.radius), float(px.f_number)]
+        # optiland's f2 is the rear focal length n' f (its F/# f2/EPD): cots_objective's image is in water
+        n_image = n[-1]
+        ours = [float(px.efl) * n_image, 2 * float(px.entrance_pupil.radius), float(px.f_number) * n_image]
         theirs = [v(o.paraxial.f2()) * scale, v(o.paraxial.EPD()) * scale, v(o.paraxial.FNO())]
         floating = p.entrance_pupil_diameter is None and p.f_number is None
         if floating:  # FLOA: optiland takes the stop's DIAM, a semi-diameter, for the stop's diameter
@@ -334,11 +390,45 @@ def test_optiland_agrees():
         # optiland's Seidel sums have no aspheric (A4) term, only the conic's
         aspheric = any(any(float(a) != 0 for a in srf.aspheric) for srf in p.surfaces)
         fielded = p.field_angle is not None or p.field_height is not None
-        if fielded and not floating and not aspheric and path.name != "US05831776-1.zmx":
+        # an ideal lens (PARAXIAL) adds no Seidel sums in svblur; optiland's reading of 2050024's adds to S_V
+        ideal = any(srf.focal_length is not None for srf in p.surfaces)
+        if _ftyp(path) == 3:
+            # a real image height: both programs' real chief rays of the largest field land at the same height
+            # on the image surface (svblur solves for its paraxial field; optiland for its object slope). Their
+            # Seidel fields differ: optiland's is the paraxial chief ray of that height on the image surface
+            from svblur.lenses import zemax
+
+            chief = o.trace_generic(Hx=0, Hy=1, Px=0, Py=0, wavelength=o.primary_wavelength)
+            ours_h = zemax._real_chief_height(p.replace(ray_aiming="off"), float(p.field_height))
+            assert ours_h == pytest.approx(v(chief.y) * scale, rel=1e-3), path.name  # aiming: theirs paraxial
+            if p.ray_aiming != "real":
+                assert ours_h == pytest.approx(v(chief.y) * scale, rel=1e-9), path.name
+            fielded = False
+        if fielded and not floating and not aspheric and not ideal and path.name != "US05831776-1.zmx":
             s_o = [-float(x) * scale for x in np.asarray(o.aberrations.seidels()).ravel()]
-            assert p.seidel().total.tolist() == pytest.approx(s_o, rel=1e-6, abs=1e-9 * max(map(abs, s_o))), path.name
+            ours_s = p.seidel().total.tolist()
+            if ours_s[1] * s_o[1] < 0:  # S_II and S_V are odd in each ray: a ray of the other sign flips both
+                s_o[1], s_o[4] = -s_o[1], -s_o[4]
+                flipped.add(_name(path))
+            assert ours_s == pytest.approx(s_o, rel=1e-6, abs=1e-9 * max(map(abs, s_o))), path.name
         checked += 1
     assert checked == len(LOADS - CURVATURES_WITHOUT_RDM)  # optiland reads every other file svblur loads
+    # optiland's chief ray starts at a positive object height (FTYP 1), its marginal ray with a positive slope;
+    # svblur's chief ray has a positive image height and its marginal ray meets the pupil's top edge. They
+    # differ in one ray's sign for an inverted image of an object height (EP0770895A2, m = -0.25) and for a
+    # virtual entrance pupil before the object (5000548b, Liang2002b: svblur's marginal ray slopes down)
+    assert flipped == {"patent_to_zemax/EP0770895A2-embodiment-1.zmx", "lenslibrary/5000548b.zmx",
+                       "lenslibrary/Liang2002b.zmx"}, flipped
+
+
+def _ftyp(path: Path) -> int | None:
+    """A .zmx file's field type (FTYP's first number; 0 without one), None for a .seq file."""
+    from svblur.lenses.zemax import decode_zemax
+
+    if path.suffix.lower() != ".zmx":
+        return None
+    rows = [ln.split() for ln in decode_zemax(path.read_bytes()).splitlines() if ln.startswith("FTYP")]
+    return int(rows[0][1]) if rows else 0
 
 
 #: .seq files without RDM whose numbers are curvatures: svblur reads them so with a warning (read as
@@ -460,11 +550,15 @@ def test_odd_asphere_round_trips_through_zemax(tmp_path):
         read_zemax_text(text.replace("PARM 1 0.0", "PARM 1 0.001", 1))
 
 
+#: The corpus files that set an asphere's r or r² term (the reader refuses them: REFUSALS).
+R2_TERM_FILES = {"lenslibrary/9201224.zmx"}
+
+
 def test_no_corpus_file_has_an_r_or_r2_asphere_term():
-    """The reader refuses EVENASPH PARM 1 (r²) and ODDASPHE PARM 1, 2 (r, r²); no real file in the
-    corpus sets them (tests/data/README.md), so none is refused for it. Scanned from the text, not
-    the reader, so a file added with such a term makes this fail and the README claim is revisited."""
-    seen = 0
+    """The reader refuses EVENASPH PARM 1 (r²) and ODDASPHE PARM 1, 2 (r, r²); only the files of
+    R2_TERM_FILES set them (tests/data/README.md). Scanned from the text, not the reader, so a file
+    added with such a term makes this fail and the README claim is revisited."""
+    seen, found = 0, set()
     for path in sorted(DATA.rglob("*")):
         if path.suffix.lower() != ".zmx":
             continue
@@ -480,9 +574,10 @@ def test_no_corpus_file_has_an_r_or_r2_asphere_term():
             elif w[0] == "PARM" and kind in ("EVENASPH", "ODDASPHE") and len(w) > 2:
                 low = {"EVENASPH": (1,), "ODDASPHE": (1, 2)}[kind]
                 seen += 1
-                if int(w[1]) in low:
-                    assert float(w[2]) == 0.0, f"{_name(path)}: {kind} PARM {w[1]} = {w[2]}"
-    assert seen > 20  # the four corpus files with EVENASPH/ODDASPHE surfaces were scanned
+                if int(w[1]) in low and float(w[2]) != 0.0:
+                    found.add(_name(path))
+    assert seen > 20  # the corpus files with EVENASPH/ODDASPHE surfaces were scanned
+    assert found == R2_TERM_FILES and R2_TERM_FILES <= set(REFUSALS)
 
 
 def _zmx(system: str = "", surface: str = "", first: str = " STOP\n CURV 0.02\n DISZ 5\n GLAS N-BK7\n") -> str:
@@ -777,3 +872,162 @@ def test_real_ray_kernels_apply_the_files_vignetting_factors():
     assert float(info.lost.mean()) > float(info0.lost.mean()) + 0.005
     rows = torch.arange(21, dtype=torch.float64) - 10
     assert abs(float((k.sum(-1) * rows).sum() - (k0.sum(-1) * rows).sum())) > 0.01  # px
+
+
+def test_merit_function_rows_are_skipped_without_a_warning():
+    """OpticStudio saves the merit function after the surfaces (``EFFL 0 2 0 0 0 0 1.0E+2 1 0 0``: an
+    unindented operand name and ten numbers); LensLibrary's 1792917 and skZemax's e03 carry one. They
+    load without the unknown-keys warning, while an unknown key of another shape still warns."""
+    for name in ("lenslibrary/1792917.zmx", "skzemax/e03_open_file_and_optimize.zmx",
+                 "cots_objective/COTS-0002-12-1.zmx"):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            Prescription.from_file(DATA / name)
+        unknown = [str(w.message) for w in caught if "keys not known" in str(w.message)]
+        assert all("EFFL" not in m and "MNCA" not in m and "CONS" not in m for m in unknown), unknown
+    text = _zmx() + "EFFL 0 1 0 0 0 0 100 1 0 0\nQWER 0 1 0 0 0 0 100 1 0 0\n"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        read_zemax_text(text)
+    assert not any("keys not known" in str(w.message) for w in caught)
+    with pytest.warns(UserWarning, match=r"keys not known to svblur, ignored: QWER \(line 15\)"):
+        read_zemax_text(_zmx() + "QWER 0 1 0 0 0 0 100 1 0\n")  # nine numbers: not an operand row
+
+
+def test_object_na_with_a_virtual_entrance_pupil():
+    """Three LensLibrary microscope objectives set OBNA with the entrance pupil imaged in front of the
+    object: the pupil diameter is the size of the cone's footprint there (before session 8 its signed
+    height, negative, and the files were refused). The paraxial marginal ray leaves the object with
+    |slope| tan(asin(NA/n0)), as Zemax defines NA = n0 sin θ, and efl and EPD are optiland 0.6.3's
+    reading of the same files (given the same indices)."""
+    cases = {  # file: (OBNA of the file, optiland's efl and EPD)
+        "lenslibrary/2050024.zmx": (0.4, -2.597146, 0.744919),
+        "lenslibrary/5000548b.zmx": (0.25, 17.790153, 29.371001),
+        "lenslibrary/Liang2002b.zmx": (0.4, 1.494893, 4.007969),
+    }
+    for name, (na, efl, epd) in cases.items():
+        p = _load(DATA / name)
+        px = p.paraxial()
+        n0 = float(p.tensors([p.wavelength]).index[..., 0, 0])  # Liang2002b's object is in water (1.333)
+        assert float(px.object_na) == pytest.approx(n0 * math.tan(math.asin(na / n0)), rel=1e-12), name
+        assert float(px.entrance_pupil.z) + p.object_distance < 0, name  # the pupil lies before the object
+        assert float(px.efl) == pytest.approx(efl, rel=1e-6) and 2 * float(px.entrance_pupil.radius) == (
+            pytest.approx(epd, rel=1e-6)), name
+
+
+def test_codev_real_image_height_is_the_real_chief_rays():
+    """CODE V's YRI is Zemax's FTYP 3: opticspy's Cooke triplet (YAN 20°) written with its real chief ray's
+    height as YRI reads back to the same paraxial field (CODE V aims the chief ray at the stop)."""
+    from svblur.lenses import zemax
+    from svblur.lenses.codev import codev_text, read_codev_text
+
+    p = _load(DATA / "opticspy/ag_triplet.seq")
+    y = float(p.paraxial().chief.y_image)
+    h = zemax._real_chief_height(p, y, "real")
+    assert abs(h / y - 1) > 1e-4  # its distortion: the two heights differ
+    lines = [ln for ln in codev_text(p.replace(field_angle=None, field_height=y)).splitlines()]
+    text = "\n".join(f"YRI 0 {h!r}" if ln.startswith("YIM") else ln for ln in lines)
+    assert "YRI" in text
+    q = read_codev_text(text)
+    assert float(q.field_height) == pytest.approx(y, rel=1e-11)
+
+
+def test_codev_nao_with_a_virtual_entrance_pupil():
+    """CODE V's NAO has the Zemax OBNA reading: LensLibrary's 5000548b written as a .seq with NAO 0.25
+    in place of its EPD reads back to its EPD (its entrance pupil lies 65 mm before the object)."""
+    from svblur.lenses.codev import codev_text, read_codev_text
+
+    p = _load(DATA / "lenslibrary/5000548b.zmx")
+    text = "\n".join("NAO 0.25" if ln.startswith("EPD") else ln for ln in codev_text(p).splitlines())
+    q = read_codev_text(text)
+    assert q.entrance_pupil_diameter == pytest.approx(float(p.entrance_pupil_diameter), rel=1e-12)
+    assert float(q.paraxial().efl) == pytest.approx(float(p.paraxial().efl), rel=1e-12)
+
+
+def test_numbers_of_the_new_real_files():
+    """What the files and their sources state: the EFFL targets of LensLibrary's merit functions (the
+    patents scaled to f = 100, 125 and 1 mm), the F/# and EPD the files set, OpticStudio's reading of
+    SCHOTT's lithography glasses (their GLAS lines), a patent lens at 4x reduction."""
+    from svblur.lenses.general_trace import first_order
+
+    p = _load(DATA / "lenslibrary/1792917.zmx")  # EFFL target 100, FNUM 4.5
+    assert float(p.paraxial().efl) == pytest.approx(100.0, rel=3e-3)
+    assert float(p.paraxial().f_number) == pytest.approx(4.5, rel=1e-12)
+    assert float(_load(DATA / "lenslibrary/4037934a.zmx").paraxial().efl) == pytest.approx(1.0, rel=2e-3)
+    shafer = first_order(_load(DATA / "lenslibrary/Shafer1980.zmx"))  # three mirrors, EFFL target 125
+    assert shafer.efl.flatten().tolist() == pytest.approx([125.0, 125.0], rel=1e-6)
+    edmund = _load(DATA / "optrace/zmax_49360.zmx")  # Edmund 49-360: a 25 mm dia. x 100 mm FL achromat
+    assert float(edmund.paraxial().efl) == pytest.approx(100.0, abs=0.05)
+    e01 = _load(DATA / "skzemax/e01_new_file_and_quickfocus.zmx")  # a 400 mm F/10 singlet, ENPD 40
+    assert (float(e01.paraxial().efl), float(e01.paraxial().f_number)) == pytest.approx((400.0, 10.0), rel=1e-4)
+    # EP0770895A2: a mask-to-wafer projection lens (OBNA 0.184 on the mask) at 4x reduction
+    ep = _load(DATA / "patent_to_zemax/EP0770895A2-embodiment-1.zmx")
+    assert float(ep.paraxial().magnification) == pytest.approx(-0.25, abs=2e-3)
+    # SCHOTT's Lithosil Q and Lithotec CaF2: the Kurvits objectives' GLAS lines give
+    # 1.4585/67.8 and 1.43384927882/94.9958544133
+    lam = torch.tensor([0.5875618e-3, 0.4861327e-3, 0.6562725e-3], dtype=torch.float64)
+    for name, nd, vd, tol in (("LITHOSIL-Q", 1.4585, 67.8, (5e-5, 0.05)),
+                              ("LITHOTEC-CAF2", 1.43384927882, 94.9958544133, (1e-6, 1e-3))):
+        n_d, n_f, n_c = refractive_index(name, lam).tolist()
+        assert n_d == pytest.approx(nd, abs=tol[0]) and (n_d - 1) / (n_f - n_c) == pytest.approx(vd, abs=tol[1])
+
+
+def test_real_image_height_fields_are_solved_by_tracing_the_chief_ray():
+    """``FTYP 3``: the file's heights are where the real chief ray (aimed as ``RAIM`` says) meets the
+    image surface. svblur's field_height is the paraxial image height whose real chief ray lands
+    there: 1.7 % above the file's 0.0556 mm in the miniature lens 4037934a (its distortion), 2.0 %
+    above 13.6 mm in US08427765 (before session 8 the file's numbers were taken as paraxial)."""
+    from svblur.lenses import zemax
+
+    for name, height, excess in (("lenslibrary/4037934a.zmx", 0.0556, 0.0171),
+                                 ("rayoptics/US08427765-1.ZMX", 13.6, 0.0195)):
+        p = _load(DATA / name)
+        assert p.ray_aiming == "real"
+        assert zemax._real_chief_height(p, float(p.field_height)) == pytest.approx(height, rel=1e-11), name
+        assert float(p.field_height) / height - 1 == pytest.approx(excess, abs=5e-4), name
+
+
+def test_a_fixed_aperture_is_checked_against_its_neighbours_drawn_one():
+    """7558005c (a cell-phone lens): surface 8 has a fixed semi-diameter of 1.9 mm, the surface before it
+    (across an air gap) the automatic 1.189 mm. Its asphere, continued to 1.9 mm, crosses surface 8
+    (edge -2.74 mm), so checking both at 1.9 mm refused the file; the gap is checked where both exist, at
+    1.189 mm, where it is positive. Two automatic apertures are not checked (EP0770895A2's overlap)."""
+    from svblur.lenses.prescription import _sag
+
+    p = _load(DATA / "lenslibrary/7558005c.zmx")
+    back, front = p.surfaces[5], p.surfaces[6]  # Zemax's surfaces 7 and 8 (svblur's messages: 6 and 7)
+    assert back.semi_diameter is None and back.drawn_semi_diameter == pytest.approx(1.189000796286)
+    assert front.semi_diameter == 1.9
+    t = p.tensors()
+    gap = float(t.thickness[..., 5])
+
+    def edge(h: float) -> float:
+        y = torch.tensor(h, dtype=torch.float64)
+        return gap + float(_sag(t, 6, y) - _sag(t, 5, y))
+
+    assert edge(1.9) == pytest.approx(-2.7426, abs=1e-4) and edge(back.drawn_semi_diameter) > 0
+    with pytest.raises(ValueError, match="surface 6: edge thickness -2.7426 mm at height 1.9 mm"):
+        p.replace(surfaces=[*p.surfaces[:5], back.replace(semi_diameter=1.9), *p.surfaces[6:]])
+
+
+def test_codev_10_files_solves_zoom_and_makers():
+    """opticspy's CODE V 10.7 files: the singlet's curvature solve ``CUY UMY -0.1`` (its result is the S
+    command's radius: the image-space marginal slope is -0.1, F/5, efl 100 as its title's lens), zoom data
+    warned once (24 ZOO commands), a glass whose maker's catalog here lacks it named as such."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        singlet = Prescription.from_file(DATA / "opticspy/singlet.seq")
+    assert not any("not known" in str(w.message) for w in caught), [str(w.message) for w in caught]
+    px = singlet.paraxial()
+    assert float(px.marginal.u[..., -1]) == pytest.approx(-0.1, rel=1e-9)
+    assert float(px.efl) == pytest.approx(100.0, rel=1e-9) and float(px.f_number) == pytest.approx(5.0, rel=1e-9)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        zoom = Prescription.from_file(DATA / "opticspy/XF_HW3_PB2.seq")
+    assert sum("ZOO" in str(w.message) for w in caught) == 1
+    assert float(zoom.paraxial().f_number) == pytest.approx(12.0, rel=1e-9)  # FNO 12
+    with pytest.warns(UserWarning, match="'F4' is not in the HOYA catalog here; using CDGM:F4, another maker's"):
+        cooke = Prescription.from_file(DATA / "opticspy/cooke1.seq")
+    assert float(cooke.paraxial().f_number) == pytest.approx(4.5, rel=1e-9)  # 'Cooke Triplet f/4.5'
+    tri = _load(DATA / "opticspy/ag_triplet.seq")  # 'Cooke Triplet f/5.0', EPD 10
+    assert (float(tri.paraxial().efl), float(tri.paraxial().f_number)) == pytest.approx((50.0, 5.0), rel=1e-6)

@@ -9,7 +9,8 @@ commands):
   ``NAO`` (object-space NA = n₀ sin θ, as in Zemax), ``NA`` (image-space NA = n′ sin θ′: the
   paraxial marginal slope is tan θ′), ``WL`` (nm), ``REF`` (the primary, 1-based), ``WTW``,
   fields ``XAN``/``YAN`` (degrees), ``XOB``/``YOB`` (object heights), ``XIM``/``YIM``
-  (paraxial image heights), ``XRI``/``YRI`` (real image heights, read as paraxial with a
+  (paraxial image heights), ``XRI``/``YRI`` (real image heights: the paraxial height whose real chief
+  ray lands there, solved by tracing it; a non-symmetric system's read as paraxial with a
   warning), vignetting ``VUX VUY VLX VLY`` (kept per field in ``Prescription.field_points`` as
   Zemax's factors: :func:`_field`), ``TEM``/``PRE``
   (other than 20 °C / 1 atm warn), a private glass catalog ``PRV`` ... ``END`` (``PWL``
@@ -22,7 +23,8 @@ commands):
   ``nnn.vvv`` (n_d = 1.nnn, V_d = vv.v), ``n:v`` (n_d:V_d).
 
 Ignored (no optical effect here): optimisation variables and solves whose results the file
-stores (``CCY THC GLC CCK PIM PIK ...``), labels (``SLB``), ``INI``, ``DER``, ``GO``, ``CUF``.
+stores (``CCY THC GLC CCK PIM PIK ...``, curvature solves ``CUY UMY -0.1``), labels (``SLB``, the colour
+labels ``CLS``), ``INI``, ``DER``, ``GO``, ``CUF``.
 Refused in one line (file and line, surface, feature): mirrors (``REFL``), decentres and tilts
 (``XDE YDE ZDE ADE BDE CDE DAR BEN REV``), diffractive surfaces (``DIF``, ``HOE``), special
 surfaces (``SPS``), obscurations and non-circular apertures (``CIR OBS``, ``REX``, ``REY``,
@@ -40,7 +42,7 @@ from typing import Any
 
 from ._messages import LensFileError, WarningLog, user_stacklevel
 from .frames import Frame
-from .glass import CAUCHY_PGF, describe_material, find_glass, normal_line_pgf, resolve_glass
+from .glass import CAUCHY_PGF, Glass, describe_material, find_glass, glass_names, normal_line_pgf, resolve_glass
 from .prescription import FieldPoint, Prescription, Surface
 from .shapes import Aperture
 
@@ -49,7 +51,7 @@ __all__ = ["read_codev", "read_codev_text", "codev_text", "write_codev"]
 _DIM = {"M": 1.0, "C": 10.0, "I": 25.4}
 _IGNORED = frozenset(
     "LEN INI DER GO CUF CCY THC GLC CCK PIM PIK PUX PUY PUI PUB SLB AUT END NBR WTF TOL HTB RED RDY "
-    "SPH THI DSC CVT LBL SCO SCC SDI MFR DIM_ CA EDG SAV RES".split()
+    "SPH THI DSC CVT LBL SCO SCC SDI MFR DIM_ CA EDG SAV RES CLS".split()
 )
 _REFUSED = {
     "DIF": "a diffractive surface (DIF)",
@@ -175,6 +177,7 @@ class _Seq:
         self.surfs: list[_Surf] = []
         self.image: _Surf | None = None
         self.unknown: dict[str, int] = {}
+        self.zoom_seen = False  # ZOO warns once
         self.line = 0
 
     def fail(self, what: str, s: _Surf | None = None) -> LensFileError:
@@ -254,6 +257,8 @@ def _read_codev_text(
                 pass
             elif key in _REFUSED:
                 raise q.fail(f"{_REFUSED[key]} is not supported", cur)
+            elif key in ("CUX", "CUY") and args and not _is_number(args[0]):
+                pass  # a curvature solve (CUY UMY -0.1): the file's S command holds the curvature it gave
             elif key not in _IGNORED:
                 q.unknown.setdefault(key, q.line)
         except LensFileError:
@@ -361,8 +366,10 @@ def _system_command(q: _Seq, key: str, args: list[str]) -> bool:
     elif key in ("TEM", "PRE"):
         if args and q.num(args[0]) != (20.0 if key == "TEM" else 760.0) and q.num(args[0]) != 1.0:
             q.log.add(f"{q.source}:{q.line}: {key} {args[0]} is not applied: indices are the catalogs' (20 °C, 1 atm)")
-    elif key == "ZOO":
-        q.log.add(f"{q.source}:{q.line}: zoom/multi-position data (ZOO): position 1 is read")
+    elif key == "ZOO":  # one warning for the file's zoom data (an opticspy file has 24 ZOO commands)
+        if not q.zoom_seen:
+            q.log.add(f"{q.source}:{q.line}: zoom/multi-position data (ZOO): position 1 is read")
+        q.zoom_seen = True
     else:
         return False
     return True
@@ -439,10 +446,7 @@ def _material(q: _Seq, s: _Surf, catalogs: list[str] | None, subs: dict[str, Any
             except ValueError:
                 pass
             else:
-                q.log.add(
-                    f"{q.source}:{s.glass_line}: surface {s.number}: glass maker {maker!r} is not a catalog here; "
-                    f"using {glass.qualified_name} for {name!r}"
-                )
+                q.log.add(f"{q.source}:{s.glass_line}: surface {s.number}: {_maker_fallback(stem, maker, glass)}")
                 return glass.qualified_name
         raise LensFileError(
             f"{q.source}:{s.glass_line}: {err}; or pass glass_substitutions={{name: material}}"
@@ -454,6 +458,18 @@ def _material(q: _Seq, s: _Surf, catalogs: list[str] | None, subs: dict[str, Any
         return name
     except ValueError:
         return glass.qualified_name
+
+
+def _maker_fallback(stem: str, maker: str, glass: Glass) -> str:
+    """Why ``STEM_MAKER`` became ``glass``: the maker's catalog here lacks the name (or there is none)."""
+    makers = {n.split(":")[0] for n in glass_names()}
+    used = glass.qualified_name
+    if maker.upper() not in makers:
+        return f"glass maker {maker!r} is not a catalog here; using {used} for {stem}_{maker}"
+    if used.split(":")[0] in (maker.upper(), maker.upper() + "_LEGACY"):
+        return f"{stem!r} is not in the {maker.upper()} catalog here; using {used}, its entry for that name"
+    return (f"{stem!r} is not in the {maker.upper()} catalog here; using {used}, another maker's glass of that "
+            "name (its indices may differ from the file's maker's)")
 
 
 def _is_number(t: str) -> bool:
@@ -617,19 +633,19 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
         kw["field_points"] = points
     if fkind == "angle":
         kw["field_angle"] = fmax
-    elif fkind == "image":
-        kw["field_height"] = fmax * k
+    elif fkind in ("image", "real image"):
+        kw["field_height"] = fmax * k  # a real image height: resolved by _real_field
     kind, value = q.aperture or ("EPD", 0.0)
     if kind == "EPD":
         if value <= 0:
             raise LensFileError(f"{q.source}: no aperture (EPD, FNO, NAO or NA)")
         kw["entrance_pupil_diameter"] = value * k
         if fkind != "object":
-            return _checked(q, Prescription(out, **kw))
+            return _real_field(q, _checked(q, Prescription(out, **kw)), fkind)
     elif kind == "FNO":
         kw["f_number"] = value
         if fkind != "object":
-            return _checked(q, Prescription(out, **kw))
+            return _real_field(q, _checked(q, Prescription(out, **kw)), fkind)
     if not all(s.rotationally_symmetric for s in out):
         raise LensFileError(
             f"{q.source}: this aperture or field ({kind}{', object heights XOB/YOB' if fkind == 'object' else ''}) "
@@ -643,7 +659,21 @@ def _build(q: _Seq, catalogs: list[str] | None, subs: dict[str, Any], unknown: s
         if math.isinf(od):
             raise LensFileError(f"{q.source}: object-height fields (XOB/YOB) need a finite object distance")
         kw["field_height"] = abs(float(px.magnification)) * fmax * k
-    return _checked(q, Prescription(out, **kw))
+    return _real_field(q, _checked(q, Prescription(out, **kw)), fkind)
+
+
+def _real_field(q: _Seq, p: Prescription, fkind: str) -> Prescription:
+    """``XRI``/``YRI``: the paraxial image height whose real chief ray (CODE V aims it at the stop's
+    centre) meets the image surface at the file's height; a non-symmetric system's is read as
+    paraxial, with a warning."""
+    if fkind != "real image" or p.field_height is None:
+        return p
+    if not p.rotationally_symmetric:
+        q.log.add(f"{q.source}: real image heights (YRI) of a non-symmetric system are read as paraxial image heights")
+        return p
+    from .zemax import paraxial_height_of_real_image_height
+
+    return p.replace(field_height=paraxial_height_of_real_image_height(p, float(p.field_height), "real", q.source))
 
 
 def _pupil_from_na(q: _Seq, kind: str, value: float, px: Any, od: float) -> float:
@@ -655,7 +685,9 @@ def _pupil_from_na(q: _Seq, kind: str, value: float, px: Any, od: float) -> floa
         n0 = float(px.index[..., 0])
         if not 0 < value < n0:
             raise LensFileError(f"{q.source}: object-space NA {value:g} must lie in (0, n0 = {n0:g})")
-        return 2.0 * math.tan(math.asin(value / n0)) * (float(px.entrance_pupil.z) + od)
+        # the cone's footprint on the entrance-pupil plane, which may lie in front of the object (a
+        # virtual pupil: a negative height for the same cone): the pupil's diameter is its size
+        return abs(2.0 * math.tan(math.asin(value / n0)) * (float(px.entrance_pupil.z) + od))
     # image-space NA = n' sin(theta'): the paraxial marginal slope is tan(theta'), W = 1/(2 n' u')
     nk = float(px.index[..., -1])
     if not 0 < value < nk:
@@ -691,7 +723,8 @@ def _checked(q: _Seq, p: Prescription) -> Prescription:
 
 
 def _field(q: _Seq) -> tuple[str, float, tuple[FieldPoint, ...] | None]:
-    """("angle" | "object" | "image" | "", the largest radial field, the fields with their vignetting).
+    """("angle" | "object" | "image" | "real image" | "", the largest radial field, the fields with their
+    vignetting).
 
     CODE V's vignetting factors ``VUY``/``VLY`` (``VUX``/``VLX``) are the fractions of the pupil
     cut from its upper and lower (+ and −) edges: the pupil spans −(1 − VLY) .. 1 − VUY, so in
@@ -701,14 +734,12 @@ def _field(q: _Seq) -> tuple[str, float, tuple[FieldPoint, ...] | None]:
         ("angle", ("XAN", "YAN")),
         ("object", ("XOB", "YOB")),
         ("image", ("XIM", "YIM")),
-        ("image", ("XRI", "YRI")),
+        ("real image", ("XRI", "YRI")),
     ):
         if xk in q.fields or yk in q.fields:
             x, y = q.fields.get(xk, []), q.fields.get(yk, [])
             n = max(len(x), len(y))
             x, y = (x + [0.0] * n)[:n], (y + [0.0] * n)[:n]
-            if xk == "XRI":
-                q.log.add(f"{q.source}: real image heights (YRI) are read as paraxial image heights")
             fmax = max(math.hypot(a, b) for a, b in zip(x, y, strict=True))
             vig = {key: (q.fields.get(key, []) + [0.0] * n)[:n] for key in ("VUX", "VLX", "VUY", "VLY")}
             points = None

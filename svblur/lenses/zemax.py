@@ -16,8 +16,8 @@ Understood:
   2 real); ``WAVM``/``WAVL``/``WWGT`` and ``PWAV``, only the first *n* wavelength slots where
   ``FTYP``'s fourth number is *n* (OpticStudio fills the others of its 24 slots with 0.55 µm,
   or leaves an earlier design's values there); ``FTYP type telecentric n_fields n_waves
-  normalisation`` (0 angle, 1 object height, 2 paraxial image height, 3 real image height read
-  as paraxial with a warning);
+  normalisation`` (0 angle, 1 object height, 2 paraxial image height, 3 real image height: the
+  paraxial height whose real chief ray lands there, solved by tracing it);
   ``XFLN``/``YFLN`` (``XFLD``/``YFLD``; the first *n_fields* values, the largest radial field
   kept); vignetting factors ``VDXN VDYN VCXN VCYN VANN`` (non-zero ones: every field is kept in
   ``Prescription.field_points`` with its factors, warned: :mod:`svblur.lenses.vignetting`
@@ -63,8 +63,13 @@ Refused: other surface tilts and decentres (``DECX``/``TILX``/``SCAD`` and an ``
 order matters: write them as coordinate breaks), biconic polynomial terms, gratings and every
 other surface type, gradient index, non-sequential mode (``MODE NSC``, ``NSOB`` objects; the
 ``NSCD`` header line of sequential files is not that), elliptical, spider and user apertures,
-telecentric object space; object NA, cone angle, working F/# and object-height fields of a
-non-symmetric file.
+telecentric object space; object NA, cone angle and working F/# of a non-symmetric file (its
+object-height field is read: the ideal image height is ``|m|`` times it, ``m = 1/D`` of the
+first-order matrix along the real axis).
+
+Skipped without a warning: the merit function's operand rows (an unindented four-letter name and
+ten numbers, after the surfaces: ``EFFL 0 1 0 0 0 0 100 1 0 0``), which change nothing svblur
+computes.
 
 Warnings point at the caller's line and are emitted once per cause.
 """
@@ -101,14 +106,15 @@ _UNITS = {"MM": 1.0, "CM": 10.0, "IN": 25.4, "INCH": 25.4, "M": 1000.0, "METER":
 #: System keys that do not change the first-order or real-ray optics svblur computes
 #: (file metadata, program settings, merit functions, tolerances, drawing, field weights).
 IGNORED_SYSTEM_KEYS = frozenset(
-    "VERS NOTE AUTH PFIL LANG GFAC SDMA OMMA ROPD HYPR PICB POLS GLRS GSTD NSCD COFN PUSH BLNK TOL TOLE "
+    "VERS NOTE AUTH PFIL LANG GFAC SDMA OMMA ROPD HYPR PICB POLS GLRS GSTD NSCD COFN PUSH BLNK TOL TOLE TCMM "
     "MOFF DMFS EERA IWDP LUID ACOS STUD EFLY REAX REAY GLCB OPDX TRAC RCMF DBDT FWGN ZVDX ZVDY ZVCX ZVCY "
     "ZVAN WFNO BLNK SLAB FLAT CONF MAZH PRIM".split()
 )
 #: Surface keys that do not change the optics (drawing, coatings, labels, mechanical data,
-#: solves and pickups already applied to the stored values, the mirror substrate's drawing).
+#: solves and pickups already applied to the stored values, optimisation-variable flags ``VDSZ VPAR VCON``,
+#: the mirror substrate's drawing).
 IGNORED_SURFACE_KEYS = frozenset(
-    "HIDE MIRR SLAB POPS FIMP COAT MEMA OEMA MAZH PZUP VPAR PPAR SSID VDSZ TCE BLNK NSCS FLAT "
+    "HIDE MIRR SLAB POPS FIMP COAT MEMA OEMA MAZH PZUP VPAR PPAR SSID VDSZ VCON TCE BLNK NSCS FLAT "
     "THIC CUFF ZEMT EDGE SDMA".split()
 )
 _APERTURE_REFUSED = {
@@ -133,6 +139,8 @@ _TYPES_REFUSED = {
     "USERSURF": "a user-defined surface",
     "FZERNSAG": "a Zernike sag surface",
     "CYLINDER": "a cylinder",
+    "TOROGRAT": "a toroidal diffraction grating",
+    "JONESMAT": "a Jones-matrix surface",
 }
 _TILTS = ("DECX", "DECY", "TILX", "TILY", "TILZ", "SCAD")
 
@@ -200,6 +208,7 @@ class _Reader:
         self.gcat: list[str] | None = None
         self.unknown: dict[str, int] = {}
         self.line = 0
+        self.field_line = 0  # the last XFLN/YFLN line
 
     def fail(self, what: str, surface: _Surf | None = None, line: int | None = None) -> LensFileError:
         where = f"surface {surface.number}: " if surface is not None else ""
@@ -281,6 +290,8 @@ def read_zemax_text(
                 pass
             elif cur is not None and _surface_key(r, cur, key, toks, rest):
                 pass
+            elif _merit_operand(raw, toks):
+                pass
             elif key not in IGNORED_SYSTEM_KEYS and key not in IGNORED_SURFACE_KEYS and not key.startswith("NSO"):
                 r.unknown.setdefault(key, line_no)
         except LensFileError:
@@ -308,6 +319,22 @@ def read_zemax_text(
         raise LensFileError(f"{source}: {err}") from None
     r.log.emit()
     return p
+
+
+def _merit_operand(raw: str, toks: list[str]) -> bool:
+    """Whether a line no table knows is a row of the file's merit function (``EFFL 0 1 0 0 0 0 100 1 0 0``).
+
+    OpticStudio writes each merit-function operand after the surfaces, unindented, as its
+    four-character name and ten numbers (two integers, four data, target, weight and two more);
+    there are hundreds of operand names, so the row's shape identifies it rather than a list. An
+    operand changes nothing svblur computes, so it is skipped without a warning.
+    """
+    if raw[:1].isspace() or len(toks) != 10 or len(raw.split()[0]) != 4:
+        return False
+    try:
+        return all(math.isfinite(float(t)) for t in toks)
+    except ValueError:
+        return False
 
 
 def _system_key(r: _Reader, key: str, toks: list[str], rest: str) -> bool:
@@ -345,6 +372,8 @@ def _system_key(r: _Reader, key: str, toks: list[str], rest: str) -> bool:
         r.nwaves = int(toks[3]) if len(toks) > 3 else None
     elif key in ("XFLN", "XFLD", "YFLN", "YFLD", "VDXN", "VDYN", "VCXN", "VCYN", "VANN"):
         r.fields[key[:3] if key[:3] in ("XFL", "YFL") else key] = [r.num(t) for t in toks]
+        if key[:3] in ("XFL", "YFL"):
+            r.field_line = r.line
     elif key == "GCAT":
         r.gcat = [t.upper() for t in toks]
     elif key in ("MNUM", "ENVD"):
@@ -756,10 +785,13 @@ def _max_field(r: _Reader) -> tuple[float, tuple[FieldPoint, ...] | None]:
 def _field(r: _Reader, ftyp: int, fmax: float) -> dict[str, float]:
     """The maximum field as a Prescription keyword (object heights are resolved later)."""
     if fmax > 0 and ftyp == 0:
+        if fmax >= 90.0:  # a fisheye's full field: tan θ, the paraxial chief ray's slope, is infinite
+            raise LensFileError(
+                f"{r.source}:{r.field_line}: a field angle of {fmax:g}° (XFLN/YFLN) is not supported: svblur's field "
+                "is the paraxial chief ray's slope tan θ, which needs |θ| < 90°"
+            )
         return {"field_angle": fmax}
-    if fmax > 0 and ftyp in (2, 3):
-        if ftyp == 3:
-            r.log.add(f"{r.source}: FTYP 3 (real image height) is read as the paraxial image height")
+    if fmax > 0 and ftyp in (2, 3):  # FTYP 3: the real image height, resolved by _real_image_height
         return {"field_height": fmax * r.unit}
     if fmax > 0 and ftyp != 1:
         raise LensFileError(
@@ -822,17 +854,31 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
             f"{r.source}: telecentric object space (FTYP) is not imposed: the pupils are those of the file's stop"
         )
     if kind in ("epd", "fnum", "float") and not (ftyp == 1 and fmax > 0):
-        return _prescription(r, out, kw)
+        return _real_image_height(r, _prescription(r, out, kw), ftyp)
     # apertures and fields that need the paraxial data of a provisional lens
     if not all(s.rotationally_symmetric for s in out):
+        if kind in ("epd", "fnum", "float") and math.isfinite(obj.disz):  # an object height (FTYP 1)
+            return _prescription(r, out, dict(kw, field_height=_general_magnification(r, out, kw) * fmax * k))
         raise LensFileError(
-            f"{r.source}:{ap_line}: this aperture or field type (object NA, cone angle, working F/#, object "
-            "height) of a non-symmetric system (mirrors, coordinate breaks, toroids) is not supported yet; "
-            "ENPD, FNUM or FLOA are"
+            f"{r.source}:{ap_line}: this aperture type (object NA, cone angle, working F/#) of a non-symmetric "
+            "system (mirrors, coordinate breaks, toroids) is not supported yet; ENPD, FNUM or FLOA are"
         )
+    kw.update(_conjugate_aperture_and_field(r, out, kw, (kind, value, ap_line), ftyp, fmax, obj.disz * k))
+    return _real_image_height(r, _prescription(r, out, kw), ftyp)
+
+
+def _conjugate_aperture_and_field(
+    r: _Reader, out: list[Surface], kw: dict[str, Any], aperture: tuple[str, float, int], ftyp: int, fmax: float,
+    object_distance: float,
+) -> dict[str, float]:
+    """The EPD of an object-space NA, cone angle or working F/#, and the ideal image height of an
+    object height, from the paraxial data of a provisional lens (EPD 1) of a symmetric system."""
+    kind, value, ap_line = aperture
+    k = r.unit
     probe = {key: v for key, v in kw.items() if key not in ("entrance_pupil_diameter", "f_number")}
     px = _prescription(r, out, dict(probe, entrance_pupil_diameter=1.0), quiet=True).paraxial()
-    finite = math.isfinite(obj.disz)
+    finite = math.isfinite(object_distance)
+    got: dict[str, float] = {}
     if kind in ("obna", "cone"):
         if not finite:
             raise LensFileError(
@@ -843,14 +889,90 @@ def _build(r: _Reader, catalogs: list[str] | None, subs: dict[str, Any], unknown
             raise LensFileError(f"{r.source}:{ap_line}: object-space NA {value:g} must lie in (0, n0 = {n0:g})")
         # Zemax: NA = n0 sin(theta) of the marginal ray, whose paraxial slope is tan(theta)
         slope = math.tan(math.asin(value / n0)) if kind == "obna" else math.tan(math.radians(value))
-        kw["entrance_pupil_diameter"] = 2.0 * slope * (float(px.entrance_pupil.z) + obj.disz * k)
+        # the marginal ray's height on the entrance-pupil plane; a virtual pupil in front of the object
+        # (z_EP < -object distance, as in microscope objectives traced from the specimen) gives a negative
+        # height for the same cone: the pupil's diameter is its size
+        got["entrance_pupil_diameter"] = abs(2.0 * slope * (float(px.entrance_pupil.z) + object_distance))
     elif kind == "wfno":
-        kw["entrance_pupil_diameter"] = float(px.working_f_number) / value  # W ∝ 1/EPD at fixed conjugates
+        got["entrance_pupil_diameter"] = float(px.working_f_number) / value  # W ∝ 1/EPD at fixed conjugates
     if ftyp == 1 and fmax > 0:
         if not finite:
             raise LensFileError(f"{r.source}: FTYP 1 (object height) needs a finite object distance")
-        kw["field_height"] = abs(float(px.magnification)) * fmax * k
-    return _prescription(r, out, kw)
+        got["field_height"] = abs(float(px.magnification)) * fmax * k
+    return got
+
+
+def _general_magnification(r: _Reader, surfaces: list[Surface], kw: dict[str, Any]) -> float:
+    """|m| of a non-symmetric system at its object plane, along its real axis (the y section).
+
+    The first-order transfer matrix from the object plane to the sensor, in reduced slopes
+    ``(y, n u)``, has determinant 1, so moving to where ``B = 0`` (the Gaussian image plane) leaves
+    ``A - B C / D = 1 / D``: the magnification is ``1 / D`` (equal to ``paraxial().magnification`` of
+    symmetric lenses to 1e-15). An object height ``h`` then has the ideal image height ``|m| h``.
+    """
+    from .general_trace import first_order  # the general tracer imports this family's prescription
+
+    probe = {key: v for key, v in kw.items() if key not in ("field_height", "field_angle")}
+    d = float(first_order(_prescription(r, surfaces, probe, quiet=True)).matrix[3, 3])
+    return abs(1.0 / d)
+
+
+def _real_image_height(r: _Reader, p: Prescription, ftyp: int) -> Prescription:
+    """``FTYP 3``: the field whose real chief ray meets the image surface at the file's height.
+
+    OpticStudio's real image height is where the traced chief ray (aimed as the file's ``RAIM``
+    says) lands on the image surface; svblur's ``field_height`` is the paraxial image height on the
+    Gaussian image plane. The two differ by the lens's distortion (1.7 % in LensLibrary's 4037934a),
+    so the paraxial height is solved for (:func:`paraxial_height_of_real_image_height`).
+    Non-symmetric systems keep the file's number as the paraxial height, with a warning.
+    """
+    if ftyp != 3 or p.field_height is None:
+        return p
+    if not p.rotationally_symmetric:
+        r.log.add(f"{r.source}: FTYP 3 (real image height) of a non-symmetric system is read as the paraxial "
+                  "image height")
+        return p
+    aiming = "paraxial" if p.ray_aiming == "off" else "real"
+    return p.replace(field_height=paraxial_height_of_real_image_height(p, float(p.field_height), aiming, r.source))
+
+
+def paraxial_height_of_real_image_height(p: Prescription, target: float, aiming: str, source: str) -> float:
+    """The paraxial image height whose real chief ray meets the image surface at ``target``.
+
+    Secant steps on one traced chief ray (``aiming``: ``"real"``, through the stop's centre, or
+    ``"paraxial"``, toward the paraxial entrance pupil's), to 1e-12 relative; shared by the Zemax
+    (``FTYP 3``) and CODE V (``XRI``/``YRI``) readers. A lost ray or no convergence is a
+    :class:`LensFileError` naming ``source``.
+    """
+    y_prev, h_prev = target, _real_chief_height(p, target, aiming)
+    y = target * target / h_prev if h_prev else target
+    h = h_prev
+    for _ in range(30):
+        h = _real_chief_height(p, y, aiming)
+        if not math.isfinite(h):
+            raise LensFileError(f"{source}: no real chief ray reaches the image surface near the real image height "
+                                f"{target:g} mm of the file's largest field")
+        if abs(h - target) <= 1e-12 * abs(target) or h == h_prev:
+            return y
+        y_prev, y, h_prev = y, y + (target - h) * (y - y_prev) / (h - h_prev), h
+    raise LensFileError(f"{source}: the real image height {target:g} mm was not reached (the closest real chief ray "
+                        f"lands at {h:g} mm)")
+
+
+def _real_chief_height(p: Prescription, y: float, aiming: str | None = None) -> float:
+    """Height on the image surface of the real chief ray of paraxial image height ``y`` (NaN if lost);
+    ``aiming`` ``"real"`` or ``"paraxial"``, by default as the prescription's ``ray_aiming``."""
+    import torch
+
+    from .raytrace import trace_rays  # the tracer imports this family's prescription
+
+    # OpticStudio's paraxial and real ray aiming both trace the chief ray to the stop's centre (paraxial
+    # aiming only scales the pupil by the paraxial stop size); with aiming off it heads for the paraxial pupil's
+    aiming = aiming or ("paraxial" if p.ray_aiming == "off" else "real")
+    zero = torch.zeros(1, dtype=torch.float64)
+    tr = trace_rays(p, 0.0, y, ray_aiming=aiming, plane="focused",
+                    pupil=(zero, zero), wavelengths=[p.wavelength], clip=False, reference_sphere=False)
+    return float(tr.chief_y.reshape(-1)[0]) if bool(tr.chief_valid.all()) else math.nan
 
 
 def _prescription(r: _Reader, surfaces: list[Surface], kw: dict[str, Any], *, quiet: bool = False) -> Prescription:
