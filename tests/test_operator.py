@@ -547,6 +547,38 @@ def test_outermost_segment_rows_apart_match_one_plan(monkeypatch, mode, tiling):
     oa.edge_plan.cache_clear()
 
 
+@pytest.mark.parametrize("mode", MODES)
+def test_mixed_axis_tilings_match_scatter_reference(monkeypatch, mode):
+    # each axis tiled on its own ("rows/columns": the windows are separable): the same operator as
+    # one tiling for both, the scatter reference <= 1e-12 (float64; odd sizes, K > a patch, the
+    # outermost segments apart), an exact adjoint, float32 at its rounding
+    import svblur.operator.blur as svop
+
+    monkeypatch.setattr(svop, "_EDGE_MIN_SECONDS", 0.0)  # the edge plans' engine calls too
+    gen = make_generator(zlib.crc32(repr(("mixed", mode)).encode()))
+    edges = set()
+    for hh, ww, gy, gx, ks in [(21, 26, 3, 4, 5), (9, 8, 4, 4, 7), (48, 40, 3, 3, 5)]:
+        x = torch.randn(2, 1, hh, ww, generator=gen, dtype=torch.float64)
+        k = _rand((gy, gx, ks, ks), gen)
+        ref = [scatter_reference(x[b, 0].numpy(), k.numpy(), mode) for b in range(2)]
+        one = SpatiallyVaryingBlur(k, mode, method="fft", tiling="interval")
+        for tiling in ("interval/node", "node/interval"):
+            op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
+            assert op.plan(x.shape).tiling == tiling
+            edges.add(op.plan(x.shape).edge_transform)
+            y = op(x)
+            for b in range(2):
+                assert _relerr(y[b, 0], ref[b]) <= 1e-12, (mode, tiling, hh)
+            assert float((y - one(x)).abs().max() / y.abs().max()) <= 1e-13
+            assert float((op.adjoint(x) - one.adjoint(x)).abs().max() / y.abs().max()) <= 1e-13
+            assert adjoint_test(op, x.shape, generator=gen) <= 1e-12, (mode, tiling, hh)
+            y32 = op(x.float())
+            assert y32.dtype == torch.float32 and float((y32 - y).abs().max() / y.abs().max()) <= 1e-6
+            direct = SpatiallyVaryingBlur(k, mode, method="direct", tiling=tiling)
+            assert _relerr(direct(x)[0, 0], ref[0]) <= 1e-12 and adjoint_test(direct, x.shape, generator=gen) <= 1e-12
+    assert any(e[0] and e[1] for e in edges) and (0, 0) in edges  # edge rows and columns apart, and none
+
+
 @pytest.mark.parametrize("mode", ["zero", "reflect"])
 def test_grouped_runs_match_scatter_reference(mode):
     # sizes that are multiples of the grid: the interior pairs and tiles go through one strided

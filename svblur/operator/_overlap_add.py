@@ -696,7 +696,14 @@ def _unaliased_length(n: int, itemsize: int) -> int:
 
 
 def _segment_chunks(n_segments: int, rows_per_chunk: int | None) -> list[tuple[int, int]]:
-    return _row_chunks(n_segments, rows_per_chunk)
+    """Runs of at most ``rows_per_chunk`` segment rows (all: ``None``), as few as that allows and of
+    balanced lengths (17 rows by at most 14: 9 + 8, not 14 + 3; 9 by 7: 5 + 4): a short last chunk
+    pays the per-chunk costs (its own buffers, their padding zeroed, a few dozen torch calls) for
+    little work (measured 4-5 % of the call at 512², grids 8-16)."""
+    if not rows_per_chunk or rows_per_chunk >= n_segments:
+        return [(0, n_segments)]
+    count = -(-n_segments // max(1, rows_per_chunk))
+    return _row_chunks(n_segments, -(-n_segments // count))
 
 
 # ----------------------------------------------------------------------------- column runs in groups

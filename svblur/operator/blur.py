@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import threading
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -59,6 +60,36 @@ __all__ = [
 BOUNDARIES = _oa.BOUNDARIES
 WINDOWS = _oa.WINDOWS
 METHODS = ("auto", "fft", "direct")
+# ``tiling=``: one tiling for both axes, or ``"rows/columns"`` (the windows are separable, so each
+# axis may be tiled on its own: the engine takes any pair counts ``m_y``, ``m_x``)
+TILING_CHOICES = ("auto",) + _oa.TILINGS + tuple(f"{a}/{b}" for a in _oa.TILINGS for b in _oa.TILINGS if a != b)
+
+
+def axis_tilings(tiling: str) -> tuple[str, str]:
+    """The (rows, columns) tilings of a plan's ``tiling`` (``"interval"``, ``"node"`` or
+    ``"rows/columns"``)."""
+    ty, _, tx = tiling.partition("/")
+    return ty, tx or ty
+
+
+def _tiling_name(ty: str, tx: str) -> str:
+    return ty if ty == tx else f"{ty}/{tx}"
+
+
+def _tiling_candidates(tiling: str, ry: int, rx: int) -> list[tuple[str, str]]:
+    """The (rows, columns) tilings to estimate: the forced one, or every pair (an axis with one node
+    has one plan whatever its tiling: it takes the other axis' name, so no plan is estimated twice)."""
+    if tiling != "auto":
+        return [axis_tilings(tiling)]
+    out: list[tuple[str, str]] = []
+    for ty in _oa.TILINGS:
+        for tx in _oa.TILINGS:
+            cand = (tx if ry == 1 else ty, ty if rx == 1 else tx)
+            if ry == 1 and rx == 1:
+                cand = ("interval", "interval")
+            if cand not in out:
+                out.append(cand)
+    return out
 
 # Cost model constants, seconds per unit, fitted to single-thread CPU times on a 2-core x86
 # (AMD EPYC, MKL FFT) with torch 2.13 (minimum thread CPU time of batched 1-D transforms along
@@ -279,13 +310,11 @@ def make_plan(
     candidates = {}
     methods = ("fft", "direct") if method == "auto" else (method,)
     for m in methods:
-        for til in _oa.TILINGS if tiling == "auto" else (tiling,):
-            if ry == 1 and rx == 1 and til == "node" and tiling == "auto":
-                continue  # identical plans for a single node
-            ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, til, m == "fft")
-            ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, til, m == "fft")
+        for ty, tx in _tiling_candidates(tiling, ry, rx):
+            ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, ty, m == "fft")
+            ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, tx, m == "fft")
             sec, peak = _estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint)
-            candidates[(m, til)] = (sec, peak, ay, ax)
+            candidates[(m, _tiling_name(ty, tx))] = (sec, peak, ay, ax)
     (m, chosen_tiling), (sec, peak, ay, ax) = min(candidates.items(), key=lambda kv: kv[1][0])
     # peak bytes: the image-sized buffers plus the chunked working buffers (see _apply)
     elem = 4 if k6.dtype != torch.float64 else 8
@@ -299,8 +328,9 @@ def make_plan(
     peak = int(5 * nimg * h * w * elem + work)
     alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
-    ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, chosen_tiling) if m == "fft" else None
-    aex = _oa.edge_plan(w, rx, k2, boundary, window, overlap, chosen_tiling) if m == "fft" else None
+    ty, tx = axis_tilings(chosen_tiling)
+    ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, ty) if m == "fft" else None
+    aex = _oa.edge_plan(w, rx, k2, boundary, window, overlap, tx) if m == "fft" else None
     # the edge parts' extra engine calls pay off only where they save enough time per image
     # (measured neutral to 5 % slower at 512², grids 8-16, 0.5-0.7 ms estimated saving; faster from
     # 512², grid 4 and 1024², 1.2 ms and more)
@@ -477,12 +507,15 @@ def _apply(
     # chunk: 4 % of a 32 x 3 x 256² per-sample batch). Per-sample spectra stay computed chunk by chunk, hot
     # in cache for the engine: computed for 9 samples at once they cost 3-7 % more in the whole call (and
     # one output written by every chunk in place of the concatenation 2-4 % more: a cold 25 MB zeroed).
-    keep: dict = {}
+    # A module keeps them across its calls too (for the last input shape, per thread): their zero padding is
+    # then written once, not once per call (0.1-0.25 ms, 2-5 % of a call at 512², grids 8-16).
+    kept = {} if adjoint else _kept_buffers(
+        spectra, (b, c, h, w, cdtype, str(xb.device), plan.tiling, torch.is_inference_mode_enabled()))
     with _engine_threads(xb.device):
         for b0 in range(0, b, step):
             b1 = min(b, b0 + step)
-            if b1 - b0 != step:
-                keep.clear()  # a last, smaller chunk: its own buffers, not beside the others
+            # a last, smaller chunk: its own buffers, not beside the others
+            keep = kept if b1 - b0 == min(b, step) else {}
             xs = xf[b0:b1].reshape((b1 - b0) * c, h, w)
             ks = kr[b0:b1] if per_sample else kr
             if use_fft:
@@ -526,6 +559,27 @@ def _apply(
     return restore(out), plan
 
 
+_KEPT_THREADS = 4  # _kept_buffers: at most this many threads' buffers per module
+
+
+def _kept_buffers(cache: dict | None, key: tuple) -> dict:
+    """The forward's work buffers a module keeps between calls (in its kernel cache ``cache``, so a
+    kernel change or ``.to()`` drops them): one store per calling thread (concurrent calls must not
+    share buffers), for the last input ``key`` only (a module fed many shapes holds one set). A fresh
+    dict where there is no module (functional calls). ``key`` holds whether inference mode is on:
+    an inference tensor cannot be written in place outside it."""
+    if cache is None:
+        return {}
+    stores = cache.setdefault(("kept buffers",), {})
+    tid = threading.get_ident()
+    hit = stores.get(tid)
+    if hit is None or hit[0] != key:
+        if tid not in stores and len(stores) >= _KEPT_THREADS:
+            stores.clear()
+        hit = stores[tid] = (key, {})
+    return hit[1]
+
+
 def _edge_parts(plan: BlurPlan, kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, boundary: str, window: str,
                 overlap: float, dtype: torch.dtype, device: torch.device) -> list:
     """The engine calls for the outermost segment rows and columns (``plan.edge_transform``):
@@ -535,12 +589,13 @@ def _edge_parts(plan: BlurPlan, kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, 
     takes the inner rows and columns."""
     parts: list[tuple[_oa.DevicePlan, Tensor, _oa.AxisPlan, _oa.AxisPlan, tuple[int, int] | None]] = []
     k1, k2 = kr.shape[-2:]
+    ty, tx = axis_tilings(plan.tiling)
     if plan.edge_transform[0]:
-        ae = _oa.edge_plan(plan.shape[2], ay.n_nodes, k1, boundary, window, overlap, plan.tiling)
+        ae = _oa.edge_plan(plan.shape[2], ay.n_nodes, k1, boundary, window, overlap, ty)
         if ae is not None:
             parts.append((_oa.device_plan(ae, ax, dtype, device), kr[:, :, [0, -1]], ae, ax, None))
     if plan.edge_transform[1]:
-        ae = _oa.edge_plan(plan.shape[3], ax.n_nodes, k2, boundary, window, overlap, plan.tiling)
+        ae = _oa.edge_plan(plan.shape[3], ax.n_nodes, k2, boundary, window, overlap, tx)
         if ae is not None:
             rows = (1, ay.n_segments - 1) if plan.edge_transform[0] else None
             parts.append((_oa.device_plan(ay, ae, dtype, device), kr[:, :, :, [0, -1]], ay, ae, rows))
@@ -568,7 +623,7 @@ def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cach
 
 
 def _check_options(boundary: str, window: str, method: str, overlap: float, tiling: str = "auto") -> float:
-    check_choice("tiling", tiling, ("auto",) + _oa.TILINGS)
+    check_choice("tiling", tiling, TILING_CHOICES)
     check_choice("boundary", boundary, BOUNDARIES)
     check_choice("window", window, WINDOWS)
     check_choice("method", method, METHODS)
@@ -611,9 +666,10 @@ def spatially_varying_blur(
         (:meth:`SpatiallyVaryingBlur.explain` shows it).
     overlap : float
         Transition width of the ``"cosine"`` window, in (0, 1].
-    tiling : {"auto", "interval", "node"}
-        How patches are cut (see ``docs/operator.md``); ``"auto"`` follows the cost model.
-        Any choice gives the same result to rounding.
+    tiling : {"auto", "interval", "node", "interval/node", "node/interval"}
+        How patches are cut (see ``docs/operator.md``): one tiling for both axes, or
+        ``"rows/columns"``; ``"auto"`` follows the cost model. Any choice gives the same result
+        to rounding.
 
     Returns
     -------
