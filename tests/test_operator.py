@@ -579,6 +579,48 @@ def test_mixed_axis_tilings_match_scatter_reference(monkeypatch, mode):
     assert any(e[0] and e[1] for e in edges) and (0, 0) in edges  # edge rows and columns apart, and none
 
 
+def test_module_keeps_forward_buffers_between_calls_bit_equal():
+    # a module keeps the forward's padded work buffers (per thread, last shape): every call is bit-equal
+    # to a functional call (fresh buffers), across shapes, chunked rows, inference mode and threads
+    import threading
+
+    import svblur.operator.blur as svop
+
+    gen = make_generator(29)
+    k = _rand((4, 4, 9, 9), gen, torch.float32)
+    op = SpatiallyVaryingBlur(k, "reflect", method="fft")
+    xs = [torch.randn(2, 1, 64, 64, generator=gen), torch.randn(1, 2, 48, 40, generator=gen)]
+    refs = [spatially_varying_blur(x, k, "reflect", method="fft") for x in xs]
+    for x, ref in [*zip(xs, refs), *zip(xs, refs)]:  # shapes alternate: the store follows
+        assert torch.equal(op(x), ref)
+        assert torch.equal(op(x), ref)
+    assert len(op._spectra[("kept buffers",)]) == 1
+    with torch.inference_mode():
+        assert torch.equal(op(xs[0]), refs[0])
+    assert torch.equal(op(xs[0]), refs[0])  # normal mode after inference mode: no inference tensor written
+    xg = xs[0].clone().requires_grad_(True)
+    yg = op(xg)
+    yg.sum().backward()
+    assert torch.equal(yg.detach(), refs[0]) and xg.grad is not None
+    out: list = []
+    threads = [threading.Thread(target=lambda: out.append(torch.equal(op(xs[0]), refs[0]))) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert out == [True] * 3 and len(op._spectra[("kept buffers",)]) <= svop._KEPT_THREADS
+    small = svop._CHUNK_BYTES
+    try:  # segment rows in chunks: the kept buffers serve every chunk
+        svop._CHUNK_BYTES = 20000
+        chunked = SpatiallyVaryingBlur(k, "reflect", method="fft")
+        assert float((chunked(xs[0]) - refs[0]).abs().max() / refs[0].abs().max()) <= 1e-6
+        assert torch.equal(chunked(xs[0]), chunked(xs[0]))
+    finally:
+        svop._CHUNK_BYTES = small
+    op.kernels.mul_(1.0)  # an in-place kernel edit drops the cache, buffers included
+    assert ("kept buffers",) not in op._cache()
+
+
 @pytest.mark.parametrize("mode", ["zero", "reflect"])
 def test_grouped_runs_match_scatter_reference(mode):
     # sizes that are multiples of the grid: the interior pairs and tiles go through one strided
