@@ -374,6 +374,28 @@ def test_cost_model_choice_is_readable():
     assert forced.plan(shape).method == "fft" and "forced" in forced.explain(shape)
 
 
+def test_per_axis_tilings_are_candidates_for_shared_cached_spectra_only():
+    # the cost model estimates one tiling per axis ("rows/columns") beside the pure ones where the node
+    # spectra are cached (shared kernels of a module), not for per-sample kernels (spectra every call);
+    # a forced choice is honoured, an unknown one is refused
+    gen = make_generator(31)
+    shared = SpatiallyVaryingBlur(_rand((16, 16, 15, 15), gen, torch.float32))
+    plan = shared.plan((1, 1, 512, 512))
+    assert {"fft/interval", "fft/node", "fft/interval/node", "fft/node/interval"} <= set(plan.est_alternatives)
+    assert plan.tiling == "interval/node"  # measured 6-11 % faster than "interval" here (docs/operator.md §7)
+    assert SpatiallyVaryingBlur(_rand((8, 8, 31, 31), gen, torch.float32)).plan((1, 1, 1024, 1024)).tiling == "interval"
+    per_sample = SpatiallyVaryingBlur(_rand((2, 1, 16, 16, 15, 15), gen, torch.float32))
+    alts = per_sample.plan((2, 1, 512, 512)).est_alternatives
+    assert "fft/interval" in alts and not any(k.count("/") == 2 for k in alts)
+    one_axis = SpatiallyVaryingBlur(_rand((1, 6, 5, 5), gen))  # one node row: its tiling follows the columns'
+    assert set(one_axis.plan((1, 1, 64, 64)).est_alternatives) <= {"fft/interval", "fft/node", "direct/interval",
+                                                                  "direct/node"}
+    forced = SpatiallyVaryingBlur(_rand((4, 4, 7, 7), gen), tiling="node/interval")
+    assert forced.plan((1, 1, 64, 64)).tiling == "node/interval"
+    with pytest.raises(ValueError, match="tiling"):
+        SpatiallyVaryingBlur(_rand((4, 4, 7, 7), gen), tiling="interval/interval")
+
+
 # ----------------------------------------------------------------------------- utilities
 def test_adjoint_test_detects_wrong_adjoint():
     class Wrong:
@@ -588,9 +610,9 @@ def test_module_keeps_forward_buffers_between_calls_bit_equal():
 
     gen = make_generator(29)
     k = _rand((4, 4, 9, 9), gen, torch.float32)
-    op = SpatiallyVaryingBlur(k, "reflect", method="fft")
+    op = SpatiallyVaryingBlur(k, "reflect", method="fft", tiling="interval")  # (the functional call's plan)
     xs = [torch.randn(2, 1, 64, 64, generator=gen), torch.randn(1, 2, 48, 40, generator=gen)]
-    refs = [spatially_varying_blur(x, k, "reflect", method="fft") for x in xs]
+    refs = [spatially_varying_blur(x, k, "reflect", method="fft", tiling="interval") for x in xs]
     for x, ref in [*zip(xs, refs), *zip(xs, refs)]:  # shapes alternate: the store follows
         assert torch.equal(op(x), ref)
         assert torch.equal(op(x), ref)
@@ -612,7 +634,7 @@ def test_module_keeps_forward_buffers_between_calls_bit_equal():
     small = svop._CHUNK_BYTES
     try:  # segment rows in chunks: the kept buffers serve every chunk
         svop._CHUNK_BYTES = 20000
-        chunked = SpatiallyVaryingBlur(k, "reflect", method="fft")
+        chunked = SpatiallyVaryingBlur(k, "reflect", method="fft", tiling="interval")
         assert float((chunked(xs[0]) - refs[0]).abs().max() / refs[0].abs().max()) <= 1e-6
         assert torch.equal(chunked(xs[0]), chunked(xs[0]))
     finally:

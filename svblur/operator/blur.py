@@ -76,14 +76,17 @@ def _tiling_name(ty: str, tx: str) -> str:
     return ty if ty == tx else f"{ty}/{tx}"
 
 
-def _tiling_candidates(tiling: str, ry: int, rx: int) -> list[tuple[str, str]]:
-    """The (rows, columns) tilings to estimate: the forced one, or every pair (an axis with one node
-    has one plan whatever its tiling: it takes the other axis' name, so no plan is estimated twice)."""
+def _tiling_candidates(tiling: str, ry: int, rx: int, mixed: bool = True) -> list[tuple[str, str]]:
+    """The (rows, columns) tilings to estimate: the forced one, or every pair (``mixed``: also one tiling
+    per axis; an axis with one node has one plan whatever its tiling: it takes the other axis' name, so
+    no plan is estimated twice)."""
     if tiling != "auto":
         return [axis_tilings(tiling)]
     out: list[tuple[str, str]] = []
     for ty in _oa.TILINGS:
         for tx in _oa.TILINGS:
+            if ty != tx and not mixed:
+                continue
             cand = (tx if ry == 1 else ty, ty if rx == 1 else tx)
             if ry == 1 and rx == 1:
                 cand = ("interval", "interval")
@@ -108,6 +111,7 @@ _SEC_PER_R2C = 0.15e-9  # per n·log2(n) of a real-to-complex 2-D FFT of n point
 _SEC_PER_TRANSFORM = 2.0e-6  # per 2-D transform (call and plan overhead, small sizes)
 _SEC_PER_MAC_DIRECT = 0.06e-9  # per multiply-add of the depthwise (transposed) convolution
 _SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, overlap-add
+_SEC_PER_RUN = 12e-9  # per contiguous run of a memory pass (the FFT path)
 _SEC_PER_ELEMENT_DIRECT = 2.0e-9  # the same on the direct path (patch layouts for conv)
 # Samples (or segment rows of one sample) are processed in chunks whose pair buffers take about
 # this many bytes: the working set stays in cache and the peak memory is a small multiple of the
@@ -257,7 +261,10 @@ def _estimate(
                       + complex_rows * (_SEC_PER_COMPLEX_ROW + _SEC_PER_COMPLEX_NLOGN * ny * math.log2(max(ny, 2))))
         sec += nspec * ay.n_nodes * ax.n_nodes * _fft_nlogn(ny, nx) * _SEC_PER_R2C
         passes = ty * px * ly * lx + py * px * hx * (ly + ny) + ty * tx * (hx * ny + ny * nx)
-        sec += _SEC_PER_ELEMENT * nimg * passes
+        # each pass is torch elementwise kernels over contiguous runs (a pair's column run, a transposed
+        # pair row, a tile row): a cost per run beside the one per element (narrow runs cost more)
+        runs = ty * px * ly + py * px * hx + ty * tx * ny
+        sec += nimg * (_SEC_PER_ELEMENT * passes + _SEC_PER_RUN * runs)
         spec_elems = py * px * ny * hx * 2
         peak = nimg * (ty * px * ly * nx + 2 * spec_elems)
     else:
@@ -310,7 +317,10 @@ def make_plan(
     candidates = {}
     methods = ("fft", "direct") if method == "auto" else (method,)
     for m in methods:
-        for ty, tx in _tiling_candidates(tiling, ry, rx):
+        # one tiling per axis only where the node spectra are cached: a node-tiled axis has longer spectra,
+        # which per-sample kernels pay on every call at ~3x the model's 2-D n·log n there (the padded
+        # rfft2), so interval/node measured 6-9 % slower for 32 x 3 x 256² per-sample batches, g 4-8, K 15-31
+        for ty, tx in _tiling_candidates(tiling, ry, rx, mixed=nspec == 0 and kb == 1):
             ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, ty, m == "fft")
             ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, tx, m == "fft")
             sec, peak = _estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint)
