@@ -128,6 +128,10 @@ _MIN_ROWS_INTERVAL = 1
 # this many estimated seconds per image and axis (the extra engine calls cost ~0.5 ms).
 _EDGE_MIN_SECONDS = 1.0e-3
 
+# Per-axis tilings ("interval/node") are cost-model candidates only where a call is estimated at least this
+# many seconds per image (make_plan).
+_MIXED_MIN_SECONDS = 1.0e-3
+
 # On a GPU big batches win and there is no small cache to fit: chunks only bound the memory.
 _CHUNK_BYTES_GPU = 1 * 2**30
 
@@ -317,14 +321,24 @@ def make_plan(
     candidates = {}
     methods = ("fft", "direct") if method == "auto" else (method,)
     for m in methods:
-        # one tiling per axis only where the node spectra are cached: a node-tiled axis has longer spectra,
-        # which per-sample kernels pay on every call at ~3x the model's 2-D n·log n there (the padded
-        # rfft2), so interval/node measured 6-9 % slower for 32 x 3 x 256² per-sample batches, g 4-8, K 15-31
-        for ty, tx in _tiling_candidates(tiling, ry, rx, mixed=nspec == 0 and kb == 1):
+        for ty, tx in _tiling_candidates(tiling, ry, rx, mixed=False):
             ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, ty, m == "fft")
             ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, tx, m == "fft")
-            sec, peak = _estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint)
-            candidates[(m, _tiling_name(ty, tx))] = (sec, peak, ay, ax)
+            candidates[(m, _tiling_name(ty, tx))] = (*_estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint), ay, ax)
+    # One tiling per axis competes only for shared node spectra that are cached, and where a call costs at
+    # least _MIXED_MIN_SECONDS per image. A node-tiled axis has longer spectra, which per-sample kernels pay
+    # on every call at ~3x the model's 2-D n·log n (the padded rfft2): interval/node measured 6-10 % slower
+    # for 4-32 x 3 x 256² per-sample batches, g 4-8, K 15-31 (and a batch's plan stays the one of each
+    # sample's own operator). Below the threshold the choice saves microseconds.
+    best = min(v[0] for v in candidates.values()) / max(nimg, 1)
+    if tiling == "auto" and nspec == 0 and kb == 1 and best >= _MIXED_MIN_SECONDS:
+        for m in methods:
+            for ty, tx in _tiling_candidates(tiling, ry, rx):
+                if (m, _tiling_name(ty, tx)) not in candidates:
+                    ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, ty, m == "fft")
+                    ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, tx, m == "fft")
+                    candidates[(m, _tiling_name(ty, tx))] = (*_estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint),
+                                                             ay, ax)
     (m, chosen_tiling), (sec, peak, ay, ax) = min(candidates.items(), key=lambda kv: kv[1][0])
     # peak bytes: the image-sized buffers plus the chunked working buffers (see _apply)
     elem = 4 if k6.dtype != torch.float64 else 8
