@@ -130,7 +130,7 @@ _EDGE_MIN_SECONDS = 1.0e-3
 
 # Per-axis tilings ("interval/node") are cost-model candidates only where a call is estimated at least this
 # many seconds per image (make_plan).
-_MIXED_MIN_SECONDS = 1.0e-3
+_MIXED_MIN_SECONDS = 2.0e-3
 
 # On a GPU big batches win and there is no small cache to fit: chunks only bound the memory.
 _CHUNK_BYTES_GPU = 1 * 2**30
