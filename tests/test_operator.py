@@ -481,6 +481,22 @@ def test_chunked_evaluation_matches_one_shot(monkeypatch):
         assert adjoint_test(op, x.shape, generator=gen) <= 1e-12
 
 
+def test_segment_chunks_are_the_fewest_balanced_runs():
+    # segment-row chunks: contiguous, every row once, at most rows_per_chunk each, as few as that allows,
+    # lengths differing by at most one (no short last chunk)
+    from svblur.operator import _overlap_add as oa
+
+    for n in range(1, 40):
+        for r in [None, *range(1, n + 2)]:
+            chunks = oa._segment_chunks(n, r)
+            assert chunks[0][0] == 0 and chunks[-1][1] == n
+            assert all(a1 == b0 for (_, a1), (b0, _) in zip(chunks, chunks[1:]))
+            lengths = [b - a for a, b in chunks]
+            assert len(chunks) == (1 if not r else -(-n // r)) and max(lengths) - min(lengths) <= 1
+            assert not r or max(lengths) <= r
+    assert oa._segment_chunks(17, 14) == [(0, 9), (9, 17)] and oa._segment_chunks(9, 7) == [(0, 5), (5, 9)]
+
+
 def test_run_groups_cover_every_item_once_at_its_start():
     # the engine's strided column groups: every pair or tile exactly once, its run where the plan
     # puts it, clipped at the limit, and (for writes) no two runs of one group overlapping
@@ -599,48 +615,6 @@ def test_mixed_axis_tilings_match_scatter_reference(monkeypatch, mode):
             direct = SpatiallyVaryingBlur(k, mode, method="direct", tiling=tiling)
             assert _relerr(direct(x)[0, 0], ref[0]) <= 1e-12 and adjoint_test(direct, x.shape, generator=gen) <= 1e-12
     assert any(e[0] and e[1] for e in edges) and (0, 0) in edges  # edge rows and columns apart, and none
-
-
-def test_module_keeps_forward_buffers_between_calls_bit_equal():
-    # a module keeps the forward's padded work buffers (per thread, last shape): every call is bit-equal
-    # to a functional call (fresh buffers), across shapes, chunked rows, inference mode and threads
-    import threading
-
-    import svblur.operator.blur as svop
-
-    gen = make_generator(29)
-    k = _rand((4, 4, 9, 9), gen, torch.float32)
-    op = SpatiallyVaryingBlur(k, "reflect", method="fft", tiling="interval")  # (the functional call's plan)
-    xs = [torch.randn(2, 1, 64, 64, generator=gen), torch.randn(1, 2, 48, 40, generator=gen)]
-    refs = [spatially_varying_blur(x, k, "reflect", method="fft", tiling="interval") for x in xs]
-    for x, ref in [*zip(xs, refs), *zip(xs, refs)]:  # shapes alternate: the store follows
-        assert torch.equal(op(x), ref)
-        assert torch.equal(op(x), ref)
-    assert len(op._spectra[("kept buffers",)]) == 1
-    with torch.inference_mode():
-        assert torch.equal(op(xs[0]), refs[0])
-    assert torch.equal(op(xs[0]), refs[0])  # normal mode after inference mode: no inference tensor written
-    xg = xs[0].clone().requires_grad_(True)
-    yg = op(xg)
-    yg.sum().backward()
-    assert torch.equal(yg.detach(), refs[0]) and xg.grad is not None
-    out: list = []
-    threads = [threading.Thread(target=lambda: out.append(torch.equal(op(xs[0]), refs[0]))) for _ in range(3)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert out == [True] * 3 and len(op._spectra[("kept buffers",)]) <= svop._KEPT_THREADS
-    small = svop._CHUNK_BYTES
-    try:  # segment rows in chunks: the kept buffers serve every chunk
-        svop._CHUNK_BYTES = 20000
-        chunked = SpatiallyVaryingBlur(k, "reflect", method="fft", tiling="interval")
-        assert float((chunked(xs[0]) - refs[0]).abs().max() / refs[0].abs().max()) <= 1e-6
-        assert torch.equal(chunked(xs[0]), chunked(xs[0]))
-    finally:
-        svop._CHUNK_BYTES = small
-    op.kernels.mul_(1.0)  # an in-place kernel edit drops the cache, buffers included
-    assert ("kept buffers",) not in op._cache()
 
 
 @pytest.mark.parametrize("mode", ["zero", "reflect"])

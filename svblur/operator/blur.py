@@ -26,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
-import threading
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -531,15 +530,12 @@ def _apply(
     # chunk: 4 % of a 32 x 3 x 256² per-sample batch). Per-sample spectra stay computed chunk by chunk, hot
     # in cache for the engine: computed for 9 samples at once they cost 3-7 % more in the whole call (and
     # one output written by every chunk in place of the concatenation 2-4 % more: a cold 25 MB zeroed).
-    # A module keeps them across its calls too (for the last input shape, per thread): their zero padding is
-    # then written once, not once per call (0.1-0.25 ms, 2-5 % of a call at 512², grids 8-16).
-    kept = {} if adjoint else _kept_buffers(
-        spectra, (b, c, h, w, cdtype, str(xb.device), plan.tiling, torch.is_inference_mode_enabled()))
+    keep: dict = {}
     with _engine_threads(xb.device):
         for b0 in range(0, b, step):
             b1 = min(b, b0 + step)
-            # a last, smaller chunk: its own buffers, not beside the others
-            keep = kept if b1 - b0 == min(b, step) else {}
+            if b1 - b0 != step:
+                keep.clear()  # a last, smaller chunk: its own buffers, not beside the others
             xs = xf[b0:b1].reshape((b1 - b0) * c, h, w)
             ks = kr[b0:b1] if per_sample else kr
             if use_fft:
@@ -581,27 +577,6 @@ def _apply(
     if not xb.is_contiguous() and xb.is_contiguous(memory_format=torch.channels_last):
         out = out.contiguous(memory_format=torch.channels_last)  # keep the caller's memory format
     return restore(out), plan
-
-
-_KEPT_THREADS = 4  # _kept_buffers: at most this many threads' buffers per module
-
-
-def _kept_buffers(cache: dict | None, key: tuple) -> dict:
-    """The forward's work buffers a module keeps between calls (in its kernel cache ``cache``, so a
-    kernel change or ``.to()`` drops them): one store per calling thread (concurrent calls must not
-    share buffers), for the last input ``key`` only (a module fed many shapes holds one set). A fresh
-    dict where there is no module (functional calls). ``key`` holds whether inference mode is on:
-    an inference tensor cannot be written in place outside it."""
-    if cache is None:
-        return {}
-    stores = cache.setdefault(("kept buffers",), {})
-    tid = threading.get_ident()
-    hit = stores.get(tid)
-    if hit is None or hit[0] != key:
-        if tid not in stores and len(stores) >= _KEPT_THREADS:
-            stores.clear()
-        hit = stores[tid] = (key, {})
-    return hit[1]
 
 
 def _edge_parts(plan: BlurPlan, kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, boundary: str, window: str,
