@@ -356,16 +356,20 @@ def comparisons(args, n: int, g: int, kk: int, x: torch.Tensor, k: torch.Tensor,
 
 
 # ----------------------------------------------------------------------------- structural bound
-def transforms_alone(n: int, g: int, k: int, tiling: str, repeats: int = 5) -> tuple[int, float]:
+def transforms_alone(n: int, g: int, k: int, tiling: str, repeats: int = 5) -> tuple[str, float]:
     """Seconds of the four batched 1-D transforms one forward of the exact overlap-add makes at
-    ``n² / g / K`` (real along the columns over ``Ty·Px·Ly`` rows, complex along the rows over
-    ``Py·Px·(Fx//2+1)`` pair rows and ``Ty·Tx·(Fx//2+1)`` tile rows, real inverse over ``Ty·Tx·Fy``
-    rows), timed alone in batches of ~2 M points (the engine's chunks); with its FFT size."""
-    a = _oa.axis_plan(n, g, k, "zero", "bilinear", 0.25, tiling, True)
-    p, t, ly, f = a.n_pairs, a.n_segments, a.length, a.n_out
-    hx = f // 2 + 1
+    ``n² / g / K`` with ``tiling`` (one for both axes, or ``"rows/columns"``): real along the columns
+    (length ``Fx``) over ``Ty·Px·Ly`` rows, complex along the rows (length ``Fy``) over
+    ``Py·Px·(Fx//2+1)`` pair rows and ``Ty·Tx·(Fx//2+1)`` tile rows, real inverse over ``Ty·Tx·Fy`` rows,
+    each timed alone in batches of ~2 M points (the engine's chunks); with its FFT sizes ``"Fy×Fx"``."""
+    ty, _, tx = tiling.partition("/")
+    ay = _oa.axis_plan(n, g, k, "zero", "bilinear", 0.25, ty, True)
+    ax = _oa.axis_plan(n, g, k, "zero", "bilinear", 0.25, tx or ty, True)
+    fy, fx = ay.n_out, ax.n_out
+    hx = fx // 2 + 1
 
     def batch(rows: int, kind: str) -> float:
+        f = fy if kind == "c2c" else fx
         per = max(1, 2**21 // f)
         if kind == "r2c":
             z = torch.rand(per, f)
@@ -380,7 +384,10 @@ def transforms_alone(n: int, g: int, k: int, tiling: str, repeats: int = 5) -> t
         best = min(_thread_seconds(fn) for _ in range(repeats))
         return best * rows / per
 
-    return f, batch(t * p * ly, "r2c") + batch(p * p * hx, "c2c") + batch(t * t * hx, "c2c") + batch(t * t * f, "c2r")
+    tiles = ay.n_segments * ax.n_segments
+    sec = (batch(ay.n_segments * ax.n_pairs * ay.length, "r2c") + batch(ay.n_pairs * ax.n_pairs * hx, "c2c")
+           + batch(tiles * hx, "c2c") + batch(tiles * fy, "c2r"))
+    return f"{fy}×{fx}", sec
 
 
 def _thread_seconds(fn) -> float:
@@ -396,6 +403,9 @@ def _floor_transforms(fs: int) -> float:
     return fwd + min(_thread_seconds(lambda: torch.fft.irfft2(sf, s=(fs, fs))) for _ in range(5))
 
 
+STRUCTURAL_TILINGS = ("interval", "interval/node", "node")
+
+
 def structural_table(cases: list[tuple[int, int, int]]) -> str:
     """Transforms alone against the floor's (its rfft2 + irfft2) for each tiling (one thread)."""
     rows = []
@@ -403,12 +413,13 @@ def structural_table(cases: list[tuple[int, int, int]]) -> str:
         fs = _oa._good_size(n + k - 1)
         row = [f"{n}²", g, k, n // g, fs]
         floor_t = _floor_transforms(fs)
-        for tiling in _oa.TILINGS:
+        for tiling in STRUCTURAL_TILINGS:
             f, sec = transforms_alone(n, g, k, tiling)
             row += [f, f"{sec / floor_t:.2f}"]
         rows.append(row)
-    head = ["size", "grid", "K", "cell L", "floor FFT", "interval FFT", "transforms / floor's", "node FFT",
-            "transforms / floor's"]
+    head = ["size", "grid", "K", "cell L", "floor FFT"]
+    for tiling in STRUCTURAL_TILINGS:
+        head += [f"{tiling} FFT", "transforms / floor's"]
     return markdown_table(head, rows)
 
 

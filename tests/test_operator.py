@@ -481,22 +481,6 @@ def test_chunked_evaluation_matches_one_shot(monkeypatch):
         assert adjoint_test(op, x.shape, generator=gen) <= 1e-12
 
 
-def test_segment_chunks_are_the_fewest_balanced_runs():
-    # segment-row chunks: contiguous, every row once, at most rows_per_chunk each, as few as that allows,
-    # lengths differing by at most one (no short last chunk)
-    from svblur.operator import _overlap_add as oa
-
-    for n in range(1, 40):
-        for r in [None, *range(1, n + 2)]:
-            chunks = oa._segment_chunks(n, r)
-            assert chunks[0][0] == 0 and chunks[-1][1] == n
-            assert all(a1 == b0 for (_, a1), (b0, _) in zip(chunks, chunks[1:]))
-            lengths = [b - a for a, b in chunks]
-            assert len(chunks) == (1 if not r else -(-n // r)) and max(lengths) - min(lengths) <= 1
-            assert not r or max(lengths) <= r
-    assert oa._segment_chunks(17, 14) == [(0, 9), (9, 17)] and oa._segment_chunks(9, 7) == [(0, 5), (5, 9)]
-
-
 def test_run_groups_cover_every_item_once_at_its_start():
     # the engine's strided column groups: every pair or tile exactly once, its run where the plan
     # puts it, clipped at the limit, and (for writes) no two runs of one group overlapping

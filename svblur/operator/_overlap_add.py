@@ -696,18 +696,7 @@ def _unaliased_length(n: int, itemsize: int) -> int:
 
 
 def _segment_chunks(n_segments: int, rows_per_chunk: int | None) -> list[tuple[int, int]]:
-    """Runs of at most ``rows_per_chunk`` segment rows (all: ``None``), as few as that allows, of
-    lengths that differ by at most one (17 rows by at most 14: 9 + 8, not 14 + 3; 17 by 5: 5 + 4 + 4
-    + 4): a short last chunk pays the per-chunk costs (its own buffers, their padding zeroed, a few
-    dozen torch calls) for little work (measured 4-5 % of the call at 512², grids 8-16)."""
-    if not rows_per_chunk or rows_per_chunk >= n_segments:
-        return [(0, n_segments)]
-    count = -(-n_segments // max(1, rows_per_chunk))
-    size, extra = divmod(n_segments, count)
-    bounds = [0]
-    for i in range(count):
-        bounds.append(bounds[-1] + size + (i < extra))
-    return list(zip(bounds[:-1], bounds[1:]))
+    return _row_chunks(n_segments, rows_per_chunk)
 
 
 # ----------------------------------------------------------------------------- column runs in groups

@@ -110,7 +110,11 @@ _SEC_PER_R2C = 0.15e-9  # per n·log2(n) of a real-to-complex 2-D FFT of n point
 _SEC_PER_TRANSFORM = 2.0e-6  # per 2-D transform (call and plan overhead, small sizes)
 _SEC_PER_MAC_DIRECT = 0.06e-9  # per multiply-add of the depthwise (transposed) convolution
 _SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, overlap-add
-_SEC_PER_RUN = 12e-9  # per contiguous run of a memory pass (the FFT path)
+# per contiguous run of the FFT path's memory passes (a pair's column run, a transposed pair row, a tile row):
+# fitted with the per-element cost on the four passes' measured times (13 cases of 512²-2048², grids 4-16,
+# K 15-63, tilings interval and interval/node; one thread): 0.44 ns per element and 5.3 ns per run, i.e.
+# 12 ns against the model's 1 ns per element. Narrow runs cost more per element (512², grid 16: 32-48 wide).
+_SEC_PER_RUN = 12e-9
 _SEC_PER_ELEMENT_DIRECT = 2.0e-9  # the same on the direct path (patch layouts for conv)
 # Samples (or segment rows of one sample) are processed in chunks whose pair buffers take about
 # this many bytes: the working set stays in cache and the peak memory is a small multiple of the
@@ -319,25 +323,26 @@ def make_plan(
     nspec = 0 if spectra_cached else kb * kc
     candidates = {}
     methods = ("fft", "direct") if method == "auto" else (method,)
+
+    def estimate(m: str, ty: str, tx: str) -> None:
+        ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, ty, m == "fft")
+        ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, tx, m == "fft")
+        candidates[(m, _tiling_name(ty, tx))] = (*_estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint), ay, ax)
+
     for m in methods:
         for ty, tx in _tiling_candidates(tiling, ry, rx, mixed=False):
-            ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, ty, m == "fft")
-            ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, tx, m == "fft")
-            candidates[(m, _tiling_name(ty, tx))] = (*_estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint), ay, ax)
+            estimate(m, ty, tx)
     # One tiling per axis competes only for shared node spectra that are cached, and where a call costs at
     # least _MIXED_MIN_SECONDS per image. A node-tiled axis has longer spectra, which per-sample kernels pay
-    # on every call at ~3x the model's 2-D n·log n (the padded rfft2): interval/node measured 6-10 % slower
-    # for 4-32 x 3 x 256² per-sample batches, g 4-8, K 15-31 (and a batch's plan stays the one of each
-    # sample's own operator). Below the threshold the choice saves microseconds.
+    # on every call at ~3x the model's 2-D n·log n (the padded rfft2): interval/node measured 6-11 % slower
+    # for 4-32 x 3 x 256² per-sample batches, g 4-8, K 15-31 (and so a batch keeps the plan of each sample's
+    # own operator). Below the threshold the choice saves microseconds (128²: none measured).
     best = min(v[0] for v in candidates.values()) / max(nimg, 1)
     if tiling == "auto" and nspec == 0 and kb == 1 and best >= _MIXED_MIN_SECONDS:
         for m in methods:
             for ty, tx in _tiling_candidates(tiling, ry, rx):
                 if (m, _tiling_name(ty, tx)) not in candidates:
-                    ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, ty, m == "fft")
-                    ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, tx, m == "fft")
-                    candidates[(m, _tiling_name(ty, tx))] = (*_estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint),
-                                                             ay, ax)
+                    estimate(m, ty, tx)
     (m, chosen_tiling), (sec, peak, ay, ax) = min(candidates.items(), key=lambda kv: kv[1][0])
     # peak bytes: the image-sized buffers plus the chunked working buffers (see _apply)
     elem = 4 if k6.dtype != torch.float64 else 8
