@@ -601,6 +601,25 @@ def test_mixed_axis_tilings_match_scatter_reference(monkeypatch, mode):
     assert any(e[0] and e[1] for e in edges) and (0, 0) in edges  # edge rows and columns apart, and none
 
 
+def test_box_apply_takes_per_axis_tilings():
+    # a depth layer's box blur (svblur.operator.box) over a plan with one tiling per axis: the whole-image
+    # forward everywhere and the adjoint on the box, both methods
+    from svblur.operator.box import box_apply
+
+    gen = make_generator(37)
+    h, w, box = 48, 64, (10, 30, 20, 41)
+    k = _rand((5, 7, 9, 9), gen)
+    inside = torch.zeros(1, 1, h, w, dtype=torch.float64)
+    inside[..., box[0] : box[1], box[2] : box[3]] = 1.0
+    v = torch.randn(2, 3, h, w, generator=gen, dtype=torch.float64) * inside
+    for method, tiling in itertools.product(("fft", "direct"), ("interval/node", "node/interval")):
+        op = SpatiallyVaryingBlur(k, method=method, tiling=tiling)
+        fwd, adj = box_apply(op, v, box), box_apply(op, v, box, adjoint=True)
+        assert fwd is not None and adj is not None, (method, tiling)
+        assert torch.allclose(fwd, op(v), rtol=0, atol=1e-13), (method, tiling)
+        assert torch.allclose(adj, op.adjoint(v) * inside, rtol=0, atol=1e-13), (method, tiling)
+
+
 @pytest.mark.parametrize("mode", ["zero", "reflect"])
 def test_grouped_runs_match_scatter_reference(mode):
     # sizes that are multiples of the grid: the interior pairs and tiles go through one strided
