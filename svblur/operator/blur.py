@@ -128,8 +128,9 @@ _MIN_ROWS_INTERVAL = 1
 
 
 # The outermost segment rows/columns run apart (``_oa.edge_plan``) only where that saves at least
-# this many estimated seconds per image and axis (the extra engine calls cost ~0.5 ms).
-_EDGE_MIN_SECONDS = 1.0e-3
+# this many estimated seconds per image and axis (the extra engine calls cost ~0.5 ms): 512², grid 8
+# (0.67-0.76 ms estimated) measured 0.90-0.99x the time with them, grid 16 (0.5 ms) 1.0-1.07x.
+_EDGE_MIN_SECONDS = 0.6e-3
 
 # Per-axis tilings ("interval/node") are cost-model candidates only where a call is estimated at least this
 # many seconds per image (make_plan).
@@ -360,8 +361,8 @@ def make_plan(
     ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, ty) if m == "fft" else None
     aex = _oa.edge_plan(w, rx, k2, boundary, window, overlap, tx) if m == "fft" else None
     # the edge parts' extra engine calls pay off only where they save enough time per image
-    # (measured neutral to 5 % slower at 512², grids 8-16, 0.5-0.7 ms estimated saving; faster from
-    # 512², grid 4 and 1024², 1.2 ms and more)
+    # (measured neutral to 7 % slower at 512², grid 16, ~0.5 ms estimated saving; faster from 512², grid 8,
+    # 0.6 ms and more: 512²/8/31 0.90x, 512²/8/63 0.93-0.97x, 512²/8/15 0.97-0.99x the time without)
     if ae is not None and _oa.edge_share(ay, ae) * sec / max(nimg, 1) < _EDGE_MIN_SECONDS:
         ae = None
     if aex is not None and _oa.edge_share(ax, aex) * sec / max(nimg, 1) < _EDGE_MIN_SECONDS:
