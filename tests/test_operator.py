@@ -374,6 +374,28 @@ def test_cost_model_choice_is_readable():
     assert forced.plan(shape).method == "fft" and "forced" in forced.explain(shape)
 
 
+def test_per_axis_tilings_are_candidates_for_shared_cached_spectra_only():
+    # the cost model estimates one tiling per axis ("rows/columns") beside the pure ones where the node
+    # spectra are cached (shared kernels of a module), not for per-sample kernels (spectra every call);
+    # a forced choice is honoured, an unknown one is refused
+    gen = make_generator(31)
+    shared = SpatiallyVaryingBlur(_rand((16, 16, 15, 15), gen, torch.float32))
+    plan = shared.plan((1, 1, 512, 512))
+    assert {"fft/interval", "fft/node", "fft/interval/node", "fft/node/interval"} <= set(plan.est_alternatives)
+    assert plan.tiling == "interval/node"  # measured 6-11 % faster than "interval" here (docs/operator.md §7)
+    assert SpatiallyVaryingBlur(_rand((8, 8, 31, 31), gen, torch.float32)).plan((1, 1, 1024, 1024)).tiling == "interval"
+    per_sample = SpatiallyVaryingBlur(_rand((2, 1, 16, 16, 15, 15), gen, torch.float32))
+    alts = per_sample.plan((2, 1, 512, 512)).est_alternatives
+    assert "fft/interval" in alts and not any(k.count("/") == 2 for k in alts)
+    one_axis = SpatiallyVaryingBlur(_rand((1, 6, 5, 5), gen))  # one node row: its tiling follows the columns'
+    assert set(one_axis.plan((1, 1, 64, 64)).est_alternatives) <= {"fft/interval", "fft/node", "direct/interval",
+                                                                  "direct/node"}
+    forced = SpatiallyVaryingBlur(_rand((4, 4, 7, 7), gen), tiling="node/interval")
+    assert forced.plan((1, 1, 64, 64)).tiling == "node/interval"
+    with pytest.raises(ValueError, match="tiling"):
+        SpatiallyVaryingBlur(_rand((4, 4, 7, 7), gen), tiling="interval/interval")
+
+
 # ----------------------------------------------------------------------------- utilities
 def test_adjoint_test_detects_wrong_adjoint():
     class Wrong:
@@ -545,6 +567,57 @@ def test_outermost_segment_rows_apart_match_one_plan(monkeypatch, mode, tiling):
         assert one.plan(x.shape).edge_transform == (0, 0)
         assert torch.allclose(one(x), y, atol=1e-13) and torch.allclose(one.adjoint(x), ya, atol=1e-13)
     oa.edge_plan.cache_clear()
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_mixed_axis_tilings_match_scatter_reference(monkeypatch, mode):
+    # each axis tiled on its own ("rows/columns": the windows are separable): the same operator as
+    # one tiling for both, the scatter reference <= 1e-12 (float64; odd sizes, K > a patch, the
+    # outermost segments apart), an exact adjoint, float32 at its rounding
+    import svblur.operator.blur as svop
+
+    monkeypatch.setattr(svop, "_EDGE_MIN_SECONDS", 0.0)  # the edge plans' engine calls too
+    gen = make_generator(zlib.crc32(repr(("mixed", mode)).encode()))
+    edges = set()
+    for hh, ww, gy, gx, ks in [(21, 26, 3, 4, 5), (9, 8, 4, 4, 7), (48, 40, 3, 3, 5)]:
+        x = torch.randn(2, 1, hh, ww, generator=gen, dtype=torch.float64)
+        k = _rand((gy, gx, ks, ks), gen)
+        ref = [scatter_reference(x[b, 0].numpy(), k.numpy(), mode) for b in range(2)]
+        one = SpatiallyVaryingBlur(k, mode, method="fft", tiling="interval")
+        for tiling in ("interval/node", "node/interval"):
+            op = SpatiallyVaryingBlur(k, mode, method="fft", tiling=tiling)
+            assert op.plan(x.shape).tiling == tiling
+            edges.add(op.plan(x.shape).edge_transform)
+            y = op(x)
+            for b in range(2):
+                assert _relerr(y[b, 0], ref[b]) <= 1e-12, (mode, tiling, hh)
+            assert float((y - one(x)).abs().max() / y.abs().max()) <= 1e-13
+            assert float((op.adjoint(x) - one.adjoint(x)).abs().max() / y.abs().max()) <= 1e-13
+            assert adjoint_test(op, x.shape, generator=gen) <= 1e-12, (mode, tiling, hh)
+            y32 = op(x.float())
+            assert y32.dtype == torch.float32 and float((y32 - y).abs().max() / y.abs().max()) <= 1e-6
+            direct = SpatiallyVaryingBlur(k, mode, method="direct", tiling=tiling)
+            assert _relerr(direct(x)[0, 0], ref[0]) <= 1e-12 and adjoint_test(direct, x.shape, generator=gen) <= 1e-12
+    assert any(e[0] and e[1] for e in edges) and (0, 0) in edges  # edge rows and columns apart, and none
+
+
+def test_box_apply_takes_per_axis_tilings():
+    # a depth layer's box blur (svblur.operator.box) over a plan with one tiling per axis: the whole-image
+    # forward everywhere and the adjoint on the box, both methods
+    from svblur.operator.box import box_apply
+
+    gen = make_generator(37)
+    h, w, box = 48, 64, (10, 30, 20, 41)
+    k = _rand((5, 7, 9, 9), gen)
+    inside = torch.zeros(1, 1, h, w, dtype=torch.float64)
+    inside[..., box[0] : box[1], box[2] : box[3]] = 1.0
+    v = torch.randn(2, 3, h, w, generator=gen, dtype=torch.float64) * inside
+    for method, tiling in itertools.product(("fft", "direct"), ("interval/node", "node/interval")):
+        op = SpatiallyVaryingBlur(k, method=method, tiling=tiling)
+        fwd, adj = box_apply(op, v, box), box_apply(op, v, box, adjoint=True)
+        assert fwd is not None and adj is not None, (method, tiling)
+        assert torch.allclose(fwd, op(v), rtol=0, atol=1e-13), (method, tiling)
+        assert torch.allclose(adj, op.adjoint(v) * inside, rtol=0, atol=1e-13), (method, tiling)
 
 
 @pytest.mark.parametrize("mode", ["zero", "reflect"])

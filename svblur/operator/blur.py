@@ -60,6 +60,39 @@ __all__ = [
 BOUNDARIES = _oa.BOUNDARIES
 WINDOWS = _oa.WINDOWS
 METHODS = ("auto", "fft", "direct")
+# ``tiling=``: one tiling for both axes, or ``"rows/columns"`` (the windows are separable, so each
+# axis may be tiled on its own: the engine takes any pair counts ``m_y``, ``m_x``)
+TILING_CHOICES = ("auto",) + _oa.TILINGS + tuple(f"{a}/{b}" for a in _oa.TILINGS for b in _oa.TILINGS if a != b)
+
+
+def axis_tilings(tiling: str) -> tuple[str, str]:
+    """The (rows, columns) tilings of a plan's ``tiling`` (``"interval"``, ``"node"`` or
+    ``"rows/columns"``)."""
+    ty, _, tx = tiling.partition("/")
+    return ty, tx or ty
+
+
+def _tiling_name(ty: str, tx: str) -> str:
+    return ty if ty == tx else f"{ty}/{tx}"
+
+
+def _tiling_candidates(tiling: str, ry: int, rx: int, mixed: bool = True) -> list[tuple[str, str]]:
+    """The (rows, columns) tilings to estimate: the forced one, or every pair (``mixed``: also one tiling
+    per axis; an axis with one node has one plan whatever its tiling: it takes the other axis' name, so
+    no plan is estimated twice)."""
+    if tiling != "auto":
+        return [axis_tilings(tiling)]
+    out: list[tuple[str, str]] = []
+    for ty in _oa.TILINGS:
+        for tx in _oa.TILINGS:
+            if ty != tx and not mixed:
+                continue
+            cand = (tx if ry == 1 else ty, ty if rx == 1 else tx)
+            if ry == 1 and rx == 1:
+                cand = ("interval", "interval")
+            if cand not in out:
+                out.append(cand)
+    return out
 
 # Cost model constants, seconds per unit, fitted to single-thread CPU times on a 2-core x86
 # (AMD EPYC, MKL FFT) with torch 2.13 (minimum thread CPU time of batched 1-D transforms along
@@ -78,6 +111,11 @@ _SEC_PER_R2C = 0.15e-9  # per n·log2(n) of a real-to-complex 2-D FFT of n point
 _SEC_PER_TRANSFORM = 2.0e-6  # per 2-D transform (call and plan overhead, small sizes)
 _SEC_PER_MAC_DIRECT = 0.06e-9  # per multiply-add of the depthwise (transposed) convolution
 _SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, overlap-add
+# per contiguous run of the FFT path's memory passes (a pair's column run, a transposed pair row, a tile row):
+# fitted with the per-element cost on the four passes' measured times (13 cases of 512²-2048², grids 4-16,
+# K 15-63, tilings interval and interval/node; one thread): 0.44 ns per element and 5.3 ns per run, i.e.
+# 12 ns against the model's 1 ns per element. Narrow runs cost more per element (512², grid 16: 32-48 wide).
+_SEC_PER_RUN = 12e-9
 _SEC_PER_ELEMENT_DIRECT = 2.0e-9  # the same on the direct path (patch layouts for conv)
 # Samples (or segment rows of one sample) are processed in chunks whose pair buffers take about
 # this many bytes: the working set stays in cache and the peak memory is a small multiple of the
@@ -91,8 +129,13 @@ _MIN_ROWS_INTERVAL = 1
 
 
 # The outermost segment rows/columns run apart (``_oa.edge_plan``) only where that saves at least
-# this many estimated seconds per image and axis (the extra engine calls cost ~0.5 ms).
-_EDGE_MIN_SECONDS = 1.0e-3
+# this many estimated seconds per image and axis (the extra engine calls cost ~0.5 ms): 512², grid 8
+# (0.67-0.76 ms estimated) measured 0.90-0.99x the time with them, grid 16 (0.5 ms) 1.0-1.07x.
+_EDGE_MIN_SECONDS = 0.6e-3
+
+# Per-axis tilings ("interval/node") are cost-model candidates only where a call is estimated at least this
+# many seconds per image (make_plan).
+_MIXED_MIN_SECONDS = 2.0e-3
 
 # On a GPU big batches win and there is no small cache to fit: chunks only bound the memory.
 _CHUNK_BYTES_GPU = 1 * 2**30
@@ -227,7 +270,10 @@ def _estimate(
                       + complex_rows * (_SEC_PER_COMPLEX_ROW + _SEC_PER_COMPLEX_NLOGN * ny * math.log2(max(ny, 2))))
         sec += nspec * ay.n_nodes * ax.n_nodes * _fft_nlogn(ny, nx) * _SEC_PER_R2C
         passes = ty * px * ly * lx + py * px * hx * (ly + ny) + ty * tx * (hx * ny + ny * nx)
-        sec += _SEC_PER_ELEMENT * nimg * passes
+        # each pass is torch elementwise kernels over contiguous runs (a pair's column run, a transposed
+        # pair row, a tile row): a cost per run beside the one per element (narrow runs cost more)
+        runs = ty * px * ly + py * px * hx + ty * tx * ny
+        sec += nimg * (_SEC_PER_ELEMENT * passes + _SEC_PER_RUN * runs)
         spec_elems = py * px * ny * hx * 2
         peak = nimg * (ty * px * ly * nx + 2 * spec_elems)
     else:
@@ -279,14 +325,26 @@ def make_plan(
     nspec = 0 if spectra_cached else kb * kc
     candidates = {}
     methods = ("fft", "direct") if method == "auto" else (method,)
+
+    def estimate(m: str, ty: str, tx: str) -> None:
+        ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, ty, m == "fft")
+        ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, tx, m == "fft")
+        candidates[(m, _tiling_name(ty, tx))] = (*_estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint), ay, ax)
+
     for m in methods:
-        for til in _oa.TILINGS if tiling == "auto" else (tiling,):
-            if ry == 1 and rx == 1 and til == "node" and tiling == "auto":
-                continue  # identical plans for a single node
-            ay = _oa.axis_plan(h, ry, k1, boundary, window, overlap, til, m == "fft")
-            ax = _oa.axis_plan(w, rx, k2, boundary, window, overlap, til, m == "fft")
-            sec, peak = _estimate(ay, ax, m, nimg, nspec, (k1, k2), adjoint)
-            candidates[(m, til)] = (sec, peak, ay, ax)
+        for ty, tx in _tiling_candidates(tiling, ry, rx, mixed=False):
+            estimate(m, ty, tx)
+    # One tiling per axis competes only for shared node spectra that are cached, and where a call costs at
+    # least _MIXED_MIN_SECONDS per image. A node-tiled axis has longer spectra, which per-sample kernels pay
+    # on every call at ~3x the model's 2-D n·log n (the padded rfft2): interval/node measured 6-11 % slower
+    # for 4-32 x 3 x 256² per-sample batches, g 4-8, K 15-31 (and so a batch keeps the plan of each sample's
+    # own operator). Below the threshold the choice saves microseconds (128²: none measured).
+    best = min(v[0] for v in candidates.values()) / max(nimg, 1)
+    if tiling == "auto" and nspec == 0 and kb == 1 and best >= _MIXED_MIN_SECONDS:
+        for m in methods:
+            for ty, tx in _tiling_candidates(tiling, ry, rx):
+                if (m, _tiling_name(ty, tx)) not in candidates:
+                    estimate(m, ty, tx)
     (m, chosen_tiling), (sec, peak, ay, ax) = min(candidates.items(), key=lambda kv: kv[1][0])
     # peak bytes: the image-sized buffers plus the chunked working buffers (see _apply)
     elem = 4 if k6.dtype != torch.float64 else 8
@@ -300,11 +358,12 @@ def make_plan(
     peak = int(5 * nimg * h * w * elem + work)
     alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
-    ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, chosen_tiling) if m == "fft" else None
-    aex = _oa.edge_plan(w, rx, k2, boundary, window, overlap, chosen_tiling) if m == "fft" else None
+    ty, tx = axis_tilings(chosen_tiling)
+    ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, ty) if m == "fft" else None
+    aex = _oa.edge_plan(w, rx, k2, boundary, window, overlap, tx) if m == "fft" else None
     # the edge parts' extra engine calls pay off only where they save enough time per image
-    # (measured neutral to 5 % slower at 512², grids 8-16, 0.5-0.7 ms estimated saving; faster from
-    # 512², grid 4 and 1024², 1.2 ms and more)
+    # (measured neutral to 7 % slower at 512², grid 16, ~0.5 ms estimated saving; faster from 512², grid 8,
+    # 0.6 ms and more: 512²/8/31 0.90x, 512²/8/63 0.93-0.97x, 512²/8/15 0.97-0.99x the time without)
     if ae is not None and _oa.edge_share(ay, ae) * sec / max(nimg, 1) < _EDGE_MIN_SECONDS:
         ae = None
     if aex is not None and _oa.edge_share(ax, aex) * sec / max(nimg, 1) < _EDGE_MIN_SECONDS:
@@ -537,12 +596,13 @@ def _edge_parts(plan: BlurPlan, kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, 
     takes the inner rows and columns."""
     parts: list[tuple[_oa.DevicePlan, Tensor, _oa.AxisPlan, _oa.AxisPlan, tuple[int, int] | None]] = []
     k1, k2 = kr.shape[-2:]
+    ty, tx = axis_tilings(plan.tiling)
     if plan.edge_transform[0]:
-        ae = _oa.edge_plan(plan.shape[2], ay.n_nodes, k1, boundary, window, overlap, plan.tiling)
+        ae = _oa.edge_plan(plan.shape[2], ay.n_nodes, k1, boundary, window, overlap, ty)
         if ae is not None:
             parts.append((_oa.device_plan(ae, ax, dtype, device), kr[:, :, [0, -1]], ae, ax, None))
     if plan.edge_transform[1]:
-        ae = _oa.edge_plan(plan.shape[3], ax.n_nodes, k2, boundary, window, overlap, plan.tiling)
+        ae = _oa.edge_plan(plan.shape[3], ax.n_nodes, k2, boundary, window, overlap, tx)
         if ae is not None:
             rows = (1, ay.n_segments - 1) if plan.edge_transform[0] else None
             parts.append((_oa.device_plan(ay, ae, dtype, device), kr[:, :, :, [0, -1]], ay, ae, rows))
@@ -570,7 +630,7 @@ def _spectra(kr: Tensor, ay: _oa.AxisPlan, ax: _oa.AxisPlan, adjoint: bool, cach
 
 
 def _check_options(boundary: str, window: str, method: str, overlap: float, tiling: str = "auto") -> float:
-    check_choice("tiling", tiling, ("auto",) + _oa.TILINGS)
+    check_choice("tiling", tiling, TILING_CHOICES)
     check_choice("boundary", boundary, BOUNDARIES)
     check_choice("window", window, WINDOWS)
     check_choice("method", method, METHODS)
@@ -613,9 +673,10 @@ def spatially_varying_blur(
         (:meth:`SpatiallyVaryingBlur.explain` shows it).
     overlap : float
         Transition width of the ``"cosine"`` window, in (0, 1].
-    tiling : {"auto", "interval", "node"}
-        How patches are cut (see ``docs/operator.md``); ``"auto"`` follows the cost model.
-        Any choice gives the same result to rounding.
+    tiling : {"auto", "interval", "node", "interval/node", "node/interval"}
+        How patches are cut (see ``docs/operator.md``): one tiling for both axes, or
+        ``"rows/columns"``; ``"auto"`` follows the cost model. Any choice gives the same result
+        to rounding.
 
     Returns
     -------
