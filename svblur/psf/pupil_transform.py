@@ -36,7 +36,7 @@ _TAIL_REACH = 20.0
 #: Reach (λN) of the PSF's main lobe and first rings used for the period condition.
 _LOBE_REACH = 4.0
 #: Bytes of complex work memory per chunk of kernels.
-_CHUNK_BYTES = 256 << 20
+_CHUNK_BYTES = 4 << 20
 
 
 class DiffractionSamplingWarning(UserWarning):

@@ -85,7 +85,9 @@ UPSAMPLE = 4
 #: from the table, so its edge needs the finer cells (as fine as the 96-cell table before issue 23).
 VIGNETTED_TRACE_SAMPLES = 104
 #: Bytes of refined (fine) table images alive at once.
-_FINE_TABLE_BYTES = 64 << 20
+_FINE_TABLE_BYTES = 2 << 20
+#: Direction-grid samples (field points × wavelengths × n²) of one chunk of :func:`_interpolated_pupil`.
+_PUPIL_CHUNK_SAMPLES = 1 << 17
 
 
 def table_span(m: int) -> float:
@@ -737,28 +739,82 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     turn R of the table, n′ (Rε)·(g − R d) = n′ ε·(Rᵀg − d), so the grid direction is turned (a row
     plus a column) instead of the interpolated vectors. ``coef`` ``[*batch, W, T, 2]`` the map's
     coefficients; ``c_l, c_m, half, scale`` ``[*batch, W]``; ``cx, cy, reach`` ``[*batch]``.
+
+    The field points are taken in chunks of about ``_PUPIL_CHUNK_SAMPLES`` samples
+    (:func:`_interpolated_part`, each writing its rows of the three outputs): every value is that of
+    the whole batch at once, bit for bit (elementwise work and per-matrix products), while the
+    temporaries are one chunk's, reused by the next: a process's first diffraction field faults in
+    its working set page by page (issue 21 item 3).
     """
-    stack, cos, sin, ix, iy, n1 = table[:6]
     batch_w = half.shape  # [*batch, W]
+    nb, nw = math.prod(batch_w[:-1]), batch_w[-1]
+    u = _poly_tables(n, FIT_DEGREE, wd)[0]
+    # in place only where no graph is recorded (autograd takes no out= and keeps the values it saves)
+    graph = torch.is_grad_enabled() and any(t.requires_grad for t in (coef, c_l, c_m, half, scale, cx, cy,
+                                                                      table.images, table.ix, table.iy))
+    if graph:
+        return _interpolated_part(n, table.images, table.cos, table.sin, table.identity, table.all_valid, coef, c_l,
+                                  c_m, half, scale, table.ix, table.iy, table.image_index, cx, cy, reach, wd, None)
+    out = tuple(torch.empty((nb, nw, n, n), dtype=wd) for _ in range(3))  # cover, amplitude, OPD
+    flat = [t.reshape((nb, nw) + t.shape[len(batch_w):]) for t in (coef, c_l, c_m, half, scale, table.ix, table.iy,
+                                                                     table.image_index)]
+    fcx, fcy = cx.reshape(nb), cy.reshape(nb)
+    per = max(1, _PUPIL_CHUNK_SAMPLES // (nw * n * n))
+    for b0 in range(0, nb, per):
+        sl = slice(b0, b0 + per)
+        _interpolated_part(n, table.images[b0 * nw:(b0 + per) * nw], table.cos[sl], table.sin[sl], table.identity,
+                           table.all_valid, *(t[sl] for t in flat), fcx[sl], fcy[sl], reach, wd,
+                           tuple(o[sl] for o in out))
+    cover, amp, w = (o.reshape(batch_w + (n, n)) for o in out)
+    return Pupil(cover, amp, w, u, scale, reach)
+
+
+def _interpolated_part(n: int, stack: Tensor, cos: Tensor, sin: Tensor, identity: bool, all_valid: bool,
+                       coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor, scale: Tensor, ix: Tensor, iy: Tensor,
+                       n1: Tensor, cx: Tensor, cy: Tensor, reach: Tensor, wd: torch.dtype,
+                       out: tuple[Tensor, Tensor, Tensor] | None) -> Pupil | None:
+    """:func:`_interpolated_pupil` of ``b`` field points: the table's images ``[b·W, 7, m, m]``, the turn back
+    ``cos, sin`` ``[b]``, the map's coefficients ``[b, W, T, 2]``, ``c_l, c_m, half, scale`` and the chief
+    ray's ``ix, iy`` and image-space index ``n1`` ``[b, W]``, the kernel centres ``cx, cy`` ``[b]``; the cell
+    cover, amplitude and OPD written into ``out`` ``[b, W, n, n]`` each (in place: no graph is recorded).
+    ``out`` None: the whole batch ``[*batch, W]`` by out-of-place operations (a graph may be recorded; the
+    same values), returned as the :class:`Pupil`."""
+    batch_w = half.shape  # [b, W]
     tables = _poly_tables(n, FIT_DEGREE, wd)
     u, u64 = tables[0], tables[-1]
     # both components of the map in one call: [*batch, W, 2, n, n]
-    (px, py), (pxx, pyx), (pxy, pyy) = (t.unbind(-3) for t in _separable_poly(
-        coef.transpose(-1, -2).to(wd), n, FIT_DEGREE))
-    det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
-    del pxx, pxy, pyx, pyy
-    rad = torch.sqrt(px * px + py * py)
-    cover = ((1.0 - rad) / (torch.sqrt(det) * (2.0 / n)).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
+    # the [*batch, W, n, n] arrays below are formed in place where the expression allows (the same
+    # operations in the same order: the same bits): a first build faults in every page of its working
+    # set, and these arrays are most of a diffraction field's (issue 21 item 3)
+    val, dx, dy = _separable_poly(coef.transpose(-1, -2).to(wd), n, FIT_DEGREE)
+    (px, py), (pxx, pyx), (pxy, pyy) = val.unbind(-3), dx.unbind(-3), dy.unbind(-3)
+    if out is None:
+        det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
+        rad = torch.sqrt(px * px + py * py)
+        cover = ((1.0 - rad) / (torch.sqrt(det) * (2.0 / n)).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
+    else:  # the same operations in place
+        det = torch.mul(pxx, pyy)
+        det.sub_(pxy.mul_(pyx)).abs_()
+        cover = torch.mul(px, px, out=out[0])
+        cover.add_(py * py).sqrt_()  # the radius |p|, then the grey rim cover
+        cover.neg_().add_(1.0).div_(torch.sqrt(det).mul_(2.0 / n).clamp_min_(1e-12)).add_(0.5).clamp_(0.0, 1.0)
+    del pxx, pxy, pyx, pyy, dx, dy
     # the entrance-pupil points in the turned frame of each field point, in the table's coordinates
     m = stack.shape[-1]
     span = table_span(m)
-    if table.identity:  # every field point on the +y axis: no turn
-        where = (torch.stack((px, py), -1) * (1.0 / span)).reshape(-1, n, n, 2).to(torch.float32)
+    if identity:  # every field point on the +y axis: no turn
+        where = (torch.stack((px, py), -1) * (1.0 / span))
     else:
         cb = (cos / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
         sb = (sin / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
-        where = torch.stack((cb * px + sb * py, cb * py - sb * px), -1).reshape(-1, n, n, 2).to(torch.float32)
-    del px, py, rad
+        if out is None:
+            where = torch.stack((cb * px + sb * py, cb * py - sb * px), -1)
+        else:  # the two components written into their halves of one array (no stack of two temporaries)
+            where = torch.empty(batch_w + (n, n, 2), dtype=wd)
+            torch.mul(cb, px, out=where[..., 0]).add_(sb * py)
+            torch.mul(cb, py, out=where[..., 1]).sub_(sb * px)
+    where = where.reshape(-1, n, n, 2).to(torch.float32)
+    del px, py, val
     # float32 interpolation: a relative 6e-8 of the ray values is 1e-6 wave of OPD, and 6e-8 of the
     # unit pupil a 3e-6-cell position error. The table is refined UPSAMPLE times by its interpolating
     # cubic spline (two small matrix products per image; fourth order in the table step), then read
@@ -769,14 +825,22 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     opd_t, dl_t, dm_t, ex_t, ey_t, jac_t = stack[:, :-1].unbind(1)
     w_prime = opd_t - n1.reshape(-1, 1, 1) * (ex_t * dl_t + ey_t * dm_t)
     images = torch.stack((w_prime, ex_t, ey_t, jac_t), 1)
-    # refined and read in chunks of images: the fine tables stay within _FINE_TABLE_BYTES
+    # refined and read in chunks of images, each written into its rows of one output: the fine tables
+    # stay within _FINE_TABLE_BYTES (one chunk's, reused by the next)
     per = max(1, _FINE_TABLE_BYTES // (4 * 4 * (UPSAMPLE * m) ** 2))
-    parts = [torch.nn.functional.grid_sample(_refined(images[i:i + per]), where[i:i + per], mode="bilinear",
-                                             padding_mode="border", align_corners=False)
-             for i in range(0, images.shape[0], per)]
-    sm = (parts[0] if len(parts) == 1 else torch.cat(parts)).to(wd).reshape(batch_w + (4, n, n))
+    nimg = images.shape[0]
+    if per >= nimg:
+        sm = torch.nn.functional.grid_sample(_refined(images), where, mode="bilinear", padding_mode="border",
+                                             align_corners=False)
+    else:
+        sm = torch.empty((nimg, 4, n, n), dtype=torch.float32)
+        for i in range(0, nimg, per):
+            sm[i:i + per] = torch.nn.functional.grid_sample(_refined(images[i:i + per]), where[i:i + per],
+                                                            mode="bilinear", padding_mode="border",
+                                                            align_corners=False)
+    sm = sm.to(wd).reshape(batch_w + (4, n, n))
     # the validity mask, unless every cell is valid (no ray lost: nothing to read)
-    inside = None if table.all_valid else torch.nn.functional.grid_sample(
+    inside = None if all_valid else torch.nn.functional.grid_sample(
         stack[:, -1:].to(torch.float32), where, mode="bilinear", padding_mode="border",
         align_corners=False).reshape(batch_w + (n, n)) >= 0.5
     w_p, ex, ey, jac = sm.unbind(-3)
@@ -784,7 +848,7 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     gl, gm = c_l[..., None] + hu, c_m[..., None] + hu  # g_x on the columns, g_y on the rows
     # Rᵀg = (cos g_x + sin g_y, −sin g_x + cos g_y), each a row plus a column; n′ folded in
     n1c = n1[..., None]
-    if table.identity:  # cos = 1, sin = 0: Rᵀg = g, a row and a column (the same values: ×1 and +0 are exact)
+    if identity:  # cos = 1, sin = 0: Rᵀg = g, a row and a column (the same values: ×1 and +0 are exact)
         gtx = (n1c * gl).to(wd)[..., None, :]
         gty = (n1c * gm).to(wd)[..., :, None]
     else:
@@ -795,14 +859,26 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     # plus the tilt from the sphere centre to the kernel centre (engine: ray error −∇_u W / s): separable too
     tilt_x = ((scale * (cx[..., None] - ix))[..., None] * u64).to(wd)  # [*batch, W, n]
     tilt_y = ((scale * (cy[..., None] - iy))[..., None] * u64).to(wd)
-    w = torch.addcmul(torch.addcmul(w_p + (tilt_x[..., None, :] + tilt_y[..., :, None]), ex, gtx), ey, gty)
+    if out is None:
+        w = torch.addcmul(torch.addcmul(w_p + (tilt_x[..., None, :] + tilt_y[..., :, None]), ex, gtx), ey, gty)
+        amp = torch.sqrt((jac * det).clamp_min(0.0))
+    else:  # the same operations in place
+        w = torch.add(tilt_x[..., None, :], tilt_y[..., :, None], out=out[2])
+        torch.add(w_p, w, out=w).addcmul_(ex, gtx).addcmul_(ey, gty)
+        amp = torch.mul(jac, det, out=out[1]).clamp_min_(0.0).sqrt_()
     del gtx, gty
-    amp = torch.sqrt((jac * det).clamp_min(0.0))
     ok = (cover > 0) & (amp > 0)
     if inside is not None:
         ok = ok & inside
-    zero = torch.zeros((), dtype=wd)
-    return Pupil(torch.where(ok, cover, zero), torch.where(ok, amp, zero), torch.where(ok, w, zero), u, scale, reach)
+    if out is None:
+        zero = torch.zeros((), dtype=wd)
+        return Pupil(torch.where(ok, cover, zero), torch.where(ok, amp, zero), torch.where(ok, w, zero), u, scale,
+                     reach)
+    # zero outside: torch.where(ok, ·, 0)'s values, written over the outputs
+    off = ok.logical_not_()
+    for o in (cover, amp, w):
+        o.masked_fill_(off, 0.0)
+    return None
 
 
 def prescription_pupils(
