@@ -562,25 +562,30 @@ def _table_images_numpy(tr: Any, part: slice, m: int, turn: bool, cos: Tensor, s
     idx_np = idx.numpy()
     cells = np.zeros((nb, nw, m * width), dtype=bool)
     cells[..., idx_np] = ok.reshape(nb, nw, -1)
-    full = np.zeros((nb, nw, nv, m * width), dtype=np.float64)
-    full[..., idx_np] = np.where(ok[..., None, :], per_ray, 0.0).reshape(nb, nw, nv, -1)
+    # the images are written into their rows of the one output array (the same values as the zero-filled
+    # half, its mirror concatenated, the extension's copy and the validity row concatenated: a first
+    # build faults in each of those arrays' pages, issue 21 item 3)
+    stack = np.zeros((nb, nw, nv + 1, m, m), dtype=np.float64)
+    # the traced cells (the right half when turned): row and column of each flat half-grid index
+    stack[..., :nv, idx_np // width, idx_np % width + (m - width)] = np.where(ok[..., None, :], per_ray, 0.0).reshape(
+        nb, nw, nv, -1)
     if turn:  # the mirror half (see _table_images)
-        half_img = full.reshape(nb, nw, nv, m, width)
-        full = np.concatenate((half_img[..., ::-1] * _MIRROR_SIGN.numpy()[:, None, None], half_img),
-                              -1).reshape(nb, nw, nv, m * m)
+        np.multiply(stack[..., :nv, :, m - width:][..., ::-1], _MIRROR_SIGN.numpy()[:, None, None],
+                    out=stack[..., :nv, :, :width])
         half_cells = cells.reshape(nb, nw, m, width)
         cells = np.concatenate((half_cells[..., ::-1], half_cells), -1).reshape(nb, nw, m * m)
+    full = stack.reshape(nb, nw, nv + 1, m * m)[..., :nv, :]  # a view: [B, W, 6, m²]
     flat = cells.reshape(-1, cells.shape[-1])
     if bool((flat == flat[:1]).all()):  # one mask: _extend_smooth's cached operator
         idx_sub, idx_unknown, fit_t, basis_t = _extension_operator(torch.from_numpy(flat[0]), cgx.reshape(-1),
                                                                    cgy.reshape(-1), 8)
-        ext = full.copy()
-        ext[..., idx_unknown.numpy()] = (full[..., idx_sub.numpy()] @ fit_t.numpy()) @ basis_t.numpy()
+        # (the right side is formed whole from gathered copies before it is written)
+        full[..., idx_unknown.numpy()] = (full[..., idx_sub.numpy()] @ fit_t.numpy()) @ basis_t.numpy()
     else:
-        ext = _extend_smooth(torch.from_numpy(full), torch.from_numpy(cells), cgx.reshape(-1),
-                             cgy.reshape(-1)).numpy()
-    stack = np.concatenate((ext, (cells | outside.numpy()).astype(np.float64)[..., None, :]),
-                           -2).reshape(nb * nw, nv + 1, m, m)
+        full[...] = _extend_smooth(torch.from_numpy(np.ascontiguousarray(full)), torch.from_numpy(cells),
+                                   cgx.reshape(-1), cgy.reshape(-1)).numpy()
+    stack.reshape(nb, nw, nv + 1, m * m)[..., nv, :] = cells | outside.numpy()
+    stack = stack.reshape(nb * nw, nv + 1, m, m)
     cxl, cyl = tr.chief_x, tr.chief_y  # [B, W]
     if identity:
         ix, iy = cxl, cyl
