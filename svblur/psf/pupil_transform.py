@@ -309,13 +309,20 @@ def _opd_step(amplitude: Tensor, opd: Tensor, dtype: torch.dtype = torch.float64
     :func:`_pair_masks`, when the caller has them).
     """
     with torch.no_grad():
+        w = opd.detach().to(dtype)
+        dx = (w[..., :, 1:] - w[..., :, :-1]).abs_()
+        dy = (w[..., 1:, :] - w[..., :-1, :]).abs_()
         if masks is None:
             if amplitude.ndim > 2 and all(st == 0 for st in amplitude.stride()[:-2]):
                 amplitude = amplitude[(0,) * (amplitude.ndim - 2)]  # one mask for the whole batch
-            masks = _pair_masks(amplitude > 0, dtype)
-        w = opd.detach().to(dtype)
-        dx = (w[..., :, 1:] - w[..., :, :-1]).abs_().mul_(masks[0])
-        dy = (w[..., 1:, :] - w[..., :-1, :]).abs_().mul_(masks[1])
+            # boolean pair masks (a quarter of the float ones' memory): the steps outside set to 0, the
+            # values of the product by the 0/1 mask (the steps are finite and ≥ 0)
+            inside = amplitude > 0
+            dx.masked_fill_((inside[..., :, 1:] & inside[..., :, :-1]).logical_not_(), 0.0)
+            dy.masked_fill_((inside[..., 1:, :] & inside[..., :-1, :]).logical_not_(), 0.0)
+        else:
+            dx.mul_(masks[0])
+            dy.mul_(masks[1])
         return torch.maximum(dx.flatten(-2).amax(-1), dy.flatten(-2).amax(-1)).to(torch.float64)
 
 
@@ -487,6 +494,9 @@ def pupil_kernel(
     def part(t: Tensor, sl: slice) -> Tensor:
         return t if one_chunk else t[sl]
 
+    # Σ weight·|amplitude|² of a pupil with its own amplitude, for the whole batch at once: a sum over n² cells
+    # is grouped by the batch's shape (one chunk's sum may differ in the last bit)
+    power_all = None if terms is not None else (wgt * amp ** 2).sum(dim=(-2, -1))
     for i in range(0, nb, per):
         sl = slice(i, i + per)
         # the phase in the transform's precision (float32: |error| ≈ 6e-8·|phase|, 6e-5 rad at 1000 rad)
@@ -505,8 +515,7 @@ def pupil_kernel(
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
         # Σ weight·|amplitude|²: the power of the continuous pupil by the same cell quadrature
         # (not Σ|P|², which under-weights the grey edge cells by δu/3 and biases the peak).
-        power = (terms.power.expand(part(opd, sl).shape[:1]) if terms is not None
-                 else (part(wgt, sl) * part(amp, sl) ** 2).sum(dim=(-2, -1)))[:, None]
+        power = (terms.power.expand(part(opd, sl).shape[:1]) if terms is not None else part(power_all, sl))[:, None]
         frac = inten / (part(period, sl) ** 2 * power).to(rdtype)[..., None, None]
         out.append((frac * part(wts.reshape(-1, nl), sl)[:, :, None, None].to(rdtype)).sum(1))
     kern = out[0] if len(out) == 1 else torch.cat(out, 0)
