@@ -734,8 +734,13 @@ class PolarPSFField:
                 dx = (rx - qx[:, None, None] * p) / p
                 dy = ry / p
                 tot = w.sum((-1, -2)).clamp_min(1e-300)
-                mx, my = (w * dx).sum((-1, -2)) / tot, (w * dy).sum((-1, -2)) / tot
-                var = (w * ((dx - mx[:, None, None]) ** 2 + (dy - my[:, None, None]) ** 2)).sum((-1, -2)) / tot
+                with torch.no_grad():  # a number for the pupil's size; its squares and sums in place (the
+                    # same values: a first build faults in each [m, W, R] temporary's pages, issue 21 item 3)
+                    mx, my = (w * dx).sum((-1, -2)) / tot, (w * dy).sum((-1, -2)) / tot
+                    sq = (dx - mx[:, None, None]).pow_(2)
+                    sq.add_((dy - my[:, None, None]).pow_(2)).mul_(w)
+                    var = sq.sum((-1, -2)) / tot
+                    del sq
                 spread = float(var.clamp_min(0).sqrt().max()) if var.numel() else 0.0
                 need = ring_pupil_size(spread, given.get("n_radial"), given.get("n_angular"))
                 if need[0] <= quad[0] and need[1] <= quad[1]:

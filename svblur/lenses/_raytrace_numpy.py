@@ -638,16 +638,21 @@ def _fitted_aim_numpy(coef_x: np.ndarray, coef_y: np.ndarray, Vcat: np.ndarray,
                       nr: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`_aim_real_mapped`'s fitted map alone (``refine=False``, no gradient: what kernels
     take) on numpy arrays: the same products and Jacobian, a third of the tensor path's cost on a
-    single kernel's pupil (issue 23)."""
+    single kernel's pupil (issue 23). The Jacobian is formed in place (the same arithmetic: a smaller
+    working set for a process's first trace to fault in, issue 21). (One product per block of ``Vcat``
+    would give contiguous blocks without copies, but BLAS rounds a product of a third of the width
+    differently in places.)"""
     lead, vt = coef_x.shape[:-1], Vcat.T
     # one 2-D product each (numpy's stacked matmul loops over the leading dims)
     out_x = (coef_x.reshape(-1, coef_x.shape[-1]) @ vt).reshape(lead + (-1,))  # [..., 3R]
     out_y = (coef_y.reshape(-1, coef_y.shape[-1]) @ vt).reshape(lead + (-1,))
     ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
     ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]
-    det = axu * ayv - axv * ayu
-    good = np.abs(det) > 1e-12
-    jac = np.where(good, np.abs(det), 0.0)
+    jac = axu * ayv
+    jac -= axv * ayu
+    np.abs(jac, out=jac)
+    good = jac > 1e-12
+    jac[~good] = 0.0  # np.where(good, |det|, 0)'s values
     return (torch.from_numpy(np.ascontiguousarray(ax)), torch.from_numpy(np.ascontiguousarray(ay)),
             torch.from_numpy(good), torch.from_numpy(jac))
 
