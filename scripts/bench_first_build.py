@@ -23,7 +23,7 @@ process, so that both see the same load); ``first / warm`` and ``new / warm`` ar
 per-process ratios (a process's first and warm builds share its load).
 
 ``--stages``: instead, the stage table of the first, new-lens and warm builds (``real_rays``,
-``polar``, ``augment``): the inclusive CPU time and the minor page faults of each named stage
+``diffraction``, ``polar``, ``augment``): the inclusive CPU time and the minor page faults of each named stage
 (functions of svblur wrapped in the subprocess; names a tree lacks are skipped), medians over
 ``--repeats`` fresh processes per tree. ``--settled`` first puts glibc's allocator in the state of a
 process that has freed a large tensor (:func:`_benchtools.settle_allocator`), which separates what
@@ -129,6 +129,16 @@ STAGES = (
     ("  ring trace (half pupil, mirrored)", "svblur.field.polar", "_mirrored_ring_trace", ""),
     ("  rotated spot kernels", "svblur.field.polar", "rotated_spot_kernels", ""),
     ("  ring layout (polar_layout)", "svblur.operator.polar", "polar_layout", ""),
+    ("diffraction: kernels (prescription_diffraction_kernel)", "svblur.psf.real_pupil",
+     "prescription_diffraction_kernel", ""),
+    ("  traces and ray table (_traces)", "svblur.psf.real_pupil", "_traces", ""),
+    ("    ray table images (_table_images_numpy)", "svblur.psf.real_pupil", "_table_images_numpy", ""),
+    ("    table extension operator (_extension_operator)", "svblur.psf.real_pupil", "_extension_operator", ""),
+    ("  inverse-map fit (_fit_numpy)", "svblur.psf.real_pupil", "_fit_numpy", ""),
+    ("  pupils and transforms (pupil_kernel)", "svblur.psf.pupil_transform", "pupil_kernel", ""),
+    ("    pupils at n (_interpolated_pupil)", "svblur.psf.real_pupil", "_interpolated_pupil", ""),
+    ("      table refinement (_refined)", "svblur.psf.real_pupil", "_refined", ""),
+    ("    DFT products (matrix_dft)", "svblur.psf._czt", "matrix_dft", ""),
     ("trace_rays (all calls)", "svblur.lenses.raytrace", "trace_rays", ""),
     ("  aim of the field points (_aim_real_mapped)", "svblur.lenses.raytrace", "_aim_real_mapped", ""),
     ("    aim fit of a new lens (_aim_real)", "svblur.lenses.raytrace", "_aim_real", ""),
@@ -151,6 +161,7 @@ from svblur import presets
 from svblur.field import PSFField
 from svblur.lenses.raytrace import field_from_angle
 import svblur.augmentation, svblur.field.polar, svblur.operator.polar, svblur.psf.rays  # noqa: F401
+import svblur.psf._czt, svblur.psf.pupil_transform, svblur.psf.real_pupil  # noqa: F401
 acc = {}
 def wrap(f, label):
     def w(*a, **k):
@@ -199,7 +210,10 @@ else:
     H = 1024
     full = float(field_from_angle(lens, float(lens.field_angle))[1])
     pitch = full / (math.sqrt(2.0) * (H - 1) / 2)
-    kw = dict(grid=8, model="real_rays") if case == "real_rays" else dict(layout="polar", n_radii=10, sectors=16)
+    if case == "diffraction":
+        pitch, kw = 0.004, dict(grid=4, model="diffraction")
+    else:
+        kw = dict(grid=8, model="real_rays") if case == "real_rays" else dict(layout="polar", n_radii=10, sectors=16)
     news = [lens.scaled(1.002 + 0.001 * i) for i in range(2)]
     for tag, l in (("first", lens), ("new", news[0]), ("new2", news[1]), ("warm", lens), ("warm2", lens)):
         timed(tag, lambda: PSFField(l, (H, H), pitch, kernel_size=31, **kw))
@@ -237,8 +251,6 @@ def stages_main(trees: dict[str, Path], cases: list[str], repeats: int, settled:
     load0 = os.getloadavg()[0]
     rows: list[list[object]] = []
     for case in cases:
-        if case == "diffraction":
-            continue
         for name, tree in trees.items():
             rows += _stage_rows(tree, name, case, repeats, settled)
     table = markdown_table(["case", "tree", "stage", "first (ms)", "new lens (ms)", "warm (ms)", "first − warm (ms)",
@@ -286,7 +298,7 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--parent", default=None, help="a checkout of the code before, timed beside")
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {','.join(CASES)}")
     ap.add_argument("--no-write", action="store_true")
-    ap.add_argument("--stages", action="store_true", help="the stage table instead (real_rays, polar, augment)")
+    ap.add_argument("--stages", action="store_true", help="the stage table instead (per case)")
     ap.add_argument("--settled", action="store_true", help="with --stages: settle glibc's allocator first")
     ap.add_argument("--repeats", type=int, default=3, help="fresh processes per tree (medians)")
     args = ap.parse_args(argv)

@@ -85,7 +85,7 @@ UPSAMPLE = 4
 #: from the table, so its edge needs the finer cells (as fine as the 96-cell table before issue 23).
 VIGNETTED_TRACE_SAMPLES = 104
 #: Bytes of refined (fine) table images alive at once.
-_FINE_TABLE_BYTES = 2 << 20
+_FINE_TABLE_BYTES = 1 << 20
 #: Direction-grid samples (field points × wavelengths × n²) of one chunk of :func:`_interpolated_pupil`.
 _PUPIL_CHUNK_SAMPLES = 1 << 17
 
