@@ -371,3 +371,93 @@ def test_table_extension_operator_is_the_least_squares_fit_and_extends_polynomia
     cached = values[0].clone()
     cached[:, idx_unknown] = (values[0][:, idx_sub] @ fit_t) @ basis_t
     assert float((general - cached).abs().max()) < 1e-9 * float(values.abs().max())
+
+
+def _clipped_triplet() -> object:
+    """The Cooke triplet with its front aperture at 4 mm: rays lost inside the pupil off axis (the fine ray
+    table, a per-field-point mask and a pupil with its own amplitude)."""
+    import dataclasses
+
+    from svblur import presets
+
+    pr = presets.cooke_triplet()
+    surfaces = list(pr.surfaces)
+    surfaces[0] = dataclasses.replace(surfaces[0], semi_diameter=4.0)
+    return pr.replace(surfaces=tuple(surfaces))
+
+
+@pytest.mark.filterwarnings("ignore::svblur.psf.real_rays.LostLightWarning")
+@pytest.mark.parametrize("case", ["triplet", "clipped", "double_gauss"])
+def test_prescription_kernels_in_chunks_are_the_whole_batch_bit_for_bit(case: str,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A prescription's pupils are built a field point at a time, their refined tables an image at a time
+    and their transforms a kernel at a time (issue 21 item 3: a first build's working set): kernels and
+    the plan's numbers are those of one chunk for the whole batch to the bit, float32 and float64 (a
+    clear pupil; a vignetted one, whose fine table, per-point masks and power sums are its own; the
+    double Gauss at 15 mm, where the n = 256 power sum of one chunk would differ in the last bit)."""
+    from svblur import presets
+    from svblur.psf import pupil_transform as pt
+    from svblur.psf import real_pupil as rp
+
+    lens = {"triplet": presets.cooke_triplet, "clipped": _clipped_triplet, "double_gauss": presets.double_gauss}[case]()
+    x, y = torch.tensor([0.0, 1.0, 3.0]), torch.tensor([15.0, 2.0, -4.0])
+    threads = torch.get_num_threads()
+    try:  # two threads split a large sum by the batch's shape: a chunk's grouping shows there
+        for n_threads, dtype in ((t, d) for t in (1, 2) for d in (torch.float32, torch.float64)):
+            torch.set_num_threads(n_threads)
+            got = []
+            for small in (False, True):
+                with monkeypatch.context() as m:
+                    m.setattr(rp, "_PUPIL_CHUNK_SAMPLES", 1 if small else 1 << 40)
+                    m.setattr(rp, "_FINE_TABLE_BYTES", 1 if small else 1 << 40)
+                    m.setattr(pt, "_CHUNK_BYTES", 1 if small else 1 << 40)
+                    got.append(rp.prescription_diffraction_kernel(lens, x, y, 0.003, 41, dtype=dtype,
+                                                                  return_info=True))
+            (k0, i0), (k1, i1) = got
+            assert torch.equal(k0, k1), (n_threads, dtype)
+            for f in ("energy_outside", "opd_step_waves", "aliased", "period_px"):
+                assert torch.equal(getattr(i0, f), getattr(i1, f)), (f, n_threads, dtype)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_interpolated_pupil_with_a_graph_has_the_in_place_values(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pupil at n formed in place in chunks (no graph recorded) and out of place for the whole batch
+    (the map's coefficients carry a gradient): the same cover, amplitude and OPD bit for bit, at turned
+    off-axis points (x ≠ 0) and on the +y axis (the identity turn)."""
+    from svblur import presets
+    from svblur.psf import real_pupil as rp
+
+    seen: list[tuple] = []
+    original = rp._interpolated_pupil
+
+    def spy(*a: object) -> object:
+        seen.append(a)
+        return original(*a)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(rp, "_interpolated_pupil", spy)
+    lens = presets.cooke_triplet()
+    for x in (torch.tensor([0.0, 0.0]), torch.tensor([0.0, 2.5])):
+        seen.clear()
+        rp.prescription_diffraction_kernel(lens, x, torch.tensor([3.0, 6.0]), 0.004, 21)
+        n, table, coef, *rest = seen[0]
+        plain = original(n, table, coef, *rest)
+        graph = original(n, table, coef.clone().requires_grad_(True), *rest)
+        assert graph.opd.requires_grad and not plain.opd.requires_grad
+        for f in ("weight", "amplitude", "opd"):
+            assert torch.equal(getattr(plain, f), getattr(graph, f).detach()), f
+
+
+def test_opd_step_boolean_masks_are_the_float_masks() -> None:
+    """The largest OPD step of pupils with their own amplitudes (boolean pair masks) is that of the 0/1
+    float masks' products, and one shared mask's (the cached pairs) too."""
+    from svblur.psf.pupil_transform import _opd_step, _pair_masks
+
+    g = torch.Generator().manual_seed(3)
+    opd = torch.randn(4, 2, 33, 33, generator=g, dtype=torch.float64)
+    amp = (torch.rand(4, 2, 33, 33, generator=g) > 0.3).to(torch.float64) * torch.rand(4, 2, 33, 33, generator=g)
+    for dtype in (torch.float32, torch.float64):
+        assert torch.equal(_opd_step(amp, opd, dtype), _opd_step(amp, opd, dtype, _pair_masks(amp > 0, dtype)))
+        shared = amp[:1, :1].expand(4, 2, 33, 33)
+        assert torch.equal(_opd_step(shared, opd, dtype), _opd_step(shared, opd, dtype, _pair_masks(shared[0, 0] > 0,
+                                                                                                    dtype)))
