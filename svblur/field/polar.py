@@ -497,14 +497,18 @@ def _mirrored_ring_trace(lens: Any, sysm: Any, x: Tensor, y: Tensor, ray_aiming:
     eps = 1e-12
     keep = py >= -eps
     px, py, pw = px[keep], py[keep], pw[keep]
+    # spots only (as real_ray_kernel's rays): the spots, weights and losses of the full trace, without the
+    # reference sphere and OPD that a spot kernel does not read
     tr = apply_vignetting(lens, trace_rays(sysm, x, y, plane="sensor", ray_aiming=ray_aiming,
-                                           pupil=(px, py, pw), aim_tolerance=AIM_TOLERANCE))
+                                           pupil=(px, py, pw), aim_tolerance=AIM_TOLERANCE,
+                                           reference_sphere=False))
     upper = py > eps  # mirrored; the rays on the axis (py = 0) count once
     rx = torch.cat([tr.x, tr.x[..., upper]], -1)
     ry = torch.cat([tr.y, -tr.y[..., upper]], -1)
     rw = torch.cat([tr.weight, tr.weight[..., upper]], -1)
     tot = rw.sum(-1, keepdim=True)
-    return tr, rx, ry, rw / torch.where(tot > 0, tot, torch.ones_like(tot))
+    tot = torch.where(tot > 0, tot, torch.ones_like(tot))
+    return tr, rx, ry, (rw / tot if torch.is_grad_enabled() and rw.requires_grad else rw.div_(tot))
 
 
 _RING_BASE: list[type] = []
@@ -730,9 +734,14 @@ class PolarPSFField:
             quad = ring_pupil_size(0.0, given.get("n_radial"), given.get("n_angular"))
             for _ in range(2):  # the minimum pupil first; again with more rays if the widest spot asks for them
                 tr, rx, ry, rw = _mirrored_ring_trace(self.lens, sysm, sx * p, sy * p, b.ray_aiming, quad)
-                w = rw * tr.wavelength_weights[..., None]  # [m, W, R]
-                dx = (rx - qx[:, None, None] * p) / p
-                dy = ry / p
+                if torch.is_grad_enabled() and (rx.requires_grad or ry.requires_grad or rw.requires_grad):
+                    w = rw * tr.wavelength_weights[..., None]  # [m, W, R]
+                    dx = (rx - qx[:, None, None] * p) / p
+                    dy = ry / p
+                else:  # the same operations over the trace's own arrays (a first build faults in fewer pages)
+                    w = rw.mul_(tr.wavelength_weights[..., None])
+                    dx = rx.sub_(qx[:, None, None] * p).div_(p)
+                    dy = ry.div_(p)
                 tot = w.sum((-1, -2)).clamp_min(1e-300)
                 with torch.no_grad():  # a number for the pupil's size; its squares and sums in place (the
                     # same values: a first build faults in each [m, W, R] temporary's pages, issue 21 item 3)
