@@ -496,7 +496,7 @@ def pupil_kernel(
 
     # Σ weight·|amplitude|² of a pupil with its own amplitude, for the whole batch at once: a sum over n² cells
     # is grouped by the batch's shape (one chunk's sum may differ in the last bit)
-    power_all = None if terms is not None else (wgt * amp ** 2).sum(dim=(-2, -1))
+    power_all = terms.power.expand(nb) if terms is not None else (wgt * amp ** 2).sum(dim=(-2, -1))
     for i in range(0, nb, per):
         sl = slice(i, i + per)
         # the phase in the transform's precision (float32: |error| ≈ 6e-8·|phase|, 6e-5 rad at 1000 rad)
@@ -515,7 +515,7 @@ def pupil_kernel(
         inten = ((U.real ** 2 + U.imag ** 2).reshape(-1, nl, w, s, w, s) * sub_w2[:, None, :]).sum(dim=(3, 5))
         # Σ weight·|amplitude|²: the power of the continuous pupil by the same cell quadrature
         # (not Σ|P|², which under-weights the grey edge cells by δu/3 and biases the peak).
-        power = (terms.power.expand(part(opd, sl).shape[:1]) if terms is not None else part(power_all, sl))[:, None]
+        power = part(power_all, sl)[:, None]
         frac = inten / (part(period, sl) ** 2 * power).to(rdtype)[..., None, None]
         out.append((frac * part(wts.reshape(-1, nl), sl)[:, :, None, None].to(rdtype)).sum(1))
     kern = out[0] if len(out) == 1 else torch.cat(out, 0)

@@ -758,18 +758,21 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     graph = torch.is_grad_enabled() and any(t.requires_grad for t in (coef, c_l, c_m, half, scale, cx, cy,
                                                                       table.images, table.ix, table.iy))
     if graph:
-        return _interpolated_part(n, table.images, table.cos, table.sin, table.identity, table.all_valid, coef, c_l,
-                                  c_m, half, scale, table.ix, table.iy, table.image_index, cx, cy, reach, wd, None)
-    out = tuple(torch.empty((nb, nw, n, n), dtype=wd) for _ in range(3))  # cover, amplitude, OPD
+        pupil = _interpolated_part(n, table.images, table.cos, table.sin, table.identity, table.all_valid, coef, c_l,
+                                   c_m, half, scale, table.ix, table.iy, table.image_index, cx, cy, reach, wd, None)
+        assert pupil is not None
+        return pupil
+    out = [torch.empty((nb, nw, n, n), dtype=wd) for _ in range(3)]  # cover, amplitude, OPD
     flat = [t.reshape((nb, nw) + t.shape[len(batch_w):]) for t in (coef, c_l, c_m, half, scale, table.ix, table.iy,
                                                                      table.image_index)]
     fcx, fcy = cx.reshape(nb), cy.reshape(nb)
     per = max(1, _PUPIL_CHUNK_SAMPLES // (nw * n * n))
     for b0 in range(0, nb, per):
         sl = slice(b0, b0 + per)
+        fc, fl, fm, fh, fs, fix, fiy, fn1 = (t[sl] for t in flat)
         _interpolated_part(n, table.images[b0 * nw:(b0 + per) * nw], table.cos[sl], table.sin[sl], table.identity,
-                           table.all_valid, *(t[sl] for t in flat), fcx[sl], fcy[sl], reach, wd,
-                           tuple(o[sl] for o in out))
+                           table.all_valid, fc, fl, fm, fh, fs, fix, fiy, fn1, fcx[sl], fcy[sl], reach, wd,
+                           (out[0][sl], out[1][sl], out[2][sl]))
     cover, amp, w = (o.reshape(batch_w + (n, n)) for o in out)
     return Pupil(cover, amp, w, u, scale, reach)
 
