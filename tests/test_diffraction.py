@@ -845,3 +845,39 @@ def test_lens_pupil_on_the_grid_is_the_wavefront_polynomial(n):
     (g,) = torch.autograd.grad(singles.sum(), y)
     (g_ref,) = torch.autograd.grad(w.sum(), y)
     torch.testing.assert_close(g, g_ref, rtol=0, atol=1e-12 * float(g_ref.abs().max()))
+
+
+def _torch_spline_upsampler(m: int, factor: int) -> torch.Tensor:
+    """The ray table's spline upsampler as torch built it before issue 21 item 3 (float64): the reference of
+    :func:`svblur.psf.real_pupil._spline_upsampler`'s numpy construction."""
+    f64 = torch.float64
+    a = torch.diag(torch.full((m,), 4.0 / 6.0, dtype=f64))
+    off = torch.full((m - 1,), 1.0 / 6.0, dtype=f64)
+    a += torch.diag(off, 1) + torch.diag(off, -1)
+    a[0, :2] = torch.tensor([1.0, 0.0], dtype=f64)
+    a[-1, -2:] = torch.tensor([0.0, 1.0], dtype=f64)
+    xf = (torch.arange(m * factor, dtype=f64) + 0.5) / factor - 0.5
+    i0 = torch.floor(xf)
+    t = xf - i0
+    w = torch.stack(((1 - t) ** 3 / 6, (3 * t ** 3 - 6 * t ** 2 + 4) / 6, (-3 * t ** 3 + 3 * t ** 2 + 3 * t + 1) / 6,
+                     t ** 3 / 6), -1)
+    ev = torch.zeros(m * factor, m + 4, dtype=f64)
+    ev.scatter_add_(1, i0.to(torch.int64)[:, None] + torch.arange(4)[None, :] + 1, w)
+    ext = torch.zeros(m + 4, m, dtype=f64)
+    ext[2:-2] = torch.eye(m, dtype=f64)
+    for k, row in ((1, 1), (2, 0)):
+        ext[row, 0], ext[row, 1] = k + 1.0, -float(k)
+        ext[-1 - row, -1], ext[-1 - row, -2] = k + 1.0, -float(k)
+    return ev @ ext @ torch.linalg.inv(a)
+
+
+@pytest.mark.parametrize("m", [24, 32, 48, 64, 104, 150])
+def test_ray_table_spline_upsampler_on_numpy_is_torchs_float32_table_bit_for_bit(m: int) -> None:
+    """The upsampler built on numpy (issue 21 item 3: no torch first calls, no LAPACK inverse of torch's, in a
+    first diffraction field) is the torch construction's table: float32 (what the kernels read) to the bit
+    at the table sizes in use (48, the vignetted 104) and others, float64 to 1e-15."""
+    from svblur.psf.real_pupil import UPSAMPLE, _spline_upsampler
+
+    ref = _torch_spline_upsampler(m, UPSAMPLE)
+    assert torch.equal(_spline_upsampler(m, UPSAMPLE, torch.float32), ref.to(torch.float32))
+    torch.testing.assert_close(_spline_upsampler(m, UPSAMPLE, torch.float64), ref, rtol=0, atol=1e-15)

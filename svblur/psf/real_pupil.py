@@ -213,40 +213,42 @@ def _extend_smooth(values: Tensor, known: Tensor, gx: Tensor, gy: Tensor, degree
     return torch.where(known[..., None, :], values, fit)
 
 
-def _bspline_prefilter(m: int, dtype: torch.dtype) -> Tensor:
+def _bspline_prefilter(m: int) -> np.ndarray:
     """``[m, m]`` inverse of the cubic B-spline interpolation condition f_i = (c_{i−1} + 4c_i + c_{i+1})/6
-    (end rows f = c: the linear extension c_{−1} = 2c_0 − c_1), built once per size."""
-    key = ("bspline", m, dtype)
-    if key not in _BASES:
-        a = torch.diag(torch.full((m,), 4.0 / 6.0, dtype=torch.float64))
-        off = torch.full((m - 1,), 1.0 / 6.0, dtype=torch.float64)
-        a += torch.diag(off, 1) + torch.diag(off, -1)
-        a[0, :2] = torch.tensor([1.0, 0.0], dtype=torch.float64)
-        a[-1, -2:] = torch.tensor([0.0, 1.0], dtype=torch.float64)
-        _BASES[key] = torch.linalg.inv(a).to(dtype)
-    return _BASES[key]
+    (end rows f = c: the linear extension c_{−1} = 2c_0 − c_1), float64."""
+    a = np.diag(np.full(m, 4.0 / 6.0))
+    off = np.full(m - 1, 1.0 / 6.0)
+    a += np.diag(off, 1) + np.diag(off, -1)
+    a[0, :2] = (1.0, 0.0)
+    a[-1, -2:] = (0.0, 1.0)
+    return np.linalg.inv(a)
 
 
 def _spline_upsampler(m: int, factor: int, dtype: torch.dtype) -> Tensor:
     """``[factor·m, m]``: the cubic interpolating spline of m cell values (B-spline coefficients by
     :func:`_bspline_prefilter`, extended linearly by two past each end) evaluated at the centres of a
-    grid ``factor`` times finer over the same cells, built once per size."""
+    grid ``factor`` times finer over the same cells, built once per size.
+
+    Built on numpy (float64; issue 21 item 3: a first diffraction field paid ~1.5 ms of torch's first
+    calls for this constant, a LAPACK inverse among them): the float32 table the kernels read is the
+    one torch's construction gave to the bit (tested over the sizes in use), float64 to ~1e-16."""
     key = ("upsample", m, factor, dtype)
     if key not in _BASES:
-        xf = (torch.arange(m * factor, dtype=torch.float64) + 0.5) / factor - 0.5  # coarse index coordinates
-        i0 = torch.floor(xf)
+        xf = (np.arange(m * factor, dtype=np.float64) + 0.5) / factor - 0.5  # coarse index coordinates
+        i0 = np.floor(xf)
         t = xf - i0
-        w = torch.stack(((1 - t) ** 3 / 6, (3 * t ** 3 - 6 * t ** 2 + 4) / 6,
-                         (-3 * t ** 3 + 3 * t ** 2 + 3 * t + 1) / 6, t ** 3 / 6), -1)  # of coefficients i0-1 .. i0+2
-        ev = torch.zeros(m * factor, m + 4, dtype=torch.float64)  # coefficients -2 .. m+1
-        cols = i0.to(torch.int64)[:, None] + torch.arange(4)[None, :] + 1
-        ev.scatter_add_(1, cols, w)
-        ext = torch.zeros(m + 4, m, dtype=torch.float64)  # the linear extension: c_{-k} = (k+1)c_0 − k c_1
-        ext[2:-2] = torch.eye(m, dtype=torch.float64)
+        s = 1.0 - t
+        t2, t3 = t * t, t * t * t  # (torch's t ** 2, t ** 3: the same products)
+        w = np.stack((s * s * s / 6, (3 * t3 - 6 * t2 + 4) / 6, (-3 * t3 + 3 * t2 + 3 * t + 1) / 6, t3 / 6),
+                     -1)  # of coefficients i0-1 .. i0+2
+        ev = np.zeros((m * factor, m + 4))  # coefficients -2 .. m+1 (four distinct columns per row)
+        ev[np.arange(m * factor)[:, None], i0.astype(np.int64)[:, None] + np.arange(4) + 1] = w
+        ext = np.zeros((m + 4, m))  # the linear extension: c_{-k} = (k+1)c_0 − k c_1
+        ext[2:-2] = np.eye(m)
         for k, row in ((1, 1), (2, 0)):
             ext[row, 0], ext[row, 1] = k + 1.0, -float(k)
             ext[-1 - row, -1], ext[-1 - row, -2] = k + 1.0, -float(k)
-        _BASES[key] = (ev @ ext @ _bspline_prefilter(m, torch.float64)).to(dtype)
+        _BASES[key] = torch.from_numpy(ev @ ext @ _bspline_prefilter(m)).to(dtype)
     return _BASES[key]
 
 
