@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -42,9 +43,37 @@ def _legendre_nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
     return x, w * (2.0 / w.sum())
 
 
+#: The rules n = 1 … ``STORED_MAX`` as :func:`_legendre_nodes` computes them (little-endian float64; for
+#: each n its n nodes, then its n weights), so that a process's first kernel reads its rules instead of
+#: polishing them (0.2–0.5 ms a rule of a first diffraction or polar field, issue 21 item 3). Regenerate
+#: with ``_stored_rules_computed().astype("<f8").tofile(path)``; the tests hold it to the computed rules.
+_STORED_FILE = Path(__file__).with_name("lenses") / "data" / "gauss_legendre.f64"
+STORED_MAX = 64
+
+
+def _stored_rules_computed() -> np.ndarray:
+    """Every stored rule, computed: n nodes then n weights for n = 1 … ``STORED_MAX``."""
+    return np.concatenate([np.concatenate(_legendre_nodes(n)) for n in range(1, STORED_MAX + 1)])
+
+
+@lru_cache(maxsize=1)
+def _stored_rules() -> np.ndarray | None:
+    """The stored rules (:data:`_STORED_FILE`), None where the file cannot be read or has another size."""
+    try:
+        raw = np.frombuffer(_STORED_FILE.read_bytes(), dtype="<f8")
+    except OSError:
+        return None
+    return raw if raw.size == STORED_MAX * (STORED_MAX + 1) else None
+
+
 @lru_cache(maxsize=64)
 def _nodes(n: int) -> tuple[np.ndarray, np.ndarray]:
-    xi, wi = _legendre_nodes(n)
+    raw = _stored_rules() if 1 <= n <= STORED_MAX else None
+    if raw is not None:
+        start = n * (n - 1)  # the rules before n: 2·(1 + … + (n − 1)) values
+        xi, wi = raw[start:start + n].astype(np.float64), raw[start + n:start + 2 * n].astype(np.float64)
+    else:
+        xi, wi = _legendre_nodes(n)
     xi.setflags(write=False)
     wi.setflags(write=False)
     return xi, wi

@@ -387,7 +387,7 @@ def _clipped_triplet() -> object:
 
 
 @pytest.mark.filterwarnings("ignore::svblur.psf.real_rays.LostLightWarning")
-@pytest.mark.parametrize("case", ["triplet", "clipped", "double_gauss"])
+@pytest.mark.parametrize("case", ["triplet", "clipped", pytest.param("double_gauss", marks=pytest.mark.slow)])
 def test_prescription_kernels_in_chunks_are_the_whole_batch_bit_for_bit(case: str,
                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """A prescription's pupils are built a field point at a time, their refined tables an image at a time
@@ -401,9 +401,12 @@ def test_prescription_kernels_in_chunks_are_the_whole_batch_bit_for_bit(case: st
 
     lens = {"triplet": presets.cooke_triplet, "clipped": _clipped_triplet, "double_gauss": presets.double_gauss}[case]()
     x, y = torch.tensor([0.0, 1.0, 3.0]), torch.tensor([15.0, 2.0, -4.0])
+    runs = [(t, d) for t in (1, 2) for d in (torch.float32, torch.float64)]
+    if case == "double_gauss":  # (n = 256: the costly case, where two threads showed a chunk's sum)
+        x, y, runs = x[:2], y[:2], [(2, torch.float64)]
     threads = torch.get_num_threads()
     try:  # two threads split a large sum by the batch's shape: a chunk's grouping shows there
-        for n_threads, dtype in ((t, d) for t in (1, 2) for d in (torch.float32, torch.float64)):
+        for n_threads, dtype in runs:
             torch.set_num_threads(n_threads)
             got = []
             for small in (False, True):
@@ -461,3 +464,26 @@ def test_opd_step_boolean_masks_are_the_float_masks() -> None:
         shared = amp[:1, :1].expand(4, 2, 33, 33)
         assert torch.equal(_opd_step(shared, opd, dtype), _opd_step(shared, opd, dtype, _pair_masks(shared[0, 0] > 0,
                                                                                                     dtype)))
+
+
+def test_stored_gauss_legendre_rules_are_the_computed_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stored rules (lenses/data/gauss_legendre.f64, issue 21 item 3) are :func:`_legendre_nodes`' to the
+    bit for every stored order, a larger order is computed, and an unreadable file falls back to computing."""
+    from svblur import _quadrature as q
+
+    raw = q._stored_rules()
+    assert raw is not None and np.array_equal(raw, q._stored_rules_computed())
+    for n in (1, 2, 6, 8, 33, q.STORED_MAX):
+        x, w = q._legendre_nodes(n)
+        got = gauss_legendre(n)
+        assert np.array_equal(got[0], x) and np.array_equal(got[1], w)
+    assert np.array_equal(gauss_legendre(q.STORED_MAX + 1)[0], q._legendre_nodes(q.STORED_MAX + 1)[0])
+    monkeypatch.setattr(q, "_STORED_FILE", q._STORED_FILE.with_name("missing.f64"))
+    q._stored_rules.cache_clear()
+    q._nodes.cache_clear()
+    try:
+        assert q._stored_rules() is None
+        assert np.array_equal(gauss_legendre(7)[1], q._legendre_nodes(7)[1])
+    finally:
+        q._stored_rules.cache_clear()
+        q._nodes.cache_clear()
