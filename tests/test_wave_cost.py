@@ -487,3 +487,22 @@ def test_stored_gauss_legendre_rules_are_the_computed_ones(monkeypatch: pytest.M
     finally:
         q._stored_rules.cache_clear()
         q._nodes.cache_clear()
+
+
+def test_pupil_aiming_monomials_on_numpy_are_the_torch_ones() -> None:
+    """A pupil's aiming monomials stacked [3R, T] (values, u and v derivatives) on numpy (issue 21 item 3: a
+    first real-ray build's new pupil) are :func:`svblur.lenses.polynomials.monomials`' to the bit, the
+    chief ray's (0, 0) and the rim's points included; a pupil with a gradient keeps the torch path."""
+    from svblur.lenses import raytrace as rt
+
+    g = torch.Generator().manual_seed(5)
+    for n in (1, 9, 700):
+        u = torch.rand(n, generator=g, dtype=torch.float64) * 2 - 1
+        v = torch.rand(n, generator=g, dtype=torch.float64) * 2 - 1
+        u[0], v[0] = 0.0, 0.0
+        u[-1], v[-1] = 1.0, -1.0 if n > 1 else 0.0
+        want = torch.cat(rt._monomials(u, v, rt._MAP_DEGREE), 0)
+        assert torch.equal(rt._pupil_monomials_numpy(u, v), want)
+        assert torch.equal(rt._pupil_monomials(None, u, v), want)
+    ug = u.clone().requires_grad_(True)
+    assert rt._pupil_monomials(None, ug, v).requires_grad

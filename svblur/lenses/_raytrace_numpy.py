@@ -634,6 +634,25 @@ def _monomial_values_numpy(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.moveaxis(pu[i] * pv[j], 0, -1)
 
 
+def _pupil_monomials_numpy(u: Tensor, v: Tensor) -> Tensor:
+    """:func:`svblur.lenses.polynomials.monomials` of the aiming map's degree at pupil points ``u, v [R]``
+    (CPU float64, no gradient), stacked ``[3R, T]`` (values, u and v derivatives): the power tables are
+    torch's ``pow`` (its rounding), the gathers, products and masks numpy's: the same products in the same
+    order, so the same values to the bit (tested); a new pupil's monomials without a dozen torch kernels
+    that a process's first real-ray build would run for the first time (issue 21 item 3)."""
+    d = _MAP_DEGREE
+    pu = torch.stack([u**k for k in range(d + 1)], -1).numpy()  # [R, d + 1]
+    pv = torch.stack([v**k for k in range(d + 1)], -1).numpy()
+    i, j = _monomial_powers()
+    out = np.empty((3,) + pu.shape[:-1] + (i.size,))
+    np.multiply(pu[..., i], pv[..., j], out=out[0])
+    np.multiply(i.astype(np.float64) * pu[..., np.maximum(i - 1, 0)], pv[..., j], out=out[1])
+    np.multiply(j.astype(np.float64) * pu[..., i], pv[..., np.maximum(j - 1, 0)], out=out[2])
+    out[1][..., i == 0] = 0.0  # torch.where(i > 0, ·, 0.0)'s values
+    out[2][..., j == 0] = 0.0
+    return torch.from_numpy(out.reshape((-1, i.size)))
+
+
 def _fitted_aim_numpy(coef_x: np.ndarray, coef_y: np.ndarray, Vcat: np.ndarray,
                       nr: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`_aim_real_mapped`'s fitted map alone (``refine=False``, no gradient: what kernels

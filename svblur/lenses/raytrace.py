@@ -88,6 +88,7 @@ from ._raytrace_numpy import (  # noqa: F401 (re-exported)
     _numpy_stop_hit,  # noqa: F401
     _numpy_trace,  # noqa: F401
     _NumpyBeam,  # noqa: F401
+    _pupil_monomials_numpy,
     _radius_weights,  # noqa: F401
     _split_hits,  # noqa: F401
     _warm_entry,  # noqa: F401
@@ -662,12 +663,17 @@ def _new_pupil_entry(px: Tensor, py: Tensor, pw: Tensor) -> _PupilEntry:
 
 
 def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> Tensor:
-    """The aiming map's monomials and their u, v derivatives at the pupil points, stacked ``[3R, T]``."""
-    if entry is None:
-        return torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
-    hit = entry.monomials.get(_MAP_DEGREE)
+    """The aiming map's monomials and their u, v derivatives at the pupil points, stacked ``[3R, T]``
+    (:func:`_pupil_monomials_numpy` for CPU float64 points without a gradient: the same values)."""
+    hit = None if entry is None else entry.monomials.get(_MAP_DEGREE)
     if hit is None:
-        hit = entry.monomials[_MAP_DEGREE] = torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
+        if (PX.device.type == "cpu" and PX.dtype == PY.dtype == torch.float64 and PX.shape == PY.shape
+                and PX.dim() == 1 and not (torch.is_grad_enabled() and (PX.requires_grad or PY.requires_grad))):
+            hit = _pupil_monomials_numpy(PX, PY)
+        else:
+            hit = torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)
+        if entry is not None:
+            entry.monomials[_MAP_DEGREE] = hit
     return hit
 
 
