@@ -634,20 +634,44 @@ def _monomial_values_numpy(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.moveaxis(pu[i] * pv[j], 0, -1)
 
 
+def _pupil_monomials_numpy(u: Tensor, v: Tensor) -> Tensor:
+    """:func:`svblur.lenses.polynomials.monomials` of the aiming map's degree at pupil points ``u, v [R]``
+    (CPU float64, no gradient), stacked ``[3R, T]`` (values, u and v derivatives): the power tables are
+    torch's ``pow`` (its rounding), the gathers, products and masks numpy's: the same products in the same
+    order, so the same values to the bit (tested); a new pupil's monomials without a dozen torch kernels
+    that a process's first real-ray build would run for the first time (issue 21 item 3)."""
+    d = _MAP_DEGREE
+    pu = torch.stack([u**k for k in range(d + 1)], -1).numpy()  # [R, d + 1]
+    pv = torch.stack([v**k for k in range(d + 1)], -1).numpy()
+    i, j = _monomial_powers()
+    out = np.empty((3,) + pu.shape[:-1] + (i.size,))
+    np.multiply(pu[..., i], pv[..., j], out=out[0])
+    np.multiply(i.astype(np.float64) * pu[..., np.maximum(i - 1, 0)], pv[..., j], out=out[1])
+    np.multiply(j.astype(np.float64) * pu[..., i], pv[..., np.maximum(j - 1, 0)], out=out[2])
+    out[1][..., i == 0] = 0.0  # torch.where(i > 0, ·, 0.0)'s values
+    out[2][..., j == 0] = 0.0
+    return torch.from_numpy(out.reshape((-1, i.size)))
+
+
 def _fitted_aim_numpy(coef_x: np.ndarray, coef_y: np.ndarray, Vcat: np.ndarray,
                       nr: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`_aim_real_mapped`'s fitted map alone (``refine=False``, no gradient: what kernels
     take) on numpy arrays: the same products and Jacobian, a third of the tensor path's cost on a
-    single kernel's pupil (issue 23)."""
+    single kernel's pupil (issue 23). The Jacobian is formed in place (the same arithmetic: a smaller
+    working set for a process's first trace to fault in, issue 21). (One product per block of ``Vcat``
+    would give contiguous blocks without copies, but BLAS rounds a product of a third of the width
+    differently in places.)"""
     lead, vt = coef_x.shape[:-1], Vcat.T
     # one 2-D product each (numpy's stacked matmul loops over the leading dims)
     out_x = (coef_x.reshape(-1, coef_x.shape[-1]) @ vt).reshape(lead + (-1,))  # [..., 3R]
     out_y = (coef_y.reshape(-1, coef_y.shape[-1]) @ vt).reshape(lead + (-1,))
     ax, axu, axv = out_x[..., :nr], out_x[..., nr:2 * nr], out_x[..., 2 * nr:]
     ay, ayu, ayv = out_y[..., :nr], out_y[..., nr:2 * nr], out_y[..., 2 * nr:]
-    det = axu * ayv - axv * ayu
-    good = np.abs(det) > 1e-12
-    jac = np.where(good, np.abs(det), 0.0)
+    jac = axu * ayv
+    jac -= axv * ayu
+    np.abs(jac, out=jac)
+    good = jac > 1e-12
+    jac[~good] = 0.0  # np.where(good, |det|, 0)'s values
     return (torch.from_numpy(np.ascontiguousarray(ax)), torch.from_numpy(np.ascontiguousarray(ay)),
             torch.from_numpy(good), torch.from_numpy(jac))
 

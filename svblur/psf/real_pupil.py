@@ -85,7 +85,9 @@ UPSAMPLE = 4
 #: from the table, so its edge needs the finer cells (as fine as the 96-cell table before issue 23).
 VIGNETTED_TRACE_SAMPLES = 104
 #: Bytes of refined (fine) table images alive at once.
-_FINE_TABLE_BYTES = 64 << 20
+_FINE_TABLE_BYTES = 1 << 20
+#: Direction-grid samples (field points × wavelengths × n²) of one chunk of :func:`_interpolated_pupil`.
+_PUPIL_CHUNK_SAMPLES = 1 << 17
 
 
 def table_span(m: int) -> float:
@@ -211,40 +213,42 @@ def _extend_smooth(values: Tensor, known: Tensor, gx: Tensor, gy: Tensor, degree
     return torch.where(known[..., None, :], values, fit)
 
 
-def _bspline_prefilter(m: int, dtype: torch.dtype) -> Tensor:
+def _bspline_prefilter(m: int) -> np.ndarray:
     """``[m, m]`` inverse of the cubic B-spline interpolation condition f_i = (c_{i−1} + 4c_i + c_{i+1})/6
-    (end rows f = c: the linear extension c_{−1} = 2c_0 − c_1), built once per size."""
-    key = ("bspline", m, dtype)
-    if key not in _BASES:
-        a = torch.diag(torch.full((m,), 4.0 / 6.0, dtype=torch.float64))
-        off = torch.full((m - 1,), 1.0 / 6.0, dtype=torch.float64)
-        a += torch.diag(off, 1) + torch.diag(off, -1)
-        a[0, :2] = torch.tensor([1.0, 0.0], dtype=torch.float64)
-        a[-1, -2:] = torch.tensor([0.0, 1.0], dtype=torch.float64)
-        _BASES[key] = torch.linalg.inv(a).to(dtype)
-    return _BASES[key]
+    (end rows f = c: the linear extension c_{−1} = 2c_0 − c_1), float64."""
+    a = np.diag(np.full(m, 4.0 / 6.0))
+    off = np.full(m - 1, 1.0 / 6.0)
+    a += np.diag(off, 1) + np.diag(off, -1)
+    a[0, :2] = (1.0, 0.0)
+    a[-1, -2:] = (0.0, 1.0)
+    return np.linalg.inv(a)
 
 
 def _spline_upsampler(m: int, factor: int, dtype: torch.dtype) -> Tensor:
     """``[factor·m, m]``: the cubic interpolating spline of m cell values (B-spline coefficients by
     :func:`_bspline_prefilter`, extended linearly by two past each end) evaluated at the centres of a
-    grid ``factor`` times finer over the same cells, built once per size."""
+    grid ``factor`` times finer over the same cells, built once per size.
+
+    Built on numpy (float64; issue 21 item 3: a first diffraction field paid ~1.5 ms of torch's first
+    calls for this constant, a LAPACK inverse among them): the float32 table the kernels read is the
+    one torch's construction gave to the bit (tested over the sizes in use), float64 to ~1e-16."""
     key = ("upsample", m, factor, dtype)
     if key not in _BASES:
-        xf = (torch.arange(m * factor, dtype=torch.float64) + 0.5) / factor - 0.5  # coarse index coordinates
-        i0 = torch.floor(xf)
+        xf = (np.arange(m * factor, dtype=np.float64) + 0.5) / factor - 0.5  # coarse index coordinates
+        i0 = np.floor(xf)
         t = xf - i0
-        w = torch.stack(((1 - t) ** 3 / 6, (3 * t ** 3 - 6 * t ** 2 + 4) / 6,
-                         (-3 * t ** 3 + 3 * t ** 2 + 3 * t + 1) / 6, t ** 3 / 6), -1)  # of coefficients i0-1 .. i0+2
-        ev = torch.zeros(m * factor, m + 4, dtype=torch.float64)  # coefficients -2 .. m+1
-        cols = i0.to(torch.int64)[:, None] + torch.arange(4)[None, :] + 1
-        ev.scatter_add_(1, cols, w)
-        ext = torch.zeros(m + 4, m, dtype=torch.float64)  # the linear extension: c_{-k} = (k+1)c_0 − k c_1
-        ext[2:-2] = torch.eye(m, dtype=torch.float64)
+        s = 1.0 - t
+        t2, t3 = t * t, t * t * t  # (torch's t ** 2, t ** 3: the same products)
+        w = np.stack((s * s * s / 6, (3 * t3 - 6 * t2 + 4) / 6, (-3 * t3 + 3 * t2 + 3 * t + 1) / 6, t3 / 6),
+                     -1)  # of coefficients i0-1 .. i0+2
+        ev = np.zeros((m * factor, m + 4))  # coefficients -2 .. m+1 (four distinct columns per row)
+        ev[np.arange(m * factor)[:, None], i0.astype(np.int64)[:, None] + np.arange(4) + 1] = w
+        ext = np.zeros((m + 4, m))  # the linear extension: c_{-k} = (k+1)c_0 − k c_1
+        ext[2:-2] = np.eye(m)
         for k, row in ((1, 1), (2, 0)):
             ext[row, 0], ext[row, 1] = k + 1.0, -float(k)
             ext[-1 - row, -1], ext[-1 - row, -2] = k + 1.0, -float(k)
-        _BASES[key] = (ev @ ext @ _bspline_prefilter(m, torch.float64)).to(dtype)
+        _BASES[key] = torch.from_numpy(ev @ ext @ _bspline_prefilter(m)).to(dtype)
     return _BASES[key]
 
 
@@ -560,25 +564,30 @@ def _table_images_numpy(tr: Any, part: slice, m: int, turn: bool, cos: Tensor, s
     idx_np = idx.numpy()
     cells = np.zeros((nb, nw, m * width), dtype=bool)
     cells[..., idx_np] = ok.reshape(nb, nw, -1)
-    full = np.zeros((nb, nw, nv, m * width), dtype=np.float64)
-    full[..., idx_np] = np.where(ok[..., None, :], per_ray, 0.0).reshape(nb, nw, nv, -1)
+    # the images are written into their rows of the one output array (the same values as the zero-filled
+    # half, its mirror concatenated, the extension's copy and the validity row concatenated: a first
+    # build faults in each of those arrays' pages, issue 21 item 3)
+    stack = np.zeros((nb, nw, nv + 1, m, m), dtype=np.float64)
+    # the traced cells (the right half when turned): row and column of each flat half-grid index
+    stack[..., :nv, idx_np // width, idx_np % width + (m - width)] = np.where(ok[..., None, :], per_ray, 0.0).reshape(
+        nb, nw, nv, -1)
     if turn:  # the mirror half (see _table_images)
-        half_img = full.reshape(nb, nw, nv, m, width)
-        full = np.concatenate((half_img[..., ::-1] * _MIRROR_SIGN.numpy()[:, None, None], half_img),
-                              -1).reshape(nb, nw, nv, m * m)
+        np.multiply(stack[..., :nv, :, m - width:][..., ::-1], _MIRROR_SIGN.numpy()[:, None, None],
+                    out=stack[..., :nv, :, :width])
         half_cells = cells.reshape(nb, nw, m, width)
         cells = np.concatenate((half_cells[..., ::-1], half_cells), -1).reshape(nb, nw, m * m)
+    full = stack.reshape(nb, nw, nv + 1, m * m)[..., :nv, :]  # a view: [B, W, 6, m²]
     flat = cells.reshape(-1, cells.shape[-1])
     if bool((flat == flat[:1]).all()):  # one mask: _extend_smooth's cached operator
         idx_sub, idx_unknown, fit_t, basis_t = _extension_operator(torch.from_numpy(flat[0]), cgx.reshape(-1),
                                                                    cgy.reshape(-1), 8)
-        ext = full.copy()
-        ext[..., idx_unknown.numpy()] = (full[..., idx_sub.numpy()] @ fit_t.numpy()) @ basis_t.numpy()
+        # (the right side is formed whole from gathered copies before it is written)
+        full[..., idx_unknown.numpy()] = (full[..., idx_sub.numpy()] @ fit_t.numpy()) @ basis_t.numpy()
     else:
-        ext = _extend_smooth(torch.from_numpy(full), torch.from_numpy(cells), cgx.reshape(-1),
-                             cgy.reshape(-1)).numpy()
-    stack = np.concatenate((ext, (cells | outside.numpy()).astype(np.float64)[..., None, :]),
-                           -2).reshape(nb * nw, nv + 1, m, m)
+        full[...] = _extend_smooth(torch.from_numpy(np.ascontiguousarray(full)), torch.from_numpy(cells),
+                                   cgx.reshape(-1), cgy.reshape(-1)).numpy()
+    stack.reshape(nb, nw, nv + 1, m * m)[..., nv, :] = cells | outside.numpy()
+    stack = stack.reshape(nb * nw, nv + 1, m, m)
     cxl, cyl = tr.chief_x, tr.chief_y  # [B, W]
     if identity:
         ix, iy = cxl, cyl
@@ -737,28 +746,85 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     turn R of the table, n′ (Rε)·(g − R d) = n′ ε·(Rᵀg − d), so the grid direction is turned (a row
     plus a column) instead of the interpolated vectors. ``coef`` ``[*batch, W, T, 2]`` the map's
     coefficients; ``c_l, c_m, half, scale`` ``[*batch, W]``; ``cx, cy, reach`` ``[*batch]``.
+
+    The field points are taken in chunks of about ``_PUPIL_CHUNK_SAMPLES`` samples
+    (:func:`_interpolated_part`, each writing its rows of the three outputs): every value is that of
+    the whole batch at once, bit for bit (elementwise work and per-matrix products), while the
+    temporaries are one chunk's, reused by the next: a process's first diffraction field faults in
+    its working set page by page (issue 21 item 3).
     """
-    stack, cos, sin, ix, iy, n1 = table[:6]
     batch_w = half.shape  # [*batch, W]
+    nb, nw = math.prod(batch_w[:-1]), batch_w[-1]
+    u = _poly_tables(n, FIT_DEGREE, wd)[0]
+    # in place only where no graph is recorded (autograd takes no out= and keeps the values it saves)
+    graph = torch.is_grad_enabled() and any(t.requires_grad for t in (coef, c_l, c_m, half, scale, cx, cy,
+                                                                      table.images, table.ix, table.iy))
+    if graph:
+        pupil = _interpolated_part(n, table.images, table.cos, table.sin, table.identity, table.all_valid, coef, c_l,
+                                   c_m, half, scale, table.ix, table.iy, table.image_index, cx, cy, reach, wd, None)
+        assert pupil is not None
+        return pupil
+    out = [torch.empty((nb, nw, n, n), dtype=wd) for _ in range(3)]  # cover, amplitude, OPD
+    flat = [t.reshape((nb, nw) + t.shape[len(batch_w):]) for t in (coef, c_l, c_m, half, scale, table.ix, table.iy,
+                                                                     table.image_index)]
+    fcx, fcy = cx.reshape(nb), cy.reshape(nb)
+    per = max(1, _PUPIL_CHUNK_SAMPLES // (nw * n * n))
+    for b0 in range(0, nb, per):
+        sl = slice(b0, b0 + per)
+        fc, fl, fm, fh, fs, fix, fiy, fn1 = (t[sl] for t in flat)
+        _interpolated_part(n, table.images[b0 * nw:(b0 + per) * nw], table.cos[sl], table.sin[sl], table.identity,
+                           table.all_valid, fc, fl, fm, fh, fs, fix, fiy, fn1, fcx[sl], fcy[sl], reach, wd,
+                           (out[0][sl], out[1][sl], out[2][sl]))
+    cover, amp, w = (o.reshape(batch_w + (n, n)) for o in out)
+    return Pupil(cover, amp, w, u, scale, reach)
+
+
+def _interpolated_part(n: int, stack: Tensor, cos: Tensor, sin: Tensor, identity: bool, all_valid: bool,
+                       coef: Tensor, c_l: Tensor, c_m: Tensor, half: Tensor, scale: Tensor, ix: Tensor, iy: Tensor,
+                       n1: Tensor, cx: Tensor, cy: Tensor, reach: Tensor, wd: torch.dtype,
+                       out: tuple[Tensor, Tensor, Tensor] | None) -> Pupil | None:
+    """:func:`_interpolated_pupil` of ``b`` field points: the table's images ``[b·W, 7, m, m]``, the turn back
+    ``cos, sin`` ``[b]``, the map's coefficients ``[b, W, T, 2]``, ``c_l, c_m, half, scale`` and the chief
+    ray's ``ix, iy`` and image-space index ``n1`` ``[b, W]``, the kernel centres ``cx, cy`` ``[b]``; the cell
+    cover, amplitude and OPD written into ``out`` ``[b, W, n, n]`` each (in place: no graph is recorded).
+    ``out`` None: the whole batch ``[*batch, W]`` by out-of-place operations (a graph may be recorded; the
+    same values), returned as the :class:`Pupil`."""
+    batch_w = half.shape  # [b, W]
     tables = _poly_tables(n, FIT_DEGREE, wd)
     u, u64 = tables[0], tables[-1]
     # both components of the map in one call: [*batch, W, 2, n, n]
-    (px, py), (pxx, pyx), (pxy, pyy) = (t.unbind(-3) for t in _separable_poly(
-        coef.transpose(-1, -2).to(wd), n, FIT_DEGREE))
-    det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
-    del pxx, pxy, pyx, pyy
-    rad = torch.sqrt(px * px + py * py)
-    cover = ((1.0 - rad) / (torch.sqrt(det) * (2.0 / n)).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
+    # the [*batch, W, n, n] arrays below are formed in place where the expression allows (the same
+    # operations in the same order: the same bits): a first build faults in every page of its working
+    # set, and these arrays are most of a diffraction field's (issue 21 item 3)
+    val, dx, dy = _separable_poly(coef.transpose(-1, -2).to(wd), n, FIT_DEGREE)
+    (px, py), (pxx, pyx), (pxy, pyy) = val.unbind(-3), dx.unbind(-3), dy.unbind(-3)
+    if out is None:
+        det = (pxx * pyy - pxy * pyx).abs()  # |∂p/∂u|
+        rad = torch.sqrt(px * px + py * py)
+        cover = ((1.0 - rad) / (torch.sqrt(det) * (2.0 / n)).clamp_min(1e-12) + 0.5).clamp(0.0, 1.0)
+    else:  # the same operations in place
+        det = torch.mul(pxx, pyy)
+        det.sub_(pxy.mul_(pyx)).abs_()
+        cover = torch.mul(px, px, out=out[0])
+        cover.add_(py * py).sqrt_()  # the radius |p|, then the grey rim cover
+        cover.neg_().add_(1.0).div_(torch.sqrt(det).mul_(2.0 / n).clamp_min_(1e-12)).add_(0.5).clamp_(0.0, 1.0)
+    del pxx, pxy, pyx, pyy, dx, dy
     # the entrance-pupil points in the turned frame of each field point, in the table's coordinates
     m = stack.shape[-1]
     span = table_span(m)
-    if table.identity:  # every field point on the +y axis: no turn
-        where = (torch.stack((px, py), -1) * (1.0 / span)).reshape(-1, n, n, 2).to(torch.float32)
+    if identity:  # every field point on the +y axis: no turn
+        where = (torch.stack((px, py), -1) * (1.0 / span))
     else:
         cb = (cos / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
         sb = (sin / span).reshape(batch_w[:-1] + (1, 1, 1)).to(wd)
-        where = torch.stack((cb * px + sb * py, cb * py - sb * px), -1).reshape(-1, n, n, 2).to(torch.float32)
-    del px, py, rad
+        if out is None:
+            where = torch.stack((cb * px + sb * py, cb * py - sb * px), -1)
+        else:  # the two components written into their halves of one array (no stack of two temporaries)
+            where = torch.empty(batch_w + (n, n, 2), dtype=wd)
+            torch.mul(cb, px, out=where[..., 0]).add_(sb * py)
+            torch.mul(cb, py, out=where[..., 1]).sub_(sb * px)
+    where = where.reshape(-1, n, n, 2).to(torch.float32)
+    del px, py, val
     # float32 interpolation: a relative 6e-8 of the ray values is 1e-6 wave of OPD, and 6e-8 of the
     # unit pupil a 3e-6-cell position error. The table is refined UPSAMPLE times by its interpolating
     # cubic spline (two small matrix products per image; fourth order in the table step), then read
@@ -769,14 +835,22 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     opd_t, dl_t, dm_t, ex_t, ey_t, jac_t = stack[:, :-1].unbind(1)
     w_prime = opd_t - n1.reshape(-1, 1, 1) * (ex_t * dl_t + ey_t * dm_t)
     images = torch.stack((w_prime, ex_t, ey_t, jac_t), 1)
-    # refined and read in chunks of images: the fine tables stay within _FINE_TABLE_BYTES
+    # refined and read in chunks of images, each written into its rows of one output: the fine tables
+    # stay within _FINE_TABLE_BYTES (one chunk's, reused by the next)
     per = max(1, _FINE_TABLE_BYTES // (4 * 4 * (UPSAMPLE * m) ** 2))
-    parts = [torch.nn.functional.grid_sample(_refined(images[i:i + per]), where[i:i + per], mode="bilinear",
-                                             padding_mode="border", align_corners=False)
-             for i in range(0, images.shape[0], per)]
-    sm = (parts[0] if len(parts) == 1 else torch.cat(parts)).to(wd).reshape(batch_w + (4, n, n))
+    nimg = images.shape[0]
+    if per >= nimg:
+        sm = torch.nn.functional.grid_sample(_refined(images), where, mode="bilinear", padding_mode="border",
+                                             align_corners=False)
+    else:
+        sm = torch.empty((nimg, 4, n, n), dtype=torch.float32)
+        for i in range(0, nimg, per):
+            sm[i:i + per] = torch.nn.functional.grid_sample(_refined(images[i:i + per]), where[i:i + per],
+                                                            mode="bilinear", padding_mode="border",
+                                                            align_corners=False)
+    sm = sm.to(wd).reshape(batch_w + (4, n, n))
     # the validity mask, unless every cell is valid (no ray lost: nothing to read)
-    inside = None if table.all_valid else torch.nn.functional.grid_sample(
+    inside = None if all_valid else torch.nn.functional.grid_sample(
         stack[:, -1:].to(torch.float32), where, mode="bilinear", padding_mode="border",
         align_corners=False).reshape(batch_w + (n, n)) >= 0.5
     w_p, ex, ey, jac = sm.unbind(-3)
@@ -784,7 +858,7 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     gl, gm = c_l[..., None] + hu, c_m[..., None] + hu  # g_x on the columns, g_y on the rows
     # Rᵀg = (cos g_x + sin g_y, −sin g_x + cos g_y), each a row plus a column; n′ folded in
     n1c = n1[..., None]
-    if table.identity:  # cos = 1, sin = 0: Rᵀg = g, a row and a column (the same values: ×1 and +0 are exact)
+    if identity:  # cos = 1, sin = 0: Rᵀg = g, a row and a column (the same values: ×1 and +0 are exact)
         gtx = (n1c * gl).to(wd)[..., None, :]
         gty = (n1c * gm).to(wd)[..., :, None]
     else:
@@ -795,14 +869,26 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     # plus the tilt from the sphere centre to the kernel centre (engine: ray error −∇_u W / s): separable too
     tilt_x = ((scale * (cx[..., None] - ix))[..., None] * u64).to(wd)  # [*batch, W, n]
     tilt_y = ((scale * (cy[..., None] - iy))[..., None] * u64).to(wd)
-    w = torch.addcmul(torch.addcmul(w_p + (tilt_x[..., None, :] + tilt_y[..., :, None]), ex, gtx), ey, gty)
+    if out is None:
+        w = torch.addcmul(torch.addcmul(w_p + (tilt_x[..., None, :] + tilt_y[..., :, None]), ex, gtx), ey, gty)
+        amp = torch.sqrt((jac * det).clamp_min(0.0))
+    else:  # the same operations in place
+        w = torch.add(tilt_x[..., None, :], tilt_y[..., :, None], out=out[2])
+        torch.add(w_p, w, out=w).addcmul_(ex, gtx).addcmul_(ey, gty)
+        amp = torch.mul(jac, det, out=out[1]).clamp_min_(0.0).sqrt_()
     del gtx, gty
-    amp = torch.sqrt((jac * det).clamp_min(0.0))
     ok = (cover > 0) & (amp > 0)
     if inside is not None:
         ok = ok & inside
-    zero = torch.zeros((), dtype=wd)
-    return Pupil(torch.where(ok, cover, zero), torch.where(ok, amp, zero), torch.where(ok, w, zero), u, scale, reach)
+    if out is None:
+        zero = torch.zeros((), dtype=wd)
+        return Pupil(torch.where(ok, cover, zero), torch.where(ok, amp, zero), torch.where(ok, w, zero), u, scale,
+                     reach)
+    # zero outside: torch.where(ok, ·, 0)'s values, written over the outputs
+    off = ok.logical_not_()
+    for o in (cover, amp, w):
+        o.masked_fill_(off, 0.0)
+    return None
 
 
 def prescription_pupils(
