@@ -396,6 +396,56 @@ def test_per_axis_tilings_are_candidates_for_shared_cached_spectra_only():
         SpatiallyVaryingBlur(_rand((4, 4, 7, 7), gen), tiling="interval/interval")
 
 
+def test_call_model_orders_fft_and_direct_for_small_images():
+    # the method is chosen by the call model (docs/operator.md §7): per-call costs that small images add,
+    # and node spectra that per-sample kernels pay on every call. Its formulas give the documented
+    # ordering (128², K 9: fft below direct at grid 2, direct below fft at grid 4), the tiling of each
+    # method stays the base model's, and the plan reports the call model's figures
+    from svblur.operator import _overlap_add as oa
+    from svblur.operator import blur as B
+
+    gen = make_generator(41)
+    for g, want in ((2, "fft"), (4, "direct")):
+        op = SpatiallyVaryingBlur(_rand((g, g, 9, 9), gen, torch.float32))
+        plan = op.plan((1, 1, 128, 128))
+        secs = {}
+        for m in ("fft", "direct"):
+            ay = oa.axis_plan(128, g, 9, "zero", "bilinear", 0.25, "node" if m == "direct" else plan.tiling, m == "fft")
+            ax = oa.axis_plan(128, g, 9, "zero", "bilinear", 0.25, "node" if m == "direct" else plan.tiling, m == "fft")
+            secs[m] = B._method_seconds(ay, ax, m, 1, 0, (9, 9))
+        assert min(secs, key=lambda m: secs[m]) == want and plan.method == want
+        assert plan.est_seconds == pytest.approx(min(secs.values()), rel=0.3)
+        assert plan.est_alternatives[f"{plan.method}/{plan.tiling}"] == plan.est_seconds
+    # per-sample kernels: their spectra are counted on every call (the shared ones are cached)
+    k = _rand((4, 4, 31, 31), gen, torch.float32)
+    shared = SpatiallyVaryingBlur(k, tiling="interval")
+    per_sample = SpatiallyVaryingBlur(k.expand(4, 3, 4, 4, 31, 31).contiguous(), tiling="interval")
+    shape = (4, 3, 256, 256)
+    ps, sh = per_sample.plan(shape), shared.plan(shape)
+    assert ps.method == sh.method == "fft" and ps.tiling == sh.tiling
+    ay = oa.axis_plan(256, 4, 31, "zero", "bilinear", 0.25, ps.tiling, True)
+    spectra = B._spectra_seconds(ay, ay, 12, (31, 31))
+    assert spectra > 0 and ps.est_seconds == pytest.approx(sh.est_seconds + spectra, rel=1e-9)
+
+
+def test_split_kernel_spectra_equal_the_padded_rfft2_to_the_bit():
+    # kernels over a quarter of the FFT size: the engine's spectra by split transforms (the real one
+    # over the kernel's K1 rows, then the complex one along the rows) equal the padded rfft2's exactly
+    from svblur.operator import _overlap_add as oa
+
+    gen = make_generator(43)
+    for dtype in (torch.float32, torch.float64):
+        for shape, ny, nx in (((3, 2, 4, 4, 31, 31), 96, 96), ((1, 1, 2, 3, 15, 9), 40, 50),
+                              ((2, 1, 1, 1, 31, 29), 64, 81)):
+            k = _rand(shape, gen, dtype)
+            want = torch.fft.rfft2(k, s=(ny, nx)).transpose(-1, -2).contiguous()
+            got = oa.kernel_spectra(k, ny, nx, transposed=True)
+            assert got.is_contiguous() and got.shape == want.shape and torch.equal(got, want)
+            assert torch.equal(oa.kernel_spectra(k, ny, nx), torch.fft.rfft2(k, s=(ny, nx)))
+    small = _rand((1, 1, 1, 1, 5, 5), gen).requires_grad_()
+    assert torch.autograd.gradcheck(lambda t: torch.view_as_real(oa.kernel_spectra(t, 12, 12, True)), (small,))
+
+
 # ----------------------------------------------------------------------------- utilities
 def test_adjoint_test_detects_wrong_adjoint():
     class Wrong:

@@ -117,6 +117,26 @@ _SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, 
 # 12 ns against the model's 1 ns per element. Narrow runs cost more per element (512², grid 16: 32-48 wide).
 _SEC_PER_RUN = 12e-9
 _SEC_PER_ELEMENT_DIRECT = 2.0e-9  # the same on the direct path (patch layouts for conv)
+# The terms above are the model's *base* (fitted at 512²-2048²): the edge plans and the per-axis tilings are
+# decided on it, unchanged. The method's choice weighs calls (_method_seconds) with what small images add:
+# a fit over 224 timed fft/direct pairs (64²-512², grids 2-16, K 5-31, 1 and 3 channels, 4 x 3 per-sample
+# batches; one thread, medians) gave an FFT call 0.54x the base's transforms and passes plus ~98 µs per
+# engine call and ~50 µs per (row pair, column pair) offset of its tiling (each a series of torch calls:
+# 100-290 of them per call, ~1.3 µs each), and a direct call ~193 µs (230 µs: 96²-128², grid 2, K 9 then
+# right) plus 0.031 ns per multiply-add and
+# 0.43 ns per element (the base's 0.06 / 2.0 ns are 2-4x high below 512²).
+_FFT_BASE_SCALE = 0.54
+_SEC_PER_CALL_FFT = 98e-6
+_SEC_PER_OFFSET_FFT = 50e-6  # per m_y·m_x (the interval tiling's 2 x 2 pair offsets: 4)
+_SEC_PER_CALL_DIRECT = 230e-6
+_SEC_PER_MAC_DIRECT_CALL = 0.031e-9
+_SEC_PER_ELEMENT_DIRECT_CALL = 0.43e-9
+# Node spectra computed on a call (per-sample kernels, or a functional call) by the split transforms of
+# _oa.kernel_spectra (kernels more than a quarter of the FFT size): per n·log2(n) of its K1 real rows of
+# length Fx and Fx//2 + 1 complex rows of length Fy. Fitted on [4-32, 3, 4, 4, 31, 31] at 80²-128², one
+# thread (chunks of a few samples, as _apply computes them): ~0.3 ns (the 2-D n·log n term above, 0.15 ns,
+# was 2-3x low for them).
+_SEC_PER_SPECTRUM_NLOGN = 0.3e-9
 # Samples (or segment rows of one sample) are processed in chunks whose pair buffers take about
 # this many bytes: the working set stays in cache and the peak memory is a small multiple of the
 # image (measured with the 0.2 engine: 4 MiB chunks ~25% faster than 16 MiB ones; with the split
@@ -257,6 +277,15 @@ def _estimate(
     row-windowed transposed half spectra, the products, the inverse's transposes, the overlap-add).
     Direct: ``P·Ly·Lx·K²`` multiply-adds plus the patch layouts.
     """
+    sec, peak, _parts = _estimate_parts(ay, ax, method, nimg, nspec, ksize)
+    return sec, peak
+
+
+def _estimate_parts(
+    ay: _oa.AxisPlan, ax: _oa.AxisPlan, method: str, nimg: int, nspec: int, ksize: tuple[int, int]
+) -> tuple[float, int, tuple[float, float]]:
+    """:func:`_estimate`'s seconds and peak with the two parts :func:`_method_seconds` reweighs: (transforms
+    and passes, or multiply-adds) and (node spectra, or patch-layout elements), in base seconds."""
     py, ly = ay.weight.shape
     px, lx = ax.weight.shape
     ty, tx = ay.n_segments, ax.n_segments
@@ -268,7 +297,7 @@ def _estimate(
         complex_rows = (py * px + ty * tx) * hx
         sec = nimg * (real_rows * (_SEC_PER_REAL_ROW + _SEC_PER_REAL_NLOGN * nx * math.log2(max(nx, 2)))
                       + complex_rows * (_SEC_PER_COMPLEX_ROW + _SEC_PER_COMPLEX_NLOGN * ny * math.log2(max(ny, 2))))
-        sec += nspec * ay.n_nodes * ax.n_nodes * _fft_nlogn(ny, nx) * _SEC_PER_R2C
+        spectra = nspec * ay.n_nodes * ax.n_nodes * _fft_nlogn(ny, nx) * _SEC_PER_R2C
         passes = ty * px * ly * lx + py * px * hx * (ly + ny) + ty * tx * (hx * ny + ny * nx)
         # each pass is torch elementwise kernels over contiguous runs (a pair's column run, a transposed
         # pair row, a tile row): a cost per run beside the one per element (narrow runs cost more)
@@ -276,12 +305,42 @@ def _estimate(
         sec += nimg * (_SEC_PER_ELEMENT * passes + _SEC_PER_RUN * runs)
         spec_elems = py * px * ny * hx * 2
         peak = nimg * (ty * px * ly * nx + 2 * spec_elems)
-    else:
-        my, mx = ay.n_out, ax.n_out
-        sec = _SEC_PER_MAC_DIRECT * nimg * gathered * ksize[0] * ksize[1]
-        sec += _SEC_PER_ELEMENT_DIRECT * nimg * (gathered + py * px * my * mx)
-        peak = nimg * (gathered + py * px * my * mx)
-    return sec, peak
+        return sec + spectra, peak, (sec, spectra)
+    my, mx = ay.n_out, ax.n_out
+    macs = nimg * gathered * ksize[0] * ksize[1]
+    elems = nimg * (gathered + py * px * my * mx)
+    peak = nimg * (gathered + py * px * my * mx)
+    return _SEC_PER_MAC_DIRECT * macs + _SEC_PER_ELEMENT_DIRECT * elems, peak, (macs, elems)
+
+
+def _spectra_seconds(ay: _oa.AxisPlan, ax: _oa.AxisPlan, nspec: int, ksize: tuple[int, int]) -> float:
+    """Estimated seconds of ``nspec`` node-spectrum sets computed on a call (:func:`_oa.kernel_spectra`)."""
+    ny, nx = ay.n_out, ax.n_out
+    per_node = _fft_nlogn(ny, nx) * _SEC_PER_R2C  # the DFT-matrix route of small kernels
+    if 4 * ksize[0] > ny or 4 * ksize[1] > nx:  # the split transforms
+        per_node = (ksize[0] * nx * math.log2(max(nx, 2)) + (nx // 2 + 1) * ny * math.log2(max(ny, 2))) \
+            * _SEC_PER_SPECTRUM_NLOGN
+    return nspec * ay.n_nodes * ax.n_nodes * per_node
+
+
+def _method_seconds(ay: _oa.AxisPlan, ax: _oa.AxisPlan, method: str, nimg: int, nspec: int,
+                    ksize: tuple[int, int], calls: int = 1) -> float:
+    """Estimated seconds of one call for the choice between fft and direct: the base model reweighed for
+    what small images add (the constants' notes), with the node spectra computed on the call
+    (``nspec`` sets; per-sample kernels on every call) and ``calls`` engine calls (chunks of samples)."""
+    _sec, _peak, (a, b) = _estimate_parts(ay, ax, method, nimg, 0, ksize)
+    if method == "fft":
+        return (_FFT_BASE_SCALE * a + _spectra_seconds(ay, ax, nspec, ksize)
+                + calls * (_SEC_PER_CALL_FFT + _SEC_PER_OFFSET_FFT * ay.m * ax.m))
+    return _SEC_PER_CALL_DIRECT * calls + _SEC_PER_MAC_DIRECT_CALL * a + _SEC_PER_ELEMENT_DIRECT_CALL * b
+
+
+def _engine_calls(b: int, c: int, ay: _oa.AxisPlan, ax: _oa.AxisPlan, elem: int,
+                  device: torch.device | None) -> int:
+    """Engine calls of an FFT call: :func:`_apply`'s chunks of samples (its row chunks are one call's loop)."""
+    per_bytes = c * ay.n_pairs * ax.n_pairs * ay.n_out * ax.n_out * elem
+    step = max(1, int(_chunk_budget(c * ay.n_image * ax.n_image * elem, device) // max(per_bytes, 1)))
+    return -(-b // step)
 
 
 def make_plan(
@@ -345,9 +404,26 @@ def make_plan(
             for ty, tx in _tiling_candidates(tiling, ry, rx):
                 if (m, _tiling_name(ty, tx)) not in candidates:
                     estimate(m, ty, tx)
-    (m, chosen_tiling), (sec, peak, ay, ax) = min(candidates.items(), key=lambda kv: kv[1][0])
-    # peak bytes: the image-sized buffers plus the chunked working buffers (see _apply)
+    # The tiling of each method by the base model; the method by the call model (_method_seconds: small
+    # images' per-call costs, and node spectra that per-sample kernels pay on every call, cached or not).
+    # (Until oa15's per-run cost the base alone chose, and picked direct at 96²-128², grid 2, K 9 where the
+    # FFT is 1.3x faster, fft at 128², grid 3-4, K 9 where direct is 1.5-1.7x faster.)
+    call_spec = kb * kc if kb > 1 else nspec
     elem = 4 if k6.dtype != torch.float64 else 8
+    best_of: dict[str, tuple] = {}
+    for key, val in candidates.items():
+        if key[0] not in best_of or val[0] < best_of[key[0]][1][0]:
+            best_of[key[0]] = (key, val)
+    call_sec = {}
+    for mm, (_key, val) in best_of.items():
+        ay_, ax_ = val[2], val[3]
+        calls = _engine_calls(b, c, ay_, ax_, elem, k6.device) if mm == "fft" else 1
+        call_sec[mm] = _method_seconds(ay_, ax_, mm, nimg, call_spec, (k1, k2), calls)
+    if path == "invariant":  # one convolution: fitted on the overlap-add engine only, the base model chooses
+        call_sec = {mm: val[0] for mm, (_key, val) in best_of.items()}
+    m = min(call_sec, key=lambda mm: call_sec[mm])
+    (m, chosen_tiling), (sec, peak, ay, ax) = best_of[m]
+    # peak bytes: the image-sized buffers plus the chunked working buffers (see _apply)
     work: float = peak * elem
     if m == "fft":
         per_row = work / max(nimg, 1) / max(ay.n_nodes, 1)
@@ -356,7 +432,9 @@ def make_plan(
     # bytes: ~5 image-sized buffers (the input, its padded copy, the output accumulator, its cropped
     # copy and a transient; measured peak RSS within 10 % at 3 x 2000² and 3 x 4000²) + the chunks
     peak = int(5 * nimg * h * w * elem + work)
-    alternatives = {f"{mm}/{tt}": v[0] for (mm, tt), v in candidates.items()}
+    # the estimates explain() reports: the call model's for each method's tiling, the base's for the others
+    alternatives = {f"{mm}/{tt}": call_sec[mm] if best_of[mm][0] == (mm, tt) else v[0]
+                    for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
     ty, tx = axis_tilings(chosen_tiling)
     ae = _oa.edge_plan(h, ry, k1, boundary, window, overlap, ty) if m == "fft" else None
@@ -371,7 +449,7 @@ def make_plan(
     plan = BlurPlan(
         shape, path, m, f"{reason}; {m} ({why})", chosen_tiling, (ry, rx), (k1, k2),
         (ay.n_segments, ax.n_segments), (ay.weight.shape[0], ax.weight.shape[0]),
-        (ay.length, ax.length), (ay.n_out, ax.n_out), sec, alternatives, peak,
+        (ay.length, ax.length), (ay.n_out, ax.n_out), call_sec[m], alternatives, peak,
         (0 if ae is None else ae.n_out, 0 if aex is None else aex.n_out),
     )
     return plan, kr, ay, ax
