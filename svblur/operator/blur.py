@@ -131,6 +131,8 @@ _SEC_PER_OFFSET_FFT = 50e-6  # per m_y·m_x (the interval tiling's 2 x 2 pair of
 _SEC_PER_CALL_DIRECT = 230e-6
 _SEC_PER_MAC_DIRECT_CALL = 0.031e-9
 _SEC_PER_ELEMENT_DIRECT_CALL = 0.43e-9
+_DIRECT_PATCH_ELEMENTS = 16384  # Ly·Lx: 64 KiB in float32
+_DIRECT_LARGE_PATCH_SLOPE = 1.0  # per doubling of a patch past _DIRECT_PATCH_ELEMENTS (fitted)
 # Node spectra computed on a call (per-sample kernels, or a functional call) by the split transforms of
 # _oa.kernel_spectra (kernels more than a quarter of the FFT size): per n·log2(n) of its K1 real rows of
 # length Fx and Fx//2 + 1 complex rows of length Fy. Fitted on [4-32, 3, 4, 4, 31, 31] at 80²-128², one
@@ -332,7 +334,10 @@ def _method_seconds(ay: _oa.AxisPlan, ax: _oa.AxisPlan, method: str, nimg: int, 
     if method == "fft":
         return (_FFT_BASE_SCALE * a + _spectra_seconds(ay, ax, nspec, ksize)
                 + calls * (_SEC_PER_CALL_FFT + _SEC_PER_OFFSET_FFT * ay.m * ax.m))
-    return _SEC_PER_CALL_DIRECT * calls + _SEC_PER_MAC_DIRECT_CALL * a + _SEC_PER_ELEMENT_DIRECT_CALL * b
+    # patches past the cache cost more per multiply-add (the grid-2 node plans' 192²-384² patches)
+    patch = ay.length * ax.length
+    large = _DIRECT_LARGE_PATCH_SLOPE * max(0.0, math.log2(patch / _DIRECT_PATCH_ELEMENTS))
+    return _SEC_PER_CALL_DIRECT * calls + _SEC_PER_MAC_DIRECT_CALL * (1 + large) * a + _SEC_PER_ELEMENT_DIRECT_CALL * b
 
 
 def _engine_calls(b: int, c: int, ay: _oa.AxisPlan, ax: _oa.AxisPlan, elem: int,
