@@ -428,22 +428,40 @@ def test_call_model_orders_fft_and_direct_for_small_images():
     assert spectra > 0 and ps.est_seconds == pytest.approx(sh.est_seconds + spectra, rel=1e-9)
 
 
-def test_split_kernel_spectra_equal_the_padded_rfft2_to_the_bit():
+def test_split_kernel_spectra_match_the_padded_rfft2(monkeypatch):
     # kernels over a quarter of the FFT size: the engine's spectra by split transforms (the real one
-    # over the kernel's K1 rows, then the complex one along the rows) equal the padded rfft2's exactly
+    # over the kernel's K1 rows, then the complex one along the contiguous rows) are the padded rfft2's
+    # to rounding (bit for bit at two threads; at one, pocketFFT's strided pass rounds differently:
+    # <= 2.5e-16 relative measured in float64), and so is the operator built on them
     from svblur.operator import _overlap_add as oa
 
     gen = make_generator(43)
-    for dtype in (torch.float32, torch.float64):
+    for dtype, tol in ((torch.float32, 1e-6), (torch.float64, 1e-15)):
         for shape, ny, nx in (((3, 2, 4, 4, 31, 31), 96, 96), ((1, 1, 2, 3, 15, 9), 40, 50),
                               ((2, 1, 1, 1, 31, 29), 64, 81)):
-            k = _rand(shape, gen, dtype)
-            want = torch.fft.rfft2(k, s=(ny, nx)).transpose(-1, -2).contiguous()
+            k = _rand(shape, gen, dtype)[:, :, :, [0, -1]]  # non-contiguous, as the edge parts' kernels
+            want = torch.fft.rfft2(k, s=(ny, nx)).transpose(-1, -2)
             got = oa.kernel_spectra(k, ny, nx, transposed=True)
-            assert got.is_contiguous() and got.shape == want.shape and torch.equal(got, want)
+            assert got.is_contiguous() and got.shape == want.shape
+            assert float((got - want).abs().max()) <= tol * float(want.abs().max())
             assert torch.equal(oa.kernel_spectra(k, ny, nx), torch.fft.rfft2(k, s=(ny, nx)))
     small = _rand((1, 1, 1, 1, 5, 5), gen).requires_grad_()
     assert torch.autograd.gradcheck(lambda t: torch.view_as_real(oa.kernel_spectra(t, 12, 12, True)), (small,))
+    # the operator (per-sample kernels: spectra on every call; both ways) against the padded rfft2's spectra
+    kernels = _rand((2, 3, 4, 4, 31, 31), gen)
+    kernels = kernels / kernels.sum((-1, -2), keepdim=True)
+    x = _rand((2, 3, 96, 96), gen)
+    op = SpatiallyVaryingBlur(kernels, method="fft")
+    got = (op(x), op.adjoint(x))
+
+    def padded_rfft2(kk, n_out_y, n_out_x, transposed=False):
+        spec = torch.fft.rfft2(kk, s=(n_out_y, n_out_x))
+        return spec.transpose(-1, -2).contiguous() if transposed else spec
+
+    monkeypatch.setattr(oa, "kernel_spectra", padded_rfft2)
+    want = (SpatiallyVaryingBlur(kernels, method="fft")(x), SpatiallyVaryingBlur(kernels, method="fft").adjoint(x))
+    for g, w in zip(got, want, strict=True):
+        assert float((g - w).abs().max()) <= 1e-12 * float(w.abs().max())
 
 
 # ----------------------------------------------------------------------------- utilities

@@ -452,8 +452,9 @@ def kernel_spectra(kernels: Tensor, n_out_y: int, n_out_x: int, transposed: bool
         if transposed and kernels.device.type in ("cpu", "cuda"):
             # the engine's layout split by axes: the real transform along the columns over the K1
             # rows with data only (not over Fy rows, Fy − K1 of them zero), then the complex one along
-            # the contiguous rows; the padded rfft2's values to the bit (tested) and 1.5-1.8x faster
-            # (per-sample [32, 3, 4, 4, 31, 31] at 96²: 91 -> 61 ms, one thread), as PolarBlur's
+            # the contiguous rows, as PolarBlur's: 1.5-1.8x faster (per-sample [32, 3, 4, 4, 31, 31] at
+            # 96²: 91 -> 61 ms, one thread); the padded rfft2's values bit for bit at two threads, to
+            # rounding at one (its strided pass rounds differently: <= 2.5e-16 relative in float64, tested)
             rows = torch.fft.rfft(kernels, n=n_out_x, dim=-1)  # [..., K1, Fx//2 + 1]
             return torch.fft.fft(rows.transpose(-1, -2), n=n_out_y, dim=-1)
         spec = torch.fft.rfft2(kernels, s=(n_out_y, n_out_x))

@@ -135,9 +135,10 @@ _DIRECT_PATCH_ELEMENTS = 16384  # Ly·Lx: 64 KiB in float32
 _DIRECT_LARGE_PATCH_SLOPE = 1.0  # per doubling of a patch past _DIRECT_PATCH_ELEMENTS (fitted)
 # Node spectra computed on a call (per-sample kernels, or a functional call) by the split transforms of
 # _oa.kernel_spectra (kernels more than a quarter of the FFT size): per n·log2(n) of its K1 real rows of
-# length Fx and Fx//2 + 1 complex rows of length Fy. Fitted on [4-32, 3, 4, 4, 31, 31] at 80²-128², one
-# thread (chunks of a few samples, as _apply computes them): ~0.3 ns (the 2-D n·log n term above, 0.15 ns,
-# was 2-3x low for them).
+# length Fx and Fx//2 + 1 complex rows of length Fy: ~0.3 ns. Measured inside calls (chunks of a few
+# samples, as _apply computes them; one thread) for 8-32 x 3 per-sample batches, g 4-8, K 31, FFT sizes
+# 54-96: 0.6-1.3x this estimate (a module counted none of it; the 2-D n·log n term above is kept for the
+# DFT-matrix route of small kernels).
 _SEC_PER_SPECTRUM_NLOGN = 0.3e-9
 # Samples (or segment rows of one sample) are processed in chunks whose pair buffers take about
 # this many bytes: the working set stays in cache and the peak memory is a small multiple of the
