@@ -408,14 +408,15 @@ def test_call_model_orders_fft_and_direct_for_small_images():
     for g, want in ((2, "fft"), (4, "direct")):
         op = SpatiallyVaryingBlur(_rand((g, g, 9, 9), gen, torch.float32))
         plan = op.plan((1, 1, 128, 128))
+        alts = plan.est_alternatives
         secs = {}
         for m in ("fft", "direct"):
-            ay = oa.axis_plan(128, g, 9, "zero", "bilinear", 0.25, "node" if m == "direct" else plan.tiling, m == "fft")
-            ax = oa.axis_plan(128, g, 9, "zero", "bilinear", 0.25, "node" if m == "direct" else plan.tiling, m == "fft")
+            tiling = min((k for k in alts if k.startswith(m)), key=lambda k: alts[k]).split("/", 1)[1]
+            ay, ax = (oa.axis_plan(128, g, 9, "zero", "bilinear", 0.25, tiling, m == "fft") for _ in range(2))
             secs[m] = B._method_seconds(ay, ax, m, 1, 0, (9, 9))
+            assert alts[f"{m}/{tiling}"] == pytest.approx(secs[m], rel=1e-12)
         assert min(secs, key=lambda m: secs[m]) == want and plan.method == want
-        assert plan.est_seconds == pytest.approx(min(secs.values()), rel=0.3)
-        assert plan.est_alternatives[f"{plan.method}/{plan.tiling}"] == plan.est_seconds
+        assert plan.est_seconds == pytest.approx(min(secs.values()), rel=1e-12) == min(alts.values())
     # per-sample kernels: their spectra are counted on every call (the shared ones are cached)
     k = _rand((4, 4, 31, 31), gen, torch.float32)
     shared = SpatiallyVaryingBlur(k, tiling="interval")

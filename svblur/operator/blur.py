@@ -425,8 +425,11 @@ def make_plan(
         ay_, ax_ = val[2], val[3]
         calls = _engine_calls(b, c, ay_, ax_, elem, k6.device) if mm == "fft" else 1
         call_sec[mm] = _method_seconds(ay_, ax_, mm, nimg, call_spec, (k1, k2), calls)
-    if path == "invariant":  # one convolution: fitted on the overlap-add engine only, the base model chooses
-        call_sec = {mm: val[0] for mm, (_key, val) in best_of.items()}
+    if path == "invariant" or k6.device.type != "cpu":
+        # one convolution (the call model is fitted on the overlap-add engine), or a GPU (fitted on the CPU's
+        # per-call costs): the base model chooses, with the spectra computed on the call
+        call_sec = {mm: _estimate(val[2], val[3], mm, nimg, call_spec, (k1, k2), adjoint)[0]
+                    for mm, (_key, val) in best_of.items()}
     m = min(call_sec, key=lambda mm: call_sec[mm])
     (m, chosen_tiling), (sec, peak, ay, ax) = best_of[m]
     # peak bytes: the image-sized buffers plus the chunked working buffers (see _apply)
@@ -438,8 +441,9 @@ def make_plan(
     # bytes: ~5 image-sized buffers (the input, its padded copy, the output accumulator, its cropped
     # copy and a transient; measured peak RSS within 10 % at 3 x 2000² and 3 x 4000²) + the chunks
     peak = int(5 * nimg * h * w * elem + work)
-    # the estimates explain() reports: the call model's for each method's tiling, the base's for the others
-    alternatives = {f"{mm}/{tt}": call_sec[mm] if best_of[mm][0] == (mm, tt) else v[0]
+    # the estimates explain() reports: the call model's for each method's tiling, and for its other tilings
+    # that figure times their base ratio to it (the base model orders a method's tilings)
+    alternatives = {f"{mm}/{tt}": call_sec[mm] * v[0] / max(best_of[mm][1][0], 1e-300)
                     for (mm, tt), v in candidates.items()}
     why = "forced by method=" + repr(method) if method != "auto" else "cheapest in the cost model"
     ty, tx = axis_tilings(chosen_tiling)
