@@ -123,8 +123,8 @@ _SEC_PER_ELEMENT_DIRECT = 2.0e-9  # the same on the direct path (patch layouts f
 # batches; one thread, medians) gave an FFT call 0.54x the base's transforms and passes plus ~98 µs per
 # engine call and ~50 µs per (row pair, column pair) offset of its tiling (each a series of torch calls:
 # 100-290 of them per call, ~1.3 µs each), and a direct call ~193 µs (230 µs: 96²-128², grid 2, K 9 then
-# right) plus 0.031 ns per multiply-add and
-# 0.43 ns per element (the base's 0.06 / 2.0 ns are 2-4x high below 512²).
+# right) plus 0.031 ns per multiply-add (more for patches past 64 KiB) and 0.43 ns per element (the base's
+# 0.06 / 2.0 ns are 2-4x high below 512²).
 _FFT_BASE_SCALE = 0.54
 _SEC_PER_CALL_FFT = 98e-6
 _SEC_PER_OFFSET_FFT = 50e-6  # per m_y·m_x (the interval tiling's 2 x 2 pair offsets: 4)
@@ -401,7 +401,7 @@ def make_plan(
             estimate(m, ty, tx)
     # One tiling per axis competes only for shared node spectra that are cached, and where a call costs at
     # least _MIXED_MIN_SECONDS per image. A node-tiled axis has longer spectra, which per-sample kernels pay
-    # on every call at ~3x the model's 2-D n·log n (the padded rfft2): interval/node measured 6-11 % slower
+    # on every call (then by the padded rfft2 at ~3x the base's 2-D n·log n): interval/node measured 6-11 % slower
     # for 4-32 x 3 x 256² per-sample batches, g 4-8, K 15-31 (and so a batch keeps the plan of each sample's
     # own operator). Below the threshold the choice saves microseconds (128²: none measured).
     best = min(v[0] for v in candidates.values()) / max(nimg, 1)
@@ -412,8 +412,8 @@ def make_plan(
                     estimate(m, ty, tx)
     # The tiling of each method by the base model; the method by the call model (_method_seconds: small
     # images' per-call costs, and node spectra that per-sample kernels pay on every call, cached or not).
-    # (Until oa15's per-run cost the base alone chose, and picked direct at 96²-128², grid 2, K 9 where the
-    # FFT is 1.3x faster, fft at 128², grid 3-4, K 9 where direct is 1.5-1.7x faster.)
+    # (The base alone chose before; with oa15's per-run cost it picked direct at 96²-128², grid 2, K 9 where
+    # the FFT is 1.3x faster, and fft at 128², grids 3-4, K 9 where direct is 1.5-1.7x faster.)
     call_spec = kb * kc if kb > 1 else nspec
     elem = 4 if k6.dtype != torch.float64 else 8
     best_of: dict[str, tuple] = {}
