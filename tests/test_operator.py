@@ -396,6 +396,75 @@ def test_per_axis_tilings_are_candidates_for_shared_cached_spectra_only():
         SpatiallyVaryingBlur(_rand((4, 4, 7, 7), gen), tiling="interval/interval")
 
 
+def test_call_model_orders_fft_and_direct_for_small_images():
+    # the method is chosen by the call model (docs/operator.md §7): per-call costs that small images add,
+    # and node spectra that per-sample kernels pay on every call. Its formulas give the documented
+    # ordering (128², K 9: fft below direct at grid 2, direct below fft at grid 4), the tiling of each
+    # method stays the base model's, and the plan reports the call model's figures
+    from svblur.operator import _overlap_add as oa
+    from svblur.operator import blur as B
+
+    gen = make_generator(41)
+    for g, want in ((2, "fft"), (4, "direct")):
+        op = SpatiallyVaryingBlur(_rand((g, g, 9, 9), gen, torch.float32))
+        plan = op.plan((1, 1, 128, 128))
+        alts = plan.est_alternatives
+        secs = {}
+        for m in ("fft", "direct"):
+            tiling = min((k for k in alts if k.startswith(m)), key=lambda k: alts[k]).split("/", 1)[1]
+            ay, ax = (oa.axis_plan(128, g, 9, "zero", "bilinear", 0.25, tiling, m == "fft") for _ in range(2))
+            secs[m] = B._method_seconds(ay, ax, m, 1, 0, (9, 9))
+            assert alts[f"{m}/{tiling}"] == pytest.approx(secs[m], rel=1e-12)
+        assert min(secs, key=lambda m: secs[m]) == want and plan.method == want
+        assert plan.est_seconds == pytest.approx(min(secs.values()), rel=1e-12) == min(alts.values())
+    # per-sample kernels: their spectra are counted on every call (the shared ones are cached)
+    k = _rand((4, 4, 31, 31), gen, torch.float32)
+    shared = SpatiallyVaryingBlur(k, tiling="interval")
+    per_sample = SpatiallyVaryingBlur(k.expand(4, 3, 4, 4, 31, 31).contiguous(), tiling="interval")
+    shape = (4, 3, 256, 256)
+    ps, sh = per_sample.plan(shape), shared.plan(shape)
+    assert ps.method == sh.method == "fft" and ps.tiling == sh.tiling
+    ay = oa.axis_plan(256, 4, 31, "zero", "bilinear", 0.25, ps.tiling, True)
+    spectra = B._spectra_seconds(ay, ay, 12, (31, 31))
+    assert spectra > 0 and ps.est_seconds == pytest.approx(sh.est_seconds + spectra, rel=1e-9)
+
+
+def test_split_kernel_spectra_match_the_padded_rfft2(monkeypatch):
+    # kernels over a quarter of the FFT size: the engine's spectra by split transforms (the real one
+    # over the kernel's K1 rows, then the complex one along the contiguous rows) are the padded rfft2's
+    # to rounding (bit for bit at two threads; at one, pocketFFT's strided pass rounds differently:
+    # <= 2.5e-16 relative measured in float64), and so is the operator built on them
+    from svblur.operator import _overlap_add as oa
+
+    gen = make_generator(43)
+    for dtype, tol in ((torch.float32, 1e-6), (torch.float64, 1e-15)):
+        for shape, ny, nx in (((3, 2, 4, 4, 31, 31), 96, 96), ((1, 1, 2, 3, 15, 9), 40, 50),
+                              ((2, 1, 1, 1, 31, 29), 64, 81)):
+            k = _rand(shape, gen, dtype)[:, :, :, [0, -1]]  # non-contiguous, as the edge parts' kernels
+            want = torch.fft.rfft2(k, s=(ny, nx)).transpose(-1, -2)
+            got = oa.kernel_spectra(k, ny, nx, transposed=True)
+            assert got.is_contiguous() and got.shape == want.shape
+            assert float((got - want).abs().max()) <= tol * float(want.abs().max())
+            assert torch.equal(oa.kernel_spectra(k, ny, nx), torch.fft.rfft2(k, s=(ny, nx)))
+    small = _rand((1, 1, 1, 1, 5, 5), gen).requires_grad_()
+    assert torch.autograd.gradcheck(lambda t: torch.view_as_real(oa.kernel_spectra(t, 12, 12, True)), (small,))
+    # the operator (per-sample kernels: spectra on every call; both ways) against the padded rfft2's spectra
+    kernels = _rand((2, 3, 4, 4, 31, 31), gen)
+    kernels = kernels / kernels.sum((-1, -2), keepdim=True)
+    x = _rand((2, 3, 96, 96), gen)
+    op = SpatiallyVaryingBlur(kernels, method="fft")
+    got = (op(x), op.adjoint(x))
+
+    def padded_rfft2(kk, n_out_y, n_out_x, transposed=False):
+        spec = torch.fft.rfft2(kk, s=(n_out_y, n_out_x))
+        return spec.transpose(-1, -2).contiguous() if transposed else spec
+
+    monkeypatch.setattr(oa, "kernel_spectra", padded_rfft2)
+    want = (SpatiallyVaryingBlur(kernels, method="fft")(x), SpatiallyVaryingBlur(kernels, method="fft").adjoint(x))
+    for g, w in zip(got, want, strict=True):
+        assert float((g - w).abs().max()) <= 1e-12 * float(w.abs().max())
+
+
 # ----------------------------------------------------------------------------- utilities
 def test_adjoint_test_detects_wrong_adjoint():
     class Wrong:
