@@ -108,7 +108,6 @@ _SEC_PER_REAL_NLOGN = 0.115e-9  # per n·log2(n) of that row
 _SEC_PER_COMPLEX_ROW = 17.5e-9  # per row of a complex 1-D transform along the last axis
 _SEC_PER_COMPLEX_NLOGN = 0.22e-9  # per n·log2(n) of that row
 _SEC_PER_R2C = 0.15e-9  # per n·log2(n) of a real-to-complex 2-D FFT of n points (node spectra)
-_SEC_PER_TRANSFORM = 2.0e-6  # per 2-D transform (call and plan overhead, small sizes)
 _SEC_PER_MAC_DIRECT = 0.06e-9  # per multiply-add of the depthwise (transposed) convolution
 _SEC_PER_ELEMENT = 1.0e-9  # per element touched by gathers, spectrum products, overlap-add
 # per contiguous run of the FFT path's memory passes (a pair's column run, a transposed pair row, a tile row):
