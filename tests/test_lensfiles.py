@@ -932,6 +932,21 @@ def test_codev_real_image_height_is_the_real_chief_rays():
     assert float(q.field_height) == pytest.approx(y, rel=1e-11)
 
 
+def test_real_image_height_solve_refuses_a_map_that_does_not_reach_the_height(monkeypatch):
+    """The FTYP 3 / YRI secant solve returns only where the real chief ray lands on the file's height: a chief-ray
+    height that stops changing short of it (a flat map) is a LensFileError naming the file, not a silent field."""
+    from svblur.lenses import zemax
+    from svblur.lenses._messages import LensFileError
+
+    p = _load(DATA / "opticspy/ag_triplet.seq")
+    y = float(p.paraxial().chief.y_image)
+    assert zemax.paraxial_height_of_real_image_height(p, y, "real", "probe") == pytest.approx(
+        y, rel=0.05)  # the real solve converges near the paraxial height (distortion of a few %)
+    monkeypatch.setattr(zemax, "_real_chief_height", lambda *_a, **_k: 0.9 * y)
+    with pytest.raises(LensFileError, match="probe: the real image height"):
+        zemax.paraxial_height_of_real_image_height(p, y, "real", "probe")
+
+
 def test_codev_nao_with_a_virtual_entrance_pupil():
     """CODE V's NAO has the Zemax OBNA reading: LensLibrary's 5000548b written as a .seq with NAO 0.25
     in place of its EPD reads back to its EPD (its entrance pupil lies 65 mm before the object)."""

@@ -952,8 +952,12 @@ def paraxial_height_of_real_image_height(p: Prescription, target: float, aiming:
         if not math.isfinite(h):
             raise LensFileError(f"{source}: no real chief ray reaches the image surface near the real image height "
                                 f"{target:g} mm of the file's largest field")
-        if abs(h - target) <= 1e-12 * abs(target) or h == h_prev:
+        if abs(h - target) <= 1e-12 * abs(target):
             return y
+        if h == h_prev:  # the secant has no slope left: converged to float precision, or the map is flat here
+            if abs(h - target) <= 1e-9 * abs(target):
+                return y
+            break
         y_prev, y, h_prev = y, y + (target - h) * (y - y_prev) / (h - h_prev), h
     raise LensFileError(f"{source}: the real image height {target:g} mm was not reached (the closest real chief ray "
                         f"lands at {h:g} mm)")
