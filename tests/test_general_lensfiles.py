@@ -106,6 +106,18 @@ def test_dyson_relay_images_at_unit_magnification() -> None:
     magnification = 1.0 / float(m[1, 1])
     assert magnification == pytest.approx(-1.000019026, rel=1e-8)
     assert 1.0 / float(first_order(p).matrix[3, 3]) == pytest.approx(magnification, rel=1e-12)
+    # and a real ray, no matrix at all: from the axial object point (y = 0), m = n u / n′u′ of a marginal ray of
+    # vanishing aperture (the reduced slopes' ratio; its aperture error is ~eps², below 1e-14 at eps 1e-5)
+    eps = 1e-5
+    f64 = dict(dtype=F64)
+    tr = trace_general(p, (0.0, 0.0), pupil=(torch.zeros(1, **f64), torch.full((1,), eps, **f64)), record=True,
+                       clip=False)
+    start = torch.tensor([0.0, 0.0, -p.object_distance], **f64)
+    d_object = tr.surface_positions[0][..., -1, :] - start
+    index = general_system(p).index[0]
+    slope_ratio = (float(index[0]) * float(d_object[1] / d_object.norm())) / (
+        float(index[-1]) * float(tr.direction[..., -1, 1]))
+    assert slope_ratio == pytest.approx(magnification, rel=1e-12)
     assert float(p.field_height) == pytest.approx(4.0 * abs(magnification), rel=1e-12)
 
 
