@@ -122,18 +122,23 @@ def check_finite(name: str, t: Tensor) -> Tensor:
     return t
 
 
-def check_finite_pixels(name: str, t: Tensor) -> Tensor:
+#: What a caller with a ``check_finite`` switch adds to :func:`check_finite_pixels`' message.
+FINITE_SKIP_HINT = "; clean the input, or pass check_finite=False to skip this check"
+
+
+def check_finite_pixels(name: str, t: Tensor, hint: str = "") -> Tensor:
     """NaN/inf pixels of an image ``t`` -> ``ValueError`` naming ``name`` (one NaN spreads over a
-    kernel's support, or through a demosaic, silently).
+    kernel's support, or through a demosaic, silently); ``hint`` ends the message (e.g.
+    :data:`FINITE_SKIP_HINT`). Every image check of the package (operators, layers, sensor) is this one.
 
     One reduction decides the common case: a NaN or inf anywhere makes the sum non-finite (a finite
-    sum proves every pixel finite); only then the exact per-pixel pass runs, which also accepts huge
-    finite images whose sum overflowed (the operator's own check, ``operator/blur.py``, reads the same)."""
+    sum proves every pixel finite, ~10× cheaper than the per-pixel pass on a batch); only then the exact
+    per-pixel pass runs, which also accepts huge finite images whose sum overflowed."""
     if t.numel() == 0 or math.isfinite(t.detach().sum().item()):
         return t
     finite = torch.isfinite(t)
     if not bool(finite.all()):
-        raise ValueError(f"{name} must be finite: it has {int((~finite).sum())} NaN/inf value(s) of {t.numel()}")
+        raise ValueError(f"{name} must be finite: it has {int((~finite).sum())} NaN/inf value(s) of {t.numel()}{hint}")
     return t
 
 

@@ -23,8 +23,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .._checks import (
+    FINITE_SKIP_HINT,
     MAX_KERNEL_BYTES,  # noqa: F401 (the default limit, re-exported: tests/test_followup.py)
     MAX_KERNEL_SIZE,
+    check_finite_pixels,
     compute_dtype,
     memory_limit,
     require_finite_float,
@@ -322,18 +324,9 @@ class _PaddedField:
 
 
 def _check_finite_pixels(x: Tensor) -> None:
-    """``ValueError`` when ``x`` holds NaN/inf (one NaN pixel would spread over its PSF's support).
-
-    One sum decides the common case (a NaN/inf anywhere makes it non-finite; a finite sum proves
-    every pixel finite, ~10× cheaper than the per-pixel pass on a batch); only a non-finite sum
-    runs the exact pass, which also accepts finite images whose sum overflowed."""
-    if math.isfinite(x.detach().sum().item()):
-        return
-    finite = torch.isfinite(x)
-    if not bool(finite.all()):
-        n_bad = int((~finite).sum())
-        raise ValueError(f"x must be finite: it has {n_bad} NaN/inf value(s) of {x.numel()} (a NaN pixel spreads "
-                         "over its whole PSF); clean the input, or pass check_finite=False to skip this check")
+    """``ValueError`` when ``x`` holds NaN/inf (one NaN pixel would spread over its PSF's support):
+    :func:`svblur._checks.check_finite_pixels` with the layers' hint."""
+    check_finite_pixels("x", x, " (a NaN pixel spreads over its whole PSF)" + FINITE_SKIP_HINT)
 
 
 def _check_warp_range(lens: Lens, image_size: tuple[int, int], pixel_pitch: float) -> None:

@@ -35,7 +35,9 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import (
+    FINITE_SKIP_HINT,
     check_choice,
+    check_finite_pixels,
     check_pair,
     compute_dtype,
     require_finite_float,
@@ -532,17 +534,9 @@ def _engine_threads(device: torch.device) -> Iterator[None]:
 
 # ----------------------------------------------------------------------------- core
 def _check_finite_input(xb: Tensor, name: str) -> None:
-    """NaN/inf pixels -> ValueError (one NaN spreads over a whole kernel support, silently).
-
-    One reduction decides the common case: a NaN or inf anywhere makes the sum non-finite (a
-    finite sum proves every pixel finite); only then the exact per-pixel pass runs, which also
-    accepts huge finite inputs whose sum overflowed."""
-    if math.isfinite(xb.detach().sum().item()):
-        return
-    finite = torch.isfinite(xb)
-    if not bool(finite.all()):
-        raise ValueError(f"{name} must be finite: it has {int((~finite).sum())} NaN/inf value(s) of {xb.numel()}; "
-                         "clean the input, or pass check_finite=False to skip this check")
+    """NaN/inf pixels -> ValueError (:func:`svblur._checks.check_finite_pixels`; one seam the solvers'
+    tests count calls through)."""
+    check_finite_pixels(name, xb, FINITE_SKIP_HINT)
 
 
 def _full_precision(fn: Any) -> Any:

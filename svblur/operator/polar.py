@@ -63,7 +63,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_finite_pixels, check_float_pair, check_pair, check_positive_int, to_bchw
+from .._checks import (
+    FINITE_SKIP_HINT,
+    check_choice,
+    check_finite_pixels,
+    check_float_pair,
+    check_pair,
+    check_positive_int,
+    to_bchw,
+)
 from ._overlap_add import pad_index
 from .heap import settle_heap
 from .nodes import BOUNDARIES
@@ -453,7 +461,7 @@ class PolarBlur(nn.Module):
             raise TypeError(f"{name} must be a floating torch.Tensor, got {type(t).__name__}")
         tb, restore = to_bchw(t, name)
         if check_finite:  # as the Cartesian operator: one NaN would spread over a kernel's support
-            check_finite_pixels(name, tb)
+            check_finite_pixels(name, tb, FINITE_SKIP_HINT)
         if tuple(tb.shape[-2:]) != self.image_size:
             raise ValueError(f"{name} must have spatial size image_size {self.image_size}, got {tuple(tb.shape[-2:])}")
         b, c = self._kernels5().shape[:2]
