@@ -122,6 +122,12 @@ def check_finite(name: str, t: Tensor) -> Tensor:
     return t
 
 
+def records_graph(*tensors: Tensor) -> bool:
+    """Whether autograd records a graph through any of ``tensors`` (grad mode on and one of them requires
+    grad): the one test of the paths that write in place or leave torch only where no graph is recorded."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 #: What a caller with a ``check_finite`` switch adds to :func:`check_finite_pixels`' message.
 FINITE_SKIP_HINT = "; clean the input, or pass check_finite=False to skip this check"
 

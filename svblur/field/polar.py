@@ -51,7 +51,7 @@ import torch
 import torch.nn.functional as F_nn
 from torch import Tensor
 
-from .._checks import check_choice, check_pair, require_finite_float
+from .._checks import check_choice, check_pair, records_graph, require_finite_float
 from ..operator.polar import PolarBlur, PolarLayout, polar_layout
 from ..psf.real_rays import is_prescription
 from ._geometry import default_axis
@@ -508,7 +508,7 @@ def _mirrored_ring_trace(lens: Any, sysm: Any, x: Tensor, y: Tensor, ray_aiming:
     rw = torch.cat([tr.weight, tr.weight[..., upper]], -1)
     tot = rw.sum(-1, keepdim=True)
     tot = torch.where(tot > 0, tot, torch.ones_like(tot))
-    return tr, rx, ry, (rw / tot if torch.is_grad_enabled() and rw.requires_grad else rw.div_(tot))
+    return tr, rx, ry, (rw / tot if records_graph(rw) else rw.div_(tot))
 
 
 _RING_BASE: list[type] = []
@@ -734,7 +734,7 @@ class PolarPSFField:
             quad = ring_pupil_size(0.0, given.get("n_radial"), given.get("n_angular"))
             for _ in range(2):  # the minimum pupil first; again with more rays if the widest spot asks for them
                 tr, rx, ry, rw = _mirrored_ring_trace(self.lens, sysm, sx * p, sy * p, b.ray_aiming, quad)
-                if torch.is_grad_enabled() and (rx.requires_grad or ry.requires_grad or rw.requires_grad):
+                if records_graph(rx, ry, rw):
                     w = rw * tr.wavelength_weights[..., None]  # [m, W, R]
                     dx = (rx - qx[:, None, None] * p) / p
                     dy = ry / p

@@ -50,6 +50,7 @@ from .._checks import (
     check_positive_int,
     finite_float64,
     real_values,
+    records_graph,
     require_finite_float,
 )
 from .._quadrature import gauss_legendre
@@ -607,7 +608,7 @@ def _aim_key(system: RaySystem, index: Tensor, ox: Tensor, oy: Tensor, nd: int) 
         return tuple((x.shape, x.tobytes()) for x in parts)
 
     # a slice carries a gradient where its tensor does: the whole tensors are tested, none is sliced
-    if torch.is_grad_enabled() and (ox.requires_grad or oy.requires_grad or any(t.requires_grad for t in whole)):
+    if records_graph(ox, oy, *whole):
         return None
     lens_key = (_memo(system, ("aim_key", index is system.index), front) if index is system.index
                 or index is system.primary_index else front())
@@ -676,7 +677,7 @@ def _pupil_monomials(entry: _PupilEntry | None, PX: Tensor, PY: Tensor) -> Tenso
     hit = None if entry is None else entry.monomials.get(_MAP_DEGREE)
     if hit is None:
         if (PX.device.type == "cpu" and PX.dtype == PY.dtype == torch.float64 and PX.shape == PY.shape
-                and PX.dim() == 1 and not (torch.is_grad_enabled() and (PX.requires_grad or PY.requires_grad))):
+                and PX.dim() == 1 and not records_graph(PX, PY)):
             hit = _pupil_monomials_numpy(PX, PY)
         else:
             hit = torch.cat(_monomials(PX, PY, _MAP_DEGREE), 0)

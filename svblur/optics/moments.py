@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import broadcast_shapes, check_choice, finite_float64
+from .._checks import broadcast_shapes, check_choice, finite_float64, records_graph
 from .lens import Lens
 
 __all__ = ["PSFMoments", "SeidelConstants", "seidel_constants", "psf_moments", "field_slope"]
@@ -236,7 +236,7 @@ def _one_lens(lens: Lens, xt: Tensor, yt: Tensor) -> tuple[float, ...] | None:
     if lens.batch_shape or xt.ndim or yt.ndim or xt.device.type != "cpu":
         return None
     vals = (lens.B, lens.C, lens.D, lens.E, lens.F, lens.aperture_radius, lens.pupil_magnification, lens.z1, lens.z2)
-    if torch.is_grad_enabled() and (xt.requires_grad or yt.requires_grad or any(v.requires_grad for v in vals)):
+    if records_graph(xt, yt, *vals):
         return None
     if any(v.ndim or v.device.type != "cpu" for v in vals):
         return None

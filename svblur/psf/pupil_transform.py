@@ -15,7 +15,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import Number, _show, as_float64, check_positive_int, check_range, user_stacklevel
+from .._checks import Number, _show, as_float64, check_positive_int, check_range, records_graph, user_stacklevel
 from ._czt import SINGLE_DFT_MAX_SCALES, matrix_dft, pixel_dft_matrix, single_pixel_dft_matrix, subpixel_weights2
 
 __all__ = [
@@ -179,10 +179,6 @@ _FROZEN_MAX = 64
 def clear_frozen_sampling() -> None:
     """Forget the sampling plans frozen while gradients were recorded (the next call re-plans)."""
     _FROZEN.clear()
-
-
-def _records_graph(*tensors: Tensor) -> bool:
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
 #: Most kernels × wavelengths planned on Python floats (:func:`_plan`): a handful of values costs less
@@ -435,7 +431,7 @@ def pupil_kernel(
     if sampling is not None and not isinstance(sampling, DiffractionSampling):
         raise TypeError(f"sampling must be a DiffractionSampling (info.sampling), got {type(sampling).__name__}")
     if freeze_sampling is None:
-        freeze_sampling = _records_graph(pupil.opd, pupil.scale, p, lam)
+        freeze_sampling = records_graph(pupil.opd, pupil.scale, p, lam)
     key = None
     if sampling is None and freeze_sampling:
         key = (model, size, tuple(batch), tuple(lam.detach().reshape(-1).tolist()),
@@ -480,7 +476,7 @@ def pupil_kernel(
     shared_mag = clear and all(st == 0 for st in pupil.weight.stride()[:-2])
     terms = None
     wa = None
-    if shared_mag and not _records_graph(pupil.weight):
+    if shared_mag and not records_graph(pupil.weight):
         terms = _mask_terms(pupil.weight[(0,) * (pupil.weight.ndim - 2)], rdtype)
         mag = terms.magnitude
     else:

@@ -14,7 +14,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import _show, broadcast_shapes, check_finite, check_ray_count, check_supersample, resolve_kernel_size
+from .._checks import (
+    _show,
+    broadcast_shapes,
+    check_finite,
+    check_ray_count,
+    check_supersample,
+    records_graph,
+    resolve_kernel_size,
+)
 from ..optics.lens import Lens
 from ..optics.trace import pupil_quadrature, ray_map
 from ._pixel import check_size
@@ -206,7 +214,7 @@ def _rasterize(X: Tensor, Y: Tensor, Wt: Tensor, size: int, s: int) -> Tensor:
     copied whole: a first build faults in every fresh array of that size, issue 21 item 3)."""
     nb, n = X.shape[0], math.prod(X.shape[1:])
     if (X.device.type == "cpu" and X.dtype == torch.float64 and 0 < n <= _NUMPY_SPLAT_MAX_RAYS
-            and not (torch.is_grad_enabled() and (X.requires_grad or Y.requires_grad or Wt.requires_grad))):
+            and not records_graph(X, Y, Wt)):
         # in groups of kernels of at most _NUMPY_SPLAT_MAX_RAYS rays: small temporaries, reused by the
         # heap from group to group instead of one large block faulted in afresh (a field build's splat)
         xs, ys, ws = X.detach().numpy(), Y.detach().numpy(), Wt.detach().numpy()

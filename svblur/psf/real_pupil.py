@@ -52,6 +52,7 @@ from .._checks import (
     finite_float64,
     output_dtype,
     pupil_work_bytes,
+    records_graph,
 )
 from .._constants import AIM_TOLERANCE
 from ..lenses.polynomials import monomial_values, monomial_values_numpy  # one home, shared with lenses/raytrace.py
@@ -757,8 +758,7 @@ def _interpolated_pupil(n: int, table: _Table, coef: Tensor, c_l: Tensor, c_m: T
     nb, nw = math.prod(batch_w[:-1]), batch_w[-1]
     u = _poly_tables(n, FIT_DEGREE, wd)[0]
     # in place only where no graph is recorded (autograd takes no out= and keeps the values it saves)
-    graph = torch.is_grad_enabled() and any(t.requires_grad for t in (coef, c_l, c_m, half, scale, cx, cy,
-                                                                      table.images, table.ix, table.iy))
+    graph = records_graph(coef, c_l, c_m, half, scale, cx, cy, table.images, table.ix, table.iy)
     if graph:
         pupil = _interpolated_part(n, table.images, table.cos, table.sin, table.identity, table.all_valid, coef, c_l,
                                    c_m, half, scale, table.ix, table.iy, table.image_index, cx, cy, reach, wd, None)
